@@ -1,0 +1,43 @@
+rate_hz: 10.0
+seed: 0
+likelihood:
+  w_f: 0.4
+  w_s: 0.2
+  w_o: 0.4
+  flatness_scale_m: 0.025
+  slope_scale_deg: 10.0
+  obstacle_scale_m: 0.1
+  sharpness: 4.0
+  p_max: 0.8
+  p_min: 0.02
+belief:
+  alpha: 0.95
+  b0: 0.5
+  tau: 0.75
+  temporal: true
+  min_frames: 3
+feasibility:
+  rho_min_m: 0.55
+  enforce: true
+ibvs:
+  gain: 0.8
+  v_xy_max_mps: 0.25
+  v_z_max_mps: 0.3
+grid:
+  resolution_m: 0.1
+  size_m: 20.0
+  recenter_m: 2.0
+cloud:
+  pixel_stride: 2
+  min_range_m: 0.2
+  max_range_m: 10.0
+cues:
+  flatness_window_m: 0.3
+  slope_window_m: 0.5
+  obstacle_radius_m: 0.2
+  min_points_per_cell: 3
+gravity:
+  voxel_m: 0.05
+  ransac_distance_m: 0.03
+  ransac_iterations: 200
+  accel_min_mps2: 5.0

@@ -1,0 +1,40 @@
+"""Bounded cue likelihoods and the weighted L1 / L0 of DESIGN.md step 3."""
+from __future__ import annotations
+
+import numpy as np
+
+from evland3d.assessment.cues import CueMaps
+
+
+def cue_safe_probability(value: np.ndarray, scale: float, sharpness: float,
+                         p_min: float, p_max: float) -> np.ndarray:
+    """l(c) = p_min + (p_max - p_min) / (1 + (c / scale)^k).
+
+    Bounded in [p_min, p_max], monotonically decreasing in c >= 0, equal to the
+    midpoint at c = scale. Non-finite or negative inputs are treated as the
+    worst case (p_min): unknown is never evidence of safety.
+    """
+    c = np.asarray(value, dtype=np.float64)
+    with np.errstate(invalid="ignore", over="ignore"):
+        ratio = np.where(np.isfinite(c) & (c >= 0), c / scale, np.inf)
+        p = p_min + (p_max - p_min) / (1.0 + ratio ** sharpness)
+    return p
+
+
+def likelihoods(cues: CueMaps, w_f: float, w_s: float, w_o: float, flatness_scale_m: float,
+                slope_scale_deg: float, obstacle_scale_m: float, sharpness: float,
+                p_min: float, p_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """L1 = p(y | safe) = prod l_i^w_i and L0 = p(y | unsafe) = prod (1 - l_i)^w_i.
+
+    Returns (L1, L0), (ny, nx) float64 in (0, 1]. Because every l_i lies in
+    [p_min, p_max], one frame can move a cell's log-odds by at most
+    sum(w) * logit(p_max) towards safe: no single frame is conclusive.
+    """
+    terms = (
+        (cue_safe_probability(cues.flatness_m, flatness_scale_m, sharpness, p_min, p_max), w_f),
+        (cue_safe_probability(cues.slope_deg, slope_scale_deg, sharpness, p_min, p_max), w_s),
+        (cue_safe_probability(cues.obstacle_m, obstacle_scale_m, sharpness, p_min, p_max), w_o),
+    )
+    log_l1 = sum(w * np.log(p) for p, w in terms)
+    log_l0 = sum(w * np.log1p(-p) for p, w in terms)
+    return np.exp(log_l1), np.exp(log_l0)

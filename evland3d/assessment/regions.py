@@ -1,0 +1,70 @@
+"""Candidate regions and their largest inscribed disk (DESIGN.md step 5)."""
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from evland3d.types import Candidate
+
+
+def inscribed_radius_map(mask: np.ndarray, resolution_m: float) -> np.ndarray:
+    """Radius (metres) of the largest disk centred at each cell that stays inside ``mask``.
+
+    Euclidean distance transform of the padded mask (outside the grid counts as
+    outside the region), minus half a cell: a cell centre at distance d (cells)
+    from the nearest outside cell centre is d - 0.5 cells from the region edge.
+    Never exceeds the true inscribed radius of the cell union.
+    """
+    padded = np.pad(mask, 1, constant_values=False)
+    edt = ndimage.distance_transform_edt(padded)[1:-1, 1:-1]
+    return np.where(mask, (edt - 0.5) * resolution_m, 0.0)
+
+
+def find_candidates(safe_mask: np.ndarray, belief: np.ndarray, height: np.ndarray,
+                    flatness: np.ndarray, slope: np.ndarray, obstacle: np.ndarray,
+                    origin_xy: np.ndarray, resolution_m: float, rho_min_m: float
+                    ) -> tuple[list[Candidate], np.ndarray]:
+    """Connected components (4-connected) of ``safe_mask`` as candidates.
+
+    All inputs are (ny, nx) grid layers. Each candidate's centre is the cell
+    with the largest inscribed radius (ties: higher belief). Returns the
+    candidates (any order) and the (ny, nx) int32 label image (0 = none).
+    Work is confined to the bounding box of ``safe_mask``.
+    """
+    full_labels = np.zeros(safe_mask.shape, np.int32)
+    rows = np.flatnonzero(safe_mask.any(axis=1))
+    if len(rows) == 0:
+        return [], full_labels
+    cols = np.flatnonzero(safe_mask.any(axis=0))
+    box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+    origin_xy = np.asarray(origin_xy, float) + np.array([cols[0], rows[0]]) * resolution_m
+    safe_mask, belief, height = safe_mask[box], belief[box], height[box]
+    flatness, slope, obstacle = flatness[box], slope[box], obstacle[box]
+    labels, n = ndimage.label(safe_mask)
+    full_labels[box] = labels
+    rho = inscribed_radius_map(safe_mask, resolution_m)
+    idx = np.arange(1, n + 1)
+    # tie-break equal radii by belief; the bonus (< 1e-4 m) is below any EDT step
+    score = rho + 1e-4 * np.clip(belief, 0, 1)
+    centers = ndimage.maximum_position(score, labels, idx)
+    flat_labels = labels.ravel()
+    count = np.bincount(flat_labels, minlength=n + 1)[1:]
+
+    def mean_of(layer):
+        v = np.where(np.isfinite(layer), layer, 0.0).ravel()
+        k = np.bincount(flat_labels, weights=np.isfinite(layer).ravel().astype(float), minlength=n + 1)[1:]
+        s = np.bincount(flat_labels, weights=v, minlength=n + 1)[1:]
+        return np.where(k > 0, s / np.maximum(k, 1), np.nan)
+
+    mean_b, mean_f, mean_s, mean_o = (mean_of(x) for x in (belief, flatness, slope, obstacle))
+    cands = []
+    for i, (cy, cx) in enumerate(centers):
+        r = float(rho[cy, cx])
+        xy = origin_xy + (np.array([cx, cy], float) + 0.5) * resolution_m
+        z = float(height[cy, cx]) if np.isfinite(height[cy, cx]) else float("nan")
+        cands.append(Candidate(
+            region_id=int(i + 1), center_world=np.array([xy[0], xy[1], z]), radius_m=r,
+            belief=float(mean_b[i]), area_m2=float(count[i] * resolution_m ** 2),
+            feasible=r >= rho_min_m, mean_flatness_m=float(mean_f[i]),
+            mean_slope_deg=float(mean_s[i]), mean_obstacle_m=float(mean_o[i])))
+    return cands, full_labels

@@ -1,0 +1,84 @@
+"""Command line: ``evland3d process | simulate | inspect | onboard`` (DESIGN.md)."""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from evland3d.errors import EvlandError
+
+log = logging.getLogger("evland3d")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports bad options as one ``evland3d: error: ...`` line, exit 2."""
+
+    def error(self, message):  # noqa: D401
+        sys.stderr.write(f"evland3d: error: {message}\n")
+        sys.exit(2)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    p = _Parser(prog="evland3d", parents=[common],
+                description="Evidence-based landing-site selection from depth cameras.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    pr = sub.add_parser("process", parents=[common],
+                        help="run site selection over a recording (TUM folder, PLY/PCD, .bag)")
+    pr.add_argument("source", help="a TUM RGB-D folder, a .ply/.pcd file or folder, or a RealSense .bag")
+    pr.add_argument("--out", default=None, help="output folder (default: runs/<source name>)")
+    pr.add_argument("--config", default=None, help="YAML config file (default: built-in paper values)")
+    pr.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a config key, dotted (repeatable), e.g. belief.tau=0.8")
+    pr.add_argument("--max-frames", type=int, default=None, metavar="N", help="process at most N frames")
+    pr.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def _cmd_process(args) -> int:
+    from evland3d.config import load_config
+    from evland3d.io.registry import open_source
+    from evland3d.process import run_process
+
+    cfg = load_config(args.config, args.overrides)
+    if args.max_frames is not None and args.max_frames < 1:
+        raise EvlandError("--max-frames must be >= 1")
+    reader = open_source(args.source, rate_hz=cfg.rate_hz)
+    out = Path(args.out) if args.out else Path("runs") / (Path(args.source).resolve().name or "run")
+    decision = run_process(reader, cfg, out, args.max_frames, progress=not args.no_progress)
+    if decision.status == "selected":
+        c = decision.site.center_world
+        print(f"site selected at frame {decision.frame_index} (t={decision.timestamp:.2f} s): "
+              f"centre ({c[0]:.2f}, {c[1]:.2f}, {c[2]:.2f}) m, radius {decision.site.radius_m:.2f} m, "
+              f"belief {decision.site.belief:.3f}")
+    else:
+        print(f"no site committed in {decision.frames_processed} frames")
+    if decision.frames_skipped:
+        print(f"{decision.frames_skipped} bad frame(s) skipped (see frames.jsonl)")
+    print(f"results in {out}/ (decision.json, frames.jsonl, config.yaml, belief.npz)")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        return {"process": _cmd_process}[args.command](args)
+    except EvlandError as exc:
+        sys.stderr.write(f"evland3d: error: {exc}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write("evland3d: interrupted\n")
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

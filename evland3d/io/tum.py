@@ -1,0 +1,109 @@
+"""TUM RGB-D layout reader: a folder with ``depth.txt`` (DESIGN.md "Contract: inputs")."""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from evland3d.errors import FrameError, SourceError
+from evland3d.io.base import Reader
+from evland3d.io.common import (ASSOCIATION_WINDOW_S, nearest_index, read_accelerometer,
+                                read_camera_json, read_timestamped_files, read_tum_trajectory, sort_by_time)
+from evland3d.types import CameraIntrinsics, Frame
+
+log = logging.getLogger(__name__)
+
+#: TUM Freiburg 1 intrinsics and depth scale, used without camera.json
+TUM_FR1 = CameraIntrinsics(640, 480, 517.3, 516.5, 318.6, 255.3)
+TUM_DEPTH_SCALE = 5000.0
+
+
+class TumReader(Reader):
+    """Depth frames (and optional RGB, poses, accelerometer) of a TUM RGB-D folder."""
+
+    def __init__(self, path: str | Path, load_color: bool = False):
+        root = Path(path)
+        self.path = str(root)
+        self.root = root
+        self.load_color = load_color
+        if not (root / "depth.txt").is_file():
+            raise SourceError(f"{root}: not a TUM RGB-D folder (no depth.txt)")
+        self.stamps, self.files = read_timestamped_files(root / "depth.txt")
+        if len(self.files) == 0:
+            raise SourceError(f"{root / 'depth.txt'}: lists no depth frames")
+        self.stamps, self.files = sort_by_time(self.stamps, self.files)
+
+        cam = root / "camera.json"
+        if cam.is_file():
+            self.intrinsics, scale = read_camera_json(cam)
+            self.depth_scale = scale if scale is not None else TUM_DEPTH_SCALE
+        else:
+            log.info("%s: no camera.json, using the TUM fr1 intrinsics and depth scale 5000", root)
+            self.intrinsics, self.depth_scale = TUM_FR1, TUM_DEPTH_SCALE
+
+        self.rgb_stamps = self.rgb_files = None
+        if (root / "rgb.txt").is_file():
+            self.rgb_stamps, self.rgb_files = sort_by_time(*read_timestamped_files(root / "rgb.txt"))
+        self.pose_stamps = self.poses = None
+        if (root / "groundtruth.txt").is_file():
+            self.pose_stamps, self.poses = sort_by_time(*read_tum_trajectory(root / "groundtruth.txt"))
+            if len(self.poses) == 0:
+                raise SourceError(f"{root / 'groundtruth.txt'}: holds no poses")
+        self.acc_stamps = self.acc = None
+        if (root / "accelerometer.txt").is_file():
+            self.acc_stamps, self.acc = sort_by_time(*read_accelerometer(root / "accelerometer.txt"))
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def describe(self) -> dict:
+        i = self.intrinsics
+        return {"path": self.path, "layout": "tum", "frames": len(self),
+                "intrinsics": {"width": i.width, "height": i.height, "fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy},
+                "depth_scale": self.depth_scale, "rgb": self.rgb_files is not None,
+                "poses": self.poses is not None, "accelerometer": self.acc is not None,
+                "duration_s": float(self.stamps[-1] - self.stamps[0])}
+
+    def read(self, index: int) -> Frame:
+        t = float(self.stamps[index])
+        path = self.root / self.files[index]
+        frame = Frame(index=index, timestamp=t, source=str(path), intrinsics=self.intrinsics,
+                      depth_m=self._read_depth(path))
+        if self.poses is not None:
+            j = nearest_index(self.pose_stamps, t)
+            if j is None:
+                raise FrameError(f"{path}: no groundtruth pose within {ASSOCIATION_WINDOW_S * 1000:.0f} ms")
+            frame.T_world_cam = self.poses[j]
+        if self.acc is not None:
+            near = np.abs(self.acc_stamps - t) <= ASSOCIATION_WINDOW_S
+            if np.any(near):
+                frame.accel_cam = self.acc[near].mean(axis=0)
+        if self.load_color and self.rgb_files is not None:
+            j = nearest_index(self.rgb_stamps, t)
+            if j is not None:
+                bgr = cv2.imread(str(self.root / self.rgb_files[j]), cv2.IMREAD_COLOR)
+                if bgr is not None:
+                    frame.color = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        return frame
+
+    def _read_depth(self, path: Path) -> np.ndarray:
+        """(H, W) float32 metres from a 16-bit PNG (or float TIFF); 0 = no return."""
+        if not path.is_file():
+            raise FrameError(f"{path}: depth image not found")
+        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if raw is None:
+            raise FrameError(f"{path}: cannot decode the depth image")
+        if raw.ndim != 2:
+            raise FrameError(f"{path}: depth image must have one channel, got shape {raw.shape}")
+        i = self.intrinsics
+        if raw.shape != (i.height, i.width):
+            raise FrameError(f"{path}: depth image is {raw.shape[1]}x{raw.shape[0]}, camera model says {i.width}x{i.height}")
+        if raw.dtype.kind == "f":
+            bad = ~np.isfinite(raw) | (raw < 0)
+            if np.any(bad):
+                raise FrameError(f"{path}: {int(bad.sum())} depth values are NaN, inf or negative (use 0 for no return)")
+        elif raw.dtype != np.uint16:
+            raise FrameError(f"{path}: unsupported depth pixel type {raw.dtype}")
+        return (raw.astype(np.float32) / np.float32(self.depth_scale))

@@ -1,0 +1,166 @@
+"""Search phase, one frame at a time: frame -> world cloud -> cues -> belief -> site.
+
+``SitePipeline.step(frame)`` runs DESIGN.md steps 1-6 on one frame and returns
+what it saw and decided. The only state is the belief grid and the static
+camera pose of a recording without poses; everything else is a function.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from evland3d.assessment.cues import CueMaps, compute_cues
+from evland3d.assessment.likelihood import likelihoods
+from evland3d.assessment.regions import find_candidates
+from evland3d.assessment.selection import rank_candidates, select_site
+from evland3d.config import Config
+from evland3d.errors import FrameError
+from evland3d.geometry import gravity
+from evland3d.geometry.camera import backproject, project, transform_points
+from evland3d.mapping.belief_grid import BeliefGrid
+from evland3d.mapping.height_field import build_height_field
+from evland3d.types import Candidate, Frame
+
+log = logging.getLogger(__name__)
+
+#: a cell is part of a candidate region when its belief says "more likely safe than not"
+SAFE_CELL_BELIEF = 0.5
+
+
+@dataclass
+class FrameResult:
+    """What one frame produced. ``candidates`` are ranked (feasible first, then belief)."""
+
+    frame_index: int
+    timestamp: float
+    gravity_source: str
+    n_points: int
+    candidates: list[Candidate]
+    best: Candidate | None
+    commit: bool
+    T_world_cam: np.ndarray
+    latency_ms: dict[str, float]
+    cues: CueMaps | None = None
+    labels: np.ndarray | None = None
+    extra: dict = field(default_factory=dict)
+
+
+class SitePipeline:
+    """The evidence-based landing-site search (paper Alg. 1, search loop)."""
+
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+        g, b = cfg.grid, cfg.belief
+        self.grid = BeliefGrid(g.resolution_m, g.size_m, g.recenter_m, b.alpha, b.b0)
+        self._static_pose: tuple[np.ndarray, str] | None = None
+
+    # -- step 1: points in the gravity-aligned world frame ---------------------
+    def world_points(self, frame: Frame) -> tuple[np.ndarray, np.ndarray, str]:
+        """(N, 3) world points (metres), T_world_cam (4, 4) and the gravity source."""
+        c = self.cfg.cloud
+        if frame.depth_m is not None:
+            if frame.intrinsics is None:
+                raise FrameError(f"{frame.source}: depth frame without intrinsics")
+            pts_cam = backproject(frame.depth_m, frame.intrinsics, c.pixel_stride, c.min_range_m, c.max_range_m)
+            in_world = False
+        elif frame.points is not None:
+            pts = np.asarray(frame.points)
+            pts = pts[np.all(np.isfinite(pts), axis=1)]
+            in_world = frame.points_frame == "world"
+            if not in_world:
+                rng = np.linalg.norm(pts, axis=1)
+                pts = pts[(rng >= c.min_range_m) & (rng <= c.max_range_m)]
+            pts_cam = pts
+        else:
+            raise FrameError(f"{frame.source}: frame {frame.index} holds neither depth nor points")
+        if len(pts_cam) == 0:
+            raise FrameError(f"{frame.source}: frame {frame.index} has no valid depth in range")
+        if in_world:
+            return np.asarray(pts_cam, np.float64), np.eye(4), "world_cloud"
+        T, source = self.camera_pose(frame, pts_cam)
+        return transform_points(T, pts_cam), T, source
+
+    def camera_pose(self, frame: Frame, pts_cam: np.ndarray) -> tuple[np.ndarray, str]:
+        """Pose from the recording, else a static pose from the IMU or dominant plane."""
+        if frame.T_world_cam is not None:
+            return np.asarray(frame.T_world_cam, float), "pose"
+        if self._static_pose is None:
+            gr = self.cfg.gravity
+            if frame.accel_cam is not None:
+                up = gravity.up_from_accel(frame.accel_cam, gr.accel_min_mps2)
+                self._static_pose = (gravity.gravity_pose(up), "accelerometer")
+            else:
+                n, d, share = gravity.dominant_plane(pts_cam, gr.voxel_m, gr.ransac_distance_m,
+                                                     gr.ransac_iterations, self.cfg.seed)
+                log.info("gravity from the dominant plane (%.0f%% of points), camera %.2f m above it",
+                         100 * share, d)
+                self._static_pose = (gravity.gravity_pose(n, height_m=d), "ransac_plane")
+            log.info("no pose in the recording: camera taken as static, gravity from %s",
+                     self._static_pose[1])
+        return self._static_pose
+
+    # -- steps 2-6 ----------------------------------------------------------------
+    def step(self, frame: Frame) -> FrameResult:
+        cfg, grid = self.cfg, self.grid
+        t0 = time.perf_counter()
+        pts, T, source = self.world_points(frame)
+        t_cloud = time.perf_counter()
+
+        grid.follow(pts[:, :2].mean(axis=0))
+        c = cfg.cues
+        margin = int(np.ceil(max(c.flatness_window_m, c.slope_window_m, 2 * c.obstacle_radius_m)
+                             / grid.resolution_m))
+        hf = build_height_field(pts, grid.origin_xy, grid.resolution_m, grid.shape,
+                                c.min_points_per_cell, margin)
+        if hf is None:
+            raise FrameError(f"{frame.source}: frame {frame.index} sees nothing inside the grid window")
+        t_hf = time.perf_counter()
+        cues = compute_cues(hf, grid.resolution_m, c.flatness_window_m, c.slope_window_m,
+                            c.obstacle_radius_m)
+        t_cues = time.perf_counter()
+
+        lk = cfg.likelihood
+        L1, L0 = likelihoods(cues, lk.w_f, lk.w_s, lk.w_o, lk.flatness_scale_m, lk.slope_scale_deg,
+                             lk.obstacle_scale_m, lk.sharpness, lk.p_min, lk.p_max)
+        win, obs = hf.window, cues.valid
+        if cfg.belief.temporal:
+            grid.predict()
+        else:
+            grid.reset_belief()   # frame-wise ablation: prior b0 every frame, no memory
+        grid.update(win, obs, L1, L0)
+        grid.store("height", win, hf.observed, hf.mean_z)
+        grid.store("flatness", win, obs, cues.flatness_m)
+        grid.store("slope", win, obs, cues.slope_deg)
+        grid.store("obstacle", win, obs, cues.obstacle_m)
+        grid.store("likelihood", win, obs, L1 / (L1 + L0))
+        t_belief = time.perf_counter()
+
+        layers = grid.layers
+        safe = layers["belief"] > SAFE_CELL_BELIEF
+        if cfg.belief.temporal:
+            safe &= layers["n_obs"] >= cfg.belief.min_frames
+        else:   # each frame decides alone: only what this frame saw
+            seen = np.zeros(grid.shape, bool)
+            seen[win] = obs
+            safe &= seen
+        cands, labels = find_candidates(safe, layers["belief"], layers["height"], layers["flatness"],
+                                        layers["slope"], layers["obstacle"], grid.origin_xy,
+                                        grid.resolution_m, cfg.feasibility.rho_min_m)
+        best, commit = select_site(cands, cfg.belief.tau, cfg.feasibility.enforce)
+        t_end = time.perf_counter()
+
+        ms = lambda a, b: round(1000.0 * (b - a), 3)  # noqa: E731
+        latency = {"cloud": ms(t0, t_cloud), "height_field": ms(t_cloud, t_hf), "cues": ms(t_hf, t_cues), "belief": ms(t_cues, t_belief),
+                   "regions": ms(t_belief, t_end), "total": ms(t0, t_end)}
+        return FrameResult(frame.index, frame.timestamp, source, len(pts), rank_candidates(cands),
+                           best, commit, T, latency, cues, labels)
+
+    def site_pixel(self, site: Candidate, frame: Frame, T_world_cam: np.ndarray) -> list[float] | None:
+        """The site centre projected into the frame's depth image, None without a camera model."""
+        if frame.intrinsics is None or frame.points_frame == "world" or not np.all(np.isfinite(site.center_world)):
+            return None
+        uv = project(site.center_world, T_world_cam, frame.intrinsics)
+        return None if uv is None else [round(uv[0], 2), round(uv[1], 2)]

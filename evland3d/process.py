@@ -1,0 +1,121 @@
+"""``evland3d process``: run the search phase over a whole recording and write the results.
+
+Outputs (DESIGN.md "Contract: outputs"): decision.json, frames.jsonl,
+config.yaml, belief.npz in the output folder.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+
+from evland3d.config import Config, dump_config
+from evland3d.errors import FrameError, SourceError
+from evland3d.io.base import Reader
+from evland3d.pipeline import FrameResult, SitePipeline
+from evland3d.types import Decision
+
+log = logging.getLogger(__name__)
+
+#: candidates written per line of frames.jsonl (ranked; the rest are counted)
+MAX_CANDIDATES_LOGGED = 10
+
+
+def _progress(total: int, enabled: bool):
+    """A tqdm bar on a terminal, nothing otherwise."""
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm is a dependency
+        return None
+    return tqdm(total=total, unit="frame", disable=None if enabled else True, leave=False)
+
+
+def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: int | None = None,
+                progress: bool = True) -> Decision:
+    """Process ``reader`` frame by frame; returns the decision (also written to ``out_dir``).
+
+    A frame that cannot be read or used is logged, counted and skipped; the run
+    goes on. If no frame at all could be used, the first frame error is raised
+    as a SourceError (the recording is unusable). Frames that come faster than
+    ``rate_hz`` are thinned to that rate.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    dump_config(cfg, out / "config.yaml")
+    pipeline = SitePipeline(cfg)
+    n_total = len(reader) if max_frames is None else min(len(reader), max_frames)
+    decision = Decision(status="no_site")
+    first_error: str | None = None
+    last_used_t = -math.inf
+    min_period = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else 0.0
+    thinned = 0
+    last_labels = None
+    bar = _progress(n_total, progress)
+
+    with open(out / "frames.jsonl", "w") as lines:
+        for i in range(n_total):
+            if bar is not None:
+                bar.update(1)
+            try:
+                frame = reader.read(i)
+                if frame.timestamp - last_used_t < min_period - 1e-3:
+                    thinned += 1
+                    continue
+                result = pipeline.step(frame)
+            except FrameError as exc:
+                decision.frames_skipped += 1
+                first_error = first_error or str(exc)
+                log.warning("skipping frame %d: %s", i, exc)
+                lines.write(json.dumps({"frame_index": i, "timestamp": None, "skipped": True,
+                                        "error": str(exc), "latency_ms": {"total": None}}) + "\n")
+                lines.flush()
+                continue
+            last_used_t = frame.timestamp
+            last_labels = result.labels
+            decision.frames_processed += 1
+            if result.commit and decision.status != "selected":
+                decision.status = "selected"
+                decision.frame_index = result.frame_index
+                decision.timestamp = result.timestamp
+                decision.site = result.best
+                decision.center_pixel = pipeline.site_pixel(result.best, frame, result.T_world_cam)
+                c = result.best.center_world
+                log.info("frame %d: committed site at (%.2f, %.2f, %.2f) m, radius %.2f m, belief %.3f",
+                         i, c[0], c[1], c[2], result.best.radius_m, result.best.belief)
+            lines.write(json.dumps(_frame_line(result, decision)) + "\n")
+            lines.flush()
+    if bar is not None:
+        bar.close()
+
+    if decision.frames_processed == 0:
+        raise SourceError(first_error or f"{reader.path}: no frames to process")
+    decision.extra["frames_thinned"] = thinned
+    (out / "decision.json").write_text(json.dumps(decision.to_json(), indent=2) + "\n")
+    _write_grid(pipeline, last_labels, out / "belief.npz")
+    return decision
+
+
+def _frame_line(r: FrameResult, d: Decision) -> dict:
+    return {
+        "frame_index": r.frame_index,
+        "timestamp": r.timestamp,
+        "skipped": False,
+        "gravity_source": r.gravity_source,
+        "n_points": r.n_points,
+        "n_candidates": len(r.candidates),
+        "candidates": [c.to_json() for c in r.candidates[:MAX_CANDIDATES_LOGGED]],
+        "best": r.best.to_json() if r.best is not None else None,
+        "commit": bool(r.commit),
+        "committed": d.status == "selected",
+        "latency_ms": r.latency_ms,
+    }
+
+
+def _write_grid(pipeline: SitePipeline, labels: np.ndarray | None, path: Path) -> None:
+    """The final grid layers, the last frame's region labels, origin and resolution."""
+    g = pipeline.grid
+    np.savez_compressed(path, origin_xy=g.origin_xy, resolution_m=np.float64(g.resolution_m),
+                        regions=labels if labels is not None else np.zeros(g.shape, np.int32), **g.layers)

@@ -1,0 +1,55 @@
+import pytest
+import yaml
+
+from evland3d.config import ConfigError, dump_config, load_config
+
+
+def test_defaults_are_paper_table_1():
+    cfg = load_config()
+    assert cfg.rate_hz == 10
+    assert (cfg.likelihood.w_f, cfg.likelihood.w_s, cfg.likelihood.w_o) == (0.4, 0.2, 0.4)
+    assert (cfg.belief.alpha, cfg.belief.b0, cfg.belief.tau, cfg.belief.temporal) == (0.95, 0.5, 0.75, True)
+    assert (cfg.feasibility.rho_min_m, cfg.feasibility.enforce) == (0.55, True)
+    assert (cfg.ibvs.gain, cfg.ibvs.v_xy_max_mps, cfg.ibvs.v_z_max_mps) == (0.8, 0.25, 0.30)
+
+
+def test_shipped_default_yaml_equals_builtin_defaults():
+    from evland3d.config import to_dict
+
+    assert to_dict(load_config("configs/default.yaml")) == to_dict(load_config())
+
+
+def test_file_then_overrides_in_order(tmp_path):
+    f = tmp_path / "c.yaml"
+    f.write_text("belief: {tau: 0.9}\nfeasibility: {rho_min_m: 0.7}\n")
+    cfg = load_config(f, ["belief.tau=0.8", "belief.temporal=false", "feasibility.enforce=false"])
+    assert cfg.belief.tau == 0.8 and cfg.belief.temporal is False
+    assert cfg.feasibility.rho_min_m == 0.7 and cfg.feasibility.enforce is False
+
+
+@pytest.mark.parametrize("override, key", [
+    ("belief.taux=0.8", "belief.taux"),
+    ("nosuch=1", "nosuch"),
+    ("belief.tau=high", "belief.tau"),
+    ("belief.temporal=1", "belief.temporal"),
+    ("grid.resolution_m=0", "grid.resolution_m"),
+    ("belief.tau=1.5", "belief.tau"),
+])
+def test_bad_override_names_the_key(override, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        load_config(overrides=[override])
+
+
+def test_bad_file_key_names_file_and_key(tmp_path):
+    f = tmp_path / "c.yaml"
+    f.write_text("likelihood: {w_x: 1}\n")
+    with pytest.raises(ConfigError, match=r"c\.yaml.*likelihood\.w_x"):
+        load_config(f)
+
+
+def test_resolved_config_round_trips(tmp_path):
+    cfg = load_config(overrides=["belief.tau=0.8"])
+    dump_config(cfg, tmp_path / "config.yaml")
+    again = load_config(tmp_path / "config.yaml")
+    assert again == cfg
+    assert yaml.safe_load((tmp_path / "config.yaml").read_text())["belief"]["tau"] == 0.8
