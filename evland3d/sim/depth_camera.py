@@ -1,0 +1,341 @@
+"""Ray-cast depth camera with a RealSense-like noise model.
+
+Frames (see DESIGN.md): world W is +z up, metres; the camera frame C is
+optical (x right, y down, z forward). ``T_world_cam`` (4, 4) maps camera
+coordinates to world coordinates.
+
+Pixel convention: pixel (u, v) (column, row, integers from 0) looks along
+camera direction ((u - cx) / fx, (v - cy) / fy, 1), the same convention as
+back-projection ``x = (u - cx) z / fx`` in Open3D's ``create_from_depth_image``
+and in the readers, so a rendered depth image back-projects onto the surface
+exactly.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import weakref
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import open3d as o3d
+from scipy.spatial.transform import Rotation
+
+from evland3d.sim.scenes import Scene
+from evland3d.types import CameraIntrinsics
+
+logger = logging.getLogger(__name__)
+
+D435_640 = CameraIntrinsics(640, 480, 390.0, 390.0, 320.0, 240.0)
+"""Intel RealSense D435 depth stream at 640x480 (approximate intrinsics, pixels)."""
+D435_848 = CameraIntrinsics(848, 480, 424.0, 424.0, 424.0, 240.0)
+"""Intel RealSense D435 depth stream at 848x480 (approximate intrinsics, pixels)."""
+
+_LIGHT_DIR = np.array([0.3, 0.5, 1.0]) / np.linalg.norm([0.3, 0.5, 1.0])  # world frame, towards the light
+_BACKGROUND_RGB = np.array([18, 18, 22], dtype=np.uint8)  # pixels whose ray hits nothing
+
+
+@dataclass
+class NoiseModel:
+    """Sensor imperfections applied by :meth:`DepthCamera.render`.
+
+    range_sigma_per_m2: depth error std = k * Z^2 (metres, Z in metres);
+                        0.0015 is realistic for a D435 at 848x480.
+    dropout_prob:       probability that any pixel is missing (depth 0).
+    edge_threshold_m:   a pixel is at a depth discontinuity when a 4-neighbour's
+                        depth differs by more than this (metres); a pixel next
+                        to a no-return pixel is also an edge pixel.
+    edge_dropout_prob:  probability that an edge pixel is missing.
+    flying_pixel_prob:  probability that an edge pixel becomes a "flying
+                        pixel" instead (exclusive with dropout; the two add up
+                        to at most 1): depth drawn uniformly between the
+                        nearest and farthest depth of its 4-neighbourhood,
+                        along the same ray. Only at discontinuities between
+                        two surfaces (not next to a no-return pixel).
+    min_range_m, max_range_m: returns outside [min, max] (after noise) are
+                        missing (depth 0).
+    attitude_jitter_deg: std (per axis, degrees) of a random rotation of the
+                        camera attitude, about the camera centre, drawn per
+                        frame; the rendered (true) pose contains it, the
+                        reported pose does not.
+    """
+
+    range_sigma_per_m2: float = 0.0015
+    dropout_prob: float = 0.01
+    edge_threshold_m: float = 0.08
+    edge_dropout_prob: float = 0.3
+    flying_pixel_prob: float = 0.3
+    min_range_m: float = 0.2
+    max_range_m: float = 10.0
+    attitude_jitter_deg: float = 0.3
+
+    @classmethod
+    def none(cls) -> "NoiseModel":
+        """A perfect sensor: no noise, no dropouts, no jitter, unlimited range."""
+        return cls(
+            range_sigma_per_m2=0.0,
+            dropout_prob=0.0,
+            edge_threshold_m=math.inf,
+            edge_dropout_prob=0.0,
+            flying_pixel_prob=0.0,
+            min_range_m=0.0,
+            max_range_m=math.inf,
+            attitude_jitter_deg=0.0,
+        )
+
+
+@dataclass
+class RenderedFrame:
+    """One rendered view.
+
+    depth_m:          (H, W) float32, metres along the optical axis (camera z,
+                      not ray length); 0 = no return.
+    color:            (H, W, 3) uint8 RGB, procedural solid texture of the hit
+                      point with Lambert shading (view independent).
+    T_world_cam_true: (4, 4) float64, the jittered camera-to-world pose that
+                      was actually rendered.
+    """
+
+    depth_m: np.ndarray
+    color: np.ndarray
+    T_world_cam_true: np.ndarray
+
+
+def look_down_pose(x: float, y: float, z: float, yaw_rad: float = 0.0) -> np.ndarray:
+    """(4, 4) float64 T_world_cam of a camera at (x, y, z) looking straight down.
+
+    At yaw 0 image x (camera +x) points to world +x, camera +y to world -y and
+    camera +z (optical axis) to world -z; ``yaw_rad`` rotates the camera about
+    world +z (counter-clockwise seen from above).
+    """
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    r0 = np.diag([1.0, -1.0, -1.0])  # columns: camera x, y, z axes in world
+    T = np.eye(4)
+    T[:3, :3] = rz @ r0
+    T[:3, 3] = (x, y, z)
+    return T
+
+
+# ---------------------------------------------------------------------------
+# procedural texture
+
+
+_TEX_SIZE = 2048  # texels per side; the texture tiles seamlessly every _TEX_SIZE * _TEXEL_M
+_TEXEL_M = 0.01
+# (cell size in texels, weight) of the value-noise octaves; the finest, 4 cm,
+# gives ORB corners from about 0.5 m to 8 m range.
+_OCTAVES = ((64, 0.34), (32, 0.26), (16, 0.19), (8, 0.13), (4, 0.08))
+_TINT_CELL = 256
+# Per dominant normal axis (x, y, z): the two world axes spanning the
+# projection plane, and an offset (metres) so that the planes' patterns differ.
+_PLANE_A = np.array([1, 0, 0])
+_PLANE_B = np.array([2, 2, 1])
+_PLANE_OFFSET = np.array([3.7, 9.1, 0.0], dtype=np.float32)
+_HORIZONTAL_NZ = 0.35  # faces with |n_z| above this (slope < ~70 deg) use the (x, y) plane
+_texture_cache: list[np.ndarray] = []
+
+
+def _periodic_value_noise(rng: np.random.Generator, cell: int) -> np.ndarray:
+    """(S, S) float32 value noise in [0, 1], cubic-interpolated lattice of ``cell`` texels, tiling."""
+    n = _TEX_SIZE // cell
+    pad = 3
+    grid = np.pad(rng.random((n, n)).astype(np.float32), pad, mode="wrap")
+    big = cv2.resize(grid, ((n + 2 * pad) * cell,) * 2, interpolation=cv2.INTER_CUBIC)
+    return big[pad * cell : pad * cell + _TEX_SIZE, pad * cell : pad * cell + _TEX_SIZE]
+
+
+def _texture() -> np.ndarray:
+    """(S, S, 3) uint8 RGB tiling texture, built once (fixed seed) on first use."""
+    if not _texture_cache:
+        rng = np.random.default_rng(20240611)
+        lum = sum(w * _periodic_value_noise(rng, c) for c, w in _OCTAVES)
+        lum = 0.5 + 0.5 * np.tanh(7.0 * (lum - 0.5))  # stretch contrast
+        tint = _periodic_value_noise(rng, _TINT_CELL)
+        gain = 255.0 * (0.08 + 0.92 * lum)
+        rgb = np.stack([gain * (0.55 + 0.35 * tint), gain * (0.60 + 0.10 * tint), gain * (0.75 - 0.35 * tint)], -1)
+        _texture_cache.append(np.clip(rgb, 0, 255).astype(np.uint8))
+    return _texture_cache[0]
+
+
+def solid_texture(points: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) uint8 RGB of a procedural texture at (N, 3) world points (metres).
+
+    The colour is a function of the 3-D hit point and its surface normal
+    only, so it is identical from every view: a tiling multi-octave
+    value-noise image (1 cm texels, high contrast, trackable) is projected
+    onto the surface along one world axis chosen by the normal (tri-planar:
+    faces with |n_z| >= 0.35 use (x, y), steeper faces facing mostly +-x use
+    (y, z), the others (x, z)); Lambert shading from a fixed light makes faces of different
+    orientation differ in brightness. ``normals`` (N, 3), world frame; None
+    = all faces horizontal, no shading.
+    """
+    pts = np.asarray(points, dtype=np.float32)
+    n = pts.shape[0]
+    if n == 0:
+        return np.zeros((0, 3), dtype=np.uint8)
+    tex = _texture()
+    if normals is None:
+        axis = np.full(n, 2)
+    else:
+        nrm = np.asarray(normals, dtype=np.float32)
+        axis = np.where(np.abs(nrm[:, 0]) > np.abs(nrm[:, 1]), 0, 1)
+        axis[np.abs(nrm[:, 2]) >= _HORIZONTAL_NZ] = 2
+    # texture-plane coordinates (metres) of every point, by its dominant normal axis
+    rows_i = np.arange(n)
+    map_a = pts[rows_i, _PLANE_A[axis]] + _PLANE_OFFSET[axis]
+    map_b = pts[rows_i, _PLANE_B[axis]] + _PLANE_OFFSET[axis]
+    cols = 1024  # cv2.remap wants a 2-D map with sides < 32767
+    rows = -(-n // cols)
+    map_a = np.pad(map_a, (0, rows * cols - n))
+    map_b = np.pad(map_b, (0, rows * cols - n))
+    scale = np.float32(1.0 / _TEXEL_M)
+    period = np.float32(_TEX_SIZE)
+    map_a = np.mod(map_a * scale, period).reshape(rows, cols)
+    map_b = np.mod(map_b * scale, period).reshape(rows, cols)
+    rgb = cv2.remap(tex, map_a, map_b, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).reshape(-1, 3)[:n]
+    if normals is None:
+        return rgb
+    shade = 0.45 + 0.55 * np.abs(nrm @ _LIGHT_DIR.astype(np.float32))
+    return (rgb * shade[:, None]).astype(np.uint8)
+
+
+# ---------------------------------------------------------------------------
+# camera
+
+
+class DepthCamera:
+    """A pinhole depth + colour camera rendered by ray casting.
+
+    intrinsics: the image model (pixels).
+    noise:      sensor imperfections, :class:`NoiseModel` (``NoiseModel()``
+                defaults when None).
+    One ``open3d.t.geometry.RaycastingScene`` is built per scene on first use
+    and reused for later frames of the same scene object.
+    """
+
+    def __init__(self, intrinsics: CameraIntrinsics, noise: NoiseModel | None = None):
+        self.intrinsics = intrinsics
+        self.noise = noise if noise is not None else NoiseModel()
+        W, H = intrinsics.width, intrinsics.height
+        u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+        # (H*W, 3) camera-frame ray directions with z = 1, so t_hit is depth z.
+        self._dirs_cam = np.stack(
+            [(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, np.ones_like(u)], axis=-1
+        ).reshape(-1, 3).astype(np.float32)
+        self._scenes: dict[int, tuple[weakref.ref, o3d.t.geometry.RaycastingScene]] = {}
+
+    def raycasting_scene(self, scene: Scene) -> o3d.t.geometry.RaycastingScene:
+        """The (cached) ray-casting scene of ``scene``'s mesh."""
+        key = id(scene)
+        cached = self._scenes.get(key)
+        if cached is not None and cached[0]() is scene:
+            return cached[1]
+        rcs = o3d.t.geometry.RaycastingScene()
+        verts = o3d.core.Tensor(np.asarray(scene.mesh.vertices, dtype=np.float32))
+        tris = o3d.core.Tensor(np.asarray(scene.mesh.triangles, dtype=np.uint32))
+        rcs.add_triangles(verts, tris)
+        self._scenes = {k: v for k, v in self._scenes.items() if v[0]() is not None}
+        self._scenes[key] = (weakref.ref(scene), rcs)
+        logger.debug("built ray-casting scene for %s (%d triangles)", scene.name, len(scene.mesh.triangles))
+        return rcs
+
+    def _jitter(self, T_world_cam: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        T = np.array(T_world_cam, dtype=np.float64, copy=True)
+        sigma = math.radians(self.noise.attitude_jitter_deg)
+        if sigma > 0.0:
+            rot = Rotation.from_rotvec(rng.normal(0.0, sigma, size=3)).as_matrix()
+            T[:3, :3] = T[:3, :3] @ rot  # rotation about the camera centre, in the camera frame
+        return T
+
+    def render(self, scene: Scene, T_world_cam: np.ndarray, rng: np.random.Generator | None = None) -> RenderedFrame:
+        """Render ``scene`` from the reported pose ``T_world_cam`` ((4, 4), camera -> world).
+
+        rng: the source of all noise (same generator state -> same frame);
+             None uses a fresh unseeded generator.
+        Returns a :class:`RenderedFrame`; its ``T_world_cam_true`` is the pose
+        with the attitude jitter applied, which is what was rendered.
+        """
+        if rng is None:
+            rng = np.random.default_rng()
+        K = self.intrinsics
+        H, W = K.height, K.width
+        if np.shape(T_world_cam) != (4, 4):
+            raise ValueError(f"T_world_cam must be (4, 4), got {np.shape(T_world_cam)}")
+        T_true = self._jitter(T_world_cam, rng)
+        R = T_true[:3, :3]
+        origin = T_true[:3, 3]
+        dirs = self._dirs_cam @ R.T.astype(np.float32)  # (H*W, 3) world frame, camera z component = 1
+        rays = np.empty((H * W, 6), dtype=np.float32)
+        rays[:, :3] = origin
+        rays[:, 3:] = dirs
+        ans = self.raycasting_scene(scene).cast_rays(o3d.core.Tensor(rays))
+        t_hit = ans["t_hit"].numpy()  # (H*W,) float32, inf = miss
+        hit = np.isfinite(t_hit)
+
+        normals = ans["primitive_normals"].numpy()
+        if hit.all():
+            pts = rays[:, :3] + t_hit[:, None] * dirs  # (H*W, 3) world hit points
+            color = solid_texture(pts, normals)
+        else:
+            color = np.empty((H * W, 3), dtype=np.uint8)
+            color[:] = _BACKGROUND_RGB
+            pts = rays[hit, :3] + t_hit[hit, None] * dirs[hit]
+            color[hit] = solid_texture(pts, normals[hit])
+
+        depth = np.where(hit, t_hit, np.float32(0.0)).reshape(H, W)
+        depth = self._apply_noise(depth, rng)
+        return RenderedFrame(depth_m=depth, color=color.reshape(H, W, 3), T_world_cam_true=T_true)
+
+    def _apply_noise(self, depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Edge artefacts, range noise, dropouts, range gating on (H, W) depth (0 = none)."""
+        nm = self.noise
+        out = depth.copy()
+        valid = depth > 0
+        if nm.edge_dropout_prob > 0 or nm.flying_pixel_prob > 0:
+            step_edge, void_edge, near, far = _discontinuities(depth, valid, nm.edge_threshold_m)
+            edge = step_edge | void_edge
+            n_edge = int(edge.sum())
+            if n_edge:
+                u = rng.random(n_edge)
+                frac = rng.random(n_edge).astype(np.float32)
+                drop = u < nm.edge_dropout_prob
+                fly = (~drop) & (u < nm.edge_dropout_prob + nm.flying_pixel_prob) & step_edge[edge]
+                vals = out[edge]
+                vals[fly] = near[edge][fly] + frac[fly] * (far[edge][fly] - near[edge][fly])
+                vals[drop] = 0.0
+                out[edge] = vals
+        valid = out > 0
+        if nm.range_sigma_per_m2 > 0:
+            z = out[valid]
+            out[valid] = z + rng.standard_normal(z.shape[0]).astype(np.float32) * (nm.range_sigma_per_m2 * z * z)
+        if nm.dropout_prob > 0:
+            out[rng.random(out.shape) < nm.dropout_prob] = 0.0
+        out[(out < nm.min_range_m) | (out > nm.max_range_m)] = 0.0
+        out[~np.isfinite(out)] = 0.0
+        return out
+
+
+def _discontinuities(depth: np.ndarray, valid: np.ndarray, threshold_m: float):
+    """Depth-discontinuity masks of an (H, W) depth image (0 = no return).
+
+    Returns (step_edge, void_edge, near, far): valid pixels with a valid
+    4-neighbour more than ``threshold_m`` away; valid pixels with a no-return
+    4-neighbour (outside the image does not count); per pixel the min / max
+    depth over itself and its valid 4-neighbours (metres, float32).
+    """
+    H, W = depth.shape
+    step_edge = np.zeros((H, W), dtype=bool)
+    void_edge = np.zeros((H, W), dtype=bool)
+    near = depth.copy()
+    far = depth.copy()
+    pad = np.pad(depth, 1, constant_values=-1.0)  # -1 = outside the image
+    for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        nd = pad[1 + dy : 1 + dy + H, 1 + dx : 1 + dx + W]
+        both = valid & (nd > 0)
+        step_edge |= both & (np.abs(nd - depth) > threshold_m)
+        void_edge |= valid & (nd == 0)
+        near = np.where(both, np.minimum(near, nd), near)
+        far = np.where(both, np.maximum(far, nd), far)
+    return step_edge, void_edge, near, far

@@ -1,0 +1,223 @@
+"""Write rendered sequences as recordings the readers understand (DESIGN.md "Contract: inputs").
+
+fmt="tum": a TUM RGB-D folder::
+
+    depth/<timestamp>.png   uint16, value = round(depth_m * depth_scale), 0 = no return
+    rgb/<timestamp>.png     8-bit RGB
+    depth.txt, rgb.txt      "timestamp path" lines after "# " header comments
+    camera.json             Open3D PinholeCameraIntrinsic JSON + "depth_scale"
+    groundtruth.txt         "timestamp tx ty tz qx qy qz qw", T_world_cam (reported poses)
+    accelerometer.txt       "timestamp ax ay az", camera frame, m/s^2 (optional)
+
+fmt="ply": ``000000.ply``, ``000001.ply``, ... point clouds (float64 xyz,
+camera frame, back-projected from the same quantised depth the TUM writer
+stores) plus ``poses.txt`` (TUM trajectory lines, one per cloud, no header)
+and the same ``camera.json``.
+
+Timestamps start at 1000.0 s and step 1 / rate_hz.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+import open3d as o3d
+from scipy.spatial.transform import Rotation
+
+from evland3d.sim.depth_camera import DepthCamera, look_down_pose
+from evland3d.sim.scenes import Scene
+from evland3d.types import CameraIntrinsics
+
+logger = logging.getLogger(__name__)
+
+T0_S = 1000.0
+"""Timestamp of the first frame, seconds."""
+GRAVITY_MPS2 = 9.81
+ACCEL_NOISE_MPS2 = 0.02
+"""Std of the white noise added to each accelerometer axis, m/s^2."""
+
+DepthHook = Callable[[int, np.ndarray, np.ndarray], "np.ndarray | None"]
+
+
+def record_sequence(
+    scene: Scene,
+    camera: DepthCamera,
+    poses: Sequence[np.ndarray],
+    out_dir: str | Path,
+    seed: int,
+    rate_hz: float = 10.0,
+    fmt: str = "tum",
+    depth_scale: float = 1000.0,
+    write_groundtruth: bool = True,
+    write_accel: bool = False,
+    depth_hook: DepthHook | None = None,
+) -> Path:
+    """Render ``scene`` at each reported pose and write a recording to ``out_dir``.
+
+    poses:       (4, 4) T_world_cam per frame, the REPORTED poses (the camera
+                 adds its attitude jitter on top when rendering).
+    seed:        seeds the rendering noise (``np.random.default_rng(seed)``,
+                 frames drawn in order) and, separately, the accelerometer
+                 noise; same arguments -> identical files.
+    fmt:         "tum" or "ply" (see the module docstring).
+    depth_scale: PNG value / depth_scale = metres; also used to quantise the
+                 PLY clouds.
+    write_groundtruth: write groundtruth.txt (tum) / poses.txt (ply). For
+                 "ply" without it the clouds are written in the world frame
+                 (transformed by the reported pose), as the contract reads a
+                 PLY folder without poses.txt.
+    write_accel: write accelerometer.txt (tum only): a static camera's
+                 specific force, R_world_cam^T (0, 0, +9.81), + N(0, 0.02^2).
+    depth_hook:  ``hook(frame_index, depth_m, T_world_cam_true)`` called with
+                 each rendered (H, W) float32 depth before it is stored; it may
+                 return a modified depth (or None to keep ``depth_m``, which it
+                 may have edited in place).
+    Returns ``Path(out_dir)``. Existing files of the same names are
+    overwritten; nothing else in ``out_dir`` is removed.
+    """
+    if fmt not in ("tum", "ply"):
+        raise ValueError(f"fmt must be 'tum' or 'ply', got {fmt!r}")
+    if rate_hz <= 0 or depth_scale <= 0:
+        raise ValueError("rate_hz and depth_scale must be positive")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    K = camera.intrinsics
+    rng = np.random.default_rng(seed)
+    accel_rng = np.random.default_rng([seed, 1])
+    stamps = [T0_S + i / rate_hz for i in range(len(poses))]
+    if fmt == "tum":
+        (out / "depth").mkdir(exist_ok=True)
+        (out / "rgb").mkdir(exist_ok=True)
+    if fmt == "ply" and write_accel:
+        logger.warning("record_sequence: write_accel is ignored for fmt='ply'")
+
+    depth_lines, rgb_lines = [], []
+    for i, (T, ts) in enumerate(zip(poses, stamps)):
+        T = np.asarray(T, dtype=np.float64)
+        if T.shape != (4, 4):
+            raise ValueError(f"pose {i} has shape {T.shape}, expected (4, 4)")
+        frame = camera.render(scene, T, rng)
+        depth = frame.depth_m
+        if depth_hook is not None:
+            hooked = depth_hook(i, depth, frame.T_world_cam_true)
+            if hooked is not None:
+                depth = np.asarray(hooked, dtype=np.float32)
+            if depth.shape != (K.height, K.width):
+                raise ValueError(f"depth_hook returned shape {depth.shape}, expected {(K.height, K.width)}")
+        q = quantise_depth(depth, depth_scale)
+        name = f"{ts:.6f}.png"
+        if fmt == "tum":
+            _imwrite(out / "depth" / name, q)
+            _imwrite(out / "rgb" / name, cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR))
+            depth_lines.append(f"{ts:.6f} depth/{name}")
+            rgb_lines.append(f"{ts:.6f} rgb/{name}")
+        else:
+            pts, valid = backproject(q.astype(np.float64) / depth_scale, K)
+            if not write_groundtruth:
+                pts = pts @ T[:3, :3].T + T[:3, 3]
+            cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+            cloud.colors = o3d.utility.Vector3dVector(frame.color.reshape(-1, 3)[valid.ravel()] / 255.0)
+            if not o3d.io.write_point_cloud(str(out / f"{i:06d}.ply"), cloud):
+                raise OSError(f"could not write {out / f'{i:06d}.ply'}")
+        logger.debug("frame %d: %d valid pixels", i, int(np.count_nonzero(q)))
+
+    write_camera_json(out / "camera.json", K, depth_scale)
+    if fmt == "tum":
+        _write_lines(out / "depth.txt", ["# depth maps", "# file: 'evland3d sim'", "# timestamp filename"], depth_lines)
+        _write_lines(out / "rgb.txt", ["# color images", "# file: 'evland3d sim'", "# timestamp filename"], rgb_lines)
+        if write_groundtruth:
+            header = ["# ground truth trajectory", "# file: 'evland3d sim'", "# timestamp tx ty tz qx qy qz qw"]
+            _write_lines(out / "groundtruth.txt", header, [tum_pose_line(ts, T) for ts, T in zip(stamps, poses)])
+        if write_accel:
+            lines = []
+            for ts, T in zip(stamps, poses):
+                f_cam = np.asarray(T)[:3, :3].T @ np.array([0.0, 0.0, GRAVITY_MPS2])
+                f_cam = f_cam + accel_rng.normal(0.0, ACCEL_NOISE_MPS2, size=3)
+                lines.append(f"{ts:.6f} {f_cam[0]:.6f} {f_cam[1]:.6f} {f_cam[2]:.6f}")
+            header = ["# accelerometer data", "# file: 'evland3d sim'", "# timestamp ax ay az"]
+            _write_lines(out / "accelerometer.txt", header, lines)
+    elif write_groundtruth:
+        _write_lines(out / "poses.txt", [], [tum_pose_line(ts, T) for ts, T in zip(stamps, poses)])
+    logger.info("recorded %d frames of %s to %s (%s)", len(poses), scene.name, out, fmt)
+    return out
+
+
+def quantise_depth(depth_m: np.ndarray, depth_scale: float) -> np.ndarray:
+    """(H, W) uint16 = round(depth_m * depth_scale); 0 for no return, non-finite or out of range."""
+    scaled = np.asarray(depth_m, dtype=np.float64) * depth_scale
+    ok = np.isfinite(scaled) & (scaled > 0) & (scaled < 65535.5)
+    q = np.zeros(scaled.shape, dtype=np.uint16)
+    q[ok] = np.round(scaled[ok]).astype(np.uint16)
+    if np.count_nonzero(np.isfinite(scaled) & (scaled >= 65535.5)):
+        logger.warning("depth beyond %.1f m does not fit uint16 at depth_scale %g; stored as 0", 65535 / depth_scale, depth_scale)
+    return q
+
+
+def backproject(depth_m: np.ndarray, K: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Back-project an (H, W) depth image (metres, 0 = none) into the camera frame.
+
+    Returns (points, valid): (N, 3) float64 camera-frame points, metres, of
+    the valid pixels in row-major order, and the (H, W) bool valid mask.
+    Pixel (u, v) -> ((u - cx) z / fx, (v - cy) z / fy, z).
+    """
+    z = np.asarray(depth_m, dtype=np.float64)
+    valid = z > 0
+    v, u = np.nonzero(valid)
+    zz = z[valid]
+    pts = np.column_stack([(u - K.cx) * zz / K.fx, (v - K.cy) * zz / K.fy, zz])
+    return pts, valid
+
+
+def tum_pose_line(timestamp: float, T_world_cam: np.ndarray) -> str:
+    """One TUM trajectory line ``timestamp tx ty tz qx qy qz qw`` of a (4, 4) pose."""
+    T = np.asarray(T_world_cam, dtype=np.float64)
+    qx, qy, qz, qw = Rotation.from_matrix(T[:3, :3]).as_quat()
+    tx, ty, tz = T[:3, 3]
+    return f"{timestamp:.6f} " + " ".join(f"{v:.9f}" for v in (tx, ty, tz, qx, qy, qz, qw))
+
+
+def write_camera_json(path: str | Path, K: CameraIntrinsics, depth_scale: float) -> None:
+    """Open3D PinholeCameraIntrinsic JSON (column-major ``intrinsic_matrix``) plus ``depth_scale``."""
+    data = {
+        "width": int(K.width),
+        "height": int(K.height),
+        "intrinsic_matrix": [K.fx, 0.0, 0.0, 0.0, K.fy, 0.0, K.cx, K.cy, 1.0],
+        "depth_scale": float(depth_scale),
+    }
+    Path(path).write_text(json.dumps(data, indent=2) + "\n")
+
+
+def _imwrite(path: Path, image: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), image):
+        raise OSError(f"could not write {path}")
+
+
+def _write_lines(path: Path, header: list[str], lines: list[str]) -> None:
+    Path(path).write_text("".join(f"{ln}\n" for ln in [*header, *lines]))
+
+
+def hover_poses(
+    x: float, y: float, z: float, n: int, drift_m: float = 0.0, seed: int = 0, yaw_rad: float = 0.0
+) -> list[np.ndarray]:
+    """``n`` look-down T_world_cam poses (4, 4) at (x, y, z), world frame, metres.
+
+    drift_m: total horizontal drift over the sequence: the camera moves
+    steadily along a seeded random direction, by ``drift_m * i / (n - 1)`` at
+    frame i, with a gentle seeded sideways wobble of up to 10 % of drift_m.
+    """
+    if n <= 0:
+        return []
+    rng = np.random.default_rng(seed)
+    heading = rng.uniform(0.0, 2.0 * math.pi)
+    phase = rng.uniform(0.0, 2.0 * math.pi)
+    along = np.array([math.cos(heading), math.sin(heading)])
+    side = np.array([-along[1], along[0]])
+    s = np.linspace(0.0, 1.0, n) if n > 1 else np.zeros(1)
+    wobble = 0.05 * drift_m * (np.sin(2.0 * math.pi * s + phase) - math.sin(phase))
+    offsets = drift_m * s[:, None] * along + wobble[:, None] * side
+    return [look_down_pose(x + dx, y + dy, z, yaw_rad) for dx, dy in offsets]
