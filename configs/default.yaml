@@ -4,9 +4,9 @@ likelihood:
   w_f: 0.4
   w_s: 0.2
   w_o: 0.4
-  flatness_scale_m: 0.025
-  slope_scale_deg: 10.0
-  obstacle_scale_m: 0.1
+  flatness_scale_m: 0.02
+  slope_scale_deg: 8.0
+  obstacle_scale_m: 0.06
   sharpness: 4.0
   p_max: 0.8
   p_min: 0.02
@@ -32,7 +32,7 @@ cloud:
   min_range_m: 0.2
   max_range_m: 10.0
 cues:
-  flatness_window_m: 0.3
+  flatness_window_m: 0.5
   slope_window_m: 0.5
   obstacle_radius_m: 0.2
   min_points_per_cell: 3

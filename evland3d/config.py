@@ -30,9 +30,9 @@ class LikelihoodConfig:
     w_f: float = 0.4
     w_s: float = 0.2
     w_o: float = 0.4
-    flatness_scale_m: float = 0.025   # plane-fit RMS residual at which flatness evidence is neutral
-    slope_scale_deg: float = 10.0     # slope at which slope evidence is neutral
-    obstacle_scale_m: float = 0.10    # height step at which obstacle evidence is neutral
+    flatness_scale_m: float = 0.02    # plane-fit RMS residual at which flatness evidence is neutral
+    slope_scale_deg: float = 8.0      # slope at which slope evidence is neutral
+    obstacle_scale_m: float = 0.06    # height step at which obstacle evidence is neutral
     sharpness: float = 4.0            # exponent k of the likelihood curves
     p_max: float = 0.8                # safe-probability of an ideal cue (bounds L1/L0 per frame)
     p_min: float = 0.02               # safe-probability of a clearly violated cue
@@ -82,7 +82,7 @@ class CloudConfig:
 class CuesConfig:
     """Neighbourhood sizes of the geometric cues on the height field."""
 
-    flatness_window_m: float = 0.3   # side of the square patch for the local plane fit
+    flatness_window_m: float = 0.5   # side of the square patch for the local plane fit
     slope_window_m: float = 0.5      # side of the square patch for the slope plane fit
     obstacle_radius_m: float = 0.2   # height steps within this radius count against a cell
     min_points_per_cell: int = 3     # cells with fewer points are unobserved this frame

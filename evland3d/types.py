@@ -57,7 +57,8 @@ class Candidate:
     center_world: (3,) metres, world frame, the centre of the largest inscribed
                   disk, z = surface height there.
     radius_m:     inscribed radius of the region on the ground plane.
-    belief:       mean posterior safety belief over the region's cells.
+    belief:       mean posterior safety belief of the region's cells under the
+                  vehicle footprint (radius rho_min) at ``center_world``.
     """
 
     region_id: int

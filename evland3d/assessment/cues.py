@@ -82,8 +82,10 @@ def compute_cues(hf: HeightField, resolution_m: float, flatness_window_m: float,
     obs = hf.observed
     kf = _odd_cells(flatness_window_m, resolution_m)
     ks = _odd_cells(slope_window_m, resolution_m)
-    _, _, rms, fill_f = plane_fit(hf.mean_z, obs, kf)
-    a, b, _, fill_s = plane_fit(hf.mean_z, obs, ks)
+    a, b, rms, fill_f = plane_fit(hf.mean_z, obs, kf)
+    fill_s = fill_f
+    if ks != kf:
+        a, b, _, fill_s = plane_fit(hf.mean_z, obs, ks)
     slope = np.degrees(np.arctan(np.hypot(a, b) / resolution_m))
 
     r_cells = int(round(obstacle_radius_m / resolution_m))

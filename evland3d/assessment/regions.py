@@ -20,14 +20,22 @@ def inscribed_radius_map(mask: np.ndarray, resolution_m: float) -> np.ndarray:
     return np.where(mask, (edt - 0.5) * resolution_m, 0.0)
 
 
+def _disk_offsets(r: int) -> np.ndarray:
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    return xx * xx + yy * yy <= r * r + 1e-9
+
+
 def find_candidates(safe_mask: np.ndarray, belief: np.ndarray, height: np.ndarray,
                     flatness: np.ndarray, slope: np.ndarray, obstacle: np.ndarray,
                     origin_xy: np.ndarray, resolution_m: float, rho_min_m: float
                     ) -> tuple[list[Candidate], np.ndarray]:
     """Connected components (4-connected) of ``safe_mask`` as candidates.
 
-    All inputs are (ny, nx) grid layers. Each candidate's centre is the cell
-    with the largest inscribed radius (ties: higher belief). Returns the
+    All inputs are (ny, nx) grid layers. Each candidate's centre (its landing
+    point) is the cell with the largest inscribed radius (ties: higher
+    belief). Its belief is the mean posterior of its cells under the vehicle
+    footprint there, a disk of radius ``rho_min_m`` (at least the centre
+    cell): what the vehicle would land on, not the fringe of the region. Returns the
     candidates (any order) and the (ny, nx) int32 label image (0 = none).
     Work is confined to the bounding box of ``safe_mask``.
     """
@@ -56,15 +64,24 @@ def find_candidates(safe_mask: np.ndarray, belief: np.ndarray, height: np.ndarra
         s = np.bincount(flat_labels, weights=v, minlength=n + 1)[1:]
         return np.where(k > 0, s / np.maximum(k, 1), np.nan)
 
-    mean_b, mean_f, mean_s, mean_o = (mean_of(x) for x in (belief, flatness, slope, obstacle))
+    mean_f, mean_s, mean_o = (mean_of(x) for x in (flatness, slope, obstacle))
+    r_fp = int(np.floor(rho_min_m / resolution_m + 1e-9))
+    fy, fx = np.nonzero(_disk_offsets(r_fp))
+    fy, fx = fy - r_fp, fx - r_fp
+    ny, nx = safe_mask.shape
     cands = []
     for i, (cy, cx) in enumerate(centers):
+        yy, xx = cy + fy, cx + fx
+        keep = (yy >= 0) & (yy < ny) & (xx >= 0) & (xx < nx)
+        yy, xx = yy[keep], xx[keep]
+        under = labels[yy, xx] == i + 1
+        footprint_belief = float(belief[yy[under], xx[under]].mean())
         r = float(rho[cy, cx])
         xy = origin_xy + (np.array([cx, cy], float) + 0.5) * resolution_m
         z = float(height[cy, cx]) if np.isfinite(height[cy, cx]) else float("nan")
         cands.append(Candidate(
             region_id=int(i + 1), center_world=np.array([xy[0], xy[1], z]), radius_m=r,
-            belief=float(mean_b[i]), area_m2=float(count[i] * resolution_m ** 2),
+            belief=footprint_belief, area_m2=float(count[i] * resolution_m ** 2),
             feasible=r >= rho_min_m, mean_flatness_m=float(mean_f[i]),
             mean_slope_deg=float(mean_s[i]), mean_obstacle_m=float(mean_o[i])))
     return cands, full_labels

@@ -1,0 +1,52 @@
+"""Synthetic recordings for the pipeline tests: ray-cast, noisy, seeded."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from evland3d.cli import main
+from evland3d.sim.depth_camera import D435_640, DepthCamera, NoiseModel
+from evland3d.sim.recording import hover_poses, record_sequence
+
+
+def record(scene, out: Path, height_m=4.0, n=10, seed=0, fmt="tum", depth_hook=None, x=0.0, y=0.0):
+    """A hovering downward camera (slow drift, attitude jitter not in the pose) over ``scene``."""
+    cam = DepthCamera(D435_640, NoiseModel())
+    poses = hover_poses(x, y, height_m, n, drift_m=0.05, seed=seed)
+    return record_sequence(scene, cam, poses, out, seed=seed, fmt=fmt, depth_hook=depth_hook)
+
+
+def process(rec: Path, out: Path, *overrides: str) -> tuple[dict, list[dict]]:
+    """Run ``evland3d process`` in-process; returns (decision.json, frames.jsonl lines)."""
+    argv = ["process", str(rec), "--out", str(out), "--no-progress"]
+    for o in overrides:
+        argv += ["--set", o]
+    assert main(argv) == 0
+    decision = json.loads((out / "decision.json").read_text())
+    frames = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
+    return decision, frames
+
+
+def flat_patch_hook(rect, z, frames, intr=D435_640):
+    """Depth hook: inside ``rect`` (world xy) the depth reads as the plane z = ``z`` in ``frames``.
+
+    Models a specular / reflective patch that returns a perfectly flat surface.
+    """
+    v, u = np.mgrid[0:intr.height, 0:intr.width]
+    rays = np.stack(((u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones(u.shape)), axis=-1)
+
+    def hook(i, depth, T_world_cam):
+        if i not in frames:
+            return depth
+        d_world = rays @ T_world_cam[:3, :3].T
+        o = T_world_cam[:3, 3]
+        t = (z - o[2]) / d_world[..., 2]       # optical-axis depth of the plane, since rays have z = 1
+        p = o + d_world * t[..., None]
+        inside = (p[..., 0] > rect[0]) & (p[..., 0] < rect[2]) & (p[..., 1] > rect[1]) & (p[..., 1] < rect[3])
+        out = depth.copy()
+        out[inside] = t[inside].astype(depth.dtype)
+        return out
+
+    return hook
