@@ -70,7 +70,8 @@ def plane_fit(height: np.ndarray, observed: np.ndarray, k: int) -> tuple[np.ndar
     return a, b, np.sqrt(resid), sw  # sw is the mean of w over the patch = observed share
 
 
-def _disk(radius_cells: int) -> np.ndarray:
+def disk_mask(radius_cells: int) -> np.ndarray:
+    """(2r+1, 2r+1) bool: cells whose centre is within ``radius_cells`` of the middle one."""
     r = radius_cells
     yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
     return (xx * xx + yy * yy) <= r * r + 1e-9
@@ -90,7 +91,7 @@ def compute_cues(hf: HeightField, resolution_m: float, flatness_window_m: float,
 
     r_cells = int(round(obstacle_radius_m / resolution_m))
     if r_cells >= 1:
-        fp = _disk(r_cells)
+        fp = disk_mask(r_cells)
         hi = ndimage.maximum_filter(np.where(obs, hf.mean_z, -np.inf), footprint=fp, mode="constant", cval=-np.inf)
         lo = ndimage.minimum_filter(np.where(obs, hf.mean_z, np.inf), footprint=fp, mode="constant", cval=np.inf)
         step = hi - lo

@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
+from evland3d.assessment.cues import disk_mask
 from evland3d.types import Candidate
 
 
@@ -18,11 +19,6 @@ def inscribed_radius_map(mask: np.ndarray, resolution_m: float) -> np.ndarray:
     padded = np.pad(mask, 1, constant_values=False)
     edt = ndimage.distance_transform_edt(padded)[1:-1, 1:-1]
     return np.where(mask, (edt - 0.5) * resolution_m, 0.0)
-
-
-def _disk_offsets(r: int) -> np.ndarray:
-    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
-    return xx * xx + yy * yy <= r * r + 1e-9
 
 
 def find_candidates(safe_mask: np.ndarray, belief: np.ndarray, height: np.ndarray,
@@ -66,7 +62,7 @@ def find_candidates(safe_mask: np.ndarray, belief: np.ndarray, height: np.ndarra
 
     mean_f, mean_s, mean_o = (mean_of(x) for x in (flatness, slope, obstacle))
     r_fp = int(np.floor(rho_min_m / resolution_m + 1e-9))
-    fy, fx = np.nonzero(_disk_offsets(r_fp))
+    fy, fx = np.nonzero(disk_mask(r_fp))
     fy, fx = fy - r_fp, fx - r_fp
     ny, nx = safe_mask.shape
     cands = []

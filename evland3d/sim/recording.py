@@ -29,6 +29,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
+from evland3d.geometry.camera import backproject
 from evland3d.sim.depth_camera import DepthCamera, look_down_pose
 from evland3d.sim.scenes import Scene
 from evland3d.types import CameraIntrinsics
@@ -117,7 +118,8 @@ def record_sequence(
             depth_lines.append(f"{ts:.6f} depth/{name}")
             rgb_lines.append(f"{ts:.6f} rgb/{name}")
         else:
-            pts, valid = backproject(q.astype(np.float64) / depth_scale, K)
+            pts = backproject(q.astype(np.float32) / np.float32(depth_scale), K).astype(np.float64)
+            valid = q > 0
             if not write_groundtruth:
                 pts = pts @ T[:3, :3].T + T[:3, 3]
             cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
@@ -156,21 +158,6 @@ def quantise_depth(depth_m: np.ndarray, depth_scale: float) -> np.ndarray:
     if np.count_nonzero(np.isfinite(scaled) & (scaled >= 65535.5)):
         logger.warning("depth beyond %.1f m does not fit uint16 at depth_scale %g; stored as 0", 65535 / depth_scale, depth_scale)
     return q
-
-
-def backproject(depth_m: np.ndarray, K: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
-    """Back-project an (H, W) depth image (metres, 0 = none) into the camera frame.
-
-    Returns (points, valid): (N, 3) float64 camera-frame points, metres, of
-    the valid pixels in row-major order, and the (H, W) bool valid mask.
-    Pixel (u, v) -> ((u - cx) z / fx, (v - cy) z / fy, z).
-    """
-    z = np.asarray(depth_m, dtype=np.float64)
-    valid = z > 0
-    v, u = np.nonzero(valid)
-    zz = z[valid]
-    pts = np.column_stack([(u - K.cx) * zz / K.fx, (v - K.cy) * zz / K.fy, zz])
-    return pts, valid
 
 
 def tum_pose_line(timestamp: float, T_world_cam: np.ndarray) -> str:
