@@ -227,7 +227,10 @@ def load_config(path: str | Path | None = None, overrides: typing.Iterable[str] 
         nested: object = value
         for k in reversed(keys):
             nested = {k: nested}
-        _merge(cfg, nested)
+        try:
+            _merge(cfg, nested)
+        except ConfigError as exc:
+            raise ConfigError(f"{exc} (from --set {text})") from None
     _validate(cfg)
     return cfg
 
