@@ -49,6 +49,9 @@ def _cmd_process(args) -> int:
     reader = open_source(args.source, rate_hz=cfg.rate_hz)
     out = Path(args.out) if args.out else Path("runs") / (Path(args.source).resolve().name or "run")
     decision = run_process(reader, cfg, out, args.max_frames, progress=not args.no_progress)
+    if decision.extra.get("interrupted"):
+        print(f"interrupted: results so far in {out}/")
+        return 130
     if decision.status == "selected":
         c = decision.site.center_world
         print(f"site selected at frame {decision.frame_index} (t={decision.timestamp:.2f} s): "

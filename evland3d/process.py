@@ -46,7 +46,9 @@ def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: in
     out.mkdir(parents=True, exist_ok=True)
     dump_config(cfg, out / "config.yaml")
     pipeline = SitePipeline(cfg)
-    n_total = len(reader) if max_frames is None else min(len(reader), max_frames)
+    n_total = reader.n_frames
+    if n_total is not None and max_frames is not None:
+        n_total = min(n_total, max_frames)
     decision = Decision(status="no_site")
     first_error: str | None = None
     last_used_t = -math.inf
@@ -55,47 +57,63 @@ def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: in
     last_labels = None
     bar = _progress(n_total, progress)
 
-    with open(out / "frames.jsonl", "w") as lines:
-        for i in range(n_total):
-            if bar is not None:
-                bar.update(1)
-            try:
-                frame = reader.read(i)
-                if frame.timestamp - last_used_t < min_period - 1e-3:
-                    thinned += 1
+    interrupted = False
+    try:
+        with open(out / "frames.jsonl", "w") as lines:
+            for i, frame in enumerate(reader.frames(max_frames)):
+                if bar is not None:
+                    bar.update(1)
+                try:
+                    if isinstance(frame, FrameError):
+                        raise frame
+                    if frame.timestamp - last_used_t < min_period - 1e-3:
+                        thinned += 1
+                        lines.write(json.dumps({"frame_index": i, "timestamp": frame.timestamp, "skipped": False,
+                                                "thinned": True, "latency_ms": {"total": None}}) + "\n")
+                        continue
+                    result = pipeline.step(frame)
+                except FrameError as exc:
+                    decision.frames_skipped += 1
+                    first_error = first_error or str(exc)
+                    log.warning("skipping frame %d: %s", i, exc)
+                    lines.write(json.dumps({"frame_index": i, "timestamp": None, "skipped": True,
+                                            "error": str(exc), "latency_ms": {"total": None}}) + "\n")
+                    lines.flush()
                     continue
-                result = pipeline.step(frame)
-            except FrameError as exc:
-                decision.frames_skipped += 1
-                first_error = first_error or str(exc)
-                log.warning("skipping frame %d: %s", i, exc)
-                lines.write(json.dumps({"frame_index": i, "timestamp": None, "skipped": True,
-                                        "error": str(exc), "latency_ms": {"total": None}}) + "\n")
+                last_used_t = frame.timestamp
+                last_labels = result.labels
+                decision.frames_processed += 1
+                if result.commit and decision.status != "selected":
+                    _commit(decision, result, pipeline.site_pixel(result.best, frame, result.T_world_cam))
+                lines.write(json.dumps(_frame_line(result, decision)) + "\n")
                 lines.flush()
-                continue
-            last_used_t = frame.timestamp
-            last_labels = result.labels
-            decision.frames_processed += 1
-            if result.commit and decision.status != "selected":
-                decision.status = "selected"
-                decision.frame_index = result.frame_index
-                decision.timestamp = result.timestamp
-                decision.site = result.best
-                decision.center_pixel = pipeline.site_pixel(result.best, frame, result.T_world_cam)
-                c = result.best.center_world
-                log.info("frame %d: committed site at (%.2f, %.2f, %.2f) m, radius %.2f m, belief %.3f",
-                         i, c[0], c[1], c[2], result.best.radius_m, result.best.belief)
-            lines.write(json.dumps(_frame_line(result, decision)) + "\n")
-            lines.flush()
-    if bar is not None:
-        bar.close()
+    except KeyboardInterrupt:
+        interrupted = True
+        log.warning("interrupted after %d frames: writing what was computed", decision.frames_processed)
+    finally:
+        if bar is not None:
+            bar.close()
+        reader.close()
 
-    if decision.frames_processed == 0:
+    if decision.frames_processed == 0 and not interrupted:
         raise SourceError(first_error or f"{reader.path}: no frames to process")
     decision.extra["frames_thinned"] = thinned
+    decision.extra["interrupted"] = interrupted
     (out / "decision.json").write_text(json.dumps(decision.to_json(), indent=2) + "\n")
-    _write_grid(pipeline, last_labels, out / "belief.npz")
+    if pipeline.grid.origin_xy is not None:
+        _write_grid(pipeline, last_labels, out / "belief.npz")
     return decision
+
+
+def _commit(decision: Decision, result: FrameResult, center_pixel) -> None:
+    decision.status = "selected"
+    decision.frame_index = result.frame_index
+    decision.timestamp = result.timestamp
+    decision.site = result.best
+    decision.center_pixel = center_pixel
+    c = result.best.center_world
+    log.info("frame %d: committed site at (%.2f, %.2f, %.2f) m, radius %.2f m, belief %.3f",
+             result.frame_index, c[0], c[1], c[2], result.best.radius_m, result.best.belief)
 
 
 def _frame_line(r: FrameResult, d: Decision) -> dict:

@@ -7,18 +7,23 @@ from scipy import ndimage
 from evland3d.assessment.cues import disk_mask
 from evland3d.types import Candidate
 
+HALF_DIAGONAL = np.sqrt(0.5)  # of a cell, in cells
+
 
 def inscribed_radius_map(mask: np.ndarray, resolution_m: float) -> np.ndarray:
-    """Radius (metres) of the largest disk centred at each cell that stays inside ``mask``.
+    """Radius (metres) of a disk centred at each cell that stays inside ``mask``.
 
-    Euclidean distance transform of the padded mask (outside the grid counts as
-    outside the region), minus half a cell: a cell centre at distance d (cells)
-    from the nearest outside cell centre is d - 0.5 cells from the region edge.
-    Never exceeds the true inscribed radius of the cell union.
+    ``mask`` is read as the union of its cells' squares; outside the grid counts
+    as outside the region. The Euclidean distance transform gives d, the
+    distance (cells) from a cell centre to the nearest outside cell centre; the
+    nearest point of any outside square is at least d - sqrt(2)/2 away, so the
+    result is a lower bound that never exceeds the true clearance (it
+    under-reads by at most 0.21 cell when the nearest outside cell is a side
+    neighbour rather than a diagonal one).
     """
     padded = np.pad(mask, 1, constant_values=False)
     edt = ndimage.distance_transform_edt(padded)[1:-1, 1:-1]
-    return np.where(mask, (edt - 0.5) * resolution_m, 0.0)
+    return np.where(mask, np.maximum(edt - HALF_DIAGONAL, 0.0) * resolution_m, 0.0)
 
 
 def find_candidates(safe_mask: np.ndarray, belief: np.ndarray, height: np.ndarray,

@@ -3,6 +3,9 @@ from __future__ import annotations
 
 import abc
 
+from collections.abc import Iterator
+
+from evland3d.errors import FrameError
 from evland3d.types import Frame
 
 
@@ -29,6 +32,20 @@ class Reader(abc.ABC):
         """What the source holds (streams, intrinsics, frame count, IMU, poses)."""
         return {"path": self.path, "frames": len(self)}
 
-    def __iter__(self):
-        for i in range(len(self)):
-            yield i
+    @property
+    def n_frames(self) -> int | None:
+        """Frames in the source, None for an endless stream (a live camera)."""
+        return len(self)
+
+    def frames(self, max_frames: int | None = None) -> Iterator[Frame | FrameError]:
+        """Frames in time order; an unusable frame comes as its FrameError, in its place."""
+        n = len(self) if max_frames is None else min(len(self), max_frames)
+        for i in range(n):
+            try:
+                yield self.read(i)
+            except FrameError as exc:
+                exc.frame_index = i
+                yield exc
+
+    def close(self) -> None:
+        """Release files or devices (no-op for most readers)."""
