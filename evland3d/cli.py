@@ -19,6 +19,16 @@ class _Parser(argparse.ArgumentParser):
         sys.exit(2)
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got '{text}'")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
@@ -33,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--config", default=None, help="YAML config file (default: built-in paper values)")
     pr.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config key, dotted (repeatable), e.g. belief.tau=0.8")
-    pr.add_argument("--max-frames", type=int, default=None, metavar="N", help="process at most N frames")
+    pr.add_argument("--max-frames", type=_positive_int, default=None, metavar="N", help="process at most N frames")
     pr.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -44,8 +54,6 @@ def _cmd_process(args) -> int:
     from evland3d.process import run_process
 
     cfg = load_config(args.config, args.overrides)
-    if args.max_frames is not None and args.max_frames < 1:
-        raise EvlandError("--max-frames must be >= 1")
     reader = open_source(args.source, rate_hz=cfg.rate_hz)
     out = Path(args.out) if args.out else Path("runs") / (Path(args.source).resolve().name or "run")
     decision = run_process(reader, cfg, out, args.max_frames, progress=not args.no_progress)
@@ -67,7 +75,10 @@ def _cmd_process(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:   # --help, or a bad option already reported in one line
+        return int(exc.code or 0)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     if args.command is None:

@@ -34,7 +34,7 @@ class LikelihoodConfig:
     slope_scale_deg: float = 8.0      # slope at which slope evidence is neutral
     obstacle_scale_m: float = 0.06    # height step at which obstacle evidence is neutral
     sharpness: float = 4.0            # exponent k of the likelihood curves
-    p_max: float = 0.8                # safe-probability of an ideal cue (bounds L1/L0 per frame)
+    p_max: float = 0.8                # safe-probability of an ideal cue: L1/L0 <= 4 per frame
     p_min: float = 0.02               # safe-probability of a clearly violated cue
 
 
@@ -46,7 +46,8 @@ class BeliefConfig:
     b0: float = 0.5
     tau: float = 0.75
     temporal: bool = True   # false = frame-wise ablation: no memory, each frame decides alone
-    min_frames: int = 3     # a cell counts as safe only after this many observations (temporal mode)
+    min_frames: int = 3     # a cell counts as safe only after this many observations (temporal mode);
+                            # with min_frames 1, one perfect frame (b = 0.8) could commit
 
 
 @dataclass

@@ -22,3 +22,7 @@ class FrameError(EvlandError):
     Raised by a reader's ``read(i)``; the pipeline skips the frame, logs it and
     counts it, and the run goes on.
     """
+
+
+class OutputError(EvlandError):
+    """The output folder or one of its files cannot be written."""

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -45,7 +45,6 @@ class FrameResult:
     latency_ms: dict[str, float]
     cues: CueMaps | None = None
     labels: np.ndarray | None = None
-    extra: dict = field(default_factory=dict)
 
 
 class SitePipeline:
@@ -56,6 +55,10 @@ class SitePipeline:
         g, b = cfg.grid, cfg.belief
         self.grid = BeliefGrid(g.resolution_m, g.size_m, g.recenter_m, b.alpha, b.b0)
         self._static_pose: tuple[np.ndarray, str] | None = None
+        c = cfg.cues
+        #: cells around the frame's footprint that the cue windows reach into
+        self._margin_cells = int(np.ceil(max(c.flatness_window_m, c.slope_window_m, 2 * c.obstacle_radius_m)
+                                         / g.resolution_m))
 
     # -- step 1: points in the gravity-aligned world frame ---------------------
     def world_points(self, frame: Frame) -> tuple[np.ndarray, np.ndarray, str]:
@@ -111,10 +114,8 @@ class SitePipeline:
 
         grid.follow(pts[:, :2].mean(axis=0))
         c = cfg.cues
-        margin = int(np.ceil(max(c.flatness_window_m, c.slope_window_m, 2 * c.obstacle_radius_m)
-                             / grid.resolution_m))
         hf = build_height_field(pts, grid.origin_xy, grid.resolution_m, grid.shape,
-                                c.min_points_per_cell, margin)
+                                c.min_points_per_cell, self._margin_cells)
         if hf is None:
             raise FrameError(f"{frame.source}: frame {frame.index} sees nothing inside the grid window")
         t_hf = time.perf_counter()

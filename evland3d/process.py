@@ -7,14 +7,13 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 from pathlib import Path
 
 import numpy as np
 
 from evland3d.config import Config, dump_config
-from evland3d.errors import FrameError, SourceError
-from evland3d.io.base import Reader
+from evland3d.errors import FrameError, OutputError, SourceError
+from evland3d.io.base import Reader, Thinned
 from evland3d.pipeline import FrameResult, SitePipeline
 from evland3d.types import Decision
 
@@ -43,15 +42,18 @@ def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: in
     ``rate_hz`` are thinned to that rate.
     """
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    dump_config(cfg, out / "config.yaml")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        dump_config(cfg, out / "config.yaml")
+        lines = open(out / "frames.jsonl", "w")
+    except OSError as exc:
+        raise OutputError(f"{out}: cannot write the results ({exc.strerror or exc.__class__.__name__})") from None
     pipeline = SitePipeline(cfg)
     n_total = reader.n_frames
     if n_total is not None and max_frames is not None:
         n_total = min(n_total, max_frames)
     decision = Decision(status="no_site")
     first_error: str | None = None
-    last_used_t = -math.inf
     min_period = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else 0.0
     thinned = 0
     last_labels = None
@@ -59,14 +61,14 @@ def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: in
 
     interrupted = False
     try:
-        with open(out / "frames.jsonl", "w") as lines:
-            for i, frame in enumerate(reader.frames(max_frames)):
+        with lines:
+            for i, frame in enumerate(reader.frames(max_frames, min_period)):
                 if bar is not None:
                     bar.update(1)
                 try:
                     if isinstance(frame, FrameError):
                         raise frame
-                    if frame.timestamp - last_used_t < min_period - 1e-3:
+                    if isinstance(frame, Thinned):
                         thinned += 1
                         lines.write(json.dumps({"frame_index": i, "timestamp": frame.timestamp, "skipped": False,
                                                 "thinned": True, "latency_ms": {"total": None}}) + "\n")
@@ -80,7 +82,6 @@ def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: in
                                             "error": str(exc), "latency_ms": {"total": None}}) + "\n")
                     lines.flush()
                     continue
-                last_used_t = frame.timestamp
                 last_labels = result.labels
                 decision.frames_processed += 1
                 if result.commit and decision.status != "selected":
@@ -99,9 +100,12 @@ def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: in
         raise SourceError(first_error or f"{reader.path}: no frames to process")
     decision.extra["frames_thinned"] = thinned
     decision.extra["interrupted"] = interrupted
-    (out / "decision.json").write_text(json.dumps(decision.to_json(), indent=2) + "\n")
-    if pipeline.grid.origin_xy is not None:
-        _write_grid(pipeline, last_labels, out / "belief.npz")
+    try:
+        (out / "decision.json").write_text(json.dumps(decision.to_json(), indent=2) + "\n")
+        if pipeline.grid.origin_xy is not None:
+            _write_grid(pipeline, last_labels, out / "belief.npz")
+    except OSError as exc:
+        raise OutputError(f"{out}: cannot write the results ({exc.strerror or exc.__class__.__name__})") from None
     return decision
 
 

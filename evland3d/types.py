@@ -101,12 +101,9 @@ class Decision:
     def to_json(self) -> dict:
         site = None
         if self.site is not None:
-            site = {
-                "center_world": [round(float(v), 4) for v in self.site.center_world],
-                "radius_m": round(float(self.site.radius_m), 4),
-                "belief": round(float(self.site.belief), 5),
-                "center_pixel": self.center_pixel,
-            }
+            c = self.site.to_json()
+            site = {k: c[k] for k in ("center_world", "radius_m", "belief")}
+            site["center_pixel"] = self.center_pixel
         out = {
             "status": self.status,
             "frame_index": self.frame_index,

@@ -103,6 +103,8 @@ def test_bad_config_value_type(tmp_path, capsys):
 
 def test_console_script_exit_code_and_single_line(tmp_path):
     exe = Path(sys.executable).with_name("evland3d")
+    if not exe.exists():
+        pytest.skip("the evland3d console script is not installed beside this interpreter")
     r = subprocess.run([str(exe), "process", str(tmp_path / "missing")], capture_output=True, text=True)
     assert r.returncode == 2
     assert r.stderr.strip().splitlines() == [f"evland3d: error: {tmp_path / 'missing'}: no such file or folder"]
@@ -121,3 +123,14 @@ def test_bad_frame_in_the_middle_is_skipped_counted_and_the_run_completes(tmp_pa
     assert d["frames_skipped"] == 1 and d["frames_processed"] == 7
     assert d["status"] == "selected"
     assert any(bad.name in r.getMessage() for r in caplog.records if r.levelname == "WARNING")
+
+
+def test_output_folder_that_is_a_file(tmp_path, capsys):
+    root = _tum(tmp_path / "rec")
+    (tmp_path / "taken").write_text("x")
+    _fails(["process", str(root), "--out", str(tmp_path / "taken")], capsys, "taken", "cannot write")
+
+
+def test_max_frames_must_be_positive(tmp_path, capsys):
+    root = _tum(tmp_path / "rec")
+    _fails(["process", str(root), "--max-frames", "0"], capsys, "--max-frames")

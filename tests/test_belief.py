@@ -1,5 +1,6 @@
 """The per-cell Bayes filter, the likelihood bounds and the rolling window."""
 import numpy as np
+import pytest
 
 from evland3d.assessment.likelihood import cue_safe_probability, likelihoods
 from evland3d.assessment.cues import CueMaps
@@ -31,7 +32,7 @@ def test_cue_likelihood_is_bounded_and_decreasing():
     assert np.all(cue_safe_probability(np.array([np.nan, np.inf, -1.0]), 1.0, 4.0, 0.02, 0.8) == 0.02)
 
 
-def test_one_frame_of_perfect_evidence_cannot_reach_tau_in_three_frames_can():
+def test_belief_after_frames_of_perfect_evidence():
     """Paper defaults: belief after k frames of the best possible evidence."""
     cfg = load_config()
     grid = _grid(cfg)
@@ -42,8 +43,9 @@ def test_one_frame_of_perfect_evidence_cannot_reach_tau_in_three_frames_can():
         grid.predict()
         grid.update(win, np.ones((4, 4), bool), L1, L0)
         beliefs.append(float(grid.layers["belief"][0, 0]))
-    # the filter alone reaches tau after one frame (0.8): the min_frames gate is what stops it
-    assert beliefs[0] < 0.85
+    # the filter alone reaches 0.8 >= tau after one frame: the min_frames gate is what stops a
+    # one-frame commit (tests/test_process.py shows it end to end)
+    assert beliefs[0] == pytest.approx(0.8)
     assert beliefs[0] < beliefs[1] < beliefs[2]
     assert beliefs[2] >= cfg.belief.tau
     assert int(grid.layers["n_obs"][0, 0]) == 3

@@ -97,7 +97,8 @@ def compute_cues(hf: HeightField, resolution_m: float, flatness_window_m: float,
         step = hi - lo
     else:
         step = np.zeros_like(hf.mean_z)
-    valid = obs & (fill_f >= MIN_PATCH_FILL) & (fill_s >= MIN_PATCH_FILL) & np.isfinite(slope) & np.isfinite(step)
+    valid = (obs & (fill_f >= MIN_PATCH_FILL) & (fill_s >= MIN_PATCH_FILL) & np.isfinite(rms)
+             & np.isfinite(slope) & np.isfinite(step))
     nan = np.nan
     return CueMaps(
         flatness_m=np.where(valid, rms, nan),

@@ -27,8 +27,11 @@ def likelihoods(cues: CueMaps, w_f: float, w_s: float, w_o: float, flatness_scal
     """L1 = p(y | safe) = prod l_i^w_i and L0 = p(y | unsafe) = prod (1 - l_i)^w_i.
 
     Returns (L1, L0), (ny, nx) float64 in (0, 1]. Because every l_i lies in
-    [p_min, p_max], one frame can move a cell's log-odds by at most
-    sum(w) * logit(p_max) towards safe: no single frame is conclusive.
+    [p_min, p_max], one frame moves a cell's log-odds by at most
+    sum(w) * logit(p_max) towards safe (from 0.5 to 0.8 with the defaults).
+    That bound is what lets the frame-wise ablation commit on one frame; the
+    temporal filter's ``belief.min_frames`` gate is what keeps a commit from
+    ever resting on one frame.
     """
     terms = (
         (cue_safe_probability(cues.flatness_m, flatness_scale_m, sharpness, p_min, p_max), w_f),

@@ -3,10 +3,20 @@ from __future__ import annotations
 
 import abc
 
+import math
 from collections.abc import Iterator
+from dataclasses import dataclass
 
 from evland3d.errors import FrameError
 from evland3d.types import Frame
+
+
+@dataclass(frozen=True)
+class Thinned:
+    """A frame passed over unread: it came sooner than the processing period after the last one."""
+
+    index: int
+    timestamp: float
 
 
 class Reader(abc.ABC):
@@ -37,10 +47,26 @@ class Reader(abc.ABC):
         """Frames in the source, None for an endless stream (a live camera)."""
         return len(self)
 
-    def frames(self, max_frames: int | None = None) -> Iterator[Frame | FrameError]:
-        """Frames in time order; an unusable frame comes as its FrameError, in its place."""
+    def timestamp(self, index: int) -> float:
+        """Time of frame ``index`` in seconds, without decoding it (override where cheaper)."""
+        return self.read(index).timestamp
+
+    def frames(self, max_frames: int | None = None,
+               min_period_s: float = 0.0) -> Iterator[Frame | FrameError | Thinned]:
+        """Frames in time order, each index once.
+
+        An unusable frame comes as its FrameError (with ``frame_index`` set), a
+        frame less than ``min_period_s`` after the last one read comes as
+        ``Thinned`` and is never decoded.
+        """
         n = len(self) if max_frames is None else min(len(self), max_frames)
+        last_t = -math.inf
         for i in range(n):
+            t = self.timestamp(i)
+            if t - last_t < min_period_s - 1e-3:
+                yield Thinned(i, t)
+                continue
+            last_t = t
             try:
                 yield self.read(i)
             except FrameError as exc:

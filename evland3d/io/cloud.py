@@ -10,6 +10,7 @@ import open3d as o3d
 from evland3d.errors import FrameError, SourceError
 from evland3d.io.base import Reader
 from evland3d.io.common import read_camera_json, read_tum_trajectory
+from evland3d.types import Frame
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +38,10 @@ class CloudReader(Reader):
             stamps, poses = read_tum_trajectory(folder / "poses.txt")
             if len(poses) != len(self.files):
                 raise SourceError(f"{folder / 'poses.txt'}: {len(poses)} poses for {len(self.files)} cloud files")
+            back = [k for k in range(1, len(stamps)) if stamps[k] <= stamps[k - 1]]
+            if back:
+                raise SourceError(f"{folder / 'poses.txt'}: timestamps must increase (pose {back[0] + 1} "
+                                  f"is not later than pose {back[0]})")
             self.poses, self.stamps = poses, stamps
         self.intrinsics = None
         if self.poses is not None and (folder / "camera.json").is_file():
@@ -45,14 +50,15 @@ class CloudReader(Reader):
     def __len__(self) -> int:
         return len(self.files)
 
+    def timestamp(self, index: int) -> float:
+        return float(self.stamps[index])
+
     def describe(self) -> dict:
         return {"path": self.path, "layout": "clouds", "frames": len(self),
                 "frame": "camera (poses.txt)" if self.poses is not None else "world",
                 "poses": self.poses is not None, "intrinsics": self.intrinsics is not None}
 
-    def read(self, index: int):
-        from evland3d.types import Frame
-
+    def read(self, index: int) -> Frame:
         f = self.files[index]
         points = read_cloud_points(f)
         frame = Frame(index=index, timestamp=float(self.stamps[index]), source=str(f), points=points,

@@ -373,8 +373,9 @@ class RealSenseBagReader(Reader):
     ``FrameError`` for a depth message that cannot be decoded.
     """
 
-    def __init__(self, path: str) -> None:
+    def __init__(self, path: str, load_color: bool = True) -> None:
         self.path = str(path)
+        self.load_color = load_color
         self._store: _MessageStore | None = None
         self._typestores: dict[int, object] = {}
         self._shared_typestore = None
@@ -723,8 +724,11 @@ class RealSenseBagReader(Reader):
         """(H, W) uint16, the depth counts as stored (metres = counts * ``depth_unit``)."""
         return self._depth_counts(self._check_index(index)).astype(np.uint16, copy=True)
 
+    def timestamp(self, index: int) -> float:
+        return float(self._depth.times_s[self._check_index(index)])
+
     def read(self, index: int) -> Frame:
-        """Frame ``index``: depth in metres, colour and accel as described in the class."""
+        """Frame ``index``: depth in metres, colour (if ``load_color``) and accel as described in the class."""
         index = self._check_index(index)
         counts = self._depth_counts(index)
         depth_m = np.multiply(counts, np.float32(self.depth_unit), dtype=np.float32)
@@ -736,7 +740,7 @@ class RealSenseBagReader(Reader):
             intrinsics=self.intrinsics,
             T_world_cam=None,
             accel_cam=self._accel_at(index),
-            color=self._color_at(index),
+            color=self._color_at(index) if self.load_color else None,
         )
 
     def _associate(self, other: _Stream | None) -> _Sync | None:

@@ -15,7 +15,7 @@ def open_source(source: str, rate_hz: float = 10.0, load_color: bool = False) ->
     if p.is_file() and p.suffix.lower() == ".bag":
         from evland3d.io.realsense_bag import RealSenseBagReader
 
-        return RealSenseBagReader(str(p))
+        return RealSenseBagReader(str(p), load_color=load_color)
     if p.is_dir() and (p / "depth.txt").is_file():
         from evland3d.io.tum import TumReader
 

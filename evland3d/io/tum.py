@@ -44,7 +44,8 @@ class TumReader(Reader):
             self.intrinsics, self.depth_scale = TUM_FR1, TUM_DEPTH_SCALE
 
         self.rgb_stamps = self.rgb_files = None
-        if (root / "rgb.txt").is_file():
+        self.has_rgb = (root / "rgb.txt").is_file()
+        if self.has_rgb and load_color:
             self.rgb_stamps, self.rgb_files = sort_by_time(*read_timestamped_files(root / "rgb.txt"))
         self.pose_stamps = self.poses = None
         if (root / "groundtruth.txt").is_file():
@@ -58,11 +59,14 @@ class TumReader(Reader):
     def __len__(self) -> int:
         return len(self.files)
 
+    def timestamp(self, index: int) -> float:
+        return float(self.stamps[index])
+
     def describe(self) -> dict:
         i = self.intrinsics
         return {"path": self.path, "layout": "tum", "frames": len(self),
                 "intrinsics": {"width": i.width, "height": i.height, "fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy},
-                "depth_scale": self.depth_scale, "rgb": self.rgb_files is not None,
+                "depth_scale": self.depth_scale, "rgb": self.has_rgb,
                 "poses": self.poses is not None, "accelerometer": self.acc is not None,
                 "duration_s": float(self.stamps[-1] - self.stamps[0])}
 

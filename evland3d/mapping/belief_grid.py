@@ -51,10 +51,6 @@ class BeliefGrid:
     def shape(self) -> tuple[int, int]:
         return (self.n, self.n)
 
-    def cell_center(self, iy: int, ix: int) -> np.ndarray:
-        """World (x, y) of a cell centre, metres."""
-        return self.origin_xy + (np.array([ix, iy], float) + 0.5) * self.resolution_m
-
     def follow(self, view_center_xy: np.ndarray) -> None:
         """Place (first call) or shift the window so it stays around ``view_center_xy``."""
         half = self.n * self.resolution_m / 2.0
