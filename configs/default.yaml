@@ -41,3 +41,44 @@ gravity:
   ransac_distance_m: 0.03
   ransac_iterations: 200
   accel_min_mps2: 5.0
+realsense:
+  width: 848
+  height: 480
+  fps: 30
+  decimation: 1
+  spatial: true
+  temporal: false
+  hole_filling: false
+  imu: true
+  color: true
+  timeout_s: 2.0
+sim:
+  step_hz: 50.0
+  duration_limit_s: 180.0
+  camera:
+    width: 848
+    height: 480
+    fx: 424.0
+    fy: 424.0
+    cx: 424.0
+    cy: 240.0
+    range_sigma_per_m2: 0.0015
+    dropout_prob: 0.01
+    edge_dropout_prob: 0.3
+    flying_pixel_prob: 0.3
+    min_range_m: 0.2
+    max_range_m: 10.0
+    attitude_jitter_deg: 0.3
+    motion_blur: true
+  vehicle:
+    footprint_diameter_m: 0.95
+    velocity_time_constant_s: 0.4
+    accel_max_mps2: 2.5
+    tilt_max_deg: 25.0
+    wind_mps: 0.0
+    gust_mps: 0.0
+  search:
+    altitude_m: 4.0
+    speed_mps: 0.5
+    spiral_step_m: 2.0
+    time_limit_s: 90.0

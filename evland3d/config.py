@@ -100,6 +100,67 @@ class GravityConfig:
 
 
 @dataclass
+class RealSenseConfig:
+    """Live camera (``--source realsense``): stream profile and post-processing."""
+
+    width: int = 848            # the D435's best depth resolution
+    height: int = 480
+    fps: int = 30
+    decimation: int = 1         # RealSense decimation filter magnitude (1 = off; cloud.pixel_stride thins already)
+    spatial: bool = True        # edge-preserving spatial smoothing
+    temporal: bool = False      # off: the belief filter does the temporal fusion, and this filter smears movers
+    hole_filling: bool = False  # off: unknown must stay unknown
+    imu: bool = True            # use the accelerometer when the camera has one (D435i, D455)
+    color: bool = True
+    timeout_s: float = 2.0      # a frame not arriving within this is a stale stream
+
+
+@dataclass
+class SimCameraConfig:
+    width: int = 848
+    height: int = 480
+    fx: float = 424.0
+    fy: float = 424.0
+    cx: float = 424.0
+    cy: float = 240.0
+    range_sigma_per_m2: float = 0.0015
+    dropout_prob: float = 0.01
+    edge_dropout_prob: float = 0.3
+    flying_pixel_prob: float = 0.3
+    min_range_m: float = 0.2
+    max_range_m: float = 10.0
+    attitude_jitter_deg: float = 0.3
+    motion_blur: bool = True
+
+
+@dataclass
+class SimVehicleConfig:
+    footprint_diameter_m: float = 0.95
+    velocity_time_constant_s: float = 0.4
+    accel_max_mps2: float = 2.5
+    tilt_max_deg: float = 25.0
+    wind_mps: float = 0.0        # mean wind speed (world x)
+    gust_mps: float = 0.0        # gust standard deviation
+
+
+@dataclass
+class SimSearchConfig:
+    altitude_m: float = 4.0          # search altitude above the start ground
+    speed_mps: float = 0.5
+    spiral_step_m: float = 2.0       # leg growth of the outward square spiral
+    time_limit_s: float = 90.0
+
+
+@dataclass
+class SimConfig:
+    step_hz: float = 50.0            # physics rate; the camera runs at rate_hz
+    duration_limit_s: float = 180.0
+    camera: SimCameraConfig = field(default_factory=SimCameraConfig)
+    vehicle: SimVehicleConfig = field(default_factory=SimVehicleConfig)
+    search: SimSearchConfig = field(default_factory=SimSearchConfig)
+
+
+@dataclass
 class Config:
     rate_hz: float = 10.0            # belief update rate; faster recordings are thinned to it (0 = every frame)
     seed: int = 0
@@ -111,6 +172,8 @@ class Config:
     cloud: CloudConfig = field(default_factory=CloudConfig)
     cues: CuesConfig = field(default_factory=CuesConfig)
     gravity: GravityConfig = field(default_factory=GravityConfig)
+    realsense: RealSenseConfig = field(default_factory=RealSenseConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
 
 
 def _check_value(key: str, value, typ):
@@ -187,6 +250,25 @@ def _validate(cfg: Config) -> None:
         need(getattr(c, name) >= 2 * g.resolution_m, f"cues.{name}", "must span at least 2 grid cells")
     need(c.obstacle_radius_m >= 0, "cues.obstacle_radius_m", "must be >= 0")
     need(c.min_points_per_cell >= 1, "cues.min_points_per_cell", "must be >= 1")
+    rs = cfg.realsense
+    need(rs.width > 0 and rs.height > 0 and rs.fps > 0, "realsense.width", "height and fps must be > 0")
+    need(rs.decimation in (1, 2, 3, 4, 5, 6, 7, 8), "realsense.decimation", "must be 1..8")
+    need(rs.timeout_s > 0, "realsense.timeout_s", "must be > 0")
+    sc = cfg.sim.camera
+    need(sc.width > 0 and sc.height > 0 and sc.fx > 0 and sc.fy > 0, "sim.camera.fx",
+         "and fy, width, height must be > 0")
+    need(0 <= sc.min_range_m < sc.max_range_m, "sim.camera.min_range_m", "must be >= 0 and < max_range_m")
+    for name in ("dropout_prob", "edge_dropout_prob", "flying_pixel_prob"):
+        need(0 <= getattr(sc, name) <= 1, f"sim.camera.{name}", "must be in [0, 1]")
+    sv = cfg.sim.vehicle
+    need(sv.footprint_diameter_m > 0, "sim.vehicle.footprint_diameter_m", "must be > 0")
+    need(sv.velocity_time_constant_s > 0 and sv.accel_max_mps2 > 0, "sim.vehicle.accel_max_mps2",
+         "and velocity_time_constant_s must be > 0")
+    need(0 < sv.tilt_max_deg < 60, "sim.vehicle.tilt_max_deg", "must be in (0, 60)")
+    ss = cfg.sim.search
+    need(ss.altitude_m > 0 and ss.speed_mps > 0 and ss.spiral_step_m > 0 and ss.time_limit_s > 0,
+         "sim.search.altitude_m", "speed_mps, spiral_step_m and time_limit_s must be > 0")
+    need(cfg.sim.step_hz >= cfg.rate_hz > 0 or cfg.rate_hz == 0, "sim.step_hz", "must be >= rate_hz")
     gr = cfg.gravity
     need(gr.voxel_m > 0 and gr.ransac_distance_m > 0, "gravity.voxel_m", "and ransac_distance_m must be > 0")
     need(gr.ransac_iterations >= 10, "gravity.ransac_iterations", "must be >= 10")
