@@ -45,6 +45,53 @@ ACCEL_NOISE_MPS2 = 0.02
 DepthHook = Callable[[int, np.ndarray, np.ndarray], "np.ndarray | None"]
 
 
+class TumRecorder:
+    """Streams frames into a TUM RGB-D folder (layout in the module docstring).
+
+    ``add`` writes each frame's images at once; ``close`` writes the text files
+    and camera.json, so an interrupted recording keeps its images.
+    """
+
+    def __init__(self, out_dir: str | Path, intrinsics: CameraIntrinsics, depth_scale: float = 1000.0):
+        self.out = Path(out_dir)
+        (self.out / "depth").mkdir(parents=True, exist_ok=True)
+        (self.out / "rgb").mkdir(exist_ok=True)
+        self.intrinsics = intrinsics
+        self.depth_scale = float(depth_scale)
+        self._depth, self._rgb, self._poses, self._accel = [], [], [], []
+
+    def add(self, timestamp: float, depth_m: np.ndarray, color_rgb: np.ndarray | None = None,
+            T_world_cam: np.ndarray | None = None, accel_cam: np.ndarray | None = None) -> None:
+        """depth_m (H, W) metres; color_rgb (H, W, 3) uint8; T_world_cam the reported pose;
+        accel_cam (3,) specific force in the camera frame, m/s^2."""
+        name = f"{timestamp:.6f}.png"
+        _imwrite(self.out / "depth" / name, quantise_depth(depth_m, self.depth_scale))
+        self._depth.append(f"{timestamp:.6f} depth/{name}")
+        if color_rgb is not None:
+            _imwrite(self.out / "rgb" / name, cv2.cvtColor(color_rgb, cv2.COLOR_RGB2BGR))
+            self._rgb.append(f"{timestamp:.6f} rgb/{name}")
+        if T_world_cam is not None:
+            self._poses.append(tum_pose_line(timestamp, T_world_cam))
+        if accel_cam is not None:
+            a = np.asarray(accel_cam, float)
+            self._accel.append(f"{timestamp:.6f} {a[0]:.6f} {a[1]:.6f} {a[2]:.6f}")
+
+    def close(self) -> Path:
+        write_camera_json(self.out / "camera.json", self.intrinsics, self.depth_scale)
+        _write_lines(self.out / "depth.txt", ["# depth maps", "# file: 'evland3d sim'", "# timestamp filename"],
+                     self._depth)
+        if self._rgb:
+            _write_lines(self.out / "rgb.txt", ["# color images", "# file: 'evland3d sim'", "# timestamp filename"],
+                         self._rgb)
+        if self._poses:
+            _write_lines(self.out / "groundtruth.txt", ["# ground truth trajectory", "# file: 'evland3d sim'",
+                                                        "# timestamp tx ty tz qx qy qz qw"], self._poses)
+        if self._accel:
+            _write_lines(self.out / "accelerometer.txt", ["# accelerometer data", "# file: 'evland3d sim'",
+                                                          "# timestamp ax ay az"], self._accel)
+        return self.out
+
+
 def record_sequence(
     scene: Scene,
     camera: DepthCamera,
@@ -91,13 +138,10 @@ def record_sequence(
     rng = np.random.default_rng(seed)
     accel_rng = np.random.default_rng([seed, 1])
     stamps = [T0_S + i / rate_hz for i in range(len(poses))]
-    if fmt == "tum":
-        (out / "depth").mkdir(exist_ok=True)
-        (out / "rgb").mkdir(exist_ok=True)
+    recorder = TumRecorder(out, K, depth_scale) if fmt == "tum" else None
     if fmt == "ply" and write_accel:
         logger.warning("record_sequence: write_accel is ignored for fmt='ply'")
 
-    depth_lines, rgb_lines = [], []
     for i, (T, ts) in enumerate(zip(poses, stamps)):
         T = np.asarray(T, dtype=np.float64)
         if T.shape != (4, 4):
@@ -111,12 +155,11 @@ def record_sequence(
             if depth.shape != (K.height, K.width):
                 raise ValueError(f"depth_hook returned shape {depth.shape}, expected {(K.height, K.width)}")
         q = quantise_depth(depth, depth_scale)
-        name = f"{ts:.6f}.png"
-        if fmt == "tum":
-            _imwrite(out / "depth" / name, q)
-            _imwrite(out / "rgb" / name, cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR))
-            depth_lines.append(f"{ts:.6f} depth/{name}")
-            rgb_lines.append(f"{ts:.6f} rgb/{name}")
+        if recorder is not None:
+            accel = None
+            if write_accel:
+                accel = T[:3, :3].T @ np.array([0.0, 0.0, GRAVITY_MPS2]) + accel_rng.normal(0.0, ACCEL_NOISE_MPS2, 3)
+            recorder.add(ts, depth, frame.color, T if write_groundtruth else None, accel)
         else:
             pts = backproject(q.astype(np.float32) / np.float32(depth_scale), K).astype(np.float64)
             valid = q > 0
@@ -128,23 +171,12 @@ def record_sequence(
                 raise OSError(f"could not write {out / f'{i:06d}.ply'}")
         logger.debug("frame %d: %d valid pixels", i, int(np.count_nonzero(q)))
 
-    write_camera_json(out / "camera.json", K, depth_scale)
-    if fmt == "tum":
-        _write_lines(out / "depth.txt", ["# depth maps", "# file: 'evland3d sim'", "# timestamp filename"], depth_lines)
-        _write_lines(out / "rgb.txt", ["# color images", "# file: 'evland3d sim'", "# timestamp filename"], rgb_lines)
+    if recorder is not None:
+        recorder.close()
+    else:
+        write_camera_json(out / "camera.json", K, depth_scale)
         if write_groundtruth:
-            header = ["# ground truth trajectory", "# file: 'evland3d sim'", "# timestamp tx ty tz qx qy qz qw"]
-            _write_lines(out / "groundtruth.txt", header, [tum_pose_line(ts, T) for ts, T in zip(stamps, poses)])
-        if write_accel:
-            lines = []
-            for ts, T in zip(stamps, poses):
-                f_cam = np.asarray(T)[:3, :3].T @ np.array([0.0, 0.0, GRAVITY_MPS2])
-                f_cam = f_cam + accel_rng.normal(0.0, ACCEL_NOISE_MPS2, size=3)
-                lines.append(f"{ts:.6f} {f_cam[0]:.6f} {f_cam[1]:.6f} {f_cam[2]:.6f}")
-            header = ["# accelerometer data", "# file: 'evland3d sim'", "# timestamp ax ay az"]
-            _write_lines(out / "accelerometer.txt", header, lines)
-    elif write_groundtruth:
-        _write_lines(out / "poses.txt", [], [tum_pose_line(ts, T) for ts, T in zip(stamps, poses)])
+            _write_lines(out / "poses.txt", [], [tum_pose_line(ts, T) for ts, T in zip(stamps, poses)])
     logger.info("recorded %d frames of %s to %s (%s)", len(poses), scene.name, out, fmt)
     return out
 
