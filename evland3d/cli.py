@@ -45,6 +45,22 @@ def build_parser() -> argparse.ArgumentParser:
                     help="override a config key, dotted (repeatable), e.g. belief.tau=0.8")
     pr.add_argument("--max-frames", type=_positive_int, default=None, metavar="N", help="process at most N frames")
     pr.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    sm = sub.add_parser("simulate", parents=[common],
+                        help="fly a closed-loop simulated landing (ray-cast depth camera, simulated ArduPilot)")
+    sm.add_argument("scene", nargs="?", default="warehouse",
+                    help="a built-in scene name (see --list-scenes) or a mesh file (PLY/OBJ/STL/GLB, +z up, "
+                         "metres); default: warehouse")
+    sm.add_argument("--start", default=None, metavar="X,Y,Z",
+                    help="start position in the scene's world frame, metres (default: 0,0,sim.search.altitude_m)")
+    sm.add_argument("--seed", type=int, default=0, help="seed of the scene, sensor noise and wind")
+    sm.add_argument("--out", default=None, help="output folder (default: runs/sim_<scene>_<seed>)")
+    sm.add_argument("--record", default=None, metavar="DIR",
+                    help="also write the camera stream as a TUM folder (+ ground_truth.npz) for `process`")
+    sm.add_argument("--config", default=None, help="YAML config file")
+    sm.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a config key, dotted (repeatable)")
+    sm.add_argument("--list-scenes", action="store_true", help="list the built-in scenes and exit")
     return p
 
 
@@ -73,6 +89,60 @@ def _cmd_process(args) -> int:
     return 0
 
 
+def _parse_start(text: str | None, default_z: float):
+    import numpy as np
+
+    if text is None:
+        return np.array([0.0, 0.0, default_z])
+    try:
+        xyz = np.array([float(v) for v in text.split(",")])
+    except ValueError:
+        xyz = np.array([])
+    if xyz.shape != (3,) or not np.all(np.isfinite(xyz)):
+        raise EvlandError(f"--start expects X,Y,Z in metres, got '{text}'")
+    return xyz
+
+
+def _cmd_simulate(args) -> int:
+    from evland3d.config import load_config
+    from evland3d.sim import scenes
+
+    if args.list_scenes:
+        for name in sorted(scenes.SCENE_BUILDERS):
+            doc = (scenes.SCENE_BUILDERS[name].__doc__ or "").strip().splitlines()
+            print(f"{name:24s} {doc[0] if doc else ''}")
+        return 0
+    cfg = load_config(args.config, args.overrides)
+    start = _parse_start(args.start, cfg.sim.search.altitude_m)
+    if args.scene in scenes.SCENE_BUILDERS:
+        scene = scenes.build_scene(args.scene, seed=args.seed)
+    elif Path(args.scene).suffix or Path(args.scene).exists():
+        scene = scenes.mesh_file_scene(args.scene)
+    else:
+        raise EvlandError(f"unknown scene '{args.scene}' (built-in: {', '.join(sorted(scenes.SCENE_BUILDERS))}; "
+                          "or give a mesh file)")
+    import numpy as np
+
+    from evland3d.sim.runner import simulate_flight
+
+    out = Path(args.out) if args.out else Path("runs") / f"sim_{Path(args.scene).stem}_{args.seed}"
+    r = simulate_flight(scene, cfg, start, args.seed, out, record_dir=args.record, progress=args.verbose > 0)
+    line = f"{r.outcome}: {r.reason}"
+    if r.selected_site is not None:
+        c = r.selected_site.center_world
+        line += (f"; site ({c[0]:.2f}, {c[1]:.2f}, {c[2]:.2f}) m, radius {r.selected_site.radius_m:.2f} m, "
+                 f"committed at t={r.decision_time_s:.1f} s")
+    if r.touchdown_world is not None and r.selected_site is not None:
+        err = float(np.hypot(*(r.touchdown_world[:2] - r.selected_site.center_world[:2])))
+        line += f"; touchdown error {err:.3f} m"
+    print(line)
+    print(f"{r.duration_s:.1f} s simulated in {r.wall_time_s:.1f} s wall time: real-time factor "
+          f"{r.real_time_factor:.2f} ({r.frames} frames)")
+    print(f"results in {out}/ (landing.json, trajectory.csv, config.yaml)"
+          + (f"; recording in {args.record}/" if args.record else ""))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
@@ -85,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return {"process": _cmd_process}[args.command](args)
+        return {"process": _cmd_process, "simulate": _cmd_simulate}[args.command](args)
     except EvlandError as exc:
         sys.stderr.write(f"evland3d: error: {exc}\n")
         return 2

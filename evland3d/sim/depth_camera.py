@@ -249,9 +249,12 @@ class DepthCamera:
             T[:3, :3] = T[:3, :3] @ rot  # rotation about the camera centre, in the camera frame
         return T
 
-    def render(self, scene: Scene, T_world_cam: np.ndarray, rng: np.random.Generator | None = None) -> RenderedFrame:
+    def render(self, scene: Scene, T_world_cam: np.ndarray, rng: np.random.Generator | None = None,
+               with_color: bool = True) -> RenderedFrame:
         """Render ``scene`` from the reported pose ``T_world_cam`` ((4, 4), camera -> world).
 
+        with_color: False skips the texture lookup (``color`` is None); the depth
+             and the noise drawn from ``rng`` are the same either way.
         rng: the source of all noise (same generator state -> same frame);
              None uses a fresh unseeded generator.
         Returns a :class:`RenderedFrame`; its ``T_world_cam_true`` is the pose
@@ -275,7 +278,9 @@ class DepthCamera:
         hit = np.isfinite(t_hit)
 
         normals = ans["primitive_normals"].numpy()
-        if hit.all():
+        if not with_color:
+            color = None
+        elif hit.all():
             pts = rays[:, :3] + t_hit[:, None] * dirs  # (H*W, 3) world hit points
             color = solid_texture(pts, normals)
         else:
@@ -286,7 +291,8 @@ class DepthCamera:
 
         depth = np.where(hit, t_hit, np.float32(0.0)).reshape(H, W)
         depth = self._apply_noise(depth, rng)
-        return RenderedFrame(depth_m=depth, color=color.reshape(H, W, 3), T_world_cam_true=T_true)
+        return RenderedFrame(depth_m=depth, color=None if color is None else color.reshape(H, W, 3),
+                             T_world_cam_true=T_true)
 
     def _apply_noise(self, depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Edge artefacts, range noise, dropouts, range gating on (H, W) depth (0 = none)."""
@@ -309,9 +315,9 @@ class DepthCamera:
         valid = out > 0
         if nm.range_sigma_per_m2 > 0:
             z = out[valid]
-            out[valid] = z + rng.standard_normal(z.shape[0]).astype(np.float32) * (nm.range_sigma_per_m2 * z * z)
+            out[valid] = z + rng.standard_normal(z.shape[0], dtype=np.float32) * (np.float32(nm.range_sigma_per_m2) * z * z)
         if nm.dropout_prob > 0:
-            out[rng.random(out.shape) < nm.dropout_prob] = 0.0
+            out[rng.random(out.shape, dtype=np.float32) < nm.dropout_prob] = 0.0
         out[(out < nm.min_range_m) | (out > nm.max_range_m)] = 0.0
         out[~np.isfinite(out)] = 0.0
         return out
@@ -324,18 +330,16 @@ def _discontinuities(depth: np.ndarray, valid: np.ndarray, threshold_m: float):
     4-neighbour more than ``threshold_m`` away; valid pixels with a no-return
     4-neighbour (outside the image does not count); per pixel the min / max
     depth over itself and its valid 4-neighbours (metres, float32).
+    Morphology with a cross kernel (OpenCV), so it costs a few image passes.
     """
-    H, W = depth.shape
-    step_edge = np.zeros((H, W), dtype=bool)
-    void_edge = np.zeros((H, W), dtype=bool)
-    near = depth.copy()
-    far = depth.copy()
-    pad = np.pad(depth, 1, constant_values=-1.0)  # -1 = outside the image
-    for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
-        nd = pad[1 + dy : 1 + dy + H, 1 + dx : 1 + dx + W]
-        both = valid & (nd > 0)
-        step_edge |= both & (np.abs(nd - depth) > threshold_m)
-        void_edge |= valid & (nd == 0)
-        near = np.where(both, np.minimum(near, nd), near)
-        far = np.where(both, np.maximum(far, nd), far)
+    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    d = depth.astype(np.float32, copy=False)
+    far = cv2.dilate(d, cross, borderType=cv2.BORDER_CONSTANT, borderValue=0.0)   # no-return (0) never wins
+    near = cv2.erode(np.where(valid, d, np.float32(np.inf)), cross, borderType=cv2.BORDER_CONSTANT,
+                     borderValue=float("inf"))
+    near = np.where(valid, near, d)
+    far = np.where(valid, far, d)
+    step_edge = valid & (((far - d) > threshold_m) | ((d - near) > threshold_m))
+    any_void = cv2.erode(valid.view(np.uint8), cross, borderType=cv2.BORDER_CONSTANT, borderValue=1) == 0
+    void_edge = valid & any_void
     return step_edge, void_edge, near, far

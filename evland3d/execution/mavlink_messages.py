@@ -1,0 +1,64 @@
+"""MAVLink 2 messages the companion computer sends to ArduPilot (encode only, no I/O).
+
+World frame W is NWU (x north, y west, z up); MAVLink's local frame is NED:
+(x, -y, -z). Velocity setpoints use the real SET_POSITION_TARGET_LOCAL_NED
+type_mask semantics: a set bit means "ignore this field".
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import numpy as np  # noqa: E402
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
+
+#: ArduCopter custom_mode numbers
+COPTER_MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "LAND": 9, "BRAKE": 17}
+
+_IGNORE_POS = 0b0000_0000_0111
+_IGNORE_ACC = 0b0001_1100_0000
+_IGNORE_YAW = 0b0100_0000_0000
+#: velocity + yaw-rate setpoint (position, acceleration and yaw ignored)
+VELOCITY_YAWRATE_MASK = _IGNORE_POS | _IGNORE_ACC | _IGNORE_YAW
+ONBOARD_COMPONENT = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER
+
+
+def nwu_to_ned(v: np.ndarray) -> tuple[float, float, float]:
+    return float(v[0]), float(-v[1]), float(-v[2])
+
+
+class CompanionEncoder:
+    """Builds the companion's messages with its own system/component ids and sequence."""
+
+    def __init__(self, system_id: int = 1, component_id: int = ONBOARD_COMPONENT,
+                 target_system: int = 1, target_component: int = 1):
+        self.mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.target = (target_system, target_component)
+
+    def heartbeat(self):
+        return self.mav.heartbeat_encode(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID,
+                                         0, 0, mavlink2.MAV_STATE_ACTIVE)
+
+    def set_mode(self, mode: str):
+        return self.mav.command_long_encode(*self.target, mavlink2.MAV_CMD_DO_SET_MODE, 0,
+                                            mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, COPTER_MODES[mode],
+                                            0, 0, 0, 0, 0)
+
+    def arm(self, arm: bool = True):
+        return self.mav.command_long_encode(*self.target, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                            1.0 if arm else 0.0, 0, 0, 0, 0, 0, 0)
+
+    def velocity_world(self, time_boot_ms: int, v_world_mps: np.ndarray, yaw_rate_rps: float = 0.0):
+        """Velocity setpoint in the local (world) frame, NWU in, NED on the wire."""
+        vx, vy, vz = nwu_to_ned(v_world_mps)
+        return self.mav.set_position_target_local_ned_encode(
+            int(time_boot_ms) & 0xFFFFFFFF, *self.target, mavlink2.MAV_FRAME_LOCAL_NED,
+            VELOCITY_YAWRATE_MASK, 0, 0, 0, vx, vy, vz, 0, 0, 0, 0, float(yaw_rate_rps))
+
+    def velocity_body(self, time_boot_ms: int, v_body_frd_mps: np.ndarray, yaw_rate_rps: float = 0.0):
+        """Velocity setpoint in MAV_FRAME_BODY_OFFSET_NED: forward, right, down (heading frame)."""
+        vx, vy, vz = (float(c) for c in v_body_frd_mps)
+        return self.mav.set_position_target_local_ned_encode(
+            int(time_boot_ms) & 0xFFFFFFFF, *self.target, mavlink2.MAV_FRAME_BODY_OFFSET_NED,
+            VELOCITY_YAWRATE_MASK, 0, 0, 0, vx, vy, vz, 0, 0, 0, 0, float(yaw_rate_rps))

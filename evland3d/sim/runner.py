@@ -1,0 +1,285 @@
+"""Closed-loop simulated flight: vehicle + autopilot + ray-cast camera + the search pipeline.
+
+``simulate_flight`` flies the vehicle from its start position: an outward
+square spiral at search altitude while every camera frame is fused into the
+belief grid, until a site is committed (or the search time runs out), then a
+descent onto the committed site, until touchdown. The companion's commands
+reach the simulated autopilot as real MAVLink messages (in-process here; the
+UDP path is ``sim.autopilot.UdpAutopilotServer``).
+
+Descent: until the visual-servo controller exists (landing-execution issue),
+the vehicle descends by pose-based guidance towards the committed site's
+world position, limited to ibvs.v_xy_max_mps / v_z_max_mps, descending only
+while aligned, and hands over to the autopilot's LAND mode near the ground.
+``landing.json`` names the controller used (``descent_controller``).
+"""
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from evland3d.config import Config, dump_config
+from evland3d.errors import FrameError
+from evland3d.execution.mavlink_messages import CompanionEncoder
+from evland3d.pipeline import SitePipeline
+from evland3d.sim.depth_camera import DepthCamera, NoiseModel
+from evland3d.sim.recording import GRAVITY_MPS2, TumRecorder
+from evland3d.sim.search import WaypointFollower, square_spiral
+from evland3d.sim.vehicle import DEFAULT_MOUNT
+from evland3d.types import CameraIntrinsics, Candidate, Frame
+
+log = logging.getLogger(__name__)
+
+DESCENT_CONTROLLER = "pose_based"
+#: footprint overlap with terrain higher than this above the touchdown point is a crash
+STEP_TOLERANCE_M = 0.05
+LAND_HANDOVER_M = 0.6       # height above the site at which LAND mode takes over
+ALIGN_TOLERANCE_M = 0.15    # descend only while this close to above the site
+CAMERA_HEIGHT_M = 0.15      # camera above the landing-gear contact point (the body origin)
+
+
+def camera_mount() -> np.ndarray:
+    """T_body_cam: the contract's downward mount, CAMERA_HEIGHT_M above the skids (FRD: -z is up)."""
+    T = DEFAULT_MOUNT.copy()
+    T[2, 3] = -CAMERA_HEIGHT_M
+    return T
+
+
+@dataclass
+class FlightOutcome:
+    """What landing.json reports (DESIGN.md "Contract: outputs")."""
+
+    outcome: str
+    selected_site: Candidate | None
+    center_pixel: list[float] | None
+    decision_time_s: float | None
+    touchdown_world: np.ndarray | None
+    duration_s: float
+    max_lateral_speed_mps: float
+    max_descent_speed_mps: float
+    frames: int
+    wall_time_s: float
+    site_true_clearance_m: float | None
+    reason: str
+
+    @property
+    def real_time_factor(self) -> float:
+        return self.duration_s / self.wall_time_s if self.wall_time_s > 0 else float("inf")
+
+    def to_json(self, extra: dict | None = None) -> dict:
+        site = None
+        if self.selected_site is not None:
+            c = self.selected_site.to_json()
+            site = {k: c[k] for k in ("center_world", "radius_m", "belief")}
+            site["center_pixel"] = self.center_pixel
+        td = None if self.touchdown_world is None else [round(float(v), 4) for v in self.touchdown_world]
+        err = None
+        if self.touchdown_world is not None and self.selected_site is not None:
+            err = round(float(np.linalg.norm(self.touchdown_world[:2] - self.selected_site.center_world[:2])), 4)
+        out = {
+            "outcome": self.outcome,
+            "selected_site": site,
+            "decision_time_s": None if self.decision_time_s is None else round(self.decision_time_s, 3),
+            "touchdown_world": td,
+            "touchdown_error_m": err,
+            "max_lateral_speed_mps": round(self.max_lateral_speed_mps, 4),
+            "max_descent_speed_mps": round(self.max_descent_speed_mps, 4),
+            "duration_s": round(self.duration_s, 3),
+            "reason": self.reason,
+            "descent_controller": DESCENT_CONTROLLER,
+            "site_true_clearance_m": None if self.site_true_clearance_m is None
+            else round(self.site_true_clearance_m, 4),
+            "frames": self.frames,
+            "wall_time_s": round(self.wall_time_s, 3),
+            "real_time_factor": round(self.real_time_factor, 3),
+        }
+        out.update(extra or {})
+        return out
+
+
+def camera_intrinsics(cfg: Config) -> CameraIntrinsics:
+    c = cfg.sim.camera
+    return CameraIntrinsics(c.width, c.height, c.fx, c.fy, c.cx, c.cy)
+
+
+def noise_model(cfg: Config) -> NoiseModel:
+    c = cfg.sim.camera
+    return NoiseModel(range_sigma_per_m2=c.range_sigma_per_m2, dropout_prob=c.dropout_prob,
+                      edge_dropout_prob=c.edge_dropout_prob, flying_pixel_prob=c.flying_pixel_prob,
+                      min_range_m=c.min_range_m, max_range_m=c.max_range_m,
+                      attitude_jitter_deg=c.attitude_jitter_deg)
+
+
+class PoseDescent:
+    """Interim descent: pose-based guidance onto the committed site (world frame).
+
+    v_xy = gain * (site_xy - p_xy), saturated to v_xy_max; v_z = -v_z_max while
+    within ALIGN_TOLERANCE_M horizontally (slowing to half near the ground),
+    else 0 (hold altitude while re-aligning).
+    """
+
+    def __init__(self, site_world: np.ndarray, gain: float, v_xy_max: float, v_z_max: float):
+        self.site = np.asarray(site_world, float)
+        self.gain, self.v_xy_max, self.v_z_max = gain, v_xy_max, v_z_max
+
+    def command(self, position_world: np.ndarray) -> tuple[np.ndarray, bool]:
+        """((3,) world velocity, hand over to LAND?)"""
+        e = self.site[:2] - position_world[:2]
+        v_xy = self.gain * e
+        n = float(np.linalg.norm(v_xy))
+        if n > self.v_xy_max:
+            v_xy *= self.v_xy_max / n
+        height = float(position_world[2] - self.site[2])
+        aligned = float(np.linalg.norm(e)) < ALIGN_TOLERANCE_M
+        vz = 0.0
+        if aligned:
+            vz = -self.v_z_max * (0.5 if height < 1.5 else 1.0)
+        return np.array([v_xy[0], v_xy[1], vz]), aligned and height < LAND_HANDOVER_M
+
+
+def _ground(heights, x: float, y: float) -> float:
+    """Surface height under (x, y); off the mesh (or a hole) the ground is far below."""
+    z = float(heights.at(x, y))
+    return z if math.isfinite(z) else -1e3
+
+
+def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_dir: str | Path,
+                    record_dir: str | Path | None = None, progress: bool = False) -> FlightOutcome:
+    """Fly one closed-loop landing in ``scene``; writes landing.json, trajectory.csv, config.yaml."""
+    from evland3d.sim.autopilot import SimAutopilot
+    from evland3d.sim.ground_truth import scene_ground_truth
+    from evland3d.sim.vehicle import Vehicle
+
+    mount = camera_mount()
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    dump_config(cfg, out / "config.yaml")
+    wall0 = time.perf_counter()
+    heights, clearance = scene_ground_truth(scene)
+    radius = cfg.sim.vehicle.footprint_diameter_m / 2.0
+
+    vehicle = Vehicle(cfg.sim.vehicle, np.asarray(start_world, float), yaw_rad=0.0, seed=seed,
+                      ground_height_fn=lambda x, y: _ground(heights, x, y))
+    autopilot = SimAutopilot(vehicle, range_fn=lambda p: float(p[2] - _ground(heights, p[0], p[1])),
+                             land_speed_mps=cfg.ibvs.v_z_max_mps)
+    enc = CompanionEncoder()
+    camera = DepthCamera(camera_intrinsics(cfg), noise_model(cfg))
+    rng = np.random.default_rng(seed)
+    pipeline = SitePipeline(cfg)
+    recorder = TumRecorder(record_dir, camera.intrinsics) if record_dir is not None else None
+
+    dt = 1.0 / cfg.sim.step_hz
+    frame_period = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else dt
+    steps_per_frame = max(1, int(round(frame_period / dt)))
+    search = WaypointFollower(square_spiral(start_world[:2], cfg.sim.search.spiral_step_m),
+                              float(start_world[2]), cfg.sim.search.speed_mps)
+    descent: PoseDescent | None = None
+    site: Candidate | None = None
+    center_pixel = None
+    decision_time = None
+    state = "SEARCH"
+    outcome, reason = None, ""
+    v_cmd = np.zeros(3)
+    max_lat = max_desc = 0.0
+    n_frames = frames_skipped = 0
+    now = 0.0
+    prev_v = vehicle.state.velocity_world.copy()
+
+    for msg in (enc.heartbeat(), enc.set_mode("GUIDED"), enc.arm(True)):
+        autopilot.handle(msg, now)
+
+    traj = open(out / "trajectory.csv", "w", newline="")
+    writer = csv.writer(traj)
+    writer.writerow(["time_s", "x_m", "y_m", "z_m", "vx_mps", "vy_mps", "vz_mps",
+                     "cmd_vx_mps", "cmd_vy_mps", "cmd_vz_mps", "state", "image_error_px"])
+    step = 0
+    try:
+        while outcome is None:
+            s = vehicle.state
+            if step % steps_per_frame == 0:
+                T_cam = vehicle.T_world_cam(mount)
+                rendered = camera.render(scene, T_cam, rng, with_color=recorder is not None)
+                frame = Frame(index=n_frames, timestamp=now, source=f"sim:{scene.name}",
+                              depth_m=rendered.depth_m, intrinsics=camera.intrinsics, T_world_cam=T_cam)
+                if recorder is not None:
+                    accel_world = (s.velocity_world - prev_v) / (dt * steps_per_frame) + [0.0, 0.0, GRAVITY_MPS2]
+                    recorder.add(1000.0 + now, rendered.depth_m, rendered.color, T_cam,
+                                 T_cam[:3, :3].T @ accel_world)
+                prev_v = s.velocity_world.copy()
+                n_frames += 1
+                try:
+                    result = pipeline.step(frame)
+                except FrameError as exc:
+                    frames_skipped += 1
+                    log.warning("t=%.1f s: frame skipped: %s", now, exc)
+                    result = None
+                if state == "SEARCH" and result is not None and result.commit:
+                    site = result.best
+                    center_pixel = pipeline.site_pixel(site, frame, T_cam)
+                    decision_time = now
+                    descent = PoseDescent(site.center_world, cfg.ibvs.gain, cfg.ibvs.v_xy_max_mps,
+                                          cfg.ibvs.v_z_max_mps)
+                    state = "DESCEND"
+                    log.info("t=%.1f s: committed site at (%.2f, %.2f) m, radius %.2f m", now,
+                             site.center_world[0], site.center_world[1], site.radius_m)
+                # guidance at the camera rate, as the companion would
+                if state == "SEARCH":
+                    v_cmd = search.command(s.position_world)
+                    if now >= cfg.sim.search.time_limit_s:
+                        outcome, reason = "no_site", f"no feasible site committed in {now:.0f} s of search"
+                        break
+                elif state == "DESCEND":
+                    v_cmd, handover = descent.command(s.position_world)
+                    if handover:
+                        state = "LAND"
+                        v_cmd = np.zeros(3)
+                        autopilot.handle(enc.set_mode("LAND"), now)
+                if state in ("SEARCH", "DESCEND"):
+                    autopilot.handle(enc.velocity_world(int(now * 1000), v_cmd), now)
+                if progress and n_frames % 50 == 0:
+                    log.info("t=%.1f s state %s position (%.2f, %.2f, %.2f)", now, state, *s.position_world)
+
+            autopilot.step(dt, now)
+            now += dt
+            step += 1
+            s = vehicle.state
+            if state in ("DESCEND", "LAND"):
+                max_lat = max(max_lat, float(np.linalg.norm(s.velocity_world[:2])))
+                max_desc = max(max_desc, float(-s.velocity_world[2]))
+            writer.writerow([f"{now:.3f}", *(f"{v:.4f}" for v in s.position_world),
+                             *(f"{v:.4f}" for v in s.velocity_world), *(f"{v:.4f}" for v in v_cmd), state, ""])
+            terrain = heights.max_within(s.position_world[0], s.position_world[1], radius)
+            if not s.landed and s.position_world[2] < terrain - STEP_TOLERANCE_M:
+                outcome, reason = "crashed", f"footprint hit terrain {terrain:.2f} m high at t={now:.1f} s"
+            elif s.landed and state in ("DESCEND", "LAND"):
+                ground = _ground(heights, *s.position_world[:2])
+                if terrain - ground > STEP_TOLERANCE_M:
+                    outcome, reason = "crashed", (f"touched down with the footprint over a "
+                                                  f"{terrain - ground:.2f} m step")
+                else:
+                    outcome, reason = "landed", "touchdown"
+            elif now >= cfg.sim.duration_limit_s:
+                outcome, reason = "timeout", f"flight not finished after {now:.0f} s"
+    finally:
+        traj.close()
+        if recorder is not None:
+            recorder.close()
+            clearance.save_npz(Path(record_dir) / "ground_truth.npz")
+
+    s = vehicle.state
+    touchdown = s.position_world.copy() if outcome in ("landed", "crashed") else None
+    result = FlightOutcome(outcome, site, center_pixel, decision_time, touchdown, now, max_lat, max_desc,
+                           n_frames, time.perf_counter() - wall0,
+                           None if site is None else float(clearance.at(*site.center_world[:2])), reason)
+    extra = {"scene": scene.name, "seed": seed, "start_world": [float(v) for v in start_world],
+             "frames_skipped": frames_skipped}
+    (out / "landing.json").write_text(json.dumps(result.to_json(extra), indent=2) + "\n")
+    return result
