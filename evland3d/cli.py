@@ -38,7 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     pr = sub.add_parser("process", parents=[common],
                         help="run site selection over a recording (TUM folder, PLY/PCD, .bag)")
-    pr.add_argument("source", help="a TUM RGB-D folder, a .ply/.pcd file or folder, or a RealSense .bag")
+    pr.add_argument("source", help="a TUM RGB-D folder, a .ply/.pcd file or folder, a RealSense .bag, "
+                    "or realsense (the live camera)")
     pr.add_argument("--out", default=None, help="output folder (default: runs/<source name>)")
     pr.add_argument("--config", default=None, help="YAML config file (default: built-in paper values)")
     pr.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -70,7 +71,7 @@ def _cmd_process(args) -> int:
     from evland3d.process import run_process
 
     cfg = load_config(args.config, args.overrides)
-    reader = open_source(args.source, rate_hz=cfg.rate_hz)
+    reader = open_source(args.source, rate_hz=cfg.rate_hz, rs_cfg=cfg.realsense)
     out = Path(args.out) if args.out else Path("runs") / (Path(args.source).resolve().name or "run")
     decision = run_process(reader, cfg, out, args.max_frames, progress=not args.no_progress)
     if decision.extra.get("interrupted"):

@@ -3,16 +3,33 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from evland3d.config import RealSenseConfig
 from evland3d.errors import SourceError
 from evland3d.io.base import Reader
 
 
-def open_source(source: str, rate_hz: float = 10.0, load_color: bool = False) -> Reader:
-    """A reader for ``source``: a ``.bag``, a TUM folder, a PLY/PCD file or folder."""
+def open_source(source: str, rate_hz: float = 10.0, load_color: bool = False,
+                rs_cfg: RealSenseConfig | None = None, via_librealsense: bool = False) -> Reader:
+    """A reader for ``source``: ``realsense`` (the live camera), a ``.bag``, a TUM folder, a PLY/PCD file or folder.
+
+    ``rs_cfg`` (default ``RealSenseConfig()``) sets the stream and post-processing of the
+    live camera, and of a ``.bag`` when ``via_librealsense`` is set: then the bag is
+    played back by librealsense through the live reader instead of being read by the
+    pure-Python reader (for tests and comparison; needs pyrealsense2). For these two,
+    colour follows ``rs_cfg.color``, not ``load_color``.
+    """
+    if source == "realsense":
+        from evland3d.io.realsense_live import RealSenseLiveReader
+
+        return RealSenseLiveReader(rs_cfg if rs_cfg is not None else RealSenseConfig())
     p = Path(source)
     if not p.exists():
         raise SourceError(f"{p}: no such file or folder")
     if p.is_file() and p.suffix.lower() == ".bag":
+        if via_librealsense:
+            from evland3d.io.realsense_live import RealSenseLiveReader
+
+            return RealSenseLiveReader(rs_cfg if rs_cfg is not None else RealSenseConfig(), bag_path=str(p))
         from evland3d.io.realsense_bag import RealSenseBagReader
 
         return RealSenseBagReader(str(p), load_color=load_color)

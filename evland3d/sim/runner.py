@@ -94,6 +94,7 @@ class FlightOutcome:
             "duration_s": round(self.duration_s, 3),
             "reason": self.reason,
             "descent_controller": DESCENT_CONTROLLER,
+            "speeds_measured_from": "the vehicle slowing to the landing limits after the commit",
             "site_true_clearance_m": None if self.site_true_clearance_m is None
             else round(self.site_true_clearance_m, 4),
             "frames": self.frames,
@@ -189,6 +190,7 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
     outcome, reason = None, ""
     v_cmd = np.zeros(3)
     max_lat = max_desc = 0.0
+    landing_phase = False
     n_frames = frames_skipped = 0
     now = 0.0
     prev_v = vehicle.state.velocity_world.copy()
@@ -219,7 +221,8 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
                     result = pipeline.step(frame)
                 except FrameError as exc:
                     frames_skipped += 1
-                    log.warning("t=%.1f s: frame skipped: %s", now, exc)
+                    # below the camera's minimum range in the last centimetres of LAND: expected
+                    (log.debug if state == "LAND" else log.warning)("t=%.1f s: frame skipped: %s", now, exc)
                     result = None
                 if state == "SEARCH" and result is not None and result.commit:
                     site = result.best
@@ -227,7 +230,7 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
                     decision_time = now
                     descent = PoseDescent(site.center_world, cfg.ibvs.gain, cfg.ibvs.v_xy_max_mps,
                                           cfg.ibvs.v_z_max_mps)
-                    state = "DESCEND"
+                    state = "ALIGN"
                     log.info("t=%.1f s: committed site at (%.2f, %.2f) m, radius %.2f m", now,
                              site.center_world[0], site.center_world[1], site.radius_m)
                 # guidance at the camera rate, as the companion would
@@ -236,13 +239,15 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
                     if now >= cfg.sim.search.time_limit_s:
                         outcome, reason = "no_site", f"no feasible site committed in {now:.0f} s of search"
                         break
-                elif state == "DESCEND":
+                elif state in ("ALIGN", "DESCEND"):
                     v_cmd, handover = descent.command(s.position_world)
+                    if state == "ALIGN" and v_cmd[2] < 0:
+                        state = "DESCEND"
                     if handover:
                         state = "LAND"
                         v_cmd = np.zeros(3)
                         autopilot.handle(enc.set_mode("LAND"), now)
-                if state in ("SEARCH", "DESCEND"):
+                if state in ("SEARCH", "ALIGN", "DESCEND"):
                     autopilot.handle(enc.velocity_world(int(now * 1000), v_cmd), now)
                 if progress and n_frames % 50 == 0:
                     log.info("t=%.1f s state %s position (%.2f, %.2f, %.2f)", now, state, *s.position_world)
@@ -251,15 +256,18 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
             now += dt
             step += 1
             s = vehicle.state
-            if state in ("DESCEND", "LAND"):
-                max_lat = max(max_lat, float(np.linalg.norm(s.velocity_world[:2])))
+            lateral = float(np.linalg.norm(s.velocity_world[:2]))
+            if state != "SEARCH" and not landing_phase and lateral <= cfg.ibvs.v_xy_max_mps:
+                landing_phase = True      # slowed from search speed to the landing limits
+            if landing_phase:
+                max_lat = max(max_lat, lateral)
                 max_desc = max(max_desc, float(-s.velocity_world[2]))
             writer.writerow([f"{now:.3f}", *(f"{v:.4f}" for v in s.position_world),
                              *(f"{v:.4f}" for v in s.velocity_world), *(f"{v:.4f}" for v in v_cmd), state, ""])
             terrain = heights.max_within(s.position_world[0], s.position_world[1], radius)
             if not s.landed and s.position_world[2] < terrain - STEP_TOLERANCE_M:
                 outcome, reason = "crashed", f"footprint hit terrain {terrain:.2f} m high at t={now:.1f} s"
-            elif s.landed and state in ("DESCEND", "LAND"):
+            elif s.landed and state in ("ALIGN", "DESCEND", "LAND"):
                 ground = _ground(heights, *s.position_world[:2])
                 if terrain - ground > STEP_TOLERANCE_M:
                     outcome, reason = "crashed", (f"touched down with the footprint over a "

@@ -1,0 +1,96 @@
+"""`evland3d simulate`: closed-loop flights, recordings that replay, determinism, bad scenes."""
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from evland3d.cli import main
+from evland3d.sim.ground_truth import ClearanceMap
+
+#: a 424x240 camera (the D435 decimated) at full pixel use: the same ground sampling as the
+#: default 848x480 at stride 2, four times fewer rays, so the flights stay fast
+SMALL_CAMERA = ["sim.camera.width=424", "sim.camera.height=240", "sim.camera.fx=212.0", "sim.camera.fy=212.0",
+                "sim.camera.cx=212.0", "sim.camera.cy=120.0", "cloud.pixel_stride=1"]
+
+
+def simulate(tmp_path, name, scene, *extra, seed=0, record=None):
+    out = tmp_path / name
+    argv = ["simulate", scene, "--seed", str(seed), "--out", str(out)]
+    if record:
+        argv += ["--record", str(record)]
+    for s in SMALL_CAMERA + list(extra):
+        argv += ["--set", s]
+    assert main(argv) == 0
+    return json.loads((out / "landing.json").read_text()), out
+
+
+def test_recorded_flight_replays_through_process_to_the_same_commit(tmp_path):
+    rec = tmp_path / "rec"
+    # the commit comes within a second: a 3 s flight is enough to replay it
+    landing, out = simulate(tmp_path, "fly", "open_clutter", "sim.duration_limit_s=3.0", seed=3, record=rec)
+    assert landing["outcome"] == "timeout" and landing["selected_site"] is not None
+    for f in ("depth.txt", "rgb.txt", "groundtruth.txt", "accelerometer.txt", "camera.json", "ground_truth.npz"):
+        assert (rec / f).is_file(), f
+    assert main(["process", str(rec), "--out", str(tmp_path / "replay"), "--no-progress",
+                 "--set", "cloud.pixel_stride=1"]) == 0
+    d = json.loads((tmp_path / "replay" / "decision.json").read_text())
+    assert d["status"] == "selected"
+    committed_frame = round(landing["decision_time_s"] * 10)
+    assert d["frame_index"] == committed_frame
+    a, b = np.array(d["site"]["center_world"]), np.array(landing["selected_site"]["center_world"])
+    assert np.linalg.norm(a[:2] - b[:2]) <= 0.1 + 1e-9
+    gt = ClearanceMap.load_npz(rec / "ground_truth.npz")
+    assert gt.at(*b[:2]) >= 0.475                     # the vehicle's radius: a truly safe site
+
+
+def test_same_seed_same_flight(tmp_path):
+    limit = "sim.duration_limit_s=6.0"      # search, commit and part of the descent
+    a, out_a = simulate(tmp_path, "a", "flat_floor_with_boxes", limit, seed=2)
+    b, out_b = simulate(tmp_path, "b", "flat_floor_with_boxes", limit, seed=2)
+    for k in ("wall_time_s", "real_time_factor"):
+        a.pop(k), b.pop(k)
+    assert a == b
+    assert (out_a / "trajectory.csv").read_text() == (out_b / "trajectory.csv").read_text()
+
+
+def test_search_spiral_finds_the_only_feasible_site_out_of_view(tmp_path):
+    """crates: small crates on rough ground, one 1.7 m pallet 2-3 m away, not under the start."""
+    landing, out = simulate(tmp_path, "crates", "crates", seed=1)
+    assert landing["outcome"] == "landed", landing["reason"]
+    assert landing["decision_time_s"] > 1.0           # it had to fly to find it
+    assert landing["site_true_clearance_m"] >= 0.475
+    assert abs(landing["selected_site"]["center_world"][2] - 0.3) < 0.05    # on the pallet top
+    assert landing["touchdown_error_m"] <= 0.10
+    assert landing["max_lateral_speed_mps"] <= 0.25 + 1e-6
+    assert landing["max_descent_speed_mps"] <= 0.30 + 1e-6
+    with open(out / "trajectory.csv") as f:
+        rows = list(csv.DictReader(f))
+    states = [r["state"] for r in rows]
+    assert states[0] == "SEARCH" and "DESCEND" in states and states[-1] in ("DESCEND", "LAND")
+    path = np.array([[float(r["x_m"]), float(r["y_m"])] for r in rows if r["state"] == "SEARCH"])
+    assert np.ptp(path, axis=0).max() > 1.0           # it moved during the search
+
+
+def test_no_site_on_a_ramp_ends_the_search_at_its_time_limit(tmp_path):
+    landing, _ = simulate(tmp_path, "ramp", "ramp", "sim.search.time_limit_s=8.0")
+    assert landing["outcome"] == "no_site" and landing["selected_site"] is None
+    assert 8.0 <= landing["duration_s"] < 8.5
+
+
+@pytest.mark.parametrize("content, problem", [(None, "no such"), (b"", "empty"), (b"hello, not a mesh\n", "")])
+def test_bad_scene_file_exits_2_with_one_line(tmp_path, capsys, content, problem):
+    path = tmp_path / "scene.ply"
+    if content is not None:
+        path.write_bytes(content)
+    code = main(["simulate", str(path), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and err[0].startswith("evland3d: error: ")
+    assert "scene.ply" in err[0] and problem in err[0].lower()
+
+
+def test_unknown_scene_name_and_bad_start(tmp_path, capsys):
+    assert main(["simulate", "nowhere", "--out", str(tmp_path / "o")]) == 2
+    assert "unknown scene 'nowhere'" in capsys.readouterr().err
+    assert main(["simulate", "ramp", "--start", "1,2", "--out", str(tmp_path / "o")]) == 2
+    assert "--start" in capsys.readouterr().err
