@@ -70,6 +70,7 @@ sim:
     max_range_m: 10.0
     attitude_jitter_deg: 0.3
     motion_blur: true
+    exposure_s: 0.008
   vehicle:
     footprint_diameter_m: 0.95
     velocity_time_constant_s: 0.4

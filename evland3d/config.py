@@ -131,6 +131,7 @@ class SimCameraConfig:
     max_range_m: float = 10.0
     attitude_jitter_deg: float = 0.3
     motion_blur: bool = True
+    exposure_s: float = 0.008       # image exposure for the motion blur
 
 
 @dataclass
@@ -260,6 +261,7 @@ def _validate(cfg: Config) -> None:
     need(0 <= sc.min_range_m < sc.max_range_m, "sim.camera.min_range_m", "must be >= 0 and < max_range_m")
     for name in ("dropout_prob", "edge_dropout_prob", "flying_pixel_prob"):
         need(0 <= getattr(sc, name) <= 1, f"sim.camera.{name}", "must be in [0, 1]")
+    need(sc.exposure_s >= 0, "sim.camera.exposure_s", "must be >= 0")
     sv = cfg.sim.vehicle
     need(sv.footprint_diameter_m > 0, "sim.vehicle.footprint_diameter_m", "must be > 0")
     need(sv.velocity_time_constant_s > 0 and sv.accel_max_mps2 > 0, "sim.vehicle.accel_max_mps2",

@@ -139,3 +139,17 @@ def test_determinism(floor):
     np.testing.assert_array_equal(a.depth_m, b.depth_m)
     np.testing.assert_array_equal(a.color, b.color)
     assert not np.array_equal(a.depth_m, c.depth_m)
+
+
+def test_motion_blur_smears_along_the_image_motion_only():
+    from evland3d.sim.depth_camera import motion_blur
+
+    img = np.zeros((41, 41, 3), np.uint8)
+    img[20, 20] = 255
+    assert np.array_equal(motion_blur(img, np.array([0.2, 0.1])), img)   # under half a pixel: sharp
+    horiz = motion_blur(img, np.array([10.0, 0.0]))[..., 0]
+    assert np.nonzero(horiz[20])[0].tolist() == list(range(15, 26))
+    assert np.nonzero(horiz[:, 20])[0].tolist() == [20]
+    vert = motion_blur(img, np.array([0.0, -6.0]))[..., 0]
+    assert np.nonzero(vert[:, 20])[0].tolist() == list(range(17, 24))
+    assert np.nonzero(vert[20])[0].tolist() == [20]

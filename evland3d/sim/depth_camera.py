@@ -102,6 +102,25 @@ class RenderedFrame:
     T_world_cam_true: np.ndarray
 
 
+def motion_blur(image: np.ndarray, shift_px: np.ndarray) -> np.ndarray:
+    """Linear motion blur of an (H, W, 3) uint8 image over ``shift_px`` (2,) pixels (u, v).
+
+    The image-plane displacement during one exposure: a box kernel along it,
+    so a point smears into a line of that length. Under half a pixel: unchanged.
+    """
+    shift = np.asarray(shift_px, float)
+    length = float(np.hypot(*shift))
+    if not np.isfinite(length) or length < 0.5:
+        return image
+    n = int(np.ceil(length)) | 1                     # odd kernel side
+    kernel = np.zeros((n, n), np.float32)
+    c = n // 2
+    for t in np.linspace(-0.5, 0.5, 2 * n + 1):
+        kernel[int(round(c + t * shift[1])), int(round(c + t * shift[0]))] += 1.0
+    kernel /= kernel.sum()
+    return cv2.filter2D(image, -1, kernel, borderType=cv2.BORDER_REPLICATE)
+
+
 def look_down_pose(x: float, y: float, z: float, yaw_rad: float = 0.0) -> np.ndarray:
     """(4, 4) float64 T_world_cam of a camera at (x, y, z) looking straight down.
 

@@ -29,7 +29,7 @@ from evland3d.config import Config, dump_config
 from evland3d.errors import FrameError
 from evland3d.execution.mavlink_messages import CompanionEncoder
 from evland3d.pipeline import SitePipeline
-from evland3d.sim.depth_camera import DepthCamera, NoiseModel
+from evland3d.sim.depth_camera import DepthCamera, NoiseModel, motion_blur
 from evland3d.sim.recording import GRAVITY_MPS2, TumRecorder
 from evland3d.sim.search import WaypointFollower, square_spiral
 from evland3d.sim.vehicle import DEFAULT_MOUNT
@@ -145,6 +145,21 @@ class PoseDescent:
         return np.array([v_xy[0], v_xy[1], vz]), aligned and height < LAND_HANDOVER_M
 
 
+def image_motion_px(vehicle, T_world_cam: np.ndarray, T_body_cam: np.ndarray, depth_m: np.ndarray,
+                    intr: CameraIntrinsics) -> np.ndarray:
+    """(2,) pixels/s at the image centre: camera translation over the mean depth, plus rotation.
+
+    For a point at depth Z, du/dt = -fx (v_x / Z) - fx w_y (optical frame, small angles).
+    """
+    v_cam = T_world_cam[:3, :3].T @ vehicle.velocity_world
+    w_cam = T_body_cam[:3, :3].T @ vehicle.body_rates_rps
+    valid = depth_m > 0
+    Z = float(depth_m[valid].mean()) if np.any(valid) else 1.0
+    du = -intr.fx * (v_cam[0] / Z + w_cam[1])
+    dv = -intr.fy * (v_cam[1] / Z - w_cam[0])
+    return np.array([du, dv])
+
+
 def _ground(heights, x: float, y: float) -> float:
     """Surface height under (x, y); off the mesh (or a hole) the ground is far below."""
     z = float(heights.at(x, y))
@@ -209,6 +224,9 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
             if step % steps_per_frame == 0:
                 T_cam = vehicle.T_world_cam(mount)
                 rendered = camera.render(scene, T_cam, rng, with_color=recorder is not None)
+                if rendered.color is not None and cfg.sim.camera.motion_blur:
+                    rendered.color = motion_blur(rendered.color, image_motion_px(
+                        vehicle, T_cam, mount, rendered.depth_m, camera.intrinsics) * cfg.sim.camera.exposure_s)
                 frame = Frame(index=n_frames, timestamp=now, source=f"sim:{scene.name}",
                               depth_m=rendered.depth_m, intrinsics=camera.intrinsics, T_world_cam=T_cam)
                 if recorder is not None:
