@@ -1,0 +1,154 @@
+"""Landing supervisor: the state machine that decides what the vehicle may do.
+
+SEARCH -> LOCKED -> ALIGN -> DESCEND -> TOUCHDOWN, with HOLD and ABORT.
+Each control step takes an ``Observation`` (what the companion knows now)
+and returns a ``Directive`` (what to send). Safety first: on any doubt
+(stale frames, lost track, a non-finite command, the link down, the
+autopilot out of GUIDED) the directive is to hold or to stop commanding,
+never to guess. Every transition is logged with its reason and kept in
+``transitions``. This and the tracker/link are the only stateful parts of
+execution.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+SEARCH, LOCKED, ALIGN, DESCEND, TOUCHDOWN, HOLD, ABORT = (
+    "SEARCH", "LOCKED", "ALIGN", "DESCEND", "TOUCHDOWN", "HOLD", "ABORT")
+
+
+@dataclass
+class SupervisorLimits:
+    lost_hold_s: float = 0.3        # track lost this long: hold and re-acquire
+    lost_abort_s: float = 3.0       # ... this long: abort
+    stale_frame_s: float = 0.5      # newest depth frame older than this: hold
+    release_belief: float = 0.5     # committed site's belief below this during descent: abort
+    land_handover_m: float = 0.6    # hand over to LAND below this height above the site
+    abort_climb_m: float = 1.0      # climb this much on abort before searching again
+
+
+@dataclass
+class Observation:
+    """What the companion knows at one control step (camera frame, metres, seconds)."""
+
+    now_s: float
+    frame_age_s: float
+    link_ok: bool
+    in_guided: bool
+    committed: bool = False             # a site has been committed (the selector's word)
+    locked: bool = False                # the tracker has features on the site
+    track_lost: bool = False
+    aligned: bool = False               # image error within the alignment tolerance
+    servo_velocity: np.ndarray | None = None   # (3,) body FRD, saturated, from the visual servo
+    site_belief: float | None = None    # current belief of the committed site's footprint
+    height_m: float | None = None       # above the site
+    search_velocity: np.ndarray | None = None  # (3,) body FRD, from the search pattern
+
+
+@dataclass
+class Directive:
+    """What to do this step: ``send`` a velocity (body FRD, m/s), ``land``, or nothing."""
+
+    state: str
+    velocity: np.ndarray | None     # None: send no setpoint at all (stop commanding)
+    request_mode: str | None = None
+    reacquire: bool = False
+    release_site: bool = False      # forget the committed site: the selector must commit afresh
+    reason: str = ""
+
+
+@dataclass
+class Transition:
+    time_s: float
+    from_state: str
+    to_state: str
+    reason: str
+
+
+@dataclass
+class LandingSupervisor:
+    limits: SupervisorLimits = field(default_factory=SupervisorLimits)
+    v_z_max_mps: float = 0.30
+    state: str = SEARCH
+    transitions: list[Transition] = field(default_factory=list)
+    _lost_since: float | None = None
+    _abort_until_height: float | None = None
+
+    def _go(self, now: float, state: str, reason: str) -> None:
+        if state != self.state:
+            self.transitions.append(Transition(now, self.state, state, reason))
+            log.info("t=%.2f s: %s -> %s (%s)", now, self.state, state, reason)
+            self.state = state
+
+    def step(self, ob: Observation) -> Directive:
+        lim, now = self.limits, ob.now_s
+        zero = np.zeros(3)
+        if self.state == TOUCHDOWN:
+            return Directive(TOUCHDOWN, None, reason="LAND mode has the vehicle")
+        # -- conditions under which nothing may be commanded ------------------------
+        if not ob.link_ok:
+            self._go(now, HOLD, "MAVLink link lost")
+            return Directive(HOLD, None, reason="link lost: the autopilot's GUID_TIMEOUT stops the vehicle")
+        if not ob.in_guided:
+            if self.state not in (SEARCH, ABORT):
+                self._go(now, ABORT, "autopilot left GUIDED: handing back")
+                self._abort_until_height = None
+                return Directive(ABORT, None, release_site=True, reason="handed back")
+            return Directive(self.state, None, reason="not in GUIDED: the pilot or autopilot has control")
+        if ob.frame_age_s > lim.stale_frame_s:
+            self._go(now, HOLD, f"depth frames stale ({ob.frame_age_s:.2f} s)")
+            return Directive(HOLD, zero, reason="stale frames")
+
+        # -- abort: climb, then search again ----------------------------------------
+        if self.state == ABORT:
+            if self._abort_until_height is not None and ob.height_m is not None and ob.height_m < self._abort_until_height:
+                return Directive(ABORT, np.array([0.0, 0.0, -self.v_z_max_mps]), reason="climbing after abort")
+            self._abort_until_height = None
+            self._go(now, SEARCH, "abort climb done: searching again")
+
+        # -- search ------------------------------------------------------------------
+        if self.state == SEARCH:
+            if ob.committed:
+                self._go(now, LOCKED, "site committed")
+            else:
+                v = ob.search_velocity
+                return Directive(SEARCH, zero if v is None or not np.all(np.isfinite(v)) else v)
+
+        # -- from here on a site is committed -----------------------------------------
+        if ob.site_belief is not None and ob.site_belief < lim.release_belief and self.state in (ALIGN, DESCEND, HOLD):
+            return self._abort(ob, f"site belief fell to {ob.site_belief:.2f} (< {lim.release_belief}): something moved in")
+        if ob.track_lost or not ob.locked:
+            if self._lost_since is None:
+                self._lost_since = now
+            lost_for = now - self._lost_since
+            if lost_for >= lim.lost_abort_s:
+                return self._abort(ob, f"track lost for {lost_for:.1f} s")
+            if lost_for >= lim.lost_hold_s or self.state != LOCKED:
+                self._go(now, HOLD, "track lost: holding, re-acquiring from the belief grid")
+            return Directive(self.state, zero, reacquire=True, reason="no track")
+        self._lost_since = None
+        v = ob.servo_velocity
+        if v is None or not np.all(np.isfinite(v)):
+            self._go(now, HOLD, "non-finite servo command")
+            return Directive(HOLD, zero, reason="non-finite command")
+        if self.state in (LOCKED, HOLD):
+            self._go(now, ALIGN, "features tracked on the site")
+        if self.state == ALIGN and ob.aligned:
+            self._go(now, DESCEND, "aligned over the site")
+        if self.state == DESCEND and ob.height_m is not None and ob.height_m < lim.land_handover_m:
+            self._go(now, TOUCHDOWN, f"{ob.height_m:.2f} m above the site: LAND mode takes over")
+            return Directive(TOUCHDOWN, None, request_mode="LAND")
+        if self.state == ALIGN:
+            v = np.array([v[0], v[1], 0.0])        # hold altitude until aligned
+        return Directive(self.state, v)
+
+    def _abort(self, ob: Observation, reason: str) -> Directive:
+        self._go(ob.now_s, ABORT, reason)
+        self._lost_since = None
+        self._abort_until_height = (ob.height_m or 0.0) + self.limits.abort_climb_m
+        return Directive(ABORT, np.array([0.0, 0.0, -self.v_z_max_mps]), release_site=True, reason=reason)
