@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from evland3d.assessment.cues import CueMaps, compute_cues
+from evland3d.assessment.cues import CueMaps, compute_cues, disk_mask
 from evland3d.assessment.likelihood import likelihoods
 from evland3d.assessment.regions import find_candidates
 from evland3d.assessment.selection import rank_candidates, select_site
@@ -158,6 +158,33 @@ class SitePipeline:
                    "regions": ms(t_belief, t_end), "total": ms(t0, t_end)}
         return FrameResult(frame.index, frame.timestamp, source, len(pts), rank_candidates(cands),
                            best, commit, T, latency, cues, labels)
+
+    def site_belief(self, center_world: np.ndarray, radius_m: float) -> float:
+        """Mean belief now of the cells under a footprint (the same disk as a candidate's belief).
+
+        All cells count, in the region or not: something moving onto the site lowers
+        them. Off the grid: the prior b0.
+        """
+        g = self.grid
+        if g.origin_xy is None:
+            return g.b0
+        cx, cy = np.floor((np.asarray(center_world[:2], float) - g.origin_xy) / g.resolution_m).astype(int)
+        r = int(np.floor(radius_m / g.resolution_m + 1e-9))
+        fy, fx = np.nonzero(disk_mask(r))
+        yy, xx = cy + fy - r, cx + fx - r
+        keep = (yy >= 0) & (yy < g.n) & (xx >= 0) & (xx < g.n)
+        if not np.any(keep):
+            return g.b0
+        return float(g.layers["belief"][yy[keep], xx[keep]].mean())
+
+    def region_cells(self, labels: np.ndarray, region_id: int) -> np.ndarray:
+        """(N, 3) world-frame centres of a region's cells (z = surface height), metres."""
+        g = self.grid
+        iy, ix = np.nonzero(labels == region_id)
+        xy = g.origin_xy + (np.stack((ix, iy), axis=1) + 0.5) * g.resolution_m
+        z = g.layers["height"][iy, ix].astype(float)
+        ok = np.isfinite(z)
+        return np.column_stack((xy[ok], z[ok]))
 
     def site_pixel(self, site: Candidate, frame: Frame, T_world_cam: np.ndarray) -> list[float] | None:
         """The site centre projected into the frame's depth image, None without a camera model."""

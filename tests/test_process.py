@@ -3,6 +3,7 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from evland3d.cli import main
@@ -72,3 +73,21 @@ def test_interrupt_keeps_what_was_computed(tmp_path, floor30):
     assert saved["frames_processed"] == 5 and saved["interrupted"] is True
     assert (tmp_path / "o" / "belief.npz").is_file()
     assert len((tmp_path / "o" / "frames.jsonl").read_text().splitlines()) == 5
+
+
+def test_site_belief_and_region_cells_describe_the_committed_site(floor30):
+    from evland3d.pipeline import SitePipeline
+
+    pipe = SitePipeline(load_config(overrides=["rate_hz=0"]))
+    reader = open_source(str(floor30), rate_hz=0)
+    for i in range(4):
+        result = pipe.step(reader.read(i))
+    site = result.best
+    assert result.commit
+    assert pipe.site_belief(site.center_world, 0.55) == pytest.approx(site.belief, abs=1e-9)
+    assert pipe.site_belief(site.center_world + [100.0, 0, 0], 0.55) == 0.5      # off the grid: prior
+    cells = pipe.region_cells(result.labels, site.region_id)
+    assert len(cells) * 0.01 == pytest.approx(site.area_m2, rel=0.05)
+    assert np.percentile(np.abs(cells[:, 2]), 99) < 0.05    # on the floor (edge cells see flying pixels)
+    d = np.hypot(cells[:, 0] - site.center_world[0], cells[:, 1] - site.center_world[1])
+    assert d.min() < 0.08

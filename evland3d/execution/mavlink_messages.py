@@ -62,3 +62,27 @@ class CompanionEncoder:
         return self.mav.set_position_target_local_ned_encode(
             int(time_boot_ms) & 0xFFFFFFFF, *self.target, mavlink2.MAV_FRAME_BODY_OFFSET_NED,
             VELOCITY_YAWRATE_MASK, 0, 0, 0, vx, vy, vz, 0, 0, 0, 0, float(yaw_rate_rps))
+
+    # -- added for the MAVLink link (evland3d.execution.mavlink_link) ------------
+
+    def set_mode_legacy(self, mode: str):
+        """SET_MODE (deprecated message, still honoured by ArduPilot; older firmware needs it)."""
+        return self.mav.set_mode_encode(self.target[0], mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                        COPTER_MODES[mode])
+
+    def message_interval(self, message_id: int, interval_us: float):
+        """COMMAND_LONG MAV_CMD_SET_MESSAGE_INTERVAL: ``interval_us`` > 0, -1 = stop, 0 = default rate."""
+        return self.mav.command_long_encode(*self.target, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                            float(message_id), float(interval_us), 0, 0, 0, 0, 0)
+
+    def landing_target(self, time_usec: int, angle_x_rad: float, angle_y_rad: float, distance_m: float,
+                       frame: int = mavlink2.MAV_FRAME_BODY_FRD):
+        """LANDING_TARGET with line-of-sight angles (position_valid = 0), as ArduPilot's PLND_TYPE=1 reads it.
+
+        angle_x_rad: towards the body right (+y_B); angle_y_rad: towards the tail (-x_B),
+        i.e. a downward camera with image top at the nose; distance_m: metres along the line of
+        sight, 0 = let the autopilot use its rangefinder.
+        """
+        return self.mav.landing_target_encode(int(time_usec) & 0xFFFFFFFFFFFFFFFF, 0, int(frame),
+                                              float(angle_x_rad), float(angle_y_rad), float(distance_m),
+                                              0.0, 0.0)
