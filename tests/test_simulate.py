@@ -67,7 +67,10 @@ def test_search_spiral_finds_the_only_feasible_site_out_of_view(tmp_path):
     with open(out / "trajectory.csv") as f:
         rows = list(csv.DictReader(f))
     states = [r["state"] for r in rows]
-    assert states[0] == "SEARCH" and "DESCEND" in states and states[-1] in ("DESCEND", "LAND")
+    assert states[0] == "SEARCH" and "ALIGN" in states and "DESCEND" in states and states[-1] == "TOUCHDOWN"
+    assert landing["descent_controller"] == "ibvs"
+    errors = [float(r["image_error_norm"]) for r in rows if r["state"] == "DESCEND" and r["image_error_norm"]]
+    assert len(errors) > 50 and max(errors) < 0.05 + 0.01          # descends only while aligned
     path = np.array([[float(r["x_m"]), float(r["y_m"])] for r in rows if r["state"] == "SEARCH"])
     assert np.ptp(path, axis=0).max() > 1.0           # it moved during the search
 
@@ -94,3 +97,10 @@ def test_unknown_scene_name_and_bad_start(tmp_path, capsys):
     assert "unknown scene 'nowhere'" in capsys.readouterr().err
     assert main(["simulate", "ramp", "--start", "1,2", "--out", str(tmp_path / "o")]) == 2
     assert "--start" in capsys.readouterr().err
+
+
+def test_output_folder_that_is_a_file(tmp_path, capsys):
+    (tmp_path / "taken").write_text("x")
+    assert main(["simulate", "ramp", "--out", str(tmp_path / "taken")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "taken" in err[0] and "cannot write" in err[0]

@@ -7,11 +7,10 @@ descent onto the committed site, until touchdown. The companion's commands
 reach the simulated autopilot as real MAVLink messages (in-process here; the
 UDP path is ``sim.autopilot.UdpAutopilotServer``).
 
-Descent: until the visual-servo controller exists (landing-execution issue),
-the vehicle descends by pose-based guidance towards the committed site's
-world position, limited to ibvs.v_xy_max_mps / v_z_max_mps, descending only
-while aligned, and hands over to the autopilot's LAND mode near the ground.
-``landing.json`` names the controller used (``descent_controller``).
+Descent: the execution phase of DESIGN.md step 7 (``execution.controller``):
+ORB features tracked on the committed region, IBVS on their centroid,
+body-frame velocity setpoints gated by the landing supervisor, LAND mode for
+the last ``SupervisorLimits.land_handover_m``.
 """
 from __future__ import annotations
 
@@ -26,8 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from evland3d.config import Config, dump_config
-from evland3d.errors import FrameError
-from evland3d.execution.mavlink_messages import CompanionEncoder
+from evland3d.errors import FrameError, OutputError
+from evland3d.execution.controller import LandingController, world_to_body_frd
+from evland3d.execution.mavlink_messages import COPTER_MODES, CompanionEncoder
 from evland3d.pipeline import SitePipeline
 from evland3d.sim.depth_camera import DepthCamera, NoiseModel, motion_blur
 from evland3d.sim.recording import GRAVITY_MPS2, TumRecorder
@@ -37,11 +37,11 @@ from evland3d.types import CameraIntrinsics, Candidate, Frame
 
 log = logging.getLogger(__name__)
 
-DESCENT_CONTROLLER = "pose_based"
+GUIDED_MODE = COPTER_MODES["GUIDED"]
+
+DESCENT_CONTROLLER = "ibvs"
 #: footprint overlap with terrain higher than this above the touchdown point is a crash
 STEP_TOLERANCE_M = 0.05
-LAND_HANDOVER_M = 0.6       # height above the site at which LAND mode takes over
-ALIGN_TOLERANCE_M = 0.15    # descend only while this close to above the site
 CAMERA_HEIGHT_M = 0.15      # camera above the landing-gear contact point (the body origin)
 
 
@@ -118,33 +118,6 @@ def noise_model(cfg: Config) -> NoiseModel:
                       attitude_jitter_deg=c.attitude_jitter_deg)
 
 
-class PoseDescent:
-    """Interim descent: pose-based guidance onto the committed site (world frame).
-
-    v_xy = gain * (site_xy - p_xy), saturated to v_xy_max; v_z = -v_z_max while
-    within ALIGN_TOLERANCE_M horizontally (slowing to half near the ground),
-    else 0 (hold altitude while re-aligning).
-    """
-
-    def __init__(self, site_world: np.ndarray, gain: float, v_xy_max: float, v_z_max: float):
-        self.site = np.asarray(site_world, float)
-        self.gain, self.v_xy_max, self.v_z_max = gain, v_xy_max, v_z_max
-
-    def command(self, position_world: np.ndarray) -> tuple[np.ndarray, bool]:
-        """((3,) world velocity, hand over to LAND?)"""
-        e = self.site[:2] - position_world[:2]
-        v_xy = self.gain * e
-        n = float(np.linalg.norm(v_xy))
-        if n > self.v_xy_max:
-            v_xy *= self.v_xy_max / n
-        height = float(position_world[2] - self.site[2])
-        aligned = float(np.linalg.norm(e)) < ALIGN_TOLERANCE_M
-        vz = 0.0
-        if aligned:
-            vz = -self.v_z_max * (0.5 if height < 1.5 else 1.0)
-        return np.array([v_xy[0], v_xy[1], vz]), aligned and height < LAND_HANDOVER_M
-
-
 def image_motion_px(vehicle, T_world_cam: np.ndarray, T_body_cam: np.ndarray, depth_m: np.ndarray,
                     intr: CameraIntrinsics) -> np.ndarray:
     """(2,) pixels/s at the image centre: camera translation over the mean depth, plus rotation.
@@ -176,8 +149,11 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
     mount = camera_mount()
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    dump_config(cfg, out / "config.yaml")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        dump_config(cfg, out / "config.yaml")
+    except OSError as exc:
+        raise OutputError(f"{out}: cannot write the results ({exc.strerror or exc.__class__.__name__})") from None
     wall0 = time.perf_counter()
     heights, clearance = scene_ground_truth(scene)
     radius = cfg.sim.vehicle.footprint_diameter_m / 2.0
@@ -197,8 +173,10 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
     steps_per_frame = max(1, int(round(frame_period / dt)))
     search = WaypointFollower(square_spiral(start_world[:2], cfg.sim.search.spiral_step_m),
                               float(start_world[2]), cfg.sim.search.speed_mps)
-    descent: PoseDescent | None = None
+    controller = LandingController(cfg, camera.intrinsics, mount, search_speed_mps=cfg.sim.search.speed_mps)
     site: Candidate | None = None
+    image_error = None
+    aborts = 0
     center_pixel = None
     decision_time = None
     state = "SEARCH"
@@ -216,14 +194,15 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
     traj = open(out / "trajectory.csv", "w", newline="")
     writer = csv.writer(traj)
     writer.writerow(["time_s", "x_m", "y_m", "z_m", "vx_mps", "vy_mps", "vz_mps",
-                     "cmd_vx_mps", "cmd_vy_mps", "cmd_vz_mps", "state", "image_error_px"])
+                     "cmd_fwd_mps", "cmd_right_mps", "cmd_down_mps", "state", "image_error_norm"])
     step = 0
     try:
         while outcome is None:
             s = vehicle.state
             if step % steps_per_frame == 0:
                 T_cam = vehicle.T_world_cam(mount)
-                rendered = camera.render(scene, T_cam, rng, with_color=recorder is not None)
+                want_color = recorder is not None or controller.site is not None   # lock-on from the frame after the commit
+                rendered = camera.render(scene, T_cam, rng, with_color=want_color)
                 if rendered.color is not None and cfg.sim.camera.motion_blur:
                     rendered.color = motion_blur(rendered.color, image_motion_px(
                         vehicle, T_cam, mount, rendered.depth_m, camera.intrinsics) * cfg.sim.camera.exposure_s)
@@ -240,33 +219,35 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
                 except FrameError as exc:
                     frames_skipped += 1
                     # below the camera's minimum range in the last centimetres of LAND: expected
-                    (log.debug if state == "LAND" else log.warning)("t=%.1f s: frame skipped: %s", now, exc)
+                    (log.debug if state == "TOUCHDOWN" else log.warning)("t=%.1f s: frame skipped: %s", now, exc)
                     result = None
-                if state == "SEARCH" and result is not None and result.commit:
+                if controller.site is None and controller.supervisor.state == "SEARCH" \
+                        and result is not None and result.commit:
                     site = result.best
                     center_pixel = pipeline.site_pixel(site, frame, T_cam)
                     decision_time = now
-                    descent = PoseDescent(site.center_world, cfg.ibvs.gain, cfg.ibvs.v_xy_max_mps,
-                                          cfg.ibvs.v_z_max_mps)
-                    state = "ALIGN"
+                    controller.commit(site, pipeline.region_cells(result.labels, site.region_id))
                     log.info("t=%.1f s: committed site at (%.2f, %.2f) m, radius %.2f m", now,
                              site.center_world[0], site.center_world[1], site.radius_m)
-                # guidance at the camera rate, as the companion would
-                if state == "SEARCH":
-                    v_cmd = search.command(s.position_world)
-                    if now >= cfg.sim.search.time_limit_s:
-                        outcome, reason = "no_site", f"no feasible site committed in {now:.0f} s of search"
-                        break
-                elif state in ("ALIGN", "DESCEND"):
-                    v_cmd, handover = descent.command(s.position_world)
-                    if state == "ALIGN" and v_cmd[2] < 0:
-                        state = "DESCEND"
-                    if handover:
-                        state = "LAND"
-                        v_cmd = np.zeros(3)
-                        autopilot.handle(enc.set_mode("LAND"), now)
-                if state in ("SEARCH", "ALIGN", "DESCEND"):
-                    autopilot.handle(enc.velocity_world(int(now * 1000), v_cmd), now)
+                # the companion's step at the camera rate: what a vehicle runs, bar the transport
+                search_v = world_to_body_frd(search.command(s.position_world), s.yaw_rad)
+                belief = None if controller.site is None else pipeline.site_belief(
+                    controller.site.center_world, cfg.feasibility.rho_min_m)
+                directive, info = controller.step(now, 0.0, rendered.color, rendered.depth_m, T_cam, True,
+                                                  autopilot.mode == GUIDED_MODE, belief, search_v)
+                state = directive.state
+                image_error = info.image_error
+                aborts += directive.release_site
+                if directive.request_mode is not None:
+                    autopilot.handle(enc.set_mode(directive.request_mode), now)
+                v_cmd = np.zeros(3) if directive.velocity is None else directive.velocity
+                if directive.velocity is not None:
+                    autopilot.handle(enc.velocity_body(int(now * 1000), directive.velocity), now)
+                if state == "SEARCH" and now >= cfg.sim.search.time_limit_s:
+                    outcome = "aborted" if aborts else "no_site"
+                    reason = (f"no feasible site committed in {now:.0f} s of search"
+                              + (f" ({aborts} abort(s))" if aborts else ""))
+                    break
                 if progress and n_frames % 50 == 0:
                     log.info("t=%.1f s state %s position (%.2f, %.2f, %.2f)", now, state, *s.position_world)
 
@@ -275,17 +256,18 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
             step += 1
             s = vehicle.state
             lateral = float(np.linalg.norm(s.velocity_world[:2]))
-            if state != "SEARCH" and not landing_phase and lateral <= cfg.ibvs.v_xy_max_mps:
+            if state not in ("SEARCH", "ABORT") and not landing_phase and lateral <= cfg.ibvs.v_xy_max_mps:
                 landing_phase = True      # slowed from search speed to the landing limits
             if landing_phase:
                 max_lat = max(max_lat, lateral)
                 max_desc = max(max_desc, float(-s.velocity_world[2]))
             writer.writerow([f"{now:.3f}", *(f"{v:.4f}" for v in s.position_world),
-                             *(f"{v:.4f}" for v in s.velocity_world), *(f"{v:.4f}" for v in v_cmd), state, ""])
+                             *(f"{v:.4f}" for v in s.velocity_world), *(f"{v:.4f}" for v in v_cmd), state,
+                             "" if image_error is None else f"{image_error:.5f}"])
             terrain = heights.max_within(s.position_world[0], s.position_world[1], radius)
             if not s.landed and s.position_world[2] < terrain - STEP_TOLERANCE_M:
                 outcome, reason = "crashed", f"footprint hit terrain {terrain:.2f} m high at t={now:.1f} s"
-            elif s.landed and state in ("ALIGN", "DESCEND", "LAND"):
+            elif s.landed and state in ("ALIGN", "DESCEND", "TOUCHDOWN"):
                 ground = _ground(heights, *s.position_world[:2])
                 if terrain - ground > STEP_TOLERANCE_M:
                     outcome, reason = "crashed", (f"touched down with the footprint over a "

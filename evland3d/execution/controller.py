@@ -1,0 +1,129 @@
+"""Execution phase (DESIGN.md step 7): track the committed site and servo down onto it.
+
+``LandingController.step`` runs once per camera frame: it locks ORB features
+on the committed region projected into the image, tracks them, turns the
+tracked centroid into a saturated body-frame velocity by IBVS, and lets the
+``LandingSupervisor`` decide what may actually be sent. The caller owns the
+transport (a ``MavlinkLink`` on a vehicle, the same link to the simulated
+autopilot in ``evland3d simulate``).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from evland3d.config import Config
+from evland3d.execution.ibvs import ServoCommand, VisualServo, saturate
+from evland3d.execution.supervisor import Directive, LandingSupervisor, Observation
+from evland3d.execution.tracker import RegionTracker, project_region, region_depth
+from evland3d.types import CameraIntrinsics, Candidate
+
+log = logging.getLogger(__name__)
+
+
+def world_to_body_frd(v_world: np.ndarray, yaw_rad: float) -> np.ndarray:
+    """(3,) NWU world velocity -> body FRD heading frame (yaw only, as ArduPilot's BODY_OFFSET_NED)."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    vx, vy, vz = (float(v) for v in v_world)
+    return np.array([c * vx + s * vy, s * vx - c * vy, -vz])
+
+
+@dataclass
+class StepInfo:
+    """What one execution step saw (for the logs and the diagnostics)."""
+
+    n_tracked: int = 0
+    centroid_px: list[float] | None = None
+    image_error: float | None = None      # |s - s*|, normalised image coordinates
+    region_depth_m: float | None = None
+    lock_reason: str = ""
+
+
+class LandingController:
+    """Tracker + visual servo + supervisor. Holds the committed site while it lasts."""
+
+    def __init__(self, cfg: Config, intrinsics: CameraIntrinsics, T_body_cam: np.ndarray,
+                 search_speed_mps: float | None = None):
+        self.intrinsics = intrinsics
+        self.tracker = RegionTracker()
+        self.servo = VisualServo.from_config(cfg.ibvs, intrinsics, T_body_cam=T_body_cam)
+        self.supervisor = LandingSupervisor(v_z_max_mps=cfg.ibvs.v_z_max_mps)
+        self.v_xy_max = cfg.ibvs.v_xy_max_mps
+        self.v_z_max = cfg.ibvs.v_z_max_mps
+        self.search_speed = search_speed_mps if search_speed_mps is not None else cfg.ibvs.v_xy_max_mps
+        self.site: Candidate | None = None
+        self.site_cells: np.ndarray | None = None
+
+    def commit(self, site: Candidate, cells_world: np.ndarray) -> None:
+        self.site, self.site_cells = site, np.asarray(cells_world, float)
+        self.tracker.reset()
+
+    def release(self) -> None:
+        log.info("committed site released")
+        self.site = self.site_cells = None
+        self.tracker.reset()
+
+    def step(self, now_s: float, frame_age_s: float, color_rgb: np.ndarray | None, depth_m: np.ndarray | None,
+             T_world_cam: np.ndarray, link_ok: bool, in_guided: bool, site_belief: float | None,
+             search_velocity_body: np.ndarray | None = None) -> tuple[Directive, StepInfo]:
+        info = StepInfo()
+        if self.supervisor.state == "TOUCHDOWN":     # LAND mode has the vehicle: nothing to track
+            return self.supervisor.step(Observation(now_s, frame_age_s, link_ok, in_guided)), info
+        committed = self.site is not None
+        locked = lost = aligned = False
+        servo_v = None
+        height = None
+        if committed and color_rgb is not None:
+            gray = cv2.cvtColor(color_rgb, cv2.COLOR_RGB2GRAY)
+            centroid = None
+            if not self.tracker.locked:
+                lock = self._lock(gray, depth_m, T_world_cam)
+                info.lock_reason = lock.reason
+                if lock.ok:
+                    centroid = lock.center_px
+            else:
+                tr = self.tracker.update(gray)
+                info.n_tracked = tr.n_tracked
+                lost = tr.lost
+                centroid = tr.centroid
+            locked = self.tracker.locked and not lost and centroid is not None
+            if locked:
+                Z = region_depth(depth_m, self.tracker.region_mask(gray.shape), stride=2)
+                info.region_depth_m = Z
+                height = Z
+                cmd: ServoCommand = self.servo.step(centroid, Z if Z else np.nan, Z if Z else np.nan)
+                info.centroid_px = [float(c) for c in centroid]
+                if cmd.valid:
+                    servo_v, aligned = cmd.v_body_frd, cmd.aligned
+                    info.image_error = cmd.error
+        search_v = None
+        if search_velocity_body is not None:
+            # the search pattern may fly faster than the landing limits; still bounded and finite
+            search_v, _ = saturate(search_velocity_body, self.search_speed, self.v_z_max)
+        ob = Observation(now_s=now_s, frame_age_s=frame_age_s, link_ok=link_ok, in_guided=in_guided,
+                         committed=committed, locked=locked, track_lost=committed and lost, aligned=aligned,
+                         servo_velocity=servo_v, site_belief=site_belief if committed else None,
+                         height_m=height, search_velocity=search_v)
+        d = self.supervisor.step(ob)
+        if d.reacquire and committed and color_rgb is not None:
+            self.tracker.reset()
+        if d.release_site and committed:
+            self.release()
+        return d, info
+
+    def _lock(self, gray, depth_m, T_world_cam):
+        mask = project_region(self.site_cells, T_world_cam, self.intrinsics, gray.shape)
+        center = self._project_center(T_world_cam)
+        lock = self.tracker.lock_on(gray, mask, depth_m, center_px=center)
+        if not lock.ok:
+            log.info("lock-on failed: %s", lock.reason)
+        return lock
+
+    def _project_center(self, T_world_cam):
+        from evland3d.geometry.camera import project
+
+        uv = project(self.site.center_world, T_world_cam, self.intrinsics)
+        return None if uv is None else np.array(uv)
