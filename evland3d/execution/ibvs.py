@@ -33,7 +33,7 @@ from typing import Callable
 import numpy as np
 
 from evland3d.config import IbvsConfig
-from evland3d.sim.vehicle import DEFAULT_MOUNT
+from evland3d.geometry.frames import DEFAULT_MOUNT
 from evland3d.types import CameraIntrinsics
 
 

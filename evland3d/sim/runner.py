@@ -32,7 +32,7 @@ from evland3d.pipeline import SitePipeline
 from evland3d.sim.depth_camera import DepthCamera, NoiseModel, motion_blur
 from evland3d.sim.recording import GRAVITY_MPS2, TumRecorder
 from evland3d.sim.search import WaypointFollower, square_spiral
-from evland3d.sim.vehicle import DEFAULT_MOUNT
+from evland3d.geometry.frames import DEFAULT_MOUNT
 from evland3d.types import CameraIntrinsics, Candidate, Frame
 
 log = logging.getLogger(__name__)

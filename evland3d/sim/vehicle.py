@@ -61,77 +61,9 @@ WIND_DRAG_PER_S = 0.3          # linear drag per unit mass: wind of 1 m/s pushes
 GUST_CORRELATION_S = 2.0       # Ornstein-Uhlenbeck correlation time of the gusts
 YAW_RATE_TIME_CONSTANT_S = 0.1
 
-_NED_FROM_WORLD = np.diag([1.0, -1.0, -1.0])
-
-DEFAULT_MOUNT = np.array(
-    [[0.0, -1.0, 0.0, 0.0],
-     [1.0, 0.0, 0.0, 0.0],
-     [0.0, 0.0, 1.0, 0.0],
-     [0.0, 0.0, 0.0, 1.0]]
+from evland3d.geometry.frames import (  # noqa: F401  (re-exported: the vehicle's frames)
+    _NED_FROM_WORLD, DEFAULT_MOUNT, _rx, _ry, _rz, mavlink_yaw_from_world, ned_from_world, rotation_ned_body, rotation_world_body, world_from_ned, world_yaw_from_mavlink, wrap_pi,
 )
-"""(4, 4) T_body_cam of the contract's default mount: looking down, image top
-towards the nose (x_C = +y_B, y_C = -x_B, z_C = +z_B; the columns of the
-rotation are the camera axes in body coordinates), camera at the body origin."""
-
-
-# ---------------------------------------------------------------------------
-# frame helpers
-
-
-def ned_from_world(v) -> np.ndarray:
-    """World NWU (3,) vector or point -> MAVLink local NED: (x, -y, -z)."""
-    return _NED_FROM_WORLD @ np.asarray(v, dtype=np.float64)
-
-
-def world_from_ned(v) -> np.ndarray:
-    """MAVLink local NED (3,) -> world NWU: (x, -y, -z) (the map is its own inverse)."""
-    return _NED_FROM_WORLD @ np.asarray(v, dtype=np.float64)
-
-
-def wrap_pi(angle: float) -> float:
-    """Angle wrapped to [-pi, pi)."""
-    return (float(angle) + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def mavlink_yaw_from_world(yaw_rad: float) -> float:
-    """World yaw (CCW about up) -> MAVLink NED yaw (clockwise from north), radians in [-pi, pi)."""
-    return wrap_pi(-yaw_rad)
-
-
-def world_yaw_from_mavlink(yaw_ned_rad: float) -> float:
-    """MAVLink NED yaw (clockwise from north) -> world yaw (CCW about up), radians in [-pi, pi)."""
-    return wrap_pi(-yaw_ned_rad)
-
-
-def _rx(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def _ry(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def _rz(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def rotation_world_body(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
-    """(3, 3) R_world_body of an FRD body in the NWU world.
-
-    ``roll_rad``/``pitch_rad`` aerospace convention (roll > 0 right side down,
-    pitch > 0 nose up), ``yaw_rad`` world-frame (CCW about up, 0 = north).
-    Columns: the body's forward, right and down axes in world coordinates.
-    """
-    return _rz(yaw_rad) @ _ry(-pitch_rad) @ _rx(roll_rad) @ _NED_FROM_WORLD
-
-
-def rotation_ned_body(roll_rad: float, pitch_rad: float, yaw_ned_rad: float) -> np.ndarray:
-    """(3, 3) R_ned_body, ZYX Euler angles as in MAVLink (yaw clockwise from north)."""
-    return _rz(yaw_ned_rad) @ _ry(pitch_rad) @ _rx(roll_rad)
-
 
 # ---------------------------------------------------------------------------
 
