@@ -62,6 +62,18 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config key, dotted (repeatable)")
     sm.add_argument("--list-scenes", action="store_true", help="list the built-in scenes and exit")
+
+    ob = sub.add_parser("onboard", parents=[common],
+                        help="the companion-computer loop: camera -> site selection -> visual servo -> MAVLink")
+    ob.add_argument("--source", required=True, help="realsense (the live camera) or a recording PATH")
+    ob.add_argument("--mavlink", default=None, metavar="URL",
+                    help="flight controller, e.g. udpout:127.0.0.1:14550, tcp:127.0.0.1:5760, /dev/ttyTHS1,921600")
+    ob.add_argument("--dry-run", action="store_true", help="compute and log commands, send none")
+    ob.add_argument("--log", default="runs/onboard/onboard.jsonl", help="crash-safe JSON-lines log")
+    ob.add_argument("--signing-key", default=None, metavar="FILE", help="MAVLink 2 signing key (32 bytes or 64 hex)")
+    ob.add_argument("--max-frames", type=_positive_int, default=None, metavar="N")
+    ob.add_argument("--config", default=None, help="YAML config file")
+    ob.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     return p
 
 
@@ -144,6 +156,27 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
+def _cmd_onboard(args) -> int:
+    from evland3d.config import load_config
+    from evland3d.execution.mavlink_link import MavlinkLink
+    from evland3d.io.registry import open_source
+    from evland3d.onboard import run_onboard
+
+    cfg = load_config(args.config, args.overrides)
+    if args.mavlink is None and not args.dry_run:
+        raise EvlandError("--mavlink URL is required (or --dry-run to run without a flight controller)")
+    reader = open_source(args.source, rate_hz=cfg.rate_hz, load_color=True, rs_cfg=cfg.realsense)
+    link = MavlinkLink(args.mavlink, dry_run=args.dry_run, signing_key_file=args.signing_key,
+                       v_xy_max_mps=cfg.ibvs.v_xy_max_mps, v_z_max_mps=cfg.ibvs.v_z_max_mps)
+    try:
+        summary = run_onboard(cfg, reader, link, args.log, args.max_frames)
+    finally:
+        link.close()
+    print(f"onboard: {summary['frames']} frames, final state {summary['state']}, {summary['sent']} setpoints sent, "
+          f"{summary['refused']} refused{' (dry run)' if args.dry_run else ''}; log: {args.log}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
@@ -156,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return {"process": _cmd_process, "simulate": _cmd_simulate}[args.command](args)
+        return {"process": _cmd_process, "simulate": _cmd_simulate, "onboard": _cmd_onboard}[args.command](args)
     except EvlandError as exc:
         sys.stderr.write(f"evland3d: error: {exc}\n")
         return 2

@@ -92,6 +92,8 @@ class LandingSupervisor:
             return Directive(TOUCHDOWN, None, reason="LAND mode has the vehicle")
         # -- conditions under which nothing may be commanded ------------------------
         if not ob.link_ok:
+            if self.state == SEARCH:        # nothing is commanded in search: just wait for the link
+                return Directive(SEARCH, None, reason="no link")
             self._go(now, HOLD, "MAVLink link lost")
             return Directive(HOLD, None, reason="link lost: the autopilot's GUID_TIMEOUT stops the vehicle")
         if not ob.in_guided:

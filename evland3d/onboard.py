@@ -1,0 +1,150 @@
+"""``evland3d onboard``: the loop a companion computer runs beside the flight controller.
+
+source -> SitePipeline (search) -> LandingController (track, IBVS, supervisor)
+-> MavlinkLink. Every decision, state and command goes to a crash-safe log:
+JSON lines, each flushed as it is written, so a kill -9 loses nothing written
+before it. In SEARCH the companion sends nothing (the autopilot's mission or
+the pilot flies the search); from the commit on, it commands the vehicle in
+GUIDED only, and any doubt (stale frames, lost track, link loss, leaving
+GUIDED) holds or hands back.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from evland3d.config import Config
+from evland3d.errors import FrameError, OutputError
+from evland3d.execution.controller import LandingController
+from evland3d.geometry.frames import DEFAULT_MOUNT, rotation_world_body, world_yaw_from_mavlink
+from evland3d.io.base import Reader, Thinned
+from evland3d.pipeline import SitePipeline
+
+log = logging.getLogger(__name__)
+
+
+class JsonLinesLog:
+    """Append-only JSON-lines log, flushed line by line (crash-safe)."""
+
+    def __init__(self, path: str | Path):
+        try:
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+            self._f = open(path, "a", buffering=1)
+        except OSError as exc:
+            raise OutputError(f"{path}: cannot write the onboard log ({exc.strerror})") from None
+
+    def write(self, record: dict) -> None:
+        self._f.write(json.dumps(record, default=_jsonable) + "\n")
+        self._f.flush()
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def _jsonable(v):
+    if isinstance(v, np.ndarray):
+        return [round(float(x), 5) for x in v.ravel()]
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    return str(v)
+
+
+def pose_from_link(link, t_s: float, T_body_cam: np.ndarray) -> np.ndarray | None:
+    """T_world_cam from the autopilot's ATTITUDE (matched by time) and LOCAL_POSITION_NED, else None."""
+    att = link.attitude_at(t_s)
+    pos = link.local_position
+    if att is None or pos is None:
+        return None
+    T_world_body = np.eye(4)
+    T_world_body[:3, :3] = rotation_world_body(att.roll_rad, att.pitch_rad, world_yaw_from_mavlink(att.yaw_rad))
+    T_world_body[:3, 3] = pos.position_world
+    return T_world_body @ T_body_cam
+
+
+def run_onboard(cfg: Config, reader: Reader, link, log_path: str | Path, max_frames: int | None = None,
+                T_body_cam: np.ndarray = DEFAULT_MOUNT, clock=time.monotonic) -> dict:
+    """Run until the source ends, touchdown, or Ctrl-C. Returns a summary (also the log's last line).
+
+    A dry run without a flight controller (``link.connected`` false) assumes a healthy
+    link in GUIDED, so the whole decision chain runs and every command it would send is
+    logged; with a flight controller, a dry run uses the real link state.
+    """
+    offline = getattr(link, "dry_run", False) and not link.connected
+    record_log = JsonLinesLog(log_path)
+    pipeline = SitePipeline(cfg)
+    controller = None
+    t0 = clock()
+    counts = {"frames": 0, "skipped": 0, "sent": 0, "refused": 0}
+    state = "SEARCH"
+    min_period = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else 0.0
+    try:
+        for item in reader.frames(max_frames, min_period):
+            now = clock() - t0
+            link.poll(now)
+            if isinstance(item, Thinned):
+                continue
+            if isinstance(item, FrameError):
+                counts["skipped"] += 1
+                record_log.write({"t": now, "event": "frame_skipped", "error": str(item)})
+                continue
+            frame = item
+            received = clock() - t0
+            if frame.T_world_cam is None and frame.depth_m is not None:
+                frame.T_world_cam = pose_from_link(link, now, T_body_cam)
+            try:
+                result = pipeline.step(frame)
+            except FrameError as exc:
+                counts["skipped"] += 1
+                record_log.write({"t": now, "event": "frame_skipped", "error": str(exc)})
+                continue
+            counts["frames"] += 1
+            if controller is None and frame.intrinsics is not None:
+                controller = LandingController(cfg, frame.intrinsics, T_body_cam)
+            link_ok = True if offline else link.link_ok(now)
+            in_guided = True if offline else link.in_guided
+            rec = {"t": round(now, 4), "frame_index": frame.index, "frame_time": frame.timestamp,
+                   "link_ok": link_ok, "mode": link.mode, "best": None, "commit": result.commit}
+            if result.best is not None:
+                rec["best"] = result.best.to_json()
+            if controller is None:
+                record_log.write(rec)
+                continue
+            if controller.site is None and controller.supervisor.state == "SEARCH" and result.commit:
+                controller.commit(result.best, pipeline.region_cells(result.labels, result.best.region_id))
+                rec["event"] = "site_committed"
+            belief = None if controller.site is None else pipeline.site_belief(
+                controller.site.center_world, cfg.feasibility.rho_min_m)
+            directive, info = controller.step(now, (clock() - t0) - received, frame.color, frame.depth_m,
+                                              result.T_world_cam, link_ok, in_guided, belief)
+            state = directive.state
+            rec.update(state=state, reason=directive.reason, site_belief=belief, n_tracked=info.n_tracked,
+                       image_error=info.image_error, centroid_px=info.centroid_px)
+            if directive.request_mode is not None:
+                rec["request_mode"] = directive.request_mode
+                link.request_mode(directive.request_mode, now)
+            if directive.velocity is not None and state != "SEARCH":
+                ok = link.send_velocity_body(directive.velocity, 0.0, now)
+                counts["sent" if ok else "refused"] += 1
+                rec["command_body_frd"] = directive.velocity
+                rec["sent"] = bool(ok)
+            record_log.write(rec)
+            if state == "TOUCHDOWN" and not offline and not link.armed and link_ok:
+                record_log.write({"t": now, "event": "landed_and_disarmed"})
+                break
+    except KeyboardInterrupt:
+        log.warning("interrupted: holding and stopping")
+        if state not in ("SEARCH", "TOUCHDOWN"):
+            link.hold()
+        record_log.write({"t": clock() - t0, "event": "interrupted"})
+    finally:
+        reader.close()
+    summary = {"event": "summary", "state": state, **counts,
+               "transitions": [] if controller is None else
+               [[round(t.time_s, 3), t.from_state, t.to_state, t.reason] for t in controller.supervisor.transitions]}
+    record_log.write(summary)
+    record_log.close()
+    return summary

@@ -1,0 +1,97 @@
+"""`evland3d onboard`: dry run, the MAVLink path to the simulated autopilot, a crash-safe log."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from evland3d.cli import main
+from test_simulate import SMALL_CAMERA
+
+LIMITS = (0.25, 0.30)
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    """A recorded simulated flight (commit at 0.2 s, then alignment and descent)."""
+    root = tmp_path_factory.mktemp("flight")
+    argv = ["simulate", "open_clutter", "--seed", "3", "--out", str(root / "sim"), "--record", str(root / "rec"),
+            "--set", "sim.duration_limit_s=6.0"]
+    for s in SMALL_CAMERA:
+        argv += ["--set", s]
+    assert main(argv) == 0
+    return root / "rec"
+
+
+def _records(path):
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def _check_commands(records):
+    cmds = [np.array(r["command_body_frd"]) for r in records if "command_body_frd" in r]
+    for v in cmds:
+        assert np.all(np.isfinite(v))
+        # the log rounds to 5 decimals; the link itself refuses anything over the limit
+        assert np.hypot(v[0], v[1]) <= LIMITS[0] + 2e-5 and abs(v[2]) <= LIMITS[1] + 2e-5
+    return cmds
+
+
+def test_dry_run_logs_the_whole_decision_chain_and_sends_nothing(tmp_path, flight, capsys):
+    log = tmp_path / "onboard.jsonl"
+    assert main(["onboard", "--source", str(flight), "--dry-run", "--log", str(log),
+                 "--set", "cloud.pixel_stride=1"]) == 0
+    recs = _records(log)
+    assert any(r.get("event") == "site_committed" for r in recs)
+    summary = recs[-1]
+    assert summary["event"] == "summary"
+    assert [t[2] for t in summary["transitions"]][:2] == ["LOCKED", "ALIGN"]
+    assert len(_check_commands(recs)) > 10
+    assert "dry run" in capsys.readouterr().out
+
+
+def test_mavlink_path_against_the_simulated_autopilot(tmp_path, flight):
+    from evland3d.config import SimVehicleConfig
+    from evland3d.sim.autopilot import SimAutopilot, UdpAutopilotServer
+    from evland3d.sim.vehicle import Vehicle
+
+    vehicle = Vehicle(SimVehicleConfig(), [0.0, 0.0, 4.0])          # airborne, armed, GUIDED
+    server = UdpAutopilotServer(SimAutopilot(vehicle))
+    server.start(step_hz=50)
+    try:
+        log = tmp_path / "onboard.jsonl"
+        assert main(["onboard", "--source", str(flight), "--mavlink", f"udpout:127.0.0.1:{server.port}",
+                     "--log", str(log), "--set", "cloud.pixel_stride=1"]) == 0
+    finally:
+        server.stop()
+    recs = _records(log)
+    assert any(r.get("link_ok") and r.get("mode") == "GUIDED" for r in recs)
+    sent = [r for r in recs if r.get("sent")]
+    assert len(sent) > 5
+    _check_commands(recs)
+    assert server.packets_received >= len(sent)                         # the setpoints arrived
+    assert np.linalg.norm(vehicle.velocity_world) > 0 or vehicle.landed  # the setpoints moved it
+
+
+def test_log_survives_kill_9(tmp_path, flight):
+    log = tmp_path / "onboard.jsonl"
+    exe = [sys.executable, "-m", "evland3d", "onboard", "--source", str(flight), "--dry-run", "--log", str(log)]
+    proc = subprocess.Popen(exe, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and (not log.exists() or len(log.read_text().splitlines()) < 5):
+        time.sleep(0.1)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=10)
+    lines = log.read_text().splitlines()
+    assert len(lines) >= 5
+    for line in lines[:-1]:
+        json.loads(line)                 # every complete line written before the kill parses
+    assert log.read_text().endswith("\n") or len(lines) > 1
+
+
+def test_onboard_needs_a_flight_controller_or_dry_run(tmp_path, flight, capsys):
+    assert main(["onboard", "--source", str(flight), "--log", str(tmp_path / "l.jsonl")]) == 2
+    assert "--mavlink" in capsys.readouterr().err
