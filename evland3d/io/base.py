@@ -74,4 +74,16 @@ class Reader(abc.ABC):
                 yield exc
 
     def close(self) -> None:
-        """Release files or devices (no-op for most readers)."""
+        """Release files or devices (no-op for most readers). Safe to call twice."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown: nothing left to report to
+            pass

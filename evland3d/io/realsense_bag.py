@@ -830,17 +830,6 @@ class RealSenseBagReader(Reader):
             self._store.close()
             self._store = None
 
-    def __enter__(self) -> RealSenseBagReader:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def __del__(self) -> None:
-        try:
-            self.close()
-        except Exception:
-            pass
 
 
 def _to_rgb(msg) -> np.ndarray:

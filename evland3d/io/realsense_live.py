@@ -735,14 +735,3 @@ class RealSenseLiveReader(Reader):
         self._profile = None
         self._pipeline = None
 
-    def __enter__(self) -> RealSenseLiveReader:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def __del__(self) -> None:
-        try:
-            self.close()
-        except Exception:
-            pass
