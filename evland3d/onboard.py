@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from evland3d.config import Config
-from evland3d.errors import FrameError, OutputError
+from evland3d.errors import EvlandError, FrameError, OutputError
 from evland3d.execution.controller import LandingController
 from evland3d.geometry.frames import DEFAULT_MOUNT, rotation_world_body, world_yaw_from_mavlink
 from evland3d.io.base import Reader, Thinned
@@ -118,6 +118,8 @@ def run_onboard(cfg: Config, reader: Reader, link, log_path: str | Path, max_fra
                 rec["event"] = "site_committed"
             belief = None if controller.site is None else pipeline.site_belief(
                 controller.site.center_world, cfg.feasibility.rho_min_m)
+            # frame age: time since this frame reached us; a stream that stops is caught by the
+            # reader's timeout (realsense.timeout_s), which ends the loop with a hold
             directive, info = controller.step(now, (clock() - t0) - received, frame.color, frame.depth_m,
                                               result.T_world_cam, link_ok, in_guided, belief)
             state = directive.state
@@ -140,6 +142,12 @@ def run_onboard(cfg: Config, reader: Reader, link, log_path: str | Path, max_fra
         if state not in ("SEARCH", "TOUCHDOWN"):
             link.hold()
         record_log.write({"t": clock() - t0, "event": "interrupted"})
+    except EvlandError as exc:          # e.g. the live stream went stale (no frame for timeout_s)
+        if state not in ("SEARCH", "TOUCHDOWN"):
+            link.hold()
+        record_log.write({"t": clock() - t0, "event": "source_failed", "error": str(exc), "state": state})
+        record_log.close()
+        raise
     finally:
         reader.close()
     summary = {"event": "summary", "state": state, **counts,

@@ -95,3 +95,29 @@ def test_log_survives_kill_9(tmp_path, flight):
 def test_onboard_needs_a_flight_controller_or_dry_run(tmp_path, flight, capsys):
     assert main(["onboard", "--source", str(flight), "--log", str(tmp_path / "l.jsonl")]) == 2
     assert "--mavlink" in capsys.readouterr().err
+
+
+def test_a_source_that_fails_mid_flight_holds_and_is_logged(tmp_path, flight):
+    from evland3d.config import load_config
+    from evland3d.errors import SourceError
+    from evland3d.execution.mavlink_link import MavlinkLink
+    from evland3d.io.registry import open_source
+    from evland3d.onboard import run_onboard
+
+    reader = open_source(str(flight), load_color=True)
+    real_read = reader.read
+
+    def read(i):
+        if i == 30:
+            raise SourceError("realsense: no frame for 2.0 s (stale stream)")
+        return real_read(i)
+
+    reader.read = read
+    link = MavlinkLink(None, dry_run=True)
+    log = tmp_path / "onboard.jsonl"
+    with pytest.raises(SourceError):
+        run_onboard(load_config(overrides=["cloud.pixel_stride=1"]), reader, link, log)
+    last = _records(log)[-1]
+    assert last["event"] == "source_failed" and "stale" in last["error"] and last["state"] != "SEARCH"
+    assert link.sent[-1].name == "SET_POSITION_TARGET_LOCAL_NED" and np.allclose(     # the hold
+        [link.sent[-1].fields.get(k, 0.0) for k in ("vx", "vy", "vz")], 0.0)
