@@ -3,4 +3,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
+# MAVProxy, only as a MAVLink router for tests/test_mavproxy_router.py: its GUI
+# dependencies (opencv-python, vtk) are not needed with --default-modules= and would
+# clash with opencv-python-headless, so it is installed without them.
+.venv/bin/python -m pip install -q --disable-pip-version-check --no-deps "MAVProxy==1.8.75" pynmeagps defusedxml \
+  2>&1 | grep -v '^WARNING: Location' || true
 exec .venv/bin/python -m pytest "$@"
