@@ -55,6 +55,9 @@ realsense:
 sim:
   step_hz: 50.0
   duration_limit_s: 180.0
+  intruder_after_commit_s: -1.0
+  intruder_size_m: 0.6
+  intruder_height_m: 0.5
   camera:
     width: 848
     height: 480

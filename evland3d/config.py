@@ -156,6 +156,9 @@ class SimSearchConfig:
 class SimConfig:
     step_hz: float = 50.0            # physics rate; the camera runs at rate_hz
     duration_limit_s: float = 180.0
+    intruder_after_commit_s: float = -1.0   # >= 0: a box drops onto the committed site this long after the commit
+    intruder_size_m: float = 0.6
+    intruder_height_m: float = 0.5
     camera: SimCameraConfig = field(default_factory=SimCameraConfig)
     vehicle: SimVehicleConfig = field(default_factory=SimVehicleConfig)
     search: SimSearchConfig = field(default_factory=SimSearchConfig)
@@ -262,6 +265,8 @@ def _validate(cfg: Config) -> None:
     for name in ("dropout_prob", "edge_dropout_prob", "flying_pixel_prob"):
         need(0 <= getattr(sc, name) <= 1, f"sim.camera.{name}", "must be in [0, 1]")
     need(sc.exposure_s >= 0, "sim.camera.exposure_s", "must be >= 0")
+    need(cfg.sim.intruder_size_m > 0 and cfg.sim.intruder_height_m > 0, "sim.intruder_size_m",
+         "and intruder_height_m must be > 0")
     sv = cfg.sim.vehicle
     need(sv.footprint_diameter_m > 0, "sim.vehicle.footprint_diameter_m", "must be > 0")
     need(sv.velocity_time_constant_s > 0 and sv.accel_max_mps2 > 0, "sim.vehicle.accel_max_mps2",

@@ -104,3 +104,21 @@ def test_output_folder_that_is_a_file(tmp_path, capsys):
     assert main(["simulate", "ramp", "--out", str(tmp_path / "taken")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "taken" in err[0] and "cannot write" in err[0]
+
+
+def test_obstacle_dropping_onto_the_site_aborts_climbs_and_lands_elsewhere(tmp_path):
+    landing, out = simulate(tmp_path, "intruder", "open_clutter", "sim.intruder_after_commit_s=6.0", seed=3)
+    moves = [(a, b) for _, a, b, _ in landing["transitions"]]
+    assert ("ALIGN", "ABORT") in moves or ("DESCEND", "ABORT") in moves
+    reason = next(r for _, a, b, r in landing["transitions"] if b == "ABORT")
+    assert "belief" in reason
+    assert landing["aborts"] == 1 and ("ABORT", "SEARCH") in moves
+    with open(out / "trajectory.csv") as f:
+        rows = list(csv.DictReader(f))
+    climb = [float(r["vz_mps"]) for r in rows if r["state"] == "ABORT"]
+    assert max(climb) > 0.1                                  # it climbed (world z up)
+    assert landing["outcome"] == "landed"
+    first_site = (-0.45, -3.05)
+    x, y, _ = landing["selected_site"]["center_world"]
+    assert np.hypot(x - first_site[0], y - first_site[1]) > 0.6 + 0.55   # clear of the intruder
+    assert landing["site_true_clearance_m"] >= 0.475

@@ -54,9 +54,11 @@ def test_site_belief_dropping_during_descent_aborts_and_climbs_then_searches():
     sup = nominal_to_descend(LandingSupervisor())
     d = sup.step(ob(2.0, aligned=True, site_belief=0.3, height_m=2.0))
     assert d.state == ABORT and "belief" in sup.transitions[-1].reason and d.velocity[2] < 0
-    d = sup.step(ob(2.1, committed=False, height_m=2.5))
+    d = sup.step(ob(2.1, committed=False, height_m=None))       # released: no site to range
     assert d.state == ABORT and d.velocity[2] < 0
-    d = sup.step(ob(2.2, committed=False, height_m=3.05, search_velocity=np.array([0.5, 0, 0])))
+    d = sup.step(ob(5.2, committed=False, height_m=None))       # 1 m at 0.3 m/s takes 3.33 s
+    assert d.state == ABORT and d.velocity[2] < 0
+    d = sup.step(ob(5.4, committed=False, height_m=None, search_velocity=np.array([0.5, 0, 0])))
     assert d.state == SEARCH
 
 

@@ -29,7 +29,7 @@ class SupervisorLimits:
     stale_frame_s: float = 0.5      # newest depth frame older than this: hold
     release_belief: float = 0.5     # committed site's belief below this during descent: abort
     land_handover_m: float = 0.6    # hand over to LAND below this height above the site
-    abort_climb_m: float = 1.0      # climb this much on abort before searching again
+    abort_climb_m: float = 1.0      # climb this much (at v_z_max) on abort before searching again
 
 
 @dataclass
@@ -77,7 +77,7 @@ class LandingSupervisor:
     state: str = SEARCH
     transitions: list[Transition] = field(default_factory=list)
     _lost_since: float | None = None
-    _abort_until_height: float | None = None
+    _abort_until_s: float | None = None
 
     def _go(self, now: float, state: str, reason: str) -> None:
         if state != self.state:
@@ -99,7 +99,7 @@ class LandingSupervisor:
         if not ob.in_guided:
             if self.state not in (SEARCH, ABORT):
                 self._go(now, ABORT, "autopilot left GUIDED: handing back")
-                self._abort_until_height = None
+                self._abort_until_s = None
                 return Directive(ABORT, None, release_site=True, reason="handed back")
             return Directive(self.state, None, reason="not in GUIDED: the pilot or autopilot has control")
         if ob.frame_age_s > lim.stale_frame_s:
@@ -108,9 +108,10 @@ class LandingSupervisor:
 
         # -- abort: climb, then search again ----------------------------------------
         if self.state == ABORT:
-            if self._abort_until_height is not None and ob.height_m is not None and ob.height_m < self._abort_until_height:
+            # climb abort_climb_m at v_z_max (by time: after the release there is no site to range)
+            if self._abort_until_s is not None and now < self._abort_until_s:
                 return Directive(ABORT, np.array([0.0, 0.0, -self.v_z_max_mps]), reason="climbing after abort")
-            self._abort_until_height = None
+            self._abort_until_s = None
             self._go(now, SEARCH, "abort climb done: searching again")
 
         # -- search ------------------------------------------------------------------
@@ -152,5 +153,5 @@ class LandingSupervisor:
     def _abort(self, ob: Observation, reason: str) -> Directive:
         self._go(ob.now_s, ABORT, reason)
         self._lost_since = None
-        self._abort_until_height = (ob.height_m or 0.0) + self.limits.abort_climb_m
+        self._abort_until_s = ob.now_s + self.limits.abort_climb_m / self.v_z_max_mps
         return Directive(ABORT, np.array([0.0, 0.0, -self.v_z_max_mps]), release_site=True, reason=reason)

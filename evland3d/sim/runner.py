@@ -31,6 +31,7 @@ from evland3d.execution.mavlink_messages import COPTER_MODES, CompanionEncoder
 from evland3d.pipeline import SitePipeline
 from evland3d.sim.depth_camera import DepthCamera, NoiseModel, motion_blur
 from evland3d.sim.recording import GRAVITY_MPS2, TumRecorder
+from evland3d.sim.scenes import with_obstacle
 from evland3d.sim.search import WaypointFollower, square_spiral
 from evland3d.geometry.frames import DEFAULT_MOUNT
 from evland3d.types import CameraIntrinsics, Candidate, Frame
@@ -177,6 +178,7 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
     site: Candidate | None = None
     image_error = None
     aborts = 0
+    intruder_due, intruder_used = None, False
     center_pixel = None
     decision_time = None
     state = "SEARCH"
@@ -227,6 +229,8 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
                     center_pixel = pipeline.site_pixel(site, frame, T_cam)
                     decision_time = now
                     controller.commit(site, pipeline.region_cells(result.labels, site.region_id))
+                    if cfg.sim.intruder_after_commit_s >= 0 and not intruder_used:
+                        intruder_due, intruder_used = now + cfg.sim.intruder_after_commit_s, True
                     log.info("t=%.1f s: committed site at (%.2f, %.2f) m, radius %.2f m", now,
                              site.center_world[0], site.center_world[1], site.radius_m)
                 # the companion's step at the camera rate: what a vehicle runs, bar the transport
@@ -237,6 +241,12 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
                                                   autopilot.mode == GUIDED_MODE, belief, search_v)
                 state = directive.state
                 image_error = info.image_error
+                if (intruder_due is not None and now >= intruder_due):
+                    c = site.center_world
+                    scene = with_obstacle(scene, c[:2], cfg.sim.intruder_size_m, cfg.sim.intruder_height_m, c[2])
+                    heights, clearance = scene_ground_truth(scene)    # the vehicle's ground follows
+                    log.info("t=%.1f s: an obstacle drops onto the committed site at (%.2f, %.2f)", now, *c[:2])
+                    intruder_due = None
                 aborts += directive.release_site
                 if directive.request_mode is not None:
                     autopilot.handle(enc.set_mode(directive.request_mode), now)
@@ -288,6 +298,8 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
                            n_frames, time.perf_counter() - wall0,
                            None if site is None else float(clearance.at(*site.center_world[:2])), reason)
     extra = {"scene": scene.name, "seed": seed, "start_world": [float(v) for v in start_world],
-             "frames_skipped": frames_skipped}
+             "frames_skipped": frames_skipped, "aborts": aborts,
+             "transitions": [[round(t.time_s, 2), t.from_state, t.to_state, t.reason]
+                             for t in controller.supervisor.transitions]}
     (out / "landing.json").write_text(json.dumps(result.to_json(extra), indent=2) + "\n")
     return result

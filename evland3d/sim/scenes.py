@@ -358,6 +358,20 @@ class _Placer:
 # builders
 
 
+def with_obstacle(scene: Scene, center_xy, size_m: float, height_m: float, z_base: float) -> Scene:
+    """A copy of ``scene`` with one more box (square footprint ``size_m``, ``height_m`` tall on ``z_base``).
+
+    For dynamic events: something rolling onto a site during a landing.
+    """
+    cx, cy = float(center_xy[0]), float(center_xy[1])
+    h = size_m / 2.0
+    box = _box(cx - h, cy - h, cx + h, cy + h, z_base - 0.05, z_base + height_m)
+    mesh = _finish(_merge([scene.mesh, box]))
+    obstacle = Obstacle(cx - h, cy - h, cx + h, cy + h, z_base + height_m)
+    return Scene(f"{scene.name}+obstacle", mesh, [*scene.obstacles, obstacle], list(scene.flat_tops),
+                 dict(scene.regions))
+
+
 def flat_floor_with_boxes(
     seed: int,
     extent_m: float = 14.0,
