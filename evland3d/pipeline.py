@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from evland3d.assessment.cues import CueMaps, compute_cues, disk_mask
+from evland3d.assessment.cues import CueMaps, compute_cues
 from evland3d.assessment.likelihood import likelihoods
-from evland3d.assessment.regions import find_candidates
+from evland3d.assessment.regions import find_candidates, footprint_cells
 from evland3d.assessment.selection import rank_candidates, select_site
 from evland3d.config import Config
 from evland3d.errors import FrameError
@@ -169,13 +169,10 @@ class SitePipeline:
         if g.origin_xy is None:
             return g.b0
         cx, cy = np.floor((np.asarray(center_world[:2], float) - g.origin_xy) / g.resolution_m).astype(int)
-        r = int(np.floor(radius_m / g.resolution_m + 1e-9))
-        fy, fx = np.nonzero(disk_mask(r))
-        yy, xx = cy + fy - r, cx + fx - r
-        keep = (yy >= 0) & (yy < g.n) & (xx >= 0) & (xx < g.n)
-        if not np.any(keep):
+        yy, xx = footprint_cells(int(cy), int(cx), radius_m, g.resolution_m, g.shape)
+        if len(yy) == 0:
             return g.b0
-        return float(g.layers["belief"][yy[keep], xx[keep]].mean())
+        return float(g.layers["belief"][yy, xx].mean())
 
     def region_cells(self, labels: np.ndarray, region_id: int) -> np.ndarray:
         """(N, 3) world-frame centres of a region's cells (z = surface height), metres."""

@@ -26,6 +26,20 @@ def inscribed_radius_map(mask: np.ndarray, resolution_m: float) -> np.ndarray:
     return np.where(mask, np.maximum(edt - HALF_DIAGONAL, 0.0) * resolution_m, 0.0)
 
 
+def footprint_cells(cy: int, cx: int, radius_m: float, resolution_m: float,
+                    shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) of the grid cells under a vehicle footprint centred on cell (cy, cx).
+
+    The footprint is the disk of floor(radius_m / resolution_m) cells (at least the
+    centre cell), clipped to a grid of ``shape``.
+    """
+    r = int(np.floor(radius_m / resolution_m + 1e-9))
+    fy, fx = np.nonzero(disk_mask(r))
+    yy, xx = cy + fy - r, cx + fx - r
+    keep = (yy >= 0) & (yy < shape[0]) & (xx >= 0) & (xx < shape[1])
+    return yy[keep], xx[keep]
+
+
 def find_candidates(safe_mask: np.ndarray, belief: np.ndarray, height: np.ndarray,
                     flatness: np.ndarray, slope: np.ndarray, obstacle: np.ndarray,
                     origin_xy: np.ndarray, resolution_m: float, rho_min_m: float
@@ -66,15 +80,10 @@ def find_candidates(safe_mask: np.ndarray, belief: np.ndarray, height: np.ndarra
         return np.where(k > 0, s / np.maximum(k, 1), np.nan)
 
     mean_f, mean_s, mean_o = (mean_of(x) for x in (flatness, slope, obstacle))
-    r_fp = int(np.floor(rho_min_m / resolution_m + 1e-9))
-    fy, fx = np.nonzero(disk_mask(r_fp))
-    fy, fx = fy - r_fp, fx - r_fp
     ny, nx = safe_mask.shape
     cands = []
     for i, (cy, cx) in enumerate(centers):
-        yy, xx = cy + fy, cx + fx
-        keep = (yy >= 0) & (yy < ny) & (xx >= 0) & (xx < nx)
-        yy, xx = yy[keep], xx[keep]
+        yy, xx = footprint_cells(cy, cx, rho_min_m, resolution_m, (ny, nx))
         under = labels[yy, xx] == i + 1
         footprint_belief = float(belief[yy[under], xx[under]].mean())
         r = float(rho[cy, cx])

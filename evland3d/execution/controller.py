@@ -19,6 +19,7 @@ from evland3d.config import Config
 from evland3d.execution.ibvs import ServoCommand, VisualServo, saturate
 from evland3d.execution.supervisor import Directive, LandingSupervisor, Observation
 from evland3d.execution.tracker import RegionTracker, project_region, region_depth
+from evland3d.geometry.camera import project
 from evland3d.types import CameraIntrinsics, Candidate
 
 log = logging.getLogger(__name__)
@@ -123,7 +124,5 @@ class LandingController:
         return lock
 
     def _project_center(self, T_world_cam):
-        from evland3d.geometry.camera import project
-
         uv = project(self.site.center_world, T_world_cam, self.intrinsics)
         return None if uv is None else np.array(uv)

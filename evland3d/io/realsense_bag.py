@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import bz2
 import logging
+import math
 import os
 import re
 import struct
@@ -43,6 +44,7 @@ import numpy as np
 
 from evland3d.errors import FrameError, SourceError
 from evland3d.io.base import Reader
+from evland3d.io.common import nearest_index
 from evland3d.types import CameraIntrinsics, Frame
 
 log = logging.getLogger(__name__)
@@ -279,15 +281,6 @@ class _Stream:
         self.clock = "header"
         self.offset_s = float(np.median(stamp_s[valid] - self.bag_time_s[valid]))
         self.times_s = np.where(valid, stamp_s, self.bag_time_s + self.offset_s)
-
-
-def _nearest(sorted_times: np.ndarray, t: float) -> int | None:
-    """Index into ``sorted_times`` of the value nearest ``t`` (None if empty)."""
-    if len(sorted_times) == 0:
-        return None
-    k = int(np.searchsorted(sorted_times, t))
-    candidates = [j for j in (k - 1, k) if 0 <= j < len(sorted_times)]
-    return min(candidates, key=lambda j: abs(sorted_times[j] - t))
 
 
 @dataclass
@@ -768,7 +761,7 @@ class RealSenseBagReader(Reader):
         if sync is None:
             return None
         t = sync.depth_t[index]
-        j = _nearest(sync.t, t)
+        j = nearest_index(sync.t, t, window_s=math.inf)
         if j is None or abs(sync.t[j] - t) > COLOR_MAX_DT_S:
             return None
         entry = self._color.entries[int(sync.order[j])]
