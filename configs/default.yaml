@@ -23,6 +23,8 @@ ibvs:
   gain: 0.8
   v_xy_max_mps: 0.25
   v_z_max_mps: 0.3
+execution:
+  mode: ibvs
 grid:
   resolution_m: 0.1
   size_m: 20.0

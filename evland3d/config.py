@@ -64,6 +64,12 @@ class IbvsConfig:
 
 
 @dataclass
+class ExecutionConfig:
+    mode: str = "ibvs"   # ibvs: velocity setpoints in GUIDED, LAND at the last 0.6 m;
+    #                      landing_target: align in GUIDED, then LAND with LANDING_TARGET (ArduPilot PLND_TYPE=1)
+
+
+@dataclass
 class GridConfig:
     """Rolling 2-D world grid: a fixed-size window that follows the camera."""
 
@@ -172,12 +178,16 @@ class Config:
     belief: BeliefConfig = field(default_factory=BeliefConfig)
     feasibility: FeasibilityConfig = field(default_factory=FeasibilityConfig)
     ibvs: IbvsConfig = field(default_factory=IbvsConfig)
+    execution: ExecutionConfig = field(default_factory=ExecutionConfig)
     grid: GridConfig = field(default_factory=GridConfig)
     cloud: CloudConfig = field(default_factory=CloudConfig)
     cues: CuesConfig = field(default_factory=CuesConfig)
     gravity: GravityConfig = field(default_factory=GravityConfig)
     realsense: RealSenseConfig = field(default_factory=RealSenseConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+
+
+EXECUTION_MODES = ("ibvs", "landing_target")
 
 
 def _check_value(key: str, value, typ):
@@ -241,6 +251,7 @@ def _validate(cfg: Config) -> None:
     need(cfg.ibvs.gain > 0, "ibvs.gain", "must be > 0")
     need(cfg.ibvs.v_xy_max_mps > 0, "ibvs.v_xy_max_mps", "must be > 0")
     need(cfg.ibvs.v_z_max_mps > 0, "ibvs.v_z_max_mps", "must be > 0")
+    need(cfg.execution.mode in EXECUTION_MODES, "execution.mode", f"must be one of {', '.join(EXECUTION_MODES)}")
     need(cfg.rate_hz >= 0, "rate_hz", "must be >= 0")
     g = cfg.grid
     need(0.01 <= g.resolution_m <= 1.0, "grid.resolution_m", "must be in [0.01, 1] m")

@@ -80,6 +80,7 @@ def run_onboard(cfg: Config, reader: Reader, link, log_path: str | Path, max_fra
     t0 = clock()
     counts = {"frames": 0, "skipped": 0, "sent": 0, "refused": 0}
     state = "SEARCH"
+    offline_mode = "GUIDED"     # a dry run without a flight controller: the modes it asked for
     min_period = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else 0.0
     try:
         for item in reader.frames(max_frames, min_period):
@@ -105,7 +106,8 @@ def run_onboard(cfg: Config, reader: Reader, link, log_path: str | Path, max_fra
             if controller is None and frame.intrinsics is not None:
                 controller = LandingController(cfg, frame.intrinsics, T_body_cam)
             link_ok = True if offline else link.link_ok(now)
-            in_guided = True if offline else link.in_guided
+            in_guided = offline_mode == "GUIDED" if offline else link.in_guided
+            in_land = offline_mode == "LAND" if offline else link.mode == "LAND"
             rec = {"t": round(now, 4), "frame_index": frame.index, "frame_time": frame.timestamp,
                    "link_ok": link_ok, "mode": link.mode, "best": None, "commit": result.commit}
             if result.best is not None:
@@ -121,17 +123,24 @@ def run_onboard(cfg: Config, reader: Reader, link, log_path: str | Path, max_fra
             # frame age: time since this frame reached us; a stream that stops is caught by the
             # reader's timeout (realsense.timeout_s), which ends the loop with a hold
             directive, info = controller.step(now, (clock() - t0) - received, frame.color, frame.depth_m,
-                                              result.T_world_cam, link_ok, in_guided, belief)
+                                              result.T_world_cam, link_ok, in_guided, belief,
+                                              in_land=in_land)
             state = directive.state
             rec.update(state=state, reason=directive.reason, site_belief=belief, n_tracked=info.n_tracked,
                        image_error=info.image_error, centroid_px=info.centroid_px)
             if directive.request_mode is not None:
                 rec["request_mode"] = directive.request_mode
                 link.request_mode(directive.request_mode, now)
+                offline_mode = directive.request_mode
             if directive.velocity is not None and state != "SEARCH":
                 ok = link.send_velocity_body(directive.velocity, 0.0, now)
                 counts["sent" if ok else "refused"] += 1
                 rec["command_body_frd"] = directive.velocity
+                rec["sent"] = bool(ok)
+            if directive.landing_target:
+                ok = link.send_landing_target(*info.landing_target, now)
+                counts["sent" if ok else "refused"] += 1
+                rec["landing_target"] = info.landing_target
                 rec["sent"] = bool(ok)
             record_log.write(rec)
             if state == "TOUCHDOWN" and not offline and not link.armed and link_ok:

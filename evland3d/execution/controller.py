@@ -32,6 +32,28 @@ def world_to_body_frd(v_world: np.ndarray, yaw_rad: float) -> np.ndarray:
     return np.array([c * vx + s * vy, s * vx - c * vy, -vz])
 
 
+def landing_target_angles(centroid_px, intrinsics: CameraIntrinsics, T_body_cam: np.ndarray,
+                          depth_m: float | None) -> tuple[float, float, float] | None:
+    """LANDING_TARGET line of sight (MAV_FRAME_BODY_FRD) to the pixel ``centroid_px`` (u, v).
+
+    The pixel's ray in the camera frame goes through the mount rotation into body FRD,
+    then ``angle_x = atan(right / down)`` and ``angle_y = atan(aft / down)`` (radians), the
+    inverse of ArduPilot's line of sight ``(-tan(angle_y), tan(angle_x), 1)``. For the
+    default mount (looking down, image top at the nose) that is ``atan((u - cx) / fx)`` and
+    ``atan((v - cy) / fy)``. ``distance_m`` is along the ray to the plane at ``depth_m``
+    (camera z), 0 when the depth is unknown (ArduPilot then ranges with its rangefinder).
+    None when the pixel or the mount give no ray below the horizon.
+    """
+    u, v = (float(c) for c in centroid_px)
+    ray_cam = np.array([(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, 1.0])
+    fwd, right, down = np.asarray(T_body_cam, float)[:3, :3] @ ray_cam
+    if not (np.isfinite([fwd, right, down]).all() and down > 1e-6):
+        return None
+    distance = float(depth_m) * float(np.linalg.norm(ray_cam)) \
+        if depth_m is not None and np.isfinite(depth_m) and depth_m > 0 else 0.0
+    return float(np.arctan2(right, down)), float(np.arctan2(-fwd, down)), distance
+
+
 @dataclass
 class StepInfo:
     """What one execution step saw (for the logs and the diagnostics)."""
@@ -41,6 +63,7 @@ class StepInfo:
     image_error: float | None = None      # |s - s*|, normalised image coordinates
     region_depth_m: float | None = None
     lock_reason: str = ""
+    landing_target: tuple[float, float, float] | None = None   # angle_x, angle_y (rad), distance (m)
 
 
 class LandingController:
@@ -51,7 +74,10 @@ class LandingController:
         self.intrinsics = intrinsics
         self.tracker = RegionTracker()
         self.servo = VisualServo.from_config(cfg.ibvs, intrinsics, T_body_cam=T_body_cam)
-        self.supervisor = LandingSupervisor(v_z_max_mps=cfg.ibvs.v_z_max_mps)
+        self.precision_landing = cfg.execution.mode == "landing_target"
+        self.T_body_cam = np.asarray(T_body_cam, float)
+        self.supervisor = LandingSupervisor(v_z_max_mps=cfg.ibvs.v_z_max_mps,
+                                            precision_landing=self.precision_landing)
         self.v_xy_max = cfg.ibvs.v_xy_max_mps
         self.v_z_max = cfg.ibvs.v_z_max_mps
         self.search_speed = search_speed_mps if search_speed_mps is not None else cfg.ibvs.v_xy_max_mps
@@ -69,10 +95,18 @@ class LandingController:
 
     def step(self, now_s: float, frame_age_s: float, color_rgb: np.ndarray | None, depth_m: np.ndarray | None,
              T_world_cam: np.ndarray, link_ok: bool, in_guided: bool, site_belief: float | None,
-             search_velocity_body: np.ndarray | None = None) -> tuple[Directive, StepInfo]:
+             search_velocity_body: np.ndarray | None = None, in_land: bool = False) -> tuple[Directive, StepInfo]:
+        """One control step at a camera frame.
+
+        ``depth_m`` (H, W) metres and ``color_rgb`` (H, W, 3) uint8 of this frame,
+        ``T_world_cam`` (4, 4) its pose, ``frame_age_s`` how old it is; ``link_ok``,
+        ``in_guided`` and ``in_land`` the link's view of the autopilot; ``site_belief`` the
+        committed site's current footprint belief. The directive's velocity is body FRD
+        m/s; with ``directive.landing_target`` the caller sends ``info.landing_target``.
+        """
         info = StepInfo()
         if self.supervisor.state == "TOUCHDOWN":     # LAND mode has the vehicle: nothing to track
-            return self.supervisor.step(Observation(now_s, frame_age_s, link_ok, in_guided)), info
+            return self.supervisor.step(Observation(now_s, frame_age_s, link_ok, in_guided, in_land)), info
         committed = self.site is not None
         locked = lost = aligned = False
         servo_v = None
@@ -100,15 +134,19 @@ class LandingController:
                 if cmd.valid:
                     servo_v, aligned = cmd.v_body_frd, cmd.aligned
                     info.image_error = cmd.error
+                if self.precision_landing:
+                    info.landing_target = landing_target_angles(centroid, self.intrinsics, self.T_body_cam, Z)
         search_v = None
         if search_velocity_body is not None:
             # the search pattern may fly faster than the landing limits; still bounded and finite
             search_v, _ = saturate(search_velocity_body, self.search_speed, self.v_z_max)
         ob = Observation(now_s=now_s, frame_age_s=frame_age_s, link_ok=link_ok, in_guided=in_guided,
-                         committed=committed, locked=locked, track_lost=committed and lost, aligned=aligned,
+                         in_land=in_land, committed=committed, locked=locked, track_lost=committed and lost, aligned=aligned,
                          servo_velocity=servo_v, site_belief=site_belief if committed else None,
                          height_m=height, search_velocity=search_v)
         d = self.supervisor.step(ob)
+        if d.landing_target and info.landing_target is None:
+            d.landing_target = False        # no ray to the target this frame: send nothing
         if d.reacquire and committed and color_rgb is not None:
             self.tracker.reset()
         if d.release_site and committed:

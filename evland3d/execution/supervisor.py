@@ -1,6 +1,14 @@
 """Landing supervisor: the state machine that decides what the vehicle may do.
 
 SEARCH -> LOCKED -> ALIGN -> DESCEND -> TOUCHDOWN, with HOLD and ABORT.
+Two ways to descend (``execution.mode``): ``ibvs`` streams body velocities
+in GUIDED down to ``land_handover_m`` and then hands over to LAND;
+``landing_target`` aligns in GUIDED, then switches to LAND at once and
+streams LANDING_TARGET line-of-sight angles to ArduPilot's own precision
+landing (PLND_TYPE=1) while LAND descends. In that mode a track lost for
+longer than ``lost_hold_s``, or the site's belief falling, takes the vehicle
+back to GUIDED to hold or abort: a descent never continues on a target the
+companion no longer sees.
 Each control step takes an ``Observation`` (what the companion knows now)
 and returns a ``Directive`` (what to send). Safety first: on any doubt
 (stale frames, lost track, a non-finite command, the link down, the
@@ -30,6 +38,7 @@ class SupervisorLimits:
     release_belief: float = 0.5     # committed site's belief below this during descent: abort
     land_handover_m: float = 0.6    # hand over to LAND below this height above the site
     abort_climb_m: float = 1.0      # climb this much (at v_z_max) on abort before searching again
+    mode_switch_s: float = 2.0      # a requested GUIDED may take this long to be reported
 
 
 @dataclass
@@ -40,6 +49,7 @@ class Observation:
     frame_age_s: float
     link_ok: bool
     in_guided: bool
+    in_land: bool = False               # the autopilot reports LAND (precision-landing descent)
     committed: bool = False             # a site has been committed (the selector's word)
     locked: bool = False                # the tracker has features on the site
     track_lost: bool = False
@@ -59,6 +69,7 @@ class Directive:
     request_mode: str | None = None
     reacquire: bool = False
     release_site: bool = False      # forget the committed site: the selector must commit afresh
+    landing_target: bool = False    # send this frame's LANDING_TARGET (precision-landing descent)
     reason: str = ""
 
 
@@ -74,10 +85,13 @@ class Transition:
 class LandingSupervisor:
     limits: SupervisorLimits = field(default_factory=SupervisorLimits)
     v_z_max_mps: float = 0.30
+    precision_landing: bool = False     # execution.mode == "landing_target"
     state: str = SEARCH
     transitions: list[Transition] = field(default_factory=list)
     _lost_since: float | None = None
     _abort_until_s: float | None = None
+    _climb_pending: bool = False        # abort from LAND: start the climb once GUIDED is back
+    _guided_requested_s: float | None = None
 
     def _go(self, now: float, state: str, reason: str) -> None:
         if state != self.state:
@@ -86,6 +100,14 @@ class LandingSupervisor:
             self.state = state
 
     def step(self, ob: Observation) -> Directive:
+        d = self._step(ob)
+        if d.request_mode == "GUIDED" and self._guided_requested_s is None:
+            self._guided_requested_s = ob.now_s
+        elif ob.in_guided:
+            self._guided_requested_s = None
+        return d
+
+    def _step(self, ob: Observation) -> Directive:
         lim, now = self.limits, ob.now_s
         zero = np.zeros(3)
         if self.state == TOUCHDOWN:
@@ -96,19 +118,29 @@ class LandingSupervisor:
                 return Directive(SEARCH, None, reason="no link")
             self._go(now, HOLD, "MAVLink link lost")
             return Directive(HOLD, None, reason="link lost: the autopilot's GUID_TIMEOUT stops the vehicle")
-        if not ob.in_guided:
+        landing_on_target = self.precision_landing and self.state == DESCEND
+        if not ob.in_guided and not (landing_on_target and ob.in_land):
+            asked = self._guided_requested_s
+            if ob.in_land and asked is not None and now - asked < lim.mode_switch_s:
+                return Directive(self.state, None, request_mode="GUIDED", reason="waiting for GUIDED")
             if self.state not in (SEARCH, ABORT):
                 self._go(now, ABORT, "autopilot left GUIDED: handing back")
                 self._abort_until_s = None
                 return Directive(ABORT, None, release_site=True, reason="handed back")
+            if self.state == ABORT and self._climb_pending:     # aborted out of LAND: ask again
+                return Directive(ABORT, None, request_mode="GUIDED", reason="abort: waiting for GUIDED")
             return Directive(self.state, None, reason="not in GUIDED: the pilot or autopilot has control")
         if ob.frame_age_s > lim.stale_frame_s:
             self._go(now, HOLD, f"depth frames stale ({ob.frame_age_s:.2f} s)")
-            return Directive(HOLD, zero, reason="stale frames")
+            return Directive(HOLD, zero, request_mode="GUIDED" if landing_on_target else None,
+                             reason="stale frames")
 
         # -- abort: climb, then search again ----------------------------------------
         if self.state == ABORT:
             # climb abort_climb_m at v_z_max (by time: after the release there is no site to range)
+            if self._climb_pending:
+                self._climb_pending = False
+                self._abort_until_s = now + lim.abort_climb_m / self.v_z_max_mps
             if self._abort_until_s is not None and now < self._abort_until_s:
                 return Directive(ABORT, np.array([0.0, 0.0, -self.v_z_max_mps]), reason="climbing after abort")
             self._abort_until_s = None
@@ -131,6 +163,11 @@ class LandingSupervisor:
             lost_for = now - self._lost_since
             if lost_for >= lim.lost_abort_s:
                 return self._abort(ob, f"track lost for {lost_for:.1f} s")
+            if landing_on_target:
+                if lost_for < lim.lost_hold_s:     # LAND keeps its last estimate; send no new target
+                    return Directive(DESCEND, None, reacquire=True, reason="no track: no landing target")
+                self._go(now, HOLD, "track lost during the precision descent: back to GUIDED, holding")
+                return Directive(HOLD, zero, request_mode="GUIDED", reacquire=True, reason="no track")
             if lost_for >= lim.lost_hold_s or self.state != LOCKED:
                 self._go(now, HOLD, "track lost: holding, re-acquiring from the belief grid")
             return Directive(self.state, zero, reacquire=True, reason="no track")
@@ -138,11 +175,22 @@ class LandingSupervisor:
         v = ob.servo_velocity
         if v is None or not np.all(np.isfinite(v)):
             self._go(now, HOLD, "non-finite servo command")
-            return Directive(HOLD, zero, reason="non-finite command")
+            return Directive(HOLD, zero, request_mode="GUIDED" if landing_on_target else None,
+                             reason="non-finite command")
         if self.state in (LOCKED, HOLD):
             self._go(now, ALIGN, "features tracked on the site")
         if self.state == ALIGN and ob.aligned:
             self._go(now, DESCEND, "aligned over the site")
+            if self.precision_landing:
+                return Directive(DESCEND, None, request_mode="LAND", landing_target=True,
+                                 reason="precision landing: LAND with LANDING_TARGET")
+        if self.state == DESCEND and self.precision_landing:
+            if ob.height_m is not None and ob.height_m < lim.land_handover_m:
+                self._go(now, TOUCHDOWN, f"{ob.height_m:.2f} m above the site: LAND finishes alone")
+                return Directive(TOUCHDOWN, None)
+            if not ob.in_land:      # LAND requested, not yet reported: hold and ask again
+                return Directive(DESCEND, zero, request_mode="LAND", reason="waiting for LAND")
+            return Directive(DESCEND, None, landing_target=True)
         if self.state == DESCEND and ob.height_m is not None and ob.height_m < lim.land_handover_m:
             self._go(now, TOUCHDOWN, f"{ob.height_m:.2f} m above the site: LAND mode takes over")
             return Directive(TOUCHDOWN, None, request_mode="LAND")
@@ -153,5 +201,8 @@ class LandingSupervisor:
     def _abort(self, ob: Observation, reason: str) -> Directive:
         self._go(ob.now_s, ABORT, reason)
         self._lost_since = None
+        if not ob.in_guided:        # precision descent in LAND: take GUIDED back, then climb
+            self._abort_until_s, self._climb_pending = None, True
+            return Directive(ABORT, None, request_mode="GUIDED", release_site=True, reason=reason)
         self._abort_until_s = ob.now_s + self.limits.abort_climb_m / self.v_z_max_mps
         return Directive(ABORT, np.array([0.0, 0.0, -self.v_z_max_mps]), release_site=True, reason=reason)

@@ -39,6 +39,7 @@ from evland3d.types import CameraIntrinsics, Candidate, Frame
 log = logging.getLogger(__name__)
 
 GUIDED_MODE = COPTER_MODES["GUIDED"]
+LAND_MODE = COPTER_MODES["LAND"]
 
 DESCENT_CONTROLLER = "ibvs"
 #: footprint overlap with terrain higher than this above the touchdown point is a crash
@@ -238,7 +239,8 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
                 belief = None if controller.site is None else pipeline.site_belief(
                     controller.site.center_world, cfg.feasibility.rho_min_m)
                 directive, info = controller.step(now, 0.0, rendered.color, rendered.depth_m, T_cam, True,
-                                                  autopilot.mode == GUIDED_MODE, belief, search_v)
+                                                  autopilot.mode == GUIDED_MODE, belief, search_v,
+                                                  in_land=autopilot.mode == LAND_MODE)
                 state = directive.state
                 image_error = info.image_error
                 if (intruder_due is not None and now >= intruder_due):
@@ -253,6 +255,8 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
                 v_cmd = np.zeros(3) if directive.velocity is None else directive.velocity
                 if directive.velocity is not None:
                     autopilot.handle(enc.velocity_body(int(now * 1000), directive.velocity), now)
+                if directive.landing_target:
+                    autopilot.handle(enc.landing_target(int(now * 1e6), *info.landing_target), now)
                 if state == "SEARCH" and now >= cfg.sim.search.time_limit_s:
                     outcome = "aborted" if aborts else "no_site"
                     reason = (f"no feasible site committed in {now:.0f} s of search"
