@@ -170,7 +170,7 @@ def test_simulated_flight_lands_by_precision_landing(tmp_path):
         argv += ["--set", s]
     assert main(argv) == 0
     landing = json.loads((out / "landing.json").read_text())
-    assert landing["outcome"] == "landed"
+    assert landing["outcome"] == "landed" and landing["descent_controller"] == "landing_target"
     moves = [(a, b, r) for _, a, b, r in landing["transitions"]]
     assert (ALIGN, DESCEND) in [(a, b) for a, b, _ in moves]
     assert any(b == TOUCHDOWN and "LAND finishes" in r for _, b, r in moves)

@@ -71,6 +71,10 @@ def test_search_spiral_finds_the_only_feasible_site_out_of_view(tmp_path):
     assert landing["descent_controller"] == "ibvs"
     errors = [float(r["image_error_norm"]) for r in rows if r["state"] == "DESCEND" and r["image_error_norm"]]
     assert len(errors) > 50 and max(errors) < 0.05 + 0.01          # descends only while aligned
+    servoed = [float(r["image_error_norm"]) for r in rows
+               if r["state"] in ("ALIGN", "DESCEND") and r["image_error_norm"]]
+    fifth = len(servoed) // 5
+    assert np.median(servoed[-fifth:]) < 0.3 * np.median(servoed[:fifth])   # the error falls over the landing
     path = np.array([[float(r["x_m"]), float(r["y_m"])] for r in rows if r["state"] == "SEARCH"])
     assert np.ptp(path, axis=0).max() > 1.0           # it moved during the search
 

@@ -41,7 +41,6 @@ log = logging.getLogger(__name__)
 GUIDED_MODE = COPTER_MODES["GUIDED"]
 LAND_MODE = COPTER_MODES["LAND"]
 
-DESCENT_CONTROLLER = "ibvs"
 #: footprint overlap with terrain higher than this above the touchdown point is a crash
 STEP_TOLERANCE_M = 0.05
 CAMERA_HEIGHT_M = 0.15      # camera above the landing-gear contact point (the body origin)
@@ -95,7 +94,6 @@ class FlightOutcome:
             "max_descent_speed_mps": round(self.max_descent_speed_mps, 4),
             "duration_s": round(self.duration_s, 3),
             "reason": self.reason,
-            "descent_controller": DESCENT_CONTROLLER,
             "speeds_measured_from": "the vehicle slowing to the landing limits after the commit",
             "site_true_clearance_m": None if self.site_true_clearance_m is None
             else round(self.site_true_clearance_m, 4),
@@ -182,6 +180,7 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
     intruder_due, intruder_used = None, False
     center_pixel = None
     decision_time = None
+    landing_clock = None
     state = "SEARCH"
     outcome, reason = None, ""
     v_cmd = np.zeros(3)
@@ -229,6 +228,7 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
                     site = result.best
                     center_pixel = pipeline.site_pixel(site, frame, T_cam)
                     decision_time = now
+                    landing_clock = (now, time.perf_counter())    # the landing phase's RTF from here
                     controller.commit(site, pipeline.region_cells(result.labels, site.region_id))
                     if cfg.sim.intruder_after_commit_s >= 0 and not intruder_used:
                         intruder_due, intruder_used = now + cfg.sim.intruder_after_commit_s, True
@@ -301,7 +301,11 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
     result = FlightOutcome(outcome, site, center_pixel, decision_time, touchdown, now, max_lat, max_desc,
                            n_frames, time.perf_counter() - wall0,
                            None if site is None else float(clearance.at(*site.center_world[:2])), reason)
-    extra = {"scene": scene.name, "seed": seed, "start_world": [float(v) for v in start_world],
+    landing_rtf = None
+    if landing_clock is not None and time.perf_counter() > landing_clock[1]:
+        landing_rtf = round((now - landing_clock[0]) / (time.perf_counter() - landing_clock[1]), 3)
+    extra = {"descent_controller": cfg.execution.mode, "landing_real_time_factor": landing_rtf,
+             "scene": scene.name, "seed": seed, "start_world": [float(v) for v in start_world],
              "frames_skipped": frames_skipped, "aborts": aborts,
              "transitions": [[round(t.time_s, 2), t.from_state, t.to_state, t.reason]
                              for t in controller.supervisor.transitions]}
