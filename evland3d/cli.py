@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import time
 from pathlib import Path
 
 from evland3d.errors import EvlandError
@@ -46,6 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="override a config key, dotted (repeatable), e.g. belief.tau=0.8")
     pr.add_argument("--max-frames", type=_positive_int, default=None, metavar="N", help="process at most N frames")
     pr.add_argument("--no-progress", action="store_true", help="no progress bar")
+    pr.add_argument("--report", action="store_true",
+                    help="also write report.html: panels at the commit, belief evolution, decision, config, timing")
 
     sm = sub.add_parser("simulate", parents=[common],
                         help="fly a closed-loop simulated landing (ray-cast depth camera, simulated ArduPilot)")
@@ -62,6 +65,19 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config key, dotted (repeatable)")
     sm.add_argument("--list-scenes", action="store_true", help="list the built-in scenes and exit")
+    sm.add_argument("--report", action="store_true",
+                    help="also write report.html: panels at the commit, tracking, velocity, belief evolution")
+
+    ins = sub.add_parser("inspect", parents=[common],
+                         help="what a recording holds, and the panels and candidate regions at frame K")
+    ins.add_argument("source", help="a TUM RGB-D folder, a .ply/.pcd file or folder, or a RealSense .bag")
+    ins.add_argument("--frame", type=int, default=None, metavar="K",
+                     help="frame index (0-based) to inspect; the search runs over frames 0..K "
+                          "(default: the commit frame, else the last)")
+    ins.add_argument("--out", default=None, help="output folder (default: runs/inspect_<source name>)")
+    ins.add_argument("--config", default=None, help="YAML config file")
+    ins.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a config key, dotted (repeatable)")
 
     ob = sub.add_parser("onboard", parents=[common],
                         help="the companion-computer loop: camera -> site selection -> visual servo -> MAVLink")
@@ -83,9 +99,24 @@ def _cmd_process(args) -> int:
     from evland3d.process import run_process
 
     cfg = load_config(args.config, args.overrides)
-    reader = open_source(args.source, rate_hz=cfg.rate_hz, rs_cfg=cfg.realsense)
+    reader = open_source(args.source, rate_hz=cfg.rate_hz, rs_cfg=cfg.realsense, load_color=args.report)
     out = Path(args.out) if args.out else Path("runs") / (Path(args.source).resolve().name or "run")
-    decision = run_process(reader, cfg, out, args.max_frames, progress=not args.no_progress)
+    collector = None
+    if args.report:
+        from evland3d.diagnostics.collect import RunCollector
+
+        collector = RunCollector.from_config(cfg)
+    t0 = time.perf_counter()
+    decision = run_process(reader, cfg, out, args.max_frames, progress=not args.no_progress, collector=collector)
+    if collector is not None:
+        from evland3d.diagnostics.inspection import candidate_lines, decision_lines
+        from evland3d.diagnostics.report import write_report
+
+        snap = collector.focus_snapshot()
+        text = decision_lines(decision) + (candidate_lines(snap, decision, cfg) if snap is not None else [])
+        path = write_report(out, f"evland3d process {args.source}", text[0], decision.to_json(), collector, cfg,
+                            text, wall_time_s=time.perf_counter() - t0)
+        print(f"report: {path}")
     if decision.extra.get("interrupted"):
         print(f"interrupted: results so far in {out}/")
         return 130
@@ -139,7 +170,15 @@ def _cmd_simulate(args) -> int:
     from evland3d.sim.runner import simulate_flight
 
     out = Path(args.out) if args.out else Path("runs") / f"sim_{Path(args.scene).stem}_{args.seed}"
-    r = simulate_flight(scene, cfg, start, args.seed, out, record_dir=args.record, progress=args.verbose > 0)
+    collector = None
+    if args.report:
+        from evland3d.diagnostics.collect import RunCollector
+
+        collector = RunCollector.from_config(cfg)
+    r = simulate_flight(scene, cfg, start, args.seed, out, record_dir=args.record, progress=args.verbose > 0,
+                        collector=collector)
+    if collector is not None:
+        _simulate_report(args, cfg, out, r, collector)
     line = f"{r.outcome}: {r.reason}"
     if r.selected_site is not None:
         c = r.selected_site.center_world
@@ -153,6 +192,40 @@ def _cmd_simulate(args) -> int:
           f"{r.real_time_factor:.2f} ({r.frames} frames)")
     print(f"results in {out}/ (landing.json, trajectory.csv, config.yaml)"
           + (f"; recording in {args.record}/" if args.record else ""))
+    return 0
+
+
+def _simulate_report(args, cfg, out: Path, r, collector) -> None:
+    import json
+
+    from evland3d.diagnostics.inspection import candidate_lines
+    from evland3d.diagnostics.panels import read_velocity_log
+    from evland3d.diagnostics.report import write_report
+    from evland3d.types import Decision
+
+    snap = collector.focus_snapshot()
+    d = Decision(status="selected" if collector.commit_snapshot is not None else "no_site",
+                 frame_index=collector.commit_frame,
+                 site=None if collector.commit_snapshot is None else collector.commit_snapshot.best)
+    text = [f"{r.outcome}: {r.reason}"] + (candidate_lines(snap, d, cfg) if snap is not None else [])
+    landing = json.loads((out / "landing.json").read_text())
+    path = write_report(out, f"evland3d simulate {args.scene} --seed {args.seed}", text[0], landing, collector,
+                        cfg, text, velocity=read_velocity_log(out / "trajectory.csv"), wall_time_s=r.wall_time_s,
+                        extra_timing=[["simulated time (s)", f"{r.duration_s:.2f}"],
+                                      ["real-time factor", f"{r.real_time_factor:.2f}"]])
+    print(f"report: {path}")
+
+
+def _cmd_inspect(args) -> int:
+    from evland3d.config import load_config
+    from evland3d.diagnostics.inspection import run_inspect
+
+    if args.frame is not None and args.frame < 0:
+        raise EvlandError(f"--frame expects a frame index >= 0, got {args.frame}")
+    cfg = load_config(args.config, args.overrides)
+    out = Path(args.out) if args.out else Path("runs") / f"inspect_{Path(args.source).resolve().name or 'run'}"
+    lines, _ = run_inspect(args.source, cfg, args.frame, out)
+    print("\n".join(lines))
     return 0
 
 
@@ -189,7 +262,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return {"process": _cmd_process, "simulate": _cmd_simulate, "onboard": _cmd_onboard}[args.command](args)
+        return {"process": _cmd_process, "simulate": _cmd_simulate, "inspect": _cmd_inspect,
+                "onboard": _cmd_onboard}[args.command](args)
     except EvlandError as exc:
         sys.stderr.write(f"evland3d: error: {exc}\n")
         return 2

@@ -45,6 +45,8 @@ class FrameResult:
     latency_ms: dict[str, float]
     cues: CueMaps | None = None
     labels: np.ndarray | None = None
+    #: (row slice, column slice) of the grid that ``cues`` covers (for the diagnostics)
+    window: tuple[slice, slice] | None = None
 
 
 class SitePipeline:
@@ -157,7 +159,7 @@ class SitePipeline:
         latency = {"cloud": ms(t0, t_cloud), "height_field": ms(t_cloud, t_hf), "cues": ms(t_hf, t_cues), "belief": ms(t_cues, t_belief),
                    "regions": ms(t_belief, t_end), "total": ms(t0, t_end)}
         return FrameResult(frame.index, frame.timestamp, source, len(pts), rank_candidates(cands),
-                           best, commit, T, latency, cues, labels)
+                           best, commit, T, latency, cues, labels, win)
 
     def site_belief(self, center_world: np.ndarray, radius_m: float) -> float:
         """Mean belief now of the cells under a footprint (the same disk as a candidate's belief).

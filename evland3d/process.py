@@ -33,13 +33,15 @@ def _progress(total: int, enabled: bool):
 
 
 def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: int | None = None,
-                progress: bool = True) -> Decision:
+                progress: bool = True, collector=None) -> Decision:
     """Process ``reader`` frame by frame; returns the decision (also written to ``out_dir``).
 
     A frame that cannot be read or used is logged, counted and skipped; the run
     goes on. If no frame at all could be used, the first frame error is raised
     as a SourceError (the recording is unusable). Frames that come faster than
-    ``rate_hz`` are thinned to that rate.
+    ``rate_hz`` are thinned to that rate. ``collector`` (a
+    ``diagnostics.collect.RunCollector``, only for reports and ``inspect``) sees
+    every frame and its result.
     """
     out = Path(out_dir)
     try:
@@ -78,12 +80,16 @@ def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: in
                     decision.frames_skipped += 1
                     first_error = first_error or str(exc)
                     log.warning("skipping frame %d: %s", i, exc)
+                    if collector is not None:
+                        collector.on_skip(i, str(exc))
                     lines.write(json.dumps({"frame_index": i, "timestamp": None, "skipped": True,
                                             "error": str(exc), "latency_ms": {"total": None}}) + "\n")
                     lines.flush()
                     continue
                 last_labels = result.labels
                 decision.frames_processed += 1
+                if collector is not None:
+                    collector.on_frame(pipeline, frame, result, result.commit and decision.status != "selected")
                 if result.commit and decision.status != "selected":
                     _commit(decision, result, pipeline.site_pixel(result.best, frame, result.T_world_cam))
                 lines.write(json.dumps(_frame_line(result, decision)) + "\n")

@@ -141,8 +141,13 @@ def _ground(heights, x: float, y: float) -> float:
 
 
 def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_dir: str | Path,
-                    record_dir: str | Path | None = None, progress: bool = False) -> FlightOutcome:
-    """Fly one closed-loop landing in ``scene``; writes landing.json, trajectory.csv, config.yaml."""
+                    record_dir: str | Path | None = None, progress: bool = False,
+                    collector=None) -> FlightOutcome:
+    """Fly one closed-loop landing in ``scene``; writes landing.json, trajectory.csv, config.yaml.
+
+    ``collector`` (a ``diagnostics.collect.RunCollector``, only for ``--report``) sees
+    every frame's result and the landing controller's steps; it changes nothing.
+    """
     from evland3d.sim.autopilot import SimAutopilot
     from evland3d.sim.ground_truth import scene_ground_truth
     from evland3d.sim.vehicle import Vehicle
@@ -223,8 +228,11 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
                     # below the camera's minimum range in the last centimetres of LAND: expected
                     (log.debug if state == "TOUCHDOWN" else log.warning)("t=%.1f s: frame skipped: %s", now, exc)
                     result = None
-                if controller.site is None and controller.supervisor.state == "SEARCH" \
-                        and result is not None and result.commit:
+                committed_now = (controller.site is None and controller.supervisor.state == "SEARCH"
+                                 and result is not None and result.commit)
+                if collector is not None and result is not None:
+                    collector.on_frame(pipeline, frame, result, committed_now)
+                if committed_now:
                     site = result.best
                     center_pixel = pipeline.site_pixel(site, frame, T_cam)
                     decision_time = now
@@ -241,6 +249,8 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
                                                   autopilot.mode == GUIDED_MODE, belief, search_v)
                 state = directive.state
                 image_error = info.image_error
+                if collector is not None:
+                    collector.on_landing(now, state, controller, info, rendered.color)
                 if (intruder_due is not None and now >= intruder_due):
                     c = site.center_world
                     scene = with_obstacle(scene, c[:2], cfg.sim.intruder_size_m, cfg.sim.intruder_height_m, c[2])

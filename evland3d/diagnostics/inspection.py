@@ -1,0 +1,142 @@
+"""``evland3d inspect``: what a source holds, and why each region at frame K was or was not chosen."""
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+from evland3d.config import Config
+from evland3d.diagnostics.collect import RunCollector, Snapshot
+from evland3d.errors import EvlandError
+from evland3d.types import Candidate, Decision
+
+log = logging.getLogger(__name__)
+
+#: candidates described per frame
+TOP_CANDIDATES = 5
+
+
+def _num(v) -> str:
+    """A number as decision.json writes it (json.dumps of the rounded value)."""
+    return json.dumps(v)
+
+
+def describe_source(info: dict) -> list[str]:
+    """Lines for what a reader's ``describe()`` says: streams, intrinsics, frames, IMU, poses."""
+    lines = [f"source: {info.get('path')}"]
+    for k, v in info.items():
+        if k == "path":
+            continue
+        if isinstance(v, dict):
+            v = ", ".join(f"{a}={b:.6g}" if isinstance(b, float) else f"{a}={b}" for a, b in v.items())
+        elif isinstance(v, float):
+            v = f"{v:.6g}"
+        lines.append(f"  {k}: {v}")
+    return lines
+
+
+def candidate_reason(c: Candidate, snap: Snapshot, decision: Decision, tau: float, rho_min_m: float,
+                     enforce: bool) -> str:
+    """Why ``c`` was or was not feasible, the MAP, committed, at ``snap``'s frame."""
+    best = snap.best
+    is_best = best is not None and c.region_id == best.region_id
+    committed_here = (decision.status == "selected" and decision.frame_index == snap.frame_index)
+    if is_best and committed_here:
+        return (f"selected: the MAP among feasible regions, belief {c.belief:.3f} >= tau {tau:g}, "
+                f"committed at this frame")
+    if not c.feasible:
+        why = f"infeasible: inscribed radius {c.radius_m:.2f} m < rho_min {rho_min_m:.2f} m"
+        if enforce:
+            return why
+        why += " (feasibility.enforce is false: still admissible); "
+    else:
+        why = ""
+    if is_best:
+        if c.belief >= tau:
+            why += f"the MAP, belief {c.belief:.3f} >= tau {tau:g}"
+            if decision.status == "selected":
+                why += f" (the site was committed at frame {decision.frame_index})"
+            return why
+        return why + f"the MAP, but belief {c.belief:.3f} < tau {tau:g}: not committed"
+    if best is None:
+        return why + "no admissible region at this frame"
+    return why + (f"not the MAP among feasible: belief {c.belief:.3f} < {best.belief:.3f} of #{best.region_id}"
+                  if c.belief < best.belief else
+                  f"not the MAP among feasible: same belief as #{best.region_id}, smaller inscribed radius")
+
+
+def candidate_lines(snap: Snapshot, decision: Decision, cfg: Config, top: int = TOP_CANDIDATES) -> list[str]:
+    """The top candidates at ``snap``'s frame, numbers as in frames.jsonl / decision.json."""
+    lines = [f"frame {snap.frame_index} (t = {snap.timestamp:.3f} s): {len(snap.candidates)} candidate region(s)"
+             + (f", top {top}" if len(snap.candidates) > top else "")]
+    if not snap.candidates:
+        lines.append("  none: no connected cells with belief > 0.5 observed in "
+                     f">= {cfg.belief.min_frames} frames")
+    for c in snap.candidates[:top]:
+        j = c.to_json()
+        lines.append(
+            f"  #{j['region_id']}: belief {_num(j['belief'])}, inscribed radius {_num(j['radius_m'])} m, "
+            f"area {_num(j['area_m2'])} m^2, centre {_num(j['center_world'])} m, "
+            f"mean flatness {_num(j['mean_flatness_m'])} m, slope {_num(j['mean_slope_deg'])} deg, "
+            f"obstacle {_num(j['mean_obstacle_m'])} m")
+        lines.append("      " + candidate_reason(c, snap, decision, cfg.belief.tau, cfg.feasibility.rho_min_m,
+                                                  cfg.feasibility.enforce))
+    return lines
+
+
+def decision_lines(decision: Decision) -> list[str]:
+    d = decision.to_json()
+    if d["status"] != "selected":
+        return [f"decision: no_site in {d['frames_processed']} frame(s)"]
+    s = d["site"]
+    return [f"decision: selected at frame {d['frame_index']} (t = {d['timestamp']})",
+            f"selected site: center_world {_num(s['center_world'])} m, radius_m {_num(s['radius_m'])}, "
+            f"belief {_num(s['belief'])}, center_pixel {_num(s['center_pixel'])}"]
+
+
+def run_inspect(source: str, cfg: Config, frame_k: int | None, out_dir: str | Path) -> tuple[list[str], dict]:
+    """Run the search over frames 0..K of ``source``, write the panels of frame K; returns (text lines, paths).
+
+    K None: the commit frame, else the last frame. The run's decision.json,
+    frames.jsonl, config.yaml and belief.npz (over frames 0..K) go to ``out_dir``
+    too, the panels to ``out_dir/panels``.
+    """
+    from evland3d.diagnostics.panels import write_evolution, write_panels
+    from evland3d.io.registry import open_source
+    from evland3d.process import run_process
+
+    if source == "realsense":
+        raise EvlandError("inspect needs a recording (a live camera has no frame K)")
+    reader = open_source(source, rate_hz=cfg.rate_hz, load_color=True, rs_cfg=cfg.realsense)
+    info = reader.describe()
+    n = reader.n_frames
+    if frame_k is not None and n is not None and frame_k >= n:
+        reader.close()
+        raise EvlandError(f"--frame {frame_k}: {source} has {n} frames (0..{n - 1})")
+    collector = RunCollector.from_config(cfg)
+    out = Path(out_dir)
+    decision = run_process(reader, cfg, out, None if frame_k is None else frame_k + 1, progress=False,
+                           collector=collector)
+    lines = describe_source(info)
+    if frame_k is None:
+        snap = collector.focus_snapshot()
+        lines.append(f"frame: {snap.frame_index} ("
+                     + ("the commit frame" if collector.commit_snapshot is not None else "no commit: the last frame")
+                     + ")")
+    else:
+        snap = collector.last_snapshot
+        if snap.frame_index != frame_k:
+            lines.append(f"frame {frame_k} was skipped or thinned: showing frame {snap.frame_index}, "
+                         "the last one processed before it")
+    lines += decision_lines(decision)
+    lines += candidate_lines(snap, decision, cfg)
+    sel_id = snap.best.region_id if snap.best is not None and snap.commit else None
+    panel_dir = out / "panels"
+    paths = write_panels(panel_dir, snap, None, None, cfg.feasibility.rho_min_m,
+                         sel_id if sel_id is not None else (snap.best.region_id if snap.best else None),
+                         cfg.ibvs.v_xy_max_mps, cfg.ibvs.v_z_max_mps, None,
+                         title=f"{Path(source).name}: frame {snap.frame_index} (t = {snap.timestamp:.2f} s)")
+    paths.update(write_evolution(panel_dir, collector))
+    lines.append(f"panels in {panel_dir}/ ({len(paths)} PNGs: {', '.join(sorted(paths))})")
+    lines.append(f"run results in {out}/ (decision.json, frames.jsonl, config.yaml, belief.npz)")
+    return lines, paths
