@@ -108,15 +108,15 @@ def _cmd_process(args) -> int:
         collector = RunCollector.from_config(cfg)
     t0 = time.perf_counter()
     decision = run_process(reader, cfg, out, args.max_frames, progress=not args.no_progress, collector=collector)
+    report = None
     if collector is not None:
         from evland3d.diagnostics.inspection import candidate_lines, decision_lines
         from evland3d.diagnostics.report import write_report
 
         snap = collector.focus_snapshot()
         text = decision_lines(decision) + (candidate_lines(snap, decision, cfg) if snap is not None else [])
-        path = write_report(out, f"evland3d process {args.source}", text[0], decision.to_json(), collector, cfg,
-                            text, wall_time_s=time.perf_counter() - t0)
-        print(f"report: {path}")
+        report = write_report(out, f"evland3d process {args.source}", text[0], decision.to_json(), collector,
+                              cfg, text, wall_time_s=time.perf_counter() - t0)
     if decision.extra.get("interrupted"):
         print(f"interrupted: results so far in {out}/")
         return 130
@@ -130,6 +130,8 @@ def _cmd_process(args) -> int:
     if decision.frames_skipped:
         print(f"{decision.frames_skipped} bad frame(s) skipped (see frames.jsonl)")
     print(f"results in {out}/ (decision.json, frames.jsonl, config.yaml, belief.npz)")
+    if report is not None:
+        print(f"report: {report} (panels in {out / 'panels'}/)")
     return 0
 
 
@@ -177,8 +179,6 @@ def _cmd_simulate(args) -> int:
         collector = RunCollector.from_config(cfg)
     r = simulate_flight(scene, cfg, start, args.seed, out, record_dir=args.record, progress=args.verbose > 0,
                         collector=collector)
-    if collector is not None:
-        _simulate_report(args, cfg, out, r, collector)
     line = f"{r.outcome}: {r.reason}"
     if r.selected_site is not None:
         c = r.selected_site.center_world
@@ -192,6 +192,8 @@ def _cmd_simulate(args) -> int:
           f"{r.real_time_factor:.2f} ({r.frames} frames)")
     print(f"results in {out}/ (landing.json, trajectory.csv, config.yaml)"
           + (f"; recording in {args.record}/" if args.record else ""))
+    if collector is not None:
+        _simulate_report(args, cfg, out, r, collector)
     return 0
 
 
@@ -213,7 +215,7 @@ def _simulate_report(args, cfg, out: Path, r, collector) -> None:
                         cfg, text, velocity=read_velocity_log(out / "trajectory.csv"), wall_time_s=r.wall_time_s,
                         extra_timing=[["simulated time (s)", f"{r.duration_s:.2f}"],
                                       ["real-time factor", f"{r.real_time_factor:.2f}"]])
-    print(f"report: {path}")
+    print(f"report: {path} (panels in {out / 'panels'}/)")
 
 
 def _cmd_inspect(args) -> int:

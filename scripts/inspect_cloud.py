@@ -28,6 +28,8 @@ import numpy as np
 
 log = logging.getLogger("inspect_cloud")
 MAX_POINTS = 30000
+#: points drawn per frame in the PNG fallback (matplotlib's 3-D scatter is slow)
+PNG_POINTS = 8000
 
 
 @dataclass
@@ -63,8 +65,8 @@ def collect_views(source: str, overrides: list[str], max_frames: int | None) -> 
         if isinstance(frame, (FrameError, Thinned)):
             continue
         try:
-            pts, _, _ = pipe.world_points(frame)
             res = pipe.step(frame)
+            pts, _, _ = pipe.world_points(frame)    # the same cloud the step used (the static pose is kept)
         except FrameError as exc:
             log.warning("frame skipped: %s", exc)
             continue
@@ -98,7 +100,11 @@ def write_pngs(views: list[View], out: Path) -> list[Path]:
 
     out.mkdir(parents=True, exist_ok=True)
     paths = []
+    rng = np.random.default_rng(0)
     for v in views:
+        if len(v.points) > PNG_POINTS:
+            keep = rng.choice(len(v.points), PNG_POINTS, replace=False)
+            v = View(v.frame_index, v.timestamp, v.points[keep], v.belief[keep], v.site, v.committed)
         fig = plt.figure(figsize=(12, 6), dpi=100)
         ax = fig.add_subplot(1, 2, 1)
         sc = ax.scatter(v.points[:, 1], v.points[:, 0], c=v.belief, cmap="RdYlGn", vmin=0, vmax=1, s=1)

@@ -8,4 +8,9 @@ bash scripts/setup.sh
 # clash with opencv-python-headless, so it is installed without them.
 .venv/bin/python -m pip install -q --disable-pip-version-check --no-deps "MAVProxy==1.8.75" pynmeagps defusedxml \
   2>&1 | grep -v '^WARNING: Location' || true
+# Headless Chromium renders the HTML report in tests/test_diagnostics.py (it fails
+# instead of skipping when CI is set and chromium is missing).
+if ! command -v chromium >/dev/null 2>&1; then
+  apt-get update -qq && apt-get install -y -qq chromium >/dev/null
+fi
 exec .venv/bin/python -m pytest "$@"

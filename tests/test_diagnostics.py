@@ -164,7 +164,7 @@ class _Refs(HTMLParser):
 @pytest.mark.parametrize("source", ["bag_report", "sim_report"])
 def test_report_is_self_contained(source, request):
     out, _, text = request.getfixturevalue(source)
-    assert f"report: {out / 'report.html'}" in text
+    assert f"report: {out / 'report.html'} (panels in" in text
     page = (out / "report.html").read_text(encoding="utf-8")
     assert "http://" not in page and "https://" not in page
     p = _Refs()

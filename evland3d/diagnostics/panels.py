@@ -114,10 +114,13 @@ def project_layer(layer: np.ndarray, origin_xy: np.ndarray, resolution_m: float,
 
 
 def _image_background(ax, snap: Snapshot) -> None:
+    """The frame's colour image (or its depth, as light grey) faded, under a projected layer."""
     if snap.color is not None:
         ax.imshow((snap.color.astype(float) * 0.6 + 255 * 0.4).astype(np.uint8))
     elif snap.depth_m is not None:
-        ax.imshow(snap.depth_m, cmap="gray")
+        d = snap.depth_m
+        top = float(d.max()) if np.any(d > 0) else 1.0
+        ax.imshow(0.55 + 0.4 * np.clip(d / top, 0, 1), cmap="gray", vmin=0, vmax=1)
 
 
 def _image_axes(ax, W: int, H: int) -> None:
@@ -152,7 +155,7 @@ def draw_rgb(fig, ax, snap: Snapshot, landing: LandingView | None = None) -> Non
     if img is None and landing is not None:
         img, title = landing.color, f"RGB at t={landing.time_s:.1f} s (first tracked frame; none at the commit)"
     if img is None:
-        return _note(ax, "no colour image in this source", title)
+        return _note(ax, "no colour image for this frame in the source", title)
     im = ax.imshow(img)
     ax.set_title(title, fontsize=9)
     _image_axes(ax, img.shape[1], img.shape[0])
@@ -435,8 +438,7 @@ def write_evolution(out_dir: str | Path, collector: RunCollector, n_columns: int
         chosen = [ev[i] for i in idx]
         if cf is not None and all(s.frame_index != cf for s in chosen):
             near = min(range(len(ev)), key=lambda i: abs(ev[i].frame_index - cf))
-            chosen[min(range(len(chosen)), key=lambda j: abs(chosen[j].frame_index - cf))] = ev[near]
-            chosen.sort(key=lambda s: s.frame_index)
+            chosen = sorted(chosen + [ev[near]], key=lambda s: s.frame_index)     # the commit as an extra column
         res = collector.last_snapshot.resolution_m
         t0 = collector.summaries[0].timestamp if collector.summaries else 0.0
         # a common world window: the cells observed by the last chosen snapshot
@@ -445,7 +447,9 @@ def write_evolution(out_dir: str | Path, collector: RunCollector, n_columns: int
         lim_y = (last.origin_xy[1] + rs.start * res, last.origin_xy[1] + rs.stop * res)
         lim_x = (last.origin_xy[0] + cs.start * res, last.origin_xy[0] + cs.stop * res)
         n = len(chosen)
-        fig, axes = plt.subplots(2, n, figsize=(3.2 * n + 1.0, 6.6), dpi=DPI, layout="constrained", squeeze=False)
+        fig, axes = plt.subplots(2, n, figsize=(3.0 * n + 1.4, 6.6), dpi=DPI, squeeze=False)
+        fig.subplots_adjust(left=0.5 / (3.0 * n + 1.4), right=1.0 - 1.1 / (3.0 * n + 1.4), top=0.86, bottom=0.09,
+                            wspace=0.3, hspace=0.45)
         for j, s in enumerate(chosen):
             full = (slice(0, s.belief.shape[0]), slice(0, s.belief.shape[1]))
             belief = np.where(s.observed, s.belief, np.nan)
@@ -461,8 +465,10 @@ def write_evolution(out_dir: str | Path, collector: RunCollector, n_columns: int
                     ax.set_ylabel("")
                 if row == 0:
                     ax.set_xlabel("")
-        fig.colorbar(im, ax=axes[0, :].tolist(), label="frame-wise L1/(L1+L0)", fraction=0.02)
-        fig.colorbar(im, ax=axes[1, :].tolist(), label="accumulated belief p(safe)", fraction=0.02)
+        x_cb = 1.0 - 0.75 / (3.0 * n + 1.4)
+        fig.colorbar(im, cax=fig.add_axes((x_cb, 0.52, 0.15 / (3.0 * n + 1.4), 0.33)), label="frame-wise L1/(L1+L0)")
+        fig.colorbar(im, cax=fig.add_axes((x_cb, 0.09, 0.15 / (3.0 * n + 1.4), 0.33)),
+                     label="accumulated belief p(safe)")
         fig.suptitle("belief evolution: frame-wise likelihood (top), accumulated belief (bottom); "
                      "north up, west left, grey: not observed; t since the first frame", fontsize=10)
         paths["belief_evolution"] = out / "belief_evolution.png"
