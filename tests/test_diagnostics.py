@@ -207,3 +207,22 @@ def test_inspector_script_falls_back_to_pngs_without_a_display(tmp_path):
     assert [p.name for p in pngs] == ["cloud_0000.png", "cloud_0001.png", "cloud_0002.png"]
     for p in pngs:
         _assert_picture(p, (1200, 600))
+
+
+def test_velocity_panel_reads_the_onboard_log(tmp_path):
+    from evland3d.diagnostics.panels import read_velocity_log
+
+    log = tmp_path / "onboard.jsonl"
+    log.write_text("\n".join([
+        json.dumps({"t": 0.0, "frame_index": 0, "best": None}),                       # before a controller
+        json.dumps({"t": 0.1, "state": "SEARCH"}),
+        json.dumps({"t": 0.2, "state": "ALIGN", "command_body_frd": [0.1, -0.2, 0.0]}),
+        json.dumps({"t": 0.3, "state": "DESCEND", "command_body_frd": [0.0, 0.05, 0.3]}),
+        '{"t": 0.4, "state": "DESC',                                                   # cut by a crash
+    ]) + "\n")
+    v = read_velocity_log(log)
+    assert v["time_s"].tolist() == [0.1, 0.2, 0.3]
+    assert v["state"].tolist() == ["SEARCH", "ALIGN", "DESCEND"]
+    assert v["longitudinal"].tolist() == [0.0, 0.1, 0.0] and v["lateral"].tolist() == [0.0, -0.2, 0.05]
+    assert v["vertical"].tolist() == [0.0, 0.0, 0.3]
+    assert read_velocity_log(tmp_path / "missing.csv") is None

@@ -236,7 +236,8 @@ def _overlay_candidates(ax, snap: Snapshot, rho_min_m: float, selected_id: int |
     ax.plot([], [], "-", color="#1a9641", label="feasible region / inscribed disk")
     ax.plot([], [], "-", color="#fdae61", label="infeasible region")
     if sel is not None:
-        ax.plot([], [], "*-", color="blue", label=f"selected #{sel.region_id} (dotted: rho_min)")
+        what = "selected" if snap.commit else "MAP, belief < tau,"
+        ax.plot([], [], "*-", color="blue", label=f"{what} #{sel.region_id} (dotted: rho_min)")
     ax.legend(fontsize=6, loc="lower left")
 
 
@@ -281,14 +282,34 @@ def draw_layer_image(fig, ax, snap: Snapshot, key: str, selected=None) -> None:
 
 
 def read_velocity_log(path: str | Path) -> dict[str, np.ndarray] | None:
-    """Commands over time from a simulated flight's trajectory.csv, None when absent.
+    """Commands over time from a simulated flight's trajectory.csv or the onboard JSON-lines log.
 
     Returns time_s, longitudinal (forward), lateral (right), vertical (down) in m/s
-    (body FRD, as sent) and the supervisor state per row.
+    (body FRD, as sent; 0 where nothing was sent) and the supervisor state per
+    row; None when the file is absent or holds no state.
     """
     p = Path(path)
     if not p.is_file():
         return None
+    if p.suffix == ".jsonl":
+        import json
+
+        t, v, st = [], [], []
+        for line in p.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                continue                      # a line cut by a crash: the log is crash-safe line by line
+            if not isinstance(rec, dict) or "state" not in rec or "t" not in rec:
+                continue
+            t.append(float(rec["t"]))
+            v.append([float(x) for x in (rec.get("command_body_frd") or (0.0, 0.0, 0.0))])
+            st.append(str(rec["state"]))
+        if not t:
+            return None
+        v = np.array(v)
+        return {"time_s": np.array(t), "longitudinal": v[:, 0], "lateral": v[:, 1], "vertical": v[:, 2],
+                "state": np.array(st)}
     with open(p, newline="") as f:
         rows = list(csv.DictReader(f))
     if not rows:
