@@ -226,3 +226,31 @@ def test_velocity_panel_reads_the_onboard_log(tmp_path):
     assert v["longitudinal"].tolist() == [0.0, 0.1, 0.0] and v["lateral"].tolist() == [0.0, -0.2, 0.05]
     assert v["vertical"].tolist() == [0.0, 0.0, 0.3]
     assert read_velocity_log(tmp_path / "missing.csv") is None
+
+
+def test_collector_changes_nothing_the_run_computes(tmp_path, bag_report):
+    """Same decision and frames (latency aside) with and without the collector; same flight too."""
+    from evland3d.config import load_config
+    from evland3d.diagnostics.collect import RunCollector
+    from evland3d.sim.runner import simulate_flight
+    from evland3d.sim.scenes import build_scene
+
+    assert main(["process", str(BAG), "--out", str(tmp_path / "plain"), "--no-progress"]) == 0
+    with_report, plain = bag_report[0], tmp_path / "plain"
+    assert (with_report / "decision.json").read_text() == (plain / "decision.json").read_text()
+    strip = lambda p: [{k: v for k, v in json.loads(ln).items() if k != "latency_ms"}  # noqa: E731
+                       for ln in p.read_text().splitlines()]
+    assert strip(with_report / "frames.jsonl") == strip(plain / "frames.jsonl")
+
+    cfg = load_config(None, SMALL_CAMERA + ["sim.duration_limit_s=1.5"])
+    runs = []
+    for name, col in (("a", None), ("b", RunCollector.from_config(cfg))):
+        simulate_flight(build_scene("flat_floor_with_boxes", seed=2), cfg, np.array([0.0, 0.0, 4.0]), 2,
+                        tmp_path / name, collector=col)
+        landing = json.loads((tmp_path / name / "landing.json").read_text())
+        for k in ("wall_time_s", "real_time_factor"):
+            landing.pop(k)
+        runs.append((landing, (tmp_path / name / "trajectory.csv").read_text(), col))
+    assert runs[0][:2] == runs[1][:2]
+    col = runs[1][2]
+    assert col.commit_frame == 2 and col.landing_view is not None and len(col.landing_view.features_px) > 0
