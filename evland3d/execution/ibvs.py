@@ -142,7 +142,12 @@ def saturate(v_body, v_xy_max: float, v_z_max: float) -> tuple[np.ndarray, bool]
     out = v.copy()
     n = math.hypot(v[0], v[1])
     if n > vxy_max:
-        out[:2] *= vxy_max / n
+        # unit vector first: vxy_max / n can be subnormal and lose precision (found by
+        # tests/test_properties.py); then make sure rounding never lands above the limit
+        out[:2] = (v[:2] / n) * vxy_max
+        m = math.hypot(out[0], out[1])
+        if m > vxy_max:
+            out[:2] *= (vxy_max / m) * (1.0 - 4 * np.finfo(float).eps)
     out[2] = min(max(v[2], -vz_max), vz_max)
     return out, True
 

@@ -102,7 +102,7 @@ class LandingSupervisor:
                 self._abort_until_s = None
                 return Directive(ABORT, None, release_site=True, reason="handed back")
             return Directive(self.state, None, reason="not in GUIDED: the pilot or autopilot has control")
-        if ob.frame_age_s > lim.stale_frame_s:
+        if not ob.frame_age_s <= lim.stale_frame_s:     # NaN (unknown age) is stale too
             self._go(now, HOLD, f"depth frames stale ({ob.frame_age_s:.2f} s)")
             return Directive(HOLD, zero, reason="stale frames")
 

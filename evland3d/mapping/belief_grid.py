@@ -82,9 +82,15 @@ class BeliefGrid:
         window: (row slice, column slice) of the grid that the arrays cover;
         observed: bool; L1, L0: likelihoods p(y | safe), p(y | unsafe), > 0.
         b = L1 b_bar / (L1 b_bar + L0 (1 - b_bar)).
+        A cell whose numerator and denominator are both 0 (a belief already at 0 or 1
+        meeting evidence that rules it out completely, in double precision) keeps its
+        belief rather than becoming NaN.
         """
         b = self.layers["belief"][window]
-        b_new = L1 * b / (L1 * b + L0 * (1.0 - b))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            num = L1 * b
+            den = num + L0 * (1.0 - b)
+            b_new = np.where(den > 0, num / np.where(den > 0, den, 1.0), b)
         np.copyto(b, b_new, where=observed)
         n_obs = self.layers["n_obs"][window]
         np.copyto(n_obs, np.minimum(n_obs, 65534) + 1, where=observed)
