@@ -69,10 +69,153 @@ class CloudReader(Reader):
         return frame
 
 
+#: a header must end within this many bytes
+MAX_HEADER_BYTES = 1 << 16
+#: largest decompressed size accepted from a binary_compressed PCD (LZF expands at most ~100x anyway)
+MAX_PCD_DECOMPRESSED_BYTES = 1 << 31
+_PLY_TYPE_BYTES = {"char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2, "ushort": 2,
+                   "uint16": 2, "int": 4, "int32": 4, "uint": 4, "uint32": 4, "float": 4, "float32": 4,
+                   "double": 8, "float64": 8}
+
+
+def check_cloud_header(path: Path) -> int:
+    """Validate a PLY/PCD header against the file size before Open3D sees the file; returns the point count.
+
+    Open3D trusts the header: a point count of 10^12 makes it allocate for it, and a
+    binary_compressed PCD whose counts do not match its data crashes the interpreter
+    (segfault, found by tests/test_fuzz_readers.py). So the counts, field sizes and
+    data layout are checked here, and the smallest body that the header implies must
+    fit in the file. Raises FrameError naming the file and the problem.
+    """
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            head = f.read(MAX_HEADER_BYTES)
+    except OSError as exc:
+        raise FrameError(f"{path}: cannot read the cloud file ({exc.strerror})") from None
+    if path.suffix.lower() == ".ply":
+        return _check_ply_header(path, head, size)
+    return _check_pcd_header(path, head, size)
+
+
+def _header_int(path: Path, text: str, what: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise FrameError(f"{path}: header {what} {text!r} is not an integer") from None
+    if v < 0:
+        raise FrameError(f"{path}: header {what} {v} is negative")
+    return v
+
+
+def _check_ply_header(path: Path, head: bytes, size: int) -> int:
+    end = head.find(b"end_header")
+    if not head.startswith(b"ply") or end < 0:
+        raise FrameError(f"{path}: not a PLY file (no 'ply' magic or no end_header in the first "
+                         f"{MAX_HEADER_BYTES} bytes)")
+    nl = head.find(b"\n", end)
+    if nl < 0:
+        raise FrameError(f"{path}: PLY header is not terminated")
+    body = size - (nl + 1)
+    fmt, elements = None, []          # [name, count, min bytes per row, values per row]
+    for raw in head[:end].decode("ascii", "replace").splitlines()[1:]:
+        w = raw.split()
+        if not w or w[0] in ("comment", "obj_info"):
+            continue
+        if w[0] == "format" and len(w) >= 2:
+            fmt = w[1]
+        elif w[0] == "element" and len(w) == 3:
+            elements.append([w[1], _header_int(path, w[2], f"element {w[1]} count"), 0, 0])
+        elif w[0] == "property" and elements:
+            if len(w) == 5 and w[1] == "list" and w[2] in _PLY_TYPE_BYTES and w[3] in _PLY_TYPE_BYTES:
+                elements[-1][2] += _PLY_TYPE_BYTES[w[2]]          # an empty list: its count only
+            elif len(w) == 3 and w[1] in _PLY_TYPE_BYTES:
+                elements[-1][2] += _PLY_TYPE_BYTES[w[1]]
+            else:
+                raise FrameError(f"{path}: bad PLY property line {raw.strip()!r}")
+            elements[-1][3] += 1
+        else:
+            raise FrameError(f"{path}: bad PLY header line {raw.strip()!r}")
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise FrameError(f"{path}: PLY format {fmt!r} is not ascii or binary")
+    # smallest body the header implies: binary rows of fixed size, ascii values of >= 2 bytes ("0 ")
+    need = sum(n * (row if fmt != "ascii" else 2 * vals) for _, n, row, vals in elements)
+    if fmt == "ascii" and need:
+        need -= 1
+    vertices = next((n for name, n, _, _ in elements if name == "vertex"), 0)
+    if need > body:
+        raise FrameError(f"{path}: PLY header claims {vertices} vertices, which need at least {need} bytes, "
+                         f"but the file holds {body} after the header (truncated or corrupt)")
+    return vertices
+
+
+def _check_pcd_header(path: Path, head: bytes, size: int) -> int:
+    fields: dict[str, list[str]] = {}
+    pos = 0
+    data = None
+    while data is None:
+        nl = head.find(b"\n", pos)
+        if nl < 0:
+            raise FrameError(f"{path}: no DATA line in the first {MAX_HEADER_BYTES} bytes (not a PCD file?)")
+        line = head[pos:nl].decode("ascii", "replace").strip()
+        pos = nl + 1
+        if not line or line.startswith("#"):
+            continue
+        key, *vals = line.split()
+        if key == "DATA":
+            data = vals[0].lower() if vals else ""
+        else:
+            fields[key.upper()] = vals
+    body = size - pos
+    names = fields.get("FIELDS", [])
+    if not names:
+        raise FrameError(f"{path}: PCD header has no FIELDS")
+    sizes = [_header_int(path, v, "SIZE") for v in fields.get("SIZE", [])]
+    counts = [_header_int(path, v, "COUNT") for v in fields.get("COUNT", ["1"] * len(names))]
+    types = fields.get("TYPE", [])
+    if not (len(sizes) == len(types) == len(counts) == len(names)):
+        raise FrameError(f"{path}: PCD header FIELDS, SIZE, TYPE and COUNT differ in length")
+    if any(s not in (1, 2, 4, 8) for s in sizes) or any(t.upper() not in ("F", "I", "U") for t in types):
+        raise FrameError(f"{path}: PCD header SIZE must be 1, 2, 4 or 8 and TYPE F, I or U")
+    width = _header_int(path, (fields.get("WIDTH") or ["?"])[0], "WIDTH")
+    height = _header_int(path, (fields.get("HEIGHT") or ["1"])[0], "HEIGHT")
+    points = _header_int(path, (fields.get("POINTS") or [str(width * height)])[0], "POINTS")
+    if points != width * height:
+        raise FrameError(f"{path}: PCD header POINTS {points} is not WIDTH x HEIGHT ({width} x {height})")
+    row = sum(s * c for s, c in zip(sizes, counts))
+    values = sum(counts)
+    if data == "ascii":
+        need = max(points * 2 * values - 1, 0)
+    elif data == "binary":
+        need = points * row
+    elif data == "binary_compressed":
+        if body < 8:
+            raise FrameError(f"{path}: binary_compressed PCD without its size words")
+        import struct
+        with open(path, "rb") as f:
+            f.seek(pos)
+            packed, unpacked = struct.unpack("<II", f.read(8))
+        if unpacked != points * row or unpacked > MAX_PCD_DECOMPRESSED_BYTES:
+            raise FrameError(f"{path}: PCD header claims {points} points ({points * row} bytes) but the "
+                             f"compressed data unpacks to {unpacked} bytes")
+        need = 8 + packed
+    else:
+        raise FrameError(f"{path}: PCD DATA {data!r} is not ascii, binary or binary_compressed")
+    if need > body:
+        raise FrameError(f"{path}: PCD header claims {points} points, which need at least {need} bytes, "
+                         f"but the file holds {body} after the header (truncated or corrupt)")
+    return points
+
+
 def read_cloud_points(path: Path) -> np.ndarray:
-    """(N, 3) float64 finite points of a PLY/PCD file; NaN points (organised clouds) are dropped."""
+    """(N, 3) float64 finite points of a PLY/PCD file; NaN points (organised clouds) are dropped.
+
+    The header is validated first (:func:`check_cloud_header`): Open3D trusts it.
+    """
     if not path.is_file():
         raise FrameError(f"{path}: cloud file not found")
+    if check_cloud_header(path) == 0:
+        raise FrameError(f"{path}: cloud is empty (the header declares 0 points)")
     prev = o3d.utility.get_verbosity_level()
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     try:

@@ -98,6 +98,11 @@ class _Chunk(NamedTuple):
     compression: str  # "none" | "lz4" | "bz2"
     data_pos: int  # file position of the chunk data
     data_size: int  # bytes of chunk data as stored in the file
+    uncompressed_size: int = -1  # the chunk header's "size" field
+
+
+#: largest chunk (uncompressed) accepted; librealsense writes chunks of about 1 MB
+MAX_CHUNK_BYTES = 1 << 30
 
 
 def _parse_header(buf: bytes | memoryview) -> dict[str, bytes]:
@@ -185,7 +190,13 @@ class _MessageStore:
         data_pos = pos + 8 + hlen
         if data_pos + size > self._file_size:
             raise _BagFormatError(f"chunk at byte {pos} runs past the end of the file")
-        return _Chunk(compression, data_pos, size)
+        raw_size = fields.get("size", b"")
+        if len(raw_size) != 4:
+            raise _BagFormatError(f"chunk at byte {pos} has no 4-byte 'size' field")
+        (unpacked,) = _U32.unpack(raw_size)
+        if compression == "none" and unpacked != size:
+            raise _BagFormatError(f"uncompressed chunk at byte {pos} holds {size} bytes, its header says {unpacked}")
+        return _Chunk(compression, data_pos, size, unpacked)
 
     def _chunk_data(self, chunk_pos: int, chunk: _Chunk) -> bytes:
         with self._lock:
@@ -194,12 +205,22 @@ class _MessageStore:
                 self._cache.move_to_end(chunk_pos)
                 return data
         raw = self._pread(chunk.data_pos, chunk.data_size)
+        # decompress no further than the size the chunk header declares (bounded allocation: a
+        # corrupt or hostile chunk cannot expand without limit); a mismatch is a damaged chunk
+        limit = chunk.uncompressed_size
+        if limit > MAX_CHUNK_BYTES:
+            raise _BagFormatError(f"chunk at byte {chunk_pos} declares {limit} bytes uncompressed "
+                                  f"(more than {MAX_CHUNK_BYTES})")
         if chunk.compression == "lz4":
             import lz4.frame  # a dependency of rosbags
 
-            data = lz4.frame.decompress(raw)
+            dec = lz4.frame.LZ4FrameDecompressor()
         else:
-            data = bz2.decompress(raw)
+            dec = bz2.BZ2Decompressor()
+        data = dec.decompress(raw, max_length=limit + 1)
+        if len(data) != limit:
+            raise _BagFormatError(f"chunk at byte {chunk_pos} unpacks to {'more' if len(data) > limit else len(data)} "
+                                  f"bytes, its header says {limit}")
         with self._lock:
             self._cache[chunk_pos] = data
             while len(self._cache) > self._cache_chunks:

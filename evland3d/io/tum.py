@@ -96,6 +96,7 @@ class TumReader(Reader):
         """(H, W) float32 metres from a 16-bit PNG (or float TIFF); 0 = no return."""
         if not path.is_file():
             raise FrameError(f"{path}: depth image not found")
+        self._check_png_size(path)
         raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if raw is None:
             raise FrameError(f"{path}: cannot decode the depth image")
@@ -111,3 +112,21 @@ class TumReader(Reader):
         elif raw.dtype != np.uint16:
             raise FrameError(f"{path}: unsupported depth pixel type {raw.dtype}")
         return (raw.astype(np.float32) / np.float32(self.depth_scale))
+
+    def _check_png_size(self, path: Path) -> None:
+        """Refuse a PNG whose IHDR size differs from the camera model before decoding it.
+
+        OpenCV allocates what the header says (up to 2^30 pixels) before it finds the data
+        missing; a corrupt or hostile header must not cost gigabytes.
+        """
+        try:
+            with open(path, "rb") as f:
+                head = f.read(24)
+        except OSError as exc:
+            raise FrameError(f"{path}: cannot read the depth image ({exc.strerror})") from None
+        if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+            return   # not a PNG (e.g. TIFF) or too short: left to the decoder
+        w, h = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+        i = self.intrinsics
+        if (w, h) != (i.width, i.height):
+            raise FrameError(f"{path}: depth image is {w}x{h}, camera model says {i.width}x{i.height}")
