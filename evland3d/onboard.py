@@ -10,8 +10,10 @@ GUIDED) holds or hands back.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
+import math
 import time
 from pathlib import Path
 
@@ -81,6 +83,20 @@ def run_onboard(cfg: Config, reader: Reader, link, log_path: str | Path, max_fra
     counts = {"frames": 0, "skipped": 0, "sent": 0, "refused": 0}
     state = "SEARCH"
     min_period = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else 0.0
+    last_frame_time = -math.inf      # newest frame timestamp accepted
+    last_depth_digest = None         # of the last accepted depth image: a frozen stream repeats it
+    last_fresh = 0.0                 # loop time of the last accepted frame
+
+    def skip(now: float, error: str) -> None:
+        """Skip and log an unusable frame; hold once no fresh frame came for stale_frame_s while commanding."""
+        counts["skipped"] += 1
+        record_log.write({"t": now, "event": "frame_skipped", "error": error})
+        if controller is not None and state not in ("SEARCH", "TOUCHDOWN") \
+                and now - last_fresh > controller.supervisor.limits.stale_frame_s:
+            ok = link.hold(now)
+            record_log.write({"t": now, "event": "hold", "state": state, "sent": bool(ok),
+                              "reason": f"no fresh frame for {now - last_fresh:.2f} s"})
+
     try:
         for item in reader.frames(max_frames, min_period):
             now = clock() - t0
@@ -88,11 +104,24 @@ def run_onboard(cfg: Config, reader: Reader, link, log_path: str | Path, max_fra
             if isinstance(item, Thinned):
                 continue
             if isinstance(item, FrameError):
-                counts["skipped"] += 1
-                record_log.write({"t": now, "event": "frame_skipped", "error": str(item)})
+                skip(now, str(item))
                 continue
             frame = item
-            received = clock() - t0
+            # a duplicated, reordered or frozen frame carries no new evidence: fusing it again would
+            # count the same observation twice (and servo on an old image)
+            if not (math.isfinite(frame.timestamp) and frame.timestamp > last_frame_time):
+                skip(now, f"frame {frame.index}: timestamp {frame.timestamp} is not later than the last "
+                          f"frame's {last_frame_time} (duplicate or out of order)")
+                continue
+            digest = None if frame.depth_m is None else hashlib.blake2b(frame.depth_m.tobytes(), digest_size=16).digest()
+            if digest is not None and digest == last_depth_digest:
+                skip(now, f"frame {frame.index}: depth image identical to the last one (frozen stream)")
+                continue
+            last_frame_time, last_depth_digest, last_fresh = frame.timestamp, digest, now
+            # frame age: from when the frame reached the host (a source that queues frames stamps that
+            # on this loop's clock as host_time_s), else from now
+            host_time = getattr(frame, "host_time_s", None)
+            received = host_time - t0 if host_time is not None and math.isfinite(host_time) else clock() - t0
             if frame.T_world_cam is None and frame.depth_m is not None:
                 frame.T_world_cam = pose_from_link(link, now, T_body_cam)
             try:

@@ -36,6 +36,9 @@ class Frame:
     accel_cam:    (3,) float64 specific force in the camera frame, m/s^2 (reads
                   +9.81 along up when still), else None.
     color:        (H, W, 3) uint8 RGB image when the source has one, else None.
+    host_time_s:  when the frame reached the host, on the consumer's clock
+                  (``time.monotonic()`` onboard), for a source that can queue frames;
+                  None for recordings. The onboard loop measures frame age from it.
     """
 
     index: int
@@ -48,6 +51,7 @@ class Frame:
     T_world_cam: np.ndarray | None = None
     accel_cam: np.ndarray | None = None
     color: np.ndarray | None = None
+    host_time_s: float | None = None
 
 
 @dataclass
