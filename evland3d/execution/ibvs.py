@@ -36,6 +36,9 @@ from evland3d.config import IbvsConfig
 from evland3d.geometry.frames import DEFAULT_MOUNT
 from evland3d.types import CameraIntrinsics
 
+#: ``VisualServo.history`` keeps the newest this many commands (a long flight must not grow memory)
+HISTORY_MAX = 5000
+
 
 def normalise(pixel, intrinsics: CameraIntrinsics) -> np.ndarray:
     """(2,) normalised image coordinates ((u - cx) / fx, (v - cy) / fy) of pixel (u, v)."""
@@ -209,7 +212,8 @@ class VisualServo:
     L[:, :2] (s v_z) = -s v_z / Z cancels that term exactly (partitioned
     IBVS, Corke & Hutchinson 2001), so e still decreases as under the pure law.
 
-    ``step()`` is one update; ``history`` holds every ServoCommand; the
+    ``step()`` is one update; ``history`` holds the ServoCommands (the newest
+    ``HISTORY_MAX`` to ``2 * HISTORY_MAX`` of them: bounded on long flights); the
     properties ``error_history`` (N,) and ``velocity_history`` (N, 3) give
     arrays for plots.
     """
@@ -239,6 +243,7 @@ class VisualServo:
             self.s_star = normalise(s_star_px, intrinsics)
         self.descent_feedforward = bool(descent_feedforward)
         self.history: list[ServoCommand] = []
+        self.history_max = int(HISTORY_MAX)
 
     @classmethod
     def from_config(cls, cfg: IbvsConfig, intrinsics: CameraIntrinsics, **kwargs) -> "VisualServo":
@@ -262,6 +267,8 @@ class VisualServo:
         """
         cmd = self._compute(centroid_px, Z_m, height_m)
         self.history.append(cmd)
+        if len(self.history) > 2 * self.history_max:        # trimmed in batches: amortised O(1)
+            del self.history[:-self.history_max]
         return cmd
 
     def _compute(self, centroid_px, Z_m, height_m) -> ServoCommand:

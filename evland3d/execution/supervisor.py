@@ -18,6 +18,9 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
+#: ``LandingSupervisor.transitions`` keeps the newest this many (a long flight must not grow memory)
+TRANSITIONS_MAX = 1000
+
 SEARCH, LOCKED, ALIGN, DESCEND, TOUCHDOWN, HOLD, ABORT = (
     "SEARCH", "LOCKED", "ALIGN", "DESCEND", "TOUCHDOWN", "HOLD", "ABORT")
 
@@ -82,6 +85,8 @@ class LandingSupervisor:
     def _go(self, now: float, state: str, reason: str) -> None:
         if state != self.state:
             self.transitions.append(Transition(now, self.state, state, reason))
+            if len(self.transitions) > 2 * TRANSITIONS_MAX:     # trimmed in batches: amortised O(1)
+                del self.transitions[:-TRANSITIONS_MAX]
             log.info("t=%.2f s: %s -> %s (%s)", now, self.state, state, reason)
             self.state = state
 
