@@ -52,6 +52,7 @@ import ipaddress
 import logging
 import math
 import os
+import socket
 import stat
 import struct
 import sys
@@ -265,6 +266,16 @@ def _is_wildcard(host: str) -> bool:
         return False
 
 
+def _source_address_towards(host: str, port: int) -> str:
+    """The local IPv4 address the kernel would send from to (host, port); no packet is sent."""
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.connect((host, port or 9))
+        return probe.getsockname()[0]
+    finally:
+        probe.close()
+
+
 def _open_connection(url: str, system_id: int, component_id: int, allow_any_bind: bool):
     """Validate ``url`` and open it with pymavlink; raises LinkError."""
     u = url.strip()
@@ -316,6 +327,15 @@ def _open_connection(url: str, system_id: int, component_id: int, allow_any_bind
             conn = mavutil.mavlink_connection(device, **kwargs)
     except Exception as exc:  # noqa: BLE001 - serial/socket libraries raise many types
         raise LinkError(f"cannot open MAVLink connection {url!r}: {exc}") from None
+    if not serial and low.startswith("udpout:") and isinstance(conn, mavutil.mavudp):
+        # pymavlink's udpout socket would be bound implicitly, on the first send, to 0.0.0.0: the
+        # companion would then accept datagrams on every interface. Bind it to the one address the
+        # route to the autopilot leaves from (127.0.0.1 for a loopback destination).
+        try:
+            conn.port.bind((_source_address_towards(host, port), 0))
+        except OSError as exc:
+            conn.close()
+            raise LinkError(f"MAVLink url {url!r}: cannot bind the local end ({exc.strerror or exc})") from None
     wire = getattr(conn, "WIRE_PROTOCOL_VERSION", None)
     mav_wire = getattr(sys.modules.get(type(conn.mav).__module__), "WIRE_PROTOCOL_VERSION", None)
     if wire != "2.0" or mav_wire != "2.0":
