@@ -77,19 +77,27 @@ def test_mavlink_path_against_the_simulated_autopilot(tmp_path, flight):
 
 
 def test_log_survives_kill_9(tmp_path, flight):
+    """Killed mid-run (the process still running, no summary yet): every line that was in the log just
+    before the kill is there afterwards, unchanged, and every complete line parses."""
     log = tmp_path / "onboard.jsonl"
     exe = [sys.executable, "-m", "evland3d", "onboard", "--source", str(flight), "--dry-run", "--log", str(log)]
     proc = subprocess.Popen(exe, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and (not log.exists() or len(log.read_text().splitlines()) < 5):
-        time.sleep(0.1)
+    while time.monotonic() < deadline and (not log.exists() or len(log.read_text().splitlines()) < 12):
+        time.sleep(0.05)
+    seen = log.read_text()
+    assert proc.poll() is None                     # still running: the kill lands mid-run
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=10)
-    lines = log.read_text().splitlines()
-    assert len(lines) >= 5
-    for line in lines[:-1]:
-        json.loads(line)                 # every complete line written before the kill parses
-    assert log.read_text().endswith("\n") or len(lines) > 1
+    assert proc.returncode == -signal.SIGKILL
+    after = log.read_text()
+    complete_seen = seen[:seen.rfind("\n") + 1]
+    assert after.startswith(complete_seen)         # nothing written before the kill was lost
+    lines = after.splitlines()
+    assert len(complete_seen.splitlines()) >= 12
+    parsed = [json.loads(line) for line in (lines if after.endswith("\n") else lines[:-1])]
+    assert len(parsed) >= 12 and all("t" in r for r in parsed)
+    assert not any(r.get("event") == "summary" for r in parsed)    # the run did not get to finish
 
 
 def test_onboard_needs_a_flight_controller_or_dry_run(tmp_path, flight, capsys):
