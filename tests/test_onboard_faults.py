@@ -363,3 +363,60 @@ def test_autopilot_switched_out_of_guided_stops_commanding_and_hands_back(tmp_pa
     assert all(sp[0] - marks["switch"] < 1.5 for sp in in_loiter)
     assert server.autopilot.mode != 4
     check_every_command_safe(recs, server)
+
+
+# --------------------------------------------------------------------------- #
+# the scene
+# --------------------------------------------------------------------------- #
+
+def test_obstacle_rolling_onto_the_committed_site_aborts_and_climbs(tmp_path, flight):
+    """From frame 25 a 1 m box, 0.5 m tall, rolls in from 3 m away onto the committed site (painted into
+    the depth images by back-projection; the site is read from the crash-safe log as it is written).
+    The site's belief falls, the supervisor aborts (releases the site) and climbs at v_z_max; a site
+    committed afterwards is clear of the box. (The closed-loop simulator shows the same during DESCEND:
+    tests/test_simulate.py::test_obstacle_dropping_onto_the_site_aborts_climbs_and_lands_elsewhere.)"""
+    log = tmp_path / "onboard.jsonl"
+    box = {}
+    side, height = 1.0, 0.5
+
+    def site_from_log():
+        for line in log.read_text().splitlines():
+            r = json.loads(line)
+            if r.get("event") == "site_committed":
+                return np.array(r["best"]["center_world"][:2])
+        return None
+
+    def fault(k, f):
+        if k < 25:
+            return [f]
+        if "site" not in box:
+            box["site"] = site_from_log()
+            box["from"] = box["site"] + np.array([3.0, 0.0])
+        c = box["site"] + (box["from"] - box["site"]) * max(0.0, 1.0 - (k - 25) / 15.0)   # rolls in over 1.5 s
+        box["center"] = c
+        K, T, d = f.intrinsics, f.T_world_cam, f.depth_m
+        v, u = np.mgrid[0:K.height, 0:K.width]
+        ray = np.stack([(u - K.cx) / K.fx * d, (v - K.cy) / K.fy * d, d], -1).reshape(-1, 3)
+        world = ray @ T[:3, :3].T + T[:3, 3]
+        on_box = (np.abs(world[:, 0] - c[0]) < side / 2) & (np.abs(world[:, 1] - c[1]) < side / 2) \
+            & (d.reshape(-1) > 0)
+        cam_z_per_world_z = -T[2, 2]                                # optical axis . world down
+        d = d.copy().reshape(-1)
+        d[on_box] -= height * cam_z_per_world_z
+        f.depth_m = d.reshape(K.height, K.width).astype(np.float32)
+        return [f]
+
+    recs, server, _ = fly(tmp_path, flight, fault=fault)
+    tr = summary(recs)["transitions"]
+    abort = next(t for t in tr if t[2] == "ABORT")
+    assert "something moved in" in abort[3]
+    t_abort = abort[0]
+    assert t_abort >= next(r["t"] for r in steps(recs) if r["frame_index"] == 25)      # not before the box
+    assert not any(t[2] == "ABORT" for t in tr[:tr.index(abort)])
+    climbs = [r for r in steps(recs) if r.get("state") == "ABORT" and r.get("sent")]
+    assert climbs and all(r["command_body_frd"] == [0.0, 0.0, -LIMITS[1]] for r in climbs)   # straight up
+    assert all(r["t"] >= t_abort for r in climbs)
+    later = [r for r in recs if r.get("event") == "site_committed" and r["t"] > t_abort]
+    for r in later:                                            # a new site, if any, is clear of the box
+        assert np.linalg.norm(np.array(r["best"]["center_world"][:2]) - box["center"]) > side / 2
+    check_every_command_safe(recs, server)
