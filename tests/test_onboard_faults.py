@@ -411,11 +411,11 @@ def test_obstacle_rolling_onto_the_committed_site_aborts_and_climbs(tmp_path, fl
     abort = next(t for t in tr if t[2] == "ABORT")
     assert "something moved in" in abort[3]
     t_abort = abort[0]
-    assert t_abort >= next(r["t"] for r in steps(recs) if r["frame_index"] == 25)      # not before the box
+    assert t_abort >= next(r["t"] for r in steps(recs) if r["frame_index"] == 25) - 1e-3  # not before the box
     assert not any(t[2] == "ABORT" for t in tr[:tr.index(abort)])
     climbs = [r for r in steps(recs) if r.get("state") == "ABORT" and r.get("sent")]
     assert climbs and all(r["command_body_frd"] == [0.0, 0.0, -LIMITS[1]] for r in climbs)   # straight up
-    assert all(r["t"] >= t_abort for r in climbs)
+    assert all(r["t"] >= t_abort - 1e-3 for r in climbs)              # (the summary rounds to ms)
     later = [r for r in recs if r.get("event") == "site_committed" and r["t"] > t_abort]
     for r in later:                                            # a new site, if any, is clear of the box
         assert np.linalg.norm(np.array(r["best"]["center_world"][:2]) - box["center"]) > side / 2
