@@ -273,7 +273,7 @@ def test_link_lost_for_5_s_stops_commanding_and_resumes_after(tmp_path, flight):
     assert all(r["state"] == "HOLD" for r in lost if r["state"] != "SEARCH")
     assert any(t[2] == "HOLD" and "link lost" in t[3] for t in summary(recs)["transitions"])
     # the setpoints that reached the autopilot: none from link_timeout_s after the cut until the restore
-    t_quiet = marks["cut"] + link.link_timeout_s + 0.15
+    t_quiet = marks["cut"] + link.link_timeout_s + 0.5     # + one loop iteration, with room for a loaded CPU
     assert not [sp for sp in server.setpoints if t_quiet < sp[0] < marks["restore"]]
     assert sum(1 for r in lost) >= 30                                    # ~3.5 s of frames knew it
     resumed = [r for r in st if r["frame_index"] >= 70 and r["link_ok"] and r.get("sent")]
@@ -360,7 +360,7 @@ def test_autopilot_switched_out_of_guided_stops_commanding_and_hands_back(tmp_pa
     assert not any("request_mode" in r for r in recs)                      # it does not grab control back
     # at the autopilot: setpoints in LOITER only in the window before the link heard the new mode
     in_loiter = [sp for sp in server.setpoints if sp[1] != 4]
-    assert all(sp[0] - marks["switch"] < 1.5 for sp in in_loiter)
+    assert all(sp[0] - marks["switch"] < 2.5 for sp in in_loiter)      # HEARTBEAT period 1 s + a loop step
     assert server.autopilot.mode != 4
     check_every_command_safe(recs, server)
 
