@@ -117,7 +117,7 @@ def run_onboard(cfg: Config, reader: Reader, link, log_path: str | Path, max_fra
             if digest is not None and digest == last_depth_digest:
                 skip(now, f"frame {frame.index}: depth image identical to the last one (frozen stream)")
                 continue
-            last_frame_time, last_depth_digest, last_fresh = frame.timestamp, digest, now
+            last_frame_time, last_depth_digest = frame.timestamp, digest
             # frame age: from when the frame reached the host (a source that queues frames stamps that
             # on this loop's clock as host_time_s), else from now
             host_time = getattr(frame, "host_time_s", None)
@@ -127,9 +127,9 @@ def run_onboard(cfg: Config, reader: Reader, link, log_path: str | Path, max_fra
             try:
                 result = pipeline.step(frame)
             except FrameError as exc:
-                counts["skipped"] += 1
-                record_log.write({"t": now, "event": "frame_skipped", "error": str(exc)})
+                skip(now, str(exc))
                 continue
+            last_fresh = now
             counts["frames"] += 1
             if controller is None and frame.intrinsics is not None:
                 controller = LandingController(cfg, frame.intrinsics, T_body_cam)

@@ -219,24 +219,28 @@ def test_late_frames_hold_and_the_loop_resumes(tmp_path, flight):
 
 def test_frozen_depth_stream_is_skipped_and_holds(tmp_path, flight):
     """From frame 30 the camera repeats one depth image: first with advancing timestamps, from frame 45
-    with the timestamp frozen too. Nothing of it is fused; after stale_frame_s without a fresh frame the
-    loop sends hold setpoints (zero velocity) for as long as it lasts."""
+    with the timestamp frozen too; from frame 53 it delivers images with every return out of range
+    (which the pipeline refuses). Nothing of it is fused; after stale_frame_s without a fresh frame
+    the loop sends hold setpoints (zero velocity) for as long as it lasts."""
     frozen = {}
 
     def fault(k, f):
         if k == 30:
             frozen["depth"], frozen["color"], frozen["t"] = f.depth_m.copy(), f.color, f.timestamp
-        elif k > 30:
+        elif 30 < k < 53:
             f.depth_m, f.color = frozen["depth"].copy(), frozen["color"]
             if k >= 45:
                 f.timestamp = frozen["t"]
+        elif k >= 53:
+            f.depth_m = np.full_like(f.depth_m, 50.0 + 0.01 * k)   # all beyond max_range_m; each differs
         return [f]
 
     recs, server, _ = fly(tmp_path, flight, fault=fault, pace_hz=10.0, max_frames=60)
     s = summary(recs)
     assert s["frames"] == 31 and s["skipped"] == 29
     errors = [r["error"] for r in recs if r.get("event") == "frame_skipped"]
-    assert sum("frozen" in e for e in errors) == 14 and sum("duplicate" in e for e in errors) == 15
+    assert sum("frozen" in e for e in errors) == 14 and sum("duplicate" in e for e in errors) == 8
+    assert sum("no valid depth in range" in e for e in errors) == 7        # refused by the pipeline
     holds = [r for r in recs if r.get("event") == "hold"]
     assert len(holds) >= 20 and all(r["sent"] for r in holds)
     t_frozen = next(r["t"] for r in steps(recs) if r["frame_index"] == 30)
