@@ -140,14 +140,14 @@ def main(argv=None) -> int:
                    on_report=report)
     lat = res["latency_s"] * 1000
     block = max(int(round(args.block_min * 60 * args.rate_hz)), 1)
-    print(f"\n{'block (sim min)':>16} {'frames':>7} {'median ms':>10} {'p95 ms':>8} {'RSS end MiB':>12}")
+    print(f"\n{'block (sim min)':>16} {'frames':>7} {'median ms':>10} {'p95 ms':>8} {'RSS MiB':>8} (last report in the block)")
     rss = dict(res["rss_mib"])
     for b0 in range(0, args.frames, block):
         seg = lat[b0:b0 + block]
         seg = seg[np.isfinite(seg)]
         end = max((i for i in rss if i < b0 + block), default=None)
         print(f"{b0 / args.rate_hz / 60:7.1f}-{min(b0 + block, args.frames) / args.rate_hz / 60:<8.1f} {len(seg):7d} "
-              f"{np.median(seg):10.1f} {np.percentile(seg, 95):8.1f} {rss.get(end, float('nan')):12.1f}")
+              f"{np.median(seg):10.1f} {np.percentile(seg, 95):8.1f} {rss.get(end, float('nan')):8.1f}")
     s = res["summary"]
     slope = rss_slope_mib_per_kframe(res["rss_mib"], args.frames // 2)
     print(f"\nRSS slope over the second half: {slope:+.3f} MiB per 1000 frames; "
