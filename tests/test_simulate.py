@@ -48,7 +48,7 @@ def test_same_seed_same_flight(tmp_path):
     limit = "sim.duration_limit_s=6.0"      # search, commit and part of the descent
     a, out_a = simulate(tmp_path, "a", "flat_floor_with_boxes", limit, seed=2)
     b, out_b = simulate(tmp_path, "b", "flat_floor_with_boxes", limit, seed=2)
-    for k in ("wall_time_s", "real_time_factor"):
+    for k in ("wall_time_s", "real_time_factor", "landing_real_time_factor"):
         a.pop(k), b.pop(k)
     assert a == b
     assert (out_a / "trajectory.csv").read_text() == (out_b / "trajectory.csv").read_text()

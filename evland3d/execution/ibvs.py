@@ -36,6 +36,9 @@ from evland3d.config import IbvsConfig
 from evland3d.geometry.frames import DEFAULT_MOUNT
 from evland3d.types import CameraIntrinsics
 
+#: ``VisualServo.history`` keeps the newest this many commands (a long flight must not grow memory)
+HISTORY_MAX = 5000
+
 
 def normalise(pixel, intrinsics: CameraIntrinsics) -> np.ndarray:
     """(2,) normalised image coordinates ((u - cx) / fx, (v - cy) / fy) of pixel (u, v)."""
@@ -142,7 +145,12 @@ def saturate(v_body, v_xy_max: float, v_z_max: float) -> tuple[np.ndarray, bool]
     out = v.copy()
     n = math.hypot(v[0], v[1])
     if n > vxy_max:
-        out[:2] *= vxy_max / n
+        # unit vector first: vxy_max / n can be subnormal and lose precision (found by
+        # tests/test_properties.py); then make sure rounding never lands above the limit
+        out[:2] = (v[:2] / n) * vxy_max
+        m = math.hypot(out[0], out[1])
+        if m > vxy_max:
+            out[:2] *= (vxy_max / m) * (1.0 - 4 * np.finfo(float).eps)
     out[2] = min(max(v[2], -vz_max), vz_max)
     return out, True
 
@@ -204,7 +212,8 @@ class VisualServo:
     L[:, :2] (s v_z) = -s v_z / Z cancels that term exactly (partitioned
     IBVS, Corke & Hutchinson 2001), so e still decreases as under the pure law.
 
-    ``step()`` is one update; ``history`` holds every ServoCommand; the
+    ``step()`` is one update; ``history`` holds the ServoCommands (the newest
+    ``HISTORY_MAX`` to ``2 * HISTORY_MAX`` of them: bounded on long flights); the
     properties ``error_history`` (N,) and ``velocity_history`` (N, 3) give
     arrays for plots.
     """
@@ -234,6 +243,7 @@ class VisualServo:
             self.s_star = normalise(s_star_px, intrinsics)
         self.descent_feedforward = bool(descent_feedforward)
         self.history: list[ServoCommand] = []
+        self.history_max = int(HISTORY_MAX)
 
     @classmethod
     def from_config(cls, cfg: IbvsConfig, intrinsics: CameraIntrinsics, **kwargs) -> "VisualServo":
@@ -257,6 +267,8 @@ class VisualServo:
         """
         cmd = self._compute(centroid_px, Z_m, height_m)
         self.history.append(cmd)
+        if len(self.history) > 2 * self.history_max:        # trimmed in batches: amortised O(1)
+            del self.history[:-self.history_max]
         return cmd
 
     def _compute(self, centroid_px, Z_m, height_m) -> ServoCommand:

@@ -26,6 +26,9 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
+#: ``LandingSupervisor.transitions`` keeps the newest this many (a long flight must not grow memory)
+TRANSITIONS_MAX = 1000
+
 SEARCH, LOCKED, ALIGN, DESCEND, TOUCHDOWN, HOLD, ABORT = (
     "SEARCH", "LOCKED", "ALIGN", "DESCEND", "TOUCHDOWN", "HOLD", "ABORT")
 
@@ -96,6 +99,8 @@ class LandingSupervisor:
     def _go(self, now: float, state: str, reason: str) -> None:
         if state != self.state:
             self.transitions.append(Transition(now, self.state, state, reason))
+            if len(self.transitions) > 2 * TRANSITIONS_MAX:     # trimmed in batches: amortised O(1)
+                del self.transitions[:-TRANSITIONS_MAX]
             log.info("t=%.2f s: %s -> %s (%s)", now, self.state, state, reason)
             self.state = state
 
@@ -130,7 +135,7 @@ class LandingSupervisor:
             if self.state == ABORT and self._climb_pending:     # aborted out of LAND: ask again
                 return Directive(ABORT, None, request_mode="GUIDED", reason="abort: waiting for GUIDED")
             return Directive(self.state, None, reason="not in GUIDED: the pilot or autopilot has control")
-        if ob.frame_age_s > lim.stale_frame_s:
+        if not ob.frame_age_s <= lim.stale_frame_s:     # NaN (unknown age) is stale too
             self._go(now, HOLD, f"depth frames stale ({ob.frame_age_s:.2f} s)")
             return Directive(HOLD, zero, request_mode="GUIDED" if landing_on_target else None,
                              reason="stale frames")
