@@ -20,7 +20,8 @@ Builders (all registered in :data:`SCENE_BUILDERS`):
   2 m flat patch away from the origin;
 * :func:`crates`: small flat crates on rough ground and exactly one 1.7 m
   pallet, away from the origin;
-* :func:`open_clutter`: open floor with boxes, tubes, drums, cones, chairs.
+* :func:`open_clutter`: open floor with boxes, tubes, drums, cones, chairs;
+* :func:`undersized`: flat patches all smaller than the footprint on rough ground (no site).
 
 :func:`build_scene` picks one by name and :func:`mesh_file_scene` wraps a
 user mesh file (raising :class:`evland3d.errors.SourceError` for a bad one).
@@ -909,6 +910,36 @@ def open_clutter(seed: int, extent_m: float = 14.0, n_items: int = 26) -> Scene:
     return Scene("open_clutter", _finish(mesh), obstacles, flat_tops, {"extent": _extent_rect(extent_m)})
 
 
+def undersized(seed: int, extent_m: float = 14.0, n_patches: int = 12, amplitude_m: float = 0.12) -> Scene:
+    """Rough ground with flat crate tops that are all smaller than the vehicle footprint: no feasible site.
+
+    Terrain: :func:`rough_field` with the same ``seed`` (nowhere flat enough:
+    its true clearance stays below 0.25 m). Patches: up to ``n_patches`` flat
+    squares 0.55-0.8 m (clearance at most 0.4 m, below the 0.475 m radius
+    of the 0.95 m footprint), tops 0.25-0.45 m, at least 0.3 m apart, six of
+    them in view of a camera 4 m above the origin. They look like perfect
+    landing pads to any test that ignores the footprint; the correct answer
+    is no site. All in ``flat_tops`` and ``obstacles``.
+    """
+    rng = np.random.default_rng([int(seed), 0x5A11])  # layout; the terrain uses default_rng(seed)
+    half = 0.5 * extent_m
+    lim = half - 0.5
+    placer = _Placer(rng, gap_m=0.3)
+    tops = []
+    for i in range(n_patches):
+        size = float(rng.uniform(0.55, 0.8))
+        height = float(rng.uniform(0.25, 0.45))
+        areas = [(-3.5, -2.0, 3.5, 2.0), (-lim, -lim, lim, lim)] if i < 6 else [(-lim, -lim, lim, lim)]
+        spot = placer.place((0.5 * size, 0.5 * size), areas)
+        if spot is None:
+            logger.warning("undersized(seed=%d): could not place patch %d", seed, i + 1)
+            continue
+        tops.append((spot[0], spot[1], size, height))
+    scene = rough_field(seed, extent_m=extent_m, amplitude_m=amplitude_m, flat_tops=tops)
+    scene.name = "undersized"
+    return scene
+
+
 SCENE_BUILDERS = {
     "flat_floor_with_boxes": flat_floor_with_boxes,
     "rough_field": rough_field,
@@ -918,10 +949,11 @@ SCENE_BUILDERS = {
     "rubble": rubble,
     "crates": crates,
     "open_clutter": open_clutter,
+    "undersized": undersized,
 }
 """Built-in scene names -> builders."""
 
-_SEEDED = {"flat_floor_with_boxes", "rough_field", "warehouse", "rubble", "crates", "open_clutter"}
+_SEEDED = {"flat_floor_with_boxes", "rough_field", "warehouse", "rubble", "crates", "open_clutter", "undersized"}
 
 
 def build_scene(name: str, seed: int = 0, **kwargs) -> Scene:
