@@ -1,4 +1,4 @@
-"""Command line: ``evland3d process | simulate | inspect | onboard`` (DESIGN.md)."""
+"""Command line: ``evland3d process | simulate | inspect | onboard | evaluate`` (DESIGN.md)."""
 from __future__ import annotations
 
 import argparse
@@ -74,7 +74,53 @@ def build_parser() -> argparse.ArgumentParser:
     ob.add_argument("--max-frames", type=_positive_int, default=None, metavar="N")
     ob.add_argument("--config", default=None, help="YAML config file")
     ob.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    ev = sub.add_parser("evaluate", parents=[common],
+                        help="score the full method, its ablations and the PX4 baseline on a simulated scene suite")
+    ev.add_argument("--out", default="runs/evaluate", help="output folder (default: runs/evaluate)")
+    ev.add_argument("--cases", default=None, help="comma-separated cases (default: all; see --list-cases)")
+    ev.add_argument("--seeds", type=_positive_int, default=10, help="seeds 0..N-1 per case (default 10)")
+    ev.add_argument("--frames", type=_positive_int, default=150, help="search frames per run (10 Hz; default 150)")
+    ev.add_argument("--sensitivity-seeds", type=int, default=3, metavar="N",
+                    help="run the alpha / tau / weight sweep on the first N seeds of each case (default 3; 0 = off)")
+    ev.add_argument("--land-seeds", type=int, default=0, metavar="N",
+                    help="also fly closed-loop landings of the full method on the first N seeds (default 0)")
+    ev.add_argument("--quick", action="store_true", help="2 cases (warehouse, transient) x 2 seeds, 60 frames")
+    ev.add_argument("--engine", choices=["local", "dask"], default="local",
+                    help="local process pool (default) or a Dask cluster")
+    ev.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                    help="Dask scheduler address (default with --engine dask: a LocalCluster on 127.0.0.1)")
+    ev.add_argument("--jobs", type=_positive_int, default=2, help="worker processes (default 2)")
+    ev.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a config key for every method (repeatable)")
+    ev.add_argument("--list-cases", action="store_true", help="list the cases and exit")
+    ev.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
+
+
+def _cmd_evaluate(args) -> int:
+    from evland3d.evaluation import QUICK_CASES, run_evaluation
+    from evland3d.evaluation.report import METHOD_LABEL, _fmt
+    from evland3d.evaluation.suite import CASES
+
+    if args.list_cases:
+        for name, case in CASES.items():
+            print(f"{name:14s} {case.what}")
+        return 0
+    cases = args.cases.split(",") if args.cases else (QUICK_CASES if args.quick else list(CASES))
+    seeds = list(range(2 if args.quick else args.seeds))
+    frames = min(args.frames, 60) if args.quick else args.frames
+    if args.scheduler is not None and args.engine != "dask":
+        raise EvlandError("--scheduler needs --engine dask")
+    summary = run_evaluation(args.out, cases, seeds, frames, args.engine, args.jobs, args.scheduler,
+                             args.sensitivity_seeds, args.land_seeds, args.overrides, not args.no_progress)
+    for s in summary:
+        if s["case"] == "all":
+            print(f"{METHOD_LABEL[s['method']]:42s} runs {s['runs']:3d}  unsafe commits {s['unsafe_commits']:3d}  "
+                  f"commit rate (site) {_fmt(s['commit_rate_where_site'])}  "
+                  f"correct no-site {_fmt(s['correct_no_site_rate'])}  "
+                  f"median decision {_fmt(s['median_decision_time_s'], 1)} s")
+    print(f"results in {args.out}/ (results.csv, summary.md, summary.csv, summary.png, sensitivity.png)")
+    return 0
 
 
 def _cmd_process(args) -> int:
@@ -189,7 +235,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return {"process": _cmd_process, "simulate": _cmd_simulate, "onboard": _cmd_onboard}[args.command](args)
+        return {"process": _cmd_process, "simulate": _cmd_simulate, "onboard": _cmd_onboard,
+                "evaluate": _cmd_evaluate}[args.command](args)
     except EvlandError as exc:
         sys.stderr.write(f"evland3d: error: {exc}\n")
         return 2

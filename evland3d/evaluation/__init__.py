@@ -1,0 +1,48 @@
+"""Evaluation: a scene suite with ground truth, ablations, a peer baseline and a sensitivity sweep.
+
+``run_evaluation`` makes the jobs (:mod:`.suite`), runs them on an engine
+(:mod:`.engines`: a local process pool or Dask) and writes the tables and
+plots (:mod:`.report`). ``evland3d evaluate`` is its command line.
+"""
+from __future__ import annotations
+
+import json
+import platform
+import time
+from pathlib import Path
+
+from evland3d.errors import OutputError
+
+QUICK_CASES = ["warehouse", "transient"]
+
+
+def run_evaluation(out: str | Path, cases: list[str], seeds: list[int], n_frames: int = 150,
+                   engine: str = "local", jobs: int = 2, scheduler: str | None = None,
+                   sensitivity_seeds: int = 3, land_seeds: int = 0, overrides: list[str] = (),
+                   progress: bool = True) -> list[dict]:
+    """Run the suite and write results.csv, summary.{csv,md,png}, sensitivity.{csv,png}, run.json into ``out``."""
+    from evland3d.evaluation.engines import run_dask, run_local
+    from evland3d.evaluation.report import write_report
+    from evland3d.evaluation.suite import make_jobs
+
+    out = Path(out)
+    specs = make_jobs(cases, seeds, n_frames=n_frames, sensitivity_seeds=sensitivity_seeds,
+                      land_seeds=land_seeds, overrides=list(overrides))
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"{out}: cannot write the results ({exc.strerror or exc.__class__.__name__})") from None
+    t0 = time.perf_counter()
+    if engine == "dask":
+        rows = run_dask(specs, scheduler, jobs, progress)
+    else:
+        rows = run_local(specs, jobs, progress)
+    wall = time.perf_counter() - t0
+    header = (f"Evaluation: {len(cases)} cases x {len(seeds)} seeds, {n_frames} search frames per run, "
+              f"engine {engine}, {wall:.0f} s wall.\n")
+    summary = write_report(rows, out, header)
+    (out / "run.json").write_text(json.dumps({
+        "cases": cases, "seeds": seeds, "n_frames": n_frames, "engine": engine, "jobs": jobs,
+        "sensitivity_seeds": sensitivity_seeds, "land_seeds": land_seeds, "overrides": list(overrides),
+        "wall_s": round(wall, 1), "machine": platform.platform()}, indent=1) + "\n")
+    return summary

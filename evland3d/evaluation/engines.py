@@ -1,0 +1,81 @@
+"""Where the suite's jobs run: a local process pool (default) or an existing Dask cluster.
+
+Jobs are plain dicts and results plain lists of dicts, so any engine that can
+pickle a function call runs them. Results come back sorted by (case, seed),
+whatever order the jobs finished in, so every engine gives the same table.
+"""
+from __future__ import annotations
+
+import logging
+from concurrent.futures import ProcessPoolExecutor, as_completed
+
+from evland3d.errors import ConfigError
+from evland3d.evaluation.suite import run_job
+
+log = logging.getLogger(__name__)
+
+LOOPBACK = "127.0.0.1"
+
+
+def _progress(total: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="evaluate", unit="job", disable=not enabled, leave=False)
+
+
+def _sorted(results: list[list[dict]], jobs: list[dict]) -> list[dict]:
+    order = {(j["case"], j["seed"]): i for i, j in enumerate(jobs)}
+    flat = [r for rows in results for r in rows]
+    return sorted(flat, key=lambda r: order[(r["case"], r["seed"])])
+
+
+def run_local(jobs: list[dict], n_workers: int = 2, progress: bool = True) -> list[dict]:
+    """Run the jobs in a ``ProcessPoolExecutor`` of ``n_workers`` (1: in this process)."""
+    results = []
+    bar = _progress(len(jobs), progress)
+    if n_workers <= 1:
+        for j in jobs:
+            results.append(run_job(j))
+            bar.update()
+    else:
+        with ProcessPoolExecutor(n_workers) as pool:
+            for fut in as_completed([pool.submit(run_job, j) for j in jobs]):
+                results.append(fut.result())
+                bar.update()
+    bar.close()
+    return _sorted(results, jobs)
+
+
+def run_dask(jobs: list[dict], scheduler: str | None = None, n_workers: int = 2, progress: bool = True) -> list[dict]:
+    """Run the jobs on the Dask scheduler at ``scheduler`` (e.g. ``tcp://10.0.0.5:8786``).
+
+    Without an address, a ``LocalCluster`` of ``n_workers`` single-threaded worker
+    processes is started on the loopback interface only and closed afterwards.
+    """
+    try:
+        from distributed import Client, LocalCluster, as_completed as dask_completed
+    except ImportError:
+        raise ConfigError("--engine dask needs dask.distributed: pip install 'evland3d[dask]'") from None
+    cluster = None
+    if scheduler is None:
+        cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host=LOOPBACK,
+                               dashboard_address=None)
+        address = cluster.scheduler_address
+    else:
+        address = scheduler
+    try:
+        with Client(address) as client:
+            log.info("dask: %d jobs on %s", len(jobs), address)
+            futures = client.map(run_job, jobs, pure=False)
+            bar = _progress(len(jobs), progress)
+            results = []
+            for fut in dask_completed(futures):
+                results.append(fut.result())
+                bar.update()
+            bar.close()
+    except OSError as exc:
+        raise ConfigError(f"--scheduler {address}: cannot reach the Dask scheduler ({exc})") from None
+    finally:
+        if cluster is not None:
+            cluster.close()
+    return _sorted(results, jobs)

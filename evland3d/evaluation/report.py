@@ -1,0 +1,220 @@
+"""Tables and plots of the evaluation rows: results.csv, summary.csv / .md, summary.png, sensitivity.png."""
+from __future__ import annotations
+
+import csv
+import math
+import statistics
+from pathlib import Path
+
+from evland3d.evaluation.suite import DEFAULT_VALUE, SENSITIVITY
+
+MAIN_METHODS = ["full", "framewise", "no_footprint", "px4_slp", "full_closed_loop"]
+METHOD_LABEL = {
+    "full": "full method",
+    "framewise": "frame-wise (belief.temporal=false)",
+    "no_footprint": "no footprint (feasibility.enforce=false)",
+    "px4_slp": "PX4 safe_landing_planner rule",
+    "full_closed_loop": "full method, closed-loop flight",
+}
+SUMMARY_FIELDS = ["method", "case", "runs", "commit_rate_where_site", "correct_no_site_rate", "unsafe_commits",
+                  "median_decision_time_s", "landed", "crashed", "median_touchdown_error_m", "source"]
+
+
+def _median(values):
+    v = [x for x in values if x is not None and not (isinstance(x, float) and math.isnan(x))]
+    return statistics.median(v) if v else None
+
+
+def summarise(rows: list[dict]) -> list[dict]:
+    """Per method x case (and per method over all cases, case "all"): the summary columns."""
+    out = []
+    cases = list(dict.fromkeys(r["case"] for r in rows))
+    for m in MAIN_METHODS:
+        mrows = [r for r in rows if r["method"] == m]
+        if not mrows:
+            continue
+        for case in cases + ["all"]:
+            rs = mrows if case == "all" else [r for r in mrows if r["case"] == case]
+            if not rs:
+                continue
+            site = [r for r in rs if r["has_site"]]
+            nosite = [r for r in rs if r["has_site"] is False]
+            closed = m == "full_closed_loop"
+            out.append({
+                "method": m, "case": case, "runs": len(rs),
+                "commit_rate_where_site": round(sum(r["committed"] for r in site) / len(site), 3) if site else None,
+                "correct_no_site_rate": round(sum(not r["committed"] for r in nosite) / len(nosite), 3)
+                if nosite else None,
+                "unsafe_commits": sum(bool(r["unsafe"]) for r in rs),
+                "median_decision_time_s": _median([r["decision_time_s"] for r in rs if r["committed"]]),
+                "landed": sum(bool(r["landed"]) for r in rs) if closed else None,
+                "crashed": sum(bool(r["crashed"]) for r in rs) if closed else None,
+                "median_touchdown_error_m": _median([r["touchdown_error_m"] for r in rs]) if closed else None,
+                "source": rs[0]["source"],
+            })
+    return out
+
+
+def _fmt(v, digits=2):
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}"
+    return str(v)
+
+
+def write_csv(path: Path, rows: list[dict], fields: list[str] | None = None) -> None:
+    fields = fields or list(dict.fromkeys(k for r in rows for k in r))
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in fields})
+
+
+def markdown(summary: list[dict], header: str = "") -> str:
+    lines = [header] if header else []
+    lines += ["| method | case | runs | commit rate (site exists) | correct no-site | unsafe commits | "
+              "median time to decision | landed | crashed | median touchdown error |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for s in summary:
+        lines.append(
+            f"| {METHOD_LABEL.get(s['method'], s['method'])} | {s['case']} | {s['runs']} | "
+            f"{_fmt(s['commit_rate_where_site'])} | {_fmt(s['correct_no_site_rate'])} | {s['unsafe_commits']} | "
+            f"{_fmt(s['median_decision_time_s'], 1)}{'' if s['median_decision_time_s'] is None else ' s'} | "
+            f"{_fmt(s['landed'])} | {_fmt(s['crashed'])} | "
+            f"{_fmt(s['median_touchdown_error_m'], 3)}{'' if s['median_touchdown_error_m'] is None else ' m'} |")
+    lines += ["", "Search-frame methods are scored on the same rendered search frames per scene and seed "
+              "(commit = first frame whose site passes the method's rule; unsafe = true clearance of the "
+              "committed site below the vehicle radius). `landed`, `crashed` and touchdown error come only "
+              "from the closed-loop flights of the full method (`full method, closed-loop flight`)."]
+    return "\n".join(lines) + "\n"
+
+
+def sensitivity(rows: list[dict]) -> list[dict]:
+    """Per swept parameter and value: unsafe commits and median time to decision over the sensitivity seeds."""
+    sens_keys = {(r["case"], r["seed"]) for r in rows if r["param"] is not None}
+    out = []
+    for param in dict.fromkeys(p for p, _, _ in SENSITIVITY):
+        values = [DEFAULT_VALUE[param]] + [v for p, v, _ in SENSITIVITY if p == param]
+        for v in values:
+            if v == DEFAULT_VALUE[param]:
+                rs = [r for r in rows if r["method"] == "full" and (r["case"], r["seed"]) in sens_keys]
+            else:
+                rs = [r for r in rows if r["param"] == param and r["value"] == v]
+            if not rs:
+                continue
+            site = [r for r in rs if r["has_site"]]
+            out.append({"param": param, "value": v, "default": v == DEFAULT_VALUE[param], "runs": len(rs),
+                        "unsafe_commits": sum(bool(r["unsafe"]) for r in rs),
+                        "commit_rate_where_site": round(sum(r["committed"] for r in site) / len(site), 3)
+                        if site else None,
+                        "median_decision_time_s": _median([r["decision_time_s"] for r in site if r["committed"]])})
+    # keep the swept values in numeric order where they are numbers
+    def key(s):
+        try:
+            return (s["param"], float(s["value"]), "")
+        except ValueError:
+            return (s["param"], 0.0, s["value"])
+    return sorted(out, key=key)
+
+
+def plot_summary(summary: list[dict], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    methods = [m for m in MAIN_METHODS[:4] if any(s["method"] == m for s in summary)]
+    cases = list(dict.fromkeys(s["case"] for s in summary if s["case"] != "all"))
+    get = {(s["method"], s["case"]): s for s in summary}
+    fig, axes = plt.subplots(3, 1, figsize=(10, 9), sharex=True)
+    x = np.arange(len(cases))
+    w = 0.8 / max(len(methods), 1)
+    for i, m in enumerate(methods):
+        unsafe, correct, tdec = [], [], []
+        for c in cases:
+            s = get.get((m, c))
+            unsafe.append(s["unsafe_commits"] if s else 0)
+            rate = None if s is None else (s["commit_rate_where_site"] if s["commit_rate_where_site"] is not None
+                                           else s["correct_no_site_rate"])
+            correct.append(np.nan if rate is None else rate)
+            tdec.append(np.nan if s is None or s["median_decision_time_s"] is None else s["median_decision_time_s"])
+        pos = x - 0.4 + w * (i + 0.5)
+        axes[0].bar(pos, unsafe, w, label=METHOD_LABEL[m])
+        axes[1].bar(pos, correct, w)
+        axes[2].bar(pos, tdec, w)
+    runs = {c: get[(methods[0], c)]["runs"] for c in cases if (methods[0], c) in get}
+    axes[0].set_ylabel("unsafe commits")
+    axes[0].set_title("same search frames per scene x seed; unsafe = true site clearance < vehicle radius")
+    axes[0].legend(fontsize=8, ncol=2)
+    axes[1].set_ylabel("commit rate (site exists)\nor correct no-site rate")
+    axes[1].set_ylim(0, 1.05)
+    axes[2].set_ylabel("median time to\ndecision (s)")
+    axes[2].set_xticks(x)
+    axes[2].set_xticklabels([f"{c}\n({runs.get(c, 0)} seeds)" for c in cases], fontsize=9)
+    for ax in axes:
+        ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_sensitivity(sens: list[dict], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    params = list(dict.fromkeys(s["param"] for s in sens))
+    fig, axes = plt.subplots(1, max(len(params), 1), figsize=(4.2 * max(len(params), 1), 3.8), squeeze=False)
+    for ax, p in zip(axes[0], params):
+        ss = [s for s in sens if s["param"] == p]
+        labels = [s["value"].replace(" ", "\n") + (" *" if s["default"] else "") for s in ss]
+        ax.bar(range(len(ss)), [s["unsafe_commits"] for s in ss], color="tab:red", alpha=0.7, label="unsafe commits")
+        ax.set_xticks(range(len(ss)))
+        ax.set_xticklabels(labels, fontsize=8)
+        ax.set_ylabel("unsafe commits", color="tab:red")
+        ax.set_title(f"{p} (* = default, {ss[0]['runs']} runs each)", fontsize=9)
+        ax2 = ax.twinx()
+        t = [float("nan") if s["median_decision_time_s"] is None else s["median_decision_time_s"] for s in ss]
+        ax2.plot(range(len(ss)), t, "o-", color="tab:blue")
+        ax2.set_ylabel("median time to decision (s),\nscenes with a site", color="tab:blue")
+        ax2.set_ylim(bottom=0)
+        top = max([s["unsafe_commits"] for s in ss] + [1])
+        ax.set_ylim(0, top * 1.2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def read_results_csv(path: str | Path) -> list[dict]:
+    """Rows of a results.csv written by :func:`write_report`, with their types back (for re-plotting)."""
+    def parse(k, v):
+        if v == "":
+            return None
+        if v in ("True", "False"):
+            return v == "True"
+        if k in ("case", "scene", "method", "param", "value", "source", "outcome"):
+            return v
+        try:
+            return int(v)
+        except ValueError:
+            return float(v)
+
+    with open(path, newline="") as f:
+        return [{k: parse(k, v) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def write_report(rows: list[dict], out: Path, header: str = "") -> list[dict]:
+    """Write every output file into ``out``; returns the summary rows."""
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(out / "results.csv", rows)
+    summary = summarise(rows)
+    write_csv(out / "summary.csv", summary, SUMMARY_FIELDS)
+    (out / "summary.md").write_text(markdown(summary, header))
+    plot_summary(summary, out / "summary.png")
+    sens = sensitivity(rows)
+    if sens:
+        write_csv(out / "sensitivity.csv", sens)
+        plot_sensitivity(sens, out / "sensitivity.png")
+    return summary
