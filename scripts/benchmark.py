@@ -20,7 +20,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-def bench(intr, n_frames, height_m, seed):
+def bench(intr, n_frames, height_m, seed, n_distinct=20):
     from evland3d.config import load_config
     from evland3d.pipeline import SitePipeline
     from evland3d.sim.depth_camera import DepthCamera, NoiseModel, look_down_pose
@@ -30,7 +30,6 @@ def bench(intr, n_frames, height_m, seed):
     scene = flat_floor_with_boxes(seed=seed)
     cam = DepthCamera(intr, NoiseModel())
     rng = np.random.default_rng(seed)
-    n_distinct = 20
     poses = [look_down_pose(0.02 * k, 0.01 * k, height_m) for k in range(n_distinct)]
     depths = [cam.render(scene, T, rng).depth_m for T in poses]
     pipe = SitePipeline(load_config())
@@ -40,7 +39,7 @@ def bench(intr, n_frames, height_m, seed):
         frame = Frame(index=k, timestamp=0.1 * k, source="bench", depth_m=depths[j],
                       intrinsics=intr, T_world_cam=poses[j])
         res = pipe.step(frame)
-        if k >= 5:  # warm-up
+        if k >= min(5, n_frames - 1):  # warm-up
             for name, v in res.latency_ms.items():
                 per_stage.setdefault(name, []).append(v)
     return per_stage, res

@@ -1,0 +1,157 @@
+#!/usr/bin/env python3
+"""Search-phase benchmarks, one thread: per-stage latency, memory over a long flight, scaling.
+
+    .venv/bin/python scripts/bench.py [--frames 200] [--long-frames 10000] [--tiny]
+
+Prints, with the machine and the settings:
+1. per-stage median latency at 640x480 and 848x480 (``scripts/benchmark.py``'s
+   measurement: a noisy ray-cast floor with boxes, camera 4 m up);
+2. resident memory (RSS) over a ``--long-frames`` flight: pre-rendered 640x480
+   frames streamed through ``SitePipeline.step`` while the camera flies a
+   straight line 5 cm per frame (the belief grid window keeps shifting);
+   RSS at start / middle / end and its slope over the second half;
+3. cost against image size: median total per frame at several resolutions
+   (same field of view), a least-squares line through (pixels, ms), its
+   per-megapixel cost and R^2;
+4. cost against flight length: median per-frame total in the first and the last
+   1,000 frames of the long flight.
+``--tiny`` runs a few frames of each, only to check that the script works.
+"""
+import os
+
+for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[var] = "1"
+
+import argparse  # noqa: E402
+import platform  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from benchmark import bench as stage_bench  # noqa: E402
+
+SIZES = [(320, 180), (424, 240), (640, 360), (848, 480), (1280, 720)]
+
+
+def _frames(intr, n_distinct, height_m, seed):
+    from evland3d.sim.depth_camera import DepthCamera, NoiseModel, look_down_pose
+    from evland3d.sim.scenes import flat_floor_with_boxes
+
+    scene = flat_floor_with_boxes(seed=seed)
+    cam = DepthCamera(intr, NoiseModel())
+    rng = np.random.default_rng(seed)
+    poses = [look_down_pose(0.02 * k, 0.01 * k, height_m) for k in range(n_distinct)]
+    return [cam.render(scene, T, rng).depth_m for T in poses], poses
+
+
+def long_flight(intr, n_frames, height_m, seed, step_m=0.05, sample_every=100, n_distinct=20):
+    """Stream ``n_frames`` through one pipeline while the camera moves ``step_m`` per frame along +x.
+
+    Returns (per-frame total ms (n,), RSS samples [(frame, bytes)]).
+    """
+    import psutil
+
+    from evland3d.config import load_config
+    from evland3d.pipeline import SitePipeline
+    from evland3d.types import Frame
+
+    depths, poses = _frames(intr, n_distinct, height_m, seed)
+    pipe = SitePipeline(load_config())
+    proc = psutil.Process()
+    totals, rss = np.zeros(n_frames), []
+    for k in range(n_frames):
+        j = k % len(depths)
+        T = poses[j].copy()
+        T[0, 3] += step_m * k          # the same view, further along: a long periodic world
+        res = pipe.step(Frame(index=k, timestamp=0.1 * k, source="bench", depth_m=depths[j],
+                              intrinsics=intr, T_world_cam=T))
+        totals[k] = res.latency_ms["total"]
+        if k % sample_every == 0 or k == n_frames - 1:
+            rss.append((k, proc.memory_info().rss))
+    return totals, rss
+
+
+def size_scaling(sizes, n_frames, height_m, seed, n_distinct=20):
+    from evland3d.types import CameraIntrinsics
+
+    out = []
+    for w, h in sizes:
+        f = 0.5 * w        # 90 deg horizontal field of view at every size
+        intr = CameraIntrinsics(w, h, f, f, w / 2.0, h / 2.0)
+        stages, last = stage_bench(intr, n_frames, height_m, seed, n_distinct)
+        out.append((w, h, float(np.median(stages["total"])), last.n_points))
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=200, help="frames per latency measurement")
+    ap.add_argument("--long-frames", type=int, default=10000, help="frames of the memory / flight-length run")
+    ap.add_argument("--height", type=float, default=4.0, help="camera height above the floor, m")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--tiny", action="store_true", help="a few frames of each (a smoke test)")
+    args = ap.parse_args()
+    if args.tiny:
+        args.frames, args.long_frames = 4, min(args.long_frames, 200)
+    try:
+        import cv2
+        cv2.setNumThreads(1)
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+        pinned = "pinned to one core"
+    except (AttributeError, OSError):
+        pinned = "not pinned"
+    from evland3d.sim.depth_camera import D435_640, D435_848
+
+    distinct = 2 if args.tiny else 20     # distinct rendered views, cycled
+    print(f"evland3d search-phase benchmarks: 1 thread, {pinned}, {os.cpu_count()} CPUs, "
+          f"{platform.processor() or platform.machine()}, Python {platform.python_version()}; "
+          f"camera {args.height} m above a floor with boxes")
+
+    print(f"\n1. per-stage latency, {args.frames} frames (median ms)")
+    for name, intr in (("640x480", D435_640), ("848x480", D435_848)):
+        stages, last = stage_bench(intr, args.frames, args.height, args.seed, distinct)
+        cols = "  ".join(f"{k} {np.median(v):.2f}" for k, v in stages.items() if k != "total")
+        tot = np.asarray(stages["total"])
+        print(f"   {name}: total {np.median(tot):.2f} (p95 {np.percentile(tot, 95):.2f}), "
+              f"{last.n_points} points/frame | {cols}")
+
+    n = args.long_frames
+    print(f"\n2. resident memory over a {n}-frame flight at 640x480 (5 cm per frame, {0.05 * n:.0f} m)")
+    t0 = time.perf_counter()
+    totals, rss = long_flight(D435_640, n, args.height, args.seed, n_distinct=distinct)
+    wall = time.perf_counter() - t0
+    mib = np.array([b for _, b in rss]) / 2 ** 20
+    ks = np.array([k for k, _ in rss])
+    half = ks >= ks[-1] / 2
+    slope = np.polyfit(ks[half], mib[half], 1)[0] * 1000 if half.sum() >= 2 else float("nan")
+    mid = len(mib) // 2
+    print(f"   RSS start {mib[1 if len(mib) > 2 else 0]:.1f} MiB (frame {ks[1 if len(ks) > 2 else 0]}), "
+          f"middle {mib[mid]:.1f} MiB (frame {ks[mid]}), end {mib[-1]:.1f} MiB (frame {ks[-1]}); "
+          f"slope over the second half {slope:+.3f} MiB per 1000 frames; {wall:.0f} s wall")
+
+    print(f"\n3. cost against image size (90 deg field of view, {args.frames} frames each)")
+    sizes = SIZES[:2] if args.tiny else SIZES
+    res = size_scaling(sizes, args.frames, args.height, args.seed, distinct)
+    px = np.array([w * h for w, h, _, _ in res], float)
+    ms = np.array([m for _, _, m, _ in res])
+    for w, h, m, pts in res:
+        print(f"   {w}x{h}: {m:.2f} ms median total, {pts} points/frame, {1e3 * m / (w * h):.3f} us per pixel")
+    a, b = np.polyfit(px, ms, 1)
+    pred = a * px + b
+    r2 = 1 - np.sum((ms - pred) ** 2) / max(np.sum((ms - ms.mean()) ** 2), 1e-12)
+    print(f"   linear fit: {a * 1e6:.2f} ms per megapixel + {b:.2f} ms fixed, R^2 = {r2:.4f}")
+
+    k = min(1000, n // 3)
+    first, last = np.median(totals[5:k + 5]), np.median(totals[-k:])
+    print(f"\n4. cost against flight length: median per-frame total {first:.2f} ms in frames 5-{k + 4}, "
+          f"{last:.2f} ms in the last {k} frames (ratio {last / first:.3f})")
+
+
+if __name__ == "__main__":
+    main()

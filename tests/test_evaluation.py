@@ -1,0 +1,120 @@
+"""The evaluation suite, its engines, the PX4 baseline and the benchmark script (tiny runs only)."""
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from evland3d.assessment.baselines import BaselineParams, Px4SafeLandingBaseline
+from evland3d.cli import main
+from evland3d.evaluation.engines import run_dask, run_local
+from evland3d.evaluation.suite import make_jobs, run_job
+from evland3d.sim.depth_camera import D435_640, DepthCamera, NoiseModel, look_down_pose
+from evland3d.sim.scenes import build_scene, flat_floor_with_boxes, with_obstacle
+from evland3d.types import Frame
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _by_method(rows):
+    return {(r["case"], r["seed"], r["method"]): r for r in rows}
+
+
+def _comparable(rows):
+    return [{k: v for k, v in r.items() if k != "job_wall_s"} for r in rows]
+
+
+def test_local_pool_and_loopback_dask_cluster_give_the_same_scores():
+    pytest.importorskip("distributed")
+    jobs = make_jobs(["warehouse", "transient"], [0], n_frames=10, sensitivity_seeds=0)
+    local = run_local(jobs, n_workers=2, progress=False)
+    dask = run_dask(jobs, scheduler=None, n_workers=1, progress=False)   # LocalCluster on 127.0.0.1
+    assert _comparable(local) == _comparable(dask)
+    m = _by_method(local)
+    # a site exists in the warehouse: the full method commits on a truly clear one
+    full = m[("warehouse", 0, "full")]
+    assert full["has_site"] and full["committed"] and not full["unsafe"]
+    assert full["true_clearance_m"] >= 0.475
+    # the transient flat artefact (frames 4-5) over rough ground: only the frame-wise ablation is fooled by it
+    assert m[("transient", 0, "full")]["has_site"] is False
+    assert m[("transient", 0, "full")]["correct_no_site"] is True
+    fw = m[("transient", 0, "framewise")]
+    assert fw["committed"] and fw["unsafe"] and fw["decision_frame"] in (4, 5)
+    assert {r["method"] for r in local} == {"full", "framewise", "no_footprint", "px4_slp"}
+
+
+def test_undersized_patches_fool_only_the_no_footprint_ablation():
+    scene = build_scene("undersized", 0)
+    _, clearance = scene.ground_truth()
+    assert 0.3 < clearance.clearance_m.max() < 0.475          # flat patches exist, all smaller than the vehicle
+    job = make_jobs(["undersized"], [0], n_frames=6, sensitivity_seeds=0)[0]
+    job["methods"] = [m for m in job["methods"] if m["name"] in ("full", "no_footprint")]
+    m = _by_method(run_job(job))
+    assert m[("undersized", 0, "full")]["correct_no_site"] is True
+    nf = m[("undersized", 0, "no_footprint")]
+    assert nf["committed"] and nf["unsafe"] and nf["true_clearance_m"] < 0.475
+
+
+def _frame(scene, x=0.0, y=0.0, z=4.0, seed=0, k=0):
+    cam = DepthCamera(D435_640, NoiseModel())
+    T = look_down_pose(x, y, z)
+    depth = cam.render(scene, T, np.random.default_rng([seed, k]), with_color=False).depth_m
+    return Frame(index=k, timestamp=0.1 * k, source="test", depth_m=depth, intrinsics=D435_640, T_world_cam=T)
+
+
+def test_px4_baseline_lands_on_open_floor_and_keeps_its_footprint_off_a_box():
+    open_floor = flat_floor_with_boxes(seed=0, n_boxes=0)
+    res = Px4SafeLandingBaseline().step(_frame(open_floor))
+    assert res.commit and np.hypot(*res.best.center_world[:2]) < 0.3   # the cell under the vehicle
+
+    # a 1.2 m, 0.5 m tall box right under the camera: its top is "land" (flat) but the cells around
+    # its edges have a large height spread, so the vote keeps the site off the edges
+    box = with_obstacle(open_floor, (0.0, 0.0), 1.2, 0.5, 0.0)
+    base = Px4SafeLandingBaseline()
+    for k in range(3):
+        res = base.step(_frame(box, k=k))
+    assert res.commit
+    x, y = res.best.center_world[:2]
+    edge = max(abs(x), abs(y)) - 0.6                       # distance outside the box's edge (negative: on top)
+    assert abs(edge) >= 0.3
+
+
+def test_px4_baseline_has_no_site_without_enough_points():
+    scene = flat_floor_with_boxes(seed=0, n_boxes=0)
+    f = _frame(scene, z=9.5)                  # 9.5 m up: a handful of points per 0.25 m cell at stride 8
+    res = Px4SafeLandingBaseline(BaselineParams(pixel_stride=8, n_points_min=20)).step(f)
+    assert not res.commit and res.n_landable == 0
+
+
+def test_evaluate_command_writes_the_tables_and_plots(tmp_path):
+    out = tmp_path / "ev"
+    rc = main(["evaluate", "--cases", "warehouse", "--seeds", "1", "--frames", "4", "--sensitivity-seeds", "1",
+               "--jobs", "1", "--out", str(out), "--no-progress"])
+    assert rc == 0
+    for name in ("results.csv", "summary.csv", "summary.md", "summary.png", "sensitivity.png", "run.json"):
+        assert (out / name).stat().st_size > 0, name
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    assert len(rows) == 4 + 6                       # 4 methods + 6 sensitivity variants on the same frames
+    summary = {(r["method"], r["case"]): r for r in csv.DictReader(open(out / "summary.csv"))}
+    assert summary[("full", "warehouse")]["unsafe_commits"] == "0"
+    assert "PX4 safe_landing_planner rule" in (out / "summary.md").read_text()
+
+
+def test_evaluate_rejects_an_unknown_case_in_one_line(tmp_path, capsys):
+    rc = main(["evaluate", "--cases", "moon", "--out", str(tmp_path / "x"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("evland3d: error: unknown evaluation case(s) moon") and err.count("\n") == 1
+
+
+def test_bench_script_runs_in_tiny_mode_and_prints_its_figures():
+    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "bench.py"), "--tiny", "--long-frames", "120"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=300,
+                       env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+    assert p.returncode == 0, p.stderr
+    for needle in ("640x480: total", "848x480: total", "RSS start", "slope over the second half",
+                   "linear fit", "cost against flight length"):
+        assert needle in p.stdout, needle
