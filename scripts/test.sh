@@ -11,6 +11,6 @@ bash scripts/setup.sh
 # Headless Chromium renders the HTML report in tests/test_diagnostics.py (it fails
 # instead of skipping when CI is set and chromium is missing).
 if ! command -v chromium >/dev/null 2>&1; then
-  apt-get update -qq && apt-get install -y -qq chromium >/dev/null
+  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
 fi
 exec .venv/bin/python -m pytest "$@"
