@@ -17,8 +17,7 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-SMALL = ["sim.camera.width=424", "sim.camera.height=240", "sim.camera.fx=212.0", "sim.camera.fy=212.0",
-         "sim.camera.cx=212.0", "sim.camera.cy=120.0", "cloud.pixel_stride=1"]
+from evland3d.evaluation.suite import SMALL_CAMERA as SMALL  # the 424x240 camera
 SCENES = ["warehouse", "rubble", "ramp", "crates", "open_clutter"]
 
 

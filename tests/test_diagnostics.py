@@ -21,8 +21,7 @@ from evland3d.cli import main
 ROOT = Path(__file__).resolve().parent.parent
 TUM = ROOT / "sample_clouds" / "floor_boxes_tum"
 BAG = ROOT / "tests" / "data" / "real" / "librealsense" / "single_depth_color_640x480.bag"
-SMALL_CAMERA = ["sim.camera.width=424", "sim.camera.height=240", "sim.camera.fx=212.0", "sim.camera.fy=212.0",
-                "sim.camera.cx=212.0", "sim.camera.cy=120.0", "cloud.pixel_stride=1"]
+from test_simulate import SMALL_CAMERA  # noqa: E402
 
 LAYERS = ["flatness", "slope", "obstacle", "likelihood", "belief", "obstacle_grid"]
 PANELS = (["rgb", "tracking", "depth", "disparity", "velocity"] + [f"{k}_map" for k in LAYERS]

@@ -10,8 +10,7 @@ from evland3d.sim.ground_truth import ClearanceMap
 
 #: a 424x240 camera (the D435 decimated) at full pixel use: the same ground sampling as the
 #: default 848x480 at stride 2, four times fewer rays, so the flights stay fast
-SMALL_CAMERA = ["sim.camera.width=424", "sim.camera.height=240", "sim.camera.fx=212.0", "sim.camera.fy=212.0",
-                "sim.camera.cx=212.0", "sim.camera.cy=120.0", "cloud.pixel_stride=1"]
+from evland3d.evaluation.suite import SMALL_CAMERA  # noqa: E402
 
 
 def simulate(tmp_path, name, scene, *extra, seed=0, record=None):
