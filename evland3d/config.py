@@ -46,7 +46,7 @@ class BeliefConfig:
     b0: float = 0.5
     tau: float = 0.75
     temporal: bool = True   # false = frame-wise ablation: no memory, each frame decides alone
-    min_frames: int = 3     # a cell counts as safe only after this many observations (temporal mode);
+    min_frames: int = 3     # a cell counts as safe only after this many frames of evidence for safe (temporal mode);
                             # with min_frames 1, one perfect frame (b = 0.8) could commit
 
 

@@ -144,7 +144,9 @@ class SitePipeline:
         layers = grid.layers
         safe = layers["belief"] > SAFE_CELL_BELIEF
         if cfg.belief.temporal:
-            safe &= layers["n_obs"] >= cfg.belief.min_frames
+            # frames that favoured safe, not mere observations: a short artefact over ground that
+            # spoke against it (a reflective sheet for 2 frames) cannot make the cell safe on its own
+            safe &= layers["n_support"] >= cfg.belief.min_frames
         else:   # each frame decides alone: only what this frame saw
             seen = np.zeros(grid.shape, bool)
             seen[win] = obs

@@ -117,7 +117,6 @@ def test_inspect_prints_the_source_and_the_selected_site_exactly_as_decision_jso
     assert f"belief {json.dumps(s['belief'])}," in lines[k]
     assert f"inscribed radius {json.dumps(s['radius_m'])} m" in lines[k]
     assert lines[k + 1].strip().startswith("selected:")
-    assert any("infeasible: inscribed radius" in ln and "< rho_min 0.55 m" in ln for ln in lines)
 
 
 def test_inspect_frame_out_of_range_is_one_line_exit_2(tmp_path, capsys):

@@ -118,3 +118,17 @@ def test_bench_script_runs_in_tiny_mode_and_prints_its_figures():
     for needle in ("640x480: total", "848x480: total", "RSS start", "slope over the second half",
                    "linear fit", "cost against flight length"):
         assert needle in p.stdout, needle
+
+
+def test_transient_seed_9_no_longer_commits_on_the_artefact():
+    """Regression: the evaluation's one transient commit of the full method (seed 9, frame 5).
+
+    Rough ground spoke against the patch in frames 0-3 (likelihood median 0.34), then two
+    frames of a perfectly flat reflection lifted the footprint belief to 0.757 >= tau; the
+    gate counted observations, not frames in favour. Frame-wise still commits, as it should.
+    """
+    (job,) = make_jobs(["transient"], [9], n_frames=12, sensitivity_seeds=0)
+    job["methods"] = [m for m in job["methods"] if m["name"] in ("full", "framewise")]
+    rows = {r["method"]: r for r in run_job(job)}
+    assert rows["full"]["committed"] is False and rows["full"]["frames"] == 12
+    assert rows["framewise"]["committed"] is True and rows["framewise"]["unsafe"] is True

@@ -70,7 +70,7 @@ def candidate_lines(snap: Snapshot, decision: Decision, cfg: Config, top: int = 
     lines = [f"frame {snap.frame_index} (t = {snap.timestamp:.3f} s): {len(snap.candidates)} candidate region(s)"
              + (f", top {top}" if len(snap.candidates) > top else "")]
     if not snap.candidates:
-        lines.append("  none: no connected cells with belief > 0.5 observed in "
+        lines.append("  none: no connected cells with belief > 0.5 and evidence for safe in "
                      f">= {cfg.belief.min_frames} frames")
     for c in snap.candidates[:top]:
         j = c.to_json()

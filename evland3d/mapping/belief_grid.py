@@ -18,6 +18,7 @@ log = logging.getLogger(__name__)
 LAYER_FILL = {
     "belief": None,          # posterior p(safe), filled with b0
     "n_obs": 0,              # frames in which the cell was observed (saturates at 65535)
+    "n_support": 0,          # ... of which the evidence favoured safe (L1 > L0)
     "height": np.nan,        # last observed mean surface height, metres (world z)
     "flatness": np.nan,      # last frame-wise plane-fit RMS residual, metres
     "slope": np.nan,         # last frame-wise slope, degrees
@@ -43,7 +44,7 @@ class BeliefGrid:
         self.origin_xy: np.ndarray | None = None
         self.layers: dict[str, np.ndarray] = {}
         for name, fill in LAYER_FILL.items():
-            dtype = np.uint16 if name == "n_obs" else (np.float64 if name == "belief" else np.float32)
+            dtype = np.uint16 if name in ("n_obs", "n_support") else (np.float64 if name == "belief" else np.float32)
             self.layers[name] = np.full((self.n, self.n), b0 if fill is None else fill, dtype=dtype)
 
     # -- geometry -------------------------------------------------------------
@@ -94,6 +95,8 @@ class BeliefGrid:
         np.copyto(b, b_new, where=observed)
         n_obs = self.layers["n_obs"][window]
         np.copyto(n_obs, np.minimum(n_obs, 65534) + 1, where=observed)
+        n_support = self.layers["n_support"][window]
+        np.copyto(n_support, np.minimum(n_support, 65534) + 1, where=observed & (L1 > L0))
 
     def reset_belief(self) -> None:
         """Back to the prior everywhere (the frame-wise ablation does this every frame)."""
