@@ -6,7 +6,7 @@ likelihood:
   w_o: 0.4
   flatness_scale_m: 0.02
   slope_scale_deg: 8.0
-  obstacle_scale_m: 0.06
+  obstacle_scale_m: 0.04
   sharpness: 4.0
   p_max: 0.8
   p_min: 0.02

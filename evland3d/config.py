@@ -30,9 +30,11 @@ class LikelihoodConfig:
     w_f: float = 0.4
     w_s: float = 0.2
     w_o: float = 0.4
-    flatness_scale_m: float = 0.02    # plane-fit RMS residual at which flatness evidence is neutral
-    slope_scale_deg: float = 8.0      # slope at which slope evidence is neutral
-    obstacle_scale_m: float = 0.06    # height step at which obstacle evidence is neutral
+    flatness_scale_m: float = 0.02    # plane-fit RMS residual at the curve's midpoint
+    slope_scale_deg: float = 8.0      # slope at the curve's midpoint
+    obstacle_scale_m: float = 0.04    # height step at the curve's midpoint: between floor noise
+                                      # (median 1.8 cm) and what a 5-8 cm step reads (median 4.3 cm);
+                                      # scripts/cue_distributions.py
     sharpness: float = 4.0            # exponent k of the likelihood curves
     p_max: float = 0.8                # safe-probability of an ideal cue: L1/L0 <= 4 per frame
     p_min: float = 0.02               # safe-probability of a clearly violated cue

@@ -132,3 +132,24 @@ def test_transient_seed_9_no_longer_commits_on_the_artefact():
     rows = {r["method"]: r for r in run_job(job)}
     assert rows["full"]["committed"] is False and rows["full"]["frames"] == 12
     assert rows["framewise"]["committed"] is True and rows["framewise"]["unsafe"] is True
+
+
+def test_rubble_seed_0_commits_only_clear_of_the_patch_edge():
+    """Regression: the evaluation's last unsafe commit of the full method (rubble seed 0).
+
+    With the obstacle curve's midpoint at 6 cm, the 0.1 m cells over the first 3-6.6 cm of
+    rubble beside the cleared patch read steps of 5.5-8.5 cm, weak evidence *for* safe
+    (likelihood 0.5-0.6) that ~50 frames accumulated to beliefs of 0.8-0.9: the region
+    reached one cell past the patch edge and committed at frame 59 with a true clearance
+    of 0.434 m. At 4 cm the same frames commit deeper in the patch. The old midpoint runs
+    beside it so the test notices if the scene stops exercising that edge.
+    """
+    (job,) = make_jobs(["rubble"], [0], n_frames=66, sensitivity_seeds=0)
+    job["methods"] = [m for m in job["methods"] if m["name"] == "full"]
+    job["methods"].append({"name": "midpoint_6cm", "kind": "pipeline", "param": None, "value": None,
+                           "overrides": ["likelihood.obstacle_scale_m=0.06"]})
+    rows = {r["method"]: r for r in run_job(job)}
+    radius = 0.95 / 2
+    assert rows["midpoint_6cm"]["committed"] and rows["midpoint_6cm"]["true_clearance_m"] < radius
+    assert rows["full"]["committed"] and not rows["full"]["unsafe"]
+    assert rows["full"]["true_clearance_m"] >= radius + 0.1
