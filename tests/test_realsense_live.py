@@ -215,6 +215,26 @@ def test_a_stale_live_stream_raises(monkeypatch):
         reader.close()
 
 
+def test_live_frames_carry_their_arrival_time_and_recordings_none():
+    """Frame.host_time_s: live frames are stamped on time.monotonic() (the onboard loop's clock)
+    when the camera hands them over, so a frame that waited in the queue is seen as old;
+    played-back frames have no host time."""
+    assert all(f.host_time_s is None for f in _depth_frames(REPACKED_BAG))
+    arrivals = []
+    with RealSenseLiveReader(RAW, str(REPACKED_BAG)) as reader:
+        reader._buffer.live = True              # the bag's playback, handled as a live camera
+        t_before = time.monotonic()
+        frames = []
+        for f in reader.frames():
+            frames.append(f)
+            arrivals.append(time.monotonic())
+            time.sleep(0.05)                    # a slow consumer: stamps stay the arrival times
+    assert len(frames) >= 2 and not any(isinstance(f, (FrameError, Thinned)) for f in frames)
+    stamps = [f.host_time_s for f in frames]
+    assert all(s is not None and t_before <= s <= a for s, a in zip(stamps, arrivals))
+    assert stamps == sorted(stamps)
+
+
 def test_bad_playback_paths(tmp_path):
     with pytest.raises(SourceError, match="no such file"):
         RealSenseLiveReader(RAW, str(tmp_path / "missing.bag"))

@@ -171,6 +171,7 @@ class _DepthEntry:
     frame: object          # rs.frame, kept (not yet filtered)
     t_s: float             # frame timestamp, seconds
     domain: object         # rs.timestamp_domain
+    host_time_s: float | None = None   # time.monotonic() when it reached the host (live only)
 
 
 @dataclass
@@ -476,7 +477,10 @@ class RealSenseLiveReader(Reader):
         if stream != rs.stream.depth:
             return
         f.keep()
-        entry = _DepthEntry(frame=f, t_s=t_s, domain=domain)
+        # live: stamp the arrival on time.monotonic(), the onboard loop's clock, so a frame that
+        # waited in the queue counts as old; a played-back recording has no host time
+        entry = _DepthEntry(frame=f, t_s=t_s, domain=domain,
+                            host_time_s=time.monotonic() if buf.live else None)
         with buf.cond:
             if buf.live:
                 if len(buf.depth) >= LIVE_QUEUE_FRAMES:
@@ -622,6 +626,7 @@ class RealSenseLiveReader(Reader):
             T_world_cam=None,
             accel_cam=self._accel_for(entry.t_s, entry.domain) if self._accel_profile is not None else None,
             color=self._color_for(entry.t_s, entry.domain) if self._color_profile is not None else None,
+            host_time_s=entry.host_time_s,
         )
 
     # ------------------------------------------------------------------ API
