@@ -97,7 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seeds", type=_positive_int, default=10, help="seeds 0..N-1 per case (default 10)")
     ev.add_argument("--frames", type=_positive_int, default=150, help="search frames per run (10 Hz; default 150)")
     ev.add_argument("--sensitivity-seeds", type=int, default=3, metavar="N",
-                    help="run the alpha / tau / weight sweep on the first N seeds of each case (default 3; 0 = off)")
+                    help="run the alpha / tau / weight / obstacle-midpoint sweep on the first N seeds of each case "
+                         "(default 3; 0 = off)")
     ev.add_argument("--land-seeds", type=int, default=0, metavar="N",
                     help="also fly closed-loop landings of the full method on the first N seeds (default 0)")
     ev.add_argument("--quick", action="store_true", help="2 cases (warehouse, transient) x 2 seeds, 60 frames")

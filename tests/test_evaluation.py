@@ -98,7 +98,7 @@ def test_evaluate_command_writes_the_tables_and_plots(tmp_path):
     for name in ("results.csv", "summary.csv", "summary.md", "summary.png", "sensitivity.png", "run.json"):
         assert (out / name).stat().st_size > 0, name
     rows = list(csv.DictReader(open(out / "results.csv")))
-    assert len(rows) == 4 + 6                       # 4 methods + 6 sensitivity variants on the same frames
+    assert len(rows) == 4 + 8                       # 4 methods + 8 sensitivity variants on the same frames
     summary = {(r["method"], r["case"]): r for r in csv.DictReader(open(out / "summary.csv"))}
     assert summary[("full", "warehouse")]["unsafe_commits"] == "0"
     assert "PX4 safe_landing_planner rule" in (out / "summary.md").read_text()

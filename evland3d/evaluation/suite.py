@@ -85,8 +85,10 @@ SENSITIVITY: list[tuple[str, str, list[str]]] = [
     ("tau", "0.85", ["belief.tau=0.85"]),
     ("weights", "f0.6 s0.2 o0.2", ["likelihood.w_f=0.6", "likelihood.w_s=0.2", "likelihood.w_o=0.2"]),
     ("weights", "f0.2 s0.2 o0.6", ["likelihood.w_f=0.2", "likelihood.w_s=0.2", "likelihood.w_o=0.6"]),
+    ("obstacle midpoint (m)", "0.03", ["likelihood.obstacle_scale_m=0.03"]),
+    ("obstacle midpoint (m)", "0.06", ["likelihood.obstacle_scale_m=0.06"]),
 ]
-DEFAULT_VALUE = {"alpha": "0.95", "tau": "0.75", "weights": "f0.4 s0.2 o0.4"}
+DEFAULT_VALUE = {"alpha": "0.95", "tau": "0.75", "weights": "f0.4 s0.2 o0.4", "obstacle midpoint (m)": "0.04"}
 
 
 def make_jobs(cases: list[str], seeds: list[int], n_frames: int = 150, small_camera: bool = True,
