@@ -145,7 +145,7 @@ def run_onboard(cfg: Config, reader: Reader, link, log_path: str | Path, max_fra
             link_ok = True if offline else link.link_ok(now)
             in_guided = offline_mode == "GUIDED" if offline else link.in_guided
             in_land = offline_mode == "LAND" if offline else link.mode == "LAND"
-            rec = {"t": round(now, 4), "frame_index": frame.index, "frame_time": frame.timestamp,
+            rec = {"t": now, "frame_index": frame.index, "frame_time": frame.timestamp,
                    "link_ok": link_ok, "mode": link.mode, "best": None, "commit": result.commit}
             if result.best is not None:
                 rec["best"] = result.best.to_json()
