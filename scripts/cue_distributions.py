@@ -28,10 +28,8 @@ import math
 import numpy as np
 from scipy import ndimage
 
-from evland3d.assessment.cues import compute_cues
 from evland3d.config import load_config
 from evland3d.evaluation.suite import SMALL_CAMERA, search_poses
-from evland3d.mapping.height_field import build_height_field
 from evland3d.pipeline import SitePipeline
 from evland3d.sim.depth_camera import DepthCamera
 from evland3d.sim.ground_truth import scene_ground_truth
@@ -68,15 +66,11 @@ def main() -> None:
             grid = pipe.grid
             for k, T in enumerate(poses[::3]):
                 depth = camera.render(scene, T, rng, with_color=False).depth_m
-                pts, _, _ = pipe.world_points(Frame(index=k, timestamp=0.3 * k, source=scene_name,
-                                                    depth_m=depth, intrinsics=intr, T_world_cam=T))
-                grid.follow(pts[:, :2].mean(axis=0))
-                hf = build_height_field(pts, grid.origin_xy, grid.resolution_m, grid.shape,
-                                        c.min_points_per_cell, pipe._margin_cells)
-                cues = compute_cues(hf, grid.resolution_m, c.flatness_window_m, c.slope_window_m,
-                                    c.obstacle_radius_m)
+                res = pipe.step(Frame(index=k, timestamp=0.3 * k, source=scene_name,
+                                      depth_m=depth, intrinsics=intr, T_world_cam=T))
+                cues = res.cues                  # this frame's cue maps, on the grid window res.window
                 ys, xs = np.nonzero(cues.valid)
-                wy, wx = hf.window
+                wy, wx = res.window
                 x = grid.origin_xy[0] + (xs + wx.start + 0.5) * grid.resolution_m
                 y = grid.origin_xy[1] + (ys + wy.start + 0.5) * grid.resolution_m
                 iy, ix, inside = heights.index(x, y)
