@@ -1,4 +1,4 @@
-"""The one piece of code that talks to a flight controller (ArduPilot, real or simulated) over MAVLink 2.
+"""The one piece of code that talks to a flight controller (ArduPilot or PX4, real or simulated) over MAVLink 2.
 
 :class:`MavlinkLink` owns a pymavlink connection and is driven by its caller's
 loop: :meth:`MavlinkLink.poll` (non-blocking) reads everything pending, updates
@@ -37,6 +37,36 @@ Safety (this is the last check before a setpoint reaches the vehicle):
   timestamp is recorded, so a forged packet cannot block the genuine stream
   (pymavlink's own check records it first).
 
+Dialects (``autopilot``): ``"ardupilot"`` (default), ``"px4"`` or ``"auto"`` (from the
+``autopilot`` field of the first flight-controller HEARTBEAT: MAV_AUTOPILOT_PX4 or
+MAV_AUTOPILOT_ARDUPILOTMEGA; until then every command is refused). A configured dialect
+that the HEARTBEAT contradicts refuses every command. The mode roles of
+:mod:`evland3d.execution.link` map to GUIDED / LAND on ArduPilot and to OFFBOARD /
+AUTO.LAND (AUTO.PRECLAND with ``precision_landing``) on PX4; :attr:`MavlinkLink.mode`
+reports the role name ("GUIDED", "LAND") for those and the autopilot's own name
+otherwise, :attr:`MavlinkLink.autopilot_mode` always the autopilot's own name.
+
+PX4 (docs/execution.md has the table of PX4 behaviour and its sources):
+
+- PX4 leaves OFFBOARD when setpoints stop for COM_OF_LOSS_T (1 s) and refuses
+  to enter it without a recent one. So from ``request_mode("GUIDED")`` until the
+  vehicle leaves OFFBOARD for a mode the link did not ask for (the pilot took
+  over, a failsafe), :meth:`poll` keeps a setpoint stream alive: when no setpoint
+  went out for ``keepalive_s`` it re-sends the caller's last one (if younger than
+  ``setpoint_repeat_s`` and the vehicle is in OFFBOARD) or a zero velocity (hold).
+  The OFFBOARD request itself goes out only once that stream has run for
+  ``offboard_warmup_s``; until then ``request_mode`` queues it. The stream pauses
+  while the link is down (then PX4's own offboard-loss failsafe, COM_OBL_RC_ACT,
+  has the vehicle). The caller must ``poll`` at least every ``keepalive_s``.
+- Velocity setpoints go out in MAV_FRAME_LOCAL_NED, rotated from the body
+  heading frame by the last ATTITUDE yaw (every PX4 version takes LOCAL_NED the
+  same way; BODY_NED means different rotations across versions and
+  BODY_OFFSET_NED is refused). A non-zero setpoint before any ATTITUDE is refused.
+- LANDING_TARGET goes out with position_valid = 1 in MAV_FRAME_LOCAL_NED (the
+  target's position: the line of sight rotated by the attitude at the image time,
+  times the distance, plus LOCAL_POSITION_NED), the only form PX4 turns into a
+  landing target pose; refused without attitude or position.
+
 Dry run (``dry_run=True``): commands are checked, logged ("dry-run: would
 send ...") and appended to :attr:`MavlinkLink.sent`, but never written. With a
 url the link still connects, reads telemetry and sends its HEARTBEAT (needed
@@ -70,7 +100,13 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
 from evland3d.errors import EvlandError  # noqa: E402
-from evland3d.execution.mavlink_messages import COPTER_MODES, CompanionEncoder  # noqa: E402
+from evland3d.execution.mavlink_messages import (  # noqa: E402
+    COPTER_MODES,
+    PX4_MODES,
+    CompanionEncoder,
+    px4_mode_name,
+)
+from evland3d.geometry.frames import rotation_ned_body  # noqa: E402
 
 logger = logging.getLogger(__name__)
 
@@ -96,6 +132,13 @@ _CLOCK_WINDOW_S = 5.0         # window of the boot-time -> local-clock offset es
 _WARN_EVERY_S = 1.0           # rate limit of repeated warnings (link clock)
 _MAX_MESSAGES_PER_POLL = 2000
 _TOL = 1e-9                   # a value saturated exactly at a limit passes despite rounding
+
+AUTOPILOTS = ("ardupilot", "px4", "auto")
+_DIALECT_OF = {mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot", mavlink2.MAV_AUTOPILOT_PX4: "px4"}
+#: PX4 modes serving the Link roles (evland3d.execution.link)
+_PX4_ROLE_OF = {"OFFBOARD": "GUIDED", "AUTO.LAND": "LAND", "AUTO.PRECLAND": "LAND"}
+_PX4_ALIASES = {"LOITER": "AUTO.LOITER", "BRAKE": "AUTO.LOITER", "HOLD": "AUTO.LOITER"}
+_PX4_MIN_STREAM_HZ = 2.0      # PX4: "the vehicle must be receiving setpoints at > 2 Hz" (offboard docs)
 
 
 class LinkError(EvlandError):
@@ -369,7 +412,9 @@ class MavlinkLink:
                  heartbeat_hz: float = 1.0, link_timeout_s: float = 1.5, dry_run: bool = False, *,
                  target_component: int = MAV_COMP_ID_AUTOPILOT1, v_xy_max_mps: float = 0.25,
                  v_z_max_mps: float = 0.30, yaw_rate_max_rps: float = 0.5, allow_any_bind: bool = False,
-                 attitude_buffer_s: float = 2.0, sent_maxlen: int = 10000):
+                 attitude_buffer_s: float = 2.0, sent_maxlen: int = 10000, autopilot: str = "ardupilot",
+                 precision_landing: bool = False, keepalive_s: float = 0.15, setpoint_repeat_s: float = 0.5,
+                 offboard_warmup_s: float = 1.0):
         for name, value in (("heartbeat_hz", heartbeat_hz), ("link_timeout_s", link_timeout_s),
                             ("v_xy_max_mps", v_xy_max_mps), ("v_z_max_mps", v_z_max_mps),
                             ("yaw_rate_max_rps", yaw_rate_max_rps), ("attitude_buffer_s", attitude_buffer_s)):
@@ -381,6 +426,13 @@ class MavlinkLink:
                 raise ValueError(f"MavlinkLink: {name} must be an integer 1..255, got {value!r}")
         if url is None and not dry_run:
             raise LinkError("MAVLink url is required (url=None only with dry_run)")
+        if autopilot not in AUTOPILOTS:
+            raise ValueError(f"MavlinkLink: autopilot must be one of {', '.join(AUTOPILOTS)}, got {autopilot!r}")
+        for name, value, hi in (("keepalive_s", keepalive_s, 0.45), ("setpoint_repeat_s", setpoint_repeat_s, 0.9),
+                                ("offboard_warmup_s", offboard_warmup_s, 10.0)):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and 0 < value <= hi):
+                # PX4's loss timeout COM_OF_LOSS_T is 1 s: the stream must be refreshed well within it
+                raise ValueError(f"MavlinkLink: {name} must be in (0, {hi}] s, got {value!r}")
 
         self.url = url
         self.system_id = system_id
@@ -394,6 +446,26 @@ class MavlinkLink:
         self.v_z_max_mps = float(v_z_max_mps)
         self.yaw_rate_max_rps = float(yaw_rate_max_rps)
         self.attitude_buffer_s = float(attitude_buffer_s)
+        self.autopilot = autopilot
+        self.precision_landing = bool(precision_landing)
+        self.keepalive_s = float(keepalive_s)
+        self.setpoint_repeat_s = float(setpoint_repeat_s)
+        self.offboard_warmup_s = float(offboard_warmup_s)
+        #: the dialect spoken: "ardupilot" / "px4"; None while ``autopilot="auto"`` waits for a HEARTBEAT
+        self.dialect: str | None = None if autopilot == "auto" else autopilot
+        if autopilot == "auto" and url is None:
+            self.dialect = "ardupilot"      # offline dry run: no HEARTBEAT will come
+        self.reported_autopilot: int | None = None    # MAV_AUTOPILOT of the last flight-controller HEARTBEAT
+        self._dialect_problem: str | None = None
+        # PX4 setpoint stream (see the module docstring)
+        self._stream_on = False
+        self._stream_since_s: float | None = None
+        self._stream_count = 0                # setpoints written since the stream (re)started
+        self._last_setpoint_s: float | None = None
+        self._last_caller_setpoint: tuple[float, np.ndarray, float] | None = None   # (t, v_ned, yaw_rate)
+        self._offboard_pending = False
+        self._requested_native: str | None = None
+        self._native_mode: str | None = None
 
         self.encoder = CompanionEncoder(system_id, component_id, target_system, target_component)
         #: commands written (or, in dry run, that would have been): (time_s, name, fields)
@@ -404,7 +476,8 @@ class MavlinkLink:
         self.statustexts: deque[tuple[float, int, str]] = deque(maxlen=200)
         self.acks: dict[int, Ack] = {}
         self.stats = {"rx": 0, "bad": 0, "bad_signature": 0, "unknown": 0, "foreign": 0,
-                      "other_component": 0, "tx_heartbeats": 0, "tx_errors": 0, "rx_errors": 0}
+                      "other_component": 0, "tx_heartbeats": 0, "tx_errors": 0, "rx_errors": 0,
+                      "tx_keepalive": 0}
 
         # autopilot state
         self.last_heartbeat_s: float | None = None
@@ -476,8 +549,20 @@ class MavlinkLink:
 
     @property
     def mode(self) -> str | None:
-        """Flight mode name from the autopilot's last HEARTBEAT (ArduCopter names), None before one."""
+        """Flight mode from the autopilot's last HEARTBEAT, None before one: the role name ("GUIDED",
+        "LAND") when the mode serves a role of the companion (ArduPilot GUIDED/LAND, PX4 OFFBOARD,
+        AUTO.LAND/AUTO.PRECLAND), else the autopilot's own name (ArduCopter or PX4 names)."""
         return self._mode
+
+    @property
+    def autopilot_mode(self) -> str | None:
+        """The autopilot's own name of its mode ("GUIDED", "OFFBOARD", "AUTO.LAND", ...), None before a HEARTBEAT."""
+        return self._native_mode
+
+    @property
+    def setpoint_stream_active(self) -> bool:
+        """PX4: the link keeps the setpoint stream alive (see the module docstring)."""
+        return self._stream_on
 
     @property
     def armed(self) -> bool:
@@ -530,7 +615,59 @@ class MavlinkLink:
                 self._send_heartbeat()
                 nxt = (self._next_heartbeat_s or now_s) + self.heartbeat_period_s
                 self._next_heartbeat_s = nxt if nxt > now_s else now_s + self.heartbeat_period_s
+            if self.dialect == "px4":
+                self._keep_stream_alive(now_s)
         return accepted
+
+    # -- PX4 setpoint stream ---------------------------------------------
+
+    def _start_stream(self, now: float) -> None:
+        if not self._stream_on:
+            self._stream_on = True
+            self._stream_since_s = now
+            self._stream_count = 0
+            logger.info("PX4: setpoint stream started (zero velocity until the companion commands)")
+
+    def _stop_stream(self, why: str) -> None:
+        if self._stream_on or self._offboard_pending:
+            logger.warning("PX4: setpoint stream stopped: %s", why)
+        self._stream_on = False
+        self._offboard_pending = False
+        self._stream_since_s = None
+        self._last_caller_setpoint = None
+
+    def _stream_warm(self, now: float) -> bool:
+        """The stream has run for ``offboard_warmup_s`` at more than PX4's 2 Hz."""
+        if not self._stream_on or self._stream_since_s is None:
+            return False
+        ran = now - self._stream_since_s
+        return ran >= self.offboard_warmup_s - 1e-9 and self._stream_count >= _PX4_MIN_STREAM_HZ * ran
+
+    def _keep_stream_alive(self, now: float) -> None:
+        if not self._stream_on or self._closed:
+            return
+        if self._setpoint_blocked(now, need_mode=False) is not None:
+            return      # link down / dialect problem: PX4's offboard-loss failsafe takes over
+        if self._last_setpoint_s is None or now - self._last_setpoint_s >= self.keepalive_s - 1e-9 \
+                or now < self._last_setpoint_s:
+            last = self._last_caller_setpoint
+            if last is not None and self.in_guided and 0.0 <= now - last[0] <= self.setpoint_repeat_s:
+                v_ned, yaw_rate = last[1], last[2]
+            else:
+                v_ned, yaw_rate = np.zeros(3), 0.0
+            if self._emit(self.encoder.velocity_local_ned(self._boot_ms(now), v_ned, yaw_rate), now):
+                self._note_setpoint(now)
+                self.stats["tx_keepalive"] += 1
+        if self._offboard_pending and self._stream_warm(now):
+            self._offboard_pending = False
+            logger.info("PX4: setpoint stream running for %.2f s: requesting OFFBOARD",
+                        now - (self._stream_since_s or now))
+            self.acks.pop(mavlink2.MAV_CMD_DO_SET_MODE, None)
+            self._emit(self.encoder.set_mode_px4("OFFBOARD"), now)
+
+    def _note_setpoint(self, now: float) -> None:
+        self._last_setpoint_s = now
+        self._stream_count += 1
 
     def _receive(self):
         """Yield the decoded messages pending on the connection (bounded per call)."""
@@ -612,21 +749,59 @@ class MavlinkLink:
         if msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
             return   # not a flight controller
         self.last_heartbeat_s = now_s
-        self.base_mode = int(msg.base_mode)
         self.custom_mode = int(msg.custom_mode)
         self.mav_type = int(msg.type)
+        was_armed = self.armed
+        self.base_mode = int(msg.base_mode)
+        self._check_dialect(int(msg.autopilot))
+        if was_armed and not self.armed and self._stream_on:
+            self._stop_stream("the autopilot disarmed")
+        px4 = msg.autopilot == mavlink2.MAV_AUTOPILOT_PX4
         if not self.base_mode & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            name = "UNKNOWN"
+            native = "UNKNOWN"
+        elif px4:
+            native = px4_mode_name(self.custom_mode)
         else:
             mapping = None
             if msg.autopilot == mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA:
                 mapping = mavutil.mode_mapping_bynumber(self.mav_type)
             if mapping is None:
                 mapping = {v: k for k, v in COPTER_MODES.items()}
-            name = mapping.get(self.custom_mode, f"MODE{self.custom_mode}")
-        if name != self._mode:
-            logger.info("autopilot mode %s -> %s", self._mode, name)
+            native = mapping.get(self.custom_mode, f"MODE{self.custom_mode}")
+        name = _PX4_ROLE_OF.get(native, native) if px4 else native
+        if native != self._native_mode:
+            logger.info("autopilot mode %s -> %s", self._native_mode, native)
+            if px4 and self._native_mode is not None:
+                self._on_px4_mode_change(native)
+        self._native_mode = native
         self._mode = name
+
+    def _check_dialect(self, autopilot: int) -> None:
+        reported = _DIALECT_OF.get(autopilot)
+        if self.reported_autopilot != autopilot:
+            self.reported_autopilot = autopilot
+            if self.autopilot == "auto":
+                if reported is None:
+                    self._dialect_problem = f"autopilot type {autopilot} is neither ArduPilot nor PX4"
+                else:
+                    self._dialect_problem = None
+                    if reported != self.dialect:
+                        logger.info("autopilot dialect from HEARTBEAT: %s", reported)
+                    self.dialect = reported
+            elif reported != self.autopilot:
+                self._dialect_problem = (f"the autopilot reports {reported or f'type {autopilot}'} but the link "
+                                         f"was configured for {self.autopilot} (execution.autopilot)")
+                logger.error("MAVLink: %s: refusing every command", self._dialect_problem)
+            else:
+                self._dialect_problem = None
+
+    def _on_px4_mode_change(self, native: str) -> None:
+        """The pilot or a failsafe took PX4 out of OFFBOARD to a mode the link did not ask for: hand back."""
+        if native == "OFFBOARD":
+            self._offboard_pending = False
+            return
+        if native != self._requested_native and (self._stream_on or self._offboard_pending):
+            self._stop_stream(f"autopilot switched to {native} (not requested): control handed back")
 
     def _local_time(self, time_boot_ms: int, now_s: float) -> float:
         """Autopilot boot time -> caller's clock: ``boot + min(rx - boot)`` over a sliding window.
@@ -773,7 +948,7 @@ class MavlinkLink:
         self.sent.append(entry)
         return True
 
-    def _setpoint_blocked(self, now: float) -> str | None:
+    def _setpoint_blocked(self, now: float, need_mode: bool = True) -> str | None:
         """Why a setpoint may not be sent now (None = it may)."""
         if self._closed:
             return "link closed"
@@ -783,22 +958,68 @@ class MavlinkLink:
             if self.last_heartbeat_s is None:
                 return "link not ok: no autopilot heartbeat yet"
             return f"link not ok: last autopilot heartbeat {now - self.last_heartbeat_s:.2f} s ago"
-        if not self.in_guided:
-            return f"autopilot in {self._mode}, not GUIDED"
+        if self._dialect_problem is not None:
+            return self._dialect_problem
+        if need_mode and not self.in_guided:
+            return f"autopilot in {self._native_mode}, not {'OFFBOARD' if self.dialect == 'px4' else 'GUIDED'}"
         return None
 
+    def px4_mode_for(self, name: str) -> str:
+        """The PX4 mode that serves ``name``: a role ("GUIDED" -> OFFBOARD, "LAND" -> AUTO.LAND, or
+        AUTO.PRECLAND with ``precision_landing``), an ArduCopter holding mode (LOITER/BRAKE -> AUTO.LOITER)
+        or a PX4 mode name itself. Raises ValueError for anything else."""
+        key = str(name).upper()
+        if key == "GUIDED":
+            return "OFFBOARD"
+        if key == "LAND":
+            return "AUTO.PRECLAND" if self.precision_landing else "AUTO.LAND"
+        key = _PX4_ALIASES.get(key, key)
+        if key not in PX4_MODES:
+            raise ValueError(f"unknown PX4 mode {name!r} (GUIDED, LAND or one of {', '.join(PX4_MODES)})")
+        return key
+
     def request_mode(self, name: str, now_s: float | None = None) -> bool:
-        """Ask for flight mode ``name`` (GUIDED, LAND, BRAKE, LOITER, STABILIZE): COMMAND_LONG
-        MAV_CMD_DO_SET_MODE and SET_MODE (for older firmware). Watch ``mode`` (next HEARTBEAT) and
-        ``ack(MAV_CMD_DO_SET_MODE)`` / ``ack(11)`` for the outcome. True when both were written."""
+        """Ask for flight mode ``name``: a role ("GUIDED", "LAND") or the dialect's own mode name.
+
+        ArduPilot (GUIDED, LAND, BRAKE, LOITER, STABILIZE): COMMAND_LONG MAV_CMD_DO_SET_MODE and
+        SET_MODE (for older firmware); True when both were written. PX4 (see :meth:`px4_mode_for`):
+        COMMAND_LONG MAV_CMD_DO_SET_MODE with the main/sub mode; OFFBOARD starts the setpoint stream
+        and is queued until it has run ``offboard_warmup_s`` (True: written or queued). Refused
+        (False) while the dialect is unknown or contradicted by the HEARTBEAT. Watch ``mode`` (next
+        HEARTBEAT) and ``ack(MAV_CMD_DO_SET_MODE)`` / ``ack(11)`` for the outcome."""
+        now = self._clock(now_s)
+        if self.dialect is None:
+            return self._refuse(now, "COMMAND_LONG", "autopilot dialect unknown: no autopilot HEARTBEAT yet")
+        if self._dialect_problem is not None:
+            return self._refuse(now, "COMMAND_LONG", self._dialect_problem)
+        if self.dialect == "px4":
+            return self._request_px4_mode(self.px4_mode_for(name), now)
         key = str(name).upper()
         if key not in COPTER_MODES:
             raise ValueError(f"unknown ArduCopter mode {name!r} (one of {', '.join(COPTER_MODES)})")
-        now = self._clock(now_s)
         self.acks.pop(mavlink2.MAV_CMD_DO_SET_MODE, None)
         self.acks.pop(mavlink2.MAVLINK_MSG_ID_SET_MODE, None)
         ok = self._emit(self.encoder.set_mode(key), now)
         return self._emit(self.encoder.set_mode_legacy(key), now) and ok
+
+    def _request_px4_mode(self, native: str, now: float) -> bool:
+        self._requested_native = native
+        if native == "OFFBOARD":
+            if self._closed:
+                return self._refuse(now, "COMMAND_LONG", "link closed")
+            self._start_stream(now)
+            if self._native_mode != "OFFBOARD" and not self._stream_warm(now):
+                if not self._offboard_pending:
+                    logger.info("PX4: OFFBOARD queued until the setpoint stream has run %.1f s",
+                                self.offboard_warmup_s)
+                self._offboard_pending = True
+                if self._conn is None:        # offline dry run: nothing streams, nothing to wait for
+                    self._offboard_pending = False
+                    return self._emit(self.encoder.set_mode_px4(native), now)
+                return True
+            self._offboard_pending = False
+        self.acks.pop(mavlink2.MAV_CMD_DO_SET_MODE, None)
+        return self._emit(self.encoder.set_mode_px4(native), now)
 
     def arm(self, now_s: float | None = None) -> bool:
         """MAV_CMD_COMPONENT_ARM_DISARM (arm). ArduPilot refuses unless landed and in an armable mode."""
@@ -844,6 +1065,20 @@ class MavlinkLink:
         blocked = self._setpoint_blocked(now)
         if blocked is not None:
             return self._refuse(now, name, blocked)
+        if self.dialect == "px4":
+            if self.attitude is None:
+                if v_xy > 0.0:
+                    return self._refuse(now, name, "no ATTITUDE yet: cannot rotate the body velocity to NED")
+                psi = 0.0
+            else:
+                psi = self.attitude.yaw_rad
+            c, s = math.cos(psi), math.sin(psi)
+            v_ned = np.array([v[0] * c - v[1] * s, v[0] * s + v[1] * c, v[2]])
+            if not self._emit(self.encoder.velocity_local_ned(self._boot_ms(now), v_ned, r), now):
+                return False
+            self._note_setpoint(now)
+            self._last_caller_setpoint = (now, v_ned, r)
+            return True
         return self._emit(self.encoder.velocity_body(self._boot_ms(now), v, r), now)
 
     def hold(self, now_s: float | None = None) -> bool:
@@ -867,7 +1102,34 @@ class MavlinkLink:
                                 f"non-finite value angle_x={ax} angle_y={ay} distance={d} t={now}")
         if abs(ax) >= math.pi / 2 or abs(ay) >= math.pi / 2 or d < 0:
             return self._refuse(now, name, f"out of range: angle_x={ax} angle_y={ay} distance={d}")
+        if self.dialect is None or self._dialect_problem is not None:
+            return self._refuse(now, name, self._dialect_problem or "autopilot dialect unknown: no HEARTBEAT yet")
+        if self.dialect == "px4":
+            target = self._landing_target_ned(ax, ay, d, now)
+            if isinstance(target, str):
+                return self._refuse(now, name, target)
+            return self._emit(self.encoder.landing_target_position(int(max(now, 0.0) * 1e6), target, ax, ay, d),
+                              now)
         return self._emit(self.encoder.landing_target(int(max(now, 0.0) * 1e6), ax, ay, d), now)
+
+    def _landing_target_ned(self, ax: float, ay: float, d: float, t_s: float):
+        """(3,) target position in local NED from line-of-sight angles at image time ``t_s``, or a reason."""
+        att = self.attitude_at(t_s)
+        if att is None:
+            return f"no ATTITUDE at the image time {t_s:.3f} s"
+        if self.local_position is None:
+            return "no LOCAL_POSITION_NED yet"
+        los = np.array([-math.tan(ay), math.tan(ax), 1.0])
+        los_ned = rotation_ned_body(att.roll_rad, att.pitch_rad, att.yaw_rad) @ (los / np.linalg.norm(los))
+        if d <= 0.0:        # distance 0: along the ray down to the rangefinder's height
+            rng = self.distance_m
+            if rng is None or los_ned[2] < 0.1:
+                return "distance 0 and no usable rangefinder reading"
+            d = rng * math.cos(att.roll_rad) * math.cos(att.pitch_rad) / los_ned[2]
+        target = self.local_position.position_ned + los_ned * d
+        if not np.all(np.isfinite(target)):
+            return "non-finite target position"
+        return target
 
     # ------------------------------------------------------------------
 

@@ -1,4 +1,4 @@
-"""MAVLink 2 messages the companion computer sends to ArduPilot (encode only, no I/O).
+"""MAVLink 2 messages the companion computer sends to ArduPilot or PX4 (encode only, no I/O).
 
 World frame W is NWU (x north, y west, z up); MAVLink's local frame is NED:
 (x, -y, -z). Velocity setpoints use the real SET_POSITION_TARGET_LOCAL_NED
@@ -15,6 +15,29 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
 #: ArduCopter custom_mode numbers
 COPTER_MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "LAND": 9, "BRAKE": 17}
+
+#: PX4 flight modes as (main_mode, sub_mode) (src/modules/commander/px4_custom_mode.h)
+PX4_MODES = {
+    "MANUAL": (1, 0), "ALTCTL": (2, 0), "POSCTL": (3, 0), "AUTO.READY": (4, 1), "AUTO.TAKEOFF": (4, 2),
+    "AUTO.LOITER": (4, 3), "AUTO.MISSION": (4, 4), "AUTO.RTL": (4, 5), "AUTO.LAND": (4, 6),
+    "AUTO.PRECLAND": (4, 9), "ACRO": (5, 0), "OFFBOARD": (6, 0), "STABILIZED": (7, 0),
+}
+_PX4_NAMES = {v: k for k, v in PX4_MODES.items()}
+
+
+def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
+    """HEARTBEAT custom_mode of a PX4 mode: union px4_custom_mode {uint16 reserved; uint8 main; uint8 sub}."""
+    return ((int(sub_mode) & 0xFF) << 24) | ((int(main_mode) & 0xFF) << 16)
+
+
+def px4_mode_name(custom_mode: int) -> str:
+    """PX4 mode name of a HEARTBEAT custom_mode ("OFFBOARD", "AUTO.LAND", ...; "PX4:main.sub" if unknown).
+
+    A main mode other than AUTO ignores the sub mode (POSCTL's sub modes are variants of POSCTL).
+    """
+    main, sub = (int(custom_mode) >> 16) & 0xFF, (int(custom_mode) >> 24) & 0xFF
+    name = _PX4_NAMES.get((main, sub if main == 4 else 0))
+    return name if name is not None else f"PX4:{main}.{sub}"
 
 _IGNORE_POS = 0b0000_0000_0111
 _IGNORE_ACC = 0b0001_1100_0000
@@ -45,6 +68,14 @@ class CompanionEncoder:
                                             mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, COPTER_MODES[mode],
                                             0, 0, 0, 0, 0)
 
+    def set_mode_px4(self, mode: str):
+        """MAV_CMD_DO_SET_MODE for PX4: param1 base mode (custom mode enabled), param2 main mode, param3 sub
+        mode, as Commander.cpp reads them (not the packed HEARTBEAT custom_mode)."""
+        main, sub = PX4_MODES[mode]
+        return self.mav.command_long_encode(*self.target, mavlink2.MAV_CMD_DO_SET_MODE, 0,
+                                            mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, float(main), float(sub),
+                                            0, 0, 0, 0)
+
     def arm(self, arm: bool = True):
         return self.mav.command_long_encode(*self.target, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0,
                                             1.0 if arm else 0.0, 0, 0, 0, 0, 0, 0)
@@ -52,6 +83,17 @@ class CompanionEncoder:
     def velocity_world(self, time_boot_ms: int, v_world_mps: np.ndarray, yaw_rate_rps: float = 0.0):
         """Velocity setpoint in the local (world) frame, NWU in, NED on the wire."""
         vx, vy, vz = nwu_to_ned(v_world_mps)
+        return self.mav.set_position_target_local_ned_encode(
+            int(time_boot_ms) & 0xFFFFFFFF, *self.target, mavlink2.MAV_FRAME_LOCAL_NED,
+            VELOCITY_YAWRATE_MASK, 0, 0, 0, vx, vy, vz, 0, 0, 0, 0, float(yaw_rate_rps))
+
+    def velocity_local_ned(self, time_boot_ms: int, v_ned_mps, yaw_rate_rps: float = 0.0):
+        """Velocity setpoint in MAV_FRAME_LOCAL_NED (north, east, down, m/s) and yaw rate (rad/s, clockwise).
+
+        The frame every PX4 version takes without rotating by an attitude of its own (older PX4 rotates
+        MAV_FRAME_BODY_NED by the full attitude, newer by the heading; BODY_OFFSET_NED is refused there).
+        """
+        vx, vy, vz = (float(c) for c in v_ned_mps)
         return self.mav.set_position_target_local_ned_encode(
             int(time_boot_ms) & 0xFFFFFFFF, *self.target, mavlink2.MAV_FRAME_LOCAL_NED,
             VELOCITY_YAWRATE_MASK, 0, 0, 0, vx, vy, vz, 0, 0, 0, 0, float(yaw_rate_rps))
@@ -74,6 +116,17 @@ class CompanionEncoder:
         """COMMAND_LONG MAV_CMD_SET_MESSAGE_INTERVAL: ``interval_us`` > 0, -1 = stop, 0 = default rate."""
         return self.mav.command_long_encode(*self.target, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                             float(message_id), float(interval_us), 0, 0, 0, 0, 0)
+
+    def landing_target_position(self, time_usec: int, target_ned_m, angle_x_rad: float = 0.0,
+                                angle_y_rad: float = 0.0, distance_m: float = 0.0):
+        """LANDING_TARGET with position_valid = 1 in MAV_FRAME_LOCAL_NED: the target's position (3,) m in
+        the autopilot's local NED frame, the only form PX4's mavlink receiver turns into a
+        landing_target_pose (angles are informational here)."""
+        x, y, z = (float(c) for c in target_ned_m)
+        return self.mav.landing_target_encode(int(time_usec) & 0xFFFFFFFFFFFFFFFF, 0, mavlink2.MAV_FRAME_LOCAL_NED,
+                                              float(angle_x_rad), float(angle_y_rad), float(distance_m),
+                                              0.0, 0.0, x, y, z, [1.0, 0.0, 0.0, 0.0],
+                                              mavlink2.LANDING_TARGET_TYPE_VISION_OTHER, 1)
 
     def landing_target(self, time_usec: int, angle_x_rad: float, angle_y_rad: float, distance_m: float,
                        frame: int = mavlink2.MAV_FRAME_BODY_FRD):
