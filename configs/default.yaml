@@ -25,6 +25,7 @@ ibvs:
   v_z_max_mps: 0.3
 execution:
   mode: ibvs
+  autopilot: ardupilot
 grid:
   resolution_m: 0.1
   size_m: 20.0

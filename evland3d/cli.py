@@ -280,7 +280,7 @@ def _cmd_inspect(args) -> int:
 
 def _cmd_onboard(args) -> int:
     from evland3d.config import load_config
-    from evland3d.execution.mavlink_link import MavlinkLink
+    from evland3d.execution.mavlink_link import MavlinkLink, link_options
     from evland3d.io.registry import open_source
     from evland3d.onboard import run_onboard
 
@@ -289,7 +289,7 @@ def _cmd_onboard(args) -> int:
         raise EvlandError("--mavlink URL is required (or --dry-run to run without a flight controller)")
     reader = open_source(args.source, rate_hz=cfg.rate_hz, load_color=True, rs_cfg=cfg.realsense)
     link = MavlinkLink(args.mavlink, dry_run=args.dry_run, signing_key_file=args.signing_key,
-                       v_xy_max_mps=cfg.ibvs.v_xy_max_mps, v_z_max_mps=cfg.ibvs.v_z_max_mps)
+                       **link_options(cfg))
     try:
         summary = run_onboard(cfg, reader, link, args.log, args.max_frames)
     finally:

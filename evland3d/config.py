@@ -69,6 +69,7 @@ class IbvsConfig:
 class ExecutionConfig:
     mode: str = "ibvs"   # ibvs: velocity setpoints in GUIDED, LAND at the last 0.6 m;
     #                      landing_target: align in GUIDED, then LAND with LANDING_TARGET (ArduPilot PLND_TYPE=1)
+    autopilot: str = "ardupilot"   # the flight controller's dialect: ardupilot | px4 | auto (from its HEARTBEAT)
 
 
 @dataclass
@@ -190,6 +191,7 @@ class Config:
 
 
 EXECUTION_MODES = ("ibvs", "landing_target")
+AUTOPILOTS = ("ardupilot", "px4", "auto")
 
 
 def _check_value(key: str, value, typ):
@@ -254,6 +256,7 @@ def _validate(cfg: Config) -> None:
     need(cfg.ibvs.v_xy_max_mps > 0, "ibvs.v_xy_max_mps", "must be > 0")
     need(cfg.ibvs.v_z_max_mps > 0, "ibvs.v_z_max_mps", "must be > 0")
     need(cfg.execution.mode in EXECUTION_MODES, "execution.mode", f"must be one of {', '.join(EXECUTION_MODES)}")
+    need(cfg.execution.autopilot in AUTOPILOTS, "execution.autopilot", f"must be one of {', '.join(AUTOPILOTS)}")
     need(cfg.rate_hz >= 0, "rate_hz", "must be >= 0")
     g = cfg.grid
     need(0.01 <= g.resolution_m <= 1.0, "grid.resolution_m", "must be in [0.01, 1] m")

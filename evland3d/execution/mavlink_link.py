@@ -133,7 +133,7 @@ _WARN_EVERY_S = 1.0           # rate limit of repeated warnings (link clock)
 _MAX_MESSAGES_PER_POLL = 2000
 _TOL = 1e-9                   # a value saturated exactly at a limit passes despite rounding
 
-AUTOPILOTS = ("ardupilot", "px4", "auto")
+from evland3d.config import AUTOPILOTS  # noqa: E402  (ardupilot | px4 | auto)
 _DIALECT_OF = {mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot", mavlink2.MAV_AUTOPILOT_PX4: "px4"}
 #: PX4 modes serving the Link roles (evland3d.execution.link)
 _PX4_ROLE_OF = {"OFFBOARD": "GUIDED", "AUTO.LAND": "LAND", "AUTO.PRECLAND": "LAND"}
@@ -385,6 +385,14 @@ def _open_connection(url: str, system_id: int, component_id: int, allow_any_bind
         conn.close()
         raise LinkError(f"MAVLink connection {url!r} is not MAVLink 2 (wire {wire}, encoder {mav_wire})")
     return conn
+
+
+def link_options(cfg) -> dict:
+    """MavlinkLink keyword arguments from a :class:`~evland3d.config.Config`: the dialect
+    (``execution.autopilot``), precision landing (``execution.mode == "landing_target"``, PX4: LAND
+    role = AUTO.PRECLAND) and the setpoint limits (``ibvs.v_xy_max_mps`` / ``v_z_max_mps``)."""
+    return dict(autopilot=cfg.execution.autopilot, precision_landing=cfg.execution.mode == "landing_target",
+                v_xy_max_mps=cfg.ibvs.v_xy_max_mps, v_z_max_mps=cfg.ibvs.v_z_max_mps)
 
 
 class MavlinkLink:
