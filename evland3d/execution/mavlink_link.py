@@ -632,7 +632,7 @@ class MavlinkLink:
     def _start_stream(self, now: float) -> None:
         if not self._stream_on:
             self._stream_on = True
-            self._stream_since_s = now
+            self._stream_since_s = None          # set by the first setpoint written
             self._stream_count = 0
             logger.info("PX4: setpoint stream started (zero velocity until the companion commands)")
 
@@ -675,7 +675,10 @@ class MavlinkLink:
 
     def _note_setpoint(self, now: float) -> None:
         self._last_setpoint_s = now
-        self._stream_count += 1
+        if self._stream_on:
+            if self._stream_since_s is None:
+                self._stream_since_s = now
+            self._stream_count += 1
 
     def _receive(self):
         """Yield the decoded messages pending on the connection (bounded per call)."""
