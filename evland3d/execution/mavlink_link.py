@@ -422,7 +422,7 @@ class MavlinkLink:
                  v_z_max_mps: float = 0.30, yaw_rate_max_rps: float = 0.5, allow_any_bind: bool = False,
                  attitude_buffer_s: float = 2.0, sent_maxlen: int = 10000, autopilot: str = "ardupilot",
                  precision_landing: bool = False, keepalive_s: float = 0.15, setpoint_repeat_s: float = 0.5,
-                 offboard_warmup_s: float = 1.0):
+                 offboard_warmup_s: float = 1.2):
         for name, value in (("heartbeat_hz", heartbeat_hz), ("link_timeout_s", link_timeout_s),
                             ("v_xy_max_mps", v_xy_max_mps), ("v_z_max_mps", v_z_max_mps),
                             ("yaw_rate_max_rps", yaw_rate_max_rps), ("attitude_buffer_s", attitude_buffer_s)):

@@ -18,7 +18,7 @@ this simulator matches or differs, test).
   signal older than that triggers the offboard-loss failsafe ``offboard_loss_action``
   (COM_OBL_RC_ACT: "position" = POSCTL, the default, "hold" = AUTO.LOITER, "land" = AUTO.LAND). Setpoints
   are used only in OFFBOARD (mavlink_receiver.cpp); frames MAV_FRAME_LOCAL_NED and MAV_FRAME_BODY_NED
-  (velocity rotated by the full attitude, position ignored), others are dropped with a STATUSTEXT
+  (velocity rotated by the heading, position ignored: PX4 main's offboard docs), others are dropped with a STATUSTEXT
   ("coordinate frame N unsupported"), as are force setpoints. No GUID_TIMEOUT: PX4 holds the last
   setpoint while the stream lives.
 - AUTO.LAND descends at ``land_speed_mps`` (MPC_LAND_SPEED) holding position; LANDING_TARGET is not
@@ -48,7 +48,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from evland3d.execution.mavlink_messages import PX4_MODES, px4_custom_mode, px4_mode_name
 from evland3d.sim import autopilot as core
-from evland3d.sim.vehicle import Vehicle, rotation_world_body, world_from_ned, world_yaw_from_mavlink
+from evland3d.sim.vehicle import Vehicle, mavlink_yaw_from_world, world_from_ned, world_yaw_from_mavlink
 
 logger = logging.getLogger(__name__)
 
@@ -192,11 +192,10 @@ class SimPX4(core.SimAutopilot):
         elif frame == R.MAV_FRAME_BODY_NED:
             pos = None       # position is not taken in BODY_NED
             vel = None
-            if not mask & _VEL_IGNORE:
-                s = self.vehicle.state
-                R_wb = rotation_world_body(s.roll_rad, s.pitch_rad, s.yaw_rad)
-                v_world = R_wb @ np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
-                vel = np.array([v_world[0], -v_world[1], -v_world[2]])     # world NWU -> NED
+            if not mask & _VEL_IGNORE:        # rotated by the heading (PX4 main; v1.12 used the attitude)
+                psi = mavlink_yaw_from_world(self.vehicle.yaw_rad)
+                c, s_ = math.cos(psi), math.sin(psi)
+                vel = np.array([msg.vx * c - msg.vy * s_, msg.vx * s_ + msg.vy * c, msg.vz], dtype=np.float64)
         else:
             self._text(R.MAV_SEVERITY_CRITICAL, f"SET_POSITION_TARGET_LOCAL_NED coordinate frame {frame} unsupported",
                        once_key=f"frame{frame}")
