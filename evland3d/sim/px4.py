@@ -127,7 +127,10 @@ class SimPX4(core.SimAutopilot):
     def _set_px4_mode(self, main: int, sub: int) -> int:
         R = mavlink2
         name = px4_mode_name(px4_custom_mode(main, sub))
-        if name not in PX4_MODES or main == 0:
+        if main == 4 and name not in PX4_MODES:
+            self._text(R.MAV_SEVERITY_CRITICAL, "Unsupported auto mode")
+            return R.MAV_RESULT_TEMPORARILY_REJECTED
+        if name not in PX4_MODES:
             return R.MAV_RESULT_ACCEPTED           # Commander.cpp: no desired state -> ACCEPTED, unchanged
         if name not in _BEHAVIOUR:
             self._text(R.MAV_SEVERITY_WARNING, f"Mode {name} not simulated")
