@@ -295,3 +295,18 @@ def test_factory_and_px4_sim_arming():
     assert hb.autopilot == M.MAV_AUTOPILOT_PX4 and hb.custom_mode == px4_custom_mode(4, 3)
     with pytest.raises(ValueError):
         make_sim_autopilot("betaflight", v)
+
+
+def test_dry_run_against_px4_shows_the_stream_and_the_offboard_request_but_sends_nothing(rig):
+    r = rig(dry_run=True)
+    r.run(0.5)
+    assert r.link.request_mode("GUIDED", r.t)
+    r.run(2.0)
+    names = [(c.name, c.fields.get("command_name")) for c in r.link.sent]
+    assert ("SET_POSITION_TARGET_LOCAL_NED", None) in names
+    assert ("COMMAND_LONG", "MAV_CMD_DO_SET_MODE") in names
+    first_sp = next(c.time_s for c in r.link.sent if c.name == "SET_POSITION_TARGET_LOCAL_NED")
+    t_mode = next(c.time_s for c in r.link.sent if c.name == "COMMAND_LONG")
+    assert t_mode - first_sp >= r.link.offboard_warmup_s - 1e-9
+    assert r.times("SET_POSITION_TARGET_LOCAL_NED") == [] and r.set_mode_cmds() == []   # nothing written
+    assert r.ap.px4_mode == "AUTO.LOITER"
