@@ -25,7 +25,7 @@ from evland3d.execution.mavlink_link import MavlinkLink
 from evland3d.io.base import Reader
 from evland3d.io.registry import open_source
 from evland3d.onboard import run_onboard
-from evland3d.sim.autopilot import SimAutopilot, UdpAutopilotServer
+from evland3d.sim.autopilot import UdpAutopilotServer, make_sim_autopilot
 from evland3d.sim.vehicle import Vehicle
 
 LIMITS = (0.25, 0.30)
@@ -101,12 +101,15 @@ def _records(path):
     return [json.loads(line) for line in path.read_text().splitlines()]
 
 
-def fly(tmp_path, flight, fault=None, hooks=None, pace_hz=None, max_frames=None, before=None):
-    """Replay ``flight`` through run_onboard against the simulated autopilot; returns (records, server, link)."""
-    vehicle = Vehicle(SimVehicleConfig(), [0.0, 0.0, 4.0])           # airborne, armed, GUIDED
-    server = RecordingServer(SimAutopilot(vehicle))
+def fly(tmp_path, flight, fault=None, hooks=None, pace_hz=None, max_frames=None, before=None, kind="ardupilot"):
+    """Replay ``flight`` through run_onboard against the simulated autopilot ``kind`` (ardupilot: airborne,
+    armed, GUIDED; px4: airborne, armed, OFFBOARD); returns (records, server, link)."""
+    vehicle = Vehicle(SimVehicleConfig(), [0.0, 0.0, 4.0])
+    ap_kw = {"initial_mode": "OFFBOARD"} if kind == "px4" else {}
+    server = RecordingServer(make_sim_autopilot(kind, vehicle, **ap_kw))
     server.start(step_hz=50)
-    link = MavlinkLink(f"udpout:127.0.0.1:{server.port}", v_xy_max_mps=LIMITS[0], v_z_max_mps=LIMITS[1])
+    link = MavlinkLink(f"udpout:127.0.0.1:{server.port}", v_xy_max_mps=LIMITS[0], v_z_max_mps=LIMITS[1],
+                       autopilot=kind)
     try:
         deadline = time.monotonic() + 5
         while not (link.link_ok(time.monotonic()) and link.in_guided) and time.monotonic() < deadline:
@@ -423,4 +426,78 @@ def test_obstacle_rolling_onto_the_committed_site_aborts_and_climbs(tmp_path, fl
     later = [r for r in recs if r.get("event") == "site_committed" and r["t"] > t_abort]
     for r in later:                                            # a new site, if any, is clear of the box
         assert np.linalg.norm(np.array(r["best"]["center_world"][:2]) - box["center"]) > side / 2
+    check_every_command_safe(recs, server)
+
+
+# --------------------------------------------------------------------------- #
+# the same faults against the simulated PX4 (docs/execution.md, "PX4")
+# --------------------------------------------------------------------------- #
+
+def _gaps_while_offboard(server, t_from, t_to):
+    """Largest gap between setpoints the PX4 received in OFFBOARD (behaviour GUIDED = 4) within [t_from, t_to]."""
+    ts = [sp[0] for sp in server.setpoints if t_from <= sp[0] <= t_to and sp[1] == 4]
+    return max(np.diff(ts)) if len(ts) > 1 else math.inf
+
+
+def test_px4_baseline_flight_commands_in_offboard_with_an_unbroken_stream(tmp_path, flight):
+    recs, server, link = fly(tmp_path, flight, kind="px4", pace_hz=20.0)
+    s = summary(recs)
+    assert s["frames"] == N_FRAMES and s["sent"] > 50
+    assert all(r["mode"] == "GUIDED" for r in steps(recs))          # OFFBOARD, reported by its role
+    assert server.autopilot.px4_mode == "OFFBOARD"                  # never fell into the offboard-loss failsafe
+    ts = [sp[0] for sp in server.setpoints]
+    assert _gaps_while_offboard(server, ts[0], ts[-1]) < 0.5         # COM_OF_LOSS_T is 1 s
+    check_every_command_safe(recs, server)
+
+
+def test_px4_link_lost_stops_the_stream_and_px4_fails_safe(tmp_path, flight):
+    """PX4's replies stop at frame 20: after link_timeout_s the companion sends nothing, not even the
+    keep-alive stream, so PX4's own offboard-loss failsafe (COM_OBL_RC_ACT: Position mode) takes the
+    vehicle; when the heartbeats return the companion sees POSCTL and does not command."""
+    marks = {}
+
+    def hooks(rig):
+        def cut():
+            marks["cut"] = time.monotonic()
+            rig["server"].silent.set()
+
+        def restore():
+            marks["restore"] = time.monotonic()
+            rig["server"].silent.clear()
+        return {20: [cut], 70: [restore]}
+
+    recs, server, link = fly(tmp_path, flight, hooks=hooks, pace_hz=10.0, kind="px4")
+    t_quiet = marks["cut"] + link.link_timeout_s + 0.5
+    assert not [sp for sp in server.setpoints if t_quiet < sp[0]]
+    assert server.autopilot.px4_mode == "POSCTL"
+    st = steps(recs)
+    assert all(not r.get("sent") for r in st if r["frame_index"] >= 75)
+    assert any(r["mode"] == "POSCTL" for r in st if r["frame_index"] >= 75)
+    check_every_command_safe(recs, server)
+
+
+def test_px4_pilot_switch_out_of_offboard_stops_commanding_and_hands_back(tmp_path, flight):
+    marks = {}
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+    def hooks(rig):
+        def switch():
+            marks["switch"] = time.monotonic()
+            gcs.sendto(_pack(_encoder((255, 190)), M.MAVLink_command_long_message(
+                1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 3, 0, 0, 0, 0, 0)),
+                ("127.0.0.1", rig["server"].port))
+        return {30: [switch]}
+
+    try:
+        recs, server, link = fly(tmp_path, flight, hooks=hooks, pace_hz=20.0, kind="px4")
+    finally:
+        gcs.close()
+    st = steps(recs)
+    seen = next(i for i, r in enumerate(st) if r["mode"] == "POSCTL")
+    assert all(not r.get("sent") for r in st[seen:])
+    assert any(t[2] == "ABORT" and "left GUIDED" in t[3] for t in summary(recs)["transitions"])
+    assert not any("request_mode" in r for r in recs)
+    assert not link.setpoint_stream_active
+    assert all(sp[0] - marks["switch"] < 2.5 for sp in server.setpoints if sp[1] != 4)
+    assert server.autopilot.px4_mode == "POSCTL"
     check_every_command_safe(recs, server)

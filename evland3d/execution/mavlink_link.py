@@ -55,7 +55,8 @@ PX4 (docs/execution.md has the table of PX4 behaviour and its sources):
   went out for ``keepalive_s`` it re-sends the caller's last one (if younger than
   ``setpoint_repeat_s`` and the vehicle is in OFFBOARD) or a zero velocity (hold).
   The OFFBOARD request itself goes out only once that stream has run for
-  ``offboard_warmup_s``; until then ``request_mode`` queues it. The stream pauses
+  ``offboard_warmup_s``; until then ``request_mode`` queues it. The stream also
+  starts whenever the HEARTBEAT reports OFFBOARD. It pauses
   while the link is down (then PX4's own offboard-loss failsafe, COM_OBL_RC_ACT,
   has the vehicle). The caller must ``poll`` at least every ``keepalive_s``.
 - Velocity setpoints go out in MAV_FRAME_LOCAL_NED, rotated from the body
@@ -786,6 +787,8 @@ class MavlinkLink:
                 self._on_px4_mode_change(native)
         self._native_mode = native
         self._mode = name
+        if px4 and native == "OFFBOARD" and not self._stream_on:
+            self._start_stream(now_s)       # in OFFBOARD the companion has control: keep PX4's stream alive
 
     def _check_dialect(self, autopilot: int) -> None:
         reported = _DIALECT_OF.get(autopilot)
