@@ -100,6 +100,7 @@ import numpy as np  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
+from evland3d.config import AUTOPILOTS  # noqa: E402  (ardupilot | px4 | auto)
 from evland3d.errors import EvlandError  # noqa: E402
 from evland3d.execution.mavlink_messages import (  # noqa: E402
     COPTER_MODES,
@@ -134,7 +135,6 @@ _WARN_EVERY_S = 1.0           # rate limit of repeated warnings (link clock)
 _MAX_MESSAGES_PER_POLL = 2000
 _TOL = 1e-9                   # a value saturated exactly at a limit passes despite rounding
 
-from evland3d.config import AUTOPILOTS  # noqa: E402  (ardupilot | px4 | auto)
 _DIALECT_OF = {mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot", mavlink2.MAV_AUTOPILOT_PX4: "px4"}
 #: PX4 modes serving the Link roles (evland3d.execution.link)
 _PX4_ROLE_OF = {"OFFBOARD": "GUIDED", "AUTO.LAND": "LAND", "AUTO.PRECLAND": "LAND"}

@@ -46,9 +46,18 @@ import math
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from evland3d.execution.mavlink_messages import PX4_MODES, px4_custom_mode, px4_mode_name
+from evland3d.execution.mavlink_messages import (
+    PX4_MODES,
+    px4_custom_mode,
+    px4_mode_name,
+)
 from evland3d.sim import autopilot as core
-from evland3d.sim.vehicle import Vehicle, mavlink_yaw_from_world, world_from_ned, world_yaw_from_mavlink
+from evland3d.sim.vehicle import (
+    Vehicle,
+    mavlink_yaw_from_world,
+    world_from_ned,
+    world_yaw_from_mavlink,
+)
 
 logger = logging.getLogger(__name__)
 
