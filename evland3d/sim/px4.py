@@ -36,7 +36,8 @@ PLD_SRCH_ALT to search; LANDING_TARGET angles (position_valid = 0, PX4's IRLock 
 landing_target_estimator) are ignored with a STATUSTEXT; time_usec of LANDING_TARGET is not
 time-synced (PX4 uses TIMESYNC); no MAV_CMD_NAV_TAKEOFF / AUTO.TAKEOFF, no CONDITION_YAW (PX4 has
 none either); land detection is the shared 1 s detector followed by an immediate disarm (PX4:
-COM_DISARM_LAND, 2 s).
+COM_DISARM_LAND, 2 s); HEARTBEAT base_mode flags other than CUSTOM_MODE_ENABLED and SAFETY_ARMED
+approximate PX4's; the STATUSTEXT wording of refusals is not PX4's (which sends some only to QGC).
 """
 from __future__ import annotations
 
