@@ -310,3 +310,17 @@ def test_dry_run_against_px4_shows_the_stream_and_the_offboard_request_but_sends
     assert t_mode - first_sp >= r.link.offboard_warmup_s - 1e-9
     assert r.times("SET_POSITION_TARGET_LOCAL_NED") == [] and r.set_mode_cmds() == []   # nothing written
     assert r.ap.px4_mode == "AUTO.LOITER"
+
+
+def test_pymavlink_decodes_the_px4_heartbeat_modes_as_we_pack_them():
+    """An independent decoder (pymavlink's interpret_px4_mode) reads the packed custom_mode the same way."""
+    from pymavlink import mavutil
+
+    from evland3d.execution.mavlink_messages import PX4_MODES
+    theirs = {"AUTO.TAKEOFF": "TAKEOFF", "AUTO.LOITER": "LOITER", "AUTO.MISSION": "MISSION", "AUTO.RTL": "RTL",
+              "AUTO.LAND": "LAND"}
+    for name, (main, sub) in PX4_MODES.items():
+        if name in ("AUTO.READY", "AUTO.PRECLAND"):
+            continue                                  # pymavlink has no name for these
+        decoded = mavutil.interpret_px4_mode(M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, px4_custom_mode(main, sub))
+        assert decoded == theirs.get(name, name)
