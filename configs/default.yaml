@@ -54,6 +54,11 @@ realsense:
   imu: true
   color: true
   timeout_s: 2.0
+io:                     # ROS bags with standard messages: topics to read, null = autodetect
+  depth_topic: null
+  info_topic: null
+  imu_topic: null
+  pose_topic: null
 sim:
   step_hz: 50.0
   duration_limit_s: 180.0

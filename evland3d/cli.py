@@ -146,7 +146,8 @@ def _cmd_process(args) -> int:
     from evland3d.process import run_process
 
     cfg = load_config(args.config, args.overrides)
-    reader = open_source(args.source, rate_hz=cfg.rate_hz, rs_cfg=cfg.realsense, load_color=args.report)
+    reader = open_source(args.source, rate_hz=cfg.rate_hz, rs_cfg=cfg.realsense, load_color=args.report,
+                         io_cfg=cfg.io)
     out = Path(args.out) if args.out else Path("runs") / (Path(args.source).resolve().name or "run")
     collector = None
     if args.report:
@@ -287,7 +288,7 @@ def _cmd_onboard(args) -> int:
     cfg = load_config(args.config, args.overrides)
     if args.mavlink is None and not args.dry_run:
         raise EvlandError("--mavlink URL is required (or --dry-run to run without a flight controller)")
-    reader = open_source(args.source, rate_hz=cfg.rate_hz, load_color=True, rs_cfg=cfg.realsense)
+    reader = open_source(args.source, rate_hz=cfg.rate_hz, load_color=True, rs_cfg=cfg.realsense, io_cfg=cfg.io)
     link = MavlinkLink(args.mavlink, dry_run=args.dry_run, signing_key_file=args.signing_key,
                        v_xy_max_mps=cfg.ibvs.v_xy_max_mps, v_z_max_mps=cfg.ibvs.v_z_max_mps)
     try:

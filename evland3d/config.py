@@ -11,7 +11,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import typing
+import types
 from dataclasses import dataclass, field
+from typing import Optional
 from pathlib import Path
 
 import yaml
@@ -124,6 +126,16 @@ class RealSenseConfig:
 
 
 @dataclass
+class IoConfig:
+    """ROS bags (standard messages): the topics to read; null = found from the message types."""
+
+    depth_topic: Optional[str] = None   # sensor_msgs/Image 16UC1 / 32FC1, or a compressedDepth CompressedImage
+    info_topic: Optional[str] = None    # sensor_msgs/CameraInfo of the depth image
+    imu_topic: Optional[str] = None     # sensor_msgs/Imu (gravity)
+    pose_topic: Optional[str] = None    # nav_msgs/Odometry, geometry_msgs/PoseStamped, or /tf
+
+
+@dataclass
 class SimCameraConfig:
     width: int = 848
     height: int = 480
@@ -186,6 +198,7 @@ class Config:
     cues: CuesConfig = field(default_factory=CuesConfig)
     gravity: GravityConfig = field(default_factory=GravityConfig)
     realsense: RealSenseConfig = field(default_factory=RealSenseConfig)
+    io: IoConfig = field(default_factory=IoConfig)
     sim: SimConfig = field(default_factory=SimConfig)
 
 
@@ -194,6 +207,10 @@ EXECUTION_MODES = ("ibvs", "landing_target")
 
 def _check_value(key: str, value, typ):
     """Return ``value`` converted to ``typ`` or raise ConfigError naming ``key``."""
+    if typing.get_origin(typ) in (typing.Union, types.UnionType) and type(None) in typing.get_args(typ):  # Optional[X]: null allowed
+        if value is None:
+            return None
+        typ = next(a for a in typing.get_args(typ) if a is not type(None))
     if typ is bool:
         if isinstance(value, bool):
             return value
@@ -267,6 +284,10 @@ def _validate(cfg: Config) -> None:
         need(getattr(c, name) >= 2 * g.resolution_m, f"cues.{name}", "must span at least 2 grid cells")
     need(c.obstacle_radius_m >= 0, "cues.obstacle_radius_m", "must be >= 0")
     need(c.min_points_per_cell >= 1, "cues.min_points_per_cell", "must be >= 1")
+    for name in ("depth_topic", "info_topic", "imu_topic", "pose_topic"):
+        topic = getattr(cfg.io, name)
+        need(topic is None or (topic.startswith("/") and len(topic) > 1 and not any(c.isspace() for c in topic)),
+             f"io.{name}", "must be null or a ROS topic name starting with '/'")
     rs = cfg.realsense
     need(rs.width > 0 and rs.height > 0 and rs.fps > 0, "realsense.width", "height and fps must be > 0")
     need(rs.decimation in (1, 2, 3, 4, 5, 6, 7, 8), "realsense.decimation", "must be 1..8")

@@ -107,7 +107,7 @@ def run_inspect(source: str, cfg: Config, frame_k: int | None, out_dir: str | Pa
 
     if source == "realsense":
         raise EvlandError("inspect needs a recording (a live camera has no frame K)")
-    reader = open_source(source, rate_hz=cfg.rate_hz, load_color=True, rs_cfg=cfg.realsense)
+    reader = open_source(source, rate_hz=cfg.rate_hz, load_color=True, rs_cfg=cfg.realsense, io_cfg=cfg.io)
     info = reader.describe()
     n = reader.n_frames
     if frame_k is not None and n is not None and frame_k >= n:

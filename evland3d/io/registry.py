@@ -3,14 +3,21 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from evland3d.config import RealSenseConfig
+from evland3d.config import IoConfig, RealSenseConfig
 from evland3d.errors import SourceError
 from evland3d.io.base import Reader
 
 
 def open_source(source: str, rate_hz: float = 10.0, load_color: bool = False,
-                rs_cfg: RealSenseConfig | None = None, via_librealsense: bool = False) -> Reader:
-    """A reader for ``source``: ``realsense`` (the live camera), a ``.bag``, a TUM folder, a PLY/PCD file or folder.
+                rs_cfg: RealSenseConfig | None = None, via_librealsense: bool = False,
+                io_cfg: IoConfig | None = None) -> Reader:
+    """A reader for ``source``: ``realsense`` (the live camera), a ``.bag``, a ROS 2 bag, a TUM folder,
+    a PLY/PCD file or folder.
+
+    A ROS 1 ``.bag`` with the librealsense layout (``/device_N/...`` topics) is read by
+    ``RealSenseBagReader``; any other ``.bag``, a folder with ``metadata.yaml`` and a
+    ``.db3`` / ``.mcap`` file by ``RosBagReader`` from standard messages, with the topics
+    of ``io_cfg`` (default ``IoConfig()``: all found from the message types).
 
     ``rs_cfg`` (default ``RealSenseConfig()``) sets the stream and post-processing of the
     live camera, and of a ``.bag`` when ``via_librealsense`` is set: then the bag is
@@ -30,9 +37,19 @@ def open_source(source: str, rate_hz: float = 10.0, load_color: bool = False,
             from evland3d.io.realsense_live import RealSenseLiveReader
 
             return RealSenseLiveReader(rs_cfg if rs_cfg is not None else RealSenseConfig(), bag_path=str(p))
-        from evland3d.io.realsense_bag import RealSenseBagReader
+        from evland3d.io.realsense_bag import RealSenseBagReader, is_librealsense
+        from evland3d.io.rosbag import Ros1Bag
 
-        return RealSenseBagReader(str(p), load_color=load_color)
+        bag = Ros1Bag(str(p))
+        if is_librealsense(bag):
+            return RealSenseBagReader(str(p), load_color=load_color, bag=bag)
+        return _ros_bag_reader(str(p), load_color, io_cfg, bag)
+    from evland3d.io.rosbag import is_ros2_bag
+
+    if is_ros2_bag(p):
+        from evland3d.io.rosbag import Ros2Bag
+
+        return _ros_bag_reader(str(p), load_color, io_cfg, Ros2Bag(str(p)))
     if p.is_dir() and (p / "depth.txt").is_file():
         from evland3d.io.tum import TumReader
 
@@ -41,5 +58,13 @@ def open_source(source: str, rate_hz: float = 10.0, load_color: bool = False,
         from evland3d.io.cloud import CloudReader
 
         return CloudReader(p, rate_hz=rate_hz)
-    raise SourceError(f"{p}: unknown source type (expected a .bag, a TUM folder with depth.txt, "
-                      "or .ply/.pcd files)")
+    raise SourceError(f"{p}: unknown source type (expected a .bag, a ROS 2 bag folder with metadata.yaml, "
+                      "a .db3/.mcap file, a TUM folder with depth.txt, or .ply/.pcd files)")
+
+
+def _ros_bag_reader(path: str, load_color: bool, io_cfg: IoConfig | None, bag) -> Reader:
+    from evland3d.io.ros_bag_reader import RosBagReader
+
+    io_cfg = io_cfg if io_cfg is not None else IoConfig()
+    return RosBagReader(path, load_color=load_color, depth_topic=io_cfg.depth_topic, info_topic=io_cfg.info_topic,
+                        imu_topic=io_cfg.imu_topic, pose_topic=io_cfg.pose_topic, bag=bag)
