@@ -498,7 +498,9 @@ class RosBagReader(Reader):
                 raise ValueError(f"encoding {msg.encoding!r} is not depth (16UC1, mono16, 32FC1)")
             px = image_pixels(msg, kind, size)
             if kind == "u2":
-                return px.astype(np.float32) / MM_PER_M
+                depth = px.astype(np.float32)
+                depth /= MM_PER_M  # in place: = float32(px) / 1000, as the TUM reader
+                return depth
             depth = px.astype(np.float32)
             depth[~np.isfinite(depth) | (depth < 0)] = 0.0
             return depth
@@ -646,4 +648,6 @@ def decode_compressed_depth(fmt: str, data: bytes, size: tuple[int, int]) -> np.
             depth = np.where(v > 0, quant_a / (v - quant_b), 0.0).astype(np.float32)
         depth[~np.isfinite(depth) | (depth < 0)] = 0.0
         return depth
-    return raw.astype(np.float32) / MM_PER_M
+    depth = raw.astype(np.float32)
+    depth /= MM_PER_M
+    return depth
