@@ -90,6 +90,22 @@ def build_parser() -> argparse.ArgumentParser:
     ob.add_argument("--max-frames", type=_positive_int, default=None, metavar="N")
     ob.add_argument("--config", default=None, help="YAML config file")
     ob.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    r2 = sub.add_parser("ros2", parents=[common],
+                        help="the onboard loop as a ROS 2 node: depth + CameraInfo (+ IMU, odometry) topics in, "
+                             "site / candidates / belief grid / state out (extra [ros2])")
+    r2.add_argument("--mavlink", default=None, metavar="URL", help="flight controller (as for onboard)")
+    r2.add_argument("--dry-run", action="store_true", help="compute and log commands, send none")
+    r2.add_argument("--pose-type", choices=("odometry", "pose"), default="odometry",
+                    help="io.pose_topic carries nav_msgs/Odometry of base_link (default) or "
+                         "geometry_msgs/PoseStamped of the camera optical frame")
+    r2.add_argument("--localhost", action="store_true", help="ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST")
+    r2.add_argument("--log", default="runs/ros2/onboard.jsonl", help="crash-safe JSON-lines log")
+    r2.add_argument("--signing-key", default=None, metavar="FILE", help="MAVLink 2 signing key (32 bytes or 64 hex)")
+    r2.add_argument("--max-frames", type=_positive_int, default=None, metavar="N")
+    r2.add_argument("--config", default=None, help="YAML config file")
+    r2.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    r2.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
+                    help="the rest goes to ROS (e.g. --ros-args -p io.depth_topic:=/d --params-file p.yaml)")
     ev = sub.add_parser("evaluate", parents=[common],
                         help="score the full method, its ablations and the PX4 baseline on a simulated scene suite")
     ev.add_argument("--out", default="runs/evaluate", help="output folder (default: runs/evaluate)")
@@ -300,6 +316,12 @@ def _cmd_onboard(args) -> int:
     return 0
 
 
+def _cmd_ros2(args) -> int:
+    from evland3d.ros2.node import main as ros2_main
+
+    return ros2_main(args)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
@@ -313,7 +335,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return {"process": _cmd_process, "simulate": _cmd_simulate, "inspect": _cmd_inspect,
-                "onboard": _cmd_onboard, "evaluate": _cmd_evaluate}[args.command](args)
+                "onboard": _cmd_onboard, "evaluate": _cmd_evaluate,
+                "ros2": _cmd_ros2}[args.command](args)
     except EvlandError as exc:
         sys.stderr.write(f"evland3d: error: {exc}\n")
         return 2

@@ -214,7 +214,7 @@ def find_topics(bag: RosBag, depth_topic: str | None = None, info_topic: str | N
 # --------------------------------------------------------------------------- #
 
 
-def _transform(tr) -> np.ndarray:
+def transform_matrix(tr) -> np.ndarray:
     """(4, 4) of a geometry_msgs/Transform or Pose (translation/position + rotation/orientation)."""
     t = getattr(tr, "translation", None) or tr.position
     q = getattr(tr, "rotation", None) or tr.orientation
@@ -250,7 +250,7 @@ class TfTree:
                 for ts in msg.transforms:
                     try:
                         parent, child = str(ts.header.frame_id).lstrip("/"), str(ts.child_frame_id).lstrip("/")
-                        T = _transform(ts.transform)
+                        T = transform_matrix(ts.transform)
                     except (AttributeError, ValueError):
                         bad += 1
                         continue
@@ -365,7 +365,7 @@ class RosBagReader(Reader):
         self._intrinsics, self._distortion, keep = [], [], []
         for entry, msg in zip(entries, infos):
             try:
-                self._intrinsics.append(_intrinsics(msg))
+                self._intrinsics.append(camera_intrinsics(msg))
                 self._distortion.append(_distortion(msg))
                 keep.append(entry)
             except ValueError as exc:
@@ -444,7 +444,7 @@ class RosBagReader(Reader):
         poses, keep = [], []
         for entry, msg in zip(entries, msgs):
             try:
-                poses.append(_transform(msg.pose.pose if bag.topics[topic] == ODOMETRY else msg.pose))
+                poses.append(transform_matrix(msg.pose.pose if bag.topics[topic] == ODOMETRY else msg.pose))
                 keep.append(entry)
             except (AttributeError, ValueError):
                 pass
@@ -483,28 +483,13 @@ class RosBagReader(Reader):
         j = self._info_sync.nearest(index, np.inf)
         intr = self._intrinsics[j]
         try:
-            depth_m = self._decode_depth(self._bag.message(self._depth_entries[index]), intr)
+            depth_m = decode_depth_message(self._bag.message(self._depth_entries[index]),
+                                           self._depth_is_compressed, intr)
         except Exception as exc:
             raise FrameError(f"{self.path}: depth frame {index}: cannot decode ({one_line(exc)})") from None
         return Frame(index=index, timestamp=float(self._depth_times.times_s[index]), source=self.path,
                      depth_m=depth_m, intrinsics=intr, T_world_cam=self._pose_at(index),
                      accel_cam=self._accel_at(index), color=self._color_at(index))
-
-    def _decode_depth(self, msg, intr: CameraIntrinsics) -> np.ndarray:
-        size = (intr.width, intr.height)
-        if not self._depth_is_compressed:
-            kind = DEPTH_ENCODINGS.get(str(msg.encoding).lower())
-            if kind is None:
-                raise ValueError(f"encoding {msg.encoding!r} is not depth (16UC1, mono16, 32FC1)")
-            px = image_pixels(msg, kind, size)
-            if kind == "u2":
-                depth = px.astype(np.float32)
-                depth /= MM_PER_M  # in place: = float32(px) / 1000, as the TUM reader
-                return depth
-            depth = px.astype(np.float32)
-            depth[~np.isfinite(depth) | (depth < 0)] = 0.0
-            return depth
-        return decode_compressed_depth(str(msg.format), bytes(msg.data), size)
 
     def _pose_at(self, index: int) -> np.ndarray | None:
         if self._pose_kind is None:
@@ -594,7 +579,7 @@ def _stamps_of(msgs, entries, keep) -> np.ndarray:
     return np.asarray(out, dtype=np.float64)
 
 
-def _intrinsics(msg) -> CameraIntrinsics:
+def camera_intrinsics(msg) -> CameraIntrinsics:
     k = np.asarray(msg.K if hasattr(msg, "K") else msg.k, dtype=np.float64)  # ROS 1 / ROS 2 field names
     if k.size != 9 or not np.all(np.isfinite(k)):
         raise ValueError("K is not 9 finite numbers")
@@ -608,6 +593,25 @@ def _intrinsics(msg) -> CameraIntrinsics:
 def _distortion(msg) -> tuple[str, list[float]]:
     coeffs = [float(v) for v in (msg.D if hasattr(msg, "D") else msg.d)]
     return str(msg.distortion_model), coeffs
+
+
+def decode_depth_message(msg, compressed: bool, intr: CameraIntrinsics) -> np.ndarray:
+    """(H, W) float32 metres (0 = no return) of a depth sensor_msgs/Image (16UC1 / mono16 mm, 32FC1 m)
+    or, when ``compressed``, a compressedDepth CompressedImage; its size must be ``intr``'s.
+    Raises ValueError naming what is wrong."""
+    size = (intr.width, intr.height)
+    if compressed:
+        return decode_compressed_depth(str(msg.format), bytes(msg.data), size)
+    kind = DEPTH_ENCODINGS.get(str(msg.encoding).lower())
+    if kind is None:
+        raise ValueError(f"encoding {msg.encoding!r} is not depth (16UC1, mono16, 32FC1)")
+    px = image_pixels(msg, kind, size)
+    depth = px.astype(np.float32)
+    if kind == "u2":
+        depth /= MM_PER_M  # in place: = float32(px) / 1000, as the TUM reader
+    else:
+        depth[~np.isfinite(depth) | (depth < 0)] = 0.0
+    return depth
 
 
 def decode_compressed_depth(fmt: str, data: bytes, size: tuple[int, int]) -> np.ndarray:

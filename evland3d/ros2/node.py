@@ -1,0 +1,298 @@
+"""The evland3d ROS 2 node: subscriptions -> the shipped onboard loop -> decisions published.
+
+Subscribes (sensor-data QoS: best effort, keep last 5):
+
+    io.depth_topic   sensor_msgs/Image (16UC1 / 32FC1), or CompressedImage when it ends in /compressedDepth
+    io.info_topic    sensor_msgs/CameraInfo
+    io.imu_topic     sensor_msgs/Imu (optional)
+    io.pose_topic    nav_msgs/Odometry (--pose-type odometry) or geometry_msgs/PoseStamped of the camera
+                     optical frame (--pose-type pose); none: the pose comes from the autopilot (MAVLink)
+
+(null topics take the realsense-ros names, ``DEFAULT_TOPICS``). The frames go,
+through ``frames.TopicReader``, into ``evland3d.onboard.run_onboard``: the same
+loop as ``evland3d onboard``, executing over MAVLink (``--mavlink URL``) or in a
+dry run. Publishes (under ``~/``, i.e. ``/evland3d/...``):
+
+    site            geometry_msgs/PoseStamped: the committed site centre (world frame), latched
+    candidates      visualization_msgs/MarkerArray: a disk per candidate (radius; green = belief >= tau)
+    belief          nav_msgs/OccupancyGrid: 100 * (1 - belief) per cell, -1 where never observed
+    state           std_msgs/String: the landing supervisor state
+
+The publishing hooks are the loop's ``collector`` (``on_frame``, ``on_landing``);
+an onboard loop without that argument runs the same, with the decisions only in
+its log.
+
+Parameters: every config key, by its dotted name (``belief.tau``, ``io.depth_topic``,
+...), declared from the typed config with its value as default; a params YAML or
+``ros2 param set`` is checked by the same ``load_config`` checks (a bad value is
+refused with the same message). They are read at start.
+"""
+from __future__ import annotations
+
+import inspect
+import logging
+import threading
+
+import numpy as np
+import yaml
+
+from evland3d.config import Config, load_config, to_dict
+from evland3d.errors import ConfigError, EvlandError
+from evland3d.ros2.frames import FrameAssembler, TopicReader
+
+log = logging.getLogger(__name__)
+
+DEFAULT_TOPICS = {
+    "depth_topic": "/camera/camera/depth/image_rect_raw",   # realsense-ros 4.x (ROS 2): /<namespace>/<name>/...
+    "info_topic": "/camera/camera/depth/camera_info",
+    "imu_topic": None,
+    "pose_topic": None,
+}
+
+
+def _rclpy():
+    try:
+        import rclpy  # noqa: F401
+        import rclpy.node  # noqa: F401
+    except ImportError as exc:
+        raise EvlandError("the ros2 command needs rclpy and the ROS 2 message packages: "
+                          "pip install 'evland3d[ros2]'") from exc
+    import rclpy
+
+    return rclpy
+
+
+def flat_config(cfg: Config) -> dict:
+    """{dotted key: value} of every config leaf."""
+    out = {}
+
+    def walk(d: dict, prefix: str) -> None:
+        for k, v in d.items():
+            if isinstance(v, dict):
+                walk(v, f"{prefix}{k}.")
+            else:
+                out[prefix + k] = v
+    walk(to_dict(cfg), "")
+    return out
+
+
+def config_with(base_file, base_overrides, params: dict) -> Config:
+    """The config of ``base_file`` + ``base_overrides`` + ROS parameters ``params`` ({key: value};
+    "" for a null key), through ``load_config`` (same checks, same messages)."""
+    overrides = list(base_overrides)
+    for key, value in params.items():
+        if value == "" or value is None:
+            value = None
+        overrides.append(f"{key}={yaml.safe_dump(value, default_flow_style=True).strip().removesuffix('...').strip()}")
+    return load_config(base_file, overrides)
+
+
+class EvlandNode:
+    """The rclpy node (module docstring). ``reader`` feeds ``run_onboard``; ``publisher`` is its collector."""
+
+    def __init__(self, config_file=None, overrides=(), pose_type: str | None = None,
+                 T_body_cam: np.ndarray | None = None, node_name: str = "evland3d", world_frame: str = "map",
+                 reliable: bool = False, ros_args: list[str] | None = None) -> None:
+        rclpy = _rclpy()
+        from rclpy.node import Node
+        from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
+                               qos_profile_sensor_data)
+        from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+        from geometry_msgs.msg import PoseStamped
+        from nav_msgs.msg import OccupancyGrid, Odometry
+        from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu
+        from std_msgs.msg import String
+        from visualization_msgs.msg import MarkerArray
+
+        from evland3d.geometry.frames import DEFAULT_MOUNT
+
+        self._rclpy = rclpy
+        self.node = Node(node_name, cli_args=["--ros-args", *ros_args] if ros_args else None)
+        base = load_config(config_file, overrides)
+        self._base_file, self._base_overrides = config_file, list(overrides)
+        defaults = flat_config(base)
+        for k, v in DEFAULT_TOPICS.items():
+            if defaults[f"io.{k}"] is None and v is not None:
+                defaults[f"io.{k}"] = v
+        desc = ParameterDescriptor(dynamic_typing=True)
+        for key, value in defaults.items():
+            self.node.declare_parameter(key, "" if value is None else value, desc)
+        params = {k: self.node.get_parameter(k).value for k in defaults}
+        try:
+            self.cfg = config_with(config_file, overrides, params)
+        except ConfigError:
+            self.node.destroy_node()
+            raise
+
+        def check(changed) -> SetParametersResult:
+            trial = dict(params)
+            trial.update({p.name: p.value for p in changed})
+            try:
+                config_with(self._base_file, self._base_overrides, trial)
+            except ConfigError as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
+            self.node.get_logger().warning("parameters are read at start: the change applies at the next start")
+            return SetParametersResult(successful=True)
+
+        self.node.add_on_set_parameters_callback(check)
+
+        io = self.cfg.io
+        self.T_body_cam = DEFAULT_MOUNT if T_body_cam is None else np.asarray(T_body_cam, float)
+        self.pose_type = pose_type if io.pose_topic else None
+        self.reader = TopicReader(timeout_s=self.cfg.realsense.timeout_s)
+        self.assembler = FrameAssembler(self.reader, self.T_body_cam, self.pose_type, use_imu=bool(io.imu_topic))
+        qos = qos_profile_sensor_data
+        if reliable:
+            qos = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+        compressed = io.depth_topic.endswith("/compressedDepth")
+        n = self.node
+        self._subs = [
+            n.create_subscription(CompressedImage if compressed else Image, io.depth_topic,
+                                  lambda m: self.assembler.on_depth(m, compressed), qos),
+            n.create_subscription(CameraInfo, io.info_topic, self.assembler.on_camera_info, qos),
+        ]
+        if io.imu_topic:
+            self._subs.append(n.create_subscription(Imu, io.imu_topic, self.assembler.on_imu, qos))
+        if io.pose_topic:
+            self._subs.append(n.create_subscription(Odometry if self.pose_type == "odometry" else PoseStamped,
+                                                    io.pose_topic, self.assembler.on_pose, qos))
+        self._timer = n.create_timer(0.02, self.assembler.flush)   # releases images whose pose never came
+        latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                             reliability=ReliabilityPolicy.RELIABLE)
+        self.publisher = DecisionPublisher(
+            self.cfg, n.create_publisher(PoseStamped, "~/site", latched),
+            n.create_publisher(MarkerArray, "~/candidates", 5), n.create_publisher(OccupancyGrid, "~/belief", 1),
+            n.create_publisher(String, "~/state", latched), self.node.get_clock(),
+            lambda: self.assembler.world_frame or world_frame)
+        self._executor = None
+        self._thread = None
+
+    def start(self) -> None:
+        """Spin the subscriptions on a background thread."""
+        from rclpy.executors import SingleThreadedExecutor
+
+        self._executor = SingleThreadedExecutor()
+        self._executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._executor.spin, name="evland3d-ros2", daemon=True)
+        self._thread.start()
+
+    def run(self, link, log_path, max_frames: int | None = None) -> dict:
+        """``run_onboard`` on the subscribed frames (blocks until the stream ends or stops)."""
+        from evland3d.onboard import run_onboard
+
+        kwargs = {}
+        if "collector" in inspect.signature(run_onboard).parameters:
+            kwargs["collector"] = self.publisher
+        else:
+            log.warning("ros2: this onboard loop has no collector hook; site, candidates, belief and state "
+                        "are in the log only")
+        return run_onboard(self.cfg, self.reader, link, log_path, max_frames, T_body_cam=self.T_body_cam, **kwargs)
+
+    def close(self) -> None:
+        self.reader.end()
+        if self._executor is not None:
+            self._executor.shutdown()
+            self._executor = None
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        self.node.destroy_node()
+
+
+class DecisionPublisher:
+    """The loop's collector: publishes what each frame decided (module docstring). Changes nothing."""
+
+    def __init__(self, cfg: Config, site_pub, markers_pub, grid_pub, state_pub, clock, world_frame) -> None:
+        self.cfg, self.clock, self.world_frame = cfg, clock, world_frame
+        self.site_pub, self.markers_pub, self.grid_pub, self.state_pub = site_pub, markers_pub, grid_pub, state_pub
+        self.site = None
+        self._state = None
+
+    def _header(self, frame_id: str):
+        from std_msgs.msg import Header
+
+        return Header(stamp=self.clock.now().to_msg(), frame_id=frame_id)
+
+    def on_frame(self, pipeline, frame, result, committed_now: bool) -> None:
+        world = self.world_frame()
+        self.markers_pub.publish(candidate_markers(result.candidates, self._header(world), self.cfg.belief.tau))
+        self.grid_pub.publish(belief_grid_message(pipeline.grid, self._header(world)))
+        if committed_now and result.best is not None:
+            from geometry_msgs.msg import Point, Pose, PoseStamped, Quaternion
+
+            c = result.best.center_world
+            self.site = result.best
+            self.site_pub.publish(PoseStamped(header=self._header(world), pose=Pose(
+                position=Point(x=float(c[0]), y=float(c[1]), z=float(c[2])), orientation=Quaternion(w=1.0))))
+
+    def on_landing(self, now, state, controller, info, color) -> None:
+        if state != self._state:
+            from std_msgs.msg import String
+
+            self._state = state
+            self.state_pub.publish(String(data=str(state)))
+
+
+def candidate_markers(candidates, header, tau: float):
+    """visualization_msgs/MarkerArray: DELETEALL, then one flat cylinder per candidate (diameter
+    2 * radius_m, at center_world; green when belief >= tau, else orange), ids = region ids."""
+    from geometry_msgs.msg import Point, Pose, Quaternion, Vector3
+    from std_msgs.msg import ColorRGBA
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    markers = [Marker(header=header, action=Marker.DELETEALL)]
+    for c in candidates:
+        x, y, z = (float(v) for v in c.center_world)
+        ok = c.belief >= tau and c.feasible
+        markers.append(Marker(
+            header=header, ns="evland3d_candidates", id=int(c.region_id), type=Marker.CYLINDER, action=Marker.ADD,
+            pose=Pose(position=Point(x=x, y=y, z=z + 0.01), orientation=Quaternion(w=1.0)),
+            scale=Vector3(x=2 * float(c.radius_m), y=2 * float(c.radius_m), z=0.02),
+            color=ColorRGBA(r=0.1 if ok else 1.0, g=0.8 if ok else 0.5, b=0.1, a=0.6)))
+    return MarkerArray(markers=markers)
+
+
+def belief_grid_message(grid, header):
+    """nav_msgs/OccupancyGrid of a BeliefGrid: cell value round(100 * (1 - belief)), -1 where n_obs == 0;
+    row-major from the cell at ``origin_xy`` (x along columns), as the grid's own layout."""
+    from geometry_msgs.msg import Point, Pose, Quaternion
+    from nav_msgs.msg import MapMetaData, OccupancyGrid
+
+    belief = grid.layers["belief"]
+    occ = np.round(100.0 * (1.0 - belief)).astype(np.int8)
+    occ[grid.layers["n_obs"] == 0] = -1
+    origin = np.zeros(2) if grid.origin_xy is None else grid.origin_xy
+    info = MapMetaData(resolution=float(grid.resolution_m), width=int(grid.n), height=int(grid.n),
+                       origin=Pose(position=Point(x=float(origin[0]), y=float(origin[1]), z=0.0),
+                                   orientation=Quaternion(w=1.0)))
+    return OccupancyGrid(header=header, info=info, data=occ.ravel().tolist())
+
+
+def main(args) -> int:
+    """``evland3d ros2``: start the node and run until the stream ends or Ctrl-C."""
+    import os
+
+    from evland3d.execution.mavlink_link import MavlinkLink
+
+    rclpy = _rclpy()
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST" if args.localhost else "SUBNET")
+    if args.mavlink is None and not args.dry_run:
+        raise EvlandError("--mavlink URL is required (or --dry-run to run without a flight controller)")
+    rclpy.init()
+    try:
+        node = EvlandNode(args.config, args.overrides, pose_type=args.pose_type, ros_args=args.ros_args)
+        cfg = node.cfg
+        link = MavlinkLink(args.mavlink, dry_run=args.dry_run, signing_key_file=args.signing_key,
+                           v_xy_max_mps=cfg.ibvs.v_xy_max_mps, v_z_max_mps=cfg.ibvs.v_z_max_mps)
+        node.start()
+        try:
+            summary = node.run(link, args.log, args.max_frames)
+        finally:
+            link.close()
+            node.close()
+    finally:
+        rclpy.try_shutdown()
+    print(f"ros2: {summary['frames']} frames, final state {summary['state']}, {summary['sent']} setpoints sent, "
+          f"{summary['refused']} refused{' (dry run)' if args.dry_run else ''}; log: {args.log}")
+    return 0
+
