@@ -14,7 +14,12 @@ import time
 import numpy as np
 import pytest
 
-rclpy = pytest.importorskip("rclpy", reason="the [ros2] extra (ros-rclpy wheels) is not installed")
+try:
+    import rclpy
+except ImportError:   # CI installs the test extra, which has the wheels: there a missing rclpy is a failure
+    if os.environ.get("CI"):
+        raise
+    pytest.skip("the [ros2] extra (ros-rclpy wheels) is not installed", allow_module_level=True)
 
 from evland3d.geometry.frames import DEFAULT_MOUNT  # noqa: E402
 from evland3d.io.registry import open_source  # noqa: E402

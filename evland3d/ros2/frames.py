@@ -51,7 +51,8 @@ class TopicReader(Reader):
     """An endless source: the frames ``FrameAssembler`` puts in, in arrival order.
 
     ``frames()`` ends when ``end()`` is called or after ``max_frames``; no frame for
-    ``timeout_s`` is a stale stream: SourceError (the loop holds and stops). When the
+    ``timeout_s`` after the first is a stale stream: SourceError (the loop holds and
+    stops); before the first it waits. When the
     loop is slower than the camera, the oldest waiting frame is dropped (counted in
     ``dropped``): the loop always gets the newest images.
     """
@@ -60,7 +61,8 @@ class TopicReader(Reader):
 
     def __init__(self, timeout_s: float = 2.0, maxsize: int = 2) -> None:
         self.timeout_s = float(timeout_s)
-        self._q: queue.Queue = queue.Queue(maxsize=maxsize)
+        self._q: queue.Queue = queue.Queue()   # bounded by put(), so that end() always has room
+        self.maxsize = int(maxsize)
         self._lock = threading.Lock()
         self.dropped = 0
         self.delivered = 0
@@ -78,25 +80,17 @@ class TopicReader(Reader):
 
     def put(self, item: Frame | FrameError) -> None:
         with self._lock:
-            while True:
+            while self._q.qsize() >= self.maxsize:
                 try:
-                    self._q.put_nowait(item)
-                    return
-                except queue.Full:
-                    try:
-                        self._q.get_nowait()
-                        self.dropped += 1
-                    except queue.Empty:
-                        pass
+                    self._q.get_nowait()
+                    self.dropped += 1
+                except queue.Empty:
+                    break
+            self._q.put_nowait(item)
 
     def end(self) -> None:
         """Let ``frames()`` finish after the frames already queued."""
-        with self._lock:
-            try:
-                self._q.put_nowait(None)
-            except queue.Full:
-                self._q.get_nowait()
-                self._q.put_nowait(None)
+        self._q.put_nowait(None)
 
     def frames(self, max_frames: int | None = None, min_period_s: float = 0.0):
         last_t, n = -math.inf, 0
@@ -104,6 +98,9 @@ class TopicReader(Reader):
             try:
                 item = self._q.get(timeout=self.timeout_s)
             except queue.Empty:
+                if n == 0:   # not started yet: the camera may come up after the node
+                    log.info("ros2: waiting for the first depth image")
+                    continue
                 raise SourceError(f"ros2: no depth frame for {self.timeout_s:g} s (stale stream)") from None
             if item is None:
                 return
