@@ -290,3 +290,20 @@ def test_the_writer_refuses_unknown_options(tmp_path):
         RosBagRecorder(tmp_path / "x", K_SMALL, fmt="ros3")
     with pytest.raises(ValueError, match="pose"):
         RosBagRecorder(tmp_path / "x", K_SMALL, pose="gps")
+
+
+def test_recorder_for_writes_a_flight_that_process_reads(tmp_path):
+    """What simulate --record uses: the TUM recorder's interface, here writing an MCAP bag."""
+    from evland3d.io.rosbag_writer import recorder_for
+    from evland3d.sim.depth_camera import look_down_pose
+
+    rec = recorder_for(tmp_path / "rec", K_SMALL, fmt="mcap")
+    depth = np.full((K_SMALL.height, K_SMALL.width), 3.0, np.float32)
+    for i in range(3):
+        rec.add(1000.0 + 0.1 * i, depth, None, look_down_pose(0.1 * i, 0.0, 3.0), np.array([0.0, 0.0, -9.81]))
+    rec.close()
+    with open_source(str(tmp_path / "rec")) as r:
+        assert r.describe()["format"] == "ROS 2 bag (mcap)" and len(r) == 3
+        f = r.read(2)
+    np.testing.assert_allclose(f.T_world_cam, look_down_pose(0.2, 0.0, 3.0), atol=1e-9)
+    assert (f.depth_m == 3.0).all()

@@ -256,3 +256,15 @@ def write_rosbag_from_reader(reader, out: str | Path, fmt: str = "mcap", depth_e
     if rec is None:
         raise ValueError(f"{reader.path}: no readable frame to write")
     return Path(out)
+
+
+def recorder_for(out: str | Path, intrinsics: CameraIntrinsics, fmt: str = "tum"):
+    """A recorder of ``fmt`` with the ``add(timestamp, depth_m, color_rgb, T_world_cam, accel_cam)`` /
+    ``close()`` interface: "tum" -> ``sim.recording.TumRecorder`` (a TUM folder), "ros1" / "sqlite3" /
+    "mcap" -> ``RosBagRecorder`` (16UC1 depth, Odometry + tf_static; "mcap" opens in Foxglove and
+    ``ros2 bag play``). For ``simulate --record``."""
+    if fmt == "tum":
+        from evland3d.sim.recording import TumRecorder
+
+        return TumRecorder(out, intrinsics)
+    return RosBagRecorder(out, intrinsics, fmt=fmt)
