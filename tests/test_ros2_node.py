@@ -6,6 +6,7 @@ to the evland3d node, which runs the shipped onboard loop (dry run, no autopilot
 """
 from __future__ import annotations
 
+import inspect
 import json
 import os
 import threading
@@ -134,7 +135,9 @@ def test_replayed_recording_commits_the_same_site_as_process(ros, tmp_path):
     assert commit["frame_index"] == decision["frame_index"]
     for key in ("center_world", "radius_m", "belief"):
         assert commit["best"][key] == decision["site"][key]
-    if node.publisher.site is not None or got["site"]:          # the loop has the collector hook
+    from evland3d.onboard import run_onboard
+
+    if "collector" in inspect.signature(run_onboard).parameters:   # the loop publishes through its hooks
         (site,) = got["site"]
         c = decision["site"]["center_world"]
         assert (site.pose.position.x, site.pose.position.y) == pytest.approx(c[:2], abs=1e-4)
