@@ -307,3 +307,13 @@ def test_recorder_for_writes_a_flight_that_process_reads(tmp_path):
         f = r.read(2)
     np.testing.assert_allclose(f.T_world_cam, look_down_pose(0.2, 0.0, 3.0), atol=1e-9)
     assert (f.depth_m == 3.0).all()
+
+
+def test_cli_process_of_a_bag_without_depth_exits_2_with_one_line(containers, capsys):
+    from evland3d.cli import main
+
+    assert main(["process", str(containers / "sqlite3_talker"), "--out", str(containers / "out"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"evland3d: error: {containers / 'sqlite3_talker'}: no depth image topic (sensor_msgs/Image "
+                   "16UC1 or 32FC1, or a compressedDepth png CompressedImage); its topics: /parameter_events, "
+                   "/rosout, /topic"]

@@ -674,7 +674,7 @@ class Ros2Bag(RosBag):
         if p.is_dir() and len(storage_files) == 1 and declared and indexed < declared:
             # rosbags matches the folder's topics to the storage's on type and QoS: when
             # metadata.yaml and the storage disagree on QoS it finds no messages; the file alone has them
-            log.warning("%s: metadata.yaml lists %d messages, its topics match %d; reading %s directly",
+            log.info("%s: metadata.yaml lists %d messages, its topics match %d; reading %s directly",
                         self.path, declared, indexed, storage_files[0].name)
             self.close()
             self._open(storage_files[0])
