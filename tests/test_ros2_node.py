@@ -185,10 +185,11 @@ def test_decision_publisher_sends_site_candidates_belief_grid_and_state(ros, tmp
     node = EvlandNode()
     node.start()
     listener = rclpy.create_node("listener")
-    got = {k: [] for k in ("site", "candidates", "belief", "state")}
+    got = {k: [] for k in ("site", "candidates", "belief", "state", "cues/obstacle")}
     latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
     for name, typ, qos in (("site", PoseStamped, latched), ("candidates", MarkerArray, 5),
-                           ("belief", OccupancyGrid, 5), ("state", String, latched)):
+                           ("belief", OccupancyGrid, 5), ("state", String, latched),
+                           ("cues/obstacle", OccupancyGrid, 5)):
         listener.create_subscription(typ, f"/evland3d/{name}", got[name].append, qos)
     deadline = time.monotonic() + 10
     while node.publisher.grid_pub.get_subscription_count() == 0 and time.monotonic() < deadline:
@@ -203,7 +204,8 @@ def test_decision_publisher_sends_site_candidates_belief_grid_and_state(ros, tmp
             node.publisher.on_frame(pipe, reader.read(i), result, now)
             node.publisher.on_landing(float(i), "SEARCH" if committed is None else "ALIGN", None, None, None)
     deadline = time.monotonic() + 5
-    while (len(got["belief"]) < 4 or not got["site"]) and time.monotonic() < deadline:
+    while (len(got["belief"]) < 4 or not got["site"] or len(got["cues/obstacle"]) < 4) \
+            and time.monotonic() < deadline:
         rclpy.spin_once(listener, timeout_sec=0.02)
     node.close()
     listener.destroy_node()
@@ -223,3 +225,9 @@ def test_decision_publisher_sends_site_candidates_belief_grid_and_state(ros, tmp
     assert (data[~seen] == -1).all()
     assert (grid.info.origin.position.x, grid.info.origin.position.y) == tuple(pipe.grid.origin_xy)
     assert [s.data for s in got["state"]][-1] == "ALIGN"
+    obstacle = pipe.grid.layers["obstacle"].astype(np.float64)
+    known = np.isfinite(obstacle)
+    cue = np.array(got["cues/obstacle"][-1].data, np.int8).reshape(data.shape)
+    c0 = node.cfg.likelihood.obstacle_scale_m
+    np.testing.assert_array_equal(cue[known], np.round(100 * np.abs(obstacle[known]) / (np.abs(obstacle[known]) + c0)))
+    assert (cue[~known] == -1).all() and known.any()

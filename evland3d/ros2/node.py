@@ -16,6 +16,9 @@ dry run. Publishes (under ``~/``, i.e. ``/evland3d/...``):
     site            geometry_msgs/PoseStamped: the committed site centre (world frame), latched
     candidates      visualization_msgs/MarkerArray: a disk per candidate (radius; green = belief >= tau)
     belief          nav_msgs/OccupancyGrid: 100 * (1 - belief) per cell, -1 where never observed
+    cues/flatness, cues/slope, cues/obstacle
+                    nav_msgs/OccupancyGrid: 100 * c / (c + c0) of each cue's last value (c0 its
+                    likelihood scale, e.g. likelihood.obstacle_scale_m: 50 = the curve's midpoint), -1 unknown
     state           std_msgs/String: the landing supervisor state
 
 The publishing hooks are the loop's ``collector`` (``on_frame``, ``on_landing``);
@@ -163,7 +166,8 @@ class EvlandNode:
             self.cfg, n.create_publisher(PoseStamped, "~/site", latched),
             n.create_publisher(MarkerArray, "~/candidates", 5), n.create_publisher(OccupancyGrid, "~/belief", 1),
             n.create_publisher(String, "~/state", latched), self.node.get_clock(),
-            lambda: self.assembler.world_frame or world_frame)
+            lambda: self.assembler.world_frame or world_frame,
+            {layer: n.create_publisher(OccupancyGrid, f"~/cues/{layer}", 1) for layer in CUE_LAYERS})
         self._executor = None
         self._thread = None
 
@@ -202,8 +206,9 @@ class EvlandNode:
 class DecisionPublisher:
     """The loop's collector: publishes what each frame decided (module docstring). Changes nothing."""
 
-    def __init__(self, cfg: Config, site_pub, markers_pub, grid_pub, state_pub, clock, world_frame) -> None:
-        self.cfg, self.clock, self.world_frame = cfg, clock, world_frame
+    def __init__(self, cfg: Config, site_pub, markers_pub, grid_pub, state_pub, clock, world_frame,
+                 cue_pubs: dict) -> None:
+        self.cfg, self.clock, self.world_frame, self.cue_pubs = cfg, clock, world_frame, cue_pubs
         self.site_pub, self.markers_pub, self.grid_pub, self.state_pub = site_pub, markers_pub, grid_pub, state_pub
         self.site = None
         self._state = None
@@ -217,6 +222,9 @@ class DecisionPublisher:
         world = self.world_frame()
         self.markers_pub.publish(candidate_markers(result.candidates, self._header(world), self.cfg.belief.tau))
         self.grid_pub.publish(belief_grid_message(pipeline.grid, self._header(world)))
+        for layer, key in CUE_LAYERS.items():
+            self.cue_pubs[layer].publish(cue_grid_message(pipeline.grid, layer, getattr(self.cfg.likelihood, key),
+                                                          self._header(world)))
         if committed_now and result.best is not None:
             from geometry_msgs.msg import Point, Pose, PoseStamped, Quaternion
 
@@ -255,12 +263,30 @@ def candidate_markers(candidates, header, tau: float):
 def belief_grid_message(grid, header):
     """nav_msgs/OccupancyGrid of a BeliefGrid: cell value round(100 * (1 - belief)), -1 where n_obs == 0;
     row-major from the cell at ``origin_xy`` (x along columns), as the grid's own layout."""
+    occ = 100.0 * (1.0 - grid.layers["belief"])
+    occ[grid.layers["n_obs"] == 0] = np.nan
+    return layer_grid_message(grid, occ, header)
+
+
+#: cue layers published as OccupancyGrids: layer -> the LikelihoodConfig scale c0 of that cue
+CUE_LAYERS = {"flatness": "flatness_scale_m", "slope": "slope_scale_deg", "obstacle": "obstacle_scale_m"}
+
+
+def cue_grid_message(grid, layer: str, scale: float, header):
+    """OccupancyGrid of a cue layer: 100 * c / (c + c0) (0 for an ideal cue, 50 at the likelihood
+    curve's midpoint c0, towards 100 beyond); -1 where the cue is unknown."""
+    c = np.abs(grid.layers[layer].astype(np.float64))
+    return layer_grid_message(grid, 100.0 * c / (c + scale), header)
+
+
+def layer_grid_message(grid, values, header):
+    """OccupancyGrid of (n, n) ``values`` in [0, 100] on ``grid``'s cells (NaN -> -1)."""
     from geometry_msgs.msg import Point, Pose, Quaternion
     from nav_msgs.msg import MapMetaData, OccupancyGrid
 
-    belief = grid.layers["belief"]
-    occ = np.round(100.0 * (1.0 - belief)).astype(np.int8)
-    occ[grid.layers["n_obs"] == 0] = -1
+    finite = np.isfinite(values)
+    occ = np.full(values.shape, -1, np.int8)
+    occ[finite] = np.clip(np.round(values[finite]), 0, 100).astype(np.int8)
     origin = np.zeros(2) if grid.origin_xy is None else grid.origin_xy
     info = MapMetaData(resolution=float(grid.resolution_m), width=int(grid.n), height=int(grid.n),
                        origin=Pose(position=Point(x=float(origin[0]), y=float(origin[1]), z=0.0),
