@@ -1,7 +1,8 @@
 """Search phase, one frame at a time: frame -> world cloud -> cues -> belief -> site.
 
 ``SitePipeline.step(frame)`` runs DESIGN.md steps 1-6 on one frame and returns
-what it saw and decided. The only state is the belief grid and the static
+what it saw and decided. The only state is the belief grid, the region
+identities carried from frame to frame (``RegionIdentities``) and the static
 camera pose of a recording without poses; everything else is a function.
 """
 from __future__ import annotations
@@ -14,6 +15,7 @@ import numpy as np
 
 from evland3d.assessment.cues import CueMaps, compute_cues
 from evland3d.assessment.likelihood import likelihoods
+from evland3d.assessment.region_tracking import RegionEvents, RegionIdentities
 from evland3d.assessment.regions import find_candidates, footprint_cells
 from evland3d.assessment.selection import rank_candidates, select_site
 from evland3d.config import Config
@@ -44,9 +46,12 @@ class FrameResult:
     T_world_cam: np.ndarray
     latency_ms: dict[str, float]
     cues: CueMaps | None = None
+    #: (ny, nx) int32 grid image of the candidates' persistent region ids (0 = none)
     labels: np.ndarray | None = None
     #: (row slice, column slice) of the grid that ``cues`` covers (for the diagnostics)
     window: tuple[slice, slice] | None = None
+    #: what happened to the region identities at this frame (births, ends, splits, merges)
+    region_events: RegionEvents | None = None
 
 
 class SitePipeline:
@@ -57,6 +62,8 @@ class SitePipeline:
         g, b = cfg.grid, cfg.belief
         self.grid = BeliefGrid(g.resolution_m, g.size_m, g.recenter_m, b.alpha, b.b0)
         self._static_pose: tuple[np.ndarray, str] | None = None
+        #: persistent candidate-region ids, associated frame to frame on the grid
+        self.regions = RegionIdentities()
         c = cfg.cues
         #: cells around the frame's footprint that the cue windows reach into
         self._margin_cells = int(np.ceil(max(c.flatness_window_m, c.slope_window_m, 2 * c.obstacle_radius_m)
@@ -154,6 +161,7 @@ class SitePipeline:
         cands, labels = find_candidates(safe, layers["belief"], layers["height"], layers["flatness"],
                                         layers["slope"], layers["obstacle"], grid.origin_xy,
                                         grid.resolution_m, cfg.feasibility.rho_min_m)
+        cands, labels, events = self.regions.associate(cands, labels, grid.origin_xy, grid.resolution_m)
         best, commit = select_site(cands, cfg.belief.tau, cfg.feasibility.enforce)
         t_end = time.perf_counter()
 
@@ -161,7 +169,7 @@ class SitePipeline:
         latency = {"cloud": ms(t0, t_cloud), "height_field": ms(t_cloud, t_hf), "cues": ms(t_hf, t_cues), "belief": ms(t_cues, t_belief),
                    "regions": ms(t_belief, t_end), "total": ms(t0, t_end)}
         return FrameResult(frame.index, frame.timestamp, source, len(pts), rank_candidates(cands),
-                           best, commit, T, latency, cues, labels, win)
+                           best, commit, T, latency, cues, labels, win, events)
 
     def site_belief(self, center_world: np.ndarray, radius_m: float) -> float:
         """Mean belief now of the cells under a footprint (the same disk as a candidate's belief).
@@ -179,7 +187,10 @@ class SitePipeline:
         return float(g.layers["belief"][yy, xx].mean())
 
     def region_cells(self, labels: np.ndarray, region_id: int) -> np.ndarray:
-        """(N, 3) world-frame centres of a region's cells (z = surface height), metres."""
+        """(N, 3) world-frame centres of a region's cells (z = surface height), metres.
+
+        ``labels``: a frame's ``FrameResult.labels``; ``region_id``: a candidate's persistent id.
+        """
         g = self.grid
         iy, ix = np.nonzero(labels == region_id)
         xy = g.origin_xy + (np.stack((ix, iy), axis=1) + 0.5) * g.resolution_m

@@ -136,6 +136,7 @@ def _frame_line(r: FrameResult, d: Decision) -> dict:
         "n_candidates": len(r.candidates),
         "candidates": [c.to_json() for c in r.candidates[:MAX_CANDIDATES_LOGGED]],
         "best": r.best.to_json() if r.best is not None else None,
+        "region_events": r.region_events.to_json() if r.region_events is not None else None,
         "commit": bool(r.commit),
         "committed": d.status == "selected",
         "latency_ms": r.latency_ms,

@@ -58,6 +58,9 @@ class Frame:
 class Candidate:
     """A connected region of cells whose belief says safe.
 
+    region_id:    the region's persistent identity: kept from frame to frame while
+                  the region overlaps its previous extent on the world grid
+                  (assessment/region_tracking.py); never reused.
     center_world: (3,) metres, world frame, the centre of the largest inscribed
                   disk, z = surface height there.
     radius_m:     inscribed radius of the region on the ground plane.
@@ -106,7 +109,7 @@ class Decision:
         site = None
         if self.site is not None:
             c = self.site.to_json()
-            site = {k: c[k] for k in ("center_world", "radius_m", "belief")}
+            site = {k: c[k] for k in ("region_id", "center_world", "radius_m", "belief")}
             site["center_pixel"] = self.center_pixel
         out = {
             "status": self.status,

@@ -83,8 +83,9 @@ class FrameSummary:
     timestamp: float
     commit: bool
     latency_ms: dict[str, float]
-    #: per candidate: (center x, center y, belief, radius_m, feasible, frame-wise likelihood under its footprint)
-    candidates: list[tuple[float, float, float, float, bool, float]]
+    #: per candidate: (center x, center y, belief, radius_m, feasible, frame-wise likelihood under its
+    #: footprint, persistent region id)
+    candidates: list[tuple[float, float, float, float, bool, float, int]]
 
 
 @dataclass
@@ -139,7 +140,7 @@ class RunCollector:
             v = lk[yy, xx] if len(yy) else np.array([np.nan])
             lk_mean = float(np.nanmean(v)) if np.any(np.isfinite(v)) else float("nan")
             cands.append((float(c.center_world[0]), float(c.center_world[1]), float(c.belief),
-                          float(c.radius_m), bool(c.feasible), lk_mean))
+                          float(c.radius_m), bool(c.feasible), lk_mean, int(c.region_id)))
         self.summaries.append(FrameSummary(result.frame_index, result.timestamp, bool(result.commit),
                                            dict(result.latency_ms), cands))
         if self._n_frames % self._evolution_stride == 0 or committed_now:

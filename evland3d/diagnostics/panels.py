@@ -421,7 +421,9 @@ def track_sites(collector: RunCollector, n_sites: int = 3) -> list[dict]:
     last frame). For every evolution snapshot, the mean accumulated belief and the
     mean frame-wise likelihood of the grid cells under the vehicle footprint
     (radius rho_min) at each site's centre, also before the site was a candidate.
-    Returns one dict per site: label, time_s (since the first frame), belief, likelihood.
+    Also, from the per-frame summaries, the site's own candidate belief at every frame
+    where its persistent region id existed. Returns one dict per site: label, time_s
+    (since the first frame), belief, likelihood, region_id, region_time_s, region_belief.
     """
     from evland3d.assessment.regions import footprint_cells
 
@@ -441,7 +443,11 @@ def track_sites(collector: RunCollector, n_sites: int = 3) -> list[dict]:
             b.append(float(s.belief[yy, xx][seen].mean()) if seen.any() else np.nan)
             v = s.likelihood[yy, xx] if len(yy) else np.array([np.nan])
             lk.append(float(np.nanmean(v)) if np.any(np.isfinite(v)) else np.nan)
-        out.append({"label": f"#{ref.region_id} at ({ref.center_world[0]:.2f}, {ref.center_world[1]:.2f}) m"
+        own = [(s.timestamp - t0, c[2]) for s in collector.summaries for c in s.candidates
+               if c[6] == ref.region_id]
+        out.append({"region_id": ref.region_id,
+                    "region_time_s": np.array([a for a, _ in own]), "region_belief": np.array([b for _, b in own]),
+                    "label": f"#{ref.region_id} at ({ref.center_world[0]:.2f}, {ref.center_world[1]:.2f}) m"
                              + ("" if ref.feasible else " (infeasible)"),
                     "time_s": np.array(t), "belief": np.array(b), "likelihood": np.array(lk)})
     return out
@@ -502,6 +508,8 @@ def write_evolution(out_dir: str | Path, collector: RunCollector, n_columns: int
     for k, s in enumerate(sites):
         ax.plot(s["time_s"], s["belief"], "-o", ms=3, color=f"C{k}", label=f"belief {s['label']}")
         ax.plot(s["time_s"], s["likelihood"], ":", color=f"C{k}", label="  frame-wise likelihood")
+        ax.plot(s["region_time_s"], s["region_belief"], "--", lw=1.0, color=f"C{k}",
+                label=f"  region #{s['region_id']}'s candidate belief")
     ax.axhline(collector.tau, color="k", ls="--", lw=1, label=f"tau = {collector.tau:g}")
     snap = collector.commit_snapshot
     t0 = collector.summaries[0].timestamp if collector.summaries else 0.0
