@@ -88,3 +88,18 @@ sim:
     speed_mps: 0.5
     spiral_step_m: 2.0
     time_limit_s: 90.0
+live:
+  color_hz: 2.0
+  depth_hz: 1.0
+  cloud_hz: 1.0
+  grid_hz: 1.0
+  cues_hz: 0.2
+  regions_hz: 5.0
+  landing_hz: 10.0
+  image_decimation: 2
+  depth_decimation: 4
+  jpeg_quality: 60
+  cloud_max_points: 4000
+  grid_decimation: 2
+  queue_frames: 8
+  backlog_messages: 256

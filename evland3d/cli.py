@@ -30,6 +30,27 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _add_live_options(parser) -> None:
+    parser.add_argument("--live", default=None, metavar="[HOST:]PORT",
+                        help="serve the live view (Foxglove WebSocket) on PORT, loopback unless HOST is given "
+                             "(needs evland3d[live])")
+    parser.add_argument("--live-record", default=None, metavar="FILE.mcap",
+                        help="write the live view's channels to an MCAP file (needs evland3d[live])")
+
+
+def _live_view(args, cfg):
+    """The LiveView that --live / --live-record ask for, else None."""
+    if args.live is None and args.live_record is None:
+        return None
+    from evland3d.live import LiveView, parse_listen
+
+    view = LiveView(cfg, parse_listen(args.live) if args.live is not None else None, args.live_record)
+    if view.port is not None:
+        host = parse_listen(args.live)[0]
+        print(f"live view: ws://{host}:{view.port} (Foxglove: Open connection > Foxglove WebSocket)", flush=True)
+    return view
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
@@ -49,6 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--no-progress", action="store_true", help="no progress bar")
     pr.add_argument("--report", action="store_true",
                     help="also write report.html: panels at the commit, belief evolution, decision, config, timing")
+    _add_live_options(pr)
 
     sm = sub.add_parser("simulate", parents=[common],
                         help="fly a closed-loop simulated landing (ray-cast depth camera, simulated ArduPilot)")
@@ -67,6 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--list-scenes", action="store_true", help="list the built-in scenes and exit")
     sm.add_argument("--report", action="store_true",
                     help="also write report.html: panels at the commit, tracking, velocity, belief evolution")
+    _add_live_options(sm)
 
     ins = sub.add_parser("inspect", parents=[common],
                          help="what a recording holds, and the panels and candidate regions at frame K")
@@ -146,15 +169,24 @@ def _cmd_process(args) -> int:
     from evland3d.process import run_process
 
     cfg = load_config(args.config, args.overrides)
-    reader = open_source(args.source, rate_hz=cfg.rate_hz, rs_cfg=cfg.realsense, load_color=args.report)
+    wants_color = args.report or args.live is not None or args.live_record is not None
+    reader = open_source(args.source, rate_hz=cfg.rate_hz, rs_cfg=cfg.realsense, load_color=wants_color)
     out = Path(args.out) if args.out else Path("runs") / (Path(args.source).resolve().name or "run")
     collector = None
     if args.report:
         from evland3d.diagnostics.collect import RunCollector
 
         collector = RunCollector.from_config(cfg)
+    from evland3d.observers import combine
+
+    live = _live_view(args, cfg)
     t0 = time.perf_counter()
-    decision = run_process(reader, cfg, out, args.max_frames, progress=not args.no_progress, collector=collector)
+    try:
+        decision = run_process(reader, cfg, out, args.max_frames, progress=not args.no_progress,
+                               collector=combine(collector, live))
+    finally:
+        if live is not None:
+            live.close()
     report = None
     if collector is not None:
         from evland3d.diagnostics.inspection import candidate_lines, decision_lines
@@ -224,8 +256,15 @@ def _cmd_simulate(args) -> int:
         from evland3d.diagnostics.collect import RunCollector
 
         collector = RunCollector.from_config(cfg)
-    r = simulate_flight(scene, cfg, start, args.seed, out, record_dir=args.record, progress=args.verbose > 0,
-                        collector=collector)
+    from evland3d.observers import combine
+
+    live = _live_view(args, cfg)
+    try:
+        r = simulate_flight(scene, cfg, start, args.seed, out, record_dir=args.record, progress=args.verbose > 0,
+                            collector=combine(collector, live))
+    finally:
+        if live is not None:
+            live.close()
     line = f"{r.outcome}: {r.reason}"
     if r.selected_site is not None:
         c = r.selected_site.center_world

@@ -173,6 +173,31 @@ class SimConfig:
 
 
 @dataclass
+class LiveConfig:
+    """The live view (``--live`` / ``--live-record``, evland3d/live): what is sent and how often.
+
+    Rates are per second of data time (the camera's clock; in flight that is wall time);
+    0 turns a channel off. The defaults keep a typical flight under 2 Mbit/s
+    (scripts/bench_live.py measures it).
+    """
+
+    color_hz: float = 2.0            # colour image, JPEG
+    depth_hz: float = 1.0            # depth image, 16-bit millimetres
+    cloud_hz: float = 1.0            # decimated world cloud
+    grid_hz: float = 1.0             # belief grid
+    cues_hz: float = 0.2             # height and cue layers (and the frame-wise likelihood)
+    regions_hz: float = 5.0          # candidate regions, the committed site
+    landing_hz: float = 10.0         # tracked features, IBVS, velocity command, supervisor, pose
+    image_decimation: int = 2        # pixel stride of the colour image
+    depth_decimation: int = 4        # pixel stride of the depth image
+    jpeg_quality: int = 60
+    cloud_max_points: int = 4000
+    grid_decimation: int = 2         # cell stride of the published grids
+    queue_frames: int = 8            # loop -> publisher hand-over; a full queue drops, never blocks
+    backlog_messages: int = 256      # per viewer; the oldest is dropped for a slow viewer
+
+
+@dataclass
 class Config:
     rate_hz: float = 10.0            # belief update rate; faster recordings are thinned to it (0 = every frame)
     seed: int = 0
@@ -187,6 +212,7 @@ class Config:
     gravity: GravityConfig = field(default_factory=GravityConfig)
     realsense: RealSenseConfig = field(default_factory=RealSenseConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    live: LiveConfig = field(default_factory=LiveConfig)
 
 
 EXECUTION_MODES = ("ibvs", "landing_target")
@@ -289,6 +315,14 @@ def _validate(cfg: Config) -> None:
     need(ss.altitude_m > 0 and ss.speed_mps > 0 and ss.spiral_step_m > 0 and ss.time_limit_s > 0,
          "sim.search.altitude_m", "speed_mps, spiral_step_m and time_limit_s must be > 0")
     need(cfg.sim.step_hz >= cfg.rate_hz > 0 or cfg.rate_hz == 0, "sim.step_hz", "must be >= rate_hz")
+    lv = cfg.live
+    for name in ("color_hz", "depth_hz", "cloud_hz", "grid_hz", "cues_hz", "regions_hz", "landing_hz"):
+        need(0 <= getattr(lv, name) <= 100, f"live.{name}", "must be in [0, 100] (0 = off)")
+    for name in ("image_decimation", "depth_decimation", "grid_decimation"):
+        need(1 <= getattr(lv, name) <= 16, f"live.{name}", "must be in 1..16")
+    need(1 <= lv.jpeg_quality <= 100, "live.jpeg_quality", "must be in 1..100")
+    need(lv.cloud_max_points >= 1, "live.cloud_max_points", "must be >= 1")
+    need(lv.queue_frames >= 1 and lv.backlog_messages >= 1, "live.queue_frames", "and backlog_messages must be >= 1")
     gr = cfg.gravity
     need(gr.voxel_m > 0 and gr.ransac_distance_m > 0, "gravity.voxel_m", "and ransac_distance_m must be > 0")
     need(gr.ransac_iterations >= 10, "gravity.ransac_iterations", "must be >= 10")

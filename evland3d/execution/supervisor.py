@@ -95,6 +95,8 @@ class LandingSupervisor:
     _abort_until_s: float | None = None
     _climb_pending: bool = False        # abort from LAND: start the climb once GUIDED is back
     _guided_requested_s: float | None = None
+    #: the directive of the latest step (for observers: the live view shows the command)
+    last_directive: Directive | None = None
 
     def _go(self, now: float, state: str, reason: str) -> None:
         if state != self.state:
@@ -110,6 +112,7 @@ class LandingSupervisor:
             self._guided_requested_s = ob.now_s
         elif ob.in_guided:
             self._guided_requested_s = None
+        self.last_directive = d
         return d
 
     def _step(self, ob: Observation) -> Directive:
