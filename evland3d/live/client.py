@@ -35,7 +35,9 @@ class LiveClient:
         self._subscribed = threading.Event()
         self._stop = threading.Event()
         self._read = read
-        self._ws = connect(url, subprotocols=SUBPROTOCOLS, max_size=None, open_timeout=10)
+        self._connection = connect(url, subprotocols=SUBPROTOCOLS, max_size=None, open_timeout=10,
+                                   close_timeout=1)
+        self._ws = self._connection.__enter__()
         self._thread = threading.Thread(target=self._run, name="live-client", daemon=True)
         self._thread.start()
 
@@ -85,7 +87,4 @@ class LiveClient:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(5.0)
-        try:
-            self._ws.close()
-        except Exception:   # already gone
-            pass
+        self._connection.__exit__(None, None, None)

@@ -81,6 +81,8 @@ _JSON_SCHEMAS = {
 
 CUE_FIELDS = (("height_m", "height"), ("flatness_m", "flatness"), ("slope_deg", "slope"),
               ("obstacle_m", "obstacle"), ("likelihood", "likelihood"))
+#: how long close() waits for the WebSocket server to stop, seconds
+SERVER_STOP_WAIT_S = 2.0
 #: transitions carried in each /supervisor message (the latest)
 SUPERVISOR_TRANSITIONS = 20
 
@@ -464,6 +466,12 @@ class LiveView:
         if self._writer is not None:
             self._writer.close()
         if self.server is not None:
-            self.server.stop()
+            # the SDK's stop waits for every viewer to close; one that stopped reading (a vanished
+            # radio link) holds it until its TCP connection times out: do not wait for that here
+            stopper = threading.Thread(target=self.server.stop, name="evland3d-live-stop", daemon=True)
+            stopper.start()
+            stopper.join(SERVER_STOP_WAIT_S)
+            if stopper.is_alive():
+                log.info("live view: a viewer is not answering; the server stops in the background")
         if self.dropped:
             log.info("live view: dropped (queue full) %s", self.dropped)
