@@ -36,6 +36,7 @@ import logging
 import math
 import queue
 import threading
+import time
 from pathlib import Path
 
 import cv2
@@ -194,6 +195,8 @@ class LiveView:
         #: jobs handed over / dropped because the queue was full, per stream
         self.sent: dict[str, int] = {}
         self.dropped: dict[str, int] = {}
+        #: CPU time the publisher's thread spent per stream, seconds
+        self.cpu_s: dict[str, float] = {}
         self._closed = False
         self._thread = threading.Thread(target=self._work, name="evland3d-live", daemon=True)
         self._thread.start()
@@ -216,7 +219,7 @@ class LiveView:
 
     def _submit(self, stream: str, job) -> None:
         try:
-            self._queue.put_nowait(job)
+            self._queue.put_nowait((stream, job))
             self.sent[stream] = self.sent.get(stream, 0) + 1
         except queue.Full:
             self.dropped[stream] = self.dropped.get(stream, 0) + 1
@@ -239,20 +242,23 @@ class LiveView:
             self._submit("depth", (self._depth, t, d))
         if self._due("cloud", t):
             self._submit("cloud", (self._cloud, t, frame, T))
-        g = pipeline.grid
-        seen = g.layers["n_obs"] > 0
-        rows, cols = np.flatnonzero(seen.any(axis=1)), np.flatnonzero(seen.any(axis=0))
-        if len(rows):
-            k = c.grid_decimation
-            box = (slice(rows[0], rows[-1] + 1, k), slice(cols[0], cols[-1] + 1, k))
-            corner = g.origin_xy + np.array([cols[0], rows[0]]) * g.resolution_m
-            cell = g.resolution_m * k
-            if self._due("grid", t):
-                self._submit("grid", (self._grid, t, "/grid/belief", corner, cell,
-                                      [("belief", g.layers["belief"][box].astype(np.float32))]))
-            if self._due("cues", t):
-                self._submit("cues", (self._grid, t, "/grid/cues", corner, cell,
-                                      [(name, g.layers[layer][box].astype(np.float32)) for name, layer in CUE_FIELDS]))
+        grid_due, cues_due = self._due("grid", t), self._due("cues", t)
+        if grid_due or cues_due:
+            g = pipeline.grid
+            seen = g.layers["n_obs"] > 0
+            rows, cols = np.flatnonzero(seen.any(axis=1)), np.flatnonzero(seen.any(axis=0))
+            if len(rows):
+                k = c.grid_decimation
+                box = (slice(rows[0], rows[-1] + 1, k), slice(cols[0], cols[-1] + 1, k))
+                corner = g.origin_xy + np.array([cols[0], rows[0]]) * g.resolution_m
+                cell = g.resolution_m * k
+                if grid_due:
+                    self._submit("grid", (self._grid, t, "/grid/belief", corner, cell,
+                                          [("belief", g.layers["belief"][box].astype(np.float32))]))
+                if cues_due:
+                    self._submit("cues", (self._grid, t, "/grid/cues", corner, cell,
+                                          [(name, g.layers[layer][box].astype(np.float32))
+                                           for name, layer in CUE_FIELDS]))
         if self._due("regions", t):
             self._submit("regions", (self._regions, t, result.frame_index, list(result.candidates), result.best,
                                      bool(result.commit), result.region_events, self._site))
@@ -294,13 +300,16 @@ class LiveView:
     # -- the publisher's thread: encode and log -----------------------------------------
     def _work(self) -> None:
         while True:
-            job = self._queue.get()
-            if job is None:
+            item = self._queue.get()
+            if item is None:
                 return
+            stream, job = item
+            t0 = time.thread_time()
             try:
                 job[0](*job[1:])
             except Exception:       # a message that cannot be built must not end the view
-                log.exception("live view: could not publish %s", getattr(job[0], "__name__", job[0]))
+                log.exception("live view: could not publish %s", stream)
+            self.cpu_s[stream] = self.cpu_s.get(stream, 0.0) + time.thread_time() - t0
 
     def _ts(self, t: float):
         return self._m.Timestamp.from_epoch_secs(max(float(t), 0.0))
@@ -408,7 +417,7 @@ class LiveView:
         k = float(self.cfg.image_decimation)
         ns = self._ns(t)
         self._ch["/ibvs"].log(_jsonable({
-            "time_s": t, "state": state, "features_px": feats, "centroid_px": centroid, "target_px": list(target),
+            "time_s": t, "state": state, "features_px": np.round(feats, 1), "centroid_px": centroid, "target_px": list(target),
             "image_error": image_error, "n_tracked": n_tracked, "region_depth_m": depth_m}), log_time=ns)
         vel, mode, lt, reason = cmd if cmd is not None else (None, None, False, "")
         self._ch["/command"].log(_jsonable({
