@@ -190,7 +190,9 @@ class LiveView:
         self._T_world_cam: np.ndarray | None = None
         self._T_body_cam: np.ndarray | None = None
         self._site = None
-        self._transitions_seen: tuple | None = None
+        self._last_transition = None
+        self._t_frame: float | None = None
+        self._frames_have_color = False
         self._rng = np.random.default_rng(0)
         #: jobs handed over / dropped because the queue was full, per stream
         self.sent: dict[str, int] = {}
@@ -229,6 +231,8 @@ class LiveView:
 
     def on_frame(self, pipeline, frame, result, committed_now: bool = False) -> None:
         t = float(result.timestamp)
+        self._t_frame = t
+        self._frames_have_color = frame.color is not None
         T = np.array(result.T_world_cam, float)
         self._T_world_cam = T
         if committed_now:
@@ -266,20 +270,22 @@ class LiveView:
             self._submit("pose", (self._pose, t, T, None))
 
     def on_landing(self, now_s: float, state: str, controller, info, color) -> None:
-        t = float(now_s)
+        # stamps: the data time of the frame this step followed (the loop's clock ``now_s`` may be
+        # another clock, e.g. monotonic onboard against the camera's); payloads carry ``now_s`` too
+        t = self._t_frame if self._t_frame is not None else float(now_s)
         self._site = controller.site
         sup = controller.supervisor
         trs = sup.transitions
-        last = (trs[-1].time_s, trs[-1].from_state, trs[-1].to_state) if trs else None
-        if last != self._transitions_seen:
-            new = [x for x in trs if self._transitions_seen is None
-                   or (x.time_s, x.from_state, x.to_state) > self._transitions_seen]
-            self._transitions_seen = last
+        if trs and trs[-1] is not self._last_transition:
+            seen = next((i for i in range(len(trs) - 1, -1, -1) if trs[i] is self._last_transition), None)
+            new = trs if seen is None else trs[seen + 1:]
+            self._last_transition = trs[-1]
             self._submit("transitions", (self._transitions, t, [(x.time_s, x.from_state, x.to_state, x.reason)
                                                                for x in new]))
         self._T_body_cam = np.array(controller.T_body_cam, float)
         c = self.cfg
-        if color is not None and self._due("color", t):     # a loop whose frames carry no colour hands it here
+        if color is not None and not self._frames_have_color and self._due("color", t):
+            # a loop whose frames carry no colour (the simulator's) hands it here
             img = np.ascontiguousarray(color[::c.image_decimation, ::c.image_decimation])
             self._submit("color", (self._color, t, img))
         if not self._due("landing", t):
@@ -291,7 +297,7 @@ class LiveView:
         cmd = None if d is None else (None if d.velocity is None else np.asarray(d.velocity, float).copy(),
                                       d.request_mode, bool(d.landing_target), d.reason)
         tail = [(x.time_s, x.from_state, x.to_state, x.reason) for x in trs[-SUPERVISOR_TRANSITIONS:]]
-        self._submit("landing", (self._landing, t, state, feats, info.centroid_px, (intr.cx, intr.cy),
+        self._submit("landing", (self._landing, t, float(now_s), state, feats, info.centroid_px, (intr.cx, intr.cy),
                                  info.image_error, info.n_tracked, info.region_depth_m, cmd, tail,
                                  color is not None))
         if self._T_world_cam is not None:
@@ -408,14 +414,15 @@ class LiveView:
         m = self._m
         for time_s, a, b, reason in new:
             self._ch["/supervisor/transitions"].log(
-                m.Log(timestamp=self._ts(time_s), level=m.LogLevel.Info, message=f"{a} -> {b} ({reason})",
-                      name="supervisor"), log_time=self._ns(time_s))
+                m.Log(timestamp=self._ts(t), level=m.LogLevel.Info,
+                      message=f"t={time_s:.2f} s: {a} -> {b} ({reason})", name="supervisor"), log_time=self._ns(t))
 
-    def _landing(self, t, state, feats, centroid, target, image_error, n_tracked, depth_m, cmd, tail,
+    def _landing(self, t, now_s, state, feats, centroid, target, image_error, n_tracked, depth_m, cmd, tail,
                  have_color) -> None:
         m = self._m
         k = float(self.cfg.image_decimation)
-        ns = self._ns(t)
+        ns, ts = self._ns(t), self._ts(t)
+        t = now_s       # the payloads' time_s: the loop's clock, as in the supervisor's transitions
         self._ch["/ibvs"].log(_jsonable({
             "time_s": t, "state": state, "features_px": np.round(feats, 1), "centroid_px": centroid, "target_px": list(target),
             "image_error": image_error, "n_tracked": n_tracked, "region_depth_m": depth_m}), log_time=ns)
@@ -428,7 +435,6 @@ class LiveView:
             "transitions": [{"time_s": a, "from": b, "to": c, "reason": d} for a, b, c, d in tail]}), log_time=ns)
         if not have_color:
             return
-        ts = self._ts(t)
         pts = [m.PointsAnnotation(timestamp=ts, type=m.PointsAnnotationType.Points, thickness=4.0,
                                   points=[m.Point2(x=float(u) / k, y=float(v) / k) for u, v in feats],
                                   outline_color=m.Color(r=0.0, g=1.0, b=0.0, a=1.0))]
