@@ -2,6 +2,7 @@
 and a viewer that stops reading never holds up the loop."""
 import dataclasses
 import json
+import os
 import threading
 import time
 from collections import Counter
@@ -9,9 +10,14 @@ from collections import Counter
 import numpy as np
 import pytest
 
-pytest.importorskip("foxglove")
-pytest.importorskip("websockets")
-mcap_reader = pytest.importorskip("mcap.reader")
+if os.environ.get("CI"):       # CI installs the [test] extra, which has [live]'s packages: never skip there
+    import foxglove  # noqa: F401
+    import mcap.reader as mcap_reader
+    import websockets  # noqa: F401
+else:
+    pytest.importorskip("foxglove")
+    pytest.importorskip("websockets")
+    mcap_reader = pytest.importorskip("mcap.reader")
 
 from evland3d.cli import main  # noqa: E402
 from evland3d.config import load_config  # noqa: E402

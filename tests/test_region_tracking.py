@@ -54,7 +54,7 @@ def test_ids_are_compared_in_world_coordinates_across_a_window_shift():
     m = np.zeros((40, 40), bool)
     m[10:20, 10:20] = True
     m[25:30, 25:30] = True
-    c0, ids0, _ = _regions(tr, m, origin_xy=(0.0, 0.0))
+    _, ids0, _ = _regions(tr, m, origin_xy=(0.0, 0.0))
     # the window moves +1.5 m in x and -0.7 m in y: the same world cells sit 15 columns left, 7 rows up
     m2 = np.zeros_like(m)
     m2[17:27, 0:5] = True                      # the first region, half out of the window now
@@ -65,7 +65,7 @@ def test_ids_are_compared_in_world_coordinates_across_a_window_shift():
     # a region that left the window ends; nothing is matched by mere grid-index coincidence
     m3 = np.zeros_like(m)
     m3[10:20, 10:20] = True
-    c, ids, ev = _regions(tr, m3, origin_xy=(10.0, 10.0))
+    _, _, ev = _regions(tr, m3, origin_xy=(10.0, 10.0))
     assert ev.born == [3] and ev.ended == [1, 2]
 
 
@@ -118,13 +118,14 @@ def test_flight_region_grows_into_view_splits_when_a_wall_drops_in_and_merges_wh
     assert max(left, key=lambda c: c.area_m2).region_id == floor_id
     right_id = max(right, key=lambda c: c.area_m2).region_id
     assert (right_id, floor_id) in split.region_events.splits
-    for i in range(i + 1, i + 4):              # the split persists with both ids
-        r = pipe.step(_floor_frame(i, x, wall_x=wall))
+    k = i
+    for k in range(i + 1, i + 4):              # the split persists with both ids
+        r = pipe.step(_floor_frame(k, x, wall_x=wall))
         assert {floor_id, right_id} <= {c.region_id for c in r.candidates}
 
     merged = None
-    for i in range(i + 1, i + 30):             # the wall goes: the pieces join under the older id
-        r = pipe.step(_floor_frame(i, x))
+    for j in range(k + 1, k + 30):             # the wall goes: the pieces join under the older id
+        r = pipe.step(_floor_frame(j, x))
         if any(floor_id in m[1] or right_id in m[1] for m in r.region_events.merges):
             merged = r
             break

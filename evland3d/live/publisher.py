@@ -103,10 +103,9 @@ def parse_listen(text: str) -> tuple[str, int]:
 
 def _import_foxglove():
     try:
-        import foxglove  # noqa: F401
+        import foxglove
     except ImportError:
         raise ConfigError("the live view needs the Foxglove SDK: pip install 'evland3d[live]'") from None
-    import foxglove
     return foxglove
 
 
@@ -322,7 +321,7 @@ class LiveView:
 
     @staticmethod
     def _ns(t: float) -> int:
-        return int(round(max(float(t), 0.0) * 1e9))
+        return round(max(float(t), 0.0) * 1e9)
 
     def _color(self, t, rgb) -> None:
         ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
@@ -342,7 +341,7 @@ class LiveView:
         n_max = self.cfg.cloud_max_points
         if frame.depth_m is not None and frame.intrinsics is not None:
             h, w = frame.depth_m.shape
-            stride = max(1, int(math.ceil(math.sqrt(h * w / n_max))))
+            stride = max(1, math.ceil(math.sqrt(h * w / n_max)))
             pts = transform_points(T, backproject(frame.depth_m, frame.intrinsics, stride, 1e-3))
         elif frame.points is not None:
             pts = np.asarray(frame.points, float)
@@ -366,7 +365,7 @@ class LiveView:
 
     def _grid(self, t, topic, corner, cell, layers) -> None:
         m = self._m
-        ny, nx = layers[0][1].shape
+        nx = layers[0][1].shape[1]
         data = np.stack([a for _, a in layers], axis=-1).astype("<f4")      # (ny, nx, fields)
         f32 = m.PackedElementFieldNumericType.Float32
         fields = [m.PackedElementField(name=n, offset=4 * i, type=f32) for i, (n, _) in enumerate(layers)]
