@@ -78,7 +78,7 @@ class FlightOutcome:
         site = None
         if self.selected_site is not None:
             c = self.selected_site.to_json()
-            site = {k: c[k] for k in ("center_world", "radius_m", "belief")}
+            site = {k: c[k] for k in ("region_id", "center_world", "radius_m", "belief")}
             site["center_pixel"] = self.center_pixel
         td = None if self.touchdown_world is None else [round(float(v), 4) for v in self.touchdown_world]
         err = None
