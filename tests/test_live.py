@@ -199,3 +199,35 @@ def test_observers_fan_out_in_order():
     both.on_landing(1.0, "ALIGN", None, None, None)
     assert calls == [("a", "skip", 3), ("b", "skip", 3), ("a", "frame", True), ("b", "frame", True),
                      ("a", "landing", "ALIGN"), ("b", "landing", "ALIGN")]
+
+
+def test_onboard_clocks_colour_once_per_period_and_one_timeline(tmp_path):
+    """Onboard, frames carry colour and camera timestamps while the loop's clock is another
+    (monotonic): each colour image goes out once at color_hz, and every message is stamped on
+    the frames' timeline."""
+    from types import SimpleNamespace
+
+    from evland3d.execution.controller import StepInfo
+    from evland3d.execution.supervisor import LandingSupervisor
+    from evland3d.execution.tracker import RegionTracker
+
+    cfg = load_config()
+    pipe = SitePipeline(cfg)
+    xx, yy = np.meshgrid(np.arange(-2, 2, 0.03), np.arange(-2, 2, 0.03))
+    pts = np.column_stack((xx.ravel(), yy.ravel(), np.zeros(xx.size)))
+    color = np.zeros((48, 64, 3), np.uint8)
+    controller = SimpleNamespace(site=None, supervisor=LandingSupervisor(), tracker=RegionTracker(),
+                                 intrinsics=D435_640, T_body_cam=np.eye(4))
+    live = LiveView(cfg, None, tmp_path / "onboard.mcap")
+    try:
+        for i in range(20):                                   # 2 s at 10 Hz
+            frame = Frame(i, 5000.0 + 0.1 * i, "cam", points=pts, points_frame="world", color=color)
+            result = pipe.step(frame)
+            live.on_frame(pipe, frame, result, False)
+            live.on_landing(12.0 + 0.1 * i, "SEARCH", controller, StepInfo(), color)
+    finally:
+        live.close()
+    rec = _read_mcap(tmp_path / "onboard.mcap")
+    assert len(rec["/camera/color"][2]) == round(2.0 * cfg.live.color_hz)
+    times = [t for _, _, msgs in rec.values() for t, _ in msgs]
+    assert min(times) >= 5000e9 and max(times) <= 5002e9
