@@ -475,8 +475,13 @@ class LiveView:
         if self._closed:
             return
         self._closed = True
-        self._queue.put(None)
-        self._thread.join(timeout_s)
+        try:
+            self._queue.put(None, timeout=timeout_s)
+            self._thread.join(timeout_s)
+        except queue.Full:
+            pass
+        if self._thread.is_alive():
+            log.warning("live view: the publisher did not finish within %.0f s; messages left unsent", timeout_s)
         if self._writer is not None:
             self._writer.close()
         if self.server is not None:
