@@ -95,7 +95,7 @@ live:
   grid_hz: 1.0
   cues_hz: 0.2
   regions_hz: 5.0
-  landing_hz: 10.0
+  landing_hz: 5.0
   image_decimation: 2
   depth_decimation: 4
   jpeg_quality: 60

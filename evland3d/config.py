@@ -187,7 +187,7 @@ class LiveConfig:
     grid_hz: float = 1.0             # belief grid
     cues_hz: float = 0.2             # height and cue layers (and the frame-wise likelihood)
     regions_hz: float = 5.0          # candidate regions, the committed site
-    landing_hz: float = 10.0         # tracked features, IBVS, velocity command, supervisor, pose
+    landing_hz: float = 5.0          # tracked features, IBVS, velocity command, supervisor, pose
     image_decimation: int = 2        # pixel stride of the colour image
     depth_decimation: int = 4        # pixel stride of the depth image
     jpeg_quality: int = 60

@@ -5,7 +5,7 @@
 
 Flies the same seeded closed-loop simulated flight (default sim camera, 848x480)
 twice: once with the live view off, once with it on (``LiveView`` on a loopback
-port with a ``LiveClient`` viewer subscribed to every channel). Prints
+port with a ``LiveClient`` viewer, in its own process, subscribed to every channel). Prints
 
 1. per channel: messages and bytes the viewer received, and the rate in kbit/s
    per second of flight (data time: in a real flight, wall time); the total in
@@ -64,7 +64,27 @@ class Timed:
             self.hook_ms[-1] += 1000.0 * (time.perf_counter() - t0)
 
 
-def _interleaved(cfg, rec, channels, LiveView, LiveClient) -> dict[str, list[float]]:
+def _viewer(port: int):
+    """The viewer in its own process (its work must not compete with the loop for the GIL)."""
+    import json
+    import subprocess
+
+    p = subprocess.Popen([sys.executable, "-m", "evland3d.live.client", f"ws://127.0.0.1:{port}"],
+                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    first = json.loads(p.stdout.readline())
+    time.sleep(0.5)
+    print(f"   viewer process subscribed ({first})")
+    return p
+
+
+def _viewer_stats(p) -> dict:
+    import json
+
+    out, _ = p.communicate("stop\n", timeout=60)
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def _interleaved(cfg, rec, LiveView) -> dict[str, list[float]]:
     """Per frame of the recording: step of a pipeline without / with the live view (+ its hook)."""
     from evland3d.io.base import Thinned
     from evland3d.io.registry import open_source
@@ -74,8 +94,7 @@ def _interleaved(cfg, rec, channels, LiveView, LiveClient) -> dict[str, list[flo
     frames = [f for f in reader.frames(None, 0.0) if not isinstance(f, (Exception, Thinned))]
     reader.close()
     live = LiveView(cfg, ("127.0.0.1", 0))
-    client = LiveClient(f"ws://127.0.0.1:{live.port}")
-    client.wait_subscribed(len(channels))
+    client = _viewer(live.port)
     pipes = {"off": SitePipeline(cfg), "on": SitePipeline(cfg)}
     out: dict[str, list[float]] = {"off": [], "on": []}
     for i, frame in enumerate(frames):
@@ -86,7 +105,7 @@ def _interleaved(cfg, rec, channels, LiveView, LiveClient) -> dict[str, list[flo
                 live.on_frame(pipes[mode], frame, result, False)
             out[mode].append(1000.0 * (time.perf_counter() - t0))
     live.close()
-    client.close()
+    _viewer_stats(client)
     return out
 
 
@@ -101,7 +120,6 @@ def main() -> int:
 
     from evland3d.config import load_config
     from evland3d.live import CHANNELS, LiveView
-    from evland3d.live.client import LiveClient
     from evland3d.sim import scenes
     from evland3d.sim.runner import simulate_flight
 
@@ -118,10 +136,7 @@ def main() -> int:
         live = client = None
         if mode == "on":
             live = LiveView(cfg, ("127.0.0.1", 0))
-            client = LiveClient(f"ws://127.0.0.1:{live.port}")
-            if not client.wait_subscribed(len(CHANNELS)):
-                print("the viewer did not subscribe to every channel")
-                return 1
+            client = _viewer(live.port)
         timed = Timed(live)
         t0 = time.perf_counter()
         r = simulate_flight(scenes.build_scene(args.scene, seed=args.seed), cfg, start, args.seed,
@@ -129,8 +144,7 @@ def main() -> int:
         wall = time.perf_counter() - t0
         if live is not None:
             live.close()
-            time.sleep(0.5)
-            client.close()
+            client = _viewer_stats(client)
         runs[mode] = (timed, r, wall, live, client)
         print(f"  {mode:3s}: {r.outcome} after {r.duration_s:.1f} s simulated ({r.frames} frames), "
               f"wall {wall:.1f} s, load average {os.getloadavg()[0]:.2f}")
@@ -141,12 +155,12 @@ def main() -> int:
     print(f"   {'channel':26s} {'msgs':>6s} {'kB':>9s} {'kbit/s':>8s}")
     total = 0
     for topic in CHANNELS:
-        msgs = client.messages.get(topic, [])
-        nbytes = sum(len(d) + 13 for _, d in msgs)
+        n_msgs, payload = client["topics"].get(topic, [0, 0])
+        nbytes = payload + 13 * n_msgs
         total += nbytes
-        print(f"   {topic:26s} {len(msgs):6d} {nbytes / 1e3:9.1f} {8 * nbytes / flight_s / 1e3:8.1f}")
-    mbps = 8 * client.bytes_received / flight_s / 1e6
-    print(f"   total: {client.bytes_received / 1e6:.2f} MB in binary frames = {mbps:.3f} Mbit/s "
+        print(f"   {topic:26s} {n_msgs:6d} {nbytes / 1e3:9.1f} {8 * nbytes / flight_s / 1e3:8.1f}")
+    mbps = 8 * client["bytes_received"] / flight_s / 1e6
+    print(f"   total: {client['bytes_received'] / 1e6:.2f} MB in binary frames = {mbps:.3f} Mbit/s "
           f"(budget 2 Mbit/s: {'within' if mbps < 2.0 else 'OVER'})")
     print(f"   hand-over queue: sent {sum(live.sent.values())}, dropped {sum(live.dropped.values())} {live.dropped}")
 
@@ -166,9 +180,14 @@ def main() -> int:
     cpu = sum(live.cpu_s.values())
     print(f"   publisher thread CPU: {1000 * cpu / flight_s:.1f} ms per second of flight "
           + ", ".join(f"{k} {1000 * v / flight_s:.1f}" for k, v in sorted(live.cpu_s.items(), key=lambda x: -x[1])))
+    t_on = runs["on"][0]
+    per_frame = 1000 * cpu / max(len(t_on.step_ms), 1)
+    work = float(np.median(t_on.hook_ms)) + per_frame
+    print(f"   the live view's own work per frame: hooks (median) + publisher CPU = {work:.2f} ms, "
+          f"{100 * work / float(np.median(runs['off'][0].step_ms)):.1f} % of the median step without it")
 
     print("\n3. interleaved replay of the recorded flight: step (+ hooks), ms")
-    ab = _interleaved(cfg, out / "rec", CHANNELS, LiveView, LiveClient)
+    ab = _interleaved(cfg, out / "rec", LiveView)
     for mode in ("off", "on"):
         v = np.array(ab[mode])
         print(f"   {mode:3s}: {len(v)} frames, median {np.median(v):.2f}, p95 {np.percentile(v, 95):.2f}")

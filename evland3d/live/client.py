@@ -88,3 +88,26 @@ class LiveClient:
         self._stop.set()
         self._thread.join(5.0)
         self._connection.__exit__(None, None, None)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m evland3d.live.client URL``: subscribe to everything until stdin closes (or a
+    line arrives), then print one JSON line: per topic the message count and payload bytes, and
+    the bytes of all binary frames. For measuring from a separate process."""
+    import sys
+
+    url = (argv if argv is not None else sys.argv[1:])[0]
+    client = LiveClient(url)
+    client.wait_subscribed(1)
+    print(json.dumps({"subscribed": len(client._subs)}), flush=True)
+    sys.stdin.readline()
+    time.sleep(0.3)
+    client.close()
+    print(json.dumps({"bytes_received": client.bytes_received,
+                      "topics": {t: [len(m), sum(len(d) for _, d in m)] for t, m in client.messages.items()}}),
+          flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

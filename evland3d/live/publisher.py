@@ -315,6 +315,7 @@ class LiveView:
             except Exception:       # a message that cannot be built must not end the view
                 log.exception("live view: could not publish %s", stream)
             self.cpu_s[stream] = self.cpu_s.get(stream, 0.0) + time.thread_time() - t0
+            time.sleep(0)       # hand the GIL back between messages: the loop's thread waits less
 
     def _ts(self, t: float):
         return self._m.Timestamp.from_epoch_secs(max(float(t), 0.0))
