@@ -296,10 +296,20 @@ def _cmd_onboard(args) -> int:
         link.close()
     print(f"onboard: {summary['frames']} frames, final state {summary['state']}, {summary['sent']} setpoints sent, "
           f"{summary['refused']} refused{' (dry run)' if args.dry_run else ''}; log: {args.log}")
-    return 0
+    return 130 if summary.get("interrupted") else 0
+
+
+def _sigterm_as_interrupt(signum, frame):
+    """SIGTERM (systemd, a container stop, ``kill``) stops a command like Ctrl-C: what was computed is kept."""
+    raise KeyboardInterrupt(f"signal {signum}")
 
 
 def main(argv: list[str] | None = None) -> int:
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

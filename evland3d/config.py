@@ -343,4 +343,7 @@ def to_dict(cfg: Config) -> dict:
 
 
 def dump_config(cfg: Config, path: str | Path) -> None:
-    Path(path).write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+    """The resolved config as YAML, written atomically (``OutputError`` if it cannot be)."""
+    from evland3d.outputs import write_atomic
+
+    write_atomic(path, yaml.safe_dump(to_dict(cfg), sort_keys=False))

@@ -5,7 +5,6 @@ config.yaml, belief.npz in the output folder.
 """
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 
@@ -14,6 +13,7 @@ import numpy as np
 from evland3d.config import Config, dump_config
 from evland3d.errors import FrameError, OutputError, SourceError
 from evland3d.io.base import Reader, Thinned
+from evland3d.outputs import JsonLines, RunFolder, write_json_atomic, write_npz_atomic
 from evland3d.pipeline import FrameResult, SitePipeline
 from evland3d.types import Decision
 
@@ -43,13 +43,14 @@ def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: in
     ``diagnostics.collect.RunCollector``, only for reports and ``inspect``) sees
     every frame and its result.
     """
-    out = Path(out_dir)
+    folder = RunFolder(out_dir)    # locked for this run; an earlier run's results removed
+    out = folder.path
     try:
-        out.mkdir(parents=True, exist_ok=True)
         dump_config(cfg, out / "config.yaml")
-        lines = open(out / "frames.jsonl", "w")
-    except OSError as exc:
-        raise OutputError(f"{out}: cannot write the results ({exc.strerror or exc.__class__.__name__})") from None
+        lines = JsonLines(out / "frames.jsonl")
+    except OutputError:
+        folder.close()
+        raise
     pipeline = SitePipeline(cfg)
     n_total = reader.n_frames
     if n_total is not None and max_frames is not None:
@@ -72,8 +73,8 @@ def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: in
                         raise frame
                     if isinstance(frame, Thinned):
                         thinned += 1
-                        lines.write(json.dumps({"frame_index": i, "timestamp": frame.timestamp, "skipped": False,
-                                                "thinned": True, "latency_ms": {"total": None}}) + "\n")
+                        lines.write({"frame_index": i, "timestamp": frame.timestamp, "skipped": False,
+                                     "thinned": True, "latency_ms": {"total": None}})
                         continue
                     result = pipeline.step(frame)
                 except FrameError as exc:
@@ -82,9 +83,8 @@ def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: in
                     log.warning("skipping frame %d: %s", i, exc)
                     if collector is not None:
                         collector.on_skip(i, str(exc))
-                    lines.write(json.dumps({"frame_index": i, "timestamp": None, "skipped": True,
-                                            "error": str(exc), "latency_ms": {"total": None}}) + "\n")
-                    lines.flush()
+                    lines.write({"frame_index": i, "timestamp": None, "skipped": True,
+                                 "error": str(exc), "latency_ms": {"total": None}})
                     continue
                 last_labels = result.labels
                 decision.frames_processed += 1
@@ -92,26 +92,27 @@ def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: in
                     collector.on_frame(pipeline, frame, result, result.commit and decision.status != "selected")
                 if result.commit and decision.status != "selected":
                     _commit(decision, result, pipeline.site_pixel(result.best, frame, result.T_world_cam))
-                lines.write(json.dumps(_frame_line(result, decision)) + "\n")
-                lines.flush()
+                lines.write(_frame_line(result, decision))
     except KeyboardInterrupt:
         interrupted = True
         log.warning("interrupted after %d frames: writing what was computed", decision.frames_processed)
+    except BaseException:
+        folder.close()
+        raise
     finally:
         if bar is not None:
             bar.close()
         reader.close()
 
-    if decision.frames_processed == 0 and not interrupted:
-        raise SourceError(first_error or f"{reader.path}: no frames to process")
-    decision.extra["frames_thinned"] = thinned
-    decision.extra["interrupted"] = interrupted
-    try:
-        (out / "decision.json").write_text(json.dumps(decision.to_json(), indent=2) + "\n")
+    with folder:
+        if decision.frames_processed == 0 and not interrupted:
+            raise SourceError(first_error or f"{reader.path}: no frames to process")
+        decision.extra["frames_thinned"] = thinned
+        decision.extra["interrupted"] = interrupted
+        # the grid first: decision.json, the file that says the run is complete, comes last
         if pipeline.grid.origin_xy is not None:
             _write_grid(pipeline, last_labels, out / "belief.npz")
-    except OSError as exc:
-        raise OutputError(f"{out}: cannot write the results ({exc.strerror or exc.__class__.__name__})") from None
+        write_json_atomic(out / "decision.json", decision.to_json())
     return decision
 
 
@@ -145,5 +146,5 @@ def _frame_line(r: FrameResult, d: Decision) -> dict:
 def _write_grid(pipeline: SitePipeline, labels: np.ndarray | None, path: Path) -> None:
     """The final grid layers, the last frame's region labels, origin and resolution."""
     g = pipeline.grid
-    np.savez_compressed(path, origin_xy=g.origin_xy, resolution_m=np.float64(g.resolution_m),
+    write_npz_atomic(path, origin_xy=g.origin_xy, resolution_m=np.float64(g.resolution_m),
                         regions=labels if labels is not None else np.zeros(g.shape, np.int32), **g.layers)

@@ -117,6 +117,8 @@ def run_inspect(source: str, cfg: Config, frame_k: int | None, out_dir: str | Pa
     out = Path(out_dir)
     decision = run_process(reader, cfg, out, None if frame_k is None else frame_k + 1, progress=False,
                            collector=collector)
+    if decision.extra.get("interrupted"):   # the results so far are in out_dir; no report as if complete
+        raise KeyboardInterrupt
     lines = describe_source(info)
     if frame_k is None:
         snap = collector.focus_snapshot()

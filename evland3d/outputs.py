@@ -1,0 +1,216 @@
+"""The one way results are written: a locked run folder, atomic files, crash-safe JSON lines.
+
+- ``RunFolder(path)`` creates the folder, takes an exclusive ``fcntl.flock`` on
+  ``path/.evland3d.lock`` (a second run into the same folder is refused with an
+  ``OutputError`` instead of interleaving with the first) and removes the result
+  files an earlier run left there (``RESULT_NAMES``), so a folder never holds
+  files of two runs: a run that fails leaves no earlier ``decision.json`` beside
+  its own ``frames.jsonl``. Other files in the folder are left alone.
+- ``write_atomic(path, data)`` writes a temporary file in the same folder, fsyncs
+  it and renames it over ``path`` (``os.replace``): a reader sees the old file or
+  the whole new one, never a part.
+- ``JsonLines(path)`` appends one JSON object per line; a write that fails (a full
+  disk) is cut back to the last whole line before the error is raised.
+
+Every ``OSError`` becomes one ``OutputError`` line naming the file and the cause
+(``No space left on device``, ``Permission denied``).
+"""
+from __future__ import annotations
+
+import errno
+import io
+import json
+import logging
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+from evland3d.errors import OutputError
+
+log = logging.getLogger(__name__)
+
+#: what a run writes into its folder (process, inspect, simulate, onboard's default log folder)
+RESULT_NAMES = ("decision.json", "frames.jsonl", "config.yaml", "belief.npz", "report.html", "panels",
+                "landing.json", "trajectory.csv")
+LOCK_NAME = ".evland3d.lock"
+
+
+def _why(exc: OSError) -> str:
+    return exc.strerror or errno.errorcode.get(exc.errno or 0, exc.__class__.__name__)
+
+
+def output_error(path: str | Path, exc: OSError, what: str = "cannot write") -> OutputError:
+    """The one-line error for an OSError while writing ``path``."""
+    return OutputError(f"{path}: {what} ({_why(exc)})")
+
+
+def write_atomic(path: str | Path, data: bytes | str) -> None:
+    """Replace ``path`` by ``data`` atomically (temp file in the same folder + fsync + rename)."""
+    p = Path(path)
+    payload = data.encode() if isinstance(data, str) else data
+    tmp = None
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+        with os.fdopen(fd, "wb") as f:
+            f.write(payload)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, p)
+        tmp = None
+        _fsync_dir(p.parent)
+    except OSError as exc:
+        raise output_error(p, exc) from None
+    finally:
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+
+
+def write_json_atomic(path: str | Path, obj) -> None:
+    """``obj`` as indented JSON, atomically."""
+    write_atomic(path, json.dumps(obj, indent=2) + "\n")
+
+
+def write_npz_atomic(path: str | Path, **arrays) -> None:
+    """``np.savez_compressed`` into a buffer, then written atomically."""
+    import numpy as np
+
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    write_atomic(path, buf.getvalue())
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:   # some file systems refuse fsync on a directory: the rename is still atomic
+        pass
+    finally:
+        os.close(fd)
+
+
+class JsonLines:
+    """Append-only JSON-lines file: each line written whole or not at all, fsynced on close.
+
+    A failed write (ENOSPC, EIO) truncates the file back to the end of the last whole
+    line and raises ``OutputError``; lines written before stay intact.
+    """
+
+    def __init__(self, path: str | Path, mode: str = "w"):
+        self.path = Path(path)
+        try:
+            self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if mode == "w" else os.O_APPEND),
+                               0o644)
+            self._end = os.lseek(self._fd, 0, os.SEEK_END)
+        except OSError as exc:
+            raise output_error(self.path, exc) from None
+
+    def write(self, obj: dict) -> None:
+        if self._fd is None:
+            raise OutputError(f"{self.path}: written after close")
+        data = memoryview((json.dumps(obj) + "\n").encode())
+        try:
+            while data:
+                n = os.write(self._fd, data)
+                data = data[n:]
+        except BaseException as exc:   # a full disk, or an interrupt between two partial writes
+            try:
+                os.ftruncate(self._fd, self._end)
+                os.lseek(self._fd, self._end, os.SEEK_SET)
+            except OSError:
+                pass
+            if isinstance(exc, OSError):
+                raise output_error(self.path, exc) from None
+            raise
+        self._end = os.lseek(self._fd, 0, os.SEEK_CUR)
+
+    def close(self) -> None:
+        if self._fd is None:
+            return
+        fd, self._fd = self._fd, None
+        try:
+            os.fsync(fd)
+        except OSError as exc:
+            if exc.errno not in (errno.EINVAL, errno.EROFS):   # a pipe or /dev/null cannot be synced
+                os.close(fd)
+                raise output_error(self.path, exc) from None
+        os.close(fd)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class RunFolder:
+    """A run's output folder, locked for the run's lifetime and cleared of an earlier run's results.
+
+    Use as a context manager (or call ``close``); ``path / name`` gives a file in it.
+    """
+
+    def __init__(self, path: str | Path, clear: bool = True):
+        import fcntl
+
+        self.path = Path(path)
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+            self._lock = open(self.path / LOCK_NAME, "a+b")
+        except OSError as exc:
+            if self.path.exists() and not self.path.is_dir():
+                raise OutputError(f"{self.path}: cannot write the results: not a folder") from None
+            raise output_error(self.path, exc, "cannot write the results") from None
+        try:
+            fcntl.flock(self._lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            self._lock.close()
+            self._lock = None
+            if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                raise OutputError(f"{self.path}: another evland3d run is writing into this folder "
+                                  "(give another --out)") from None
+            raise output_error(self.path, exc, "cannot lock the output folder") from None
+        if clear:
+            self._clear()
+
+    def _clear(self) -> None:
+        for name in RESULT_NAMES:
+            p = self.path / name
+            try:
+                if p.is_dir() and not p.is_symlink():
+                    shutil.rmtree(p)
+                elif p.exists() or p.is_symlink():
+                    p.unlink()
+            except OSError as exc:
+                raise output_error(p, exc, "cannot remove the earlier run's file") from None
+        for stale in self.path.glob(".*.tmp"):   # temporary files of a run that was killed
+            try:
+                stale.unlink()
+            except OSError:
+                pass
+
+    def __truediv__(self, name: str) -> Path:
+        return self.path / name
+
+    def close(self) -> None:
+        if self._lock is not None:
+            self._lock.close()     # releases the flock
+            self._lock = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
