@@ -20,6 +20,7 @@ from evland3d.config import Config
 from evland3d.errors import FrameError
 from evland3d.geometry import gravity
 from evland3d.geometry.camera import backproject, project, transform_points
+from evland3d.geometry.checks import points_beyond, pose_problem
 from evland3d.mapping.belief_grid import BeliefGrid
 from evland3d.mapping.height_field import build_height_field
 from evland3d.types import Candidate, Frame
@@ -74,6 +75,9 @@ class SitePipeline:
         elif frame.points is not None:
             pts = np.asarray(frame.points)
             pts = pts[np.all(np.isfinite(pts), axis=1)]
+            far = points_beyond(pts)
+            if far:   # a corrupt cloud: refused before it reaches the grid (which would follow it)
+                raise FrameError(f"{frame.source}: frame {frame.index} has {far} point(s) at 1e4 m or more")
             in_world = frame.points_frame == "world"
             if not in_world:
                 rng = np.linalg.norm(pts, axis=1)
@@ -91,18 +95,25 @@ class SitePipeline:
     def camera_pose(self, frame: Frame, pts_cam: np.ndarray) -> tuple[np.ndarray, str]:
         """Pose from the recording, else a static pose from the IMU or dominant plane."""
         if frame.T_world_cam is not None:
+            problem = pose_problem(frame.T_world_cam)
+            if problem:
+                raise FrameError(f"{frame.source}: frame {frame.index}: {problem}")
             return np.asarray(frame.T_world_cam, float), "pose"
         if self._static_pose is None:
             gr = self.cfg.gravity
             if frame.accel_cam is not None:
                 up = gravity.up_from_accel(frame.accel_cam, gr.accel_min_mps2)
-                self._static_pose = (gravity.gravity_pose(up), "accelerometer")
+                pose = (gravity.gravity_pose(up), "accelerometer")
             else:
                 n, d, share = gravity.dominant_plane(pts_cam, gr.voxel_m, gr.ransac_distance_m,
                                                      gr.ransac_iterations, self.cfg.seed)
                 log.info("gravity from the dominant plane (%.0f%% of points), camera %.2f m above it",
                          100 * share, d)
-                self._static_pose = (gravity.gravity_pose(n, height_m=d), "ransac_plane")
+                pose = (gravity.gravity_pose(n, height_m=d), "ransac_plane")
+            problem = pose_problem(pose[0])
+            if problem:   # a degenerate frame (points on a line): not cached, the next frame tries again
+                raise FrameError(f"{frame.source}: frame {frame.index}: no static pose from {pose[1]} ({problem})")
+            self._static_pose = pose
             log.info("no pose in the recording: camera taken as static, gravity from %s",
                      self._static_pose[1])
         return self._static_pose
@@ -114,12 +125,13 @@ class SitePipeline:
         pts, T, source = self.world_points(frame)
         t_cloud = time.perf_counter()
 
-        grid.follow(pts[:, :2].mean(axis=0))
+        view_xy = pts[:, :2].mean(axis=0)
         c = cfg.cues
-        hf = build_height_field(pts, grid.origin_xy, grid.resolution_m, grid.shape,
+        hf = build_height_field(pts, grid.origin_for(view_xy), grid.resolution_m, grid.shape,
                                 c.min_points_per_cell, self._margin_cells)
-        if hf is None:
+        if hf is None:   # before the grid moves: a skipped frame changes nothing
             raise FrameError(f"{frame.source}: frame {frame.index} sees nothing inside the grid window")
+        grid.follow(view_xy)
         t_hf = time.perf_counter()
         cues = compute_cues(hf, grid.resolution_m, c.flatness_window_m, c.slope_window_m,
                             c.obstacle_radius_m)

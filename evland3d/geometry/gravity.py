@@ -66,6 +66,8 @@ def dominant_plane(points_cam: np.ndarray, voxel_m: float, distance_m: float,
     n = np.asarray(model[:3], float)
     d = float(model[3])
     norm = np.linalg.norm(n)
+    if not (np.isfinite(norm) and norm > 1e-12 and np.isfinite(d)):   # collinear points: no plane
+        raise FrameError("the points do not span a plane (degenerate ground-plane fit)")
     n, d = n / norm, d / norm
     if d < 0:  # the camera (origin) must lie on the positive side: n points at it
         n, d = -n, -d

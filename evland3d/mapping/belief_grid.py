@@ -52,22 +52,30 @@ class BeliefGrid:
     def shape(self) -> tuple[int, int]:
         return (self.n, self.n)
 
-    def follow(self, view_center_xy: np.ndarray) -> None:
-        """Place (first call) or shift the window so it stays around ``view_center_xy``."""
+    def _placement(self, view_center_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(origin_xy the window would have around ``view_center_xy``, shift in cells (dx, dy) or None)."""
         half = self.n * self.resolution_m / 2.0
         if self.origin_xy is None:
-            self.origin_xy = np.round((np.asarray(view_center_xy, float) - half) / self.resolution_m) * self.resolution_m
-            return
-        center = self.origin_xy + half
-        offset = np.asarray(view_center_xy, float) - center
+            return np.round((np.asarray(view_center_xy, float) - half) / self.resolution_m) * self.resolution_m, None
+        offset = np.asarray(view_center_xy, float) - (self.origin_xy + half)
         if np.max(np.abs(offset)) <= self.recenter_m:
-            return
+            return self.origin_xy, None
         shift = np.round(offset / self.resolution_m).astype(int)  # cells, (dx, dy)
-        log.debug("grid window shifts by %s cells", shift.tolist())
-        for name, fill in LAYER_FILL.items():
-            arr = self.layers[name]
-            self.layers[name] = _shifted(arr, shift[1], shift[0], self.b0 if fill is None else fill)
-        self.origin_xy = self.origin_xy + shift * self.resolution_m
+        return self.origin_xy + shift * self.resolution_m, shift
+
+    def origin_for(self, view_center_xy: np.ndarray) -> np.ndarray:
+        """The origin ``follow(view_center_xy)`` would give, without moving anything."""
+        return self._placement(view_center_xy)[0]
+
+    def follow(self, view_center_xy: np.ndarray) -> None:
+        """Place (first call) or shift the window so it stays around ``view_center_xy``."""
+        origin, shift = self._placement(view_center_xy)
+        if shift is not None:
+            log.debug("grid window shifts by %s cells", shift.tolist())
+            for name, fill in LAYER_FILL.items():
+                arr = self.layers[name]
+                self.layers[name] = _shifted(arr, shift[1], shift[0], self.b0 if fill is None else fill)
+        self.origin_xy = origin
 
     # -- the filter -------------------------------------------------------------
     def predict(self) -> None:

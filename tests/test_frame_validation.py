@@ -1,0 +1,141 @@
+"""Every frame is validated before it touches state: a rejected frame changes nothing (RELIABILITY.md).
+
+Classes: extreme numbers in a pose or in points (NaN, inf, 1e25, 1e300, just past 1e4 m), poses that are
+not rigid (scaled, sheared, reflected, wrong last row), degenerate geometry (a first frame whose points
+lie on a line, or that sees nothing inside the grid). After any of them the grid's layers and origin are
+bit-identical, no static pose is cached, and the next good frame gives the result it gives without it.
+"""
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from evland3d.config import Config
+from evland3d.errors import FrameError
+from evland3d.pipeline import SitePipeline
+from evland3d.types import Frame
+
+DOWN = np.diag([1.0, -1.0, -1.0, 1.0])     # camera looking straight down
+DOWN[2, 3] = 3.0                            # 3 m above z = 0
+
+
+def _floor_cam(n=70, spacing=0.04, rng=None):
+    """(N, 3) camera-frame points of a floor 3 m below a downward camera."""
+    g = (np.arange(n) - n / 2) * spacing
+    x, y = np.meshgrid(g, g)
+    z = np.full_like(x, 3.0) + (0 if rng is None else rng.normal(0, 0.003, x.shape))
+    return np.column_stack((x.ravel(), y.ravel(), z.ravel()))
+
+
+def _good(i, pose=True):
+    return Frame(index=i, timestamp=float(i), source="good", points=_floor_cam(rng=np.random.default_rng(i)),
+                 T_world_cam=DOWN.copy() if pose else None)
+
+
+def _state(p: SitePipeline):
+    g = p.grid
+    return (None if g.origin_xy is None else g.origin_xy.copy(),
+            {k: v.copy() for k, v in g.layers.items()}, p._static_pose)
+
+
+def _same(a, b):
+    assert (a[0] is None) == (b[0] is None) and (a[0] is None or np.array_equal(a[0], b[0]))
+    assert a[1].keys() == b[1].keys()
+    for k in a[1]:
+        assert a[1][k].tobytes() == b[1][k].tobytes(), k
+    assert a[2] is b[2]
+
+
+BIG = st.sampled_from([np.nan, np.inf, -np.inf, 1e25, -1e300, 1.0001e4, 5e18])
+
+
+def _bad_poses():
+    def with_value(v, r, c):
+        T = DOWN.copy()
+        T[r, c] = v
+        return T
+    extreme = st.builds(with_value, BIG, st.integers(0, 3), st.integers(0, 3))
+    scaled = st.floats(1.01, 100).map(lambda s: np.diag([s, -s, -s, 1.0]))
+    reflected = st.just(np.diag([1.0, 1.0, -1.0, 1.0]))
+    sheared = st.floats(0.01, 5).map(lambda k: DOWN + np.pad([[0, k, 0]], ((0, 3), (0, 1))))
+    last_row = st.floats(0.1, 5).map(lambda v: DOWN + np.pad([[v]], ((3, 0), (0, 3))))
+    return st.one_of(extreme, scaled, reflected, sheared, last_row, st.just(np.zeros((4, 4))))
+
+
+@settings(max_examples=60)
+@given(T=_bad_poses(), before=st.integers(0, 3))
+def test_a_frame_with_a_bad_pose_is_rejected_and_changes_nothing(T, before):
+    p = SitePipeline(Config())
+    for i in range(before):
+        p.step(_good(i))
+    s0 = _state(p)
+    with pytest.raises(FrameError, match="pose"):
+        p.step(Frame(index=99, timestamp=99.0, source="bad", points=_floor_cam(), T_world_cam=T))
+    _same(s0, _state(p))
+
+
+@settings(max_examples=60)
+@given(v=BIG, k=st.integers(1, 50), world=st.booleans(), before=st.integers(0, 2), data=st.data())
+def test_a_frame_with_points_at_extreme_coordinates_changes_nothing(v, k, world, before, data):
+    p = SitePipeline(Config())
+    for i in range(before):
+        p.step(_good(i))
+    s0 = _state(p)
+    pts = _floor_cam() + (0 if not world else np.array([0.0, 0.0, -3.0]))
+    rows = data.draw(st.lists(st.integers(0, len(pts) - 1), min_size=k, max_size=k))
+    cols = data.draw(st.lists(st.integers(0, 2), min_size=k, max_size=k))
+    pts[rows, cols] = v
+    frame = Frame(index=99, timestamp=99.0, source="bad", points=pts, points_frame="world" if world else "camera",
+                  T_world_cam=None if world else DOWN.copy())
+    if np.all(~np.isfinite(pts[rows, cols])):
+        # NaN/inf points are dropped as "no return": the frame is then used like any other,
+        # or rejected without a trace
+        try:
+            p.step(frame)
+            return
+        except FrameError:
+            pass
+    else:
+        with pytest.raises(FrameError, match="1e4 m"):
+            p.step(frame)
+    _same(s0, _state(p))
+
+
+def test_a_degenerate_first_frame_caches_no_static_pose_and_the_next_frame_is_used():
+    p = SitePipeline(Config())
+    t = np.linspace(0.0, 3.0, 500)
+    line = np.column_stack((t, 0 * t, 3.0 + 0 * t))      # RANSAC on a line: no plane
+    s0 = _state(p)
+    with pytest.raises(FrameError, match="plane"):
+        p.step(Frame(index=0, timestamp=0.0, source="line", points=line))
+    _same(s0, _state(p))
+    r = p.step(_good(1, pose=False))
+    assert r.gravity_source == "ransac_plane" and np.all(np.isfinite(p._static_pose[0]))
+    assert np.isclose(p._static_pose[0][2, 3], 3.0, atol=0.05)
+
+
+def test_a_frame_seeing_nothing_in_the_window_does_not_move_the_grid():
+    cfg = Config()
+    p = SitePipeline(cfg)
+    p.step(_good(0))
+    s0 = _state(p)
+    # two clusters 120 m apart, 500 m away: the window would shift to their mean, where nothing is
+    cluster = _floor_cam(n=20)[:, :2]
+    pts = np.vstack([np.column_stack((cluster + (500.0 + dx, 0.0), np.zeros(len(cluster)))) for dx in (-60, 60)])
+    with pytest.raises(FrameError, match="sees nothing"):
+        p.step(Frame(index=1, timestamp=1.0, source="split", points=pts, points_frame="world"))
+    _same(s0, _state(p))
+
+
+def test_the_good_frames_after_a_rejected_one_give_the_same_results():
+    clean, dirty = SitePipeline(Config()), SitePipeline(Config())
+    T_bad = DOWN.copy()
+    T_bad[0, 3] = 1e25
+    for i in range(5):
+        a = clean.step(_good(i))
+        if i == 2:
+            with pytest.raises(FrameError):
+                dirty.step(Frame(index=50, timestamp=2.5, source="bad", points=_floor_cam(), T_world_cam=T_bad))
+        b = dirty.step(_good(i))
+        assert a.commit == b.commit and len(a.candidates) == len(b.candidates)
+    _same(_state(clean)[:2] + (None,), _state(dirty)[:2] + (None,))
