@@ -13,6 +13,7 @@ import numpy as np
 from evland3d.config import Config, dump_config
 from evland3d.errors import FrameError, OutputError, SourceError
 from evland3d.io.base import Reader, Thinned
+from evland3d.io.freshness import FrameFreshness
 from evland3d.outputs import JsonLines, RunFolder, write_json_atomic, write_npz_atomic
 from evland3d.pipeline import FrameResult, SitePipeline
 from evland3d.types import Decision
@@ -36,7 +37,8 @@ def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: in
                 progress: bool = True, collector=None) -> Decision:
     """Process ``reader`` frame by frame; returns the decision (also written to ``out_dir``).
 
-    A frame that cannot be read or used is logged, counted and skipped; the run
+    A frame that cannot be read or used, or that is not fresh (``FrameFreshness``: a
+    duplicate, out-of-order or bit-identical repeat), is logged, counted and skipped; the run
     goes on. If no frame at all could be used, the first frame error is raised
     as a SourceError (the recording is unusable). Frames that come faster than
     ``rate_hz`` are thinned to that rate. ``collector`` (a
@@ -52,6 +54,7 @@ def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: in
         folder.close()
         raise
     pipeline = SitePipeline(cfg)
+    freshness = FrameFreshness()    # a repeated or reordered frame is no new evidence
     n_total = reader.n_frames
     if n_total is not None and max_frames is not None:
         n_total = min(n_total, max_frames)
@@ -76,6 +79,9 @@ def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: in
                         lines.write({"frame_index": i, "timestamp": frame.timestamp, "skipped": False,
                                      "thinned": True, "latency_ms": {"total": None}})
                         continue
+                    stale = freshness.check(frame)
+                    if stale:
+                        raise FrameError(f"{frame.source}: {stale}")
                     result = pipeline.step(frame)
                 except FrameError as exc:
                     decision.frames_skipped += 1

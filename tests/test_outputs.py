@@ -241,7 +241,7 @@ def test_sigterm_to_a_real_process_run(tmp_path):
     rec = tmp_path / "rec"
     rec.mkdir()
     lines = [l for l in (SAMPLE / "depth.txt").read_text().splitlines() if l and not l.startswith("#")]
-    for name in ("camera.json", "groundtruth.txt", "depth"):
+    for name in ("camera.json", "depth"):     # no poses: a static camera, every frame usable
         os.symlink(SAMPLE / name, rec / name)
     # a long recording: the 13 frames repeated, timestamps advancing (freshness: different images only)
     t0 = float(lines[0].split()[0])
