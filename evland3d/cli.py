@@ -30,6 +30,19 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _seed(text: str) -> int:
+    """A seed as numpy, Open3D and the config take it: a whole number in [0, 2^31 - 1]."""
+    from evland3d.config import MAX_INT
+
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= MAX_INT:
+        raise argparse.ArgumentTypeError(f"expected a whole number in [0, {MAX_INT}], got '{text}'")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
@@ -57,7 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "metres); default: warehouse")
     sm.add_argument("--start", default=None, metavar="X,Y,Z",
                     help="start position in the scene's world frame, metres (default: 0,0,sim.search.altitude_m)")
-    sm.add_argument("--seed", type=int, default=0, help="seed of the scene, sensor noise and wind")
+    sm.add_argument("--seed", type=_seed, default=0, help="seed of the scene, sensor noise and wind")
     sm.add_argument("--out", default=None, help="output folder (default: runs/sim_<scene>_<seed>)")
     sm.add_argument("--record", default=None, metavar="DIR",
                     help="also write the camera stream as a TUM folder (+ ground_truth.npz) for `process`")
@@ -317,6 +330,10 @@ def main(argv: list[str] | None = None) -> int:
         return int(exc.code or 0)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    # numpy/Open3D RuntimeWarnings (overflow in a bad frame's arithmetic) say less than the frame's own
+    # error line: shown with -v only
+    logging.captureWarnings(True)
+    logging.getLogger("py.warnings").setLevel(logging.WARNING if args.verbose else logging.ERROR)
     if args.command is None:
         parser.print_help()
         return 2

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +18,40 @@ from pathlib import Path
 import yaml
 
 from evland3d.errors import ConfigError
+
+#: largest config file read (the full default config is ~3 KB)
+MAX_CONFIG_BYTES = 1 << 20
+
+
+class _ConfigLoader(yaml.SafeLoader):
+    """SafeLoader that refuses aliases (a "billion laughs" alias bomb expands exponentially when
+    walked) and reads ``4e-2`` / ``1e5`` as floats like YAML 1.2 (YAML 1.1 wants a dot)."""
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            event = self.peek_event()
+            raise yaml.composer.ComposerError(None, None, "aliases (*name) are not allowed in a config",
+                                              event.start_mark)
+        return super().compose_node(parent, index)
+
+
+_ConfigLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float", re.compile(r"^[-+]?[0-9][0-9_]*(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"), list("-+0123456789"))
+
+
+def _yaml_value(text: str):
+    """``text`` parsed as one YAML document with ``_ConfigLoader``; YAMLError or RecursionError on failure."""
+    loader = _ConfigLoader(text)
+    try:
+        return loader.get_single_data()
+    finally:
+        loader.dispose()
+
+
+def _short(value) -> str:
+    """``repr(value)`` cut to 60 characters for an error message."""
+    r = repr(value) if not isinstance(value, (list, dict)) else f"a {type(value).__name__}"
+    return r if len(r) <= 60 else r[:57] + "..."
 
 
 @dataclass
@@ -190,6 +225,8 @@ class Config:
 
 
 EXECUTION_MODES = ("ibvs", "landing_target")
+#: no integer key means anything beyond this (seeds are further limited to what Open3D and numpy take)
+MAX_INT = 2**31 - 1
 
 
 def _check_value(key: str, value, typ):
@@ -197,21 +234,27 @@ def _check_value(key: str, value, typ):
     if typ is bool:
         if isinstance(value, bool):
             return value
-        raise ConfigError(f"config key '{key}' must be true or false, got {value!r}")
+        raise ConfigError(f"config key '{key}' must be true or false, got {_short(value)}")
     if typ is int:
         if isinstance(value, int) and not isinstance(value, bool):
+            if abs(value) > MAX_INT:
+                raise ConfigError(f"config key '{key}' is out of range, got {_short(value)}")
             return value
-        raise ConfigError(f"config key '{key}' must be an integer, got {value!r}")
+        raise ConfigError(f"config key '{key}' must be an integer, got {_short(value)}")
     if typ is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
-            if not math.isfinite(float(value)):
-                raise ConfigError(f"config key '{key}' must be finite, got {value!r}")
-            return float(value)
-        raise ConfigError(f"config key '{key}' must be a number, got {value!r}")
+            try:
+                number = float(value)
+            except OverflowError:
+                number = math.inf
+            if not math.isfinite(number):
+                raise ConfigError(f"config key '{key}' must be finite, got {_short(value)}")
+            return number
+        raise ConfigError(f"config key '{key}' must be a number, got {_short(value)}")
     if typ is str:
         if isinstance(value, str):
             return value
-        raise ConfigError(f"config key '{key}' must be a string, got {value!r}")
+        raise ConfigError(f"config key '{key}' must be a string, got {_short(value)}")
     raise ConfigError(f"config key '{key}' has an unsupported type")  # pragma: no cover
 
 
@@ -291,7 +334,30 @@ def _validate(cfg: Config) -> None:
     need(cfg.sim.step_hz >= cfg.rate_hz > 0 or cfg.rate_hz == 0, "sim.step_hz", "must be >= rate_hz")
     gr = cfg.gravity
     need(gr.voxel_m > 0 and gr.ransac_distance_m > 0, "gravity.voxel_m", "and ransac_distance_m must be > 0")
-    need(gr.ransac_iterations >= 10, "gravity.ransac_iterations", "must be >= 10")
+    need(10 <= gr.ransac_iterations <= 100_000, "gravity.ransac_iterations", "must be in [10, 100000]")
+    # sizes that set memory or run time: bounded so a typo (1e6 m) is one error line, not a hang
+    need(0 <= cfg.seed <= MAX_INT, "seed", f"must be in [0, {MAX_INT}]")
+    need(cfg.rate_hz <= 1000, "rate_hz", "must be <= 1000")
+    need(cfg.cloud.max_range_m <= 1000, "cloud.max_range_m", "must be <= 1000 m")
+    need(cfg.cloud.pixel_stride <= 64, "cloud.pixel_stride", "must be <= 64")
+    for name in ("flatness_window_m", "slope_window_m"):
+        need(getattr(c, name) <= min(10.0, g.size_m / 2), f"cues.{name}", "must be <= 10 m and <= grid.size_m / 2")
+    need(c.obstacle_radius_m <= min(5.0, g.size_m / 4), "cues.obstacle_radius_m",
+         "must be <= 5 m and <= grid.size_m / 4")
+    need(cfg.feasibility.rho_min_m <= g.size_m / 2, "feasibility.rho_min_m", "must be <= grid.size_m / 2")
+    need(b.min_frames <= 65535, "belief.min_frames", "must be <= 65535 (the support count saturates there)")
+    need(c.min_points_per_cell <= 1_000_000, "cues.min_points_per_cell", "must be <= 1000000")
+    need(rs.width <= 4096 and rs.height <= 4096 and rs.fps <= 1000, "realsense.width",
+         "and height must be <= 4096, fps <= 1000")
+    need(sc.width <= 8192 and sc.height <= 8192, "sim.camera.width", "and height must be <= 8192")
+    need(sc.max_range_m <= 1000, "sim.camera.max_range_m", "must be <= 1000 m")
+    need(cfg.sim.step_hz <= 10_000, "sim.step_hz", "must be <= 10000")
+    need(0 < cfg.sim.duration_limit_s <= 86_400 and ss.time_limit_s <= 86_400, "sim.duration_limit_s",
+         "and sim.search.time_limit_s must be in (0, 86400] s")
+    need(ss.altitude_m <= 1000 and ss.spiral_step_m <= 1000, "sim.search.altitude_m",
+         "and spiral_step_m must be <= 1000 m")
+    need(cfg.sim.intruder_size_m <= 100 and cfg.sim.intruder_height_m <= 100, "sim.intruder_size_m",
+         "and intruder_height_m must be <= 100 m")
 
 
 def parse_override(text: str) -> tuple[list[str], object]:
@@ -302,10 +368,14 @@ def parse_override(text: str) -> tuple[list[str], object]:
     key = key.strip()
     if not key:
         raise ConfigError(f"--set expects KEY=VALUE, got '{text}'")
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"--set {key}: value longer than {MAX_CONFIG_BYTES >> 20} MiB")
     try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
+        value = _yaml_value(raw) if raw.strip() else ""
     except yaml.YAMLError:
         value = raw
+    except RecursionError:
+        raise ConfigError(f"--set {key}: value nested too deeply") from None
     return key.split("."), value
 
 
@@ -314,13 +384,24 @@ def load_config(path: str | Path | None = None, overrides: typing.Iterable[str] 
     cfg = Config()
     if path is not None:
         p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"{p}: config file not found")
+        if not p.exists():
+            raise ConfigError(f"{p}: config file not found" + (" (broken symbolic link)" if p.is_symlink() else ""))
+        if p.is_dir():
+            raise ConfigError(f"{p}: is a folder, not a config file")
         try:
-            data = yaml.safe_load(p.read_text()) or {}
+            with open(p, "rb") as f:     # bounded: /dev/zero or a huge file is refused, not read whole
+                raw = f.read(MAX_CONFIG_BYTES + 1)
+        except OSError as exc:
+            raise ConfigError(f"{p}: cannot read the config file ({exc.strerror or type(exc).__name__})") from None
+        if len(raw) > MAX_CONFIG_BYTES:
+            raise ConfigError(f"{p}: larger than {MAX_CONFIG_BYTES >> 20} MiB, not a config file")
+        try:
+            data = _yaml_value(raw.decode()) or {}
         except (yaml.YAMLError, UnicodeDecodeError) as exc:
             first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             raise ConfigError(f"{p}: not valid YAML ({first})") from None
+        except RecursionError:
+            raise ConfigError(f"{p}: not valid YAML (nested too deeply)") from None
         try:
             _merge(cfg, data)
         except ConfigError as exc:
@@ -333,7 +414,7 @@ def load_config(path: str | Path | None = None, overrides: typing.Iterable[str] 
         try:
             _merge(cfg, nested)
         except ConfigError as exc:
-            raise ConfigError(f"{exc} (from --set {text})") from None
+            raise ConfigError(f"{exc} (from --set {text if len(text) <= 80 else text[:77] + '...'})") from None
     _validate(cfg)
     return cfg
 

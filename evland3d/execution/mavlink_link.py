@@ -184,8 +184,11 @@ def load_signing_key(path: str | os.PathLike) -> bytes:
     """
     p = Path(path)
     try:
-        data = p.read_bytes()
         mode = p.stat().st_mode
+        if stat.S_ISDIR(mode):
+            raise LinkError(f"signing key file {p}: is a folder")
+        with open(p, "rb") as f:
+            data = f.read(4097)      # bounded: a key file is 32 or 64-odd bytes (/dev/zero never ends)
     except OSError as exc:
         raise LinkError(f"signing key file {p}: cannot read it ({exc.strerror or exc})") from None
     if len(data) == 32:
@@ -198,7 +201,7 @@ def load_signing_key(path: str | os.PathLike) -> bytes:
             key = None
         if key is None:
             raise LinkError(f"signing key file {p}: expected 32 raw bytes or 64 hex characters, "
-                            f"got {len(data)} bytes")
+                            f"got {'more than 4096' if len(data) > 4096 else len(data)} bytes")
     if key == bytes(32):
         raise LinkError(f"signing key file {p}: the key is all zeros (ArduPilot takes that as signing disabled)")
     if mode & (stat.S_IRWXG | stat.S_IRWXO):

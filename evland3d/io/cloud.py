@@ -9,7 +9,7 @@ import open3d as o3d
 
 from evland3d.errors import FrameError, SourceError
 from evland3d.io.base import Reader
-from evland3d.io.common import read_camera_json, read_tum_trajectory
+from evland3d.io.common import native_stderr_to_log, present, read_camera_json, read_tum_trajectory
 from evland3d.types import Frame
 
 log = logging.getLogger(__name__)
@@ -34,7 +34,7 @@ class CloudReader(Reader):
             raise SourceError(f"{p}: no such file or folder")
         self.poses = None
         self.stamps = np.arange(len(self.files), dtype=float) / (rate_hz if rate_hz > 0 else 10.0)
-        if (folder / "poses.txt").is_file():
+        if present(folder / "poses.txt"):
             stamps, poses = read_tum_trajectory(folder / "poses.txt")
             if len(poses) != len(self.files):
                 raise SourceError(f"{folder / 'poses.txt'}: {len(poses)} poses for {len(self.files)} cloud files")
@@ -44,7 +44,7 @@ class CloudReader(Reader):
                                   f"is not later than pose {back[0]})")
             self.poses, self.stamps = poses, stamps
         self.intrinsics = None
-        if self.poses is not None and (folder / "camera.json").is_file():
+        if self.poses is not None and present(folder / "camera.json"):
             self.intrinsics, _ = read_camera_json(folder / "camera.json")
 
     def __len__(self) -> int:
@@ -219,7 +219,8 @@ def read_cloud_points(path: Path) -> np.ndarray:
     prev = o3d.utility.get_verbosity_level()
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     try:
-        pcd = o3d.io.read_point_cloud(str(path), remove_nan_points=True, remove_infinite_points=True)
+        with native_stderr_to_log():   # RPly prints its own complaint before Open3D returns
+            pcd = o3d.io.read_point_cloud(str(path), remove_nan_points=True, remove_infinite_points=True)
     finally:
         o3d.utility.set_verbosity_level(prev)
     pts = np.asarray(pcd.points, dtype=np.float64)

@@ -1,24 +1,60 @@
 """Parsing helpers shared by the readers: timestamped lists, TUM poses, camera.json."""
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
+import os
+import sys
+import tempfile
+import threading
 from pathlib import Path
 
 import numpy as np
 
 from evland3d.errors import SourceError
+from evland3d.geometry.checks import pose_problem
 from evland3d.types import CameraIntrinsics
 
 #: frames associate by nearest timestamp within this window (DESIGN.md)
 ASSOCIATION_WINDOW_S = 0.020
+#: largest metadata file read (depth.txt of a 24 h recording at 30 Hz is ~90 MB; camera.json a few hundred bytes)
+MAX_TEXT_BYTES = 256 << 20
+MAX_JSON_BYTES = 1 << 20
+
+
+def present(path: Path) -> bool:
+    """Whether an optional metadata file is there: False when nothing is, True for a regular file.
+
+    Something that is there but is not a readable file (a folder, a dangling link, a device)
+    raises SourceError naming it: it must not be ignored in favour of defaults.
+    """
+    if path.is_file():
+        return True
+    if path.is_symlink() and not path.exists():
+        raise SourceError(f"{path}: broken symbolic link (points to {path.readlink()})")
+    if path.exists():
+        kind = "a folder" if path.is_dir() else "not a regular file"
+        raise SourceError(f"{path}: is {kind}")
+    return False
+
+
+def read_text_bounded(path: Path, limit: int = MAX_TEXT_BYTES) -> str:
+    """The text of a metadata file, at most ``limit`` bytes (SourceError beyond, or if unreadable)."""
+    try:
+        with open(path, "rb") as f:
+            raw = f.read(limit + 1)
+        if len(raw) > limit:
+            raise SourceError(f"{path}: larger than {limit >> 20} MiB, not a metadata file")
+        return raw.decode()
+    except (OSError, UnicodeDecodeError) as exc:
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc.__class__.__name__
+        raise SourceError(f"{path}: cannot read ({why})") from None
 
 
 def _data_lines(path: Path):
     """(line_number, fields) of the non-comment, non-empty lines of a text file."""
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SourceError(f"{path}: cannot read ({exc.__class__.__name__})") from None
+    text = read_text_bounded(path)
     for no, line in enumerate(text.splitlines(), start=1):
         line = line.strip()
         if line and not line.startswith("#"):
@@ -58,11 +94,17 @@ def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
             raise SourceError(f"{path}:{no}: expected 8 numbers 'timestamp tx ty tz qx qy qz qw', got {len(fields)}")
         v = [_number(path, no, f) for f in fields]
         q = np.array(v[4:8])
+        if np.max(np.abs(q)) > 1e6:     # a unit quaternion written out; its squared norm would overflow
+            raise SourceError(f"{path}:{no}: quaternion {q.tolist()} is not a unit quaternion")
         nq = np.linalg.norm(q)
         if nq < 1e-6:
             raise SourceError(f"{path}:{no}: quaternion has zero length")
+        T = pose_matrix(np.array(v[1:4]), q / nq)
+        problem = pose_problem(T)
+        if problem:
+            raise SourceError(f"{path}:{no}: {problem}")
         stamps.append(v[0])
-        poses.append(pose_matrix(np.array(v[1:4]), q / nq))
+        poses.append(T)
     return np.asarray(stamps, float), np.asarray(poses, float).reshape(-1, 4, 4)
 
 
@@ -93,31 +135,51 @@ def read_accelerometer(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
-    """Open3D PinholeCameraIntrinsic JSON (+ optional ``depth_scale``)."""
+    """Open3D PinholeCameraIntrinsic JSON (+ optional ``depth_scale``).
+
+    ``intrinsic_matrix`` is Open3D's column-major 3x3: [fx, 0, 0, 0, fy, 0, cx, cy, 1].
+    A row-major matrix ([fx, 0, cx, 0, fy, cy, 0, 0, 1]), strings or other numbers where
+    the zeros and the one belong raise SourceError naming the file.
+    """
     try:
-        data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        data = json.loads(read_text_bounded(path, MAX_JSON_BYTES))
+    except (ValueError, RecursionError) as exc:   # JSONDecodeError, an integer over 4300 digits, deep nesting
         raise SourceError(f"{path}: not valid JSON ({exc.__class__.__name__})") from None
-    try:
-        w, h = int(data["width"]), int(data["height"])
-        K = [float(v) for v in data["intrinsic_matrix"]]
-    except (KeyError, TypeError, ValueError):
-        raise SourceError(f"{path}: needs 'width', 'height' and a 9-number 'intrinsic_matrix'") from None
-    if len(K) != 9 or not np.all(np.isfinite(K)):
-        raise SourceError(f"{path}: 'intrinsic_matrix' must hold 9 finite numbers (column-major)")
-    fx, fy, cx, cy = K[0], K[4], K[6], K[7]  # column-major 3x3
+    if not isinstance(data, dict):
+        raise SourceError(f"{path}: must hold a JSON object with 'width', 'height', 'intrinsic_matrix'")
+    w, h, K = data.get("width"), data.get("height"), data.get("intrinsic_matrix")
+    number = (int, float)
+    if not (isinstance(w, int) and isinstance(h, int) and not isinstance(w, bool) and not isinstance(h, bool)
+            and isinstance(K, list) and all(isinstance(v, number) and not isinstance(v, bool) for v in K)):
+        raise SourceError(f"{path}: needs integer 'width', 'height' and a list of 9 numbers 'intrinsic_matrix'")
     if w <= 0 or h <= 0 or w > 20000 or h > 20000:
         raise SourceError(f"{path}: image size {w}x{h} is not plausible")
+    try:
+        K = [float(v) for v in K]
+    except OverflowError:
+        raise SourceError(f"{path}: 'intrinsic_matrix' holds a number too large for a float") from None
+    if len(K) != 9 or not np.all(np.isfinite(K)):
+        raise SourceError(f"{path}: 'intrinsic_matrix' must hold 9 finite numbers (column-major)")
+    if K[2] != 0 or K[5] != 0 or K[8] != 1 or K[1] != 0 or K[3] != 0:
+        layout = ("looks row-major (cx, cy at [2], [5]); Open3D's layout is column-major "
+                  "[fx, 0, 0, 0, fy, 0, cx, cy, 1]") if K[6] == 0 and K[7] == 0 and K[8] == 1 else \
+            "must be column-major [fx, 0, 0, 0, fy, 0, cx, cy, 1]"
+        raise SourceError(f"{path}: 'intrinsic_matrix' {layout}")
+    fx, fy, cx, cy = K[0], K[4], K[6], K[7]  # column-major 3x3
     if fx <= 0 or fy <= 0:
         raise SourceError(f"{path}: focal lengths must be > 0 (fx={fx}, fy={fy})")
+    if not (-w <= cx <= 2 * w and -h <= cy <= 2 * h):
+        raise SourceError(f"{path}: principal point ({cx}, {cy}) is far outside the {w}x{h} image")
     scale = data.get("depth_scale")
     if scale is not None:
+        if not isinstance(scale, number) or isinstance(scale, bool):
+            raise SourceError(f"{path}: 'depth_scale' must be a number") from None
         try:
             scale = float(scale)
-        except (TypeError, ValueError):
-            raise SourceError(f"{path}: 'depth_scale' must be a number") from None
+        except OverflowError:
+            scale = float("inf")
         if not np.isfinite(scale) or scale <= 0:
-            raise SourceError(f"{path}: 'depth_scale' must be > 0, got {scale}")
+            raise SourceError(f"{path}: 'depth_scale' must be a finite number > 0, got {scale}")
     return CameraIntrinsics(w, h, fx, fy, cx, cy), scale
 
 
@@ -137,3 +199,37 @@ def nearest_index(stamps: np.ndarray, t: float, window_s: float = ASSOCIATION_WI
 def sort_by_time(stamps: np.ndarray, *arrays):
     order = np.argsort(stamps, kind="stable")
     return (stamps[order],) + tuple(np.asarray(a)[order] for a in arrays)
+
+
+_native_lock = threading.Lock()
+_native_log = logging.getLogger("evland3d.io.native")
+
+
+@contextlib.contextmanager
+def native_stderr_to_log():
+    """Route what C libraries print on stderr (libpng, RPly, OpenCV) inside the block to the debug log.
+
+    A decoder's own complaint ("libpng error: bad adaptive filter value", "RPly: Error reading")
+    says no more than the FrameError that follows it; on the terminal it only buried the one
+    error line. Shown with ``-vv``. Python output from other threads inside the block goes the
+    same way (blocks last one decode).
+    """
+    with _native_lock:
+        try:
+            sys.stderr.flush()
+            saved = os.dup(2)
+        except (OSError, ValueError):    # no fd 2 (embedded interpreter): nothing to route
+            yield
+            return
+        with tempfile.TemporaryFile() as sink:
+            os.dup2(sink.fileno(), 2)
+            try:
+                yield
+            finally:
+                os.dup2(saved, 2)
+                os.close(saved)
+                sink.seek(0)
+                text = sink.read(1 << 16).decode(errors="replace")
+                for line in text.splitlines():
+                    if line.strip():
+                        _native_log.debug("%s", line)

@@ -37,6 +37,8 @@ def open_source(source: str, rate_hz: float = 10.0, load_color: bool = False,
         from evland3d.io.tum import TumReader
 
         return TumReader(p, load_color=load_color)
+    if p.suffix.lower() == ".bag":   # a folder or device named .bag is no recording (not a "PLY folder")
+        raise SourceError(f"{p}: is {'a folder' if p.is_dir() else 'not a regular file'}, not a .bag file")
     if p.suffix.lower() in (".ply", ".pcd") or p.is_dir():
         from evland3d.io.cloud import CloudReader
 

@@ -9,7 +9,7 @@ import numpy as np
 
 from evland3d.errors import FrameError, SourceError
 from evland3d.io.base import Reader
-from evland3d.io.common import (ASSOCIATION_WINDOW_S, nearest_index, read_accelerometer,
+from evland3d.io.common import (ASSOCIATION_WINDOW_S, native_stderr_to_log, nearest_index, present, read_accelerometer,
                                 read_camera_json, read_timestamped_files, read_tum_trajectory, sort_by_time)
 from evland3d.types import CameraIntrinsics, Frame
 
@@ -28,7 +28,7 @@ class TumReader(Reader):
         self.path = str(root)
         self.root = root
         self.load_color = load_color
-        if not (root / "depth.txt").is_file():
+        if not present(root / "depth.txt"):
             raise SourceError(f"{root}: not a TUM RGB-D folder (no depth.txt)")
         self.stamps, self.files = read_timestamped_files(root / "depth.txt")
         if len(self.files) == 0:
@@ -36,24 +36,28 @@ class TumReader(Reader):
         self.stamps, self.files = sort_by_time(self.stamps, self.files)
 
         cam = root / "camera.json"
-        if cam.is_file():
+        if present(cam):
             self.intrinsics, scale = read_camera_json(cam)
-            self.depth_scale = scale if scale is not None else TUM_DEPTH_SCALE
-        else:
-            log.info("%s: no camera.json, using the TUM fr1 intrinsics and depth scale 5000", root)
+            if scale is None:   # 1000 (RealSense) or 5000 (TUM): a guess would scale every depth 5x wrong
+                raise SourceError(f"{cam}: no 'depth_scale' (depth image units per metre, e.g. 1000 for a "
+                                  "RealSense, 5000 for the TUM benchmark)")
+            self.depth_scale = scale
+        else:   # the TUM benchmark's own camera: announced, it decides every depth and angle
+            log.warning("%s: no camera.json, using the TUM fr1 intrinsics (640x480, fx 517.3) and depth scale 5000",
+                        root)
             self.intrinsics, self.depth_scale = TUM_FR1, TUM_DEPTH_SCALE
 
         self.rgb_stamps = self.rgb_files = None
-        self.has_rgb = (root / "rgb.txt").is_file()
+        self.has_rgb = present(root / "rgb.txt")
         if self.has_rgb and load_color:
             self.rgb_stamps, self.rgb_files = sort_by_time(*read_timestamped_files(root / "rgb.txt"))
         self.pose_stamps = self.poses = None
-        if (root / "groundtruth.txt").is_file():
+        if present(root / "groundtruth.txt"):
             self.pose_stamps, self.poses = sort_by_time(*read_tum_trajectory(root / "groundtruth.txt"))
             if len(self.poses) == 0:
                 raise SourceError(f"{root / 'groundtruth.txt'}: holds no poses")
         self.acc_stamps = self.acc = None
-        if (root / "accelerometer.txt").is_file():
+        if present(root / "accelerometer.txt"):
             self.acc_stamps, self.acc = sort_by_time(*read_accelerometer(root / "accelerometer.txt"))
 
     def __len__(self) -> int:
@@ -87,7 +91,8 @@ class TumReader(Reader):
         if self.load_color and self.rgb_files is not None:
             j = nearest_index(self.rgb_stamps, t)
             if j is not None:
-                bgr = cv2.imread(str(self.root / self.rgb_files[j]), cv2.IMREAD_COLOR)
+                with native_stderr_to_log():
+                    bgr = cv2.imread(str(self.root / self.rgb_files[j]), cv2.IMREAD_COLOR)
                 if bgr is not None:
                     frame.color = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         return frame
@@ -97,7 +102,8 @@ class TumReader(Reader):
         if not path.is_file():
             raise FrameError(f"{path}: depth image not found")
         self._check_png_size(path)
-        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        with native_stderr_to_log():
+            raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if raw is None:
             raise FrameError(f"{path}: cannot decode the depth image")
         if raw.ndim != 2:

@@ -29,6 +29,8 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
+from evland3d.errors import OutputError
+from evland3d.outputs import output_error, write_atomic
 from evland3d.geometry.camera import backproject
 from evland3d.sim.depth_camera import DepthCamera, look_down_pose
 from evland3d.sim.scenes import Scene
@@ -54,8 +56,11 @@ class TumRecorder:
 
     def __init__(self, out_dir: str | Path, intrinsics: CameraIntrinsics, depth_scale: float = 1000.0):
         self.out = Path(out_dir)
-        (self.out / "depth").mkdir(parents=True, exist_ok=True)
-        (self.out / "rgb").mkdir(exist_ok=True)
+        try:
+            (self.out / "depth").mkdir(parents=True, exist_ok=True)
+            (self.out / "rgb").mkdir(exist_ok=True)
+        except OSError as exc:
+            raise output_error(self.out, exc, "cannot write the recording") from None
         self.intrinsics = intrinsics
         self.depth_scale = float(depth_scale)
         self._depth, self._rgb, self._poses, self._accel = [], [], [], []
@@ -168,7 +173,7 @@ def record_sequence(
             cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
             cloud.colors = o3d.utility.Vector3dVector(frame.color.reshape(-1, 3)[valid.ravel()] / 255.0)
             if not o3d.io.write_point_cloud(str(out / f"{i:06d}.ply"), cloud):
-                raise OSError(f"could not write {out / f'{i:06d}.ply'}")
+                raise OutputError(f"{out / f'{i:06d}.ply'}: cannot write the cloud")
         logger.debug("frame %d: %d valid pixels", i, int(np.count_nonzero(q)))
 
     if recorder is not None:
@@ -208,16 +213,20 @@ def write_camera_json(path: str | Path, K: CameraIntrinsics, depth_scale: float)
         "intrinsic_matrix": [K.fx, 0.0, 0.0, 0.0, K.fy, 0.0, K.cx, K.cy, 1.0],
         "depth_scale": float(depth_scale),
     }
-    Path(path).write_text(json.dumps(data, indent=2) + "\n")
+    write_atomic(path, json.dumps(data, indent=2) + "\n")
 
 
 def _imwrite(path: Path, image: np.ndarray) -> None:
-    if not cv2.imwrite(str(path), image):
-        raise OSError(f"could not write {path}")
+    try:
+        ok = cv2.imwrite(str(path), image)
+    except cv2.error:
+        ok = False
+    if not ok:   # OpenCV says no more than this (a full disk, a removed folder)
+        raise OutputError(f"{path}: cannot write the image")
 
 
 def _write_lines(path: Path, header: list[str], lines: list[str]) -> None:
-    Path(path).write_text("".join(f"{ln}\n" for ln in [*header, *lines]))
+    write_atomic(path, "".join(f"{ln}\n" for ln in [*header, *lines]))
 
 
 def hover_poses(

@@ -42,6 +42,7 @@ import open3d as o3d
 from scipy import ndimage
 
 from evland3d.errors import SourceError
+from evland3d.geometry.checks import MAX_COORD_M
 
 logger = logging.getLogger(__name__)
 
@@ -1003,6 +1004,10 @@ def _ply_header(path: Path) -> dict | None:
     return None
 
 
+#: largest scene mesh file read (a 10 M-triangle binary PLY is ~300 MiB)
+MAX_MESH_FILE_BYTES = 512 << 20
+
+
 def mesh_file_scene(path: str | Path) -> Scene:
     """A scene from a triangle-mesh file (PLY/OBJ/STL/OFF/GLB/glTF, world +z up, metres).
 
@@ -1024,8 +1029,12 @@ def mesh_file_scene(path: str | Path) -> Scene:
     if suffix not in MESH_SUFFIXES:
         raise MeshFileError(f"{path}: unsupported mesh file type '{suffix or '(none)'}' "
                             f"(expected one of {', '.join(MESH_SUFFIXES)})")
-    if path.stat().st_size == 0:
+    size = path.stat().st_size
+    if size == 0:
         raise MeshFileError(f"{path}: empty file, not a mesh")
+    if size > MAX_MESH_FILE_BYTES:   # Open3D would read it whole into memory before anything is checked
+        raise MeshFileError(f"{path}: {size / 2**20:.0f} MiB, larger than the {MAX_MESH_FILE_BYTES >> 20} MiB "
+                            "a scene mesh may have (decimate it)")
     if suffix == ".ply":
         header = _ply_header(path)
         if header is None:
@@ -1050,6 +1059,8 @@ def mesh_file_scene(path: str | Path) -> Scene:
         raise MeshFileError(f"{path}: no triangles could be read (not a triangle mesh, or an empty one)")
     if not np.isfinite(verts).all():
         raise MeshFileError(f"{path}: mesh has non-finite vertex coordinates")
+    if np.abs(verts).max() >= MAX_COORD_M:
+        raise MeshFileError(f"{path}: mesh has vertex coordinates at {MAX_COORD_M:g} m or more (metres expected)")
     if tris.min() < 0 or tris.max() >= len(verts):
         raise MeshFileError(f"{path}: mesh has triangle indices outside its {len(verts)} vertices")
     lo = mesh.get_min_bound()
