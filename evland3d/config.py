@@ -372,7 +372,7 @@ def parse_override(text: str) -> tuple[list[str], object]:
         raise ConfigError(f"--set {key}: value longer than {MAX_CONFIG_BYTES >> 20} MiB")
     try:
         value = _yaml_value(raw) if raw.strip() else ""
-    except yaml.YAMLError:
+    except (yaml.YAMLError, ValueError):    # ValueError: an integer over Python's 4300-digit limit
         value = raw
     except RecursionError:
         raise ConfigError(f"--set {key}: value nested too deeply") from None
@@ -397,9 +397,9 @@ def load_config(path: str | Path | None = None, overrides: typing.Iterable[str] 
             raise ConfigError(f"{p}: larger than {MAX_CONFIG_BYTES >> 20} MiB, not a config file")
         try:
             data = _yaml_value(raw.decode()) or {}
-        except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        except (yaml.YAMLError, UnicodeDecodeError, ValueError) as exc:   # ValueError: a 4300+ digit integer
             first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            raise ConfigError(f"{p}: not valid YAML ({first})") from None
+            raise ConfigError(f"{p}: not valid YAML ({first[:120]})") from None
         except RecursionError:
             raise ConfigError(f"{p}: not valid YAML (nested too deeply)") from None
         try:
