@@ -39,8 +39,22 @@ _ConfigLoader.add_implicit_resolver(
     "tag:yaml.org,2002:float", re.compile(r"^[-+]?[0-9][0-9_]*(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"), list("-+0123456789"))
 
 
+#: deepest flow nesting ([ or {) parsed; the config's own nesting is 3 deep, and PyYAML takes
+#: seconds over a few thousand unclosed brackets
+MAX_FLOW_DEPTH = 32
+
+
 def _yaml_value(text: str):
     """``text`` parsed as one YAML document with ``_ConfigLoader``; YAMLError or RecursionError on failure."""
+    depth = deepest = 0
+    for ch in text:     # linear pre-scan: a bracket bomb is refused before the parser sees it
+        if ch in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in "]}":
+            depth = max(depth - 1, 0)
+    if deepest > MAX_FLOW_DEPTH:
+        raise RecursionError("nested too deeply")
     loader = _ConfigLoader(text)
     try:
         return loader.get_single_data()
@@ -227,6 +241,8 @@ class Config:
 EXECUTION_MODES = ("ibvs", "landing_target")
 #: no integer key means anything beyond this (seeds are further limited to what Open3D and numpy take)
 MAX_INT = 2**31 - 1
+#: no number key means anything beyond this in magnitude (metres, seconds, Hz, degrees, scales)
+MAX_FLOAT = 1e6
 
 
 def _check_value(key: str, value, typ):
@@ -249,6 +265,8 @@ def _check_value(key: str, value, typ):
                 number = math.inf
             if not math.isfinite(number):
                 raise ConfigError(f"config key '{key}' must be finite, got {_short(value)}")
+            if abs(number) > MAX_FLOAT:
+                raise ConfigError(f"config key '{key}' is out of range (|value| <= {MAX_FLOAT:g}), got {_short(value)}")
             return number
         raise ConfigError(f"config key '{key}' must be a number, got {_short(value)}")
     if typ is str:

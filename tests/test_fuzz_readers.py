@@ -207,6 +207,66 @@ def test_fuzzed_bag_ends_in_the_documented_error_or_skipped_frames(data, name):
         read_everything(path)
 
 
+# -- extreme values in the metadata (not byte mutations): the class "extreme numbers and wrong types" ------
+
+#: JSON values a hostile camera.json can hold: huge and negative integers, non-finite and huge floats
+#: (Python's json reads NaN / Infinity), strings of numbers, bools, null, nesting
+EXTREME_JSON = st.recursive(
+    st.one_of(st.none(), st.booleans(), st.sampled_from([0, -1, 1, 2**31, 2**63, 10**30, 10**400]),
+              st.sampled_from([0.0, -0.0, 1e-300, 1e308, float("nan"), float("inf"), -float("inf"), 20.0, 8.0]),
+              st.sampled_from(["20", "1e400", "", "nan"])),
+    lambda kids: st.lists(kids, max_size=10) | st.dictionaries(st.text(max_size=3), kids, max_size=3),
+    max_leaves=12)
+
+
+def _plausible(reader):
+    K = reader.intrinsics
+    vals = np.array([K.width, K.height, K.fx, K.fy, K.cx, K.cy], float)
+    assert np.all(np.isfinite(vals)) and K.width > 0 and K.height > 0 and K.fx > 0 and K.fy > 0
+    assert np.isfinite(reader.depth_scale) and reader.depth_scale > 0
+
+
+@settings(max_examples=200)
+@given(key=st.sampled_from(["width", "height", "intrinsic_matrix", "depth_scale", "matrix element"]),
+       value=EXTREME_JSON, where=st.integers(0, 8))
+def test_extreme_camera_json_values_end_in_source_error_or_a_plausible_camera(key, value, where):
+    cam = json.loads(TUM["camera.json"])
+    if key == "matrix element":
+        cam["intrinsic_matrix"][where] = value
+    else:
+        cam[key] = value
+    files = dict(TUM, **{"camera.json": json.dumps(cam).encode()})
+    with tempfile.TemporaryDirectory() as d:
+        root = Path(d)
+        (root / "depth").mkdir()
+        for name, blob in files.items():
+            (root / name).write_bytes(blob)
+        out = read_everything(root)
+        if not out["source_error"]:
+            with open_source(str(root)) as reader:
+                _plausible(reader)
+
+
+@settings(max_examples=200)
+@given(col=st.integers(1, 7), value=st.sampled_from(["1e25", "-1e300", "1e400", "nan", "1e200", "10000",
+                                                     "9999.9", "0", "1e-320", "-0"]))
+def test_extreme_pose_numbers_end_in_source_error_or_rigid_bounded_poses(col, value):
+    from evland3d.geometry.checks import pose_problem
+
+    fields = "1.000 0 0 2 1 0 0 0".split()
+    fields[col] = value
+    files = dict(TUM, **{"groundtruth.txt": (" ".join(fields) + "\n").encode()})
+    with tempfile.TemporaryDirectory() as d:
+        root = Path(d)
+        (root / "depth").mkdir()
+        for name, blob in files.items():
+            (root / name).write_bytes(blob)
+        out = read_everything(root)
+        if not out["source_error"]:
+            with open_source(str(root)) as reader:
+                assert all(pose_problem(T) is None for T in reader.poses)
+
+
 def test_memory_stayed_bounded_over_the_fuzzing():
     """Peak RSS of this process after all the fuzzers (which run before this test in file order)
     stays far below what any of the absurd headers claimed."""

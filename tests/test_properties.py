@@ -272,3 +272,55 @@ def test_inscribed_radius_never_exceeds_the_true_radius(mask, resolution_m):
         true_m = _true_clearance_cells(mask, iy, ix) * resolution_m
         assert rho[iy, ix] <= true_m * (1 + 1e-9) + 1e-12
         assert rho[iy, ix] >= true_m - 0.21 * resolution_m - 1e-9   # the documented under-read bound
+
+
+# -- configuration: any key, any value (class "extreme numbers, wrong types, resource bombs") -----------
+
+def _leaf_keys(obj=None, prefix=""):
+    import dataclasses as dc
+
+    from evland3d.config import Config
+
+    obj = Config() if obj is None else obj
+    for f in dc.fields(obj):
+        v = getattr(obj, f.name)
+        if dc.is_dataclass(v):
+            yield from _leaf_keys(v, f"{prefix}{f.name}.")
+        else:
+            yield f"{prefix}{f.name}"
+
+
+CONFIG_KEYS = sorted(_leaf_keys())
+#: what a user can type after KEY= : numbers at and beyond every limit, YAML 1.1 / 1.2 spellings,
+#: aliases, deep nesting, huge integers, strings, empties
+HOSTILE_VALUE_TEXT = st.one_of(
+    st.sampled_from(["4e-2", "1e6", "1e9", "-1", "0", "1e400", "-1e400", ".nan", ".inf", "9" * 400, "9" * 5000,
+                     "2147483648", "-2147483649", "true", "~", "", "[]", "{}", "[&a [1, 1], *a, *a]", "*x",
+                     "[" * 3000, "{a: " * 2000, "'0.5'", "0x10", "1_000", "0.5", "0.8", "3", "10"]),
+    st.floats(allow_nan=True, allow_infinity=True).map(repr),
+    st.integers(-(2 ** 70), 2 ** 70).map(str))
+
+
+@settings(max_examples=250)
+@given(key=st.sampled_from(CONFIG_KEYS), value=HOSTILE_VALUE_TEXT)
+def test_any_set_value_ends_in_config_error_or_a_config_within_the_range_checks(key, value):
+    import time
+
+    from evland3d.config import MAX_FLOAT, MAX_INT, Config, load_config
+    from evland3d.errors import ConfigError
+
+    t0 = time.monotonic()
+    try:
+        cfg = load_config(None, [f"{key}={value}"])
+    except ConfigError as exc:
+        assert "\n" not in str(exc) and len(str(exc)) < 400
+    else:
+        assert isinstance(cfg, Config)
+        leaf = cfg
+        for k in key.split("."):
+            leaf = getattr(leaf, k)
+        if isinstance(leaf, int) and not isinstance(leaf, bool):
+            assert abs(leaf) <= MAX_INT
+        if isinstance(leaf, float):
+            assert math.isfinite(leaf) and abs(leaf) <= MAX_FLOAT
+    assert time.monotonic() - t0 < 5.0     # milliseconds on an idle machine; a bomb took minutes
