@@ -9,8 +9,9 @@
 - ``write_atomic(path, data)`` writes a temporary file in the same folder, fsyncs
   it and renames it over ``path`` (``os.replace``): a reader sees the old file or
   the whole new one, never a part.
-- ``JsonLines(path)`` appends one JSON object per line; a write that fails (a full
-  disk) is cut back to the last whole line before the error is raised.
+- ``LineFile(path)`` / ``JsonLines(path)`` append one line (CSV row, JSON object) at a
+  time; a write that fails (a full disk) is cut back to the last whole line before the
+  error is raised.
 
 Every ``OSError`` becomes one ``OutputError`` line naming the file and the cause
 (``No space left on device``, ``Permission denied``).
@@ -96,8 +97,8 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-class JsonLines:
-    """Append-only JSON-lines file: each line written whole or not at all, fsynced on close.
+class LineFile:
+    """Append-only text file (CSV, JSON lines): each line written whole or not at all, fsynced on close.
 
     A failed write (ENOSPC, EIO) truncates the file back to the end of the last whole
     line and raises ``OutputError``; lines written before stay intact.
@@ -112,10 +113,11 @@ class JsonLines:
         except OSError as exc:
             raise output_error(self.path, exc) from None
 
-    def write(self, obj: dict) -> None:
+    def write_line(self, text: str) -> None:
+        """Append ``text`` and a newline."""
         if self._fd is None:
             raise OutputError(f"{self.path}: written after close")
-        data = memoryview((json.dumps(obj) + "\n").encode())
+        data = memoryview((text + "\n").encode())
         try:
             while data:
                 n = os.write(self._fd, data)
@@ -148,6 +150,13 @@ class JsonLines:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class JsonLines(LineFile):
+    """``LineFile`` of one JSON object per line."""
+
+    def write(self, obj: dict) -> None:
+        self.write_line(json.dumps(obj))
 
 
 class RunFolder:
