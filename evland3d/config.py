@@ -369,6 +369,9 @@ def _validate(cfg: Config) -> None:
          "and height must be <= 4096, fps <= 1000")
     need(sc.width <= 8192 and sc.height <= 8192, "sim.camera.width", "and height must be <= 8192")
     need(sc.max_range_m <= 1000, "sim.camera.max_range_m", "must be <= 1000 m")
+    need(sc.fx >= 1 and sc.fy >= 1, "sim.camera.fx", "and fy must be >= 1 pixel")
+    need(1e-3 <= gr.voxel_m <= 10 and gr.ransac_distance_m <= 10, "gravity.voxel_m",
+         "must be in [0.001, 10] m and ransac_distance_m <= 10 m")
     need(cfg.sim.step_hz <= 10_000, "sim.step_hz", "must be <= 10000")
     need(0 < cfg.sim.duration_limit_s <= 86_400 and ss.time_limit_s <= 86_400, "sim.duration_limit_s",
          "and sim.search.time_limit_s must be in (0, 86400] s")
