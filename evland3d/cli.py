@@ -51,6 +51,19 @@ def _live_view(args, cfg):
     return view
 
 
+def _seed(text: str) -> int:
+    """A seed as numpy, Open3D and the config take it: a whole number in [0, 2^31 - 1]."""
+    from evland3d.config import MAX_INT
+
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= MAX_INT:
+        raise argparse.ArgumentTypeError(f"expected a whole number in [0, {MAX_INT}], got '{text}'")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
@@ -79,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "metres); default: warehouse")
     sm.add_argument("--start", default=None, metavar="X,Y,Z",
                     help="start position in the scene's world frame, metres (default: 0,0,sim.search.altitude_m)")
-    sm.add_argument("--seed", type=int, default=0, help="seed of the scene, sensor noise and wind")
+    sm.add_argument("--seed", type=_seed, default=0, help="seed of the scene, sensor noise and wind")
     sm.add_argument("--out", default=None, help="output folder (default: runs/sim_<scene>_<seed>)")
     sm.add_argument("--record", default=None, metavar="DIR",
                     help="also write the camera stream as a TUM folder (+ ground_truth.npz) for `process`")
@@ -352,7 +365,12 @@ def _cmd_onboard(args) -> int:
         link.close()
     print(f"onboard: {summary['frames']} frames, final state {summary['state']}, {summary['sent']} setpoints sent, "
           f"{summary['refused']} refused{' (dry run)' if args.dry_run else ''}; log: {args.log}")
-    return 0
+    return 130 if summary.get("interrupted") else 0
+
+
+def _sigterm_as_interrupt(signum, frame):
+    """SIGTERM (systemd, a container stop, ``kill``) stops a command like Ctrl-C: what was computed is kept."""
+    raise KeyboardInterrupt(f"signal {signum}")
 
 
 def _cmd_ros2(args) -> int:
@@ -362,6 +380,11 @@ def _cmd_ros2(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -369,6 +392,10 @@ def main(argv: list[str] | None = None) -> int:
         return int(exc.code or 0)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    # numpy/Open3D RuntimeWarnings (overflow in a bad frame's arithmetic) say less than the frame's own
+    # error line: shown with -v only
+    logging.captureWarnings(True)
+    logging.getLogger("py.warnings").setLevel(logging.WARNING if args.verbose else logging.ERROR)
     if args.command is None:
         parser.print_help()
         return 2
