@@ -69,6 +69,14 @@ class SitePipeline:
         if frame.depth_m is not None:
             if frame.intrinsics is None:
                 raise FrameError(f"{frame.source}: depth frame without intrinsics")
+            if frame.T_world_cam is not None or self._static_pose is not None:
+                # the pose is known before the points: pixels straight to world points, one pass
+                T, source = self.camera_pose(frame, None)
+                pts = backproject(frame.depth_m, frame.intrinsics, c.pixel_stride, c.min_range_m,
+                                  c.max_range_m, T_world_cam=T)
+                if len(pts) == 0:
+                    raise FrameError(f"{frame.source}: frame {frame.index} has no valid depth in range")
+                return pts, T, source
             pts_cam = backproject(frame.depth_m, frame.intrinsics, c.pixel_stride, c.min_range_m, c.max_range_m)
             in_world = False
         elif frame.points is not None:
@@ -88,8 +96,11 @@ class SitePipeline:
         T, source = self.camera_pose(frame, pts_cam)
         return transform_points(T, pts_cam), T, source
 
-    def camera_pose(self, frame: Frame, pts_cam: np.ndarray) -> tuple[np.ndarray, str]:
-        """Pose from the recording, else a static pose from the IMU or dominant plane."""
+    def camera_pose(self, frame: Frame, pts_cam: np.ndarray | None) -> tuple[np.ndarray, str]:
+        """Pose from the recording, else a static pose from the IMU or dominant plane.
+
+        ``pts_cam`` (N, 3) camera-frame points are needed only to find the first static pose.
+        """
         if frame.T_world_cam is not None:
             return np.asarray(frame.T_world_cam, float), "pose"
         if self._static_pose is None:

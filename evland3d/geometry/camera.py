@@ -5,40 +5,97 @@ from functools import lru_cache
 
 import numpy as np
 
+from evland3d.jit import kernel
 from evland3d.types import CameraIntrinsics
 
 
 @lru_cache(maxsize=8)
 def _pixel_rays(intr: CameraIntrinsics, stride: int) -> tuple[np.ndarray, np.ndarray]:
-    """Normalised image coordinates of the strided pixel grid.
+    """Normalised image coordinates of the strided pixel grid, one table per axis.
 
-    Returns (x_over_z, y_over_z), each (H//stride, W//stride) float32: a pixel
-    (u, v) at depth Z back-projects to (x_over_z * Z, y_over_z * Z, Z).
+    Returns (x_over_z (W//stride,), y_over_z (H//stride,)), float32: a pixel of
+    column u and row v at depth Z back-projects to (x_over_z[u] * Z, y_over_z[v] * Z, Z).
     """
-    u = np.arange(0, intr.width, stride, dtype=np.float32)
-    v = np.arange(0, intr.height, stride, dtype=np.float32)
-    xs = (u - intr.cx) / intr.fx
-    ys = (v - intr.cy) / intr.fy
-    x_over_z = np.broadcast_to(xs[None, :], (len(v), len(u))).copy()
-    y_over_z = np.broadcast_to(ys[:, None], (len(v), len(u))).copy()
-    x_over_z.setflags(write=False)
-    y_over_z.setflags(write=False)
-    return x_over_z, y_over_z
+    xs = (np.arange(0, intr.width, stride, dtype=np.float32) - np.float32(intr.cx)) / np.float32(intr.fx)
+    ys = (np.arange(0, intr.height, stride, dtype=np.float32) - np.float32(intr.cy)) / np.float32(intr.fy)
+    xs.setflags(write=False)
+    ys.setflags(write=False)
+    return xs, ys
+
+
+@kernel
+def _count_in_range(depth, stride, lo, hi):  # pragma: no cover - compiled
+    n = 0
+    for r in range(0, depth.shape[0], stride):
+        row = depth[r]
+        for c in range(0, depth.shape[1], stride):
+            z = row[c]
+            n += (z > lo) & (z <= hi)
+    return n
+
+
+@kernel
+def _backproject_into(depth, stride, lo, hi, xs, ys, rotate, R, t, out):  # pragma: no cover - compiled
+    """Fill ``out`` (N, 3) with the in-range pixels, row-major; rotate: R @ p + t in float64."""
+    n = 0
+    for rr in range(ys.shape[0]):
+        row = depth[rr * stride]
+        y_over_z = ys[rr]
+        for cc in range(xs.shape[0]):
+            d = row[cc * stride]
+            if d > lo and d <= hi:
+                z = np.float32(d)
+                x = xs[cc] * z          # float32, as the camera-frame cloud
+                y = y_over_z * z
+                if rotate:
+                    xd, yd, zd = np.float64(x), np.float64(y), np.float64(z)
+                    out[n, 0] = R[0, 0] * xd + R[0, 1] * yd + R[0, 2] * zd + t[0]
+                    out[n, 1] = R[1, 0] * xd + R[1, 1] * yd + R[1, 2] * zd + t[1]
+                    out[n, 2] = R[2, 0] * xd + R[2, 1] * yd + R[2, 2] * zd + t[2]
+                else:
+                    out[n, 0] = x
+                    out[n, 1] = y
+                    out[n, 2] = z
+                n += 1
+    return n
 
 
 def backproject(depth_m: np.ndarray, intr: CameraIntrinsics, stride: int = 1,
-                min_range_m: float = 0.0, max_range_m: float = np.inf) -> np.ndarray:
-    """Back-project valid pixels of a depth image.
+                min_range_m: float = 0.0, max_range_m: float = np.inf,
+                T_world_cam: np.ndarray | None = None) -> np.ndarray:
+    """Back-project valid pixels of a depth image, in one pass over the pixels.
 
-    depth_m: (H, W) float, metres along the optical axis, 0 = no return.
-    Returns (N, 3) float32 points in the camera frame, metres; pixels outside
-    [min_range_m, max_range_m] are dropped.
+    depth_m: (H, W) float, metres along the optical axis, 0 = no return; every
+    ``stride``-th row and column is used. Pixels outside (max(min_range_m, 0),
+    max_range_m] are dropped; points come in row-major pixel order.
+    Returns (N, 3) float32 points in the camera frame, metres; with ``T_world_cam``
+    ((4, 4) rigid), (N, 3) float64 points in that world frame instead (the
+    camera-frame float32 point rotated and translated in float64), stored
+    column-major so that each coordinate is one contiguous array.
     """
-    z = depth_m[::stride, ::stride]
-    x_over_z, y_over_z = _pixel_rays(intr, stride)
-    valid = (z > max(min_range_m, 0.0)) & (z <= max_range_m)
-    zv = z[valid].astype(np.float32, copy=False)
-    return np.stack((x_over_z[valid] * zv, y_over_z[valid] * zv, zv), axis=1)
+    depth = np.asarray(depth_m)
+    if depth.dtype not in (np.float32, np.float64):
+        depth = depth.astype(np.float32)
+    if depth.ndim != 2 or depth.shape != (intr.height, intr.width):
+        raise ValueError(f"depth image of shape {depth.shape} does not match the intrinsics' "
+                         f"{intr.width}x{intr.height}")
+    xs, ys = _pixel_rays(intr, stride)
+    # compare in the image's own precision (a Python float against a float32 array, as numpy does)
+    lo, hi = depth.dtype.type(max(min_range_m, 0.0)), depth.dtype.type(max_range_m)
+    n = _count_in_range(depth, stride, lo, hi)
+    if T_world_cam is None:
+        out = np.empty((n, 3), np.float32)
+        _backproject_into(depth, stride, lo, hi, xs, ys, False, _EYE3, _ZERO3, out)
+    else:
+        T = np.asarray(T_world_cam, np.float64)
+        out = np.empty((3, n), np.float64).T    # column-major: each coordinate contiguous
+        _backproject_into(depth, stride, lo, hi, xs, ys, True, np.ascontiguousarray(T[:3, :3]),
+                          np.ascontiguousarray(T[:3, 3]), out)
+    return out
+
+
+_EYE3 = np.eye(3)
+_ZERO3 = np.zeros(3)
 
 
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
