@@ -3,13 +3,18 @@
 
     .venv/bin/python scripts/bench.py [--frames 200] [--long-frames 10000] [--tiny]
 
-Prints, with the machine and the settings:
-1. per-stage median latency at 640x480 and 848x480 (``scripts/benchmark.py``'s
-   measurement: a noisy ray-cast floor with boxes, camera 4 m up);
+Prints, with the machine, its load (``os.getloadavg``, as ``uptime``) at every
+section, and the settings:
+1. per-stage latency at 848x480 and 1280x720, ``cloud.pixel_stride`` 1 and 2:
+   median and p95 per stage of ``SitePipeline.step`` on rendered frames (a noisy
+   ray-cast floor with boxes, camera 4 m up), the per-frame CPU time of the thread
+   (not inflated by other processes on a loaded machine), and the ratio to the
+   reference per-point stages (tests/reference_stages.py: the plain numpy
+   formulation) run on the same frames, interleaved frame by frame;
 2. resident memory (RSS) over a ``--long-frames`` flight: pre-rendered 640x480
-   frames streamed through ``SitePipeline.step`` while the camera flies a
-   straight line 5 cm per frame (the belief grid window keeps shifting);
-   RSS at start / middle / end and its slope over the second half;
+   frames streamed through ``SitePipeline.step`` at the configured stride while the
+   camera flies a straight line 5 cm per frame (the belief grid window keeps
+   shifting); RSS at start / middle / end and its slope over the second half;
 3. cost against image size: median total per frame at several resolutions
    (same field of view), a least-squares line through (pixels, ms), its
    per-megapixel cost and R^2;
@@ -31,9 +36,12 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from benchmark import bench as stage_bench  # noqa: E402
 
 SIZES = [(320, 180), (424, 240), (640, 360), (848, 480), (1280, 720)]
+#: the sizes of the per-stage comparison (section 1)
+STAGE_SIZES = [(848, 480), (1280, 720)]
 
 
 def _frames(intr, n_distinct, height_m, seed):
@@ -45,6 +53,77 @@ def _frames(intr, n_distinct, height_m, seed):
     rng = np.random.default_rng(seed)
     poses = [look_down_pose(0.02 * k, 0.01 * k, height_m) for k in range(n_distinct)]
     return [cam.render(scene, T, rng).depth_m for T in poses], poses
+
+
+def load_str() -> str:
+    """The machine's load averages (1, 5, 15 min), as ``uptime`` prints them."""
+    try:
+        return "load average %.2f, %.2f, %.2f" % os.getloadavg()
+    except OSError:  # pragma: no cover
+        return "load average unknown"
+
+
+def stages_against_reference(intr, stride, n_frames, height_m, seed, n_distinct):
+    """Per-stage latency (ms) of SitePipeline.step and of the reference stages on the same frames.
+
+    Both pipelines see every frame, in alternating order. The stage times are the
+    thread's CPU time (the pipeline's stage clock is swapped for ``time.thread_time``),
+    which other processes on a loaded machine do not inflate; "wall" is the wall-clock
+    time of the whole step. Returns ({"new"|"reference": {stage: (n,) ms, "wall": (n,)
+    ms}}, points per frame).
+    """
+    import types
+    from unittest import mock
+
+    from reference_stages import ReferencePipeline
+
+    from evland3d.config import load_config
+    from evland3d.pipeline import SitePipeline
+    from evland3d.types import Frame
+
+    cpu_clock = types.SimpleNamespace(perf_counter=time.thread_time)
+    depths, poses = _frames(intr, n_distinct, height_m, seed)
+    cfg = load_config()
+    cfg.cloud.pixel_stride = stride
+    pipes = {"new": SitePipeline(cfg), "reference": ReferencePipeline(cfg)}
+    out = {name: {} for name in pipes}
+    warm = min(3, n_frames - 1)
+    for k in range(n_frames):
+        j = k % len(depths)
+        frame = Frame(index=k, timestamp=0.1 * k, source="bench", depth_m=depths[j], intrinsics=intr,
+                      T_world_cam=poses[j])
+        for name in (("new", "reference") if k % 2 == 0 else ("reference", "new")):
+            t0 = time.perf_counter()
+            with mock.patch("evland3d.pipeline.time", cpu_clock):
+                res = pipes[name].step(frame)
+            wall_ms = 1000.0 * (time.perf_counter() - t0)
+            if k >= warm:
+                for stage, v in {**res.latency_ms, "wall": wall_ms}.items():
+                    out[name].setdefault(stage, []).append(v)
+    return {n: {k: np.asarray(v) for k, v in d.items()} for n, d in out.items()}, res.n_points
+
+
+def print_stages_against_reference(sizes, strides, n_frames, height_m, seed, n_distinct):
+    from evland3d.types import CameraIntrinsics
+
+    print(f"\n1. per-stage latency, {n_frames} frames each, against the reference stages on the same frames "
+          f"(thread CPU ms: median (p95); ratio = reference median / median; wall = wall-clock step)")
+    for w, h in sizes:
+        f = 0.5 * w        # 90 deg horizontal field of view, as the D435 at 848x480
+        intr = CameraIntrinsics(w, h, f, f, w / 2.0, h / 2.0)
+        for stride in strides:
+            res, n_pts = stages_against_reference(intr, stride, n_frames, height_m, seed, n_distinct)
+            new, ref = res["new"], res["reference"]
+            stages = [k for k in new if k not in ("total", "wall")]
+            cols = "  ".join(f"{k} {np.median(new[k]):.2f} ({np.percentile(new[k], 95):.2f}, "
+                             f"x{np.median(ref[k]) / max(np.median(new[k]), 1e-6):.1f})" for k in stages)
+            print(f"   {w}x{h} stride {stride}, {n_pts} points/frame [{load_str()}]\n"
+                  f"      total {np.median(new['total']):.2f} ms (p95 {np.percentile(new['total'], 95):.2f}), "
+                  f"wall {np.median(new['wall']):.2f} (p95 {np.percentile(new['wall'], 95):.2f}); "
+                  f"reference total {np.median(ref['total']):.2f} ms, wall {np.median(ref['wall']):.2f}: "
+                  f"x{np.median(ref['total']) / np.median(new['total']):.2f} (wall "
+                  f"x{np.median(ref['wall']) / np.median(new['wall']):.2f})\n"
+                  f"      per stage (median (p95, ratio)): {cols}")
 
 
 def long_flight(intr, n_frames, height_m, seed, step_m=0.05, sample_every=100, n_distinct=20):
@@ -93,7 +172,9 @@ def main():
     ap.add_argument("--height", type=float, default=4.0, help="camera height above the floor, m")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tiny", action="store_true", help="a few frames of each (a smoke test)")
+    ap.add_argument("--sections", default="1,2,3,4", help="comma-separated sections to run (default all)")
     args = ap.parse_args()
+    sections = {int(x) for x in args.sections.split(",") if x.strip()}
     if args.tiny:
         args.frames, args.long_frames = 4, min(args.long_frames, 200)
     try:
@@ -106,23 +187,23 @@ def main():
         pinned = "pinned to one core"
     except (AttributeError, OSError):
         pinned = "not pinned"
-    from evland3d.sim.depth_camera import D435_640, D435_848
+    from evland3d.config import load_config
+    from evland3d.sim.depth_camera import D435_640
 
     distinct = 2 if args.tiny else 20     # distinct rendered views, cycled
     print(f"evland3d search-phase benchmarks: 1 thread, {pinned}, {os.cpu_count()} CPUs, "
           f"{platform.processor() or platform.machine()}, Python {platform.python_version()}; "
-          f"camera {args.height} m above a floor with boxes")
+          f"camera {args.height} m above a floor with boxes; {load_str()}")
 
-    print(f"\n1. per-stage latency, {args.frames} frames (median ms)")
-    for name, intr in (("640x480", D435_640), ("848x480", D435_848)):
-        stages, last = stage_bench(intr, args.frames, args.height, args.seed, distinct)
-        cols = "  ".join(f"{k} {np.median(v):.2f}" for k, v in stages.items() if k != "total")
-        tot = np.asarray(stages["total"])
-        print(f"   {name}: total {np.median(tot):.2f} (p95 {np.percentile(tot, 95):.2f}), "
-              f"{last.n_points} points/frame | {cols}")
+    if 1 in sections:
+        print_stages_against_reference(STAGE_SIZES[:1] if args.tiny else STAGE_SIZES, (1, 2), args.frames,
+                                       args.height, args.seed, distinct)
+    if not sections & {2, 3, 4}:
+        return
 
     n = args.long_frames
-    print(f"\n2. resident memory over a {n}-frame flight at 640x480 (5 cm per frame, {0.05 * n:.0f} m)")
+    print(f"\n2. resident memory over a {n}-frame flight at 640x480, stride {load_config().cloud.pixel_stride} "
+          f"(5 cm per frame, {0.05 * n:.0f} m) [{load_str()}]")
     t0 = time.perf_counter()
     totals, rss = long_flight(D435_640, n, args.height, args.seed, n_distinct=distinct)
     wall = time.perf_counter() - t0
@@ -135,7 +216,7 @@ def main():
           f"middle {mib[mid]:.1f} MiB (frame {ks[mid]}), end {mib[-1]:.1f} MiB (frame {ks[-1]}); "
           f"slope over the second half {slope:+.3f} MiB per 1000 frames; {wall:.0f} s wall")
 
-    print(f"\n3. cost against image size (90 deg field of view, {args.frames} frames each)")
+    print(f"\n3. cost against image size (90 deg field of view, {args.frames} frames each) [{load_str()}]")
     sizes = SIZES[:2] if args.tiny else SIZES
     res = size_scaling(sizes, args.frames, args.height, args.seed, distinct)
     px = np.array([w * h for w, h, _, _ in res], float)
@@ -150,7 +231,7 @@ def main():
     k = min(1000, n // 3)
     first, last = np.median(totals[5:k + 5]), np.median(totals[-k:])
     print(f"\n4. cost against flight length: median per-frame total {first:.2f} ms in frames 5-{k + 4}, "
-          f"{last:.2f} ms in the last {k} frames (ratio {last / first:.3f})")
+          f"{last:.2f} ms in the last {k} frames (ratio {last / first:.3f}) [{load_str()}]")
 
 
 if __name__ == "__main__":
