@@ -22,6 +22,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
+from evland3d.jit import kernel
 from evland3d.sim.scenes import Scene
 from evland3d.types import CameraIntrinsics
 
@@ -141,7 +142,7 @@ def look_down_pose(x: float, y: float, z: float, yaw_rad: float = 0.0) -> np.nda
 # procedural texture
 
 
-_TEX_SIZE = 2048  # texels per side; the texture tiles seamlessly every _TEX_SIZE * _TEXEL_M
+_TEX_SIZE = 2048  # texels per side, a power of two; the texture tiles seamlessly every _TEX_SIZE * _TEXEL_M
 _TEXEL_M = 0.01
 # (cell size in texels, weight) of the value-noise octaves; the finest, 4 cm,
 # gives ORB corners from about 0.5 m to 8 m range.
@@ -201,23 +202,71 @@ def solid_texture(points: np.ndarray, normals: np.ndarray | None = None) -> np.n
         nrm = np.asarray(normals, dtype=np.float32)
         axis = np.where(np.abs(nrm[:, 0]) > np.abs(nrm[:, 1]), 0, 1)
         axis[np.abs(nrm[:, 2]) >= _HORIZONTAL_NZ] = 2
-    # texture-plane coordinates (metres) of every point, by its dominant normal axis
-    rows_i = np.arange(n)
-    map_a = pts[rows_i, _PLANE_A[axis]] + _PLANE_OFFSET[axis]
-    map_b = pts[rows_i, _PLANE_B[axis]] + _PLANE_OFFSET[axis]
-    cols = 1024  # cv2.remap wants a 2-D map with sides < 32767
+    # texture-plane coordinates (texels, wrapped into the tile) of every point, by its dominant
+    # normal axis; cv2.remap wants a 2-D map with sides < 32767: rows of 1024, zero-padded
+    cols = 1024
     rows = -(-n // cols)
-    map_a = np.pad(map_a, (0, rows * cols - n))
-    map_b = np.pad(map_b, (0, rows * cols - n))
-    scale = np.float32(1.0 / _TEXEL_M)
-    period = np.float32(_TEX_SIZE)
-    map_a = np.mod(map_a * scale, period).reshape(rows, cols)
-    map_b = np.mod(map_b * scale, period).reshape(rows, cols)
+    map_a = np.empty((rows, cols), np.float32)
+    map_b = np.empty((rows, cols), np.float32)
+    _texture_coords(pts, axis, _PLANE_A, _PLANE_B, _PLANE_OFFSET, np.float32(1.0 / _TEXEL_M),
+                    np.float32(_TEX_SIZE), map_a.reshape(-1), map_b.reshape(-1))
     rgb = cv2.remap(tex, map_a, map_b, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).reshape(-1, 3)[:n]
     if normals is None:
         return rgb
     shade = 0.45 + 0.55 * np.abs(nrm @ _LIGHT_DIR.astype(np.float32))
-    return (rgb * shade[:, None]).astype(np.uint8)
+    _shade_in_place(rgb, shade)
+    return rgb
+
+
+@kernel
+def _texture_coords(pts, axis, plane_a, plane_b, offset, scale, period, map_a, map_b):  # pragma: no cover
+    """Texel coordinates of (N, 3) float32 points on their projection planes, into the first N
+    entries of ``map_a`` / ``map_b`` (the rest set to 0): ((p[a] + offset) * scale) mod period,
+    float32 throughout. ``period`` is a power of two, so x - floor(x / period) * period rounds
+    once, exactly as numpy's mod (fmod, then + period below zero) does."""
+    n = pts.shape[0]
+    for i in range(n):
+        k = axis[i]
+        a = (pts[i, plane_a[k]] + offset[k]) * scale
+        b = (pts[i, plane_b[k]] + offset[k]) * scale
+        map_a[i] = a - np.floor(a / period) * period
+        map_b[i] = b - np.floor(b / period) * period
+    for i in range(n, map_a.shape[0]):
+        map_a[i] = 0.0
+        map_b[i] = 0.0
+
+
+@kernel
+def _shade_in_place(rgb, shade):  # pragma: no cover - compiled
+    """rgb (N, 3) uint8 *= shade (N,) float32, truncated, as ``(rgb * shade[:, None]).astype(uint8)``."""
+    for i in range(rgb.shape[0]):
+        for c in range(3):
+            rgb[i, c] = np.uint8(np.float32(rgb[i, c]) * shade[i])
+
+
+@kernel
+def _fill_rays(origin, dirs, rays):  # pragma: no cover - compiled
+    """rays (N, 6) float32 = (origin, dirs[i]) per row."""
+    for i in range(dirs.shape[0]):
+        rays[i, 0] = origin[0]
+        rays[i, 1] = origin[1]
+        rays[i, 2] = origin[2]
+        rays[i, 3] = dirs[i, 0]
+        rays[i, 4] = dirs[i, 1]
+        rays[i, 5] = dirs[i, 2]
+
+
+@kernel
+def _hit_points(origin, dirs, t_hit, hit, out):  # pragma: no cover - compiled
+    """out (M, 3) float32 = origin + t_hit[i] * dirs[i] for the rays with hit[i], in ray order."""
+    n = 0
+    for i in range(dirs.shape[0]):
+        if hit[i]:
+            t = t_hit[i]
+            out[n, 0] = origin[0] + t * dirs[i, 0]
+            out[n, 1] = origin[1] + t * dirs[i, 1]
+            out[n, 2] = origin[2] + t * dirs[i, 2]
+            n += 1
 
 
 # ---------------------------------------------------------------------------
@@ -289,24 +338,26 @@ class DepthCamera:
         R = T_true[:3, :3]
         origin = T_true[:3, 3]
         dirs = self._dirs_cam @ R.T.astype(np.float32)  # (H*W, 3) world frame, camera z component = 1
+        origin32 = origin.astype(np.float32)
         rays = np.empty((H * W, 6), dtype=np.float32)
-        rays[:, :3] = origin
-        rays[:, 3:] = dirs
-        ans = self.raycasting_scene(scene).cast_rays(o3d.core.Tensor(rays))
+        _fill_rays(origin32, dirs, rays)
+        ans = self.raycasting_scene(scene).cast_rays(o3d.core.Tensor.from_numpy(rays))
         t_hit = ans["t_hit"].numpy()  # (H*W,) float32, inf = miss
         hit = np.isfinite(t_hit)
 
-        normals = ans["primitive_normals"].numpy()
         if not with_color:
             color = None
-        elif hit.all():
-            pts = rays[:, :3] + t_hit[:, None] * dirs  # (H*W, 3) world hit points
-            color = solid_texture(pts, normals)
         else:
-            color = np.empty((H * W, 3), dtype=np.uint8)
-            color[:] = _BACKGROUND_RGB
-            pts = rays[hit, :3] + t_hit[hit, None] * dirs[hit]
-            color[hit] = solid_texture(pts, normals[hit])
+            normals = ans["primitive_normals"].numpy()
+            n_hit = int(np.count_nonzero(hit))
+            pts = np.empty((n_hit, 3), np.float32)     # world hit points, in ray order
+            _hit_points(origin32, dirs, t_hit, hit, pts)
+            if n_hit == H * W:
+                color = solid_texture(pts, normals)
+            else:
+                color = np.empty((H * W, 3), dtype=np.uint8)
+                color[:] = _BACKGROUND_RGB
+                color[hit] = solid_texture(pts, normals[hit])
 
         depth = np.where(hit, t_hit, np.float32(0.0)).reshape(H, W)
         depth = self._apply_noise(depth, rng)

@@ -1,0 +1,78 @@
+"""Reference colour/depth rendering: the plain numpy formulation the compiled render steps must reproduce.
+
+Used by tests/test_render_equivalence.py and scripts/bench_sim.py (the speed ratio).
+Not used by the package.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from evland3d.sim import depth_camera as dc
+
+
+def solid_texture(points, normals=None):
+    """(N, 3) uint8 RGB of the procedural texture (fancy-indexed plane coordinates, np.mod)."""
+    pts = np.asarray(points, dtype=np.float32)
+    n = pts.shape[0]
+    if n == 0:
+        return np.zeros((0, 3), dtype=np.uint8)
+    tex = dc._texture()
+    if normals is None:
+        axis = np.full(n, 2)
+    else:
+        nrm = np.asarray(normals, dtype=np.float32)
+        axis = np.where(np.abs(nrm[:, 0]) > np.abs(nrm[:, 1]), 0, 1)
+        axis[np.abs(nrm[:, 2]) >= dc._HORIZONTAL_NZ] = 2
+    rows_i = np.arange(n)
+    map_a = pts[rows_i, dc._PLANE_A[axis]] + dc._PLANE_OFFSET[axis]
+    map_b = pts[rows_i, dc._PLANE_B[axis]] + dc._PLANE_OFFSET[axis]
+    cols = 1024
+    rows = -(-n // cols)
+    map_a = np.pad(map_a, (0, rows * cols - n))
+    map_b = np.pad(map_b, (0, rows * cols - n))
+    scale = np.float32(1.0 / dc._TEXEL_M)
+    period = np.float32(dc._TEX_SIZE)
+    map_a = np.mod(map_a * scale, period).reshape(rows, cols)
+    map_b = np.mod(map_b * scale, period).reshape(rows, cols)
+    rgb = cv2.remap(tex, map_a, map_b, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).reshape(-1, 3)[:n]
+    if normals is None:
+        return rgb
+    shade = 0.45 + 0.55 * np.abs(nrm @ dc._LIGHT_DIR.astype(np.float32))
+    return (rgb * shade[:, None]).astype(np.uint8)
+
+
+class ReferenceDepthCamera(dc.DepthCamera):
+    """DepthCamera whose rays, hit points and texture are built with numpy array expressions."""
+
+    def render(self, scene, T_world_cam, rng=None, with_color=True):
+        if rng is None:
+            rng = np.random.default_rng()
+        K = self.intrinsics
+        H, W = K.height, K.width
+        T_true = self._jitter(T_world_cam, rng)
+        R = T_true[:3, :3]
+        origin = T_true[:3, 3]
+        dirs = self._dirs_cam @ R.T.astype(np.float32)
+        rays = np.empty((H * W, 6), dtype=np.float32)
+        rays[:, :3] = origin
+        rays[:, 3:] = dirs
+        ans = self.raycasting_scene(scene).cast_rays(o3d.core.Tensor(rays))
+        t_hit = ans["t_hit"].numpy()
+        hit = np.isfinite(t_hit)
+        normals = ans["primitive_normals"].numpy()
+        if not with_color:
+            color = None
+        elif hit.all():
+            pts = rays[:, :3] + t_hit[:, None] * dirs
+            color = solid_texture(pts, normals)
+        else:
+            color = np.empty((H * W, 3), dtype=np.uint8)
+            color[:] = dc._BACKGROUND_RGB
+            pts = rays[hit, :3] + t_hit[hit, None] * dirs[hit]
+            color[hit] = solid_texture(pts, normals[hit])
+        depth = np.where(hit, t_hit, np.float32(0.0)).reshape(H, W)
+        depth = self._apply_noise(depth, rng)
+        return dc.RenderedFrame(depth_m=depth, color=None if color is None else color.reshape(H, W, 3),
+                                T_world_cam_true=T_true)
