@@ -44,7 +44,7 @@ def solid_texture(points, normals=None):
 
 
 class ReferenceDepthCamera(dc.DepthCamera):
-    """DepthCamera whose rays, hit points and texture are built with numpy array expressions."""
+    """DepthCamera whose rays, hit points, texture and noise are numpy array expressions."""
 
     def render(self, scene, T_world_cam, rng=None, with_color=True):
         if rng is None:
@@ -76,3 +76,31 @@ class ReferenceDepthCamera(dc.DepthCamera):
         depth = self._apply_noise(depth, rng)
         return dc.RenderedFrame(depth_m=depth, color=None if color is None else color.reshape(H, W, 3),
                                 T_world_cam_true=T_true)
+
+    def _apply_noise(self, depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Edge artefacts, range noise, dropouts, range gating on (H, W) depth (0 = none)."""
+        nm = self.noise
+        out = depth.copy()
+        valid = depth > 0
+        if nm.edge_dropout_prob > 0 or nm.flying_pixel_prob > 0:
+            step_edge, void_edge, near, far = dc._discontinuities(depth, valid, nm.edge_threshold_m)
+            edge = step_edge | void_edge
+            n_edge = int(edge.sum())
+            if n_edge:
+                u = rng.random(n_edge)
+                frac = rng.random(n_edge).astype(np.float32)
+                drop = u < nm.edge_dropout_prob
+                fly = (~drop) & (u < nm.edge_dropout_prob + nm.flying_pixel_prob) & step_edge[edge]
+                vals = out[edge]
+                vals[fly] = near[edge][fly] + frac[fly] * (far[edge][fly] - near[edge][fly])
+                vals[drop] = 0.0
+                out[edge] = vals
+        valid = out > 0
+        if nm.range_sigma_per_m2 > 0:
+            z = out[valid]
+            out[valid] = z + rng.standard_normal(z.shape[0], dtype=np.float32) * (np.float32(nm.range_sigma_per_m2) * z * z)
+        if nm.dropout_prob > 0:
+            out[rng.random(out.shape, dtype=np.float32) < nm.dropout_prob] = 0.0
+        out[(out < nm.min_range_m) | (out > nm.max_range_m)] = 0.0
+        out[~np.isfinite(out)] = 0.0
+        return out

@@ -46,3 +46,14 @@ def test_texture_identical_at_far_and_negative_coordinates():
     for normals in (None, nrm):
         np.testing.assert_array_equal(solid_texture(pts, normals), reference_texture(pts, normals))
     assert solid_texture(pts[:0]).shape == (0, 3)
+
+
+@pytest.mark.parametrize("noise", [NoiseModel.none(), NoiseModel(range_sigma_per_m2=0.0),
+                                   NoiseModel(dropout_prob=0.0, edge_dropout_prob=0.0),
+                                   NoiseModel(flying_pixel_prob=0.0, min_range_m=3.5, max_range_m=5.0)])
+def test_depth_identical_for_each_noise_component(noise):
+    scene = build_scene("crates", seed=1)
+    T = look_down_pose(0.5, -0.5, 4.0, 0.3)
+    a = DepthCamera(K, noise).render(scene, T, np.random.default_rng(3), with_color=False)
+    b = ReferenceDepthCamera(K, noise).render(scene, T, np.random.default_rng(3), with_color=False)
+    np.testing.assert_array_equal(a.depth_m, b.depth_m)

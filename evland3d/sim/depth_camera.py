@@ -365,32 +365,69 @@ class DepthCamera:
                              T_world_cam_true=T_true)
 
     def _apply_noise(self, depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Edge artefacts, range noise, dropouts, range gating on (H, W) depth (0 = none)."""
+        """Edge artefacts, range noise, dropouts, range gating on (H, W) depth (0 = none).
+
+        The random draws, in this order: per edge pixel a uniform (drop / fly) and a
+        fraction (float32); per valid pixel after that a standard normal (float32); per
+        pixel a uniform (float32) for the dropouts. Each pixel's arithmetic is float32.
+        """
         nm = self.noise
         out = depth.copy()
         valid = depth > 0
         if nm.edge_dropout_prob > 0 or nm.flying_pixel_prob > 0:
             step_edge, void_edge, near, far = _discontinuities(depth, valid, nm.edge_threshold_m)
             edge = step_edge | void_edge
-            n_edge = int(edge.sum())
+            n_edge = int(np.count_nonzero(edge))
             if n_edge:
                 u = rng.random(n_edge)
                 frac = rng.random(n_edge).astype(np.float32)
-                drop = u < nm.edge_dropout_prob
-                fly = (~drop) & (u < nm.edge_dropout_prob + nm.flying_pixel_prob) & step_edge[edge]
-                vals = out[edge]
-                vals[fly] = near[edge][fly] + frac[fly] * (far[edge][fly] - near[edge][fly])
-                vals[drop] = 0.0
-                out[edge] = vals
-        valid = out > 0
+                _edge_artefacts(out.reshape(-1), edge.reshape(-1), step_edge.reshape(-1), near.reshape(-1),
+                                far.reshape(-1), u, frac, float(nm.edge_dropout_prob),
+                                float(nm.edge_dropout_prob + nm.flying_pixel_prob))
+        flat = out.reshape(-1)
         if nm.range_sigma_per_m2 > 0:
-            z = out[valid]
-            out[valid] = z + rng.standard_normal(z.shape[0], dtype=np.float32) * (np.float32(nm.range_sigma_per_m2) * z * z)
+            normal = rng.standard_normal(int(np.count_nonzero(flat > 0)), dtype=np.float32)
+        else:
+            normal = np.zeros(0, np.float32)
         if nm.dropout_prob > 0:
-            out[rng.random(out.shape, dtype=np.float32) < nm.dropout_prob] = 0.0
-        out[(out < nm.min_range_m) | (out > nm.max_range_m)] = 0.0
-        out[~np.isfinite(out)] = 0.0
+            drop_u = rng.random(out.shape, dtype=np.float32).reshape(-1)
+        else:
+            drop_u = np.ones(0, np.float32)
+        _range_noise_and_gating(flat, nm.range_sigma_per_m2 > 0, normal, np.float32(nm.range_sigma_per_m2),
+                                nm.dropout_prob > 0, drop_u, np.float32(nm.dropout_prob),
+                                np.float32(nm.min_range_m), np.float32(nm.max_range_m))
         return out
+
+
+@kernel
+def _edge_artefacts(out, edge, step_edge, near, far, u, frac, p_drop, p_drop_or_fly):  # pragma: no cover
+    """The j-th edge pixel (row-major) is dropped if u[j] < p_drop, else becomes a flying pixel
+    near + frac[j] * (far - near) if u[j] < p_drop_or_fly and it is a step edge."""
+    j = 0
+    for i in range(out.shape[0]):
+        if edge[i]:
+            if u[j] < p_drop:
+                out[i] = 0.0
+            elif u[j] < p_drop_or_fly and step_edge[i]:
+                out[i] = near[i] + frac[j] * (far[i] - near[i])
+            j += 1
+
+
+@kernel
+def _range_noise_and_gating(out, noisy, normal, sigma_per_m2, dropouts, drop_u, p_drop, lo, hi):  # pragma: no cover
+    """Per pixel: z += normal[j] * (k z z) on the j-th valid one; 0 if drop_u < p; 0 outside [lo, hi]
+    or not finite."""
+    j = 0
+    for i in range(out.shape[0]):
+        z = out[i]
+        if noisy and z > 0:
+            z = z + normal[j] * (sigma_per_m2 * z * z)
+            j += 1
+        if dropouts and drop_u[i] < p_drop:
+            z = np.float32(0.0)          # a float32 literal: z stays float32 throughout
+        if z < lo or z > hi or not np.isfinite(z):
+            z = np.float32(0.0)
+        out[i] = z
 
 
 def _discontinuities(depth: np.ndarray, valid: np.ndarray, threshold_m: float):
