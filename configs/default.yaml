@@ -30,7 +30,7 @@ grid:
   size_m: 20.0
   recenter_m: 2.0
 cloud:
-  pixel_stride: 2
+  pixel_stride: 1
   min_range_m: 0.2
   max_range_m: 10.0
 cues:

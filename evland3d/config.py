@@ -82,7 +82,7 @@ class GridConfig:
 
 @dataclass
 class CloudConfig:
-    pixel_stride: int = 2     # use every n-th pixel in u and v (like a decimation filter)
+    pixel_stride: int = 1     # use every n-th pixel in u and v (like a decimation filter; 1 = every pixel)
     min_range_m: float = 0.2
     max_range_m: float = 10.0
 
