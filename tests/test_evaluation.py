@@ -115,7 +115,7 @@ def test_bench_script_runs_in_tiny_mode_and_prints_its_figures():
                        capture_output=True, text=True, cwd=ROOT, timeout=300,
                        env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
     assert p.returncode == 0, p.stderr
-    for needle in ("640x480: total", "848x480: total", "RSS start", "slope over the second half",
+    for needle in ("848x480 stride 1,", "848x480 stride 2,", "reference total", "RSS start", "slope over the second half",
                    "linear fit", "cost against flight length"):
         assert needle in p.stdout, needle
 
