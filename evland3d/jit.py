@@ -1,9 +1,12 @@
 """Compiled per-point loops: numba, compiled on first use and cached on disk.
 
-The per-pixel stages (back-projection, height-field binning) touch every pixel of
-every frame; as numpy array expressions they make a dozen passes over memory, as
-one compiled loop a single pass. ``numba`` is imported only when a kernel is first
-called, so commands that never bin a frame do not pay for it.
+The per-pixel stages (back-projection, height-field binning, the simulator's
+rays, texture coordinates and noise) touch every pixel of every frame; as numpy
+array expressions they make a dozen passes over memory, as one compiled loop a
+single pass. ``numba`` is imported only when a kernel is first called, so
+commands that never touch a frame do not pay for it. The first call on a machine
+compiles (about a second per kernel); later processes load the compiled code
+from ``__pycache__``.
 """
 from __future__ import annotations
 
@@ -23,5 +26,4 @@ def kernel(func):
             compiled = numba.njit(cache=True, nogil=True)(func)
         return compiled(*args)
 
-    call.py_func = func
     return call
