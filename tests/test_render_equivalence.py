@@ -43,6 +43,7 @@ def test_texture_identical_at_far_and_negative_coordinates():
                           np.array([[0.0, 0.0, 0.0], [-20.48, 20.48, -40.96]])]).astype(np.float32)
     nrm = rng.normal(size=(len(pts), 3)).astype(np.float32)
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    nrm[:4] = [[0.0, 0.0, 0.35], [0.0, 0.0, -0.35], [0.6, -0.6, 0.2], [-0.6, 0.6, 0.2]]   # on the plane-choice ties
     for normals in (None, nrm):
         np.testing.assert_array_equal(solid_texture(pts, normals), reference_texture(pts, normals))
     assert solid_texture(pts[:0]).shape == (0, 3)

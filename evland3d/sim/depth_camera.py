@@ -155,6 +155,7 @@ _PLANE_B = np.array([2, 2, 1])
 _PLANE_OFFSET = np.array([3.7, 9.1, 0.0], dtype=np.float32)
 _HORIZONTAL_NZ = 0.35  # faces with |n_z| above this (slope < ~70 deg) use the (x, y) plane
 _texture_cache: list[np.ndarray] = []
+_NO_NORMALS = np.zeros((0, 3), np.float32)
 
 
 def _periodic_value_noise(rng: np.random.Generator, cell: int) -> np.ndarray:
@@ -196,20 +197,16 @@ def solid_texture(points: np.ndarray, normals: np.ndarray | None = None) -> np.n
     if n == 0:
         return np.zeros((0, 3), dtype=np.uint8)
     tex = _texture()
-    if normals is None:
-        axis = np.full(n, 2)
-    else:
-        nrm = np.asarray(normals, dtype=np.float32)
-        axis = np.where(np.abs(nrm[:, 0]) > np.abs(nrm[:, 1]), 0, 1)
-        axis[np.abs(nrm[:, 2]) >= _HORIZONTAL_NZ] = 2
+    nrm = _NO_NORMALS if normals is None else np.asarray(normals, dtype=np.float32)
     # texture-plane coordinates (texels, wrapped into the tile) of every point, by its dominant
     # normal axis; cv2.remap wants a 2-D map with sides < 32767: rows of 1024, zero-padded
     cols = 1024
     rows = -(-n // cols)
     map_a = np.empty((rows, cols), np.float32)
     map_b = np.empty((rows, cols), np.float32)
-    _texture_coords(pts, axis, _PLANE_A, _PLANE_B, _PLANE_OFFSET, np.float32(1.0 / _TEXEL_M),
-                    np.float32(_TEX_SIZE), map_a.reshape(-1), map_b.reshape(-1))
+    _texture_coords(pts, nrm, normals is not None, np.float32(_HORIZONTAL_NZ), _PLANE_A, _PLANE_B,
+                    _PLANE_OFFSET, np.float32(1.0 / _TEXEL_M), np.float32(_TEX_SIZE),
+                    map_a.reshape(-1), map_b.reshape(-1))
     rgb = cv2.remap(tex, map_a, map_b, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).reshape(-1, 3)[:n]
     if normals is None:
         return rgb
@@ -219,14 +216,21 @@ def solid_texture(points: np.ndarray, normals: np.ndarray | None = None) -> np.n
 
 
 @kernel
-def _texture_coords(pts, axis, plane_a, plane_b, offset, scale, period, map_a, map_b):  # pragma: no cover
+def _texture_coords(pts, nrm, with_normals, horizontal_nz, plane_a, plane_b, offset, scale, period,
+                    map_a, map_b):  # pragma: no cover - compiled
     """Texel coordinates of (N, 3) float32 points on their projection planes, into the first N
-    entries of ``map_a`` / ``map_b`` (the rest set to 0): ((p[a] + offset) * scale) mod period,
-    float32 throughout. ``period`` is a power of two, so x - floor(x / period) * period rounds
-    once, exactly as numpy's mod (fmod, then + period below zero) does."""
+    entries of ``map_a`` / ``map_b`` (the rest set to 0).
+
+    The plane by the normal's dominant axis (see :func:`solid_texture`; all (x, y) without
+    normals), then ((p[a] + offset) * scale) mod period, float32 throughout. ``period`` is a
+    power of two, so x - floor(x / period) * period rounds once, exactly as numpy's mod
+    (fmod, then + period below zero) does.
+    """
     n = pts.shape[0]
     for i in range(n):
-        k = axis[i]
+        k = 2
+        if with_normals and not abs(nrm[i, 2]) >= horizontal_nz:   # as numpy: NaN is not horizontal
+            k = 0 if abs(nrm[i, 0]) > abs(nrm[i, 1]) else 1
         a = (pts[i, plane_a[k]] + offset[k]) * scale
         b = (pts[i, plane_b[k]] + offset[k]) * scale
         map_a[i] = a - np.floor(a / period) * period
