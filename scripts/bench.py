@@ -20,6 +20,7 @@ section, and the settings:
    per-megapixel cost and R^2;
 4. cost against flight length: median per-frame total in the first and the last
    1,000 frames of the long flight.
+Every per-stage and per-frame figure is the thread's CPU time.
 ``--tiny`` runs a few frames of each, only to check that the script works.
 """
 import os
@@ -28,10 +29,13 @@ for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[var] = "1"
 
 import argparse  # noqa: E402
+import contextlib  # noqa: E402
 import platform  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+import types  # noqa: E402
 from pathlib import Path  # noqa: E402
+from unittest import mock  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -63,6 +67,16 @@ def load_str() -> str:
         return "load average unknown"
 
 
+@contextlib.contextmanager
+def cpu_stage_clock():
+    """Time SitePipeline's stages in the thread's CPU time (its stage clock swapped for time.thread_time).
+
+    On a loaded machine the wall clock mostly measures the other processes.
+    """
+    with mock.patch("evland3d.pipeline.time", types.SimpleNamespace(perf_counter=time.thread_time)):
+        yield
+
+
 def stages_against_reference(intr, stride, n_frames, height_m, seed, n_distinct):
     """Per-stage latency (ms) of SitePipeline.step and of the reference stages on the same frames.
 
@@ -72,16 +86,12 @@ def stages_against_reference(intr, stride, n_frames, height_m, seed, n_distinct)
     time of the whole step. Returns ({"new"|"reference": {stage: (n,) ms, "wall": (n,)
     ms}}, points per frame).
     """
-    import types
-    from unittest import mock
-
     from reference_stages import ReferencePipeline
 
     from evland3d.config import load_config
     from evland3d.pipeline import SitePipeline
     from evland3d.types import Frame
 
-    cpu_clock = types.SimpleNamespace(perf_counter=time.thread_time)
     depths, poses = _frames(intr, n_distinct, height_m, seed)
     cfg = load_config()
     cfg.cloud.pixel_stride = stride
@@ -94,7 +104,7 @@ def stages_against_reference(intr, stride, n_frames, height_m, seed, n_distinct)
                       T_world_cam=poses[j])
         for name in (("new", "reference") if k % 2 == 0 else ("reference", "new")):
             t0 = time.perf_counter()
-            with mock.patch("evland3d.pipeline.time", cpu_clock):
+            with cpu_stage_clock():
                 res = pipes[name].step(frame)
             wall_ms = 1000.0 * (time.perf_counter() - t0)
             if k >= warm:
@@ -205,7 +215,8 @@ def main():
     print(f"\n2. resident memory over a {n}-frame flight at 640x480, stride {load_config().cloud.pixel_stride} "
           f"(5 cm per frame, {0.05 * n:.0f} m) [{load_str()}]")
     t0 = time.perf_counter()
-    totals, rss = long_flight(D435_640, n, args.height, args.seed, n_distinct=distinct)
+    with cpu_stage_clock():
+        totals, rss = long_flight(D435_640, n, args.height, args.seed, n_distinct=distinct)
     wall = time.perf_counter() - t0
     mib = np.array([b for _, b in rss]) / 2 ** 20
     ks = np.array([k for k, _ in rss])
@@ -216,9 +227,10 @@ def main():
           f"middle {mib[mid]:.1f} MiB (frame {ks[mid]}), end {mib[-1]:.1f} MiB (frame {ks[-1]}); "
           f"slope over the second half {slope:+.3f} MiB per 1000 frames; {wall:.0f} s wall")
 
-    print(f"\n3. cost against image size (90 deg field of view, {args.frames} frames each) [{load_str()}]")
+    print(f"\n3. cost against image size (90 deg field of view, {args.frames} frames each, ms CPU) [{load_str()}]")
     sizes = SIZES[:2] if args.tiny else SIZES
-    res = size_scaling(sizes, args.frames, args.height, args.seed, distinct)
+    with cpu_stage_clock():
+        res = size_scaling(sizes, args.frames, args.height, args.seed, distinct)
     px = np.array([w * h for w, h, _, _ in res], float)
     ms = np.array([m for _, _, m, _ in res])
     for w, h, m, pts in res:
