@@ -9,6 +9,7 @@ from evland3d.errors import SourceError
 from evland3d.sim import scenes
 from evland3d.sim.depth_camera import D435_848, DepthCamera, NoiseModel, look_down_pose
 from evland3d.sim.ground_truth import ClearanceMap, HeightMap, clearance_map, height_map, scene_ground_truth
+from evland3d.sim.scenes.mesh import axis_box, grid_mesh
 from evland3d.types import CameraIntrinsics
 
 SMALL = CameraIntrinsics(212, 120, 106.0, 106.0, 106.0, 60.0)  # D435_848 / 4: same field of view
@@ -17,7 +18,7 @@ TOL = 0.02
 
 
 def _floor(half: float = 5.0) -> o3d.geometry.TriangleMesh:
-    return scenes._grid_mesh(np.array([-half, half]), np.array([-half, half]), np.zeros((2, 2)))
+    return grid_mesh(np.array([-half, half]), np.array([-half, half]), np.zeros((2, 2)))
 
 
 def _gt(mesh, extent) -> tuple[HeightMap, ClearanceMap]:
@@ -31,7 +32,7 @@ def _gt(mesh, extent) -> tuple[HeightMap, ClearanceMap]:
 
 @pytest.fixture(scope="module")
 def box_on_floor():
-    mesh = _floor(5.0) + scenes._box(-1.0, -1.0, 1.0, 1.0, 0.0, 0.3)
+    mesh = _floor(5.0) + axis_box(-1.0, -1.0, 1.0, 1.0, 0.0, 0.3)
     return _gt(mesh, (-5.0, -5.0, 5.0, 5.0))
 
 
@@ -69,7 +70,7 @@ def test_pit_is_not_flat_and_bounds_the_floor():
 
 
 def test_small_step_within_tolerance_does_not_split_the_floor():
-    mesh = _floor(5.0) + scenes._box(-1.0, -1.0, 1.0, 1.0, 0.0, 0.03)
+    mesh = _floor(5.0) + axis_box(-1.0, -1.0, 1.0, 1.0, 0.0, 0.03)
     _, cm = _gt(mesh, (-5.0, -5.0, 5.0, 5.0))
     assert cm.at(0.0, 0.0) == pytest.approx(5.0, abs=TOL)          # one plateau up to the border
 
@@ -86,7 +87,7 @@ def test_maps_round_trip_and_ground_height(tmp_path, box_on_floor):
     np.testing.assert_array_equal(hm2.z, hm.z)
     assert cm2.at(0.0, 0.0) == cm.at(0.0, 0.0)
 
-    scene = scenes.Scene("box", _floor(5.0) + scenes._box(-1.0, -1.0, 1.0, 1.0, 0.0, 0.3), [], [],
+    scene = scenes.Scene("box", _floor(5.0) + axis_box(-1.0, -1.0, 1.0, 1.0, 0.0, 0.3), [], [],
                          {"extent": (-5.0, -5.0, 5.0, 5.0)})
     assert scene.ground_height(0.0, 0.0) == pytest.approx(0.3, abs=1e-5)
     assert scene.ground_height(3.0, 0.0) == pytest.approx(0.0, abs=1e-5)
@@ -237,10 +238,20 @@ def test_bad_mesh_files_raise_source_error_naming_the_file(tmp_path, capfd):
 
 
 def test_mesh_file_scene_reads_a_good_mesh_and_gets_its_ground_truth(tmp_path):
-    mesh = _floor(3.0) + scenes._box(-1.0, -1.0, 1.0, 1.0, 0.0, 0.3)
+    mesh = _floor(3.0) + axis_box(-1.0, -1.0, 1.0, 1.0, 0.0, 0.3)
     path = tmp_path / "world.ply"
     assert o3d.io.write_triangle_mesh(str(path), mesh)
     scene = scenes.mesh_file_scene(path)
     assert scene.name == "world" and scene.regions["extent"] == pytest.approx((-3.0, -3.0, 3.0, 3.0))
     _, cm = scene.ground_truth()
     assert cm.at(0.0, 0.0) == pytest.approx(1.0, abs=TOL)
+
+
+def test_ground_truth_does_not_import_scenes():
+    """The dependency goes one way: scenes -> ground_truth (no import circle)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, evland3d.sim.ground_truth; "
+            "sys.exit(any(m.startswith('evland3d.sim.scenes') for m in sys.modules))")
+    assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0

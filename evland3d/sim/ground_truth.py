@@ -23,7 +23,7 @@ import time
 import weakref
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 import open3d as o3d
@@ -31,12 +31,21 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-if TYPE_CHECKING:  # pragma: no cover
-    from evland3d.sim.scenes import Scene
-
 logger = logging.getLogger(__name__)
 
 Rect = tuple[float, float, float, float]
+"""Axis-aligned rectangle ``(xmin, ymin, xmax, ymax)`` on the ground plane, metres, world frame."""
+
+
+class MeshWorld(Protocol):
+    """What :func:`scene_ground_truth` reads of a world (e.g. :class:`evland3d.sim.scenes.Scene`).
+
+    This module depends on no scene type: scenes import it, not the reverse.
+    """
+
+    name: str
+    mesh: o3d.geometry.TriangleMesh
+    regions: dict[str, Rect]
 
 
 # ---------------------------------------------------------------------------
@@ -436,7 +445,7 @@ def clearance_map(
 _cache: dict[int, tuple[weakref.ref, dict]] = {}
 
 
-def _scene_extent(scene: "Scene") -> Rect:
+def _scene_extent(scene: MeshWorld) -> Rect:
     ext = scene.regions.get("extent") if scene.regions else None
     if ext is not None:
         return tuple(float(v) for v in ext)
@@ -445,7 +454,7 @@ def _scene_extent(scene: "Scene") -> Rect:
     return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
 
 
-def scene_ground_truth(scene: "Scene", resolution_m: float = 0.02, step_tol_m: float = 0.05,
+def scene_ground_truth(scene: MeshWorld, resolution_m: float = 0.02, step_tol_m: float = 0.05,
                        slope_max_deg: float = 10.0) -> tuple[HeightMap, ClearanceMap]:
     """``(HeightMap, ClearanceMap)`` of ``scene`` over ``scene.regions['extent']`` (else the mesh's x/y bounds).
 

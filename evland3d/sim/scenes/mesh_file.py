@@ -1,0 +1,99 @@
+"""A user's triangle-mesh file as a :class:`Scene` (:func:`mesh_file_scene`)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+from evland3d.errors import SourceError
+from evland3d.sim.scenes.mesh import finish_mesh
+from evland3d.sim.scenes.scene import Scene
+
+MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".glb", ".gltf")
+"""File name endings :func:`mesh_file_scene` accepts (case-insensitive)."""
+
+
+class MeshFileError(SourceError, ValueError):
+    """A user mesh file cannot be used as a scene (a :class:`SourceError`; also a ``ValueError``, as before)."""
+
+
+def _ply_header(path: Path) -> dict | None:
+    """``{'vertex': n, 'face': m, ...}`` element counts of a PLY header, or None if the file has no PLY header."""
+    try:
+        with path.open("rb") as f:
+            head = f.read(65536)
+    except OSError:
+        return None
+    if not head.startswith(b"ply"):
+        return None
+    counts: dict[str, int] = {}
+    for line in head.split(b"\n")[1:200]:
+        words = line.strip().split()
+        if not words:
+            continue
+        if words[0] == b"end_header":
+            return counts
+        if words[0] == b"element" and len(words) >= 3:
+            try:
+                counts[words[1].decode("ascii", "replace")] = int(words[2])
+            except ValueError:
+                return None
+    return None
+
+
+def mesh_file_scene(path: str | Path) -> Scene:
+    """A scene from a triangle-mesh file (PLY/OBJ/STL/OFF/GLB/glTF, world +z up, metres).
+
+    No obstacles are known for such a scene; ``regions['extent']`` is the
+    mesh's axis-aligned x/y bounds; its ground truth comes from the mesh
+    (:meth:`Scene.ground_truth`). Raises :class:`MeshFileError` (a
+    :class:`evland3d.errors.SourceError`) with a one-line message naming the
+    file when it is missing, not a file, of an unsupported type, not a
+    triangle mesh (unreadable, or a point cloud without faces), empty, or has
+    non-finite vertices or bad triangle indices. Open3D's own warnings are
+    silenced while reading.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise MeshFileError(f"{path}: no such mesh file")
+    if not path.is_file():
+        raise MeshFileError(f"{path}: not a file (expected a triangle-mesh file)")
+    suffix = path.suffix.lower()
+    if suffix not in MESH_SUFFIXES:
+        raise MeshFileError(f"{path}: unsupported mesh file type '{suffix or '(none)'}' "
+                            f"(expected one of {', '.join(MESH_SUFFIXES)})")
+    if path.stat().st_size == 0:
+        raise MeshFileError(f"{path}: empty file, not a mesh")
+    if suffix == ".ply":
+        header = _ply_header(path)
+        if header is None:
+            raise MeshFileError(f"{path}: not a PLY mesh (no valid PLY header)")
+        if header.get("vertex", 0) == 0:
+            raise MeshFileError(f"{path}: empty mesh (0 vertices)")
+        if header.get("face", 0) == 0:
+            raise MeshFileError(f"{path}: a point cloud ({header['vertex']} vertices, no faces), not a triangle mesh")
+    level = o3d.utility.get_verbosity_level()
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    try:
+        mesh = o3d.io.read_triangle_mesh(str(path))
+    except Exception as exc:  # Open3D raises RuntimeError on some malformed files
+        raise MeshFileError(f"{path}: cannot be read as a triangle mesh ({exc})") from None
+    finally:
+        o3d.utility.set_verbosity_level(level)
+    verts = np.asarray(mesh.vertices)
+    tris = np.asarray(mesh.triangles)
+    if len(tris) == 0:
+        if len(verts):
+            raise MeshFileError(f"{path}: {len(verts)} vertices but no triangles (a point cloud?), not a triangle mesh")
+        raise MeshFileError(f"{path}: no triangles could be read (not a triangle mesh, or an empty one)")
+    if not np.isfinite(verts).all():
+        raise MeshFileError(f"{path}: mesh has non-finite vertex coordinates")
+    if tris.min() < 0 or tris.max() >= len(verts):
+        raise MeshFileError(f"{path}: mesh has triangle indices outside its {len(verts)} vertices")
+    lo = mesh.get_min_bound()
+    hi = mesh.get_max_bound()
+    if not (hi[0] > lo[0] and hi[1] > lo[1]):
+        raise MeshFileError(f"{path}: mesh has no extent in x/y (all vertices on one vertical line or plane)")
+    regions = {"extent": (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))}
+    return Scene(path.stem, finish_mesh(mesh), [], [], regions)
