@@ -7,11 +7,18 @@ import numpy as np
 import pytest
 
 from evland3d.config import IbvsConfig
-from evland3d.execution.ibvs import (ServoCommand, VisualServo, camera_to_body, ibvs_velocity,
-                                     interaction_matrix, normalise, saturate)
+from evland3d.execution.ibvs import (
+    ServoCommand,
+    VisualServo,
+    camera_to_body,
+    ibvs_velocity,
+    interaction_matrix,
+    normalise,
+    saturate,
+)
 from evland3d.geometry.camera import project
+from evland3d.geometry.frames import DEFAULT_MOUNT, rotation_world_body
 from evland3d.sim.depth_camera import D435_848
-from evland3d.sim.vehicle import DEFAULT_MOUNT, rotation_world_body
 
 K = D435_848
 R_BC = DEFAULT_MOUNT[:3, :3]

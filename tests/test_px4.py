@@ -272,7 +272,7 @@ def test_precision_landing_on_px4_lands_on_the_target(rig):
             return
         v = rr.ap.vehicle
         p, s = v.position_world, v.state
-        from evland3d.sim.vehicle import rotation_world_body
+        from evland3d.geometry.frames import rotation_world_body
         rel_body = rotation_world_body(s.roll_rad, s.pitch_rad, s.yaw_rad).T @ (target - p)   # FRD
         ax = math.atan2(rel_body[1], rel_body[2])
         ay = math.atan2(-rel_body[0], rel_body[2])

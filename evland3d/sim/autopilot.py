@@ -81,8 +81,7 @@ from typing import Callable
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from evland3d.sim.vehicle import (
-    Vehicle,
+from evland3d.geometry.frames import (
     mavlink_yaw_from_world,
     ned_from_world,
     rotation_world_body,
@@ -90,6 +89,7 @@ from evland3d.sim.vehicle import (
     world_yaw_from_mavlink,
     wrap_pi,
 )
+from evland3d.sim.vehicle import Vehicle
 
 logger = logging.getLogger(__name__)
 

@@ -52,13 +52,13 @@ from evland3d.execution.mavlink_messages import (
     px4_custom_mode,
     px4_mode_name,
 )
-from evland3d.sim import autopilot as core
-from evland3d.sim.vehicle import (
-    Vehicle,
+from evland3d.geometry.frames import (
     mavlink_yaw_from_world,
     world_from_ned,
     world_yaw_from_mavlink,
 )
+from evland3d.sim import autopilot as core
+from evland3d.sim.vehicle import Vehicle
 
 logger = logging.getLogger(__name__)
 

@@ -1,16 +1,16 @@
 """Velocity-tracking multirotor model for the closed-loop simulation.
 
-Frames (DESIGN.md "Contract: frames and units", made concrete here):
+Frames (DESIGN.md "Contract: frames and units"; the maps are in :mod:`evland3d.geometry.frames`):
 
 - World W: **NWU**, x = north, y = west, z = up, metres. MAVLink's local NED
-  frame is ``(x, -y, -z)`` of it (:func:`ned_from_world`), with the same
+  frame is ``(x, -y, -z)`` of it (:func:`evland3d.geometry.frames.ned_from_world`), with the same
   origin.
 - Body B: FRD (x forward/nose, y right, z down), as MAVLink.
 - ``yaw_rad`` of this module is a **world-frame** angle: rotation of the nose
   about world +z (up), counter-clockwise seen from above, 0 = nose along
   world +x (north), +pi/2 = nose along world +y (west). MAVLink's yaw
   (ATTITUDE.yaw, NED heading, clockwise from north) is its negative:
-  ``yaw_ned = -yaw_rad`` (:func:`mavlink_yaw_from_world`).
+  ``yaw_ned = -yaw_rad`` (:func:`evland3d.geometry.frames.mavlink_yaw_from_world`).
 - ``roll_rad`` / ``pitch_rad`` are the usual aerospace (and MAVLink ATTITUDE)
   angles of the FRD body: roll > 0 = right side down, pitch > 0 = nose up.
 
@@ -55,15 +55,12 @@ from typing import Callable
 import numpy as np
 
 from evland3d.config import SimVehicleConfig
+from evland3d.geometry.frames import DEFAULT_MOUNT, rotation_world_body, wrap_pi
 
 GRAVITY_MPS2 = 9.80665
 WIND_DRAG_PER_S = 0.3          # linear drag per unit mass: wind of 1 m/s pushes with 0.3 m/s^2
 GUST_CORRELATION_S = 2.0       # Ornstein-Uhlenbeck correlation time of the gusts
 YAW_RATE_TIME_CONSTANT_S = 0.1
-
-from evland3d.geometry.frames import (  # noqa: F401  (re-exported: the vehicle's frames)
-    _NED_FROM_WORLD, DEFAULT_MOUNT, _rx, _ry, _rz, mavlink_yaw_from_world, ned_from_world, rotation_ned_body, rotation_world_body, world_from_ned, world_yaw_from_mavlink, wrap_pi,
-)
 
 # ---------------------------------------------------------------------------
 
@@ -132,8 +129,6 @@ class Vehicle:
         self._gust = self._rng.normal(0.0, gust, 2) if gust > 0 else np.zeros(2)
         # The controller starts in equilibrium with the initial wind.
         self._wind_comp = WIND_DRAG_PER_S * self.wind_world[:2]
-        self._accel = np.zeros(3)        # last kinematic acceleration, world
-        self._thrust_accel = np.zeros(3)  # last thrust acceleration (excluding gravity and drag), world
         self._body_rates = np.zeros(3)    # p, q, r (FRD body, rad/s)
 
     # -- read-only views ----------------------------------------------------
@@ -162,11 +157,6 @@ class Vehicle:
     @property
     def time_s(self) -> float:
         return self._s.time_s
-
-    @property
-    def acceleration_world(self) -> np.ndarray:
-        """(3,) kinematic acceleration of the last step, world NWU, m/s^2."""
-        return self._accel.copy()
 
     @property
     def body_rates_rps(self) -> np.ndarray:
@@ -242,8 +232,6 @@ class Vehicle:
             s.velocity_world[:] = 0.0
             s.roll_rad = s.pitch_rad = 0.0
             s.yaw_rate_rps = 0.0
-            self._accel[:] = 0.0
-            self._thrust_accel[:] = 0.0
             self._body_rates[:] = 0.0
             self._wind_comp = WIND_DRAG_PER_S * self.wind_world[:2]
             return self.state
@@ -270,8 +258,6 @@ class Vehicle:
         v1 = v0 + a * dt
         s.position_world += 0.5 * (v0 + v1) * dt
         s.velocity_world[:] = v1
-        self._accel = a
-        self._thrust_accel = a_th
         s.roll_rad, s.pitch_rad = self._attitude_for(a_th, s.yaw_rad)
 
         ground = self.ground_height(s.position_world[0], s.position_world[1])
@@ -282,8 +268,6 @@ class Vehicle:
                 s.velocity_world[:] = 0.0
                 s.roll_rad = s.pitch_rad = 0.0
                 s.yaw_rate_rps = 0.0
-                self._accel[:] = 0.0
-                self._thrust_accel[:] = 0.0
 
         # body rates from the Euler-angle rates (NED yaw rate = -world yaw rate)
         droll = (s.roll_rad - roll0) / dt
@@ -324,7 +308,3 @@ class Vehicle:
         pitch = math.atan2(-a_f, up)
         roll = math.asin(max(-1.0, min(1.0, a_r / thrust)))
         return roll, pitch
-
-    def tilt_rad(self) -> float:
-        """Angle between the body z axis and straight down, radians."""
-        return math.acos(max(-1.0, min(1.0, math.cos(self._s.roll_rad) * math.cos(self._s.pitch_rad))))
