@@ -7,12 +7,13 @@ import pytest
 from evland3d.config import SimVehicleConfig
 from evland3d.geometry.frames import (
     DEFAULT_MOUNT,
+    GRAVITY_MPS2,
     mavlink_yaw_from_world,
     ned_from_world,
     rotation_ned_body,
     rotation_world_body,
 )
-from evland3d.sim.vehicle import GRAVITY_MPS2, Vehicle
+from evland3d.sim.vehicle import Vehicle
 
 
 def fly(v: Vehicle, seconds: float, cmd, yaw_rate=0.0, dt=0.02):

@@ -108,7 +108,7 @@ from evland3d.execution.mavlink_messages import (  # noqa: E402
     CompanionEncoder,
     px4_mode_name,
 )
-from evland3d.geometry.frames import rotation_ned_body  # noqa: E402
+from evland3d.geometry.frames import rotation_ned_body, wrap_pi  # noqa: E402
 
 logger = logging.getLogger(__name__)
 
@@ -207,10 +207,6 @@ class Ack:
     def result_name(self) -> str:
         e = mavlink2.enums["MAV_RESULT"].get(self.result)
         return e.name if e is not None else str(self.result)
-
-
-def _wrap_pi(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def _command_name(command: int) -> str:
@@ -909,7 +905,7 @@ class MavlinkLink:
         f = (t_s - a0.time_s) / (a1.time_s - a0.time_s)
         return Attitude(float(t_s), a0.roll_rad + f * (a1.roll_rad - a0.roll_rad),
                         a0.pitch_rad + f * (a1.pitch_rad - a0.pitch_rad),
-                        _wrap_pi(a0.yaw_rad + f * _wrap_pi(a1.yaw_rad - a0.yaw_rad)))
+                        wrap_pi(a0.yaw_rad + f * wrap_pi(a1.yaw_rad - a0.yaw_rad)))
 
     # ------------------------------------------------------------------
     # send

@@ -13,10 +13,13 @@ os.environ.setdefault("MAVLINK20", "1")
 import numpy as np  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
-#: ArduCopter custom_mode numbers
-COPTER_MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "LAND": 9, "BRAKE": 17}
+#: ArduCopter custom_mode numbers (pymavlink's COPTER_MODE enum, ArduCopter's mode.h) of the modes the
+#: companion commands and the simulated ArduCopter (evland3d.sim.autopilot) flies: the one ArduPilot table
+COPTER_MODES = {name: int(getattr(mavlink2, f"COPTER_MODE_{name}"))
+                for name in ("STABILIZE", "ALT_HOLD", "GUIDED", "LOITER", "LAND", "BRAKE")}
 
-#: PX4 flight modes as (main_mode, sub_mode) (src/modules/commander/px4_custom_mode.h)
+#: PX4 flight modes as (main_mode, sub_mode) (src/modules/commander/px4_custom_mode.h): the one PX4 table,
+#: used by the link and the simulated PX4 (evland3d.sim.px4)
 PX4_MODES = {
     "MANUAL": (1, 0), "ALTCTL": (2, 0), "POSCTL": (3, 0), "AUTO.READY": (4, 1), "AUTO.TAKEOFF": (4, 2),
     "AUTO.LOITER": (4, 3), "AUTO.MISSION": (4, 4), "AUTO.RTL": (4, 5), "AUTO.LAND": (4, 6),

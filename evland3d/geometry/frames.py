@@ -10,6 +10,9 @@ import math
 
 import numpy as np
 
+GRAVITY_MPS2 = 9.80665
+"""Standard gravity, m/s^2 (along world -z; an accelerometer at rest reads it along +z)."""
+
 _NED_FROM_WORLD = np.diag([1.0, -1.0, -1.0])
 
 DEFAULT_MOUNT = np.array(

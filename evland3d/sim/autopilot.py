@@ -81,6 +81,7 @@ from typing import Callable
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from evland3d.execution.mavlink_messages import COPTER_MODES
 from evland3d.geometry.frames import (
     mavlink_yaw_from_world,
     ned_from_world,
@@ -97,14 +98,14 @@ mav = mavlink2  # the dialect module, for callers building messages
 
 COMPONENT_ID = mavlink2.MAV_COMP_ID_AUTOPILOT1
 
-STABILIZE = mavlink2.COPTER_MODE_STABILIZE      # 0
-ALT_HOLD = mavlink2.COPTER_MODE_ALT_HOLD        # 2
-GUIDED = mavlink2.COPTER_MODE_GUIDED            # 4
-LOITER = mavlink2.COPTER_MODE_LOITER            # 5
-LAND = mavlink2.COPTER_MODE_LAND                # 9
-BRAKE = mavlink2.COPTER_MODE_BRAKE              # 17
-MODE_NAMES = {STABILIZE: "STABILIZE", ALT_HOLD: "ALT_HOLD", GUIDED: "GUIDED", LOITER: "LOITER",
-              LAND: "LAND", BRAKE: "BRAKE"}
+STABILIZE = COPTER_MODES["STABILIZE"]          # 0
+ALT_HOLD = COPTER_MODES["ALT_HOLD"]            # 2
+GUIDED = COPTER_MODES["GUIDED"]                # 4
+LOITER = COPTER_MODES["LOITER"]                # 5
+LAND = COPTER_MODES["LAND"]                    # 9
+BRAKE = COPTER_MODES["BRAKE"]                  # 17
+MODE_NAMES = {number: name for name, number in COPTER_MODES.items()}
+"""custom_mode number -> name of every simulated mode (the inverse of COPTER_MODES)."""
 _ARMABLE_MODES = (STABILIZE, ALT_HOLD, GUIDED, LOITER)
 _GUIDED_FLAG_MODES = (GUIDED, LOITER, BRAKE)    # modes ArduCopter reports with MAV_MODE_FLAG_GUIDED_ENABLED
 

@@ -30,6 +30,7 @@ import open3d as o3d
 from scipy.spatial.transform import Rotation
 
 from evland3d.geometry.camera import backproject
+from evland3d.geometry.frames import GRAVITY_MPS2
 from evland3d.sim.depth_camera import DepthCamera, look_down_pose
 from evland3d.sim.scenes import Scene
 from evland3d.types import CameraIntrinsics
@@ -38,7 +39,6 @@ logger = logging.getLogger(__name__)
 
 T0_S = 1000.0
 """Timestamp of the first frame, seconds."""
-GRAVITY_MPS2 = 9.81
 ACCEL_NOISE_MPS2 = 0.02
 """Std of the white noise added to each accelerometer axis, m/s^2."""
 
@@ -120,7 +120,7 @@ def record_sequence(
                  (transformed by the reported pose), as the contract reads a
                  PLY folder without poses.txt.
     write_accel: write accelerometer.txt (tum only): a static camera's
-                 specific force, R_world_cam^T (0, 0, +9.81), + N(0, 0.02^2).
+                 specific force, R_world_cam^T (0, 0, +g), + N(0, 0.02^2).
     depth_hook:  ``hook(frame_index, depth_m, T_world_cam_true)`` called with
                  each rendered (H, W) float32 depth before it is stored; it may
                  return a modified depth (or None to keep ``depth_m``, which it

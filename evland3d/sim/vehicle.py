@@ -55,9 +55,13 @@ from typing import Callable
 import numpy as np
 
 from evland3d.config import SimVehicleConfig
-from evland3d.geometry.frames import DEFAULT_MOUNT, rotation_world_body, wrap_pi
+from evland3d.geometry.frames import (
+    DEFAULT_MOUNT,
+    GRAVITY_MPS2,
+    rotation_world_body,
+    wrap_pi,
+)
 
-GRAVITY_MPS2 = 9.80665
 WIND_DRAG_PER_S = 0.3          # linear drag per unit mass: wind of 1 m/s pushes with 0.3 m/s^2
 GUST_CORRELATION_S = 2.0       # Ornstein-Uhlenbeck correlation time of the gusts
 YAW_RATE_TIME_CONSTANT_S = 0.1
