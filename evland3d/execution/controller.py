@@ -106,7 +106,8 @@ class LandingController:
         """
         info = StepInfo()
         if self.supervisor.state == "TOUCHDOWN":     # LAND mode has the vehicle: nothing to track
-            return self.supervisor.step(Observation(now_s, frame_age_s, link_ok, in_guided, in_land)), info
+            return self.supervisor.step(Observation(now_s=now_s, frame_age_s=frame_age_s, link_ok=link_ok, in_guided=in_guided,
+                                                    in_land=in_land)), info
         committed = self.site is not None
         locked = lost = aligned = False
         servo_v = None

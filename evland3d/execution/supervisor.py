@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from enum import Enum
 
 import numpy as np
 
@@ -29,8 +30,29 @@ log = logging.getLogger(__name__)
 #: ``LandingSupervisor.transitions`` keeps the newest this many (a long flight must not grow memory)
 TRANSITIONS_MAX = 1000
 
-SEARCH, LOCKED, ALIGN, DESCEND, TOUCHDOWN, HOLD, ABORT = (
-    "SEARCH", "LOCKED", "ALIGN", "DESCEND", "TOUCHDOWN", "HOLD", "ABORT")
+
+
+class SupervisorState(str, Enum):
+    """The supervisor's states. Each is also its name as a string: ``SupervisorState.SEARCH == "SEARCH"``,
+    and ``str()``, f-strings, ``%s`` and JSON give the bare name (as ``enum.StrEnum`` of Python 3.11 does;
+    this form also runs on 3.10, which the project supports)."""
+
+    SEARCH = "SEARCH"           # no site committed: fly the search pattern
+    LOCKED = "LOCKED"           # a site is committed: lock the tracker on it
+    ALIGN = "ALIGN"             # features tracked: centre over the site at constant altitude
+    DESCEND = "DESCEND"         # aligned: descend by IBVS (or LAND with LANDING_TARGET)
+    TOUCHDOWN = "TOUCHDOWN"     # LAND mode has the vehicle
+    HOLD = "HOLD"               # doubt (lost track, stale frames, link): hold, re-acquire
+    ABORT = "ABORT"             # site released: climb, then search again; or handed back
+
+    def __str__(self) -> str:
+        return self.value
+
+    def __format__(self, format_spec: str) -> str:
+        return format(self.value, format_spec)
+
+
+SEARCH, LOCKED, ALIGN, DESCEND, TOUCHDOWN, HOLD, ABORT = SupervisorState
 
 
 @dataclass
@@ -44,7 +66,7 @@ class SupervisorLimits:
     mode_switch_s: float = 2.0      # a requested GUIDED may take this long to be reported
 
 
-@dataclass
+@dataclass(kw_only=True)
 class Observation:
     """What the companion knows at one control step (camera frame, metres, seconds)."""
 
@@ -67,7 +89,7 @@ class Observation:
 class Directive:
     """What to do this step: ``send`` a velocity (body FRD, m/s), ``land``, or nothing."""
 
-    state: str
+    state: SupervisorState
     velocity: np.ndarray | None     # None: send no setpoint at all (stop commanding)
     request_mode: str | None = None
     reacquire: bool = False
@@ -79,8 +101,8 @@ class Directive:
 @dataclass
 class Transition:
     time_s: float
-    from_state: str
-    to_state: str
+    from_state: SupervisorState
+    to_state: SupervisorState
     reason: str
 
 
@@ -89,14 +111,14 @@ class LandingSupervisor:
     limits: SupervisorLimits = field(default_factory=SupervisorLimits)
     v_z_max_mps: float = 0.30
     precision_landing: bool = False     # execution.mode == "landing_target"
-    state: str = SEARCH
+    state: SupervisorState = SEARCH
     transitions: list[Transition] = field(default_factory=list)
     _lost_since: float | None = None
     _abort_until_s: float | None = None
     _climb_pending: bool = False        # abort from LAND: start the climb once GUIDED is back
     _guided_requested_s: float | None = None
 
-    def _go(self, now: float, state: str, reason: str) -> None:
+    def _go(self, now: float, state: SupervisorState, reason: str) -> None:
         if state != self.state:
             self.transitions.append(Transition(now, self.state, state, reason))
             if len(self.transitions) > 2 * TRANSITIONS_MAX:     # trimmed in batches: amortised O(1)
@@ -113,17 +135,26 @@ class LandingSupervisor:
         return d
 
     def _step(self, ob: Observation) -> Directive:
-        lim, now = self.limits, ob.now_s
-        zero = np.zeros(3)
         if self.state == TOUCHDOWN:
             return Directive(TOUCHDOWN, None, reason="LAND mode has the vehicle")
-        # -- conditions under which nothing may be commanded ------------------------
+        landing_on_target = self.precision_landing and self.state == DESCEND
+        d = self._when_nothing_may_be_commanded(ob, landing_on_target)
+        if d is None and self.state == ABORT:
+            d = self._abort_climb(ob)
+        if d is None and self.state == SEARCH:
+            d = self._search(ob)
+        if d is None:
+            d = self._committed(ob, landing_on_target)
+        return d
+
+    def _when_nothing_may_be_commanded(self, ob: Observation, landing_on_target: bool) -> Directive | None:
+        """Link lost, the autopilot out of GUIDED (or LAND in a precision descent), stale frames; else None."""
+        lim, now = self.limits, ob.now_s
         if not ob.link_ok:
             if self.state == SEARCH:        # nothing is commanded in search: just wait for the link
                 return Directive(SEARCH, None, reason="no link")
             self._go(now, HOLD, "MAVLink link lost")
             return Directive(HOLD, None, reason="link lost: the autopilot's GUID_TIMEOUT stops the vehicle")
-        landing_on_target = self.precision_landing and self.state == DESCEND
         if not ob.in_guided and not (landing_on_target and ob.in_land):
             asked = self._guided_requested_s
             if ob.in_land and asked is not None and now - asked < lim.mode_switch_s:
@@ -137,51 +168,66 @@ class LandingSupervisor:
             return Directive(self.state, None, reason="not in GUIDED: the pilot or autopilot has control")
         if not ob.frame_age_s <= lim.stale_frame_s:     # NaN (unknown age) is stale too
             self._go(now, HOLD, f"depth frames stale ({ob.frame_age_s:.2f} s)")
-            return Directive(HOLD, zero, request_mode="GUIDED" if landing_on_target else None,
+            return Directive(HOLD, np.zeros(3), request_mode="GUIDED" if landing_on_target else None,
                              reason="stale frames")
+        return None
 
-        # -- abort: climb, then search again ----------------------------------------
-        if self.state == ABORT:
-            # climb abort_climb_m at v_z_max (by time: after the release there is no site to range)
-            if self._climb_pending:
-                self._climb_pending = False
-                self._abort_until_s = now + lim.abort_climb_m / self.v_z_max_mps
-            if self._abort_until_s is not None and now < self._abort_until_s:
-                return Directive(ABORT, np.array([0.0, 0.0, -self.v_z_max_mps]), reason="climbing after abort")
-            self._abort_until_s = None
-            self._go(now, SEARCH, "abort climb done: searching again")
+    def _abort_climb(self, ob: Observation) -> Directive | None:
+        """ABORT: climb ``abort_climb_m`` at v_z_max (by time: after the release there is no site to range),
+        then SEARCH again (None: go on with the search this step)."""
+        now = ob.now_s
+        if self._climb_pending:
+            self._climb_pending = False
+            self._abort_until_s = now + self.limits.abort_climb_m / self.v_z_max_mps
+        if self._abort_until_s is not None and now < self._abort_until_s:
+            return Directive(ABORT, np.array([0.0, 0.0, -self.v_z_max_mps]), reason="climbing after abort")
+        self._abort_until_s = None
+        self._go(now, SEARCH, "abort climb done: searching again")
+        return None
 
-        # -- search ------------------------------------------------------------------
-        if self.state == SEARCH:
-            if ob.committed:
-                self._go(now, LOCKED, "site committed")
-            else:
-                v = ob.search_velocity
-                return Directive(SEARCH, zero if v is None or not np.all(np.isfinite(v)) else v)
+    def _search(self, ob: Observation) -> Directive | None:
+        """SEARCH: fly the search pattern until a site is committed (None: LOCKED, go on this step)."""
+        if ob.committed:
+            self._go(ob.now_s, LOCKED, "site committed")
+            return None
+        v = ob.search_velocity
+        return Directive(SEARCH, np.zeros(3) if v is None or not np.all(np.isfinite(v)) else v)
 
-        # -- from here on a site is committed -----------------------------------------
+    def _committed(self, ob: Observation, landing_on_target: bool) -> Directive:
+        """A site is committed (LOCKED, ALIGN, DESCEND, HOLD): release it, hold on a lost track, or servo."""
+        lim = self.limits
         if ob.site_belief is not None and ob.site_belief < lim.release_belief and self.state in (ALIGN, DESCEND, HOLD):
             return self._abort(ob, f"site belief fell to {ob.site_belief:.2f} (< {lim.release_belief}): something moved in")
         if ob.track_lost or not ob.locked:
-            if self._lost_since is None:
-                self._lost_since = now
-            lost_for = now - self._lost_since
-            if lost_for >= lim.lost_abort_s:
-                return self._abort(ob, f"track lost for {lost_for:.1f} s")
-            if landing_on_target:
-                if lost_for < lim.lost_hold_s:     # LAND keeps its last estimate; send no new target
-                    return Directive(DESCEND, None, reacquire=True, reason="no track: no landing target")
-                self._go(now, HOLD, "track lost during the precision descent: back to GUIDED, holding")
-                return Directive(HOLD, zero, request_mode="GUIDED", reacquire=True, reason="no track")
-            if lost_for >= lim.lost_hold_s or self.state != LOCKED:
-                self._go(now, HOLD, "track lost: holding, re-acquiring from the belief grid")
-            return Directive(self.state, zero, reacquire=True, reason="no track")
+            return self._track_lost(ob, landing_on_target)
         self._lost_since = None
         v = ob.servo_velocity
         if v is None or not np.all(np.isfinite(v)):
-            self._go(now, HOLD, "non-finite servo command")
-            return Directive(HOLD, zero, request_mode="GUIDED" if landing_on_target else None,
+            self._go(ob.now_s, HOLD, "non-finite servo command")
+            return Directive(HOLD, np.zeros(3), request_mode="GUIDED" if landing_on_target else None,
                              reason="non-finite command")
+        return self._servo(ob, v)
+
+    def _track_lost(self, ob: Observation, landing_on_target: bool) -> Directive:
+        """No features on the site: hold and re-acquire after ``lost_hold_s``, abort after ``lost_abort_s``."""
+        lim, now = self.limits, ob.now_s
+        if self._lost_since is None:
+            self._lost_since = now
+        lost_for = now - self._lost_since
+        if lost_for >= lim.lost_abort_s:
+            return self._abort(ob, f"track lost for {lost_for:.1f} s")
+        if landing_on_target:
+            if lost_for < lim.lost_hold_s:     # LAND keeps its last estimate; send no new target
+                return Directive(DESCEND, None, reacquire=True, reason="no track: no landing target")
+            self._go(now, HOLD, "track lost during the precision descent: back to GUIDED, holding")
+            return Directive(HOLD, np.zeros(3), request_mode="GUIDED", reacquire=True, reason="no track")
+        if lost_for >= lim.lost_hold_s or self.state != LOCKED:
+            self._go(now, HOLD, "track lost: holding, re-acquiring from the belief grid")
+        return Directive(self.state, np.zeros(3), reacquire=True, reason="no track")
+
+    def _servo(self, ob: Observation, v: np.ndarray) -> Directive:
+        """Tracked, finite servo command ``v`` (3,) body FRD: align at constant altitude, descend, hand over."""
+        lim, now = self.limits, ob.now_s
         if self.state in (LOCKED, HOLD):
             self._go(now, ALIGN, "features tracked on the site")
         if self.state == ALIGN and ob.aligned:
@@ -194,7 +240,7 @@ class LandingSupervisor:
                 self._go(now, TOUCHDOWN, f"{ob.height_m:.2f} m above the site: LAND finishes alone")
                 return Directive(TOUCHDOWN, None)
             if not ob.in_land:      # LAND requested, not yet reported: hold and ask again
-                return Directive(DESCEND, zero, request_mode="LAND", reason="waiting for LAND")
+                return Directive(DESCEND, np.zeros(3), request_mode="LAND", reason="waiting for LAND")
             return Directive(DESCEND, None, landing_target=True)
         if self.state == DESCEND and ob.height_m is not None and ob.height_m < lim.land_handover_m:
             self._go(now, TOUCHDOWN, f"{ob.height_m:.2f} m above the site: LAND mode takes over")
