@@ -25,6 +25,8 @@ from enum import Enum
 
 import numpy as np
 
+from evland3d.execution.params import SupervisorLimits
+
 log = logging.getLogger(__name__)
 
 #: ``LandingSupervisor.transitions`` keeps the newest this many (a long flight must not grow memory)
@@ -53,17 +55,6 @@ class SupervisorState(str, Enum):
 
 
 SEARCH, LOCKED, ALIGN, DESCEND, TOUCHDOWN, HOLD, ABORT = SupervisorState
-
-
-@dataclass
-class SupervisorLimits:
-    lost_hold_s: float = 0.3        # track lost this long: hold and re-acquire
-    lost_abort_s: float = 3.0       # ... this long: abort
-    stale_frame_s: float = 0.5      # newest depth frame older than this: hold
-    release_belief: float = 0.5     # committed site's belief below this during descent: abort
-    land_handover_m: float = 0.6    # hand over to LAND below this height above the site
-    abort_climb_m: float = 1.0      # climb this much (at v_z_max) on abort before searching again
-    mode_switch_s: float = 2.0      # a requested GUIDED may take this long to be reported
 
 
 @dataclass(kw_only=True)

@@ -46,82 +46,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from evland3d.execution.params import TrackerParams
 from evland3d.types import CameraIntrinsics
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass
-class TrackerParams:
-    """Tuning of :class:`RegionTracker` (pixels of the tracked image unless named otherwise).
-
-    max_features:      features kept at most (the KLT cost grows with it).
-    grid_cells:        (rows, cols) of the detection grid over the region's bounding box.
-    min_features:      fewer tracked features than this = lost.
-    lock_min_features: features wanted at lock; fewer triggers the low-texture path.
-    min_spread:        fraction of the grid cells that overlap the region which must
-                       hold a feature for the lock to count as spread over the region.
-    redetect_fraction: re-detect when the tracked count falls below this fraction
-                       of the count at lock (and always below 2 * min_features).
-    redetect_interval: frames between re-detection attempts (each costs a detection),
-                       except below 2 * min_features, where every frame tries; a
-                       re-detection that falls short lowers the FAST threshold a step.
-    fast_thresholds:   FAST thresholds tried in turn (intensity levels of 0-255).
-    grow_fractions:    mask dilations tried in turn after the lowest threshold,
-                       as fractions of the region's equivalent radius sqrt(area / pi).
-    min_distance_px:   minimum spacing of detected features.
-    orb_levels, orb_scale: ORB pyramid.
-    orb_edge_px:       ORB border/patch size.
-    orb_nfeatures:     keypoints ORB keeps (best Harris score) before grid bucketing.
-    detect_max_px:     a region wider or taller than this is detected on an image reduced
-                       by an integer factor to at most this size (bounded cost; corners at
-                       the region's scale).
-    inset_px:          features are detected at least this far inside the region mask
-                       (not on its edge, which is often an obstacle's edge).
-    klt_win_px, klt_levels: Lucas-Kanade window side and pyramid levels.
-    klt_margin_px:     the flow is computed on the points' bounding box grown by this
-                       (crops the pyramid; must exceed the largest frame-to-frame motion).
-    fb_max_px:         forward-backward error above which a track is dropped.
-    ransac_px:         homography inlier threshold; also how far outside the carried
-                       outline a feature may be before it is dropped.
-    homography_min_spread: the frame-to-frame motion is a homography (the region is
-                       planar) when the tracked points' minor-axis standard deviation is
-                       at least this fraction of the image diagonal; otherwise (few
-                       points, a sliver at the image edge) a similarity (rotation,
-                       scale, translation: cv2.estimateAffinePartial2D), which
-                       extrapolates to the region centre more stably.
-    """
-
-    max_features: int = 80
-    grid_cells: tuple[int, int] = (4, 4)
-    min_features: int = 6
-    lock_min_features: int = 20
-    min_spread: float = 0.5
-    redetect_fraction: float = 0.6
-    redetect_interval: int = 3
-    fast_thresholds: tuple[int, ...] = (12, 6, 3)
-    grow_fractions: tuple[float, ...] = (0.25, 0.5, 1.0)
-    min_distance_px: float = 5.0
-    orb_levels: int = 3
-    orb_scale: float = 1.2
-    orb_edge_px: int = 15
-    detect_max_px: int = 320
-    orb_nfeatures: int = 300
-    inset_px: int = 2
-    klt_win_px: int = 15
-    klt_levels: int = 3
-    klt_margin_px: int = 64
-    fb_max_px: float = 1.0
-    ransac_px: float = 2.0
-    homography_min_spread: float = 0.03
-
-    def __post_init__(self):
-        if self.min_features < 1 or self.lock_min_features < self.min_features:
-            raise ValueError("need 1 <= min_features <= lock_min_features")
-        if self.max_features < self.lock_min_features:
-            raise ValueError("need max_features >= lock_min_features")
-        if not self.fast_thresholds or min(self.fast_thresholds) < 1:
-            raise ValueError("fast_thresholds must be a non-empty list of values >= 1")
 
 
 @dataclass
