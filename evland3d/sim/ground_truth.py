@@ -393,12 +393,28 @@ def clearance_map(
     ny, nx = z.shape
     slope = _local_slope(z, r, step_tol_m, slope_radius_cells, min_pairs=4)
     flat = np.isfinite(slope) & (slope < slope_max_deg)
+    plateau, n_plateaus = _plateaus(z, flat, step_tol_m)
+    clearance = _plateau_clearance(plateau, r)
+    logger.debug("clearance_map: %dx%d cells, %d plateaus, %.0f ms", ny, nx, n_plateaus,
+                 1e3 * (time.perf_counter() - t0))
+    return ClearanceMap(hm.origin_xy, r, clearance, plateau, slope)
 
+
+_NEIGHBOUR_PAIRS = (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
+                    ((slice(None, -1), slice(None)), (slice(1, None), slice(None))))
+"""Index pairs of every horizontally and every vertically adjacent cell pair of a 2-D grid."""
+
+
+def _plateaus(z: np.ndarray, flat: np.ndarray, step_tol_m: float) -> tuple[np.ndarray, int]:
+    """``(plateau, n)``: (ny, nx) int32 labels 1..n of the plateaus of :func:`clearance_map` (step 3), 0 elsewhere.
+
+    z: (ny, nx) heights, metres; flat: (ny, nx) bool flat cells.
+    """
+    ny, nx = z.shape
     # plateaus: components of flat cells linked through small 4-neighbour height differences
     idx = np.arange(ny * nx).reshape(ny, nx)
     rows, cols = [], []
-    for a_sl, b_sl in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
-                       ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))):
+    for a_sl, b_sl in _NEIGHBOUR_PAIRS:
         link = flat[a_sl] & flat[b_sl] & (np.abs(z[a_sl] - z[b_sl]) <= step_tol_m)
         rows.append(idx[a_sl][link])
         cols.append(idx[b_sl][link])
@@ -414,15 +430,21 @@ def clearance_map(
 
     # no step inside a plateau (only possible round a loop): drop both cells
     broken = np.zeros((ny, nx), dtype=bool)
-    for a_sl, b_sl in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
-                       ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))):
+    for a_sl, b_sl in _NEIGHBOUR_PAIRS:
         bad = (plateau[a_sl] > 0) & (plateau[a_sl] == plateau[b_sl]) & (np.abs(z[a_sl] - z[b_sl]) > step_tol_m)
         broken[a_sl] |= bad
         broken[b_sl] |= bad
     if broken.any():
         plateau[broken] = 0
+    return plateau, len(uniq)
 
-    clearance = np.zeros((ny, nx), dtype=np.float64)
+
+def _plateau_clearance(plateau: np.ndarray, r: float) -> np.ndarray:
+    """(ny, nx) clearance (metres) of every plateau cell (step 4 of :func:`clearance_map`), 0 elsewhere.
+
+    plateau: (ny, nx) int32 labels (0 = not flat); r: cell side, metres.
+    """
+    clearance = np.zeros(plateau.shape, dtype=np.float64)
     for k, sl in enumerate(ndimage.find_objects(plateau), start=1):
         if sl is None:
             continue
@@ -433,9 +455,7 @@ def clearance_map(
             continue
         d = ndimage.distance_transform_edt(np.pad(sub, 1), sampling=r)[1:-1, 1:-1]
         clearance[sl][sub] = d[sub] - 0.5 * r
-    logger.debug("clearance_map: %dx%d cells, %d plateaus, %.0f ms", ny, nx, len(uniq),
-                 1e3 * (time.perf_counter() - t0))
-    return ClearanceMap(hm.origin_xy, r, clearance, plateau, slope)
+    return clearance
 
 
 # ---------------------------------------------------------------------------
