@@ -97,6 +97,7 @@ def record_sequence(
     camera: DepthCamera,
     poses: Sequence[np.ndarray],
     out_dir: str | Path,
+    *,
     seed: int,
     rate_hz: float = 10.0,
     fmt: str = "tum",
@@ -147,13 +148,7 @@ def record_sequence(
         if T.shape != (4, 4):
             raise ValueError(f"pose {i} has shape {T.shape}, expected (4, 4)")
         frame = camera.render(scene, T, rng)
-        depth = frame.depth_m
-        if depth_hook is not None:
-            hooked = depth_hook(i, depth, frame.T_world_cam_true)
-            if hooked is not None:
-                depth = np.asarray(hooked, dtype=np.float32)
-            if depth.shape != (K.height, K.width):
-                raise ValueError(f"depth_hook returned shape {depth.shape}, expected {(K.height, K.width)}")
+        depth = _hooked_depth(depth_hook, i, frame.depth_m, frame.T_world_cam_true, K)
         q = quantise_depth(depth, depth_scale)
         if recorder is not None:
             accel = None
@@ -161,14 +156,8 @@ def record_sequence(
                 accel = T[:3, :3].T @ np.array([0.0, 0.0, GRAVITY_MPS2]) + accel_rng.normal(0.0, ACCEL_NOISE_MPS2, 3)
             recorder.add(ts, depth, frame.color, T if write_groundtruth else None, accel)
         else:
-            pts = backproject(q.astype(np.float32) / np.float32(depth_scale), K).astype(np.float64)
-            valid = q > 0
-            if not write_groundtruth:
-                pts = pts @ T[:3, :3].T + T[:3, 3]
-            cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-            cloud.colors = o3d.utility.Vector3dVector(frame.color.reshape(-1, 3)[valid.ravel()] / 255.0)
-            if not o3d.io.write_point_cloud(str(out / f"{i:06d}.ply"), cloud):
-                raise OSError(f"could not write {out / f'{i:06d}.ply'}")
+            _write_ply_frame(out / f"{i:06d}.ply", q, frame.color, K, depth_scale,
+                             T_world_cam=None if write_groundtruth else T)
         logger.debug("frame %d: %d valid pixels", i, int(np.count_nonzero(q)))
 
     if recorder is not None:
@@ -179,6 +168,34 @@ def record_sequence(
             _write_lines(out / "poses.txt", [], [tum_pose_line(ts, T) for ts, T in zip(stamps, poses)])
     logger.info("recorded %d frames of %s to %s (%s)", len(poses), scene.name, out, fmt)
     return out
+
+
+def _hooked_depth(depth_hook: DepthHook | None, index: int, depth_m: np.ndarray, T_world_cam_true: np.ndarray,
+                  K: CameraIntrinsics) -> np.ndarray:
+    """The (H, W) depth after ``depth_hook`` (see :func:`record_sequence`); ValueError on a wrong shape."""
+    if depth_hook is None:
+        return depth_m
+    hooked = depth_hook(index, depth_m, T_world_cam_true)
+    depth = depth_m if hooked is None else np.asarray(hooked, dtype=np.float32)
+    if depth.shape != (K.height, K.width):
+        raise ValueError(f"depth_hook returned shape {depth.shape}, expected {(K.height, K.width)}")
+    return depth
+
+
+def _write_ply_frame(path: Path, q: np.ndarray, color: np.ndarray, K: CameraIntrinsics, depth_scale: float,
+                     T_world_cam: np.ndarray | None) -> None:
+    """One PLY cloud of the quantised (H, W) uint16 depth ``q`` with its (H, W, 3) uint8 colours.
+
+    Camera frame, or the world frame when ``T_world_cam`` (4, 4) is given.
+    """
+    pts = backproject(q.astype(np.float32) / np.float32(depth_scale), K).astype(np.float64)
+    valid = q > 0
+    if T_world_cam is not None:
+        pts = pts @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    cloud.colors = o3d.utility.Vector3dVector(color.reshape(-1, 3)[valid.ravel()] / 255.0)
+    if not o3d.io.write_point_cloud(str(path), cloud):
+        raise OSError(f"could not write {path}")
 
 
 def quantise_depth(depth_m: np.ndarray, depth_scale: float) -> np.ndarray:
