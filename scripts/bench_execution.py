@@ -48,7 +48,8 @@ def main():
     cv2.setNumThreads(1)
     from evland3d.config import IbvsConfig
     from evland3d.execution.ibvs import VisualServo
-    from evland3d.execution.tracker import RegionTracker, project_region, region_depth
+    from evland3d.execution.region_image import project_region, region_depth
+    from evland3d.execution.tracker import RegionTracker
     from evland3d.sim.depth_camera import D435_848, DepthCamera, NoiseModel, look_down_pose
     from evland3d.sim.scenes import flat_floor_with_boxes
 

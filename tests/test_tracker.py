@@ -7,7 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from evland3d.execution.tracker import RegionTracker, TrackerParams, project_region, region_depth
+from evland3d.execution.region_image import project_region, region_depth
+from evland3d.execution.tracker import RegionTracker, TrackerParams
 from evland3d.geometry.camera import project
 from evland3d.sim.depth_camera import D435_848, DepthCamera, NoiseModel, look_down_pose
 from evland3d.sim.scenes import flat_floor_with_boxes

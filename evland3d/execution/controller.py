@@ -17,8 +17,9 @@ import numpy as np
 
 from evland3d.config import Config
 from evland3d.execution.ibvs import ServoCommand, VisualServo, saturate
+from evland3d.execution.region_image import project_region, region_depth
 from evland3d.execution.supervisor import Directive, LandingSupervisor, Observation
-from evland3d.execution.tracker import RegionTracker, project_region, region_depth
+from evland3d.execution.tracker import RegionTracker
 from evland3d.geometry.camera import project
 from evland3d.types import CameraIntrinsics, Candidate
 
@@ -106,8 +107,9 @@ class LandingController:
         """
         info = StepInfo()
         if self.supervisor.state == "TOUCHDOWN":     # LAND mode has the vehicle: nothing to track
-            return self.supervisor.step(Observation(now_s=now_s, frame_age_s=frame_age_s, link_ok=link_ok, in_guided=in_guided,
-                                                    in_land=in_land)), info
+            ob = Observation(now_s=now_s, frame_age_s=frame_age_s, link_ok=link_ok, in_guided=in_guided,
+                             in_land=in_land)
+            return self.supervisor.step(ob), info
         committed = self.site is not None
         locked = lost = aligned = False
         servo_v = None

@@ -72,7 +72,7 @@ def ibvs_velocity(centroid_px, intrinsics: CameraIntrinsics, Z_m: float, gain: f
     centroid_px: (2,) pixel (u, v) of the tracked centroid.
     intrinsics:  pinhole model of the tracked image.
     Z_m:         depth of the region (metres, > 0; the paper averages the
-                 depth over the region, :func:`evland3d.execution.tracker.region_depth`).
+                 depth over the region, :func:`evland3d.execution.region_image.region_depth`).
     gain:        lambda > 0 (1/s).
     s_star_norm: (2,) desired feature, normalised; default the principal point.
 
