@@ -1,0 +1,128 @@
+"""Opening the MAVLink connection: url validation (which schemes, no wildcard bind, no log files) and pymavlink."""
+from __future__ import annotations
+
+import ipaddress
+import os
+import socket
+import sys
+
+from pymavlink import mavutil
+
+from evland3d.errors import EvlandError
+
+_BIND_SCHEMES = ("udpin:", "udp:", "tcpin:")     # the link listens
+_OUT_SCHEMES = ("udpout:", "tcp:")               # the link connects to an address
+_REFUSED_SCHEMES = ("udpbcast:", "mcast:", "ws:", "wss:", "wsserver:", "uds:", "unix:", "csv:")
+_LOG_SUFFIXES = (".tlog", ".bin", ".log", ".px4log", ".mavlink", ".raw")
+
+
+class LinkError(EvlandError):
+    """The MAVLink link cannot be set up: bad url, refused bind address, bad signing key, port error."""
+
+
+def _ensure_mavlink2() -> None:
+    """mavutil reads MAVLINK20 when it selects a dialect; re-select it if someone imported it as v1 first."""
+    os.environ["MAVLINK20"] = "1"
+    if mavutil.mavlink is None or mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
+        mavutil.set_dialect(mavutil.current_dialect or "ardupilotmega")
+
+
+def _split_host_port(rest: str, url: str) -> tuple[str, int]:
+    host, sep, port = rest.rpartition(":")
+    if not sep:
+        raise LinkError(f"MAVLink url {url!r}: expected HOST:PORT after the scheme")
+    try:
+        port_n = int(port)
+    except ValueError:
+        port_n = -1
+    if not 0 <= port_n <= 65535:
+        raise LinkError(f"MAVLink url {url!r}: bad port {port!r}")
+    return host, port_n
+
+
+def _is_wildcard(host: str) -> bool:
+    h = host.strip("[]")
+    if h in ("", "*"):
+        return True
+    try:
+        return ipaddress.ip_address(h).is_unspecified
+    except ValueError:
+        return False
+
+
+def _source_address_towards(host: str, port: int) -> str:
+    """The local IPv4 address the kernel would send from to (host, port); no packet is sent."""
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.connect((host, port or 9))
+        return probe.getsockname()[0]
+    finally:
+        probe.close()
+
+
+def open_connection(url: str, system_id: int, component_id: int, allow_any_bind: bool):
+    """Validate ``url`` and open it with pymavlink; raises LinkError."""
+    u = url.strip()
+    low = u.lower()
+    kwargs = dict(source_system=system_id, source_component=component_id)
+    if low.startswith(_REFUSED_SCHEMES):
+        raise LinkError(f"MAVLink url {url!r}: scheme not supported (use udpin:, udpout:, tcp:, tcpin: "
+                        "or a serial device DEVICE[,BAUD])")
+    if low.startswith(_BIND_SCHEMES):
+        scheme, _, rest = u.partition(":")
+        host, port = _split_host_port(rest, url)
+        if _is_wildcard(host) and not allow_any_bind:
+            raise LinkError(f"MAVLink url {url!r}: refusing to listen on all interfaces; give the loopback or "
+                            f"an explicit address (e.g. {scheme}:127.0.0.1:{port}), or pass allow_any_bind=True")
+        device = f"{scheme.lower()}:{host}:{port}"
+    elif low.startswith(_OUT_SCHEMES):
+        scheme, _, rest = u.partition(":")
+        host, port = _split_host_port(rest, url)
+        if _is_wildcard(host):
+            raise LinkError(f"MAVLink url {url!r}: no destination address")
+        device = f"{scheme.lower()}:{host}:{port}"
+    else:
+        # serial: DEVICE[,BAUD] (pymavlink itself takes the baud rate as an argument)
+        device, _, baud = u.partition(",")
+        if ":" in device and not device.startswith(("/", "\\\\.\\")):
+            raise LinkError(f"MAVLink url {url!r}: unknown scheme (use udpin:, udpout:, tcp:, tcpin: "
+                            "or a serial device DEVICE[,BAUD])")
+        if device.lower().endswith(_LOG_SUFFIXES) or os.path.isfile(device):
+            raise LinkError(f"MAVLink url {url!r}: {device} is a file, not a serial device")
+        if baud:
+            try:
+                kwargs["baud"] = int(baud)
+            except ValueError:
+                raise LinkError(f"MAVLink url {url!r}: bad baud rate {baud!r}") from None
+            if kwargs["baud"] <= 0:
+                raise LinkError(f"MAVLink url {url!r}: bad baud rate {baud!r}")
+    serial = "baud" in kwargs or not low.startswith(_BIND_SCHEMES + _OUT_SCHEMES)
+    if serial:
+        try:
+            import serial as _pyserial  # noqa: F401 - pymavlink imports it lazily
+        except ImportError:
+            raise LinkError(f"MAVLink url {url!r}: serial links need pyserial (pip install pyserial)") from None
+    _ensure_mavlink2()
+    try:
+        if serial:
+            # straight to mavserial: mavlink_connection would take a path with ':' for a UDP address
+            conn = mavutil.mavserial(device, **kwargs)
+        else:
+            conn = mavutil.mavlink_connection(device, **kwargs)
+    except Exception as exc:  # noqa: BLE001 - serial/socket libraries raise many types
+        raise LinkError(f"cannot open MAVLink connection {url!r}: {exc}") from None
+    if not serial and low.startswith("udpout:") and isinstance(conn, mavutil.mavudp):
+        # pymavlink's udpout socket would be bound implicitly, on the first send, to 0.0.0.0: the
+        # companion would then accept datagrams on every interface. Bind it to the one address the
+        # route to the autopilot leaves from (127.0.0.1 for a loopback destination).
+        try:
+            conn.port.bind((_source_address_towards(host, port), 0))
+        except OSError as exc:
+            conn.close()
+            raise LinkError(f"MAVLink url {url!r}: cannot bind the local end ({exc.strerror or exc})") from None
+    wire = getattr(conn, "WIRE_PROTOCOL_VERSION", None)
+    mav_wire = getattr(sys.modules.get(type(conn.mav).__module__), "WIRE_PROTOCOL_VERSION", None)
+    if wire != "2.0" or mav_wire != "2.0":
+        conn.close()
+        raise LinkError(f"MAVLink connection {url!r} is not MAVLink 2 (wire {wire}, encoder {mav_wire})")
+    return conn

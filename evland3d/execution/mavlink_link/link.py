@@ -1,0 +1,534 @@
+"""The :class:`MavlinkLink` class (see the package docstring)."""
+from __future__ import annotations
+
+import logging
+import math
+import os
+from collections import deque
+
+import numpy as np
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from evland3d.config import AUTOPILOTS  # ardupilot | px4 | auto
+from evland3d.execution.mavlink_link.connection import LinkError, open_connection
+from evland3d.execution.mavlink_link.px4 import PX4_ROLE_OF, Px4Dialect
+from evland3d.execution.mavlink_link.receive import TelemetryReceiver
+from evland3d.execution.mavlink_link.signing import enable_signing, load_signing_key
+from evland3d.execution.mavlink_link.telemetry import (
+    Ack,
+    Attitude,
+    LocalPosition,
+    RangeReading,
+    Refusal,
+    SentCommand,
+    command_name,
+)
+from evland3d.execution.mavlink_messages import COPTER_MODES, CompanionEncoder, px4_mode_name
+
+logger = logging.getLogger(__name__)
+
+MAV_COMP_ID_ONBOARD_COMPUTER = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER
+MAV_COMP_ID_AUTOPILOT1 = mavlink2.MAV_COMP_ID_AUTOPILOT1
+
+#: streams asked for by :meth:`MavlinkLink.request_streams`
+STREAM_MESSAGES = {
+    "ATTITUDE": mavlink2.MAVLINK_MSG_ID_ATTITUDE,
+    "LOCAL_POSITION_NED": mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    "DISTANCE_SENSOR": mavlink2.MAVLINK_MSG_ID_DISTANCE_SENSOR,
+}
+
+_WARN_EVERY_S = 1.0           # rate limit of repeated warnings (link clock)
+_TOL = 1e-9                   # a value saturated exactly at a limit passes despite rounding
+
+_DIALECT_OF = {mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot", mavlink2.MAV_AUTOPILOT_PX4: "px4"}
+
+
+def link_options(cfg) -> dict:
+    """MavlinkLink keyword arguments from a :class:`~evland3d.config.Config`: the dialect
+    (``execution.autopilot``), precision landing (``execution.mode == "landing_target"``, PX4: LAND
+    role = AUTO.PRECLAND) and the setpoint limits (``ibvs.v_xy_max_mps`` / ``v_z_max_mps``)."""
+    return dict(autopilot=cfg.execution.autopilot, precision_landing=cfg.execution.mode == "landing_target",
+                v_xy_max_mps=cfg.ibvs.v_xy_max_mps, v_z_max_mps=cfg.ibvs.v_z_max_mps)
+
+
+class MavlinkLink(TelemetryReceiver, Px4Dialect):
+    """Companion-computer side of the MAVLink link to ArduPilot (stateful; one thread).
+
+    url:              pymavlink connection string: ``udpout:127.0.0.1:14550`` (send to an address,
+                      e.g. SITL or mavlink-router), ``udpin:127.0.0.1:14551`` (listen; the
+                      wildcard ``0.0.0.0`` needs ``allow_any_bind=True``), ``tcp:127.0.0.1:5760``,
+                      ``tcpin:HOST:PORT``, or a serial device ``/dev/ttyTHS1,921600``. None only
+                      with ``dry_run`` (offline).
+    system_id, component_id: our MAVLink ids (the vehicle's system id and ONBOARD_COMPUTER, 191,
+                      as ArduPilot expects of a companion).
+    target_system, target_component: the autopilot's ids; telemetry from anyone else is ignored.
+    signing_key_file: MAVLink 2 signing key (32 raw bytes or 64 hex characters); None = unsigned.
+    heartbeat_hz:     rate of our HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER), sent from ``poll``.
+    link_timeout_s:   ``link_ok`` needs an autopilot HEARTBEAT at most this old.
+    dry_run:          log commands instead of sending them (see the module docstring).
+    v_xy_max_mps, v_z_max_mps, yaw_rate_max_rps: setpoints beyond these are refused, not clipped.
+    attitude_buffer_s: how much ATTITUDE history ``attitude_at`` can look back on.
+    sent_maxlen:      bound of the ``sent`` and ``refused`` logs.
+    """
+
+    def __init__(self, url: str | None, system_id: int = 1, component_id: int = MAV_COMP_ID_ONBOARD_COMPUTER,
+                 target_system: int = 1, signing_key_file: str | os.PathLike | None = None,
+                 heartbeat_hz: float = 1.0, link_timeout_s: float = 1.5, dry_run: bool = False, *,
+                 target_component: int = MAV_COMP_ID_AUTOPILOT1, v_xy_max_mps: float = 0.25,
+                 v_z_max_mps: float = 0.30, yaw_rate_max_rps: float = 0.5, allow_any_bind: bool = False,
+                 attitude_buffer_s: float = 2.0, sent_maxlen: int = 10000, autopilot: str = "ardupilot",
+                 precision_landing: bool = False, keepalive_s: float = 0.15, setpoint_repeat_s: float = 0.5,
+                 offboard_warmup_s: float = 1.2):
+        for name, value in (("heartbeat_hz", heartbeat_hz), ("link_timeout_s", link_timeout_s),
+                            ("v_xy_max_mps", v_xy_max_mps), ("v_z_max_mps", v_z_max_mps),
+                            ("yaw_rate_max_rps", yaw_rate_max_rps), ("attitude_buffer_s", attitude_buffer_s)):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"MavlinkLink: {name} must be a finite number > 0, got {value!r}")
+        for name, value in (("system_id", system_id), ("component_id", component_id),
+                            ("target_system", target_system), ("target_component", target_component)):
+            if not (isinstance(value, int) and 1 <= value <= 255):
+                raise ValueError(f"MavlinkLink: {name} must be an integer 1..255, got {value!r}")
+        if url is None and not dry_run:
+            raise LinkError("MAVLink url is required (url=None only with dry_run)")
+        if autopilot not in AUTOPILOTS:
+            raise ValueError(f"MavlinkLink: autopilot must be one of {', '.join(AUTOPILOTS)}, got {autopilot!r}")
+        for name, value, hi in (("keepalive_s", keepalive_s, 0.45), ("setpoint_repeat_s", setpoint_repeat_s, 0.9),
+                                ("offboard_warmup_s", offboard_warmup_s, 10.0)):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and 0 < value <= hi):
+                # PX4's loss timeout COM_OF_LOSS_T is 1 s: the stream must be refreshed well within it
+                raise ValueError(f"MavlinkLink: {name} must be in (0, {hi}] s, got {value!r}")
+
+        self.url = url
+        self.system_id = system_id
+        self.component_id = component_id
+        self.target_system = target_system
+        self.target_component = target_component
+        self.heartbeat_period_s = 1.0 / float(heartbeat_hz)
+        self.link_timeout_s = float(link_timeout_s)
+        self.dry_run = bool(dry_run)
+        self.v_xy_max_mps = float(v_xy_max_mps)
+        self.v_z_max_mps = float(v_z_max_mps)
+        self.yaw_rate_max_rps = float(yaw_rate_max_rps)
+        self.attitude_buffer_s = float(attitude_buffer_s)
+        self.autopilot = autopilot
+        self.precision_landing = bool(precision_landing)
+        self.keepalive_s = float(keepalive_s)
+        self.setpoint_repeat_s = float(setpoint_repeat_s)
+        self.offboard_warmup_s = float(offboard_warmup_s)
+        #: the dialect spoken: "ardupilot" / "px4"; None while ``autopilot="auto"`` waits for a HEARTBEAT
+        self.dialect: str | None = None if autopilot == "auto" else autopilot
+        if autopilot == "auto" and url is None:
+            self.dialect = "ardupilot"      # offline dry run: no HEARTBEAT will come
+        self.reported_autopilot: int | None = None    # MAV_AUTOPILOT of the last flight-controller HEARTBEAT
+        self._dialect_problem: str | None = None
+        # PX4 setpoint stream (see the module docstring)
+        self._stream_on = False
+        self._stream_since_s: float | None = None
+        self._stream_count = 0                # setpoints written since the stream (re)started
+        self._last_setpoint_s: float | None = None
+        self._last_caller_setpoint: tuple[float, np.ndarray, float] | None = None   # (t, v_ned, yaw_rate)
+        self._offboard_pending = False
+        self._requested_native: str | None = None
+        self._native_mode: str | None = None
+
+        self.encoder = CompanionEncoder(system_id, component_id, target_system, target_component)
+        #: commands written (or, in dry run, that would have been): (time_s, name, fields)
+        self.sent: deque[SentCommand] = deque(maxlen=sent_maxlen)
+        #: commands refused by the safety checks: (time_s, name, reason)
+        self.refused: deque[Refusal] = deque(maxlen=sent_maxlen)
+        #: autopilot STATUSTEXTs: (time_s, severity, text)
+        self.statustexts: deque[tuple[float, int, str]] = deque(maxlen=200)
+        self.acks: dict[int, Ack] = {}
+        self.stats = {"rx": 0, "bad": 0, "bad_signature": 0, "unknown": 0, "foreign": 0,
+                      "other_component": 0, "tx_heartbeats": 0, "tx_errors": 0, "rx_errors": 0,
+                      "tx_keepalive": 0}
+
+        # autopilot state
+        self.last_heartbeat_s: float | None = None
+        self.custom_mode: int | None = None
+        self.base_mode: int = 0
+        self.mav_type: int | None = None
+        self._mode: str | None = None
+        self.attitude: Attitude | None = None
+        self.local_position: LocalPosition | None = None
+        self.rangefinder: RangeReading | None = None
+        self._attitudes: deque[Attitude] = deque(maxlen=5000)
+
+        self._now = 0.0
+        self._t0: float | None = None
+        self._next_heartbeat_s: float | None = None
+        self._offsets: deque[tuple[float, float]] = deque()   # (rx time, now - boot), increasing offsets
+        self._last_boot_s: float | None = None
+        self._last_warn: dict[str, float] = {}
+        self._closed = False
+        self._signing = False
+
+        self._conn = None
+        self._datagrams = False
+        if url is not None:
+            key = load_signing_key(signing_key_file) if signing_key_file is not None else None
+            self._conn = open_connection(url, system_id, component_id, allow_any_bind)
+            self._datagrams = isinstance(self._conn, mavutil.mavudp)
+            if key is not None:
+                enable_signing(self._conn, key)
+                self._signing = True
+            logger.info("MAVLink link %s open (MAVLink 2%s%s), we are %d/%d, autopilot %d/%d", url,
+                        ", signed" if self._signing else "", ", DRY RUN" if self.dry_run else "",
+                        system_id, component_id, target_system, target_component)
+        elif signing_key_file is not None:
+            load_signing_key(signing_key_file)   # still report a bad key file offline
+        if url is None:
+            logger.info("MAVLink link offline (dry run, no url)")
+
+    # ------------------------------------------------------------------
+    # state
+
+    @property
+    def connected(self) -> bool:
+        return self._conn is not None and not self._closed
+
+    @property
+    def signing(self) -> bool:
+        return self._signing
+
+    @property
+    def local_port(self) -> int | None:
+        """The local UDP/TCP port (for udpin with port 0, or to aim test traffic at us); None for serial."""
+        port = getattr(self._conn, "port", None)
+        try:
+            return port.getsockname()[1]
+        except Exception:  # noqa: BLE001 - serial ports have no sockname
+            return None
+
+    @property
+    def wire_protocol(self) -> str | None:
+        """"2.0" once connected (MAVLink 2 is enforced); None offline."""
+        return getattr(self._conn, "WIRE_PROTOCOL_VERSION", None)
+
+    @property
+    def attitudes(self) -> tuple[Attitude, ...]:
+        """The ATTITUDE history ``attitude_at`` interpolates in (oldest first, ``attitude_buffer_s`` long)."""
+        return tuple(self._attitudes)
+
+    @property
+    def mode(self) -> str | None:
+        """Flight mode from the autopilot's last HEARTBEAT, None before one: the role name ("GUIDED",
+        "LAND") when the mode serves a role of the companion (ArduPilot GUIDED/LAND, PX4 OFFBOARD,
+        AUTO.LAND/AUTO.PRECLAND), else the autopilot's own name (ArduCopter or PX4 names)."""
+        return self._mode
+
+    @property
+    def autopilot_mode(self) -> str | None:
+        """The autopilot's own name of its mode ("GUIDED", "OFFBOARD", "AUTO.LAND", ...), None before a HEARTBEAT."""
+        return self._native_mode
+
+    @property
+    def setpoint_stream_active(self) -> bool:
+        """PX4: the link keeps the setpoint stream alive (see the module docstring)."""
+        return self._stream_on
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def in_guided(self) -> bool:
+        return self._mode == "GUIDED"
+
+    @property
+    def distance_m(self) -> float | None:
+        """Latest valid downward range (metres), None when out of range or never received."""
+        return self.rangefinder.distance_m if self.rangefinder is not None else None
+
+    def link_ok(self, now_s: float | None = None) -> bool:
+        """True when an autopilot HEARTBEAT arrived within ``link_timeout_s`` of ``now_s``."""
+        if self._closed or self.last_heartbeat_s is None:
+            return False
+        return self._clock(now_s) - self.last_heartbeat_s <= self.link_timeout_s
+
+    def ack(self, command: int | str) -> Ack | None:
+        """Latest COMMAND_ACK for ``command`` (MAV_CMD number / name, or a message id such as SET_MODE's 11)
+        since that command was last sent; None while pending."""
+        if isinstance(command, str):
+            name = command if command.startswith("MAV_CMD_") else "MAV_CMD_" + command
+            command = getattr(mavlink2, name)
+        return self.acks.get(int(command))
+
+    # ------------------------------------------------------------------
+    # receive
+
+    def poll(self, now_s: float) -> int:
+        """Read everything pending (never blocks), update the state, send our HEARTBEAT when due.
+
+        Returns the number of messages accepted from the autopilot.
+        """
+        if self._closed:
+            return 0
+        now_s = float(now_s)
+        if self._t0 is None:
+            self._t0 = now_s
+        if now_s < self._now - 1.0 and self._next_heartbeat_s is not None:
+            self._next_heartbeat_s = now_s           # the caller's clock went back: restart the schedule
+        self._now = now_s
+        accepted = 0
+        if self._conn is not None:
+            for msg in self._receive():
+                accepted += self._handle(msg, now_s)
+            if self._next_heartbeat_s is None or now_s >= self._next_heartbeat_s:
+                self._send_heartbeat()
+                nxt = (self._next_heartbeat_s or now_s) + self.heartbeat_period_s
+                self._next_heartbeat_s = nxt if nxt > now_s else now_s + self.heartbeat_period_s
+            if self.dialect == "px4":
+                self._keep_stream_alive(now_s)
+        return accepted
+
+
+
+
+
+
+    def _on_heartbeat(self, msg, now_s: float) -> None:
+        if msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
+            return   # not a flight controller
+        self.last_heartbeat_s = now_s
+        self.custom_mode = int(msg.custom_mode)
+        self.mav_type = int(msg.type)
+        was_armed = self.armed
+        self.base_mode = int(msg.base_mode)
+        self._check_dialect(int(msg.autopilot))
+        if was_armed and not self.armed and self._stream_on:
+            self._stop_stream("the autopilot disarmed")
+        px4 = msg.autopilot == mavlink2.MAV_AUTOPILOT_PX4
+        if not self.base_mode & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            native = "UNKNOWN"
+        elif px4:
+            native = px4_mode_name(self.custom_mode)
+        else:
+            mapping = None
+            if msg.autopilot == mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA:
+                mapping = mavutil.mode_mapping_bynumber(self.mav_type)
+            if mapping is None:
+                mapping = {v: k for k, v in COPTER_MODES.items()}
+            native = mapping.get(self.custom_mode, f"MODE{self.custom_mode}")
+        name = PX4_ROLE_OF.get(native, native) if px4 else native
+        if native != self._native_mode:
+            logger.info("autopilot mode %s -> %s", self._native_mode, native)
+            if px4 and self._native_mode is not None:
+                self._on_px4_mode_change(native)
+        self._native_mode = native
+        self._mode = name
+        if px4 and native == "OFFBOARD" and not self._stream_on:
+            self._start_stream(now_s)       # in OFFBOARD the companion has control: keep PX4's stream alive
+
+    def _check_dialect(self, autopilot: int) -> None:
+        reported = _DIALECT_OF.get(autopilot)
+        if self.reported_autopilot != autopilot:
+            self.reported_autopilot = autopilot
+            if self.autopilot == "auto":
+                if reported is None:
+                    self._dialect_problem = f"autopilot type {autopilot} is neither ArduPilot nor PX4"
+                else:
+                    self._dialect_problem = None
+                    if reported != self.dialect:
+                        logger.info("autopilot dialect from HEARTBEAT: %s", reported)
+                    self.dialect = reported
+            elif reported != self.autopilot:
+                self._dialect_problem = (f"the autopilot reports {reported or f'type {autopilot}'} but the link "
+                                         f"was configured for {self.autopilot} (execution.autopilot)")
+                logger.error("MAVLink: %s: refusing every command", self._dialect_problem)
+            else:
+                self._dialect_problem = None
+
+
+    # ------------------------------------------------------------------
+    # send
+
+    def _clock(self, now_s: float | None) -> float:
+        return self._now if now_s is None else float(now_s)
+
+    def _boot_ms(self, now: float) -> int:
+        return int(max(0.0, now - (self._t0 if self._t0 is not None else now)) * 1000.0)
+
+    def _warn(self, key: str, fmt: str, *args) -> None:
+        """logger.warning at most once per _WARN_EVERY_S per key (link clock)."""
+        last = self._last_warn.get(key)
+        if last is None or self._now - last >= _WARN_EVERY_S or self._now < last:
+            self._last_warn[key] = self._now
+            logger.warning(fmt, *args)
+
+    def _refuse(self, now: float, name: str, reason: str) -> bool:
+        self.refused.append(Refusal(now, name, reason))
+        self._warn("refuse:" + reason.split(":")[0], "MAVLink: refused %s: %s", name, reason)
+        return False
+
+    def _send_heartbeat(self) -> None:
+        try:
+            self._conn.mav.send(self.encoder.heartbeat())
+            self.stats["tx_heartbeats"] += 1
+        except Exception as exc:  # noqa: BLE001
+            self.stats["tx_errors"] += 1
+            self._warn("tx", "MAVLink send error on %s: %s", self.url, exc)
+
+    def _emit(self, msg, now: float) -> bool:
+        """Write one command (or log it in dry run) and record it in ``sent``."""
+        if self._closed:
+            return self._refuse(now, msg.get_type(), "link closed")
+        fields = msg.to_dict()
+        fields.pop("mavpackettype", None)
+        if msg.get_type() == "COMMAND_LONG":
+            fields["command_name"] = command_name(msg.command)
+        entry = SentCommand(now, msg.get_type(), fields)
+        if self.dry_run:
+            logger.info("dry-run: would send %s %s", entry.name, fields)
+            self.sent.append(entry)
+            return True
+        try:
+            self._conn.mav.send(msg)
+        except Exception as exc:  # noqa: BLE001
+            self.stats["tx_errors"] += 1
+            self._warn("tx", "MAVLink send error on %s: %s", self.url, exc)
+            return False
+        self.sent.append(entry)
+        return True
+
+    def _setpoint_blocked(self, now: float, need_mode: bool = True) -> str | None:
+        """Why a setpoint may not be sent now (None = it may)."""
+        if self._closed:
+            return "link closed"
+        if self._conn is None:
+            return None   # offline dry run: there is no autopilot to check
+        if not self.link_ok(now):
+            if self.last_heartbeat_s is None:
+                return "link not ok: no autopilot heartbeat yet"
+            return f"link not ok: last autopilot heartbeat {now - self.last_heartbeat_s:.2f} s ago"
+        if self._dialect_problem is not None:
+            return self._dialect_problem
+        if need_mode and not self.in_guided:
+            return f"autopilot in {self._native_mode}, not {'OFFBOARD' if self.dialect == 'px4' else 'GUIDED'}"
+        return None
+
+
+    def request_mode(self, name: str, now_s: float | None = None) -> bool:
+        """Ask for flight mode ``name``: a role ("GUIDED", "LAND") or the dialect's own mode name.
+
+        ArduPilot (GUIDED, LAND, BRAKE, LOITER, STABILIZE): COMMAND_LONG MAV_CMD_DO_SET_MODE and
+        SET_MODE (for older firmware); True when both were written. PX4 (see :meth:`px4_mode_for`):
+        COMMAND_LONG MAV_CMD_DO_SET_MODE with the main/sub mode; OFFBOARD starts the setpoint stream
+        and is queued until it has run ``offboard_warmup_s`` (True: written or queued). Refused
+        (False) while the dialect is unknown or contradicted by the HEARTBEAT. Watch ``mode`` (next
+        HEARTBEAT) and ``ack(MAV_CMD_DO_SET_MODE)`` / ``ack(11)`` for the outcome."""
+        now = self._clock(now_s)
+        if self.dialect is None:
+            return self._refuse(now, "COMMAND_LONG", "autopilot dialect unknown: no autopilot HEARTBEAT yet")
+        if self._dialect_problem is not None:
+            return self._refuse(now, "COMMAND_LONG", self._dialect_problem)
+        if self.dialect == "px4":
+            return self._request_px4_mode(self.px4_mode_for(name), now)
+        key = str(name).upper()
+        if key not in COPTER_MODES:
+            raise ValueError(f"unknown ArduCopter mode {name!r} (one of {', '.join(COPTER_MODES)})")
+        self.acks.pop(mavlink2.MAV_CMD_DO_SET_MODE, None)
+        self.acks.pop(mavlink2.MAVLINK_MSG_ID_SET_MODE, None)
+        ok = self._emit(self.encoder.set_mode(key), now)
+        return self._emit(self.encoder.set_mode_legacy(key), now) and ok
+
+
+    def arm(self, now_s: float | None = None) -> bool:
+        """MAV_CMD_COMPONENT_ARM_DISARM (arm). ArduPilot refuses unless landed and in an armable mode."""
+        self.acks.pop(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, None)
+        return self._emit(self.encoder.arm(True), self._clock(now_s))
+
+    def request_streams(self, rate_hz: float, now_s: float | None = None) -> bool:
+        """SET_MESSAGE_INTERVAL for ATTITUDE, LOCAL_POSITION_NED and DISTANCE_SENSOR at ``rate_hz``."""
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise ValueError(f"stream rate must be a finite number > 0 Hz, got {rate_hz!r}")
+        now = self._clock(now_s)
+        self.acks.pop(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, None)
+        ok = True
+        for msg_id in STREAM_MESSAGES.values():
+            ok = self._emit(self.encoder.message_interval(msg_id, 1e6 / rate_hz), now) and ok
+        return ok
+
+    def send_velocity_body(self, v_body_frd, yaw_rate: float = 0.0, now_s: float | None = None) -> bool:
+        """Velocity setpoint ``v_body_frd`` (3,) m/s (forward, right, down; heading frame) and yaw rate
+        (rad/s, clockwise seen from above; 0 holds the heading), MAV_FRAME_BODY_OFFSET_NED.
+
+        Refused (False, logged, nothing sent) when a value is non-finite or beyond the limits, when
+        the autopilot is not in GUIDED or when the link is not ok. True when written (dry run: logged).
+        """
+        now = self._clock(now_s)
+        name = "SET_POSITION_TARGET_LOCAL_NED"
+        try:
+            v = np.asarray(v_body_frd, dtype=np.float64).reshape(-1)
+            r = float(yaw_rate)
+        except (TypeError, ValueError):
+            return self._refuse(now, name, f"not numbers: {v_body_frd!r}, yaw_rate {yaw_rate!r}")
+        if v.shape != (3,):
+            return self._refuse(now, name, f"velocity must have 3 components, got shape {v.shape}")
+        if not (np.all(np.isfinite(v)) and math.isfinite(r)):
+            return self._refuse(now, name, f"non-finite setpoint v={v.tolist()} yaw_rate={r}")
+        v_xy = math.hypot(v[0], v[1])
+        if v_xy > self.v_xy_max_mps * (1 + 1e-6) + _TOL:
+            return self._refuse(now, name, f"over limit: |v_xy| {v_xy:.3f} > {self.v_xy_max_mps} m/s")
+        if abs(v[2]) > self.v_z_max_mps * (1 + 1e-6) + _TOL:
+            return self._refuse(now, name, f"over limit: |v_z| {abs(v[2]):.3f} > {self.v_z_max_mps} m/s")
+        if abs(r) > self.yaw_rate_max_rps * (1 + 1e-6) + _TOL:
+            return self._refuse(now, name, f"over limit: |yaw_rate| {abs(r):.3f} > {self.yaw_rate_max_rps} rad/s")
+        blocked = self._setpoint_blocked(now)
+        if blocked is not None:
+            return self._refuse(now, name, blocked)
+        if self.dialect == "px4":
+            return self._send_velocity_px4(v, r, now)
+        return self._emit(self.encoder.velocity_body(self._boot_ms(now), v, r), now)
+
+    def hold(self, now_s: float | None = None) -> bool:
+        """Zero velocity setpoint (GUIDED holds position and heading); same checks as send_velocity_body."""
+        return self.send_velocity_body(np.zeros(3), 0.0, now_s=now_s)
+
+    def send_landing_target(self, angle_x: float, angle_y: float, distance_m: float, now_s: float) -> bool:
+        """LANDING_TARGET, MAV_FRAME_BODY_FRD, line-of-sight angles (rad): ``angle_x`` towards the body
+        right, ``angle_y`` towards the tail (downward camera, image top at the nose), ``distance_m``
+        along the line of sight (0 = use the autopilot's rangefinder). ``now_s`` (the image time)
+        goes out as time_usec. ArduPilot uses it in LAND with PLND_TYPE=1. Refused (False) when a
+        value is non-finite, an angle is not within (-pi/2, pi/2) or the distance is negative."""
+        now = float(now_s)
+        name = "LANDING_TARGET"
+        try:
+            ax, ay, d = float(angle_x), float(angle_y), float(distance_m)
+        except (TypeError, ValueError):
+            return self._refuse(now, name, "not numbers")
+        if not all(math.isfinite(x) for x in (ax, ay, d, now)):
+            return self._refuse(now if math.isfinite(now) else self._now, name,
+                                f"non-finite value angle_x={ax} angle_y={ay} distance={d} t={now}")
+        if abs(ax) >= math.pi / 2 or abs(ay) >= math.pi / 2 or d < 0:
+            return self._refuse(now, name, f"out of range: angle_x={ax} angle_y={ay} distance={d}")
+        if self.dialect is None or self._dialect_problem is not None:
+            return self._refuse(now, name, self._dialect_problem or "autopilot dialect unknown: no HEARTBEAT yet")
+        if self.dialect == "px4":
+            target = self._landing_target_ned(ax, ay, d, now)
+            if isinstance(target, str):
+                return self._refuse(now, name, target)
+            return self._emit(self.encoder.landing_target_position(int(max(now, 0.0) * 1e6), target, ax, ay, d),
+                              now)
+        return self._emit(self.encoder.landing_target(int(max(now, 0.0) * 1e6), ax, ay, d), now)
+
+
+    # ------------------------------------------------------------------
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        if self._conn is not None:
+            try:
+                self._conn.close()
+            except Exception:  # noqa: BLE001
+                pass
+            logger.info("MAVLink link %s closed", self.url)
+
+    def __enter__(self) -> "MavlinkLink":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,86 @@
+"""MAVLink 2 signing: the key file, and a signature check in the C library's order."""
+from __future__ import annotations
+
+import hashlib
+import hmac
+import logging
+import os
+import stat
+import struct
+import types
+from pathlib import Path
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from evland3d.execution.mavlink_link.connection import LinkError
+
+logger = logging.getLogger(__name__)
+
+#: messages accepted unsigned on a signed link (ArduPilot's list also has the legacy RADIO, 166)
+UNSIGNED_ALLOWED = frozenset({mavlink2.MAVLINK_MSG_ID_RADIO_STATUS})
+
+
+def load_signing_key(path: str | os.PathLike) -> bytes:
+    """Read a MAVLink 2 signing key: a file of 32 raw bytes, or of 64 hex characters (whitespace ignored).
+
+    Raises LinkError (one line, naming the file) when it is unreadable, of another size or all zeros.
+    """
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+        mode = p.stat().st_mode
+    except OSError as exc:
+        raise LinkError(f"signing key file {p}: cannot read it ({exc.strerror or exc})") from None
+    if len(data) == 32:
+        key = data
+    else:
+        text = data.strip()
+        try:
+            key = bytes.fromhex(text.decode("ascii")) if len(text) == 64 else None
+        except (UnicodeDecodeError, ValueError):
+            key = None
+        if key is None:
+            raise LinkError(f"signing key file {p}: expected 32 raw bytes or 64 hex characters, "
+                            f"got {len(data)} bytes")
+    if key == bytes(32):
+        raise LinkError(f"signing key file {p}: the key is all zeros (ArduPilot takes that as signing disabled)")
+    if mode & (stat.S_IRWXG | stat.S_IRWXO):
+        logger.warning("signing key file %s is accessible by other users (mode %o)", p, mode & 0o777)
+    return key
+
+
+def strict_check_signature(mav, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+    """MAVLink 2 signature check in the C library's order: signature first, then the replay timestamp.
+
+    Bound to a connection's ``MAVLink`` object in place of pymavlink's ``check_signature``, which records
+    a packet's timestamp before verifying its signature (so one forged packet with a large timestamp
+    would make every genuine packet of that stream "old").
+    """
+    signing = mav.signing
+    link_id = msgbuf[-13]
+    tlow, thigh = struct.unpack("<IH", bytes(msgbuf[-12:-6]))
+    timestamp = tlow + (thigh << 32)
+    digest = hashlib.sha256(signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+    if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+        return False
+    stream = (link_id, src_system, src_component)
+    last = signing.stream_timestamps.get(stream)
+    if last is not None:
+        if timestamp <= last:
+            return False            # replayed or reordered
+    elif timestamp + 6000 * 1000 < signing.timestamp:
+        return False                # a new stream more than a minute behind our clock
+    signing.stream_timestamps[stream] = timestamp
+    signing.timestamp = max(signing.timestamp, timestamp)
+    return True
+
+
+def allow_unsigned(mav, msg_id: int) -> bool:
+    return msg_id in UNSIGNED_ALLOWED
+
+
+def enable_signing(conn, key: bytes) -> None:
+    """Sign everything ``conn`` (a pymavlink connection) sends with ``key``; reject unsigned or wrongly
+    signed incoming messages (but :data:`UNSIGNED_ALLOWED`), checking the signature before the timestamp."""
+    conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=allow_unsigned)
+    conn.mav.check_signature = types.MethodType(strict_check_signature, conn.mav)
