@@ -218,7 +218,7 @@ class VisualServo:
     arrays for plots.
     """
 
-    def __init__(self, intrinsics: CameraIntrinsics, gain: float = 0.8, v_xy_max_mps: float = 0.25,
+    def __init__(self, intrinsics: CameraIntrinsics, *, gain: float = 0.8, v_xy_max_mps: float = 0.25,
                  v_z_max_mps: float = 0.30, align_tol: float = 0.05, slow_height_m: float = 1.5,
                  slow_fraction: float = 0.5, T_body_cam: np.ndarray = DEFAULT_MOUNT, s_star_px=None,
                  descent_feedforward: bool = True):

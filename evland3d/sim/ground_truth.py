@@ -344,6 +344,7 @@ def _local_slope(z: np.ndarray, r: float, step_tol_m: float, radius_cells: int, 
 
 def clearance_map(
     hm: HeightMap,
+    *,
     step_tol_m: float = 0.05,
     slope_max_deg: float = 10.0,
     slope_radius_cells: int = 2,
@@ -474,7 +475,7 @@ def _scene_extent(scene: MeshWorld) -> Rect:
     return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
 
 
-def scene_ground_truth(scene: MeshWorld, resolution_m: float = 0.02, step_tol_m: float = 0.05,
+def scene_ground_truth(scene: MeshWorld, resolution_m: float = 0.02, *, step_tol_m: float = 0.05,
                        slope_max_deg: float = 10.0) -> tuple[HeightMap, ClearanceMap]:
     """``(HeightMap, ClearanceMap)`` of ``scene`` over ``scene.regions['extent']`` (else the mesh's x/y bounds).
 

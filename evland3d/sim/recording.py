@@ -238,7 +238,7 @@ def _write_lines(path: Path, header: list[str], lines: list[str]) -> None:
 
 
 def hover_poses(
-    x: float, y: float, z: float, n: int, drift_m: float = 0.0, seed: int = 0, yaw_rad: float = 0.0
+    x: float, y: float, z: float, n: int, *, drift_m: float = 0.0, seed: int = 0, yaw_rad: float = 0.0
 ) -> list[np.ndarray]:
     """``n`` look-down T_world_cam poses (4, 4) at (x, y, z), world frame, metres.
 

@@ -42,6 +42,7 @@ def with_obstacle(scene: Scene, center_xy, size_m: float, height_m: float, z_bas
 
 def flat_floor_with_boxes(
     seed: int,
+    *,
     extent_m: float = 14.0,
     n_boxes: int = 8,
     box_size_m: tuple[float, float] = (0.3, 0.7),
@@ -88,6 +89,7 @@ def flat_floor_with_boxes(
 
 def rough_field(
     seed: int,
+    *,
     extent_m: float = 14.0,
     amplitude_m: float = 0.12,
     feature_m: float = 0.25,
@@ -124,7 +126,7 @@ def rough_field(
     return Scene("rough_field", finish_mesh(mesh), list(tops), list(tops), {"extent": extent_rect(extent_m)})
 
 
-def ramp(angle_deg: float = 20.0, extent_m: float = 14.0) -> Scene:
+def ramp(angle_deg: float = 20.0, *, extent_m: float = 14.0) -> Scene:
     """One plane through the origin, tilted by ``angle_deg`` about the world y axis.
 
     The plane is z = 0 rotated by R_y(angle) (right-handed): z = -tan(angle) x,
@@ -140,6 +142,7 @@ def ramp(angle_deg: float = 20.0, extent_m: float = 14.0) -> Scene:
 
 
 def floor_with_pit(
+    *,
     extent_m: float = 14.0,
     pit: Rect = (-1.0, -1.0, 1.0, 1.0),
     pit_depth_m: float = 50.0,

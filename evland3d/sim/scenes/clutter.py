@@ -25,7 +25,7 @@ _KINDS = ("carton", "tube", "drum", "cone", "chair", "carton", "tube", "carton")
 """The item kinds, drawn in this order (cyclically)."""
 
 
-def open_clutter(seed: int, extent_m: float = 14.0, n_items: int = 26) -> Scene:
+def open_clutter(seed: int, *, extent_m: float = 14.0, n_items: int = 26) -> Scene:
     """Open flat floor (z = 0) with scattered small clutter.
 
     Items (random yaw, at least 0.3 m apart, a third of them in view of a

@@ -17,6 +17,7 @@ logger = logging.getLogger(__name__)
 
 def crates(
     seed: int,
+    *,
     extent_m: float = 14.0,
     n_crates: int = 24,
     pallet_size_m: float = 1.7,
@@ -63,7 +64,7 @@ def crates(
     return scene
 
 
-def undersized(seed: int, extent_m: float = 14.0, n_patches: int = 12, amplitude_m: float = 0.12) -> Scene:
+def undersized(seed: int, *, extent_m: float = 14.0, n_patches: int = 12, amplitude_m: float = 0.12) -> Scene:
     """Rough ground with flat crate tops that are all smaller than the vehicle footprint: no feasible site.
 
     Terrain: :func:`rough_field` with the same ``seed`` (nowhere flat enough:

@@ -31,6 +31,7 @@ logger = logging.getLogger(__name__)
 
 def rubble(
     seed: int,
+    *,
     extent_m: float = 14.0,
     amplitude_m: float = 0.12,
     n_slabs: int = 12,

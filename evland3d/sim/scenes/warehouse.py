@@ -24,7 +24,7 @@ from evland3d.sim.scenes.scene import Obstacle, Rect, Scene
 logger = logging.getLogger(__name__)
 
 
-def warehouse(seed: int, extent_m: float = 14.0) -> Scene:
+def warehouse(seed: int, *, extent_m: float = 14.0) -> Scene:
     """A warehouse floor like the paper's Isaac Sim scene (seeded layout).
 
     Concrete floor z = 0. A central open bay ``regions['bay']`` (3.6-3.9 m
