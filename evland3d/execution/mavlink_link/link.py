@@ -44,6 +44,24 @@ _TOL = 1e-9                   # a value saturated exactly at a limit passes desp
 _DIALECT_OF = {mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot", mavlink2.MAV_AUTOPILOT_PX4: "px4"}
 
 
+def _check_options(*, positive: dict, ids: dict, px4_periods: dict, url, dry_run: bool, autopilot: str) -> None:
+    """MavlinkLink's argument checks, in its order: ValueError (LinkError for a missing url) naming the argument."""
+    for name, value in positive.items():
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            raise ValueError(f"MavlinkLink: {name} must be a finite number > 0, got {value!r}")
+    for name, value in ids.items():
+        if not (isinstance(value, int) and 1 <= value <= 255):
+            raise ValueError(f"MavlinkLink: {name} must be an integer 1..255, got {value!r}")
+    if url is None and not dry_run:
+        raise LinkError("MAVLink url is required (url=None only with dry_run)")
+    if autopilot not in AUTOPILOTS:
+        raise ValueError(f"MavlinkLink: autopilot must be one of {', '.join(AUTOPILOTS)}, got {autopilot!r}")
+    # PX4's loss timeout COM_OF_LOSS_T is 1 s: the stream must be refreshed well within it
+    for name, (value, hi) in px4_periods.items():      # name -> (value, upper bound in s)
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and 0 < value <= hi):
+            raise ValueError(f"MavlinkLink: {name} must be in (0, {hi}] s, got {value!r}")
+
+
 def link_options(cfg) -> dict:
     """MavlinkLink keyword arguments from a :class:`~evland3d.config.Config`: the dialect
     (``execution.autopilot``), precision landing (``execution.mode == "landing_target"``, PX4: LAND
@@ -80,24 +98,14 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
                  attitude_buffer_s: float = 2.0, sent_maxlen: int = 10000, autopilot: str = "ardupilot",
                  precision_landing: bool = False, keepalive_s: float = 0.15, setpoint_repeat_s: float = 0.5,
                  offboard_warmup_s: float = 1.2):
-        for name, value in (("heartbeat_hz", heartbeat_hz), ("link_timeout_s", link_timeout_s),
-                            ("v_xy_max_mps", v_xy_max_mps), ("v_z_max_mps", v_z_max_mps),
-                            ("yaw_rate_max_rps", yaw_rate_max_rps), ("attitude_buffer_s", attitude_buffer_s)):
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"MavlinkLink: {name} must be a finite number > 0, got {value!r}")
-        for name, value in (("system_id", system_id), ("component_id", component_id),
-                            ("target_system", target_system), ("target_component", target_component)):
-            if not (isinstance(value, int) and 1 <= value <= 255):
-                raise ValueError(f"MavlinkLink: {name} must be an integer 1..255, got {value!r}")
-        if url is None and not dry_run:
-            raise LinkError("MAVLink url is required (url=None only with dry_run)")
-        if autopilot not in AUTOPILOTS:
-            raise ValueError(f"MavlinkLink: autopilot must be one of {', '.join(AUTOPILOTS)}, got {autopilot!r}")
-        for name, value, hi in (("keepalive_s", keepalive_s, 0.45), ("setpoint_repeat_s", setpoint_repeat_s, 0.9),
-                                ("offboard_warmup_s", offboard_warmup_s, 10.0)):
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and 0 < value <= hi):
-                # PX4's loss timeout COM_OF_LOSS_T is 1 s: the stream must be refreshed well within it
-                raise ValueError(f"MavlinkLink: {name} must be in (0, {hi}] s, got {value!r}")
+        _check_options(positive=dict(heartbeat_hz=heartbeat_hz, link_timeout_s=link_timeout_s,
+                                     v_xy_max_mps=v_xy_max_mps, v_z_max_mps=v_z_max_mps,
+                                     yaw_rate_max_rps=yaw_rate_max_rps, attitude_buffer_s=attitude_buffer_s),
+                       ids=dict(system_id=system_id, component_id=component_id, target_system=target_system,
+                                target_component=target_component),
+                       px4_periods=dict(keepalive_s=(keepalive_s, 0.45), setpoint_repeat_s=(setpoint_repeat_s, 0.9),
+                                        offboard_warmup_s=(offboard_warmup_s, 10.0)),
+                       url=url, dry_run=dry_run, autopilot=autopilot)
 
         self.url = url
         self.system_id = system_id
@@ -166,16 +174,21 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
 
         self._conn = None
         self._datagrams = False
+        self._open(signing_key_file, allow_any_bind)
+
+    def _open(self, signing_key_file: str | os.PathLike | None, allow_any_bind: bool) -> None:
+        """Open the connection to ``self.url`` (none offline) and set up signing; raises LinkError."""
+        url = self.url
         if url is not None:
             key = load_signing_key(signing_key_file) if signing_key_file is not None else None
-            self._conn = open_connection(url, system_id, component_id, allow_any_bind)
+            self._conn = open_connection(url, self.system_id, self.component_id, allow_any_bind)
             self._datagrams = isinstance(self._conn, mavutil.mavudp)
             if key is not None:
                 enable_signing(self._conn, key)
                 self._signing = True
             logger.info("MAVLink link %s open (MAVLink 2%s%s), we are %d/%d, autopilot %d/%d", url,
                         ", signed" if self._signing else "", ", DRY RUN" if self.dry_run else "",
-                        system_id, component_id, target_system, target_component)
+                        self.system_id, self.component_id, self.target_system, self.target_component)
         elif signing_key_file is not None:
             load_signing_key(signing_key_file)   # still report a bad key file offline
         if url is None:
