@@ -198,11 +198,11 @@ class ClearanceMap(_Grid):
         """
         return self._sample(self.clearance_m, x, y)
 
-    def feasible(self, rho_min_m: float = 0.55) -> np.ndarray:
+    def feasible(self, rho_min_m: float) -> np.ndarray:
         """(ny, nx) bool, cells whose clearance is at least ``rho_min_m``."""
         return self.clearance_m >= rho_min_m
 
-    def feasible_regions(self, rho_min_m: float = 0.55) -> tuple[np.ndarray, int]:
+    def feasible_regions(self, rho_min_m: float) -> tuple[np.ndarray, int]:
         """``(labels, n)``: 8-connected components of :meth:`feasible` (labels (ny, nx) int32, 0 = none)."""
         labels, n = ndimage.label(self.feasible(rho_min_m), structure=np.ones((3, 3), dtype=bool))
         return labels.astype(np.int32), int(n)
