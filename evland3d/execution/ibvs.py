@@ -72,7 +72,7 @@ def ibvs_velocity(centroid_px, intrinsics: CameraIntrinsics, Z_m: float, gain: f
     centroid_px: (2,) pixel (u, v) of the tracked centroid.
     intrinsics:  pinhole model of the tracked image.
     Z_m:         depth of the region (metres, > 0; the paper averages the
-                 depth over the region, :func:`evland3d.execution.tracker.region_depth`).
+                 depth over the region, :func:`evland3d.execution.region_image.region_depth`).
     gain:        lambda > 0 (1/s).
     s_star_norm: (2,) desired feature, normalised; default the principal point.
 
@@ -218,7 +218,7 @@ class VisualServo:
     arrays for plots.
     """
 
-    def __init__(self, intrinsics: CameraIntrinsics, gain: float = 0.8, v_xy_max_mps: float = 0.25,
+    def __init__(self, intrinsics: CameraIntrinsics, *, gain: float = 0.8, v_xy_max_mps: float = 0.25,
                  v_z_max_mps: float = 0.30, align_tol: float = 0.05, slow_height_m: float = 1.5,
                  slow_fraction: float = 0.5, T_body_cam: np.ndarray = DEFAULT_MOUNT, s_star_px=None,
                  descent_feedforward: bool = True):

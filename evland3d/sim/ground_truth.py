@@ -23,7 +23,7 @@ import time
 import weakref
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 import open3d as o3d
@@ -31,12 +31,21 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-if TYPE_CHECKING:  # pragma: no cover
-    from evland3d.sim.scenes import Scene
-
 logger = logging.getLogger(__name__)
 
 Rect = tuple[float, float, float, float]
+"""Axis-aligned rectangle ``(xmin, ymin, xmax, ymax)`` on the ground plane, metres, world frame."""
+
+
+class MeshWorld(Protocol):
+    """What :func:`scene_ground_truth` reads of a world (e.g. :class:`evland3d.sim.scenes.Scene`).
+
+    This module depends on no scene type: scenes import it, not the reverse.
+    """
+
+    name: str
+    mesh: o3d.geometry.TriangleMesh
+    regions: dict[str, Rect]
 
 
 # ---------------------------------------------------------------------------
@@ -189,11 +198,11 @@ class ClearanceMap(_Grid):
         """
         return self._sample(self.clearance_m, x, y)
 
-    def feasible(self, rho_min_m: float = 0.55) -> np.ndarray:
+    def feasible(self, rho_min_m: float) -> np.ndarray:
         """(ny, nx) bool, cells whose clearance is at least ``rho_min_m``."""
         return self.clearance_m >= rho_min_m
 
-    def feasible_regions(self, rho_min_m: float = 0.55) -> tuple[np.ndarray, int]:
+    def feasible_regions(self, rho_min_m: float) -> tuple[np.ndarray, int]:
         """``(labels, n)``: 8-connected components of :meth:`feasible` (labels (ny, nx) int32, 0 = none)."""
         labels, n = ndimage.label(self.feasible(rho_min_m), structure=np.ones((3, 3), dtype=bool))
         return labels.astype(np.int32), int(n)
@@ -335,6 +344,7 @@ def _local_slope(z: np.ndarray, r: float, step_tol_m: float, radius_cells: int, 
 
 def clearance_map(
     hm: HeightMap,
+    *,
     step_tol_m: float = 0.05,
     slope_max_deg: float = 10.0,
     slope_radius_cells: int = 2,
@@ -384,12 +394,28 @@ def clearance_map(
     ny, nx = z.shape
     slope = _local_slope(z, r, step_tol_m, slope_radius_cells, min_pairs=4)
     flat = np.isfinite(slope) & (slope < slope_max_deg)
+    plateau, n_plateaus = _plateaus(z, flat, step_tol_m)
+    clearance = _plateau_clearance(plateau, r)
+    logger.debug("clearance_map: %dx%d cells, %d plateaus, %.0f ms", ny, nx, n_plateaus,
+                 1e3 * (time.perf_counter() - t0))
+    return ClearanceMap(hm.origin_xy, r, clearance, plateau, slope)
 
+
+_NEIGHBOUR_PAIRS = (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
+                    ((slice(None, -1), slice(None)), (slice(1, None), slice(None))))
+"""Index pairs of every horizontally and every vertically adjacent cell pair of a 2-D grid."""
+
+
+def _plateaus(z: np.ndarray, flat: np.ndarray, step_tol_m: float) -> tuple[np.ndarray, int]:
+    """``(plateau, n)``: (ny, nx) int32 labels 1..n of the plateaus of :func:`clearance_map` (step 3), 0 elsewhere.
+
+    z: (ny, nx) heights, metres; flat: (ny, nx) bool flat cells.
+    """
+    ny, nx = z.shape
     # plateaus: components of flat cells linked through small 4-neighbour height differences
     idx = np.arange(ny * nx).reshape(ny, nx)
     rows, cols = [], []
-    for a_sl, b_sl in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
-                       ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))):
+    for a_sl, b_sl in _NEIGHBOUR_PAIRS:
         link = flat[a_sl] & flat[b_sl] & (np.abs(z[a_sl] - z[b_sl]) <= step_tol_m)
         rows.append(idx[a_sl][link])
         cols.append(idx[b_sl][link])
@@ -405,15 +431,21 @@ def clearance_map(
 
     # no step inside a plateau (only possible round a loop): drop both cells
     broken = np.zeros((ny, nx), dtype=bool)
-    for a_sl, b_sl in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
-                       ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))):
+    for a_sl, b_sl in _NEIGHBOUR_PAIRS:
         bad = (plateau[a_sl] > 0) & (plateau[a_sl] == plateau[b_sl]) & (np.abs(z[a_sl] - z[b_sl]) > step_tol_m)
         broken[a_sl] |= bad
         broken[b_sl] |= bad
     if broken.any():
         plateau[broken] = 0
+    return plateau, len(uniq)
 
-    clearance = np.zeros((ny, nx), dtype=np.float64)
+
+def _plateau_clearance(plateau: np.ndarray, r: float) -> np.ndarray:
+    """(ny, nx) clearance (metres) of every plateau cell (step 4 of :func:`clearance_map`), 0 elsewhere.
+
+    plateau: (ny, nx) int32 labels (0 = not flat); r: cell side, metres.
+    """
+    clearance = np.zeros(plateau.shape, dtype=np.float64)
     for k, sl in enumerate(ndimage.find_objects(plateau), start=1):
         if sl is None:
             continue
@@ -424,9 +456,7 @@ def clearance_map(
             continue
         d = ndimage.distance_transform_edt(np.pad(sub, 1), sampling=r)[1:-1, 1:-1]
         clearance[sl][sub] = d[sub] - 0.5 * r
-    logger.debug("clearance_map: %dx%d cells, %d plateaus, %.0f ms", ny, nx, len(uniq),
-                 1e3 * (time.perf_counter() - t0))
-    return ClearanceMap(hm.origin_xy, r, clearance, plateau, slope)
+    return clearance
 
 
 # ---------------------------------------------------------------------------
@@ -436,7 +466,7 @@ def clearance_map(
 _cache: dict[int, tuple[weakref.ref, dict]] = {}
 
 
-def _scene_extent(scene: "Scene") -> Rect:
+def _scene_extent(scene: MeshWorld) -> Rect:
     ext = scene.regions.get("extent") if scene.regions else None
     if ext is not None:
         return tuple(float(v) for v in ext)
@@ -445,7 +475,7 @@ def _scene_extent(scene: "Scene") -> Rect:
     return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
 
 
-def scene_ground_truth(scene: "Scene", resolution_m: float = 0.02, step_tol_m: float = 0.05,
+def scene_ground_truth(scene: MeshWorld, resolution_m: float = 0.02, *, step_tol_m: float = 0.05,
                        slope_max_deg: float = 10.0) -> tuple[HeightMap, ClearanceMap]:
     """``(HeightMap, ClearanceMap)`` of ``scene`` over ``scene.regions['extent']`` (else the mesh's x/y bounds).
 

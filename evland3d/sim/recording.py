@@ -32,6 +32,7 @@ from scipy.spatial.transform import Rotation
 from evland3d.errors import OutputError
 from evland3d.outputs import output_error, write_atomic
 from evland3d.geometry.camera import backproject
+from evland3d.geometry.frames import GRAVITY_MPS2
 from evland3d.sim.depth_camera import DepthCamera, look_down_pose
 from evland3d.sim.scenes import Scene
 from evland3d.types import CameraIntrinsics
@@ -40,7 +41,6 @@ logger = logging.getLogger(__name__)
 
 T0_S = 1000.0
 """Timestamp of the first frame, seconds."""
-GRAVITY_MPS2 = 9.81
 ACCEL_NOISE_MPS2 = 0.02
 """Std of the white noise added to each accelerometer axis, m/s^2."""
 
@@ -102,6 +102,7 @@ def record_sequence(
     camera: DepthCamera,
     poses: Sequence[np.ndarray],
     out_dir: str | Path,
+    *,
     seed: int,
     rate_hz: float = 10.0,
     fmt: str = "tum",
@@ -125,7 +126,7 @@ def record_sequence(
                  (transformed by the reported pose), as the contract reads a
                  PLY folder without poses.txt.
     write_accel: write accelerometer.txt (tum only): a static camera's
-                 specific force, R_world_cam^T (0, 0, +9.81), + N(0, 0.02^2).
+                 specific force, R_world_cam^T (0, 0, +g), + N(0, 0.02^2).
     depth_hook:  ``hook(frame_index, depth_m, T_world_cam_true)`` called with
                  each rendered (H, W) float32 depth before it is stored; it may
                  return a modified depth (or None to keep ``depth_m``, which it
@@ -152,13 +153,7 @@ def record_sequence(
         if T.shape != (4, 4):
             raise ValueError(f"pose {i} has shape {T.shape}, expected (4, 4)")
         frame = camera.render(scene, T, rng)
-        depth = frame.depth_m
-        if depth_hook is not None:
-            hooked = depth_hook(i, depth, frame.T_world_cam_true)
-            if hooked is not None:
-                depth = np.asarray(hooked, dtype=np.float32)
-            if depth.shape != (K.height, K.width):
-                raise ValueError(f"depth_hook returned shape {depth.shape}, expected {(K.height, K.width)}")
+        depth = _hooked_depth(depth_hook, i, frame.depth_m, frame.T_world_cam_true, K)
         q = quantise_depth(depth, depth_scale)
         if recorder is not None:
             accel = None
@@ -166,14 +161,8 @@ def record_sequence(
                 accel = T[:3, :3].T @ np.array([0.0, 0.0, GRAVITY_MPS2]) + accel_rng.normal(0.0, ACCEL_NOISE_MPS2, 3)
             recorder.add(ts, depth, frame.color, T if write_groundtruth else None, accel)
         else:
-            pts = backproject(q.astype(np.float32) / np.float32(depth_scale), K).astype(np.float64)
-            valid = q > 0
-            if not write_groundtruth:
-                pts = pts @ T[:3, :3].T + T[:3, 3]
-            cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-            cloud.colors = o3d.utility.Vector3dVector(frame.color.reshape(-1, 3)[valid.ravel()] / 255.0)
-            if not o3d.io.write_point_cloud(str(out / f"{i:06d}.ply"), cloud):
-                raise OutputError(f"{out / f'{i:06d}.ply'}: cannot write the cloud")
+            _write_ply_frame(out / f"{i:06d}.ply", q, frame.color, K, depth_scale,
+                             T_world_cam=None if write_groundtruth else T)
         logger.debug("frame %d: %d valid pixels", i, int(np.count_nonzero(q)))
 
     if recorder is not None:
@@ -184,6 +173,34 @@ def record_sequence(
             _write_lines(out / "poses.txt", [], [tum_pose_line(ts, T) for ts, T in zip(stamps, poses)])
     logger.info("recorded %d frames of %s to %s (%s)", len(poses), scene.name, out, fmt)
     return out
+
+
+def _hooked_depth(depth_hook: DepthHook | None, index: int, depth_m: np.ndarray, T_world_cam_true: np.ndarray,
+                  K: CameraIntrinsics) -> np.ndarray:
+    """The (H, W) depth after ``depth_hook`` (see :func:`record_sequence`); ValueError on a wrong shape."""
+    if depth_hook is None:
+        return depth_m
+    hooked = depth_hook(index, depth_m, T_world_cam_true)
+    depth = depth_m if hooked is None else np.asarray(hooked, dtype=np.float32)
+    if depth.shape != (K.height, K.width):
+        raise ValueError(f"depth_hook returned shape {depth.shape}, expected {(K.height, K.width)}")
+    return depth
+
+
+def _write_ply_frame(path: Path, q: np.ndarray, color: np.ndarray, K: CameraIntrinsics, depth_scale: float,
+                     T_world_cam: np.ndarray | None) -> None:
+    """One PLY cloud of the quantised (H, W) uint16 depth ``q`` with its (H, W, 3) uint8 colours.
+
+    Camera frame, or the world frame when ``T_world_cam`` (4, 4) is given.
+    """
+    pts = backproject(q.astype(np.float32) / np.float32(depth_scale), K).astype(np.float64)
+    valid = q > 0
+    if T_world_cam is not None:
+        pts = pts @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    cloud.colors = o3d.utility.Vector3dVector(color.reshape(-1, 3)[valid.ravel()] / 255.0)
+    if not o3d.io.write_point_cloud(str(path), cloud):
+        raise OutputError(f"{path}: cannot write the cloud")
 
 
 def quantise_depth(depth_m: np.ndarray, depth_scale: float) -> np.ndarray:
@@ -230,7 +247,7 @@ def _write_lines(path: Path, header: list[str], lines: list[str]) -> None:
 
 
 def hover_poses(
-    x: float, y: float, z: float, n: int, drift_m: float = 0.0, seed: int = 0, yaw_rad: float = 0.0
+    x: float, y: float, z: float, n: int, *, drift_m: float = 0.0, seed: int = 0, yaw_rad: float = 0.0
 ) -> list[np.ndarray]:
     """``n`` look-down T_world_cam poses (4, 4) at (x, y, z), world frame, metres.
 
