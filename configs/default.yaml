@@ -26,6 +26,45 @@ ibvs:
 execution:
   mode: ibvs
   autopilot: ardupilot
+supervisor:
+  lost_hold_s: 0.3
+  lost_abort_s: 3.0
+  stale_frame_s: 0.5
+  release_belief: 0.5
+  land_handover_m: 0.6
+  abort_climb_m: 1.0
+  mode_switch_s: 2.0
+tracker:
+  max_features: 80
+  grid_cells:
+  - 4
+  - 4
+  min_features: 6
+  lock_min_features: 20
+  min_spread: 0.5
+  redetect_fraction: 0.6
+  redetect_interval: 3
+  fast_thresholds:
+  - 12
+  - 6
+  - 3
+  grow_fractions:
+  - 0.25
+  - 0.5
+  - 1.0
+  min_distance_px: 5.0
+  orb_levels: 3
+  orb_scale: 1.2
+  orb_edge_px: 15
+  detect_max_px: 320
+  orb_nfeatures: 300
+  inset_px: 2
+  klt_win_px: 15
+  klt_levels: 3
+  klt_margin_px: 64
+  fb_max_px: 1.0
+  ransac_px: 2.0
+  homography_min_spread: 0.03
 grid:
   resolution_m: 0.1
   size_m: 20.0
@@ -55,7 +94,7 @@ realsense:
   imu: true
   color: true
   timeout_s: 2.0
-io:                     # ROS bags with standard messages: topics to read, null = autodetect
+io:
   depth_topic: null
   info_topic: null
   imu_topic: null

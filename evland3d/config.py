@@ -20,6 +20,7 @@ from pathlib import Path
 import yaml
 
 from evland3d.errors import ConfigError
+from evland3d.execution.params import SupervisorLimits, TrackerParams
 
 #: largest config file read (the full default config is ~3 KB)
 MAX_CONFIG_BYTES = 1 << 20
@@ -268,6 +269,8 @@ class Config:
     feasibility: FeasibilityConfig = field(default_factory=FeasibilityConfig)
     ibvs: IbvsConfig = field(default_factory=IbvsConfig)
     execution: ExecutionConfig = field(default_factory=ExecutionConfig)
+    supervisor: SupervisorLimits = field(default_factory=SupervisorLimits)   # execution/params.py documents each
+    tracker: TrackerParams = field(default_factory=TrackerParams)            # execution/params.py documents each
     grid: GridConfig = field(default_factory=GridConfig)
     cloud: CloudConfig = field(default_factory=CloudConfig)
     cues: CuesConfig = field(default_factory=CuesConfig)
@@ -318,6 +321,19 @@ def _check_value(key: str, value, typ):
         if isinstance(value, str):
             return value
         raise ConfigError(f"config key '{key}' must be a string, got {_short(value)}")
+    if typing.get_origin(typ) is tuple:     # tuple[int, int] (fixed length) or tuple[float, ...]
+        args = typing.get_args(typ)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"config key '{key}' must be a list, got {_short(value)}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            item_types = [args[0]] * len(value)
+        elif len(value) != len(args):
+            raise ConfigError(f"config key '{key}' must be a list of {len(args)} values, got {_short(value)}")
+        else:
+            item_types = list(args)
+        if len(value) > 64:
+            raise ConfigError(f"config key '{key}' must be a list of at most 64 values")
+        return tuple(_check_value(f"{key}[{i}]", v, t) for i, (v, t) in enumerate(zip(value, item_types)))
     raise ConfigError(f"config key '{key}' has an unsupported type")  # pragma: no cover
 
 
@@ -344,6 +360,9 @@ def _validate(cfg: Config) -> None:
         if not ok:
             raise ConfigError(f"config key '{key}' {what}")
 
+    for section in ("supervisor", "tracker"):
+        for name, what in getattr(cfg, section).problems():
+            need(False, f"{section}.{name}", what)
     lk, b = cfg.likelihood, cfg.belief
     for name in ("w_f", "w_s", "w_o"):
         need(getattr(lk, name) >= 0, f"likelihood.{name}", "must be >= 0")
@@ -499,7 +518,14 @@ def load_config(path: str | Path | None = None, overrides: typing.Iterable[str] 
 
 
 def to_dict(cfg: Config) -> dict:
-    return dataclasses.asdict(cfg)
+    """The resolved config as plain YAML-able data (tuples as lists)."""
+    def plain(v):
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        return v
+    return plain(dataclasses.asdict(cfg))
 
 
 def dump_config(cfg: Config, path: str | Path) -> None:

@@ -14,8 +14,13 @@ def test_defaults_are_paper_table_1():
 
 
 def test_shipped_default_yaml_equals_builtin_defaults():
-    from evland3d.config import to_dict
+    """Every key, with its default, in the file (scripts/write_default_config.py writes it), none missing."""
+    import yaml
 
+    from evland3d.config import Config, to_dict
+
+    shipped = yaml.safe_load(open("configs/default.yaml"))
+    assert shipped == to_dict(Config())
     assert to_dict(load_config("configs/default.yaml")) == to_dict(load_config())
 
 

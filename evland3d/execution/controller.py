@@ -17,6 +17,7 @@ import numpy as np
 
 from evland3d.config import Config
 from evland3d.execution.ibvs import ServoCommand, VisualServo, saturate
+from evland3d.execution.params import SupervisorLimits, TrackerParams
 from evland3d.execution.region_image import project_region, region_depth
 from evland3d.execution.supervisor import Directive, LandingSupervisor, Observation
 from evland3d.execution.tracker import RegionTracker
@@ -73,11 +74,12 @@ class LandingController:
     def __init__(self, cfg: Config, intrinsics: CameraIntrinsics, T_body_cam: np.ndarray,
                  search_speed_mps: float | None = None):
         self.intrinsics = intrinsics
-        self.tracker = RegionTracker()
+        self.tracker = RegionTracker(TrackerParams.from_config(cfg.tracker))
         self.servo = VisualServo.from_config(cfg.ibvs, intrinsics, T_body_cam=T_body_cam)
         self.precision_landing = cfg.execution.mode == "landing_target"
         self.T_body_cam = np.asarray(T_body_cam, float)
-        self.supervisor = LandingSupervisor(v_z_max_mps=cfg.ibvs.v_z_max_mps,
+        self.supervisor = LandingSupervisor(limits=SupervisorLimits.from_config(cfg.supervisor),
+                                            v_z_max_mps=cfg.ibvs.v_z_max_mps,
                                             precision_landing=self.precision_landing)
         self.v_xy_max = cfg.ibvs.v_xy_max_mps
         self.v_z_max = cfg.ibvs.v_z_max_mps
