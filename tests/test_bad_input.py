@@ -291,8 +291,8 @@ def test_scene_mesh_with_huge_coordinates_is_one_line(tmp_path, capsys, mesh, ne
 
 
 def test_scene_mesh_larger_than_the_limit_is_refused_before_reading(tmp_path, capsys, monkeypatch):
-    from evland3d.sim import scenes as sc
-    monkeypatch.setattr(sc, "MAX_MESH_FILE_BYTES", 1000)
+    from evland3d.sim.scenes import mesh_file
+    monkeypatch.setattr(mesh_file, "MAX_MESH_FILE_BYTES", 1000)
     f = tmp_path / "m.ply"
     f.write_bytes(b"ply\n" + b" " * 2000)
     _fails(["simulate", str(f), "--out", str(tmp_path / "o")], capsys, "m.ply", "MiB")

@@ -71,10 +71,11 @@ def plane_fit(height: np.ndarray, observed: np.ndarray, k: int) -> tuple[np.ndar
 
 
 def disk_mask(radius_cells: int) -> np.ndarray:
-    """(2r+1, 2r+1) bool: cells whose centre is within ``radius_cells`` of the middle one."""
-    r = radius_cells
-    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
-    return (xx * xx + yy * yy) <= r * r + 1e-9
+    """(2r+1, 2r+1) bool: cells whose centre is within ``radius_cells`` of the middle one
+    (scikit-image's ``morphology.disk``, the structuring element the field uses)."""
+    from skimage.morphology import disk
+
+    return disk(int(radius_cells), dtype=bool)
 
 
 def compute_cues(hf: HeightField, resolution_m: float, flatness_window_m: float,
