@@ -43,6 +43,22 @@ gravity:
   ransac_distance_m: 0.03
   ransac_iterations: 200
   accel_min_mps2: 5.0
+crosscheck:
+  enable: true
+  frames_kept: 5
+  margin_m: 0.1
+  cell_m: 0.04
+  min_points_per_cell: 3
+  min_coverage: 0.8
+  ransac_distance_m: 0.025
+  ransac_iterations: 200
+  normal_radius_m: 0.1
+  tilt_max_deg: 8.0
+  inlier_ratio_min: 0.8
+  rms_max_m: 0.02
+  step_max_m: 0.05
+  normal_spread_max_deg: 15.0
+  veto_frames: 100
 realsense:
   width: 848
   height: 480

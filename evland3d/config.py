@@ -98,6 +98,33 @@ class CuesConfig:
 
 
 @dataclass
+class CrossCheckConfig:
+    """The commit cross-check (evland3d/assessment/crosscheck.py): RANSAC plane and normals on the site's points.
+
+    Runs once per committed site on the points of the last ``frames_kept`` frames inside the
+    footprint disk plus ``margin_m``, binned into ``cell_m`` cells. The thresholds come from the
+    same hazard definitions as the cues and the ground truth: a 5 cm step (the truth's step
+    tolerance), a slope near the slope curve's 8 deg midpoint, the 2 cm flatness midpoint.
+    """
+
+    enable: bool = True
+    frames_kept: int = 5              # recent frames whose world points the check uses
+    margin_m: float = 0.10            # the plane is fitted on the footprint disk plus this margin
+    cell_m: float = 0.04              # binning of the points: a stone twice this wide fills a cell
+    min_points_per_cell: int = 3      # fewer points: the cell is unobserved
+    min_coverage: float = 0.8         # share of the footprint's cells that must be observed
+    ransac_distance_m: float = 0.025  # plane inlier distance: half the 5 cm step tolerance
+    ransac_iterations: int = 200
+    normal_radius_m: float = 0.10     # neighbourhood of Open3D's estimate_normals
+    tilt_max_deg: float = 8.0         # plane tilt from gravity: the slope curve's midpoint
+    inlier_ratio_min: float = 0.8     # share of the footprint's cells within ransac_distance_m of the plane
+    rms_max_m: float = 0.02           # RMS distance of the footprint's inlier cells: the flatness midpoint
+    step_max_m: float = 0.05          # highest cell above the plane in the footprint: the truth's step tolerance
+    normal_spread_max_deg: float = 15.0   # 90th percentile of the local normals' angle to the plane normal
+    veto_frames: int = 100            # a refused site's cells are not candidates for this many frames
+
+
+@dataclass
 class GravityConfig:
     """Dominant-plane gravity (used when the recording has no pose and no IMU)."""
 
@@ -185,6 +212,7 @@ class Config:
     cloud: CloudConfig = field(default_factory=CloudConfig)
     cues: CuesConfig = field(default_factory=CuesConfig)
     gravity: GravityConfig = field(default_factory=GravityConfig)
+    crosscheck: CrossCheckConfig = field(default_factory=CrossCheckConfig)
     realsense: RealSenseConfig = field(default_factory=RealSenseConfig)
     sim: SimConfig = field(default_factory=SimConfig)
 
@@ -292,6 +320,21 @@ def _validate(cfg: Config) -> None:
     gr = cfg.gravity
     need(gr.voxel_m > 0 and gr.ransac_distance_m > 0, "gravity.voxel_m", "and ransac_distance_m must be > 0")
     need(gr.ransac_iterations >= 10, "gravity.ransac_iterations", "must be >= 10")
+    x = cfg.crosscheck
+    need(1 <= x.frames_kept <= 30, "crosscheck.frames_kept", "must be in [1, 30]")
+    need(0 <= x.margin_m <= 1.0, "crosscheck.margin_m", "must be in [0, 1] m")
+    need(0.005 <= x.cell_m <= g.resolution_m, "crosscheck.cell_m", "must be in [0.005 m, grid.resolution_m]")
+    need(x.min_points_per_cell >= 1, "crosscheck.min_points_per_cell", "must be >= 1")
+    need(0 < x.min_coverage <= 1, "crosscheck.min_coverage", "must be in (0, 1]")
+    need(x.ransac_distance_m > 0, "crosscheck.ransac_distance_m", "must be > 0")
+    need(x.ransac_iterations >= 10, "crosscheck.ransac_iterations", "must be >= 10")
+    need(x.normal_radius_m >= 2 * x.cell_m, "crosscheck.normal_radius_m", "must span at least 2 cells (2 * cell_m)")
+    need(0 < x.tilt_max_deg < 90, "crosscheck.tilt_max_deg", "must be in (0, 90)")
+    need(0 < x.inlier_ratio_min <= 1, "crosscheck.inlier_ratio_min", "must be in (0, 1]")
+    need(x.rms_max_m > 0, "crosscheck.rms_max_m", "must be > 0")
+    need(x.step_max_m > 0, "crosscheck.step_max_m", "must be > 0")
+    need(0 < x.normal_spread_max_deg < 90, "crosscheck.normal_spread_max_deg", "must be in (0, 90)")
+    need(1 <= x.veto_frames <= 65535, "crosscheck.veto_frames", "must be in [1, 65535]")
 
 
 def parse_override(text: str) -> tuple[list[str], object]:

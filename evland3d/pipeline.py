@@ -1,8 +1,23 @@
 """Search phase, one frame at a time: frame -> world cloud -> cues -> belief -> site.
 
 ``SitePipeline.step(frame)`` runs DESIGN.md steps 1-6 on one frame and returns
-what it saw and decided. The only state is the belief grid and the static
-camera pose of a recording without poses; everything else is a function.
+what it saw and decided. The state is the belief grid, the static camera pose
+of a recording without poses and, for the commit cross-check, the last few
+frames' world points (:class:`~evland3d.mapping.recent_points.RecentPoints`);
+everything else is a function.
+
+The commit cross-check (``crosscheck.enable``): when the selection says commit,
+the site is re-examined once from the recent frames' raw points
+(:func:`~evland3d.assessment.crosscheck.cross_check`: RANSAC plane and
+normals). A refusal turns this frame's commit off and vetoes the grid cells
+within the footprint plus margin for ``crosscheck.veto_frames`` frames, so the
+search moves on. A pass holds for the unbroken run of commits that follows it
+(every caller acts on the first commit of a run; the landing point may wander
+by a metre over a uniform floor while the run goes on, and re-checking each
+would cost the descent's frames): the check runs once per commit. A frame that
+does not commit ends the run, and so does :meth:`SitePipeline.release_site`,
+which a caller that abandons its site while the selection keeps committing
+(an abort for a lost track) calls so that its next commit is checked afresh.
 """
 from __future__ import annotations
 
@@ -12,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from evland3d.assessment.crosscheck import CrossCheck, cross_check
 from evland3d.assessment.cues import CueMaps, compute_cues
 from evland3d.assessment.likelihood import likelihoods
 from evland3d.assessment.regions import find_candidates, footprint_cells
@@ -22,6 +38,7 @@ from evland3d.geometry import gravity
 from evland3d.geometry.camera import backproject, project, transform_points
 from evland3d.mapping.belief_grid import BeliefGrid
 from evland3d.mapping.height_field import build_height_field
+from evland3d.mapping.recent_points import RecentPoints
 from evland3d.types import Candidate, Frame
 
 log = logging.getLogger(__name__)
@@ -47,6 +64,9 @@ class FrameResult:
     labels: np.ndarray | None = None
     #: (row slice, column slice) of the grid that ``cues`` covers (for the diagnostics)
     window: tuple[slice, slice] | None = None
+    #: the commit cross-check when the selection said commit (None otherwise or when disabled); ``commit``
+    #: is False when it refused. A commit continuing an unbroken run carries the run's first check.
+    crosscheck: CrossCheck | None = None
 
 
 class SitePipeline:
@@ -61,6 +81,11 @@ class SitePipeline:
         #: cells around the frame's footprint that the cue windows reach into
         self._margin_cells = int(np.ceil(max(c.flatness_window_m, c.slope_window_m, 2 * c.obstacle_radius_m)
                                          / g.resolution_m))
+        x = cfg.crosscheck
+        #: recent world points for the commit cross-check (None when it is disabled)
+        self.recent = RecentPoints(x.frames_kept) if x.enable else None
+        #: the check that passed the first commit of the current unbroken run of commits
+        self._passed: CrossCheck | None = None
 
     # -- step 1: points in the gravity-aligned world frame ---------------------
     def world_points(self, frame: Frame) -> tuple[np.ndarray, np.ndarray, str]:
@@ -112,6 +137,8 @@ class SitePipeline:
         cfg, grid = self.cfg, self.grid
         t0 = time.perf_counter()
         pts, T, source = self.world_points(frame)
+        if self.recent is not None:
+            self.recent.add(pts)
         t_cloud = time.perf_counter()
 
         grid.follow(pts[:, :2].mean(axis=0))
@@ -151,17 +178,70 @@ class SitePipeline:
             seen = np.zeros(grid.shape, bool)
             seen[win] = obs
             safe &= seen
+        if self.recent is not None:     # cells of a site the cross-check refused are out, for a while
+            safe &= layers["veto"] == 0
+            grid.tick_veto()
         cands, labels = find_candidates(safe, layers["belief"], layers["height"], layers["flatness"],
                                         layers["slope"], layers["obstacle"], grid.origin_xy,
                                         grid.resolution_m, cfg.feasibility.rho_min_m)
         best, commit = select_site(cands, cfg.belief.tau, cfg.feasibility.enforce)
         t_end = time.perf_counter()
+        check, ran = None, False
+        if commit and self.recent is not None:
+            check, ran = self._gate(best, frame.index)
+            commit = check.ok
+        elif not commit:
+            self._passed = None          # the run of commits is broken: the next commit is checked again
+        t_check = time.perf_counter()
 
         ms = lambda a, b: round(1000.0 * (b - a), 3)  # noqa: E731
         latency = {"cloud": ms(t0, t_cloud), "height_field": ms(t_cloud, t_hf), "cues": ms(t_hf, t_cues), "belief": ms(t_cues, t_belief),
-                   "regions": ms(t_belief, t_end), "total": ms(t0, t_end)}
+                   "regions": ms(t_belief, t_end)}
+        if ran:
+            latency["crosscheck"] = ms(t_end, t_check)
+        latency["total"] = ms(t0, t_check)
         return FrameResult(frame.index, frame.timestamp, source, len(pts), rank_candidates(cands),
-                           best, commit, T, latency, cues, labels, win)
+                           best, commit, T, latency, cues, labels, win, check)
+
+    # -- the commit cross-check ----------------------------------------------------
+    def cross_check_site(self, site: Candidate, frame_index: int | None = None) -> CrossCheck:
+        """Cross-check ``site`` now on the recent frames' points (also for a re-check at lock-on).
+
+        Needs ``crosscheck.enable``; pure apart from reading the kept points, no state changes.
+        """
+        if self.recent is None:
+            raise RuntimeError("cross_check_site needs crosscheck.enable = true")
+        x = self.cfg.crosscheck
+        t0 = time.perf_counter()
+        pts = self.recent.within(site.center_world, self.cfg.feasibility.rho_min_m + x.margin_m)
+        check = cross_check(pts, site.center_world, self.cfg.feasibility.rho_min_m, x, self.cfg.seed)
+        check.frame_index = frame_index
+        check.elapsed_ms = 1000.0 * (time.perf_counter() - t0)
+        return check
+
+    def release_site(self) -> None:
+        """The caller abandoned the committed site: the next commit is cross-checked again."""
+        self._passed = None
+
+    def _gate(self, site: Candidate, frame_index: int) -> tuple[CrossCheck, bool]:
+        """The verdict on a site about to be committed, and whether the check ran (False: the run's pass)."""
+        if self._passed is not None:
+            return self._passed, False
+        check = self.cross_check_site(site, frame_index)
+        if check.ok:
+            self._passed = check
+            log.info("frame %d: cross-check passed the site at (%.2f, %.2f) m in %.1f ms (tilt %.1f deg, "
+                     "highest point %.1f cm above the plane)", frame_index, *site.center_world[:2],
+                     check.elapsed_ms, check.tilt_deg, 100 * check.max_height_m)
+        else:
+            g, x = self.grid, self.cfg.crosscheck
+            cx, cy = np.floor((site.center_world[:2] - g.origin_xy) / g.resolution_m).astype(int)
+            yy, xx = footprint_cells(int(cy), int(cx), self.cfg.feasibility.rho_min_m + x.margin_m,
+                                     g.resolution_m, g.shape)
+            g.veto(yy, xx, x.veto_frames)
+            log.info("frame %d: commit refused by the cross-check at (%.2f, %.2f) m: %s; %d cells vetoed "
+                     "for %d frames", frame_index, *site.center_world[:2], check.reason, len(yy), x.veto_frames)
+        return check, True
 
     def site_belief(self, center_world: np.ndarray, radius_m: float) -> float:
         """Mean belief now of the cells under a footprint (the same disk as a candidate's belief).

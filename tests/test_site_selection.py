@@ -37,7 +37,8 @@ def test_small_flat_box_tops_are_rejected_and_a_pallet_is_chosen(tmp_path, seed)
     assert d["status"] == "no_site"
     assert not any(f["best"] is not None for f in frames)   # no crate top is ever feasible
     # the crates do look safe: only the footprint constraint keeps them out
-    d_free, _ = process(tmp_path / "crates", tmp_path / "o2", "feasibility.enforce=false")
+    d_free, _ = process(tmp_path / "crates", tmp_path / "o2", "feasibility.enforce=false",
+                        "crosscheck.enable=false")   # the cross-check checks the footprint too
     assert d_free["status"] == "selected"
     on_crate = [s for s in scenes.rough_field(seed=seed, flat_tops=CRATES).flat_tops
                 if s.xmin <= d_free["site"]["center_world"][0] <= s.xmax
@@ -64,7 +65,8 @@ def test_transient_flat_artefact_is_suppressed_by_temporal_belief(tmp_path):
                  depth_hook=flat_patch_hook(patch, 0.0, frames={4, 5}))
     d, _ = process(rec, tmp_path / "temporal")
     assert d["status"] == "no_site"
-    d_fw, _ = process(rec, tmp_path / "framewise", "belief.temporal=false")
+    # the grid's frame-wise ablation alone (the commit cross-check would look at the recent frames too)
+    d_fw, _ = process(rec, tmp_path / "framewise", "belief.temporal=false", "crosscheck.enable=false")
     assert d_fw["status"] == "selected" and d_fw["frame_index"] in (4, 5)
     x, y, _ = d_fw["site"]["center_world"]
     assert patch[0] < x < patch[2] and patch[1] < y < patch[3]

@@ -24,6 +24,8 @@ LAYER_FILL = {
     "slope": np.nan,         # last frame-wise slope, degrees
     "obstacle": np.nan,      # last frame-wise height step within the obstacle radius, metres
     "likelihood": np.nan,    # last frame-wise L1 / (L1 + L0)
+    "veto": 0,               # frames left during which the cell may not be part of a candidate
+                             # (set where the commit cross-check refused a site; see ``veto``)
 }
 
 
@@ -44,7 +46,7 @@ class BeliefGrid:
         self.origin_xy: np.ndarray | None = None
         self.layers: dict[str, np.ndarray] = {}
         for name, fill in LAYER_FILL.items():
-            dtype = np.uint16 if name in ("n_obs", "n_support") else (np.float64 if name == "belief" else np.float32)
+            dtype = np.uint16 if name in ("n_obs", "n_support", "veto") else (np.float64 if name == "belief" else np.float32)
             self.layers[name] = np.full((self.n, self.n), b0 if fill is None else fill, dtype=dtype)
 
     # -- geometry -------------------------------------------------------------
@@ -97,6 +99,20 @@ class BeliefGrid:
         np.copyto(n_obs, np.minimum(n_obs, 65534) + 1, where=observed)
         n_support = self.layers["n_support"][window]
         np.copyto(n_support, np.minimum(n_support, 65534) + 1, where=observed & (L1 > L0))
+
+    def veto(self, rows: np.ndarray, cols: np.ndarray, frames: int) -> None:
+        """Bar the cells (rows, cols) from candidates for the next ``frames`` frames (1..65535).
+
+        The cells' belief and evidence are left as they are: the veto is a separate,
+        expiring mask, so its effect is bounded in time and space.
+        """
+        v = self.layers["veto"]
+        v[rows, cols] = np.maximum(v[rows, cols], min(int(frames), 65535))
+
+    def tick_veto(self) -> None:
+        """One frame passes: every vetoed cell's count drops by one."""
+        v = self.layers["veto"]
+        np.subtract(v, 1, out=v, where=v > 0)
 
     def reset_belief(self) -> None:
         """Back to the prior everywhere (the frame-wise ablation does this every frame)."""
