@@ -50,14 +50,14 @@ crosscheck:
   cell_m: 0.04
   min_points_per_cell: 3
   min_coverage: 0.8
-  ransac_distance_m: 0.025
+  ransac_distance_m: 0.02
   ransac_iterations: 200
   normal_radius_m: 0.1
   tilt_max_deg: 8.0
   inlier_ratio_min: 0.8
-  rms_max_m: 0.02
+  rms_max_m: 0.012
   step_max_m: 0.05
-  normal_spread_max_deg: 15.0
+  normal_spread_max_deg: 10.0
   veto_frames: 100
 realsense:
   width: 848

@@ -103,8 +103,9 @@ class CrossCheckConfig:
 
     Runs once per committed site on the points of the last ``frames_kept`` frames inside the
     footprint disk plus ``margin_m``, binned into ``cell_m`` cells. The thresholds come from the
-    same hazard definitions as the cues and the ground truth: a 5 cm step (the truth's step
-    tolerance), a slope near the slope curve's 8 deg midpoint, the 2 cm flatness midpoint.
+    same hazard definitions as the cues and the ground truth (sim/ground_truth.py): the 5 cm step
+    tolerance, the 10 deg slope limit, the slope curve's 8 deg midpoint. A refused site's cells
+    are vetoed (grid layer "veto") for ``veto_frames`` frames, so the search moves on.
     """
 
     enable: bool = True
@@ -113,14 +114,18 @@ class CrossCheckConfig:
     cell_m: float = 0.04              # binning of the points: a stone twice this wide fills a cell
     min_points_per_cell: int = 3      # fewer points: the cell is unobserved
     min_coverage: float = 0.8         # share of the footprint's cells that must be observed
-    ransac_distance_m: float = 0.025  # plane inlier distance: half the 5 cm step tolerance
+    ransac_distance_m: float = 0.02   # plane inlier distance: below half the 5 cm step tolerance, so no plane
+                                      # bridges a 5 cm step with all cells inliers; 4x the cell noise at 4 m
     ransac_iterations: int = 200
     normal_radius_m: float = 0.10     # neighbourhood of Open3D's estimate_normals
     tilt_max_deg: float = 8.0         # plane tilt from gravity: the slope curve's midpoint
     inlier_ratio_min: float = 0.8     # share of the footprint's cells within ransac_distance_m of the plane
-    rms_max_m: float = 0.02           # RMS distance of the footprint's inlier cells: the flatness midpoint
-    step_max_m: float = 0.05          # highest cell above the plane in the footprint: the truth's step tolerance
-    normal_spread_max_deg: float = 15.0   # 90th percentile of the local normals' angle to the plane normal
+    rms_max_m: float = 0.012          # RMS distance of the footprint's inlier cells: a uniform spread over the
+                                      # +-2 cm inlier band has RMS 1.15 cm (a rough surface fills the band)
+    step_max_m: float = 0.05          # highest cell above (or deepest below) the plane in the footprint:
+                                      # the ground truth's 5 cm step tolerance
+    normal_spread_max_deg: float = 10.0   # 90th percentile of the local normals' angle to the plane normal:
+                                          # the ground truth's 10 deg slope limit at the same 0.1-0.2 m scale
     veto_frames: int = 100            # a refused site's cells are not candidates for this many frames
 
 

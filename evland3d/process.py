@@ -92,6 +92,8 @@ def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: in
                     collector.on_frame(pipeline, frame, result, result.commit and decision.status != "selected")
                 if result.commit and decision.status != "selected":
                     _commit(decision, result, pipeline.site_pixel(result.best, frame, result.T_world_cam))
+                elif result.crosscheck is not None and not result.crosscheck.ok and decision.status != "selected":
+                    _refused(decision, result)
                 lines.write(json.dumps(_frame_line(result, decision)) + "\n")
                 lines.flush()
     except KeyboardInterrupt:
@@ -105,6 +107,8 @@ def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: in
     if decision.frames_processed == 0 and not interrupted:
         raise SourceError(first_error or f"{reader.path}: no frames to process")
     decision.extra["frames_thinned"] = thinned
+    if cfg.crosscheck.enable:
+        decision.extra.setdefault("crosscheck_refusals", 0)
     decision.extra["interrupted"] = interrupted
     try:
         (out / "decision.json").write_text(json.dumps(decision.to_json(), indent=2) + "\n")
@@ -121,13 +125,27 @@ def _commit(decision: Decision, result: FrameResult, center_pixel) -> None:
     decision.timestamp = result.timestamp
     decision.site = result.best
     decision.center_pixel = center_pixel
+    if result.crosscheck is not None:
+        decision.extra["crosscheck"] = result.crosscheck.to_json()
     c = result.best.center_world
     log.info("frame %d: committed site at (%.2f, %.2f, %.2f) m, radius %.2f m, belief %.3f",
              result.frame_index, c[0], c[1], c[2], result.best.radius_m, result.best.belief)
 
 
+#: cross-check refusals listed in decision.json (all are counted)
+MAX_REFUSALS_LISTED = 20
+
+
+def _refused(decision: Decision, result: FrameResult) -> None:
+    """A commit the cross-check refused before the decision: counted and listed in decision.json."""
+    n = decision.extra.get("crosscheck_refusals", 0) + 1
+    decision.extra["crosscheck_refusals"] = n
+    if n <= MAX_REFUSALS_LISTED:
+        decision.extra.setdefault("crosscheck_refused", []).append(result.crosscheck.to_json())
+
+
 def _frame_line(r: FrameResult, d: Decision) -> dict:
-    return {
+    line = {
         "frame_index": r.frame_index,
         "timestamp": r.timestamp,
         "skipped": False,
@@ -140,6 +158,9 @@ def _frame_line(r: FrameResult, d: Decision) -> dict:
         "committed": d.status == "selected",
         "latency_ms": r.latency_ms,
     }
+    if r.crosscheck is not None:
+        line["crosscheck"] = r.crosscheck.to_json()
+    return line
 
 
 def _write_grid(pipeline: SitePipeline, labels: np.ndarray | None, path: Path) -> None:

@@ -44,7 +44,7 @@ def test_local_pool_and_loopback_dask_cluster_give_the_same_scores():
     assert m[("transient", 0, "full")]["correct_no_site"] is True
     fw = m[("transient", 0, "framewise")]
     assert fw["committed"] and fw["unsafe"] and fw["decision_frame"] in (4, 5)
-    assert {r["method"] for r in local} == {"full", "framewise", "no_footprint", "px4_slp"}
+    assert {r["method"] for r in local} == {"full", "no_crosscheck", "framewise", "no_footprint", "px4_slp"}
 
 
 def test_undersized_patches_fool_only_the_no_footprint_ablation():

@@ -59,6 +59,7 @@ class CrossCheck:
     inlier_ratio: float = math.nan
     rms_m: float = math.nan
     max_height_m: float = math.nan
+    max_depth_m: float = math.nan
     normal_spread_deg: float = math.nan
     #: set by the caller: frame of the check and its cost
     frame_index: int | None = None
@@ -74,7 +75,8 @@ class CrossCheck:
             "footprint_radius_m": round(float(self.footprint_radius_m), 4),
             "n_points": int(self.n_points), "n_cells": int(self.n_cells), "coverage": r(self.coverage, 4),
             "tilt_deg": r(self.tilt_deg, 3), "inlier_ratio": r(self.inlier_ratio, 4), "rms_m": r(self.rms_m, 5),
-            "max_height_m": r(self.max_height_m, 4), "normal_spread_deg": r(self.normal_spread_deg, 3),
+            "max_height_m": r(self.max_height_m, 4), "max_depth_m": r(self.max_depth_m, 4),
+            "normal_spread_deg": r(self.normal_spread_deg, 3),
             "frame_index": self.frame_index, "elapsed_ms": r(self.elapsed_ms, 3),
         }
 
@@ -139,6 +141,7 @@ def cross_check(points_world: np.ndarray, center_world: np.ndarray, footprint_ra
     out.inlier_ratio = float(fp_inl.mean())
     out.rms_m = float(np.sqrt(np.mean(dist[in_fp][fp_inl] ** 2))) if fp_inl.any() else math.nan
     out.max_height_m = float(dist[in_fp].max())
+    out.max_depth_m = float(-dist[in_fp].min())
 
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=p.normal_radius_m, max_nn=30))
     normals = np.asarray(pcd.normals)[in_fp]
@@ -152,8 +155,10 @@ def cross_check(points_world: np.ndarray, center_world: np.ndarray, footprint_ra
          f"inlier ratio {out.inlier_ratio:.2f} < {p.inlier_ratio_min:g}"),
         ("rms", math.isfinite(out.rms_m) and out.rms_m <= p.rms_max_m,
          f"inlier RMS {_cm(out.rms_m)} > {_cm(p.rms_max_m)}"),
-        ("step", out.max_height_m <= p.step_max_m,
-         f"a point {_cm(out.max_height_m)} above the plane > step {_cm(p.step_max_m)}"),
+        ("step", max(out.max_height_m, out.max_depth_m) <= p.step_max_m,
+         f"a point {_cm(out.max_height_m)} above the plane > step {_cm(p.step_max_m)}"
+         if out.max_height_m >= out.max_depth_m else
+         f"a point {_cm(out.max_depth_m)} below the plane > step {_cm(p.step_max_m)}"),
         ("normals", out.normal_spread_deg <= p.normal_spread_max_deg,
          f"normal spread {out.normal_spread_deg:.1f} deg > {p.normal_spread_max_deg:g} deg"),
     ]

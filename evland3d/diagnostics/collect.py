@@ -65,6 +65,8 @@ class Snapshot:
     depth_m: np.ndarray | None
     color: np.ndarray | None
     latency_ms: dict[str, float]
+    #: the commit cross-check of this frame's site (pipeline.FrameResult.crosscheck), if any
+    crosscheck: object | None = None
 
 
 @dataclass
@@ -208,7 +210,7 @@ class RunCollector:
             {k: v.copy() for k, v in g.layers.items()}, framewise, labels.copy(),
             np.asarray(result.T_world_cam, float).copy(),
             None if frame.points_frame == "world" else frame.intrinsics,
-            frame.depth_m, frame.color, dict(result.latency_ms))
+            frame.depth_m, frame.color, dict(result.latency_ms), getattr(result, "crosscheck", None))
 
     # -- queries -------------------------------------------------------------------
     @property

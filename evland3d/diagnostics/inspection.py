@@ -51,6 +51,10 @@ def candidate_reason(c: Candidate, snap: Snapshot, decision: Decision, tau: floa
         why += " (feasibility.enforce is false: still admissible); "
     else:
         why = ""
+    check = getattr(snap, "crosscheck", None)
+    if is_best and c.belief >= tau and check is not None and not check.ok:
+        return why + (f"the MAP, belief {c.belief:.3f} >= tau {tau:g}, but the commit cross-check refused it: "
+                      f"{check.reason} (its cells are vetoed for a while)")
     if is_best:
         if c.belief >= tau:
             why += f"the MAP, belief {c.belief:.3f} >= tau {tau:g}"
@@ -84,14 +88,32 @@ def candidate_lines(snap: Snapshot, decision: Decision, cfg: Config, top: int = 
     return lines
 
 
+def crosscheck_text(x: dict) -> str:
+    """One cross-check record (CrossCheck.to_json) as a line of figures."""
+    return (f"tilt {_num(x['tilt_deg'])} deg, inlier ratio {_num(x['inlier_ratio'])}, "
+            f"inlier RMS {_num(x['rms_m'])} m, highest point {_num(x['max_height_m'])} m above the plane, "
+            f"normal spread {_num(x['normal_spread_deg'])} deg, coverage {_num(x['coverage'])}, "
+            f"{x['n_points']} points")
+
+
 def decision_lines(decision: Decision) -> list[str]:
     d = decision.to_json()
+    lines = []
+    n_refused = d.get("crosscheck_refusals", 0)
+    if n_refused:
+        lines.append(f"commit cross-check refused {n_refused} commit(s) before the decision:")
+        for x in d.get("crosscheck_refused", []):
+            lines.append(f"  frame {x['frame_index']}, site {_num(x['center_world'])} m: {x['reason']}")
+            lines.append(f"      {crosscheck_text(x)}")
     if d["status"] != "selected":
-        return [f"decision: no_site in {d['frames_processed']} frame(s)"]
+        return [f"decision: no_site in {d['frames_processed']} frame(s)"] + lines
     s = d["site"]
-    return [f"decision: selected at frame {d['frame_index']} (t = {d['timestamp']})",
-            f"selected site: center_world {_num(s['center_world'])} m, radius_m {_num(s['radius_m'])}, "
-            f"belief {_num(s['belief'])}, center_pixel {_num(s['center_pixel'])}"]
+    lines = [f"decision: selected at frame {d['frame_index']} (t = {d['timestamp']})",
+             f"selected site: center_world {_num(s['center_world'])} m, radius_m {_num(s['radius_m'])}, "
+             f"belief {_num(s['belief'])}, center_pixel {_num(s['center_pixel'])}"] + lines
+    if d.get("crosscheck") is not None:
+        lines.append(f"commit cross-check passed: {crosscheck_text(d['crosscheck'])}")
+    return lines
 
 
 def run_inspect(source: str, cfg: Config, frame_k: int | None, out_dir: str | Path) -> tuple[list[str], dict]:

@@ -8,16 +8,18 @@ from pathlib import Path
 
 from evland3d.evaluation.suite import DEFAULT_VALUE, SENSITIVITY
 
-MAIN_METHODS = ["full", "framewise", "no_footprint", "px4_slp", "full_closed_loop"]
+MAIN_METHODS = ["full", "no_crosscheck", "framewise", "no_footprint", "px4_slp", "full_closed_loop"]
 METHOD_LABEL = {
     "full": "full method",
+    "no_crosscheck": "no commit cross-check (crosscheck.enable=false)",
     "framewise": "frame-wise (belief.temporal=false)",
     "no_footprint": "no footprint (feasibility.enforce=false)",
     "px4_slp": "PX4 safe_landing_planner rule",
     "full_closed_loop": "full method, closed-loop flight",
 }
 SUMMARY_FIELDS = ["method", "case", "runs", "commit_rate_where_site", "correct_no_site_rate", "unsafe_commits",
-                  "median_decision_time_s", "landed", "crashed", "median_touchdown_error_m", "source"]
+                  "median_decision_time_s", "landed", "crashed", "median_touchdown_error_m",
+                  "crosscheck_refusals", "median_crosscheck_ms", "min_true_clearance_m", "source"]
 
 
 def _median(values):
@@ -50,6 +52,10 @@ def summarise(rows: list[dict]) -> list[dict]:
                 "landed": sum(bool(r["landed"]) for r in rs) if closed else None,
                 "crashed": sum(bool(r["crashed"]) for r in rs) if closed else None,
                 "median_touchdown_error_m": _median([r["touchdown_error_m"] for r in rs]) if closed else None,
+                "crosscheck_refusals": sum(r.get("crosscheck_refusals") or 0 for r in rs),
+                "median_crosscheck_ms": _median([r.get("crosscheck_ms") for r in rs if r["committed"]]),
+                "min_true_clearance_m": min((r["true_clearance_m"] for r in rs
+                                             if r["committed"] and r["true_clearance_m"] is not None), default=None),
                 "source": rs[0]["source"],
             })
     return out
@@ -125,7 +131,7 @@ def plot_summary(summary: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    methods = [m for m in MAIN_METHODS[:4] if any(s["method"] == m for s in summary)]
+    methods = [m for m in MAIN_METHODS if m != "full_closed_loop" and any(s["method"] == m for s in summary)]
     cases = list(dict.fromkeys(s["case"] for s in summary if s["case"] != "all"))
     get = {(s["method"], s["case"]): s for s in summary}
     fig, axes = plt.subplots(3, 1, figsize=(10, 9), sharex=True)

@@ -68,11 +68,14 @@ CASES: dict[str, Case] = {
                       PhantomPatch((0.2, -1.1, 2.4, 1.1), 0.0, (4, 5))),
 }
 
-#: the compared methods: name -> (kind, config overrides)
+#: the compared methods: name -> (kind, config overrides). The grid's ablations (framewise, no_footprint)
+#: run without the commit cross-check, so each differs from ``no_crosscheck`` in one grid component only
+#: (the cross-check tests the footprint itself, which would undo the no-footprint ablation).
 METHODS: dict[str, tuple[str, list[str]]] = {
     "full": ("pipeline", []),
-    "framewise": ("pipeline", ["belief.temporal=false"]),
-    "no_footprint": ("pipeline", ["feasibility.enforce=false"]),
+    "no_crosscheck": ("pipeline", ["crosscheck.enable=false"]),
+    "framewise": ("pipeline", ["belief.temporal=false", "crosscheck.enable=false"]),
+    "no_footprint": ("pipeline", ["feasibility.enforce=false", "crosscheck.enable=false"]),
     "px4_slp": ("px4", []),
 }
 
@@ -193,7 +196,8 @@ def run_job(spec: dict) -> list[dict]:
                      "has_site": has_site, "committed": False, "decision_time_s": None, "decision_frame": None,
                      "site_x_m": None, "site_y_m": None, "site_radius_m": None, "true_clearance_m": None,
                      "unsafe": False, "correct_no_site": None, "frames": 0,
-                     "landed": None, "crashed": None, "touchdown_error_m": None, "outcome": None})
+                     "landed": None, "crashed": None, "touchdown_error_m": None, "outcome": None,
+                     "crosscheck_runs": 0, "crosscheck_refusals": 0, "crosscheck_ms": None})
         runners.append(algo)
     open_ = set(range(len(runners)))
     rate = base.rate_hz or 10.0
@@ -212,7 +216,13 @@ def run_job(spec: dict) -> list[dict]:
             except FrameError as exc:
                 log.debug("%s seed %d %s: frame %d skipped: %s", spec["case"], seed, rows[i]["method"], k, exc)
                 continue
+            check = getattr(res, "crosscheck", None)
+            if check is not None and "crosscheck" in res.latency_ms:   # the check ran at this frame
+                rows[i]["crosscheck_runs"] += 1
+                rows[i]["crosscheck_refusals"] += int(not check.ok)
             if res.commit:
+                if check is not None:
+                    rows[i]["crosscheck_ms"] = res.latency_ms.get("crosscheck")
                 rows[i].update(committed=True, decision_time_s=round(k / rate, 2), decision_frame=k)
                 _score(rows[i], res.best, clearance, radius)
                 open_.discard(i)

@@ -41,9 +41,11 @@ class RecentPoints:
         r2 = float(radius_m) ** 2
         parts = []
         for pts in self._clouds:
-            dx = pts[:, 0] - cx
-            dy = pts[:, 1] - cy
-            parts.append(pts[dx * dx + dy * dy <= r2])
+            x = pts[:, 0]
+            near = pts[np.flatnonzero((x >= cx - radius_m) & (x <= cx + radius_m))]   # a strip first
+            dx = near[:, 0] - cx
+            dy = near[:, 1] - cy
+            parts.append(near[dx * dx + dy * dy <= r2])
         if not parts:
             return np.empty((0, 3))
         return np.concatenate(parts).astype(np.float64, copy=False)
