@@ -25,7 +25,7 @@ def _by_method(rows):
 
 
 def _comparable(rows):
-    return [{k: v for k, v in r.items() if k != "job_wall_s"} for r in rows]
+    return [{k: v for k, v in r.items() if k not in ("job_wall_s", "crosscheck_ms")} for r in rows]   # no timings
 
 
 def test_local_pool_and_loopback_dask_cluster_give_the_same_scores():
@@ -98,7 +98,7 @@ def test_evaluate_command_writes_the_tables_and_plots(tmp_path):
     for name in ("results.csv", "summary.csv", "summary.md", "summary.png", "sensitivity.png", "run.json"):
         assert (out / name).stat().st_size > 0, name
     rows = list(csv.DictReader(open(out / "results.csv")))
-    assert len(rows) == 4 + 8                       # 4 methods + 8 sensitivity variants on the same frames
+    assert len(rows) == 5 + 8                       # 5 methods + 8 sensitivity variants on the same frames
     summary = {(r["method"], r["case"]): r for r in csv.DictReader(open(out / "summary.csv"))}
     assert summary[("full", "warehouse")]["unsafe_commits"] == "0"
     assert "PX4 safe_landing_planner rule" in (out / "summary.md").read_text()
@@ -147,9 +147,14 @@ def test_rubble_seed_0_commits_only_clear_of_the_patch_edge():
     (job,) = make_jobs(["rubble"], [0], n_frames=66, sensitivity_seeds=0)
     job["methods"] = [m for m in job["methods"] if m["name"] == "full"]
     job["methods"].append({"name": "midpoint_6cm", "kind": "pipeline", "param": None, "value": None,
+                           "overrides": ["likelihood.obstacle_scale_m=0.06", "crosscheck.enable=false"]})
+    job["methods"].append({"name": "midpoint_6cm_crosscheck", "kind": "pipeline", "param": None, "value": None,
                            "overrides": ["likelihood.obstacle_scale_m=0.06"]})
     rows = {r["method"]: r for r in run_job(job)}
     radius = 0.95 / 2
     assert rows["midpoint_6cm"]["committed"] and rows["midpoint_6cm"]["true_clearance_m"] < radius
+    # the commit cross-check refuses that edge site on its own
+    assert rows["midpoint_6cm_crosscheck"]["crosscheck_refusals"] >= 1
+    assert not rows["midpoint_6cm_crosscheck"]["unsafe"]
     assert rows["full"]["committed"] and not rows["full"]["unsafe"]
     assert rows["full"]["true_clearance_m"] >= radius + 0.1

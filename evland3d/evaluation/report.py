@@ -200,7 +200,7 @@ def read_results_csv(path: str | Path) -> list[dict]:
             return None
         if v in ("True", "False"):
             return v == "True"
-        if k in ("case", "scene", "method", "param", "value", "source", "outcome"):
+        if k in ("case", "scene", "method", "param", "value", "source", "outcome", "crosscheck_failed"):
             return v
         try:
             return int(v)

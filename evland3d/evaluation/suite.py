@@ -197,7 +197,8 @@ def run_job(spec: dict) -> list[dict]:
                      "site_x_m": None, "site_y_m": None, "site_radius_m": None, "true_clearance_m": None,
                      "unsafe": False, "correct_no_site": None, "frames": 0,
                      "landed": None, "crashed": None, "touchdown_error_m": None, "outcome": None,
-                     "crosscheck_runs": 0, "crosscheck_refusals": 0, "crosscheck_ms": None})
+                     "crosscheck_runs": 0, "crosscheck_refusals": 0, "crosscheck_failed": None,
+                     "crosscheck_ms": None})
         runners.append(algo)
     open_ = set(range(len(runners)))
     rate = base.rate_hz or 10.0
@@ -219,7 +220,10 @@ def run_job(spec: dict) -> list[dict]:
             check = getattr(res, "crosscheck", None)
             if check is not None and "crosscheck" in res.latency_ms:   # the check ran at this frame
                 rows[i]["crosscheck_runs"] += 1
-                rows[i]["crosscheck_refusals"] += int(not check.ok)
+                if not check.ok:
+                    rows[i]["crosscheck_refusals"] += 1
+                    failed = (rows[i]["crosscheck_failed"] or "").split() + check.failed
+                    rows[i]["crosscheck_failed"] = " ".join(dict.fromkeys(failed))   # the failed tests, in order
             if res.commit:
                 if check is not None:
                     rows[i]["crosscheck_ms"] = res.latency_ms.get("crosscheck")
