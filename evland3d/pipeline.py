@@ -12,10 +12,12 @@ the site is re-examined once from the recent frames' raw points
 normals). A refusal turns this frame's commit off and vetoes the grid cells
 within the footprint plus margin for ``crosscheck.veto_frames`` frames, so the
 search moves on. A pass holds for the unbroken run of commits that follows it
-(every caller acts on the first commit of a run; the landing point may wander
-by a metre over a uniform floor while the run goes on, and re-checking each
-would cost the descent's frames): the check runs once per commit. A frame that
-does not commit ends the run, and so does :meth:`SitePipeline.release_site`,
+while the committed region still holds the checked landing point (every caller
+acts on the first commit of a run; the landing point may wander by a metre over
+a uniform floor while the run goes on, and re-checking each would cost the
+descent's frames): the check runs once per commit. A frame that does not
+commit ends the run, so does a best region that no longer holds the checked
+point (something landed on it), and so does :meth:`SitePipeline.release_site`,
 which a caller that abandons its site while the selection keeps committing
 (an abort for a lost track) calls so that its next commit is checked afresh.
 """
@@ -188,7 +190,7 @@ class SitePipeline:
         t_end = time.perf_counter()
         check, ran = None, False
         if commit and self.recent is not None:
-            check, ran = self._gate(best, frame.index)
+            check, ran = self._gate(best, labels, frame.index)
             commit = check.ok
         elif not commit:
             self._passed = None          # the run of commits is broken: the next commit is checked again
@@ -223,10 +225,18 @@ class SitePipeline:
         """The caller abandoned the committed site: the next commit is cross-checked again."""
         self._passed = None
 
-    def _gate(self, site: Candidate, frame_index: int) -> tuple[CrossCheck, bool]:
+    def _cell(self, xy) -> tuple[int, int] | None:
+        """(row, col) of the grid cell holding world ``xy``, None off the grid."""
+        g = self.grid
+        cx, cy = np.floor((np.asarray(xy[:2], float) - g.origin_xy) / g.resolution_m).astype(int)
+        return (int(cy), int(cx)) if 0 <= cy < g.n and 0 <= cx < g.n else None
+
+    def _gate(self, site: Candidate, labels: np.ndarray, frame_index: int) -> tuple[CrossCheck, bool]:
         """The verdict on a site about to be committed, and whether the check ran (False: the run's pass)."""
         if self._passed is not None:
-            return self._passed, False
+            cell = self._cell(self._passed.center_world)
+            if cell is not None and labels[cell] == site.region_id:
+                return self._passed, False
         check = self.cross_check_site(site, frame_index)
         if check.ok:
             self._passed = check
@@ -234,9 +244,10 @@ class SitePipeline:
                      "highest point %.1f cm above the plane)", frame_index, *site.center_world[:2],
                      check.elapsed_ms, check.tilt_deg, 100 * check.max_height_m)
         else:
+            self._passed = None
             g, x = self.grid, self.cfg.crosscheck
-            cx, cy = np.floor((site.center_world[:2] - g.origin_xy) / g.resolution_m).astype(int)
-            yy, xx = footprint_cells(int(cy), int(cx), self.cfg.feasibility.rho_min_m + x.margin_m,
+            cy, cx = self._cell(site.center_world)         # a candidate's centre is a grid cell
+            yy, xx = footprint_cells(cy, cx, self.cfg.feasibility.rho_min_m + x.margin_m,
                                      g.resolution_m, g.shape)
             g.veto(yy, xx, x.veto_frames)
             log.info("frame %d: commit refused by the cross-check at (%.2f, %.2f) m: %s; %d cells vetoed "

@@ -220,3 +220,10 @@ def test_disabled_gives_the_same_decisions_and_a_pass_holds_for_the_run_of_commi
     on.release_site()                    # the caller abandons the site: the next commit is checked again
     again = on.step(frames[-1])
     assert again.commit and "crosscheck" in again.latency_ms and again.crosscheck.frame_index == frames[-1].index
+    # the checked point drops out of the committed region (something lands on it): checked afresh
+    from evland3d.assessment.regions import footprint_cells
+    g, c = on.grid, again.crosscheck.center_world
+    cx, cy = np.floor((c[:2] - g.origin_xy) / g.resolution_m).astype(int)
+    g.veto(*footprint_cells(int(cy), int(cx), 0.3, g.resolution_m, g.shape), 10)
+    moved = on.step(frames[-2])
+    assert moved.commit and "crosscheck" in moved.latency_ms and moved.crosscheck.frame_index == frames[-2].index
