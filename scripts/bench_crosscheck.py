@@ -37,7 +37,13 @@ def main():
 
     from evland3d.config import load_config
     from evland3d.pipeline import SitePipeline
-    from evland3d.sim.depth_camera import D435_640, D435_848, DepthCamera, NoiseModel, look_down_pose
+    from evland3d.sim.depth_camera import (
+        D435_640,
+        D435_848,
+        DepthCamera,
+        NoiseModel,
+        look_down_pose,
+    )
     from evland3d.sim.scenes import flat_floor_with_boxes
     from evland3d.types import Frame
 

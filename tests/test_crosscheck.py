@@ -55,7 +55,8 @@ def test_a_noisy_flat_floor_passes_with_margin_on_every_figure():
 
 
 def test_tilt_threshold():
-    tilted = lambda deg: lambda x, y: np.tan(np.radians(deg)) * x    # noqa: E731
+    def tilted(deg):
+        return lambda x, y: np.tan(np.radians(deg)) * x
     c = check(tilted(10.0))
     assert c.failed == ["tilt"] and c.tilt_deg == pytest.approx(10.0, abs=0.3) and "tilt" in c.reason
     assert check(tilted(6.0)).ok

@@ -89,7 +89,7 @@ def surface_cells(points_world: np.ndarray, center_xy, radius_m: float, cell_m: 
     and the (K, 2) xy of every cell centre within it, observed or not (for the coverage).
     """
     c = np.asarray(center_xy, float)[:2]
-    n = int(math.ceil(2 * radius_m / cell_m)) + 1
+    n = math.ceil(2 * radius_m / cell_m) + 1
     origin = c - 0.5 * n * cell_m
     iy, ix = np.mgrid[0:n, 0:n]
     xy = origin + (np.stack((ix.ravel(), iy.ravel()), axis=1) + 0.5) * cell_m
