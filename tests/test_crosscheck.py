@@ -147,6 +147,9 @@ def test_veto_layer_expires_and_moves_with_the_window():
 # -- in the pipeline -------------------------------------------------------------------------------
 
 STONE_XY = (0.2, 0.1)       # on a corner of four 0.1 m grid cells: each holds a quarter of the stone
+#: the grid at every second pixel (a decimation many users run): its cell means smooth the stone away and
+#: it commits beside it; at stride 1 the grid alone already keeps the site clear of this stone
+STRIDE_2 = "cloud.pixel_stride=2"
 
 
 @pytest.fixture(scope="module")
@@ -166,12 +169,12 @@ def test_a_stone_the_grid_accepts_is_refused_and_the_search_moves_on(stone_recor
     _, clearance = scene.ground_truth()
     radius = 0.95 / 2                                      # sim.vehicle.footprint_diameter_m / 2
     # the grid alone commits on a site whose footprint holds the stone: unsafe by the mesh's truth
-    grid_only, frames_off = process(rec, tmp_path / "off", "crosscheck.enable=false")
+    grid_only, frames_off = process(rec, tmp_path / "off", "crosscheck.enable=false", STRIDE_2)
     assert grid_only["status"] == "selected" and _dist_to_stone(grid_only["site"]) < RHO
     assert clearance.at(*grid_only["site"]["center_world"][:2]) < radius
     assert "crosscheck" not in grid_only and not any("crosscheck" in f for f in frames_off)
 
-    d, frames = process(rec, tmp_path / "on")
+    d, frames = process(rec, tmp_path / "on", STRIDE_2)
     refused = [f for f in frames if f.get("crosscheck") and not f["crosscheck"]["ok"]]
     assert refused and refused[0]["frame_index"] == grid_only["frame_index"]    # the same site, refused
     first = refused[0]
@@ -186,12 +189,20 @@ def test_a_stone_the_grid_accepts_is_refused_and_the_search_moves_on(stone_recor
     assert d["crosscheck"]["ok"] is True and d["crosscheck"]["frame_index"] == d["frame_index"]
 
 
+def test_at_stride_1_the_grid_alone_keeps_clear_of_the_stone(stone_recording, tmp_path):
+    scene, rec = stone_recording
+    _, clearance = scene.ground_truth()
+    d, _ = process(rec, tmp_path / "s1", "crosscheck.enable=false", "cloud.pixel_stride=1")
+    assert d["status"] == "selected" and clearance.at(*d["site"]["center_world"][:2]) >= 0.95 / 2
+
+
 def test_inspect_shows_the_refusal(stone_recording, tmp_path, capsys):
     from evland3d.cli import main
 
     _, rec = stone_recording
     first_refusal = 2      # as test above: the grid commits at frame 2
-    assert main(["inspect", str(rec), "--frame", str(first_refusal), "--out", str(tmp_path / "i")]) == 0
+    assert main(["inspect", str(rec), "--frame", str(first_refusal), "--out", str(tmp_path / "i"),
+                 "--set", STRIDE_2]) == 0
     text = capsys.readouterr().out
     assert "commit cross-check refused 1 commit(s)" in text
     assert "but the commit cross-check refused it: a point" in text

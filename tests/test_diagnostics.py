@@ -140,7 +140,7 @@ def test_candidate_reasons():
     none = Decision(status="no_site")
     assert candidate_reason(a, Snap, none, 0.75, 0.55, True) == "the MAP, but belief 0.620 < tau 0.75: not committed"
     assert candidate_reason(b, Snap, none, 0.75, 0.55, True).startswith(
-        "not the MAP among feasible: belief 0.550 < 0.620 of #1")
+        "not the MAP among feasible: belief 0.550 < 0.620 of region #1")
     assert candidate_reason(c, Snap, none, 0.75, 0.55, True) == \
         "infeasible: inscribed radius 0.41 m < rho_min 0.55 m"
     a.belief = 0.8

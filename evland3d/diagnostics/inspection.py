@@ -64,22 +64,27 @@ def candidate_reason(c: Candidate, snap: Snapshot, decision: Decision, tau: floa
         return why + f"the MAP, but belief {c.belief:.3f} < tau {tau:g}: not committed"
     if best is None:
         return why + "no admissible region at this frame"
-    return why + (f"not the MAP among feasible: belief {c.belief:.3f} < {best.belief:.3f} of #{best.region_id}"
+    return why + (f"not the MAP among feasible: belief {c.belief:.3f} < {best.belief:.3f} of region #{best.region_id}"
                   if c.belief < best.belief else
-                  f"not the MAP among feasible: same belief as #{best.region_id}, smaller inscribed radius")
+                  f"not the MAP among feasible: same belief as region #{best.region_id}, smaller inscribed radius")
 
 
 def candidate_lines(snap: Snapshot, decision: Decision, cfg: Config, top: int = TOP_CANDIDATES) -> list[str]:
-    """The top candidates at ``snap``'s frame, numbers as in frames.jsonl / decision.json."""
+    """The top candidates at ``snap``'s frame, numbered 1, 2, ... in the order shown.
+
+    The order is the selection's ranking (feasible regions first, then by belief, then by
+    inscribed radius); ``region #id`` is the persistent region id of frames.jsonl / decision.json.
+    """
     lines = [f"frame {snap.frame_index} (t = {snap.timestamp:.3f} s): {len(snap.candidates)} candidate region(s)"
-             + (f", top {top}" if len(snap.candidates) > top else "")]
+             + (f", top {top}" if len(snap.candidates) > top else "")
+             + (", ranked: feasible first, then by belief, then by inscribed radius" if snap.candidates else "")]
     if not snap.candidates:
         lines.append("  none: no connected cells with belief > 0.5 and evidence for safe in "
                      f">= {cfg.belief.min_frames} frames")
-    for c in snap.candidates[:top]:
+    for rank, c in enumerate(snap.candidates[:top], start=1):
         j = c.to_json()
         lines.append(
-            f"  #{j['region_id']}: belief {_num(j['belief'])}, inscribed radius {_num(j['radius_m'])} m, "
+            f"  {rank}. region #{j['region_id']}: belief {_num(j['belief'])}, inscribed radius {_num(j['radius_m'])} m, "
             f"area {_num(j['area_m2'])} m^2, centre {_num(j['center_world'])} m, "
             f"mean flatness {_num(j['mean_flatness_m'])} m, slope {_num(j['mean_slope_deg'])} deg, "
             f"obstacle {_num(j['mean_obstacle_m'])} m")
