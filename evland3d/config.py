@@ -554,7 +554,7 @@ def load_config(path: str | Path | None = None, overrides: typing.Iterable[str] 
             raise ConfigError(f"{p}: {exc}") from None
     for text in overrides:
         keys, value = parse_override(text)
-        nested: object = value
+        nested: typing.Any = value
         for k in reversed(keys):
             nested = {k: nested}
         try:

@@ -102,9 +102,9 @@ def surface_cells(points_world: np.ndarray, center_xy, radius_m: float, cell_m: 
         return np.empty((0, 3)), all_xy
     z = np.full((n, n), np.nan)
     z[hf.window] = np.where(hf.observed, hf.mean_z, np.nan)
-    z = z.ravel()
-    keep = inside & np.isfinite(z)
-    return np.column_stack((xy[keep], z[keep])), all_xy
+    z_flat = z.ravel()
+    keep = inside & np.isfinite(z_flat)
+    return np.column_stack((xy[keep], z_flat[keep])), all_xy
 
 
 def cross_check(points_world: np.ndarray, center_world: np.ndarray, footprint_radius_m: float,

@@ -39,11 +39,11 @@ def likelihoods(cues: CueMaps, w_f: float, w_s: float, w_o: float, flatness_scal
     temporal filter's ``belief.min_frames`` gate is what keeps a commit from
     ever resting on one frame.
     """
-    terms = (
+    terms: list[tuple[np.ndarray, float]] = [
         (cue_safe_probability(cues.flatness_m, flatness_scale_m, sharpness, p_min, p_max), w_f),
         (cue_safe_probability(cues.slope_deg, slope_scale_deg, sharpness, p_min, p_max), w_s),
         (cue_safe_probability(cues.obstacle_m, obstacle_scale_m, sharpness, p_min, p_max), w_o),
-    )
+    ]
     terms = [(p, w) for p, w in terms if w > 0] or [(np.full(np.shape(cues.flatness_m), 0.5), 1.0)]
     log_l1 = sum(w * np.log(p) for p, w in terms)       # a weight of 0 drops its cue (0 * log 0 = NaN)
     log_l0 = sum(w * np.log1p(-p) for p, w in terms)

@@ -57,12 +57,13 @@ class RegionIdentities:
     """Association state: the previous frame's regions as an id image on the grid."""
 
     def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every region (the next frame's regions are all born)."""
         self._prev_ids: np.ndarray | None = None      # (ny, nx) int32 persistent ids, 0 = none
         self._prev_origin_xy: np.ndarray | None = None
         self._next_id = 1
-
-    def reset(self) -> None:
-        self.__init__()
 
     def associate(self, cands: list[Candidate], labels: np.ndarray, origin_xy: np.ndarray,
                   resolution_m: float) -> tuple[list[Candidate], np.ndarray, RegionEvents]:
@@ -121,8 +122,8 @@ class RegionIdentities:
         events.ended.sort()
         for a, b in events.splits:
             log.debug("region %d split from region %d", a, b)
-        for a, b in events.merges:
-            log.debug("region(s) %s merged into region %d", b, a)
+        for into_id, absorbed in events.merges:
+            log.debug("region(s) %s merged into region %d", absorbed, into_id)
 
         ids = new_of[labels]
         self._prev_ids, self._prev_origin_xy = ids, origin_xy.copy()

@@ -68,7 +68,7 @@ def dominant_plane(points_cam: np.ndarray, voxel_m: float, distance_m: float,
     norm = np.linalg.norm(n)
     if not (np.isfinite(norm) and norm > 1e-12 and np.isfinite(d)):   # collinear points: no plane
         raise FrameError("the points do not span a plane (degenerate ground-plane fit)")
-    n, d = n / norm, d / norm
+    n, d = n / norm, float(d / norm)
     if d < 0:  # the camera (origin) must lie on the positive side: n points at it
         n, d = -n, -d
     return n, d, len(inliers) / len(pcd.points)
