@@ -173,9 +173,15 @@ def test_an_output_path_that_is_not_a_writable_folder_is_one_line(tmp_path, caps
 
 def test_file_size_limit_in_a_real_process_is_one_line(tmp_path):
     """A genuine kernel refusal (RLIMIT_FSIZE -> EFBIG), no simulation in the process under test."""
+    import yaml
+
+    from evland3d.config import load_config, to_dict
+
     out = tmp_path / "o"
+    # room for config.yaml (written first), not for the whole frames.jsonl: the limit strikes mid-run
+    limit = len(yaml.safe_dump(to_dict(load_config()), sort_keys=False).encode()) + 2000
     code = ("import resource, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
-            "resource.setrlimit(resource.RLIMIT_FSIZE, (2000, 2000)); from evland3d.cli import main; "
+            f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit})); from evland3d.cli import main; "
             f"sys.exit(main(['process', {str(SAMPLE)!r}, '--out', {str(out)!r}, '--no-progress']))")
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parent.parent))
     p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
