@@ -84,7 +84,10 @@ sim:
     wind_mps: 0.0
     gust_mps: 0.0
   search:
-    altitude_m: 4.0
-    speed_mps: 0.5
-    spiral_step_m: 2.0
-    time_limit_s: 90.0
+    altitude_m: 4.0           # the simulated flight starts this high (the search flies at its start altitude)
+# who flies the search: spiral = the companion, in GUIDED (also in simulate); hover = the pilot or mission
+search:
+  pattern: spiral
+  speed_mps: 0.5
+  spiral_step_m: 2.0
+  time_limit_s: 90.0

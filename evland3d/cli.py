@@ -1,4 +1,4 @@
-"""Command line: ``evland3d process | simulate | inspect | onboard | evaluate`` (DESIGN.md)."""
+"""Command line: ``evland3d process | simulate | sitl | inspect | onboard | evaluate`` (DESIGN.md)."""
 from __future__ import annotations
 
 import argparse
@@ -79,9 +79,38 @@ def build_parser() -> argparse.ArgumentParser:
     ins.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                      help="override a config key, dotted (repeatable)")
 
+    st = sub.add_parser("sitl", parents=[common],
+                        help="serve the simulated vehicle (camera, IMU, ArduCopter) to a companion and a GCS: "
+                             "MAVLink 2 on UDP, camera on a loopback socket")
+    st.add_argument("scene", nargs="?", default="warehouse", help="a built-in scene name or a mesh file")
+    st.add_argument("--seed", type=int, default=0, help="seed of the scene, sensor noise and wind")
+    st.add_argument("--start", default=None, metavar="X,Y,Z", help="start position, metres")
+    pace = st.add_mutually_exclusive_group()
+    pace.add_argument("--lockstep", action="store_true",
+                      help="advance frame k+1 only after the companion answered frame k (deterministic per seed)")
+    pace.add_argument("--speedup", type=float, default=1.0, metavar="X",
+                      help="free-running: simulated time at X times the wall clock (default 1)")
+    st.add_argument("--lockstep-timeout", type=float, default=10.0, metavar="S",
+                    help="lockstep: a companion silent this long (wall s) is taken as hung; the simulation "
+                         "then runs on at wall-clock rate (default 10)")
+    st.add_argument("--address", default="127.0.0.1",
+                    help="interface address of the MAVLink ports (default loopback)")
+    st.add_argument("--companion-port", type=int, default=14551, metavar="PORT",
+                    help="MAVLink UDP port of the companion (default 14551; 0 = any free port)")
+    st.add_argument("--gcs-port", type=int, default=14550, metavar="PORT",
+                    help="MAVLink UDP port for a ground station that connects (default 14550; 0 = any free port)")
+    st.add_argument("--gcs-out", default=None, metavar="HOST:PORT",
+                    help="instead, stream the GCS link to a listening ground station (e.g. QGroundControl)")
+    st.add_argument("--camera-port", type=int, default=5599, metavar="PORT",
+                    help="camera socket on 127.0.0.1 (default 5599; 0 = any free port)")
+    st.add_argument("--out", default=None, help="write the verdict to OUT/sitl.json")
+    st.add_argument("--config", default=None, help="YAML config file")
+    st.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+
     ob = sub.add_parser("onboard", parents=[common],
                         help="the companion-computer loop: camera -> site selection -> visual servo -> MAVLink")
-    ob.add_argument("--source", required=True, help="realsense (the live camera) or a recording PATH")
+    ob.add_argument("--source", required=True,
+                    help="realsense (the live camera), sitl://127.0.0.1:PORT (evland3d sitl) or a recording PATH")
     ob.add_argument("--mavlink", default=None, metavar="URL",
                     help="flight controller, e.g. udpout:127.0.0.1:14550, tcp:127.0.0.1:5760, /dev/ttyTHS1,921600")
     ob.add_argument("--dry-run", action="store_true", help="compute and log commands, send none")
@@ -196,6 +225,53 @@ def _parse_start(text: str | None, default_z: float):
     return xyz
 
 
+def _scene(name: str, seed: int):
+    from evland3d.sim import scenes
+
+    if name in scenes.SCENE_BUILDERS:
+        return scenes.build_scene(name, seed=seed)
+    if Path(name).suffix or Path(name).exists():
+        return scenes.mesh_file_scene(name)
+    raise EvlandError(f"unknown scene '{name}' (built-in: {', '.join(sorted(scenes.SCENE_BUILDERS))}; "
+                      "or give a mesh file)")
+
+
+def _port(value: int, option: str) -> int:
+    if not 0 <= value <= 65535:
+        raise EvlandError(f"{option} expects a port 0..65535, got {value}")
+    return value
+
+
+def _cmd_sitl(args) -> int:
+    from evland3d.config import load_config
+    from evland3d.sim.sitl import Sitl
+
+    cfg = load_config(args.config, args.overrides)
+    start = _parse_start(args.start, cfg.sim.search.altitude_m)
+    gcs_out = None
+    if args.gcs_out is not None:
+        host, _, port = args.gcs_out.rpartition(":")
+        try:
+            gcs_out = (host, _port(int(port), "--gcs-out"))
+        except ValueError:
+            raise EvlandError(f"--gcs-out expects HOST:PORT, got '{args.gcs_out}'") from None
+        if not host:
+            raise EvlandError(f"--gcs-out expects HOST:PORT, got '{args.gcs_out}'")
+    sitl = Sitl(_scene(args.scene, args.seed), cfg, start, args.seed, address=args.address,
+                companion_port=_port(args.companion_port, "--companion-port"),
+                gcs_port=_port(args.gcs_port, "--gcs-port"), gcs_out=gcs_out,
+                camera_port=_port(args.camera_port, "--camera-port"), lockstep=args.lockstep,
+                speedup=args.speedup, lockstep_timeout_s=args.lockstep_timeout, out_dir=args.out)
+    print(sitl.describe(), flush=True)
+    from evland3d.onboard import sigterm_as_interrupt
+
+    with sigterm_as_interrupt():
+        summary = sitl.run()
+    print(f"sitl: {summary['outcome']}: {summary['reason']} ({summary['duration_s']:.1f} s simulated, "
+          f"{summary['frames']} frames served)")
+    return 0
+
+
 def _cmd_simulate(args) -> int:
     from evland3d.config import load_config
     from evland3d.sim import scenes
@@ -207,13 +283,7 @@ def _cmd_simulate(args) -> int:
         return 0
     cfg = load_config(args.config, args.overrides)
     start = _parse_start(args.start, cfg.sim.search.altitude_m)
-    if args.scene in scenes.SCENE_BUILDERS:
-        scene = scenes.build_scene(args.scene, seed=args.seed)
-    elif Path(args.scene).suffix or Path(args.scene).exists():
-        scene = scenes.mesh_file_scene(args.scene)
-    else:
-        raise EvlandError(f"unknown scene '{args.scene}' (built-in: {', '.join(sorted(scenes.SCENE_BUILDERS))}; "
-                          "or give a mesh file)")
+    scene = _scene(args.scene, args.seed)
     import numpy as np
 
     from evland3d.sim.runner import simulate_flight
@@ -280,6 +350,7 @@ def _cmd_inspect(args) -> int:
 
 def _cmd_onboard(args) -> int:
     from evland3d.config import load_config
+    from evland3d.execution.companion import link_limits
     from evland3d.execution.mavlink_link import MavlinkLink
     from evland3d.io.registry import open_source
     from evland3d.onboard import run_onboard
@@ -288,14 +359,17 @@ def _cmd_onboard(args) -> int:
     if args.mavlink is None and not args.dry_run:
         raise EvlandError("--mavlink URL is required (or --dry-run to run without a flight controller)")
     reader = open_source(args.source, rate_hz=cfg.rate_hz, load_color=True, rs_cfg=cfg.realsense)
+    v_xy_max, v_z_max = link_limits(cfg)
     link = MavlinkLink(args.mavlink, dry_run=args.dry_run, signing_key_file=args.signing_key,
-                       v_xy_max_mps=cfg.ibvs.v_xy_max_mps, v_z_max_mps=cfg.ibvs.v_z_max_mps)
+                       v_xy_max_mps=v_xy_max, v_z_max_mps=v_z_max)
     try:
         summary = run_onboard(cfg, reader, link, args.log, args.max_frames)
     finally:
         link.close()
     print(f"onboard: {summary['frames']} frames, final state {summary['state']}, {summary['sent']} setpoints sent, "
           f"{summary['refused']} refused{' (dry run)' if args.dry_run else ''}; log: {args.log}")
+    if summary.get("interrupted"):
+        return 130
     return 0
 
 
@@ -312,7 +386,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return {"process": _cmd_process, "simulate": _cmd_simulate, "inspect": _cmd_inspect,
-                "onboard": _cmd_onboard, "evaluate": _cmd_evaluate}[args.command](args)
+                "onboard": _cmd_onboard, "evaluate": _cmd_evaluate, "sitl": _cmd_sitl}[args.command](args)
     except EvlandError as exc:
         sys.stderr.write(f"evland3d: error: {exc}\n")
         return 2

@@ -154,8 +154,24 @@ class SimVehicleConfig:
 
 @dataclass
 class SimSearchConfig:
-    altitude_m: float = 4.0          # search altitude above the start ground
-    speed_mps: float = 0.5
+    altitude_m: float = 4.0          # the simulated flight starts (and so searches) this high above the ground
+
+
+SEARCH_PATTERNS = ("spiral", "hover")
+
+
+@dataclass
+class SearchConfig:
+    """Who flies the search (before a commit and after an abort): the companion or the pilot/mission.
+
+    ``spiral``: in GUIDED the companion flies an outward square spiral centred on, and at the
+    altitude of, the pose of the first frame of the search, at ``speed_mps``, for at most
+    ``time_limit_s`` from the start of the run, then holds. ``hover``: the companion sends nothing
+    while it searches; the pilot or the autopilot's mission moves the vehicle.
+    """
+
+    pattern: str = "spiral"
+    speed_mps: float = 0.5           # horizontal speed of the spiral (the link's limit covers it)
     spiral_step_m: float = 2.0       # leg growth of the outward square spiral
     time_limit_s: float = 90.0
 
@@ -187,6 +203,7 @@ class Config:
     gravity: GravityConfig = field(default_factory=GravityConfig)
     realsense: RealSenseConfig = field(default_factory=RealSenseConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    search: SearchConfig = field(default_factory=SearchConfig)
 
 
 EXECUTION_MODES = ("ibvs", "landing_target")
@@ -285,9 +302,12 @@ def _validate(cfg: Config) -> None:
     need(sv.velocity_time_constant_s > 0 and sv.accel_max_mps2 > 0, "sim.vehicle.accel_max_mps2",
          "and velocity_time_constant_s must be > 0")
     need(0 < sv.tilt_max_deg < 60, "sim.vehicle.tilt_max_deg", "must be in (0, 60)")
-    ss = cfg.sim.search
-    need(ss.altitude_m > 0 and ss.speed_mps > 0 and ss.spiral_step_m > 0 and ss.time_limit_s > 0,
-         "sim.search.altitude_m", "speed_mps, spiral_step_m and time_limit_s must be > 0")
+    need(cfg.sim.search.altitude_m > 0, "sim.search.altitude_m", "must be > 0")
+    se = cfg.search
+    need(se.pattern in SEARCH_PATTERNS, "search.pattern", f"must be one of {', '.join(SEARCH_PATTERNS)}")
+    need(0 < se.speed_mps <= 5.0, "search.speed_mps", "must be in (0, 5] m/s")
+    need(0 < se.spiral_step_m <= 50.0, "search.spiral_step_m", "must be in (0, 50] m")
+    need(se.time_limit_s > 0, "search.time_limit_s", "must be > 0")
     need(cfg.sim.step_hz >= cfg.rate_hz > 0 or cfg.rate_hz == 0, "sim.step_hz", "must be >= rate_hz")
     gr = cfg.gravity
     need(gr.voxel_m > 0 and gr.ransac_distance_m > 0, "gravity.voxel_m", "and ransac_distance_m must be > 0")

@@ -13,6 +13,7 @@ from evland3d.cli import main
 from test_simulate import SMALL_CAMERA
 
 LIMITS = (0.25, 0.30)
+SEARCH_SPEED = 0.5          # search.speed_mps: the spiral flown in SEARCH (search.pattern: spiral, the default)
 
 
 @pytest.fixture(scope="module")
@@ -32,12 +33,14 @@ def _records(path):
 
 
 def _check_commands(records):
-    cmds = [np.array(r["command_body_frd"]) for r in records if "command_body_frd" in r]
-    for v in cmds:
+    """Every logged setpoint finite, within the landing limits, or in SEARCH within the spiral's speed."""
+    cmds = [(r["state"], np.array(r["command_body_frd"])) for r in records if "command_body_frd" in r]
+    for state, v in cmds:
         assert np.all(np.isfinite(v))
         # the log rounds to 5 decimals; the link itself refuses anything over the limit
-        assert np.hypot(v[0], v[1]) <= LIMITS[0] + 2e-5 and abs(v[2]) <= LIMITS[1] + 2e-5
-    return cmds
+        v_xy_max = SEARCH_SPEED if state == "SEARCH" else LIMITS[0]
+        assert np.hypot(v[0], v[1]) <= v_xy_max + 2e-5 and abs(v[2]) <= LIMITS[1] + 2e-5
+    return [v for state, v in cmds if state != "SEARCH"]
 
 
 def test_dry_run_logs_the_whole_decision_chain_and_sends_nothing(tmp_path, flight, capsys):
@@ -129,3 +132,59 @@ def test_a_source_that_fails_mid_flight_holds_and_is_logged(tmp_path, flight):
     assert last["event"] == "source_failed" and "stale" in last["error"] and last["state"] != "SEARCH"
     assert link.sent[-1].name == "SET_POSITION_TARGET_LOCAL_NED" and np.allclose(     # the hold
         [link.sent[-1].fields.get(k, 0.0) for k in ("vx", "vy", "vz")], 0.0)
+
+
+def test_log_on_a_full_disk_is_one_error_line_exit_2(tmp_path, flight, capsys):
+    assert main(["onboard", "--source", str(flight), "--dry-run", "--log", "/dev/full"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("evland3d: error: /dev/full: cannot write the onboard log"), err
+
+
+def test_log_failing_mid_descent_holds_first(tmp_path, flight, monkeypatch):
+    """A disk that fills up while commanding: the log write fails, the companion holds, the error surfaces."""
+    import evland3d.onboard as onboard
+    from evland3d.config import load_config
+    from evland3d.errors import OutputError
+    from evland3d.execution.companion import JsonLinesLog
+    from evland3d.execution.mavlink_link import MavlinkLink
+    from evland3d.io.registry import open_source
+
+    class FillingDisk(JsonLinesLog):
+        def write(self, record):
+            if record.get("state") == "ALIGN" and record.get("sent"):
+                self.aligned = getattr(self, "aligned", 0) + 1
+                if self.aligned > 5:
+                    raise OutputError(f"{self.path}: cannot write the onboard log (No space left on device)")
+            super().write(record)
+
+    monkeypatch.setattr(onboard, "JsonLinesLog", FillingDisk)
+    link = MavlinkLink(None, dry_run=True)
+    log = tmp_path / "onboard.jsonl"
+    with pytest.raises(OutputError, match="No space left"):
+        onboard.run_onboard(load_config(overrides=["cloud.pixel_stride=1"]), open_source(str(flight), load_color=True),
+                            link, log)
+    last = link.sent[-1]        # the last act: a zero-velocity setpoint
+    assert last.name == "SET_POSITION_TARGET_LOCAL_NED"
+    assert np.allclose([last.fields[k] for k in ("vx", "vy", "vz")], 0.0)
+    aligned = [r for r in _records(log) if r.get("state") == "ALIGN"]
+    assert aligned and aligned[-1]["command_body_frd"] != [0.0, 0.0, 0.0]   # it was servoing, not holding
+
+
+def test_sigterm_holds_and_writes_the_final_summary_like_ctrl_c(tmp_path, flight):
+    log = tmp_path / "onboard.jsonl"
+    exe = [sys.executable, "-m", "evland3d", "onboard", "--source", str(flight), "--dry-run", "--log", str(log),
+           "--set", "cloud.pixel_stride=1"]
+    proc = subprocess.Popen(exe, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:      # wait until it commands the descent
+        if log.exists() and sum('"ALIGN"' in line for line in log.read_text().splitlines()) >= 3:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    recs = _records(log)
+    stop = next(r for r in recs if r.get("event") == "interrupted")
+    assert "SIGTERM" in stop["error"] and stop["state"] not in ("SEARCH", "TOUCHDOWN") and stop["hold_sent"] is True
+    assert recs[-1]["event"] == "summary" and recs[-1]["interrupted"] is True

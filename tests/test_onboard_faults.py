@@ -117,7 +117,10 @@ def fly(tmp_path, flight, fault=None, hooks=None, pace_hz=None, max_frames=None,
         hooks = hooks(rig) if callable(hooks) else hooks
         reader = FaultyReader(open_source(str(flight), load_color=True), fault, hooks, pace_hz)
         log = tmp_path / "onboard.jsonl"
-        run_onboard(load_config(overrides=["cloud.pixel_stride=1"]), reader, link, log, max_frames=max_frames)
+        # a replay cannot fly the search (its images are recorded): the pilot's pattern, and the link's
+        # limits are the landing limits (execution.companion.link_limits)
+        run_onboard(load_config(overrides=["cloud.pixel_stride=1", "search.pattern=hover"]), reader, link, log,
+                    max_frames=max_frames)
     finally:
         server.stop()
         link.close()

@@ -85,7 +85,7 @@ def test_search_spiral_finds_the_only_feasible_site_out_of_view(tmp_path):
 
 
 def test_no_site_on_a_ramp_ends_the_search_at_its_time_limit(tmp_path):
-    landing, _ = simulate(tmp_path, "ramp", "ramp", "sim.search.time_limit_s=8.0")
+    landing, _ = simulate(tmp_path, "ramp", "ramp", "search.time_limit_s=8.0")
     assert landing["outcome"] == "no_site" and landing["selected_site"] is None
     assert 8.0 <= landing["duration_s"] < 8.5
 

@@ -133,10 +133,10 @@ def phantom_depth(depth_m: np.ndarray, T_world_cam: np.ndarray, intr: CameraIntr
 def search_poses(cfg, ground_z_m: float, n_frames: int):
     """(n_frames,) T_world_cam of the scripted search: the square spiral of ``simulate``, flown kinematically."""
     from evland3d.sim.depth_camera import look_down_pose
-    from evland3d.sim.search import WaypointFollower, square_spiral
+    from evland3d.execution.search import WaypointFollower, square_spiral
 
-    s = cfg.sim.search
-    alt = ground_z_m + s.altitude_m
+    s = cfg.search
+    alt = ground_z_m + cfg.sim.search.altitude_m
     follower = WaypointFollower(square_spiral(np.zeros(2), s.spiral_step_m), alt, s.speed_mps)
     dt = 1.0 / (cfg.rate_hz or 10.0)
     p = np.array([0.0, 0.0, alt])

@@ -10,7 +10,7 @@ from evland3d.io.base import Reader
 
 def open_source(source: str, rate_hz: float = 10.0, load_color: bool = False,
                 rs_cfg: RealSenseConfig | None = None, via_librealsense: bool = False) -> Reader:
-    """A reader for ``source``: ``realsense`` (the live camera), a ``.bag``, a TUM folder, a PLY/PCD file or folder.
+    """A reader for ``source``: ``sitl://127.0.0.1:PORT`` (the camera of ``evland3d sitl``), ``realsense`` (the live camera), a ``.bag``, a TUM folder, a PLY/PCD file or folder.
 
     ``rs_cfg`` (default ``RealSenseConfig()``) sets the stream and post-processing of the
     live camera, and of a ``.bag`` when ``via_librealsense`` is set: then the bag is
@@ -18,6 +18,10 @@ def open_source(source: str, rate_hz: float = 10.0, load_color: bool = False,
     pure-Python reader (for tests and comparison; needs pyrealsense2). For these two,
     colour follows ``rs_cfg.color``, not ``load_color``.
     """
+    if source.lower().startswith("sitl:"):
+        from evland3d.io.sitl import SitlReader
+
+        return SitlReader(source)
     if source == "realsense":
         from evland3d.io.realsense_live import RealSenseLiveReader
 

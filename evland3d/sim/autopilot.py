@@ -779,40 +779,73 @@ class _Sink:
 
 
 class UdpAutopilotServer:
-    """Serves a :class:`SimAutopilot` over UDP on the loopback interface.
+    """Serves a :class:`SimAutopilot` over UDP, on the loopback interface unless told otherwise.
 
     Like ArduPilot SITL's ``udpin`` ports: it waits for a client to send
     first and replies (telemetry and ACKs) to the address of the last valid
     MAVLink packet. ``port`` is the bound port (``port=0`` picks a free one).
+    ``extra_ports`` opens more ports (e.g. a GCS port beside the companion's),
+    each with its own client; every client gets all the telemetry and ACKs
+    (an ACK names its target, other clients ignore it). :meth:`send_to`
+    gives a port a fixed peer (``udpout`` towards a listening GCS).
     Garbage, truncated, bad-CRC and foreign-dialect packets are counted in
     ``bad_packets`` and skipped. ``poll`` does I/O only; ``run_realtime`` /
     ``start`` also step the autopilot on the wall clock. While the
     background thread runs, do not call ``poll`` / ``step`` yourself.
+    ``allow_non_loopback`` permits binding to a given interface address
+    (never the wildcard).
     """
 
-    def __init__(self, autopilot: SimAutopilot, bind: str = "127.0.0.1", port: int = 0):
+    def __init__(self, autopilot: SimAutopilot, bind: str = "127.0.0.1", port: int = 0, *,
+                 extra_ports: tuple[int, ...] = (), allow_non_loopback: bool = False):
         try:
-            loopback = ipaddress.ip_address(bind).is_loopback
+            addr = ipaddress.ip_address(bind)
+            ok = addr.is_loopback or (allow_non_loopback and not addr.is_unspecified)
         except ValueError:
-            loopback = False
-        if not loopback:
-            raise ValueError(f"UdpAutopilotServer binds to a loopback address only, got {bind!r}")
+            ok = False
+        if not ok:
+            raise ValueError(f"UdpAutopilotServer binds to a loopback address only, got {bind!r}"
+                             if not allow_non_loopback else
+                             f"UdpAutopilotServer needs one interface address (not the wildcard), got {bind!r}")
         self.autopilot = autopilot
-        self._sock = socket.socket(socket.AF_INET6 if ":" in bind else socket.AF_INET, socket.SOCK_DGRAM)
-        self._sock.bind((bind, int(port)))
-        self._sock.setblocking(False)
+        self._socks: list[socket.socket] = []
+        try:
+            for p in (port, *extra_ports):
+                sock = socket.socket(socket.AF_INET6 if ":" in bind else socket.AF_INET, socket.SOCK_DGRAM)
+                self._socks.append(sock)
+                sock.bind((bind, int(p)))
+                sock.setblocking(False)
+        except OSError:
+            for sock in self._socks:
+                sock.close()
+            raise
+        self._sock = self._socks[0]
         self.bind = bind
-        self.port: int = self._sock.getsockname()[1]
+        self.ports: list[int] = [sk.getsockname()[1] for sk in self._socks]
+        self.port: int = self.ports[0]
+        self._peers: list[tuple | None] = [None] * len(self._socks)
         self._sink = _Sink()
         self._encoder = mavlink2.MAVLink(self._sink, srcSystem=autopilot.system_id,
                                          srcComponent=autopilot.component_id)
-        self.peer: tuple | None = None
         self.packets_received = 0
         self.bad_packets = 0
         self.packets_sent = 0
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._clock_offset = 0.0
+
+    @property
+    def peer(self) -> tuple | None:
+        """The client of the first port (the address of its last valid packet), None before one."""
+        return self._peers[0]
+
+    @property
+    def peers(self) -> list[tuple | None]:
+        return list(self._peers)
+
+    def send_to(self, index: int, addr: tuple) -> None:
+        """Send port ``index``'s telemetry to ``addr`` from now on (until a packet comes from elsewhere)."""
+        self._peers[index] = addr
 
     # -- I/O ---------------------------------------------------------------
 
@@ -828,40 +861,44 @@ class UdpAutopilotServer:
     def poll(self, now_s: float) -> int:
         """Read every pending datagram, handle its messages, send what is due. Returns messages handled."""
         handled = 0
-        while True:
-            try:
-                data, addr = self._sock.recvfrom(65535)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:   # e.g. ICMP port unreachable reported on Windows
-                break
-            for msg in self._parse(data):
-                if msg.get_type() == "BAD_DATA":
-                    self.bad_packets += 1
-                    continue
-                self.packets_received += 1
-                self.peer = addr
+        for i, sock in enumerate(self._socks):
+            while True:
                 try:
-                    self.autopilot.handle(msg, now_s)
-                    handled += 1
-                except Exception:  # noqa: BLE001
-                    logger.exception("autopilot: error handling %s", msg.get_type())
-        if self.peer is not None:   # until a client speaks, telemetry stays due
+                    data, addr = sock.recvfrom(65535)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:   # e.g. ICMP port unreachable reported on Windows
+                    break
+                for msg in self._parse(data):
+                    if msg.get_type() == "BAD_DATA":
+                        self.bad_packets += 1
+                        continue
+                    self.packets_received += 1
+                    self._peers[i] = addr
+                    try:
+                        self.autopilot.handle(msg, now_s)
+                        handled += 1
+                    except Exception:  # noqa: BLE001
+                        logger.exception("autopilot: error handling %s", msg.get_type())
+        if any(p is not None for p in self._peers):   # until a client speaks, telemetry stays due
             for msg in self.autopilot.outgoing(now_s):
                 self.send(msg)
         return handled
 
     def send(self, msg) -> None:
-        if self.peer is None:
+        if all(p is None for p in self._peers):
             return
         self._encoder.send(msg)
         data = b"".join(self._sink.chunks)
         self._sink.chunks.clear()
-        try:
-            self._sock.sendto(data, self.peer)
-            self.packets_sent += 1
-        except OSError as exc:
-            logger.debug("autopilot: send failed: %s", exc)
+        for sock, peer in zip(self._socks, self._peers):
+            if peer is None:
+                continue
+            try:
+                sock.sendto(data, peer)
+                self.packets_sent += 1
+            except OSError as exc:
+                logger.debug("autopilot: send failed: %s", exc)
 
     # -- loops ---------------------------------------------------------------
 
@@ -909,7 +946,8 @@ class UdpAutopilotServer:
 
     def close(self) -> None:
         self.stop()
-        self._sock.close()
+        for sock in self._socks:
+            sock.close()
 
     def __enter__(self) -> "UdpAutopilotServer":
         return self

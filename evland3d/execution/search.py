@@ -1,4 +1,4 @@
-"""Search flight: an outward square spiral of waypoints flown at search altitude."""
+"""Search flight (``search.pattern: spiral``): an outward square spiral of waypoints flown at the search altitude."""
 from __future__ import annotations
 
 import numpy as np

@@ -1,0 +1,370 @@
+"""The companion step: one camera frame through SitePipeline -> LandingController -> Link, and its log record.
+
+This is the one loop body of the companion computer. ``evland3d onboard``
+(a camera or a recording, a flight controller over MAVLink), ``evland3d
+simulate`` (the simulated vehicle over MAVLink on UDP loopback) and the ROS 2
+node all feed frames to :meth:`CompanionStep.step`; what differs between a
+vehicle and the simulator is configuration (``search.pattern``, limits), not
+code.
+
+Per frame (``step``):
+
+1. ``link.poll``; a thinned frame stops there.
+2. Freshness: an unreadable frame, a timestamp not later than the last
+   accepted one (duplicate, out of order) or a depth image bit-for-bit equal
+   to the last one (frozen stream) is skipped and logged (``frame_skipped``);
+   while commanding, no fresh frame for ``SupervisorLimits.stale_frame_s``
+   holds (``hold``).
+3. Pose: a frame without ``T_world_cam`` takes it from the link (ATTITUDE at
+   the frame time, LOCAL_POSITION_NED).
+4. ``SitePipeline.step`` fuses it; the first commit hands the site to the
+   ``LandingController`` (``site_committed``).
+5. The search velocity (``search.pattern: spiral``): an outward square spiral
+   centred on, and at the altitude of, the body position of the first frame
+   with a pose, flown for at most ``search.time_limit_s`` from the start,
+   then a hold (``search_time_limit``). ``hover``: none, the pilot or mission
+   flies the search.
+6. ``LandingController.step`` -> directive -> link calls (mode requests,
+   velocity setpoints, LANDING_TARGET); the link refuses anything over its
+   limits or outside GUIDED (see :func:`link_limits`).
+7. One JSON record per frame.
+
+Failsafe (:meth:`CompanionStep.failsafe`): whatever ends the run early (the
+source failing, the log not writable, SIGINT/SIGTERM, a bug in a stage), the
+companion's last act is a hold (a zero-velocity setpoint; in GUIDED ArduPilot
+then holds position, and nothing more is sent) while it was commanding, and
+nothing (the autopilot keeps control) in TOUCHDOWN or before anything was
+commanded; then one record says why, where the log can still be written.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from evland3d.config import Config
+from evland3d.errors import FrameError, OutputError
+from evland3d.execution.controller import LandingController, world_to_body_frd
+from evland3d.geometry.frames import DEFAULT_MOUNT, rotation_world_body, world_yaw_from_mavlink
+from evland3d.io.base import Thinned
+from evland3d.pipeline import SitePipeline
+from evland3d.execution.search import WaypointFollower, square_spiral
+
+log = logging.getLogger(__name__)
+
+
+class JsonLinesLog:
+    """Append-only JSON-lines log, flushed line by line (crash-safe). A failed write raises OutputError."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._f = open(self.path, "a", buffering=1)
+        except OSError as exc:
+            raise OutputError(f"{path}: cannot write the onboard log ({exc.strerror})") from None
+
+    def write(self, record: dict) -> None:
+        try:
+            self._f.write(json.dumps(record, default=_jsonable) + "\n")
+            self._f.flush()
+        except OSError as exc:
+            raise OutputError(f"{self.path}: cannot write the onboard log ({exc.strerror or exc})") from None
+
+    def close(self) -> None:
+        try:
+            self._f.close()
+        except OSError:         # the last buffered bytes could not be written either: already reported
+            pass
+
+
+def _jsonable(v):
+    if isinstance(v, np.ndarray):
+        return [round(float(x), 5) for x in v.ravel()]
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    return str(v)
+
+
+def link_limits(cfg: Config) -> tuple[float, float]:
+    """(v_xy_max_mps, v_z_max_mps) the link enforces: every setpoint the companion may send, no more.
+
+    The landing commands are saturated at ``ibvs.v_xy_max_mps`` / ``ibvs.v_z_max_mps``; the
+    spiral search (``search.pattern: spiral``) at ``search.speed_mps`` horizontally and
+    ``ibvs.v_z_max_mps`` vertically. The link refuses (never clips) anything above.
+    """
+    v_xy = cfg.ibvs.v_xy_max_mps
+    if cfg.search.pattern == "spiral":
+        v_xy = max(v_xy, cfg.search.speed_mps)
+    return v_xy, cfg.ibvs.v_z_max_mps
+
+
+def pose_from_link(link, t_s: float, T_body_cam: np.ndarray) -> np.ndarray | None:
+    """T_world_cam from the autopilot's ATTITUDE (matched by time) and LOCAL_POSITION_NED, else None."""
+    att = link.attitude_at(t_s)
+    pos = getattr(link, "local_position", None)
+    if att is None or pos is None:
+        return None
+    T_world_body = np.eye(4)
+    T_world_body[:3, :3] = rotation_world_body(att.roll_rad, att.pitch_rad, world_yaw_from_mavlink(att.yaw_rad))
+    T_world_body[:3, 3] = pos.position_world
+    return T_world_body @ T_body_cam
+
+
+def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
+    """Bit-for-bit equal arrays (NaN equals NaN). Against a kept copy of the last frame (a source
+    may reuse its buffer) this costs ~0.2 ms at 848x480, where hashing each frame cost 2.5 ms."""
+    return a.dtype == b.dtype and a.shape == b.shape and np.array_equal(
+        np.ascontiguousarray(a).view(np.uint8), np.ascontiguousarray(b).view(np.uint8))
+
+
+class CompanionStep:
+    """Frame -> pipeline -> controller -> link, one frame per :meth:`step` (stateful; one thread).
+
+    cfg:         the run's configuration.
+    link:        a :class:`~evland3d.execution.link.Link` (``MavlinkLink`` on a vehicle and in ``simulate``).
+    record_log:  where the records go (``write(dict)``; :class:`JsonLinesLog`).
+    T_body_cam:  (4, 4) camera mount in the body FRD frame.
+    clock:       seconds, monotonic; the loop time ``t`` of the records is ``clock()`` minus its value
+                 at construction (frames' ``host_time_s`` are on this clock).
+    collector:   diagnostics hooks (``on_frame``, ``on_landing``); they change nothing.
+
+    A dry run without a flight controller (``link.dry_run`` and not ``link.connected``) assumes a
+    healthy link in GUIDED, so the whole decision chain runs and every command it would send is
+    logged; with a flight controller, a dry run uses the real link state.
+    """
+
+    def __init__(self, cfg: Config, link, record_log, T_body_cam: np.ndarray = DEFAULT_MOUNT,
+                 clock: Callable[[], float] = time.monotonic, collector=None):
+        self.cfg, self.link, self.record_log = cfg, link, record_log
+        self.T_body_cam = np.asarray(T_body_cam, float)
+        self._clock, self._t0 = clock, clock()
+        self.collector = collector
+        self.offline = getattr(link, "dry_run", False) and not link.connected
+        self.pipeline = SitePipeline(cfg)
+        self.controller: LandingController | None = None
+        self.counts = {"frames": 0, "skipped": 0, "sent": 0, "refused": 0}
+        self.state = "SEARCH"
+        self.min_period_s = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else 0.0
+        self.finished = False            # touchdown confirmed (landed and disarmed): the run may end
+        self.failed: str | None = None   # why the run ended early (failsafe taken)
+        self._offline_mode = "GUIDED"    # a dry run without a flight controller: the modes it asked for
+        self._last_frame_time = -math.inf    # newest frame timestamp accepted
+        self._last_depth = None              # copy of the last accepted depth image: a frozen stream repeats it
+        self._last_fresh = 0.0               # loop time of the last accepted frame
+        self._search: WaypointFollower | None = None
+        self._search_done = False
+        self._commanding = False             # a setpoint has been sent: a failsafe must hold
+
+    def now(self) -> float:
+        """Loop time, seconds since construction."""
+        return self._clock() - self._t0
+
+    # ------------------------------------------------------------------
+
+    def _write(self, record: dict) -> None:
+        try:
+            self.record_log.write(record)
+        except OutputError as exc:
+            self.failsafe(str(exc), log_it=False)
+            raise
+
+    def _send_velocity(self, v: np.ndarray, now: float) -> bool:
+        ok = self.link.send_velocity_body(v, 0.0, now)
+        self.counts["sent" if ok else "refused"] += 1
+        self._commanding = self._commanding or bool(ok)
+        return bool(ok)
+
+    def _hold(self, now: float) -> bool:
+        ok = self.link.hold(now)
+        self._commanding = self._commanding or bool(ok)
+        return bool(ok)
+
+    def _skip(self, now: float, error: str) -> None:
+        """Skip and log an unusable frame; hold once no fresh frame came for stale_frame_s while commanding."""
+        self.counts["skipped"] += 1
+        self._write({"t": now, "event": "frame_skipped", "error": error})
+        c = self.controller
+        if c is not None and self.state not in ("SEARCH", "TOUCHDOWN") \
+                and now - self._last_fresh > c.supervisor.limits.stale_frame_s:
+            if c.precision_landing and self.link.mode == "LAND":
+                self.link.request_mode("GUIDED", now)    # LAND would go on towards a target nobody sees
+            ok = self._hold(now)
+            self._write({"t": now, "event": "hold", "state": self.state, "sent": ok,
+                         "reason": f"no fresh frame for {now - self._last_fresh:.2f} s"})
+
+    def _search_velocity(self, now: float, T_world_cam: np.ndarray | None, pose_known: bool) -> np.ndarray | None:
+        """(3,) body FRD m/s of the spiral search this frame, or None (hover pattern, no pose, done)."""
+        se = self.cfg.search
+        if se.pattern != "spiral" or self._search_done or not pose_known or T_world_cam is None:
+            return None
+        T_world_body = T_world_cam @ np.linalg.inv(self.T_body_cam)
+        p = T_world_body[:3, 3]
+        fwd = T_world_body[:3, 0]
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(fwd))):
+            return None
+        if self._search is None:
+            self._search = WaypointFollower(square_spiral(p[:2], se.spiral_step_m), float(p[2]), se.speed_mps)
+            self._write({"t": now, "event": "search_started", "center_world": p.copy(),
+                         "pattern": se.pattern, "speed_mps": se.speed_mps})
+        if now >= se.time_limit_s:
+            self._search_done = True
+            sent = self._hold(now) if self.link_in_guided() else False
+            self._write({"t": now, "event": "search_time_limit", "sent": sent,
+                         "reason": f"no site committed in {se.time_limit_s:.0f} s: holding, the pilot takes over"})
+            return None
+        return world_to_body_frd(self._search.command(p), math.atan2(fwd[1], fwd[0]))
+
+    def link_in_guided(self) -> bool:
+        return self._offline_mode == "GUIDED" if self.offline else bool(self.link.in_guided)
+
+    # ------------------------------------------------------------------
+
+    def step(self, item) -> dict | None:
+        """Handle one item of ``Reader.frames``: a Frame, a FrameError or a Thinned. Returns the frame's
+        record (also written to the log), None for an item that was skipped or thinned."""
+        now = self.now()
+        link = self.link
+        link.poll(now)
+        if self._touched_down(now):     # the frames below the camera's range give no step: check here
+            return None
+        if isinstance(item, Thinned):
+            return None
+        if isinstance(item, FrameError):
+            self._skip(now, str(item))
+            return None
+        frame = item
+        # a duplicated, reordered or frozen frame carries no new evidence: fusing it again would
+        # count the same observation twice (and servo on an old image)
+        if not (math.isfinite(frame.timestamp) and frame.timestamp > self._last_frame_time):
+            self._skip(now, f"frame {frame.index}: timestamp {frame.timestamp} is not later than the last "
+                            f"frame's {self._last_frame_time} (duplicate or out of order)")
+            return None
+        if frame.depth_m is not None and self._last_depth is not None and _same_bits(frame.depth_m, self._last_depth):
+            self._skip(now, f"frame {frame.index}: depth image identical to the last one (frozen stream)")
+            return None
+        self._last_frame_time = frame.timestamp
+        self._last_depth = None if frame.depth_m is None else frame.depth_m.copy()
+        # frame age: from when the frame reached the host (a source that queues frames stamps that
+        # on this loop's clock as host_time_s), else from now
+        host_time = getattr(frame, "host_time_s", None)
+        received = host_time - self._t0 if host_time is not None and math.isfinite(host_time) else self.now()
+        if frame.T_world_cam is None and frame.depth_m is not None:
+            frame.T_world_cam = pose_from_link(link, now, self.T_body_cam)
+        pose_known = frame.T_world_cam is not None
+        try:
+            result = self.pipeline.step(frame)
+        except FrameError as exc:
+            self._skip(now, str(exc))
+            return None
+        self._last_fresh = now
+        self.counts["frames"] += 1
+        if self.controller is None and frame.intrinsics is not None:
+            self.controller = LandingController(self.cfg, frame.intrinsics, self.T_body_cam,
+                                                search_speed_mps=self.cfg.search.speed_mps)
+        controller = self.controller
+        link_ok = True if self.offline else link.link_ok(now)
+        in_guided = self.link_in_guided()
+        in_land = self._offline_mode == "LAND" if self.offline else link.mode == "LAND"
+        rec = {"t": now, "frame_index": frame.index, "frame_time": frame.timestamp,
+               "link_ok": link_ok, "mode": link.mode, "best": None, "commit": result.commit}
+        if result.best is not None:
+            rec["best"] = result.best.to_json()
+        committed_now = (controller is not None and controller.site is None
+                         and controller.supervisor.state == "SEARCH" and result.commit)
+        if self.collector is not None:
+            self.collector.on_frame(self.pipeline, frame, result, committed_now)
+        if controller is None:
+            self._write(rec)
+            return rec
+        if committed_now:
+            site = result.best
+            controller.commit(site, self.pipeline.region_cells(result.labels, site.region_id))
+            rec["event"] = "site_committed"
+            rec["site_center_pixel"] = self.pipeline.site_pixel(site, frame, result.T_world_cam)
+            log.info("t=%.1f s: committed site at (%.2f, %.2f) m, radius %.2f m", now,
+                     site.center_world[0], site.center_world[1], site.radius_m)
+        belief = None if controller.site is None else self.pipeline.site_belief(
+            controller.site.center_world, self.cfg.feasibility.rho_min_m)
+        search_v = None
+        if controller.supervisor.state in ("SEARCH", "ABORT") and controller.site is None:
+            search_v = self._search_velocity(now, result.T_world_cam, pose_known)
+        # frame age: time since this frame reached us; a stream that stops is caught by the
+        # reader's timeout (realsense.timeout_s), which ends the loop with a hold
+        directive, info = controller.step(now, self.now() - received, frame.color, frame.depth_m,
+                                          result.T_world_cam, link_ok, in_guided, belief, search_v,
+                                          in_land=in_land)
+        self.state = directive.state
+        if self.collector is not None:
+            self.collector.on_landing(now, self.state, controller, info, frame.color)
+        rec.update(state=self.state, reason=directive.reason, site_belief=belief, n_tracked=info.n_tracked,
+                   image_error=info.image_error, centroid_px=info.centroid_px)
+        if directive.release_site:
+            rec["released_site"] = True
+        if directive.request_mode is not None:
+            rec["request_mode"] = directive.request_mode
+            link.request_mode(directive.request_mode, now)
+            self._offline_mode = directive.request_mode
+        # in SEARCH only the spiral is commanded (hover: the pilot or mission flies, nothing is sent)
+        if directive.velocity is not None and (self.state != "SEARCH" or search_v is not None):
+            rec["command_body_frd"] = directive.velocity
+            rec["sent"] = self._send_velocity(directive.velocity, now)
+        if directive.landing_target:
+            ok = link.send_landing_target(*info.landing_target, now)
+            self.counts["sent" if ok else "refused"] += 1
+            rec["landing_target"] = info.landing_target
+            rec["sent"] = bool(ok)
+        self._write(rec)
+        self._touched_down(now)
+        return rec
+
+    def _touched_down(self, now: float) -> bool:
+        """In TOUCHDOWN, the autopilot reports itself disarmed (LAND finished): the run is done."""
+        if not self.finished and self.state == "TOUCHDOWN" and not self.offline and not self.link.armed \
+                and self.link.link_ok(now):
+            self._write({"t": now, "event": "landed_and_disarmed"})
+            self.finished = True
+        return self.finished
+
+    # ------------------------------------------------------------------
+
+    def failsafe(self, why: str, event: str = "failsafe", log_it: bool = True) -> None:
+        """The companion's last act: hold while commanding (hand the autopilot a stopped vehicle),
+        nothing in TOUCHDOWN or before anything was commanded; then a record, where the log works.
+        Taken once; never raises."""
+        if self.failed is not None:
+            return
+        self.failed = why
+        now = self.now()
+        commanding = self.state not in ("SEARCH", "TOUCHDOWN") or (self.state == "SEARCH" and self._commanding)
+        sent = False
+        if commanding:
+            try:
+                if self.controller is not None and self.controller.precision_landing and self.link.mode == "LAND":
+                    self.link.request_mode("GUIDED", now)
+                sent = bool(self.link.hold(now))
+            except Exception:  # noqa: BLE001 - the link failing too must not hide the first failure
+                log.exception("failsafe: the hold could not be sent")
+        # a failing source or log reaches the user as its own error line; a bug gets its traceback
+        log.info("%s: %s (state %s, hold sent: %s)", event, why, self.state, sent)
+        if log_it:
+            try:
+                self.record_log.write({"t": now, "event": event, "error": why, "state": self.state,
+                                       "hold_sent": sent})
+            except Exception:  # noqa: BLE001
+                log.warning("failsafe: the onboard log cannot be written either")
+
+    def summary(self) -> dict:
+        """The run's final record (also written to the log)."""
+        c = self.controller
+        s = {"event": "summary", "state": self.state, **self.counts,
+             "transitions": [] if c is None else
+             [[round(t.time_s, 3), t.from_state, t.to_state, t.reason] for t in c.supervisor.transitions]}
+        if self.failed is not None:
+            s["ended_by"] = self.failed
+        return s

@@ -1,0 +1,231 @@
+"""``--source sitl://127.0.0.1:PORT``: the camera of ``evland3d sitl`` (the simulated vehicle), over loopback TCP.
+
+One definition of the wire format, used by both ends (:class:`SitlReader`
+here, :class:`evland3d.sim.sitl.Sitl` there); all integers little-endian:
+
+- server -> client, once: ``HELLO``, ``u32 n`` + ``n`` bytes of UTF-8 JSON:
+  ``{"protocol": 1, "intrinsics": [w, h, fx, fy, cx, cy], "lockstep": bool,
+  "speedup": float, "rate_hz": float, "time_s": float, "scene": str}``.
+- server -> client, per frame: ``u32 n`` + JSON header ``{"index", "timestamp"
+  (simulated seconds), "T_world_cam" (16 floats, row-major, camera -> world
+  NWU), "has_color"}``, then the depth image (``H*W`` float32 metres, 0 =
+  no return) and, when ``has_color``, the colour image (``H*W*3`` uint8 RGB).
+- client -> server, after each frame is handled: one byte ``b"n"`` (the
+  lockstep answer: the companion's MAVLink for that frame has been sent).
+
+The reader's :attr:`SitlReader.clock` is the simulator's time (the newest
+frame's timestamp, plus the wall time since it came times the speed-up when
+free-running), so every timer of the companion (stale frames, link
+timeout, abort climb) runs on simulated time, whatever the machine's speed:
+in lockstep a seed gives the same flight. Frames carry the camera pose (as a
+VIO or motion-capture source would).
+"""
+from __future__ import annotations
+
+import ipaddress
+import json
+import logging
+import math
+import socket
+import struct
+import time
+from collections.abc import Iterator
+
+import numpy as np
+
+from evland3d.errors import FrameError, SourceError
+from evland3d.io.base import Reader, Thinned
+from evland3d.types import CameraIntrinsics, Frame
+
+log = logging.getLogger(__name__)
+
+PROTOCOL = 1
+ANSWER = b"n"
+CONNECT_TIMEOUT_S = 5.0
+#: no frame within this (wall) time: the simulator is gone or stuck. Generous: a lockstep
+#: simulator renders the next frame only after our answer, at any speed the machine allows
+FRAME_TIMEOUT_S = 20.0
+_MAX_HEADER = 1 << 16
+_MAX_PIXELS = 4096 * 4096
+
+
+def parse_sitl_url(url: str) -> tuple[str, int]:
+    """``sitl://HOST:PORT`` -> (host, port); SourceError unless HOST is a loopback address."""
+    rest = url[len("sitl://"):] if url.startswith("sitl://") else None
+    host, sep, port = (rest or "").rpartition(":")
+    host = host.strip("[]")
+    if rest is None or not sep or not host:
+        raise SourceError(f"{url}: expected sitl://HOST:PORT (e.g. sitl://127.0.0.1:5599)")
+    try:
+        port_n = int(port)
+    except ValueError:
+        port_n = -1
+    if not 1 <= port_n <= 65535:
+        raise SourceError(f"{url}: bad port {port!r} (expected 1..65535)")
+    if host == "localhost":
+        host = "127.0.0.1"
+    try:
+        loopback = ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        loopback = False
+    if not loopback:
+        raise SourceError(f"{url}: the sitl camera socket is loopback only (127.0.0.1, ::1 or localhost)")
+    return host, port_n
+
+
+def pack_message(obj: dict) -> bytes:
+    data = json.dumps(obj).encode()
+    return struct.pack("<I", len(data)) + data
+
+
+def pack_frame(index: int, timestamp: float, T_world_cam: np.ndarray, depth_m: np.ndarray,
+               color_rgb: np.ndarray | None) -> bytes:
+    """One frame on the wire (see the module docstring)."""
+    header = {"index": int(index), "timestamp": float(timestamp),
+              "T_world_cam": [float(v) for v in np.asarray(T_world_cam, float).ravel()],
+              "has_color": color_rgb is not None}
+    parts = [pack_message(header), np.ascontiguousarray(depth_m, dtype="<f4").tobytes()]
+    if color_rgb is not None:
+        parts.append(np.ascontiguousarray(color_rgb, dtype=np.uint8).tobytes())
+    return b"".join(parts)
+
+
+def _recv_exact(sock: socket.socket, n: int, what: str) -> bytes:
+    buf = bytearray()
+    while len(buf) < n:
+        chunk = sock.recv(min(n - len(buf), 1 << 20))
+        if not chunk:
+            raise EOFError(what)
+        buf += chunk
+    return bytes(buf)
+
+
+def recv_message(sock: socket.socket, what: str) -> dict:
+    (n,) = struct.unpack("<I", _recv_exact(sock, 4, what))
+    if not 0 < n <= _MAX_HEADER:
+        raise ValueError(f"{what}: header of {n} bytes")
+    obj = json.loads(_recv_exact(sock, n, what).decode())
+    if not isinstance(obj, dict):
+        raise ValueError(f"{what}: header is not an object")
+    return obj
+
+
+class SitlReader(Reader):
+    """Frames from ``evland3d sitl``'s camera socket (an endless stream; see the module docstring)."""
+
+    def __init__(self, url: str, frame_timeout_s: float = FRAME_TIMEOUT_S):
+        self.path = url
+        host, port = parse_sitl_url(url)
+        self.frame_timeout_s = float(frame_timeout_s)
+        try:
+            self._sock = socket.create_connection((host, port), timeout=CONNECT_TIMEOUT_S)
+        except OSError as exc:
+            raise SourceError(f"{url}: cannot connect to the simulator's camera "
+                              f"({exc.strerror or exc}; is `evland3d sitl` running?)") from None
+        self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        try:
+            hello = recv_message(self._sock, "hello")
+            w, h, fx, fy, cx, cy = hello["intrinsics"]
+            self.intrinsics = CameraIntrinsics(int(w), int(h), float(fx), float(fy), float(cx), float(cy))
+            self.lockstep = bool(hello["lockstep"])
+            self.speedup = float(hello.get("speedup", 1.0))
+            self.rate_hz = float(hello.get("rate_hz", 10.0))
+            self.scene = str(hello.get("scene", "sim"))
+            sim_t = float(hello.get("time_s", 0.0))
+            if hello.get("protocol") != PROTOCOL or not (0 < w * h <= _MAX_PIXELS) or not math.isfinite(sim_t):
+                raise ValueError(f"protocol {hello.get('protocol')!r}, {w}x{h}")
+        except (OSError, EOFError, ValueError, KeyError, TypeError) as exc:
+            self._sock.close()
+            raise SourceError(f"{url}: not an evland3d sitl camera ({exc})") from None
+        self._sim_t, self._wall_t = sim_t, time.monotonic()
+        self._closed = False
+        self._pending_answer = False
+
+    # -- the simulator's clock ---------------------------------------------
+
+    def clock(self) -> float:
+        """Simulated seconds now: the newest frame's time (lockstep: time stands still while we work),
+        free-running: plus the wall time since it came times the speed-up."""
+        if self.lockstep:
+            return self._sim_t
+        return self._sim_t + (time.monotonic() - self._wall_t) * self.speedup
+
+    # -- Reader ------------------------------------------------------------
+
+    @property
+    def n_frames(self) -> int | None:
+        return None
+
+    def __len__(self) -> int:
+        raise TypeError(f"{self.path}: a sitl stream has no length (n_frames is None); iterate frames()")
+
+    def read(self, index: int) -> Frame:
+        raise TypeError(f"{self.path}: a sitl stream has no random access; iterate reader.frames()")
+
+    def describe(self) -> dict:
+        K = self.intrinsics
+        return {"path": self.path, "frames": None, "scene": self.scene, "lockstep": self.lockstep,
+                "intrinsics": [K.width, K.height, K.fx, K.fy, K.cx, K.cy]}
+
+    def _answer(self) -> None:
+        if self._pending_answer:
+            self._pending_answer = False
+            try:
+                self._sock.sendall(ANSWER)
+            except OSError as exc:
+                raise SourceError(f"{self.path}: the simulator closed the camera stream ({exc.strerror or exc})") \
+                    from None
+
+    def _receive(self) -> Frame:
+        K = self.intrinsics
+        self._sock.settimeout(self.frame_timeout_s)
+        try:
+            head = recv_message(self._sock, "frame")
+            n = K.width * K.height
+            depth = np.frombuffer(_recv_exact(self._sock, 4 * n, "depth"), dtype="<f4").reshape(K.height, K.width)
+            color = None
+            if head.get("has_color"):
+                color = np.frombuffer(_recv_exact(self._sock, 3 * n, "colour"), dtype=np.uint8).reshape(
+                    K.height, K.width, 3)
+            T = np.array(head["T_world_cam"], dtype=np.float64).reshape(4, 4)
+            t = float(head["timestamp"])
+        except EOFError:
+            raise SourceError(f"{self.path}: the simulator closed the camera stream") from None
+        except socket.timeout:
+            raise SourceError(f"{self.path}: no frame for {self.frame_timeout_s:.0f} s (simulator stuck?)") from None
+        except OSError as exc:
+            raise SourceError(f"{self.path}: camera stream failed ({exc.strerror or exc})") from None
+        except (ValueError, KeyError, TypeError) as exc:
+            raise SourceError(f"{self.path}: malformed frame from the simulator ({exc})") from None
+        self._sim_t, self._wall_t = t, time.monotonic()
+        self._pending_answer = True
+        return Frame(index=int(head["index"]), timestamp=t, source=self.path, depth_m=depth.astype(np.float32),
+                     intrinsics=K, T_world_cam=T, color=None if color is None else color.copy(),
+                     host_time_s=self.clock())
+
+    def frames(self, max_frames: int | None = None,
+               min_period_s: float = 0.0) -> Iterator[Frame | FrameError | Thinned]:
+        """Frames as the simulator serves them; each is answered when the next one is asked for
+        (so the answer follows the companion's work on it). Ends after ``max_frames``; raises
+        SourceError when the simulator goes away or sends nothing for ``frame_timeout_s``."""
+        k = 0
+        last_t = -math.inf
+        while max_frames is None or k < max_frames:
+            self._answer()
+            frame = self._receive()
+            k += 1
+            if frame.timestamp - last_t < min_period_s - 1e-3:
+                yield Thinned(frame.index, frame.timestamp)
+                continue
+            last_t = frame.timestamp
+            yield frame
+        self._answer()
+
+    def close(self) -> None:
+        if getattr(self, "_closed", True):
+            return
+        self._closed = True
+        try:
+            self._sock.close()
+        except OSError:
+            pass

@@ -1,0 +1,428 @@
+"""The simulated vehicle as a flight controller and a camera: what ``simulate`` and ``evland3d sitl`` serve.
+
+:class:`SimulatedVehicle` is the simulator's side of a flight: the scene and
+its ground truth, the vehicle, the simulated ArduCopter
+(:class:`~evland3d.sim.autopilot.SimAutopilot`) behind a MAVLink 2 UDP port
+(:class:`~evland3d.sim.autopilot.UdpAutopilotServer`), the ray-cast camera,
+and the judge (crash, touchdown, time-out), which never looks at the
+companion's code. The companion only ever sees MAVLink bytes and camera
+frames.
+
+- ``evland3d simulate`` (:func:`evland3d.sim.runner.simulate_flight`): this
+  plus the onboard companion (:class:`~evland3d.execution.companion.CompanionStep`
+  with a :class:`~evland3d.execution.mavlink_link.MavlinkLink` on
+  ``udpout:127.0.0.1:PORT``) in one process, lockstep.
+- ``evland3d sitl`` (:class:`Sitl`): this as its own process: MAVLink 2 on
+  UDP for a ground station and for the companion, camera frames on a
+  loopback TCP socket (:mod:`evland3d.io.sitl`), read by ``evland3d onboard
+  --source sitl://127.0.0.1:PORT``.
+
+Camera socket protocol (loopback TCP, one client at a time; all integers
+little-endian): the server sends ``HELLO`` once, a JSON object (intrinsics,
+``lockstep``, frame rate) as ``u32 length + UTF-8``; then frames, each
+``u32 header length + JSON header`` (index, timestamp s, T_world_cam 4x4
+row-major, width, height, has_color) followed by the depth image (float32
+metres, H*W*4 bytes) and, when ``has_color``, the colour image (uint8 RGB,
+H*W*3 bytes). In lockstep the client sends one byte ``b"n"`` after it has
+handled a frame (its MAVLink answer already sent); the simulator then reads
+the pending MAVLink, advances one frame period and serves the next frame.
+A frame's pose is the camera's (the simulator's reported pose, as a VIO or
+motion-capture source would give it; the rendered image carries the
+attitude jitter the pose does not).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+
+from evland3d.config import Config
+from evland3d.errors import EvlandError
+from evland3d.geometry.frames import DEFAULT_MOUNT
+from evland3d.sim.depth_camera import DepthCamera, NoiseModel, motion_blur
+from evland3d.sim.recording import GRAVITY_MPS2, TumRecorder
+from evland3d.sim.scenes import with_obstacle
+from evland3d.sim.autopilot import LAND as LAND_MODE, MODE_NAMES
+from evland3d.types import CameraIntrinsics, Frame
+
+log = logging.getLogger(__name__)
+
+#: footprint overlap with terrain higher than this above the touchdown point is a crash
+STEP_TOLERANCE_M = 0.05
+CAMERA_HEIGHT_M = 0.15      # camera above the landing-gear contact point (the body origin)
+
+
+def camera_mount() -> np.ndarray:
+    """T_body_cam: the contract's downward mount, CAMERA_HEIGHT_M above the skids (FRD: -z is up)."""
+    T = DEFAULT_MOUNT.copy()
+    T[2, 3] = -CAMERA_HEIGHT_M
+    return T
+
+
+def camera_intrinsics(cfg: Config) -> CameraIntrinsics:
+    c = cfg.sim.camera
+    return CameraIntrinsics(c.width, c.height, c.fx, c.fy, c.cx, c.cy)
+
+
+def noise_model(cfg: Config) -> NoiseModel:
+    c = cfg.sim.camera
+    return NoiseModel(range_sigma_per_m2=c.range_sigma_per_m2, dropout_prob=c.dropout_prob,
+                      edge_dropout_prob=c.edge_dropout_prob, flying_pixel_prob=c.flying_pixel_prob,
+                      min_range_m=c.min_range_m, max_range_m=c.max_range_m,
+                      attitude_jitter_deg=c.attitude_jitter_deg)
+
+
+def image_motion_px(vehicle, T_world_cam: np.ndarray, T_body_cam: np.ndarray, depth_m: np.ndarray,
+                    intr: CameraIntrinsics) -> np.ndarray:
+    """(2,) pixels/s at the image centre: camera translation over the mean depth, plus rotation.
+
+    For a point at depth Z, du/dt = -fx (v_x / Z) - fx w_y (optical frame, small angles).
+    """
+    v_cam = T_world_cam[:3, :3].T @ vehicle.velocity_world
+    w_cam = T_body_cam[:3, :3].T @ vehicle.body_rates_rps
+    valid = depth_m > 0
+    Z = float(depth_m[valid].mean()) if np.any(valid) else 1.0
+    du = -intr.fx * (v_cam[0] / Z + w_cam[1])
+    dv = -intr.fy * (v_cam[1] / Z - w_cam[0])
+    return np.array([du, dv])
+
+
+def ground_height(heights, x: float, y: float) -> float:
+    """Surface height under (x, y); off the mesh (or a hole) the ground is far below."""
+    z = float(heights.at(x, y))
+    return z if math.isfinite(z) else -1e3
+
+
+class SimulatedVehicle:
+    """Scene + vehicle + simulated ArduCopter on a loopback MAVLink port + camera + judge (one thread).
+
+    Time advances only through :meth:`advance_frame` (``steps_per_frame`` physics steps of
+    ``1 / sim.step_hz``); the autopilot's UDP port (``mavlink_port``) is polled after every
+    physics step, so commands reach it at the step they arrive in.
+    """
+
+    def __init__(self, scene, cfg: Config, start_world, seed: int, record_dir: str | Path | None = None,
+                 mavlink_port: int = 0, extra_ports: tuple[int, ...] = (), address: str = "127.0.0.1"):
+        from evland3d.sim.autopilot import SimAutopilot, UdpAutopilotServer
+        from evland3d.sim.ground_truth import scene_ground_truth
+        from evland3d.sim.vehicle import Vehicle
+
+        self.cfg, self.scene, self.seed = cfg, scene, seed
+        self.mount = camera_mount()
+        self.heights, self.clearance = scene_ground_truth(scene)
+        self.radius_m = cfg.sim.vehicle.footprint_diameter_m / 2.0
+        start = np.asarray(start_world, float)
+        self.vehicle = Vehicle(cfg.sim.vehicle, start, yaw_rad=0.0, seed=seed,
+                               ground_height_fn=lambda x, y: ground_height(self.heights, x, y))
+        self.autopilot = SimAutopilot(self.vehicle,
+                                      range_fn=lambda p: float(p[2] - ground_height(self.heights, p[0], p[1])),
+                                      land_speed_mps=cfg.ibvs.v_z_max_mps)
+        try:
+            self.server = UdpAutopilotServer(self.autopilot, bind=address, port=mavlink_port, extra_ports=extra_ports,
+                                             allow_non_loopback=True)
+        except (OSError, ValueError) as exc:
+            raise EvlandError(f"MAVLink port on {address}: cannot bind ({getattr(exc, 'strerror', None) or exc})") \
+                from None
+        self.camera = DepthCamera(camera_intrinsics(cfg), noise_model(cfg))
+        self.rng = np.random.default_rng(seed)
+        self.recorder = TumRecorder(record_dir, self.camera.intrinsics) if record_dir is not None else None
+        self.record_dir = record_dir
+        self.dt = 1.0 / cfg.sim.step_hz
+        frame_period = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else self.dt
+        self.steps_per_frame = max(1, int(round(frame_period / self.dt)))
+        self.now = 0.0
+        self.frames = 0
+        self._prev_v = self.vehicle.state.velocity_world.copy()
+        self.server.poll(self.now)
+
+    @property
+    def frame_period_s(self) -> float:
+        return self.dt * self.steps_per_frame
+
+    def render(self, with_color: bool) -> Frame:
+        """The camera frame at ``now`` (depth always; colour when asked or recording), with its pose."""
+        v = self.vehicle
+        T_cam = v.T_world_cam(self.mount)
+        want_color = with_color or self.recorder is not None
+        r = self.camera.render(self.scene, T_cam, self.rng, with_color=want_color)
+        if r.color is not None and self.cfg.sim.camera.motion_blur:
+            r.color = motion_blur(r.color, image_motion_px(v, T_cam, self.mount, r.depth_m, self.camera.intrinsics)
+                                  * self.cfg.sim.camera.exposure_s)
+        if self.recorder is not None:
+            s = v.state
+            accel_world = (s.velocity_world - self._prev_v) / self.frame_period_s + [0.0, 0.0, GRAVITY_MPS2]
+            self.recorder.add(1000.0 + self.now, r.depth_m, r.color, T_cam, T_cam[:3, :3].T @ accel_world)
+        self._prev_v = v.state.velocity_world.copy()
+        frame = Frame(index=self.frames, timestamp=self.now, source=f"sim:{self.scene.name}",
+                      depth_m=r.depth_m, intrinsics=self.camera.intrinsics, T_world_cam=T_cam,
+                      color=r.color if with_color else None)
+        self.frames += 1
+        return frame
+
+    def poll(self) -> int:
+        """Read the MAVLink that arrived, answer, send the telemetry due now."""
+        return self.server.poll(self.now)
+
+    def step(self) -> None:
+        """One physics step, then the MAVLink port."""
+        self.autopilot.step(self.dt, self.now + self.dt)
+        self.now += self.dt
+        self.server.poll(self.now)
+
+    def drop_obstacle(self, center_world: np.ndarray) -> None:
+        """Fault injection: a box falls onto ``center_world``; the ground truth follows."""
+        c = center_world
+        self.scene = with_obstacle(self.scene, c[:2], self.cfg.sim.intruder_size_m,
+                                   self.cfg.sim.intruder_height_m, c[2])
+        from evland3d.sim.ground_truth import scene_ground_truth
+
+        self.heights, self.clearance = scene_ground_truth(self.scene)
+        log.info("t=%.1f s: an obstacle drops onto (%.2f, %.2f)", self.now, *c[:2])
+
+    def judge(self, landing: bool) -> tuple[str, str] | None:
+        """(outcome, reason) once the flight is over, else None. ``landing``: a descent is under way
+        (a vehicle on the ground otherwise has not landed anywhere on purpose)."""
+        s = self.vehicle.state
+        terrain = self.heights.max_within(s.position_world[0], s.position_world[1], self.radius_m)
+        if not s.landed and s.position_world[2] < terrain - STEP_TOLERANCE_M:
+            return "crashed", f"footprint hit terrain {terrain:.2f} m high at t={self.now:.1f} s"
+        if s.landed and landing:
+            ground = ground_height(self.heights, *s.position_world[:2])
+            if terrain - ground > STEP_TOLERANCE_M:
+                return "crashed", f"touched down with the footprint over a {terrain - ground:.2f} m step"
+            return "landed", "touchdown"
+        if self.now >= self.cfg.sim.duration_limit_s:
+            return "timeout", f"flight not finished after {self.now:.0f} s"
+        return None
+
+    def site_clearance(self, center_world) -> float:
+        return float(self.clearance.at(*np.asarray(center_world)[:2]))
+
+    def close(self) -> None:
+        self.server.close()
+        if self.recorder is not None:
+            self.recorder.close()
+            self.recorder = None
+            self.clearance.save_npz(Path(self.record_dir) / "ground_truth.npz")
+
+
+class Sitl:
+    """``evland3d sitl``: :class:`SimulatedVehicle` served as one process to any MAVLink client.
+
+    MAVLink 2 on UDP: ``companion_port`` and ``gcs_port`` on ``address`` (udpin: the client
+    speaks first, as ArduPilot SITL's ports; ``gcs_out`` instead sends the GCS stream to a
+    listening ground station, e.g. QGroundControl on 14550). Camera frames on
+    ``127.0.0.1:camera_port`` (TCP, loopback only; :mod:`evland3d.io.sitl`).
+
+    ``lockstep``: the simulation stands still until a camera client is connected, serves frame
+    k, waits for its answer, reads the MAVLink that came, advances one frame period, serves
+    frame k+1. A client that does not answer within ``lockstep_timeout_s`` (wall) is taken as
+    hung: the simulation goes on free-running at wall-clock rate (the autopilot's GUID_TIMEOUT
+    stops the vehicle when the setpoints stop). Free-running (``lockstep`` False): simulated
+    time runs at ``speedup`` times the wall clock; a frame is sent only when the client has
+    answered the last one (a slow client gets fewer frames, never old ones).
+
+    The run ends with the judge's verdict (a touchdown in LAND, a crash, ``sim.duration_limit_s``)
+    once the companion has gone or 5 s of simulated time later (the disarm takes 1 s on the ground and shows in the next 1 Hz HEARTBEAT); :meth:`run` returns the
+    verdict and writes it to ``out_dir/sitl.json`` when given.
+    """
+
+    def __init__(self, scene, cfg: Config, start_world, seed: int, *, address: str = "127.0.0.1",
+                 companion_port: int = 14551, gcs_port: int = 14550, gcs_out: tuple[str, int] | None = None,
+                 camera_port: int = 5599, lockstep: bool = True, speedup: float = 1.0,
+                 lockstep_timeout_s: float = 10.0, out_dir: str | Path | None = None):
+        if not (math.isfinite(speedup) and 0 < speedup <= 100):
+            raise EvlandError(f"--speedup must be in (0, 100], got {speedup}")
+        if not (math.isfinite(lockstep_timeout_s) and lockstep_timeout_s > 0):
+            raise EvlandError(f"--lockstep-timeout must be > 0 s, got {lockstep_timeout_s}")
+        self.cfg = cfg
+        self.world = SimulatedVehicle(scene, cfg, start_world, seed, mavlink_port=companion_port,
+                                      extra_ports=(gcs_port if gcs_out is None else 0,), address=address)
+        if gcs_out is not None:
+            self.world.server.send_to(1, gcs_out)      # towards a listening ground station
+        self._gcs_out = gcs_out
+        try:
+            self._listen = socket.create_server(("127.0.0.1", int(camera_port)), backlog=1)
+        except OSError as exc:
+            self.world.close()
+            raise EvlandError(f"camera port 127.0.0.1:{camera_port}: cannot listen ({exc.strerror or exc})") from None
+        self._listen.setblocking(False)
+        self.camera_port = self._listen.getsockname()[1]
+        self.lockstep, self.speedup = bool(lockstep), float(speedup)
+        self.lockstep_timeout_s = float(lockstep_timeout_s)
+        self.out_dir = None if out_dir is None else Path(out_dir)
+        self._client: socket.socket | None = None
+        self._answered = True
+        self.verdict: tuple[str, str] | None = None
+        self._verdict_time = None
+        self._stop = False
+        self.frames_sent = 0
+
+    @property
+    def companion_port(self) -> int:
+        return self.world.server.ports[0]
+
+    @property
+    def gcs_port(self) -> int:
+        return self.world.server.ports[1]
+
+    def describe(self) -> str:
+        a = self.world.server.bind
+        gcs = (f"GCS udp {a}:{self.gcs_port} (e.g. mavproxy.py --master=udpout:{a}:{self.gcs_port})"
+               if self._gcs_out is None else f"GCS stream to {self._gcs_out[0]}:{self._gcs_out[1]}")
+        return (f"sitl: companion udp {a}:{self.companion_port} (--mavlink udpout:{a}:{self.companion_port}), "
+                f"{gcs}, camera sitl://127.0.0.1:{self.camera_port}, "
+                + ("lockstep" if self.lockstep else f"free-running x{self.speedup:g}"))
+
+    def stop(self) -> None:
+        self._stop = True
+
+    # -- camera ------------------------------------------------------------
+
+    def _accept(self, timeout_s: float) -> None:
+        import select
+
+        r, _, _ = select.select([self._listen], [], [], timeout_s)
+        if not r:
+            return
+        try:
+            client, addr = self._listen.accept()
+        except (BlockingIOError, OSError):
+            return
+        client.setblocking(True)
+        client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        from evland3d.io.sitl import PROTOCOL, pack_message
+
+        K = self.world.camera.intrinsics
+        try:
+            client.sendall(pack_message({"protocol": PROTOCOL, "intrinsics": [K.width, K.height, K.fx, K.fy, K.cx, K.cy],
+                                         "lockstep": self.lockstep, "speedup": self.speedup,
+                                         "rate_hz": 1.0 / self.world.frame_period_s, "time_s": self.world.now,
+                                         "scene": self.world.scene.name}))
+        except OSError:
+            client.close()
+            return
+        log.info("sitl: camera client %s:%d connected at t=%.2f s", addr[0], addr[1], self.world.now)
+        self._client, self._answered = client, True
+
+    def _drop_client(self, why: str) -> None:
+        log.warning("sitl: camera client gone at t=%.2f s (%s)", self.world.now, why)
+        try:
+            self._client.close()
+        except OSError:
+            pass
+        self._client = None
+        self._answered = True
+
+    def _send_frame(self) -> None:
+        from evland3d.io.sitl import pack_frame
+
+        f = self.world.render(with_color=True)
+        try:
+            self._client.sendall(pack_frame(f.index, f.timestamp, f.T_world_cam, f.depth_m, f.color))
+            self._answered = False
+            self.frames_sent += 1
+        except OSError as exc:
+            self._drop_client(f"send failed: {exc.strerror or exc}")
+
+    def _read_answer(self, timeout_s: float) -> bool:
+        """True when the client answered the last frame within ``timeout_s``."""
+        import select
+
+        r, _, _ = select.select([self._client], [], [], timeout_s)
+        if not r:
+            return False
+        try:
+            data = self._client.recv(64)
+        except OSError as exc:
+            self._drop_client(f"receive failed: {exc.strerror or exc}")
+            return False
+        if not data:
+            self._drop_client("closed by the client")
+            return False
+        self._answered = True
+        return True
+
+    # -- simulation ------------------------------------------------------------
+
+    def _physics_frame(self) -> None:
+        """The MAVLink that came, then one frame period of physics and the judge."""
+        w = self.world
+        w.poll()
+        for _ in range(w.steps_per_frame):
+            w.step()
+            if self.verdict is None:
+                v = w.judge(landing=w.autopilot.mode == LAND_MODE)
+                if v is not None:
+                    self.verdict, self._verdict_time = v, w.now
+                    log.warning("sitl: %s (%s) at t=%.2f s", v[0], v[1], w.now)
+
+    def _finished(self) -> bool:
+        if self._stop:
+            return True
+        if self.verdict is None:
+            return False
+        return self._client is None or self.world.now - self._verdict_time >= 5.0 or self.verdict[0] == "timeout"
+
+    def run(self) -> dict:
+        """Serve until the verdict (see the class docstring) or :meth:`stop`; returns the summary."""
+        w = self.world
+        wall0 = time.monotonic()
+        try:
+            while not self._finished():
+                if self._client is None:
+                    self._accept(0.02 if self.lockstep else 0.0)
+                if self.lockstep and self._client is None:
+                    w.poll()                  # paused until the companion's camera connects
+                    continue
+                if self.lockstep:
+                    if self._answered:
+                        self._send_frame()
+                    if self._client is not None and not self._read_answer(self.lockstep_timeout_s):
+                        if self._client is not None:
+                            log.warning("sitl: the companion did not answer frame %d within %.1f s: "
+                                        "free-running at wall-clock rate from t=%.2f s", w.frames - 1,
+                                        self.lockstep_timeout_s, w.now)
+                            self.lockstep, self.speedup = False, 1.0
+                            wall0 = time.monotonic() - w.now
+                        continue
+                    self._physics_frame()
+                    continue
+                # free-running: simulated time follows the wall clock
+                target = (time.monotonic() - wall0) * self.speedup
+                if w.now + w.frame_period_s > target:
+                    if self._client is not None and not self._answered:
+                        self._read_answer(0.0)
+                    time.sleep(min(0.005, max(0.0, (w.now + w.frame_period_s - target) / self.speedup)))
+                    w.poll()
+                    continue
+                if self._client is not None:
+                    if not self._answered:
+                        self._read_answer(0.0)
+                    if self._answered and self._client is not None:
+                        self._send_frame()
+                self._physics_frame()
+        finally:
+            summary = self.summary()
+            if self._client is not None:
+                self._client.close()
+            self._listen.close()
+            w.close()
+            if self.out_dir is not None:
+                self.out_dir.mkdir(parents=True, exist_ok=True)
+                (self.out_dir / "sitl.json").write_text(json.dumps(summary, indent=2) + "\n")
+        return summary
+
+    def summary(self) -> dict:
+        w = self.world
+        s = w.vehicle.state
+        outcome, reason = self.verdict if self.verdict is not None else ("stopped", "stopped before a verdict")
+        return {"outcome": outcome, "reason": reason, "duration_s": round(w.now, 3), "frames": self.frames_sent,
+                "position_world": [round(float(v), 4) for v in s.position_world],
+                "armed": bool(w.autopilot.armed), "mode": MODE_NAMES.get(w.autopilot.mode, str(w.autopilot.mode)),
+                "scene": w.scene.name, "seed": w.seed}
