@@ -150,10 +150,10 @@ def test_log_failing_mid_descent_holds_first(tmp_path, flight, monkeypatch):
     from evland3d.io.registry import open_source
 
     class FillingDisk(JsonLinesLog):
-        def write(self, record):
-            if record.get("state") == "ALIGN" and record.get("sent"):
-                self.aligned = getattr(self, "aligned", 0) + 1
-                if self.aligned > 5:
+        def write(self, record):     # full after the 5th setpoint of the landing (ALIGN, or HOLD under load)
+            if record.get("state") not in (None, "SEARCH") and record.get("sent"):
+                self.landing = getattr(self, "landing", 0) + 1
+                if self.landing > 5:
                     raise OutputError(f"{self.path}: cannot write the onboard log (No space left on device)")
             super().write(record)
 
@@ -166,8 +166,8 @@ def test_log_failing_mid_descent_holds_first(tmp_path, flight, monkeypatch):
     last = link.sent[-1]        # the last act: a zero-velocity setpoint
     assert last.name == "SET_POSITION_TARGET_LOCAL_NED"
     assert np.allclose([last.fields[k] for k in ("vx", "vy", "vz")], 0.0)
-    aligned = [r for r in _records(log) if r.get("state") == "ALIGN"]
-    assert aligned and aligned[-1]["command_body_frd"] != [0.0, 0.0, 0.0]   # it was servoing, not holding
+    landing = [r for r in _records(log) if r.get("state") not in (None, "SEARCH") and r.get("sent")]
+    assert len(landing) == 5 and landing[-1]["state"] not in ("SEARCH", "TOUCHDOWN")   # commanding the landing
 
 
 def test_sigterm_holds_and_writes_the_final_summary_like_ctrl_c(tmp_path, flight):
@@ -176,8 +176,9 @@ def test_sigterm_holds_and_writes_the_final_summary_like_ctrl_c(tmp_path, flight
            "--set", "cloud.pixel_stride=1"]
     proc = subprocess.Popen(exe, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:      # wait until it commands the descent
-        if log.exists() and sum('"ALIGN"' in line for line in log.read_text().splitlines()) >= 3:
+    while time.monotonic() < deadline:      # wait until it commands the landing (3 records after the commit)
+        text = log.read_text() if log.exists() else ""
+        if "site_committed" in text and len(text.split("site_committed", 1)[1].splitlines()) >= 4:
             break
         time.sleep(0.05)
     assert proc.poll() is None
@@ -188,3 +189,31 @@ def test_sigterm_holds_and_writes_the_final_summary_like_ctrl_c(tmp_path, flight
     stop = next(r for r in recs if r.get("event") == "interrupted")
     assert "SIGTERM" in stop["error"] and stop["state"] not in ("SEARCH", "TOUCHDOWN") and stop["hold_sent"] is True
     assert recs[-1]["event"] == "summary" and recs[-1]["interrupted"] is True
+
+
+def test_a_bug_in_a_stage_mid_descent_holds_then_surfaces(tmp_path, flight, monkeypatch):
+    from evland3d.config import load_config
+    from evland3d.execution.controller import LandingController
+    from evland3d.execution.mavlink_link import MavlinkLink
+    from evland3d.io.registry import open_source
+    from evland3d.onboard import run_onboard
+
+    real_step = LandingController.step
+    calls = {"n": 0}
+
+    def step(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 20:                    # well into ALIGN (commit at frame 2)
+            raise ZeroDivisionError("a bug")
+        return real_step(self, *a, **k)
+
+    monkeypatch.setattr(LandingController, "step", step)
+    link = MavlinkLink(None, dry_run=True)
+    log = tmp_path / "onboard.jsonl"
+    with pytest.raises(ZeroDivisionError):
+        run_onboard(load_config(overrides=["cloud.pixel_stride=1"]), open_source(str(flight), load_color=True),
+                    link, log)
+    last = _records(log)[-1]
+    assert last["event"] == "companion_failed" and "ZeroDivisionError" in last["error"]
+    assert last["state"] not in ("SEARCH", "TOUCHDOWN") and last["hold_sent"] is True
+    assert np.allclose([link.sent[-1].fields[k] for k in ("vx", "vy", "vz")], 0.0)

@@ -31,14 +31,7 @@ import numpy as np
 
 from evland3d.config import Config, dump_config
 from evland3d.errors import OutputError
-from evland3d.sim.sitl import (  # noqa: F401 - camera_intrinsics, noise_model, camera_mount: used by callers
-    STEP_TOLERANCE_M,
-    SimulatedVehicle,
-    camera_intrinsics,
-    camera_mount,
-    image_motion_px,
-    noise_model,
-)
+from evland3d.sim.sitl import SimulatedVehicle, camera_intrinsics, noise_model  # noqa: F401 (the last two: callers)
 from evland3d.types import Candidate
 
 log = logging.getLogger(__name__)

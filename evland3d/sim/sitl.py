@@ -35,6 +35,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import select
 import socket
 import time
 from pathlib import Path
@@ -44,10 +45,12 @@ import numpy as np
 from evland3d.config import Config
 from evland3d.errors import EvlandError
 from evland3d.geometry.frames import DEFAULT_MOUNT
+from evland3d.io.sitl import PROTOCOL, pack_frame, pack_message
+from evland3d.sim.autopilot import LAND as LAND_MODE
+from evland3d.sim.autopilot import MODE_NAMES
 from evland3d.sim.depth_camera import DepthCamera, NoiseModel, motion_blur
 from evland3d.sim.recording import GRAVITY_MPS2, TumRecorder
 from evland3d.sim.scenes import with_obstacle
-from evland3d.sim.autopilot import LAND as LAND_MODE, MODE_NAMES
 from evland3d.types import CameraIntrinsics, Frame
 
 log = logging.getLogger(__name__)
@@ -256,6 +259,13 @@ class Sitl:
         self.lockstep, self.speedup = bool(lockstep), float(speedup)
         self.lockstep_timeout_s = float(lockstep_timeout_s)
         self.out_dir = None if out_dir is None else Path(out_dir)
+        if self.out_dir is not None:
+            try:
+                self.out_dir.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                self.world.close()
+                self._listen.close()
+                raise EvlandError(f"{self.out_dir}: cannot write the results ({exc.strerror or exc})") from None
         self._client: socket.socket | None = None
         self._answered = True
         self.verdict: tuple[str, str] | None = None
@@ -285,8 +295,6 @@ class Sitl:
     # -- camera ------------------------------------------------------------
 
     def _accept(self, timeout_s: float) -> None:
-        import select
-
         r, _, _ = select.select([self._listen], [], [], timeout_s)
         if not r:
             return
@@ -296,8 +304,6 @@ class Sitl:
             return
         client.setblocking(True)
         client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        from evland3d.io.sitl import PROTOCOL, pack_message
-
         K = self.world.camera.intrinsics
         try:
             client.sendall(pack_message({"protocol": PROTOCOL, "intrinsics": [K.width, K.height, K.fx, K.fy, K.cx, K.cy],
@@ -320,8 +326,6 @@ class Sitl:
         self._answered = True
 
     def _send_frame(self) -> None:
-        from evland3d.io.sitl import pack_frame
-
         f = self.world.render(with_color=True)
         try:
             self._client.sendall(pack_frame(f.index, f.timestamp, f.T_world_cam, f.depth_m, f.color))
@@ -332,8 +336,6 @@ class Sitl:
 
     def _read_answer(self, timeout_s: float) -> bool:
         """True when the client answered the last frame within ``timeout_s``."""
-        import select
-
         r, _, _ = select.select([self._client], [], [], timeout_s)
         if not r:
             return False
@@ -414,8 +416,10 @@ class Sitl:
             self._listen.close()
             w.close()
             if self.out_dir is not None:
-                self.out_dir.mkdir(parents=True, exist_ok=True)
-                (self.out_dir / "sitl.json").write_text(json.dumps(summary, indent=2) + "\n")
+                try:
+                    (self.out_dir / "sitl.json").write_text(json.dumps(summary, indent=2) + "\n")
+                except OSError as exc:
+                    log.error("sitl: cannot write %s/sitl.json (%s)", self.out_dir, exc.strerror or exc)
         return summary
 
     def summary(self) -> dict:
