@@ -307,7 +307,7 @@ def _cmd_simulate(args) -> int:
     print(line)
     print(f"{r.duration_s:.1f} s simulated in {r.wall_time_s:.1f} s wall time: real-time factor "
           f"{r.real_time_factor:.2f} ({r.frames} frames)")
-    print(f"results in {out}/ (landing.json, trajectory.csv, config.yaml)"
+    print(f"results in {out}/ (landing.json, trajectory.csv, config.yaml, onboard.jsonl)"
           + (f"; recording in {args.record}/" if args.record else ""))
     if collector is not None:
         _simulate_report(args, cfg, out, r, collector)
