@@ -34,6 +34,10 @@ def test_file_then_overrides_in_order(tmp_path):
     ("belief.temporal=1", "belief.temporal"),
     ("grid.resolution_m=0", "grid.resolution_m"),
     ("belief.tau=1.5", "belief.tau"),
+    ("search.pattern=lawnmower", "search.pattern"),
+    ("search.speed_mps=0", "search.speed_mps"),
+    ("search.speed_mps=50", "search.speed_mps"),
+    ("sim.search.speed_mps=0.5", "sim.search.speed_mps"),      # the spiral's keys are under search now
 ])
 def test_bad_override_names_the_key(override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
