@@ -158,3 +158,41 @@ def test_a_companion_that_stops_answering_does_not_hang_the_sitl_and_guid_timeou
     assert t_sim > 3.0 + 4.0                   # simulated time went on without the companion
     assert any("did not answer" in r.getMessage() for r in caplog.records)
     assert not runner.is_alive() and result["outcome"] == "stopped"
+
+
+def _lockstep_flight(tmp_path, name):
+    """3 s of flight: the sitl in a thread, the shipped onboard loop on its camera and companion port."""
+    from evland3d.errors import SourceError
+    from evland3d.execution.companion import link_limits
+    from evland3d.onboard import run_onboard
+
+    cfg = load_config(overrides=SMALL_CAMERA + ["sim.duration_limit_s=3.0"])
+    sitl = Sitl(scenes.build_scene("flat_floor_with_boxes", seed=2), cfg, np.array([0.0, 0.0, 4.0]), 2,
+                companion_port=0, gcs_port=0, camera_port=0, lockstep=True)
+    runner = threading.Thread(target=sitl.run, daemon=True)
+    runner.start()
+    reader = SitlReader(f"sitl://127.0.0.1:{sitl.camera_port}")
+    v_xy, v_z = link_limits(cfg)
+    link = MavlinkLink(f"udpout:127.0.0.1:{sitl.companion_port}", v_xy_max_mps=v_xy, v_z_max_mps=v_z)
+    log = tmp_path / f"{name}.jsonl"
+    try:
+        with pytest.raises(SourceError, match="closed the camera stream"):     # the sitl's time limit
+            run_onboard(cfg, reader, link, log)
+    finally:
+        link.close()
+        runner.join(timeout=30)
+    return _records(log), sitl.summary()
+
+
+@pytest.mark.slow
+def test_lockstep_runs_are_the_same_whatever_the_timing(tmp_path):
+    """Same seed, same flight: the companion's records (times on the simulator's clock, states, commands)
+    and the vehicle's end state agree exactly between two lockstep runs, with load from the other run's
+    leftovers and the test machine in between."""
+    a, end_a = _lockstep_flight(tmp_path, "a")
+    b, end_b = _lockstep_flight(tmp_path, "b")
+    assert any(r.get("event") == "site_committed" for r in a)
+    assert len([r for r in a if r.get("sent")]) > 10
+    last_a, last_b = a.pop(), b.pop()        # the source_failed record names the (OS-picked) port
+    assert last_a["event"] == last_b["event"] == "source_failed" and last_a["state"] == last_b["state"]
+    assert a == b and end_a == end_b
