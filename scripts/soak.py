@@ -102,7 +102,8 @@ def rss_slope_mib_per_kframe(rss: list[tuple[int, float]], from_frame: int) -> f
 def run_soak(n_frames: int, width: int = 160, height: int = 120, rate_hz: float = 10.0, seed: int = 0,
              log_dir: str | None = None, report_every: int = 1000, on_report=None,
              sent_maxlen: int = 10000, altitude_m: float = 4.0) -> dict:
-    cfg = load_config(overrides=["cloud.pixel_stride=1", f"rate_hz={rate_hz}"])
+    # scripted frames cannot follow a search the companion would fly: the pilot's pattern (hover)
+    cfg = load_config(overrides=["cloud.pixel_stride=1", f"rate_hz={rate_hz}", "search.pattern=hover"])
     reader = SoakReader(n_frames, width, height, rate_hz, seed, altitude_m=altitude_m)
     reader.report_every, reader.on_report = report_every, on_report
     link = MavlinkLink(None, dry_run=True, v_xy_max_mps=cfg.ibvs.v_xy_max_mps, v_z_max_mps=cfg.ibvs.v_z_max_mps,
