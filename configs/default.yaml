@@ -146,9 +146,6 @@ sim:
     gust_mps: 0.0
   search:
     altitude_m: 4.0
-    speed_mps: 0.5
-    spiral_step_m: 2.0
-    time_limit_s: 90.0
 live:
   color_hz: 2.0
   depth_hz: 1.0
@@ -164,3 +161,8 @@ live:
   grid_decimation: 2
   queue_frames: 8
   backlog_messages: 256
+search:
+  pattern: spiral
+  speed_mps: 0.5
+  spiral_step_m: 2.0
+  time_limit_s: 90.0

@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 
 #: what a run writes into its folder (process, inspect, simulate, onboard's default log folder)
 RESULT_NAMES = ("decision.json", "frames.jsonl", "config.yaml", "belief.npz", "report.html", "panels",
-                "landing.json", "trajectory.csv")
+                "landing.json", "trajectory.csv", "onboard.jsonl")
 LOCK_NAME = ".evland3d.lock"
 
 

@@ -65,9 +65,17 @@ def _check_options(*, positive: dict, ids: dict, px4_periods: dict, url, dry_run
 def link_options(cfg) -> dict:
     """MavlinkLink keyword arguments from a :class:`~evland3d.config.Config`: the dialect
     (``execution.autopilot``), precision landing (``execution.mode == "landing_target"``, PX4: LAND
-    role = AUTO.PRECLAND) and the setpoint limits (``ibvs.v_xy_max_mps`` / ``v_z_max_mps``)."""
+    role = AUTO.PRECLAND) and the setpoint limits: every setpoint the companion may send, no more.
+
+    The landing commands are saturated at ``ibvs.v_xy_max_mps`` / ``ibvs.v_z_max_mps``; the spiral
+    search (``search.pattern: spiral``) at ``search.speed_mps`` horizontally and ``ibvs.v_z_max_mps``
+    vertically. The link refuses (never clips) anything above.
+    """
+    v_xy = cfg.ibvs.v_xy_max_mps
+    if cfg.search.pattern == "spiral":
+        v_xy = max(v_xy, cfg.search.speed_mps)
     return dict(autopilot=cfg.execution.autopilot, precision_landing=cfg.execution.mode == "landing_target",
-                v_xy_max_mps=cfg.ibvs.v_xy_max_mps, v_z_max_mps=cfg.ibvs.v_z_max_mps)
+                v_xy_max_mps=v_xy, v_z_max_mps=cfg.ibvs.v_z_max_mps)
 
 
 class MavlinkLink(TelemetryReceiver, Px4Dialect):
