@@ -1,4 +1,4 @@
-"""Command line: ``evland3d process | simulate | sitl | inspect | onboard | evaluate`` (DESIGN.md)."""
+"""Command line: ``evland3d process | simulate | sitl | inspect | onboard | evaluate`` (docs/design.md)."""
 from __future__ import annotations
 
 import argparse

@@ -503,10 +503,9 @@ def _validate(cfg: Config) -> None:
     need(1e-3 <= gr.voxel_m <= 10 and gr.ransac_distance_m <= 10, "gravity.voxel_m",
          "must be in [0.001, 10] m and ransac_distance_m <= 10 m")
     need(cfg.sim.step_hz <= 10_000, "sim.step_hz", "must be <= 10000")
-    need(0 < cfg.sim.duration_limit_s <= 86_400 and ss.time_limit_s <= 86_400, "sim.duration_limit_s",
-         "and sim.search.time_limit_s must be in (0, 86400] s")
-    need(ss.altitude_m <= 1000 and ss.spiral_step_m <= 1000, "sim.search.altitude_m",
-         "and spiral_step_m must be <= 1000 m")
+    need(0 < cfg.sim.duration_limit_s <= 86_400 and se.time_limit_s <= 86_400, "sim.duration_limit_s",
+         "and search.time_limit_s must be in (0, 86400] s")
+    need(cfg.sim.search.altitude_m <= 1000, "sim.search.altitude_m", "must be <= 1000 m")
     need(cfg.sim.intruder_size_m <= 100 and cfg.sim.intruder_height_m <= 100, "sim.intruder_size_m",
          "and intruder_height_m must be <= 100 m")
     x = cfg.crosscheck

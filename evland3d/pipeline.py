@@ -1,6 +1,6 @@
 """Search phase, one frame at a time: frame -> world cloud -> cues -> belief -> site.
 
-``SitePipeline.step(frame)`` runs DESIGN.md steps 1-6 on one frame and returns
+``SitePipeline.step(frame)`` runs docs/design.md steps 1-6 on one frame and returns
 what it saw and decided. The state is the belief grid, the region identities carried
 from frame to frame (``RegionIdentities``), the static camera pose of a recording
 without poses and, for the commit cross-check, the last few frames' world points

@@ -1,6 +1,6 @@
 """``evland3d process``: run the search phase over a whole recording and write the results.
 
-Outputs (DESIGN.md "Contract: outputs"): decision.json, frames.jsonl,
+Outputs (docs/design.md "Contract: outputs"): decision.json, frames.jsonl,
 config.yaml, belief.npz in the output folder.
 """
 from __future__ import annotations

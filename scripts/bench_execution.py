@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Latency of one execution step (DESIGN.md step 7) on one core, one thread.
+"""Latency of one execution step (docs/design.md step 7) on one core, one thread.
 
 One step = ``RegionTracker.update`` on an 848x480 rendered frame (KLT
 forward-backward, homography RANSAC, re-detection when needed) +

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Per-frame latency of the search phase (DESIGN.md steps 1-6), one thread, one core.
+"""Per-frame latency of the search phase (docs/design.md steps 1-6), one thread, one core.
 
 Renders a noisy flat-floor-with-boxes recording with the ray-cast camera, then
 times ``SitePipeline.step`` on it (reading from disk excluded, as in

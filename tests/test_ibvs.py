@@ -1,4 +1,4 @@
-"""IBVS law, frames and saturation (DESIGN.md step 7, paper Sec. II-E)."""
+"""IBVS law, frames and saturation (docs/design.md step 7, paper Sec. II-E)."""
 from __future__ import annotations
 
 import math

@@ -1,4 +1,4 @@
-"""Region tracker (DESIGN.md step 7) on rendered image sequences with known camera motion."""
+"""Region tracker (docs/design.md step 7) on rendered image sequences with known camera motion."""
 from __future__ import annotations
 
 import logging

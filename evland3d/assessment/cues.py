@@ -1,4 +1,4 @@
-"""Frame-wise geometric cues on the height field (DESIGN.md step 2).
+"""Frame-wise geometric cues on the height field (docs/design.md step 2).
 
 Every cue is a (ny, nx) float64 map on the grid, NaN where it cannot be
 computed this frame:

@@ -1,4 +1,4 @@
-"""Bounded cue likelihoods and the weighted L1 / L0 of DESIGN.md step 3."""
+"""Bounded cue likelihoods and the weighted L1 / L0 of docs/design.md step 3."""
 from __future__ import annotations
 
 import numpy as np
@@ -29,7 +29,7 @@ def likelihoods(cues: CueMaps, w_f: float, w_s: float, w_o: float, flatness_scal
     """L1 = p(y | safe) = prod l_i^w_i and L0 = p(y | unsafe) = prod (1 - l_i)^w_i.
 
     Returns (L1, L0), (ny, nx) float64 in [0, 1], scaled per cell by a common factor so
-    that the larger of the two is 1 (DESIGN.md: they are defined up to proportionality;
+    that the larger of the two is 1 (docs/design.md: they are defined up to proportionality;
     the Bayes update and L1 / (L1 + L0) use only their ratio). Without that scaling both
     underflow to 0 for large weights (found by tests/test_properties.py) and the update
     was 0 / 0. Because every l_i lies in

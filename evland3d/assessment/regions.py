@@ -1,4 +1,4 @@
-"""Candidate regions and their largest inscribed disk (DESIGN.md step 5)."""
+"""Candidate regions and their largest inscribed disk (docs/design.md step 5)."""
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,4 @@
-"""Constrained MAP selection and the commit rule (DESIGN.md step 6)."""
+"""Constrained MAP selection and the commit rule (docs/design.md step 6)."""
 from __future__ import annotations
 
 from evland3d.types import Candidate

@@ -1,4 +1,4 @@
-"""Execution phase (DESIGN.md step 7): track the committed site and servo down onto it.
+"""Execution phase (docs/design.md step 7): track the committed site and servo down onto it.
 
 ``LandingController.step`` runs once per camera frame: it locks ORB features
 on the committed region projected into the image, tracks them, turns the

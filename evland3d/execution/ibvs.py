@@ -1,10 +1,10 @@
-"""Image-based visual servoing of the landing-region centroid (DESIGN.md step 7, paper Sec. II-E).
+"""Image-based visual servoing of the landing-region centroid (docs/design.md step 7, paper Sec. II-E).
 
 Notation (paper Sec. II-E, Chaumette & Hutchinson 2006):
 
 - feature ``s = (x, y)``: the region centroid in *normalised* image
   coordinates, ``x = (u - cx) / fx``, ``y = (v - cy) / fy`` (camera frame C:
-  x right, y down, z forward = optical axis, DESIGN.md);
+  x right, y down, z forward = optical axis, docs/design.md);
 - desired feature ``s* = (0, 0)``: the principal point, i.e. the optical axis
   through the site;
 - error ``e = s - s*``;
@@ -49,7 +49,7 @@ def normalise(pixel, intrinsics: CameraIntrinsics) -> np.ndarray:
 def interaction_matrix(s_norm, Z: float) -> np.ndarray:
     """(2, 3) interaction matrix of a point feature for camera translation.
 
-    L(s, Z) = [[-1/Z, 0, x/Z], [0, -1/Z, y/Z]]   (paper eq. for L; DESIGN.md step 7)
+    L(s, Z) = [[-1/Z, 0, x/Z], [0, -1/Z, y/Z]]   (paper eq. for L; docs/design.md step 7)
 
     s_norm: (2,) normalised image coordinates (x, y) of the feature.
     Z:      depth of the feature along the optical axis, metres, > 0.

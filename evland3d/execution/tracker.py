@@ -1,4 +1,4 @@
-"""Lock onto the committed landing region in the image and track it (DESIGN.md step 7).
+"""Lock onto the committed landing region in the image and track it (docs/design.md step 7).
 
 Pipeline per frame (all coordinates are pixels of the image given, (u, v) =
 (column, row), the pixel centre of column u is at u, as in

@@ -1,6 +1,6 @@
 """Gravity alignment: the rotation that makes world +z point up.
 
-Sources, in order of preference (DESIGN.md step 1): the recording's pose; the
+Sources, in order of preference (docs/design.md step 1): the recording's pose; the
 accelerometer (specific force reads +g along up when still); the dominant
 RANSAC plane of the cloud (Open3D), its normal taken as up, pointing towards
 the camera.

@@ -219,10 +219,13 @@ def read_cloud_points(path: Path) -> np.ndarray:
     prev = o3d.utility.get_verbosity_level()
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     try:
-        with native_stderr_to_log():   # RPly prints its own complaint before Open3D returns
+        with native_stderr_to_log() as native:   # RPly prints its own complaint before Open3D returns
             pcd = o3d.io.read_point_cloud(str(path), remove_nan_points=True, remove_infinite_points=True)
     finally:
         o3d.utility.set_verbosity_level(prev)
+    complaint = next((line for line in native if "rply" in line.lower() or "error" in line.lower()), None)
+    if complaint is not None:   # a failed parse can leave uninitialised points behind: never use them
+        raise FrameError(f"{path}: cloud cannot be decoded ({complaint[:120]})")
     pts = np.asarray(pcd.points, dtype=np.float64)
     if len(pts) == 0:
         raise FrameError(f"{path}: cloud is empty or cannot be decoded")

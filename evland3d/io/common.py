@@ -16,7 +16,7 @@ from evland3d.errors import SourceError
 from evland3d.geometry.checks import pose_problem
 from evland3d.types import CameraIntrinsics
 
-#: frames associate by nearest timestamp within this window (DESIGN.md)
+#: frames associate by nearest timestamp within this window (docs/design.md)
 ASSOCIATION_WINDOW_S = 0.020
 #: largest metadata file read (depth.txt of a 24 h recording at 30 Hz is ~90 MB; camera.json a few hundred bytes)
 MAX_TEXT_BYTES = 256 << 20
@@ -212,19 +212,21 @@ def native_stderr_to_log():
     A decoder's own complaint ("libpng error: bad adaptive filter value", "RPly: Error reading")
     says no more than the FrameError that follows it; on the terminal it only buried the one
     error line. Shown with ``-vv``. Python output from other threads inside the block goes the
-    same way (blocks last one decode).
+    same way (blocks last one decode). Yields a list that holds the captured lines once the block
+    ends, so a caller can tell a decoder that complained from one that did not.
     """
     with _native_lock:
         try:
             sys.stderr.flush()
             saved = os.dup(2)
         except (OSError, ValueError):    # no fd 2 (embedded interpreter): nothing to route
-            yield
+            yield []
             return
+        captured: list[str] = []
         with tempfile.TemporaryFile() as sink:
             os.dup2(sink.fileno(), 2)
             try:
-                yield
+                yield captured
             finally:
                 os.dup2(saved, 2)
                 os.close(saved)
@@ -232,4 +234,5 @@ def native_stderr_to_log():
                 text = sink.read(1 << 16).decode(errors="replace")
                 for line in text.splitlines():
                     if line.strip():
+                        captured.append(line.strip())
                         _native_log.debug("%s", line)

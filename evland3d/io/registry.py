@@ -1,4 +1,4 @@
-"""Pick the reader from the source (DESIGN.md "Contract: inputs")."""
+"""Pick the reader from the source (docs/design.md "Contract: inputs")."""
 from __future__ import annotations
 
 from pathlib import Path

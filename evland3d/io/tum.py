@@ -1,4 +1,4 @@
-"""TUM RGB-D layout reader: a folder with ``depth.txt`` (DESIGN.md "Contract: inputs")."""
+"""TUM RGB-D layout reader: a folder with ``depth.txt`` (docs/design.md "Contract: inputs")."""
 from __future__ import annotations
 
 import logging

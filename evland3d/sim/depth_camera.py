@@ -1,6 +1,6 @@
 """Ray-cast depth camera with a RealSense-like noise model.
 
-Frames (see DESIGN.md): world W is +z up, metres; the camera frame C is
+Frames (see docs/design.md): world W is +z up, metres; the camera frame C is
 optical (x right, y down, z forward). ``T_world_cam`` (4, 4) maps camera
 coordinates to world coordinates.
 

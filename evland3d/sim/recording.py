@@ -1,4 +1,4 @@
-"""Write rendered sequences as recordings the readers understand (DESIGN.md "Contract: inputs").
+"""Write rendered sequences as recordings the readers understand (docs/design.md "Contract: inputs").
 
 fmt="tum": a TUM RGB-D folder::
 

@@ -16,7 +16,7 @@ idle or a loaded machine.
 Who flies the search is ``search.pattern`` (default ``spiral``: the
 companion flies an outward square spiral at the start altitude until a site
 is committed or ``search.time_limit_s``, as on a vehicle in GUIDED). Descent:
-the execution phase of DESIGN.md step 7 (``execution.controller``).
+the execution phase of docs/design.md step 7 (``execution.controller``).
 """
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class FlightOutcome:
-    """What landing.json reports (DESIGN.md "Contract: outputs")."""
+    """What landing.json reports (docs/design.md "Contract: outputs")."""
 
     outcome: str
     selected_site: Candidate | None

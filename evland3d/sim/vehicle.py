@@ -1,6 +1,6 @@
 """Velocity-tracking multirotor model for the closed-loop simulation.
 
-Frames (DESIGN.md "Contract: frames and units"; the maps are in :mod:`evland3d.geometry.frames`):
+Frames (docs/design.md "Contract: frames and units"; the maps are in :mod:`evland3d.geometry.frames`):
 
 - World W: **NWU**, x = north, y = west, z = up, metres. MAVLink's local NED
   frame is ``(x, -y, -z)`` of it (:func:`evland3d.geometry.frames.ned_from_world`), with the same

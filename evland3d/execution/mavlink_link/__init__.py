@@ -11,7 +11,7 @@ onboard, simulated time in tests), the same clock as the image timestamps
 given to :meth:`MavlinkLink.attitude_at`. Command methods take ``now_s`` as an
 optional keyword; without it they use the time of the last ``poll``.
 
-Frames (DESIGN.md): velocity setpoints are body FRD (forward, right, down) in
+Frames (docs/design.md): velocity setpoints are body FRD (forward, right, down) in
 MAV_FRAME_BODY_OFFSET_NED, which ArduPilot rotates by the heading only. The
 telemetry kept here is MAVLink's own: ATTITUDE roll/pitch/yaw (yaw clockwise
 from north, NED) and LOCAL_POSITION_NED (``LocalPosition.position_world`` gives
