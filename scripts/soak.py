@@ -103,7 +103,9 @@ def run_soak(n_frames: int, width: int = 160, height: int = 120, rate_hz: float 
              log_dir: str | None = None, report_every: int = 1000, on_report=None,
              sent_maxlen: int = 10000, altitude_m: float = 4.0) -> dict:
     # scripted frames cannot follow a search the companion would fly: the pilot's pattern (hover)
-    cfg = load_config(overrides=["cloud.pixel_stride=1", f"rate_hz={rate_hz}", "search.pattern=hover"])
+    # crosscheck off: its 4 cm cells need denser points than these 96x72 soak frames give (coverage ~0.6)
+    cfg = load_config(overrides=["cloud.pixel_stride=1", f"rate_hz={rate_hz}", "search.pattern=hover",
+                                 "crosscheck.enable=false"])
     reader = SoakReader(n_frames, width, height, rate_hz, seed, altitude_m=altitude_m)
     reader.report_every, reader.on_report = report_every, on_report
     link = MavlinkLink(None, dry_run=True, v_xy_max_mps=cfg.ibvs.v_xy_max_mps, v_z_max_mps=cfg.ibvs.v_z_max_mps,

@@ -90,7 +90,7 @@ def test_flight_reaches_a_viewer_on_every_channel_and_the_mcap_holds_the_same(tm
     assert all(isinstance(c["region_id"], int) for c in cands["candidates"])
     commands = [json.loads(d) for _, d in client.messages["/command"]]
     v = [c["velocity_body_frd_mps"] for c in commands if c["velocity_body_frd_mps"] is not None]
-    v_xy_limit = max(cfg.ibvs.v_xy_max_mps, cfg.sim.search.speed_mps)      # the search may fly faster
+    v_xy_limit = max(cfg.ibvs.v_xy_max_mps, cfg.search.speed_mps)      # the search may fly faster
     assert v and all(np.all(np.isfinite(x)) and np.hypot(x[0], x[1]) <= v_xy_limit + 1e-9 for x in v)
     states = {json.loads(d)["state"] for _, d in client.messages["/supervisor"]}
     assert states & {"ALIGN", "DESCEND"}

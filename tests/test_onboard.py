@@ -68,11 +68,14 @@ def test_mavlink_path_against_the_simulated_autopilot(tmp_path, flight):
         log = tmp_path / "onboard.jsonl"
         assert main(["onboard", "--source", str(flight), "--mavlink", f"udpout:127.0.0.1:{server.port}",
                      "--log", str(log), "--set", "cloud.pixel_stride=1"]) == 0
+        recs = _records(log)
+        sent = [r for r in recs if r.get("sent")]
+        deadline = time.monotonic() + 2.0        # the server thread reads the last datagrams at its own pace
+        while server.packets_received < len(sent) and time.monotonic() < deadline:
+            time.sleep(0.02)
     finally:
         server.stop()
-    recs = _records(log)
     assert any(r.get("link_ok") and r.get("mode") == "GUIDED" for r in recs)
-    sent = [r for r in recs if r.get("sent")]
     assert len(sent) > 5
     _check_commands(recs)
     assert server.packets_received >= len(sent)                         # the setpoints arrived

@@ -77,7 +77,7 @@ class CrossCheck:
             "tilt_deg": r(self.tilt_deg, 3), "inlier_ratio": r(self.inlier_ratio, 4), "rms_m": r(self.rms_m, 5),
             "max_height_m": r(self.max_height_m, 4), "max_depth_m": r(self.max_depth_m, 4),
             "normal_spread_deg": r(self.normal_spread_deg, 3),
-            "frame_index": self.frame_index, "elapsed_ms": r(self.elapsed_ms, 3),
+            "frame_index": self.frame_index,
         }
 
 
