@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evland3d.assessment.baselines import BaselineParams, Px4SafeLandingBaseline
+from evland3d.assessment.baselines import Px4DescriptionParams, Px4DescriptionRule
 from evland3d.cli import main
 from evland3d.evaluation.engines import run_dask, run_local
-from evland3d.evaluation.suite import make_jobs, run_job
+from evland3d.evaluation.suite import BASELINE_SENSITIVITY, METHODS, SENSITIVITY, make_jobs, run_job
 from evland3d.sim.depth_camera import D435_640, DepthCamera, NoiseModel, look_down_pose
 from evland3d.sim.scenes import build_scene, flat_floor_with_boxes, with_obstacle
 from evland3d.types import Frame
@@ -25,7 +25,8 @@ def _by_method(rows):
 
 
 def _comparable(rows):
-    return [{k: v for k, v in r.items() if k != "job_wall_s"} for r in rows]
+    """The scores of the rows, without the timings (wall time per job, cost per frame), which differ run to run."""
+    return [{k: v for k, v in r.items() if k not in ("job_wall_s", "step_ms_median")} for r in rows]
 
 
 def test_local_pool_and_loopback_dask_cluster_give_the_same_scores():
@@ -44,7 +45,9 @@ def test_local_pool_and_loopback_dask_cluster_give_the_same_scores():
     assert m[("transient", 0, "full")]["correct_no_site"] is True
     fw = m[("transient", 0, "framewise")]
     assert fw["committed"] and fw["unsafe"] and fw["decision_frame"] in (4, 5)
-    assert {r["method"] for r in local} == {"full", "framewise", "no_footprint", "px4_slp"}
+    assert {r["method"] for r in local} == {"full", "framewise", "no_footprint", "px4_rule_description", "px4_slp",
+                                            "elevmap"}
+    assert all(r["step_ms_median"] > 0 for r in local)
 
 
 def test_undersized_patches_fool_only_the_no_footprint_ablation():
@@ -68,13 +71,13 @@ def _frame(scene, x=0.0, y=0.0, z=4.0, seed=0, k=0):
 
 def test_px4_baseline_lands_on_open_floor_and_keeps_its_footprint_off_a_box():
     open_floor = flat_floor_with_boxes(seed=0, n_boxes=0)
-    res = Px4SafeLandingBaseline().step(_frame(open_floor))
+    res = Px4DescriptionRule().step(_frame(open_floor))
     assert res.commit and np.hypot(*res.best.center_world[:2]) < 0.3   # the cell under the vehicle
 
     # a 1.2 m, 0.5 m tall box right under the camera: its top is "land" (flat) but the cells around
     # its edges have a large height spread, so the vote keeps the site off the edges
     box = with_obstacle(open_floor, (0.0, 0.0), 1.2, 0.5, 0.0)
-    base = Px4SafeLandingBaseline()
+    base = Px4DescriptionRule()
     for k in range(3):
         res = base.step(_frame(box, k=k))
     assert res.commit
@@ -86,7 +89,7 @@ def test_px4_baseline_lands_on_open_floor_and_keeps_its_footprint_off_a_box():
 def test_px4_baseline_has_no_site_without_enough_points():
     scene = flat_floor_with_boxes(seed=0, n_boxes=0)
     f = _frame(scene, z=9.5)                  # 9.5 m up: a handful of points per 0.25 m cell at stride 8
-    res = Px4SafeLandingBaseline(BaselineParams(pixel_stride=8, n_points_min=20)).step(f)
+    res = Px4DescriptionRule(Px4DescriptionParams(pixel_stride=8, n_points_min=20)).step(f)
     assert not res.commit and res.n_landable == 0
 
 
@@ -98,10 +101,18 @@ def test_evaluate_command_writes_the_tables_and_plots(tmp_path):
     for name in ("results.csv", "summary.csv", "summary.md", "summary.png", "sensitivity.png", "run.json"):
         assert (out / name).stat().st_size > 0, name
     rows = list(csv.DictReader(open(out / "results.csv")))
-    assert len(rows) == 4 + 8                       # 4 methods + 8 sensitivity variants on the same frames
+    # every method + every sensitivity variant (the full method's and each baseline's own) on the same frames
+    assert len(rows) == len(METHODS) + len(SENSITIVITY) + len(BASELINE_SENSITIVITY) == 6 + 8 + 20
     summary = {(r["method"], r["case"]): r for r in csv.DictReader(open(out / "summary.csv"))}
     assert summary[("full", "warehouse")]["unsafe_commits"] == "0"
-    assert "PX4 safe_landing_planner rule" in (out / "summary.md").read_text()
+    md = (out / "summary.md").read_text()
+    for label in ("PX4 rule from its description", "PX4 safe_landing_planner (code port)",
+                  "elevation map + traversability", "ratio to the full method"):
+        assert label in md, label
+    sens = list(csv.DictReader(open(out / "sensitivity.csv")))
+    assert {r["method"] for r in sens} == {"full", "px4_rule_description", "px4_slp", "elevmap"}
+    cost = {r["method"]: r for r in csv.DictReader(open(out / "cost.csv"))}
+    assert float(cost["full"]["median_ratio_to_full"]) == 1.0 and float(cost["elevmap"]["median_step_ms"]) > 0
 
 
 def test_evaluate_rejects_an_unknown_case_in_one_line(tmp_path, capsys):

@@ -1,7 +1,11 @@
 """Peer baseline: the landing rule of PX4's safe_landing_planner, re-implemented from its description.
 
-Written from the published description of PX4-Avoidance's safe_landing_planner
-(README and the PX4 user guide's "Safe Landing" page), not from its code:
+Method ``px4_rule_description`` of the evaluation. Written from the published
+description of PX4-Avoidance's safe_landing_planner (README and the PX4 user
+guide's "Safe Landing" page), not from its code; the port of the code is
+:mod:`evland3d.assessment.px4_slp` (its differences from this rule are listed
+in docs/evaluation.md). Kept beside the port because the gap between the two
+shows what the code adds to the description:
 
 1. A 2-D grid centred on the vehicle (here ``grid_size_m`` square, cells of
    ``cell_m``; cells are aligned to the world so that they keep their
@@ -44,7 +48,7 @@ from evland3d.types import Candidate, Frame
 
 
 @dataclass
-class BaselineParams:
+class Px4DescriptionParams:
     cell_m: float = 0.25
     grid_size_m: float = 10.0
     alpha: float = 0.9               # weight of the history in the moving average
@@ -67,14 +71,14 @@ class BaselineResult:
     n_landable: int
 
 
-class Px4SafeLandingBaseline:
+class Px4DescriptionRule:
     """Vehicle-centred running height statistics, land test, neighbourhood vote (see the module docstring).
 
     Layers are (n, n), row = y index; cell (0, 0)'s lower-left corner is ``origin_xy``.
     """
 
-    def __init__(self, params: BaselineParams | None = None):
-        self.p = params or BaselineParams()
+    def __init__(self, params: Px4DescriptionParams | None = None):
+        self.p = params or Px4DescriptionParams()
         self.n = int(round(self.p.grid_size_m / self.p.cell_m))
         self.origin_xy: np.ndarray | None = None
         self.count = np.zeros((self.n, self.n))    # smoothed points per cell

@@ -6,14 +6,19 @@ import math
 import statistics
 from pathlib import Path
 
-from evland3d.evaluation.suite import DEFAULT_VALUE, SENSITIVITY
+from evland3d.evaluation.suite import BASELINE_DEFAULT_VALUE, BASELINE_SENSITIVITY, DEFAULT_VALUE, SENSITIVITY
 
-MAIN_METHODS = ["full", "framewise", "no_footprint", "px4_slp", "full_closed_loop"]
+MAIN_METHODS = ["full", "framewise", "no_footprint", "px4_rule_description", "px4_slp", "elevmap",
+                "full_closed_loop"]
+#: the search-frame methods (every main method but the closed-loop flights)
+FRAME_METHODS = MAIN_METHODS[:-1]
 METHOD_LABEL = {
     "full": "full method",
     "framewise": "frame-wise (belief.temporal=false)",
     "no_footprint": "no footprint (feasibility.enforce=false)",
-    "px4_slp": "PX4 safe_landing_planner rule",
+    "px4_rule_description": "PX4 rule from its description",
+    "px4_slp": "PX4 safe_landing_planner (code port)",
+    "elevmap": "elevation map + traversability",
     "full_closed_loop": "full method, closed-loop flight",
 }
 SUMMARY_FIELDS = ["method", "case", "runs", "commit_rate_where_site", "correct_no_site_rate", "unsafe_commits",
@@ -91,32 +96,80 @@ def markdown(summary: list[dict], header: str = "") -> str:
     return "\n".join(lines) + "\n"
 
 
+def _swept() -> list[tuple[str, str, str, list[str]]]:
+    """(method, parameter, default value label, other value labels) of every swept parameter, in sweep order."""
+    out = [("full", p, DEFAULT_VALUE[p], [v for q, v, _ in SENSITIVITY if q == p])
+           for p in dict.fromkeys(p for p, _, _ in SENSITIVITY)]
+    for m, p in dict.fromkeys((m, p) for m, p, _, _, _ in BASELINE_SENSITIVITY):
+        out.append((m, p, BASELINE_DEFAULT_VALUE[(m, p)],
+                    [v for mm, q, v, _, _ in BASELINE_SENSITIVITY if (mm, q) == (m, p)]))
+    return out
+
+
 def sensitivity(rows: list[dict]) -> list[dict]:
-    """Per swept parameter and value: unsafe commits and median time to decision over the sensitivity seeds."""
+    """Per method, swept parameter and value: unsafe commits and median time to decision over the sensitivity seeds.
+
+    The default value's row is the method's own main row on the same (case, seed) runs.
+    """
     sens_keys = {(r["case"], r["seed"]) for r in rows if r["param"] is not None}
     out = []
-    for param in dict.fromkeys(p for p, _, _ in SENSITIVITY):
-        values = [DEFAULT_VALUE[param]] + [v for p, v, _ in SENSITIVITY if p == param]
-        for v in values:
-            if v == DEFAULT_VALUE[param]:
-                rs = [r for r in rows if r["method"] == "full" and (r["case"], r["seed"]) in sens_keys]
+    for method, param, default, others in _swept():
+        for v in [default] + others:
+            if v == default:
+                rs = [r for r in rows if r["method"] == method and (r["case"], r["seed"]) in sens_keys]
             else:
-                rs = [r for r in rows if r["param"] == param and r["value"] == v]
-            if not rs:
+                rs = [r for r in rows if r.get("sweep_of", "full") == method and r["param"] == param
+                      and r["value"] == v]
+            if not rs or (v == default and not any(r.get("sweep_of", "full") == method and r["param"] == param
+                                                     for r in rows)):
                 continue
             site = [r for r in rs if r["has_site"]]
-            out.append({"param": param, "value": v, "default": v == DEFAULT_VALUE[param], "runs": len(rs),
+            nosite = [r for r in rs if r["has_site"] is False]
+            out.append({"method": method, "param": param, "value": v, "default": v == default, "runs": len(rs),
                         "unsafe_commits": sum(bool(r["unsafe"]) for r in rs),
                         "commit_rate_where_site": round(sum(r["committed"] for r in site) / len(site), 3)
                         if site else None,
+                        "correct_no_site_rate": round(sum(not r["committed"] for r in nosite) / len(nosite), 3)
+                        if nosite else None,
                         "median_decision_time_s": _median([r["decision_time_s"] for r in site if r["committed"]])})
-    # keep the swept values in numeric order where they are numbers
+    # keep the swept values in numeric order where they are numbers, parameters in sweep order
+    order = {(m, p): i for i, (m, p, _, _) in enumerate(_swept())}
+
     def key(s):
         try:
-            return (s["param"], float(s["value"]), "")
+            return (order[(s["method"], s["param"])], float(s["value"]), "")
         except ValueError:
-            return (s["param"], 0.0, s["value"])
+            return (order[(s["method"], s["param"])], 0.0, s["value"])
     return sorted(out, key=key)
+
+
+def cost(rows: list[dict]) -> list[dict]:
+    """Per search-frame method: median per-frame step time (ms) and its median ratio to the full method's.
+
+    A run's figure is the median over its frames of the time ``step(frame)`` took (rendering
+    excluded); the ratio is taken per (case, seed) against the full method of the same run, so
+    every ratio compares the same frames on the same machine at the same moment.
+    """
+    full = {(r["case"], r["seed"]): r["step_ms_median"] for r in rows
+            if r["method"] == "full" and r.get("step_ms_median")}
+    out = []
+    for m in FRAME_METHODS:
+        rs = [r for r in rows if r["method"] == m and r.get("step_ms_median")]
+        if not rs:
+            continue
+        ratios = [r["step_ms_median"] / full[(r["case"], r["seed"])] for r in rs if (r["case"], r["seed"]) in full]
+        out.append({"method": m, "runs": len(rs), "median_step_ms": round(_median([r["step_ms_median"] for r in rs]), 3),
+                    "median_ratio_to_full": None if not ratios else round(_median(ratios), 3)})
+    return out
+
+
+def cost_markdown(costs: list[dict]) -> str:
+    lines = ["| method | runs | median per-frame cost | ratio to the full method (median over runs) |",
+             "|---|---|---|---|"]
+    for c in costs:
+        lines.append(f"| {METHOD_LABEL.get(c['method'], c['method'])} | {c['runs']} | {c['median_step_ms']:.2f} ms | "
+                     f"{_fmt(c['median_ratio_to_full'])} |")
+    return "\n".join(lines) + "\n"
 
 
 def plot_summary(summary: list[dict], path: Path) -> None:
@@ -125,7 +178,7 @@ def plot_summary(summary: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    methods = [m for m in MAIN_METHODS[:4] if any(s["method"] == m for s in summary)]
+    methods = [m for m in FRAME_METHODS if any(s["method"] == m for s in summary)]
     cases = list(dict.fromkeys(s["case"] for s in summary if s["case"] != "all"))
     get = {(s["method"], s["case"]): s for s in summary}
     fig, axes = plt.subplots(3, 1, figsize=(10, 9), sharex=True)
@@ -165,16 +218,20 @@ def plot_sensitivity(sens: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    params = list(dict.fromkeys(s["param"] for s in sens))
-    fig, axes = plt.subplots(1, max(len(params), 1), figsize=(4.2 * max(len(params), 1), 3.8), squeeze=False)
-    for ax, p in zip(axes[0], params):
-        ss = [s for s in sens if s["param"] == p]
+    params = list(dict.fromkeys((s["method"], s["param"]) for s in sens))
+    ncol = min(len(params), 4) or 1
+    nrow = -(-len(params) // ncol) or 1
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.8 * nrow), squeeze=False)
+    for ax in axes.flat[len(params):]:
+        ax.set_visible(False)
+    for ax, (m, p) in zip(axes.flat, params):
+        ss = [s for s in sens if (s["method"], s["param"]) == (m, p)]
         labels = [s["value"].replace(" ", "\n") + (" *" if s["default"] else "") for s in ss]
         ax.bar(range(len(ss)), [s["unsafe_commits"] for s in ss], color="tab:red", alpha=0.7, label="unsafe commits")
         ax.set_xticks(range(len(ss)))
         ax.set_xticklabels(labels, fontsize=8)
         ax.set_ylabel("unsafe commits", color="tab:red")
-        ax.set_title(f"{p} (* = default, {ss[0]['runs']} runs each)", fontsize=9)
+        ax.set_title(f"{METHOD_LABEL.get(m, m)}: {p}\n(* = default, {ss[0]['runs']} runs each)", fontsize=9)
         ax2 = ax.twinx()
         t = [float("nan") if s["median_decision_time_s"] is None else s["median_decision_time_s"] for s in ss]
         ax2.plot(range(len(ss)), t, "o-", color="tab:blue")
@@ -194,7 +251,7 @@ def read_results_csv(path: str | Path) -> list[dict]:
             return None
         if v in ("True", "False"):
             return v == "True"
-        if k in ("case", "scene", "method", "param", "value", "source", "outcome"):
+        if k in ("case", "scene", "method", "param", "value", "sweep_of", "source", "outcome"):
             return v
         try:
             return int(v)
@@ -211,7 +268,10 @@ def write_report(rows: list[dict], out: Path, header: str = "") -> list[dict]:
     write_csv(out / "results.csv", rows)
     summary = summarise(rows)
     write_csv(out / "summary.csv", summary, SUMMARY_FIELDS)
-    (out / "summary.md").write_text(markdown(summary, header))
+    costs = cost(rows)
+    write_csv(out / "cost.csv", costs)
+    (out / "summary.md").write_text(markdown(summary, header) + "\nPer-frame cost of each method, same runs "
+                                    "(`step(frame)` only, rendering excluded):\n\n" + cost_markdown(costs))
     plot_summary(summary, out / "summary.png")
     sens = sensitivity(rows)
     if sens:

@@ -23,7 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from evland3d.assessment.baselines import BaselineParams, Px4SafeLandingBaseline
+from evland3d.assessment.baselines import Px4DescriptionParams, Px4DescriptionRule
+from evland3d.assessment.elevation_map import ElevationMapBaseline, ElevationMapParams
+from evland3d.assessment.px4_slp import Px4SafeLandingPlanner, Px4SlpParams
 from evland3d.config import load_config
 from evland3d.errors import ConfigError, FrameError
 from evland3d.types import CameraIntrinsics, Frame
@@ -68,12 +70,16 @@ CASES: dict[str, Case] = {
                       PhantomPatch((0.2, -1.1, 2.4, 1.1), 0.0, (4, 5))),
 }
 
-#: the compared methods: name -> (kind, config overrides)
+#: the compared methods: name -> (kind, config overrides). Kinds: "pipeline" (SitePipeline),
+#: "px4_desc" (:mod:`evland3d.assessment.baselines`), "px4_slp" (:mod:`evland3d.assessment.px4_slp`),
+#: "elevmap" (:mod:`evland3d.assessment.elevation_map`)
 METHODS: dict[str, tuple[str, list[str]]] = {
     "full": ("pipeline", []),
     "framewise": ("pipeline", ["belief.temporal=false"]),
     "no_footprint": ("pipeline", ["feasibility.enforce=false"]),
-    "px4_slp": ("px4", []),
+    "px4_rule_description": ("px4_desc", []),
+    "px4_slp": ("px4_slp", []),
+    "elevmap": ("elevmap", []),
 }
 
 #: sensitivity sweep around the defaults (the defaults themselves are the "full" method):
@@ -90,6 +96,38 @@ SENSITIVITY: list[tuple[str, str, list[str]]] = [
 ]
 DEFAULT_VALUE = {"alpha": "0.95", "tau": "0.75", "weights": "f0.4 s0.2 o0.4", "obstacle midpoint (m)": "0.04"}
 
+#: the baselines' own main thresholds, swept the same way: (method, parameter, value label, params field, value)
+BASELINE_SENSITIVITY: list[tuple[str, str, str, str, float]] = [
+    ("px4_rule_description", "std_dev_max (m)", "0.05", "std_dev_max_m", 0.05),
+    ("px4_rule_description", "std_dev_max (m)", "0.2", "std_dev_max_m", 0.2),
+    ("px4_rule_description", "vote_share", "0.7", "vote_share", 0.7),
+    ("px4_rule_description", "vote_share", "1.0", "vote_share", 1.0),
+    ("px4_slp", "std_dev_threshold (m)", "0.1", "std_dev_threshold_m", 0.1),
+    ("px4_slp", "std_dev_threshold (m)", "0.3", "std_dev_threshold_m", 0.3),
+    ("px4_slp", "mean_diff_thr (m)", "0.05", "mean_diff_thr_m", 0.05),
+    ("px4_slp", "mean_diff_thr (m)", "0.2", "mean_diff_thr_m", 0.2),
+    ("px4_slp", "max_n_mean_diff_cells", "30", "max_n_mean_diff_cells", 30),
+    ("px4_slp", "max_n_mean_diff_cells", "50", "max_n_mean_diff_cells", 50),
+    ("px4_slp", "smoothing_land_cell", "2", "smoothing_land_cell", 2),
+    ("px4_slp", "smoothing_land_cell", "4", "smoothing_land_cell", 4),
+    ("px4_slp", "can_land_thr", "0.2", "can_land_thr", 0.2),
+    ("px4_slp", "can_land_thr", "0.7", "can_land_thr", 0.7),
+    ("elevmap", "slope critical (deg)", "6", "slope_critical_deg", 6.0),
+    ("elevmap", "slope critical (deg)", "15", "slope_critical_deg", 15.0),
+    ("elevmap", "step critical (m)", "0.03", "step_critical_m", 0.03),
+    ("elevmap", "step critical (m)", "0.08", "step_critical_m", 0.08),
+    ("elevmap", "roughness critical (m)", "0.01", "roughness_critical_m", 0.01),
+    ("elevmap", "roughness critical (m)", "0.04", "roughness_critical_m", 0.04),
+]
+BASELINE_DEFAULT_VALUE = {
+    ("px4_rule_description", "std_dev_max (m)"): "0.1", ("px4_rule_description", "vote_share"): "0.9",
+    ("px4_slp", "std_dev_threshold (m)"): "0.2", ("px4_slp", "mean_diff_thr (m)"): "0.1",
+    ("px4_slp", "max_n_mean_diff_cells"): "70", ("px4_slp", "smoothing_land_cell"): "6",
+    ("px4_slp", "can_land_thr"): "0.4",
+    ("elevmap", "slope critical (deg)"): "10", ("elevmap", "step critical (m)"): "0.05",
+    ("elevmap", "roughness critical (m)"): "0.02",
+}
+
 
 def make_jobs(cases: list[str], seeds: list[int], n_frames: int = 150, small_camera: bool = True,
               sensitivity_seeds: int = 3, land_seeds: int = 0,
@@ -102,10 +140,12 @@ def make_jobs(cases: list[str], seeds: list[int], n_frames: int = 150, small_cam
     unknown = [c for c in cases if c not in CASES]
     if unknown:
         raise ConfigError(f"unknown evaluation case(s) {', '.join(unknown)}; known: {', '.join(CASES)}")
-    methods = [{"name": n, "kind": k, "overrides": list(o), "param": None, "value": None}
+    methods = [{"name": n, "kind": k, "overrides": list(o), "param": None, "value": None, "sweep_of": None}
                for n, (k, o) in METHODS.items()]
-    sens = [{"name": f"sens:{p}={v}", "kind": "pipeline", "overrides": list(o), "param": p, "value": v}
-            for p, v, o in SENSITIVITY]
+    sens = [{"name": f"sens:{p}={v}", "kind": "pipeline", "overrides": list(o), "param": p, "value": v,
+             "sweep_of": "full"} for p, v, o in SENSITIVITY]
+    sens += [{"name": f"sens:{m}:{p}={v}", "kind": METHODS[m][0], "overrides": [], "param": p, "value": v,
+              "sweep_of": m, "params": {field: x}} for m, p, v, field, x in BASELINE_SENSITIVITY]
     base = (SMALL_CAMERA if small_camera else []) + list(overrides)
     load_config(None, base)     # bad overrides fail here, before any job runs
     return [{"case": c, "seed": int(s), "n_frames": int(n_frames), "base_overrides": list(base),
@@ -147,6 +187,29 @@ def search_poses(cfg, ground_z_m: float, n_frames: int):
     return poses
 
 
+def make_method(kind: str, cfg, params: dict):
+    """One compared method built from the resolved config (the cloud settings and the vehicle come from it).
+
+    ``params`` overrides fields of the baseline's parameter dataclass (the sensitivity sweep).
+    """
+    from evland3d.pipeline import SitePipeline
+
+    c = cfg.cloud
+    cloud = {"pixel_stride": c.pixel_stride, "min_range_m": c.min_range_m, "max_range_m": c.max_range_m}
+    if kind == "pipeline":
+        return SitePipeline(cfg)
+    if kind == "px4_desc":
+        return Px4DescriptionRule(Px4DescriptionParams(footprint_radius_m=cfg.feasibility.rho_min_m,
+                                                       **cloud, **params))
+    if kind == "px4_slp":
+        return Px4SafeLandingPlanner(Px4SlpParams(**cloud, **params))
+    if kind == "elevmap":
+        return ElevationMapBaseline(ElevationMapParams(
+            normal_factor_b=cfg.sim.camera.range_sigma_per_m2,
+            footprint_radius_m=cfg.sim.vehicle.footprint_diameter_m / 2.0, **cloud, **params))
+    raise ConfigError(f"unknown method kind {kind!r}")
+
+
 def _score(row: dict, site, clearance, radius_m: float) -> None:
     c = site.center_world
     true = float(clearance.at(c[0], c[1]))
@@ -158,7 +221,6 @@ def _score(row: dict, site, clearance, radius_m: float) -> None:
 
 def run_job(spec: dict) -> list[dict]:
     """Run one (case, seed) job; returns one plain row per method (and one for the closed-loop landing)."""
-    from evland3d.pipeline import SitePipeline
     from evland3d.sim.depth_camera import DepthCamera
     from evland3d.sim.ground_truth import scene_ground_truth
     from evland3d.sim.runner import camera_intrinsics, noise_model
@@ -178,23 +240,19 @@ def run_job(spec: dict) -> list[dict]:
     camera = DepthCamera(intr, noise_model(base))
     rng = np.random.default_rng([seed, 0xE7A1])
 
-    runners, rows = [], []
+    runners, rows, step_s = [], [], []
     for m in spec["methods"]:
         cfg = load_config(None, spec["base_overrides"] + m["overrides"])
-        if m["kind"] == "px4":
-            c = cfg.cloud
-            algo = Px4SafeLandingBaseline(BaselineParams(footprint_radius_m=cfg.feasibility.rho_min_m,
-                                                         pixel_stride=c.pixel_stride, min_range_m=c.min_range_m,
-                                                         max_range_m=c.max_range_m))
-        else:
-            algo = SitePipeline(cfg)
+        algo = make_method(m["kind"], cfg, m.get("params") or {})
         rows.append({"case": spec["case"], "scene": case.scene, "seed": seed, "method": m["name"],
-                     "param": m["param"], "value": m["value"], "source": "search frames",
+                     "param": m["param"], "value": m["value"], "sweep_of": m.get("sweep_of"),
+                     "source": "search frames",
                      "has_site": has_site, "committed": False, "decision_time_s": None, "decision_frame": None,
                      "site_x_m": None, "site_y_m": None, "site_radius_m": None, "true_clearance_m": None,
                      "unsafe": False, "correct_no_site": None, "frames": 0,
                      "landed": None, "crashed": None, "touchdown_error_m": None, "outcome": None})
         runners.append(algo)
+        step_s.append([])
     open_ = set(range(len(runners)))
     rate = base.rate_hz or 10.0
     for k, T in enumerate(poses):
@@ -208,7 +266,9 @@ def run_job(spec: dict) -> list[dict]:
         for i in sorted(open_):
             rows[i]["frames"] = k + 1
             try:
+                t_step = time.perf_counter()
                 res = runners[i].step(frame)
+                step_s[i].append(time.perf_counter() - t_step)
             except FrameError as exc:
                 log.debug("%s seed %d %s: frame %d skipped: %s", spec["case"], seed, rows[i]["method"], k, exc)
                 continue
@@ -216,9 +276,10 @@ def run_job(spec: dict) -> list[dict]:
                 rows[i].update(committed=True, decision_time_s=round(k / rate, 2), decision_frame=k)
                 _score(rows[i], res.best, clearance, radius)
                 open_.discard(i)
-    for r in rows:
+    for r, ts in zip(rows, step_s):
         if not has_site:
             r["correct_no_site"] = not r["committed"]
+        r["step_ms_median"] = round(1e3 * float(np.median(ts)), 3) if ts else None
     if spec.get("land"):
         rows.append(_closed_loop(spec, case, scene, radius, has_site))
     wall = round(time.perf_counter() - t0, 2)
@@ -236,7 +297,7 @@ def _closed_loop(spec: dict, case: Case, scene, radius: float, has_site: bool) -
     with tempfile.TemporaryDirectory(prefix="evland3d_eval_") as tmp:
         r = simulate_flight(scene, cfg, start, spec["seed"], tmp)
     row = {"case": spec["case"], "scene": case.scene, "seed": spec["seed"], "method": "full_closed_loop",
-           "param": None, "value": None, "source": "closed-loop flight", "has_site": has_site,
+           "param": None, "value": None, "sweep_of": None, "source": "closed-loop flight", "has_site": has_site,
            "committed": r.selected_site is not None,
            "decision_time_s": None if r.decision_time_s is None else round(r.decision_time_s, 2),
            "decision_frame": None, "site_x_m": None, "site_y_m": None, "site_radius_m": None,
