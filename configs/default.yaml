@@ -25,12 +25,52 @@ ibvs:
   v_z_max_mps: 0.3
 execution:
   mode: ibvs
+  autopilot: ardupilot
+supervisor:
+  lost_hold_s: 0.3
+  lost_abort_s: 3.0
+  stale_frame_s: 0.5
+  release_belief: 0.5
+  land_handover_m: 0.6
+  abort_climb_m: 1.0
+  mode_switch_s: 2.0
+tracker:
+  max_features: 80
+  grid_cells:
+  - 4
+  - 4
+  min_features: 6
+  lock_min_features: 20
+  min_spread: 0.5
+  redetect_fraction: 0.6
+  redetect_interval: 3
+  fast_thresholds:
+  - 12
+  - 6
+  - 3
+  grow_fractions:
+  - 0.25
+  - 0.5
+  - 1.0
+  min_distance_px: 5.0
+  orb_levels: 3
+  orb_scale: 1.2
+  orb_edge_px: 15
+  detect_max_px: 320
+  orb_nfeatures: 300
+  inset_px: 2
+  klt_win_px: 15
+  klt_levels: 3
+  klt_margin_px: 64
+  fb_max_px: 1.0
+  ransac_px: 2.0
+  homography_min_spread: 0.03
 grid:
   resolution_m: 0.1
   size_m: 20.0
   recenter_m: 2.0
 cloud:
-  pixel_stride: 2
+  pixel_stride: 1
   min_range_m: 0.2
   max_range_m: 10.0
 cues:
@@ -43,6 +83,22 @@ gravity:
   ransac_distance_m: 0.03
   ransac_iterations: 200
   accel_min_mps2: 5.0
+crosscheck:
+  enable: true
+  frames_kept: 5
+  margin_m: 0.1
+  cell_m: 0.04
+  min_points_per_cell: 3
+  min_coverage: 0.8
+  ransac_distance_m: 0.02
+  ransac_iterations: 200
+  normal_radius_m: 0.1
+  tilt_max_deg: 8.0
+  inlier_ratio_min: 0.8
+  rms_max_m: 0.012
+  step_max_m: 0.05
+  normal_spread_max_deg: 10.0
+  veto_frames: 100
 realsense:
   width: 848
   height: 480
@@ -54,6 +110,11 @@ realsense:
   imu: true
   color: true
   timeout_s: 2.0
+io:
+  depth_topic: null
+  info_topic: null
+  imu_topic: null
+  pose_topic: null
 sim:
   step_hz: 50.0
   duration_limit_s: 180.0
@@ -85,6 +146,23 @@ sim:
     gust_mps: 0.0
   search:
     altitude_m: 4.0
-    speed_mps: 0.5
-    spiral_step_m: 2.0
-    time_limit_s: 90.0
+live:
+  color_hz: 2.0
+  depth_hz: 1.0
+  cloud_hz: 1.0
+  grid_hz: 1.0
+  cues_hz: 0.2
+  regions_hz: 5.0
+  landing_hz: 5.0
+  image_decimation: 2
+  depth_decimation: 4
+  jpeg_quality: 60
+  cloud_max_points: 4000
+  grid_decimation: 2
+  queue_frames: 8
+  backlog_messages: 256
+search:
+  pattern: spiral
+  speed_mps: 0.5
+  spiral_step_m: 2.0
+  time_limit_s: 90.0

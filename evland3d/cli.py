@@ -1,4 +1,4 @@
-"""Command line: ``evland3d process | simulate | inspect | onboard | evaluate`` (DESIGN.md)."""
+"""Command line: ``evland3d process | simulate | sitl | inspect | onboard | evaluate`` (docs/design.md)."""
 from __future__ import annotations
 
 import argparse
@@ -30,6 +30,40 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _add_live_options(parser) -> None:
+    parser.add_argument("--live", default=None, metavar="[HOST:]PORT",
+                        help="serve the live view (Foxglove WebSocket) on PORT, loopback unless HOST is given "
+                             "(needs evland3d[live])")
+    parser.add_argument("--live-record", default=None, metavar="FILE.mcap",
+                        help="write the live view's channels to an MCAP file (needs evland3d[live])")
+
+
+def _live_view(args, cfg):
+    """The LiveView that --live / --live-record ask for, else None."""
+    if args.live is None and args.live_record is None:
+        return None
+    from evland3d.live import LiveView, parse_listen
+
+    view = LiveView(cfg, parse_listen(args.live) if args.live is not None else None, args.live_record)
+    if view.port is not None:
+        host = parse_listen(args.live)[0]
+        print(f"live view: ws://{host}:{view.port} (Foxglove: Open connection > Foxglove WebSocket)", flush=True)
+    return view
+
+
+def _seed(text: str) -> int:
+    """A seed as numpy, Open3D and the config take it: a whole number in [0, 2^31 - 1]."""
+    from evland3d.config import MAX_INT
+
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= MAX_INT:
+        raise argparse.ArgumentTypeError(f"expected a whole number in [0, {MAX_INT}], got '{text}'")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
@@ -49,6 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--no-progress", action="store_true", help="no progress bar")
     pr.add_argument("--report", action="store_true",
                     help="also write report.html: panels at the commit, belief evolution, decision, config, timing")
+    _add_live_options(pr)
 
     sm = sub.add_parser("simulate", parents=[common],
                         help="fly a closed-loop simulated landing (ray-cast depth camera, simulated ArduPilot)")
@@ -57,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "metres); default: warehouse")
     sm.add_argument("--start", default=None, metavar="X,Y,Z",
                     help="start position in the scene's world frame, metres (default: 0,0,sim.search.altitude_m)")
-    sm.add_argument("--seed", type=int, default=0, help="seed of the scene, sensor noise and wind")
+    sm.add_argument("--seed", type=_seed, default=0, help="seed of the scene, sensor noise and wind")
     sm.add_argument("--out", default=None, help="output folder (default: runs/sim_<scene>_<seed>)")
     sm.add_argument("--record", default=None, metavar="DIR",
                     help="also write the camera stream as a TUM folder (+ ground_truth.npz) for `process`")
@@ -67,6 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--list-scenes", action="store_true", help="list the built-in scenes and exit")
     sm.add_argument("--report", action="store_true",
                     help="also write report.html: panels at the commit, tracking, velocity, belief evolution")
+    _add_live_options(sm)
 
     ins = sub.add_parser("inspect", parents=[common],
                          help="what a recording holds, and the panels and candidate regions at frame K")
@@ -79,9 +115,38 @@ def build_parser() -> argparse.ArgumentParser:
     ins.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                      help="override a config key, dotted (repeatable)")
 
+    st = sub.add_parser("sitl", parents=[common],
+                        help="serve the simulated vehicle (camera, IMU, ArduCopter) to a companion and a GCS: "
+                             "MAVLink 2 on UDP, camera on a loopback socket")
+    st.add_argument("scene", nargs="?", default="warehouse", help="a built-in scene name or a mesh file")
+    st.add_argument("--seed", type=int, default=0, help="seed of the scene, sensor noise and wind")
+    st.add_argument("--start", default=None, metavar="X,Y,Z", help="start position, metres")
+    pace = st.add_mutually_exclusive_group()
+    pace.add_argument("--lockstep", action="store_true",
+                      help="advance frame k+1 only after the companion answered frame k (deterministic per seed)")
+    pace.add_argument("--speedup", type=float, default=1.0, metavar="X",
+                      help="free-running: simulated time at X times the wall clock (default 1)")
+    st.add_argument("--lockstep-timeout", type=float, default=10.0, metavar="S",
+                    help="lockstep: a companion silent this long (wall s) is taken as hung; the simulation "
+                         "then runs on at wall-clock rate (default 10)")
+    st.add_argument("--address", default="127.0.0.1",
+                    help="interface address of the MAVLink ports (default loopback)")
+    st.add_argument("--companion-port", type=int, default=14551, metavar="PORT",
+                    help="MAVLink UDP port of the companion (default 14551; 0 = any free port)")
+    st.add_argument("--gcs-port", type=int, default=14550, metavar="PORT",
+                    help="MAVLink UDP port for a ground station that connects (default 14550; 0 = any free port)")
+    st.add_argument("--gcs-out", default=None, metavar="HOST:PORT",
+                    help="instead, stream the GCS link to a listening ground station (e.g. QGroundControl)")
+    st.add_argument("--camera-port", type=int, default=5599, metavar="PORT",
+                    help="camera socket on 127.0.0.1 (default 5599; 0 = any free port)")
+    st.add_argument("--out", default=None, help="write the verdict to OUT/sitl.json")
+    st.add_argument("--config", default=None, help="YAML config file")
+    st.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+
     ob = sub.add_parser("onboard", parents=[common],
                         help="the companion-computer loop: camera -> site selection -> visual servo -> MAVLink")
-    ob.add_argument("--source", required=True, help="realsense (the live camera) or a recording PATH")
+    ob.add_argument("--source", required=True,
+                    help="realsense (the live camera), sitl://127.0.0.1:PORT (evland3d sitl) or a recording PATH")
     ob.add_argument("--mavlink", default=None, metavar="URL",
                     help="flight controller, e.g. udpout:127.0.0.1:14550, tcp:127.0.0.1:5760, /dev/ttyTHS1,921600")
     ob.add_argument("--dry-run", action="store_true", help="compute and log commands, send none")
@@ -90,6 +155,23 @@ def build_parser() -> argparse.ArgumentParser:
     ob.add_argument("--max-frames", type=_positive_int, default=None, metavar="N")
     ob.add_argument("--config", default=None, help="YAML config file")
     ob.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    _add_live_options(ob)
+    r2 = sub.add_parser("ros2", parents=[common],
+                        help="the onboard loop as a ROS 2 node: depth + CameraInfo (+ IMU, odometry) topics in, "
+                             "site / candidates / belief grid / state out (extra [ros2])")
+    r2.add_argument("--mavlink", default=None, metavar="URL", help="flight controller (as for onboard)")
+    r2.add_argument("--dry-run", action="store_true", help="compute and log commands, send none")
+    r2.add_argument("--pose-type", choices=("odometry", "pose"), default="odometry",
+                    help="io.pose_topic carries nav_msgs/Odometry of base_link (default) or "
+                         "geometry_msgs/PoseStamped of the camera optical frame")
+    r2.add_argument("--localhost", action="store_true", help="ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST")
+    r2.add_argument("--log", default="runs/ros2/onboard.jsonl", help="crash-safe JSON-lines log")
+    r2.add_argument("--signing-key", default=None, metavar="FILE", help="MAVLink 2 signing key (32 bytes or 64 hex)")
+    r2.add_argument("--max-frames", type=_positive_int, default=None, metavar="N")
+    r2.add_argument("--config", default=None, help="YAML config file")
+    r2.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    r2.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
+                    help="the rest goes to ROS (e.g. --ros-args -p io.depth_topic:=/d --params-file p.yaml)")
     ev = sub.add_parser("evaluate", parents=[common],
                         help="score the full method, its ablations and the PX4 baseline on a simulated scene suite")
     ev.add_argument("--out", default="runs/evaluate", help="output folder (default: runs/evaluate)")
@@ -146,15 +228,25 @@ def _cmd_process(args) -> int:
     from evland3d.process import run_process
 
     cfg = load_config(args.config, args.overrides)
-    reader = open_source(args.source, rate_hz=cfg.rate_hz, rs_cfg=cfg.realsense, load_color=args.report)
+    wants_color = args.report or args.live is not None or args.live_record is not None
+    reader = open_source(args.source, rate_hz=cfg.rate_hz, rs_cfg=cfg.realsense, load_color=wants_color,
+                         io_cfg=cfg.io)
     out = Path(args.out) if args.out else Path("runs") / (Path(args.source).resolve().name or "run")
     collector = None
     if args.report:
         from evland3d.diagnostics.collect import RunCollector
 
         collector = RunCollector.from_config(cfg)
+    from evland3d.observers import combine
+
+    live = _live_view(args, cfg)
     t0 = time.perf_counter()
-    decision = run_process(reader, cfg, out, args.max_frames, progress=not args.no_progress, collector=collector)
+    try:
+        decision = run_process(reader, cfg, out, args.max_frames, progress=not args.no_progress,
+                               collector=combine(collector, live))
+    finally:
+        if live is not None:
+            live.close()
     report = None
     if collector is not None:
         from evland3d.diagnostics.inspection import candidate_lines, decision_lines
@@ -196,6 +288,50 @@ def _parse_start(text: str | None, default_z: float):
     return xyz
 
 
+def _scene(name: str, seed: int):
+    from evland3d.sim import scenes
+
+    if name in scenes.SCENE_BUILDERS:
+        return scenes.build_scene(name, seed=seed)
+    if Path(name).suffix or Path(name).exists():
+        return scenes.mesh_file_scene(name)
+    raise EvlandError(f"unknown scene '{name}' (built-in: {', '.join(sorted(scenes.SCENE_BUILDERS))}; "
+                      "or give a mesh file)")
+
+
+def _port(value: int, option: str) -> int:
+    if not 0 <= value <= 65535:
+        raise EvlandError(f"{option} expects a port 0..65535, got {value}")
+    return value
+
+
+def _cmd_sitl(args) -> int:
+    from evland3d.config import load_config
+    from evland3d.sim.sitl import Sitl
+
+    cfg = load_config(args.config, args.overrides)
+    start = _parse_start(args.start, cfg.sim.search.altitude_m)
+    gcs_out = None
+    if args.gcs_out is not None:
+        host, _, port = args.gcs_out.rpartition(":")
+        try:
+            gcs_out = (host, _port(int(port), "--gcs-out"))
+        except ValueError:
+            raise EvlandError(f"--gcs-out expects HOST:PORT, got '{args.gcs_out}'") from None
+        if not host:
+            raise EvlandError(f"--gcs-out expects HOST:PORT, got '{args.gcs_out}'")
+    sitl = Sitl(_scene(args.scene, args.seed), cfg, start, args.seed, address=args.address,
+                companion_port=_port(args.companion_port, "--companion-port"),
+                gcs_port=_port(args.gcs_port, "--gcs-port"), gcs_out=gcs_out,
+                camera_port=_port(args.camera_port, "--camera-port"), lockstep=args.lockstep,
+                speedup=args.speedup, lockstep_timeout_s=args.lockstep_timeout, out_dir=args.out)
+    print(sitl.describe(), flush=True)
+    summary = sitl.run()
+    print(f"sitl: {summary['outcome']}: {summary['reason']} ({summary['duration_s']:.1f} s simulated, "
+          f"{summary['frames']} frames served)")
+    return 0
+
+
 def _cmd_simulate(args) -> int:
     from evland3d.config import load_config
     from evland3d.sim import scenes
@@ -207,13 +343,7 @@ def _cmd_simulate(args) -> int:
         return 0
     cfg = load_config(args.config, args.overrides)
     start = _parse_start(args.start, cfg.sim.search.altitude_m)
-    if args.scene in scenes.SCENE_BUILDERS:
-        scene = scenes.build_scene(args.scene, seed=args.seed)
-    elif Path(args.scene).suffix or Path(args.scene).exists():
-        scene = scenes.mesh_file_scene(args.scene)
-    else:
-        raise EvlandError(f"unknown scene '{args.scene}' (built-in: {', '.join(sorted(scenes.SCENE_BUILDERS))}; "
-                          "or give a mesh file)")
+    scene = _scene(args.scene, args.seed)
     import numpy as np
 
     from evland3d.sim.runner import simulate_flight
@@ -224,8 +354,15 @@ def _cmd_simulate(args) -> int:
         from evland3d.diagnostics.collect import RunCollector
 
         collector = RunCollector.from_config(cfg)
-    r = simulate_flight(scene, cfg, start, args.seed, out, record_dir=args.record, progress=args.verbose > 0,
-                        collector=collector)
+    from evland3d.observers import combine
+
+    live = _live_view(args, cfg)
+    try:
+        r = simulate_flight(scene, cfg, start, args.seed, out, record_dir=args.record, progress=args.verbose > 0,
+                            collector=combine(collector, live))
+    finally:
+        if live is not None:
+            live.close()
     line = f"{r.outcome}: {r.reason}"
     if r.selected_site is not None:
         c = r.selected_site.center_world
@@ -237,7 +374,7 @@ def _cmd_simulate(args) -> int:
     print(line)
     print(f"{r.duration_s:.1f} s simulated in {r.wall_time_s:.1f} s wall time: real-time factor "
           f"{r.real_time_factor:.2f} ({r.frames} frames)")
-    print(f"results in {out}/ (landing.json, trajectory.csv, config.yaml)"
+    print(f"results in {out}/ (landing.json, trajectory.csv, config.yaml, onboard.jsonl)"
           + (f"; recording in {args.record}/" if args.record else ""))
     if collector is not None:
         _simulate_report(args, cfg, out, r, collector)
@@ -280,26 +417,43 @@ def _cmd_inspect(args) -> int:
 
 def _cmd_onboard(args) -> int:
     from evland3d.config import load_config
-    from evland3d.execution.mavlink_link import MavlinkLink
+    from evland3d.execution.mavlink_link import MavlinkLink, link_options
     from evland3d.io.registry import open_source
     from evland3d.onboard import run_onboard
 
     cfg = load_config(args.config, args.overrides)
     if args.mavlink is None and not args.dry_run:
         raise EvlandError("--mavlink URL is required (or --dry-run to run without a flight controller)")
-    reader = open_source(args.source, rate_hz=cfg.rate_hz, load_color=True, rs_cfg=cfg.realsense)
+    reader = open_source(args.source, rate_hz=cfg.rate_hz, load_color=True, rs_cfg=cfg.realsense, io_cfg=cfg.io)
     link = MavlinkLink(args.mavlink, dry_run=args.dry_run, signing_key_file=args.signing_key,
-                       v_xy_max_mps=cfg.ibvs.v_xy_max_mps, v_z_max_mps=cfg.ibvs.v_z_max_mps)
+                       **link_options(cfg))
+    live = None
     try:
-        summary = run_onboard(cfg, reader, link, args.log, args.max_frames)
+        live = _live_view(args, cfg)
+        summary = run_onboard(cfg, reader, link, args.log, args.max_frames, collector=live)
     finally:
         link.close()
+        if live is not None:
+            live.close()
     print(f"onboard: {summary['frames']} frames, final state {summary['state']}, {summary['sent']} setpoints sent, "
           f"{summary['refused']} refused{' (dry run)' if args.dry_run else ''}; log: {args.log}")
-    return 0
+    return 130 if summary.get("interrupted") else 0
+
+
+def _cmd_ros2(args) -> int:
+    from evland3d.ros2.node import main as ros2_main
+
+    return ros2_main(args)
 
 
 def main(argv: list[str] | None = None) -> int:
+    from evland3d.signals import sigterm_as_interrupt
+
+    with sigterm_as_interrupt():     # SIGTERM stops every command like Ctrl-C: what was computed is kept
+        return _main(argv)
+
+
+def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -307,12 +461,17 @@ def main(argv: list[str] | None = None) -> int:
         return int(exc.code or 0)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    # numpy/Open3D RuntimeWarnings (overflow in a bad frame's arithmetic) say less than the frame's own
+    # error line: shown with -v only
+    logging.captureWarnings(True)
+    logging.getLogger("py.warnings").setLevel(logging.WARNING if args.verbose else logging.ERROR)
     if args.command is None:
         parser.print_help()
         return 2
     try:
         return {"process": _cmd_process, "simulate": _cmd_simulate, "inspect": _cmd_inspect,
-                "onboard": _cmd_onboard, "evaluate": _cmd_evaluate}[args.command](args)
+                "onboard": _cmd_onboard, "evaluate": _cmd_evaluate, "sitl": _cmd_sitl,
+                "ros2": _cmd_ros2}[args.command](args)
     except EvlandError as exc:
         sys.stderr.write(f"evland3d: error: {exc}\n")
         return 2

@@ -10,13 +10,65 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import typing
+import types
 from dataclasses import dataclass, field
+from typing import Optional
 from pathlib import Path
 
 import yaml
 
 from evland3d.errors import ConfigError
+from evland3d.execution.params import SupervisorLimits, TrackerParams
+
+#: largest config file read (the full default config is ~3 KB)
+MAX_CONFIG_BYTES = 1 << 20
+
+
+class _ConfigLoader(yaml.SafeLoader):
+    """SafeLoader that refuses aliases (a "billion laughs" alias bomb expands exponentially when
+    walked) and reads ``4e-2`` / ``1e5`` as floats like YAML 1.2 (YAML 1.1 wants a dot)."""
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            event = self.peek_event()
+            raise yaml.composer.ComposerError(None, None, "aliases (*name) are not allowed in a config",
+                                              event.start_mark)
+        return super().compose_node(parent, index)
+
+
+_ConfigLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float", re.compile(r"^[-+]?[0-9][0-9_]*(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"), list("-+0123456789"))
+
+
+#: deepest flow nesting ([ or {) parsed; the config's own nesting is 3 deep, and PyYAML takes
+#: seconds over a few thousand unclosed brackets
+MAX_FLOW_DEPTH = 32
+
+
+def _yaml_value(text: str):
+    """``text`` parsed as one YAML document with ``_ConfigLoader``; YAMLError or RecursionError on failure."""
+    depth = deepest = 0
+    for ch in text:     # linear pre-scan: a bracket bomb is refused before the parser sees it
+        if ch in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in "]}":
+            depth = max(depth - 1, 0)
+    if deepest > MAX_FLOW_DEPTH:
+        raise RecursionError("nested too deeply")
+    loader = _ConfigLoader(text)
+    try:
+        return loader.get_single_data()
+    finally:
+        loader.dispose()
+
+
+def _short(value) -> str:
+    """``repr(value)`` cut to 60 characters for an error message."""
+    r = repr(value) if not isinstance(value, (list, dict)) else f"a {type(value).__name__}"
+    return r if len(r) <= 60 else r[:57] + "..."
 
 
 @dataclass
@@ -69,6 +121,7 @@ class IbvsConfig:
 class ExecutionConfig:
     mode: str = "ibvs"   # ibvs: velocity setpoints in GUIDED, LAND at the last 0.6 m;
     #                      landing_target: align in GUIDED, then LAND with LANDING_TARGET (ArduPilot PLND_TYPE=1)
+    autopilot: str = "ardupilot"   # the flight controller's dialect: ardupilot | px4 | auto (from its HEARTBEAT)
 
 
 @dataclass
@@ -82,7 +135,7 @@ class GridConfig:
 
 @dataclass
 class CloudConfig:
-    pixel_stride: int = 2     # use every n-th pixel in u and v (like a decimation filter)
+    pixel_stride: int = 1     # use every n-th pixel in u and v (like a decimation filter; 1 = every pixel)
     min_range_m: float = 0.2
     max_range_m: float = 10.0
 
@@ -95,6 +148,38 @@ class CuesConfig:
     slope_window_m: float = 0.5      # side of the square patch for the slope plane fit
     obstacle_radius_m: float = 0.2   # height steps within this radius count against a cell
     min_points_per_cell: int = 3     # cells with fewer points are unobserved this frame
+
+
+@dataclass
+class CrossCheckConfig:
+    """The commit cross-check (evland3d/assessment/crosscheck.py): RANSAC plane and normals on the site's points.
+
+    Runs once per committed site on the points of the last ``frames_kept`` frames inside the
+    footprint disk plus ``margin_m``, binned into ``cell_m`` cells. The thresholds come from the
+    same hazard definitions as the cues and the ground truth (sim/ground_truth.py): the 5 cm step
+    tolerance, the 10 deg slope limit, the slope curve's 8 deg midpoint. A refused site's cells
+    are vetoed (grid layer "veto") for ``veto_frames`` frames, so the search moves on.
+    """
+
+    enable: bool = True
+    frames_kept: int = 5              # recent frames whose world points the check uses
+    margin_m: float = 0.10            # the plane is fitted on the footprint disk plus this margin
+    cell_m: float = 0.04              # binning of the points: a stone twice this wide fills a cell
+    min_points_per_cell: int = 3      # fewer points: the cell is unobserved
+    min_coverage: float = 0.8         # share of the footprint's cells that must be observed
+    ransac_distance_m: float = 0.02   # plane inlier distance: below half the 5 cm step tolerance, so no plane
+                                      # bridges a 5 cm step with all cells inliers; 4x the cell noise at 4 m
+    ransac_iterations: int = 200
+    normal_radius_m: float = 0.10     # neighbourhood of Open3D's estimate_normals
+    tilt_max_deg: float = 8.0         # plane tilt from gravity: the slope curve's midpoint
+    inlier_ratio_min: float = 0.8     # share of the footprint's cells within ransac_distance_m of the plane
+    rms_max_m: float = 0.012          # RMS distance of the footprint's inlier cells: a uniform spread over the
+                                      # +-2 cm inlier band has RMS 1.15 cm (a rough surface fills the band)
+    step_max_m: float = 0.05          # highest cell above (or deepest below) the plane in the footprint:
+                                      # the ground truth's 5 cm step tolerance
+    normal_spread_max_deg: float = 10.0   # 90th percentile of the local normals' angle to the plane normal:
+                                          # the ground truth's 10 deg slope limit at the same 0.1-0.2 m scale
+    veto_frames: int = 100            # a refused site's cells are not candidates for this many frames
 
 
 @dataclass
@@ -121,6 +206,16 @@ class RealSenseConfig:
     imu: bool = True            # use the accelerometer when the camera has one (D435i, D455)
     color: bool = True
     timeout_s: float = 2.0      # a frame not arriving within this is a stale stream
+
+
+@dataclass
+class IoConfig:
+    """ROS bags (standard messages): the topics to read; null = found from the message types."""
+
+    depth_topic: Optional[str] = None   # sensor_msgs/Image 16UC1 / 32FC1, or a compressedDepth CompressedImage
+    info_topic: Optional[str] = None    # sensor_msgs/CameraInfo of the depth image
+    imu_topic: Optional[str] = None     # sensor_msgs/Imu (gravity)
+    pose_topic: Optional[str] = None    # nav_msgs/Odometry, geometry_msgs/PoseStamped, or /tf
 
 
 @dataclass
@@ -154,8 +249,24 @@ class SimVehicleConfig:
 
 @dataclass
 class SimSearchConfig:
-    altitude_m: float = 4.0          # search altitude above the start ground
-    speed_mps: float = 0.5
+    altitude_m: float = 4.0          # the simulated flight starts (and so searches) this high above the ground
+
+
+SEARCH_PATTERNS = ("spiral", "hover")
+
+
+@dataclass
+class SearchConfig:
+    """Who flies the search (before a commit and after an abort): the companion or the pilot/mission.
+
+    ``spiral``: in GUIDED the companion flies an outward square spiral centred on, and at the
+    altitude of, the pose of the first frame of the search, at ``speed_mps``, for at most
+    ``time_limit_s`` from the start of the run, then holds. ``hover``: the companion sends nothing
+    while it searches; the pilot or the autopilot's mission moves the vehicle.
+    """
+
+    pattern: str = "spiral"
+    speed_mps: float = 0.5           # horizontal speed of the spiral (the link's limit covers it)
     spiral_step_m: float = 2.0       # leg growth of the outward square spiral
     time_limit_s: float = 90.0
 
@@ -173,6 +284,31 @@ class SimConfig:
 
 
 @dataclass
+class LiveConfig:
+    """The live view (``--live`` / ``--live-record``, evland3d/live): what is sent and how often.
+
+    Rates are per second of data time (the camera's clock; in flight that is wall time);
+    0 turns a channel off. The defaults keep a typical flight under 2 Mbit/s
+    (scripts/bench_live.py measures it).
+    """
+
+    color_hz: float = 2.0            # colour image, JPEG
+    depth_hz: float = 1.0            # depth image, 16-bit millimetres
+    cloud_hz: float = 1.0            # decimated world cloud
+    grid_hz: float = 1.0             # belief grid
+    cues_hz: float = 0.2             # height and cue layers (and the frame-wise likelihood)
+    regions_hz: float = 5.0          # candidate regions, the committed site
+    landing_hz: float = 5.0          # tracked features, IBVS, velocity command, supervisor, pose
+    image_decimation: int = 2        # pixel stride of the colour image
+    depth_decimation: int = 4        # pixel stride of the depth image
+    jpeg_quality: int = 60
+    cloud_max_points: int = 4000
+    grid_decimation: int = 2         # cell stride of the published grids
+    queue_frames: int = 8            # loop -> publisher hand-over; a full queue drops, never blocks
+    backlog_messages: int = 256      # per viewer; the oldest is dropped for a slow viewer
+
+
+@dataclass
 class Config:
     rate_hz: float = 10.0            # belief update rate; faster recordings are thinned to it (0 = every frame)
     seed: int = 0
@@ -181,37 +317,73 @@ class Config:
     feasibility: FeasibilityConfig = field(default_factory=FeasibilityConfig)
     ibvs: IbvsConfig = field(default_factory=IbvsConfig)
     execution: ExecutionConfig = field(default_factory=ExecutionConfig)
+    supervisor: SupervisorLimits = field(default_factory=SupervisorLimits)   # execution/params.py documents each
+    tracker: TrackerParams = field(default_factory=TrackerParams)            # execution/params.py documents each
     grid: GridConfig = field(default_factory=GridConfig)
     cloud: CloudConfig = field(default_factory=CloudConfig)
     cues: CuesConfig = field(default_factory=CuesConfig)
     gravity: GravityConfig = field(default_factory=GravityConfig)
+    crosscheck: CrossCheckConfig = field(default_factory=CrossCheckConfig)
     realsense: RealSenseConfig = field(default_factory=RealSenseConfig)
+    io: IoConfig = field(default_factory=IoConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    live: LiveConfig = field(default_factory=LiveConfig)
+    search: SearchConfig = field(default_factory=SearchConfig)
 
 
 EXECUTION_MODES = ("ibvs", "landing_target")
+AUTOPILOTS = ("ardupilot", "px4", "auto")
+#: no integer key means anything beyond this (seeds are further limited to what Open3D and numpy take)
+MAX_INT = 2**31 - 1
+#: no number key means anything beyond this in magnitude (metres, seconds, Hz, degrees, scales)
+MAX_FLOAT = 1e6
 
 
 def _check_value(key: str, value, typ):
     """Return ``value`` converted to ``typ`` or raise ConfigError naming ``key``."""
+    if typing.get_origin(typ) in (typing.Union, types.UnionType) and type(None) in typing.get_args(typ):  # Optional[X]: null allowed
+        if value is None:
+            return None
+        typ = next(a for a in typing.get_args(typ) if a is not type(None))
     if typ is bool:
         if isinstance(value, bool):
             return value
-        raise ConfigError(f"config key '{key}' must be true or false, got {value!r}")
+        raise ConfigError(f"config key '{key}' must be true or false, got {_short(value)}")
     if typ is int:
         if isinstance(value, int) and not isinstance(value, bool):
+            if abs(value) > MAX_INT:
+                raise ConfigError(f"config key '{key}' is out of range, got {_short(value)}")
             return value
-        raise ConfigError(f"config key '{key}' must be an integer, got {value!r}")
+        raise ConfigError(f"config key '{key}' must be an integer, got {_short(value)}")
     if typ is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
-            if not math.isfinite(float(value)):
-                raise ConfigError(f"config key '{key}' must be finite, got {value!r}")
-            return float(value)
-        raise ConfigError(f"config key '{key}' must be a number, got {value!r}")
+            try:
+                number = float(value)
+            except OverflowError:
+                number = math.inf
+            if not math.isfinite(number):
+                raise ConfigError(f"config key '{key}' must be finite, got {_short(value)}")
+            if abs(number) > MAX_FLOAT:
+                raise ConfigError(f"config key '{key}' is out of range (|value| <= {MAX_FLOAT:g}), got {_short(value)}")
+            return number
+        raise ConfigError(f"config key '{key}' must be a number, got {_short(value)}")
     if typ is str:
         if isinstance(value, str):
             return value
-        raise ConfigError(f"config key '{key}' must be a string, got {value!r}")
+        raise ConfigError(f"config key '{key}' must be a string, got {_short(value)}")
+    if typing.get_origin(typ) is tuple:     # tuple[int, int] (fixed length) or tuple[float, ...]
+        args = typing.get_args(typ)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"config key '{key}' must be a list, got {_short(value)}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            item_types = [args[0]] * len(value)
+        elif len(value) != len(args):
+            raise ConfigError(f"config key '{key}' must be a list of {len(args)} values, got {_short(value)}")
+        else:
+            item_types = list(args)
+        if len(value) > 64:
+            raise ConfigError(f"config key '{key}' must be a list of at most 64 values")
+        return tuple(_check_value(f"{key}[{i}]", v, t) for i, (v, t) in enumerate(zip(value, item_types)))
     raise ConfigError(f"config key '{key}' has an unsupported type")  # pragma: no cover
 
 
@@ -238,6 +410,9 @@ def _validate(cfg: Config) -> None:
         if not ok:
             raise ConfigError(f"config key '{key}' {what}")
 
+    for section in ("supervisor", "tracker"):
+        for name, what in getattr(cfg, section).problems():
+            need(False, f"{section}.{name}", what)
     lk, b = cfg.likelihood, cfg.belief
     for name in ("w_f", "w_s", "w_o"):
         need(getattr(lk, name) >= 0, f"likelihood.{name}", "must be >= 0")
@@ -254,6 +429,7 @@ def _validate(cfg: Config) -> None:
     need(cfg.ibvs.v_xy_max_mps > 0, "ibvs.v_xy_max_mps", "must be > 0")
     need(cfg.ibvs.v_z_max_mps > 0, "ibvs.v_z_max_mps", "must be > 0")
     need(cfg.execution.mode in EXECUTION_MODES, "execution.mode", f"must be one of {', '.join(EXECUTION_MODES)}")
+    need(cfg.execution.autopilot in AUTOPILOTS, "execution.autopilot", f"must be one of {', '.join(AUTOPILOTS)}")
     need(cfg.rate_hz >= 0, "rate_hz", "must be >= 0")
     g = cfg.grid
     need(0.01 <= g.resolution_m <= 1.0, "grid.resolution_m", "must be in [0.01, 1] m")
@@ -267,6 +443,10 @@ def _validate(cfg: Config) -> None:
         need(getattr(c, name) >= 2 * g.resolution_m, f"cues.{name}", "must span at least 2 grid cells")
     need(c.obstacle_radius_m >= 0, "cues.obstacle_radius_m", "must be >= 0")
     need(c.min_points_per_cell >= 1, "cues.min_points_per_cell", "must be >= 1")
+    for name in ("depth_topic", "info_topic", "imu_topic", "pose_topic"):
+        topic = getattr(cfg.io, name)
+        need(topic is None or (topic.startswith("/") and len(topic) > 1 and not any(c.isspace() for c in topic)),
+             f"io.{name}", "must be null or a ROS topic name starting with '/'")
     rs = cfg.realsense
     need(rs.width > 0 and rs.height > 0 and rs.fps > 0, "realsense.width", "height and fps must be > 0")
     need(rs.decimation in (1, 2, 3, 4, 5, 6, 7, 8), "realsense.decimation", "must be 1..8")
@@ -285,13 +465,64 @@ def _validate(cfg: Config) -> None:
     need(sv.velocity_time_constant_s > 0 and sv.accel_max_mps2 > 0, "sim.vehicle.accel_max_mps2",
          "and velocity_time_constant_s must be > 0")
     need(0 < sv.tilt_max_deg < 60, "sim.vehicle.tilt_max_deg", "must be in (0, 60)")
-    ss = cfg.sim.search
-    need(ss.altitude_m > 0 and ss.speed_mps > 0 and ss.spiral_step_m > 0 and ss.time_limit_s > 0,
-         "sim.search.altitude_m", "speed_mps, spiral_step_m and time_limit_s must be > 0")
+    need(cfg.sim.search.altitude_m > 0, "sim.search.altitude_m", "must be > 0")
+    se = cfg.search
+    need(se.pattern in SEARCH_PATTERNS, "search.pattern", f"must be one of {', '.join(SEARCH_PATTERNS)}")
+    need(0 < se.speed_mps <= 5.0, "search.speed_mps", "must be in (0, 5] m/s")
+    need(0 < se.spiral_step_m <= 50.0, "search.spiral_step_m", "must be in (0, 50] m")
+    need(se.time_limit_s > 0, "search.time_limit_s", "must be > 0")
     need(cfg.sim.step_hz >= cfg.rate_hz > 0 or cfg.rate_hz == 0, "sim.step_hz", "must be >= rate_hz")
+    lv = cfg.live
+    for name in ("color_hz", "depth_hz", "cloud_hz", "grid_hz", "cues_hz", "regions_hz", "landing_hz"):
+        need(0 <= getattr(lv, name) <= 100, f"live.{name}", "must be in [0, 100] (0 = off)")
+    for name in ("image_decimation", "depth_decimation", "grid_decimation"):
+        need(1 <= getattr(lv, name) <= 16, f"live.{name}", "must be in 1..16")
+    need(1 <= lv.jpeg_quality <= 100, "live.jpeg_quality", "must be in 1..100")
+    need(lv.cloud_max_points >= 1, "live.cloud_max_points", "must be >= 1")
+    need(lv.queue_frames >= 1 and lv.backlog_messages >= 1, "live.queue_frames", "and backlog_messages must be >= 1")
     gr = cfg.gravity
     need(gr.voxel_m > 0 and gr.ransac_distance_m > 0, "gravity.voxel_m", "and ransac_distance_m must be > 0")
-    need(gr.ransac_iterations >= 10, "gravity.ransac_iterations", "must be >= 10")
+    need(10 <= gr.ransac_iterations <= 100_000, "gravity.ransac_iterations", "must be in [10, 100000]")
+    # sizes that set memory or run time: bounded so a typo (1e6 m) is one error line, not a hang
+    need(0 <= cfg.seed <= MAX_INT, "seed", f"must be in [0, {MAX_INT}]")
+    need(cfg.rate_hz <= 1000, "rate_hz", "must be <= 1000")
+    need(cfg.cloud.max_range_m <= 1000, "cloud.max_range_m", "must be <= 1000 m")
+    need(cfg.cloud.pixel_stride <= 64, "cloud.pixel_stride", "must be <= 64")
+    for name in ("flatness_window_m", "slope_window_m"):
+        need(getattr(c, name) <= min(10.0, g.size_m / 2), f"cues.{name}", "must be <= 10 m and <= grid.size_m / 2")
+    need(c.obstacle_radius_m <= min(5.0, g.size_m / 4), "cues.obstacle_radius_m",
+         "must be <= 5 m and <= grid.size_m / 4")
+    need(cfg.feasibility.rho_min_m <= g.size_m / 2, "feasibility.rho_min_m", "must be <= grid.size_m / 2")
+    need(b.min_frames <= 65535, "belief.min_frames", "must be <= 65535 (the support count saturates there)")
+    need(c.min_points_per_cell <= 1_000_000, "cues.min_points_per_cell", "must be <= 1000000")
+    need(rs.width <= 4096 and rs.height <= 4096 and rs.fps <= 1000, "realsense.width",
+         "and height must be <= 4096, fps <= 1000")
+    need(sc.width <= 8192 and sc.height <= 8192, "sim.camera.width", "and height must be <= 8192")
+    need(sc.max_range_m <= 1000, "sim.camera.max_range_m", "must be <= 1000 m")
+    need(sc.fx >= 1 and sc.fy >= 1, "sim.camera.fx", "and fy must be >= 1 pixel")
+    need(1e-3 <= gr.voxel_m <= 10 and gr.ransac_distance_m <= 10, "gravity.voxel_m",
+         "must be in [0.001, 10] m and ransac_distance_m <= 10 m")
+    need(cfg.sim.step_hz <= 10_000, "sim.step_hz", "must be <= 10000")
+    need(0 < cfg.sim.duration_limit_s <= 86_400 and se.time_limit_s <= 86_400, "sim.duration_limit_s",
+         "and search.time_limit_s must be in (0, 86400] s")
+    need(cfg.sim.search.altitude_m <= 1000, "sim.search.altitude_m", "must be <= 1000 m")
+    need(cfg.sim.intruder_size_m <= 100 and cfg.sim.intruder_height_m <= 100, "sim.intruder_size_m",
+         "and intruder_height_m must be <= 100 m")
+    x = cfg.crosscheck
+    need(1 <= x.frames_kept <= 30, "crosscheck.frames_kept", "must be in [1, 30]")
+    need(0 <= x.margin_m <= 1.0, "crosscheck.margin_m", "must be in [0, 1] m")
+    need(0.005 <= x.cell_m <= g.resolution_m, "crosscheck.cell_m", "must be in [0.005 m, grid.resolution_m]")
+    need(x.min_points_per_cell >= 1, "crosscheck.min_points_per_cell", "must be >= 1")
+    need(0 < x.min_coverage <= 1, "crosscheck.min_coverage", "must be in (0, 1]")
+    need(x.ransac_distance_m > 0, "crosscheck.ransac_distance_m", "must be > 0")
+    need(x.ransac_iterations >= 10, "crosscheck.ransac_iterations", "must be >= 10")
+    need(x.normal_radius_m >= 2 * x.cell_m, "crosscheck.normal_radius_m", "must span at least 2 cells (2 * cell_m)")
+    need(0 < x.tilt_max_deg < 90, "crosscheck.tilt_max_deg", "must be in (0, 90)")
+    need(0 < x.inlier_ratio_min <= 1, "crosscheck.inlier_ratio_min", "must be in (0, 1]")
+    need(x.rms_max_m > 0, "crosscheck.rms_max_m", "must be > 0")
+    need(x.step_max_m > 0, "crosscheck.step_max_m", "must be > 0")
+    need(0 < x.normal_spread_max_deg < 90, "crosscheck.normal_spread_max_deg", "must be in (0, 90)")
+    need(1 <= x.veto_frames <= 65535, "crosscheck.veto_frames", "must be in [1, 65535]")
 
 
 def parse_override(text: str) -> tuple[list[str], object]:
@@ -302,10 +533,14 @@ def parse_override(text: str) -> tuple[list[str], object]:
     key = key.strip()
     if not key:
         raise ConfigError(f"--set expects KEY=VALUE, got '{text}'")
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"--set {key}: value longer than {MAX_CONFIG_BYTES >> 20} MiB")
     try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
-    except yaml.YAMLError:
+        value = _yaml_value(raw) if raw.strip() else ""
+    except (yaml.YAMLError, ValueError):    # ValueError: an integer over Python's 4300-digit limit
         value = raw
+    except RecursionError:
+        raise ConfigError(f"--set {key}: value nested too deeply") from None
     return key.split("."), value
 
 
@@ -314,33 +549,54 @@ def load_config(path: str | Path | None = None, overrides: typing.Iterable[str] 
     cfg = Config()
     if path is not None:
         p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"{p}: config file not found")
+        if not p.exists():
+            raise ConfigError(f"{p}: config file not found" + (" (broken symbolic link)" if p.is_symlink() else ""))
+        if p.is_dir():
+            raise ConfigError(f"{p}: is a folder, not a config file")
         try:
-            data = yaml.safe_load(p.read_text()) or {}
-        except (yaml.YAMLError, UnicodeDecodeError) as exc:
+            with open(p, "rb") as f:     # bounded: /dev/zero or a huge file is refused, not read whole
+                raw = f.read(MAX_CONFIG_BYTES + 1)
+        except OSError as exc:
+            raise ConfigError(f"{p}: cannot read the config file ({exc.strerror or type(exc).__name__})") from None
+        if len(raw) > MAX_CONFIG_BYTES:
+            raise ConfigError(f"{p}: larger than {MAX_CONFIG_BYTES >> 20} MiB, not a config file")
+        try:
+            data = _yaml_value(raw.decode()) or {}
+        except (yaml.YAMLError, UnicodeDecodeError, ValueError) as exc:   # ValueError: a 4300+ digit integer
             first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            raise ConfigError(f"{p}: not valid YAML ({first})") from None
+            raise ConfigError(f"{p}: not valid YAML ({first[:120]})") from None
+        except RecursionError:
+            raise ConfigError(f"{p}: not valid YAML (nested too deeply)") from None
         try:
             _merge(cfg, data)
         except ConfigError as exc:
             raise ConfigError(f"{p}: {exc}") from None
     for text in overrides:
         keys, value = parse_override(text)
-        nested: object = value
+        nested: typing.Any = value
         for k in reversed(keys):
             nested = {k: nested}
         try:
             _merge(cfg, nested)
         except ConfigError as exc:
-            raise ConfigError(f"{exc} (from --set {text})") from None
+            raise ConfigError(f"{exc} (from --set {text if len(text) <= 80 else text[:77] + '...'})") from None
     _validate(cfg)
     return cfg
 
 
 def to_dict(cfg: Config) -> dict:
-    return dataclasses.asdict(cfg)
+    """The resolved config as plain YAML-able data (tuples as lists)."""
+    def plain(v):
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        return v
+    return plain(dataclasses.asdict(cfg))
 
 
 def dump_config(cfg: Config, path: str | Path) -> None:
-    Path(path).write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+    """The resolved config as YAML, written atomically (``OutputError`` if it cannot be)."""
+    from evland3d.outputs import write_atomic
+
+    write_atomic(path, yaml.safe_dump(to_dict(cfg), sort_keys=False))

@@ -1,8 +1,25 @@
 """Search phase, one frame at a time: frame -> world cloud -> cues -> belief -> site.
 
-``SitePipeline.step(frame)`` runs DESIGN.md steps 1-6 on one frame and returns
-what it saw and decided. The only state is the belief grid and the static
-camera pose of a recording without poses; everything else is a function.
+``SitePipeline.step(frame)`` runs docs/design.md steps 1-6 on one frame and returns
+what it saw and decided. The state is the belief grid, the region identities carried
+from frame to frame (``RegionIdentities``), the static camera pose of a recording
+without poses and, for the commit cross-check, the last few frames' world points
+(:class:`~evland3d.mapping.recent_points.RecentPoints`); everything else is a function.
+
+The commit cross-check (``crosscheck.enable``): when the selection says commit,
+the site is re-examined once from the recent frames' raw points
+(:func:`~evland3d.assessment.crosscheck.cross_check`: RANSAC plane and
+normals). A refusal turns this frame's commit off and vetoes the grid cells
+within the footprint plus margin for ``crosscheck.veto_frames`` frames, so the
+search moves on. A pass holds for the unbroken run of commits that follows it
+while the committed region still holds the checked landing point (every caller
+acts on the first commit of a run; the landing point may wander by a metre over
+a uniform floor while the run goes on, and re-checking each would cost the
+descent's frames): the check runs once per commit. A frame that does not
+commit ends the run, so does a best region that no longer holds the checked
+point (something landed on it), and so does :meth:`SitePipeline.release_site`,
+which a caller that abandons its site while the selection keeps committing
+(an abort for a lost track) calls so that its next commit is checked afresh.
 """
 from __future__ import annotations
 
@@ -12,16 +29,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from evland3d.assessment.crosscheck import CrossCheck, cross_check
 from evland3d.assessment.cues import CueMaps, compute_cues
 from evland3d.assessment.likelihood import likelihoods
+from evland3d.assessment.region_tracking import RegionEvents, RegionIdentities
 from evland3d.assessment.regions import find_candidates, footprint_cells
 from evland3d.assessment.selection import rank_candidates, select_site
 from evland3d.config import Config
 from evland3d.errors import FrameError
 from evland3d.geometry import gravity
 from evland3d.geometry.camera import backproject, project, transform_points
+from evland3d.geometry.checks import points_beyond, pose_problem
 from evland3d.mapping.belief_grid import BeliefGrid
 from evland3d.mapping.height_field import build_height_field
+from evland3d.mapping.recent_points import RecentPoints
 from evland3d.types import Candidate, Frame
 
 log = logging.getLogger(__name__)
@@ -44,9 +65,15 @@ class FrameResult:
     T_world_cam: np.ndarray
     latency_ms: dict[str, float]
     cues: CueMaps | None = None
+    #: (ny, nx) int32 grid image of the candidates' persistent region ids (0 = none)
     labels: np.ndarray | None = None
     #: (row slice, column slice) of the grid that ``cues`` covers (for the diagnostics)
     window: tuple[slice, slice] | None = None
+    #: what happened to the region identities at this frame (births, ends, splits, merges)
+    region_events: RegionEvents | None = None
+    #: the commit cross-check when the selection said commit (None otherwise or when disabled); ``commit``
+    #: is False when it refused. A commit continuing an unbroken run carries the run's first check.
+    crosscheck: CrossCheck | None = None
 
 
 class SitePipeline:
@@ -57,10 +84,17 @@ class SitePipeline:
         g, b = cfg.grid, cfg.belief
         self.grid = BeliefGrid(g.resolution_m, g.size_m, g.recenter_m, b.alpha, b.b0)
         self._static_pose: tuple[np.ndarray, str] | None = None
+        #: persistent candidate-region ids, associated frame to frame on the grid
+        self.regions = RegionIdentities()
         c = cfg.cues
         #: cells around the frame's footprint that the cue windows reach into
         self._margin_cells = int(np.ceil(max(c.flatness_window_m, c.slope_window_m, 2 * c.obstacle_radius_m)
                                          / g.resolution_m))
+        x = cfg.crosscheck
+        #: recent world points for the commit cross-check (None when it is disabled)
+        self.recent = RecentPoints(x.frames_kept) if x.enable else None
+        #: the check that passed the first commit of the current unbroken run of commits
+        self._passed: CrossCheck | None = None
 
     # -- step 1: points in the gravity-aligned world frame ---------------------
     def world_points(self, frame: Frame) -> tuple[np.ndarray, np.ndarray, str]:
@@ -69,11 +103,22 @@ class SitePipeline:
         if frame.depth_m is not None:
             if frame.intrinsics is None:
                 raise FrameError(f"{frame.source}: depth frame without intrinsics")
+            if frame.T_world_cam is not None or self._static_pose is not None:
+                # the pose is known before the points: pixels straight to world points, one pass
+                T, source = self.camera_pose(frame, None)
+                pts = backproject(frame.depth_m, frame.intrinsics, c.pixel_stride, c.min_range_m,
+                                  c.max_range_m, T_world_cam=T)
+                if len(pts) == 0:
+                    raise FrameError(f"{frame.source}: frame {frame.index} has no valid depth in range")
+                return pts, T, source
             pts_cam = backproject(frame.depth_m, frame.intrinsics, c.pixel_stride, c.min_range_m, c.max_range_m)
             in_world = False
         elif frame.points is not None:
             pts = np.asarray(frame.points)
             pts = pts[np.all(np.isfinite(pts), axis=1)]
+            far = points_beyond(pts)
+            if far:   # a corrupt cloud: refused before it reaches the grid (which would follow it)
+                raise FrameError(f"{frame.source}: frame {frame.index} has {far} point(s) at 1e4 m or more")
             in_world = frame.points_frame == "world"
             if not in_world:
                 rng = np.linalg.norm(pts, axis=1)
@@ -88,21 +133,31 @@ class SitePipeline:
         T, source = self.camera_pose(frame, pts_cam)
         return transform_points(T, pts_cam), T, source
 
-    def camera_pose(self, frame: Frame, pts_cam: np.ndarray) -> tuple[np.ndarray, str]:
-        """Pose from the recording, else a static pose from the IMU or dominant plane."""
+    def camera_pose(self, frame: Frame, pts_cam: np.ndarray | None) -> tuple[np.ndarray, str]:
+        """Pose from the recording, else a static pose from the IMU or dominant plane.
+
+        ``pts_cam`` (N, 3) camera-frame points are needed only to find the first static pose.
+        """
         if frame.T_world_cam is not None:
+            problem = pose_problem(frame.T_world_cam)
+            if problem:
+                raise FrameError(f"{frame.source}: frame {frame.index}: {problem}")
             return np.asarray(frame.T_world_cam, float), "pose"
         if self._static_pose is None:
             gr = self.cfg.gravity
             if frame.accel_cam is not None:
                 up = gravity.up_from_accel(frame.accel_cam, gr.accel_min_mps2)
-                self._static_pose = (gravity.gravity_pose(up), "accelerometer")
+                pose = (gravity.gravity_pose(up), "accelerometer")
             else:
                 n, d, share = gravity.dominant_plane(pts_cam, gr.voxel_m, gr.ransac_distance_m,
                                                      gr.ransac_iterations, self.cfg.seed)
                 log.info("gravity from the dominant plane (%.0f%% of points), camera %.2f m above it",
                          100 * share, d)
-                self._static_pose = (gravity.gravity_pose(n, height_m=d), "ransac_plane")
+                pose = (gravity.gravity_pose(n, height_m=d), "ransac_plane")
+            problem = pose_problem(pose[0])
+            if problem:   # a degenerate frame (points on a line): not cached, the next frame tries again
+                raise FrameError(f"{frame.source}: frame {frame.index}: no static pose from {pose[1]} ({problem})")
+            self._static_pose = pose
             log.info("no pose in the recording: camera taken as static, gravity from %s",
                      self._static_pose[1])
         return self._static_pose
@@ -114,12 +169,15 @@ class SitePipeline:
         pts, T, source = self.world_points(frame)
         t_cloud = time.perf_counter()
 
-        grid.follow(pts[:, :2].mean(axis=0))
+        view_xy = pts[:, :2].mean(axis=0)
         c = cfg.cues
-        hf = build_height_field(pts, grid.origin_xy, grid.resolution_m, grid.shape,
+        hf = build_height_field(pts, grid.origin_for(view_xy), grid.resolution_m, grid.shape,
                                 c.min_points_per_cell, self._margin_cells)
-        if hf is None:
+        if hf is None:   # before the grid moves: a skipped frame changes nothing
             raise FrameError(f"{frame.source}: frame {frame.index} sees nothing inside the grid window")
+        grid.follow(view_xy)
+        if self.recent is not None:      # kept for the commit cross-check (a skipped frame adds nothing)
+            self.recent.add(pts)
         t_hf = time.perf_counter()
         cues = compute_cues(hf, grid.resolution_m, c.flatness_window_m, c.slope_window_m,
                             c.obstacle_radius_m)
@@ -151,17 +209,80 @@ class SitePipeline:
             seen = np.zeros(grid.shape, bool)
             seen[win] = obs
             safe &= seen
+        if self.recent is not None:     # cells of a site the cross-check refused are out, for a while
+            safe &= layers["veto"] == 0
+            grid.tick_veto()
         cands, labels = find_candidates(safe, layers["belief"], layers["height"], layers["flatness"],
                                         layers["slope"], layers["obstacle"], grid.origin_xy,
                                         grid.resolution_m, cfg.feasibility.rho_min_m)
+        cands, labels, events = self.regions.associate(cands, labels, grid.origin_xy, grid.resolution_m)
         best, commit = select_site(cands, cfg.belief.tau, cfg.feasibility.enforce)
         t_end = time.perf_counter()
+        check, ran = None, False
+        if commit and self.recent is not None:
+            check, ran = self._gate(best, labels, frame.index)
+            commit = check.ok
+        elif not commit:
+            self._passed = None          # the run of commits is broken: the next commit is checked again
+        t_check = time.perf_counter()
 
         ms = lambda a, b: round(1000.0 * (b - a), 3)  # noqa: E731
         latency = {"cloud": ms(t0, t_cloud), "height_field": ms(t_cloud, t_hf), "cues": ms(t_hf, t_cues), "belief": ms(t_cues, t_belief),
-                   "regions": ms(t_belief, t_end), "total": ms(t0, t_end)}
+                   "regions": ms(t_belief, t_end)}
+        if ran:
+            latency["crosscheck"] = ms(t_end, t_check)
+        latency["total"] = ms(t0, t_check)
         return FrameResult(frame.index, frame.timestamp, source, len(pts), rank_candidates(cands),
-                           best, commit, T, latency, cues, labels, win)
+                           best, commit, T, latency, cues, labels, win, events, check)
+
+    # -- the commit cross-check ----------------------------------------------------
+    def cross_check_site(self, site: Candidate, frame_index: int | None = None) -> CrossCheck:
+        """Cross-check ``site`` now on the recent frames' points (also for a re-check at lock-on).
+
+        Needs ``crosscheck.enable``; pure apart from reading the kept points, no state changes.
+        """
+        if self.recent is None:
+            raise RuntimeError("cross_check_site needs crosscheck.enable = true")
+        x = self.cfg.crosscheck
+        t0 = time.perf_counter()
+        pts = self.recent.within(site.center_world, self.cfg.feasibility.rho_min_m + x.margin_m)
+        check = cross_check(pts, site.center_world, self.cfg.feasibility.rho_min_m, x, self.cfg.seed)
+        check.frame_index = frame_index
+        check.elapsed_ms = 1000.0 * (time.perf_counter() - t0)
+        return check
+
+    def release_site(self) -> None:
+        """The caller abandoned the committed site: the next commit is cross-checked again."""
+        self._passed = None
+
+    def _cell(self, xy) -> tuple[int, int] | None:
+        """(row, col) of the grid cell holding world ``xy``, None off the grid."""
+        g = self.grid
+        cx, cy = np.floor((np.asarray(xy[:2], float) - g.origin_xy) / g.resolution_m).astype(int)
+        return (int(cy), int(cx)) if 0 <= cy < g.n and 0 <= cx < g.n else None
+
+    def _gate(self, site: Candidate, labels: np.ndarray, frame_index: int) -> tuple[CrossCheck, bool]:
+        """The verdict on a site about to be committed, and whether the check ran (False: the run's pass)."""
+        if self._passed is not None:
+            cell = self._cell(self._passed.center_world)
+            if cell is not None and labels[cell] == site.region_id:
+                return self._passed, False
+        check = self.cross_check_site(site, frame_index)
+        if check.ok:
+            self._passed = check
+            log.info("frame %d: cross-check passed the site at (%.2f, %.2f) m in %.1f ms (tilt %.1f deg, "
+                     "highest point %.1f cm above the plane)", frame_index, *site.center_world[:2],
+                     check.elapsed_ms, check.tilt_deg, 100 * check.max_height_m)
+        else:
+            self._passed = None
+            g, x = self.grid, self.cfg.crosscheck
+            cy, cx = self._cell(site.center_world)         # a candidate's centre is a grid cell
+            yy, xx = footprint_cells(cy, cx, self.cfg.feasibility.rho_min_m + x.margin_m,
+                                     g.resolution_m, g.shape)
+            g.veto(yy, xx, x.veto_frames)
+            log.info("frame %d: commit refused by the cross-check at (%.2f, %.2f) m: %s; %d cells vetoed "
+                     "for %d frames", frame_index, *site.center_world[:2], check.reason, len(yy), x.veto_frames)
+        return check, True
 
     def site_belief(self, center_world: np.ndarray, radius_m: float) -> float:
         """Mean belief now of the cells under a footprint (the same disk as a candidate's belief).
@@ -179,7 +300,10 @@ class SitePipeline:
         return float(g.layers["belief"][yy, xx].mean())
 
     def region_cells(self, labels: np.ndarray, region_id: int) -> np.ndarray:
-        """(N, 3) world-frame centres of a region's cells (z = surface height), metres."""
+        """(N, 3) world-frame centres of a region's cells (z = surface height), metres.
+
+        ``labels``: a frame's ``FrameResult.labels``; ``region_id``: a candidate's persistent id.
+        """
         g = self.grid
         iy, ix = np.nonzero(labels == region_id)
         xy = g.origin_xy + (np.stack((ix, iy), axis=1) + 0.5) * g.resolution_m

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Latency of one execution step (DESIGN.md step 7) on one core, one thread.
+"""Latency of one execution step (docs/design.md step 7) on one core, one thread.
 
 One step = ``RegionTracker.update`` on an 848x480 rendered frame (KLT
 forward-backward, homography RANSAC, re-detection when needed) +
@@ -48,7 +48,8 @@ def main():
     cv2.setNumThreads(1)
     from evland3d.config import IbvsConfig
     from evland3d.execution.ibvs import VisualServo
-    from evland3d.execution.tracker import RegionTracker, project_region, region_depth
+    from evland3d.execution.region_image import project_region, region_depth
+    from evland3d.execution.tracker import RegionTracker
     from evland3d.sim.depth_camera import D435_848, DepthCamera, NoiseModel, look_down_pose
     from evland3d.sim.scenes import flat_floor_with_boxes
 

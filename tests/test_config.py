@@ -14,8 +14,13 @@ def test_defaults_are_paper_table_1():
 
 
 def test_shipped_default_yaml_equals_builtin_defaults():
-    from evland3d.config import to_dict
+    """Every key, with its default, in the file (scripts/write_default_config.py writes it), none missing."""
+    import yaml
 
+    from evland3d.config import Config, to_dict
+
+    shipped = yaml.safe_load(open("configs/default.yaml"))
+    assert shipped == to_dict(Config())
     assert to_dict(load_config("configs/default.yaml")) == to_dict(load_config())
 
 
@@ -34,6 +39,10 @@ def test_file_then_overrides_in_order(tmp_path):
     ("belief.temporal=1", "belief.temporal"),
     ("grid.resolution_m=0", "grid.resolution_m"),
     ("belief.tau=1.5", "belief.tau"),
+    ("search.pattern=lawnmower", "search.pattern"),
+    ("search.speed_mps=0", "search.speed_mps"),
+    ("search.speed_mps=50", "search.speed_mps"),
+    ("sim.search.speed_mps=0.5", "sim.search.speed_mps"),      # the spiral's keys are under search now
 ])
 def test_bad_override_names_the_key(override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):

@@ -26,7 +26,7 @@ def _by_method(rows):
 
 def _comparable(rows):
     """The scores of the rows, without the timings (wall time per job, cost per frame), which differ run to run."""
-    return [{k: v for k, v in r.items() if k not in ("job_wall_s", "step_ms_median")} for r in rows]
+    return [{k: v for k, v in r.items() if k not in ("job_wall_s", "step_ms_median", "crosscheck_ms")} for r in rows]
 
 
 def test_local_pool_and_loopback_dask_cluster_give_the_same_scores():
@@ -45,7 +45,7 @@ def test_local_pool_and_loopback_dask_cluster_give_the_same_scores():
     assert m[("transient", 0, "full")]["correct_no_site"] is True
     fw = m[("transient", 0, "framewise")]
     assert fw["committed"] and fw["unsafe"] and fw["decision_frame"] in (4, 5)
-    assert {r["method"] for r in local} == {"full", "framewise", "no_footprint", "px4_rule_description", "px4_slp",
+    assert {r["method"] for r in local} == {"full", "no_crosscheck", "framewise", "no_footprint", "px4_rule_description", "px4_slp",
                                             "elevmap"}
     assert all(r["step_ms_median"] > 0 for r in local)
 
@@ -102,7 +102,7 @@ def test_evaluate_command_writes_the_tables_and_plots(tmp_path):
         assert (out / name).stat().st_size > 0, name
     rows = list(csv.DictReader(open(out / "results.csv")))
     # every method + every sensitivity variant (the full method's and each baseline's own) on the same frames
-    assert len(rows) == len(METHODS) + len(SENSITIVITY) + len(BASELINE_SENSITIVITY) == 6 + 8 + 20
+    assert len(rows) == len(METHODS) + len(SENSITIVITY) + len(BASELINE_SENSITIVITY) == 7 + 8 + 20
     summary = {(r["method"], r["case"]): r for r in csv.DictReader(open(out / "summary.csv"))}
     assert summary[("full", "warehouse")]["unsafe_commits"] == "0"
     md = (out / "summary.md").read_text()
@@ -126,7 +126,7 @@ def test_bench_script_runs_in_tiny_mode_and_prints_its_figures():
                        capture_output=True, text=True, cwd=ROOT, timeout=300,
                        env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
     assert p.returncode == 0, p.stderr
-    for needle in ("640x480: total", "848x480: total", "RSS start", "slope over the second half",
+    for needle in ("848x480 stride 1,", "848x480 stride 2,", "reference total", "RSS start", "slope over the second half",
                    "linear fit", "cost against flight length"):
         assert needle in p.stdout, needle
 
@@ -158,9 +158,14 @@ def test_rubble_seed_0_commits_only_clear_of_the_patch_edge():
     (job,) = make_jobs(["rubble"], [0], n_frames=66, sensitivity_seeds=0)
     job["methods"] = [m for m in job["methods"] if m["name"] == "full"]
     job["methods"].append({"name": "midpoint_6cm", "kind": "pipeline", "param": None, "value": None,
+                           "overrides": ["likelihood.obstacle_scale_m=0.06", "crosscheck.enable=false"]})
+    job["methods"].append({"name": "midpoint_6cm_crosscheck", "kind": "pipeline", "param": None, "value": None,
                            "overrides": ["likelihood.obstacle_scale_m=0.06"]})
     rows = {r["method"]: r for r in run_job(job)}
     radius = 0.95 / 2
     assert rows["midpoint_6cm"]["committed"] and rows["midpoint_6cm"]["true_clearance_m"] < radius
+    # the commit cross-check refuses that edge site on its own
+    assert rows["midpoint_6cm_crosscheck"]["crosscheck_refusals"] >= 1
+    assert not rows["midpoint_6cm_crosscheck"]["unsafe"]
     assert rows["full"]["committed"] and not rows["full"]["unsafe"]
     assert rows["full"]["true_clearance_m"] >= radius + 0.1

@@ -51,6 +51,10 @@ def candidate_reason(c: Candidate, snap: Snapshot, decision: Decision, tau: floa
         why += " (feasibility.enforce is false: still admissible); "
     else:
         why = ""
+    check = getattr(snap, "crosscheck", None)
+    if is_best and c.belief >= tau and check is not None and not check.ok:
+        return why + (f"the MAP, belief {c.belief:.3f} >= tau {tau:g}, but the commit cross-check refused it: "
+                      f"{check.reason} (its cells are vetoed for a while)")
     if is_best:
         if c.belief >= tau:
             why += f"the MAP, belief {c.belief:.3f} >= tau {tau:g}"
@@ -60,22 +64,27 @@ def candidate_reason(c: Candidate, snap: Snapshot, decision: Decision, tau: floa
         return why + f"the MAP, but belief {c.belief:.3f} < tau {tau:g}: not committed"
     if best is None:
         return why + "no admissible region at this frame"
-    return why + (f"not the MAP among feasible: belief {c.belief:.3f} < {best.belief:.3f} of #{best.region_id}"
+    return why + (f"not the MAP among feasible: belief {c.belief:.3f} < {best.belief:.3f} of region #{best.region_id}"
                   if c.belief < best.belief else
-                  f"not the MAP among feasible: same belief as #{best.region_id}, smaller inscribed radius")
+                  f"not the MAP among feasible: same belief as region #{best.region_id}, smaller inscribed radius")
 
 
 def candidate_lines(snap: Snapshot, decision: Decision, cfg: Config, top: int = TOP_CANDIDATES) -> list[str]:
-    """The top candidates at ``snap``'s frame, numbers as in frames.jsonl / decision.json."""
+    """The top candidates at ``snap``'s frame, numbered 1, 2, ... in the order shown.
+
+    The order is the selection's ranking (feasible regions first, then by belief, then by
+    inscribed radius); ``region #id`` is the persistent region id of frames.jsonl / decision.json.
+    """
     lines = [f"frame {snap.frame_index} (t = {snap.timestamp:.3f} s): {len(snap.candidates)} candidate region(s)"
-             + (f", top {top}" if len(snap.candidates) > top else "")]
+             + (f", top {top}" if len(snap.candidates) > top else "")
+             + (", ranked: feasible first, then by belief, then by inscribed radius" if snap.candidates else "")]
     if not snap.candidates:
         lines.append("  none: no connected cells with belief > 0.5 and evidence for safe in "
                      f">= {cfg.belief.min_frames} frames")
-    for c in snap.candidates[:top]:
+    for rank, c in enumerate(snap.candidates[:top], start=1):
         j = c.to_json()
         lines.append(
-            f"  #{j['region_id']}: belief {_num(j['belief'])}, inscribed radius {_num(j['radius_m'])} m, "
+            f"  {rank}. region #{j['region_id']}: belief {_num(j['belief'])}, inscribed radius {_num(j['radius_m'])} m, "
             f"area {_num(j['area_m2'])} m^2, centre {_num(j['center_world'])} m, "
             f"mean flatness {_num(j['mean_flatness_m'])} m, slope {_num(j['mean_slope_deg'])} deg, "
             f"obstacle {_num(j['mean_obstacle_m'])} m")
@@ -84,14 +93,32 @@ def candidate_lines(snap: Snapshot, decision: Decision, cfg: Config, top: int = 
     return lines
 
 
+def crosscheck_text(x: dict) -> str:
+    """One cross-check record (CrossCheck.to_json) as a line of figures."""
+    return (f"tilt {_num(x['tilt_deg'])} deg, inlier ratio {_num(x['inlier_ratio'])}, "
+            f"inlier RMS {_num(x['rms_m'])} m, highest point {_num(x['max_height_m'])} m above the plane, "
+            f"normal spread {_num(x['normal_spread_deg'])} deg, coverage {_num(x['coverage'])}, "
+            f"{x['n_points']} points")
+
+
 def decision_lines(decision: Decision) -> list[str]:
     d = decision.to_json()
+    lines = []
+    n_refused = d.get("crosscheck_refusals", 0)
+    if n_refused:
+        lines.append(f"commit cross-check refused {n_refused} commit(s) before the decision:")
+        for x in d.get("crosscheck_refused", []):
+            lines.append(f"  frame {x['frame_index']}, site {_num(x['center_world'])} m: {x['reason']}")
+            lines.append(f"      {crosscheck_text(x)}")
     if d["status"] != "selected":
-        return [f"decision: no_site in {d['frames_processed']} frame(s)"]
+        return [f"decision: no_site in {d['frames_processed']} frame(s)"] + lines
     s = d["site"]
-    return [f"decision: selected at frame {d['frame_index']} (t = {d['timestamp']})",
-            f"selected site: center_world {_num(s['center_world'])} m, radius_m {_num(s['radius_m'])}, "
-            f"belief {_num(s['belief'])}, center_pixel {_num(s['center_pixel'])}"]
+    lines = [f"decision: selected at frame {d['frame_index']} (t = {d['timestamp']})",
+             f"selected site: center_world {_num(s['center_world'])} m, radius_m {_num(s['radius_m'])}, "
+             f"belief {_num(s['belief'])}, center_pixel {_num(s['center_pixel'])}"] + lines
+    if d.get("crosscheck") is not None:
+        lines.append(f"commit cross-check passed: {crosscheck_text(d['crosscheck'])}")
+    return lines
 
 
 def run_inspect(source: str, cfg: Config, frame_k: int | None, out_dir: str | Path) -> tuple[list[str], dict]:
@@ -107,7 +134,7 @@ def run_inspect(source: str, cfg: Config, frame_k: int | None, out_dir: str | Pa
 
     if source == "realsense":
         raise EvlandError("inspect needs a recording (a live camera has no frame K)")
-    reader = open_source(source, rate_hz=cfg.rate_hz, load_color=True, rs_cfg=cfg.realsense)
+    reader = open_source(source, rate_hz=cfg.rate_hz, load_color=True, rs_cfg=cfg.realsense, io_cfg=cfg.io)
     info = reader.describe()
     n = reader.n_frames
     if frame_k is not None and n is not None and frame_k >= n:
@@ -117,6 +144,8 @@ def run_inspect(source: str, cfg: Config, frame_k: int | None, out_dir: str | Pa
     out = Path(out_dir)
     decision = run_process(reader, cfg, out, None if frame_k is None else frame_k + 1, progress=False,
                            collector=collector)
+    if decision.extra.get("interrupted"):   # the results so far are in out_dir; no report as if complete
+        raise KeyboardInterrupt
     lines = describe_source(info)
     if frame_k is None:
         snap = collector.focus_snapshot()

@@ -8,12 +8,13 @@ from pathlib import Path
 
 from evland3d.evaluation.suite import BASELINE_DEFAULT_VALUE, BASELINE_SENSITIVITY, DEFAULT_VALUE, SENSITIVITY
 
-MAIN_METHODS = ["full", "framewise", "no_footprint", "px4_rule_description", "px4_slp", "elevmap",
+MAIN_METHODS = ["full", "no_crosscheck", "framewise", "no_footprint", "px4_rule_description", "px4_slp", "elevmap",
                 "full_closed_loop"]
 #: the search-frame methods (every main method but the closed-loop flights)
 FRAME_METHODS = MAIN_METHODS[:-1]
 METHOD_LABEL = {
     "full": "full method",
+    "no_crosscheck": "no commit cross-check (crosscheck.enable=false)",
     "framewise": "frame-wise (belief.temporal=false)",
     "no_footprint": "no footprint (feasibility.enforce=false)",
     "px4_rule_description": "PX4 rule from its description",
@@ -22,7 +23,8 @@ METHOD_LABEL = {
     "full_closed_loop": "full method, closed-loop flight",
 }
 SUMMARY_FIELDS = ["method", "case", "runs", "commit_rate_where_site", "correct_no_site_rate", "unsafe_commits",
-                  "median_decision_time_s", "landed", "crashed", "median_touchdown_error_m", "source"]
+                  "median_decision_time_s", "landed", "crashed", "median_touchdown_error_m",
+                  "crosscheck_refusals", "median_crosscheck_ms", "min_true_clearance_m", "source"]
 
 
 def _median(values):
@@ -55,6 +57,10 @@ def summarise(rows: list[dict]) -> list[dict]:
                 "landed": sum(bool(r["landed"]) for r in rs) if closed else None,
                 "crashed": sum(bool(r["crashed"]) for r in rs) if closed else None,
                 "median_touchdown_error_m": _median([r["touchdown_error_m"] for r in rs]) if closed else None,
+                "crosscheck_refusals": sum(r.get("crosscheck_refusals") or 0 for r in rs),
+                "median_crosscheck_ms": _median([r.get("crosscheck_ms") for r in rs if r["committed"]]),
+                "min_true_clearance_m": min((r["true_clearance_m"] for r in rs
+                                             if r["committed"] and r["true_clearance_m"] is not None), default=None),
                 "source": rs[0]["source"],
             })
     return out
@@ -251,7 +257,7 @@ def read_results_csv(path: str | Path) -> list[dict]:
             return None
         if v in ("True", "False"):
             return v == "True"
-        if k in ("case", "scene", "method", "param", "value", "sweep_of", "source", "outcome"):
+        if k in ("case", "scene", "method", "param", "value", "sweep_of", "source", "outcome", "crosscheck_failed"):
             return v
         try:
             return int(v)

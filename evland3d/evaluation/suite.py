@@ -72,11 +72,14 @@ CASES: dict[str, Case] = {
 
 #: the compared methods: name -> (kind, config overrides). Kinds: "pipeline" (SitePipeline),
 #: "px4_desc" (:mod:`evland3d.assessment.baselines`), "px4_slp" (:mod:`evland3d.assessment.px4_slp`),
-#: "elevmap" (:mod:`evland3d.assessment.elevation_map`)
+#: "elevmap" (:mod:`evland3d.assessment.elevation_map`). The grid's ablations (framewise, no_footprint)
+#: run without the commit cross-check, so each differs from ``no_crosscheck`` in one grid component only
+#: (the cross-check tests the footprint itself, which would undo the no-footprint ablation).
 METHODS: dict[str, tuple[str, list[str]]] = {
     "full": ("pipeline", []),
-    "framewise": ("pipeline", ["belief.temporal=false"]),
-    "no_footprint": ("pipeline", ["feasibility.enforce=false"]),
+    "no_crosscheck": ("pipeline", ["crosscheck.enable=false"]),
+    "framewise": ("pipeline", ["belief.temporal=false", "crosscheck.enable=false"]),
+    "no_footprint": ("pipeline", ["feasibility.enforce=false", "crosscheck.enable=false"]),
     "px4_rule_description": ("px4_desc", []),
     "px4_slp": ("px4_slp", []),
     "elevmap": ("elevmap", []),
@@ -173,10 +176,10 @@ def phantom_depth(depth_m: np.ndarray, T_world_cam: np.ndarray, intr: CameraIntr
 def search_poses(cfg, ground_z_m: float, n_frames: int):
     """(n_frames,) T_world_cam of the scripted search: the square spiral of ``simulate``, flown kinematically."""
     from evland3d.sim.depth_camera import look_down_pose
-    from evland3d.sim.search import WaypointFollower, square_spiral
+    from evland3d.execution.search import WaypointFollower, square_spiral
 
-    s = cfg.sim.search
-    alt = ground_z_m + s.altitude_m
+    s = cfg.search
+    alt = ground_z_m + cfg.sim.search.altitude_m
     follower = WaypointFollower(square_spiral(np.zeros(2), s.spiral_step_m), alt, s.speed_mps)
     dt = 1.0 / (cfg.rate_hz or 10.0)
     p = np.array([0.0, 0.0, alt])
@@ -250,7 +253,9 @@ def run_job(spec: dict) -> list[dict]:
                      "has_site": has_site, "committed": False, "decision_time_s": None, "decision_frame": None,
                      "site_x_m": None, "site_y_m": None, "site_radius_m": None, "true_clearance_m": None,
                      "unsafe": False, "correct_no_site": None, "frames": 0,
-                     "landed": None, "crashed": None, "touchdown_error_m": None, "outcome": None})
+                     "landed": None, "crashed": None, "touchdown_error_m": None, "outcome": None,
+                     "crosscheck_runs": 0, "crosscheck_refusals": 0, "crosscheck_failed": None,
+                     "crosscheck_ms": None})
         runners.append(algo)
         step_s.append([])
     open_ = set(range(len(runners)))
@@ -272,7 +277,16 @@ def run_job(spec: dict) -> list[dict]:
             except FrameError as exc:
                 log.debug("%s seed %d %s: frame %d skipped: %s", spec["case"], seed, rows[i]["method"], k, exc)
                 continue
+            check = getattr(res, "crosscheck", None)
+            if check is not None and "crosscheck" in res.latency_ms:   # the check ran at this frame
+                rows[i]["crosscheck_runs"] += 1
+                if not check.ok:
+                    rows[i]["crosscheck_refusals"] += 1
+                    failed = (rows[i]["crosscheck_failed"] or "").split() + check.failed
+                    rows[i]["crosscheck_failed"] = " ".join(dict.fromkeys(failed))   # the failed tests, in order
             if res.commit:
+                if check is not None:
+                    rows[i]["crosscheck_ms"] = res.latency_ms.get("crosscheck")
                 rows[i].update(committed=True, decision_time_s=round(k / rate, 2), decision_frame=k)
                 _score(rows[i], res.best, clearance, radius)
                 open_.discard(i)

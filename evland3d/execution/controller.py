@@ -1,4 +1,4 @@
-"""Execution phase (DESIGN.md step 7): track the committed site and servo down onto it.
+"""Execution phase (docs/design.md step 7): track the committed site and servo down onto it.
 
 ``LandingController.step`` runs once per camera frame: it locks ORB features
 on the committed region projected into the image, tracks them, turns the
@@ -17,8 +17,10 @@ import numpy as np
 
 from evland3d.config import Config
 from evland3d.execution.ibvs import ServoCommand, VisualServo, saturate
+from evland3d.execution.params import SupervisorLimits, TrackerParams
+from evland3d.execution.region_image import project_region, region_depth
 from evland3d.execution.supervisor import Directive, LandingSupervisor, Observation
-from evland3d.execution.tracker import RegionTracker, project_region, region_depth
+from evland3d.execution.tracker import RegionTracker
 from evland3d.geometry.camera import project
 from evland3d.types import CameraIntrinsics, Candidate
 
@@ -72,11 +74,12 @@ class LandingController:
     def __init__(self, cfg: Config, intrinsics: CameraIntrinsics, T_body_cam: np.ndarray,
                  search_speed_mps: float | None = None):
         self.intrinsics = intrinsics
-        self.tracker = RegionTracker()
+        self.tracker = RegionTracker(TrackerParams.from_config(cfg.tracker))
         self.servo = VisualServo.from_config(cfg.ibvs, intrinsics, T_body_cam=T_body_cam)
         self.precision_landing = cfg.execution.mode == "landing_target"
         self.T_body_cam = np.asarray(T_body_cam, float)
-        self.supervisor = LandingSupervisor(v_z_max_mps=cfg.ibvs.v_z_max_mps,
+        self.supervisor = LandingSupervisor(limits=SupervisorLimits.from_config(cfg.supervisor),
+                                            v_z_max_mps=cfg.ibvs.v_z_max_mps,
                                             precision_landing=self.precision_landing)
         self.v_xy_max = cfg.ibvs.v_xy_max_mps
         self.v_z_max = cfg.ibvs.v_z_max_mps
@@ -106,7 +109,9 @@ class LandingController:
         """
         info = StepInfo()
         if self.supervisor.state == "TOUCHDOWN":     # LAND mode has the vehicle: nothing to track
-            return self.supervisor.step(Observation(now_s, frame_age_s, link_ok, in_guided, in_land)), info
+            ob = Observation(now_s=now_s, frame_age_s=frame_age_s, link_ok=link_ok, in_guided=in_guided,
+                             in_land=in_land)
+            return self.supervisor.step(ob), info
         committed = self.site is not None
         locked = lost = aligned = False
         servo_v = None

@@ -1,10 +1,10 @@
-"""Image-based visual servoing of the landing-region centroid (DESIGN.md step 7, paper Sec. II-E).
+"""Image-based visual servoing of the landing-region centroid (docs/design.md step 7, paper Sec. II-E).
 
 Notation (paper Sec. II-E, Chaumette & Hutchinson 2006):
 
 - feature ``s = (x, y)``: the region centroid in *normalised* image
   coordinates, ``x = (u - cx) / fx``, ``y = (v - cy) / fy`` (camera frame C:
-  x right, y down, z forward = optical axis, DESIGN.md);
+  x right, y down, z forward = optical axis, docs/design.md);
 - desired feature ``s* = (0, 0)``: the principal point, i.e. the optical axis
   through the site;
 - error ``e = s - s*``;
@@ -49,7 +49,7 @@ def normalise(pixel, intrinsics: CameraIntrinsics) -> np.ndarray:
 def interaction_matrix(s_norm, Z: float) -> np.ndarray:
     """(2, 3) interaction matrix of a point feature for camera translation.
 
-    L(s, Z) = [[-1/Z, 0, x/Z], [0, -1/Z, y/Z]]   (paper eq. for L; DESIGN.md step 7)
+    L(s, Z) = [[-1/Z, 0, x/Z], [0, -1/Z, y/Z]]   (paper eq. for L; docs/design.md step 7)
 
     s_norm: (2,) normalised image coordinates (x, y) of the feature.
     Z:      depth of the feature along the optical axis, metres, > 0.
@@ -72,7 +72,7 @@ def ibvs_velocity(centroid_px, intrinsics: CameraIntrinsics, Z_m: float, gain: f
     centroid_px: (2,) pixel (u, v) of the tracked centroid.
     intrinsics:  pinhole model of the tracked image.
     Z_m:         depth of the region (metres, > 0; the paper averages the
-                 depth over the region, :func:`evland3d.execution.tracker.region_depth`).
+                 depth over the region, :func:`evland3d.execution.region_image.region_depth`).
     gain:        lambda > 0 (1/s).
     s_star_norm: (2,) desired feature, normalised; default the principal point.
 
@@ -218,7 +218,7 @@ class VisualServo:
     arrays for plots.
     """
 
-    def __init__(self, intrinsics: CameraIntrinsics, gain: float = 0.8, v_xy_max_mps: float = 0.25,
+    def __init__(self, intrinsics: CameraIntrinsics, *, gain: float = 0.8, v_xy_max_mps: float = 0.25,
                  v_z_max_mps: float = 0.30, align_tol: float = 0.05, slow_height_m: float = 1.5,
                  slow_fraction: float = 0.5, T_body_cam: np.ndarray = DEFAULT_MOUNT, s_star_px=None,
                  descent_feedforward: bool = True):

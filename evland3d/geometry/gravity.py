@@ -1,6 +1,6 @@
 """Gravity alignment: the rotation that makes world +z point up.
 
-Sources, in order of preference (DESIGN.md step 1): the recording's pose; the
+Sources, in order of preference (docs/design.md step 1): the recording's pose; the
 accelerometer (specific force reads +g along up when still); the dominant
 RANSAC plane of the cloud (Open3D), its normal taken as up, pointing towards
 the camera.
@@ -66,7 +66,9 @@ def dominant_plane(points_cam: np.ndarray, voxel_m: float, distance_m: float,
     n = np.asarray(model[:3], float)
     d = float(model[3])
     norm = np.linalg.norm(n)
-    n, d = n / norm, d / norm
+    if not (np.isfinite(norm) and norm > 1e-12 and np.isfinite(d)):   # collinear points: no plane
+        raise FrameError("the points do not span a plane (degenerate ground-plane fit)")
+    n, d = n / norm, float(d / norm)
     if d < 0:  # the camera (origin) must lie on the positive side: n points at it
         n, d = -n, -d
     return n, d, len(inliers) / len(pcd.points)

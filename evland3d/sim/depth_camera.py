@@ -1,6 +1,6 @@
 """Ray-cast depth camera with a RealSense-like noise model.
 
-Frames (see DESIGN.md): world W is +z up, metres; the camera frame C is
+Frames (see docs/design.md): world W is +z up, metres; the camera frame C is
 optical (x right, y down, z forward). ``T_world_cam`` (4, 4) maps camera
 coordinates to world coordinates.
 
@@ -22,6 +22,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
+from evland3d.jit import kernel
 from evland3d.sim.scenes import Scene
 from evland3d.types import CameraIntrinsics
 
@@ -141,7 +142,7 @@ def look_down_pose(x: float, y: float, z: float, yaw_rad: float = 0.0) -> np.nda
 # procedural texture
 
 
-_TEX_SIZE = 2048  # texels per side; the texture tiles seamlessly every _TEX_SIZE * _TEXEL_M
+_TEX_SIZE = 2048  # texels per side, a power of two; the texture tiles seamlessly every _TEX_SIZE * _TEXEL_M
 _TEXEL_M = 0.01
 # (cell size in texels, weight) of the value-noise octaves; the finest, 4 cm,
 # gives ORB corners from about 0.5 m to 8 m range.
@@ -154,6 +155,7 @@ _PLANE_B = np.array([2, 2, 1])
 _PLANE_OFFSET = np.array([3.7, 9.1, 0.0], dtype=np.float32)
 _HORIZONTAL_NZ = 0.35  # faces with |n_z| above this (slope < ~70 deg) use the (x, y) plane
 _texture_cache: list[np.ndarray] = []
+_NO_NORMALS = np.zeros((0, 3), np.float32)
 
 
 def _periodic_value_noise(rng: np.random.Generator, cell: int) -> np.ndarray:
@@ -195,29 +197,80 @@ def solid_texture(points: np.ndarray, normals: np.ndarray | None = None) -> np.n
     if n == 0:
         return np.zeros((0, 3), dtype=np.uint8)
     tex = _texture()
-    if normals is None:
-        axis = np.full(n, 2)
-    else:
-        nrm = np.asarray(normals, dtype=np.float32)
-        axis = np.where(np.abs(nrm[:, 0]) > np.abs(nrm[:, 1]), 0, 1)
-        axis[np.abs(nrm[:, 2]) >= _HORIZONTAL_NZ] = 2
-    # texture-plane coordinates (metres) of every point, by its dominant normal axis
-    rows_i = np.arange(n)
-    map_a = pts[rows_i, _PLANE_A[axis]] + _PLANE_OFFSET[axis]
-    map_b = pts[rows_i, _PLANE_B[axis]] + _PLANE_OFFSET[axis]
-    cols = 1024  # cv2.remap wants a 2-D map with sides < 32767
+    nrm = _NO_NORMALS if normals is None else np.asarray(normals, dtype=np.float32)
+    # texture-plane coordinates (texels, wrapped into the tile) of every point, by its dominant
+    # normal axis; cv2.remap wants a 2-D map with sides < 32767: rows of 1024, zero-padded
+    cols = 1024
     rows = -(-n // cols)
-    map_a = np.pad(map_a, (0, rows * cols - n))
-    map_b = np.pad(map_b, (0, rows * cols - n))
-    scale = np.float32(1.0 / _TEXEL_M)
-    period = np.float32(_TEX_SIZE)
-    map_a = np.mod(map_a * scale, period).reshape(rows, cols)
-    map_b = np.mod(map_b * scale, period).reshape(rows, cols)
+    map_a = np.empty((rows, cols), np.float32)
+    map_b = np.empty((rows, cols), np.float32)
+    _texture_coords(pts, nrm, normals is not None, np.float32(_HORIZONTAL_NZ), _PLANE_A, _PLANE_B,
+                    _PLANE_OFFSET, np.float32(1.0 / _TEXEL_M), np.float32(_TEX_SIZE),
+                    map_a.reshape(-1), map_b.reshape(-1))
     rgb = cv2.remap(tex, map_a, map_b, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).reshape(-1, 3)[:n]
     if normals is None:
         return rgb
     shade = 0.45 + 0.55 * np.abs(nrm @ _LIGHT_DIR.astype(np.float32))
-    return (rgb * shade[:, None]).astype(np.uint8)
+    _shade_in_place(rgb, shade)
+    return rgb
+
+
+@kernel
+def _texture_coords(pts, nrm, with_normals, horizontal_nz, plane_a, plane_b, offset, scale, period,
+                    map_a, map_b):  # pragma: no cover - compiled
+    """Texel coordinates of (N, 3) float32 points on their projection planes, into the first N
+    entries of ``map_a`` / ``map_b`` (the rest set to 0).
+
+    The plane by the normal's dominant axis (see :func:`solid_texture`; all (x, y) without
+    normals), then ((p[a] + offset) * scale) mod period, float32 throughout. ``period`` is a
+    power of two, so x - floor(x / period) * period rounds once, exactly as numpy's mod
+    (fmod, then + period below zero) does.
+    """
+    n = pts.shape[0]
+    for i in range(n):
+        k = 2
+        if with_normals and not abs(nrm[i, 2]) >= horizontal_nz:   # as numpy: NaN is not horizontal
+            k = 0 if abs(nrm[i, 0]) > abs(nrm[i, 1]) else 1
+        a = (pts[i, plane_a[k]] + offset[k]) * scale
+        b = (pts[i, plane_b[k]] + offset[k]) * scale
+        map_a[i] = a - np.floor(a / period) * period
+        map_b[i] = b - np.floor(b / period) * period
+    for i in range(n, map_a.shape[0]):
+        map_a[i] = 0.0
+        map_b[i] = 0.0
+
+
+@kernel
+def _shade_in_place(rgb, shade):  # pragma: no cover - compiled
+    """rgb (N, 3) uint8 *= shade (N,) float32, truncated, as ``(rgb * shade[:, None]).astype(uint8)``."""
+    for i in range(rgb.shape[0]):
+        for c in range(3):
+            rgb[i, c] = np.uint8(np.float32(rgb[i, c]) * shade[i])
+
+
+@kernel
+def _fill_rays(origin, dirs, rays):  # pragma: no cover - compiled
+    """rays (N, 6) float32 = (origin, dirs[i]) per row."""
+    for i in range(dirs.shape[0]):
+        rays[i, 0] = origin[0]
+        rays[i, 1] = origin[1]
+        rays[i, 2] = origin[2]
+        rays[i, 3] = dirs[i, 0]
+        rays[i, 4] = dirs[i, 1]
+        rays[i, 5] = dirs[i, 2]
+
+
+@kernel
+def _hit_points(origin, dirs, t_hit, hit, out):  # pragma: no cover - compiled
+    """out (M, 3) float32 = origin + t_hit[i] * dirs[i] for the rays with hit[i], in ray order."""
+    n = 0
+    for i in range(dirs.shape[0]):
+        if hit[i]:
+            t = t_hit[i]
+            out[n, 0] = origin[0] + t * dirs[i, 0]
+            out[n, 1] = origin[1] + t * dirs[i, 1]
+            out[n, 2] = origin[2] + t * dirs[i, 2]
+            n += 1
 
 
 # ---------------------------------------------------------------------------
@@ -289,24 +342,26 @@ class DepthCamera:
         R = T_true[:3, :3]
         origin = T_true[:3, 3]
         dirs = self._dirs_cam @ R.T.astype(np.float32)  # (H*W, 3) world frame, camera z component = 1
+        origin32 = origin.astype(np.float32)
         rays = np.empty((H * W, 6), dtype=np.float32)
-        rays[:, :3] = origin
-        rays[:, 3:] = dirs
-        ans = self.raycasting_scene(scene).cast_rays(o3d.core.Tensor(rays))
+        _fill_rays(origin32, dirs, rays)
+        ans = self.raycasting_scene(scene).cast_rays(o3d.core.Tensor.from_numpy(rays))
         t_hit = ans["t_hit"].numpy()  # (H*W,) float32, inf = miss
         hit = np.isfinite(t_hit)
 
-        normals = ans["primitive_normals"].numpy()
         if not with_color:
             color = None
-        elif hit.all():
-            pts = rays[:, :3] + t_hit[:, None] * dirs  # (H*W, 3) world hit points
-            color = solid_texture(pts, normals)
         else:
-            color = np.empty((H * W, 3), dtype=np.uint8)
-            color[:] = _BACKGROUND_RGB
-            pts = rays[hit, :3] + t_hit[hit, None] * dirs[hit]
-            color[hit] = solid_texture(pts, normals[hit])
+            normals = ans["primitive_normals"].numpy()
+            n_hit = int(np.count_nonzero(hit))
+            pts = np.empty((n_hit, 3), np.float32)     # world hit points, in ray order
+            _hit_points(origin32, dirs, t_hit, hit, pts)
+            if n_hit == H * W:
+                color = solid_texture(pts, normals)
+            else:
+                color = np.empty((H * W, 3), dtype=np.uint8)
+                color[:] = _BACKGROUND_RGB
+                color[hit] = solid_texture(pts, normals[hit])
 
         depth = np.where(hit, t_hit, np.float32(0.0)).reshape(H, W)
         depth = self._apply_noise(depth, rng)
@@ -314,32 +369,69 @@ class DepthCamera:
                              T_world_cam_true=T_true)
 
     def _apply_noise(self, depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Edge artefacts, range noise, dropouts, range gating on (H, W) depth (0 = none)."""
+        """Edge artefacts, range noise, dropouts, range gating on (H, W) depth (0 = none).
+
+        The random draws, in this order: per edge pixel a uniform (drop / fly) and a
+        fraction (float32); per valid pixel after that a standard normal (float32); per
+        pixel a uniform (float32) for the dropouts. Each pixel's arithmetic is float32.
+        """
         nm = self.noise
         out = depth.copy()
         valid = depth > 0
         if nm.edge_dropout_prob > 0 or nm.flying_pixel_prob > 0:
             step_edge, void_edge, near, far = _discontinuities(depth, valid, nm.edge_threshold_m)
             edge = step_edge | void_edge
-            n_edge = int(edge.sum())
+            n_edge = int(np.count_nonzero(edge))
             if n_edge:
                 u = rng.random(n_edge)
                 frac = rng.random(n_edge).astype(np.float32)
-                drop = u < nm.edge_dropout_prob
-                fly = (~drop) & (u < nm.edge_dropout_prob + nm.flying_pixel_prob) & step_edge[edge]
-                vals = out[edge]
-                vals[fly] = near[edge][fly] + frac[fly] * (far[edge][fly] - near[edge][fly])
-                vals[drop] = 0.0
-                out[edge] = vals
-        valid = out > 0
+                _edge_artefacts(out.reshape(-1), edge.reshape(-1), step_edge.reshape(-1), near.reshape(-1),
+                                far.reshape(-1), u, frac, float(nm.edge_dropout_prob),
+                                float(nm.edge_dropout_prob + nm.flying_pixel_prob))
+        flat = out.reshape(-1)
         if nm.range_sigma_per_m2 > 0:
-            z = out[valid]
-            out[valid] = z + rng.standard_normal(z.shape[0], dtype=np.float32) * (np.float32(nm.range_sigma_per_m2) * z * z)
+            normal = rng.standard_normal(int(np.count_nonzero(flat > 0)), dtype=np.float32)
+        else:
+            normal = np.zeros(0, np.float32)
         if nm.dropout_prob > 0:
-            out[rng.random(out.shape, dtype=np.float32) < nm.dropout_prob] = 0.0
-        out[(out < nm.min_range_m) | (out > nm.max_range_m)] = 0.0
-        out[~np.isfinite(out)] = 0.0
+            drop_u = rng.random(out.shape, dtype=np.float32).reshape(-1)
+        else:
+            drop_u = np.ones(0, np.float32)
+        _range_noise_and_gating(flat, nm.range_sigma_per_m2 > 0, normal, np.float32(nm.range_sigma_per_m2),
+                                nm.dropout_prob > 0, drop_u, np.float32(nm.dropout_prob),
+                                np.float32(nm.min_range_m), np.float32(nm.max_range_m))
         return out
+
+
+@kernel
+def _edge_artefacts(out, edge, step_edge, near, far, u, frac, p_drop, p_drop_or_fly):  # pragma: no cover
+    """The j-th edge pixel (row-major) is dropped if u[j] < p_drop, else becomes a flying pixel
+    near + frac[j] * (far - near) if u[j] < p_drop_or_fly and it is a step edge."""
+    j = 0
+    for i in range(out.shape[0]):
+        if edge[i]:
+            if u[j] < p_drop:
+                out[i] = 0.0
+            elif u[j] < p_drop_or_fly and step_edge[i]:
+                out[i] = near[i] + frac[j] * (far[i] - near[i])
+            j += 1
+
+
+@kernel
+def _range_noise_and_gating(out, noisy, normal, sigma_per_m2, dropouts, drop_u, p_drop, lo, hi):  # pragma: no cover
+    """Per pixel: z += normal[j] * (k z z) on the j-th valid one; 0 if drop_u < p; 0 outside [lo, hi]
+    or not finite."""
+    j = 0
+    for i in range(out.shape[0]):
+        z = out[i]
+        if noisy and z > 0:
+            z = z + normal[j] * (sigma_per_m2 * z * z)
+            j += 1
+        if dropouts and drop_u[i] < p_drop:
+            z = np.float32(0.0)          # a float32 literal: z stays float32 throughout
+        if z < lo or z > hi or not np.isfinite(z):
+            z = np.float32(0.0)
+        out[i] = z
 
 
 def _discontinuities(depth: np.ndarray, valid: np.ndarray, threshold_m: float):
