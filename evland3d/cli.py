@@ -198,7 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _cmd_evaluate(args) -> int:
     from evland3d.evaluation import QUICK_CASES, run_evaluation
-    from evland3d.evaluation.report import METHOD_LABEL, _fmt
+    from evland3d.evaluation.report import METHOD_LABEL, fmt_number
     from evland3d.evaluation.suite import CASES
 
     if args.list_cases:
@@ -215,9 +215,9 @@ def _cmd_evaluate(args) -> int:
     for s in summary:
         if s["case"] == "all":
             print(f"{METHOD_LABEL[s['method']]:42s} runs {s['runs']:3d}  unsafe commits {s['unsafe_commits']:3d}  "
-                  f"commit rate (site) {_fmt(s['commit_rate_where_site'])}  "
-                  f"correct no-site {_fmt(s['correct_no_site_rate'])}  "
-                  f"median decision {_fmt(s['median_decision_time_s'], 1)} s")
+                  f"commit rate (site) {fmt_number(s['commit_rate_where_site'])}  "
+                  f"correct no-site {fmt_number(s['correct_no_site_rate'])}  "
+                  f"median decision {fmt_number(s['median_decision_time_s'], 1)} s")
     print(f"results in {args.out}/ (results.csv, summary.md, summary.csv, summary.png, sensitivity.png)")
     return 0
 

@@ -43,7 +43,7 @@ from scipy import ndimage
 
 from evland3d.assessment.cues import disk_mask
 from evland3d.geometry.camera import backproject, transform_points
-from evland3d.mapping.belief_grid import _shifted
+from evland3d.mapping.belief_grid import shifted
 from evland3d.types import Candidate, Frame
 
 
@@ -93,9 +93,9 @@ class Px4DescriptionRule:
         if self.origin_xy is not None:
             shift = np.round((new_origin - self.origin_xy) / cell).astype(int)
             if shift.any():
-                self.count = _shifted(self.count, shift[1], shift[0], 0.0)
-                self.mean_z = _shifted(self.mean_z, shift[1], shift[0], np.nan)
-                self.var_z = _shifted(self.var_z, shift[1], shift[0], np.nan)
+                self.count = shifted(self.count, shift[1], shift[0], 0.0)
+                self.mean_z = shifted(self.mean_z, shift[1], shift[0], np.nan)
+                self.var_z = shifted(self.var_z, shift[1], shift[0], np.nan)
         self.origin_xy = new_origin
 
     def step(self, frame: Frame) -> BaselineResult:

@@ -68,7 +68,7 @@ import numpy as np
 from evland3d.assessment.baselines import BaselineResult
 from evland3d.assessment.cues import disk_mask
 from evland3d.geometry.camera import backproject, transform_points
-from evland3d.mapping.belief_grid import _shifted
+from evland3d.mapping.belief_grid import shifted
 from evland3d.types import Candidate, Frame
 
 
@@ -209,8 +209,8 @@ class ElevationMapBaseline:
         if self.origin_xy is not None:
             shift = np.round((new_origin - self.origin_xy) / res).astype(int)
             if shift.any():
-                self.h = _shifted(self.h, shift[1], shift[0], np.nan)
-                self.var = _shifted(self.var, shift[1], shift[0], np.nan)
+                self.h = shifted(self.h, shift[1], shift[0], np.nan)
+                self.var = shifted(self.var, shift[1], shift[0], np.nan)
         self.origin_xy = new_origin
 
     def point_variances(self, pts_cam: np.ndarray, R_world_cam: np.ndarray) -> np.ndarray:

@@ -76,7 +76,7 @@ from scipy import ndimage
 
 from evland3d.assessment.baselines import BaselineResult
 from evland3d.geometry.camera import backproject, transform_points
-from evland3d.mapping.belief_grid import _shifted
+from evland3d.mapping.belief_grid import shifted
 from evland3d.types import Candidate, Frame
 
 #: waypoint_generator.hpp ``exploration_pattern``: (x index, y index) steps, in this order
@@ -155,9 +155,9 @@ class Px4SafeLandingPlanner:
         if self.origin_xy is not None:
             shift = np.round((new_origin - self.origin_xy) / cell).astype(int)
             if shift.any():
-                self.mean = _shifted(self.mean, shift[1], shift[0], 0.0)
-                self.var = _shifted(self.var, shift[1], shift[0], 0.0)
-                self.hysteresis = _shifted(self.hysteresis, shift[1], shift[0], 0.0)
+                self.mean = shifted(self.mean, shift[1], shift[0], 0.0)
+                self.var = shifted(self.var, shift[1], shift[0], 0.0)
+                self.hysteresis = shifted(self.hysteresis, shift[1], shift[0], 0.0)
         self.origin_xy = new_origin
 
     def update_points(self, points_world: np.ndarray, position_xy: np.ndarray) -> None:

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from evland3d.mapping.belief_grid import _shifted
+from evland3d.mapping.belief_grid import shifted
 from evland3d.types import Candidate
 
 log = logging.getLogger(__name__)
@@ -140,4 +140,4 @@ class RegionIdentities:
         dx, dy = np.round((origin_xy - self._prev_origin_xy) / resolution_m).astype(int)
         if dx == 0 and dy == 0:
             return self._prev_ids
-        return _shifted(self._prev_ids, int(dy), int(dx), 0)
+        return shifted(self._prev_ids, int(dy), int(dx), 0)

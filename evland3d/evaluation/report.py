@@ -66,7 +66,7 @@ def summarise(rows: list[dict]) -> list[dict]:
     return out
 
 
-def _fmt(v, digits=2):
+def fmt_number(v, digits=2):
     if v is None:
         return "-"
     if isinstance(v, float):
@@ -91,10 +91,10 @@ def markdown(summary: list[dict], header: str = "") -> str:
     for s in summary:
         lines.append(
             f"| {METHOD_LABEL.get(s['method'], s['method'])} | {s['case']} | {s['runs']} | "
-            f"{_fmt(s['commit_rate_where_site'])} | {_fmt(s['correct_no_site_rate'])} | {s['unsafe_commits']} | "
-            f"{_fmt(s['median_decision_time_s'], 1)}{'' if s['median_decision_time_s'] is None else ' s'} | "
-            f"{_fmt(s['landed'])} | {_fmt(s['crashed'])} | "
-            f"{_fmt(s['median_touchdown_error_m'], 3)}{'' if s['median_touchdown_error_m'] is None else ' m'} |")
+            f"{fmt_number(s['commit_rate_where_site'])} | {fmt_number(s['correct_no_site_rate'])} | {s['unsafe_commits']} | "
+            f"{fmt_number(s['median_decision_time_s'], 1)}{'' if s['median_decision_time_s'] is None else ' s'} | "
+            f"{fmt_number(s['landed'])} | {fmt_number(s['crashed'])} | "
+            f"{fmt_number(s['median_touchdown_error_m'], 3)}{'' if s['median_touchdown_error_m'] is None else ' m'} |")
     lines += ["", "Search-frame methods are scored on the same rendered search frames per scene and seed "
               "(commit = first frame whose site passes the method's rule; unsafe = true clearance of the "
               "committed site below the vehicle radius). `landed`, `crashed` and touchdown error come only "
@@ -174,7 +174,7 @@ def cost_markdown(costs: list[dict]) -> str:
              "|---|---|---|---|"]
     for c in costs:
         lines.append(f"| {METHOD_LABEL.get(c['method'], c['method'])} | {c['runs']} | {c['median_step_ms']:.2f} ms | "
-                     f"{_fmt(c['median_ratio_to_full'])} |")
+                     f"{fmt_number(c['median_ratio_to_full'])} |")
     return "\n".join(lines) + "\n"
 
 

@@ -76,7 +76,7 @@ class BeliefGrid:
             log.debug("grid window shifts by %s cells", shift.tolist())
             for name, fill in LAYER_FILL.items():
                 arr = self.layers[name]
-                self.layers[name] = _shifted(arr, shift[1], shift[0], self.b0 if fill is None else fill)
+                self.layers[name] = shifted(arr, shift[1], shift[0], self.b0 if fill is None else fill)
         self.origin_xy = origin
 
     # -- the filter -------------------------------------------------------------
@@ -132,7 +132,7 @@ class BeliefGrid:
         np.copyto(self.layers[name][window], values, where=observed, casting="unsafe")
 
 
-def _shifted(arr: np.ndarray, dy: int, dx: int, fill) -> np.ndarray:
+def shifted(arr: np.ndarray, dy: int, dx: int, fill) -> np.ndarray:
     """Content of ``arr`` seen from a window moved by (dy, dx) cells; new cells get ``fill``."""
     out = np.full_like(arr, fill)
     n_y, n_x = arr.shape
