@@ -250,23 +250,6 @@ def plot_sensitivity(sens: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def read_results_csv(path: str | Path) -> list[dict]:
-    """Rows of a results.csv written by :func:`write_report`, with their types back (for re-plotting)."""
-    def parse(k, v):
-        if v == "":
-            return None
-        if v in ("True", "False"):
-            return v == "True"
-        if k in ("case", "scene", "method", "param", "value", "sweep_of", "source", "outcome", "crosscheck_failed"):
-            return v
-        try:
-            return int(v)
-        except ValueError:
-            return float(v)
-
-    with open(path, newline="") as f:
-        return [{k: parse(k, v) for k, v in r.items()} for r in csv.DictReader(f)]
-
 
 def write_report(rows: list[dict], out: Path, header: str = "") -> list[dict]:
     """Write every output file into ``out``; returns the summary rows."""
