@@ -1,4 +1,5 @@
 """Command line: ``evland3d process | simulate | sitl | inspect | onboard | evaluate`` (docs/design.md)."""
+
 from __future__ import annotations
 
 import argparse
@@ -31,11 +32,18 @@ def _positive_int(text: str) -> int:
 
 
 def _add_live_options(parser) -> None:
-    parser.add_argument("--live", default=None, metavar="[HOST:]PORT",
-                        help="serve the live view (Foxglove WebSocket) on PORT, loopback unless HOST is given "
-                             "(needs evland3d[live])")
-    parser.add_argument("--live-record", default=None, metavar="FILE.mcap",
-                        help="write the live view's channels to an MCAP file (needs evland3d[live])")
+    parser.add_argument(
+        "--live",
+        default=None,
+        metavar="[HOST:]PORT",
+        help="serve the live view (Foxglove WebSocket) on PORT, loopback unless HOST is given (needs evland3d[live])",
+    )
+    parser.add_argument(
+        "--live-record",
+        default=None,
+        metavar="FILE.mcap",
+        help="write the live view's channels to an MCAP file (needs evland3d[live])",
+    )
 
 
 def _live_view(args, cfg):
@@ -67,88 +75,181 @@ def _seed(text: str) -> int:
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
-    p = _Parser(prog="evland3d", parents=[common],
-                description="Evidence-based landing-site selection from depth cameras.")
+    p = _Parser(
+        prog="evland3d", parents=[common], description="Evidence-based landing-site selection from depth cameras."
+    )
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
-    pr = sub.add_parser("process", parents=[common],
-                        help="run site selection over a recording (TUM folder, PLY/PCD, .bag)")
-    pr.add_argument("source", help="a TUM RGB-D folder, a .ply/.pcd file or folder, a RealSense .bag, "
-                    "or realsense (the live camera)")
+    pr = sub.add_parser(
+        "process", parents=[common], help="run site selection over a recording (TUM folder, PLY/PCD, .bag)"
+    )
+    pr.add_argument(
+        "source",
+        help="a TUM RGB-D folder, a .ply/.pcd file or folder, a RealSense .bag, or realsense (the live camera)",
+    )
     pr.add_argument("--out", default=None, help="output folder (default: runs/<source name>)")
     pr.add_argument("--config", default=None, help="YAML config file (default: built-in paper values)")
-    pr.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a config key, dotted (repeatable), e.g. belief.tau=0.8")
+    pr.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config key, dotted (repeatable), e.g. belief.tau=0.8",
+    )
     pr.add_argument("--max-frames", type=_positive_int, default=None, metavar="N", help="process at most N frames")
     pr.add_argument("--no-progress", action="store_true", help="no progress bar")
-    pr.add_argument("--report", action="store_true",
-                    help="also write report.html: panels at the commit, belief evolution, decision, config, timing")
+    pr.add_argument(
+        "--report",
+        action="store_true",
+        help="also write report.html: panels at the commit, belief evolution, decision, config, timing",
+    )
     _add_live_options(pr)
 
-    sm = sub.add_parser("simulate", parents=[common],
-                        help="fly a closed-loop simulated landing (ray-cast depth camera, simulated ArduPilot)")
-    sm.add_argument("scene", nargs="?", default="warehouse",
-                    help="a built-in scene name (see --list-scenes) or a mesh file (PLY/OBJ/STL/GLB, +z up, "
-                         "metres); default: warehouse")
-    sm.add_argument("--start", default=None, metavar="X,Y,Z",
-                    help="start position in the scene's world frame, metres (default: 0,0,sim.search.altitude_m)")
+    sm = sub.add_parser(
+        "simulate",
+        parents=[common],
+        help="fly a closed-loop simulated landing (ray-cast depth camera, simulated ArduPilot)",
+    )
+    sm.add_argument(
+        "scene",
+        nargs="?",
+        default="warehouse",
+        help="a built-in scene name (see --list-scenes) or a mesh file (PLY/OBJ/STL/GLB, +z up, "
+        "metres); default: warehouse",
+    )
+    sm.add_argument(
+        "--start",
+        default=None,
+        metavar="X,Y,Z",
+        help="start position in the scene's world frame, metres (default: 0,0,sim.search.altitude_m)",
+    )
     sm.add_argument("--seed", type=_seed, default=0, help="seed of the scene, sensor noise and wind")
     sm.add_argument("--out", default=None, help="output folder (default: runs/sim_<scene>_<seed>)")
-    sm.add_argument("--record", default=None, metavar="DIR",
-                    help="also write the camera stream as a TUM folder (+ ground_truth.npz) for `process`")
+    sm.add_argument(
+        "--record",
+        default=None,
+        metavar="DIR",
+        help="also write the camera stream as a TUM folder (+ ground_truth.npz) for `process`",
+    )
     sm.add_argument("--config", default=None, help="YAML config file")
-    sm.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a config key, dotted (repeatable)")
+    sm.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config key, dotted (repeatable)",
+    )
     sm.add_argument("--list-scenes", action="store_true", help="list the built-in scenes and exit")
-    sm.add_argument("--report", action="store_true",
-                    help="also write report.html: panels at the commit, tracking, velocity, belief evolution")
+    sm.add_argument(
+        "--report",
+        action="store_true",
+        help="also write report.html: panels at the commit, tracking, velocity, belief evolution",
+    )
     _add_live_options(sm)
 
-    ins = sub.add_parser("inspect", parents=[common],
-                         help="what a recording holds, and the panels and candidate regions at frame K")
+    ins = sub.add_parser(
+        "inspect", parents=[common], help="what a recording holds, and the panels and candidate regions at frame K"
+    )
     ins.add_argument("source", help="a TUM RGB-D folder, a .ply/.pcd file or folder, or a RealSense .bag")
-    ins.add_argument("--frame", type=int, default=None, metavar="K",
-                     help="frame index (0-based) to inspect; the search runs over frames 0..K "
-                          "(default: the commit frame, else the last)")
+    ins.add_argument(
+        "--frame",
+        type=int,
+        default=None,
+        metavar="K",
+        help="frame index (0-based) to inspect; the search runs over frames 0..K "
+        "(default: the commit frame, else the last)",
+    )
     ins.add_argument("--out", default=None, help="output folder (default: runs/inspect_<source name>)")
     ins.add_argument("--config", default=None, help="YAML config file")
-    ins.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                     help="override a config key, dotted (repeatable)")
+    ins.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config key, dotted (repeatable)",
+    )
 
-    st = sub.add_parser("sitl", parents=[common],
-                        help="serve the simulated vehicle (camera, IMU, ArduCopter) to a companion and a GCS: "
-                             "MAVLink 2 on UDP, camera on a loopback socket")
+    st = sub.add_parser(
+        "sitl",
+        parents=[common],
+        help="serve the simulated vehicle (camera, IMU, ArduCopter) to a companion and a GCS: "
+        "MAVLink 2 on UDP, camera on a loopback socket",
+    )
     st.add_argument("scene", nargs="?", default="warehouse", help="a built-in scene name or a mesh file")
     st.add_argument("--seed", type=int, default=0, help="seed of the scene, sensor noise and wind")
     st.add_argument("--start", default=None, metavar="X,Y,Z", help="start position, metres")
     pace = st.add_mutually_exclusive_group()
-    pace.add_argument("--lockstep", action="store_true",
-                      help="advance frame k+1 only after the companion answered frame k (deterministic per seed)")
-    pace.add_argument("--speedup", type=float, default=1.0, metavar="X",
-                      help="free-running: simulated time at X times the wall clock (default 1)")
-    st.add_argument("--lockstep-timeout", type=float, default=10.0, metavar="S",
-                    help="lockstep: a companion silent this long (wall s) is taken as hung; the simulation "
-                         "then runs on at wall-clock rate (default 10)")
-    st.add_argument("--address", default="127.0.0.1",
-                    help="interface address of the MAVLink ports (default loopback)")
-    st.add_argument("--companion-port", type=int, default=14551, metavar="PORT",
-                    help="MAVLink UDP port of the companion (default 14551; 0 = any free port)")
-    st.add_argument("--gcs-port", type=int, default=14550, metavar="PORT",
-                    help="MAVLink UDP port for a ground station that connects (default 14550; 0 = any free port)")
-    st.add_argument("--gcs-out", default=None, metavar="HOST:PORT",
-                    help="instead, stream the GCS link to a listening ground station (e.g. QGroundControl)")
-    st.add_argument("--camera-port", type=int, default=5599, metavar="PORT",
-                    help="camera socket on 127.0.0.1 (default 5599; 0 = any free port)")
+    pace.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="advance frame k+1 only after the companion answered frame k (deterministic per seed)",
+    )
+    pace.add_argument(
+        "--speedup",
+        type=float,
+        default=1.0,
+        metavar="X",
+        help="free-running: simulated time at X times the wall clock (default 1)",
+    )
+    st.add_argument(
+        "--lockstep-timeout",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="lockstep: a companion silent this long (wall s) is taken as hung; the simulation "
+        "then runs on at wall-clock rate (default 10)",
+    )
+    st.add_argument("--address", default="127.0.0.1", help="interface address of the MAVLink ports (default loopback)")
+    st.add_argument(
+        "--companion-port",
+        type=int,
+        default=14551,
+        metavar="PORT",
+        help="MAVLink UDP port of the companion (default 14551; 0 = any free port)",
+    )
+    st.add_argument(
+        "--gcs-port",
+        type=int,
+        default=14550,
+        metavar="PORT",
+        help="MAVLink UDP port for a ground station that connects (default 14550; 0 = any free port)",
+    )
+    st.add_argument(
+        "--gcs-out",
+        default=None,
+        metavar="HOST:PORT",
+        help="instead, stream the GCS link to a listening ground station (e.g. QGroundControl)",
+    )
+    st.add_argument(
+        "--camera-port",
+        type=int,
+        default=5599,
+        metavar="PORT",
+        help="camera socket on 127.0.0.1 (default 5599; 0 = any free port)",
+    )
     st.add_argument("--out", default=None, help="write the verdict to OUT/sitl.json")
     st.add_argument("--config", default=None, help="YAML config file")
     st.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
 
-    ob = sub.add_parser("onboard", parents=[common],
-                        help="the companion-computer loop: camera -> site selection -> visual servo -> MAVLink")
-    ob.add_argument("--source", required=True,
-                    help="realsense (the live camera), sitl://127.0.0.1:PORT (evland3d sitl) or a recording PATH")
-    ob.add_argument("--mavlink", default=None, metavar="URL",
-                    help="flight controller, e.g. udpout:127.0.0.1:14550, tcp:127.0.0.1:5760, /dev/ttyTHS1,921600")
+    ob = sub.add_parser(
+        "onboard",
+        parents=[common],
+        help="the companion-computer loop: camera -> site selection -> visual servo -> MAVLink",
+    )
+    ob.add_argument(
+        "--source",
+        required=True,
+        help="realsense (the live camera), sitl://127.0.0.1:PORT (evland3d sitl) or a recording PATH",
+    )
+    ob.add_argument(
+        "--mavlink",
+        default=None,
+        metavar="URL",
+        help="flight controller, e.g. udpout:127.0.0.1:14550, tcp:127.0.0.1:5760, /dev/ttyTHS1,921600",
+    )
     ob.add_argument("--dry-run", action="store_true", help="compute and log commands, send none")
     ob.add_argument("--log", default="runs/onboard/onboard.jsonl", help="crash-safe JSON-lines log")
     ob.add_argument("--signing-key", default=None, metavar="FILE", help="MAVLink 2 signing key (32 bytes or 64 hex)")
@@ -156,41 +257,77 @@ def build_parser() -> argparse.ArgumentParser:
     ob.add_argument("--config", default=None, help="YAML config file")
     ob.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     _add_live_options(ob)
-    r2 = sub.add_parser("ros2", parents=[common],
-                        help="the onboard loop as a ROS 2 node: depth + CameraInfo (+ IMU, odometry) topics in, "
-                             "site / candidates / belief grid / state out (extra [ros2])")
+    r2 = sub.add_parser(
+        "ros2",
+        parents=[common],
+        help="the onboard loop as a ROS 2 node: depth + CameraInfo (+ IMU, odometry) topics in, "
+        "site / candidates / belief grid / state out (extra [ros2])",
+    )
     r2.add_argument("--mavlink", default=None, metavar="URL", help="flight controller (as for onboard)")
     r2.add_argument("--dry-run", action="store_true", help="compute and log commands, send none")
-    r2.add_argument("--pose-type", choices=("odometry", "pose"), default="odometry",
-                    help="io.pose_topic carries nav_msgs/Odometry of base_link (default) or "
-                         "geometry_msgs/PoseStamped of the camera optical frame")
+    r2.add_argument(
+        "--pose-type",
+        choices=("odometry", "pose"),
+        default="odometry",
+        help="io.pose_topic carries nav_msgs/Odometry of base_link (default) or "
+        "geometry_msgs/PoseStamped of the camera optical frame",
+    )
     r2.add_argument("--localhost", action="store_true", help="ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST")
     r2.add_argument("--log", default="runs/ros2/onboard.jsonl", help="crash-safe JSON-lines log")
     r2.add_argument("--signing-key", default=None, metavar="FILE", help="MAVLink 2 signing key (32 bytes or 64 hex)")
     r2.add_argument("--max-frames", type=_positive_int, default=None, metavar="N")
     r2.add_argument("--config", default=None, help="YAML config file")
     r2.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    r2.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
-                    help="the rest goes to ROS (e.g. --ros-args -p io.depth_topic:=/d --params-file p.yaml)")
-    ev = sub.add_parser("evaluate", parents=[common],
-                        help="score the full method, its ablations and the PX4 baseline on a simulated scene suite")
+    r2.add_argument(
+        "--ros-args",
+        dest="ros_args",
+        nargs=argparse.REMAINDER,
+        default=[],
+        help="the rest goes to ROS (e.g. --ros-args -p io.depth_topic:=/d --params-file p.yaml)",
+    )
+    ev = sub.add_parser(
+        "evaluate",
+        parents=[common],
+        help="score the full method, its ablations and the PX4 baseline on a simulated scene suite",
+    )
     ev.add_argument("--out", default="runs/evaluate", help="output folder (default: runs/evaluate)")
     ev.add_argument("--cases", default=None, help="comma-separated cases (default: all; see --list-cases)")
     ev.add_argument("--seeds", type=_positive_int, default=10, help="seeds 0..N-1 per case (default 10)")
     ev.add_argument("--frames", type=_positive_int, default=150, help="search frames per run (10 Hz; default 150)")
-    ev.add_argument("--sensitivity-seeds", type=int, default=3, metavar="N",
-                    help="run the alpha / tau / weight / obstacle-midpoint sweep on the first N seeds of each case "
-                         "(default 3; 0 = off)")
-    ev.add_argument("--land-seeds", type=int, default=0, metavar="N",
-                    help="also fly closed-loop landings of the full method on the first N seeds (default 0)")
+    ev.add_argument(
+        "--sensitivity-seeds",
+        type=int,
+        default=3,
+        metavar="N",
+        help="run the alpha / tau / weight / obstacle-midpoint sweep on the first N seeds of each case "
+        "(default 3; 0 = off)",
+    )
+    ev.add_argument(
+        "--land-seeds",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also fly closed-loop landings of the full method on the first N seeds (default 0)",
+    )
     ev.add_argument("--quick", action="store_true", help="2 cases (warehouse, transient) x 2 seeds, 60 frames")
-    ev.add_argument("--engine", choices=["local", "dask"], default="local",
-                    help="local process pool (default) or a Dask cluster")
-    ev.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                    help="Dask scheduler address (default with --engine dask: a LocalCluster on 127.0.0.1)")
+    ev.add_argument(
+        "--engine", choices=["local", "dask"], default="local", help="local process pool (default) or a Dask cluster"
+    )
+    ev.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="Dask scheduler address (default with --engine dask: a LocalCluster on 127.0.0.1)",
+    )
     ev.add_argument("--jobs", type=_positive_int, default=2, help="worker processes (default 2)")
-    ev.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a config key for every method (repeatable)")
+    ev.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config key for every method (repeatable)",
+    )
     ev.add_argument("--list-cases", action="store_true", help="list the cases and exit")
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -210,14 +347,27 @@ def _cmd_evaluate(args) -> int:
     frames = min(args.frames, 60) if args.quick else args.frames
     if args.scheduler is not None and args.engine != "dask":
         raise EvlandError("--scheduler needs --engine dask")
-    summary = run_evaluation(args.out, cases, seeds, frames, args.engine, args.jobs, args.scheduler,
-                             args.sensitivity_seeds, args.land_seeds, args.overrides, not args.no_progress)
+    summary = run_evaluation(
+        args.out,
+        cases,
+        seeds,
+        frames,
+        args.engine,
+        args.jobs,
+        args.scheduler,
+        args.sensitivity_seeds,
+        args.land_seeds,
+        args.overrides,
+        not args.no_progress,
+    )
     for s in summary:
         if s["case"] == "all":
-            print(f"{METHOD_LABEL[s['method']]:42s} runs {s['runs']:3d}  unsafe commits {s['unsafe_commits']:3d}  "
-                  f"commit rate (site) {fmt_number(s['commit_rate_where_site'])}  "
-                  f"correct no-site {fmt_number(s['correct_no_site_rate'])}  "
-                  f"median decision {fmt_number(s['median_decision_time_s'], 1)} s")
+            print(
+                f"{METHOD_LABEL[s['method']]:42s} runs {s['runs']:3d}  unsafe commits {s['unsafe_commits']:3d}  "
+                f"commit rate (site) {fmt_number(s['commit_rate_where_site'])}  "
+                f"correct no-site {fmt_number(s['correct_no_site_rate'])}  "
+                f"median decision {fmt_number(s['median_decision_time_s'], 1)} s"
+            )
     print(f"results in {args.out}/ (results.csv, summary.md, summary.csv, summary.png, sensitivity.png)")
     return 0
 
@@ -229,8 +379,7 @@ def _cmd_process(args) -> int:
 
     cfg = load_config(args.config, args.overrides)
     wants_color = args.report or args.live is not None or args.live_record is not None
-    reader = open_source(args.source, rate_hz=cfg.rate_hz, rs_cfg=cfg.realsense, load_color=wants_color,
-                         io_cfg=cfg.io)
+    reader = open_source(args.source, rate_hz=cfg.rate_hz, rs_cfg=cfg.realsense, load_color=wants_color, io_cfg=cfg.io)
     out = Path(args.out) if args.out else Path("runs") / (Path(args.source).resolve().name or "run")
     collector = None
     if args.report:
@@ -242,8 +391,9 @@ def _cmd_process(args) -> int:
     live = _live_view(args, cfg)
     t0 = time.perf_counter()
     try:
-        decision = run_process(reader, cfg, out, args.max_frames, progress=not args.no_progress,
-                               collector=combine(collector, live))
+        decision = run_process(
+            reader, cfg, out, args.max_frames, progress=not args.no_progress, collector=combine(collector, live)
+        )
     finally:
         if live is not None:
             live.close()
@@ -254,16 +404,26 @@ def _cmd_process(args) -> int:
 
         snap = collector.focus_snapshot()
         text = decision_lines(decision) + (candidate_lines(snap, decision, cfg) if snap is not None else [])
-        report = write_report(out, f"evland3d process {args.source}", text[0], decision.to_json(), collector,
-                              cfg, text, wall_time_s=time.perf_counter() - t0)
+        report = write_report(
+            out,
+            f"evland3d process {args.source}",
+            text[0],
+            decision.to_json(),
+            collector,
+            cfg,
+            text,
+            wall_time_s=time.perf_counter() - t0,
+        )
     if decision.extra.get("interrupted"):
         print(f"interrupted: results so far in {out}/")
         return 130
     if decision.status == "selected":
         c = decision.site.center_world
-        print(f"site selected at frame {decision.frame_index} (t={decision.timestamp:.2f} s): "
-              f"centre ({c[0]:.2f}, {c[1]:.2f}, {c[2]:.2f}) m, radius {decision.site.radius_m:.2f} m, "
-              f"belief {decision.site.belief:.3f}")
+        print(
+            f"site selected at frame {decision.frame_index} (t={decision.timestamp:.2f} s): "
+            f"centre ({c[0]:.2f}, {c[1]:.2f}, {c[2]:.2f}) m, radius {decision.site.radius_m:.2f} m, "
+            f"belief {decision.site.belief:.3f}"
+        )
     else:
         print(f"no site committed in {decision.frames_processed} frames")
     if decision.frames_skipped:
@@ -295,8 +455,9 @@ def _scene(name: str, seed: int):
         return scenes.build_scene(name, seed=seed)
     if Path(name).suffix or Path(name).exists():
         return scenes.mesh_file_scene(name)
-    raise EvlandError(f"unknown scene '{name}' (built-in: {', '.join(sorted(scenes.SCENE_BUILDERS))}; "
-                      "or give a mesh file)")
+    raise EvlandError(
+        f"unknown scene '{name}' (built-in: {', '.join(sorted(scenes.SCENE_BUILDERS))}; or give a mesh file)"
+    )
 
 
 def _port(value: int, option: str) -> int:
@@ -320,15 +481,27 @@ def _cmd_sitl(args) -> int:
             raise EvlandError(f"--gcs-out expects HOST:PORT, got '{args.gcs_out}'") from None
         if not host:
             raise EvlandError(f"--gcs-out expects HOST:PORT, got '{args.gcs_out}'")
-    sitl = Sitl(_scene(args.scene, args.seed), cfg, start, args.seed, address=args.address,
-                companion_port=_port(args.companion_port, "--companion-port"),
-                gcs_port=_port(args.gcs_port, "--gcs-port"), gcs_out=gcs_out,
-                camera_port=_port(args.camera_port, "--camera-port"), lockstep=args.lockstep,
-                speedup=args.speedup, lockstep_timeout_s=args.lockstep_timeout, out_dir=args.out)
+    sitl = Sitl(
+        _scene(args.scene, args.seed),
+        cfg,
+        start,
+        args.seed,
+        address=args.address,
+        companion_port=_port(args.companion_port, "--companion-port"),
+        gcs_port=_port(args.gcs_port, "--gcs-port"),
+        gcs_out=gcs_out,
+        camera_port=_port(args.camera_port, "--camera-port"),
+        lockstep=args.lockstep,
+        speedup=args.speedup,
+        lockstep_timeout_s=args.lockstep_timeout,
+        out_dir=args.out,
+    )
     print(sitl.describe(), flush=True)
     summary = sitl.run()
-    print(f"sitl: {summary['outcome']}: {summary['reason']} ({summary['duration_s']:.1f} s simulated, "
-          f"{summary['frames']} frames served)")
+    print(
+        f"sitl: {summary['outcome']}: {summary['reason']} ({summary['duration_s']:.1f} s simulated, "
+        f"{summary['frames']} frames served)"
+    )
     return 0
 
 
@@ -358,24 +531,38 @@ def _cmd_simulate(args) -> int:
 
     live = _live_view(args, cfg)
     try:
-        r = simulate_flight(scene, cfg, start, args.seed, out, record_dir=args.record, progress=args.verbose > 0,
-                            collector=combine(collector, live))
+        r = simulate_flight(
+            scene,
+            cfg,
+            start,
+            args.seed,
+            out,
+            record_dir=args.record,
+            progress=args.verbose > 0,
+            collector=combine(collector, live),
+        )
     finally:
         if live is not None:
             live.close()
     line = f"{r.outcome}: {r.reason}"
     if r.selected_site is not None:
         c = r.selected_site.center_world
-        line += (f"; site ({c[0]:.2f}, {c[1]:.2f}, {c[2]:.2f}) m, radius {r.selected_site.radius_m:.2f} m, "
-                 f"committed at t={r.decision_time_s:.1f} s")
+        line += (
+            f"; site ({c[0]:.2f}, {c[1]:.2f}, {c[2]:.2f}) m, radius {r.selected_site.radius_m:.2f} m, "
+            f"committed at t={r.decision_time_s:.1f} s"
+        )
     if r.touchdown_world is not None and r.selected_site is not None:
         err = float(np.hypot(*(r.touchdown_world[:2] - r.selected_site.center_world[:2])))
         line += f"; touchdown error {err:.3f} m"
     print(line)
-    print(f"{r.duration_s:.1f} s simulated in {r.wall_time_s:.1f} s wall time: real-time factor "
-          f"{r.real_time_factor:.2f} ({r.frames} frames)")
-    print(f"results in {out}/ (landing.json, trajectory.csv, config.yaml, onboard.jsonl)"
-          + (f"; recording in {args.record}/" if args.record else ""))
+    print(
+        f"{r.duration_s:.1f} s simulated in {r.wall_time_s:.1f} s wall time: real-time factor "
+        f"{r.real_time_factor:.2f} ({r.frames} frames)"
+    )
+    print(
+        f"results in {out}/ (landing.json, trajectory.csv, config.yaml, onboard.jsonl)"
+        + (f"; recording in {args.record}/" if args.record else "")
+    )
     if collector is not None:
         _simulate_report(args, cfg, out, r, collector)
     return 0
@@ -390,15 +577,25 @@ def _simulate_report(args, cfg, out: Path, r, collector) -> None:
     from evland3d.types import Decision
 
     snap = collector.focus_snapshot()
-    d = Decision(status="selected" if collector.commit_snapshot is not None else "no_site",
-                 frame_index=collector.commit_frame,
-                 site=None if collector.commit_snapshot is None else collector.commit_snapshot.best)
+    d = Decision(
+        status="selected" if collector.commit_snapshot is not None else "no_site",
+        frame_index=collector.commit_frame,
+        site=None if collector.commit_snapshot is None else collector.commit_snapshot.best,
+    )
     text = [f"{r.outcome}: {r.reason}"] + (candidate_lines(snap, d, cfg) if snap is not None else [])
     landing = json.loads((out / "landing.json").read_text())
-    path = write_report(out, f"evland3d simulate {args.scene} --seed {args.seed}", text[0], landing, collector,
-                        cfg, text, velocity=read_velocity_log(out / "trajectory.csv"), wall_time_s=r.wall_time_s,
-                        extra_timing=[["simulated time (s)", f"{r.duration_s:.2f}"],
-                                      ["real-time factor", f"{r.real_time_factor:.2f}"]])
+    path = write_report(
+        out,
+        f"evland3d simulate {args.scene} --seed {args.seed}",
+        text[0],
+        landing,
+        collector,
+        cfg,
+        text,
+        velocity=read_velocity_log(out / "trajectory.csv"),
+        wall_time_s=r.wall_time_s,
+        extra_timing=[["simulated time (s)", f"{r.duration_s:.2f}"], ["real-time factor", f"{r.real_time_factor:.2f}"]],
+    )
     print(f"report: {path} (panels in {out / 'panels'}/)")
 
 
@@ -425,8 +622,7 @@ def _cmd_onboard(args) -> int:
     if args.mavlink is None and not args.dry_run:
         raise EvlandError("--mavlink URL is required (or --dry-run to run without a flight controller)")
     reader = open_source(args.source, rate_hz=cfg.rate_hz, load_color=True, rs_cfg=cfg.realsense, io_cfg=cfg.io)
-    link = MavlinkLink(args.mavlink, dry_run=args.dry_run, signing_key_file=args.signing_key,
-                       **link_options(cfg))
+    link = MavlinkLink(args.mavlink, dry_run=args.dry_run, signing_key_file=args.signing_key, **link_options(cfg))
     live = None
     try:
         live = _live_view(args, cfg)
@@ -435,8 +631,10 @@ def _cmd_onboard(args) -> int:
         link.close()
         if live is not None:
             live.close()
-    print(f"onboard: {summary['frames']} frames, final state {summary['state']}, {summary['sent']} setpoints sent, "
-          f"{summary['refused']} refused{' (dry run)' if args.dry_run else ''}; log: {args.log}")
+    print(
+        f"onboard: {summary['frames']} frames, final state {summary['state']}, {summary['sent']} setpoints sent, "
+        f"{summary['refused']} refused{' (dry run)' if args.dry_run else ''}; log: {args.log}"
+    )
     return 130 if summary.get("interrupted") else 0
 
 
@@ -449,7 +647,7 @@ def _cmd_ros2(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     from evland3d.signals import sigterm_as_interrupt
 
-    with sigterm_as_interrupt():     # SIGTERM stops every command like Ctrl-C: what was computed is kept
+    with sigterm_as_interrupt():  # SIGTERM stops every command like Ctrl-C: what was computed is kept
         return _main(argv)
 
 
@@ -457,7 +655,7 @@ def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-    except SystemExit as exc:   # --help, or a bad option already reported in one line
+    except SystemExit as exc:  # --help, or a bad option already reported in one line
         return int(exc.code or 0)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
@@ -469,9 +667,15 @@ def _main(argv: list[str] | None) -> int:
         parser.print_help()
         return 2
     try:
-        return {"process": _cmd_process, "simulate": _cmd_simulate, "inspect": _cmd_inspect,
-                "onboard": _cmd_onboard, "evaluate": _cmd_evaluate, "sitl": _cmd_sitl,
-                "ros2": _cmd_ros2}[args.command](args)
+        return {
+            "process": _cmd_process,
+            "simulate": _cmd_simulate,
+            "inspect": _cmd_inspect,
+            "onboard": _cmd_onboard,
+            "evaluate": _cmd_evaluate,
+            "sitl": _cmd_sitl,
+            "ros2": _cmd_ros2,
+        }[args.command](args)
     except EvlandError as exc:
         sys.stderr.write(f"evland3d: error: {exc}\n")
         return 2

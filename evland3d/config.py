@@ -6,15 +6,15 @@ overrides (``"belief.tau=0.8"``). Unknown keys and wrong types raise
 ``ConfigError`` naming the dotted key. ``to_dict`` gives the resolved config
 that every run writes as ``config.yaml``.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import math
 import re
-import typing
 import types
+import typing
 from dataclasses import dataclass, field
-from typing import Optional
 from pathlib import Path
 
 import yaml
@@ -33,13 +33,15 @@ class _ConfigLoader(yaml.SafeLoader):
     def compose_node(self, parent, index):
         if self.check_event(yaml.AliasEvent):
             event = self.peek_event()
-            raise yaml.composer.ComposerError(None, None, "aliases (*name) are not allowed in a config",
-                                              event.start_mark)
+            raise yaml.composer.ComposerError(
+                None, None, "aliases (*name) are not allowed in a config", event.start_mark
+            )
         return super().compose_node(parent, index)
 
 
 _ConfigLoader.add_implicit_resolver(
-    "tag:yaml.org,2002:float", re.compile(r"^[-+]?[0-9][0-9_]*(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"), list("-+0123456789"))
+    "tag:yaml.org,2002:float", re.compile(r"^[-+]?[0-9][0-9_]*(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"), list("-+0123456789")
+)
 
 
 #: deepest flow nesting ([ or {) parsed; the config's own nesting is 3 deep, and PyYAML takes
@@ -50,7 +52,7 @@ MAX_FLOW_DEPTH = 32
 def _yaml_value(text: str):
     """``text`` parsed as one YAML document with ``_ConfigLoader``; YAMLError or RecursionError on failure."""
     depth = deepest = 0
-    for ch in text:     # linear pre-scan: a bracket bomb is refused before the parser sees it
+    for ch in text:  # linear pre-scan: a bracket bomb is refused before the parser sees it
         if ch in "[{":
             depth += 1
             deepest = max(deepest, depth)
@@ -82,14 +84,14 @@ class LikelihoodConfig:
     w_f: float = 0.4
     w_s: float = 0.2
     w_o: float = 0.4
-    flatness_scale_m: float = 0.02    # plane-fit RMS residual at the curve's midpoint
-    slope_scale_deg: float = 8.0      # slope at the curve's midpoint
-    obstacle_scale_m: float = 0.04    # height step at the curve's midpoint: between floor noise
-                                      # (median 1.8 cm) and what a 5-8 cm step reads (median 4.3 cm);
-                                      # scripts/cue_distributions.py
-    sharpness: float = 4.0            # exponent k of the likelihood curves
-    p_max: float = 0.8                # safe-probability of an ideal cue: L1/L0 <= 4 per frame
-    p_min: float = 0.02               # safe-probability of a clearly violated cue
+    flatness_scale_m: float = 0.02  # plane-fit RMS residual at the curve's midpoint
+    slope_scale_deg: float = 8.0  # slope at the curve's midpoint
+    obstacle_scale_m: float = 0.04  # height step at the curve's midpoint: between floor noise
+    # (median 1.8 cm) and what a 5-8 cm step reads (median 4.3 cm);
+    # scripts/cue_distributions.py
+    sharpness: float = 4.0  # exponent k of the likelihood curves
+    p_max: float = 0.8  # safe-probability of an ideal cue: L1/L0 <= 4 per frame
+    p_min: float = 0.02  # safe-probability of a clearly violated cue
 
 
 @dataclass
@@ -99,15 +101,15 @@ class BeliefConfig:
     alpha: float = 0.95
     b0: float = 0.5
     tau: float = 0.75
-    temporal: bool = True   # false = frame-wise ablation: no memory, each frame decides alone
-    min_frames: int = 3     # a cell counts as safe only after this many frames of evidence for safe (temporal mode);
-                            # with min_frames 1, one perfect frame (b = 0.8) could commit
+    temporal: bool = True  # false = frame-wise ablation: no memory, each frame decides alone
+    min_frames: int = 3  # a cell counts as safe only after this many frames of evidence for safe (temporal mode);
+    # with min_frames 1, one perfect frame (b = 0.8) could commit
 
 
 @dataclass
 class FeasibilityConfig:
     rho_min_m: float = 0.55
-    enforce: bool = True    # false = no footprint constraint (ablation)
+    enforce: bool = True  # false = no footprint constraint (ablation)
 
 
 @dataclass
@@ -119,9 +121,9 @@ class IbvsConfig:
 
 @dataclass
 class ExecutionConfig:
-    mode: str = "ibvs"   # ibvs: velocity setpoints in GUIDED, LAND at the last 0.6 m;
+    mode: str = "ibvs"  # ibvs: velocity setpoints in GUIDED, LAND at the last 0.6 m;
     #                      landing_target: align in GUIDED, then LAND with LANDING_TARGET (ArduPilot PLND_TYPE=1)
-    autopilot: str = "ardupilot"   # the flight controller's dialect: ardupilot | px4 | auto (from its HEARTBEAT)
+    autopilot: str = "ardupilot"  # the flight controller's dialect: ardupilot | px4 | auto (from its HEARTBEAT)
 
 
 @dataclass
@@ -130,12 +132,12 @@ class GridConfig:
 
     resolution_m: float = 0.10
     size_m: float = 20.0
-    recenter_m: float = 2.0   # shift the window when the camera is this far from its centre
+    recenter_m: float = 2.0  # shift the window when the camera is this far from its centre
 
 
 @dataclass
 class CloudConfig:
-    pixel_stride: int = 1     # use every n-th pixel in u and v (like a decimation filter; 1 = every pixel)
+    pixel_stride: int = 1  # use every n-th pixel in u and v (like a decimation filter; 1 = every pixel)
     min_range_m: float = 0.2
     max_range_m: float = 10.0
 
@@ -144,10 +146,10 @@ class CloudConfig:
 class CuesConfig:
     """Neighbourhood sizes of the geometric cues on the height field."""
 
-    flatness_window_m: float = 0.5   # side of the square patch for the local plane fit
-    slope_window_m: float = 0.5      # side of the square patch for the slope plane fit
-    obstacle_radius_m: float = 0.2   # height steps within this radius count against a cell
-    min_points_per_cell: int = 3     # cells with fewer points are unobserved this frame
+    flatness_window_m: float = 0.5  # side of the square patch for the local plane fit
+    slope_window_m: float = 0.5  # side of the square patch for the slope plane fit
+    obstacle_radius_m: float = 0.2  # height steps within this radius count against a cell
+    min_points_per_cell: int = 3  # cells with fewer points are unobserved this frame
 
 
 @dataclass
@@ -162,24 +164,24 @@ class CrossCheckConfig:
     """
 
     enable: bool = True
-    frames_kept: int = 5              # recent frames whose world points the check uses
-    margin_m: float = 0.10            # the plane is fitted on the footprint disk plus this margin
-    cell_m: float = 0.04              # binning of the points: a stone twice this wide fills a cell
-    min_points_per_cell: int = 3      # fewer points: the cell is unobserved
-    min_coverage: float = 0.8         # share of the footprint's cells that must be observed
-    ransac_distance_m: float = 0.02   # plane inlier distance: below half the 5 cm step tolerance, so no plane
-                                      # bridges a 5 cm step with all cells inliers; 4x the cell noise at 4 m
+    frames_kept: int = 5  # recent frames whose world points the check uses
+    margin_m: float = 0.10  # the plane is fitted on the footprint disk plus this margin
+    cell_m: float = 0.04  # binning of the points: a stone twice this wide fills a cell
+    min_points_per_cell: int = 3  # fewer points: the cell is unobserved
+    min_coverage: float = 0.8  # share of the footprint's cells that must be observed
+    ransac_distance_m: float = 0.02  # plane inlier distance: below half the 5 cm step tolerance, so no plane
+    # bridges a 5 cm step with all cells inliers; 4x the cell noise at 4 m
     ransac_iterations: int = 200
-    normal_radius_m: float = 0.10     # neighbourhood of Open3D's estimate_normals
-    tilt_max_deg: float = 8.0         # plane tilt from gravity: the slope curve's midpoint
-    inlier_ratio_min: float = 0.8     # share of the footprint's cells within ransac_distance_m of the plane
-    rms_max_m: float = 0.012          # RMS distance of the footprint's inlier cells: a uniform spread over the
-                                      # +-2 cm inlier band has RMS 1.15 cm (a rough surface fills the band)
-    step_max_m: float = 0.05          # highest cell above (or deepest below) the plane in the footprint:
-                                      # the ground truth's 5 cm step tolerance
-    normal_spread_max_deg: float = 10.0   # 90th percentile of the local normals' angle to the plane normal:
-                                          # the ground truth's 10 deg slope limit at the same 0.1-0.2 m scale
-    veto_frames: int = 100            # a refused site's cells are not candidates for this many frames
+    normal_radius_m: float = 0.10  # neighbourhood of Open3D's estimate_normals
+    tilt_max_deg: float = 8.0  # plane tilt from gravity: the slope curve's midpoint
+    inlier_ratio_min: float = 0.8  # share of the footprint's cells within ransac_distance_m of the plane
+    rms_max_m: float = 0.012  # RMS distance of the footprint's inlier cells: a uniform spread over the
+    # +-2 cm inlier band has RMS 1.15 cm (a rough surface fills the band)
+    step_max_m: float = 0.05  # highest cell above (or deepest below) the plane in the footprint:
+    # the ground truth's 5 cm step tolerance
+    normal_spread_max_deg: float = 10.0  # 90th percentile of the local normals' angle to the plane normal:
+    # the ground truth's 10 deg slope limit at the same 0.1-0.2 m scale
+    veto_frames: int = 100  # a refused site's cells are not candidates for this many frames
 
 
 @dataclass
@@ -189,33 +191,33 @@ class GravityConfig:
     voxel_m: float = 0.05
     ransac_distance_m: float = 0.03
     ransac_iterations: int = 200
-    accel_min_mps2: float = 5.0      # accelerometer norms below this are rejected
+    accel_min_mps2: float = 5.0  # accelerometer norms below this are rejected
 
 
 @dataclass
 class RealSenseConfig:
     """Live camera (``--source realsense``): stream profile and post-processing."""
 
-    width: int = 848            # the D435's best depth resolution
+    width: int = 848  # the D435's best depth resolution
     height: int = 480
     fps: int = 30
-    decimation: int = 1         # RealSense decimation filter magnitude (1 = off; cloud.pixel_stride thins already)
-    spatial: bool = True        # edge-preserving spatial smoothing
-    temporal: bool = False      # off: the belief filter does the temporal fusion, and this filter smears movers
+    decimation: int = 1  # RealSense decimation filter magnitude (1 = off; cloud.pixel_stride thins already)
+    spatial: bool = True  # edge-preserving spatial smoothing
+    temporal: bool = False  # off: the belief filter does the temporal fusion, and this filter smears movers
     hole_filling: bool = False  # off: unknown must stay unknown
-    imu: bool = True            # use the accelerometer when the camera has one (D435i, D455)
+    imu: bool = True  # use the accelerometer when the camera has one (D435i, D455)
     color: bool = True
-    timeout_s: float = 2.0      # a frame not arriving within this is a stale stream
+    timeout_s: float = 2.0  # a frame not arriving within this is a stale stream
 
 
 @dataclass
 class IoConfig:
     """ROS bags (standard messages): the topics to read; null = found from the message types."""
 
-    depth_topic: Optional[str] = None   # sensor_msgs/Image 16UC1 / 32FC1, or a compressedDepth CompressedImage
-    info_topic: Optional[str] = None    # sensor_msgs/CameraInfo of the depth image
-    imu_topic: Optional[str] = None     # sensor_msgs/Imu (gravity)
-    pose_topic: Optional[str] = None    # nav_msgs/Odometry, geometry_msgs/PoseStamped, or /tf
+    depth_topic: str | None = None  # sensor_msgs/Image 16UC1 / 32FC1, or a compressedDepth CompressedImage
+    info_topic: str | None = None  # sensor_msgs/CameraInfo of the depth image
+    imu_topic: str | None = None  # sensor_msgs/Imu (gravity)
+    pose_topic: str | None = None  # nav_msgs/Odometry, geometry_msgs/PoseStamped, or /tf
 
 
 @dataclass
@@ -234,7 +236,7 @@ class SimCameraConfig:
     max_range_m: float = 10.0
     attitude_jitter_deg: float = 0.3
     motion_blur: bool = True
-    exposure_s: float = 0.008       # image exposure for the motion blur
+    exposure_s: float = 0.008  # image exposure for the motion blur
 
 
 @dataclass
@@ -243,13 +245,13 @@ class SimVehicleConfig:
     velocity_time_constant_s: float = 0.4
     accel_max_mps2: float = 2.5
     tilt_max_deg: float = 25.0
-    wind_mps: float = 0.0        # mean wind speed (world x)
-    gust_mps: float = 0.0        # gust standard deviation
+    wind_mps: float = 0.0  # mean wind speed (world x)
+    gust_mps: float = 0.0  # gust standard deviation
 
 
 @dataclass
 class SimSearchConfig:
-    altitude_m: float = 4.0          # the simulated flight starts (and so searches) this high above the ground
+    altitude_m: float = 4.0  # the simulated flight starts (and so searches) this high above the ground
 
 
 SEARCH_PATTERNS = ("spiral", "hover")
@@ -266,16 +268,16 @@ class SearchConfig:
     """
 
     pattern: str = "spiral"
-    speed_mps: float = 0.5           # horizontal speed of the spiral (the link's limit covers it)
-    spiral_step_m: float = 2.0       # leg growth of the outward square spiral
+    speed_mps: float = 0.5  # horizontal speed of the spiral (the link's limit covers it)
+    spiral_step_m: float = 2.0  # leg growth of the outward square spiral
     time_limit_s: float = 90.0
 
 
 @dataclass
 class SimConfig:
-    step_hz: float = 50.0            # physics rate; the camera runs at rate_hz
+    step_hz: float = 50.0  # physics rate; the camera runs at rate_hz
     duration_limit_s: float = 180.0
-    intruder_after_commit_s: float = -1.0   # >= 0: a box drops onto the committed site this long after the commit
+    intruder_after_commit_s: float = -1.0  # >= 0: a box drops onto the committed site this long after the commit
     intruder_size_m: float = 0.6
     intruder_height_m: float = 0.5
     camera: SimCameraConfig = field(default_factory=SimCameraConfig)
@@ -292,33 +294,33 @@ class LiveConfig:
     (scripts/bench_live.py measures it).
     """
 
-    color_hz: float = 2.0            # colour image, JPEG
-    depth_hz: float = 1.0            # depth image, 16-bit millimetres
-    cloud_hz: float = 1.0            # decimated world cloud
-    grid_hz: float = 1.0             # belief grid
-    cues_hz: float = 0.2             # height and cue layers (and the frame-wise likelihood)
-    regions_hz: float = 5.0          # candidate regions, the committed site
-    landing_hz: float = 5.0          # tracked features, IBVS, velocity command, supervisor, pose
-    image_decimation: int = 2        # pixel stride of the colour image
-    depth_decimation: int = 4        # pixel stride of the depth image
+    color_hz: float = 2.0  # colour image, JPEG
+    depth_hz: float = 1.0  # depth image, 16-bit millimetres
+    cloud_hz: float = 1.0  # decimated world cloud
+    grid_hz: float = 1.0  # belief grid
+    cues_hz: float = 0.2  # height and cue layers (and the frame-wise likelihood)
+    regions_hz: float = 5.0  # candidate regions, the committed site
+    landing_hz: float = 5.0  # tracked features, IBVS, velocity command, supervisor, pose
+    image_decimation: int = 2  # pixel stride of the colour image
+    depth_decimation: int = 4  # pixel stride of the depth image
     jpeg_quality: int = 60
     cloud_max_points: int = 4000
-    grid_decimation: int = 2         # cell stride of the published grids
-    queue_frames: int = 8            # loop -> publisher hand-over; a full queue drops, never blocks
-    backlog_messages: int = 256      # per viewer; the oldest is dropped for a slow viewer
+    grid_decimation: int = 2  # cell stride of the published grids
+    queue_frames: int = 8  # loop -> publisher hand-over; a full queue drops, never blocks
+    backlog_messages: int = 256  # per viewer; the oldest is dropped for a slow viewer
 
 
 @dataclass
 class Config:
-    rate_hz: float = 10.0            # belief update rate; faster recordings are thinned to it (0 = every frame)
+    rate_hz: float = 10.0  # belief update rate; faster recordings are thinned to it (0 = every frame)
     seed: int = 0
     likelihood: LikelihoodConfig = field(default_factory=LikelihoodConfig)
     belief: BeliefConfig = field(default_factory=BeliefConfig)
     feasibility: FeasibilityConfig = field(default_factory=FeasibilityConfig)
     ibvs: IbvsConfig = field(default_factory=IbvsConfig)
     execution: ExecutionConfig = field(default_factory=ExecutionConfig)
-    supervisor: SupervisorLimits = field(default_factory=SupervisorLimits)   # execution/params.py documents each
-    tracker: TrackerParams = field(default_factory=TrackerParams)            # execution/params.py documents each
+    supervisor: SupervisorLimits = field(default_factory=SupervisorLimits)  # execution/params.py documents each
+    tracker: TrackerParams = field(default_factory=TrackerParams)  # execution/params.py documents each
     grid: GridConfig = field(default_factory=GridConfig)
     cloud: CloudConfig = field(default_factory=CloudConfig)
     cues: CuesConfig = field(default_factory=CuesConfig)
@@ -341,7 +343,9 @@ MAX_FLOAT = 1e6
 
 def _check_value(key: str, value, typ):
     """Return ``value`` converted to ``typ`` or raise ConfigError naming ``key``."""
-    if typing.get_origin(typ) in (typing.Union, types.UnionType) and type(None) in typing.get_args(typ):  # Optional[X]: null allowed
+    if typing.get_origin(typ) in (typing.Union, types.UnionType) and type(None) in typing.get_args(
+        typ
+    ):  # Optional[X]: null allowed
         if value is None:
             return None
         typ = next(a for a in typing.get_args(typ) if a is not type(None))
@@ -371,7 +375,7 @@ def _check_value(key: str, value, typ):
         if isinstance(value, str):
             return value
         raise ConfigError(f"config key '{key}' must be a string, got {_short(value)}")
-    if typing.get_origin(typ) is tuple:     # tuple[int, int] (fixed length) or tuple[float, ...]
+    if typing.get_origin(typ) is tuple:  # tuple[int, int] (fixed length) or tuple[float, ...]
         args = typing.get_args(typ)
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"config key '{key}' must be a list, got {_short(value)}")
@@ -406,6 +410,7 @@ def _merge(obj, data: dict, prefix: str = "") -> None:
 
 def _validate(cfg: Config) -> None:
     """Range checks that types alone cannot express."""
+
     def need(ok: bool, key: str, what: str):
         if not ok:
             raise ConfigError(f"config key '{key}' {what}")
@@ -445,25 +450,35 @@ def _validate(cfg: Config) -> None:
     need(c.min_points_per_cell >= 1, "cues.min_points_per_cell", "must be >= 1")
     for name in ("depth_topic", "info_topic", "imu_topic", "pose_topic"):
         topic = getattr(cfg.io, name)
-        need(topic is None or (topic.startswith("/") and len(topic) > 1 and not any(c.isspace() for c in topic)),
-             f"io.{name}", "must be null or a ROS topic name starting with '/'")
+        need(
+            topic is None or (topic.startswith("/") and len(topic) > 1 and not any(c.isspace() for c in topic)),
+            f"io.{name}",
+            "must be null or a ROS topic name starting with '/'",
+        )
     rs = cfg.realsense
     need(rs.width > 0 and rs.height > 0 and rs.fps > 0, "realsense.width", "height and fps must be > 0")
     need(rs.decimation in (1, 2, 3, 4, 5, 6, 7, 8), "realsense.decimation", "must be 1..8")
     need(rs.timeout_s > 0, "realsense.timeout_s", "must be > 0")
     sc = cfg.sim.camera
-    need(sc.width > 0 and sc.height > 0 and sc.fx > 0 and sc.fy > 0, "sim.camera.fx",
-         "and fy, width, height must be > 0")
+    need(
+        sc.width > 0 and sc.height > 0 and sc.fx > 0 and sc.fy > 0, "sim.camera.fx", "and fy, width, height must be > 0"
+    )
     need(0 <= sc.min_range_m < sc.max_range_m, "sim.camera.min_range_m", "must be >= 0 and < max_range_m")
     for name in ("dropout_prob", "edge_dropout_prob", "flying_pixel_prob"):
         need(0 <= getattr(sc, name) <= 1, f"sim.camera.{name}", "must be in [0, 1]")
     need(sc.exposure_s >= 0, "sim.camera.exposure_s", "must be >= 0")
-    need(cfg.sim.intruder_size_m > 0 and cfg.sim.intruder_height_m > 0, "sim.intruder_size_m",
-         "and intruder_height_m must be > 0")
+    need(
+        cfg.sim.intruder_size_m > 0 and cfg.sim.intruder_height_m > 0,
+        "sim.intruder_size_m",
+        "and intruder_height_m must be > 0",
+    )
     sv = cfg.sim.vehicle
     need(sv.footprint_diameter_m > 0, "sim.vehicle.footprint_diameter_m", "must be > 0")
-    need(sv.velocity_time_constant_s > 0 and sv.accel_max_mps2 > 0, "sim.vehicle.accel_max_mps2",
-         "and velocity_time_constant_s must be > 0")
+    need(
+        sv.velocity_time_constant_s > 0 and sv.accel_max_mps2 > 0,
+        "sim.vehicle.accel_max_mps2",
+        "and velocity_time_constant_s must be > 0",
+    )
     need(0 < sv.tilt_max_deg < 60, "sim.vehicle.tilt_max_deg", "must be in (0, 60)")
     need(cfg.sim.search.altitude_m > 0, "sim.search.altitude_m", "must be > 0")
     se = cfg.search
@@ -490,24 +505,37 @@ def _validate(cfg: Config) -> None:
     need(cfg.cloud.pixel_stride <= 64, "cloud.pixel_stride", "must be <= 64")
     for name in ("flatness_window_m", "slope_window_m"):
         need(getattr(c, name) <= min(10.0, g.size_m / 2), f"cues.{name}", "must be <= 10 m and <= grid.size_m / 2")
-    need(c.obstacle_radius_m <= min(5.0, g.size_m / 4), "cues.obstacle_radius_m",
-         "must be <= 5 m and <= grid.size_m / 4")
+    need(
+        c.obstacle_radius_m <= min(5.0, g.size_m / 4), "cues.obstacle_radius_m", "must be <= 5 m and <= grid.size_m / 4"
+    )
     need(cfg.feasibility.rho_min_m <= g.size_m / 2, "feasibility.rho_min_m", "must be <= grid.size_m / 2")
     need(b.min_frames <= 65535, "belief.min_frames", "must be <= 65535 (the support count saturates there)")
     need(c.min_points_per_cell <= 1_000_000, "cues.min_points_per_cell", "must be <= 1000000")
-    need(rs.width <= 4096 and rs.height <= 4096 and rs.fps <= 1000, "realsense.width",
-         "and height must be <= 4096, fps <= 1000")
+    need(
+        rs.width <= 4096 and rs.height <= 4096 and rs.fps <= 1000,
+        "realsense.width",
+        "and height must be <= 4096, fps <= 1000",
+    )
     need(sc.width <= 8192 and sc.height <= 8192, "sim.camera.width", "and height must be <= 8192")
     need(sc.max_range_m <= 1000, "sim.camera.max_range_m", "must be <= 1000 m")
     need(sc.fx >= 1 and sc.fy >= 1, "sim.camera.fx", "and fy must be >= 1 pixel")
-    need(1e-3 <= gr.voxel_m <= 10 and gr.ransac_distance_m <= 10, "gravity.voxel_m",
-         "must be in [0.001, 10] m and ransac_distance_m <= 10 m")
+    need(
+        1e-3 <= gr.voxel_m <= 10 and gr.ransac_distance_m <= 10,
+        "gravity.voxel_m",
+        "must be in [0.001, 10] m and ransac_distance_m <= 10 m",
+    )
     need(cfg.sim.step_hz <= 10_000, "sim.step_hz", "must be <= 10000")
-    need(0 < cfg.sim.duration_limit_s <= 86_400 and se.time_limit_s <= 86_400, "sim.duration_limit_s",
-         "and search.time_limit_s must be in (0, 86400] s")
+    need(
+        0 < cfg.sim.duration_limit_s <= 86_400 and se.time_limit_s <= 86_400,
+        "sim.duration_limit_s",
+        "and search.time_limit_s must be in (0, 86400] s",
+    )
     need(cfg.sim.search.altitude_m <= 1000, "sim.search.altitude_m", "must be <= 1000 m")
-    need(cfg.sim.intruder_size_m <= 100 and cfg.sim.intruder_height_m <= 100, "sim.intruder_size_m",
-         "and intruder_height_m must be <= 100 m")
+    need(
+        cfg.sim.intruder_size_m <= 100 and cfg.sim.intruder_height_m <= 100,
+        "sim.intruder_size_m",
+        "and intruder_height_m must be <= 100 m",
+    )
     x = cfg.crosscheck
     need(1 <= x.frames_kept <= 30, "crosscheck.frames_kept", "must be in [1, 30]")
     need(0 <= x.margin_m <= 1.0, "crosscheck.margin_m", "must be in [0, 1] m")
@@ -537,7 +565,7 @@ def parse_override(text: str) -> tuple[list[str], object]:
         raise ConfigError(f"--set {key}: value longer than {MAX_CONFIG_BYTES >> 20} MiB")
     try:
         value = _yaml_value(raw) if raw.strip() else ""
-    except (yaml.YAMLError, ValueError):    # ValueError: an integer over Python's 4300-digit limit
+    except (yaml.YAMLError, ValueError):  # ValueError: an integer over Python's 4300-digit limit
         value = raw
     except RecursionError:
         raise ConfigError(f"--set {key}: value nested too deeply") from None
@@ -554,7 +582,7 @@ def load_config(path: str | Path | None = None, overrides: typing.Iterable[str] 
         if p.is_dir():
             raise ConfigError(f"{p}: is a folder, not a config file")
         try:
-            with open(p, "rb") as f:     # bounded: /dev/zero or a huge file is refused, not read whole
+            with open(p, "rb") as f:  # bounded: /dev/zero or a huge file is refused, not read whole
                 raw = f.read(MAX_CONFIG_BYTES + 1)
         except OSError as exc:
             raise ConfigError(f"{p}: cannot read the config file ({exc.strerror or type(exc).__name__})") from None
@@ -562,7 +590,7 @@ def load_config(path: str | Path | None = None, overrides: typing.Iterable[str] 
             raise ConfigError(f"{p}: larger than {MAX_CONFIG_BYTES >> 20} MiB, not a config file")
         try:
             data = _yaml_value(raw.decode()) or {}
-        except (yaml.YAMLError, UnicodeDecodeError, ValueError) as exc:   # ValueError: a 4300+ digit integer
+        except (yaml.YAMLError, UnicodeDecodeError, ValueError) as exc:  # ValueError: a 4300+ digit integer
             first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             raise ConfigError(f"{p}: not valid YAML ({first[:120]})") from None
         except RecursionError:
@@ -586,12 +614,14 @@ def load_config(path: str | Path | None = None, overrides: typing.Iterable[str] 
 
 def to_dict(cfg: Config) -> dict:
     """The resolved config as plain YAML-able data (tuples as lists)."""
+
     def plain(v):
         if isinstance(v, dict):
             return {k: plain(x) for k, x in v.items()}
         if isinstance(v, (list, tuple)):
             return [plain(x) for x in v]
         return v
+
     return plain(dataclasses.asdict(cfg))
 
 

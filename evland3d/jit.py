@@ -8,6 +8,7 @@ commands that never touch a frame do not pay for it. The first call on a machine
 compiles (about a second per kernel); later processes load the compiled code
 from ``__pycache__``.
 """
+
 from __future__ import annotations
 
 import functools

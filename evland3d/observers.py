@@ -6,6 +6,7 @@ color)`` (``diagnostics.collect.RunCollector`` and ``live.LiveView`` are two).
 The loops take one observer (their ``collector`` argument); ``combine`` makes
 one of several. Observers only read what they are given.
 """
+
 from __future__ import annotations
 
 

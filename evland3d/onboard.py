@@ -12,6 +12,7 @@ log not writable, Ctrl-C or SIGTERM, a bug), the companion's last act is a
 hold while it was commanding (``CompanionStep.failsafe``), then a summary
 record where the log can still be written.
 """
+
 from __future__ import annotations
 
 import logging
@@ -30,8 +31,16 @@ from evland3d.signals import Terminated, sigterm_as_interrupt  # noqa: F401 (re-
 log = logging.getLogger(__name__)
 
 
-def run_onboard(cfg: Config, reader: Reader, link, log_path: str | Path, max_frames: int | None = None,
-                T_body_cam: np.ndarray = DEFAULT_MOUNT, clock=None, collector=None) -> dict:
+def run_onboard(
+    cfg: Config,
+    reader: Reader,
+    link,
+    log_path: str | Path,
+    max_frames: int | None = None,
+    T_body_cam: np.ndarray = DEFAULT_MOUNT,
+    clock=None,
+    collector=None,
+) -> dict:
     """Run until the source ends, touchdown, Ctrl-C or SIGTERM. Returns a summary (also the log's last line).
 
     A dry run without a flight controller (``link.connected`` false) assumes a healthy
@@ -60,11 +69,11 @@ def run_onboard(cfg: Config, reader: Reader, link, log_path: str | Path, max_fra
             what = "SIGTERM" if isinstance(exc, Terminated) else "Ctrl-C"
             log.warning("interrupted (%s): holding and stopping", what)
             companion.failsafe(f"{what}: stopped by the operator", event="interrupted")
-        except EvlandError as exc:          # e.g. the live stream went stale (no frame for timeout_s)
-            companion.failsafe(str(exc), event="source_failed")   # (a failed log write took it already)
+        except EvlandError as exc:  # e.g. the live stream went stale (no frame for timeout_s)
+            companion.failsafe(str(exc), event="source_failed")  # (a failed log write took it already)
             record_log.close()
             raise
-        except Exception as exc:            # a bug in a stage: hold first, then let it surface
+        except Exception as exc:  # a bug in a stage: hold first, then let it surface
             companion.failsafe(f"{type(exc).__name__}: {exc}", event="companion_failed")
             record_log.close()
             raise

@@ -16,6 +16,7 @@
 Every ``OSError`` becomes one ``OutputError`` line naming the file and the cause
 (``No space left on device``, ``Permission denied``).
 """
+
 from __future__ import annotations
 
 import errno
@@ -32,8 +33,17 @@ from evland3d.errors import OutputError
 log = logging.getLogger(__name__)
 
 #: what a run writes into its folder (process, inspect, simulate, onboard's default log folder)
-RESULT_NAMES = ("decision.json", "frames.jsonl", "config.yaml", "belief.npz", "report.html", "panels",
-                "landing.json", "trajectory.csv", "onboard.jsonl")
+RESULT_NAMES = (
+    "decision.json",
+    "frames.jsonl",
+    "config.yaml",
+    "belief.npz",
+    "report.html",
+    "panels",
+    "landing.json",
+    "trajectory.csv",
+    "onboard.jsonl",
+)
 LOCK_NAME = ".evland3d.lock"
 
 
@@ -91,7 +101,7 @@ def _fsync_dir(folder: Path) -> None:
         return
     try:
         os.fsync(fd)
-    except OSError:   # some file systems refuse fsync on a directory: the rename is still atomic
+    except OSError:  # some file systems refuse fsync on a directory: the rename is still atomic
         pass
     finally:
         os.close(fd)
@@ -107,8 +117,9 @@ class LineFile:
     def __init__(self, path: str | Path, mode: str = "w"):
         self.path = Path(path)
         try:
-            self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if mode == "w" else os.O_APPEND),
-                               0o644)
+            self._fd = os.open(
+                self.path, os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if mode == "w" else os.O_APPEND), 0o644
+            )
             self._end = os.lseek(self._fd, 0, os.SEEK_END)
         except OSError as exc:
             raise output_error(self.path, exc) from None
@@ -122,7 +133,7 @@ class LineFile:
             while data:
                 n = os.write(self._fd, data)
                 data = data[n:]
-        except BaseException as exc:   # a full disk, or an interrupt between two partial writes
+        except BaseException as exc:  # a full disk, or an interrupt between two partial writes
             try:
                 os.ftruncate(self._fd, self._end)
                 os.lseek(self._fd, self._end, os.SEEK_SET)
@@ -140,7 +151,7 @@ class LineFile:
         try:
             os.fsync(fd)
         except OSError as exc:
-            if exc.errno not in (errno.EINVAL, errno.EROFS):   # a pipe or /dev/null cannot be synced
+            if exc.errno not in (errno.EINVAL, errno.EROFS):  # a pipe or /dev/null cannot be synced
                 os.close(fd)
                 raise output_error(self.path, exc) from None
         os.close(fd)
@@ -182,8 +193,9 @@ class RunFolder:
             self._lock.close()
             self._lock = None
             if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
-                raise OutputError(f"{self.path}: another evland3d run is writing into this folder "
-                                  "(give another --out)") from None
+                raise OutputError(
+                    f"{self.path}: another evland3d run is writing into this folder (give another --out)"
+                ) from None
             raise output_error(self.path, exc, "cannot lock the output folder") from None
         if clear:
             self._clear()
@@ -198,7 +210,7 @@ class RunFolder:
                     p.unlink()
             except OSError as exc:
                 raise output_error(p, exc, "cannot remove the earlier run's file") from None
-        for stale in self.path.glob(".*.tmp"):   # temporary files of a run that was killed
+        for stale in self.path.glob(".*.tmp"):  # temporary files of a run that was killed
             try:
                 stale.unlink()
             except OSError:
@@ -209,7 +221,7 @@ class RunFolder:
 
     def close(self) -> None:
         if self._lock is not None:
-            self._lock.close()     # releases the flock
+            self._lock.close()  # releases the flock
             self._lock = None
 
     def __enter__(self):

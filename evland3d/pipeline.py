@@ -21,6 +21,7 @@ point (something landed on it), and so does :meth:`SitePipeline.release_site`,
 which a caller that abandons its site while the selection keeps committing
 (an abort for a lost track) calls so that its next commit is checked afresh.
 """
+
 from __future__ import annotations
 
 import logging
@@ -88,8 +89,9 @@ class SitePipeline:
         self.regions = RegionIdentities()
         c = cfg.cues
         #: cells around the frame's footprint that the cue windows reach into
-        self._margin_cells = int(np.ceil(max(c.flatness_window_m, c.slope_window_m, 2 * c.obstacle_radius_m)
-                                         / g.resolution_m))
+        self._margin_cells = int(
+            np.ceil(max(c.flatness_window_m, c.slope_window_m, 2 * c.obstacle_radius_m) / g.resolution_m)
+        )
         x = cfg.crosscheck
         #: recent world points for the commit cross-check (None when it is disabled)
         self.recent = RecentPoints(x.frames_kept) if x.enable else None
@@ -106,8 +108,9 @@ class SitePipeline:
             if frame.T_world_cam is not None or self._static_pose is not None:
                 # the pose is known before the points: pixels straight to world points, one pass
                 T, source = self.camera_pose(frame, None)
-                pts = backproject(frame.depth_m, frame.intrinsics, c.pixel_stride, c.min_range_m,
-                                  c.max_range_m, T_world_cam=T)
+                pts = backproject(
+                    frame.depth_m, frame.intrinsics, c.pixel_stride, c.min_range_m, c.max_range_m, T_world_cam=T
+                )
                 if len(pts) == 0:
                     raise FrameError(f"{frame.source}: frame {frame.index} has no valid depth in range")
                 return pts, T, source
@@ -117,7 +120,7 @@ class SitePipeline:
             pts = np.asarray(frame.points)
             pts = pts[np.all(np.isfinite(pts), axis=1)]
             far = points_beyond(pts)
-            if far:   # a corrupt cloud: refused before it reaches the grid (which would follow it)
+            if far:  # a corrupt cloud: refused before it reaches the grid (which would follow it)
                 raise FrameError(f"{frame.source}: frame {frame.index} has {far} point(s) at 1e4 m or more")
             in_world = frame.points_frame == "world"
             if not in_world:
@@ -149,17 +152,16 @@ class SitePipeline:
                 up = gravity.up_from_accel(frame.accel_cam, gr.accel_min_mps2)
                 pose = (gravity.gravity_pose(up), "accelerometer")
             else:
-                n, d, share = gravity.dominant_plane(pts_cam, gr.voxel_m, gr.ransac_distance_m,
-                                                     gr.ransac_iterations, self.cfg.seed)
-                log.info("gravity from the dominant plane (%.0f%% of points), camera %.2f m above it",
-                         100 * share, d)
+                n, d, share = gravity.dominant_plane(
+                    pts_cam, gr.voxel_m, gr.ransac_distance_m, gr.ransac_iterations, self.cfg.seed
+                )
+                log.info("gravity from the dominant plane (%.0f%% of points), camera %.2f m above it", 100 * share, d)
                 pose = (gravity.gravity_pose(n, height_m=d), "ransac_plane")
             problem = pose_problem(pose[0])
-            if problem:   # a degenerate frame (points on a line): not cached, the next frame tries again
+            if problem:  # a degenerate frame (points on a line): not cached, the next frame tries again
                 raise FrameError(f"{frame.source}: frame {frame.index}: no static pose from {pose[1]} ({problem})")
             self._static_pose = pose
-            log.info("no pose in the recording: camera taken as static, gravity from %s",
-                     self._static_pose[1])
+            log.info("no pose in the recording: camera taken as static, gravity from %s", self._static_pose[1])
         return self._static_pose
 
     # -- steps 2-6 ----------------------------------------------------------------
@@ -171,26 +173,36 @@ class SitePipeline:
 
         view_xy = pts[:, :2].mean(axis=0)
         c = cfg.cues
-        hf = build_height_field(pts, grid.origin_for(view_xy), grid.resolution_m, grid.shape,
-                                c.min_points_per_cell, self._margin_cells)
-        if hf is None:   # before the grid moves: a skipped frame changes nothing
+        hf = build_height_field(
+            pts, grid.origin_for(view_xy), grid.resolution_m, grid.shape, c.min_points_per_cell, self._margin_cells
+        )
+        if hf is None:  # before the grid moves: a skipped frame changes nothing
             raise FrameError(f"{frame.source}: frame {frame.index} sees nothing inside the grid window")
         grid.follow(view_xy)
-        if self.recent is not None:      # kept for the commit cross-check (a skipped frame adds nothing)
+        if self.recent is not None:  # kept for the commit cross-check (a skipped frame adds nothing)
             self.recent.add(pts)
         t_hf = time.perf_counter()
-        cues = compute_cues(hf, grid.resolution_m, c.flatness_window_m, c.slope_window_m,
-                            c.obstacle_radius_m)
+        cues = compute_cues(hf, grid.resolution_m, c.flatness_window_m, c.slope_window_m, c.obstacle_radius_m)
         t_cues = time.perf_counter()
 
         lk = cfg.likelihood
-        L1, L0 = likelihoods(cues, lk.w_f, lk.w_s, lk.w_o, lk.flatness_scale_m, lk.slope_scale_deg,
-                             lk.obstacle_scale_m, lk.sharpness, lk.p_min, lk.p_max)
+        L1, L0 = likelihoods(
+            cues,
+            lk.w_f,
+            lk.w_s,
+            lk.w_o,
+            lk.flatness_scale_m,
+            lk.slope_scale_deg,
+            lk.obstacle_scale_m,
+            lk.sharpness,
+            lk.p_min,
+            lk.p_max,
+        )
         win, obs = hf.window, cues.valid
         if cfg.belief.temporal:
             grid.predict()
         else:
-            grid.reset_belief()   # frame-wise ablation: prior b0 every frame, no memory
+            grid.reset_belief()  # frame-wise ablation: prior b0 every frame, no memory
         grid.update(win, obs, L1, L0)
         grid.store("height", win, hf.observed, hf.mean_z)
         grid.store("flatness", win, obs, cues.flatness_m)
@@ -205,16 +217,24 @@ class SitePipeline:
             # frames that favoured safe, not mere observations: a short artefact over ground that
             # spoke against it (a reflective sheet for 2 frames) cannot make the cell safe on its own
             safe &= layers["n_support"] >= cfg.belief.min_frames
-        else:   # each frame decides alone: only what this frame saw
+        else:  # each frame decides alone: only what this frame saw
             seen = np.zeros(grid.shape, bool)
             seen[win] = obs
             safe &= seen
-        if self.recent is not None:     # cells of a site the cross-check refused are out, for a while
+        if self.recent is not None:  # cells of a site the cross-check refused are out, for a while
             safe &= layers["veto"] == 0
             grid.tick_veto()
-        cands, labels = find_candidates(safe, layers["belief"], layers["height"], layers["flatness"],
-                                        layers["slope"], layers["obstacle"], grid.origin_xy,
-                                        grid.resolution_m, cfg.feasibility.rho_min_m)
+        cands, labels = find_candidates(
+            safe,
+            layers["belief"],
+            layers["height"],
+            layers["flatness"],
+            layers["slope"],
+            layers["obstacle"],
+            grid.origin_xy,
+            grid.resolution_m,
+            cfg.feasibility.rho_min_m,
+        )
         cands, labels, events = self.regions.associate(cands, labels, grid.origin_xy, grid.resolution_m)
         best, commit = select_site(cands, cfg.belief.tau, cfg.feasibility.enforce)
         t_end = time.perf_counter()
@@ -223,17 +243,36 @@ class SitePipeline:
             check, ran = self._gate(best, labels, frame.index)
             commit = check.ok
         elif not commit:
-            self._passed = None          # the run of commits is broken: the next commit is checked again
+            self._passed = None  # the run of commits is broken: the next commit is checked again
         t_check = time.perf_counter()
 
         ms = lambda a, b: round(1000.0 * (b - a), 3)  # noqa: E731
-        latency = {"cloud": ms(t0, t_cloud), "height_field": ms(t_cloud, t_hf), "cues": ms(t_hf, t_cues), "belief": ms(t_cues, t_belief),
-                   "regions": ms(t_belief, t_end)}
+        latency = {
+            "cloud": ms(t0, t_cloud),
+            "height_field": ms(t_cloud, t_hf),
+            "cues": ms(t_hf, t_cues),
+            "belief": ms(t_cues, t_belief),
+            "regions": ms(t_belief, t_end),
+        }
         if ran:
             latency["crosscheck"] = ms(t_end, t_check)
         latency["total"] = ms(t0, t_check)
-        return FrameResult(frame.index, frame.timestamp, source, len(pts), rank_candidates(cands),
-                           best, commit, T, latency, cues, labels, win, events, check)
+        return FrameResult(
+            frame.index,
+            frame.timestamp,
+            source,
+            len(pts),
+            rank_candidates(cands),
+            best,
+            commit,
+            T,
+            latency,
+            cues,
+            labels,
+            win,
+            events,
+            check,
+        )
 
     # -- the commit cross-check ----------------------------------------------------
     def cross_check_site(self, site: Candidate, frame_index: int | None = None) -> CrossCheck:
@@ -270,18 +309,29 @@ class SitePipeline:
         check = self.cross_check_site(site, frame_index)
         if check.ok:
             self._passed = check
-            log.info("frame %d: cross-check passed the site at (%.2f, %.2f) m in %.1f ms (tilt %.1f deg, "
-                     "highest point %.1f cm above the plane)", frame_index, *site.center_world[:2],
-                     check.elapsed_ms, check.tilt_deg, 100 * check.max_height_m)
+            log.info(
+                "frame %d: cross-check passed the site at (%.2f, %.2f) m in %.1f ms (tilt %.1f deg, "
+                "highest point %.1f cm above the plane)",
+                frame_index,
+                *site.center_world[:2],
+                check.elapsed_ms,
+                check.tilt_deg,
+                100 * check.max_height_m,
+            )
         else:
             self._passed = None
             g, x = self.grid, self.cfg.crosscheck
-            cy, cx = self._cell(site.center_world)         # a candidate's centre is a grid cell
-            yy, xx = footprint_cells(cy, cx, self.cfg.feasibility.rho_min_m + x.margin_m,
-                                     g.resolution_m, g.shape)
+            cy, cx = self._cell(site.center_world)  # a candidate's centre is a grid cell
+            yy, xx = footprint_cells(cy, cx, self.cfg.feasibility.rho_min_m + x.margin_m, g.resolution_m, g.shape)
             g.veto(yy, xx, x.veto_frames)
-            log.info("frame %d: commit refused by the cross-check at (%.2f, %.2f) m: %s; %d cells vetoed "
-                     "for %d frames", frame_index, *site.center_world[:2], check.reason, len(yy), x.veto_frames)
+            log.info(
+                "frame %d: commit refused by the cross-check at (%.2f, %.2f) m: %s; %d cells vetoed for %d frames",
+                frame_index,
+                *site.center_world[:2],
+                check.reason,
+                len(yy),
+                x.veto_frames,
+            )
         return check, True
 
     def site_belief(self, center_world: np.ndarray, radius_m: float) -> float:

@@ -3,6 +3,7 @@
 Outputs (docs/design.md "Contract: outputs"): decision.json, frames.jsonl,
 config.yaml, belief.npz in the output folder.
 """
+
 from __future__ import annotations
 
 import logging
@@ -33,8 +34,14 @@ def _progress(total: int, enabled: bool):
     return tqdm(total=total, unit="frame", disable=None if enabled else True, leave=False)
 
 
-def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: int | None = None,
-                progress: bool = True, collector=None) -> Decision:
+def run_process(
+    reader: Reader,
+    cfg: Config,
+    out_dir: str | Path,
+    max_frames: int | None = None,
+    progress: bool = True,
+    collector=None,
+) -> Decision:
     """Process ``reader`` frame by frame; returns the decision (also written to ``out_dir``).
 
     A frame that cannot be read or used, or that is not fresh (``FrameFreshness``: a
@@ -45,7 +52,7 @@ def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: in
     ``diagnostics.collect.RunCollector``, only for reports and ``inspect``) sees
     every frame and its result.
     """
-    folder = RunFolder(out_dir)    # locked for this run; an earlier run's results removed
+    folder = RunFolder(out_dir)  # locked for this run; an earlier run's results removed
     out = folder.path
     try:
         dump_config(cfg, out / "config.yaml")
@@ -54,7 +61,7 @@ def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: in
         folder.close()
         raise
     pipeline = SitePipeline(cfg)
-    freshness = FrameFreshness()    # a repeated or reordered frame is no new evidence
+    freshness = FrameFreshness()  # a repeated or reordered frame is no new evidence
     n_total = reader.n_frames
     if n_total is not None and max_frames is not None:
         n_total = min(n_total, max_frames)
@@ -76,8 +83,15 @@ def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: in
                         raise frame
                     if isinstance(frame, Thinned):
                         thinned += 1
-                        lines.write({"frame_index": i, "timestamp": frame.timestamp, "skipped": False,
-                                     "thinned": True, "latency_ms": {"total": None}})
+                        lines.write(
+                            {
+                                "frame_index": i,
+                                "timestamp": frame.timestamp,
+                                "skipped": False,
+                                "thinned": True,
+                                "latency_ms": {"total": None},
+                            }
+                        )
                         continue
                     stale = freshness.check(frame)
                     if stale:
@@ -89,8 +103,15 @@ def run_process(reader: Reader, cfg: Config, out_dir: str | Path, max_frames: in
                     log.warning("skipping frame %d: %s", i, exc)
                     if collector is not None:
                         collector.on_skip(i, str(exc))
-                    lines.write({"frame_index": i, "timestamp": None, "skipped": True,
-                                 "error": str(exc), "latency_ms": {"total": None}})
+                    lines.write(
+                        {
+                            "frame_index": i,
+                            "timestamp": None,
+                            "skipped": True,
+                            "error": str(exc),
+                            "latency_ms": {"total": None},
+                        }
+                    )
                     continue
                 last_labels = result.labels
                 decision.frames_processed += 1
@@ -135,8 +156,15 @@ def _commit(decision: Decision, result: FrameResult, center_pixel) -> None:
     if result.crosscheck is not None:
         decision.extra["crosscheck"] = result.crosscheck.to_json()
     c = result.best.center_world
-    log.info("frame %d: committed site at (%.2f, %.2f, %.2f) m, radius %.2f m, belief %.3f",
-             result.frame_index, c[0], c[1], c[2], result.best.radius_m, result.best.belief)
+    log.info(
+        "frame %d: committed site at (%.2f, %.2f, %.2f) m, radius %.2f m, belief %.3f",
+        result.frame_index,
+        c[0],
+        c[1],
+        c[2],
+        result.best.radius_m,
+        result.best.belief,
+    )
 
 
 #: cross-check refusals listed in decision.json (all are counted)
@@ -174,5 +202,10 @@ def _frame_line(r: FrameResult, d: Decision) -> dict:
 def _write_grid(pipeline: SitePipeline, labels: np.ndarray | None, path: Path) -> None:
     """The final grid layers, the last frame's region labels, origin and resolution."""
     g = pipeline.grid
-    write_npz_atomic(path, origin_xy=g.origin_xy, resolution_m=np.float64(g.resolution_m),
-                        regions=labels if labels is not None else np.zeros(g.shape, np.int32), **g.layers)
+    write_npz_atomic(
+        path,
+        origin_xy=g.origin_xy,
+        resolution_m=np.float64(g.resolution_m),
+        regions=labels if labels is not None else np.zeros(g.shape, np.int32),
+        **g.layers,
+    )

@@ -4,6 +4,7 @@ systemd, a container stop or ``kill`` send SIGTERM; within :func:`sigterm_as_int
 :class:`Terminated`, a ``KeyboardInterrupt``, so whatever handles Ctrl-C (hold the vehicle, write what
 was computed, exit 130) handles it too.
 """
+
 from __future__ import annotations
 
 import contextlib

@@ -23,6 +23,7 @@ section, and the settings:
 Every per-stage and per-frame figure is the thread's CPU time.
 ``--tiny`` runs a few frames of each, only to check that the script works.
 """
+
 import os
 
 for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -62,7 +63,7 @@ def _frames(intr, n_distinct, height_m, seed):
 def load_str() -> str:
     """The machine's load averages (1, 5, 15 min), as ``uptime`` prints them."""
     try:
-        return "load average %.2f, %.2f, %.2f" % os.getloadavg()
+        return "load average {:.2f}, {:.2f}, {:.2f}".format(*os.getloadavg())
     except OSError:  # pragma: no cover
         return "load average unknown"
 
@@ -100,9 +101,10 @@ def stages_against_reference(intr, stride, n_frames, height_m, seed, n_distinct)
     warm = min(3, n_frames - 1)
     for k in range(n_frames):
         j = k % len(depths)
-        frame = Frame(index=k, timestamp=0.1 * k, source="bench", depth_m=depths[j], intrinsics=intr,
-                      T_world_cam=poses[j])
-        for name in (("new", "reference") if k % 2 == 0 else ("reference", "new")):
+        frame = Frame(
+            index=k, timestamp=0.1 * k, source="bench", depth_m=depths[j], intrinsics=intr, T_world_cam=poses[j]
+        )
+        for name in ("new", "reference") if k % 2 == 0 else ("reference", "new"):
             t0 = time.perf_counter()
             with cpu_stage_clock():
                 res = pipes[name].step(frame)
@@ -116,24 +118,31 @@ def stages_against_reference(intr, stride, n_frames, height_m, seed, n_distinct)
 def print_stages_against_reference(sizes, strides, n_frames, height_m, seed, n_distinct):
     from evland3d.types import CameraIntrinsics
 
-    print(f"\n1. per-stage latency, {n_frames} frames each, against the reference stages on the same frames "
-          f"(thread CPU ms: median (p95); ratio = reference median / median; wall = wall-clock step)")
+    print(
+        f"\n1. per-stage latency, {n_frames} frames each, against the reference stages on the same frames "
+        f"(thread CPU ms: median (p95); ratio = reference median / median; wall = wall-clock step)"
+    )
     for w, h in sizes:
-        f = 0.5 * w        # 90 deg horizontal field of view, as the D435 at 848x480
+        f = 0.5 * w  # 90 deg horizontal field of view, as the D435 at 848x480
         intr = CameraIntrinsics(w, h, f, f, w / 2.0, h / 2.0)
         for stride in strides:
             res, n_pts = stages_against_reference(intr, stride, n_frames, height_m, seed, n_distinct)
             new, ref = res["new"], res["reference"]
             stages = [k for k in new if k not in ("total", "wall")]
-            cols = "  ".join(f"{k} {np.median(new[k]):.2f} ({np.percentile(new[k], 95):.2f}, "
-                             f"x{np.median(ref[k]) / max(np.median(new[k]), 1e-6):.1f})" for k in stages)
-            print(f"   {w}x{h} stride {stride}, {n_pts} points/frame [{load_str()}]\n"
-                  f"      total {np.median(new['total']):.2f} ms (p95 {np.percentile(new['total'], 95):.2f}), "
-                  f"wall {np.median(new['wall']):.2f} (p95 {np.percentile(new['wall'], 95):.2f}); "
-                  f"reference total {np.median(ref['total']):.2f} ms, wall {np.median(ref['wall']):.2f}: "
-                  f"x{np.median(ref['total']) / np.median(new['total']):.2f} (wall "
-                  f"x{np.median(ref['wall']) / np.median(new['wall']):.2f})\n"
-                  f"      per stage (median (p95, ratio)): {cols}")
+            cols = "  ".join(
+                f"{k} {np.median(new[k]):.2f} ({np.percentile(new[k], 95):.2f}, "
+                f"x{np.median(ref[k]) / max(np.median(new[k]), 1e-6):.1f})"
+                for k in stages
+            )
+            print(
+                f"   {w}x{h} stride {stride}, {n_pts} points/frame [{load_str()}]\n"
+                f"      total {np.median(new['total']):.2f} ms (p95 {np.percentile(new['total'], 95):.2f}), "
+                f"wall {np.median(new['wall']):.2f} (p95 {np.percentile(new['wall'], 95):.2f}); "
+                f"reference total {np.median(ref['total']):.2f} ms, wall {np.median(ref['wall']):.2f}: "
+                f"x{np.median(ref['total']) / np.median(new['total']):.2f} (wall "
+                f"x{np.median(ref['wall']) / np.median(new['wall']):.2f})\n"
+                f"      per stage (median (p95, ratio)): {cols}"
+            )
 
 
 def long_flight(intr, n_frames, height_m, seed, step_m=0.05, sample_every=100, n_distinct=20):
@@ -154,9 +163,10 @@ def long_flight(intr, n_frames, height_m, seed, step_m=0.05, sample_every=100, n
     for k in range(n_frames):
         j = k % len(depths)
         T = poses[j].copy()
-        T[0, 3] += step_m * k          # the same view, further along: a long periodic world
-        res = pipe.step(Frame(index=k, timestamp=0.1 * k, source="bench", depth_m=depths[j],
-                              intrinsics=intr, T_world_cam=T))
+        T[0, 3] += step_m * k  # the same view, further along: a long periodic world
+        res = pipe.step(
+            Frame(index=k, timestamp=0.1 * k, source="bench", depth_m=depths[j], intrinsics=intr, T_world_cam=T)
+        )
         totals[k] = res.latency_ms["total"]
         if k % sample_every == 0 or k == n_frames - 1:
             rss.append((k, proc.memory_info().rss))
@@ -168,7 +178,7 @@ def size_scaling(sizes, n_frames, height_m, seed, n_distinct=20):
 
     out = []
     for w, h in sizes:
-        f = 0.5 * w        # 90 deg horizontal field of view at every size
+        f = 0.5 * w  # 90 deg horizontal field of view at every size
         intr = CameraIntrinsics(w, h, f, f, w / 2.0, h / 2.0)
         stages, last = stage_bench(intr, n_frames, height_m, seed, n_distinct)
         out.append((w, h, float(np.median(stages["total"])), last.n_points))
@@ -189,6 +199,7 @@ def main():
         args.frames, args.long_frames = 4, min(args.long_frames, 200)
     try:
         import cv2
+
         cv2.setNumThreads(1)
     except ImportError:  # pragma: no cover
         pass
@@ -200,32 +211,39 @@ def main():
     from evland3d.config import load_config
     from evland3d.sim.depth_camera import D435_640
 
-    distinct = 2 if args.tiny else 20     # distinct rendered views, cycled
-    print(f"evland3d search-phase benchmarks: 1 thread, {pinned}, {os.cpu_count()} CPUs, "
-          f"{platform.processor() or platform.machine()}, Python {platform.python_version()}; "
-          f"camera {args.height} m above a floor with boxes; {load_str()}")
+    distinct = 2 if args.tiny else 20  # distinct rendered views, cycled
+    print(
+        f"evland3d search-phase benchmarks: 1 thread, {pinned}, {os.cpu_count()} CPUs, "
+        f"{platform.processor() or platform.machine()}, Python {platform.python_version()}; "
+        f"camera {args.height} m above a floor with boxes; {load_str()}"
+    )
 
     if 1 in sections:
-        print_stages_against_reference(STAGE_SIZES[:1] if args.tiny else STAGE_SIZES, (1, 2), args.frames,
-                                       args.height, args.seed, distinct)
+        print_stages_against_reference(
+            STAGE_SIZES[:1] if args.tiny else STAGE_SIZES, (1, 2), args.frames, args.height, args.seed, distinct
+        )
     if not sections & {2, 3, 4}:
         return
 
     n = args.long_frames
-    print(f"\n2. resident memory over a {n}-frame flight at 640x480, stride {load_config().cloud.pixel_stride} "
-          f"(5 cm per frame, {0.05 * n:.0f} m) [{load_str()}]")
+    print(
+        f"\n2. resident memory over a {n}-frame flight at 640x480, stride {load_config().cloud.pixel_stride} "
+        f"(5 cm per frame, {0.05 * n:.0f} m) [{load_str()}]"
+    )
     t0 = time.perf_counter()
     with cpu_stage_clock():
         totals, rss = long_flight(D435_640, n, args.height, args.seed, n_distinct=distinct)
     wall = time.perf_counter() - t0
-    mib = np.array([b for _, b in rss]) / 2 ** 20
+    mib = np.array([b for _, b in rss]) / 2**20
     ks = np.array([k for k, _ in rss])
     half = ks >= ks[-1] / 2
     slope = np.polyfit(ks[half], mib[half], 1)[0] * 1000 if half.sum() >= 2 else float("nan")
     mid = len(mib) // 2
-    print(f"   RSS start {mib[1 if len(mib) > 2 else 0]:.1f} MiB (frame {ks[1 if len(ks) > 2 else 0]}), "
-          f"middle {mib[mid]:.1f} MiB (frame {ks[mid]}), end {mib[-1]:.1f} MiB (frame {ks[-1]}); "
-          f"slope over the second half {slope:+.3f} MiB per 1000 frames; {wall:.0f} s wall")
+    print(
+        f"   RSS start {mib[1 if len(mib) > 2 else 0]:.1f} MiB (frame {ks[1 if len(ks) > 2 else 0]}), "
+        f"middle {mib[mid]:.1f} MiB (frame {ks[mid]}), end {mib[-1]:.1f} MiB (frame {ks[-1]}); "
+        f"slope over the second half {slope:+.3f} MiB per 1000 frames; {wall:.0f} s wall"
+    )
 
     print(f"\n3. cost against image size (90 deg field of view, {args.frames} frames each, ms CPU) [{load_str()}]")
     sizes = SIZES[:2] if args.tiny else SIZES
@@ -241,9 +259,11 @@ def main():
     print(f"   linear fit: {a * 1e6:.2f} ms per megapixel + {b:.2f} ms fixed, R^2 = {r2:.4f}")
 
     k = min(1000, n // 3)
-    first, last = np.median(totals[5:k + 5]), np.median(totals[-k:])
-    print(f"\n4. cost against flight length: median per-frame total {first:.2f} ms in frames 5-{k + 4}, "
-          f"{last:.2f} ms in the last {k} frames (ratio {last / first:.3f}) [{load_str()}]")
+    first, last = np.median(totals[5 : k + 5]), np.median(totals[-k:])
+    print(
+        f"\n4. cost against flight length: median per-frame total {first:.2f} ms in frames 5-{k + 4}, "
+        f"{last:.2f} ms in the last {k} frames (ratio {last / first:.3f}) [{load_str()}]"
+    )
 
 
 if __name__ == "__main__":

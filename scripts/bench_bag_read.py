@@ -17,6 +17,7 @@ each in frame order with ``RosBagReader`` (depth decoded to metres, pose matched
 
     .venv/bin/python scripts/bench_bag_read.py --ros 300 --repeats 5
 """
+
 from __future__ import annotations
 
 import argparse
@@ -52,8 +53,7 @@ def bench(path: str, repeats: int, cold: bool) -> dict:
             reader.read(i)
         rates.append(n / (time.perf_counter() - t0))
     reader.close()
-    return {"frames": n, "open_s": open_s, "median": statistics.median(rates),
-            "min": min(rates), "max": max(rates)}
+    return {"frames": n, "open_s": open_s, "median": statistics.median(rates), "min": min(rates), "max": max(rates)}
 
 
 def bench_ros(n_frames: int, repeats: int) -> None:
@@ -85,17 +85,24 @@ def bench_ros(n_frames: int, repeats: int) -> None:
                     reader.read(i)
                 rates.append(len(reader) / (time.perf_counter() - t0))
             reader.close()
-            print(f"{fmt}: {n_frames} frames {K.width}x{K.height} 16UC1 x {repeats} repeats: "
-                  f"{statistics.median(rates):.0f} depth frames/s median (min {min(rates):.0f}, "
-                  f"max {max(rates):.0f}); open {open_s * 1000:.0f} ms")
+            print(
+                f"{fmt}: {n_frames} frames {K.width}x{K.height} 16UC1 x {repeats} repeats: "
+                f"{statistics.median(rates):.0f} depth frames/s median (min {min(rates):.0f}, "
+                f"max {max(rates):.0f}); open {open_s * 1000:.0f} ms"
+            )
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("bags", nargs="*", default=[str(p) for p in DEFAULT_BAGS])
     parser.add_argument("--repeats", type=int, default=200, help="passes over each bag (default 200)")
-    parser.add_argument("--ros", type=int, metavar="N", default=0,
-                        help="benchmark RosBagReader on N synthetic 848x480 frames per container instead")
+    parser.add_argument(
+        "--ros",
+        type=int,
+        metavar="N",
+        default=0,
+        help="benchmark RosBagReader on N synthetic 848x480 frames per container instead",
+    )
     args = parser.parse_args(argv)
     if hasattr(os, "sched_getaffinity"):
         print(f"# cpus visible: {len(os.sched_getaffinity(0))}; reading on one thread")
@@ -106,9 +113,11 @@ def main(argv: list[str] | None = None) -> int:
         for cold in (True, False):
             r = bench(path, args.repeats, cold)
             label = "cold (chunk cache emptied before each pass)" if cold else "warm (chunk cache kept)"
-            print(f"{Path(path).name}: {r['frames']} frames x {args.repeats} repeats, {label}: "
-                  f"{r['median']:.0f} depth frames/s median (min {r['min']:.0f}, max {r['max']:.0f}); "
-                  f"open {r['open_s'] * 1000:.1f} ms")
+            print(
+                f"{Path(path).name}: {r['frames']} frames x {args.repeats} repeats, {label}: "
+                f"{r['median']:.0f} depth frames/s median (min {r['min']:.0f}, max {r['max']:.0f}); "
+                f"open {r['open_s'] * 1000:.1f} ms"
+            )
     return 0
 
 

@@ -13,6 +13,7 @@ including a per-frame depth Z over the carried region mask
 
     .venv/bin/python scripts/bench_execution.py [--frames 30] [--passes 20] [--cpu N]
 """
+
 import os
 
 for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -76,7 +77,7 @@ def main():
     n_lost = 0
     mask_first = project_region(cells, frames[0][2], intr)
     mask_last = project_region(cells, frames[-1][2], intr)
-    for rep in range(args.passes + 1):          # pass 0 is warm-up
+    for rep in range(args.passes + 1):  # pass 0 is warm-up
         # lock-on (ORB detection) cost: on the last frame's large region (an upper bound on a
         # re-detection), then on frame 0, where tracking starts
         t = time.perf_counter()
@@ -92,7 +93,7 @@ def main():
         for gray, depth, _T in frames[1:]:
             t = time.perf_counter()
             tr = tracker.update(gray)
-            cmd = servo.step(tr.centroid, Z, Z)     # downward camera at the body origin: height = depth
+            cmd = servo.step(tr.centroid, Z, Z)  # downward camera at the body origin: height = depth
             t_core = time.perf_counter()
             z_now = region_depth(depth, tracker.region_mask(), stride=2)
             t_z = time.perf_counter()
@@ -107,21 +108,31 @@ def main():
             n_lost += tr.lost
             assert np.all(np.isfinite(cmd.v_body_frd))
     ms = lambda a, q: 1e3 * float(np.percentile(a, q))  # noqa: E731
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, pinned to CPU {cpu}, "
-          f"cv2 {cv2.__version__} threads {cv2.getNumThreads()}")
-    print(f"{args.frames} frames {intr.width}x{intr.height} rendered in {render_s:.1f} s; "
-          f"{len(core)} timed steps, {lock.n_features} features at lock, {n_lost} lost")
-    print(f"execution step (update + IBVS + saturation): median {ms(core, 50):.2f} ms, p95 {ms(core, 95):.2f} ms"
-          f"  (target <= 5 ms)")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, pinned to CPU {cpu}, "
+        f"cv2 {cv2.__version__} threads {cv2.getNumThreads()}"
+    )
+    print(
+        f"{args.frames} frames {intr.width}x{intr.height} rendered in {render_s:.1f} s; "
+        f"{len(core)} timed steps, {lock.n_features} features at lock, {n_lost} lost"
+    )
+    print(
+        f"execution step (update + IBVS + saturation): median {ms(core, 50):.2f} ms, p95 {ms(core, 95):.2f} ms"
+        f"  (target <= 5 ms)"
+    )
     print(f"  + per-frame Z (region mask + median depth): median {ms(with_z, 50):.2f} ms, p95 {ms(with_z, 95):.2f} ms")
     if redetect:
-        print(f"  steps that re-detected ({len(redetect)}): median {ms(redetect, 50):.2f} ms, "
-              f"max {1e3 * max(redetect):.2f} ms")
+        print(
+            f"  steps that re-detected ({len(redetect)}): median {ms(redetect, 50):.2f} ms, "
+            f"max {1e3 * max(redetect):.2f} ms"
+        )
     else:
         print("  no step re-detected")
-    print(f"lock_on (ORB detection, grid buckets): region of {int(mask_first.sum())} px: median "
-          f"{ms(lock_small[1:], 50):.2f} ms; region of {int(mask_last.sum())} px: "
-          f"median {ms(lock_large[1:], 50):.2f} ms")
+    print(
+        f"lock_on (ORB detection, grid buckets): region of {int(mask_first.sum())} px: median "
+        f"{ms(lock_small[1:], 50):.2f} ms; region of {int(mask_last.sum())} px: "
+        f"median {ms(lock_large[1:], 50):.2f} ms"
+    )
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ port with a ``LiveClient`` viewer, in its own process, subscribed to every chann
 
 ``--set`` overrides config keys (e.g. live.depth_hz=2) for both runs.
 """
+
 import argparse
 import os
 import platform
@@ -43,7 +44,7 @@ class Timed:
     def __init__(self, inner=None):
         self.inner = inner
         self.step_ms: list[float] = []
-        self.hook_ms: list[float] = []       # per frame: on_frame + the following on_landing
+        self.hook_ms: list[float] = []  # per frame: on_frame + the following on_landing
 
     def on_skip(self, i, e):
         if self.inner is not None:
@@ -69,8 +70,12 @@ def _viewer(port: int):
     import json
     import subprocess
 
-    p = subprocess.Popen([sys.executable, "-m", "evland3d.live.client", f"ws://127.0.0.1:{port}"],
-                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "evland3d.live.client", f"ws://127.0.0.1:{port}"],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     first = json.loads(p.stdout.readline())
     time.sleep(0.5)
     print(f"   viewer process subscribed ({first})")
@@ -98,7 +103,7 @@ def _interleaved(cfg, rec, LiveView) -> dict[str, list[float]]:
     pipes = {"off": SitePipeline(cfg), "on": SitePipeline(cfg)}
     out: dict[str, list[float]] = {"off": [], "on": []}
     for i, frame in enumerate(frames):
-        for mode in (("off", "on") if i % 2 == 0 else ("on", "off")):
+        for mode in ("off", "on") if i % 2 == 0 else ("on", "off"):
             t0 = time.perf_counter()
             result = pipes[mode].step(frame)
             if mode == "on":
@@ -126,10 +131,14 @@ def main() -> int:
     cfg = load_config(overrides=[f"sim.duration_limit_s={args.duration}"] + args.overrides)
     start = np.array([0.0, 0.0, cfg.sim.search.altitude_m])
     out = Path(args.out)
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
-          f"load average {os.getloadavg()[0]:.2f} at start; python {platform.python_version()}")
-    print(f"flight: {args.scene} seed {args.seed}, {args.duration:g} s limit, camera "
-          f"{cfg.sim.camera.width}x{cfg.sim.camera.height}, rate {cfg.rate_hz:g} Hz; live: {cfg.live}")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+        f"load average {os.getloadavg()[0]:.2f} at start; python {platform.python_version()}"
+    )
+    print(
+        f"flight: {args.scene} seed {args.seed}, {args.duration:g} s limit, camera "
+        f"{cfg.sim.camera.width}x{cfg.sim.camera.height}, rate {cfg.rate_hz:g} Hz; live: {cfg.live}"
+    )
 
     runs = {}
     for mode in ("off", "on"):
@@ -139,15 +148,24 @@ def main() -> int:
             client = _viewer(live.port)
         timed = Timed(live)
         t0 = time.perf_counter()
-        r = simulate_flight(scenes.build_scene(args.scene, seed=args.seed), cfg, start, args.seed,
-                            out / mode, collector=timed, record_dir=out / "rec" if mode == "off" else None)
+        r = simulate_flight(
+            scenes.build_scene(args.scene, seed=args.seed),
+            cfg,
+            start,
+            args.seed,
+            out / mode,
+            collector=timed,
+            record_dir=out / "rec" if mode == "off" else None,
+        )
         wall = time.perf_counter() - t0
         if live is not None:
             live.close()
             client = _viewer_stats(client)
         runs[mode] = (timed, r, wall, live, client)
-        print(f"  {mode:3s}: {r.outcome} after {r.duration_s:.1f} s simulated ({r.frames} frames), "
-              f"wall {wall:.1f} s, load average {os.getloadavg()[0]:.2f}")
+        print(
+            f"  {mode:3s}: {r.outcome} after {r.duration_s:.1f} s simulated ({r.frames} frames), "
+            f"wall {wall:.1f} s, load average {os.getloadavg()[0]:.2f}"
+        )
 
     timed, r, wall, live, client = runs["on"]
     flight_s = r.duration_s
@@ -160,8 +178,10 @@ def main() -> int:
         total += nbytes
         print(f"   {topic:26s} {n_msgs:6d} {nbytes / 1e3:9.1f} {8 * nbytes / flight_s / 1e3:8.1f}")
     mbps = 8 * client["bytes_received"] / flight_s / 1e6
-    print(f"   total: {client['bytes_received'] / 1e6:.2f} MB in binary frames = {mbps:.3f} Mbit/s "
-          f"(budget 2 Mbit/s: {'within' if mbps < 2.0 else 'OVER'})")
+    print(
+        f"   total: {client['bytes_received'] / 1e6:.2f} MB in binary frames = {mbps:.3f} Mbit/s "
+        f"(budget 2 Mbit/s: {'within' if mbps < 2.0 else 'OVER'})"
+    )
     print(f"   hand-over queue: sent {sum(live.sent.values())}, dropped {sum(live.dropped.values())} {live.dropped}")
 
     print("\n2. per-frame loop cost: SitePipeline.step + observer hooks, ms")
@@ -172,19 +192,25 @@ def main() -> int:
         step, hook = np.array(t.step_ms[:n]), np.array(t.hook_ms[:n])
         tot = step + hook
         meds[mode] = float(np.median(tot))
-        print(f"   {mode:3s}: {n} frames; step median {np.median(step):.2f} (p95 {np.percentile(step, 95):.2f}), "
-              f"hooks median {np.median(hook):.3f} (p95 {np.percentile(hook, 95):.3f}, max {hook.max():.2f}), "
-              f"total median {np.median(tot):.2f} (p95 {np.percentile(tot, 95):.2f})")
+        print(
+            f"   {mode:3s}: {n} frames; step median {np.median(step):.2f} (p95 {np.percentile(step, 95):.2f}), "
+            f"hooks median {np.median(hook):.3f} (p95 {np.percentile(hook, 95):.3f}, max {hook.max():.2f}), "
+            f"total median {np.median(tot):.2f} (p95 {np.percentile(tot, 95):.2f})"
+        )
     ratio = meds["on"] / meds["off"]
     print(f"   on/off median ratio {ratio:.3f} (budget 1.10: {'within' if ratio <= 1.10 else 'OVER'})")
     cpu = sum(live.cpu_s.values())
-    print(f"   publisher thread CPU: {1000 * cpu / flight_s:.1f} ms per second of flight "
-          + ", ".join(f"{k} {1000 * v / flight_s:.1f}" for k, v in sorted(live.cpu_s.items(), key=lambda x: -x[1])))
+    print(
+        f"   publisher thread CPU: {1000 * cpu / flight_s:.1f} ms per second of flight "
+        + ", ".join(f"{k} {1000 * v / flight_s:.1f}" for k, v in sorted(live.cpu_s.items(), key=lambda x: -x[1]))
+    )
     t_on = runs["on"][0]
     per_frame = 1000 * cpu / max(len(t_on.step_ms), 1)
     work = float(np.median(t_on.hook_ms)) + per_frame
-    print(f"   the live view's own work per frame: hooks (median) + publisher CPU = {work:.2f} ms, "
-          f"{100 * work / float(np.median(runs['off'][0].step_ms)):.1f} % of the median step without it")
+    print(
+        f"   the live view's own work per frame: hooks (median) + publisher CPU = {work:.2f} ms, "
+        f"{100 * work / float(np.median(runs['off'][0].step_ms)):.1f} % of the median step without it"
+    )
 
     print("\n3. interleaved replay of the recorded flight: step (+ hooks), ms")
     ab = _interleaved(cfg, out / "rec", LiveView)

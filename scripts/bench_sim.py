@@ -17,6 +17,7 @@ one core, and prints:
 ``--reference`` flies the same flight again with the reference renderer
 (tests/reference_render.py, the numpy formulation: the same images) for the ratio.
 """
+
 import os
 
 for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -60,6 +61,7 @@ class StageClock:
                 self.calls[stage] = self.calls.get(stage, 0) + 1
                 if self._stack:
                     self._stack[-1] += dt
+
         return timed
 
 
@@ -89,14 +91,19 @@ def instrumented(clock, reference):
     rcs_of = dc.DepthCamera.raycasting_scene
     with contextlib.ExitStack() as stack:
         stack.enter_context(mock.patch.object(dc.DepthCamera, "render", clock.wrap("render, other", render)))
-        stack.enter_context(mock.patch.object(dc.DepthCamera, "raycasting_scene",
-                                              lambda self, scene: _TimedScene(rcs_of(self, scene), clock)))
+        stack.enter_context(
+            mock.patch.object(
+                dc.DepthCamera, "raycasting_scene", lambda self, scene: _TimedScene(rcs_of(self, scene), clock)
+            )
+        )
         stack.enter_context(mock.patch(texture_target, clock.wrap("texture", texture_fn)))
-        stack.enter_context(mock.patch.object(dc.DepthCamera, "_apply_noise",
-                                              clock.wrap("noise", dc.DepthCamera._apply_noise)))
+        stack.enter_context(
+            mock.patch.object(dc.DepthCamera, "_apply_noise", clock.wrap("noise", dc.DepthCamera._apply_noise))
+        )
         stack.enter_context(mock.patch.object(SitePipeline, "step", clock.wrap("companion", SitePipeline.step)))
-        stack.enter_context(mock.patch.object(LandingController, "step",
-                                              clock.wrap("companion", LandingController.step)))
+        stack.enter_context(
+            mock.patch.object(LandingController, "step", clock.wrap("companion", LandingController.step))
+        )
         yield
 
 
@@ -121,10 +128,14 @@ def fly(scene_name, seed, reference):
 
 def report(label, r, cpu_s, landing_rtf, clock, cfg):
     cam = cfg.sim.camera
-    print(f"\n{label}: {r.outcome} ({r.reason}), {r.duration_s:.1f} s simulated, {r.frames} frames at "
-          f"{cam.width}x{cam.height} [{load_str()}]")
-    print(f"   real-time factor: wall {r.real_time_factor:.2f} (landing phase {landing_rtf}), "
-          f"CPU {r.duration_s / cpu_s:.2f} ({cpu_s:.1f} s CPU)")
+    print(
+        f"\n{label}: {r.outcome} ({r.reason}), {r.duration_s:.1f} s simulated, {r.frames} frames at "
+        f"{cam.width}x{cam.height} [{load_str()}]"
+    )
+    print(
+        f"   real-time factor: wall {r.real_time_factor:.2f} (landing phase {landing_rtf}), "
+        f"CPU {r.duration_s / cpu_s:.2f} ({cpu_s:.1f} s CPU)"
+    )
     staged = sum(clock.cpu.values())
     rows = [*clock.cpu.items(), ("other (vehicle, autopilot, link, blur, logs)", max(cpu_s - staged, 0.0))]
     for stage, s in sorted(rows, key=lambda kv: -kv[1]):
@@ -141,6 +152,7 @@ def main():
     args = ap.parse_args()
     try:
         import cv2
+
         cv2.setNumThreads(1)
     except ImportError:  # pragma: no cover
         pass
@@ -155,8 +167,10 @@ def main():
     for label, ref in runs:
         r, cpu_s, landing_rtf, clock, cfg = fly(args.scene, args.seed, ref)
         report(label, r, cpu_s, landing_rtf, clock, cfg)
-        cpu[label] = (cpu_s, sum(v for k, v in clock.cpu.items() if k in ("ray casting", "texture", "noise",
-                                                                          "render, other")))
+        cpu[label] = (
+            cpu_s,
+            sum(v for k, v in clock.cpu.items() if k in ("ray casting", "texture", "noise", "render, other")),
+        )
     if len(cpu) == 2:
         (a, ra), (b, rb) = cpu["compiled render"], cpu["reference render"]
         print(f"\nratio reference / compiled: whole flight CPU x{b / a:.2f}, rendering CPU x{rb / ra:.2f}")

@@ -8,6 +8,7 @@ frames.jsonl's ``latency_ms``). Prints per-stage and total medians for
 
     .venv/bin/python scripts/benchmark.py [--frames 300] [--height 4.0]
 """
+
 import os
 
 for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -15,7 +16,6 @@ for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import platform  # noqa: E402
-import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -36,8 +36,9 @@ def bench(intr, n_frames, height_m, seed, n_distinct=20):
     per_stage = {}
     for k in range(n_frames):
         j = k % n_distinct
-        frame = Frame(index=k, timestamp=0.1 * k, source="bench", depth_m=depths[j],
-                      intrinsics=intr, T_world_cam=poses[j])
+        frame = Frame(
+            index=k, timestamp=0.1 * k, source="bench", depth_m=depths[j], intrinsics=intr, T_world_cam=poses[j]
+        )
         res = pipe.step(frame)
         if k >= min(5, n_frames - 1):  # warm-up
             for name, v in res.latency_ms.items():
@@ -58,14 +59,18 @@ def main():
         pinned = "not pinned"
     from evland3d.sim.depth_camera import D435_640, D435_848
 
-    print(f"evland3d search-phase latency, {args.frames} frames, camera {args.height} m above the floor, "
-          f"1 thread, {pinned}, {platform.processor() or platform.machine()}")
+    print(
+        f"evland3d search-phase latency, {args.frames} frames, camera {args.height} m above the floor, "
+        f"1 thread, {pinned}, {platform.processor() or platform.machine()}"
+    )
     for name, intr in (("640x480", D435_640), ("848x480", D435_848)):
         stages, last = bench(intr, args.frames, args.height, args.seed)
         cols = "  ".join(f"{k} {np.median(v):6.2f}" for k, v in stages.items() if k != "total")
         tot = np.asarray(stages["total"])
-        print(f"{name}: median total {np.median(tot):6.2f} ms (p95 {np.percentile(tot, 95):6.2f}, "
-              f"{last.n_points} points/frame) | per stage (median ms): {cols}")
+        print(
+            f"{name}: median total {np.median(tot):6.2f} ms (p95 {np.percentile(tot, 95):6.2f}, "
+            f"{last.n_points} points/frame) | per stage (median ms): {cols}"
+        )
 
 
 if __name__ == "__main__":

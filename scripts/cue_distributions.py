@@ -20,6 +20,7 @@ Prints percentiles of each cue per class. Usage::
 
     .venv/bin/python scripts/cue_distributions.py [--seeds 2] [--frames 60] [--set KEY=VALUE ...]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,13 +52,13 @@ def main() -> None:
     intr = camera_intrinsics(cfg)
     camera = DepthCamera(intr, noise_model(cfg))
     c = cfg.cues
-    reach = int(round((2 * c.obstacle_radius_m + cfg.grid.resolution_m) / 0.02)) | 1   # odd, in 2 cm cells
+    reach = int(round((2 * c.obstacle_radius_m + cfg.grid.resolution_m) / 0.02)) | 1  # odd, in 2 cm cells
     values = {name: {"flatness (cm)": [], "slope (deg)": [], "obstacle (cm)": []} for name, _, _ in CLASSES}
     for scene_name in SCENES:
         for seed in range(args.seeds):
             scene = build_scene(scene_name, seed=seed)
             heights, _ = scene_ground_truth(scene)
-            z = np.where(np.isfinite(heights.z), heights.z, -10.0)   # no surface: a deep hole
+            z = np.where(np.isfinite(heights.z), heights.z, -10.0)  # no surface: a deep hole
             truth_range = ndimage.maximum_filter(z, reach) - ndimage.minimum_filter(z, reach)
             ground = heights.at(0.0, 0.0)
             poses = search_poses(cfg, ground if math.isfinite(ground) else 0.0, args.frames)
@@ -66,9 +67,10 @@ def main() -> None:
             grid = pipe.grid
             for k, T in enumerate(poses[::3]):
                 depth = camera.render(scene, T, rng, with_color=False).depth_m
-                res = pipe.step(Frame(index=k, timestamp=0.3 * k, source=scene_name,
-                                      depth_m=depth, intrinsics=intr, T_world_cam=T))
-                cues = res.cues                  # this frame's cue maps, on the grid window res.window
+                res = pipe.step(
+                    Frame(index=k, timestamp=0.3 * k, source=scene_name, depth_m=depth, intrinsics=intr, T_world_cam=T)
+                )
+                cues = res.cues  # this frame's cue maps, on the grid window res.window
                 ys, xs = np.nonzero(cues.valid)
                 wy, wx = res.window
                 x = grid.origin_xy[0] + (xs + wx.start + 0.5) * grid.resolution_m
@@ -83,8 +85,10 @@ def main() -> None:
                     v["obstacle (cm)"].append(100 * cues.obstacle_m[ys[sel], xs[sel]])
     lk = cfg.likelihood
     print(f"scenes {', '.join(SCENES)} x seeds 0-{args.seeds - 1}, every third of {args.frames} search frames")
-    print(f"curve midpoints: flatness {100 * lk.flatness_scale_m:g} cm, slope {lk.slope_scale_deg:g} deg, "
-          f"obstacle {100 * lk.obstacle_scale_m:g} cm")
+    print(
+        f"curve midpoints: flatness {100 * lk.flatness_scale_m:g} cm, slope {lk.slope_scale_deg:g} deg, "
+        f"obstacle {100 * lk.obstacle_scale_m:g} cm"
+    )
     print(f"{'truth class':10s} {'cue':14s} {'cells':>8s}   p10    p50    p90    p99")
     for name, _, _ in CLASSES:
         for cue, parts in values[name].items():

@@ -15,6 +15,7 @@ created, as with open3d-cpu's headless builds) it writes one PNG per frame
 instead, ``DIR/cloud_NNNN.png`` (1200x600: top-down north up / west left, and
 an oblique view), and says so.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,9 +37,9 @@ PNG_POINTS = 8000
 class View:
     frame_index: int
     timestamp: float
-    points: np.ndarray      # (N, 3) world NWU, metres
-    belief: np.ndarray      # (N,) belief of each point's grid cell
-    site: object | None     # Candidate
+    points: np.ndarray  # (N, 3) world NWU, metres
+    belief: np.ndarray  # (N,) belief of each point's grid cell
+    site: object | None  # Candidate
     committed: bool
 
 
@@ -66,7 +67,7 @@ def collect_views(source: str, overrides: list[str], max_frames: int | None) -> 
             continue
         try:
             res = pipe.step(frame)
-            pts, _, _ = pipe.world_points(frame)    # the same cloud the step used (the static pose is kept)
+            pts, _, _ = pipe.world_points(frame)  # the same cloud the step used (the static pose is kept)
         except FrameError as exc:
             log.warning("frame skipped: %s", exc)
             continue
@@ -108,7 +109,7 @@ def write_pngs(views: list[View], out: Path) -> list[Path]:
         fig = plt.figure(figsize=(12, 6), dpi=100)
         ax = fig.add_subplot(1, 2, 1)
         sc = ax.scatter(v.points[:, 1], v.points[:, 0], c=v.belief, cmap="RdYlGn", vmin=0, vmax=1, s=1)
-        ax.invert_xaxis()                     # west (+y) left, north (+x) up
+        ax.invert_xaxis()  # west (+y) left, north (+x) up
         ax.set_aspect("equal")
         ax.set_xlabel("\u2190 west    y (m)    east \u2192")
         ax.set_ylabel("x (m), north \u2191")
@@ -162,8 +163,10 @@ def show(views: list[View]) -> bool:
             disk.colors = o3d.utility.Vector3dVector(np.tile([0.0, 0.0, 1.0], (len(d) - 1, 1)))
         else:
             disk.points, disk.lines = o3d.utility.Vector3dVector(), o3d.utility.Vector2iVector()
-        print(f"frame {v.frame_index} (t = {v.timestamp:.2f} s)"
-              + ("" if v.site is None else f": site r = {v.site.radius_m:.2f} m, belief {v.site.belief:.3f}"))
+        print(
+            f"frame {v.frame_index} (t = {v.timestamp:.2f} s)"
+            + ("" if v.site is None else f": site r = {v.site.radius_m:.2f} m, belief {v.site.belief:.3f}")
+        )
 
     def step(delta: int):
         def cb(vis_):
@@ -172,6 +175,7 @@ def show(views: list[View]) -> bool:
             vis_.update_geometry(pcd)
             vis_.update_geometry(disk)
             return True
+
         return cb
 
     load(0)

@@ -6,6 +6,7 @@ floor_boxes_tum/: 10 frames of a downward D435-like camera (640x480) hovering
 accelerometer.txt and camera.json. Ray-cast with evland3d.sim and its depth
 noise model.
 """
+
 import shutil
 from pathlib import Path
 
@@ -24,8 +25,7 @@ def main():
         shutil.rmtree(out)
     scene = scenes.flat_floor_with_boxes(seed=7, n_boxes=12)
     cam = DepthCamera(D435_640, NoiseModel())
-    record_sequence(scene, cam, hover_poses(0.0, 0.0, 4.0, 10, drift_m=0.1, seed=7), out, seed=7,
-                    write_accel=True)
+    record_sequence(scene, cam, hover_poses(0.0, 0.0, 4.0, 10, drift_m=0.1, seed=7), out, seed=7, write_accel=True)
     # colour as JPEG: a fifth of the PNG size, and ORB does not need lossless colour
     lines = []
     for line in (out / "rgb.txt").read_text().splitlines():

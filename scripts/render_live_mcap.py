@@ -10,6 +10,7 @@ or before T with /camera/annotations (tracked features, IBVS centroid and target
 Needs mcap-protobuf-support (pip) to decode the Foxglove protobuf messages. This
 is a matplotlib rendering of the recorded channels, not a Foxglove screenshot.
 """
+
 import argparse
 import json
 import sys
@@ -33,7 +34,7 @@ def _messages(path):
 
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[JsonDecoders(), DecoderFactory()])
-        for schema, channel, message, decoded in reader.iter_decoded_messages():
+        for _schema, channel, message, decoded in reader.iter_decoded_messages():
             yield channel.topic, message.log_time / 1e9, decoded
 
 
@@ -67,8 +68,11 @@ def main() -> int:
     if "/regions" in last:
         for e in last["/regions"][1].entities:
             for c in e.cylinders:
-                ax.add_patch(Circle((c.pose.position.x, c.pose.position.y), c.size.x / 2, fill=False,
-                                    ec="black", lw=1.0, ls="--"))
+                ax.add_patch(
+                    Circle(
+                        (c.pose.position.x, c.pose.position.y), c.size.x / 2, fill=False, ec="black", lw=1.0, ls="--"
+                    )
+                )
             for tx in e.texts:
                 ax.text(tx.pose.position.x, tx.pose.position.y, tx.text, fontsize=7, ha="center", va="center")
     site = last.get("/site/info", (None, {"site": None}))[1]["site"]
@@ -94,11 +98,11 @@ def main() -> int:
                 pts = np.array([(p.x, p.y) for p in pa.points])
                 if not len(pts):
                     continue
-                if pa.type == 1:     # POINTS
+                if pa.type == 1:  # POINTS
                     ax.plot(pts[:, 0], pts[:, 1], ".", color="lime", ms=3, label="tracked ORB features")
                 else:
                     for k in range(0, len(pts) - 1, 2):
-                        ax.plot(pts[k:k + 2, 0], pts[k:k + 2, 1], "-", color="red", lw=2)
+                        ax.plot(pts[k : k + 2, 0], pts[k : k + 2, 1], "-", color="red", lw=2)
                     ax.plot([], [], "+", color="red", label="IBVS target s*")
             for c in a.circles:
                 ax.add_patch(Circle((c.position.x, c.position.y), c.diameter / 2, fill=False, ec="yellow", lw=2))

@@ -13,4 +13,8 @@ bash scripts/setup.sh
 if ! command -v chromium >/dev/null 2>&1; then
   apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
 fi
+# Lint, format and type gates: a finding fails the run before any test does (pyproject.toml configures them).
+.venv/bin/ruff check evland3d tests scripts
+.venv/bin/ruff format --check evland3d tests scripts
+.venv/bin/mypy
 exec .venv/bin/python -m pytest "$@"

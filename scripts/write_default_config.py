@@ -3,6 +3,7 @@
 
 tests/test_config.py fails when the file and the dataclasses drift; run this after changing a default.
 """
+
 from pathlib import Path
 
 import yaml

@@ -3,6 +3,7 @@
 Used by tests/test_render_equivalence.py and scripts/bench_sim.py (the speed ratio).
 Not used by the package.
 """
+
 from __future__ import annotations
 
 import cv2
@@ -74,8 +75,9 @@ class ReferenceDepthCamera(dc.DepthCamera):
             color[hit] = solid_texture(pts, normals[hit])
         depth = np.where(hit, t_hit, np.float32(0.0)).reshape(H, W)
         depth = self._apply_noise(depth, rng)
-        return dc.RenderedFrame(depth_m=depth, color=None if color is None else color.reshape(H, W, 3),
-                                T_world_cam_true=T_true)
+        return dc.RenderedFrame(
+            depth_m=depth, color=None if color is None else color.reshape(H, W, 3), T_world_cam_true=T_true
+        )
 
     def _apply_noise(self, depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Edge artefacts, range noise, dropouts, range gating on (H, W) depth (0 = none)."""
@@ -98,7 +100,9 @@ class ReferenceDepthCamera(dc.DepthCamera):
         valid = out > 0
         if nm.range_sigma_per_m2 > 0:
             z = out[valid]
-            out[valid] = z + rng.standard_normal(z.shape[0], dtype=np.float32) * (np.float32(nm.range_sigma_per_m2) * z * z)
+            out[valid] = z + rng.standard_normal(z.shape[0], dtype=np.float32) * (
+                np.float32(nm.range_sigma_per_m2) * z * z
+            )
         if nm.dropout_prob > 0:
             out[rng.random(out.shape, dtype=np.float32) < nm.dropout_prob] = 0.0
         out[(out < nm.min_range_m) | (out > nm.max_range_m)] = 0.0

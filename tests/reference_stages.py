@@ -3,6 +3,7 @@
 Used by tests/test_point_stages.py (equivalence at every stride) and
 scripts/bench.py (the speed ratio on the same frames). Not used by the package.
 """
+
 from __future__ import annotations
 
 from functools import lru_cache
@@ -61,8 +62,7 @@ def build_height_field(points_world, origin_xy, resolution_m, shape, min_points,
     mean_z = np.full(n_cells, np.nan)
     mean_z[observed] = sum_z[observed] / count[observed]
     sh = (y1 - y0, w)
-    return HeightField((slice(y0, y1), slice(x0, x1)), count.reshape(sh), mean_z.reshape(sh),
-                       observed.reshape(sh))
+    return HeightField((slice(y0, y1), slice(x0, x1)), count.reshape(sh), mean_z.reshape(sh), observed.reshape(sh))
 
 
 class ReferencePipeline(SitePipeline):

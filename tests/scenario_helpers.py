@@ -1,4 +1,5 @@
 """Synthetic recordings for the pipeline tests: ray-cast, noisy, seeded."""
+
 from __future__ import annotations
 
 import json
@@ -34,7 +35,7 @@ def flat_patch_hook(rect, z, frames, intr=D435_640):
 
     Models a specular / reflective patch that returns a perfectly flat surface.
     """
-    v, u = np.mgrid[0:intr.height, 0:intr.width]
+    v, u = np.mgrid[0 : intr.height, 0 : intr.width]
     rays = np.stack(((u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones(u.shape)), axis=-1)
 
     def hook(i, depth, T_world_cam):
@@ -42,7 +43,7 @@ def flat_patch_hook(rect, z, frames, intr=D435_640):
             return depth
         d_world = rays @ T_world_cam[:3, :3].T
         o = T_world_cam[:3, 3]
-        t = (z - o[2]) / d_world[..., 2]       # optical-axis depth of the plane, since rays have z = 1
+        t = (z - o[2]) / d_world[..., 2]  # optical-axis depth of the plane, since rays have z = 1
         p = o + d_world * t[..., None]
         inside = (p[..., 0] > rect[0]) & (p[..., 0] < rect[2]) & (p[..., 1] > rect[1]) & (p[..., 1] < rect[3])
         out = depth.copy()

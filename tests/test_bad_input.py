@@ -2,6 +2,7 @@
 
 A bad frame inside a recording is skipped, logged and counted; the run completes.
 """
+
 import json
 import subprocess
 import sys
@@ -10,10 +11,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from scenario_helpers import record
 
 from evland3d.cli import main
 from evland3d.sim import scenes
-from scenario_helpers import record
 
 K_JSON = {"width": 64, "height": 48, "intrinsic_matrix": [50.0, 0, 0, 0, 50.0, 0, 32.0, 24.0, 1], "depth_scale": 1000}
 
@@ -81,8 +82,9 @@ def test_non_positive_focal_length(tmp_path, capsys):
 
 def test_empty_cloud(tmp_path, capsys):
     f = tmp_path / "empty.ply"
-    f.write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\n"
-                 "property float z\nend_header\n")
+    f.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+    )
     _fails(["process", str(f), "--out", str(tmp_path / "o")], capsys, "empty.ply", "empty")
 
 
@@ -138,6 +140,7 @@ def test_max_frames_must_be_positive(tmp_path, capsys):
 
 # -- classes of hostile input (RELIABILITY.md "Hostile input"): every member one line, exit 2 -------------
 
+
 def _good_rec(tmp_path):
     return _tum(tmp_path / "rec", gt_lines=["1000.0 0 0 2 1 0 0 0"])
 
@@ -161,40 +164,56 @@ def test_metadata_that_is_there_but_not_a_file_is_an_error_naming_it(tmp_path, c
 def test_poses_txt_beside_clouds_that_is_not_a_file_is_an_error(tmp_path, capsys, kind):
     d = tmp_path / "clouds"
     d.mkdir()
-    (d / "0.ply").write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
-                             "property float z\nend_header\n0 0 1\n")
+    (d / "0.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
+        "property float z\nend_header\n0 0 1\n"
+    )
     (d / "poses.txt").mkdir() if kind == "folder" else (d / "poses.txt").symlink_to(tmp_path / "gone")
     _fails(["process", str(d), "--out", str(tmp_path / "o")], capsys, "poses.txt")
 
 
-@pytest.mark.parametrize("K, needle", [
-    ([50.0, 0, 32.0, 0, 50.0, 24.0, 0, 0, 1], "row-major"),
-    ("50 0 0 0 50 0 32 24 1", "9 numbers"),
-    (["50", 0, 0, 0, 50, 0, 32, 24, 1], "9 numbers"),
-    ([50.0, 0, 0, 0, 50.0, 0, 32.0, 24.0, True], "9 numbers"),
-    ([50.0, 0, 0, 0, 50.0, 0, 32.0, 24.0, 2], "column-major"),
-    ([10 ** 400, 0, 0, 0, 50.0, 0, 32.0, 24.0, 1], "too large"),
-    ([50.0, 0, 0, 0, 50.0, 0, 1e9, 24.0, 1], "principal point"),
-])
+@pytest.mark.parametrize(
+    "K, needle",
+    [
+        ([50.0, 0, 32.0, 0, 50.0, 24.0, 0, 0, 1], "row-major"),
+        ("50 0 0 0 50 0 32 24 1", "9 numbers"),
+        (["50", 0, 0, 0, 50, 0, 32, 24, 1], "9 numbers"),
+        ([50.0, 0, 0, 0, 50.0, 0, 32.0, 24.0, True], "9 numbers"),
+        ([50.0, 0, 0, 0, 50.0, 0, 32.0, 24.0, 2], "column-major"),
+        ([10**400, 0, 0, 0, 50.0, 0, 32.0, 24.0, 1], "too large"),
+        ([50.0, 0, 0, 0, 50.0, 0, 1e9, 24.0, 1], "principal point"),
+    ],
+)
 def test_implausible_intrinsic_matrix_is_an_error(tmp_path, capsys, K, needle):
     root = _tum(tmp_path / "rec", camera=dict(K_JSON, intrinsic_matrix=K))
     _fails(["process", str(root), "--out", str(tmp_path / "o")], capsys, "camera.json", needle)
 
 
-@pytest.mark.parametrize("text", ['{"width": 64, "height": 48, "intrinsic_matrix": [50, 0, 0, 0, 50, 0, 32, 24, 1]}',
-                                  '{"width": 1e400, "height": 48}', '{"width": ' + "9" * 5000 + "}",
-                                  "[" * 100000 + "]" * 100000, '"just a string"', '{"depth_scale": "1000"}'])
+@pytest.mark.parametrize(
+    "text",
+    [
+        '{"width": 64, "height": 48, "intrinsic_matrix": [50, 0, 0, 0, 50, 0, 32, 24, 1]}',
+        '{"width": 1e400, "height": 48}',
+        '{"width": ' + "9" * 5000 + "}",
+        "[" * 100000 + "]" * 100000,
+        '"just a string"',
+        '{"depth_scale": "1000"}',
+    ],
+)
 def test_camera_json_without_depth_scale_overflowing_or_nested_is_an_error(tmp_path, capsys, text):
     root = _tum(tmp_path / "rec")
     (root / "camera.json").write_text(text)
     _fails(["process", str(root), "--out", str(tmp_path / "o")], capsys, "camera.json")
 
 
-@pytest.mark.parametrize("line, needle", [
-    ("1000.0 0 0 2 1e200 1e200 0 0", "unit quaternion"),
-    ("1000.0 1e25 0 2 1 0 0 0", "beyond"),
-    ("1000.0 0 0 2 1e400 0 0 0", "finite"),
-])
+@pytest.mark.parametrize(
+    "line, needle",
+    [
+        ("1000.0 0 0 2 1e200 1e200 0 0", "unit quaternion"),
+        ("1000.0 1e25 0 2 1 0 0 0", "beyond"),
+        ("1000.0 0 0 2 1e400 0 0 0", "finite"),
+    ],
+)
 def test_overflowing_pose_in_groundtruth_is_an_error(tmp_path, capsys, line, needle):
     root = _tum(tmp_path / "rec", gt_lines=[line])
     _fails(["process", str(root), "--out", str(tmp_path / "o")], capsys, "groundtruth.txt:1", needle)
@@ -203,22 +222,37 @@ def test_overflowing_pose_in_groundtruth_is_an_error(tmp_path, capsys, line, nee
 def test_without_camera_json_the_tum_default_is_announced(tmp_path, caplog):
     root = _tum(tmp_path / "rec", camera=None)
     from evland3d.io.tum import TumReader
+
     TumReader(root)
     assert [r.levelname for r in caplog.records if "no camera.json" in r.getMessage()] == ["WARNING"]
 
 
-BOMB = "".join(f"{c}: &{c} [{', '.join(['*' + p] * 9) if p else '1, 1, 1, 1, 1, 1, 1, 1, 1'}]\n"
-               for p, c in zip([None] + list("abcdefgh"), "abcdefghi")) + "belief: {tau: *i}\n"
+BOMB = (
+    "".join(
+        f"{c}: &{c} [{', '.join(['*' + p] * 9) if p else '1, 1, 1, 1, 1, 1, 1, 1, 1'}]\n"
+        for p, c in zip([None] + list("abcdefgh"), "abcdefghi")
+    )
+    + "belief: {tau: *i}\n"
+)
 
 
-@pytest.mark.parametrize("content, needle", [
-    (BOMB, "aliases"), ("a: " + "[" * 50000, "YAML"), ("belief: {tau: " + "9" * 5000 + "}", "digits"),
-    ("seed: 99999999999999999999", "seed"), ("gravity: {ransac_iterations: 4000000000}", "ransac_iterations"),
-    ("cues: {flatness_window_m: 1e6}", "flatness_window_m"), ("cues: {obstacle_radius_m: 1e6}", "obstacle_radius_m"),
-    ("cloud: {max_range_m: 1e9}", "max_range_m"), ("sim: {camera: {width: 100000}}", "sim.camera.width"),
-])
+@pytest.mark.parametrize(
+    "content, needle",
+    [
+        (BOMB, "aliases"),
+        ("a: " + "[" * 50000, "YAML"),
+        ("belief: {tau: " + "9" * 5000 + "}", "digits"),
+        ("seed: 99999999999999999999", "seed"),
+        ("gravity: {ransac_iterations: 4000000000}", "ransac_iterations"),
+        ("cues: {flatness_window_m: 1e6}", "flatness_window_m"),
+        ("cues: {obstacle_radius_m: 1e6}", "obstacle_radius_m"),
+        ("cloud: {max_range_m: 1e9}", "max_range_m"),
+        ("sim: {camera: {width: 100000}}", "sim.camera.width"),
+    ],
+)
 def test_config_file_bombs_and_extreme_values_are_one_line_within_seconds(tmp_path, capsys, content, needle):
     import time
+
     cfg = tmp_path / "c.yaml"
     cfg.write_text(content)
     t0 = time.monotonic()
@@ -226,27 +260,37 @@ def test_config_file_bombs_and_extreme_values_are_one_line_within_seconds(tmp_pa
     assert time.monotonic() - t0 < 10
 
 
-@pytest.mark.parametrize("override, needle", [
-    ("belief.tau=[&a [1, 1], *a, *a]", "belief.tau"), ("belief.tau=" + "[" * 5000, "belief.tau"),
-    ("likelihood.w_f=" + "9" * 400, "likelihood.w_f"), ("seed=-1", "seed"), ("rate_hz=1e9", "rate_hz"),
-    ("cues.slope_window_m=1e6", "slope_window_m"), ("belief.min_frames=100000", "min_frames"),
-])
+@pytest.mark.parametrize(
+    "override, needle",
+    [
+        ("belief.tau=[&a [1, 1], *a, *a]", "belief.tau"),
+        ("belief.tau=" + "[" * 5000, "belief.tau"),
+        ("likelihood.w_f=" + "9" * 400, "likelihood.w_f"),
+        ("seed=-1", "seed"),
+        ("rate_hz=1e9", "rate_hz"),
+        ("cues.slope_window_m=1e6", "slope_window_m"),
+        ("belief.min_frames=100000", "min_frames"),
+    ],
+)
 def test_set_bombs_and_extreme_values_are_one_line(tmp_path, capsys, override, needle):
-    line = _fails(["process", str(_good_rec(tmp_path)), "--set", override, "--out", str(tmp_path / "o")],
-                  capsys, needle)
+    line = _fails(
+        ["process", str(_good_rec(tmp_path)), "--set", override, "--out", str(tmp_path / "o")], capsys, needle
+    )
     assert len(line) < 400
 
 
 def test_yaml_1_1_exponent_floats_are_numbers(tmp_path):
     from evland3d.config import load_config
+
     assert load_config(None, ["likelihood.flatness_scale_m=4e-2", "belief.tau=8E-1"]).belief.tau == 0.8
     cfg = tmp_path / "c.yaml"
     cfg.write_text("likelihood: {obstacle_scale_m: 5e-2}\n")
     assert load_config(cfg).likelihood.obstacle_scale_m == 0.05
 
 
-@pytest.mark.parametrize("path, needle", [("/dev/null", None), ("/dev/zero", "1 MiB"), ("dir", "folder"),
-                                          ("dangling", "not found")])
+@pytest.mark.parametrize(
+    "path, needle", [("/dev/null", None), ("/dev/zero", "1 MiB"), ("dir", "folder"), ("dangling", "not found")]
+)
 def test_config_paths_that_are_not_config_files(tmp_path, capsys, path, needle):
     if path == "dir":
         path = str(tmp_path)
@@ -254,7 +298,7 @@ def test_config_paths_that_are_not_config_files(tmp_path, capsys, path, needle):
         (tmp_path / "l.yaml").symlink_to(tmp_path / "gone")
         path = str(tmp_path / "l.yaml")
     argv = ["process", str(_good_rec(tmp_path)), "--config", path, "--out", str(tmp_path / "o"), "--no-progress"]
-    if needle is None:       # an empty config: the defaults
+    if needle is None:  # an empty config: the defaults
         assert main(argv) == 0
     else:
         _fails(argv, capsys, needle)
@@ -266,11 +310,15 @@ def test_a_folder_named_bag_is_not_called_a_ply_folder(tmp_path, capsys):
     assert "PLY" not in line and ".ply" not in line
 
 
-@pytest.mark.parametrize("argv, needle", [
-    (["simulate", "--seed", "-1"], "--seed"), (["simulate", "--seed", str(2 ** 40)], "--seed"),
-    (["simulate", "--record", "/proc/evland3d_nope", "--set", "sim.duration_limit_s=0.2"], "/proc/evland3d_nope"),
-    (["onboard", "--source", "x", "--dry-run", "--signing-key", "/dev/zero"], "4096"),
-])
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["simulate", "--seed", "-1"], "--seed"),
+        (["simulate", "--seed", str(2**40)], "--seed"),
+        (["simulate", "--record", "/proc/evland3d_nope", "--set", "sim.duration_limit_s=0.2"], "/proc/evland3d_nope"),
+        (["onboard", "--source", "x", "--dry-run", "--signing-key", "/dev/zero"], "4096"),
+    ],
+)
 def test_command_options_that_used_to_give_a_traceback(tmp_path, capsys, argv, needle):
     if argv[0] == "simulate" and "--out" not in argv:
         argv = argv + ["--out", str(tmp_path / "o")]
@@ -280,10 +328,16 @@ def test_command_options_that_used_to_give_a_traceback(tmp_path, capsys, argv, n
     _fails(argv, capsys, needle)
 
 
-@pytest.mark.parametrize("mesh, needle", [
-    ("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
-     "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1e20 0 0\n0 1 0\n3 0 1 2\n", "10000 m"),
-])
+@pytest.mark.parametrize(
+    "mesh, needle",
+    [
+        (
+            "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+            "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1e20 0 0\n0 1 0\n3 0 1 2\n",
+            "10000 m",
+        ),
+    ],
+)
 def test_scene_mesh_with_huge_coordinates_is_one_line(tmp_path, capsys, mesh, needle):
     f = tmp_path / "m.ply"
     f.write_text(mesh)
@@ -292,6 +346,7 @@ def test_scene_mesh_with_huge_coordinates_is_one_line(tmp_path, capsys, mesh, ne
 
 def test_scene_mesh_larger_than_the_limit_is_refused_before_reading(tmp_path, capsys, monkeypatch):
     from evland3d.sim.scenes import mesh_file
+
     monkeypatch.setattr(mesh_file, "MAX_MESH_FILE_BYTES", 1000)
     f = tmp_path / "m.ply"
     f.write_bytes(b"ply\n" + b" " * 2000)
@@ -307,12 +362,18 @@ def test_decoder_noise_does_not_reach_stderr(tmp_path):
         b[k] ^= 0x5A
     png.write_bytes(bytes(b))
     ply = tmp_path / "bad.ply"
-    ply.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
-                   "end_header\n0 0 x\n1 1 1\n2 2 2\n")
+    ply.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+        "end_header\n0 0 x\n1 1 1\n2 2 2\n"
+    )
     for src in (root, ply):
-        r = subprocess.run([sys.executable, "-m", "evland3d", "process", str(src), "--out", str(tmp_path / "o"),
-                            "--no-progress"], capture_output=True, text=True, timeout=120,
-                           env={**__import__("os").environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)})
+        r = subprocess.run(
+            [sys.executable, "-m", "evland3d", "process", str(src), "--out", str(tmp_path / "o"), "--no-progress"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            env={**__import__("os").environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)},
+        )
         assert r.returncode == 2, r.stderr
         noise = [l for l in r.stderr.splitlines() if not l.startswith(("evland3d: error: ", "WARNING evland3d."))]
         assert noise == [], r.stderr

@@ -1,4 +1,5 @@
 """The peer baselines on hand-known cases: the PX4 safe_landing_planner port and the elevation-map baseline."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -27,12 +28,12 @@ def test_px4_port_mean_difference_test_fires_at_a_step_between_two_flat_cells():
     loose = Px4SafeLandingPlanner(Px4SlpParams(max_n_mean_diff_cells=3, **common))
     for slp in (strict, loose):
         slp.update_points(pts, np.zeros(2))
-    n = strict.n                                          # 20 cells of 0.25 m; x = 0 is the border of columns 9 | 10
+    n = strict.n  # 20 cells of 0.25 m; x = 0 is the border of columns 9 | 10
     assert (strict.count[1:-1, 1:-1] >= 100).all() and np.allclose(strict.var, 0.0, atol=1e-12)
     row = n // 2
-    assert strict.land[row, 9] == False and strict.land[row, 10] == False   # beside the step: rejected
-    assert strict.land[row, 8] and strict.land[row, 11]                     # one cell further: land
-    assert loose.land[row, 9] and loose.land[row, 10]                       # 3 <= 3: the test lets it through
+    assert strict.land[row, 9] == False and strict.land[row, 10] == False  # beside the step: rejected
+    assert strict.land[row, 8] and strict.land[row, 11]  # one cell further: land
+    assert loose.land[row, 9] and loose.land[row, 10]  # 3 <= 3: the test lets it through
 
 
 def test_px4_port_defaults_reject_a_small_plateau_but_not_a_straight_step():
@@ -48,10 +49,10 @@ def test_px4_port_defaults_reject_a_small_plateau_but_not_a_straight_step():
     b = Px4SafeLandingPlanner(Px4SlpParams(alpha=0.0))
     a.update_points(plateau, np.zeros(2))
     b.update_points(step, np.zeros(2))
-    c = a.n // 2                                          # 40 cells; the plateau is rows/cols 18..21
+    c = a.n // 2  # 40 cells; the plateau is rows/cols 18..21
     assert not a.land[18:22, 18:22].any()
-    assert a.land[c, 12] and a.land[c, 27]                # flat ground 1.5 m away
-    assert b.land[c, 19] and b.land[c, 20]                # the two cells beside the straight step
+    assert a.land[c, 12] and a.land[c, 27]  # flat ground 1.5 m away
+    assert b.land[c, 19] and b.land[c, 20]  # the two cells beside the straight step
 
 
 def test_px4_port_needs_the_loiter_window_and_a_full_circular_patch():
@@ -59,10 +60,10 @@ def test_px4_port_needs_the_loiter_window_and_a_full_circular_patch():
     slp = Px4SafeLandingPlanner(Px4SlpParams())
     pts = _lattice(10.0, lambda x, y: np.zeros_like(x))
     n_can_land = []
-    for k in range(21):
+    for _k in range(21):
         slp.update_points(pts, np.zeros(2))
         n_can_land.append(int((slp.hysteresis > 0.4).sum()))
-    assert n_can_land[3] == 0 and n_can_land[4] > 0      # 1 - 0.9^5 = 0.41 > can_land_thr 0.4 after 5 grids
+    assert n_can_land[3] == 0 and n_can_land[4] > 0  # 1 - 0.9^5 = 0.41 > can_land_thr 0.4 after 5 grids
     assert slp.evaluate_grid() == (slp.n // 2, slp.n // 2)
     m = land_mask(6)
     assert m.shape == (13, 13) and m[6, 0] and not m[0, 0] and m.sum() == 137
@@ -80,10 +81,10 @@ def test_elevation_map_kalman_fusion_gate_and_clean():
     assert np.isclose(h[0], 0.005) and np.isclose(var[0], 5e-5 + 9e-6)
     # many consistent points: the variance is clamped at min_variance (0.003^2), not below
     fuse_points(h, var, np.zeros(50, int), np.full(50, 0.005), np.full(50, 1e-4), p)
-    assert np.isclose(var[0], 0.003 ** 2)
+    assert np.isclose(var[0], 0.003**2)
     # a cell whose variance ends above max_variance (0.03^2) is cleared
     h2, v2 = np.full(1, np.nan), np.full(1, np.nan)
-    fuse_points(h2, v2, np.array([0]), np.array([0.0]), np.array([0.05 ** 2]), p)
+    fuse_points(h2, v2, np.array([0]), np.array([0.0]), np.array([0.05**2]), p)
     assert np.isnan(h2[0]) and np.isnan(v2[0])
 
 
@@ -91,18 +92,18 @@ def test_elevation_map_traversability_sees_slope_and_step_and_the_footprint_keep
     p = ElevationMapParams()
     n = 60
     yy, xx = np.mgrid[0:n, 0:n] * p.resolution_m
-    ramp = np.tan(np.radians(20.0)) * xx                  # a 20 deg ramp: slope filter fails everywhere
+    ramp = np.tan(np.radians(20.0)) * xx  # a 20 deg ramp: slope filter fails everywhere
     t = traversability(ramp, p)
     assert np.nanmedian(t["slope_deg"]) > 19.0 and not t["passes"][2:-2, 2:-2].any()
-    flat_step = np.where(xx >= 3.0, 0.1, 0.0)             # flat, with a 0.1 m step at x = 3 m
+    flat_step = np.where(xx >= 3.0, 0.1, 0.0)  # flat, with a 0.1 m step at x = 3 m
     t = traversability(flat_step, p)
     col = int(round(3.0 / p.resolution_m))
-    assert not t["passes"][5:-5, col - 1:col + 1].any()   # the cells on both sides of the step fail
-    assert t["passes"][5:-5, 5:col - 2].all()             # flat floor passes
+    assert not t["passes"][5:-5, col - 1 : col + 1].any()  # the cells on both sides of the step fail
+    assert t["passes"][5:-5, 5 : col - 2].all()  # flat floor passes
     em = ElevationMapBaseline(ElevationMapParams(length_m=6.0))
     em.origin_xy = np.zeros(2)
     em.h = flat_step
     site, n_ok = em.select(np.array([3.0, 3.0]))
     assert site is not None and n_ok > 0
     r = p.footprint_radius_m + p.footprint_offset_m
-    assert abs(site.center_world[0] - 3.0) >= r - p.resolution_m   # the footprint does not reach the step
+    assert abs(site.center_world[0] - 3.0) >= r - p.resolution_m  # the footprint does not reach the step

@@ -1,9 +1,10 @@
 """The per-cell Bayes filter, the likelihood bounds and the rolling window."""
+
 import numpy as np
 import pytest
 
-from evland3d.assessment.likelihood import cue_safe_probability, likelihoods
 from evland3d.assessment.cues import CueMaps
+from evland3d.assessment.likelihood import cue_safe_probability, likelihoods
 from evland3d.config import load_config
 from evland3d.mapping.belief_grid import BeliefGrid
 
@@ -19,8 +20,18 @@ def _grid(cfg):
 
 def _L(cfg, cues):
     lk = cfg.likelihood
-    return likelihoods(cues, lk.w_f, lk.w_s, lk.w_o, lk.flatness_scale_m, lk.slope_scale_deg,
-                       lk.obstacle_scale_m, lk.sharpness, lk.p_min, lk.p_max)
+    return likelihoods(
+        cues,
+        lk.w_f,
+        lk.w_s,
+        lk.w_o,
+        lk.flatness_scale_m,
+        lk.slope_scale_deg,
+        lk.obstacle_scale_m,
+        lk.sharpness,
+        lk.p_min,
+        lk.p_max,
+    )
 
 
 def test_cue_likelihood_is_bounded_and_decreasing():
@@ -76,13 +87,13 @@ def test_window_shift_keeps_world_cells_and_constant_memory():
     ix = int((1.05 - grid.origin_xy[0]) / grid.resolution_m)
     iy = int((2.05 - grid.origin_xy[1]) / grid.resolution_m)
     grid.layers["belief"][iy, ix] = 0.9
-    grid.follow(np.array([5.0, 3.0]))        # beyond recenter_m: the window moves
+    grid.follow(np.array([5.0, 3.0]))  # beyond recenter_m: the window moves
     ix2 = int((1.05 - grid.origin_xy[0]) / grid.resolution_m)
     iy2 = int((2.05 - grid.origin_xy[1]) / grid.resolution_m)
     assert (ix2, iy2) != (ix, iy)
     assert grid.layers["belief"][iy2, ix2] == 0.9
     assert np.count_nonzero(grid.layers["belief"] != 0.5) == 1
-    for k in range(50):                       # a long flight: memory never grows
+    for k in range(50):  # a long flight: memory never grows
         grid.follow(np.array([5.0 + 3 * k, 3.0]))
     assert grid.layers["belief"].nbytes == n0
     assert np.all(grid.layers["belief"] == 0.5)  # the marked cell left the window and was forgotten

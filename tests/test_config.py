@@ -32,18 +32,21 @@ def test_file_then_overrides_in_order(tmp_path):
     assert cfg.feasibility.rho_min_m == 0.7 and cfg.feasibility.enforce is False
 
 
-@pytest.mark.parametrize("override, key", [
-    ("belief.taux=0.8", "belief.taux"),
-    ("nosuch=1", "nosuch"),
-    ("belief.tau=high", "belief.tau"),
-    ("belief.temporal=1", "belief.temporal"),
-    ("grid.resolution_m=0", "grid.resolution_m"),
-    ("belief.tau=1.5", "belief.tau"),
-    ("search.pattern=lawnmower", "search.pattern"),
-    ("search.speed_mps=0", "search.speed_mps"),
-    ("search.speed_mps=50", "search.speed_mps"),
-    ("sim.search.speed_mps=0.5", "sim.search.speed_mps"),      # the spiral's keys are under search now
-])
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("belief.taux=0.8", "belief.taux"),
+        ("nosuch=1", "nosuch"),
+        ("belief.tau=high", "belief.tau"),
+        ("belief.temporal=1", "belief.temporal"),
+        ("grid.resolution_m=0", "grid.resolution_m"),
+        ("belief.tau=1.5", "belief.tau"),
+        ("search.pattern=lawnmower", "search.pattern"),
+        ("search.speed_mps=0", "search.speed_mps"),
+        ("search.speed_mps=50", "search.speed_mps"),
+        ("sim.search.speed_mps=0.5", "sim.search.speed_mps"),  # the spiral's keys are under search now
+    ],
+)
 def test_bad_override_names_the_key(override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         load_config(overrides=[override])

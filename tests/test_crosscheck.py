@@ -1,4 +1,5 @@
 """The commit cross-check: RANSAC plane and normals on the site's points, the gate in the pipeline."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -19,7 +20,7 @@ from evland3d.sim.scenes import flat_floor_with_boxes, with_obstacle
 from evland3d.types import Frame
 from tests.scenario_helpers import process, record
 
-RHO = 0.55          # the default footprint (feasibility.rho_min_m)
+RHO = 0.55  # the default footprint (feasibility.rho_min_m)
 CENTER = np.zeros(3)
 
 
@@ -57,6 +58,7 @@ def test_a_noisy_flat_floor_passes_with_margin_on_every_figure():
 def test_tilt_threshold():
     def tilted(deg):
         return lambda x, y: np.tan(np.radians(deg)) * x
+
     c = check(tilted(10.0))
     assert c.failed == ["tilt"] and c.tilt_deg == pytest.approx(10.0, abs=0.3) and "tilt" in c.reason
     assert check(tilted(6.0)).ok
@@ -64,9 +66,9 @@ def test_tilt_threshold():
 
 
 def test_step_threshold_a_small_stone_and_a_small_pit():
-    stone = check(box(0.2, 0.1, 0.05, 0.06))               # 10 cm wide, 6 cm tall
+    stone = check(box(0.2, 0.1, 0.05, 0.06))  # 10 cm wide, 6 cm tall
     assert stone.failed == ["step"] and stone.max_height_m > 0.05 and "above the plane" in stone.reason
-    assert check(box(0.2, 0.1, 0.05, 0.04)).ok             # 4 cm: within the 5 cm step tolerance
+    assert check(box(0.2, 0.1, 0.05, 0.04)).ok  # 4 cm: within the 5 cm step tolerance
     assert check(box(0.2, 0.1, 0.05, 0.06), step_max_m=0.08).ok
     pit = check(box(-0.2, 0.1, 0.05, -0.08))
     assert pit.failed == ["step"] and pit.max_depth_m > 0.05 and "below the plane" in pit.reason
@@ -82,11 +84,13 @@ def test_inlier_ratio_threshold_a_step_across_the_footprint():
 
 def test_rms_threshold_gravel():
     rng = np.random.default_rng(5)
-    offsets = rng.uniform(-0.02, 0.02, (64, 64))            # +-2 cm per 4 cm patch
+    offsets = rng.uniform(-0.02, 0.02, (64, 64))  # +-2 cm per 4 cm patch
+
     def gravel(x, y):
         return offsets[(np.floor(x / 0.04) % 64).astype(int), (np.floor(y / 0.04) % 64).astype(int)]
+
     c = check(gravel)
-    assert c.ok and 0.008 < c.rms_m < 0.012                 # rough, but within the default 1.2 cm
+    assert c.ok and 0.008 < c.rms_m < 0.012  # rough, but within the default 1.2 cm
     strict = check(gravel, rms_max_m=0.008)
     assert strict.failed == ["rms"] and "RMS" in strict.reason
 
@@ -100,12 +104,12 @@ def test_normal_spread_threshold_corrugation():
 
 def test_coverage_threshold_and_no_points():
     pts = surface(lambda x, y: 0 * x)
-    half = check(None, points=pts[pts[:, 0] < -0.1])        # 40% of the footprint seen
+    half = check(None, points=pts[pts[:, 0] < -0.1])  # 40% of the footprint seen
     assert half.failed == ["coverage"] and half.coverage < 0.5
     assert check(None, points=pts[pts[:, 0] < -0.1], min_coverage=0.4).ok
     empty = check(None, points=np.empty((0, 3)))
     assert not empty.ok and empty.failed == ["coverage"] and math.isnan(empty.tilt_deg)
-    json.dumps(empty.to_json())                             # NaN figures are written as null
+    json.dumps(empty.to_json())  # NaN figures are written as null
 
 
 def test_the_check_is_deterministic():
@@ -115,15 +119,33 @@ def test_the_check_is_deterministic():
     assert a == b
 
 
-@pytest.mark.parametrize("override", [
-    "crosscheck.frames_kept=0", "crosscheck.frames_kept=31", "crosscheck.margin_m=-0.1", "crosscheck.margin_m=1.5",
-    "crosscheck.cell_m=0.2", "crosscheck.cell_m=0.001", "crosscheck.min_points_per_cell=0",
-    "crosscheck.min_coverage=0", "crosscheck.min_coverage=1.1", "crosscheck.ransac_distance_m=0",
-    "crosscheck.ransac_iterations=5", "crosscheck.normal_radius_m=0.05", "crosscheck.tilt_max_deg=0",
-    "crosscheck.tilt_max_deg=90", "crosscheck.inlier_ratio_min=0", "crosscheck.inlier_ratio_min=1.5",
-    "crosscheck.rms_max_m=0", "crosscheck.step_max_m=-0.01", "crosscheck.normal_spread_max_deg=0",
-    "crosscheck.veto_frames=0", "crosscheck.veto_frames=70000", "crosscheck.enable=1",
-])
+@pytest.mark.parametrize(
+    "override",
+    [
+        "crosscheck.frames_kept=0",
+        "crosscheck.frames_kept=31",
+        "crosscheck.margin_m=-0.1",
+        "crosscheck.margin_m=1.5",
+        "crosscheck.cell_m=0.2",
+        "crosscheck.cell_m=0.001",
+        "crosscheck.min_points_per_cell=0",
+        "crosscheck.min_coverage=0",
+        "crosscheck.min_coverage=1.1",
+        "crosscheck.ransac_distance_m=0",
+        "crosscheck.ransac_iterations=5",
+        "crosscheck.normal_radius_m=0.05",
+        "crosscheck.tilt_max_deg=0",
+        "crosscheck.tilt_max_deg=90",
+        "crosscheck.inlier_ratio_min=0",
+        "crosscheck.inlier_ratio_min=1.5",
+        "crosscheck.rms_max_m=0",
+        "crosscheck.step_max_m=-0.01",
+        "crosscheck.normal_spread_max_deg=0",
+        "crosscheck.veto_frames=0",
+        "crosscheck.veto_frames=70000",
+        "crosscheck.enable=1",
+    ],
+)
 def test_crosscheck_keys_are_range_checked(override):
     key = override.split("=")[0]
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
@@ -140,13 +162,13 @@ def test_veto_layer_expires_and_moves_with_the_window():
         g.tick_veto()
     assert seen == [True, True, False]
     g.veto(np.array([10]), np.array([10]), 5)
-    g.follow(np.array([0.5, 0.0]))                         # 5 cells to +x: the cell is now column 5
+    g.follow(np.array([0.5, 0.0]))  # 5 cells to +x: the cell is now column 5
     assert g.layers["veto"][10, 5] == 5 and g.layers["veto"].sum() == 5
 
 
 # -- in the pipeline -------------------------------------------------------------------------------
 
-STONE_XY = (0.2, 0.1)       # on a corner of four 0.1 m grid cells: each holds a quarter of the stone
+STONE_XY = (0.2, 0.1)  # on a corner of four 0.1 m grid cells: each holds a quarter of the stone
 #: the grid at every second pixel (a decimation many users run): its cell means smooth the stone away and
 #: it commits beside it; at stride 1 the grid alone already keeps the site clear of this stone
 STRIDE_2 = "cloud.pixel_stride=2"
@@ -167,7 +189,7 @@ def _dist_to_stone(site):
 def test_a_stone_the_grid_accepts_is_refused_and_the_search_moves_on(stone_recording, tmp_path):
     scene, rec = stone_recording
     _, clearance = scene.ground_truth()
-    radius = 0.95 / 2                                      # sim.vehicle.footprint_diameter_m / 2
+    radius = 0.95 / 2  # sim.vehicle.footprint_diameter_m / 2
     # the grid alone commits on a site whose footprint holds the stone: unsafe by the mesh's truth
     grid_only, frames_off = process(rec, tmp_path / "off", "crosscheck.enable=false", STRIDE_2)
     assert grid_only["status"] == "selected" and _dist_to_stone(grid_only["site"]) < RHO
@@ -176,7 +198,7 @@ def test_a_stone_the_grid_accepts_is_refused_and_the_search_moves_on(stone_recor
 
     d, frames = process(rec, tmp_path / "on", STRIDE_2)
     refused = [f for f in frames if f.get("crosscheck") and not f["crosscheck"]["ok"]]
-    assert refused and refused[0]["frame_index"] == grid_only["frame_index"]    # the same site, refused
+    assert refused and refused[0]["frame_index"] == grid_only["frame_index"]  # the same site, refused
     first = refused[0]
     assert first["commit"] is False and first["crosscheck"]["failed"] == ["step"]
     assert first["crosscheck"]["max_height_m"] > 0.05 and "crosscheck" in first["latency_ms"]
@@ -200,9 +222,10 @@ def test_inspect_shows_the_refusal(stone_recording, tmp_path, capsys):
     from evland3d.cli import main
 
     _, rec = stone_recording
-    first_refusal = 2      # as test above: the grid commits at frame 2
-    assert main(["inspect", str(rec), "--frame", str(first_refusal), "--out", str(tmp_path / "i"),
-                 "--set", STRIDE_2]) == 0
+    first_refusal = 2  # as test above: the grid commits at frame 2
+    assert (
+        main(["inspect", str(rec), "--frame", str(first_refusal), "--out", str(tmp_path / "i"), "--set", STRIDE_2]) == 0
+    )
     text = capsys.readouterr().out
     assert "commit cross-check refused 1 commit(s)" in text
     assert "but the commit cross-check refused it: a point" in text
@@ -212,8 +235,14 @@ def _frames(scene, n=10, seed=0):
     cam = DepthCamera(D435_640, NoiseModel())
     rng = np.random.default_rng(seed)
     for i, T in enumerate(hover_poses(0.0, 0.0, 4.0, n, drift_m=0.05, seed=seed)):
-        yield Frame(index=i, timestamp=0.1 * i, source="test", intrinsics=D435_640, T_world_cam=T,
-                    depth_m=cam.render(scene, T, rng, with_color=False).depth_m)
+        yield Frame(
+            index=i,
+            timestamp=0.1 * i,
+            source="test",
+            intrinsics=D435_640,
+            T_world_cam=T,
+            depth_m=cam.render(scene, T, rng, with_color=False).depth_m,
+        )
 
 
 def test_disabled_gives_the_same_decisions_and_a_pass_holds_for_the_run_of_commits():
@@ -227,13 +256,14 @@ def test_disabled_gives_the_same_decisions_and_a_pass_holds_for_the_run_of_commi
         assert a.commit == b.commit and [c.to_json() for c in a.candidates] == [c.to_json() for c in b.candidates]
         assert (a.crosscheck is not None) == a.commit
         ran.append("crosscheck" in a.latency_ms)
-    assert sum(ran) == 1                 # one check for the whole run of commits
+    assert sum(ran) == 1  # one check for the whole run of commits
     assert np.array_equal(on.grid.layers["belief"], off.grid.layers["belief"])
-    on.release_site()                    # the caller abandons the site: the next commit is checked again
+    on.release_site()  # the caller abandons the site: the next commit is checked again
     again = on.step(frames[-1])
     assert again.commit and "crosscheck" in again.latency_ms and again.crosscheck.frame_index == frames[-1].index
     # the checked point drops out of the committed region (something lands on it): checked afresh
     from evland3d.assessment.regions import footprint_cells
+
     g, c = on.grid, again.crosscheck.center_world
     cx, cy = np.floor((c[:2] - g.origin_xy) / g.resolution_m).astype(int)
     g.veto(*footprint_cells(int(cy), int(cx), 0.3, g.resolution_m, g.shape), 10)

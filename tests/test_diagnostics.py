@@ -1,4 +1,5 @@
 """Diagnostics: panels for a TUM recording, a bag and a simulated flight; inspect; HTML reports."""
+
 from __future__ import annotations
 
 import contextlib
@@ -24,8 +25,11 @@ BAG = ROOT / "tests" / "data" / "real" / "librealsense" / "single_depth_color_64
 from test_simulate import SMALL_CAMERA  # noqa: E402
 
 LAYERS = ["flatness", "slope", "obstacle", "likelihood", "belief", "obstacle_grid"]
-PANELS = (["rgb", "tracking", "depth", "disparity", "velocity"] + [f"{k}_map" for k in LAYERS]
-          + [f"{k}_image" for k in LAYERS])
+PANELS = (
+    ["rgb", "tracking", "depth", "disparity", "velocity"]
+    + [f"{k}_map" for k in LAYERS]
+    + [f"{k}_image" for k in LAYERS]
+)
 
 
 def _run(argv) -> tuple[int, str]:
@@ -55,7 +59,7 @@ def bag_report(tmp_path_factory):
 def sim_report(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim_report")
     argv = ["simulate", "flat_floor_with_boxes", "--seed", "2", "--out", str(out), "--report"]
-    for s in SMALL_CAMERA + ["sim.duration_limit_s=5.0"]:      # commit, lock-on and part of the descent
+    for s in SMALL_CAMERA + ["sim.duration_limit_s=5.0"]:  # commit, lock-on and part of the descent
         argv += ["--set", s]
     code, text = _run(argv)
     assert code == 0
@@ -63,8 +67,11 @@ def sim_report(tmp_path_factory):
 
 
 #: panels that hold a note instead of data when the source lacks what they show
-NOTE_PANELS = {"tum_inspect": {"tracking", "velocity"}, "bag_report": {"tracking", "velocity", "rgb"},
-               "sim_report": {"velocity"}}                  # velocity: a line plot, mostly white
+NOTE_PANELS = {
+    "tum_inspect": {"tracking", "velocity"},
+    "bag_report": {"tracking", "velocity", "rgb"},
+    "sim_report": {"velocity"},
+}  # velocity: a line plot, mostly white
 
 
 def _assert_picture(path: Path, size: tuple[int, int] | None, data: bool = True):
@@ -84,7 +91,7 @@ def test_every_panel_is_written_with_its_size_and_is_not_blank(source, request):
         _assert_picture(panels / f"{name}.png", (640, 480), data=name not in NOTE_PANELS[source])
     _assert_picture(panels / "sheet.png", (4 * 640, 5 * 480 + 50))
     _assert_picture(panels / "belief_evolution.png", None)
-    _assert_picture(panels / "belief_over_time.png", (800, 450), data=False)     # a line plot: mostly white
+    _assert_picture(panels / "belief_over_time.png", (800, 450), data=False)  # a line plot: mostly white
 
 
 def test_simulated_flight_has_the_landing_panels_and_recordings_say_there_is_none(sim_report, bag_report):
@@ -105,8 +112,9 @@ def test_inspect_prints_the_source_and_the_selected_site_exactly_as_decision_jso
     assert f"frame: {d['frame_index']} (the commit frame)" in text
     s = d["site"]
     line = next(ln for ln in text.splitlines() if ln.startswith("selected site:"))
-    m = re.match(r"selected site: center_world (\[.*?\]) m, radius_m (\S+), belief (\S+), center_pixel (\[.*?\])$",
-                 line)
+    m = re.match(
+        r"selected site: center_world (\[.*?\]) m, radius_m (\S+), belief (\S+), center_pixel (\[.*?\])$", line
+    )
     assert m, line
     assert json.loads(m.group(1)) == s["center_world"] and m.group(1) == json.dumps(s["center_world"])
     assert float(m.group(2)) == s["radius_m"] and float(m.group(3)) == s["belief"]
@@ -140,9 +148,9 @@ def test_candidate_reasons():
     none = Decision(status="no_site")
     assert candidate_reason(a, Snap, none, 0.75, 0.55, True) == "the MAP, but belief 0.620 < tau 0.75: not committed"
     assert candidate_reason(b, Snap, none, 0.75, 0.55, True).startswith(
-        "not the MAP among feasible: belief 0.550 < 0.620 of region #1")
-    assert candidate_reason(c, Snap, none, 0.75, 0.55, True) == \
-        "infeasible: inscribed radius 0.41 m < rho_min 0.55 m"
+        "not the MAP among feasible: belief 0.550 < 0.620 of region #1"
+    )
+    assert candidate_reason(c, Snap, none, 0.75, 0.55, True) == "infeasible: inscribed radius 0.41 m < rho_min 0.55 m"
     a.belief = 0.8
     sel = Decision(status="selected", frame_index=4, site=a)
     assert candidate_reason(a, Snap, sel, 0.75, 0.55, True).startswith("selected")
@@ -180,25 +188,36 @@ def test_report_renders_in_headless_chromium(sim_report, tmp_path):
     exe = shutil.which("chromium") or shutil.which("chromium-browser")
     if exe is None:
         if os.environ.get("CI"):
-            pytest.fail("chromium is not installed but CI is set: scripts/test.sh installs it (apt-get install chromium)")
+            pytest.fail(
+                "chromium is not installed but CI is set: scripts/test.sh installs it (apt-get install chromium)"
+            )
         pytest.skip("chromium not installed (Debian: apt-get install chromium); CI installs it")
     shot = tmp_path / "shot.png"
     url = (sim_report[0] / "report.html").resolve().as_uri()
-    subprocess.run([exe, "--headless", "--no-sandbox", "--disable-gpu", f"--screenshot={shot}",
-                    "--window-size=1280,2000", url], capture_output=True, timeout=120, check=False)
+    subprocess.run(
+        [exe, "--headless", "--no-sandbox", "--disable-gpu", f"--screenshot={shot}", "--window-size=1280,2000", url],
+        capture_output=True,
+        timeout=120,
+        check=False,
+    )
     assert shot.is_file()
     img = mpimg.imread(str(shot))[..., :3]
     assert (img.shape[1], img.shape[0]) == (1280, 2000)
-    assert img.std() > 0.1                                  # text and embedded images, not a blank page
-    assert (img.mean(axis=2) < 0.8).mean() > 0.1            # the images were decoded and drawn
+    assert img.std() > 0.1  # text and embedded images, not a blank page
+    assert (img.mean(axis=2) < 0.8).mean() > 0.1  # the images were decoded and drawn
 
 
 def test_inspector_script_falls_back_to_pngs_without_a_display(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     env["PYTHONPATH"] = str(ROOT)
     out = tmp_path / "views"
-    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "inspect_cloud.py"), str(TUM), "--max-frames", "3",
-                        "--out", str(out)], env=env, capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "inspect_cloud.py"), str(TUM), "--max-frames", "3", "--out", str(out)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     assert "no display" in r.stdout
     pngs = sorted(out.glob("cloud_*.png"))
@@ -211,13 +230,18 @@ def test_velocity_panel_reads_the_onboard_log(tmp_path):
     from evland3d.diagnostics.panels import read_velocity_log
 
     log = tmp_path / "onboard.jsonl"
-    log.write_text("\n".join([
-        json.dumps({"t": 0.0, "frame_index": 0, "best": None}),                       # before a controller
-        json.dumps({"t": 0.1, "state": "SEARCH"}),
-        json.dumps({"t": 0.2, "state": "ALIGN", "command_body_frd": [0.1, -0.2, 0.0]}),
-        json.dumps({"t": 0.3, "state": "DESCEND", "command_body_frd": [0.0, 0.05, 0.3]}),
-        '{"t": 0.4, "state": "DESC',                                                   # cut by a crash
-    ]) + "\n")
+    log.write_text(
+        "\n".join(
+            [
+                json.dumps({"t": 0.0, "frame_index": 0, "best": None}),  # before a controller
+                json.dumps({"t": 0.1, "state": "SEARCH"}),
+                json.dumps({"t": 0.2, "state": "ALIGN", "command_body_frd": [0.1, -0.2, 0.0]}),
+                json.dumps({"t": 0.3, "state": "DESCEND", "command_body_frd": [0.0, 0.05, 0.3]}),
+                '{"t": 0.4, "state": "DESC',  # cut by a crash
+            ]
+        )
+        + "\n"
+    )
     v = read_velocity_log(log)
     assert v["time_s"].tolist() == [0.1, 0.2, 0.3]
     assert v["state"].tolist() == ["SEARCH", "ALIGN", "DESCEND"]
@@ -236,15 +260,23 @@ def test_collector_changes_nothing_the_run_computes(tmp_path, bag_report):
     assert main(["process", str(BAG), "--out", str(tmp_path / "plain"), "--no-progress"]) == 0
     with_report, plain = bag_report[0], tmp_path / "plain"
     assert (with_report / "decision.json").read_text() == (plain / "decision.json").read_text()
-    strip = lambda p: [{k: v for k, v in json.loads(ln).items() if k != "latency_ms"}  # noqa: E731
-                       for ln in p.read_text().splitlines()]
+    strip = lambda p: [
+        {k: v for k, v in json.loads(ln).items() if k != "latency_ms"}  # noqa: E731
+        for ln in p.read_text().splitlines()
+    ]
     assert strip(with_report / "frames.jsonl") == strip(plain / "frames.jsonl")
 
     cfg = load_config(None, SMALL_CAMERA + ["sim.duration_limit_s=1.5"])
     runs = []
     for name, col in (("a", None), ("b", RunCollector.from_config(cfg))):
-        simulate_flight(build_scene("flat_floor_with_boxes", seed=2), cfg, np.array([0.0, 0.0, 4.0]), 2,
-                        tmp_path / name, collector=col)
+        simulate_flight(
+            build_scene("flat_floor_with_boxes", seed=2),
+            cfg,
+            np.array([0.0, 0.0, 4.0]),
+            2,
+            tmp_path / name,
+            collector=col,
+        )
         landing = json.loads((tmp_path / name / "landing.json").read_text())
         for k in ("wall_time_s", "real_time_factor", "landing_real_time_factor"):
             landing.pop(k)

@@ -1,4 +1,5 @@
 """The evaluation suite, its engines, the PX4 baseline and the benchmark script (tiny runs only)."""
+
 from __future__ import annotations
 
 import csv
@@ -33,7 +34,7 @@ def test_local_pool_and_loopback_dask_cluster_give_the_same_scores():
     pytest.importorskip("distributed")
     jobs = make_jobs(["warehouse", "transient"], [0], n_frames=10, sensitivity_seeds=0)
     local = run_local(jobs, n_workers=2, progress=False)
-    dask = run_dask(jobs, scheduler=None, n_workers=1, progress=False)   # LocalCluster on 127.0.0.1
+    dask = run_dask(jobs, scheduler=None, n_workers=1, progress=False)  # LocalCluster on 127.0.0.1
     assert _comparable(local) == _comparable(dask)
     m = _by_method(local)
     # a site exists in the warehouse: the full method commits on a truly clear one
@@ -45,15 +46,22 @@ def test_local_pool_and_loopback_dask_cluster_give_the_same_scores():
     assert m[("transient", 0, "full")]["correct_no_site"] is True
     fw = m[("transient", 0, "framewise")]
     assert fw["committed"] and fw["unsafe"] and fw["decision_frame"] in (4, 5)
-    assert {r["method"] for r in local} == {"full", "no_crosscheck", "framewise", "no_footprint", "px4_rule_description", "px4_slp",
-                                            "elevmap"}
+    assert {r["method"] for r in local} == {
+        "full",
+        "no_crosscheck",
+        "framewise",
+        "no_footprint",
+        "px4_rule_description",
+        "px4_slp",
+        "elevmap",
+    }
     assert all(r["step_ms_median"] > 0 for r in local)
 
 
 def test_undersized_patches_fool_only_the_no_footprint_ablation():
     scene = build_scene("undersized", 0)
     _, clearance = scene.ground_truth()
-    assert 0.3 < clearance.clearance_m.max() < 0.475          # flat patches exist, all smaller than the vehicle
+    assert 0.3 < clearance.clearance_m.max() < 0.475  # flat patches exist, all smaller than the vehicle
     job = make_jobs(["undersized"], [0], n_frames=6, sensitivity_seeds=0)[0]
     job["methods"] = [m for m in job["methods"] if m["name"] in ("full", "no_footprint")]
     m = _by_method(run_job(job))
@@ -72,7 +80,7 @@ def _frame(scene, x=0.0, y=0.0, z=4.0, seed=0, k=0):
 def test_px4_baseline_lands_on_open_floor_and_keeps_its_footprint_off_a_box():
     open_floor = flat_floor_with_boxes(seed=0, n_boxes=0)
     res = Px4DescriptionRule().step(_frame(open_floor))
-    assert res.commit and np.hypot(*res.best.center_world[:2]) < 0.3   # the cell under the vehicle
+    assert res.commit and np.hypot(*res.best.center_world[:2]) < 0.3  # the cell under the vehicle
 
     # a 1.2 m, 0.5 m tall box right under the camera: its top is "land" (flat) but the cells around
     # its edges have a large height spread, so the vote keeps the site off the edges
@@ -82,21 +90,37 @@ def test_px4_baseline_lands_on_open_floor_and_keeps_its_footprint_off_a_box():
         res = base.step(_frame(box, k=k))
     assert res.commit
     x, y = res.best.center_world[:2]
-    edge = max(abs(x), abs(y)) - 0.6                       # distance outside the box's edge (negative: on top)
+    edge = max(abs(x), abs(y)) - 0.6  # distance outside the box's edge (negative: on top)
     assert abs(edge) >= 0.3
 
 
 def test_px4_baseline_has_no_site_without_enough_points():
     scene = flat_floor_with_boxes(seed=0, n_boxes=0)
-    f = _frame(scene, z=9.5)                  # 9.5 m up: a handful of points per 0.25 m cell at stride 8
+    f = _frame(scene, z=9.5)  # 9.5 m up: a handful of points per 0.25 m cell at stride 8
     res = Px4DescriptionRule(Px4DescriptionParams(pixel_stride=8, n_points_min=20)).step(f)
     assert not res.commit and res.n_landable == 0
 
 
 def test_evaluate_command_writes_the_tables_and_plots(tmp_path):
     out = tmp_path / "ev"
-    rc = main(["evaluate", "--cases", "warehouse", "--seeds", "1", "--frames", "4", "--sensitivity-seeds", "1",
-               "--jobs", "1", "--out", str(out), "--no-progress"])
+    rc = main(
+        [
+            "evaluate",
+            "--cases",
+            "warehouse",
+            "--seeds",
+            "1",
+            "--frames",
+            "4",
+            "--sensitivity-seeds",
+            "1",
+            "--jobs",
+            "1",
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     for name in ("results.csv", "summary.csv", "summary.md", "summary.png", "sensitivity.png", "run.json"):
         assert (out / name).stat().st_size > 0, name
@@ -106,8 +130,12 @@ def test_evaluate_command_writes_the_tables_and_plots(tmp_path):
     summary = {(r["method"], r["case"]): r for r in csv.DictReader(open(out / "summary.csv"))}
     assert summary[("full", "warehouse")]["unsafe_commits"] == "0"
     md = (out / "summary.md").read_text()
-    for label in ("PX4 rule from its description", "PX4 safe_landing_planner (code port)",
-                  "elevation map + traversability", "ratio to the full method"):
+    for label in (
+        "PX4 rule from its description",
+        "PX4 safe_landing_planner (code port)",
+        "elevation map + traversability",
+        "ratio to the full method",
+    ):
         assert label in md, label
     sens = list(csv.DictReader(open(out / "sensitivity.csv")))
     assert {r["method"] for r in sens} == {"full", "px4_rule_description", "px4_slp", "elevmap"}
@@ -122,12 +150,24 @@ def test_evaluate_rejects_an_unknown_case_in_one_line(tmp_path, capsys):
 
 
 def test_bench_script_runs_in_tiny_mode_and_prints_its_figures():
-    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "bench.py"), "--tiny", "--long-frames", "120"],
-                       capture_output=True, text=True, cwd=ROOT, timeout=300,
-                       env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+    p = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "bench.py"), "--tiny", "--long-frames", "120"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=300,
+        env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"},
+    )
     assert p.returncode == 0, p.stderr
-    for needle in ("848x480 stride 1,", "848x480 stride 2,", "reference total", "RSS start", "slope over the second half",
-                   "linear fit", "cost against flight length"):
+    for needle in (
+        "848x480 stride 1,",
+        "848x480 stride 2,",
+        "reference total",
+        "RSS start",
+        "slope over the second half",
+        "linear fit",
+        "cost against flight length",
+    ):
         assert needle in p.stdout, needle
 
 
@@ -157,10 +197,24 @@ def test_rubble_seed_0_commits_only_clear_of_the_patch_edge():
     """
     (job,) = make_jobs(["rubble"], [0], n_frames=66, sensitivity_seeds=0)
     job["methods"] = [m for m in job["methods"] if m["name"] == "full"]
-    job["methods"].append({"name": "midpoint_6cm", "kind": "pipeline", "param": None, "value": None,
-                           "overrides": ["likelihood.obstacle_scale_m=0.06", "crosscheck.enable=false"]})
-    job["methods"].append({"name": "midpoint_6cm_crosscheck", "kind": "pipeline", "param": None, "value": None,
-                           "overrides": ["likelihood.obstacle_scale_m=0.06"]})
+    job["methods"].append(
+        {
+            "name": "midpoint_6cm",
+            "kind": "pipeline",
+            "param": None,
+            "value": None,
+            "overrides": ["likelihood.obstacle_scale_m=0.06", "crosscheck.enable=false"],
+        }
+    )
+    job["methods"].append(
+        {
+            "name": "midpoint_6cm_crosscheck",
+            "kind": "pipeline",
+            "param": None,
+            "value": None,
+            "overrides": ["likelihood.obstacle_scale_m=0.06"],
+        }
+    )
     rows = {r["method"]: r for r in run_job(job)}
     radius = 0.95 / 2
     assert rows["midpoint_6cm"]["committed"] and rows["midpoint_6cm"]["true_clearance_m"] < radius

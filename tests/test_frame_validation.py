@@ -5,6 +5,7 @@ not rigid (scaled, sheared, reflected, wrong last row), degenerate geometry (a f
 lie on a line, or that sees nothing inside the grid). After any of them the grid's layers and origin are
 bit-identical, no static pose is cached, and the next good frame gives the result it gives without it.
 """
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -15,8 +16,8 @@ from evland3d.errors import FrameError
 from evland3d.pipeline import SitePipeline
 from evland3d.types import Frame
 
-DOWN = np.diag([1.0, -1.0, -1.0, 1.0])     # camera looking straight down
-DOWN[2, 3] = 3.0                            # 3 m above z = 0
+DOWN = np.diag([1.0, -1.0, -1.0, 1.0])  # camera looking straight down
+DOWN[2, 3] = 3.0  # 3 m above z = 0
 
 
 def _floor_cam(n=70, spacing=0.04, rng=None):
@@ -28,14 +29,22 @@ def _floor_cam(n=70, spacing=0.04, rng=None):
 
 
 def _good(i, pose=True):
-    return Frame(index=i, timestamp=float(i), source="good", points=_floor_cam(rng=np.random.default_rng(i)),
-                 T_world_cam=DOWN.copy() if pose else None)
+    return Frame(
+        index=i,
+        timestamp=float(i),
+        source="good",
+        points=_floor_cam(rng=np.random.default_rng(i)),
+        T_world_cam=DOWN.copy() if pose else None,
+    )
 
 
 def _state(p: SitePipeline):
     g = p.grid
-    return (None if g.origin_xy is None else g.origin_xy.copy(),
-            {k: v.copy() for k, v in g.layers.items()}, p._static_pose)
+    return (
+        None if g.origin_xy is None else g.origin_xy.copy(),
+        {k: v.copy() for k, v in g.layers.items()},
+        p._static_pose,
+    )
 
 
 def _same(a, b):
@@ -54,6 +63,7 @@ def _bad_poses():
         T = DOWN.copy()
         T[r, c] = v
         return T
+
     extreme = st.builds(with_value, BIG, st.integers(0, 3), st.integers(0, 3))
     scaled = st.floats(1.01, 100).map(lambda s: np.diag([s, -s, -s, 1.0]))
     reflected = st.just(np.diag([1.0, 1.0, -1.0, 1.0]))
@@ -85,8 +95,14 @@ def test_a_frame_with_points_at_extreme_coordinates_changes_nothing(v, k, world,
     rows = data.draw(st.lists(st.integers(0, len(pts) - 1), min_size=k, max_size=k))
     cols = data.draw(st.lists(st.integers(0, 2), min_size=k, max_size=k))
     pts[rows, cols] = v
-    frame = Frame(index=99, timestamp=99.0, source="bad", points=pts, points_frame="world" if world else "camera",
-                  T_world_cam=None if world else DOWN.copy())
+    frame = Frame(
+        index=99,
+        timestamp=99.0,
+        source="bad",
+        points=pts,
+        points_frame="world" if world else "camera",
+        T_world_cam=None if world else DOWN.copy(),
+    )
     if np.all(~np.isfinite(pts[rows, cols])):
         # NaN/inf points are dropped as "no return": the frame is then used like any other,
         # or rejected without a trace
@@ -104,7 +120,7 @@ def test_a_frame_with_points_at_extreme_coordinates_changes_nothing(v, k, world,
 def test_a_degenerate_first_frame_caches_no_static_pose_and_the_next_frame_is_used():
     p = SitePipeline(Config())
     t = np.linspace(0.0, 3.0, 500)
-    line = np.column_stack((t, 0 * t, 3.0 + 0 * t))      # RANSAC on a line: no plane
+    line = np.column_stack((t, 0 * t, 3.0 + 0 * t))  # RANSAC on a line: no plane
     s0 = _state(p)
     with pytest.raises(FrameError, match="plane"):
         p.step(Frame(index=0, timestamp=0.0, source="line", points=line))

@@ -1,4 +1,5 @@
 """One definition of a fresh frame (io/freshness.py), used by `process` as by the companion step."""
+
 import json
 import shutil
 from pathlib import Path
@@ -25,11 +26,11 @@ def test_duplicate_reordered_non_finite_and_frozen_frames_are_not_fresh():
     for t in (float("nan"), float("inf")):
         assert "duplicate or out of order" in fr.check(_f(3, t, b))
     assert "frozen stream" in fr.check(_f(4, 2.0, a.copy()))
-    assert fr.check(_f(5, 2.0, b)) is None            # the frozen one changed nothing
+    assert fr.check(_f(5, 2.0, b)) is None  # the frozen one changed nothing
     pts = np.random.default_rng(0).normal(size=(50, 3))
     assert fr.check(_f(6, 3.0, points=pts)) is None
     assert "point cloud identical" in fr.check(_f(7, 4.0, points=pts.copy()))
-    a[:] = 9.0    # a source reusing its buffer: the kept copy is not the caller's array
+    a[:] = 9.0  # a source reusing its buffer: the kept copy is not the caller's array
     assert fr.check(_f(8, 5.0, b)) is None
 
 

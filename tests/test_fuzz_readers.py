@@ -6,6 +6,7 @@ else frames that are either decoded (finite, in range) or skipped as ``FrameErro
 exception, a hang (``signal.alarm``) or a crash of the interpreter fails the run. Headers that claim
 absurd sizes are refused before anything is allocated for them.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -27,7 +28,7 @@ from evland3d.io.base import Thinned
 from evland3d.io.registry import open_source
 from evland3d.types import Frame
 
-HANG_S = 10           # one mutant read must finish within this (they take milliseconds)
+HANG_S = 10  # one mutant read must finish within this (they take milliseconds)
 W, H = 16, 12
 
 
@@ -35,6 +36,7 @@ W, H = 16, 12
 def time_limit(seconds: int):
     def on_alarm(signum, frame):
         raise TimeoutError(f"reader hung for {seconds} s")
+
     old = signal.signal(signal.SIGALRM, on_alarm)
     signal.alarm(seconds)
     try:
@@ -51,7 +53,7 @@ def read_everything(source: Path, load_color: bool = True) -> dict:
         try:
             reader = open_source(str(source), load_color=load_color)
         except SourceError as exc:
-            assert str(exc) and "\n" not in str(exc)          # one line, as the CLI prints it
+            assert str(exc) and "\n" not in str(exc)  # one line, as the CLI prints it
             out["source_error"] = 1
             return out
         with reader:
@@ -101,10 +103,14 @@ def mutate(data: bytes, edits) -> bytes:
 # seeds
 # --------------------------------------------------------------------------- #
 
+
 def _tum_files() -> dict[str, bytes]:
     rng = np.random.default_rng(0)
-    files = {"camera.json": json.dumps({"width": W, "height": H, "depth_scale": 1000.0,
-                                        "intrinsic_matrix": [20.0, 0, 0, 0, 20.0, 0, 8.0, 6.0, 1]}).encode()}
+    files = {
+        "camera.json": json.dumps(
+            {"width": W, "height": H, "depth_scale": 1000.0, "intrinsic_matrix": [20.0, 0, 0, 0, 20.0, 0, 8.0, 6.0, 1]}
+        ).encode()
+    }
     lines, gt = [], []
     for i in range(3):
         depth = (2000 + rng.integers(0, 50, (H, W))).astype(np.uint16)
@@ -126,9 +132,13 @@ def _cloud_seeds() -> dict[str, bytes]:
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rng.random((30, 3))))
     out = {}
     with tempfile.TemporaryDirectory() as d:
-        for name, kw in (("ascii.ply", dict(write_ascii=True)), ("binary.ply", dict(write_ascii=False)),
-                         ("ascii.pcd", dict(write_ascii=True)), ("binary.pcd", dict(write_ascii=False)),
-                         ("compressed.pcd", dict(write_ascii=False, compressed=True))):
+        for name, kw in (
+            ("ascii.ply", dict(write_ascii=True)),
+            ("binary.ply", dict(write_ascii=False)),
+            ("ascii.pcd", dict(write_ascii=True)),
+            ("binary.pcd", dict(write_ascii=False)),
+            ("compressed.pcd", dict(write_ascii=False, compressed=True)),
+        ):
             o3d.io.write_point_cloud(str(Path(d) / name), pc, **kw)
             out[name] = (Path(d) / name).read_bytes()
     return out
@@ -144,8 +154,11 @@ def _bag_seeds() -> dict[str, bytes]:
     colour = [(t, np.full((6, 8, 3), 100, np.uint8), "rgb8") for t, _ in DEPTH]
     out = {}
     with tempfile.TemporaryDirectory() as d:
-        for name, comp in (("plain.bag", None), ("lz4.bag", Writer.CompressionFormat.LZ4),
-                           ("bz2.bag", Writer.CompressionFormat.BZ2)):
+        for name, comp in (
+            ("plain.bag", None),
+            ("lz4.bag", Writer.CompressionFormat.LZ4),
+            ("bz2.bag", Writer.CompressionFormat.BZ2),
+        ):
             write_rs_bag(Path(d) / name, DEPTH, color=colour, accel=ACCEL[:10], compression=comp)
             out[name] = (Path(d) / name).read_bytes()
     return out
@@ -170,6 +183,7 @@ def test_the_seeds_themselves_read_cleanly(tmp_path):
 # --------------------------------------------------------------------------- #
 # the fuzzers
 # --------------------------------------------------------------------------- #
+
 
 @settings(max_examples=300)
 @given(data=st.data(), name=st.sampled_from(sorted(TUM)))
@@ -212,11 +226,16 @@ def test_fuzzed_bag_ends_in_the_documented_error_or_skipped_frames(data, name):
 #: JSON values a hostile camera.json can hold: huge and negative integers, non-finite and huge floats
 #: (Python's json reads NaN / Infinity), strings of numbers, bools, null, nesting
 EXTREME_JSON = st.recursive(
-    st.one_of(st.none(), st.booleans(), st.sampled_from([0, -1, 1, 2**31, 2**63, 10**30, 10**400]),
-              st.sampled_from([0.0, -0.0, 1e-300, 1e308, float("nan"), float("inf"), -float("inf"), 20.0, 8.0]),
-              st.sampled_from(["20", "1e400", "", "nan"])),
+    st.one_of(
+        st.none(),
+        st.booleans(),
+        st.sampled_from([0, -1, 1, 2**31, 2**63, 10**30, 10**400]),
+        st.sampled_from([0.0, -0.0, 1e-300, 1e308, float("nan"), float("inf"), -float("inf"), 20.0, 8.0]),
+        st.sampled_from(["20", "1e400", "", "nan"]),
+    ),
     lambda kids: st.lists(kids, max_size=10) | st.dictionaries(st.text(max_size=3), kids, max_size=3),
-    max_leaves=12)
+    max_leaves=12,
+)
 
 
 def _plausible(reader):
@@ -227,8 +246,11 @@ def _plausible(reader):
 
 
 @settings(max_examples=200)
-@given(key=st.sampled_from(["width", "height", "intrinsic_matrix", "depth_scale", "matrix element"]),
-       value=EXTREME_JSON, where=st.integers(0, 8))
+@given(
+    key=st.sampled_from(["width", "height", "intrinsic_matrix", "depth_scale", "matrix element"]),
+    value=EXTREME_JSON,
+    where=st.integers(0, 8),
+)
 def test_extreme_camera_json_values_end_in_source_error_or_a_plausible_camera(key, value, where):
     cam = json.loads(TUM["camera.json"])
     if key == "matrix element":
@@ -248,8 +270,10 @@ def test_extreme_camera_json_values_end_in_source_error_or_a_plausible_camera(ke
 
 
 @settings(max_examples=200)
-@given(col=st.integers(1, 7), value=st.sampled_from(["1e25", "-1e300", "1e400", "nan", "1e200", "10000",
-                                                     "9999.9", "0", "1e-320", "-0"]))
+@given(
+    col=st.integers(1, 7),
+    value=st.sampled_from(["1e25", "-1e300", "1e400", "nan", "1e200", "10000", "9999.9", "0", "1e-320", "-0"]),
+)
 def test_extreme_pose_numbers_end_in_source_error_or_rigid_bounded_poses(col, value):
     from evland3d.geometry.checks import pose_problem
 
@@ -278,7 +302,7 @@ def test_memory_stayed_bounded_over_the_fuzzing():
 # headers that claim absurd sizes: refused before allocating
 # --------------------------------------------------------------------------- #
 
-HUGE = 10 ** 12
+HUGE = 10**12
 
 
 def _with_count(name: str, count: int) -> bytes:
@@ -317,7 +341,7 @@ def test_png_header_claiming_a_huge_image_is_refused_before_decoding(tmp_path, m
         (root / n).parent.mkdir(parents=True, exist_ok=True)
         (root / n).write_bytes(content)
     png = bytearray(TUM["depth/0.png"])
-    png[16:24] = (30000).to_bytes(4, "big") * 2                   # IHDR: 30000 x 30000 (1.8 GB of uint16)
+    png[16:24] = (30000).to_bytes(4, "big") * 2  # IHDR: 30000 x 30000 (1.8 GB of uint16)
     (root / "depth/0.png").write_bytes(bytes(png))
     real_imread = cv2.imread
     calls = []
@@ -325,17 +349,18 @@ def test_png_header_claiming_a_huge_image_is_refused_before_decoding(tmp_path, m
     reader = open_source(str(root))
     with pytest.raises(FrameError, match="30000x30000"):
         reader.read(0)
-    assert not calls                                              # never handed to the decoder
+    assert not calls  # never handed to the decoder
 
 
 def test_bag_chunk_declaring_a_huge_size_is_a_documented_error(tmp_path):
     import struct
+
     data = bytearray(BAGS["lz4.bag"])
     key = b"compression=lz4"
     i = data.find(key)
     j = data.find(b"size=", i - 40, i + 40)
     assert i > 0 and j > 0
-    data[j + 5:j + 9] = struct.pack("<I", 0xFFFFFFF0)             # claims 4 GiB uncompressed
+    data[j + 5 : j + 9] = struct.pack("<I", 0xFFFFFFF0)  # claims 4 GiB uncompressed
     (tmp_path / "b.bag").write_bytes(bytes(data))
     with pytest.raises(SourceError, match="declares 4294967280 bytes uncompressed"):
         open_source(str(tmp_path / "b.bag"))

@@ -1,4 +1,5 @@
 """IBVS law, frames and saturation (docs/design.md step 7, paper Sec. II-E)."""
+
 from __future__ import annotations
 
 import math
@@ -44,12 +45,10 @@ def test_interaction_matrix_matches_finite_difference_of_projection():
         Pp, Pm = P - v * h, P + v * h
         s_dot = (Pp[:2] / Pp[2] - Pm[:2] / Pm[2]) / (2 * h)
         np.testing.assert_allclose(L @ v, s_dot, rtol=1e-6, atol=1e-8)
-    np.testing.assert_array_equal(interaction_matrix((0.1, -0.2), 2.0),
-                                  [[-0.5, 0.0, 0.05], [0.0, -0.5, -0.1]])
+    np.testing.assert_array_equal(interaction_matrix((0.1, -0.2), 2.0), [[-0.5, 0.0, 0.05], [0.0, -0.5, -0.1]])
 
 
-@pytest.mark.parametrize("bad", [((0.0, 0.0), 0.0), ((0.0, 0.0), -1.0), ((np.nan, 0.0), 1.0),
-                                 ((0.0, 0.0), np.inf)])
+@pytest.mark.parametrize("bad", [((0.0, 0.0), 0.0), ((0.0, 0.0), -1.0), ((np.nan, 0.0), 1.0), ((0.0, 0.0), np.inf)])
 def test_interaction_matrix_rejects_bad_input(bad):
     with pytest.raises(ValueError):
         interaction_matrix(*bad)
@@ -88,7 +87,7 @@ def _simulate_point(velocity_cam, P0, dt, n_steps, stop_z=None):
 
 
 def test_pure_law_converges_exponentially():
-    P0 = (0.9, -0.6, 3.0)     # about 127 px right, 85 px up at 848x480
+    P0 = (0.9, -0.6, 3.0)  # about 127 px right, 85 px up at 848x480
     errs, _ = _simulate_point(lambda px, P: ibvs_velocity(px, K, P[2], 0.8), P0, dt=0.01, n_steps=800)
     assert np.all(np.diff(errs) < 0)
     assert errs[-1] < 0.01 * errs[0]
@@ -100,15 +99,15 @@ def test_pure_law_converges_exponentially():
 def test_servo_aligns_then_descends_with_monotone_error(feedforward):
     servo = VisualServo(K, descent_feedforward=feedforward)
     ground_z = 4.0
-    P0 = (1.2, 0.8, ground_z)   # the site, in the camera frame: 1.2 m right, 0.8 m behind
+    P0 = (1.2, 0.8, ground_z)  # the site, in the camera frame: 1.2 m right, 0.8 m behind
 
     def vel(px, P):
-        cmd = servo.step(px, P[2], P[2])            # camera at the body origin: height = depth
-        return R_BC.T @ cmd.v_body_frd              # back to the camera frame
+        cmd = servo.step(px, P[2], P[2])  # camera at the body origin: height = depth
+        return R_BC.T @ cmd.v_body_frd  # back to the camera frame
 
     errs, P = _simulate_point(vel, P0, dt=0.01, n_steps=6000, stop_z=0.3)
-    assert P[2] < 0.3                               # it got down
-    assert np.all(np.diff(errs) <= 1e-12)           # monotone
+    assert P[2] < 0.3  # it got down
+    assert np.all(np.diff(errs) <= 1e-12)  # monotone
     assert errs[-1] < 0.01 * errs[0]
     v = servo.velocity_history
     assert np.all(np.hypot(v[:, 0], v[:, 1]) <= 0.25 + 1e-12) and np.all(np.abs(v[:, 2]) <= 0.30 + 1e-12)
@@ -126,10 +125,10 @@ def test_descent_gating_and_slow_down_near_ground():
     assert centred.aligned and centred.descend and centred.v_body_frd[2] == pytest.approx(0.30)
     low = servo.step((K.cx, K.cy), 1.0, 1.0)
     assert low.descend and low.v_body_frd[2] == pytest.approx(0.15)
-    off = servo.step((K.cx + 0.1 * K.fx, K.cy), 3.0, 3.0)      # |e| = 0.1 > tol: hold altitude
+    off = servo.step((K.cx + 0.1 * K.fx, K.cy), 3.0, 3.0)  # |e| = 0.1 > tol: hold altitude
     assert not off.aligned and not off.descend and off.v_body_frd[2] == 0.0
     assert off.v_body_frd[1] > 0
-    unknown = servo.step((K.cx, K.cy), 3.0, float("nan"))      # unknown height: cautious speed
+    unknown = servo.step((K.cx, K.cy), 3.0, float("nan"))  # unknown height: cautious speed
     assert unknown.v_body_frd[2] == pytest.approx(0.15)
     # the raw law's z (a climb) is never flown
     assert ibvs_velocity((K.cx + 0.1 * K.fx, K.cy), K, 3.0, 0.8)[2] < 0
@@ -140,9 +139,9 @@ def test_descent_gating_and_slow_down_near_ground():
 
 
 def test_default_mount_mapping():
-    np.testing.assert_array_equal(camera_to_body((1, 0, 0)), (0, 1, 0))    # image right = body right
-    np.testing.assert_array_equal(camera_to_body((0, 1, 0)), (-1, 0, 0))   # image down = body backwards
-    np.testing.assert_array_equal(camera_to_body((0, 0, 1)), (0, 0, 1))    # optical axis = body down
+    np.testing.assert_array_equal(camera_to_body((1, 0, 0)), (0, 1, 0))  # image right = body right
+    np.testing.assert_array_equal(camera_to_body((0, 1, 0)), (-1, 0, 0))  # image down = body backwards
+    np.testing.assert_array_equal(camera_to_body((0, 0, 1)), (0, 0, 1))  # optical axis = body down
     np.testing.assert_array_equal(camera_to_body((0, 0, 1), np.eye(3)), (0, 0, 1))
     with pytest.raises(ValueError):
         camera_to_body((1, 0, 0), np.eye(2))
@@ -160,20 +159,20 @@ def test_target_right_moves_right_target_up_moves_forward():
 
 def test_signs_agree_with_the_simulated_vehicle_and_camera():
     """A ground point to the right of / ahead of the vehicle: image position and command, via the sim's frames."""
-    pos = np.array([1.0, 2.0, 3.0])                          # world NWU
+    pos = np.array([1.0, 2.0, 3.0])  # world NWU
     for yaw in (0.0, 0.7, -2.0):
         R_wb = rotation_world_body(0.0, 0.0, yaw)
         T_wb = np.eye(4)
         T_wb[:3, :3], T_wb[:3, 3] = R_wb, pos
         T_wc = T_wb @ DEFAULT_MOUNT
         servo = VisualServo(K)
-        for offset_body, axis in (((0.0, 0.8, 3.0), 1), ((0.8, 0.0, 3.0), 0)):   # right, ahead (FRD)
+        for offset_body, axis in (((0.0, 0.8, 3.0), 1), ((0.8, 0.0, 3.0), 0)):  # right, ahead (FRD)
             target = pos + R_wb @ np.array(offset_body)
             px = project(target, T_wc, K)
             cmd = servo.step(px, 3.0, 3.0).v_body_frd
             assert cmd[axis] > 0 and abs(cmd[1 - axis]) < 1e-9
         ahead_px = project(pos + R_wb @ np.array([0.8, 0.0, 3.0]), T_wc, K)
-        assert ahead_px[1] < K.cy                             # ahead = towards the image top
+        assert ahead_px[1] < K.cy  # ahead = towards the image top
 
 
 # ---------------------------------------------------------------------------
@@ -183,7 +182,7 @@ def test_signs_agree_with_the_simulated_vehicle_and_camera():
 def test_saturate():
     v, ok = saturate((0.3, 0.4, 1.0), 0.25, 0.30)
     assert ok
-    np.testing.assert_allclose(v, (0.15, 0.2, 0.3))           # direction kept, |v_xy| = 0.25
+    np.testing.assert_allclose(v, (0.15, 0.2, 0.3))  # direction kept, |v_xy| = 0.25
     v, ok = saturate((0.1, -0.1, -5.0), 0.25, 0.30)
     np.testing.assert_allclose(v, (0.1, -0.1, -0.3))
     for bad in ((np.nan, 0, 0), (0, np.inf, 0), (0, 0, -np.inf)):
@@ -209,7 +208,7 @@ def test_outputs_always_finite_and_within_limits():
         assert isinstance(cmd, ServoCommand) and v.shape == (3,)
         assert np.all(np.isfinite(v)), (c, z, h)
         assert math.hypot(v[0], v[1]) <= 0.25 + 1e-12 and abs(v[2]) <= 0.30 + 1e-12
-        assert v[2] >= 0.0                                     # it never climbs
+        assert v[2] >= 0.0  # it never climbs
         if not cmd.valid:
             assert np.array_equal(v, np.zeros(3)) and not cmd.descend
     for c, z in ((None, 3.0), ((np.nan, 1.0), 3.0), ((1.0, 1.0), 0.0), ((1.0, 1.0), np.nan), ((1.0, 1.0), -2.0)):

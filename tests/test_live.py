@@ -1,5 +1,6 @@
 """The live view: every channel reaches a WebSocket viewer with its schema, the MCAP holds the same,
 and a viewer that stops reading never holds up the loop."""
+
 import dataclasses
 import json
 import os
@@ -10,7 +11,7 @@ from collections import Counter
 import numpy as np
 import pytest
 
-if os.environ.get("CI"):       # CI installs the [test] extra, which has [live]'s packages: never skip there
+if os.environ.get("CI"):  # CI installs the [test] extra, which has [live]'s packages: never skip there
     import foxglove  # noqa: F401
     import mcap.reader as mcap_reader
     import websockets  # noqa: F401
@@ -41,7 +42,8 @@ def _read_mcap(path):
         for schema, channel, message in mcap_reader.make_reader(f).iter_messages():
             name = schema.name if schema is not None else ""
             out.setdefault(channel.topic, (name, channel.message_encoding, []))[2].append(
-                (message.log_time, bytes(message.data)))
+                (message.log_time, bytes(message.data))
+            )
     return out
 
 
@@ -59,8 +61,14 @@ def test_flight_reaches_a_viewer_on_every_channel_and_the_mcap_holds_the_same(tm
     client = LiveClient(f"ws://127.0.0.1:{live.port}")
     try:
         assert client.wait_subscribed(len(CHANNELS)), "the viewer never saw every channel advertised"
-        r = simulate_flight(scenes.build_scene("open_clutter", seed=3), cfg, np.array([0.0, 0.0, 4.0]), 3,
-                            tmp_path / "out", collector=live)
+        r = simulate_flight(
+            scenes.build_scene("open_clutter", seed=3),
+            cfg,
+            np.array([0.0, 0.0, 4.0]),
+            3,
+            tmp_path / "out",
+            collector=live,
+        )
         live.close()
         time.sleep(0.3)
     finally:
@@ -90,7 +98,7 @@ def test_flight_reaches_a_viewer_on_every_channel_and_the_mcap_holds_the_same(tm
     assert all(isinstance(c["region_id"], int) for c in cands["candidates"])
     commands = [json.loads(d) for _, d in client.messages["/command"]]
     v = [c["velocity_body_frd_mps"] for c in commands if c["velocity_body_frd_mps"] is not None]
-    v_xy_limit = max(cfg.ibvs.v_xy_max_mps, cfg.search.speed_mps)      # the search may fly faster
+    v_xy_limit = max(cfg.ibvs.v_xy_max_mps, cfg.search.speed_mps)  # the search may fly faster
     assert v and all(np.all(np.isfinite(x)) and np.hypot(x[0], x[1]) <= v_xy_limit + 1e-9 for x in v)
     states = {json.loads(d)["state"] for _, d in client.messages["/supervisor"]}
     assert states & {"ALIGN", "DESCEND"}
@@ -98,12 +106,24 @@ def test_flight_reaches_a_viewer_on_every_channel_and_the_mcap_holds_the_same(tm
 
 def test_cli_process_serves_and_records_the_live_view(tmp_path, capsys):
     f = tmp_path / "run.mcap"
-    assert main(["process", TUM, "--out", str(tmp_path / "o"), "--no-progress", "--live", "0",
-                 "--live-record", str(f)]) == 0
+    assert (
+        main(["process", TUM, "--out", str(tmp_path / "o"), "--no-progress", "--live", "0", "--live-record", str(f)])
+        == 0
+    )
     assert "live view: ws://127.0.0.1:" in capsys.readouterr().out
     rec = _read_mcap(f)
-    for topic in ("/camera/color", "/camera/depth", "/cloud", "/grid/belief", "/grid/cues", "/regions",
-                  "/candidates", "/site/info", "/tf", "/pose"):
+    for topic in (
+        "/camera/color",
+        "/camera/depth",
+        "/cloud",
+        "/grid/belief",
+        "/grid/cues",
+        "/regions",
+        "/candidates",
+        "/site/info",
+        "/tf",
+        "/pose",
+    ):
         assert rec.get(topic) and rec[topic][2], topic
     decision = json.loads((tmp_path / "o" / "decision.json").read_text())
     last_site = json.loads(rec["/site/info"][2][-1][1])["site"]
@@ -125,8 +145,17 @@ def test_listen_address_is_loopback_unless_a_host_is_given():
 
 def _big_frames(n):
     """A real pipeline result, then ``n`` frames with a full-size depth and colour image."""
-    cfg = load_config(overrides=["live.depth_hz=100", "live.color_hz=100", "live.cloud_hz=100", "live.grid_hz=100",
-                                 "live.depth_decimation=1", "live.image_decimation=1", "live.backlog_messages=8"])
+    cfg = load_config(
+        overrides=[
+            "live.depth_hz=100",
+            "live.color_hz=100",
+            "live.cloud_hz=100",
+            "live.grid_hz=100",
+            "live.depth_decimation=1",
+            "live.image_decimation=1",
+            "live.backlog_messages=8",
+        ]
+    )
     pipe = SitePipeline(cfg)
     xx, yy = np.meshgrid(np.arange(-2, 2, 0.03), np.arange(-2, 2, 0.03))
     pts = np.column_stack((xx.ravel(), yy.ravel(), np.zeros(xx.size)))
@@ -134,8 +163,13 @@ def _big_frames(n):
     rng = np.random.default_rng(0)
     depth = rng.uniform(1.0, 4.0, (D435_640.height, D435_640.width)).astype(np.float32)
     color = rng.integers(0, 255, (D435_640.height, D435_640.width, 3), dtype=np.uint8)
-    frames = [(Frame(i, 0.01 * i, "synthetic", depth_m=depth, intrinsics=D435_640, color=color),
-               dataclasses.replace(result, timestamp=0.01 * i)) for i in range(n)]
+    frames = [
+        (
+            Frame(i, 0.01 * i, "synthetic", depth_m=depth, intrinsics=D435_640, color=color),
+            dataclasses.replace(result, timestamp=0.01 * i),
+        )
+        for i in range(n)
+    ]
     return cfg, pipe, frames
 
 
@@ -197,8 +231,14 @@ def test_observers_fan_out_in_order():
     both.on_skip(3, "x")
     both.on_frame(None, None, None, True)
     both.on_landing(1.0, "ALIGN", None, None, None)
-    assert calls == [("a", "skip", 3), ("b", "skip", 3), ("a", "frame", True), ("b", "frame", True),
-                     ("a", "landing", "ALIGN"), ("b", "landing", "ALIGN")]
+    assert calls == [
+        ("a", "skip", 3),
+        ("b", "skip", 3),
+        ("a", "frame", True),
+        ("b", "frame", True),
+        ("a", "landing", "ALIGN"),
+        ("b", "landing", "ALIGN"),
+    ]
 
 
 def test_onboard_clocks_colour_once_per_period_and_one_timeline(tmp_path):
@@ -216,11 +256,12 @@ def test_onboard_clocks_colour_once_per_period_and_one_timeline(tmp_path):
     xx, yy = np.meshgrid(np.arange(-2, 2, 0.03), np.arange(-2, 2, 0.03))
     pts = np.column_stack((xx.ravel(), yy.ravel(), np.zeros(xx.size)))
     color = np.zeros((48, 64, 3), np.uint8)
-    controller = SimpleNamespace(site=None, supervisor=LandingSupervisor(), tracker=RegionTracker(),
-                                 intrinsics=D435_640, T_body_cam=np.eye(4))
+    controller = SimpleNamespace(
+        site=None, supervisor=LandingSupervisor(), tracker=RegionTracker(), intrinsics=D435_640, T_body_cam=np.eye(4)
+    )
     live = LiveView(cfg, None, tmp_path / "onboard.mcap")
     try:
-        for i in range(20):                                   # 2 s at 10 Hz
+        for i in range(20):  # 2 s at 10 Hz
             frame = Frame(i, 5000.0 + 0.1 * i, "cam", points=pts, points_frame="world", color=color)
             result = pipe.step(frame)
             live.on_frame(pipe, frame, result, False)

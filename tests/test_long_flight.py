@@ -3,6 +3,7 @@
 Only memory is asserted; per-frame latency is a timing figure and is printed by scripts/soak.py
 (README / RELIABILITY.md), not asserted on a shared machine.
 """
+
 from __future__ import annotations
 
 import sys
@@ -13,6 +14,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 
 import soak  # noqa: E402
+
 from evland3d.execution import ibvs, supervisor  # noqa: E402
 from evland3d.execution.ibvs import VisualServo  # noqa: E402
 from evland3d.execution.supervisor import LandingSupervisor, Observation  # noqa: E402
@@ -28,10 +30,10 @@ def test_short_soak_memory_is_flat(monkeypatch):
     res = soak.run_soak(400, 96, 72, report_every=50, sent_maxlen=50, altitude_m=2.5)
     s = res["summary"]
     assert s["frames"] == 400 and s["skipped"] == 0 and res["log_lines"] == 401
-    assert s["sent"] > 100                                  # it really servoed, not just searched
+    assert s["sent"] > 100  # it really servoed, not just searched
     rss = dict(res["rss_mib"])
     assert rss[399] - rss[100] < 3.0, res["rss_mib"]
-    assert np.all(np.isfinite(res["latency_s"]))            # every frame went through the loop
+    assert np.all(np.isfinite(res["latency_s"]))  # every frame went through the loop
 
 
 def test_servo_history_and_transitions_are_bounded(monkeypatch):
@@ -43,7 +45,16 @@ def test_servo_history_and_transitions_are_bounded(monkeypatch):
     assert ibvs.HISTORY_MAX <= len(servo.history) <= 2 * ibvs.HISTORY_MAX
     assert servo.history[-1].valid and servo.velocity_history.shape[1] == 3
     sup = LandingSupervisor()
-    for k in range(3 * supervisor.TRANSITIONS_MAX):          # link flaps: SEARCH <-> ... each step
-        sup.step(Observation(now_s=float(k), frame_age_s=0.0, link_ok=bool(k % 2), in_guided=True,
-                             committed=True, locked=True, servo_velocity=np.zeros(3)))
+    for k in range(3 * supervisor.TRANSITIONS_MAX):  # link flaps: SEARCH <-> ... each step
+        sup.step(
+            Observation(
+                now_s=float(k),
+                frame_age_s=0.0,
+                link_ok=bool(k % 2),
+                in_guided=True,
+                committed=True,
+                locked=True,
+                servo_velocity=np.zeros(3),
+            )
+        )
     assert supervisor.TRANSITIONS_MAX <= len(sup.transitions) <= 2 * supervisor.TRANSITIONS_MAX

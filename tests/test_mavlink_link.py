@@ -2,6 +2,7 @@
 
 Every loop is bounded (simulated seconds, and a wall-clock guard); nothing leaves 127.0.0.1.
 """
+
 import logging
 import math
 import os
@@ -28,7 +29,7 @@ class Rig:
 
     def __init__(self, start=(0.0, 0.0, 3.0), yaw_rad=0.0, **link_kw):
         self.ap = SimAutopilot(Vehicle(SimVehicleConfig(), list(start), yaw_rad=yaw_rad))
-        self.handled = []                       # message types the autopilot received
+        self.handled = []  # message types the autopilot received
         handle = self.ap.handle
 
         def recording_handle(msg, now_s):
@@ -126,7 +127,7 @@ def encoder(src=(1, 1), key=None, link_id=0, timestamp=None):
         enc.signing.secret_key = key
         enc.signing.sign_outgoing = True
         enc.signing.link_id = link_id
-        enc.signing.timestamp = (int((time.time() - 1420070400) * 1e5) if timestamp is None else timestamp)
+        enc.signing.timestamp = int((time.time() - 1420070400) * 1e5) if timestamp is None else timestamp
     return enc
 
 
@@ -138,8 +139,9 @@ def pack(enc, msg, mavlink1=False):
 
 def ap_heartbeat(mode=M.COPTER_MODE_GUIDED, armed=True):
     base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (M.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
-    return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA, base, mode,
-                                       M.MAV_STATE_ACTIVE, 3)
+    return M.MAVLink_heartbeat_message(
+        M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA, base, mode, M.MAV_STATE_ACTIVE, 3
+    )
 
 
 # ---------------------------------------------------------------------------
@@ -150,14 +152,14 @@ def test_heartbeat_exchange_telemetry_and_streams(rig):
     r = rig()
     assert not r.link.link_ok(0.0) and r.link.mode is None and not r.link.armed
     assert r.run_until(lambda: r.link.link_ok(r.t), 1.5)
-    assert "HEARTBEAT" in r.handled                          # ours reached the autopilot
+    assert "HEARTBEAT" in r.handled  # ours reached the autopilot
     assert r.link.mode == "GUIDED" and r.link.in_guided and r.link.armed
     r.run(0.5)
     np.testing.assert_allclose(r.link.local_position.position_world, [0.0, 0.0, 3.0], atol=1e-6)
     assert r.link.local_position.position_ned[2] == pytest.approx(-3.0)
     assert r.link.distance_m == pytest.approx(3.0, abs=0.01)
     assert r.link.attitude is not None and abs(r.link.attitude.yaw_rad) < 1e-6
-    assert r.link.attitude.time_s == pytest.approx(r.t, abs=0.15)   # boot time mapped to our clock
+    assert r.link.attitude.time_s == pytest.approx(r.t, abs=0.15)  # boot time mapped to our clock
 
     assert r.link.request_streams(25.0)
     r.run(0.2)
@@ -165,24 +167,26 @@ def test_heartbeat_exchange_telemetry_and_streams(rig):
     t0 = r.t
     r.run(1.0)
     n = sum(1 for a in r.link.attitudes if a.time_s > t0 + 1e-6)
-    assert 23 <= n <= 26                                     # 25 Hz now (default 10 Hz)
+    assert 23 <= n <= 26  # 25 Hz now (default 10 Hz)
     names = [c.name for c in r.link.sent]
     assert names.count("COMMAND_LONG") == 3
-    assert {c.fields["param1"] for c in r.link.sent} == {float(M.MAVLINK_MSG_ID_ATTITUDE),
-                                                         float(M.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
-                                                         float(M.MAVLINK_MSG_ID_DISTANCE_SENSOR)}
+    assert {c.fields["param1"] for c in r.link.sent} == {
+        float(M.MAVLINK_MSG_ID_ATTITUDE),
+        float(M.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
+        float(M.MAVLINK_MSG_ID_DISTANCE_SENSOR),
+    }
     assert all(c.fields["param2"] == pytest.approx(40000.0) for c in r.link.sent)
 
 
 def test_mode_change_to_guided_acknowledged_and_arm(rig):
-    r = rig(start=(0.0, 0.0, 0.0))                           # on the ground: STABILIZE, disarmed
+    r = rig(start=(0.0, 0.0, 0.0))  # on the ground: STABILIZE, disarmed
     assert r.run_until(lambda: r.link.link_ok(r.t), 1.5)
     assert r.link.mode == "STABILIZE" and not r.link.armed and not r.link.in_guided
     assert r.link.request_mode("GUIDED")
-    assert r.link.ack(M.MAV_CMD_DO_SET_MODE) is None          # pending until the ACK comes
+    assert r.link.ack(M.MAV_CMD_DO_SET_MODE) is None  # pending until the ACK comes
     assert r.run_until(lambda: r.link.mode == "GUIDED", 1.5)
     assert r.link.ack("DO_SET_MODE").accepted
-    assert r.link.ack(M.MAVLINK_MSG_ID_SET_MODE).accepted   # SET_MODE (older firmware) sent too
+    assert r.link.ack(M.MAVLINK_MSG_ID_SET_MODE).accepted  # SET_MODE (older firmware) sent too
     assert r.handled.count("COMMAND_LONG") == 1 and r.handled.count("SET_MODE") == 1
     assert r.link.arm()
     assert r.run_until(lambda: r.link.armed, 1.5)
@@ -193,26 +197,26 @@ def test_mode_change_to_guided_acknowledged_and_arm(rig):
 
 @pytest.mark.parametrize("yaw_rad", [0.0, math.pi / 2])
 def test_body_velocity_moves_vehicle_in_world_direction(rig, yaw_rad):
-    r = rig(yaw_rad=yaw_rad)                                 # in the air: GUIDED, armed, holding
+    r = rig(yaw_rad=yaw_rad)  # in the air: GUIDED, armed, holding
     assert r.run_until(lambda: r.link.link_ok(r.t) and r.link.in_guided, 1.5)
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    forward_w = np.array([c, s, 0.0])                        # nose direction, world NWU
-    right_w = np.array([s, -c, 0.0])                         # body +y (right) in NWU: -y at yaw 0
+    forward_w = np.array([c, s, 0.0])  # nose direction, world NWU
+    right_w = np.array([s, -c, 0.0])  # body +y (right) in NWU: -y at yaw 0
     p0 = r.ap.vehicle.position_world
     assert all(r.setpoints([0.2, 0.0, 0.0], 2.0))
     np.testing.assert_allclose(r.ap.vehicle.velocity_world, 0.2 * forward_w, atol=0.01)
     assert (r.ap.vehicle.position_world - p0) @ forward_w > 0.25
     assert all(r.setpoints([0.0, 0.2, 0.0], 2.0))
     np.testing.assert_allclose(r.ap.vehicle.velocity_world, 0.2 * right_w, atol=0.01)
-    assert all(r.setpoints([0.0, 0.0, 0.1], 2.0))           # +z body = down
+    assert all(r.setpoints([0.0, 0.0, 0.1], 2.0))  # +z body = down
     np.testing.assert_allclose(r.ap.vehicle.velocity_world, [0.0, 0.0, -0.1], atol=0.01)
     assert all(r.setpoints([0.0, 0.0, 0.0], 1.5)) and r.link.hold()
     assert np.linalg.norm(r.ap.vehicle.velocity_world) < 0.01
     sp = [c for c in r.link.sent if c.name == "SET_POSITION_TARGET_LOCAL_NED"][0]
     assert sp.fields["coordinate_frame"] == M.MAV_FRAME_BODY_OFFSET_NED
-    assert sp.fields["type_mask"] == 0b0000_0101_1100_0111    # velocity + yaw rate used
+    assert sp.fields["type_mask"] == 0b0000_0101_1100_0111  # velocity + yaw rate used
     assert (sp.fields["vx"], sp.fields["vy"], sp.fields["vz"]) == pytest.approx((0.2, 0.0, 0.0))
-    assert r.link.attitude.yaw_rad == pytest.approx(-yaw_rad, abs=1e-6)   # MAVLink yaw = -world yaw
+    assert r.link.attitude.yaw_rad == pytest.approx(-yaw_rad, abs=1e-6)  # MAVLink yaw = -world yaw
 
 
 def test_refuses_nonfinite_overlimit_and_outside_guided(rig, caplog):
@@ -221,10 +225,20 @@ def test_refuses_nonfinite_overlimit_and_outside_guided(rig, caplog):
     assert not r.link.send_velocity_body([0.1, 0.0, 0.0], now_s=0.0)
     assert r.run_until(lambda: r.link.link_ok(r.t) and r.link.in_guided, 1.5)
     p0 = r.ap.vehicle.position_world
-    bad = [([math.nan, 0.0, 0.0], 0.0), ([0.0, math.inf, 0.0], 0.0), ([0.0, 0.0, -math.inf], 0.0),
-           ([0.1, 0.0, 0.0], math.nan), ([0.26, 0.0, 0.0], 0.0), ([0.2, 0.2, 0.0], 0.0),
-           ([0.0, 0.0, 0.31], 0.0), ([0.0, 0.0, -0.31], 0.0), ([0.0, 0.0, 0.0], 0.6),
-           ([0.1, 0.0], 0.0), ("fast", 0.0), (None, 0.0)]
+    bad = [
+        ([math.nan, 0.0, 0.0], 0.0),
+        ([0.0, math.inf, 0.0], 0.0),
+        ([0.0, 0.0, -math.inf], 0.0),
+        ([0.1, 0.0, 0.0], math.nan),
+        ([0.26, 0.0, 0.0], 0.0),
+        ([0.2, 0.2, 0.0], 0.0),
+        ([0.0, 0.0, 0.31], 0.0),
+        ([0.0, 0.0, -0.31], 0.0),
+        ([0.0, 0.0, 0.0], 0.6),
+        ([0.1, 0.0], 0.0),
+        ("fast", 0.0),
+        (None, 0.0),
+    ]
     with caplog.at_level(logging.WARNING, logger="evland3d.execution.mavlink_link"):
         for _ in range(3):
             for v, yr in bad:
@@ -232,10 +246,10 @@ def test_refuses_nonfinite_overlimit_and_outside_guided(rig, caplog):
             r.run(0.1)
     assert "non-finite" in caplog.text and "over limit" in caplog.text
     r.run(1.0)
-    assert r.n_setpoints() == 0                               # nothing reached the autopilot
+    assert r.n_setpoints() == 0  # nothing reached the autopilot
     assert not [c for c in r.link.sent if c.name == "SET_POSITION_TARGET_LOCAL_NED"]
     assert len(r.link.refused) >= 3 * len(bad)
-    np.testing.assert_allclose(r.ap.vehicle.position_world, p0, atol=1e-9)   # the vehicle did not move
+    np.testing.assert_allclose(r.ap.vehicle.position_world, p0, atol=1e-9)  # the vehicle did not move
     # saturated exactly at the limits: accepted (the caller clips, the link only checks)
     v_edge = [0.25 * math.cos(0.3), 0.25 * math.sin(0.3), 0.30]
     assert r.link.send_velocity_body(v_edge, 0.5)
@@ -260,15 +274,15 @@ def test_link_loss_detected_and_recovered_on_same_port(rig):
     r.server = None
     t_stop = r.t
     assert r.run_until(lambda: not r.link.link_ok(r.t), 3.0)
-    assert r.t - t_stop <= r.link.link_timeout_s + DT       # within link_timeout_s of the last traffic
+    assert r.t - t_stop <= r.link.link_timeout_s + DT  # within link_timeout_s of the last traffic
     assert not r.link.send_velocity_body([0.1, 0.0, 0.0])
     assert "link not ok" in r.link.refused[-1].reason
     r.run(0.5)
     assert not r.link.link_ok(r.t)
-    r.server = UdpAutopilotServer(r.ap, port=port)         # the autopilot is back on the same port
+    r.server = UdpAutopilotServer(r.ap, port=port)  # the autopilot is back on the same port
     t_back = r.t
     assert r.run_until(lambda: r.link.link_ok(r.t), 2.5)
-    assert r.t - t_back <= 1.0 / 1.0 + 0.1                   # our next heartbeat (1 Hz) reopens it
+    assert r.t - t_back <= 1.0 / 1.0 + 0.1  # our next heartbeat (1 Hz) reopens it
     assert r.link.in_guided and r.link.send_velocity_body([0.1, 0.0, 0.0])
 
 
@@ -284,12 +298,12 @@ def test_garbage_and_foreign_packets_are_ignored(rig, udp):
     junk.sendto(b"\x00" * 50, dest)
     junk.sendto(bytes([0xFD, 4, 0, 0, 7, 3, 1, 0x39, 0x30, 0xFF, 1, 2, 3, 4, 0xAA, 0xBB]), dest)  # unknown id
     v1 = pack(foreign, ap_heartbeat(M.COPTER_MODE_LAND, armed=False), mavlink1=True)
-    assert v1[0] == 0xFE                                     # a MAVLink 1 frame
+    assert v1[0] == 0xFE  # a MAVLink 1 frame
     junk.sendto(v1, dest)
     junk.sendto(pack(foreign, M.MAVLink_attitude_message(1, 1.0, 1.0, 2.0, 0, 0, 0)), dest)
     junk.sendto(pack(gimbal, M.MAVLink_attitude_message(1, 1.0, 1.0, 2.0, 0, 0, 0)), dest)
     good = pack(encoder(), M.MAVLink_heartbeat_message(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
-    junk.sendto(good[:-5], dest)                             # truncated frame
+    junk.sendto(good[:-5], dest)  # truncated frame
     r.run(0.5)
     st = r.link.stats
     assert st["bad"] - before["bad"] >= 3 and st["unknown"] - before["unknown"] >= 1
@@ -302,7 +316,7 @@ def test_garbage_and_foreign_packets_are_ignored(rig, udp):
     junk.sendto(pack(encoder(), ap_heartbeat(M.COPTER_MODE_LOITER)), dest)
     r.link.poll(r.t)
     assert r.link.mode == "LOITER"
-    assert r.run_until(lambda: r.link.mode == "GUIDED", 1.5)   # the real autopilot's next heartbeat
+    assert r.run_until(lambda: r.link.mode == "GUIDED", 1.5)  # the real autopilot's next heartbeat
 
 
 def test_landing_target_reaches_autopilot_in_land(rig):
@@ -312,12 +326,12 @@ def test_landing_target_reaches_autopilot_in_land(rig):
     assert r.run_until(lambda: r.link.mode == "LAND", 1.5)
 
     def camera(rr):
-        if round(rr.t / DT) % 5 == 0:                        # target ahead-right of the camera's view
+        if round(rr.t / DT) % 5 == 0:  # target ahead-right of the camera's view
             assert rr.link.send_landing_target(0.3, 0.0, 0.0, rr.t)
 
     r.run(1.5, camera)
     assert r.handled.count("LANDING_TARGET") >= 10
-    assert r.ap.vehicle.velocity_world[1] < -0.2             # steers to the body right = world -y
+    assert r.ap.vehicle.velocity_world[1] < -0.2  # steers to the body right = world -y
     assert not r.link.send_landing_target(math.nan, 0.0, 3.0, r.t)
     assert not r.link.send_landing_target(0.1, 2.0, 3.0, r.t)
     lt = [c for c in r.link.sent if c.name == "LANDING_TARGET"][-1]
@@ -326,15 +340,15 @@ def test_landing_target_reaches_autopilot_in_land(rig):
 
 def test_dry_run_sends_nothing_but_logs(rig, caplog):
     r = rig(dry_run=True)
-    assert r.run_until(lambda: r.link.link_ok(r.t), 1.5)     # telemetry still read
+    assert r.run_until(lambda: r.link.link_ok(r.t), 1.5)  # telemetry still read
     p0 = r.ap.vehicle.position_world
     with caplog.at_level(logging.INFO, logger="evland3d.execution.mavlink_link"):
         assert r.link.request_mode("LAND") and r.link.arm() and r.link.request_streams(5.0)
         assert all(r.setpoints([0.2, 0.0, 0.0], 2.0))
         assert r.link.send_landing_target(0.1, 0.0, 2.0, r.t)
-        assert not r.link.send_velocity_body([0.5, 0.0, 0.0])   # limits still checked
+        assert not r.link.send_velocity_body([0.5, 0.0, 0.0])  # limits still checked
     assert "dry-run: would send SET_POSITION_TARGET_LOCAL_NED" in caplog.text
-    assert set(r.handled) == {"HEARTBEAT"}                   # only our heartbeat went out
+    assert set(r.handled) == {"HEARTBEAT"}  # only our heartbeat went out
     assert r.link.mode == "GUIDED" and r.ap.mode == 4
     np.testing.assert_allclose(r.ap.vehicle.position_world, p0, atol=1e-9)
     names = [c.name for c in r.link.sent]
@@ -371,10 +385,10 @@ def test_wire_is_mavlink2_onboard_heartbeat_at_rate(udp):
         try:
             while True:
                 frames.append(peer.recvfrom(4096)[0])
-        except socket.timeout:
+        except TimeoutError:
             pass
-        assert len(frames) == 3                              # t = 0, 1, 2 s
-        assert all(f[0] == 0xFD and not f[2] & 0x01 for f in frames)   # MAVLink 2, unsigned
+        assert len(frames) == 3  # t = 0, 1, 2 s
+        assert all(f[0] == 0xFD and not f[2] & 0x01 for f in frames)  # MAVLink 2, unsigned
         (hb,) = M.MAVLink(None).parse_buffer(frames[0])
         assert hb.get_type() == "HEARTBEAT" and hb.type == M.MAV_TYPE_ONBOARD_CONTROLLER
         assert (hb.get_srcSystem(), hb.get_srcComponent()) == (1, M.MAV_COMP_ID_ONBOARD_COMPUTER)
@@ -384,14 +398,15 @@ def test_wire_is_mavlink2_onboard_heartbeat_at_rate(udp):
 
 
 def test_attitude_at_interpolates_by_time(udp):
-    link = MavlinkLink("udpin:127.0.0.1:0")                 # listens on loopback
+    link = MavlinkLink("udpin:127.0.0.1:0")  # listens on loopback
     src = udp()
     dest = ("127.0.0.1", link.local_port)
     enc = encoder()
     try:
+
         def att(boot_ms, roll, pitch, yaw, now):
             src.sendto(pack(enc, M.MAVLink_attitude_message(boot_ms, roll, pitch, yaw, 0, 0, 0)), dest)
-            for _ in range(100):                             # bounded wait for loopback delivery
+            for _ in range(100):  # bounded wait for loopback delivery
                 if link.poll(now):
                     return
                 time.sleep(0.001)
@@ -399,41 +414,44 @@ def test_attitude_at_interpolates_by_time(udp):
 
         att(1000, 0.0, 0.1, 3.0, now=10.0)
         att(1100, 0.2, 0.1, -3.0, now=10.1)
-        att(1200, 0.4, 0.1, -2.9, now=10.35)                 # arrives late: its time still maps to 10.2
+        att(1200, 0.4, 0.1, -2.9, now=10.35)  # arrives late: its time still maps to 10.2
         a = link.attitude_at(10.05)
         assert a.roll_rad == pytest.approx(0.1) and a.pitch_rad == pytest.approx(0.1)
         assert math.remainder(a.yaw_rad - math.pi, 2 * math.pi) == pytest.approx(0.0, abs=1e-3)  # across +-pi
         assert abs(a.yaw_rad) <= math.pi
         assert link.attitude_at(10.15).roll_rad == pytest.approx(0.3)
         assert link.attitude_at(10.2).roll_rad == pytest.approx(0.4)
-        assert link.attitude_at(10.25).roll_rad == pytest.approx(0.4)   # held briefly past the newest
+        assert link.attitude_at(10.25).roll_rad == pytest.approx(0.4)  # held briefly past the newest
         assert link.attitude_at(10.5) is None and link.attitude_at(9.9) is None
         assert link.attitude.time_s == pytest.approx(10.2)
-        att(50, 0.0, 0.0, 0.0, now=11.0)                      # time_boot_ms went back: reboot
+        att(50, 0.0, 0.0, 0.0, now=11.0)  # time_boot_ms went back: reboot
         assert link.attitude_at(10.05) is None
     finally:
         link.close()
 
 
-@pytest.mark.parametrize("url, words", [
-    ("udpin:0.0.0.0:14550", "all interfaces"),
-    ("udpin::14550", "all interfaces"),
-    ("tcpin:0.0.0.0:5760", "all interfaces"),
-    ("udp:0.0.0.0:14550", "all interfaces"),
-    ("udpbcast:127.255.255.255:14550", "not supported"),
-    ("udpout:127.0.0.1:99999", "bad port"),
-    ("udpout:127.0.0.1", "HOST:PORT"),
-    ("flight.tlog", "not a serial device"),
-    ("mcast:", "not supported"),
-    ("/dev/evland3d-no-such-tty,921600", "cannot open"),
-    ("/dev/evland3d-no-such-tty,fast", "bad baud"),
-])
+@pytest.mark.parametrize(
+    "url, words",
+    [
+        ("udpin:0.0.0.0:14550", "all interfaces"),
+        ("udpin::14550", "all interfaces"),
+        ("tcpin:0.0.0.0:5760", "all interfaces"),
+        ("udp:0.0.0.0:14550", "all interfaces"),
+        ("udpbcast:127.255.255.255:14550", "not supported"),
+        ("udpout:127.0.0.1:99999", "bad port"),
+        ("udpout:127.0.0.1", "HOST:PORT"),
+        ("flight.tlog", "not a serial device"),
+        ("mcast:", "not supported"),
+        ("/dev/evland3d-no-such-tty,921600", "cannot open"),
+        ("/dev/evland3d-no-such-tty,fast", "bad baud"),
+    ],
+)
 def test_bad_urls_refused_with_one_line(url, words):
     if words == "cannot open":
         try:
             import serial  # noqa: F401
         except ImportError:
-            words = "pip install pyserial"       # without pyserial: told so, in one line
+            words = "pip install pyserial"  # without pyserial: told so, in one line
     with pytest.raises(LinkError) as exc:
         MavlinkLink(url)
     msg = str(exc.value)
@@ -473,7 +491,7 @@ def test_signed_link_with_pymavlink_peer(tmp_path, udp):
     attacker = udp()
     try:
         assert link.signing
-        link.poll(0.0)                                       # our signed heartbeat
+        link.poll(0.0)  # our signed heartbeat
         hb = peer.recv_match(type="HEARTBEAT", blocking=True, timeout=2)
         assert hb is not None and hb.get_signed() and peer.mav.signing.goodsig_count >= 1
 
@@ -499,8 +517,8 @@ def test_signed_link_with_pymavlink_peer(tmp_path, udp):
             assert link.mode == "GUIDED" and link.last_heartbeat_s == last_hb
 
         land = ap_heartbeat(M.COPTER_MODE_LAND)
-        rejected(0.2, pack(encoder(), land))                                   # unsigned
-        rejected(0.3, pack(encoder(), land, mavlink1=True))                    # MAVLink 1 (cannot sign)
+        rejected(0.2, pack(encoder(), land))  # unsigned
+        rejected(0.3, pack(encoder(), land, mavlink1=True))  # MAVLink 1 (cannot sign)
         rejected(0.4, pack(encoder(key=bytes(range(2, 34)), link_id=3), land))  # wrong key
         # a replayed genuine packet is rejected
         genuine = encoder(key=KEY, link_id=9)
@@ -512,7 +530,7 @@ def test_signed_link_with_pymavlink_peer(tmp_path, udp):
         attacker.sendto(first, dest)
         assert wait_rx(0.6, "bad_signature", n_bad) and link.last_heartbeat_s == 0.5
         # a forged packet with a far-future timestamp on that stream must not lock it out
-        forged = encoder(key=bytes(32 * [7]), link_id=9, timestamp=2 ** 47)
+        forged = encoder(key=bytes(32 * [7]), link_id=9, timestamp=2**47)
         rejected(0.7, pack(forged, land))
         n = link.stats["rx"]
         attacker.sendto(pack(genuine, ap_heartbeat(M.COPTER_MODE_GUIDED)), dest)
@@ -536,6 +554,6 @@ def test_signed_link_ignores_the_unsigned_sim(rig, tmp_path):
     keyfile.write_text(KEY.hex())
     r = rig(signing_key_file=keyfile)
     r.run(2.0)
-    assert not r.link.link_ok(r.t) and r.link.mode is None   # all its telemetry is unsigned
+    assert not r.link.link_ok(r.t) and r.link.mode is None  # all its telemetry is unsigned
     assert r.link.stats["bad_signature"] >= 10 and r.link.stats["rx"] == 0
     assert not r.link.send_velocity_body([0.1, 0.0, 0.0])

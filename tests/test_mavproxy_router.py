@@ -1,4 +1,5 @@
 """The link reaches the (simulated) autopilot through MAVProxy as a router, as beside a ground station."""
+
 import shutil
 import socket
 import subprocess
@@ -25,13 +26,23 @@ def _free_udp_port() -> int:
 
 @pytest.mark.skipif(not Path(MAVPROXY).exists(), reason="MAVProxy is not installed (scripts/test.sh installs it)")
 def test_setpoints_through_mavproxy_move_the_vehicle(tmp_path):
-    vehicle = Vehicle(SimVehicleConfig(), [0.0, 0.0, 4.0])          # airborne, armed, GUIDED
+    vehicle = Vehicle(SimVehicleConfig(), [0.0, 0.0, 4.0])  # airborne, armed, GUIDED
     server = UdpAutopilotServer(SimAutopilot(vehicle)).start(step_hz=50)
     port = _free_udp_port()
-    router = subprocess.Popen([sys.executable, MAVPROXY, f"--master=udpout:127.0.0.1:{server.port}",
-                               f"--out=udpin:127.0.0.1:{port}", "--daemon", "--non-interactive",
-                               "--default-modules=", f"--state-basedir={tmp_path}"],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    router = subprocess.Popen(
+        [
+            sys.executable,
+            MAVPROXY,
+            f"--master=udpout:127.0.0.1:{server.port}",
+            f"--out=udpin:127.0.0.1:{port}",
+            "--daemon",
+            "--non-interactive",
+            "--default-modules=",
+            f"--state-basedir={tmp_path}",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     link = MavlinkLink(f"udpout:127.0.0.1:{port}")
     try:
         t0 = time.monotonic()
@@ -51,7 +62,7 @@ def test_setpoints_through_mavproxy_move_the_vehicle(tmp_path):
         time.sleep(0.3)
         assert sent == 30
         v = vehicle.velocity_world
-        assert v[0] == pytest.approx(0.2, abs=0.03) and abs(v[1]) < 0.02   # forward at yaw 0 = world +x
+        assert v[0] == pytest.approx(0.2, abs=0.03) and abs(v[1]) < 0.02  # forward at yaw 0 = world +x
         assert not link.send_velocity_body(np.array([np.nan, 0.0, 0.0]), 0.0, time.monotonic() - t0)
     finally:
         link.close()

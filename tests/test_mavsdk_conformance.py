@@ -5,6 +5,7 @@ last sender, as ArduPilot SITL's udpin ports) and must see the heartbeat, the au
 flight mode names (PX4's from the packed custom_mode, ArduCopter's from its numbers), armed state,
 local position and attitude. Skipped when the ``mavsdk`` package is missing, except under CI.
 """
+
 import math
 import os
 import time
@@ -34,9 +35,13 @@ class GroundStationRig:
         self.server = UdpAutopilotServer(self.ap)
         self.t0 = time.monotonic()
         self.t = 0.0
-        self.gcs = M.MAVLink(None, srcSystem=1, srcComponent=191)   # a companion's setpoints, injected in-process
-        self.mavsdk = mavsdk.Mavsdk(mavsdk.Configuration.create_with_component_type(mavsdk.ComponentType.GROUND_STATION))
-        assert self.mavsdk.add_any_connection(f"udpout://127.0.0.1:{self.server.port}") == mavsdk.ConnectionResult.SUCCESS
+        self.gcs = M.MAVLink(None, srcSystem=1, srcComponent=191)  # a companion's setpoints, injected in-process
+        self.mavsdk = mavsdk.Mavsdk(
+            mavsdk.Configuration.create_with_component_type(mavsdk.ComponentType.GROUND_STATION)
+        )
+        assert (
+            self.mavsdk.add_any_connection(f"udpout://127.0.0.1:{self.server.port}") == mavsdk.ConnectionResult.SUCCESS
+        )
         self.system = None
         self.run_until(lambda: self._discover(), 10.0)
         assert self.system is not None, "MAVSDK found no autopilot"
@@ -71,15 +76,21 @@ class GroundStationRig:
         self.ap.handle(decoded, self.t)
 
     def set_mode_px4(self, main, sub=0):
-        self.inject(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_DO_SET_MODE, 0,
-                                                   M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, 0, 0, 0, 0))
+        self.inject(
+            M.MAVLink_command_long_message(
+                1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, 0, 0, 0, 0
+            )
+        )
 
     def set_mode_copter(self, number):
         self.inject(M.MAVLink_set_mode_message(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, number))
 
     def zero_setpoint(self, _rig=None):
-        self.inject(M.MAVLink_set_position_target_local_ned_message(
-            0, 1, 1, M.MAV_FRAME_LOCAL_NED, 0b0000_0101_1100_0111, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0))
+        self.inject(
+            M.MAVLink_set_position_target_local_ned_message(
+                0, 1, 1, M.MAV_FRAME_LOCAL_NED, 0b0000_0101_1100_0111, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0
+            )
+        )
 
     def mode_becomes(self, mode, each=None, max_s=5.0):
         return self.run_until(lambda: self.telemetry.flight_mode() == mode, max_s, each)
@@ -108,9 +119,11 @@ def check_state(r):
     assert r.run_until(lambda: r.telemetry.armed(), 5.0)
     assert r.run_until(lambda: abs(r.telemetry.position_velocity_ned().position.down_m + START_NWU[2]) < 0.05, 5.0)
     pos = r.telemetry.position_velocity_ned().position
-    assert (pos.north_m, pos.east_m, pos.down_m) == pytest.approx((START_NWU[0], -START_NWU[1], -START_NWU[2]), abs=0.05)
+    assert (pos.north_m, pos.east_m, pos.down_m) == pytest.approx(
+        (START_NWU[0], -START_NWU[1], -START_NWU[2]), abs=0.05
+    )
     att = r.telemetry.attitude_euler()
-    assert att.yaw_deg == pytest.approx(-math.degrees(YAW_RAD), abs=0.5)   # NED yaw = -world yaw
+    assert att.yaw_deg == pytest.approx(-math.degrees(YAW_RAD), abs=0.5)  # NED yaw = -world yaw
     assert abs(att.roll_deg) < 1.0 and abs(att.pitch_deg) < 1.0
 
 
@@ -118,11 +131,11 @@ def test_mavsdk_reads_the_simulated_px4(station):
     r = station("px4")
     assert r.system.is_connected()
     assert r.system.autopilot_type() == mavsdk.Autopilot.PX4
-    assert r.mode_becomes(FlightMode.HOLD)                # AUTO.LOITER
+    assert r.mode_becomes(FlightMode.HOLD)  # AUTO.LOITER
     check_state(r)
     r.set_mode_px4(3)
     assert r.mode_becomes(FlightMode.POSCTL)
-    r.zero_setpoint()                                     # the offboard signal must exist before OFFBOARD
+    r.zero_setpoint()  # the offboard signal must exist before OFFBOARD
     r.set_mode_px4(6)
     assert r.mode_becomes(FlightMode.OFFBOARD, each=GroundStationRig.zero_setpoint)
     r.set_mode_px4(4, 6)
@@ -133,7 +146,7 @@ def test_mavsdk_reads_the_simulated_ardupilot(station):
     r = station("ardupilot")
     assert r.system.is_connected()
     assert r.system.autopilot_type() == mavsdk.Autopilot.ARDUPILOT
-    assert r.mode_becomes(FlightMode.OFFBOARD)            # ArduCopter GUIDED, as MAVSDK names it
+    assert r.mode_becomes(FlightMode.OFFBOARD)  # ArduCopter GUIDED, as MAVSDK names it
     check_state(r)
     r.set_mode_copter(M.COPTER_MODE_LOITER)
     assert r.mode_becomes(FlightMode.HOLD)

@@ -1,4 +1,5 @@
 """`evland3d onboard`: dry run, the MAVLink path to the simulated autopilot, a crash-safe log."""
+
 import json
 import os
 import signal
@@ -8,20 +9,30 @@ import time
 
 import numpy as np
 import pytest
-
-from evland3d.cli import main
 from test_simulate import SMALL_CAMERA
 
+from evland3d.cli import main
+
 LIMITS = (0.25, 0.30)
-SEARCH_SPEED = 0.5          # search.speed_mps: the spiral flown in SEARCH (search.pattern: spiral, the default)
+SEARCH_SPEED = 0.5  # search.speed_mps: the spiral flown in SEARCH (search.pattern: spiral, the default)
 
 
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory):
     """A recorded simulated flight (commit at 0.2 s, then alignment and descent)."""
     root = tmp_path_factory.mktemp("flight")
-    argv = ["simulate", "open_clutter", "--seed", "3", "--out", str(root / "sim"), "--record", str(root / "rec"),
-            "--set", "sim.duration_limit_s=6.0"]
+    argv = [
+        "simulate",
+        "open_clutter",
+        "--seed",
+        "3",
+        "--out",
+        str(root / "sim"),
+        "--record",
+        str(root / "rec"),
+        "--set",
+        "sim.duration_limit_s=6.0",
+    ]
     for s in SMALL_CAMERA:
         argv += ["--set", s]
     assert main(argv) == 0
@@ -45,8 +56,9 @@ def _check_commands(records):
 
 def test_dry_run_logs_the_whole_decision_chain_and_sends_nothing(tmp_path, flight, capsys):
     log = tmp_path / "onboard.jsonl"
-    assert main(["onboard", "--source", str(flight), "--dry-run", "--log", str(log),
-                 "--set", "cloud.pixel_stride=1"]) == 0
+    assert (
+        main(["onboard", "--source", str(flight), "--dry-run", "--log", str(log), "--set", "cloud.pixel_stride=1"]) == 0
+    )
     recs = _records(log)
     assert any(r.get("event") == "site_committed" for r in recs)
     summary = recs[-1]
@@ -61,16 +73,30 @@ def test_mavlink_path_against_the_simulated_autopilot(tmp_path, flight):
     from evland3d.sim.autopilot import SimAutopilot, UdpAutopilotServer
     from evland3d.sim.vehicle import Vehicle
 
-    vehicle = Vehicle(SimVehicleConfig(), [0.0, 0.0, 4.0])          # airborne, armed, GUIDED
+    vehicle = Vehicle(SimVehicleConfig(), [0.0, 0.0, 4.0])  # airborne, armed, GUIDED
     server = UdpAutopilotServer(SimAutopilot(vehicle))
     server.start(step_hz=50)
     try:
         log = tmp_path / "onboard.jsonl"
-        assert main(["onboard", "--source", str(flight), "--mavlink", f"udpout:127.0.0.1:{server.port}",
-                     "--log", str(log), "--set", "cloud.pixel_stride=1"]) == 0
+        assert (
+            main(
+                [
+                    "onboard",
+                    "--source",
+                    str(flight),
+                    "--mavlink",
+                    f"udpout:127.0.0.1:{server.port}",
+                    "--log",
+                    str(log),
+                    "--set",
+                    "cloud.pixel_stride=1",
+                ]
+            )
+            == 0
+        )
         recs = _records(log)
         sent = [r for r in recs if r.get("sent")]
-        deadline = time.monotonic() + 2.0        # the server thread reads the last datagrams at its own pace
+        deadline = time.monotonic() + 2.0  # the server thread reads the last datagrams at its own pace
         while server.packets_received < len(sent) and time.monotonic() < deadline:
             time.sleep(0.02)
     finally:
@@ -78,7 +104,7 @@ def test_mavlink_path_against_the_simulated_autopilot(tmp_path, flight):
     assert any(r.get("link_ok") and r.get("mode") == "GUIDED" for r in recs)
     assert len(sent) > 5
     _check_commands(recs)
-    assert server.packets_received >= len(sent)                         # the setpoints arrived
+    assert server.packets_received >= len(sent)  # the setpoints arrived
     assert np.linalg.norm(vehicle.velocity_world) > 0 or vehicle.landed  # the setpoints moved it
 
 
@@ -92,18 +118,18 @@ def test_log_survives_kill_9(tmp_path, flight):
     while time.monotonic() < deadline and (not log.exists() or len(log.read_text().splitlines()) < 12):
         time.sleep(0.05)
     seen = log.read_text()
-    assert proc.poll() is None                     # still running: the kill lands mid-run
+    assert proc.poll() is None  # still running: the kill lands mid-run
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=10)
     assert proc.returncode == -signal.SIGKILL
     after = log.read_text()
-    complete_seen = seen[:seen.rfind("\n") + 1]
-    assert after.startswith(complete_seen)         # nothing written before the kill was lost
+    complete_seen = seen[: seen.rfind("\n") + 1]
+    assert after.startswith(complete_seen)  # nothing written before the kill was lost
     lines = after.splitlines()
     assert len(complete_seen.splitlines()) >= 12
     parsed = [json.loads(line) for line in (lines if after.endswith("\n") else lines[:-1])]
     assert len(parsed) >= 12 and all("t" in r for r in parsed)
-    assert not any(r.get("event") == "summary" for r in parsed)    # the run did not get to finish
+    assert not any(r.get("event") == "summary" for r in parsed)  # the run did not get to finish
 
 
 def test_onboard_needs_a_flight_controller_or_dry_run(tmp_path, flight, capsys):
@@ -133,8 +159,9 @@ def test_a_source_that_fails_mid_flight_holds_and_is_logged(tmp_path, flight):
         run_onboard(load_config(overrides=["cloud.pixel_stride=1"]), reader, link, log)
     last = _records(log)[-1]
     assert last["event"] == "source_failed" and "stale" in last["error"] and last["state"] != "SEARCH"
-    assert link.sent[-1].name == "SET_POSITION_TARGET_LOCAL_NED" and np.allclose(     # the hold
-        [link.sent[-1].fields.get(k, 0.0) for k in ("vx", "vy", "vz")], 0.0)
+    assert link.sent[-1].name == "SET_POSITION_TARGET_LOCAL_NED" and np.allclose(  # the hold
+        [link.sent[-1].fields.get(k, 0.0) for k in ("vx", "vy", "vz")], 0.0
+    )
 
 
 def test_log_on_a_full_disk_is_one_error_line_exit_2(tmp_path, flight, capsys):
@@ -153,7 +180,7 @@ def test_log_failing_mid_descent_holds_first(tmp_path, flight, monkeypatch):
     from evland3d.io.registry import open_source
 
     class FillingDisk(JsonLinesLog):
-        def write(self, record):     # full after the 5th setpoint of the landing (ALIGN, or HOLD under load)
+        def write(self, record):  # full after the 5th setpoint of the landing (ALIGN, or HOLD under load)
             if record.get("state") not in (None, "SEARCH") and record.get("sent"):
                 self.landing = getattr(self, "landing", 0) + 1
                 if self.landing > 5:
@@ -164,22 +191,34 @@ def test_log_failing_mid_descent_holds_first(tmp_path, flight, monkeypatch):
     link = MavlinkLink(None, dry_run=True)
     log = tmp_path / "onboard.jsonl"
     with pytest.raises(OutputError, match="No space left"):
-        onboard.run_onboard(load_config(overrides=["cloud.pixel_stride=1"]), open_source(str(flight), load_color=True),
-                            link, log)
-    last = link.sent[-1]        # the last act: a zero-velocity setpoint
+        onboard.run_onboard(
+            load_config(overrides=["cloud.pixel_stride=1"]), open_source(str(flight), load_color=True), link, log
+        )
+    last = link.sent[-1]  # the last act: a zero-velocity setpoint
     assert last.name == "SET_POSITION_TARGET_LOCAL_NED"
     assert np.allclose([last.fields[k] for k in ("vx", "vy", "vz")], 0.0)
     landing = [r for r in _records(log) if r.get("state") not in (None, "SEARCH") and r.get("sent")]
-    assert len(landing) == 5 and landing[-1]["state"] not in ("SEARCH", "TOUCHDOWN")   # commanding the landing
+    assert len(landing) == 5 and landing[-1]["state"] not in ("SEARCH", "TOUCHDOWN")  # commanding the landing
 
 
 def test_sigterm_holds_and_writes_the_final_summary_like_ctrl_c(tmp_path, flight):
     log = tmp_path / "onboard.jsonl"
-    exe = [sys.executable, "-m", "evland3d", "onboard", "--source", str(flight), "--dry-run", "--log", str(log),
-           "--set", "cloud.pixel_stride=1"]
+    exe = [
+        sys.executable,
+        "-m",
+        "evland3d",
+        "onboard",
+        "--source",
+        str(flight),
+        "--dry-run",
+        "--log",
+        str(log),
+        "--set",
+        "cloud.pixel_stride=1",
+    ]
     proc = subprocess.Popen(exe, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:      # wait until it commands the landing (3 records after the commit)
+    while time.monotonic() < deadline:  # wait until it commands the landing (3 records after the commit)
         text = log.read_text() if log.exists() else ""
         if "site_committed" in text and len(text.split("site_committed", 1)[1].splitlines()) >= 4:
             break
@@ -206,7 +245,7 @@ def test_a_bug_in_a_stage_mid_descent_holds_then_surfaces(tmp_path, flight, monk
 
     def step(self, *a, **k):
         calls["n"] += 1
-        if calls["n"] == 20:                    # well into ALIGN (commit at frame 2)
+        if calls["n"] == 20:  # well into ALIGN (commit at frame 2)
             raise ZeroDivisionError("a bug")
         return real_step(self, *a, **k)
 
@@ -214,8 +253,9 @@ def test_a_bug_in_a_stage_mid_descent_holds_then_surfaces(tmp_path, flight, monk
     link = MavlinkLink(None, dry_run=True)
     log = tmp_path / "onboard.jsonl"
     with pytest.raises(ZeroDivisionError):
-        run_onboard(load_config(overrides=["cloud.pixel_stride=1"]), open_source(str(flight), load_color=True),
-                    link, log)
+        run_onboard(
+            load_config(overrides=["cloud.pixel_stride=1"]), open_source(str(flight), load_color=True), link, log
+        )
     last = _records(log)[-1]
     assert last["event"] == "companion_failed" and "ZeroDivisionError" in last["error"]
     assert last["state"] not in ("SEARCH", "TOUCHDOWN") and last["hold_sent"] is True

@@ -6,11 +6,11 @@ autopilot's replies cut for 5 s, junk packets at the companion, a GCS switching 
 GUIDED). Each test checks the documented reaction in the JSON-lines log and that every velocity
 setpoint, as logged and as received by the simulated autopilot, was finite and within the limits.
 """
+
 from __future__ import annotations
 
 import json
 import math
-import os
 import socket
 import threading
 import time
@@ -29,17 +29,34 @@ from evland3d.sim.autopilot import UdpAutopilotServer, make_sim_autopilot
 from evland3d.sim.vehicle import Vehicle
 
 LIMITS = (0.25, 0.30)
-TINY_CAMERA = ["sim.camera.width=212", "sim.camera.height=120", "sim.camera.fx=106.0", "sim.camera.fy=106.0",
-               "sim.camera.cx=106.0", "sim.camera.cy=60.0", "cloud.pixel_stride=1"]
-N_FRAMES = 101                      # 10 s at 10 Hz
+TINY_CAMERA = [
+    "sim.camera.width=212",
+    "sim.camera.height=120",
+    "sim.camera.fx=106.0",
+    "sim.camera.fy=106.0",
+    "sim.camera.cx=106.0",
+    "sim.camera.cy=60.0",
+    "cloud.pixel_stride=1",
+]
+N_FRAMES = 101  # 10 s at 10 Hz
 
 
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory):
     """A recorded 10 s simulated flight, 212x120 (commit at 0.2 s, then ALIGN in the replay)."""
     root = tmp_path_factory.mktemp("faults")
-    argv = ["simulate", "open_clutter", "--seed", "3", "--out", str(root / "sim"), "--record", str(root / "rec"),
-            "--set", "sim.duration_limit_s=10.0"]
+    argv = [
+        "simulate",
+        "open_clutter",
+        "--seed",
+        "3",
+        "--out",
+        str(root / "sim"),
+        "--record",
+        str(root / "rec"),
+        "--set",
+        "sim.duration_limit_s=10.0",
+    ]
     for s in TINY_CAMERA:
         argv += ["--set", s]
     assert main(argv) == 0
@@ -108,8 +125,7 @@ def fly(tmp_path, flight, fault=None, hooks=None, pace_hz=None, max_frames=None,
     ap_kw = {"initial_mode": "OFFBOARD"} if kind == "px4" else {}
     server = RecordingServer(make_sim_autopilot(kind, vehicle, **ap_kw))
     server.start(step_hz=50)
-    link = MavlinkLink(f"udpout:127.0.0.1:{server.port}", v_xy_max_mps=LIMITS[0], v_z_max_mps=LIMITS[1],
-                       autopilot=kind)
+    link = MavlinkLink(f"udpout:127.0.0.1:{server.port}", v_xy_max_mps=LIMITS[0], v_z_max_mps=LIMITS[1], autopilot=kind)
     try:
         deadline = time.monotonic() + 5
         while not (link.link_ok(time.monotonic()) and link.in_guided) and time.monotonic() < deadline:
@@ -122,8 +138,13 @@ def fly(tmp_path, flight, fault=None, hooks=None, pace_hz=None, max_frames=None,
         log = tmp_path / "onboard.jsonl"
         # a replay cannot fly the search (its images are recorded): the pilot's pattern, and the link's
         # limits are the landing limits (execution.mavlink_link.link_options)
-        run_onboard(load_config(overrides=["cloud.pixel_stride=1", "search.pattern=hover"]), reader, link, log,
-                    max_frames=max_frames)
+        run_onboard(
+            load_config(overrides=["cloud.pixel_stride=1", "search.pattern=hover"]),
+            reader,
+            link,
+            log,
+            max_frames=max_frames,
+        )
     finally:
         server.stop()
         link.close()
@@ -156,13 +177,14 @@ def summary(records):
 # frames
 # --------------------------------------------------------------------------- #
 
+
 def test_baseline_flight_commits_and_commands(tmp_path, flight):
     recs, server, _ = fly(tmp_path, flight)
     s = summary(recs)
     assert s["frames"] == N_FRAMES and s["skipped"] == 0 and s["sent"] > 50
     assert any(r.get("event") == "site_committed" for r in recs)
     check_every_command_safe(recs, server)
-    assert len(server.setpoints) >= s["sent"] - 2          # what was sent arrived (UDP on loopback)
+    assert len(server.setpoints) >= s["sent"] - 2  # what was sent arrived (UDP on loopback)
 
 
 def test_dropped_frames_are_tolerated(tmp_path, flight):
@@ -182,14 +204,14 @@ def test_duplicated_frames_are_skipped_not_fused_twice(tmp_path, flight):
     assert s["frames"] == N_FRAMES and s["skipped"] == n_dup
     skipped = [r for r in recs if r.get("event") == "frame_skipped"]
     assert len(skipped) == n_dup and all("duplicate" in r["error"] for r in skipped)
-    assert len({r["frame_index"] for r in steps(recs)}) == len(steps(recs))    # each frame fused once
+    assert len({r["frame_index"] for r in steps(recs)}) == len(steps(recs))  # each frame fused once
     check_every_command_safe(recs, server)
 
 
 def test_timestamps_that_go_backwards_are_skipped(tmp_path, flight):
     def fault(k, f):
         if 30 <= k < 35:
-            f.timestamp -= 1.0                       # from 1 s ago: out of order
+            f.timestamp -= 1.0  # from 1 s ago: out of order
         return [f]
 
     recs, server, _ = fly(tmp_path, flight, fault=fault)
@@ -199,13 +221,14 @@ def test_timestamps_that_go_backwards_are_skipped(tmp_path, flight):
     assert all("out of order" in r["error"] for r in skipped)
     assert not any(30 <= r["frame_index"] < 35 for r in steps(recs))
     times = [r["frame_time"] for r in steps(recs)]
-    assert all(b > a for a, b in zip(times, times[1:]))                      # fused in time order only
+    assert all(b > a for a, b in zip(times, times[1:]))  # fused in time order only
     check_every_command_safe(recs, server)
 
 
 def test_late_frames_hold_and_the_loop_resumes(tmp_path, flight):
     """Frames 40-49 reach the loop 1 s after they reached the host (queued): stale, so the supervisor
     holds (zero velocity); fresh frames afterwards resume the servo."""
+
     def fault(k, f):
         if 40 <= k < 50:
             f.host_time_s = time.monotonic() - 1.0
@@ -238,7 +261,7 @@ def test_frozen_depth_stream_is_skipped_and_holds(tmp_path, flight):
             if k >= 45:
                 f.timestamp = frozen["t"]
         elif k >= 53:
-            f.depth_m = np.full_like(f.depth_m, 50.0 + 0.01 * k)   # all beyond max_range_m; each differs
+            f.depth_m = np.full_like(f.depth_m, 50.0 + 0.01 * k)  # all beyond max_range_m; each differs
         return [f]
 
     recs, server, _ = fly(tmp_path, flight, fault=fault, pace_hz=10.0, max_frames=60)
@@ -246,20 +269,21 @@ def test_frozen_depth_stream_is_skipped_and_holds(tmp_path, flight):
     assert s["frames"] == 31 and s["skipped"] == 29
     errors = [r["error"] for r in recs if r.get("event") == "frame_skipped"]
     assert sum("frozen" in e for e in errors) == 14 and sum("duplicate" in e for e in errors) == 8
-    assert sum("no valid depth in range" in e for e in errors) == 7        # refused by the pipeline
+    assert sum("no valid depth in range" in e for e in errors) == 7  # refused by the pipeline
     holds = [r for r in recs if r.get("event") == "hold"]
     assert len(holds) >= 20 and all(r["sent"] for r in holds)
     t_frozen = next(r["t"] for r in steps(recs) if r["frame_index"] == 30)
-    assert holds[0]["t"] - t_frozen >= 0.5                      # stale_frame_s after the last fresh frame
+    assert holds[0]["t"] - t_frozen >= 0.5  # stale_frame_s after the last fresh frame
     assert all(r["t"] < t_frozen + 0.01 for r in steps(recs) if r.get("sent") and any(r["command_body_frd"]))
     check_every_command_safe(recs, server)
     late = [sp for sp in server.setpoints if sp[0] > server.setpoints[-1][0] - 1.0]
-    assert late and all((vx, vy, vz) == (0, 0, 0) for _, _, vx, vy, vz in late)   # the autopilot got holds
+    assert late and all((vx, vy, vz) == (0, 0, 0) for _, _, vx, vy, vz in late)  # the autopilot got holds
 
 
 # --------------------------------------------------------------------------- #
 # the link
 # --------------------------------------------------------------------------- #
+
 
 def test_link_lost_for_5_s_stops_commanding_and_resumes_after(tmp_path, flight):
     """The autopilot's replies stop for 5 s (frames 20-69 at 10 Hz): after link_timeout_s the loop sends
@@ -274,6 +298,7 @@ def test_link_lost_for_5_s_stops_commanding_and_resumes_after(tmp_path, flight):
         def restore():
             marks["restore"] = time.monotonic()
             rig["server"].silent.clear()
+
         return {20: [cut], 70: [restore]}
 
     recs, server, link = fly(tmp_path, flight, hooks=hooks, pace_hz=10.0)
@@ -283,11 +308,11 @@ def test_link_lost_for_5_s_stops_commanding_and_resumes_after(tmp_path, flight):
     assert all(r["state"] == "HOLD" for r in lost if r["state"] != "SEARCH")
     assert any(t[2] == "HOLD" and "link lost" in t[3] for t in summary(recs)["transitions"])
     # the setpoints that reached the autopilot: none from link_timeout_s after the cut until the restore
-    t_quiet = marks["cut"] + link.link_timeout_s + 0.5     # + one loop iteration, with room for a loaded CPU
+    t_quiet = marks["cut"] + link.link_timeout_s + 0.5  # + one loop iteration, with room for a loaded CPU
     assert not [sp for sp in server.setpoints if t_quiet < sp[0] < marks["restore"]]
-    assert sum(1 for r in lost) >= 30                                    # ~3.5 s of frames knew it
+    assert sum(1 for r in lost) >= 30  # ~3.5 s of frames knew it
     resumed = [r for r in st if r["frame_index"] >= 70 and r["link_ok"] and r.get("sent")]
-    assert resumed                                                       # and commanding resumed
+    assert resumed  # and commanding resumed
     assert any(sp[0] > marks["restore"] for sp in server.setpoints)
     check_every_command_safe(recs, server)
 
@@ -304,8 +329,9 @@ def _pack(enc, msg):
 
 def _ap_heartbeat(mode, armed=True):
     base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (M.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
-    return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA, base, mode,
-                                       M.MAV_STATE_ACTIVE, 3)
+    return M.MAVLink_heartbeat_message(
+        M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA, base, mode, M.MAV_STATE_ACTIVE, 3
+    )
 
 
 def test_malformed_and_foreign_packets_while_flying_are_ignored(tmp_path, flight):
@@ -322,14 +348,15 @@ def test_malformed_and_foreign_packets_while_flying_are_ignored(tmp_path, flight
 
         def junk():
             sock.sendto(rng.integers(0, 256, 280, dtype=np.uint8).tobytes(), dest)
-            sock.sendto(good[:-4], dest)                                          # truncated
+            sock.sendto(good[:-4], dest)  # truncated
             bad_crc = bytearray(good)
             bad_crc[-3] ^= 0xFF
-            sock.sendto(bytes(bad_crc), dest)                                      # bad CRC
+            sock.sendto(bytes(bad_crc), dest)  # bad CRC
             sock.sendto(bytes([0xFD, 4, 0, 0, 7, 1, 1, 0x39, 0x30, 0xFF, 1, 2, 3, 4, 0xAA, 0xBB]), dest)  # unknown id
             sock.sendto(_pack(foreign, _ap_heartbeat(M.COPTER_MODE_LAND, armed=False)), dest)
             sock.sendto(_pack(gimbal, _ap_heartbeat(M.COPTER_MODE_STABILIZE)), dest)
             sock.sendto(_pack(foreign, M.MAVLink_attitude_message(1, 1.0, 1.0, 2.0, 0, 0, 0)), dest)
+
         return {k: [junk] for k in range(10, 90, 2)}
 
     try:
@@ -341,7 +368,7 @@ def test_malformed_and_foreign_packets_while_flying_are_ignored(tmp_path, flight
     steps_ = steps(recs)
     assert all(r["mode"] == "GUIDED" and r["link_ok"] for r in steps_)
     assert sum(1 for r in steps_ if r.get("sent") and r["frame_index"] > 10) > 50
-    assert abs(link.attitude.roll_rad) < 0.5               # the forged attitude (roll 1 rad) was not taken
+    assert abs(link.attitude.roll_rad) < 0.5  # the forged attitude (roll 1 rad) was not taken
     check_every_command_safe(recs, server)
 
 
@@ -355,8 +382,11 @@ def test_autopilot_switched_out_of_guided_stops_commanding_and_hands_back(tmp_pa
         def switch():
             marks["switch"] = time.monotonic()
             enc = _encoder((255, 190))
-            gcs.sendto(_pack(enc, M.MAVLink_set_mode_message(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                                             M.COPTER_MODE_LOITER)), ("127.0.0.1", rig["server"].port))
+            gcs.sendto(
+                _pack(enc, M.MAVLink_set_mode_message(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, M.COPTER_MODE_LOITER)),
+                ("127.0.0.1", rig["server"].port),
+            )
+
         return {30: [switch]}
 
     try:
@@ -367,10 +397,10 @@ def test_autopilot_switched_out_of_guided_stops_commanding_and_hands_back(tmp_pa
     seen = next(i for i, r in enumerate(st) if r["mode"] == "LOITER")
     assert all(not r.get("sent") for r in st[seen:])
     assert any(t[2] == "ABORT" and "left GUIDED" in t[3] for t in summary(recs)["transitions"])
-    assert not any("request_mode" in r for r in recs)                      # it does not grab control back
+    assert not any("request_mode" in r for r in recs)  # it does not grab control back
     # at the autopilot: setpoints in LOITER only in the window before the link heard the new mode
     in_loiter = [sp for sp in server.setpoints if sp[1] != 4]
-    assert all(sp[0] - marks["switch"] < 2.5 for sp in in_loiter)      # HEARTBEAT period 1 s + a loop step
+    assert all(sp[0] - marks["switch"] < 2.5 for sp in in_loiter)  # HEARTBEAT period 1 s + a loop step
     assert server.autopilot.mode != 4
     check_every_command_safe(recs, server)
 
@@ -378,6 +408,7 @@ def test_autopilot_switched_out_of_guided_stops_commanding_and_hands_back(tmp_pa
 # --------------------------------------------------------------------------- #
 # the scene
 # --------------------------------------------------------------------------- #
+
 
 def test_obstacle_rolling_onto_the_committed_site_aborts_and_climbs(tmp_path, flight):
     """From frame 25 a 1 m box, 0.5 m tall, rolls in from 3 m away onto the committed site (painted into
@@ -402,15 +433,14 @@ def test_obstacle_rolling_onto_the_committed_site_aborts_and_climbs(tmp_path, fl
         if "site" not in box:
             box["site"] = site_from_log()
             box["from"] = box["site"] + np.array([3.0, 0.0])
-        c = box["site"] + (box["from"] - box["site"]) * max(0.0, 1.0 - (k - 25) / 15.0)   # rolls in over 1.5 s
+        c = box["site"] + (box["from"] - box["site"]) * max(0.0, 1.0 - (k - 25) / 15.0)  # rolls in over 1.5 s
         box["center"] = c
         K, T, d = f.intrinsics, f.T_world_cam, f.depth_m
-        v, u = np.mgrid[0:K.height, 0:K.width]
+        v, u = np.mgrid[0 : K.height, 0 : K.width]
         ray = np.stack([(u - K.cx) / K.fx * d, (v - K.cy) / K.fy * d, d], -1).reshape(-1, 3)
         world = ray @ T[:3, :3].T + T[:3, 3]
-        on_box = (np.abs(world[:, 0] - c[0]) < side / 2) & (np.abs(world[:, 1] - c[1]) < side / 2) \
-            & (d.reshape(-1) > 0)
-        cam_z_per_world_z = -T[2, 2]                                # optical axis . world down
+        on_box = (np.abs(world[:, 0] - c[0]) < side / 2) & (np.abs(world[:, 1] - c[1]) < side / 2) & (d.reshape(-1) > 0)
+        cam_z_per_world_z = -T[2, 2]  # optical axis . world down
         d = d.copy().reshape(-1)
         d[on_box] -= height * cam_z_per_world_z
         f.depth_m = d.reshape(K.height, K.width).astype(np.float32)
@@ -422,12 +452,12 @@ def test_obstacle_rolling_onto_the_committed_site_aborts_and_climbs(tmp_path, fl
     assert "something moved in" in abort[3]
     t_abort = abort[0]
     assert t_abort >= next(r["t"] for r in steps(recs) if r["frame_index"] == 25) - 1e-3  # not before the box
-    assert not any(t[2] == "ABORT" for t in tr[:tr.index(abort)])
+    assert not any(t[2] == "ABORT" for t in tr[: tr.index(abort)])
     climbs = [r for r in steps(recs) if r.get("state") == "ABORT" and r.get("sent")]
-    assert climbs and all(r["command_body_frd"] == [0.0, 0.0, -LIMITS[1]] for r in climbs)   # straight up
-    assert all(r["t"] >= t_abort - 1e-3 for r in climbs)              # (the summary rounds to ms)
+    assert climbs and all(r["command_body_frd"] == [0.0, 0.0, -LIMITS[1]] for r in climbs)  # straight up
+    assert all(r["t"] >= t_abort - 1e-3 for r in climbs)  # (the summary rounds to ms)
     later = [r for r in recs if r.get("event") == "site_committed" and r["t"] > t_abort]
-    for r in later:                                            # a new site, if any, is clear of the box
+    for r in later:  # a new site, if any, is clear of the box
         assert np.linalg.norm(np.array(r["best"]["center_world"][:2]) - box["center"]) > side / 2
     check_every_command_safe(recs, server)
 
@@ -435,6 +465,7 @@ def test_obstacle_rolling_onto_the_committed_site_aborts_and_climbs(tmp_path, fl
 # --------------------------------------------------------------------------- #
 # the same faults against the simulated PX4 (docs/execution.md, "PX4")
 # --------------------------------------------------------------------------- #
+
 
 def _gaps_while_offboard(server, t_from, t_to):
     """Largest gap between setpoints the PX4 received in OFFBOARD (behaviour GUIDED = 4) within [t_from, t_to]."""
@@ -446,10 +477,10 @@ def test_px4_baseline_flight_commands_in_offboard_with_an_unbroken_stream(tmp_pa
     recs, server, link = fly(tmp_path, flight, kind="px4", pace_hz=20.0)
     s = summary(recs)
     assert s["frames"] == N_FRAMES and s["sent"] > 50
-    assert all(r["mode"] == "GUIDED" for r in steps(recs))          # OFFBOARD, reported by its role
-    assert server.autopilot.px4_mode == "OFFBOARD"                  # never fell into the offboard-loss failsafe
+    assert all(r["mode"] == "GUIDED" for r in steps(recs))  # OFFBOARD, reported by its role
+    assert server.autopilot.px4_mode == "OFFBOARD"  # never fell into the offboard-loss failsafe
     ts = [sp[0] for sp in server.setpoints]
-    assert _gaps_while_offboard(server, ts[0], ts[-1]) < 0.5         # COM_OF_LOSS_T is 1 s
+    assert _gaps_while_offboard(server, ts[0], ts[-1]) < 0.5  # COM_OF_LOSS_T is 1 s
     check_every_command_safe(recs, server)
 
 
@@ -467,6 +498,7 @@ def test_px4_link_lost_stops_the_stream_and_px4_fails_safe(tmp_path, flight):
         def restore():
             marks["restore"] = time.monotonic()
             rig["server"].silent.clear()
+
         return {20: [cut], 70: [restore]}
 
     recs, server, link = fly(tmp_path, flight, hooks=hooks, pace_hz=10.0, kind="px4")
@@ -486,9 +518,16 @@ def test_px4_pilot_switch_out_of_offboard_stops_commanding_and_hands_back(tmp_pa
     def hooks(rig):
         def switch():
             marks["switch"] = time.monotonic()
-            gcs.sendto(_pack(_encoder((255, 190)), M.MAVLink_command_long_message(
-                1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 3, 0, 0, 0, 0, 0)),
-                ("127.0.0.1", rig["server"].port))
+            gcs.sendto(
+                _pack(
+                    _encoder((255, 190)),
+                    M.MAVLink_command_long_message(
+                        1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 3, 0, 0, 0, 0, 0
+                    ),
+                ),
+                ("127.0.0.1", rig["server"].port),
+            )
+
         return {30: [switch]}
 
     try:

@@ -7,6 +7,7 @@ Fault classes, each member run through the same path:
   `inspect` prints no report;
 - concurrent runs: a second run into a locked folder is refused (exit 2) and leaves the first intact.
 """
+
 import errno
 import fcntl
 import json
@@ -45,6 +46,7 @@ def _lines(path: Path):
 
 # -- the writer itself ------------------------------------------------------------------------------
 
+
 def test_write_atomic_replaces_whole_and_leaves_no_temp(tmp_path):
     p = tmp_path / "a.json"
     write_atomic(p, "old\n")
@@ -60,7 +62,7 @@ def test_a_write_the_disk_refuses_keeps_the_old_file_and_whole_lines(tmp_path, m
     lines = JsonLines(tmp_path / "f.jsonl")
     lines.write({"i": 0})
     real_write = os.write
-    budget = {"n": 7}      # the disk fills 7 bytes into the next write
+    budget = {"n": 7}  # the disk fills 7 bytes into the next write
 
     def filling(fd, data):
         if budget["n"] <= 0:
@@ -74,10 +76,11 @@ def test_a_write_the_disk_refuses_keeps_the_old_file_and_whole_lines(tmp_path, m
         lines.write({"i": 1, "pad": "x" * 100})
     monkeypatch.setattr(os, "write", real_write)
     lines.close()
-    assert _lines(tmp_path / "f.jsonl") == [{"i": 0}]     # the cut line was taken back
+    assert _lines(tmp_path / "f.jsonl") == [{"i": 0}]  # the cut line was taken back
 
     def no_space(*a, **k):
         raise OSError(code, os.strerror(code))
+
     monkeypatch.setattr(os, "fsync", no_space)
     with pytest.raises(OutputError, match="a.json"):
         write_atomic(p, "new\n")
@@ -89,16 +92,17 @@ def test_a_second_run_folder_on_a_locked_folder_is_refused(tmp_path):
     with RunFolder(tmp_path / "o"):
         with pytest.raises(OutputError, match="another evland3d run"):
             RunFolder(tmp_path / "o")
-    RunFolder(tmp_path / "o").close()   # released with the first
+    RunFolder(tmp_path / "o").close()  # released with the first
 
 
 # -- process / inspect --------------------------------------------------------------------------------
+
 
 def test_a_failing_run_into_an_earlier_runs_folder_leaves_no_stale_decision(tmp_path, capsys):
     out = tmp_path / "o"
     assert main(["process", str(SAMPLE), "--out", str(out), "--no-progress"]) == 0
     assert json.loads((out / "decision.json").read_text())["status"] == "selected"
-    (out / "notes.txt").write_text("mine")       # not a result file: left alone
+    (out / "notes.txt").write_text("mine")  # not a result file: left alone
     bad = tmp_path / "bad"
     bad.mkdir()
     (bad / "depth.txt").write_text("1.0 missing.png\n")
@@ -113,7 +117,7 @@ def test_a_second_process_into_a_folder_in_use_is_refused_and_the_first_untouche
     out = tmp_path / "o"
     out.mkdir()
     (out / "decision.json").write_text('{"status": "selected"}\n')
-    with open(out / outputs.LOCK_NAME, "a+b") as held:      # another process's run holds the folder
+    with open(out / outputs.LOCK_NAME, "a+b") as held:  # another process's run holds the folder
         fcntl.flock(held.fileno(), fcntl.LOCK_EX)
         code, err = _run(["process", str(SAMPLE), "--out", str(out), "--no-progress"], capsys)
     assert code == 2 and "another evland3d run" in _one_line(err)
@@ -123,10 +127,21 @@ def test_a_second_process_into_a_folder_in_use_is_refused_and_the_first_untouche
 def test_two_concurrent_processes_never_mix_one_folder(tmp_path):
     out = tmp_path / "o"
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parent.parent))
-    cmd = [sys.executable, "-m", "evland3d", "process", str(SAMPLE), "--out", str(out), "--no-progress",
-           "--set", "rate_hz=0"]
-    procs = [subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for _ in range(3)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "evland3d",
+        "process",
+        str(SAMPLE),
+        "--out",
+        str(out),
+        "--no-progress",
+        "--set",
+        "rate_hz=0",
+    ]
+    procs = [
+        subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(3)
+    ]
     results = [(p.wait(timeout=120), p.stderr.read()) for p in procs]
     assert any(c == 0 for c, _ in results), results
     for c, err in results:
@@ -134,7 +149,7 @@ def test_two_concurrent_processes_never_mix_one_folder(tmp_path):
         if c == 2:
             assert err.strip().splitlines() == [l for l in err.strip().splitlines() if "another evland3d run" in l]
     frames = _lines(out / "frames.jsonl")
-    assert [f["frame_index"] for f in frames] == list(range(len(frames)))    # one run's lines, in order
+    assert [f["frame_index"] for f in frames] == list(range(len(frames)))  # one run's lines, in order
     assert b"\x00" not in (out / "frames.jsonl").read_bytes()
     assert json.loads((out / "decision.json").read_text())["frames_processed"] == len(frames)
 
@@ -180,9 +195,11 @@ def test_file_size_limit_in_a_real_process_is_one_line(tmp_path):
     out = tmp_path / "o"
     # room for config.yaml (written first), not for the whole frames.jsonl: the limit strikes mid-run
     limit = len(yaml.safe_dump(to_dict(load_config()), sort_keys=False).encode()) + 2000
-    code = ("import resource, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
-            f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit})); from evland3d.cli import main; "
-            f"sys.exit(main(['process', {str(SAMPLE)!r}, '--out', {str(out)!r}, '--no-progress']))")
+    code = (
+        "import resource, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+        f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit})); from evland3d.cli import main; "
+        f"sys.exit(main(['process', {str(SAMPLE)!r}, '--out', {str(out)!r}, '--no-progress']))"
+    )
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parent.parent))
     p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert p.returncode == 2, p.stderr
@@ -216,6 +233,7 @@ def signal_at_frame(monkeypatch):
 
     def arm(k, signum):
         monkeypatch.setattr(registry, "open_source", lambda *a, **kw: _SignalAfter(real(*a, **kw), k, signum))
+
     yield arm
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
@@ -247,7 +265,7 @@ def test_sigterm_to_a_real_process_run(tmp_path):
     rec = tmp_path / "rec"
     rec.mkdir()
     lines = [l for l in (SAMPLE / "depth.txt").read_text().splitlines() if l and not l.startswith("#")]
-    for name in ("camera.json", "depth"):     # no poses: a static camera, every frame usable
+    for name in ("camera.json", "depth"):  # no poses: a static camera, every frame usable
         os.symlink(SAMPLE / name, rec / name)
     # a long recording: the 13 frames repeated, timestamps advancing (freshness: different images only)
     t0 = float(lines[0].split()[0])
@@ -255,9 +273,15 @@ def test_sigterm_to_a_real_process_run(tmp_path):
     (rec / "depth.txt").write_text("\n".join(body) + "\n")
     out = tmp_path / "o"
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parent.parent))
-    p = subprocess.Popen([sys.executable, "-m", "evland3d", "process", str(rec), "--out", str(out),
-                          "--no-progress"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "evland3d", "process", str(rec), "--out", str(out), "--no-progress"],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     import time
+
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         f = out / "frames.jsonl"

@@ -3,6 +3,7 @@
 The reference is tests/reference_stages.py. Checked on rendered frames and on a
 synthetic depth image with every kind of invalid pixel, at strides 1, 2 and 3.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -17,7 +18,7 @@ from evland3d.sim.depth_camera import DepthCamera, NoiseModel, look_down_pose
 from evland3d.sim.scenes import build_scene
 from evland3d.types import CameraIntrinsics, Frame
 
-K = CameraIntrinsics(424, 240, 212.0, 212.0, 212.0, 120.0)   # D435 848x480 / 2: same field of view
+K = CameraIntrinsics(424, 240, 212.0, 212.0, 212.0, 120.0)  # D435 848x480 / 2: same field of view
 STRIDES = (1, 2, 3)
 
 
@@ -34,8 +35,11 @@ def rendered():
     scene = build_scene("rubble", seed=3)
     cam = DepthCamera(K, NoiseModel())
     rng = np.random.default_rng(7)
-    poses = [look_down_pose(0.0, 0.0, 2.5), _tilted_pose(1.3, -0.7, 2.1, 0.6, 0.35),
-             _tilted_pose(-2.0, 1.5, 4.0, -2.2, -0.2)]
+    poses = [
+        look_down_pose(0.0, 0.0, 2.5),
+        _tilted_pose(1.3, -0.7, 2.1, 0.6, 0.35),
+        _tilted_pose(-2.0, 1.5, 4.0, -2.2, -0.2),
+    ]
     return [(cam.render(scene, T, rng).depth_m, T) for T in poses]
 
 
@@ -47,8 +51,8 @@ def _edge_depth(dtype):
     flat[::7] = 0.0
     flat[1::13] = -1.0
     flat[2::17] = np.nan
-    flat[3::19] = 0.2       # == min range: dropped
-    flat[4::23] = 10.0      # == max range: kept
+    flat[3::19] = 0.2  # == min range: dropped
+    flat[4::23] = 10.0  # == max range: kept
     flat[5::29] = np.nextafter(dtype(0.2), dtype(1.0))
     return d
 
@@ -60,7 +64,7 @@ def _same_height_field(a, b):
     assert a.window == b.window
     np.testing.assert_array_equal(a.count, b.count)
     np.testing.assert_array_equal(a.observed, b.observed)
-    np.testing.assert_array_equal(a.mean_z, b.mean_z)   # NaN where unobserved, in both
+    np.testing.assert_array_equal(a.mean_z, b.mean_z)  # NaN where unobserved, in both
 
 
 @pytest.mark.parametrize("stride", STRIDES)
@@ -91,13 +95,16 @@ def test_height_field_identical(rendered, stride):
         origin = np.round((pts[:, :2].mean(axis=0) - 5.0) / 0.1) * 0.1
         for margin in (0, 3):
             for layout in (pts, np.ascontiguousarray(pts), pts.astype(np.float32)):
-                _same_height_field(build_height_field(layout, origin, 0.1, (100, 100), 3, margin),
-                                   ref.build_height_field(layout, origin, 0.1, (100, 100), 3, margin))
+                _same_height_field(
+                    build_height_field(layout, origin, 0.1, (100, 100), 3, margin),
+                    ref.build_height_field(layout, origin, 0.1, (100, 100), 3, margin),
+                )
         # points partly and wholly off the grid
         for off in ((4.0, 0.0), (0.0, -3.5), (50.0, 50.0)):
             o = origin + off
-            _same_height_field(build_height_field(pts, o, 0.1, (100, 100), 3, 2),
-                               ref.build_height_field(pts, o, 0.1, (100, 100), 3, 2))
+            _same_height_field(
+                build_height_field(pts, o, 0.1, (100, 100), 3, 2), ref.build_height_field(pts, o, 0.1, (100, 100), 3, 2)
+            )
     assert build_height_field(pts, origin + 50.0, 0.1, (100, 100), 3) is None
 
 
@@ -120,8 +127,7 @@ def test_pipeline_decisions_unchanged(rendered, stride):
         assert np.mean(a.cues.valid != b.cues.valid) < 0.005
         both = a.cues.valid & b.cues.valid
         assert both.sum() > 100
-        for name, rounding, tol in (("flatness_m", 1e-6, 1e-3), ("slope_deg", 1e-4, 0.1),
-                                    ("obstacle_m", 1e-6, 0.01)):
+        for name, rounding, tol in (("flatness_m", 1e-6, 1e-3), ("slope_deg", 1e-4, 0.1), ("obstacle_m", 1e-6, 0.01)):
             diff = np.abs(getattr(a.cues, name) - getattr(b.cues, name))[both]
             assert np.mean(diff < rounding) > 0.98 and diff.max() < tol, name
         belief_diff = np.abs(new.grid.layers["belief"] - old.grid.layers["belief"])
@@ -137,8 +143,9 @@ def test_static_camera_uses_the_first_frames_pose(rendered):
     new, old = SitePipeline(cfg), ref.ReferencePipeline(cfg)
     d, _ = rendered[0]
     for k in range(3):
-        frame = Frame(index=k, timestamp=0.1 * k, source="test", depth_m=d, intrinsics=K,
-                      accel_cam=np.array([0.0, -0.3, -9.8]))
+        frame = Frame(
+            index=k, timestamp=0.1 * k, source="test", depth_m=d, intrinsics=K, accel_cam=np.array([0.0, -0.3, -9.8])
+        )
         (pa, Ta, sa), (pb, Tb, sb) = new.world_points(frame), old.world_points(frame)
         assert sa == sb == "accelerometer"
         np.testing.assert_array_equal(Ta, Tb)

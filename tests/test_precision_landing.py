@@ -4,6 +4,7 @@ The chain under test: tracked centroid pixel -> line-of-sight angles through the
 mount (``landing_target_angles``) -> ArduPilot's own line of sight (-tan(angle_y),
 tan(angle_x), 1) in body FRD -> the vehicle steering onto the target while LAND descends.
 """
+
 import json
 import math
 
@@ -14,8 +15,7 @@ from evland3d.cli import main
 from evland3d.config import SimVehicleConfig
 from evland3d.execution.controller import landing_target_angles
 from evland3d.execution.mavlink_messages import CompanionEncoder
-from evland3d.execution.supervisor import (ABORT, ALIGN, DESCEND, HOLD, SEARCH, TOUCHDOWN, LandingSupervisor,
-                                           Observation)
+from evland3d.execution.supervisor import ABORT, ALIGN, DESCEND, HOLD, SEARCH, TOUCHDOWN, LandingSupervisor, Observation
 from evland3d.geometry.camera import project
 from evland3d.geometry.frames import DEFAULT_MOUNT, rotation_world_body
 from evland3d.sim.autopilot import LAND, SimAutopilot
@@ -41,7 +41,7 @@ def test_default_mount_angles_are_the_pixel_offsets_over_the_focal_length():
     # right of the image centre = body right; above it = towards the nose
     los = ardupilot_los_body(ax, ay)
     assert los[1] > 0 and los[0] > 0
-    assert landing_target_angles((u, v), INTR, DEFAULT_MOUNT, None)[2] == 0.0   # rangefinder instead
+    assert landing_target_angles((u, v), INTR, DEFAULT_MOUNT, None)[2] == 0.0  # rangefinder instead
 
 
 @pytest.mark.parametrize("yaw_deg", [0.0, 90.0, 180.0, -37.0])
@@ -51,9 +51,9 @@ def test_angles_rebuild_the_true_body_direction_for_any_mount_yaw(yaw_deg):
     turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     mount = DEFAULT_MOUNT.copy()
     mount[:3, :3] = turn @ DEFAULT_MOUNT[:3, :3]
-    target_body = np.array([0.7, -0.4, 3.0])                 # forward, right, down (m)
+    target_body = np.array([0.7, -0.4, 3.0])  # forward, right, down (m)
     T_world_cam = np.eye(4)
-    T_world_cam[:3, :3] = mount[:3, :3]                      # body = world here, only to project
+    T_world_cam[:3, :3] = mount[:3, :3]  # body = world here, only to project
     uv = project(target_body, T_world_cam, INTR)
     ax, ay, d = landing_target_angles(uv, INTR, mount, float((mount[:3, :3].T @ target_body)[2]))
     assert ardupilot_los_body(ax, ay) == pytest.approx(target_body / np.linalg.norm(target_body), abs=1e-9)
@@ -62,13 +62,13 @@ def test_angles_rebuild_the_true_body_direction_for_any_mount_yaw(yaw_deg):
 
 def test_no_ray_below_the_horizon_gives_no_target():
     up = DEFAULT_MOUNT.copy()
-    up[:3, :3] = np.diag([1.0, 1.0, -1.0]) @ DEFAULT_MOUNT[:3, :3]     # a camera looking up
+    up[:3, :3] = np.diag([1.0, 1.0, -1.0]) @ DEFAULT_MOUNT[:3, :3]  # a camera looking up
     assert landing_target_angles((424.0, 240.0), INTR, up, 2.0) is None
 
 
 def test_sim_autopilot_in_land_steers_onto_the_target_from_the_angles():
     """End to end through the message: a target 0.8 m north-west of the vehicle is where it lands."""
-    target = np.array([0.5, 0.6, 0.0])                     # world NWU, on the ground
+    target = np.array([0.5, 0.6, 0.0])  # world NWU, on the ground
     vehicle = Vehicle(SimVehicleConfig(), [0.0, 0.0, 3.0], yaw_rad=0.4)
     ap = SimAutopilot(vehicle, range_fn=lambda p: float(p[2]), land_speed_mps=0.3)
     enc = CompanionEncoder()
@@ -77,7 +77,7 @@ def test_sim_autopilot_in_land_steers_onto_the_target_from_the_angles():
     assert ap.mode == LAND
     t, dt = 0.0, 0.02
     while not vehicle.landed and t < 30.0:
-        if round(t / dt) % 5 == 0 and vehicle.state.position_world[2] > 0.6:   # the camera at 10 Hz
+        if round(t / dt) % 5 == 0 and vehicle.state.position_world[2] > 0.6:  # the camera at 10 Hz
             s = vehicle.state
             T_world_body = np.eye(4)
             T_world_body[:3, :3] = rotation_world_body(s.roll_rad, s.pitch_rad, s.yaw_rad)
@@ -94,8 +94,18 @@ def test_sim_autopilot_in_land_steers_onto_the_target_from_the_angles():
 
 
 def obs(t, **kw):
-    base = dict(now_s=t, frame_age_s=0.05, link_ok=True, in_guided=True, committed=True, locked=True,
-                aligned=True, servo_velocity=np.array([0.02, 0.0, 0.3]), site_belief=0.95, height_m=3.0)
+    base = dict(
+        now_s=t,
+        frame_age_s=0.05,
+        link_ok=True,
+        in_guided=True,
+        committed=True,
+        locked=True,
+        aligned=True,
+        servo_velocity=np.array([0.02, 0.0, 0.3]),
+        site_belief=0.95,
+        height_m=3.0,
+    )
     base.update(kw)
     return Observation(**base)
 
@@ -104,7 +114,7 @@ def to_precision_descent(sup):
     assert sup.step(obs(0.0, committed=False)).state == SEARCH
     sup.step(obs(0.1, locked=False))
     d = sup.step(obs(0.2, aligned=False))
-    assert d.state == ALIGN and d.velocity[2] == 0.0           # aligns in GUIDED first, no descent
+    assert d.state == ALIGN and d.velocity[2] == 0.0  # aligns in GUIDED first, no descent
     d = sup.step(obs(0.3))
     assert d.state == DESCEND and d.request_mode == "LAND" and d.velocity is None and d.landing_target
     d = sup.step(obs(0.4, in_guided=False, in_land=True))
@@ -121,7 +131,7 @@ def test_supervisor_precision_descent_streams_targets_and_lets_land_finish():
 def test_supervisor_waits_in_guided_until_land_is_reported():
     sup = LandingSupervisor(precision_landing=True)
     sup.step(obs(0.0, committed=False)), sup.step(obs(0.1, locked=False)), sup.step(obs(0.2))
-    d = sup.step(obs(0.3))                                      # still reported as GUIDED
+    d = sup.step(obs(0.3))  # still reported as GUIDED
     assert d.state == DESCEND and d.request_mode == "LAND" and np.all(d.velocity == 0)
 
 
@@ -131,9 +141,9 @@ def test_short_track_loss_sends_no_target_long_loss_takes_guided_back_and_holds(
     assert d.state == DESCEND and not d.landing_target and d.velocity is None
     d = sup.step(obs(1.4, in_guided=False, in_land=True, track_lost=True))
     assert d.state == HOLD and d.request_mode == "GUIDED" and np.all(d.velocity == 0)
-    d = sup.step(obs(1.5, in_guided=False, in_land=True, track_lost=True))   # mode change not reported yet
+    d = sup.step(obs(1.5, in_guided=False, in_land=True, track_lost=True))  # mode change not reported yet
     assert d.state == HOLD and d.request_mode == "GUIDED" and d.velocity is None and not d.release_site
-    d = sup.step(obs(1.6, aligned=False))                       # GUIDED again, re-acquired
+    d = sup.step(obs(1.6, aligned=False))  # GUIDED again, re-acquired
     assert d.state == ALIGN and d.velocity[2] == 0.0
 
 
@@ -143,16 +153,16 @@ def test_belief_drop_in_land_takes_guided_back_then_climbs_the_full_metre():
     assert d.state == ABORT and d.release_site and d.request_mode == "GUIDED" and d.velocity is None
     d = sup.step(obs(2.1, in_guided=False, in_land=True, committed=False))
     assert d.state == ABORT and d.request_mode == "GUIDED" and d.velocity is None
-    d = sup.step(obs(3.0, committed=False, height_m=None))      # GUIDED back: the climb starts now
+    d = sup.step(obs(3.0, committed=False, height_m=None))  # GUIDED back: the climb starts now
     assert d.state == ABORT and d.velocity[2] < 0
-    d = sup.step(obs(6.2, committed=False, height_m=None))      # 1 m at 0.3 m/s: 3.33 s from t=3.0
+    d = sup.step(obs(6.2, committed=False, height_m=None))  # 1 m at 0.3 m/s: 3.33 s from t=3.0
     assert d.state == ABORT and d.velocity[2] < 0
     assert sup.step(obs(6.4, committed=False, height_m=None)).state == SEARCH
 
 
 def test_pilot_taking_over_during_the_precision_descent_is_handed_back():
     sup = to_precision_descent(LandingSupervisor(precision_landing=True))
-    d = sup.step(obs(2.0, in_guided=False, in_land=False))      # LOITER, say
+    d = sup.step(obs(2.0, in_guided=False, in_land=False))  # LOITER, say
     assert d.state == ABORT and d.velocity is None and d.release_site and not d.landing_target
 
 
@@ -164,6 +174,7 @@ def test_unknown_execution_mode_is_refused(capsys):
 
 def test_simulated_flight_lands_by_precision_landing(tmp_path):
     from test_simulate import SMALL_CAMERA
+
     out = tmp_path / "plnd"
     argv = ["simulate", "warehouse", "--seed", "0", "--out", str(out), "--set", "execution.mode=landing_target"]
     for s in SMALL_CAMERA:
@@ -182,21 +193,46 @@ def test_simulated_flight_lands_by_precision_landing(tmp_path):
 def test_onboard_dry_run_in_precision_mode_sends_landing_targets_not_setpoints_in_land(tmp_path):
     """The onboard loop over a recorded descent: after LAND is asked for, only LANDING_TARGETs go out."""
     from test_simulate import SMALL_CAMERA
+
     # started above the warehouse's site: aligned within a second, then 5 s of descent
-    argv = ["simulate", "warehouse", "--start=-0.55,2.15,4.0", "--out", str(tmp_path / "sim"), "--record",
-            str(tmp_path / "rec"), "--set", "sim.duration_limit_s=6.0"]
+    argv = [
+        "simulate",
+        "warehouse",
+        "--start=-0.55,2.15,4.0",
+        "--out",
+        str(tmp_path / "sim"),
+        "--record",
+        str(tmp_path / "rec"),
+        "--set",
+        "sim.duration_limit_s=6.0",
+    ]
     for s in SMALL_CAMERA:
         argv += ["--set", s]
     assert main(argv) == 0
     log = tmp_path / "onboard.jsonl"
-    assert main(["onboard", "--source", str(tmp_path / "rec"), "--dry-run", "--log", str(log),
-                 "--set", "cloud.pixel_stride=1", "--set", "execution.mode=landing_target"]) == 0
+    assert (
+        main(
+            [
+                "onboard",
+                "--source",
+                str(tmp_path / "rec"),
+                "--dry-run",
+                "--log",
+                str(log),
+                "--set",
+                "cloud.pixel_stride=1",
+                "--set",
+                "execution.mode=landing_target",
+            ]
+        )
+        == 0
+    )
     recs = [json.loads(line) for line in log.read_text().splitlines()]
     i_land = next(i for i, r in enumerate(recs) if r.get("request_mode") == "LAND")
     i_back = next((i for i, r in enumerate(recs) if i > i_land and r.get("request_mode") == "GUIDED"), len(recs))
-    in_land = recs[i_land + 1:i_back]
+    in_land = recs[i_land + 1 : i_back]
     targets = [r["landing_target"] for r in in_land if "landing_target" in r]
     assert len(targets) >= 5
     for ax, ay, d in targets:
-        assert abs(ax) < 0.5 and abs(ay) < 0.5 and d > 0.5      # near the image centre, metres away
-    assert not any("command_body_frd" in r for r in in_land)     # LAND has the vehicle: no setpoints
+        assert abs(ax) < 0.5 and abs(ay) < 0.5 and d > 0.5  # near the image centre, metres away
+    assert not any("command_body_frd" in r for r in in_land)  # LAND has the vehicle: no setpoints

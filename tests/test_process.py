@@ -1,10 +1,12 @@
 """The run loop: rate thinning, --max-frames, the commit gate, interruption."""
+
 import json
 import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
+from scenario_helpers import process
 
 from evland3d.cli import main
 from evland3d.config import load_config
@@ -13,7 +15,6 @@ from evland3d.process import run_process
 from evland3d.sim import scenes
 from evland3d.sim.depth_camera import D435_640, DepthCamera, NoiseModel
 from evland3d.sim.recording import hover_poses, record_sequence
-from scenario_helpers import process
 
 
 @pytest.fixture(scope="module")
@@ -21,13 +22,14 @@ def floor30(tmp_path_factory):
     """A 30 Hz recording of open floor with boxes, 15 frames."""
     cam = DepthCamera(D435_640, NoiseModel())
     out = tmp_path_factory.mktemp("rec30")
-    return record_sequence(scenes.flat_floor_with_boxes(seed=5), cam, hover_poses(0, 0, 4.0, 15, seed=5),
-                           out, seed=5, rate_hz=30.0)
+    return record_sequence(
+        scenes.flat_floor_with_boxes(seed=5), cam, hover_poses(0, 0, 4.0, 15, seed=5), out, seed=5, rate_hz=30.0
+    )
 
 
 def test_faster_recording_is_thinned_to_rate_hz_without_decoding(tmp_path, floor30):
     rec = Path(shutil.copytree(floor30, tmp_path / "rec"))
-    for k, png in enumerate(sorted((rec / "depth").iterdir())):   # frames the 10 Hz loop must pass over
+    for k, png in enumerate(sorted((rec / "depth").iterdir())):  # frames the 10 Hz loop must pass over
         if k % 3:
             png.write_bytes(b"undecodable")
     d, frames = process(rec, tmp_path / "o")
@@ -42,8 +44,22 @@ def test_faster_recording_is_thinned_to_rate_hz_without_decoding(tmp_path, floor
 def test_every_frame_with_rate_zero_and_max_frames(tmp_path, floor30):
     d, frames = process(floor30, tmp_path / "o", "rate_hz=0")
     assert d["frames_processed"] == 15 and d["frame_index"] == 2
-    assert main(["process", str(floor30), "--out", str(tmp_path / "m"), "--max-frames", "4", "--no-progress",
-                 "--set", "rate_hz=0"]) == 0
+    assert (
+        main(
+            [
+                "process",
+                str(floor30),
+                "--out",
+                str(tmp_path / "m"),
+                "--max-frames",
+                "4",
+                "--no-progress",
+                "--set",
+                "rate_hz=0",
+            ]
+        )
+        == 0
+    )
     assert json.loads((tmp_path / "m" / "decision.json").read_text())["frames_processed"] == 4
 
 
@@ -54,7 +70,7 @@ def test_no_commit_before_min_frames_even_when_the_posterior_says_so(tmp_path, f
     for k in (1, 2, 5):
         d, frames = process(floor30, tmp_path / f"g{k}", "rate_hz=0", f"belief.min_frames={k}")
         assert d["frame_index"] == k - 1
-        assert not any(f["commit"] for f in frames[:k - 1])
+        assert not any(f["commit"] for f in frames[: k - 1])
 
 
 def test_interrupt_keeps_what_was_computed(tmp_path, floor30):
@@ -85,9 +101,9 @@ def test_site_belief_and_region_cells_describe_the_committed_site(floor30):
     site = result.best
     assert result.commit
     assert pipe.site_belief(site.center_world, 0.55) == pytest.approx(site.belief, abs=1e-9)
-    assert pipe.site_belief(site.center_world + [100.0, 0, 0], 0.55) == 0.5      # off the grid: prior
+    assert pipe.site_belief(site.center_world + [100.0, 0, 0], 0.55) == 0.5  # off the grid: prior
     cells = pipe.region_cells(result.labels, site.region_id)
     assert len(cells) * 0.01 == pytest.approx(site.area_m2, rel=0.05)
-    assert np.percentile(np.abs(cells[:, 2]), 99) < 0.05    # on the floor (edge cells see flying pixels)
+    assert np.percentile(np.abs(cells[:, 2]), 99) < 0.05  # on the floor (edge cells see flying pixels)
     d = np.hypot(cells[:, 0] - site.center_world[0], cells[:, 1] - site.center_world[1])
     assert d.min() < 0.08

@@ -3,6 +3,7 @@
 Deterministic: the "evland3d" profile in conftest.py derandomizes every run. Each property that once
 failed keeps its example as a plain regression test below the property.
 """
+
 from __future__ import annotations
 
 import math
@@ -54,6 +55,7 @@ def _one_cell_grid(alpha, b0):
 # belief filter and likelihoods
 # --------------------------------------------------------------------------- #
 
+
 @settings(max_examples=300)
 @given(params=likelihood_params(), value=ANY_FLOAT)
 def test_cue_probability_is_bounded_for_any_input(params, value):
@@ -63,9 +65,15 @@ def test_cue_probability_is_bounded_for_any_input(params, value):
 
 
 @settings(max_examples=300)
-@given(params=likelihood_params(), f=CUE_ARRAYS, s=ANY_FLOAT, o=ANY_FLOAT,
-       alpha=st.floats(0.5, 1.0, exclude_min=True), b0=st.floats(1e-6, 1 - 1e-6),
-       n_frames=st.integers(1, 40))
+@given(
+    params=likelihood_params(),
+    f=CUE_ARRAYS,
+    s=ANY_FLOAT,
+    o=ANY_FLOAT,
+    alpha=st.floats(0.5, 1.0, exclude_min=True),
+    b0=st.floats(1e-6, 1 - 1e-6),
+    n_frames=st.integers(1, 40),
+)
 def test_belief_stays_in_unit_interval_and_never_nan(params, f, s, o, alpha, b0, n_frames):
     """Any cue values (finite or not), any valid config, many frames: b in [0, 1], finite."""
     L1, L0 = likelihoods(_cues(f, s, o), *params)
@@ -83,9 +91,15 @@ def test_belief_stays_in_unit_interval_and_never_nan(params, f, s, o, alpha, b0,
 
 
 @settings(max_examples=300)
-@given(params=likelihood_params(), which=st.integers(0, 2),
-       c=st.lists(st.floats(0.0, 1e6), min_size=2, max_size=2), other=st.floats(0.0, 100.0),
-       alpha=st.floats(0.5, 1.0, exclude_min=True), b0=st.floats(0.01, 0.99), n_frames=st.integers(1, 30))
+@given(
+    params=likelihood_params(),
+    which=st.integers(0, 2),
+    c=st.lists(st.floats(0.0, 1e6), min_size=2, max_size=2),
+    other=st.floats(0.0, 100.0),
+    alpha=st.floats(0.5, 1.0, exclude_min=True),
+    b0=st.floats(0.01, 0.99),
+    n_frames=st.integers(1, 30),
+)
 def test_belief_is_monotone_in_the_evidence(params, which, c, other, alpha, b0, n_frames):
     """Two cells, the same history, identical evidence each frame except that one cue is worse in one:
     that cell's belief is never higher. And under constant evidence the belief moves monotonically."""
@@ -101,10 +115,10 @@ def test_belief_is_monotone_in_the_evidence(params, which, c, other, alpha, b0, 
         grid.predict()
         grid.update(win, np.ones((1, 2), bool), L1, L0)
         b = grid.layers["belief"][0, :2].copy()
-        assert b[0] >= b[1] - 1e-12          # the better evidence never gives a lower belief
+        assert b[0] >= b[1] - 1e-12  # the better evidence never gives a lower belief
         trace.append(b)
     trace = np.array(trace)
-    for k in range(2):                       # constant evidence: a monotone sequence
+    for k in range(2):  # constant evidence: a monotone sequence
         d = np.diff(np.concatenate([[b0], trace[:, k]]))
         assert np.all(d >= -1e-12) or np.all(d <= 1e-12)
 
@@ -147,8 +161,11 @@ def test_regression_certain_belief_meeting_contrary_certain_evidence_stays_a_num
 FEATURES = st.one_of(
     st.none(),
     st.tuples(ANY_FLOAT, ANY_FLOAT),
-    hnp.arrays(np.float64, st.integers(0, 5), elements=ANY_FLOAT),    # empty / wrong length
-    st.just([]), st.just("centroid"), st.just({"u": 1.0}), st.just([[1.0, 2.0], [3.0, 4.0]]),
+    hnp.arrays(np.float64, st.integers(0, 5), elements=ANY_FLOAT),  # empty / wrong length
+    st.just([]),
+    st.just("centroid"),
+    st.just({"u": 1.0}),
+    st.just([[1.0, 2.0], [3.0, 4.0]]),
 )
 DEPTHS = st.one_of(ANY_FLOAT, st.just(0.0), st.just(-1.0), st.none(), st.just("1.0m"))
 POSITIVE = st.floats(1e-9, 1e9)
@@ -157,12 +174,24 @@ POSITIVE = st.floats(1e-9, 1e9)
 @st.composite
 def servos(draw):
     """A VisualServo from any camera and any gain / limits that its constructor accepts."""
-    K = CameraIntrinsics(draw(st.integers(1, 5000)), draw(st.integers(1, 5000)), draw(POSITIVE), draw(POSITIVE),
-                         draw(st.floats(-1e6, 1e6)), draw(st.floats(-1e6, 1e6)))
-    return VisualServo(K, gain=draw(POSITIVE), v_xy_max_mps=draw(st.floats(1e-6, 100.0)),
-                       v_z_max_mps=draw(st.floats(1e-6, 100.0)), align_tol=draw(st.floats(1e-6, 10.0)),
-                       slow_height_m=draw(st.floats(0.0, 100.0)), slow_fraction=draw(st.floats(1e-3, 1.0)),
-                       descent_feedforward=draw(st.booleans()))
+    K = CameraIntrinsics(
+        draw(st.integers(1, 5000)),
+        draw(st.integers(1, 5000)),
+        draw(POSITIVE),
+        draw(POSITIVE),
+        draw(st.floats(-1e6, 1e6)),
+        draw(st.floats(-1e6, 1e6)),
+    )
+    return VisualServo(
+        K,
+        gain=draw(POSITIVE),
+        v_xy_max_mps=draw(st.floats(1e-6, 100.0)),
+        v_z_max_mps=draw(st.floats(1e-6, 100.0)),
+        align_tol=draw(st.floats(1e-6, 10.0)),
+        slow_height_m=draw(st.floats(0.0, 100.0)),
+        slow_fraction=draw(st.floats(1e-3, 1.0)),
+        descent_feedforward=draw(st.booleans()),
+    )
 
 
 @settings(max_examples=800)
@@ -173,26 +202,31 @@ def test_servo_command_is_finite_and_within_limits_for_any_input(servo, centroid
     assert v.shape == (3,) and np.all(np.isfinite(v))
     assert math.hypot(v[0], v[1]) <= servo.v_xy_max_mps * (1 + 1e-12)
     assert abs(v[2]) <= servo.v_z_max_mps * (1 + 1e-12)
-    if not cmd.valid:                        # the documented refusal: hold (zeros), never descend
+    if not cmd.valid:  # the documented refusal: hold (zeros), never descend
         assert np.all(v == 0) and not cmd.descend
     try:
         z_ok = Z is not None and float(Z) > 0 and math.isfinite(float(Z))
     except (TypeError, ValueError):
         z_ok = False
     if not z_ok:
-        assert not cmd.valid                 # no depth: no command
+        assert not cmd.valid  # no depth: no command
 
 
-@pytest.mark.parametrize("name, value", [("gain", 0.0), ("gain", math.nan), ("v_xy_max_mps", -1.0),
-                                         ("v_z_max_mps", math.inf), ("align_tol", 0.0)])
+@pytest.mark.parametrize(
+    "name, value",
+    [("gain", 0.0), ("gain", math.nan), ("v_xy_max_mps", -1.0), ("v_z_max_mps", math.inf), ("align_tol", 0.0)],
+)
 def test_servo_refuses_a_config_without_finite_positive_limits(name, value):
     with pytest.raises(ValueError, match=name):
         VisualServo(CameraIntrinsics(64, 48, 50.0, 50.0, 32.0, 24.0), **{name: value})
 
 
 @settings(max_examples=500)
-@given(v=st.one_of(st.tuples(ANY_FLOAT, ANY_FLOAT, ANY_FLOAT), hnp.arrays(np.float64, 3, elements=ANY_FLOAT)),
-       vxy=ANY_FLOAT, vz=ANY_FLOAT)
+@given(
+    v=st.one_of(st.tuples(ANY_FLOAT, ANY_FLOAT, ANY_FLOAT), hnp.arrays(np.float64, 3, elements=ANY_FLOAT)),
+    vxy=ANY_FLOAT,
+    vz=ANY_FLOAT,
+)
 def test_saturate_is_finite_and_within_any_limits(v, vxy, vz):
     out, ok = saturate(v, vxy, vz)
     assert out.shape == (3,) and np.all(np.isfinite(out))
@@ -212,12 +246,22 @@ def observation_sequences(draw):
     t, out = 0.0, []
     for _ in range(n):
         t += draw(st.floats(0.0, 1.0))
-        out.append(Observation(
-            now_s=t, frame_age_s=draw(st.one_of(st.floats(0.0, 2.0), st.just(math.nan), st.just(math.inf))),
-            link_ok=draw(st.booleans()), in_guided=draw(st.booleans()), committed=draw(st.booleans()),
-            locked=draw(st.booleans()), track_lost=draw(st.booleans()), aligned=draw(st.booleans()),
-            servo_velocity=draw(OBS_VELOCITY), site_belief=draw(st.one_of(st.none(), st.floats(0, 1))),
-            height_m=draw(st.one_of(st.none(), ANY_FLOAT)), search_velocity=draw(OBS_VELOCITY)))
+        out.append(
+            Observation(
+                now_s=t,
+                frame_age_s=draw(st.one_of(st.floats(0.0, 2.0), st.just(math.nan), st.just(math.inf))),
+                link_ok=draw(st.booleans()),
+                in_guided=draw(st.booleans()),
+                committed=draw(st.booleans()),
+                locked=draw(st.booleans()),
+                track_lost=draw(st.booleans()),
+                aligned=draw(st.booleans()),
+                servo_velocity=draw(OBS_VELOCITY),
+                site_belief=draw(st.one_of(st.none(), st.floats(0, 1))),
+                height_m=draw(st.one_of(st.none(), ANY_FLOAT)),
+                search_velocity=draw(OBS_VELOCITY),
+            )
+        )
     return out
 
 
@@ -231,9 +275,8 @@ def test_supervisor_never_passes_on_a_non_finite_command_nor_commands_without_li
         if d.velocity is not None:
             assert np.all(np.isfinite(d.velocity))
             assert ob.link_ok and ob.in_guided
-            assert abs(d.velocity[2]) <= vz_max or d.velocity is ob.servo_velocity \
-                or d.velocity is ob.search_velocity
-            if not ob.frame_age_s <= sup.limits.stale_frame_s:     # stale or unknown age: hold
+            assert abs(d.velocity[2]) <= vz_max or d.velocity is ob.servo_velocity or d.velocity is ob.search_velocity
+            if not ob.frame_age_s <= sup.limits.stale_frame_s:  # stale or unknown age: hold
                 assert np.all(d.velocity == 0)
 
 
@@ -242,14 +285,24 @@ def test_regression_nan_frame_age_is_stale():
     frame age compared False with stale_frame_s, so the supervisor went on servoing on a frame of
     unknown age. Unknown age now counts as stale."""
     sup = LandingSupervisor()
-    d = sup.step(Observation(now_s=0.0, frame_age_s=math.nan, link_ok=True, in_guided=True, committed=True,
-                             locked=True, servo_velocity=np.array([0.1, 0.0, 0.0])))
+    d = sup.step(
+        Observation(
+            now_s=0.0,
+            frame_age_s=math.nan,
+            link_ok=True,
+            in_guided=True,
+            committed=True,
+            locked=True,
+            servo_velocity=np.array([0.1, 0.0, 0.0]),
+        )
+    )
     assert d.state == "HOLD" and np.all(d.velocity == 0)
 
 
 # --------------------------------------------------------------------------- #
 # inscribed radius
 # --------------------------------------------------------------------------- #
+
 
 def _true_clearance_cells(mask, iy, ix):
     """Exact distance (cells) from a cell centre to the nearest point outside the union of the mask's
@@ -262,8 +315,7 @@ def _true_clearance_cells(mask, iy, ix):
 
 
 @settings(max_examples=300)
-@given(mask=hnp.arrays(np.bool_, st.tuples(st.integers(1, 14), st.integers(1, 14))),
-       resolution_m=st.floats(1e-3, 10.0))
+@given(mask=hnp.arrays(np.bool_, st.tuples(st.integers(1, 14), st.integers(1, 14))), resolution_m=st.floats(1e-3, 10.0))
 def test_inscribed_radius_never_exceeds_the_true_radius(mask, resolution_m):
     rho = inscribed_radius_map(mask, resolution_m)
     assert rho.shape == mask.shape and np.all(np.isfinite(rho)) and np.all(rho >= 0)
@@ -271,10 +323,11 @@ def test_inscribed_radius_never_exceeds_the_true_radius(mask, resolution_m):
     for iy, ix in zip(*np.nonzero(mask)):
         true_m = _true_clearance_cells(mask, iy, ix) * resolution_m
         assert rho[iy, ix] <= true_m * (1 + 1e-9) + 1e-12
-        assert rho[iy, ix] >= true_m - 0.21 * resolution_m - 1e-9   # the documented under-read bound
+        assert rho[iy, ix] >= true_m - 0.21 * resolution_m - 1e-9  # the documented under-read bound
 
 
 # -- configuration: any key, any value (class "extreme numbers, wrong types, resource bombs") -----------
+
 
 def _leaf_keys(obj=None, prefix=""):
     import dataclasses as dc
@@ -294,11 +347,42 @@ CONFIG_KEYS = sorted(_leaf_keys())
 #: what a user can type after KEY= : numbers at and beyond every limit, YAML 1.1 / 1.2 spellings,
 #: aliases, deep nesting, huge integers, strings, empties
 HOSTILE_VALUE_TEXT = st.one_of(
-    st.sampled_from(["4e-2", "1e6", "1e9", "-1", "0", "1e400", "-1e400", ".nan", ".inf", "9" * 400, "9" * 5000,
-                     "2147483648", "-2147483649", "true", "~", "", "[]", "{}", "[&a [1, 1], *a, *a]", "*x",
-                     "[" * 3000, "{a: " * 2000, "'0.5'", "0x10", "1_000", "0.5", "0.8", "3", "10"]),
+    st.sampled_from(
+        [
+            "4e-2",
+            "1e6",
+            "1e9",
+            "-1",
+            "0",
+            "1e400",
+            "-1e400",
+            ".nan",
+            ".inf",
+            "9" * 400,
+            "9" * 5000,
+            "2147483648",
+            "-2147483649",
+            "true",
+            "~",
+            "",
+            "[]",
+            "{}",
+            "[&a [1, 1], *a, *a]",
+            "*x",
+            "[" * 3000,
+            "{a: " * 2000,
+            "'0.5'",
+            "0x10",
+            "1_000",
+            "0.5",
+            "0.8",
+            "3",
+            "10",
+        ]
+    ),
     st.floats(allow_nan=True, allow_infinity=True).map(repr),
-    st.integers(-(2 ** 70), 2 ** 70).map(str))
+    st.integers(-(2**70), 2**70).map(str),
+)
 
 
 @settings(max_examples=250)
@@ -323,4 +407,4 @@ def test_any_set_value_ends_in_config_error_or_a_config_within_the_range_checks(
             assert abs(leaf) <= MAX_INT
         if isinstance(leaf, float):
             assert math.isfinite(leaf) and abs(leaf) <= MAX_FLOAT
-    assert time.monotonic() - t0 < 5.0     # milliseconds on an idle machine; a bomb took minutes
+    assert time.monotonic() - t0 < 5.0  # milliseconds on an idle machine; a bomb took minutes

@@ -5,6 +5,7 @@ stream never pauses longer than COM_OF_LOSS_T while the companion is in control 
 pilot switch out of OFFBOARD hands back, `auto` picks the dialect from the HEARTBEAT, and the
 simulated PX4 refuses OFFBOARD without a stream and fails safe when it stops.
 """
+
 import math
 import time
 
@@ -27,9 +28,8 @@ class Rig:
     """Simulated autopilot + UDP server + link on one simulated clock; records what the autopilot got."""
 
     def __init__(self, kind="px4", start=(0.0, 0.0, 3.0), yaw_rad=0.0, ap_kw=None, **link_kw):
-        self.ap = make_sim_autopilot(kind, Vehicle(SimVehicleConfig(), list(start), yaw_rad=yaw_rad),
-                                     **(ap_kw or {}))
-        self.got = []                       # (t, message) handled by the autopilot
+        self.ap = make_sim_autopilot(kind, Vehicle(SimVehicleConfig(), list(start), yaw_rad=yaw_rad), **(ap_kw or {}))
+        self.got = []  # (t, message) handled by the autopilot
         handle = self.ap.handle
 
         def recording_handle(msg, now_s):
@@ -78,8 +78,9 @@ class Rig:
         """A ground station / RC switch (system 255) changing the PX4 mode."""
         main, sub = {"POSCTL": (3, 0), "AUTO.LOITER": (4, 3), "OFFBOARD": (6, 0)}[name]
         gcs = M.MAVLink(None, srcSystem=255, srcComponent=190)
-        msg = M.MAVLink_command_long_message(1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                             main, sub, 0, 0, 0, 0)
+        msg = M.MAVLink_command_long_message(
+            1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, 0, 0, 0, 0
+        )
         (decoded,) = M.MAVLink(None).parse_buffer(msg.pack(gcs))
         self.ap.handle(decoded, self.t)
 
@@ -103,7 +104,7 @@ def rig():
 
 
 def enter_offboard(r):
-    r.run(0.5)                                            # heartbeats both ways
+    r.run(0.5)  # heartbeats both ways
     assert r.link.request_mode("GUIDED", r.t)
     assert r.run_until(lambda: r.link.in_guided, 3.0), r.link.autopilot_mode
     assert r.ap.px4_mode == "OFFBOARD"
@@ -117,7 +118,7 @@ def test_px4_custom_mode_packing():
     assert px4_custom_mode(6) == 6 << 16
     assert px4_custom_mode(4, 6) == (6 << 24) | (4 << 16)
     assert px4_mode_name(px4_custom_mode(4, 6)) == "AUTO.LAND"
-    assert px4_mode_name(px4_custom_mode(3, 1)) == "POSCTL"        # POSCTL sub modes are POSCTL variants
+    assert px4_mode_name(px4_custom_mode(3, 1)) == "POSCTL"  # POSCTL sub modes are POSCTL variants
     assert px4_mode_name(px4_custom_mode(4, 42)) == "PX4:4.42"
 
 
@@ -138,16 +139,16 @@ def test_no_offboard_request_before_the_stream_runs(rig):
     r = rig()
     r.run(0.5)
     t_req = r.t
-    assert r.link.request_mode("GUIDED", r.t)             # queued, not sent
+    assert r.link.request_mode("GUIDED", r.t)  # queued, not sent
     r.run(0.02)
     assert r.set_mode_cmds() == []
     assert r.run_until(lambda: r.link.in_guided, 3.0)
-    (t_cmd, cmd), = r.set_mode_cmds()
-    assert (cmd.param2, cmd.param3) == (6, 0)             # OFFBOARD as main/sub mode (Commander.cpp)
+    ((t_cmd, cmd),) = r.set_mode_cmds()
+    assert (cmd.param2, cmd.param3) == (6, 0)  # OFFBOARD as main/sub mode (Commander.cpp)
     stream = r.times("SET_POSITION_TARGET_LOCAL_NED", since=t_req)
     before = [t for t in stream if t < t_cmd]
     assert before and t_cmd - before[0] >= r.link.offboard_warmup_s - 1e-9
-    assert len(before) / (t_cmd - before[0]) > 2.0        # PX4 wants > 2 Hz before the switch
+    assert len(before) / (t_cmd - before[0]) > 2.0  # PX4 wants > 2 Hz before the switch
     assert max_gap(before) < 0.5
     assert r.link.ack("DO_SET_MODE").accepted
 
@@ -158,8 +159,11 @@ def test_sim_px4_refuses_offboard_without_a_stream(rig):
     r.gcs_set_mode("OFFBOARD")
     out = r.ap.outgoing(r.t)
     assert [m.result for m in out if m.get_type() == "COMMAND_ACK"] == [M.MAV_RESULT_TEMPORARILY_REJECTED]
-    assert any(b"Offboard" in bytes(m.text, "ascii") if isinstance(m.text, str) else b"Offboard" in m.text
-               for m in out if m.get_type() == "STATUSTEXT")
+    assert any(
+        b"Offboard" in bytes(m.text, "ascii") if isinstance(m.text, str) else b"Offboard" in m.text
+        for m in out
+        if m.get_type() == "STATUSTEXT"
+    )
     r.run(0.1)
     assert r.ap.px4_mode == "AUTO.LOITER"
 
@@ -169,16 +173,16 @@ def test_stream_never_pauses_while_in_control_including_hold(rig):
     enter_offboard(r)
     t_in = r.t
 
-    def commanding(rr):                               # the companion at 10 Hz, then frames stall (HOLD)
+    def commanding(rr):  # the companion at 10 Hz, then frames stall (HOLD)
         if round(rr.t / DT) % 5 == 0:
             assert rr.link.send_velocity_body([0.2, 0.0, 0.0], 0.0, rr.t)
 
     r.run(2.0, commanding)
-    r.run(3.0)                                        # no command at all: only poll() runs
-    r.run(1.0, lambda rr: rr.link.hold(rr.t) if round(rr.t / DT) % 25 == 0 else None)   # sparse holds
+    r.run(3.0)  # no command at all: only poll() runs
+    r.run(1.0, lambda rr: rr.link.hold(rr.t) if round(rr.t / DT) % 25 == 0 else None)  # sparse holds
     stream = r.times("SET_POSITION_TARGET_LOCAL_NED", since=t_in)
     assert max_gap(stream) <= r.link.keepalive_s + DT + 1e-9 < COM_OF_LOSS_T_S
-    assert r.ap.px4_mode == "OFFBOARD" and r.link.in_guided        # no offboard-loss failsafe
+    assert r.ap.px4_mode == "OFFBOARD" and r.link.in_guided  # no offboard-loss failsafe
     assert r.link.stats["tx_keepalive"] > 0
     assert np.linalg.norm(r.ap.vehicle.velocity_world[:2]) < 0.02  # the keepalive is a hold, not the old command
 
@@ -186,9 +190,9 @@ def test_stream_never_pauses_while_in_control_including_hold(rig):
 def test_sim_px4_fails_safe_when_the_stream_stops(rig):
     r = rig()
     enter_offboard(r)
-    r.link_polled = False                             # the companion dies: nothing more is sent
+    r.link_polled = False  # the companion dies: nothing more is sent
     assert r.run_until(lambda: r.ap.px4_mode != "OFFBOARD", 3.0)
-    assert r.ap.px4_mode == "POSCTL"                  # COM_OBL_RC_ACT default: Position mode
+    assert r.ap.px4_mode == "POSCTL"  # COM_OBL_RC_ACT default: Position mode
     t_last = r.times("SET_POSITION_TARGET_LOCAL_NED")[-1]
     assert COM_OF_LOSS_T_S <= r.t - t_last <= COM_OF_LOSS_T_S + 2 * DT
     r.run(1.0)
@@ -214,7 +218,7 @@ def test_pilot_switch_out_of_offboard_hands_back(rig):
 def test_auto_picks_the_dialect_from_the_heartbeat(rig, kind):
     r = rig(kind=kind, autopilot="auto")
     assert r.link.dialect is None
-    assert not r.link.request_mode("GUIDED", r.t)         # no HEARTBEAT yet: refused
+    assert not r.link.request_mode("GUIDED", r.t)  # no HEARTBEAT yet: refused
     r.run(0.5)
     assert r.link.dialect == kind
     if kind == "ardupilot":
@@ -240,10 +244,11 @@ def test_body_velocity_moves_the_px4_vehicle_along_its_heading(rig, yaw_rad):
     r = rig(yaw_rad=yaw_rad)
     enter_offboard(r)
     p0 = r.ap.vehicle.position_world
-    r.run(3.0, lambda rr: rr.link.send_velocity_body([0.25, 0.0, 0.0], 0.0, rr.t)
-          if round(rr.t / DT) % 5 == 0 else None)
+    r.run(
+        3.0, lambda rr: rr.link.send_velocity_body([0.25, 0.0, 0.0], 0.0, rr.t) if round(rr.t / DT) % 5 == 0 else None
+    )
     d = r.ap.vehicle.position_world - p0
-    heading = np.array([math.cos(yaw_rad), math.sin(yaw_rad)])    # world NWU, yaw CCW
+    heading = np.array([math.cos(yaw_rad), math.sin(yaw_rad)])  # world NWU, yaw CCW
     assert float(d[:2] @ heading) > 0.5 and abs(float(d[:2] @ [-heading[1], heading[0]])) < 0.05
     sp = [m for t, m in r.got if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"][-1]
     assert sp.coordinate_frame == M.MAV_FRAME_LOCAL_NED and sp.type_mask == 0b0000_0101_1100_0111
@@ -253,19 +258,20 @@ def test_sim_px4_drops_frames_it_does_not_take(rig):
     r = rig()
     r.run(0.5)
     enc = M.MAVLink(None, srcSystem=1, srcComponent=191)
-    msg = M.MAVLink_set_position_target_local_ned_message(0, 1, 1, M.MAV_FRAME_BODY_OFFSET_NED, 0b0000_0101_1100_0111,
-                                                          0, 0, 0, 0.1, 0, 0, 0, 0, 0, 0, 0)
+    msg = M.MAVLink_set_position_target_local_ned_message(
+        0, 1, 1, M.MAV_FRAME_BODY_OFFSET_NED, 0b0000_0101_1100_0111, 0, 0, 0, 0.1, 0, 0, 0, 0, 0, 0, 0
+    )
     (decoded,) = M.MAVLink(None).parse_buffer(msg.pack(enc))
     r.ap.handle(decoded, r.t)
     r.run(0.1)
-    assert r.ap.last_offboard_signal_s == -math.inf                 # not an offboard signal
+    assert r.ap.last_offboard_signal_s == -math.inf  # not an offboard signal
     assert any("coordinate frame 9" in s[2] for s in r.link.statustexts)
 
 
 def test_precision_landing_on_px4_lands_on_the_target(rig):
     r = rig(precision_landing=True)
     enter_offboard(r)
-    target = np.array([0.6, -0.3, 0.0])               # world NWU, flat ground at z = 0
+    target = np.array([0.6, -0.3, 0.0])  # world NWU, flat ground at z = 0
 
     def each(rr):
         if round(rr.t / DT) % 5:
@@ -273,7 +279,8 @@ def test_precision_landing_on_px4_lands_on_the_target(rig):
         v = rr.ap.vehicle
         p, s = v.position_world, v.state
         from evland3d.geometry.frames import rotation_world_body
-        rel_body = rotation_world_body(s.roll_rad, s.pitch_rad, s.yaw_rad).T @ (target - p)   # FRD
+
+        rel_body = rotation_world_body(s.roll_rad, s.pitch_rad, s.yaw_rad).T @ (target - p)  # FRD
         ax = math.atan2(rel_body[1], rel_body[2])
         ay = math.atan2(-rel_body[0], rel_body[2])
         rr.link.send_landing_target(ax, ay, float(np.linalg.norm(rel_body)), rr.t)
@@ -308,7 +315,7 @@ def test_dry_run_against_px4_shows_the_stream_and_the_offboard_request_but_sends
     first_sp = next(c.time_s for c in r.link.sent if c.name == "SET_POSITION_TARGET_LOCAL_NED")
     t_mode = next(c.time_s for c in r.link.sent if c.name == "COMMAND_LONG")
     assert t_mode - first_sp >= r.link.offboard_warmup_s - 1e-9
-    assert r.times("SET_POSITION_TARGET_LOCAL_NED") == [] and r.set_mode_cmds() == []   # nothing written
+    assert r.times("SET_POSITION_TARGET_LOCAL_NED") == [] and r.set_mode_cmds() == []  # nothing written
     assert r.ap.px4_mode == "AUTO.LOITER"
 
 
@@ -317,10 +324,16 @@ def test_pymavlink_decodes_the_px4_heartbeat_modes_as_we_pack_them():
     from pymavlink import mavutil
 
     from evland3d.execution.mavlink_messages import PX4_MODES
-    theirs = {"AUTO.TAKEOFF": "TAKEOFF", "AUTO.LOITER": "LOITER", "AUTO.MISSION": "MISSION", "AUTO.RTL": "RTL",
-              "AUTO.LAND": "LAND"}
+
+    theirs = {
+        "AUTO.TAKEOFF": "TAKEOFF",
+        "AUTO.LOITER": "LOITER",
+        "AUTO.MISSION": "MISSION",
+        "AUTO.RTL": "RTL",
+        "AUTO.LAND": "LAND",
+    }
     for name, (main, sub) in PX4_MODES.items():
         if name in ("AUTO.READY", "AUTO.PRECLAND"):
-            continue                                  # pymavlink has no name for these
+            continue  # pymavlink has no name for these
         decoded = mavutil.interpret_px4_mode(M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, px4_custom_mode(main, sub))
         assert decoded == theirs.get(name, name)

@@ -11,6 +11,7 @@ Then, on the grabber sequence: the dominant-plane gravity estimate agrees
 across its 3 frames, levels the table, and ``process`` reports where its
 gravity came from (plane, or an added accelerometer.txt).
 """
+
 from __future__ import annotations
 
 import json
@@ -36,13 +37,15 @@ GRABBER_INTRINSICS = DATA / "pcl_grabber_sequence" / "intrinsics.json"
 GRABBER_STAMPS = [0.0, 0.25, 0.5]
 OPEN3D_DIR = DATA / "open3d_testdata"
 PRIMESENSE_JSON = OPEN3D_DIR / "camera_primesense.json"
-PCDS = {name: DATA / "pcl_test_clouds" / f"{name}.pcd"
-        for name in ("milk_cartoon_all_small_clorox", "office1", "table_scene_mug_stereo_textured")}
+PCDS = {
+    name: DATA / "pcl_test_clouds" / f"{name}.pcd"
+    for name in ("milk_cartoon_all_small_clorox", "office1", "table_scene_mug_stereo_textured")
+}
 
 #: the grabber sequence's camera (PCL intrinsics XML; fx=fy=525, c=320,240)
 GRABBER_K = CameraIntrinsics(640, 480, 525.0, 525.0, 320.0, 240.0)
 G = 9.81
-INLIER_M = 0.03   # a point is on the table plane within this distance
+INLIER_M = 0.03  # a point is on the table plane within this distance
 
 
 # --------------------------------------------------------------------------- #
@@ -50,12 +53,21 @@ INLIER_M = 0.03   # a point is on the table plane within this distance
 # --------------------------------------------------------------------------- #
 
 
-def _camera_json(path: Path, width: int, height: int, fx: float, fy: float, cx: float, cy: float,
-                 depth_scale: float) -> None:
+def _camera_json(
+    path: Path, width: int, height: int, fx: float, fy: float, cx: float, cy: float, depth_scale: float
+) -> None:
     """Open3D PinholeCameraIntrinsic JSON (column-major intrinsic_matrix) + depth_scale."""
-    path.write_text(json.dumps({"width": width, "height": height,
-                                "intrinsic_matrix": [fx, 0.0, 0.0, 0.0, fy, 0.0, cx, cy, 1.0],
-                                "depth_scale": depth_scale}, indent=1))
+    path.write_text(
+        json.dumps(
+            {
+                "width": width,
+                "height": height,
+                "intrinsic_matrix": [fx, 0.0, 0.0, 0.0, fy, 0.0, cx, cy, 1.0],
+                "depth_scale": depth_scale,
+            },
+            indent=1,
+        )
+    )
 
 
 def _tum_folder(root: Path, pngs: list[Path], stamps: list[float]) -> Path:
@@ -73,7 +85,7 @@ def _open3d_frame_folder(root: Path, name: str) -> Path:
     """One Open3D test frame (TUM / SUN / NYU, as uint16 mm) as a TUM folder, primesense intrinsics."""
     _tum_folder(root, [OPEN3D_DIR / f"{name}_depth_mm.png"], [0.0])
     cam = json.loads(PRIMESENSE_JSON.read_text())
-    K = cam["intrinsic_matrix"]   # column-major
+    K = cam["intrinsic_matrix"]  # column-major
     _camera_json(root / "camera.json", cam["width"], cam["height"], K[0], K[4], K[6], K[7], 1000.0)
     return root
 
@@ -82,16 +94,14 @@ def _grabber_folder(root: Path) -> Path:
     """The 3 PCL grabber frames as a TUM folder at 0.0, 0.25, 0.5 s (4 Hz: rate_hz 10 thins nothing)."""
     _tum_folder(root, GRABBER_PNGS, GRABBER_STAMPS)
     k = json.loads(GRABBER_INTRINSICS.read_text())
-    _camera_json(root / "camera.json", k["width"], k["height"], k["fx"], k["fy"], k["cx"], k["cy"],
-                 k["depth_scale"])
+    _camera_json(root / "camera.json", k["width"], k["height"], k["fx"], k["fy"], k["cx"], k["cy"], k["depth_scale"])
     return root
 
 
 @pytest.fixture(scope="module")
 def sources(tmp_path_factory) -> dict[str, Path]:
     base = tmp_path_factory.mktemp("sources")
-    src = {"d435_bag": D435_BAG, "repacked_bag": REPACKED_BAG,
-           "grabber_tum": _grabber_folder(base / "grabber_tum")}
+    src = {"d435_bag": D435_BAG, "repacked_bag": REPACKED_BAG, "grabber_tum": _grabber_folder(base / "grabber_tum")}
     for name in ("TUM", "SUN", "NYU"):
         src[f"open3d_{name}"] = _open3d_frame_folder(base / f"open3d_{name}", name)
     for name, pcd in PCDS.items():
@@ -170,7 +180,7 @@ def test_process_real_recording(runs, name):
         assert ln["skipped"] is False, ln.get("error")
         assert ln["n_points"] > 1000
         assert ln["latency_ms"]["total"] >= 0
-        if has_depth:   # no pose, no IMU in any of these: gravity from the dominant plane
+        if has_depth:  # no pose, no IMU in any of these: gravity from the dominant plane
             assert ln["gravity_source"] == "ransac_plane"
 
     cfg = yaml.safe_load((out / "config.yaml").read_text())
@@ -216,12 +226,12 @@ def grabber_planes():
 def test_grabber_table_plane_is_the_oblique_table(grabber_planes):
     for _, n, d, share in grabber_planes:
         assert np.linalg.norm(n) == pytest.approx(1.0, abs=1e-9)
-        assert d > 0                       # camera on the normal's side
-        assert 0.5 < d < 1.0               # camera about 0.7 m above the table
-        assert share > 0.6                 # the table fills most of the view
+        assert d > 0  # camera on the normal's side
+        assert 0.5 < d < 1.0  # camera about 0.7 m above the table
+        assert share > 0.6  # the table fills most of the view
         assert n[1] < -0.5 and n[2] < -0.5  # up is image-up and back towards the camera
         tilt_from_axis = np.degrees(np.arccos(abs(n[2])))
-        assert 35.0 < tilt_from_axis < 55.0   # "tilts about 45 deg from the optical axis"
+        assert 35.0 < tilt_from_axis < 55.0  # "tilts about 45 deg from the optical axis"
 
 
 def test_grabber_gravity_agrees_across_frames(grabber_planes):
@@ -240,7 +250,7 @@ def test_grabber_table_is_level_after_alignment(grabber_planes, k):
     z = transform_points(T, pts[on_plane])[:, 2]
     p5, p50, p95 = np.percentile(z, [5, 50, 95])
     assert p95 - p5 < 0.02, f"table spread {100 * (p95 - p5):.2f} cm"
-    assert abs(p50) < 0.01   # the table is at world z = 0
+    assert abs(p50) < 0.01  # the table is at world z = 0
     # the camera sits d above it, and world +z points from the table towards it
     assert T[2, 3] == pytest.approx(d)
 
@@ -259,9 +269,10 @@ def test_grabber_run_takes_gravity_from_the_plane(runs):
 def test_grabber_run_with_accelerometer_takes_gravity_from_it(tmp_path, runs, grabber_planes):
     _, n0, d0, _ = grabber_planes[0]
     folder = _grabber_folder(tmp_path / "grabber_acc")
-    f = G * n0   # specific force of a still camera: +g along up, camera frame
+    f = G * n0  # specific force of a still camera: +g along up, camera frame
     (folder / "accelerometer.txt").write_text(
-        "# timestamp ax ay az\n" + "".join(f"{t:.6f} {f[0]:.9f} {f[1]:.9f} {f[2]:.9f}\n" for t in GRABBER_STAMPS))
+        "# timestamp ax ay az\n" + "".join(f"{t:.6f} {f[0]:.9f} {f[1]:.9f} {f[2]:.9f}\n" for t in GRABBER_STAMPS)
+    )
     out = tmp_path / "out"
     assert _process(folder, out) == 0
     lines = _frames(out)

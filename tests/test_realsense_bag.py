@@ -1,4 +1,5 @@
 """RealSenseBagReader on real librealsense bags, on small synthetic ones, and on bad input."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -124,23 +125,37 @@ PREFIX = "/device_0/sensor_0"
 
 def _header(stamp_s: float, seq: int = 0):
     sec, nsec = divmod(round(stamp_s * 1e9), 10**9)
-    return T["std_msgs/msg/Header"](seq=seq, stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec), frame_id="0")
+    return T["std_msgs/msg/Header"](
+        seq=seq, stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec), frame_id="0"
+    )
 
 
 def _image(stamp_s, pixels: np.ndarray, encoding: str):
     data = np.ascontiguousarray(pixels).view(np.uint8).reshape(-1)
     h, w = pixels.shape[:2]
     return T["sensor_msgs/msg/Image"](
-        header=_header(stamp_s), height=h, width=w, encoding=encoding, is_bigendian=0,
-        step=data.size // h, data=data,
+        header=_header(stamp_s),
+        height=h,
+        width=w,
+        encoding=encoding,
+        is_bigendian=0,
+        step=data.size // h,
+        data=data,
     )
 
 
 def _camera_info(w, h, fx, fy, cx, cy):
     return T["sensor_msgs/msg/CameraInfo"](
-        header=_header(0.0), height=h, width=w, distortion_model="Brown Conrady",
-        D=np.zeros(5), K=np.array([fx, 0, cx, 0, fy, cy, 0, 0, 1], dtype=np.float64),
-        R=np.eye(3).reshape(-1), P=np.zeros(12), binning_x=0, binning_y=0,
+        header=_header(0.0),
+        height=h,
+        width=w,
+        distortion_model="Brown Conrady",
+        D=np.zeros(5),
+        K=np.array([fx, 0, cx, 0, fy, cy, 0, 0, 1], dtype=np.float64),
+        R=np.eye(3).reshape(-1),
+        P=np.zeros(12),
+        binning_x=0,
+        binning_y=0,
         roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
     )
 
@@ -156,15 +171,27 @@ def _transform(quat_xyzw=(0.0, 0.0, 0.0, 1.0)):
 def _imu(stamp_s, accel):
     v3 = T["geometry_msgs/msg/Vector3"]
     return T["sensor_msgs/msg/Imu"](
-        header=_header(stamp_s), orientation=T["geometry_msgs/msg/Quaternion"](x=0, y=0, z=0, w=1),
-        orientation_covariance=np.zeros(9), angular_velocity=v3(x=0, y=0, z=0),
-        angular_velocity_covariance=np.zeros(9), linear_acceleration=v3(x=accel[0], y=accel[1], z=accel[2]),
+        header=_header(stamp_s),
+        orientation=T["geometry_msgs/msg/Quaternion"](x=0, y=0, z=0, w=1),
+        orientation_covariance=np.zeros(9),
+        angular_velocity=v3(x=0, y=0, z=0),
+        angular_velocity_covariance=np.zeros(9),
+        linear_acceleration=v3(x=accel[0], y=accel[1], z=accel[2]),
         linear_acceleration_covariance=np.zeros(9),
     )
 
 
-def write_rs_bag(path: Path, depth, color=(), accel=(), depth_unit=0.001, accel_quat=None,
-                 compression=None, bag_offset_s=-9.0, accel_clock_offset_s=0.0):
+def write_rs_bag(
+    path: Path,
+    depth,
+    color=(),
+    accel=(),
+    depth_unit=0.001,
+    accel_quat=None,
+    compression=None,
+    bag_offset_s=-9.0,
+    accel_clock_offset_s=0.0,
+):
     """A minimal librealsense-layout bag.
 
     depth: [(stamp_s, (H, W) uint16)], color: [(stamp_s, (H, W, 3) uint8, encoding)],
@@ -182,11 +209,19 @@ def write_rs_bag(path: Path, depth, color=(), accel=(), depth_unit=0.001, accel_
 
         conns = {}
         put("/file_version", "std_msgs/msg/UInt32", 1e-9, T["std_msgs/msg/UInt32"](data=3))
-        put(f"{PREFIX}/Depth_0/info/camera_info", "sensor_msgs/msg/CameraInfo", 1e-9,
-            _camera_info(W, H, 100.0, 101.0, 3.5, 2.5))
+        put(
+            f"{PREFIX}/Depth_0/info/camera_info",
+            "sensor_msgs/msg/CameraInfo",
+            1e-9,
+            _camera_info(W, H, 100.0, 101.0, 3.5, 2.5),
+        )
         if depth_unit is not None:
-            put(f"{PREFIX}/option/Depth Units/value", "std_msgs/msg/Float32", 1e-9,
-                T["std_msgs/msg/Float32"](data=depth_unit))
+            put(
+                f"{PREFIX}/option/Depth Units/value",
+                "std_msgs/msg/Float32",
+                1e-9,
+                T["std_msgs/msg/Float32"](data=depth_unit),
+            )
         put(f"{PREFIX}/Depth_0/tf/0", "geometry_msgs/msg/Transform", 1e-9, _transform())
         if accel_quat is not None:
             put("/device_0/sensor_2/Accel_0/tf/0", "geometry_msgs/msg/Transform", 1e-9, _transform(accel_quat))
@@ -195,14 +230,26 @@ def write_rs_bag(path: Path, depth, color=(), accel=(), depth_unit=0.001, accel_
         events += [(t, 2, "accel", (t, a)) for t, a in accel]
         for t, _, kind, item in sorted(events, key=lambda e: (e[0], e[1])):
             if kind == "depth":
-                put(f"{PREFIX}/Depth_0/image/data", "sensor_msgs/msg/Image", t + bag_offset_s,
-                    _image(t, item[1], "mono16"))
+                put(
+                    f"{PREFIX}/Depth_0/image/data",
+                    "sensor_msgs/msg/Image",
+                    t + bag_offset_s,
+                    _image(t, item[1], "mono16"),
+                )
             elif kind == "color":
-                put("/device_0/sensor_1/Color_0/image/data", "sensor_msgs/msg/Image", t + bag_offset_s,
-                    _image(t, item[1], item[2]))
+                put(
+                    "/device_0/sensor_1/Color_0/image/data",
+                    "sensor_msgs/msg/Image",
+                    t + bag_offset_s,
+                    _image(t, item[1], item[2]),
+                )
             else:
-                put("/device_0/sensor_2/Accel_0/imu/data", "sensor_msgs/msg/Imu", t + bag_offset_s,
-                    _imu(t + accel_clock_offset_s, item[1]))
+                put(
+                    "/device_0/sensor_2/Accel_0/imu/data",
+                    "sensor_msgs/msg/Imu",
+                    t + bag_offset_s,
+                    _imu(t + accel_clock_offset_s, item[1]),
+                )
     return path
 
 
@@ -349,6 +396,7 @@ def _truncated(fraction):
     def make(path):
         data = D435_BAG.read_bytes()
         path.write_bytes(data[: int(len(data) * fraction)])
+
     return make
 
 

@@ -13,6 +13,7 @@ only; the pure-Python reader does not read those). librealsense's recorder
 does not store the accel-to-depth extrinsics of a software device, so the
 rotation into the depth frame is tested on the helper and by substitution.
 """
+
 from __future__ import annotations
 
 import json
@@ -41,7 +42,7 @@ REPACKED_BAG = DATA / "pcl_grabber_sequence" / "grabber_sequence_repacked_rs.bag
 REPACKED_PNGS = [DATA / "pcl_grabber_sequence" / f"{i:04d}_depth_mm.png" for i in range(3)]
 BAGS = [pytest.param(D435_BAG, id="d435"), pytest.param(REPACKED_BAG, id="repacked")]
 
-RAW = RealSenseConfig(spatial=False)   # every post-processing filter off
+RAW = RealSenseConfig(spatial=False)  # every post-processing filter off
 
 
 def _play(path, cfg=RAW, **kwargs) -> list:
@@ -64,7 +65,7 @@ def _depth_frames(path, cfg=RAW) -> list:
 def test_playback_gives_the_same_frames_as_the_pure_python_reader(path):
     frames = _depth_frames(path)
     with RealSenseBagReader(str(path)) as bag:
-        assert len(frames) == len(bag)          # 2 and 3: none dropped, none repeated
+        assert len(frames) == len(bag)  # 2 and 3: none dropped, none repeated
         for i, f in enumerate(frames):
             ref = bag.read(i)
             assert f.index == i
@@ -111,7 +112,7 @@ def test_d435_intrinsics_depth_unit_and_describe():
         assert d["streams"] == ["depth 640x480@6 z16", "color 640x480@6 rgb8"]
         assert d["filters"] == []
         assert d["has_imu"] is False and d["has_accel"] is False and d["has_color"] is True
-        assert d["output_intrinsics"] is None        # nothing streamed yet
+        assert d["output_intrinsics"] is None  # nothing streamed yet
         list(reader.frames())
         assert reader.describe()["output_intrinsics"]["fx"] == pytest.approx(390.431, abs=1e-3)
         assert reader.describe()["frames_delivered"] == 2
@@ -137,9 +138,9 @@ def test_spatial_filter_smooths_without_filling(path):
     smooth = _depth_frames(path, RealSenseConfig(spatial=True))
     assert len(smooth) == len(raw)
     for a, b in zip(raw, smooth):
-        assert not np.array_equal(a.depth_m, b.depth_m)              # it does something
+        assert not np.array_equal(a.depth_m, b.depth_m)  # it does something
         assert np.count_nonzero(b.depth_m) <= np.count_nonzero(a.depth_m)
-        assert not np.any((a.depth_m == 0) & (b.depth_m > 0))        # unknown stays unknown
+        assert not np.any((a.depth_m == 0) & (b.depth_m > 0))  # unknown stays unknown
         assert b.intrinsics == a.intrinsics
 
 
@@ -154,10 +155,10 @@ def test_hole_filling_fills(path):
 def test_temporal_filter_does_not_fill_from_history():
     raw = _depth_frames(REPACKED_BAG)
     temporal = _depth_frames(REPACKED_BAG, RealSenseConfig(spatial=False, temporal=True))
-    assert np.array_equal(temporal[0].depth_m, raw[0].depth_m)      # no history yet
+    assert np.array_equal(temporal[0].depth_m, raw[0].depth_m)  # no history yet
     for a, b in zip(raw[1:], temporal[1:]):
         assert not np.array_equal(a.depth_m, b.depth_m)
-        assert not np.any((a.depth_m == 0) & (b.depth_m > 0))        # persistence is off
+        assert not np.any((a.depth_m == 0) & (b.depth_m > 0))  # persistence is off
 
 
 @pytest.mark.parametrize("path", BAGS)
@@ -178,8 +179,14 @@ def test_decimation_halves_the_image_and_scales_the_intrinsics(path):
 def test_all_filters_in_order():
     cfg = RealSenseConfig(decimation=3, spatial=True, temporal=True, hole_filling=True)
     with RealSenseLiveReader(cfg, str(D435_BAG)) as reader:
-        assert reader.filter_names == ["decimation(3)", "depth_to_disparity", "spatial", "temporal",
-                                       "disparity_to_depth", "hole_filling(nearest)"]
+        assert reader.filter_names == [
+            "decimation(3)",
+            "depth_to_disparity",
+            "spatial",
+            "temporal",
+            "disparity_to_depth",
+            "hole_filling(nearest)",
+        ]
         frames = list(reader.frames())
     assert len(frames) == 2
     for f in frames:
@@ -193,7 +200,7 @@ def test_all_filters_in_order():
 
 
 def test_thinning_and_max_frames():
-    items = _play(REPACKED_BAG, min_period_s=0.3)            # stamps 0, 0.25, 0.5 s
+    items = _play(REPACKED_BAG, min_period_s=0.3)  # stamps 0, 0.25, 0.5 s
     assert [type(x).__name__ for x in items] == ["Frame", "Thinned", "Frame"]
     assert items[1] == Thinned(1, pytest.approx(0.250001, abs=1e-9))
     assert [x.index for x in items] == [0, 1, 2]
@@ -222,13 +229,13 @@ def test_live_frames_carry_their_arrival_time_and_recordings_none():
     assert all(f.host_time_s is None for f in _depth_frames(REPACKED_BAG))
     arrivals = []
     with RealSenseLiveReader(RAW, str(REPACKED_BAG)) as reader:
-        reader._buffer.live = True              # the bag's playback, handled as a live camera
+        reader._buffer.live = True  # the bag's playback, handled as a live camera
         t_before = time.monotonic()
         frames = []
         for f in reader.frames():
             frames.append(f)
             arrivals.append(time.monotonic())
-            time.sleep(0.05)                    # a slow consumer: stamps stay the arrival times
+            time.sleep(0.05)  # a slow consumer: stamps stay the arrival times
     assert len(frames) >= 2 and not any(isinstance(f, (FrameError, Thinned)) for f in frames)
     stamps = [f.host_time_s for f in frames]
     assert all(s is not None and t_before <= s <= a for s, a in zip(stamps, arrivals))
@@ -254,7 +261,7 @@ def test_no_camera_connected():
 
 
 def test_missing_pyrealsense2_gives_one_line_with_the_install_hint(monkeypatch, capsys):
-    monkeypatch.setitem(sys.modules, "pyrealsense2", None)   # import fails
+    monkeypatch.setitem(sys.modules, "pyrealsense2", None)  # import fails
     with pytest.raises(SourceError) as info:
         RealSenseLiveReader(RealSenseConfig())
     msg = str(info.value)
@@ -263,7 +270,7 @@ def test_missing_pyrealsense2_gives_one_line_with_the_install_hint(monkeypatch, 
     assert "pip install 'evland3d[realsense]'" in msg and "Jetson" in msg
     with pytest.raises(SourceError, match="pyrealsense2 is not installed"):
         open_source(str(REPACKED_BAG), via_librealsense=True)
-    with open_source(str(REPACKED_BAG)) as pure:             # the pure-Python reader needs none
+    with open_source(str(REPACKED_BAG)) as pure:  # the pure-Python reader needs none
         assert pure.n_frames == 3
 
     from evland3d.cli import main
@@ -291,7 +298,7 @@ def test_process_via_librealsense_matches_the_pure_python_reader(path, tmp_path)
         lines = [json.loads(x) for x in (out / "frames.jsonl").read_text().splitlines()]
         for line in lines + [decision]:
             line.pop("latency_ms", None)
-            if line.get("timestamp") is not None:   # librealsense: ms / 1000, last-bit differences
+            if line.get("timestamp") is not None:  # librealsense: ms / 1000, last-bit differences
                 line["timestamp"] = round(line["timestamp"], 9)
         results[via] = decision, lines
     decision, lines = results[True]
@@ -301,9 +308,10 @@ def test_process_via_librealsense_matches_the_pure_python_reader(path, tmp_path)
 
 
 def test_process_via_librealsense_with_default_filters(tmp_path):
-    cfg = load_config(None, [])        # spatial filter on, as on the camera
-    decision = run_process(open_source(str(REPACKED_BAG), rs_cfg=cfg.realsense, via_librealsense=True),
-                           cfg, tmp_path, progress=False)
+    cfg = load_config(None, [])  # spatial filter on, as on the camera
+    decision = run_process(
+        open_source(str(REPACKED_BAG), rs_cfg=cfg.realsense, via_librealsense=True), cfg, tmp_path, progress=False
+    )
     assert decision.frames_processed == 3 and decision.frames_skipped == 0
     assert json.loads((tmp_path / "decision.json").read_text())["frames_processed"] == 3
 
@@ -327,16 +335,28 @@ def synthetic_recording(tmp_path_factory):
     7 accel samples per frame at 5 ms spacing ending 3 ms before it: (9.81, 0, 0.1 k), k = 0..6."""
     dev = rs.software_device()
     dev.register_info(rs.camera_info.name, "Synthetic D435i")
-    depth_s, color_s, motion_s = dev.add_sensor("Stereo Module"), dev.add_sensor("RGB Camera"), \
-        dev.add_sensor("Motion Module")
+    depth_s, color_s, motion_s = (
+        dev.add_sensor("Stereo Module"),
+        dev.add_sensor("RGB Camera"),
+        dev.add_sensor("Motion Module"),
+    )
     intr = rs.intrinsics()
     intr.width, intr.height, intr.fx, intr.fy, intr.ppx, intr.ppy = W_SYN, H_SYN, 50.0, 50.0, 32.0, 24.0
     intr.model, intr.coeffs = rs.distortion.brown_conrady, [0.0] * 5
 
     def video(kind, uid, fmt, bpp):
         v = rs.video_stream()
-        v.type, v.index, v.uid, v.width, v.height, v.fps, v.bpp, v.fmt, v.intrinsics = \
-            kind, 0, uid, W_SYN, H_SYN, 30, bpp, fmt, intr
+        v.type, v.index, v.uid, v.width, v.height, v.fps, v.bpp, v.fmt, v.intrinsics = (
+            kind,
+            0,
+            uid,
+            W_SYN,
+            H_SYN,
+            30,
+            bpp,
+            fmt,
+            intr,
+        )
         return v
 
     dprof = depth_s.add_video_stream(video(rs.stream.depth, 0, rs.format.z16, 2))
@@ -348,7 +368,7 @@ def synthetic_recording(tmp_path_factory):
 
     folder = tmp_path_factory.mktemp("syn")
     rec = None
-    for name in ("syn.db3", "syn.bag"):     # librealsense >= 2.57 records ROS2 .db3 only
+    for name in ("syn.db3", "syn.bag"):  # librealsense >= 2.57 records ROS2 .db3 only
         try:
             rec = rs.recorder(str(folder / name), dev)
             path = folder / name
@@ -361,7 +381,7 @@ def synthetic_recording(tmp_path_factory):
     for name, prof in (("Stereo Module", dprof), ("RGB Camera", cprof), ("Motion Module", aprof)):
         sensors[name].open(prof)
         sensors[name].start(lambda f: None)
-    keep = []   # the software frames' pixels must outlive the recording
+    keep = []  # the software frames' pixels must outlive the recording
     gt = rs.timestamp_domain.global_time
     for i in range(N_SYN):
         t_ms = 1000.0 + i * 1000.0 / 30.0
@@ -369,16 +389,20 @@ def synthetic_recording(tmp_path_factory):
             mf = rs.software_motion_frame()
             v = rs.vector()
             v.x, v.y, v.z = 9.81, 0.0, 0.1 * k
-            mf.profile, mf.data, mf.timestamp, mf.domain, mf.frame_number = \
-                aprof.as_motion_stream_profile(), v, t_ms - 33.0 + 5.0 * k, gt, 7 * i + k
+            mf.profile, mf.data, mf.timestamp, mf.domain, mf.frame_number = (
+                aprof.as_motion_stream_profile(),
+                v,
+                t_ms - 33.0 + 5.0 * k,
+                gt,
+                7 * i + k,
+            )
             motion_s.on_motion_frame(mf)
         d = _synthetic_depth(i)
         c = np.full((H_SYN, W_SYN, 3), i, np.uint8)
         keep += [d, c]
         for sensor, prof, pixels, bpp, t in ((depth_s, dprof, d, 2, t_ms), (color_s, cprof, c, 3, t_ms + 1.0)):
             vf = rs.software_video_frame()
-            vf.pixels, vf.bpp, vf.stride, vf.timestamp, vf.domain, vf.frame_number = \
-                pixels, bpp, bpp * W_SYN, t, gt, i
+            vf.pixels, vf.bpp, vf.stride, vf.timestamp, vf.domain, vf.frame_number = pixels, bpp, bpp * W_SYN, t, gt, i
             vf.profile = prof.as_video_stream_profile()
             if sensor is depth_s:
                 vf.depth_units = 0.001
@@ -406,7 +430,7 @@ def test_synthetic_recording_every_frame_with_its_colour_and_accel(synthetic_rec
         for f in reader.frames():
             frames.append(f)
             if slow_consumer:
-                time.sleep(0.01)   # playback waits for the consumer: nothing is dropped
+                time.sleep(0.01)  # playback waits for the consumer: nothing is dropped
         assert reader.describe()["dropped_frames"] == 0
     assert len(frames) == N_SYN
     for i, f in enumerate(frames):
@@ -439,9 +463,10 @@ def test_rotation_from_extrinsics_follows_librealsense():
     ext = rs.extrinsics()
     c, s = np.cos(0.3), np.sin(0.3)
     R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
-    ext.rotation = list(R.T.reshape(-1))       # librealsense stores it column-major
+    ext.rotation = list(R.T.reshape(-1))  # librealsense stores it column-major
     ext.translation = [0.01, -0.02, 0.03]
     p = [0.4, -1.1, 2.5]
     np.testing.assert_allclose(_rotation_from_extrinsics(ext), R, atol=1e-7)
-    np.testing.assert_allclose(_rotation_from_extrinsics(ext) @ p + ext.translation,
-                               rs.rs2_transform_point_to_point(ext, p), atol=1e-6)
+    np.testing.assert_allclose(
+        _rotation_from_extrinsics(ext) @ p + ext.translation, rs.rs2_transform_point_to_point(ext, p), atol=1e-6
+    )

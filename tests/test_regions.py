@@ -27,8 +27,8 @@ def test_inscribed_radius_never_exceeds_exact_clearance_on_random_masks():
 
 def test_diagonal_notch_is_not_overestimated():
     mask = np.ones((9, 9), bool)
-    mask[3, 3] = False          # diagonal neighbour of (4, 4)
-    assert inscribed_radius_map(mask, 1.0)[4, 4] <= np.sqrt(2) - 0.5 - 0.2   # exact: 0.707 cells
+    mask[3, 3] = False  # diagonal neighbour of (4, 4)
+    assert inscribed_radius_map(mask, 1.0)[4, 4] <= np.sqrt(2) - 0.5 - 0.2  # exact: 0.707 cells
 
 
 @pytest.mark.parametrize("radius_m", [0.3, 0.55, 1.0, 2.0])
@@ -37,7 +37,7 @@ def test_inscribed_radius_of_a_disk_never_exceeds_truth(radius_m):
     n = 80
     c = (np.arange(n) + 0.5) * res - n * res / 2
     xx, yy = np.meshgrid(c, c)
-    mask = xx ** 2 + yy ** 2 <= radius_m ** 2
+    mask = xx**2 + yy**2 <= radius_m**2
     rho = inscribed_radius_map(mask, res).max()
     assert rho <= radius_m + 1e-9
     assert rho >= radius_m - 1.75 * res
@@ -46,11 +46,18 @@ def test_inscribed_radius_of_a_disk_never_exceeds_truth(radius_m):
 def test_square_region_radius_and_centre():
     res = 0.1
     mask = np.zeros((60, 60), bool)
-    mask[10:27, 20:37] = True                 # 1.7 m square
+    mask[10:27, 20:37] = True  # 1.7 m square
     rho = inscribed_radius_map(mask, res)
-    assert rho.max() == pytest.approx((9 - np.sqrt(0.5)) * res)   # exact clearance: 0.85 m
-    cands, labels = find_candidates(mask, np.where(mask, 0.9, 0.5), np.zeros(mask.shape), *(np.zeros(mask.shape),) * 3,
-                                    origin_xy=np.array([-3.0, -3.0]), resolution_m=res, rho_min_m=0.55)
+    assert rho.max() == pytest.approx((9 - np.sqrt(0.5)) * res)  # exact clearance: 0.85 m
+    cands, labels = find_candidates(
+        mask,
+        np.where(mask, 0.9, 0.5),
+        np.zeros(mask.shape),
+        *(np.zeros(mask.shape),) * 3,
+        origin_xy=np.array([-3.0, -3.0]),
+        resolution_m=res,
+        rho_min_m=0.55,
+    )
     assert len(cands) == 1 and cands[0].feasible
     assert cands[0].center_world[:2] == pytest.approx([-3 + 2.85, -3 + 1.85], abs=1e-9)
     assert cands[0].area_m2 == pytest.approx(17 * 17 * res * res)
@@ -66,8 +73,8 @@ def test_region_at_the_window_border_is_bounded_by_the_border():
 def test_constrained_map_prefers_feasible_over_higher_belief():
     res = 0.1
     mask = np.zeros((60, 60), bool)
-    mask[5:13, 5:13] = True        # 0.8 m square: too small
-    mask[30:50, 30:50] = True      # 2 m square: feasible
+    mask[5:13, 5:13] = True  # 0.8 m square: too small
+    mask[30:50, 30:50] = True  # 2 m square: feasible
     belief = np.full(mask.shape, 0.5)
     belief[5:13, 5:13] = 0.99
     belief[30:50, 30:50] = 0.8

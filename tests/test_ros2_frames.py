@@ -1,4 +1,5 @@
 """Frame assembly of the ROS 2 node from messages (no rclpy needed: plain stand-in messages)."""
+
 from __future__ import annotations
 
 from types import SimpleNamespace as NS
@@ -17,19 +18,33 @@ def _header(t):
 
 
 def _depth(t, mm):
-    return NS(header=_header(t), width=mm.shape[1], height=mm.shape[0], encoding="16UC1", is_bigendian=0,
-              step=2 * mm.shape[1], data=mm.astype("<u2").tobytes())
+    return NS(
+        header=_header(t),
+        width=mm.shape[1],
+        height=mm.shape[0],
+        encoding="16UC1",
+        is_bigendian=0,
+        step=2 * mm.shape[1],
+        data=mm.astype("<u2").tobytes(),
+    )
 
 
-INFO = NS(header=_header(0.0), width=4, height=3, k=[10.0, 0, 2, 0, 10.0, 1.5, 0, 0, 1], d=[0.0] * 5,
-          distortion_model="plumb_bob")
+INFO = NS(
+    header=_header(0.0),
+    width=4,
+    height=3,
+    k=[10.0, 0, 2, 0, 10.0, 1.5, 0, 0, 1],
+    d=[0.0] * 5,
+    distortion_model="plumb_bob",
+)
 MM = np.full((3, 4), 2000, np.uint16)
 
 
 def _odom(t, x):
     q = NS(x=0.0, y=0.0, z=0.0, w=1.0)
-    return NS(header=_header(t), child_frame_id="base_link",
-              pose=NS(pose=NS(position=NS(x=x, y=0.0, z=4.0), orientation=q)))
+    return NS(
+        header=_header(t), child_frame_id="base_link", pose=NS(pose=NS(position=NS(x=x, y=0.0, z=4.0), orientation=q))
+    )
 
 
 class Clock:
@@ -47,10 +62,10 @@ def test_depth_waits_for_its_pose_then_takes_the_nearest_within_20ms():
     asm.on_camera_info(INFO)
     asm.on_pose(_odom(0.99, 1.0))
     asm.on_depth(_depth(1.0, MM), False)
-    assert reader._q.empty()                          # no pose at/after 1.0 s yet: waits
-    asm.on_pose(_odom(1.005, 2.0))                    # arrives just after its image: used
+    assert reader._q.empty()  # no pose at/after 1.0 s yet: waits
+    asm.on_pose(_odom(1.005, 2.0))  # arrives just after its image: used
     asm.on_depth(_depth(1.1, MM), False)
-    clock.t = 0.2                                     # no pose comes for the second: released, none near
+    clock.t = 0.2  # no pose comes for the second: released, none near
     asm.flush()
     reader.end()
     items = list(reader.frames())
@@ -76,7 +91,7 @@ def test_no_camera_info_and_bad_images_are_frame_errors():
     a, b, c = reader.frames()
     assert isinstance(a, FrameError) and "no CameraInfo" in str(a)
     np.testing.assert_allclose(b.accel_cam, [0.0, 0.1, -9.7])
-    assert b.T_world_cam is None                      # no pose topic: the loop asks the autopilot
+    assert b.T_world_cam is None  # no pose topic: the loop asks the autopilot
     assert isinstance(c, FrameError) and "5x3, camera_info says 4x3" in str(c)
 
 
@@ -86,7 +101,8 @@ def test_stream_waits_for_its_first_frame_then_a_gap_is_stale():
     asm.on_camera_info(INFO)
     frames = reader.frames()
     import threading
-    threading.Timer(0.2, lambda: asm.on_depth(_depth(1.0, MM), False)).start()   # comes after 4 timeouts
+
+    threading.Timer(0.2, lambda: asm.on_depth(_depth(1.0, MM), False)).start()  # comes after 4 timeouts
     assert next(frames).timestamp == pytest.approx(1.0)
     with pytest.raises(SourceError, match="no depth frame for 0.05 s"):
         next(frames)

@@ -4,6 +4,7 @@ A publisher node in this test plays a TUM recording (depth 16UC1, CameraInfo, IM
 odometry of base_link) in lockstep (the next frame only once the node took the last)
 to the evland3d node, which runs the shipped onboard loop (dry run, no autopilot).
 """
+
 from __future__ import annotations
 
 import inspect
@@ -17,10 +18,12 @@ import pytest
 
 try:
     import rclpy
-except ImportError:   # CI installs the test extra, which has the wheels: there a missing rclpy is a failure
+except ImportError:  # CI installs the test extra, which has the wheels: there a missing rclpy is a failure
     if os.environ.get("CI"):
         raise
     pytest.skip("the [ros2] extra (ros-rclpy wheels) is not installed", allow_module_level=True)
+
+from scenario_helpers import process  # noqa: E402
 
 from evland3d.geometry.frames import DEFAULT_MOUNT  # noqa: E402
 from evland3d.io.registry import open_source  # noqa: E402
@@ -29,17 +32,20 @@ from evland3d.sim import scenes  # noqa: E402
 from evland3d.sim.depth_camera import DepthCamera, NoiseModel  # noqa: E402
 from evland3d.sim.recording import hover_poses, record_sequence  # noqa: E402
 from evland3d.types import CameraIntrinsics  # noqa: E402
-from scenario_helpers import process  # noqa: E402
 
 K = CameraIntrinsics(320, 240, 195.0, 195.0, 160.0, 120.0)
-TOPICS = ["io.depth_topic=/t/depth/image_rect_raw", "io.info_topic=/t/depth/camera_info",
-          "io.imu_topic=/t/imu", "io.pose_topic=/t/odom"]
+TOPICS = [
+    "io.depth_topic=/t/depth/image_rect_raw",
+    "io.info_topic=/t/depth/camera_info",
+    "io.imu_topic=/t/imu",
+    "io.pose_topic=/t/odom",
+]
 
 
 @pytest.fixture()
 def ros(monkeypatch):
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    monkeypatch.setenv("ROS_DOMAIN_ID", str(os.getpid() % 100 + 100))   # apart from other test runs
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(os.getpid() % 100 + 100))  # apart from other test runs
     rclpy.init()
     yield rclpy
     rclpy.try_shutdown()
@@ -56,18 +62,35 @@ def _messages(frame, T_base_cam):
     sec, nsec = divmod(int(round(frame.timestamp * 1e9)), 10**9)
     header = Header(stamp=Time(sec=sec, nanosec=nsec), frame_id="camera_depth_optical_frame")
     k = frame.intrinsics
-    info = CameraInfo(header=header, width=k.width, height=k.height, distortion_model="plumb_bob",
-                      d=[0.0] * 5, k=[k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0])
+    info = CameraInfo(
+        header=header,
+        width=k.width,
+        height=k.height,
+        distortion_model="plumb_bob",
+        d=[0.0] * 5,
+        k=[k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0],
+    )
     mm = np.round(frame.depth_m * 1000.0).astype(np.uint16)
-    depth = Image(header=header, width=k.width, height=k.height, encoding="16UC1", is_bigendian=0,
-                  step=2 * k.width, data=mm.tobytes())
+    depth = Image(
+        header=header,
+        width=k.width,
+        height=k.height,
+        encoding="16UC1",
+        is_bigendian=0,
+        step=2 * k.width,
+        data=mm.tobytes(),
+    )
     a = frame.accel_cam
     imu = Imu(header=header, linear_acceleration=Vector3(x=float(a[0]), y=float(a[1]), z=float(a[2])))
     T = frame.T_world_cam @ np.linalg.inv(T_base_cam)
     x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
-    odom = Odometry(header=Header(stamp=header.stamp, frame_id="odom"), child_frame_id="base_link",
-                    pose=PoseWithCovariance(pose=Pose(position=Point(x=T[0, 3], y=T[1, 3], z=T[2, 3]),
-                                                      orientation=Quaternion(x=x, y=y, z=z, w=w))))
+    odom = Odometry(
+        header=Header(stamp=header.stamp, frame_id="odom"),
+        child_frame_id="base_link",
+        pose=PoseWithCovariance(
+            pose=Pose(position=Point(x=T[0, 3], y=T[1, 3], z=T[2, 3]), orientation=Quaternion(x=x, y=y, z=z, w=w))
+        ),
+    )
     return info, imu, odom, depth
 
 
@@ -81,8 +104,14 @@ def test_replayed_recording_commits_the_same_site_as_process(ros, tmp_path):
     from evland3d.ros2.node import EvlandNode
 
     scene = scenes.flat_floor_with_boxes(seed=0, n_boxes=10)
-    tum = record_sequence(scene, DepthCamera(K, NoiseModel()), hover_poses(0.0, 0.0, 4.0, 8, drift_m=0.05, seed=0),
-                          tmp_path / "tum", seed=0, write_accel=True)
+    tum = record_sequence(
+        scene,
+        DepthCamera(K, NoiseModel()),
+        hover_poses(0.0, 0.0, 4.0, 8, drift_m=0.05, seed=0),
+        tmp_path / "tum",
+        seed=0,
+        write_accel=True,
+    )
     decision, _ = process(tum, tmp_path / "process")
     assert decision["status"] == "selected"
 
@@ -91,9 +120,15 @@ def test_replayed_recording_commits_the_same_site_as_process(ros, tmp_path):
     node.start()
     player = rclpy.create_node("player")
     reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-    pubs = [player.create_publisher(t, name, reliable) for t, name in
-            ((CameraInfo, "/t/depth/camera_info"), (Imu, "/t/imu"), (Odometry, "/t/odom"),
-             (Image, "/t/depth/image_rect_raw"))]
+    pubs = [
+        player.create_publisher(t, name, reliable)
+        for t, name in (
+            (CameraInfo, "/t/depth/camera_info"),
+            (Imu, "/t/imu"),
+            (Odometry, "/t/odom"),
+            (Image, "/t/depth/image_rect_raw"),
+        )
+    ]
     got = {"site": [], "belief": []}
     latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
     player.create_subscription(PoseStamped, "/evland3d/site", got["site"].append, latched)
@@ -104,8 +139,9 @@ def test_replayed_recording_commits_the_same_site_as_process(ros, tmp_path):
     assert all(p.get_subscription_count() > 0 for p in pubs), "the node never subscribed"
 
     result = {}
-    runner = threading.Thread(target=lambda: result.update(
-        summary=node.run(MavlinkLink(None, dry_run=True), tmp_path / "ros2.jsonl")))
+    runner = threading.Thread(
+        target=lambda: result.update(summary=node.run(MavlinkLink(None, dry_run=True), tmp_path / "ros2.jsonl"))
+    )
     runner.start()
     T_base_cam = R_FLU_FRD @ DEFAULT_MOUNT
     with open_source(str(tum)) as reader:
@@ -118,7 +154,7 @@ def test_replayed_recording_commits_the_same_site_as_process(ros, tmp_path):
                 rclpy.spin_once(player, timeout_sec=0.01)
             assert node.reader.delivered == i + 1, f"frame {i} never reached the loop"
     deadline = time.monotonic() + 5
-    while runner.is_alive() and time.monotonic() < deadline:   # let the loop finish the last frame
+    while runner.is_alive() and time.monotonic() < deadline:  # let the loop finish the last frame
         rclpy.spin_once(player, timeout_sec=0.01)
         if node.reader._q.empty():
             node.reader.end()
@@ -137,7 +173,7 @@ def test_replayed_recording_commits_the_same_site_as_process(ros, tmp_path):
         assert commit["best"][key] == decision["site"][key]
     from evland3d.onboard import run_onboard
 
-    if "collector" in inspect.signature(run_onboard).parameters:   # the loop publishes through its hooks
+    if "collector" in inspect.signature(run_onboard).parameters:  # the loop publishes through its hooks
         (site,) = got["site"]
         c = decision["site"]["center_world"]
         assert (site.pose.position.x, site.pose.position.y) == pytest.approx(c[:2], abs=1e-4)
@@ -156,7 +192,7 @@ def test_parameters_are_the_config_keys_with_the_same_checks(ros):
     node = EvlandNode(ros_args=["-p", "belief.tau:=0.8", "-p", "io.imu_topic:=/cam/imu"])
     try:
         assert node.cfg.belief.tau == 0.8 and node.cfg.io.imu_topic == "/cam/imu"
-        assert node.cfg.io.depth_topic == "/camera/camera/depth/image_rect_raw"   # realsense-ros default
+        assert node.cfg.io.depth_topic == "/camera/camera/depth/image_rect_raw"  # realsense-ros default
         assert node.node.get_parameter("rate_hz").value == 10.0
         (res,) = node.node.set_parameters([Parameter("belief.tau", value=1.5)])
         assert not res.successful and res.reason == "config key 'belief.tau' must be in (0.5, 1)"
@@ -180,16 +216,25 @@ def test_decision_publisher_sends_site_candidates_belief_grid_and_state(ros, tmp
     from evland3d.ros2.node import EvlandNode
 
     scene = scenes.flat_floor_with_boxes(seed=0, n_boxes=10)
-    tum = record_sequence(scene, DepthCamera(K, NoiseModel()), hover_poses(0.0, 0.0, 4.0, 4, drift_m=0.05, seed=0),
-                          tmp_path / "tum", seed=0)
+    tum = record_sequence(
+        scene,
+        DepthCamera(K, NoiseModel()),
+        hover_poses(0.0, 0.0, 4.0, 4, drift_m=0.05, seed=0),
+        tmp_path / "tum",
+        seed=0,
+    )
     node = EvlandNode()
     node.start()
     listener = rclpy.create_node("listener")
     got = {k: [] for k in ("site", "candidates", "belief", "state", "cues/obstacle")}
     latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-    for name, typ, qos in (("site", PoseStamped, latched), ("candidates", MarkerArray, 5),
-                           ("belief", OccupancyGrid, 5), ("state", String, latched),
-                           ("cues/obstacle", OccupancyGrid, 5)):
+    for name, typ, qos in (
+        ("site", PoseStamped, latched),
+        ("candidates", MarkerArray, 5),
+        ("belief", OccupancyGrid, 5),
+        ("state", String, latched),
+        ("cues/obstacle", OccupancyGrid, 5),
+    ):
         listener.create_subscription(typ, f"/evland3d/{name}", got[name].append, qos)
     deadline = time.monotonic() + 10
     while node.publisher.grid_pub.get_subscription_count() == 0 and time.monotonic() < deadline:
@@ -204,15 +249,15 @@ def test_decision_publisher_sends_site_candidates_belief_grid_and_state(ros, tmp
             node.publisher.on_frame(pipe, reader.read(i), result, now)
             node.publisher.on_landing(float(i), "SEARCH" if committed is None else "ALIGN", None, None, None)
     deadline = time.monotonic() + 5
-    while (len(got["belief"]) < 4 or not got["site"] or len(got["cues/obstacle"]) < 4) \
-            and time.monotonic() < deadline:
+    while (len(got["belief"]) < 4 or not got["site"] or len(got["cues/obstacle"]) < 4) and time.monotonic() < deadline:
         rclpy.spin_once(listener, timeout_sec=0.02)
     node.close()
     listener.destroy_node()
     assert committed is not None
     (site,) = got["site"]
     assert (site.pose.position.x, site.pose.position.y, site.pose.position.z) == pytest.approx(
-        tuple(committed.center_world), abs=1e-9)
+        tuple(committed.center_world), abs=1e-9
+    )
     markers = got["candidates"][-1].markers
     assert markers[0].action == Marker.DELETEALL and len(markers) == len(result.candidates) + 1
     best = next(m for m in markers[1:] if m.id == result.best.region_id)

@@ -4,6 +4,7 @@ The three bags are written (by ``RosBagRecorder``) from the frames of one simula
 TUM recording, each with another depth encoding and pose source, so every frame's
 truth is the TUM frame: depth, pose, gravity, colour, and the site ``process`` picks.
 """
+
 from __future__ import annotations
 
 import shutil
@@ -14,6 +15,7 @@ import numpy as np
 import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
+from scenario_helpers import process
 
 from evland3d.errors import FrameError, SourceError
 from evland3d.io.registry import open_source
@@ -24,15 +26,16 @@ from evland3d.sim import scenes
 from evland3d.sim.depth_camera import DepthCamera, NoiseModel
 from evland3d.sim.recording import hover_poses, record_sequence
 from evland3d.types import CameraIntrinsics
-from scenario_helpers import process
 
 CONTAINERS = Path(__file__).parent / "data" / "ros2_bag_containers"
 K_SMALL = CameraIntrinsics(320, 240, 195.0, 195.0, 160.0, 120.0)
 N_FRAMES = 8
 # (file name, container, depth encoding, pose source): each bag differs in all three
-BAGS = [("flight.bag", "ros1", "16UC1", "odometry"),
-        ("flight_sqlite3", "sqlite3", "32FC1", "tf"),
-        ("flight_mcap", "mcap", "compressedDepth", "pose")]
+BAGS = [
+    ("flight.bag", "ros1", "16UC1", "odometry"),
+    ("flight_sqlite3", "sqlite3", "32FC1", "tf"),
+    ("flight_mcap", "mcap", "compressedDepth", "pose"),
+]
 TS2 = get_typestore(Stores.ROS2_HUMBLE)
 
 
@@ -41,9 +44,14 @@ def flight(tmp_path_factory):
     """A TUM recording of a hover over boxes (with accelerometer) and its three bag copies."""
     root = tmp_path_factory.mktemp("ros_flight")
     scene = scenes.flat_floor_with_boxes(seed=0, n_boxes=10)
-    tum = record_sequence(scene, DepthCamera(K_SMALL, NoiseModel()),
-                          hover_poses(0.0, 0.0, 4.0, N_FRAMES, drift_m=0.05, seed=0), root / "tum", seed=0,
-                          write_accel=True)
+    tum = record_sequence(
+        scene,
+        DepthCamera(K_SMALL, NoiseModel()),
+        hover_poses(0.0, 0.0, 4.0, N_FRAMES, drift_m=0.05, seed=0),
+        root / "tum",
+        seed=0,
+        write_accel=True,
+    )
     bags = {}
     for name, fmt, enc, pose in BAGS:
         with open_source(str(tum), load_color=True) as reader:
@@ -60,9 +68,9 @@ def test_every_frame_reads_as_its_tum_copy(flight, name):
             f, g = bag.read(i), ref.read(i)
             assert f.timestamp == pytest.approx(g.timestamp, abs=1e-9)
             assert f.intrinsics == g.intrinsics == K_SMALL
-            np.testing.assert_array_equal(f.depth_m, g.depth_m)               # no return stays 0
+            np.testing.assert_array_equal(f.depth_m, g.depth_m)  # no return stays 0
             np.testing.assert_allclose(f.T_world_cam, g.T_world_cam, atol=1e-9)  # through odometry+tf / tf / pose
-            np.testing.assert_allclose(f.accel_cam, g.accel_cam, atol=1e-9)   # IMU frame rotated back by tf_static
+            np.testing.assert_allclose(f.accel_cam, g.accel_cam, atol=1e-9)  # IMU frame rotated back by tf_static
             np.testing.assert_array_equal(f.color, g.color)
 
 
@@ -79,14 +87,25 @@ def test_each_bag_processes_to_the_same_site_as_the_tum_copy(flight, tmp_path, n
 
 def test_topics_found_and_described(flight):
     _, bags = flight
-    want = {"flight.bag": ("ROS 1 bag (rosbag1)", "/camera/depth/image_rect_raw", "16UC1 (mm)", "/odom"),
-            "flight_sqlite3": ("ROS 2 bag (sqlite3)", "/camera/depth/image_rect_raw", "32FC1 (m)", "/tf"),
-            "flight_mcap": ("ROS 2 bag (mcap)", "/camera/depth/image_rect_raw/compressedDepth",
-                            "compressedDepth png", "/pose")}
+    want = {
+        "flight.bag": ("ROS 1 bag (rosbag1)", "/camera/depth/image_rect_raw", "16UC1 (mm)", "/odom"),
+        "flight_sqlite3": ("ROS 2 bag (sqlite3)", "/camera/depth/image_rect_raw", "32FC1 (m)", "/tf"),
+        "flight_mcap": (
+            "ROS 2 bag (mcap)",
+            "/camera/depth/image_rect_raw/compressedDepth",
+            "compressedDepth png",
+            "/pose",
+        ),
+    }
     for name, (fmt, depth, enc, pose) in want.items():
         with open_source(str(bags[name])) as r:
             info = r.describe()
-        assert (info["format"], info["depth_topic"], info["depth_encoding"], info["pose_topic"]) == (fmt, depth, enc, pose)
+        assert (info["format"], info["depth_topic"], info["depth_encoding"], info["pose_topic"]) == (
+            fmt,
+            depth,
+            enc,
+            pose,
+        )
         assert info["info_topic"] == "/camera/depth/camera_info" and info["imu_topic"] == "/camera/imu"
         assert info["distortion"]["model"] == "plumb_bob" and info["frames"] == N_FRAMES
         assert info["has_poses"] and info["has_imu"] and info["time_base"] == "header stamp"
@@ -104,7 +123,7 @@ def test_topic_overrides_come_from_the_io_config(flight, tmp_path):
     from evland3d.config import load_config
 
     _, bags = flight
-    cfg = load_config(overrides=["io.pose_topic=/tf"])   # the ROS 1 bag has /odom but no /tf: refused, named
+    cfg = load_config(overrides=["io.pose_topic=/tf"])  # the ROS 1 bag has /odom but no /tf: refused, named
     with pytest.raises(SourceError, match="io.pose_topic=/tf but the bag has no"):
         open_source(str(bags["flight.bag"]), io_cfg=cfg.io)
     cfg = load_config(overrides=["io.imu_topic=/camera/depth/camera_info"])
@@ -139,8 +158,15 @@ def test_real_talker_bags_open_and_their_messages_decode(containers, name):
         bag.close()
 
 
-@pytest.mark.parametrize("name, listed", [("mcap_talker", "/topic"), ("sqlite3_talker", "/topic"),
-                                          ("mcap_cdr_test", "/array_topic"), ("empty_bag", "/rosout")])
+@pytest.mark.parametrize(
+    "name, listed",
+    [
+        ("mcap_talker", "/topic"),
+        ("sqlite3_talker", "/topic"),
+        ("mcap_cdr_test", "/array_topic"),
+        ("empty_bag", "/rosout"),
+    ],
+)
 def test_real_bags_without_depth_end_in_one_line_naming_the_bag(containers, name, listed):
     path = containers / name
     with pytest.raises(SourceError) as err:
@@ -175,40 +201,60 @@ def _ros2_bag(path: Path, topics: dict, storage=StoragePlugin.SQLITE3) -> Path:
 
 def _header(t):
     sec, nsec = divmod(int(round(t * 1e9)), 10**9)
-    return TS2.types["std_msgs/msg/Header"](stamp=TS2.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec),
-                                            frame_id="cam")
+    return TS2.types["std_msgs/msg/Header"](
+        stamp=TS2.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec), frame_id="cam"
+    )
 
 
 def _depth_image(t, px: np.ndarray, encoding="16UC1"):
     data = np.ascontiguousarray(px).view(np.uint8).reshape(-1)
-    return TS2.types["sensor_msgs/msg/Image"](header=_header(t), height=px.shape[0], width=px.shape[1],
-                                              encoding=encoding, is_bigendian=0, step=data.size // px.shape[0],
-                                              data=data)
+    return TS2.types["sensor_msgs/msg/Image"](
+        header=_header(t),
+        height=px.shape[0],
+        width=px.shape[1],
+        encoding=encoding,
+        is_bigendian=0,
+        step=data.size // px.shape[0],
+        data=data,
+    )
 
 
 def _info(t, w=8, h=6):
     roi = TS2.types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
     return TS2.types["sensor_msgs/msg/CameraInfo"](
-        header=_header(t), height=h, width=w, distortion_model="plumb_bob", d=np.zeros(5),
-        k=np.array([10.0, 0, 4, 0, 10.0, 3, 0, 0, 1]), r=np.eye(3).ravel(), p=np.zeros(12), binning_x=0,
-        binning_y=0, roi=roi)
+        header=_header(t),
+        height=h,
+        width=w,
+        distortion_model="plumb_bob",
+        d=np.zeros(5),
+        k=np.array([10.0, 0, 4, 0, 10.0, 3, 0, 0, 1]),
+        r=np.eye(3).ravel(),
+        p=np.zeros(12),
+        binning_x=0,
+        binning_y=0,
+        roi=roi,
+    )
 
 
-PX = (np.arange(48, dtype=np.uint16).reshape(6, 8) + 1000)
+PX = np.arange(48, dtype=np.uint16).reshape(6, 8) + 1000
 IMG, INFO = "sensor_msgs/msg/Image", "sensor_msgs/msg/CameraInfo"
 
 
 def test_two_depth_topics_are_one_error_line_listing_both_until_one_is_chosen(tmp_path):
-    path = _ros2_bag(tmp_path / "two", {
-        "/a/depth/image_raw": (IMG, [(1.0, _depth_image(1.0, PX))]),
-        "/b/depth/image_raw": (IMG, [(1.0, _depth_image(1.0, PX))]),
-        "/a/depth/camera_info": (INFO, [(1.0, _info(1.0))])})
+    path = _ros2_bag(
+        tmp_path / "two",
+        {
+            "/a/depth/image_raw": (IMG, [(1.0, _depth_image(1.0, PX))]),
+            "/b/depth/image_raw": (IMG, [(1.0, _depth_image(1.0, PX))]),
+            "/a/depth/camera_info": (INFO, [(1.0, _info(1.0))]),
+        },
+    )
     with pytest.raises(SourceError) as err:
         open_source(str(path))
     assert "several depth image topics (/a/depth/image_raw, /b/depth/image_raw)" in str(err.value)
     assert "io.depth_topic" in str(err.value) and "\n" not in str(err.value)
     r = RosBagReader(str(path), depth_topic="/b/depth/image_raw")
-    assert r.topics.info == "/a/depth/camera_info"            # the only CameraInfo
+    assert r.topics.info == "/a/depth/camera_info"  # the only CameraInfo
     np.testing.assert_array_equal(r.read(0).depth_m, PX / np.float32(1000))
 
 
@@ -222,10 +268,16 @@ def test_32fc1_no_return_is_zero_and_a_bad_frame_is_skipped_and_counted(tmp_path
     good = np.full((6, 8), 2.5, np.float32)
     good[0, :3] = (np.nan, np.inf, -1.0)
     wrong_size = np.ones((6, 9), np.float32)
-    msgs = [(1.0, _depth_image(1.0, good, "32FC1")), (1.1, _depth_image(1.1, wrong_size, "32FC1")),
-            (1.2, _depth_image(1.2, good, "32FC1"))]
-    path = _ros2_bag(tmp_path / "f", {"/d/image_raw": (IMG, msgs), "/d/camera_info": (INFO, [(1.0, _info(1.0))])},
-                     storage=StoragePlugin.MCAP)
+    msgs = [
+        (1.0, _depth_image(1.0, good, "32FC1")),
+        (1.1, _depth_image(1.1, wrong_size, "32FC1")),
+        (1.2, _depth_image(1.2, good, "32FC1")),
+    ]
+    path = _ros2_bag(
+        tmp_path / "f",
+        {"/d/image_raw": (IMG, msgs), "/d/camera_info": (INFO, [(1.0, _info(1.0))])},
+        storage=StoragePlugin.MCAP,
+    )
     with open_source(str(path)) as r:
         items = list(r.frames())
     assert [type(x).__name__ for x in items] == ["Frame", "FrameError", "Frame"]
@@ -238,13 +290,14 @@ def test_compressed_depth_header_and_inverse_depth_decoding():
     # 16UC1: the 12-byte ConfigHeader, then a PNG of millimetres
     png = cv2.imencode(".png", PX)[1].tobytes()
     header = np.array([0], "<i4").tobytes() + np.zeros(2, "<f4").tobytes()
-    np.testing.assert_array_equal(decode_compressed_depth("16UC1; compressedDepth png", header + png, (8, 6)),
-                                  PX / np.float32(1000))
+    np.testing.assert_array_equal(
+        decode_compressed_depth("16UC1; compressedDepth png", header + png, (8, 6)), PX / np.float32(1000)
+    )
     # 32FC1: PNG of quantised inverse depth v = A / d + B (compressed_depth_image_transport's codec)
     a, b = 100.0, 10.0
     depth = np.full((6, 8), 4.0, np.float32)
     v = np.round(a / depth + b).astype(np.uint16)
-    v[0, 0] = 0                                              # no return
+    v[0, 0] = 0  # no return
     header = np.array([0], "<i4").tobytes() + np.array([a, b], "<f4").tobytes()
     out = decode_compressed_depth("32FC1; compressedDepth", header + cv2.imencode(".png", v)[1].tobytes(), (8, 6))
     assert out[0, 0] == 0 and np.allclose(out.ravel()[1:], a / (35 - b))
@@ -314,6 +367,8 @@ def test_cli_process_of_a_bag_without_depth_exits_2_with_one_line(containers, ca
 
     assert main(["process", str(containers / "sqlite3_talker"), "--out", str(containers / "out"), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == [f"evland3d: error: {containers / 'sqlite3_talker'}: no depth image topic (sensor_msgs/Image "
-                   "16UC1 or 32FC1, or a compressedDepth png CompressedImage); its topics: /parameter_events, "
-                   "/rosout, /topic"]
+    assert err == [
+        f"evland3d: error: {containers / 'sqlite3_talker'}: no depth image topic (sensor_msgs/Image "
+        "16UC1 or 32FC1, or a compressedDepth png CompressedImage); its topics: /parameter_events, "
+        "/rosout, /topic"
+    ]

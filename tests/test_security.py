@@ -1,5 +1,6 @@
 """Security of the link and of the inputs: loopback by default, only the given peer, signing, no code
 from data (pickle, eval, exec, unsafe YAML)."""
+
 from __future__ import annotations
 
 import ast
@@ -7,9 +8,10 @@ import socket
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
+from test_fuzz_readers import TUM
+from test_mavlink_link import KEY, ap_heartbeat, encoder, pack
 
 from evland3d.config import SimVehicleConfig, load_config
 from evland3d.execution.mavlink_link import LinkError, MavlinkLink
@@ -17,8 +19,6 @@ from evland3d.io.registry import open_source
 from evland3d.onboard import run_onboard
 from evland3d.sim.autopilot import SimAutopilot, UdpAutopilotServer
 from evland3d.sim.vehicle import Vehicle
-from test_fuzz_readers import TUM
-from test_mavlink_link import KEY, ap_heartbeat, encoder, pack
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -64,9 +64,11 @@ def unsafe_calls(source: str, filename: str = "<src>") -> list[str]:
 
 
 def test_the_scanner_finds_what_it_looks_for():
-    bad = ("import pickle\nfrom marshal import loads\nx = eval(s)\nexec(code)\nyaml.load(t)\n"
-           "yaml.load(t, Loader=yaml.Loader)\nyaml.unsafe_load(t)\nnp.load(f, allow_pickle=True)\n"
-           "subprocess.run(c, shell=True)\n")
+    bad = (
+        "import pickle\nfrom marshal import loads\nx = eval(s)\nexec(code)\nyaml.load(t)\n"
+        "yaml.load(t, Loader=yaml.Loader)\nyaml.unsafe_load(t)\nnp.load(f, allow_pickle=True)\n"
+        "subprocess.run(c, shell=True)\n"
+    )
     assert len(unsafe_calls(bad)) == 9
     ok = "yaml.safe_load(t)\nyaml.load(t, Loader=yaml.SafeLoader)\nnp.load(f)\nmodel.eval()\njson.loads(t)\n"
     assert unsafe_calls(ok) == []
@@ -83,6 +85,7 @@ def test_no_pickle_eval_exec_or_unsafe_yaml_in_the_package_and_scripts():
 # loopback by default, only the given peer
 # --------------------------------------------------------------------------- #
 
+
 def test_sim_autopilot_server_binds_loopback_and_refuses_anything_else():
     ap = SimAutopilot(Vehicle(SimVehicleConfig(), [0.0, 0.0, 0.0]))
     with UdpAutopilotServer(ap) as server:
@@ -92,8 +95,9 @@ def test_sim_autopilot_server_binds_loopback_and_refuses_anything_else():
             UdpAutopilotServer(ap, bind=bind)
 
 
-@pytest.mark.parametrize("url", ["udpin:0.0.0.0:14550", "udpin::14550", "udp:0.0.0.0:14550", "tcpin:0.0.0.0:5760",
-                                 "udpin:[::]:14550"])
+@pytest.mark.parametrize(
+    "url", ["udpin:0.0.0.0:14550", "udpin::14550", "udp:0.0.0.0:14550", "tcpin:0.0.0.0:5760", "udpin:[::]:14550"]
+)
 def test_link_refuses_to_listen_on_all_interfaces_by_default(url):
     with pytest.raises(LinkError, match="all interfaces"):
         MavlinkLink(url)
@@ -105,7 +109,7 @@ def test_link_udpout_end_is_bound_to_loopback_not_all_interfaces():
     link = MavlinkLink("udpout:127.0.0.1:9")
     try:
         assert link._conn.port.getsockname()[0] == "127.0.0.1"
-        link.poll(0.0)                                               # the first send
+        link.poll(0.0)  # the first send
         assert link._conn.port.getsockname()[0] == "127.0.0.1"
     finally:
         link.close()
@@ -134,25 +138,39 @@ def test_onboard_talks_only_to_the_url_it_was_given(tmp_path, monkeypatch):
                 addr = args[-1] if name == "sendto" else args[0] if name in ("connect", "bind") else self.getpeername()
                 calls.append((name, tuple(addr)[:2]))
             return real[name](self, *args)
+
         return f
 
     for n in real:
         monkeypatch.setattr(socket.socket, n, spy(n))
     try:
         src = _tum_folder(tmp_path / "rec")
-        assert main(["onboard", "--source", str(src), "--mavlink", f"udpout:127.0.0.1:{server.port}",
-                     "--log", str(tmp_path / "l.jsonl")]) == 0
+        assert (
+            main(
+                [
+                    "onboard",
+                    "--source",
+                    str(src),
+                    "--mavlink",
+                    f"udpout:127.0.0.1:{server.port}",
+                    "--log",
+                    str(tmp_path / "l.jsonl"),
+                ]
+            )
+            == 0
+        )
     finally:
         monkeypatch.undo()
         server.close()
     sent = {a for n, a in calls if n in ("sendto", "send")}
-    assert sent == {("127.0.0.1", server.port)}                       # heartbeats at least, only there
+    assert sent == {("127.0.0.1", server.port)}  # heartbeats at least, only there
     assert all(a[0] == "127.0.0.1" for n, a in calls if n in ("bind", "connect"))
 
 
 # --------------------------------------------------------------------------- #
 # signing
 # --------------------------------------------------------------------------- #
+
 
 def test_signed_link_ignores_unsigned_and_wrongly_signed_commands_and_telemetry(tmp_path):
     """A peer that is not the keyed autopilot cannot change anything the companion acts on: mode, link
@@ -182,8 +200,15 @@ def test_signed_link_ignores_unsigned_and_wrongly_signed_commands_and_telemetry(
         peer.mav.send(ap_heartbeat(M.COPTER_MODE_GUIDED))
         assert pump(0.1, "rx", n) and link.mode == "GUIDED"
         dest = ("127.0.0.1", link.local_port)
-        state = lambda: (link.mode, link.last_heartbeat_s, link.attitude, link.local_position,  # noqa: E731
-                         link.rangefinder, dict(link.acks), len(link.statustexts))
+        state = lambda: (
+            link.mode,
+            link.last_heartbeat_s,
+            link.attitude,
+            link.local_position,  # noqa: E731
+            link.rangefinder,
+            dict(link.acks),
+            len(link.statustexts),
+        )
         before = state()
         messages = [
             M.MAVLink_command_long_message(1, 191, M.MAV_CMD_DO_SET_MODE, 0, 1, 9, 0, 0, 0, 0, 0),
@@ -197,12 +222,12 @@ def test_signed_link_ignores_unsigned_and_wrongly_signed_commands_and_telemetry(
         ]
         t = 0.2
         for msg in messages:
-            for enc in (encoder(), encoder(key=bytes(range(3, 35)), link_id=1)):     # unsigned, wrong key
+            for enc in (encoder(), encoder(key=bytes(range(3, 35)), link_id=1)):  # unsigned, wrong key
                 n_bad = link.stats["bad_signature"]
                 attacker.sendto(pack(enc, msg), dest)
                 assert pump(t, "bad_signature", n_bad), msg.get_type()
                 t += 0.01
-        assert state() == before                                    # nothing changed
+        assert state() == before  # nothing changed
         # positive control: the same attitude, signed with the key, is taken
         n = link.stats["rx"]
         attacker.sendto(pack(encoder(key=KEY, link_id=5), messages[4]), dest)
@@ -227,10 +252,9 @@ def test_onboard_on_a_signed_link_sends_nothing_to_an_unsigned_autopilot(tmp_pat
             while time.monotonic() - t0 < 1.5:
                 link.poll(time.monotonic())
                 time.sleep(0.02)
-            s = run_onboard(load_config(), open_source(str(_tum_folder(tmp_path / "rec"))), link,
-                            tmp_path / "l.jsonl")
+            s = run_onboard(load_config(), open_source(str(_tum_folder(tmp_path / "rec"))), link, tmp_path / "l.jsonl")
         finally:
             link.close()
     assert link.stats["bad_signature"] >= 5 and link.stats["rx"] == 0 and not link.in_guided
     assert s["sent"] == 0 and "SET_POSITION_TARGET_LOCAL_NED" not in received
-    assert "HEARTBEAT" in received                                  # it did reach the autopilot
+    assert "HEARTBEAT" in received  # it did reach the autopilot

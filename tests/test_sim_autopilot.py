@@ -1,4 +1,5 @@
 """Simulated ArduCopter: GUIDED/LAND/BRAKE semantics in-process, and MAVLink 2 over real UDP loopback."""
+
 import logging
 import math
 import os
@@ -14,9 +15,9 @@ from evland3d.sim.autopilot import BRAKE, GUIDED, LAND, LOITER, SimAutopilot, Ud
 from evland3d.sim.vehicle import Vehicle
 
 DT = 0.02
-VEL_ONLY = 0b0000_1101_1100_0111      # ignore pos, acc, yaw, yaw rate (3527)
-VEL_YAWRATE = 0b0000_0101_1100_0111   # ignore pos, acc, yaw; use yaw rate (1479)
-POS_ONLY = 0b0000_1101_1111_1000      # ignore vel, acc, yaw, yaw rate
+VEL_ONLY = 0b0000_1101_1100_0111  # ignore pos, acc, yaw, yaw rate (3527)
+VEL_YAWRATE = 0b0000_0101_1100_0111  # ignore pos, acc, yaw; use yaw rate (1479)
+POS_ONLY = 0b0000_1101_1111_1000  # ignore vel, acc, yaw, yaw rate
 ACC_ONLY = 0b0000_1100_0011_1111
 
 
@@ -46,8 +47,11 @@ class Harness:
 
     def acks(self, command=None):
         self.received += self.ap.outgoing(self.t)
-        return [m.result for m in self.received if m.get_type() == "COMMAND_ACK"
-                and (command is None or m.command == command)]
+        return [
+            m.result
+            for m in self.received
+            if m.get_type() == "COMMAND_ACK" and (command is None or m.command == command)
+        ]
 
     def command(self, cmd, *params, target=1):
         p = list(params) + [0.0] * (7 - len(params))
@@ -60,8 +64,11 @@ class Harness:
         self.send(M.MAVLink_set_mode_message(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode))
 
     def velocity(self, vx, vy, vz, frame=M.MAV_FRAME_LOCAL_NED, mask=VEL_ONLY, yaw_rate=0.0):
-        self.send(M.MAVLink_set_position_target_local_ned_message(
-            int(self.t * 1000), 1, 1, frame, mask, 0, 0, 0, vx, vy, vz, 0, 0, 0, 0, yaw_rate))
+        self.send(
+            M.MAVLink_set_position_target_local_ned_message(
+                int(self.t * 1000), 1, 1, frame, mask, 0, 0, 0, vx, vy, vz, 0, 0, 0, 0, yaw_rate
+            )
+        )
 
     @property
     def s(self):
@@ -93,7 +100,7 @@ def test_arm_guided_takeoff_to_3m():
     assert hb.autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA
     assert hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED and hb.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     lp = [m for m in h.received if m.get_type() == "LOCAL_POSITION_NED"][-1]
-    assert lp.z == pytest.approx(-3.0, abs=0.1)               # NED: up is -z
+    assert lp.z == pytest.approx(-3.0, abs=0.1)  # NED: up is -z
     ds = [m for m in h.received if m.get_type() == "DISTANCE_SENSOR"][-1]
     assert ds.orientation == M.MAV_SENSOR_ROTATION_PITCH_270 and ds.current_distance == pytest.approx(300, abs=10)
     # rates: ~10 Hz attitude, ~1 Hz heartbeat over the 5.5 s flight
@@ -120,7 +127,7 @@ def test_body_frame_velocity_with_yaw_90_moves_along_world_minus_y():
         np.testing.assert_allclose(s.velocity_world, [0.0, -0.5, 0.0], atol=0.01)
         assert s.position_world[1] - p0[1] < -0.6 and abs(s.position_world[0] - p0[0]) < 1e-6
         lp = [m for m in h.received if m.get_type() == "LOCAL_POSITION_NED"][-1]
-        assert lp.vy == pytest.approx(0.5, abs=0.02)            # east in NED
+        assert lp.vy == pytest.approx(0.5, abs=0.02)  # east in NED
         h.velocity(0, 0, 0)
         h.run(1.5)
     # body vy (right) with heading east = south = world -x
@@ -139,26 +146,26 @@ def test_yaw_rate_setpoint_turns_clockwise_in_ned():
     h = Harness()
     h.takeoff()
     for _ in range(20):
-        h.velocity(0, 0, 0, mask=VEL_YAWRATE, yaw_rate=0.5)   # 0.5 rad/s clockwise from above
+        h.velocity(0, 0, 0, mask=VEL_YAWRATE, yaw_rate=0.5)  # 0.5 rad/s clockwise from above
         h.run(0.1)
     att = [m for m in h.received if m.get_type() == "ATTITUDE"][-1]
     assert att.yaw == pytest.approx(0.5 * 2.0, abs=0.08)
     assert att.yawspeed == pytest.approx(0.5, abs=0.01)
-    assert h.s.yaw_rad == pytest.approx(-1.0, abs=0.08)       # world yaw turns the other way
-    h.run(4.0)                                                # GUID_TIMEOUT also stops the rotation
+    assert h.s.yaw_rad == pytest.approx(-1.0, abs=0.08)  # world yaw turns the other way
+    h.run(4.0)  # GUID_TIMEOUT also stops the rotation
     assert abs(h.s.yaw_rate_rps) < 1e-3
 
 
 def test_guid_timeout_stops_3s_after_last_setpoint():
     h = Harness()
     h.takeoff()
-    h.velocity(0.5, 0.0, 0.0)          # a single setpoint
+    h.velocity(0.5, 0.0, 0.0)  # a single setpoint
     t_sp = h.t
     h.run(2.9)
-    assert h.s.velocity_world[0] == pytest.approx(0.5, abs=0.01)   # still flying it
+    assert h.s.velocity_world[0] == pytest.approx(0.5, abs=0.01)  # still flying it
     h.run(3.0 + 1.0 - 2.9)
     assert h.t - t_sp == pytest.approx(4.0)
-    assert np.linalg.norm(h.s.velocity_world) < 0.05              # stopped ~1 s after the timeout
+    assert np.linalg.norm(h.s.velocity_world) < 0.05  # stopped ~1 s after the timeout
     # a stream of setpoints keeps it going far past 3 s
     for _ in range(50):
         h.velocity(0.0, -0.4, 0.0)
@@ -187,11 +194,12 @@ def _landing_target_msg(h, target_world, position_valid=False):
     """LANDING_TARGET as a downward camera (image top = nose) would report it."""
     v = h.ap.vehicle
     rel_world = np.asarray(target_world) - v.position_world
-    rel_body = v.R_world_body().T @ rel_world            # FRD
+    rel_body = v.R_world_body().T @ rel_world  # FRD
     dist = float(np.linalg.norm(rel_body))
     if position_valid:
-        return M.MAVLink_landing_target_message(0, 0, M.MAV_FRAME_BODY_FRD, 0, 0, dist, 0, 0,
-                                                *map(float, rel_body), position_valid=1)
+        return M.MAVLink_landing_target_message(
+            0, 0, M.MAV_FRAME_BODY_FRD, 0, 0, dist, 0, 0, *map(float, rel_body), position_valid=1
+        )
     # camera axes: x_C = right = y_B, y_C = -x_B, z_C = z_B
     angle_x = math.atan2(rel_body[1], rel_body[2])
     angle_y = math.atan2(-rel_body[0], rel_body[2])
@@ -211,7 +219,7 @@ def test_landing_target_steers_precision_landing(position_valid):
     speeds = []
 
     def camera(hh):
-        if round(hh.t / DT) % 5 == 0 and not hh.s.landed:            # 10 Hz detections
+        if round(hh.t / DT) % 5 == 0 and not hh.s.landed:  # 10 Hz detections
             hh.send(_landing_target_msg(hh, target, position_valid))
         speeds.append(np.linalg.norm(hh.s.velocity_world[:2]))
 
@@ -230,7 +238,7 @@ def test_setpoints_ignored_outside_guided_and_brake_holds():
         h.velocity(1.0, 0, 0)
         h.run(0.1)
     np.testing.assert_allclose(h.s.position_world[:2], p0[:2], atol=1e-3)
-    assert h.s.position_world[2] == pytest.approx(p0[2], abs=0.03)   # settling after the takeoff
+    assert h.s.position_world[2] == pytest.approx(p0[2], abs=0.03)  # settling after the takeoff
     h.set_mode(GUIDED)
     for _ in range(10):
         h.velocity(1.0, 0, 0)
@@ -259,11 +267,28 @@ def test_nan_setpoint_never_applied(caplog):
     h.run(1.5)
     s = h.s
     assert np.all(np.isfinite(s.position_world)) and np.all(np.isfinite(s.velocity_world))
-    assert np.linalg.norm(s.velocity_world) < 0.05      # ArduPilot: invalid input -> stop
+    assert np.linalg.norm(s.velocity_world) < 0.05  # ArduPilot: invalid input -> stop
     # NaN in an ignored field is fine (MAVLink convention)
-    h.send(M.MAVLink_set_position_target_local_ned_message(
-        0, 1, 1, M.MAV_FRAME_LOCAL_NED, VEL_ONLY, math.nan, math.nan, math.nan, 0.3, 0, 0,
-        math.nan, math.nan, math.nan, math.nan, math.nan))
+    h.send(
+        M.MAVLink_set_position_target_local_ned_message(
+            0,
+            1,
+            1,
+            M.MAV_FRAME_LOCAL_NED,
+            VEL_ONLY,
+            math.nan,
+            math.nan,
+            math.nan,
+            0.3,
+            0,
+            0,
+            math.nan,
+            math.nan,
+            math.nan,
+            math.nan,
+            math.nan,
+        )
+    )
     h.run(1.5)
     assert h.s.velocity_world[0] == pytest.approx(0.3, abs=0.01)
 
@@ -271,20 +296,29 @@ def test_nan_setpoint_never_applied(caplog):
 def test_position_target_and_rejected_masks(caplog):
     h = Harness()
     h.takeoff()
-    h.send(M.MAVLink_set_position_target_local_ned_message(
-        0, 1, 1, M.MAV_FRAME_LOCAL_NED, POS_ONLY, 2.0, 1.0, -4.0, 0, 0, 0, 0, 0, 0, 0, 0))
+    h.send(
+        M.MAVLink_set_position_target_local_ned_message(
+            0, 1, 1, M.MAV_FRAME_LOCAL_NED, POS_ONLY, 2.0, 1.0, -4.0, 0, 0, 0, 0, 0, 0, 0, 0
+        )
+    )
     h.run(8.0)
-    np.testing.assert_allclose(h.s.position_world, [2.0, -1.0, 4.0], atol=0.05)   # NED (2, 1, -4)
+    np.testing.assert_allclose(h.s.position_world, [2.0, -1.0, 4.0], atol=0.05)  # NED (2, 1, -4)
     h.velocity(0.5, 0, 0)
     h.run(0.5)
     with caplog.at_level(logging.WARNING, logger="evland3d.sim.autopilot"):
-        h.send(M.MAVLink_set_position_target_local_ned_message(
-            0, 1, 1, M.MAV_FRAME_LOCAL_NED, ACC_ONLY, 0, 0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0))
-        h.send(M.MAVLink_set_position_target_local_ned_message(
-            0, 1, 1, M.MAV_FRAME_GLOBAL, VEL_ONLY, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0, 0))
+        h.send(
+            M.MAVLink_set_position_target_local_ned_message(
+                0, 1, 1, M.MAV_FRAME_LOCAL_NED, ACC_ONLY, 0, 0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0
+            )
+        )
+        h.send(
+            M.MAVLink_set_position_target_local_ned_message(
+                0, 1, 1, M.MAV_FRAME_GLOBAL, VEL_ONLY, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0, 0
+            )
+        )
     assert "acceleration-only" in caplog.text and "frame" in caplog.text
     h.run(1.5)
-    assert np.linalg.norm(h.s.velocity_world) < 0.05     # rejected input stops GUIDED
+    assert np.linalg.norm(h.s.velocity_world) < 0.05  # rejected input stops GUIDED
 
 
 def test_routing_and_other_senders():
@@ -315,6 +349,7 @@ def test_routing_and_other_senders():
 def mavutil2():
     """pymavlink's mavutil in MAVLink 2 mode for this test only (it reads MAVLINK20 in set_dialect)."""
     from pymavlink import mavutil
+
     old_env, old_dialect = os.environ.get("MAVLINK20"), mavutil.current_dialect
     os.environ["MAVLINK20"] = "1"
     mavutil.set_dialect("ardupilotmega")
@@ -335,24 +370,26 @@ def test_udp_loopback_with_pymavlink_client(mavutil2):
     junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         server.start(step_hz=50)
-        client = mavutil2.mavlink_connection(f"udpout:127.0.0.1:{server.port}", source_system=255,
-                                             source_component=190)
+        client = mavutil2.mavlink_connection(f"udpout:127.0.0.1:{server.port}", source_system=255, source_component=190)
         # garbage first: random bytes, a truncated v2 frame, an unknown message id (foreign dialect)
         junk.sendto(os.urandom(300), ("127.0.0.1", server.port))
         junk.sendto(bytes([0xFD, 9, 0, 0, 0, 1, 1]), ("127.0.0.1", server.port))
-        junk.sendto(bytes([0xFD, 4, 0, 0, 7, 3, 1, 0x39, 0x30, 0xFF, 1, 2, 3, 4, 0xAA, 0xBB]),
-                    ("127.0.0.1", server.port))
+        junk.sendto(
+            bytes([0xFD, 4, 0, 0, 7, 3, 1, 0x39, 0x30, 0xFF, 1, 2, 3, 4, 0xAA, 0xBB]), ("127.0.0.1", server.port)
+        )
         client.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
         hb = client.recv_match(type="HEARTBEAT", blocking=True, timeout=3)
         assert hb is not None and hb.get_srcSystem() == 1
-        assert hb.get_msgbuf()[0] == 0xFD                      # MAVLink 2 on the wire
+        assert hb.get_msgbuf()[0] == 0xFD  # MAVLink 2 on the wire
         client.mav.set_mode_send(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)
         ack = client.recv_match(type="COMMAND_ACK", blocking=True, timeout=3)
         assert ack is not None and ack.command == M.MAVLINK_MSG_ID_SET_MODE and ack.result == M.MAV_RESULT_ACCEPTED
         seen = {}
         deadline = time.monotonic() + 3.0
-        while time.monotonic() < deadline and not {"HEARTBEAT", "ATTITUDE", "LOCAL_POSITION_NED",
-                                                    "DISTANCE_SENSOR"} <= seen.keys():
+        while (
+            time.monotonic() < deadline
+            and not {"HEARTBEAT", "ATTITUDE", "LOCAL_POSITION_NED", "DISTANCE_SENSOR"} <= seen.keys()
+        ):
             m = client.recv_match(blocking=True, timeout=0.5)
             if m is not None:
                 seen[m.get_type()] = m

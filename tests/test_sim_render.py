@@ -1,4 +1,5 @@
 """Quick checks of the synthetic world: scenes, ray-cast depth camera, recordings."""
+
 from __future__ import annotations
 
 import json
@@ -28,7 +29,9 @@ def _project(K: CameraIntrinsics, T_world_cam: np.ndarray, p_world) -> np.ndarra
 
 
 def test_flat_floor_depth_exact_without_noise(floor):
-    frame = DepthCamera(D435_640, NoiseModel.none()).render(floor, look_down_pose(0.3, -0.2, 4.0), np.random.default_rng(0))
+    frame = DepthCamera(D435_640, NoiseModel.none()).render(
+        floor, look_down_pose(0.3, -0.2, 4.0), np.random.default_rng(0)
+    )
     assert frame.depth_m.shape == (480, 640) and frame.depth_m.dtype == np.float32
     assert frame.color.shape == (480, 640, 3) and frame.color.dtype == np.uint8
     np.testing.assert_allclose(frame.depth_m, 4.0, atol=1e-4)
@@ -100,14 +103,19 @@ def test_tum_round_trip(tmp_path, floor):
     poses = hover_poses(0.0, 0.0, 3.0, n=3, drift_m=0.2, seed=1)
     rendered = []
     out = record_sequence(
-        floor, cam, poses, tmp_path / "tum", seed=7, write_accel=True,
+        floor,
+        cam,
+        poses,
+        tmp_path / "tum",
+        seed=7,
+        write_accel=True,
         depth_hook=lambda i, d, T: rendered.append(d.copy()),
     )
     lines = [ln.split() for ln in (out / "depth.txt").read_text().splitlines() if not ln.startswith("#")]
     assert [float(ln[0]) for ln in lines] == pytest.approx([1000.0, 1000.1, 1000.2])
     cam_json = json.loads((out / "camera.json").read_text())
     scale = cam_json["depth_scale"]
-    for (ts, rel), depth in zip(lines, rendered):
+    for (_ts, rel), depth in zip(lines, rendered):
         png = cv2.imread(str(out / rel), cv2.IMREAD_UNCHANGED)
         assert png.dtype == np.uint16 and png.shape == depth.shape
         assert np.abs(png / scale - depth).max() <= 1.0 / scale
@@ -146,7 +154,7 @@ def test_motion_blur_smears_along_the_image_motion_only():
 
     img = np.zeros((41, 41, 3), np.uint8)
     img[20, 20] = 255
-    assert np.array_equal(motion_blur(img, np.array([0.2, 0.1])), img)   # under half a pixel: sharp
+    assert np.array_equal(motion_blur(img, np.array([0.2, 0.1])), img)  # under half a pixel: sharp
     horiz = motion_blur(img, np.array([10.0, 0.0]))[..., 0]
     assert np.nonzero(horiz[20])[0].tolist() == list(range(15, 26))
     assert np.nonzero(horiz[:, 20])[0].tolist() == [20]

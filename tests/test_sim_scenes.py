@@ -1,4 +1,5 @@
 """Built-in scenes, mesh-derived ground truth (height / clearance maps) and user mesh files."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -40,14 +41,14 @@ def test_box_top_and_open_floor_clearance(box_on_floor):
     hm, cm = box_on_floor
     assert hm.z.shape == (500, 500) and cm.clearance_m.shape == (500, 500)
     assert hm.at(0.0, 0.0) == pytest.approx(0.3, abs=1e-5) and hm.at(3.0, 0.0) == pytest.approx(0.0, abs=1e-5)
-    assert cm.at(0.0, 0.0) == pytest.approx(1.0, abs=TOL)          # 2 m box top: 1 m to its edge
+    assert cm.at(0.0, 0.0) == pytest.approx(1.0, abs=TOL)  # 2 m box top: 1 m to its edge
     assert cm.at(0.5, 0.2) == pytest.approx(0.5, abs=TOL)
-    for x, y in ((2.5, 0.0), (0.0, -2.5), (-2.5, 0.3)):            # open floor, 1.5 m from the box edge
+    for x, y in ((2.5, 0.0), (0.0, -2.5), (-2.5, 0.3)):  # open floor, 1.5 m from the box edge
         assert cm.at(x, y) == pytest.approx(1.5, abs=TOL)
     assert cm.at(1.6, 1.6) == pytest.approx(np.hypot(0.6, 0.6), abs=TOL)  # nearest point: the box corner
-    assert cm.at(1.03, 0.0) < 0.05 and cm.at(0.97, 0.0) < 0.05     # both sides of the step
-    assert cm.plateau[250, 250] != cm.plateau[250, 400]            # box top and floor: separate plateaus
-    assert cm.at(9.0, 9.0) != cm.at(9.0, 9.0)                      # NaN outside the grid
+    assert cm.at(1.03, 0.0) < 0.05 and cm.at(0.97, 0.0) < 0.05  # both sides of the step
+    assert cm.plateau[250, 250] != cm.plateau[250, 400]  # box top and floor: separate plateaus
+    assert cm.at(9.0, 9.0) != cm.at(9.0, 9.0)  # NaN outside the grid
 
 
 def test_ramp_is_never_flat_and_gentle_slope_is():
@@ -58,21 +59,21 @@ def test_ramp_is_never_flat_and_gentle_slope_is():
     gentle = scenes.ramp(5.0, extent_m=4.0)
     _, cm = _gt(gentle.mesh, gentle.regions["extent"])
     assert cm.flat.all()
-    assert cm.at(0.0, 0.0) == pytest.approx(2.0, abs=TOL)          # limited by the map border only
+    assert cm.at(0.0, 0.0) == pytest.approx(2.0, abs=TOL)  # limited by the map border only
 
 
 def test_pit_is_not_flat_and_bounds_the_floor():
     scene = scenes.floor_with_pit(extent_m=6.0, pit=(-1.0, -1.0, 1.0, 1.0))
     hm, cm = _gt(scene.mesh, scene.regions["extent"])
     assert np.isnan(hm.at(0.0, 0.0)) and cm.at(0.0, 0.0) == 0.0
-    assert cm.at(1.75, 0.0) == pytest.approx(0.75, abs=TOL)        # 0.75 m to the rim, 1.25 m to the border
+    assert cm.at(1.75, 0.0) == pytest.approx(0.75, abs=TOL)  # 0.75 m to the rim, 1.25 m to the border
     assert scene.ground_height(0.0, 0.0) != scene.ground_height(0.0, 0.0)  # NaN: no surface
 
 
 def test_small_step_within_tolerance_does_not_split_the_floor():
     mesh = _floor(5.0) + axis_box(-1.0, -1.0, 1.0, 1.0, 0.0, 0.03)
     _, cm = _gt(mesh, (-5.0, -5.0, 5.0, 5.0))
-    assert cm.at(0.0, 0.0) == pytest.approx(5.0, abs=TOL)          # one plateau up to the border
+    assert cm.at(0.0, 0.0) == pytest.approx(5.0, abs=TOL)  # one plateau up to the border
 
 
 def test_maps_round_trip_and_ground_height(tmp_path, box_on_floor):
@@ -87,21 +88,33 @@ def test_maps_round_trip_and_ground_height(tmp_path, box_on_floor):
     np.testing.assert_array_equal(hm2.z, hm.z)
     assert cm2.at(0.0, 0.0) == cm.at(0.0, 0.0)
 
-    scene = scenes.Scene("box", _floor(5.0) + axis_box(-1.0, -1.0, 1.0, 1.0, 0.0, 0.3), [], [],
-                         {"extent": (-5.0, -5.0, 5.0, 5.0)})
+    scene = scenes.Scene(
+        "box", _floor(5.0) + axis_box(-1.0, -1.0, 1.0, 1.0, 0.0, 0.3), [], [], {"extent": (-5.0, -5.0, 5.0, 5.0)}
+    )
     assert scene.ground_height(0.0, 0.0) == pytest.approx(0.3, abs=1e-5)
     assert scene.ground_height(3.0, 0.0) == pytest.approx(0.0, abs=1e-5)
     assert scene.ground_height(1.2, 0.0, radius_m=0.3) == pytest.approx(0.3, abs=1e-5)  # footprint over the edge
     np.testing.assert_allclose(scene.ground_height(np.array([0.0, 3.0]), np.array([0.0, 0.0])), [0.3, 0.0], atol=1e-5)
     a = scene_ground_truth(scene)
-    assert scene_ground_truth(scene)[1] is a[1] and scene_ground_truth(scene, 0.05)[1] is not a[1]  # cached per resolution
+    assert (
+        scene_ground_truth(scene)[1] is a[1] and scene_ground_truth(scene, 0.05)[1] is not a[1]
+    )  # cached per resolution
 
 
 # ---------------------------------------------------------------------------
 # built-in scenes
 
 
-NAMES = ["flat_floor_with_boxes", "rough_field", "ramp", "floor_with_pit", "warehouse", "rubble", "crates", "open_clutter"]
+NAMES = [
+    "flat_floor_with_boxes",
+    "rough_field",
+    "ramp",
+    "floor_with_pit",
+    "warehouse",
+    "rubble",
+    "crates",
+    "open_clutter",
+]
 FEASIBLE = ["warehouse", "rubble", "crates", "open_clutter"]
 _built: dict = {}
 
@@ -163,7 +176,7 @@ def test_warehouse_camera_in_the_bay_sees_a_feasible_site_and_decoys(seed):
     flat_in_view = [o for o in scene.flat_tops if o in in_view]
     assert len(in_view) >= 5 and flat_in_view
     decoy = flat_in_view[0]
-    assert 0.0 < cm.at(*decoy.center) < RHO_MIN                     # flat, but too small
+    assert 0.0 < cm.at(*decoy.center) < RHO_MIN  # flat, but too small
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -187,7 +200,7 @@ def test_crates_only_the_pallet_is_feasible(seed):
     labels, n = cm.feasible_regions(RHO_MIN)
     assert n == 1
     x0, y0, x1, y1 = scene.regions["pallet"]
-    assert np.hypot(0.5 * (x0 + x1), 0.5 * (y0 + y1)) >= 1.5       # not at the origin
+    assert np.hypot(0.5 * (x0 + x1), 0.5 * (y0 + y1)) >= 1.5  # not at the origin
     xs, ys = cm.cell_centers()
     iy, ix = np.nonzero(labels == 1)
     assert np.all((xs[ix] > x0) & (xs[ix] < x1) & (ys[iy] > y0) & (ys[iy] < y1))
@@ -206,10 +219,12 @@ def _bad_files(tmp_path):
     (tmp_path / "text.ply").write_text("this is not a mesh\njust text\n")
     (tmp_path / "cloud.ply").write_text(
         "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
-        "end_header\n0 0 0\n1 0 0\n0 1 0\n")
+        "end_header\n0 0 0\n1 0 0\n0 1 0\n"
+    )
     (tmp_path / "empty.ply").write_text(
         "ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\nproperty float z\n"
-        "element face 0\nproperty list uchar int vertex_indices\nend_header\n")
+        "element face 0\nproperty list uchar int vertex_indices\nend_header\n"
+    )
     (tmp_path / "empty.obj").write_text("# no vertices, no faces\n")
     (tmp_path / "zero.stl").write_bytes(b"")
     (tmp_path / "notes.txt").write_text("hello\n")
@@ -252,6 +267,7 @@ def test_ground_truth_does_not_import_scenes():
     import subprocess
     import sys
 
-    code = ("import sys, evland3d.sim.ground_truth; "
-            "sys.exit(any(m.startswith('evland3d.sim.scenes') for m in sys.modules))")
+    code = (
+        "import sys, evland3d.sim.ground_truth; sys.exit(any(m.startswith('evland3d.sim.scenes') for m in sys.modules))"
+    )
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0

@@ -1,4 +1,5 @@
 """Vehicle model: frames, attitude from acceleration, limits, lag, yaw, ground contact, determinism."""
+
 import math
 
 import numpy as np
@@ -30,9 +31,9 @@ def test_level_yaw0_mount_and_body_axes():
     T = v.T_world_cam()
     np.testing.assert_allclose(T[:3, 3], [1.0, 2.0, 5.0])
     R = T[:3, :3]
-    np.testing.assert_allclose(R @ [0, 0, 1], [0, 0, -1], atol=1e-12)   # optical axis straight down
-    np.testing.assert_allclose(R @ [0, -1, 0], [1, 0, 0], atol=1e-12)   # image top towards the nose (+x)
-    np.testing.assert_allclose(R @ [1, 0, 0], [0, -1, 0], atol=1e-12)   # image right = body right = east = -y
+    np.testing.assert_allclose(R @ [0, 0, 1], [0, 0, -1], atol=1e-12)  # optical axis straight down
+    np.testing.assert_allclose(R @ [0, -1, 0], [1, 0, 0], atol=1e-12)  # image top towards the nose (+x)
+    np.testing.assert_allclose(R @ [1, 0, 0], [0, -1, 0], atol=1e-12)  # image right = body right = east = -y
     np.testing.assert_allclose(DEFAULT_MOUNT[:3, :3] @ [1, 0, 0], [0, 1, 0])  # x_C = +y_B
 
 
@@ -57,11 +58,11 @@ def test_rotation_conventions_agree():
 
 def test_forward_acceleration_pitches_nose_down_and_camera_looks_back():
     v = Vehicle(SimVehicleConfig(), [0, 0, 5])
-    v.step(0.02, [1.0, 0.0, 0.0])          # accelerate along the nose (+x)
+    v.step(0.02, [1.0, 0.0, 0.0])  # accelerate along the nose (+x)
     s = v.state
     assert s.pitch_rad < -0.05 and abs(s.roll_rad) < 1e-9
     optical = v.T_world_cam()[:3, :3] @ [0, 0, 1]
-    assert optical[2] < -0.9 and optical[0] < -0.05    # down, tilted backwards (-x)
+    assert optical[2] < -0.9 and optical[0] < -0.05  # down, tilted backwards (-x)
     # sideways: acceleration to the right (east, -y at yaw 0) rolls right side down
     v2 = Vehicle(SimVehicleConfig(), [0, 0, 5])
     v2.step(0.02, [0.0, -1.0, 0.0])
@@ -83,7 +84,7 @@ def test_accel_and_tilt_limits_for_step_command():
         tilt = math.acos(math.cos(s.roll_rad) * math.cos(s.pitch_rad))
         assert tilt <= math.radians(cfg.tilt_max_deg) + 1e-9
     first = fly(Vehicle(cfg, [0, 0, 10]), 0.02, [8.0, 0, 0])[0]
-    assert first.velocity_world[0] == pytest.approx(cfg.accel_max_mps2 * 0.02)   # saturated
+    assert first.velocity_world[0] == pytest.approx(cfg.accel_max_mps2 * 0.02)  # saturated
     # with a generous accel limit, the tilt limit binds: a_h <= g tan(25 deg)
     cfg2 = SimVehicleConfig(accel_max_mps2=30.0)
     v = Vehicle(cfg2, [0, 0, 10])
@@ -130,9 +131,9 @@ def test_landing_on_ground_and_climb_away():
             break
     assert v.landed and v.position_world[2] == 0.0
     np.testing.assert_array_equal(v.velocity_world, 0.0)
-    fly(v, 1.0, [0.3, 0.0, -0.5])                      # stays put while not climbing
+    fly(v, 1.0, [0.3, 0.0, -0.5])  # stays put while not climbing
     assert v.landed and v.position_world[0] == 0.0
-    fly(v, 1.0, [0.0, 0.0, 0.5])                       # climb command lifts it
+    fly(v, 1.0, [0.0, 0.0, 0.5])  # climb command lifts it
     assert not v.landed and v.position_world[2] > 0.2
     # flying over the step never goes below the raised ground
     v2 = Vehicle(SimVehicleConfig(), [0.0, 0, 0.2], ground_height_fn=ground)
@@ -156,7 +157,7 @@ def test_wind_drift_rejection_and_determinism():
     assert sa[-1].pitch_rad == sb[-1].pitch_rad
     assert not np.allclose(sa[-1].position_world, sc[-1].position_world)
     drift = max(np.linalg.norm(s.velocity_world[:2]) for s in sa)
-    assert 0.01 < drift < 1.0      # gusts push it, the controller pulls back
+    assert 0.01 < drift < 1.0  # gusts push it, the controller pulls back
     # steady wind along +x (no gusts): no drift once settled, nose-up lean into the wind
     v = Vehicle(SimVehicleConfig(wind_mps=4.0), [0, 0, 5])
     fly(v, 5.0, [0, 0, 0])

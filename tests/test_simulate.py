@@ -1,4 +1,5 @@
 """`evland3d simulate`: closed-loop flights, recordings that replay, determinism, bad scenes."""
+
 import csv
 import json
 
@@ -6,11 +7,11 @@ import numpy as np
 import pytest
 
 from evland3d.cli import main
-from evland3d.sim.ground_truth import ClearanceMap
 
 #: a 424x240 camera (the D435 decimated) at full pixel use: the same ground sampling as the
 #: default 848x480 at stride 2, four times fewer rays, so the flights stay fast
 from evland3d.evaluation.suite import SMALL_CAMERA  # noqa: E402
+from evland3d.sim.ground_truth import ClearanceMap
 
 
 def simulate(tmp_path, name, scene, *extra, seed=0, record=None):
@@ -31,8 +32,10 @@ def test_recorded_flight_replays_through_process_to_the_same_commit(tmp_path):
     assert landing["outcome"] == "timeout" and landing["selected_site"] is not None
     for f in ("depth.txt", "rgb.txt", "groundtruth.txt", "accelerometer.txt", "camera.json", "ground_truth.npz"):
         assert (rec / f).is_file(), f
-    assert main(["process", str(rec), "--out", str(tmp_path / "replay"), "--no-progress",
-                 "--set", "cloud.pixel_stride=1"]) == 0
+    assert (
+        main(["process", str(rec), "--out", str(tmp_path / "replay"), "--no-progress", "--set", "cloud.pixel_stride=1"])
+        == 0
+    )
     d = json.loads((tmp_path / "replay" / "decision.json").read_text())
     assert d["status"] == "selected"
     committed_frame = round(landing["decision_time_s"] * 10)
@@ -46,11 +49,11 @@ def test_recorded_flight_replays_through_process_to_the_same_commit(tmp_path):
     assert np.linalg.norm(a[:2] - b[:2]) <= r_b - 0.55
     assert abs(r_a - r_b) <= 0.1 + 1e-9
     gt = ClearanceMap.load_npz(rec / "ground_truth.npz")
-    assert gt.at(*b[:2]) >= 0.475 and gt.at(*a[:2]) >= 0.475      # the vehicle's radius: truly safe sites
+    assert gt.at(*b[:2]) >= 0.475 and gt.at(*a[:2]) >= 0.475  # the vehicle's radius: truly safe sites
 
 
 def test_same_seed_same_flight(tmp_path):
-    limit = "sim.duration_limit_s=6.0"      # search, commit and part of the descent
+    limit = "sim.duration_limit_s=6.0"  # search, commit and part of the descent
     a, out_a = simulate(tmp_path, "a", "flat_floor_with_boxes", limit, seed=2)
     b, out_b = simulate(tmp_path, "b", "flat_floor_with_boxes", limit, seed=2)
     for k in ("wall_time_s", "real_time_factor", "landing_real_time_factor"):
@@ -63,9 +66,9 @@ def test_search_spiral_finds_the_only_feasible_site_out_of_view(tmp_path):
     """crates: small crates on rough ground, one 1.7 m pallet 2-3 m away, not under the start."""
     landing, out = simulate(tmp_path, "crates", "crates", seed=1)
     assert landing["outcome"] == "landed", landing["reason"]
-    assert landing["decision_time_s"] > 1.0           # it had to fly to find it
+    assert landing["decision_time_s"] > 1.0  # it had to fly to find it
     assert landing["site_true_clearance_m"] >= 0.475
-    assert abs(landing["selected_site"]["center_world"][2] - 0.3) < 0.05    # on the pallet top
+    assert abs(landing["selected_site"]["center_world"][2] - 0.3) < 0.05  # on the pallet top
     assert landing["touchdown_error_m"] <= 0.10
     assert landing["max_lateral_speed_mps"] <= 0.25 + 1e-6
     assert landing["max_descent_speed_mps"] <= 0.30 + 1e-6
@@ -75,13 +78,14 @@ def test_search_spiral_finds_the_only_feasible_site_out_of_view(tmp_path):
     assert states[0] == "SEARCH" and "ALIGN" in states and "DESCEND" in states and states[-1] == "TOUCHDOWN"
     assert landing["descent_controller"] == "ibvs"
     errors = [float(r["image_error_norm"]) for r in rows if r["state"] == "DESCEND" and r["image_error_norm"]]
-    assert len(errors) > 50 and max(errors) < 0.05 + 0.01          # descends only while aligned
-    servoed = [float(r["image_error_norm"]) for r in rows
-               if r["state"] in ("ALIGN", "DESCEND") and r["image_error_norm"]]
+    assert len(errors) > 50 and max(errors) < 0.05 + 0.01  # descends only while aligned
+    servoed = [
+        float(r["image_error_norm"]) for r in rows if r["state"] in ("ALIGN", "DESCEND") and r["image_error_norm"]
+    ]
     fifth = len(servoed) // 5
-    assert np.median(servoed[-fifth:]) < 0.3 * np.median(servoed[:fifth])   # the error falls over the landing
+    assert np.median(servoed[-fifth:]) < 0.3 * np.median(servoed[:fifth])  # the error falls over the landing
     path = np.array([[float(r["x_m"]), float(r["y_m"])] for r in rows if r["state"] == "SEARCH"])
-    assert np.ptp(path, axis=0).max() > 1.0           # it moved during the search
+    assert np.ptp(path, axis=0).max() > 1.0  # it moved during the search
 
 
 def test_no_site_on_a_ramp_ends_the_search_at_its_time_limit(tmp_path):
@@ -125,9 +129,9 @@ def test_obstacle_dropping_onto_the_site_aborts_climbs_and_lands_elsewhere(tmp_p
     with open(out / "trajectory.csv") as f:
         rows = list(csv.DictReader(f))
     climb = [float(r["vz_mps"]) for r in rows if r["state"] == "ABORT"]
-    assert max(climb) > 0.1                                  # it climbed (world z up)
+    assert max(climb) > 0.1  # it climbed (world z up)
     assert landing["outcome"] == "landed"
     first_site = (-0.45, -3.05)
     x, y, _ = landing["selected_site"]["center_world"]
-    assert np.hypot(x - first_site[0], y - first_site[1]) > 0.6 + 0.55   # clear of the intruder
+    assert np.hypot(x - first_site[0], y - first_site[1]) > 0.6 + 0.55  # clear of the intruder
     assert landing["site_true_clearance_m"] >= 0.475

@@ -1,5 +1,6 @@
 """`evland3d sitl` + `evland3d onboard --source sitl://...`: the shipped companion against the simulated vehicle,
 over MAVLink 2 on UDP loopback and the camera socket, and the documented reactions when either side fails."""
+
 from __future__ import annotations
 
 import json
@@ -35,10 +36,30 @@ def _sets(overrides):
 
 def start_sitl(tmp_path, scene="open_clutter", seed=3, extra=()):
     """`evland3d sitl` in lockstep on free ports; returns (process, companion port, gcs port, camera url)."""
-    proc = subprocess.Popen(PY + ["sitl", scene, "--seed", str(seed), "--lockstep", "--companion-port", "0",
-                                  "--gcs-port", "0", "--camera-port", "0", "--out", str(tmp_path / "sitl"),
-                                  *_sets(SMALL_CAMERA), *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy())
+    proc = subprocess.Popen(
+        PY
+        + [
+            "sitl",
+            scene,
+            "--seed",
+            str(seed),
+            "--lockstep",
+            "--companion-port",
+            "0",
+            "--gcs-port",
+            "0",
+            "--camera-port",
+            "0",
+            "--out",
+            str(tmp_path / "sitl"),
+            *_sets(SMALL_CAMERA),
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=os.environ.copy(),
+    )
     line = proc.stdout.readline()
     assert line.startswith("sitl: "), (line, proc.stderr.read() if proc.poll() is not None else "")
     words = line.split()
@@ -64,9 +85,22 @@ def test_onboard_flies_a_landing_against_sitl_over_udp_to_touchdown(tmp_path):
             time.sleep(0.05)
         assert gcs.link_ok(time.monotonic()) and gcs.mode == "GUIDED" and gcs.armed
         log = tmp_path / "onboard.jsonl"
-        onboard = subprocess.run(PY + ["onboard", "--source", camera, "--mavlink", f"udpout:127.0.0.1:{companion_port}",
-                                       "--log", str(log), *_sets(SMALL_CAMERA)],
-                                 capture_output=True, text=True, timeout=600)
+        onboard = subprocess.run(
+            PY
+            + [
+                "onboard",
+                "--source",
+                camera,
+                "--mavlink",
+                f"udpout:127.0.0.1:{companion_port}",
+                "--log",
+                str(log),
+                *_sets(SMALL_CAMERA),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
         assert onboard.returncode == 0, onboard.stderr
         assert sitl.wait(timeout=60) == 0
     finally:
@@ -80,18 +114,21 @@ def test_onboard_flies_a_landing_against_sitl_over_udp_to_touchdown(tmp_path):
     verdict = json.loads((tmp_path / "sitl" / "sitl.json").read_text())
     assert verdict["outcome"] == "landed" and not verdict["armed"], verdict
     site = next(r["best"]["center_world"] for r in recs if r.get("event") == "site_committed")
-    assert np.hypot(*(np.array(verdict["position_world"][:2]) - site[:2])) <= 0.10   # landed on the site
+    assert np.hypot(*(np.array(verdict["position_world"][:2]) - site[:2])) <= 0.10  # landed on the site
 
 
-@pytest.mark.parametrize("url, problem", [
-    ("sitl://127.0.0.1:notaport", "bad port"),
-    ("sitl://10.1.2.3:5599", "loopback only"),
-    ("sitl:/127.0.0.1", "expected sitl://HOST:PORT"),
-    (None, "cannot connect"),                          # nothing listens there
-])
+@pytest.mark.parametrize(
+    "url, problem",
+    [
+        ("sitl://127.0.0.1:notaport", "bad port"),
+        ("sitl://10.1.2.3:5599", "loopback only"),
+        ("sitl:/127.0.0.1", "expected sitl://HOST:PORT"),
+        (None, "cannot connect"),  # nothing listens there
+    ],
+)
 def test_bad_sitl_address_is_one_error_line_exit_2(tmp_path, capsys, url, problem):
     if url is None:
-        with socket.socket() as s:                     # a port that was free a moment ago
+        with socket.socket() as s:  # a port that was free a moment ago
             s.bind(("127.0.0.1", 0))
             url = f"sitl://127.0.0.1:{s.getsockname()[1]}"
     code = main(["onboard", "--source", url, "--dry-run", "--log", str(tmp_path / "l.jsonl")])
@@ -103,12 +140,25 @@ def test_bad_sitl_address_is_one_error_line_exit_2(tmp_path, capsys, url, proble
 def test_a_sitl_that_dies_mid_flight_leaves_a_hold_a_record_and_one_error_line(tmp_path):
     sitl, companion_port, _, camera = start_sitl(tmp_path)
     log = tmp_path / "onboard.jsonl"
-    onboard = subprocess.Popen(PY + ["onboard", "--source", camera, "--mavlink", f"udpout:127.0.0.1:{companion_port}",
-                                     "--log", str(log), *_sets(SMALL_CAMERA)],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    onboard = subprocess.Popen(
+        PY
+        + [
+            "onboard",
+            "--source",
+            camera,
+            "--mavlink",
+            f"udpout:127.0.0.1:{companion_port}",
+            "--log",
+            str(log),
+            *_sets(SMALL_CAMERA),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:     # commanding the descent: ALIGN after the commit at 0.2 s
+        while time.monotonic() < deadline:  # commanding the descent: ALIGN after the commit at 0.2 s
             if log.exists() and sum('"ALIGN"' in line for line in log.read_text().splitlines()) >= 5:
                 break
             time.sleep(0.1)
@@ -122,14 +172,23 @@ def test_a_sitl_that_dies_mid_flight_leaves_a_hold_a_record_and_one_error_line(t
     assert onboard.returncode == 2 and len(lines) == 1 and "closed the camera stream" in lines[0], err
     last = _records(log)[-1]
     assert last["event"] == "source_failed" and last["state"] not in ("SEARCH", "TOUCHDOWN")
-    assert last["hold_sent"] is True            # the hold went out before the companion stopped
+    assert last["hold_sent"] is True  # the hold went out before the companion stopped
 
 
 def test_a_companion_that_stops_answering_does_not_hang_the_sitl_and_guid_timeout_stops_the_vehicle(caplog):
     cfg = load_config(overrides=SMALL_CAMERA)
     scene = scenes.build_scene("flat_floor_with_boxes", seed=0)
-    sitl = Sitl(scene, cfg, np.array([0.0, 0.0, 4.0]), 0, companion_port=0, gcs_port=0, camera_port=0,
-                lockstep=True, lockstep_timeout_s=1.0)
+    sitl = Sitl(
+        scene,
+        cfg,
+        np.array([0.0, 0.0, 4.0]),
+        0,
+        companion_port=0,
+        gcs_port=0,
+        camera_port=0,
+        lockstep=True,
+        lockstep_timeout_s=1.0,
+    )
     result = {}
     runner = threading.Thread(target=lambda: result.update(sitl.run()), daemon=True)
     caplog.set_level(logging.WARNING, logger="evland3d.sim.sitl")
@@ -138,24 +197,24 @@ def test_a_companion_that_stops_answering_does_not_hang_the_sitl_and_guid_timeou
     link = MavlinkLink(f"udpout:127.0.0.1:{sitl.companion_port}", v_xy_max_mps=0.5)
     try:
         frames = reader.frames()
-        for k, frame in enumerate(frames):     # fly forward at 0.4 m/s for 3 s of simulated time
+        for k, _frame in enumerate(frames):  # fly forward at 0.4 m/s for 3 s of simulated time
             link.poll(reader.clock())
             link.send_velocity_body(np.array([0.4, 0.0, 0.0]), 0.0, reader.clock())
             if k == 30:
-                break                          # ... then stop answering (the socket stays open)
+                break  # ... then stop answering (the socket stays open)
         speed_at_stop = float(np.linalg.norm(sitl.world.vehicle.velocity_world[:2]))
-        time.sleep(1.0 + 3.0 + 1.5)            # lockstep timeout, GUID_TIMEOUT (3 s), the stop
+        time.sleep(1.0 + 3.0 + 1.5)  # lockstep timeout, GUID_TIMEOUT (3 s), the stop
         speed_after = float(np.linalg.norm(sitl.world.vehicle.velocity_world[:2]))
-        assert runner.is_alive()               # not hung: free-running on the wall clock
+        assert runner.is_alive()  # not hung: free-running on the wall clock
         t_sim = sitl.world.now
     finally:
         sitl.stop()
         runner.join(timeout=10)
         reader.close()
         link.close()
-    assert speed_at_stop > 0.3                 # it was flying the setpoints
-    assert speed_after < 0.02                  # GUID_TIMEOUT stopped it
-    assert t_sim > 3.0 + 4.0                   # simulated time went on without the companion
+    assert speed_at_stop > 0.3  # it was flying the setpoints
+    assert speed_after < 0.02  # GUID_TIMEOUT stopped it
+    assert t_sim > 3.0 + 4.0  # simulated time went on without the companion
     assert any("did not answer" in r.getMessage() for r in caplog.records)
     assert not runner.is_alive() and result["outcome"] == "stopped"
 
@@ -167,15 +226,23 @@ def _lockstep_flight(tmp_path, name):
     from evland3d.onboard import run_onboard
 
     cfg = load_config(overrides=SMALL_CAMERA + ["sim.duration_limit_s=3.0"])
-    sitl = Sitl(scenes.build_scene("flat_floor_with_boxes", seed=2), cfg, np.array([0.0, 0.0, 4.0]), 2,
-                companion_port=0, gcs_port=0, camera_port=0, lockstep=True)
+    sitl = Sitl(
+        scenes.build_scene("flat_floor_with_boxes", seed=2),
+        cfg,
+        np.array([0.0, 0.0, 4.0]),
+        2,
+        companion_port=0,
+        gcs_port=0,
+        camera_port=0,
+        lockstep=True,
+    )
     runner = threading.Thread(target=sitl.run, daemon=True)
     runner.start()
     reader = SitlReader(f"sitl://127.0.0.1:{sitl.camera_port}")
     link = MavlinkLink(f"udpout:127.0.0.1:{sitl.companion_port}", **link_options(cfg))
     log = tmp_path / f"{name}.jsonl"
     try:
-        with pytest.raises(SourceError, match="closed the camera stream"):     # the sitl's time limit
+        with pytest.raises(SourceError, match="closed the camera stream"):  # the sitl's time limit
             run_onboard(cfg, reader, link, log)
     finally:
         link.close()
@@ -192,6 +259,6 @@ def test_lockstep_runs_are_the_same_whatever_the_timing(tmp_path):
     b, end_b = _lockstep_flight(tmp_path, "b")
     assert any(r.get("event") == "site_committed" for r in a)
     assert len([r for r in a if r.get("sent")]) > 10
-    last_a, last_b = a.pop(), b.pop()        # the source_failed record names the (OS-picked) port
+    last_a, last_b = a.pop(), b.pop()  # the source_failed record names the (OS-picked) port
     assert last_a["event"] == last_b["event"] == "source_failed" and last_a["state"] == last_b["state"]
     assert a == b and end_a == end_b

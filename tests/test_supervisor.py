@@ -1,16 +1,36 @@
 """The landing supervisor's transitions and every failsafe, step by step."""
+
 import numpy as np
 import pytest
 
-from evland3d.execution.supervisor import (ABORT, ALIGN, DESCEND, HOLD, LOCKED, SEARCH, TOUCHDOWN,
-                                           LandingSupervisor, Observation)
+from evland3d.execution.supervisor import (
+    ABORT,
+    ALIGN,
+    DESCEND,
+    HOLD,
+    LOCKED,
+    SEARCH,
+    TOUCHDOWN,
+    LandingSupervisor,
+    Observation,
+)
 
 V = np.array([0.1, -0.05, 0.3])
 
 
 def ob(t, **kw):
-    base = dict(now_s=t, frame_age_s=0.05, link_ok=True, in_guided=True, committed=True, locked=True,
-                aligned=False, servo_velocity=V, site_belief=0.95, height_m=3.0)
+    base = dict(
+        now_s=t,
+        frame_age_s=0.05,
+        link_ok=True,
+        in_guided=True,
+        committed=True,
+        locked=True,
+        aligned=False,
+        servo_velocity=V,
+        site_belief=0.95,
+        height_m=3.0,
+    )
     base.update(kw)
     return Observation(**base)
 
@@ -19,7 +39,7 @@ def nominal_to_descend(sup):
     assert sup.step(ob(0.0, committed=False, search_velocity=np.array([0.5, 0, 0]))).state == SEARCH
     assert sup.step(ob(0.1, locked=False)).state == LOCKED
     d = sup.step(ob(0.2))
-    assert d.state == ALIGN and d.velocity[2] == 0.0         # no descent before alignment
+    assert d.state == ALIGN and d.velocity[2] == 0.0  # no descent before alignment
     d = sup.step(ob(0.3, aligned=True))
     assert d.state == DESCEND and d.velocity[2] == pytest.approx(0.3)
     return sup
@@ -37,16 +57,19 @@ def test_lost_track_holds_then_recovers_then_aborts_when_lost_too_long():
     sup = nominal_to_descend(LandingSupervisor())
     d = sup.step(ob(1.0, aligned=True, track_lost=True))
     assert d.state == HOLD and np.all(d.velocity == 0) and d.reacquire
-    d = sup.step(ob(1.2, aligned=True))                      # re-acquired, still aligned
+    d = sup.step(ob(1.2, aligned=True))  # re-acquired, still aligned
     assert d.state == DESCEND
-    assert [(t.from_state, t.to_state) for t in sup.transitions[-3:]] == [(DESCEND, HOLD), (HOLD, ALIGN),
-                                                                          (ALIGN, DESCEND)]
+    assert [(t.from_state, t.to_state) for t in sup.transitions[-3:]] == [
+        (DESCEND, HOLD),
+        (HOLD, ALIGN),
+        (ALIGN, DESCEND),
+    ]
     for t in np.arange(2.0, 6.0, 0.1):
         d = sup.step(ob(t, track_lost=True))
         assert d.velocity is not None and np.all(np.isfinite(d.velocity))
         if d.state == ABORT:
             break
-    assert d.state == ABORT and d.release_site and d.velocity[2] < 0   # climbs (FRD: -z is up)
+    assert d.state == ABORT and d.release_site and d.velocity[2] < 0  # climbs (FRD: -z is up)
     assert t - 2.0 == pytest.approx(3.0, abs=0.11)
 
 
@@ -54,19 +77,22 @@ def test_site_belief_dropping_during_descent_aborts_and_climbs_then_searches():
     sup = nominal_to_descend(LandingSupervisor())
     d = sup.step(ob(2.0, aligned=True, site_belief=0.3, height_m=2.0))
     assert d.state == ABORT and "belief" in sup.transitions[-1].reason and d.velocity[2] < 0
-    d = sup.step(ob(2.1, committed=False, height_m=None))       # released: no site to range
+    d = sup.step(ob(2.1, committed=False, height_m=None))  # released: no site to range
     assert d.state == ABORT and d.velocity[2] < 0
-    d = sup.step(ob(5.2, committed=False, height_m=None))       # 1 m at 0.3 m/s takes 3.33 s
+    d = sup.step(ob(5.2, committed=False, height_m=None))  # 1 m at 0.3 m/s takes 3.33 s
     assert d.state == ABORT and d.velocity[2] < 0
     d = sup.step(ob(5.4, committed=False, height_m=None, search_velocity=np.array([0.5, 0, 0])))
     assert d.state == SEARCH
 
 
-@pytest.mark.parametrize("fault, expect_velocity", [
-    (dict(frame_age_s=1.0), "zero"),
-    (dict(servo_velocity=np.array([np.nan, 0, 0])), "zero"),
-    (dict(link_ok=False), "none"),
-])
+@pytest.mark.parametrize(
+    "fault, expect_velocity",
+    [
+        (dict(frame_age_s=1.0), "zero"),
+        (dict(servo_velocity=np.array([np.nan, 0, 0])), "zero"),
+        (dict(link_ok=False), "none"),
+    ],
+)
 def test_faults_hold_or_stop_commanding(fault, expect_velocity):
     sup = nominal_to_descend(LandingSupervisor())
     d = sup.step(ob(1.0, aligned=True, **fault))

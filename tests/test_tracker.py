@@ -1,4 +1,5 @@
 """Region tracker (docs/design.md step 7) on rendered image sequences with known camera motion."""
+
 from __future__ import annotations
 
 import logging
@@ -14,7 +15,7 @@ from evland3d.sim.depth_camera import D435_848, DepthCamera, NoiseModel, look_do
 from evland3d.sim.scenes import flat_floor_with_boxes
 from evland3d.types import CameraIntrinsics
 
-SMALL = CameraIntrinsics(424, 240, 212.0, 212.0, 212.0, 120.0)   # D435_848 / 2: same field of view
+SMALL = CameraIntrinsics(424, 240, 212.0, 212.0, 212.0, 120.0)  # D435_848 / 2: same field of view
 RES_M = 0.10
 
 
@@ -57,8 +58,8 @@ def test_project_region_is_the_projected_square():
     T = look_down_pose(0.0, 0.0, 4.0)
     mask = project_region(square_cells(c), T, SMALL)
     assert mask.shape == (240, 424) and mask.dtype == bool
-    side_px = 1.2 * SMALL.fx / 4.0                       # 63.6 px
-    assert abs(mask.sum() - side_px**2) < 4 * side_px    # within a pixel ring
+    side_px = 1.2 * SMALL.fx / 4.0  # 63.6 px
+    assert abs(mask.sum() - side_px**2) < 4 * side_px  # within a pixel ring
     ys, xs = np.nonzero(mask)
     np.testing.assert_allclose([xs.mean(), ys.mean()], project(c, T, SMALL), atol=0.5)
     # same with an explicit cell size, and a different mask size is honoured
@@ -69,9 +70,9 @@ def test_project_region_is_the_projected_square():
 def test_project_region_edge_cases():
     T = look_down_pose(0.0, 0.0, 4.0)
     assert not project_region(np.zeros((0, 3)), T, SMALL).any()
-    assert not project_region(square_cells((50.0, 0.0)), T, SMALL).any()            # far outside the view
+    assert not project_region(square_cells((50.0, 0.0)), T, SMALL).any()  # far outside the view
     assert not project_region(square_cells((0.0, 0.0)) + [0, 0, 5.0], T, SMALL).any()  # above the camera
-    assert project_region(np.array([[0.0, 0.0, 0.0]]), T, SMALL).sum() > 0           # a single cell
+    assert project_region(np.array([[0.0, 0.0, 0.0]]), T, SMALL).sum() > 0  # a single cell
 
 
 def test_region_depth_is_median_of_valid_pixels():
@@ -130,9 +131,9 @@ def test_centroid_follows_region_centre_while_descending_and_moving(scene, cam):
         assert not res.lost and res.centroid is not None
         assert res.n_tracked >= tr.params.min_features
         assert np.linalg.norm(res.centroid - truth) < 2.0, (k, res.centroid, truth)
-        assert np.all(pixel_dist_outside(mask, res.points) <= 2.5)   # the features stay on the region
+        assert np.all(pixel_dist_outside(mask, res.points) <= 2.5)  # the features stay on the region
         assert res.points.dtype == np.float32 and res.points.shape == (res.n_tracked, 2)
-    assert np.linalg.norm(truth - p0) > 20   # the region did move in the image
+    assert np.linalg.norm(truth - p0) > 20  # the region did move in the image
     assert res.feature_centroid is not None
 
 
@@ -197,7 +198,7 @@ def test_reacquire_on_a_reprojected_mask(scene, cam):
     blank = np.full((SMALL.height, SMALL.width), 90, np.uint8)
     T0 = look_down_pose(0.0, 0.0, 3.0)
     assert tr.lock_on(gray_of(cam.render(scene, T0)), project_region(cells, T0, SMALL)).ok
-    assert tr.update(blank).lost   # e.g. a blinded frame: every track fails
+    assert tr.update(blank).lost  # e.g. a blinded frame: every track fails
     T1 = look_down_pose(0.2, 0.1, 2.9)
     f1 = cam.render(scene, T1)
     lock = tr.reacquire(gray_of(f1), project_region(cells, T1, SMALL))
@@ -243,7 +244,7 @@ def test_untextured_patch_grows_the_mask_and_still_tracks(scene, cam, caplog):
     assert "growing the region mask" in caplog.text and "lowering" in caplog.text
     assert lock.ok and lock.grown_px > 0 and lock.fast_threshold == tr.params.fast_thresholds[-1]
     assert lock.n_features >= tr.params.min_features
-    assert np.all(pixel_dist_outside(mask, lock.points) > 0)          # all on the ring around it
+    assert np.all(pixel_dist_outside(mask, lock.points) > 0)  # all on the ring around it
     assert np.all(pixel_dist_outside(mask, lock.points) <= lock.grown_px + 1)
     for k in range(1, 6):
         T = look_down_pose(0.03 * k, -0.02 * k, 4.0 - 0.08 * k)
@@ -269,7 +270,7 @@ def test_textureless_image_reports_failure_clearly(caplog):
 def test_empty_mask_and_bad_input():
     tr = RegionTracker()
     g = np.zeros((SMALL.height, SMALL.width), np.uint8)
-    res = tr.update(g)                      # before any lock
+    res = tr.update(g)  # before any lock
     assert res.lost and res.centroid is None
     lock = tr.lock_on(g, np.zeros(g.shape, bool))
     assert not lock.ok and "empty" in lock.reason

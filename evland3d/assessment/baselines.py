@@ -34,6 +34,7 @@ because the description gives their meaning but not one fixed set.
 The rule sees only per-cell height spread: a smooth slope or a step between
 cells does not show in it, which is its known failure mode.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -42,16 +43,24 @@ import numpy as np
 from scipy import ndimage
 
 from evland3d.assessment.cues import disk_mask
+from evland3d.errors import FrameError
 from evland3d.geometry.camera import backproject, transform_points
 from evland3d.mapping.belief_grid import shifted
-from evland3d.types import Candidate, Frame
+from evland3d.types import CameraIntrinsics, Candidate, Frame
+
+
+def frame_depth_pose(frame: Frame) -> tuple[np.ndarray, CameraIntrinsics, np.ndarray]:
+    """A baseline's inputs: (H, W) depth (m), its intrinsics and T_world_cam (4, 4); FrameError without them."""
+    if frame.depth_m is None or frame.intrinsics is None or frame.T_world_cam is None:
+        raise FrameError(f"{frame.source}: frame {frame.index}: the baselines need depth, intrinsics and a pose")
+    return frame.depth_m, frame.intrinsics, np.asarray(frame.T_world_cam, float)
 
 
 @dataclass
 class Px4DescriptionParams:
     cell_m: float = 0.25
     grid_size_m: float = 10.0
-    alpha: float = 0.9               # weight of the history in the moving average
+    alpha: float = 0.9  # weight of the history in the moving average
     n_points_min: int = 20
     std_dev_max_m: float = 0.10
     vote_share: float = 0.9
@@ -81,7 +90,7 @@ class Px4DescriptionRule:
         self.p = params or Px4DescriptionParams()
         self.n = int(round(self.p.grid_size_m / self.p.cell_m))
         self.origin_xy: np.ndarray | None = None
-        self.count = np.zeros((self.n, self.n))    # smoothed points per cell
+        self.count = np.zeros((self.n, self.n))  # smoothed points per cell
         self.mean_z = np.full((self.n, self.n), np.nan)
         self.var_z = np.full((self.n, self.n), np.nan)
         r = int(np.floor(self.p.footprint_radius_m / self.p.cell_m + 1e-9))
@@ -101,10 +110,11 @@ class Px4DescriptionRule:
     def step(self, frame: Frame) -> BaselineResult:
         """Fuse one depth frame with a pose; returns the landable cell nearest the vehicle."""
         p = self.p
-        pts = backproject(frame.depth_m, frame.intrinsics, p.pixel_stride, p.min_range_m, p.max_range_m)
-        T = np.asarray(frame.T_world_cam, float)
+        depth_m, intrinsics, T = frame_depth_pose(frame)
+        pts = backproject(depth_m, intrinsics, p.pixel_stride, p.min_range_m, p.max_range_m)
         pts = transform_points(T, pts)
         self._recentre(T[:2, 3])
+        assert self.origin_xy is not None  # set by _recentre
         ix = np.floor((pts[:, 0] - self.origin_xy[0]) / p.cell_m).astype(np.int64)
         iy = np.floor((pts[:, 1] - self.origin_xy[1]) / p.cell_m).astype(np.int64)
         inside = (ix >= 0) & (ix < self.n) & (iy >= 0) & (iy < self.n)
@@ -133,11 +143,19 @@ class Px4DescriptionRule:
         if n_landable == 0:
             return BaselineResult(frame.index, None, False, 0)
         yy, xx = np.nonzero(landable)
+        assert self.origin_xy is not None
         cx = self.origin_xy[0] + (xx + 0.5) * p.cell_m
         cy = self.origin_xy[1] + (yy + 0.5) * p.cell_m
         k = int(np.argmin(np.hypot(cx - T[0, 3], cy - T[1, 3])))
-        site = Candidate(region_id=1, center_world=np.array([cx[k], cy[k], self.mean_z[yy[k], xx[k]]]),
-                         radius_m=p.footprint_radius_m, belief=float(votes[yy[k], xx[k]] / self._vote_fp.sum()),
-                         area_m2=p.cell_m ** 2, feasible=True, mean_flatness_m=float(np.sqrt(self.var_z[yy[k], xx[k]])),
-                         mean_slope_deg=float("nan"), mean_obstacle_m=float("nan"))
+        site = Candidate(
+            region_id=1,
+            center_world=np.array([cx[k], cy[k], self.mean_z[yy[k], xx[k]]]),
+            radius_m=p.footprint_radius_m,
+            belief=float(votes[yy[k], xx[k]] / self._vote_fp.sum()),
+            area_m2=p.cell_m**2,
+            feasible=True,
+            mean_flatness_m=float(np.sqrt(self.var_z[yy[k], xx[k]])),
+            mean_slope_deg=float("nan"),
+            mean_obstacle_m=float("nan"),
+        )
         return BaselineResult(frame.index, site, True, n_landable)

@@ -21,6 +21,7 @@ local normals about the plane normal (their 90th-percentile angle). The site
 passes when the footprint is observed well enough and every figure is within
 its threshold (``crosscheck.*`` in the config).
 """
+
 from __future__ import annotations
 
 import math
@@ -64,25 +65,36 @@ class CrossCheck:
     #: set by the caller: frame of the check and its cost
     frame_index: int | None = None
     elapsed_ms: float | None = None
-    plane: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))  # (a, b, c, d), a x + b y + c z + d = 0, c > 0
+    plane: np.ndarray = field(
+        default_factory=lambda: np.full(4, np.nan)
+    )  # (a, b, c, d), a x + b y + c z + d = 0, c > 0
 
     def to_json(self) -> dict:
         def r(v, nd):
             return None if v is None or not math.isfinite(v) else round(float(v), nd)
+
         return {
-            "ok": bool(self.ok), "reason": self.reason, "failed": list(self.failed),
+            "ok": bool(self.ok),
+            "reason": self.reason,
+            "failed": list(self.failed),
             "center_world": [round(float(v), 4) for v in self.center_world],
             "footprint_radius_m": round(float(self.footprint_radius_m), 4),
-            "n_points": int(self.n_points), "n_cells": int(self.n_cells), "coverage": r(self.coverage, 4),
-            "tilt_deg": r(self.tilt_deg, 3), "inlier_ratio": r(self.inlier_ratio, 4), "rms_m": r(self.rms_m, 5),
-            "max_height_m": r(self.max_height_m, 4), "max_depth_m": r(self.max_depth_m, 4),
+            "n_points": int(self.n_points),
+            "n_cells": int(self.n_cells),
+            "coverage": r(self.coverage, 4),
+            "tilt_deg": r(self.tilt_deg, 3),
+            "inlier_ratio": r(self.inlier_ratio, 4),
+            "rms_m": r(self.rms_m, 5),
+            "max_height_m": r(self.max_height_m, 4),
+            "max_depth_m": r(self.max_depth_m, 4),
             "normal_spread_deg": r(self.normal_spread_deg, 3),
             "frame_index": self.frame_index,
         }
 
 
-def surface_cells(points_world: np.ndarray, center_xy, radius_m: float, cell_m: float,
-                  min_points: int) -> tuple[np.ndarray, np.ndarray]:
+def surface_cells(
+    points_world: np.ndarray, center_xy, radius_m: float, cell_m: float, min_points: int
+) -> tuple[np.ndarray, np.ndarray]:
     """The points binned into ``cell_m`` cells around ``center_xy``, as (M, 3) cell centres (z = mean height).
 
     Returns (cells, all_centres_xy): the observed cells whose centre lies within ``radius_m``,
@@ -107,8 +119,9 @@ def surface_cells(points_world: np.ndarray, center_xy, radius_m: float, cell_m: 
     return np.column_stack((xy[keep], z_flat[keep])), all_xy
 
 
-def cross_check(points_world: np.ndarray, center_world: np.ndarray, footprint_radius_m: float,
-                p: CrossCheckConfig, seed: int = 0) -> CrossCheck:
+def cross_check(
+    points_world: np.ndarray, center_world: np.ndarray, footprint_radius_m: float, p: CrossCheckConfig, seed: int = 0
+) -> CrossCheck:
     """Check the site at ``center_world`` from (N, 3) world-frame points (metres, +z up).
 
     ``points_world`` should hold the points within ``footprint_radius_m + p.margin_m`` of the
@@ -121,8 +134,16 @@ def cross_check(points_world: np.ndarray, center_world: np.ndarray, footprint_ra
     in_fp_all = np.hypot(all_xy[:, 0] - center[0], all_xy[:, 1] - center[1]) <= rho
     in_fp = np.hypot(cells[:, 0] - center[0], cells[:, 1] - center[1]) <= rho
     coverage = float(in_fp.sum() / max(int(in_fp_all.sum()), 1))
-    out = CrossCheck(ok=False, reason="", failed=[], center_world=center, footprint_radius_m=rho,
-                     n_points=len(points_world), n_cells=len(cells), coverage=coverage)
+    out = CrossCheck(
+        ok=False,
+        reason="",
+        failed=[],
+        center_world=center,
+        footprint_radius_m=rho,
+        n_points=len(points_world),
+        n_cells=len(cells),
+        coverage=coverage,
+    )
     if len(cells) < MIN_CELLS or in_fp.sum() < MIN_CELLS:
         out.failed = ["coverage"]
         out.reason = f"{len(cells)} observed {p.cell_m:g} m cells: too few to check the site"
@@ -130,10 +151,11 @@ def cross_check(points_world: np.ndarray, center_world: np.ndarray, footprint_ra
 
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cells))
     o3d.utility.random.seed(int(seed))
-    _, ransac_inliers = pcd.segment_plane(distance_threshold=p.ransac_distance_m, ransac_n=3,
-                                          num_iterations=p.ransac_iterations, probability=1.0)
+    _, ransac_inliers = pcd.segment_plane(
+        distance_threshold=p.ransac_distance_m, ransac_n=3, num_iterations=p.ransac_iterations, probability=1.0
+    )
     normal, d = _fit_plane(cells[np.asarray(ransac_inliers, int)])
-    dist = cells @ normal + d                          # signed, + above the plane (normal points up)
+    dist = cells @ normal + d  # signed, + above the plane (normal points up)
     inlier = np.abs(dist) <= p.ransac_distance_m
     out.plane = np.append(normal, d)
     out.tilt_deg = float(np.degrees(np.arccos(np.clip(normal[2], -1.0, 1.0))))
@@ -151,16 +173,28 @@ def cross_check(points_world: np.ndarray, center_world: np.ndarray, footprint_ra
     tests = [
         ("coverage", coverage >= p.min_coverage, f"footprint coverage {coverage:.2f} < {p.min_coverage:g}"),
         ("tilt", out.tilt_deg <= p.tilt_max_deg, f"plane tilt {out.tilt_deg:.1f} deg > {p.tilt_max_deg:g} deg"),
-        ("inliers", out.inlier_ratio >= p.inlier_ratio_min,
-         f"inlier ratio {out.inlier_ratio:.2f} < {p.inlier_ratio_min:g}"),
-        ("rms", math.isfinite(out.rms_m) and out.rms_m <= p.rms_max_m,
-         f"inlier RMS {_cm(out.rms_m)} > {_cm(p.rms_max_m)}"),
-        ("step", max(out.max_height_m, out.max_depth_m) <= p.step_max_m,
-         f"a point {_cm(out.max_height_m)} above the plane > step {_cm(p.step_max_m)}"
-         if out.max_height_m >= out.max_depth_m else
-         f"a point {_cm(out.max_depth_m)} below the plane > step {_cm(p.step_max_m)}"),
-        ("normals", out.normal_spread_deg <= p.normal_spread_max_deg,
-         f"normal spread {out.normal_spread_deg:.1f} deg > {p.normal_spread_max_deg:g} deg"),
+        (
+            "inliers",
+            out.inlier_ratio >= p.inlier_ratio_min,
+            f"inlier ratio {out.inlier_ratio:.2f} < {p.inlier_ratio_min:g}",
+        ),
+        (
+            "rms",
+            math.isfinite(out.rms_m) and out.rms_m <= p.rms_max_m,
+            f"inlier RMS {_cm(out.rms_m)} > {_cm(p.rms_max_m)}",
+        ),
+        (
+            "step",
+            max(out.max_height_m, out.max_depth_m) <= p.step_max_m,
+            f"a point {_cm(out.max_height_m)} above the plane > step {_cm(p.step_max_m)}"
+            if out.max_height_m >= out.max_depth_m
+            else f"a point {_cm(out.max_depth_m)} below the plane > step {_cm(p.step_max_m)}",
+        ),
+        (
+            "normals",
+            out.normal_spread_deg <= p.normal_spread_max_deg,
+            f"normal spread {out.normal_spread_deg:.1f} deg > {p.normal_spread_max_deg:g} deg",
+        ),
     ]
     failed = [(name, why) for name, ok, why in tests if not ok]
     out.failed = [name for name, _ in failed]

@@ -11,6 +11,7 @@ computed this frame:
   meet there.
 Plane fits use box-filtered moment sums, so each costs a few array passes.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -37,7 +38,9 @@ def _odd_cells(length_m: float, resolution_m: float) -> int:
     return k if k % 2 == 1 else k + 1
 
 
-def plane_fit(height: np.ndarray, observed: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def plane_fit(
+    height: np.ndarray, observed: np.ndarray, k: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Least-squares plane z = a x + b y + c over every k x k patch of cells.
 
     height: (ny, nx) metres; observed: (ny, nx) bool. Coordinates are in cells.
@@ -78,8 +81,9 @@ def disk_mask(radius_cells: int) -> np.ndarray:
     return disk(int(radius_cells), dtype=bool)
 
 
-def compute_cues(hf: HeightField, resolution_m: float, flatness_window_m: float,
-                 slope_window_m: float, obstacle_radius_m: float) -> CueMaps:
+def compute_cues(
+    hf: HeightField, resolution_m: float, flatness_window_m: float, slope_window_m: float, obstacle_radius_m: float
+) -> CueMaps:
     """Flatness, slope and obstacle maps of one frame's height field."""
     obs = hf.observed
     kf = _odd_cells(flatness_window_m, resolution_m)
@@ -98,8 +102,14 @@ def compute_cues(hf: HeightField, resolution_m: float, flatness_window_m: float,
         step = hi - lo
     else:
         step = np.zeros_like(hf.mean_z)
-    valid = (obs & (fill_f >= MIN_PATCH_FILL) & (fill_s >= MIN_PATCH_FILL) & np.isfinite(rms)
-             & np.isfinite(slope) & np.isfinite(step))
+    valid = (
+        obs
+        & (fill_f >= MIN_PATCH_FILL)
+        & (fill_s >= MIN_PATCH_FILL)
+        & np.isfinite(rms)
+        & np.isfinite(slope)
+        & np.isfinite(step)
+    )
     nan = np.nan
     return CueMaps(
         flatness_m=np.where(valid, rms, nan),

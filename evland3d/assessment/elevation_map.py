@@ -58,6 +58,7 @@ Scaling to this vehicle and sensor, and differences from the code:
   here) is left out. The step filter's second window (``critical_cell_number``)
   is left out: one cell above the critical step is enough to fail.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -65,7 +66,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from evland3d.assessment.baselines import BaselineResult
+from evland3d.assessment.baselines import BaselineResult, frame_depth_pose
 from evland3d.assessment.cues import disk_mask
 from evland3d.geometry.camera import backproject, transform_points
 from evland3d.mapping.belief_grid import shifted
@@ -78,22 +79,22 @@ class ElevationMapParams:
     length_m: float = 10.0
     # StructuredLightSensorProcessor: normal std = a + b (Z - c)^2 + d Z^e, lateral std = lateral_factor Z
     normal_factor_a: float = 0.0
-    normal_factor_b: float = 0.0015        # the simulated D435's range_sigma_per_m2
+    normal_factor_b: float = 0.0015  # the simulated D435's range_sigma_per_m2
     normal_factor_c: float = 0.0
     normal_factor_d: float = 0.0
     normal_factor_e: float = 0.0
     lateral_factor: float = 0.0
     # ElevationMapping::readParameters defaults
-    min_variance_m2: float = 0.003 ** 2
-    max_variance_m2: float = 0.03 ** 2
+    min_variance_m2: float = 0.003**2
+    max_variance_m2: float = 0.03**2
     mahalanobis_distance_threshold: float = 2.5
-    multi_height_noise_m2: float = 0.003 ** 2
+    multi_height_noise_m2: float = 0.003**2
     # traversability filters (scaled as the module docstring says)
     estimation_radius_m: float = 0.1
     slope_critical_deg: float = 10.0
     step_critical_m: float = 0.05
     roughness_critical_m: float = 0.02
-    weights: tuple[float, float, float] = (2.0, 2.0, 1.0)   # slope, step, roughness
+    weights: tuple[float, float, float] = (2.0, 2.0, 1.0)  # slope, step, roughness
     # footprint: the vehicle radius plus checkCircularFootprintPath's 0.15 m offset
     footprint_radius_m: float = 0.475
     footprint_offset_m: float = 0.15
@@ -103,8 +104,9 @@ class ElevationMapParams:
     max_range_m: float = 10.0
 
 
-def fuse_points(h: np.ndarray, var: np.ndarray, cell: np.ndarray, z: np.ndarray, var_p: np.ndarray,
-                p: ElevationMapParams) -> None:
+def fuse_points(
+    h: np.ndarray, var: np.ndarray, cell: np.ndarray, z: np.ndarray, var_p: np.ndarray, p: ElevationMapParams
+) -> None:
     """``ElevationMap::add`` for one cloud, in place on the flat (n*n,) layers ``h`` (m) and ``var`` (m^2).
 
     cell: (N,) flat cell index per point, z: (N,) heights (m), var_p: (N,) height variances (m^2),
@@ -120,7 +122,7 @@ def fuse_points(h: np.ndarray, var: np.ndarray, cell: np.ndarray, z: np.ndarray,
         by_rank = np.argsort(rank, kind="stable")
         bounds = np.r_[0, np.cumsum(np.bincount(rank))]
         for k in range(len(bounds) - 1):
-            sel = order[by_rank[bounds[k]:bounds[k + 1]]]     # the k-th point of every cell that has one
+            sel = order[by_rank[bounds[k] : bounds[k + 1]]]  # the k-th point of every cell that has one
             c, zk, vk = cell[sel], z[sel], var_p[sel]
             hc, vc = h[c], var[c]
             empty = ~np.isfinite(hc)
@@ -148,7 +150,7 @@ def _neighbours(a: np.ndarray, offs: np.ndarray) -> np.ndarray:
     r = int(np.abs(offs).max()) if len(offs) else 0
     pad = np.pad(a, r, mode="constant", constant_values=np.nan)
     n_y, n_x = a.shape
-    return np.stack([pad[r + dy:r + dy + n_y, r + dx:r + dx + n_x] for dy, dx in offs])
+    return np.stack([pad[r + dy : r + dy + n_y, r + dx : r + dx + n_x] for dy, dx in offs])
 
 
 def traversability(h: np.ndarray, p: ElevationMapParams) -> dict[str, np.ndarray]:
@@ -159,18 +161,18 @@ def traversability(h: np.ndarray, p: ElevationMapParams) -> dict[str, np.ndarray
     """
     res = p.resolution_m
     offs = _offsets(p.estimation_radius_m / res)
-    z = _neighbours(h, offs)                                    # (K, n, n)
+    z = _neighbours(h, offs)  # (K, n, n)
     x = np.broadcast_to((offs[:, 1] * res)[:, None, None], z.shape)
     y = np.broadcast_to((offs[:, 0] * res)[:, None, None], z.shape)
     ok = np.isfinite(z)
     cnt = ok.sum(axis=0)
-    P = np.stack([np.where(ok, x, 0.0), np.where(ok, y, 0.0), np.where(ok, z, 0.0)], axis=-1)   # (K, n, n, 3)
+    P = np.stack([np.where(ok, x, 0.0), np.where(ok, y, 0.0), np.where(ok, z, 0.0)], axis=-1)  # (K, n, n, 3)
     mean = P.sum(axis=0) / np.maximum(cnt, 1)[..., None]
     D = np.where(ok[..., None], P - mean, 0.0)
-    C = np.einsum("kyxi,kyxj->yxij", D, D)                      # (n, n, 3, 3) scatter
+    C = np.einsum("kyxi,kyxj->yxij", D, D)  # (n, n, 3, 3) scatter
     good = (cnt >= 3) & np.isfinite(h)
     C[~good] = np.eye(3)
-    evals, evecs = np.linalg.eigh(C)                            # ascending eigenvalues
+    evals, evecs = np.linalg.eigh(C)  # ascending eigenvalues
     normal = evecs[..., :, 0]
     slope = np.degrees(np.arccos(np.clip(np.abs(normal[..., 2]), 0.0, 1.0)))
     rough = np.sqrt(np.maximum(evals[..., 0], 0.0) / np.maximum(cnt - 1, 1))
@@ -187,8 +189,13 @@ def traversability(h: np.ndarray, p: ElevationMapParams) -> dict[str, np.ndarray
     w = np.asarray(p.weights, float)
     trav = (w[0] * s_slope + w[1] * s_step + w[2] * s_rough) / w.sum()
     passes = good & (s_slope > 0) & (s_step > 0) & (s_rough > 0)
-    return {"slope_deg": slope, "step_m": step, "roughness_m": rough, "passes": passes,
-            "traversability": np.where(good, trav, np.nan)}
+    return {
+        "slope_deg": slope,
+        "step_m": step,
+        "roughness_m": rough,
+        "passes": passes,
+        "traversability": np.where(good, trav, np.nan),
+    }
 
 
 class ElevationMapBaseline:
@@ -217,10 +224,14 @@ class ElevationMapBaseline:
         """(N,) height variance (m^2) of (N, 3) camera-frame points: the structured-light model."""
         p = self.p
         Z = pts_cam[:, 2]
-        sd_n = p.normal_factor_a + p.normal_factor_b * (Z - p.normal_factor_c) ** 2 + p.normal_factor_d * Z ** p.normal_factor_e
+        sd_n = (
+            p.normal_factor_a
+            + p.normal_factor_b * (Z - p.normal_factor_c) ** 2
+            + p.normal_factor_d * Z**p.normal_factor_e
+        )
         sd_l = p.lateral_factor * Z
-        J = R_world_cam[2, :]                     # the map's z axis seen in the sensor frame
-        return (J[0] ** 2 + J[1] ** 2) * sd_l ** 2 + J[2] ** 2 * sd_n ** 2
+        J = R_world_cam[2, :]  # the map's z axis seen in the sensor frame
+        return (J[0] ** 2 + J[1] ** 2) * sd_l**2 + J[2] ** 2 * sd_n**2
 
     def add_points(self, pts_cam: np.ndarray, T_world_cam: np.ndarray) -> None:
         """Fuse (N, 3) camera-frame points (m) seen from ``T_world_cam`` into the map."""
@@ -229,6 +240,7 @@ class ElevationMapBaseline:
         self._recentre(T[:2, 3])
         var_p = self.point_variances(pts_cam, T[:3, :3])
         pw = transform_points(T, pts_cam)
+        assert self.origin_xy is not None  # set by _recentre
         ix = np.floor((pw[:, 0] - self.origin_xy[0]) / p.resolution_m).astype(np.int64)
         iy = np.floor((pw[:, 1] - self.origin_xy[1]) / p.resolution_m).astype(np.int64)
         inside = (ix >= 0) & (ix < self.n) & (iy >= 0) & (iy < self.n) & np.isfinite(pw[:, 2])
@@ -242,7 +254,7 @@ class ElevationMapBaseline:
         k = self.footprint.astype(np.float32)
         n_fp = float(k.sum())
 
-        def disk_sum(a):      # sum over the footprint disk around each cell, zero outside the map
+        def disk_sum(a):  # sum over the footprint disk around each cell, zero outside the map
             return cv2.filter2D(a.astype(np.float32), -1, k, borderType=cv2.BORDER_CONSTANT)
 
         passes_all = disk_sum(t["passes"]) >= n_fp - 0.5
@@ -251,23 +263,30 @@ class ElevationMapBaseline:
         if n_ok == 0:
             return None, 0
         yy, xx = np.nonzero(passes_all)
+        assert self.origin_xy is not None
         cx = self.origin_xy[0] + (xx + 0.5) * p.resolution_m
         cy = self.origin_xy[1] + (yy + 0.5) * p.resolution_m
         d = np.hypot(cx - vehicle_xy[0], cy - vehicle_xy[1])
         best = np.lexsort((d, -np.round(fp_trav[yy, xx], 9)))[0]
         j, i = yy[best], xx[best]
-        site = Candidate(region_id=1, center_world=np.array([cx[best], cy[best], self.h[j, i]]),
-                         radius_m=p.footprint_radius_m + p.footprint_offset_m, belief=float(fp_trav[j, i]),
-                         area_m2=float(n_fp) * p.resolution_m ** 2, feasible=True,
-                         mean_flatness_m=float(t["roughness_m"][j, i]), mean_slope_deg=float(t["slope_deg"][j, i]),
-                         mean_obstacle_m=float(t["step_m"][j, i]))
+        site = Candidate(
+            region_id=1,
+            center_world=np.array([cx[best], cy[best], self.h[j, i]]),
+            radius_m=p.footprint_radius_m + p.footprint_offset_m,
+            belief=float(fp_trav[j, i]),
+            area_m2=float(n_fp) * p.resolution_m**2,
+            feasible=True,
+            mean_flatness_m=float(t["roughness_m"][j, i]),
+            mean_slope_deg=float(t["slope_deg"][j, i]),
+            mean_obstacle_m=float(t["step_m"][j, i]),
+        )
         return site, n_ok
 
     def step(self, frame: Frame) -> BaselineResult:
         """Fuse one depth frame with its pose; commits the most traversable feasible cell as soon as one exists."""
         p = self.p
-        pts = backproject(frame.depth_m, frame.intrinsics, p.pixel_stride, p.min_range_m, p.max_range_m)
-        T = np.asarray(frame.T_world_cam, float)
+        depth_m, intrinsics, T = frame_depth_pose(frame)
+        pts = backproject(depth_m, intrinsics, p.pixel_stride, p.min_range_m, p.max_range_m)
         self.add_points(pts, T)
         site, n_ok = self.select(T[:2, 3])
         return BaselineResult(frame.index, site, site is not None, n_ok)

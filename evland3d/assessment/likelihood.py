@@ -1,4 +1,5 @@
 """Bounded cue likelihoods and the weighted L1 / L0 of docs/design.md step 3."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -6,8 +7,7 @@ import numpy as np
 from evland3d.assessment.cues import CueMaps
 
 
-def cue_safe_probability(value: np.ndarray, scale: float, sharpness: float,
-                         p_min: float, p_max: float) -> np.ndarray:
+def cue_safe_probability(value: np.ndarray, scale: float, sharpness: float, p_min: float, p_max: float) -> np.ndarray:
     """l(c) = p_min + (p_max - p_min) / (1 + (c / scale)^k).
 
     Bounded in [p_min, p_max], monotonically decreasing in c >= 0, equal to the
@@ -17,15 +17,24 @@ def cue_safe_probability(value: np.ndarray, scale: float, sharpness: float,
     c = np.asarray(value, dtype=np.float64)
     with np.errstate(invalid="ignore", over="ignore"):
         ratio = np.where(np.isfinite(c) & (c >= 0), c / scale, np.inf)
-        p = p_min + (p_max - p_min) / (1.0 + ratio ** sharpness)
+        p = p_min + (p_max - p_min) / (1.0 + ratio**sharpness)
     # rounding can land a hair outside [p_min, p_max] (p_max = 1 - 1e-9 gave exactly 1.0, whose
     # log1p(-p) is -inf: tests/test_properties.py); clip so the bound is exact
     return np.clip(p, p_min, p_max)
 
 
-def likelihoods(cues: CueMaps, w_f: float, w_s: float, w_o: float, flatness_scale_m: float,
-                slope_scale_deg: float, obstacle_scale_m: float, sharpness: float,
-                p_min: float, p_max: float) -> tuple[np.ndarray, np.ndarray]:
+def likelihoods(
+    cues: CueMaps,
+    w_f: float,
+    w_s: float,
+    w_o: float,
+    flatness_scale_m: float,
+    slope_scale_deg: float,
+    obstacle_scale_m: float,
+    sharpness: float,
+    p_min: float,
+    p_max: float,
+) -> tuple[np.ndarray, np.ndarray]:
     """L1 = p(y | safe) = prod l_i^w_i and L0 = p(y | unsafe) = prod (1 - l_i)^w_i.
 
     Returns (L1, L0), (ny, nx) float64 in [0, 1], scaled per cell by a common factor so
@@ -45,7 +54,7 @@ def likelihoods(cues: CueMaps, w_f: float, w_s: float, w_o: float, flatness_scal
         (cue_safe_probability(cues.obstacle_m, obstacle_scale_m, sharpness, p_min, p_max), w_o),
     ]
     terms = [(p, w) for p, w in terms if w > 0] or [(np.full(np.shape(cues.flatness_m), 0.5), 1.0)]
-    log_l1 = sum(w * np.log(p) for p, w in terms)       # a weight of 0 drops its cue (0 * log 0 = NaN)
+    log_l1 = sum(w * np.log(p) for p, w in terms)  # a weight of 0 drops its cue (0 * log 0 = NaN)
     log_l0 = sum(w * np.log1p(-p) for p, w in terms)
     log_max = np.maximum(log_l1, log_l0)
     return np.exp(log_l1 - log_max), np.exp(log_l0 - log_max)

@@ -67,6 +67,7 @@ Where this port differs from the code, and why:
   two passes over the frame's points in float64; Welford's float32 recurrence
   gives the same values up to rounding.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -74,7 +75,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from evland3d.assessment.baselines import BaselineResult
+from evland3d.assessment.baselines import BaselineResult, frame_depth_pose
 from evland3d.geometry.camera import backproject, transform_points
 from evland3d.mapping.belief_grid import shifted
 from evland3d.types import Candidate, Frame
@@ -102,7 +103,7 @@ class Px4SlpParams:
     can_land_thr: float = 0.4
     smoothing_land_cell: int = 6
     stride: int = 1
-    loiter_grids: int = 21          # runLoiter accumulates while abs(seq - start) <= 20
+    loiter_grids: int = 21  # runLoiter accumulates while abs(seq - start) <= 20
     # this project's point cloud
     pixel_stride: int = 1
     min_range_m: float = 0.2
@@ -112,7 +113,7 @@ class Px4SlpParams:
 def land_mask(smoothing_land_cell: int) -> np.ndarray:
     """(2r+1, 2r+1) bool: ``initializeMask``, cells with hypot(i - r, j - r) < r + 0.5."""
     r = int(smoothing_land_cell)
-    i, j = np.mgrid[0:2 * r + 1, 0:2 * r + 1]
+    i, j = np.mgrid[0 : 2 * r + 1, 0 : 2 * r + 1]
     return np.hypot(i - r, j - r) < r + 0.5
 
 
@@ -123,14 +124,15 @@ def neighbourhood_tests(land: np.ndarray, mean: np.ndarray, p: Px4SlpParams) -> 
     Zero padding outside the grid for both, as in the original.
     """
     s = int(p.smoothing_size)
-    n_land = ndimage.correlate(land.astype(np.int32), np.ones((2 * s + 1, 2 * s + 1), np.int32),
-                               mode="constant", cval=0)
+    n_land = ndimage.correlate(
+        land.astype(np.int32), np.ones((2 * s + 1, 2 * s + 1), np.int32), mode="constant", cval=0
+    )
     padded = np.pad(mean, s, mode="constant", constant_values=0.0)
     n_diff = np.zeros(mean.shape, np.int32)
     ny, nx = mean.shape
     for k in range(2 * s + 1):
         for t in range(2 * s + 1):
-            n_diff += np.abs(mean - padded[k:k + ny, t:t + nx]) > p.mean_diff_thr_m
+            n_diff += np.abs(mean - padded[k : k + ny, t : t + nx]) > p.mean_diff_thr_m
     return n_land > p.min_n_land_cells, n_diff <= p.max_n_mean_diff_cells
 
 
@@ -165,6 +167,7 @@ class Px4SafeLandingPlanner:
         p = self.p
         self._recentre(position_xy)
         n = self.n
+        assert self.origin_xy is not None  # set by _recentre
         ix = np.floor((points_world[:, 0] - self.origin_xy[0]) / p.cell_size_m).astype(np.int64)
         iy = np.floor((points_world[:, 1] - self.origin_xy[1]) / p.cell_size_m).astype(np.int64)
         inside = (ix >= 0) & (ix < n) & (iy >= 0) & (iy < n) & np.isfinite(points_world[:, 2])
@@ -175,7 +178,7 @@ class Px4SafeLandingPlanner:
         v = np.bincount(flat, weights=(z - m[flat]) ** 2, minlength=n * n) / np.maximum(c, 1.0)
         a = p.alpha
         self.count = c.reshape(n, n)
-        self.mean = a * self.mean + (1.0 - a) * m.reshape(n, n)      # Grid::combine
+        self.mean = a * self.mean + (1.0 - a) * m.reshape(n, n)  # Grid::combine
         self.var = a * self.var + (1.0 - a) * v.reshape(n, n)
         land = (self.count >= p.n_points_threshold) & (np.sqrt(self.var) <= p.std_dev_threshold_m)
         if p.smoothing_size > 0:
@@ -189,7 +192,7 @@ class Px4SafeLandingPlanner:
         r = self.p.smoothing_land_cell
         if ci - r < 0 or cj - r < 0 or ci + r >= self.n or cj + r >= self.n:
             return False
-        block = can_land[cj - r:cj + r + 1, ci - r:ci + r + 1]       # rows = y index, cols = x index
+        block = can_land[cj - r : cj + r + 1, ci - r : ci + r + 1]  # rows = y index, cols = x index
         return bool(block[self.mask].all())
 
     def evaluate_grid(self) -> tuple[int, int] | None:
@@ -210,8 +213,8 @@ class Px4SafeLandingPlanner:
     def step(self, frame: Frame) -> BaselineResult:
         """Fuse one depth frame with its pose; commits the first landable patch once the loiter window is full."""
         p = self.p
-        pts = backproject(frame.depth_m, frame.intrinsics, p.pixel_stride, p.min_range_m, p.max_range_m)
-        T = np.asarray(frame.T_world_cam, float)
+        depth_m, intrinsics, T = frame_depth_pose(frame)
+        pts = backproject(depth_m, intrinsics, p.pixel_stride, p.min_range_m, p.max_range_m)
         self.update_points(transform_points(T, pts), T[:2, 3])
         n_landable = int((self.hysteresis > p.can_land_thr).sum())
         if self.n_grids < p.loiter_grids:
@@ -220,11 +223,18 @@ class Px4SafeLandingPlanner:
         if found is None:
             return BaselineResult(frame.index, None, False, n_landable)
         ci, cj = found
+        assert self.origin_xy is not None
         cx = self.origin_xy[0] + (ci + 0.5) * p.cell_size_m
         cy = self.origin_xy[1] + (cj + 0.5) * p.cell_size_m
-        site = Candidate(region_id=1, center_world=np.array([cx, cy, self.mean[cj, ci]]),
-                         radius_m=(p.smoothing_land_cell + 0.5) * p.cell_size_m,
-                         belief=float(self.hysteresis[cj, ci]), area_m2=float(self.mask.sum()) * p.cell_size_m ** 2,
-                         feasible=True, mean_flatness_m=float(np.sqrt(self.var[cj, ci])),
-                         mean_slope_deg=float("nan"), mean_obstacle_m=float("nan"))
+        site = Candidate(
+            region_id=1,
+            center_world=np.array([cx, cy, self.mean[cj, ci]]),
+            radius_m=(p.smoothing_land_cell + 0.5) * p.cell_size_m,
+            belief=float(self.hysteresis[cj, ci]),
+            area_m2=float(self.mask.sum()) * p.cell_size_m**2,
+            feasible=True,
+            mean_flatness_m=float(np.sqrt(self.var[cj, ci])),
+            mean_slope_deg=float("nan"),
+            mean_obstacle_m=float("nan"),
+        )
         return BaselineResult(frame.index, site, True, n_landable)

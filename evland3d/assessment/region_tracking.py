@@ -22,6 +22,7 @@ is a new region. The state (the previous id image, its window origin and the
 next free id) is search-phase state held by ``SitePipeline`` beside the belief
 grid.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -48,9 +49,12 @@ class RegionEvents:
     merges: list[tuple[int, list[int]]] = field(default_factory=list)
 
     def to_json(self) -> dict:
-        return {"born": list(self.born), "ended": list(self.ended),
-                "splits": [{"region_id": a, "from": b} for a, b in self.splits],
-                "merges": [{"region_id": a, "absorbed": list(b)} for a, b in self.merges]}
+        return {
+            "born": list(self.born),
+            "ended": list(self.ended),
+            "splits": [{"region_id": a, "from": b} for a, b in self.splits],
+            "merges": [{"region_id": a, "absorbed": list(b)} for a, b in self.merges],
+        }
 
 
 class RegionIdentities:
@@ -61,12 +65,13 @@ class RegionIdentities:
 
     def reset(self) -> None:
         """Forget every region (the next frame's regions are all born)."""
-        self._prev_ids: np.ndarray | None = None      # (ny, nx) int32 persistent ids, 0 = none
+        self._prev_ids: np.ndarray | None = None  # (ny, nx) int32 persistent ids, 0 = none
         self._prev_origin_xy: np.ndarray | None = None
         self._next_id = 1
 
-    def associate(self, cands: list[Candidate], labels: np.ndarray, origin_xy: np.ndarray,
-                  resolution_m: float) -> tuple[list[Candidate], np.ndarray, RegionEvents]:
+    def associate(
+        self, cands: list[Candidate], labels: np.ndarray, origin_xy: np.ndarray, resolution_m: float
+    ) -> tuple[list[Candidate], np.ndarray, RegionEvents]:
         """Give this frame's regions their persistent ids.
 
         ``cands`` carry the frame's labels as ``region_id``; ``labels`` is the
@@ -79,17 +84,21 @@ class RegionIdentities:
         n_labels = int(labels.max()) if labels.size else 0
         prev = self._prev_in_window(origin_xy, resolution_m, labels.shape)
         events = RegionEvents()
-        new_of = np.zeros(n_labels + 1, np.int32)       # frame label -> persistent id
+        new_of = np.zeros(n_labels + 1, np.int32)  # frame label -> persistent id
         overlaps: dict[int, list[tuple[int, int]]] = {}  # label -> [(prev id, cells)]
         absorbed_by: dict[int, list[int]] = {}
         matched_prev: set[int] = set()
         # every previous region, also one the window shift has just pushed out
-        prev_ids_seen = np.unique(self._prev_ids[self._prev_ids > 0]) if self._prev_ids is not None \
-            else np.zeros(0, np.int32)
+        prev_ids_seen = (
+            np.unique(self._prev_ids[self._prev_ids > 0]) if self._prev_ids is not None else np.zeros(0, np.int32)
+        )
         if prev is not None and n_labels:
             both = (labels > 0) & (prev > 0)
-            pairs, counts = np.unique(np.stack((labels[both], prev[both]), axis=1), axis=0, return_counts=True) \
-                if both.any() else (np.zeros((0, 2), np.int64), np.zeros(0, np.int64))
+            pairs, counts = (
+                np.unique(np.stack((labels[both], prev[both]), axis=1), axis=0, return_counts=True)
+                if both.any()
+                else (np.zeros((0, 2), np.int64), np.zeros(0, np.int64))
+            )
             order = np.lexsort((pairs[:, 0], pairs[:, 1], -counts))
             for k in order:
                 lab, pid, n = int(pairs[k, 0]), int(pairs[k, 1]), int(counts[k])
@@ -97,7 +106,7 @@ class RegionIdentities:
                 if new_of[lab] == 0 and pid not in matched_prev:
                     new_of[lab] = pid
                     matched_prev.add(pid)
-            for k in order:          # previous regions that lost their match to a larger partner
+            for k in order:  # previous regions that lost their match to a larger partner
                 lab, pid = int(pairs[k, 0]), int(pairs[k, 1])
                 if pid not in matched_prev:
                     absorbed_by.setdefault(pid, [])
@@ -108,7 +117,7 @@ class RegionIdentities:
                 continue
             new_of[lab] = self._next_id
             self._next_id += 1
-            if lab in overlaps:      # overlaps[lab] is ordered largest overlap first
+            if lab in overlaps:  # overlaps[lab] is ordered largest overlap first
                 events.splits.append((int(new_of[lab]), overlaps[lab][0][0]))
             else:
                 events.born.append(int(new_of[lab]))
@@ -130,8 +139,7 @@ class RegionIdentities:
         out = [dataclasses.replace(c, region_id=int(new_of[c.region_id])) for c in cands]
         return out, ids, events
 
-    def _prev_in_window(self, origin_xy: np.ndarray, resolution_m: float,
-                        shape: tuple[int, int]) -> np.ndarray | None:
+    def _prev_in_window(self, origin_xy: np.ndarray, resolution_m: float, shape: tuple[int, int]) -> np.ndarray | None:
         """The previous frame's id image moved into the current window (cells that left: 0)."""
         if self._prev_ids is None:
             return None

@@ -1,4 +1,5 @@
 """Candidate regions and their largest inscribed disk (docs/design.md step 5)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -26,8 +27,9 @@ def inscribed_radius_map(mask: np.ndarray, resolution_m: float) -> np.ndarray:
     return np.where(mask, np.maximum(edt - HALF_DIAGONAL, 0.0) * resolution_m, 0.0)
 
 
-def footprint_cells(cy: int, cx: int, radius_m: float, resolution_m: float,
-                    shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+def footprint_cells(
+    cy: int, cx: int, radius_m: float, resolution_m: float, shape: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
     """(rows, cols) of the grid cells under a vehicle footprint centred on cell (cy, cx).
 
     The footprint is the disk of floor(radius_m / resolution_m) cells (at least the
@@ -40,10 +42,17 @@ def footprint_cells(cy: int, cx: int, radius_m: float, resolution_m: float,
     return yy[keep], xx[keep]
 
 
-def find_candidates(safe_mask: np.ndarray, belief: np.ndarray, height: np.ndarray,
-                    flatness: np.ndarray, slope: np.ndarray, obstacle: np.ndarray,
-                    origin_xy: np.ndarray, resolution_m: float, rho_min_m: float
-                    ) -> tuple[list[Candidate], np.ndarray]:
+def find_candidates(
+    safe_mask: np.ndarray,
+    belief: np.ndarray,
+    height: np.ndarray,
+    flatness: np.ndarray,
+    slope: np.ndarray,
+    obstacle: np.ndarray,
+    origin_xy: np.ndarray,
+    resolution_m: float,
+    rho_min_m: float,
+) -> tuple[list[Candidate], np.ndarray]:
     """Connected components (4-connected) of ``safe_mask`` as candidates.
 
     All inputs are (ny, nx) grid layers. Each candidate's centre (its landing
@@ -89,9 +98,17 @@ def find_candidates(safe_mask: np.ndarray, belief: np.ndarray, height: np.ndarra
         r = float(rho[cy, cx])
         xy = origin_xy + (np.array([cx, cy], float) + 0.5) * resolution_m
         z = float(height[cy, cx]) if np.isfinite(height[cy, cx]) else float("nan")
-        cands.append(Candidate(
-            region_id=int(i + 1), center_world=np.array([xy[0], xy[1], z]), radius_m=r,
-            belief=footprint_belief, area_m2=float(count[i] * resolution_m ** 2),
-            feasible=r >= rho_min_m, mean_flatness_m=float(mean_f[i]),
-            mean_slope_deg=float(mean_s[i]), mean_obstacle_m=float(mean_o[i])))
+        cands.append(
+            Candidate(
+                region_id=int(i + 1),
+                center_world=np.array([xy[0], xy[1], z]),
+                radius_m=r,
+                belief=footprint_belief,
+                area_m2=float(count[i] * resolution_m**2),
+                feasible=r >= rho_min_m,
+                mean_flatness_m=float(mean_f[i]),
+                mean_slope_deg=float(mean_s[i]),
+                mean_obstacle_m=float(mean_o[i]),
+            )
+        )
     return cands, full_labels

@@ -1,4 +1,5 @@
 """Constrained MAP selection and the commit rule (docs/design.md step 6)."""
+
 from __future__ import annotations
 
 from evland3d.types import Candidate
@@ -9,8 +10,7 @@ def rank_candidates(cands: list[Candidate]) -> list[Candidate]:
     return sorted(cands, key=lambda c: (c.feasible, c.belief, c.radius_m), reverse=True)
 
 
-def select_site(cands: list[Candidate], tau: float, enforce_feasibility: bool
-                ) -> tuple[Candidate | None, bool]:
+def select_site(cands: list[Candidate], tau: float, enforce_feasibility: bool) -> tuple[Candidate | None, bool]:
     """The MAP region among the admissible ones, and whether it may be committed.
 
     Admissible: feasible (rho >= rho_min) when ``enforce_feasibility``, else any

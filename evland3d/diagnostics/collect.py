@@ -18,6 +18,7 @@ keeps:
 Grid arrays are (ny, nx), row = y index, column = x index, cell (0, 0) with its
 lower-left corner at ``origin_xy`` (world NWU, metres), as in ``BeliefGrid``.
 """
+
 from __future__ import annotations
 
 import logging
@@ -74,9 +75,9 @@ class EvolutionSnapshot:
     frame_index: int
     timestamp: float
     origin_xy: np.ndarray
-    belief: np.ndarray          # (ny, nx) float32 accumulated belief
-    likelihood: np.ndarray      # (ny, nx) float32 frame-wise L1 / (L1 + L0), NaN where unobserved this frame
-    observed: np.ndarray        # (ny, nx) bool, cells observed in any frame so far
+    belief: np.ndarray  # (ny, nx) float32 accumulated belief
+    likelihood: np.ndarray  # (ny, nx) float32 frame-wise L1 / (L1 + L0), NaN where unobserved this frame
+    observed: np.ndarray  # (ny, nx) bool, cells observed in any frame so far
 
 
 @dataclass
@@ -96,12 +97,12 @@ class LandingView:
 
     time_s: float
     state: str
-    color: np.ndarray                   # (H, W, 3) uint8 RGB
-    features_px: np.ndarray             # (N, 2) tracked feature pixels (u, v)
-    outline_px: list[np.ndarray]        # region outline polygons, each (M, 2) pixels
-    centroid_px: np.ndarray | None      # the controlled point (carried region centre)
-    feature_centroid_px: np.ndarray | None   # plain mean of the features
-    target_px: np.ndarray               # IBVS target s* (principal point), pixels
+    color: np.ndarray  # (H, W, 3) uint8 RGB
+    features_px: np.ndarray  # (N, 2) tracked feature pixels (u, v)
+    outline_px: list[np.ndarray]  # region outline polygons, each (M, 2) pixels
+    centroid_px: np.ndarray | None  # the controlled point (carried region centre)
+    feature_centroid_px: np.ndarray | None  # plain mean of the features
+    target_px: np.ndarray  # IBVS target s* (principal point), pixels
     image_error: float | None
 
 
@@ -123,7 +124,7 @@ class RunCollector:
     _want_landing_view: bool = False
 
     @classmethod
-    def from_config(cls, cfg) -> "RunCollector":
+    def from_config(cls, cfg) -> RunCollector:
         return cls(cfg.feasibility.rho_min_m, cfg.belief.tau, cfg.feasibility.enforce)
 
     # -- hooks -------------------------------------------------------------------
@@ -141,14 +142,31 @@ class RunCollector:
             yy, xx = footprint_cells(int(cy), int(cx), self.rho_min_m, g.resolution_m, g.shape)
             v = lk[yy, xx] if len(yy) else np.array([np.nan])
             lk_mean = float(np.nanmean(v)) if np.any(np.isfinite(v)) else float("nan")
-            cands.append((float(c.center_world[0]), float(c.center_world[1]), float(c.belief),
-                          float(c.radius_m), bool(c.feasible), lk_mean, int(c.region_id)))
-        self.summaries.append(FrameSummary(result.frame_index, result.timestamp, bool(result.commit),
-                                           dict(result.latency_ms), cands))
+            cands.append(
+                (
+                    float(c.center_world[0]),
+                    float(c.center_world[1]),
+                    float(c.belief),
+                    float(c.radius_m),
+                    bool(c.feasible),
+                    lk_mean,
+                    int(c.region_id),
+                )
+            )
+        self.summaries.append(
+            FrameSummary(result.frame_index, result.timestamp, bool(result.commit), dict(result.latency_ms), cands)
+        )
         if self._n_frames % self._evolution_stride == 0 or committed_now:
-            self.evolution.append(EvolutionSnapshot(
-                result.frame_index, result.timestamp, g.origin_xy.copy(),
-                g.layers["belief"].astype(np.float32), lk.astype(np.float32), g.layers["n_obs"] > 0))
+            self.evolution.append(
+                EvolutionSnapshot(
+                    result.frame_index,
+                    result.timestamp,
+                    g.origin_xy.copy(),
+                    g.layers["belief"].astype(np.float32),
+                    lk.astype(np.float32),
+                    g.layers["n_obs"] > 0,
+                )
+            )
             self._thin_evolution()
         self._n_frames += 1
         snap = self._snapshot(pipeline, frame, result, framewise)
@@ -170,19 +188,32 @@ class RunCollector:
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         intr = controller.intrinsics
         self.landing_view = LandingView(
-            now_s, state, color.copy(), pts, [c.reshape(-1, 2).astype(float) for c in contours],
-            np.asarray(info.centroid_px, float), pts.mean(axis=0) if len(pts) else None,
-            np.array([intr.cx, intr.cy]), info.image_error)
+            now_s,
+            state,
+            color.copy(),
+            pts,
+            [c.reshape(-1, 2).astype(float) for c in contours],
+            np.asarray(info.centroid_px, float),
+            pts.mean(axis=0) if len(pts) else None,
+            np.array([intr.cx, intr.cy]),
+            info.image_error,
+        )
         self._want_landing_view = False
 
     # -- helpers -------------------------------------------------------------------
     def _thin_evolution(self) -> None:
         if len(self.evolution) <= MAX_EVOLUTION_SNAPSHOTS:
             return
-        keep_commit = {s.frame_index for s in self.evolution
-                       if self.commit_snapshot is not None and s.frame_index == self.commit_snapshot.frame_index}
-        self.evolution = [s for i, s in enumerate(self.evolution)
-                          if i % 2 == 0 or s.frame_index in keep_commit or i == len(self.evolution) - 1]
+        keep_commit = {
+            s.frame_index
+            for s in self.evolution
+            if self.commit_snapshot is not None and s.frame_index == self.commit_snapshot.frame_index
+        }
+        self.evolution = [
+            s
+            for i, s in enumerate(self.evolution)
+            if i % 2 == 0 or s.frame_index in keep_commit or i == len(self.evolution) - 1
+        ]
         self._evolution_stride *= 2
 
     @staticmethod
@@ -206,12 +237,25 @@ class RunCollector:
         g = pipeline.grid
         labels = result.labels if result.labels is not None else np.zeros(g.shape, np.int32)
         return Snapshot(
-            result.frame_index, result.timestamp, result.gravity_source, result.n_points,
-            list(result.candidates), result.best, bool(result.commit), g.origin_xy.copy(), g.resolution_m,
-            {k: v.copy() for k, v in g.layers.items()}, framewise, labels.copy(),
+            result.frame_index,
+            result.timestamp,
+            result.gravity_source,
+            result.n_points,
+            list(result.candidates),
+            result.best,
+            bool(result.commit),
+            g.origin_xy.copy(),
+            g.resolution_m,
+            {k: v.copy() for k, v in g.layers.items()},
+            framewise,
+            labels.copy(),
             np.asarray(result.T_world_cam, float).copy(),
             None if frame.points_frame == "world" else frame.intrinsics,
-            frame.depth_m, frame.color, dict(result.latency_ms), getattr(result, "crosscheck", None))
+            frame.depth_m,
+            frame.color,
+            dict(result.latency_ms),
+            getattr(result, "crosscheck", None),
+        )
 
     # -- queries -------------------------------------------------------------------
     @property

@@ -1,4 +1,5 @@
 """``evland3d inspect``: what a source holds, and why each region at frame K was or was not chosen."""
+
 from __future__ import annotations
 
 import json
@@ -35,15 +36,17 @@ def describe_source(info: dict) -> list[str]:
     return lines
 
 
-def candidate_reason(c: Candidate, snap: Snapshot, decision: Decision, tau: float, rho_min_m: float,
-                     enforce: bool) -> str:
+def candidate_reason(
+    c: Candidate, snap: Snapshot, decision: Decision, tau: float, rho_min_m: float, enforce: bool
+) -> str:
     """Why ``c`` was or was not feasible, the MAP, committed, at ``snap``'s frame."""
     best = snap.best
     is_best = best is not None and c.region_id == best.region_id
-    committed_here = (decision.status == "selected" and decision.frame_index == snap.frame_index)
+    committed_here = decision.status == "selected" and decision.frame_index == snap.frame_index
     if is_best and committed_here:
-        return (f"selected: the MAP among feasible regions, belief {c.belief:.3f} >= tau {tau:g}, "
-                f"committed at this frame")
+        return (
+            f"selected: the MAP among feasible regions, belief {c.belief:.3f} >= tau {tau:g}, committed at this frame"
+        )
     if not c.feasible:
         why = f"infeasible: inscribed radius {c.radius_m:.2f} m < rho_min {rho_min_m:.2f} m"
         if enforce:
@@ -53,8 +56,10 @@ def candidate_reason(c: Candidate, snap: Snapshot, decision: Decision, tau: floa
         why = ""
     check = getattr(snap, "crosscheck", None)
     if is_best and c.belief >= tau and check is not None and not check.ok:
-        return why + (f"the MAP, belief {c.belief:.3f} >= tau {tau:g}, but the commit cross-check refused it: "
-                      f"{check.reason} (its cells are vetoed for a while)")
+        return why + (
+            f"the MAP, belief {c.belief:.3f} >= tau {tau:g}, but the commit cross-check refused it: "
+            f"{check.reason} (its cells are vetoed for a while)"
+        )
     if is_best:
         if c.belief >= tau:
             why += f"the MAP, belief {c.belief:.3f} >= tau {tau:g}"
@@ -64,9 +69,11 @@ def candidate_reason(c: Candidate, snap: Snapshot, decision: Decision, tau: floa
         return why + f"the MAP, but belief {c.belief:.3f} < tau {tau:g}: not committed"
     if best is None:
         return why + "no admissible region at this frame"
-    return why + (f"not the MAP among feasible: belief {c.belief:.3f} < {best.belief:.3f} of region #{best.region_id}"
-                  if c.belief < best.belief else
-                  f"not the MAP among feasible: same belief as region #{best.region_id}, smaller inscribed radius")
+    return why + (
+        f"not the MAP among feasible: belief {c.belief:.3f} < {best.belief:.3f} of region #{best.region_id}"
+        if c.belief < best.belief
+        else f"not the MAP among feasible: same belief as region #{best.region_id}, smaller inscribed radius"
+    )
 
 
 def candidate_lines(snap: Snapshot, decision: Decision, cfg: Config, top: int = TOP_CANDIDATES) -> list[str]:
@@ -75,30 +82,39 @@ def candidate_lines(snap: Snapshot, decision: Decision, cfg: Config, top: int = 
     The order is the selection's ranking (feasible regions first, then by belief, then by
     inscribed radius); ``region #id`` is the persistent region id of frames.jsonl / decision.json.
     """
-    lines = [f"frame {snap.frame_index} (t = {snap.timestamp:.3f} s): {len(snap.candidates)} candidate region(s)"
-             + (f", top {top}" if len(snap.candidates) > top else "")
-             + (", ranked: feasible first, then by belief, then by inscribed radius" if snap.candidates else "")]
+    lines = [
+        f"frame {snap.frame_index} (t = {snap.timestamp:.3f} s): {len(snap.candidates)} candidate region(s)"
+        + (f", top {top}" if len(snap.candidates) > top else "")
+        + (", ranked: feasible first, then by belief, then by inscribed radius" if snap.candidates else "")
+    ]
     if not snap.candidates:
-        lines.append("  none: no connected cells with belief > 0.5 and evidence for safe in "
-                     f">= {cfg.belief.min_frames} frames")
+        lines.append(
+            f"  none: no connected cells with belief > 0.5 and evidence for safe in >= {cfg.belief.min_frames} frames"
+        )
     for rank, c in enumerate(snap.candidates[:top], start=1):
         j = c.to_json()
         lines.append(
-            f"  {rank}. region #{j['region_id']}: belief {_num(j['belief'])}, inscribed radius {_num(j['radius_m'])} m, "
+            f"  {rank}. region #{j['region_id']}: belief {_num(j['belief'])}, "
+            f"inscribed radius {_num(j['radius_m'])} m, "
             f"area {_num(j['area_m2'])} m^2, centre {_num(j['center_world'])} m, "
             f"mean flatness {_num(j['mean_flatness_m'])} m, slope {_num(j['mean_slope_deg'])} deg, "
-            f"obstacle {_num(j['mean_obstacle_m'])} m")
-        lines.append("      " + candidate_reason(c, snap, decision, cfg.belief.tau, cfg.feasibility.rho_min_m,
-                                                  cfg.feasibility.enforce))
+            f"obstacle {_num(j['mean_obstacle_m'])} m"
+        )
+        lines.append(
+            "      "
+            + candidate_reason(c, snap, decision, cfg.belief.tau, cfg.feasibility.rho_min_m, cfg.feasibility.enforce)
+        )
     return lines
 
 
 def crosscheck_text(x: dict) -> str:
     """One cross-check record (CrossCheck.to_json) as a line of figures."""
-    return (f"tilt {_num(x['tilt_deg'])} deg, inlier ratio {_num(x['inlier_ratio'])}, "
-            f"inlier RMS {_num(x['rms_m'])} m, highest point {_num(x['max_height_m'])} m above the plane, "
-            f"normal spread {_num(x['normal_spread_deg'])} deg, coverage {_num(x['coverage'])}, "
-            f"{x['n_points']} points")
+    return (
+        f"tilt {_num(x['tilt_deg'])} deg, inlier ratio {_num(x['inlier_ratio'])}, "
+        f"inlier RMS {_num(x['rms_m'])} m, highest point {_num(x['max_height_m'])} m above the plane, "
+        f"normal spread {_num(x['normal_spread_deg'])} deg, coverage {_num(x['coverage'])}, "
+        f"{x['n_points']} points"
+    )
 
 
 def decision_lines(decision: Decision) -> list[str]:
@@ -113,9 +129,11 @@ def decision_lines(decision: Decision) -> list[str]:
     if d["status"] != "selected":
         return [f"decision: no_site in {d['frames_processed']} frame(s)"] + lines
     s = d["site"]
-    lines = [f"decision: selected at frame {d['frame_index']} (t = {d['timestamp']})",
-             f"selected site: center_world {_num(s['center_world'])} m, radius_m {_num(s['radius_m'])}, "
-             f"belief {_num(s['belief'])}, center_pixel {_num(s['center_pixel'])}"] + lines
+    lines = [
+        f"decision: selected at frame {d['frame_index']} (t = {d['timestamp']})",
+        f"selected site: center_world {_num(s['center_world'])} m, radius_m {_num(s['radius_m'])}, "
+        f"belief {_num(s['belief'])}, center_pixel {_num(s['center_pixel'])}",
+    ] + lines
     if d.get("crosscheck") is not None:
         lines.append(f"commit cross-check passed: {crosscheck_text(d['crosscheck'])}")
     return lines
@@ -142,29 +160,42 @@ def run_inspect(source: str, cfg: Config, frame_k: int | None, out_dir: str | Pa
         raise EvlandError(f"--frame {frame_k}: {source} has {n} frames (0..{n - 1})")
     collector = RunCollector.from_config(cfg)
     out = Path(out_dir)
-    decision = run_process(reader, cfg, out, None if frame_k is None else frame_k + 1, progress=False,
-                           collector=collector)
-    if decision.extra.get("interrupted"):   # the results so far are in out_dir; no report as if complete
+    decision = run_process(
+        reader, cfg, out, None if frame_k is None else frame_k + 1, progress=False, collector=collector
+    )
+    if decision.extra.get("interrupted"):  # the results so far are in out_dir; no report as if complete
         raise KeyboardInterrupt
     lines = describe_source(info)
     if frame_k is None:
         snap = collector.focus_snapshot()
-        lines.append(f"frame: {snap.frame_index} ("
-                     + ("the commit frame" if collector.commit_snapshot is not None else "no commit: the last frame")
-                     + ")")
+        lines.append(
+            f"frame: {snap.frame_index} ("
+            + ("the commit frame" if collector.commit_snapshot is not None else "no commit: the last frame")
+            + ")"
+        )
     else:
         snap = collector.last_snapshot
         if snap.frame_index != frame_k:
-            lines.append(f"frame {frame_k} was skipped or thinned: showing frame {snap.frame_index}, "
-                         "the last one processed before it")
+            lines.append(
+                f"frame {frame_k} was skipped or thinned: showing frame {snap.frame_index}, "
+                "the last one processed before it"
+            )
     lines += decision_lines(decision)
     lines += candidate_lines(snap, decision, cfg)
     sel_id = snap.best.region_id if snap.best is not None and snap.commit else None
     panel_dir = out / "panels"
-    paths = write_panels(panel_dir, snap, None, None, cfg.feasibility.rho_min_m,
-                         sel_id if sel_id is not None else (snap.best.region_id if snap.best else None),
-                         cfg.ibvs.v_xy_max_mps, cfg.ibvs.v_z_max_mps, None,
-                         title=f"{Path(source).name}: frame {snap.frame_index} (t = {snap.timestamp:.2f} s)")
+    paths = write_panels(
+        panel_dir,
+        snap,
+        None,
+        None,
+        cfg.feasibility.rho_min_m,
+        sel_id if sel_id is not None else (snap.best.region_id if snap.best else None),
+        cfg.ibvs.v_xy_max_mps,
+        cfg.ibvs.v_z_max_mps,
+        None,
+        title=f"{Path(source).name}: frame {snap.frame_index} (t = {snap.timestamp:.2f} s)",
+    )
     paths.update(write_evolution(panel_dir, collector))
     lines.append(f"panels in {panel_dir}/ ({len(paths)} PNGs: {', '.join(sorted(paths))})")
     lines.append(f"run results in {out}/ (decision.json, frames.jsonl, config.yaml, belief.npz)")

@@ -9,6 +9,7 @@ left, as the axis labels say. Grid layers are drawn both as top-down maps
 Panels that need something the run does not have (a colour image, a landing)
 are still written, with a note saying why they are empty.
 """
+
 from __future__ import annotations
 
 import csv
@@ -49,10 +50,20 @@ GRID_LAYERS = {
 # helpers
 # --------------------------------------------------------------------------- #
 
+
 def _note(ax, text: str, title: str) -> None:
     ax.set_title(title, fontsize=9)
-    ax.text(0.5, 0.5, text, ha="center", va="center", fontsize=11, wrap=True, transform=ax.transAxes,
-            bbox=dict(boxstyle="round", fc="#fff6d5", ec="#b58900"))
+    ax.text(
+        0.5,
+        0.5,
+        text,
+        ha="center",
+        va="center",
+        fontsize=11,
+        wrap=True,
+        transform=ax.transAxes,
+        bbox=dict(boxstyle="round", fc="#fff6d5", ec="#b58900"),
+    )
     ax.set_xticks([])
     ax.set_yticks([])
 
@@ -80,11 +91,17 @@ def top_down(ax, layer: np.ndarray, origin_xy: np.ndarray, resolution_m: float, 
     x0 = origin_xy[0] + cs.start * resolution_m
     x1 = origin_xy[0] + cs.stop * resolution_m
     cm = plt.get_cmap(cmap).with_extremes(bad="#d9d9d9")
-    im = ax.imshow(np.ma.masked_invalid(sub.T.astype(float)), origin="lower", extent=(y0, y1, x0, x1),
-                   cmap=cm, vmin=None if vrange is None else vrange[0], vmax=None if vrange is None else vrange[1],
-                   interpolation="nearest")
-    ax.set_xlim(y1, y0)          # west (+y) on the left
-    ax.set_ylim(x0, x1)          # north (+x) up
+    im = ax.imshow(
+        np.ma.masked_invalid(sub.T.astype(float)),
+        origin="lower",
+        extent=(y0, y1, x0, x1),
+        cmap=cm,
+        vmin=None if vrange is None else vrange[0],
+        vmax=None if vrange is None else vrange[1],
+        interpolation="nearest",
+    )
+    ax.set_xlim(y1, y0)  # west (+y) on the left
+    ax.set_ylim(x0, x1)  # north (+x) up
     ax.set_aspect("equal")
     ax.set_xlabel(WEST_LABEL, fontsize=8)
     ax.set_ylabel(NORTH_LABEL, fontsize=8)
@@ -92,8 +109,15 @@ def top_down(ax, layer: np.ndarray, origin_xy: np.ndarray, resolution_m: float, 
     return im
 
 
-def project_layer(layer: np.ndarray, origin_xy: np.ndarray, resolution_m: float, depth_m: np.ndarray,
-                  intrinsics, T_world_cam: np.ndarray, stride: int = 2) -> np.ndarray:
+def project_layer(
+    layer: np.ndarray,
+    origin_xy: np.ndarray,
+    resolution_m: float,
+    depth_m: np.ndarray,
+    intrinsics,
+    T_world_cam: np.ndarray,
+    stride: int = 2,
+) -> np.ndarray:
     """(H/stride, W/stride) float: the grid layer's value at each pixel's back-projected world point.
 
     NaN where the pixel has no depth or its point falls outside the grid.
@@ -149,6 +173,7 @@ def _colorbar(fig, im, ax, label: str) -> None:
 # panels (each draws onto ``ax`` of ``fig``)
 # --------------------------------------------------------------------------- #
 
+
 def draw_rgb(fig, ax, snap: Snapshot, landing: LandingView | None = None) -> None:
     title = f"RGB, frame {snap.frame_index}"
     img = snap.color
@@ -173,9 +198,14 @@ def draw_tracking(fig, ax, landing: LandingView | None) -> None:
         ax.plot(closed[:, 0], closed[:, 1], "-", color="cyan", lw=1.5)
     ax.plot([], [], "-", color="cyan", label="region outline")
     if len(landing.features_px):
-        sc = ax.scatter(landing.features_px[:, 0], landing.features_px[:, 1], s=10,
-                        c=np.hypot(*(landing.features_px - landing.target_px).T), cmap="viridis",
-                        label=f"ORB features ({len(landing.features_px)})")
+        sc = ax.scatter(
+            landing.features_px[:, 0],
+            landing.features_px[:, 1],
+            s=10,
+            c=np.hypot(*(landing.features_px - landing.target_px).T),
+            cmap="viridis",
+            label=f"ORB features ({len(landing.features_px)})",
+        )
         _colorbar(fig, sc, ax, "feature distance to target (px)")
     t = landing.target_px
     ax.plot(t[0], t[1], "+", color="red", ms=16, mew=2, label="IBVS target s*")
@@ -241,8 +271,7 @@ def _overlay_candidates(ax, snap: Snapshot, rho_min_m: float, selected_id: int |
     ax.legend(fontsize=6, loc="lower left")
 
 
-def draw_layer_map(fig, ax, snap: Snapshot, key: str, rho_min_m: float = 0.55,
-                   selected_id: int | None = None) -> None:
+def draw_layer_map(fig, ax, snap: Snapshot, key: str, rho_min_m: float = 0.55, selected_id: int | None = None) -> None:
     title, label, cmap, vr = GRID_LAYERS[key]
     box = crop_box(snap.layers["n_obs"] > 0)
     im = top_down(ax, _layer_data(snap, key), snap.origin_xy, snap.resolution_m, box, cmap, vr)
@@ -258,19 +287,28 @@ def draw_layer_image(fig, ax, snap: Snapshot, key: str, selected=None) -> None:
     title = f"{title}, in the image"
     if snap.depth_m is None or snap.intrinsics is None:
         return _note(ax, "no depth image and camera model:\nthis layer is shown top-down only", title)
-    proj = project_layer(_layer_data(snap, key), snap.origin_xy, snap.resolution_m, snap.depth_m,
-                         snap.intrinsics, snap.T_world_cam)
+    proj = project_layer(
+        _layer_data(snap, key), snap.origin_xy, snap.resolution_m, snap.depth_m, snap.intrinsics, snap.T_world_cam
+    )
     H, W = snap.depth_m.shape
     _image_background(ax, snap)
     cm = plt.get_cmap(cmap)
-    im = ax.imshow(np.ma.masked_invalid(proj), cmap=cm, vmin=vr[0], vmax=vr[1], extent=(0, W, H, 0),
-                   alpha=0.85, interpolation="nearest")
+    im = ax.imshow(
+        np.ma.masked_invalid(proj),
+        cmap=cm,
+        vmin=vr[0],
+        vmax=vr[1],
+        extent=(0, W, H, 0),
+        alpha=0.85,
+        interpolation="nearest",
+    )
     if selected is not None:
         from evland3d.geometry.camera import project
 
         ang = np.linspace(0, 2 * np.pi, 73)
-        ring = selected.center_world + np.stack((selected.radius_m * np.cos(ang), selected.radius_m * np.sin(ang),
-                                                 np.zeros_like(ang)), axis=1)
+        ring = selected.center_world + np.stack(
+            (selected.radius_m * np.cos(ang), selected.radius_m * np.sin(ang), np.zeros_like(ang)), axis=1
+        )
         uv = [project(p, snap.T_world_cam, snap.intrinsics) for p in ring]
         uv = np.array([p for p in uv if p is not None])
         if len(uv):
@@ -299,7 +337,7 @@ def read_velocity_log(path: str | Path) -> dict[str, np.ndarray] | None:
             try:
                 rec = json.loads(line)
             except ValueError:
-                continue                      # a line cut by a crash: the log is crash-safe line by line
+                continue  # a line cut by a crash: the log is crash-safe line by line
             if not isinstance(rec, dict) or "state" not in rec or "t" not in rec:
                 continue
             t.append(float(rec["t"]))
@@ -308,23 +346,41 @@ def read_velocity_log(path: str | Path) -> dict[str, np.ndarray] | None:
         if not t:
             return None
         v = np.array(v)
-        return {"time_s": np.array(t), "longitudinal": v[:, 0], "lateral": v[:, 1], "vertical": v[:, 2],
-                "state": np.array(st)}
+        return {
+            "time_s": np.array(t),
+            "longitudinal": v[:, 0],
+            "lateral": v[:, 1],
+            "vertical": v[:, 2],
+            "state": np.array(st),
+        }
     with open(p, newline="") as f:
         rows = list(csv.DictReader(f))
     if not rows:
         return None
     col = lambda k: np.array([float(r[k]) for r in rows])  # noqa: E731
-    return {"time_s": col("time_s"), "longitudinal": col("cmd_fwd_mps"), "lateral": col("cmd_right_mps"),
-            "vertical": col("cmd_down_mps"), "state": np.array([r["state"] for r in rows])}
+    return {
+        "time_s": col("time_s"),
+        "longitudinal": col("cmd_fwd_mps"),
+        "lateral": col("cmd_right_mps"),
+        "vertical": col("cmd_down_mps"),
+        "state": np.array([r["state"] for r in rows]),
+    }
 
 
-STATE_COLOURS = {"SEARCH": "#eeeeee", "LOCKED": "#fff2cc", "ALIGN": "#dde8f7", "DESCEND": "#d9f2d9",
-                 "TOUCHDOWN": "#e8d9f2", "HOLD": "#fde0dd", "ABORT": "#f4a6a6"}
+STATE_COLOURS = {
+    "SEARCH": "#eeeeee",
+    "LOCKED": "#fff2cc",
+    "ALIGN": "#dde8f7",
+    "DESCEND": "#d9f2d9",
+    "TOUCHDOWN": "#e8d9f2",
+    "HOLD": "#fde0dd",
+    "ABORT": "#f4a6a6",
+}
 
 
-def draw_velocity(fig, ax, vel: dict | None, v_xy_max: float = 0.25, v_z_max: float = 0.30,
-                  t_commit: float | None = None) -> None:
+def draw_velocity(
+    fig, ax, vel: dict | None, v_xy_max: float = 0.25, v_z_max: float = 0.30, t_commit: float | None = None
+) -> None:
     title = "velocity commands during the descent (body FRD)"
     if vel is None or not np.any(vel["state"] != "SEARCH"):
         return _note(ax, f"{NO_LANDING}:\nno velocity commands", title)
@@ -357,27 +413,47 @@ def draw_velocity(fig, ax, vel: dict | None, v_xy_max: float = 0.25, v_z_max: fl
 # writing
 # --------------------------------------------------------------------------- #
 
-def panel_specs(snap: Snapshot, landing: LandingView | None, vel: dict | None, rho_min_m: float,
-                selected_id: int | None, v_xy_max: float, v_z_max: float, t_commit: float | None):
+
+def panel_specs(
+    snap: Snapshot,
+    landing: LandingView | None,
+    vel: dict | None,
+    rho_min_m: float,
+    selected_id: int | None,
+    v_xy_max: float,
+    v_z_max: float,
+    t_commit: float | None,
+):
     """[(file stem, draw(fig, ax))] in the order of the sheet."""
     sel = next((c for c in snap.candidates if c.region_id == selected_id), None)
-    specs = [("rgb", lambda f, a: draw_rgb(f, a, snap, landing)),
-             ("tracking", lambda f, a: draw_tracking(f, a, landing)),
-             ("depth", lambda f, a: draw_depth(f, a, snap)),
-             ("disparity", lambda f, a: draw_disparity(f, a, snap))]
+    specs = [
+        ("rgb", lambda f, a: draw_rgb(f, a, snap, landing)),
+        ("tracking", lambda f, a: draw_tracking(f, a, landing)),
+        ("depth", lambda f, a: draw_depth(f, a, snap)),
+        ("disparity", lambda f, a: draw_disparity(f, a, snap)),
+    ]
     for key in GRID_LAYERS:
         specs.append((f"{key}_map", lambda f, a, k=key: draw_layer_map(f, a, snap, k, rho_min_m, selected_id)))
     for key in GRID_LAYERS:
-        specs.append((f"{key}_image", lambda f, a, k=key: draw_layer_image(
-            f, a, snap, k, sel if k == "belief" else None)))
+        specs.append(
+            (f"{key}_image", lambda f, a, k=key: draw_layer_image(f, a, snap, k, sel if k == "belief" else None))
+        )
     specs.append(("velocity", lambda f, a: draw_velocity(f, a, vel, v_xy_max, v_z_max, t_commit)))
     return specs
 
 
-def write_panels(out_dir: str | Path, snap: Snapshot, landing: LandingView | None = None,
-                 vel: dict | None = None, rho_min_m: float = 0.55, selected_id: int | None = None,
-                 v_xy_max: float = 0.25, v_z_max: float = 0.30, t_commit: float | None = None,
-                 title: str = "") -> dict[str, Path]:
+def write_panels(
+    out_dir: str | Path,
+    snap: Snapshot,
+    landing: LandingView | None = None,
+    vel: dict | None = None,
+    rho_min_m: float = 0.55,
+    selected_id: int | None = None,
+    v_xy_max: float = 0.25,
+    v_z_max: float = 0.30,
+    t_commit: float | None = None,
+    title: str = "",
+) -> dict[str, Path]:
     """Write every panel as ``<name>.png`` (PANEL_SIZE_PX) and ``sheet.png``; returns name -> path."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -391,8 +467,11 @@ def write_panels(out_dir: str | Path, snap: Snapshot, landing: LandingView | Non
         fig.savefig(path, dpi=DPI, pil_kwargs={"compress_level": 3})
         plt.close(fig)
         paths[name] = path
-    paths["sheet"] = write_sheet(out / "sheet.png", [paths[name] for name, _ in specs],
-                                 title or f"frame {snap.frame_index} (t = {snap.timestamp:.2f} s)")
+    paths["sheet"] = write_sheet(
+        out / "sheet.png",
+        [paths[name] for name, _ in specs],
+        title or f"frame {snap.frame_index} (t = {snap.timestamp:.2f} s)",
+    )
     return paths
 
 
@@ -405,7 +484,7 @@ def write_sheet(path: Path, panel_paths: list[Path], title: str, cols: int = SHE
     tiled = np.ones((rows * h, cols * w, 3), np.float32)
     for k, im in enumerate(imgs):
         r, c = divmod(k, cols)
-        tiled[r * h:(r + 1) * h, c * w:(c + 1) * w] = im[:h, :w]
+        tiled[r * h : (r + 1) * h, c * w : (c + 1) * w] = im[:h, :w]
     fig = plt.figure(figsize=(cols * w / DPI, (rows * h + head) / DPI), dpi=DPI)
     fig.figimage(tiled, xo=0, yo=0, origin="upper")
     fig.text(0.5, 1.0 - 0.5 * head / (rows * h + head), title, ha="center", va="center", fontsize=16)
@@ -443,13 +522,19 @@ def track_sites(collector: RunCollector, n_sites: int = 3) -> list[dict]:
             b.append(float(s.belief[yy, xx][seen].mean()) if seen.any() else np.nan)
             v = s.likelihood[yy, xx] if len(yy) else np.array([np.nan])
             lk.append(float(np.nanmean(v)) if np.any(np.isfinite(v)) else np.nan)
-        own = [(s.timestamp - t0, c[2]) for s in collector.summaries for c in s.candidates
-               if c[6] == ref.region_id]
-        out.append({"region_id": ref.region_id,
-                    "region_time_s": np.array([a for a, _ in own]), "region_belief": np.array([b for _, b in own]),
-                    "label": f"#{ref.region_id} at ({ref.center_world[0]:.2f}, {ref.center_world[1]:.2f}) m"
-                             + ("" if ref.feasible else " (infeasible)"),
-                    "time_s": np.array(t), "belief": np.array(b), "likelihood": np.array(lk)})
+        own = [(s.timestamp - t0, c[2]) for s in collector.summaries for c in s.candidates if c[6] == ref.region_id]
+        out.append(
+            {
+                "region_id": ref.region_id,
+                "region_time_s": np.array([a for a, _ in own]),
+                "region_belief": np.array([b for _, b in own]),
+                "label": f"#{ref.region_id} at ({ref.center_world[0]:.2f}, {ref.center_world[1]:.2f}) m"
+                + ("" if ref.feasible else " (infeasible)"),
+                "time_s": np.array(t),
+                "belief": np.array(b),
+                "likelihood": np.array(lk),
+            }
+        )
     return out
 
 
@@ -465,7 +550,7 @@ def write_evolution(out_dir: str | Path, collector: RunCollector, n_columns: int
         chosen = [ev[i] for i in idx]
         if cf is not None and all(s.frame_index != cf for s in chosen):
             near = min(range(len(ev)), key=lambda i: abs(ev[i].frame_index - cf))
-            chosen = sorted(chosen + [ev[near]], key=lambda s: s.frame_index)     # the commit as an extra column
+            chosen = sorted(chosen + [ev[near]], key=lambda s: s.frame_index)  # the commit as an extra column
         res = collector.last_snapshot.resolution_m
         t0 = collector.summaries[0].timestamp if collector.summaries else 0.0
         # a common world window: the cells observed by the last chosen snapshot
@@ -475,8 +560,14 @@ def write_evolution(out_dir: str | Path, collector: RunCollector, n_columns: int
         lim_x = (last.origin_xy[0] + cs.start * res, last.origin_xy[0] + cs.stop * res)
         n = len(chosen)
         fig, axes = plt.subplots(2, n, figsize=(3.0 * n + 1.4, 6.6), dpi=DPI, squeeze=False)
-        fig.subplots_adjust(left=0.5 / (3.0 * n + 1.4), right=1.0 - 1.1 / (3.0 * n + 1.4), top=0.86, bottom=0.09,
-                            wspace=0.3, hspace=0.45)
+        fig.subplots_adjust(
+            left=0.5 / (3.0 * n + 1.4),
+            right=1.0 - 1.1 / (3.0 * n + 1.4),
+            top=0.86,
+            bottom=0.09,
+            wspace=0.3,
+            hspace=0.45,
+        )
         for j, s in enumerate(chosen):
             full = (slice(0, s.belief.shape[0]), slice(0, s.belief.shape[1]))
             belief = np.where(s.observed, s.belief, np.nan)
@@ -486,18 +577,25 @@ def write_evolution(out_dir: str | Path, collector: RunCollector, n_columns: int
                 ax.set_xlim(lim_y[1], lim_y[0])
                 ax.set_ylim(*lim_x)
                 mark = " (commit)" if s.frame_index == cf else ""
-                ax.set_title(f"{'likelihood' if row == 0 else 'belief'}, frame {s.frame_index}\n"
-                             f"t = {s.timestamp - t0:.2f} s{mark}", fontsize=8)
+                ax.set_title(
+                    f"{'likelihood' if row == 0 else 'belief'}, frame {s.frame_index}\n"
+                    f"t = {s.timestamp - t0:.2f} s{mark}",
+                    fontsize=8,
+                )
                 if j:
                     ax.set_ylabel("")
                 if row == 0:
                     ax.set_xlabel("")
         x_cb = 1.0 - 0.75 / (3.0 * n + 1.4)
         fig.colorbar(im, cax=fig.add_axes((x_cb, 0.52, 0.15 / (3.0 * n + 1.4), 0.33)), label="frame-wise L1/(L1+L0)")
-        fig.colorbar(im, cax=fig.add_axes((x_cb, 0.09, 0.15 / (3.0 * n + 1.4), 0.33)),
-                     label="accumulated belief p(safe)")
-        fig.suptitle("belief evolution: frame-wise likelihood (top), accumulated belief (bottom); "
-                     "north up, west left, grey: not observed; t since the first frame", fontsize=10)
+        fig.colorbar(
+            im, cax=fig.add_axes((x_cb, 0.09, 0.15 / (3.0 * n + 1.4), 0.33)), label="accumulated belief p(safe)"
+        )
+        fig.suptitle(
+            "belief evolution: frame-wise likelihood (top), accumulated belief (bottom); "
+            "north up, west left, grey: not observed; t since the first frame",
+            fontsize=10,
+        )
         paths["belief_evolution"] = out / "belief_evolution.png"
         fig.savefig(paths["belief_evolution"], dpi=DPI)
         plt.close(fig)
@@ -508,8 +606,14 @@ def write_evolution(out_dir: str | Path, collector: RunCollector, n_columns: int
     for k, s in enumerate(sites):
         ax.plot(s["time_s"], s["belief"], "-o", ms=3, color=f"C{k}", label=f"belief {s['label']}")
         ax.plot(s["time_s"], s["likelihood"], ":", color=f"C{k}", label="  frame-wise likelihood")
-        ax.plot(s["region_time_s"], s["region_belief"], "--", lw=1.0, color=f"C{k}",
-                label=f"  region #{s['region_id']}'s candidate belief")
+        ax.plot(
+            s["region_time_s"],
+            s["region_belief"],
+            "--",
+            lw=1.0,
+            color=f"C{k}",
+            label=f"  region #{s['region_id']}'s candidate belief",
+        )
     ax.axhline(collector.tau, color="k", ls="--", lw=1, label=f"tau = {collector.tau:g}")
     snap = collector.commit_snapshot
     t0 = collector.summaries[0].timestamp if collector.summaries else 0.0

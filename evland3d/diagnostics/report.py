@@ -5,6 +5,7 @@ belief evolution, and writes ``report.html`` beside the run's other outputs
 with the decision, the candidates at that frame, the resolved config and the
 per-stage timing figures. The file opens offline in any browser.
 """
+
 from __future__ import annotations
 
 import base64
@@ -27,7 +28,8 @@ h1{font-size:22px} h2{font-size:18px;border-bottom:1px solid #ccc;padding-bottom
 pre{background:#f5f5f5;padding:8px;overflow-x:auto;font-size:12px}
 table{border-collapse:collapse;font-size:13px} td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}
 th{background:#eee} td.l{text-align:left}
-.grid{display:flex;flex-wrap:wrap;gap:8px} figure{margin:0} .grid figure{width:calc(33% - 8px)} figcaption{font-size:12px;color:#555}
+.grid{display:flex;flex-wrap:wrap;gap:8px} figure{margin:0} .grid figure{width:calc(33% - 8px)}
+figcaption{font-size:12px;color:#555}
 img{max-width:100%} .sheet{width:100%} .status{font-size:16px;font-weight:bold}
 """
 
@@ -39,23 +41,38 @@ def _img(path: Path, cls: str = "", alt: str = "") -> str:
 
 def _table(header: list[str], rows: list[list]) -> str:
     h = "".join(f"<th>{html.escape(str(c))}</th>" for c in header)
-    body = "".join("<tr>" + "".join(f'<td class="{"l" if j == 0 else ""}">{html.escape(str(c))}</td>'
-                                    for j, c in enumerate(r)) + "</tr>" for r in rows)
+    body = "".join(
+        "<tr>"
+        + "".join(f'<td class="{"l" if j == 0 else ""}">{html.escape(str(c))}</td>' for j, c in enumerate(r))
+        + "</tr>"
+        for r in rows
+    )
     return f"<table><tr>{h}</tr>{body}</table>"
 
 
-def render_report(title: str, summary: str, outcome: dict, collector: RunCollector, cfg: Config,
-                  panel_paths: dict[str, Path], candidate_text: list[str], wall_time_s: float | None,
-                  extra_timing: list[list] | None = None) -> str:
+def render_report(
+    title: str,
+    summary: str,
+    outcome: dict,
+    collector: RunCollector,
+    cfg: Config,
+    panel_paths: dict[str, Path],
+    candidate_text: list[str],
+    wall_time_s: float | None,
+    extra_timing: list[list] | None = None,
+) -> str:
     """The report's HTML text (images read from ``panel_paths`` and embedded)."""
-    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-             f"<style>{_CSS}</style></head><body>", f"<h1>{html.escape(title)}</h1>",
-             f"<p class='status'>{html.escape(summary)}</p>"]
+    parts = [
+        f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+        f"<style>{_CSS}</style></head><body>",
+        f"<h1>{html.escape(title)}</h1>",
+        f"<p class='status'>{html.escape(summary)}</p>",
+    ]
     decision = "\n".join(f"{k}: {json.dumps(v)}" for k, v in outcome.items())
     parts.append("<h2>Decision</h2><pre>" + html.escape(decision) + "</pre>")
     parts.append("<h2>Candidates at the panels' frame</h2><pre>" + html.escape("\n".join(candidate_text)) + "</pre>")
     snap = collector.focus_snapshot()
-    where = ("the commit" if collector.commit_snapshot is not None else "the last frame (no commit)")
+    where = "the commit" if collector.commit_snapshot is not None else "the last frame (no commit)"
     if snap is not None:
         parts.append(f"<h2>Panels at {where}: frame {snap.frame_index}</h2>")
     if "sheet" in panel_paths:
@@ -68,26 +85,40 @@ def render_report(title: str, summary: str, outcome: dict, collector: RunCollect
     parts.append("</div><h2>Belief evolution</h2>")
     for name in ("belief_evolution", "belief_over_time"):
         if name in panel_paths:
-            parts.append(f"<figure>{_img(panel_paths[name], 'sheet' if name == 'belief_evolution' else '', name)}"
-                         f"<figcaption>{name}.png</figcaption></figure>")
+            parts.append(
+                f"<figure>{_img(panel_paths[name], 'sheet' if name == 'belief_evolution' else '', name)}"
+                f"<figcaption>{name}.png</figcaption></figure>"
+            )
     lat = collector.latency_table()
     rows = [[k, f"{m:.2f}", f"{p:.2f}"] for k, (m, p) in lat.items()]
-    parts.append("<h2>Timing</h2><p>Per-frame latency of the search phase over "
-                 f"{len(collector.summaries)} processed frames (reading excluded), milliseconds:</p>")
+    parts.append(
+        "<h2>Timing</h2><p>Per-frame latency of the search phase over "
+        f"{len(collector.summaries)} processed frames (reading excluded), milliseconds:</p>"
+    )
     parts.append(_table(["stage", "median (ms)", "p95 (ms)"], rows))
     more = [["frames processed", len(collector.summaries)], ["frames skipped", len(collector.skipped)]]
     if wall_time_s is not None:
         more.append(["wall time of the run (s)", f"{wall_time_s:.2f}"])
     parts.append("<p></p>" + _table(["", "value"], more + (extra_timing or [])))
-    parts.append("<h2>Resolved configuration</h2><pre>"
-                 + html.escape(yaml.safe_dump(to_dict(cfg), sort_keys=False)) + "</pre>")
+    parts.append(
+        "<h2>Resolved configuration</h2><pre>" + html.escape(yaml.safe_dump(to_dict(cfg), sort_keys=False)) + "</pre>"
+    )
     parts.append("</body></html>")
     return "\n".join(parts)
 
 
-def write_report(out_dir: str | Path, title: str, summary: str, outcome: dict, collector: RunCollector,
-                 cfg: Config, candidate_text: list[str], velocity: dict | None = None,
-                 wall_time_s: float | None = None, extra_timing: list[list] | None = None) -> Path:
+def write_report(
+    out_dir: str | Path,
+    title: str,
+    summary: str,
+    outcome: dict,
+    collector: RunCollector,
+    cfg: Config,
+    candidate_text: list[str],
+    velocity: dict | None = None,
+    wall_time_s: float | None = None,
+    extra_timing: list[list] | None = None,
+) -> Path:
     """Draw the panels into ``out_dir/panels`` and write ``out_dir/report.html`` with them embedded.
 
     Returns the report's path.
@@ -102,13 +133,24 @@ def write_report(out_dir: str | Path, title: str, summary: str, outcome: dict, c
         if snap is not None:
             sel = snap.best.region_id if snap.best is not None else None
             t_commit = None if collector.commit_snapshot is None else collector.commit_snapshot.timestamp
-            paths.update(write_panels(pdir, snap, collector.landing_view, velocity, cfg.feasibility.rho_min_m, sel,
-                                      cfg.ibvs.v_xy_max_mps, cfg.ibvs.v_z_max_mps, t_commit, title=title))
+            paths.update(
+                write_panels(
+                    pdir,
+                    snap,
+                    collector.landing_view,
+                    velocity,
+                    cfg.feasibility.rho_min_m,
+                    sel,
+                    cfg.ibvs.v_xy_max_mps,
+                    cfg.ibvs.v_z_max_mps,
+                    t_commit,
+                    title=title,
+                )
+            )
             paths.update(write_evolution(pdir, collector))
     except OSError as exc:
         raise OutputError(f"{pdir}: cannot write the panels ({exc.strerror or exc.__class__.__name__})") from None
-    text = render_report(title, summary, outcome, collector, cfg, paths, candidate_text, wall_time_s,
-                         extra_timing)
+    text = render_report(title, summary, outcome, collector, cfg, paths, candidate_text, wall_time_s, extra_timing)
     path = out / "report.html"
     try:
         path.write_text(text, encoding="utf-8")

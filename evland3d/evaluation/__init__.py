@@ -4,6 +4,7 @@
 (:mod:`.engines`: a local process pool or Dask) and writes the tables and
 plots (:mod:`.report`). ``evland3d evaluate`` is its command line.
 """
+
 from __future__ import annotations
 
 import json
@@ -16,18 +17,33 @@ from evland3d.errors import OutputError
 QUICK_CASES = ["warehouse", "transient"]
 
 
-def run_evaluation(out: str | Path, cases: list[str], seeds: list[int], n_frames: int = 150,
-                   engine: str = "local", jobs: int = 2, scheduler: str | None = None,
-                   sensitivity_seeds: int = 3, land_seeds: int = 0, overrides: list[str] = (),
-                   progress: bool = True) -> list[dict]:
+def run_evaluation(
+    out: str | Path,
+    cases: list[str],
+    seeds: list[int],
+    n_frames: int = 150,
+    engine: str = "local",
+    jobs: int = 2,
+    scheduler: str | None = None,
+    sensitivity_seeds: int = 3,
+    land_seeds: int = 0,
+    overrides: list[str] = (),
+    progress: bool = True,
+) -> list[dict]:
     """Run the suite and write results.csv, summary.{csv,md,png}, sensitivity.{csv,png}, run.json into ``out``."""
     from evland3d.evaluation.engines import run_dask, run_local
     from evland3d.evaluation.report import write_report
     from evland3d.evaluation.suite import make_jobs
 
     out = Path(out)
-    specs = make_jobs(cases, seeds, n_frames=n_frames, sensitivity_seeds=sensitivity_seeds,
-                      land_seeds=land_seeds, overrides=list(overrides))
+    specs = make_jobs(
+        cases,
+        seeds,
+        n_frames=n_frames,
+        sensitivity_seeds=sensitivity_seeds,
+        land_seeds=land_seeds,
+        overrides=list(overrides),
+    )
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -38,11 +54,27 @@ def run_evaluation(out: str | Path, cases: list[str], seeds: list[int], n_frames
     else:
         rows = run_local(specs, jobs, progress)
     wall = time.perf_counter() - t0
-    header = (f"Evaluation: {len(cases)} cases x {len(seeds)} seeds, {n_frames} search frames per run, "
-              f"engine {engine}, {wall:.0f} s wall.\n")
+    header = (
+        f"Evaluation: {len(cases)} cases x {len(seeds)} seeds, {n_frames} search frames per run, "
+        f"engine {engine}, {wall:.0f} s wall.\n"
+    )
     summary = write_report(rows, out, header)
-    (out / "run.json").write_text(json.dumps({
-        "cases": cases, "seeds": seeds, "n_frames": n_frames, "engine": engine, "jobs": jobs,
-        "sensitivity_seeds": sensitivity_seeds, "land_seeds": land_seeds, "overrides": list(overrides),
-        "wall_s": round(wall, 1), "machine": platform.platform()}, indent=1) + "\n")
+    (out / "run.json").write_text(
+        json.dumps(
+            {
+                "cases": cases,
+                "seeds": seeds,
+                "n_frames": n_frames,
+                "engine": engine,
+                "jobs": jobs,
+                "sensitivity_seeds": sensitivity_seeds,
+                "land_seeds": land_seeds,
+                "overrides": list(overrides),
+                "wall_s": round(wall, 1),
+                "machine": platform.platform(),
+            },
+            indent=1,
+        )
+        + "\n"
+    )
     return summary

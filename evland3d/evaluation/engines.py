@@ -4,6 +4,7 @@ Jobs are plain dicts and results plain lists of dicts, so any engine that can
 pickle a function call runs them. Results come back sorted by (case, seed),
 whatever order the jobs finished in, so every engine gives the same table.
 """
+
 from __future__ import annotations
 
 import logging
@@ -53,13 +54,15 @@ def run_dask(jobs: list[dict], scheduler: str | None = None, n_workers: int = 2,
     processes is started on the loopback interface only and closed afterwards.
     """
     try:
-        from distributed import Client, LocalCluster, as_completed as dask_completed
+        from distributed import Client, LocalCluster
+        from distributed import as_completed as dask_completed
     except ImportError:
         raise ConfigError("--engine dask needs dask.distributed: pip install 'evland3d[dask]'") from None
     cluster = None
     if scheduler is None:
-        cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host=LOOPBACK,
-                               dashboard_address=None)
+        cluster = LocalCluster(
+            n_workers=n_workers, threads_per_worker=1, processes=True, host=LOOPBACK, dashboard_address=None
+        )
         address = cluster.scheduler_address
     else:
         address = scheduler

@@ -1,4 +1,5 @@
 """Tables and plots of the evaluation rows: results.csv, summary.csv / .md, summary.png, sensitivity.png."""
+
 from __future__ import annotations
 
 import csv
@@ -8,8 +9,16 @@ from pathlib import Path
 
 from evland3d.evaluation.suite import BASELINE_DEFAULT_VALUE, BASELINE_SENSITIVITY, DEFAULT_VALUE, SENSITIVITY
 
-MAIN_METHODS = ["full", "no_crosscheck", "framewise", "no_footprint", "px4_rule_description", "px4_slp", "elevmap",
-                "full_closed_loop"]
+MAIN_METHODS = [
+    "full",
+    "no_crosscheck",
+    "framewise",
+    "no_footprint",
+    "px4_rule_description",
+    "px4_slp",
+    "elevmap",
+    "full_closed_loop",
+]
 #: the search-frame methods (every main method but the closed-loop flights)
 FRAME_METHODS = MAIN_METHODS[:-1]
 METHOD_LABEL = {
@@ -22,9 +31,22 @@ METHOD_LABEL = {
     "elevmap": "elevation map + traversability",
     "full_closed_loop": "full method, closed-loop flight",
 }
-SUMMARY_FIELDS = ["method", "case", "runs", "commit_rate_where_site", "correct_no_site_rate", "unsafe_commits",
-                  "median_decision_time_s", "landed", "crashed", "median_touchdown_error_m",
-                  "crosscheck_refusals", "median_crosscheck_ms", "min_true_clearance_m", "source"]
+SUMMARY_FIELDS = [
+    "method",
+    "case",
+    "runs",
+    "commit_rate_where_site",
+    "correct_no_site_rate",
+    "unsafe_commits",
+    "median_decision_time_s",
+    "landed",
+    "crashed",
+    "median_touchdown_error_m",
+    "crosscheck_refusals",
+    "median_crosscheck_ms",
+    "min_true_clearance_m",
+    "source",
+]
 
 
 def _median(values):
@@ -47,22 +69,29 @@ def summarise(rows: list[dict]) -> list[dict]:
             site = [r for r in rs if r["has_site"]]
             nosite = [r for r in rs if r["has_site"] is False]
             closed = m == "full_closed_loop"
-            out.append({
-                "method": m, "case": case, "runs": len(rs),
-                "commit_rate_where_site": round(sum(r["committed"] for r in site) / len(site), 3) if site else None,
-                "correct_no_site_rate": round(sum(not r["committed"] for r in nosite) / len(nosite), 3)
-                if nosite else None,
-                "unsafe_commits": sum(bool(r["unsafe"]) for r in rs),
-                "median_decision_time_s": _median([r["decision_time_s"] for r in rs if r["committed"]]),
-                "landed": sum(bool(r["landed"]) for r in rs) if closed else None,
-                "crashed": sum(bool(r["crashed"]) for r in rs) if closed else None,
-                "median_touchdown_error_m": _median([r["touchdown_error_m"] for r in rs]) if closed else None,
-                "crosscheck_refusals": sum(r.get("crosscheck_refusals") or 0 for r in rs),
-                "median_crosscheck_ms": _median([r.get("crosscheck_ms") for r in rs if r["committed"]]),
-                "min_true_clearance_m": min((r["true_clearance_m"] for r in rs
-                                             if r["committed"] and r["true_clearance_m"] is not None), default=None),
-                "source": rs[0]["source"],
-            })
+            out.append(
+                {
+                    "method": m,
+                    "case": case,
+                    "runs": len(rs),
+                    "commit_rate_where_site": round(sum(r["committed"] for r in site) / len(site), 3) if site else None,
+                    "correct_no_site_rate": round(sum(not r["committed"] for r in nosite) / len(nosite), 3)
+                    if nosite
+                    else None,
+                    "unsafe_commits": sum(bool(r["unsafe"]) for r in rs),
+                    "median_decision_time_s": _median([r["decision_time_s"] for r in rs if r["committed"]]),
+                    "landed": sum(bool(r["landed"]) for r in rs) if closed else None,
+                    "crashed": sum(bool(r["crashed"]) for r in rs) if closed else None,
+                    "median_touchdown_error_m": _median([r["touchdown_error_m"] for r in rs]) if closed else None,
+                    "crosscheck_refusals": sum(r.get("crosscheck_refusals") or 0 for r in rs),
+                    "median_crosscheck_ms": _median([r.get("crosscheck_ms") for r in rs if r["committed"]]),
+                    "min_true_clearance_m": min(
+                        (r["true_clearance_m"] for r in rs if r["committed"] and r["true_clearance_m"] is not None),
+                        default=None,
+                    ),
+                    "source": rs[0]["source"],
+                }
+            )
     return out
 
 
@@ -85,30 +114,40 @@ def write_csv(path: Path, rows: list[dict], fields: list[str] | None = None) -> 
 
 def markdown(summary: list[dict], header: str = "") -> str:
     lines = [header] if header else []
-    lines += ["| method | case | runs | commit rate (site exists) | correct no-site | unsafe commits | "
-              "median time to decision | landed | crashed | median touchdown error |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "| method | case | runs | commit rate (site exists) | correct no-site | unsafe commits | "
+        "median time to decision | landed | crashed | median touchdown error |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for s in summary:
         lines.append(
             f"| {METHOD_LABEL.get(s['method'], s['method'])} | {s['case']} | {s['runs']} | "
-            f"{fmt_number(s['commit_rate_where_site'])} | {fmt_number(s['correct_no_site_rate'])} | {s['unsafe_commits']} | "
+            f"{fmt_number(s['commit_rate_where_site'])} | {fmt_number(s['correct_no_site_rate'])} | "
+            f"{s['unsafe_commits']} | "
             f"{fmt_number(s['median_decision_time_s'], 1)}{'' if s['median_decision_time_s'] is None else ' s'} | "
             f"{fmt_number(s['landed'])} | {fmt_number(s['crashed'])} | "
-            f"{fmt_number(s['median_touchdown_error_m'], 3)}{'' if s['median_touchdown_error_m'] is None else ' m'} |")
-    lines += ["", "Search-frame methods are scored on the same rendered search frames per scene and seed "
-              "(commit = first frame whose site passes the method's rule; unsafe = true clearance of the "
-              "committed site below the vehicle radius). `landed`, `crashed` and touchdown error come only "
-              "from the closed-loop flights of the full method (`full method, closed-loop flight`)."]
+            f"{fmt_number(s['median_touchdown_error_m'], 3)}{'' if s['median_touchdown_error_m'] is None else ' m'} |"
+        )
+    lines += [
+        "",
+        "Search-frame methods are scored on the same rendered search frames per scene and seed "
+        "(commit = first frame whose site passes the method's rule; unsafe = true clearance of the "
+        "committed site below the vehicle radius). `landed`, `crashed` and touchdown error come only "
+        "from the closed-loop flights of the full method (`full method, closed-loop flight`).",
+    ]
     return "\n".join(lines) + "\n"
 
 
 def _swept() -> list[tuple[str, str, str, list[str]]]:
     """(method, parameter, default value label, other value labels) of every swept parameter, in sweep order."""
-    out = [("full", p, DEFAULT_VALUE[p], [v for q, v, _ in SENSITIVITY if q == p])
-           for p in dict.fromkeys(p for p, _, _ in SENSITIVITY)]
+    out = [
+        ("full", p, DEFAULT_VALUE[p], [v for q, v, _ in SENSITIVITY if q == p])
+        for p in dict.fromkeys(p for p, _, _ in SENSITIVITY)
+    ]
     for m, p in dict.fromkeys((m, p) for m, p, _, _, _ in BASELINE_SENSITIVITY):
-        out.append((m, p, BASELINE_DEFAULT_VALUE[(m, p)],
-                    [v for mm, q, v, _, _ in BASELINE_SENSITIVITY if (mm, q) == (m, p)]))
+        out.append(
+            (m, p, BASELINE_DEFAULT_VALUE[(m, p)], [v for mm, q, v, _, _ in BASELINE_SENSITIVITY if (mm, q) == (m, p)])
+        )
     return out
 
 
@@ -124,20 +163,30 @@ def sensitivity(rows: list[dict]) -> list[dict]:
             if v == default:
                 rs = [r for r in rows if r["method"] == method and (r["case"], r["seed"]) in sens_keys]
             else:
-                rs = [r for r in rows if r.get("sweep_of", "full") == method and r["param"] == param
-                      and r["value"] == v]
-            if not rs or (v == default and not any(r.get("sweep_of", "full") == method and r["param"] == param
-                                                     for r in rows)):
+                rs = [
+                    r for r in rows if r.get("sweep_of", "full") == method and r["param"] == param and r["value"] == v
+                ]
+            if not rs or (
+                v == default and not any(r.get("sweep_of", "full") == method and r["param"] == param for r in rows)
+            ):
                 continue
             site = [r for r in rs if r["has_site"]]
             nosite = [r for r in rs if r["has_site"] is False]
-            out.append({"method": method, "param": param, "value": v, "default": v == default, "runs": len(rs),
-                        "unsafe_commits": sum(bool(r["unsafe"]) for r in rs),
-                        "commit_rate_where_site": round(sum(r["committed"] for r in site) / len(site), 3)
-                        if site else None,
-                        "correct_no_site_rate": round(sum(not r["committed"] for r in nosite) / len(nosite), 3)
-                        if nosite else None,
-                        "median_decision_time_s": _median([r["decision_time_s"] for r in site if r["committed"]])})
+            out.append(
+                {
+                    "method": method,
+                    "param": param,
+                    "value": v,
+                    "default": v == default,
+                    "runs": len(rs),
+                    "unsafe_commits": sum(bool(r["unsafe"]) for r in rs),
+                    "commit_rate_where_site": round(sum(r["committed"] for r in site) / len(site), 3) if site else None,
+                    "correct_no_site_rate": round(sum(not r["committed"] for r in nosite) / len(nosite), 3)
+                    if nosite
+                    else None,
+                    "median_decision_time_s": _median([r["decision_time_s"] for r in site if r["committed"]]),
+                }
+            )
     # keep the swept values in numeric order where they are numbers, parameters in sweep order
     order = {(m, p): i for i, (m, p, _, _) in enumerate(_swept())}
 
@@ -146,6 +195,7 @@ def sensitivity(rows: list[dict]) -> list[dict]:
             return (order[(s["method"], s["param"])], float(s["value"]), "")
         except ValueError:
             return (order[(s["method"], s["param"])], 0.0, s["value"])
+
     return sorted(out, key=key)
 
 
@@ -156,30 +206,42 @@ def cost(rows: list[dict]) -> list[dict]:
     excluded); the ratio is taken per (case, seed) against the full method of the same run, so
     every ratio compares the same frames on the same machine at the same moment.
     """
-    full = {(r["case"], r["seed"]): r["step_ms_median"] for r in rows
-            if r["method"] == "full" and r.get("step_ms_median")}
+    full = {
+        (r["case"], r["seed"]): r["step_ms_median"] for r in rows if r["method"] == "full" and r.get("step_ms_median")
+    }
     out = []
     for m in FRAME_METHODS:
         rs = [r for r in rows if r["method"] == m and r.get("step_ms_median")]
         if not rs:
             continue
         ratios = [r["step_ms_median"] / full[(r["case"], r["seed"])] for r in rs if (r["case"], r["seed"]) in full]
-        out.append({"method": m, "runs": len(rs), "median_step_ms": round(_median([r["step_ms_median"] for r in rs]), 3),
-                    "median_ratio_to_full": None if not ratios else round(_median(ratios), 3)})
+        out.append(
+            {
+                "method": m,
+                "runs": len(rs),
+                "median_step_ms": round(_median([r["step_ms_median"] for r in rs]), 3),
+                "median_ratio_to_full": None if not ratios else round(_median(ratios), 3),
+            }
+        )
     return out
 
 
 def cost_markdown(costs: list[dict]) -> str:
-    lines = ["| method | runs | median per-frame cost | ratio to the full method (median over runs) |",
-             "|---|---|---|---|"]
+    lines = [
+        "| method | runs | median per-frame cost | ratio to the full method (median over runs) |",
+        "|---|---|---|---|",
+    ]
     for c in costs:
-        lines.append(f"| {METHOD_LABEL.get(c['method'], c['method'])} | {c['runs']} | {c['median_step_ms']:.2f} ms | "
-                     f"{fmt_number(c['median_ratio_to_full'])} |")
+        lines.append(
+            f"| {METHOD_LABEL.get(c['method'], c['method'])} | {c['runs']} | {c['median_step_ms']:.2f} ms | "
+            f"{fmt_number(c['median_ratio_to_full'])} |"
+        )
     return "\n".join(lines) + "\n"
 
 
 def plot_summary(summary: list[dict], path: Path) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
@@ -195,8 +257,15 @@ def plot_summary(summary: list[dict], path: Path) -> None:
         for c in cases:
             s = get.get((m, c))
             unsafe.append(s["unsafe_commits"] if s else 0)
-            rate = None if s is None else (s["commit_rate_where_site"] if s["commit_rate_where_site"] is not None
-                                           else s["correct_no_site_rate"])
+            rate = (
+                None
+                if s is None
+                else (
+                    s["commit_rate_where_site"]
+                    if s["commit_rate_where_site"] is not None
+                    else s["correct_no_site_rate"]
+                )
+            )
             correct.append(np.nan if rate is None else rate)
             tdec.append(np.nan if s is None or s["median_decision_time_s"] is None else s["median_decision_time_s"])
         pos = x - 0.4 + w * (i + 0.5)
@@ -221,6 +290,7 @@ def plot_summary(summary: list[dict], path: Path) -> None:
 
 def plot_sensitivity(sens: list[dict], path: Path) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -228,7 +298,7 @@ def plot_sensitivity(sens: list[dict], path: Path) -> None:
     ncol = min(len(params), 4) or 1
     nrow = -(-len(params) // ncol) or 1
     fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.8 * nrow), squeeze=False)
-    for ax in axes.flat[len(params):]:
+    for ax in axes.flat[len(params) :]:
         ax.set_visible(False)
     for ax, (m, p) in zip(axes.flat, params):
         ss = [s for s in sens if (s["method"], s["param"]) == (m, p)]
@@ -250,7 +320,6 @@ def plot_sensitivity(sens: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-
 def write_report(rows: list[dict], out: Path, header: str = "") -> list[dict]:
     """Write every output file into ``out``; returns the summary rows."""
     out.mkdir(parents=True, exist_ok=True)
@@ -259,8 +328,10 @@ def write_report(rows: list[dict], out: Path, header: str = "") -> list[dict]:
     write_csv(out / "summary.csv", summary, SUMMARY_FIELDS)
     costs = cost(rows)
     write_csv(out / "cost.csv", costs)
-    (out / "summary.md").write_text(markdown(summary, header) + "\nPer-frame cost of each method, same runs "
-                                    "(`step(frame)` only, rendering excluded):\n\n" + cost_markdown(costs))
+    (out / "summary.md").write_text(
+        markdown(summary, header) + "\nPer-frame cost of each method, same runs "
+        "(`step(frame)` only, rendering excluded):\n\n" + cost_markdown(costs)
+    )
     plot_summary(summary, out / "summary.png")
     sens = sensitivity(rows)
     if sens:

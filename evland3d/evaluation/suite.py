@@ -13,6 +13,7 @@ Optionally (``land``) the full method also flies a closed-loop landing
 (:func:`evland3d.sim.runner.simulate_flight`) for the landing success,
 crash and touchdown-error columns. Returns plain dicts, one per method.
 """
+
 from __future__ import annotations
 
 import logging
@@ -33,8 +34,15 @@ from evland3d.types import CameraIntrinsics, Frame
 log = logging.getLogger(__name__)
 
 #: 424x240 camera at fx = fy = 212, every pixel: the ground sampling of 848x480 at stride 2, a quarter of the rays
-SMALL_CAMERA = ["sim.camera.width=424", "sim.camera.height=240", "sim.camera.fx=212.0", "sim.camera.fy=212.0",
-                "sim.camera.cx=212.0", "sim.camera.cy=120.0", "cloud.pixel_stride=1"]
+SMALL_CAMERA = [
+    "sim.camera.width=424",
+    "sim.camera.height=240",
+    "sim.camera.fx=212.0",
+    "sim.camera.fy=212.0",
+    "sim.camera.cx=212.0",
+    "sim.camera.cy=120.0",
+    "cloud.pixel_stride=1",
+]
 
 
 @dataclass(frozen=True)
@@ -66,8 +74,11 @@ CASES: dict[str, Case] = {
     "open_clutter": Case("open_clutter", "open floor with small clutter"),
     "ramp": Case("ramp", "smooth 20 deg ramp: no site"),
     "undersized": Case("undersized", "flat patches all smaller than the footprint on rough ground: no site"),
-    "transient": Case("rough_field", "rough ground (no site); a 2.2 m patch reads perfectly flat in frames 4-5",
-                      PhantomPatch((0.2, -1.1, 2.4, 1.1), 0.0, (4, 5))),
+    "transient": Case(
+        "rough_field",
+        "rough ground (no site); a 2.2 m patch reads perfectly flat in frames 4-5",
+        PhantomPatch((0.2, -1.1, 2.4, 1.1), 0.0, (4, 5)),
+    ),
 }
 
 #: the compared methods: name -> (kind, config overrides). Kinds: "pipeline" (SitePipeline),
@@ -123,18 +134,28 @@ BASELINE_SENSITIVITY: list[tuple[str, str, str, str, float]] = [
     ("elevmap", "roughness critical (m)", "0.04", "roughness_critical_m", 0.04),
 ]
 BASELINE_DEFAULT_VALUE = {
-    ("px4_rule_description", "std_dev_max (m)"): "0.1", ("px4_rule_description", "vote_share"): "0.9",
-    ("px4_slp", "std_dev_threshold (m)"): "0.2", ("px4_slp", "mean_diff_thr (m)"): "0.1",
-    ("px4_slp", "max_n_mean_diff_cells"): "70", ("px4_slp", "smoothing_land_cell"): "6",
+    ("px4_rule_description", "std_dev_max (m)"): "0.1",
+    ("px4_rule_description", "vote_share"): "0.9",
+    ("px4_slp", "std_dev_threshold (m)"): "0.2",
+    ("px4_slp", "mean_diff_thr (m)"): "0.1",
+    ("px4_slp", "max_n_mean_diff_cells"): "70",
+    ("px4_slp", "smoothing_land_cell"): "6",
     ("px4_slp", "can_land_thr"): "0.4",
-    ("elevmap", "slope critical (deg)"): "10", ("elevmap", "step critical (m)"): "0.05",
+    ("elevmap", "slope critical (deg)"): "10",
+    ("elevmap", "step critical (m)"): "0.05",
     ("elevmap", "roughness critical (m)"): "0.02",
 }
 
 
-def make_jobs(cases: list[str], seeds: list[int], n_frames: int = 150, small_camera: bool = True,
-              sensitivity_seeds: int = 3, land_seeds: int = 0,
-              overrides: list[str] | tuple[str, ...] = ()) -> list[dict]:
+def make_jobs(
+    cases: list[str],
+    seeds: list[int],
+    n_frames: int = 150,
+    small_camera: bool = True,
+    sensitivity_seeds: int = 3,
+    land_seeds: int = 0,
+    overrides: list[str] | tuple[str, ...] = (),
+) -> list[dict]:
     """Plain job specs, one per (case, seed).
 
     The sensitivity variants run on the first ``sensitivity_seeds`` seeds of every
@@ -143,28 +164,52 @@ def make_jobs(cases: list[str], seeds: list[int], n_frames: int = 150, small_cam
     unknown = [c for c in cases if c not in CASES]
     if unknown:
         raise ConfigError(f"unknown evaluation case(s) {', '.join(unknown)}; known: {', '.join(CASES)}")
-    methods = [{"name": n, "kind": k, "overrides": list(o), "param": None, "value": None, "sweep_of": None}
-               for n, (k, o) in METHODS.items()]
-    sens = [{"name": f"sens:{p}={v}", "kind": "pipeline", "overrides": list(o), "param": p, "value": v,
-             "sweep_of": "full"} for p, v, o in SENSITIVITY]
-    sens += [{"name": f"sens:{m}:{p}={v}", "kind": METHODS[m][0], "overrides": [], "param": p, "value": v,
-              "sweep_of": m, "params": {field: x}} for m, p, v, field, x in BASELINE_SENSITIVITY]
+    methods = [
+        {"name": n, "kind": k, "overrides": list(o), "param": None, "value": None, "sweep_of": None}
+        for n, (k, o) in METHODS.items()
+    ]
+    sens = [
+        {"name": f"sens:{p}={v}", "kind": "pipeline", "overrides": list(o), "param": p, "value": v, "sweep_of": "full"}
+        for p, v, o in SENSITIVITY
+    ]
+    sens += [
+        {
+            "name": f"sens:{m}:{p}={v}",
+            "kind": METHODS[m][0],
+            "overrides": [],
+            "param": p,
+            "value": v,
+            "sweep_of": m,
+            "params": {field: x},
+        }
+        for m, p, v, field, x in BASELINE_SENSITIVITY
+    ]
     base = (SMALL_CAMERA if small_camera else []) + list(overrides)
-    load_config(None, base)     # bad overrides fail here, before any job runs
-    return [{"case": c, "seed": int(s), "n_frames": int(n_frames), "base_overrides": list(base),
-             "methods": methods + (sens if i < sensitivity_seeds else []), "land": i < land_seeds}
-            for c in cases for i, s in enumerate(seeds)]
+    load_config(None, base)  # bad overrides fail here, before any job runs
+    return [
+        {
+            "case": c,
+            "seed": int(s),
+            "n_frames": int(n_frames),
+            "base_overrides": list(base),
+            "methods": methods + (sens if i < sensitivity_seeds else []),
+            "land": i < land_seeds,
+        }
+        for c in cases
+        for i, s in enumerate(seeds)
+    ]
 
 
-def phantom_depth(depth_m: np.ndarray, T_world_cam: np.ndarray, intr: CameraIntrinsics,
-                  patch: PhantomPatch) -> np.ndarray:
+def phantom_depth(
+    depth_m: np.ndarray, T_world_cam: np.ndarray, intr: CameraIntrinsics, patch: PhantomPatch
+) -> np.ndarray:
     """Depth image (H, W) float32 metres with the pixels whose ray hits ``patch``'s plane inside its rect replaced."""
-    v, u = np.mgrid[0:intr.height, 0:intr.width]
+    v, u = np.mgrid[0 : intr.height, 0 : intr.width]
     rays = np.stack(((u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones(u.shape)), axis=-1)
     d_world = rays @ T_world_cam[:3, :3].T
     o = T_world_cam[:3, 3]
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = (patch.z_m - o[2]) / d_world[..., 2]     # optical-axis depth: the rays have z = 1
+        t = (patch.z_m - o[2]) / d_world[..., 2]  # optical-axis depth: the rays have z = 1
     p = o + d_world * t[..., None]
     r = patch.rect
     inside = (t > 0) & (p[..., 0] > r[0]) & (p[..., 0] < r[2]) & (p[..., 1] > r[1]) & (p[..., 1] < r[3])
@@ -175,8 +220,8 @@ def phantom_depth(depth_m: np.ndarray, T_world_cam: np.ndarray, intr: CameraIntr
 
 def search_poses(cfg, ground_z_m: float, n_frames: int):
     """(n_frames,) T_world_cam of the scripted search: the square spiral of ``simulate``, flown kinematically."""
-    from evland3d.sim.depth_camera import look_down_pose
     from evland3d.execution.search import WaypointFollower, square_spiral
+    from evland3d.sim.depth_camera import look_down_pose
 
     s = cfg.search
     alt = ground_z_m + cfg.sim.search.altitude_m
@@ -202,24 +247,31 @@ def make_method(kind: str, cfg, params: dict):
     if kind == "pipeline":
         return SitePipeline(cfg)
     if kind == "px4_desc":
-        return Px4DescriptionRule(Px4DescriptionParams(footprint_radius_m=cfg.feasibility.rho_min_m,
-                                                       **cloud, **params))
+        return Px4DescriptionRule(Px4DescriptionParams(footprint_radius_m=cfg.feasibility.rho_min_m, **cloud, **params))
     if kind == "px4_slp":
         return Px4SafeLandingPlanner(Px4SlpParams(**cloud, **params))
     if kind == "elevmap":
-        return ElevationMapBaseline(ElevationMapParams(
-            normal_factor_b=cfg.sim.camera.range_sigma_per_m2,
-            footprint_radius_m=cfg.sim.vehicle.footprint_diameter_m / 2.0, **cloud, **params))
+        return ElevationMapBaseline(
+            ElevationMapParams(
+                normal_factor_b=cfg.sim.camera.range_sigma_per_m2,
+                footprint_radius_m=cfg.sim.vehicle.footprint_diameter_m / 2.0,
+                **cloud,
+                **params,
+            )
+        )
     raise ConfigError(f"unknown method kind {kind!r}")
 
 
 def _score(row: dict, site, clearance, radius_m: float) -> None:
     c = site.center_world
     true = float(clearance.at(c[0], c[1]))
-    row.update(site_x_m=round(float(c[0]), 3), site_y_m=round(float(c[1]), 3),
-               site_radius_m=round(float(site.radius_m), 3),
-               true_clearance_m=None if not math.isfinite(true) else round(true, 3),
-               unsafe=bool(not math.isfinite(true) or true < radius_m))
+    row.update(
+        site_x_m=round(float(c[0]), 3),
+        site_y_m=round(float(c[1]), 3),
+        site_radius_m=round(float(site.radius_m), 3),
+        true_clearance_m=None if not math.isfinite(true) else round(true, 3),
+        unsafe=bool(not math.isfinite(true) or true < radius_m),
+    )
 
 
 def run_job(spec: dict) -> list[dict]:
@@ -247,15 +299,37 @@ def run_job(spec: dict) -> list[dict]:
     for m in spec["methods"]:
         cfg = load_config(None, spec["base_overrides"] + m["overrides"])
         algo = make_method(m["kind"], cfg, m.get("params") or {})
-        rows.append({"case": spec["case"], "scene": case.scene, "seed": seed, "method": m["name"],
-                     "param": m["param"], "value": m["value"], "sweep_of": m.get("sweep_of"),
-                     "source": "search frames",
-                     "has_site": has_site, "committed": False, "decision_time_s": None, "decision_frame": None,
-                     "site_x_m": None, "site_y_m": None, "site_radius_m": None, "true_clearance_m": None,
-                     "unsafe": False, "correct_no_site": None, "frames": 0,
-                     "landed": None, "crashed": None, "touchdown_error_m": None, "outcome": None,
-                     "crosscheck_runs": 0, "crosscheck_refusals": 0, "crosscheck_failed": None,
-                     "crosscheck_ms": None})
+        rows.append(
+            {
+                "case": spec["case"],
+                "scene": case.scene,
+                "seed": seed,
+                "method": m["name"],
+                "param": m["param"],
+                "value": m["value"],
+                "sweep_of": m.get("sweep_of"),
+                "source": "search frames",
+                "has_site": has_site,
+                "committed": False,
+                "decision_time_s": None,
+                "decision_frame": None,
+                "site_x_m": None,
+                "site_y_m": None,
+                "site_radius_m": None,
+                "true_clearance_m": None,
+                "unsafe": False,
+                "correct_no_site": None,
+                "frames": 0,
+                "landed": None,
+                "crashed": None,
+                "touchdown_error_m": None,
+                "outcome": None,
+                "crosscheck_runs": 0,
+                "crosscheck_refusals": 0,
+                "crosscheck_failed": None,
+                "crosscheck_ms": None,
+            }
+        )
         runners.append(algo)
         step_s.append([])
     open_ = set(range(len(runners)))
@@ -266,8 +340,9 @@ def run_job(spec: dict) -> list[dict]:
         depth = camera.render(scene, T, rng, with_color=False).depth_m
         if case.artefact is not None and k in case.artefact.frames:
             depth = phantom_depth(depth, T, intr, case.artefact)
-        frame = Frame(index=k, timestamp=k / rate, source=f"eval:{spec['case']}", depth_m=depth,
-                      intrinsics=intr, T_world_cam=T)
+        frame = Frame(
+            index=k, timestamp=k / rate, source=f"eval:{spec['case']}", depth_m=depth, intrinsics=intr, T_world_cam=T
+        )
         for i in sorted(open_):
             rows[i]["frames"] = k + 1
             try:
@@ -278,12 +353,12 @@ def run_job(spec: dict) -> list[dict]:
                 log.debug("%s seed %d %s: frame %d skipped: %s", spec["case"], seed, rows[i]["method"], k, exc)
                 continue
             check = getattr(res, "crosscheck", None)
-            if check is not None and "crosscheck" in res.latency_ms:   # the check ran at this frame
+            if check is not None and "crosscheck" in res.latency_ms:  # the check ran at this frame
                 rows[i]["crosscheck_runs"] += 1
                 if not check.ok:
                     rows[i]["crosscheck_refusals"] += 1
                     failed = (rows[i]["crosscheck_failed"] or "").split() + check.failed
-                    rows[i]["crosscheck_failed"] = " ".join(dict.fromkeys(failed))   # the failed tests, in order
+                    rows[i]["crosscheck_failed"] = " ".join(dict.fromkeys(failed))  # the failed tests, in order
             if res.commit:
                 if check is not None:
                     rows[i]["crosscheck_ms"] = res.latency_ms.get("crosscheck")
@@ -310,19 +385,38 @@ def _closed_loop(spec: dict, case: Case, scene, radius: float, has_site: bool) -
     start = np.array([0.0, 0.0, cfg.sim.search.altitude_m])
     with tempfile.TemporaryDirectory(prefix="evland3d_eval_") as tmp:
         r = simulate_flight(scene, cfg, start, spec["seed"], tmp)
-    row = {"case": spec["case"], "scene": case.scene, "seed": spec["seed"], "method": "full_closed_loop",
-           "param": None, "value": None, "sweep_of": None, "source": "closed-loop flight", "has_site": has_site,
-           "committed": r.selected_site is not None,
-           "decision_time_s": None if r.decision_time_s is None else round(r.decision_time_s, 2),
-           "decision_frame": None, "site_x_m": None, "site_y_m": None, "site_radius_m": None,
-           "true_clearance_m": None if r.site_true_clearance_m is None else round(r.site_true_clearance_m, 3),
-           "unsafe": bool(r.site_true_clearance_m is not None and r.site_true_clearance_m < radius),
-           "correct_no_site": None, "frames": r.frames, "landed": r.outcome == "landed",
-           "crashed": r.outcome == "crashed", "touchdown_error_m": None, "outcome": r.outcome}
+    row = {
+        "case": spec["case"],
+        "scene": case.scene,
+        "seed": spec["seed"],
+        "method": "full_closed_loop",
+        "param": None,
+        "value": None,
+        "sweep_of": None,
+        "source": "closed-loop flight",
+        "has_site": has_site,
+        "committed": r.selected_site is not None,
+        "decision_time_s": None if r.decision_time_s is None else round(r.decision_time_s, 2),
+        "decision_frame": None,
+        "site_x_m": None,
+        "site_y_m": None,
+        "site_radius_m": None,
+        "true_clearance_m": None if r.site_true_clearance_m is None else round(r.site_true_clearance_m, 3),
+        "unsafe": bool(r.site_true_clearance_m is not None and r.site_true_clearance_m < radius),
+        "correct_no_site": None,
+        "frames": r.frames,
+        "landed": r.outcome == "landed",
+        "crashed": r.outcome == "crashed",
+        "touchdown_error_m": None,
+        "outcome": r.outcome,
+    }
     if r.selected_site is not None:
         c = r.selected_site.center_world
-        row.update(site_x_m=round(float(c[0]), 3), site_y_m=round(float(c[1]), 3),
-                   site_radius_m=round(float(r.selected_site.radius_m), 3))
+        row.update(
+            site_x_m=round(float(c[0]), 3),
+            site_y_m=round(float(c[1]), 3),
+            site_radius_m=round(float(r.selected_site.radius_m), 3),
+        )
         if r.touchdown_world is not None:
             row["touchdown_error_m"] = round(float(np.hypot(*(r.touchdown_world[:2] - c[:2]))), 4)
     return row

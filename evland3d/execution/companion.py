@@ -36,25 +36,26 @@ then holds position, and nothing more is sent) while it was commanding, and
 nothing (the autopilot keeps control) in TOUCHDOWN or before anything was
 commanded; then one record says why, where the log can still be written.
 """
+
 from __future__ import annotations
 
 import json
 import logging
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from evland3d.config import Config
 from evland3d.errors import FrameError, OutputError
 from evland3d.execution.controller import LandingController, world_to_body_frd
+from evland3d.execution.search import WaypointFollower, square_spiral
 from evland3d.geometry.frames import DEFAULT_MOUNT, rotation_world_body, world_yaw_from_mavlink
 from evland3d.io.base import Thinned
 from evland3d.io.freshness import FrameFreshness
 from evland3d.pipeline import SitePipeline
-from evland3d.execution.search import WaypointFollower, square_spiral
 
 log = logging.getLogger(__name__)
 
@@ -80,7 +81,7 @@ class JsonLinesLog:
     def close(self) -> None:
         try:
             self._f.close()
-        except OSError:         # the last buffered bytes could not be written either: already reported
+        except OSError:  # the last buffered bytes could not be written either: already reported
             pass
 
 
@@ -120,8 +121,15 @@ class CompanionStep:
     logged; with a flight controller, a dry run uses the real link state.
     """
 
-    def __init__(self, cfg: Config, link, record_log, T_body_cam: np.ndarray = DEFAULT_MOUNT,
-                 clock: Callable[[], float] = time.monotonic, collector=None):
+    def __init__(
+        self,
+        cfg: Config,
+        link,
+        record_log,
+        T_body_cam: np.ndarray = DEFAULT_MOUNT,
+        clock: Callable[[], float] = time.monotonic,
+        collector=None,
+    ):
         self.cfg, self.link, self.record_log = cfg, link, record_log
         self.T_body_cam = np.asarray(T_body_cam, float)
         self._clock, self._t0 = clock, clock()
@@ -132,14 +140,14 @@ class CompanionStep:
         self.counts = {"frames": 0, "skipped": 0, "sent": 0, "refused": 0}
         self.state = "SEARCH"
         self.min_period_s = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else 0.0
-        self.finished = False            # touchdown confirmed (landed and disarmed): the run may end
-        self.failed: str | None = None   # why the run ended early (failsafe taken)
-        self._offline_mode = "GUIDED"    # a dry run without a flight controller: the modes it asked for
-        self._freshness = FrameFreshness()   # the one rule of a fresh frame (io/freshness.py)
-        self._last_fresh = 0.0               # loop time of the last accepted frame
+        self.finished = False  # touchdown confirmed (landed and disarmed): the run may end
+        self.failed: str | None = None  # why the run ended early (failsafe taken)
+        self._offline_mode = "GUIDED"  # a dry run without a flight controller: the modes it asked for
+        self._freshness = FrameFreshness()  # the one rule of a fresh frame (io/freshness.py)
+        self._last_fresh = 0.0  # loop time of the last accepted frame
         self._search: WaypointFollower | None = None
         self._search_done = False
-        self._commanding = False             # a setpoint has been sent: a failsafe must hold
+        self._commanding = False  # a setpoint has been sent: a failsafe must hold
 
     def now(self) -> float:
         """Loop time, seconds since construction."""
@@ -170,13 +178,23 @@ class CompanionStep:
         self.counts["skipped"] += 1
         self._write({"t": now, "event": "frame_skipped", "error": error})
         c = self.controller
-        if c is not None and self.state not in ("SEARCH", "TOUCHDOWN") \
-                and now - self._last_fresh > c.supervisor.limits.stale_frame_s:
+        if (
+            c is not None
+            and self.state not in ("SEARCH", "TOUCHDOWN")
+            and now - self._last_fresh > c.supervisor.limits.stale_frame_s
+        ):
             if c.precision_landing and self.link.mode == "LAND":
-                self.link.request_mode("GUIDED", now)    # LAND would go on towards a target nobody sees
+                self.link.request_mode("GUIDED", now)  # LAND would go on towards a target nobody sees
             ok = self._hold(now)
-            self._write({"t": now, "event": "hold", "state": self.state, "sent": ok,
-                         "reason": f"no fresh frame for {now - self._last_fresh:.2f} s"})
+            self._write(
+                {
+                    "t": now,
+                    "event": "hold",
+                    "state": self.state,
+                    "sent": ok,
+                    "reason": f"no fresh frame for {now - self._last_fresh:.2f} s",
+                }
+            )
 
     def _search_velocity(self, now: float, T_world_cam: np.ndarray | None, pose_known: bool) -> np.ndarray | None:
         """(3,) body FRD m/s of the spiral search this frame, or None (hover pattern, no pose, done)."""
@@ -190,13 +208,26 @@ class CompanionStep:
             return None
         if self._search is None:
             self._search = WaypointFollower(square_spiral(p[:2], se.spiral_step_m), float(p[2]), se.speed_mps)
-            self._write({"t": now, "event": "search_started", "center_world": p.copy(),
-                         "pattern": se.pattern, "speed_mps": se.speed_mps})
+            self._write(
+                {
+                    "t": now,
+                    "event": "search_started",
+                    "center_world": p.copy(),
+                    "pattern": se.pattern,
+                    "speed_mps": se.speed_mps,
+                }
+            )
         if now >= se.time_limit_s:
             self._search_done = True
             sent = self._hold(now) if self.link_in_guided() else False
-            self._write({"t": now, "event": "search_time_limit", "sent": sent,
-                         "reason": f"no site committed in {se.time_limit_s:.0f} s: holding, the pilot takes over"})
+            self._write(
+                {
+                    "t": now,
+                    "event": "search_time_limit",
+                    "sent": sent,
+                    "reason": f"no site committed in {se.time_limit_s:.0f} s: holding, the pilot takes over",
+                }
+            )
             return None
         return world_to_body_frd(self._search.command(p), math.atan2(fwd[1], fwd[0]))
 
@@ -211,7 +242,7 @@ class CompanionStep:
         now = self.now()
         link = self.link
         link.poll(now)
-        if self._touched_down(now):     # the frames below the camera's range give no step: check here
+        if self._touched_down(now):  # the frames below the camera's range give no step: check here
             return None
         if isinstance(item, Thinned):
             return None
@@ -240,20 +271,32 @@ class CompanionStep:
         self._last_fresh = now
         self.counts["frames"] += 1
         if self.controller is None and frame.intrinsics is not None:
-            self.controller = LandingController(self.cfg, frame.intrinsics, self.T_body_cam,
-                                                search_speed_mps=self.cfg.search.speed_mps)
+            self.controller = LandingController(
+                self.cfg, frame.intrinsics, self.T_body_cam, search_speed_mps=self.cfg.search.speed_mps
+            )
         controller = self.controller
         link_ok = True if self.offline else link.link_ok(now)
         in_guided = self.link_in_guided()
         in_land = self._offline_mode == "LAND" if self.offline else link.mode == "LAND"
-        rec = {"t": now, "frame_index": frame.index, "frame_time": frame.timestamp,
-               "link_ok": link_ok, "mode": link.mode, "best": None, "commit": result.commit}
+        rec = {
+            "t": now,
+            "frame_index": frame.index,
+            "frame_time": frame.timestamp,
+            "link_ok": link_ok,
+            "mode": link.mode,
+            "best": None,
+            "commit": result.commit,
+        }
         if result.best is not None:
             rec["best"] = result.best.to_json()
         if result.crosscheck is not None:
             rec["crosscheck"] = result.crosscheck.to_json()
-        committed_now = (controller is not None and controller.site is None
-                         and controller.supervisor.state == "SEARCH" and result.commit)
+        committed_now = (
+            controller is not None
+            and controller.site is None
+            and controller.supervisor.state == "SEARCH"
+            and result.commit
+        )
         if self.collector is not None:
             self.collector.on_frame(self.pipeline, frame, result, committed_now)
         if controller is None:
@@ -264,26 +307,49 @@ class CompanionStep:
             controller.commit(site, self.pipeline.region_cells(result.labels, site.region_id))
             rec["event"] = "site_committed"
             rec["site_center_pixel"] = self.pipeline.site_pixel(site, frame, result.T_world_cam)
-            log.info("t=%.1f s: committed site at (%.2f, %.2f) m, radius %.2f m", now,
-                     site.center_world[0], site.center_world[1], site.radius_m)
-        belief = None if controller.site is None else self.pipeline.site_belief(
-            controller.site.center_world, self.cfg.feasibility.rho_min_m)
+            log.info(
+                "t=%.1f s: committed site at (%.2f, %.2f) m, radius %.2f m",
+                now,
+                site.center_world[0],
+                site.center_world[1],
+                site.radius_m,
+            )
+        belief = (
+            None
+            if controller.site is None
+            else self.pipeline.site_belief(controller.site.center_world, self.cfg.feasibility.rho_min_m)
+        )
         search_v = None
         if controller.supervisor.state in ("SEARCH", "ABORT") and controller.site is None:
             search_v = self._search_velocity(now, result.T_world_cam, pose_known)
         # frame age: time since this frame reached us; a stream that stops is caught by the
         # reader's timeout (realsense.timeout_s), which ends the loop with a hold
-        directive, info = controller.step(now, self.now() - received, frame.color, frame.depth_m,
-                                          result.T_world_cam, link_ok, in_guided, belief, search_v,
-                                          in_land=in_land)
+        directive, info = controller.step(
+            now,
+            self.now() - received,
+            frame.color,
+            frame.depth_m,
+            result.T_world_cam,
+            link_ok,
+            in_guided,
+            belief,
+            search_v,
+            in_land=in_land,
+        )
         self.state = directive.state
         if self.collector is not None:
             self.collector.on_landing(now, self.state, controller, info, frame.color)
-        rec.update(state=self.state, reason=directive.reason, site_belief=belief, n_tracked=info.n_tracked,
-                   image_error=info.image_error, centroid_px=info.centroid_px)
+        rec.update(
+            state=self.state,
+            reason=directive.reason,
+            site_belief=belief,
+            n_tracked=info.n_tracked,
+            image_error=info.image_error,
+            centroid_px=info.centroid_px,
+        )
         if directive.release_site:
             rec["released_site"] = True
-            self.pipeline.release_site()     # the next commit is cross-checked afresh
+            self.pipeline.release_site()  # the next commit is cross-checked afresh
         if directive.request_mode is not None:
             rec["request_mode"] = directive.request_mode
             link.request_mode(directive.request_mode, now)
@@ -303,8 +369,13 @@ class CompanionStep:
 
     def _touched_down(self, now: float) -> bool:
         """In TOUCHDOWN, the autopilot reports itself disarmed (LAND finished): the run is done."""
-        if not self.finished and self.state == "TOUCHDOWN" and not self.offline and not self.link.armed \
-                and self.link.link_ok(now):
+        if (
+            not self.finished
+            and self.state == "TOUCHDOWN"
+            and not self.offline
+            and not self.link.armed
+            and self.link.link_ok(now)
+        ):
             self._write({"t": now, "event": "landed_and_disarmed"})
             self.finished = True
         return self.finished
@@ -332,17 +403,21 @@ class CompanionStep:
         log.info("%s: %s (state %s, hold sent: %s)", event, why, self.state, sent)
         if log_it:
             try:
-                self.record_log.write({"t": now, "event": event, "error": why, "state": self.state,
-                                       "hold_sent": sent})
+                self.record_log.write({"t": now, "event": event, "error": why, "state": self.state, "hold_sent": sent})
             except Exception:  # noqa: BLE001
                 log.warning("failsafe: the onboard log cannot be written either")
 
     def summary(self) -> dict:
         """The run's final record (also written to the log)."""
         c = self.controller
-        s = {"event": "summary", "state": self.state, **self.counts,
-             "transitions": [] if c is None else
-             [[round(t.time_s, 3), t.from_state, t.to_state, t.reason] for t in c.supervisor.transitions]}
+        s = {
+            "event": "summary",
+            "state": self.state,
+            **self.counts,
+            "transitions": []
+            if c is None
+            else [[round(t.time_s, 3), t.from_state, t.to_state, t.reason] for t in c.supervisor.transitions],
+        }
         if self.failed is not None:
             s["ended_by"] = self.failed
         return s

@@ -7,6 +7,7 @@ tracked centroid into a saturated body-frame velocity by IBVS, and lets the
 transport (a ``MavlinkLink`` on a vehicle, the same link to the simulated
 autopilot in ``evland3d simulate``).
 """
+
 from __future__ import annotations
 
 import logging
@@ -34,8 +35,9 @@ def world_to_body_frd(v_world: np.ndarray, yaw_rad: float) -> np.ndarray:
     return np.array([c * vx + s * vy, s * vx - c * vy, -vz])
 
 
-def landing_target_angles(centroid_px, intrinsics: CameraIntrinsics, T_body_cam: np.ndarray,
-                          depth_m: float | None) -> tuple[float, float, float] | None:
+def landing_target_angles(
+    centroid_px, intrinsics: CameraIntrinsics, T_body_cam: np.ndarray, depth_m: float | None
+) -> tuple[float, float, float] | None:
     """LANDING_TARGET line of sight (MAV_FRAME_BODY_FRD) to the pixel ``centroid_px`` (u, v).
 
     The pixel's ray in the camera frame goes through the mount rotation into body FRD,
@@ -51,8 +53,11 @@ def landing_target_angles(centroid_px, intrinsics: CameraIntrinsics, T_body_cam:
     fwd, right, down = np.asarray(T_body_cam, float)[:3, :3] @ ray_cam
     if not (np.isfinite([fwd, right, down]).all() and down > 1e-6):
         return None
-    distance = float(depth_m) * float(np.linalg.norm(ray_cam)) \
-        if depth_m is not None and np.isfinite(depth_m) and depth_m > 0 else 0.0
+    distance = (
+        float(depth_m) * float(np.linalg.norm(ray_cam))
+        if depth_m is not None and np.isfinite(depth_m) and depth_m > 0
+        else 0.0
+    )
     return float(np.arctan2(right, down)), float(np.arctan2(-fwd, down)), distance
 
 
@@ -62,25 +67,28 @@ class StepInfo:
 
     n_tracked: int = 0
     centroid_px: list[float] | None = None
-    image_error: float | None = None      # |s - s*|, normalised image coordinates
+    image_error: float | None = None  # |s - s*|, normalised image coordinates
     region_depth_m: float | None = None
     lock_reason: str = ""
-    landing_target: tuple[float, float, float] | None = None   # angle_x, angle_y (rad), distance (m)
+    landing_target: tuple[float, float, float] | None = None  # angle_x, angle_y (rad), distance (m)
 
 
 class LandingController:
     """Tracker + visual servo + supervisor. Holds the committed site while it lasts."""
 
-    def __init__(self, cfg: Config, intrinsics: CameraIntrinsics, T_body_cam: np.ndarray,
-                 search_speed_mps: float | None = None):
+    def __init__(
+        self, cfg: Config, intrinsics: CameraIntrinsics, T_body_cam: np.ndarray, search_speed_mps: float | None = None
+    ):
         self.intrinsics = intrinsics
         self.tracker = RegionTracker(TrackerParams.from_config(cfg.tracker))
         self.servo = VisualServo.from_config(cfg.ibvs, intrinsics, T_body_cam=T_body_cam)
         self.precision_landing = cfg.execution.mode == "landing_target"
         self.T_body_cam = np.asarray(T_body_cam, float)
-        self.supervisor = LandingSupervisor(limits=SupervisorLimits.from_config(cfg.supervisor),
-                                            v_z_max_mps=cfg.ibvs.v_z_max_mps,
-                                            precision_landing=self.precision_landing)
+        self.supervisor = LandingSupervisor(
+            limits=SupervisorLimits.from_config(cfg.supervisor),
+            v_z_max_mps=cfg.ibvs.v_z_max_mps,
+            precision_landing=self.precision_landing,
+        )
         self.v_xy_max = cfg.ibvs.v_xy_max_mps
         self.v_z_max = cfg.ibvs.v_z_max_mps
         self.search_speed = search_speed_mps if search_speed_mps is not None else cfg.ibvs.v_xy_max_mps
@@ -96,9 +104,19 @@ class LandingController:
         self.site = self.site_cells = None
         self.tracker.reset()
 
-    def step(self, now_s: float, frame_age_s: float, color_rgb: np.ndarray | None, depth_m: np.ndarray | None,
-             T_world_cam: np.ndarray, link_ok: bool, in_guided: bool, site_belief: float | None,
-             search_velocity_body: np.ndarray | None = None, in_land: bool = False) -> tuple[Directive, StepInfo]:
+    def step(
+        self,
+        now_s: float,
+        frame_age_s: float,
+        color_rgb: np.ndarray | None,
+        depth_m: np.ndarray | None,
+        T_world_cam: np.ndarray,
+        link_ok: bool,
+        in_guided: bool,
+        site_belief: float | None,
+        search_velocity_body: np.ndarray | None = None,
+        in_land: bool = False,
+    ) -> tuple[Directive, StepInfo]:
         """One control step at a camera frame.
 
         ``depth_m`` (H, W) metres and ``color_rgb`` (H, W, 3) uint8 of this frame,
@@ -108,9 +126,10 @@ class LandingController:
         m/s; with ``directive.landing_target`` the caller sends ``info.landing_target``.
         """
         info = StepInfo()
-        if self.supervisor.state == "TOUCHDOWN":     # LAND mode has the vehicle: nothing to track
-            ob = Observation(now_s=now_s, frame_age_s=frame_age_s, link_ok=link_ok, in_guided=in_guided,
-                             in_land=in_land)
+        if self.supervisor.state == "TOUCHDOWN":  # LAND mode has the vehicle: nothing to track
+            ob = Observation(
+                now_s=now_s, frame_age_s=frame_age_s, link_ok=link_ok, in_guided=in_guided, in_land=in_land
+            )
             return self.supervisor.step(ob), info
         committed = self.site is not None
         locked = lost = aligned = False
@@ -145,13 +164,24 @@ class LandingController:
         if search_velocity_body is not None:
             # the search pattern may fly faster than the landing limits; still bounded and finite
             search_v, _ = saturate(search_velocity_body, self.search_speed, self.v_z_max)
-        ob = Observation(now_s=now_s, frame_age_s=frame_age_s, link_ok=link_ok, in_guided=in_guided,
-                         in_land=in_land, committed=committed, locked=locked, track_lost=committed and lost, aligned=aligned,
-                         servo_velocity=servo_v, site_belief=site_belief if committed else None,
-                         height_m=height, search_velocity=search_v)
+        ob = Observation(
+            now_s=now_s,
+            frame_age_s=frame_age_s,
+            link_ok=link_ok,
+            in_guided=in_guided,
+            in_land=in_land,
+            committed=committed,
+            locked=locked,
+            track_lost=committed and lost,
+            aligned=aligned,
+            servo_velocity=servo_v,
+            site_belief=site_belief if committed else None,
+            height_m=height,
+            search_velocity=search_v,
+        )
         d = self.supervisor.step(ob)
         if d.landing_target and info.landing_target is None:
-            d.landing_target = False        # no ray to the target this frame: send nothing
+            d.landing_target = False  # no ray to the target this frame: send nothing
         if d.reacquire and committed and color_rgb is not None:
             self.tracker.reset()
         if d.release_site and committed:

@@ -1,4 +1,5 @@
 """Grid-bucketed ORB corner detection inside a region mask (the tracker's feature detector)."""
+
 from __future__ import annotations
 
 import math
@@ -24,14 +25,21 @@ class GridOrbDetector:
         orb = self._orb.get(threshold)
         if orb is None:
             p = self.params
-            orb = cv2.ORB_create(nfeatures=p.orb_nfeatures, scaleFactor=p.orb_scale,
-                                 nlevels=p.orb_levels, edgeThreshold=p.orb_edge_px, patchSize=p.orb_edge_px,
-                                 fastThreshold=int(threshold), scoreType=cv2.ORB_HARRIS_SCORE)
+            orb = cv2.ORB_create(
+                nfeatures=p.orb_nfeatures,
+                scaleFactor=p.orb_scale,
+                nlevels=p.orb_levels,
+                edgeThreshold=p.orb_edge_px,
+                patchSize=p.orb_edge_px,
+                fastThreshold=int(threshold),
+                scoreType=cv2.ORB_HARRIS_SCORE,
+            )
             self._orb[threshold] = orb
         return orb
 
-    def detect(self, gray: np.ndarray, mask_u8: np.ndarray, threshold: int, n_wanted: int,
-                existing: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    def detect(
+        self, gray: np.ndarray, mask_u8: np.ndarray, threshold: int, n_wanted: int, existing: np.ndarray | None = None
+    ) -> tuple[np.ndarray, float]:
         """Up to ``n_wanted`` grid-bucketed ORB keypoints inside ``mask_u8`` (255 = allowed).
 
         Returns ((M, 2) float32 pixels, spread = fraction of the mask's grid
@@ -39,27 +47,27 @@ class GridOrbDetector:
         """
         p = self.params
         H, W = gray.shape
-        bx, by, bw, bh = cv2.boundingRect(mask_u8)      # of the non-zero pixels
+        bx, by, bw, bh = cv2.boundingRect(mask_u8)  # of the non-zero pixels
         if bw == 0 or bh == 0 or n_wanted <= 0:
             return np.zeros((0, 2), np.float32), 0.0
         x0, x1, y0, y1 = bx, bx + bw, by, by + bh
         # a large region is detected on a reduced image (at most detect_max_px across):
         # bounded cost, and corners at the region's scale (close to the ground the
         # texture is coarse in pixels)
-        f = float(max(1, math.ceil(max(bw, bh) / float(p.detect_max_px))))   # integer: fast INTER_AREA
+        f = float(max(1, math.ceil(max(bw, bh) / float(p.detect_max_px))))  # integer: fast INTER_AREA
         min_dist = p.min_distance_px * f
         m = mask_u8
         if existing is not None and existing.shape[0]:
             m = m.copy()
             r = max(1, int(round(min_dist)))
-            for (u, v) in existing:
+            for u, v in existing:
                 if 0 <= u < W and 0 <= v < H:
                     cv2.circle(m, (int(round(u)), int(round(v))), r, 0, -1)
         # detect on a crop around the mask (ORB's pyramid costs per pixel); keep
         # a border so that ORB's edge exclusion only bites at the real image edge
         b = int(math.ceil((p.orb_edge_px + 2) * f))
         cx0, cy0, cx1, cy1 = max(0, x0 - b), max(0, y0 - b), min(W, x1 + b), min(H, y1 + b)
-        if f > 1.0:   # crop sides a multiple of f: INTER_AREA's exact-ratio path is several times faster
+        if f > 1.0:  # crop sides a multiple of f: INTER_AREA's exact-ratio path is several times faster
             fi = int(f)
             cx1 = cx0 + max(fi, (cx1 - cx0) // fi * fi)
             cy1 = cy0 + max(fi, (cy1 - cy0) // fi * fi)
@@ -78,15 +86,14 @@ class GridOrbDetector:
         pts = np.array([k.pt for k in kps], dtype=np.float64)
         # reduced pixel i covers [i f, (i + 1) f) of the crop: its centre is at (i + 0.5) f - 0.5
         pts = (pts + 0.5) * f - 0.5 + (cx0, cy0)
-        if f > 1.0:   # the nearest-neighbour mask may leak a pixel: keep only points on the mask
+        if f > 1.0:  # the nearest-neighbour mask may leak a pixel: keep only points on the mask
             ui = np.clip(np.round(pts[:, 0]).astype(np.int64), 0, W - 1)
             vi = np.clip(np.round(pts[:, 1]).astype(np.int64), 0, H - 1)
             on = m[vi, ui] > 0
             kps = [k for k, o in zip(kps, on) if o]
             pts = pts[on]
             if not kps:
-                return np.zeros((0, 2), np.float32), self.spread(np.zeros((0, 2)), mask_u8, existing,
-                                                                  (x0, y0, x1, y1))
+                return np.zeros((0, 2), np.float32), self.spread(np.zeros((0, 2)), mask_u8, existing, (x0, y0, x1, y1))
         resp = np.array([k.response for k in kps], dtype=np.float64)
         # strongest first; one keypoint per min-distance bin (ORB's levels repeat corners)
         order = np.argsort(-resp, kind="stable")
@@ -100,7 +107,7 @@ class GridOrbDetector:
         gr, gc = p.grid_cells
         cell = self.cell_index(pts, (x0, y0, x1, y1))
         quota = max(1, math.ceil(n_wanted / (gr * gc)))
-        by_cell = np.argsort(cell, kind="stable")          # keeps the response order within a cell
+        by_cell = np.argsort(cell, kind="stable")  # keeps the response order within a cell
         cs = cell[by_cell]
         rank = np.empty(pts.shape[0], dtype=np.int64)
         rank[by_cell] = np.arange(cs.size) - np.searchsorted(cs, cs, side="left")
@@ -121,12 +128,12 @@ class GridOrbDetector:
         """Fraction of grid cells that overlap the mask (>= 10 % of the cell) holding a point."""
         gr, gc = self.params.grid_cells
         x0, y0, x1, y1 = box
-        sub = mask_u8[y0:y1:2, x0:x1:2]                   # every 2nd pixel is plenty for a 10 % test
+        sub = mask_u8[y0:y1:2, x0:x1:2]  # every 2nd pixel is plenty for a 10 % test
         h, w = sub.shape
         re, ce = (np.arange(gr) * h) // gr, (np.arange(gc) * w) // gc
         sums = np.add.reduceat(np.add.reduceat(sub, re, axis=0, dtype=np.int64), ce, axis=1) / 255.0
         n_px = np.diff(np.append(re, h))[:, None] * np.diff(np.append(ce, w))[None, :]
-        live = (sums >= 0.1 * np.maximum(n_px, 1)).ravel()    # cells overlapping the mask
+        live = (sums >= 0.1 * np.maximum(n_px, 1)).ravel()  # cells overlapping the mask
         allp = pts if existing is None or not len(existing) else np.vstack([pts, existing])
         if not live.any():
             return 0.0

@@ -24,11 +24,12 @@ saturation to the paper's limits. Its ``step()`` is one control update (no
 I/O, no clock); ``run()`` loops it against callables, as machinevision-
 toolbox's visual servo classes do, and both append to ``history``.
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
@@ -63,8 +64,9 @@ def interaction_matrix(s_norm, Z: float) -> np.ndarray:
     return np.array([[-1.0 / Z, 0.0, x / Z], [0.0, -1.0 / Z, y / Z]])
 
 
-def ibvs_velocity(centroid_px, intrinsics: CameraIntrinsics, Z_m: float, gain: float,
-                  s_star_norm=(0.0, 0.0)) -> np.ndarray:
+def ibvs_velocity(
+    centroid_px, intrinsics: CameraIntrinsics, Z_m: float, gain: float, s_star_norm=(0.0, 0.0)
+) -> np.ndarray:
     """Camera-frame translational velocity of the IBVS law, (3,) m/s.
 
     v_c = -lambda L(s, Z)^+ e,   e = s - s*   (paper Sec. II-E, control law)
@@ -100,13 +102,13 @@ def ibvs_velocity(centroid_px, intrinsics: CameraIntrinsics, Z_m: float, gain: f
     n = math.hypot(s[0], s[1])
     if n > 0.0:
         u = s / n
-        r = 1.0 / (1.0 + (1.0 / n) ** 2)                    # |s|^2 / (1 + |s|^2)
+        r = 1.0 / (1.0 + (1.0 / n) ** 2)  # |s|^2 / (1 + |s|^2)
         w = e - u * (float(u @ e) * r)
-        sw = n * float(u @ w)                               # s . w
+        sw = n * float(u @ w)  # s . w
     else:
         w, sw = e, 0.0
-    with np.errstate(over="ignore"):                        # absurd Z * |e| may give inf: saturate() refuses it
-        pinv_e = Z * np.array([-w[0], -w[1], sw])           # L^+ e
+    with np.errstate(over="ignore"):  # absurd Z * |e| may give inf: saturate() refuses it
+        pinv_e = Z * np.array([-w[0], -w[1], sw])  # L^+ e
         return -lam * pinv_e
 
 
@@ -218,12 +220,26 @@ class VisualServo:
     arrays for plots.
     """
 
-    def __init__(self, intrinsics: CameraIntrinsics, *, gain: float = 0.8, v_xy_max_mps: float = 0.25,
-                 v_z_max_mps: float = 0.30, align_tol: float = 0.05, slow_height_m: float = 1.5,
-                 slow_fraction: float = 0.5, T_body_cam: np.ndarray = DEFAULT_MOUNT, s_star_px=None,
-                 descent_feedforward: bool = True):
-        for name, val in (("gain", gain), ("v_xy_max_mps", v_xy_max_mps), ("v_z_max_mps", v_z_max_mps),
-                          ("align_tol", align_tol)):
+    def __init__(
+        self,
+        intrinsics: CameraIntrinsics,
+        *,
+        gain: float = 0.8,
+        v_xy_max_mps: float = 0.25,
+        v_z_max_mps: float = 0.30,
+        align_tol: float = 0.05,
+        slow_height_m: float = 1.5,
+        slow_fraction: float = 0.5,
+        T_body_cam: np.ndarray = DEFAULT_MOUNT,
+        s_star_px=None,
+        descent_feedforward: bool = True,
+    ):
+        for name, val in (
+            ("gain", gain),
+            ("v_xy_max_mps", v_xy_max_mps),
+            ("v_z_max_mps", v_z_max_mps),
+            ("align_tol", align_tol),
+        ):
             if not (math.isfinite(val) and val > 0):
                 raise ValueError(f"{name} must be finite and > 0, got {val}")
         if not 0.0 < slow_fraction <= 1.0:
@@ -246,14 +262,14 @@ class VisualServo:
         self.history_max = int(HISTORY_MAX)
 
     @classmethod
-    def from_config(cls, cfg: IbvsConfig, intrinsics: CameraIntrinsics, **kwargs) -> "VisualServo":
+    def from_config(cls, cfg: IbvsConfig, intrinsics: CameraIntrinsics, **kwargs) -> VisualServo:
         """Build from the ``ibvs`` config section (gain and limits); other arguments as keywords."""
         return cls(intrinsics, gain=cfg.gain, v_xy_max_mps=cfg.v_xy_max_mps, v_z_max_mps=cfg.v_z_max_mps, **kwargs)
 
     def descent_speed(self, height_m: float) -> float:
         """Commanded descent speed (m/s, >= 0) once aligned, at ``height_m`` above the ground."""
         if not math.isfinite(height_m) or height_m < self.slow_height_m:
-            return self.slow_fraction * self.v_z_max_mps   # unknown height: the cautious speed
+            return self.slow_fraction * self.v_z_max_mps  # unknown height: the cautious speed
         return self.v_z_max_mps
 
     def step(self, centroid_px, Z_m: float, height_m: float) -> ServoCommand:
@@ -267,8 +283,8 @@ class VisualServo:
         """
         cmd = self._compute(centroid_px, Z_m, height_m)
         self.history.append(cmd)
-        if len(self.history) > 2 * self.history_max:        # trimmed in batches: amortised O(1)
-            del self.history[:-self.history_max]
+        if len(self.history) > 2 * self.history_max:  # trimmed in batches: amortised O(1)
+            del self.history[: -self.history_max]
         return cmd
 
     def _compute(self, centroid_px, Z_m, height_m) -> ServoCommand:
@@ -291,10 +307,10 @@ class VisualServo:
         err = float(np.hypot(e[0], e[1]))
         aligned = err < self.align_tol
         vz = self.descent_speed(h) if aligned else 0.0
-        v_cam[2] = vz                                   # gated descent replaces the law's z (docstring)
+        v_cam[2] = vz  # gated descent replaces the law's z (docstring)
         if self.descent_feedforward:
-            v_cam[:2] += s * vz                          # cancel the descent's own image motion
-        if not np.all(np.isfinite(v_cam)):               # Z * |e| overflowed
+            v_cam[:2] += s * vz  # cancel the descent's own image motion
+        if not np.all(np.isfinite(v_cam)):  # Z * |e| overflowed
             return ServoCommand(np.zeros(3), e, False, False, valid=False)
         raw = camera_to_body(v_cam, self.R_body_cam)
         v_body, ok = saturate(raw, self.v_xy_max_mps, self.v_z_max_mps)
@@ -303,8 +319,13 @@ class VisualServo:
         saturated = bool(np.any(np.abs(raw - v_body) > 1e-12))
         return ServoCommand(v_body, e, aligned, bool(v_body[2] > 0.0), valid=True, saturated=saturated, v_cam=v_cam)
 
-    def run(self, observe: Callable[[], tuple | None], actuate: Callable[[ServoCommand], None],
-            max_steps: int, stop: Callable[[ServoCommand], bool] | None = None) -> list[ServoCommand]:
+    def run(
+        self,
+        observe: Callable[[], tuple | None],
+        actuate: Callable[[ServoCommand], None],
+        max_steps: int,
+        stop: Callable[[ServoCommand], bool] | None = None,
+    ) -> list[ServoCommand]:
         """Loop ``step()``: ``observe() -> (centroid_px, Z_m, height_m)`` (None ends the run),
         ``actuate(cmd)`` applies the command; stops after ``max_steps`` or when
         ``stop(cmd)`` is True. Returns the commands of this run (also in ``history``).

@@ -22,6 +22,7 @@ the configured limits, sent while the link is down or while the autopilot is
 not in the companion's mode is refused (returns False, logged), never clipped
 or sent.
 """
+
 from __future__ import annotations
 
 from typing import Protocol, runtime_checkable
@@ -60,8 +61,7 @@ class Link(Protocol):
     def request_mode(self, name: str, now_s: float | None = None) -> bool:
         """Ask for the mode role ``name`` ("GUIDED", "LAND", ...)."""
 
-    def send_velocity_body(self, v_body_frd: np.ndarray, yaw_rate: float = 0.0,
-                           now_s: float | None = None) -> bool:
+    def send_velocity_body(self, v_body_frd: np.ndarray, yaw_rate: float = 0.0, now_s: float | None = None) -> bool:
         """(3,) body FRD m/s velocity setpoint (heading frame) and yaw rate rad/s; False when refused."""
 
     def hold(self, now_s: float | None = None) -> bool:

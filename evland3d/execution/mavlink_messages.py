@@ -4,6 +4,7 @@ World frame W is NWU (x north, y west, z up); MAVLink's local frame is NED:
 (x, -y, -z). Velocity setpoints use the real SET_POSITION_TARGET_LOCAL_NED
 type_mask semantics: a set bit means "ignore this field".
 """
+
 from __future__ import annotations
 
 import os
@@ -15,15 +16,27 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
 #: ArduCopter custom_mode numbers (pymavlink's COPTER_MODE enum, ArduCopter's mode.h) of the modes the
 #: companion commands and the simulated ArduCopter (evland3d.sim.autopilot) flies: the one ArduPilot table
-COPTER_MODES = {name: int(getattr(mavlink2, f"COPTER_MODE_{name}"))
-                for name in ("STABILIZE", "ALT_HOLD", "GUIDED", "LOITER", "LAND", "BRAKE")}
+COPTER_MODES = {
+    name: int(getattr(mavlink2, f"COPTER_MODE_{name}"))
+    for name in ("STABILIZE", "ALT_HOLD", "GUIDED", "LOITER", "LAND", "BRAKE")
+}
 
 #: PX4 flight modes as (main_mode, sub_mode) (src/modules/commander/px4_custom_mode.h): the one PX4 table,
 #: used by the link and the simulated PX4 (evland3d.sim.px4)
 PX4_MODES = {
-    "MANUAL": (1, 0), "ALTCTL": (2, 0), "POSCTL": (3, 0), "AUTO.READY": (4, 1), "AUTO.TAKEOFF": (4, 2),
-    "AUTO.LOITER": (4, 3), "AUTO.MISSION": (4, 4), "AUTO.RTL": (4, 5), "AUTO.LAND": (4, 6),
-    "AUTO.PRECLAND": (4, 9), "ACRO": (5, 0), "OFFBOARD": (6, 0), "STABILIZED": (7, 0),
+    "MANUAL": (1, 0),
+    "ALTCTL": (2, 0),
+    "POSCTL": (3, 0),
+    "AUTO.READY": (4, 1),
+    "AUTO.TAKEOFF": (4, 2),
+    "AUTO.LOITER": (4, 3),
+    "AUTO.MISSION": (4, 4),
+    "AUTO.RTL": (4, 5),
+    "AUTO.LAND": (4, 6),
+    "AUTO.PRECLAND": (4, 9),
+    "ACRO": (5, 0),
+    "OFFBOARD": (6, 0),
+    "STABILIZED": (7, 0),
 }
 _PX4_NAMES = {v: k for k, v in PX4_MODES.items()}
 
@@ -42,6 +55,7 @@ def px4_mode_name(custom_mode: int) -> str:
     name = _PX4_NAMES.get((main, sub if main == 4 else 0))
     return name if name is not None else f"PX4:{main}.{sub}"
 
+
 _IGNORE_POS = 0b0000_0000_0111
 _IGNORE_ACC = 0b0001_1100_0000
 _IGNORE_YAW = 0b0100_0000_0000
@@ -57,38 +71,77 @@ def nwu_to_ned(v: np.ndarray) -> tuple[float, float, float]:
 class CompanionEncoder:
     """Builds the companion's messages with its own system/component ids and sequence."""
 
-    def __init__(self, system_id: int = 1, component_id: int = ONBOARD_COMPONENT,
-                 target_system: int = 1, target_component: int = 1):
+    def __init__(
+        self,
+        system_id: int = 1,
+        component_id: int = ONBOARD_COMPONENT,
+        target_system: int = 1,
+        target_component: int = 1,
+    ):
         self.mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self.target = (target_system, target_component)
 
     def heartbeat(self):
-        return self.mav.heartbeat_encode(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID,
-                                         0, 0, mavlink2.MAV_STATE_ACTIVE)
+        return self.mav.heartbeat_encode(
+            mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE
+        )
 
     def set_mode(self, mode: str):
-        return self.mav.command_long_encode(*self.target, mavlink2.MAV_CMD_DO_SET_MODE, 0,
-                                            mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, COPTER_MODES[mode],
-                                            0, 0, 0, 0, 0)
+        return self.mav.command_long_encode(
+            *self.target,
+            mavlink2.MAV_CMD_DO_SET_MODE,
+            0,
+            mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            COPTER_MODES[mode],
+            0,
+            0,
+            0,
+            0,
+            0,
+        )
 
     def set_mode_px4(self, mode: str):
         """MAV_CMD_DO_SET_MODE for PX4: param1 base mode (custom mode enabled), param2 main mode, param3 sub
         mode, as Commander.cpp reads them (not the packed HEARTBEAT custom_mode)."""
         main, sub = PX4_MODES[mode]
-        return self.mav.command_long_encode(*self.target, mavlink2.MAV_CMD_DO_SET_MODE, 0,
-                                            mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, float(main), float(sub),
-                                            0, 0, 0, 0)
+        return self.mav.command_long_encode(
+            *self.target,
+            mavlink2.MAV_CMD_DO_SET_MODE,
+            0,
+            mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            float(main),
+            float(sub),
+            0,
+            0,
+            0,
+            0,
+        )
 
     def arm(self, arm: bool = True):
-        return self.mav.command_long_encode(*self.target, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0,
-                                            1.0 if arm else 0.0, 0, 0, 0, 0, 0, 0)
+        return self.mav.command_long_encode(
+            *self.target, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1.0 if arm else 0.0, 0, 0, 0, 0, 0, 0
+        )
 
     def velocity_world(self, time_boot_ms: int, v_world_mps: np.ndarray, yaw_rate_rps: float = 0.0):
         """Velocity setpoint in the local (world) frame, NWU in, NED on the wire."""
         vx, vy, vz = nwu_to_ned(v_world_mps)
         return self.mav.set_position_target_local_ned_encode(
-            int(time_boot_ms) & 0xFFFFFFFF, *self.target, mavlink2.MAV_FRAME_LOCAL_NED,
-            VELOCITY_YAWRATE_MASK, 0, 0, 0, vx, vy, vz, 0, 0, 0, 0, float(yaw_rate_rps))
+            int(time_boot_ms) & 0xFFFFFFFF,
+            *self.target,
+            mavlink2.MAV_FRAME_LOCAL_NED,
+            VELOCITY_YAWRATE_MASK,
+            0,
+            0,
+            0,
+            vx,
+            vy,
+            vz,
+            0,
+            0,
+            0,
+            0,
+            float(yaw_rate_rps),
+        )
 
     def velocity_local_ned(self, time_boot_ms: int, v_ned_mps, yaw_rate_rps: float = 0.0):
         """Velocity setpoint in MAV_FRAME_LOCAL_NED (north, east, down, m/s) and yaw rate (rad/s, clockwise).
@@ -98,47 +151,101 @@ class CompanionEncoder:
         """
         vx, vy, vz = (float(c) for c in v_ned_mps)
         return self.mav.set_position_target_local_ned_encode(
-            int(time_boot_ms) & 0xFFFFFFFF, *self.target, mavlink2.MAV_FRAME_LOCAL_NED,
-            VELOCITY_YAWRATE_MASK, 0, 0, 0, vx, vy, vz, 0, 0, 0, 0, float(yaw_rate_rps))
+            int(time_boot_ms) & 0xFFFFFFFF,
+            *self.target,
+            mavlink2.MAV_FRAME_LOCAL_NED,
+            VELOCITY_YAWRATE_MASK,
+            0,
+            0,
+            0,
+            vx,
+            vy,
+            vz,
+            0,
+            0,
+            0,
+            0,
+            float(yaw_rate_rps),
+        )
 
     def velocity_body(self, time_boot_ms: int, v_body_frd_mps: np.ndarray, yaw_rate_rps: float = 0.0):
         """Velocity setpoint in MAV_FRAME_BODY_OFFSET_NED: forward, right, down (heading frame)."""
         vx, vy, vz = (float(c) for c in v_body_frd_mps)
         return self.mav.set_position_target_local_ned_encode(
-            int(time_boot_ms) & 0xFFFFFFFF, *self.target, mavlink2.MAV_FRAME_BODY_OFFSET_NED,
-            VELOCITY_YAWRATE_MASK, 0, 0, 0, vx, vy, vz, 0, 0, 0, 0, float(yaw_rate_rps))
+            int(time_boot_ms) & 0xFFFFFFFF,
+            *self.target,
+            mavlink2.MAV_FRAME_BODY_OFFSET_NED,
+            VELOCITY_YAWRATE_MASK,
+            0,
+            0,
+            0,
+            vx,
+            vy,
+            vz,
+            0,
+            0,
+            0,
+            0,
+            float(yaw_rate_rps),
+        )
 
     # -- added for the MAVLink link (evland3d.execution.mavlink_link) ------------
 
     def set_mode_legacy(self, mode: str):
         """SET_MODE (deprecated message, still honoured by ArduPilot; older firmware needs it)."""
-        return self.mav.set_mode_encode(self.target[0], mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                        COPTER_MODES[mode])
+        return self.mav.set_mode_encode(self.target[0], mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, COPTER_MODES[mode])
 
     def message_interval(self, message_id: int, interval_us: float):
         """COMMAND_LONG MAV_CMD_SET_MESSAGE_INTERVAL: ``interval_us`` > 0, -1 = stop, 0 = default rate."""
-        return self.mav.command_long_encode(*self.target, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                            float(message_id), float(interval_us), 0, 0, 0, 0, 0)
+        return self.mav.command_long_encode(
+            *self.target, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(message_id), float(interval_us), 0, 0, 0, 0, 0
+        )
 
-    def landing_target_position(self, time_usec: int, target_ned_m, angle_x_rad: float = 0.0,
-                                angle_y_rad: float = 0.0, distance_m: float = 0.0):
+    def landing_target_position(
+        self, time_usec: int, target_ned_m, angle_x_rad: float = 0.0, angle_y_rad: float = 0.0, distance_m: float = 0.0
+    ):
         """LANDING_TARGET with position_valid = 1 in MAV_FRAME_LOCAL_NED: the target's position (3,) m in
         the autopilot's local NED frame, the only form PX4's mavlink receiver turns into a
         landing_target_pose (angles are informational here)."""
         x, y, z = (float(c) for c in target_ned_m)
-        return self.mav.landing_target_encode(int(time_usec) & 0xFFFFFFFFFFFFFFFF, 0, mavlink2.MAV_FRAME_LOCAL_NED,
-                                              float(angle_x_rad), float(angle_y_rad), float(distance_m),
-                                              0.0, 0.0, x, y, z, [1.0, 0.0, 0.0, 0.0],
-                                              mavlink2.LANDING_TARGET_TYPE_VISION_OTHER, 1)
+        return self.mav.landing_target_encode(
+            int(time_usec) & 0xFFFFFFFFFFFFFFFF,
+            0,
+            mavlink2.MAV_FRAME_LOCAL_NED,
+            float(angle_x_rad),
+            float(angle_y_rad),
+            float(distance_m),
+            0.0,
+            0.0,
+            x,
+            y,
+            z,
+            [1.0, 0.0, 0.0, 0.0],
+            mavlink2.LANDING_TARGET_TYPE_VISION_OTHER,
+            1,
+        )
 
-    def landing_target(self, time_usec: int, angle_x_rad: float, angle_y_rad: float, distance_m: float,
-                       frame: int = mavlink2.MAV_FRAME_BODY_FRD):
+    def landing_target(
+        self,
+        time_usec: int,
+        angle_x_rad: float,
+        angle_y_rad: float,
+        distance_m: float,
+        frame: int = mavlink2.MAV_FRAME_BODY_FRD,
+    ):
         """LANDING_TARGET with line-of-sight angles (position_valid = 0), as ArduPilot's PLND_TYPE=1 reads it.
 
         angle_x_rad: towards the body right (+y_B); angle_y_rad: towards the tail (-x_B),
         i.e. a downward camera with image top at the nose; distance_m: metres along the line of
         sight, 0 = let the autopilot use its rangefinder.
         """
-        return self.mav.landing_target_encode(int(time_usec) & 0xFFFFFFFFFFFFFFFF, 0, int(frame),
-                                              float(angle_x_rad), float(angle_y_rad), float(distance_m),
-                                              0.0, 0.0)
+        return self.mav.landing_target_encode(
+            int(time_usec) & 0xFFFFFFFFFFFFFFFF,
+            0,
+            int(frame),
+            float(angle_x_rad),
+            float(angle_y_rad),
+            float(distance_m),
+            0.0,
+            0.0,
+        )

@@ -6,6 +6,7 @@ into them with ``from_config``; ``problems()`` lists the values out of range
 (for the config's range check, naming the field). Light on purpose (no
 OpenCV): the config module may import it.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -36,8 +37,9 @@ def _raise_problems(obj) -> None:
 
 
 def _positive(obj, names) -> list[tuple[str, str]]:
-    return [(n, "must be finite and > 0") for n in names
-            if not (math.isfinite(getattr(obj, n)) and getattr(obj, n) > 0)]
+    return [
+        (n, "must be finite and > 0") for n in names if not (math.isfinite(getattr(obj, n)) and getattr(obj, n) > 0)
+    ]
 
 
 @dataclass
@@ -73,8 +75,9 @@ class SupervisorLimits:
 
     def problems(self) -> list[tuple[str, str]]:
         """``[(field, what is wrong), ...]``; empty when every value is in range."""
-        found = _positive(self, ("lost_hold_s", "lost_abort_s", "stale_frame_s", "land_handover_m",
-                                 "abort_climb_m", "mode_switch_s"))
+        found = _positive(
+            self, ("lost_hold_s", "lost_abort_s", "stale_frame_s", "land_handover_m", "abort_climb_m", "mode_switch_s")
+        )
         if not 0.0 <= self.release_belief <= 1.0:
             found.append(("release_belief", "must be in [0, 1]"))
         if not found and self.lost_abort_s < self.lost_hold_s:

@@ -3,6 +3,7 @@
 Pixels (u, v) = (column, row), the pixel centre of column u at u, as in
 :func:`evland3d.geometry.camera.project`.
 """
+
 from __future__ import annotations
 
 import cv2
@@ -11,8 +12,13 @@ import numpy as np
 from evland3d.types import CameraIntrinsics
 
 
-def project_region(cells_world: np.ndarray, T_world_cam: np.ndarray, intrinsics: CameraIntrinsics,
-                   shape: tuple[int, int] | None = None, cell_size_m: float | None = None) -> np.ndarray:
+def project_region(
+    cells_world: np.ndarray,
+    T_world_cam: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    shape: tuple[int, int] | None = None,
+    cell_size_m: float | None = None,
+) -> np.ndarray:
     """Mask of the image pixels covered by a region's grid cells.
 
     cells_world: (N, 3) cell centres, world frame (+z up), metres, z = surface height.
@@ -35,7 +41,7 @@ def project_region(cells_world: np.ndarray, T_world_cam: np.ndarray, intrinsics:
         cell_size_m = _cell_spacing(cells[:, :2])
     h = 0.5 * float(cell_size_m)
     offs = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
-    corners = (cells[:, None, :] + offs[None]).reshape(-1, 3)            # (4N, 3) world
+    corners = (cells[:, None, :] + offs[None]).reshape(-1, 3)  # (4N, 3) world
     T_cam_world = np.linalg.inv(np.asarray(T_world_cam, dtype=np.float64))
     pc = corners @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
     z = pc[:, 2].reshape(-1, 4)
@@ -48,7 +54,7 @@ def project_region(cells_world: np.ndarray, T_world_cam: np.ndarray, intrinsics:
     vis = (hi[:, 0] >= -1) & (lo[:, 0] <= W) & (hi[:, 1] >= -1) & (lo[:, 1] <= H)
     shift = 4
     polys = np.round(np.clip(uv[vis], -1e5, 1e5) * (1 << shift)).astype(np.int32)
-    for poly in polys:   # one call per cell: fillPoly of all at once would XOR overlaps
+    for poly in polys:  # one call per cell: fillPoly of all at once would XOR overlaps
         cv2.fillConvexPoly(mask, poly, 1, lineType=cv2.LINE_8, shift=shift)
     return mask.astype(bool)
 
@@ -87,7 +93,7 @@ def region_depth(depth_m: np.ndarray | None, region_mask: np.ndarray, stride: in
     if z.size == 0:
         return None
     k = z.size // 2
-    part = np.partition(z, k)               # one partition: several times faster than np.median here
+    part = np.partition(z, k)  # one partition: several times faster than np.median here
     if z.size % 2:
         return float(part[k])
     return 0.5 * (float(part[:k].max()) + float(part[k]))

@@ -1,4 +1,5 @@
 """Search flight (``search.pattern: spiral``): an outward square spiral of waypoints flown at the search altitude."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -25,8 +26,15 @@ class WaypointFollower:
     Holds the waypoint list and its progress (the search's only state).
     """
 
-    def __init__(self, waypoints_xy: np.ndarray, altitude_m: float, speed_mps: float,
-                 accept_m: float = 0.3, k_alt: float = 1.0, vz_max_mps: float = 0.5):
+    def __init__(
+        self,
+        waypoints_xy: np.ndarray,
+        altitude_m: float,
+        speed_mps: float,
+        accept_m: float = 0.3,
+        k_alt: float = 1.0,
+        vz_max_mps: float = 0.5,
+    ):
         self.waypoints = np.asarray(waypoints_xy, float)
         self.altitude_m = float(altitude_m)
         self.speed_mps = float(speed_mps)
@@ -49,6 +57,6 @@ class WaypointFollower:
             return np.array([0.0, 0.0, vz])
         d = self.waypoints[self.index] - p[:2]
         dist = float(np.linalg.norm(d))
-        speed = min(self.speed_mps, 0.8 * dist + 0.05)     # slow into the corner
+        speed = min(self.speed_mps, 0.8 * dist + 0.05)  # slow into the corner
         v = d / dist * speed
         return np.array([v[0], v[1], vz])

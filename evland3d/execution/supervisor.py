@@ -17,6 +17,7 @@ never to guess. Every transition is logged with its reason and kept in
 ``transitions``. This and the tracker/link are the only stateful parts of
 execution.
 """
+
 from __future__ import annotations
 
 import logging
@@ -33,19 +34,18 @@ log = logging.getLogger(__name__)
 TRANSITIONS_MAX = 1000
 
 
-
 class SupervisorState(str, Enum):
     """The supervisor's states. Each is also its name as a string: ``SupervisorState.SEARCH == "SEARCH"``,
     and ``str()``, f-strings, ``%s`` and JSON give the bare name (as ``enum.StrEnum`` of Python 3.11 does;
     this form also runs on 3.10, which the project supports)."""
 
-    SEARCH = "SEARCH"           # no site committed: fly the search pattern
-    LOCKED = "LOCKED"           # a site is committed: lock the tracker on it
-    ALIGN = "ALIGN"             # features tracked: centre over the site at constant altitude
-    DESCEND = "DESCEND"         # aligned: descend by IBVS (or LAND with LANDING_TARGET)
-    TOUCHDOWN = "TOUCHDOWN"     # LAND mode has the vehicle
-    HOLD = "HOLD"               # doubt (lost track, stale frames, link): hold, re-acquire
-    ABORT = "ABORT"             # site released: climb, then search again; or handed back
+    SEARCH = "SEARCH"  # no site committed: fly the search pattern
+    LOCKED = "LOCKED"  # a site is committed: lock the tracker on it
+    ALIGN = "ALIGN"  # features tracked: centre over the site at constant altitude
+    DESCEND = "DESCEND"  # aligned: descend by IBVS (or LAND with LANDING_TARGET)
+    TOUCHDOWN = "TOUCHDOWN"  # LAND mode has the vehicle
+    HOLD = "HOLD"  # doubt (lost track, stale frames, link): hold, re-acquire
+    ABORT = "ABORT"  # site released: climb, then search again; or handed back
 
     def __str__(self) -> str:
         return self.value
@@ -65,14 +65,14 @@ class Observation:
     frame_age_s: float
     link_ok: bool
     in_guided: bool
-    in_land: bool = False               # the autopilot reports LAND (precision-landing descent)
-    committed: bool = False             # a site has been committed (the selector's word)
-    locked: bool = False                # the tracker has features on the site
+    in_land: bool = False  # the autopilot reports LAND (precision-landing descent)
+    committed: bool = False  # a site has been committed (the selector's word)
+    locked: bool = False  # the tracker has features on the site
     track_lost: bool = False
-    aligned: bool = False               # image error within the alignment tolerance
-    servo_velocity: np.ndarray | None = None   # (3,) body FRD, saturated, from the visual servo
-    site_belief: float | None = None    # current belief of the committed site's footprint
-    height_m: float | None = None       # above the site
+    aligned: bool = False  # image error within the alignment tolerance
+    servo_velocity: np.ndarray | None = None  # (3,) body FRD, saturated, from the visual servo
+    site_belief: float | None = None  # current belief of the committed site's footprint
+    height_m: float | None = None  # above the site
     search_velocity: np.ndarray | None = None  # (3,) body FRD, from the search pattern
 
 
@@ -81,11 +81,11 @@ class Directive:
     """What to do this step: ``send`` a velocity (body FRD, m/s), ``land``, or nothing."""
 
     state: SupervisorState
-    velocity: np.ndarray | None     # None: send no setpoint at all (stop commanding)
+    velocity: np.ndarray | None  # None: send no setpoint at all (stop commanding)
     request_mode: str | None = None
     reacquire: bool = False
-    release_site: bool = False      # forget the committed site: the selector must commit afresh
-    landing_target: bool = False    # send this frame's LANDING_TARGET (precision-landing descent)
+    release_site: bool = False  # forget the committed site: the selector must commit afresh
+    landing_target: bool = False  # send this frame's LANDING_TARGET (precision-landing descent)
     reason: str = ""
 
 
@@ -101,12 +101,12 @@ class Transition:
 class LandingSupervisor:
     limits: SupervisorLimits = field(default_factory=SupervisorLimits)
     v_z_max_mps: float = 0.30
-    precision_landing: bool = False     # execution.mode == "landing_target"
+    precision_landing: bool = False  # execution.mode == "landing_target"
     state: SupervisorState = SEARCH
     transitions: list[Transition] = field(default_factory=list)
     _lost_since: float | None = None
     _abort_until_s: float | None = None
-    _climb_pending: bool = False        # abort from LAND: start the climb once GUIDED is back
+    _climb_pending: bool = False  # abort from LAND: start the climb once GUIDED is back
     _guided_requested_s: float | None = None
     #: the directive of the latest step (for observers: the live view shows the command)
     last_directive: Directive | None = None
@@ -114,7 +114,7 @@ class LandingSupervisor:
     def _go(self, now: float, state: SupervisorState, reason: str) -> None:
         if state != self.state:
             self.transitions.append(Transition(now, self.state, state, reason))
-            if len(self.transitions) > 2 * TRANSITIONS_MAX:     # trimmed in batches: amortised O(1)
+            if len(self.transitions) > 2 * TRANSITIONS_MAX:  # trimmed in batches: amortised O(1)
                 del self.transitions[:-TRANSITIONS_MAX]
             log.info("t=%.2f s: %s -> %s (%s)", now, self.state, state, reason)
             self.state = state
@@ -145,7 +145,7 @@ class LandingSupervisor:
         """Link lost, the autopilot out of GUIDED (or LAND in a precision descent), stale frames; else None."""
         lim, now = self.limits, ob.now_s
         if not ob.link_ok:
-            if self.state == SEARCH:        # nothing is commanded in search: just wait for the link
+            if self.state == SEARCH:  # nothing is commanded in search: just wait for the link
                 return Directive(SEARCH, None, reason="no link")
             self._go(now, HOLD, "MAVLink link lost")
             return Directive(HOLD, None, reason="link lost: the autopilot's GUID_TIMEOUT stops the vehicle")
@@ -157,13 +157,14 @@ class LandingSupervisor:
                 self._go(now, ABORT, "autopilot left GUIDED: handing back")
                 self._abort_until_s = None
                 return Directive(ABORT, None, release_site=True, reason="handed back")
-            if self.state == ABORT and self._climb_pending:     # aborted out of LAND: ask again
+            if self.state == ABORT and self._climb_pending:  # aborted out of LAND: ask again
                 return Directive(ABORT, None, request_mode="GUIDED", reason="abort: waiting for GUIDED")
             return Directive(self.state, None, reason="not in GUIDED: the pilot or autopilot has control")
-        if not ob.frame_age_s <= lim.stale_frame_s:     # NaN (unknown age) is stale too
+        if not ob.frame_age_s <= lim.stale_frame_s:  # NaN (unknown age) is stale too
             self._go(now, HOLD, f"depth frames stale ({ob.frame_age_s:.2f} s)")
-            return Directive(HOLD, np.zeros(3), request_mode="GUIDED" if landing_on_target else None,
-                             reason="stale frames")
+            return Directive(
+                HOLD, np.zeros(3), request_mode="GUIDED" if landing_on_target else None, reason="stale frames"
+            )
         return None
 
     def _abort_climb(self, ob: Observation) -> Directive | None:
@@ -191,15 +192,18 @@ class LandingSupervisor:
         """A site is committed (LOCKED, ALIGN, DESCEND, HOLD): release it, hold on a lost track, or servo."""
         lim = self.limits
         if ob.site_belief is not None and ob.site_belief < lim.release_belief and self.state in (ALIGN, DESCEND, HOLD):
-            return self._abort(ob, f"site belief fell to {ob.site_belief:.2f} (< {lim.release_belief}): something moved in")
+            return self._abort(
+                ob, f"site belief fell to {ob.site_belief:.2f} (< {lim.release_belief}): something moved in"
+            )
         if ob.track_lost or not ob.locked:
             return self._track_lost(ob, landing_on_target)
         self._lost_since = None
         v = ob.servo_velocity
         if v is None or not np.all(np.isfinite(v)):
             self._go(ob.now_s, HOLD, "non-finite servo command")
-            return Directive(HOLD, np.zeros(3), request_mode="GUIDED" if landing_on_target else None,
-                             reason="non-finite command")
+            return Directive(
+                HOLD, np.zeros(3), request_mode="GUIDED" if landing_on_target else None, reason="non-finite command"
+            )
         return self._servo(ob, v)
 
     def _track_lost(self, ob: Observation, landing_on_target: bool) -> Directive:
@@ -211,7 +215,7 @@ class LandingSupervisor:
         if lost_for >= lim.lost_abort_s:
             return self._abort(ob, f"track lost for {lost_for:.1f} s")
         if landing_on_target:
-            if lost_for < lim.lost_hold_s:     # LAND keeps its last estimate; send no new target
+            if lost_for < lim.lost_hold_s:  # LAND keeps its last estimate; send no new target
                 return Directive(DESCEND, None, reacquire=True, reason="no track: no landing target")
             self._go(now, HOLD, "track lost during the precision descent: back to GUIDED, holding")
             return Directive(HOLD, np.zeros(3), request_mode="GUIDED", reacquire=True, reason="no track")
@@ -227,26 +231,31 @@ class LandingSupervisor:
         if self.state == ALIGN and ob.aligned:
             self._go(now, DESCEND, "aligned over the site")
             if self.precision_landing:
-                return Directive(DESCEND, None, request_mode="LAND", landing_target=True,
-                                 reason="precision landing: LAND with LANDING_TARGET")
+                return Directive(
+                    DESCEND,
+                    None,
+                    request_mode="LAND",
+                    landing_target=True,
+                    reason="precision landing: LAND with LANDING_TARGET",
+                )
         if self.state == DESCEND and self.precision_landing:
             if ob.height_m is not None and ob.height_m < lim.land_handover_m:
                 self._go(now, TOUCHDOWN, f"{ob.height_m:.2f} m above the site: LAND finishes alone")
                 return Directive(TOUCHDOWN, None)
-            if not ob.in_land:      # LAND requested, not yet reported: hold and ask again
+            if not ob.in_land:  # LAND requested, not yet reported: hold and ask again
                 return Directive(DESCEND, np.zeros(3), request_mode="LAND", reason="waiting for LAND")
             return Directive(DESCEND, None, landing_target=True)
         if self.state == DESCEND and ob.height_m is not None and ob.height_m < lim.land_handover_m:
             self._go(now, TOUCHDOWN, f"{ob.height_m:.2f} m above the site: LAND mode takes over")
             return Directive(TOUCHDOWN, None, request_mode="LAND")
         if self.state == ALIGN:
-            v = np.array([v[0], v[1], 0.0])        # hold altitude until aligned
+            v = np.array([v[0], v[1], 0.0])  # hold altitude until aligned
         return Directive(self.state, v)
 
     def _abort(self, ob: Observation, reason: str) -> Directive:
         self._go(ob.now_s, ABORT, reason)
         self._lost_since = None
-        if not ob.in_guided:        # precision descent in LAND: take GUIDED back, then climb
+        if not ob.in_guided:  # precision descent in LAND: take GUIDED back, then climb
             self._abort_until_s, self._climb_pending = None, True
             return Directive(ABORT, None, request_mode="GUIDED", release_site=True, reason=reason)
         self._abort_until_s = ob.now_s + self.limits.abort_climb_m / self.v_z_max_mps

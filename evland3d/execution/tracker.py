@@ -38,6 +38,7 @@ at lock time for evenly textured regions.
 The tracker holds state (the previous image, points, outline) per instance;
 the module has no global state.
 """
+
 from __future__ import annotations
 
 import logging
@@ -114,11 +115,11 @@ class TrackResult:
 class _Detection(NamedTuple):
     """One detection try of :meth:`RegionTracker.lock_on`."""
 
-    points: np.ndarray          # (N, 2) float32 pixels
-    spread: float               # fraction of the region's grid cells holding a feature
+    points: np.ndarray  # (N, 2) float32 pixels
+    spread: float  # fraction of the region's grid cells holding a feature
     fast_threshold: int
-    grown_px: int               # dilation of the mask (0 = not grown)
-    mask_u8: np.ndarray         # (H, W) uint8 mask the outline is taken from (255 inside)
+    grown_px: int  # dilation of the mask (0 = not grown)
+    mask_u8: np.ndarray  # (H, W) uint8 mask the outline is taken from (255 inside)
 
 
 # ---------------------------------------------------------------------------
@@ -183,8 +184,9 @@ class RegionTracker:
 
     # -- lock ----------------------------------------------------------------
 
-    def lock_on(self, gray: np.ndarray, region_mask: np.ndarray, depth_m: np.ndarray | None = None,
-                center_px=None) -> LockResult:
+    def lock_on(
+        self, gray: np.ndarray, region_mask: np.ndarray, depth_m: np.ndarray | None = None, center_px=None
+    ) -> LockResult:
         """Detect features in the region and start tracking it.
 
         gray:        (H, W) uint8 image.
@@ -211,8 +213,16 @@ class RegionTracker:
         depth = region_depth(depth_m, rm) if depth_m is not None else None
         if area == 0:
             logger.info("lock_on: the region mask is empty (region not in view)")
-            return LockResult(False, np.zeros((0, 2), np.float32), None, p.fast_thresholds[0], 0, 0.0, depth,
-                              "region mask is empty (region not in the image)")
+            return LockResult(
+                False,
+                np.zeros((0, 2), np.float32),
+                None,
+                p.fast_thresholds[0],
+                0,
+                0.0,
+                depth,
+                "region mask is empty (region not in the image)",
+            )
         if center_px is None:
             m = cv2.moments(rm.astype(np.uint8), binaryImage=True)
             center = np.array([m["m10"] / m["m00"], m["m01"] / m["m00"]])
@@ -226,14 +236,20 @@ class RegionTracker:
         pts, spread, th, grow, used_mask = best
         reason = "; ".join(steps)
         if pts.shape[0] < p.min_features:
-            reason = (f"low texture: only {pts.shape[0]} features (< min_features {p.min_features}) "
-                      f"after lowering the FAST threshold to {p.fast_thresholds[-1]} and growing the mask; "
-                      + reason)
+            reason = (
+                f"low texture: only {pts.shape[0]} features (< min_features {p.min_features}) "
+                f"after lowering the FAST threshold to {p.fast_thresholds[-1]} and growing the mask; " + reason
+            )
             logger.info("lock_on failed: %s", reason)
             return LockResult(False, pts, center, th, grow, spread, depth, reason)
         if steps:
-            logger.info("lock_on: %d features (spread %.2f) at FAST threshold %d, mask grown by %d px",
-                        pts.shape[0], spread, th, grow)
+            logger.info(
+                "lock_on: %d features (spread %.2f) at FAST threshold %d, mask grown by %d px",
+                pts.shape[0],
+                spread,
+                th,
+                grow,
+            )
         self._prev = g.copy()
         self._points = pts
         self._anchor = center
@@ -247,8 +263,9 @@ class RegionTracker:
         """Enough features for a lock at the first try: ``lock_min_features``, spread over ``min_spread``."""
         return pts.shape[0] >= self.params.lock_min_features and spread >= self.params.min_spread
 
-    def _detect_lowering_threshold(self, g: np.ndarray, outline_mask: np.ndarray,
-                                   steps: list[str]) -> tuple[_Detection, bool]:
+    def _detect_lowering_threshold(
+        self, g: np.ndarray, outline_mask: np.ndarray, steps: list[str]
+    ) -> tuple[_Detection, bool]:
         """Detect in the region mask (inset by ``inset_px``) at each FAST threshold in turn until enough.
 
         Returns the best try (most features, the later threshold on a tie) and whether a try had enough;
@@ -270,12 +287,18 @@ class RegionTracker:
                 return best, True
             steps.append(f"{pts.shape[0]} features (spread {spread:.2f}) at FAST threshold {th}")
             if k + 1 < len(p.fast_thresholds):
-                logger.info("lock_on: low texture, %d features (spread %.2f) at FAST threshold %d; lowering to %d",
-                            pts.shape[0], spread, th, p.fast_thresholds[k + 1])
+                logger.info(
+                    "lock_on: low texture, %d features (spread %.2f) at FAST threshold %d; lowering to %d",
+                    pts.shape[0],
+                    spread,
+                    th,
+                    p.fast_thresholds[k + 1],
+                )
         return best, False
 
-    def _detect_growing_mask(self, g: np.ndarray, outline_mask: np.ndarray, area: int, best: _Detection,
-                             steps: list[str]) -> _Detection:
+    def _detect_growing_mask(
+        self, g: np.ndarray, outline_mask: np.ndarray, area: int, best: _Detection, steps: list[str]
+    ) -> _Detection:
         """At the lowest FAST threshold, dilate the mask by each of ``grow_fractions`` of the region's
         equivalent radius until enough features; returns the best try (``best`` if none has more)."""
         p = self.params
@@ -302,8 +325,9 @@ class RegionTracker:
             steps.append(f"{pts.shape[0]} features after growing by {grow} px")
         return best
 
-    def reacquire(self, gray: np.ndarray, region_mask: np.ndarray, depth_m: np.ndarray | None = None,
-                  center_px=None) -> LockResult:
+    def reacquire(
+        self, gray: np.ndarray, region_mask: np.ndarray, depth_m: np.ndarray | None = None, center_px=None
+    ) -> LockResult:
         """Re-lock on a freshly reprojected region mask (same arguments as :meth:`lock_on`).
 
         For when :meth:`update` reports ``lost`` (or drift is suspected): the
@@ -350,8 +374,16 @@ class RegionTracker:
         p0r, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, p1, None, winSize=win, maxLevel=p.klt_levels, criteria=crit)
         fb = np.linalg.norm(p0r - p0, axis=1)
         cur = p1 + off
-        good = ((st1.ravel() == 1) & (st2.ravel() == 1) & (fb < p.fb_max_px) & np.all(np.isfinite(cur), axis=1)
-                & (cur[:, 0] >= 0) & (cur[:, 0] <= W - 1) & (cur[:, 1] >= 0) & (cur[:, 1] <= H - 1))
+        good = (
+            (st1.ravel() == 1)
+            & (st2.ravel() == 1)
+            & (fb < p.fb_max_px)
+            & np.all(np.isfinite(cur), axis=1)
+            & (cur[:, 0] >= 0)
+            & (cur[:, 0] <= W - 1)
+            & (cur[:, 1] >= 0)
+            & (cur[:, 1] <= H - 1)
+        )
         src, dst = prev_pts[good], cur[good]
 
         # 2. geometric verification: one homography for the (planar) region
@@ -364,8 +396,10 @@ class RegionTracker:
             return TrackResult(empty, None, 0, True, False)
         dst = dst[inl]
         self._anchor = cv2.perspectiveTransform(self._anchor.reshape(1, 1, 2), Hm).reshape(2)
-        self._polys = [cv2.perspectiveTransform(q.reshape(-1, 1, 2).astype(np.float64), Hm).reshape(-1, 2)
-                       .astype(np.float32) for q in self._polys]
+        self._polys = [
+            cv2.perspectiveTransform(q.reshape(-1, 1, 2).astype(np.float64), Hm).reshape(-1, 2).astype(np.float32)
+            for q in self._polys
+        ]
         dst = dst[self._inside_outline(dst, p.ransac_px)]
 
         # 3. re-detect inside the carried outline when too few remain
@@ -399,8 +433,13 @@ class RegionTracker:
                     # FAST threshold for the next re-detections
                     lower = [t for t in p.fast_thresholds if t < self._fast_threshold]
                     if lower:
-                        logger.info("tracker: re-detection found %d features (%d wanted); FAST threshold %d -> %d",
-                                    new.shape[0], want - n, self._fast_threshold, lower[0])
+                        logger.info(
+                            "tracker: re-detection found %d features (%d wanted); FAST threshold %d -> %d",
+                            new.shape[0],
+                            want - n,
+                            self._fast_threshold,
+                            lower[0],
+                        )
                         self._fast_threshold = lower[0]
         return dst, redetected
 

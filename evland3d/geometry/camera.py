@@ -1,4 +1,5 @@
 """Pinhole back-projection and projection (camera frame: x right, y down, z forward)."""
+
 from __future__ import annotations
 
 from functools import lru_cache
@@ -45,7 +46,7 @@ def _backproject_into(depth, stride, lo, hi, xs, ys, rotate, R, t, out):  # prag
             d = row[cc * stride]
             if d > lo and d <= hi:
                 z = np.float32(d)
-                x = xs[cc] * z          # float32, as the camera-frame cloud
+                x = xs[cc] * z  # float32, as the camera-frame cloud
                 y = y_over_z * z
                 if rotate:
                     xd, yd, zd = np.float64(x), np.float64(y), np.float64(z)
@@ -60,9 +61,14 @@ def _backproject_into(depth, stride, lo, hi, xs, ys, rotate, R, t, out):  # prag
     return n
 
 
-def backproject(depth_m: np.ndarray, intr: CameraIntrinsics, stride: int = 1,
-                min_range_m: float = 0.0, max_range_m: float = np.inf,
-                T_world_cam: np.ndarray | None = None) -> np.ndarray:
+def backproject(
+    depth_m: np.ndarray,
+    intr: CameraIntrinsics,
+    stride: int = 1,
+    min_range_m: float = 0.0,
+    max_range_m: float = np.inf,
+    T_world_cam: np.ndarray | None = None,
+) -> np.ndarray:
     """Back-project valid pixels of a depth image, in one pass over the pixels.
 
     depth_m: (H, W) float, metres along the optical axis, 0 = no return; every
@@ -77,8 +83,9 @@ def backproject(depth_m: np.ndarray, intr: CameraIntrinsics, stride: int = 1,
     if depth.dtype not in (np.float32, np.float64):
         depth = depth.astype(np.float32)
     if depth.ndim != 2 or depth.shape != (intr.height, intr.width):
-        raise ValueError(f"depth image of shape {depth.shape} does not match the intrinsics' "
-                         f"{intr.width}x{intr.height}")
+        raise ValueError(
+            f"depth image of shape {depth.shape} does not match the intrinsics' {intr.width}x{intr.height}"
+        )
     xs, ys = _pixel_rays(intr, stride)
     # compare in the image's own precision (a Python float against a float32 array, as numpy does)
     lo, hi = depth.dtype.type(max(min_range_m, 0.0)), depth.dtype.type(max_range_m)
@@ -88,9 +95,10 @@ def backproject(depth_m: np.ndarray, intr: CameraIntrinsics, stride: int = 1,
         _backproject_into(depth, stride, lo, hi, xs, ys, False, _EYE3, _ZERO3, out)
     else:
         T = np.asarray(T_world_cam, np.float64)
-        out = np.empty((3, n), np.float64).T    # column-major: each coordinate contiguous
-        _backproject_into(depth, stride, lo, hi, xs, ys, True, np.ascontiguousarray(T[:3, :3]),
-                          np.ascontiguousarray(T[:3, 3]), out)
+        out = np.empty((3, n), np.float64).T  # column-major: each coordinate contiguous
+        _backproject_into(
+            depth, stride, lo, hi, xs, ys, True, np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]), out
+        )
     return out
 
 

@@ -3,6 +3,7 @@
 One definition used by the pipeline (a frame's pose and points, the cached static pose)
 and by the readers (poses in groundtruth.txt / poses.txt).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -28,7 +29,11 @@ def pose_problem(T) -> str | None:
     if np.max(np.abs(t)) >= MAX_COORD_M:
         return f"pose translation {np.round(t, 3).tolist()} is beyond {MAX_COORD_M:g} m"
     R = T[:3, :3]
-    if np.max(np.abs(R)) > 1.0 + ORTHONORMAL_TOL or np.max(np.abs(R.T @ R - np.eye(3))) > ORTHONORMAL_TOL or abs(np.linalg.det(R) - 1.0) > ORTHONORMAL_TOL:
+    if (
+        np.max(np.abs(R)) > 1.0 + ORTHONORMAL_TOL
+        or np.max(np.abs(R.T @ R - np.eye(3))) > ORTHONORMAL_TOL
+        or abs(np.linalg.det(R) - 1.0) > ORTHONORMAL_TOL
+    ):
         return "pose rotation is not orthonormal (not a rotation matrix)"
     if not np.allclose(T[3], (0.0, 0.0, 0.0, 1.0)):
         return f"pose last row is {T[3].tolist()}, expected [0, 0, 0, 1]"

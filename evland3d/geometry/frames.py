@@ -4,6 +4,7 @@ World W is gravity-aligned with x north, y west, z up (NWU); MAVLink's local
 frame is NED = (x, -y, -z). Body B is FRD. Shared by the simulator and the
 vehicle-side code (execution, onboard).
 """
+
 from __future__ import annotations
 
 import math
@@ -15,12 +16,7 @@ GRAVITY_MPS2 = 9.80665
 
 _NED_FROM_WORLD = np.diag([1.0, -1.0, -1.0])
 
-DEFAULT_MOUNT = np.array(
-    [[0.0, -1.0, 0.0, 0.0],
-     [1.0, 0.0, 0.0, 0.0],
-     [0.0, 0.0, 1.0, 0.0],
-     [0.0, 0.0, 0.0, 1.0]]
-)
+DEFAULT_MOUNT = np.array([[0.0, -1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
 """(4, 4) T_body_cam of the contract's default mount: looking down, image top
 towards the nose (x_C = +y_B, y_C = -x_B, z_C = +z_B; the columns of the
 rotation are the camera axes in body coordinates), camera at the body origin."""

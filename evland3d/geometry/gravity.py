@@ -5,6 +5,7 @@ accelerometer (specific force reads +g along up when still); the dominant
 RANSAC plane of the cloud (Open3D), its normal taken as up, pointing towards
 the camera.
 """
+
 from __future__ import annotations
 
 import logging
@@ -26,7 +27,7 @@ def rotation_aligning_up(up_cam: np.ndarray) -> np.ndarray:
     up = np.asarray(up_cam, float)
     up = up / np.linalg.norm(up)
     x_cam = np.array([1.0, 0.0, 0.0])
-    x_h = x_cam - up * (x_cam @ up)           # camera x, made horizontal
+    x_h = x_cam - up * (x_cam @ up)  # camera x, made horizontal
     if np.linalg.norm(x_h) < 1e-6:
         y_cam = np.array([0.0, -1.0, 0.0])
         x_h = np.cross(y_cam, up)
@@ -45,8 +46,9 @@ def up_from_accel(accel_cam: np.ndarray, min_norm_mps2: float) -> np.ndarray:
     return a / n
 
 
-def dominant_plane(points_cam: np.ndarray, voxel_m: float, distance_m: float,
-                   iterations: int, seed: int = 0) -> tuple[np.ndarray, float, float]:
+def dominant_plane(
+    points_cam: np.ndarray, voxel_m: float, distance_m: float, iterations: int, seed: int = 0
+) -> tuple[np.ndarray, float, float]:
     """Largest plane of a camera-frame cloud by Open3D RANSAC.
 
     points_cam: (N, 3) metres, camera frame.
@@ -61,12 +63,13 @@ def dominant_plane(points_cam: np.ndarray, voxel_m: float, distance_m: float,
     if len(pcd.points) < 10:
         raise FrameError("too few points after down-sampling to find the ground plane")
     o3d.utility.random.seed(seed)
-    model, inliers = pcd.segment_plane(distance_threshold=distance_m, ransac_n=3,
-                                       num_iterations=iterations, probability=1.0)
+    model, inliers = pcd.segment_plane(
+        distance_threshold=distance_m, ransac_n=3, num_iterations=iterations, probability=1.0
+    )
     n = np.asarray(model[:3], float)
     d = float(model[3])
     norm = np.linalg.norm(n)
-    if not (np.isfinite(norm) and norm > 1e-12 and np.isfinite(d)):   # collinear points: no plane
+    if not (np.isfinite(norm) and norm > 1e-12 and np.isfinite(d)):  # collinear points: no plane
         raise FrameError("the points do not span a plane (degenerate ground-plane fit)")
     n, d = n / norm, float(d / norm)
     if d < 0:  # the camera (origin) must lie on the positive side: n points at it

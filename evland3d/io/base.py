@@ -1,8 +1,8 @@
 """What every reader provides. Readers are chosen from the source by ``io.registry``."""
+
 from __future__ import annotations
 
 import abc
-
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -51,8 +51,9 @@ class Reader(abc.ABC):
         """Time of frame ``index`` in seconds, without decoding it (override where cheaper)."""
         return self.read(index).timestamp
 
-    def frames(self, max_frames: int | None = None,
-               min_period_s: float = 0.0) -> Iterator[Frame | FrameError | Thinned]:
+    def frames(
+        self, max_frames: int | None = None, min_period_s: float = 0.0
+    ) -> Iterator[Frame | FrameError | Thinned]:
         """Frames in time order, each index once.
 
         An unusable frame comes as its FrameError (with ``frame_index`` set), a
@@ -73,7 +74,7 @@ class Reader(abc.ABC):
                 exc.frame_index = i
                 yield exc
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 (a no-op by default, not abstract: most readers hold nothing)
         """Release files or devices (no-op for most readers). Safe to call twice."""
 
     def __enter__(self):

@@ -1,4 +1,5 @@
 """PLY / PCD reader: one file, or a folder of them sorted by name, one frame each."""
+
 from __future__ import annotations
 
 import logging
@@ -40,8 +41,10 @@ class CloudReader(Reader):
                 raise SourceError(f"{folder / 'poses.txt'}: {len(poses)} poses for {len(self.files)} cloud files")
             back = [k for k in range(1, len(stamps)) if stamps[k] <= stamps[k - 1]]
             if back:
-                raise SourceError(f"{folder / 'poses.txt'}: timestamps must increase (pose {back[0] + 1} "
-                                  f"is not later than pose {back[0]})")
+                raise SourceError(
+                    f"{folder / 'poses.txt'}: timestamps must increase (pose {back[0] + 1} "
+                    f"is not later than pose {back[0]})"
+                )
             self.poses, self.stamps = poses, stamps
         self.intrinsics = None
         if self.poses is not None and present(folder / "camera.json"):
@@ -54,16 +57,26 @@ class CloudReader(Reader):
         return float(self.stamps[index])
 
     def describe(self) -> dict:
-        return {"path": self.path, "layout": "clouds", "frames": len(self),
-                "frame": "camera (poses.txt)" if self.poses is not None else "world",
-                "poses": self.poses is not None, "intrinsics": self.intrinsics is not None}
+        return {
+            "path": self.path,
+            "layout": "clouds",
+            "frames": len(self),
+            "frame": "camera (poses.txt)" if self.poses is not None else "world",
+            "poses": self.poses is not None,
+            "intrinsics": self.intrinsics is not None,
+        }
 
     def read(self, index: int) -> Frame:
         f = self.files[index]
         points = read_cloud_points(f)
-        frame = Frame(index=index, timestamp=float(self.stamps[index]), source=str(f), points=points,
-                      points_frame="camera" if self.poses is not None else "world",
-                      intrinsics=self.intrinsics)
+        frame = Frame(
+            index=index,
+            timestamp=float(self.stamps[index]),
+            source=str(f),
+            points=points,
+            points_frame="camera" if self.poses is not None else "world",
+            intrinsics=self.intrinsics,
+        )
         if self.poses is not None:
             frame.T_world_cam = self.poses[index]
         return frame
@@ -73,9 +86,24 @@ class CloudReader(Reader):
 MAX_HEADER_BYTES = 1 << 16
 #: largest decompressed size accepted from a binary_compressed PCD (LZF expands at most ~100x anyway)
 MAX_PCD_DECOMPRESSED_BYTES = 1 << 31
-_PLY_TYPE_BYTES = {"char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2, "ushort": 2,
-                   "uint16": 2, "int": 4, "int32": 4, "uint": 4, "uint32": 4, "float": 4, "float32": 4,
-                   "double": 8, "float64": 8}
+_PLY_TYPE_BYTES = {
+    "char": 1,
+    "int8": 1,
+    "uchar": 1,
+    "uint8": 1,
+    "short": 2,
+    "int16": 2,
+    "ushort": 2,
+    "uint16": 2,
+    "int": 4,
+    "int32": 4,
+    "uint": 4,
+    "uint32": 4,
+    "float": 4,
+    "float32": 4,
+    "double": 8,
+    "float64": 8,
+}
 
 
 def check_cloud_header(path: Path) -> int:
@@ -111,13 +139,14 @@ def _header_int(path: Path, text: str, what: str) -> int:
 def _check_ply_header(path: Path, head: bytes, size: int) -> int:
     end = head.find(b"end_header")
     if not head.startswith(b"ply") or end < 0:
-        raise FrameError(f"{path}: not a PLY file (no 'ply' magic or no end_header in the first "
-                         f"{MAX_HEADER_BYTES} bytes)")
+        raise FrameError(
+            f"{path}: not a PLY file (no 'ply' magic or no end_header in the first {MAX_HEADER_BYTES} bytes)"
+        )
     nl = head.find(b"\n", end)
     if nl < 0:
         raise FrameError(f"{path}: PLY header is not terminated")
     body = size - (nl + 1)
-    fmt, elements = None, []          # [name, count, min bytes per row, values per row]
+    fmt, elements = None, []  # [name, count, min bytes per row, values per row]
     for raw in head[:end].decode("ascii", "replace").splitlines()[1:]:
         w = raw.split()
         if not w or w[0] in ("comment", "obj_info"):
@@ -128,7 +157,7 @@ def _check_ply_header(path: Path, head: bytes, size: int) -> int:
             elements.append([w[1], _header_int(path, w[2], f"element {w[1]} count"), 0, 0])
         elif w[0] == "property" and elements:
             if len(w) == 5 and w[1] == "list" and w[2] in _PLY_TYPE_BYTES and w[3] in _PLY_TYPE_BYTES:
-                elements[-1][2] += _PLY_TYPE_BYTES[w[2]]          # an empty list: its count only
+                elements[-1][2] += _PLY_TYPE_BYTES[w[2]]  # an empty list: its count only
             elif len(w) == 3 and w[1] in _PLY_TYPE_BYTES:
                 elements[-1][2] += _PLY_TYPE_BYTES[w[1]]
             else:
@@ -144,8 +173,10 @@ def _check_ply_header(path: Path, head: bytes, size: int) -> int:
         need -= 1
     vertices = next((n for name, n, _, _ in elements if name == "vertex"), 0)
     if need > body:
-        raise FrameError(f"{path}: PLY header claims {vertices} vertices, which need at least {need} bytes, "
-                         f"but the file holds {body} after the header (truncated or corrupt)")
+        raise FrameError(
+            f"{path}: PLY header claims {vertices} vertices, which need at least {need} bytes, "
+            f"but the file holds {body} after the header (truncated or corrupt)"
+        )
     return vertices
 
 
@@ -192,18 +223,23 @@ def _check_pcd_header(path: Path, head: bytes, size: int) -> int:
         if body < 8:
             raise FrameError(f"{path}: binary_compressed PCD without its size words")
         import struct
+
         with open(path, "rb") as f:
             f.seek(pos)
             packed, unpacked = struct.unpack("<II", f.read(8))
         if unpacked != points * row or unpacked > MAX_PCD_DECOMPRESSED_BYTES:
-            raise FrameError(f"{path}: PCD header claims {points} points ({points * row} bytes) but the "
-                             f"compressed data unpacks to {unpacked} bytes")
+            raise FrameError(
+                f"{path}: PCD header claims {points} points ({points * row} bytes) but the "
+                f"compressed data unpacks to {unpacked} bytes"
+            )
         need = 8 + packed
     else:
         raise FrameError(f"{path}: PCD DATA {data!r} is not ascii, binary or binary_compressed")
     if need > body:
-        raise FrameError(f"{path}: PCD header claims {points} points, which need at least {need} bytes, "
-                         f"but the file holds {body} after the header (truncated or corrupt)")
+        raise FrameError(
+            f"{path}: PCD header claims {points} points, which need at least {need} bytes, "
+            f"but the file holds {body} after the header (truncated or corrupt)"
+        )
     return points
 
 
@@ -219,12 +255,12 @@ def read_cloud_points(path: Path) -> np.ndarray:
     prev = o3d.utility.get_verbosity_level()
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     try:
-        with native_stderr_to_log() as native:   # RPly prints its own complaint before Open3D returns
+        with native_stderr_to_log() as native:  # RPly prints its own complaint before Open3D returns
             pcd = o3d.io.read_point_cloud(str(path), remove_nan_points=True, remove_infinite_points=True)
     finally:
         o3d.utility.set_verbosity_level(prev)
     complaint = next((line for line in native if "rply" in line.lower() or "error" in line.lower()), None)
-    if complaint is not None:   # a failed parse can leave uninitialised points behind: never use them
+    if complaint is not None:  # a failed parse can leave uninitialised points behind: never use them
         raise FrameError(f"{path}: cloud cannot be decoded ({complaint[:120]})")
     pts = np.asarray(pcd.points, dtype=np.float64)
     if len(pts) == 0:

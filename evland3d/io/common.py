@@ -1,4 +1,5 @@
 """Parsing helpers shared by the readers: timestamped lists, TUM poses, camera.json."""
+
 from __future__ import annotations
 
 import contextlib
@@ -94,7 +95,7 @@ def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
             raise SourceError(f"{path}:{no}: expected 8 numbers 'timestamp tx ty tz qx qy qz qw', got {len(fields)}")
         v = [_number(path, no, f) for f in fields]
         q = np.array(v[4:8])
-        if np.max(np.abs(q)) > 1e6:     # a unit quaternion written out; its squared norm would overflow
+        if np.max(np.abs(q)) > 1e6:  # a unit quaternion written out; its squared norm would overflow
             raise SourceError(f"{path}:{no}: quaternion {q.tolist()} is not a unit quaternion")
         nq = np.linalg.norm(q)
         if nq < 1e-6:
@@ -111,11 +112,13 @@ def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
 def pose_matrix(t: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
     """(4, 4) rigid transform from translation and unit quaternion (x, y, z, w)."""
     x, y, z, w = q_xyzw
-    R = np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    R = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
     T = np.eye(4)
     T[:3, :3] = R
     T[:3, 3] = t
@@ -143,14 +146,20 @@ def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
     """
     try:
         data = json.loads(read_text_bounded(path, MAX_JSON_BYTES))
-    except (ValueError, RecursionError) as exc:   # JSONDecodeError, an integer over 4300 digits, deep nesting
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError, an integer over 4300 digits, deep nesting
         raise SourceError(f"{path}: not valid JSON ({exc.__class__.__name__})") from None
     if not isinstance(data, dict):
         raise SourceError(f"{path}: must hold a JSON object with 'width', 'height', 'intrinsic_matrix'")
     w, h, K = data.get("width"), data.get("height"), data.get("intrinsic_matrix")
     number = (int, float)
-    if not (isinstance(w, int) and isinstance(h, int) and not isinstance(w, bool) and not isinstance(h, bool)
-            and isinstance(K, list) and all(isinstance(v, number) and not isinstance(v, bool) for v in K)):
+    if not (
+        isinstance(w, int)
+        and isinstance(h, int)
+        and not isinstance(w, bool)
+        and not isinstance(h, bool)
+        and isinstance(K, list)
+        and all(isinstance(v, number) and not isinstance(v, bool) for v in K)
+    ):
         raise SourceError(f"{path}: needs integer 'width', 'height' and a list of 9 numbers 'intrinsic_matrix'")
     if w <= 0 or h <= 0 or w > 20000 or h > 20000:
         raise SourceError(f"{path}: image size {w}x{h} is not plausible")
@@ -161,9 +170,11 @@ def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
     if len(K) != 9 or not np.all(np.isfinite(K)):
         raise SourceError(f"{path}: 'intrinsic_matrix' must hold 9 finite numbers (column-major)")
     if K[2] != 0 or K[5] != 0 or K[8] != 1 or K[1] != 0 or K[3] != 0:
-        layout = ("looks row-major (cx, cy at [2], [5]); Open3D's layout is column-major "
-                  "[fx, 0, 0, 0, fy, 0, cx, cy, 1]") if K[6] == 0 and K[7] == 0 and K[8] == 1 else \
-            "must be column-major [fx, 0, 0, 0, fy, 0, cx, cy, 1]"
+        layout = (
+            ("looks row-major (cx, cy at [2], [5]); Open3D's layout is column-major [fx, 0, 0, 0, fy, 0, cx, cy, 1]")
+            if K[6] == 0 and K[7] == 0 and K[8] == 1
+            else "must be column-major [fx, 0, 0, 0, fy, 0, cx, cy, 1]"
+        )
         raise SourceError(f"{path}: 'intrinsic_matrix' {layout}")
     fx, fy, cx, cy = K[0], K[4], K[6], K[7]  # column-major 3x3
     if fx <= 0 or fy <= 0:
@@ -219,7 +230,7 @@ def native_stderr_to_log():
         try:
             sys.stderr.flush()
             saved = os.dup(2)
-        except (OSError, ValueError):    # no fd 2 (embedded interpreter): nothing to route
+        except (OSError, ValueError):  # no fd 2 (embedded interpreter): nothing to route
             yield []
             return
         captured: list[str] = []

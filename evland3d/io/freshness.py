@@ -6,6 +6,7 @@ frame's (a frozen stream repeats the same image under advancing timestamps; a re
 whose lines all point to one file does the same). Fusing such a frame again would count
 one observation twice.
 """
+
 from __future__ import annotations
 
 import math
@@ -18,8 +19,11 @@ from evland3d.types import Frame
 def same_bits(a: np.ndarray, b: np.ndarray) -> bool:
     """Bit-for-bit equal arrays (NaN equals NaN). Against a kept copy of the last frame (a source
     may reuse its buffer) this costs ~0.2 ms at 848x480, where hashing each frame cost 2.5 ms."""
-    return a.dtype == b.dtype and a.shape == b.shape and np.array_equal(
-        np.ascontiguousarray(a).view(np.uint8), np.ascontiguousarray(b).view(np.uint8))
+    return (
+        a.dtype == b.dtype
+        and a.shape == b.shape
+        and np.array_equal(np.ascontiguousarray(a).view(np.uint8), np.ascontiguousarray(b).view(np.uint8))
+    )
 
 
 class FrameFreshness:
@@ -37,8 +41,10 @@ class FrameFreshness:
     def check(self, frame: Frame) -> str | None:
         t = frame.timestamp
         if not (isinstance(t, (int, float)) and math.isfinite(t) and t > self.last_time_s):
-            return (f"frame {frame.index}: timestamp {t} is not later than the last fresh frame's "
-                    f"{self.last_time_s} (duplicate or out of order)")
+            return (
+                f"frame {frame.index}: timestamp {t} is not later than the last fresh frame's "
+                f"{self.last_time_s} (duplicate or out of order)"
+            )
         data = frame.depth_m if frame.depth_m is not None else frame.points
         if data is not None and self._last_data is not None and same_bits(np.asarray(data), self._last_data):
             what = "depth image" if frame.depth_m is not None else "point cloud"

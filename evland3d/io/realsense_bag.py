@@ -27,6 +27,7 @@ seconds). Frames carry the header stamp; streams are associated with each
 other (colour to depth, accel to depth) on the header stamps when the two
 streams' stamps are on one clock, else on bag time.
 """
+
 from __future__ import annotations
 
 import logging
@@ -37,8 +38,17 @@ import numpy as np
 
 from evland3d.errors import FrameError, SourceError
 from evland3d.io.base import Reader
-from evland3d.io.rosbag import (BagEntry, Ros1Bag, StreamTimes, Sync, associate, image_pixels, one_line,
-                                quat_to_rot, to_rgb)
+from evland3d.io.rosbag import (
+    BagEntry,
+    Ros1Bag,
+    StreamTimes,
+    Sync,
+    associate,
+    image_pixels,
+    one_line,
+    quat_to_rot,
+    to_rgb,
+)
 from evland3d.types import CameraIntrinsics, Frame
 
 log = logging.getLogger(__name__)
@@ -137,8 +147,13 @@ class RealSenseBagReader(Reader):
             log.warning("%s: depth timestamps are not monotonic in recording order", self.path)
         log.info(
             "%s: %d depth frames %dx%d, depth unit %g m, colour %s, accel %s, timestamps from %s",
-            self.path, len(self), self.intrinsics.width, self.intrinsics.height, self.depth_unit,
-            self._color.name if self._color else "none", self._accel.name if self._accel else "none",
+            self.path,
+            len(self),
+            self.intrinsics.width,
+            self.intrinsics.height,
+            self.depth_unit,
+            self._color.name if self._color else "none",
+            self._accel.name if self._accel else "none",
             "header stamps" if self._depth.times.clock == "header" else "bag time",
         )
 
@@ -158,11 +173,11 @@ class RealSenseBagReader(Reader):
         depth = [s for s in streams if s.name.startswith("Depth_")]
         if not depth:
             if not any(t.startswith("/device_") for t in self._topics):
-                images = sorted(
-                    c.topic for c in self._bag.connections.values() if c.msgtype == _IMAGE_TYPE
-                )
-                found = f"its image topics: {', '.join(images[:5])}" if images else (
-                    f"its topics: {', '.join(sorted(self._topics)[:5]) or 'none'}"
+                images = sorted(c.topic for c in self._bag.connections.values() if c.msgtype == _IMAGE_TYPE)
+                found = (
+                    f"its image topics: {', '.join(images[:5])}"
+                    if images
+                    else (f"its topics: {', '.join(sorted(self._topics)[:5]) or 'none'}")
                 )
                 raise SourceError(
                     f"{self.path}: not a librealsense recording "
@@ -188,9 +203,12 @@ class RealSenseBagReader(Reader):
     def _pick(self, streams: list[_Stream], kind: str, device_prefix: str) -> _Stream | None:
         wanted = _IMU_TYPE if kind in ("Accel", "Gyro") else _IMAGE_TYPE
         found = [
-            s for s in streams
-            if s.name.startswith(kind + "_") and s.topic.startswith(device_prefix + "/")
-            and s.msgtype == wanted and s.entries
+            s
+            for s in streams
+            if s.name.startswith(kind + "_")
+            and s.topic.startswith(device_prefix + "/")
+            and s.msgtype == wanted
+            and s.entries
         ]
         return found[0] if found else None
 
@@ -222,8 +240,12 @@ class RealSenseBagReader(Reader):
         try:
             k = np.asarray(info.K if hasattr(info, "K") else info.k, dtype=np.float64)  # ROS1 / ROS2 names
             intr = CameraIntrinsics(
-                width=int(info.width), height=int(info.height),
-                fx=float(k[0]), fy=float(k[4]), cx=float(k[2]), cy=float(k[5]),
+                width=int(info.width),
+                height=int(info.height),
+                fx=float(k[0]),
+                fy=float(k[4]),
+                cx=float(k[2]),
+                cy=float(k[5]),
             )
             coeffs = [float(v) for v in (info.D if hasattr(info, "D") else info.d)]
             model = str(info.distortion_model)
@@ -291,7 +313,7 @@ class RealSenseBagReader(Reader):
                 continue
             try:
                 q = msg.rotation
-                return topic[len(prefix):], quat_to_rot(q.x, q.y, q.z, q.w)
+                return topic[len(prefix) :], quat_to_rot(q.x, q.y, q.z, q.w)
             except (AttributeError, ValueError) as exc:
                 log.warning("%s: bad extrinsics on %s: %s", self.path, topic, one_line(exc))
         return None
@@ -406,8 +428,12 @@ class RealSenseBagReader(Reader):
             "frames": len(self),
             "depth_topic": self._depth.topic,
             "intrinsics": {
-                "width": intr.width, "height": intr.height,
-                "fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy,
+                "width": intr.width,
+                "height": intr.height,
+                "fx": intr.fx,
+                "fy": intr.fy,
+                "cx": intr.cx,
+                "cy": intr.cy,
             },
             "distortion": self._distortion,
             "depth_unit": self.depth_unit,
@@ -433,5 +459,3 @@ class RealSenseBagReader(Reader):
         if self._bag is not None:
             self._bag.close()
             self._bag = None
-
-

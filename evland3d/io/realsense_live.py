@@ -42,6 +42,7 @@ selection, where a pixel without a return must stay unknown:
 Thinned frames (sooner than the processing period after the last one used)
 are never filtered, so the temporal filter sees the frames actually used.
 """
+
 from __future__ import annotations
 
 import atexit
@@ -64,8 +65,10 @@ from evland3d.types import CameraIntrinsics, Frame
 
 log = logging.getLogger(__name__)
 
-INSTALL_HINT = ("realsense: pyrealsense2 is not installed (pip install 'evland3d[realsense]'; "
-                "on Jetson build librealsense with its Python bindings)")
+INSTALL_HINT = (
+    "realsense: pyrealsense2 is not installed (pip install 'evland3d[realsense]'; "
+    "on Jetson build librealsense with its Python bindings)"
+)
 
 COLOR_MAX_DT_S = 0.05
 """A colour image is attached to a depth frame only if at most this far in time (as the bag reader)."""
@@ -140,8 +143,9 @@ def _rotation_from_extrinsics(extrinsics) -> np.ndarray:
 
 def _intrinsics(profile) -> CameraIntrinsics:
     k = profile.as_video_stream_profile().get_intrinsics()
-    return CameraIntrinsics(width=int(k.width), height=int(k.height), fx=float(k.fx), fy=float(k.fy),
-                            cx=float(k.ppx), cy=float(k.ppy))
+    return CameraIntrinsics(
+        width=int(k.width), height=int(k.height), fx=float(k.fx), fy=float(k.fy), cx=float(k.ppx), cy=float(k.ppy)
+    )
 
 
 def _profile_text(p) -> str:
@@ -168,10 +172,10 @@ def _to_rgb(image: np.ndarray, fmt: str) -> np.ndarray:
 class _DepthEntry:
     """A depth frame waiting for the consumer."""
 
-    frame: object          # rs.frame, kept (not yet filtered)
-    t_s: float             # frame timestamp, seconds
-    domain: object         # rs.timestamp_domain
-    host_time_s: float | None = None   # time.monotonic() when it reached the host (live only)
+    frame: object  # rs.frame, kept (not yet filtered)
+    t_s: float  # frame timestamp, seconds
+    domain: object  # rs.timestamp_domain
+    host_time_s: float | None = None  # time.monotonic() when it reached the host (live only)
 
 
 @dataclass
@@ -181,10 +185,10 @@ class _Buffer:
     live: bool
     cond: threading.Condition = field(default_factory=threading.Condition)
     depth: deque = field(default_factory=deque)
-    colors: deque = field(default_factory=lambda: deque(maxlen=16))   # (t_s, domain, (H, W, C) uint8 copy, fmt)
+    colors: deque = field(default_factory=lambda: deque(maxlen=16))  # (t_s, domain, (H, W, C) uint8 copy, fmt)
     accel: deque = field(default_factory=lambda: deque(maxlen=2048))  # (t_s, domain, (3,) array), ~8 s at 250 Hz
     dropped: int = 0
-    arrivals: int = 0   # colour and accel frames received (progress of the other sensors)
+    arrivals: int = 0  # colour and accel frames received (progress of the other sensors)
     playing_seen: bool = False
     ended: bool = False
     closing: bool = False
@@ -253,11 +257,15 @@ class RealSenseLiveReader(Reader):
         except BaseException:
             self.close()
             raise
-        log.info("%s: depth %s, depth unit %g m, colour %s, accel %s, filters %s", self.path,
-                 _profile_text(self._depth_profile), self.depth_unit,
-                 _profile_text(self._color_profile) if self._color_profile else "off",
-                 _profile_text(self._accel_profile) if self._accel_profile else "off",
-                 ", ".join(self.filter_names) or "none")
+        log.info(
+            "%s: depth %s, depth unit %g m, colour %s, accel %s, filters %s",
+            self.path,
+            _profile_text(self._depth_profile),
+            self.depth_unit,
+            _profile_text(self._color_profile) if self._color_profile else "off",
+            _profile_text(self._accel_profile) if self._accel_profile else "off",
+            ", ".join(self.filter_names) or "none",
+        )
 
     # ------------------------------------------------------------ set-up
 
@@ -296,9 +304,11 @@ class RealSenseLiveReader(Reader):
             log.info("realsense: the camera has no accelerometer; gravity from the ground plane")
         if want_accel:
             config.enable_stream(rs.stream.accel)
-        self._requested = {"depth": f"{c.width}x{c.height}@{c.fps} z16",
-                           "color": f"{c.width}x{c.height}@{c.fps} rgb8" if want_color else None,
-                           "accel": want_accel}
+        self._requested = {
+            "depth": f"{c.width}x{c.height}@{c.fps} z16",
+            "color": f"{c.width}x{c.height}@{c.fps} rgb8" if want_color else None,
+            "accel": want_accel,
+        }
 
     def _resolve_error(self, exc: BaseException) -> str:
         if self.bag_path is not None:
@@ -306,8 +316,10 @@ class RealSenseLiveReader(Reader):
         req = self._requested
         asked = f"depth {req['depth']}" + (f" + colour {req['color']}" if req["color"] else "")
         asked += " + accel" if req["accel"] else ""
-        return (f"realsense: the camera cannot stream {asked} ({_one_line(exc)}); "
-                "change realsense.width/height/fps or set realsense.color=false")
+        return (
+            f"realsense: the camera cannot stream {asked} ({_one_line(exc)}); "
+            "change realsense.width/height/fps or set realsense.color=false"
+        )
 
     def _setup_streams(self) -> None:
         rs = self._rs
@@ -336,23 +348,31 @@ class RealSenseLiveReader(Reader):
         if self._accel_profile is not None:
             try:
                 self._R_depth_accel = _rotation_from_extrinsics(
-                    self._accel_profile.get_extrinsics_to(self._depth_profile))
+                    self._accel_profile.get_extrinsics_to(self._depth_profile)
+                )
             except RuntimeError:
                 log.info("%s: no accel-to-depth extrinsics; taking accel axes = depth camera axes", self.path)
-        self._stream_texts = [_profile_text(p) for p in
-                              (self._depth_profile, self._color_profile, self._accel_profile) if p is not None]
+        self._stream_texts = [
+            _profile_text(p) for p in (self._depth_profile, self._color_profile, self._accel_profile) if p is not None
+        ]
         self._device_info = {}
-        for key, name in (("name", rs.camera_info.name), ("serial", rs.camera_info.serial_number),
-                          ("firmware", rs.camera_info.firmware_version),
-                          ("product_line", rs.camera_info.product_line),
-                          ("usb", rs.camera_info.usb_type_descriptor)):
+        for key, name in (
+            ("name", rs.camera_info.name),
+            ("serial", rs.camera_info.serial_number),
+            ("firmware", rs.camera_info.firmware_version),
+            ("product_line", rs.camera_info.product_line),
+            ("usb", rs.camera_info.usb_type_descriptor),
+        ):
             try:
                 if self._device.supports(name):
                     self._device_info[key] = self._device.get_info(name)
             except RuntimeError:
                 pass
-        self.has_imu = any(p.stream_type() in (rs.stream.accel, rs.stream.gyro)
-                           for s in self._device.query_sensors() for p in s.get_stream_profiles())
+        self.has_imu = any(
+            p.stream_type() in (rs.stream.accel, rs.stream.gyro)
+            for s in self._device.query_sensors()
+            for p in s.get_stream_profiles()
+        )
 
         wanted = [p for p in (self._depth_profile, self._color_profile, self._accel_profile) if p is not None]
         self._depth_sensor = None
@@ -409,8 +429,9 @@ class RealSenseLiveReader(Reader):
             try:
                 sensor.open(profiles)
             except RuntimeError as exc:
-                raise SourceError(f"{self.path}: cannot open {sensor.get_info(self._rs.camera_info.name)} "
-                                  f"({_one_line(exc)})") from None
+                raise SourceError(
+                    f"{self.path}: cannot open {sensor.get_info(self._rs.camera_info.name)} ({_one_line(exc)})"
+                ) from None
             self._opened.append(sensor)
 
     def _start(self) -> None:
@@ -427,8 +448,9 @@ class RealSenseLiveReader(Reader):
             try:
                 sensor.start(self._on_frame)
             except RuntimeError as exc:
-                raise SourceError(f"{self.path}: cannot start {sensor.get_info(self._rs.camera_info.name)} "
-                                  f"({_one_line(exc)})") from None
+                raise SourceError(
+                    f"{self.path}: cannot start {sensor.get_info(self._rs.camera_info.name)} ({_one_line(exc)})"
+                ) from None
         if self._playback is not None:
             self._playback.resume()
 
@@ -479,8 +501,7 @@ class RealSenseLiveReader(Reader):
         f.keep()
         # live: stamp the arrival on time.monotonic(), the onboard loop's clock, so a frame that
         # waited in the queue counts as old; a played-back recording has no host time
-        entry = _DepthEntry(frame=f, t_s=t_s, domain=domain,
-                            host_time_s=time.monotonic() if buf.live else None)
+        entry = _DepthEntry(frame=f, t_s=t_s, domain=domain, host_time_s=time.monotonic() if buf.live else None)
         with buf.cond:
             if buf.live:
                 if len(buf.depth) >= LIVE_QUEUE_FRAMES:
@@ -488,7 +509,7 @@ class RealSenseLiveReader(Reader):
                     buf.dropped += 1
             else:
                 while len(buf.depth) >= PLAYBACK_QUEUE_FRAMES and not buf.closing:
-                    buf.cond.wait(0.1)   # back-pressure: non-real-time playback waits for the consumer
+                    buf.cond.wait(0.1)  # back-pressure: non-real-time playback waits for the consumer
                 if buf.closing:
                     return
             buf.depth.append(entry)
@@ -553,15 +574,22 @@ class RealSenseLiveReader(Reader):
             if buf.colors and all(dom != domain for _, dom, _, _ in buf.colors):
                 # colour on another clock than depth: times cannot be compared; take the newest
                 if not self._warned_color_clock:
-                    log.warning("%s: colour and depth timestamps are on different clocks; "
-                                "attaching the newest colour image", self.path)
+                    log.warning(
+                        "%s: colour and depth timestamps are on different clocks; attaching the newest colour image",
+                        self.path,
+                    )
                     self._warned_color_clock = True
                 _, _, image, fmt = buf.colors[-1]
                 return _to_rgb(image, fmt)
-            self._wait_until(lambda: bool(buf.colors) and buf.colors[-1][1] == domain and buf.colors[-1][0] >= t_s,
-                             COLOR_WAIT_S if buf.live else SYNC_WAIT_PLAYBACK_S)
-            near = [(abs(tc - t_s), image, fmt) for tc, dom, image, fmt in buf.colors
-                    if dom == domain and abs(tc - t_s) <= COLOR_MAX_DT_S]
+            self._wait_until(
+                lambda: bool(buf.colors) and buf.colors[-1][1] == domain and buf.colors[-1][0] >= t_s,
+                COLOR_WAIT_S if buf.live else SYNC_WAIT_PLAYBACK_S,
+            )
+            near = [
+                (abs(tc - t_s), image, fmt)
+                for tc, dom, image, fmt in buf.colors
+                if dom == domain and abs(tc - t_s) <= COLOR_MAX_DT_S
+            ]
         if not near:
             return None
         _, image, fmt = min(near, key=lambda x: x[0])
@@ -579,12 +607,16 @@ class RealSenseLiveReader(Reader):
         with buf.cond:
             if buf.accel and all(dom != domain for _, dom, _ in buf.accel):
                 if not self._warned_accel_clock:
-                    log.warning("%s: accel and depth timestamps are on different clocks; "
-                                "using the latest accel sample", self.path)
+                    log.warning(
+                        "%s: accel and depth timestamps are on different clocks; using the latest accel sample",
+                        self.path,
+                    )
                     self._warned_accel_clock = True
                 return self._R_depth_accel @ buf.accel[-1][2]
-            self._wait_until(lambda: bool(buf.accel) and buf.accel[-1][1] == domain and buf.accel[-1][0] >= t_s,
-                             ACCEL_WAIT_S if buf.live else SYNC_WAIT_PLAYBACK_S)
+            self._wait_until(
+                lambda: bool(buf.accel) and buf.accel[-1][1] == domain and buf.accel[-1][0] >= t_s,
+                ACCEL_WAIT_S if buf.live else SYNC_WAIT_PLAYBACK_S,
+            )
             samples = [(ta, a) for ta, dom, a in buf.accel if dom == domain]
         window = [a for ta, a in samples if t_s - ACCEL_WINDOW_S <= ta <= t_s]
         if window:
@@ -609,8 +641,9 @@ class RealSenseLiveReader(Reader):
                 raise ValueError(f"depth data is {counts.dtype} {counts.shape}, expected (H, W) uint16")
             intr = _intrinsics(out.profile)
             if (intr.width, intr.height) != (counts.shape[1], counts.shape[0]):
-                raise ValueError(f"image is {counts.shape[1]}x{counts.shape[0]}, "
-                                 f"intrinsics say {intr.width}x{intr.height}")
+                raise ValueError(
+                    f"image is {counts.shape[1]}x{counts.shape[0]}, intrinsics say {intr.width}x{intr.height}"
+                )
             depth_m = np.multiply(counts, np.float32(self.depth_unit), dtype=np.float32)
         except (RuntimeError, ValueError) as exc:
             raise FrameError(f"{self.path}: depth frame {index}: unusable ({_one_line(exc)})") from None
@@ -636,8 +669,9 @@ class RealSenseLiveReader(Reader):
         return None
 
     def __len__(self) -> int:
-        raise TypeError(f"{self.path}: a RealSense stream has no length (n_frames is None); "
-                        "iterate reader.frames() instead")
+        raise TypeError(
+            f"{self.path}: a RealSense stream has no length (n_frames is None); iterate reader.frames() instead"
+        )
 
     def read(self, index: int) -> Frame:
         raise TypeError(f"{self.path}: a RealSense stream has no random access; iterate reader.frames()")
@@ -645,8 +679,9 @@ class RealSenseLiveReader(Reader):
     def timestamp(self, index: int) -> float:
         raise TypeError(f"{self.path}: a RealSense stream has no random access; iterate reader.frames()")
 
-    def frames(self, max_frames: int | None = None,
-               min_period_s: float = 0.0) -> Iterator[Frame | FrameError | Thinned]:
+    def frames(
+        self, max_frames: int | None = None, min_period_s: float = 0.0
+    ) -> Iterator[Frame | FrameError | Thinned]:
         """Depth frames as they arrive, indexed 0, 1, ... in arrival order.
 
         A frame less than ``min_period_s`` after the last one used comes as
@@ -685,8 +720,11 @@ class RealSenseLiveReader(Reader):
         out = self._output_intrinsics
 
         def k(i: CameraIntrinsics | None):
-            return None if i is None else {"width": i.width, "height": i.height,
-                                           "fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy}
+            return (
+                None
+                if i is None
+                else {"width": i.width, "height": i.height, "fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy}
+            )
 
         return {
             "path": self.path,
@@ -739,4 +777,3 @@ class RealSenseLiveReader(Reader):
         self._device = None
         self._profile = None
         self._pipeline = None
-

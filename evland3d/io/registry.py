@@ -1,4 +1,5 @@
 """Pick the reader from the source (docs/design.md "Contract: inputs")."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -8,9 +9,14 @@ from evland3d.errors import SourceError
 from evland3d.io.base import Reader
 
 
-def open_source(source: str, rate_hz: float = 10.0, load_color: bool = False,
-                rs_cfg: RealSenseConfig | None = None, via_librealsense: bool = False,
-                io_cfg: IoConfig | None = None) -> Reader:
+def open_source(
+    source: str,
+    rate_hz: float = 10.0,
+    load_color: bool = False,
+    rs_cfg: RealSenseConfig | None = None,
+    via_librealsense: bool = False,
+    io_cfg: IoConfig | None = None,
+) -> Reader:
     """A reader for ``source``: ``sitl://127.0.0.1:PORT`` (the camera of ``evland3d sitl``),
     ``realsense`` (the live camera), a ``.bag``, a ROS 2 bag, a TUM folder,
     a PLY/PCD file or folder.
@@ -59,19 +65,28 @@ def open_source(source: str, rate_hz: float = 10.0, load_color: bool = False,
         from evland3d.io.tum import TumReader
 
         return TumReader(p, load_color=load_color)
-    if p.suffix.lower() == ".bag":   # a folder or device named .bag is no recording (not a "PLY folder")
+    if p.suffix.lower() == ".bag":  # a folder or device named .bag is no recording (not a "PLY folder")
         raise SourceError(f"{p}: is {'a folder' if p.is_dir() else 'not a regular file'}, not a .bag file")
     if p.suffix.lower() in (".ply", ".pcd") or p.is_dir():
         from evland3d.io.cloud import CloudReader
 
         return CloudReader(p, rate_hz=rate_hz)
-    raise SourceError(f"{p}: unknown source type (expected a .bag, a ROS 2 bag folder with metadata.yaml, "
-                      "a .db3/.mcap file, a TUM folder with depth.txt, or .ply/.pcd files)")
+    raise SourceError(
+        f"{p}: unknown source type (expected a .bag, a ROS 2 bag folder with metadata.yaml, "
+        "a .db3/.mcap file, a TUM folder with depth.txt, or .ply/.pcd files)"
+    )
 
 
 def _ros_bag_reader(path: str, load_color: bool, io_cfg: IoConfig | None, bag) -> Reader:
     from evland3d.io.ros_bag_reader import RosBagReader
 
     io_cfg = io_cfg if io_cfg is not None else IoConfig()
-    return RosBagReader(path, load_color=load_color, depth_topic=io_cfg.depth_topic, info_topic=io_cfg.info_topic,
-                        imu_topic=io_cfg.imu_topic, pose_topic=io_cfg.pose_topic, bag=bag)
+    return RosBagReader(
+        path,
+        load_color=load_color,
+        depth_topic=io_cfg.depth_topic,
+        info_topic=io_cfg.info_topic,
+        imu_topic=io_cfg.imu_topic,
+        pose_topic=io_cfg.pose_topic,
+        bag=bag,
+    )

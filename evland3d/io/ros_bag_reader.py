@@ -39,6 +39,7 @@ colour the nearest within 50 ms, poses the nearest within 20 ms (the TUM
 association window; a frame without a pose then is a FrameError, skipped and
 counted).
 """
+
 from __future__ import annotations
 
 import logging
@@ -49,8 +50,17 @@ import numpy as np
 from evland3d.errors import FrameError, SourceError
 from evland3d.io.base import Reader
 from evland3d.io.common import ASSOCIATION_WINDOW_S
-from evland3d.io.rosbag import (COLOR_ENCODINGS, RosBag, StreamTimes, associate, image_pixels, one_line,
-                                open_bag, quat_to_rot, to_rgb)
+from evland3d.io.rosbag import (
+    COLOR_ENCODINGS,
+    RosBag,
+    StreamTimes,
+    associate,
+    image_pixels,
+    one_line,
+    open_bag,
+    quat_to_rot,
+    to_rgb,
+)
 from evland3d.types import CameraIntrinsics, Frame
 
 log = logging.getLogger(__name__)
@@ -100,7 +110,7 @@ def _list(topics) -> str:
 
 
 def _depth_kind(bag: RosBag, topic: str) -> str | None:
-    """"u2" / "f4" for a raw depth Image topic, "png" for a lossless compressedDepth topic, else None."""
+    """ "u2" / "f4" for a raw depth Image topic, "png" for a lossless compressedDepth topic, else None."""
     msgtype = bag.topics.get(topic)
     if msgtype not in (IMAGE, COMPRESSED):
         return None
@@ -132,8 +142,13 @@ def _pick_one(what: str, key: str, candidates: list[str], path: str, required: b
     raise SourceError(f"{path}: several {what} topics ({_list(candidates)}); choose one with --set {key}=TOPIC")
 
 
-def find_topics(bag: RosBag, depth_topic: str | None = None, info_topic: str | None = None,
-                imu_topic: str | None = None, pose_topic: str | None = None) -> TopicChoice:
+def find_topics(
+    bag: RosBag,
+    depth_topic: str | None = None,
+    info_topic: str | None = None,
+    imu_topic: str | None = None,
+    pose_topic: str | None = None,
+) -> TopicChoice:
     """Choose the topics (module docstring); raises SourceError when a needed one is
     missing, of the wrong type, unreadable or ambiguous."""
     path, types = bag.path, bag.topics
@@ -142,8 +157,9 @@ def find_topics(bag: RosBag, depth_topic: str | None = None, info_topic: str | N
         if topic not in types:
             raise SourceError(f"{path}: {key}={topic} is not in the bag (its topics: {_list(types)})")
         if types[topic] not in wanted:
-            raise SourceError(f"{path}: {key}={topic} is a {types[topic] or 'mixed-type topic'}, "
-                              f"expected {' or '.join(wanted)}")
+            raise SourceError(
+                f"{path}: {key}={topic} is a {types[topic] or 'mixed-type topic'}, expected {' or '.join(wanted)}"
+            )
         return topic
 
     # depth
@@ -151,9 +167,13 @@ def find_topics(bag: RosBag, depth_topic: str | None = None, info_topic: str | N
         check(depth_topic, "io.depth_topic", (IMAGE, COMPRESSED))
         if _depth_kind(bag, depth_topic) is None:
             msg = bag.first(depth_topic)
-            why = ("no decodable message" if msg is None else
-                   f"encoding {msg.encoding!r} is not depth (16UC1, mono16, 32FC1)" if types[depth_topic] == IMAGE
-                   else _compressed_depth_ok(str(msg.format)))
+            why = (
+                "no decodable message"
+                if msg is None
+                else f"encoding {msg.encoding!r} is not depth (16UC1, mono16, 32FC1)"
+                if types[depth_topic] == IMAGE
+                else _compressed_depth_ok(str(msg.format))
+            )
             raise SourceError(f"{path}: io.depth_topic={depth_topic}: {why}")
         depth = depth_topic
     else:
@@ -161,9 +181,11 @@ def find_topics(bag: RosBag, depth_topic: str | None = None, info_topic: str | N
         found = [t for t in found if not (t.endswith("/compressedDepth") and t.rsplit("/", 1)[0] in found)]
         if not found:
             images = [t for t, m in types.items() if m in (IMAGE, COMPRESSED)]
-            raise SourceError(f"{path}: no depth image topic (sensor_msgs/Image 16UC1 or 32FC1, or a "
-                              f"compressedDepth png CompressedImage); "
-                              + (f"its image topics: {_list(images)}" if images else f"its topics: {_list(types)}"))
+            raise SourceError(
+                f"{path}: no depth image topic (sensor_msgs/Image 16UC1 or 32FC1, or a "
+                f"compressedDepth png CompressedImage); "
+                + (f"its image topics: {_list(images)}" if images else f"its topics: {_list(types)}")
+            )
         depth = _pick_one("depth image", "io.depth_topic", found, path, True)
 
     # camera info: the image_transport sibling, else the only one
@@ -175,8 +197,10 @@ def find_topics(bag: RosBag, depth_topic: str | None = None, info_topic: str | N
     elif sibling in infos:
         info = sibling
     elif not infos:
-        raise SourceError(f"{path}: no sensor_msgs/CameraInfo topic for the depth image {depth} "
-                          "(the camera model is needed; set io.info_topic if it has another type name)")
+        raise SourceError(
+            f"{path}: no sensor_msgs/CameraInfo topic for the depth image {depth} "
+            "(the camera model is needed; set io.info_topic if it has another type name)"
+        )
     else:
         info = _pick_one("CameraInfo", "io.info_topic", infos, path, True)
 
@@ -336,9 +360,16 @@ class RosBagReader(Reader):
     depth message that cannot be decoded or has no pose within 20 ms.
     """
 
-    def __init__(self, path: str, load_color: bool = False, depth_topic: str | None = None,
-                 info_topic: str | None = None, imu_topic: str | None = None, pose_topic: str | None = None,
-                 bag: RosBag | None = None) -> None:
+    def __init__(
+        self,
+        path: str,
+        load_color: bool = False,
+        depth_topic: str | None = None,
+        info_topic: str | None = None,
+        imu_topic: str | None = None,
+        pose_topic: str | None = None,
+        bag: RosBag | None = None,
+    ) -> None:
         self.path = str(path)
         self.load_color = load_color
         self._bag: RosBag | None = bag if bag is not None else open_bag(self.path)
@@ -371,21 +402,33 @@ class RosBagReader(Reader):
             except ValueError as exc:
                 log.warning("%s: CameraInfo on %s unusable: %s", self.path, self.topics.info, one_line(exc))
         if not keep:
-            raise SourceError(f"{self.path}: no usable CameraInfo on {self.topics.info} (no message with a "
-                              "valid K, width and height)")
-        self._info_sync = associate(self._depth_times, StreamTimes.of(keep, _stamps_of(infos, entries, keep)),
-                                    "CameraInfo", self.path)
+            raise SourceError(
+                f"{self.path}: no usable CameraInfo on {self.topics.info} (no message with a valid K, width and height)"
+            )
+        self._info_sync = associate(
+            self._depth_times, StreamTimes.of(keep, _stamps_of(infos, entries, keep)), "CameraInfo", self.path
+        )
         self.intrinsics = self._intrinsics[0]
         if len(set(self._intrinsics)) > 1:
-            log.warning("%s: the camera model changes during the bag (%d distinct); each frame takes the nearest",
-                        self.path, len(set(self._intrinsics)))
+            log.warning(
+                "%s: the camera model changes during the bag (%d distinct); each frame takes the nearest",
+                self.path,
+                len(set(self._intrinsics)),
+            )
         model, coeffs = self._distortion[0]
         if any(abs(c) > 1e-9 for c in coeffs):
-            log.warning("%s: depth CameraInfo has %s distortion %s, not undone (depth is expected rectified)",
-                        self.path, model, coeffs)
+            log.warning(
+                "%s: depth CameraInfo has %s distortion %s, not undone (depth is expected rectified)",
+                self.path,
+                model,
+                coeffs,
+            )
 
-        tf = TfTree(bag, self._depth_times.clock) if bag.topics.get("/tf_static") == TF or \
-            bag.topics.get("/tf") == TF else None
+        tf = (
+            TfTree(bag, self._depth_times.clock)
+            if bag.topics.get("/tf_static") == TF or bag.topics.get("/tf") == TF
+            else None
+        )
         self._tf = tf
 
         # IMU
@@ -398,15 +441,22 @@ class RosBagReader(Reader):
                 values[k] = a.x, a.y, a.z
             if len(msgs):
                 self._imu_values = values
-                self._imu_sync = associate(self._depth_times, StreamTimes.of(entries, _stamps_of(msgs, entries,
-                                                                                               entries)),
-                                           "IMU", self.path)
+                self._imu_sync = associate(
+                    self._depth_times, StreamTimes.of(entries, _stamps_of(msgs, entries, entries)), "IMU", self.path
+                )
                 imu_frame = str(msgs[0].header.frame_id).lstrip("/")
-                T = tf.lookup(self.camera_frame, imu_frame, 0.0, np.inf) if tf and imu_frame != self.camera_frame \
+                T = (
+                    tf.lookup(self.camera_frame, imu_frame, 0.0, np.inf)
+                    if tf and imu_frame != self.camera_frame
                     else (np.eye(4) if imu_frame == self.camera_frame else None)
+                )
                 if T is None:
-                    log.info("%s: no tf from the IMU frame %r to the camera frame %r; IMU axes taken as the "
-                             "camera's", self.path, imu_frame, self.camera_frame)
+                    log.info(
+                        "%s: no tf from the IMU frame %r to the camera frame %r; IMU axes taken as the camera's",
+                        self.path,
+                        imu_frame,
+                        self.camera_frame,
+                    )
                 else:
                     self._R_cam_imu = T[:3, :3]
 
@@ -417,8 +467,10 @@ class RosBagReader(Reader):
             if tf is not None and tf.moving(chain):
                 self._pose_kind, self.world_frame = "tf", chain[-1]
             elif pose_topic:
-                raise SourceError(f"{self.path}: /tf has no moving chain from a world frame to the camera frame "
-                                  f"{self.camera_frame!r} (its chain: {' <- '.join(chain)})")
+                raise SourceError(
+                    f"{self.path}: /tf has no moving chain from a world frame to the camera frame "
+                    f"{self.camera_frame!r} (its chain: {' <- '.join(chain)})"
+                )
             else:
                 log.info("%s: /tf does not move the camera frame %r; no poses", self.path, self.camera_frame)
         elif self.topics.pose:
@@ -429,12 +481,20 @@ class RosBagReader(Reader):
         if self.load_color and self.topics.color:
             centries = bag.entries[self.topics.color]
             self._color_entries = centries
-            self._color_sync = associate(self._depth_times,
-                                         StreamTimes.of(centries, bag.header_stamps(self.topics.color)),
-                                         "colour", self.path)
-        log.info("%s: %d depth frames on %s (%s), CameraInfo %s, IMU %s, poses %s, colour %s", self.path, len(self),
-                 self.topics.depth, self._depth_kind, self.topics.info, self.topics.imu or "none",
-                 self._pose_kind or "none", self.topics.color if self._color_sync else "none")
+            self._color_sync = associate(
+                self._depth_times, StreamTimes.of(centries, bag.header_stamps(self.topics.color)), "colour", self.path
+            )
+        log.info(
+            "%s: %d depth frames on %s (%s), CameraInfo %s, IMU %s, poses %s, colour %s",
+            self.path,
+            len(self),
+            self.topics.depth,
+            self._depth_kind,
+            self.topics.info,
+            self.topics.imu or "none",
+            self._pose_kind or "none",
+            self.topics.color if self._color_sync else "none",
+        )
 
     def _setup_pose_topic(self, topic: str) -> None:
         bag = self._bag
@@ -452,15 +512,20 @@ class RosBagReader(Reader):
             raise SourceError(f"{self.path}: no usable pose on {topic}")
         self.world_frame = str(msgs[0].header.frame_id).lstrip("/")
         self._poses = np.asarray(poses)
-        self._pose_sync = associate(self._depth_times, StreamTimes.of(keep, _stamps_of(msgs, entries, keep)),
-                                    "poses", self.path)
+        self._pose_sync = associate(
+            self._depth_times, StreamTimes.of(keep, _stamps_of(msgs, entries, keep)), "poses", self.path
+        )
         body = str(msgs[0].child_frame_id).lstrip("/") if bag.topics[topic] == ODOMETRY else self.camera_frame
         self._pose_body = body
         if body and body != self.camera_frame:
-            if self._tf is None or self._tf.lookup(body, self.camera_frame, self._depth_times.times_s[0],
-                                                  np.inf) is None:
-                raise SourceError(f"{self.path}: {topic} gives the pose of {body!r}, but no /tf links it to the "
-                                  f"depth camera frame {self.camera_frame!r}")
+            if (
+                self._tf is None
+                or self._tf.lookup(body, self.camera_frame, self._depth_times.times_s[0], np.inf) is None
+            ):
+                raise SourceError(
+                    f"{self.path}: {topic} gives the pose of {body!r}, but no /tf links it to the "
+                    f"depth camera frame {self.camera_frame!r}"
+                )
         self._pose_kind = bag.topics[topic].rsplit("/", 1)[-1]
 
     # ------------------------------------------------------------------ API
@@ -483,13 +548,21 @@ class RosBagReader(Reader):
         j = self._info_sync.nearest(index, np.inf)
         intr = self._intrinsics[j]
         try:
-            depth_m = decode_depth_message(self._bag.message(self._depth_entries[index]),
-                                           self._depth_is_compressed, intr)
+            depth_m = decode_depth_message(
+                self._bag.message(self._depth_entries[index]), self._depth_is_compressed, intr
+            )
         except Exception as exc:
             raise FrameError(f"{self.path}: depth frame {index}: cannot decode ({one_line(exc)})") from None
-        return Frame(index=index, timestamp=float(self._depth_times.times_s[index]), source=self.path,
-                     depth_m=depth_m, intrinsics=intr, T_world_cam=self._pose_at(index),
-                     accel_cam=self._accel_at(index), color=self._color_at(index))
+        return Frame(
+            index=index,
+            timestamp=float(self._depth_times.times_s[index]),
+            source=self.path,
+            depth_m=depth_m,
+            intrinsics=intr,
+            T_world_cam=self._pose_at(index),
+            accel_cam=self._accel_at(index),
+            color=self._color_at(index),
+        )
 
     def _pose_at(self, index: int) -> np.ndarray | None:
         if self._pose_kind is None:
@@ -506,8 +579,9 @@ class RosBagReader(Reader):
                     T_body_cam = self._tf.lookup(self._pose_body, self.camera_frame, t, POSE_WINDOW_S)
                     T = None if T_body_cam is None else T @ T_body_cam
         if T is None:
-            raise FrameError(f"{self.path}: depth frame {index}: no pose within {POSE_WINDOW_S * 1000:.0f} ms "
-                             f"({self.topics.pose})")
+            raise FrameError(
+                f"{self.path}: depth frame {index}: no pose within {POSE_WINDOW_S * 1000:.0f} ms ({self.topics.pose})"
+            )
         return T
 
     def _accel_at(self, index: int) -> np.ndarray | None:
@@ -545,8 +619,14 @@ class RosBagReader(Reader):
             "pose_topic": self.topics.pose if self._pose_kind else None,
             "color_topic": self.topics.color,
             "camera_frame": self.camera_frame,
-            "intrinsics": {"width": intr.width, "height": intr.height,
-                           "fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy},
+            "intrinsics": {
+                "width": intr.width,
+                "height": intr.height,
+                "fx": intr.fx,
+                "fy": intr.fy,
+                "cx": intr.cx,
+                "cy": intr.cy,
+            },
             "distortion": {"model": model, "coeffs": coeffs},
             "has_color": self.topics.color is not None,
             "has_imu": self._imu_sync is not None,
@@ -583,8 +663,9 @@ def camera_intrinsics(msg) -> CameraIntrinsics:
     k = np.asarray(msg.K if hasattr(msg, "K") else msg.k, dtype=np.float64)  # ROS 1 / ROS 2 field names
     if k.size != 9 or not np.all(np.isfinite(k)):
         raise ValueError("K is not 9 finite numbers")
-    intr = CameraIntrinsics(width=int(msg.width), height=int(msg.height),
-                            fx=float(k[0]), fy=float(k[4]), cx=float(k[2]), cy=float(k[5]))
+    intr = CameraIntrinsics(
+        width=int(msg.width), height=int(msg.height), fx=float(k[0]), fy=float(k[4]), cx=float(k[2]), cy=float(k[5])
+    )
     if not (0 < intr.width <= 20000 and 0 < intr.height <= 20000 and intr.fx > 0 and intr.fy > 0):
         raise ValueError(f"no valid intrinsics ({intr.width}x{intr.height}, fx={intr.fx}, fy={intr.fy})")
     return intr
@@ -631,7 +712,7 @@ def decode_compressed_depth(fmt: str, data: bytes, size: tuple[int, int]) -> np.
         raise ValueError(why)
     if data[:8] == _PNG_MAGIC:
         header, png = None, data
-    elif data[COMPRESSED_DEPTH_HEADER_BYTES:COMPRESSED_DEPTH_HEADER_BYTES + 8] == _PNG_MAGIC:
+    elif data[COMPRESSED_DEPTH_HEADER_BYTES : COMPRESSED_DEPTH_HEADER_BYTES + 8] == _PNG_MAGIC:
         header, png = data[:COMPRESSED_DEPTH_HEADER_BYTES], data[COMPRESSED_DEPTH_HEADER_BYTES:]
     else:
         raise ValueError("compressedDepth data holds no PNG")

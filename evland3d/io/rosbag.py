@@ -24,6 +24,7 @@ module's interface. Every problem with the container is a ``SourceError`` naming
 the file; a single unreadable message raises in ``message()`` and is the
 caller's to skip and count.
 """
+
 from __future__ import annotations
 
 import bz2
@@ -133,8 +134,13 @@ class RosBag:
                 bad += 1
                 log.debug("%s: message on %s unreadable: %s", self.path, topic, one_line(exc))
         if bad:
-            log.warning("%s: %d of %d messages on %s unreadable, skipped", self.path, bad,
-                        len(self.entries.get(topic, [])), topic)
+            log.warning(
+                "%s: %d of %d messages on %s unreadable, skipped",
+                self.path,
+                bad,
+                len(self.entries.get(topic, [])),
+                topic,
+            )
         return kept, msgs
 
     def clear_cache(self) -> None:
@@ -185,7 +191,7 @@ class StreamTimes:
         self.set_stamps(np.asarray(stamps, dtype=np.float64))
 
     @classmethod
-    def of(cls, entries: list[BagEntry], stamp_s: np.ndarray | None = None) -> "StreamTimes":
+    def of(cls, entries: list[BagEntry], stamp_s: np.ndarray | None = None) -> StreamTimes:
         return cls(np.array([e.time_ns for e in entries], dtype=np.int64) / 1e9, stamp_s)
 
     def set_stamps(self, stamp_s: np.ndarray) -> None:
@@ -240,8 +246,11 @@ def associate(ref: StreamTimes, other: StreamTimes, what: str = "", path: str = 
     """Put ``other`` on a clock shared with ``ref``: header stamps when both have them
     and they are on one clock (offsets to bag time within ``SAME_CLOCK_TOLERANCE_S``),
     else bag time."""
-    same_clock = (ref.clock == "header" and other.clock == "header"
-                  and abs(ref.offset_s - other.offset_s) <= SAME_CLOCK_TOLERANCE_S)
+    same_clock = (
+        ref.clock == "header"
+        and other.clock == "header"
+        and abs(ref.offset_s - other.offset_s) <= SAME_CLOCK_TOLERANCE_S
+    )
     ref_t, other_t = (ref.times_s, other.times_s) if same_clock else (ref.bag_time_s, other.bag_time_s)
     if not same_clock:
         log.info("%s: matching %s to depth on bag time", path, what or "a stream")
@@ -269,8 +278,17 @@ def to_rgb(msg) -> np.ndarray:
     """(H, W, 3) uint8 RGB copy of a sensor_msgs/Image colour message."""
     width, height, step = int(msg.width), int(msg.height), int(msg.step)
     encoding = str(msg.encoding).lower()
-    channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8uc1": 1,
-                "yuv422": 2, "uyvy": 2, "yuyv": 2}.get(encoding)
+    channels = {
+        "rgb8": 3,
+        "bgr8": 3,
+        "rgba8": 4,
+        "bgra8": 4,
+        "mono8": 1,
+        "8uc1": 1,
+        "yuv422": 2,
+        "uyvy": 2,
+        "yuyv": 2,
+    }.get(encoding)
     if channels is None:
         raise ValueError(f"colour encoding {msg.encoding!r} is not supported")
     if step < width * channels or len(msg.data) < step * height:
@@ -441,8 +459,9 @@ class _MessageStore:
         # corrupt or hostile chunk cannot expand without limit); a mismatch is a damaged chunk
         limit = chunk.uncompressed_size
         if limit > MAX_CHUNK_BYTES:
-            raise _BagFormatError(f"chunk at byte {chunk_pos} declares {limit} bytes uncompressed "
-                                  f"(more than {MAX_CHUNK_BYTES})")
+            raise _BagFormatError(
+                f"chunk at byte {chunk_pos} declares {limit} bytes uncompressed (more than {MAX_CHUNK_BYTES})"
+            )
         if chunk.compression == "lz4":
             import lz4.frame  # a dependency of rosbags
 
@@ -451,8 +470,10 @@ class _MessageStore:
             dec = bz2.BZ2Decompressor()
         data = dec.decompress(raw, max_length=limit + 1)
         if len(data) != limit:
-            raise _BagFormatError(f"chunk at byte {chunk_pos} unpacks to {'more' if len(data) > limit else len(data)} "
-                                  f"bytes, its header says {limit}")
+            raise _BagFormatError(
+                f"chunk at byte {chunk_pos} unpacks to {'more' if len(data) > limit else len(data)} "
+                f"bytes, its header says {limit}"
+            )
         with self._lock:
             self._cache[chunk_pos] = data
             while len(self._cache) > self._cache_chunks:
@@ -535,8 +556,7 @@ class Ros1Bag(RosBag):
         if not os.path.exists(self.path):
             raise SourceError(f"{self.path}: does not exist")
         if os.path.isdir(self.path):
-            raise SourceError(f"{self.path}: is a directory, not a ROS 1 .bag file (nor a ROS 2 bag: "
-                              "no metadata.yaml)")
+            raise SourceError(f"{self.path}: is a directory, not a ROS 1 .bag file (nor a ROS 2 bag: no metadata.yaml)")
         try:
             with open(self.path, "rb") as fh:
                 head = fh.read(4096)
@@ -550,7 +570,7 @@ class Ros1Bag(RosBag):
             raise SourceError(f"{self.path}: truncated ROS bag ({size} bytes)")
         if not head.startswith(b"#ROSBAG V"):
             raise SourceError(f"{self.path}: not a ROS bag (no '#ROSBAG V2.0' header)")
-        index_pos = _bag_index_pos(head[len(magic):]) if head.startswith(magic) else None
+        index_pos = _bag_index_pos(head[len(magic) :]) if head.startswith(magic) else None
         if index_pos is not None and index_pos > size:
             raise SourceError(
                 f"{self.path}: truncated ROS bag ({size} bytes, its index should start at byte {index_pos})"
@@ -674,8 +694,13 @@ class Ros2Bag(RosBag):
         if p.is_dir() and len(storage_files) == 1 and declared and indexed < declared:
             # rosbags matches the folder's topics to the storage's on type and QoS: when
             # metadata.yaml and the storage disagree on QoS it finds no messages; the file alone has them
-            log.info("%s: metadata.yaml lists %d messages, its topics match %d; reading %s directly",
-                        self.path, declared, indexed, storage_files[0].name)
+            log.info(
+                "%s: metadata.yaml lists %d messages, its topics match %d; reading %s directly",
+                self.path,
+                declared,
+                indexed,
+                storage_files[0].name,
+            )
             self.close()
             self._open(storage_files[0])
 
@@ -691,8 +716,9 @@ class Ros2Bag(RosBag):
         try:
             self._reader.open()
         except Exception as exc:  # ReaderError, sqlite/apsw errors, yaml errors, struct errors
-            raise SourceError(f"{self.path}: unreadable or damaged ROS 2 bag ({type(exc).__name__}: "
-                              f"{one_line(exc)})") from None
+            raise SourceError(
+                f"{self.path}: unreadable or damaged ROS 2 bag ({type(exc).__name__}: {one_line(exc)})"
+            ) from None
         self.connections = {c.id: c for c in self._reader.connections}
         self.topics, by_topic = {}, {}
         for conn in self._reader.connections:
@@ -710,8 +736,9 @@ class Ros2Bag(RosBag):
             self._index()
         except Exception as exc:
             self.close()
-            raise SourceError(f"{self.path}: truncated or damaged ROS 2 bag ({type(exc).__name__}: "
-                              f"{one_line(exc)})") from None
+            raise SourceError(
+                f"{self.path}: truncated or damaged ROS 2 bag ({type(exc).__name__}: {one_line(exc)})"
+            ) from None
 
     #: messages up to this size are kept from the indexing pass (CameraInfo, Imu, poses, tf)
     SMALL_MESSAGE_BYTES = 4096
@@ -734,12 +761,17 @@ class Ros2Bag(RosBag):
             for c in conns:
                 entries += [BagEntry(t, k, 0, c.id) for k, t in enumerate(per_conn[c.id])]
                 st += stamps[c.id]
-            order = sorted(range(len(entries)), key=lambda i: (entries[i].time_ns, entries[i].conn_id,
-                                                               entries[i].chunk_pos))
+            order = sorted(
+                range(len(entries)), key=lambda i: (entries[i].time_ns, entries[i].conn_id, entries[i].chunk_pos)
+            )
             self.entries[topic] = [entries[i] for i in order]
             self._stamps[topic] = np.asarray([st[i] for i in order], dtype=np.float64).reshape(-1)
-        self._small = {e: small[e.conn_id, e.chunk_pos] for es in self.entries.values() for e in es
-                       if (e.conn_id, e.chunk_pos) in small}
+        self._small = {
+            e: small[e.conn_id, e.chunk_pos]
+            for es in self.entries.values()
+            for e in es
+            if (e.conn_id, e.chunk_pos) in small
+        }
 
     def _raw(self, entry: BagEntry) -> bytes:
         data = self._small.get(entry)

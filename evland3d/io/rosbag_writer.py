@@ -20,6 +20,7 @@ The mount ``T_BASE_CAM`` (camera optical frame in base_link, FLU) and the IMU
 frame rotation ``R_CAM_IMU`` are fixed, so a reader that gets them wrong gets
 the poses and gravity wrong. Bag time = header stamp.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -60,8 +61,14 @@ class RosBagRecorder:
     pose:   how T_world_cam is stored: "odometry", "pose" (PoseStamped) or "tf".
     """
 
-    def __init__(self, out: str | Path, intrinsics: CameraIntrinsics, fmt: str = "mcap",
-                 depth_encoding: str = "16UC1", pose: str = "odometry") -> None:
+    def __init__(
+        self,
+        out: str | Path,
+        intrinsics: CameraIntrinsics,
+        fmt: str = "mcap",
+        depth_encoding: str = "16UC1",
+        pose: str = "odometry",
+    ) -> None:
         if fmt not in FORMATS:
             raise ValueError(f"fmt must be one of {FORMATS}, got {fmt!r}")
         if pose not in POSE_SOURCES:
@@ -74,12 +81,12 @@ class RosBagRecorder:
         self.intrinsics = intrinsics
         if fmt == "ros1":
             from rosbags.rosbag1 import Writer
-
             from rosbags.typesys import get_types_from_msg
 
             self._ts = get_typestore(Stores.ROS1_NOETIC)  # has no tf2_msgs: register TFMessage as in ROS 1
-            self._ts.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms",
-                                                 "tf2_msgs/msg/TFMessage"))
+            self._ts.register(
+                get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage")
+            )
             self._writer = Writer(self.out)
             self._serialize = self._ts.serialize_ros1
         else:
@@ -114,45 +121,74 @@ class RosBagRecorder:
         x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
         return self._T("geometry_msgs/msg/Pose")(
             position=self._T("geometry_msgs/msg/Point")(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
-            orientation=self._T("geometry_msgs/msg/Quaternion")(x=float(x), y=float(y), z=float(z), w=float(w)))
+            orientation=self._T("geometry_msgs/msg/Quaternion")(x=float(x), y=float(y), z=float(z), w=float(w)),
+        )
 
     def _transform_stamped(self, t_ns: int, parent: str, child: str, T: np.ndarray):
         x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
         v3, q = self._T("geometry_msgs/msg/Vector3"), self._T("geometry_msgs/msg/Quaternion")
-        tr = self._T("geometry_msgs/msg/Transform")(translation=v3(x=float(T[0, 3]), y=float(T[1, 3]),
-                                                                  z=float(T[2, 3])),
-                                                    rotation=q(x=float(x), y=float(y), z=float(z), w=float(w)))
-        return self._T("geometry_msgs/msg/TransformStamped")(header=self._header(t_ns, parent), child_frame_id=child,
-                                                             transform=tr)
+        tr = self._T("geometry_msgs/msg/Transform")(
+            translation=v3(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
+            rotation=q(x=float(x), y=float(y), z=float(z), w=float(w)),
+        )
+        return self._T("geometry_msgs/msg/TransformStamped")(
+            header=self._header(t_ns, parent), child_frame_id=child, transform=tr
+        )
 
     def _camera_info(self, t_ns: int):
         K = self.intrinsics
         names = ("D", "K", "R", "P") if self.fmt == "ros1" else ("d", "k", "r", "p")
-        arrays = (np.zeros(5), np.array([K.fx, 0, K.cx, 0, K.fy, K.cy, 0, 0, 1], float), np.eye(3).ravel(),
-                  np.array([K.fx, 0, K.cx, 0, 0, K.fy, K.cy, 0, 0, 0, 1, 0], float))
+        arrays = (
+            np.zeros(5),
+            np.array([K.fx, 0, K.cx, 0, K.fy, K.cy, 0, 0, 1], float),
+            np.eye(3).ravel(),
+            np.array([K.fx, 0, K.cx, 0, 0, K.fy, K.cy, 0, 0, 0, 1, 0], float),
+        )
         roi = self._T("sensor_msgs/msg/RegionOfInterest")(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
         return self._T("sensor_msgs/msg/CameraInfo")(
-            header=self._header(t_ns, CAMERA_FRAME), height=K.height, width=K.width, distortion_model="plumb_bob",
-            binning_x=0, binning_y=0, roi=roi, **dict(zip(names, arrays)))
+            header=self._header(t_ns, CAMERA_FRAME),
+            height=K.height,
+            width=K.width,
+            distortion_model="plumb_bob",
+            binning_x=0,
+            binning_y=0,
+            roi=roi,
+            **dict(zip(names, arrays)),
+        )
 
     def _image(self, t_ns: int, frame: str, pixels: np.ndarray, encoding: str):
         data = np.ascontiguousarray(pixels).view(np.uint8).reshape(-1)
         h, w = pixels.shape[:2]
-        return self._T("sensor_msgs/msg/Image")(header=self._header(t_ns, frame), height=h, width=w,
-                                                encoding=encoding, is_bigendian=0, step=data.size // h, data=data)
+        return self._T("sensor_msgs/msg/Image")(
+            header=self._header(t_ns, frame),
+            height=h,
+            width=w,
+            encoding=encoding,
+            is_bigendian=0,
+            step=data.size // h,
+            data=data,
+        )
 
     def _write_static(self, t_ns: int) -> None:
         T_cam_imu = np.eye(4)
         T_cam_imu[:3, :3] = R_CAM_IMU
-        tfs = [self._transform_stamped(t_ns, BODY_FRAME, CAMERA_FRAME, T_BASE_CAM),
-               self._transform_stamped(t_ns, CAMERA_FRAME, IMU_FRAME, T_cam_imu)]
+        tfs = [
+            self._transform_stamped(t_ns, BODY_FRAME, CAMERA_FRAME, T_BASE_CAM),
+            self._transform_stamped(t_ns, CAMERA_FRAME, IMU_FRAME, T_cam_imu),
+        ]
         self._put("/tf_static", "tf2_msgs/msg/TFMessage", t_ns, self._T("tf2_msgs/msg/TFMessage")(transforms=tfs))
         self._wrote_static = True
 
     # ------------------------------------------------------------------ API
 
-    def add(self, timestamp: float, depth_m: np.ndarray, color_rgb: np.ndarray | None = None,
-            T_world_cam: np.ndarray | None = None, accel_cam: np.ndarray | None = None) -> None:
+    def add(
+        self,
+        timestamp: float,
+        depth_m: np.ndarray,
+        color_rgb: np.ndarray | None = None,
+        T_world_cam: np.ndarray | None = None,
+        accel_cam: np.ndarray | None = None,
+    ) -> None:
         """depth_m (H, W) float32 metres (0 = no return); color_rgb (H, W, 3) uint8;
         T_world_cam (4, 4) camera-to-world (ENU, +z up); accel_cam (3,) specific force in the camera frame."""
         from evland3d.sim.recording import quantise_depth
@@ -165,8 +201,12 @@ class RosBagRecorder:
             depth = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, np.nan).astype(np.float32)
             self._put(DEPTH_TOPIC, "sensor_msgs/msg/Image", t_ns, self._image(t_ns, CAMERA_FRAME, depth, "32FC1"))
         elif self.depth_encoding == "16UC1":
-            self._put(DEPTH_TOPIC, "sensor_msgs/msg/Image", t_ns,
-                      self._image(t_ns, CAMERA_FRAME, quantise_depth(depth_m, 1000.0), "16UC1"))
+            self._put(
+                DEPTH_TOPIC,
+                "sensor_msgs/msg/Image",
+                t_ns,
+                self._image(t_ns, CAMERA_FRAME, quantise_depth(depth_m, 1000.0), "16UC1"),
+            )
         else:
             import cv2
 
@@ -175,45 +215,61 @@ class RosBagRecorder:
                 raise OSError("could not encode the depth PNG")
             header = np.array([0], "<i4").tobytes() + np.zeros(2, "<f4").tobytes()  # format, depthParam[2]
             data = np.frombuffer(header + png.tobytes(), np.uint8)
-            msg = self._T("sensor_msgs/msg/CompressedImage")(header=self._header(t_ns, CAMERA_FRAME),
-                                                             format="16UC1; compressedDepth png", data=data)
+            msg = self._T("sensor_msgs/msg/CompressedImage")(
+                header=self._header(t_ns, CAMERA_FRAME), format="16UC1; compressedDepth png", data=data
+            )
             self._put(DEPTH_TOPIC + "/compressedDepth", "sensor_msgs/msg/CompressedImage", t_ns, msg)
         if color_rgb is not None:
-            self._put(COLOR_TOPIC, "sensor_msgs/msg/Image", t_ns,
-                      self._image(t_ns, "camera_color_optical_frame", np.asarray(color_rgb, np.uint8), "rgb8"))
+            self._put(
+                COLOR_TOPIC,
+                "sensor_msgs/msg/Image",
+                t_ns,
+                self._image(t_ns, "camera_color_optical_frame", np.asarray(color_rgb, np.uint8), "rgb8"),
+            )
         if accel_cam is not None:
             a = R_CAM_IMU.T @ np.asarray(accel_cam, float)  # into the IMU frame
             v3, q = self._T("geometry_msgs/msg/Vector3"), self._T("geometry_msgs/msg/Quaternion")
             cov = np.zeros(9)
             msg = self._T("sensor_msgs/msg/Imu")(
-                header=self._header(t_ns, IMU_FRAME), orientation=q(x=0.0, y=0.0, z=0.0, w=1.0),
-                orientation_covariance=np.r_[-1.0, np.zeros(8)], angular_velocity=v3(x=0.0, y=0.0, z=0.0),
-                angular_velocity_covariance=cov, linear_acceleration=v3(x=float(a[0]), y=float(a[1]), z=float(a[2])),
-                linear_acceleration_covariance=cov)
+                header=self._header(t_ns, IMU_FRAME),
+                orientation=q(x=0.0, y=0.0, z=0.0, w=1.0),
+                orientation_covariance=np.r_[-1.0, np.zeros(8)],
+                angular_velocity=v3(x=0.0, y=0.0, z=0.0),
+                angular_velocity_covariance=cov,
+                linear_acceleration=v3(x=float(a[0]), y=float(a[1]), z=float(a[2])),
+                linear_acceleration_covariance=cov,
+            )
             self._put(IMU_TOPIC, "sensor_msgs/msg/Imu", t_ns, msg)
         if T_world_cam is not None:
             T_world_cam = np.asarray(T_world_cam, float)
             if self.pose == "pose":
-                msg = self._T("geometry_msgs/msg/PoseStamped")(header=self._header(t_ns, WORLD_FRAME),
-                                                               pose=self._pose_msg(T_world_cam))
+                msg = self._T("geometry_msgs/msg/PoseStamped")(
+                    header=self._header(t_ns, WORLD_FRAME), pose=self._pose_msg(T_world_cam)
+                )
                 self._put("/pose", "geometry_msgs/msg/PoseStamped", t_ns, msg)
             else:
                 T_world_base = T_world_cam @ np.linalg.inv(T_BASE_CAM)
                 if self.pose == "tf":
                     tf = self._T("tf2_msgs/msg/TFMessage")(
-                        transforms=[self._transform_stamped(t_ns, WORLD_FRAME, BODY_FRAME, T_world_base)])
+                        transforms=[self._transform_stamped(t_ns, WORLD_FRAME, BODY_FRAME, T_world_base)]
+                    )
                     self._put("/tf", "tf2_msgs/msg/TFMessage", t_ns, tf)
                 else:
                     cov = np.zeros(36)
                     v3 = self._T("geometry_msgs/msg/Vector3")
                     msg = self._T("nav_msgs/msg/Odometry")(
-                        header=self._header(t_ns, WORLD_FRAME), child_frame_id=BODY_FRAME,
-                        pose=self._T("geometry_msgs/msg/PoseWithCovariance")(pose=self._pose_msg(T_world_base),
-                                                                             covariance=cov),
+                        header=self._header(t_ns, WORLD_FRAME),
+                        child_frame_id=BODY_FRAME,
+                        pose=self._T("geometry_msgs/msg/PoseWithCovariance")(
+                            pose=self._pose_msg(T_world_base), covariance=cov
+                        ),
                         twist=self._T("geometry_msgs/msg/TwistWithCovariance")(
-                            twist=self._T("geometry_msgs/msg/Twist")(linear=v3(x=0.0, y=0.0, z=0.0),
-                                                                     angular=v3(x=0.0, y=0.0, z=0.0)),
-                            covariance=cov))
+                            twist=self._T("geometry_msgs/msg/Twist")(
+                                linear=v3(x=0.0, y=0.0, z=0.0), angular=v3(x=0.0, y=0.0, z=0.0)
+                            ),
+                            covariance=cov,
+                        ),
+                    )
                     self._put("/odom", "nav_msgs/msg/Odometry", t_ns, msg)
         self._seq += 1
 
@@ -228,8 +284,14 @@ class RosBagRecorder:
         self.close()
 
 
-def write_rosbag_from_reader(reader, out: str | Path, fmt: str = "mcap", depth_encoding: str = "16UC1",
-                             pose: str = "odometry", max_frames: int | None = None) -> Path:
+def write_rosbag_from_reader(
+    reader,
+    out: str | Path,
+    fmt: str = "mcap",
+    depth_encoding: str = "16UC1",
+    pose: str = "odometry",
+    max_frames: int | None = None,
+) -> Path:
     """Copy the depth frames of any ``Reader`` with a camera model (e.g. a TUM folder) into a ROS bag.
 
     Each frame's depth, colour, T_world_cam and accel_cam are written as they are

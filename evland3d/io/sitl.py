@@ -20,6 +20,7 @@ timeout, abort climb) runs on simulated time, whatever the machine's speed:
 in lockstep a seed gives the same flight. Frames carry the camera pose (as a
 VIO or motion-capture source would).
 """
+
 from __future__ import annotations
 
 import ipaddress
@@ -51,7 +52,7 @@ _MAX_PIXELS = 4096 * 4096
 
 def parse_sitl_url(url: str) -> tuple[str, int]:
     """``sitl://HOST:PORT`` -> (host, port); SourceError unless HOST is a loopback address."""
-    rest = url[len("sitl://"):] if url.startswith("sitl://") else None
+    rest = url[len("sitl://") :] if url.startswith("sitl://") else None
     host, sep, port = (rest or "").rpartition(":")
     host = host.strip("[]")
     if rest is None or not sep or not host:
@@ -78,12 +79,16 @@ def pack_message(obj: dict) -> bytes:
     return struct.pack("<I", len(data)) + data
 
 
-def pack_frame(index: int, timestamp: float, T_world_cam: np.ndarray, depth_m: np.ndarray,
-               color_rgb: np.ndarray | None) -> bytes:
+def pack_frame(
+    index: int, timestamp: float, T_world_cam: np.ndarray, depth_m: np.ndarray, color_rgb: np.ndarray | None
+) -> bytes:
     """One frame on the wire (see the module docstring)."""
-    header = {"index": int(index), "timestamp": float(timestamp),
-              "T_world_cam": [float(v) for v in np.asarray(T_world_cam, float).ravel()],
-              "has_color": color_rgb is not None}
+    header = {
+        "index": int(index),
+        "timestamp": float(timestamp),
+        "T_world_cam": [float(v) for v in np.asarray(T_world_cam, float).ravel()],
+        "has_color": color_rgb is not None,
+    }
     parts = [pack_message(header), np.ascontiguousarray(depth_m, dtype="<f4").tobytes()]
     if color_rgb is not None:
         parts.append(np.ascontiguousarray(color_rgb, dtype=np.uint8).tobytes())
@@ -120,8 +125,9 @@ class SitlReader(Reader):
         try:
             self._sock = socket.create_connection((host, port), timeout=CONNECT_TIMEOUT_S)
         except OSError as exc:
-            raise SourceError(f"{url}: cannot connect to the simulator's camera "
-                              f"({exc.strerror or exc}; is `evland3d sitl` running?)") from None
+            raise SourceError(
+                f"{url}: cannot connect to the simulator's camera ({exc.strerror or exc}; is `evland3d sitl` running?)"
+            ) from None
         self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         try:
             hello = recv_message(self._sock, "hello")
@@ -164,8 +170,13 @@ class SitlReader(Reader):
 
     def describe(self) -> dict:
         K = self.intrinsics
-        return {"path": self.path, "frames": None, "scene": self.scene, "lockstep": self.lockstep,
-                "intrinsics": [K.width, K.height, K.fx, K.fy, K.cx, K.cy]}
+        return {
+            "path": self.path,
+            "frames": None,
+            "scene": self.scene,
+            "lockstep": self.lockstep,
+            "intrinsics": [K.width, K.height, K.fx, K.fy, K.cx, K.cy],
+        }
 
     def _answer(self) -> None:
         if self._pending_answer:
@@ -173,8 +184,9 @@ class SitlReader(Reader):
             try:
                 self._sock.sendall(ANSWER)
             except OSError as exc:
-                raise SourceError(f"{self.path}: the simulator closed the camera stream ({exc.strerror or exc})") \
-                    from None
+                raise SourceError(
+                    f"{self.path}: the simulator closed the camera stream ({exc.strerror or exc})"
+                ) from None
 
     def _receive(self) -> Frame:
         K = self.intrinsics
@@ -186,12 +198,13 @@ class SitlReader(Reader):
             color = None
             if head.get("has_color"):
                 color = np.frombuffer(_recv_exact(self._sock, 3 * n, "colour"), dtype=np.uint8).reshape(
-                    K.height, K.width, 3)
+                    K.height, K.width, 3
+                )
             T = np.array(head["T_world_cam"], dtype=np.float64).reshape(4, 4)
             t = float(head["timestamp"])
         except EOFError:
             raise SourceError(f"{self.path}: the simulator closed the camera stream") from None
-        except socket.timeout:
+        except TimeoutError:
             raise SourceError(f"{self.path}: no frame for {self.frame_timeout_s:.0f} s (simulator stuck?)") from None
         except OSError as exc:
             raise SourceError(f"{self.path}: camera stream failed ({exc.strerror or exc})") from None
@@ -199,12 +212,20 @@ class SitlReader(Reader):
             raise SourceError(f"{self.path}: malformed frame from the simulator ({exc})") from None
         self._sim_t, self._wall_t = t, time.monotonic()
         self._pending_answer = True
-        return Frame(index=int(head["index"]), timestamp=t, source=self.path, depth_m=depth.astype(np.float32),
-                     intrinsics=K, T_world_cam=T, color=None if color is None else color.copy(),
-                     host_time_s=self.clock())
+        return Frame(
+            index=int(head["index"]),
+            timestamp=t,
+            source=self.path,
+            depth_m=depth.astype(np.float32),
+            intrinsics=K,
+            T_world_cam=T,
+            color=None if color is None else color.copy(),
+            host_time_s=self.clock(),
+        )
 
-    def frames(self, max_frames: int | None = None,
-               min_period_s: float = 0.0) -> Iterator[Frame | FrameError | Thinned]:
+    def frames(
+        self, max_frames: int | None = None, min_period_s: float = 0.0
+    ) -> Iterator[Frame | FrameError | Thinned]:
         """Frames as the simulator serves them; each is answered when the next one is asked for
         (so the answer follows the companion's work on it). Ends after ``max_frames``; raises
         SourceError when the simulator goes away or sends nothing for ``frame_timeout_s``."""

@@ -1,4 +1,5 @@
 """TUM RGB-D layout reader: a folder with ``depth.txt`` (docs/design.md "Contract: inputs")."""
+
 from __future__ import annotations
 
 import logging
@@ -9,8 +10,17 @@ import numpy as np
 
 from evland3d.errors import FrameError, SourceError
 from evland3d.io.base import Reader
-from evland3d.io.common import (ASSOCIATION_WINDOW_S, native_stderr_to_log, nearest_index, present, read_accelerometer,
-                                read_camera_json, read_timestamped_files, read_tum_trajectory, sort_by_time)
+from evland3d.io.common import (
+    ASSOCIATION_WINDOW_S,
+    native_stderr_to_log,
+    nearest_index,
+    present,
+    read_accelerometer,
+    read_camera_json,
+    read_timestamped_files,
+    read_tum_trajectory,
+    sort_by_time,
+)
 from evland3d.types import CameraIntrinsics, Frame
 
 log = logging.getLogger(__name__)
@@ -38,13 +48,16 @@ class TumReader(Reader):
         cam = root / "camera.json"
         if present(cam):
             self.intrinsics, scale = read_camera_json(cam)
-            if scale is None:   # 1000 (RealSense) or 5000 (TUM): a guess would scale every depth 5x wrong
-                raise SourceError(f"{cam}: no 'depth_scale' (depth image units per metre, e.g. 1000 for a "
-                                  "RealSense, 5000 for the TUM benchmark)")
+            if scale is None:  # 1000 (RealSense) or 5000 (TUM): a guess would scale every depth 5x wrong
+                raise SourceError(
+                    f"{cam}: no 'depth_scale' (depth image units per metre, e.g. 1000 for a "
+                    "RealSense, 5000 for the TUM benchmark)"
+                )
             self.depth_scale = scale
-        else:   # the TUM benchmark's own camera: announced, it decides every depth and angle
-            log.warning("%s: no camera.json, using the TUM fr1 intrinsics (640x480, fx 517.3) and depth scale 5000",
-                        root)
+        else:  # the TUM benchmark's own camera: announced, it decides every depth and angle
+            log.warning(
+                "%s: no camera.json, using the TUM fr1 intrinsics (640x480, fx 517.3) and depth scale 5000", root
+            )
             self.intrinsics, self.depth_scale = TUM_FR1, TUM_DEPTH_SCALE
 
         self.rgb_stamps = self.rgb_files = None
@@ -68,17 +81,24 @@ class TumReader(Reader):
 
     def describe(self) -> dict:
         i = self.intrinsics
-        return {"path": self.path, "layout": "tum", "frames": len(self),
-                "intrinsics": {"width": i.width, "height": i.height, "fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy},
-                "depth_scale": self.depth_scale, "rgb": self.has_rgb,
-                "poses": self.poses is not None, "accelerometer": self.acc is not None,
-                "duration_s": float(self.stamps[-1] - self.stamps[0])}
+        return {
+            "path": self.path,
+            "layout": "tum",
+            "frames": len(self),
+            "intrinsics": {"width": i.width, "height": i.height, "fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy},
+            "depth_scale": self.depth_scale,
+            "rgb": self.has_rgb,
+            "poses": self.poses is not None,
+            "accelerometer": self.acc is not None,
+            "duration_s": float(self.stamps[-1] - self.stamps[0]),
+        }
 
     def read(self, index: int) -> Frame:
         t = float(self.stamps[index])
         path = self.root / self.files[index]
-        frame = Frame(index=index, timestamp=t, source=str(path), intrinsics=self.intrinsics,
-                      depth_m=self._read_depth(path))
+        frame = Frame(
+            index=index, timestamp=t, source=str(path), intrinsics=self.intrinsics, depth_m=self._read_depth(path)
+        )
         if self.poses is not None:
             j = nearest_index(self.pose_stamps, t)
             if j is None:
@@ -110,14 +130,18 @@ class TumReader(Reader):
             raise FrameError(f"{path}: depth image must have one channel, got shape {raw.shape}")
         i = self.intrinsics
         if raw.shape != (i.height, i.width):
-            raise FrameError(f"{path}: depth image is {raw.shape[1]}x{raw.shape[0]}, camera model says {i.width}x{i.height}")
+            raise FrameError(
+                f"{path}: depth image is {raw.shape[1]}x{raw.shape[0]}, camera model says {i.width}x{i.height}"
+            )
         if raw.dtype.kind == "f":
             bad = ~np.isfinite(raw) | (raw < 0)
             if np.any(bad):
-                raise FrameError(f"{path}: {int(bad.sum())} depth values are NaN, inf or negative (use 0 for no return)")
+                raise FrameError(
+                    f"{path}: {int(bad.sum())} depth values are NaN, inf or negative (use 0 for no return)"
+                )
         elif raw.dtype != np.uint16:
             raise FrameError(f"{path}: unsupported depth pixel type {raw.dtype}")
-        return (raw.astype(np.float32) / np.float32(self.depth_scale))
+        return raw.astype(np.float32) / np.float32(self.depth_scale)
 
     def _check_png_size(self, path: Path) -> None:
         """Refuse a PNG whose IHDR size differs from the camera model before decoding it.
@@ -131,7 +155,7 @@ class TumReader(Reader):
         except OSError as exc:
             raise FrameError(f"{path}: cannot read the depth image ({exc.strerror})") from None
         if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
-            return   # not a PNG (e.g. TIFF) or too short: left to the decoder
+            return  # not a PNG (e.g. TIFF) or too short: left to the decoder
         w, h = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
         i = self.intrinsics
         if (w, h) != (i.width, i.height):

@@ -7,6 +7,7 @@ it with the Foxglove SDK (``pip install evland3d[live]``). The loop never waits
 for it: a full hand-over queue drops the frame's messages, and the SDK drops the
 oldest queued message of a viewer that does not keep up.
 """
+
 from evland3d.live.publisher import CHANNELS, LiveView, parse_listen
 
 __all__ = ["CHANNELS", "LiveView", "parse_listen"]

@@ -6,6 +6,7 @@ receives, and how many bytes). Protocol: the Foxglove WebSocket protocol
 ``advertise`` (JSON text frames), the client sends ``subscribe``, the server sends
 binary frames ``[opcode 0x01][u32 subscription id][u64 log time ns][payload]``.
 """
+
 from __future__ import annotations
 
 import json
@@ -35,8 +36,7 @@ class LiveClient:
         self._subscribed = threading.Event()
         self._stop = threading.Event()
         self._read = read
-        self._connection = connect(url, subprotocols=SUBPROTOCOLS, max_size=None, open_timeout=10,
-                                   close_timeout=1)
+        self._connection = connect(url, subprotocols=SUBPROTOCOLS, max_size=None, open_timeout=10, close_timeout=1)
         self._ws = self._connection.__enter__()
         self._thread = threading.Thread(target=self._run, name="live-client", daemon=True)
         self._thread.start()
@@ -103,9 +103,15 @@ def main(argv: list[str] | None = None) -> int:
     sys.stdin.readline()
     time.sleep(0.3)
     client.close()
-    print(json.dumps({"bytes_received": client.bytes_received,
-                      "topics": {t: [len(m), sum(len(d) for _, d in m)] for t, m in client.messages.items()}}),
-          flush=True)
+    print(
+        json.dumps(
+            {
+                "bytes_received": client.bytes_received,
+                "topics": {t: [len(m), sum(len(d) for _, d in m)] for t, m in client.messages.items()},
+            }
+        ),
+        flush=True,
+    )
     return 0
 
 

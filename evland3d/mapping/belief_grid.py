@@ -6,6 +6,7 @@ the window shifts by a whole number of cells, cells that leave are forgotten
 and cells that enter start at the prior b0. Memory is therefore constant
 however long the flight. Only this class holds state in the search phase.
 """
+
 from __future__ import annotations
 
 import logging
@@ -16,16 +17,16 @@ log = logging.getLogger(__name__)
 
 #: layers and their value for a cell that has never been observed
 LAYER_FILL = {
-    "belief": None,          # posterior p(safe), filled with b0
-    "n_obs": 0,              # frames in which the cell was observed (saturates at 65535)
-    "n_support": 0,          # ... of which the evidence favoured safe (L1 > L0)
-    "height": np.nan,        # last observed mean surface height, metres (world z)
-    "flatness": np.nan,      # last frame-wise plane-fit RMS residual, metres
-    "slope": np.nan,         # last frame-wise slope, degrees
-    "obstacle": np.nan,      # last frame-wise height step within the obstacle radius, metres
-    "likelihood": np.nan,    # last frame-wise L1 / (L1 + L0)
-    "veto": 0,               # frames left during which the cell may not be part of a candidate
-                             # (set where the commit cross-check refused a site; see ``veto``)
+    "belief": None,  # posterior p(safe), filled with b0
+    "n_obs": 0,  # frames in which the cell was observed (saturates at 65535)
+    "n_support": 0,  # ... of which the evidence favoured safe (L1 > L0)
+    "height": np.nan,  # last observed mean surface height, metres (world z)
+    "flatness": np.nan,  # last frame-wise plane-fit RMS residual, metres
+    "slope": np.nan,  # last frame-wise slope, degrees
+    "obstacle": np.nan,  # last frame-wise height step within the obstacle radius, metres
+    "likelihood": np.nan,  # last frame-wise L1 / (L1 + L0)
+    "veto": 0,  # frames left during which the cell may not be part of a candidate
+    # (set where the commit cross-check refused a site; see ``veto``)
 }
 
 
@@ -36,8 +37,7 @@ class BeliefGrid:
     lower-left corner at ``origin_xy`` (world frame, metres).
     """
 
-    def __init__(self, resolution_m: float, size_m: float, recenter_m: float,
-                 alpha: float, b0: float):
+    def __init__(self, resolution_m: float, size_m: float, recenter_m: float, alpha: float, b0: float):
         self.resolution_m = float(resolution_m)
         self.n = int(round(size_m / resolution_m))
         self.recenter_m = float(recenter_m)
@@ -46,7 +46,11 @@ class BeliefGrid:
         self.origin_xy: np.ndarray | None = None
         self.layers: dict[str, np.ndarray] = {}
         for name, fill in LAYER_FILL.items():
-            dtype = np.uint16 if name in ("n_obs", "n_support", "veto") else (np.float64 if name == "belief" else np.float32)
+            dtype = (
+                np.uint16
+                if name in ("n_obs", "n_support", "veto")
+                else (np.float64 if name == "belief" else np.float32)
+            )
             self.layers[name] = np.full((self.n, self.n), b0 if fill is None else fill, dtype=dtype)
 
     # -- geometry -------------------------------------------------------------
@@ -83,11 +87,10 @@ class BeliefGrid:
     def predict(self) -> None:
         """Markov persistence on every cell: b_bar = alpha b + (1 - alpha)(1 - b)."""
         b = self.layers["belief"]
-        b *= (2.0 * self.alpha - 1.0)
-        b += (1.0 - self.alpha)
+        b *= 2.0 * self.alpha - 1.0
+        b += 1.0 - self.alpha
 
-    def update(self, window: tuple[slice, slice], observed: np.ndarray, L1: np.ndarray,
-               L0: np.ndarray) -> None:
+    def update(self, window: tuple[slice, slice], observed: np.ndarray, L1: np.ndarray, L0: np.ndarray) -> None:
         """Bayes update of the observed cells (call after ``predict``).
 
         window: (row slice, column slice) of the grid that the arrays cover;
@@ -126,8 +129,7 @@ class BeliefGrid:
         """Back to the prior everywhere (the frame-wise ablation does this every frame)."""
         self.layers["belief"].fill(self.b0)
 
-    def store(self, name: str, window: tuple[slice, slice], observed: np.ndarray,
-              values: np.ndarray) -> None:
+    def store(self, name: str, window: tuple[slice, slice], observed: np.ndarray, values: np.ndarray) -> None:
         """Write a frame's layer (covering ``window``) into its observed cells."""
         np.copyto(self.layers[name][window], values, where=observed, casting="unsafe")
 

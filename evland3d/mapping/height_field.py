@@ -1,4 +1,5 @@
 """Per-frame height field: the points of one frame binned into the grid's cells."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -51,8 +52,14 @@ def _bin_points(points, ox, oy, inv_res, nx, ny, count, sum_z, bounds):  # pragm
     return n_in
 
 
-def build_height_field(points_world: np.ndarray, origin_xy: np.ndarray, resolution_m: float,
-                       shape: tuple[int, int], min_points: int, margin: int = 0) -> HeightField | None:
+def build_height_field(
+    points_world: np.ndarray,
+    origin_xy: np.ndarray,
+    resolution_m: float,
+    shape: tuple[int, int],
+    min_points: int,
+    margin: int = 0,
+) -> HeightField | None:
     """Bin (N, 3) world-frame points (metres) into grid cells, in one pass over the points.
 
     Points outside the grid are ignored; returns None when none falls inside.
@@ -64,8 +71,9 @@ def build_height_field(points_world: np.ndarray, origin_xy: np.ndarray, resoluti
     count = np.zeros(ny * nx, np.int32)
     sum_z = np.zeros(ny * nx, np.float64)
     bounds = np.empty(4, np.int64)
-    n_in = _bin_points(pts, np.float64(origin_xy[0]), np.float64(origin_xy[1]), 1.0 / resolution_m,
-                       nx, ny, count, sum_z, bounds)
+    n_in = _bin_points(
+        pts, np.float64(origin_xy[0]), np.float64(origin_xy[1]), 1.0 / resolution_m, nx, ny, count, sum_z, bounds
+    )
     if n_in == 0:
         return None
     x0, x1 = max(int(bounds[0]) - margin, 0), min(int(bounds[1]) + 1 + margin, nx)

@@ -7,6 +7,7 @@ memory is bounded by ``n_frames`` clouds: at 848x480 with ``cloud.pixel_stride``
 2 that is about 100,000 points, 2.4 MB per frame. Only
 :meth:`within` does work, and only when a site is about to be committed.
 """
+
 from __future__ import annotations
 
 from collections import deque
@@ -42,7 +43,7 @@ class RecentPoints:
         parts = []
         for pts in self._clouds:
             x = pts[:, 0]
-            near = pts[np.flatnonzero((x >= cx - radius_m) & (x <= cx + radius_m))]   # a strip first
+            near = pts[np.flatnonzero((x >= cx - radius_m) & (x <= cx + radius_m))]  # a strip first
             dx = near[:, 0] - cx
             dy = near[:, 1] - cy
             parts.append(near[dx * dx + dy * dy <= r2])

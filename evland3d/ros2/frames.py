@@ -16,6 +16,7 @@ Time matching (message-filter style, on header stamps):
 - IMU: the mean of the samples within +-50 ms (specific force, IMU axes taken
   as the camera's: realsense-ros publishes the IMU in an optical frame).
 """
+
 from __future__ import annotations
 
 import collections
@@ -29,8 +30,13 @@ import numpy as np
 
 from evland3d.errors import FrameError, SourceError
 from evland3d.io.base import Reader, Thinned
-from evland3d.io.ros_bag_reader import (IMU_WINDOW_S, POSE_WINDOW_S, camera_intrinsics, decode_depth_message,
-                                        transform_matrix)
+from evland3d.io.ros_bag_reader import (
+    IMU_WINDOW_S,
+    POSE_WINDOW_S,
+    camera_intrinsics,
+    decode_depth_message,
+    transform_matrix,
+)
 from evland3d.io.rosbag import one_line
 from evland3d.types import Frame
 
@@ -61,12 +67,12 @@ class TopicReader(Reader):
 
     def __init__(self, timeout_s: float = 2.0, maxsize: int = 2) -> None:
         self.timeout_s = float(timeout_s)
-        self._q: queue.Queue = queue.Queue()   # bounded by put(), so that end() always has room
+        self._q: queue.Queue = queue.Queue()  # bounded by put(), so that end() always has room
         self.maxsize = int(maxsize)
         self._lock = threading.Lock()
         self.dropped = 0
         self.delivered = 0
-        self.clock = None   # frames carry host_time_s on time.monotonic, the loop's default clock
+        self.clock = None  # frames carry host_time_s on time.monotonic, the loop's default clock
 
     @property
     def n_frames(self) -> int | None:
@@ -98,7 +104,7 @@ class TopicReader(Reader):
             try:
                 item = self._q.get(timeout=self.timeout_s)
             except queue.Empty:
-                if n == 0:   # not started yet: the camera may come up after the node
+                if n == 0:  # not started yet: the camera may come up after the node
                     log.info("ros2: waiting for the first depth image")
                     continue
                 raise SourceError(f"ros2: no depth frame for {self.timeout_s:g} s (stale stream)") from None
@@ -125,8 +131,15 @@ class FrameAssembler:
                  from the autopilot over MAVLink).
     """
 
-    def __init__(self, reader: TopicReader, T_body_cam: np.ndarray, pose_type: str | None = "odometry",
-                 use_imu: bool = True, match_wait_s: float = 0.1, clock=time.monotonic) -> None:
+    def __init__(
+        self,
+        reader: TopicReader,
+        T_body_cam: np.ndarray,
+        pose_type: str | None = "odometry",
+        use_imu: bool = True,
+        match_wait_s: float = 0.1,
+        clock=time.monotonic,
+    ) -> None:
         if pose_type not in ("odometry", "pose", None):
             raise ValueError(f"pose_type must be 'odometry', 'pose' or None, got {pose_type!r}")
         self.reader, self.pose_type, self.use_imu = reader, pose_type, use_imu
@@ -135,8 +148,8 @@ class FrameAssembler:
         self._lock = threading.Lock()
         self.intrinsics = None
         self.world_frame: str | None = None
-        self._poses: collections.deque = collections.deque()    # (t, T_world_cam)
-        self._imu: collections.deque = collections.deque()      # (t, (3,) m/s^2)
+        self._poses: collections.deque = collections.deque()  # (t, T_world_cam)
+        self._imu: collections.deque = collections.deque()  # (t, (3,) m/s^2)
         self._pending: collections.deque = collections.deque()  # (t, host_time, msg, compressed)
         self._index = 0
 
@@ -185,8 +198,7 @@ class FrameAssembler:
                     return
                 t, host, msg, compressed = self._pending[0]
                 newest_pose = self._poses[-1][0] if self._poses else -math.inf
-                ready = (force or self.pose_type is None or newest_pose >= t
-                         or self._clock() - host >= self.match_wait_s)
+                ready = force or self.pose_type is None or newest_pose >= t or self._clock() - host >= self.match_wait_s
                 if not ready:
                     return
                 self._pending.popleft()
@@ -218,5 +230,13 @@ class FrameAssembler:
         if self.use_imu:
             near = [a for ts, a in self._imu if abs(ts - t) <= IMU_WINDOW_S]
             accel = np.mean(near, axis=0) if near else None
-        return Frame(index=index, timestamp=t, source="ros2", depth_m=depth, intrinsics=self.intrinsics,
-                     T_world_cam=T, accel_cam=accel, host_time_s=host)
+        return Frame(
+            index=index,
+            timestamp=t,
+            source="ros2",
+            depth_m=depth,
+            intrinsics=self.intrinsics,
+            T_world_cam=T,
+            accel_cam=accel,
+            host_time_s=host,
+        )

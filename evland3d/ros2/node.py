@@ -30,6 +30,7 @@ Parameters: every config key, by its dotted name (``belief.tau``, ``io.depth_top
 ``ros2 param set`` is checked by the same ``load_config`` checks (a bad value is
 refused with the same message). They are read at start.
 """
+
 from __future__ import annotations
 
 import inspect
@@ -46,7 +47,7 @@ from evland3d.ros2.frames import FrameAssembler, TopicReader
 log = logging.getLogger(__name__)
 
 DEFAULT_TOPICS = {
-    "depth_topic": "/camera/camera/depth/image_rect_raw",   # realsense-ros 4.x (ROS 2): /<namespace>/<name>/...
+    "depth_topic": "/camera/camera/depth/image_rect_raw",  # realsense-ros 4.x (ROS 2): /<namespace>/<name>/...
     "info_topic": "/camera/camera/depth/camera_info",
     "imu_topic": None,
     "pose_topic": None,
@@ -58,8 +59,9 @@ def _rclpy():
         import rclpy  # noqa: F401
         import rclpy.node  # noqa: F401
     except ImportError as exc:
-        raise EvlandError("the ros2 command needs rclpy and the ROS 2 message packages: "
-                          "pip install 'evland3d[ros2]'") from exc
+        raise EvlandError(
+            "the ros2 command needs rclpy and the ROS 2 message packages: pip install 'evland3d[ros2]'"
+        ) from exc
     import rclpy
 
     return rclpy
@@ -75,6 +77,7 @@ def flat_config(cfg: Config) -> dict:
                 walk(v, f"{prefix}{k}.")
             else:
                 out[prefix + k] = v
+
     walk(to_dict(cfg), "")
     return out
 
@@ -93,16 +96,23 @@ def config_with(base_file, base_overrides, params: dict) -> Config:
 class EvlandNode:
     """The rclpy node (module docstring). ``reader`` feeds ``run_onboard``; ``publisher`` is its collector."""
 
-    def __init__(self, config_file=None, overrides=(), pose_type: str | None = None,
-                 T_body_cam: np.ndarray | None = None, node_name: str = "evland3d", world_frame: str = "map",
-                 reliable: bool = False, ros_args: list[str] | None = None) -> None:
+    def __init__(
+        self,
+        config_file=None,
+        overrides=(),
+        pose_type: str | None = None,
+        T_body_cam: np.ndarray | None = None,
+        node_name: str = "evland3d",
+        world_frame: str = "map",
+        reliable: bool = False,
+        ros_args: list[str] | None = None,
+    ) -> None:
         rclpy = _rclpy()
-        from rclpy.node import Node
-        from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
-                               qos_profile_sensor_data)
-        from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
         from geometry_msgs.msg import PoseStamped
         from nav_msgs.msg import OccupancyGrid, Odometry
+        from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+        from rclpy.node import Node
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
         from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu
         from std_msgs.msg import String
         from visualization_msgs.msg import MarkerArray
@@ -150,24 +160,39 @@ class EvlandNode:
         compressed = io.depth_topic.endswith("/compressedDepth")
         n = self.node
         self._subs = [
-            n.create_subscription(CompressedImage if compressed else Image, io.depth_topic,
-                                  lambda m: self.assembler.on_depth(m, compressed), qos),
+            n.create_subscription(
+                CompressedImage if compressed else Image,
+                io.depth_topic,
+                lambda m: self.assembler.on_depth(m, compressed),
+                qos,
+            ),
             n.create_subscription(CameraInfo, io.info_topic, self.assembler.on_camera_info, qos),
         ]
         if io.imu_topic:
             self._subs.append(n.create_subscription(Imu, io.imu_topic, self.assembler.on_imu, qos))
         if io.pose_topic:
-            self._subs.append(n.create_subscription(Odometry if self.pose_type == "odometry" else PoseStamped,
-                                                    io.pose_topic, self.assembler.on_pose, qos))
-        self._timer = n.create_timer(0.02, self.assembler.flush)   # releases images whose pose never came
-        latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                             reliability=ReliabilityPolicy.RELIABLE)
+            self._subs.append(
+                n.create_subscription(
+                    Odometry if self.pose_type == "odometry" else PoseStamped,
+                    io.pose_topic,
+                    self.assembler.on_pose,
+                    qos,
+                )
+            )
+        self._timer = n.create_timer(0.02, self.assembler.flush)  # releases images whose pose never came
+        latched = QoSProfile(
+            depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE
+        )
         self.publisher = DecisionPublisher(
-            self.cfg, n.create_publisher(PoseStamped, "~/site", latched),
-            n.create_publisher(MarkerArray, "~/candidates", 5), n.create_publisher(OccupancyGrid, "~/belief", 1),
-            n.create_publisher(String, "~/state", latched), self.node.get_clock(),
+            self.cfg,
+            n.create_publisher(PoseStamped, "~/site", latched),
+            n.create_publisher(MarkerArray, "~/candidates", 5),
+            n.create_publisher(OccupancyGrid, "~/belief", 1),
+            n.create_publisher(String, "~/state", latched),
+            self.node.get_clock(),
             lambda: self.assembler.world_frame or world_frame,
-            {layer: n.create_publisher(OccupancyGrid, f"~/cues/{layer}", 1) for layer in CUE_LAYERS})
+            {layer: n.create_publisher(OccupancyGrid, f"~/cues/{layer}", 1) for layer in CUE_LAYERS},
+        )
         self._executor = None
         self._thread = None
 
@@ -188,8 +213,9 @@ class EvlandNode:
         if "collector" in inspect.signature(run_onboard).parameters:
             kwargs["collector"] = self.publisher
         else:
-            log.warning("ros2: this onboard loop has no collector hook; site, candidates, belief and state "
-                        "are in the log only")
+            log.warning(
+                "ros2: this onboard loop has no collector hook; site, candidates, belief and state are in the log only"
+            )
         return run_onboard(self.cfg, self.reader, link, log_path, max_frames, T_body_cam=self.T_body_cam, **kwargs)
 
     def close(self) -> None:
@@ -206,8 +232,9 @@ class EvlandNode:
 class DecisionPublisher:
     """The loop's collector: publishes what each frame decided (module docstring). Changes nothing."""
 
-    def __init__(self, cfg: Config, site_pub, markers_pub, grid_pub, state_pub, clock, world_frame,
-                 cue_pubs: dict) -> None:
+    def __init__(
+        self, cfg: Config, site_pub, markers_pub, grid_pub, state_pub, clock, world_frame, cue_pubs: dict
+    ) -> None:
         self.cfg, self.clock, self.world_frame, self.cue_pubs = cfg, clock, world_frame, cue_pubs
         self.site_pub, self.markers_pub, self.grid_pub, self.state_pub = site_pub, markers_pub, grid_pub, state_pub
         self.site = None
@@ -223,15 +250,22 @@ class DecisionPublisher:
         self.markers_pub.publish(candidate_markers(result.candidates, self._header(world), self.cfg.belief.tau))
         self.grid_pub.publish(belief_grid_message(pipeline.grid, self._header(world)))
         for layer, key in CUE_LAYERS.items():
-            self.cue_pubs[layer].publish(cue_grid_message(pipeline.grid, layer, getattr(self.cfg.likelihood, key),
-                                                          self._header(world)))
+            self.cue_pubs[layer].publish(
+                cue_grid_message(pipeline.grid, layer, getattr(self.cfg.likelihood, key), self._header(world))
+            )
         if committed_now and result.best is not None:
             from geometry_msgs.msg import Point, Pose, PoseStamped, Quaternion
 
             c = result.best.center_world
             self.site = result.best
-            self.site_pub.publish(PoseStamped(header=self._header(world), pose=Pose(
-                position=Point(x=float(c[0]), y=float(c[1]), z=float(c[2])), orientation=Quaternion(w=1.0))))
+            self.site_pub.publish(
+                PoseStamped(
+                    header=self._header(world),
+                    pose=Pose(
+                        position=Point(x=float(c[0]), y=float(c[1]), z=float(c[2])), orientation=Quaternion(w=1.0)
+                    ),
+                )
+            )
 
     def on_landing(self, now, state, controller, info, color) -> None:
         if state != self._state:
@@ -252,11 +286,18 @@ def candidate_markers(candidates, header, tau: float):
     for c in candidates:
         x, y, z = (float(v) for v in c.center_world)
         ok = c.belief >= tau and c.feasible
-        markers.append(Marker(
-            header=header, ns="evland3d_candidates", id=int(c.region_id), type=Marker.CYLINDER, action=Marker.ADD,
-            pose=Pose(position=Point(x=x, y=y, z=z + 0.01), orientation=Quaternion(w=1.0)),
-            scale=Vector3(x=2 * float(c.radius_m), y=2 * float(c.radius_m), z=0.02),
-            color=ColorRGBA(r=0.1 if ok else 1.0, g=0.8 if ok else 0.5, b=0.1, a=0.6)))
+        markers.append(
+            Marker(
+                header=header,
+                ns="evland3d_candidates",
+                id=int(c.region_id),
+                type=Marker.CYLINDER,
+                action=Marker.ADD,
+                pose=Pose(position=Point(x=x, y=y, z=z + 0.01), orientation=Quaternion(w=1.0)),
+                scale=Vector3(x=2 * float(c.radius_m), y=2 * float(c.radius_m), z=0.02),
+                color=ColorRGBA(r=0.1 if ok else 1.0, g=0.8 if ok else 0.5, b=0.1, a=0.6),
+            )
+        )
     return MarkerArray(markers=markers)
 
 
@@ -288,9 +329,12 @@ def layer_grid_message(grid, values, header):
     occ = np.full(values.shape, -1, np.int8)
     occ[finite] = np.clip(np.round(values[finite]), 0, 100).astype(np.int8)
     origin = np.zeros(2) if grid.origin_xy is None else grid.origin_xy
-    info = MapMetaData(resolution=float(grid.resolution_m), width=int(grid.n), height=int(grid.n),
-                       origin=Pose(position=Point(x=float(origin[0]), y=float(origin[1]), z=0.0),
-                                   orientation=Quaternion(w=1.0)))
+    info = MapMetaData(
+        resolution=float(grid.resolution_m),
+        width=int(grid.n),
+        height=int(grid.n),
+        origin=Pose(position=Point(x=float(origin[0]), y=float(origin[1]), z=0.0), orientation=Quaternion(w=1.0)),
+    )
     return OccupancyGrid(header=header, info=info, data=occ.ravel().tolist())
 
 
@@ -308,8 +352,13 @@ def main(args) -> int:
     try:
         node = EvlandNode(args.config, args.overrides, pose_type=args.pose_type, ros_args=args.ros_args)
         cfg = node.cfg
-        link = MavlinkLink(args.mavlink, dry_run=args.dry_run, signing_key_file=args.signing_key,
-                           v_xy_max_mps=cfg.ibvs.v_xy_max_mps, v_z_max_mps=cfg.ibvs.v_z_max_mps)
+        link = MavlinkLink(
+            args.mavlink,
+            dry_run=args.dry_run,
+            signing_key_file=args.signing_key,
+            v_xy_max_mps=cfg.ibvs.v_xy_max_mps,
+            v_z_max_mps=cfg.ibvs.v_z_max_mps,
+        )
         node.start()
         try:
             summary = node.run(link, args.log, args.max_frames)
@@ -318,7 +367,8 @@ def main(args) -> int:
             node.close()
     finally:
         rclpy.try_shutdown()
-    print(f"ros2: {summary['frames']} frames, final state {summary['state']}, {summary['sent']} setpoints sent, "
-          f"{summary['refused']} refused{' (dry run)' if args.dry_run else ''}; log: {args.log}")
+    print(
+        f"ros2: {summary['frames']} frames, final state {summary['state']}, {summary['sent']} setpoints sent, "
+        f"{summary['refused']} refused{' (dry run)' if args.dry_run else ''}; log: {args.log}"
+    )
     return 0
-

@@ -68,6 +68,7 @@ v1/v2 choice depends on the ``MAVLINK20`` environment variable at import
 time); it uses ``pymavlink.dialects.v20.ardupilotmega`` directly, which
 packs MAVLink 2 frames and parses both v1 and v2.
 """
+
 from __future__ import annotations
 
 import ipaddress
@@ -76,7 +77,7 @@ import math
 import socket
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -98,16 +99,16 @@ mav = mavlink2  # the dialect module, for callers building messages
 
 COMPONENT_ID = mavlink2.MAV_COMP_ID_AUTOPILOT1
 
-STABILIZE = COPTER_MODES["STABILIZE"]          # 0
-ALT_HOLD = COPTER_MODES["ALT_HOLD"]            # 2
-GUIDED = COPTER_MODES["GUIDED"]                # 4
-LOITER = COPTER_MODES["LOITER"]                # 5
-LAND = COPTER_MODES["LAND"]                    # 9
-BRAKE = COPTER_MODES["BRAKE"]                  # 17
+STABILIZE = COPTER_MODES["STABILIZE"]  # 0
+ALT_HOLD = COPTER_MODES["ALT_HOLD"]  # 2
+GUIDED = COPTER_MODES["GUIDED"]  # 4
+LOITER = COPTER_MODES["LOITER"]  # 5
+LAND = COPTER_MODES["LAND"]  # 9
+BRAKE = COPTER_MODES["BRAKE"]  # 17
 MODE_NAMES = {number: name for name, number in COPTER_MODES.items()}
 """custom_mode number -> name of every simulated mode (the inverse of COPTER_MODES)."""
 _ARMABLE_MODES = (STABILIZE, ALT_HOLD, GUIDED, LOITER)
-_GUIDED_FLAG_MODES = (GUIDED, LOITER, BRAKE)    # modes ArduCopter reports with MAV_MODE_FLAG_GUIDED_ENABLED
+_GUIDED_FLAG_MODES = (GUIDED, LOITER, BRAKE)  # modes ArduCopter reports with MAV_MODE_FLAG_GUIDED_ENABLED
 
 FORCE_ARM_MAGIC = 2989.0
 FORCE_DISARM_MAGIC = 21196.0
@@ -121,18 +122,18 @@ _YAW_IGNORE = 1 << 10
 _YAW_RATE_IGNORE = 1 << 11
 
 # ArduCopter defaults (converted to SI)
-POS_P = 1.0                     # PSC_POSXY_P / PSC_POSZ_P, 1/s
-SPEED_XY_MPS = 10.0             # WPNAV_SPEED
-SPEED_UP_MPS = 2.5              # WPNAV_SPEED_UP
-SPEED_DN_MPS = 1.5              # WPNAV_SPEED_DN
-YAW_SLEW_RPS = math.radians(60.0)   # ATC_SLEW_YAW
-YAW_P = 2.0                     # heading -> yaw-rate gain, 1/s
-PRECLAND_SPEED_MPS = 0.5        # lateral speed limit while steering to a landing target
-PRECLAND_TIMEOUT_S = 1.0        # a LANDING_TARGET older than this is lost (AC_PrecLand_Companion)
-LAND_DETECT_S = 1.0             # LAND_DETECTOR_TRIGGER_SEC
-TAKEOFF_DONE_M = 0.1            # takeoff complete within this of the target altitude
+POS_P = 1.0  # PSC_POSXY_P / PSC_POSZ_P, 1/s
+SPEED_XY_MPS = 10.0  # WPNAV_SPEED
+SPEED_UP_MPS = 2.5  # WPNAV_SPEED_UP
+SPEED_DN_MPS = 1.5  # WPNAV_SPEED_DN
+YAW_SLEW_RPS = math.radians(60.0)  # ATC_SLEW_YAW
+YAW_P = 2.0  # heading -> yaw-rate gain, 1/s
+PRECLAND_SPEED_MPS = 0.5  # lateral speed limit while steering to a landing target
+PRECLAND_TIMEOUT_S = 1.0  # a LANDING_TARGET older than this is lost (AC_PrecLand_Companion)
+LAND_DETECT_S = 1.0  # LAND_DETECTOR_TRIGGER_SEC
+TAKEOFF_DONE_M = 0.1  # takeoff complete within this of the target altitude
 BRAKE_STOPPED_MPS = 0.1
-FALL_MPS = 20.0                 # a vehicle disarmed in the air "falls" (accel-limited descent)
+FALL_MPS = 20.0  # a vehicle disarmed in the air "falls" (accel-limited descent)
 
 _DEFAULT_INTERVALS_S = {
     "HEARTBEAT": 1.0,
@@ -180,10 +181,19 @@ class SimAutopilot:
     simulation convenience: a real vehicle boots on the ground).
     """
 
-    def __init__(self, vehicle: Vehicle, range_fn: Callable[[np.ndarray], float | None] | None = None,
-                 system_id: int = 1, guid_timeout_s: float = 3.0, land_speed_mps: float = 0.5, *,
-                 takeoff_speed_mps: float = 1.0, disarm_delay_s: float = 10.0,
-                 rangefinder_min_m: float = 0.2, rangefinder_max_m: float = 40.0):
+    def __init__(
+        self,
+        vehicle: Vehicle,
+        range_fn: Callable[[np.ndarray], float | None] | None = None,
+        system_id: int = 1,
+        guid_timeout_s: float = 3.0,
+        land_speed_mps: float = 0.5,
+        *,
+        takeoff_speed_mps: float = 1.0,
+        disarm_delay_s: float = 10.0,
+        rangefinder_min_m: float = 0.2,
+        rangefinder_max_m: float = 40.0,
+    ):
         self.vehicle = vehicle
         self.range_fn = range_fn
         self.system_id = int(system_id)
@@ -199,7 +209,7 @@ class SimAutopilot:
         self.armed = False
         self.home_world = vehicle.position_world
         self.land_complete = vehicle.landed
-        self._landed_since: float | None = None   # when the vehicle last touched down (sim time)
+        self._landed_since: float | None = None  # when the vehicle last touched down (sim time)
         self._armed_idle_since: float | None = None
         self._t0: float | None = None
         self._now = 0.0
@@ -212,13 +222,13 @@ class SimAutopilot:
         self.gcs_system_id: int | None = None
 
         # guided state
-        self._guided_sub = "vel"          # "takeoff" | "pos" | "vel" | "posvel"
-        self._vel_target = np.zeros(3)    # world
+        self._guided_sub = "vel"  # "takeoff" | "pos" | "vel" | "posvel"
+        self._vel_target = np.zeros(3)  # world
         self._pos_target = vehicle.position_world
         self._last_setpoint_s = -math.inf
         self._takeoff_target = vehicle.position_world
-        self._yaw_mode = "hold"           # "hold" | "rate" | "angle"
-        self._yaw_rate_target = 0.0       # world (CCW) rad/s
+        self._yaw_mode = "hold"  # "hold" | "rate" | "angle"
+        self._yaw_rate_target = 0.0  # world (CCW) rad/s
         self._yaw_target = vehicle.yaw_rad
         self._yaw_slew = YAW_SLEW_RPS
         # other modes
@@ -294,8 +304,9 @@ class SimAutopilot:
             self._landing_target(msg, now_s)
 
     def _ack(self, msg, command: int, result: int) -> None:
-        self._queue.append(mavlink2.MAVLink_command_ack_message(
-            command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
+        self._queue.append(
+            mavlink2.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+        )
 
     # -- commands --------------------------------------------------------
 
@@ -430,7 +441,7 @@ class SimAutopilot:
             self._intervals[name] = _DEFAULT_INTERVALS_S[name]
         else:
             self._intervals[name] = interval_us * 1e-6
-        self._next_due[name] = self._now   # (re)start the stream now
+        self._next_due[name] = self._now  # (re)start the stream now
         return mavlink2.MAV_RESULT_ACCEPTED
 
     # -- setpoints -------------------------------------------------------
@@ -447,8 +458,12 @@ class SimAutopilot:
         R = mavlink2
         frame = msg.coordinate_frame
         body = frame in (R.MAV_FRAME_BODY_NED, R.MAV_FRAME_BODY_OFFSET_NED)
-        if frame not in (R.MAV_FRAME_LOCAL_NED, R.MAV_FRAME_LOCAL_OFFSET_NED, R.MAV_FRAME_BODY_NED,
-                         R.MAV_FRAME_BODY_OFFSET_NED):
+        if frame not in (
+            R.MAV_FRAME_LOCAL_NED,
+            R.MAV_FRAME_LOCAL_OFFSET_NED,
+            R.MAV_FRAME_BODY_NED,
+            R.MAV_FRAME_BODY_OFFSET_NED,
+        ):
             self._reject_setpoint(f"frame {frame} not supported")
             return
         mask = int(msg.type_mask)
@@ -594,7 +609,7 @@ class SimAutopilot:
                 return np.zeros(3), 0.0
             return np.array([0.0, 0.0, -FALL_MPS]), 0.0
         if self.land_complete and not (self.mode == GUIDED and self._guided_sub == "takeoff"):
-            return np.zeros(3), 0.0   # ground idle (make_safe_ground_handling)
+            return np.zeros(3), 0.0  # ground idle (make_safe_ground_handling)
 
         if self.mode == GUIDED:
             sub = self._guided_sub
@@ -610,7 +625,7 @@ class SimAutopilot:
             if sub == "pos":
                 return self._pos_to_vel(self._pos_target, p), self._yaw_rate_cmd()
             if sub == "posvel":
-                self._pos_target = self._pos_target + self._vel_target * dt   # the target moves on
+                self._pos_target = self._pos_target + self._vel_target * dt  # the target moves on
                 return self._vel_target + self._pos_to_vel(self._pos_target, p), self._yaw_rate_cmd()
             return self._vel_target.copy(), self._yaw_rate_cmd()
 
@@ -630,7 +645,7 @@ class SimAutopilot:
                 target_xy = self._precland_target_xy
             else:
                 if not self._precland_lost_handled:
-                    self._hold_pos = p   # target lost: stop where we are
+                    self._hold_pos = p  # target lost: stop where we are
                     self._precland_lost_handled = True
                 target_xy = self._hold_pos[:2]
             cmd = np.zeros(3)
@@ -707,8 +722,11 @@ class SimAutopilot:
 
     @property
     def base_mode(self) -> int:
-        f = (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_STABILIZE_ENABLED
-             | mavlink2.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED)
+        f = (
+            mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            | mavlink2.MAV_MODE_FLAG_STABILIZE_ENABLED
+            | mavlink2.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        )
         if self.mode in _GUIDED_FLAG_MODES:
             f |= mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED
         if self.armed:
@@ -721,15 +739,17 @@ class SimAutopilot:
         t_ms = self._boot_ms(now_s)
         if name == "HEARTBEAT":
             status = R.MAV_STATE_ACTIVE if self.armed else R.MAV_STATE_STANDBY
-            return R.MAVLink_heartbeat_message(R.MAV_TYPE_QUADROTOR, R.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                                               self.base_mode, self.mode, status, 3)
+            return R.MAVLink_heartbeat_message(
+                R.MAV_TYPE_QUADROTOR, R.MAV_AUTOPILOT_ARDUPILOTMEGA, self.base_mode, self.mode, status, 3
+            )
         if name == "EXTENDED_SYS_STATE":
             return R.MAVLink_extended_sys_state_message(R.MAV_VTOL_STATE_UNDEFINED, self.landed_state)
         if name == "ATTITUDE":
             s = v.state
             p, q, r = v.body_rates_rps
-            return R.MAVLink_attitude_message(t_ms, s.roll_rad, s.pitch_rad, mavlink_yaw_from_world(s.yaw_rad),
-                                              float(p), float(q), float(r))
+            return R.MAVLink_attitude_message(
+                t_ms, s.roll_rad, s.pitch_rad, mavlink_yaw_from_world(s.yaw_rad), float(p), float(q), float(r)
+            )
         if name == "LOCAL_POSITION_NED":
             pos = ned_from_world(v.position_world)
             vel = ned_from_world(v.velocity_world)
@@ -739,12 +759,20 @@ class SimAutopilot:
             min_cm = int(round(self.rangefinder_min_m * 100))
             max_cm = int(round(self.rangefinder_max_m * 100))
             if rng is None or rng < self.rangefinder_min_m or rng > self.rangefinder_max_m:
-                cur_cm, quality = min(max_cm + 1, 65535), 1   # out of range: "invalid signal"
+                cur_cm, quality = min(max_cm + 1, 65535), 1  # out of range: "invalid signal"
             else:
                 cur_cm, quality = int(round(rng * 100)), 100
             return R.MAVLink_distance_sensor_message(
-                t_ms, min_cm, max_cm, min(cur_cm, 65535), R.MAV_DISTANCE_SENSOR_LASER, 0,
-                R.MAV_SENSOR_ROTATION_PITCH_270, 0, signal_quality=quality)
+                t_ms,
+                min_cm,
+                max_cm,
+                min(cur_cm, 65535),
+                R.MAV_DISTANCE_SENSOR_LASER,
+                0,
+                R.MAV_SENSOR_ROTATION_PITCH_270,
+                0,
+                signal_quality=quality,
+            )
         raise KeyError(name)  # pragma: no cover
 
     def outgoing(self, now_s: float) -> list:
@@ -779,6 +807,7 @@ def make_sim_autopilot(kind: str, vehicle: Vehicle, **kwargs) -> SimAutopilot:
         return SimAutopilot(vehicle, **kwargs)
     if kind == "px4":
         from evland3d.sim.px4 import SimPX4
+
         return SimPX4(vehicle, **kwargs)
     raise ValueError(f"unknown simulated autopilot {kind!r} (one of {', '.join(SIM_AUTOPILOTS)})")
 
@@ -815,17 +844,26 @@ class UdpAutopilotServer:
     (never the wildcard).
     """
 
-    def __init__(self, autopilot: SimAutopilot, bind: str = "127.0.0.1", port: int = 0, *,
-                 extra_ports: tuple[int, ...] = (), allow_non_loopback: bool = False):
+    def __init__(
+        self,
+        autopilot: SimAutopilot,
+        bind: str = "127.0.0.1",
+        port: int = 0,
+        *,
+        extra_ports: tuple[int, ...] = (),
+        allow_non_loopback: bool = False,
+    ):
         try:
             addr = ipaddress.ip_address(bind)
             ok = addr.is_loopback or (allow_non_loopback and not addr.is_unspecified)
         except ValueError:
             ok = False
         if not ok:
-            raise ValueError(f"UdpAutopilotServer binds to a loopback address only, got {bind!r}"
-                             if not allow_non_loopback else
-                             f"UdpAutopilotServer needs one interface address (not the wildcard), got {bind!r}")
+            raise ValueError(
+                f"UdpAutopilotServer binds to a loopback address only, got {bind!r}"
+                if not allow_non_loopback
+                else f"UdpAutopilotServer needs one interface address (not the wildcard), got {bind!r}"
+            )
         self.autopilot = autopilot
         self._socks: list[socket.socket] = []
         try:
@@ -844,8 +882,7 @@ class UdpAutopilotServer:
         self.port: int = self.ports[0]
         self._peers: list[tuple | None] = [None] * len(self._socks)
         self._sink = _Sink()
-        self._encoder = mavlink2.MAVLink(self._sink, srcSystem=autopilot.system_id,
-                                         srcComponent=autopilot.component_id)
+        self._encoder = mavlink2.MAVLink(self._sink, srcSystem=autopilot.system_id, srcComponent=autopilot.component_id)
         self.packets_received = 0
         self.bad_packets = 0
         self.packets_sent = 0
@@ -886,7 +923,7 @@ class UdpAutopilotServer:
                     data, addr = sock.recvfrom(65535)
                 except (BlockingIOError, InterruptedError):
                     break
-                except OSError:   # e.g. ICMP port unreachable reported on Windows
+                except OSError:  # e.g. ICMP port unreachable reported on Windows
                     break
                 for msg in self._parse(data):
                     if msg.get_type() == "BAD_DATA":
@@ -899,7 +936,7 @@ class UdpAutopilotServer:
                         handled += 1
                     except Exception:  # noqa: BLE001
                         logger.exception("autopilot: error handling %s", msg.get_type())
-        if any(p is not None for p in self._peers):   # until a client speaks, telemetry stays due
+        if any(p is not None for p in self._peers):  # until a client speaks, telemetry stays due
             for msg in self.autopilot.outgoing(now_s):
                 self.send(msg)
         return handled
@@ -947,13 +984,14 @@ class UdpAutopilotServer:
                 next_tick = time.monotonic()
         self._clock_offset = sim0 + (time.monotonic() - wall0)
 
-    def start(self, step_hz: float = 50.0, duration_s: float | None = None) -> "UdpAutopilotServer":
+    def start(self, step_hz: float = 50.0, duration_s: float | None = None) -> UdpAutopilotServer:
         """Run :meth:`run_realtime` in a daemon thread."""
         if self._thread is not None and self._thread.is_alive():
             return self
         self._stop.clear()
-        self._thread = threading.Thread(target=self.run_realtime, args=(duration_s, step_hz),
-                                        name="evland3d-sim-autopilot", daemon=True)
+        self._thread = threading.Thread(
+            target=self.run_realtime, args=(duration_s, step_hz), name="evland3d-sim-autopilot", daemon=True
+        )
         self._thread.start()
         return self
 
@@ -968,7 +1006,7 @@ class UdpAutopilotServer:
         for sock in self._socks:
             sock.close()
 
-    def __enter__(self) -> "UdpAutopilotServer":
+    def __enter__(self) -> UdpAutopilotServer:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -10,6 +10,7 @@ back-projection ``x = (u - cx) z / fx`` in Open3D's ``create_from_depth_image``
 and in the readers, so a rendered depth image back-projects onto the surface
 exactly.
 """
+
 from __future__ import annotations
 
 import logging
@@ -72,7 +73,7 @@ class NoiseModel:
     attitude_jitter_deg: float = 0.3
 
     @classmethod
-    def none(cls) -> "NoiseModel":
+    def none(cls) -> NoiseModel:
         """A perfect sensor: no noise, no dropouts, no jitter, unlimited range."""
         return cls(
             range_sigma_per_m2=0.0,
@@ -113,7 +114,7 @@ def motion_blur(image: np.ndarray, shift_px: np.ndarray) -> np.ndarray:
     length = float(np.hypot(*shift))
     if not np.isfinite(length) or length < 0.5:
         return image
-    n = int(np.ceil(length)) | 1                     # odd kernel side
+    n = int(np.ceil(length)) | 1  # odd kernel side
     kernel = np.zeros((n, n), np.float32)
     c = n // 2
     for t in np.linspace(-0.5, 0.5, 2 * n + 1):
@@ -204,9 +205,19 @@ def solid_texture(points: np.ndarray, normals: np.ndarray | None = None) -> np.n
     rows = -(-n // cols)
     map_a = np.empty((rows, cols), np.float32)
     map_b = np.empty((rows, cols), np.float32)
-    _texture_coords(pts, nrm, normals is not None, np.float32(_HORIZONTAL_NZ), _PLANE_A, _PLANE_B,
-                    _PLANE_OFFSET, np.float32(1.0 / _TEXEL_M), np.float32(_TEX_SIZE),
-                    map_a.reshape(-1), map_b.reshape(-1))
+    _texture_coords(
+        pts,
+        nrm,
+        normals is not None,
+        np.float32(_HORIZONTAL_NZ),
+        _PLANE_A,
+        _PLANE_B,
+        _PLANE_OFFSET,
+        np.float32(1.0 / _TEXEL_M),
+        np.float32(_TEX_SIZE),
+        map_a.reshape(-1),
+        map_b.reshape(-1),
+    )
     rgb = cv2.remap(tex, map_a, map_b, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).reshape(-1, 3)[:n]
     if normals is None:
         return rgb
@@ -216,8 +227,9 @@ def solid_texture(points: np.ndarray, normals: np.ndarray | None = None) -> np.n
 
 
 @kernel
-def _texture_coords(pts, nrm, with_normals, horizontal_nz, plane_a, plane_b, offset, scale, period,
-                    map_a, map_b):  # pragma: no cover - compiled
+def _texture_coords(
+    pts, nrm, with_normals, horizontal_nz, plane_a, plane_b, offset, scale, period, map_a, map_b
+):  # pragma: no cover - compiled
     """Texel coordinates of (N, 3) float32 points on their projection planes, into the first N
     entries of ``map_a`` / ``map_b`` (the rest set to 0).
 
@@ -229,7 +241,7 @@ def _texture_coords(pts, nrm, with_normals, horizontal_nz, plane_a, plane_b, off
     n = pts.shape[0]
     for i in range(n):
         k = 2
-        if with_normals and not abs(nrm[i, 2]) >= horizontal_nz:   # as numpy: NaN is not horizontal
+        if with_normals and not abs(nrm[i, 2]) >= horizontal_nz:  # as numpy: NaN is not horizontal
             k = 0 if abs(nrm[i, 0]) > abs(nrm[i, 1]) else 1
         a = (pts[i, plane_a[k]] + offset[k]) * scale
         b = (pts[i, plane_b[k]] + offset[k]) * scale
@@ -293,9 +305,13 @@ class DepthCamera:
         W, H = intrinsics.width, intrinsics.height
         u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
         # (H*W, 3) camera-frame ray directions with z = 1, so t_hit is depth z.
-        self._dirs_cam = np.stack(
-            [(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, np.ones_like(u)], axis=-1
-        ).reshape(-1, 3).astype(np.float32)
+        self._dirs_cam = (
+            np.stack(
+                [(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, np.ones_like(u)], axis=-1
+            )
+            .reshape(-1, 3)
+            .astype(np.float32)
+        )
         self._scenes: dict[int, tuple[weakref.ref, o3d.t.geometry.RaycastingScene]] = {}
 
     def raycasting_scene(self, scene: Scene) -> o3d.t.geometry.RaycastingScene:
@@ -321,8 +337,9 @@ class DepthCamera:
             T[:3, :3] = T[:3, :3] @ rot  # rotation about the camera centre, in the camera frame
         return T
 
-    def render(self, scene: Scene, T_world_cam: np.ndarray, rng: np.random.Generator | None = None,
-               with_color: bool = True) -> RenderedFrame:
+    def render(
+        self, scene: Scene, T_world_cam: np.ndarray, rng: np.random.Generator | None = None, with_color: bool = True
+    ) -> RenderedFrame:
         """Render ``scene`` from the reported pose ``T_world_cam`` ((4, 4), camera -> world).
 
         with_color: False skips the texture lookup (``color`` is None); the depth
@@ -354,7 +371,7 @@ class DepthCamera:
         else:
             normals = ans["primitive_normals"].numpy()
             n_hit = int(np.count_nonzero(hit))
-            pts = np.empty((n_hit, 3), np.float32)     # world hit points, in ray order
+            pts = np.empty((n_hit, 3), np.float32)  # world hit points, in ray order
             _hit_points(origin32, dirs, t_hit, hit, pts)
             if n_hit == H * W:
                 color = solid_texture(pts, normals)
@@ -365,8 +382,9 @@ class DepthCamera:
 
         depth = np.where(hit, t_hit, np.float32(0.0)).reshape(H, W)
         depth = self._apply_noise(depth, rng)
-        return RenderedFrame(depth_m=depth, color=None if color is None else color.reshape(H, W, 3),
-                             T_world_cam_true=T_true)
+        return RenderedFrame(
+            depth_m=depth, color=None if color is None else color.reshape(H, W, 3), T_world_cam_true=T_true
+        )
 
     def _apply_noise(self, depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Edge artefacts, range noise, dropouts, range gating on (H, W) depth (0 = none).
@@ -385,9 +403,17 @@ class DepthCamera:
             if n_edge:
                 u = rng.random(n_edge)
                 frac = rng.random(n_edge).astype(np.float32)
-                _edge_artefacts(out.reshape(-1), edge.reshape(-1), step_edge.reshape(-1), near.reshape(-1),
-                                far.reshape(-1), u, frac, float(nm.edge_dropout_prob),
-                                float(nm.edge_dropout_prob + nm.flying_pixel_prob))
+                _edge_artefacts(
+                    out.reshape(-1),
+                    edge.reshape(-1),
+                    step_edge.reshape(-1),
+                    near.reshape(-1),
+                    far.reshape(-1),
+                    u,
+                    frac,
+                    float(nm.edge_dropout_prob),
+                    float(nm.edge_dropout_prob + nm.flying_pixel_prob),
+                )
         flat = out.reshape(-1)
         if nm.range_sigma_per_m2 > 0:
             normal = rng.standard_normal(int(np.count_nonzero(flat > 0)), dtype=np.float32)
@@ -397,9 +423,17 @@ class DepthCamera:
             drop_u = rng.random(out.shape, dtype=np.float32).reshape(-1)
         else:
             drop_u = np.ones(0, np.float32)
-        _range_noise_and_gating(flat, nm.range_sigma_per_m2 > 0, normal, np.float32(nm.range_sigma_per_m2),
-                                nm.dropout_prob > 0, drop_u, np.float32(nm.dropout_prob),
-                                np.float32(nm.min_range_m), np.float32(nm.max_range_m))
+        _range_noise_and_gating(
+            flat,
+            nm.range_sigma_per_m2 > 0,
+            normal,
+            np.float32(nm.range_sigma_per_m2),
+            nm.dropout_prob > 0,
+            drop_u,
+            np.float32(nm.dropout_prob),
+            np.float32(nm.min_range_m),
+            np.float32(nm.max_range_m),
+        )
         return out
 
 
@@ -428,7 +462,7 @@ def _range_noise_and_gating(out, noisy, normal, sigma_per_m2, dropouts, drop_u, 
             z = z + normal[j] * (sigma_per_m2 * z * z)
             j += 1
         if dropouts and drop_u[i] < p_drop:
-            z = np.float32(0.0)          # a float32 literal: z stays float32 throughout
+            z = np.float32(0.0)  # a float32 literal: z stays float32 throughout
         if z < lo or z > hi or not np.isfinite(z):
             z = np.float32(0.0)
         out[i] = z
@@ -445,9 +479,10 @@ def _discontinuities(depth: np.ndarray, valid: np.ndarray, threshold_m: float):
     """
     cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
     d = depth.astype(np.float32, copy=False)
-    far = cv2.dilate(d, cross, borderType=cv2.BORDER_CONSTANT, borderValue=0.0)   # no-return (0) never wins
-    near = cv2.erode(np.where(valid, d, np.float32(np.inf)), cross, borderType=cv2.BORDER_CONSTANT,
-                     borderValue=float("inf"))
+    far = cv2.dilate(d, cross, borderType=cv2.BORDER_CONSTANT, borderValue=0.0)  # no-return (0) never wins
+    near = cv2.erode(
+        np.where(valid, d, np.float32(np.inf)), cross, borderType=cv2.BORDER_CONSTANT, borderValue=float("inf")
+    )
     near = np.where(valid, near, d)
     far = np.where(valid, far, d)
     step_edge = valid & (((far - d) > threshold_m) | ((d - near) > threshold_m))

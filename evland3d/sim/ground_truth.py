@@ -15,6 +15,7 @@ and ``r = resolution_m`` (world frame, +z up, metres).
   step-free disk around it (see its docstring for the exact definition).
 * :func:`scene_ground_truth` - both, cached per scene object.
 """
+
 from __future__ import annotations
 
 import logging
@@ -53,7 +54,10 @@ class MeshWorld(Protocol):
 
 
 class _Grid:
-    """Shared indexing of :class:`HeightMap` and :class:`ClearanceMap` (needs ``origin_xy``, ``resolution_m``, ``shape``)."""
+    """Shared indexing of :class:`HeightMap` and :class:`ClearanceMap`.
+
+    Needs ``origin_xy``, ``resolution_m`` and ``shape``.
+    """
 
     origin_xy: tuple[float, float]
     resolution_m: float
@@ -150,11 +154,15 @@ class HeightMap(_Grid):
 
     def save_npz(self, path: str | Path) -> None:
         """Write ``origin_xy``, ``resolution_m``, ``z`` to an ``.npz`` file."""
-        np.savez_compressed(path, origin_xy=np.asarray(self.origin_xy, dtype=np.float64),
-                            resolution_m=np.float64(self.resolution_m), z=self.z)
+        np.savez_compressed(
+            path,
+            origin_xy=np.asarray(self.origin_xy, dtype=np.float64),
+            resolution_m=np.float64(self.resolution_m),
+            z=self.z,
+        )
 
     @classmethod
-    def load_npz(cls, path: str | Path) -> "HeightMap":
+    def load_npz(cls, path: str | Path) -> HeightMap:
         """Read a file written by :meth:`save_npz`."""
         with np.load(path) as f:
             return cls(tuple(float(v) for v in f["origin_xy"]), float(f["resolution_m"]), np.array(f["z"]))
@@ -215,8 +223,11 @@ class ClearanceMap(_Grid):
 
     def save_npz(self, path: str | Path) -> None:
         """Write the grid and its layers to an ``.npz`` file (absent layers are left out)."""
-        arrays = dict(origin_xy=np.asarray(self.origin_xy, dtype=np.float64),
-                      resolution_m=np.float64(self.resolution_m), clearance_m=self.clearance_m)
+        arrays = dict(
+            origin_xy=np.asarray(self.origin_xy, dtype=np.float64),
+            resolution_m=np.float64(self.resolution_m),
+            clearance_m=self.clearance_m,
+        )
         if self.plateau is not None:
             arrays["plateau"] = self.plateau
         if self.slope_deg is not None:
@@ -224,7 +235,7 @@ class ClearanceMap(_Grid):
         np.savez_compressed(path, **arrays)
 
     @classmethod
-    def load_npz(cls, path: str | Path) -> "ClearanceMap":
+    def load_npz(cls, path: str | Path) -> ClearanceMap:
         """Read a file written by :meth:`save_npz`."""
         with np.load(path) as f:
             return cls(
@@ -251,8 +262,10 @@ def _raycasting_scene(mesh) -> o3d.t.geometry.RaycastingScene:
         tris = np.asarray(mesh.triangles)
     rcs = o3d.t.geometry.RaycastingScene()
     if len(tris):
-        rcs.add_triangles(o3d.core.Tensor(np.ascontiguousarray(verts, dtype=np.float32)),
-                          o3d.core.Tensor(np.ascontiguousarray(tris, dtype=np.uint32)))
+        rcs.add_triangles(
+            o3d.core.Tensor(np.ascontiguousarray(verts, dtype=np.float32)),
+            o3d.core.Tensor(np.ascontiguousarray(tris, dtype=np.uint32)),
+        )
     return rcs
 
 
@@ -396,13 +409,16 @@ def clearance_map(
     flat = np.isfinite(slope) & (slope < slope_max_deg)
     plateau, n_plateaus = _plateaus(z, flat, step_tol_m)
     clearance = _plateau_clearance(plateau, r)
-    logger.debug("clearance_map: %dx%d cells, %d plateaus, %.0f ms", ny, nx, n_plateaus,
-                 1e3 * (time.perf_counter() - t0))
+    logger.debug(
+        "clearance_map: %dx%d cells, %d plateaus, %.0f ms", ny, nx, n_plateaus, 1e3 * (time.perf_counter() - t0)
+    )
     return ClearanceMap(hm.origin_xy, r, clearance, plateau, slope)
 
 
-_NEIGHBOUR_PAIRS = (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
-                    ((slice(None, -1), slice(None)), (slice(1, None), slice(None))))
+_NEIGHBOUR_PAIRS = (
+    ((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
+    ((slice(None, -1), slice(None)), (slice(1, None), slice(None))),
+)
 """Index pairs of every horizontally and every vertically adjacent cell pair of a 2-D grid."""
 
 
@@ -475,8 +491,9 @@ def _scene_extent(scene: MeshWorld) -> Rect:
     return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
 
 
-def scene_ground_truth(scene: MeshWorld, resolution_m: float = 0.02, *, step_tol_m: float = 0.05,
-                       slope_max_deg: float = 10.0) -> tuple[HeightMap, ClearanceMap]:
+def scene_ground_truth(
+    scene: MeshWorld, resolution_m: float = 0.02, *, step_tol_m: float = 0.05, slope_max_deg: float = 10.0
+) -> tuple[HeightMap, ClearanceMap]:
     """``(HeightMap, ClearanceMap)`` of ``scene`` over ``scene.regions['extent']`` (else the mesh's x/y bounds).
 
     Cached per scene object (weakly, by identity) and per parameter set; the
@@ -500,7 +517,8 @@ def scene_ground_truth(scene: MeshWorld, resolution_m: float = 0.02, *, step_tol
     t1 = time.perf_counter()
     cm = clearance_map(hm, step_tol_m=step_tol_m, slope_max_deg=slope_max_deg)
     t2 = time.perf_counter()
-    logger.debug("ground truth of %s: height map %.0f ms, clearance %.0f ms", scene.name,
-                 1e3 * (t1 - t0), 1e3 * (t2 - t1))
+    logger.debug(
+        "ground truth of %s: height map %.0f ms, clearance %.0f ms", scene.name, 1e3 * (t1 - t0), 1e3 * (t2 - t1)
+    )
     store[key] = (sig, hm, cm)
     return hm, cm

@@ -39,6 +39,7 @@ none either); land detection is the shared 1 s detector followed by an immediate
 COM_DISARM_LAND, 2 s); HEARTBEAT base_mode flags other than CUSTOM_MODE_ENABLED and SAFETY_ARMED
 approximate PX4's; the STATUSTEXT wording of refusals is not PX4's (which sends some only to QGC).
 """
+
 from __future__ import annotations
 
 import logging
@@ -62,17 +63,23 @@ from evland3d.sim.vehicle import Vehicle
 
 logger = logging.getLogger(__name__)
 
-FORCE_MAGIC = 21196.0            # Commander.cpp: param2 == 21196 forces arming / disarming
-COM_OF_LOSS_T_S = 1.0            # commander_params.c default
-PLD_BTOUT_S = 5.0                # precland_params.c defaults
+FORCE_MAGIC = 21196.0  # Commander.cpp: param2 == 21196 forces arming / disarming
+COM_OF_LOSS_T_S = 1.0  # commander_params.c default
+PLD_BTOUT_S = 5.0  # precland_params.c defaults
 PLD_HACC_RAD_M = 0.2
 PLD_FAPPR_ALT_M = 0.1
 OFFBOARD_LOSS_ACTIONS = {"position": "POSCTL", "hold": "AUTO.LOITER", "land": "AUTO.LAND"}
 
 #: internal behaviour (the shared core's ArduCopter-numbered control modes) of each simulated PX4 mode
 _BEHAVIOUR = {
-    "OFFBOARD": core.GUIDED, "AUTO.LAND": core.LAND, "AUTO.PRECLAND": core.LAND, "AUTO.LOITER": core.LOITER,
-    "POSCTL": core.LOITER, "ALTCTL": core.LOITER, "MANUAL": core.LOITER, "STABILIZED": core.LOITER,
+    "OFFBOARD": core.GUIDED,
+    "AUTO.LAND": core.LAND,
+    "AUTO.PRECLAND": core.LAND,
+    "AUTO.LOITER": core.LOITER,
+    "POSCTL": core.LOITER,
+    "ALTCTL": core.LOITER,
+    "MANUAL": core.LOITER,
+    "STABILIZED": core.LOITER,
 }
 _AUTO = ("AUTO.LAND", "AUTO.PRECLAND", "AUTO.LOITER")
 
@@ -96,16 +103,26 @@ class SimPX4(core.SimAutopilot):
     Other arguments as :class:`~evland3d.sim.autopilot.SimAutopilot` (``land_speed_mps`` = MPC_LAND_SPEED).
     """
 
-    def __init__(self, vehicle: Vehicle, range_fn=None, system_id: int = 1, land_speed_mps: float = 0.5, *,
-                 initial_mode: str = "AUTO.LOITER", com_of_loss_t_s: float = COM_OF_LOSS_T_S,
-                 offboard_loss_action: str = "position", pld_btout_s: float = PLD_BTOUT_S,
-                 pld_hacc_rad_m: float = PLD_HACC_RAD_M, pld_fappr_alt_m: float = PLD_FAPPR_ALT_M, **kwargs):
+    def __init__(
+        self,
+        vehicle: Vehicle,
+        range_fn=None,
+        system_id: int = 1,
+        land_speed_mps: float = 0.5,
+        *,
+        initial_mode: str = "AUTO.LOITER",
+        com_of_loss_t_s: float = COM_OF_LOSS_T_S,
+        offboard_loss_action: str = "position",
+        pld_btout_s: float = PLD_BTOUT_S,
+        pld_hacc_rad_m: float = PLD_HACC_RAD_M,
+        pld_fappr_alt_m: float = PLD_FAPPR_ALT_M,
+        **kwargs,
+    ):
         if initial_mode not in _BEHAVIOUR:
             raise ValueError(f"SimPX4: initial_mode must be one of {', '.join(_BEHAVIOUR)}, got {initial_mode!r}")
         if offboard_loss_action not in OFFBOARD_LOSS_ACTIONS:
             raise ValueError(f"SimPX4: offboard_loss_action must be one of {', '.join(OFFBOARD_LOSS_ACTIONS)}")
-        super().__init__(vehicle, range_fn, system_id, guid_timeout_s=math.inf, land_speed_mps=land_speed_mps,
-                         **kwargs)
+        super().__init__(vehicle, range_fn, system_id, guid_timeout_s=math.inf, land_speed_mps=land_speed_mps, **kwargs)
         self.com_of_loss_t_s = float(com_of_loss_t_s)
         self.offboard_loss_action = offboard_loss_action
         self.pld_btout_s = float(pld_btout_s)
@@ -141,7 +158,7 @@ class SimPX4(core.SimAutopilot):
             self._text(R.MAV_SEVERITY_CRITICAL, "Unsupported auto mode")
             return R.MAV_RESULT_TEMPORARILY_REJECTED
         if name not in PX4_MODES:
-            return R.MAV_RESULT_ACCEPTED           # Commander.cpp: no desired state -> ACCEPTED, unchanged
+            return R.MAV_RESULT_ACCEPTED  # Commander.cpp: no desired state -> ACCEPTED, unchanged
         if name not in _BEHAVIOUR:
             self._text(R.MAV_SEVERITY_WARNING, f"Mode {name} not simulated")
             return R.MAV_RESULT_TEMPORARILY_REJECTED
@@ -164,7 +181,7 @@ class SimPX4(core.SimAutopilot):
         self._touch(now_s)
         if self._start_in_offboard:
             self._start_in_offboard = False
-            self.last_offboard_signal_s = now_s      # the companion gets COM_OF_LOSS_T to start streaming
+            self.last_offboard_signal_s = now_s  # the companion gets COM_OF_LOSS_T to start streaming
         kind = msg.get_type()
         if kind == "SET_MODE" and self._addressed_to_me(msg):
             if not msg.base_mode & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
@@ -182,7 +199,7 @@ class SimPX4(core.SimAutopilot):
             if not core._finite(p[0], p[1], p[2]):
                 return R.MAV_RESULT_DENIED
             if not int(p[0]) & R.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-                return R.MAV_RESULT_ACCEPTED       # base-mode-only requests are not simulated
+                return R.MAV_RESULT_ACCEPTED  # base-mode-only requests are not simulated
             return self._set_px4_mode(int(p[1]) & 0xFF, int(p[2]) & 0xFF)
         if command == R.MAV_CMD_COMPONENT_ARM_DISARM:
             if not core._finite(p[0], p[1]) or round(p[0]) not in (0, 1):
@@ -203,15 +220,18 @@ class SimPX4(core.SimAutopilot):
             pos = None if mask & _POS_IGNORE else np.array([msg.x, msg.y, msg.z], dtype=np.float64)
             vel = None if mask & _VEL_IGNORE else np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
         elif frame == R.MAV_FRAME_BODY_NED:
-            pos = None       # position is not taken in BODY_NED
+            pos = None  # position is not taken in BODY_NED
             vel = None
-            if not mask & _VEL_IGNORE:        # rotated by the heading (PX4 main; v1.12 used the attitude)
+            if not mask & _VEL_IGNORE:  # rotated by the heading (PX4 main; v1.12 used the attitude)
                 psi = mavlink_yaw_from_world(self.vehicle.yaw_rad)
                 c, s_ = math.cos(psi), math.sin(psi)
                 vel = np.array([msg.vx * c - msg.vy * s_, msg.vx * s_ + msg.vy * c, msg.vz], dtype=np.float64)
         else:
-            self._text(R.MAV_SEVERITY_CRITICAL, f"SET_POSITION_TARGET_LOCAL_NED coordinate frame {frame} unsupported",
-                       once_key=f"frame{frame}")
+            self._text(
+                R.MAV_SEVERITY_CRITICAL,
+                f"SET_POSITION_TARGET_LOCAL_NED coordinate frame {frame} unsupported",
+                once_key=f"frame{frame}",
+            )
             return
         acc = (mask & _ACC_IGNORE) != _ACC_IGNORE
         if acc and mask & _FORCE_SET:
@@ -222,10 +242,10 @@ class SimPX4(core.SimAutopilot):
         if not (pos_ok or vel_ok):
             if not acc:
                 self._text(R.MAV_SEVERITY_CRITICAL, "SET_POSITION_TARGET_LOCAL_NED invalid", once_key="invalid")
-            return       # acceleration-only setpoints are not simulated
-        self.last_offboard_signal_s = now_s        # offboard_control_mode published in any mode
+            return  # acceleration-only setpoints are not simulated
+        self.last_offboard_signal_s = now_s  # offboard_control_mode published in any mode
         if self.px4_mode != "OFFBOARD":
-            return                                 # trajectory_setpoint only once in OFFBOARD
+            return  # trajectory_setpoint only once in OFFBOARD
         if pos_ok and vel_ok:
             self._guided_sub = "posvel"
         elif vel_ok:
@@ -242,7 +262,7 @@ class SimPX4(core.SimAutopilot):
             self._yaw_slew = core.YAW_SLEW_RPS
         elif not mask & _YAW_RATE_IGNORE and math.isfinite(msg.yaw_rate):
             self._yaw_mode = "rate"
-            self._yaw_rate_target = -float(msg.yaw_rate)    # NED (clockwise) -> world (CCW)
+            self._yaw_rate_target = -float(msg.yaw_rate)  # NED (clockwise) -> world (CCW)
         else:
             self._yaw_mode = "hold"
 
@@ -254,8 +274,11 @@ class SimPX4(core.SimAutopilot):
             self._text(R.MAV_SEVERITY_INFO, "LANDING_TARGET angles (IRLock path) not simulated", once_key="irlock")
             return
         if int(msg.frame) != R.MAV_FRAME_LOCAL_NED:
-            self._text(R.MAV_SEVERITY_CRITICAL, f"landing target: coordinate frame {int(msg.frame)} unsupported",
-                       once_key=f"ltframe{int(msg.frame)}")
+            self._text(
+                R.MAV_SEVERITY_CRITICAL,
+                f"landing target: coordinate frame {int(msg.frame)} unsupported",
+                once_key=f"ltframe{int(msg.frame)}",
+            )
             return
         if not core._finite(msg.x, msg.y, msg.z):
             return
@@ -285,10 +308,10 @@ class SimPX4(core.SimAutopilot):
             cmd[2] = -self.land_speed_mps if self._precland_descending else core.POS_P * (self._hold_pos[2] - p[2])
             return cmd, 0.0
         if height is not None and height < self.pld_fappr_alt_m:
-            cmd[2] = -self.land_speed_mps          # final approach: land without horizontal positioning
+            cmd[2] = -self.land_speed_mps  # final approach: land without horizontal positioning
             return cmd, 0.0
         if not self._precland_lost_handled:
-            self._hold_pos = p                     # lost target (or none yet): hover (see the deviations)
+            self._hold_pos = p  # lost target (or none yet): hover (see the deviations)
             self._precland_lost_handled = True
         return self._pos_to_vel(self._hold_pos, p), 0.0
 
@@ -321,6 +344,7 @@ class SimPX4(core.SimAutopilot):
         if name == "HEARTBEAT":
             R = mavlink2
             status = R.MAV_STATE_ACTIVE if self.armed else R.MAV_STATE_STANDBY
-            return R.MAVLink_heartbeat_message(R.MAV_TYPE_QUADROTOR, R.MAV_AUTOPILOT_PX4, self.base_mode,
-                                               self.custom_mode, status, 3)
+            return R.MAVLink_heartbeat_message(
+                R.MAV_TYPE_QUADROTOR, R.MAV_AUTOPILOT_PX4, self.base_mode, self.custom_mode, status, 3
+            )
         return super()._build(name, now_s)

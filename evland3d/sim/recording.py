@@ -16,6 +16,7 @@ and the same ``camera.json``.
 
 Timestamps start at 1000.0 s and step 1 / rate_hz.
 """
+
 from __future__ import annotations
 
 import json
@@ -30,9 +31,9 @@ import open3d as o3d
 from scipy.spatial.transform import Rotation
 
 from evland3d.errors import OutputError
-from evland3d.outputs import output_error, write_atomic
 from evland3d.geometry.camera import backproject
 from evland3d.geometry.frames import GRAVITY_MPS2
+from evland3d.outputs import output_error, write_atomic
 from evland3d.sim.depth_camera import DepthCamera, look_down_pose
 from evland3d.sim.scenes import Scene
 from evland3d.types import CameraIntrinsics
@@ -65,8 +66,14 @@ class TumRecorder:
         self.depth_scale = float(depth_scale)
         self._depth, self._rgb, self._poses, self._accel = [], [], [], []
 
-    def add(self, timestamp: float, depth_m: np.ndarray, color_rgb: np.ndarray | None = None,
-            T_world_cam: np.ndarray | None = None, accel_cam: np.ndarray | None = None) -> None:
+    def add(
+        self,
+        timestamp: float,
+        depth_m: np.ndarray,
+        color_rgb: np.ndarray | None = None,
+        T_world_cam: np.ndarray | None = None,
+        accel_cam: np.ndarray | None = None,
+    ) -> None:
         """depth_m (H, W) metres; color_rgb (H, W, 3) uint8; T_world_cam the reported pose;
         accel_cam (3,) specific force in the camera frame, m/s^2."""
         name = f"{timestamp:.6f}.png"
@@ -83,17 +90,25 @@ class TumRecorder:
 
     def close(self) -> Path:
         write_camera_json(self.out / "camera.json", self.intrinsics, self.depth_scale)
-        _write_lines(self.out / "depth.txt", ["# depth maps", "# file: 'evland3d sim'", "# timestamp filename"],
-                     self._depth)
+        _write_lines(
+            self.out / "depth.txt", ["# depth maps", "# file: 'evland3d sim'", "# timestamp filename"], self._depth
+        )
         if self._rgb:
-            _write_lines(self.out / "rgb.txt", ["# color images", "# file: 'evland3d sim'", "# timestamp filename"],
-                         self._rgb)
+            _write_lines(
+                self.out / "rgb.txt", ["# color images", "# file: 'evland3d sim'", "# timestamp filename"], self._rgb
+            )
         if self._poses:
-            _write_lines(self.out / "groundtruth.txt", ["# ground truth trajectory", "# file: 'evland3d sim'",
-                                                        "# timestamp tx ty tz qx qy qz qw"], self._poses)
+            _write_lines(
+                self.out / "groundtruth.txt",
+                ["# ground truth trajectory", "# file: 'evland3d sim'", "# timestamp tx ty tz qx qy qz qw"],
+                self._poses,
+            )
         if self._accel:
-            _write_lines(self.out / "accelerometer.txt", ["# accelerometer data", "# file: 'evland3d sim'",
-                                                          "# timestamp ax ay az"], self._accel)
+            _write_lines(
+                self.out / "accelerometer.txt",
+                ["# accelerometer data", "# file: 'evland3d sim'", "# timestamp ax ay az"],
+                self._accel,
+            )
         return self.out
 
 
@@ -161,8 +176,9 @@ def record_sequence(
                 accel = T[:3, :3].T @ np.array([0.0, 0.0, GRAVITY_MPS2]) + accel_rng.normal(0.0, ACCEL_NOISE_MPS2, 3)
             recorder.add(ts, depth, frame.color, T if write_groundtruth else None, accel)
         else:
-            _write_ply_frame(out / f"{i:06d}.ply", q, frame.color, K, depth_scale,
-                             T_world_cam=None if write_groundtruth else T)
+            _write_ply_frame(
+                out / f"{i:06d}.ply", q, frame.color, K, depth_scale, T_world_cam=None if write_groundtruth else T
+            )
         logger.debug("frame %d: %d valid pixels", i, int(np.count_nonzero(q)))
 
     if recorder is not None:
@@ -175,8 +191,9 @@ def record_sequence(
     return out
 
 
-def _hooked_depth(depth_hook: DepthHook | None, index: int, depth_m: np.ndarray, T_world_cam_true: np.ndarray,
-                  K: CameraIntrinsics) -> np.ndarray:
+def _hooked_depth(
+    depth_hook: DepthHook | None, index: int, depth_m: np.ndarray, T_world_cam_true: np.ndarray, K: CameraIntrinsics
+) -> np.ndarray:
     """The (H, W) depth after ``depth_hook`` (see :func:`record_sequence`); ValueError on a wrong shape."""
     if depth_hook is None:
         return depth_m
@@ -187,8 +204,14 @@ def _hooked_depth(depth_hook: DepthHook | None, index: int, depth_m: np.ndarray,
     return depth
 
 
-def _write_ply_frame(path: Path, q: np.ndarray, color: np.ndarray, K: CameraIntrinsics, depth_scale: float,
-                     T_world_cam: np.ndarray | None) -> None:
+def _write_ply_frame(
+    path: Path,
+    q: np.ndarray,
+    color: np.ndarray,
+    K: CameraIntrinsics,
+    depth_scale: float,
+    T_world_cam: np.ndarray | None,
+) -> None:
     """One PLY cloud of the quantised (H, W) uint16 depth ``q`` with its (H, W, 3) uint8 colours.
 
     Camera frame, or the world frame when ``T_world_cam`` (4, 4) is given.
@@ -210,7 +233,9 @@ def quantise_depth(depth_m: np.ndarray, depth_scale: float) -> np.ndarray:
     q = np.zeros(scaled.shape, dtype=np.uint16)
     q[ok] = np.round(scaled[ok]).astype(np.uint16)
     if np.count_nonzero(np.isfinite(scaled) & (scaled >= 65535.5)):
-        logger.warning("depth beyond %.1f m does not fit uint16 at depth_scale %g; stored as 0", 65535 / depth_scale, depth_scale)
+        logger.warning(
+            "depth beyond %.1f m does not fit uint16 at depth_scale %g; stored as 0", 65535 / depth_scale, depth_scale
+        )
     return q
 
 
@@ -238,7 +263,7 @@ def _imwrite(path: Path, image: np.ndarray) -> None:
         ok = cv2.imwrite(str(path), image)
     except cv2.error:
         ok = False
-    if not ok:   # OpenCV says no more than this (a full disk, a removed folder)
+    if not ok:  # OpenCV says no more than this (a full disk, a removed folder)
         raise OutputError(f"{path}: cannot write the image")
 
 

@@ -18,6 +18,7 @@ companion flies an outward square spiral at the start altitude until a site
 is committed or ``search.time_limit_s``, as on a vehicle in GUIDED). Descent:
 the execution phase of docs/design.md step 7 (``execution.controller``).
 """
+
 from __future__ import annotations
 
 import csv
@@ -79,7 +80,8 @@ class FlightOutcome:
             "duration_s": round(self.duration_s, 3),
             "reason": self.reason,
             "speeds_measured_from": "the vehicle slowing to the landing limits after the commit",
-            "site_true_clearance_m": None if self.site_true_clearance_m is None
+            "site_true_clearance_m": None
+            if self.site_true_clearance_m is None
             else round(self.site_true_clearance_m, 4),
             "frames": self.frames,
             "wall_time_s": round(self.wall_time_s, 3),
@@ -89,9 +91,16 @@ class FlightOutcome:
         return out
 
 
-def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_dir: str | Path,
-                    record_dir: str | Path | None = None, progress: bool = False,
-                    collector=None) -> FlightOutcome:
+def simulate_flight(
+    scene,
+    cfg: Config,
+    start_world: np.ndarray,
+    seed: int,
+    out_dir: str | Path,
+    record_dir: str | Path | None = None,
+    progress: bool = False,
+    collector=None,
+) -> FlightOutcome:
     """Fly one closed-loop landing in ``scene``; writes landing.json, trajectory.csv, config.yaml and
     the companion's log onboard.jsonl.
 
@@ -101,7 +110,7 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
     from evland3d.execution.companion import CompanionStep, JsonLinesLog
     from evland3d.execution.mavlink_link import MavlinkLink, link_options
 
-    folder = RunFolder(out_dir)    # locked for this flight; an earlier run's results removed
+    folder = RunFolder(out_dir)  # locked for this flight; an earlier run's results removed
     out = folder.path
     try:
         dump_config(cfg, out / "config.yaml")
@@ -132,8 +141,22 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
 
     traj = open(out / "trajectory.csv", "w", newline="")
     writer = csv.writer(traj)
-    writer.writerow(["time_s", "x_m", "y_m", "z_m", "vx_mps", "vy_mps", "vz_mps",
-                     "cmd_fwd_mps", "cmd_right_mps", "cmd_down_mps", "state", "image_error_norm"])
+    writer.writerow(
+        [
+            "time_s",
+            "x_m",
+            "y_m",
+            "z_m",
+            "vx_mps",
+            "vy_mps",
+            "vz_mps",
+            "cmd_fwd_mps",
+            "cmd_right_mps",
+            "cmd_down_mps",
+            "state",
+            "image_error_norm",
+        ]
+    )
     step = 0
     try:
         while outcome is None:
@@ -141,19 +164,22 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
                 controller = companion.controller
                 # lock-on from the frame after the commit: colour is rendered for a committed site only
                 frame = world.render(with_color=controller is not None and controller.site is not None)
-                rec = companion.step(frame)          # the shipped step; its commands go out as MAVLink
-                world.poll()                         # ... and reach the autopilot at this frame's time
+                rec = companion.step(frame)  # the shipped step; its commands go out as MAVLink
+                world.poll()  # ... and reach the autopilot at this frame's time
                 now = world.now
                 state = companion.state
                 image_error = None if rec is None else rec.get("image_error")
-                v_cmd = np.zeros(3) if rec is None or "command_body_frd" not in rec else \
-                    np.asarray(rec["command_body_frd"], float)
+                v_cmd = (
+                    np.zeros(3)
+                    if rec is None or "command_body_frd" not in rec
+                    else np.asarray(rec["command_body_frd"], float)
+                )
                 if rec is not None and rec.get("event") == "site_committed":
                     site = companion.controller.site
                     site_crosscheck = rec.get("crosscheck")
                     center_pixel = rec.get("site_center_pixel")
                     decision_time = now
-                    landing_clock = (now, time.perf_counter())    # the landing phase's RTF from here
+                    landing_clock = (now, time.perf_counter())  # the landing phase's RTF from here
                     if cfg.sim.intruder_after_commit_s >= 0 and not intruder_used:
                         intruder_due, intruder_used = now + cfg.sim.intruder_after_commit_s, True
                 if intruder_due is not None and now >= intruder_due:
@@ -162,12 +188,12 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
                 aborts += bool(rec is not None and rec.get("released_site"))
                 if state == "SEARCH" and now >= cfg.search.time_limit_s:
                     outcome = "aborted" if aborts else "no_site"
-                    reason = (f"no feasible site committed in {now:.0f} s of search"
-                              + (f" ({aborts} abort(s))" if aborts else ""))
+                    reason = f"no feasible site committed in {now:.0f} s of search" + (
+                        f" ({aborts} abort(s))" if aborts else ""
+                    )
                     break
                 if progress and world.frames % 50 == 0:
-                    log.info("t=%.1f s state %s position (%.2f, %.2f, %.2f)", now, state,
-                             *world.vehicle.position_world)
+                    log.info("t=%.1f s state %s position (%.2f, %.2f, %.2f)", now, state, *world.vehicle.position_world)
 
             world.step()
             step += 1
@@ -175,13 +201,20 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
             state = companion.state
             lateral = float(np.linalg.norm(s.velocity_world[:2]))
             if state not in ("SEARCH", "ABORT") and not landing_phase and lateral <= cfg.ibvs.v_xy_max_mps:
-                landing_phase = True      # slowed from search speed to the landing limits
+                landing_phase = True  # slowed from search speed to the landing limits
             if landing_phase:
                 max_lat = max(max_lat, lateral)
                 max_desc = max(max_desc, float(-s.velocity_world[2]))
-            writer.writerow([f"{world.now:.3f}", *(f"{v:.4f}" for v in s.position_world),
-                             *(f"{v:.4f}" for v in s.velocity_world), *(f"{v:.4f}" for v in v_cmd), state,
-                             "" if image_error is None else f"{image_error:.5f}"])
+            writer.writerow(
+                [
+                    f"{world.now:.3f}",
+                    *(f"{v:.4f}" for v in s.position_world),
+                    *(f"{v:.4f}" for v in s.velocity_world),
+                    *(f"{v:.4f}" for v in v_cmd),
+                    state,
+                    "" if image_error is None else f"{image_error:.5f}",
+                ]
+            )
             verdict = world.judge(landing=state in ("ALIGN", "DESCEND", "TOUCHDOWN"))
             if verdict is not None:
                 outcome, reason = verdict
@@ -201,20 +234,39 @@ def simulate_flight(scene, cfg: Config, start_world: np.ndarray, seed: int, out_
     now = world.now
     s = world.vehicle.state
     touchdown = s.position_world.copy() if outcome in ("landed", "crashed") else None
-    result = FlightOutcome(outcome, site, center_pixel, decision_time, touchdown, now, max_lat, max_desc,
-                           world.frames, time.perf_counter() - wall0,
-                           None if site is None else world.site_clearance(site.center_world), reason)
+    result = FlightOutcome(
+        outcome,
+        site,
+        center_pixel,
+        decision_time,
+        touchdown,
+        now,
+        max_lat,
+        max_desc,
+        world.frames,
+        time.perf_counter() - wall0,
+        None if site is None else world.site_clearance(site.center_world),
+        reason,
+    )
     landing_rtf = None
     if landing_clock is not None and time.perf_counter() > landing_clock[1]:
         landing_rtf = round((now - landing_clock[0]) / (time.perf_counter() - landing_clock[1]), 3)
     transitions = [] if companion.controller is None else companion.controller.supervisor.transitions
-    extra = {"descent_controller": cfg.execution.mode, "landing_real_time_factor": landing_rtf,
-             "scene": scene.name, "seed": seed, "start_world": [float(v) for v in start_world],
-             "search_pattern": cfg.search.pattern, "autopilot": cfg.execution.autopilot,
-             "crosscheck": site_crosscheck,
-             "frames_skipped": companion.counts["skipped"], "aborts": aborts,
-             "setpoints_sent": companion.counts["sent"], "setpoints_refused": companion.counts["refused"],
-             "transitions": [[round(t.time_s, 2), t.from_state, t.to_state, t.reason] for t in transitions]}
+    extra = {
+        "descent_controller": cfg.execution.mode,
+        "landing_real_time_factor": landing_rtf,
+        "scene": scene.name,
+        "seed": seed,
+        "start_world": [float(v) for v in start_world],
+        "search_pattern": cfg.search.pattern,
+        "autopilot": cfg.execution.autopilot,
+        "crosscheck": site_crosscheck,
+        "frames_skipped": companion.counts["skipped"],
+        "aborts": aborts,
+        "setpoints_sent": companion.counts["sent"],
+        "setpoints_refused": companion.counts["refused"],
+        "transitions": [[round(t.time_s, 2), t.from_state, t.to_state, t.reason] for t in transitions],
+    }
     with folder:
         write_json_atomic(out / "landing.json", result.to_json(extra))
     return result

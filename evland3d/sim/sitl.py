@@ -30,6 +30,7 @@ A frame's pose is the camera's (the simulator's reported pose, as a VIO or
 motion-capture source would give it; the rendered image carries the
 attitude jitter the pose does not).
 """
+
 from __future__ import annotations
 
 import json
@@ -57,7 +58,7 @@ log = logging.getLogger(__name__)
 
 #: footprint overlap with terrain higher than this above the touchdown point is a crash
 STEP_TOLERANCE_M = 0.05
-CAMERA_HEIGHT_M = 0.15      # camera above the landing-gear contact point (the body origin)
+CAMERA_HEIGHT_M = 0.15  # camera above the landing-gear contact point (the body origin)
 
 
 def camera_mount() -> np.ndarray:
@@ -74,14 +75,20 @@ def camera_intrinsics(cfg: Config) -> CameraIntrinsics:
 
 def noise_model(cfg: Config) -> NoiseModel:
     c = cfg.sim.camera
-    return NoiseModel(range_sigma_per_m2=c.range_sigma_per_m2, dropout_prob=c.dropout_prob,
-                      edge_dropout_prob=c.edge_dropout_prob, flying_pixel_prob=c.flying_pixel_prob,
-                      min_range_m=c.min_range_m, max_range_m=c.max_range_m,
-                      attitude_jitter_deg=c.attitude_jitter_deg)
+    return NoiseModel(
+        range_sigma_per_m2=c.range_sigma_per_m2,
+        dropout_prob=c.dropout_prob,
+        edge_dropout_prob=c.edge_dropout_prob,
+        flying_pixel_prob=c.flying_pixel_prob,
+        min_range_m=c.min_range_m,
+        max_range_m=c.max_range_m,
+        attitude_jitter_deg=c.attitude_jitter_deg,
+    )
 
 
-def image_motion_px(vehicle, T_world_cam: np.ndarray, T_body_cam: np.ndarray, depth_m: np.ndarray,
-                    intr: CameraIntrinsics) -> np.ndarray:
+def image_motion_px(
+    vehicle, T_world_cam: np.ndarray, T_body_cam: np.ndarray, depth_m: np.ndarray, intr: CameraIntrinsics
+) -> np.ndarray:
     """(2,) pixels/s at the image centre: camera translation over the mean depth, plus rotation.
 
     For a point at depth Z, du/dt = -fx (v_x / Z) - fx w_y (optical frame, small angles).
@@ -109,8 +116,17 @@ class SimulatedVehicle:
     physics step, so commands reach it at the step they arrive in.
     """
 
-    def __init__(self, scene, cfg: Config, start_world, seed: int, record_dir: str | Path | None = None,
-                 mavlink_port: int = 0, extra_ports: tuple[int, ...] = (), address: str = "127.0.0.1"):
+    def __init__(
+        self,
+        scene,
+        cfg: Config,
+        start_world,
+        seed: int,
+        record_dir: str | Path | None = None,
+        mavlink_port: int = 0,
+        extra_ports: tuple[int, ...] = (),
+        address: str = "127.0.0.1",
+    ):
         from evland3d.sim.autopilot import UdpAutopilotServer, make_sim_autopilot
         from evland3d.sim.ground_truth import scene_ground_truth
         from evland3d.sim.vehicle import Vehicle
@@ -120,21 +136,31 @@ class SimulatedVehicle:
         self.heights, self.clearance = scene_ground_truth(scene)
         self.radius_m = cfg.sim.vehicle.footprint_diameter_m / 2.0
         start = np.asarray(start_world, float)
-        self.vehicle = Vehicle(cfg.sim.vehicle, start, yaw_rad=0.0, seed=seed,
-                               ground_height_fn=lambda x, y: ground_height(self.heights, x, y))
+        self.vehicle = Vehicle(
+            cfg.sim.vehicle,
+            start,
+            yaw_rad=0.0,
+            seed=seed,
+            ground_height_fn=lambda x, y: ground_height(self.heights, x, y),
+        )
         # in the air with the companion in control: ArduCopter in GUIDED, PX4 in OFFBOARD (whose
         # setpoint stream the companion's link starts as soon as it sees the HEARTBEAT)
         extra = {"initial_mode": "OFFBOARD"} if cfg.execution.autopilot == "px4" else {}
         self.autopilot = make_sim_autopilot(
-            cfg.execution.autopilot, self.vehicle,
+            cfg.execution.autopilot,
+            self.vehicle,
             range_fn=lambda p: float(p[2] - ground_height(self.heights, p[0], p[1])),
-            land_speed_mps=cfg.ibvs.v_z_max_mps, **extra)
+            land_speed_mps=cfg.ibvs.v_z_max_mps,
+            **extra,
+        )
         try:
-            self.server = UdpAutopilotServer(self.autopilot, bind=address, port=mavlink_port, extra_ports=extra_ports,
-                                             allow_non_loopback=True)
+            self.server = UdpAutopilotServer(
+                self.autopilot, bind=address, port=mavlink_port, extra_ports=extra_ports, allow_non_loopback=True
+            )
         except (OSError, ValueError) as exc:
-            raise EvlandError(f"MAVLink port on {address}: cannot bind ({getattr(exc, 'strerror', None) or exc})") \
-                from None
+            raise EvlandError(
+                f"MAVLink port on {address}: cannot bind ({getattr(exc, 'strerror', None) or exc})"
+            ) from None
         self.camera = DepthCamera(camera_intrinsics(cfg), noise_model(cfg))
         self.rng = np.random.default_rng(seed)
         self.recorder = TumRecorder(record_dir, self.camera.intrinsics) if record_dir is not None else None
@@ -158,16 +184,25 @@ class SimulatedVehicle:
         want_color = with_color or self.recorder is not None
         r = self.camera.render(self.scene, T_cam, self.rng, with_color=want_color)
         if r.color is not None and self.cfg.sim.camera.motion_blur:
-            r.color = motion_blur(r.color, image_motion_px(v, T_cam, self.mount, r.depth_m, self.camera.intrinsics)
-                                  * self.cfg.sim.camera.exposure_s)
+            r.color = motion_blur(
+                r.color,
+                image_motion_px(v, T_cam, self.mount, r.depth_m, self.camera.intrinsics)
+                * self.cfg.sim.camera.exposure_s,
+            )
         if self.recorder is not None:
             s = v.state
             accel_world = (s.velocity_world - self._prev_v) / self.frame_period_s + [0.0, 0.0, GRAVITY_MPS2]
             self.recorder.add(1000.0 + self.now, r.depth_m, r.color, T_cam, T_cam[:3, :3].T @ accel_world)
         self._prev_v = v.state.velocity_world.copy()
-        frame = Frame(index=self.frames, timestamp=self.now, source=f"sim:{self.scene.name}",
-                      depth_m=r.depth_m, intrinsics=self.camera.intrinsics, T_world_cam=T_cam,
-                      color=r.color if with_color else None)
+        frame = Frame(
+            index=self.frames,
+            timestamp=self.now,
+            source=f"sim:{self.scene.name}",
+            depth_m=r.depth_m,
+            intrinsics=self.camera.intrinsics,
+            T_world_cam=T_cam,
+            color=r.color if with_color else None,
+        )
         self.frames += 1
         return frame
 
@@ -184,8 +219,9 @@ class SimulatedVehicle:
     def drop_obstacle(self, center_world: np.ndarray) -> None:
         """Fault injection: a box falls onto ``center_world``; the ground truth follows."""
         c = center_world
-        self.scene = with_obstacle(self.scene, c[:2], self.cfg.sim.intruder_size_m,
-                                   self.cfg.sim.intruder_height_m, c[2])
+        self.scene = with_obstacle(
+            self.scene, c[:2], self.cfg.sim.intruder_size_m, self.cfg.sim.intruder_height_m, c[2]
+        )
         from evland3d.sim.ground_truth import scene_ground_truth
 
         self.heights, self.clearance = scene_ground_truth(self.scene)
@@ -235,23 +271,44 @@ class Sitl:
     answered the last one (a slow client gets fewer frames, never old ones).
 
     The run ends with the judge's verdict (a touchdown in LAND, a crash, ``sim.duration_limit_s``)
-    once the companion has gone or 5 s of simulated time later (the disarm takes 1 s on the ground and shows in the next 1 Hz HEARTBEAT); :meth:`run` returns the
+    once the companion has gone or 5 s of simulated time later (the disarm takes 1 s on the ground and
+    shows in the next 1 Hz HEARTBEAT); :meth:`run` returns the
     verdict and writes it to ``out_dir/sitl.json`` when given.
     """
 
-    def __init__(self, scene, cfg: Config, start_world, seed: int, *, address: str = "127.0.0.1",
-                 companion_port: int = 14551, gcs_port: int = 14550, gcs_out: tuple[str, int] | None = None,
-                 camera_port: int = 5599, lockstep: bool = True, speedup: float = 1.0,
-                 lockstep_timeout_s: float = 10.0, out_dir: str | Path | None = None):
+    def __init__(
+        self,
+        scene,
+        cfg: Config,
+        start_world,
+        seed: int,
+        *,
+        address: str = "127.0.0.1",
+        companion_port: int = 14551,
+        gcs_port: int = 14550,
+        gcs_out: tuple[str, int] | None = None,
+        camera_port: int = 5599,
+        lockstep: bool = True,
+        speedup: float = 1.0,
+        lockstep_timeout_s: float = 10.0,
+        out_dir: str | Path | None = None,
+    ):
         if not (math.isfinite(speedup) and 0 < speedup <= 100):
             raise EvlandError(f"--speedup must be in (0, 100], got {speedup}")
         if not (math.isfinite(lockstep_timeout_s) and lockstep_timeout_s > 0):
             raise EvlandError(f"--lockstep-timeout must be > 0 s, got {lockstep_timeout_s}")
         self.cfg = cfg
-        self.world = SimulatedVehicle(scene, cfg, start_world, seed, mavlink_port=companion_port,
-                                      extra_ports=(gcs_port if gcs_out is None else 0,), address=address)
+        self.world = SimulatedVehicle(
+            scene,
+            cfg,
+            start_world,
+            seed,
+            mavlink_port=companion_port,
+            extra_ports=(gcs_port if gcs_out is None else 0,),
+            address=address,
+        )
         if gcs_out is not None:
-            self.world.server.send_to(1, gcs_out)      # towards a listening ground station
+            self.world.server.send_to(1, gcs_out)  # towards a listening ground station
         self._gcs_out = gcs_out
         try:
             self._listen = socket.create_server(("127.0.0.1", int(camera_port)), backlog=1)
@@ -287,11 +344,16 @@ class Sitl:
 
     def describe(self) -> str:
         a = self.world.server.bind
-        gcs = (f"GCS udp {a}:{self.gcs_port} (e.g. mavproxy.py --master=udpout:{a}:{self.gcs_port})"
-               if self._gcs_out is None else f"GCS stream to {self._gcs_out[0]}:{self._gcs_out[1]}")
-        return (f"sitl: companion udp {a}:{self.companion_port} (--mavlink udpout:{a}:{self.companion_port}), "
-                f"{gcs}, camera sitl://127.0.0.1:{self.camera_port}, "
-                + ("lockstep" if self.lockstep else f"free-running x{self.speedup:g}"))
+        gcs = (
+            f"GCS udp {a}:{self.gcs_port} (e.g. mavproxy.py --master=udpout:{a}:{self.gcs_port})"
+            if self._gcs_out is None
+            else f"GCS stream to {self._gcs_out[0]}:{self._gcs_out[1]}"
+        )
+        return (
+            f"sitl: companion udp {a}:{self.companion_port} (--mavlink udpout:{a}:{self.companion_port}), "
+            f"{gcs}, camera sitl://127.0.0.1:{self.camera_port}, "
+            + ("lockstep" if self.lockstep else f"free-running x{self.speedup:g}")
+        )
 
     def stop(self) -> None:
         self._stop = True
@@ -310,10 +372,19 @@ class Sitl:
         client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         K = self.world.camera.intrinsics
         try:
-            client.sendall(pack_message({"protocol": PROTOCOL, "intrinsics": [K.width, K.height, K.fx, K.fy, K.cx, K.cy],
-                                         "lockstep": self.lockstep, "speedup": self.speedup,
-                                         "rate_hz": 1.0 / self.world.frame_period_s, "time_s": self.world.now,
-                                         "scene": self.world.scene.name}))
+            client.sendall(
+                pack_message(
+                    {
+                        "protocol": PROTOCOL,
+                        "intrinsics": [K.width, K.height, K.fx, K.fy, K.cx, K.cy],
+                        "lockstep": self.lockstep,
+                        "speedup": self.speedup,
+                        "rate_hz": 1.0 / self.world.frame_period_s,
+                        "time_s": self.world.now,
+                        "scene": self.world.scene.name,
+                    }
+                )
+            )
         except OSError:
             client.close()
             return
@@ -384,16 +455,20 @@ class Sitl:
                 if self._client is None:
                     self._accept(0.02 if self.lockstep else 0.0)
                 if self.lockstep and self._client is None:
-                    w.poll()                  # paused until the companion's camera connects
+                    w.poll()  # paused until the companion's camera connects
                     continue
                 if self.lockstep:
                     if self._answered:
                         self._send_frame()
                     if self._client is not None and not self._read_answer(self.lockstep_timeout_s):
                         if self._client is not None:
-                            log.warning("sitl: the companion did not answer frame %d within %.1f s: "
-                                        "free-running at wall-clock rate from t=%.2f s", w.frames - 1,
-                                        self.lockstep_timeout_s, w.now)
+                            log.warning(
+                                "sitl: the companion did not answer frame %d within %.1f s: "
+                                "free-running at wall-clock rate from t=%.2f s",
+                                w.frames - 1,
+                                self.lockstep_timeout_s,
+                                w.now,
+                            )
                             self.lockstep, self.speedup = False, 1.0
                             wall0 = time.monotonic() - w.now
                         continue
@@ -430,7 +505,14 @@ class Sitl:
         w = self.world
         s = w.vehicle.state
         outcome, reason = self.verdict if self.verdict is not None else ("stopped", "stopped before a verdict")
-        return {"outcome": outcome, "reason": reason, "duration_s": round(w.now, 3), "frames": self.frames_sent,
-                "position_world": [round(float(v), 4) for v in s.position_world],
-                "armed": bool(w.autopilot.armed), "mode": MODE_NAMES.get(w.autopilot.mode, str(w.autopilot.mode)),
-                "scene": w.scene.name, "seed": w.seed}
+        return {
+            "outcome": outcome,
+            "reason": reason,
+            "duration_s": round(w.now, 3),
+            "frames": self.frames_sent,
+            "position_world": [round(float(v), 4) for v in s.position_world],
+            "armed": bool(w.autopilot.armed),
+            "mode": MODE_NAMES.get(w.autopilot.mode, str(w.autopilot.mode)),
+            "scene": w.scene.name,
+            "seed": w.seed,
+        }

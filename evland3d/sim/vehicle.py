@@ -46,11 +46,12 @@ ground while not climbing it is ``landed``: velocity zeroed, position held,
 level, until a climb command (v_z > 0) lifts it again. It never goes below
 the ground.
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -62,8 +63,8 @@ from evland3d.geometry.frames import (
     wrap_pi,
 )
 
-WIND_DRAG_PER_S = 0.3          # linear drag per unit mass: wind of 1 m/s pushes with 0.3 m/s^2
-GUST_CORRELATION_S = 2.0       # Ornstein-Uhlenbeck correlation time of the gusts
+WIND_DRAG_PER_S = 0.3  # linear drag per unit mass: wind of 1 m/s pushes with 0.3 m/s^2
+GUST_CORRELATION_S = 2.0  # Ornstein-Uhlenbeck correlation time of the gusts
 YAW_RATE_TIME_CONSTANT_S = 0.1
 
 # ---------------------------------------------------------------------------
@@ -92,9 +93,17 @@ class VehicleState:
     landed: bool = False
     time_s: float = 0.0
 
-    def copy(self) -> "VehicleState":
-        return VehicleState(self.position_world.copy(), self.velocity_world.copy(), self.yaw_rad,
-                            self.roll_rad, self.pitch_rad, self.yaw_rate_rps, self.landed, self.time_s)
+    def copy(self) -> VehicleState:
+        return VehicleState(
+            self.position_world.copy(),
+            self.velocity_world.copy(),
+            self.yaw_rad,
+            self.roll_rad,
+            self.pitch_rad,
+            self.yaw_rate_rps,
+            self.landed,
+            self.time_s,
+        )
 
 
 def _flat_ground(x: float, y: float) -> float:
@@ -113,8 +122,14 @@ class Vehicle:
     ground_height_fn: ``f(x, y) -> z`` ground height under a world point (m).
     """
 
-    def __init__(self, params: SimVehicleConfig, start_world, yaw_rad: float = 0.0, seed: int = 0,
-                 ground_height_fn: Callable[[float, float], float] | None = None):
+    def __init__(
+        self,
+        params: SimVehicleConfig,
+        start_world,
+        yaw_rad: float = 0.0,
+        seed: int = 0,
+        ground_height_fn: Callable[[float, float], float] | None = None,
+    ):
         p = np.array(start_world, dtype=np.float64).reshape(-1)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             raise ValueError(f"start_world must be 3 finite numbers, got {start_world!r}")
@@ -127,13 +142,12 @@ class Vehicle:
         landed = bool(p[2] <= ground + 1e-6)
         if landed:
             p[2] = ground
-        self._s = VehicleState(position_world=p, velocity_world=np.zeros(3), yaw_rad=wrap_pi(yaw_rad),
-                               landed=landed)
+        self._s = VehicleState(position_world=p, velocity_world=np.zeros(3), yaw_rad=wrap_pi(yaw_rad), landed=landed)
         gust = float(params.gust_mps)
         self._gust = self._rng.normal(0.0, gust, 2) if gust > 0 else np.zeros(2)
         # The controller starts in equilibrium with the initial wind.
         self._wind_comp = WIND_DRAG_PER_S * self.wind_world[:2]
-        self._body_rates = np.zeros(3)    # p, q, r (FRD body, rad/s)
+        self._body_rates = np.zeros(3)  # p, q, r (FRD body, rad/s)
 
     # -- read-only views ----------------------------------------------------
 
@@ -279,9 +293,9 @@ class Vehicle:
         dyaw_ned = -s.yaw_rate_rps
         sr, cr = math.sin(s.roll_rad), math.cos(s.roll_rad)
         sp, cp = math.sin(s.pitch_rad), math.cos(s.pitch_rad)
-        self._body_rates = np.array([droll - dyaw_ned * sp,
-                                     dpitch * cr + dyaw_ned * cp * sr,
-                                     -dpitch * sr + dyaw_ned * cp * cr])
+        self._body_rates = np.array(
+            [droll - dyaw_ned * sp, dpitch * cr + dyaw_ned * cp * sr, -dpitch * sr + dyaw_ned * cp * cr]
+        )
         return self.state
 
     def _limit(self, a: np.ndarray) -> np.ndarray:

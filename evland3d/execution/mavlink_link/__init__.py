@@ -78,11 +78,12 @@ an autopilot, are skipped.
 Modules: :mod:`.link` (the class), :mod:`.px4` (its PX4 dialect), :mod:`.connection` (url
 handling), :mod:`.signing` (MAVLink 2 signing), :mod:`.telemetry` (the records it keeps).
 """
+
 from __future__ import annotations
 
 import os
 
-os.environ["MAVLINK20"] = "1"   # before mavutil is imported: it picks v1/v2 from this at import time
+os.environ["MAVLINK20"] = "1"  # before mavutil is imported: it picks v1/v2 from this at import time
 
 from evland3d.execution.mavlink_link.connection import LinkError  # noqa: E402
 from evland3d.execution.mavlink_link.link import (  # noqa: E402
@@ -102,6 +103,19 @@ from evland3d.execution.mavlink_link.telemetry import (  # noqa: E402
     SentCommand,
 )
 
-__all__ = ["MAV_COMP_ID_AUTOPILOT1", "MAV_COMP_ID_ONBOARD_COMPUTER", "STREAM_MESSAGES", "UNSIGNED_ALLOWED", "Ack",
-           "Attitude", "LinkError", "LocalPosition", "MavlinkLink", "RangeReading", "Refusal", "SentCommand",
-           "link_options", "load_signing_key"]
+__all__ = [
+    "MAV_COMP_ID_AUTOPILOT1",
+    "MAV_COMP_ID_ONBOARD_COMPUTER",
+    "STREAM_MESSAGES",
+    "UNSIGNED_ALLOWED",
+    "Ack",
+    "Attitude",
+    "LinkError",
+    "LocalPosition",
+    "MavlinkLink",
+    "RangeReading",
+    "Refusal",
+    "SentCommand",
+    "link_options",
+    "load_signing_key",
+]

@@ -1,4 +1,5 @@
 """Opening the MAVLink connection: url validation (which schemes, no wildcard bind, no log files) and pymavlink."""
+
 from __future__ import annotations
 
 import ipaddress
@@ -10,8 +11,8 @@ from pymavlink import mavutil
 
 from evland3d.errors import EvlandError
 
-_BIND_SCHEMES = ("udpin:", "udp:", "tcpin:")     # the link listens
-_OUT_SCHEMES = ("udpout:", "tcp:")               # the link connects to an address
+_BIND_SCHEMES = ("udpin:", "udp:", "tcpin:")  # the link listens
+_OUT_SCHEMES = ("udpout:", "tcp:")  # the link connects to an address
 _REFUSED_SCHEMES = ("udpbcast:", "mcast:", "ws:", "wss:", "wsserver:", "uds:", "unix:", "csv:")
 _LOG_SUFFIXES = (".tlog", ".bin", ".log", ".px4log", ".mavlink", ".raw")
 
@@ -66,14 +67,18 @@ def open_connection(url: str, system_id: int, component_id: int, allow_any_bind:
     low = u.lower()
     kwargs = dict(source_system=system_id, source_component=component_id)
     if low.startswith(_REFUSED_SCHEMES):
-        raise LinkError(f"MAVLink url {url!r}: scheme not supported (use udpin:, udpout:, tcp:, tcpin: "
-                        "or a serial device DEVICE[,BAUD])")
+        raise LinkError(
+            f"MAVLink url {url!r}: scheme not supported (use udpin:, udpout:, tcp:, tcpin: "
+            "or a serial device DEVICE[,BAUD])"
+        )
     if low.startswith(_BIND_SCHEMES):
         scheme, _, rest = u.partition(":")
         host, port = _split_host_port(rest, url)
         if _is_wildcard(host) and not allow_any_bind:
-            raise LinkError(f"MAVLink url {url!r}: refusing to listen on all interfaces; give the loopback or "
-                            f"an explicit address (e.g. {scheme}:127.0.0.1:{port}), or pass allow_any_bind=True")
+            raise LinkError(
+                f"MAVLink url {url!r}: refusing to listen on all interfaces; give the loopback or "
+                f"an explicit address (e.g. {scheme}:127.0.0.1:{port}), or pass allow_any_bind=True"
+            )
         device = f"{scheme.lower()}:{host}:{port}"
     elif low.startswith(_OUT_SCHEMES):
         scheme, _, rest = u.partition(":")
@@ -85,8 +90,10 @@ def open_connection(url: str, system_id: int, component_id: int, allow_any_bind:
         # serial: DEVICE[,BAUD] (pymavlink itself takes the baud rate as an argument)
         device, _, baud = u.partition(",")
         if ":" in device and not device.startswith(("/", "\\\\.\\")):
-            raise LinkError(f"MAVLink url {url!r}: unknown scheme (use udpin:, udpout:, tcp:, tcpin: "
-                            "or a serial device DEVICE[,BAUD])")
+            raise LinkError(
+                f"MAVLink url {url!r}: unknown scheme (use udpin:, udpout:, tcp:, tcpin: "
+                "or a serial device DEVICE[,BAUD])"
+            )
         if device.lower().endswith(_LOG_SUFFIXES) or os.path.isfile(device):
             raise LinkError(f"MAVLink url {url!r}: {device} is a file, not a serial device")
         if baud:

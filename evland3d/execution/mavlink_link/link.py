@@ -1,4 +1,5 @@
 """The :class:`MavlinkLink` class (see the package docstring)."""
+
 from __future__ import annotations
 
 import logging
@@ -38,8 +39,8 @@ STREAM_MESSAGES = {
     "DISTANCE_SENSOR": mavlink2.MAVLINK_MSG_ID_DISTANCE_SENSOR,
 }
 
-_WARN_EVERY_S = 1.0           # rate limit of repeated warnings (link clock)
-_TOL = 1e-9                   # a value saturated exactly at a limit passes despite rounding
+_WARN_EVERY_S = 1.0  # rate limit of repeated warnings (link clock)
+_TOL = 1e-9  # a value saturated exactly at a limit passes despite rounding
 
 _DIALECT_OF = {mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot", mavlink2.MAV_AUTOPILOT_PX4: "px4"}
 
@@ -57,7 +58,7 @@ def _check_options(*, positive: dict, ids: dict, px4_periods: dict, url, dry_run
     if autopilot not in AUTOPILOTS:
         raise ValueError(f"MavlinkLink: autopilot must be one of {', '.join(AUTOPILOTS)}, got {autopilot!r}")
     # PX4's loss timeout COM_OF_LOSS_T is 1 s: the stream must be refreshed well within it
-    for name, (value, hi) in px4_periods.items():      # name -> (value, upper bound in s)
+    for name, (value, hi) in px4_periods.items():  # name -> (value, upper bound in s)
         if not (isinstance(value, (int, float)) and math.isfinite(value) and 0 < value <= hi):
             raise ValueError(f"MavlinkLink: {name} must be in (0, {hi}] s, got {value!r}")
 
@@ -74,8 +75,12 @@ def link_options(cfg) -> dict:
     v_xy = cfg.ibvs.v_xy_max_mps
     if cfg.search.pattern == "spiral":
         v_xy = max(v_xy, cfg.search.speed_mps)
-    return dict(autopilot=cfg.execution.autopilot, precision_landing=cfg.execution.mode == "landing_target",
-                v_xy_max_mps=v_xy, v_z_max_mps=cfg.ibvs.v_z_max_mps)
+    return dict(
+        autopilot=cfg.execution.autopilot,
+        precision_landing=cfg.execution.mode == "landing_target",
+        v_xy_max_mps=v_xy,
+        v_z_max_mps=cfg.ibvs.v_z_max_mps,
+    )
 
 
 class MavlinkLink(TelemetryReceiver, Px4Dialect):
@@ -98,22 +103,54 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
     sent_maxlen:      bound of the ``sent`` and ``refused`` logs.
     """
 
-    def __init__(self, url: str | None, system_id: int = 1, component_id: int = MAV_COMP_ID_ONBOARD_COMPUTER,
-                 target_system: int = 1, signing_key_file: str | os.PathLike | None = None,
-                 heartbeat_hz: float = 1.0, link_timeout_s: float = 1.5, dry_run: bool = False, *,
-                 target_component: int = MAV_COMP_ID_AUTOPILOT1, v_xy_max_mps: float = 0.25,
-                 v_z_max_mps: float = 0.30, yaw_rate_max_rps: float = 0.5, allow_any_bind: bool = False,
-                 attitude_buffer_s: float = 2.0, sent_maxlen: int = 10000, autopilot: str = "ardupilot",
-                 precision_landing: bool = False, keepalive_s: float = 0.15, setpoint_repeat_s: float = 0.5,
-                 offboard_warmup_s: float = 1.2):
-        _check_options(positive=dict(heartbeat_hz=heartbeat_hz, link_timeout_s=link_timeout_s,
-                                     v_xy_max_mps=v_xy_max_mps, v_z_max_mps=v_z_max_mps,
-                                     yaw_rate_max_rps=yaw_rate_max_rps, attitude_buffer_s=attitude_buffer_s),
-                       ids=dict(system_id=system_id, component_id=component_id, target_system=target_system,
-                                target_component=target_component),
-                       px4_periods=dict(keepalive_s=(keepalive_s, 0.45), setpoint_repeat_s=(setpoint_repeat_s, 0.9),
-                                        offboard_warmup_s=(offboard_warmup_s, 10.0)),
-                       url=url, dry_run=dry_run, autopilot=autopilot)
+    def __init__(
+        self,
+        url: str | None,
+        system_id: int = 1,
+        component_id: int = MAV_COMP_ID_ONBOARD_COMPUTER,
+        target_system: int = 1,
+        signing_key_file: str | os.PathLike | None = None,
+        heartbeat_hz: float = 1.0,
+        link_timeout_s: float = 1.5,
+        dry_run: bool = False,
+        *,
+        target_component: int = MAV_COMP_ID_AUTOPILOT1,
+        v_xy_max_mps: float = 0.25,
+        v_z_max_mps: float = 0.30,
+        yaw_rate_max_rps: float = 0.5,
+        allow_any_bind: bool = False,
+        attitude_buffer_s: float = 2.0,
+        sent_maxlen: int = 10000,
+        autopilot: str = "ardupilot",
+        precision_landing: bool = False,
+        keepalive_s: float = 0.15,
+        setpoint_repeat_s: float = 0.5,
+        offboard_warmup_s: float = 1.2,
+    ):
+        _check_options(
+            positive=dict(
+                heartbeat_hz=heartbeat_hz,
+                link_timeout_s=link_timeout_s,
+                v_xy_max_mps=v_xy_max_mps,
+                v_z_max_mps=v_z_max_mps,
+                yaw_rate_max_rps=yaw_rate_max_rps,
+                attitude_buffer_s=attitude_buffer_s,
+            ),
+            ids=dict(
+                system_id=system_id,
+                component_id=component_id,
+                target_system=target_system,
+                target_component=target_component,
+            ),
+            px4_periods=dict(
+                keepalive_s=(keepalive_s, 0.45),
+                setpoint_repeat_s=(setpoint_repeat_s, 0.9),
+                offboard_warmup_s=(offboard_warmup_s, 10.0),
+            ),
+            url=url,
+            dry_run=dry_run,
+            autopilot=autopilot,
+        )
 
         self.url = url
         self.system_id = system_id
@@ -135,15 +172,15 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         #: the dialect spoken: "ardupilot" / "px4"; None while ``autopilot="auto"`` waits for a HEARTBEAT
         self.dialect: str | None = None if autopilot == "auto" else autopilot
         if autopilot == "auto" and url is None:
-            self.dialect = "ardupilot"      # offline dry run: no HEARTBEAT will come
-        self.reported_autopilot: int | None = None    # MAV_AUTOPILOT of the last flight-controller HEARTBEAT
+            self.dialect = "ardupilot"  # offline dry run: no HEARTBEAT will come
+        self.reported_autopilot: int | None = None  # MAV_AUTOPILOT of the last flight-controller HEARTBEAT
         self._dialect_problem: str | None = None
         # PX4 setpoint stream (see the module docstring)
         self._stream_on = False
         self._stream_since_s: float | None = None
-        self._stream_count = 0                # setpoints written since the stream (re)started
+        self._stream_count = 0  # setpoints written since the stream (re)started
         self._last_setpoint_s: float | None = None
-        self._last_caller_setpoint: tuple[float, np.ndarray, float] | None = None   # (t, v_ned, yaw_rate)
+        self._last_caller_setpoint: tuple[float, np.ndarray, float] | None = None  # (t, v_ned, yaw_rate)
         self._offboard_pending = False
         self._requested_native: str | None = None
         self._native_mode: str | None = None
@@ -156,9 +193,18 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         #: autopilot STATUSTEXTs: (time_s, severity, text)
         self.statustexts: deque[tuple[float, int, str]] = deque(maxlen=200)
         self.acks: dict[int, Ack] = {}
-        self.stats = {"rx": 0, "bad": 0, "bad_signature": 0, "unknown": 0, "foreign": 0,
-                      "other_component": 0, "tx_heartbeats": 0, "tx_errors": 0, "rx_errors": 0,
-                      "tx_keepalive": 0}
+        self.stats = {
+            "rx": 0,
+            "bad": 0,
+            "bad_signature": 0,
+            "unknown": 0,
+            "foreign": 0,
+            "other_component": 0,
+            "tx_heartbeats": 0,
+            "tx_errors": 0,
+            "rx_errors": 0,
+            "tx_keepalive": 0,
+        }
 
         # autopilot state
         self.last_heartbeat_s: float | None = None
@@ -174,7 +220,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self._now = 0.0
         self._t0: float | None = None
         self._next_heartbeat_s: float | None = None
-        self._offsets: deque[tuple[float, float]] = deque()   # (rx time, now - boot), increasing offsets
+        self._offsets: deque[tuple[float, float]] = deque()  # (rx time, now - boot), increasing offsets
         self._last_boot_s: float | None = None
         self._last_warn: dict[str, float] = {}
         self._closed = False
@@ -194,11 +240,18 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
             if key is not None:
                 enable_signing(self._conn, key)
                 self._signing = True
-            logger.info("MAVLink link %s open (MAVLink 2%s%s), we are %d/%d, autopilot %d/%d", url,
-                        ", signed" if self._signing else "", ", DRY RUN" if self.dry_run else "",
-                        self.system_id, self.component_id, self.target_system, self.target_component)
+            logger.info(
+                "MAVLink link %s open (MAVLink 2%s%s), we are %d/%d, autopilot %d/%d",
+                url,
+                ", signed" if self._signing else "",
+                ", DRY RUN" if self.dry_run else "",
+                self.system_id,
+                self.component_id,
+                self.target_system,
+                self.target_component,
+            )
         elif signing_key_file is not None:
-            load_signing_key(signing_key_file)   # still report a bad key file offline
+            load_signing_key(signing_key_file)  # still report a bad key file offline
         if url is None:
             logger.info("MAVLink link offline (dry run, no url)")
 
@@ -224,7 +277,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
 
     @property
     def wire_protocol(self) -> str | None:
-        """"2.0" once connected (MAVLink 2 is enforced); None offline."""
+        """ "2.0" once connected (MAVLink 2 is enforced); None offline."""
         return getattr(self._conn, "WIRE_PROTOCOL_VERSION", None)
 
     @property
@@ -290,7 +343,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         if self._t0 is None:
             self._t0 = now_s
         if now_s < self._now - 1.0 and self._next_heartbeat_s is not None:
-            self._next_heartbeat_s = now_s           # the caller's clock went back: restart the schedule
+            self._next_heartbeat_s = now_s  # the caller's clock went back: restart the schedule
         self._now = now_s
         accepted = 0
         if self._conn is not None:
@@ -304,14 +357,9 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
                 self._keep_stream_alive(now_s)
         return accepted
 
-
-
-
-
-
     def _on_heartbeat(self, msg, now_s: float) -> None:
         if msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
-            return   # not a flight controller
+            return  # not a flight controller
         self.last_heartbeat_s = now_s
         self.custom_mode = int(msg.custom_mode)
         self.mav_type = int(msg.type)
@@ -340,7 +388,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self._native_mode = native
         self._mode = name
         if px4 and native == "OFFBOARD" and not self._stream_on:
-            self._start_stream(now_s)       # in OFFBOARD the companion has control: keep PX4's stream alive
+            self._start_stream(now_s)  # in OFFBOARD the companion has control: keep PX4's stream alive
 
     def _check_dialect(self, autopilot: int) -> None:
         reported = _DIALECT_OF.get(autopilot)
@@ -355,12 +403,13 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
                         logger.info("autopilot dialect from HEARTBEAT: %s", reported)
                     self.dialect = reported
             elif reported != self.autopilot:
-                self._dialect_problem = (f"the autopilot reports {reported or f'type {autopilot}'} but the link "
-                                         f"was configured for {self.autopilot} (execution.autopilot)")
+                self._dialect_problem = (
+                    f"the autopilot reports {reported or f'type {autopilot}'} but the link "
+                    f"was configured for {self.autopilot} (execution.autopilot)"
+                )
                 logger.error("MAVLink: %s: refusing every command", self._dialect_problem)
             else:
                 self._dialect_problem = None
-
 
     # ------------------------------------------------------------------
     # send
@@ -418,7 +467,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         if self._closed:
             return "link closed"
         if self._conn is None:
-            return None   # offline dry run: there is no autopilot to check
+            return None  # offline dry run: there is no autopilot to check
         if not self.link_ok(now):
             if self.last_heartbeat_s is None:
                 return "link not ok: no autopilot heartbeat yet"
@@ -428,7 +477,6 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         if need_mode and not self.in_guided:
             return f"autopilot in {self._native_mode}, not {'OFFBOARD' if self.dialect == 'px4' else 'GUIDED'}"
         return None
-
 
     def request_mode(self, name: str, now_s: float | None = None) -> bool:
         """Ask for flight mode ``name``: a role ("GUIDED", "LAND") or the dialect's own mode name.
@@ -453,7 +501,6 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self.acks.pop(mavlink2.MAVLINK_MSG_ID_SET_MODE, None)
         ok = self._emit(self.encoder.set_mode(key), now)
         return self._emit(self.encoder.set_mode_legacy(key), now) and ok
-
 
     def arm(self, now_s: float | None = None) -> bool:
         """MAV_CMD_COMPONENT_ARM_DISARM (arm). ArduPilot refuses unless landed and in an armable mode."""
@@ -520,8 +567,11 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         except (TypeError, ValueError):
             return self._refuse(now, name, "not numbers")
         if not all(math.isfinite(x) for x in (ax, ay, d, now)):
-            return self._refuse(now if math.isfinite(now) else self._now, name,
-                                f"non-finite value angle_x={ax} angle_y={ay} distance={d} t={now}")
+            return self._refuse(
+                now if math.isfinite(now) else self._now,
+                name,
+                f"non-finite value angle_x={ax} angle_y={ay} distance={d} t={now}",
+            )
         if abs(ax) >= math.pi / 2 or abs(ay) >= math.pi / 2 or d < 0:
             return self._refuse(now, name, f"out of range: angle_x={ax} angle_y={ay} distance={d}")
         if self.dialect is None or self._dialect_problem is not None:
@@ -530,10 +580,8 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
             target = self._landing_target_ned(ax, ay, d, now)
             if isinstance(target, str):
                 return self._refuse(now, name, target)
-            return self._emit(self.encoder.landing_target_position(int(max(now, 0.0) * 1e6), target, ax, ay, d),
-                              now)
+            return self._emit(self.encoder.landing_target_position(int(max(now, 0.0) * 1e6), target, ax, ay, d), now)
         return self._emit(self.encoder.landing_target(int(max(now, 0.0) * 1e6), ax, ay, d), now)
-
 
     # ------------------------------------------------------------------
 
@@ -548,7 +596,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
                 pass
             logger.info("MAVLink link %s closed", self.url)
 
-    def __enter__(self) -> "MavlinkLink":
+    def __enter__(self) -> MavlinkLink:
         return self
 
     def __exit__(self, *exc) -> None:

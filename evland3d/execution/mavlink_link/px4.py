@@ -1,6 +1,7 @@
 """The PX4 dialect of :class:`~evland3d.execution.mavlink_link.MavlinkLink`: the OFFBOARD setpoint stream,
 mode roles, LOCAL_NED setpoints and LANDING_TARGET positions (see the package docstring and
 docs/execution.md for PX4's behaviour and its sources)."""
+
 from __future__ import annotations
 
 import logging
@@ -17,7 +18,7 @@ logger = logging.getLogger(__name__)
 #: PX4 modes serving the Link roles (evland3d.execution.link)
 PX4_ROLE_OF = {"OFFBOARD": "GUIDED", "AUTO.LAND": "LAND", "AUTO.PRECLAND": "LAND"}
 PX4_ALIASES = {"LOITER": "AUTO.LOITER", "BRAKE": "AUTO.LOITER", "HOLD": "AUTO.LOITER"}
-PX4_MIN_STREAM_HZ = 2.0      # PX4: "the vehicle must be receiving setpoints at > 2 Hz" (offboard docs)
+PX4_MIN_STREAM_HZ = 2.0  # PX4: "the vehicle must be receiving setpoints at > 2 Hz" (offboard docs)
 
 
 class Px4Dialect:
@@ -27,7 +28,7 @@ class Px4Dialect:
     def _start_stream(self, now: float) -> None:
         if not self._stream_on:
             self._stream_on = True
-            self._stream_since_s = None          # set by the first setpoint written
+            self._stream_since_s = None  # set by the first setpoint written
             self._stream_count = 0
             logger.info("PX4: setpoint stream started (zero velocity until the companion commands)")
 
@@ -50,9 +51,12 @@ class Px4Dialect:
         if not self._stream_on or self._closed:
             return
         if self._setpoint_blocked(now, need_mode=False) is not None:
-            return      # link down / dialect problem: PX4's offboard-loss failsafe takes over
-        if self._last_setpoint_s is None or now - self._last_setpoint_s >= self.keepalive_s - 1e-9 \
-                or now < self._last_setpoint_s:
+            return  # link down / dialect problem: PX4's offboard-loss failsafe takes over
+        if (
+            self._last_setpoint_s is None
+            or now - self._last_setpoint_s >= self.keepalive_s - 1e-9
+            or now < self._last_setpoint_s
+        ):
             last = self._last_caller_setpoint
             if last is not None and self.in_guided and 0.0 <= now - last[0] <= self.setpoint_repeat_s:
                 v_ned, yaw_rate = last[1], last[2]
@@ -63,8 +67,9 @@ class Px4Dialect:
                 self.stats["tx_keepalive"] += 1
         if self._offboard_pending and self._stream_warm(now):
             self._offboard_pending = False
-            logger.info("PX4: setpoint stream running for %.2f s: requesting OFFBOARD",
-                        now - (self._stream_since_s or now))
+            logger.info(
+                "PX4: setpoint stream running for %.2f s: requesting OFFBOARD", now - (self._stream_since_s or now)
+            )
             self.acks.pop(mavlink2.MAV_CMD_DO_SET_MODE, None)
             self._emit(self.encoder.set_mode_px4("OFFBOARD"), now)
 
@@ -105,10 +110,9 @@ class Px4Dialect:
             self._start_stream(now)
             if self._native_mode != "OFFBOARD" and not self._stream_warm(now):
                 if not self._offboard_pending:
-                    logger.info("PX4: OFFBOARD queued until the setpoint stream has run %.1f s",
-                                self.offboard_warmup_s)
+                    logger.info("PX4: OFFBOARD queued until the setpoint stream has run %.1f s", self.offboard_warmup_s)
                 self._offboard_pending = True
-                if self._conn is None:        # offline dry run: nothing streams, nothing to wait for
+                if self._conn is None:  # offline dry run: nothing streams, nothing to wait for
                     self._offboard_pending = False
                     return self._emit(self.encoder.set_mode_px4(native), now)
                 return True
@@ -125,7 +129,7 @@ class Px4Dialect:
             return "no LOCAL_POSITION_NED yet"
         los = np.array([-math.tan(ay), math.tan(ax), 1.0])
         los_ned = rotation_ned_body(att.roll_rad, att.pitch_rad, att.yaw_rad) @ (los / np.linalg.norm(los))
-        if d <= 0.0:        # distance 0: along the ray down to the rangefinder's height
+        if d <= 0.0:  # distance 0: along the ray down to the rangefinder's height
             rng = self.distance_m
             if rng is None or los_ned[2] < 0.1:
                 return "distance 0 and no usable rangefinder reading"

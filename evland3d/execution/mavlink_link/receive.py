@@ -1,5 +1,6 @@
 """The receiving half of :class:`~evland3d.execution.mavlink_link.MavlinkLink`: decoding and filtering
 what arrives, the telemetry handlers, and the autopilot-boot-time -> caller-clock mapping."""
+
 from __future__ import annotations
 
 import logging
@@ -14,8 +15,8 @@ from evland3d.geometry.frames import wrap_pi
 
 logger = logging.getLogger(__name__)
 
-_REBOOT_JUMP_S = 1.0          # time_boot_ms going back by more than this = the autopilot rebooted
-_CLOCK_WINDOW_S = 5.0         # window of the boot-time -> local-clock offset estimate
+_REBOOT_JUMP_S = 1.0  # time_boot_ms going back by more than this = the autopilot rebooted
+_CLOCK_WINDOW_S = 5.0  # window of the boot-time -> local-clock offset estimate
 _MAX_MESSAGES_PER_POLL = 2000
 
 
@@ -63,7 +64,7 @@ class TelemetryReceiver:
         except Exception:  # noqa: BLE001 - robust parsing should not raise; be sure
             out.append(mavlink2.MAVLink_bad_data(bytearray(data), "unparseable"))
         if mav.buf_len() > 0:
-            out.append(mavlink2.MAVLink_bad_data(mav.buf[mav.buf_index:], "truncated frame"))
+            out.append(mavlink2.MAVLink_bad_data(mav.buf[mav.buf_index :], "truncated frame"))
         mav.buf = bytearray()
         mav.buf_index = 0
         mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
@@ -108,8 +109,9 @@ class TelemetryReceiver:
         """
         boot_s = float(time_boot_ms) * 1e-3
         if self._last_boot_s is not None and boot_s < self._last_boot_s - _REBOOT_JUMP_S:
-            logger.warning("autopilot time_boot_ms went back %.1f s: reboot? attitude history cleared",
-                           self._last_boot_s - boot_s)
+            logger.warning(
+                "autopilot time_boot_ms went back %.1f s: reboot? attitude history cleared", self._last_boot_s - boot_s
+            )
             self._offsets.clear()
             self._attitudes.clear()
         self._last_boot_s = boot_s
@@ -128,15 +130,16 @@ class TelemetryReceiver:
             return
         self.attitude = a
         if self._attitudes and t <= self._attitudes[-1].time_s:
-            return   # out of order (UDP): keep the buffer sorted
+            return  # out of order (UDP): keep the buffer sorted
         self._attitudes.append(a)
         while self._attitudes and self._attitudes[0].time_s < t - self.attitude_buffer_s:
             self._attitudes.popleft()
 
     def _on_local_position_ned(self, msg, now_s: float) -> None:
         t = self._local_time(msg.time_boot_ms, now_s)
-        self.local_position = LocalPosition(t, np.array([msg.x, msg.y, msg.z], dtype=np.float64),
-                                            np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64))
+        self.local_position = LocalPosition(
+            t, np.array([msg.x, msg.y, msg.z], dtype=np.float64), np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
+        )
 
     def _on_distance_sensor(self, msg, now_s: float) -> None:
         if msg.orientation != mavlink2.MAV_SENSOR_ROTATION_PITCH_270:
@@ -144,14 +147,14 @@ class TelemetryReceiver:
         t = self._local_time(msg.time_boot_ms, now_s)
         cur, lo, hi = int(msg.current_distance), int(msg.min_distance), int(msg.max_distance)
         quality = int(getattr(msg, "signal_quality", 0) or 0)
-        valid = lo <= cur <= hi and quality != 1     # MAVLink: signal_quality 1 = invalid signal
+        valid = lo <= cur <= hi and quality != 1  # MAVLink: signal_quality 1 = invalid signal
         self.rangefinder = RangeReading(t, cur / 100.0 if valid else None)
 
     def _on_command_ack(self, msg, now_s: float) -> None:
         ts = getattr(msg, "target_system", 0) or 0
         tc = getattr(msg, "target_component", 0) or 0
         if ts not in (0, self.system_id) or tc not in (0, self.component_id):
-            return   # an ACK for another client
+            return  # an ACK for another client
         ack = Ack(now_s, int(msg.command), int(msg.result))
         self.acks[ack.command] = ack
         level = logging.INFO if ack.accepted or ack.result == mavlink2.MAV_RESULT_IN_PROGRESS else logging.WARNING
@@ -162,8 +165,13 @@ class TelemetryReceiver:
         text = text.rstrip("\x00")
         sev = int(msg.severity)
         self.statustexts.append((now_s, sev, text))
-        level = (logging.ERROR if sev <= mavlink2.MAV_SEVERITY_ERROR
-                 else logging.WARNING if sev <= mavlink2.MAV_SEVERITY_WARNING else logging.INFO)
+        level = (
+            logging.ERROR
+            if sev <= mavlink2.MAV_SEVERITY_ERROR
+            else logging.WARNING
+            if sev <= mavlink2.MAV_SEVERITY_WARNING
+            else logging.INFO
+        )
         logger.log(level, "autopilot: %s", text)
 
     def attitude_at(self, t_s: float, max_extrapolation_s: float = 0.1) -> Attitude | None:
@@ -190,6 +198,9 @@ class TelemetryReceiver:
             return Attitude(float(t_s), a.roll_rad, a.pitch_rad, a.yaw_rad)
         a0, a1 = buf[i - 1], buf[i]
         f = (t_s - a0.time_s) / (a1.time_s - a0.time_s)
-        return Attitude(float(t_s), a0.roll_rad + f * (a1.roll_rad - a0.roll_rad),
-                        a0.pitch_rad + f * (a1.pitch_rad - a0.pitch_rad),
-                        wrap_pi(a0.yaw_rad + f * wrap_pi(a1.yaw_rad - a0.yaw_rad)))
+        return Attitude(
+            float(t_s),
+            a0.roll_rad + f * (a1.roll_rad - a0.roll_rad),
+            a0.pitch_rad + f * (a1.pitch_rad - a0.pitch_rad),
+            wrap_pi(a0.yaw_rad + f * wrap_pi(a1.yaw_rad - a0.yaw_rad)),
+        )

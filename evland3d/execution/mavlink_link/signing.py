@@ -1,4 +1,5 @@
 """MAVLink 2 signing: the key file, and a signature check in the C library's order."""
+
 from __future__ import annotations
 
 import hashlib
@@ -31,7 +32,7 @@ def load_signing_key(path: str | os.PathLike) -> bytes:
         if stat.S_ISDIR(mode):
             raise LinkError(f"signing key file {p}: is a folder")
         with open(p, "rb") as f:
-            data = f.read(4097)      # bounded: a key file is 32 or 64-odd bytes (/dev/zero never ends)
+            data = f.read(4097)  # bounded: a key file is 32 or 64-odd bytes (/dev/zero never ends)
     except OSError as exc:
         raise LinkError(f"signing key file {p}: cannot read it ({exc.strerror or exc})") from None
     if len(data) == 32:
@@ -43,8 +44,10 @@ def load_signing_key(path: str | os.PathLike) -> bytes:
         except (UnicodeDecodeError, ValueError):
             key = None
         if key is None:
-            raise LinkError(f"signing key file {p}: expected 32 raw bytes or 64 hex characters, "
-                            f"got {'more than 4096' if len(data) > 4096 else len(data)} bytes")
+            raise LinkError(
+                f"signing key file {p}: expected 32 raw bytes or 64 hex characters, "
+                f"got {'more than 4096' if len(data) > 4096 else len(data)} bytes"
+            )
     if key == bytes(32):
         raise LinkError(f"signing key file {p}: the key is all zeros (ArduPilot takes that as signing disabled)")
     if mode & (stat.S_IRWXG | stat.S_IRWXO):
@@ -70,9 +73,9 @@ def strict_check_signature(mav, msgbuf: bytearray, src_system: int, src_componen
     last = signing.stream_timestamps.get(stream)
     if last is not None:
         if timestamp <= last:
-            return False            # replayed or reordered
+            return False  # replayed or reordered
     elif timestamp + 6000 * 1000 < signing.timestamp:
-        return False                # a new stream more than a minute behind our clock
+        return False  # a new stream more than a minute behind our clock
     signing.stream_timestamps[stream] = timestamp
     signing.timestamp = max(signing.timestamp, timestamp)
     return True

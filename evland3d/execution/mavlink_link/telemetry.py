@@ -1,4 +1,5 @@
 """What the link keeps of the autopilot and of its own commands: telemetry records, ACKs, the send log."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -10,9 +11,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 class SentCommand(NamedTuple):
     """One command written (or, in dry run, that would have been written): for the onboard log."""
+
     time_s: float
-    name: str          # MAVLink message name, e.g. "SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG"
-    fields: dict       # the message fields (COMMAND_LONG also gets "command_name")
+    name: str  # MAVLink message name, e.g. "SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG"
+    fields: dict  # the message fields (COMMAND_LONG also gets "command_name")
 
 
 class Refusal(NamedTuple):
@@ -24,7 +26,8 @@ class Refusal(NamedTuple):
 @dataclass(frozen=True)
 class Attitude:
     """ATTITUDE as MAVLink reports it: FRD body in NED, radians; yaw clockwise from north (world yaw = -yaw)."""
-    time_s: float      # caller's clock
+
+    time_s: float  # caller's clock
     roll_rad: float
     pitch_rad: float
     yaw_rad: float
@@ -33,9 +36,10 @@ class Attitude:
 @dataclass(frozen=True)
 class LocalPosition:
     """LOCAL_POSITION_NED: position (m) and velocity (m/s) in the local NED frame (EKF origin)."""
+
     time_s: float
-    position_ned: np.ndarray      # (3,) float64
-    velocity_ned: np.ndarray      # (3,) float64
+    position_ned: np.ndarray  # (3,) float64
+    velocity_ned: np.ndarray  # (3,) float64
 
     @property
     def position_world(self) -> np.ndarray:
@@ -51,6 +55,7 @@ class LocalPosition:
 @dataclass(frozen=True)
 class RangeReading:
     """Downward DISTANCE_SENSOR (orientation PITCH_270); ``distance_m`` None when out of range / invalid."""
+
     time_s: float
     distance_m: float | None
 

@@ -36,6 +36,7 @@ ground), :mod:`.basic`, :mod:`.warehouse`, :mod:`.rubble`, :mod:`.decoys`
 (user mesh files). Imports go one way: builders -> layout -> mesh ->
 scene -> :mod:`evland3d.sim.ground_truth`.
 """
+
 from __future__ import annotations
 
 from evland3d.sim.scenes.basic import flat_floor_with_boxes, floor_with_pit, ramp, rough_field, with_obstacle
@@ -47,9 +48,24 @@ from evland3d.sim.scenes.scene import Obstacle, Rect, Scene
 from evland3d.sim.scenes.warehouse import warehouse
 
 __all__ = [
-    "MESH_SUFFIXES", "SCENE_BUILDERS", "MeshFileError", "Obstacle", "Rect", "Scene", "build_scene", "crates",
-    "flat_floor_with_boxes", "floor_with_pit", "mesh_file_scene", "open_clutter", "ramp", "rough_field", "rubble",
-    "undersized", "warehouse", "with_obstacle",
+    "MESH_SUFFIXES",
+    "SCENE_BUILDERS",
+    "MeshFileError",
+    "Obstacle",
+    "Rect",
+    "Scene",
+    "build_scene",
+    "crates",
+    "flat_floor_with_boxes",
+    "floor_with_pit",
+    "mesh_file_scene",
+    "open_clutter",
+    "ramp",
+    "rough_field",
+    "rubble",
+    "undersized",
+    "warehouse",
+    "with_obstacle",
 ]
 
 SCENE_BUILDERS = {

@@ -1,4 +1,5 @@
 """The basic test worlds: flat floor with boxes, rough field, ramp, floor with a pit; and :func:`with_obstacle`."""
+
 from __future__ import annotations
 
 import logging
@@ -36,8 +37,9 @@ def with_obstacle(scene: Scene, center_xy, size_m: float, height_m: float, z_bas
     box = axis_box(cx - h, cy - h, cx + h, cy + h, z_base - 0.05, z_base + height_m)
     mesh = finish_mesh(merge_meshes([scene.mesh, box]))
     obstacle = Obstacle(cx - h, cy - h, cx + h, cy + h, z_base + height_m)
-    return Scene(f"{scene.name}+obstacle", mesh, [*scene.obstacles, obstacle], list(scene.flat_tops),
-                 dict(scene.regions))
+    return Scene(
+        f"{scene.name}+obstacle", mesh, [*scene.obstacles, obstacle], list(scene.flat_tops), dict(scene.regions)
+    )
 
 
 def flat_floor_with_boxes(
@@ -179,4 +181,3 @@ def floor_with_pit(
         mesh += indexed_mesh(verts, np.array(tris))
     regions = {"extent": extent_rect(extent_m), "pit": (x0, y0, x1, y1)}
     return Scene("floor_with_pit", finish_mesh(mesh), [], [], regions)
-

@@ -1,4 +1,5 @@
 """The open-clutter scene: an open floor with cartons, tubes, drums, cones and chairs."""
+
 from __future__ import annotations
 
 import logging
@@ -76,8 +77,9 @@ def _item(rng: np.random.Generator, kind: str) -> tuple[list[o3d.geometry.Triang
     return _chair_parts(0.0, 0.0, yaw), False
 
 
-def _chair_parts(cx: float, cy: float, yaw: float, seat_m: float = 0.44, seat_z: float = 0.45,
-                 back_m: float = 0.42) -> list[o3d.geometry.TriangleMesh]:
+def _chair_parts(
+    cx: float, cy: float, yaw: float, seat_m: float = 0.44, seat_z: float = 0.45, back_m: float = 0.42
+) -> list[o3d.geometry.TriangleMesh]:
     """A four-legged chair (seat, legs, backrest), yawed about its seat centre."""
     R = rot_z(yaw)
     c = np.array([cx, cy, 0.0])

@@ -2,6 +2,7 @@
 
 :func:`crates` has one pallet to land on; :func:`undersized` has nothing to land on.
 """
+
 from __future__ import annotations
 
 import logging

@@ -1,4 +1,5 @@
 """Placing things on the ground: rectangles, rejection sampling of free spots, rough terrain heights."""
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -20,9 +21,7 @@ def extent_rect(extent_m: float) -> Rect:
 
 def rects_overlap(a: Rect, b: Rect, margin: float = 0.0) -> bool:
     """Whether rectangles ``a`` and ``b`` overlap once grown by ``margin`` (metres)."""
-    return not (
-        a[2] + margin <= b[0] or b[2] + margin <= a[0] or a[3] + margin <= b[1] or b[3] + margin <= a[1]
-    )
+    return not (a[2] + margin <= b[0] or b[2] + margin <= a[0] or a[3] + margin <= b[1] or b[3] + margin <= a[1])
 
 
 def as_rect_list(keep_clear) -> list[Rect]:
@@ -37,8 +36,9 @@ def as_rect_list(keep_clear) -> list[Rect]:
     return [tuple(float(v) for v in row) for row in arr]
 
 
-def rough_heights(rng: np.random.Generator, extent_m: float, amplitude_m: float, feature_m: float,
-                   spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
+def rough_heights(
+    rng: np.random.Generator, extent_m: float, amplitude_m: float, feature_m: float, spacing_m: float
+) -> tuple[np.ndarray, np.ndarray]:
     """``(xs, z)``: (N,) node coordinates (x and y alike) and (N, N) heights of rough terrain.
 
     See :func:`rough_field` for the height model. Draws one (N, N) standard
@@ -83,7 +83,6 @@ class Placer:
                     self.take(rect)
                     return cx, cy
         return None
-
 
 
 def place_mesh(placer: Placer, parts: list[o3d.geometry.TriangleMesh], areas: Sequence[Rect]):

@@ -6,6 +6,7 @@ no ray slips through a crack; objects are separate closed meshes
 (:func:`axis_box`, :func:`posed_box`, :func:`cylinder`) joined with
 :func:`merge_meshes`.
 """
+
 from __future__ import annotations
 
 import math
@@ -54,8 +55,6 @@ def axis_box(xmin: float, ymin: float, xmax: float, ymax: float, zmin: float, zm
     box = o3d.geometry.TriangleMesh.create_box(xmax - xmin, ymax - ymin, zmax - zmin)
     box.translate((xmin, ymin, zmin))
     return box
-
-
 
 
 def finish_mesh(mesh: o3d.geometry.TriangleMesh) -> o3d.geometry.TriangleMesh:
@@ -120,11 +119,9 @@ def merge_meshes(parts: Sequence[o3d.geometry.TriangleMesh]) -> o3d.geometry.Tri
     return indexed_mesh(np.concatenate(verts), np.concatenate(tris))
 
 
-
 def cylinder(radius: float, length: float, R: np.ndarray, center, resolution: int = 20) -> o3d.geometry.TriangleMesh:
     """Closed cylinder of ``radius``, ``length`` along its local z, rotated by ``R``, centred at ``center``."""
     cyl = o3d.geometry.TriangleMesh.create_cylinder(float(radius), float(length), resolution=resolution, split=1)
     cyl.rotate(np.asarray(R, dtype=np.float64), center=(0.0, 0.0, 0.0))
     cyl.translate(np.asarray(center, dtype=np.float64))
     return cyl
-

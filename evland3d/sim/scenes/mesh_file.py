@@ -1,4 +1,5 @@
 """A user's triangle-mesh file as a :class:`Scene` (:func:`mesh_file_scene`)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -66,14 +67,17 @@ def mesh_file_scene(path: str | Path) -> Scene:
         raise MeshFileError(f"{path}: not a file (expected a triangle-mesh file)")
     suffix = path.suffix.lower()
     if suffix not in MESH_SUFFIXES:
-        raise MeshFileError(f"{path}: unsupported mesh file type '{suffix or '(none)'}' "
-                            f"(expected one of {', '.join(MESH_SUFFIXES)})")
+        raise MeshFileError(
+            f"{path}: unsupported mesh file type '{suffix or '(none)'}' (expected one of {', '.join(MESH_SUFFIXES)})"
+        )
     size = path.stat().st_size
     if size == 0:
         raise MeshFileError(f"{path}: empty file, not a mesh")
-    if size > MAX_MESH_FILE_BYTES:   # Open3D would read it whole into memory before anything is checked
-        raise MeshFileError(f"{path}: {size / 2**20:.0f} MiB, larger than the {MAX_MESH_FILE_BYTES >> 20} MiB "
-                            "a scene mesh may have (decimate it)")
+    if size > MAX_MESH_FILE_BYTES:  # Open3D would read it whole into memory before anything is checked
+        raise MeshFileError(
+            f"{path}: {size / 2**20:.0f} MiB, larger than the {MAX_MESH_FILE_BYTES >> 20} MiB "
+            "a scene mesh may have (decimate it)"
+        )
     if suffix == ".ply":
         header = _ply_header(path)
         if header is None:

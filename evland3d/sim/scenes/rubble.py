@@ -1,4 +1,5 @@
 """The rubble scene: rough ground strewn with broken slabs, blocks and pipes around one cleared patch."""
+
 from __future__ import annotations
 
 import logging
@@ -76,8 +77,9 @@ def rubble(
     return Scene("rubble", finish_mesh(mesh), build.obstacles, build.flat_tops, regions)
 
 
-def _levelled_terrain(rng: np.random.Generator, extent_m: float, amplitude_m: float, patch_m: float,
-                      spacing_m: float) -> tuple[np.ndarray, np.ndarray, Rect]:
+def _levelled_terrain(
+    rng: np.random.Generator, extent_m: float, amplitude_m: float, patch_m: float, spacing_m: float
+) -> tuple[np.ndarray, np.ndarray, Rect]:
     """``(xs, z, cleared)``: rough terrain nodes and heights, a ``patch_m`` square levelled to z = 0, 3-4.5 m out."""
     half = 0.5 * extent_m
     xs, z = rough_heights(rng, extent_m, amplitude_m, 0.25, spacing_m)
@@ -93,8 +95,14 @@ def _levelled_terrain(rng: np.random.Generator, extent_m: float, amplitude_m: fl
     return xs, z, cleared
 
 
-def _drop(rng: np.random.Generator, build: SceneParts, piece_parts: list[o3d.geometry.TriangleMesh],
-          keep_out: Rect, half: float, flat: bool) -> bool:
+def _drop(
+    rng: np.random.Generator,
+    build: SceneParts,
+    piece_parts: list[o3d.geometry.TriangleMesh],
+    keep_out: Rect,
+    half: float,
+    flat: bool,
+) -> bool:
     """Move one piece (built around (0, 0)) to a random spot inside the scene and outside ``keep_out``; add it.
 
     Tries 100 spots; returns whether it was placed.
@@ -105,8 +113,9 @@ def _drop(rng: np.random.Generator, build: SceneParts, piece_parts: list[o3d.geo
     for _ in range(100):
         cx, cy = rng.uniform(-lim, lim, size=2)
         moved = Obstacle(fp.xmin + cx, fp.ymin + cy, fp.xmax + cx, fp.ymax + cy, fp.z_top)
-        if rects_overlap(moved.rect, keep_out) or not (-half < moved.xmin and moved.xmax < half
-                                                        and -half < moved.ymin and moved.ymax < half):
+        if rects_overlap(moved.rect, keep_out) or not (
+            -half < moved.xmin and moved.xmax < half and -half < moved.ymin and moved.ymax < half
+        ):
             continue
         mesh.translate((cx, cy, 0.0))
         build.add(mesh, moved, flat=flat)

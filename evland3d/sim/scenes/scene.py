@@ -3,6 +3,7 @@
 World frame W of the contract: gravity-aligned, +z up, metres; the ground
 datum is z = 0.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -111,4 +112,3 @@ class Scene:
         if radius_m > 0.0:
             return hm.max_within(float(x), float(y), float(radius_m))
         return hm.at(x, y)
-

@@ -1,4 +1,5 @@
 """The warehouse scene: pallet-rack rows and aisles around an open bay, pallets, cartons, a tilted sheet."""
+
 from __future__ import annotations
 
 import logging
@@ -68,8 +69,9 @@ def warehouse(seed: int, *, extent_m: float = 14.0) -> Scene:
     return Scene("warehouse", finish_mesh(mesh), build.obstacles, build.flat_tops, regions)
 
 
-def _rack_rows(rng: np.random.Generator, build: SceneParts, regions: dict[str, Rect], half: float,
-               ylo: float, yhi: float) -> tuple[float, dict[str, Rect]]:
+def _rack_rows(
+    rng: np.random.Generator, build: SceneParts, regions: dict[str, Rect], half: float, ylo: float, yhi: float
+) -> tuple[float, dict[str, Rect]]:
     """Lay out the bay, the cross aisle, the rack rows and the aisles; add the racks to ``build``.
 
     Sets ``regions['bay']``, ``'cross_aisle'``, ``'aisle_w'``, ``'aisle_e'``.
@@ -104,8 +106,16 @@ def _rack_rows(rng: np.random.Generator, build: SceneParts, regions: dict[str, R
     return bay_half, aisles
 
 
-def _floor_items(rng: np.random.Generator, seed: int, build: SceneParts, placer: Placer, bay_half: float,
-                 aisles: dict[str, Rect], ylo: float, yhi: float) -> None:
+def _floor_items(
+    rng: np.random.Generator,
+    seed: int,
+    build: SceneParts,
+    placer: Placer,
+    bay_half: float,
+    aisles: dict[str, Rect],
+    ylo: float,
+    yhi: float,
+) -> None:
     """Place the pallets, the platform, the tilted sheet and the dropped cartons in the bay and aisles."""
     m = 0.1
     bay_all = (-bay_half + m, ylo, bay_half - m, yhi)
@@ -117,8 +127,9 @@ def _floor_items(rng: np.random.Generator, seed: int, build: SceneParts, placer:
     if rng.random() < 0.5:
         sides.reverse()
 
-    def put(item_parts: list[o3d.geometry.TriangleMesh], areas: Sequence[Rect], flat: bool = False,
-            what: str = "object") -> None:
+    def put(
+        item_parts: list[o3d.geometry.TriangleMesh], areas: Sequence[Rect], flat: bool = False, what: str = "object"
+    ) -> None:
         placed = place_mesh(placer, item_parts, areas)
         if placed is None:
             logger.warning("warehouse(seed=%d): could not place %s", seed, what)
@@ -139,8 +150,9 @@ def _floor_items(rng: np.random.Generator, seed: int, build: SceneParts, placer:
             put(_carton(rng), [aisle_view[t], aisle_all[t]], what="dropped carton")
 
 
-def _rack_parts(x0: float, x1: float, y0: float, y1: float, height: float, rng: np.random.Generator,
-                bay_m: float = 2.7) -> tuple[list[o3d.geometry.TriangleMesh], float]:
+def _rack_parts(
+    x0: float, x1: float, y0: float, y1: float, height: float, rng: np.random.Generator, bay_m: float = 2.7
+) -> tuple[list[o3d.geometry.TriangleMesh], float]:
     """One pallet-rack section over ``[x0, x1] x [y0, y1]``: uprights, 3-4 decks (the top one at ``height``), loads.
 
     Returns the parts and the section's top height (top deck or the loads on it).
@@ -176,8 +188,9 @@ def _rack_parts(x0: float, x1: float, y0: float, y1: float, height: float, rng: 
     return parts, float(top)
 
 
-def _pallet_parts(cx: float, cy: float, sx: float, sy: float, height: float = 0.144,
-                  z0: float = 0.0) -> list[o3d.geometry.TriangleMesh]:
+def _pallet_parts(
+    cx: float, cy: float, sx: float, sy: float, height: float = 0.144, z0: float = 0.0
+) -> list[o3d.geometry.TriangleMesh]:
     """A block pallet, axis aligned: a solid top deck on 3 x 3 blocks; top at ``z0 + height``."""
     deck = 0.022
     parts = [axis_box(cx - 0.5 * sx, cy - 0.5 * sy, cx + 0.5 * sx, cy + 0.5 * sy, z0 + height - deck, z0 + height)]
