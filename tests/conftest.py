@@ -16,3 +16,26 @@ else:
         suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
     )
     settings.load_profile("evland3d")
+
+
+def pytest_unconfigure(config):
+    """End the test process as soon as pytest has finished, keeping its exit status.
+
+    With every optional extra installed (rclpy with Fast DDS, MAVSDK's core, the Foxglove SDK, numba,
+    Open3D), the interpreter's own finalisation after the whole suite has run and reported can end in a
+    segmentation fault inside a native library (seen twice on the 2-core machine, never mid-test). Skipping
+    that finalisation keeps the reported result as the process's exit status; nothing of the tests' own
+    teardown is skipped (fixtures and plugins have finished by now).
+    """
+    import os
+    import sys
+
+    if os.environ.get("EVLAND3D_TEST_FULL_FINALIZE"):  # set it to reproduce the crash
+        return
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(int(getattr(config, "_evland3d_exitstatus", 0)))
+
+
+def pytest_sessionfinish(session, exitstatus):
+    session.config._evland3d_exitstatus = int(exitstatus)

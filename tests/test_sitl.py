@@ -169,7 +169,9 @@ def test_a_sitl_that_dies_mid_flight_leaves_a_hold_a_record_and_one_error_line(t
             if p.poll() is None:
                 p.kill()
     lines = err.strip().splitlines()
-    assert onboard.returncode == 2 and len(lines) == 1 and "closed the camera stream" in lines[0], err
+    # the killed sitl's socket closes (FIN) or resets (RST), as the kernel has it: one line either way
+    assert onboard.returncode == 2 and len(lines) == 1, err
+    assert "closed the camera stream" in lines[0] or "camera stream failed" in lines[0], err
     last = _records(log)[-1]
     assert last["event"] == "source_failed" and last["state"] not in ("SEARCH", "TOUCHDOWN")
     assert last["hold_sent"] is True  # the hold went out before the companion stopped
