@@ -31,6 +31,19 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _add_config_options(parser) -> None:
+    """--config FILE and --set KEY=VALUE, the same on every subcommand that runs the pipeline."""
+    parser.add_argument("--config", default=None, help="YAML config file (default: built-in paper values)")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config key, dotted (repeatable), e.g. belief.tau=0.8",
+    )
+
+
 def _add_live_options(parser) -> None:
     parser.add_argument(
         "--live",
@@ -88,15 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="a TUM RGB-D folder, a .ply/.pcd file or folder, a RealSense .bag, or realsense (the live camera)",
     )
     pr.add_argument("--out", default=None, help="output folder (default: runs/<source name>)")
-    pr.add_argument("--config", default=None, help="YAML config file (default: built-in paper values)")
-    pr.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config key, dotted (repeatable), e.g. belief.tau=0.8",
-    )
+    _add_config_options(pr)
     pr.add_argument("--max-frames", type=_positive_int, default=None, metavar="N", help="process at most N frames")
     pr.add_argument("--no-progress", action="store_true", help="no progress bar")
     pr.add_argument(
@@ -132,15 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="also write the camera stream as a TUM folder (+ ground_truth.npz) for `process`",
     )
-    sm.add_argument("--config", default=None, help="YAML config file")
-    sm.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config key, dotted (repeatable)",
-    )
+    _add_config_options(sm)
     sm.add_argument("--list-scenes", action="store_true", help="list the built-in scenes and exit")
     sm.add_argument(
         "--report",
@@ -162,15 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: the commit frame, else the last)",
     )
     ins.add_argument("--out", default=None, help="output folder (default: runs/inspect_<source name>)")
-    ins.add_argument("--config", default=None, help="YAML config file")
-    ins.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config key, dotted (repeatable)",
-    )
+    _add_config_options(ins)
 
     st = sub.add_parser(
         "sitl",
@@ -231,8 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="camera socket on 127.0.0.1 (default 5599; 0 = any free port)",
     )
     st.add_argument("--out", default=None, help="write the verdict to OUT/sitl.json")
-    st.add_argument("--config", default=None, help="YAML config file")
-    st.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    _add_config_options(st)
 
     ob = sub.add_parser(
         "onboard",
@@ -254,8 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
     ob.add_argument("--log", default="runs/onboard/onboard.jsonl", help="crash-safe JSON-lines log")
     ob.add_argument("--signing-key", default=None, metavar="FILE", help="MAVLink 2 signing key (32 bytes or 64 hex)")
     ob.add_argument("--max-frames", type=_positive_int, default=None, metavar="N")
-    ob.add_argument("--config", default=None, help="YAML config file")
-    ob.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    _add_config_options(ob)
     _add_live_options(ob)
     r2 = sub.add_parser(
         "ros2",
@@ -276,8 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
     r2.add_argument("--log", default="runs/ros2/onboard.jsonl", help="crash-safe JSON-lines log")
     r2.add_argument("--signing-key", default=None, metavar="FILE", help="MAVLink 2 signing key (32 bytes or 64 hex)")
     r2.add_argument("--max-frames", type=_positive_int, default=None, metavar="N")
-    r2.add_argument("--config", default=None, help="YAML config file")
-    r2.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    _add_config_options(r2)
     r2.add_argument(
         "--ros-args",
         dest="ros_args",
