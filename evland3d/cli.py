@@ -168,7 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
         "MAVLink 2 on UDP, camera on a loopback socket",
     )
     st.add_argument("scene", nargs="?", default="warehouse", help="a built-in scene name or a mesh file")
-    st.add_argument("--seed", type=int, default=0, help="seed of the scene, sensor noise and wind")
+    st.add_argument("--seed", type=_seed, default=0, help="seed of the scene, sensor noise and wind")
     st.add_argument("--start", default=None, metavar="X,Y,Z", help="start position, metres")
     pace = st.add_mutually_exclusive_group()
     pace.add_argument(

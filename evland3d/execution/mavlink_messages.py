@@ -122,13 +122,13 @@ class CompanionEncoder:
             *self.target, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1.0 if arm else 0.0, 0, 0, 0, 0, 0, 0
         )
 
-    def velocity_world(self, time_boot_ms: int, v_world_mps: np.ndarray, yaw_rate_rps: float = 0.0):
-        """Velocity setpoint in the local (world) frame, NWU in, NED on the wire."""
-        vx, vy, vz = nwu_to_ned(v_world_mps)
+    def _velocity(self, time_boot_ms: int, frame: int, v_mps, yaw_rate_rps: float):
+        """SET_POSITION_TARGET_LOCAL_NED with the velocity + yaw-rate type_mask in ``frame`` (3 components)."""
+        vx, vy, vz = (float(c) for c in v_mps)
         return self.mav.set_position_target_local_ned_encode(
             int(time_boot_ms) & 0xFFFFFFFF,
             *self.target,
-            mavlink2.MAV_FRAME_LOCAL_NED,
+            frame,
             VELOCITY_YAWRATE_MASK,
             0,
             0,
@@ -142,6 +142,10 @@ class CompanionEncoder:
             0,
             float(yaw_rate_rps),
         )
+
+    def velocity_world(self, time_boot_ms: int, v_world_mps: np.ndarray, yaw_rate_rps: float = 0.0):
+        """Velocity setpoint in the local (world) frame, NWU in, NED on the wire."""
+        return self._velocity(time_boot_ms, mavlink2.MAV_FRAME_LOCAL_NED, nwu_to_ned(v_world_mps), yaw_rate_rps)
 
     def velocity_local_ned(self, time_boot_ms: int, v_ned_mps, yaw_rate_rps: float = 0.0):
         """Velocity setpoint in MAV_FRAME_LOCAL_NED (north, east, down, m/s) and yaw rate (rad/s, clockwise).
@@ -149,45 +153,11 @@ class CompanionEncoder:
         The frame every PX4 version takes without rotating by an attitude of its own (older PX4 rotates
         MAV_FRAME_BODY_NED by the full attitude, newer by the heading; BODY_OFFSET_NED is refused there).
         """
-        vx, vy, vz = (float(c) for c in v_ned_mps)
-        return self.mav.set_position_target_local_ned_encode(
-            int(time_boot_ms) & 0xFFFFFFFF,
-            *self.target,
-            mavlink2.MAV_FRAME_LOCAL_NED,
-            VELOCITY_YAWRATE_MASK,
-            0,
-            0,
-            0,
-            vx,
-            vy,
-            vz,
-            0,
-            0,
-            0,
-            0,
-            float(yaw_rate_rps),
-        )
+        return self._velocity(time_boot_ms, mavlink2.MAV_FRAME_LOCAL_NED, v_ned_mps, yaw_rate_rps)
 
     def velocity_body(self, time_boot_ms: int, v_body_frd_mps: np.ndarray, yaw_rate_rps: float = 0.0):
         """Velocity setpoint in MAV_FRAME_BODY_OFFSET_NED: forward, right, down (heading frame)."""
-        vx, vy, vz = (float(c) for c in v_body_frd_mps)
-        return self.mav.set_position_target_local_ned_encode(
-            int(time_boot_ms) & 0xFFFFFFFF,
-            *self.target,
-            mavlink2.MAV_FRAME_BODY_OFFSET_NED,
-            VELOCITY_YAWRATE_MASK,
-            0,
-            0,
-            0,
-            vx,
-            vy,
-            vz,
-            0,
-            0,
-            0,
-            0,
-            float(yaw_rate_rps),
-        )
+        return self._velocity(time_boot_ms, mavlink2.MAV_FRAME_BODY_OFFSET_NED, v_body_frd_mps, yaw_rate_rps)
 
     # -- added for the MAVLink link (evland3d.execution.mavlink_link) ------------
 
