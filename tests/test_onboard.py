@@ -218,12 +218,13 @@ def test_sigterm_holds_and_writes_the_final_summary_like_ctrl_c(tmp_path, flight
     ]
     proc = subprocess.Popen(exe, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:  # wait until it commands the landing (3 records after the commit)
+    while time.monotonic() < deadline and proc.poll() is None:  # wait until it commands the landing
         text = log.read_text() if log.exists() else ""
         if "site_committed" in text and len(text.split("site_committed", 1)[1].splitlines()) >= 4:
             break
-        time.sleep(0.05)
-    assert proc.poll() is None
+        time.sleep(0.005)  # the replay runs at full speed: about 20 ms a frame on an idle machine
+    tail = log.read_text().splitlines()[-3:] if log.exists() else []
+    assert proc.poll() is None, f"the replay ended before it was stopped; last records: {tail}"
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 130, err
