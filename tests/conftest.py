@@ -1,4 +1,10 @@
-"""Shared pytest setup: a deterministic, database-less hypothesis profile for the property and fuzz tests."""
+"""Shared pytest setup: a deterministic, database-less hypothesis profile for the property and fuzz tests;
+every test leaves the process's SIGINT and SIGTERM handlers as it found them."""
+
+import signal
+import warnings
+
+import pytest
 
 try:
     from hypothesis import HealthCheck, settings
@@ -39,3 +45,25 @@ def pytest_unconfigure(config):
 
 def pytest_sessionfinish(session, exitstatus):
     session.config._evland3d_exitstatus = int(exitstatus)
+
+
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+@pytest.fixture(autouse=True)
+def _stop_signal_handlers_restored(request):
+    """Re-install the SIGINT and SIGTERM handlers each test found, and warn when a test had changed them.
+
+    The signal tests of ``process``, ``inspect`` and ``onboard`` rely on Python's own handlers; a handler
+    left behind by an earlier test or by a native library it loaded (installed with ``sigaction``, which
+    ``signal.getsignal`` does not see) would make them pass or fail by test order. Re-installing with
+    ``signal.signal`` also replaces a handler set at the C level.
+    """
+    before = {s: signal.getsignal(s) for s in _STOP_SIGNALS}
+    yield
+    changed = [s.name for s, h in before.items() if signal.getsignal(s) is not h]
+    for s, h in before.items():
+        if h is not None:  # None: installed outside Python; nothing Python could put back
+            signal.signal(s, h)
+    if changed:
+        warnings.warn(f"{request.node.nodeid} left the {'/'.join(changed)} handler changed; restored", stacklevel=1)

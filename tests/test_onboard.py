@@ -201,15 +201,37 @@ def test_log_failing_mid_descent_holds_first(tmp_path, flight, monkeypatch):
     assert len(landing) == 5 and landing[-1]["state"] not in ("SEARCH", "TOUCHDOWN")  # commanding the landing
 
 
+def _held_at_the_end(flight, root, extra_frames):
+    """``flight`` with its last frame repeated ``extra_frames`` times at 10 Hz: a replay that cannot end.
+
+    The repeats are one frozen image (the companion skips them and holds on stale frames), so a test that
+    must stop a running replay has time to do so on a loaded machine, and the first 60 frames are unchanged.
+    """
+    root.mkdir()
+    for item in flight.iterdir():
+        if not item.name.endswith(".txt"):
+            os.symlink(item, root / item.name)
+    for name in ("depth.txt", "rgb.txt", "groundtruth.txt", "accelerometer.txt"):
+        if not (flight / name).exists():
+            continue
+        lines = (flight / name).read_text().splitlines()
+        last = lines[-1].split(" ", 1)
+        t_end = float(last[0])
+        held = [f"{t_end + 0.1 * (i + 1):.6f} {last[1]}" for i in range(extra_frames)]
+        (root / name).write_text("\n".join(lines + held) + "\n")
+    return root
+
+
 def test_sigterm_holds_and_writes_the_final_summary_like_ctrl_c(tmp_path, flight):
     log = tmp_path / "onboard.jsonl"
+    source = _held_at_the_end(flight, tmp_path / "rec", extra_frames=3000)
     exe = [
         sys.executable,
         "-m",
         "evland3d",
         "onboard",
         "--source",
-        str(flight),
+        str(source),
         "--dry-run",
         "--log",
         str(log),
