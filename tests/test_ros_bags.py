@@ -19,7 +19,8 @@ from scenario_helpers import process
 
 from evland3d.errors import FrameError, SourceError
 from evland3d.io.registry import open_source
-from evland3d.io.ros_bag_reader import RosBagReader, decode_compressed_depth
+from evland3d.io.ros_bag_reader import RosBagReader
+from evland3d.io.ros_messages import decode_compressed_depth
 from evland3d.io.rosbag import Ros2Bag
 from evland3d.io.rosbag_writer import RosBagRecorder, write_rosbag_from_reader
 from evland3d.sim import scenes

@@ -38,17 +38,8 @@ import numpy as np
 
 from evland3d.errors import FrameError, SourceError
 from evland3d.io.base import Reader
-from evland3d.io.rosbag import (
-    BagEntry,
-    Ros1Bag,
-    StreamTimes,
-    Sync,
-    associate,
-    image_pixels,
-    one_line,
-    quat_to_rot,
-    to_rgb,
-)
+from evland3d.io.ros_messages import image_pixels, quat_to_rot, to_rgb
+from evland3d.io.rosbag import BagEntry, Ros1Bag, StreamTimes, Sync, associate, one_line
 from evland3d.types import CameraIntrinsics, Frame
 
 log = logging.getLogger(__name__)

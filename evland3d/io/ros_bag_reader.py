@@ -38,43 +38,38 @@ the header stamps when both streams carry them on one clock, else on bag time
 colour the nearest within 50 ms, poses the nearest within 20 ms (the TUM
 association window; a frame without a pose then is a FrameError, skipped and
 counted).
+
+Modules: :mod:`evland3d.io.ros_topics` (choosing the topics),
+:mod:`evland3d.io.tf_tree` (the transform tree), :mod:`evland3d.io.ros_messages`
+(decoding the messages); this one matches the streams to the depth frames.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
 
 import numpy as np
 
 from evland3d.errors import FrameError, SourceError
 from evland3d.io.base import Reader
 from evland3d.io.common import ASSOCIATION_WINDOW_S
-from evland3d.io.rosbag import (
-    COLOR_ENCODINGS,
-    RosBag,
-    StreamTimes,
-    associate,
-    image_pixels,
-    one_line,
-    open_bag,
-    quat_to_rot,
+from evland3d.io.ros_messages import (
+    COMPRESSED,
+    ODOMETRY,
+    TF,
+    camera_intrinsics,
+    decode_depth_message,
+    distortion_of,
+    stamp_seconds,
     to_rgb,
+    transform_matrix,
 )
-from evland3d.types import CameraIntrinsics, Frame
+from evland3d.io.ros_topics import depth_kind, find_topics
+from evland3d.io.rosbag import RosBag, StreamTimes, associate, one_line, open_bag
+from evland3d.io.tf_tree import TfTree
+from evland3d.types import Frame
 
 log = logging.getLogger(__name__)
-
-IMAGE = "sensor_msgs/msg/Image"
-COMPRESSED = "sensor_msgs/msg/CompressedImage"
-CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
-IMU = "sensor_msgs/msg/Imu"
-ODOMETRY = "nav_msgs/msg/Odometry"
-POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
-TF = "tf2_msgs/msg/TFMessage"
-
-DEPTH_ENCODINGS = {"16uc1": "u2", "mono16": "u2", "32fc1": "f4"}
-"""Image encodings read as depth, and their pixel type (u2: millimetres, f4: metres)."""
 
 COLOR_MAX_DT_S = 0.05
 """A colour image is attached to a depth frame only if it is at most this far in time."""
@@ -84,265 +79,6 @@ IMU_WINDOW_S = 0.05
 
 POSE_WINDOW_S = ASSOCIATION_WINDOW_S
 """A pose is matched to a depth frame only within this (the TUM association window)."""
-
-MM_PER_M = np.float32(1000.0)
-"""16UC1 depth is millimetres (REP 118); metres = value / 1000, as the TUM reader divides by its depth scale."""
-
-_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-COMPRESSED_DEPTH_HEADER_BYTES = 12
-"""compressed_depth_image_transport's ConfigHeader: int32 format, float32 depthParam[2]."""
-
-
-@dataclass
-class TopicChoice:
-    """The topics a RosBagReader reads (None: the bag has none / not used)."""
-
-    depth: str
-    info: str
-    imu: str | None
-    pose: str | None  # an Odometry or PoseStamped topic, or "/tf"
-    color: str | None
-
-
-def _list(topics) -> str:
-    topics = sorted(topics)
-    return ", ".join(topics[:8]) + (f" (+{len(topics) - 8} more)" if len(topics) > 8 else "") if topics else "none"
-
-
-def _depth_kind(bag: RosBag, topic: str) -> str | None:
-    """ "u2" / "f4" for a raw depth Image topic, "png" for a lossless compressedDepth topic, else None."""
-    msgtype = bag.topics.get(topic)
-    if msgtype not in (IMAGE, COMPRESSED):
-        return None
-    msg = bag.first(topic)
-    if msg is None:
-        return None
-    if msgtype == IMAGE:
-        return DEPTH_ENCODINGS.get(str(msg.encoding).lower())
-    return "png" if _compressed_depth_ok(str(msg.format)) is None else None
-
-
-def _compressed_depth_ok(fmt: str) -> str | None:
-    """None when a CompressedImage ``format`` is lossless depth we read, else why not."""
-    f = fmt.lower()
-    if "compresseddepth" not in f and not (("16uc1" in f or "mono16" in f) and "png" in f):
-        return f"format {fmt!r} is not lossless depth (compressedDepth png)"
-    if "rvl" in f:
-        return f"format {fmt!r}: the RVL codec is not supported (record with png)"
-    if "16uc1" not in f and "32fc1" not in f and "mono16" not in f and "compresseddepth" not in f:
-        return f"format {fmt!r} names no depth encoding"
-    return None
-
-
-def _pick_one(what: str, key: str, candidates: list[str], path: str, required: bool) -> str | None:
-    if len(candidates) == 1:
-        return candidates[0]
-    if not candidates:
-        return None
-    raise SourceError(f"{path}: several {what} topics ({_list(candidates)}); choose one with --set {key}=TOPIC")
-
-
-def find_topics(
-    bag: RosBag,
-    depth_topic: str | None = None,
-    info_topic: str | None = None,
-    imu_topic: str | None = None,
-    pose_topic: str | None = None,
-) -> TopicChoice:
-    """Choose the topics (module docstring); raises SourceError when a needed one is
-    missing, of the wrong type, unreadable or ambiguous."""
-    path, types = bag.path, bag.topics
-
-    def check(topic: str, key: str, wanted: tuple[str, ...]) -> str:
-        if topic not in types:
-            raise SourceError(f"{path}: {key}={topic} is not in the bag (its topics: {_list(types)})")
-        if types[topic] not in wanted:
-            raise SourceError(
-                f"{path}: {key}={topic} is a {types[topic] or 'mixed-type topic'}, expected {' or '.join(wanted)}"
-            )
-        return topic
-
-    # depth
-    if depth_topic:
-        check(depth_topic, "io.depth_topic", (IMAGE, COMPRESSED))
-        if _depth_kind(bag, depth_topic) is None:
-            msg = bag.first(depth_topic)
-            why = (
-                "no decodable message"
-                if msg is None
-                else f"encoding {msg.encoding!r} is not depth (16UC1, mono16, 32FC1)"
-                if types[depth_topic] == IMAGE
-                else _compressed_depth_ok(str(msg.format))
-            )
-            raise SourceError(f"{path}: io.depth_topic={depth_topic}: {why}")
-        depth = depth_topic
-    else:
-        found = [t for t in sorted(types) if _depth_kind(bag, t) is not None]
-        found = [t for t in found if not (t.endswith("/compressedDepth") and t.rsplit("/", 1)[0] in found)]
-        if not found:
-            images = [t for t, m in types.items() if m in (IMAGE, COMPRESSED)]
-            raise SourceError(
-                f"{path}: no depth image topic (sensor_msgs/Image 16UC1 or 32FC1, or a "
-                f"compressedDepth png CompressedImage); "
-                + (f"its image topics: {_list(images)}" if images else f"its topics: {_list(types)}")
-            )
-        depth = _pick_one("depth image", "io.depth_topic", found, path, True)
-
-    # camera info: the image_transport sibling, else the only one
-    base = depth[: -len("/compressedDepth")] if depth.endswith("/compressedDepth") else depth
-    sibling = base.rsplit("/", 1)[0] + "/camera_info"
-    infos = sorted(t for t, m in types.items() if m == CAMERA_INFO)
-    if info_topic:
-        info = check(info_topic, "io.info_topic", (CAMERA_INFO,))
-    elif sibling in infos:
-        info = sibling
-    elif not infos:
-        raise SourceError(
-            f"{path}: no sensor_msgs/CameraInfo topic for the depth image {depth} "
-            "(the camera model is needed; set io.info_topic if it has another type name)"
-        )
-    else:
-        info = _pick_one("CameraInfo", "io.info_topic", infos, path, True)
-
-    # IMU: a gyro-only topic carries no gravity
-    imus = sorted(t for t, m in types.items() if m == IMU and "gyro" not in t.lower())
-    imu = check(imu_topic, "io.imu_topic", (IMU,)) if imu_topic else _pick_one("IMU", "io.imu_topic", imus, path, False)
-
-    # poses
-    if pose_topic:
-        pose = pose_topic if pose_topic == "/tf" else check(pose_topic, "io.pose_topic", (ODOMETRY, POSE_STAMPED))
-        if pose == "/tf" and types.get("/tf") != TF:
-            raise SourceError(f"{path}: io.pose_topic=/tf but the bag has no tf2_msgs/TFMessage /tf topic")
-    else:
-        poses = sorted(t for t, m in types.items() if m in (ODOMETRY, POSE_STAMPED))
-        pose = _pick_one("pose (Odometry / PoseStamped)", "io.pose_topic", poses, path, False)
-        if pose is None and types.get("/tf") == TF:
-            pose = "/tf"  # used if the tree links a moving world frame to the camera (checked by the reader)
-
-    # colour: optional, never an error; the one colour Image topic, preferring names with "color"
-    colours = []
-    for t, m in sorted(types.items()):
-        if m == IMAGE and t != depth:
-            msg = bag.first(t)
-            if msg is not None and str(msg.encoding).lower() in COLOR_ENCODINGS and "depth" not in t.lower():
-                colours.append(t)
-    named = [t for t in colours if "color" in t.lower() or "rgb" in t.lower()]
-    color = (named or colours)[0] if len(named or colours) == 1 else None
-    if color is None and colours:
-        log.info("%s: several colour image topics (%s), none used", path, _list(colours))
-    return TopicChoice(depth, info, imu, pose, color)
-
-
-# --------------------------------------------------------------------------- #
-# Transforms
-# --------------------------------------------------------------------------- #
-
-
-def transform_matrix(tr) -> np.ndarray:
-    """(4, 4) of a geometry_msgs/Transform or Pose (translation/position + rotation/orientation)."""
-    t = getattr(tr, "translation", None) or tr.position
-    q = getattr(tr, "rotation", None) or tr.orientation
-    T = np.eye(4)
-    T[:3, :3] = quat_to_rot(q.x, q.y, q.z, q.w)
-    T[:3, 3] = (t.x, t.y, t.z)
-    if not np.all(np.isfinite(T)):
-        raise ValueError("non-finite transform")
-    return T
-
-
-def _stamp_s(stamp) -> float:
-    return (int(stamp.sec) * 1_000_000_000 + int(getattr(stamp, "nanosec", getattr(stamp, "nsec", 0)))) / 1e9
-
-
-class TfTree:
-    """The ``/tf`` and ``/tf_static`` transforms of a bag.
-
-    Every edge is ``parent -> child`` with T_parent_child (4, 4) (maps child
-    coordinates to parent coordinates). Static edges are constant; dynamic
-    ones are looked up at the nearest stamp within ``window_s``.
-    """
-
-    def __init__(self, bag: RosBag, clock: str) -> None:
-        self.static: dict[str, tuple[str, np.ndarray]] = {}
-        dynamic: dict[str, tuple[str, list[float], list[np.ndarray]]] = {}
-        bad = 0
-        for topic, is_static in (("/tf_static", True), ("/tf", False)):
-            if bag.topics.get(topic) != TF:
-                continue
-            entries, msgs = bag.messages(topic)
-            for entry, msg in zip(entries, msgs):
-                for ts in msg.transforms:
-                    try:
-                        parent, child = str(ts.header.frame_id).lstrip("/"), str(ts.child_frame_id).lstrip("/")
-                        T = transform_matrix(ts.transform)
-                    except (AttributeError, ValueError):
-                        bad += 1
-                        continue
-                    if is_static:
-                        self.static[child] = (parent, T)
-                    else:
-                        t = _stamp_s(ts.header.stamp) if clock == "header" else entry.time_ns / 1e9
-                        d = dynamic.setdefault(child, (parent, [], []))
-                        d[1].append(t)
-                        d[2].append(T)
-        if bad:
-            log.warning("%s: %d tf transforms unreadable, skipped", bag.path, bad)
-        self.dynamic: dict[str, tuple[str, np.ndarray, np.ndarray]] = {}
-        for child, (parent, ts, Ts) in dynamic.items():
-            order = np.argsort(ts, kind="stable")
-            self.dynamic[child] = (parent, np.asarray(ts)[order], np.asarray(Ts)[order])
-
-    def parent(self, frame: str) -> str | None:
-        if frame in self.dynamic:
-            return self.dynamic[frame][0]
-        if frame in self.static:
-            return self.static[frame][0]
-        return None
-
-    def chain(self, frame: str) -> list[str]:
-        """[frame, its parent, ..., root]."""
-        out = [frame]
-        while (p := self.parent(out[-1])) is not None and p not in out:
-            out.append(p)
-        return out
-
-    def moving(self, frames: list[str]) -> bool:
-        return any(f in self.dynamic for f in frames[:-1])
-
-    def lookup(self, target: str, source: str, t: float, window_s: float) -> np.ndarray | None:
-        """T_target_source at time t (source coordinates -> target coordinates), None if
-        the tree does not link them or a moving link has no transform within window_s."""
-        up = self.chain(source)
-        if target not in up:
-            down = self.chain(target)
-            common = next((f for f in up if f in down), None)
-            if common is None:
-                return None
-            a = self._to_ancestor(source, common, t, window_s)
-            b = self._to_ancestor(target, common, t, window_s)
-            return None if a is None or b is None else np.linalg.inv(b) @ a
-        return self._to_ancestor(source, target, t, window_s)
-
-    def _to_ancestor(self, frame: str, ancestor: str, t: float, window_s: float) -> np.ndarray | None:
-        T = np.eye(4)
-        while frame != ancestor:
-            if frame in self.dynamic:
-                parent, ts, Ts = self.dynamic[frame]
-                i = int(np.searchsorted(ts, t))
-                best = min((j for j in (i - 1, i) if 0 <= j < len(ts)), key=lambda j: abs(ts[j] - t), default=None)
-                if best is None or abs(ts[best] - t) > window_s:
-                    return None
-                edge = Ts[best]
-            else:
-                parent, edge = self.static[frame]
-            T = edge @ T
-            frame = parent
-        return T
-
-
-# --------------------------------------------------------------------------- #
-# The reader
-# --------------------------------------------------------------------------- #
 
 
 class RosBagReader(Reader):
@@ -386,7 +122,7 @@ class RosBagReader(Reader):
         if not self._depth_entries:
             raise SourceError(f"{self.path}: the depth topic {self.topics.depth} has no messages")
         self._depth_is_compressed = bag.topics[self.topics.depth] == COMPRESSED
-        self._depth_kind = _depth_kind(bag, self.topics.depth)
+        self._depth_kind = depth_kind(bag, self.topics.depth)
         self._depth_times = StreamTimes.of(self._depth_entries, bag.header_stamps(self.topics.depth))
         first = bag.first(self.topics.depth)
         self.camera_frame = str(first.header.frame_id).lstrip("/") if first is not None else ""
@@ -397,7 +133,7 @@ class RosBagReader(Reader):
         for entry, msg in zip(entries, infos):
             try:
                 self._intrinsics.append(camera_intrinsics(msg))
-                self._distortion.append(_distortion(msg))
+                self._distortion.append(distortion_of(msg))
                 keep.append(entry)
             except ValueError as exc:
                 log.warning("%s: CameraInfo on %s unusable: %s", self.path, self.topics.info, one_line(exc))
@@ -653,86 +389,7 @@ def _stamps_of(msgs, entries, keep) -> np.ndarray:
     for entry, msg in zip(entries, msgs):
         if entry in kept:
             try:
-                out.append(_stamp_s(msg.header.stamp))
+                out.append(stamp_seconds(msg.header.stamp))
             except AttributeError:
                 out.append(np.nan)
     return np.asarray(out, dtype=np.float64)
-
-
-def camera_intrinsics(msg) -> CameraIntrinsics:
-    k = np.asarray(msg.K if hasattr(msg, "K") else msg.k, dtype=np.float64)  # ROS 1 / ROS 2 field names
-    if k.size != 9 or not np.all(np.isfinite(k)):
-        raise ValueError("K is not 9 finite numbers")
-    intr = CameraIntrinsics(
-        width=int(msg.width), height=int(msg.height), fx=float(k[0]), fy=float(k[4]), cx=float(k[2]), cy=float(k[5])
-    )
-    if not (0 < intr.width <= 20000 and 0 < intr.height <= 20000 and intr.fx > 0 and intr.fy > 0):
-        raise ValueError(f"no valid intrinsics ({intr.width}x{intr.height}, fx={intr.fx}, fy={intr.fy})")
-    return intr
-
-
-def _distortion(msg) -> tuple[str, list[float]]:
-    coeffs = [float(v) for v in (msg.D if hasattr(msg, "D") else msg.d)]
-    return str(msg.distortion_model), coeffs
-
-
-def decode_depth_message(msg, compressed: bool, intr: CameraIntrinsics) -> np.ndarray:
-    """(H, W) float32 metres (0 = no return) of a depth sensor_msgs/Image (16UC1 / mono16 mm, 32FC1 m)
-    or, when ``compressed``, a compressedDepth CompressedImage; its size must be ``intr``'s.
-    Raises ValueError naming what is wrong."""
-    size = (intr.width, intr.height)
-    if compressed:
-        return decode_compressed_depth(str(msg.format), bytes(msg.data), size)
-    kind = DEPTH_ENCODINGS.get(str(msg.encoding).lower())
-    if kind is None:
-        raise ValueError(f"encoding {msg.encoding!r} is not depth (16UC1, mono16, 32FC1)")
-    px = image_pixels(msg, kind, size)
-    depth = px.astype(np.float32)
-    if kind == "u2":
-        depth /= MM_PER_M  # in place: = float32(px) / 1000, as the TUM reader
-    else:
-        depth[~np.isfinite(depth) | (depth < 0)] = 0.0
-    return depth
-
-
-def decode_compressed_depth(fmt: str, data: bytes, size: tuple[int, int]) -> np.ndarray:
-    """(H, W) float32 metres of a compressedDepth PNG CompressedImage (0 = no return).
-
-    ``data``: compressed_depth_image_transport's 12-byte ConfigHeader (int32
-    format, float32 depthQuantA, depthQuantB) then the PNG (a plain 16-bit PNG
-    is also taken). 16UC1: PNG values are millimetres. 32FC1: PNG values v are
-    quantised inverse depth, depth = depthQuantA / (v - depthQuantB), v = 0 no
-    return. ``size`` (width, height) is checked from the PNG header before
-    decoding.
-    """
-    import cv2
-
-    why = _compressed_depth_ok(fmt)
-    if why is not None:
-        raise ValueError(why)
-    if data[:8] == _PNG_MAGIC:
-        header, png = None, data
-    elif data[COMPRESSED_DEPTH_HEADER_BYTES : COMPRESSED_DEPTH_HEADER_BYTES + 8] == _PNG_MAGIC:
-        header, png = data[:COMPRESSED_DEPTH_HEADER_BYTES], data[COMPRESSED_DEPTH_HEADER_BYTES:]
-    else:
-        raise ValueError("compressedDepth data holds no PNG")
-    if len(png) < 24 or png[12:16] != b"IHDR":
-        raise ValueError("PNG header is cut short")
-    w, h = int.from_bytes(png[16:20], "big"), int.from_bytes(png[20:24], "big")
-    if (w, h) != tuple(size):
-        raise ValueError(f"image is {w}x{h}, camera_info says {size[0]}x{size[1]}")
-    raw = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
-    if raw is None or raw.ndim != 2 or raw.dtype != np.uint16:
-        raise ValueError("PNG is not one 16-bit channel")
-    if "32fc1" in fmt.lower():
-        if header is None:
-            raise ValueError("32FC1 compressedDepth without its quantisation header")
-        quant_a, quant_b = np.frombuffer(header, dtype="<f4", count=2, offset=4)
-        v = raw.astype(np.float32)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            depth = np.where(v > 0, quant_a / (v - quant_b), 0.0).astype(np.float32)
-        depth[~np.isfinite(depth) | (depth < 0)] = 0.0
-        return depth
-    depth = raw.astype(np.float32)
-    depth /= MM_PER_M
-    return depth

@@ -25,9 +25,9 @@ the file; a single unreadable message raises in ``message()`` and is the
 caller's to skip and count.
 
 Modules: :mod:`.bag` (the ``RosBag`` interface and ``BagEntry``), :mod:`.ros1`
-and :mod:`.ros2` (the two containers), :mod:`.streams` (topics' time lines and
-matching one stream to another), :mod:`.messages` (decoding image and pose
-fields of standard messages).
+and :mod:`.ros2` (the two containers) and :mod:`.streams` (topics' time lines and
+matching one stream to another). The messages themselves are decoded by
+:mod:`evland3d.io.ros_messages`.
 """
 
 from __future__ import annotations
@@ -35,13 +35,11 @@ from __future__ import annotations
 from pathlib import Path
 
 from evland3d.io.rosbag.bag import BagEntry, RosBag, one_line
-from evland3d.io.rosbag.messages import COLOR_ENCODINGS, image_pixels, quat_to_rot, to_rgb
 from evland3d.io.rosbag.ros1 import MAX_CHUNK_BYTES, Ros1Bag
 from evland3d.io.rosbag.ros2 import Ros2Bag
 from evland3d.io.rosbag.streams import SAME_CLOCK_TOLERANCE_S, StreamTimes, Sync, associate
 
 __all__ = [
-    "COLOR_ENCODINGS",
     "MAX_CHUNK_BYTES",
     "SAME_CLOCK_TOLERANCE_S",
     "BagEntry",
@@ -51,12 +49,9 @@ __all__ = [
     "StreamTimes",
     "Sync",
     "associate",
-    "image_pixels",
     "is_ros2_bag",
     "one_line",
     "open_bag",
-    "quat_to_rot",
-    "to_rgb",
 ]
 
 

@@ -1,0 +1,217 @@
+"""Standard ROS messages as arrays, for bag readers and the ROS 2 node alike.
+
+Message type names; depth images (``sensor_msgs/Image`` 16UC1 / mono16 / 32FC1
+and compressedDepth PNG ``CompressedImage``) as float32 metres; colour images
+as RGB; ``CameraInfo`` as ``CameraIntrinsics``; orientation quaternions and
+``geometry_msgs/Transform`` / ``Pose`` as rotation and (4, 4) matrices.
+Fields are read by name, so ROS 1 and ROS 2 message objects (rosbags or rclpy)
+are both taken. Every problem with a message is a ValueError naming it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from evland3d.types import CameraIntrinsics
+
+IMAGE = "sensor_msgs/msg/Image"
+COMPRESSED = "sensor_msgs/msg/CompressedImage"
+CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+IMU = "sensor_msgs/msg/Imu"
+ODOMETRY = "nav_msgs/msg/Odometry"
+POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+TF = "tf2_msgs/msg/TFMessage"
+
+DEPTH_ENCODINGS = {"16uc1": "u2", "mono16": "u2", "32fc1": "f4"}
+"""Image encodings read as depth, and their pixel type (u2: millimetres, f4: metres)."""
+
+MM_PER_M = np.float32(1000.0)
+"""16UC1 depth is millimetres (REP 118); metres = value / 1000, as the TUM reader divides by its depth scale."""
+
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+COMPRESSED_DEPTH_HEADER_BYTES = 12
+"""compressed_depth_image_transport's ConfigHeader: int32 format, float32 depthParam[2]."""
+
+
+def quat_to_rot(x: float, y: float, z: float, w: float) -> np.ndarray:
+    """(3, 3) rotation matrix of a unit quaternion (normalised here)."""
+    q = np.array([x, y, z, w], dtype=np.float64)
+    n = np.linalg.norm(q)
+    if not np.isfinite(n) or n < 1e-9:
+        raise ValueError("degenerate quaternion")
+    x, y, z, w = q / n
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def to_rgb(msg) -> np.ndarray:
+    """(H, W, 3) uint8 RGB copy of a sensor_msgs/Image colour message."""
+    width, height, step = int(msg.width), int(msg.height), int(msg.step)
+    encoding = str(msg.encoding).lower()
+    channels = {
+        "rgb8": 3,
+        "bgr8": 3,
+        "rgba8": 4,
+        "bgra8": 4,
+        "mono8": 1,
+        "8uc1": 1,
+        "yuv422": 2,
+        "uyvy": 2,
+        "yuyv": 2,
+    }.get(encoding)
+    if channels is None:
+        raise ValueError(f"colour encoding {msg.encoding!r} is not supported")
+    if step < width * channels or len(msg.data) < step * height:
+        raise ValueError(f"{len(msg.data)} bytes do not hold a {width}x{height} {encoding} image")
+    rows = np.frombuffer(msg.data, dtype=np.uint8, count=step * height).reshape(height, step)
+    img = rows[:, : width * channels].reshape(height, width, channels)
+    if encoding == "rgb8":
+        return img.copy()
+    if encoding == "bgr8":
+        return img[:, :, ::-1].copy()
+    if encoding == "rgba8":
+        return img[:, :, :3].copy()
+    if encoding == "bgra8":
+        return img[:, :, 2::-1].copy()
+    if channels == 1:
+        return np.repeat(img, 3, axis=2)
+    import cv2
+
+    code = cv2.COLOR_YUV2RGB_YUYV if encoding == "yuyv" else cv2.COLOR_YUV2RGB_UYVY
+    return cv2.cvtColor(np.ascontiguousarray(img), code)
+
+
+COLOR_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "8uc1", "yuv422", "uyvy", "yuyv")
+
+
+def image_pixels(msg, dtype: str, size: tuple[int, int] | None = None) -> np.ndarray:
+    """(H, W) view of the pixels of a one-channel sensor_msgs/Image.
+
+    dtype: "u2" (16UC1 / mono16) or "f4" (32FC1), byte order from ``is_bigendian``.
+    size:  (width, height) the image must have (from CameraInfo), checked first.
+    Raises ValueError naming what does not fit.
+    """
+    itemsize = np.dtype(dtype).itemsize
+    width, height, step = int(msg.width), int(msg.height), int(msg.step)
+    if size is not None and (width, height) != tuple(size):
+        raise ValueError(f"image is {width}x{height}, camera_info says {size[0]}x{size[1]}")
+    if step < itemsize * width or step % itemsize:
+        raise ValueError(f"row step {step} does not fit {width} {itemsize}-byte pixels")
+    data = msg.data
+    if len(data) < step * height:
+        raise ValueError(f"{len(data)} bytes of pixels, expected {step * height}")
+    dt = np.dtype((">" if msg.is_bigendian else "<") + dtype)
+    rows = np.frombuffer(data, dtype=dt, count=height * step // itemsize).reshape(height, step // itemsize)
+    return rows[:, :width]
+
+
+def transform_matrix(tr) -> np.ndarray:
+    """(4, 4) of a geometry_msgs/Transform or Pose (translation/position + rotation/orientation)."""
+    t = getattr(tr, "translation", None) or tr.position
+    q = getattr(tr, "rotation", None) or tr.orientation
+    T = np.eye(4)
+    T[:3, :3] = quat_to_rot(q.x, q.y, q.z, q.w)
+    T[:3, 3] = (t.x, t.y, t.z)
+    if not np.all(np.isfinite(T)):
+        raise ValueError("non-finite transform")
+    return T
+
+
+def stamp_seconds(stamp) -> float:
+    return (int(stamp.sec) * 1_000_000_000 + int(getattr(stamp, "nanosec", getattr(stamp, "nsec", 0)))) / 1e9
+
+
+def compressed_depth_problem(fmt: str) -> str | None:
+    """None when a CompressedImage ``format`` is lossless depth we read, else why not."""
+    f = fmt.lower()
+    if "compresseddepth" not in f and not (("16uc1" in f or "mono16" in f) and "png" in f):
+        return f"format {fmt!r} is not lossless depth (compressedDepth png)"
+    if "rvl" in f:
+        return f"format {fmt!r}: the RVL codec is not supported (record with png)"
+    if "16uc1" not in f and "32fc1" not in f and "mono16" not in f and "compresseddepth" not in f:
+        return f"format {fmt!r} names no depth encoding"
+    return None
+
+
+def camera_intrinsics(msg) -> CameraIntrinsics:
+    k = np.asarray(msg.K if hasattr(msg, "K") else msg.k, dtype=np.float64)  # ROS 1 / ROS 2 field names
+    if k.size != 9 or not np.all(np.isfinite(k)):
+        raise ValueError("K is not 9 finite numbers")
+    intr = CameraIntrinsics(
+        width=int(msg.width), height=int(msg.height), fx=float(k[0]), fy=float(k[4]), cx=float(k[2]), cy=float(k[5])
+    )
+    if not (0 < intr.width <= 20000 and 0 < intr.height <= 20000 and intr.fx > 0 and intr.fy > 0):
+        raise ValueError(f"no valid intrinsics ({intr.width}x{intr.height}, fx={intr.fx}, fy={intr.fy})")
+    return intr
+
+
+def distortion_of(msg) -> tuple[str, list[float]]:
+    coeffs = [float(v) for v in (msg.D if hasattr(msg, "D") else msg.d)]
+    return str(msg.distortion_model), coeffs
+
+
+def decode_depth_message(msg, compressed: bool, intr: CameraIntrinsics) -> np.ndarray:
+    """(H, W) float32 metres (0 = no return) of a depth sensor_msgs/Image (16UC1 / mono16 mm, 32FC1 m)
+    or, when ``compressed``, a compressedDepth CompressedImage; its size must be ``intr``'s.
+    Raises ValueError naming what is wrong."""
+    size = (intr.width, intr.height)
+    if compressed:
+        return decode_compressed_depth(str(msg.format), bytes(msg.data), size)
+    kind = DEPTH_ENCODINGS.get(str(msg.encoding).lower())
+    if kind is None:
+        raise ValueError(f"encoding {msg.encoding!r} is not depth (16UC1, mono16, 32FC1)")
+    px = image_pixels(msg, kind, size)
+    depth = px.astype(np.float32)
+    if kind == "u2":
+        depth /= MM_PER_M  # in place: = float32(px) / 1000, as the TUM reader
+    else:
+        depth[~np.isfinite(depth) | (depth < 0)] = 0.0
+    return depth
+
+
+def decode_compressed_depth(fmt: str, data: bytes, size: tuple[int, int]) -> np.ndarray:
+    """(H, W) float32 metres of a compressedDepth PNG CompressedImage (0 = no return).
+
+    ``data``: compressed_depth_image_transport's 12-byte ConfigHeader (int32
+    format, float32 depthQuantA, depthQuantB) then the PNG (a plain 16-bit PNG
+    is also taken). 16UC1: PNG values are millimetres. 32FC1: PNG values v are
+    quantised inverse depth, depth = depthQuantA / (v - depthQuantB), v = 0 no
+    return. ``size`` (width, height) is checked from the PNG header before
+    decoding.
+    """
+    import cv2
+
+    why = compressed_depth_problem(fmt)
+    if why is not None:
+        raise ValueError(why)
+    if data[:8] == _PNG_MAGIC:
+        header, png = None, data
+    elif data[COMPRESSED_DEPTH_HEADER_BYTES : COMPRESSED_DEPTH_HEADER_BYTES + 8] == _PNG_MAGIC:
+        header, png = data[:COMPRESSED_DEPTH_HEADER_BYTES], data[COMPRESSED_DEPTH_HEADER_BYTES:]
+    else:
+        raise ValueError("compressedDepth data holds no PNG")
+    if len(png) < 24 or png[12:16] != b"IHDR":
+        raise ValueError("PNG header is cut short")
+    w, h = int.from_bytes(png[16:20], "big"), int.from_bytes(png[20:24], "big")
+    if (w, h) != tuple(size):
+        raise ValueError(f"image is {w}x{h}, camera_info says {size[0]}x{size[1]}")
+    raw = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.ndim != 2 or raw.dtype != np.uint16:
+        raise ValueError("PNG is not one 16-bit channel")
+    if "32fc1" in fmt.lower():
+        if header is None:
+            raise ValueError("32FC1 compressedDepth without its quantisation header")
+        quant_a, quant_b = np.frombuffer(header, dtype="<f4", count=2, offset=4)
+        v = raw.astype(np.float32)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            depth = np.where(v > 0, quant_a / (v - quant_b), 0.0).astype(np.float32)
+        depth[~np.isfinite(depth) | (depth < 0)] = 0.0
+        return depth
+    depth = raw.astype(np.float32)
+    depth /= MM_PER_M
+    return depth
