@@ -32,7 +32,8 @@ from evland3d.config import RealSenseConfig, load_config  # noqa: E402
 from evland3d.errors import FrameError, SourceError  # noqa: E402
 from evland3d.io.base import Thinned  # noqa: E402
 from evland3d.io.realsense_bag import RealSenseBagReader  # noqa: E402
-from evland3d.io.realsense_live import INSTALL_HINT, RealSenseLiveReader, _rotation_from_extrinsics  # noqa: E402
+from evland3d.io.realsense_device import INSTALL_HINT, rotation_from_extrinsics  # noqa: E402
+from evland3d.io.realsense_live import RealSenseLiveReader  # noqa: E402
 from evland3d.io.registry import open_source  # noqa: E402
 from evland3d.process import run_process  # noqa: E402
 
@@ -466,7 +467,7 @@ def test_rotation_from_extrinsics_follows_librealsense():
     ext.rotation = list(R.T.reshape(-1))  # librealsense stores it column-major
     ext.translation = [0.01, -0.02, 0.03]
     p = [0.4, -1.1, 2.5]
-    np.testing.assert_allclose(_rotation_from_extrinsics(ext), R, atol=1e-7)
+    np.testing.assert_allclose(rotation_from_extrinsics(ext), R, atol=1e-7)
     np.testing.assert_allclose(
-        _rotation_from_extrinsics(ext) @ p + ext.translation, rs.rs2_transform_point_to_point(ext, p), atol=1e-6
+        rotation_from_extrinsics(ext) @ p + ext.translation, rs.rs2_transform_point_to_point(ext, p), atol=1e-6
     )

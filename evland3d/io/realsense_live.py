@@ -41,6 +41,11 @@ selection, where a pixel without a return must stay unknown:
 
 Thinned frames (sooner than the processing period after the last one used)
 are never filtered, so the temporal filter sees the frames actually used.
+
+Modules: :mod:`evland3d.io.realsense_device` (pyrealsense2, stream profiles,
+the filters), :mod:`evland3d.io.realsense_streams` (the buffer the sensor
+callbacks fill, and the colour / accel association); this one opens the
+sensors, runs the callbacks and makes the frames.
 """
 
 from __future__ import annotations
@@ -48,12 +53,9 @@ from __future__ import annotations
 import atexit
 import logging
 import math
-import threading
 import time
 import weakref
-from collections import deque
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -61,49 +63,25 @@ import numpy as np
 from evland3d.config import RealSenseConfig
 from evland3d.errors import FrameError, SourceError
 from evland3d.io.base import Reader, Thinned
+from evland3d.io.realsense_device import (
+    COLOR_FORMATS,
+    import_rs,
+    make_filters,
+    one_line,
+    profile_intrinsics,
+    profile_text,
+    rotation_from_extrinsics,
+)
+from evland3d.io.realsense_streams import (
+    LIVE_QUEUE_FRAMES,
+    PLAYBACK_QUEUE_FRAMES,
+    STARTUP_TIMEOUT_S,
+    DepthEntry,
+    StreamBuffer,
+)
 from evland3d.types import CameraIntrinsics, Frame
 
 log = logging.getLogger(__name__)
-
-INSTALL_HINT = (
-    "realsense: pyrealsense2 is not installed (pip install 'evland3d[realsense]'; "
-    "on Jetson build librealsense with its Python bindings)"
-)
-
-COLOR_MAX_DT_S = 0.05
-"""A colour image is attached to a depth frame only if at most this far in time (as the bag reader)."""
-
-COLOR_WAIT_S = 0.1
-"""Live: how long a depth frame waits for a colour image later than itself (then the nearest is known)."""
-
-ACCEL_WINDOW_S = 0.05
-"""``Frame.accel_cam`` is the mean of the accel samples in the last ``ACCEL_WINDOW_S`` up to the
-depth frame's time (one sample is noisy; on a multirotor, vibration). As the bag reader's window."""
-
-ACCEL_MAX_AGE_S = 0.5
-"""Without a sample in that window, the latest earlier one if at most this old, else none (stale)."""
-
-ACCEL_WAIT_S = 0.05
-"""Live: how long a depth frame waits for an accel sample at or after its time."""
-
-SYNC_WAIT_PLAYBACK_S = 1.0
-"""Playback: the same waits (colour, accel). Colour and accel come from other sensor threads than
-depth; waiting makes the association the same on every run. Cut short at the end of the bag and
-when the read-ahead is full and the other streams have settled."""
-
-SETTLE_S = 0.05
-"""Playback with a full read-ahead: no colour/accel frame for this long means none is on its way."""
-
-STARTUP_TIMEOUT_S = 5.0
-"""The first frame after starting the sensors may take this long (at least ``timeout_s``)."""
-
-LIVE_QUEUE_FRAMES = 4
-"""Live: depth frames waiting for the consumer; when full the oldest is dropped (and counted)."""
-
-PLAYBACK_QUEUE_FRAMES = 8
-"""Playback: depth frames read ahead; when full, playback waits (non-real-time: nothing is dropped)."""
-
-_COLOR_FORMATS = ("rgb8", "bgr8", "rgba8", "bgra8")
 
 
 _OPEN_READERS: weakref.WeakSet = weakref.WeakSet()
@@ -118,81 +96,6 @@ def _close_open_readers() -> None:
             reader.close()
         except Exception:
             pass
-
-
-def _import_rs():
-    """The ``pyrealsense2`` module, else SourceError with the install hint."""
-    try:
-        import pyrealsense2 as rs
-    except ImportError:
-        raise SourceError(INSTALL_HINT) from None
-    if not hasattr(rs, "pipeline"):  # a namespace package left by a broken install
-        raise SourceError(INSTALL_HINT)
-    return rs
-
-
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    return text or type(exc).__name__
-
-
-def _rotation_from_extrinsics(extrinsics) -> np.ndarray:
-    """(3, 3) rotation R of librealsense extrinsics (column-major ``rotation``): p_to = R p_from + t."""
-    return np.asarray(extrinsics.rotation, dtype=np.float64).reshape(3, 3).T
-
-
-def _intrinsics(profile) -> CameraIntrinsics:
-    k = profile.as_video_stream_profile().get_intrinsics()
-    return CameraIntrinsics(
-        width=int(k.width), height=int(k.height), fx=float(k.fx), fy=float(k.fy), cx=float(k.ppx), cy=float(k.ppy)
-    )
-
-
-def _profile_text(p) -> str:
-    name = str(p.stream_type()).split(".")[-1]
-    fmt = str(p.format()).split(".")[-1]
-    if p.is_video_stream_profile():
-        v = p.as_video_stream_profile()
-        return f"{name} {v.width()}x{v.height()}@{p.fps()} {fmt}"
-    return f"{name}@{p.fps()} {fmt}"
-
-
-def _to_rgb(image: np.ndarray, fmt: str) -> np.ndarray:
-    """(H, W, 3) uint8 RGB of a colour image in librealsense format ``fmt`` (rgb8, bgr8, rgba8, bgra8)."""
-    if fmt == "rgb8":
-        return image
-    if fmt == "bgr8":
-        return np.ascontiguousarray(image[..., ::-1])
-    if fmt == "rgba8":
-        return np.ascontiguousarray(image[..., :3])
-    return np.ascontiguousarray(image[..., 2::-1])  # bgra8
-
-
-@dataclass
-class _DepthEntry:
-    """A depth frame waiting for the consumer."""
-
-    frame: object  # rs.frame, kept (not yet filtered)
-    t_s: float  # frame timestamp, seconds
-    domain: object  # rs.timestamp_domain
-    host_time_s: float | None = None  # time.monotonic() when it reached the host (live only)
-
-
-@dataclass
-class _Buffer:
-    """What the sensor callbacks hand to the consumer (guarded by ``cond``)."""
-
-    live: bool
-    cond: threading.Condition = field(default_factory=threading.Condition)
-    depth: deque = field(default_factory=deque)
-    colors: deque = field(default_factory=lambda: deque(maxlen=16))  # (t_s, domain, (H, W, C) uint8 copy, fmt)
-    accel: deque = field(default_factory=lambda: deque(maxlen=2048))  # (t_s, domain, (3,) array), ~8 s at 250 Hz
-    dropped: int = 0
-    arrivals: int = 0  # colour and accel frames received (progress of the other sensors)
-    playing_seen: bool = False
-    ended: bool = False
-    closing: bool = False
-    callback_error: str | None = None
 
 
 class RealSenseLiveReader(Reader):
@@ -212,7 +115,7 @@ class RealSenseLiveReader(Reader):
     - ``accel_cam``: (3,) float64 m/s^2 in the depth camera frame (rotated
       with ``accel_profile.get_extrinsics_to(depth_profile)``): the mean of
       the accel samples in the ``ACCEL_WINDOW_S`` up to the depth frame's
-      time (see :meth:`_accel_for`); None without an accel stream or when the
+      time (see :meth:`~evland3d.io.realsense_streams.StreamBuffer.accel_for`); None without an accel stream or when the
       samples are stale. librealsense reports specific force (+9.81 along up
       when still), the Frame convention.
     - ``T_world_cam``: None.
@@ -222,7 +125,7 @@ class RealSenseLiveReader(Reader):
     """
 
     def __init__(self, rs_cfg: RealSenseConfig | None = None, bag_path: str | None = None) -> None:
-        rs = _import_rs()
+        rs = import_rs()
         self._rs = rs
         self.cfg = rs_cfg if rs_cfg is not None else RealSenseConfig()
         self.bag_path = None if bag_path is None else str(bag_path)
@@ -232,11 +135,9 @@ class RealSenseLiveReader(Reader):
         self._started = False
         self._closed = False
         self._next_index = 0
-        self._buffer = _Buffer(live=self.bag_path is None)
+        self._buffer = StreamBuffer(live=self.bag_path is None)
         self._output_intrinsics: CameraIntrinsics | None = None
         self._playback = None
-        self._warned_color_clock = False
-        self._warned_accel_clock = False
 
         _OPEN_READERS.add(self)
         self._pipeline = rs.pipeline()
@@ -252,7 +153,7 @@ class RealSenseLiveReader(Reader):
         self._device = self._profile.get_device()
         try:
             self._setup_streams()
-            self._filters = self._make_filters()
+            self._filters = make_filters(self._rs, self.cfg)
             self._open_sensors()
         except BaseException:
             self.close()
@@ -260,10 +161,10 @@ class RealSenseLiveReader(Reader):
         log.info(
             "%s: depth %s, depth unit %g m, colour %s, accel %s, filters %s",
             self.path,
-            _profile_text(self._depth_profile),
+            profile_text(self._depth_profile),
             self.depth_unit,
-            _profile_text(self._color_profile) if self._color_profile else "off",
-            _profile_text(self._accel_profile) if self._accel_profile else "off",
+            profile_text(self._color_profile) if self._color_profile else "off",
+            profile_text(self._accel_profile) if self._accel_profile else "off",
             ", ".join(self.filter_names) or "none",
         )
 
@@ -284,7 +185,7 @@ class RealSenseLiveReader(Reader):
             devices = rs.context().query_devices()
             n_devices = len(devices)
         except RuntimeError as exc:
-            raise SourceError(f"realsense: cannot list the cameras ({_one_line(exc)})") from None
+            raise SourceError(f"realsense: cannot list the cameras ({one_line(exc)})") from None
         if n_devices == 0:
             raise SourceError("realsense: no RealSense device connected")
         dev = devices[0]
@@ -312,12 +213,12 @@ class RealSenseLiveReader(Reader):
 
     def _resolve_error(self, exc: BaseException) -> str:
         if self.bag_path is not None:
-            return f"{self.bag_path}: librealsense cannot play it ({_one_line(exc)})"
+            return f"{self.bag_path}: librealsense cannot play it ({one_line(exc)})"
         req = self._requested
         asked = f"depth {req['depth']}" + (f" + colour {req['color']}" if req["color"] else "")
         asked += " + accel" if req["accel"] else ""
         return (
-            f"realsense: the camera cannot stream {asked} ({_one_line(exc)}); "
+            f"realsense: the camera cannot stream {asked} ({one_line(exc)}); "
             "change realsense.width/height/fps or set realsense.color=false"
         )
 
@@ -326,20 +227,20 @@ class RealSenseLiveReader(Reader):
         streams = list(self._profile.get_streams())
         depth = [p for p in streams if p.stream_type() == rs.stream.depth]
         if not depth:
-            found = ", ".join(_profile_text(p) for p in streams) or "none"
+            found = ", ".join(profile_text(p) for p in streams) or "none"
             raise SourceError(f"{self.path}: no depth stream (streams: {found})")
         self._depth_profile = depth[0]
         if self._depth_profile.format() != rs.format.z16:
-            raise SourceError(f"{self.path}: depth stream is {_profile_text(self._depth_profile)}, expected Z16")
-        self.intrinsics = _intrinsics(self._depth_profile)
+            raise SourceError(f"{self.path}: depth stream is {profile_text(self._depth_profile)}, expected Z16")
+        self.intrinsics = profile_intrinsics(self._depth_profile)
 
         self._color_profile = None
         if self.cfg.color:
             color = [p for p in streams if p.stream_type() == rs.stream.color]
-            if color and str(color[0].format()).split(".")[-1] in _COLOR_FORMATS:
+            if color and str(color[0].format()).split(".")[-1] in COLOR_FORMATS:
                 self._color_profile = color[0]
             elif color:
-                log.warning("%s: colour stream %s not RGB/BGR; colour off", self.path, _profile_text(color[0]))
+                log.warning("%s: colour stream %s not RGB/BGR; colour off", self.path, profile_text(color[0]))
         self._accel_profile = None
         self._R_depth_accel = np.eye(3)
         if self.cfg.imu:
@@ -347,13 +248,13 @@ class RealSenseLiveReader(Reader):
             self._accel_profile = accel[0] if accel else None
         if self._accel_profile is not None:
             try:
-                self._R_depth_accel = _rotation_from_extrinsics(
+                self._R_depth_accel = rotation_from_extrinsics(
                     self._accel_profile.get_extrinsics_to(self._depth_profile)
                 )
             except RuntimeError:
                 log.info("%s: no accel-to-depth extrinsics; taking accel axes = depth camera axes", self.path)
         self._stream_texts = [
-            _profile_text(p) for p in (self._depth_profile, self._color_profile, self._accel_profile) if p is not None
+            profile_text(p) for p in (self._depth_profile, self._color_profile, self._accel_profile) if p is not None
         ]
         self._device_info = {}
         for key, name in (
@@ -395,31 +296,6 @@ class RealSenseLiveReader(Reader):
             self._playback.set_real_time(False)
             self._playback.set_status_changed_callback(self._on_status)
 
-    def _make_filters(self) -> list[tuple[str, object]]:
-        rs, c = self._rs, self.cfg
-        filters: list[tuple[str, object]] = []
-        if c.decimation > 1:
-            f = rs.decimation_filter()
-            f.set_option(rs.option.filter_magnitude, float(c.decimation))
-            filters.append((f"decimation({c.decimation})", f))
-        if c.spatial or c.temporal:
-            filters.append(("depth_to_disparity", rs.disparity_transform(True)))
-        if c.spatial:
-            f = rs.spatial_filter()
-            f.set_option(rs.option.holes_fill, 0.0)  # unknown stays unknown
-            filters.append(("spatial", f))
-        if c.temporal:
-            f = rs.temporal_filter()
-            f.set_option(rs.option.holes_fill, 0.0)  # persistence off: no filling from earlier frames
-            filters.append(("temporal", f))
-        if c.spatial or c.temporal:
-            filters.append(("disparity_to_depth", rs.disparity_transform(False)))
-        if c.hole_filling:
-            f = rs.hole_filling_filter()
-            f.set_option(rs.option.holes_fill, 2.0)  # nearest from around: conservative near obstacles
-            filters.append(("hole_filling(nearest)", f))
-        return filters
-
     @property
     def filter_names(self) -> list[str]:
         return [name for name, _ in self._filters]
@@ -430,7 +306,7 @@ class RealSenseLiveReader(Reader):
                 sensor.open(profiles)
             except RuntimeError as exc:
                 raise SourceError(
-                    f"{self.path}: cannot open {sensor.get_info(self._rs.camera_info.name)} ({_one_line(exc)})"
+                    f"{self.path}: cannot open {sensor.get_info(self._rs.camera_info.name)} ({one_line(exc)})"
                 ) from None
             self._opened.append(sensor)
 
@@ -449,7 +325,7 @@ class RealSenseLiveReader(Reader):
                 sensor.start(self._on_frame)
             except RuntimeError as exc:
                 raise SourceError(
-                    f"{self.path}: cannot start {sensor.get_info(self._rs.camera_info.name)} ({_one_line(exc)})"
+                    f"{self.path}: cannot start {sensor.get_info(self._rs.camera_info.name)} ({one_line(exc)})"
                 ) from None
         if self._playback is not None:
             self._playback.resume()
@@ -474,7 +350,7 @@ class RealSenseLiveReader(Reader):
                 self._on_single(frame)
         except Exception as exc:  # never let an exception into librealsense's thread
             with self._buffer.cond:
-                self._buffer.callback_error = _one_line(exc)
+                self._buffer.callback_error = one_line(exc)
                 self._buffer.cond.notify_all()
 
     def _on_single(self, f) -> None:
@@ -501,7 +377,7 @@ class RealSenseLiveReader(Reader):
         f.keep()
         # live: stamp the arrival on time.monotonic(), the onboard loop's clock, so a frame that
         # waited in the queue counts as old; a played-back recording has no host time
-        entry = _DepthEntry(frame=f, t_s=t_s, domain=domain, host_time_s=time.monotonic() if buf.live else None)
+        entry = DepthEntry(frame=f, t_s=t_s, domain=domain, host_time_s=time.monotonic() if buf.live else None)
         with buf.cond:
             if buf.live:
                 if len(buf.depth) >= LIVE_QUEUE_FRAMES:
@@ -517,7 +393,7 @@ class RealSenseLiveReader(Reader):
 
     # ------------------------------------------------------------ consumer
 
-    def _next_entry(self, first: bool) -> _DepthEntry | None:
+    def _next_entry(self, first: bool) -> DepthEntry | None:
         """The next depth frame; None at the end of a bag; SourceError on a stale stream."""
         buf = self._buffer
         timeout = max(self.cfg.timeout_s, STARTUP_TIMEOUT_S) if first else self.cfg.timeout_s
@@ -538,98 +414,7 @@ class RealSenseLiveReader(Reader):
                     raise SourceError(f"realsense: no frame for {float(timeout)} s ({what})")
                 buf.cond.wait(min(left, 0.1))
 
-    def _wait_until(self, ready, timeout_s: float) -> None:
-        """Wait (holding ``buf.cond``) until ``ready()`` or nothing more can come soon.
-
-        Gives up at the end of a bag, on close, after ``timeout_s``, or when the
-        playback read-ahead is full (playback then waits for the consumer) and
-        no colour or accel frame arrived for ``SETTLE_S`` (the other sensors'
-        threads may still be delivering what was read before).
-        """
-        buf = self._buffer
-        deadline = time.monotonic() + timeout_s
-        while not ready():
-            if buf.ended or buf.closing:
-                return
-            left = deadline - time.monotonic()
-            if left <= 0:
-                return
-            if not buf.live and len(buf.depth) >= PLAYBACK_QUEUE_FRAMES:
-                seen = buf.arrivals
-                buf.cond.wait(min(left, SETTLE_S))
-                if buf.arrivals == seen and not ready():
-                    return
-                continue
-            buf.cond.wait(left)
-
-    def _color_for(self, t_s: float, domain) -> np.ndarray | None:
-        """(H, W, 3) uint8 RGB nearest to ``t_s`` within COLOR_MAX_DT_S, else None.
-
-        Waits (``COLOR_WAIT_S`` live, ``SYNC_WAIT_PLAYBACK_S`` playback) until a
-        colour image later than ``t_s`` has arrived, so that the nearest one is
-        known; colour and depth come from different sensor threads.
-        """
-        buf = self._buffer
-        with buf.cond:
-            if buf.colors and all(dom != domain for _, dom, _, _ in buf.colors):
-                # colour on another clock than depth: times cannot be compared; take the newest
-                if not self._warned_color_clock:
-                    log.warning(
-                        "%s: colour and depth timestamps are on different clocks; attaching the newest colour image",
-                        self.path,
-                    )
-                    self._warned_color_clock = True
-                _, _, image, fmt = buf.colors[-1]
-                return _to_rgb(image, fmt)
-            self._wait_until(
-                lambda: bool(buf.colors) and buf.colors[-1][1] == domain and buf.colors[-1][0] >= t_s,
-                COLOR_WAIT_S if buf.live else SYNC_WAIT_PLAYBACK_S,
-            )
-            near = [
-                (abs(tc - t_s), image, fmt)
-                for tc, dom, image, fmt in buf.colors
-                if dom == domain and abs(tc - t_s) <= COLOR_MAX_DT_S
-            ]
-        if not near:
-            return None
-        _, image, fmt = min(near, key=lambda x: x[0])
-        return _to_rgb(image, fmt)
-
-    def _accel_for(self, t_s: float, domain) -> np.ndarray | None:
-        """(3,) m/s^2, depth camera frame: mean of the accel samples in [t_s - ACCEL_WINDOW_S, t_s].
-
-        Without a sample in the window: the latest earlier one if at most
-        ``ACCEL_MAX_AGE_S`` old, else the first later one within
-        ``ACCEL_WINDOW_S``, else None. Waits for a sample at or after ``t_s``
-        (``ACCEL_WAIT_S`` live, ``SYNC_WAIT_PLAYBACK_S`` playback).
-        """
-        buf = self._buffer
-        with buf.cond:
-            if buf.accel and all(dom != domain for _, dom, _ in buf.accel):
-                if not self._warned_accel_clock:
-                    log.warning(
-                        "%s: accel and depth timestamps are on different clocks; using the latest accel sample",
-                        self.path,
-                    )
-                    self._warned_accel_clock = True
-                return self._R_depth_accel @ buf.accel[-1][2]
-            self._wait_until(
-                lambda: bool(buf.accel) and buf.accel[-1][1] == domain and buf.accel[-1][0] >= t_s,
-                ACCEL_WAIT_S if buf.live else SYNC_WAIT_PLAYBACK_S,
-            )
-            samples = [(ta, a) for ta, dom, a in buf.accel if dom == domain]
-        window = [a for ta, a in samples if t_s - ACCEL_WINDOW_S <= ta <= t_s]
-        if window:
-            return self._R_depth_accel @ np.mean(window, axis=0)
-        before = [(ta, a) for ta, a in samples if ta < t_s - ACCEL_WINDOW_S and t_s - ta <= ACCEL_MAX_AGE_S]
-        if before:
-            return self._R_depth_accel @ before[-1][1]
-        after = [(ta, a) for ta, a in samples if t_s < ta <= t_s + ACCEL_WINDOW_S]
-        if after:
-            return self._R_depth_accel @ after[0][1]
-        return None
-
-    def _make_frame(self, index: int, entry: _DepthEntry) -> Frame:
+    def _make_frame(self, index: int, entry: DepthEntry) -> Frame:
         try:
             out = entry.frame
             for _, filt in self._filters:
@@ -639,14 +424,14 @@ class RealSenseLiveReader(Reader):
             counts = np.asanyarray(out.get_data())
             if counts.ndim != 2 or counts.dtype != np.uint16 or counts.size == 0:
                 raise ValueError(f"depth data is {counts.dtype} {counts.shape}, expected (H, W) uint16")
-            intr = _intrinsics(out.profile)
+            intr = profile_intrinsics(out.profile)
             if (intr.width, intr.height) != (counts.shape[1], counts.shape[0]):
                 raise ValueError(
                     f"image is {counts.shape[1]}x{counts.shape[0]}, intrinsics say {intr.width}x{intr.height}"
                 )
             depth_m = np.multiply(counts, np.float32(self.depth_unit), dtype=np.float32)
         except (RuntimeError, ValueError) as exc:
-            raise FrameError(f"{self.path}: depth frame {index}: unusable ({_one_line(exc)})") from None
+            raise FrameError(f"{self.path}: depth frame {index}: unusable ({one_line(exc)})") from None
         finally:
             entry.frame = None  # release it to librealsense's frame pool
         self._output_intrinsics = intr
@@ -657,8 +442,12 @@ class RealSenseLiveReader(Reader):
             depth_m=depth_m,
             intrinsics=intr,
             T_world_cam=None,
-            accel_cam=self._accel_for(entry.t_s, entry.domain) if self._accel_profile is not None else None,
-            color=self._color_for(entry.t_s, entry.domain) if self._color_profile is not None else None,
+            accel_cam=self._buffer.accel_for(entry.t_s, entry.domain, self._R_depth_accel, self.path)
+            if self._accel_profile is not None
+            else None,
+            color=self._buffer.color_for(entry.t_s, entry.domain, self.path)
+            if self._color_profile is not None
+            else None,
             host_time_s=entry.host_time_s,
         )
 
@@ -758,12 +547,12 @@ class RealSenseLiveReader(Reader):
                 try:
                     sensor.stop()
                 except RuntimeError as exc:
-                    log.debug("%s: stopping a sensor: %s", self.path, _one_line(exc))
+                    log.debug("%s: stopping a sensor: %s", self.path, one_line(exc))
         for sensor in self._opened:
             try:
                 sensor.close()
             except RuntimeError as exc:
-                log.debug("%s: closing a sensor: %s", self.path, _one_line(exc))
+                log.debug("%s: closing a sensor: %s", self.path, one_line(exc))
         self._opened = []
         with buf.cond:
             buf.depth.clear()
