@@ -8,6 +8,7 @@ for it: a full hand-over queue drops the frame's messages, and the SDK drops the
 oldest queued message of a viewer that does not keep up.
 """
 
-from evland3d.live.publisher import CHANNELS, LiveView, parse_listen
+from evland3d.live.messages import CHANNELS
+from evland3d.live.publisher import LiveView, parse_listen
 
 __all__ = ["CHANNELS", "LiveView", "parse_listen"]
