@@ -59,6 +59,16 @@ from evland3d.geometry.frames import (
     world_yaw_from_mavlink,
 )
 from evland3d.sim import autopilot as core
+from evland3d.sim.autopilot.params import (
+    ACC_IGNORE,
+    FORCE_SET,
+    POS_IGNORE,
+    VEL_IGNORE,
+    YAW_IGNORE,
+    YAW_RATE_IGNORE,
+    clip_norm,
+    finite,
+)
 from evland3d.sim.vehicle import Vehicle
 
 logger = logging.getLogger(__name__)
@@ -82,13 +92,6 @@ _BEHAVIOUR = {
     "STABILIZED": core.LOITER,
 }
 _AUTO = ("AUTO.LAND", "AUTO.PRECLAND", "AUTO.LOITER")
-
-_POS_IGNORE = 0b111
-_VEL_IGNORE = 0b111 << 3
-_ACC_IGNORE = 0b111 << 6
-_FORCE_SET = 1 << 9
-_YAW_IGNORE = 1 << 10
-_YAW_RATE_IGNORE = 1 << 11
 
 
 class SimPX4(core.SimAutopilot):
@@ -196,13 +199,13 @@ class SimPX4(core.SimAutopilot):
     def _command(self, command: int, p: tuple, now_s: float, is_int: bool) -> int:
         R = mavlink2
         if command == R.MAV_CMD_DO_SET_MODE:
-            if not core._finite(p[0], p[1], p[2]):
+            if not finite(p[0], p[1], p[2]):
                 return R.MAV_RESULT_DENIED
             if not int(p[0]) & R.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return R.MAV_RESULT_ACCEPTED  # base-mode-only requests are not simulated
             return self._set_px4_mode(int(p[1]) & 0xFF, int(p[2]) & 0xFF)
         if command == R.MAV_CMD_COMPONENT_ARM_DISARM:
-            if not core._finite(p[0], p[1]) or round(p[0]) not in (0, 1):
+            if not finite(p[0], p[1]) or round(p[0]) not in (0, 1):
                 return R.MAV_RESULT_DENIED
             forced = round(p[1]) == FORCE_MAGIC
             result = self._arm(forced) if round(p[0]) == 1 else self._disarm(forced)
@@ -217,12 +220,12 @@ class SimPX4(core.SimAutopilot):
         frame = int(msg.coordinate_frame)
         mask = int(msg.type_mask)
         if frame == R.MAV_FRAME_LOCAL_NED:
-            pos = None if mask & _POS_IGNORE else np.array([msg.x, msg.y, msg.z], dtype=np.float64)
-            vel = None if mask & _VEL_IGNORE else np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
+            pos = None if mask & POS_IGNORE else np.array([msg.x, msg.y, msg.z], dtype=np.float64)
+            vel = None if mask & VEL_IGNORE else np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
         elif frame == R.MAV_FRAME_BODY_NED:
             pos = None  # position is not taken in BODY_NED
             vel = None
-            if not mask & _VEL_IGNORE:  # rotated by the heading (PX4 main; v1.12 used the attitude)
+            if not mask & VEL_IGNORE:  # rotated by the heading (PX4 main; v1.12 used the attitude)
                 psi = mavlink_yaw_from_world(self.vehicle.yaw_rad)
                 c, s_ = math.cos(psi), math.sin(psi)
                 vel = np.array([msg.vx * c - msg.vy * s_, msg.vx * s_ + msg.vy * c, msg.vz], dtype=np.float64)
@@ -233,8 +236,8 @@ class SimPX4(core.SimAutopilot):
                 once_key=f"frame{frame}",
             )
             return
-        acc = (mask & _ACC_IGNORE) != _ACC_IGNORE
-        if acc and mask & _FORCE_SET:
+        acc = (mask & ACC_IGNORE) != ACC_IGNORE
+        if acc and mask & FORCE_SET:
             self._text(R.MAV_SEVERITY_CRITICAL, "SET_POSITION_TARGET_LOCAL_NED force not supported", once_key="force")
             return
         pos_ok = pos is not None and bool(np.all(np.isfinite(pos)))
@@ -256,11 +259,11 @@ class SimPX4(core.SimAutopilot):
             self._pos_target = world_from_ned(pos)
         self._vel_target = world_from_ned(vel) if vel_ok else np.zeros(3)
         self._last_setpoint_s = now_s
-        if not mask & _YAW_IGNORE and math.isfinite(msg.yaw):
+        if not mask & YAW_IGNORE and math.isfinite(msg.yaw):
             self._yaw_mode = "angle"
             self._yaw_target = world_yaw_from_mavlink(float(msg.yaw))
             self._yaw_slew = core.YAW_SLEW_RPS
-        elif not mask & _YAW_RATE_IGNORE and math.isfinite(msg.yaw_rate):
+        elif not mask & YAW_RATE_IGNORE and math.isfinite(msg.yaw_rate):
             self._yaw_mode = "rate"
             self._yaw_rate_target = -float(msg.yaw_rate)  # NED (clockwise) -> world (CCW)
         else:
@@ -280,7 +283,7 @@ class SimPX4(core.SimAutopilot):
                 once_key=f"ltframe{int(msg.frame)}",
             )
             return
-        if not core._finite(msg.x, msg.y, msg.z):
+        if not finite(msg.x, msg.y, msg.z):
             return
         self._precland_target_xy = world_from_ned([msg.x, msg.y, msg.z])[:2]
         self._precland_last_s = now_s
@@ -294,14 +297,14 @@ class SimPX4(core.SimAutopilot):
         p = self.vehicle.position_world
         cmd = np.zeros(3)
         if self.px4_mode == "AUTO.LAND":
-            cmd[:2] = core._clip_norm(core.POS_P * (self._hold_pos[:2] - p[:2]), core.SPEED_XY_MPS)
+            cmd[:2] = clip_norm(core.POS_P * (self._hold_pos[:2] - p[:2]), core.SPEED_XY_MPS)
             cmd[2] = -self.land_speed_mps
             return cmd, 0.0
         fresh = self._precland_target_xy is not None and now_s - self._precland_last_s <= self.pld_btout_s
         height = self._range_m()
         if fresh:
             err = self._precland_target_xy - p[:2]
-            cmd[:2] = core._clip_norm(core.POS_P * err, core.PRECLAND_SPEED_MPS)
+            cmd[:2] = clip_norm(core.POS_P * err, core.PRECLAND_SPEED_MPS)
             if float(np.hypot(*err)) <= self.pld_hacc_rad_m:
                 self._precland_descending = True
             self._hold_pos = p
