@@ -92,7 +92,18 @@ def build_parser() -> argparse.ArgumentParser:
         prog="evland3d", parents=[common], description="Evidence-based landing-site selection from depth cameras."
     )
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    _add_process_parser(sub, common)
+    _add_simulate_parser(sub, common)
+    _add_inspect_parser(sub, common)
+    _add_sitl_parser(sub, common)
+    _add_onboard_parser(sub, common)
+    _add_ros2_parser(sub, common)
+    _add_evaluate_parser(sub, common)
+    return p
 
+
+def _add_process_parser(sub, common) -> None:
+    """process SOURCE: site selection over a recording."""
     pr = sub.add_parser(
         "process", parents=[common], help="run site selection over a recording (TUM folder, PLY/PCD, .bag)"
     )
@@ -111,6 +122,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_live_options(pr)
 
+
+def _add_simulate_parser(sub, common) -> None:
+    """simulate [SCENE]: a closed-loop simulated landing."""
     sm = sub.add_parser(
         "simulate",
         parents=[common],
@@ -146,6 +160,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_live_options(sm)
 
+
+def _add_inspect_parser(sub, common) -> None:
+    """inspect SOURCE: what a recording holds, and the panels at frame K."""
     ins = sub.add_parser(
         "inspect", parents=[common], help="what a recording holds, and the panels and candidate regions at frame K"
     )
@@ -161,6 +178,9 @@ def build_parser() -> argparse.ArgumentParser:
     ins.add_argument("--out", default=None, help="output folder (default: runs/inspect_<source name>)")
     _add_config_options(ins)
 
+
+def _add_sitl_parser(sub, common) -> None:
+    """sitl [SCENE]: the simulated vehicle served over MAVLink and a camera socket."""
     st = sub.add_parser(
         "sitl",
         parents=[common],
@@ -222,6 +242,9 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--out", default=None, help="write the verdict to OUT/sitl.json")
     _add_config_options(st)
 
+
+def _add_onboard_parser(sub, common) -> None:
+    """onboard: the companion-computer loop."""
     ob = sub.add_parser(
         "onboard",
         parents=[common],
@@ -244,6 +267,10 @@ def build_parser() -> argparse.ArgumentParser:
     ob.add_argument("--max-frames", type=_positive_int, default=None, metavar="N")
     _add_config_options(ob)
     _add_live_options(ob)
+
+
+def _add_ros2_parser(sub, common) -> None:
+    """ros2: the onboard loop as a ROS 2 node."""
     r2 = sub.add_parser(
         "ros2",
         parents=[common],
@@ -271,6 +298,10 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         help="the rest goes to ROS (e.g. --ros-args -p io.depth_topic:=/d --params-file p.yaml)",
     )
+
+
+def _add_evaluate_parser(sub, common) -> None:
+    """evaluate: the scored scene suite."""
     ev = sub.add_parser(
         "evaluate",
         parents=[common],
@@ -316,7 +347,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--list-cases", action="store_true", help="list the cases and exit")
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
-    return p
 
 
 def _cmd_evaluate(args) -> int:

@@ -60,16 +60,11 @@ def run_process(
     except OutputError:
         folder.close()
         raise
-    pipeline = SitePipeline(cfg)
-    freshness = FrameFreshness()  # a repeated or reordered frame is no new evidence
+    loop = _FrameLoop(SitePipeline(cfg), lines, collector)
     n_total = reader.n_frames
     if n_total is not None and max_frames is not None:
         n_total = min(n_total, max_frames)
-    decision = Decision(status="no_site")
-    first_error: str | None = None
     min_period = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else 0.0
-    thinned = 0
-    last_labels = None
     bar = _progress(n_total, progress)
 
     interrupted = False
@@ -78,53 +73,10 @@ def run_process(
             for i, frame in enumerate(reader.frames(max_frames, min_period)):
                 if bar is not None:
                     bar.update(1)
-                try:
-                    if isinstance(frame, FrameError):
-                        raise frame
-                    if isinstance(frame, Thinned):
-                        thinned += 1
-                        lines.write(
-                            {
-                                "frame_index": i,
-                                "timestamp": frame.timestamp,
-                                "skipped": False,
-                                "thinned": True,
-                                "latency_ms": {"total": None},
-                            }
-                        )
-                        continue
-                    stale = freshness.check(frame)
-                    if stale:
-                        raise FrameError(f"{frame.source}: {stale}")
-                    result = pipeline.step(frame)
-                except FrameError as exc:
-                    decision.frames_skipped += 1
-                    first_error = first_error or str(exc)
-                    log.warning("skipping frame %d: %s", i, exc)
-                    if collector is not None:
-                        collector.on_skip(i, str(exc))
-                    lines.write(
-                        {
-                            "frame_index": i,
-                            "timestamp": None,
-                            "skipped": True,
-                            "error": str(exc),
-                            "latency_ms": {"total": None},
-                        }
-                    )
-                    continue
-                last_labels = result.labels
-                decision.frames_processed += 1
-                if collector is not None:
-                    collector.on_frame(pipeline, frame, result, result.commit and decision.status != "selected")
-                if result.commit and decision.status != "selected":
-                    _commit(decision, result, pipeline.site_pixel(result.best, frame, result.T_world_cam))
-                elif result.crosscheck is not None and not result.crosscheck.ok and decision.status != "selected":
-                    _refused(decision, result)
-                lines.write(_frame_line(result, decision))
+                loop.take(i, frame)
     except KeyboardInterrupt:
         interrupted = True
-        log.warning("interrupted after %d frames: writing what was computed", decision.frames_processed)
+        log.warning("interrupted after %d frames: writing what was computed", loop.decision.frames_processed)
     except BaseException:
         folder.close()
         raise
@@ -134,17 +86,88 @@ def run_process(
         reader.close()
 
     with folder:
-        if decision.frames_processed == 0 and not interrupted:
-            raise SourceError(first_error or f"{reader.path}: no frames to process")
-        decision.extra["frames_thinned"] = thinned
-        if cfg.crosscheck.enable:
-            decision.extra.setdefault("crosscheck_refusals", 0)
-        decision.extra["interrupted"] = interrupted
-        # the grid first: decision.json, the file that says the run is complete, comes last
-        if pipeline.grid.origin_xy is not None:
-            _write_grid(pipeline, last_labels, out / "belief.npz")
-        write_json_atomic(out / "decision.json", decision.to_json())
-    return decision
+        if loop.decision.frames_processed == 0 and not interrupted:
+            raise SourceError(loop.first_error or f"{reader.path}: no frames to process")
+        _write_results(loop, cfg, out, interrupted)
+    return loop.decision
+
+
+class _FrameLoop:
+    """One run's frames through the pipeline: each frame's line in frames.jsonl, the decision
+    (committed at the first commit) and the run's tallies."""
+
+    def __init__(self, pipeline: SitePipeline, lines: JsonLines, collector) -> None:
+        self.pipeline = pipeline
+        self.lines = lines
+        self.collector = collector
+        self.freshness = FrameFreshness()  # a repeated or reordered frame is no new evidence
+        self.decision = Decision(status="no_site")
+        self.first_error: str | None = None
+        self.thinned = 0
+        self.last_labels: np.ndarray | None = None
+
+    def take(self, i: int, frame) -> None:
+        """Frame ``i`` of the reader: a Frame, a FrameError (skipped) or a Thinned marker."""
+        decision, lines = self.decision, self.lines
+        try:
+            if isinstance(frame, FrameError):
+                raise frame
+            if isinstance(frame, Thinned):
+                self.thinned += 1
+                lines.write(
+                    {
+                        "frame_index": i,
+                        "timestamp": frame.timestamp,
+                        "skipped": False,
+                        "thinned": True,
+                        "latency_ms": {"total": None},
+                    }
+                )
+                return
+            stale = self.freshness.check(frame)
+            if stale:
+                raise FrameError(f"{frame.source}: {stale}")
+            result = self.pipeline.step(frame)
+        except FrameError as exc:
+            self._skip(i, exc)
+            return
+        self.last_labels = result.labels
+        decision.frames_processed += 1
+        if self.collector is not None:
+            self.collector.on_frame(self.pipeline, frame, result, result.commit and decision.status != "selected")
+        if result.commit and decision.status != "selected":
+            _commit(decision, result, self.pipeline.site_pixel(result.best, frame, result.T_world_cam))
+        elif result.crosscheck is not None and not result.crosscheck.ok and decision.status != "selected":
+            _refused(decision, result)
+        lines.write(_frame_line(result, decision))
+
+    def _skip(self, i: int, exc: FrameError) -> None:
+        self.decision.frames_skipped += 1
+        self.first_error = self.first_error or str(exc)
+        log.warning("skipping frame %d: %s", i, exc)
+        if self.collector is not None:
+            self.collector.on_skip(i, str(exc))
+        self.lines.write(
+            {
+                "frame_index": i,
+                "timestamp": None,
+                "skipped": True,
+                "error": str(exc),
+                "latency_ms": {"total": None},
+            }
+        )
+
+
+def _write_results(loop: _FrameLoop, cfg: Config, out: Path, interrupted: bool) -> None:
+    """belief.npz, then decision.json (the file that says the run is complete) last."""
+    decision = loop.decision
+    decision.extra["frames_thinned"] = loop.thinned
+    if cfg.crosscheck.enable:
+        decision.extra.setdefault("crosscheck_refusals", 0)
+    decision.extra["interrupted"] = interrupted
+    if loop.pipeline.grid.origin_xy is not None:
+        _write_grid(loop.pipeline, loop.last_labels, out / "belief.npz")
+    write_json_atomic(out / "decision.json", decision.to_json())
 
 
 def _commit(decision: Decision, result: FrameResult, center_pixel) -> None:
