@@ -46,23 +46,29 @@ class GridOrbDetector:
         cells holding a keypoint, counting ``existing`` points too).
         """
         p = self.params
-        H, W = gray.shape
         bx, by, bw, bh = cv2.boundingRect(mask_u8)  # of the non-zero pixels
         if bw == 0 or bh == 0 or n_wanted <= 0:
             return np.zeros((0, 2), np.float32), 0.0
-        x0, x1, y0, y1 = bx, bx + bw, by, by + bh
+        box = (bx, by, bx + bw, by + bh)
         # a large region is detected on a reduced image (at most detect_max_px across):
         # bounded cost, and corners at the region's scale (close to the ground the
         # texture is coarse in pixels)
         f = float(max(1, math.ceil(max(bw, bh) / float(p.detect_max_px))))  # integer: fast INTER_AREA
         min_dist = p.min_distance_px * f
-        m = mask_u8
-        if existing is not None and existing.shape[0]:
-            m = m.copy()
-            r = max(1, int(round(min_dist)))
-            for u, v in existing:
-                if 0 <= u < W and 0 <= v < H:
-                    cv2.circle(m, (int(round(u)), int(round(v))), r, 0, -1)
+        m = _without_existing(mask_u8, existing, min_dist, gray.shape)
+        pts, resp = self._keypoints(gray, m, box, f, threshold)
+        if pts.shape[0] == 0:
+            return np.zeros((0, 2), np.float32), self.spread(np.zeros((0, 2)), mask_u8, existing, box)
+        pts = _one_per_bin(pts, resp, min_dist)
+        out = self._bucketed(pts, box, n_wanted)
+        return out, self.spread(out, mask_u8, existing, box)
+
+    def _keypoints(self, gray: np.ndarray, m: np.ndarray, box, f: float, threshold: int):
+        """ORB keypoints of ``gray`` on the mask ``m`` near ``box`` (x0, y0, x1, y1), detected at
+        1 / ``f`` scale: ((N, 2) float64 full-resolution pixels, (N,) responses)."""
+        p = self.params
+        H, W = gray.shape
+        x0, y0, x1, y1 = box
         # detect on a crop around the mask (ORB's pyramid costs per pixel); keep
         # a border so that ORB's edge exclusion only bites at the real image edge
         b = int(math.ceil((p.orb_edge_px + 2) * f))
@@ -82,7 +88,7 @@ class GridOrbDetector:
             mcrop = cv2.resize(mcrop, size, interpolation=cv2.INTER_NEAREST)
         kps = self.orb_for(threshold).detect(crop, mcrop)
         if not kps:
-            return np.zeros((0, 2), np.float32), self.spread(np.zeros((0, 2)), mask_u8, existing, (x0, y0, x1, y1))
+            return np.zeros((0, 2)), np.zeros(0)
         pts = np.array([k.pt for k in kps], dtype=np.float64)
         # reduced pixel i covers [i f, (i + 1) f) of the crop: its centre is at (i + 0.5) f - 0.5
         pts = (pts + 0.5) * f - 0.5 + (cx0, cy0)
@@ -92,20 +98,13 @@ class GridOrbDetector:
             on = m[vi, ui] > 0
             kps = [k for k, o in zip(kps, on) if o]
             pts = pts[on]
-            if not kps:
-                return np.zeros((0, 2), np.float32), self.spread(np.zeros((0, 2)), mask_u8, existing, (x0, y0, x1, y1))
-        resp = np.array([k.response for k in kps], dtype=np.float64)
-        # strongest first; one keypoint per min-distance bin (ORB's levels repeat corners)
-        order = np.argsort(-resp, kind="stable")
-        pts, resp = pts[order], resp[order]
-        keys = np.floor(pts / max(min_dist, 1.0)).astype(np.int64)
-        _, first = np.unique(keys[:, 0] * 1_000_003 + keys[:, 1], return_index=True)
-        first.sort()
-        pts, resp = pts[first], resp[first]
-        # grid buckets over the mask's bounding box: the best `quota` of each cell, then
-        # the strongest of the rest until n_wanted
-        gr, gc = p.grid_cells
-        cell = self.cell_index(pts, (x0, y0, x1, y1))
+        return pts, np.array([k.response for k in kps], dtype=np.float64)
+
+    def _bucketed(self, pts: np.ndarray, box, n_wanted: int) -> np.ndarray:
+        """(M, 2) float32: grid buckets over ``box``, the best ``quota`` of each cell, then the
+        strongest of the rest until ``n_wanted`` (``pts`` strongest first), in that order."""
+        gr, gc = self.params.grid_cells
+        cell = self.cell_index(pts, box)
         quota = max(1, math.ceil(n_wanted / (gr * gc)))
         by_cell = np.argsort(cell, kind="stable")  # keeps the response order within a cell
         cs = cell[by_cell]
@@ -114,8 +113,7 @@ class GridOrbDetector:
         first_pass = np.nonzero(rank < quota)[0]
         rest = np.nonzero(rank >= quota)[0]
         chosen = np.concatenate([first_pass[:n_wanted], rest[: max(0, n_wanted - first_pass.size)]])
-        out = pts[np.sort(chosen)].astype(np.float32)
-        return out, self.spread(out, mask_u8, existing, (x0, y0, x1, y1))
+        return pts[np.sort(chosen)].astype(np.float32)
 
     def cell_index(self, pts: np.ndarray, box) -> np.ndarray:
         gr, gc = self.params.grid_cells
@@ -142,3 +140,26 @@ class GridOrbDetector:
             inside = (allp[:, 0] >= x0) & (allp[:, 0] < x1) & (allp[:, 1] >= y0) & (allp[:, 1] < y1)
             occ[self.cell_index(np.asarray(allp, np.float64)[inside], box)] = True
         return float((occ & live).sum() / live.sum())
+
+
+def _without_existing(mask_u8: np.ndarray, existing: np.ndarray | None, min_dist: float, shape) -> np.ndarray:
+    """``mask_u8`` with a disk of radius ``min_dist`` cleared around each ``existing`` (K, 2) pixel inside ``shape``."""
+    if existing is None or not existing.shape[0]:
+        return mask_u8
+    H, W = shape
+    m = mask_u8.copy()
+    r = max(1, int(round(min_dist)))
+    for u, v in existing:
+        if 0 <= u < W and 0 <= v < H:
+            cv2.circle(m, (int(round(u)), int(round(v))), r, 0, -1)
+    return m
+
+
+def _one_per_bin(pts: np.ndarray, resp: np.ndarray, min_dist: float) -> np.ndarray:
+    """The strongest point of each ``min_dist`` bin (ORB's levels repeat corners), strongest first."""
+    order = np.argsort(-resp, kind="stable")
+    pts = pts[order]
+    keys = np.floor(pts / max(min_dist, 1.0)).astype(np.int64)
+    _, first = np.unique(keys[:, 0] * 1_000_003 + keys[:, 1], return_index=True)
+    first.sort()
+    return pts[first]
