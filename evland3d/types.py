@@ -2,9 +2,25 @@
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
+from enum import Enum
 
 import numpy as np
+
+if sys.version_info >= (3, 11):
+    from enum import StrEnum
+else:  # Python 3.10 (ROS 2 Humble's): the same behaviour, written out
+
+    class StrEnum(str, Enum):
+        """An Enum whose members are their values as strings: ``str()``, f-strings, ``%s`` and JSON
+        give the bare value, and a member equals (and hashes as) its value."""
+
+        def __str__(self) -> str:
+            return str(self.value)
+
+        def __format__(self, format_spec: str) -> str:
+            return format(str(self.value), format_spec)
 
 
 @dataclass(frozen=True)

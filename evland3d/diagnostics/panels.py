@@ -24,6 +24,7 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
 from evland3d.diagnostics.collect import LandingView, RunCollector, Snapshot  # noqa: E402
+from evland3d.execution.supervisor import SupervisorState  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -368,13 +369,13 @@ def read_velocity_log(path: str | Path) -> dict[str, np.ndarray] | None:
 
 
 STATE_COLOURS = {
-    "SEARCH": "#eeeeee",
-    "LOCKED": "#fff2cc",
-    "ALIGN": "#dde8f7",
-    "DESCEND": "#d9f2d9",
-    "TOUCHDOWN": "#e8d9f2",
-    "HOLD": "#fde0dd",
-    "ABORT": "#f4a6a6",
+    SupervisorState.SEARCH: "#eeeeee",
+    SupervisorState.LOCKED: "#fff2cc",
+    SupervisorState.ALIGN: "#dde8f7",
+    SupervisorState.DESCEND: "#d9f2d9",
+    SupervisorState.TOUCHDOWN: "#e8d9f2",
+    SupervisorState.HOLD: "#fde0dd",
+    SupervisorState.ABORT: "#f4a6a6",
 }
 
 

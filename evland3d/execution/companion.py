@@ -51,7 +51,9 @@ import numpy as np
 from evland3d.config import Config
 from evland3d.errors import FrameError, OutputError
 from evland3d.execution.controller import LandingController, world_to_body_frd
+from evland3d.execution.link import ModeRole
 from evland3d.execution.search import WaypointFollower, square_spiral
+from evland3d.execution.supervisor import ABORT, SEARCH, TOUCHDOWN
 from evland3d.geometry.frames import DEFAULT_MOUNT, rotation_world_body, world_yaw_from_mavlink
 from evland3d.io.base import Thinned
 from evland3d.io.freshness import FrameFreshness
@@ -138,11 +140,11 @@ class CompanionStep:
         self.pipeline = SitePipeline(cfg)
         self.controller: LandingController | None = None
         self.counts = {"frames": 0, "skipped": 0, "sent": 0, "refused": 0}
-        self.state = "SEARCH"
+        self.state = SEARCH
         self.min_period_s = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else 0.0
         self.finished = False  # touchdown confirmed (landed and disarmed): the run may end
         self.failed: str | None = None  # why the run ended early (failsafe taken)
-        self._offline_mode = "GUIDED"  # a dry run without a flight controller: the modes it asked for
+        self._offline_mode = ModeRole.GUIDED  # a dry run without a flight controller: the modes it asked for
         self._freshness = FrameFreshness()  # the one rule of a fresh frame (io/freshness.py)
         self._last_fresh = 0.0  # loop time of the last accepted frame
         self._search: WaypointFollower | None = None
@@ -180,11 +182,11 @@ class CompanionStep:
         c = self.controller
         if (
             c is not None
-            and self.state not in ("SEARCH", "TOUCHDOWN")
+            and self.state not in (SEARCH, TOUCHDOWN)
             and now - self._last_fresh > c.supervisor.limits.stale_frame_s
         ):
-            if c.precision_landing and self.link.mode == "LAND":
-                self.link.request_mode("GUIDED", now)  # LAND would go on towards a target nobody sees
+            if c.precision_landing and self.link.mode == ModeRole.LAND:
+                self.link.request_mode(ModeRole.GUIDED, now)  # LAND would go on towards a target nobody sees
             ok = self._hold(now)
             self._write(
                 {
@@ -232,7 +234,7 @@ class CompanionStep:
         return world_to_body_frd(self._search.command(p), math.atan2(fwd[1], fwd[0]))
 
     def link_in_guided(self) -> bool:
-        return self._offline_mode == "GUIDED" if self.offline else bool(self.link.in_guided)
+        return self._offline_mode == ModeRole.GUIDED if self.offline else bool(self.link.in_guided)
 
     # ------------------------------------------------------------------
 
@@ -277,7 +279,7 @@ class CompanionStep:
         controller = self.controller
         link_ok = True if self.offline else link.link_ok(now)
         in_guided = self.link_in_guided()
-        in_land = self._offline_mode == "LAND" if self.offline else link.mode == "LAND"
+        in_land = self._offline_mode == ModeRole.LAND if self.offline else link.mode == ModeRole.LAND
         rec = {
             "t": now,
             "frame_index": frame.index,
@@ -294,7 +296,7 @@ class CompanionStep:
         committed_now = (
             controller is not None
             and controller.site is None
-            and controller.supervisor.state == "SEARCH"
+            and controller.supervisor.state == SEARCH
             and result.commit
         )
         if self.collector is not None:
@@ -320,7 +322,7 @@ class CompanionStep:
             else self.pipeline.site_belief(controller.site.center_world, self.cfg.feasibility.rho_min_m)
         )
         search_v = None
-        if controller.supervisor.state in ("SEARCH", "ABORT") and controller.site is None:
+        if controller.supervisor.state in (SEARCH, ABORT) and controller.site is None:
             search_v = self._search_velocity(now, result.T_world_cam, pose_known)
         # frame age: time since this frame reached us; a stream that stops is caught by the
         # reader's timeout (realsense.timeout_s), which ends the loop with a hold
@@ -355,7 +357,7 @@ class CompanionStep:
             link.request_mode(directive.request_mode, now)
             self._offline_mode = directive.request_mode
         # in SEARCH only the spiral is commanded (hover: the pilot or mission flies, nothing is sent)
-        if directive.velocity is not None and (self.state != "SEARCH" or search_v is not None):
+        if directive.velocity is not None and (self.state != SEARCH or search_v is not None):
             rec["command_body_frd"] = directive.velocity
             rec["sent"] = self._send_velocity(directive.velocity, now)
         if directive.landing_target:
@@ -371,7 +373,7 @@ class CompanionStep:
         """In TOUCHDOWN, the autopilot reports itself disarmed (LAND finished): the run is done."""
         if (
             not self.finished
-            and self.state == "TOUCHDOWN"
+            and self.state == TOUCHDOWN
             and not self.offline
             and not self.link.armed
             and self.link.link_ok(now)
@@ -390,12 +392,16 @@ class CompanionStep:
             return
         self.failed = why
         now = self.now()
-        commanding = self.state not in ("SEARCH", "TOUCHDOWN") or (self.state == "SEARCH" and self._commanding)
+        commanding = self.state not in (SEARCH, TOUCHDOWN) or (self.state == SEARCH and self._commanding)
         sent = False
         if commanding:
             try:
-                if self.controller is not None and self.controller.precision_landing and self.link.mode == "LAND":
-                    self.link.request_mode("GUIDED", now)
+                if (
+                    self.controller is not None
+                    and self.controller.precision_landing
+                    and self.link.mode == ModeRole.LAND
+                ):
+                    self.link.request_mode(ModeRole.GUIDED, now)
                 sent = bool(self.link.hold(now))
             except Exception:  # noqa: BLE001 - the link failing too must not hide the first failure
                 log.exception("failsafe: the hold could not be sent")

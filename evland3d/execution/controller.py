@@ -20,7 +20,7 @@ from evland3d.config import Config
 from evland3d.execution.ibvs import ServoCommand, VisualServo, saturate
 from evland3d.execution.params import SupervisorLimits, TrackerParams
 from evland3d.execution.region_image import project_region, region_depth
-from evland3d.execution.supervisor import Directive, LandingSupervisor, Observation
+from evland3d.execution.supervisor import TOUCHDOWN, Directive, LandingSupervisor, Observation
 from evland3d.execution.tracker import RegionTracker
 from evland3d.geometry.camera import project
 from evland3d.types import CameraIntrinsics, Candidate
@@ -126,7 +126,7 @@ class LandingController:
         m/s; with ``directive.landing_target`` the caller sends ``info.landing_target``.
         """
         info = StepInfo()
-        if self.supervisor.state == "TOUCHDOWN":  # LAND mode has the vehicle: nothing to track
+        if self.supervisor.state == TOUCHDOWN:  # LAND mode has the vehicle: nothing to track
             ob = Observation(
                 now_s=now_s, frame_age_s=frame_age_s, link_ok=link_ok, in_guided=in_guided, in_land=in_land
             )

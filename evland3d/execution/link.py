@@ -9,11 +9,11 @@ thread: ``poll`` once per loop, then the queries and commands.
 Mode vocabulary (autopilot-neutral roles, mapped to each autopilot's own
 modes by the link's dialect):
 
-- ``"GUIDED"``: the mode in which the autopilot obeys the companion's
+- ``ModeRole.GUIDED`` (``"GUIDED"``): the mode in which the autopilot obeys the companion's
   velocity setpoints (ArduPilot GUIDED, PX4 OFFBOARD).
-- ``"LAND"``: the autopilot's own landing mode (ArduPilot LAND, PX4 AUTO.LAND).
+- ``ModeRole.LAND`` (``"LAND"``): the autopilot's own landing mode (ArduPilot LAND, PX4 AUTO.LAND).
 
-``in_guided`` / ``mode == "LAND"`` report those roles from the autopilot's
+``in_guided`` / ``mode == ModeRole.LAND`` report those roles from the autopilot's
 HEARTBEAT. Clock: every ``now_s`` is seconds on the caller's clock, the
 same clock as frame timestamps given to ``attitude_at``.
 
@@ -28,6 +28,16 @@ from __future__ import annotations
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+
+from evland3d.types import StrEnum
+
+
+class ModeRole(StrEnum):
+    """The autopilot-neutral mode roles of the module docstring (what ``Link.mode`` reports and
+    ``Link.request_mode`` takes); each link maps them to its autopilot's own modes."""
+
+    GUIDED = "GUIDED"  # the autopilot obeys the companion's setpoints (ArduPilot GUIDED, PX4 OFFBOARD)
+    LAND = "LAND"  # the autopilot's own landing (ArduPilot LAND, PX4 AUTO.LAND / AUTO.PRECLAND)
 
 
 @runtime_checkable

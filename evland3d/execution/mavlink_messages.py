@@ -14,29 +14,60 @@ os.environ.setdefault("MAVLINK20", "1")
 import numpy as np  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
-#: ArduCopter custom_mode numbers (pymavlink's COPTER_MODE enum, ArduCopter's mode.h) of the modes the
-#: companion commands and the simulated ArduCopter (evland3d.sim.autopilot) flies: the one ArduPilot table
-COPTER_MODES = {
-    name: int(getattr(mavlink2, f"COPTER_MODE_{name}"))
-    for name in ("STABILIZE", "ALT_HOLD", "GUIDED", "LOITER", "LAND", "BRAKE")
-}
+from evland3d.types import StrEnum  # noqa: E402
+
+
+class CopterMode(StrEnum):
+    """ArduCopter flight modes the companion commands and the simulated ArduCopter (evland3d.sim.autopilot)
+    flies, by their names (as pymavlink's mode mapping and the logs spell them)."""
+
+    STABILIZE = "STABILIZE"
+    ALT_HOLD = "ALT_HOLD"
+    GUIDED = "GUIDED"
+    LOITER = "LOITER"
+    LAND = "LAND"
+    BRAKE = "BRAKE"
+
+
+#: ArduCopter custom_mode numbers (pymavlink's COPTER_MODE enum, ArduCopter's mode.h) of each
+#: ``CopterMode``: the one ArduPilot table
+COPTER_MODES = {mode: int(getattr(mavlink2, f"COPTER_MODE_{mode}")) for mode in CopterMode}
+
+
+class Px4Mode(StrEnum):
+    """PX4 flight modes by the names PX4's commander gives them (as the logs spell them)."""
+
+    MANUAL = "MANUAL"
+    ALTCTL = "ALTCTL"
+    POSCTL = "POSCTL"
+    AUTO_READY = "AUTO.READY"
+    AUTO_TAKEOFF = "AUTO.TAKEOFF"
+    AUTO_LOITER = "AUTO.LOITER"
+    AUTO_MISSION = "AUTO.MISSION"
+    AUTO_RTL = "AUTO.RTL"
+    AUTO_LAND = "AUTO.LAND"
+    AUTO_PRECLAND = "AUTO.PRECLAND"
+    ACRO = "ACRO"
+    OFFBOARD = "OFFBOARD"
+    STABILIZED = "STABILIZED"
+
 
 #: PX4 flight modes as (main_mode, sub_mode) (src/modules/commander/px4_custom_mode.h): the one PX4 table,
 #: used by the link and the simulated PX4 (evland3d.sim.px4)
 PX4_MODES = {
-    "MANUAL": (1, 0),
-    "ALTCTL": (2, 0),
-    "POSCTL": (3, 0),
-    "AUTO.READY": (4, 1),
-    "AUTO.TAKEOFF": (4, 2),
-    "AUTO.LOITER": (4, 3),
-    "AUTO.MISSION": (4, 4),
-    "AUTO.RTL": (4, 5),
-    "AUTO.LAND": (4, 6),
-    "AUTO.PRECLAND": (4, 9),
-    "ACRO": (5, 0),
-    "OFFBOARD": (6, 0),
-    "STABILIZED": (7, 0),
+    Px4Mode.MANUAL: (1, 0),
+    Px4Mode.ALTCTL: (2, 0),
+    Px4Mode.POSCTL: (3, 0),
+    Px4Mode.AUTO_READY: (4, 1),
+    Px4Mode.AUTO_TAKEOFF: (4, 2),
+    Px4Mode.AUTO_LOITER: (4, 3),
+    Px4Mode.AUTO_MISSION: (4, 4),
+    Px4Mode.AUTO_RTL: (4, 5),
+    Px4Mode.AUTO_LAND: (4, 6),
+    Px4Mode.AUTO_PRECLAND: (4, 9),
+    Px4Mode.ACRO: (5, 0),
+    Px4Mode.OFFBOARD: (6, 0),
+    Px4Mode.STABILIZED: (7, 0),
 }
 _PX4_NAMES = {v: k for k, v in PX4_MODES.items()}
 
@@ -47,7 +78,7 @@ def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
 
 
 def px4_mode_name(custom_mode: int) -> str:
-    """PX4 mode name of a HEARTBEAT custom_mode ("OFFBOARD", "AUTO.LAND", ...; "PX4:main.sub" if unknown).
+    """PX4 mode of a HEARTBEAT custom_mode (a ``Px4Mode``: "OFFBOARD", "AUTO.LAND", ...; "PX4:main.sub" if unknown).
 
     A main mode other than AUTO ignores the sub mode (POSCTL's sub modes are variants of POSCTL).
     """

@@ -22,11 +22,12 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from enum import Enum
 
 import numpy as np
 
+from evland3d.execution.link import ModeRole
 from evland3d.execution.params import SupervisorLimits
+from evland3d.types import StrEnum
 
 log = logging.getLogger(__name__)
 
@@ -34,10 +35,9 @@ log = logging.getLogger(__name__)
 TRANSITIONS_MAX = 1000
 
 
-class SupervisorState(str, Enum):
+class SupervisorState(StrEnum):
     """The supervisor's states. Each is also its name as a string: ``SupervisorState.SEARCH == "SEARCH"``,
-    and ``str()``, f-strings, ``%s`` and JSON give the bare name (as ``enum.StrEnum`` of Python 3.11 does;
-    this form also runs on 3.10, which the project supports)."""
+    and ``str()``, f-strings, ``%s`` and JSON give the bare name."""
 
     SEARCH = "SEARCH"  # no site committed: fly the search pattern
     LOCKED = "LOCKED"  # a site is committed: lock the tracker on it
@@ -46,12 +46,6 @@ class SupervisorState(str, Enum):
     TOUCHDOWN = "TOUCHDOWN"  # LAND mode has the vehicle
     HOLD = "HOLD"  # doubt (lost track, stale frames, link): hold, re-acquire
     ABORT = "ABORT"  # site released: climb, then search again; or handed back
-
-    def __str__(self) -> str:
-        return self.value
-
-    def __format__(self, format_spec: str) -> str:
-        return format(self.value, format_spec)
 
 
 SEARCH, LOCKED, ALIGN, DESCEND, TOUCHDOWN, HOLD, ABORT = SupervisorState
@@ -82,7 +76,7 @@ class Directive:
 
     state: SupervisorState
     velocity: np.ndarray | None  # None: send no setpoint at all (stop commanding)
-    request_mode: str | None = None
+    request_mode: ModeRole | None = None
     reacquire: bool = False
     release_site: bool = False  # forget the committed site: the selector must commit afresh
     landing_target: bool = False  # send this frame's LANDING_TARGET (precision-landing descent)
@@ -121,7 +115,7 @@ class LandingSupervisor:
 
     def step(self, ob: Observation) -> Directive:
         d = self._step(ob)
-        if d.request_mode == "GUIDED" and self._guided_requested_s is None:
+        if d.request_mode == ModeRole.GUIDED and self._guided_requested_s is None:
             self._guided_requested_s = ob.now_s
         elif ob.in_guided:
             self._guided_requested_s = None
@@ -152,18 +146,18 @@ class LandingSupervisor:
         if not ob.in_guided and not (landing_on_target and ob.in_land):
             asked = self._guided_requested_s
             if ob.in_land and asked is not None and now - asked < lim.mode_switch_s:
-                return Directive(self.state, None, request_mode="GUIDED", reason="waiting for GUIDED")
+                return Directive(self.state, None, request_mode=ModeRole.GUIDED, reason="waiting for GUIDED")
             if self.state not in (SEARCH, ABORT):
                 self._go(now, ABORT, "autopilot left GUIDED: handing back")
                 self._abort_until_s = None
                 return Directive(ABORT, None, release_site=True, reason="handed back")
             if self.state == ABORT and self._climb_pending:  # aborted out of LAND: ask again
-                return Directive(ABORT, None, request_mode="GUIDED", reason="abort: waiting for GUIDED")
+                return Directive(ABORT, None, request_mode=ModeRole.GUIDED, reason="abort: waiting for GUIDED")
             return Directive(self.state, None, reason="not in GUIDED: the pilot or autopilot has control")
         if not ob.frame_age_s <= lim.stale_frame_s:  # NaN (unknown age) is stale too
             self._go(now, HOLD, f"depth frames stale ({ob.frame_age_s:.2f} s)")
             return Directive(
-                HOLD, np.zeros(3), request_mode="GUIDED" if landing_on_target else None, reason="stale frames"
+                HOLD, np.zeros(3), request_mode=ModeRole.GUIDED if landing_on_target else None, reason="stale frames"
             )
         return None
 
@@ -202,7 +196,10 @@ class LandingSupervisor:
         if v is None or not np.all(np.isfinite(v)):
             self._go(ob.now_s, HOLD, "non-finite servo command")
             return Directive(
-                HOLD, np.zeros(3), request_mode="GUIDED" if landing_on_target else None, reason="non-finite command"
+                HOLD,
+                np.zeros(3),
+                request_mode=ModeRole.GUIDED if landing_on_target else None,
+                reason="non-finite command",
             )
         return self._servo(ob, v)
 
@@ -218,7 +215,7 @@ class LandingSupervisor:
             if lost_for < lim.lost_hold_s:  # LAND keeps its last estimate; send no new target
                 return Directive(DESCEND, None, reacquire=True, reason="no track: no landing target")
             self._go(now, HOLD, "track lost during the precision descent: back to GUIDED, holding")
-            return Directive(HOLD, np.zeros(3), request_mode="GUIDED", reacquire=True, reason="no track")
+            return Directive(HOLD, np.zeros(3), request_mode=ModeRole.GUIDED, reacquire=True, reason="no track")
         if lost_for >= lim.lost_hold_s or self.state != LOCKED:
             self._go(now, HOLD, "track lost: holding, re-acquiring from the belief grid")
         return Directive(self.state, np.zeros(3), reacquire=True, reason="no track")
@@ -234,7 +231,7 @@ class LandingSupervisor:
                 return Directive(
                     DESCEND,
                     None,
-                    request_mode="LAND",
+                    request_mode=ModeRole.LAND,
                     landing_target=True,
                     reason="precision landing: LAND with LANDING_TARGET",
                 )
@@ -243,11 +240,11 @@ class LandingSupervisor:
                 self._go(now, TOUCHDOWN, f"{ob.height_m:.2f} m above the site: LAND finishes alone")
                 return Directive(TOUCHDOWN, None)
             if not ob.in_land:  # LAND requested, not yet reported: hold and ask again
-                return Directive(DESCEND, np.zeros(3), request_mode="LAND", reason="waiting for LAND")
+                return Directive(DESCEND, np.zeros(3), request_mode=ModeRole.LAND, reason="waiting for LAND")
             return Directive(DESCEND, None, landing_target=True)
         if self.state == DESCEND and ob.height_m is not None and ob.height_m < lim.land_handover_m:
             self._go(now, TOUCHDOWN, f"{ob.height_m:.2f} m above the site: LAND mode takes over")
-            return Directive(TOUCHDOWN, None, request_mode="LAND")
+            return Directive(TOUCHDOWN, None, request_mode=ModeRole.LAND)
         if self.state == ALIGN:
             v = np.array([v[0], v[1], 0.0])  # hold altitude until aligned
         return Directive(self.state, v)
@@ -257,6 +254,6 @@ class LandingSupervisor:
         self._lost_since = None
         if not ob.in_guided:  # precision descent in LAND: take GUIDED back, then climb
             self._abort_until_s, self._climb_pending = None, True
-            return Directive(ABORT, None, request_mode="GUIDED", release_site=True, reason=reason)
+            return Directive(ABORT, None, request_mode=ModeRole.GUIDED, release_site=True, reason=reason)
         self._abort_until_s = ob.now_s + self.limits.abort_climb_m / self.v_z_max_mps
         return Directive(ABORT, np.array([0.0, 0.0, -self.v_z_max_mps]), release_site=True, reason=reason)

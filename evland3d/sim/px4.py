@@ -50,6 +50,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from evland3d.execution.mavlink_messages import (
     PX4_MODES,
+    Px4Mode,
     px4_custom_mode,
     px4_mode_name,
 )
@@ -78,20 +79,20 @@ COM_OF_LOSS_T_S = 1.0  # commander_params.c default
 PLD_BTOUT_S = 5.0  # precland_params.c defaults
 PLD_HACC_RAD_M = 0.2
 PLD_FAPPR_ALT_M = 0.1
-OFFBOARD_LOSS_ACTIONS = {"position": "POSCTL", "hold": "AUTO.LOITER", "land": "AUTO.LAND"}
+OFFBOARD_LOSS_ACTIONS = {"position": Px4Mode.POSCTL, "hold": Px4Mode.AUTO_LOITER, "land": Px4Mode.AUTO_LAND}
 
 #: internal behaviour (the shared core's ArduCopter-numbered control modes) of each simulated PX4 mode
 _BEHAVIOUR = {
-    "OFFBOARD": core.GUIDED,
-    "AUTO.LAND": core.LAND,
-    "AUTO.PRECLAND": core.LAND,
-    "AUTO.LOITER": core.LOITER,
-    "POSCTL": core.LOITER,
-    "ALTCTL": core.LOITER,
-    "MANUAL": core.LOITER,
-    "STABILIZED": core.LOITER,
+    Px4Mode.OFFBOARD: core.GUIDED,
+    Px4Mode.AUTO_LAND: core.LAND,
+    Px4Mode.AUTO_PRECLAND: core.LAND,
+    Px4Mode.AUTO_LOITER: core.LOITER,
+    Px4Mode.POSCTL: core.LOITER,
+    Px4Mode.ALTCTL: core.LOITER,
+    Px4Mode.MANUAL: core.LOITER,
+    Px4Mode.STABILIZED: core.LOITER,
 }
-_AUTO = ("AUTO.LAND", "AUTO.PRECLAND", "AUTO.LOITER")
+_AUTO = (Px4Mode.AUTO_LAND, Px4Mode.AUTO_PRECLAND, Px4Mode.AUTO_LOITER)
 
 
 class SimPX4(core.SimAutopilot):
@@ -113,7 +114,7 @@ class SimPX4(core.SimAutopilot):
         system_id: int = 1,
         land_speed_mps: float = 0.5,
         *,
-        initial_mode: str = "AUTO.LOITER",
+        initial_mode: str = Px4Mode.AUTO_LOITER,
         com_of_loss_t_s: float = COM_OF_LOSS_T_S,
         offboard_loss_action: str = "position",
         pld_btout_s: float = PLD_BTOUT_S,
@@ -133,8 +134,8 @@ class SimPX4(core.SimAutopilot):
         self.pld_fappr_alt_m = float(pld_fappr_alt_m)
         self.last_offboard_signal_s = -math.inf
         self._precland_descending = False
-        self.px4_mode = "AUTO.LOITER" if vehicle.landed else initial_mode
-        self._start_in_offboard = not vehicle.landed and initial_mode == "OFFBOARD"
+        self.px4_mode = Px4Mode.AUTO_LOITER if vehicle.landed else initial_mode
+        self._start_in_offboard = not vehicle.landed and initial_mode == Px4Mode.OFFBOARD
         self._apply_mode(self.px4_mode)
 
     # -- modes -----------------------------------------------------------
@@ -146,7 +147,7 @@ class SimPX4(core.SimAutopilot):
     def _apply_mode(self, name: str) -> None:
         behaviour = _BEHAVIOUR[name]
         self.px4_mode = name
-        if behaviour != self.mode or name == "AUTO.PRECLAND":
+        if behaviour != self.mode or name == Px4Mode.AUTO_PRECLAND:
             self.mode = behaviour
             self._enter_mode(behaviour)
         self._precland_descending = False
@@ -165,7 +166,7 @@ class SimPX4(core.SimAutopilot):
         if name not in _BEHAVIOUR:
             self._text(R.MAV_SEVERITY_WARNING, f"Mode {name} not simulated")
             return R.MAV_RESULT_TEMPORARILY_REJECTED
-        if name == "OFFBOARD" and not self._offboard_signal_ok(self._now):
+        if name == Px4Mode.OFFBOARD and not self._offboard_signal_ok(self._now):
             self._text(R.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available")
             return R.MAV_RESULT_TEMPORARILY_REJECTED
         if name != self.px4_mode:
@@ -247,7 +248,7 @@ class SimPX4(core.SimAutopilot):
                 self._text(R.MAV_SEVERITY_CRITICAL, "SET_POSITION_TARGET_LOCAL_NED invalid", once_key="invalid")
             return  # acceleration-only setpoints are not simulated
         self.last_offboard_signal_s = now_s  # offboard_control_mode published in any mode
-        if self.px4_mode != "OFFBOARD":
+        if self.px4_mode != Px4Mode.OFFBOARD:
             return  # trajectory_setpoint only once in OFFBOARD
         if pos_ok and vel_ok:
             self._guided_sub = "posvel"
@@ -292,11 +293,11 @@ class SimPX4(core.SimAutopilot):
     # -- control ---------------------------------------------------------
 
     def _control(self, dt: float, now_s: float):
-        if not (self.armed and self.px4_mode in ("AUTO.LAND", "AUTO.PRECLAND")) or self.land_complete:
+        if not (self.armed and self.px4_mode in (Px4Mode.AUTO_LAND, Px4Mode.AUTO_PRECLAND)) or self.land_complete:
             return super()._control(dt, now_s)
         p = self.vehicle.position_world
         cmd = np.zeros(3)
-        if self.px4_mode == "AUTO.LAND":
+        if self.px4_mode == Px4Mode.AUTO_LAND:
             cmd[:2] = clip_norm(core.POS_P * (self._hold_pos[:2] - p[:2]), core.SPEED_XY_MPS)
             cmd[2] = -self.land_speed_mps
             return cmd, 0.0
@@ -323,7 +324,7 @@ class SimPX4(core.SimAutopilot):
         if self._start_in_offboard:
             self._start_in_offboard = False
             self.last_offboard_signal_s = now_s
-        if self.px4_mode == "OFFBOARD" and self.armed and not self._offboard_signal_ok(now_s):
+        if self.px4_mode == Px4Mode.OFFBOARD and self.armed and not self._offboard_signal_ok(now_s):
             self._failsafe_offboard_loss()
         super().step(dt, now_s)
 
@@ -333,11 +334,11 @@ class SimPX4(core.SimAutopilot):
     def base_mode(self) -> int:
         R = mavlink2
         f = R.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | R.MAV_MODE_FLAG_STABILIZE_ENABLED
-        if self.px4_mode in ("MANUAL", "ALTCTL", "POSCTL", "STABILIZED"):
+        if self.px4_mode in (Px4Mode.MANUAL, Px4Mode.ALTCTL, Px4Mode.POSCTL, Px4Mode.STABILIZED):
             f |= R.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
-        if self.px4_mode in ("POSCTL", "OFFBOARD") or self.px4_mode in _AUTO:
+        if self.px4_mode in (Px4Mode.POSCTL, Px4Mode.OFFBOARD) or self.px4_mode in _AUTO:
             f |= R.MAV_MODE_FLAG_GUIDED_ENABLED
-        if self.px4_mode in _AUTO or self.px4_mode == "OFFBOARD":
+        if self.px4_mode in _AUTO or self.px4_mode == Px4Mode.OFFBOARD:
             f |= R.MAV_MODE_FLAG_AUTO_ENABLED
         if self.armed:
             f |= R.MAV_MODE_FLAG_SAFETY_ARMED

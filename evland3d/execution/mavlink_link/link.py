@@ -12,6 +12,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from evland3d.config import AUTOPILOTS  # ardupilot | px4 | auto
+from evland3d.execution.link import ModeRole
 from evland3d.execution.mavlink_link.connection import LinkError, open_connection
 from evland3d.execution.mavlink_link.px4 import PX4_ROLE_OF, Px4Dialect
 from evland3d.execution.mavlink_link.receive import TelemetryReceiver
@@ -25,7 +26,7 @@ from evland3d.execution.mavlink_link.telemetry import (
     SentCommand,
     command_name,
 )
-from evland3d.execution.mavlink_messages import COPTER_MODES, CompanionEncoder, px4_mode_name
+from evland3d.execution.mavlink_messages import COPTER_MODES, CompanionEncoder, CopterMode, Px4Mode, px4_mode_name
 
 logger = logging.getLogger(__name__)
 
@@ -308,7 +309,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
 
     @property
     def in_guided(self) -> bool:
-        return self._mode == "GUIDED"
+        return self._mode == ModeRole.GUIDED
 
     @property
     def distance_m(self) -> float | None:
@@ -387,7 +388,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
                 self._on_px4_mode_change(native)
         self._native_mode = native
         self._mode = name
-        if px4 and native == "OFFBOARD" and not self._stream_on:
+        if px4 and native == Px4Mode.OFFBOARD and not self._stream_on:
             self._start_stream(now_s)  # in OFFBOARD the companion has control: keep PX4's stream alive
 
     def _check_dialect(self, autopilot: int) -> None:
@@ -475,7 +476,8 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         if self._dialect_problem is not None:
             return self._dialect_problem
         if need_mode and not self.in_guided:
-            return f"autopilot in {self._native_mode}, not {'OFFBOARD' if self.dialect == 'px4' else 'GUIDED'}"
+            wanted = Px4Mode.OFFBOARD if self.dialect == "px4" else CopterMode.GUIDED
+            return f"autopilot in {self._native_mode}, not {wanted}"
         return None
 
     def request_mode(self, name: str, now_s: float | None = None) -> bool:

@@ -10,14 +10,24 @@ import math
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from evland3d.execution.mavlink_messages import PX4_MODES
+from evland3d.execution.link import ModeRole
+from evland3d.execution.mavlink_messages import PX4_MODES, CopterMode, Px4Mode
 from evland3d.geometry.frames import rotation_ned_body
 
 logger = logging.getLogger(__name__)
 
 #: PX4 modes serving the Link roles (evland3d.execution.link)
-PX4_ROLE_OF = {"OFFBOARD": "GUIDED", "AUTO.LAND": "LAND", "AUTO.PRECLAND": "LAND"}
-PX4_ALIASES = {"LOITER": "AUTO.LOITER", "BRAKE": "AUTO.LOITER", "HOLD": "AUTO.LOITER"}
+PX4_ROLE_OF = {
+    Px4Mode.OFFBOARD: ModeRole.GUIDED,
+    Px4Mode.AUTO_LAND: ModeRole.LAND,
+    Px4Mode.AUTO_PRECLAND: ModeRole.LAND,
+}
+#: other names a request may use for a PX4 mode (ArduCopter's holding modes, PX4's "Hold")
+PX4_ALIASES = {
+    CopterMode.LOITER: Px4Mode.AUTO_LOITER,
+    CopterMode.BRAKE: Px4Mode.AUTO_LOITER,
+    "HOLD": Px4Mode.AUTO_LOITER,
+}
 PX4_MIN_STREAM_HZ = 2.0  # PX4: "the vehicle must be receiving setpoints at > 2 Hz" (offboard docs)
 
 
@@ -71,7 +81,7 @@ class Px4Dialect:
                 "PX4: setpoint stream running for %.2f s: requesting OFFBOARD", now - (self._stream_since_s or now)
             )
             self.acks.pop(mavlink2.MAV_CMD_DO_SET_MODE, None)
-            self._emit(self.encoder.set_mode_px4("OFFBOARD"), now)
+            self._emit(self.encoder.set_mode_px4(Px4Mode.OFFBOARD), now)
 
     def _note_setpoint(self, now: float) -> None:
         self._last_setpoint_s = now
@@ -82,7 +92,7 @@ class Px4Dialect:
 
     def _on_px4_mode_change(self, native: str) -> None:
         """The pilot or a failsafe took PX4 out of OFFBOARD to a mode the link did not ask for: hand back."""
-        if native == "OFFBOARD":
+        if native == Px4Mode.OFFBOARD:
             self._offboard_pending = False
             return
         if native != self._requested_native and (self._stream_on or self._offboard_pending):
@@ -93,22 +103,22 @@ class Px4Dialect:
         AUTO.PRECLAND with ``precision_landing``), an ArduCopter holding mode (LOITER/BRAKE -> AUTO.LOITER)
         or a PX4 mode name itself. Raises ValueError for anything else."""
         key = str(name).upper()
-        if key == "GUIDED":
-            return "OFFBOARD"
-        if key == "LAND":
-            return "AUTO.PRECLAND" if self.precision_landing else "AUTO.LAND"
+        if key == ModeRole.GUIDED:
+            return Px4Mode.OFFBOARD
+        if key == ModeRole.LAND:
+            return Px4Mode.AUTO_PRECLAND if self.precision_landing else Px4Mode.AUTO_LAND
         key = PX4_ALIASES.get(key, key)
         if key not in PX4_MODES:
             raise ValueError(f"unknown PX4 mode {name!r} (GUIDED, LAND or one of {', '.join(PX4_MODES)})")
-        return key
+        return Px4Mode(key)
 
     def _request_px4_mode(self, native: str, now: float) -> bool:
         self._requested_native = native
-        if native == "OFFBOARD":
+        if native == Px4Mode.OFFBOARD:
             if self._closed:
                 return self._refuse(now, "COMMAND_LONG", "link closed")
             self._start_stream(now)
-            if self._native_mode != "OFFBOARD" and not self._stream_warm(now):
+            if self._native_mode != Px4Mode.OFFBOARD and not self._stream_warm(now):
                 if not self._offboard_pending:
                     logger.info("PX4: OFFBOARD queued until the setpoint stream has run %.1f s", self.offboard_warmup_s)
                 self._offboard_pending = True

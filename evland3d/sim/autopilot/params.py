@@ -7,18 +7,18 @@ import math
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from evland3d.execution.mavlink_messages import COPTER_MODES
+from evland3d.execution.mavlink_messages import COPTER_MODES, CopterMode
 
 mav = mavlink2  # the dialect module, for callers building messages
 
 COMPONENT_ID = mavlink2.MAV_COMP_ID_AUTOPILOT1
 
-STABILIZE = COPTER_MODES["STABILIZE"]  # 0
-ALT_HOLD = COPTER_MODES["ALT_HOLD"]  # 2
-GUIDED = COPTER_MODES["GUIDED"]  # 4
-LOITER = COPTER_MODES["LOITER"]  # 5
-LAND = COPTER_MODES["LAND"]  # 9
-BRAKE = COPTER_MODES["BRAKE"]  # 17
+STABILIZE = COPTER_MODES[CopterMode.STABILIZE]  # 0
+ALT_HOLD = COPTER_MODES[CopterMode.ALT_HOLD]  # 2
+GUIDED = COPTER_MODES[CopterMode.GUIDED]  # 4
+LOITER = COPTER_MODES[CopterMode.LOITER]  # 5
+LAND = COPTER_MODES[CopterMode.LAND]  # 9
+BRAKE = COPTER_MODES[CopterMode.BRAKE]  # 17
 MODE_NAMES = {number: name for name, number in COPTER_MODES.items()}
 """custom_mode number -> name of every simulated mode (the inverse of COPTER_MODES)."""
 ARMABLE_MODES = (STABILIZE, ALT_HOLD, GUIDED, LOITER)
