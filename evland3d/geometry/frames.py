@@ -79,3 +79,25 @@ def rotation_world_body(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np
 def rotation_ned_body(roll_rad: float, pitch_rad: float, yaw_ned_rad: float) -> np.ndarray:
     """(3, 3) R_ned_body, ZYX Euler angles as in MAVLink (yaw clockwise from north)."""
     return _rz(yaw_ned_rad) @ _ry(pitch_rad) @ _rx(roll_rad)
+
+
+def rotation_from_quaternion(x: float, y: float, z: float, w: float) -> np.ndarray:
+    """(3, 3) float64 rotation matrix of the quaternion (x, y, z, w), normalised here.
+
+    Scalar last, the order of ROS messages, TUM trajectories and scipy's ``Rotation.from_quat``;
+    a (w, x, y, z) quaternion (Open3D, Eigen's constructor, MAVLink's ATTITUDE_QUATERNION) is
+    passed as ``rotation_from_quaternion(q[1], q[2], q[3], q[0])``. The one definition of this
+    conversion in evland3d. Raises ValueError for a non-finite or zero-length quaternion.
+    """
+    q = np.array([x, y, z, w], dtype=np.float64)
+    n = np.linalg.norm(q)
+    if not np.isfinite(n) or n < 1e-9:
+        raise ValueError("degenerate quaternion")
+    x, y, z, w = q / n
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )

@@ -15,6 +15,7 @@ import numpy as np
 
 from evland3d.errors import SourceError
 from evland3d.geometry.checks import pose_problem
+from evland3d.geometry.frames import rotation_from_quaternion
 from evland3d.types import CameraIntrinsics
 
 #: frames associate by nearest timestamp within this window (docs/design.md)
@@ -100,7 +101,7 @@ def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
         nq = np.linalg.norm(q)
         if nq < 1e-6:
             raise SourceError(f"{path}:{no}: quaternion has zero length")
-        T = pose_matrix(np.array(v[1:4]), q / nq)
+        T = pose_matrix(np.array(v[1:4]), q)
         problem = pose_problem(T)
         if problem:
             raise SourceError(f"{path}:{no}: {problem}")
@@ -110,17 +111,9 @@ def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def pose_matrix(t: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
-    """(4, 4) rigid transform from translation and unit quaternion (x, y, z, w)."""
-    x, y, z, w = q_xyzw
-    R = np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    """(4, 4) rigid transform from translation and quaternion (x, y, z, w) (normalised)."""
     T = np.eye(4)
-    T[:3, :3] = R
+    T[:3, :3] = rotation_from_quaternion(*q_xyzw)
     T[:3, 3] = t
     return T
 

@@ -37,8 +37,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from evland3d.errors import FrameError, SourceError
+from evland3d.geometry.frames import rotation_from_quaternion
 from evland3d.io.base import Reader
-from evland3d.io.ros_messages import image_pixels, quat_to_rot, to_rgb
+from evland3d.io.ros_messages import image_pixels, to_rgb
 from evland3d.io.rosbag import BagEntry, Ros1Bag, StreamTimes, Sync, associate, one_line
 from evland3d.types import CameraIntrinsics, Frame
 
@@ -304,7 +305,7 @@ class RealSenseBagReader(Reader):
                 continue
             try:
                 q = msg.rotation
-                return topic[len(prefix) :], quat_to_rot(q.x, q.y, q.z, q.w)
+                return topic[len(prefix) :], rotation_from_quaternion(q.x, q.y, q.z, q.w)
             except (AttributeError, ValueError) as exc:
                 log.warning("%s: bad extrinsics on %s: %s", self.path, topic, one_line(exc))
         return None

@@ -2,8 +2,8 @@
 
 Message type names; depth images (``sensor_msgs/Image`` 16UC1 / mono16 / 32FC1
 and compressedDepth PNG ``CompressedImage``) as float32 metres; colour images
-as RGB; ``CameraInfo`` as ``CameraIntrinsics``; orientation quaternions and
-``geometry_msgs/Transform`` / ``Pose`` as rotation and (4, 4) matrices.
+as RGB; ``CameraInfo`` as ``CameraIntrinsics``; ``geometry_msgs/Transform`` /
+``Pose`` as (4, 4) matrices (quaternions by ``geometry.frames.rotation_from_quaternion``).
 Fields are read by name, so ROS 1 and ROS 2 message objects (rosbags or rclpy)
 are both taken. Every problem with a message is a ValueError naming it.
 """
@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from evland3d.geometry.frames import rotation_from_quaternion
 from evland3d.types import CameraIntrinsics
 
 IMAGE = "sensor_msgs/msg/Image"
@@ -31,22 +32,6 @@ MM_PER_M = np.float32(1000.0)
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 COMPRESSED_DEPTH_HEADER_BYTES = 12
 """compressed_depth_image_transport's ConfigHeader: int32 format, float32 depthParam[2]."""
-
-
-def quat_to_rot(x: float, y: float, z: float, w: float) -> np.ndarray:
-    """(3, 3) rotation matrix of a unit quaternion (normalised here)."""
-    q = np.array([x, y, z, w], dtype=np.float64)
-    n = np.linalg.norm(q)
-    if not np.isfinite(n) or n < 1e-9:
-        raise ValueError("degenerate quaternion")
-    x, y, z, w = q / n
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def to_rgb(msg) -> np.ndarray:
@@ -115,7 +100,7 @@ def transform_matrix(tr) -> np.ndarray:
     t = getattr(tr, "translation", None) or tr.position
     q = getattr(tr, "rotation", None) or tr.orientation
     T = np.eye(4)
-    T[:3, :3] = quat_to_rot(q.x, q.y, q.z, q.w)
+    T[:3, :3] = rotation_from_quaternion(q.x, q.y, q.z, q.w)
     T[:3, 3] = (t.x, t.y, t.z)
     if not np.all(np.isfinite(T)):
         raise ValueError("non-finite transform")
