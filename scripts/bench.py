@@ -1,10 +1,15 @@
 #!/usr/bin/env python3
 """Search-phase benchmarks, one thread: per-stage latency, memory over a long flight, scaling.
 
-    .venv/bin/python scripts/bench.py [--frames 200] [--long-frames 10000] [--tiny]
+    .venv/bin/python scripts/bench.py [--frames 200] [--long-frames 10000] [--sections 0,1,2,3,4] [--tiny]
 
 Prints, with the machine, its load (``os.getloadavg``, as ``uptime``) at every
 section, and the settings:
+0. (only when asked: ``--sections 0``) search-phase latency at the D435's
+   640x480 and 848x480 at the configured stride: median total, p95 and
+   per-stage medians of ``SitePipeline.step`` on the same rendered frames, on
+   the wall clock (so only meaningful on an idle machine); the figure the
+   latency target (<= 11 ms at 848x480) is checked against;
 1. per-stage latency at 848x480 and 1280x720, ``cloud.pixel_stride`` 1 and 2:
    median and p95 per stage of ``SitePipeline.step`` on rendered frames (a noisy
    ray-cast floor with boxes, camera 4 m up), the per-frame CPU time of the thread
@@ -40,9 +45,7 @@ from unittest import mock  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from benchmark import bench as stage_bench  # noqa: E402
 
 SIZES = [(320, 180), (424, 240), (640, 360), (848, 480), (1280, 720)]
 #: the sizes of the per-stage comparison (section 1)
@@ -66,6 +69,42 @@ def load_str() -> str:
         return "load average {:.2f}, {:.2f}, {:.2f}".format(*os.getloadavg())
     except OSError:  # pragma: no cover
         return "load average unknown"
+
+
+def stage_bench(intr, n_frames, height_m, seed, n_distinct=20):
+    """Per-stage latency (ms, the pipeline's stage clock) of ``n_frames`` steps of one SitePipeline on
+    ``n_distinct`` rendered views, cycled (the first 5 are warm-up). Returns ({stage: [ms]}, last result)."""
+    from evland3d.config import load_config
+    from evland3d.pipeline import SitePipeline
+    from evland3d.types import Frame
+
+    depths, poses = _frames(intr, n_distinct, height_m, seed)
+    pipe = SitePipeline(load_config())
+    per_stage = {}
+    for k in range(n_frames):
+        j = k % n_distinct
+        frame = Frame(
+            index=k, timestamp=0.1 * k, source="bench", depth_m=depths[j], intrinsics=intr, T_world_cam=poses[j]
+        )
+        res = pipe.step(frame)
+        if k >= min(5, n_frames - 1):  # warm-up
+            for name, v in res.latency_ms.items():
+                per_stage.setdefault(name, []).append(v)
+    return per_stage, res
+
+
+def print_d435_latency(n_frames, height_m, seed, n_distinct):
+    from evland3d.sim.depth_camera import D435_640, D435_848
+
+    print(f"\n0. search-phase latency at the D435 sizes, {n_frames} frames each, wall-clock ms [{load_str()}]")
+    for name, intr in (("640x480", D435_640), ("848x480", D435_848)):
+        stages, last = stage_bench(intr, n_frames, height_m, seed, n_distinct)
+        cols = "  ".join(f"{k} {np.median(v):6.2f}" for k, v in stages.items() if k != "total")
+        tot = np.asarray(stages["total"])
+        print(
+            f"   {name}: median total {np.median(tot):6.2f} ms (p95 {np.percentile(tot, 95):6.2f}, "
+            f"{last.n_points} points/frame) | per stage (median ms): {cols}"
+        )
 
 
 @contextlib.contextmanager
@@ -192,7 +231,11 @@ def main():
     ap.add_argument("--height", type=float, default=4.0, help="camera height above the floor, m")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tiny", action="store_true", help="a few frames of each (a smoke test)")
-    ap.add_argument("--sections", default="1,2,3,4", help="comma-separated sections to run (default all)")
+    ap.add_argument(
+        "--sections",
+        default="1,2,3,4",
+        help="comma-separated sections to run (default 1,2,3,4; 0: the D435-size latency on the wall clock)",
+    )
     args = ap.parse_args()
     sections = {int(x) for x in args.sections.split(",") if x.strip()}
     if args.tiny:
@@ -218,6 +261,8 @@ def main():
         f"camera {args.height} m above a floor with boxes; {load_str()}"
     )
 
+    if 0 in sections:
+        print_d435_latency(args.frames, args.height, args.seed, distinct)
     if 1 in sections:
         print_stages_against_reference(
             STAGE_SIZES[:1] if args.tiny else STAGE_SIZES, (1, 2), args.frames, args.height, args.seed, distinct

@@ -2,7 +2,7 @@
 """Cost of the commit cross-check: per commit, and the per-frame latency with and without it.
 
 Renders a noisy flat-floor-with-boxes recording with the ray-cast camera (as
-scripts/benchmark.py does) and steps two pipelines on the very same frames, one
+scripts/bench.py does) and steps two pipelines on the very same frames, one
 with ``crosscheck.enable`` true and one with it false, alternating frame by
 frame so that machine load hits both alike. Prints the median / p95 per-frame
 total of each, how many frames ran the check, and the cost of one check on the
