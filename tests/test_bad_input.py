@@ -112,6 +112,7 @@ def test_console_script_exit_code_and_single_line(tmp_path):
     assert r.stderr.strip().splitlines() == [f"evland3d: error: {tmp_path / 'missing'}: no such file or folder"]
 
 
+@pytest.mark.slow
 def test_bad_frame_in_the_middle_is_skipped_counted_and_the_run_completes(tmp_path, capsys, caplog):
     rec = record(scenes.flat_floor_with_boxes(seed=0), tmp_path / "rec", n=8)
     bad = sorted((rec / "depth").iterdir())[3]
@@ -353,6 +354,7 @@ def test_scene_mesh_larger_than_the_limit_is_refused_before_reading(tmp_path, ca
     _fails(["simulate", str(f), "--out", str(tmp_path / "o")], capsys, "m.ply", "MiB")
 
 
+@pytest.mark.slow
 def test_decoder_noise_does_not_reach_stderr(tmp_path):
     """libpng / RPly print on the process's stderr themselves: a real subprocess sees only the one line."""
     root = _tum(tmp_path / "rec")

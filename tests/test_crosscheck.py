@@ -186,6 +186,7 @@ def _dist_to_stone(site):
     return math.hypot(site["center_world"][0] - STONE_XY[0], site["center_world"][1] - STONE_XY[1])
 
 
+@pytest.mark.slow
 def test_a_stone_the_grid_accepts_is_refused_and_the_search_moves_on(stone_recording, tmp_path):
     scene, rec = stone_recording
     _, clearance = scene.ground_truth()
@@ -218,6 +219,7 @@ def test_at_stride_1_the_grid_alone_keeps_clear_of_the_stone(stone_recording, tm
     assert d["status"] == "selected" and clearance.at(*d["site"]["center_world"][:2]) >= 0.95 / 2
 
 
+@pytest.mark.slow
 def test_inspect_shows_the_refusal(stone_recording, tmp_path, capsys):
     from evland3d.cli import main
 

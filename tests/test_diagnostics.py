@@ -84,6 +84,7 @@ def _assert_picture(path: Path, size: tuple[int, int] | None, data: bool = True)
         assert (img.mean(axis=2) < 0.9).mean() > 0.05, f"{path.name} is almost all white"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("source", ["tum_inspect", "bag_report", "sim_report"])
 def test_every_panel_is_written_with_its_size_and_is_not_blank(source, request):
     _, panels, _ = request.getfixturevalue(source)
@@ -184,6 +185,7 @@ def test_report_is_self_contained(source, request):
     assert "median (ms)" in page and "rho_min_m: 0.55" in page
 
 
+@pytest.mark.slow
 def test_report_renders_in_headless_chromium(sim_report, tmp_path):
     exe = shutil.which("chromium") or shutil.which("chromium-browser")
     if exe is None:
@@ -207,6 +209,7 @@ def test_report_renders_in_headless_chromium(sim_report, tmp_path):
     assert (img.mean(axis=2) < 0.8).mean() > 0.1  # the images were decoded and drawn
 
 
+@pytest.mark.slow
 def test_inspector_script_falls_back_to_pngs_without_a_display(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     env["PYTHONPATH"] = str(ROOT)
@@ -250,6 +253,7 @@ def test_velocity_panel_reads_the_onboard_log(tmp_path):
     assert read_velocity_log(tmp_path / "missing.csv") is None
 
 
+@pytest.mark.slow
 def test_collector_changes_nothing_the_run_computes(tmp_path, bag_report):
     """Same decision and frames (latency aside) with and without the collector; same flight too."""
     from evland3d.config import load_config

@@ -30,6 +30,7 @@ def _comparable(rows):
     return [{k: v for k, v in r.items() if k not in ("job_wall_s", "step_ms_median", "crosscheck_ms")} for r in rows]
 
 
+@pytest.mark.slow
 def test_local_pool_and_loopback_dask_cluster_give_the_same_scores():
     pytest.importorskip("distributed")
     jobs = make_jobs(["warehouse", "transient"], [0], n_frames=10, sensitivity_seeds=0)
@@ -58,6 +59,7 @@ def test_local_pool_and_loopback_dask_cluster_give_the_same_scores():
     assert all(r["step_ms_median"] > 0 for r in local)
 
 
+@pytest.mark.slow
 def test_undersized_patches_fool_only_the_no_footprint_ablation():
     scene = build_scene("undersized", 0)
     _, clearance = scene.ground_truth()
@@ -101,6 +103,7 @@ def test_px4_baseline_has_no_site_without_enough_points():
     assert not res.commit and res.n_landable == 0
 
 
+@pytest.mark.slow
 def test_evaluate_command_writes_the_tables_and_plots(tmp_path):
     out = tmp_path / "ev"
     rc = main(
@@ -149,6 +152,7 @@ def test_evaluate_rejects_an_unknown_case_in_one_line(tmp_path, capsys):
     assert rc == 2 and err.startswith("evland3d: error: unknown evaluation case(s) moon") and err.count("\n") == 1
 
 
+@pytest.mark.slow
 def test_bench_script_runs_in_tiny_mode_and_prints_its_figures():
     p = subprocess.run(
         [sys.executable, str(ROOT / "scripts" / "bench.py"), "--tiny", "--long-frames", "120"],
@@ -171,6 +175,7 @@ def test_bench_script_runs_in_tiny_mode_and_prints_its_figures():
         assert needle in p.stdout, needle
 
 
+@pytest.mark.slow
 def test_transient_seed_9_no_longer_commits_on_the_artefact():
     """Regression: the evaluation's one transient commit of the full method (seed 9, frame 5).
 
@@ -185,6 +190,7 @@ def test_transient_seed_9_no_longer_commits_on_the_artefact():
     assert rows["framewise"]["committed"] is True and rows["framewise"]["unsafe"] is True
 
 
+@pytest.mark.slow
 def test_rubble_seed_0_commits_only_clear_of_the_patch_edge():
     """Regression: the evaluation's last unsafe commit of the full method (rubble seed 0).
 

@@ -72,6 +72,7 @@ def _bad_poses():
     return st.one_of(extreme, scaled, reflected, sheared, last_row, st.just(np.zeros((4, 4))))
 
 
+@pytest.mark.slow
 @settings(max_examples=60)
 @given(T=_bad_poses(), before=st.integers(0, 3))
 def test_a_frame_with_a_bad_pose_is_rejected_and_changes_nothing(T, before):
@@ -84,6 +85,7 @@ def test_a_frame_with_a_bad_pose_is_rejected_and_changes_nothing(T, before):
     _same(s0, _state(p))
 
 
+@pytest.mark.slow
 @settings(max_examples=60)
 @given(v=BIG, k=st.integers(1, 50), world=st.booleans(), before=st.integers(0, 2), data=st.data())
 def test_a_frame_with_points_at_extreme_coordinates_changes_nothing(v, k, world, before, data):

@@ -185,6 +185,7 @@ def test_the_seeds_themselves_read_cleanly(tmp_path):
 # --------------------------------------------------------------------------- #
 
 
+@pytest.mark.slow
 @settings(max_examples=300)
 @given(data=st.data(), name=st.sampled_from(sorted(TUM)))
 def test_fuzzed_tum_folder_ends_in_the_documented_error_or_skipped_frames(data, name):
@@ -200,6 +201,7 @@ def test_fuzzed_tum_folder_ends_in_the_documented_error_or_skipped_frames(data, 
         assert got["source_error"] == 0 and got["frames"] + got["skipped"] == 3
 
 
+@pytest.mark.slow
 @settings(max_examples=500)
 @given(data=st.data(), name=st.sampled_from(sorted(CLOUDS)))
 def test_fuzzed_ply_pcd_ends_in_the_documented_error(data, name):
@@ -211,6 +213,7 @@ def test_fuzzed_ply_pcd_ends_in_the_documented_error(data, name):
     assert got["source_error"] == 0 and got["frames"] + got["skipped"] == 1
 
 
+@pytest.mark.slow
 @settings(max_examples=300)
 @given(data=st.data(), name=st.sampled_from(sorted(BAGS)))
 def test_fuzzed_bag_ends_in_the_documented_error_or_skipped_frames(data, name):
@@ -245,6 +248,7 @@ def _plausible(reader):
     assert np.isfinite(reader.depth_scale) and reader.depth_scale > 0
 
 
+@pytest.mark.slow
 @settings(max_examples=200)
 @given(
     key=st.sampled_from(["width", "height", "intrinsic_matrix", "depth_scale", "matrix element"]),

@@ -7,6 +7,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_fuzz_readers import mutate, mutations, read_everything
@@ -52,6 +53,7 @@ def test_the_seeds_read_cleanly(tmp_path):
         assert read_everything(tmp_path / name) == {"source_error": 0, "frames": 3, "skipped": 0}, name
 
 
+@pytest.mark.slow
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data(), name=st.sampled_from(sorted(SEEDS)))
 def test_fuzzed_ros_bag_ends_in_the_documented_error_or_skipped_frames(data, name):

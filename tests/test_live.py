@@ -54,6 +54,7 @@ def _schema_ok(topic, schema_name, encoding):
     return schema_name == want and encoding == "protobuf"
 
 
+@pytest.mark.slow
 def test_flight_reaches_a_viewer_on_every_channel_and_the_mcap_holds_the_same(tmp_path):
     cfg = load_config(overrides=SMALL_CAMERA + ["sim.duration_limit_s=3.0"])
     live = LiveView(cfg, ("127.0.0.1", 0), tmp_path / "live.mcap")
@@ -173,6 +174,7 @@ def _big_frames(n):
     return cfg, pipe, frames
 
 
+@pytest.mark.slow
 def test_a_viewer_that_stops_reading_never_holds_up_the_loop_and_another_keeps_receiving():
     """The stalled viewer is sent ~600 kB of depth per frame (far past any socket buffer). The loop
     is paced at 50 Hz so the publisher's thread keeps up: the messages reach the SDK, which must

@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 
@@ -21,6 +22,7 @@ from evland3d.execution.supervisor import LandingSupervisor, Observation  # noqa
 from evland3d.types import CameraIntrinsics  # noqa: E402
 
 
+@pytest.mark.slow
 def test_short_soak_memory_is_flat(monkeypatch):
     """400 frames of the soak flight through run_onboard (commit, ALIGN, HOLD, ABORT, SEARCH, ...):
     after the warm-up RSS grows by less than one frame's images per 20 frames (a loop that kept its

@@ -22,6 +22,8 @@ if not os.environ.get("CI"):
 import mavsdk  # noqa: E402
 from mavsdk.plugins.telemetry import FlightMode, Telemetry  # noqa: E402
 
+pytestmark = pytest.mark.slow  # each test runs MAVSDK against a simulated autopilot in real time
+
 START_NWU = (1.0, 2.0, 3.0)
 YAW_RAD = 0.5
 STEP_S = 0.02

@@ -28,6 +28,8 @@ from evland3d.onboard import run_onboard
 from evland3d.sim.autopilot import UdpAutopilotServer, make_sim_autopilot
 from evland3d.sim.vehicle import Vehicle
 
+pytestmark = pytest.mark.slow  # each test flies the onboard loop against the simulated autopilot
+
 LIMITS = (0.25, 0.30)
 TINY_CAMERA = [
     "sim.camera.width=212",

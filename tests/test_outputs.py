@@ -124,6 +124,7 @@ def test_a_second_process_into_a_folder_in_use_is_refused_and_the_first_untouche
     assert (out / "decision.json").read_text() == '{"status": "selected"}\n'
 
 
+@pytest.mark.slow
 def test_two_concurrent_processes_never_mix_one_folder(tmp_path):
     out = tmp_path / "o"
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parent.parent))
@@ -186,6 +187,7 @@ def test_an_output_path_that_is_not_a_writable_folder_is_one_line(tmp_path, caps
         assert rc == 2 and str(out) in _one_line(err)
 
 
+@pytest.mark.slow
 def test_file_size_limit_in_a_real_process_is_one_line(tmp_path):
     """A genuine kernel refusal (RLIMIT_FSIZE -> EFBIG), no simulation in the process under test."""
     import yaml
@@ -260,6 +262,7 @@ def test_a_signal_stops_inspect_with_130_and_no_report(tmp_path, capsys, signal_
     assert json.loads((tmp_path / "o" / "decision.json").read_text())["interrupted"] is True
 
 
+@pytest.mark.slow
 def test_sigterm_to_a_real_process_run(tmp_path):
     """The same through the real entry point and a real kill, as systemd or a container stop sends it."""
     rec = tmp_path / "rec"

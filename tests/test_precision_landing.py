@@ -172,6 +172,7 @@ def test_unknown_execution_mode_is_refused(capsys):
     assert "execution.mode" in err and "landing_target" in err
 
 
+@pytest.mark.slow
 def test_simulated_flight_lands_by_precision_landing(tmp_path):
     from test_simulate import SMALL_CAMERA
 
@@ -190,6 +191,7 @@ def test_simulated_flight_lands_by_precision_landing(tmp_path):
     assert landing["max_descent_speed_mps"] <= 0.30 + 1e-6
 
 
+@pytest.mark.slow
 def test_onboard_dry_run_in_precision_mode_sends_landing_targets_not_setpoints_in_land(tmp_path):
     """The onboard loop over a recorded descent: after LAND is asked for, only LANDING_TARGETs go out."""
     from test_simulate import SMALL_CAMERA

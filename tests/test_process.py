@@ -27,6 +27,7 @@ def floor30(tmp_path_factory):
     )
 
 
+@pytest.mark.slow
 def test_faster_recording_is_thinned_to_rate_hz_without_decoding(tmp_path, floor30):
     rec = Path(shutil.copytree(floor30, tmp_path / "rec"))
     for k, png in enumerate(sorted((rec / "depth").iterdir())):  # frames the 10 Hz loop must pass over
@@ -41,6 +42,7 @@ def test_faster_recording_is_thinned_to_rate_hz_without_decoding(tmp_path, floor
     assert d["status"] == "selected" and d["frame_index"] == 6
 
 
+@pytest.mark.slow
 def test_every_frame_with_rate_zero_and_max_frames(tmp_path, floor30):
     d, frames = process(floor30, tmp_path / "o", "rate_hz=0")
     assert d["frames_processed"] == 15 and d["frame_index"] == 2
@@ -63,6 +65,7 @@ def test_every_frame_with_rate_zero_and_max_frames(tmp_path, floor30):
     assert json.loads((tmp_path / "m" / "decision.json").read_text())["frames_processed"] == 4
 
 
+@pytest.mark.slow
 def test_no_commit_before_min_frames_even_when_the_posterior_says_so(tmp_path, floor30):
     """Frame 0's posterior already exceeds tau on open floor: the gate, not luck, stops it."""
     _, frames_fw = process(floor30, tmp_path / "fw", "rate_hz=0", "belief.temporal=false")

@@ -56,6 +56,7 @@ def _one_cell_grid(alpha, b0):
 # --------------------------------------------------------------------------- #
 
 
+@pytest.mark.slow
 @settings(max_examples=300)
 @given(params=likelihood_params(), value=ANY_FLOAT)
 def test_cue_probability_is_bounded_for_any_input(params, value):
@@ -64,6 +65,7 @@ def test_cue_probability_is_bounded_for_any_input(params, value):
     assert np.all(np.isfinite(p)) and np.all((p >= p_min) & (p <= p_max))
 
 
+@pytest.mark.slow
 @settings(max_examples=300)
 @given(
     params=likelihood_params(),
@@ -90,6 +92,7 @@ def test_belief_stays_in_unit_interval_and_never_nan(params, f, s, o, alpha, b0,
         assert np.all((b >= 0.0) & (b <= 1.0))
 
 
+@pytest.mark.slow
 @settings(max_examples=300)
 @given(
     params=likelihood_params(),
@@ -194,6 +197,7 @@ def servos(draw):
     )
 
 
+@pytest.mark.slow
 @settings(max_examples=800)
 @given(servo=servos(), centroid=FEATURES, Z=DEPTHS, height=DEPTHS)
 def test_servo_command_is_finite_and_within_limits_for_any_input(servo, centroid, Z, height):
@@ -221,6 +225,7 @@ def test_servo_refuses_a_config_without_finite_positive_limits(name, value):
         VisualServo(CameraIntrinsics(64, 48, 50.0, 50.0, 32.0, 24.0), **{name: value})
 
 
+@pytest.mark.slow
 @settings(max_examples=500)
 @given(
     v=st.one_of(st.tuples(ANY_FLOAT, ANY_FLOAT, ANY_FLOAT), hnp.arrays(np.float64, 3, elements=ANY_FLOAT)),
@@ -265,6 +270,7 @@ def observation_sequences(draw):
     return out
 
 
+@pytest.mark.slow
 @settings(max_examples=150)
 @given(obs=observation_sequences(), vz_max=st.floats(1e-3, 10.0))
 def test_supervisor_never_passes_on_a_non_finite_command_nor_commands_without_link_or_guided(obs, vz_max):
@@ -314,6 +320,7 @@ def _true_clearance_cells(mask, iy, ix):
     return np.sqrt(dx * dx + dy * dy).min()
 
 
+@pytest.mark.slow
 @settings(max_examples=300)
 @given(mask=hnp.arrays(np.bool_, st.tuples(st.integers(1, 14), st.integers(1, 14))), resolution_m=st.floats(1e-3, 10.0))
 def test_inscribed_radius_never_exceeds_the_true_radius(mask, resolution_m):

@@ -33,6 +33,8 @@ from evland3d.sim.depth_camera import DepthCamera, NoiseModel  # noqa: E402
 from evland3d.sim.recording import hover_poses, record_sequence  # noqa: E402
 from evland3d.types import CameraIntrinsics  # noqa: E402
 
+pytestmark = pytest.mark.slow  # each test starts ROS 2 nodes and replays a recording
+
 K = CameraIntrinsics(320, 240, 195.0, 195.0, 160.0, 120.0)
 TOPICS = [
     "io.depth_topic=/t/depth/image_rect_raw",

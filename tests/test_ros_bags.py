@@ -75,6 +75,7 @@ def test_every_frame_reads_as_its_tum_copy(flight, name):
             np.testing.assert_array_equal(f.color, g.color)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", [b[0] for b in BAGS])
 def test_each_bag_processes_to_the_same_site_as_the_tum_copy(flight, tmp_path, name):
     tum, bags = flight

@@ -74,6 +74,7 @@ def test_the_scanner_finds_what_it_looks_for():
     assert unsafe_calls(ok) == []
 
 
+@pytest.mark.slow
 def test_no_pickle_eval_exec_or_unsafe_yaml_in_the_package_and_scripts():
     files = sorted((ROOT / "evland3d").rglob("*.py")) + sorted((ROOT / "scripts").glob("*.py"))
     assert len(files) > 30
@@ -238,6 +239,7 @@ def test_signed_link_ignores_unsigned_and_wrongly_signed_commands_and_telemetry(
         peer.close()
 
 
+@pytest.mark.slow
 def test_onboard_on_a_signed_link_sends_nothing_to_an_unsigned_autopilot(tmp_path):
     keyfile = tmp_path / "k.key"
     keyfile.write_bytes(KEY)

@@ -76,6 +76,7 @@ def test_small_step_within_tolerance_does_not_split_the_floor():
     assert cm.at(0.0, 0.0) == pytest.approx(5.0, abs=TOL)  # one plateau up to the border
 
 
+@pytest.mark.slow
 def test_maps_round_trip_and_ground_height(tmp_path, box_on_floor):
     hm, cm = box_on_floor
     cm.save_npz(tmp_path / "c.npz")
@@ -132,6 +133,7 @@ def test_registry_holds_every_scene():
         scenes.build_scene("no_such_scene")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", NAMES)
 def test_scene_builds_deterministically_renders_and_has_ground_truth(name):
     scene = _scene(name, 0)
@@ -151,6 +153,7 @@ def test_scene_builds_deterministically_renders_and_has_ground_truth(name):
     assert np.isfinite(cm.clearance_m).all() and (cm.clearance_m >= 0).all()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1])
 @pytest.mark.parametrize("name", FEASIBLE)
 def test_scene_has_a_feasible_site(name, seed):
@@ -262,6 +265,7 @@ def test_mesh_file_scene_reads_a_good_mesh_and_gets_its_ground_truth(tmp_path):
     assert cm.at(0.0, 0.0) == pytest.approx(1.0, abs=TOL)
 
 
+@pytest.mark.slow
 def test_ground_truth_does_not_import_scenes():
     """The dependency goes one way: scenes -> ground_truth (no import circle)."""
     import subprocess

@@ -25,6 +25,7 @@ def simulate(tmp_path, name, scene, *extra, seed=0, record=None):
     return json.loads((out / "landing.json").read_text()), out
 
 
+@pytest.mark.slow
 def test_recorded_flight_replays_through_process_to_the_same_commit(tmp_path):
     rec = tmp_path / "rec"
     # the commit comes within a second: a 3 s flight is enough to replay it
@@ -52,6 +53,7 @@ def test_recorded_flight_replays_through_process_to_the_same_commit(tmp_path):
     assert gt.at(*b[:2]) >= 0.475 and gt.at(*a[:2]) >= 0.475  # the vehicle's radius: truly safe sites
 
 
+@pytest.mark.slow
 def test_same_seed_same_flight(tmp_path):
     limit = "sim.duration_limit_s=6.0"  # search, commit and part of the descent
     a, out_a = simulate(tmp_path, "a", "flat_floor_with_boxes", limit, seed=2)
@@ -62,6 +64,7 @@ def test_same_seed_same_flight(tmp_path):
     assert (out_a / "trajectory.csv").read_text() == (out_b / "trajectory.csv").read_text()
 
 
+@pytest.mark.slow
 def test_search_spiral_finds_the_only_feasible_site_out_of_view(tmp_path):
     """crates: small crates on rough ground, one 1.7 m pallet 2-3 m away, not under the start."""
     landing, out = simulate(tmp_path, "crates", "crates", seed=1)
@@ -88,6 +91,7 @@ def test_search_spiral_finds_the_only_feasible_site_out_of_view(tmp_path):
     assert np.ptp(path, axis=0).max() > 1.0  # it moved during the search
 
 
+@pytest.mark.slow
 def test_no_site_on_a_ramp_ends_the_search_at_its_time_limit(tmp_path):
     landing, _ = simulate(tmp_path, "ramp", "ramp", "search.time_limit_s=8.0")
     assert landing["outcome"] == "no_site" and landing["selected_site"] is None
@@ -119,6 +123,7 @@ def test_output_folder_that_is_a_file(tmp_path, capsys):
     assert len(err) == 1 and "taken" in err[0] and "cannot write" in err[0]
 
 
+@pytest.mark.slow
 def test_obstacle_dropping_onto_the_site_aborts_climbs_and_lands_elsewhere(tmp_path):
     landing, out = simulate(tmp_path, "intruder", "open_clutter", "sim.intruder_after_commit_s=6.0", seed=3)
     moves = [(a, b) for _, a, b, _ in landing["transitions"]]

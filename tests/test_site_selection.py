@@ -11,6 +11,8 @@ from scenario_helpers import flat_patch_hook, process, record
 
 from evland3d.sim import scenes
 
+pytestmark = pytest.mark.slow  # each test records and processes a rendered flight
+
 RHO_MIN = 0.55
 CRATES = [(-1.5, -1.0, 0.8, 0.4), (1.2, 1.0, 0.8, 0.4), (0.5, -1.2, 0.8, 0.45), (-1.0, 1.2, 0.8, 0.35)]
 

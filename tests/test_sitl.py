@@ -137,6 +137,7 @@ def test_bad_sitl_address_is_one_error_line_exit_2(tmp_path, capsys, url, proble
     assert problem in err[0] and url.split("//")[-1].split(":")[0] in err[0]
 
 
+@pytest.mark.slow
 def test_a_sitl_that_dies_mid_flight_leaves_a_hold_a_record_and_one_error_line(tmp_path):
     sitl, companion_port, _, camera = start_sitl(tmp_path)
     log = tmp_path / "onboard.jsonl"
@@ -177,6 +178,7 @@ def test_a_sitl_that_dies_mid_flight_leaves_a_hold_a_record_and_one_error_line(t
     assert last["hold_sent"] is True  # the hold went out before the companion stopped
 
 
+@pytest.mark.slow
 def test_a_companion_that_stops_answering_does_not_hang_the_sitl_and_guid_timeout_stops_the_vehicle(caplog):
     cfg = load_config(overrides=SMALL_CAMERA)
     scene = scenes.build_scene("flat_floor_with_boxes", seed=0)

@@ -112,6 +112,7 @@ def test_lock_on_spreads_features_inside_the_region(scene, cam):
     assert len(quads) == 4
 
 
+@pytest.mark.slow
 def test_centroid_follows_region_centre_while_descending_and_moving(scene, cam):
     """Known motion: lateral drift and descent from 4 m to 2.1 m; the region doubles in size."""
     c = np.array([0.4, -0.3, 0.0])
@@ -137,6 +138,7 @@ def test_centroid_follows_region_centre_while_descending_and_moving(scene, cam):
     assert res.feature_centroid is not None
 
 
+@pytest.mark.slow
 def test_tracks_at_848x480_with_sensor_noise(scene):
     """Default noise model (attitude jitter, rendered pose differs from the reported one)."""
     cam = DepthCamera(D435_848, NoiseModel())
@@ -157,6 +159,7 @@ def test_tracks_at_848x480_with_sensor_noise(scene):
         assert np.linalg.norm(res.centroid - truth) < 2.0
 
 
+@pytest.mark.slow
 def test_redetects_when_features_leave_the_view_then_reports_lost(scene, cam):
     """Camera flies +x at 3 m: the region slides out of the image's left edge."""
     c = np.array([0.5, 0.0, 0.0])
