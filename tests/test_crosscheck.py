@@ -212,6 +212,7 @@ def test_a_stone_the_grid_accepts_is_refused_and_the_search_moves_on(stone_recor
     assert d["crosscheck"]["ok"] is True and d["crosscheck"]["frame_index"] == d["frame_index"]
 
 
+@pytest.mark.slow
 def test_at_stride_1_the_grid_alone_keeps_clear_of_the_stone(stone_recording, tmp_path):
     scene, rec = stone_recording
     _, clearance = scene.ground_truth()
@@ -247,6 +248,7 @@ def _frames(scene, n=10, seed=0):
         )
 
 
+@pytest.mark.slow
 def test_disabled_gives_the_same_decisions_and_a_pass_holds_for_the_run_of_commits():
     frames = list(_frames(flat_floor_with_boxes(3, n_boxes=4)))
     on, off = SitePipeline(load_config()), SitePipeline(load_config(None, ["crosscheck.enable=false"]))

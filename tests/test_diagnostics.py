@@ -95,6 +95,7 @@ def test_every_panel_is_written_with_its_size_and_is_not_blank(source, request):
     _assert_picture(panels / "belief_over_time.png", (800, 450), data=False)  # a line plot: mostly white
 
 
+@pytest.mark.slow
 def test_simulated_flight_has_the_landing_panels_and_recordings_say_there_is_none(sim_report, bag_report):
     """The tracking and velocity panels of a flight hold data; those of a recording a note (mostly white)."""
     sim = {n: mpimg.imread(str(sim_report[1] / f"{n}.png"))[..., :3] for n in ("tracking", "velocity")}
@@ -105,6 +106,7 @@ def test_simulated_flight_has_the_landing_panels_and_recordings_say_there_is_non
         assert white_rec > white_sim + 0.15, n
 
 
+@pytest.mark.slow
 def test_inspect_prints_the_source_and_the_selected_site_exactly_as_decision_json(tum_inspect):
     out, _, text = tum_inspect
     d = json.loads((out / "decision.json").read_text())
@@ -168,6 +170,7 @@ class _Refs(HTMLParser):
                 self.refs.append((tag, k, v or ""))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("source", ["bag_report", "sim_report"])
 def test_report_is_self_contained(source, request):
     out, _, text = request.getfixturevalue(source)

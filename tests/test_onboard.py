@@ -13,6 +13,8 @@ from test_simulate import SMALL_CAMERA
 
 from evland3d.cli import main
 
+pytestmark = pytest.mark.slow  # every test flies the onboard loop on the recorded `flight`
+
 LIMITS = (0.25, 0.30)
 SEARCH_SPEED = 0.5  # search.speed_mps: the spiral flown in SEARCH (search.pattern: spiral, the default)
 
@@ -54,7 +56,6 @@ def _check_commands(records):
     return [v for state, v in cmds if state != "SEARCH"]
 
 
-@pytest.mark.slow
 def test_dry_run_logs_the_whole_decision_chain_and_sends_nothing(tmp_path, flight, capsys):
     log = tmp_path / "onboard.jsonl"
     assert (
@@ -69,7 +70,6 @@ def test_dry_run_logs_the_whole_decision_chain_and_sends_nothing(tmp_path, fligh
     assert "dry run" in capsys.readouterr().out
 
 
-@pytest.mark.slow
 def test_mavlink_path_against_the_simulated_autopilot(tmp_path, flight):
     from evland3d.config import SimVehicleConfig
     from evland3d.sim.autopilot import SimAutopilot, UdpAutopilotServer
@@ -110,7 +110,6 @@ def test_mavlink_path_against_the_simulated_autopilot(tmp_path, flight):
     assert np.linalg.norm(vehicle.velocity_world) > 0 or vehicle.landed  # the setpoints moved it
 
 
-@pytest.mark.slow
 def test_log_survives_kill_9(tmp_path, flight):
     """Killed mid-run (the process still running, no summary yet): every line that was in the log just
     before the kill is there afterwards, unchanged, and every complete line parses."""
@@ -140,7 +139,6 @@ def test_onboard_needs_a_flight_controller_or_dry_run(tmp_path, flight, capsys):
     assert "--mavlink" in capsys.readouterr().err
 
 
-@pytest.mark.slow
 def test_a_source_that_fails_mid_flight_holds_and_is_logged(tmp_path, flight):
     from evland3d.config import load_config
     from evland3d.errors import SourceError
@@ -205,7 +203,6 @@ def test_log_failing_mid_descent_holds_first(tmp_path, flight, monkeypatch):
     assert len(landing) == 5 and landing[-1]["state"] not in ("SEARCH", "TOUCHDOWN")  # commanding the landing
 
 
-@pytest.mark.slow
 def test_sigterm_holds_and_writes_the_final_summary_like_ctrl_c(tmp_path, flight):
     log = tmp_path / "onboard.jsonl"
     exe = [
