@@ -20,6 +20,12 @@ from evland3d.types import CameraIntrinsics
 
 #: frames associate by nearest timestamp within this window (docs/design.md)
 ASSOCIATION_WINDOW_S = 0.020
+#: every reader attaches a colour image to a depth frame only if it is at most this far in time
+COLOR_MAX_DT_S = 0.05
+#: every reader averages the accelerometer samples within this of a depth frame into ``Frame.accel_cam``
+#: (one sample is noisy; on a multirotor, vibration): +- this in recordings, the last this up to the
+#: frame's time from a live camera
+IMU_WINDOW_S = 0.05
 #: largest metadata file read (depth.txt of a 24 h recording at 30 Hz is ~90 MB; camera.json a few hundred bytes)
 MAX_TEXT_BYTES = 256 << 20
 MAX_JSON_BYTES = 1 << 20

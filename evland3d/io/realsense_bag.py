@@ -39,6 +39,7 @@ import numpy as np
 from evland3d.errors import FrameError, SourceError
 from evland3d.geometry.frames import rotation_from_quaternion
 from evland3d.io.base import Reader
+from evland3d.io.common import COLOR_MAX_DT_S, IMU_WINDOW_S
 from evland3d.io.ros_messages import image_pixels, to_rgb
 from evland3d.io.rosbag import BagEntry, Ros1Bag, StreamTimes, Sync, associate, one_line
 from evland3d.types import CameraIntrinsics, Frame
@@ -47,12 +48,6 @@ log = logging.getLogger(__name__)
 
 DEFAULT_DEPTH_UNIT_M = 0.001
 """Metres per depth count when the bag has no ``Depth Units`` option (D400 default)."""
-
-COLOR_MAX_DT_S = 0.05
-"""A colour image is attached to a depth frame only if it is at most this far in time."""
-
-ACCEL_WINDOW_S = 0.05
-"""Accel samples within +- this of a depth frame are averaged into ``Frame.accel_cam``."""
 
 _DATA_TOPIC = re.compile(r"^/device_(\d+)/sensor_(\d+)/([A-Za-z]+)_(\d+)/(image|imu)/data$")
 _DEPTH_ENCODINGS = {"mono16", "16uc1", "z16"}
@@ -94,7 +89,7 @@ class RealSenseBagReader(Reader):
       within ``COLOR_MAX_DT_S`` (50 ms), else None. It is the colour camera's
       own image (own resolution and viewpoint), not registered to depth.
     - ``accel_cam``: (3,) float64, m/s^2, mean of the accel samples within
-      +-``ACCEL_WINDOW_S`` (50 ms), rotated into the depth camera frame with
+      +-``IMU_WINDOW_S`` (50 ms), rotated into the depth camera frame with
       the bag's extrinsics (``tf`` topics). librealsense reports specific
       force (about +9.81 along up when still), which is the Frame convention.
       Without an accel extrinsic in the bag the accel axes are taken to be
@@ -403,7 +398,7 @@ class RealSenseBagReader(Reader):
         sync = self._accel_sync
         if sync is None:
             return None
-        samples = self._accel_values[sync.window(index, ACCEL_WINDOW_S)]
+        samples = self._accel_values[sync.window(index, IMU_WINDOW_S)]
         samples = samples[np.isfinite(samples).all(axis=1)]
         if len(samples) == 0:
             return None

@@ -114,7 +114,7 @@ class RealSenseLiveReader(Reader):
       aligned to depth);
     - ``accel_cam``: (3,) float64 m/s^2 in the depth camera frame (rotated
       with ``accel_profile.get_extrinsics_to(depth_profile)``): the mean of
-      the accel samples in the ``ACCEL_WINDOW_S`` up to the depth frame's
+      the accel samples in the ``IMU_WINDOW_S`` up to the depth frame's
       time (see :meth:`~evland3d.io.realsense_streams.StreamBuffer.accel_for`); None without an accel stream or when the
       samples are stale. librealsense reports specific force (+9.81 along up
       when still), the Frame convention.

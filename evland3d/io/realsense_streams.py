@@ -11,17 +11,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-log = logging.getLogger(__name__)
+from evland3d.io.common import COLOR_MAX_DT_S, IMU_WINDOW_S
 
-COLOR_MAX_DT_S = 0.05
-"""A colour image is attached to a depth frame only if at most this far in time (as the bag reader)."""
+log = logging.getLogger(__name__)
 
 COLOR_WAIT_S = 0.1
 """Live: how long a depth frame waits for a colour image later than itself (then the nearest is known)."""
-
-ACCEL_WINDOW_S = 0.05
-"""``Frame.accel_cam`` is the mean of the accel samples in the last ``ACCEL_WINDOW_S`` up to the
-depth frame's time (one sample is noisy; on a multirotor, vibration). As the bag reader's window."""
 
 ACCEL_MAX_AGE_S = 0.5
 """Without a sample in that window, the latest earlier one if at most this old, else none (stale)."""
@@ -142,12 +137,12 @@ class StreamBuffer:
         return rgb_of(image, fmt)
 
     def accel_for(self, t_s: float, domain, R_depth_accel: np.ndarray, path: str) -> np.ndarray | None:
-        """(3,) m/s^2, depth camera frame: mean of the accel samples in [t_s - ACCEL_WINDOW_S, t_s],
+        """(3,) m/s^2, depth camera frame: mean of the accel samples in [t_s - IMU_WINDOW_S, t_s],
         rotated by ``R_depth_accel`` (3, 3; accel axes -> depth camera axes).
 
         Without a sample in the window: the latest earlier one if at most
         ``ACCEL_MAX_AGE_S`` old, else the first later one within
-        ``ACCEL_WINDOW_S``, else None. Waits for a sample at or after ``t_s``
+        ``IMU_WINDOW_S``, else None. Waits for a sample at or after ``t_s``
         (``ACCEL_WAIT_S`` live, ``SYNC_WAIT_PLAYBACK_S`` playback).
         """
         with self.cond:
@@ -164,13 +159,13 @@ class StreamBuffer:
                 ACCEL_WAIT_S if self.live else SYNC_WAIT_PLAYBACK_S,
             )
             samples = [(ta, a) for ta, dom, a in self.accel if dom == domain]
-        window = [a for ta, a in samples if t_s - ACCEL_WINDOW_S <= ta <= t_s]
+        window = [a for ta, a in samples if t_s - IMU_WINDOW_S <= ta <= t_s]
         if window:
             return R_depth_accel @ np.mean(window, axis=0)
-        before = [(ta, a) for ta, a in samples if ta < t_s - ACCEL_WINDOW_S and t_s - ta <= ACCEL_MAX_AGE_S]
+        before = [(ta, a) for ta, a in samples if ta < t_s - IMU_WINDOW_S and t_s - ta <= ACCEL_MAX_AGE_S]
         if before:
             return R_depth_accel @ before[-1][1]
-        after = [(ta, a) for ta, a in samples if t_s < ta <= t_s + ACCEL_WINDOW_S]
+        after = [(ta, a) for ta, a in samples if t_s < ta <= t_s + IMU_WINDOW_S]
         if after:
             return R_depth_accel @ after[0][1]
         return None

@@ -52,7 +52,7 @@ import numpy as np
 
 from evland3d.errors import FrameError, SourceError
 from evland3d.io.base import Reader
-from evland3d.io.common import ASSOCIATION_WINDOW_S
+from evland3d.io.common import ASSOCIATION_WINDOW_S, COLOR_MAX_DT_S, IMU_WINDOW_S
 from evland3d.io.ros_messages import (
     COMPRESSED,
     ODOMETRY,
@@ -70,12 +70,6 @@ from evland3d.io.tf_tree import TfTree
 from evland3d.types import Frame
 
 log = logging.getLogger(__name__)
-
-COLOR_MAX_DT_S = 0.05
-"""A colour image is attached to a depth frame only if it is at most this far in time."""
-
-IMU_WINDOW_S = 0.05
-"""IMU samples within +- this of a depth frame are averaged into ``Frame.accel_cam``."""
 
 POSE_WINDOW_S = ASSOCIATION_WINDOW_S
 """A pose is matched to a depth frame only within this (the TUM association window)."""

@@ -30,7 +30,8 @@ import numpy as np
 
 from evland3d.errors import FrameError, SourceError
 from evland3d.io.base import Reader, Thinned
-from evland3d.io.ros_bag_reader import IMU_WINDOW_S, POSE_WINDOW_S
+from evland3d.io.common import IMU_WINDOW_S
+from evland3d.io.ros_bag_reader import POSE_WINDOW_S
 from evland3d.io.ros_messages import camera_intrinsics, decode_depth_message, transform_matrix
 from evland3d.io.rosbag import one_line
 from evland3d.types import Frame
