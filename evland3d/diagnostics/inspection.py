@@ -189,11 +189,11 @@ def run_inspect(source: str, cfg: Config, frame_k: int | None, out_dir: str | Pa
         snap,
         None,
         None,
-        cfg.feasibility.rho_min_m,
-        sel_id if sel_id is not None else (snap.best.region_id if snap.best else None),
-        cfg.ibvs.v_xy_max_mps,
-        cfg.ibvs.v_z_max_mps,
-        None,
+        rho_min_m=cfg.feasibility.rho_min_m,
+        selected_id=sel_id if sel_id is not None else (snap.best.region_id if snap.best else None),
+        v_xy_max=cfg.ibvs.v_xy_max_mps,
+        v_z_max=cfg.ibvs.v_z_max_mps,
+        t_commit=None,
         title=f"{Path(source).name}: frame {snap.frame_index} (t = {snap.timestamp:.2f} s)",
     )
     paths.update(write_evolution(panel_dir, collector))

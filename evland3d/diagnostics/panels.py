@@ -272,7 +272,7 @@ def _overlay_candidates(ax, snap: Snapshot, rho_min_m: float, selected_id: int |
     ax.legend(fontsize=6, loc="lower left")
 
 
-def draw_layer_map(fig, ax, snap: Snapshot, key: str, rho_min_m: float = 0.55, selected_id: int | None = None) -> None:
+def draw_layer_map(fig, ax, snap: Snapshot, key: str, rho_min_m: float, selected_id: int | None = None) -> None:
     title, label, cmap, vr = GRID_LAYERS[key]
     box = crop_box(snap.layers["n_obs"] > 0)
     im = top_down(ax, _layer_data(snap, key), snap.origin_xy, snap.resolution_m, box, cmap, vr)
@@ -446,13 +446,14 @@ def panel_specs(
 def write_panels(
     out_dir: str | Path,
     snap: Snapshot,
-    landing: LandingView | None = None,
-    vel: dict | None = None,
-    rho_min_m: float = 0.55,
-    selected_id: int | None = None,
-    v_xy_max: float = 0.25,
-    v_z_max: float = 0.30,
-    t_commit: float | None = None,
+    landing: LandingView | None,
+    vel: dict | None,
+    *,
+    rho_min_m: float,
+    selected_id: int | None,
+    v_xy_max: float,
+    v_z_max: float,
+    t_commit: float | None,
     title: str = "",
 ) -> dict[str, Path]:
     """Write every panel as ``<name>.png`` (PANEL_SIZE_PX) and ``sheet.png``; returns name -> path."""

@@ -139,11 +139,11 @@ def write_report(
                     snap,
                     collector.landing_view,
                     velocity,
-                    cfg.feasibility.rho_min_m,
-                    sel,
-                    cfg.ibvs.v_xy_max_mps,
-                    cfg.ibvs.v_z_max_mps,
-                    t_commit,
+                    rho_min_m=cfg.feasibility.rho_min_m,
+                    selected_id=sel,
+                    v_xy_max=cfg.ibvs.v_xy_max_mps,
+                    v_z_max=cfg.ibvs.v_z_max_mps,
+                    t_commit=t_commit,
                     title=title,
                 )
             )
