@@ -291,8 +291,6 @@ class ChannelEncoders:
     def landing(
         self, t, now_s, state, feats, centroid, target, image_error, n_tracked, depth_m, cmd, tail, have_color
     ) -> None:
-        m = self._m
-        k = float(self.cfg.image_decimation)
         ns, ts = self._ns(t), self._ts(t)
         t = now_s  # the payloads' time_s: the loop's clock, as in the supervisor's transitions
         self._ch["/ibvs"].log(
@@ -334,8 +332,13 @@ class ChannelEncoders:
             ),
             log_time=ns,
         )
-        if not have_color:
-            return
+        if have_color:
+            self._annotations(ts, ns, feats, centroid, target)
+
+    def _annotations(self, ts, ns: int, feats, centroid, target) -> None:
+        """/camera/annotations on the decimated colour image: features, target s* (cross), centroid s (circle)."""
+        m = self._m
+        k = float(self.cfg.image_decimation)
         pts = [
             m.PointsAnnotation(
                 timestamp=ts,
