@@ -379,9 +379,7 @@ STATE_COLOURS = {
 }
 
 
-def draw_velocity(
-    fig, ax, vel: dict | None, v_xy_max: float = 0.25, v_z_max: float = 0.30, t_commit: float | None = None
-) -> None:
+def draw_velocity(fig, ax, vel: dict | None, v_xy_max: float, v_z_max: float, t_commit: float | None = None) -> None:
     title = "velocity commands during the descent (body FRD)"
     if vel is None or not np.any(vel["state"] != "SEARCH"):
         return _note(ax, f"{NO_LANDING}:\nno velocity commands", title)
