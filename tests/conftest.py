@@ -1,4 +1,35 @@
-"""Shared pytest setup: a deterministic, database-less hypothesis profile for the property and fuzz tests."""
+"""Shared pytest setup: a deterministic, database-less hypothesis profile for the property and fuzz tests,
+and the load order of the two Fast DDS copies the optional extras bring (``load_ros_dds_before_pyrealsense2``)."""
+
+import importlib.util
+import sys
+
+
+def load_ros_dds_before_pyrealsense2() -> None:
+    """Load rclpy's Fast DDS (libfastdds 3.2) into this process before anything imports pyrealsense2.
+
+    pyrealsense2 (the 2.59 wheels) carries its own Fast DDS 2.x and exports that copy's singletons as
+    unique symbols (STB_GNU_UNIQUE: one address per process, the first library loaded defines it). Loaded
+    first, its 8-byte ``eprosima::Host::instance()::singleton`` is where libfastdds 3.2 later builds its
+    272-byte Host (id, MAC and the /etc/machine-id string): the 264 bytes past it overwrite pyrealsense2's
+    own static std::strings, and their destructors free() pieces of the machine id when the process
+    exits: a segmentation fault after every test has passed. With libfastdds loaded first the singletons
+    are its own, and pyrealsense2's (smaller, same-prefix) Host fits in them. ``import rclpy`` loads the
+    rmw implementation and its DDS library. Minimal reproducer: ``import pyrealsense2, rclpy;
+    rclpy.init(); rclpy.try_shutdown()`` exits with SIGSEGV; ``tests/test_ros2_node.py`` pins this order.
+    """
+    if "pyrealsense2" in sys.modules or importlib.util.find_spec("pyrealsense2") is None:
+        return
+    if importlib.util.find_spec("rclpy") is None:
+        return
+    try:
+        import rclpy  # noqa: F401
+    except ImportError:  # a broken install: the ROS tests report it (or skip), as without this
+        pass
+
+
+load_ros_dds_before_pyrealsense2()
+
 
 try:
     from hypothesis import HealthCheck, settings
@@ -16,26 +47,3 @@ else:
         suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
     )
     settings.load_profile("evland3d")
-
-
-def pytest_unconfigure(config):
-    """End the test process as soon as pytest has finished, keeping its exit status.
-
-    With every optional extra installed (rclpy with Fast DDS, MAVSDK's core, the Foxglove SDK, numba,
-    Open3D), the interpreter's own finalisation after the whole suite has run and reported can end in a
-    segmentation fault inside a native library (seen twice on the 2-core machine, never mid-test). Skipping
-    that finalisation keeps the reported result as the process's exit status; nothing of the tests' own
-    teardown is skipped (fixtures and plugins have finished by now).
-    """
-    import os
-    import sys
-
-    if os.environ.get("EVLAND3D_TEST_FULL_FINALIZE"):  # set it to reproduce the crash
-        return
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(int(getattr(config, "_evland3d_exitstatus", 0)))
-
-
-def pytest_sessionfinish(session, exitstatus):
-    session.config._evland3d_exitstatus = int(exitstatus)

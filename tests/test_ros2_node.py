@@ -276,3 +276,25 @@ def test_decision_publisher_sends_site_candidates_belief_grid_and_state(ros, tmp
     c0 = node.cfg.likelihood.obstacle_scale_m
     np.testing.assert_array_equal(cue[known], np.round(100 * np.abs(obstacle[known]) / (np.abs(obstacle[known]) + c0)))
     assert (cue[~known] == -1).all() and known.any()
+
+
+def test_a_process_with_pyrealsense2_and_rclpy_exits_cleanly_with_the_conftest_load_order():
+    """pyrealsense2 carries its own Fast DDS 2.x whose singletons are process-wide unique symbols;
+    imported before rclpy's Fast DDS 3.2 is loaded, the exit segfaults (``conftest.py``
+    ``load_ros_dds_before_pyrealsense2``). A fresh process in the test session's order: conftest, then
+    pyrealsense2, then a ROS context with a node, then a normal interpreter exit."""
+    import subprocess
+    import sys
+
+    if not os.environ.get("CI"):
+        pytest.importorskip("pyrealsense2")
+    here = os.path.dirname(os.path.abspath(__file__))
+    script = (
+        f"import sys; sys.path.insert(0, {here!r}); import conftest; import pyrealsense2, rclpy; "
+        "rclpy.init(); rclpy.create_node('evland3d_load_order').destroy_node(); rclpy.try_shutdown(); "
+        "print('exiting')"
+    )
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(os.getpid() % 100 + 100))
+    run = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
+    assert "exiting" in run.stdout, run.stderr
+    assert run.returncode == 0, f"exit status {run.returncode} after a normal exit: {run.stderr[-2000:]}"
