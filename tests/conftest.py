@@ -15,8 +15,9 @@ def load_ros_dds_before_pyrealsense2() -> None:
     own static std::strings, and their destructors free() pieces of the machine id when the process
     exits: a segmentation fault after every test has passed. With libfastdds loaded first the singletons
     are its own, and pyrealsense2's (smaller, same-prefix) Host fits in them. ``import rclpy`` loads the
-    rmw implementation and its DDS library. Minimal reproducer: ``import pyrealsense2, rclpy;
-    rclpy.init(); rclpy.try_shutdown()`` exits with SIGSEGV; ``tests/test_ros2_node.py`` pins this order.
+    rmw implementation and its DDS library. Minimal reproducer (the Host is built with a node's DDS
+    participant): ``import pyrealsense2, rclpy; rclpy.init(); rclpy.create_node("n");
+    rclpy.try_shutdown()`` exits with SIGSEGV; ``tests/test_ros2_node.py`` pins this order.
     """
     if "pyrealsense2" in sys.modules or importlib.util.find_spec("pyrealsense2") is None:
         return
