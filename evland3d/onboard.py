@@ -7,7 +7,10 @@ so a kill -9 loses nothing written before it. Who flies the search is
 ``search.pattern`` (``spiral``: the companion, in GUIDED only; ``hover``: the
 pilot or the mission); from the commit on, the companion commands the vehicle
 in GUIDED only, and any doubt (stale frames, lost track, link loss, leaving
-GUIDED) holds or hands back. However the run ends early (source failure, the
+GUIDED) holds or hands back. A live source is waited for at most 0.1 s at a
+time (``execution.frame_wait``): between its frames the companion ticks
+(``CompanionStep.idle``: the link polled, stale frames held), so a stalled
+camera never silences the link. However the run ends early (source failure, the
 log not writable, Ctrl-C or SIGTERM, a bug), the companion's last act is a
 hold while it was commanding (``CompanionStep.failsafe``), then a summary
 record where the log can still be written.
@@ -24,6 +27,7 @@ import numpy as np
 from evland3d.config import Config
 from evland3d.errors import EvlandError
 from evland3d.execution.companion import CompanionStep, JsonLinesLog, pose_from_link  # noqa: F401 (re-export)
+from evland3d.execution.frame_wait import IDLE, frames_with_idle
 from evland3d.geometry.frames import DEFAULT_MOUNT
 from evland3d.io.base import Reader
 from evland3d.signals import Terminated, sigterm_as_interrupt  # noqa: F401 (re-export)
@@ -58,10 +62,15 @@ def run_onboard(
     record_log = JsonLinesLog(log_path)
     companion = CompanionStep(cfg, link, record_log, T_body_cam, clock=clock, collector=collector)
     interrupted = False
+    items = None
     with sigterm_as_interrupt():
         try:
-            for item in reader.frames(max_frames, companion.min_period_s):
-                companion.step(item)
+            items = frames_with_idle(reader, max_frames, companion.min_period_s)
+            for item in items:
+                if item is IDLE:  # a live source late or stalled: poll the link, hold on stale frames
+                    companion.idle()
+                else:
+                    companion.step(item)
                 if companion.finished:
                     break
         except KeyboardInterrupt as exc:
@@ -78,6 +87,8 @@ def run_onboard(
             record_log.close()
             raise
         finally:
+            if items is not None:
+                items.close()  # no more reads are asked for (a live source's reader thread ends)
             reader.close()
         summary = companion.summary()
         if interrupted:

@@ -1,4 +1,5 @@
-"""`evland3d onboard`: dry run, the MAVLink path to the simulated autopilot, a crash-safe log."""
+"""`evland3d onboard`: dry run, the MAVLink path to the simulated autopilot, a crash-safe log, SIGTERM and a
+full disk at the CLI (the failsafe against both simulated autopilots: tests/test_onboard_faults.py)."""
 
 import json
 import os
@@ -137,68 +138,10 @@ def test_onboard_needs_a_flight_controller_or_dry_run(tmp_path, flight, capsys):
     assert "--mavlink" in capsys.readouterr().err
 
 
-def test_a_source_that_fails_mid_flight_holds_and_is_logged(tmp_path, flight):
-    from evland3d.config import load_config
-    from evland3d.errors import SourceError
-    from evland3d.execution.mavlink_link import MavlinkLink
-    from evland3d.io.registry import open_source
-    from evland3d.onboard import run_onboard
-
-    reader = open_source(str(flight), load_color=True)
-    real_read = reader.read
-
-    def read(i):
-        if i == 30:
-            raise SourceError("realsense: no frame for 2.0 s (stale stream)")
-        return real_read(i)
-
-    reader.read = read
-    link = MavlinkLink(None, dry_run=True)
-    log = tmp_path / "onboard.jsonl"
-    with pytest.raises(SourceError):
-        run_onboard(load_config(overrides=["cloud.pixel_stride=1"]), reader, link, log)
-    last = _records(log)[-1]
-    assert last["event"] == "source_failed" and "stale" in last["error"] and last["state"] != "SEARCH"
-    assert link.sent[-1].name == "SET_POSITION_TARGET_LOCAL_NED" and np.allclose(  # the hold
-        [link.sent[-1].fields.get(k, 0.0) for k in ("vx", "vy", "vz")], 0.0
-    )
-
-
 def test_log_on_a_full_disk_is_one_error_line_exit_2(tmp_path, flight, capsys):
     assert main(["onboard", "--source", str(flight), "--dry-run", "--log", "/dev/full"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("evland3d: error: /dev/full: cannot write the onboard log"), err
-
-
-def test_log_failing_mid_descent_holds_first(tmp_path, flight, monkeypatch):
-    """A disk that fills up while commanding: the log write fails, the companion holds, the error surfaces."""
-    import evland3d.onboard as onboard
-    from evland3d.config import load_config
-    from evland3d.errors import OutputError
-    from evland3d.execution.companion import JsonLinesLog
-    from evland3d.execution.mavlink_link import MavlinkLink
-    from evland3d.io.registry import open_source
-
-    class FillingDisk(JsonLinesLog):
-        def write(self, record):  # full after the 5th setpoint of the landing (ALIGN, or HOLD under load)
-            if record.get("state") not in (None, "SEARCH") and record.get("sent"):
-                self.landing = getattr(self, "landing", 0) + 1
-                if self.landing > 5:
-                    raise OutputError(f"{self.path}: cannot write the onboard log (No space left on device)")
-            super().write(record)
-
-    monkeypatch.setattr(onboard, "JsonLinesLog", FillingDisk)
-    link = MavlinkLink(None, dry_run=True)
-    log = tmp_path / "onboard.jsonl"
-    with pytest.raises(OutputError, match="No space left"):
-        onboard.run_onboard(
-            load_config(overrides=["cloud.pixel_stride=1"]), open_source(str(flight), load_color=True), link, log
-        )
-    last = link.sent[-1]  # the last act: a zero-velocity setpoint
-    assert last.name == "SET_POSITION_TARGET_LOCAL_NED"
-    assert np.allclose([last.fields[k] for k in ("vx", "vy", "vz")], 0.0)
-    landing = [r for r in _records(log) if r.get("state") not in (None, "SEARCH") and r.get("sent")]
-    assert len(landing) == 5 and landing[-1]["state"] not in ("SEARCH", "TOUCHDOWN")  # commanding the landing
 
 
 def test_sigterm_holds_and_writes_the_final_summary_like_ctrl_c(tmp_path, flight):
@@ -232,32 +175,3 @@ def test_sigterm_holds_and_writes_the_final_summary_like_ctrl_c(tmp_path, flight
     stop = next(r for r in recs if r.get("event") == "interrupted")
     assert "SIGTERM" in stop["error"] and stop["state"] not in ("SEARCH", "TOUCHDOWN") and stop["hold_sent"] is True
     assert recs[-1]["event"] == "summary" and recs[-1]["interrupted"] is True
-
-
-def test_a_bug_in_a_stage_mid_descent_holds_then_surfaces(tmp_path, flight, monkeypatch):
-    from evland3d.config import load_config
-    from evland3d.execution.controller import LandingController
-    from evland3d.execution.mavlink_link import MavlinkLink
-    from evland3d.io.registry import open_source
-    from evland3d.onboard import run_onboard
-
-    real_step = LandingController.step
-    calls = {"n": 0}
-
-    def step(self, *a, **k):
-        calls["n"] += 1
-        if calls["n"] == 20:  # well into ALIGN (commit at frame 2)
-            raise ZeroDivisionError("a bug")
-        return real_step(self, *a, **k)
-
-    monkeypatch.setattr(LandingController, "step", step)
-    link = MavlinkLink(None, dry_run=True)
-    log = tmp_path / "onboard.jsonl"
-    with pytest.raises(ZeroDivisionError):
-        run_onboard(
-            load_config(overrides=["cloud.pixel_stride=1"]), open_source(str(flight), load_color=True), link, log
-        )
-    last = _records(log)[-1]
-    assert last["event"] == "companion_failed" and "ZeroDivisionError" in last["error"]
-    assert last["state"] not in ("SEARCH", "TOUCHDOWN") and last["hold_sent"] is True
-    assert np.allclose([link.sent[-1].fields[k] for k in ("vx", "vy", "vz")], 0.0)

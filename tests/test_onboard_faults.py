@@ -1,16 +1,21 @@
-"""Fault injection in the onboard loop, against the simulated autopilot over UDP loopback.
+"""Fault injection in the onboard loop, against the simulated ArduCopter and the simulated PX4 over UDP loopback.
 
 A recorded simulated flight is replayed through ``run_onboard`` by a reader wrapper that injects the
-fault (dropped, duplicated, reordered, late or frozen frames), while hooks act on the link (the
-autopilot's replies cut for 5 s, junk packets at the companion, a GCS switching the autopilot out of
-GUIDED). Each test checks the documented reaction in the JSON-lines log and that every velocity
-setpoint, as logged and as received by the simulated autopilot, was finite and within the limits.
+fault (dropped, duplicated, reordered, late, frozen or stalled frames, a failing source), while hooks
+act on the link (the autopilot's replies cut for 5 s, junk packets at the companion, a GCS switching
+the autopilot out of the companion's mode) or the process (SIGTERM, a full disk, a bug). Every
+vehicle-commanding fault runs against both autopilots (``kind``: ``ardupilot`` in GUIDED, ``px4`` in
+OFFBOARD) with the reaction that is right for that autopilot (docs/execution.md, "PX4"). Each test
+checks the documented reaction in the JSON-lines log and that every velocity setpoint, as logged and
+as received by the simulated autopilot, was finite and within the limits.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
+import signal
 import socket
 import threading
 import time
@@ -21,11 +26,14 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 
 from evland3d.cli import main
 from evland3d.config import SimVehicleConfig, load_config
+from evland3d.errors import OutputError, SourceError
 from evland3d.execution.mavlink_link import MavlinkLink
+from evland3d.execution.mavlink_messages import PX4_MODES, px4_custom_mode
 from evland3d.io.base import Reader
 from evland3d.io.registry import open_source
 from evland3d.onboard import run_onboard
-from evland3d.sim.autopilot import UdpAutopilotServer, make_sim_autopilot
+from evland3d.sim.autopilot import GUIDED, UdpAutopilotServer, make_sim_autopilot
+from evland3d.sim.px4 import COM_OF_LOSS_T_S
 from evland3d.sim.vehicle import Vehicle
 
 LIMITS = (0.25, 0.30)
@@ -39,6 +47,8 @@ TINY_CAMERA = [
     "cloud.pixel_stride=1",
 ]
 N_FRAMES = 101  # 10 s at 10 Hz
+AUTOPILOTS = ("ardupilot", "px4")
+both_autopilots = pytest.mark.parametrize("kind", AUTOPILOTS)
 
 
 @pytest.fixture(scope="module")
@@ -65,11 +75,16 @@ def flight(tmp_path_factory):
 
 class FaultyReader(Reader):
     """Wraps a reader: ``fault(k, frame) -> list of items`` replaces the k-th frame, ``hooks[k]()`` runs
-    before it is delivered, ``pace_hz`` delivers frames on the wall clock as a live camera would."""
+    before it is delivered, ``pace_hz`` delivers frames on the wall clock as a live camera would (and
+    makes the reader ``live``: the loop waits for it with idle ticks, execution.frame_wait)."""
 
     def __init__(self, inner: Reader, fault=None, hooks=None, pace_hz: float | None = None):
         self.inner, self.path = inner, inner.path
         self.fault, self.hooks, self.pace_hz = fault, hooks or {}, pace_hz
+
+    @property
+    def live(self) -> bool:
+        return self.pace_hz is not None
 
     def __len__(self):
         return len(self.inner)
@@ -94,17 +109,22 @@ class FaultyReader(Reader):
 
 class RecordingServer(UdpAutopilotServer):
     """The simulated autopilot; ``silent`` cuts everything it sends (the link is lost); every setpoint it
-    receives is kept with the wall time and the flight mode it found the autopilot in."""
+    receives is kept with the wall time and the flight mode behaviour it found the autopilot in (GUIDED
+    = 4: ArduPilot GUIDED, PX4 OFFBOARD), every mode command with the wall time and its main/sub mode."""
 
     def __init__(self, autopilot):
         super().__init__(autopilot)
         self.silent = threading.Event()
         self.setpoints = []
+        self.mode_commands = []
         real_handle = autopilot.handle
 
         def handle(msg, now_s):
-            if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+            kind = msg.get_type()
+            if kind == "SET_POSITION_TARGET_LOCAL_NED":
                 self.setpoints.append((time.monotonic(), autopilot.mode, msg.vx, msg.vy, msg.vz))
+            elif kind == "COMMAND_LONG" and msg.command == M.MAV_CMD_DO_SET_MODE:
+                self.mode_commands.append((time.monotonic(), msg.get_srcSystem(), int(msg.param2), int(msg.param3)))
             real_handle(msg, now_s)
 
         autopilot.handle = handle
@@ -118,14 +138,26 @@ def _records(path):
     return [json.loads(line) for line in path.read_text().splitlines()]
 
 
-def fly(tmp_path, flight, fault=None, hooks=None, pace_hz=None, max_frames=None, before=None, kind="ardupilot"):
+def fly(
+    tmp_path,
+    flight,
+    fault=None,
+    hooks=None,
+    pace_hz=None,
+    max_frames=None,
+    kind="ardupilot",
+    raises=None,
+    linger_s=0.0,
+):
     """Replay ``flight`` through run_onboard against the simulated autopilot ``kind`` (ardupilot: airborne,
-    armed, GUIDED; px4: airborne, armed, OFFBOARD); returns (records, server, link)."""
+    armed, GUIDED; px4: airborne, armed, OFFBOARD); ``raises``: the exception run_onboard must end with;
+    ``linger_s``: the autopilot runs on that long after the companion stopped. Returns (records, server, link)."""
     vehicle = Vehicle(SimVehicleConfig(), [0.0, 0.0, 4.0])
     ap_kw = {"initial_mode": "OFFBOARD"} if kind == "px4" else {}
     server = RecordingServer(make_sim_autopilot(kind, vehicle, **ap_kw))
     server.start(step_hz=50)
     link = MavlinkLink(f"udpout:127.0.0.1:{server.port}", v_xy_max_mps=LIMITS[0], v_z_max_mps=LIMITS[1], autopilot=kind)
+    log = tmp_path / "onboard.jsonl"
     try:
         deadline = time.monotonic() + 5
         while not (link.link_ok(time.monotonic()) and link.in_guided) and time.monotonic() < deadline:
@@ -135,16 +167,15 @@ def fly(tmp_path, flight, fault=None, hooks=None, pace_hz=None, max_frames=None,
         rig = {"server": server, "link": link}
         hooks = hooks(rig) if callable(hooks) else hooks
         reader = FaultyReader(open_source(str(flight), load_color=True), fault, hooks, pace_hz)
-        log = tmp_path / "onboard.jsonl"
         # a replay cannot fly the search (its images are recorded): the pilot's pattern, and the link's
         # limits are the landing limits (execution.mavlink_link.link_options)
-        run_onboard(
-            load_config(overrides=["cloud.pixel_stride=1", "search.pattern=hover"]),
-            reader,
-            link,
-            log,
-            max_frames=max_frames,
-        )
+        cfg = load_config(overrides=["cloud.pixel_stride=1", "search.pattern=hover"])
+        if raises is None:
+            run_onboard(cfg, reader, link, log, max_frames=max_frames)
+        else:
+            with pytest.raises(raises):
+                run_onboard(cfg, reader, link, log, max_frames=max_frames)
+        time.sleep(linger_s)
     finally:
         server.stop()
         link.close()
@@ -164,6 +195,22 @@ def check_every_command_safe(records, server):
     return logged
 
 
+def max_stream_gap(server, t_from=-math.inf, t_to=math.inf):
+    """Largest gap (s) between setpoints the autopilot received in the companion's mode within [t_from, t_to]."""
+    ts = [sp[0] for sp in server.setpoints if t_from <= sp[0] <= t_to and sp[1] == GUIDED]
+    return max(np.diff(ts)) if len(ts) > 1 else math.inf
+
+
+def check_companion_kept_control(server, kind):
+    """The autopilot is still in the companion's mode: ArduPilot GUIDED; PX4 OFFBOARD, and its setpoint
+    stream never paused half of COM_OF_LOSS_T (so no offboard-loss failsafe was near)."""
+    ap = server.autopilot
+    assert ap.mode == GUIDED
+    if kind == "px4":
+        assert ap.px4_mode == "OFFBOARD"
+        assert max_stream_gap(server) < COM_OF_LOSS_T_S / 2
+
+
 def steps(records):
     return [r for r in records if "frame_index" in r]
 
@@ -178,27 +225,35 @@ def summary(records):
 # --------------------------------------------------------------------------- #
 
 
-def test_baseline_flight_commits_and_commands(tmp_path, flight):
-    recs, server, _ = fly(tmp_path, flight)
+@both_autopilots
+def test_baseline_flight_commits_and_commands(tmp_path, flight, kind):
+    """No fault, frames at the camera's 20 Hz: commits and commands in the companion's mode (PX4: OFFBOARD,
+    with a setpoint stream that never pauses long enough for its offboard-loss failsafe)."""
+    recs, server, _ = fly(tmp_path, flight, kind=kind, pace_hz=20.0)
     s = summary(recs)
     assert s["frames"] == N_FRAMES and s["skipped"] == 0 and s["sent"] > 50
     assert any(r.get("event") == "site_committed" for r in recs)
+    assert all(r["mode"] == "GUIDED" for r in steps(recs))  # PX4's OFFBOARD is reported by its role
     check_every_command_safe(recs, server)
+    check_companion_kept_control(server, kind)
     assert len(server.setpoints) >= s["sent"] - 2  # what was sent arrived (UDP on loopback)
 
 
-def test_dropped_frames_are_tolerated(tmp_path, flight):
+@both_autopilots
+def test_dropped_frames_are_tolerated(tmp_path, flight, kind):
     """Every third frame and a burst of 10 never arrive: the loop goes on with what comes."""
     dropped = {k for k in range(N_FRAMES) if k % 3 == 1} | set(range(50, 60))
-    recs, server, _ = fly(tmp_path, flight, fault=lambda k, f: [] if k in dropped else [f])
+    recs, server, _ = fly(tmp_path, flight, fault=lambda k, f: [] if k in dropped else [f], kind=kind)
     s = summary(recs)
     assert s["frames"] == N_FRAMES - len(dropped) and s["skipped"] == 0
     assert s["sent"] > 20 and any(r.get("event") == "site_committed" for r in recs)
     check_every_command_safe(recs, server)
+    check_companion_kept_control(server, kind)
 
 
-def test_duplicated_frames_are_skipped_not_fused_twice(tmp_path, flight):
-    recs, server, _ = fly(tmp_path, flight, fault=lambda k, f: [f, f] if k % 2 == 0 else [f])
+@both_autopilots
+def test_duplicated_frames_are_skipped_not_fused_twice(tmp_path, flight, kind):
+    recs, server, _ = fly(tmp_path, flight, fault=lambda k, f: [f, f] if k % 2 == 0 else [f], kind=kind)
     s = summary(recs)
     n_dup = len(range(0, N_FRAMES, 2))
     assert s["frames"] == N_FRAMES and s["skipped"] == n_dup
@@ -206,15 +261,17 @@ def test_duplicated_frames_are_skipped_not_fused_twice(tmp_path, flight):
     assert len(skipped) == n_dup and all("duplicate" in r["error"] for r in skipped)
     assert len({r["frame_index"] for r in steps(recs)}) == len(steps(recs))  # each frame fused once
     check_every_command_safe(recs, server)
+    check_companion_kept_control(server, kind)
 
 
-def test_timestamps_that_go_backwards_are_skipped(tmp_path, flight):
+@both_autopilots
+def test_timestamps_that_go_backwards_are_skipped(tmp_path, flight, kind):
     def fault(k, f):
         if 30 <= k < 35:
             f.timestamp -= 1.0  # from 1 s ago: out of order
         return [f]
 
-    recs, server, _ = fly(tmp_path, flight, fault=fault)
+    recs, server, _ = fly(tmp_path, flight, fault=fault, kind=kind)
     s = summary(recs)
     assert s["skipped"] == 5 and s["frames"] == N_FRAMES - 5
     skipped = [r for r in recs if r.get("event") == "frame_skipped"]
@@ -223,9 +280,11 @@ def test_timestamps_that_go_backwards_are_skipped(tmp_path, flight):
     times = [r["frame_time"] for r in steps(recs)]
     assert all(b > a for a, b in zip(times, times[1:]))  # fused in time order only
     check_every_command_safe(recs, server)
+    check_companion_kept_control(server, kind)
 
 
-def test_late_frames_hold_and_the_loop_resumes(tmp_path, flight):
+@both_autopilots
+def test_late_frames_hold_and_the_loop_resumes(tmp_path, flight, kind):
     """Frames 40-49 reach the loop 1 s after they reached the host (queued): stale, so the supervisor
     holds (zero velocity); fresh frames afterwards resume the servo."""
 
@@ -234,7 +293,7 @@ def test_late_frames_hold_and_the_loop_resumes(tmp_path, flight):
             f.host_time_s = time.monotonic() - 1.0
         return [f]
 
-    recs, server, _ = fly(tmp_path, flight, fault=fault)
+    recs, server, _ = fly(tmp_path, flight, fault=fault, kind=kind)
     by_index = {r["frame_index"]: r for r in steps(recs)}
     for k in range(40, 50):
         r = by_index[k]
@@ -244,9 +303,11 @@ def test_late_frames_hold_and_the_loop_resumes(tmp_path, flight):
     after = [by_index[k] for k in range(50, N_FRAMES)]
     assert any(r["state"] == "ALIGN" and np.any(np.array(r["command_body_frd"]) != 0) for r in after)
     check_every_command_safe(recs, server)
+    check_companion_kept_control(server, kind)
 
 
-def test_frozen_depth_stream_is_skipped_and_holds(tmp_path, flight):
+@both_autopilots
+def test_frozen_depth_stream_is_skipped_and_holds(tmp_path, flight, kind):
     """From frame 30 the camera repeats one depth image: first with advancing timestamps, from frame 45
     with the timestamp frozen too; from frame 53 it delivers images with every return out of range
     (which the pipeline refuses). Nothing of it is fused; after stale_frame_s without a fresh frame
@@ -264,7 +325,7 @@ def test_frozen_depth_stream_is_skipped_and_holds(tmp_path, flight):
             f.depth_m = np.full_like(f.depth_m, 50.0 + 0.01 * k)  # all beyond max_range_m; each differs
         return [f]
 
-    recs, server, _ = fly(tmp_path, flight, fault=fault, pace_hz=10.0, max_frames=60)
+    recs, server, _ = fly(tmp_path, flight, fault=fault, pace_hz=10.0, max_frames=60, kind=kind)
     s = summary(recs)
     assert s["frames"] == 31 and s["skipped"] == 29
     errors = [r["error"] for r in recs if r.get("event") == "frame_skipped"]
@@ -278,6 +339,7 @@ def test_frozen_depth_stream_is_skipped_and_holds(tmp_path, flight):
     check_every_command_safe(recs, server)
     late = [sp for sp in server.setpoints if sp[0] > server.setpoints[-1][0] - 1.0]
     assert late and all((vx, vy, vz) == (0, 0, 0) for _, _, vx, vy, vz in late)  # the autopilot got holds
+    check_companion_kept_control(server, kind)
 
 
 # --------------------------------------------------------------------------- #
@@ -285,9 +347,13 @@ def test_frozen_depth_stream_is_skipped_and_holds(tmp_path, flight):
 # --------------------------------------------------------------------------- #
 
 
-def test_link_lost_for_5_s_stops_commanding_and_resumes_after(tmp_path, flight):
+@both_autopilots
+def test_link_lost_for_5_s_stops_commanding(tmp_path, flight, kind):
     """The autopilot's replies stop for 5 s (frames 20-69 at 10 Hz): after link_timeout_s the loop sends
-    nothing (the supervisor holds, GUID_TIMEOUT stops the vehicle); when heartbeats return it resumes."""
+    nothing, not even PX4's keep-alive stream (the supervisor holds). ArduPilot: GUID_TIMEOUT stops the
+    vehicle, and when heartbeats return in GUIDED commanding resumes. PX4: its own offboard-loss failsafe
+    (COM_OBL_RC_ACT: Position mode) takes the vehicle; back online the companion sees POSCTL and does
+    not command."""
     marks = {}
 
     def hooks(rig):
@@ -301,7 +367,7 @@ def test_link_lost_for_5_s_stops_commanding_and_resumes_after(tmp_path, flight):
 
         return {20: [cut], 70: [restore]}
 
-    recs, server, link = fly(tmp_path, flight, hooks=hooks, pace_hz=10.0)
+    recs, server, link = fly(tmp_path, flight, hooks=hooks, pace_hz=10.0, kind=kind)
     st = steps(recs)
     lost = [r for r in st if not r["link_ok"]]
     assert lost and all(not r.get("sent") for r in lost)
@@ -311,10 +377,15 @@ def test_link_lost_for_5_s_stops_commanding_and_resumes_after(tmp_path, flight):
     t_quiet = marks["cut"] + link.link_timeout_s + 0.5  # + one loop iteration, with room for a loaded CPU
     assert not [sp for sp in server.setpoints if t_quiet < sp[0] < marks["restore"]]
     assert sum(1 for r in lost) >= 30  # ~3.5 s of frames knew it
-    resumed = [r for r in st if r["frame_index"] >= 70 and r["link_ok"] and r.get("sent")]
-    assert resumed  # and commanding resumed
-    assert any(sp[0] > marks["restore"] for sp in server.setpoints)
     check_every_command_safe(recs, server)
+    after = [r for r in st if r["frame_index"] >= 75]
+    if kind == "ardupilot":
+        assert any(r["link_ok"] and r.get("sent") for r in after)  # commanding resumed
+        assert any(sp[0] > marks["restore"] for sp in server.setpoints)
+    else:
+        assert server.autopilot.px4_mode == "POSCTL"  # PX4's failsafe, not the companion, has the vehicle
+        assert not [sp for sp in server.setpoints if t_quiet < sp[0]]
+        assert all(not r.get("sent") for r in after) and any(r["mode"] == "POSCTL" for r in after)
 
 
 def _encoder(src):
@@ -327,24 +398,33 @@ def _pack(enc, msg):
     return buf
 
 
-def _ap_heartbeat(mode, armed=True):
+_ARDUCOPTER_MODE = {"GUIDED": M.COPTER_MODE_GUIDED, "LAND": M.COPTER_MODE_LAND, "STABILIZE": M.COPTER_MODE_STABILIZE}
+_PX4_MODE = {"GUIDED": "OFFBOARD", "LAND": "AUTO.LAND", "STABILIZE": "STABILIZED"}
+
+
+def _heartbeat(kind, role, armed=True):
+    """An autopilot HEARTBEAT of the dialect ``kind`` reporting the mode serving ``role``."""
     base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (M.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
-    return M.MAVLink_heartbeat_message(
-        M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA, base, mode, M.MAV_STATE_ACTIVE, 3
-    )
+    if kind == "px4":
+        autopilot, custom = M.MAV_AUTOPILOT_PX4, px4_custom_mode(*PX4_MODES[_PX4_MODE[role]])
+    else:
+        autopilot, custom = M.MAV_AUTOPILOT_ARDUPILOTMEGA, _ARDUCOPTER_MODE[role]
+    return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, autopilot, base, custom, M.MAV_STATE_ACTIVE, 3)
 
 
-def test_malformed_and_foreign_packets_while_flying_are_ignored(tmp_path, flight):
+@both_autopilots
+def test_malformed_and_foreign_packets_while_flying_are_ignored(tmp_path, flight, kind):
     """Junk at the companion's port while it flies: garbage, truncated and bad-CRC frames, unknown ids,
-    a foreign system's heartbeat claiming LAND, another component's claiming STABILIZE, a forged
-    setpoint-like flood. The flight goes on in GUIDED, commanding, as if nothing came."""
+    a foreign system's heartbeat claiming LAND, another component's claiming STABILIZE (in the
+    autopilot's own dialect), a forged attitude. The flight goes on in the companion's mode,
+    commanding, as if nothing came."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rng = np.random.default_rng(0)
 
     def hooks(rig):
         dest = ("127.0.0.1", rig["link"].local_port)
         foreign, gimbal = _encoder((42, 1)), _encoder((1, M.MAV_COMP_ID_GIMBAL))
-        good = _pack(_encoder((1, 1)), _ap_heartbeat(M.COPTER_MODE_GUIDED))
+        good = _pack(_encoder((1, 1)), _heartbeat(kind, "GUIDED"))
 
         def junk():
             sock.sendto(rng.integers(0, 256, 280, dtype=np.uint8).tobytes(), dest)
@@ -353,14 +433,14 @@ def test_malformed_and_foreign_packets_while_flying_are_ignored(tmp_path, flight
             bad_crc[-3] ^= 0xFF
             sock.sendto(bytes(bad_crc), dest)  # bad CRC
             sock.sendto(bytes([0xFD, 4, 0, 0, 7, 1, 1, 0x39, 0x30, 0xFF, 1, 2, 3, 4, 0xAA, 0xBB]), dest)  # unknown id
-            sock.sendto(_pack(foreign, _ap_heartbeat(M.COPTER_MODE_LAND, armed=False)), dest)
-            sock.sendto(_pack(gimbal, _ap_heartbeat(M.COPTER_MODE_STABILIZE)), dest)
+            sock.sendto(_pack(foreign, _heartbeat(kind, "LAND", armed=False)), dest)
+            sock.sendto(_pack(gimbal, _heartbeat(kind, "STABILIZE")), dest)
             sock.sendto(_pack(foreign, M.MAVLink_attitude_message(1, 1.0, 1.0, 2.0, 0, 0, 0)), dest)
 
         return {k: [junk] for k in range(10, 90, 2)}
 
     try:
-        recs, server, link = fly(tmp_path, flight, hooks=hooks, pace_hz=20.0)
+        recs, server, link = fly(tmp_path, flight, hooks=hooks, pace_hz=20.0, kind=kind)
     finally:
         sock.close()
     st = link.stats
@@ -370,38 +450,51 @@ def test_malformed_and_foreign_packets_while_flying_are_ignored(tmp_path, flight
     assert sum(1 for r in steps_ if r.get("sent") and r["frame_index"] > 10) > 50
     assert abs(link.attitude.roll_rad) < 0.5  # the forged attitude (roll 1 rad) was not taken
     check_every_command_safe(recs, server)
+    check_companion_kept_control(server, kind)
 
 
-def test_autopilot_switched_out_of_guided_stops_commanding_and_hands_back(tmp_path, flight):
-    """A GCS switches the autopilot to LOITER at frame 30: the loop aborts (hands back, releases the
-    site), sends no further setpoint and never asks for GUIDED back."""
+def _gcs_mode_change(kind):
+    """What a GCS / the pilot sends to take the autopilot out of the companion's mode, and the mode the
+    companion then sees: ArduPilot SET_MODE LOITER; PX4 MAV_CMD_DO_SET_MODE POSCTL (main mode 3)."""
+    if kind == "px4":
+        msg = M.MAVLink_command_long_message(
+            1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 3, 0, 0, 0, 0, 0
+        )
+        return msg, "POSCTL"
+    return M.MAVLink_set_mode_message(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, M.COPTER_MODE_LOITER), "LOITER"
+
+
+@both_autopilots
+def test_autopilot_switched_out_of_guided_stops_commanding_and_hands_back(tmp_path, flight, kind):
+    """A GCS switches the autopilot out of the companion's mode at frame 30 (ArduPilot: LOITER; PX4:
+    POSCTL): the loop aborts (hands back, releases the site), sends no further setpoint (PX4: the
+    stream stops) and never asks for its mode back."""
     marks = {}
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    msg, new_mode = _gcs_mode_change(kind)
 
     def hooks(rig):
         def switch():
             marks["switch"] = time.monotonic()
-            enc = _encoder((255, 190))
-            gcs.sendto(
-                _pack(enc, M.MAVLink_set_mode_message(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, M.COPTER_MODE_LOITER)),
-                ("127.0.0.1", rig["server"].port),
-            )
+            gcs.sendto(_pack(_encoder((255, 190)), msg), ("127.0.0.1", rig["server"].port))
 
         return {30: [switch]}
 
     try:
-        recs, server, link = fly(tmp_path, flight, hooks=hooks, pace_hz=20.0)
+        recs, server, link = fly(tmp_path, flight, hooks=hooks, pace_hz=20.0, kind=kind)
     finally:
         gcs.close()
     st = steps(recs)
-    seen = next(i for i, r in enumerate(st) if r["mode"] == "LOITER")
+    seen = next(i for i, r in enumerate(st) if r["mode"] == new_mode)
     assert all(not r.get("sent") for r in st[seen:])
     assert any(t[2] == "ABORT" and "left GUIDED" in t[3] for t in summary(recs)["transitions"])
     assert not any("request_mode" in r for r in recs)  # it does not grab control back
-    # at the autopilot: setpoints in LOITER only in the window before the link heard the new mode
-    in_loiter = [sp for sp in server.setpoints if sp[1] != 4]
-    assert all(sp[0] - marks["switch"] < 2.5 for sp in in_loiter)  # HEARTBEAT period 1 s + a loop step
-    assert server.autopilot.mode != 4
+    # at the autopilot: setpoints outside the companion's mode only before the link heard the new mode
+    assert all(sp[0] - marks["switch"] < 2.5 for sp in server.setpoints if sp[1] != GUIDED)  # HEARTBEAT 1 s + a step
+    assert server.autopilot.mode != GUIDED
+    assert not link.setpoint_stream_active
+    if kind == "px4":
+        assert server.autopilot.px4_mode == "POSCTL"
     check_every_command_safe(recs, server)
 
 
@@ -410,7 +503,8 @@ def test_autopilot_switched_out_of_guided_stops_commanding_and_hands_back(tmp_pa
 # --------------------------------------------------------------------------- #
 
 
-def test_obstacle_rolling_onto_the_committed_site_aborts_and_climbs(tmp_path, flight):
+@both_autopilots
+def test_obstacle_rolling_onto_the_committed_site_aborts_and_climbs(tmp_path, flight, kind):
     """From frame 25 a 1 m box, 0.5 m tall, rolls in from 3 m away onto the committed site (painted into
     the depth images by back-projection; the site is read from the crash-safe log as it is written).
     The site's belief falls, the supervisor aborts (releases the site) and climbs at v_z_max; a site
@@ -446,7 +540,7 @@ def test_obstacle_rolling_onto_the_committed_site_aborts_and_climbs(tmp_path, fl
         f.depth_m = d.reshape(K.height, K.width).astype(np.float32)
         return [f]
 
-    recs, server, _ = fly(tmp_path, flight, fault=fault)
+    recs, server, _ = fly(tmp_path, flight, fault=fault, kind=kind)
     tr = summary(recs)["transitions"]
     abort = next(t for t in tr if t[2] == "ABORT")
     assert "something moved in" in abort[3]
@@ -460,86 +554,128 @@ def test_obstacle_rolling_onto_the_committed_site_aborts_and_climbs(tmp_path, fl
     for r in later:  # a new site, if any, is clear of the box
         assert np.linalg.norm(np.array(r["best"]["center_world"][:2]) - box["center"]) > side / 2
     check_every_command_safe(recs, server)
+    check_companion_kept_control(server, kind)
 
 
 # --------------------------------------------------------------------------- #
-# the same faults against the simulated PX4 (docs/execution.md, "PX4")
+# the camera stalls (execution.frame_wait: idle ticks)
 # --------------------------------------------------------------------------- #
 
 
-def _gaps_while_offboard(server, t_from, t_to):
-    """Largest gap between setpoints the PX4 received in OFFBOARD (behaviour GUIDED = 4) within [t_from, t_to]."""
-    ts = [sp[0] for sp in server.setpoints if t_from <= sp[0] <= t_to and sp[1] == 4]
-    return max(np.diff(ts)) if len(ts) > 1 else math.inf
-
-
-def test_px4_baseline_flight_commands_in_offboard_with_an_unbroken_stream(tmp_path, flight):
-    recs, server, link = fly(tmp_path, flight, kind="px4", pace_hz=20.0)
-    s = summary(recs)
-    assert s["frames"] == N_FRAMES and s["sent"] > 50
-    assert all(r["mode"] == "GUIDED" for r in steps(recs))  # OFFBOARD, reported by its role
-    assert server.autopilot.px4_mode == "OFFBOARD"  # never fell into the offboard-loss failsafe
-    ts = [sp[0] for sp in server.setpoints]
-    assert _gaps_while_offboard(server, ts[0], ts[-1]) < 0.5  # COM_OF_LOSS_T is 1 s
-    check_every_command_safe(recs, server)
-
-
-def test_px4_link_lost_stops_the_stream_and_px4_fails_safe(tmp_path, flight):
-    """PX4's replies stop at frame 20: after link_timeout_s the companion sends nothing, not even the
-    keep-alive stream, so PX4's own offboard-loss failsafe (COM_OBL_RC_ACT: Position mode) takes the
-    vehicle; when the heartbeats return the companion sees POSCTL and does not command."""
-    marks = {}
+@both_autopilots
+def test_a_camera_stalling_2_s_mid_descent_holds_with_the_link_alive_and_resumes(tmp_path, flight, kind):
+    """From frame 40 the camera delivers nothing for 2 s (the RealSense reader gives up only after
+    realsense.timeout_s, 2 s). The loop waits with idle ticks (every 0.1 s: the link polled), so the
+    setpoint stream never pauses long enough for PX4's offboard-loss failsafe (COM_OF_LOSS_T 1 s,
+    commander_params.c; failsafe.cpp) and ArduPilot does not fly the last velocity on until GUID_TIMEOUT
+    (3 s, mode_guided.cpp): after stale_frame_s without a fresh frame the companion holds (zero
+    velocity, which the vehicle obeys), and when frames come back the landing resumes."""
+    marks, speeds = {}, []
 
     def hooks(rig):
-        def cut():
-            marks["cut"] = time.monotonic()
-            rig["server"].silent.set()
+        vehicle = rig["server"].autopilot.vehicle
 
-        def restore():
-            marks["restore"] = time.monotonic()
-            rig["server"].silent.clear()
+        def stall():
+            marks["stall"] = t0 = time.monotonic()
+            while time.monotonic() - t0 < 2.0:
+                speeds.append((time.monotonic() - t0, float(np.linalg.norm(vehicle.velocity_world))))
+                time.sleep(0.05)
+            marks["resume"] = time.monotonic()
 
-        return {20: [cut], 70: [restore]}
+        return {40: [stall]}
 
-    recs, server, link = fly(tmp_path, flight, hooks=hooks, pace_hz=10.0, kind="px4")
-    t_quiet = marks["cut"] + link.link_timeout_s + 0.5
-    assert not [sp for sp in server.setpoints if t_quiet < sp[0]]
-    assert server.autopilot.px4_mode == "POSCTL"
+    recs, server, _ = fly(tmp_path, flight, hooks=hooks, pace_hz=10.0, max_frames=70, kind=kind)
     st = steps(recs)
-    assert all(not r.get("sent") for r in st if r["frame_index"] >= 75)
-    assert any(r["mode"] == "POSCTL" for r in st if r["frame_index"] >= 75)
+    before = [r for r in st if r["frame_index"] < 40]
+    assert before[-1]["state"] in ("ALIGN", "DESCEND") and before[-1]["sent"]  # commanding the landing
+    t_last = before[-1]["t"]
+    holds = [r for r in recs if r.get("event") == "hold"]
+    assert len(holds) >= 10 and all(r["sent"] and "no fresh frame" in r["reason"] for r in holds)
+    assert 0.5 <= holds[0]["t"] - t_last <= 0.5 + 0.4  # stale_frame_s, + an idle tick on a loaded machine
+    # at the autopilot: a stream without a pause (PX4 stays in OFFBOARD), zero velocity once stale
+    assert max_stream_gap(server, marks["stall"], marks["resume"]) < COM_OF_LOSS_T_S / 2
+    stale_from = marks["stall"] + 0.5 + 0.3
+    held = [sp for sp in server.setpoints if stale_from < sp[0] < marks["resume"]]
+    assert held and all((vx, vy, vz) == (0, 0, 0) for _, _, vx, vy, vz in held)
+    assert all(v < 0.03 for t, v in speeds if t > 1.5)  # the vehicle holds
+    after = [r for r in st if r["frame_index"] > 40]
+    assert any(r["state"] in ("ALIGN", "DESCEND") and r.get("sent") and any(r["command_body_frd"]) for r in after)
     check_every_command_safe(recs, server)
+    check_companion_kept_control(server, kind)
 
 
-def test_px4_pilot_switch_out_of_offboard_stops_commanding_and_hands_back(tmp_path, flight):
-    marks = {}
-    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+# --------------------------------------------------------------------------- #
+# the companion stops mid-descent (CompanionStep.failsafe: link.final_hold)
+# --------------------------------------------------------------------------- #
 
-    def hooks(rig):
-        def switch():
-            marks["switch"] = time.monotonic()
-            gcs.sendto(
-                _pack(
-                    _encoder((255, 190)),
-                    M.MAVLink_command_long_message(
-                        1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 3, 0, 0, 0, 0, 0
-                    ),
-                ),
-                ("127.0.0.1", rig["server"].port),
-            )
 
-        return {30: [switch]}
+def _stop_by(how, monkeypatch):
+    """(fault, hooks, exception run_onboard ends with, failsafe record event) that stop the companion
+    around frame 30 of the replay, while it commands the landing."""
+    if how == "source_fails":
 
-    try:
-        recs, server, link = fly(tmp_path, flight, hooks=hooks, pace_hz=20.0, kind="px4")
-    finally:
-        gcs.close()
-    st = steps(recs)
-    seen = next(i for i, r in enumerate(st) if r["mode"] == "POSCTL")
-    assert all(not r.get("sent") for r in st[seen:])
-    assert any(t[2] == "ABORT" and "left GUIDED" in t[3] for t in summary(recs)["transitions"])
-    assert not any("request_mode" in r for r in recs)
-    assert not link.setpoint_stream_active
-    assert all(sp[0] - marks["switch"] < 2.5 for sp in server.setpoints if sp[1] != 4)
-    assert server.autopilot.px4_mode == "POSCTL"
+        def fault(k, f):
+            if k == 30:
+                raise SourceError("realsense: no frame for 2.0 s (stale stream)")
+            return [f]
+
+        return fault, None, SourceError, "source_failed"
+    if how == "sigterm":
+        return None, {30: [lambda: os.kill(os.getpid(), signal.SIGTERM)]}, None, "interrupted"
+    if how == "bug":
+        from evland3d.execution.controller import LandingController
+
+        real_step, calls = LandingController.step, {"n": 0}
+
+        def step(self, *a, **k):
+            calls["n"] += 1
+            if calls["n"] == 30:
+                raise ZeroDivisionError("a bug")
+            return real_step(self, *a, **k)
+
+        monkeypatch.setattr(LandingController, "step", step)
+        return None, None, ZeroDivisionError, "companion_failed"
+    assert how == "log_fills"
+    import evland3d.onboard as onboard
+    from evland3d.execution.companion import JsonLinesLog
+
+    class FillingDisk(JsonLinesLog):
+        def write(self, record):  # full after the 20th setpoint of the landing
+            if record.get("state") not in (None, "SEARCH") and record.get("sent"):
+                self.landing = getattr(self, "landing", 0) + 1
+                if self.landing > 20:
+                    raise OutputError(f"{self.path}: cannot write the onboard log (No space left on device)")
+            super().write(record)
+
+    monkeypatch.setattr(onboard, "JsonLinesLog", FillingDisk)
+    return None, None, OutputError, None  # the failsafe record cannot be written either
+
+
+@both_autopilots
+@pytest.mark.parametrize("how", ["source_fails", "log_fills", "sigterm", "bug"])
+def test_the_companion_stopping_mid_descent_leaves_a_hold_that_outlives_it(tmp_path, flight, monkeypatch, kind, how):
+    """The source fails (a stale live stream), the disk fills, SIGTERM arrives or a stage raises while
+    the companion commands the landing: its last act is a hold that outlives it (``link.final_hold``).
+    ArduPilot: a zero-velocity setpoint in GUIDED, which then holds. PX4: that setpoint, then Hold
+    (MAV_CMD_DO_SET_MODE AUTO.LOITER, main 4 sub 3): 1.3 s later (> COM_OF_LOSS_T) the vehicle is in
+    Hold, not in the offboard-loss failsafe (COM_OBL_RC_ACT) that the silence would otherwise trigger."""
+    fault, hooks, raises, event = _stop_by(how, monkeypatch)
+    recs, server, _ = fly(tmp_path, flight, fault=fault, hooks=hooks, kind=kind, raises=raises, linger_s=1.3)
+    landing = [r for r in steps(recs) if r.get("state") not in (None, "SEARCH") and r.get("sent")]
+    assert len(landing) >= 15  # it was commanding the landing
+    if event is not None:
+        stop = next(r for r in recs if r.get("event") == event)
+        assert stop["hold_sent"] is True and stop["state"] not in ("SEARCH", "TOUCHDOWN")
+    if how == "sigterm":
+        assert "SIGTERM" in stop["error"] and summary(recs)["interrupted"] is True
+    t_last, _, *v_last = server.setpoints[-1]
+    assert v_last == [0.0, 0.0, 0.0]  # the autopilot's last setpoint: the hold
     check_every_command_safe(recs, server)
+    ap = server.autopilot
+    # and the vehicle holds (PX4's Hold brings it back to where it entered Hold, at a few cm/s)
+    assert float(np.linalg.norm(ap.vehicle.velocity_world)) < 0.06
+    if kind == "px4":
+        assert [(main, sub) for _, src, main, sub in server.mode_commands if src == 1] == [(4, 3)]
+        assert ap.px4_mode == "AUTO.LOITER"
+    else:
+        assert ap.mode == GUIDED

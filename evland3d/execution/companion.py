@@ -29,10 +29,17 @@ Per frame (``step``):
    limits or outside GUIDED (see :func:`~evland3d.execution.mavlink_link.link_options`).
 7. One JSON record per frame.
 
+Idle ticks (:meth:`CompanionStep.idle`): while a live source sends nothing the
+loop calls ``idle`` every ``execution.frame_wait.IDLE_TICK_S`` (0.1 s): the link
+is polled (HEARTBEAT, PX4's setpoint stream) and the stale-frame rule of step 2
+holds, so a stalled camera gives a hold, not the last velocity flown blind nor
+PX4's offboard-loss failsafe.
+
 Failsafe (:meth:`CompanionStep.failsafe`): whatever ends the run early (the
 source failing, the log not writable, SIGINT/SIGTERM, a bug in a stage), the
-companion's last act is a hold (a zero-velocity setpoint; in GUIDED ArduPilot
-then holds position, and nothing more is sent) while it was commanding, and
+companion's last act is a hold that outlives it (``link.final_hold``: on
+ArduPilot a zero-velocity setpoint, GUIDED then holds position; on PX4 that
+setpoint and a switch to Hold, AUTO.LOITER) while it was commanding, and
 nothing (the autopilot keeps control) in TOUCHDOWN or before anything was
 commanded; then one record says why, where the log can still be written.
 """
@@ -177,6 +184,12 @@ class CompanionStep:
         """Skip and log an unusable frame; hold once no fresh frame came for stale_frame_s while commanding."""
         self.counts["skipped"] += 1
         self._write({"t": now, "event": "frame_skipped", "error": error})
+        self._hold_if_stale(now)
+
+    def _hold_if_stale(self, now: float) -> None:
+        """The stale-frame rule between fresh frames (a skipped frame, an idle tick): while commanding the
+        landing, no fresh frame for ``stale_frame_s`` holds (zero velocity; precision landing in LAND
+        first asks for GUIDED) and writes a ``hold`` record."""
         c = self.controller
         if (
             c is not None
@@ -195,6 +208,15 @@ class CompanionStep:
                     "reason": f"no fresh frame for {now - self._last_fresh:.2f} s",
                 }
             )
+
+    def idle(self) -> None:
+        """A tick without a frame (the source is late or stalled; ``execution.frame_wait``): poll the link
+        (our HEARTBEAT, PX4's setpoint stream), notice a touchdown, apply the stale-frame rule."""
+        now = self.now()
+        self.link.poll(now)
+        if self._touched_down(now):
+            return
+        self._hold_if_stale(now)
 
     def _search_velocity(self, now: float, T_world_cam: np.ndarray | None, pose_known: bool) -> np.ndarray | None:
         """(3,) body FRD m/s of the spiral search this frame, or None (hover pattern, no pose, done)."""
@@ -394,9 +416,7 @@ class CompanionStep:
         sent = False
         if commanding:
             try:
-                if self.controller is not None and self.controller.precision_landing and self.link.mode == "LAND":
-                    self.link.request_mode("GUIDED", now)
-                sent = bool(self.link.hold(now))
+                sent = bool(self.link.final_hold(now))  # a hold that outlives the companion (per autopilot)
             except Exception:  # noqa: BLE001 - the link failing too must not hide the first failure
                 log.exception("failsafe: the hold could not be sent")
         # a failing source or log reaches the user as its own error line; a bug gets its traceback

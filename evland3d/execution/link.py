@@ -67,6 +67,10 @@ class Link(Protocol):
     def hold(self, now_s: float | None = None) -> bool:
         """Zero-velocity setpoint; False when refused."""
 
+    def final_hold(self, now_s: float | None = None) -> bool:
+        """The companion's last act before it stops for good: a hold that outlives it (ArduPilot: GUIDED
+        and a zero-velocity setpoint; PX4: the setpoint, then Hold mode). True when something was written."""
+
     def send_landing_target(self, angle_x: float, angle_y: float, distance_m: float, now_s: float) -> bool:
         """Precision-landing line of sight (rad, MAV_FRAME_BODY_FRD) and distance (m); False when refused."""
 

@@ -47,6 +47,13 @@ class Reader(abc.ABC):
         """Frames in the source, None for an endless stream (a live camera)."""
         return len(self)
 
+    @property
+    def live(self) -> bool:
+        """Frames come in real time from a device or another process and may stop coming (a camera,
+        a topic, a free-running simulator), so a loop must not block on them past its own deadlines
+        (``execution.frame_wait``). False for recordings and lockstep simulators."""
+        return False
+
     def timestamp(self, index: int) -> float:
         """Time of frame ``index`` in seconds, without decoding it (override where cheaper)."""
         return self.read(index).timestamp

@@ -668,6 +668,10 @@ class RealSenseLiveReader(Reader):
     def n_frames(self) -> int | None:
         return None
 
+    @property
+    def live(self) -> bool:
+        return self.bag_path is None
+
     def __len__(self) -> int:
         raise TypeError(
             f"{self.path}: a RealSense stream has no length (n_frames is None); iterate reader.frames() instead"

@@ -162,6 +162,10 @@ class SitlReader(Reader):
     def n_frames(self) -> int | None:
         return None
 
+    @property
+    def live(self) -> bool:
+        return not self.lockstep  # lockstep: the simulator waits for us, it never stalls on us
+
     def __len__(self) -> int:
         raise TypeError(f"{self.path}: a sitl stream has no length (n_frames is None); iterate frames()")
 

@@ -78,6 +78,10 @@ class TopicReader(Reader):
     def n_frames(self) -> int | None:
         return None
 
+    @property
+    def live(self) -> bool:
+        return True
+
     def __len__(self) -> int:
         raise TypeError("ros2: a topic stream has no length (n_frames is None)")
 

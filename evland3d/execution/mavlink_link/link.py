@@ -554,6 +554,27 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         """Zero velocity setpoint (GUIDED holds position and heading); same checks as send_velocity_body."""
         return self.send_velocity_body(np.zeros(3), 0.0, now_s=now_s)
 
+    def final_hold(self, now_s: float | None = None) -> bool:
+        """The companion's last act before it stops commanding for good (``CompanionStep.failsafe``): a
+        hold that outlives the companion. True when a setpoint or a mode request was written.
+
+        ArduPilot: in LAND (precision landing) GUIDED is asked for (entering GUIDED holds position), then
+        a zero-velocity setpoint (sent in GUIDED: the vehicle stops and holds; GUID_TIMEOUT changes
+        nothing). PX4: the zero-velocity setpoint (in OFFBOARD), then Hold (AUTO.LOITER) and the setpoint
+        stream stopped: the stream cannot outlive the companion, and without it PX4 would take its
+        offboard-loss failsafe (COM_OBL_RC_ACT, Position mode by default) after COM_OF_LOSS_T. A
+        multicopter's Hold needs a global position (``mode_requirements.cpp``): without one PX4 refuses
+        it and COM_OBL_RC_ACT decides (set it to Land on a vehicle flown without GPS or pilot).
+        """
+        now = self._clock(now_s)
+        if self.dialect == "px4":
+            sent = self.hold(now)
+            asked = self.request_mode("AUTO.LOITER", now)
+            self._stop_stream("the companion stopped: Hold (AUTO.LOITER) requested")
+            return sent or asked
+        asked = self.request_mode("GUIDED", now) if self.mode == "LAND" else False
+        return self.hold(now) or asked
+
     def send_landing_target(self, angle_x: float, angle_y: float, distance_m: float, now_s: float) -> bool:
         """LANDING_TARGET, MAV_FRAME_BODY_FRD, line-of-sight angles (rad): ``angle_x`` towards the body
         right, ``angle_y`` towards the tail (downward camera, image top at the nose), ``distance_m``
