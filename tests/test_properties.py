@@ -283,19 +283,26 @@ def test_supervisor_never_passes_on_a_non_finite_command_nor_commands_without_li
 def test_regression_nan_frame_age_is_stale():
     """Found while writing the property above (reading the code; the property now checks it): a NaN
     frame age compared False with stale_frame_s, so the supervisor went on servoing on a frame of
-    unknown age. Unknown age now counts as stale."""
+    unknown age. Unknown age now counts as stale (in SEARCH: the search velocity stopped)."""
     sup = LandingSupervisor()
-    d = sup.step(
-        Observation(
-            now_s=0.0,
-            frame_age_s=math.nan,
-            link_ok=True,
-            in_guided=True,
-            committed=True,
-            locked=True,
-            servo_velocity=np.array([0.1, 0.0, 0.0]),
+
+    def step(t, age):
+        return sup.step(
+            Observation(
+                now_s=t,
+                frame_age_s=age,
+                link_ok=True,
+                in_guided=True,
+                committed=True,
+                locked=True,
+                servo_velocity=np.array([0.1, 0.0, 0.0]),
+            )
         )
-    )
+
+    d = step(0.0, math.nan)
+    assert d.state == "SEARCH" and np.all(d.velocity == 0)
+    assert step(0.1, 0.05).state == "ALIGN"  # servoing on a fresh frame
+    d = step(0.2, math.nan)
     assert d.state == "HOLD" and np.all(d.velocity == 0)
 
 

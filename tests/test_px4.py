@@ -337,3 +337,35 @@ def test_pymavlink_decodes_the_px4_heartbeat_modes_as_we_pack_them():
             continue  # pymavlink has no name for these
         decoded = mavutil.interpret_px4_mode(M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, px4_custom_mode(main, sub))
         assert decoded == theirs.get(name, name)
+
+
+@pytest.mark.parametrize("kind", ["ardupilot", "px4"])
+def test_a_precision_descent_taken_back_holds_in_the_companions_mode(rig, kind):
+    """Precision landing, the supervisor's reaction to a lost track, stale frames or a falling belief in
+    LAND (tests/test_precision_landing.py): GUIDED asked back, then hold setpoints. ArduPilot: LAND ->
+    GUIDED. PX4: AUTO.PRECLAND -> OFFBOARD at once (the link's stream ran on through AUTO.PRECLAND, so
+    PX4's offboard signal is there and no warm-up is waited for); the descent stops."""
+    r = rig(kind=kind, precision_landing=True, start=(0.0, 0.0, 4.0))
+    r.run(0.5)
+    assert r.link.request_mode("GUIDED", r.t)
+    assert r.run_until(lambda: r.link.in_guided, 3.0)
+
+    def target_below(rr):  # the target straight below, at the camera's 10 Hz
+        if round(rr.t / DT) % 5 == 0:
+            rr.link.send_landing_target(0.0, 0.0, 0.0, rr.t)
+
+    r.run(0.3, target_below)
+    assert r.link.request_mode("LAND", r.t)
+    assert r.run_until(lambda: r.link.mode == "LAND", 2.0, target_below)
+    z_land = r.ap.vehicle.position_world[2]
+    r.run(1.5, target_below)
+    assert r.ap.vehicle.position_world[2] < z_land - 0.2  # descending in LAND
+    t_back = r.t
+    assert r.link.request_mode("GUIDED", r.t)  # the track is lost: take it back ...
+    assert r.run_until(lambda: r.link.in_guided, 2.0)
+    t_cmd, cmd = next((t, m) for t, m in r.set_mode_cmds() if t >= t_back)
+    assert t_cmd <= t_back + 2 * DT and cmd.param2 == (6 if kind == "px4" else 4)  # sent at once
+    r.run(1.5, lambda rr: rr.link.hold(rr.t) if round(rr.t / DT) % 5 == 0 else None)  # ... and hold
+    assert abs(r.ap.vehicle.velocity_world[2]) < 0.03 and r.link.in_guided
+    if kind == "px4":
+        assert r.ap.px4_mode == "OFFBOARD"

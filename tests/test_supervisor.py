@@ -115,3 +115,13 @@ def test_search_never_passes_on_a_non_finite_search_command():
     sup = LandingSupervisor()
     d = sup.step(ob(0.0, committed=False, search_velocity=np.array([np.inf, 0, 0])))
     assert d.state == SEARCH and np.all(d.velocity == 0)
+
+
+def test_regression_a_stale_frame_in_search_holds_the_search_and_the_site_is_still_committed():
+    """A slow first frame (the pipeline's first step took 1 s on a loaded machine) was "stale" in SEARCH:
+    the supervisor went to HOLD with no site, so the commit was never taken (**fixed**): in SEARCH a
+    stale frame stops the search velocity (zero) and the search goes on."""
+    sup = LandingSupervisor()
+    d = sup.step(ob(0.0, frame_age_s=1.03, committed=False, search_velocity=np.array([0.5, 0, 0])))
+    assert d.state == SEARCH and np.all(d.velocity == 0) and sup.transitions == []
+    assert sup.step(ob(0.1, locked=False)).state == LOCKED  # the next fresh frame commits

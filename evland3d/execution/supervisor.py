@@ -161,6 +161,8 @@ class LandingSupervisor:
                 return Directive(ABORT, None, request_mode="GUIDED", reason="abort: waiting for GUIDED")
             return Directive(self.state, None, reason="not in GUIDED: the pilot or autopilot has control")
         if not ob.frame_age_s <= lim.stale_frame_s:  # NaN (unknown age) is stale too
+            if self.state == SEARCH:  # no site to hold over: stop the search velocity, stay searching
+                return Directive(SEARCH, np.zeros(3), reason="stale frames")
             self._go(now, HOLD, f"depth frames stale ({ob.frame_age_s:.2f} s)")
             return Directive(
                 HOLD, np.zeros(3), request_mode="GUIDED" if landing_on_target else None, reason="stale frames"
