@@ -58,7 +58,8 @@ PX4 (docs/execution.md has the table of PX4 behaviour and its sources):
   ``offboard_warmup_s``; until then ``request_mode`` queues it. The stream also
   starts whenever the HEARTBEAT reports OFFBOARD. It pauses
   while the link is down (then PX4's own offboard-loss failsafe, COM_OBL_RC_ACT,
-  has the vehicle). The caller must ``poll`` at least every ``keepalive_s``.
+  has the vehicle). The caller must ``poll`` at least every ``keepalive_s`` (the onboard
+  loop does, a stalled camera included: ``execution.frame_wait``).
 - Velocity setpoints go out in MAV_FRAME_LOCAL_NED, rotated from the body
   heading frame by the last ATTITUDE yaw (every PX4 version takes LOCAL_NED the
   same way; BODY_NED means different rotations across versions and
