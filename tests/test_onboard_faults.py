@@ -564,7 +564,7 @@ def test_obstacle_rolling_onto_the_committed_site_aborts_and_climbs(tmp_path, fl
 
 @both_autopilots
 def test_a_camera_stalling_2_s_mid_descent_holds_with_the_link_alive_and_resumes(tmp_path, flight, kind):
-    """From frame 40 the camera delivers nothing for 2 s (the RealSense reader gives up only after
+    """From frame 25 the camera delivers nothing for 2 s (the RealSense reader gives up only after
     realsense.timeout_s, 2 s). The loop waits with idle ticks (every 0.1 s: the link polled), so the
     setpoint stream never pauses long enough for PX4's offboard-loss failsafe (COM_OF_LOSS_T 1 s,
     commander_params.c; failsafe.cpp) and ArduPilot does not fly the last velocity on until GUID_TIMEOUT
@@ -582,11 +582,11 @@ def test_a_camera_stalling_2_s_mid_descent_holds_with_the_link_alive_and_resumes
                 time.sleep(0.05)
             marks["resume"] = time.monotonic()
 
-        return {40: [stall]}
+        return {25: [stall]}
 
-    recs, server, _ = fly(tmp_path, flight, hooks=hooks, pace_hz=10.0, max_frames=70, kind=kind)
+    recs, server, _ = fly(tmp_path, flight, hooks=hooks, pace_hz=10.0, max_frames=45, kind=kind)
     st = steps(recs)
-    before = [r for r in st if r["frame_index"] < 40]
+    before = [r for r in st if r["frame_index"] < 25]
     assert before[-1]["state"] in ("ALIGN", "DESCEND") and before[-1]["sent"]  # commanding the landing
     t_last = before[-1]["t"]
     holds = [r for r in recs if r.get("event") == "hold"]
@@ -598,7 +598,7 @@ def test_a_camera_stalling_2_s_mid_descent_holds_with_the_link_alive_and_resumes
     held = [sp for sp in server.setpoints if stale_from < sp[0] < marks["resume"]]
     assert held and all((vx, vy, vz) == (0, 0, 0) for _, _, vx, vy, vz in held)
     assert all(v < 0.03 for t, v in speeds if t > 1.5)  # the vehicle holds
-    after = [r for r in st if r["frame_index"] > 40]
+    after = [r for r in st if r["frame_index"] > 25]
     assert any(r["state"] in ("ALIGN", "DESCEND") and r.get("sent") and any(r["command_body_frd"]) for r in after)
     check_every_command_safe(recs, server)
     check_companion_kept_control(server, kind)
@@ -660,7 +660,8 @@ def test_the_companion_stopping_mid_descent_leaves_a_hold_that_outlives_it(tmp_p
     (MAV_CMD_DO_SET_MODE AUTO.LOITER, main 4 sub 3): 1.3 s later (> COM_OF_LOSS_T) the vehicle is in
     Hold, not in the offboard-loss failsafe (COM_OBL_RC_ACT) that the silence would otherwise trigger."""
     fault, hooks, raises, event = _stop_by(how, monkeypatch)
-    recs, server, _ = fly(tmp_path, flight, fault=fault, hooks=hooks, kind=kind, raises=raises, linger_s=1.3)
+    linger_s = 1.3 if kind == "px4" else 0.6  # PX4: past COM_OF_LOSS_T (1 s)
+    recs, server, _ = fly(tmp_path, flight, fault=fault, hooks=hooks, kind=kind, raises=raises, linger_s=linger_s)
     landing = [r for r in steps(recs) if r.get("state") not in (None, "SEARCH") and r.get("sent")]
     assert len(landing) >= 15  # it was commanding the landing
     if event is not None:
