@@ -137,8 +137,10 @@ def test_bad_sitl_address_is_one_error_line_exit_2(tmp_path, capsys, url, proble
     assert problem in err[0] and url.split("//")[-1].split(":")[0] in err[0]
 
 
-def test_a_sitl_that_dies_mid_flight_leaves_a_hold_a_record_and_one_error_line(tmp_path):
-    sitl, companion_port, _, camera = start_sitl(tmp_path)
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_a_sitl_that_dies_mid_flight_leaves_a_hold_a_record_and_one_error_line(tmp_path, autopilot):
+    dialect = ["--set", f"execution.autopilot={autopilot}"]
+    sitl, companion_port, _, camera = start_sitl(tmp_path, extra=dialect)
     log = tmp_path / "onboard.jsonl"
     onboard = subprocess.Popen(
         PY
@@ -151,6 +153,7 @@ def test_a_sitl_that_dies_mid_flight_leaves_a_hold_a_record_and_one_error_line(t
             "--log",
             str(log),
             *_sets(SMALL_CAMERA),
+            *dialect,
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

@@ -570,7 +570,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         if self.dialect == "px4":
             sent = self.hold(now)
             asked = self.request_mode("AUTO.LOITER", now)
-            self._stop_stream("the companion stopped: Hold (AUTO.LOITER) requested")
+            self._stop_stream("the companion stopped: Hold (AUTO.LOITER) requested", expected=True)
             return sent or asked
         asked = self.request_mode("GUIDED", now) if self.mode == "LAND" else False
         return self.hold(now) or asked

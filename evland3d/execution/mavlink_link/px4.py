@@ -32,9 +32,9 @@ class Px4Dialect:
             self._stream_count = 0
             logger.info("PX4: setpoint stream started (zero velocity until the companion commands)")
 
-    def _stop_stream(self, why: str) -> None:
+    def _stop_stream(self, why: str, expected: bool = False) -> None:
         if self._stream_on or self._offboard_pending:
-            logger.warning("PX4: setpoint stream stopped: %s", why)
+            (logger.info if expected else logger.warning)("PX4: setpoint stream stopped: %s", why)
         self._stream_on = False
         self._offboard_pending = False
         self._stream_since_s = None
