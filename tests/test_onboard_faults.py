@@ -680,3 +680,35 @@ def test_the_companion_stopping_mid_descent_leaves_a_hold_that_outlives_it(tmp_p
         assert ap.px4_mode == "AUTO.LOITER"
     else:
         assert ap.mode == GUIDED
+
+
+def test_a_camera_stalling_during_the_spiral_search_holds_it(tmp_path, flight):
+    """The companion flies the spiral search (nothing feasible: no commit) and the camera stalls: the idle
+    ticks hold (zero velocity) once no fresh frame came for stale_frame_s, as during the landing
+    (ArduPilot would fly the spiral on until GUID_TIMEOUT). On the loop's clock, with an offline dry-run
+    link (every command it would send is logged)."""
+    from evland3d.execution.companion import CompanionStep, JsonLinesLog
+
+    t = {"now": 0.0}
+    cfg = load_config(overrides=["cloud.pixel_stride=1", "search.pattern=spiral", "feasibility.rho_min_m=5"])
+    link = MavlinkLink(None, dry_run=True, v_xy_max_mps=0.5)
+    log = JsonLinesLog(tmp_path / "onboard.jsonl")
+    companion = CompanionStep(cfg, link, log, clock=lambda: t["now"])
+    reader = open_source(str(flight), load_color=True)
+    try:
+        for k, item in enumerate(reader.frames(8)):
+            t["now"] = 0.1 * k
+            companion.step(item)
+        assert companion.state == "SEARCH" and any(v.name == "SET_POSITION_TARGET_LOCAL_NED" for v in link.sent)
+        assert any(abs(link.sent[-1].fields[k]) > 0.01 for k in ("vx", "vy"))  # flying the spiral
+        t_last = t["now"]
+        for k in range(10):  # 1 s without a frame, ticks every 0.1 s
+            t["now"] = t_last + 0.05 + 0.1 * k
+            companion.idle()
+    finally:
+        reader.close()
+        log.close()
+    holds = [r for r in _records(tmp_path / "onboard.jsonl") if r.get("event") == "hold"]
+    assert holds and all(r["state"] == "SEARCH" and r["sent"] for r in holds)
+    assert [round(r["t"] - t_last, 2) for r in holds] == [0.55, 0.65, 0.75, 0.85, 0.95]  # from stale_frame_s on
+    assert all(link.sent[-1].fields[k] == 0.0 for k in ("vx", "vy", "vz"))

@@ -13,8 +13,8 @@ Per frame (``step``):
 2. Freshness: an unreadable frame, a timestamp not later than the last
    accepted one (duplicate, out of order) or a depth image bit-for-bit equal
    to the last one (frozen stream) is skipped and logged (``frame_skipped``);
-   while commanding, no fresh frame for ``SupervisorLimits.stale_frame_s``
-   holds (``hold``).
+   while commanding (the landing or the spiral search), no fresh frame for
+   ``SupervisorLimits.stale_frame_s`` holds (``hold``).
 3. Pose: a frame without ``T_world_cam`` takes it from the link (ATTITUDE at
    the frame time, LOCAL_POSITION_NED).
 4. ``SitePipeline.step`` fuses it; the first commit hands the site to the
@@ -187,13 +187,14 @@ class CompanionStep:
         self._hold_if_stale(now)
 
     def _hold_if_stale(self, now: float) -> None:
-        """The stale-frame rule between fresh frames (a skipped frame, an idle tick): while commanding the
-        landing, no fresh frame for ``stale_frame_s`` holds (zero velocity; precision landing in LAND
-        first asks for GUIDED) and writes a ``hold`` record."""
+        """The stale-frame rule between fresh frames (a skipped frame, an idle tick): while commanding (the
+        landing, or the spiral search), no fresh frame for ``stale_frame_s`` holds (zero velocity;
+        precision landing in LAND first asks for GUIDED) and writes a ``hold`` record."""
         c = self.controller
+        flying_search = self.state == "SEARCH" and self._search is not None and not self._search_done
         if (
             c is not None
-            and self.state not in ("SEARCH", "TOUCHDOWN")
+            and (self.state not in ("SEARCH", "TOUCHDOWN") or (flying_search and self._commanding))
             and now - self._last_fresh > c.supervisor.limits.stale_frame_s
         ):
             if c.precision_landing and self.link.mode == "LAND":
