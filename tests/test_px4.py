@@ -369,3 +369,23 @@ def test_a_precision_descent_taken_back_holds_in_the_companions_mode(rig, kind):
     assert abs(r.ap.vehicle.velocity_world[2]) < 0.03 and r.link.in_guided
     if kind == "px4":
         assert r.ap.px4_mode == "OFFBOARD"
+
+
+@pytest.mark.parametrize("kind", ["ardupilot", "px4"])
+def test_the_final_hold_leaves_a_mode_the_pilot_chose_alone(rig, kind):
+    """The companion stops (CompanionStep.failsafe -> final_hold) after the pilot took over: nothing is sent,
+    no mode asked for (ArduPilot LOITER / PX4 POSCTL stays); in the companion's mode it holds."""
+    r = rig(kind=kind)
+    r.run(0.5)
+    assert r.link.request_mode("GUIDED", r.t)
+    assert r.run_until(lambda: r.link.in_guided, 3.0)
+    if kind == "px4":
+        r.gcs_set_mode("POSCTL")
+    else:
+        r.ap.handle(M.MAVLink_set_mode_message(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, M.COPTER_MODE_LOITER), r.t)
+    assert r.run_until(lambda: not r.link.in_guided, 2.0)
+    n_cmds, n_sp = len(r.set_mode_cmds()), len(r.times("SET_POSITION_TARGET_LOCAL_NED"))
+    assert r.link.final_hold(r.t) is False
+    r.run(0.5)
+    assert len(r.set_mode_cmds()) == n_cmds and len(r.times("SET_POSITION_TARGET_LOCAL_NED")) == n_sp
+    assert r.link.autopilot_mode == ("POSCTL" if kind == "px4" else "LOITER")

@@ -497,6 +497,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         key = str(name).upper()
         if key not in COPTER_MODES:
             raise ValueError(f"unknown ArduCopter mode {name!r} (one of {', '.join(COPTER_MODES)})")
+        self._requested_native = key
         self.acks.pop(mavlink2.MAV_CMD_DO_SET_MODE, None)
         self.acks.pop(mavlink2.MAVLINK_MSG_ID_SET_MODE, None)
         ok = self._emit(self.encoder.set_mode(key), now)
@@ -565,8 +566,16 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         offboard-loss failsafe (COM_OBL_RC_ACT, Position mode by default) after COM_OF_LOSS_T. A
         multicopter's Hold needs a global position (``mode_requirements.cpp``): without one PX4 refuses
         it and COM_OBL_RC_ACT decides (set it to Land on a vehicle flown without GPS or pilot).
+
+        Nothing (False) unless the companion has the vehicle: in GUIDED / OFFBOARD, or in the LAND it
+        asked for; a mode the pilot or the autopilot chose is left alone.
         """
         now = self._clock(now_s)
+        own_land = self.mode == "LAND" and self._native_mode == self._requested_native
+        ours = self._conn is None or self.in_guided or own_land
+        if not ours:
+            logger.info("final hold: the autopilot is in %s, not the companion's mode: left alone", self._native_mode)
+            return False
         if self.dialect == "px4":
             sent = self.hold(now)
             asked = self.request_mode("AUTO.LOITER", now)
