@@ -24,6 +24,7 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
 from evland3d.diagnostics.collect import LandingView, RunCollector, Snapshot  # noqa: E402
+from evland3d.execution.supervisor import SupervisorState  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -271,7 +272,7 @@ def _overlay_candidates(ax, snap: Snapshot, rho_min_m: float, selected_id: int |
     ax.legend(fontsize=6, loc="lower left")
 
 
-def draw_layer_map(fig, ax, snap: Snapshot, key: str, rho_min_m: float = 0.55, selected_id: int | None = None) -> None:
+def draw_layer_map(fig, ax, snap: Snapshot, key: str, rho_min_m: float, selected_id: int | None = None) -> None:
     title, label, cmap, vr = GRID_LAYERS[key]
     box = crop_box(snap.layers["n_obs"] > 0)
     im = top_down(ax, _layer_data(snap, key), snap.origin_xy, snap.resolution_m, box, cmap, vr)
@@ -368,19 +369,17 @@ def read_velocity_log(path: str | Path) -> dict[str, np.ndarray] | None:
 
 
 STATE_COLOURS = {
-    "SEARCH": "#eeeeee",
-    "LOCKED": "#fff2cc",
-    "ALIGN": "#dde8f7",
-    "DESCEND": "#d9f2d9",
-    "TOUCHDOWN": "#e8d9f2",
-    "HOLD": "#fde0dd",
-    "ABORT": "#f4a6a6",
+    SupervisorState.SEARCH: "#eeeeee",
+    SupervisorState.LOCKED: "#fff2cc",
+    SupervisorState.ALIGN: "#dde8f7",
+    SupervisorState.DESCEND: "#d9f2d9",
+    SupervisorState.TOUCHDOWN: "#e8d9f2",
+    SupervisorState.HOLD: "#fde0dd",
+    SupervisorState.ABORT: "#f4a6a6",
 }
 
 
-def draw_velocity(
-    fig, ax, vel: dict | None, v_xy_max: float = 0.25, v_z_max: float = 0.30, t_commit: float | None = None
-) -> None:
+def draw_velocity(fig, ax, vel: dict | None, v_xy_max: float, v_z_max: float, t_commit: float | None = None) -> None:
     title = "velocity commands during the descent (body FRD)"
     if vel is None or not np.any(vel["state"] != "SEARCH"):
         return _note(ax, f"{NO_LANDING}:\nno velocity commands", title)
@@ -445,13 +444,14 @@ def panel_specs(
 def write_panels(
     out_dir: str | Path,
     snap: Snapshot,
-    landing: LandingView | None = None,
-    vel: dict | None = None,
-    rho_min_m: float = 0.55,
-    selected_id: int | None = None,
-    v_xy_max: float = 0.25,
-    v_z_max: float = 0.30,
-    t_commit: float | None = None,
+    landing: LandingView | None,
+    vel: dict | None,
+    *,
+    rho_min_m: float,
+    selected_id: int | None,
+    v_xy_max: float,
+    v_z_max: float,
+    t_commit: float | None,
     title: str = "",
 ) -> dict[str, Path]:
     """Write every panel as ``<name>.png`` (PANEL_SIZE_PX) and ``sheet.png``; returns name -> path."""

@@ -13,8 +13,8 @@ Per frame (``step``):
 2. Freshness: an unreadable frame, a timestamp not later than the last
    accepted one (duplicate, out of order) or a depth image bit-for-bit equal
    to the last one (frozen stream) is skipped and logged (``frame_skipped``);
-   while commanding, no fresh frame for ``SupervisorLimits.stale_frame_s``
-   holds (``hold``).
+   while commanding (the landing or the spiral search), no fresh frame for
+   ``SupervisorLimits.stale_frame_s`` holds (``hold``).
 3. Pose: a frame without ``T_world_cam`` takes it from the link (ATTITUDE at
    the frame time, LOCAL_POSITION_NED).
 4. ``SitePipeline.step`` fuses it; the first commit hands the site to the
@@ -29,10 +29,17 @@ Per frame (``step``):
    limits or outside GUIDED (see :func:`~evland3d.execution.mavlink_link.link_options`).
 7. One JSON record per frame.
 
+Idle ticks (:meth:`CompanionStep.idle`): while a live source sends nothing the
+loop calls ``idle`` every ``execution.frame_wait.IDLE_TICK_S`` (0.1 s): the link
+is polled (HEARTBEAT, PX4's setpoint stream) and the stale-frame rule of step 2
+holds, so a stalled camera gives a hold, not the last velocity flown blind nor
+PX4's offboard-loss failsafe.
+
 Failsafe (:meth:`CompanionStep.failsafe`): whatever ends the run early (the
 source failing, the log not writable, SIGINT/SIGTERM, a bug in a stage), the
-companion's last act is a hold (a zero-velocity setpoint; in GUIDED ArduPilot
-then holds position, and nothing more is sent) while it was commanding, and
+companion's last act is a hold that outlives it (``link.final_hold``: on
+ArduPilot a zero-velocity setpoint, GUIDED then holds position; on PX4 that
+setpoint and a switch to Hold, AUTO.LOITER) while it was commanding, and
 nothing (the autopilot keeps control) in TOUCHDOWN or before anything was
 commanded; then one record says why, where the log can still be written.
 """
@@ -51,7 +58,9 @@ import numpy as np
 from evland3d.config import Config
 from evland3d.errors import FrameError, OutputError
 from evland3d.execution.controller import LandingController, world_to_body_frd
+from evland3d.execution.link import ModeRole
 from evland3d.execution.search import WaypointFollower, square_spiral
+from evland3d.execution.supervisor import ABORT, SEARCH, TOUCHDOWN
 from evland3d.geometry.frames import DEFAULT_MOUNT, rotation_world_body, world_yaw_from_mavlink
 from evland3d.io.base import Thinned
 from evland3d.io.freshness import FrameFreshness
@@ -138,11 +147,11 @@ class CompanionStep:
         self.pipeline = SitePipeline(cfg)
         self.controller: LandingController | None = None
         self.counts = {"frames": 0, "skipped": 0, "sent": 0, "refused": 0}
-        self.state = "SEARCH"
+        self.state = SEARCH
         self.min_period_s = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else 0.0
         self.finished = False  # touchdown confirmed (landed and disarmed): the run may end
         self.failed: str | None = None  # why the run ended early (failsafe taken)
-        self._offline_mode = "GUIDED"  # a dry run without a flight controller: the modes it asked for
+        self._offline_mode = ModeRole.GUIDED  # a dry run without a flight controller: the modes it asked for
         self._freshness = FrameFreshness()  # the one rule of a fresh frame (io/freshness.py)
         self._last_fresh = 0.0  # loop time of the last accepted frame
         self._search: WaypointFollower | None = None
@@ -177,14 +186,21 @@ class CompanionStep:
         """Skip and log an unusable frame; hold once no fresh frame came for stale_frame_s while commanding."""
         self.counts["skipped"] += 1
         self._write({"t": now, "event": "frame_skipped", "error": error})
+        self._hold_if_stale(now)
+
+    def _hold_if_stale(self, now: float) -> None:
+        """The stale-frame rule between fresh frames (a skipped frame, an idle tick): while commanding (the
+        landing, or the spiral search), no fresh frame for ``stale_frame_s`` holds (zero velocity;
+        precision landing in LAND first asks for GUIDED) and writes a ``hold`` record."""
         c = self.controller
+        flying_search = self.state == SEARCH and self._search is not None and not self._search_done
         if (
             c is not None
-            and self.state not in ("SEARCH", "TOUCHDOWN")
+            and (self.state not in (SEARCH, TOUCHDOWN) or (flying_search and self._commanding))
             and now - self._last_fresh > c.supervisor.limits.stale_frame_s
         ):
-            if c.precision_landing and self.link.mode == "LAND":
-                self.link.request_mode("GUIDED", now)  # LAND would go on towards a target nobody sees
+            if c.precision_landing and self.link.mode == ModeRole.LAND:
+                self.link.request_mode(ModeRole.GUIDED, now)  # LAND would go on towards a target nobody sees
             ok = self._hold(now)
             self._write(
                 {
@@ -195,6 +211,15 @@ class CompanionStep:
                     "reason": f"no fresh frame for {now - self._last_fresh:.2f} s",
                 }
             )
+
+    def idle(self) -> None:
+        """A tick without a frame (the source is late or stalled; ``execution.frame_wait``): poll the link
+        (our HEARTBEAT, PX4's setpoint stream), notice a touchdown, apply the stale-frame rule."""
+        now = self.now()
+        self.link.poll(now)
+        if self._touched_down(now):
+            return
+        self._hold_if_stale(now)
 
     def _search_velocity(self, now: float, T_world_cam: np.ndarray | None, pose_known: bool) -> np.ndarray | None:
         """(3,) body FRD m/s of the spiral search this frame, or None (hover pattern, no pose, done)."""
@@ -232,7 +257,7 @@ class CompanionStep:
         return world_to_body_frd(self._search.command(p), math.atan2(fwd[1], fwd[0]))
 
     def link_in_guided(self) -> bool:
-        return self._offline_mode == "GUIDED" if self.offline else bool(self.link.in_guided)
+        return self._offline_mode == ModeRole.GUIDED if self.offline else bool(self.link.in_guided)
 
     # ------------------------------------------------------------------
 
@@ -277,7 +302,7 @@ class CompanionStep:
         controller = self.controller
         link_ok = True if self.offline else link.link_ok(now)
         in_guided = self.link_in_guided()
-        in_land = self._offline_mode == "LAND" if self.offline else link.mode == "LAND"
+        in_land = self._offline_mode == ModeRole.LAND if self.offline else link.mode == ModeRole.LAND
         rec = {
             "t": now,
             "frame_index": frame.index,
@@ -294,7 +319,7 @@ class CompanionStep:
         committed_now = (
             controller is not None
             and controller.site is None
-            and controller.supervisor.state == "SEARCH"
+            and controller.supervisor.state == SEARCH
             and result.commit
         )
         if self.collector is not None:
@@ -320,7 +345,7 @@ class CompanionStep:
             else self.pipeline.site_belief(controller.site.center_world, self.cfg.feasibility.rho_min_m)
         )
         search_v = None
-        if controller.supervisor.state in ("SEARCH", "ABORT") and controller.site is None:
+        if controller.supervisor.state in (SEARCH, ABORT) and controller.site is None:
             search_v = self._search_velocity(now, result.T_world_cam, pose_known)
         # frame age: time since this frame reached us; a stream that stops is caught by the
         # reader's timeout (realsense.timeout_s), which ends the loop with a hold
@@ -355,7 +380,7 @@ class CompanionStep:
             link.request_mode(directive.request_mode, now)
             self._offline_mode = directive.request_mode
         # in SEARCH only the spiral is commanded (hover: the pilot or mission flies, nothing is sent)
-        if directive.velocity is not None and (self.state != "SEARCH" or search_v is not None):
+        if directive.velocity is not None and (self.state != SEARCH or search_v is not None):
             rec["command_body_frd"] = directive.velocity
             rec["sent"] = self._send_velocity(directive.velocity, now)
         if directive.landing_target:
@@ -371,7 +396,7 @@ class CompanionStep:
         """In TOUCHDOWN, the autopilot reports itself disarmed (LAND finished): the run is done."""
         if (
             not self.finished
-            and self.state == "TOUCHDOWN"
+            and self.state == TOUCHDOWN
             and not self.offline
             and not self.link.armed
             and self.link.link_ok(now)
@@ -390,13 +415,11 @@ class CompanionStep:
             return
         self.failed = why
         now = self.now()
-        commanding = self.state not in ("SEARCH", "TOUCHDOWN") or (self.state == "SEARCH" and self._commanding)
+        commanding = self.state not in (SEARCH, TOUCHDOWN) or (self.state == SEARCH and self._commanding)
         sent = False
         if commanding:
             try:
-                if self.controller is not None and self.controller.precision_landing and self.link.mode == "LAND":
-                    self.link.request_mode("GUIDED", now)
-                sent = bool(self.link.hold(now))
+                sent = bool(self.link.final_hold(now))  # a hold that outlives the companion (per autopilot)
             except Exception:  # noqa: BLE001 - the link failing too must not hide the first failure
                 log.exception("failsafe: the hold could not be sent")
         # a failing source or log reaches the user as its own error line; a bug gets its traceback

@@ -50,6 +50,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from evland3d.execution.mavlink_messages import (
     PX4_MODES,
+    Px4Mode,
     px4_custom_mode,
     px4_mode_name,
 )
@@ -59,6 +60,16 @@ from evland3d.geometry.frames import (
     world_yaw_from_mavlink,
 )
 from evland3d.sim import autopilot as core
+from evland3d.sim.autopilot.params import (
+    ACC_IGNORE,
+    FORCE_SET,
+    POS_IGNORE,
+    VEL_IGNORE,
+    YAW_IGNORE,
+    YAW_RATE_IGNORE,
+    clip_norm,
+    finite,
+)
 from evland3d.sim.vehicle import Vehicle
 
 logger = logging.getLogger(__name__)
@@ -68,27 +79,20 @@ COM_OF_LOSS_T_S = 1.0  # commander_params.c default
 PLD_BTOUT_S = 5.0  # precland_params.c defaults
 PLD_HACC_RAD_M = 0.2
 PLD_FAPPR_ALT_M = 0.1
-OFFBOARD_LOSS_ACTIONS = {"position": "POSCTL", "hold": "AUTO.LOITER", "land": "AUTO.LAND"}
+OFFBOARD_LOSS_ACTIONS = {"position": Px4Mode.POSCTL, "hold": Px4Mode.AUTO_LOITER, "land": Px4Mode.AUTO_LAND}
 
 #: internal behaviour (the shared core's ArduCopter-numbered control modes) of each simulated PX4 mode
 _BEHAVIOUR = {
-    "OFFBOARD": core.GUIDED,
-    "AUTO.LAND": core.LAND,
-    "AUTO.PRECLAND": core.LAND,
-    "AUTO.LOITER": core.LOITER,
-    "POSCTL": core.LOITER,
-    "ALTCTL": core.LOITER,
-    "MANUAL": core.LOITER,
-    "STABILIZED": core.LOITER,
+    Px4Mode.OFFBOARD: core.GUIDED,
+    Px4Mode.AUTO_LAND: core.LAND,
+    Px4Mode.AUTO_PRECLAND: core.LAND,
+    Px4Mode.AUTO_LOITER: core.LOITER,
+    Px4Mode.POSCTL: core.LOITER,
+    Px4Mode.ALTCTL: core.LOITER,
+    Px4Mode.MANUAL: core.LOITER,
+    Px4Mode.STABILIZED: core.LOITER,
 }
-_AUTO = ("AUTO.LAND", "AUTO.PRECLAND", "AUTO.LOITER")
-
-_POS_IGNORE = 0b111
-_VEL_IGNORE = 0b111 << 3
-_ACC_IGNORE = 0b111 << 6
-_FORCE_SET = 1 << 9
-_YAW_IGNORE = 1 << 10
-_YAW_RATE_IGNORE = 1 << 11
+_AUTO = (Px4Mode.AUTO_LAND, Px4Mode.AUTO_PRECLAND, Px4Mode.AUTO_LOITER)
 
 
 class SimPX4(core.SimAutopilot):
@@ -110,7 +114,7 @@ class SimPX4(core.SimAutopilot):
         system_id: int = 1,
         land_speed_mps: float = 0.5,
         *,
-        initial_mode: str = "AUTO.LOITER",
+        initial_mode: str = Px4Mode.AUTO_LOITER,
         com_of_loss_t_s: float = COM_OF_LOSS_T_S,
         offboard_loss_action: str = "position",
         pld_btout_s: float = PLD_BTOUT_S,
@@ -130,8 +134,8 @@ class SimPX4(core.SimAutopilot):
         self.pld_fappr_alt_m = float(pld_fappr_alt_m)
         self.last_offboard_signal_s = -math.inf
         self._precland_descending = False
-        self.px4_mode = "AUTO.LOITER" if vehicle.landed else initial_mode
-        self._start_in_offboard = not vehicle.landed and initial_mode == "OFFBOARD"
+        self.px4_mode = Px4Mode.AUTO_LOITER if vehicle.landed else initial_mode
+        self._start_in_offboard = not vehicle.landed and initial_mode == Px4Mode.OFFBOARD
         self._apply_mode(self.px4_mode)
 
     # -- modes -----------------------------------------------------------
@@ -143,7 +147,7 @@ class SimPX4(core.SimAutopilot):
     def _apply_mode(self, name: str) -> None:
         behaviour = _BEHAVIOUR[name]
         self.px4_mode = name
-        if behaviour != self.mode or name == "AUTO.PRECLAND":
+        if behaviour != self.mode or name == Px4Mode.AUTO_PRECLAND:
             self.mode = behaviour
             self._enter_mode(behaviour)
         self._precland_descending = False
@@ -162,7 +166,7 @@ class SimPX4(core.SimAutopilot):
         if name not in _BEHAVIOUR:
             self._text(R.MAV_SEVERITY_WARNING, f"Mode {name} not simulated")
             return R.MAV_RESULT_TEMPORARILY_REJECTED
-        if name == "OFFBOARD" and not self._offboard_signal_ok(self._now):
+        if name == Px4Mode.OFFBOARD and not self._offboard_signal_ok(self._now):
             self._text(R.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available")
             return R.MAV_RESULT_TEMPORARILY_REJECTED
         if name != self.px4_mode:
@@ -196,13 +200,13 @@ class SimPX4(core.SimAutopilot):
     def _command(self, command: int, p: tuple, now_s: float, is_int: bool) -> int:
         R = mavlink2
         if command == R.MAV_CMD_DO_SET_MODE:
-            if not core._finite(p[0], p[1], p[2]):
+            if not finite(p[0], p[1], p[2]):
                 return R.MAV_RESULT_DENIED
             if not int(p[0]) & R.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return R.MAV_RESULT_ACCEPTED  # base-mode-only requests are not simulated
             return self._set_px4_mode(int(p[1]) & 0xFF, int(p[2]) & 0xFF)
         if command == R.MAV_CMD_COMPONENT_ARM_DISARM:
-            if not core._finite(p[0], p[1]) or round(p[0]) not in (0, 1):
+            if not finite(p[0], p[1]) or round(p[0]) not in (0, 1):
                 return R.MAV_RESULT_DENIED
             forced = round(p[1]) == FORCE_MAGIC
             result = self._arm(forced) if round(p[0]) == 1 else self._disarm(forced)
@@ -217,12 +221,12 @@ class SimPX4(core.SimAutopilot):
         frame = int(msg.coordinate_frame)
         mask = int(msg.type_mask)
         if frame == R.MAV_FRAME_LOCAL_NED:
-            pos = None if mask & _POS_IGNORE else np.array([msg.x, msg.y, msg.z], dtype=np.float64)
-            vel = None if mask & _VEL_IGNORE else np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
+            pos = None if mask & POS_IGNORE else np.array([msg.x, msg.y, msg.z], dtype=np.float64)
+            vel = None if mask & VEL_IGNORE else np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
         elif frame == R.MAV_FRAME_BODY_NED:
             pos = None  # position is not taken in BODY_NED
             vel = None
-            if not mask & _VEL_IGNORE:  # rotated by the heading (PX4 main; v1.12 used the attitude)
+            if not mask & VEL_IGNORE:  # rotated by the heading (PX4 main; v1.12 used the attitude)
                 psi = mavlink_yaw_from_world(self.vehicle.yaw_rad)
                 c, s_ = math.cos(psi), math.sin(psi)
                 vel = np.array([msg.vx * c - msg.vy * s_, msg.vx * s_ + msg.vy * c, msg.vz], dtype=np.float64)
@@ -233,8 +237,8 @@ class SimPX4(core.SimAutopilot):
                 once_key=f"frame{frame}",
             )
             return
-        acc = (mask & _ACC_IGNORE) != _ACC_IGNORE
-        if acc and mask & _FORCE_SET:
+        acc = (mask & ACC_IGNORE) != ACC_IGNORE
+        if acc and mask & FORCE_SET:
             self._text(R.MAV_SEVERITY_CRITICAL, "SET_POSITION_TARGET_LOCAL_NED force not supported", once_key="force")
             return
         pos_ok = pos is not None and bool(np.all(np.isfinite(pos)))
@@ -244,7 +248,7 @@ class SimPX4(core.SimAutopilot):
                 self._text(R.MAV_SEVERITY_CRITICAL, "SET_POSITION_TARGET_LOCAL_NED invalid", once_key="invalid")
             return  # acceleration-only setpoints are not simulated
         self.last_offboard_signal_s = now_s  # offboard_control_mode published in any mode
-        if self.px4_mode != "OFFBOARD":
+        if self.px4_mode != Px4Mode.OFFBOARD:
             return  # trajectory_setpoint only once in OFFBOARD
         if pos_ok and vel_ok:
             self._guided_sub = "posvel"
@@ -256,11 +260,11 @@ class SimPX4(core.SimAutopilot):
             self._pos_target = world_from_ned(pos)
         self._vel_target = world_from_ned(vel) if vel_ok else np.zeros(3)
         self._last_setpoint_s = now_s
-        if not mask & _YAW_IGNORE and math.isfinite(msg.yaw):
+        if not mask & YAW_IGNORE and math.isfinite(msg.yaw):
             self._yaw_mode = "angle"
             self._yaw_target = world_yaw_from_mavlink(float(msg.yaw))
             self._yaw_slew = core.YAW_SLEW_RPS
-        elif not mask & _YAW_RATE_IGNORE and math.isfinite(msg.yaw_rate):
+        elif not mask & YAW_RATE_IGNORE and math.isfinite(msg.yaw_rate):
             self._yaw_mode = "rate"
             self._yaw_rate_target = -float(msg.yaw_rate)  # NED (clockwise) -> world (CCW)
         else:
@@ -280,7 +284,7 @@ class SimPX4(core.SimAutopilot):
                 once_key=f"ltframe{int(msg.frame)}",
             )
             return
-        if not core._finite(msg.x, msg.y, msg.z):
+        if not finite(msg.x, msg.y, msg.z):
             return
         self._precland_target_xy = world_from_ned([msg.x, msg.y, msg.z])[:2]
         self._precland_last_s = now_s
@@ -289,19 +293,19 @@ class SimPX4(core.SimAutopilot):
     # -- control ---------------------------------------------------------
 
     def _control(self, dt: float, now_s: float):
-        if not (self.armed and self.px4_mode in ("AUTO.LAND", "AUTO.PRECLAND")) or self.land_complete:
+        if not (self.armed and self.px4_mode in (Px4Mode.AUTO_LAND, Px4Mode.AUTO_PRECLAND)) or self.land_complete:
             return super()._control(dt, now_s)
         p = self.vehicle.position_world
         cmd = np.zeros(3)
-        if self.px4_mode == "AUTO.LAND":
-            cmd[:2] = core._clip_norm(core.POS_P * (self._hold_pos[:2] - p[:2]), core.SPEED_XY_MPS)
+        if self.px4_mode == Px4Mode.AUTO_LAND:
+            cmd[:2] = clip_norm(core.POS_P * (self._hold_pos[:2] - p[:2]), core.SPEED_XY_MPS)
             cmd[2] = -self.land_speed_mps
             return cmd, 0.0
         fresh = self._precland_target_xy is not None and now_s - self._precland_last_s <= self.pld_btout_s
         height = self._range_m()
         if fresh:
             err = self._precland_target_xy - p[:2]
-            cmd[:2] = core._clip_norm(core.POS_P * err, core.PRECLAND_SPEED_MPS)
+            cmd[:2] = clip_norm(core.POS_P * err, core.PRECLAND_SPEED_MPS)
             if float(np.hypot(*err)) <= self.pld_hacc_rad_m:
                 self._precland_descending = True
             self._hold_pos = p
@@ -320,7 +324,7 @@ class SimPX4(core.SimAutopilot):
         if self._start_in_offboard:
             self._start_in_offboard = False
             self.last_offboard_signal_s = now_s
-        if self.px4_mode == "OFFBOARD" and self.armed and not self._offboard_signal_ok(now_s):
+        if self.px4_mode == Px4Mode.OFFBOARD and self.armed and not self._offboard_signal_ok(now_s):
             self._failsafe_offboard_loss()
         super().step(dt, now_s)
 
@@ -330,11 +334,11 @@ class SimPX4(core.SimAutopilot):
     def base_mode(self) -> int:
         R = mavlink2
         f = R.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | R.MAV_MODE_FLAG_STABILIZE_ENABLED
-        if self.px4_mode in ("MANUAL", "ALTCTL", "POSCTL", "STABILIZED"):
+        if self.px4_mode in (Px4Mode.MANUAL, Px4Mode.ALTCTL, Px4Mode.POSCTL, Px4Mode.STABILIZED):
             f |= R.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
-        if self.px4_mode in ("POSCTL", "OFFBOARD") or self.px4_mode in _AUTO:
+        if self.px4_mode in (Px4Mode.POSCTL, Px4Mode.OFFBOARD) or self.px4_mode in _AUTO:
             f |= R.MAV_MODE_FLAG_GUIDED_ENABLED
-        if self.px4_mode in _AUTO or self.px4_mode == "OFFBOARD":
+        if self.px4_mode in _AUTO or self.px4_mode == Px4Mode.OFFBOARD:
             f |= R.MAV_MODE_FLAG_AUTO_ENABLED
         if self.armed:
             f |= R.MAV_MODE_FLAG_SAFETY_ARMED
