@@ -137,6 +137,7 @@ sim:
     attitude_jitter_deg: 0.3
     motion_blur: true
     exposure_s: 0.008
+    renderer: raster
   vehicle:
     footprint_diameter_m: 0.95
     velocity_time_constant_s: 0.4

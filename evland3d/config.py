@@ -237,6 +237,7 @@ class SimCameraConfig:
     attitude_jitter_deg: float = 0.3
     motion_blur: bool = True
     exposure_s: float = 0.008  # image exposure for the motion blur
+    renderer: str = "raster"  # nearest surface per pixel: raster (z-buffer) or raycast (Open3D); SIM_RENDERERS
 
 
 @dataclass
@@ -255,6 +256,8 @@ class SimSearchConfig:
 
 
 SEARCH_PATTERNS = ("spiral", "hover")
+#: how the simulated camera finds each pixel's surface (evland3d/sim/depth_camera.py, docs/simulator.md)
+SIM_RENDERERS = ("raster", "raycast")
 
 
 @dataclass
@@ -467,6 +470,7 @@ def _validate(cfg: Config) -> None:
     for name in ("dropout_prob", "edge_dropout_prob", "flying_pixel_prob"):
         need(0 <= getattr(sc, name) <= 1, f"sim.camera.{name}", "must be in [0, 1]")
     need(sc.exposure_s >= 0, "sim.camera.exposure_s", "must be >= 0")
+    need(sc.renderer in SIM_RENDERERS, "sim.camera.renderer", f"must be one of {', '.join(SIM_RENDERERS)}")
     need(
         cfg.sim.intruder_size_m > 0 and cfg.sim.intruder_height_m > 0,
         "sim.intruder_size_m",

@@ -1,21 +1,26 @@
 #!/usr/bin/env python3
 """Simulator speed: real-time factor of one whole simulated flight and where its time goes.
 
-    .venv/bin/python scripts/bench_sim.py [--scene warehouse] [--seed 0] [--reference]
+    .venv/bin/python scripts/bench_sim.py [--scene warehouse] [--seed 0] [--renderer raster|raycast|both]
+                                          [--reference]
 
 Flies ``simulate_flight`` (search, commit, landing, colour rendered for the tracker
-from the frame after the commit) at the configured 848x480, one thread pinned to
-one core, and prints:
+from the frame after the commit) at the configured 848x480 with the configured
+``sim.camera.renderer`` (``both``: once with each), one thread pinned to one core,
+and prints:
 - the real-time factor: simulated seconds per wall second (the runner's own
   figure, and the landing phase's from landing.json), and per CPU second of the
   process (not inflated by other processes on a loaded machine);
-- the CPU time per stage (``time.thread_time``): ray casting (Open3D), texture
-  (``solid_texture``), sensor noise, the rest of ``DepthCamera.render`` (rays, hit
-  points, depth), the companion (``SitePipeline.step`` and ``LandingController.step``),
-  and everything else (vehicle, autopilot, MAVLink encoding, motion blur, logs);
+- the CPU time per stage (``time.thread_time``): the depth geometry (ray casting,
+  Open3D's ``cast_rays``, or rasterising, ``rasterise_depth``), hit points and
+  normals (the rest of ``DepthCamera.nearest_hits``), texture (``solid_texture``),
+  sensor noise, the rest of ``DepthCamera.render``, the companion
+  (``SitePipeline.step`` and ``LandingController.step``), and everything else
+  (vehicle, autopilot, MAVLink encoding, motion blur, logs);
 - the machine's load (as ``uptime``).
 ``--reference`` flies the same flight again with the reference renderer
-(tests/reference_render.py, the numpy formulation: the same images) for the ratio.
+(tests/reference_render.py, the numpy formulation of ``raycast``: the same images)
+for the ratio.
 """
 
 import os
@@ -69,7 +74,7 @@ class _TimedScene:
     """A RaycastingScene whose cast_rays is timed."""
 
     def __init__(self, rcs, clock):
-        self._rcs, self.cast_rays = rcs, clock.wrap("ray casting", rcs.cast_rays)
+        self._rcs, self.cast_rays = rcs, clock.wrap("ray casting (Open3D)", rcs.cast_rays)
 
 
 @contextlib.contextmanager
@@ -93,6 +98,12 @@ def instrumented(clock, reference):
         stack.enter_context(mock.patch.object(dc.DepthCamera, "render", clock.wrap("render, other", render)))
         stack.enter_context(
             mock.patch.object(
+                dc.DepthCamera, "nearest_hits", clock.wrap("hit points and normals", dc.DepthCamera.nearest_hits)
+            )
+        )
+        stack.enter_context(mock.patch.object(dc, "rasterise_depth", clock.wrap("rasterising", dc.rasterise_depth)))
+        stack.enter_context(
+            mock.patch.object(
                 dc.DepthCamera, "raycasting_scene", lambda self, scene: _TimedScene(rcs_of(self, scene), clock)
             )
         )
@@ -107,7 +118,7 @@ def instrumented(clock, reference):
         yield
 
 
-def fly(scene_name, seed, reference):
+def fly(scene_name, seed, reference, renderer):
     import json
 
     from evland3d.config import load_config
@@ -115,6 +126,8 @@ def fly(scene_name, seed, reference):
     from evland3d.sim.scenes import build_scene
 
     cfg = load_config()
+    if renderer is not None:
+        cfg.sim.camera.renderer = renderer
     scene = build_scene(scene_name, seed=seed)
     start = np.array([0.0, 0.0, cfg.sim.search.altitude_m])
     clock = StageClock()
@@ -130,7 +143,7 @@ def report(label, r, cpu_s, landing_rtf, clock, cfg):
     cam = cfg.sim.camera
     print(
         f"\n{label}: {r.outcome} ({r.reason}), {r.duration_s:.1f} s simulated, {r.frames} frames at "
-        f"{cam.width}x{cam.height} [{load_str()}]"
+        f"{cam.width}x{cam.height}, renderer {cam.renderer} [{load_str()}]"
     )
     print(
         f"   real-time factor: wall {r.real_time_factor:.2f} (landing phase {landing_rtf}), "
@@ -148,7 +161,10 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scene", default="warehouse")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--reference", action="store_true", help="also fly with the reference renderer")
+    ap.add_argument(
+        "--renderer", choices=("raster", "raycast", "both"), help="sim.camera.renderer (default: the configured one)"
+    )
+    ap.add_argument("--reference", action="store_true", help="also fly with the numpy reference of raycast")
     args = ap.parse_args()
     try:
         import cv2
@@ -162,18 +178,18 @@ def main():
     except (AttributeError, OSError):
         pinned = "not pinned"
     print(f"evland3d simulator speed: scene {args.scene}, seed {args.seed}, 1 thread, {pinned}; {load_str()}")
-    runs = [("compiled render", False)] + ([("reference render", True)] if args.reference else [])
+    renderers = ["raster", "raycast"] if args.renderer == "both" else [args.renderer]
+    runs = [(f"compiled render ({r or 'configured'})", False, r) for r in renderers]
+    runs += [("reference render (raycast)", True, "raycast")] if args.reference else []
     cpu = {}
-    for label, ref in runs:
-        r, cpu_s, landing_rtf, clock, cfg = fly(args.scene, args.seed, ref)
+    for label, ref, renderer in runs:
+        r, cpu_s, landing_rtf, clock, cfg = fly(args.scene, args.seed, ref, renderer)
         report(label, r, cpu_s, landing_rtf, clock, cfg)
-        cpu[label] = (
-            cpu_s,
-            sum(v for k, v in clock.cpu.items() if k in ("ray casting", "texture", "noise", "render, other")),
-        )
-    if len(cpu) == 2:
-        (a, ra), (b, rb) = cpu["compiled render"], cpu["reference render"]
-        print(f"\nratio reference / compiled: whole flight CPU x{b / a:.2f}, rendering CPU x{rb / ra:.2f}")
+        cpu[label] = (cpu_s, sum(v for k, v in clock.cpu.items() if k not in ("companion",)))
+    base = next(iter(cpu))
+    for label in list(cpu)[1:]:
+        (a, ra), (b, rb) = cpu[base], cpu[label]
+        print(f"\nratio {label} / {base}: whole flight CPU x{b / a:.2f}, rendering CPU x{rb / ra:.2f}")
 
 
 if __name__ == "__main__":

@@ -44,6 +44,22 @@ def solid_texture(points, normals=None):
     return (rgb * shade[:, None]).astype(np.uint8)
 
 
+def discontinuities(depth, valid, threshold_m):
+    """:func:`evland3d.sim.depth_camera._discontinuities` as OpenCV morphology with a cross kernel."""
+    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    d = depth.astype(np.float32, copy=False)
+    far = cv2.dilate(d, cross, borderType=cv2.BORDER_CONSTANT, borderValue=0.0)  # no-return (0) never wins
+    near = cv2.erode(
+        np.where(valid, d, np.float32(np.inf)), cross, borderType=cv2.BORDER_CONSTANT, borderValue=float("inf")
+    )
+    near = np.where(valid, near, d)
+    far = np.where(valid, far, d)
+    step_edge = valid & (((far - d) > threshold_m) | ((d - near) > threshold_m))
+    any_void = cv2.erode(valid.view(np.uint8), cross, borderType=cv2.BORDER_CONSTANT, borderValue=1) == 0
+    void_edge = valid & any_void
+    return step_edge, void_edge, near, far
+
+
 class ReferenceDepthCamera(dc.DepthCamera):
     """DepthCamera whose rays, hit points, texture and noise are numpy array expressions."""
 
@@ -85,7 +101,7 @@ class ReferenceDepthCamera(dc.DepthCamera):
         out = depth.copy()
         valid = depth > 0
         if nm.edge_dropout_prob > 0 or nm.flying_pixel_prob > 0:
-            step_edge, void_edge, near, far = dc._discontinuities(depth, valid, nm.edge_threshold_m)
+            step_edge, void_edge, near, far = discontinuities(depth, valid, nm.edge_threshold_m)
             edge = step_edge | void_edge
             n_edge = int(edge.sum())
             if n_edge:

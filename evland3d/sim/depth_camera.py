@@ -23,7 +23,9 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
+from evland3d.config import SIM_RENDERERS
 from evland3d.jit import kernel
+from evland3d.sim.raster import hit_surface, mesh_arrays, rasterise_depth
 from evland3d.sim.scenes import Scene
 from evland3d.types import CameraIntrinsics
 
@@ -289,19 +291,31 @@ def _hit_points(origin, dirs, t_hit, hit, out):  # pragma: no cover - compiled
 # camera
 
 
+RENDERERS = SIM_RENDERERS
+"""How :class:`DepthCamera` finds each pixel's nearest surface: ``raster`` (z-buffer of the
+mesh, :mod:`evland3d.sim.raster`) or ``raycast`` (Open3D ``RaycastingScene``, Embree)."""
+
+
 class DepthCamera:
-    """A pinhole depth + colour camera rendered by ray casting.
+    """A pinhole depth + colour camera: one ray per pixel, nearest surface of a scene's mesh.
 
     intrinsics: the image model (pixels).
     noise:      sensor imperfections, :class:`NoiseModel` (``NoiseModel()``
                 defaults when None).
-    One ``open3d.t.geometry.RaycastingScene`` is built per scene on first use
-    and reused for later frames of the same scene object.
+    renderer:   one of :data:`RENDERERS`. ``raycast`` builds one
+                ``open3d.t.geometry.RaycastingScene`` per scene on first use;
+                ``raster`` rasterises the mesh (the same rays answered per
+                pixel, see :mod:`evland3d.sim.raster` for the agreement).
+                Either keeps its per-scene data for later frames of the same
+                scene object.
     """
 
-    def __init__(self, intrinsics: CameraIntrinsics, noise: NoiseModel | None = None):
+    def __init__(self, intrinsics: CameraIntrinsics, noise: NoiseModel | None = None, renderer: str = "raycast"):
+        if renderer not in RENDERERS:
+            raise ValueError(f"renderer must be one of {', '.join(RENDERERS)}, got {renderer!r}")
         self.intrinsics = intrinsics
         self.noise = noise if noise is not None else NoiseModel()
+        self.renderer = renderer
         W, H = intrinsics.width, intrinsics.height
         u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
         # (H*W, 3) camera-frame ray directions with z = 1, so t_hit is depth z.
@@ -313,6 +327,7 @@ class DepthCamera:
             .astype(np.float32)
         )
         self._scenes: dict[int, tuple[weakref.ref, o3d.t.geometry.RaycastingScene]] = {}
+        self._meshes: dict[int, tuple[weakref.ref, tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
 
     def raycasting_scene(self, scene: Scene) -> o3d.t.geometry.RaycastingScene:
         """The (cached) ray-casting scene of ``scene``'s mesh."""
@@ -329,6 +344,17 @@ class DepthCamera:
         logger.debug("built ray-casting scene for %s (%d triangles)", scene.name, len(scene.mesh.triangles))
         return rcs
 
+    def raster_mesh(self, scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The (cached) :func:`evland3d.sim.raster.mesh_arrays` of ``scene``'s mesh."""
+        key = id(scene)
+        cached = self._meshes.get(key)
+        if cached is not None and cached[0]() is scene:
+            return cached[1]
+        arrays = mesh_arrays(scene.mesh.vertices, scene.mesh.triangles)
+        self._meshes = {k: v for k, v in self._meshes.items() if v[0]() is not None}
+        self._meshes[key] = (weakref.ref(scene), arrays)
+        return arrays
+
     def _jitter(self, T_world_cam: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         T = np.array(T_world_cam, dtype=np.float64, copy=True)
         sigma = math.radians(self.noise.attitude_jitter_deg)
@@ -336,6 +362,41 @@ class DepthCamera:
             rot = Rotation.from_rotvec(rng.normal(0.0, sigma, size=3)).as_matrix()
             T[:3, :3] = T[:3, :3] @ rot  # rotation about the camera centre, in the camera frame
         return T
+
+    def nearest_hits(
+        self, scene: Scene, T_world_cam: np.ndarray, with_surface: bool
+    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """Every pixel's ray from the (true) pose ``T_world_cam`` against ``scene``, by :attr:`renderer`.
+
+        Returns (t_hit (H*W,) float32 row-major, camera z of the nearest hit, inf where the ray
+        hits nothing; and, with ``with_surface`` (else None, None), the world hit points (M, 3)
+        float32 and the hit triangles' unit normals (M, 3) float32, world frame, any sign, of
+        the M pixels with a hit, in pixel order).
+        """
+        K = self.intrinsics
+        if self.renderer == "raster":
+            verts, tris, tri_normals = self.raster_mesh(scene)
+            t_hit, ids = rasterise_depth(verts, tris, T_world_cam, K.fx, K.fy, K.cx, K.cy, K.width, K.height)
+            if not with_surface:
+                return t_hit, None, None
+            n_hit = int(np.count_nonzero(ids >= 0))
+            pts, nrm = np.empty((n_hit, 3), np.float32), np.empty((n_hit, 3), np.float32)
+            hit_surface(T_world_cam, K, t_hit, ids, tri_normals, pts, nrm)
+            return t_hit, pts, nrm
+        dirs = self._dirs_cam @ T_world_cam[:3, :3].T.astype(np.float32)  # (H*W, 3) world, camera z = 1
+        origin32 = T_world_cam[:3, 3].astype(np.float32)
+        rays = np.empty((K.height * K.width, 6), dtype=np.float32)
+        _fill_rays(origin32, dirs, rays)
+        ans = self.raycasting_scene(scene).cast_rays(o3d.core.Tensor.from_numpy(rays))
+        t_hit = ans["t_hit"].numpy()
+        if not with_surface:
+            return t_hit, None, None
+        hit = np.isfinite(t_hit)
+        n_hit = int(np.count_nonzero(hit))
+        pts = np.empty((n_hit, 3), np.float32)
+        _hit_points(origin32, dirs, t_hit, hit, pts)
+        normals = ans["primitive_normals"].numpy()
+        return t_hit, pts, (normals if n_hit == len(t_hit) else normals[hit])
 
     def render(
         self, scene: Scene, T_world_cam: np.ndarray, rng: np.random.Generator | None = None, with_color: bool = True
@@ -356,29 +417,17 @@ class DepthCamera:
         if np.shape(T_world_cam) != (4, 4):
             raise ValueError(f"T_world_cam must be (4, 4), got {np.shape(T_world_cam)}")
         T_true = self._jitter(T_world_cam, rng)
-        R = T_true[:3, :3]
-        origin = T_true[:3, 3]
-        dirs = self._dirs_cam @ R.T.astype(np.float32)  # (H*W, 3) world frame, camera z component = 1
-        origin32 = origin.astype(np.float32)
-        rays = np.empty((H * W, 6), dtype=np.float32)
-        _fill_rays(origin32, dirs, rays)
-        ans = self.raycasting_scene(scene).cast_rays(o3d.core.Tensor.from_numpy(rays))
-        t_hit = ans["t_hit"].numpy()  # (H*W,) float32, inf = miss
+        t_hit, pts, normals = self.nearest_hits(scene, T_true, with_surface=with_color)
         hit = np.isfinite(t_hit)
 
-        if not with_color:
+        if pts is None:
             color = None
+        elif len(pts) == H * W:
+            color = solid_texture(pts, normals)
         else:
-            normals = ans["primitive_normals"].numpy()
-            n_hit = int(np.count_nonzero(hit))
-            pts = np.empty((n_hit, 3), np.float32)  # world hit points, in ray order
-            _hit_points(origin32, dirs, t_hit, hit, pts)
-            if n_hit == H * W:
-                color = solid_texture(pts, normals)
-            else:
-                color = np.empty((H * W, 3), dtype=np.uint8)
-                color[:] = _BACKGROUND_RGB
-                color[hit] = solid_texture(pts, normals[hit])
+            color = np.empty((H * W, 3), dtype=np.uint8)
+            color[:] = _BACKGROUND_RGB
+            color[hit] = solid_texture(pts, normals)
 
         depth = np.where(hit, t_hit, np.float32(0.0)).reshape(H, W)
         depth = self._apply_noise(depth, rng)
@@ -474,18 +523,48 @@ def _discontinuities(depth: np.ndarray, valid: np.ndarray, threshold_m: float):
     Returns (step_edge, void_edge, near, far): valid pixels with a valid
     4-neighbour more than ``threshold_m`` away; valid pixels with a no-return
     4-neighbour (outside the image does not count); per pixel the min / max
-    depth over itself and its valid 4-neighbours (metres, float32).
-    Morphology with a cross kernel (OpenCV), so it costs a few image passes.
+    depth over itself and its valid 4-neighbours (metres, float32; a no-return
+    pixel's own depth). One compiled pass, float32 arithmetic
+    (tests/reference_render.py has the same as OpenCV morphology).
     """
-    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
-    d = depth.astype(np.float32, copy=False)
-    far = cv2.dilate(d, cross, borderType=cv2.BORDER_CONSTANT, borderValue=0.0)  # no-return (0) never wins
-    near = cv2.erode(
-        np.where(valid, d, np.float32(np.inf)), cross, borderType=cv2.BORDER_CONSTANT, borderValue=float("inf")
-    )
-    near = np.where(valid, near, d)
-    far = np.where(valid, far, d)
-    step_edge = valid & (((far - d) > threshold_m) | ((d - near) > threshold_m))
-    any_void = cv2.erode(valid.view(np.uint8), cross, borderType=cv2.BORDER_CONSTANT, borderValue=1) == 0
-    void_edge = valid & any_void
+    d = np.ascontiguousarray(depth, dtype=np.float32)
+    step_edge = np.empty(d.shape, np.bool_)
+    void_edge = np.empty(d.shape, np.bool_)
+    near = np.empty(d.shape, np.float32)
+    far = np.empty(d.shape, np.float32)
+    _edge_masks(d, np.ascontiguousarray(valid), np.float32(threshold_m), step_edge, void_edge, near, far)
     return step_edge, void_edge, near, far
+
+
+@kernel
+def _edge_masks(d, valid, threshold, step_edge, void_edge, near, far):  # pragma: no cover - compiled
+    """See :func:`_discontinuities`; ``threshold`` float32, every difference float32."""
+    h, w = d.shape
+    for r in range(h):
+        for c in range(w):
+            z = d[r, c]
+            if not valid[r, c]:
+                step_edge[r, c] = False
+                void_edge[r, c] = False
+                near[r, c] = z
+                far[r, c] = z
+                continue
+            lo = z
+            hi = z
+            void = False
+            for k in range(4):
+                rr = r + (-1 if k == 0 else (1 if k == 1 else 0))
+                cc = c + (-1 if k == 2 else (1 if k == 3 else 0))
+                if rr < 0 or rr >= h or cc < 0 or cc >= w:
+                    continue
+                if valid[rr, cc]:
+                    n = d[rr, cc]
+                    lo = min(lo, n)
+                    hi = max(hi, n)
+                else:
+                    void = True
+                    hi = max(hi, d[rr, cc])  # as a dilation of the depth: a no-return 0 never wins
+            near[r, c] = lo
+            far[r, c] = hi
+            void_edge[r, c] = void
+            step_edge[r, c] = (hi - z) > threshold or (z - lo) > threshold

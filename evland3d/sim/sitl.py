@@ -161,7 +161,7 @@ class SimulatedVehicle:
             raise EvlandError(
                 f"MAVLink port on {address}: cannot bind ({getattr(exc, 'strerror', None) or exc})"
             ) from None
-        self.camera = DepthCamera(camera_intrinsics(cfg), noise_model(cfg))
+        self.camera = DepthCamera(camera_intrinsics(cfg), noise_model(cfg), renderer=cfg.sim.camera.renderer)
         self.rng = np.random.default_rng(seed)
         self.recorder = TumRecorder(record_dir, self.camera.intrinsics) if record_dir is not None else None
         self.record_dir = record_dir
