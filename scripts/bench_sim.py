@@ -13,7 +13,8 @@ and prints:
   process (not inflated by other processes on a loaded machine);
 - the CPU time per stage (``time.thread_time``): the depth geometry (ray casting,
   Open3D's ``cast_rays``, or rasterising, ``rasterise_depth``), hit points and
-  normals (the rest of ``DepthCamera.nearest_hits``), texture (``solid_texture``),
+  texture planes and shades (the rest of ``DepthCamera.nearest_hits``), texture
+  (``textured``: texture coordinates, lookup, shading),
   sensor noise, the rest of ``DepthCamera.render``, the companion
   (``SitePipeline.step`` and ``LandingController.step``), and everything else
   (vehicle, autopilot, MAVLink encoding, motion blur, logs);
@@ -84,7 +85,7 @@ def instrumented(clock, reference):
     from evland3d.sim import depth_camera as dc
 
     render = dc.DepthCamera.render
-    texture_target = "evland3d.sim.depth_camera.solid_texture"
+    texture_target = "evland3d.sim.depth_camera.textured"
     if reference:
         import reference_render
 
@@ -92,13 +93,13 @@ def instrumented(clock, reference):
         texture_target = "reference_render.solid_texture"
         texture_fn = reference_render.solid_texture
     else:
-        texture_fn = dc.solid_texture
+        texture_fn = dc.textured
     rcs_of = dc.DepthCamera.raycasting_scene
     with contextlib.ExitStack() as stack:
         stack.enter_context(mock.patch.object(dc.DepthCamera, "render", clock.wrap("render, other", render)))
         stack.enter_context(
             mock.patch.object(
-                dc.DepthCamera, "nearest_hits", clock.wrap("hit points and normals", dc.DepthCamera.nearest_hits)
+                dc.DepthCamera, "nearest_hits", clock.wrap("hit points, planes, shades", dc.DepthCamera.nearest_hits)
             )
         )
         stack.enter_context(mock.patch.object(dc, "rasterise_depth", clock.wrap("rasterising", dc.rasterise_depth)))

@@ -3,6 +3,7 @@ over MAVLink 2 on UDP loopback and the camera socket, and the documented reactio
 
 from __future__ import annotations
 
+import csv
 import json
 import logging
 import os
@@ -23,6 +24,7 @@ from evland3d.execution.mavlink_link import MavlinkLink
 from evland3d.io.sitl import SitlReader
 from evland3d.sim import scenes
 from evland3d.sim.sitl import Sitl
+from evland3d.sim.trajectory import TRAJECTORY_COLUMNS
 
 PY = [sys.executable, "-m", "evland3d"]
 
@@ -221,7 +223,7 @@ def test_a_companion_that_stops_answering_does_not_hang_the_sitl_and_guid_timeou
     assert not runner.is_alive() and result["outcome"] == "stopped"
 
 
-def _lockstep_flight(tmp_path, name):
+def _lockstep_flight(tmp_path, name, out_dir=None):
     """3 s of flight: the sitl in a thread, the shipped onboard loop on its camera and companion port."""
     from evland3d.errors import SourceError
     from evland3d.execution.mavlink_link import link_options
@@ -237,6 +239,7 @@ def _lockstep_flight(tmp_path, name):
         gcs_port=0,
         camera_port=0,
         lockstep=True,
+        out_dir=out_dir,
     )
     runner = threading.Thread(target=sitl.run, daemon=True)
     runner.start()
@@ -264,3 +267,26 @@ def test_lockstep_runs_are_the_same_whatever_the_timing(tmp_path):
     last_a, last_b = a.pop(), b.pop()  # the source_failed record names the (OS-picked) port
     assert last_a["event"] == last_b["event"] == "source_failed" and last_a["state"] == last_b["state"]
     assert a == b and end_a == end_b
+
+
+def test_sitl_writes_the_trajectory_of_simulate(tmp_path):
+    """trajectory.csv from the sitl: simulate's columns (one writer), a row per physics step on the
+    simulator's clock, ending where the summary says; the command columns are the companion's
+    setpoints as the autopilot flew them and the state column the flight mode."""
+    recs, end = _lockstep_flight(tmp_path, "t", out_dir=tmp_path / "sitl")
+    with open(tmp_path / "sitl" / "trajectory.csv", newline="") as f:
+        reader = csv.reader(f)
+        header = next(reader)
+        rows = list(reader)
+    assert tuple(header) == TRAJECTORY_COLUMNS
+    t = np.array([float(r[0]) for r in rows])
+    np.testing.assert_allclose(np.diff(t), 1.0 / load_config().sim.step_hz, atol=1.5e-3)
+    assert t[-1] == pytest.approx(end["duration_s"], abs=1e-3)
+    np.testing.assert_allclose([float(v) for v in rows[-1][1:4]], end["position_world"], atol=1e-4)
+    assert {r[10] for r in rows} == {"GUIDED"} and {r[11] for r in rows} == {""}
+    by_time = {round(float(r[0]), 3): np.array([float(v) for v in r[7:10]]) for r in rows}
+    sent = [r for r in recs if r.get("sent") and "command_body_frd" in r]
+    assert len(sent) > 10
+    for r in sent:  # the setpoint of the frame at t reaches the vehicle in the step after t
+        step_after = round(r["t"] + 1.0 / load_config().sim.step_hz, 3)
+        np.testing.assert_allclose(by_time[step_after], r["command_body_frd"], atol=2e-4)

@@ -158,7 +158,7 @@ _PLANE_B = np.array([2, 2, 1])
 _PLANE_OFFSET = np.array([3.7, 9.1, 0.0], dtype=np.float32)
 _HORIZONTAL_NZ = 0.35  # faces with |n_z| above this (slope < ~70 deg) use the (x, y) plane
 _texture_cache: list[np.ndarray] = []
-_NO_NORMALS = np.zeros((0, 3), np.float32)
+_NO_AXIS = np.zeros(0, np.int8)
 
 
 def _periodic_value_noise(rng: np.random.Generator, cell: int) -> np.ndarray:
@@ -195,23 +195,39 @@ def solid_texture(points: np.ndarray, normals: np.ndarray | None = None) -> np.n
     orientation differ in brightness. ``normals`` (N, 3), world frame; None
     = all faces horizontal, no shading.
     """
+    if normals is None:
+        return textured(points, None, None)
+    return textured(points, *surface_look(normals))
+
+
+def surface_look(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What :func:`solid_texture` takes from (N, 3) world unit normals: the texture plane of each
+    ((N,) int8: 0 = (y, z), 1 = (x, z), 2 = (x, y)) and its Lambert shade ((N,) float32)."""
+    nrm = np.asarray(normals, dtype=np.float32)
+    axis = np.empty(len(nrm), np.int8)
+    _plane_axis(nrm, np.float32(_HORIZONTAL_NZ), axis)
+    shade = 0.45 + 0.55 * np.abs(nrm @ _LIGHT_DIR.astype(np.float32))
+    return axis, shade
+
+
+def textured(points: np.ndarray, axis: np.ndarray | None, shade: np.ndarray | None) -> np.ndarray:
+    """(N, 3) uint8 RGB of :func:`solid_texture` from (N, 3) world points and their
+    :func:`surface_look` (None, None: all on the (x, y) plane, unshaded)."""
     pts = np.asarray(points, dtype=np.float32)
     n = pts.shape[0]
     if n == 0:
         return np.zeros((0, 3), dtype=np.uint8)
     tex = _texture()
-    nrm = _NO_NORMALS if normals is None else np.asarray(normals, dtype=np.float32)
-    # texture-plane coordinates (texels, wrapped into the tile) of every point, by its dominant
-    # normal axis; cv2.remap wants a 2-D map with sides < 32767: rows of 1024, zero-padded
+    # texture-plane coordinates (texels, wrapped into the tile) of every point, by its plane;
+    # cv2.remap wants a 2-D map with sides < 32767: rows of 1024, zero-padded
     cols = 1024
     rows = -(-n // cols)
     map_a = np.empty((rows, cols), np.float32)
     map_b = np.empty((rows, cols), np.float32)
     _texture_coords(
         pts,
-        nrm,
-        normals is not None,
-        np.float32(_HORIZONTAL_NZ),
+        _NO_AXIS if axis is None else axis,
+        axis is not None,
         _PLANE_A,
         _PLANE_B,
         _PLANE_OFFSET,
@@ -221,30 +237,36 @@ def solid_texture(points: np.ndarray, normals: np.ndarray | None = None) -> np.n
         map_b.reshape(-1),
     )
     rgb = cv2.remap(tex, map_a, map_b, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).reshape(-1, 3)[:n]
-    if normals is None:
-        return rgb
-    shade = 0.45 + 0.55 * np.abs(nrm @ _LIGHT_DIR.astype(np.float32))
-    _shade_in_place(rgb, shade)
+    if shade is not None:
+        _shade_in_place(rgb, shade)
     return rgb
 
 
 @kernel
+def _plane_axis(nrm, horizontal_nz, axis):  # pragma: no cover - compiled
+    """axis (N,) int8: 2 where |n_z| >= horizontal_nz, else 0 where |n_x| > |n_y|, else 1 (NaN: not horizontal)."""
+    for i in range(nrm.shape[0]):
+        k = 2
+        if not abs(nrm[i, 2]) >= horizontal_nz:  # as numpy: NaN is not horizontal
+            k = 0 if abs(nrm[i, 0]) > abs(nrm[i, 1]) else 1
+        axis[i] = k
+
+
+@kernel
 def _texture_coords(
-    pts, nrm, with_normals, horizontal_nz, plane_a, plane_b, offset, scale, period, map_a, map_b
+    pts, axis, with_axis, plane_a, plane_b, offset, scale, period, map_a, map_b
 ):  # pragma: no cover - compiled
     """Texel coordinates of (N, 3) float32 points on their projection planes, into the first N
     entries of ``map_a`` / ``map_b`` (the rest set to 0).
 
-    The plane by the normal's dominant axis (see :func:`solid_texture`; all (x, y) without
-    normals), then ((p[a] + offset) * scale) mod period, float32 throughout. ``period`` is a
+    The plane ``axis[i]`` (see :func:`surface_look`; all (x, y) without ``with_axis``), then
+    ((p[a] + offset) * scale) mod period, float32 throughout. ``period`` is a
     power of two, so x - floor(x / period) * period rounds once, exactly as numpy's mod
     (fmod, then + period below zero) does.
     """
     n = pts.shape[0]
     for i in range(n):
-        k = 2
-        if with_normals and not abs(nrm[i, 2]) >= horizontal_nz:  # as numpy: NaN is not horizontal
-            k = 0 if abs(nrm[i, 0]) > abs(nrm[i, 1]) else 1
+        k = axis[i] if with_axis else 2
         a = (pts[i, plane_a[k]] + offset[k]) * scale
         b = (pts[i, plane_b[k]] + offset[k]) * scale
         map_a[i] = a - np.floor(a / period) * period
@@ -344,13 +366,15 @@ class DepthCamera:
         logger.debug("built ray-casting scene for %s (%d triangles)", scene.name, len(scene.mesh.triangles))
         return rcs
 
-    def raster_mesh(self, scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The (cached) :func:`evland3d.sim.raster.mesh_arrays` of ``scene``'s mesh."""
+    def raster_mesh(self, scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(Cached) ``scene``'s mesh for the rasteriser: :func:`evland3d.sim.raster.mesh_arrays`'
+        vertices and triangles, and each triangle's :func:`surface_look` (texture plane, shade)."""
         key = id(scene)
         cached = self._meshes.get(key)
         if cached is not None and cached[0]() is scene:
             return cached[1]
-        arrays = mesh_arrays(scene.mesh.vertices, scene.mesh.triangles)
+        verts, tris, normals = mesh_arrays(scene.mesh.vertices, scene.mesh.triangles)
+        arrays = (verts, tris, *surface_look(normals))
         self._meshes = {k: v for k, v in self._meshes.items() if v[0]() is not None}
         self._meshes[key] = (weakref.ref(scene), arrays)
         return arrays
@@ -365,24 +389,25 @@ class DepthCamera:
 
     def nearest_hits(
         self, scene: Scene, T_world_cam: np.ndarray, with_surface: bool
-    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
         """Every pixel's ray from the (true) pose ``T_world_cam`` against ``scene``, by :attr:`renderer`.
 
-        Returns (t_hit (H*W,) float32 row-major, camera z of the nearest hit, inf where the ray
-        hits nothing; and, with ``with_surface`` (else None, None), the world hit points (M, 3)
-        float32 and the hit triangles' unit normals (M, 3) float32, world frame, any sign, of
-        the M pixels with a hit, in pixel order).
+        Returns t_hit (H*W,) float32 row-major, the camera z of the nearest hit, inf where the
+        ray hits nothing; and, with ``with_surface`` (else None), for the M pixels with a hit
+        in pixel order: the world hit points (M, 3) float32 and the hit surfaces'
+        :func:`surface_look` (texture plane (M,) int8, shade (M,) float32).
         """
         K = self.intrinsics
         if self.renderer == "raster":
-            verts, tris, tri_normals = self.raster_mesh(scene)
+            verts, tris, tri_axis, tri_shade = self.raster_mesh(scene)
             t_hit, ids = rasterise_depth(verts, tris, T_world_cam, K.fx, K.fy, K.cx, K.cy, K.width, K.height)
             if not with_surface:
-                return t_hit, None, None
+                return t_hit, None
             n_hit = int(np.count_nonzero(ids >= 0))
-            pts, nrm = np.empty((n_hit, 3), np.float32), np.empty((n_hit, 3), np.float32)
-            hit_surface(T_world_cam, K, t_hit, ids, tri_normals, pts, nrm)
-            return t_hit, pts, nrm
+            pts = np.empty((n_hit, 3), np.float32)
+            axis, shade = np.empty(n_hit, np.int8), np.empty(n_hit, np.float32)
+            hit_surface(T_world_cam, K, t_hit, ids, tri_axis, tri_shade, pts, axis, shade)
+            return t_hit, (pts, axis, shade)
         dirs = self._dirs_cam @ T_world_cam[:3, :3].T.astype(np.float32)  # (H*W, 3) world, camera z = 1
         origin32 = T_world_cam[:3, 3].astype(np.float32)
         rays = np.empty((K.height * K.width, 6), dtype=np.float32)
@@ -390,13 +415,13 @@ class DepthCamera:
         ans = self.raycasting_scene(scene).cast_rays(o3d.core.Tensor.from_numpy(rays))
         t_hit = ans["t_hit"].numpy()
         if not with_surface:
-            return t_hit, None, None
+            return t_hit, None
         hit = np.isfinite(t_hit)
         n_hit = int(np.count_nonzero(hit))
         pts = np.empty((n_hit, 3), np.float32)
         _hit_points(origin32, dirs, t_hit, hit, pts)
         normals = ans["primitive_normals"].numpy()
-        return t_hit, pts, (normals if n_hit == len(t_hit) else normals[hit])
+        return t_hit, (pts, *surface_look(normals if n_hit == len(t_hit) else normals[hit]))
 
     def render(
         self, scene: Scene, T_world_cam: np.ndarray, rng: np.random.Generator | None = None, with_color: bool = True
@@ -417,17 +442,17 @@ class DepthCamera:
         if np.shape(T_world_cam) != (4, 4):
             raise ValueError(f"T_world_cam must be (4, 4), got {np.shape(T_world_cam)}")
         T_true = self._jitter(T_world_cam, rng)
-        t_hit, pts, normals = self.nearest_hits(scene, T_true, with_surface=with_color)
+        t_hit, surface = self.nearest_hits(scene, T_true, with_surface=with_color)
         hit = np.isfinite(t_hit)
 
-        if pts is None:
+        if surface is None:
             color = None
-        elif len(pts) == H * W:
-            color = solid_texture(pts, normals)
+        elif len(surface[0]) == H * W:
+            color = textured(*surface)
         else:
             color = np.empty((H * W, 3), dtype=np.uint8)
             color[:] = _BACKGROUND_RGB
-            color[hit] = solid_texture(pts, normals)
+            color[hit] = textured(*surface)
 
         depth = np.where(hit, t_hit, np.float32(0.0)).reshape(H, W)
         depth = self._apply_noise(depth, rng)

@@ -73,23 +73,25 @@ def rasterise_depth(
     return zbuf.astype(np.float32), ids
 
 
-def hit_surface(T_world_cam, intrinsics, t_hit, ids, tri_normals, pts_out, normals_out) -> None:
-    """The world hit points and normals of the pixels with a hit (``ids >= 0``), in pixel order.
+def hit_surface(T_world_cam, intrinsics, t_hit, ids, tri_axis, tri_shade, pts_out, axis_out, shade_out) -> None:
+    """The world hit points of the pixels with a hit (``ids >= 0``), in pixel order, and their
+    triangles' attributes.
 
-    ``t_hit`` (H*W,) float32 camera z and ``ids`` (H*W,) int32 from :func:`rasterise_depth`,
-    ``tri_normals`` (T, 3) float32 (:func:`mesh_arrays`); writes ``pts_out`` (M, 3) float32
-    (the camera centre plus z times the pixel's ray, ((u - cx) / fx, (v - cy) / fy, 1) in
-    the camera frame, rotated to the world, float64 arithmetic) and ``normals_out`` (M, 3).
+    ``t_hit`` (H*W,) float32 camera z and ``ids`` (H*W,) int32 from :func:`rasterise_depth`;
+    ``tri_axis`` (T,) int8 and ``tri_shade`` (T,) float32 per triangle (the camera's texture
+    plane and shade). Writes ``pts_out`` (M, 3) float32 (the camera centre plus z times the
+    pixel's ray ((u - cx) / fx, (v - cy) / fy, 1) in the camera frame, rotated to the
+    world; float64 arithmetic), ``axis_out`` (M,) and ``shade_out`` (M,).
     """
     K = intrinsics
     _hit_surface(
         np.ascontiguousarray(T_world_cam, dtype=np.float64), float(K.fx), float(K.fy), float(K.cx), float(K.cy),
-        int(K.width), t_hit, ids, tri_normals, pts_out, normals_out,
+        int(K.width), t_hit, ids, tri_axis, tri_shade, pts_out, axis_out, shade_out,
     )  # fmt: skip
 
 
 @kernel
-def _hit_surface(T, fx, fy, cx, cy, width, t_hit, ids, tri_normals, pts, nrm):  # pragma: no cover - compiled
+def _hit_surface(T, fx, fy, cx, cy, width, t_hit, ids, tri_axis, tri_shade, pts, axis, shade):  # pragma: no cover
     """See :func:`hit_surface`."""
     j = 0
     height = ids.shape[0] // width
@@ -104,7 +106,8 @@ def _hit_surface(T, fx, fy, cx, cy, width, t_hit, ids, tri_normals, pts, nrm):  
             y = y_over_z * z
             for c in range(3):
                 pts[j, c] = T[c, 0] * x + T[c, 1] * y + T[c, 2] * z + T[c, 3]
-                nrm[j, c] = tri_normals[k, c]
+            axis[j] = tri_axis[k]
+            shade[j] = tri_shade[k]
             j += 1
 
 

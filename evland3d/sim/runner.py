@@ -21,7 +21,6 @@ the execution phase of docs/design.md step 7 (``execution.controller``).
 
 from __future__ import annotations
 
-import csv
 import logging
 import time
 from dataclasses import dataclass
@@ -33,6 +32,7 @@ from evland3d.config import Config, dump_config
 from evland3d.errors import OutputError
 from evland3d.outputs import RunFolder, write_json_atomic
 from evland3d.sim.sitl import SimulatedVehicle, camera_intrinsics, noise_model  # noqa: F401 (the last two: callers)
+from evland3d.sim.trajectory import TrajectoryCsv
 from evland3d.types import Candidate
 
 log = logging.getLogger(__name__)
@@ -122,107 +122,20 @@ def simulate_flight(
     link = MavlinkLink(f"udpout:127.0.0.1:{world.server.port}", **link_options(cfg))
     record_log = JsonLinesLog(out / "onboard.jsonl")
     companion = CompanionStep(cfg, link, record_log, world.mount, clock=lambda: world.now, collector=collector)
-    site: Candidate | None = None
-    image_error = None
-    aborts = 0
-    intruder_due, intruder_used = None, False
-    center_pixel = None
-    site_crosscheck = None
-    decision_time = None
-    landing_clock = None
-    outcome, reason = None, ""
-    v_cmd = np.zeros(3)
-    max_lat = max_desc = 0.0
-    landing_phase = False
 
     # the companion's first HEARTBEAT tells the autopilot where to stream; its own comes back
     link.poll(world.now)
     world.poll()
 
-    traj = open(out / "trajectory.csv", "w", newline="")
-    writer = csv.writer(traj)
-    writer.writerow(
-        [
-            "time_s",
-            "x_m",
-            "y_m",
-            "z_m",
-            "vx_mps",
-            "vy_mps",
-            "vz_mps",
-            "cmd_fwd_mps",
-            "cmd_right_mps",
-            "cmd_down_mps",
-            "state",
-            "image_error_norm",
-        ]
-    )
-    step = 0
+    flight = _Flight(cfg, world, companion, progress)
+    trajectory = TrajectoryCsv(out / "trajectory.csv")
     try:
-        while outcome is None:
-            if step % world.steps_per_frame == 0:
-                controller = companion.controller
-                # lock-on from the frame after the commit: colour is rendered for a committed site only
-                frame = world.render(with_color=controller is not None and controller.site is not None)
-                rec = companion.step(frame)  # the shipped step; its commands go out as MAVLink
-                world.poll()  # ... and reach the autopilot at this frame's time
-                now = world.now
-                state = companion.state
-                image_error = None if rec is None else rec.get("image_error")
-                v_cmd = (
-                    np.zeros(3)
-                    if rec is None or "command_body_frd" not in rec
-                    else np.asarray(rec["command_body_frd"], float)
-                )
-                if rec is not None and rec.get("event") == "site_committed":
-                    site = companion.controller.site
-                    site_crosscheck = rec.get("crosscheck")
-                    center_pixel = rec.get("site_center_pixel")
-                    decision_time = now
-                    landing_clock = (now, time.perf_counter())  # the landing phase's RTF from here
-                    if cfg.sim.intruder_after_commit_s >= 0 and not intruder_used:
-                        intruder_due, intruder_used = now + cfg.sim.intruder_after_commit_s, True
-                if intruder_due is not None and now >= intruder_due:
-                    world.drop_obstacle(site.center_world)
-                    intruder_due = None
-                aborts += bool(rec is not None and rec.get("released_site"))
-                if state == "SEARCH" and now >= cfg.search.time_limit_s:
-                    outcome = "aborted" if aborts else "no_site"
-                    reason = f"no feasible site committed in {now:.0f} s of search" + (
-                        f" ({aborts} abort(s))" if aborts else ""
-                    )
-                    break
-                if progress and world.frames % 50 == 0:
-                    log.info("t=%.1f s state %s position (%.2f, %.2f, %.2f)", now, state, *world.vehicle.position_world)
-
-            world.step()
-            step += 1
-            s = world.vehicle.state
-            state = companion.state
-            lateral = float(np.linalg.norm(s.velocity_world[:2]))
-            if state not in ("SEARCH", "ABORT") and not landing_phase and lateral <= cfg.ibvs.v_xy_max_mps:
-                landing_phase = True  # slowed from search speed to the landing limits
-            if landing_phase:
-                max_lat = max(max_lat, lateral)
-                max_desc = max(max_desc, float(-s.velocity_world[2]))
-            writer.writerow(
-                [
-                    f"{world.now:.3f}",
-                    *(f"{v:.4f}" for v in s.position_world),
-                    *(f"{v:.4f}" for v in s.velocity_world),
-                    *(f"{v:.4f}" for v in v_cmd),
-                    state,
-                    "" if image_error is None else f"{image_error:.5f}",
-                ]
-            )
-            verdict = world.judge(landing=state in ("ALIGN", "DESCEND", "TOUCHDOWN"))
-            if verdict is not None:
-                outcome, reason = verdict
+        flight.fly(trajectory)
     except BaseException as exc:
         companion.failsafe(f"{type(exc).__name__}: {exc}", event="companion_failed")
         raise
     finally:
-        traj.close()
+        trajectory.close()
         try:
             if companion.failed is None:
                 record_log.write(companion.summary())
@@ -231,42 +144,143 @@ def simulate_flight(
             link.close()
             world.close()
 
-    now = world.now
-    s = world.vehicle.state
-    touchdown = s.position_world.copy() if outcome in ("landed", "crashed") else None
-    result = FlightOutcome(
-        outcome,
-        site,
-        center_pixel,
-        decision_time,
-        touchdown,
-        now,
-        max_lat,
-        max_desc,
-        world.frames,
-        time.perf_counter() - wall0,
-        None if site is None else world.site_clearance(site.center_world),
-        reason,
-    )
-    landing_rtf = None
-    if landing_clock is not None and time.perf_counter() > landing_clock[1]:
-        landing_rtf = round((now - landing_clock[0]) / (time.perf_counter() - landing_clock[1]), 3)
-    transitions = [] if companion.controller is None else companion.controller.supervisor.transitions
-    extra = {
-        "descent_controller": cfg.execution.mode,
-        "landing_real_time_factor": landing_rtf,
-        "scene": scene.name,
-        "seed": seed,
-        "start_world": [float(v) for v in start_world],
-        "search_pattern": cfg.search.pattern,
-        "autopilot": cfg.execution.autopilot,
-        "crosscheck": site_crosscheck,
-        "frames_skipped": companion.counts["skipped"],
-        "aborts": aborts,
-        "setpoints_sent": companion.counts["sent"],
-        "setpoints_refused": companion.counts["refused"],
-        "transitions": [[round(t.time_s, 2), t.from_state, t.to_state, t.reason] for t in transitions],
-    }
+    result = flight.result(time.perf_counter() - wall0)
     with folder:
-        write_json_atomic(out / "landing.json", result.to_json(extra))
+        write_json_atomic(out / "landing.json", result.to_json(flight.landing_extra(scene, seed, start_world)))
     return result
+
+
+class _Flight:
+    """The lockstep loop of one flight: frames through the companion, physics steps, the judge.
+
+    It keeps what landing.json reports (the committed site, the aborts, the speeds of the
+    landing phase, the outcome) and the companion's last command and image error for
+    trajectory.csv. Only :func:`simulate_flight` uses it.
+    """
+
+    def __init__(self, cfg: Config, world: SimulatedVehicle, companion, progress: bool):
+        self.cfg, self.world, self.companion, self.progress = cfg, world, companion, progress
+        self.site: Candidate | None = None
+        self.center_pixel = None
+        self.site_crosscheck = None
+        self.decision_time: float | None = None
+        self.landing_clock: tuple[float, float] | None = None  # (simulated, wall) time of the commit
+        self.aborts = 0
+        self.intruder_due: float | None = None
+        self.intruder_used = False
+        self.outcome: str | None = None
+        self.reason = ""
+        self.command_body_frd = np.zeros(3)
+        self.image_error: float | None = None
+        self.max_lateral_mps = self.max_descent_mps = 0.0
+        self.landing_phase = False
+
+    def fly(self, trajectory: TrajectoryCsv) -> None:
+        """Frame, then ``steps_per_frame`` physics steps (one trajectory row each), until the outcome."""
+        step = 0
+        while self.outcome is None:
+            if step % self.world.steps_per_frame == 0 and not self._frame():
+                break
+            self._physics_step(trajectory)
+            step += 1
+
+    def _frame(self) -> bool:
+        """Render, the shipped companion step (its commands go out as MAVLink), their effects;
+        False once the search has run out of time."""
+        world, companion, cfg = self.world, self.companion, self.cfg
+        controller = companion.controller
+        # lock-on from the frame after the commit: colour is rendered for a committed site only
+        frame = world.render(with_color=controller is not None and controller.site is not None)
+        rec = companion.step(frame)
+        world.poll()  # ... and reach the autopilot at this frame's time
+        now = world.now
+        state = companion.state
+        self.image_error = None if rec is None else rec.get("image_error")
+        self.command_body_frd = (
+            np.zeros(3) if rec is None or "command_body_frd" not in rec else np.asarray(rec["command_body_frd"], float)
+        )
+        if rec is not None and rec.get("event") == "site_committed":
+            self._committed(rec, now)
+        if self.intruder_due is not None and now >= self.intruder_due:
+            world.drop_obstacle(self.site.center_world)
+            self.intruder_due = None
+        self.aborts += bool(rec is not None and rec.get("released_site"))
+        if state == "SEARCH" and now >= cfg.search.time_limit_s:
+            self.outcome = "aborted" if self.aborts else "no_site"
+            self.reason = f"no feasible site committed in {now:.0f} s of search" + (
+                f" ({self.aborts} abort(s))" if self.aborts else ""
+            )
+            return False
+        if self.progress and world.frames % 50 == 0:
+            log.info("t=%.1f s state %s position (%.2f, %.2f, %.2f)", now, state, *world.vehicle.position_world)
+        return True
+
+    def _committed(self, rec: dict, now: float) -> None:
+        self.site = self.companion.controller.site
+        self.site_crosscheck = rec.get("crosscheck")
+        self.center_pixel = rec.get("site_center_pixel")
+        self.decision_time = now
+        self.landing_clock = (now, time.perf_counter())  # the landing phase's RTF from here
+        if self.cfg.sim.intruder_after_commit_s >= 0 and not self.intruder_used:
+            self.intruder_due, self.intruder_used = now + self.cfg.sim.intruder_after_commit_s, True
+
+    def _physics_step(self, trajectory: TrajectoryCsv) -> None:
+        """One physics step, the landing phase's speeds, the trajectory row, the judge."""
+        world = self.world
+        world.step()
+        s = world.vehicle.state
+        state = self.companion.state
+        lateral = float(np.linalg.norm(s.velocity_world[:2]))
+        if state not in ("SEARCH", "ABORT") and not self.landing_phase and lateral <= self.cfg.ibvs.v_xy_max_mps:
+            self.landing_phase = True  # slowed from search speed to the landing limits
+        if self.landing_phase:
+            self.max_lateral_mps = max(self.max_lateral_mps, lateral)
+            self.max_descent_mps = max(self.max_descent_mps, float(-s.velocity_world[2]))
+        trajectory.row(world.now, s.position_world, s.velocity_world, self.command_body_frd, state, self.image_error)
+        verdict = world.judge(landing=state in ("ALIGN", "DESCEND", "TOUCHDOWN"))
+        if verdict is not None:
+            self.outcome, self.reason = verdict
+
+    def result(self, wall_time_s: float) -> FlightOutcome:
+        world = self.world
+        s = world.vehicle.state
+        touchdown = s.position_world.copy() if self.outcome in ("landed", "crashed") else None
+        return FlightOutcome(
+            self.outcome,
+            self.site,
+            self.center_pixel,
+            self.decision_time,
+            touchdown,
+            world.now,
+            self.max_lateral_mps,
+            self.max_descent_mps,
+            world.frames,
+            wall_time_s,
+            None if self.site is None else world.site_clearance(self.site.center_world),
+            self.reason,
+        )
+
+    def landing_extra(self, scene, seed: int, start_world) -> dict:
+        """landing.json's fields beyond :class:`FlightOutcome`'s."""
+        cfg, companion = self.cfg, self.companion
+        landing_rtf = None
+        if self.landing_clock is not None and time.perf_counter() > self.landing_clock[1]:
+            landing_rtf = round(
+                (self.world.now - self.landing_clock[0]) / (time.perf_counter() - self.landing_clock[1]), 3
+            )
+        transitions = [] if companion.controller is None else companion.controller.supervisor.transitions
+        return {
+            "descent_controller": cfg.execution.mode,
+            "landing_real_time_factor": landing_rtf,
+            "scene": scene.name,
+            "seed": seed,
+            "start_world": [float(v) for v in start_world],
+            "search_pattern": cfg.search.pattern,
+            "autopilot": cfg.execution.autopilot,
+            "crosscheck": self.site_crosscheck,
+            "frames_skipped": companion.counts["skipped"],
+            "aborts": self.aborts,
+            "setpoints_sent": companion.counts["sent"],
+            "setpoints_refused": companion.counts["refused"],
+            "transitions": [[round(t.time_s, 2), t.from_state, t.to_state, t.reason] for t in transitions],
+        }

@@ -52,6 +52,8 @@ from evland3d.sim.autopilot import MODE_NAMES
 from evland3d.sim.depth_camera import DepthCamera, NoiseModel, motion_blur
 from evland3d.sim.recording import GRAVITY_MPS2, TumRecorder
 from evland3d.sim.scenes import with_obstacle
+from evland3d.sim.trajectory import TrajectoryCsv
+from evland3d.sim.vehicle import Vehicle
 from evland3d.types import CameraIntrinsics, Frame
 
 log = logging.getLogger(__name__)
@@ -108,6 +110,23 @@ def ground_height(heights, x: float, y: float) -> float:
     return z if math.isfinite(z) else -1e3
 
 
+class CommandedVehicle(Vehicle):
+    """A :class:`~evland3d.sim.vehicle.Vehicle` that keeps the last velocity command it was given.
+
+    ``last_command_world`` (3,) m/s, world NWU: what the autopilot commanded at the last
+    physics step (GUIDED: the companion's setpoint; LAND: its own descent), for trajectory.csv.
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.last_command_world = np.zeros(3)
+
+    def step(self, dt: float, v_cmd_world, yaw_rate_cmd: float = 0.0):
+        state = super().step(dt, v_cmd_world, yaw_rate_cmd)
+        self.last_command_world = np.array(v_cmd_world, dtype=np.float64)
+        return state
+
+
 class SimulatedVehicle:
     """Scene + vehicle + simulated ArduCopter on a loopback MAVLink port + camera + judge (one thread).
 
@@ -129,14 +148,13 @@ class SimulatedVehicle:
     ):
         from evland3d.sim.autopilot import UdpAutopilotServer, make_sim_autopilot
         from evland3d.sim.ground_truth import scene_ground_truth
-        from evland3d.sim.vehicle import Vehicle
 
         self.cfg, self.scene, self.seed = cfg, scene, seed
         self.mount = camera_mount()
         self.heights, self.clearance = scene_ground_truth(scene)
         self.radius_m = cfg.sim.vehicle.footprint_diameter_m / 2.0
         start = np.asarray(start_world, float)
-        self.vehicle = Vehicle(
+        self.vehicle = CommandedVehicle(
             cfg.sim.vehicle,
             start,
             yaw_rad=0.0,
@@ -273,7 +291,8 @@ class Sitl:
     The run ends with the judge's verdict (a touchdown in LAND, a crash, ``sim.duration_limit_s``)
     once the companion has gone or 5 s of simulated time later (the disarm takes 1 s on the ground and
     shows in the next 1 Hz HEARTBEAT); :meth:`run` returns the
-    verdict and writes it to ``out_dir/sitl.json`` when given.
+    verdict and writes it to ``out_dir/sitl.json`` when given, beside ``out_dir/trajectory.csv``
+    (:mod:`evland3d.sim.trajectory`: a row per physics step, the autopilot's command and mode).
     """
 
     def __init__(
@@ -320,9 +339,11 @@ class Sitl:
         self.lockstep, self.speedup = bool(lockstep), float(speedup)
         self.lockstep_timeout_s = float(lockstep_timeout_s)
         self.out_dir = None if out_dir is None else Path(out_dir)
+        self._trajectory: TrajectoryCsv | None = None
         if self.out_dir is not None:
             try:
                 self.out_dir.mkdir(parents=True, exist_ok=True)
+                self._trajectory = TrajectoryCsv(self.out_dir / "trajectory.csv")
             except OSError as exc:
                 self.world.close()
                 self._listen.close()
@@ -433,11 +454,24 @@ class Sitl:
         w.poll()
         for _ in range(w.steps_per_frame):
             w.step()
+            if self._trajectory is not None:
+                self._trajectory_row()
             if self.verdict is None:
                 v = w.judge(landing=w.autopilot.mode == LAND_MODE)
                 if v is not None:
                     self.verdict, self._verdict_time = v, w.now
                     log.warning("sitl: %s (%s) at t=%.2f s", v[0], v[1], w.now)
+
+    def _trajectory_row(self) -> None:
+        from evland3d.execution.controller import world_to_body_frd
+
+        v = self.world.vehicle
+        mode = self.world.autopilot.mode
+        command = world_to_body_frd(v.last_command_world, v.yaw_rad)
+        s = v.state
+        self._trajectory.row(
+            self.world.now, s.position_world, s.velocity_world, command, MODE_NAMES.get(mode, str(mode)), None
+        )
 
     def _finished(self) -> bool:
         if self._stop:
@@ -494,6 +528,8 @@ class Sitl:
                 self._client.close()
             self._listen.close()
             w.close()
+            if self._trajectory is not None:
+                self._trajectory.close()
             if self.out_dir is not None:
                 try:
                     (self.out_dir / "sitl.json").write_text(json.dumps(summary, indent=2) + "\n")
