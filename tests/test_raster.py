@@ -84,7 +84,7 @@ def test_raster_is_deterministic_and_leaves_no_crack():
     verts, tris, _ = mesh_arrays(scene.mesh.vertices, scene.mesh.triangles)
     for T in POSES[:3]:
         depth, ids = rasterise_depth(verts, tris, T, K.fx, K.fy, K.cx, K.cy, K.width, K.height)
-        assert np.all(np.isfinite(depth)) and np.all(ids >= 0)
+        assert np.all(depth > 0) and np.all(ids >= 0)
 
 
 def test_triangle_behind_and_in_front_of_the_camera():
@@ -95,12 +95,12 @@ def test_triangle_behind_and_in_front_of_the_camera():
         *mesh_arrays(verts, [[0, 1, 2]])[:2], T, K.fx, K.fy, K.cx, K.cy, K.width, K.height
     )  # fmt: skip
     depth = depth.reshape(K.height, K.width)
-    rows = np.nonzero(np.isfinite(depth).any(axis=1))[0]
+    rows = np.nonzero((depth > 0).any(axis=1))[0]
     assert rows.min() > K.cy  # only below the horizon (y > 0 in the camera frame)
     v, u = rows.max(), int(K.cx)
     expected = 1.0 / ((v - K.cy) / K.fy)  # y = 1 on the ray (0, (v - cy) / fy, 1) at z = fy / (v - cy)
     assert depth[v, u] == pytest.approx(expected, rel=1e-6)
-    assert not np.isfinite(depth[: int(K.cy)]).any()
+    assert not (depth[: int(K.cy)] > 0).any()
 
 
 def test_unknown_renderer_is_refused():

@@ -389,39 +389,41 @@ class DepthCamera:
 
     def nearest_hits(
         self, scene: Scene, T_world_cam: np.ndarray, with_surface: bool
-    ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
+    ) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
         """Every pixel's ray from the (true) pose ``T_world_cam`` against ``scene``, by :attr:`renderer`.
 
-        Returns t_hit (H*W,) float32 row-major, the camera z of the nearest hit, inf where the
-        ray hits nothing; and, with ``with_surface`` (else None), for the M pixels with a hit
-        in pixel order: the world hit points (M, 3) float32 and the hit surfaces'
-        :func:`surface_look` (texture plane (M,) int8, shade (M,) float32).
+        Returns (depth (H*W,) float32 row-major, the camera z of the nearest hit, 0 where the
+        ray hits nothing; hit (H*W,) bool; and, with ``with_surface`` (else None), for the M
+        pixels with a hit in pixel order: the world hit points (M, 3) float32 and the hit
+        surfaces' :func:`surface_look` (texture plane (M,) int8, shade (M,) float32)).
         """
         K = self.intrinsics
         if self.renderer == "raster":
             verts, tris, tri_axis, tri_shade = self.raster_mesh(scene)
-            t_hit, ids = rasterise_depth(verts, tris, T_world_cam, K.fx, K.fy, K.cx, K.cy, K.width, K.height)
+            depth, ids = rasterise_depth(verts, tris, T_world_cam, K.fx, K.fy, K.cx, K.cy, K.width, K.height)
+            hit = ids >= 0
             if not with_surface:
-                return t_hit, None
-            n_hit = int(np.count_nonzero(ids >= 0))
+                return depth, hit, None
+            n_hit = int(np.count_nonzero(hit))
             pts = np.empty((n_hit, 3), np.float32)
             axis, shade = np.empty(n_hit, np.int8), np.empty(n_hit, np.float32)
-            hit_surface(T_world_cam, K, t_hit, ids, tri_axis, tri_shade, pts, axis, shade)
-            return t_hit, (pts, axis, shade)
+            hit_surface(T_world_cam, K, depth, ids, tri_axis, tri_shade, pts, axis, shade)
+            return depth, hit, (pts, axis, shade)
         dirs = self._dirs_cam @ T_world_cam[:3, :3].T.astype(np.float32)  # (H*W, 3) world, camera z = 1
         origin32 = T_world_cam[:3, 3].astype(np.float32)
         rays = np.empty((K.height * K.width, 6), dtype=np.float32)
         _fill_rays(origin32, dirs, rays)
         ans = self.raycasting_scene(scene).cast_rays(o3d.core.Tensor.from_numpy(rays))
-        t_hit = ans["t_hit"].numpy()
-        if not with_surface:
-            return t_hit, None
+        t_hit = ans["t_hit"].numpy()  # inf = miss
         hit = np.isfinite(t_hit)
+        depth = np.where(hit, t_hit, np.float32(0.0))
+        if not with_surface:
+            return depth, hit, None
         n_hit = int(np.count_nonzero(hit))
         pts = np.empty((n_hit, 3), np.float32)
         _hit_points(origin32, dirs, t_hit, hit, pts)
         normals = ans["primitive_normals"].numpy()
-        return t_hit, (pts, *surface_look(normals if n_hit == len(t_hit) else normals[hit]))
+        return depth, hit, (pts, *surface_look(normals if n_hit == len(t_hit) else normals[hit]))
 
     def render(
         self, scene: Scene, T_world_cam: np.ndarray, rng: np.random.Generator | None = None, with_color: bool = True
@@ -442,8 +444,7 @@ class DepthCamera:
         if np.shape(T_world_cam) != (4, 4):
             raise ValueError(f"T_world_cam must be (4, 4), got {np.shape(T_world_cam)}")
         T_true = self._jitter(T_world_cam, rng)
-        t_hit, surface = self.nearest_hits(scene, T_true, with_surface=with_color)
-        hit = np.isfinite(t_hit)
+        depth, hit, surface = self.nearest_hits(scene, T_true, with_surface=with_color)
 
         if surface is None:
             color = None
@@ -454,8 +455,7 @@ class DepthCamera:
             color[:] = _BACKGROUND_RGB
             color[hit] = textured(*surface)
 
-        depth = np.where(hit, t_hit, np.float32(0.0)).reshape(H, W)
-        depth = self._apply_noise(depth, rng)
+        depth = self._apply_noise(depth.reshape(H, W), rng)
         return RenderedFrame(
             depth_m=depth, color=None if color is None else color.reshape(H, W, 3), T_world_cam_true=T_true
         )

@@ -58,7 +58,7 @@ def rasterise_depth(
 
     vertices (V, 3) float64 world metres, triangles (T, 3) int32 (:func:`mesh_arrays`);
     ``T_world_cam`` (4, 4) camera -> world (optical camera frame).
-    Returns (depth (H*W,) float32 row-major, metres along the optical axis, inf where no
+    Returns (depth (H*W,) float32 row-major, metres along the optical axis, 0 where no
     triangle is hit; triangle index (H*W,) int32, -1 where none).
     """
     T = np.ascontiguousarray(T_world_cam, dtype=np.float64)
@@ -69,15 +69,24 @@ def rasterise_depth(
     zbuf = np.full(height * width, np.inf)
     ids = np.full(height * width, -1, np.int32)
     _to_camera(vertices, T, float(fx), float(fy), float(cx), float(cy), _NEAR_M, verts_cam, pix)
+    depth = np.empty(height * width, np.float32)
     _rasterise(verts_cam, pix, triangles, xs, ys, float(fx), float(fy), float(cx), float(cy), _NEAR_M, zbuf, ids)
-    return zbuf.astype(np.float32), ids
+    _to_depth(zbuf, ids, depth)
+    return depth, ids
 
 
-def hit_surface(T_world_cam, intrinsics, t_hit, ids, tri_axis, tri_shade, pts_out, axis_out, shade_out) -> None:
+@kernel
+def _to_depth(zbuf, ids, depth):  # pragma: no cover - compiled
+    """depth (N,) float32 = zbuf where a triangle was hit (ids >= 0), else 0."""
+    for i in range(zbuf.shape[0]):
+        depth[i] = np.float32(zbuf[i]) if ids[i] >= 0 else np.float32(0.0)
+
+
+def hit_surface(T_world_cam, intrinsics, depth, ids, tri_axis, tri_shade, pts_out, axis_out, shade_out) -> None:
     """The world hit points of the pixels with a hit (``ids >= 0``), in pixel order, and their
     triangles' attributes.
 
-    ``t_hit`` (H*W,) float32 camera z and ``ids`` (H*W,) int32 from :func:`rasterise_depth`;
+    ``depth`` (H*W,) float32 camera z and ``ids`` (H*W,) int32 from :func:`rasterise_depth`;
     ``tri_axis`` (T,) int8 and ``tri_shade`` (T,) float32 per triangle (the camera's texture
     plane and shade). Writes ``pts_out`` (M, 3) float32 (the camera centre plus z times the
     pixel's ray ((u - cx) / fx, (v - cy) / fy, 1) in the camera frame, rotated to the
@@ -86,12 +95,12 @@ def hit_surface(T_world_cam, intrinsics, t_hit, ids, tri_axis, tri_shade, pts_ou
     K = intrinsics
     _hit_surface(
         np.ascontiguousarray(T_world_cam, dtype=np.float64), float(K.fx), float(K.fy), float(K.cx), float(K.cy),
-        int(K.width), t_hit, ids, tri_axis, tri_shade, pts_out, axis_out, shade_out,
+        int(K.width), depth, ids, tri_axis, tri_shade, pts_out, axis_out, shade_out,
     )  # fmt: skip
 
 
 @kernel
-def _hit_surface(T, fx, fy, cx, cy, width, t_hit, ids, tri_axis, tri_shade, pts, axis, shade):  # pragma: no cover
+def _hit_surface(T, fx, fy, cx, cy, width, depth, ids, tri_axis, tri_shade, pts, axis, shade):  # pragma: no cover
     """See :func:`hit_surface`."""
     j = 0
     height = ids.shape[0] // width
@@ -101,7 +110,7 @@ def _hit_surface(T, fx, fy, cx, cy, width, t_hit, ids, tri_axis, tri_shade, pts,
             k = ids[v * width + u]
             if k < 0:
                 continue
-            z = np.float64(t_hit[v * width + u])
+            z = np.float64(depth[v * width + u])
             x = (u - cx) / fx * z
             y = y_over_z * z
             for c in range(3):
