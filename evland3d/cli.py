@@ -219,7 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="PORT",
         help="camera socket on 127.0.0.1 (default 5599; 0 = any free port)",
     )
-    st.add_argument("--out", default=None, help="write the verdict to OUT/sitl.json")
+    st.add_argument("--out", default=None, help="write the verdict to OUT/sitl.json, the flight to OUT/trajectory.csv")
     _add_config_options(st)
 
     ob = sub.add_parser(
