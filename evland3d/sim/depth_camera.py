@@ -1,4 +1,8 @@
-"""Ray-cast depth camera with a RealSense-like noise model.
+"""Depth + colour camera, one ray per pixel, with a RealSense-like noise model.
+
+Each pixel's ray is answered by the scene mesh's z-buffer rasteriser
+(:mod:`evland3d.sim.raster`, ``renderer="raster"``) or by Open3D ray casting
+(``"raycast"``); see :data:`RENDERERS`.
 
 Frames (see docs/design.md): world W is +z up, metres; the camera frame C is
 optical (x right, y down, z forward). ``T_world_cam`` (4, 4) maps camera

@@ -4,14 +4,15 @@
 ``RaycastingScene`` (Embree). Each pixel still gets the exact ray-triangle
 answer for its own ray (pixel (u, v) looks along ``((u - cx) / fx, (v - cy) / fy, 1)``
 in the camera frame), but a triangle is visited once, over the pixels of its
-screen bounding box, instead of every ray walking a BVH:
+screen bounding box (per row, only the span where its edge functions can hold),
+instead of every ray walking a BVH:
 
 - vertices go to the camera frame once per frame (float64);
-- a pixel is inside a triangle (a, b, c) when the three signed volumes
-  ``(a x b) . d``, ``(b x c) . d``, ``(c x a) . d`` of its ray direction d have one
-  sign (both faces count, as for Embree; zero counts, so two triangles sharing an
-  edge leave no crack: the edge's function for one is exactly the negation of
-  the other's, evaluated the same way at every pixel);
+- a pixel's ray d hits a triangle (a, b, c) in front of the camera when the three
+  signed volumes ``(a x b) . d``, ``(b x c) . d``, ``(c x a) . d`` all have the sign
+  of ``det(a, b, c)`` (both faces count, as for Embree; zero counts, so two
+  triangles sharing an edge leave no crack: the edge's function for one is
+  exactly the negation of the other's, evaluated the same way at every pixel);
 - its depth (camera z, which is the ray parameter for d_z = 1) is
   ``(n . a) / (n . d)`` with n the triangle's normal, kept when > 0 and nearer than
   what the pixel has;
