@@ -239,7 +239,7 @@ def _add_sitl_parser(sub, common) -> None:
         metavar="PORT",
         help="camera socket on 127.0.0.1 (default 5599; 0 = any free port)",
     )
-    st.add_argument("--out", default=None, help="write the verdict to OUT/sitl.json")
+    st.add_argument("--out", default=None, help="write the verdict to OUT/sitl.json, the flight to OUT/trajectory.csv")
     _add_config_options(st)
 
 

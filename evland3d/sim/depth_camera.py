@@ -1,4 +1,8 @@
-"""Ray-cast depth camera with a RealSense-like noise model.
+"""Depth + colour camera, one ray per pixel, with a RealSense-like noise model.
+
+Each pixel's ray is answered by the scene mesh's z-buffer rasteriser
+(:mod:`evland3d.sim.raster`, ``renderer="raster"``) or by Open3D ray casting
+(``"raycast"``); see :data:`RENDERERS`.
 
 Frames (see docs/design.md): world W is +z up, metres; the camera frame C is
 optical (x right, y down, z forward). ``T_world_cam`` (4, 4) maps camera
@@ -23,7 +27,9 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
+from evland3d.config import SIM_RENDERERS
 from evland3d.jit import kernel
+from evland3d.sim.raster import hit_surface, mesh_arrays, rasterise_depth
 from evland3d.sim.scenes import Scene
 from evland3d.types import CameraIntrinsics
 
@@ -156,7 +162,7 @@ _PLANE_B = np.array([2, 2, 1])
 _PLANE_OFFSET = np.array([3.7, 9.1, 0.0], dtype=np.float32)
 _HORIZONTAL_NZ = 0.35  # faces with |n_z| above this (slope < ~70 deg) use the (x, y) plane
 _texture_cache: list[np.ndarray] = []
-_NO_NORMALS = np.zeros((0, 3), np.float32)
+_NO_AXIS = np.zeros(0, np.int8)
 
 
 def _periodic_value_noise(rng: np.random.Generator, cell: int) -> np.ndarray:
@@ -193,23 +199,39 @@ def solid_texture(points: np.ndarray, normals: np.ndarray | None = None) -> np.n
     orientation differ in brightness. ``normals`` (N, 3), world frame; None
     = all faces horizontal, no shading.
     """
+    if normals is None:
+        return textured(points, None, None)
+    return textured(points, *surface_look(normals))
+
+
+def surface_look(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What :func:`solid_texture` takes from (N, 3) world unit normals: the texture plane of each
+    ((N,) int8: 0 = (y, z), 1 = (x, z), 2 = (x, y)) and its Lambert shade ((N,) float32)."""
+    nrm = np.asarray(normals, dtype=np.float32)
+    axis = np.empty(len(nrm), np.int8)
+    _plane_axis(nrm, np.float32(_HORIZONTAL_NZ), axis)
+    shade = 0.45 + 0.55 * np.abs(nrm @ _LIGHT_DIR.astype(np.float32))
+    return axis, shade
+
+
+def textured(points: np.ndarray, axis: np.ndarray | None, shade: np.ndarray | None) -> np.ndarray:
+    """(N, 3) uint8 RGB of :func:`solid_texture` from (N, 3) world points and their
+    :func:`surface_look` (None, None: all on the (x, y) plane, unshaded)."""
     pts = np.asarray(points, dtype=np.float32)
     n = pts.shape[0]
     if n == 0:
         return np.zeros((0, 3), dtype=np.uint8)
     tex = _texture()
-    nrm = _NO_NORMALS if normals is None else np.asarray(normals, dtype=np.float32)
-    # texture-plane coordinates (texels, wrapped into the tile) of every point, by its dominant
-    # normal axis; cv2.remap wants a 2-D map with sides < 32767: rows of 1024, zero-padded
+    # texture-plane coordinates (texels, wrapped into the tile) of every point, by its plane;
+    # cv2.remap wants a 2-D map with sides < 32767: rows of 1024, zero-padded
     cols = 1024
     rows = -(-n // cols)
     map_a = np.empty((rows, cols), np.float32)
     map_b = np.empty((rows, cols), np.float32)
     _texture_coords(
         pts,
-        nrm,
-        normals is not None,
-        np.float32(_HORIZONTAL_NZ),
+        _NO_AXIS if axis is None else axis,
+        axis is not None,
         _PLANE_A,
         _PLANE_B,
         _PLANE_OFFSET,
@@ -219,30 +241,36 @@ def solid_texture(points: np.ndarray, normals: np.ndarray | None = None) -> np.n
         map_b.reshape(-1),
     )
     rgb = cv2.remap(tex, map_a, map_b, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).reshape(-1, 3)[:n]
-    if normals is None:
-        return rgb
-    shade = 0.45 + 0.55 * np.abs(nrm @ _LIGHT_DIR.astype(np.float32))
-    _shade_in_place(rgb, shade)
+    if shade is not None:
+        _shade_in_place(rgb, shade)
     return rgb
 
 
 @kernel
+def _plane_axis(nrm, horizontal_nz, axis):  # pragma: no cover - compiled
+    """axis (N,) int8: 2 where |n_z| >= horizontal_nz, else 0 where |n_x| > |n_y|, else 1 (NaN: not horizontal)."""
+    for i in range(nrm.shape[0]):
+        k = 2
+        if not abs(nrm[i, 2]) >= horizontal_nz:  # as numpy: NaN is not horizontal
+            k = 0 if abs(nrm[i, 0]) > abs(nrm[i, 1]) else 1
+        axis[i] = k
+
+
+@kernel
 def _texture_coords(
-    pts, nrm, with_normals, horizontal_nz, plane_a, plane_b, offset, scale, period, map_a, map_b
+    pts, axis, with_axis, plane_a, plane_b, offset, scale, period, map_a, map_b
 ):  # pragma: no cover - compiled
     """Texel coordinates of (N, 3) float32 points on their projection planes, into the first N
     entries of ``map_a`` / ``map_b`` (the rest set to 0).
 
-    The plane by the normal's dominant axis (see :func:`solid_texture`; all (x, y) without
-    normals), then ((p[a] + offset) * scale) mod period, float32 throughout. ``period`` is a
+    The plane ``axis[i]`` (see :func:`surface_look`; all (x, y) without ``with_axis``), then
+    ((p[a] + offset) * scale) mod period, float32 throughout. ``period`` is a
     power of two, so x - floor(x / period) * period rounds once, exactly as numpy's mod
     (fmod, then + period below zero) does.
     """
     n = pts.shape[0]
     for i in range(n):
-        k = 2
-        if with_normals and not abs(nrm[i, 2]) >= horizontal_nz:  # as numpy: NaN is not horizontal
-            k = 0 if abs(nrm[i, 0]) > abs(nrm[i, 1]) else 1
+        k = axis[i] if with_axis else 2
         a = (pts[i, plane_a[k]] + offset[k]) * scale
         b = (pts[i, plane_b[k]] + offset[k]) * scale
         map_a[i] = a - np.floor(a / period) * period
@@ -289,19 +317,31 @@ def _hit_points(origin, dirs, t_hit, hit, out):  # pragma: no cover - compiled
 # camera
 
 
+RENDERERS = SIM_RENDERERS
+"""How :class:`DepthCamera` finds each pixel's nearest surface: ``raster`` (z-buffer of the
+mesh, :mod:`evland3d.sim.raster`) or ``raycast`` (Open3D ``RaycastingScene``, Embree)."""
+
+
 class DepthCamera:
-    """A pinhole depth + colour camera rendered by ray casting.
+    """A pinhole depth + colour camera: one ray per pixel, nearest surface of a scene's mesh.
 
     intrinsics: the image model (pixels).
     noise:      sensor imperfections, :class:`NoiseModel` (``NoiseModel()``
                 defaults when None).
-    One ``open3d.t.geometry.RaycastingScene`` is built per scene on first use
-    and reused for later frames of the same scene object.
+    renderer:   one of :data:`RENDERERS`. ``raycast`` builds one
+                ``open3d.t.geometry.RaycastingScene`` per scene on first use;
+                ``raster`` rasterises the mesh (the same rays answered per
+                pixel, see :mod:`evland3d.sim.raster` for the agreement).
+                Either keeps its per-scene data for later frames of the same
+                scene object.
     """
 
-    def __init__(self, intrinsics: CameraIntrinsics, noise: NoiseModel | None = None):
+    def __init__(self, intrinsics: CameraIntrinsics, noise: NoiseModel | None = None, renderer: str = "raycast"):
+        if renderer not in RENDERERS:
+            raise ValueError(f"renderer must be one of {', '.join(RENDERERS)}, got {renderer!r}")
         self.intrinsics = intrinsics
         self.noise = noise if noise is not None else NoiseModel()
+        self.renderer = renderer
         W, H = intrinsics.width, intrinsics.height
         u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
         # (H*W, 3) camera-frame ray directions with z = 1, so t_hit is depth z.
@@ -313,6 +353,7 @@ class DepthCamera:
             .astype(np.float32)
         )
         self._scenes: dict[int, tuple[weakref.ref, o3d.t.geometry.RaycastingScene]] = {}
+        self._meshes: dict[int, tuple[weakref.ref, tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
 
     def raycasting_scene(self, scene: Scene) -> o3d.t.geometry.RaycastingScene:
         """The (cached) ray-casting scene of ``scene``'s mesh."""
@@ -329,6 +370,19 @@ class DepthCamera:
         logger.debug("built ray-casting scene for %s (%d triangles)", scene.name, len(scene.mesh.triangles))
         return rcs
 
+    def raster_mesh(self, scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(Cached) ``scene``'s mesh for the rasteriser: :func:`evland3d.sim.raster.mesh_arrays`'
+        vertices and triangles, and each triangle's :func:`surface_look` (texture plane, shade)."""
+        key = id(scene)
+        cached = self._meshes.get(key)
+        if cached is not None and cached[0]() is scene:
+            return cached[1]
+        verts, tris, normals = mesh_arrays(scene.mesh.vertices, scene.mesh.triangles)
+        arrays = (verts, tris, *surface_look(normals))
+        self._meshes = {k: v for k, v in self._meshes.items() if v[0]() is not None}
+        self._meshes[key] = (weakref.ref(scene), arrays)
+        return arrays
+
     def _jitter(self, T_world_cam: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         T = np.array(T_world_cam, dtype=np.float64, copy=True)
         sigma = math.radians(self.noise.attitude_jitter_deg)
@@ -336,6 +390,44 @@ class DepthCamera:
             rot = Rotation.from_rotvec(rng.normal(0.0, sigma, size=3)).as_matrix()
             T[:3, :3] = T[:3, :3] @ rot  # rotation about the camera centre, in the camera frame
         return T
+
+    def nearest_hits(
+        self, scene: Scene, T_world_cam: np.ndarray, with_surface: bool
+    ) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
+        """Every pixel's ray from the (true) pose ``T_world_cam`` against ``scene``, by :attr:`renderer`.
+
+        Returns (depth (H*W,) float32 row-major, the camera z of the nearest hit, 0 where the
+        ray hits nothing; hit (H*W,) bool; and, with ``with_surface`` (else None), for the M
+        pixels with a hit in pixel order: the world hit points (M, 3) float32 and the hit
+        surfaces' :func:`surface_look` (texture plane (M,) int8, shade (M,) float32)).
+        """
+        K = self.intrinsics
+        if self.renderer == "raster":
+            verts, tris, tri_axis, tri_shade = self.raster_mesh(scene)
+            depth, ids = rasterise_depth(verts, tris, T_world_cam, K.fx, K.fy, K.cx, K.cy, K.width, K.height)
+            hit = ids >= 0
+            if not with_surface:
+                return depth, hit, None
+            n_hit = int(np.count_nonzero(hit))
+            pts = np.empty((n_hit, 3), np.float32)
+            axis, shade = np.empty(n_hit, np.int8), np.empty(n_hit, np.float32)
+            hit_surface(T_world_cam, K, depth, ids, tri_axis, tri_shade, pts, axis, shade)
+            return depth, hit, (pts, axis, shade)
+        dirs = self._dirs_cam @ T_world_cam[:3, :3].T.astype(np.float32)  # (H*W, 3) world, camera z = 1
+        origin32 = T_world_cam[:3, 3].astype(np.float32)
+        rays = np.empty((K.height * K.width, 6), dtype=np.float32)
+        _fill_rays(origin32, dirs, rays)
+        ans = self.raycasting_scene(scene).cast_rays(o3d.core.Tensor.from_numpy(rays))
+        t_hit = ans["t_hit"].numpy()  # inf = miss
+        hit = np.isfinite(t_hit)
+        depth = np.where(hit, t_hit, np.float32(0.0))
+        if not with_surface:
+            return depth, hit, None
+        n_hit = int(np.count_nonzero(hit))
+        pts = np.empty((n_hit, 3), np.float32)
+        _hit_points(origin32, dirs, t_hit, hit, pts)
+        normals = ans["primitive_normals"].numpy()
+        return depth, hit, (pts, *surface_look(normals if n_hit == len(t_hit) else normals[hit]))
 
     def render(
         self, scene: Scene, T_world_cam: np.ndarray, rng: np.random.Generator | None = None, with_color: bool = True
@@ -356,32 +448,18 @@ class DepthCamera:
         if np.shape(T_world_cam) != (4, 4):
             raise ValueError(f"T_world_cam must be (4, 4), got {np.shape(T_world_cam)}")
         T_true = self._jitter(T_world_cam, rng)
-        R = T_true[:3, :3]
-        origin = T_true[:3, 3]
-        dirs = self._dirs_cam @ R.T.astype(np.float32)  # (H*W, 3) world frame, camera z component = 1
-        origin32 = origin.astype(np.float32)
-        rays = np.empty((H * W, 6), dtype=np.float32)
-        _fill_rays(origin32, dirs, rays)
-        ans = self.raycasting_scene(scene).cast_rays(o3d.core.Tensor.from_numpy(rays))
-        t_hit = ans["t_hit"].numpy()  # (H*W,) float32, inf = miss
-        hit = np.isfinite(t_hit)
+        depth, hit, surface = self.nearest_hits(scene, T_true, with_surface=with_color)
 
-        if not with_color:
+        if surface is None:
             color = None
+        elif len(surface[0]) == H * W:
+            color = textured(*surface)
         else:
-            normals = ans["primitive_normals"].numpy()
-            n_hit = int(np.count_nonzero(hit))
-            pts = np.empty((n_hit, 3), np.float32)  # world hit points, in ray order
-            _hit_points(origin32, dirs, t_hit, hit, pts)
-            if n_hit == H * W:
-                color = solid_texture(pts, normals)
-            else:
-                color = np.empty((H * W, 3), dtype=np.uint8)
-                color[:] = _BACKGROUND_RGB
-                color[hit] = solid_texture(pts, normals[hit])
+            color = np.empty((H * W, 3), dtype=np.uint8)
+            color[:] = _BACKGROUND_RGB
+            color[hit] = textured(*surface)
 
-        depth = np.where(hit, t_hit, np.float32(0.0)).reshape(H, W)
-        depth = self._apply_noise(depth, rng)
+        depth = self._apply_noise(depth.reshape(H, W), rng)
         return RenderedFrame(
             depth_m=depth, color=None if color is None else color.reshape(H, W, 3), T_world_cam_true=T_true
         )
@@ -474,18 +552,48 @@ def _discontinuities(depth: np.ndarray, valid: np.ndarray, threshold_m: float):
     Returns (step_edge, void_edge, near, far): valid pixels with a valid
     4-neighbour more than ``threshold_m`` away; valid pixels with a no-return
     4-neighbour (outside the image does not count); per pixel the min / max
-    depth over itself and its valid 4-neighbours (metres, float32).
-    Morphology with a cross kernel (OpenCV), so it costs a few image passes.
+    depth over itself and its valid 4-neighbours (metres, float32; a no-return
+    pixel's own depth). One compiled pass, float32 arithmetic
+    (tests/reference_render.py has the same as OpenCV morphology).
     """
-    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
-    d = depth.astype(np.float32, copy=False)
-    far = cv2.dilate(d, cross, borderType=cv2.BORDER_CONSTANT, borderValue=0.0)  # no-return (0) never wins
-    near = cv2.erode(
-        np.where(valid, d, np.float32(np.inf)), cross, borderType=cv2.BORDER_CONSTANT, borderValue=float("inf")
-    )
-    near = np.where(valid, near, d)
-    far = np.where(valid, far, d)
-    step_edge = valid & (((far - d) > threshold_m) | ((d - near) > threshold_m))
-    any_void = cv2.erode(valid.view(np.uint8), cross, borderType=cv2.BORDER_CONSTANT, borderValue=1) == 0
-    void_edge = valid & any_void
+    d = np.ascontiguousarray(depth, dtype=np.float32)
+    step_edge = np.empty(d.shape, np.bool_)
+    void_edge = np.empty(d.shape, np.bool_)
+    near = np.empty(d.shape, np.float32)
+    far = np.empty(d.shape, np.float32)
+    _edge_masks(d, np.ascontiguousarray(valid), np.float32(threshold_m), step_edge, void_edge, near, far)
     return step_edge, void_edge, near, far
+
+
+@kernel
+def _edge_masks(d, valid, threshold, step_edge, void_edge, near, far):  # pragma: no cover - compiled
+    """See :func:`_discontinuities`; ``threshold`` float32, every difference float32."""
+    h, w = d.shape
+    for r in range(h):
+        for c in range(w):
+            z = d[r, c]
+            if not valid[r, c]:
+                step_edge[r, c] = False
+                void_edge[r, c] = False
+                near[r, c] = z
+                far[r, c] = z
+                continue
+            lo = z
+            hi = z
+            void = False
+            for k in range(4):
+                rr = r + (-1 if k == 0 else (1 if k == 1 else 0))
+                cc = c + (-1 if k == 2 else (1 if k == 3 else 0))
+                if rr < 0 or rr >= h or cc < 0 or cc >= w:
+                    continue
+                if valid[rr, cc]:
+                    n = d[rr, cc]
+                    lo = min(lo, n)
+                    hi = max(hi, n)
+                else:
+                    void = True
+                    hi = max(hi, d[rr, cc])  # as a dilation of the depth: a no-return 0 never wins
+            near[r, c] = lo
+            far[r, c] = hi
+            void_edge[r, c] = void
+            step_edge[r, c] = (hi - z) > threshold or (z - lo) > threshold
