@@ -275,7 +275,8 @@ def plot_summary(summary: list[dict], path: Path) -> None:
     runs = {c: get[(methods[0], c)]["runs"] for c in cases if (methods[0], c) in get}
     axes[0].set_ylabel("unsafe commits")
     axes[0].set_title("same search frames per scene x seed; unsafe = true site clearance < vehicle radius")
-    axes[0].legend(fontsize=8, ncol=2)
+    # the legend goes under the figure: inside the top panel it hides the tallest bars
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="lower center", ncol=2, fontsize=8, frameon=False)
     axes[1].set_ylabel("commit rate (site exists)\nor correct no-site rate")
     axes[1].set_ylim(0, 1.05)
     axes[2].set_ylabel("median time to\ndecision (s)")
@@ -283,7 +284,7 @@ def plot_summary(summary: list[dict], path: Path) -> None:
     axes[2].set_xticklabels([f"{c}\n({runs.get(c, 0)} seeds)" for c in cases], fontsize=9)
     for ax in axes:
         ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.03 * (-(-len(methods) // 2)), 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -307,7 +308,7 @@ def plot_sensitivity(sens: list[dict], path: Path) -> None:
         ax.set_xticks(range(len(ss)))
         ax.set_xticklabels(labels, fontsize=8)
         ax.set_ylabel("unsafe commits", color="tab:red")
-        ax.set_title(f"{METHOD_LABEL.get(m, m)}: {p}\n(* = default, {ss[0]['runs']} runs each)", fontsize=9)
+        ax.set_title(f"{METHOD_LABEL.get(m, m)}:\n{p}\n(* = default, {ss[0]['runs']} runs each)", fontsize=9)
         ax2 = ax.twinx()
         t = [float("nan") if s["median_decision_time_s"] is None else s["median_decision_time_s"] for s in ss]
         ax2.plot(range(len(ss)), t, "o-", color="tab:blue")
