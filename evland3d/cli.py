@@ -402,6 +402,7 @@ def _cmd_process(args) -> int:
         )
     if decision.extra.get("interrupted"):
         print(f"interrupted: results so far in {out}/")
+        sys.stderr.write(f"evland3d: interrupted after {decision.frames_processed} frames\n")
         return 130
     if decision.status == "selected":
         c = decision.site.center_world
@@ -633,7 +634,7 @@ def _cmd_ros2(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     from evland3d.signals import sigterm_as_interrupt
 
-    with sigterm_as_interrupt():  # SIGTERM stops every command like Ctrl-C: what was computed is kept
+    with sigterm_as_interrupt():  # SIGTERM / SIGHUP stop every command like Ctrl-C: what was computed is kept
         return _main(argv)
 
 
@@ -666,6 +667,14 @@ def _main(argv: list[str] | None) -> int:
         sys.stderr.write(f"evland3d: error: {exc}\n")
         return 2
     except KeyboardInterrupt:
+        sys.stderr.write("evland3d: interrupted\n")
+        return 130
+    except Exception:
+        from evland3d.signals import interrupted_by
+
+        if interrupted_by() is None:
+            raise
+        # a library turned the interrupt into another error (Open3D's import: "initialization failed")
         sys.stderr.write("evland3d: interrupted\n")
         return 130
 

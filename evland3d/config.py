@@ -576,16 +576,19 @@ def load_config(path: str | Path | None = None, overrides: typing.Iterable[str] 
     """Defaults, then the YAML file ``path`` (if given), then ``overrides`` in order."""
     cfg = Config()
     if path is not None:
+        from evland3d.inputs import InputProblem, file_problem, read_bounded
+
         p = Path(path)
-        if not p.exists():
+        why = file_problem(p)
+        if why == "not found" or (why or "").startswith("broken symbolic link"):
             raise ConfigError(f"{p}: config file not found" + (" (broken symbolic link)" if p.is_symlink() else ""))
-        if p.is_dir():
+        if why == "is a folder":
             raise ConfigError(f"{p}: is a folder, not a config file")
-        try:
-            with open(p, "rb") as f:  # bounded: /dev/zero or a huge file is refused, not read whole
-                raw = f.read(MAX_CONFIG_BYTES + 1)
-        except OSError as exc:
-            raise ConfigError(f"{p}: cannot read the config file ({exc.strerror or type(exc).__name__})") from None
+        try:  # bounded: /dev/zero or a huge file is refused, not read whole; a FIFO is refused, not waited on
+            raw = read_bounded(p, MAX_CONFIG_BYTES)
+        except InputProblem as exc:
+            what = f"cannot read the config file ({exc.cause})" if exc.cause else f"{exc}, not a config file"
+            raise ConfigError(f"{p}: {what}") from None
         if len(raw) > MAX_CONFIG_BYTES:
             raise ConfigError(f"{p}: larger than {MAX_CONFIG_BYTES >> 20} MiB, not a config file")
         try:

@@ -41,7 +41,7 @@ def run_onboard(
     clock=None,
     collector=None,
 ) -> dict:
-    """Run until the source ends, touchdown, Ctrl-C or SIGTERM. Returns a summary (also the log's last line).
+    """Run until the source ends, touchdown, Ctrl-C, SIGTERM or SIGHUP. Returns a summary (also the log's last line).
 
     A dry run without a flight controller (``link.connected`` false) assumes a healthy
     link in GUIDED, so the whole decision chain runs and every command it would send is
@@ -66,7 +66,7 @@ def run_onboard(
                     break
         except KeyboardInterrupt as exc:
             interrupted = True
-            what = "SIGTERM" if isinstance(exc, Terminated) else "Ctrl-C"
+            what = str(exc) if isinstance(exc, Terminated) else "Ctrl-C"  # SIGTERM / SIGHUP
             log.warning("interrupted (%s): holding and stopping", what)
             companion.failsafe(f"{what}: stopped by the operator", event="interrupted")
         except EvlandError as exc:  # e.g. the live stream went stale (no frame for timeout_s)

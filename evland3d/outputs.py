@@ -11,7 +11,11 @@
   the whole new one, never a part.
 - ``LineFile(path)`` / ``JsonLines(path)`` append one line (CSV row, JSON object) at a
   time; a write that fails (a full disk) is cut back to the last whole line before the
-  error is raised.
+  error is raised. A regular file is locked (``flock``) while it is open, so a second
+  writer (two ``onboard`` runs given one ``--log``) is refused instead of interleaving;
+  a FIFO nothing reads is refused instead of blocking the run.
+- Files are created with the permissions the umask gives (0644 usually), like any other
+  file the user writes, not the 0600 of a temporary file.
 
 Every ``OSError`` becomes one ``OutputError`` line naming the file and the cause
 (``No space left on device``, ``Permission denied``).
@@ -47,6 +51,16 @@ RESULT_NAMES = (
 LOCK_NAME = ".evland3d.lock"
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+#: permissions of the result files (what ``open(path, "w")`` would give)
+FILE_MODE = 0o666 & ~_umask()
+
+
 def _why(exc: OSError) -> str:
     return exc.strerror or errno.errorcode.get(exc.errno or 0, exc.__class__.__name__)
 
@@ -64,6 +78,7 @@ def write_atomic(path: str | Path, data: bytes | str) -> None:
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
         with os.fdopen(fd, "wb") as f:
+            os.fchmod(fd, FILE_MODE)
             f.write(payload)
             f.flush()
             os.fsync(f.fileno())
@@ -111,18 +126,56 @@ class LineFile:
     """Append-only text file (CSV, JSON lines): each line written whole or not at all, fsynced on close.
 
     A failed write (ENOSPC, EIO) truncates the file back to the end of the last whole
-    line and raises ``OutputError``; lines written before stay intact.
+    line and raises ``OutputError``; lines written before stay intact. A regular file is
+    locked for the writer's lifetime (a second ``LineFile`` on it raises ``OutputError``);
+    a FIFO with no reader raises ``OutputError`` at once instead of waiting for one.
+    ``what``: how the error names the file ("cannot write" + what).
     """
 
-    def __init__(self, path: str | Path, mode: str = "w"):
+    def __init__(self, path: str | Path, mode: str = "w", what: str = ""):
+        import fcntl
+        import stat
+
         self.path = Path(path)
+        self._what = f"cannot write{what}"
+        self._fd: int | None = None
         try:
-            self._fd = os.open(
-                self.path, os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if mode == "w" else os.O_APPEND), 0o644
-            )
-            self._end = os.lseek(self._fd, 0, os.SEEK_END)
+            flags = os.O_WRONLY | os.O_CREAT | os.O_NONBLOCK | (os.O_APPEND if mode == "a" else 0)
+            fd = os.open(self.path, flags, 0o644)
         except OSError as exc:
-            raise output_error(self.path, exc) from None
+            if exc.errno == errno.ENXIO:  # a FIFO nothing reads: writing would block the run
+                raise OutputError(f"{self.path}: {self._what} (a FIFO that no process reads)") from None
+            raise output_error(self.path, exc, self._what) from None
+        try:
+            os.set_blocking(fd, True)
+            if stat.S_ISREG(os.fstat(fd).st_mode):
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except OSError as exc:
+                    if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                        raise OutputError(
+                            f"{self.path}: another evland3d run is writing this file (give another path)"
+                        ) from None
+                    raise
+                if mode == "w":  # truncated only once it is ours
+                    os.ftruncate(fd, 0)
+            self._can_seek = self._seekable(fd)  # a pipe or a terminal cannot be cut back: lines go as they are
+            self._end = os.lseek(fd, 0, os.SEEK_END) if self._can_seek else 0
+        except OSError as exc:
+            os.close(fd)
+            raise output_error(self.path, exc, self._what) from None
+        except BaseException:
+            os.close(fd)
+            raise
+        self._fd = fd
+
+    @staticmethod
+    def _seekable(fd: int) -> bool:
+        try:
+            os.lseek(fd, 0, os.SEEK_CUR)
+            return True
+        except OSError:
+            return False
 
     def write_line(self, text: str) -> None:
         """Append ``text`` and a newline."""
@@ -134,15 +187,17 @@ class LineFile:
                 n = os.write(self._fd, data)
                 data = data[n:]
         except BaseException as exc:  # a full disk, or an interrupt between two partial writes
-            try:
-                os.ftruncate(self._fd, self._end)
-                os.lseek(self._fd, self._end, os.SEEK_SET)
-            except OSError:
-                pass
+            if self._can_seek:
+                try:
+                    os.ftruncate(self._fd, self._end)
+                    os.lseek(self._fd, self._end, os.SEEK_SET)
+                except OSError:
+                    pass
             if isinstance(exc, OSError):
-                raise output_error(self.path, exc) from None
+                raise output_error(self.path, exc, self._what) from None
             raise
-        self._end = os.lseek(self._fd, 0, os.SEEK_CUR)
+        if self._can_seek:
+            self._end = os.lseek(self._fd, 0, os.SEEK_CUR)
 
     def close(self) -> None:
         if self._fd is None:
@@ -153,7 +208,7 @@ class LineFile:
         except OSError as exc:
             if exc.errno not in (errno.EINVAL, errno.EROFS):  # a pipe or /dev/null cannot be synced
                 os.close(fd)
-                raise output_error(self.path, exc) from None
+                raise output_error(self.path, exc, self._what) from None
         os.close(fd)
 
     def __enter__(self):
@@ -164,10 +219,14 @@ class LineFile:
 
 
 class JsonLines(LineFile):
-    """``LineFile`` of one JSON object per line."""
+    """``LineFile`` of one JSON object per line; ``default`` as for ``json.dumps`` (values JSON cannot hold)."""
+
+    def __init__(self, path: str | Path, mode: str = "w", what: str = "", default=None):
+        super().__init__(path, mode, what)
+        self._default = default
 
     def write(self, obj: dict) -> None:
-        self.write_line(json.dumps(obj))
+        self.write_line(json.dumps(obj, default=self._default))
 
 
 class RunFolder:

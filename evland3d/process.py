@@ -23,6 +23,44 @@ log = logging.getLogger(__name__)
 
 #: candidates written per line of frames.jsonl (ranked; the rest are counted)
 MAX_CANDIDATES_LOGGED = 10
+#: skipped frames announced on the log (WARNING); every skip is in frames.jsonl
+MAX_SKIP_WARNINGS = 10
+
+
+class SkipWarnings:
+    """The WARNING lines of skipped frames: held until a frame is used, and bounded.
+
+    A recording whose every frame is unusable ends in one error line (``SourceError``),
+    not in one warning per frame before it; once a frame has been used, the held and
+    the later skips are announced, at most ``MAX_SKIP_WARNINGS`` of them, then one line
+    saying the rest are in frames.jsonl only.
+    """
+
+    def __init__(self) -> None:
+        self.held: list[tuple[int, str]] = []
+        self.used = False
+        self.shown = 0
+
+    def skipped(self, i: int, why: str) -> None:
+        if self.used:
+            self._show(i, why)
+        elif len(self.held) < MAX_SKIP_WARNINGS + 1:
+            self.held.append((i, why))
+
+    def frame_used(self) -> None:
+        """A frame was used: the held skips are announced now."""
+        if not self.used:
+            self.used = True
+            for i, why in self.held:
+                self._show(i, why)
+            self.held = []
+
+    def _show(self, i: int, why: str) -> None:
+        self.shown += 1
+        if self.shown <= MAX_SKIP_WARNINGS:
+            log.warning("skipping frame %d: %s", i, why)
+        elif self.shown == MAX_SKIP_WARNINGS + 1:
+            log.warning("more frames skipped: each is recorded in frames.jsonl")
 
 
 def _progress(total: int, enabled: bool):
@@ -45,9 +83,9 @@ def run_process(
     """Process ``reader`` frame by frame; returns the decision (also written to ``out_dir``).
 
     A frame that cannot be read or used, or that is not fresh (``FrameFreshness``: a
-    duplicate, out-of-order or bit-identical repeat), is logged, counted and skipped; the run
-    goes on. If no frame at all could be used, the first frame error is raised
-    as a SourceError (the recording is unusable). Frames that come faster than
+    duplicate, out-of-order or bit-identical repeat), is counted, recorded in frames.jsonl and
+    skipped (announced by ``SkipWarnings``); the run goes on. If no frame at all could be used,
+    the first frame error is raised as one SourceError line (the recording is unusable). Frames that come faster than
     ``rate_hz`` are thinned to that rate. ``collector`` (a
     ``diagnostics.collect.RunCollector``, only for reports and ``inspect``) sees
     every frame and its result.
@@ -73,6 +111,7 @@ def run_process(
     bar = _progress(n_total, progress)
 
     interrupted = False
+    skips = SkipWarnings()
     try:
         with lines:
             for i, frame in enumerate(reader.frames(max_frames, min_period)):
@@ -100,7 +139,7 @@ def run_process(
                 except FrameError as exc:
                     decision.frames_skipped += 1
                     first_error = first_error or str(exc)
-                    log.warning("skipping frame %d: %s", i, exc)
+                    skips.skipped(i, str(exc))
                     if collector is not None:
                         collector.on_skip(i, str(exc))
                     lines.write(
@@ -115,6 +154,7 @@ def run_process(
                     continue
                 last_labels = result.labels
                 decision.frames_processed += 1
+                skips.frame_used()
                 if collector is not None:
                     collector.on_frame(pipeline, frame, result, result.commit and decision.status != "selected")
                 if result.commit and decision.status != "selected":
@@ -124,7 +164,7 @@ def run_process(
                 lines.write(_frame_line(result, decision))
     except KeyboardInterrupt:
         interrupted = True
-        log.warning("interrupted after %d frames: writing what was computed", decision.frames_processed)
+        log.info("interrupted after %d frames: writing what was computed", decision.frames_processed)
     except BaseException:
         folder.close()
         raise
@@ -135,7 +175,11 @@ def run_process(
 
     with folder:
         if decision.frames_processed == 0 and not interrupted:
-            raise SourceError(first_error or f"{reader.path}: no frames to process")
+            if first_error is None:
+                raise SourceError(f"{reader.path}: no frames to process")
+            more = decision.frames_skipped - 1
+            raise SourceError(first_error + (f" (and {more} more unusable frames)" if more else ""))
+        skips.frame_used()  # interrupted before a frame was used: the skips so far are announced
         decision.extra["frames_thinned"] = thinned
         if cfg.crosscheck.enable:
             decision.extra.setdefault("crosscheck_refusals", 0)

@@ -39,7 +39,6 @@ commanded; then one record says why, where the log can still be written.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
@@ -55,33 +54,27 @@ from evland3d.execution.search import WaypointFollower, square_spiral
 from evland3d.geometry.frames import DEFAULT_MOUNT, rotation_world_body, world_yaw_from_mavlink
 from evland3d.io.base import Thinned
 from evland3d.io.freshness import FrameFreshness
+from evland3d.outputs import JsonLines
 from evland3d.pipeline import SitePipeline
 
 log = logging.getLogger(__name__)
 
 
-class JsonLinesLog:
-    """Append-only JSON-lines log, flushed line by line (crash-safe). A failed write raises OutputError."""
+class JsonLinesLog(JsonLines):
+    """Append-only JSON-lines log, each line written whole (crash-safe), locked against a second writer
+    (``outputs.LineFile``). A failed write raises OutputError; closing never does (already reported)."""
 
     def __init__(self, path: str | Path):
-        self.path = Path(path)
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._f = open(self.path, "a", buffering=1)
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise OutputError(f"{path}: cannot write the onboard log ({exc.strerror})") from None
-
-    def write(self, record: dict) -> None:
-        try:
-            self._f.write(json.dumps(record, default=_jsonable) + "\n")
-            self._f.flush()
-        except OSError as exc:
-            raise OutputError(f"{self.path}: cannot write the onboard log ({exc.strerror or exc})") from None
+        super().__init__(path, mode="a", what=" the onboard log", default=_jsonable)
 
     def close(self) -> None:
         try:
-            self._f.close()
-        except OSError:  # the last buffered bytes could not be written either: already reported
+            super().close()
+        except OutputError:  # the last bytes could not be synced either: the write already reported it
             pass
 
 

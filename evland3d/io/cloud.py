@@ -9,6 +9,7 @@ import numpy as np
 import open3d as o3d
 
 from evland3d.errors import FrameError, SourceError
+from evland3d.inputs import file_problem
 from evland3d.io.base import Reader
 from evland3d.io.common import native_stderr_to_log, present, read_camera_json, read_tum_trajectory
 from evland3d.types import Frame
@@ -248,8 +249,9 @@ def read_cloud_points(path: Path) -> np.ndarray:
 
     The header is validated first (:func:`check_cloud_header`): Open3D trusts it.
     """
-    if not path.is_file():
-        raise FrameError(f"{path}: cloud file not found")
+    why = file_problem(path)
+    if why is not None:
+        raise FrameError(f"{path}: cloud file {why}")
     if check_cloud_header(path) == 0:
         raise FrameError(f"{path}: cloud is empty (the header declares 0 points)")
     prev = o3d.utility.get_verbosity_level()

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from evland3d import inputs
 from evland3d.errors import SourceError
 from evland3d.geometry.checks import pose_problem
 from evland3d.types import CameraIntrinsics
@@ -27,30 +28,28 @@ MAX_JSON_BYTES = 1 << 20
 def present(path: Path) -> bool:
     """Whether an optional metadata file is there: False when nothing is, True for a regular file.
 
-    Something that is there but is not a readable file (a folder, a dangling link, a device)
-    raises SourceError naming it: it must not be ignored in favour of defaults.
+    Something that is there but is not a readable file (a folder, a dangling link, a FIFO, a
+    device, a path that cannot be searched) raises SourceError naming it: it must not be ignored
+    in favour of defaults (``evland3d.inputs.present``).
     """
-    if path.is_file():
-        return True
-    if path.is_symlink() and not path.exists():
-        raise SourceError(f"{path}: broken symbolic link (points to {path.readlink()})")
-    if path.exists():
-        kind = "a folder" if path.is_dir() else "not a regular file"
-        raise SourceError(f"{path}: is {kind}")
-    return False
+    try:
+        return inputs.present(path)
+    except inputs.InputProblem as exc:
+        raise SourceError(f"{path}: {exc}") from None
 
 
 def read_text_bounded(path: Path, limit: int = MAX_TEXT_BYTES) -> str:
     """The text of a metadata file, at most ``limit`` bytes (SourceError beyond, or if unreadable)."""
     try:
-        with open(path, "rb") as f:
-            raw = f.read(limit + 1)
-        if len(raw) > limit:
-            raise SourceError(f"{path}: larger than {limit >> 20} MiB, not a metadata file")
+        raw = inputs.read_bounded(path, limit)
+    except inputs.InputProblem as exc:
+        raise SourceError(f"{path}: {exc}") from None
+    if len(raw) > limit:
+        raise SourceError(f"{path}: larger than {limit >> 20} MiB, not a metadata file")
+    try:
         return raw.decode()
-    except (OSError, UnicodeDecodeError) as exc:
-        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc.__class__.__name__
-        raise SourceError(f"{path}: cannot read ({why})") from None
+    except UnicodeDecodeError:
+        raise SourceError(f"{path}: cannot read (UnicodeDecodeError)") from None
 
 
 def _data_lines(path: Path):

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from evland3d.config import IoConfig, RealSenseConfig
 from evland3d.errors import SourceError
+from evland3d.inputs import file_problem
 from evland3d.io.base import Reader
 
 
@@ -41,8 +43,16 @@ def open_source(
 
         return RealSenseLiveReader(rs_cfg if rs_cfg is not None else RealSenseConfig())
     p = Path(source)
-    if not p.exists():
+    why = file_problem(p)
+    if why == "not found":
         raise SourceError(f"{p}: no such file or folder")
+    if why is not None and not why.startswith("is a"):  # a broken link, a folder on the way not searchable
+        raise SourceError(f"{p}: {why}")
+    if why == "is a folder":
+        try:
+            os.listdir(p)
+        except OSError as exc:
+            raise SourceError(f"{p}: cannot be read ({exc.strerror or type(exc).__name__})") from None
     if p.is_file() and p.suffix.lower() == ".bag":
         if via_librealsense:
             from evland3d.io.realsense_live import RealSenseLiveReader

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from evland3d.errors import FrameError, SourceError
+from evland3d.inputs import file_problem
 from evland3d.io.base import Reader
 from evland3d.io.common import (
     ASSOCIATION_WINDOW_S,
@@ -119,8 +120,9 @@ class TumReader(Reader):
 
     def _read_depth(self, path: Path) -> np.ndarray:
         """(H, W) float32 metres from a 16-bit PNG (or float TIFF); 0 = no return."""
-        if not path.is_file():
-            raise FrameError(f"{path}: depth image not found")
+        why = file_problem(path)
+        if why is not None:
+            raise FrameError(f"{path}: depth image {why}")
         self._check_png_size(path)
         with native_stderr_to_log():
             raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)

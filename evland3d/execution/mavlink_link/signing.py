@@ -26,13 +26,14 @@ def load_signing_key(path: str | os.PathLike) -> bytes:
 
     Raises LinkError (one line, naming the file) when it is unreadable, of another size or all zeros.
     """
+    from evland3d.inputs import InputProblem, read_bounded
+
     p = Path(path)
-    try:
+    try:  # bounded: a key file is 32 or 64-odd bytes (/dev/zero never ends); a FIFO is refused, not waited on
+        data = read_bounded(p, 4096)
         mode = p.stat().st_mode
-        if stat.S_ISDIR(mode):
-            raise LinkError(f"signing key file {p}: is a folder")
-        with open(p, "rb") as f:
-            data = f.read(4097)  # bounded: a key file is 32 or 64-odd bytes (/dev/zero never ends)
+    except InputProblem as exc:
+        raise LinkError(f"signing key file {p}: {f'cannot read it ({exc.cause})' if exc.cause else exc}") from None
     except OSError as exc:
         raise LinkError(f"signing key file {p}: cannot read it ({exc.strerror or exc})") from None
     if len(data) == 32:

@@ -1,0 +1,108 @@
+"""The one way an input file is checked and read: what it is, said in one line, and a read that is bounded.
+
+- ``file_problem(path)`` says why ``path`` is not a regular file that can be read: "not found",
+  "broken symbolic link", "is a folder", "is a FIFO (named pipe)", "cannot be accessed
+  (Permission denied)" (a folder on the way that cannot be searched); None for a regular file.
+  ``pathlib``'s ``is_file``/``exists`` raise ``PermissionError`` in the last case instead.
+- ``read_bounded(path, limit)`` reads at most ``limit + 1`` bytes. A FIFO or a socket is refused
+  before it is opened (opening a FIFO blocks until something writes to it: a hang); a character
+  device is read like a file (``/dev/null`` is empty, ``/dev/zero`` is cut at the limit).
+
+Both raise or return plain text; each caller wraps it in its own typed error (``SourceError``,
+``ConfigError``, ``LinkError``) naming the file.
+"""
+
+from __future__ import annotations
+
+import os
+import stat
+from pathlib import Path
+
+
+class InputProblem(Exception):
+    """Why a file cannot be read (one line, without the path).
+
+    ``cause``: the system's reason when opening or reading failed ("Permission denied"), None when the
+    path is not a regular file (the message then says what it is).
+    """
+
+    def __init__(self, message: str, cause: str | None = None):
+        super().__init__(message)
+        self.cause = cause
+
+
+def _why(exc: OSError) -> str:
+    return exc.strerror or type(exc).__name__
+
+
+def kind_problem(mode: int) -> str | None:
+    """What is wrong with a file of ``st_mode`` ``mode`` as an input, else None (regular file)."""
+    if stat.S_ISREG(mode):
+        return None
+    if stat.S_ISDIR(mode):
+        return "is a folder"
+    if stat.S_ISFIFO(mode):
+        return "is a FIFO (named pipe)"
+    if stat.S_ISSOCK(mode):
+        return "is a socket"
+    return "is a device"
+
+
+def file_problem(path: str | os.PathLike) -> str | None:
+    """Why ``path`` is not a readable regular file (module docstring), or None."""
+    p = Path(path)
+    try:
+        mode = os.stat(p).st_mode
+    except FileNotFoundError:
+        try:
+            if os.path.islink(p):
+                return f"broken symbolic link (points to {os.readlink(p)})"
+        except OSError:
+            pass
+        return "not found"
+    except OSError as exc:
+        return f"cannot be accessed ({_why(exc)})"
+    return kind_problem(mode)
+
+
+def present(path: str | os.PathLike) -> bool:
+    """Whether an optional input is there: False when nothing is, True for a regular file.
+
+    Anything else (a folder, a dangling link, a FIFO, a device, a path that cannot be searched)
+    raises ``InputProblem``: something that is there but unreadable must not be taken for absent.
+    """
+    why = file_problem(path)
+    if why is None:
+        return True
+    if why == "not found":
+        return False
+    raise InputProblem(why)
+
+
+def read_bounded(path: str | os.PathLike, limit: int) -> bytes:
+    """At most ``limit + 1`` bytes of ``path`` (the caller refuses more); ``InputProblem`` if it cannot be read.
+
+    Opened non-blocking and checked on the open descriptor, so a FIFO is refused without waiting
+    for a writer, whatever the path pointed to when it was looked at.
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError as exc:
+        raise InputProblem(file_problem(path) or f"cannot read ({_why(exc)})", _why(exc)) from None
+    try:
+        mode = os.fstat(fd).st_mode
+        if stat.S_ISDIR(mode) or stat.S_ISFIFO(mode) or stat.S_ISSOCK(mode):
+            raise InputProblem(kind_problem(mode) or "not a file")
+        os.set_blocking(fd, True)
+        chunks, n = [], 0
+        while n <= limit:
+            chunk = os.read(fd, min(limit + 1 - n, 1 << 20))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            n += len(chunk)
+        return b"".join(chunks)
+    except OSError as exc:
+        raise InputProblem(f"cannot read ({_why(exc)})", _why(exc)) from None
+    finally:
+        os.close(fd)
