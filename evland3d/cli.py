@@ -31,6 +31,29 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _count(text: str) -> int:
+    """A count where 0 means off: a whole number in [0, 10000]."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= 10_000:
+        raise argparse.ArgumentTypeError(f"expected a whole number in [0, 10000], got '{text}'")
+    return value
+
+
+def _at_most(limit: int):
+    """``_positive_int`` with an upper bound: a size that sets memory or run time (a typo of 10^9 is one line)."""
+
+    def parse(text: str) -> int:
+        value = _positive_int(text)
+        if value > limit:
+            raise argparse.ArgumentTypeError(f"expected a whole number in [1, {limit}], got '{text}'")
+        return value
+
+    return parse
+
+
 def _add_config_options(parser) -> None:
     """--config FILE and --set KEY=VALUE, the same on every subcommand that runs the pipeline."""
     parser.add_argument("--config", default=None, help="YAML config file (default: built-in paper values)")
@@ -278,11 +301,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--out", default="runs/evaluate", help="output folder (default: runs/evaluate)")
     ev.add_argument("--cases", default=None, help="comma-separated cases (default: all; see --list-cases)")
-    ev.add_argument("--seeds", type=_positive_int, default=10, help="seeds 0..N-1 per case (default 10)")
-    ev.add_argument("--frames", type=_positive_int, default=150, help="search frames per run (10 Hz; default 150)")
+    ev.add_argument("--seeds", type=_at_most(10_000), default=10, help="seeds 0..N-1 per case (default 10)")
+    ev.add_argument(
+        "--frames", type=_at_most(1_000_000), default=150, help="search frames per run (10 Hz; default 150)"
+    )
     ev.add_argument(
         "--sensitivity-seeds",
-        type=int,
+        type=_count,
         default=3,
         metavar="N",
         help="run the alpha / tau / weight / obstacle-midpoint sweep on the first N seeds of each case "
@@ -290,7 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument(
         "--land-seeds",
-        type=int,
+        type=_count,
         default=0,
         metavar="N",
         help="also fly closed-loop landings of the full method on the first N seeds (default 0)",
@@ -305,7 +330,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="ADDRESS",
         help="Dask scheduler address (default with --engine dask: a LocalCluster on 127.0.0.1)",
     )
-    ev.add_argument("--jobs", type=_positive_int, default=2, help="worker processes (default 2)")
+    ev.add_argument("--jobs", type=_at_most(256), default=2, help="worker processes (default 2)")
     ev.add_argument(
         "--set",
         dest="overrides",
@@ -430,8 +455,12 @@ def _parse_start(text: str | None, default_z: float):
         xyz = np.array([float(v) for v in text.split(",")])
     except ValueError:
         xyz = np.array([])
+    from evland3d.geometry.checks import MAX_COORD_M
+
     if xyz.shape != (3,) or not np.all(np.isfinite(xyz)):
         raise EvlandError(f"--start expects X,Y,Z in metres, got '{text}'")
+    if np.max(np.abs(xyz)) >= MAX_COORD_M:
+        raise EvlandError(f"--start: {text} is beyond {MAX_COORD_M:g} m (the scene's world frame, metres)")
     return xyz
 
 
@@ -650,6 +679,9 @@ def _main(argv: list[str] | None) -> int:
     # error line: shown with -v only
     logging.captureWarnings(True)
     logging.getLogger("py.warnings").setLevel(logging.WARNING if args.verbose else logging.ERROR)
+    # the Foxglove SDK logs one WARNING per message it could not write (a full disk): the run's own
+    # error line says it once; the SDK's are shown with -vv
+    logging.getLogger("foxglove").setLevel(logging.DEBUG if args.verbose > 1 else logging.ERROR)
     if args.command is None:
         parser.print_help()
         return 2

@@ -28,7 +28,27 @@ MAX_CONFIG_BYTES = 1 << 20
 
 class _ConfigLoader(yaml.SafeLoader):
     """SafeLoader that refuses aliases (a "billion laughs" alias bomb expands exponentially when
-    walked) and reads ``4e-2`` / ``1e5`` as floats like YAML 1.2 (YAML 1.1 wants a dot)."""
+    walked) and a key given twice in one mapping (PyYAML keeps the last silently: which one the user
+    meant is unknown), and reads ``4e-2`` / ``1e5`` as floats like YAML 1.2 (YAML 1.1 wants a dot)."""
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            seen: set = set()
+            for key_node, _ in node.value:
+                key = self.construct_object(key_node, deep=True)
+                try:
+                    duplicate = key in seen
+                    seen.add(key)
+                except TypeError:  # an unhashable key: the base class reports it
+                    break
+                if duplicate:
+                    raise yaml.constructor.ConstructorError(
+                        None,
+                        None,
+                        f"key '{key}' is given twice (line {key_node.start_mark.line + 1})",
+                        key_node.start_mark,
+                    )
+        return super().construct_mapping(node, deep=deep)
 
     def compose_node(self, parent, index):
         if self.check_event(yaml.AliasEvent):
@@ -430,9 +450,10 @@ def _validate(cfg: Config) -> None:
     need(0.5 < b.tau < 1.0, "belief.tau", "must be in (0.5, 1)")
     need(b.min_frames >= 1, "belief.min_frames", "must be >= 1")
     need(cfg.feasibility.rho_min_m >= 0, "feasibility.rho_min_m", "must be >= 0")
-    need(cfg.ibvs.gain > 0, "ibvs.gain", "must be > 0")
-    need(cfg.ibvs.v_xy_max_mps > 0, "ibvs.v_xy_max_mps", "must be > 0")
-    need(cfg.ibvs.v_z_max_mps > 0, "ibvs.v_z_max_mps", "must be > 0")
+    # the servo's limits bound every command sent to the vehicle: a typo (1e6 m/s) must not lift them
+    need(0.01 <= cfg.ibvs.gain <= 10, "ibvs.gain", "must be in [0.01, 10]")
+    need(0 < cfg.ibvs.v_xy_max_mps <= 5.0, "ibvs.v_xy_max_mps", "must be in (0, 5] m/s")
+    need(0 < cfg.ibvs.v_z_max_mps <= 5.0, "ibvs.v_z_max_mps", "must be in (0, 5] m/s")
     need(cfg.execution.mode in EXECUTION_MODES, "execution.mode", f"must be one of {', '.join(EXECUTION_MODES)}")
     need(cfg.execution.autopilot in AUTOPILOTS, "execution.autopilot", f"must be one of {', '.join(AUTOPILOTS)}")
     need(cfg.rate_hz >= 0, "rate_hz", "must be >= 0")
@@ -519,6 +540,11 @@ def _validate(cfg: Config) -> None:
     need(sc.width <= 8192 and sc.height <= 8192, "sim.camera.width", "and height must be <= 8192")
     need(sc.max_range_m <= 1000, "sim.camera.max_range_m", "must be <= 1000 m")
     need(sc.fx >= 1 and sc.fy >= 1, "sim.camera.fx", "and fy must be >= 1 pixel")
+    from evland3d.geometry.camera import intrinsics_problem
+    from evland3d.types import CameraIntrinsics
+
+    camera_problem = intrinsics_problem(CameraIntrinsics(sc.width, sc.height, sc.fx, sc.fy, sc.cx, sc.cy))
+    need(camera_problem is None, "sim.camera", f"is no plausible camera: {camera_problem} (set cx, cy, fx, fy with it)")
     need(
         1e-3 <= gr.voxel_m <= 10 and gr.ransac_distance_m <= 10,
         "gravity.voxel_m",

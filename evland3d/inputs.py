@@ -88,7 +88,10 @@ def read_bounded(path: str | os.PathLike, limit: int) -> bytes:
     try:
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
     except OSError as exc:
-        raise InputProblem(file_problem(path) or f"cannot read ({_why(exc)})", _why(exc)) from None
+        why = file_problem(path)
+        if why is not None and (why.startswith("is a") or why.startswith("broken")):
+            raise InputProblem(why) from None  # e.g. a socket, which cannot be opened at all (ENXIO)
+        raise InputProblem(why or f"cannot read ({_why(exc)})", _why(exc)) from None
     try:
         mode = os.fstat(fd).st_mode
         if stat.S_ISDIR(mode) or stat.S_ISFIFO(mode) or stat.S_ISSOCK(mode):

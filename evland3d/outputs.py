@@ -52,13 +52,22 @@ LOCK_NAME = ".evland3d.lock"
 
 
 def _umask() -> int:
-    mask = os.umask(0)
+    """The process's umask, read without changing it (``os.umask`` sets it, racing other threads)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
     os.umask(mask)
     return mask
 
 
-#: permissions of the result files (what ``open(path, "w")`` would give)
-FILE_MODE = 0o666 & ~_umask()
+def file_mode() -> int:
+    """Permissions of a result file: what ``open(path, "w")`` would give (0o666 less the umask)."""
+    return 0o666 & ~_umask()
 
 
 def _why(exc: OSError) -> str:
@@ -78,7 +87,7 @@ def write_atomic(path: str | Path, data: bytes | str) -> None:
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
         with os.fdopen(fd, "wb") as f:
-            os.fchmod(fd, FILE_MODE)
+            os.fchmod(fd, file_mode())
             f.write(payload)
             f.flush()
             os.fsync(f.fileno())

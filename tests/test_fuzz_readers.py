@@ -231,6 +231,8 @@ EXTREME_JSON = st.recursive(
         st.booleans(),
         st.sampled_from([0, -1, 1, 2**31, 2**63, 10**30, 10**400]),
         st.sampled_from([0.0, -0.0, 1e-300, 1e308, float("nan"), float("inf"), -float("inf"), 20.0, 8.0]),
+        st.floats(),  # any double: a focal length of 1e300 or 0.39, a depth_scale of 1e-5
+        st.integers(-(2**70), 2**70),
         st.sampled_from(["20", "1e400", "", "nan"]),
     ),
     lambda kids: st.lists(kids, max_size=10) | st.dictionaries(st.text(max_size=3), kids, max_size=3),
@@ -239,10 +241,20 @@ EXTREME_JSON = st.recursive(
 
 
 def _plausible(reader):
+    """A camera a depth sensor can have: what a taken camera.json must describe, else SourceError.
+
+    A field of view of 1-170 degrees on both axes (fx = 1e300 sees nothing, fx = 1e-300 everything),
+    pixels no further from square than 4:1, the principal point within one image size of the image,
+    and 1 to 1e5 depth units per metre (a depth_scale of 1e-5 puts every pixel 6 km away).
+    """
     K = reader.intrinsics
     vals = np.array([K.width, K.height, K.fx, K.fy, K.cx, K.cy], float)
     assert np.all(np.isfinite(vals)) and K.width > 0 and K.height > 0 and K.fx > 0 and K.fy > 0
-    assert np.isfinite(reader.depth_scale) and reader.depth_scale > 0
+    for side, f in ((K.width, K.fx), (K.height, K.fy)):
+        assert 1.0 <= np.degrees(2 * np.arctan(side / (2 * f))) <= 170.0, K
+    assert 0.25 <= K.fx / K.fy <= 4.0, K
+    assert -K.width <= K.cx <= 2 * K.width and -K.height <= K.cy <= 2 * K.height, K
+    assert np.isfinite(reader.depth_scale) and 1.0 <= reader.depth_scale <= 1e5, reader.depth_scale
 
 
 @settings(max_examples=200)

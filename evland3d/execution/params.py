@@ -36,6 +36,10 @@ def _raise_problems(obj) -> None:
         raise ValueError("; ".join(f"{name}: {what}" for name, what in found))
 
 
+#: failsafe delays of the supervisor: above these a typo (1e6 s) would switch the failsafe off
+FAILSAFE_MAX_S = {"lost_hold_s": 5.0, "lost_abort_s": 60.0, "stale_frame_s": 5.0, "mode_switch_s": 30.0}
+
+
 def _positive(obj, names) -> list[tuple[str, str]]:
     return [
         (n, "must be finite and > 0") for n in names if not (math.isfinite(getattr(obj, n)) and getattr(obj, n) > 0)
@@ -80,6 +84,11 @@ class SupervisorLimits:
         )
         if not 0.0 <= self.release_belief <= 1.0:
             found.append(("release_belief", "must be in [0, 1]"))
+        found += [
+            (name, f"must be <= {most:g} s (a failsafe delay: longer leaves the vehicle without a hold)")
+            for name, most in FAILSAFE_MAX_S.items()
+            if getattr(self, name) > most
+        ]
         if not found and self.lost_abort_s < self.lost_hold_s:
             found.append(("lost_abort_s", "must be >= lost_hold_s"))
         return found

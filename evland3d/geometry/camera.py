@@ -9,6 +9,52 @@ import numpy as np
 from evland3d.jit import kernel
 from evland3d.types import CameraIntrinsics
 
+#: widest image side of a camera model (pixels)
+MAX_IMAGE_SIDE_PX = 20000
+#: field of view of a depth camera along either image axis (degrees): outside it the model is no camera's
+FOV_RANGE_DEG = (1.0, 170.0)
+#: fx / fy of a camera model: pixels further from square than this are no camera's
+MAX_PIXEL_ASPECT = 4.0
+#: depth_scale (depth-image units per metre): 1 (metres) to 1e5 (10 micrometre units)
+DEPTH_SCALE_RANGE = (1.0, 1e5)
+
+
+def intrinsics_problem(intr: CameraIntrinsics) -> str | None:
+    """What makes ``intr`` no plausible depth camera (one phrase), or None.
+
+    The one check every reader (camera.json, ROS CameraInfo, a RealSense bag) and the simulated
+    camera's config use: an image of 1..20000 pixels a side, finite positive focal lengths giving a
+    field of view in ``FOV_RANGE_DEG`` on both axes with pixels no further from square than
+    ``MAX_PIXEL_ASPECT``, and the principal point within one image size of the image.
+    """
+    w, h, fx, fy, cx, cy = intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy
+    if not (0 < w <= MAX_IMAGE_SIDE_PX and 0 < h <= MAX_IMAGE_SIDE_PX):
+        return f"image size {w}x{h} is not plausible"
+    if not all(np.isfinite(v) for v in (fx, fy, cx, cy)):
+        return f"the camera model holds a non-finite number (fx={fx}, fy={fy}, cx={cx}, cy={cy})"
+    if fx <= 0 or fy <= 0:
+        return f"focal lengths must be > 0 (fx={fx}, fy={fy})"
+    fov_x, fov_y = (float(np.degrees(2 * np.arctan(side / (2 * f)))) for side, f in ((w, fx), (h, fy)))
+    lo, hi = FOV_RANGE_DEG
+    if not (lo <= fov_x <= hi and lo <= fov_y <= hi):
+        return (
+            f"focal lengths fx={fx:.6g}, fy={fy:.6g} give a {fov_x:.3g} x {fov_y:.3g} deg field of view "
+            f"on a {w}x{h} image (a depth camera's is {lo:g}-{hi:g} deg)"
+        )
+    if not 1 / MAX_PIXEL_ASPECT <= fx / fy <= MAX_PIXEL_ASPECT:
+        return f"fx / fy = {fx / fy:.3g} (fx={fx:.6g}, fy={fy:.6g}): pixels that far from square are no camera's"
+    if not (-w <= cx <= 2 * w and -h <= cy <= 2 * h):
+        return f"principal point ({cx}, {cy}) is far outside the {w}x{h} image"
+    return None
+
+
+def depth_scale_problem(scale: float) -> str | None:
+    """What makes ``scale`` (depth-image units per metre) implausible, or None (``DEPTH_SCALE_RANGE``)."""
+    lo, hi = DEPTH_SCALE_RANGE
+    if not (np.isfinite(scale) and lo <= scale <= hi):
+        return f"'depth_scale' must be in [{lo:g}, {hi:g}] units per metre, got {scale}"
+    return None
+
 
 @lru_cache(maxsize=8)
 def _pixel_rays(intr: CameraIntrinsics, stride: int) -> tuple[np.ndarray, np.ndarray]:

@@ -15,6 +15,7 @@ import numpy as np
 
 from evland3d import inputs
 from evland3d.errors import SourceError
+from evland3d.geometry.camera import MAX_IMAGE_SIDE_PX, depth_scale_problem, intrinsics_problem
 from evland3d.geometry.checks import pose_problem
 from evland3d.types import CameraIntrinsics
 
@@ -160,7 +161,7 @@ def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
         and all(isinstance(v, number) and not isinstance(v, bool) for v in K)
     ):
         raise SourceError(f"{path}: needs integer 'width', 'height' and a list of 9 numbers 'intrinsic_matrix'")
-    if w <= 0 or h <= 0 or w > 20000 or h > 20000:
+    if w <= 0 or h <= 0 or w > MAX_IMAGE_SIDE_PX or h > MAX_IMAGE_SIDE_PX:
         raise SourceError(f"{path}: image size {w}x{h} is not plausible")
     try:
         K = [float(v) for v in K]
@@ -175,11 +176,10 @@ def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
             else "must be column-major [fx, 0, 0, 0, fy, 0, cx, cy, 1]"
         )
         raise SourceError(f"{path}: 'intrinsic_matrix' {layout}")
-    fx, fy, cx, cy = K[0], K[4], K[6], K[7]  # column-major 3x3
-    if fx <= 0 or fy <= 0:
-        raise SourceError(f"{path}: focal lengths must be > 0 (fx={fx}, fy={fy})")
-    if not (-w <= cx <= 2 * w and -h <= cy <= 2 * h):
-        raise SourceError(f"{path}: principal point ({cx}, {cy}) is far outside the {w}x{h} image")
+    intr = CameraIntrinsics(w, h, K[0], K[4], K[6], K[7])  # column-major 3x3
+    problem = intrinsics_problem(intr)
+    if problem is not None:
+        raise SourceError(f"{path}: {problem}")
     scale = data.get("depth_scale")
     if scale is not None:
         if not isinstance(scale, number) or isinstance(scale, bool):
@@ -190,7 +190,10 @@ def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
             scale = float("inf")
         if not np.isfinite(scale) or scale <= 0:
             raise SourceError(f"{path}: 'depth_scale' must be a finite number > 0, got {scale}")
-    return CameraIntrinsics(w, h, fx, fy, cx, cy), scale
+        problem = depth_scale_problem(scale)
+        if problem is not None:
+            raise SourceError(f"{path}: {problem}")
+    return intr, scale
 
 
 def nearest_index(stamps: np.ndarray, t: float, window_s: float = ASSOCIATION_WINDOW_S) -> int | None:

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from evland3d.errors import FrameError, SourceError
+from evland3d.geometry.camera import intrinsics_problem
 from evland3d.io.base import Reader
 from evland3d.io.rosbag import (
     BagEntry,
@@ -251,11 +252,9 @@ class RealSenseBagReader(Reader):
             model = str(info.distortion_model)
         except (AttributeError, IndexError, TypeError, ValueError) as exc:
             raise SourceError(f"{self.path}: depth camera_info is malformed ({one_line(exc)})") from None
-        if intr.width <= 0 or intr.height <= 0 or not (intr.fx > 0 and intr.fy > 0):
-            raise SourceError(
-                f"{self.path}: depth camera_info has no valid intrinsics "
-                f"({intr.width}x{intr.height}, fx={intr.fx}, fy={intr.fy})"
-            )
+        problem = intrinsics_problem(intr)
+        if problem is not None:
+            raise SourceError(f"{self.path}: depth camera_info has no valid intrinsics: {problem}")
         if any(abs(c) > 1e-9 for c in coeffs):
             log.warning("%s: depth stream has %s distortion %s, ignored", self.path, model, coeffs)
         return intr, {"model": model, "coeffs": coeffs}

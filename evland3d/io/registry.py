@@ -71,7 +71,7 @@ def open_source(
         from evland3d.io.rosbag import Ros2Bag
 
         return _ros_bag_reader(str(p), load_color, io_cfg, Ros2Bag(str(p)))
-    if p.is_dir() and (p / "depth.txt").is_file():
+    if p.is_dir() and os.path.lexists(p / "depth.txt"):  # also one that is no file: the TUM reader names it
         from evland3d.io.tum import TumReader
 
         return TumReader(p, load_color=load_color)

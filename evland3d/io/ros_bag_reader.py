@@ -48,6 +48,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from evland3d.errors import FrameError, SourceError
+from evland3d.geometry.camera import intrinsics_problem
 from evland3d.io.base import Reader
 from evland3d.io.common import ASSOCIATION_WINDOW_S
 from evland3d.io.rosbag import (
@@ -666,8 +667,9 @@ def camera_intrinsics(msg) -> CameraIntrinsics:
     intr = CameraIntrinsics(
         width=int(msg.width), height=int(msg.height), fx=float(k[0]), fy=float(k[4]), cx=float(k[2]), cy=float(k[5])
     )
-    if not (0 < intr.width <= 20000 and 0 < intr.height <= 20000 and intr.fx > 0 and intr.fy > 0):
-        raise ValueError(f"no valid intrinsics ({intr.width}x{intr.height}, fx={intr.fx}, fy={intr.fy})")
+    problem = intrinsics_problem(intr)
+    if problem is not None:
+        raise ValueError(f"no valid intrinsics: {problem}")
     return intr
 
 

@@ -663,6 +663,10 @@ class Ros1Bag(RosBag):
 # --------------------------------------------------------------------------- #
 
 
+#: characters of a path that sqlite's URI syntax reads as a query, a fragment or an escape
+_URI_SPECIAL = re.compile(r"[?#%]")
+
+
 class Ros2Bag(RosBag):
     """A ROS 2 bag folder or a single ``.db3`` / ``.mcap`` file (module docstring).
 
@@ -704,6 +708,28 @@ class Ros2Bag(RosBag):
             self.close()
             self._open(storage_files[0])
 
+    def _uri_safe(self, p: Path) -> Path:
+        """``p``, or a symbolic link to it in a private temporary folder when its path holds ``?``, ``#``
+        or ``%``: rosbags opens sqlite3 storage as the URI ``file:PATH?immutable=1``, where those would
+        start a query, a fragment or an escape, open another file (or none) and drop ``immutable=1``,
+        the flag that keeps sqlite from writing ``-shm`` / ``-wal`` files beside the user's bag."""
+        if not _URI_SPECIAL.search(str(p)):
+            return p
+        import tempfile
+
+        self._drop_alias()
+        self._alias_dir = tempfile.mkdtemp(prefix="evland3d-bag-")
+        alias = Path(self._alias_dir) / ("bag" + (p.suffix if p.is_file() else ""))
+        os.symlink(p.resolve(), alias)
+        return alias
+
+    def _drop_alias(self) -> None:
+        folder, self._alias_dir = getattr(self, "_alias_dir", None), None
+        if folder is not None:
+            for name in os.listdir(folder):
+                os.unlink(os.path.join(folder, name))
+            os.rmdir(folder)
+
     def _declared_count(self) -> int:
         try:
             return int(self._reader.message_count)
@@ -712,7 +738,7 @@ class Ros2Bag(RosBag):
 
     def _open(self, p: Path) -> None:
         self._cursors = {}
-        self._reader = _rosbags().rosbag2.Reader(p)
+        self._reader = _rosbags().rosbag2.Reader(self._uri_safe(p))
         try:
             self._reader.open()
         except Exception as exc:  # ReaderError, sqlite/apsw errors, yaml errors, struct errors
@@ -837,6 +863,7 @@ class Ros2Bag(RosBag):
                 reader.close()
             except Exception:  # already half-closed by a failed open
                 pass
+        self._drop_alias()
 
 
 def _cdr_stamp(data: bytes | memoryview) -> float:

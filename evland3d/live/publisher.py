@@ -164,12 +164,13 @@ class LiveView:
         self._ctx = fg.Context()
         self.server = None
         self._writer = None
+        self._record = record
         if record is not None:
             try:
                 Path(record).parent.mkdir(parents=True, exist_ok=True)
                 self._writer = fg.open_mcap(str(record), allow_overwrite=True, context=self._ctx)
             except OSError as exc:
-                raise OutputError(f"{record}: cannot write the live recording ({exc})") from None
+                raise OutputError(f"{record}: cannot write the live recording ({exc.strerror or exc})") from None
         if listen is not None:
             host, port = listen
             try:
@@ -703,8 +704,12 @@ class LiveView:
             pass
         if self._thread.is_alive():
             log.warning("live view: the publisher did not finish within %.0f s; messages left unsent", timeout_s)
+        failed = None
         if self._writer is not None:
-            self._writer.close()
+            try:
+                self._writer.close()
+            except Exception as exc:  # the SDK's error for a write the disk refused (a full disk)
+                failed = OutputError(f"{self._record}: cannot write the live recording ({exc})")
         if self.server is not None:
             # the SDK's stop waits for every viewer to close; one that stopped reading (a vanished
             # radio link) holds it until its TCP connection times out: do not wait for that here
@@ -715,3 +720,5 @@ class LiveView:
                 log.info("live view: a viewer is not answering; the server stops in the background")
         if self.dropped:
             log.info("live view: dropped (queue full) %s", self.dropped)
+        if failed is not None:
+            raise failed

@@ -1,0 +1,585 @@
+"""Hostile inputs and faults by class (RELIABILITY.md "Hostile input and faults, by class", second pass).
+
+Each test draws or lists the members of one class, so a new member goes through the same guard:
+- inputs that are no regular file (FIFO, socket, folder, dangling link) in every role a file is read in:
+  one typed error naming the file and what it is, within seconds (a FIFO used to block forever);
+- a folder on the way that cannot be searched: one line, not a traceback;
+- stop signals: SIGTERM, SIGHUP (a closed terminal, a dropped SSH session) and SIGINT stop every run like
+  Ctrl-C (exit 130, what was computed kept, the vehicle held), also when a library turned the interrupt
+  into another exception;
+- a recording of only bad frames: one error line, whatever makes the frames bad; skip warnings bounded;
+- writers: a second writer of one log, a FIFO that nothing reads; result files' permissions;
+- ROS 2 sqlite3 bags: a read leaves the bag folder byte- and listing-identical, whatever its path holds;
+- numbers: implausible cameras (camera.json and the simulated one), config keys that would lift a safety
+  limit or switch a failsafe off, duplicate YAML keys, command-line sizes and positions.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import shutil
+import signal
+import socket
+import sqlite3
+import stat
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+from evland3d.cli import main
+from evland3d.config import load_config
+from evland3d.errors import ConfigError, EvlandError, FrameError, OutputError, SourceError
+from evland3d.io.registry import open_source
+
+ROOT = Path(__file__).resolve().parent.parent
+SAMPLE = ROOT / "sample_clouds" / "floor_boxes_tum"
+ENV = dict(os.environ, PYTHONPATH=str(ROOT))
+
+
+@contextlib.contextmanager
+def _within(seconds: int):
+    """Fail (instead of hanging the suite) if the block takes longer than ``seconds``."""
+
+    def boom(signum, frame):
+        raise AssertionError(f"took longer than {seconds} s (a hang)")
+
+    previous = signal.signal(signal.SIGALRM, boom)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+def _one_line(err: str) -> str:
+    lines = [line for line in err.strip().splitlines() if line.strip()]
+    assert len(lines) == 1, lines
+    assert "Traceback" not in err
+    return lines[0]
+
+
+def _make(kind: str, path: Path) -> str:
+    """Put something that is no regular file at ``path``; returns the phrase that must name it."""
+    if kind == "fifo":
+        os.mkfifo(path)
+        return "FIFO"
+    if kind == "socket":
+        s = socket.socket(socket.AF_UNIX)
+        s.bind(str(path))
+        s.close()
+        return "socket"
+    if kind == "folder":
+        path.mkdir()
+        return "folder"
+    os.symlink(path.parent / "nowhere", path)
+    return "broken symbolic link"
+
+
+KINDS = ["fifo", "socket", "folder", "dangling"]
+
+
+def _tum_copy(tmp_path: Path) -> Path:
+    rec = tmp_path / "rec"
+    shutil.copytree(SAMPLE, rec)
+    return rec
+
+
+# --------------------------------------------------------------------------------------------- inputs
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("role", ["camera.json", "depth.txt", "groundtruth.txt", "accelerometer.txt", "rgb.txt"])
+def test_tum_metadata_that_is_no_regular_file_is_one_error_naming_it(tmp_path, role, kind):
+    rec = _tum_copy(tmp_path)
+    (rec / role).unlink()
+    what = _make(kind, rec / role)
+    with _within(10), pytest.raises(SourceError) as exc:
+        open_source(str(rec))
+    assert str(rec / role) in str(exc.value) and what in str(exc.value), exc.value
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_listed_depth_image_that_is_no_regular_file_skips_that_frame_naming_it(tmp_path, kind):
+    rec = _tum_copy(tmp_path)
+    first = sorted((rec / "depth").iterdir())[0]
+    first.unlink()
+    what = _make(kind, first)
+    with _within(10):
+        reader = open_source(str(rec))
+        with pytest.raises(FrameError, match=what) as exc:
+            reader.read(0)
+        assert str(first) in str(exc.value)
+        assert reader.read(1).depth_m is not None  # the others are read
+        reader.close()
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_cloud_file_that_is_no_regular_file_skips_that_frame(tmp_path, kind):
+    from evland3d.io.cloud import read_cloud_points
+
+    what = _make(kind, tmp_path / "a.ply")
+    with _within(10), pytest.raises(FrameError, match=what):
+        read_cloud_points(tmp_path / "a.ply")
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_config_file_that_is_no_regular_file_is_one_config_error(tmp_path, kind):
+    _make(kind, tmp_path / "c.yaml")
+    with _within(10), pytest.raises(ConfigError, match=str(tmp_path / "c.yaml")):
+        load_config(tmp_path / "c.yaml")
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_signing_key_that_is_no_regular_file_is_one_error(tmp_path, kind):
+    from evland3d.execution.mavlink_link.signing import load_signing_key
+
+    what = _make(kind, tmp_path / "key")
+    with _within(10), pytest.raises(EvlandError) as exc:
+        load_signing_key(tmp_path / "key")
+    assert str(tmp_path / "key") in str(exc.value)
+    if kind != "dangling":
+        assert what in str(exc.value), exc.value
+
+
+def test_a_fifo_config_through_the_cli_is_one_line_within_seconds(tmp_path):
+    os.mkfifo(tmp_path / "c.yaml")
+    p = subprocess.run(
+        [sys.executable, "-m", "evland3d", "process", str(SAMPLE), "--config", str(tmp_path / "c.yaml")],
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=tmp_path,
+    )
+    assert p.returncode == 2
+    assert "FIFO" in _one_line(p.stderr)
+
+
+def _unprivileged() -> list[str] | None:
+    """A command prefix that drops root (permissions mean nothing to root), [] if not root, None if impossible."""
+    if os.geteuid() != 0:
+        return []
+    setpriv = shutil.which("setpriv")
+    if setpriv is None:
+        return None
+    return [setpriv, "--reuid=65534", "--regid=65534", "--clear-groups"]
+
+
+@pytest.mark.skipif(_unprivileged() is None, reason="running as root without setpriv")
+def test_a_depth_folder_that_cannot_be_searched_is_one_line_not_a_traceback():
+    top = Path(tempfile.mkdtemp(prefix="evland3d-perm-"))  # not under pytest's 0700 tmp: the other user reads it
+    try:
+        os.chmod(top, 0o755)
+        rec = top / "rec"
+        shutil.copytree(SAMPLE, rec)
+        for p in [rec, *rec.rglob("*")]:
+            os.chmod(p, 0o755 if p.is_dir() else 0o644)
+        (top / "out").mkdir(mode=0o777)
+        os.chmod(top / "out", 0o777)
+        os.chmod(rec / "depth", 0)  # the images are there, but cannot be reached
+        p = subprocess.run(
+            [
+                *_unprivileged(),
+                sys.executable,
+                "-m",
+                "evland3d",
+                "process",
+                str(rec),
+                "--out",
+                str(top / "out" / "o"),
+                "--no-progress",
+            ],
+            env=dict(ENV, HOME=str(top / "out"), MPLCONFIGDIR=str(top / "out")),
+            capture_output=True,
+            text=True,
+            timeout=120,
+            cwd=top,
+        )
+        assert p.returncode == 2, p.stderr
+        line = _one_line(p.stderr)
+        assert "cannot be accessed (Permission denied)" in line and str(rec / "depth") in line, line
+    finally:
+        os.chmod(top / "rec" / "depth", 0o755)
+        shutil.rmtree(top)
+
+
+# -------------------------------------------------------------------------------------------- signals
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT])
+def test_every_stop_signal_raises_keyboard_interrupt_and_is_named(signum):
+    from evland3d.signals import STOP_SIGNALS, interrupted_by, sigterm_as_interrupt
+
+    assert signum in (*STOP_SIGNALS, signal.SIGINT)
+    with sigterm_as_interrupt(), pytest.raises(KeyboardInterrupt):
+        os.kill(os.getpid(), signum)
+        time.sleep(5)  # the handler raises at once
+    with sigterm_as_interrupt():
+        try:
+            os.kill(os.getpid(), signum)
+            time.sleep(5)
+        except KeyboardInterrupt:
+            assert interrupted_by() == signal.Signals(signum).name
+    for s in STOP_SIGNALS:  # the handlers are given back
+        assert signal.getsignal(s) in (signal.SIG_DFL, signal.SIG_IGN, None) or callable(signal.getsignal(s))
+
+
+def test_an_interrupt_a_library_turned_into_another_error_still_exits_130(tmp_path, monkeypatch, capsys):
+    """Ctrl-C while Open3D's extension is being imported surfaces as "ImportError: initialization failed"."""
+    import evland3d.io.registry as registry
+
+    def import_interrupted(*a, **kw):
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(5)
+        except KeyboardInterrupt:
+            raise ImportError("initialization failed") from None
+
+    monkeypatch.setattr(registry, "open_source", import_interrupted)
+    assert main(["process", str(SAMPLE), "--out", str(tmp_path / "o")]) == 130
+    assert _one_line(capsys.readouterr().err) == "evland3d: interrupted"
+
+
+def _long_recording(tmp_path: Path, n: int = 4000) -> Path:
+    """The sample's 13 frames repeated with advancing timestamps, no poses (a static camera)."""
+    rec = tmp_path / "long"
+    rec.mkdir()
+    for name in ("camera.json", "depth"):
+        os.symlink(SAMPLE / name, rec / name)
+    lines = [line for line in (SAMPLE / "depth.txt").read_text().splitlines() if line and not line.startswith("#")]
+    t0 = float(lines[0].split()[0])
+    body = [f"{t0 + 0.1 * i:.3f} {lines[i % len(lines)].split()[1]}" for i in range(n)]
+    (rec / "depth.txt").write_text("\n".join(body) + "\n")
+    return rec
+
+
+def _stop_when(proc, path: Path, ready, signum) -> str:
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline and proc.poll() is None:
+        if path.exists() and ready(path.read_text()):
+            break
+        time.sleep(0.02)
+    assert proc.poll() is None, "the run ended before it was stopped"
+    proc.send_signal(signum)
+    proc.wait(timeout=60)
+    return proc.stderr.read()
+
+
+def test_sighup_stops_a_real_process_run_like_ctrl_c(tmp_path):
+    out = tmp_path / "o"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "evland3d",
+            "process",
+            str(_long_recording(tmp_path)),
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    err = _stop_when(proc, out / "frames.jsonl", lambda text: text.count("\n") >= 5, signal.SIGHUP)
+    assert proc.returncode == 130, err
+    assert _one_line(err).startswith("evland3d: interrupted after ")
+    d = json.loads((out / "decision.json").read_text())
+    assert d["interrupted"] is True and d["frames_processed"] >= 5
+
+
+def test_sighup_to_onboard_holds_and_writes_the_final_summary(tmp_path):
+    log = tmp_path / "onboard.jsonl"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "evland3d",
+            "onboard",
+            "--source",
+            str(_long_recording(tmp_path)),
+            "--dry-run",
+            "--log",
+            str(log),
+        ],
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    err = _stop_when(proc, log, lambda text: text.count("\n") >= 5, signal.SIGHUP)
+    assert proc.returncode == 130, err
+    records = [json.loads(line) for line in log.read_text().splitlines()]
+    stop = next(r for r in records if r.get("event") == "interrupted")
+    assert stop["error"].startswith("SIGHUP") and stop["hold_sent"] is True
+    assert records[-1]["event"] == "summary" and records[-1]["interrupted"] is True
+
+
+# ------------------------------------------------------------------------------ recordings of bad frames
+
+
+def _spoil(kind: str, png: Path) -> None:
+    import cv2
+    import numpy as np
+
+    if kind == "8-bit":
+        cv2.imwrite(str(png), np.zeros((480, 640), np.uint8))
+    elif kind == "wrong size":
+        cv2.imwrite(str(png), np.zeros((10, 10), np.uint16))
+    elif kind == "truncated":
+        png.write_bytes(png.read_bytes()[:500])
+    elif kind == "missing":
+        png.unlink()
+
+
+def _process(rec: Path, tmp_path: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "evland3d", "process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"],
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+
+
+@pytest.mark.parametrize("kind", ["8-bit", "wrong size", "truncated", "missing"])
+def test_a_recording_of_only_bad_frames_is_one_error_line(tmp_path, kind):
+    rec = _tum_copy(tmp_path)
+    pngs = sorted((rec / "depth").iterdir())
+    for png in pngs:
+        _spoil(kind, png)
+    p = _process(rec, tmp_path)
+    assert p.returncode == 2
+    line = _one_line(p.stderr)
+    assert line.startswith(f"evland3d: error: {pngs[0]}") and f"(and {len(pngs) - 1} more unusable frames)" in line
+
+
+def test_skip_warnings_are_bounded_and_held_until_a_frame_is_used(tmp_path):
+    from evland3d.process import MAX_SKIP_WARNINGS
+
+    rec = _tum_copy(tmp_path)
+    lines = [line for line in (rec / "depth.txt").read_text().splitlines() if line and not line.startswith("#")]
+    t0 = float(lines[0].split()[0])
+    # 40 frames naming a missing image, then the real ones (no poses: a static camera)
+    body = [f"{t0 - 10 + 0.1 * i:.3f} depth/none_{i}.png" for i in range(40)] + lines
+    (rec / "depth.txt").write_text("\n".join(body) + "\n")
+    (rec / "groundtruth.txt").unlink()
+    p = _process(rec, tmp_path)
+    assert p.returncode == 0, p.stderr
+    warnings = [line for line in p.stderr.splitlines() if line.startswith("WARNING evland3d.process")]
+    assert len(warnings) == MAX_SKIP_WARNINGS + 1 and "frames.jsonl" in warnings[-1], warnings
+    skipped = [json.loads(line) for line in (tmp_path / "o" / "frames.jsonl").read_text().splitlines()]
+    assert sum(r["skipped"] for r in skipped) == 40  # every skip recorded
+
+
+# ------------------------------------------------------------------------------------------- writers
+
+
+def test_a_second_writer_of_one_log_is_refused_and_the_first_goes_on(tmp_path):
+    from evland3d.execution.companion import JsonLinesLog
+    from evland3d.outputs import JsonLines, LineFile
+
+    for make in (JsonLinesLog, lambda p: JsonLines(p, mode="a"), lambda p: LineFile(p)):
+        path = tmp_path / f"{id(make)}.jsonl"
+        first = JsonLinesLog(path)
+        first.write({"n": 1})
+        with pytest.raises(OutputError, match="another evland3d run is writing this file"):
+            make(path)
+        first.write({"n": 2})
+        first.close()
+        assert [json.loads(line)["n"] for line in path.read_text().splitlines()] == [1, 2]
+        make(path).close()  # free once the first is closed
+
+
+def test_onboard_into_a_log_another_run_writes_is_one_line(tmp_path, capsys):
+    from evland3d.execution.companion import JsonLinesLog
+
+    log = tmp_path / "onboard.jsonl"
+    held = JsonLinesLog(log)
+    try:
+        assert main(["onboard", "--source", str(SAMPLE), "--dry-run", "--log", str(log)]) == 2
+    finally:
+        held.close()
+    assert "another evland3d run is writing this file" in _one_line(capsys.readouterr().err)
+
+
+def test_a_fifo_log_nothing_reads_is_refused_at_once_and_one_that_is_read_gets_whole_lines(tmp_path):
+    from evland3d.outputs import JsonLines
+
+    fifo = tmp_path / "log.fifo"
+    os.mkfifo(fifo)
+    with _within(5), pytest.raises(OutputError, match="no process reads"):
+        JsonLines(fifo, mode="a")
+    reader = os.open(fifo, os.O_RDONLY | os.O_NONBLOCK)
+    try:
+        with _within(5):
+            w = JsonLines(fifo, mode="a")
+            w.write({"a": 1})
+            w.write({"b": 2})
+            w.close()
+        assert os.read(reader, 1000).decode().splitlines() == ['{"a": 1}', '{"b": 2}']
+    finally:
+        os.close(reader)
+
+
+def test_result_files_get_the_permissions_of_any_file_the_user_writes(tmp_path):
+    mask = os.umask(0o022)
+    try:
+        assert main(["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress", "--max-frames", "3"]) == 0
+    finally:
+        os.umask(mask)
+    for name in ("decision.json", "config.yaml", "belief.npz", "frames.jsonl"):
+        mode = stat.S_IMODE((tmp_path / "o" / name).stat().st_mode)
+        assert mode & 0o644 == 0o644 and not mode & 0o022, (name, oct(mode))  # readable by the group and others
+
+
+def test_live_record_on_a_full_disk_is_one_line():
+    pytest.importorskip("foxglove")
+    p = subprocess.run(
+        [sys.executable, "-m", "evland3d", "process", str(SAMPLE), "--max-frames", "2", "--live-record", "/dev/full"],
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tempfile.gettempdir(),
+    )
+    assert p.returncode == 2, p.stderr
+    assert "/dev/full: cannot write the live recording" in _one_line(p.stderr)
+
+
+# ------------------------------------------------------------------------------------ ROS 2 sqlite3
+
+
+def _tree(folder: Path) -> dict:
+    return {
+        str(p.relative_to(folder)): (hashlib.sha1(p.read_bytes()).hexdigest() if p.is_file() else "dir")
+        for p in sorted(folder.rglob("*"))
+    }
+
+
+@pytest.fixture(scope="module")
+def wal_bag(tmp_path_factory):
+    """A sqlite3 bag of 3 depth frames in WAL mode, the journal that makes sqlite write -shm / -wal files."""
+    from evland3d.io.rosbag_writer import write_rosbag_from_reader
+
+    pytest.importorskip("rosbags")
+    out = tmp_path_factory.mktemp("bag") / "bag"
+    write_rosbag_from_reader(open_source(str(SAMPLE), rate_hz=0), out, fmt="sqlite3", max_frames=3)
+    (db,) = out.glob("*.db3")
+    con = sqlite3.connect(db)
+    assert con.execute("PRAGMA journal_mode=wal").fetchone()[0] == "wal"
+    con.close()
+    for extra in out.glob("*.db3-*"):  # a clean close leaves none; make sure
+        extra.unlink()
+    return out
+
+
+@pytest.mark.parametrize("name", ["plain", "run#1", "a?b", "p%20q", "it's a bag"])
+def test_reading_a_sqlite3_bag_leaves_its_folder_byte_and_listing_identical(tmp_path, wal_bag, name):
+    folder = tmp_path / name
+    shutil.copytree(wal_bag, folder)
+    (tmp_path / "a").write_bytes((folder / f"{wal_bag.name}.db3").read_bytes())  # what "a?b" used to open
+    before, beside = _tree(folder), sorted(os.listdir(tmp_path))
+    with _within(60):
+        reader = open_source(str(folder))
+        frames = [reader.read(i) for i in range(len(reader))]
+        reader.close()
+    assert len(frames) == 3 and all(f.depth_m is not None for f in frames)
+    assert _tree(folder) == before and sorted(os.listdir(tmp_path)) == beside
+
+
+def test_a_db3_whose_name_holds_an_escape_is_read_and_not_its_namesake(tmp_path, wal_bag):
+    """``d%20b.db3`` used to open ``d b.db3`` (the sqlite URI decodes %20): a silent wrong answer."""
+    (db,) = wal_bag.glob("*.db3")
+    shutil.copy(db, tmp_path / "d b.db3")  # a depth bag
+    talker = ROOT / "tests" / "data" / "ros2_bag_containers" / "sqlite3_talker" / "talker.db3"
+    shutil.copy(talker, tmp_path / "d%20b.db3")  # no depth in it
+    with pytest.raises(SourceError, match="no depth image topic"):
+        open_source(str(tmp_path / "d%20b.db3"))
+    assert len(open_source(str(tmp_path / "d b.db3"))) == 3
+
+
+# -------------------------------------------------------------------------------------------- numbers
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["sim.camera.width=160", "sim.camera.height=120"],  # the principal point left at (424, 240)
+        ["sim.camera.fx=1e6"],
+        ["sim.camera.fy=10"],
+        ["sim.camera.cx=-5000"],
+    ],
+)
+def test_an_implausible_simulated_camera_is_a_config_error(overrides):
+    with pytest.raises(ConfigError, match="sim.camera"):
+        load_config(overrides=overrides)
+
+
+@pytest.mark.parametrize(
+    "key",
+    [
+        "ibvs.v_xy_max_mps",
+        "ibvs.v_z_max_mps",
+        "ibvs.gain",
+        "supervisor.lost_hold_s",
+        "supervisor.lost_abort_s",
+        "supervisor.stale_frame_s",
+        "supervisor.mode_switch_s",
+    ],
+)
+@pytest.mark.parametrize("value", ["1e6", "1e300", "100"])
+def test_a_config_value_that_would_lift_a_safety_limit_or_a_failsafe_is_refused(key, value):
+    with pytest.raises(ConfigError, match=key):
+        load_config(overrides=[f"{key}={value}"])
+
+
+def test_a_tiny_servo_gain_is_refused():
+    with pytest.raises(ConfigError, match="ibvs.gain"):
+        load_config(overrides=["ibvs.gain=1e-300"])
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "belief:\n  tau: 0.8\nbelief:\n  tau: 0.99\n",
+        "belief:\n  tau: 0.8\n  tau: 0.99\n",
+        "sim:\n  camera:\n    width: 640\n    width: 320\n",
+        "{rate_hz: 5, rate_hz: 10}\n",
+    ],
+)
+def test_a_key_given_twice_in_a_config_file_is_refused(tmp_path, text):
+    (tmp_path / "c.yaml").write_text(text)
+    with pytest.raises(ConfigError, match="given twice"):
+        load_config(tmp_path / "c.yaml")
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["simulate", "--start", "1e308,0,4"],
+        ["simulate", "--start", "0,0,1e5"],
+        ["sitl", "--start", "-1e9,0,4"],
+        ["evaluate", "--sensitivity-seeds", "-1"],
+        ["evaluate", "--land-seeds", "-5"],
+        ["evaluate", "--jobs", "100000"],
+        ["evaluate", "--seeds", "1000000000"],
+        ["evaluate", "--frames", "1000000000"],
+    ],
+)
+def test_command_line_sizes_and_positions_out_of_range_are_one_line(tmp_path, capsys, argv):
+    with _within(30):
+        assert main([*argv, "--out", str(tmp_path / "o")]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line.startswith("evland3d: error: ")
+    assert not (tmp_path / "o").exists()
