@@ -31,7 +31,7 @@ class _ConfigLoader(yaml.SafeLoader):
     walked) and a key given twice in one mapping (PyYAML keeps the last silently: which one the user
     meant is unknown), and reads ``4e-2`` / ``1e5`` as floats like YAML 1.2 (YAML 1.1 wants a dot)."""
 
-    def construct_mapping(self, node, deep=False):
+    def construct_mapping(self, node: yaml.Node, deep: bool = False) -> dict:
         if isinstance(node, yaml.MappingNode):
             seen: set = set()
             for key_node, _ in node.value:
