@@ -84,6 +84,7 @@ def _assert_picture(path: Path, size: tuple[int, int] | None, data: bool = True)
         assert (img.mean(axis=2) < 0.9).mean() > 0.05, f"{path.name} is almost all white"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("source", ["tum_inspect", "bag_report", "sim_report"])
 def test_every_panel_is_written_with_its_size_and_is_not_blank(source, request):
     _, panels, _ = request.getfixturevalue(source)
@@ -94,6 +95,7 @@ def test_every_panel_is_written_with_its_size_and_is_not_blank(source, request):
     _assert_picture(panels / "belief_over_time.png", (800, 450), data=False)  # a line plot: mostly white
 
 
+@pytest.mark.slow
 def test_simulated_flight_has_the_landing_panels_and_recordings_say_there_is_none(sim_report, bag_report):
     """The tracking and velocity panels of a flight hold data; those of a recording a note (mostly white)."""
     sim = {n: mpimg.imread(str(sim_report[1] / f"{n}.png"))[..., :3] for n in ("tracking", "velocity")}
@@ -104,6 +106,7 @@ def test_simulated_flight_has_the_landing_panels_and_recordings_say_there_is_non
         assert white_rec > white_sim + 0.15, n
 
 
+@pytest.mark.slow
 def test_inspect_prints_the_source_and_the_selected_site_exactly_as_decision_json(tum_inspect):
     out, _, text = tum_inspect
     d = json.loads((out / "decision.json").read_text())
@@ -167,6 +170,7 @@ class _Refs(HTMLParser):
                 self.refs.append((tag, k, v or ""))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("source", ["bag_report", "sim_report"])
 def test_report_is_self_contained(source, request):
     out, _, text = request.getfixturevalue(source)
@@ -184,6 +188,7 @@ def test_report_is_self_contained(source, request):
     assert "median (ms)" in page and "rho_min_m: 0.55" in page
 
 
+@pytest.mark.slow
 def test_report_renders_in_headless_chromium(sim_report, tmp_path):
     exe = shutil.which("chromium") or shutil.which("chromium-browser")
     if exe is None:
@@ -207,6 +212,7 @@ def test_report_renders_in_headless_chromium(sim_report, tmp_path):
     assert (img.mean(axis=2) < 0.8).mean() > 0.1  # the images were decoded and drawn
 
 
+@pytest.mark.slow
 def test_inspector_script_falls_back_to_pngs_without_a_display(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     env["PYTHONPATH"] = str(ROOT)
@@ -250,6 +256,7 @@ def test_velocity_panel_reads_the_onboard_log(tmp_path):
     assert read_velocity_log(tmp_path / "missing.csv") is None
 
 
+@pytest.mark.slow
 def test_collector_changes_nothing_the_run_computes(tmp_path, bag_report):
     """Same decision and frames (latency aside) with and without the collector; same flight too."""
     from evland3d.config import load_config

@@ -13,6 +13,8 @@ from test_simulate import SMALL_CAMERA
 
 from evland3d.cli import main
 
+pytestmark = pytest.mark.slow  # every test flies the onboard loop on the recorded `flight`
+
 LIMITS = (0.25, 0.30)
 SEARCH_SPEED = 0.5  # search.speed_mps: the spiral flown in SEARCH (search.pattern: spiral, the default)
 

@@ -19,7 +19,8 @@ from scenario_helpers import process
 
 from evland3d.errors import FrameError, SourceError
 from evland3d.io.registry import open_source
-from evland3d.io.ros_bag_reader import RosBagReader, decode_compressed_depth
+from evland3d.io.ros_bag_reader import RosBagReader
+from evland3d.io.ros_messages import decode_compressed_depth
 from evland3d.io.rosbag import Ros2Bag
 from evland3d.io.rosbag_writer import RosBagRecorder, write_rosbag_from_reader
 from evland3d.sim import scenes
@@ -74,6 +75,7 @@ def test_every_frame_reads_as_its_tum_copy(flight, name):
             np.testing.assert_array_equal(f.color, g.color)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", [b[0] for b in BAGS])
 def test_each_bag_processes_to_the_same_site_as_the_tum_copy(flight, tmp_path, name):
     tum, bags = flight
