@@ -248,6 +248,27 @@ def test_an_interrupt_a_library_turned_into_another_error_still_exits_130(tmp_pa
     assert _one_line(capsys.readouterr().err) == "evland3d: interrupted"
 
 
+@pytest.mark.slow
+def test_ctrl_c_at_any_moment_of_the_start_up_is_one_line_and_130(tmp_path):
+    """The signal lands in the imports (Open3D's extension), the config, the reader, the first frames."""
+    rec = _long_recording(tmp_path)
+    outcomes = []
+    for k in range(8):
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "evland3d", "process", str(rec), "--out", str(tmp_path / f"o{k}"), "--no-progress"],
+            env=ENV,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        time.sleep(0.2 + 0.15 * k)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+        outcomes.append((proc.returncode, err.strip().splitlines()))
+    for rc, err in outcomes:
+        assert rc == 130 and len(err) == 1 and err[0].startswith("evland3d: interrupted"), outcomes
+
+
 def _long_recording(tmp_path: Path, n: int = 4000) -> Path:
     """The sample's 13 frames repeated with advancing timestamps, no poses (a static camera)."""
     rec = tmp_path / "long"
