@@ -604,3 +604,11 @@ def test_command_line_sizes_and_positions_out_of_range_are_one_line(tmp_path, ca
     line = _one_line(capsys.readouterr().err)
     assert line.startswith("evland3d: error: ")
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("url", ["udpout:127.0.0.1:0", "tcp:127.0.0.1:0"])
+def test_a_mavlink_destination_port_0_is_one_line_not_a_silent_run(tmp_path, capsys, url):
+    """``udpout:...:0`` used to run the whole recording with nothing ever sent, exit 0."""
+    argv = ["onboard", "--source", str(SAMPLE), "--mavlink", url, "--log", str(tmp_path / "l.jsonl")]
+    assert main(argv) == 2
+    assert "destination port 0" in _one_line(capsys.readouterr().err)

@@ -85,6 +85,8 @@ def open_connection(url: str, system_id: int, component_id: int, allow_any_bind:
         host, port = _split_host_port(rest, url)
         if _is_wildcard(host):
             raise LinkError(f"MAVLink url {url!r}: no destination address")
+        if port == 0:  # a datagram to port 0 goes nowhere: the run would "fly" with nothing ever sent
+            raise LinkError(f"MAVLink url {url!r}: destination port 0 (give the autopilot's port)")
         device = f"{scheme.lower()}:{host}:{port}"
     else:
         # serial: DEVICE[,BAUD] (pymavlink itself takes the baud rate as an argument)
