@@ -1,8 +1,13 @@
 """Shared pytest setup: a deterministic, database-less hypothesis profile for the property and fuzz tests,
-and the load order of the two Fast DDS copies the optional extras bring (``load_ros_dds_before_pyrealsense2``)."""
+the load order of the two Fast DDS copies the optional extras bring (``load_ros_dds_before_pyrealsense2``);
+every test leaves the process's SIGINT and SIGTERM handlers as it found them."""
 
 import importlib.util
+import signal
 import sys
+import warnings
+
+import pytest
 
 
 def load_ros_dds_before_pyrealsense2() -> None:
@@ -48,3 +53,25 @@ else:
         suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
     )
     settings.load_profile("evland3d")
+
+
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+@pytest.fixture(autouse=True)
+def _stop_signal_handlers_restored(request):
+    """Re-install the SIGINT and SIGTERM handlers each test found, and warn when a test had changed them.
+
+    The signal tests of ``process``, ``inspect`` and ``onboard`` rely on Python's own handlers; a handler
+    left behind by an earlier test or by a native library it loaded (installed with ``sigaction``, which
+    ``signal.getsignal`` does not see) would make them pass or fail by test order. Re-installing with
+    ``signal.signal`` also replaces a handler set at the C level.
+    """
+    before = {s: signal.getsignal(s) for s in _STOP_SIGNALS}
+    yield
+    changed = [s.name for s, h in before.items() if signal.getsignal(s) is not h]
+    for s, h in before.items():
+        if h is not None:  # None: installed outside Python; nothing Python could put back
+            signal.signal(s, h)
+    if changed:
+        warnings.warn(f"{request.node.nodeid} left the {'/'.join(changed)} handler changed; restored", stacklevel=1)

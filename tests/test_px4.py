@@ -337,3 +337,55 @@ def test_pymavlink_decodes_the_px4_heartbeat_modes_as_we_pack_them():
             continue  # pymavlink has no name for these
         decoded = mavutil.interpret_px4_mode(M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, px4_custom_mode(main, sub))
         assert decoded == theirs.get(name, name)
+
+
+@pytest.mark.parametrize("kind", ["ardupilot", "px4"])
+def test_a_precision_descent_taken_back_holds_in_the_companions_mode(rig, kind):
+    """Precision landing, the supervisor's reaction to a lost track, stale frames or a falling belief in
+    LAND (tests/test_precision_landing.py): GUIDED asked back, then hold setpoints. ArduPilot: LAND ->
+    GUIDED. PX4: AUTO.PRECLAND -> OFFBOARD at once (the link's stream ran on through AUTO.PRECLAND, so
+    PX4's offboard signal is there and no warm-up is waited for); the descent stops."""
+    r = rig(kind=kind, precision_landing=True, start=(0.0, 0.0, 4.0))
+    r.run(0.5)
+    assert r.link.request_mode("GUIDED", r.t)
+    assert r.run_until(lambda: r.link.in_guided, 3.0)
+
+    def target_below(rr):  # the target straight below, at the camera's 10 Hz
+        if round(rr.t / DT) % 5 == 0:
+            rr.link.send_landing_target(0.0, 0.0, 0.0, rr.t)
+
+    r.run(0.3, target_below)
+    assert r.link.request_mode("LAND", r.t)
+    assert r.run_until(lambda: r.link.mode == "LAND", 2.0, target_below)
+    z_land = r.ap.vehicle.position_world[2]
+    r.run(1.5, target_below)
+    assert r.ap.vehicle.position_world[2] < z_land - 0.2  # descending in LAND
+    t_back = r.t
+    assert r.link.request_mode("GUIDED", r.t)  # the track is lost: take it back ...
+    assert r.run_until(lambda: r.link.in_guided, 2.0)
+    t_cmd, cmd = next((t, m) for t, m in r.set_mode_cmds() if t >= t_back)
+    assert t_cmd <= t_back + 2 * DT and cmd.param2 == (6 if kind == "px4" else 4)  # sent at once
+    r.run(1.5, lambda rr: rr.link.hold(rr.t) if round(rr.t / DT) % 5 == 0 else None)  # ... and hold
+    assert abs(r.ap.vehicle.velocity_world[2]) < 0.03 and r.link.in_guided
+    if kind == "px4":
+        assert r.ap.px4_mode == "OFFBOARD"
+
+
+@pytest.mark.parametrize("kind", ["ardupilot", "px4"])
+def test_the_final_hold_leaves_a_mode_the_pilot_chose_alone(rig, kind):
+    """The companion stops (CompanionStep.failsafe -> final_hold) after the pilot took over: nothing is sent,
+    no mode asked for (ArduPilot LOITER / PX4 POSCTL stays); in the companion's mode it holds."""
+    r = rig(kind=kind)
+    r.run(0.5)
+    assert r.link.request_mode("GUIDED", r.t)
+    assert r.run_until(lambda: r.link.in_guided, 3.0)
+    if kind == "px4":
+        r.gcs_set_mode("POSCTL")
+    else:
+        r.ap.handle(M.MAVLink_set_mode_message(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, M.COPTER_MODE_LOITER), r.t)
+    assert r.run_until(lambda: not r.link.in_guided, 2.0)
+    n_cmds, n_sp = len(r.set_mode_cmds()), len(r.times("SET_POSITION_TARGET_LOCAL_NED"))
+    assert r.link.final_hold(r.t) is False
+    r.run(0.5)
+    assert len(r.set_mode_cmds()) == n_cmds and len(r.times("SET_POSITION_TARGET_LOCAL_NED")) == n_sp
+    assert r.link.autopilot_mode == ("POSCTL" if kind == "px4" else "LOITER")
