@@ -149,6 +149,7 @@ def test_a_signing_key_that_is_no_regular_file_is_one_error(tmp_path, kind):
         assert what in str(exc.value), exc.value
 
 
+@pytest.mark.slow
 def test_a_fifo_config_through_the_cli_is_one_line_within_seconds(tmp_path):
     os.mkfifo(tmp_path / "c.yaml")
     p = subprocess.run(
@@ -173,6 +174,7 @@ def _unprivileged() -> list[str] | None:
     return [setpriv, "--reuid=65534", "--regid=65534", "--clear-groups"]
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(_unprivileged() is None, reason="running as root without setpriv")
 def test_a_depth_folder_that_cannot_be_searched_is_one_line_not_a_traceback():
     top = Path(tempfile.mkdtemp(prefix="evland3d-perm-"))  # not under pytest's 0700 tmp: the other user reads it
@@ -294,6 +296,7 @@ def _stop_when(proc, path: Path, ready, signum) -> str:
     return proc.stderr.read()
 
 
+@pytest.mark.slow
 def test_sighup_stops_a_real_process_run_like_ctrl_c(tmp_path):
     out = tmp_path / "o"
     proc = subprocess.Popen(
@@ -319,6 +322,7 @@ def test_sighup_stops_a_real_process_run_like_ctrl_c(tmp_path):
     assert d["interrupted"] is True and d["frames_processed"] >= 5
 
 
+@pytest.mark.slow
 def test_sighup_to_onboard_holds_and_writes_the_final_summary(tmp_path):
     log = tmp_path / "onboard.jsonl"
     proc = subprocess.Popen(
@@ -373,6 +377,7 @@ def _process(rec: Path, tmp_path: Path) -> subprocess.CompletedProcess:
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["8-bit", "wrong size", "truncated", "missing"])
 def test_a_recording_of_only_bad_frames_is_one_error_line(tmp_path, kind):
     rec = _tum_copy(tmp_path)
@@ -385,6 +390,7 @@ def test_a_recording_of_only_bad_frames_is_one_error_line(tmp_path, kind):
     assert line.startswith(f"evland3d: error: {pngs[0]}") and f"(and {len(pngs) - 1} more unusable frames)" in line
 
 
+@pytest.mark.slow
 def test_skip_warnings_are_bounded_and_held_until_a_frame_is_used(tmp_path):
     from evland3d.process import MAX_SKIP_WARNINGS
 
@@ -464,6 +470,7 @@ def test_result_files_get_the_permissions_of_any_file_the_user_writes(tmp_path):
         assert mode & 0o644 == 0o644 and not mode & 0o022, (name, oct(mode))  # readable by the group and others
 
 
+@pytest.mark.slow
 def test_live_record_on_a_full_disk_is_one_line():
     pytest.importorskip("foxglove")
     p = subprocess.run(
