@@ -176,17 +176,25 @@ def _unprivileged() -> list[str] | None:
 
 @pytest.mark.slow
 @pytest.mark.skipif(_unprivileged() is None, reason="running as root without setpriv")
-def test_a_depth_folder_that_cannot_be_searched_is_one_line_not_a_traceback():
+@pytest.mark.parametrize(
+    "target, mode, expect",
+    [
+        ("depth", 0, "cannot be accessed (Permission denied)"),  # the images cannot be reached
+        (".", 0, "cannot be accessed (Permission denied)"),  # nor anything in the recording
+        (".", 0o311, None),  # searchable, not listable: every file is named in depth.txt, so it works
+    ],
+)
+def test_a_folder_that_cannot_be_searched_is_one_line_not_a_traceback(target, mode, expect):
     top = Path(tempfile.mkdtemp(prefix="evland3d-perm-"))  # not under pytest's 0700 tmp: the other user reads it
+    rec = top / "rec"
     try:
         os.chmod(top, 0o755)
-        rec = top / "rec"
         shutil.copytree(SAMPLE, rec)
         for p in [rec, *rec.rglob("*")]:
             os.chmod(p, 0o755 if p.is_dir() else 0o644)
-        (top / "out").mkdir(mode=0o777)
+        (top / "out").mkdir()
         os.chmod(top / "out", 0o777)
-        os.chmod(rec / "depth", 0)  # the images are there, but cannot be reached
+        os.chmod(rec / target, mode)
         p = subprocess.run(
             [
                 *_unprivileged(),
@@ -205,11 +213,14 @@ def test_a_depth_folder_that_cannot_be_searched_is_one_line_not_a_traceback():
             timeout=120,
             cwd=top,
         )
-        assert p.returncode == 2, p.stderr
-        line = _one_line(p.stderr)
-        assert "cannot be accessed (Permission denied)" in line and str(rec / "depth") in line, line
+        if expect is None:
+            assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr
+        else:
+            assert p.returncode == 2, p.stderr
+            line = _one_line(p.stderr)
+            assert expect in line and str(rec / target).rstrip("/.") in line, line
     finally:
-        os.chmod(top / "rec" / "depth", 0o755)
+        os.chmod(rec / target, 0o755)
         shutil.rmtree(top)
 
 

@@ -26,7 +26,10 @@ class CloudReader(Reader):
         p = Path(path)
         self.path = str(p)
         if p.is_dir():
-            self.files = sorted(f for f in p.iterdir() if f.suffix.lower() in CLOUD_SUFFIXES)
+            try:
+                self.files = sorted(f for f in p.iterdir() if f.suffix.lower() in CLOUD_SUFFIXES)
+            except OSError as exc:  # a folder that can be searched but not listed
+                raise SourceError(f"{p}: cannot be listed ({exc.strerror or type(exc).__name__})") from None
             folder = p
             if not self.files:
                 raise SourceError(f"{p}: folder holds no .ply or .pcd files")

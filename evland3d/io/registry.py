@@ -48,11 +48,10 @@ def open_source(
         raise SourceError(f"{p}: no such file or folder")
     if why is not None and not why.startswith("is a"):  # a broken link, a folder on the way not searchable
         raise SourceError(f"{p}: {why}")
-    if why == "is a folder":
-        try:
-            os.listdir(p)
-        except OSError as exc:
-            raise SourceError(f"{p}: cannot be read ({exc.strerror or type(exc).__name__})") from None
+    if why == "is a folder":  # one that cannot be searched: its files cannot even be looked at
+        inside = file_problem(p / "depth.txt")
+        if inside is not None and inside.startswith("cannot be accessed"):
+            raise SourceError(f"{p}: {inside}")
     if p.is_file() and p.suffix.lower() == ".bag":
         if via_librealsense:
             from evland3d.io.realsense_live import RealSenseLiveReader
