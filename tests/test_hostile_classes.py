@@ -609,6 +609,7 @@ def test_a_key_given_twice_in_a_config_file_is_refused(tmp_path, text):
         ["simulate", "--start", "1e308,0,4"],
         ["simulate", "--start", "0,0,1e5"],
         ["sitl", "--start", "-1e9,0,4"],
+        ["sitl", "--lockstep", "--lockstep-timeout", "1e308"],
         ["evaluate", "--sensitivity-seeds", "-1"],
         ["evaluate", "--land-seeds", "-5"],
         ["evaluate", "--jobs", "100000"],

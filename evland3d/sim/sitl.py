@@ -295,8 +295,8 @@ class Sitl:
     ):
         if not (math.isfinite(speedup) and 0 < speedup <= 100):
             raise EvlandError(f"--speedup must be in (0, 100], got {speedup}")
-        if not (math.isfinite(lockstep_timeout_s) and lockstep_timeout_s > 0):
-            raise EvlandError(f"--lockstep-timeout must be > 0 s, got {lockstep_timeout_s}")
+        if not (math.isfinite(lockstep_timeout_s) and 0 < lockstep_timeout_s <= 3600):  # longer: a silent hang
+            raise EvlandError(f"--lockstep-timeout must be in (0, 3600] s, got {lockstep_timeout_s}")
         self.cfg = cfg
         self.world = SimulatedVehicle(
             scene,
