@@ -130,6 +130,25 @@ def test_a_cloud_file_that_is_no_regular_file_skips_that_frame(tmp_path, kind):
         read_cloud_points(tmp_path / "a.ply")
 
 
+@pytest.mark.parametrize("kind", ["fifo", "socket"])
+@pytest.mark.parametrize("name", ["x.ply", "x.pcd", "x.bag", "x.db3", "x.mcap", "x"])
+def test_a_source_that_is_no_regular_file_is_one_error_saying_what_it_is(tmp_path, kind, name):
+    """A FIFO named x.ply was "no such file or folder"; one named x was an "unknown source type"."""
+    what = _make(kind, tmp_path / name)
+    with _within(10), pytest.raises(SourceError, match=what) as exc:
+        open_source(str(tmp_path / name))
+    assert str(tmp_path / name) in str(exc.value)
+
+
+def test_a_live_record_that_is_a_fifo_is_one_line_at_once(tmp_path):
+    pytest.importorskip("foxglove")
+    from evland3d.live import LiveView
+
+    os.mkfifo(tmp_path / "view.mcap")
+    with _within(10), pytest.raises(OutputError, match="FIFO"):
+        LiveView(load_config(), None, str(tmp_path / "view.mcap"))
+
+
 @pytest.mark.parametrize("kind", KINDS)
 def test_a_config_file_that_is_no_regular_file_is_one_config_error(tmp_path, kind):
     _make(kind, tmp_path / "c.yaml")

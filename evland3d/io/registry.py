@@ -48,6 +48,8 @@ def open_source(
         raise SourceError(f"{p}: no such file or folder")
     if why is not None and not why.startswith("is a"):  # a broken link, a folder on the way not searchable
         raise SourceError(f"{p}: {why}")
+    if why is not None and why != "is a folder":  # a FIFO, a socket, a device: no recording, whatever its name
+        raise SourceError(f"{p}: {why}, not a recording")
     if why == "is a folder":  # one that cannot be searched: its files cannot even be looked at
         inside = file_problem(p / "depth.txt")
         if inside is not None and inside.startswith("cannot be accessed"):

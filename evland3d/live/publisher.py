@@ -104,6 +104,11 @@ class LiveView:
         self._writer = None
         self._record = record
         if record is not None:
+            from evland3d.inputs import file_problem
+
+            why = file_problem(record)
+            if why is not None and why.startswith("is a"):  # a FIFO would block the run until read
+                raise OutputError(f"{record}: cannot write the live recording ({why}, not a file)")
             try:
                 Path(record).parent.mkdir(parents=True, exist_ok=True)
                 self._writer = fg.open_mcap(str(record), allow_overwrite=True, context=self._ctx)
