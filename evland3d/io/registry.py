@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from evland3d.config import IoConfig, RealSenseConfig
 from evland3d.errors import SourceError
+from evland3d.inputs import file_problem
 from evland3d.io.base import Reader
 
 
@@ -41,8 +43,17 @@ def open_source(
 
         return RealSenseLiveReader(rs_cfg if rs_cfg is not None else RealSenseConfig())
     p = Path(source)
-    if not p.exists():
+    why = file_problem(p)
+    if why == "not found":
         raise SourceError(f"{p}: no such file or folder")
+    if why is not None and not why.startswith("is a"):  # a broken link, a folder on the way not searchable
+        raise SourceError(f"{p}: {why}")
+    if why is not None and why != "is a folder":  # a FIFO, a socket, a device: no recording, whatever its name
+        raise SourceError(f"{p}: {why}, not a recording")
+    if why == "is a folder":  # one that cannot be searched: its files cannot even be looked at
+        inside = file_problem(p / "depth.txt")
+        if inside is not None and inside.startswith("cannot be accessed"):
+            raise SourceError(f"{p}: {inside}")
     if p.is_file() and p.suffix.lower() == ".bag":
         if via_librealsense:
             from evland3d.io.realsense_live import RealSenseLiveReader
@@ -61,7 +72,7 @@ def open_source(
         from evland3d.io.rosbag import Ros2Bag
 
         return _ros_bag_reader(str(p), load_color, io_cfg, Ros2Bag(str(p)))
-    if p.is_dir() and (p / "depth.txt").is_file():
+    if p.is_dir() and os.path.lexists(p / "depth.txt"):  # also one that is no file: the TUM reader names it
         from evland3d.io.tum import TumReader
 
         return TumReader(p, load_color=load_color)

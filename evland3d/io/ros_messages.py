@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from evland3d.geometry.camera import intrinsics_problem
 from evland3d.geometry.frames import rotation_from_quaternion
 from evland3d.types import CameraIntrinsics
 
@@ -130,8 +131,9 @@ def camera_intrinsics(msg) -> CameraIntrinsics:
     intr = CameraIntrinsics(
         width=int(msg.width), height=int(msg.height), fx=float(k[0]), fy=float(k[4]), cx=float(k[2]), cy=float(k[5])
     )
-    if not (0 < intr.width <= 20000 and 0 < intr.height <= 20000 and intr.fx > 0 and intr.fy > 0):
-        raise ValueError(f"no valid intrinsics ({intr.width}x{intr.height}, fx={intr.fx}, fy={intr.fy})")
+    problem = intrinsics_problem(intr)
+    if problem is not None:
+        raise ValueError(f"no valid intrinsics: {problem}")
     return intr
 
 
