@@ -2,7 +2,8 @@
 
 - ``file_problem(path)`` says why ``path`` is not a regular file that can be read: "not found",
   "broken symbolic link", "is a folder", "is a FIFO (named pipe)", "cannot be accessed
-  (Permission denied)" (a folder on the way that cannot be searched); None for a regular file.
+  (Permission denied)" (a folder on the way that cannot be searched), "is not a valid path" (a NUL
+  character in it); None for a regular file.
   ``pathlib``'s ``is_file``/``exists`` raise ``PermissionError`` in the last case instead.
 - ``read_bounded(path, limit)`` reads at most ``limit + 1`` bytes. A FIFO or a socket is refused
   before it is opened (opening a FIFO blocks until something writes to it: a hang); a character
@@ -29,6 +30,9 @@ class InputProblem(Exception):
     def __init__(self, message: str, cause: str | None = None):
         super().__init__(message)
         self.cause = cause
+
+
+NUL_IN_PATH = "is not a valid path (it holds a NUL character)"
 
 
 def _why(exc: OSError) -> str:
@@ -62,6 +66,8 @@ def file_problem(path: str | os.PathLike) -> str | None:
         return "not found"
     except OSError as exc:
         return f"cannot be accessed ({_why(exc)})"
+    except ValueError:  # the system cannot even be asked: a NUL byte in the path
+        return NUL_IN_PATH
     return kind_problem(mode)
 
 
@@ -87,6 +93,8 @@ def read_bounded(path: str | os.PathLike, limit: int) -> bytes:
     """
     try:
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except ValueError:
+        raise InputProblem(NUL_IN_PATH) from None
     except OSError as exc:
         why = file_problem(path)
         if why is not None and (why.startswith("is a") or why.startswith("broken")):
