@@ -116,6 +116,39 @@ def test_unknown_scene_name_and_bad_start(tmp_path, capsys):
     assert "--start" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("command", ["simulate", "sitl"])
+@pytest.mark.parametrize("start", ["0,0,0", "0,0,-4", "0,0,0.1", "30,0,4"])
+def test_a_start_on_under_or_off_the_scene_is_refused_before_anything_runs(tmp_path, capsys, command, start):
+    """warehouse's floor under (0, 0) is 0.14 m high: on it, under it or beside the scene the flight
+    could only wait for sim.duration_limit_s and report a timeout."""
+    out = tmp_path / "o"
+    assert main([command, "warehouse", "--start", start, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"evland3d: error: --start {start}: "), err
+    problem = "outside the scene's ground" if start.startswith("30") else "above the scene's surface at (0.00, 0.00)"
+    assert problem in err[0]
+    assert not out.exists()  # refused before the output folder is touched
+
+
+def test_start_check_accepts_the_default_start_and_any_height_over_a_pit():
+    from evland3d.config import Config
+    from evland3d.errors import EvlandError
+    from evland3d.sim.scenes import build_scene
+    from evland3d.sim.sitl import check_start, start_clearance_m
+
+    cfg = Config()
+    margin = start_clearance_m(cfg)
+    assert margin >= 0.05  # the judge's tolerance; the camera 0.15 m up sees from 0.2 m
+    heights = build_scene("warehouse", seed=0).ground_truth()[0]
+    floor = heights.max_within(0.0, 0.0, cfg.sim.vehicle.footprint_diameter_m / 2)
+    check_start(heights, cfg, [0.0, 0.0, cfg.sim.search.altitude_m])
+    check_start(heights, cfg, [0.0, 0.0, floor + margin])
+    with pytest.raises(EvlandError, match="--start"):
+        check_start(heights, cfg, [0.0, 0.0, floor + 0.9 * margin])
+    pit = build_scene("floor_with_pit", seed=0).ground_truth()[0]
+    check_start(pit, cfg, [0.0, 0.0, -2.0])  # nothing under the footprint: nothing to start on
+
+
 def test_output_folder_that_is_a_file(tmp_path, capsys):
     (tmp_path / "taken").write_text("x")
     assert main(["simulate", "ramp", "--out", str(tmp_path / "taken")]) == 2

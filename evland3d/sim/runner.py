@@ -31,7 +31,12 @@ import numpy as np
 from evland3d.config import Config, dump_config
 from evland3d.errors import OutputError
 from evland3d.outputs import RunFolder, write_json_atomic
-from evland3d.sim.sitl import SimulatedVehicle, camera_intrinsics, noise_model  # noqa: F401 (the last two: callers)
+from evland3d.sim.sitl import (  # noqa: F401 (camera_intrinsics, noise_model: callers)
+    SimulatedVehicle,
+    camera_intrinsics,
+    check_start,
+    noise_model,
+)
 from evland3d.sim.trajectory import TrajectoryCsv
 from evland3d.types import Candidate
 
@@ -109,7 +114,9 @@ def simulate_flight(
     """
     from evland3d.execution.companion import CompanionStep, JsonLinesLog
     from evland3d.execution.mavlink_link import MavlinkLink, link_options
+    from evland3d.sim.ground_truth import scene_ground_truth
 
+    check_start(scene_ground_truth(scene)[0], cfg, start_world)  # a refused start leaves the folder as it was
     folder = RunFolder(out_dir)  # locked for this flight; an earlier run's results removed
     out = folder.path
     try:

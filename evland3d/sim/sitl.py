@@ -110,6 +110,40 @@ def ground_height(heights, x: float, y: float) -> float:
     return z if math.isfinite(z) else -1e3
 
 
+def start_clearance_m(cfg: Config) -> float:
+    """How far above the highest surface under its footprint the vehicle must start (metres).
+
+    Enough for the first frame to see the ground (the camera, ``CAMERA_HEIGHT_M`` above the
+    skids, at least ``sim.camera.min_range_m`` from the surface) and never less than
+    ``STEP_TOLERANCE_M``, the judge's tolerance for a footprint touching terrain: a start
+    closer than that is on the ground, where the flight would wait for ``sim.duration_limit_s``.
+    """
+    return max(cfg.sim.camera.min_range_m - CAMERA_HEIGHT_M, STEP_TOLERANCE_M)
+
+
+def check_start(heights, cfg: Config, start_world) -> None:
+    """Refuse (``EvlandError`` naming ``--start``) a start outside the scene's ground, or less
+    than :func:`start_clearance_m` above the highest surface under the vehicle's footprint.
+
+    ``heights``: the scene's :class:`~evland3d.sim.ground_truth.HeightMap`; ``start_world`` (3,)
+    world x, y, z of the skids, metres. Over a pit (no surface under the whole footprint, as in
+    ``floor_with_pit``) any height is a start. The one check of ``simulate`` and ``sitl``.
+    """
+    x, y, z = (float(v) for v in np.asarray(start_world, float).reshape(3))
+    where = f"--start {x:g},{y:g},{z:g}"
+    x0, y0, x1, y1 = heights.extent
+    if not (x0 <= x < x1 and y0 <= y < y1):
+        raise EvlandError(f"{where}: outside the scene's ground (x {x0:.2f}..{x1:.2f}, y {y0:.2f}..{y1:.2f} m)")
+    radius_m = cfg.sim.vehicle.footprint_diameter_m / 2.0
+    terrain = heights.max_within(x, y, radius_m)
+    margin = start_clearance_m(cfg)
+    if math.isfinite(terrain) and z < terrain + margin:
+        raise EvlandError(
+            f"{where}: must be at least {margin:.2f} m above the scene's surface at ({x:.2f}, {y:.2f}): "
+            f"height {terrain:.2f} m under the vehicle's {2 * radius_m:.2f} m footprint"
+        )
+
+
 class CommandedVehicle(Vehicle):
     """A :class:`~evland3d.sim.vehicle.Vehicle` that keeps the last velocity command it was given.
 
@@ -152,6 +186,7 @@ class SimulatedVehicle:
         self.cfg, self.scene, self.seed = cfg, scene, seed
         self.mount = camera_mount()
         self.heights, self.clearance = scene_ground_truth(scene)
+        check_start(self.heights, cfg, start_world)
         self.radius_m = cfg.sim.vehicle.footprint_diameter_m / 2.0
         start = np.asarray(start_world, float)
         self.vehicle = CommandedVehicle(
