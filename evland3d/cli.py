@@ -565,7 +565,7 @@ def _cmd_simulate(args) -> int:
     scene = _scene(args.scene, args.seed)
     import numpy as np
 
-    from evland3d.sim.runner import simulate_flight
+    from evland3d.sim.runner import FlightInterrupted, simulate_flight
 
     out = Path(args.out) if args.out else Path("runs") / f"sim_{Path(args.scene).stem}_{args.seed}"
     collector = None
@@ -587,6 +587,10 @@ def _cmd_simulate(args) -> int:
             progress=args.verbose > 0,
             collector=combine(collector, live),
         )
+    except FlightInterrupted as exc:  # held; landing.json says what was known
+        print(f"interrupted: results so far in {out}/ (landing.json, trajectory.csv, onboard.jsonl)")
+        sys.stderr.write(f"evland3d: interrupted after {exc.result.duration_s:.1f} s simulated\n")
+        return 130
     finally:
         if live is not None:
             live.close()

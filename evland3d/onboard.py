@@ -30,7 +30,7 @@ from evland3d.execution.companion import CompanionStep, JsonLinesLog, pose_from_
 from evland3d.execution.frame_wait import IDLE, frames_with_idle
 from evland3d.geometry.frames import DEFAULT_MOUNT
 from evland3d.io.base import Reader
-from evland3d.signals import Terminated, sigterm_as_interrupt  # noqa: F401 (re-export)
+from evland3d.signals import Terminated, sigterm_as_interrupt, stop_name  # noqa: F401 (Terminated: re-export)
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +75,7 @@ def run_onboard(
                     break
         except KeyboardInterrupt as exc:
             interrupted = True
-            what = str(exc) if isinstance(exc, Terminated) else "Ctrl-C"  # SIGTERM / SIGHUP
+            what = stop_name(exc)
             log.warning("interrupted (%s): holding and stopping", what)
             companion.failsafe(f"{what}: stopped by the operator", event="interrupted")
         except EvlandError as exc:  # e.g. the live stream went stale (no frame for timeout_s)

@@ -28,6 +28,11 @@ class Terminated(KeyboardInterrupt):
     """
 
 
+def stop_name(exc: KeyboardInterrupt) -> str:
+    """What an interrupt stands for, for a log line: "SIGTERM" or "SIGHUP" (:class:`Terminated`), else "Ctrl-C"."""
+    return str(exc) if isinstance(exc, Terminated) else "Ctrl-C"
+
+
 def interrupted_by() -> str | None:
     """The name of the first stop signal (SIGINT included) received inside the current block, else None."""
     return _received[0] if _received else None

@@ -2,6 +2,8 @@
 
 import csv
 import json
+import os
+import signal
 
 import numpy as np
 import pytest
@@ -147,6 +149,50 @@ def test_start_check_accepts_the_default_start_and_any_height_over_a_pit():
         check_start(heights, cfg, [0.0, 0.0, floor + 0.9 * margin])
     pit = build_scene("floor_with_pit", seed=0).ground_truth()[0]
     check_start(pit, cfg, [0.0, 0.0, -2.0])  # nothing under the footprint: nothing to start on
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_stops_simulate_with_a_hold_and_an_interrupted_landing_json(tmp_path, capsys, monkeypatch, signum):
+    """Stopped after rendering frame 14 (t = 1.4 s), after the commit: 130, one line, what was flown kept."""
+    from evland3d.sim.sitl import SimulatedVehicle
+
+    render = SimulatedVehicle.render
+
+    def render_then_signal(self, with_color):
+        frame = render(self, with_color)
+        if self.frames == 15:
+            os.kill(os.getpid(), signum)
+        return frame
+
+    monkeypatch.setattr(SimulatedVehicle, "render", render_then_signal)
+    out = tmp_path / "o"
+    argv = ["simulate", "open_clutter", "--seed", "3", "--out", str(out)]
+    for s in SMALL_CAMERA:
+        argv += ["--set", s]
+    try:
+        rc = main(argv)
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    captured = capsys.readouterr()
+    assert rc == 130
+    assert captured.err.strip().splitlines() == ["evland3d: interrupted after 1.4 s simulated"], captured.err
+    landing = json.loads((out / "landing.json").read_text())
+    assert landing["interrupted"] is True and landing["outcome"] == "interrupted"
+    assert landing["reason"] == f"{'Ctrl-C' if signum == signal.SIGINT else 'SIGTERM'} at t=1.4 s"
+    assert landing["selected_site"] is not None and landing["decision_time_s"] < 1.4  # committed before
+    assert landing["touchdown_world"] is None and landing["duration_s"] == 1.4
+    with open(out / "trajectory.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 70 and float(rows[-1]["time_s"]) == 1.4  # 50 Hz physics up to the stop, whole rows
+    records = [json.loads(line) for line in (out / "onboard.jsonl").read_text().splitlines()]
+    stop = next(r for r in records if r.get("event") == "interrupted")
+    assert stop["hold_sent"] is True  # commanding the landing: the hold is the last command
+    assert records[-1]["event"] == "summary" and records[-1]["interrupted"] is True
+
+
+def test_an_uninterrupted_flight_says_interrupted_false(tmp_path):
+    landing, _ = simulate(tmp_path, "short", "warehouse", "sim.duration_limit_s=0.5")
+    assert landing["interrupted"] is False and landing["outcome"] == "timeout"
 
 
 def test_output_folder_that_is_a_file(tmp_path, capsys):

@@ -31,6 +31,7 @@ import numpy as np
 from evland3d.config import Config, dump_config
 from evland3d.errors import OutputError
 from evland3d.outputs import RunFolder, write_json_atomic
+from evland3d.signals import stop_name
 from evland3d.sim.sitl import (  # noqa: F401 (camera_intrinsics, noise_model: callers)
     SimulatedVehicle,
     camera_intrinsics,
@@ -96,6 +97,16 @@ class FlightOutcome:
         return out
 
 
+class FlightInterrupted(KeyboardInterrupt):
+    """Ctrl-C, SIGTERM or SIGHUP stopped :func:`simulate_flight` after it held the vehicle and wrote
+    landing.json (``"outcome": "interrupted"``). ``result``: that :class:`FlightOutcome`;
+    ``str(exc)``: what stopped it ("Ctrl-C", "SIGTERM", "SIGHUP")."""
+
+    def __init__(self, stopped_by: str, result: FlightOutcome):
+        super().__init__(stopped_by)
+        self.result = result
+
+
 def simulate_flight(
     scene,
     cfg: Config,
@@ -111,6 +122,11 @@ def simulate_flight(
 
     ``collector`` (a ``diagnostics.collect.RunCollector``, only for ``--report``) sees
     every frame's result and the landing controller's steps; it changes nothing.
+
+    Interrupted in flight (Ctrl-C; SIGTERM and SIGHUP within ``signals.sigterm_as_interrupt``):
+    the companion holds, onboard.jsonl gets its ``interrupted`` record and the summary, landing.json
+    what was known (``"outcome": "interrupted"``, ``"interrupted": true``), then
+    :class:`FlightInterrupted` is raised.
     """
     from evland3d.execution.companion import CompanionStep, JsonLinesLog
     from evland3d.execution.mavlink_link import MavlinkLink, link_options
@@ -136,24 +152,36 @@ def simulate_flight(
 
     flight = _Flight(cfg, world, companion, progress)
     trajectory = TrajectoryCsv(out / "trajectory.csv")
+    stopped_by = None
     try:
         flight.fly(trajectory)
+    except KeyboardInterrupt as exc:  # the operator's stop: hold, keep what was flown
+        stopped_by = stop_name(exc)
+        log.info("interrupted (%s) at t=%.1f s: holding, writing what was flown", stopped_by, world.now)
+        companion.failsafe(f"{stopped_by}: stopped by the operator", event="interrupted")
+        flight.outcome, flight.reason = "interrupted", f"{stopped_by} at t={world.now:.1f} s"
     except BaseException as exc:
         companion.failsafe(f"{type(exc).__name__}: {exc}", event="companion_failed")
         raise
     finally:
         trajectory.close()
         try:
-            if companion.failed is None:
-                record_log.write(companion.summary())
+            if companion.failed is None or stopped_by is not None:
+                summary = companion.summary()
+                if stopped_by is not None:
+                    summary["interrupted"] = True
+                record_log.write(summary)
         finally:
             record_log.close()
             link.close()
             world.close()
 
     result = flight.result(time.perf_counter() - wall0)
+    extra = {**flight.landing_extra(scene, seed, start_world), "interrupted": stopped_by is not None}
     with folder:
-        write_json_atomic(out / "landing.json", result.to_json(flight.landing_extra(scene, seed, start_world)))
+        write_json_atomic(out / "landing.json", result.to_json(extra))
+    if stopped_by is not None:
+        raise FlightInterrupted(stopped_by, result)
     return result
 
 
