@@ -2,6 +2,8 @@
 
 import csv
 import json
+import os
+import signal
 
 import numpy as np
 import pytest
@@ -114,6 +116,83 @@ def test_unknown_scene_name_and_bad_start(tmp_path, capsys):
     assert "unknown scene 'nowhere'" in capsys.readouterr().err
     assert main(["simulate", "ramp", "--start", "1,2", "--out", str(tmp_path / "o")]) == 2
     assert "--start" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", ["simulate", "sitl"])
+@pytest.mark.parametrize("start", ["0,0,0", "0,0,-4", "0,0,0.1", "30,0,4"])
+def test_a_start_on_under_or_off_the_scene_is_refused_before_anything_runs(tmp_path, capsys, command, start):
+    """warehouse's floor under (0, 0) is 0.14 m high: on it, under it or beside the scene the flight
+    could only wait for sim.duration_limit_s and report a timeout."""
+    out = tmp_path / "o"
+    assert main([command, "warehouse", "--start", start, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"evland3d: error: --start {start}: "), err
+    problem = "outside the scene's ground" if start.startswith("30") else "above the scene's surface at (0.00, 0.00)"
+    assert problem in err[0]
+    assert not out.exists()  # refused before the output folder is touched
+
+
+def test_start_check_accepts_the_default_start_and_any_height_over_a_pit():
+    from evland3d.config import Config
+    from evland3d.errors import EvlandError
+    from evland3d.sim.scenes import build_scene
+    from evland3d.sim.sitl import check_start, start_clearance_m
+
+    cfg = Config()
+    margin = start_clearance_m(cfg)
+    assert margin >= 0.05  # the judge's tolerance; the camera 0.15 m up sees from 0.2 m
+    heights = build_scene("warehouse", seed=0).ground_truth()[0]
+    floor = heights.max_within(0.0, 0.0, cfg.sim.vehicle.footprint_diameter_m / 2)
+    check_start(heights, cfg, [0.0, 0.0, cfg.sim.search.altitude_m])
+    check_start(heights, cfg, [0.0, 0.0, floor + margin])
+    with pytest.raises(EvlandError, match="--start"):
+        check_start(heights, cfg, [0.0, 0.0, floor + 0.9 * margin])
+    pit = build_scene("floor_with_pit", seed=0).ground_truth()[0]
+    check_start(pit, cfg, [0.0, 0.0, -2.0])  # nothing under the footprint: nothing to start on
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_stops_simulate_with_a_hold_and_an_interrupted_landing_json(tmp_path, capsys, monkeypatch, signum):
+    """Stopped after rendering frame 14 (t = 1.4 s), after the commit: 130, one line, what was flown kept."""
+    from evland3d.sim.sitl import SimulatedVehicle
+
+    render = SimulatedVehicle.render
+
+    def render_then_signal(self, with_color):
+        frame = render(self, with_color)
+        if self.frames == 15:
+            os.kill(os.getpid(), signum)
+        return frame
+
+    monkeypatch.setattr(SimulatedVehicle, "render", render_then_signal)
+    out = tmp_path / "o"
+    argv = ["simulate", "open_clutter", "--seed", "3", "--out", str(out)]
+    for s in SMALL_CAMERA:
+        argv += ["--set", s]
+    try:
+        rc = main(argv)
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    captured = capsys.readouterr()
+    assert rc == 130
+    assert captured.err.strip().splitlines() == ["evland3d: interrupted after 1.4 s simulated"], captured.err
+    landing = json.loads((out / "landing.json").read_text())
+    assert landing["interrupted"] is True and landing["outcome"] == "interrupted"
+    assert landing["reason"] == f"{'Ctrl-C' if signum == signal.SIGINT else 'SIGTERM'} at t=1.4 s"
+    assert landing["selected_site"] is not None and landing["decision_time_s"] < 1.4  # committed before
+    assert landing["touchdown_world"] is None and landing["duration_s"] == 1.4
+    with open(out / "trajectory.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 70 and float(rows[-1]["time_s"]) == 1.4  # 50 Hz physics up to the stop, whole rows
+    records = [json.loads(line) for line in (out / "onboard.jsonl").read_text().splitlines()]
+    stop = next(r for r in records if r.get("event") == "interrupted")
+    assert stop["hold_sent"] is True  # commanding the landing: the hold is the last command
+    assert records[-1]["event"] == "summary" and records[-1]["interrupted"] is True
+
+
+def test_an_uninterrupted_flight_says_interrupted_false(tmp_path):
+    landing, _ = simulate(tmp_path, "short", "warehouse", "sim.duration_limit_s=0.5")
+    assert landing["interrupted"] is False and landing["outcome"] == "timeout"
 
 
 def test_output_folder_that_is_a_file(tmp_path, capsys):
