@@ -42,7 +42,7 @@ from evland3d.geometry import gravity
 from evland3d.geometry.camera import backproject, project, transform_points
 from evland3d.geometry.checks import points_beyond, pose_problem
 from evland3d.mapping.belief_grid import BeliefGrid
-from evland3d.mapping.height_field import build_height_field
+from evland3d.mapping.height_field import HeightField, build_height_field
 from evland3d.mapping.recent_points import RecentPoints
 from evland3d.types import Candidate, Frame
 
@@ -166,26 +166,60 @@ class SitePipeline:
 
     # -- steps 2-6 ----------------------------------------------------------------
     def step(self, frame: Frame) -> FrameResult:
-        cfg, grid = self.cfg, self.grid
         t0 = time.perf_counter()
         pts, T, source = self.world_points(frame)
         t_cloud = time.perf_counter()
+        hf = self._height_field(frame, pts)
+        t_hf = time.perf_counter()
+        c = self.cfg.cues
+        cues = compute_cues(hf, self.grid.resolution_m, c.flatness_window_m, c.slope_window_m, c.obstacle_radius_m)
+        t_cues = time.perf_counter()
+        self._update_belief(hf, cues)
+        t_belief = time.perf_counter()
+        cands, labels, events = self._candidates(self._safe_cells(hf.window, cues.valid))
+        best, commit = select_site(cands, self.cfg.belief.tau, self.cfg.feasibility.enforce)
+        t_end = time.perf_counter()
+        check, ran, commit = self._check_commit(best, labels, commit, frame.index)
+        t_check = time.perf_counter()
+        latency = _latency_ms(t0, t_cloud, t_hf, t_cues, t_belief, t_end, t_check, crosscheck_ran=ran)
+        return FrameResult(
+            frame.index,
+            frame.timestamp,
+            source,
+            len(pts),
+            rank_candidates(cands),
+            best,
+            commit,
+            T,
+            latency,
+            cues,
+            labels,
+            hf.window,
+            events,
+            check,
+        )
 
+    def _height_field(self, frame: Frame, pts: np.ndarray) -> HeightField:
+        """Step 2: the height field of (N, 3) world points ``pts`` on the grid window around the view.
+
+        Only a frame that sees something inside the window moves the grid to follow the view and is
+        kept for the commit cross-check: a skipped frame changes nothing.
+        """
+        grid, c = self.grid, self.cfg.cues
         view_xy = pts[:, :2].mean(axis=0)
-        c = cfg.cues
         hf = build_height_field(
             pts, grid.origin_for(view_xy), grid.resolution_m, grid.shape, c.min_points_per_cell, self._margin_cells
         )
-        if hf is None:  # before the grid moves: a skipped frame changes nothing
+        if hf is None:
             raise FrameError(f"{frame.source}: frame {frame.index} sees nothing inside the grid window")
         grid.follow(view_xy)
-        if self.recent is not None:  # kept for the commit cross-check (a skipped frame adds nothing)
+        if self.recent is not None:
             self.recent.add(pts)
-        t_hf = time.perf_counter()
-        cues = compute_cues(hf, grid.resolution_m, c.flatness_window_m, c.slope_window_m, c.obstacle_radius_m)
-        t_cues = time.perf_counter()
+        return hf
 
-        lk = cfg.likelihood
+    def _update_belief(self, hf: HeightField, cues: CueMaps) -> None:
+        """Steps 3-4: the cues' likelihoods fused into the belief grid; the cue layers stored beside it."""
+        grid, lk = self.grid, self.cfg.likelihood
         L1, L0 = likelihoods(
             cues,
             lk.w_f,
@@ -199,7 +233,7 @@ class SitePipeline:
             lk.p_max,
         )
         win, obs = hf.window, cues.valid
-        if cfg.belief.temporal:
+        if self.cfg.belief.temporal:
             grid.predict()
         else:
             grid.reset_belief()  # frame-wise ablation: prior b0 every frame, no memory
@@ -209,14 +243,19 @@ class SitePipeline:
         grid.store("slope", win, obs, cues.slope_deg)
         grid.store("obstacle", win, obs, cues.obstacle_m)
         grid.store("likelihood", win, obs, L1 / (L1 + L0))
-        t_belief = time.perf_counter()
 
+    def _safe_cells(self, win: tuple[slice, slice], obs: np.ndarray) -> np.ndarray:
+        """Step 5: the (ny, nx) bool grid of cells that may belong to a candidate region.
+
+        ``win``/``obs``: this frame's grid window and its observed cells. Ticks the cross-check's vetoes.
+        """
+        grid, b = self.grid, self.cfg.belief
         layers = grid.layers
         safe = layers["belief"] > SAFE_CELL_BELIEF
-        if cfg.belief.temporal:
+        if b.temporal:
             # frames that favoured safe, not mere observations: a short artefact over ground that
             # spoke against it (a reflective sheet for 2 frames) cannot make the cell safe on its own
-            safe &= layers["n_support"] >= cfg.belief.min_frames
+            safe &= layers["n_support"] >= b.min_frames
         else:  # each frame decides alone: only what this frame saw
             seen = np.zeros(grid.shape, bool)
             seen[win] = obs
@@ -224,6 +263,11 @@ class SitePipeline:
         if self.recent is not None:  # cells of a site the cross-check refused are out, for a while
             safe &= layers["veto"] == 0
             grid.tick_veto()
+        return safe
+
+    def _candidates(self, safe: np.ndarray) -> tuple[list[Candidate], np.ndarray, RegionEvents]:
+        """Step 5: the candidate regions of the ``safe`` cells, with their persistent ids and labels image."""
+        grid, layers = self.grid, self.grid.layers
         cands, labels = find_candidates(
             safe,
             layers["belief"],
@@ -233,46 +277,20 @@ class SitePipeline:
             layers["obstacle"],
             grid.origin_xy,
             grid.resolution_m,
-            cfg.feasibility.rho_min_m,
+            self.cfg.feasibility.rho_min_m,
         )
-        cands, labels, events = self.regions.associate(cands, labels, grid.origin_xy, grid.resolution_m)
-        best, commit = select_site(cands, cfg.belief.tau, cfg.feasibility.enforce)
-        t_end = time.perf_counter()
-        check, ran = None, False
-        if commit and self.recent is not None:
-            check, ran = self._gate(best, labels, frame.index)
-            commit = check.ok
-        elif not commit:
-            self._passed = None  # the run of commits is broken: the next commit is checked again
-        t_check = time.perf_counter()
+        return self.regions.associate(cands, labels, grid.origin_xy, grid.resolution_m)
 
-        ms = lambda a, b: round(1000.0 * (b - a), 3)  # noqa: E731
-        latency = {
-            "cloud": ms(t0, t_cloud),
-            "height_field": ms(t_cloud, t_hf),
-            "cues": ms(t_hf, t_cues),
-            "belief": ms(t_cues, t_belief),
-            "regions": ms(t_belief, t_end),
-        }
-        if ran:
-            latency["crosscheck"] = ms(t_end, t_check)
-        latency["total"] = ms(t0, t_check)
-        return FrameResult(
-            frame.index,
-            frame.timestamp,
-            source,
-            len(pts),
-            rank_candidates(cands),
-            best,
-            commit,
-            T,
-            latency,
-            cues,
-            labels,
-            win,
-            events,
-            check,
-        )
+    def _check_commit(
+        self, best: Candidate | None, labels: np.ndarray, commit: bool, frame_index: int
+    ) -> tuple[CrossCheck | None, bool, bool]:
+        """Step 6, the commit cross-check: (the check, whether it ran now, the commit it leaves)."""
+        if commit and self.recent is not None:
+            check, ran = self._gate(best, labels, frame_index)
+            return check, ran, check.ok
+        if not commit:
+            self._passed = None  # the run of commits is broken: the next commit is checked again
+        return None, False, commit
 
     # -- the commit cross-check ----------------------------------------------------
     def cross_check_site(self, site: Candidate, frame_index: int | None = None) -> CrossCheck:
@@ -367,3 +385,29 @@ class SitePipeline:
             return None
         uv = project(site.center_world, T_world_cam, frame.intrinsics)
         return None if uv is None else [round(uv[0], 2), round(uv[1], 2)]
+
+
+def _latency_ms(
+    t0: float,
+    t_cloud: float,
+    t_hf: float,
+    t_cues: float,
+    t_belief: float,
+    t_end: float,
+    t_check: float,
+    *,
+    crosscheck_ran: bool,
+) -> dict[str, float]:
+    """Milliseconds per stage from the step's ``time.perf_counter()`` stamps (the cross-check's when it ran)."""
+    ms = lambda a, b: round(1000.0 * (b - a), 3)  # noqa: E731
+    latency = {
+        "cloud": ms(t0, t_cloud),
+        "height_field": ms(t_cloud, t_hf),
+        "cues": ms(t_hf, t_cues),
+        "belief": ms(t_cues, t_belief),
+        "regions": ms(t_belief, t_end),
+    }
+    if crosscheck_ran:
+        latency["crosscheck"] = ms(t_end, t_check)
+    latency["total"] = ms(t0, t_check)
+    return latency
