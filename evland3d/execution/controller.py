@@ -133,37 +133,13 @@ class LandingController:
             return self.supervisor.step(ob), info
         committed = self.site is not None
         locked = lost = aligned = False
-        servo_v = None
-        height = None
+        servo_v = height = None
         if committed and color_rgb is not None:
             gray = cv2.cvtColor(color_rgb, cv2.COLOR_RGB2GRAY)
-            centroid = None
-            if not self.tracker.locked:
-                lock = self._lock(gray, depth_m, T_world_cam)
-                info.lock_reason = lock.reason
-                if lock.ok:
-                    centroid = lock.center_px
-            else:
-                tr = self.tracker.update(gray)
-                info.n_tracked = tr.n_tracked
-                lost = tr.lost
-                centroid = tr.centroid
+            centroid, lost = self._track(gray, depth_m, T_world_cam, info)
             locked = self.tracker.locked and not lost and centroid is not None
             if locked:
-                Z = region_depth(depth_m, self.tracker.region_mask(gray.shape), stride=2)
-                info.region_depth_m = Z
-                height = Z
-                cmd: ServoCommand = self.servo.step(centroid, Z if Z else np.nan, Z if Z else np.nan)
-                info.centroid_px = [float(c) for c in centroid]
-                if cmd.valid:
-                    servo_v, aligned = cmd.v_body_frd, cmd.aligned
-                    info.image_error = cmd.error
-                if self.precision_landing:
-                    info.landing_target = landing_target_angles(centroid, self.intrinsics, self.T_body_cam, Z)
-        search_v = None
-        if search_velocity_body is not None:
-            # the search pattern may fly faster than the landing limits; still bounded and finite
-            search_v, _ = saturate(search_velocity_body, self.search_speed, self.v_z_max)
+                servo_v, aligned, height = self._servo(centroid, gray, depth_m, info)
         ob = Observation(
             now_s=now_s,
             frame_age_s=frame_age_s,
@@ -177,16 +153,51 @@ class LandingController:
             servo_velocity=servo_v,
             site_belief=site_belief if committed else None,
             height_m=height,
-            search_velocity=search_v,
+            search_velocity=self._search_velocity(search_velocity_body),
         )
         d = self.supervisor.step(ob)
+        self._follow(d, info, committed=committed, tracked=committed and color_rgb is not None)
+        return d, info
+
+    def _track(self, gray, depth_m, T_world_cam, info: StepInfo):
+        """Lock on to the committed region, or track it once locked: (centroid (u, v) px or None, lost)."""
+        if not self.tracker.locked:
+            lock = self._lock(gray, depth_m, T_world_cam)
+            info.lock_reason = lock.reason
+            return (lock.center_px if lock.ok else None), False
+        tr = self.tracker.update(gray)
+        info.n_tracked = tr.n_tracked
+        return tr.centroid, tr.lost
+
+    def _servo(self, centroid, gray, depth_m, info: StepInfo):
+        """IBVS on the tracked ``centroid``: (body FRD velocity m/s or None, aligned, region depth m or None)."""
+        Z = region_depth(depth_m, self.tracker.region_mask(gray.shape), stride=2)
+        info.region_depth_m = Z
+        cmd: ServoCommand = self.servo.step(centroid, Z if Z else np.nan, Z if Z else np.nan)
+        info.centroid_px = [float(c) for c in centroid]
+        servo_v, aligned = None, False
+        if cmd.valid:
+            servo_v, aligned = cmd.v_body_frd, cmd.aligned
+            info.image_error = cmd.error
+        if self.precision_landing:
+            info.landing_target = landing_target_angles(centroid, self.intrinsics, self.T_body_cam, Z)
+        return servo_v, aligned, Z
+
+    def _search_velocity(self, search_velocity_body: np.ndarray | None) -> np.ndarray | None:
+        """The search pattern's body FRD velocity, saturated (it may fly faster than the landing limits)."""
+        if search_velocity_body is None:
+            return None
+        search_v, _ = saturate(search_velocity_body, self.search_speed, self.v_z_max)
+        return search_v
+
+    def _follow(self, d: Directive, info: StepInfo, *, committed: bool, tracked: bool) -> None:
+        """The directive's side for the controller: no target without a ray, reacquire, release."""
         if d.landing_target and info.landing_target is None:
             d.landing_target = False  # no ray to the target this frame: send nothing
-        if d.reacquire and committed and color_rgb is not None:
+        if d.reacquire and tracked:
             self.tracker.reset()
         if d.release_site and committed:
             self.release()
-        return d, info
 
     def _lock(self, gray, depth_m, T_world_cam):
         mask = project_region(self.site_cells, T_world_cam, self.intrinsics, gray.shape)
