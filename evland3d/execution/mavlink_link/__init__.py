@@ -76,8 +76,9 @@ for ``udpout`` peers to start streaming, and harmless: it commands nothing);
 with ``url=None`` it works offline, and the GUIDED / link checks, which need
 an autopilot, are skipped.
 
-Modules: :mod:`.link` (the class), :mod:`.px4` (its PX4 dialect), :mod:`.connection` (url
-handling), :mod:`.signing` (MAVLink 2 signing), :mod:`.telemetry` (the records it keeps).
+Modules: :mod:`.link` (the class), :mod:`.options` (its arguments' checks and its arguments from
+a Config), :mod:`.px4` (its PX4 dialect), :mod:`.connection` (url handling), :mod:`.signing`
+(MAVLink 2 signing), :mod:`.telemetry` (the records it keeps).
 """
 
 from __future__ import annotations
@@ -92,8 +93,8 @@ from evland3d.execution.mavlink_link.link import (  # noqa: E402
     MAV_COMP_ID_ONBOARD_COMPUTER,
     STREAM_MESSAGES,
     MavlinkLink,
-    link_options,
 )
+from evland3d.execution.mavlink_link.options import link_options  # noqa: E402
 from evland3d.execution.mavlink_link.signing import UNSIGNED_ALLOWED, load_signing_key  # noqa: E402
 from evland3d.execution.mavlink_link.telemetry import (  # noqa: E402
     Ack,

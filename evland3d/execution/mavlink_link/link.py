@@ -11,9 +11,9 @@ import numpy as np
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from evland3d.config import AUTOPILOTS  # ardupilot | px4 | auto
 from evland3d.execution.link import ModeRole
-from evland3d.execution.mavlink_link.connection import LinkError, open_connection
+from evland3d.execution.mavlink_link.connection import open_connection
+from evland3d.execution.mavlink_link.options import check_link_arguments
 from evland3d.execution.mavlink_link.px4 import PX4_ROLE_OF, Px4Dialect
 from evland3d.execution.mavlink_link.receive import TelemetryReceiver
 from evland3d.execution.mavlink_link.signing import enable_signing, load_signing_key
@@ -44,44 +44,6 @@ _WARN_EVERY_S = 1.0  # rate limit of repeated warnings (link clock)
 _TOL = 1e-9  # a value saturated exactly at a limit passes despite rounding
 
 _DIALECT_OF = {mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot", mavlink2.MAV_AUTOPILOT_PX4: "px4"}
-
-
-def _check_options(*, positive: dict, ids: dict, px4_periods: dict, url, dry_run: bool, autopilot: str) -> None:
-    """MavlinkLink's argument checks, in its order: ValueError (LinkError for a missing url) naming the argument."""
-    for name, value in positive.items():
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-            raise ValueError(f"MavlinkLink: {name} must be a finite number > 0, got {value!r}")
-    for name, value in ids.items():
-        if not (isinstance(value, int) and 1 <= value <= 255):
-            raise ValueError(f"MavlinkLink: {name} must be an integer 1..255, got {value!r}")
-    if url is None and not dry_run:
-        raise LinkError("MAVLink url is required (url=None only with dry_run)")
-    if autopilot not in AUTOPILOTS:
-        raise ValueError(f"MavlinkLink: autopilot must be one of {', '.join(AUTOPILOTS)}, got {autopilot!r}")
-    # PX4's loss timeout COM_OF_LOSS_T is 1 s: the stream must be refreshed well within it
-    for name, (value, hi) in px4_periods.items():  # name -> (value, upper bound in s)
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and 0 < value <= hi):
-            raise ValueError(f"MavlinkLink: {name} must be in (0, {hi}] s, got {value!r}")
-
-
-def link_options(cfg) -> dict:
-    """MavlinkLink keyword arguments from a :class:`~evland3d.config.Config`: the dialect
-    (``execution.autopilot``), precision landing (``execution.mode == "landing_target"``, PX4: LAND
-    role = AUTO.PRECLAND) and the setpoint limits: every setpoint the companion may send, no more.
-
-    The landing commands are saturated at ``ibvs.v_xy_max_mps`` / ``ibvs.v_z_max_mps``; the spiral
-    search (``search.pattern: spiral``) at ``search.speed_mps`` horizontally and ``ibvs.v_z_max_mps``
-    vertically. The link refuses (never clips) anything above.
-    """
-    v_xy = cfg.ibvs.v_xy_max_mps
-    if cfg.search.pattern == "spiral":
-        v_xy = max(v_xy, cfg.search.speed_mps)
-    return dict(
-        autopilot=cfg.execution.autopilot,
-        precision_landing=cfg.execution.mode == "landing_target",
-        v_xy_max_mps=v_xy,
-        v_z_max_mps=cfg.ibvs.v_z_max_mps,
-    )
 
 
 class MavlinkLink(TelemetryReceiver, Px4Dialect):
@@ -128,7 +90,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         setpoint_repeat_s: float = 0.5,
         offboard_warmup_s: float = 1.2,
     ):
-        _check_options(
+        check_link_arguments(
             positive=dict(
                 heartbeat_hz=heartbeat_hz,
                 link_timeout_s=link_timeout_s,
@@ -176,17 +138,25 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
             self.dialect = "ardupilot"  # offline dry run: no HEARTBEAT will come
         self.reported_autopilot: int | None = None  # MAV_AUTOPILOT of the last flight-controller HEARTBEAT
         self._dialect_problem: str | None = None
-        # PX4 setpoint stream (see the module docstring)
+        self._init_px4_stream()
+        self.encoder = CompanionEncoder(system_id, component_id, target_system, target_component)
+        self._init_logs(sent_maxlen)
+        self._init_autopilot_state()
+        self._conn = None
+        self._datagrams = False
+        self._open(signing_key_file, allow_any_bind)
+
+    def _init_px4_stream(self) -> None:
+        """The PX4 setpoint stream's state (see the module docstring): off, nothing sent yet."""
         self._stream_on = False
         self._stream_since_s: float | None = None
         self._stream_count = 0  # setpoints written since the stream (re)started
         self._last_setpoint_s: float | None = None
         self._last_caller_setpoint: tuple[float, np.ndarray, float] | None = None  # (t, v_ned, yaw_rate)
         self._offboard_pending = False
-        self._requested_native: str | None = None
-        self._native_mode: str | None = None
 
-        self.encoder = CompanionEncoder(system_id, component_id, target_system, target_component)
+    def _init_logs(self, sent_maxlen: int) -> None:
+        """The records of what was sent, refused and received, and the traffic counters: empty."""
         #: commands written (or, in dry run, that would have been): (time_s, name, fields)
         self.sent: deque[SentCommand] = deque(maxlen=sent_maxlen)
         #: commands refused by the safety checks: (time_s, name, reason)
@@ -207,17 +177,19 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
             "tx_keepalive": 0,
         }
 
-        # autopilot state
+    def _init_autopilot_state(self) -> None:
+        """What the link knows of the autopilot and its clock: nothing before the first message."""
         self.last_heartbeat_s: float | None = None
         self.custom_mode: int | None = None
         self.base_mode: int = 0
         self.mav_type: int | None = None
         self._mode: str | None = None
+        self._native_mode: str | None = None
+        self._requested_native: str | None = None
         self.attitude: Attitude | None = None
         self.local_position: LocalPosition | None = None
         self.rangefinder: RangeReading | None = None
         self._attitudes: deque[Attitude] = deque(maxlen=5000)
-
         self._now = 0.0
         self._t0: float | None = None
         self._next_heartbeat_s: float | None = None
@@ -226,10 +198,6 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self._last_warn: dict[str, float] = {}
         self._closed = False
         self._signing = False
-
-        self._conn = None
-        self._datagrams = False
-        self._open(signing_key_file, allow_any_bind)
 
     def _open(self, signing_key_file: str | os.PathLike | None, allow_any_bind: bool) -> None:
         """Open the connection to ``self.url`` (none offline) and set up signing; raises LinkError."""
