@@ -191,12 +191,28 @@ class RosBagRecorder:
     ) -> None:
         """depth_m (H, W) float32 metres (0 = no return); color_rgb (H, W, 3) uint8;
         T_world_cam (4, 4) camera-to-world (ENU, +z up); accel_cam (3,) specific force in the camera frame."""
-        from evland3d.sim.recording import quantise_depth
-
         t_ns = int(round(timestamp * 1e9))
         if not self._wrote_static:
             self._write_static(t_ns)
         self._put(INFO_TOPIC, "sensor_msgs/msg/CameraInfo", t_ns, self._camera_info(t_ns))
+        self._write_depth(t_ns, depth_m)
+        if color_rgb is not None:
+            self._put(
+                COLOR_TOPIC,
+                "sensor_msgs/msg/Image",
+                t_ns,
+                self._image(t_ns, "camera_color_optical_frame", np.asarray(color_rgb, np.uint8), "rgb8"),
+            )
+        if accel_cam is not None:
+            self._write_imu(t_ns, accel_cam)
+        if T_world_cam is not None:
+            self._write_pose(t_ns, T_world_cam)
+        self._seq += 1
+
+    def _write_depth(self, t_ns: int, depth_m: np.ndarray) -> None:
+        """The (H, W) depth image in metres as ``depth_encoding`` says: 32FC1, 16UC1 (mm) or compressedDepth PNG."""
+        from evland3d.sim.recording import quantise_depth
+
         if self.depth_encoding == "32FC1":
             depth = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, np.nan).astype(np.float32)
             self._put(DEPTH_TOPIC, "sensor_msgs/msg/Image", t_ns, self._image(t_ns, CAMERA_FRAME, depth, "32FC1"))
@@ -219,59 +235,55 @@ class RosBagRecorder:
                 header=self._header(t_ns, CAMERA_FRAME), format="16UC1; compressedDepth png", data=data
             )
             self._put(DEPTH_TOPIC + "/compressedDepth", "sensor_msgs/msg/CompressedImage", t_ns, msg)
-        if color_rgb is not None:
-            self._put(
-                COLOR_TOPIC,
-                "sensor_msgs/msg/Image",
-                t_ns,
-                self._image(t_ns, "camera_color_optical_frame", np.asarray(color_rgb, np.uint8), "rgb8"),
+
+    def _write_imu(self, t_ns: int, accel_cam: np.ndarray) -> None:
+        """An Imu message with the (3,) camera-frame specific force rotated into the IMU frame (no orientation)."""
+        a = R_CAM_IMU.T @ np.asarray(accel_cam, float)  # into the IMU frame
+        v3, q = self._T("geometry_msgs/msg/Vector3"), self._T("geometry_msgs/msg/Quaternion")
+        cov = np.zeros(9)
+        msg = self._T("sensor_msgs/msg/Imu")(
+            header=self._header(t_ns, IMU_FRAME),
+            orientation=q(x=0.0, y=0.0, z=0.0, w=1.0),
+            orientation_covariance=np.r_[-1.0, np.zeros(8)],
+            angular_velocity=v3(x=0.0, y=0.0, z=0.0),
+            angular_velocity_covariance=cov,
+            linear_acceleration=v3(x=float(a[0]), y=float(a[1]), z=float(a[2])),
+            linear_acceleration_covariance=cov,
+        )
+        self._put(IMU_TOPIC, "sensor_msgs/msg/Imu", t_ns, msg)
+
+    def _write_pose(self, t_ns: int, T_world_cam: np.ndarray) -> None:
+        """The (4, 4) camera-to-world pose as ``pose`` says: the camera PoseStamped, or the body /tf or Odometry."""
+        T_world_cam = np.asarray(T_world_cam, float)
+        if self.pose == "pose":
+            msg = self._T("geometry_msgs/msg/PoseStamped")(
+                header=self._header(t_ns, WORLD_FRAME), pose=self._pose_msg(T_world_cam)
             )
-        if accel_cam is not None:
-            a = R_CAM_IMU.T @ np.asarray(accel_cam, float)  # into the IMU frame
-            v3, q = self._T("geometry_msgs/msg/Vector3"), self._T("geometry_msgs/msg/Quaternion")
-            cov = np.zeros(9)
-            msg = self._T("sensor_msgs/msg/Imu")(
-                header=self._header(t_ns, IMU_FRAME),
-                orientation=q(x=0.0, y=0.0, z=0.0, w=1.0),
-                orientation_covariance=np.r_[-1.0, np.zeros(8)],
-                angular_velocity=v3(x=0.0, y=0.0, z=0.0),
-                angular_velocity_covariance=cov,
-                linear_acceleration=v3(x=float(a[0]), y=float(a[1]), z=float(a[2])),
-                linear_acceleration_covariance=cov,
-            )
-            self._put(IMU_TOPIC, "sensor_msgs/msg/Imu", t_ns, msg)
-        if T_world_cam is not None:
-            T_world_cam = np.asarray(T_world_cam, float)
-            if self.pose == "pose":
-                msg = self._T("geometry_msgs/msg/PoseStamped")(
-                    header=self._header(t_ns, WORLD_FRAME), pose=self._pose_msg(T_world_cam)
+            self._put("/pose", "geometry_msgs/msg/PoseStamped", t_ns, msg)
+        else:
+            T_world_base = T_world_cam @ np.linalg.inv(T_BASE_CAM)
+            if self.pose == "tf":
+                tf = self._T("tf2_msgs/msg/TFMessage")(
+                    transforms=[self._transform_stamped(t_ns, WORLD_FRAME, BODY_FRAME, T_world_base)]
                 )
-                self._put("/pose", "geometry_msgs/msg/PoseStamped", t_ns, msg)
+                self._put("/tf", "tf2_msgs/msg/TFMessage", t_ns, tf)
             else:
-                T_world_base = T_world_cam @ np.linalg.inv(T_BASE_CAM)
-                if self.pose == "tf":
-                    tf = self._T("tf2_msgs/msg/TFMessage")(
-                        transforms=[self._transform_stamped(t_ns, WORLD_FRAME, BODY_FRAME, T_world_base)]
-                    )
-                    self._put("/tf", "tf2_msgs/msg/TFMessage", t_ns, tf)
-                else:
-                    cov = np.zeros(36)
-                    v3 = self._T("geometry_msgs/msg/Vector3")
-                    msg = self._T("nav_msgs/msg/Odometry")(
-                        header=self._header(t_ns, WORLD_FRAME),
-                        child_frame_id=BODY_FRAME,
-                        pose=self._T("geometry_msgs/msg/PoseWithCovariance")(
-                            pose=self._pose_msg(T_world_base), covariance=cov
+                cov = np.zeros(36)
+                v3 = self._T("geometry_msgs/msg/Vector3")
+                msg = self._T("nav_msgs/msg/Odometry")(
+                    header=self._header(t_ns, WORLD_FRAME),
+                    child_frame_id=BODY_FRAME,
+                    pose=self._T("geometry_msgs/msg/PoseWithCovariance")(
+                        pose=self._pose_msg(T_world_base), covariance=cov
+                    ),
+                    twist=self._T("geometry_msgs/msg/TwistWithCovariance")(
+                        twist=self._T("geometry_msgs/msg/Twist")(
+                            linear=v3(x=0.0, y=0.0, z=0.0), angular=v3(x=0.0, y=0.0, z=0.0)
                         ),
-                        twist=self._T("geometry_msgs/msg/TwistWithCovariance")(
-                            twist=self._T("geometry_msgs/msg/Twist")(
-                                linear=v3(x=0.0, y=0.0, z=0.0), angular=v3(x=0.0, y=0.0, z=0.0)
-                            ),
-                            covariance=cov,
-                        ),
-                    )
-                    self._put("/odom", "nav_msgs/msg/Odometry", t_ns, msg)
-        self._seq += 1
+                        covariance=cov,
+                    ),
+                )
+                self._put("/odom", "nav_msgs/msg/Odometry", t_ns, msg)
 
     def close(self) -> Path:
         self._writer.close()
