@@ -112,6 +112,32 @@ class RosBagReader(Reader):
     def _setup(self, depth_topic, info_topic, imu_topic, pose_topic) -> None:
         bag = self._bag
         self.topics = find_topics(bag, depth_topic, info_topic, imu_topic, pose_topic)
+        self._setup_depth()
+        self._setup_camera_info()
+        tf = (
+            TfTree(bag, self._depth_times.clock)
+            if bag.topics.get("/tf_static") == TF or bag.topics.get("/tf") == TF
+            else None
+        )
+        self._tf = tf
+        self._setup_imu(tf)
+        self._setup_poses(tf, pose_topic)
+        self._setup_color()
+        log.info(
+            "%s: %d depth frames on %s (%s), CameraInfo %s, IMU %s, poses %s, colour %s",
+            self.path,
+            len(self),
+            self.topics.depth,
+            self._depth_kind,
+            self.topics.info,
+            self.topics.imu or "none",
+            self._pose_kind or "none",
+            self.topics.color if self._color_sync else "none",
+        )
+
+    def _setup_depth(self) -> None:
+        """The depth topic's messages, their encoding and times, and the camera frame; SourceError when empty."""
+        bag = self._bag
         self._depth_entries = bag.entries[self.topics.depth]
         if not self._depth_entries:
             raise SourceError(f"{self.path}: the depth topic {self.topics.depth} has no messages")
@@ -121,7 +147,9 @@ class RosBagReader(Reader):
         first = bag.first(self.topics.depth)
         self.camera_frame = str(first.header.frame_id).lstrip("/") if first is not None else ""
 
-        # camera info
+    def _setup_camera_info(self) -> None:
+        """The usable CameraInfo messages (intrinsics, distortion) and their association to the depth frames."""
+        bag = self._bag
         entries, infos = bag.messages(self.topics.info)
         self._intrinsics, self._distortion, keep = [], [], []
         for entry, msg in zip(entries, infos):
@@ -154,14 +182,9 @@ class RosBagReader(Reader):
                 coeffs,
             )
 
-        tf = (
-            TfTree(bag, self._depth_times.clock)
-            if bag.topics.get("/tf_static") == TF or bag.topics.get("/tf") == TF
-            else None
-        )
-        self._tf = tf
-
-        # IMU
+    def _setup_imu(self, tf: TfTree | None) -> None:
+        """The IMU's specific force, its association to the depth frames and its rotation into the camera frame."""
+        bag = self._bag
         self._imu_sync, self._imu_values, self._R_cam_imu = None, None, np.eye(3)
         if self.topics.imu:
             entries, msgs = bag.messages(self.topics.imu)
@@ -190,7 +213,8 @@ class RosBagReader(Reader):
                 else:
                     self._R_cam_imu = T[:3, :3]
 
-        # poses
+    def _setup_poses(self, tf: TfTree | None, pose_topic: str | None) -> None:
+        """Where the camera poses come from: a moving /tf chain, a pose topic, or none."""
         self._pose_kind, self._pose_sync, self._poses = None, None, None
         if self.topics.pose == "/tf":
             chain = tf.chain(self.camera_frame) if tf else [self.camera_frame]
@@ -206,7 +230,9 @@ class RosBagReader(Reader):
         elif self.topics.pose:
             self._setup_pose_topic(self.topics.pose)
 
-        # colour
+    def _setup_color(self) -> None:
+        """The colour images' association to the depth frames (when ``load_color`` and the bag has them)."""
+        bag = self._bag
         self._color_sync = None
         if self.load_color and self.topics.color:
             centries = bag.entries[self.topics.color]
@@ -214,17 +240,6 @@ class RosBagReader(Reader):
             self._color_sync = associate(
                 self._depth_times, StreamTimes.of(centries, bag.header_stamps(self.topics.color)), "colour", self.path
             )
-        log.info(
-            "%s: %d depth frames on %s (%s), CameraInfo %s, IMU %s, poses %s, colour %s",
-            self.path,
-            len(self),
-            self.topics.depth,
-            self._depth_kind,
-            self.topics.info,
-            self.topics.imu or "none",
-            self._pose_kind or "none",
-            self.topics.color if self._color_sync else "none",
-        )
 
     def _setup_pose_topic(self, topic: str) -> None:
         bag = self._bag
