@@ -69,20 +69,35 @@ def find_topics(
 ) -> TopicChoice:
     """Choose the topics (as the ros_bag_reader module docstring says); raises SourceError when a needed one is
     missing, of the wrong type, unreadable or ambiguous."""
+    depth = _depth_topic(bag, depth_topic)
+    info = _info_topic(bag, depth, info_topic)
+    # IMU: a gyro-only topic carries no gravity
+    imus = sorted(t for t, m in bag.topics.items() if m == IMU and "gyro" not in t.lower())
+    imu = (
+        _checked(bag, imu_topic, "io.imu_topic", (IMU,))
+        if imu_topic
+        else _pick_one("IMU", "io.imu_topic", imus, bag.path, False)
+    )
+    return TopicChoice(depth, info, imu, _pose_topic(bag, pose_topic), _color_topic(bag, depth))
+
+
+def _checked(bag: RosBag, topic: str, key: str, wanted: tuple[str, ...]) -> str:
+    """``topic`` (given as config ``key``) when the bag has it with one of the ``wanted`` types; else SourceError."""
     path, types = bag.path, bag.topics
+    if topic not in types:
+        raise SourceError(f"{path}: {key}={topic} is not in the bag (its topics: {_list(types)})")
+    if types[topic] not in wanted:
+        raise SourceError(
+            f"{path}: {key}={topic} is a {types[topic] or 'mixed-type topic'}, expected {' or '.join(wanted)}"
+        )
+    return topic
 
-    def check(topic: str, key: str, wanted: tuple[str, ...]) -> str:
-        if topic not in types:
-            raise SourceError(f"{path}: {key}={topic} is not in the bag (its topics: {_list(types)})")
-        if types[topic] not in wanted:
-            raise SourceError(
-                f"{path}: {key}={topic} is a {types[topic] or 'mixed-type topic'}, expected {' or '.join(wanted)}"
-            )
-        return topic
 
-    # depth
+def _depth_topic(bag: RosBag, depth_topic: str | None) -> str:
+    """The depth image topic: the one given, checked to hold depth, else the only depth topic in the bag."""
+    path, types = bag.path, bag.topics
     if depth_topic:
-        check(depth_topic, "io.depth_topic", (IMAGE, COMPRESSED))
+        _checked(bag, depth_topic, "io.depth_topic", (IMAGE, COMPRESSED))
         if depth_kind(bag, depth_topic) is None:
             msg = bag.first(depth_topic)
             why = (
@@ -105,13 +120,17 @@ def find_topics(
                 + (f"its image topics: {_list(images)}" if images else f"its topics: {_list(types)}")
             )
         depth = _pick_one("depth image", "io.depth_topic", found, path, True)
+    return depth
 
-    # camera info: the image_transport sibling, else the only one
+
+def _info_topic(bag: RosBag, depth: str, info_topic: str | None) -> str:
+    """The CameraInfo topic: the one given, else the depth image's image_transport sibling, else the only one."""
+    path, types = bag.path, bag.topics
     base = depth[: -len("/compressedDepth")] if depth.endswith("/compressedDepth") else depth
     sibling = base.rsplit("/", 1)[0] + "/camera_info"
     infos = sorted(t for t, m in types.items() if m == CAMERA_INFO)
     if info_topic:
-        info = check(info_topic, "io.info_topic", (CAMERA_INFO,))
+        info = _checked(bag, info_topic, "io.info_topic", (CAMERA_INFO,))
     elif sibling in infos:
         info = sibling
     elif not infos:
@@ -121,14 +140,16 @@ def find_topics(
         )
     else:
         info = _pick_one("CameraInfo", "io.info_topic", infos, path, True)
+    return info
 
-    # IMU: a gyro-only topic carries no gravity
-    imus = sorted(t for t, m in types.items() if m == IMU and "gyro" not in t.lower())
-    imu = check(imu_topic, "io.imu_topic", (IMU,)) if imu_topic else _pick_one("IMU", "io.imu_topic", imus, path, False)
 
-    # poses
+def _pose_topic(bag: RosBag, pose_topic: str | None) -> str | None:
+    """The pose topic: the one given, else the only Odometry / PoseStamped topic, else /tf when the bag has it."""
+    path, types = bag.path, bag.topics
     if pose_topic:
-        pose = pose_topic if pose_topic == "/tf" else check(pose_topic, "io.pose_topic", (ODOMETRY, POSE_STAMPED))
+        pose = (
+            pose_topic if pose_topic == "/tf" else _checked(bag, pose_topic, "io.pose_topic", (ODOMETRY, POSE_STAMPED))
+        )
         if pose == "/tf" and types.get("/tf") != TF:
             raise SourceError(f"{path}: io.pose_topic=/tf but the bag has no tf2_msgs/TFMessage /tf topic")
     else:
@@ -136,8 +157,12 @@ def find_topics(
         pose = _pick_one("pose (Odometry / PoseStamped)", "io.pose_topic", poses, path, False)
         if pose is None and types.get("/tf") == TF:
             pose = "/tf"  # used if the tree links a moving world frame to the camera (checked by the reader)
+    return pose
 
-    # colour: optional, never an error; the one colour Image topic, preferring names with "color"
+
+def _color_topic(bag: RosBag, depth: str) -> str | None:
+    """Colour: optional, never an error; the one colour Image topic, preferring names with "color"."""
+    path, types = bag.path, bag.topics
     colours = []
     for t, m in sorted(types.items()):
         if m == IMAGE and t != depth:
@@ -148,4 +173,4 @@ def find_topics(
     color = (named or colours)[0] if len(named or colours) == 1 else None
     if color is None and colours:
         log.info("%s: several colour image topics (%s), none used", path, _list(colours))
-    return TopicChoice(depth, info, imu, pose, color)
+    return color
