@@ -107,20 +107,31 @@ class EvlandNode:
         reliable: bool = False,
         ros_args: list[str] | None = None,
     ) -> None:
-        rclpy = _rclpy()
-        from geometry_msgs.msg import PoseStamped
-        from nav_msgs.msg import OccupancyGrid, Odometry
-        from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-        from rclpy.node import Node
-        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
-        from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu
-        from std_msgs.msg import String
-        from visualization_msgs.msg import MarkerArray
-
         from evland3d.geometry.frames import DEFAULT_MOUNT
 
-        self._rclpy = rclpy
+        self._rclpy = _rclpy()
+        from rclpy.node import Node
+
         self.node = Node(node_name, cli_args=["--ros-args", *ros_args] if ros_args else None)
+        self._declare_parameters(config_file, overrides)
+        io = self.cfg.io
+        self.T_body_cam = DEFAULT_MOUNT if T_body_cam is None else np.asarray(T_body_cam, float)
+        self.pose_type = pose_type if io.pose_topic else None
+        self.reader = TopicReader(timeout_s=self.cfg.realsense.timeout_s)
+        self.assembler = FrameAssembler(self.reader, self.T_body_cam, self.pose_type, use_imu=bool(io.imu_topic))
+        self._subscribe(reliable)
+        self._timer = self.node.create_timer(0.02, self.assembler.flush)  # releases images whose pose never came
+        self._advertise(world_frame)
+        self._executor = None
+        self._thread = None
+
+    def _declare_parameters(self, config_file, overrides) -> None:
+        """Every config key as a ROS parameter (defaults from the config); ``self.cfg`` from their values.
+
+        A later parameter change is checked and accepted, but applies at the next start.
+        """
+        from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+
         base = load_config(config_file, overrides)
         self._base_file, self._base_overrides = config_file, list(overrides)
         defaults = flat_config(base)
@@ -149,11 +160,14 @@ class EvlandNode:
 
         self.node.add_on_set_parameters_callback(check)
 
+    def _subscribe(self, reliable: bool) -> None:
+        """The depth, CameraInfo and (when configured) IMU and pose subscriptions, into the frame assembler."""
+        from geometry_msgs.msg import PoseStamped
+        from nav_msgs.msg import Odometry
+        from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+        from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu
+
         io = self.cfg.io
-        self.T_body_cam = DEFAULT_MOUNT if T_body_cam is None else np.asarray(T_body_cam, float)
-        self.pose_type = pose_type if io.pose_topic else None
-        self.reader = TopicReader(timeout_s=self.cfg.realsense.timeout_s)
-        self.assembler = FrameAssembler(self.reader, self.T_body_cam, self.pose_type, use_imu=bool(io.imu_topic))
         qos = qos_profile_sensor_data
         if reliable:
             qos = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
@@ -179,7 +193,16 @@ class EvlandNode:
                     qos,
                 )
             )
-        self._timer = n.create_timer(0.02, self.assembler.flush)  # releases images whose pose never came
+
+    def _advertise(self, world_frame: str) -> None:
+        """The decision publisher's topics: ~/site, ~/candidates, ~/belief, ~/state and ~/cues/<layer>."""
+        from geometry_msgs.msg import PoseStamped
+        from nav_msgs.msg import OccupancyGrid
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from std_msgs.msg import String
+        from visualization_msgs.msg import MarkerArray
+
+        n = self.node
         latched = QoSProfile(
             depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE
         )
@@ -193,8 +216,6 @@ class EvlandNode:
             lambda: self.assembler.world_frame or world_frame,
             {layer: n.create_publisher(OccupancyGrid, f"~/cues/{layer}", 1) for layer in CUE_LAYERS},
         )
-        self._executor = None
-        self._thread = None
 
     def start(self) -> None:
         """Spin the subscriptions on a background thread."""
