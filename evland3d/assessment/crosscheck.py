@@ -150,6 +150,22 @@ def cross_check(
         return out
 
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cells))
+    normal = _measure_plane(out, pcd, cells, in_fp, p, seed)
+    _measure_normal_spread(out, pcd, normal, in_fp, p)
+    failed = [(name, why) for name, ok, why in _site_tests(out, p) if not ok]
+    out.failed = [name for name, _ in failed]
+    out.reason = "; ".join(why for _, why in failed)
+    out.ok = not failed
+    return out
+
+
+def _measure_plane(
+    out: CrossCheck, pcd, cells: np.ndarray, in_fp: np.ndarray, p: CrossCheckConfig, seed: int
+) -> np.ndarray:
+    """The seeded RANSAC plane of the (K, 3) ``cells`` and the footprint's fit to it, written to ``out``.
+
+    ``in_fp`` (K,) bool marks the cells inside the footprint. Returns the plane's unit normal (+z up).
+    """
     o3d.utility.random.seed(int(seed))
     _, ransac_inliers = pcd.segment_plane(
         distance_threshold=p.ransac_distance_m, ransac_n=3, num_iterations=p.ransac_iterations, probability=1.0
@@ -164,13 +180,21 @@ def cross_check(
     out.rms_m = float(np.sqrt(np.mean(dist[in_fp][fp_inl] ** 2))) if fp_inl.any() else math.nan
     out.max_height_m = float(dist[in_fp].max())
     out.max_depth_m = float(-dist[in_fp].min())
+    return normal
 
+
+def _measure_normal_spread(out: CrossCheck, pcd, normal: np.ndarray, in_fp: np.ndarray, p: CrossCheckConfig) -> None:
+    """The footprint cells' local normals against the plane's ``normal``: their spread, written to ``out``."""
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=p.normal_radius_m, max_nn=30))
     normals = np.asarray(pcd.normals)[in_fp]
     angles = np.degrees(np.arccos(np.clip(np.abs(normals @ normal), 0.0, 1.0)))
     out.normal_spread_deg = float(np.percentile(angles, NORMAL_SPREAD_PERCENTILE))
 
-    tests = [
+
+def _site_tests(out: CrossCheck, p: CrossCheckConfig) -> list[tuple[str, bool, str]]:
+    """Each test of the measured site: (name, passed, why it failed)."""
+    coverage = out.coverage
+    return [
         ("coverage", coverage >= p.min_coverage, f"footprint coverage {coverage:.2f} < {p.min_coverage:g}"),
         ("tilt", out.tilt_deg <= p.tilt_max_deg, f"plane tilt {out.tilt_deg:.1f} deg > {p.tilt_max_deg:g} deg"),
         (
@@ -196,11 +220,6 @@ def cross_check(
             f"normal spread {out.normal_spread_deg:.1f} deg > {p.normal_spread_max_deg:g} deg",
         ),
     ]
-    failed = [(name, why) for name, ok, why in tests if not ok]
-    out.failed = [name for name, _ in failed]
-    out.reason = "; ".join(why for _, why in failed)
-    out.ok = not failed
-    return out
 
 
 def _cm(v: float) -> str:
