@@ -146,7 +146,8 @@ def run_inspect(source: str, cfg: Config, frame_k: int | None, out_dir: str | Pa
     frames.jsonl, config.yaml and belief.npz (over frames 0..K) go to ``out_dir``
     too, the panels to ``out_dir/panels``.
     """
-    from evland3d.diagnostics.panels import write_evolution, write_panels
+    from evland3d.diagnostics.evolution import write_evolution
+    from evland3d.diagnostics.panels import write_panels
     from evland3d.io.registry import open_source
     from evland3d.process import run_process
 

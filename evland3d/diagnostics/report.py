@@ -123,7 +123,8 @@ def write_report(
 
     Returns the report's path.
     """
-    from evland3d.diagnostics.panels import write_evolution, write_panels
+    from evland3d.diagnostics.evolution import write_evolution
+    from evland3d.diagnostics.panels import write_panels
 
     out = Path(out_dir)
     snap = collector.focus_snapshot()
