@@ -30,6 +30,14 @@ from evland3d.sim.autopilot.params import (
 logger = logging.getLogger(__name__)
 
 
+def _ignored(mask: int) -> tuple[bool, bool, bool, bool, bool]:
+    """The ignore bits of a SET_POSITION_TARGET type_mask: (position, velocity, acceleration, yaw, yaw rate)."""
+    pos, vel, acc, yaw, yaw_rate = (
+        bool(mask & bit) for bit in (POS_IGNORE, VEL_IGNORE, ACC_IGNORE, YAW_IGNORE, YAW_RATE_IGNORE)
+    )
+    return pos, vel, acc, yaw, yaw_rate
+
+
 class SetpointHandling:
     """SimAutopilot's setpoint handlers (see the module docstring)."""
 
@@ -54,14 +62,26 @@ class SetpointHandling:
             self._reject_setpoint(f"frame {frame} not supported")
             return
         mask = int(msg.type_mask)
-        pos_ignore = bool(mask & POS_IGNORE)
-        vel_ignore = bool(mask & VEL_IGNORE)
-        acc_ignore = bool(mask & ACC_IGNORE)
-        yaw_ignore = bool(mask & YAW_IGNORE)
-        yaw_rate_ignore = bool(mask & YAW_RATE_IGNORE)
+        pos_ignore, vel_ignore, _, yaw_ignore, yaw_rate_ignore = _ignored(mask)
+        sub = self._guided_submode(msg, mask)
+        if sub is None:
+            return
+        pos_world = None if pos_ignore else self._setpoint_position(msg, frame, body)
+        vel_world = np.zeros(3) if vel_ignore else self._setpoint_velocity(msg, body)
+
+        self._guided_sub = sub
+        if pos_world is not None:
+            self._pos_target = pos_world
+        self._vel_target = vel_world
+        self._last_setpoint_s = now_s
+        self._set_yaw_target(msg, body, yaw_ignore, yaw_rate_ignore)
+
+    def _guided_submode(self, msg, mask: int) -> str | None:
+        """The GUIDED sub-mode a valid setpoint selects ("posvel", "vel", "pos"); None once one is rejected."""
+        pos_ignore, vel_ignore, acc_ignore, yaw_ignore, yaw_rate_ignore = _ignored(mask)
         if mask & FORCE_SET and not acc_ignore:
             self._reject_setpoint("force setpoints are not supported")
-            return
+            return None
         used = []
         if not pos_ignore:
             used += [msg.x, msg.y, msg.z]
@@ -73,43 +93,40 @@ class SetpointHandling:
             used.append(msg.yaw_rate)
         if not finite(*used):
             self._reject_setpoint("non-finite setpoint")
-            return
+            return None
         # ArduPilot's dispatch (GCS_MAVLINK_Copter::handle_message_set_position_target_local_ned)
         if not pos_ignore and not vel_ignore:
-            sub = "posvel"
-        elif pos_ignore and not vel_ignore:
-            sub = "vel"
-        elif pos_ignore and vel_ignore and not acc_ignore:
+            return "posvel"
+        if pos_ignore and not vel_ignore:
+            return "vel"
+        if pos_ignore and vel_ignore and not acc_ignore:
             self._reject_setpoint("acceleration-only setpoints are not simulated")
-            return
-        elif not pos_ignore and vel_ignore and acc_ignore:
-            sub = "pos"
-        else:
-            self._reject_setpoint(f"type_mask 0x{mask:x} has no valid position/velocity combination")
-            return
+            return None
+        if not pos_ignore and vel_ignore and acc_ignore:
+            return "pos"
+        self._reject_setpoint(f"type_mask 0x{mask:x} has no valid position/velocity combination")
+        return None
 
-        pos_world = None
-        if not pos_ignore:
-            n, e, d = float(msg.x), float(msg.y), float(msg.z)
-            if body:
-                n, e = self._body_yaw_rotate(n, e)
-            offset = frame != R.MAV_FRAME_LOCAL_NED
-            pos_world = world_from_ned([n, e, d])
-            if offset:
-                pos_world = pos_world + self.vehicle.position_world
-        vel_world = np.zeros(3)
-        if not vel_ignore:
-            n, e, d = float(msg.vx), float(msg.vy), float(msg.vz)
-            if body:
-                n, e = self._body_yaw_rotate(n, e)
-            vel_world = world_from_ned([n, e, d])
+    def _setpoint_position(self, msg, frame: int, body: bool) -> np.ndarray:
+        """(3,) NWU world position (m) of the setpoint's x, y, z in ``frame`` (offset frames from the vehicle)."""
+        n, e, d = float(msg.x), float(msg.y), float(msg.z)
+        if body:
+            n, e = self._body_yaw_rotate(n, e)
+        offset = frame != mavlink2.MAV_FRAME_LOCAL_NED
+        pos_world = world_from_ned([n, e, d])
+        if offset:
+            pos_world = pos_world + self.vehicle.position_world
+        return pos_world
 
-        self._guided_sub = sub
-        if pos_world is not None:
-            self._pos_target = pos_world
-        self._vel_target = vel_world
-        self._last_setpoint_s = now_s
+    def _setpoint_velocity(self, msg, body: bool) -> np.ndarray:
+        """(3,) NWU world velocity (m/s) of the setpoint's vx, vy, vz (body frames rotated by the yaw)."""
+        n, e, d = float(msg.vx), float(msg.vy), float(msg.vz)
+        if body:
+            n, e = self._body_yaw_rotate(n, e)
+        return world_from_ned([n, e, d])
 
+    def _set_yaw_target(self, msg, body: bool, yaw_ignore: bool, yaw_rate_ignore: bool) -> None:
+        """The yaw behaviour the setpoint asks for: an angle (slewed), a rate, or hold the heading."""
         if not yaw_ignore:
             yaw_ned = float(msg.yaw)
             if body:
