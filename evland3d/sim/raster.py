@@ -139,7 +139,11 @@ def _to_camera(verts, T, fx, fy, cx, cy, near, out, pix):  # pragma: no cover - 
 @kernel
 def _rasterise(verts, pix, tris, xs, ys, fx, fy, cx, cy, near, zbuf, ids):  # pragma: no cover - compiled
     """Z-buffer every triangle of ``tris`` (camera-frame ``verts``, their pixel coordinates ``pix``)
-    into ``zbuf`` / ``ids`` (H*W,)."""
+    into ``zbuf`` / ``ids`` (H*W,).
+
+    One function, in three steps per triangle (its screen bounding box, its edge functions, the scan
+    of its rows), because compiled code can call only compiled functions and ``@kernel`` hands back a
+    Python wrapper that compiles on first use: the steps cannot be kernels of their own."""
     width = xs.shape[0]
     height = ys.shape[0]
     px = np.empty(6)
