@@ -65,6 +65,7 @@ from evland3d.io.base import Thinned
 from evland3d.io.freshness import FrameFreshness
 from evland3d.outputs import JsonLines
 from evland3d.pipeline import SitePipeline
+from evland3d.types import Frame
 
 log = logging.getLogger(__name__)
 
@@ -256,30 +257,18 @@ class CompanionStep:
 
     def step(self, item) -> dict | None:
         """Handle one item of ``Reader.frames``: a Frame, a FrameError or a Thinned. Returns the frame's
-        record (also written to the log), None for an item that was skipped or thinned."""
+        record (also written to the log), None for an item that was skipped or thinned.
+
+        The steps: keep the link current and take only a fresh frame; the frame's age and pose; the
+        pipeline; the record; the commit when the site is due; the controller; its directive to the link.
+        """
         now = self.now()
-        link = self.link
-        link.poll(now)
-        if self._touched_down(now):  # the frames below the camera's range give no step: check here
+        frame = self._fresh_frame(now, item)
+        if frame is None:
             return None
-        if isinstance(item, Thinned):
-            return None
-        if isinstance(item, FrameError):
-            self._skip(now, str(item))
-            return None
-        frame = item
-        # a duplicated, reordered or frozen frame carries no new evidence: fusing it again would
-        # count the same observation twice (and servo on an old image)
-        stale = self._freshness.check(frame)
-        if stale is not None:
-            self._skip(now, stale)
-            return None
-        # frame age: from when the frame reached the host (a source that queues frames stamps that
-        # on this loop's clock as host_time_s), else from now
-        host_time = getattr(frame, "host_time_s", None)
-        received = host_time - self._t0 if host_time is not None and math.isfinite(host_time) else self.now()
+        received = self._received_at(frame)
         if frame.T_world_cam is None and frame.depth_m is not None:
-            frame.T_world_cam = pose_from_link(link, now, self.T_body_cam)
+            frame.T_world_cam = pose_from_link(self.link, now, self.T_body_cam)
         pose_known = frame.T_world_cam is not None
         try:
             result = self.pipeline.step(frame)
@@ -293,22 +282,8 @@ class CompanionStep:
                 self.cfg, frame.intrinsics, self.T_body_cam, search_speed_mps=self.cfg.search.speed_mps
             )
         controller = self.controller
-        link_ok = True if self.offline else link.link_ok(now)
-        in_guided = self.link_in_guided()
-        in_land = self._offline_mode == ModeRole.LAND if self.offline else link.mode == ModeRole.LAND
-        rec = {
-            "t": now,
-            "frame_index": frame.index,
-            "frame_time": frame.timestamp,
-            "link_ok": link_ok,
-            "mode": link.mode,
-            "best": None,
-            "commit": result.commit,
-        }
-        if result.best is not None:
-            rec["best"] = result.best.to_json()
-        if result.crosscheck is not None:
-            rec["crosscheck"] = result.crosscheck.to_json()
+        link_ok, in_guided, in_land = self._link_state(now)
+        rec = self._frame_record(now, frame, result, link_ok)
         committed_now = (
             controller is not None
             and controller.site is None
@@ -321,17 +296,7 @@ class CompanionStep:
             self._write(rec)
             return rec
         if committed_now:
-            site = result.best
-            controller.commit(site, self.pipeline.region_cells(result.labels, site.region_id))
-            rec["event"] = "site_committed"
-            rec["site_center_pixel"] = self.pipeline.site_pixel(site, frame, result.T_world_cam)
-            log.info(
-                "t=%.1f s: committed site at (%.2f, %.2f) m, radius %.2f m",
-                now,
-                site.center_world[0],
-                site.center_world[1],
-                site.radius_m,
-            )
+            self._commit(now, controller, frame, result, rec)
         belief = (
             None
             if controller.site is None
@@ -365,25 +330,92 @@ class CompanionStep:
             image_error=info.image_error,
             centroid_px=info.centroid_px,
         )
+        self._follow(now, directive, info, search_v, rec)
+        self._write(rec)
+        self._touched_down(now)
+        return rec
+
+    def _fresh_frame(self, now: float, item) -> Frame | None:
+        """Poll the link, then the frame in ``item`` if it is one that carries new evidence, else None.
+
+        None after touchdown (the frames below the camera's range give no step), for a thinned item,
+        and for an unusable, duplicated, reordered or frozen frame (skipped and logged): fusing an old
+        frame again would count the same observation twice (and servo on an old image).
+        """
+        self.link.poll(now)
+        if self._touched_down(now) or isinstance(item, Thinned):
+            return None
+        if isinstance(item, FrameError):
+            self._skip(now, str(item))
+            return None
+        stale = self._freshness.check(item)
+        if stale is not None:
+            self._skip(now, stale)
+            return None
+        return item
+
+    def _received_at(self, frame: Frame) -> float:
+        """When the frame reached the host, on this loop's clock (s): the source's ``host_time_s`` when
+        it queues frames and stamps their arrival, else now."""
+        host_time = getattr(frame, "host_time_s", None)
+        return host_time - self._t0 if host_time is not None and math.isfinite(host_time) else self.now()
+
+    def _link_state(self, now: float) -> tuple[bool, bool, bool]:
+        """(link ok, in GUIDED, in LAND) for the controller; offline, the modes the companion asked for."""
+        link_ok = True if self.offline else self.link.link_ok(now)
+        in_land = self._offline_mode == ModeRole.LAND if self.offline else self.link.mode == ModeRole.LAND
+        return link_ok, self.link_in_guided(), in_land
+
+    def _frame_record(self, now: float, frame: Frame, result, link_ok: bool) -> dict:
+        """The log record of a frame the pipeline took (the controller's fields are added later)."""
+        rec = {
+            "t": now,
+            "frame_index": frame.index,
+            "frame_time": frame.timestamp,
+            "link_ok": link_ok,
+            "mode": self.link.mode,
+            "best": None,
+            "commit": result.commit,
+        }
+        if result.best is not None:
+            rec["best"] = result.best.to_json()
+        if result.crosscheck is not None:
+            rec["crosscheck"] = result.crosscheck.to_json()
+        return rec
+
+    def _commit(self, now: float, controller: LandingController, frame: Frame, result, rec: dict) -> None:
+        """Hand the pipeline's best region to the controller as the site; note it in ``rec``."""
+        site = result.best
+        controller.commit(site, self.pipeline.region_cells(result.labels, site.region_id))
+        rec["event"] = "site_committed"
+        rec["site_center_pixel"] = self.pipeline.site_pixel(site, frame, result.T_world_cam)
+        log.info(
+            "t=%.1f s: committed site at (%.2f, %.2f) m, radius %.2f m",
+            now,
+            site.center_world[0],
+            site.center_world[1],
+            site.radius_m,
+        )
+
+    def _follow(self, now: float, directive, info, search_v, rec: dict) -> None:
+        """Carry the controller's directive out on the link: release the site, ask for a mode, send the
+        velocity or the landing target; each noted in ``rec``."""
         if directive.release_site:
             rec["released_site"] = True
             self.pipeline.release_site()  # the next commit is cross-checked afresh
         if directive.request_mode is not None:
             rec["request_mode"] = directive.request_mode
-            link.request_mode(directive.request_mode, now)
+            self.link.request_mode(directive.request_mode, now)
             self._offline_mode = directive.request_mode
         # in SEARCH only the spiral is commanded (hover: the pilot or mission flies, nothing is sent)
         if directive.velocity is not None and (self.state != SEARCH or search_v is not None):
             rec["command_body_frd"] = directive.velocity
             rec["sent"] = self._send_velocity(directive.velocity, now)
         if directive.landing_target:
-            ok = link.send_landing_target(*info.landing_target, now)
+            ok = self.link.send_landing_target(*info.landing_target, now)
             self.counts["sent" if ok else "refused"] += 1
             rec["landing_target"] = info.landing_target
             rec["sent"] = bool(ok)
-        self._write(rec)
-        self._touched_down(now)
-        return rec
 
     def _touched_down(self, now: float) -> bool:
         """In TOUCHDOWN, the autopilot reports itself disarmed (LAND finished): the run is done."""
