@@ -167,3 +167,47 @@ search:
   speed_mps: 0.5
   spiral_step_m: 2.0
   time_limit_s: 90.0
+baselines:
+  px4_description:
+    cell_m: 0.25
+    grid_size_m: 10.0
+    alpha: 0.9
+    n_points_min: 20
+    std_dev_max_m: 0.1
+    vote_share: 0.9
+  px4_slp:
+    n_points_threshold: 100.0
+    std_dev_threshold_m: 0.2
+    smoothing_size: 5
+    mean_diff_thr_m: 0.1
+    max_n_mean_diff_cells: 70
+    min_n_land_cells: 70
+    grid_size_m: 10.0
+    cell_size_m: 0.25
+    alpha: 0.9
+    beta: 0.9
+    can_land_thr: 0.4
+    smoothing_land_cell: 6
+    stride: 1
+    loiter_grids: 21
+  elevation_map:
+    resolution_m: 0.1
+    length_m: 10.0
+    normal_factor_a: 0.0
+    normal_factor_c: 0.0
+    normal_factor_d: 0.0
+    normal_factor_e: 0.0
+    lateral_factor: 0.0
+    min_variance_m2: 9.0e-06
+    max_variance_m2: 0.0009
+    mahalanobis_distance_threshold: 2.5
+    multi_height_noise_m2: 9.0e-06
+    estimation_radius_m: 0.1
+    slope_critical_deg: 10.0
+    step_critical_m: 0.05
+    roughness_critical_m: 0.02
+    weights:
+    - 2.0
+    - 2.0
+    - 1.0
+    footprint_offset_m: 0.15

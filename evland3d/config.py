@@ -19,6 +19,7 @@ from pathlib import Path
 
 import yaml
 
+from evland3d.assessment.baseline_params import ElevationMapParams, Px4DescriptionParams, Px4SlpParams
 from evland3d.errors import ConfigError
 from evland3d.execution.params import SupervisorLimits, TrackerParams
 
@@ -314,6 +315,18 @@ class LiveConfig:
 
 
 @dataclass
+class BaselinesConfig:
+    """The evaluation's peer baselines; evland3d/assessment/baseline_params.py documents each key.
+
+    Their point cloud is ``cloud.*`` and their footprint the vehicle's (each baseline's ``from_config``).
+    """
+
+    px4_description: Px4DescriptionParams = field(default_factory=Px4DescriptionParams)  # px4_rule_description
+    px4_slp: Px4SlpParams = field(default_factory=Px4SlpParams)
+    elevation_map: ElevationMapParams = field(default_factory=ElevationMapParams)  # elevmap
+
+
+@dataclass
 class Config:
     rate_hz: float = 10.0  # belief update rate; faster recordings are thinned to it (0 = every frame)
     seed: int = 0
@@ -334,6 +347,7 @@ class Config:
     sim: SimConfig = field(default_factory=SimConfig)
     live: LiveConfig = field(default_factory=LiveConfig)
     search: SearchConfig = field(default_factory=SearchConfig)
+    baselines: BaselinesConfig = field(default_factory=BaselinesConfig)
 
 
 EXECUTION_MODES = ("ibvs", "landing_target")
@@ -421,6 +435,9 @@ def _validate(cfg: Config) -> None:
     for section in ("supervisor", "tracker"):
         for name, what in getattr(cfg, section).problems():
             need(False, f"{section}.{name}", what)
+    for section in ("px4_description", "px4_slp", "elevation_map"):
+        for name, what in getattr(cfg.baselines, section).problems():
+            need(False, f"baselines.{section}.{name}", what)
     lk, b = cfg.likelihood, cfg.belief
     for name in ("w_f", "w_s", "w_o"):
         need(getattr(lk, name) >= 0, f"likelihood.{name}", "must be >= 0")

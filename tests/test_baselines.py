@@ -6,6 +6,7 @@ import numpy as np
 
 from evland3d.assessment.elevation_map import ElevationMapBaseline, ElevationMapParams, fuse_points, traversability
 from evland3d.assessment.px4_slp import Px4SafeLandingPlanner, Px4SlpParams, land_mask
+from evland3d.config import CloudConfig, load_config
 
 
 def _lattice(size_m: float, height_fn, spacing_m: float = 0.02) -> np.ndarray:
@@ -24,8 +25,8 @@ def test_px4_port_mean_difference_test_fires_at_a_step_between_two_flat_cells():
     """
     pts = _lattice(5.0, lambda x, y: np.where(x >= 0.0, 0.3, 0.0))
     common = dict(grid_size_m=5.0, alpha=0.0, smoothing_size=1, min_n_land_cells=0, mean_diff_thr_m=0.1)
-    strict = Px4SafeLandingPlanner(Px4SlpParams(max_n_mean_diff_cells=2, **common))
-    loose = Px4SafeLandingPlanner(Px4SlpParams(max_n_mean_diff_cells=3, **common))
+    strict = Px4SafeLandingPlanner(Px4SlpParams(max_n_mean_diff_cells=2, **common), cloud=CloudConfig())
+    loose = Px4SafeLandingPlanner(Px4SlpParams(max_n_mean_diff_cells=3, **common), cloud=CloudConfig())
     for slp in (strict, loose):
         slp.update_points(pts, np.zeros(2))
     n = strict.n  # 20 cells of 0.25 m; x = 0 is the border of columns 9 | 10
@@ -45,8 +46,8 @@ def test_px4_port_defaults_reject_a_small_plateau_but_not_a_straight_step():
     """
     plateau = _lattice(10.0, lambda x, y: np.where((np.abs(x) < 0.5) & (np.abs(y) < 0.5), 0.3, 0.0))
     step = _lattice(10.0, lambda x, y: np.where(x >= 0.0, 0.3, 0.0))
-    a = Px4SafeLandingPlanner(Px4SlpParams(alpha=0.0))
-    b = Px4SafeLandingPlanner(Px4SlpParams(alpha=0.0))
+    a = Px4SafeLandingPlanner(Px4SlpParams(alpha=0.0), cloud=CloudConfig())
+    b = Px4SafeLandingPlanner(Px4SlpParams(alpha=0.0), cloud=CloudConfig())
     a.update_points(plateau, np.zeros(2))
     b.update_points(step, np.zeros(2))
     c = a.n // 2  # 40 cells; the plateau is rows/cols 18..21
@@ -57,7 +58,7 @@ def test_px4_port_defaults_reject_a_small_plateau_but_not_a_straight_step():
 
 def test_px4_port_needs_the_loiter_window_and_a_full_circular_patch():
     """Flat ground everywhere: nothing before 21 grids, then the patch under the vehicle (mask radius 6.5 cells)."""
-    slp = Px4SafeLandingPlanner(Px4SlpParams())
+    slp = Px4SafeLandingPlanner(Px4SlpParams(), cloud=CloudConfig())
     pts = _lattice(10.0, lambda x, y: np.zeros_like(x))
     n_can_land = []
     for _k in range(21):
@@ -100,10 +101,36 @@ def test_elevation_map_traversability_sees_slope_and_step_and_the_footprint_keep
     col = int(round(3.0 / p.resolution_m))
     assert not t["passes"][5:-5, col - 1 : col + 1].any()  # the cells on both sides of the step fail
     assert t["passes"][5:-5, 5 : col - 2].all()  # flat floor passes
-    em = ElevationMapBaseline(ElevationMapParams(length_m=6.0))
+    em = ElevationMapBaseline.from_config(load_config(None, ["baselines.elevation_map.length_m=6.0"]))
     em.origin_xy = np.zeros(2)
     em.h = flat_step
     site, n_ok = em.select(np.array([3.0, 3.0]))
     assert site is not None and n_ok > 0
-    r = p.footprint_radius_m + p.footprint_offset_m
+    r = em.vehicle_radius_m + p.footprint_offset_m
     assert abs(site.center_world[0] - 3.0) >= r - p.resolution_m  # the footprint does not reach the step
+
+
+def test_baseline_keys_set_in_the_config_change_the_baselines_decisions():
+    """``--set baselines.*`` reaches each baseline through ``from_config`` (as the evaluation builds them)."""
+    step = _lattice(5.0, lambda x, y: np.where(x >= 0.0, 0.3, 0.0))
+    common = [
+        "baselines.px4_slp.grid_size_m=5.0",
+        "baselines.px4_slp.alpha=0.0",
+        "baselines.px4_slp.smoothing_size=1",
+        "baselines.px4_slp.min_n_land_cells=0",
+    ]
+    land = {}
+    for n_diff in (2, 3):
+        slp = Px4SafeLandingPlanner.from_config(
+            load_config(None, [*common, f"baselines.px4_slp.max_n_mean_diff_cells={n_diff}"])
+        )
+        slp.update_points(step, np.zeros(2))
+        land[n_diff] = slp.land[slp.n // 2, 9]  # beside the 0.3 m step: 3 neighbours differ
+    assert land == {2: False, 3: True}
+    # a 12 deg ramp (no roughness, 4.3 cm step over the 0.2 m window) fails the default 10 deg slope limit only
+    ramp = np.tan(np.radians(12.0)) * np.mgrid[0:60, 0:60][1] * 0.1
+    passes = {}
+    for crit in ("10", "15"):
+        em = ElevationMapBaseline.from_config(load_config(None, [f"baselines.elevation_map.slope_critical_deg={crit}"]))
+        passes[crit] = bool(traversability(ramp, em.p)["passes"][5:-5, 5:-5].all())
+    assert passes == {"10": False, "15": True}

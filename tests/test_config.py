@@ -65,3 +65,36 @@ def test_resolved_config_round_trips(tmp_path):
     again = load_config(tmp_path / "config.yaml")
     assert again == cfg
     assert yaml.safe_load((tmp_path / "config.yaml").read_text())["belief"]["tau"] == 0.8
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("baselines.px4_description.vote_share=0", "baselines.px4_description.vote_share"),
+        ("baselines.px4_description.cell_m=-0.25", "baselines.px4_description.cell_m"),
+        ("baselines.px4_slp.can_land_thr=1.5", "baselines.px4_slp.can_land_thr"),
+        ("baselines.px4_slp.mean_diff_thr_m=0", "baselines.px4_slp.mean_diff_thr_m"),
+        ("baselines.px4_slp.smoothing_land_cell=40", "baselines.px4_slp.smoothing_land_cell"),
+        ("baselines.px4_slp.grid_size_m=1e5", "baselines.px4_slp.grid_size_m"),
+        ("baselines.px4_slp.stride=abc", "baselines.px4_slp.stride"),
+        ("baselines.elevation_map.max_variance_m2=1e-6", "baselines.elevation_map.max_variance_m2"),
+        ("baselines.elevation_map.slope_critical_deg=90", "baselines.elevation_map.slope_critical_deg"),
+        ("baselines.elevation_map.weights=[0, 0, 0]", "baselines.elevation_map.weights"),
+        ("baselines.elevation_map.weights=[1, 1]", "baselines.elevation_map.weights"),
+        ("baselines.elevation_map.footprint_radius_m=0.5", "baselines.elevation_map.footprint_radius_m"),
+    ],
+)
+def test_bad_baseline_value_is_one_line_naming_the_key(override, key):
+    """The baselines' parameters are range-checked config keys; the vehicle's footprint is not one of them."""
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.").replace("[", r"\[")) as exc:
+        load_config(overrides=[override])
+    assert "\n" not in str(exc.value)
+
+
+def test_evaluate_refuses_a_bad_baseline_key_with_one_line(tmp_path, capsys):
+    from evland3d.cli import main
+
+    rc = main(["evaluate", "--quick", "--set", "baselines.px4_slp.can_land_thr=1.5", "--out", str(tmp_path / "ev")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "baselines.px4_slp.can_land_thr" in err, err
+    assert not (tmp_path / "ev" / "results.csv").exists()

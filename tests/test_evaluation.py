@@ -10,8 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evland3d.assessment.baselines import Px4DescriptionParams, Px4DescriptionRule
+from evland3d.assessment.baselines import Px4DescriptionRule
 from evland3d.cli import main
+from evland3d.config import load_config
 from evland3d.evaluation.engines import run_dask, run_local
 from evland3d.evaluation.suite import BASELINE_SENSITIVITY, METHODS, SENSITIVITY, make_jobs, run_job
 from evland3d.sim.depth_camera import D435_640, DepthCamera, NoiseModel, look_down_pose
@@ -81,13 +82,13 @@ def _frame(scene, x=0.0, y=0.0, z=4.0, seed=0, k=0):
 
 def test_px4_baseline_lands_on_open_floor_and_keeps_its_footprint_off_a_box():
     open_floor = flat_floor_with_boxes(seed=0, n_boxes=0)
-    res = Px4DescriptionRule().step(_frame(open_floor))
+    res = Px4DescriptionRule.from_config(load_config()).step(_frame(open_floor))
     assert res.commit and np.hypot(*res.best.center_world[:2]) < 0.3  # the cell under the vehicle
 
     # a 1.2 m, 0.5 m tall box right under the camera: its top is "land" (flat) but the cells around
     # its edges have a large height spread, so the vote keeps the site off the edges
     box = with_obstacle(open_floor, (0.0, 0.0), 1.2, 0.5, 0.0)
-    base = Px4DescriptionRule()
+    base = Px4DescriptionRule.from_config(load_config())
     for k in range(3):
         res = base.step(_frame(box, k=k))
     assert res.commit
@@ -96,10 +97,19 @@ def test_px4_baseline_lands_on_open_floor_and_keeps_its_footprint_off_a_box():
     assert abs(edge) >= 0.3
 
 
+def test_px4_baseline_std_dev_key_set_in_the_config_changes_its_decision():
+    """Open floor at 4 m: the depth noise (2.4 cm std) is under the default 0.1 m, far over a 5 mm std_dev_max_m."""
+    f = _frame(flat_floor_with_boxes(seed=0, n_boxes=0))
+    assert Px4DescriptionRule.from_config(load_config()).step(f).commit
+    strict = load_config(None, ["baselines.px4_description.std_dev_max_m=0.005"])
+    res = Px4DescriptionRule.from_config(strict).step(f)
+    assert not res.commit and res.n_landable == 0
+
+
 def test_px4_baseline_has_no_site_without_enough_points():
     scene = flat_floor_with_boxes(seed=0, n_boxes=0)
     f = _frame(scene, z=9.5)  # 9.5 m up: a handful of points per 0.25 m cell at stride 8
-    res = Px4DescriptionRule(Px4DescriptionParams(pixel_stride=8, n_points_min=20)).step(f)
+    res = Px4DescriptionRule.from_config(load_config(None, ["cloud.pixel_stride=8"])).step(f)
     assert not res.commit and res.n_landable == 0
 
 

@@ -20,8 +20,8 @@ shows what the code adds to the description:
 4. A cell is "land" when its point count reaches ``n_points_min`` and its
    smoothed height standard deviation is at most ``std_dev_max_m``.
 5. Neighbourhood vote: a cell is landable when at least ``vote_share`` of the
-   cells within the vehicle footprint around it (a disk of ``footprint_radius_m``)
-   are land (unknown cells vote no).
+   cells within the vehicle footprint around it (a disk of ``footprint_radius_m``,
+   the config's ``feasibility.rho_min_m``) are land (unknown cells vote no).
 6. The site is the landable cell nearest the vehicle; it is committed as soon as
    one exists (the planner lands when the area under it is land).
 
@@ -30,7 +30,9 @@ smoothing weight; the cell size (0.25 m), the point threshold (20 points per
 cell, a few per cent of what a D435 at 4 m puts in a 0.25 m cell), the
 standard deviation threshold (0.1 m) and the vote share (0.9 over the
 0.55 m footprint disk) are typical values chosen here for this vehicle,
-because the description gives their meaning but not one fixed set.
+because the description gives their meaning but not one fixed set. They are
+the config section ``baselines.px4_description``
+(:class:`evland3d.assessment.baseline_params.Px4DescriptionParams`).
 The rule sees only per-cell height spread: a smooth slope or a step between
 cells does not show in it, which is its known failure mode.
 """
@@ -38,15 +40,22 @@ cells does not show in it, which is its known failure mode.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy import ndimage
 
+from evland3d.assessment.baseline_params import Px4DescriptionParams
 from evland3d.assessment.cues import disk_mask
 from evland3d.errors import FrameError
 from evland3d.geometry.camera import backproject, transform_points
 from evland3d.mapping.belief_grid import shifted
 from evland3d.types import CameraIntrinsics, Candidate, Frame
+
+if TYPE_CHECKING:
+    from evland3d.config import CloudConfig, Config
+
+__all__ = ["BaselineResult", "Px4DescriptionParams", "Px4DescriptionRule", "frame_depth_pose"]
 
 
 def frame_depth_pose(frame: Frame) -> tuple[np.ndarray, CameraIntrinsics, np.ndarray]:
@@ -54,20 +63,6 @@ def frame_depth_pose(frame: Frame) -> tuple[np.ndarray, CameraIntrinsics, np.nda
     if frame.depth_m is None or frame.intrinsics is None or frame.T_world_cam is None:
         raise FrameError(f"{frame.source}: frame {frame.index}: the baselines need depth, intrinsics and a pose")
     return frame.depth_m, frame.intrinsics, np.asarray(frame.T_world_cam, float)
-
-
-@dataclass
-class Px4DescriptionParams:
-    cell_m: float = 0.25
-    grid_size_m: float = 10.0
-    alpha: float = 0.9  # weight of the history in the moving average
-    n_points_min: int = 20
-    std_dev_max_m: float = 0.10
-    vote_share: float = 0.9
-    footprint_radius_m: float = 0.55
-    pixel_stride: int = 1
-    min_range_m: float = 0.2
-    max_range_m: float = 10.0
 
 
 @dataclass
@@ -84,17 +79,26 @@ class Px4DescriptionRule:
     """Vehicle-centred running height statistics, land test, neighbourhood vote (see the module docstring).
 
     Layers are (n, n), row = y index; cell (0, 0)'s lower-left corner is ``origin_xy``.
+    ``cloud``: the point cloud settings (the config's ``cloud`` section); ``footprint_radius_m``:
+    the radius of the vote's footprint disk (m).
     """
 
-    def __init__(self, params: Px4DescriptionParams | None = None):
-        self.p = params or Px4DescriptionParams()
+    def __init__(self, params: Px4DescriptionParams, *, cloud: CloudConfig, footprint_radius_m: float):
+        self.p = params
+        self.cloud = cloud
+        self.footprint_radius_m = float(footprint_radius_m)
         self.n = int(round(self.p.grid_size_m / self.p.cell_m))
         self.origin_xy: np.ndarray | None = None
         self.count = np.zeros((self.n, self.n))  # smoothed points per cell
         self.mean_z = np.full((self.n, self.n), np.nan)
         self.var_z = np.full((self.n, self.n), np.nan)
-        r = int(np.floor(self.p.footprint_radius_m / self.p.cell_m + 1e-9))
+        r = int(np.floor(self.footprint_radius_m / self.p.cell_m + 1e-9))
         self._vote_fp = disk_mask(r).astype(float)
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> Px4DescriptionRule:
+        """``baselines.px4_description``, the ``cloud`` section, and ``feasibility.rho_min_m`` as the footprint."""
+        return cls(cfg.baselines.px4_description, cloud=cfg.cloud, footprint_radius_m=cfg.feasibility.rho_min_m)
 
     def _recentre(self, center_xy: np.ndarray) -> None:
         cell = self.p.cell_m
@@ -111,8 +115,8 @@ class Px4DescriptionRule:
         """Fuse one depth frame with a pose; returns the landable cell nearest the vehicle."""
         p = self.p
         depth_m, intrinsics, T = frame_depth_pose(frame)
-        pts = backproject(depth_m, intrinsics, p.pixel_stride, p.min_range_m, p.max_range_m)
-        pts = transform_points(T, pts)
+        cl = self.cloud
+        pts = transform_points(T, backproject(depth_m, intrinsics, cl.pixel_stride, cl.min_range_m, cl.max_range_m))
         self._recentre(T[:2, 3])
         assert self.origin_xy is not None  # set by _recentre
         ix = np.floor((pts[:, 0] - self.origin_xy[0]) / p.cell_m).astype(np.int64)
@@ -150,7 +154,7 @@ class Px4DescriptionRule:
         site = Candidate(
             region_id=1,
             center_world=np.array([cx[k], cy[k], self.mean_z[yy[k], xx[k]]]),
-            radius_m=p.footprint_radius_m,
+            radius_m=self.footprint_radius_m,
             belief=float(votes[yy[k], xx[k]] / self._vote_fp.sum()),
             area_m2=p.cell_m**2,
             feasible=True,

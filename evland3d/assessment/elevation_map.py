@@ -40,6 +40,9 @@ footprint check; the site is the most traversable feasible cell.
    the feasible cell of highest footprint traversability (ties: the nearest
    to the vehicle), committed as soon as one exists.
 
+The parameters are the config section ``baselines.elevation_map``
+(:class:`evland3d.assessment.baseline_params.ElevationMapParams`).
+
 Scaling to this vehicle and sensor, and differences from the code:
 
 - The map resolution is 0.1 m (the main method's grid cell; the demos use
@@ -61,47 +64,22 @@ Scaling to this vehicle and sensor, and differences from the code:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
+from evland3d.assessment.baseline_params import ElevationMapParams
 from evland3d.assessment.baselines import BaselineResult, frame_depth_pose
 from evland3d.assessment.cues import disk_mask
 from evland3d.geometry.camera import backproject, transform_points
 from evland3d.mapping.belief_grid import shifted
 from evland3d.types import Candidate, Frame
 
+if TYPE_CHECKING:
+    from evland3d.config import CloudConfig, Config
 
-@dataclass
-class ElevationMapParams:
-    resolution_m: float = 0.1
-    length_m: float = 10.0
-    # StructuredLightSensorProcessor: normal std = a + b (Z - c)^2 + d Z^e, lateral std = lateral_factor Z
-    normal_factor_a: float = 0.0
-    normal_factor_b: float = 0.0015  # the simulated D435's range_sigma_per_m2
-    normal_factor_c: float = 0.0
-    normal_factor_d: float = 0.0
-    normal_factor_e: float = 0.0
-    lateral_factor: float = 0.0
-    # ElevationMapping::readParameters defaults
-    min_variance_m2: float = 0.003**2
-    max_variance_m2: float = 0.03**2
-    mahalanobis_distance_threshold: float = 2.5
-    multi_height_noise_m2: float = 0.003**2
-    # traversability filters (scaled as the module docstring says)
-    estimation_radius_m: float = 0.1
-    slope_critical_deg: float = 10.0
-    step_critical_m: float = 0.05
-    roughness_critical_m: float = 0.02
-    weights: tuple[float, float, float] = (2.0, 2.0, 1.0)  # slope, step, roughness
-    # footprint: the vehicle radius plus checkCircularFootprintPath's 0.15 m offset
-    footprint_radius_m: float = 0.475
-    footprint_offset_m: float = 0.15
-    # this project's point cloud
-    pixel_stride: int = 1
-    min_range_m: float = 0.2
-    max_range_m: float = 10.0
+__all__ = ["ElevationMapBaseline", "ElevationMapParams", "fuse_points", "traversability"]
 
 
 def fuse_points(
@@ -199,16 +177,37 @@ def traversability(h: np.ndarray, p: ElevationMapParams) -> dict[str, np.ndarray
 
 
 class ElevationMapBaseline:
-    """Elevation map + traversability + footprint (see the module docstring). Layers (n, n), row = y index."""
+    """Elevation map + traversability + footprint (see the module docstring). Layers (n, n), row = y index.
 
-    def __init__(self, params: ElevationMapParams | None = None):
-        self.p = params or ElevationMapParams()
+    ``cloud``: the point cloud settings (the config's ``cloud`` section); ``vehicle_radius_m``: the
+    footprint's radius before ``footprint_offset_m`` (m); ``normal_factor_b``: the sensor model's
+    depth std coefficient b (m^-1: std = b Z^2 with a = c = d = 0).
+    """
+
+    def __init__(
+        self, params: ElevationMapParams, *, cloud: CloudConfig, vehicle_radius_m: float, normal_factor_b: float
+    ):
+        self.p = params
+        self.cloud = cloud
+        self.vehicle_radius_m = float(vehicle_radius_m)
+        self.normal_factor_b = float(normal_factor_b)
         self.n = int(round(self.p.length_m / self.p.resolution_m))
         self.origin_xy: np.ndarray | None = None
         self.h = np.full((self.n, self.n), np.nan)
         self.var = np.full((self.n, self.n), np.nan)
-        r_cells = (self.p.footprint_radius_m + self.p.footprint_offset_m) / self.p.resolution_m
+        r_cells = (self.vehicle_radius_m + self.p.footprint_offset_m) / self.p.resolution_m
         self.footprint = disk_mask(int(np.floor(r_cells + 1e-9)))
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> ElevationMapBaseline:
+        """``baselines.elevation_map``, the ``cloud`` section, ``sim.vehicle.footprint_diameter_m`` / 2 as the
+        vehicle radius and ``sim.camera.range_sigma_per_m2`` as ``normal_factor_b`` (the simulated D435)."""
+        return cls(
+            cfg.baselines.elevation_map,
+            cloud=cfg.cloud,
+            vehicle_radius_m=cfg.sim.vehicle.footprint_diameter_m / 2.0,
+            normal_factor_b=cfg.sim.camera.range_sigma_per_m2,
+        )
 
     def _recentre(self, center_xy: np.ndarray) -> None:
         res = self.p.resolution_m
@@ -226,7 +225,7 @@ class ElevationMapBaseline:
         Z = pts_cam[:, 2]
         sd_n = (
             p.normal_factor_a
-            + p.normal_factor_b * (Z - p.normal_factor_c) ** 2
+            + self.normal_factor_b * (Z - p.normal_factor_c) ** 2
             + p.normal_factor_d * Z**p.normal_factor_e
         )
         sd_l = p.lateral_factor * Z
@@ -272,7 +271,7 @@ class ElevationMapBaseline:
         site = Candidate(
             region_id=1,
             center_world=np.array([cx[best], cy[best], self.h[j, i]]),
-            radius_m=p.footprint_radius_m + p.footprint_offset_m,
+            radius_m=self.vehicle_radius_m + p.footprint_offset_m,
             belief=float(fp_trav[j, i]),
             area_m2=float(n_fp) * p.resolution_m**2,
             feasible=True,
@@ -284,9 +283,9 @@ class ElevationMapBaseline:
 
     def step(self, frame: Frame) -> BaselineResult:
         """Fuse one depth frame with its pose; commits the most traversable feasible cell as soon as one exists."""
-        p = self.p
         depth_m, intrinsics, T = frame_depth_pose(frame)
-        pts = backproject(depth_m, intrinsics, p.pixel_stride, p.min_range_m, p.max_range_m)
+        cl = self.cloud
+        pts = backproject(depth_m, intrinsics, cl.pixel_stride, cl.min_range_m, cl.max_range_m)
         self.add_points(pts, T)
         site, n_ok = self.select(T[:2, 3])
         return BaselineResult(frame.index, site, site is not None, n_ok)

@@ -28,7 +28,8 @@ Port of the landing decision of ``PX4/PX4-Avoidance`` (BSD-3-Clause, Copyright
   ``i * stride`` (i = 1 .. n_iterations - 1) along the 8 directions of
   ``exploration_pattern`` in its order; the first landable patch is the site.
 
-Defaults are the published ones: ``cfg/safe_landing_planner_node.cfg``
+Defaults are the published ones (the config section ``baselines.px4_slp``,
+:class:`evland3d.assessment.baseline_params.Px4SlpParams`): ``cfg/safe_landing_planner_node.cfg``
 (n_points_threshold 100, std_dev_threshold 0.2 m, smoothing_size 5,
 mean_diff_thr 0.1 m, max_n_mean_diff_cells 70, min_n_land_cells 70, grid_size
 10 m, cell_size 0.25 m, alpha 0.9) and ``cfg/waypoint_generator_node.cfg``
@@ -70,44 +71,24 @@ Where this port differs from the code, and why:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy import ndimage
 
+from evland3d.assessment.baseline_params import Px4SlpParams
 from evland3d.assessment.baselines import BaselineResult, frame_depth_pose
 from evland3d.geometry.camera import backproject, transform_points
 from evland3d.mapping.belief_grid import shifted
 from evland3d.types import Candidate, Frame
 
+if TYPE_CHECKING:
+    from evland3d.config import CloudConfig, Config
+
+__all__ = ["EXPLORATION_PATTERN", "Px4SafeLandingPlanner", "Px4SlpParams", "land_mask", "neighbourhood_tests"]
+
 #: waypoint_generator.hpp ``exploration_pattern``: (x index, y index) steps, in this order
 EXPLORATION_PATTERN = ((1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1))
-
-
-@dataclass
-class Px4SlpParams:
-    """The planner's parameters, published defaults (see the module docstring)."""
-
-    # safe_landing_planner_node.cfg
-    n_points_threshold: float = 100.0
-    std_dev_threshold_m: float = 0.2
-    smoothing_size: int = 5
-    mean_diff_thr_m: float = 0.1
-    max_n_mean_diff_cells: int = 70
-    min_n_land_cells: int = 70
-    grid_size_m: float = 10.0
-    cell_size_m: float = 0.25
-    alpha: float = 0.9
-    # waypoint_generator_node.cfg / waypoint_generator.hpp
-    beta: float = 0.9
-    can_land_thr: float = 0.4
-    smoothing_land_cell: int = 6
-    stride: int = 1
-    loiter_grids: int = 21  # runLoiter accumulates while abs(seq - start) <= 20
-    # this project's point cloud
-    pixel_stride: int = 1
-    min_range_m: float = 0.2
-    max_range_m: float = 10.0
 
 
 def land_mask(smoothing_land_cell: int) -> np.ndarray:
@@ -137,10 +118,14 @@ def neighbourhood_tests(land: np.ndarray, mean: np.ndarray, p: Px4SlpParams) -> 
 
 
 class Px4SafeLandingPlanner:
-    """The ported planner. Layers are (n, n), row = y index; cell (0, 0)'s lower-left corner is ``origin_xy``."""
+    """The ported planner. Layers are (n, n), row = y index; cell (0, 0)'s lower-left corner is ``origin_xy``.
 
-    def __init__(self, params: Px4SlpParams | None = None):
-        self.p = params or Px4SlpParams()
+    ``cloud``: the point cloud settings (the config's ``cloud`` section).
+    """
+
+    def __init__(self, params: Px4SlpParams, *, cloud: CloudConfig):
+        self.p = params
+        self.cloud = cloud
         self.n = int(np.ceil(self.p.grid_size_m / self.p.cell_size_m - 1e-9))
         self.origin_xy: np.ndarray | None = None
         self.mean = np.zeros((self.n, self.n))
@@ -150,6 +135,11 @@ class Px4SafeLandingPlanner:
         self.hysteresis = np.zeros((self.n, self.n))
         self.n_grids = 0
         self.mask = land_mask(self.p.smoothing_land_cell)
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> Px4SafeLandingPlanner:
+        """``baselines.px4_slp`` and the ``cloud`` section."""
+        return cls(cfg.baselines.px4_slp, cloud=cfg.cloud)
 
     def _recentre(self, position_xy: np.ndarray) -> None:
         cell = self.p.cell_size_m
@@ -214,7 +204,8 @@ class Px4SafeLandingPlanner:
         """Fuse one depth frame with its pose; commits the first landable patch once the loiter window is full."""
         p = self.p
         depth_m, intrinsics, T = frame_depth_pose(frame)
-        pts = backproject(depth_m, intrinsics, p.pixel_stride, p.min_range_m, p.max_range_m)
+        cl = self.cloud
+        pts = backproject(depth_m, intrinsics, cl.pixel_stride, cl.min_range_m, cl.max_range_m)
         self.update_points(transform_points(T, pts), T[:2, 3])
         n_landable = int((self.hysteresis > p.can_land_thr).sum())
         if self.n_grids < p.loiter_grids:

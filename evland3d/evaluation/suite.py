@@ -24,10 +24,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from evland3d.assessment.baselines import Px4DescriptionParams, Px4DescriptionRule
-from evland3d.assessment.elevation_map import ElevationMapBaseline, ElevationMapParams
-from evland3d.assessment.px4_slp import Px4SafeLandingPlanner, Px4SlpParams
-from evland3d.config import load_config
+from evland3d.assessment.baselines import Px4DescriptionRule
+from evland3d.assessment.elevation_map import ElevationMapBaseline
+from evland3d.assessment.px4_slp import Px4SafeLandingPlanner
+from evland3d.config import BaselinesConfig, load_config
 from evland3d.errors import ConfigError, FrameError
 from evland3d.types import CameraIntrinsics, Frame
 
@@ -110,7 +110,11 @@ SENSITIVITY: list[tuple[str, str, list[str]]] = [
 ]
 DEFAULT_VALUE = {"alpha": "0.95", "tau": "0.75", "weights": "f0.4 s0.2 o0.4", "obstacle midpoint (m)": "0.04"}
 
-#: the baselines' own main thresholds, swept the same way: (method, parameter, value label, params field, value)
+#: the config section of each baseline's own parameters (``baselines.<section>.<field>``)
+BASELINE_SECTION = {"px4_rule_description": "px4_description", "px4_slp": "px4_slp", "elevmap": "elevation_map"}
+
+#: the baselines' own main thresholds, swept the same way: (method, parameter, value label, field of the method's
+#: ``baselines.<section>``, value); each variant is the config override ``baselines.<section>.<field>=<value>``
 BASELINE_SENSITIVITY: list[tuple[str, str, str, str, float]] = [
     ("px4_rule_description", "std_dev_max (m)", "0.05", "std_dev_max_m", 0.05),
     ("px4_rule_description", "std_dev_max (m)", "0.2", "std_dev_max_m", 0.2),
@@ -133,17 +137,10 @@ BASELINE_SENSITIVITY: list[tuple[str, str, str, str, float]] = [
     ("elevmap", "roughness critical (m)", "0.01", "roughness_critical_m", 0.01),
     ("elevmap", "roughness critical (m)", "0.04", "roughness_critical_m", 0.04),
 ]
+#: the default of each swept baseline parameter, labelled like the sweep's values
 BASELINE_DEFAULT_VALUE = {
-    ("px4_rule_description", "std_dev_max (m)"): "0.1",
-    ("px4_rule_description", "vote_share"): "0.9",
-    ("px4_slp", "std_dev_threshold (m)"): "0.2",
-    ("px4_slp", "mean_diff_thr (m)"): "0.1",
-    ("px4_slp", "max_n_mean_diff_cells"): "70",
-    ("px4_slp", "smoothing_land_cell"): "6",
-    ("px4_slp", "can_land_thr"): "0.4",
-    ("elevmap", "slope critical (deg)"): "10",
-    ("elevmap", "step critical (m)"): "0.05",
-    ("elevmap", "roughness critical (m)"): "0.02",
+    (m, p): f"{getattr(getattr(BaselinesConfig(), BASELINE_SECTION[m]), field):g}"
+    for m, p, _, field, _ in BASELINE_SENSITIVITY
 }
 
 
@@ -176,11 +173,10 @@ def make_jobs(
         {
             "name": f"sens:{m}:{p}={v}",
             "kind": METHODS[m][0],
-            "overrides": [],
+            "overrides": [f"baselines.{BASELINE_SECTION[m]}.{field}={x}"],
             "param": p,
             "value": v,
             "sweep_of": m,
-            "params": {field: x},
         }
         for m, p, v, field, x in BASELINE_SENSITIVITY
     ]
@@ -235,30 +231,19 @@ def search_poses(cfg, ground_z_m: float, n_frames: int):
     return poses
 
 
-def make_method(kind: str, cfg, params: dict):
-    """One compared method built from the resolved config (the cloud settings and the vehicle come from it).
-
-    ``params`` overrides fields of the baseline's parameter dataclass (the sensitivity sweep).
-    """
+def make_method(kind: str, cfg):
+    """One compared method built from the resolved config: its own parameters from ``baselines.*``,
+    the point cloud and the vehicle from the sections the main method uses."""
     from evland3d.pipeline import SitePipeline
 
-    c = cfg.cloud
-    cloud = {"pixel_stride": c.pixel_stride, "min_range_m": c.min_range_m, "max_range_m": c.max_range_m}
     if kind == "pipeline":
         return SitePipeline(cfg)
     if kind == "px4_desc":
-        return Px4DescriptionRule(Px4DescriptionParams(footprint_radius_m=cfg.feasibility.rho_min_m, **cloud, **params))
+        return Px4DescriptionRule.from_config(cfg)
     if kind == "px4_slp":
-        return Px4SafeLandingPlanner(Px4SlpParams(**cloud, **params))
+        return Px4SafeLandingPlanner.from_config(cfg)
     if kind == "elevmap":
-        return ElevationMapBaseline(
-            ElevationMapParams(
-                normal_factor_b=cfg.sim.camera.range_sigma_per_m2,
-                footprint_radius_m=cfg.sim.vehicle.footprint_diameter_m / 2.0,
-                **cloud,
-                **params,
-            )
-        )
+        return ElevationMapBaseline.from_config(cfg)
     raise ConfigError(f"unknown method kind {kind!r}")
 
 
@@ -298,7 +283,7 @@ def run_job(spec: dict) -> list[dict]:
     runners, rows, step_s = [], [], []
     for m in spec["methods"]:
         cfg = load_config(None, spec["base_overrides"] + m["overrides"])
-        algo = make_method(m["kind"], cfg, m.get("params") or {})
+        algo = make_method(m["kind"], cfg)
         rows.append(
             {
                 "case": spec["case"],
