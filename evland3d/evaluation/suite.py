@@ -282,40 +282,8 @@ def run_job(spec: dict) -> list[dict]:
 
     runners, rows, step_s = [], [], []
     for m in spec["methods"]:
-        cfg = load_config(None, spec["base_overrides"] + m["overrides"])
-        algo = make_method(m["kind"], cfg)
-        rows.append(
-            {
-                "case": spec["case"],
-                "scene": case.scene,
-                "seed": seed,
-                "method": m["name"],
-                "param": m["param"],
-                "value": m["value"],
-                "sweep_of": m.get("sweep_of"),
-                "source": "search frames",
-                "has_site": has_site,
-                "committed": False,
-                "decision_time_s": None,
-                "decision_frame": None,
-                "site_x_m": None,
-                "site_y_m": None,
-                "site_radius_m": None,
-                "true_clearance_m": None,
-                "unsafe": False,
-                "correct_no_site": None,
-                "frames": 0,
-                "landed": None,
-                "crashed": None,
-                "touchdown_error_m": None,
-                "outcome": None,
-                "crosscheck_runs": 0,
-                "crosscheck_refusals": 0,
-                "crosscheck_failed": None,
-                "crosscheck_ms": None,
-            }
-        )
-        runners.append(algo)
+        runners.append(make_method(m["kind"], load_config(None, spec["base_overrides"] + m["overrides"])))
+        rows.append(_method_row(spec, case, m, has_site))
         step_s.append([])
     open_ = set(range(len(runners)))
     rate = base.rate_hz or 10.0
@@ -337,18 +305,7 @@ def run_job(spec: dict) -> list[dict]:
             except FrameError as exc:
                 log.debug("%s seed %d %s: frame %d skipped: %s", spec["case"], seed, rows[i]["method"], k, exc)
                 continue
-            check = getattr(res, "crosscheck", None)
-            if check is not None and "crosscheck" in res.latency_ms:  # the check ran at this frame
-                rows[i]["crosscheck_runs"] += 1
-                if not check.ok:
-                    rows[i]["crosscheck_refusals"] += 1
-                    failed = (rows[i]["crosscheck_failed"] or "").split() + check.failed
-                    rows[i]["crosscheck_failed"] = " ".join(dict.fromkeys(failed))  # the failed tests, in order
-            if res.commit:
-                if check is not None:
-                    rows[i]["crosscheck_ms"] = res.latency_ms.get("crosscheck")
-                rows[i].update(committed=True, decision_time_s=round(k / rate, 2), decision_frame=k)
-                _score(rows[i], res.best, clearance, radius)
+            if _take_result(rows[i], res, k, rate, clearance, radius):
                 open_.discard(i)
     for r, ts in zip(rows, step_s):
         if not has_site:
@@ -360,6 +317,58 @@ def run_job(spec: dict) -> list[dict]:
     for r in rows:
         r["job_wall_s"] = wall
     return rows
+
+
+def _method_row(spec: dict, case: Case, m: dict, has_site: bool) -> dict:
+    """The result row of one method on one (case, seed), before any frame: nothing committed."""
+    return {
+        "case": spec["case"],
+        "scene": case.scene,
+        "seed": spec["seed"],
+        "method": m["name"],
+        "param": m["param"],
+        "value": m["value"],
+        "sweep_of": m.get("sweep_of"),
+        "source": "search frames",
+        "has_site": has_site,
+        "committed": False,
+        "decision_time_s": None,
+        "decision_frame": None,
+        "site_x_m": None,
+        "site_y_m": None,
+        "site_radius_m": None,
+        "true_clearance_m": None,
+        "unsafe": False,
+        "correct_no_site": None,
+        "frames": 0,
+        "landed": None,
+        "crashed": None,
+        "touchdown_error_m": None,
+        "outcome": None,
+        "crosscheck_runs": 0,
+        "crosscheck_refusals": 0,
+        "crosscheck_failed": None,
+        "crosscheck_ms": None,
+    }
+
+
+def _take_result(row: dict, res, k: int, rate_hz: float, clearance, radius_m: float) -> bool:
+    """Note a method's result at frame ``k`` in its ``row`` (cross-check runs and refusals, the commit,
+    scored against the truth); True when it committed (the method is done with this job)."""
+    check = getattr(res, "crosscheck", None)
+    if check is not None and "crosscheck" in res.latency_ms:  # the check ran at this frame
+        row["crosscheck_runs"] += 1
+        if not check.ok:
+            row["crosscheck_refusals"] += 1
+            failed = (row["crosscheck_failed"] or "").split() + check.failed
+            row["crosscheck_failed"] = " ".join(dict.fromkeys(failed))  # the failed tests, in order
+    if not res.commit:
+        return False
+    if check is not None:
+        row["crosscheck_ms"] = res.latency_ms.get("crosscheck")
+    row.update(committed=True, decision_time_s=round(k / rate_hz, 2), decision_frame=k)
+    _score(row, res.best, clearance, radius_m)
+    return True
 
 
 def _closed_loop(spec: dict, case: Case, scene, radius: float, has_site: bool) -> dict:
