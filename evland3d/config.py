@@ -445,159 +445,199 @@ def _merge(obj, data: dict, prefix: str = "") -> None:
             setattr(obj, key, _check_value(dotted, value, typ))
 
 
+def _need(ok: bool, key: str, what: str) -> None:
+    if not ok:
+        raise ConfigError(f"config key '{key}' {what}")
+
+
 def _validate(cfg: Config) -> None:
-    """Range checks that types alone cannot express."""
+    """Range checks that types alone cannot express, section by section; the first failing one is the error."""
+    _check_parameter_sections(cfg)
+    _check_method(cfg)
+    _check_inputs(cfg)
+    _check_simulator(cfg)
+    _check_live_and_gravity(cfg)
+    _check_sizes(cfg)
+    _check_crosscheck(cfg)
 
-    def need(ok: bool, key: str, what: str):
-        if not ok:
-            raise ConfigError(f"config key '{key}' {what}")
 
+def _check_parameter_sections(cfg: Config) -> None:
+    """The sections that check themselves (``problems()``): supervisor, tracker, the baselines."""
     for section in ("supervisor", "tracker"):
         for name, what in getattr(cfg, section).problems():
-            need(False, f"{section}.{name}", what)
+            _need(False, f"{section}.{name}", what)
     for section in ("px4_description", "px4_slp", "elevation_map"):
         for name, what in getattr(cfg.baselines, section).problems():
-            need(False, f"baselines.{section}.{name}", what)
+            _need(False, f"baselines.{section}.{name}", what)
+
+
+def _check_method(cfg: Config) -> None:
+    """The method: likelihood, belief, footprint, servo and execution, grid, cloud and cues."""
     lk, b = cfg.likelihood, cfg.belief
     for name in ("w_f", "w_s", "w_o"):
-        need(getattr(lk, name) >= 0, f"likelihood.{name}", "must be >= 0")
-    need(lk.w_f + lk.w_s + lk.w_o > 0, "likelihood.w_f", "and w_s, w_o must not all be 0")
-    need(0 < lk.p_min < 0.5 < lk.p_max < 1, "likelihood.p_min", "and p_max need 0 < p_min < 0.5 < p_max < 1")
+        _need(getattr(lk, name) >= 0, f"likelihood.{name}", "must be >= 0")
+    _need(lk.w_f + lk.w_s + lk.w_o > 0, "likelihood.w_f", "and w_s, w_o must not all be 0")
+    _need(0 < lk.p_min < 0.5 < lk.p_max < 1, "likelihood.p_min", "and p_max need 0 < p_min < 0.5 < p_max < 1")
     for name in ("flatness_scale_m", "slope_scale_deg", "obstacle_scale_m", "sharpness"):
-        need(getattr(lk, name) > 0, f"likelihood.{name}", "must be > 0")
-    need(0.5 < b.alpha <= 1.0, "belief.alpha", "must be in (0.5, 1]")
-    need(0.0 < b.b0 < 1.0, "belief.b0", "must be in (0, 1)")
-    need(0.5 < b.tau < 1.0, "belief.tau", "must be in (0.5, 1)")
-    need(b.min_frames >= 1, "belief.min_frames", "must be >= 1")
-    need(cfg.feasibility.rho_min_m >= 0, "feasibility.rho_min_m", "must be >= 0")
+        _need(getattr(lk, name) > 0, f"likelihood.{name}", "must be > 0")
+    _need(0.5 < b.alpha <= 1.0, "belief.alpha", "must be in (0.5, 1]")
+    _need(0.0 < b.b0 < 1.0, "belief.b0", "must be in (0, 1)")
+    _need(0.5 < b.tau < 1.0, "belief.tau", "must be in (0.5, 1)")
+    _need(b.min_frames >= 1, "belief.min_frames", "must be >= 1")
+    _need(cfg.feasibility.rho_min_m >= 0, "feasibility.rho_min_m", "must be >= 0")
     # the servo's limits bound every command sent to the vehicle: a typo (1e6 m/s) must not lift them
-    need(0.01 <= cfg.ibvs.gain <= 10, "ibvs.gain", "must be in [0.01, 10]")
-    need(0 < cfg.ibvs.v_xy_max_mps <= 5.0, "ibvs.v_xy_max_mps", "must be in (0, 5] m/s")
-    need(0 < cfg.ibvs.v_z_max_mps <= 5.0, "ibvs.v_z_max_mps", "must be in (0, 5] m/s")
-    need(cfg.execution.mode in EXECUTION_MODES, "execution.mode", f"must be one of {', '.join(EXECUTION_MODES)}")
-    need(cfg.execution.autopilot in AUTOPILOTS, "execution.autopilot", f"must be one of {', '.join(AUTOPILOTS)}")
-    need(cfg.rate_hz >= 0, "rate_hz", "must be >= 0")
+    _need(0.01 <= cfg.ibvs.gain <= 10, "ibvs.gain", "must be in [0.01, 10]")
+    _need(0 < cfg.ibvs.v_xy_max_mps <= 5.0, "ibvs.v_xy_max_mps", "must be in (0, 5] m/s")
+    _need(0 < cfg.ibvs.v_z_max_mps <= 5.0, "ibvs.v_z_max_mps", "must be in (0, 5] m/s")
+    _need(cfg.execution.mode in EXECUTION_MODES, "execution.mode", f"must be one of {', '.join(EXECUTION_MODES)}")
+    _need(cfg.execution.autopilot in AUTOPILOTS, "execution.autopilot", f"must be one of {', '.join(AUTOPILOTS)}")
+    _need(cfg.rate_hz >= 0, "rate_hz", "must be >= 0")
     g = cfg.grid
-    need(0.01 <= g.resolution_m <= 1.0, "grid.resolution_m", "must be in [0.01, 1] m")
-    need(g.size_m >= 10 * g.resolution_m, "grid.size_m", "must be at least 10 cells")
-    need(g.size_m / g.resolution_m <= 4000, "grid.size_m", "gives more than 4000 cells per side")
-    need(0 < g.recenter_m < g.size_m / 2, "grid.recenter_m", "must be in (0, size_m / 2)")
-    need(cfg.cloud.pixel_stride >= 1, "cloud.pixel_stride", "must be >= 1")
-    need(0 <= cfg.cloud.min_range_m < cfg.cloud.max_range_m, "cloud.min_range_m", "must be >= 0 and < max_range_m")
+    _need(0.01 <= g.resolution_m <= 1.0, "grid.resolution_m", "must be in [0.01, 1] m")
+    _need(g.size_m >= 10 * g.resolution_m, "grid.size_m", "must be at least 10 cells")
+    _need(g.size_m / g.resolution_m <= 4000, "grid.size_m", "gives more than 4000 cells per side")
+    _need(0 < g.recenter_m < g.size_m / 2, "grid.recenter_m", "must be in (0, size_m / 2)")
+    _need(cfg.cloud.pixel_stride >= 1, "cloud.pixel_stride", "must be >= 1")
+    _need(0 <= cfg.cloud.min_range_m < cfg.cloud.max_range_m, "cloud.min_range_m", "must be >= 0 and < max_range_m")
     c = cfg.cues
     for name in ("flatness_window_m", "slope_window_m"):
-        need(getattr(c, name) >= 2 * g.resolution_m, f"cues.{name}", "must span at least 2 grid cells")
-    need(c.obstacle_radius_m >= 0, "cues.obstacle_radius_m", "must be >= 0")
-    need(c.min_points_per_cell >= 1, "cues.min_points_per_cell", "must be >= 1")
+        _need(getattr(c, name) >= 2 * g.resolution_m, f"cues.{name}", "must span at least 2 grid cells")
+    _need(c.obstacle_radius_m >= 0, "cues.obstacle_radius_m", "must be >= 0")
+    _need(c.min_points_per_cell >= 1, "cues.min_points_per_cell", "must be >= 1")
+
+
+def _check_inputs(cfg: Config) -> None:
+    """The readers: ROS topic names, the RealSense camera."""
     for name in ("depth_topic", "info_topic", "imu_topic", "pose_topic"):
         topic = getattr(cfg.io, name)
-        need(
+        _need(
             topic is None or (topic.startswith("/") and len(topic) > 1 and not any(c.isspace() for c in topic)),
             f"io.{name}",
             "must be null or a ROS topic name starting with '/'",
         )
     rs = cfg.realsense
-    need(rs.width > 0 and rs.height > 0 and rs.fps > 0, "realsense.width", "height and fps must be > 0")
-    need(rs.decimation in (1, 2, 3, 4, 5, 6, 7, 8), "realsense.decimation", "must be 1..8")
-    need(rs.timeout_s > 0, "realsense.timeout_s", "must be > 0")
+    _need(rs.width > 0 and rs.height > 0 and rs.fps > 0, "realsense.width", "height and fps must be > 0")
+    _need(rs.decimation in (1, 2, 3, 4, 5, 6, 7, 8), "realsense.decimation", "must be 1..8")
+    _need(rs.timeout_s > 0, "realsense.timeout_s", "must be > 0")
+
+
+def _check_simulator(cfg: Config) -> None:
+    """The simulator and the search it flies."""
     sc = cfg.sim.camera
-    need(
+    _need(
         sc.width > 0 and sc.height > 0 and sc.fx > 0 and sc.fy > 0, "sim.camera.fx", "and fy, width, height must be > 0"
     )
-    need(0 <= sc.min_range_m < sc.max_range_m, "sim.camera.min_range_m", "must be >= 0 and < max_range_m")
+    _need(0 <= sc.min_range_m < sc.max_range_m, "sim.camera.min_range_m", "must be >= 0 and < max_range_m")
     for name in ("dropout_prob", "edge_dropout_prob", "flying_pixel_prob"):
-        need(0 <= getattr(sc, name) <= 1, f"sim.camera.{name}", "must be in [0, 1]")
-    need(sc.exposure_s >= 0, "sim.camera.exposure_s", "must be >= 0")
-    need(sc.renderer in SIM_RENDERERS, "sim.camera.renderer", f"must be one of {', '.join(SIM_RENDERERS)}")
-    need(
+        _need(0 <= getattr(sc, name) <= 1, f"sim.camera.{name}", "must be in [0, 1]")
+    _need(sc.exposure_s >= 0, "sim.camera.exposure_s", "must be >= 0")
+    _need(sc.renderer in SIM_RENDERERS, "sim.camera.renderer", f"must be one of {', '.join(SIM_RENDERERS)}")
+    _need(
         cfg.sim.intruder_size_m > 0 and cfg.sim.intruder_height_m > 0,
         "sim.intruder_size_m",
         "and intruder_height_m must be > 0",
     )
     sv = cfg.sim.vehicle
-    need(sv.footprint_diameter_m > 0, "sim.vehicle.footprint_diameter_m", "must be > 0")
-    need(
+    _need(sv.footprint_diameter_m > 0, "sim.vehicle.footprint_diameter_m", "must be > 0")
+    _need(
         sv.velocity_time_constant_s > 0 and sv.accel_max_mps2 > 0,
         "sim.vehicle.accel_max_mps2",
         "and velocity_time_constant_s must be > 0",
     )
-    need(0 < sv.tilt_max_deg < 60, "sim.vehicle.tilt_max_deg", "must be in (0, 60)")
-    need(cfg.sim.search.altitude_m > 0, "sim.search.altitude_m", "must be > 0")
+    _need(0 < sv.tilt_max_deg < 60, "sim.vehicle.tilt_max_deg", "must be in (0, 60)")
+    _need(cfg.sim.search.altitude_m > 0, "sim.search.altitude_m", "must be > 0")
     se = cfg.search
-    need(se.pattern in SEARCH_PATTERNS, "search.pattern", f"must be one of {', '.join(SEARCH_PATTERNS)}")
-    need(0 < se.speed_mps <= 5.0, "search.speed_mps", "must be in (0, 5] m/s")
-    need(0 < se.spiral_step_m <= 50.0, "search.spiral_step_m", "must be in (0, 50] m")
-    need(se.time_limit_s > 0, "search.time_limit_s", "must be > 0")
-    need(cfg.sim.step_hz >= cfg.rate_hz > 0 or cfg.rate_hz == 0, "sim.step_hz", "must be >= rate_hz")
+    _need(se.pattern in SEARCH_PATTERNS, "search.pattern", f"must be one of {', '.join(SEARCH_PATTERNS)}")
+    _need(0 < se.speed_mps <= 5.0, "search.speed_mps", "must be in (0, 5] m/s")
+    _need(0 < se.spiral_step_m <= 50.0, "search.spiral_step_m", "must be in (0, 50] m")
+    _need(se.time_limit_s > 0, "search.time_limit_s", "must be > 0")
+    _need(cfg.sim.step_hz >= cfg.rate_hz > 0 or cfg.rate_hz == 0, "sim.step_hz", "must be >= rate_hz")
+
+
+def _check_live_and_gravity(cfg: Config) -> None:
+    """The live view and the gravity estimate."""
     lv = cfg.live
     for name in ("color_hz", "depth_hz", "cloud_hz", "grid_hz", "cues_hz", "regions_hz", "landing_hz"):
-        need(0 <= getattr(lv, name) <= 100, f"live.{name}", "must be in [0, 100] (0 = off)")
+        _need(0 <= getattr(lv, name) <= 100, f"live.{name}", "must be in [0, 100] (0 = off)")
     for name in ("image_decimation", "depth_decimation", "grid_decimation"):
-        need(1 <= getattr(lv, name) <= 16, f"live.{name}", "must be in 1..16")
-    need(1 <= lv.jpeg_quality <= 100, "live.jpeg_quality", "must be in 1..100")
-    need(lv.cloud_max_points >= 1, "live.cloud_max_points", "must be >= 1")
-    need(lv.queue_frames >= 1 and lv.backlog_messages >= 1, "live.queue_frames", "and backlog_messages must be >= 1")
+        _need(1 <= getattr(lv, name) <= 16, f"live.{name}", "must be in 1..16")
+    _need(1 <= lv.jpeg_quality <= 100, "live.jpeg_quality", "must be in 1..100")
+    _need(lv.cloud_max_points >= 1, "live.cloud_max_points", "must be >= 1")
+    _need(lv.queue_frames >= 1 and lv.backlog_messages >= 1, "live.queue_frames", "and backlog_messages must be >= 1")
     gr = cfg.gravity
-    need(gr.voxel_m > 0 and gr.ransac_distance_m > 0, "gravity.voxel_m", "and ransac_distance_m must be > 0")
-    need(10 <= gr.ransac_iterations <= 100_000, "gravity.ransac_iterations", "must be in [10, 100000]")
+    _need(gr.voxel_m > 0 and gr.ransac_distance_m > 0, "gravity.voxel_m", "and ransac_distance_m must be > 0")
+    _need(10 <= gr.ransac_iterations <= 100_000, "gravity.ransac_iterations", "must be in [10, 100000]")
+
+
+def _check_sizes(cfg: Config) -> None:
+    """Sizes that set memory or run time, bounded so a typo (1e6 m) is one error line, not a hang."""
+    g, c, b = cfg.grid, cfg.cues, cfg.belief
+    rs, sc, se, gr = cfg.realsense, cfg.sim.camera, cfg.search, cfg.gravity
     # sizes that set memory or run time: bounded so a typo (1e6 m) is one error line, not a hang
-    need(0 <= cfg.seed <= MAX_INT, "seed", f"must be in [0, {MAX_INT}]")
-    need(cfg.rate_hz <= 1000, "rate_hz", "must be <= 1000")
-    need(cfg.cloud.max_range_m <= 1000, "cloud.max_range_m", "must be <= 1000 m")
-    need(cfg.cloud.pixel_stride <= 64, "cloud.pixel_stride", "must be <= 64")
+    _need(0 <= cfg.seed <= MAX_INT, "seed", f"must be in [0, {MAX_INT}]")
+    _need(cfg.rate_hz <= 1000, "rate_hz", "must be <= 1000")
+    _need(cfg.cloud.max_range_m <= 1000, "cloud.max_range_m", "must be <= 1000 m")
+    _need(cfg.cloud.pixel_stride <= 64, "cloud.pixel_stride", "must be <= 64")
     for name in ("flatness_window_m", "slope_window_m"):
-        need(getattr(c, name) <= min(10.0, g.size_m / 2), f"cues.{name}", "must be <= 10 m and <= grid.size_m / 2")
-    need(
+        _need(getattr(c, name) <= min(10.0, g.size_m / 2), f"cues.{name}", "must be <= 10 m and <= grid.size_m / 2")
+    _need(
         c.obstacle_radius_m <= min(5.0, g.size_m / 4), "cues.obstacle_radius_m", "must be <= 5 m and <= grid.size_m / 4"
     )
-    need(cfg.feasibility.rho_min_m <= g.size_m / 2, "feasibility.rho_min_m", "must be <= grid.size_m / 2")
-    need(b.min_frames <= 65535, "belief.min_frames", "must be <= 65535 (the support count saturates there)")
-    need(c.min_points_per_cell <= 1_000_000, "cues.min_points_per_cell", "must be <= 1000000")
-    need(
+    _need(cfg.feasibility.rho_min_m <= g.size_m / 2, "feasibility.rho_min_m", "must be <= grid.size_m / 2")
+    _need(b.min_frames <= 65535, "belief.min_frames", "must be <= 65535 (the support count saturates there)")
+    _need(c.min_points_per_cell <= 1_000_000, "cues.min_points_per_cell", "must be <= 1000000")
+    _need(
         rs.width <= 4096 and rs.height <= 4096 and rs.fps <= 1000,
         "realsense.width",
         "and height must be <= 4096, fps <= 1000",
     )
-    need(sc.width <= 8192 and sc.height <= 8192, "sim.camera.width", "and height must be <= 8192")
-    need(sc.max_range_m <= 1000, "sim.camera.max_range_m", "must be <= 1000 m")
-    need(sc.fx >= 1 and sc.fy >= 1, "sim.camera.fx", "and fy must be >= 1 pixel")
+    _need(sc.width <= 8192 and sc.height <= 8192, "sim.camera.width", "and height must be <= 8192")
+    _need(sc.max_range_m <= 1000, "sim.camera.max_range_m", "must be <= 1000 m")
+    _need(sc.fx >= 1 and sc.fy >= 1, "sim.camera.fx", "and fy must be >= 1 pixel")
     from evland3d.geometry.camera import intrinsics_problem
     from evland3d.types import CameraIntrinsics
 
     camera_problem = intrinsics_problem(CameraIntrinsics(sc.width, sc.height, sc.fx, sc.fy, sc.cx, sc.cy))
-    need(camera_problem is None, "sim.camera", f"is no plausible camera: {camera_problem} (set cx, cy, fx, fy with it)")
-    need(
+    _need(
+        camera_problem is None, "sim.camera", f"is no plausible camera: {camera_problem} (set cx, cy, fx, fy with it)"
+    )
+    _need(
         1e-3 <= gr.voxel_m <= 10 and gr.ransac_distance_m <= 10,
         "gravity.voxel_m",
         "must be in [0.001, 10] m and ransac_distance_m <= 10 m",
     )
-    need(cfg.sim.step_hz <= 10_000, "sim.step_hz", "must be <= 10000")
-    need(
+    _need(cfg.sim.step_hz <= 10_000, "sim.step_hz", "must be <= 10000")
+    _need(
         0 < cfg.sim.duration_limit_s <= 86_400 and se.time_limit_s <= 86_400,
         "sim.duration_limit_s",
         "and search.time_limit_s must be in (0, 86400] s",
     )
-    need(cfg.sim.search.altitude_m <= 1000, "sim.search.altitude_m", "must be <= 1000 m")
-    need(
+    _need(cfg.sim.search.altitude_m <= 1000, "sim.search.altitude_m", "must be <= 1000 m")
+    _need(
         cfg.sim.intruder_size_m <= 100 and cfg.sim.intruder_height_m <= 100,
         "sim.intruder_size_m",
         "and intruder_height_m must be <= 100 m",
     )
+
+
+def _check_crosscheck(cfg: Config) -> None:
+    """The commit cross-check."""
+    g = cfg.grid
     x = cfg.crosscheck
-    need(1 <= x.frames_kept <= 30, "crosscheck.frames_kept", "must be in [1, 30]")
-    need(0 <= x.margin_m <= 1.0, "crosscheck.margin_m", "must be in [0, 1] m")
-    need(0.005 <= x.cell_m <= g.resolution_m, "crosscheck.cell_m", "must be in [0.005 m, grid.resolution_m]")
-    need(x.min_points_per_cell >= 1, "crosscheck.min_points_per_cell", "must be >= 1")
-    need(0 < x.min_coverage <= 1, "crosscheck.min_coverage", "must be in (0, 1]")
-    need(x.ransac_distance_m > 0, "crosscheck.ransac_distance_m", "must be > 0")
-    need(x.ransac_iterations >= 10, "crosscheck.ransac_iterations", "must be >= 10")
-    need(x.normal_radius_m >= 2 * x.cell_m, "crosscheck.normal_radius_m", "must span at least 2 cells (2 * cell_m)")
-    need(0 < x.tilt_max_deg < 90, "crosscheck.tilt_max_deg", "must be in (0, 90)")
-    need(0 < x.inlier_ratio_min <= 1, "crosscheck.inlier_ratio_min", "must be in (0, 1]")
-    need(x.rms_max_m > 0, "crosscheck.rms_max_m", "must be > 0")
-    need(x.step_max_m > 0, "crosscheck.step_max_m", "must be > 0")
-    need(0 < x.normal_spread_max_deg < 90, "crosscheck.normal_spread_max_deg", "must be in (0, 90)")
-    need(1 <= x.veto_frames <= 65535, "crosscheck.veto_frames", "must be in [1, 65535]")
+    _need(1 <= x.frames_kept <= 30, "crosscheck.frames_kept", "must be in [1, 30]")
+    _need(0 <= x.margin_m <= 1.0, "crosscheck.margin_m", "must be in [0, 1] m")
+    _need(0.005 <= x.cell_m <= g.resolution_m, "crosscheck.cell_m", "must be in [0.005 m, grid.resolution_m]")
+    _need(x.min_points_per_cell >= 1, "crosscheck.min_points_per_cell", "must be >= 1")
+    _need(0 < x.min_coverage <= 1, "crosscheck.min_coverage", "must be in (0, 1]")
+    _need(x.ransac_distance_m > 0, "crosscheck.ransac_distance_m", "must be > 0")
+    _need(x.ransac_iterations >= 10, "crosscheck.ransac_iterations", "must be >= 10")
+    _need(x.normal_radius_m >= 2 * x.cell_m, "crosscheck.normal_radius_m", "must span at least 2 cells (2 * cell_m)")
+    _need(0 < x.tilt_max_deg < 90, "crosscheck.tilt_max_deg", "must be in (0, 90)")
+    _need(0 < x.inlier_ratio_min <= 1, "crosscheck.inlier_ratio_min", "must be in (0, 1]")
+    _need(x.rms_max_m > 0, "crosscheck.rms_max_m", "must be > 0")
+    _need(x.step_max_m > 0, "crosscheck.step_max_m", "must be > 0")
+    _need(0 < x.normal_spread_max_deg < 90, "crosscheck.normal_spread_max_deg", "must be in (0, 90)")
+    _need(1 <= x.veto_frames <= 65535, "crosscheck.veto_frames", "must be in [1, 65535]")
 
 
 def parse_override(text: str) -> tuple[list[str], object]:
