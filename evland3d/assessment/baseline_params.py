@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from evland3d.execution.params import _positive, _raise_problems
+from evland3d.param_checks import in_unit, non_negative, positive, raise_problems
 
 #: most cells per side of a baseline's grid (the main grid's limit)
 MAX_CELLS_PER_SIDE = 4000
@@ -30,21 +30,6 @@ def _grid_problems(cell_name: str, cell_m: float, size_name: str, size_m: float)
     if not (math.isfinite(size_m) and 10 * cell_m <= size_m <= MAX_CELLS_PER_SIDE * cell_m):
         return [(size_name, f"must be 10 to {MAX_CELLS_PER_SIDE} cells ({cell_name}) per side")]
     return []
-
-
-def _in_unit(obj, names, low_open: bool = False, high_open: bool = False) -> list[tuple[str, str]]:
-    """Fields of ``obj`` that are not in [0, 1] (an open end where asked)."""
-    found = []
-    for n in names:
-        v = getattr(obj, n)
-        ok = (v > 0 if low_open else v >= 0) and (v < 1 if high_open else v <= 1)
-        if not ok:
-            found.append((n, f"must be in {'(' if low_open else '['}0, 1{')' if high_open else ']'}"))
-    return found
-
-
-def _non_negative(obj, names) -> list[tuple[str, str]]:
-    return [(n, "must be >= 0") for n in names if not getattr(obj, n) >= 0]
 
 
 @dataclass
@@ -69,15 +54,15 @@ class Px4DescriptionParams:
     vote_share: float = 0.9
 
     def __post_init__(self):
-        _raise_problems(self)
+        raise_problems(self)
 
     def problems(self) -> list[tuple[str, str]]:
         """``[(field, what is wrong), ...]``; empty when every value is in range."""
         found = _grid_problems("cell_m", self.cell_m, "grid_size_m", self.grid_size_m)
-        found += _in_unit(self, ("alpha",))
-        found += _non_negative(self, ("n_points_min",))
-        found += _positive(self, ("std_dev_max_m",))
-        found += _in_unit(self, ("vote_share",), low_open=True)
+        found += in_unit(self, ("alpha",))
+        found += non_negative(self, ("n_points_min",))
+        found += positive(self, ("std_dev_max_m",))
+        found += in_unit(self, ("vote_share",), low_open=True)
         return found
 
 
@@ -124,16 +109,16 @@ class Px4SlpParams:
     loiter_grids: int = 21
 
     def __post_init__(self):
-        _raise_problems(self)
+        raise_problems(self)
 
     def problems(self) -> list[tuple[str, str]]:
         """``[(field, what is wrong), ...]``; empty when every value is in range."""
         found = _grid_problems("cell_size_m", self.cell_size_m, "grid_size_m", self.grid_size_m)
         n_cells = math.ceil(self.grid_size_m / self.cell_size_m - 1e-9) if not found else 0
-        found += _non_negative(self, ("n_points_threshold", "max_n_mean_diff_cells", "min_n_land_cells"))
-        found += _positive(self, ("std_dev_threshold_m", "mean_diff_thr_m"))
-        found += _in_unit(self, ("alpha", "beta"))
-        found += _in_unit(self, ("can_land_thr",), high_open=True)
+        found += non_negative(self, ("n_points_threshold", "max_n_mean_diff_cells", "min_n_land_cells"))
+        found += positive(self, ("std_dev_threshold_m", "mean_diff_thr_m"))
+        found += in_unit(self, ("alpha", "beta"))
+        found += in_unit(self, ("can_land_thr",), high_open=True)
         for name in ("smoothing_size", "smoothing_land_cell"):
             if not 0 <= getattr(self, name) <= max((n_cells - 1) // 2, 0):
                 found.append((name, "must be >= 0 and fit its window (2 r + 1 cells) in the grid"))
@@ -185,16 +170,16 @@ class ElevationMapParams:
     footprint_offset_m: float = 0.15
 
     def __post_init__(self):
-        _raise_problems(self)
+        raise_problems(self)
 
     def problems(self) -> list[tuple[str, str]]:
         """``[(field, what is wrong), ...]``; empty when every value is in range."""
         grid = _grid_problems("resolution_m", self.resolution_m, "length_m", self.length_m)
-        found = grid + _non_negative(
+        found = grid + non_negative(
             self,
             ("normal_factor_a", "normal_factor_d", "lateral_factor", "multi_height_noise_m2", "footprint_offset_m"),
         )
-        found += _positive(
+        found += positive(
             self, ("min_variance_m2", "mahalanobis_distance_threshold", "step_critical_m", "roughness_critical_m")
         )
         if not self.max_variance_m2 > self.min_variance_m2:

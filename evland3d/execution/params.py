@@ -9,41 +9,12 @@ OpenCV): the config module may import it.
 
 from __future__ import annotations
 
-import dataclasses
-import math
 from dataclasses import dataclass
 
-
-def _fields_from(cls, section) -> dict:
-    """The fields of dataclass ``cls`` that ``section`` (an object or a mapping) has, lists made tuples."""
-    values = {}
-    for f in dataclasses.fields(cls):
-        if isinstance(section, dict):
-            if f.name not in section:
-                continue
-            value = section[f.name]
-        elif hasattr(section, f.name):
-            value = getattr(section, f.name)
-        else:
-            continue
-        values[f.name] = tuple(value) if isinstance(value, list) else value
-    return values
-
-
-def _raise_problems(obj) -> None:
-    found = obj.problems()
-    if found:
-        raise ValueError("; ".join(f"{name}: {what}" for name, what in found))
-
+from evland3d.param_checks import fields_from, positive, raise_problems
 
 #: failsafe delays of the supervisor: above these a typo (1e6 s) would switch the failsafe off
 FAILSAFE_MAX_S = {"lost_hold_s": 5.0, "lost_abort_s": 60.0, "stale_frame_s": 5.0, "mode_switch_s": 30.0}
-
-
-def _positive(obj, names) -> list[tuple[str, str]]:
-    return [
-        (n, "must be finite and > 0") for n in names if not (math.isfinite(getattr(obj, n)) and getattr(obj, n) > 0)
-    ]
 
 
 @dataclass
@@ -70,16 +41,16 @@ class SupervisorLimits:
     mode_switch_s: float = 2.0
 
     def __post_init__(self):
-        _raise_problems(self)
+        raise_problems(self)
 
     @classmethod
     def from_config(cls, section) -> SupervisorLimits:
         """Limits from a config section (object or mapping) with these field names; missing ones default."""
-        return cls(**_fields_from(cls, section))
+        return cls(**fields_from(cls, section))
 
     def problems(self) -> list[tuple[str, str]]:
         """``[(field, what is wrong), ...]``; empty when every value is in range."""
-        found = _positive(
+        found = positive(
             self, ("lost_hold_s", "lost_abort_s", "stale_frame_s", "land_handover_m", "abort_climb_m", "mode_switch_s")
         )
         if not 0.0 <= self.release_belief <= 1.0:
@@ -159,12 +130,12 @@ class TrackerParams:
     homography_min_spread: float = 0.03
 
     def __post_init__(self):
-        _raise_problems(self)
+        raise_problems(self)
 
     @classmethod
     def from_config(cls, section) -> TrackerParams:
         """Parameters from a config section (object or mapping) with these field names; missing ones default."""
-        return cls(**_fields_from(cls, section))
+        return cls(**fields_from(cls, section))
 
     def problems(self) -> list[tuple[str, str]]:
         """``[(field, what is wrong), ...]``; empty when every value is in range."""

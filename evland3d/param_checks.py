@@ -1,0 +1,59 @@
+"""Range checks shared by the parameter dataclasses (``execution/params.py``, ``assessment/baseline_params.py``).
+
+Each dataclass lists its out-of-range fields with ``problems()`` as ``[(field, what is wrong), ...]``,
+built from the checks here; ``raise_problems`` turns them into one ``ValueError`` when the dataclass is
+built directly; the config's range check names them as dotted keys instead. ``fields_from`` reads a
+config section (object or mapping) into a dataclass's fields. Light on purpose (no numpy): the config
+module imports the dataclasses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+
+def fields_from(cls, section) -> dict:
+    """The fields of dataclass ``cls`` that ``section`` (an object or a mapping) has, lists made tuples."""
+    values = {}
+    for f in dataclasses.fields(cls):
+        if isinstance(section, dict):
+            if f.name not in section:
+                continue
+            value = section[f.name]
+        elif hasattr(section, f.name):
+            value = getattr(section, f.name)
+        else:
+            continue
+        values[f.name] = tuple(value) if isinstance(value, list) else value
+    return values
+
+
+def raise_problems(obj) -> None:
+    """Raise one ValueError listing ``obj.problems()``, if any."""
+    found = obj.problems()
+    if found:
+        raise ValueError("; ".join(f"{name}: {what}" for name, what in found))
+
+
+def positive(obj, names) -> list[tuple[str, str]]:
+    """Fields of ``obj`` among ``names`` that are not finite and > 0."""
+    return [
+        (n, "must be finite and > 0") for n in names if not (math.isfinite(getattr(obj, n)) and getattr(obj, n) > 0)
+    ]
+
+
+def in_unit(obj, names, low_open: bool = False, high_open: bool = False) -> list[tuple[str, str]]:
+    """Fields of ``obj`` that are not in [0, 1] (an open end where asked)."""
+    found = []
+    for n in names:
+        v = getattr(obj, n)
+        ok = (v > 0 if low_open else v >= 0) and (v < 1 if high_open else v <= 1)
+        if not ok:
+            found.append((n, f"must be in {'(' if low_open else '['}0, 1{')' if high_open else ']'}"))
+    return found
+
+
+def non_negative(obj, names) -> list[tuple[str, str]]:
+    """Fields of ``obj`` among ``names`` that are not >= 0."""
+    return [(n, "must be >= 0") for n in names if not getattr(obj, n) >= 0]
