@@ -14,6 +14,7 @@ import json
 import resource
 import signal
 import tempfile
+import zlib
 from pathlib import Path
 
 import cv2
@@ -358,12 +359,13 @@ def test_png_header_claiming_a_huge_image_is_refused_before_decoding(tmp_path, m
         (root / n).write_bytes(content)
     png = bytearray(TUM["depth/0.png"])
     png[16:24] = (30000).to_bytes(4, "big") * 2  # IHDR: 30000 x 30000 (1.8 GB of uint16)
+    png[29:33] = zlib.crc32(bytes(png[12:29])).to_bytes(4, "big")  # a valid IHDR: only its size lies
     (root / "depth/0.png").write_bytes(bytes(png))
     real_imread = cv2.imread
     calls = []
     monkeypatch.setattr(cv2, "imread", lambda p, *a: calls.append(p) or real_imread(p, *a))
     reader = open_source(str(root))
-    with pytest.raises(FrameError, match="30000x30000"):
+    with pytest.raises(FrameError, match="depth image header claims more than .* pixels, camera model says"):
         reader.read(0)
     assert not calls  # never handed to the decoder
 

@@ -650,3 +650,97 @@ def test_a_mavlink_destination_port_0_is_one_line_not_a_silent_run(tmp_path, cap
     argv = ["onboard", "--source", str(SAMPLE), "--mavlink", url, "--log", str(tmp_path / "l.jsonl")]
     assert main(argv) == 2
     assert "destination port 0" in _one_line(capsys.readouterr().err)
+
+
+# ------------------------------------------------------------------ decoder bombs and foreign formats
+
+
+def _tiff_header(width: int, height: int) -> bytes:
+    """A little-endian deflate TIFF whose header claims ``width`` x ``height`` 16-bit pixels, 16 data bytes."""
+    tags = [(256, 4, width), (257, 4, height), (258, 3, 16), (259, 3, 8), (262, 3, 1), (273, 4, 0), (278, 4, height)]
+    tags.append((279, 4, 16))
+    ifd_at = 8 + 16
+    data_at = 8
+    body = b"".join(
+        t.to_bytes(2, "little")
+        + k.to_bytes(2, "little")
+        + (1).to_bytes(4, "little")
+        + (data_at if t == 273 else v).to_bytes(4, "little")
+        for t, k, v in tags
+    )
+    return b"II*\x00" + ifd_at.to_bytes(4, "little") + bytes(16) + len(tags).to_bytes(2, "little") + body + bytes(4)
+
+
+BOMBS = {
+    "pgm 40000x40000": b"P5\n40000 40000\n65535\n" + bytes(1000),
+    "pgm 641x480": b"P5\n641 480\n65535\n" + bytes(1000),
+    "deflate tiff 16000x16000": _tiff_header(16000, 16000),
+    "bmp 30000x30000": b"BM"
+    + bytes(8)
+    + (54).to_bytes(4, "little")
+    + (40).to_bytes(4, "little")
+    + (30000).to_bytes(4, "little")
+    + (30000).to_bytes(4, "little")
+    + (1).to_bytes(2, "little")
+    + (24).to_bytes(2, "little")
+    + bytes(24)
+    + bytes(100),
+    "not an image": b"\x00\x01garbage" * 100,
+}
+
+
+@pytest.mark.parametrize("kind", sorted(BOMBS))
+def test_a_depth_image_claiming_another_size_in_any_format_is_skipped_before_decoding(tmp_path, kind, monkeypatch):
+    import cv2
+
+    rec = _tum_copy(tmp_path)
+    first = sorted((rec / "depth").iterdir())[0]  # keeps its .png name: the decoder goes by content
+    first.write_bytes(BOMBS[kind])
+    decoded = []
+    real_imread = cv2.imread
+    monkeypatch.setattr(cv2, "imread", lambda path, *a: decoded.append(path) or real_imread(path, *a))
+    with _within(10):
+        reader = open_source(str(rec))
+        with pytest.raises(FrameError) as exc:
+            reader.read(0)
+        assert str(first) in str(exc.value) and "\n" not in str(exc.value), exc.value
+        assert str(first) not in decoded  # refused from its header, never given to the decoder
+        assert reader.read(1).depth_m.shape == (480, 640)
+        reader.close()
+
+
+def test_a_decoder_error_is_the_frames_error_naming_it(tmp_path, monkeypatch):
+    import cv2
+
+    rec = _tum_copy(tmp_path)
+    first = sorted((rec / "depth").iterdir())[0]
+
+    def refuse(path, *a):
+        raise cv2.error("OpenCV(4.x) loadsave.cpp:77: error: (-215:Assertion failed) pixels <= CV_IO_MAX_IMAGE_PIXELS")
+
+    monkeypatch.setattr(cv2, "imread", refuse)
+    reader = open_source(str(rec))
+    with pytest.raises(FrameError, match="cannot decode the depth image") as exc:
+        reader.read(0)
+    assert str(first) in str(exc.value) and "\n" not in str(exc.value)
+    reader.close()
+
+
+def test_onboard_skips_a_decoder_bomb_frame_and_goes_on(tmp_path, capsys):
+    rec = _tum_copy(tmp_path)
+    first = sorted((rec / "depth").iterdir())[0]
+    first.write_bytes(BOMBS["pgm 40000x40000"])
+    log = tmp_path / "onboard.jsonl"
+    rc = main(["onboard", "--source", str(rec), "--dry-run", "--log", str(log)])
+    assert rc == 0, capsys.readouterr().err
+    records = [json.loads(line) for line in log.read_text().splitlines()]
+    events = [r.get("event") for r in records]
+    assert "companion_failed" not in events and "frame_skipped" in events
+    assert any(str(first) in json.dumps(r) for r in records if r.get("event") == "frame_skipped")
+    assert records[-1]["event"] == "summary"
+
+
+def test_process_and_inspect_skip_a_decoder_bomb_frame(tmp_path):
+    rec = _tum_copy(tmp_path)
+    (sorted((rec / "depth").iterdir())[0]).write_bytes(BOMBS["pgm 40000x40000"])
+    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 0

@@ -123,9 +123,13 @@ class TumReader(Reader):
         why = file_problem(path)
         if why is not None:
             raise FrameError(f"{path}: depth image {why}")
-        self._check_png_size(path)
-        with native_stderr_to_log():
-            raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        self._check_size(path)
+        try:
+            with native_stderr_to_log():
+                raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        except cv2.error as exc:  # a header that passed the size check but a decoder still refuses
+            msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
+            raise FrameError(f"{path}: cannot decode the depth image ({msg})") from None
         if raw is None:
             raise FrameError(f"{path}: cannot decode the depth image")
         if raw.ndim != 2:
@@ -145,20 +149,33 @@ class TumReader(Reader):
             raise FrameError(f"{path}: unsupported depth pixel type {raw.dtype}")
         return raw.astype(np.float32) / np.float32(self.depth_scale)
 
-    def _check_png_size(self, path: Path) -> None:
-        """Refuse a PNG whose IHDR size differs from the camera model before decoding it.
+    def _check_size(self, path: Path) -> None:
+        """Refuse a depth image whose header size differs from the camera model, before decoding it.
 
-        OpenCV allocates what the header says (up to 2^30 pixels) before it finds the data
-        missing; a corrupt or hostile header must not cost gigabytes.
+        OpenCV picks the decoder from the file's content, not its name, and allocates what the
+        header says (up to 2^30 pixels: a 40000x40000 PGM, a 16000x16000 deflate TIFF of 1 MB)
+        before it finds the data missing. Pillow's ``Image.open`` reads only the header of every
+        format OpenCV decodes (PNG, PGM/PNM, TIFF, JPEG, BMP...); a file whose size it cannot read
+        is refused too, so no header escapes the check.
         """
-        try:
-            with open(path, "rb") as f:
-                head = f.read(24)
-        except OSError as exc:
-            raise FrameError(f"{path}: cannot read the depth image ({exc.strerror})") from None
-        if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
-            return  # not a PNG (e.g. TIFF) or too short: left to the decoder
-        w, h = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+        import warnings
+
+        from PIL import Image, UnidentifiedImageError
+
         i = self.intrinsics
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+                with Image.open(path) as im:
+                    w, h = im.size
+        except Image.DecompressionBombError:
+            raise FrameError(
+                f"{path}: depth image header claims more than {2 * Image.MAX_IMAGE_PIXELS} pixels, "
+                f"camera model says {i.width}x{i.height}"
+            ) from None
+        except (UnidentifiedImageError, SyntaxError, ValueError):
+            raise FrameError(f"{path}: not a depth image whose size can be read (16-bit PNG or float TIFF)") from None
+        except OSError as exc:
+            raise FrameError(f"{path}: cannot read the depth image ({exc.strerror or exc})") from None
         if (w, h) != (i.width, i.height):
             raise FrameError(f"{path}: depth image is {w}x{h}, camera model says {i.width}x{i.height}")
