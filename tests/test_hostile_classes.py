@@ -744,3 +744,63 @@ def test_process_and_inspect_skip_a_decoder_bomb_frame(tmp_path):
     rec = _tum_copy(tmp_path)
     (sorted((rec / "depth").iterdir())[0]).write_bytes(BOMBS["pgm 40000x40000"])
     assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 0
+
+
+# ----------------------------------------------------------------------- a stopped evaluation's pool
+
+
+def _children(pid: int) -> list[int]:
+    return [int(c) for f in Path(f"/proc/{pid}/task").glob("*/children") for c in f.read_text().split()]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state not in ("Z", "X")
+
+
+def _cpu_s(pid: int) -> float:
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except FileNotFoundError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+
+
+@pytest.mark.parametrize("how", ["SIGTERM to the main process", "Ctrl-C to the process group"])
+def test_a_stopped_evaluation_exits_130_at_once_and_leaves_no_worker(tmp_path, how):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "evland3d", "evaluate", "--quick", "--jobs", "2", "--out", str(tmp_path / "ev")]
+        + ["--no-progress"],
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and proc.poll() is None:  # both workers inside their jobs
+            workers = _children(proc.pid)
+            if len(workers) >= 2 and all(_cpu_s(w) > 1.0 for w in workers):
+                break
+            time.sleep(0.1)
+        assert proc.poll() is None and len(workers) >= 2, "the evaluation never got its workers running"
+        if how.startswith("SIGTERM"):
+            os.kill(proc.pid, signal.SIGTERM)
+        else:
+            os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=10)
+        time.sleep(0.2)
+        survivors = [w for w in workers if _alive(w)]
+    finally:  # whatever happened, nothing of this test keeps running
+        for pid in [proc.pid, *workers]:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        proc.wait()
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines() == ["evland3d: interrupted"], err
+    assert not survivors, f"pool workers {survivors} outlived the evaluation"

@@ -8,10 +8,12 @@ whatever order the jobs finished in, so every engine gives the same table.
 from __future__ import annotations
 
 import logging
+import signal
 from concurrent.futures import ProcessPoolExecutor, as_completed
 
 from evland3d.errors import ConfigError
 from evland3d.evaluation.suite import run_job
+from evland3d.signals import STOP_SIGNALS
 
 log = logging.getLogger(__name__)
 
@@ -30,8 +32,46 @@ def _sorted(results: list[list[dict]], jobs: list[dict]) -> list[dict]:
     return sorted(flat, key=lambda r: order[(r["case"], r["seed"])])
 
 
+def _worker_init() -> None:
+    """A pool worker is stopped by its parent, never by a signal of its own.
+
+    A forked worker inherits the parent's handlers: SIGTERM and SIGHUP would raise ``Terminated`` into
+    the job, which a flight's own Ctrl-C path turns into a result, so the worker ran on. Here they kill
+    the worker (the default), and SIGINT (Ctrl-C reaches the whole process group) is left to the parent,
+    which terminates the pool.
+    """
+    for s in STOP_SIGNALS:
+        signal.signal(s, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+#: how long a terminated worker gets to exit before it is killed
+WORKER_STOP_S = 2.0
+
+
+def _terminate(pool: ProcessPoolExecutor) -> None:
+    """Stop the pool at once: queued jobs cancelled, running workers terminated (killed if they linger).
+
+    ``shutdown(wait=True)`` (what leaving a ``with`` block does) first runs every queued job: an
+    interrupted evaluation went on for tens of seconds, and its workers outlived it.
+    """
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in processes:
+        proc.terminate()
+    for proc in processes:
+        proc.join(WORKER_STOP_S)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(WORKER_STOP_S)
+
+
 def run_local(jobs: list[dict], n_workers: int = 2, progress: bool = True) -> list[dict]:
-    """Run the jobs in a ``ProcessPoolExecutor`` of ``n_workers`` (1: in this process)."""
+    """Run the jobs in a ``ProcessPoolExecutor`` of ``n_workers`` (1: in this process).
+
+    Interrupted (Ctrl-C, SIGTERM, SIGHUP) or failing, the pool is terminated before the exception goes
+    on: no worker outlives the run, and the jobs already finished are not written.
+    """
     results = []
     bar = _progress(len(jobs), progress)
     if n_workers <= 1:
@@ -39,10 +79,16 @@ def run_local(jobs: list[dict], n_workers: int = 2, progress: bool = True) -> li
             results.append(run_job(j))
             bar.update()
     else:
-        with ProcessPoolExecutor(n_workers) as pool:
+        pool = ProcessPoolExecutor(n_workers, initializer=_worker_init)
+        try:
             for fut in as_completed([pool.submit(run_job, j) for j in jobs]):
                 results.append(fut.result())
                 bar.update()
+        except BaseException:
+            bar.close()
+            _terminate(pool)
+            raise
+        pool.shutdown()
     bar.close()
     return _sorted(results, jobs)
 
