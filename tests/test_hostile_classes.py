@@ -655,10 +655,10 @@ def test_a_mavlink_destination_port_0_is_one_line_not_a_silent_run(tmp_path, cap
 # ------------------------------------------------------------------ decoder bombs and foreign formats
 
 
-def _tiff_header(width: int, height: int) -> bytes:
-    """A little-endian deflate TIFF whose header claims ``width`` x ``height`` 16-bit pixels, 16 data bytes."""
-    tags = [(256, 4, width), (257, 4, height), (258, 3, 16), (259, 3, 8), (262, 3, 1), (273, 4, 0), (278, 4, height)]
-    tags.append((279, 4, 16))
+def _tiff_header(width: int, height: int, bits: int = 16, sample_format: int = 1) -> bytes:
+    """A little-endian deflate TIFF whose header claims ``width`` x ``height`` pixels of ``bits``, 16 data bytes."""
+    tags = [(256, 4, width), (257, 4, height), (258, 3, bits), (259, 3, 8), (262, 3, 1), (273, 4, 0), (278, 4, height)]
+    tags += [(279, 4, 16), (339, 3, sample_format)]
     ifd_at = 8 + 16
     data_at = 8
     body = b"".join(
@@ -675,6 +675,7 @@ BOMBS = {
     "pgm 40000x40000": b"P5\n40000 40000\n65535\n" + bytes(1000),
     "pgm 641x480": b"P5\n641 480\n65535\n" + bytes(1000),
     "deflate tiff 16000x16000": _tiff_header(16000, 16000),
+    "float64 tiff 16000x16000 (no Pillow mode)": _tiff_header(16000, 16000, bits=64, sample_format=3),
     "bmp 30000x30000": b"BM"
     + bytes(8)
     + (54).to_bytes(4, "little")
@@ -707,6 +708,21 @@ def test_a_depth_image_claiming_another_size_in_any_format_is_skipped_before_dec
         assert str(first) not in decoded  # refused from its header, never given to the decoder
         assert reader.read(1).depth_m.shape == (480, 640)
         reader.close()
+
+
+def test_a_float64_tiff_depth_image_of_the_camera_size_is_read(tmp_path):
+    import cv2
+    import numpy as np
+
+    rec = _tum_copy(tmp_path)
+    first = sorted((rec / "depth").iterdir())[0]
+    depth = np.full((480, 640), 1.5, np.float64)
+    assert cv2.imwrite(str(first.with_suffix(".tiff")), depth)
+    first.with_suffix(".tiff").rename(first)
+    reader = open_source(str(rec))
+    got = reader.read(0).depth_m
+    reader.close()
+    assert got.shape == (480, 640) and np.allclose(got * reader.depth_scale, 1.5)
 
 
 def test_a_decoder_error_is_the_frames_error_naming_it(tmp_path, monkeypatch):

@@ -174,8 +174,38 @@ class TumReader(Reader):
                 f"camera model says {i.width}x{i.height}"
             ) from None
         except (UnidentifiedImageError, SyntaxError, ValueError):
-            raise FrameError(f"{path}: not a depth image whose size can be read (16-bit PNG or float TIFF)") from None
+            size = _tiff_size(path)  # Pillow has no mode for a 64-bit float TIFF, which OpenCV reads
+            if size is None:
+                raise FrameError(
+                    f"{path}: not a depth image whose size can be read (16-bit PNG or float TIFF)"
+                ) from None
+            w, h = size
         except OSError as exc:
             raise FrameError(f"{path}: cannot read the depth image ({exc.strerror or exc})") from None
         if (w, h) != (i.width, i.height):
             raise FrameError(f"{path}: depth image is {w}x{h}, camera model says {i.width}x{i.height}")
+
+
+def _tiff_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) from the first IFD of a TIFF file (tags 256 and 257), or None if it is no TIFF."""
+    import struct
+
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+            if head[:4] not in (b"II*\x00", b"MM\x00*"):
+                return None
+            e = "<" if head[:2] == b"II" else ">"
+            f.seek(struct.unpack(e + "I", head[4:8])[0])
+            (n,) = struct.unpack(e + "H", f.read(2))
+            entries = f.read(12 * min(n, 4096))
+    except (OSError, struct.error):
+        return None
+    size = {}
+    for k in range(len(entries) // 12):
+        tag, kind, _count = struct.unpack(e + "HHI", entries[12 * k : 12 * k + 8])
+        if tag in (256, 257) and kind in (3, 4):  # SHORT or LONG, held in the entry itself
+            size[tag] = struct.unpack(
+                e + ("H" if kind == 3 else "I"), entries[12 * k + 8 : 12 * k + (10 if kind == 3 else 12)]
+            )[0]
+    return (size[256], size[257]) if len(size) == 2 else None
