@@ -5,15 +5,27 @@ The parser and its options: :mod:`evland3d.cli_parser` (``build_parser`` is impo
 
 from __future__ import annotations
 
+import errno
 import logging
+import os
 import sys
 import time
 from pathlib import Path
 
 from evland3d.cli_parser import build_parser
 from evland3d.errors import EvlandError
+from evland3d.outputs import RESULT_NAMES
 
 log = logging.getLogger("evland3d")
+
+
+def _refuse_outputs_over_inputs(args, files=(), folders=()) -> None:
+    """Refuse outputs that are inputs (``--config``, the source): ``outputs.refuse_outputs_over_inputs``."""
+    from evland3d.outputs import refuse_outputs_over_inputs
+
+    source = getattr(args, "source", None)
+    live = [("--live-record", args.live_record)] if getattr(args, "live_record", None) else []
+    refuse_outputs_over_inputs(args.config, source, [*files, *live], folders)
 
 
 def _live_view(args, cfg):
@@ -73,10 +85,11 @@ def _cmd_process(args) -> int:
     from evland3d.io.registry import open_source
     from evland3d.process import run_process
 
+    out = Path(args.out) if args.out else Path("runs") / (Path(args.source).resolve().name or "run")
+    _refuse_outputs_over_inputs(args, folders=[("--out", out, RESULT_NAMES)])
     cfg = load_config(args.config, args.overrides)
     wants_color = args.report or args.live is not None or args.live_record is not None
     reader = open_source(args.source, rate_hz=cfg.rate_hz, rs_cfg=cfg.realsense, load_color=wants_color, io_cfg=cfg.io)
-    out = Path(args.out) if args.out else Path("runs") / (Path(args.source).resolve().name or "run")
     collector = None
     if args.report:
         from evland3d.diagnostics.collect import RunCollector
@@ -171,6 +184,7 @@ def _cmd_sitl(args) -> int:
     from evland3d.config import load_config
     from evland3d.sim.sitl import Sitl
 
+    _refuse_outputs_over_inputs(args, folders=[("--out", args.out, ("sitl.json", "trajectory.csv"))])
     cfg = load_config(args.config, args.overrides)
     start = _parse_start(args.start, cfg.sim.search.altitude_m)
     gcs_out = None
@@ -215,6 +229,8 @@ def _cmd_simulate(args) -> int:
             doc = (scenes.SCENE_BUILDERS[name].__doc__ or "").strip().splitlines()
             print(f"{name:24s} {doc[0] if doc else ''}")
         return 0
+    out = Path(args.out) if args.out else Path("runs") / f"sim_{Path(args.scene).stem}_{args.seed}"
+    _refuse_outputs_over_inputs(args, folders=[("--out", out, RESULT_NAMES), ("--record", args.record, None)])
     cfg = load_config(args.config, args.overrides)
     start = _parse_start(args.start, cfg.sim.search.altitude_m)
     scene = _scene(args.scene, args.seed)
@@ -222,7 +238,6 @@ def _cmd_simulate(args) -> int:
 
     from evland3d.sim.runner import FlightInterrupted, simulate_flight
 
-    out = Path(args.out) if args.out else Path("runs") / f"sim_{Path(args.scene).stem}_{args.seed}"
     collector = None
     if args.report:
         from evland3d.diagnostics.collect import RunCollector
@@ -310,8 +325,9 @@ def _cmd_inspect(args) -> int:
 
     if args.frame is not None and args.frame < 0:
         raise EvlandError(f"--frame expects a frame index >= 0, got {args.frame}")
-    cfg = load_config(args.config, args.overrides)
     out = Path(args.out) if args.out else Path("runs") / f"inspect_{Path(args.source).resolve().name or 'run'}"
+    _refuse_outputs_over_inputs(args, folders=[("--out", out, RESULT_NAMES)])
+    cfg = load_config(args.config, args.overrides)
     lines, _ = run_inspect(args.source, cfg, args.frame, out)
     print("\n".join(lines))
     return 0
@@ -323,6 +339,7 @@ def _cmd_onboard(args) -> int:
     from evland3d.io.registry import open_source
     from evland3d.onboard import run_onboard
 
+    _refuse_outputs_over_inputs(args, files=[("--log", args.log)])
     cfg = load_config(args.config, args.overrides)
     if args.mavlink is None and not args.dry_run:
         raise EvlandError("--mavlink URL is required (or --dry-run to run without a flight controller)")
@@ -346,6 +363,7 @@ def _cmd_onboard(args) -> int:
 def _cmd_ros2(args) -> int:
     from evland3d.ros2.node import main as ros2_main
 
+    _refuse_outputs_over_inputs(args, files=[("--log", args.log)])
     return ros2_main(args)
 
 
@@ -375,7 +393,7 @@ def _main(argv: list[str] | None) -> int:
         parser.print_help()
         return 2
     try:
-        return {
+        code = {
             "process": _cmd_process,
             "simulate": _cmd_simulate,
             "inspect": _cmd_inspect,
@@ -384,20 +402,70 @@ def _main(argv: list[str] | None) -> int:
             "sitl": _cmd_sitl,
             "ros2": _cmd_ros2,
         }[args.command](args)
+        try:
+            sys.stdout.flush()  # a closed pipe or a full disk at the last print is reported here, not at exit
+        except OSError as exc:
+            exc.filename = exc.filename or "<stdout>"
+            raise
+        return code
     except EvlandError as exc:
         sys.stderr.write(f"evland3d: error: {exc}\n")
         return 2
     except KeyboardInterrupt:
         sys.stderr.write("evland3d: interrupted\n")
         return 130
+    except BrokenPipeError:  # the reader of stdout left (`| head`): stop quietly, like a shell pipeline
+        _stdout_to_devnull()
+        return EXIT_BROKEN_PIPE
+    except OSError as exc:
+        if exc.errno not in OUTPUT_ERRNOS:
+            return _unexpected()
+        # last resort for a writer that did not report its own fault: one line, what was written kept
+        name = exc.filename or ("<stdout>" if _raised_by_a_print(exc) else "an output file")
+        sys.stderr.write(f"evland3d: error: {name}: {exc.strerror}\n")
+        _stdout_to_devnull()
+        return 2
     except Exception:
-        from evland3d.signals import interrupted_by
+        return _unexpected()
 
-        if interrupted_by() is None:
-            raise
-        # a library turned the interrupt into another error (Open3D's import: "initialization failed")
-        sys.stderr.write("evland3d: interrupted\n")
-        return 130
+
+#: 128 + SIGPIPE, what a shell reports for a pipeline stage whose reader left (RELIABILITY.md)
+EXIT_BROKEN_PIPE = 141
+#: an OSError with one of these is a fault of the output (full disk, quota, permissions, read-only
+#: file system, file too large), never a bug: cli.main reports it in one line, exit 2
+OUTPUT_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS, errno.EFBIG)
+
+
+def _unexpected() -> int:
+    """The exception being handled: a bug keeps its traceback, unless it stands for an interrupt."""
+    from evland3d.signals import interrupted_by
+
+    if interrupted_by() is None:
+        raise  # noqa: PLE0704 (called from an except clause: re-raises the exception being handled)
+    # a library turned the interrupt into another error (Open3D's import: "initialization failed")
+    sys.stderr.write("evland3d: interrupted\n")
+    return 130
+
+
+def _raised_by_a_print(exc: BaseException) -> bool:
+    """Whether ``exc`` came straight from this module's own code: it writes no file, only prints to stdout."""
+    tb = exc.__traceback__
+    while tb is not None and tb.tb_next is not None:
+        tb = tb.tb_next
+    return tb is not None and tb.tb_frame.f_code.co_filename == __file__
+
+
+def _stdout_to_devnull() -> None:
+    """Point stdout at /dev/null, so its unwritable buffer is not flushed again (a second error) at exit.
+
+    The recipe of the Python docs ("Note on SIGPIPE", library/signal.html)."""
+    try:
+        fd = sys.stdout.fileno()
+    except (OSError, ValueError, AttributeError):  # replaced by an object without a descriptor (a test)
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, fd)
+    os.close(devnull)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -521,6 +521,10 @@ def _check_inputs(cfg: Config) -> None:
     _need(rs.timeout_s > 0, "realsense.timeout_s", "must be > 0")
 
 
+#: largest |sim.vehicle.wind_mps| the simulator accepts (m/s)
+MAX_WIND_MPS = 30.0
+
+
 def _check_simulator(cfg: Config) -> None:
     """The simulator and the search it flies."""
     sc = cfg.sim.camera
@@ -545,6 +549,9 @@ def _check_simulator(cfg: Config) -> None:
         "and velocity_time_constant_s must be > 0",
     )
     _need(0 < sv.tilt_max_deg < 60, "sim.vehicle.tilt_max_deg", "must be in (0, 60)")
+    # 30 m/s is a storm (Beaufort 11); a multirotor of this size cannot hold position in half of it, so a
+    # larger value is a typo (1e3), not a scenario to simulate
+    _need(abs(sv.wind_mps) <= MAX_WIND_MPS, "sim.vehicle.wind_mps", f"must be within +-{MAX_WIND_MPS:g} m/s")
     _need(cfg.sim.search.altitude_m > 0, "sim.search.altitude_m", "must be > 0")
     se = cfg.search
     _need(se.pattern in SEARCH_PATTERNS, "search.pattern", f"must be one of {', '.join(SEARCH_PATTERNS)}")

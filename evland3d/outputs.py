@@ -30,6 +30,7 @@ import logging
 import os
 import shutil
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 
 from evland3d.errors import OutputError
@@ -303,3 +304,84 @@ class RunFolder:
             self.close()
         except Exception:
             pass
+
+
+def _real(path: str | os.PathLike) -> str:
+    return os.path.realpath(os.fspath(path))
+
+
+def _same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    try:
+        return os.path.samefile(a, b)  # a hard link or a bind mount too
+    except (OSError, ValueError):
+        return _real(a) == _real(b)
+
+
+def _inside(path: str | os.PathLike, folder: str | os.PathLike) -> bool:
+    p, f = _real(path), _real(folder)
+    return p != f and os.path.commonpath([p, f]) == f
+
+
+def _linked_into(path: str | os.PathLike, folder: Path) -> bool:
+    """Whether ``path`` is a file of ``folder``'s tree under another name (a hard link)."""
+    try:
+        st = os.stat(path)
+    except (OSError, ValueError):
+        return False
+    for root, _, names in os.walk(folder):
+        for name in names:
+            try:
+                other = os.stat(os.path.join(root, name))
+            except OSError:
+                continue
+            if (other.st_dev, other.st_ino) == (st.st_dev, st.st_ino):
+                return True
+    return False
+
+
+def refuse_outputs_over_inputs(
+    config: str | os.PathLike | None,
+    source: str | os.PathLike | None,
+    files: Sequence[tuple[str, str | os.PathLike | None]] = (),
+    folders: Sequence[tuple[str, str | os.PathLike | None, tuple[str, ...] | None]] = (),
+) -> None:
+    """Refuse (``OutputError``, one line) a run whose outputs would overwrite or append to one of its inputs.
+
+    Inputs: the ``config`` file, the ``source`` file, or, for a source folder (a recording), every
+    file already in it. ``files``: (option, path) of output files (``--log``, ``--live-record``): refused
+    when the path is an input (same file, links resolved) or an existing file of the source folder
+    (inside it, or a hard link to one of its files).
+    ``folders``: (option, path, names) of output folders: refused when the folder is the source folder
+    (results would mix with the recording) or when ``folder/name`` is the config or source file, for
+    each name the run writes there; ``names`` None (``--record``: a whole recording is written) refuses
+    a folder that holds the config or source file. A path not given (None) is skipped.
+    """
+    inputs = [Path(p) for p in (config, source) if p]
+    src_dir = Path(source) if source and os.path.isdir(source) else None
+
+    def refuse(option: str, path, why: str):
+        raise OutputError(f"{option} {path}: {why}; give another path (an output never overwrites an input)")
+
+    for option, path in files:
+        if not path:
+            continue
+        for inp in inputs:
+            if os.path.exists(inp) and _same_file(path, inp):
+                refuse(option, path, f"is an input of this run ({inp})")
+        if src_dir is not None and os.path.lexists(path) and (_inside(path, src_dir) or _linked_into(path, src_dir)):
+            refuse(option, path, f"is a file of the source recording {src_dir}")
+    for option, folder, names in folders:
+        if not folder:
+            continue
+        if src_dir is not None and _real(folder) == _real(src_dir):
+            refuse(option, folder, "is the source recording's folder")
+        for inp in inputs:
+            if not os.path.exists(inp):
+                continue
+            if names is None:
+                if _real(inp) == _real(folder) or _inside(inp, folder):
+                    refuse(option, folder, f"holds an input of this run ({inp})")
+                continue
+            for name in names:
+                if _same_file(Path(folder) / name, inp):
+                    refuse(option, folder, f"would overwrite an input of this run ({inp}) with its {name}")

@@ -650,3 +650,168 @@ def test_a_mavlink_destination_port_0_is_one_line_not_a_silent_run(tmp_path, cap
     argv = ["onboard", "--source", str(SAMPLE), "--mavlink", url, "--log", str(tmp_path / "l.jsonl")]
     assert main(argv) == 2
     assert "destination port 0" in _one_line(capsys.readouterr().err)
+
+
+# ------------------------------------------------------------------- outputs over inputs, output faults
+
+
+def _digest(folder: Path) -> dict:
+    return {
+        p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in folder.rglob("*")
+        if p.is_file()
+    }
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["onboard", "--source", "{R}", "--dry-run", "--log", "{R}/depth.txt"],
+        ["onboard", "--source", "{R}", "--dry-run", "--log", "{R}/camera.json"],
+        ["onboard", "--source", "{R}", "--dry-run", "--log", "{C}", "--config", "{C}"],
+        ["onboard", "--source", "{R}", "--dry-run", "--log", "{LINK}"],  # a hard link to depth.txt
+        ["process", "{R}", "--live-record", "{R}/groundtruth.txt", "--out", "{T}/o"],
+        ["process", "{R}", "--out", "{R}"],
+        ["process", "{R}", "--out", "{T}", "--config", "{T}/config.yaml"],
+        ["inspect", "{R}", "--out", "{R}"],
+        ["simulate", "--record", "{T}", "--config", "{C}", "--out", "{T}/o"],
+        ["sitl", "--out", "{T}", "--config", "{T}/trajectory.csv"],
+        ["ros2", "--log", "{C}", "--config", "{C}"],
+    ],
+)
+def test_an_output_that_is_an_input_of_the_run_is_one_line_and_the_input_is_untouched(tmp_path, capsys, argv):
+    rec = _tum_copy(tmp_path)
+    conf = tmp_path / "C.yaml"
+    conf.write_text("belief: {tau: 0.9}\n")
+    (tmp_path / "config.yaml").write_text("belief: {tau: 0.9}\n")
+    (tmp_path / "trajectory.csv").write_text("belief: {tau: 0.9}\n")
+    os.link(rec / "depth.txt", tmp_path / "link.txt")
+    before = _digest(tmp_path)
+    names = {"R": rec, "C": conf, "T": tmp_path, "LINK": tmp_path / "link.txt"}
+    with _within(30):
+        assert main([a.format(**names) for a in argv]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line.startswith("evland3d: error: --") and "an output never overwrites an input" in line
+    assert _digest(tmp_path) == before
+
+
+def test_outputs_beside_the_inputs_are_allowed(tmp_path):
+    from evland3d.outputs import RESULT_NAMES, refuse_outputs_over_inputs
+
+    rec = _tum_copy(tmp_path)
+    conf = tmp_path / "C.yaml"
+    conf.write_text("{}\n")
+    refuse_outputs_over_inputs(
+        conf,
+        rec,
+        [("--log", rec / "new.jsonl"), ("--live-record", tmp_path / "l.mcap")],
+        [("--out", rec / "runs", RESULT_NAMES), ("--out", tmp_path, RESULT_NAMES), ("--record", tmp_path / "r", None)],
+    )
+
+
+@pytest.mark.parametrize("argv", [["process", ""], ["inspect", ""], ["onboard", "--dry-run", "--source", ""]])
+def test_an_empty_source_path_is_one_line_not_the_current_folder(tmp_path, capsys, monkeypatch, argv):
+    monkeypatch.chdir(_tum_copy(tmp_path))  # "" used to be read as this folder
+    assert (
+        main([*argv, *(["--log", str(tmp_path / "l")] if argv[0] == "onboard" else ["--out", str(tmp_path / "o")])])
+        == 2
+    )
+    assert "empty path" in _one_line(capsys.readouterr().err)
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("wind", ["1e3", "-31", "nan"])
+def test_a_wind_beyond_a_storm_is_refused(wind):
+    with pytest.raises(ConfigError, match="sim.vehicle.wind_mps"):
+        load_config(None, [f"sim.vehicle.wind_mps={wind}"])
+    assert load_config(None, ["sim.vehicle.wind_mps=-30"]).sim.vehicle.wind_mps == -30
+
+
+@pytest.mark.parametrize("code", [28, 122, 13, 1, 30, 27])  # ENOSPC, EDQUOT, EACCES, EPERM, EROFS, EFBIG
+def test_an_output_fault_no_writer_reported_is_one_line_naming_the_file(monkeypatch, capsys, code):
+    import evland3d.cli as cli
+
+    def full(args):
+        print("a result line")
+        raise OSError(code, os.strerror(code), "/o/panels/frame.png")
+
+    monkeypatch.setattr(cli, "_cmd_inspect", full)
+    assert main(["inspect", str(SAMPLE)]) == 2
+    assert _one_line(capsys.readouterr().err) == f"evland3d: error: /o/panels/frame.png: {os.strerror(code)}"
+
+
+@pytest.mark.parametrize("exc", [OSError(2, "No such file or directory", "/x"), ValueError("a bug")])
+def test_any_other_exception_keeps_its_traceback(monkeypatch, exc):
+    import evland3d.cli as cli
+
+    def bug(args):
+        raise exc
+
+    monkeypatch.setattr(cli, "_cmd_inspect", bug)
+    with pytest.raises(type(exc)):
+        main(["inspect", str(SAMPLE)])
+
+
+def test_stdout_on_a_full_disk_is_one_line_naming_stdout(tmp_path):
+    with open("/dev/full", "w") as full:
+        p = subprocess.run(
+            [sys.executable, "-m", "evland3d", "evaluate", "--list-cases"],
+            stdout=full,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=ENV,
+            cwd=tmp_path,
+            timeout=120,
+        )
+    assert p.returncode == 2
+    assert _one_line(p.stderr) == "evland3d: error: <stdout>: No space left on device"
+
+
+def test_a_reader_of_stdout_that_left_is_a_quiet_exit_141(tmp_path):
+    """`evland3d ... | head -c1`: the Python docs' SIGPIPE recipe, exit 128 + SIGPIPE like a shell pipe."""
+    r, w = os.pipe()
+    os.close(r)  # the reader has gone before the first print
+    try:
+        p = subprocess.run(
+            [sys.executable, "-m", "evland3d", "evaluate", "--list-cases"],
+            stdout=w,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=ENV,
+            cwd=tmp_path,
+            timeout=120,
+        )
+    finally:
+        os.close(w)
+    assert p.returncode == 141
+    assert p.stderr == ""
+
+
+def test_the_trajectory_writer_on_a_full_disk_is_one_output_error_naming_it():
+    import numpy as np
+
+    from evland3d.sim.trajectory import TrajectoryCsv
+
+    t = TrajectoryCsv("/dev/full")
+    with pytest.raises(OutputError, match="/dev/full.*No space left on device"):
+        for k in range(10_000):  # past the write buffer
+            t.row(k * 0.01, np.zeros(3), np.zeros(3), np.zeros(3), "SEARCH", None)
+        t.close()
+
+
+def test_evaluate_into_a_folder_it_cannot_write_says_so_before_running(tmp_path, monkeypatch):
+    import tempfile as tempfile_module
+
+    import evland3d.evaluation.engines as engines
+    from evland3d.evaluation import run_evaluation
+
+    def refused(*a, **k):
+        raise PermissionError(13, "Permission denied", str(tmp_path / "o"))
+
+    def ran(*a, **k):
+        raise AssertionError("the suite ran before the folder was found unwritable")
+
+    monkeypatch.setattr(tempfile_module, "TemporaryFile", refused)
+    monkeypatch.setattr(engines, "run_local", ran)
+    with pytest.raises(OutputError, match="Permission denied"):
+        run_evaluation(tmp_path / "o", ["warehouse"], [0], 10, "local", 1, None, 0, 0, [], False)

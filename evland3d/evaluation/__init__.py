@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import platform
+import tempfile
 import time
 from pathlib import Path
 
@@ -46,6 +47,8 @@ def run_evaluation(
     )
     try:
         out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out):  # writable: said now, not after the whole suite has run
+            pass
     except OSError as exc:
         raise OutputError(f"{out}: cannot write the results ({exc.strerror or exc.__class__.__name__})") from None
     t0 = time.perf_counter()

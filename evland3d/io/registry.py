@@ -33,7 +33,10 @@ def open_source(
     played back by librealsense through the live reader instead of being read by the
     pure-Python reader (for tests and comparison; needs pyrealsense2). For these two,
     colour follows ``rs_cfg.color``, not ``load_color``.
+    An empty ``source`` is a ``SourceError`` (``Path("")`` would be the current folder).
     """
+    if not source.strip():
+        raise SourceError("the source is an empty path (give a recording, realsense or sitl://HOST:PORT)")
     if source.lower().startswith("sitl:"):
         from evland3d.io.sitl import SitlReader
 

@@ -32,6 +32,8 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from evland3d.outputs import write_npz_atomic
+
 logger = logging.getLogger(__name__)
 
 Rect = tuple[float, float, float, float]
@@ -154,7 +156,7 @@ class HeightMap(_Grid):
 
     def save_npz(self, path: str | Path) -> None:
         """Write ``origin_xy``, ``resolution_m``, ``z`` to an ``.npz`` file."""
-        np.savez_compressed(
+        write_npz_atomic(
             path,
             origin_xy=np.asarray(self.origin_xy, dtype=np.float64),
             resolution_m=np.float64(self.resolution_m),
@@ -232,7 +234,7 @@ class ClearanceMap(_Grid):
             arrays["plateau"] = self.plateau
         if self.slope_deg is not None:
             arrays["slope_deg"] = self.slope_deg
-        np.savez_compressed(path, **arrays)
+        write_npz_atomic(path, **arrays)
 
     @classmethod
     def load_npz(cls, path: str | Path) -> ClearanceMap:

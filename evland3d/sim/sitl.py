@@ -33,7 +33,6 @@ attitude jitter the pose does not).
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import select
@@ -44,9 +43,10 @@ from pathlib import Path
 import numpy as np
 
 from evland3d.config import Config
-from evland3d.errors import EvlandError
+from evland3d.errors import EvlandError, OutputError
 from evland3d.geometry.frames import DEFAULT_MOUNT
 from evland3d.io.sitl import PROTOCOL, pack_frame, pack_message
+from evland3d.outputs import write_json_atomic
 from evland3d.sim.autopilot import LAND as LAND_MODE
 from evland3d.sim.autopilot import MODE_NAMES
 from evland3d.sim.depth_camera import DepthCamera, NoiseModel, motion_blur
@@ -567,9 +567,9 @@ class Sitl:
                 self._trajectory.close()
             if self.out_dir is not None:
                 try:
-                    (self.out_dir / "sitl.json").write_text(json.dumps(summary, indent=2) + "\n")
-                except OSError as exc:
-                    log.error("sitl: cannot write %s/sitl.json (%s)", self.out_dir, exc.strerror or exc)
+                    write_json_atomic(self.out_dir / "sitl.json", summary)  # whole or absent, never 0 bytes
+                except OutputError as exc:
+                    log.error("sitl: %s", exc)
         return summary
 
     def summary(self) -> dict:

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from evland3d.outputs import output_error
+
 TRAJECTORY_COLUMNS = (
     "time_s",
     "x_m",
@@ -38,9 +40,19 @@ class TrajectoryCsv:
     """Writes ``trajectory.csv`` at ``path``, one :meth:`row` per physics step; a context manager."""
 
     def __init__(self, path: str | Path):
-        self._file = open(path, "w", newline="")
+        self.path = Path(path)
+        try:
+            self._file = open(path, "w", newline="")
+        except OSError as exc:
+            raise output_error(path, exc) from None
         self._writer = csv.writer(self._file)
-        self._writer.writerow(TRAJECTORY_COLUMNS)
+        self._write(TRAJECTORY_COLUMNS)
+
+    def _write(self, fields: list) -> None:
+        try:
+            self._writer.writerow(fields)
+        except OSError as exc:  # a full disk: one OutputError naming the file
+            raise output_error(self.path, exc) from None
 
     def row(
         self,
@@ -52,7 +64,7 @@ class TrajectoryCsv:
         image_error: float | None,
     ) -> None:
         """One step: (3,) position (m) and velocity (m/s) world, (3,) command (m/s) body FRD."""
-        self._writer.writerow(
+        self._write(
             [
                 f"{time_s:.3f}",
                 *(f"{v:.4f}" for v in position_world),
@@ -64,7 +76,10 @@ class TrajectoryCsv:
         )
 
     def close(self) -> None:
-        self._file.close()
+        try:
+            self._file.close()
+        except OSError as exc:  # the buffered last rows did not fit
+            raise output_error(self.path, exc) from None
 
     def __enter__(self) -> TrajectoryCsv:
         return self
