@@ -563,13 +563,15 @@ class Sitl:
                 self._client.close()
             self._listen.close()
             w.close()
-            if self._trajectory is not None:
-                self._trajectory.close()
-            if self.out_dir is not None:
-                try:
-                    write_json_atomic(self.out_dir / "sitl.json", summary)  # whole or absent, never 0 bytes
-                except OutputError as exc:
-                    log.error("sitl: %s", exc)
+            try:
+                if self._trajectory is not None:
+                    self._trajectory.close()  # a full disk: OutputError, after the verdict is written below
+            finally:
+                if self.out_dir is not None:
+                    try:
+                        write_json_atomic(self.out_dir / "sitl.json", summary)  # whole or absent, never 0 bytes
+                    except OutputError as exc:
+                        log.error("sitl: %s", exc)
         return summary
 
     def summary(self) -> dict:
