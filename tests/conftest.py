@@ -75,3 +75,21 @@ def _stop_signal_handlers_restored(request):
             signal.signal(s, h)
     if changed:
         warnings.warn(f"{request.node.nodeid} left the {'/'.join(changed)} handler changed; restored", stacklevel=1)
+
+
+@pytest.fixture
+def rig():
+    """Make lockstep MAVLink rigs (``tests/lockstep_rig.py``: a simulated autopilot, its UDP server and a
+    :class:`MavlinkLink`, on one simulated clock): ``rig(kind="px4", start=..., **link_kwargs)``; all
+    are closed after the test. The default ``kind`` is "ardupilot"."""
+    from lockstep_rig import LockstepRig
+
+    made = []
+
+    def make(**kw):
+        made.append(LockstepRig(**kw))
+        return made[-1]
+
+    yield make
+    for r in made:
+        r.close()

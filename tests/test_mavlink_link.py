@@ -11,96 +11,14 @@ import time
 
 import numpy as np
 import pytest
+from lockstep_rig import DT_S
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from evland3d.config import SimVehicleConfig
 from evland3d.errors import EvlandError
 from evland3d.execution.mavlink_link import LinkError, MavlinkLink, load_signing_key
-from evland3d.sim.autopilot import SimAutopilot, UdpAutopilotServer
-from evland3d.sim.vehicle import Vehicle
+from evland3d.sim.autopilot import UdpAutopilotServer
 
-DT = 0.02
 KEY = bytes(range(1, 33))
-WALL_GUARD_S = 5.0
-
-
-class Rig:
-    """Sim autopilot + UDP server + link, stepped together on one simulated clock."""
-
-    def __init__(self, start=(0.0, 0.0, 3.0), yaw_rad=0.0, **link_kw):
-        self.ap = SimAutopilot(Vehicle(SimVehicleConfig(), list(start), yaw_rad=yaw_rad))
-        self.handled = []  # message types the autopilot received
-        handle = self.ap.handle
-
-        def recording_handle(msg, now_s):
-            self.handled.append(msg.get_type())
-            handle(msg, now_s)
-
-        self.ap.handle = recording_handle
-        self.server = UdpAutopilotServer(self.ap)
-        self.port = self.server.port
-        self.link = MavlinkLink(f"udpout:127.0.0.1:{self.port}", **link_kw)
-        self.t = 0.0
-
-    def step(self):
-        self.t += DT
-        self.ap.step(DT, self.t)
-        if self.server is not None:
-            self.server.poll(self.t)
-        self.link.poll(self.t)
-
-    def run(self, seconds, each=None):
-        wall0 = time.monotonic()
-        for _ in range(int(round(seconds / DT))):
-            self.step()
-            if each is not None:
-                each(self)
-            assert time.monotonic() - wall0 < WALL_GUARD_S
-
-    def run_until(self, cond, max_s, each=None):
-        wall0 = time.monotonic()
-        t_end = self.t + max_s
-        while self.t < t_end - 1e-9:
-            self.step()
-            if each is not None:
-                each(self)
-            if cond():
-                return True
-            assert time.monotonic() - wall0 < WALL_GUARD_S
-        return cond()
-
-    def setpoints(self, v, seconds, yaw_rate=0.0):
-        """Stream a body velocity setpoint at 10 Hz; returns the send results."""
-        results = []
-
-        def each(r):
-            if round(r.t / DT) % 5 == 0:
-                results.append(r.link.send_velocity_body(v, yaw_rate))
-
-        self.run(seconds, each)
-        return results
-
-    def n_setpoints(self):
-        return self.handled.count("SET_POSITION_TARGET_LOCAL_NED")
-
-    def close(self):
-        self.link.close()
-        if self.server is not None:
-            self.server.close()
-
-
-@pytest.fixture
-def rig():
-    made = []
-
-    def make(**kw):
-        r = Rig(**kw)
-        made.append(r)
-        return r
-
-    yield make
-    for r in made:
-        r.close()
 
 
 @pytest.fixture
@@ -274,7 +192,7 @@ def test_link_loss_detected_and_recovered_on_same_port(rig):
     r.server = None
     t_stop = r.t
     assert r.run_until(lambda: not r.link.link_ok(r.t), 3.0)
-    assert r.t - t_stop <= r.link.link_timeout_s + DT  # within link_timeout_s of the last traffic
+    assert r.t - t_stop <= r.link.link_timeout_s + DT_S  # within link_timeout_s of the last traffic
     assert not r.link.send_velocity_body([0.1, 0.0, 0.0])
     assert "link not ok" in r.link.refused[-1].reason
     r.run(0.5)
@@ -326,7 +244,7 @@ def test_landing_target_reaches_autopilot_in_land(rig):
     assert r.run_until(lambda: r.link.mode == "LAND", 1.5)
 
     def camera(rr):
-        if round(rr.t / DT) % 5 == 0:  # target ahead-right of the camera's view
+        if round(rr.t / DT_S) % 5 == 0:  # target ahead-right of the camera's view
             assert rr.link.send_landing_target(0.3, 0.0, 0.0, rr.t)
 
     r.run(1.5, camera)

@@ -6,101 +6,36 @@ pilot switch out of OFFBOARD hands back, `auto` picks the dialect from the HEART
 simulated PX4 refuses OFFBOARD without a stream and fails safe when it stops.
 """
 
+import functools
 import math
-import time
 
 import numpy as np
 import pytest
+from lockstep_rig import DT_S
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from evland3d.config import SimVehicleConfig
-from evland3d.execution.mavlink_link import MavlinkLink
 from evland3d.execution.mavlink_messages import px4_custom_mode, px4_mode_name
-from evland3d.sim.autopilot import UdpAutopilotServer, make_sim_autopilot
+from evland3d.sim.autopilot import make_sim_autopilot
 from evland3d.sim.px4 import COM_OF_LOSS_T_S, SimPX4
 from evland3d.sim.vehicle import Vehicle
 
-DT = 0.02
-WALL_GUARD_S = 10.0
 
-
-class Rig:
-    """Simulated autopilot + UDP server + link on one simulated clock; records what the autopilot got."""
-
-    def __init__(self, kind="px4", start=(0.0, 0.0, 3.0), yaw_rad=0.0, ap_kw=None, **link_kw):
-        self.ap = make_sim_autopilot(kind, Vehicle(SimVehicleConfig(), list(start), yaw_rad=yaw_rad), **(ap_kw or {}))
-        self.got = []  # (t, message) handled by the autopilot
-        handle = self.ap.handle
-
-        def recording_handle(msg, now_s):
-            self.got.append((now_s, msg))
-            handle(msg, now_s)
-
-        self.ap.handle = recording_handle
-        self.server = UdpAutopilotServer(self.ap)
-        link_kw.setdefault("autopilot", kind)
-        self.link = MavlinkLink(f"udpout:127.0.0.1:{self.server.port}", **link_kw)
-        self.t = 0.0
-        self.link_polled = True
-
-    def step(self):
-        self.t += DT
-        self.ap.step(DT, self.t)
-        self.server.poll(self.t)
-        if self.link_polled:
-            self.link.poll(self.t)
-
-    def run(self, seconds, each=None):
-        wall0 = time.monotonic()
-        for _ in range(int(round(seconds / DT))):
-            self.step()
-            if each is not None:
-                each(self)
-            assert time.monotonic() - wall0 < WALL_GUARD_S
-
-    def run_until(self, cond, max_s, each=None):
-        t_end = self.t + max_s
-        while self.t < t_end - 1e-9:
-            self.step()
-            if each is not None:
-                each(self)
-            if cond():
-                return True
-        return cond()
-
-    def times(self, kind, since=-math.inf):
-        return [t for t, m in self.got if m.get_type() == kind and t >= since]
-
-    def set_mode_cmds(self):
-        return [(t, m) for t, m in self.got if m.get_type() == "COMMAND_LONG" and m.command == M.MAV_CMD_DO_SET_MODE]
-
-    def gcs_set_mode(self, name):
-        """A ground station / RC switch (system 255) changing the PX4 mode."""
-        main, sub = {"POSCTL": (3, 0), "AUTO.LOITER": (4, 3), "OFFBOARD": (6, 0)}[name]
-        gcs = M.MAVLink(None, srcSystem=255, srcComponent=190)
-        msg = M.MAVLink_command_long_message(
-            1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, 0, 0, 0, 0
-        )
-        (decoded,) = M.MAVLink(None).parse_buffer(msg.pack(gcs))
-        self.ap.handle(decoded, self.t)
-
-    def close(self):
-        self.link.close()
-        self.server.close()
+def gcs_set_mode(r, name):
+    """A ground station / RC switch (system 255) changing the PX4 mode."""
+    main, sub = {"POSCTL": (3, 0), "AUTO.LOITER": (4, 3), "OFFBOARD": (6, 0)}[name]
+    gcs = M.MAVLink(None, srcSystem=255, srcComponent=190)
+    msg = M.MAVLink_command_long_message(
+        1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, 0, 0, 0, 0
+    )
+    (decoded,) = M.MAVLink(None).parse_buffer(msg.pack(gcs))
+    r.ap.handle(decoded, r.t)
 
 
 @pytest.fixture
-def rig():
-    made = []
-
-    def make(**kw):
-        r = Rig(**kw)
-        made.append(r)
-        return r
-
-    yield make
-    for r in made:
-        r.close()
+def rig(rig):
+    """The shared lockstep rig (tests/conftest.py), PX4 unless a test names another ``kind``."""
+    return functools.partial(rig, kind="px4")
 
 
 def enter_offboard(r):
@@ -156,7 +91,7 @@ def test_no_offboard_request_before_the_stream_runs(rig):
 def test_sim_px4_refuses_offboard_without_a_stream(rig):
     r = rig()
     r.run(0.5)
-    r.gcs_set_mode("OFFBOARD")
+    gcs_set_mode(r, "OFFBOARD")
     out = r.ap.outgoing(r.t)
     assert [m.result for m in out if m.get_type() == "COMMAND_ACK"] == [M.MAV_RESULT_TEMPORARILY_REJECTED]
     assert any(
@@ -174,14 +109,14 @@ def test_stream_never_pauses_while_in_control_including_hold(rig):
     t_in = r.t
 
     def commanding(rr):  # the companion at 10 Hz, then frames stall (HOLD)
-        if round(rr.t / DT) % 5 == 0:
+        if round(rr.t / DT_S) % 5 == 0:
             assert rr.link.send_velocity_body([0.2, 0.0, 0.0], 0.0, rr.t)
 
     r.run(2.0, commanding)
     r.run(3.0)  # no command at all: only poll() runs
-    r.run(1.0, lambda rr: rr.link.hold(rr.t) if round(rr.t / DT) % 25 == 0 else None)  # sparse holds
+    r.run(1.0, lambda rr: rr.link.hold(rr.t) if round(rr.t / DT_S) % 25 == 0 else None)  # sparse holds
     stream = r.times("SET_POSITION_TARGET_LOCAL_NED", since=t_in)
-    assert max_gap(stream) <= r.link.keepalive_s + DT + 1e-9 < COM_OF_LOSS_T_S
+    assert max_gap(stream) <= r.link.keepalive_s + DT_S + 1e-9 < COM_OF_LOSS_T_S
     assert r.ap.px4_mode == "OFFBOARD" and r.link.in_guided  # no offboard-loss failsafe
     assert r.link.stats["tx_keepalive"] > 0
     assert np.linalg.norm(r.ap.vehicle.velocity_world[:2]) < 0.02  # the keepalive is a hold, not the old command
@@ -194,7 +129,7 @@ def test_sim_px4_fails_safe_when_the_stream_stops(rig):
     assert r.run_until(lambda: r.ap.px4_mode != "OFFBOARD", 3.0)
     assert r.ap.px4_mode == "POSCTL"  # COM_OBL_RC_ACT default: Position mode
     t_last = r.times("SET_POSITION_TARGET_LOCAL_NED")[-1]
-    assert COM_OF_LOSS_T_S <= r.t - t_last <= COM_OF_LOSS_T_S + 2 * DT
+    assert COM_OF_LOSS_T_S <= r.t - t_last <= COM_OF_LOSS_T_S + 2 * DT_S
     r.run(1.0)
     assert np.linalg.norm(r.ap.vehicle.velocity_world) < 0.05
 
@@ -203,14 +138,14 @@ def test_pilot_switch_out_of_offboard_hands_back(rig):
     r = rig()
     enter_offboard(r)
     r.run(0.5, lambda rr: rr.link.send_velocity_body([0.1, 0, 0], 0.0, rr.t))
-    r.gcs_set_mode("POSCTL")
+    gcs_set_mode(r, "POSCTL")
     assert r.run_until(lambda: not r.link.in_guided, 2.0)
     t_seen = r.t
     assert not r.link.setpoint_stream_active
     assert not r.link.send_velocity_body([0.1, 0, 0], 0.0, r.t)
     assert "not OFFBOARD" in r.link.refused[-1].reason
     r.run(2.0)
-    assert r.times("SET_POSITION_TARGET_LOCAL_NED", since=t_seen + DT) == []
+    assert r.times("SET_POSITION_TARGET_LOCAL_NED", since=t_seen + DT_S) == []
     assert r.ap.px4_mode == "POSCTL"
 
 
@@ -245,7 +180,7 @@ def test_body_velocity_moves_the_px4_vehicle_along_its_heading(rig, yaw_rad):
     enter_offboard(r)
     p0 = r.ap.vehicle.position_world
     r.run(
-        3.0, lambda rr: rr.link.send_velocity_body([0.25, 0.0, 0.0], 0.0, rr.t) if round(rr.t / DT) % 5 == 0 else None
+        3.0, lambda rr: rr.link.send_velocity_body([0.25, 0.0, 0.0], 0.0, rr.t) if round(rr.t / DT_S) % 5 == 0 else None
     )
     d = r.ap.vehicle.position_world - p0
     heading = np.array([math.cos(yaw_rad), math.sin(yaw_rad)])  # world NWU, yaw CCW
@@ -274,7 +209,7 @@ def test_precision_landing_on_px4_lands_on_the_target(rig):
     target = np.array([0.6, -0.3, 0.0])  # world NWU, flat ground at z = 0
 
     def each(rr):
-        if round(rr.t / DT) % 5:
+        if round(rr.t / DT_S) % 5:
             return
         v = rr.ap.vehicle
         p, s = v.position_world, v.state
@@ -351,7 +286,7 @@ def test_a_precision_descent_taken_back_holds_in_the_companions_mode(rig, kind):
     assert r.run_until(lambda: r.link.in_guided, 3.0)
 
     def target_below(rr):  # the target straight below, at the camera's 10 Hz
-        if round(rr.t / DT) % 5 == 0:
+        if round(rr.t / DT_S) % 5 == 0:
             rr.link.send_landing_target(0.0, 0.0, 0.0, rr.t)
 
     r.run(0.3, target_below)
@@ -364,8 +299,8 @@ def test_a_precision_descent_taken_back_holds_in_the_companions_mode(rig, kind):
     assert r.link.request_mode("GUIDED", r.t)  # the track is lost: take it back ...
     assert r.run_until(lambda: r.link.in_guided, 2.0)
     t_cmd, cmd = next((t, m) for t, m in r.set_mode_cmds() if t >= t_back)
-    assert t_cmd <= t_back + 2 * DT and cmd.param2 == (6 if kind == "px4" else 4)  # sent at once
-    r.run(1.5, lambda rr: rr.link.hold(rr.t) if round(rr.t / DT) % 5 == 0 else None)  # ... and hold
+    assert t_cmd <= t_back + 2 * DT_S and cmd.param2 == (6 if kind == "px4" else 4)  # sent at once
+    r.run(1.5, lambda rr: rr.link.hold(rr.t) if round(rr.t / DT_S) % 5 == 0 else None)  # ... and hold
     assert abs(r.ap.vehicle.velocity_world[2]) < 0.03 and r.link.in_guided
     if kind == "px4":
         assert r.ap.px4_mode == "OFFBOARD"
@@ -380,7 +315,7 @@ def test_the_final_hold_leaves_a_mode_the_pilot_chose_alone(rig, kind):
     assert r.link.request_mode("GUIDED", r.t)
     assert r.run_until(lambda: r.link.in_guided, 3.0)
     if kind == "px4":
-        r.gcs_set_mode("POSCTL")
+        gcs_set_mode(r, "POSCTL")
     else:
         r.ap.handle(M.MAVLink_set_mode_message(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, M.COPTER_MODE_LOITER), r.t)
     assert r.run_until(lambda: not r.link.in_guided, 2.0)
