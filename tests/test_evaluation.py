@@ -14,7 +14,15 @@ from evland3d.assessment.baselines import Px4DescriptionRule
 from evland3d.cli import main
 from evland3d.config import load_config
 from evland3d.evaluation.engines import run_dask, run_local
-from evland3d.evaluation.suite import BASELINE_SENSITIVITY, METHODS, SENSITIVITY, make_jobs, run_job
+from evland3d.evaluation.suite import (
+    BASELINE_DEFAULT_VALUE,
+    BASELINE_SENSITIVITY,
+    DEFAULT_VALUE,
+    METHODS,
+    SENSITIVITY,
+    make_jobs,
+    run_job,
+)
 from evland3d.sim.depth_camera import D435_640, DepthCamera, NoiseModel, look_down_pose
 from evland3d.sim.scenes import build_scene, flat_floor_with_boxes, with_obstacle
 from evland3d.types import Frame
@@ -154,6 +162,14 @@ def test_evaluate_command_writes_the_tables_and_plots(tmp_path):
     assert {r["method"] for r in sens} == {"full", "px4_rule_description", "px4_slp", "elevmap"}
     cost = {r["method"]: r for r in csv.DictReader(open(out / "cost.csv"))}
     assert float(cost["full"]["median_ratio_to_full"]) == 1.0 and float(cost["elevmap"]["median_step_ms"]) > 0
+
+
+def test_every_swept_parameter_has_a_default_row_and_no_variant_repeats_it():
+    """The sweep's plot marks each parameter's default; a variant equal to the default would be a wasted run."""
+    assert set(DEFAULT_VALUE) == {p for p, _, _ in SENSITIVITY}
+    assert all(v != DEFAULT_VALUE[p] for p, v, _ in SENSITIVITY)
+    assert set(BASELINE_DEFAULT_VALUE) == {(m, p) for m, p, _, _, _ in BASELINE_SENSITIVITY}
+    assert all(label != BASELINE_DEFAULT_VALUE[(m, p)] for m, p, label, _, _ in BASELINE_SENSITIVITY)
 
 
 def test_evaluate_rejects_an_unknown_case_in_one_line(tmp_path, capsys):

@@ -27,7 +27,7 @@ import numpy as np
 from evland3d.assessment.baselines import Px4DescriptionRule
 from evland3d.assessment.elevation_map import ElevationMapBaseline
 from evland3d.assessment.px4_slp import Px4SafeLandingPlanner
-from evland3d.config import BaselinesConfig, load_config
+from evland3d.config import BaselinesConfig, BeliefConfig, LikelihoodConfig, load_config
 from evland3d.errors import ConfigError, FrameError
 from evland3d.types import CameraIntrinsics, Frame
 
@@ -108,7 +108,14 @@ SENSITIVITY: list[tuple[str, str, list[str]]] = [
     ("obstacle midpoint (m)", "0.03", ["likelihood.obstacle_scale_m=0.03"]),
     ("obstacle midpoint (m)", "0.06", ["likelihood.obstacle_scale_m=0.06"]),
 ]
-DEFAULT_VALUE = {"alpha": "0.95", "tau": "0.75", "weights": "f0.4 s0.2 o0.4", "obstacle midpoint (m)": "0.04"}
+#: the default of each swept parameter, read from the config's defaults and labelled like the sweep's values
+_LIK, _BEL = LikelihoodConfig(), BeliefConfig()
+DEFAULT_VALUE = {
+    "alpha": f"{_BEL.alpha:g}",
+    "tau": f"{_BEL.tau:g}",
+    "weights": f"f{_LIK.w_f:g} s{_LIK.w_s:g} o{_LIK.w_o:g}",
+    "obstacle midpoint (m)": f"{_LIK.obstacle_scale_m:g}",
+}
 
 #: the config section of each baseline's own parameters (``baselines.<section>.<field>``)
 BASELINE_SECTION = {"px4_rule_description": "px4_description", "px4_slp": "px4_slp", "elevmap": "elevation_map"}
