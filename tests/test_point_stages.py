@@ -108,30 +108,60 @@ def test_height_field_identical(rendered, stride):
     assert build_height_field(pts, origin + 50.0, 0.1, (100, 100), 3) is None
 
 
+def _cells_reached_by_points_in_another_cell(new_pts, old_pts, origin_xy, cfg, window):
+    """(rows, cols) bool on the cue ``window``: the cells whose cue windows hold a point that the two stages
+    put into different grid cells (a point within float32 rounding, ~1e-6 m, of a cell edge)."""
+    res = cfg.grid.resolution_m
+    c = cfg.cues
+    reach = int(np.ceil(max(c.flatness_window_m, c.slope_window_m, 2 * c.obstacle_radius_m) / res))
+    cell_new = np.floor((new_pts[:, :2] - origin_xy) / res).astype(int)[:, ::-1]  # (row, col)
+    cell_old = np.floor((old_pts[:, :2] - origin_xy) / res).astype(int)[:, ::-1]
+    moved = (cell_new != cell_old).any(axis=1)
+    rows, cols = window
+    reached = np.zeros((rows.stop - rows.start, cols.stop - cols.start), bool)
+    for r, col in np.concatenate([cell_new[moved], cell_old[moved]]):
+        r0, c0 = r - rows.start, col - cols.start
+        reached[max(r0 - reach, 0) : max(r0 + reach + 1, 0), max(c0 - reach, 0) : max(c0 + reach + 1, 0)] = True
+    return reached
+
+
 @pytest.mark.parametrize("stride", STRIDES)
 def test_pipeline_decisions_unchanged(rendered, stride):
     """Frame by frame, the same cues, belief and ranked sites as the reference stages.
 
     The reference rotates in float32, so a point within ~1e-6 m of a cell edge can land in
     the neighbouring cell: the cues of the few cells whose windows hold such a point move
-    by that point's share, everything else agrees to rounding.
+    by that point's share (here 0.16 deg of slope, frame 2 at stride 2, from one point 3e-9 m
+    from an edge), and the belief keeps that share; everything else agrees to rounding.
     """
     cfg = load_config()
     cfg.cloud.pixel_stride = stride
     new, old = SitePipeline(cfg), ref.ReferencePipeline(cfg)
+    ever_reached = set()  # world cells (row, col from the world origin): the belief keeps a moved point's share
     for k, (d, T) in enumerate(rendered * 2):
         frame = Frame(index=k, timestamp=0.1 * k, source="test", depth_m=d, intrinsics=K, T_world_cam=T)
+        new_pts, old_pts = new.world_points(frame)[0], old.world_points(frame)[0]
+        origin_xy = new.grid.origin_for(new_pts[:, :2].mean(axis=0))
         a, b = new.step(frame), old.step(frame)
         assert a.n_points == b.n_points
         assert a.window == b.window
         assert np.mean(a.cues.valid != b.cues.valid) < 0.005
+        reached = _cells_reached_by_points_in_another_cell(new_pts, old_pts, origin_xy, cfg, a.window)
+        assert reached.mean() < 0.02  # a few points, not a different frame
+        offset = np.round(origin_xy[::-1] / cfg.grid.resolution_m).astype(int)  # this grid's cell (0, 0) in world cells
+        ever_reached |= {tuple(rc) for rc in np.argwhere(reached) + (a.window[0].start, a.window[1].start) + offset}
+        reached_now = np.zeros(new.grid.shape, bool)
+        for r, col in np.array(sorted(ever_reached)).reshape(-1, 2) - offset:
+            if 0 <= r < reached_now.shape[0] and 0 <= col < reached_now.shape[1]:
+                reached_now[r, col] = True
         both = a.cues.valid & b.cues.valid
         assert both.sum() > 100
         for name, rounding, tol in (("flatness_m", 1e-6, 1e-3), ("slope_deg", 1e-4, 0.1), ("obstacle_m", 1e-6, 0.01)):
-            diff = np.abs(getattr(a.cues, name) - getattr(b.cues, name))[both]
-            assert np.mean(diff < rounding) > 0.98 and diff.max() < tol, name
+            diff = np.abs(getattr(a.cues, name) - getattr(b.cues, name))
+            assert np.mean(diff[both] < rounding) > 0.98, name
+            assert diff[both & ~reached].max() < tol, name
         belief_diff = np.abs(new.grid.layers["belief"] - old.grid.layers["belief"])
-        assert np.mean(belief_diff < 1e-6) > 0.99 and belief_diff.max() < 0.01
+        assert np.mean(belief_diff < 1e-6) > 0.99 and belief_diff[~reached_now].max() < 0.01
         assert len(a.candidates) == len(b.candidates) and a.commit == b.commit
         for ca, cb in zip(a.candidates, b.candidates):
             np.testing.assert_allclose(ca.center_world, cb.center_world, atol=0.01)
