@@ -31,6 +31,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from evland3d.cli import main
@@ -241,6 +242,58 @@ def test_a_folder_that_cannot_be_searched_is_one_line_not_a_traceback(target, mo
     finally:
         os.chmod(rec / target, 0o755)
         shutil.rmtree(top)
+
+
+# ------------------------------------------------------------------------- clouds without a coordinate
+
+
+def _cloud_without(path: Path, fmt: str, missing: str) -> None:
+    """A 20-point cloud whose header declares the coordinates other than ``missing`` (and an intensity)."""
+    names = [c for c in ("x", "y", "z") if c != missing] + ["intensity"]
+    rows = np.arange(20 * len(names), dtype="<f4").reshape(20, len(names))
+    text = "".join(" ".join(f"{v:g}" for v in row) + "\n" for row in rows)
+    binary = fmt.endswith("binary")
+    if fmt.startswith("ply"):
+        head = (
+            f"ply\nformat {'binary_little_endian' if binary else 'ascii'} 1.0\nelement vertex 20\n"
+            + "".join(f"property float {n}\n" for n in names)
+            + "end_header\n"
+        )
+    else:
+        k = len(names)
+        head = (
+            f"VERSION 0.7\nFIELDS {' '.join(names)}\nSIZE {' '.join(['4'] * k)}\nTYPE {' '.join(['F'] * k)}\n"
+            f"COUNT {' '.join(['1'] * k)}\nWIDTH 20\nHEIGHT 1\nPOINTS 20\nDATA {'binary' if binary else 'ascii'}\n"
+        )
+    path.write_bytes(head.encode() + (rows.tobytes() if binary else text.encode()))
+
+
+@pytest.mark.parametrize("missing", ["x", "y", "z"])
+@pytest.mark.parametrize("fmt", ["ply_ascii", "ply_binary", "pcd_ascii", "pcd_binary"])
+def test_a_cloud_header_without_a_coordinate_is_refused_before_open3d_reads_it(tmp_path, monkeypatch, fmt, missing):
+    """A binary PLY with x and y only was read by Open3D with uninitialised z (processed, exit 0): refused from
+    the header, naming the file and the coordinate."""
+    import open3d as o3d
+
+    from evland3d.io.cloud import read_cloud_points
+
+    path = tmp_path / f"cloud.{fmt[:3]}"
+    _cloud_without(path, fmt, missing)
+
+    def never(*args, **kwargs):
+        raise AssertionError("Open3D was asked to read a cloud whose header lacks a coordinate")
+
+    monkeypatch.setattr(o3d.io, "read_point_cloud", never)
+    with pytest.raises(FrameError, match=f"has no {missing} property") as exc:
+        read_cloud_points(path)
+    assert str(path) in str(exc.value)
+
+
+def test_a_cloud_without_z_is_one_line_and_exit_2_at_the_cli(tmp_path, capsys):
+    _cloud_without(tmp_path / "xy.ply", "ply_binary", "z")
+    assert main(["process", str(tmp_path / "xy.ply"), "--out", str(tmp_path / "out")]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert str(tmp_path / "xy.ply") in line and "has no z property" in line, line
 
 
 # -------------------------------------------------------------------------------------------- signals

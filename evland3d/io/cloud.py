@@ -140,6 +140,16 @@ def _header_int(path: Path, text: str, what: str) -> int:
     return v
 
 
+def _require_xyz(path: Path, names: list[str], what: str) -> None:
+    """A cloud needs scalar x, y and z: Open3D fills a missing one with uninitialised memory."""
+    missing = [c for c in ("x", "y", "z") if c not in names]
+    if missing:
+        raise FrameError(
+            f"{path}: {what} has no {', '.join(missing)} property (it has {', '.join(names) or 'none'}; "
+            "a point cloud needs x, y and z)"
+        )
+
+
 def _check_ply_header(path: Path, head: bytes, size: int) -> int:
     end = head.find(b"end_header")
     if not head.startswith(b"ply") or end < 0:
@@ -151,6 +161,7 @@ def _check_ply_header(path: Path, head: bytes, size: int) -> int:
         raise FrameError(f"{path}: PLY header is not terminated")
     body = size - (nl + 1)
     fmt, elements = None, []  # [name, count, min bytes per row, values per row]
+    vertex_properties: list[str] = []  # the scalar properties of the vertex element
     for raw in head[:end].decode("ascii", "replace").splitlines()[1:]:
         w = raw.split()
         if not w or w[0] in ("comment", "obj_info"):
@@ -164,6 +175,8 @@ def _check_ply_header(path: Path, head: bytes, size: int) -> int:
                 elements[-1][2] += _PLY_TYPE_BYTES[w[2]]  # an empty list: its count only
             elif len(w) == 3 and w[1] in _PLY_TYPE_BYTES:
                 elements[-1][2] += _PLY_TYPE_BYTES[w[1]]
+                if elements[-1][0] == "vertex":
+                    vertex_properties.append(w[2])
             else:
                 raise FrameError(f"{path}: bad PLY property line {raw.strip()!r}")
             elements[-1][3] += 1
@@ -176,6 +189,8 @@ def _check_ply_header(path: Path, head: bytes, size: int) -> int:
     if fmt == "ascii" and need:
         need -= 1
     vertices = next((n for name, n, _, _ in elements if name == "vertex"), 0)
+    if any(name == "vertex" for name, *_ in elements):
+        _require_xyz(path, vertex_properties, "PLY vertex element")
     if need > body:
         raise FrameError(
             f"{path}: PLY header claims {vertices} vertices, which need at least {need} bytes, "
@@ -205,6 +220,7 @@ def _check_pcd_header(path: Path, head: bytes, size: int) -> int:
     names = fields.get("FIELDS", [])
     if not names:
         raise FrameError(f"{path}: PCD header has no FIELDS")
+    _require_xyz(path, names, "PCD header")
     sizes = [_header_int(path, v, "SIZE") for v in fields.get("SIZE", [])]
     counts = [_header_int(path, v, "COUNT") for v in fields.get("COUNT", ["1"] * len(names))]
     types = fields.get("TYPE", [])
