@@ -115,6 +115,7 @@ io:
   info_topic: null
   imu_topic: null
   pose_topic: null
+  max_pose_speed_mps: 20.0
 sim:
   step_hz: 50.0
   duration_limit_s: 180.0

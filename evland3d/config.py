@@ -22,6 +22,7 @@ import yaml
 from evland3d.assessment.baseline_params import ElevationMapParams, Px4DescriptionParams, Px4SlpParams
 from evland3d.errors import ConfigError
 from evland3d.execution.params import SupervisorLimits, TrackerParams
+from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS
 
 #: largest config file read (the full default config is ~3 KB)
 MAX_CONFIG_BYTES = 1 << 20
@@ -233,12 +234,16 @@ class RealSenseConfig:
 
 @dataclass
 class IoConfig:
-    """ROS bags (standard messages): the topics to read; null = found from the message types."""
+    """The readers. ROS bags (standard messages): the topics to read; null = found from the message types.
+    Pose files (TUM groundtruth.txt, a cloud folder's poses.txt): the speed bound of their poses."""
 
     depth_topic: str | None = None  # sensor_msgs/Image 16UC1 / 32FC1, or a compressedDepth CompressedImage
     info_topic: str | None = None  # sensor_msgs/CameraInfo of the depth image
     imu_topic: str | None = None  # sensor_msgs/Imu (gravity)
     pose_topic: str | None = None  # nav_msgs/Odometry, geometry_msgs/PoseStamped, or /tf
+    # a pose file's samples may not imply a faster motion (m/s); a jump out and back is a glitch whose
+    # samples are not used, a jump that stays is refused (geometry.checks.pose_jumps); at most MAX_POSE_SPEED_MPS
+    max_pose_speed_mps: float = DEFAULT_MAX_POSE_SPEED_MPS
 
 
 @dataclass
@@ -506,6 +511,10 @@ def _check_method(cfg: Config) -> None:
     _need(c.min_points_per_cell >= 1, "cues.min_points_per_cell", "must be >= 1")
 
 
+#: largest io.max_pose_speed_mps: beyond the fastest multirotors, so a larger value would switch the check off
+MAX_POSE_SPEED_MPS = 150.0
+
+
 def _check_inputs(cfg: Config) -> None:
     """The readers: ROS topic names, the RealSense camera."""
     for name in ("depth_topic", "info_topic", "imu_topic", "pose_topic"):
@@ -515,6 +524,11 @@ def _check_inputs(cfg: Config) -> None:
             f"io.{name}",
             "must be null or a ROS topic name starting with '/'",
         )
+    _need(
+        0 < cfg.io.max_pose_speed_mps <= MAX_POSE_SPEED_MPS,
+        "io.max_pose_speed_mps",
+        f"must be in (0, {MAX_POSE_SPEED_MPS:g}] m/s",
+    )
     rs = cfg.realsense
     _need(rs.width > 0 and rs.height > 0 and rs.fps > 0, "realsense.width", "height and fps must be > 0")
     _need(rs.decimation in (1, 2, 3, 4, 5, 6, 7, 8), "realsense.decimation", "must be 1..8")

@@ -296,6 +296,124 @@ def test_a_cloud_without_z_is_one_line_and_exit_2_at_the_cli(tmp_path, capsys):
     assert str(tmp_path / "xy.ply") in line and "has no z property" in line, line
 
 
+# ---------------------------------------------------------------------------------- pose files' poses
+
+
+def _pose_file(tmp_path: Path, role: str, lines: list[str]) -> tuple[Path, Path]:
+    """(recording, its pose file): a TUM copy with ``lines`` as groundtruth.txt, or a folder of 13 clouds
+    with ``lines`` as poses.txt."""
+    if role == "groundtruth.txt":
+        rec = _tum_copy(tmp_path)
+    else:
+        rec = tmp_path / "clouds"
+        rec.mkdir()
+        for i in range(len(lines)):
+            (rec / f"{i:03d}.ply").write_text(
+                "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+                "end_header\n0 0 2\n1 0 2\n0 1 2\n"
+            )
+    (rec / role).write_text("# timestamp tx ty tz qx qy qz qw\n" + "".join(line + "\n" for line in lines))
+    return rec, rec / role
+
+
+def _trajectory(n: int = 13, dt: float = 0.1) -> list[list[float]]:
+    """A 1 m/s straight flight at 4 m, looking down: [t, x, y, z, qx, qy, qz, qw] per sample."""
+    return [[1000.0 + dt * i, 0.1 * i, 0.0, 4.0, 1.0, 0.0, 0.0, 0.0] for i in range(n)]
+
+
+def _lines(samples) -> list[str]:
+    return [" ".join(f"{v:.6f}" for v in s) for s in samples]
+
+
+ROLES = ["groundtruth.txt", "poses.txt"]
+
+
+@pytest.mark.parametrize("role", ROLES)
+def test_a_timestamp_repeated_with_another_pose_is_one_error_naming_the_line(tmp_path, role):
+    """Was accepted silently (the frame took whichever pose sorted first)."""
+    samples = _trajectory(12)
+    other = list(samples[5])
+    other[1] += 3.0
+    lines = _lines(samples[:6] + [other] + samples[6:])  # line 8 repeats line 7's timestamp
+    rec, pose_file = _pose_file(tmp_path, role, lines)
+    with pytest.raises(SourceError) as exc:
+        open_source(str(rec))
+    assert f"{pose_file}:8: timestamp" in str(exc.value) and "repeats line 7 with another pose" in str(exc.value)
+
+
+def test_a_timestamp_repeated_with_the_same_pose_is_no_contradiction(tmp_path):
+    samples = _trajectory(12)
+    lines = _lines(samples[:6] + [samples[5]] + samples[6:])
+    open_source(str(_pose_file(tmp_path / "a", "groundtruth.txt", lines)[0])).close()  # TUM: harmless
+    (tmp_path / "b").mkdir()
+    with pytest.raises(SourceError, match="timestamps must increase"):  # one pose per cloud file: as before
+        open_source(str(_pose_file(tmp_path / "b", "poses.txt", lines)[0]))
+
+
+@pytest.mark.parametrize("glitch", [1, 3])  # samples off the trajectory: a marker swap, an occlusion
+@pytest.mark.parametrize("role", ROLES)
+def test_a_pose_glitch_out_and_back_is_announced_once_and_its_frames_skipped(tmp_path, caplog, role, glitch):
+    """Poses jumping 4 m in 0.1 s and back were used (a frame fused 4 m off): a motion-capture glitch is
+    common, so the recording is kept; the glitch's samples are not used, said in one warning, and frames
+    without another pose within 20 ms are skipped (FrameError) like any frame without a pose."""
+    samples = _trajectory()
+    for s in samples[4 : 4 + glitch]:
+        s[1] += 4.0
+    rec, pose_file = _pose_file(tmp_path, role, _lines(samples))
+    with caplog.at_level("WARNING"):
+        reader = open_source(str(rec))
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING" and "trajectory" in r.getMessage()]
+    assert len(warned) == 1 and str(pose_file) in warned[0], warned
+    assert f"{glitch} pose(s) off the trajectory" in warned[0] and "line 6: 4.10 m in 0.100 s from line 5" in warned[0]
+    with reader:
+        for i in range(len(reader)):
+            if 4 <= i < 4 + glitch:
+                with pytest.raises(FrameError):
+                    reader.read(i)
+            else:
+                T = reader.read(i).T_world_cam
+                assert T is not None and abs(T[0, 3] - 0.1 * i) < 1e-6
+
+
+@pytest.mark.parametrize("role", ROLES)
+def test_a_pose_jump_that_stays_is_one_error_naming_the_line(tmp_path, role):
+    """Two trajectories in one file (a restarted SLAM, two recordings joined): no map can hold both."""
+    samples = _trajectory()
+    for s in samples[6:]:
+        s[2] += 4.0
+    rec, pose_file = _pose_file(tmp_path, role, _lines(samples))
+    with pytest.raises(SourceError) as exc:
+        open_source(str(rec))
+    msg = str(exc.value)
+    assert msg.startswith(f"{pose_file}: the pose jumps and does not come back") and "line 8: 4.00 m" in msg, msg
+
+
+def test_a_fast_but_plausible_flight_and_pose_noise_are_accepted(tmp_path):
+    """15 m/s at 200 Hz with 2 cm noise on every sample: no glitch."""
+    from evland3d.geometry.checks import pose_jumps
+
+    rng = np.random.default_rng(0)
+    t = np.arange(400) * 0.005
+    p = np.c_[15.0 * t, np.zeros_like(t), np.full_like(t, 4.0)] + rng.normal(0.0, 0.02, (400, 3))
+    glitch, stays = pose_jumps(t, p, 20.0)
+    assert stays is None and not glitch.any()
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "1e3", ".nan", ".inf"])
+def test_a_pose_speed_bound_out_of_range_is_refused(value):
+    with pytest.raises(ConfigError, match="io.max_pose_speed_mps"):
+        load_config(None, [f"io.max_pose_speed_mps={value}"])
+
+
+def test_a_pose_speed_bound_comes_from_the_io_config(tmp_path):
+    samples = _trajectory()
+    for s in samples[6:]:
+        s[2] += 4.0  # 40 m/s for one step
+    rec, _ = _pose_file(tmp_path, "groundtruth.txt", _lines(samples))
+    cfg = load_config(None, ["io.max_pose_speed_mps=50"])
+    open_source(str(rec), io_cfg=cfg.io).close()
+
+
 # -------------------------------------------------------------------------------------------- signals
 
 

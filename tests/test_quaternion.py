@@ -51,7 +51,7 @@ def test_callers_tum_trajectory_and_ros_transform_use_it(tmp_path):
     np.testing.assert_allclose(pose_matrix(np.array([1.0, 2.0, 3.0]), q)[:3, :3], expected, atol=1e-12)
     path = tmp_path / "groundtruth.txt"
     path.write_text("# timestamp tx ty tz qx qy qz qw\n" + "0.5 1 2 3 " + " ".join(f"{v:.17g}" for v in q) + "\n")
-    _, T = read_tum_trajectory(path)
+    _, T, _ = read_tum_trajectory(path)
     np.testing.assert_allclose(T[0, :3, :3], expected, atol=1e-12)
     tr = SimpleNamespace(
         translation=SimpleNamespace(x=1.0, y=2.0, z=3.0), rotation=SimpleNamespace(x=q[0], y=q[1], z=q[2], w=q[3])

@@ -43,3 +43,41 @@ def pose_problem(T) -> str | None:
 def points_beyond(points: np.ndarray) -> int:
     """How many of the (N, 3) points have a coordinate at or beyond ``MAX_COORD_M``."""
     return int(np.count_nonzero(np.max(np.abs(points), axis=1) >= MAX_COORD_M)) if len(points) else 0
+
+
+#: default bound on the speed a pose file may imply between two samples (``io.max_pose_speed_mps``): twice a
+#: fast multirotor's cruise; a 4 m step in 0.1 s (40 m/s) is a glitch of the pose source, not a flight
+DEFAULT_MAX_POSE_SPEED_MPS = 20.0
+#: a step may exceed speed x time by this much (the pose source's noise over a very short interval)
+POSE_JUMP_TOLERANCE_M = 0.1
+
+
+def pose_jumps(stamps, positions, max_speed_mps: float) -> tuple[np.ndarray, int | None]:
+    """Glitches of a pose trajectory: samples a step faster than ``max_speed_mps`` leads off to and back from.
+
+    ``stamps`` (N,) ascending seconds, ``positions`` (N, 3) metres. A step from sample a to b is
+    implausible when it moves more than ``max_speed_mps * (t_b - t_a) + POSE_JUMP_TOLERANCE_M``.
+    After an implausible step into sample k, the samples up to the first one that an implausible
+    step leaves again *to* a position plausible from k - 1 are a glitch (a motion-capture marker
+    swap, an occlusion): out and back. Returns (mask (N,) of the glitch samples, None), or
+    (mask so far, k) when the jump into sample k never comes back: then the file holds two
+    trajectories, not one with a glitch.
+    """
+    t = np.asarray(stamps, dtype=np.float64)
+    p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+
+    def too_fast(a: int, b: int) -> bool:
+        return bool(np.linalg.norm(p[b] - p[a]) > max_speed_mps * (t[b] - t[a]) + POSE_JUMP_TOLERANCE_M)
+
+    glitch = np.zeros(len(t), dtype=bool)
+    k = 1
+    while k < len(t):
+        if not too_fast(k - 1, k):
+            k += 1
+            continue
+        back = next((j for j in range(k + 1, len(t)) if too_fast(j - 1, j) and not too_fast(k - 1, j)), None)
+        if back is None:
+            return glitch, k
+        glitch[k:back] = True
+        k = back + 1
+    return glitch, None

@@ -9,6 +9,7 @@ import numpy as np
 import open3d as o3d
 
 from evland3d.errors import FrameError, SourceError
+from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS
 from evland3d.inputs import file_problem
 from evland3d.io.base import Reader
 from evland3d.io.common import native_stderr_to_log, present, read_camera_json, read_tum_trajectory
@@ -22,7 +23,7 @@ CLOUD_SUFFIXES = (".ply", ".pcd")
 class CloudReader(Reader):
     """Point clouds in the world frame, or in the camera frame when ``poses.txt`` gives T_world_cam."""
 
-    def __init__(self, path: str | Path, rate_hz: float = 10.0):
+    def __init__(self, path: str | Path, rate_hz: float = 10.0, max_pose_speed_mps: float = DEFAULT_MAX_POSE_SPEED_MPS):
         p = Path(path)
         self.path = str(p)
         if p.is_dir():
@@ -38,9 +39,10 @@ class CloudReader(Reader):
         else:
             raise SourceError(f"{p}: no such file or folder")
         self.poses = None
+        self.pose_glitch = np.zeros(len(self.files), dtype=bool)
         self.stamps = np.arange(len(self.files), dtype=float) / (rate_hz if rate_hz > 0 else 10.0)
         if present(folder / "poses.txt"):
-            stamps, poses = read_tum_trajectory(folder / "poses.txt")
+            stamps, poses, glitch = read_tum_trajectory(folder / "poses.txt", max_pose_speed_mps)
             if len(poses) != len(self.files):
                 raise SourceError(f"{folder / 'poses.txt'}: {len(poses)} poses for {len(self.files)} cloud files")
             back = [k for k in range(1, len(stamps)) if stamps[k] <= stamps[k - 1]]
@@ -49,7 +51,7 @@ class CloudReader(Reader):
                     f"{folder / 'poses.txt'}: timestamps must increase (pose {back[0] + 1} "
                     f"is not later than pose {back[0]})"
                 )
-            self.poses, self.stamps = poses, stamps
+            self.poses, self.stamps, self.pose_glitch = poses, stamps, glitch
         self.intrinsics = None
         if self.poses is not None and present(folder / "camera.json"):
             self.intrinsics, _ = read_camera_json(folder / "camera.json")
@@ -72,6 +74,8 @@ class CloudReader(Reader):
 
     def read(self, index: int) -> Frame:
         f = self.files[index]
+        if self.pose_glitch[index]:
+            raise FrameError(f"{f}: its pose in poses.txt is off the trajectory and back (a glitch), not used")
         points = read_cloud_points(f)
         frame = Frame(
             index=index,

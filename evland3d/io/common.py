@@ -16,9 +16,11 @@ import numpy as np
 from evland3d import inputs
 from evland3d.errors import SourceError
 from evland3d.geometry.camera import MAX_IMAGE_SIDE_PX, depth_scale_problem, intrinsics_problem
-from evland3d.geometry.checks import pose_problem
+from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS, pose_jumps, pose_problem
 from evland3d.geometry.frames import rotation_from_quaternion
 from evland3d.types import CameraIntrinsics
+
+log = logging.getLogger(__name__)
 
 #: frames associate by nearest timestamp within this window (docs/design.md)
 ASSOCIATION_WINDOW_S = 0.020
@@ -90,13 +92,20 @@ def read_timestamped_files(path: Path) -> tuple[np.ndarray, list[str]]:
     return np.asarray(stamps, float), files
 
 
-def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """TUM trajectory lines ``timestamp tx ty tz qx qy qz qw``.
+def read_tum_trajectory(
+    path: Path, max_speed_mps: float = DEFAULT_MAX_POSE_SPEED_MPS
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """TUM trajectory lines ``timestamp tx ty tz qx qy qz qw`` (``groundtruth.txt``, ``poses.txt``).
 
-    Returns (timestamps (N,), T (N, 4, 4) float64). Quaternions are normalised;
-    a malformed line raises SourceError naming the file and line.
+    Returns (timestamps (N,), T (N, 4, 4) float64, glitch (N,) bool), in file order. Quaternions
+    are normalised; a malformed line, or a timestamp repeated with another pose, raises
+    SourceError naming the file and line. ``glitch`` marks the samples that a jump faster than
+    ``max_speed_mps`` (``io.max_pose_speed_mps``) leads off to and back from
+    (``geometry.checks.pose_jumps``): they are announced in one warning and not to be used; a
+    jump that never comes back is a SourceError naming its line.
     """
-    stamps, poses = [], []
+    stamps, poses, lines = [], [], []
+    first_line: dict[float, int] = {}
     for no, fields in _data_lines(path):
         if len(fields) != 8:
             raise SourceError(f"{path}:{no}: expected 8 numbers 'timestamp tx ty tz qx qy qz qw', got {len(fields)}")
@@ -111,9 +120,43 @@ def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
         problem = pose_problem(T)
         if problem:
             raise SourceError(f"{path}:{no}: {problem}")
+        same = first_line.setdefault(v[0], len(lines))
+        if same != len(lines) and not np.allclose(poses[same], T, rtol=0.0, atol=1e-6):
+            raise SourceError(
+                f"{path}:{no}: timestamp {fields[0]} repeats line {lines[same]} with another pose "
+                "(which one is the camera's?)"
+            )
         stamps.append(v[0])
         poses.append(T)
-    return np.asarray(stamps, float), np.asarray(poses, float).reshape(-1, 4, 4)
+        lines.append(no)
+    stamps_a, poses_a = np.asarray(stamps, float), np.asarray(poses, float).reshape(-1, 4, 4)
+    order = np.argsort(stamps_a, kind="stable")
+    jumps, stays = pose_jumps(stamps_a[order], poses_a[order, :3, 3], max_speed_mps)
+
+    def step(k: int) -> str:
+        a, b = order[k - 1], order[k]
+        dist, dt = float(np.linalg.norm(poses_a[b, :3, 3] - poses_a[a, :3, 3])), stamps_a[b] - stamps_a[a]
+        return (
+            f"line {lines[b]}: {dist:.2f} m in {dt:.3f} s from line {lines[a]}, more than "
+            f"io.max_pose_speed_mps = {max_speed_mps:g} m/s"
+        )
+
+    if stays is not None:
+        raise SourceError(
+            f"{path}: the pose jumps and does not come back ({step(stays)}): not one trajectory; "
+            "raise io.max_pose_speed_mps if the camera really moved so fast"
+        )
+    glitch = np.zeros(len(stamps_a), dtype=bool)
+    glitch[order] = jumps
+    if glitch.any():
+        k = int(np.argmax(jumps))
+        log.warning(
+            "%s: %d pose(s) off the trajectory and back (a motion-capture glitch? first: %s); not used",
+            path,
+            int(glitch.sum()),
+            step(k),
+        )
+    return stamps_a, poses_a, glitch
 
 
 def pose_matrix(t: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:

@@ -78,23 +78,27 @@ def open_source(
     if p.is_dir() and os.path.lexists(p / "depth.txt"):  # also one that is no file: the TUM reader names it
         from evland3d.io.tum import TumReader
 
-        return TumReader(p, load_color=load_color)
+        return TumReader(p, load_color=load_color, max_pose_speed_mps=_io(io_cfg).max_pose_speed_mps)
     if p.suffix.lower() == ".bag":  # a folder or device named .bag is no recording (not a "PLY folder")
         raise SourceError(f"{p}: is {'a folder' if p.is_dir() else 'not a regular file'}, not a .bag file")
     if p.suffix.lower() in (".ply", ".pcd") or p.is_dir():
         from evland3d.io.cloud import CloudReader
 
-        return CloudReader(p, rate_hz=rate_hz)
+        return CloudReader(p, rate_hz=rate_hz, max_pose_speed_mps=_io(io_cfg).max_pose_speed_mps)
     raise SourceError(
         f"{p}: unknown source type (expected a .bag, a ROS 2 bag folder with metadata.yaml, "
         "a .db3/.mcap file, a TUM folder with depth.txt, or .ply/.pcd files)"
     )
 
 
+def _io(io_cfg: IoConfig | None) -> IoConfig:
+    return io_cfg if io_cfg is not None else IoConfig()
+
+
 def _ros_bag_reader(path: str, load_color: bool, io_cfg: IoConfig | None, bag) -> Reader:
     from evland3d.io.ros_bag_reader import RosBagReader
 
-    io_cfg = io_cfg if io_cfg is not None else IoConfig()
+    io_cfg = _io(io_cfg)
     return RosBagReader(
         path,
         load_color=load_color,

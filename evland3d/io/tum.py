@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from evland3d.errors import FrameError, SourceError
+from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS
 from evland3d.inputs import file_problem
 from evland3d.io.base import Reader
 from evland3d.io.common import (
@@ -34,7 +35,9 @@ TUM_DEPTH_SCALE = 5000.0
 class TumReader(Reader):
     """Depth frames (and optional RGB, poses, accelerometer) of a TUM RGB-D folder."""
 
-    def __init__(self, path: str | Path, load_color: bool = False):
+    def __init__(
+        self, path: str | Path, load_color: bool = False, max_pose_speed_mps: float = DEFAULT_MAX_POSE_SPEED_MPS
+    ):
         root = Path(path)
         self.path = str(root)
         self.root = root
@@ -67,7 +70,9 @@ class TumReader(Reader):
             self.rgb_stamps, self.rgb_files = sort_by_time(*read_timestamped_files(root / "rgb.txt"))
         self.pose_stamps = self.poses = None
         if present(root / "groundtruth.txt"):
-            self.pose_stamps, self.poses = sort_by_time(*read_tum_trajectory(root / "groundtruth.txt"))
+            stamps, poses, glitch = read_tum_trajectory(root / "groundtruth.txt", max_pose_speed_mps)
+            # a glitch's samples are dropped: a frame then takes another pose within 20 ms, or is skipped
+            self.pose_stamps, self.poses = sort_by_time(stamps[~glitch], poses[~glitch])
             if len(self.poses) == 0:
                 raise SourceError(f"{root / 'groundtruth.txt'}: holds no poses")
         self.acc_stamps = self.acc = None
