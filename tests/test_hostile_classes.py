@@ -414,6 +414,57 @@ def test_a_pose_speed_bound_comes_from_the_io_config(tmp_path):
     open_source(str(rec), io_cfg=cfg.io).close()
 
 
+# ---------------------------------------------------------------------------- ROS 2 bag folders' files
+
+
+def _small_bag(path: Path, fmt: str = "mcap", fx: float = 20.0) -> Path:
+    """A 3-frame bag of standard messages (the repo's writer); ``fx`` goes into every CameraInfo."""
+    from evland3d.io.rosbag_writer import RosBagRecorder
+    from evland3d.types import CameraIntrinsics
+
+    with RosBagRecorder(path, CameraIntrinsics(16, 12, fx, fx, 8.0, 6.0), fmt=fmt) as rec:
+        for i in range(3):
+            rec.add(1.0 + 0.1 * i, np.full((12, 16), 2.0, np.float32))
+    return path
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("part", ["metadata.yaml", "storage"])
+@pytest.mark.parametrize("fmt", ["mcap", "sqlite3"])
+def test_a_ros2_bag_whose_metadata_or_storage_is_no_regular_file_is_one_line_naming_the_bag(tmp_path, fmt, part, kind):
+    """metadata.yaml a folder, FIFO or dangling link: "folder holds no .ply or .pcd files" (the bag taken for a
+    cloud folder); the .mcap / .db3 a FIFO: rosbags blocked for ever (**fixed**)."""
+    bag = _small_bag(tmp_path / "bag", fmt)
+    target = (
+        bag / "metadata.yaml"
+        if part == "metadata.yaml"
+        else next(bag.glob("*.mcap"))
+        if fmt == "mcap"
+        else next(bag.glob("*.db3"))
+    )
+    target.unlink()
+    what = _make(kind, target)
+    with _within(10), pytest.raises(SourceError) as exc:
+        open_source(str(bag))
+    assert str(exc.value).startswith(f"{bag}: {target.name} ") and what in str(exc.value), exc.value
+    assert "\n" not in str(exc.value)
+
+
+@pytest.mark.parametrize("name", ["x.db3", "x.mcap", "x.bag"])
+def test_a_folder_named_like_a_bag_file_is_not_taken_for_a_cloud_folder(tmp_path, name):
+    (tmp_path / name).mkdir()
+    with pytest.raises(SourceError, match=f"is a folder, not a {name[1:]} file"):
+        open_source(str(tmp_path / name))
+
+
+def test_the_cli_says_a_bags_metadata_yaml_is_a_folder_in_one_line(tmp_path, capsys):
+    bag = _small_bag(tmp_path / "bag")
+    (bag / "metadata.yaml").unlink()
+    (bag / "metadata.yaml").mkdir()
+    assert main(["process", str(bag), "--out", str(tmp_path / "out")]) == 2
+    assert _one_line(capsys.readouterr().err) == f"evland3d: error: {bag}: metadata.yaml is a folder, not a file"
+
+
 # -------------------------------------------------------------------------------------------- signals
 
 

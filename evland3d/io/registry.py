@@ -79,8 +79,8 @@ def open_source(
         from evland3d.io.tum import TumReader
 
         return TumReader(p, load_color=load_color, max_pose_speed_mps=_io(io_cfg).max_pose_speed_mps)
-    if p.suffix.lower() == ".bag":  # a folder or device named .bag is no recording (not a "PLY folder")
-        raise SourceError(f"{p}: is {'a folder' if p.is_dir() else 'not a regular file'}, not a .bag file")
+    if p.suffix.lower() in (".bag", ".db3", ".mcap"):  # a folder or device so named is no recording (no "PLY folder")
+        raise SourceError(f"{p}: is {'a folder' if p.is_dir() else 'not a regular file'}, not a {p.suffix} file")
     if p.suffix.lower() in (".ply", ".pcd") or p.is_dir():
         from evland3d.io.cloud import CloudReader
 

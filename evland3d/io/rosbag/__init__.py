@@ -32,6 +32,7 @@ matching one stream to another). The messages themselves are decoded by
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from evland3d.io.rosbag.bag import BagEntry, RosBag, one_line
@@ -64,5 +65,8 @@ def open_bag(path: str) -> RosBag:
 
 
 def is_ros2_bag(p: Path) -> bool:
-    """A ROS 2 bag folder (``metadata.yaml`` inside) or a ``.db3`` / ``.mcap`` file."""
-    return (p.is_dir() and (p / "metadata.yaml").is_file()) or (p.is_file() and p.suffix.lower() in (".db3", ".mcap"))
+    """A ROS 2 bag folder (``metadata.yaml`` inside, whatever it is: ``Ros2Bag`` says what is wrong with it)
+    or a ``.db3`` / ``.mcap`` file."""
+    return (p.is_dir() and os.path.lexists(p / "metadata.yaml")) or (
+        p.is_file() and p.suffix.lower() in (".db3", ".mcap")
+    )

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from evland3d.errors import SourceError
+from evland3d.inputs import file_problem
 from evland3d.io.rosbag.bag import BagEntry, RosBag, import_rosbags, one_line
 
 log = logging.getLogger(__name__)
@@ -40,11 +41,14 @@ class Ros2Bag(RosBag):
         p = Path(path)
         if not p.exists():
             raise SourceError(f"{self.path}: does not exist")
-        if p.is_dir() and not (p / "metadata.yaml").is_file():
-            raise SourceError(f"{self.path}: a folder without metadata.yaml is not a ROS 2 bag")
+        files = sorted(p.iterdir()) if p.is_dir() else [p]
+        if p.is_dir():
+            if not os.path.lexists(p / "metadata.yaml"):
+                raise SourceError(f"{self.path}: a folder without metadata.yaml is not a ROS 2 bag")
+            for f in [p / "metadata.yaml"] + [f for f in files if f.suffix.lower() in (".db3", ".mcap")]:
+                self._check_file(f)  # rosbags would read a folder's error, or block on a FIFO for ever
         self._lock = threading.Lock()
         self._cursors: dict[int, tuple[int, object]] = {}
-        files = sorted(p.iterdir()) if p.is_dir() else [p]
         self.storage = "mcap" if any(f.suffix.lower() == ".mcap" for f in files) else "sqlite3"
         self._typestore = rosbags.typesys.get_typestore(rosbags.typesys.Stores.LATEST)
         self._reader = None
@@ -64,6 +68,13 @@ class Ros2Bag(RosBag):
             )
             self.close()
             self._open(storage_files[0])
+
+    def _check_file(self, f: Path) -> None:
+        """SourceError naming the bag when its metadata or storage file ``f`` is no regular file."""
+        why = file_problem(f)
+        if why is not None:
+            why = "is a " + why if why.startswith("broken") else why
+            raise SourceError(f"{self.path}: {f.name} {why}" + (", not a file" if why.startswith("is a") else ""))
 
     def _uri_safe(self, p: Path) -> Path:
         """``p``, or a symbolic link to it in a private temporary folder when its path holds ``?``, ``#``
