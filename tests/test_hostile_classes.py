@@ -465,6 +465,102 @@ def test_the_cli_says_a_bags_metadata_yaml_is_a_folder_in_one_line(tmp_path, cap
     assert _one_line(capsys.readouterr().err) == f"evland3d: error: {bag}: metadata.yaml is a folder, not a file"
 
 
+# ------------------------------------------------------------------------------ bag errors, one line each
+
+
+def _bag_name(tmp_path: Path, fmt: str) -> Path:
+    return tmp_path / ("rec.bag" if fmt == "ros1" else f"rec_{fmt}")
+
+
+@pytest.mark.parametrize("fx", [0.0, float("nan")])  # zero focal length, K of NaN
+@pytest.mark.parametrize("fmt", ["ros1", "mcap", "sqlite3"])
+def test_an_unusable_camera_info_is_one_line_naming_the_bag_at_the_cli(tmp_path, capsys, fmt, fx):
+    """Was one WARNING per CameraInfo message, then the error line (4 lines for 3 frames)."""
+    bag = _small_bag(_bag_name(tmp_path, fmt), fmt, fx=fx)
+    assert main(["process", str(bag), "--out", str(tmp_path / "out")]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line.startswith(f"evland3d: error: {bag}: no usable CameraInfo on /camera/depth/camera_info: "), line
+    assert ("focal lengths must be > 0" if fx == 0 else "K is not 9 finite numbers") in line
+    assert "(3 of 3 messages)" in line
+
+
+def test_some_unusable_camera_infos_are_one_warning_and_the_bag_is_read(tmp_path, caplog):
+    from evland3d.io.rosbag_writer import RosBagRecorder
+    from evland3d.types import CameraIntrinsics
+
+    good, bad = CameraIntrinsics(16, 12, 20.0, 20.0, 8.0, 6.0), CameraIntrinsics(16, 12, 0.0, 0.0, 8.0, 6.0)
+    with RosBagRecorder(tmp_path / "rec", good, fmt="mcap") as rec:
+        for i in range(4):
+            rec.intrinsics = bad if i in (1, 2) else good
+            rec.add(1.0 + 0.1 * i, np.full((12, 16), 2.0, np.float32))
+    with caplog.at_level("WARNING"):
+        reader = open_source(str(tmp_path / "rec"))
+    with reader:
+        assert all(reader.read(i).intrinsics == good for i in range(4))
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert warned == [
+        f"{tmp_path / 'rec'}: 2 of 4 CameraInfo messages on /camera/depth/camera_info unusable, skipped "
+        "(no valid intrinsics: focal lengths must be > 0 (fx=0.0, fy=0.0))"
+    ], warned
+
+
+def test_a_corrupt_compressed_depth_frame_is_skipped_naming_the_bag_and_libpng_stays_quiet(tmp_path, capfd):
+    """libpng printed "libpng error: IDAT: incorrect data check" on fd 2 for each such frame, naming nothing."""
+    from evland3d.io.rosbag_writer import RosBagRecorder
+    from evland3d.types import CameraIntrinsics
+
+    bag = tmp_path / "rec.bag"
+    rng = np.random.default_rng(0)
+    with RosBagRecorder(
+        bag, CameraIntrinsics(16, 12, 20.0, 20.0, 8.0, 6.0), fmt="ros1", depth_encoding="compressedDepth"
+    ) as rec:
+        for i in range(4):
+            rec.add(1.0 + 0.1 * i, (2.0 + rng.random((12, 16))).astype(np.float32))
+    data = bytearray(bag.read_bytes())
+    second = data.find(b"IDAT", data.find(b"IDAT") + 4)
+    data[second + 8 : second + 16] = b"\xff" * 8  # into the deflate stream of frame 1's PNG
+    bag.write_bytes(bytes(data))
+    reader = open_source(str(bag))
+    with reader:
+        with pytest.raises(FrameError) as exc:
+            reader.read(1)
+        assert str(exc.value).startswith(f"{bag}: depth frame 1: cannot decode"), exc.value
+        assert reader.read(2).depth_m is not None
+    assert "libpng" not in capfd.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "case", ["truncated", "no_camera_info_topic", "unusable_camera_info", "depth_topic_absent", "metadata_folder"]
+)
+@pytest.mark.parametrize("fmt", ["ros1", "mcap", "sqlite3"])
+def test_every_error_of_a_bag_names_the_bag(tmp_path, fmt, case):
+    """Whatever is wrong with a bag, its SourceError and each skipped frame's FrameError start with its path."""
+    if case == "metadata_folder" and fmt == "ros1":
+        pytest.skip("a ROS 1 bag has no metadata.yaml")
+    bag = _small_bag(_bag_name(tmp_path, fmt), fmt, fx=0.0 if case == "unusable_camera_info" else 20.0)
+    storage = bag if fmt == "ros1" else next(p for p in bag.iterdir() if p.suffix in (".mcap", ".db3"))
+    overrides = []
+    if case == "truncated":
+        data = storage.read_bytes()
+        storage.write_bytes(data[: 2 * len(data) // 3])
+    elif case == "no_camera_info_topic":
+        overrides = ["io.info_topic=/camera/depth/image_rect_raw"]
+    elif case == "depth_topic_absent":
+        overrides = ["io.depth_topic=/nope"]
+    elif case == "metadata_folder":
+        (bag / "metadata.yaml").unlink()
+        (bag / "metadata.yaml").mkdir()
+    cfg = load_config(None, overrides)
+    errors = []
+    try:
+        with open_source(str(bag), io_cfg=cfg.io) as reader:
+            errors = [item for item in reader.frames() if isinstance(item, FrameError)]
+    except SourceError as exc:
+        errors = [exc]
+    for e in errors:
+        assert str(e).startswith(f"{bag}: ") and "\n" not in str(e), str(e)
+
+
 # -------------------------------------------------------------------------------------------- signals
 
 

@@ -214,7 +214,7 @@ def test_a_stale_live_stream_raises(monkeypatch):
     reader = RealSenseLiveReader(RealSenseConfig(timeout_s=0.2), str(REPACKED_BAG))
     try:
         monkeypatch.setattr(reader, "_start", lambda: None)
-        reader.bag_path, reader._buffer.live, reader._next_index = None, True, 1
+        reader.bag_path, reader.path, reader._buffer.live, reader._next_index = None, "realsense", True, 1
         t0 = time.monotonic()
         with pytest.raises(SourceError, match=r"^realsense: no frame for 0\.2 s \(stale stream\)$"):
             next(reader.frames())

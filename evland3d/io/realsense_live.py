@@ -411,7 +411,7 @@ class RealSenseLiveReader(Reader):
                 left = deadline - time.monotonic()
                 if left <= 0:
                     what = "playback stalled" if self.bag_path is not None else "stale stream"
-                    raise SourceError(f"realsense: no frame for {float(timeout)} s ({what})")
+                    raise SourceError(f"{self.path}: no frame for {float(timeout)} s ({what})")
                 buf.cond.wait(min(left, 0.1))
 
     def _make_frame(self, index: int, entry: DepthEntry) -> Frame:

@@ -150,7 +150,9 @@ class RosBagReader(Reader):
     def _setup_camera_info(self) -> None:
         """The usable CameraInfo messages (intrinsics, distortion) and their association to the depth frames."""
         bag = self._bag
-        entries, infos = bag.messages(self.topics.info)
+        entries, infos = bag.messages(self.topics.info, warn=False)
+        total = len(bag.entries[self.topics.info])
+        problems = ["undecodable"] * (total - len(entries))
         self._intrinsics, self._distortion, keep = [], [], []
         for entry, msg in zip(entries, infos):
             try:
@@ -158,10 +160,22 @@ class RosBagReader(Reader):
                 self._distortion.append(distortion_of(msg))
                 keep.append(entry)
             except ValueError as exc:
-                log.warning("%s: CameraInfo on %s unusable: %s", self.path, self.topics.info, one_line(exc))
+                problems.append(one_line(exc))
+        # one line for all of them: a bag holds a CameraInfo per frame, each as bad as the last
+        why = next((p for p in problems if p != "undecodable"), "undecodable")
         if not keep:
             raise SourceError(
-                f"{self.path}: no usable CameraInfo on {self.topics.info} (no message with a valid K, width and height)"
+                f"{self.path}: no usable CameraInfo on {self.topics.info}: "
+                + (f"{why} ({len(problems)} of {total} messages)" if total else "the topic has no messages")
+            )
+        if problems:
+            log.warning(
+                "%s: %d of %d CameraInfo messages on %s unusable, skipped (%s)",
+                self.path,
+                len(problems),
+                total,
+                self.topics.info,
+                why,
             )
         self._info_sync = associate(
             self._depth_times, StreamTimes.of(keep, _stamps_of(infos, entries, keep)), "CameraInfo", self.path

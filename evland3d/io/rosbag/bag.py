@@ -75,9 +75,9 @@ class RosBag:
                 log.debug("%s: message on %s unreadable: %s", self.path, topic, one_line(exc))
         return None
 
-    def messages(self, topic: str) -> tuple[list[BagEntry], list]:
+    def messages(self, topic: str, warn: bool = True) -> tuple[list[BagEntry], list]:
         """All decodable messages on ``topic``: (their entries, the messages); the
-        unreadable ones are counted in a warning."""
+        unreadable ones are counted in a warning (unless ``warn`` is False: the caller says it)."""
         kept, msgs, bad = [], [], 0
         for entry in self.entries.get(topic, []):
             try:
@@ -86,7 +86,7 @@ class RosBag:
             except Exception as exc:
                 bad += 1
                 log.debug("%s: message on %s unreadable: %s", self.path, topic, one_line(exc))
-        if bad:
+        if bad and warn:
             log.warning(
                 "%s: %d of %d messages on %s unreadable, skipped",
                 self.path,
