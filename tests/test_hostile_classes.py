@@ -12,6 +12,9 @@ Each test draws or lists the members of one class, so a new member goes through 
 - ROS 2 sqlite3 bags: a read leaves the bag folder byte- and listing-identical, whatever its path holds;
 - numbers: implausible cameras (camera.json and the simulated one), config keys that would lift a safety
   limit or switch a failsafe off, duplicate YAML keys, command-line sizes and positions.
+- issue 14: cloud headers without x, y or z; pose files that repeat a timestamp with another pose or jump
+  faster than io.max_pose_speed_mps; ROS 2 bag folders whose metadata.yaml or storage is no regular file;
+  bag errors (unusable CameraInfo, a corrupt compressedDepth PNG) in one line naming the bag.
 """
 
 from __future__ import annotations
