@@ -12,6 +12,9 @@ Each test draws or lists the members of one class, so a new member goes through 
 - ROS 2 sqlite3 bags: a read leaves the bag folder byte- and listing-identical, whatever its path holds;
 - numbers: implausible cameras (camera.json and the simulated one), config keys that would lift a safety
   limit or switch a failsafe off, duplicate YAML keys, command-line sizes and positions.
+- issue 14: cloud headers without x, y or z; pose files that repeat a timestamp with another pose or jump
+  faster than io.max_pose_speed_mps; ROS 2 bag folders whose metadata.yaml or storage is no regular file;
+  bag errors (unusable CameraInfo, a corrupt compressedDepth PNG) in one line naming the bag.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from evland3d.cli import main
@@ -241,6 +245,323 @@ def test_a_folder_that_cannot_be_searched_is_one_line_not_a_traceback(target, mo
     finally:
         os.chmod(rec / target, 0o755)
         shutil.rmtree(top)
+
+
+# ------------------------------------------------------------------------- clouds without a coordinate
+
+
+def _cloud_without(path: Path, fmt: str, missing: str) -> None:
+    """A 20-point cloud whose header declares the coordinates other than ``missing`` (and an intensity)."""
+    names = [c for c in ("x", "y", "z") if c != missing] + ["intensity"]
+    rows = np.arange(20 * len(names), dtype="<f4").reshape(20, len(names))
+    text = "".join(" ".join(f"{v:g}" for v in row) + "\n" for row in rows)
+    binary = fmt.endswith("binary")
+    if fmt.startswith("ply"):
+        head = (
+            f"ply\nformat {'binary_little_endian' if binary else 'ascii'} 1.0\nelement vertex 20\n"
+            + "".join(f"property float {n}\n" for n in names)
+            + "end_header\n"
+        )
+    else:
+        k = len(names)
+        head = (
+            f"VERSION 0.7\nFIELDS {' '.join(names)}\nSIZE {' '.join(['4'] * k)}\nTYPE {' '.join(['F'] * k)}\n"
+            f"COUNT {' '.join(['1'] * k)}\nWIDTH 20\nHEIGHT 1\nPOINTS 20\nDATA {'binary' if binary else 'ascii'}\n"
+        )
+    path.write_bytes(head.encode() + (rows.tobytes() if binary else text.encode()))
+
+
+@pytest.mark.parametrize("missing", ["x", "y", "z"])
+@pytest.mark.parametrize("fmt", ["ply_ascii", "ply_binary", "pcd_ascii", "pcd_binary"])
+def test_a_cloud_header_without_a_coordinate_is_refused_before_open3d_reads_it(tmp_path, monkeypatch, fmt, missing):
+    """A binary PLY with x and y only was read by Open3D with uninitialised z (processed, exit 0): refused from
+    the header, naming the file and the coordinate."""
+    import open3d as o3d
+
+    from evland3d.io.cloud import read_cloud_points
+
+    path = tmp_path / f"cloud.{fmt[:3]}"
+    _cloud_without(path, fmt, missing)
+
+    def never(*args, **kwargs):
+        raise AssertionError("Open3D was asked to read a cloud whose header lacks a coordinate")
+
+    monkeypatch.setattr(o3d.io, "read_point_cloud", never)
+    with pytest.raises(FrameError, match=f"has no {missing} property") as exc:
+        read_cloud_points(path)
+    assert str(path) in str(exc.value)
+
+
+def test_a_cloud_without_z_is_one_line_and_exit_2_at_the_cli(tmp_path, capsys):
+    _cloud_without(tmp_path / "xy.ply", "ply_binary", "z")
+    assert main(["process", str(tmp_path / "xy.ply"), "--out", str(tmp_path / "out")]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert str(tmp_path / "xy.ply") in line and "has no z property" in line, line
+
+
+# ---------------------------------------------------------------------------------- pose files' poses
+
+
+def _pose_file(tmp_path: Path, role: str, lines: list[str]) -> tuple[Path, Path]:
+    """(recording, its pose file): a TUM copy with ``lines`` as groundtruth.txt, or a folder of 13 clouds
+    with ``lines`` as poses.txt."""
+    if role == "groundtruth.txt":
+        rec = _tum_copy(tmp_path)
+    else:
+        rec = tmp_path / "clouds"
+        rec.mkdir()
+        for i in range(len(lines)):
+            (rec / f"{i:03d}.ply").write_text(
+                "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+                "end_header\n0 0 2\n1 0 2\n0 1 2\n"
+            )
+    (rec / role).write_text("# timestamp tx ty tz qx qy qz qw\n" + "".join(line + "\n" for line in lines))
+    return rec, rec / role
+
+
+def _trajectory(n: int = 13, dt: float = 0.1) -> list[list[float]]:
+    """A 1 m/s straight flight at 4 m, looking down: [t, x, y, z, qx, qy, qz, qw] per sample."""
+    return [[1000.0 + dt * i, 0.1 * i, 0.0, 4.0, 1.0, 0.0, 0.0, 0.0] for i in range(n)]
+
+
+def _lines(samples) -> list[str]:
+    return [" ".join(f"{v:.6f}" for v in s) for s in samples]
+
+
+ROLES = ["groundtruth.txt", "poses.txt"]
+
+
+@pytest.mark.parametrize("role", ROLES)
+def test_a_timestamp_repeated_with_another_pose_is_one_error_naming_the_line(tmp_path, role):
+    """Was accepted silently (the frame took whichever pose sorted first)."""
+    samples = _trajectory(12)
+    other = list(samples[5])
+    other[1] += 3.0
+    lines = _lines(samples[:6] + [other] + samples[6:])  # line 8 repeats line 7's timestamp
+    rec, pose_file = _pose_file(tmp_path, role, lines)
+    with pytest.raises(SourceError) as exc:
+        open_source(str(rec))
+    assert f"{pose_file}:8: timestamp" in str(exc.value) and "repeats line 7 with another pose" in str(exc.value)
+
+
+def test_a_timestamp_repeated_with_the_same_pose_is_no_contradiction(tmp_path):
+    samples = _trajectory(12)
+    lines = _lines(samples[:6] + [samples[5]] + samples[6:])
+    open_source(str(_pose_file(tmp_path / "a", "groundtruth.txt", lines)[0])).close()  # TUM: harmless
+    (tmp_path / "b").mkdir()
+    with pytest.raises(SourceError, match="timestamps must increase"):  # one pose per cloud file: as before
+        open_source(str(_pose_file(tmp_path / "b", "poses.txt", lines)[0]))
+
+
+@pytest.mark.parametrize("glitch", [1, 3])  # samples off the trajectory: a marker swap, an occlusion
+@pytest.mark.parametrize("role", ROLES)
+def test_a_pose_glitch_out_and_back_is_announced_once_and_its_frames_skipped(tmp_path, caplog, role, glitch):
+    """Poses jumping 4 m in 0.1 s and back were used (a frame fused 4 m off): a motion-capture glitch is
+    common, so the recording is kept; the glitch's samples are not used, said in one warning, and frames
+    without another pose within 20 ms are skipped (FrameError) like any frame without a pose."""
+    samples = _trajectory()
+    for s in samples[4 : 4 + glitch]:
+        s[1] += 4.0
+    rec, pose_file = _pose_file(tmp_path, role, _lines(samples))
+    with caplog.at_level("WARNING"):
+        reader = open_source(str(rec))
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING" and "trajectory" in r.getMessage()]
+    assert len(warned) == 1 and str(pose_file) in warned[0], warned
+    assert f"{glitch} pose(s) off the trajectory" in warned[0] and "line 6: 4.10 m in 0.100 s from line 5" in warned[0]
+    with reader:
+        for i in range(len(reader)):
+            if 4 <= i < 4 + glitch:
+                with pytest.raises(FrameError):
+                    reader.read(i)
+            else:
+                T = reader.read(i).T_world_cam
+                assert T is not None and abs(T[0, 3] - 0.1 * i) < 1e-6
+
+
+@pytest.mark.parametrize("role", ROLES)
+def test_a_pose_jump_that_stays_is_one_error_naming_the_line(tmp_path, role):
+    """Two trajectories in one file (a restarted SLAM, two recordings joined): no map can hold both."""
+    samples = _trajectory()
+    for s in samples[6:]:
+        s[2] += 4.0
+    rec, pose_file = _pose_file(tmp_path, role, _lines(samples))
+    with pytest.raises(SourceError) as exc:
+        open_source(str(rec))
+    msg = str(exc.value)
+    assert msg.startswith(f"{pose_file}: the pose jumps and does not come back") and "line 8: 4.00 m" in msg, msg
+
+
+def test_a_fast_but_plausible_flight_and_pose_noise_are_accepted(tmp_path):
+    """15 m/s at 200 Hz with 2 cm noise on every sample: no glitch."""
+    from evland3d.geometry.checks import pose_jumps
+
+    rng = np.random.default_rng(0)
+    t = np.arange(400) * 0.005
+    p = np.c_[15.0 * t, np.zeros_like(t), np.full_like(t, 4.0)] + rng.normal(0.0, 0.02, (400, 3))
+    glitch, stays = pose_jumps(t, p, 20.0)
+    assert stays is None and not glitch.any()
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "1e3", ".nan", ".inf"])
+def test_a_pose_speed_bound_out_of_range_is_refused(value):
+    with pytest.raises(ConfigError, match="io.max_pose_speed_mps"):
+        load_config(None, [f"io.max_pose_speed_mps={value}"])
+
+
+def test_a_pose_speed_bound_comes_from_the_io_config(tmp_path):
+    samples = _trajectory()
+    for s in samples[6:]:
+        s[2] += 4.0  # 40 m/s for one step
+    rec, _ = _pose_file(tmp_path, "groundtruth.txt", _lines(samples))
+    cfg = load_config(None, ["io.max_pose_speed_mps=50"])
+    open_source(str(rec), io_cfg=cfg.io).close()
+
+
+# ---------------------------------------------------------------------------- ROS 2 bag folders' files
+
+
+def _small_bag(path: Path, fmt: str = "mcap", fx: float = 20.0) -> Path:
+    """A 3-frame bag of standard messages (the repo's writer); ``fx`` goes into every CameraInfo."""
+    from evland3d.io.rosbag_writer import RosBagRecorder
+    from evland3d.types import CameraIntrinsics
+
+    with RosBagRecorder(path, CameraIntrinsics(16, 12, fx, fx, 8.0, 6.0), fmt=fmt) as rec:
+        for i in range(3):
+            rec.add(1.0 + 0.1 * i, np.full((12, 16), 2.0, np.float32))
+    return path
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("part", ["metadata.yaml", "storage"])
+@pytest.mark.parametrize("fmt", ["mcap", "sqlite3"])
+def test_a_ros2_bag_whose_metadata_or_storage_is_no_regular_file_is_one_line_naming_the_bag(tmp_path, fmt, part, kind):
+    """metadata.yaml a folder, FIFO or dangling link: "folder holds no .ply or .pcd files" (the bag taken for a
+    cloud folder); the .mcap / .db3 a FIFO: rosbags blocked for ever (**fixed**)."""
+    bag = _small_bag(tmp_path / "bag", fmt)
+    target = (
+        bag / "metadata.yaml"
+        if part == "metadata.yaml"
+        else next(bag.glob("*.mcap"))
+        if fmt == "mcap"
+        else next(bag.glob("*.db3"))
+    )
+    target.unlink()
+    what = _make(kind, target)
+    with _within(10), pytest.raises(SourceError) as exc:
+        open_source(str(bag))
+    assert str(exc.value).startswith(f"{bag}: {target.name} ") and what in str(exc.value), exc.value
+    assert "\n" not in str(exc.value)
+
+
+@pytest.mark.parametrize("name", ["x.db3", "x.mcap", "x.bag"])
+def test_a_folder_named_like_a_bag_file_is_not_taken_for_a_cloud_folder(tmp_path, name):
+    (tmp_path / name).mkdir()
+    with pytest.raises(SourceError, match=f"is a folder, not a {name[1:]} file"):
+        open_source(str(tmp_path / name))
+
+
+def test_the_cli_says_a_bags_metadata_yaml_is_a_folder_in_one_line(tmp_path, capsys):
+    bag = _small_bag(tmp_path / "bag")
+    (bag / "metadata.yaml").unlink()
+    (bag / "metadata.yaml").mkdir()
+    assert main(["process", str(bag), "--out", str(tmp_path / "out")]) == 2
+    assert _one_line(capsys.readouterr().err) == f"evland3d: error: {bag}: metadata.yaml is a folder, not a file"
+
+
+# ------------------------------------------------------------------------------ bag errors, one line each
+
+
+def _bag_name(tmp_path: Path, fmt: str) -> Path:
+    return tmp_path / ("rec.bag" if fmt == "ros1" else f"rec_{fmt}")
+
+
+@pytest.mark.parametrize("fx", [0.0, float("nan")])  # zero focal length, K of NaN
+@pytest.mark.parametrize("fmt", ["ros1", "mcap", "sqlite3"])
+def test_an_unusable_camera_info_is_one_line_naming_the_bag_at_the_cli(tmp_path, capsys, fmt, fx):
+    """Was one WARNING per CameraInfo message, then the error line (4 lines for 3 frames)."""
+    bag = _small_bag(_bag_name(tmp_path, fmt), fmt, fx=fx)
+    assert main(["process", str(bag), "--out", str(tmp_path / "out")]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line.startswith(f"evland3d: error: {bag}: no usable CameraInfo on /camera/depth/camera_info: "), line
+    assert ("focal lengths must be > 0" if fx == 0 else "K is not 9 finite numbers") in line
+    assert "(3 of 3 messages)" in line
+
+
+def test_some_unusable_camera_infos_are_one_warning_and_the_bag_is_read(tmp_path, caplog):
+    from evland3d.io.rosbag_writer import RosBagRecorder
+    from evland3d.types import CameraIntrinsics
+
+    good, bad = CameraIntrinsics(16, 12, 20.0, 20.0, 8.0, 6.0), CameraIntrinsics(16, 12, 0.0, 0.0, 8.0, 6.0)
+    with RosBagRecorder(tmp_path / "rec", good, fmt="mcap") as rec:
+        for i in range(4):
+            rec.intrinsics = bad if i in (1, 2) else good
+            rec.add(1.0 + 0.1 * i, np.full((12, 16), 2.0, np.float32))
+    with caplog.at_level("WARNING"):
+        reader = open_source(str(tmp_path / "rec"))
+    with reader:
+        assert all(reader.read(i).intrinsics == good for i in range(4))
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert warned == [
+        f"{tmp_path / 'rec'}: 2 of 4 CameraInfo messages on /camera/depth/camera_info unusable, skipped "
+        "(no valid intrinsics: focal lengths must be > 0 (fx=0.0, fy=0.0))"
+    ], warned
+
+
+def test_a_corrupt_compressed_depth_frame_is_skipped_naming_the_bag_and_libpng_stays_quiet(tmp_path, capfd):
+    """libpng printed "libpng error: IDAT: incorrect data check" on fd 2 for each such frame, naming nothing."""
+    from evland3d.io.rosbag_writer import RosBagRecorder
+    from evland3d.types import CameraIntrinsics
+
+    bag = tmp_path / "rec.bag"
+    rng = np.random.default_rng(0)
+    with RosBagRecorder(
+        bag, CameraIntrinsics(16, 12, 20.0, 20.0, 8.0, 6.0), fmt="ros1", depth_encoding="compressedDepth"
+    ) as rec:
+        for i in range(4):
+            rec.add(1.0 + 0.1 * i, (2.0 + rng.random((12, 16))).astype(np.float32))
+    data = bytearray(bag.read_bytes())
+    second = data.find(b"IDAT", data.find(b"IDAT") + 4)
+    data[second + 8 : second + 16] = b"\xff" * 8  # into the deflate stream of frame 1's PNG
+    bag.write_bytes(bytes(data))
+    reader = open_source(str(bag))
+    with reader:
+        with pytest.raises(FrameError) as exc:
+            reader.read(1)
+        assert str(exc.value).startswith(f"{bag}: depth frame 1: cannot decode"), exc.value
+        assert reader.read(2).depth_m is not None
+    assert "libpng" not in capfd.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "case", ["truncated", "no_camera_info_topic", "unusable_camera_info", "depth_topic_absent", "metadata_folder"]
+)
+@pytest.mark.parametrize("fmt", ["ros1", "mcap", "sqlite3"])
+def test_every_error_of_a_bag_names_the_bag(tmp_path, fmt, case):
+    """Whatever is wrong with a bag, its SourceError and each skipped frame's FrameError start with its path."""
+    if case == "metadata_folder" and fmt == "ros1":
+        pytest.skip("a ROS 1 bag has no metadata.yaml")
+    bag = _small_bag(_bag_name(tmp_path, fmt), fmt, fx=0.0 if case == "unusable_camera_info" else 20.0)
+    storage = bag if fmt == "ros1" else next(p for p in bag.iterdir() if p.suffix in (".mcap", ".db3"))
+    overrides = []
+    if case == "truncated":
+        data = storage.read_bytes()
+        storage.write_bytes(data[: 2 * len(data) // 3])
+    elif case == "no_camera_info_topic":
+        overrides = ["io.info_topic=/camera/depth/image_rect_raw"]
+    elif case == "depth_topic_absent":
+        overrides = ["io.depth_topic=/nope"]
+    elif case == "metadata_folder":
+        (bag / "metadata.yaml").unlink()
+        (bag / "metadata.yaml").mkdir()
+    cfg = load_config(None, overrides)
+    errors = []
+    try:
+        with open_source(str(bag), io_cfg=cfg.io) as reader:
+            errors = [item for item in reader.frames() if isinstance(item, FrameError)]
+    except SourceError as exc:
+        errors = [exc]
+    for e in errors:
+        assert str(e).startswith(f"{bag}: ") and "\n" not in str(e), str(e)
 
 
 # -------------------------------------------------------------------------------------------- signals

@@ -9,6 +9,7 @@ import numpy as np
 import open3d as o3d
 
 from evland3d.errors import FrameError, SourceError
+from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS
 from evland3d.inputs import file_problem
 from evland3d.io.base import Reader
 from evland3d.io.common import native_stderr_to_log, present, read_camera_json, read_tum_trajectory
@@ -22,7 +23,7 @@ CLOUD_SUFFIXES = (".ply", ".pcd")
 class CloudReader(Reader):
     """Point clouds in the world frame, or in the camera frame when ``poses.txt`` gives T_world_cam."""
 
-    def __init__(self, path: str | Path, rate_hz: float = 10.0):
+    def __init__(self, path: str | Path, rate_hz: float = 10.0, max_pose_speed_mps: float = DEFAULT_MAX_POSE_SPEED_MPS):
         p = Path(path)
         self.path = str(p)
         if p.is_dir():
@@ -38,9 +39,10 @@ class CloudReader(Reader):
         else:
             raise SourceError(f"{p}: no such file or folder")
         self.poses = None
+        self.pose_glitch = np.zeros(len(self.files), dtype=bool)
         self.stamps = np.arange(len(self.files), dtype=float) / (rate_hz if rate_hz > 0 else 10.0)
         if present(folder / "poses.txt"):
-            stamps, poses = read_tum_trajectory(folder / "poses.txt")
+            stamps, poses, glitch = read_tum_trajectory(folder / "poses.txt", max_pose_speed_mps)
             if len(poses) != len(self.files):
                 raise SourceError(f"{folder / 'poses.txt'}: {len(poses)} poses for {len(self.files)} cloud files")
             back = [k for k in range(1, len(stamps)) if stamps[k] <= stamps[k - 1]]
@@ -49,7 +51,7 @@ class CloudReader(Reader):
                     f"{folder / 'poses.txt'}: timestamps must increase (pose {back[0] + 1} "
                     f"is not later than pose {back[0]})"
                 )
-            self.poses, self.stamps = poses, stamps
+            self.poses, self.stamps, self.pose_glitch = poses, stamps, glitch
         self.intrinsics = None
         if self.poses is not None and present(folder / "camera.json"):
             self.intrinsics, _ = read_camera_json(folder / "camera.json")
@@ -72,6 +74,8 @@ class CloudReader(Reader):
 
     def read(self, index: int) -> Frame:
         f = self.files[index]
+        if self.pose_glitch[index]:
+            raise FrameError(f"{f}: its pose in poses.txt is off the trajectory and back (a glitch), not used")
         points = read_cloud_points(f)
         frame = Frame(
             index=index,
@@ -140,6 +144,16 @@ def _header_int(path: Path, text: str, what: str) -> int:
     return v
 
 
+def _require_xyz(path: Path, names: list[str], what: str) -> None:
+    """A cloud needs scalar x, y and z: Open3D fills a missing one with uninitialised memory."""
+    missing = [c for c in ("x", "y", "z") if c not in names]
+    if missing:
+        raise FrameError(
+            f"{path}: {what} has no {', '.join(missing)} property (it has {', '.join(names) or 'none'}; "
+            "a point cloud needs x, y and z)"
+        )
+
+
 def _check_ply_header(path: Path, head: bytes, size: int) -> int:
     end = head.find(b"end_header")
     if not head.startswith(b"ply") or end < 0:
@@ -151,6 +165,7 @@ def _check_ply_header(path: Path, head: bytes, size: int) -> int:
         raise FrameError(f"{path}: PLY header is not terminated")
     body = size - (nl + 1)
     fmt, elements = None, []  # [name, count, min bytes per row, values per row]
+    vertex_properties: list[str] = []  # the scalar properties of the vertex element
     for raw in head[:end].decode("ascii", "replace").splitlines()[1:]:
         w = raw.split()
         if not w or w[0] in ("comment", "obj_info"):
@@ -164,6 +179,8 @@ def _check_ply_header(path: Path, head: bytes, size: int) -> int:
                 elements[-1][2] += _PLY_TYPE_BYTES[w[2]]  # an empty list: its count only
             elif len(w) == 3 and w[1] in _PLY_TYPE_BYTES:
                 elements[-1][2] += _PLY_TYPE_BYTES[w[1]]
+                if elements[-1][0] == "vertex":
+                    vertex_properties.append(w[2])
             else:
                 raise FrameError(f"{path}: bad PLY property line {raw.strip()!r}")
             elements[-1][3] += 1
@@ -176,6 +193,8 @@ def _check_ply_header(path: Path, head: bytes, size: int) -> int:
     if fmt == "ascii" and need:
         need -= 1
     vertices = next((n for name, n, _, _ in elements if name == "vertex"), 0)
+    if any(name == "vertex" for name, *_ in elements):
+        _require_xyz(path, vertex_properties, "PLY vertex element")
     if need > body:
         raise FrameError(
             f"{path}: PLY header claims {vertices} vertices, which need at least {need} bytes, "
@@ -205,6 +224,7 @@ def _check_pcd_header(path: Path, head: bytes, size: int) -> int:
     names = fields.get("FIELDS", [])
     if not names:
         raise FrameError(f"{path}: PCD header has no FIELDS")
+    _require_xyz(path, names, "PCD header")
     sizes = [_header_int(path, v, "SIZE") for v in fields.get("SIZE", [])]
     counts = [_header_int(path, v, "COUNT") for v in fields.get("COUNT", ["1"] * len(names))]
     types = fields.get("TYPE", [])
