@@ -136,7 +136,7 @@ sim:
     max_range_m: 10.0
     attitude_jitter_deg: 0.3
     motion_blur: true
-    exposure_s: 0.008
+    exposure_s: 0.008  # at most one frame period (1 / rate_hz)
     renderer: raster
   vehicle:
     footprint_diameter_m: 0.95
@@ -144,7 +144,7 @@ sim:
     accel_max_mps2: 2.5
     tilt_max_deg: 25.0
     wind_mps: 0.0
-    gust_mps: 0.0
+    gust_mps: 0.0  # gust standard deviation, in [0, 30] m/s
   search:
     altitude_m: 4.0
 live:

@@ -22,6 +22,7 @@ import yaml
 from evland3d.assessment.baseline_params import ElevationMapParams, Px4DescriptionParams, Px4SlpParams
 from evland3d.errors import ConfigError
 from evland3d.execution.params import SupervisorLimits, TrackerParams
+from evland3d.param_checks import MIN_POSITIVE
 
 #: largest config file read (the full default config is ~3 KB)
 MAX_CONFIG_BYTES = 1 << 20
@@ -406,6 +407,11 @@ def _check_value(key: str, value, typ):
                 raise ConfigError(f"config key '{key}' must be finite, got {_short(value)}")
             if abs(number) > MAX_FLOAT:
                 raise ConfigError(f"config key '{key}' is out of range (|value| <= {MAX_FLOAT:g}), got {_short(value)}")
+            if 0 < abs(number) < MIN_POSITIVE:  # a subnormal or an underflow: 0 or a usable number, every key
+                raise ConfigError(
+                    f"config key '{key}' is too small to be a setting (0 or |value| >= {MIN_POSITIVE:g}), "
+                    f"got {_short(value)}"
+                )
             return number
         raise ConfigError(f"config key '{key}' must be a number, got {_short(value)}")
     if typ is str:
@@ -521,20 +527,28 @@ def _check_inputs(cfg: Config) -> None:
     _need(rs.timeout_s > 0, "realsense.timeout_s", "must be > 0")
 
 
-#: largest |sim.vehicle.wind_mps| the simulator accepts (m/s)
+#: largest |sim.vehicle.wind_mps| and sim.vehicle.gust_mps (a standard deviation) the simulator accepts (m/s)
 MAX_WIND_MPS = 30.0
 
 
 def _check_simulator(cfg: Config) -> None:
     """The simulator and the search it flies."""
     sc = cfg.sim.camera
+    _need(cfg.sim.step_hz > 0, "sim.step_hz", "must be > 0")
     _need(
         sc.width > 0 and sc.height > 0 and sc.fx > 0 and sc.fy > 0, "sim.camera.fx", "and fy, width, height must be > 0"
     )
     _need(0 <= sc.min_range_m < sc.max_range_m, "sim.camera.min_range_m", "must be >= 0 and < max_range_m")
     for name in ("dropout_prob", "edge_dropout_prob", "flying_pixel_prob"):
         _need(0 <= getattr(sc, name) <= 1, f"sim.camera.{name}", "must be in [0, 1]")
-    _need(sc.exposure_s >= 0, "sim.camera.exposure_s", "must be >= 0")
+    # a camera exposes within one frame period (the simulated camera runs at rate_hz, or at step_hz
+    # with rate_hz 0): a longer one is a typo (1e3 s), not a camera
+    frame_period_s = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else 1.0 / cfg.sim.step_hz
+    _need(
+        0 <= sc.exposure_s <= frame_period_s,
+        "sim.camera.exposure_s",
+        f"must be in [0, {frame_period_s:g}] s (at most one frame period, 1 / rate_hz)",
+    )
     _need(sc.renderer in SIM_RENDERERS, "sim.camera.renderer", f"must be one of {', '.join(SIM_RENDERERS)}")
     _need(
         cfg.sim.intruder_size_m > 0 and cfg.sim.intruder_height_m > 0,
@@ -552,6 +566,7 @@ def _check_simulator(cfg: Config) -> None:
     # 30 m/s is a storm (Beaufort 11); a multirotor of this size cannot hold position in half of it, so a
     # larger value is a typo (1e3), not a scenario to simulate
     _need(abs(sv.wind_mps) <= MAX_WIND_MPS, "sim.vehicle.wind_mps", f"must be within +-{MAX_WIND_MPS:g} m/s")
+    _need(0 <= sv.gust_mps <= MAX_WIND_MPS, "sim.vehicle.gust_mps", f"must be in [0, {MAX_WIND_MPS:g}] m/s")
     _need(cfg.sim.search.altitude_m > 0, "sim.search.altitude_m", "must be > 0")
     se = cfg.search
     _need(se.pattern in SEARCH_PATTERNS, "search.pattern", f"must be one of {', '.join(SEARCH_PATTERNS)}")

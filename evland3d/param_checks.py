@@ -36,11 +36,20 @@ def raise_problems(obj) -> None:
         raise ValueError("; ".join(f"{name}: {what}" for name, what in found))
 
 
+#: the smallest magnitude a parameter other than 0 may have. Every quantity set here (metres, seconds,
+#: m/s, degrees, m^2, scales) is meaningless below it, and a subnormal (1e-310) is worse: its
+#: reciprocal overflows to inf. So "positive" means a usable number: finite and at least this.
+MIN_POSITIVE = 1e-9
+
+
+def is_positive(value) -> bool:
+    """Whether ``value`` is a usable positive number: finite and >= :data:`MIN_POSITIVE` (not subnormal)."""
+    return math.isfinite(value) and value >= MIN_POSITIVE
+
+
 def positive(obj, names) -> list[tuple[str, str]]:
-    """Fields of ``obj`` among ``names`` that are not finite and > 0."""
-    return [
-        (n, "must be finite and > 0") for n in names if not (math.isfinite(getattr(obj, n)) and getattr(obj, n) > 0)
-    ]
+    """Fields of ``obj`` among ``names`` that are not a usable positive number (:func:`is_positive`)."""
+    return [(n, f"must be finite and >= {MIN_POSITIVE:g}") for n in names if not is_positive(getattr(obj, n))]
 
 
 def in_unit(obj, names, low_open: bool = False, high_open: bool = False) -> list[tuple[str, str]]:

@@ -897,6 +897,77 @@ def test_a_wind_beyond_a_storm_is_refused(wind):
     assert load_config(None, ["sim.vehicle.wind_mps=-30"]).sim.vehicle.wind_mps == -30
 
 
+@pytest.mark.parametrize("gust", ["1e3", "31", "-1"])
+def test_a_gust_beyond_a_storm_is_refused(gust):
+    """``sim.vehicle.gust_mps`` (a standard deviation) is bounded like the mean wind (was unbounded)."""
+    with pytest.raises(ConfigError, match="sim.vehicle.gust_mps"):
+        load_config(None, [f"sim.vehicle.gust_mps={gust}"])
+    assert load_config(None, ["sim.vehicle.gust_mps=30"]).sim.vehicle.gust_mps == 30
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["sim.camera.exposure_s=1e3"],  # a 3 s flight ran past 60 s, SIGTERM acted after 77 s
+        ["sim.camera.exposure_s=0.11"],  # just over 1 / rate_hz at the default 10 Hz
+        ["rate_hz=50", "sim.camera.exposure_s=0.05"],
+        ["rate_hz=0", "sim.camera.exposure_s=0.05"],  # every physics step (50 Hz) is a frame
+    ],
+)
+def test_an_exposure_longer_than_a_frame_period_is_refused(overrides):
+    with pytest.raises(ConfigError, match="sim.camera.exposure_s.*frame period"):
+        load_config(None, overrides)
+    assert load_config(None, ["sim.camera.exposure_s=0.1"]).sim.camera.exposure_s == 0.1
+
+
+def test_the_motion_blur_cost_is_bounded_whatever_the_image_motion():
+    import numpy as np
+
+    from evland3d.sim.depth_camera import MAX_BLUR_PX, motion_blur
+
+    image = np.random.default_rng(0).integers(0, 255, (480, 848, 3), dtype=np.uint8)
+    direction = np.array([0.8, 0.6])
+    longest = motion_blur(image, direction * MAX_BLUR_PX)
+    with _within(5):
+        for length in (1e4, 1e8, 1e300):  # was an n x n kernel of n = length: minutes, uninterruptible
+            t0 = time.perf_counter()
+            assert np.array_equal(motion_blur(image, direction * length), longest)
+            assert time.perf_counter() - t0 < 1.0
+
+
+KEYS_WITH_A_POSITIVE_LIMIT = [
+    "ibvs.v_xy_max_mps",
+    "ibvs.v_z_max_mps",
+    "search.speed_mps",
+    "sim.vehicle.accel_max_mps2",
+    "sim.vehicle.tilt_max_deg",
+    "sim.step_hz",
+    "supervisor.stale_frame_s",
+    "crosscheck.rms_max_m",
+    "baselines.elevation_map.min_variance_m2",
+]
+
+
+@pytest.mark.parametrize("value", ["1e-310", "5e-324", "1e-300", "1e-10", "-1e-310"])
+@pytest.mark.parametrize("key", KEYS_WITH_A_POSITIVE_LIMIT)
+def test_a_subnormal_or_tiny_positive_value_is_refused_for_every_key(key, value):
+    """One definition (``param_checks.MIN_POSITIVE``): a speed of 1e-310 m/s was accepted and flown."""
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.") + ".*too small"):
+        load_config(None, [f"{key}={value}"])
+
+
+def test_a_dataclass_built_directly_refuses_a_subnormal_limit_too():
+    from evland3d.execution.ibvs import VisualServo
+    from evland3d.execution.params import SupervisorLimits
+    from evland3d.types import CameraIntrinsics
+
+    with pytest.raises(ValueError, match="lost_hold_s"):
+        SupervisorLimits(lost_hold_s=1e-310)
+    with pytest.raises(ValueError, match="v_xy_max_mps"):
+        VisualServo(CameraIntrinsics(64, 48, 50.0, 50.0, 32.0, 24.0), v_xy_max_mps=1e-310)
+    assert load_config(None, ["sim.vehicle.wind_mps=0", "sim.camera.exposure_s=0"]).sim.camera.exposure_s == 0
+
+
 @pytest.mark.parametrize("code", [28, 122, 13, 1, 30, 27])  # ENOSPC, EDQUOT, EACCES, EPERM, EROFS, EFBIG
 def test_an_output_fault_no_writer_reported_is_one_line_naming_the_file(monkeypatch, capsys, code):
     import evland3d.cli as cli

@@ -35,6 +35,7 @@ import numpy as np
 
 from evland3d.config import IbvsConfig
 from evland3d.geometry.frames import DEFAULT_MOUNT
+from evland3d.param_checks import MIN_POSITIVE, is_positive
 from evland3d.types import CameraIntrinsics
 
 #: ``VisualServo.history`` keeps the newest this many commands (a long flight must not grow memory)
@@ -240,8 +241,8 @@ class VisualServo:
             ("v_z_max_mps", v_z_max_mps),
             ("align_tol", align_tol),
         ):
-            if not (math.isfinite(val) and val > 0):
-                raise ValueError(f"{name} must be finite and > 0, got {val}")
+            if not is_positive(val):
+                raise ValueError(f"{name} must be finite and >= {MIN_POSITIVE:g}, got {val}")
         if not 0.0 < slow_fraction <= 1.0:
             raise ValueError(f"slow_fraction must be in (0, 1], got {slow_fraction}")
         self.intrinsics = intrinsics

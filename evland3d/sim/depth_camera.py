@@ -110,16 +110,25 @@ class RenderedFrame:
     T_world_cam_true: np.ndarray
 
 
+#: longest smear :func:`motion_blur` draws (pixels): its kernel is n x n, so its cost grows with the square
+#: of the length (a 1000 s exposure took minutes per frame, uninterruptible); an image smeared over 256 px
+#: holds no texture a tracker could use (ORB's patch is 31 px), so a longer smear looks the same
+MAX_BLUR_PX = 256.0
+
+
 def motion_blur(image: np.ndarray, shift_px: np.ndarray) -> np.ndarray:
     """Linear motion blur of an (H, W, 3) uint8 image over ``shift_px`` (2,) pixels (u, v).
 
     The image-plane displacement during one exposure: a box kernel along it,
-    so a point smears into a line of that length. Under half a pixel: unchanged.
+    so a point smears into a line of that length (at most :data:`MAX_BLUR_PX`,
+    same direction). Under half a pixel: unchanged.
     """
     shift = np.asarray(shift_px, float)
     length = float(np.hypot(*shift))
     if not np.isfinite(length) or length < 0.5:
         return image
+    if length > MAX_BLUR_PX:
+        shift, length = shift * (MAX_BLUR_PX / length), MAX_BLUR_PX
     n = int(np.ceil(length)) | 1  # odd kernel side
     kernel = np.zeros((n, n), np.float32)
     c = n // 2
