@@ -1056,3 +1056,30 @@ def test_evaluate_into_a_folder_it_cannot_write_says_so_before_running(tmp_path,
     monkeypatch.setattr(engines, "run_local", ran)
     with pytest.raises(OutputError, match="Permission denied"):
         run_evaluation(tmp_path / "o", ["warehouse"], [0], 10, "local", 1, None, 0, 0, [], False)
+
+
+# --------------------------------------------------------------------------- scene meshes and their headers
+
+_MESH_HEAD = (
+    "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+    "element face {faces}\nproperty list uchar int vertex_indices\nend_header\n-5 -5 0\n5 -5 0\n0 5 0\n3 0 1 2\n"
+)
+
+
+@pytest.mark.parametrize(
+    "body, needle",
+    [
+        (_MESH_HEAD.format(faces=2_000_000_000), "2000000000 face elements"),  # was flown on its one face
+        (_MESH_HEAD.format(faces=2) + "q r s t u v w\n", "RPly: Error reading"),  # the size fits, the data not
+        (_MESH_HEAD.format(faces=-1), "negative"),
+    ],
+)
+def test_a_scene_mesh_whose_header_disagrees_with_its_data_is_one_line(tmp_path, capfd, body, needle):
+    """The point clouds' PLY header check and RPly-complaint rule (io/cloud.py), one definition for both."""
+    mesh = tmp_path / "m.ply"
+    mesh.write_text(body)
+    assert main(["simulate", str(mesh), "--out", str(tmp_path / "o")]) == 2
+    out, err = capfd.readouterr()  # fd level: RPly writes to fd 2 itself
+    line = _one_line(err)
+    assert line.startswith(f"evland3d: error: {mesh}: ") and needle in line, line
+    assert not (tmp_path / "o").exists()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import typing
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +18,7 @@ from evland3d.types import Frame
 log = logging.getLogger(__name__)
 
 CLOUD_SUFFIXES = (".ply", ".pcd")
+T = typing.TypeVar("T")
 
 
 class CloudReader(Reader):
@@ -119,15 +121,30 @@ def check_cloud_header(path: Path) -> int:
     data layout are checked here, and the smallest body that the header implies must
     fit in the file. Raises FrameError naming the file and the problem.
     """
+    if path.suffix.lower() == ".ply":
+        return ply_element_counts(path).get("vertex", 0)
+    size, head = _head(path)
+    return _check_pcd_header(path, head, size)
+
+
+def _head(path: Path) -> tuple[int, bytes]:
     try:
         size = path.stat().st_size
         with open(path, "rb") as f:
-            head = f.read(MAX_HEADER_BYTES)
+            return size, f.read(MAX_HEADER_BYTES)
     except OSError as exc:
-        raise FrameError(f"{path}: cannot read the cloud file ({exc.strerror})") from None
-    if path.suffix.lower() == ".ply":
-        return _check_ply_header(path, head, size)
-    return _check_pcd_header(path, head, size)
+        raise FrameError(f"{path}: cannot read the file ({exc.strerror})") from None
+
+
+def ply_element_counts(path: Path) -> dict[str, int]:
+    """``{'vertex': n, 'face': m, ...}``: the element counts of a PLY file whose header agrees with its size.
+
+    The one PLY header check, for point clouds and scene meshes alike: a header that is
+    malformed or that claims more elements than the file can hold raises FrameError
+    naming the file, before Open3D (which trusts the header) sees it.
+    """
+    size, head = _head(path)
+    return _check_ply_header(path, head, size)
 
 
 def _header_int(path: Path, text: str, what: str) -> int:
@@ -140,7 +157,7 @@ def _header_int(path: Path, text: str, what: str) -> int:
     return v
 
 
-def _check_ply_header(path: Path, head: bytes, size: int) -> int:
+def _check_ply_header(path: Path, head: bytes, size: int) -> dict[str, int]:
     end = head.find(b"end_header")
     if not head.startswith(b"ply") or end < 0:
         raise FrameError(
@@ -175,13 +192,13 @@ def _check_ply_header(path: Path, head: bytes, size: int) -> int:
     need = sum(n * (row if fmt != "ascii" else 2 * vals) for _, n, row, vals in elements)
     if fmt == "ascii" and need:
         need -= 1
-    vertices = next((n for name, n, _, _ in elements if name == "vertex"), 0)
     if need > body:
+        claims = ", ".join(f"{n} {'vertices' if e == 'vertex' else e + ' elements'}" for e, n, _, _ in elements)
         raise FrameError(
-            f"{path}: PLY header claims {vertices} vertices, which need at least {need} bytes, "
+            f"{path}: PLY header claims {claims}, which need at least {need} bytes, "
             f"but the file holds {body} after the header (truncated or corrupt)"
         )
-    return vertices
+    return {name: n for name, n, _, _ in elements}
 
 
 def _check_pcd_header(path: Path, head: bytes, size: int) -> int:
@@ -257,17 +274,30 @@ def read_cloud_points(path: Path) -> np.ndarray:
         raise FrameError(f"{path}: cloud file {why}")
     if check_cloud_header(path) == 0:
         raise FrameError(f"{path}: cloud is empty (the header declares 0 points)")
-    prev = o3d.utility.get_verbosity_level()
-    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
-    try:
-        with native_stderr_to_log() as native:  # RPly prints its own complaint before Open3D returns
-            pcd = o3d.io.read_point_cloud(str(path), remove_nan_points=True, remove_infinite_points=True)
-    finally:
-        o3d.utility.set_verbosity_level(prev)
-    complaint = next((line for line in native if "rply" in line.lower() or "error" in line.lower()), None)
-    if complaint is not None:  # a failed parse can leave uninitialised points behind: never use them
-        raise FrameError(f"{path}: cloud cannot be decoded ({complaint[:120]})")
+    pcd = read_with_open3d(
+        path, "cloud", lambda: o3d.io.read_point_cloud(str(path), remove_nan_points=True, remove_infinite_points=True)
+    )
     pts = np.asarray(pcd.points, dtype=np.float64)
     if len(pts) == 0:
         raise FrameError(f"{path}: cloud is empty or cannot be decoded")
     return pts
+
+
+def read_with_open3d(path: Path, what: str, read: typing.Callable[[], T]) -> T:
+    """``read()`` (an Open3D reader of ``path``) with its warnings silenced and RPly's lines in the debug log.
+
+    The one definition of a decoder complaint: RPly prints its own ("RPly: Unexpected end of
+    file") on stderr before Open3D returns whatever it parsed, which can be uninitialised or a
+    part of the file. Such a read raises FrameError "PATH: WHAT cannot be decoded (complaint)".
+    """
+    prev = o3d.utility.get_verbosity_level()
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    try:
+        with native_stderr_to_log() as native:  # RPly prints its own complaint before Open3D returns
+            result = read()
+    finally:
+        o3d.utility.set_verbosity_level(prev)
+    complaint = next((line for line in native if "rply" in line.lower() or "error" in line.lower()), None)
+    if complaint is not None:  # a failed parse can leave uninitialised data behind: never use it
+        raise FrameError(f"{path}: {what} cannot be decoded ({complaint[:120]})")
+    return result

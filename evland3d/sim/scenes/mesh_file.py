@@ -7,8 +7,9 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from evland3d.errors import SourceError
+from evland3d.errors import FrameError, SourceError
 from evland3d.geometry.checks import MAX_COORD_M
+from evland3d.io.cloud import ply_element_counts, read_with_open3d
 from evland3d.sim.scenes.mesh import finish_mesh
 from evland3d.sim.scenes.scene import Scene
 
@@ -18,30 +19,6 @@ MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".glb", ".gltf")
 
 class MeshFileError(SourceError, ValueError):
     """A user mesh file cannot be used as a scene (a :class:`SourceError`; also a ``ValueError``, as before)."""
-
-
-def _ply_header(path: Path) -> dict | None:
-    """``{'vertex': n, 'face': m, ...}`` element counts of a PLY header, or None if the file has no PLY header."""
-    try:
-        with path.open("rb") as f:
-            head = f.read(65536)
-    except OSError:
-        return None
-    if not head.startswith(b"ply"):
-        return None
-    counts: dict[str, int] = {}
-    for line in head.split(b"\n")[1:200]:
-        words = line.strip().split()
-        if not words:
-            continue
-        if words[0] == b"end_header":
-            return counts
-        if words[0] == b"element" and len(words) >= 3:
-            try:
-                counts[words[1].decode("ascii", "replace")] = int(words[2])
-            except ValueError:
-                return None
-    return None
 
 
 #: largest scene mesh file read (a 10 M-triangle binary PLY is ~300 MiB)
@@ -57,8 +34,10 @@ def mesh_file_scene(path: str | Path) -> Scene:
     :class:`evland3d.errors.SourceError`) with a one-line message naming the
     file when it is missing, not a file, of an unsupported type, not a
     triangle mesh (unreadable, or a point cloud without faces), empty, or has
-    non-finite vertices or bad triangle indices. Open3D's own warnings are
-    silenced while reading.
+    non-finite vertices or bad triangle indices; a PLY whose header disagrees
+    with its size, or that RPly complains about, is refused as a point cloud
+    file is (``io.cloud.ply_element_counts``, ``io.cloud.read_with_open3d``).
+    Open3D's and RPly's own messages go to the debug log.
     """
     path = Path(path)
     if not path.exists():
@@ -78,22 +57,20 @@ def mesh_file_scene(path: str | Path) -> Scene:
             f"{path}: {size / 2**20:.0f} MiB, larger than the {MAX_MESH_FILE_BYTES >> 20} MiB "
             "a scene mesh may have (decimate it)"
         )
-    if suffix == ".ply":
-        header = _ply_header(path)
-        if header is None:
-            raise MeshFileError(f"{path}: not a PLY mesh (no valid PLY header)")
-        if header.get("vertex", 0) == 0:
-            raise MeshFileError(f"{path}: empty mesh (0 vertices)")
-        if header.get("face", 0) == 0:
-            raise MeshFileError(f"{path}: a point cloud ({header['vertex']} vertices, no faces), not a triangle mesh")
-    level = o3d.utility.get_verbosity_level()
-    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     try:
-        mesh = o3d.io.read_triangle_mesh(str(path))
-    except Exception as exc:  # Open3D raises RuntimeError on some malformed files
+        if suffix == ".ply":  # the point clouds' header check: Open3D trusts the header
+            header = ply_element_counts(path)
+            if header.get("vertex", 0) == 0:
+                raise MeshFileError(f"{path}: empty mesh (0 vertices)")
+            if header.get("face", 0) == 0:
+                raise MeshFileError(
+                    f"{path}: a point cloud ({header['vertex']} vertices, no faces), not a triangle mesh"
+                )
+        mesh = read_with_open3d(path, "mesh", lambda: o3d.io.read_triangle_mesh(str(path)))
+    except FrameError as exc:  # a header that disagrees with the data, or RPly's complaint
+        raise MeshFileError(str(exc)) from None
+    except RuntimeError as exc:  # Open3D raises it on some malformed files
         raise MeshFileError(f"{path}: cannot be read as a triangle mesh ({exc})") from None
-    finally:
-        o3d.utility.set_verbosity_level(level)
     verts = np.asarray(mesh.vertices)
     tris = np.asarray(mesh.triangles)
     if len(tris) == 0:
