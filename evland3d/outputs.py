@@ -5,7 +5,9 @@
   ``OutputError`` instead of interleaving with the first) and removes the result
   files an earlier run left there (``RESULT_NAMES``), so a folder never holds
   files of two runs: a run that fails leaves no earlier ``decision.json`` beside
-  its own ``frames.jsonl``. Other files in the folder are left alone.
+  its own ``frames.jsonl``. Other files in the folder are left alone. A recording's
+  folder (``simulate --record``) follows the same rule with ``RECORDING_NAMES``: a
+  new recording never lists an earlier one's images or lines.
 - ``write_atomic(path, data)`` writes a temporary file in the same folder, fsyncs
   it and renames it over ``path`` (``os.replace``): a reader sees the old file or
   the whole new one, never a part.
@@ -48,6 +50,17 @@ RESULT_NAMES = (
     "landing.json",
     "trajectory.csv",
     "onboard.jsonl",
+)
+#: what ``simulate --record`` writes into its folder (a TUM recording, sim/recording.py, and its ground truth)
+RECORDING_NAMES = (
+    "depth",
+    "rgb",
+    "depth.txt",
+    "rgb.txt",
+    "groundtruth.txt",
+    "accelerometer.txt",
+    "camera.json",
+    "ground_truth.npz",
 )
 LOCK_NAME = ".evland3d.lock"
 
@@ -242,13 +255,18 @@ class JsonLines(LineFile):
 class RunFolder:
     """A run's output folder, locked for the run's lifetime and cleared of an earlier run's results.
 
-    Use as a context manager (or call ``close``); ``path / name`` gives a file in it.
+    Use as a context manager (or call ``close``); ``path / name`` gives a file in it. ``names``: the
+    files and folders a run writes there (``RESULT_NAMES``; ``RECORDING_NAMES`` for a recording);
+    ``option``: the command-line option that names the folder, for the error lines.
     """
 
-    def __init__(self, path: str | Path, clear: bool = True):
+    def __init__(
+        self, path: str | Path, clear: bool = True, names: tuple[str, ...] = RESULT_NAMES, option: str = "--out"
+    ):
         import fcntl
 
         self.path = Path(path)
+        self._names = names
         try:
             self.path.mkdir(parents=True, exist_ok=True)
             self._lock = open(self.path / LOCK_NAME, "a+b")
@@ -263,14 +281,14 @@ class RunFolder:
             self._lock = None
             if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
                 raise OutputError(
-                    f"{self.path}: another evland3d run is writing into this folder (give another --out)"
+                    f"{self.path}: another evland3d run is writing into this folder (give another {option})"
                 ) from None
             raise output_error(self.path, exc, "cannot lock the output folder") from None
         if clear:
             self._clear()
 
     def _clear(self) -> None:
-        for name in RESULT_NAMES:
+        for name in self._names:
             p = self.path / name
             try:
                 if p.is_dir() and not p.is_symlink():
@@ -354,7 +372,8 @@ def refuse_outputs_over_inputs(
     ``folders``: (option, path, names) of output folders: refused when the folder is the source folder
     (results would mix with the recording) or when ``folder/name`` is the config or source file, for
     each name the run writes there; ``names`` None (``--record``: a whole recording is written) refuses
-    a folder that holds the config or source file. A path not given (None) is skipped.
+    a folder that holds the config or source file. Two output folders that are one (``simulate
+    --record X --out X``) are refused too. A path not given (None) is skipped.
     """
     inputs = [Path(p) for p in (config, source) if p]
     src_dir = Path(source) if source and os.path.isdir(source) else None
@@ -370,6 +389,11 @@ def refuse_outputs_over_inputs(
                 refuse(option, path, f"is an input of this run ({inp})")
         if src_dir is not None and os.path.lexists(path) and (_inside(path, src_dir) or _linked_into(path, src_dir)):
             refuse(option, path, f"is a file of the source recording {src_dir}")
+    given = [(option, folder) for option, folder, _ in folders if folder]
+    for i, (option, folder) in enumerate(given):
+        for other, other_folder in given[:i]:
+            if _real(folder) == _real(other_folder):  # two runs' files in one folder, one lock taken twice
+                raise OutputError(f"{option} {folder}: is also the {other} folder; give two different folders")
     for option, folder, names in folders:
         if not folder:
             continue

@@ -1083,3 +1083,46 @@ def test_a_scene_mesh_whose_header_disagrees_with_its_data_is_one_line(tmp_path,
     line = _one_line(err)
     assert line.startswith(f"evland3d: error: {mesh}: ") and needle in line, line
     assert not (tmp_path / "o").exists()
+
+
+# ------------------------------------------------------------------------------- a recording's folder
+
+_SHORT_FLIGHT = ["--set", "sim.duration_limit_s=0.5"]
+
+
+def _listed(rec: Path, name: str = "depth.txt") -> list[str]:
+    return [ln.split()[1] for ln in (rec / name).read_text().splitlines() if not ln.startswith("#")]
+
+
+def test_a_recording_into_an_earlier_recordings_folder_holds_only_the_new_run(tmp_path, capsys):
+    """It mixed two runs (the earlier images beside depth.txt's new lines); now the run folder's rule."""
+    rec = tmp_path / "rec"
+    argv = ["simulate", "warehouse", *_SHORT_FLIGHT, "--record", str(rec)]
+    assert main([*argv, "--out", str(tmp_path / "o1")]) == 0
+    (rec / "notes.txt").write_text("mine\n")  # not a recording's file: left alone
+    assert main([*argv, "--out", str(tmp_path / "o2"), "--set", "rate_hz=4"]) == 0
+    for name, folder in (("depth.txt", "depth"), ("rgb.txt", "rgb")):
+        listed = _listed(rec, name)
+        assert sorted(f"{folder}/{p.name}" for p in (rec / folder).iterdir()) == sorted(listed)
+        assert len(listed) == 3  # 0.5 s at 4 Hz: only this run's frames
+    assert (rec / "notes.txt").read_text() == "mine\n"
+    assert open_source(str(rec)).describe()
+
+
+def test_a_recording_folder_in_use_is_refused_in_one_line(tmp_path, capsys):
+    from evland3d.outputs import RECORDING_NAMES, RunFolder
+
+    rec = tmp_path / "rec"
+    with RunFolder(rec, names=RECORDING_NAMES, option="--record"):  # another run records there
+        assert main(["simulate", "warehouse", *_SHORT_FLIGHT, "--record", str(rec), "--out", str(tmp_path / "o")]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert str(rec) in line and "give another --record" in line
+
+
+@pytest.mark.parametrize("record", ["x", "x/", "./x"])
+def test_record_and_out_into_one_folder_is_refused_before_anything_runs(tmp_path, capsys, monkeypatch, record):
+    monkeypatch.chdir(tmp_path)
+    assert main(["simulate", "warehouse", *_SHORT_FLIGHT, "--record", record, "--out", "x"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert "--record" in line and "is also the --out folder" in line
+    assert not (tmp_path / "x").exists()

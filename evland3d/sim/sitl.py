@@ -46,7 +46,7 @@ from evland3d.config import Config
 from evland3d.errors import EvlandError, OutputError
 from evland3d.geometry.frames import DEFAULT_MOUNT
 from evland3d.io.sitl import PROTOCOL, pack_frame, pack_message
-from evland3d.outputs import write_json_atomic
+from evland3d.outputs import RECORDING_NAMES, RunFolder, write_json_atomic
 from evland3d.sim.autopilot import LAND as LAND_MODE
 from evland3d.sim.autopilot import MODE_NAMES
 from evland3d.sim.depth_camera import DepthCamera, NoiseModel, motion_blur
@@ -187,6 +187,10 @@ class SimulatedVehicle:
         self.mount = camera_mount()
         self.heights, self.clearance = scene_ground_truth(scene)
         check_start(self.heights, cfg, start_world)
+        # a recording folder as a run folder: locked, an earlier recording's files removed (never two mixed)
+        self._record_folder = (
+            RunFolder(record_dir, names=RECORDING_NAMES, option="--record") if record_dir is not None else None
+        )
         self.radius_m = cfg.sim.vehicle.footprint_diameter_m / 2.0
         start = np.asarray(start_world, float)
         self.vehicle = CommandedVehicle(
@@ -301,10 +305,14 @@ class SimulatedVehicle:
 
     def close(self) -> None:
         self.server.close()
-        if self.recorder is not None:
-            self.recorder.close()
-            self.recorder = None
-            self.clearance.save_npz(Path(self.record_dir) / "ground_truth.npz")
+        try:
+            if self.recorder is not None:
+                self.recorder.close()
+                self.recorder = None
+                self.clearance.save_npz(Path(self.record_dir) / "ground_truth.npz")
+        finally:
+            if self._record_folder is not None:
+                self._record_folder.close()
 
 
 class Sitl:
