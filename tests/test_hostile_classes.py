@@ -1126,3 +1126,38 @@ def test_record_and_out_into_one_folder_is_refused_before_anything_runs(tmp_path
     line = _one_line(capsys.readouterr().err)
     assert "--record" in line and "is also the --out folder" in line
     assert not (tmp_path / "x").exists()
+
+
+def test_a_recording_image_the_disk_refuses_is_our_line_only(tmp_path, capfd):
+    """cv2.imwrite let libpng print "libpng error: Write Error" before our line, which gave no cause."""
+    import numpy as np
+
+    from evland3d.sim.recording import TumRecorder
+    from evland3d.types import CameraIntrinsics
+
+    rec = TumRecorder(tmp_path / "rec", CameraIntrinsics(64, 48, 50.0, 50.0, 32.0, 24.0))
+    rec.add(999.0, np.full((48, 64), 2.0, np.float32), np.zeros((48, 64, 3), np.uint8))  # a whole frame
+    full = tmp_path / "rec" / "depth" / "1000.000000.png"
+    full.symlink_to("/dev/full")  # the disk refuses this image
+    with pytest.raises(OutputError, match=f"{full}: cannot write \\(No space left on device\\)"):
+        rec.add(1000.0, np.full((48, 64), 2.0, np.float32), np.zeros((48, 64, 3), np.uint8))
+    with pytest.raises(OutputError, match=str(full)):  # the first error again, once the lists are written
+        rec.close()
+    assert _listed(tmp_path / "rec") == ["depth/999.000000.png"]
+    assert capfd.readouterr().err == ""  # nothing from libpng
+
+
+@pytest.mark.slow
+def test_simulate_record_on_a_full_disk_is_one_line_in_a_real_process(tmp_path):
+    """A genuine kernel refusal (RLIMIT_FSIZE -> EFBIG) of the first depth image, nothing simulated."""
+    limit = 100_000  # config.yaml and the logs fit, a 848x480 depth PNG does not
+    code = (
+        "import resource, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+        f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit})); from evland3d.cli import main; "
+        f"sys.exit(main(['simulate', 'warehouse', *{_SHORT_FLIGHT!r}, '--record', {str(tmp_path / 'rec')!r}, "
+        f"'--out', {str(tmp_path / 'o')!r}]))"
+    )
+    p = subprocess.run([sys.executable, "-c", code], env=ENV, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stderr
+    line = _one_line(p.stderr)
+    assert line.startswith(f"evland3d: error: {tmp_path / 'rec' / 'depth'}") and "File too large" in line, line

@@ -19,6 +19,7 @@ Timestamps start at 1000.0 s and step 1 / rate_hz.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -65,6 +66,7 @@ class TumRecorder:
         self.intrinsics = intrinsics
         self.depth_scale = float(depth_scale)
         self._depth, self._rgb, self._poses, self._accel = [], [], [], []
+        self._error: OutputError | None = None  # the first image that could not be written
 
     def add(
         self,
@@ -77,11 +79,15 @@ class TumRecorder:
         """depth_m (H, W) metres; color_rgb (H, W, 3) uint8; T_world_cam the reported pose;
         accel_cam (3,) specific force in the camera frame, m/s^2."""
         name = f"{timestamp:.6f}.png"
-        _imwrite(self.out / "depth" / name, quantise_depth(depth_m, self.depth_scale))
-        self._depth.append(f"{timestamp:.6f} depth/{name}")
-        if color_rgb is not None:
-            _imwrite(self.out / "rgb" / name, cv2.cvtColor(color_rgb, cv2.COLOR_RGB2BGR))
-            self._rgb.append(f"{timestamp:.6f} rgb/{name}")
+        try:
+            _imwrite(self.out / "depth" / name, quantise_depth(depth_m, self.depth_scale))
+            self._depth.append(f"{timestamp:.6f} depth/{name}")
+            if color_rgb is not None:
+                _imwrite(self.out / "rgb" / name, cv2.cvtColor(color_rgb, cv2.COLOR_RGB2BGR))
+                self._rgb.append(f"{timestamp:.6f} rgb/{name}")
+        except OutputError as exc:
+            self._error = self._error or exc
+            raise
         if T_world_cam is not None:
             self._poses.append(tum_pose_line(timestamp, T_world_cam))
         if accel_cam is not None:
@@ -89,6 +95,18 @@ class TumRecorder:
             self._accel.append(f"{timestamp:.6f} {a[0]:.6f} {a[1]:.6f} {a[2]:.6f}")
 
     def close(self) -> Path:
+        """Write the lists of the frames written whole; after an image that could not be written, raise
+        that first error (the recording is incomplete), whatever happened to the lists."""
+        try:
+            self._close()
+        except OutputError:
+            if self._error is None:
+                raise
+        if self._error is not None:
+            raise self._error
+        return self.out
+
+    def _close(self) -> Path:
         write_camera_json(self.out / "camera.json", self.intrinsics, self.depth_scale)
         _write_lines(
             self.out / "depth.txt", ["# depth maps", "# file: 'evland3d sim'", "# timestamp filename"], self._depth
@@ -259,12 +277,24 @@ def write_camera_json(path: str | Path, K: CameraIntrinsics, depth_scale: float)
 
 
 def _imwrite(path: Path, image: np.ndarray) -> None:
+    """``image`` as a PNG at ``path``: encoded in memory, written by Python.
+
+    ``cv2.imwrite`` let libpng print its own "libpng error: Write Error" on a full disk before
+    our line, and said only False; a write of the encoded bytes gives the one line with the cause.
+    """
     try:
-        ok = cv2.imwrite(str(path), image)
+        ok, png = cv2.imencode(".png", image)
     except cv2.error:
         ok = False
-    if not ok:  # OpenCV says no more than this (a full disk, a removed folder)
-        raise OutputError(f"{path}: cannot write the image")
+    if not ok:
+        raise OutputError(f"{path}: cannot encode the image")
+    try:
+        with open(path, "wb") as f:
+            f.write(png.tobytes())
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            path.unlink()  # no cut image left for a reader
+        raise output_error(path, exc) from None
 
 
 def _write_lines(path: Path, header: list[str], lines: list[str]) -> None:
