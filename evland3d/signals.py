@@ -33,6 +33,13 @@ def stop_name(exc: KeyboardInterrupt) -> str:
     return str(exc) if isinstance(exc, Terminated) else "Ctrl-C"
 
 
+def interrupted_outcome(stopped_by: str, t_s: float) -> tuple[str, str]:
+    """``(outcome, reason)`` of a simulated run a stop signal ended at simulated time ``t_s``:
+    ``("interrupted", "SIGTERM at t=3.2 s")``. Its result file (``simulate``'s landing.json,
+    ``sitl``'s sitl.json) also says ``"interrupted": true`` (false when the run ended by itself)."""
+    return "interrupted", f"{stopped_by} at t={t_s:.1f} s"
+
+
 def interrupted_by() -> str | None:
     """The name of the first stop signal (SIGINT included) received inside the current block, else None."""
     return _received[0] if _received else None

@@ -1161,3 +1161,43 @@ def test_simulate_record_on_a_full_disk_is_one_line_in_a_real_process(tmp_path):
     assert p.returncode == 2, p.stderr
     line = _one_line(p.stderr)
     assert line.startswith(f"evland3d: error: {tmp_path / 'rec' / 'depth'}") and "File too large" in line, line
+
+
+# ------------------------------------------------------------------------- stopped simulated runs
+
+
+def _sitl(tmp_path: Path):
+    import numpy as np
+
+    from evland3d.sim import scenes
+    from evland3d.sim.sitl import Sitl
+
+    scene = scenes.build_scene("flat_floor_with_boxes", seed=0)
+    ports = dict(companion_port=0, gcs_port=0, camera_port=0)
+    return Sitl(scene, load_config(), np.array([0.0, 0.0, 4.0]), 0, **ports, lockstep=True, out_dir=tmp_path / "o")
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP])
+def test_a_stopped_sitl_says_interrupted_in_sitl_json_like_simulate(tmp_path, signum):
+    """sitl.json had no "interrupted" field and outcome "stopped"; landing.json's definition now serves both."""
+    import threading
+
+    from evland3d.signals import sigterm_as_interrupt
+
+    sitl = _sitl(tmp_path)  # lockstep: waits for a companion that never comes
+    timer = threading.Timer(0.5, os.kill, (os.getpid(), signum))
+    with _within(20), sigterm_as_interrupt(), pytest.raises(KeyboardInterrupt):
+        timer.start()
+        sitl.run()
+    timer.join()
+    verdict = json.loads((tmp_path / "o" / "sitl.json").read_text())
+    name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+    assert verdict["interrupted"] is True and verdict["outcome"] == "interrupted"
+    assert verdict["reason"] == f"{name} at t=0.0 s"
+
+
+def test_a_sitl_that_ends_by_itself_says_not_interrupted(tmp_path):
+    sitl = _sitl(tmp_path)
+    sitl.stop()
+    assert sitl.run()["interrupted"] is False
+    assert json.loads((tmp_path / "o" / "sitl.json").read_text())["interrupted"] is False

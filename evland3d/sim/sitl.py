@@ -47,6 +47,7 @@ from evland3d.errors import EvlandError, OutputError
 from evland3d.geometry.frames import DEFAULT_MOUNT
 from evland3d.io.sitl import PROTOCOL, pack_frame, pack_message
 from evland3d.outputs import RECORDING_NAMES, RunFolder, write_json_atomic
+from evland3d.signals import interrupted_outcome, stop_name
 from evland3d.sim.autopilot import LAND as LAND_MODE
 from evland3d.sim.autopilot import MODE_NAMES
 from evland3d.sim.depth_camera import DepthCamera, NoiseModel, motion_blur
@@ -396,6 +397,7 @@ class Sitl:
         self.verdict: tuple[str, str] | None = None
         self._verdict_time = None
         self._stop = False
+        self._stopped_by: str | None = None  # the stop signal that ended run() ("SIGTERM", "Ctrl-C")
         self.frames_sent = 0
 
     @property
@@ -565,6 +567,9 @@ class Sitl:
                     if self._answered and self._client is not None:
                         self._send_frame()
                 self._physics_frame()
+        except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, SIGHUP: sitl.json says so, as simulate's landing.json
+            self._stopped_by = stop_name(exc)
+            raise
         finally:
             summary = self.summary()
             if self._client is not None:
@@ -585,10 +590,16 @@ class Sitl:
     def summary(self) -> dict:
         w = self.world
         s = w.vehicle.state
-        outcome, reason = self.verdict if self.verdict is not None else ("stopped", "stopped before a verdict")
+        if self._stopped_by is not None:
+            outcome, reason = interrupted_outcome(self._stopped_by, w.now)
+        elif self.verdict is not None:
+            outcome, reason = self.verdict
+        else:
+            outcome, reason = "stopped", "stopped before a verdict"
         return {
             "outcome": outcome,
             "reason": reason,
+            "interrupted": self._stopped_by is not None,
             "duration_s": round(w.now, 3),
             "frames": self.frames_sent,
             "position_world": [round(float(v), 4) for v in s.position_world],
