@@ -259,6 +259,8 @@ def _cmd_simulate(args) -> int:
         )
     except FlightInterrupted as exc:  # held; landing.json says what was known
         print(f"interrupted: results so far in {out}/ (landing.json, trajectory.csv, onboard.jsonl)")
+        if collector is not None:  # --report: the report of what was flown, as process writes its results
+            _simulate_report(args, cfg, out, exc.result, collector)
         sys.stderr.write(f"evland3d: interrupted after {exc.result.duration_s:.1f} s simulated\n")
         return 130
     finally:

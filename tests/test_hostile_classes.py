@@ -1201,3 +1201,35 @@ def test_a_sitl_that_ends_by_itself_says_not_interrupted(tmp_path):
     sitl.stop()
     assert sitl.run()["interrupted"] is False
     assert json.loads((tmp_path / "o" / "sitl.json").read_text())["interrupted"] is False
+
+
+@pytest.mark.parametrize("stop_after_frames", [1, pytest.param(15, marks=pytest.mark.slow)])  # before, after the commit
+def test_an_interrupted_simulate_report_still_writes_the_report_of_what_was_flown(
+    tmp_path, capsys, monkeypatch, stop_after_frames
+):
+    """``simulate --report`` stopped in flight wrote no report.html; now it reports what was flown."""
+    from evland3d.evaluation.suite import SMALL_CAMERA
+    from evland3d.sim.sitl import SimulatedVehicle
+
+    render = SimulatedVehicle.render
+
+    def render_then_stop(self, with_color):
+        frame = render(self, with_color)
+        if self.frames == stop_after_frames:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return frame
+
+    monkeypatch.setattr(SimulatedVehicle, "render", render_then_stop)
+    out = tmp_path / "o"
+    argv = ["simulate", "open_clutter", "--seed", "3", "--report", "--out", str(out)]
+    for s in SMALL_CAMERA:
+        argv += ["--set", s]
+    try:
+        assert main(argv) == 130
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    captured = capsys.readouterr()
+    assert _one_line(captured.err).startswith("evland3d: interrupted after ")
+    assert f"report: {out / 'report.html'}" in captured.out
+    html = (out / "report.html").read_text()
+    assert "interrupted" in html and json.loads((out / "landing.json").read_text())["outcome"] == "interrupted"
