@@ -1218,6 +1218,77 @@ def test_a_wind_beyond_a_storm_is_refused(wind):
     assert load_config(None, ["sim.vehicle.wind_mps=-30"]).sim.vehicle.wind_mps == -30
 
 
+@pytest.mark.parametrize("gust", ["1e3", "31", "-1"])
+def test_a_gust_beyond_a_storm_is_refused(gust):
+    """``sim.vehicle.gust_mps`` (a standard deviation) is bounded like the mean wind (was unbounded)."""
+    with pytest.raises(ConfigError, match="sim.vehicle.gust_mps"):
+        load_config(None, [f"sim.vehicle.gust_mps={gust}"])
+    assert load_config(None, ["sim.vehicle.gust_mps=30"]).sim.vehicle.gust_mps == 30
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["sim.camera.exposure_s=1e3"],  # a 3 s flight ran past 60 s, SIGTERM acted after 77 s
+        ["sim.camera.exposure_s=0.11"],  # just over 1 / rate_hz at the default 10 Hz
+        ["rate_hz=50", "sim.camera.exposure_s=0.05"],
+        ["rate_hz=0", "sim.camera.exposure_s=0.05"],  # every physics step (50 Hz) is a frame
+    ],
+)
+def test_an_exposure_longer_than_a_frame_period_is_refused(overrides):
+    with pytest.raises(ConfigError, match="sim.camera.exposure_s.*frame period"):
+        load_config(None, overrides)
+    assert load_config(None, ["sim.camera.exposure_s=0.1"]).sim.camera.exposure_s == 0.1
+
+
+def test_the_motion_blur_cost_is_bounded_whatever_the_image_motion():
+    import numpy as np
+
+    from evland3d.sim.depth_camera import MAX_BLUR_PX, motion_blur
+
+    image = np.random.default_rng(0).integers(0, 255, (480, 848, 3), dtype=np.uint8)
+    direction = np.array([0.8, 0.6])
+    longest = motion_blur(image, direction * MAX_BLUR_PX)
+    with _within(5):
+        for length in (1e4, 1e8, 1e300):  # was an n x n kernel of n = length: minutes, uninterruptible
+            t0 = time.perf_counter()
+            assert np.array_equal(motion_blur(image, direction * length), longest)
+            assert time.perf_counter() - t0 < 1.0
+
+
+KEYS_WITH_A_POSITIVE_LIMIT = [
+    "ibvs.v_xy_max_mps",
+    "ibvs.v_z_max_mps",
+    "search.speed_mps",
+    "sim.vehicle.accel_max_mps2",
+    "sim.vehicle.tilt_max_deg",
+    "sim.step_hz",
+    "supervisor.stale_frame_s",
+    "crosscheck.rms_max_m",
+    "baselines.elevation_map.min_variance_m2",
+]
+
+
+@pytest.mark.parametrize("value", ["1e-310", "5e-324", "1e-300", "1e-10", "-1e-310"])
+@pytest.mark.parametrize("key", KEYS_WITH_A_POSITIVE_LIMIT)
+def test_a_subnormal_or_tiny_positive_value_is_refused_for_every_key(key, value):
+    """One definition (``param_checks.MIN_POSITIVE``): a speed of 1e-310 m/s was accepted and flown."""
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.") + ".*too small"):
+        load_config(None, [f"{key}={value}"])
+
+
+def test_a_dataclass_built_directly_refuses_a_subnormal_limit_too():
+    from evland3d.execution.ibvs import VisualServo
+    from evland3d.execution.params import SupervisorLimits
+    from evland3d.types import CameraIntrinsics
+
+    with pytest.raises(ValueError, match="lost_hold_s"):
+        SupervisorLimits(lost_hold_s=1e-310)
+    with pytest.raises(ValueError, match="v_xy_max_mps"):
+        VisualServo(CameraIntrinsics(64, 48, 50.0, 50.0, 32.0, 24.0), v_xy_max_mps=1e-310)
+    assert load_config(None, ["sim.vehicle.wind_mps=0", "sim.camera.exposure_s=0"]).sim.camera.exposure_s == 0
+
+
 @pytest.mark.parametrize("code", [28, 122, 13, 1, 30, 27])  # ENOSPC, EDQUOT, EACCES, EPERM, EROFS, EFBIG
 def test_an_output_fault_no_writer_reported_is_one_line_naming_the_file(monkeypatch, capsys, code):
     import evland3d.cli as cli
@@ -1306,3 +1377,180 @@ def test_evaluate_into_a_folder_it_cannot_write_says_so_before_running(tmp_path,
     monkeypatch.setattr(engines, "run_local", ran)
     with pytest.raises(OutputError, match="Permission denied"):
         run_evaluation(tmp_path / "o", ["warehouse"], [0], 10, "local", 1, None, 0, 0, [], False)
+
+
+# --------------------------------------------------------------------------- scene meshes and their headers
+
+_MESH_HEAD = (
+    "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+    "element face {faces}\nproperty list uchar int vertex_indices\nend_header\n-5 -5 0\n5 -5 0\n0 5 0\n3 0 1 2\n"
+)
+
+
+@pytest.mark.parametrize(
+    "body, needle",
+    [
+        (_MESH_HEAD.format(faces=2_000_000_000), "2000000000 face elements"),  # was flown on its one face
+        (_MESH_HEAD.format(faces=2) + "q r s t u v w\n", "RPly: Error reading"),  # the size fits, the data not
+        (_MESH_HEAD.format(faces=-1), "negative"),
+    ],
+)
+def test_a_scene_mesh_whose_header_disagrees_with_its_data_is_one_line(tmp_path, capfd, body, needle):
+    """The point clouds' PLY header check and RPly-complaint rule (io/cloud.py), one definition for both."""
+    mesh = tmp_path / "m.ply"
+    mesh.write_text(body)
+    assert main(["simulate", str(mesh), "--out", str(tmp_path / "o")]) == 2
+    out, err = capfd.readouterr()  # fd level: RPly writes to fd 2 itself
+    line = _one_line(err)
+    assert line.startswith(f"evland3d: error: {mesh}: ") and needle in line, line
+    assert not (tmp_path / "o").exists()
+
+
+# ------------------------------------------------------------------------------- a recording's folder
+
+_SHORT_FLIGHT = ["--set", "sim.duration_limit_s=0.5"]
+
+
+def _listed(rec: Path, name: str = "depth.txt") -> list[str]:
+    return [ln.split()[1] for ln in (rec / name).read_text().splitlines() if not ln.startswith("#")]
+
+
+def test_a_recording_into_an_earlier_recordings_folder_holds_only_the_new_run(tmp_path, capsys):
+    """It mixed two runs (the earlier images beside depth.txt's new lines); now the run folder's rule."""
+    rec = tmp_path / "rec"
+    argv = ["simulate", "warehouse", *_SHORT_FLIGHT, "--record", str(rec)]
+    assert main([*argv, "--out", str(tmp_path / "o1")]) == 0
+    (rec / "notes.txt").write_text("mine\n")  # not a recording's file: left alone
+    assert main([*argv, "--out", str(tmp_path / "o2"), "--set", "rate_hz=4"]) == 0
+    for name, folder in (("depth.txt", "depth"), ("rgb.txt", "rgb")):
+        listed = _listed(rec, name)
+        assert sorted(f"{folder}/{p.name}" for p in (rec / folder).iterdir()) == sorted(listed)
+        assert len(listed) == 3  # 0.5 s at 4 Hz: only this run's frames
+    assert (rec / "notes.txt").read_text() == "mine\n"
+    assert open_source(str(rec)).describe()
+
+
+def test_a_recording_folder_in_use_is_refused_in_one_line(tmp_path, capsys):
+    from evland3d.outputs import RECORDING_NAMES, RunFolder
+
+    rec = tmp_path / "rec"
+    with RunFolder(rec, names=RECORDING_NAMES, option="--record"):  # another run records there
+        assert main(["simulate", "warehouse", *_SHORT_FLIGHT, "--record", str(rec), "--out", str(tmp_path / "o")]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert str(rec) in line and "give another --record" in line
+
+
+@pytest.mark.parametrize("record", ["x", "x/", "./x"])
+def test_record_and_out_into_one_folder_is_refused_before_anything_runs(tmp_path, capsys, monkeypatch, record):
+    monkeypatch.chdir(tmp_path)
+    assert main(["simulate", "warehouse", *_SHORT_FLIGHT, "--record", record, "--out", "x"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert "--record" in line and "is also the --out folder" in line
+    assert not (tmp_path / "x").exists()
+
+
+def test_a_recording_image_the_disk_refuses_is_our_line_only(tmp_path, capfd):
+    """cv2.imwrite let libpng print "libpng error: Write Error" before our line, which gave no cause."""
+    import numpy as np
+
+    from evland3d.sim.recording import TumRecorder
+    from evland3d.types import CameraIntrinsics
+
+    rec = TumRecorder(tmp_path / "rec", CameraIntrinsics(64, 48, 50.0, 50.0, 32.0, 24.0))
+    rec.add(999.0, np.full((48, 64), 2.0, np.float32), np.zeros((48, 64, 3), np.uint8))  # a whole frame
+    full = tmp_path / "rec" / "depth" / "1000.000000.png"
+    full.symlink_to("/dev/full")  # the disk refuses this image
+    with pytest.raises(OutputError, match=f"{full}: cannot write \\(No space left on device\\)"):
+        rec.add(1000.0, np.full((48, 64), 2.0, np.float32), np.zeros((48, 64, 3), np.uint8))
+    with pytest.raises(OutputError, match=str(full)):  # the first error again, once the lists are written
+        rec.close()
+    assert _listed(tmp_path / "rec") == ["depth/999.000000.png"]
+    assert capfd.readouterr().err == ""  # nothing from libpng
+
+
+@pytest.mark.slow
+def test_simulate_record_on_a_full_disk_is_one_line_in_a_real_process(tmp_path):
+    """A genuine kernel refusal (RLIMIT_FSIZE -> EFBIG) of the first depth image, nothing simulated."""
+    limit = 100_000  # config.yaml and the logs fit, a 848x480 depth PNG does not
+    code = (
+        "import resource, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+        f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit})); from evland3d.cli import main; "
+        f"sys.exit(main(['simulate', 'warehouse', *{_SHORT_FLIGHT!r}, '--record', {str(tmp_path / 'rec')!r}, "
+        f"'--out', {str(tmp_path / 'o')!r}]))"
+    )
+    p = subprocess.run([sys.executable, "-c", code], env=ENV, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stderr
+    line = _one_line(p.stderr)
+    assert line.startswith(f"evland3d: error: {tmp_path / 'rec' / 'depth'}") and "File too large" in line, line
+
+
+# ------------------------------------------------------------------------- stopped simulated runs
+
+
+def _sitl(tmp_path: Path):
+    import numpy as np
+
+    from evland3d.sim import scenes
+    from evland3d.sim.sitl import Sitl
+
+    scene = scenes.build_scene("flat_floor_with_boxes", seed=0)
+    ports = dict(companion_port=0, gcs_port=0, camera_port=0)
+    return Sitl(scene, load_config(), np.array([0.0, 0.0, 4.0]), 0, **ports, lockstep=True, out_dir=tmp_path / "o")
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP])
+def test_a_stopped_sitl_says_interrupted_in_sitl_json_like_simulate(tmp_path, signum):
+    """sitl.json had no "interrupted" field and outcome "stopped"; landing.json's definition now serves both."""
+    import threading
+
+    from evland3d.signals import sigterm_as_interrupt
+
+    sitl = _sitl(tmp_path)  # lockstep: waits for a companion that never comes
+    timer = threading.Timer(0.5, os.kill, (os.getpid(), signum))
+    with _within(20), sigterm_as_interrupt(), pytest.raises(KeyboardInterrupt):
+        timer.start()
+        sitl.run()
+    timer.join()
+    verdict = json.loads((tmp_path / "o" / "sitl.json").read_text())
+    name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+    assert verdict["interrupted"] is True and verdict["outcome"] == "interrupted"
+    assert verdict["reason"] == f"{name} at t=0.0 s"
+
+
+def test_a_sitl_that_ends_by_itself_says_not_interrupted(tmp_path):
+    sitl = _sitl(tmp_path)
+    sitl.stop()
+    assert sitl.run()["interrupted"] is False
+    assert json.loads((tmp_path / "o" / "sitl.json").read_text())["interrupted"] is False
+
+
+@pytest.mark.parametrize("stop_after_frames", [1, pytest.param(15, marks=pytest.mark.slow)])  # before, after the commit
+def test_an_interrupted_simulate_report_still_writes_the_report_of_what_was_flown(
+    tmp_path, capsys, monkeypatch, stop_after_frames
+):
+    """``simulate --report`` stopped in flight wrote no report.html; now it reports what was flown."""
+    from evland3d.evaluation.suite import SMALL_CAMERA
+    from evland3d.sim.sitl import SimulatedVehicle
+
+    render = SimulatedVehicle.render
+
+    def render_then_stop(self, with_color):
+        frame = render(self, with_color)
+        if self.frames == stop_after_frames:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return frame
+
+    monkeypatch.setattr(SimulatedVehicle, "render", render_then_stop)
+    out = tmp_path / "o"
+    argv = ["simulate", "open_clutter", "--seed", "3", "--report", "--out", str(out)]
+    for s in SMALL_CAMERA:
+        argv += ["--set", s]
+    try:
+        assert main(argv) == 130
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    captured = capsys.readouterr()
+    assert _one_line(captured.err).startswith("evland3d: interrupted after ")
+    assert f"report: {out / 'report.html'}" in captured.out
+    html = (out / "report.html").read_text()
+    assert "interrupted" in html and json.loads((out / "landing.json").read_text())["outcome"] == "interrupted"

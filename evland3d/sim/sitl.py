@@ -46,7 +46,8 @@ from evland3d.config import Config
 from evland3d.errors import EvlandError, OutputError
 from evland3d.geometry.frames import DEFAULT_MOUNT
 from evland3d.io.sitl import PROTOCOL, pack_frame, pack_message
-from evland3d.outputs import write_json_atomic
+from evland3d.outputs import RECORDING_NAMES, RunFolder, write_json_atomic
+from evland3d.signals import interrupted_outcome, stop_name
 from evland3d.sim.autopilot import LAND as LAND_MODE
 from evland3d.sim.autopilot import MODE_NAMES
 from evland3d.sim.depth_camera import DepthCamera, NoiseModel, motion_blur
@@ -187,6 +188,10 @@ class SimulatedVehicle:
         self.mount = camera_mount()
         self.heights, self.clearance = scene_ground_truth(scene)
         check_start(self.heights, cfg, start_world)
+        # a recording folder as a run folder: locked, an earlier recording's files removed (never two mixed)
+        self._record_folder = (
+            RunFolder(record_dir, names=RECORDING_NAMES, option="--record") if record_dir is not None else None
+        )
         self.radius_m = cfg.sim.vehicle.footprint_diameter_m / 2.0
         start = np.asarray(start_world, float)
         self.vehicle = CommandedVehicle(
@@ -301,10 +306,14 @@ class SimulatedVehicle:
 
     def close(self) -> None:
         self.server.close()
-        if self.recorder is not None:
-            self.recorder.close()
-            self.recorder = None
-            self.clearance.save_npz(Path(self.record_dir) / "ground_truth.npz")
+        try:
+            if self.recorder is not None:
+                self.recorder.close()
+                self.recorder = None
+                self.clearance.save_npz(Path(self.record_dir) / "ground_truth.npz")
+        finally:
+            if self._record_folder is not None:
+                self._record_folder.close()
 
 
 class Sitl:
@@ -388,6 +397,7 @@ class Sitl:
         self.verdict: tuple[str, str] | None = None
         self._verdict_time = None
         self._stop = False
+        self._stopped_by: str | None = None  # the stop signal that ended run() ("SIGTERM", "Ctrl-C")
         self.frames_sent = 0
 
     @property
@@ -557,6 +567,9 @@ class Sitl:
                     if self._answered and self._client is not None:
                         self._send_frame()
                 self._physics_frame()
+        except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, SIGHUP: sitl.json says so, as simulate's landing.json
+            self._stopped_by = stop_name(exc)
+            raise
         finally:
             summary = self.summary()
             if self._client is not None:
@@ -577,10 +590,16 @@ class Sitl:
     def summary(self) -> dict:
         w = self.world
         s = w.vehicle.state
-        outcome, reason = self.verdict if self.verdict is not None else ("stopped", "stopped before a verdict")
+        if self._stopped_by is not None:
+            outcome, reason = interrupted_outcome(self._stopped_by, w.now)
+        elif self.verdict is not None:
+            outcome, reason = self.verdict
+        else:
+            outcome, reason = "stopped", "stopped before a verdict"
         return {
             "outcome": outcome,
             "reason": reason,
+            "interrupted": self._stopped_by is not None,
             "duration_s": round(w.now, 3),
             "frames": self.frames_sent,
             "position_world": [round(float(v), 4) for v in s.position_world],
