@@ -16,6 +16,9 @@
   a FIFO nothing reads is refused instead of blocking the run.
 - Files are created with the permissions the umask gives (0644 usually), like any other
   file the user writes, not the 0600 of a temporary file.
+- An output path that is, or runs through, a dangling symbolic link is refused
+  (``refuse_dangling_link``, called by every writer and by ``make_folder``): writing through it
+  would create a file or folder wherever the link points, and ``mkdir`` only said "File exists".
 
 Every ``OSError`` becomes one ``OutputError`` line naming the file and the cause
 (``No space left on device``, ``Permission denied``).
@@ -78,6 +81,45 @@ def _why(exc: OSError) -> str:
 def output_error(path: str | Path, exc: OSError, what: str = "cannot write") -> OutputError:
     """The one-line error for an OSError while writing ``path``."""
     return OutputError(f"{path}: {what} ({_why(exc)})")
+
+
+def dangling_link(path: str | Path) -> Path | None:
+    """The first component of ``path`` (itself included) that is a symbolic link to nothing, else None."""
+    p = Path(path)
+    for q in (*reversed(p.parents), p):
+        if q.is_symlink() and not q.exists():
+            return q
+    return None
+
+
+def refuse_dangling_link(path: str | Path) -> None:
+    """``OutputError`` (one line) when ``path`` is, or runs through, a dangling symbolic link.
+
+    Such a link is never followed: the output would appear wherever it points (or fail as "File exists").
+    A link to an existing file or folder is an ordinary output path.
+    """
+    q = dangling_link(path)
+    if q is None:
+        return
+    try:
+        target = os.readlink(q)
+    except OSError:
+        target = "?"
+    where = "is" if q == Path(path) else f"runs through {q}, which is"
+    raise OutputError(f"{path}: {where} a dangling symbolic link (to {target}); remove the link or give another path")
+
+
+def make_folder(path: str | Path, what: str = "cannot write the results") -> Path:
+    """Create the output folder ``path`` (and its parents); one ``OutputError`` line naming it otherwise."""
+    p = Path(path)
+    refuse_dangling_link(p)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        if p.exists() and not p.is_dir():
+            raise OutputError(f"{p}: {what}: not a folder") from None
+        raise output_error(p, exc, what) from None
+    return p
 
 
 def write_atomic(path: str | Path, data: bytes | str) -> None:
@@ -149,6 +191,7 @@ class LineFile:
         self.path = Path(path)
         self._what = f"cannot write{what}"
         self._fd: int | None = None
+        refuse_dangling_link(self.path)
         try:
             flags = os.O_WRONLY | os.O_CREAT | os.O_NONBLOCK | (os.O_APPEND if mode == "a" else 0)
             fd = os.open(self.path, flags, 0o644)
@@ -248,13 +291,10 @@ class RunFolder:
     def __init__(self, path: str | Path, clear: bool = True):
         import fcntl
 
-        self.path = Path(path)
+        self.path = make_folder(path)
         try:
-            self.path.mkdir(parents=True, exist_ok=True)
             self._lock = open(self.path / LOCK_NAME, "a+b")
         except OSError as exc:
-            if self.path.exists() and not self.path.is_dir():
-                raise OutputError(f"{self.path}: cannot write the results: not a folder") from None
             raise output_error(self.path, exc, "cannot write the results") from None
         try:
             fcntl.flock(self._lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)

@@ -985,3 +985,47 @@ def test_evaluate_into_a_folder_it_cannot_write_says_so_before_running(tmp_path,
     monkeypatch.setattr(engines, "run_local", ran)
     with pytest.raises(OutputError, match="Permission denied"):
         run_evaluation(tmp_path / "o", ["warehouse"], [0], 10, "local", 1, None, 0, 0, [], False)
+
+
+# ------------------------------------------------------------------------ third pass (issue 14)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["process", "{S}", "--out", "{L}", "--no-progress"],
+        ["process", "{S}", "--out", "{L}/sub", "--no-progress"],
+        ["process", "{S}", "--out", "{T}/o", "--no-progress", "--live-record", "{L}"],
+        ["inspect", "{S}", "--out", "{L}"],
+        ["simulate", "--out", "{L}"],
+        ["simulate", "--out", "{T}/o", "--record", "{L}"],
+        ["sitl", "--out", "{L}"],
+        ["onboard", "--source", "{S}", "--dry-run", "--log", "{L}"],
+        ["evaluate", "--out", "{L}", "--no-progress"],
+    ],
+    ids=[
+        "process-out",
+        "process-out-under-it",
+        "live-record",
+        "inspect-out",
+        "simulate-out",
+        "simulate-record",
+        "sitl-out",
+        "onboard-log",
+        "evaluate-out",
+    ],
+)
+def test_an_output_through_a_dangling_link_is_one_line_and_nothing_is_created_where_it_points(tmp_path, capsys, argv):
+    """`ln -s /nonexistent/x out; process ... --out out` said "File exists"; a link into an existing
+    folder would have had the run write there. Every writer refuses it (outputs.refuse_dangling_link)."""
+    (tmp_path / "elsewhere").mkdir()
+    link = tmp_path / "out"
+    link.symlink_to(tmp_path / "elsewhere" / "x")
+    args = [a.format(S=SAMPLE, L=link, T=tmp_path) for a in argv]
+    with _within(60):
+        rc = main(args)
+    line = _one_line(capsys.readouterr().err)
+    assert rc == 2
+    assert line.startswith(f"evland3d: error: {link}") and "dangling symbolic link" in line, line
+    assert str(tmp_path / "elsewhere" / "x") in line
+    assert list((tmp_path / "elsewhere").iterdir()) == []  # nothing written where the link points

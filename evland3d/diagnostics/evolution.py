@@ -18,6 +18,7 @@ import numpy as np  # noqa: E402
 
 from evland3d.diagnostics.collect import RunCollector, Snapshot  # noqa: E402
 from evland3d.diagnostics.panels import DPI, crop_box, top_down  # noqa: E402
+from evland3d.outputs import make_folder  # noqa: E402
 
 
 def track_sites(collector: RunCollector, n_sites: int = 3) -> list[dict]:
@@ -67,8 +68,7 @@ def track_sites(collector: RunCollector, n_sites: int = 3) -> list[dict]:
 
 def write_evolution(out_dir: str | Path, collector: RunCollector, n_columns: int = 5) -> dict[str, Path]:
     """``belief_evolution.png`` (likelihood top row, belief bottom row) and ``belief_over_time.png``."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = make_folder(out_dir, "cannot write the panels")
     paths = {}
     if collector.evolution:
         paths["belief_evolution"] = _write_belief_evolution(out / "belief_evolution.png", collector, n_columns)

@@ -25,6 +25,7 @@ from matplotlib.patches import Circle  # noqa: E402
 
 from evland3d.diagnostics.collect import LandingView, Snapshot  # noqa: E402
 from evland3d.execution.supervisor import SupervisorState  # noqa: E402
+from evland3d.outputs import make_folder  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -455,8 +456,7 @@ def write_panels(
     title: str = "",
 ) -> dict[str, Path]:
     """Write every panel as ``<name>.png`` (PANEL_SIZE_PX) and ``sheet.png``; returns name -> path."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = make_folder(out_dir, "cannot write the panels")
     specs = panel_specs(snap, landing, vel, rho_min_m, selected_id, v_xy_max, v_z_max, t_commit)
     paths = {}
     for name, draw in specs:

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 from evland3d.errors import OutputError
+from evland3d.outputs import make_folder
 
 QUICK_CASES = ["warehouse", "transient"]
 
@@ -45,8 +46,8 @@ def run_evaluation(
         land_seeds=land_seeds,
         overrides=list(overrides),
     )
+    make_folder(out)
     try:
-        out.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryFile(dir=out):  # writable: said now, not after the whole suite has run
             pass
     except OSError as exc:

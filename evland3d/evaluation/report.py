@@ -8,6 +8,7 @@ import statistics
 from pathlib import Path
 
 from evland3d.evaluation.suite import BASELINE_DEFAULT_VALUE, BASELINE_SENSITIVITY, DEFAULT_VALUE, SENSITIVITY
+from evland3d.outputs import make_folder
 
 MAIN_METHODS = [
     "full",
@@ -323,7 +324,7 @@ def plot_sensitivity(sens: list[dict], path: Path) -> None:
 
 def write_report(rows: list[dict], out: Path, header: str = "") -> list[dict]:
     """Write every output file into ``out``; returns the summary rows."""
-    out.mkdir(parents=True, exist_ok=True)
+    make_folder(out)
     write_csv(out / "results.csv", rows)
     summary = summarise(rows)
     write_csv(out / "summary.csv", summary, SUMMARY_FIELDS)

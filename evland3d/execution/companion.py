@@ -63,7 +63,7 @@ from evland3d.execution.supervisor import ABORT, SEARCH, TOUCHDOWN
 from evland3d.geometry.frames import DEFAULT_MOUNT, rotation_world_body, world_yaw_from_mavlink
 from evland3d.io.base import Thinned
 from evland3d.io.freshness import FrameFreshness
-from evland3d.outputs import JsonLines
+from evland3d.outputs import JsonLines, make_folder
 from evland3d.pipeline import SitePipeline
 from evland3d.types import Frame
 
@@ -75,10 +75,7 @@ class JsonLinesLog(JsonLines):
     (``outputs.LineFile``). A failed write raises OutputError; closing never does (already reported)."""
 
     def __init__(self, path: str | Path):
-        try:
-            Path(path).parent.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise OutputError(f"{path}: cannot write the onboard log ({exc.strerror})") from None
+        make_folder(Path(path).parent, "cannot write the onboard log")
         super().__init__(path, mode="a", what=" the onboard log", default=_jsonable)
 
     def close(self) -> None:

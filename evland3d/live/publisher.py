@@ -45,6 +45,7 @@ import numpy as np
 
 from evland3d.errors import ConfigError, OutputError
 from evland3d.live.messages import ChannelEncoders, open_channels
+from evland3d.outputs import make_folder, refuse_dangling_link
 
 log = logging.getLogger(__name__)
 
@@ -109,8 +110,9 @@ class LiveView:
             why = file_problem(record)
             if why is not None and why.startswith("is a"):  # a FIFO would block the run until read
                 raise OutputError(f"{record}: cannot write the live recording ({why}, not a file)")
+            refuse_dangling_link(record)
+            make_folder(Path(record).parent, "cannot write the live recording")
             try:
-                Path(record).parent.mkdir(parents=True, exist_ok=True)
                 self._writer = fg.open_mcap(str(record), allow_overwrite=True, context=self._ctx)
             except OSError as exc:
                 raise OutputError(f"{record}: cannot write the live recording ({exc.strerror or exc})") from None

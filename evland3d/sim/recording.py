@@ -33,7 +33,7 @@ from scipy.spatial.transform import Rotation
 from evland3d.errors import OutputError
 from evland3d.geometry.camera import backproject
 from evland3d.geometry.frames import GRAVITY_MPS2
-from evland3d.outputs import output_error, write_atomic
+from evland3d.outputs import make_folder, write_atomic
 from evland3d.sim.depth_camera import DepthCamera, look_down_pose
 from evland3d.sim.scenes import Scene
 from evland3d.types import CameraIntrinsics
@@ -57,11 +57,8 @@ class TumRecorder:
 
     def __init__(self, out_dir: str | Path, intrinsics: CameraIntrinsics, depth_scale: float = 1000.0):
         self.out = Path(out_dir)
-        try:
-            (self.out / "depth").mkdir(parents=True, exist_ok=True)
-            (self.out / "rgb").mkdir(exist_ok=True)
-        except OSError as exc:
-            raise output_error(self.out, exc, "cannot write the recording") from None
+        for folder in (self.out, self.out / "depth", self.out / "rgb"):
+            make_folder(folder, "cannot write the recording")
         self.intrinsics = intrinsics
         self.depth_scale = float(depth_scale)
         self._depth, self._rgb, self._poses, self._accel = [], [], [], []
@@ -154,7 +151,7 @@ def record_sequence(
     if rate_hz <= 0 or depth_scale <= 0:
         raise ValueError("rate_hz and depth_scale must be positive")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    make_folder(out, "cannot write the recording")
     K = camera.intrinsics
     rng = np.random.default_rng(seed)
     accel_rng = np.random.default_rng([seed, 1])

@@ -46,7 +46,7 @@ from evland3d.config import Config
 from evland3d.errors import EvlandError, OutputError
 from evland3d.geometry.frames import DEFAULT_MOUNT
 from evland3d.io.sitl import PROTOCOL, pack_frame, pack_message
-from evland3d.outputs import write_json_atomic
+from evland3d.outputs import make_folder, write_json_atomic
 from evland3d.sim.autopilot import LAND as LAND_MODE
 from evland3d.sim.autopilot import MODE_NAMES
 from evland3d.sim.depth_camera import DepthCamera, NoiseModel, motion_blur
@@ -377,12 +377,12 @@ class Sitl:
         self._trajectory: TrajectoryCsv | None = None
         if self.out_dir is not None:
             try:
-                self.out_dir.mkdir(parents=True, exist_ok=True)
+                make_folder(self.out_dir)
                 self._trajectory = TrajectoryCsv(self.out_dir / "trajectory.csv")
-            except OSError as exc:
+            except BaseException:
                 self.world.close()
                 self._listen.close()
-                raise EvlandError(f"{self.out_dir}: cannot write the results ({exc.strerror or exc})") from None
+                raise
         self._client: socket.socket | None = None
         self._answered = True
         self.verdict: tuple[str, str] | None = None

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evland3d.outputs import output_error
+from evland3d.outputs import output_error, refuse_dangling_link
 
 TRAJECTORY_COLUMNS = (
     "time_s",
@@ -41,6 +41,7 @@ class TrajectoryCsv:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
+        refuse_dangling_link(self.path)
         try:
             self._file = open(path, "w", newline="")
         except OSError as exc:
