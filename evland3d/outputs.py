@@ -8,7 +8,9 @@
   its own ``frames.jsonl``. Other files in the folder are left alone.
 - ``write_atomic(path, data)`` writes a temporary file in the same folder, fsyncs
   it and renames it over ``path`` (``os.replace``): a reader sees the old file or
-  the whole new one, never a part.
+  the whole new one, never a part. Every whole-file result goes through it (JSON,
+  YAML, NPZ, CSV tables, Markdown, HTML, figures: ``save_figure``), so a fault
+  (a full disk) is reported naming the file.
 - ``LineFile(path)`` / ``JsonLines(path)`` append one line (CSV row, JSON object) at a
   time; a write that fails (a full disk) is cut back to the last whole line before the
   error is raised. A regular file is locked (``flock``) while it is open, so a second
@@ -159,6 +161,17 @@ def write_npz_atomic(path: str | Path, **arrays) -> None:
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
     write_atomic(path, buf.getvalue())
+
+
+def save_figure(fig, path: str | Path, **savefig_kwargs) -> Path:
+    """A matplotlib figure rendered in memory, then written atomically: an error names ``path``.
+
+    (``fig.savefig(path)`` writes through Pillow, whose ``OSError`` on a full disk names no file.)
+    """
+    buf = io.BytesIO()
+    fig.savefig(buf, format=Path(path).suffix.lstrip(".") or "png", **savefig_kwargs)
+    write_atomic(path, buf.getvalue())
+    return Path(path)
 
 
 def _fsync_dir(folder: Path) -> None:

@@ -17,6 +17,7 @@ Each test draws or lists the members of one class, so a new member goes through 
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
@@ -1029,3 +1030,50 @@ def test_an_output_through_a_dangling_link_is_one_line_and_nothing_is_created_wh
     assert line.startswith(f"evland3d: error: {link}") and "dangling symbolic link" in line, line
     assert str(tmp_path / "elsewhere" / "x") in line
     assert list((tmp_path / "elsewhere").iterdir()) == []  # nothing written where the link points
+
+
+def _disk_full_at(monkeypatch, name: str) -> None:
+    """The disk fills while the (temporary) file of ``name`` is written: its fsync fails with ENOSPC."""
+    real_fsync = os.fsync
+
+    def fsync(fd):
+        if os.path.basename(os.readlink(f"/proc/self/fd/{fd}")).startswith(f".{name}."):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # as Pillow's: no file name
+        return real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+
+
+@pytest.mark.parametrize(
+    ("argv", "name"),
+    [
+        (["inspect", "{S}", "--out", "{O}"], "panels/rgb.png"),
+        (["inspect", "{S}", "--out", "{O}"], "panels/belief_over_time.png"),
+        (["process", "{S}", "--out", "{O}", "--report", "--no-progress"], "report.html"),
+    ],
+    ids=["inspect-panel", "inspect-evolution", "process-report"],
+)
+def test_a_whole_file_result_on_a_full_disk_is_one_line_naming_that_file(tmp_path, capsys, monkeypatch, argv, name):
+    """`inspect --out FULL` said "an output file: No space left on device" (a figure written by Pillow)."""
+    out = tmp_path / "o"
+    _disk_full_at(monkeypatch, Path(name).name)
+    rc = main([a.format(S=SAMPLE, O=out) for a in argv])
+    assert rc == 2
+    assert (
+        _one_line(capsys.readouterr().err) == f"evland3d: error: {out / name}: cannot write (No space left on device)"
+    )
+    assert not (out / name).exists()
+    assert json.loads((out / "decision.json").read_text())  # what was written before is kept, whole
+
+
+@pytest.mark.parametrize("name", ["results.csv", "summary.png"])
+def test_the_evaluation_tables_and_plots_on_a_full_disk_name_their_file(tmp_path, monkeypatch, name):
+    from evland3d.evaluation import report
+
+    rows = [{"case": "warehouse", "seed": 0, "method": "full", "unsafe_commit": 0}]
+    _disk_full_at(monkeypatch, name)
+    with pytest.raises(OutputError, match=f"^{tmp_path / name}: cannot write \\(No space left on device\\)$"):
+        if name.endswith(".csv"):
+            report.write_csv(tmp_path / name, rows)
+        else:
+            report.plot_summary([], tmp_path / name)

@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 
 from evland3d.diagnostics.collect import RunCollector, Snapshot  # noqa: E402
 from evland3d.diagnostics.panels import DPI, crop_box, top_down  # noqa: E402
-from evland3d.outputs import make_folder  # noqa: E402
+from evland3d.outputs import make_folder, save_figure  # noqa: E402
 
 
 def track_sites(collector: RunCollector, n_sites: int = 3) -> list[dict]:
@@ -134,7 +134,7 @@ def _write_belief_evolution(path: Path, collector: RunCollector, n_columns: int)
         "north up, west left, grey: not observed; t since the first frame",
         fontsize=10,
     )
-    fig.savefig(path, dpi=DPI)
+    save_figure(fig, path, dpi=DPI)
     plt.close(fig)
     return path
 
@@ -167,6 +167,6 @@ def _write_belief_over_time(path: Path, collector: RunCollector) -> Path:
     ax.set_ylabel("p(safe): mean of all cells under\nthe footprint (radius rho_min)")
     ax.set_title("belief of the best candidates over time", fontsize=10)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    fig.savefig(path, dpi=DPI)
+    save_figure(fig, path, dpi=DPI)
     plt.close(fig)
     return path

@@ -25,7 +25,7 @@ from matplotlib.patches import Circle  # noqa: E402
 
 from evland3d.diagnostics.collect import LandingView, Snapshot  # noqa: E402
 from evland3d.execution.supervisor import SupervisorState  # noqa: E402
-from evland3d.outputs import make_folder  # noqa: E402
+from evland3d.outputs import make_folder, save_figure  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -464,7 +464,7 @@ def write_panels(
         ax = fig.add_axes((0.12, 0.12, 0.74, 0.76))
         draw(fig, ax)
         path = out / f"{name}.png"
-        fig.savefig(path, dpi=DPI, pil_kwargs={"compress_level": 3})
+        save_figure(fig, path, dpi=DPI, pil_kwargs={"compress_level": 3})
         plt.close(fig)
         paths[name] = path
     paths["sheet"] = write_sheet(
@@ -488,6 +488,6 @@ def write_sheet(path: Path, panel_paths: list[Path], title: str, cols: int = SHE
     fig = plt.figure(figsize=(cols * w / DPI, (rows * h + head) / DPI), dpi=DPI)
     fig.figimage(tiled, xo=0, yo=0, origin="upper")
     fig.text(0.5, 1.0 - 0.5 * head / (rows * h + head), title, ha="center", va="center", fontsize=16)
-    fig.savefig(path, dpi=DPI)
+    save_figure(fig, path, dpi=DPI)
     plt.close(fig)
     return path

@@ -19,6 +19,7 @@ import yaml
 from evland3d.config import Config, to_dict
 from evland3d.diagnostics.collect import RunCollector
 from evland3d.errors import OutputError
+from evland3d.outputs import write_atomic
 
 log = logging.getLogger(__name__)
 
@@ -153,9 +154,6 @@ def write_report(
         raise OutputError(f"{pdir}: cannot write the panels ({exc.strerror or exc.__class__.__name__})") from None
     text = render_report(title, summary, outcome, collector, cfg, paths, candidate_text, wall_time_s, extra_timing)
     path = out / "report.html"
-    try:
-        path.write_text(text, encoding="utf-8")
-    except OSError as exc:
-        raise OutputError(f"{path}: cannot write the report ({exc.strerror or exc.__class__.__name__})") from None
+    write_atomic(path, text)
     log.info("report written to %s (%.1f MB)", path, path.stat().st_size / 1e6)
     return path

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from evland3d.errors import OutputError
-from evland3d.outputs import make_folder
+from evland3d.outputs import make_folder, write_atomic
 
 QUICK_CASES = ["warehouse", "transient"]
 
@@ -63,7 +63,8 @@ def run_evaluation(
         f"engine {engine}, {wall:.0f} s wall.\n"
     )
     summary = write_report(rows, out, header)
-    (out / "run.json").write_text(
+    write_atomic(
+        out / "run.json",
         json.dumps(
             {
                 "cases": cases,
@@ -79,6 +80,6 @@ def run_evaluation(
             },
             indent=1,
         )
-        + "\n"
+        + "\n",
     )
     return summary

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import csv
+import io
 import math
 import statistics
 from pathlib import Path
 
 from evland3d.evaluation.suite import BASELINE_DEFAULT_VALUE, BASELINE_SENSITIVITY, DEFAULT_VALUE, SENSITIVITY
-from evland3d.outputs import make_folder
+from evland3d.outputs import make_folder, save_figure, write_atomic
 
 MAIN_METHODS = [
     "full",
@@ -106,11 +107,12 @@ def fmt_number(v, digits=2):
 
 def write_csv(path: Path, rows: list[dict], fields: list[str] | None = None) -> None:
     fields = fields or list(dict.fromkeys(k for r in rows for k in r))
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in fields})
+    f = io.StringIO(newline="")
+    w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in fields})
+    write_atomic(path, f.getvalue())
 
 
 def markdown(summary: list[dict], header: str = "") -> str:
@@ -286,7 +288,7 @@ def plot_summary(summary: list[dict], path: Path) -> None:
     for ax in axes:
         ax.grid(axis="y", alpha=0.3)
     fig.tight_layout(rect=(0, 0.03 * (-(-len(methods) // 2)), 1, 1))
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -318,7 +320,7 @@ def plot_sensitivity(sens: list[dict], path: Path) -> None:
         top = max([s["unsafe_commits"] for s in ss] + [1])
         ax.set_ylim(0, top * 1.2)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -330,9 +332,10 @@ def write_report(rows: list[dict], out: Path, header: str = "") -> list[dict]:
     write_csv(out / "summary.csv", summary, SUMMARY_FIELDS)
     costs = cost(rows)
     write_csv(out / "cost.csv", costs)
-    (out / "summary.md").write_text(
+    write_atomic(
+        out / "summary.md",
         markdown(summary, header) + "\nPer-frame cost of each method, same runs "
-        "(`step(frame)` only, rendering excluded):\n\n" + cost_markdown(costs)
+        "(`step(frame)` only, rendering excluded):\n\n" + cost_markdown(costs),
     )
     plot_summary(summary, out / "summary.png")
     sens = sensitivity(rows)
