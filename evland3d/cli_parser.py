@@ -267,7 +267,7 @@ def _add_onboard_parser(sub, common) -> None:
     )
     ob.add_argument("--dry-run", action="store_true", help="compute and log commands, send none")
     ob.add_argument("--log", default="runs/onboard/onboard.jsonl", help="crash-safe JSON-lines log")
-    ob.add_argument("--signing-key", default=None, metavar="FILE", help="MAVLink 2 signing key (32 bytes or 64 hex)")
+    ob.add_argument("--signing-key", default=None, metavar="FILE", help="MAVLink 2 signing key (64 hex or 32 bytes)")
     ob.add_argument("--max-frames", type=_positive_int, default=None, metavar="N")
     _add_config_options(ob)
     _add_live_options(ob)
@@ -292,7 +292,7 @@ def _add_ros2_parser(sub, common) -> None:
     )
     r2.add_argument("--localhost", action="store_true", help="ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST")
     r2.add_argument("--log", default="runs/ros2/onboard.jsonl", help="crash-safe JSON-lines log")
-    r2.add_argument("--signing-key", default=None, metavar="FILE", help="MAVLink 2 signing key (32 bytes or 64 hex)")
+    r2.add_argument("--signing-key", default=None, metavar="FILE", help="MAVLink 2 signing key (64 hex or 32 bytes)")
     r2.add_argument("--max-frames", type=_positive_int, default=None, metavar="N")
     _add_config_options(r2)
     r2.add_argument(

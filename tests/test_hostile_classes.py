@@ -1077,3 +1077,51 @@ def test_the_evaluation_tables_and_plots_on_a_full_disk_name_their_file(tmp_path
             report.write_csv(tmp_path / name, rows)
         else:
             report.plot_summary([], tmp_path / name)
+
+
+KEY_HEX = "0123456789abcdef" * 4
+
+
+@pytest.mark.parametrize(
+    ("content", "holds"),
+    [
+        (b"not hex at all\n", "11 characters (whitespace ignored), and 'n' is not a hex digit"),
+        (b"z" * 64 + b"\n", "64 characters (whitespace ignored), and 'z' is not a hex digit"),
+        (KEY_HEX[:-1].encode() + b"g\n", "64 characters (whitespace ignored), and 'g' is not a hex digit"),
+        (b"abcd\n", "4 hex digits, not 64"),
+        ((KEY_HEX + "00").encode(), "66 hex digits, not 64"),
+        (b"", "nothing"),
+        (b" \n\t\n", "only whitespace"),
+        (bytes(range(200, 240)), "40 bytes, not text"),
+        (b"\x01" * 31, "31 bytes, not text"),
+    ],
+    ids=["text", "64-non-hex", "one-bad-digit", "short-hex", "long-hex", "empty", "whitespace", "binary", "31-raw"],
+)
+def test_a_signing_key_file_that_holds_no_key_says_what_it_must_hold_in_one_line(tmp_path, capsys, content, holds):
+    """A non-hex key said "expected 32 raw bytes or 64 hex characters, got 65 bytes" (the newline counted)."""
+    key = tmp_path / "key"
+    key.write_bytes(content)
+    rc = main(
+        ["onboard", "--source", str(SAMPLE), "--dry-run", "--signing-key", str(key)] + ["--log", str(tmp_path / "l")]
+    )
+    assert rc == 2
+    assert _one_line(capsys.readouterr().err) == (
+        f"evland3d: error: signing key file {key}: must hold the 32-byte key as 64 hex digits (0-9, a-f; "
+        f"e.g. from `openssl rand -hex 32`) or as exactly 32 raw bytes; it holds {holds}"
+    )
+
+
+@pytest.mark.parametrize(
+    "content",
+    [
+        KEY_HEX.encode(),
+        KEY_HEX.upper().encode() + b"\r\n",
+        " ".join(KEY_HEX[i : i + 2] for i in range(0, 64, 2)).encode(),
+    ],
+    ids=["hex", "upper-crlf", "spaced"],
+)
+def test_a_hex_signing_key_is_read_whatever_its_whitespace(tmp_path, content):
+    from evland3d.execution.mavlink_link.signing import load_signing_key
+
+    (tmp_path / "key").write_bytes(content)
+    assert load_signing_key(tmp_path / "key") == bytes.fromhex(KEY_HEX)

@@ -7,6 +7,7 @@ import hmac
 import logging
 import os
 import stat
+import string
 import struct
 import types
 from pathlib import Path
@@ -21,8 +22,34 @@ logger = logging.getLogger(__name__)
 UNSIGNED_ALLOWED = frozenset({mavlink2.MAVLINK_MSG_ID_RADIO_STATUS})
 
 
+def _hex_key(data: bytes) -> bytes | None:
+    """The key written as 64 hex digits (any whitespace ignored), else None."""
+    digits = b"".join(data.split())
+    if len(digits) != 64 or not all(c in string.hexdigits.encode() for c in digits):
+        return None
+    return bytes.fromhex(digits.decode("ascii"))
+
+
+def _what_it_holds(data: bytes) -> str:
+    """What a key file that is not a key holds, for the error line."""
+    if len(data) > 4096:
+        return "more than 4096 bytes"
+    if not data.strip():
+        return "nothing" if not data else "only whitespace"
+    try:
+        text = "".join(data.decode("ascii").split())
+    except UnicodeDecodeError:
+        return f"{len(data)} bytes, not text"
+    if not text.isprintable():
+        return f"{len(data)} bytes, not text"
+    bad = next((c for c in text if c not in string.hexdigits), None)
+    if bad is not None:
+        return f"{len(text)} characters (whitespace ignored), and {bad!r} is not a hex digit"
+    return f"{len(text)} hex digits, not 64"
+
+
 def load_signing_key(path: str | os.PathLike) -> bytes:
-    """Read a MAVLink 2 signing key: a file of 32 raw bytes, or of 64 hex characters (whitespace ignored).
+    """Read a MAVLink 2 signing key: a file of exactly 32 raw bytes, or of 64 hex digits (whitespace ignored).
 
     Raises LinkError (one line, naming the file) when it is unreadable, of another size or all zeros.
     """
@@ -36,19 +63,12 @@ def load_signing_key(path: str | os.PathLike) -> bytes:
         raise LinkError(f"signing key file {p}: {f'cannot read it ({exc.cause})' if exc.cause else exc}") from None
     except OSError as exc:
         raise LinkError(f"signing key file {p}: cannot read it ({exc.strerror or exc})") from None
-    if len(data) == 32:
-        key = data
-    else:
-        text = data.strip()
-        try:
-            key = bytes.fromhex(text.decode("ascii")) if len(text) == 64 else None
-        except (UnicodeDecodeError, ValueError):
-            key = None
-        if key is None:
-            raise LinkError(
-                f"signing key file {p}: expected 32 raw bytes or 64 hex characters, "
-                f"got {'more than 4096' if len(data) > 4096 else len(data)} bytes"
-            )
+    key = data if len(data) == 32 else _hex_key(data)
+    if key is None:
+        raise LinkError(
+            f"signing key file {p}: must hold the 32-byte key as 64 hex digits (0-9, a-f; e.g. from "
+            f"`openssl rand -hex 32`) or as exactly 32 raw bytes; it holds {_what_it_holds(data)}"
+        )
     if key == bytes(32):
         raise LinkError(f"signing key file {p}: the key is all zeros (ArduPilot takes that as signing disabled)")
     if mode & (stat.S_IRWXG | stat.S_IRWXO):
