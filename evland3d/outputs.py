@@ -187,6 +187,58 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
+def _is_regular(fd: int) -> bool:
+    import stat
+
+    return stat.S_ISREG(os.fstat(fd).st_mode)
+
+
+def _open_locked(path: Path, flags: int, what: str) -> int:
+    """Open ``path`` for writing (created, not truncated) and, if it is a regular file, ``flock`` it.
+
+    The one lock of an output file: a second writer (another run given the same path) is refused with
+    ``OutputError`` instead of interleaving with the first; a FIFO nothing reads is refused at once
+    instead of blocking the run. The lock lasts until the descriptor is closed.
+    """
+    import fcntl
+
+    refuse_dangling_link(path)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_NONBLOCK | flags, 0o644)
+    except OSError as exc:
+        if exc.errno == errno.ENXIO:  # a FIFO nothing reads: writing would block the run
+            raise OutputError(f"{path}: {what} (a FIFO that no process reads)") from None
+        raise output_error(path, exc, what) from None
+    try:
+        os.set_blocking(fd, True)
+        if _is_regular(fd):
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        os.close(fd)
+        if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+            raise OutputError(f"{path}: another evland3d run is writing this file (give another path)") from None
+        raise output_error(path, exc, what) from None
+    return fd
+
+
+class FileLock:
+    """Holds the output lock of ``path`` (``_open_locked``) for a file another library writes by name.
+
+    The Foxglove SDK opens ``--live-record`` itself: taking this lock first refuses a second run's
+    recording into the same file. The file is created if missing, never truncated here. ``close``
+    releases it.
+    """
+
+    def __init__(self, path: str | Path, what: str = ""):
+        self.path = Path(path)
+        self._fd: int | None = _open_locked(self.path, 0, f"cannot write{what}")
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+
 class LineFile:
     """Append-only text file (CSV, JSON lines): each line written whole or not at all, fsynced on close.
 
@@ -198,33 +250,13 @@ class LineFile:
     """
 
     def __init__(self, path: str | Path, mode: str = "w", what: str = ""):
-        import fcntl
-        import stat
-
         self.path = Path(path)
         self._what = f"cannot write{what}"
         self._fd: int | None = None
-        refuse_dangling_link(self.path)
+        fd = _open_locked(self.path, os.O_APPEND if mode == "a" else 0, self._what)
         try:
-            flags = os.O_WRONLY | os.O_CREAT | os.O_NONBLOCK | (os.O_APPEND if mode == "a" else 0)
-            fd = os.open(self.path, flags, 0o644)
-        except OSError as exc:
-            if exc.errno == errno.ENXIO:  # a FIFO nothing reads: writing would block the run
-                raise OutputError(f"{self.path}: {self._what} (a FIFO that no process reads)") from None
-            raise output_error(self.path, exc, self._what) from None
-        try:
-            os.set_blocking(fd, True)
-            if stat.S_ISREG(os.fstat(fd).st_mode):
-                try:
-                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                except OSError as exc:
-                    if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
-                        raise OutputError(
-                            f"{self.path}: another evland3d run is writing this file (give another path)"
-                        ) from None
-                    raise
-                if mode == "w":  # truncated only once it is ours
-                    os.ftruncate(fd, 0)
+            if mode == "w" and _is_regular(fd):  # truncated only once it is ours
+                os.ftruncate(fd, 0)
             self._can_seek = self._seekable(fd)  # a pipe or a terminal cannot be cut back: lines go as they are
             self._end = os.lseek(fd, 0, os.SEEK_END) if self._can_seek else 0
         except OSError as exc:

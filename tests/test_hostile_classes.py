@@ -1125,3 +1125,34 @@ def test_a_hex_signing_key_is_read_whatever_its_whitespace(tmp_path, content):
 
     (tmp_path / "key").write_bytes(content)
     assert load_signing_key(tmp_path / "key") == bytes.fromhex(KEY_HEX)
+
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+@pytest.mark.parametrize("second", ["process", "onboard"])
+def test_a_second_run_recording_into_a_live_record_in_use_is_refused_and_the_first_file_stays_whole(
+    tmp_path, capsys, second
+):
+    """Two runs with one --live-record both exited 0 and wrote one interleaved file; the lock of
+    outputs.LineFile (outputs.FileLock) is taken before the SDK opens the file."""
+    pytest.importorskip("foxglove")
+    from evland3d.live import LiveView
+
+    rec = tmp_path / "view.mcap"
+    first = LiveView(load_config(), None, str(rec))
+    try:
+        argv = {
+            "process": ["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress"],
+            "onboard": ["onboard", "--source", str(SAMPLE), "--dry-run", "--log", str(tmp_path / "l.jsonl")],
+        }[second]
+        assert main([*argv, "--live-record", str(rec)]) == 2
+        assert _one_line(capsys.readouterr().err) == (
+            f"evland3d: error: {rec}: another evland3d run is writing this file (give another path)"
+        )
+    finally:
+        first.close()
+    data = rec.read_bytes()
+    assert data.startswith(MCAP_MAGIC) and data.endswith(MCAP_MAGIC)  # the first run's file, whole
+    again = LiveView(load_config(), None, str(rec))  # released at close
+    again.close()

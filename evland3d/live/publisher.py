@@ -45,7 +45,7 @@ import numpy as np
 
 from evland3d.errors import ConfigError, OutputError
 from evland3d.live.messages import ChannelEncoders, open_channels
-from evland3d.outputs import make_folder, refuse_dangling_link
+from evland3d.outputs import FileLock, make_folder, refuse_dangling_link
 
 log = logging.getLogger(__name__)
 
@@ -104,6 +104,7 @@ class LiveView:
         self.server = None
         self._writer = None
         self._record = record
+        self._record_lock: FileLock | None = None
         if record is not None:
             from evland3d.inputs import file_problem
 
@@ -112,9 +113,12 @@ class LiveView:
                 raise OutputError(f"{record}: cannot write the live recording ({why}, not a file)")
             refuse_dangling_link(record)
             make_folder(Path(record).parent, "cannot write the live recording")
+            # locked before the SDK opens (and truncates) it: a second run's recording is refused
+            self._record_lock = FileLock(record, " the live recording")
             try:
                 self._writer = fg.open_mcap(str(record), allow_overwrite=True, context=self._ctx)
             except OSError as exc:
+                self._record_lock.close()
                 raise OutputError(f"{record}: cannot write the live recording ({exc.strerror or exc})") from None
         if listen is not None:
             host, port = listen
@@ -129,6 +133,8 @@ class LiveView:
             except Exception as exc:  # the SDK raises its own error type for a busy/bad address
                 if self._writer is not None:
                     self._writer.close()
+                if self._record_lock is not None:
+                    self._record_lock.close()
                 raise ConfigError(f"--live {host}:{port}: cannot serve the live view ({exc})") from None
             log.info(
                 "live view on ws://%s:%d (open it in Foxglove: Open connection > Foxglove WebSocket)",
@@ -340,6 +346,8 @@ class LiveView:
                 self._writer.close()
             except Exception as exc:  # the SDK's error for a write the disk refused (a full disk)
                 failed = OutputError(f"{self._record}: cannot write the live recording ({exc})")
+        if self._record_lock is not None:
+            self._record_lock.close()
         if self.server is not None:
             # the SDK's stop waits for every viewer to close; one that stopped reading (a vanished
             # radio link) holds it until its TCP connection times out: do not wait for that here
