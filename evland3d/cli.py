@@ -55,19 +55,27 @@ def _cmd_evaluate(args) -> int:
     frames = min(args.frames, 60) if args.quick else args.frames
     if args.scheduler is not None and args.engine != "dask":
         raise EvlandError("--scheduler needs --engine dask")
-    summary = run_evaluation(
-        args.out,
-        cases,
-        seeds,
-        frames,
-        args.engine,
-        args.jobs,
-        args.scheduler,
-        args.sensitivity_seeds,
-        args.land_seeds,
-        args.overrides,
-        not args.no_progress,
-    )
+    from evland3d.evaluation.engines import EvaluationInterrupted
+
+    try:
+        summary = run_evaluation(
+            args.out,
+            cases,
+            seeds,
+            frames,
+            args.engine,
+            args.jobs,
+            args.scheduler,
+            args.sensitivity_seeds,
+            args.land_seeds,
+            args.overrides,
+            not args.no_progress,
+        )
+    except EvaluationInterrupted as exc:  # what had finished is in results.csv; run.json says interrupted
+        kept = f"their results in {args.out}/results.csv" if exc.done else "no results"
+        print(f"interrupted: {exc.done} of {exc.total} jobs had finished, {kept}; no summary (run.json: interrupted)")
+        sys.stderr.write(f"evland3d: interrupted after {exc.done} of {exc.total} jobs\n")
+        return 130
     for s in summary:
         if s["case"] == "all":
             print(

@@ -17,6 +17,7 @@ Each test draws or lists the members of one class, so a new member goes through 
 from __future__ import annotations
 
 import contextlib
+import csv
 import errno
 import hashlib
 import json
@@ -819,8 +820,12 @@ def test_a_stopped_evaluation_exits_130_at_once_and_leaves_no_worker(tmp_path, h
                 os.kill(pid, signal.SIGKILL)
         proc.wait()
     assert proc.returncode == 130, err
-    assert err.strip().splitlines() == ["evland3d: interrupted"], err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("evland3d: interrupted after "), err
     assert not survivors, f"pool workers {survivors} outlived the evaluation"
+    run = json.loads((tmp_path / "ev" / "run.json").read_text())
+    assert run["interrupted"] is True and run["jobs_total"] == 4
+    assert not (tmp_path / "ev" / "summary.md").exists()
 
 
 # ------------------------------------------------------------------- outputs over inputs, output faults
@@ -1156,3 +1161,64 @@ def test_a_second_run_recording_into_a_live_record_in_use_is_refused_and_the_fir
     assert data.startswith(MCAP_MAGIC) and data.endswith(MCAP_MAGIC)  # the first run's file, whole
     again = LiveView(load_config(), None, str(rec))  # released at close
     again.close()
+
+
+def _fake_job(spec: dict) -> list[dict]:
+    """A job of the suite in a millisecond: one row naming it (module level: a pool worker imports it)."""
+    return [{"case": spec["case"], "seed": spec["seed"], "method": "full", "frames": 7}]
+
+
+class _StopAfter:
+    """A progress bar that turns into a stop signal once ``n`` jobs have finished."""
+
+    def __init__(self, n: int):
+        self.n = n
+
+    def update(self, k: int = 1) -> None:
+        self.n -= k
+        if self.n <= 0:
+            from evland3d.signals import Terminated
+
+            raise Terminated("SIGTERM")
+
+    def close(self) -> None:
+        pass
+
+
+@pytest.mark.parametrize("jobs", [1, 2], ids=["in-process", "pool"])
+def test_a_stopped_evaluation_writes_the_finished_runs_marked_interrupted_and_no_summary(
+    tmp_path, capsys, monkeypatch, jobs
+):
+    """SIGTERM / Ctrl-C during `evaluate` (exit 130) wrote nothing of the jobs that had finished."""
+    import evland3d.evaluation.engines as engines
+
+    out = tmp_path / "ev"
+    out.mkdir()
+    for name in ("results.csv", "summary.md", "summary.csv", "summary.png", "sensitivity.png"):  # an earlier run
+        (out / name).write_text("earlier\n")
+    monkeypatch.setattr(engines, "run_job", _fake_job)
+    monkeypatch.setattr(engines, "_progress", lambda total, enabled: _StopAfter(2))
+    argv = ["evaluate", "--cases", "warehouse", "--seeds", "4", "--sensitivity-seeds", "0"]
+    rc = main([*argv, "--jobs", str(jobs), "--out", str(out), "--no-progress"])
+    cap = capsys.readouterr()
+    assert rc == 130
+    assert _one_line(cap.err) == "evland3d: interrupted after 2 of 4 jobs"
+    assert f"2 of 4 jobs had finished, their results in {out}/results.csv" in cap.out
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    assert len(rows) == 2 and {r["case"] for r in rows} == {"warehouse"} and {r["frames"] for r in rows} == {"7"}
+    run = json.loads((out / "run.json").read_text())
+    assert run["interrupted"] is True and run["stopped_by"] == "SIGTERM"
+    assert (run["jobs_finished"], run["jobs_total"]) == (2, 4)
+    assert sorted(p.name for p in out.iterdir()) == ["results.csv", "run.json"]  # no summary claiming the suite
+
+
+def test_a_complete_evaluation_says_it_was_not_interrupted(tmp_path, monkeypatch):
+    import evland3d.evaluation.engines as engines
+    import evland3d.evaluation.report as report
+    from evland3d.evaluation import run_evaluation
+
+    monkeypatch.setattr(engines, "run_job", _fake_job)
+    monkeypatch.setattr(report, "write_report", lambda rows, out, header="": [])
+    run_evaluation(tmp_path / "ev", ["warehouse"], [0, 1], 10, "local", 1, None, 0, 0, [], False)
+    run = json.loads((tmp_path / "ev" / "run.json").read_text())
+    assert run["interrupted"] is False and (run["jobs_finished"], run["jobs_total"]) == (2, 2)

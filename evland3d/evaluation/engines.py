@@ -13,7 +13,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 
 from evland3d.errors import ConfigError
 from evland3d.evaluation.suite import run_job
-from evland3d.signals import STOP_SIGNALS
+from evland3d.signals import STOP_SIGNALS, stop_name
 
 log = logging.getLogger(__name__)
 
@@ -30,6 +30,23 @@ def _sorted(results: list[list[dict]], jobs: list[dict]) -> list[dict]:
     order = {(j["case"], j["seed"]): i for i, j in enumerate(jobs)}
     flat = [r for rows in results for r in rows]
     return sorted(flat, key=lambda r: order[(r["case"], r["seed"])])
+
+
+class EvaluationInterrupted(KeyboardInterrupt):
+    """The suite stopped by Ctrl-C, SIGTERM or SIGHUP: the rows of the jobs that had finished.
+
+    ``rows``: their results, sorted like a complete run's; ``done`` / ``total``: jobs finished / asked
+    for; ``stop``: what stopped it ("SIGTERM", "Ctrl-C"). A ``KeyboardInterrupt``, so a caller that
+    does not look at the rows still stops.
+    """
+
+    def __init__(self, rows: list[dict], done: int, total: int, stop: str):
+        super().__init__(stop)
+        self.rows, self.done, self.total, self.stop = rows, done, total, stop
+
+
+def _interrupted(exc: KeyboardInterrupt, results: list[list[dict]], jobs: list[dict]) -> EvaluationInterrupted:
+    return EvaluationInterrupted(_sorted(results, jobs), len(results), len(jobs), stop_name(exc))
 
 
 def _worker_init() -> None:
@@ -70,26 +87,30 @@ def run_local(jobs: list[dict], n_workers: int = 2, progress: bool = True) -> li
     """Run the jobs in a ``ProcessPoolExecutor`` of ``n_workers`` (1: in this process).
 
     Interrupted (Ctrl-C, SIGTERM, SIGHUP) or failing, the pool is terminated before the exception goes
-    on: no worker outlives the run, and the jobs already finished are not written.
+    on: no worker outlives the run. An interrupt raises :class:`EvaluationInterrupted` with the results
+    of the jobs that had finished (the job that was running is lost).
     """
-    results = []
+    results: list[list[dict]] = []
     bar = _progress(len(jobs), progress)
-    if n_workers <= 1:
-        for j in jobs:
-            results.append(run_job(j))
-            bar.update()
-    else:
-        pool = ProcessPoolExecutor(n_workers, initializer=_worker_init)
-        try:
-            for fut in as_completed([pool.submit(run_job, j) for j in jobs]):
-                results.append(fut.result())
+    try:
+        if n_workers <= 1:
+            for j in jobs:
+                results.append(run_job(j))
                 bar.update()
-        except BaseException:
-            bar.close()
-            _terminate(pool)
-            raise
-        pool.shutdown()
-    bar.close()
+        else:
+            pool = ProcessPoolExecutor(n_workers, initializer=_worker_init)
+            try:
+                for fut in as_completed([pool.submit(run_job, j) for j in jobs]):
+                    results.append(fut.result())
+                    bar.update()
+            except BaseException:
+                _terminate(pool)
+                raise
+            pool.shutdown()
+    except KeyboardInterrupt as exc:
+        raise _interrupted(exc, results, jobs) from None
+    finally:
+        bar.close()
     return _sorted(results, jobs)
 
 
@@ -117,11 +138,15 @@ def run_dask(jobs: list[dict], scheduler: str | None = None, n_workers: int = 2,
             log.info("dask: %d jobs on %s", len(jobs), address)
             futures = client.map(run_job, jobs, pure=False)
             bar = _progress(len(jobs), progress)
-            results = []
-            for fut in dask_completed(futures):
-                results.append(fut.result())
-                bar.update()
-            bar.close()
+            results: list[list[dict]] = []
+            try:
+                for fut in dask_completed(futures):
+                    results.append(fut.result())
+                    bar.update()
+            except KeyboardInterrupt as exc:  # the client's exit cancels what is left
+                raise _interrupted(exc, results, jobs) from None
+            finally:
+                bar.close()
     except OSError as exc:
         raise ConfigError(f"--scheduler {address}: cannot reach the Dask scheduler ({exc})") from None
     finally:
