@@ -30,6 +30,7 @@ import stat
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -1222,3 +1223,81 @@ def test_a_complete_evaluation_says_it_was_not_interrupted(tmp_path, monkeypatch
     run_evaluation(tmp_path / "ev", ["warehouse"], [0, 1], 10, "local", 1, None, 0, 0, [], False)
     run = json.loads((tmp_path / "ev" / "run.json").read_text())
     assert run["interrupted"] is False and (run["jobs_finished"], run["jobs_total"]) == (2, 2)
+
+
+@contextlib.contextmanager
+def _scheduler_address(kind: str):
+    """A loopback address where no Dask scheduler answers: ``kind`` says what is there instead."""
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    port = srv.getsockname()[1]
+    stop = threading.Event()
+    if kind == "refused":
+        srv.close()  # nothing listens: every connect is refused
+    else:
+        srv.listen(8)
+
+    def http_proxy():  # what answered 10.255.255.1:1 in the tester's network: an HTTP proxy
+        srv.settimeout(0.1)
+        while not stop.is_set():
+            try:
+                conn, _ = srv.accept()
+            except OSError:
+                continue
+            with conn:
+                conn.recv(4096)
+                conn.sendall(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n")
+
+    thread = threading.Thread(target=http_proxy, daemon=True) if kind == "http" else None
+    if thread is not None:
+        thread.start()
+    try:
+        yield f"127.0.0.1:{port}"
+    finally:
+        stop.set()
+        if thread is not None:
+            thread.join(2)
+        srv.close()
+
+
+@pytest.mark.parametrize(
+    ("kind", "problem"),
+    [
+        ("http", "what answers there is not a Dask scheduler (its reply is not Dask's protocol: MemoryError)"),
+        ("refused", "cannot reach the Dask scheduler (no answer within 1 s"),  # then ": Connection refused" or ")"
+        (
+            "silent",
+            "cannot reach the Dask scheduler (no answer within 1 s: connected, but nothing answered the handshake)",
+        ),
+    ],
+    ids=["http-proxy", "refused", "silent"],
+)
+def test_a_scheduler_that_is_no_dask_scheduler_is_one_line_naming_it_within_the_connect_timeout(
+    tmp_path, capsys, monkeypatch, kind, problem
+):
+    """`evaluate --engine dask --scheduler 10.255.255.1:1` ended in a 51-line MemoryError traceback:
+    an HTTP proxy answered, and distributed read "HTTP/1.1" as a frame length (3 EiB)."""
+    pytest.importorskip("distributed", reason="the dask extra (pip install 'evland3d[dask]') is not installed")
+    import evland3d.evaluation.engines as engines
+
+    monkeypatch.setattr(engines, "SCHEDULER_CONNECT_S", 1.0)
+    monkeypatch.setattr(engines, "run_job", _fake_job)
+    with _scheduler_address(kind) as address:
+        t0 = time.monotonic()
+        rc = main(
+            ["evaluate", "--cases", "warehouse", "--seeds", "1", "--sensitivity-seeds", "0"]
+            + ["--engine", "dask", "--scheduler", address, "--out", str(tmp_path / "ev"), "--no-progress"]
+        )
+        elapsed = time.monotonic() - t0
+    assert rc == 2
+    assert _one_line(capsys.readouterr().err).startswith(f"evland3d: error: --scheduler {address}: {problem}")
+    assert elapsed < 8, f"{elapsed:.1f} s for a connect timeout of 1 s"
+
+
+def test_the_dask_engine_without_the_dask_extra_is_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed: ImportError
+    rc = main(["evaluate", "--quick", "--engine", "dask", "--out", str(tmp_path / "ev"), "--no-progress"])
+    assert rc == 2
+    assert _one_line(capsys.readouterr().err) == (
+        "evland3d: error: --engine dask needs dask.distributed: pip install 'evland3d[dask]'"
+    )

@@ -8,7 +8,9 @@ whatever order the jobs finished in, so every engine gives the same table.
 from __future__ import annotations
 
 import logging
+import re
 import signal
+import threading
 from concurrent.futures import ProcessPoolExecutor, as_completed
 
 from evland3d.errors import ConfigError
@@ -114,11 +116,62 @@ def run_local(jobs: list[dict], n_workers: int = 2, progress: bool = True) -> li
     return _sorted(results, jobs)
 
 
+#: how long ``run_dask`` waits for the scheduler to answer, seconds (distributed's default: 30 s, then retries)
+SCHEDULER_CONNECT_S = 10.0
+
+
+def _connect(client_class, address: str):
+    """A ``distributed.Client`` on ``address``; one ``ConfigError`` line if no Dask scheduler answers there.
+
+    Not only ``OSError``: an address where something else answers (an HTTP proxy) made distributed
+    read "HTTP/1.1" as a frame length and fail allocating 3 EiB (a ``MemoryError`` traceback); and
+    distributed reads the handshake without a timeout, so a peer that accepts the connection and
+    stays silent would hold the run for ever: the client is made in a thread given a deadline.
+    """
+    made: dict = {}
+
+    def make() -> None:
+        try:
+            made["client"] = client_class(address, timeout=SCHEDULER_CONNECT_S)
+        except BaseException as exc:
+            made["error"] = exc
+
+    thread = threading.Thread(target=make, name="evland3d-dask-connect", daemon=True)
+    thread.start()
+    thread.join(SCHEDULER_CONNECT_S + 1.0)
+    if thread.is_alive():  # left behind (a daemon): the peer never answers
+        raise ConfigError(
+            f"--scheduler {address}: cannot reach the Dask scheduler "
+            f"(no answer within {SCHEDULER_CONNECT_S:g} s: connected, but nothing answered the handshake)"
+        )
+    if "client" in made:
+        return made["client"]
+    try:
+        raise made["error"]
+    except OSError as exc:  # distributed's "Timed out trying to connect", the refusal as its cause
+        refused = re.search(r"\[Errno \d+\] (.+)$", _first_line(exc.__cause__)) if exc.__cause__ else None
+        why = f"no answer within {SCHEDULER_CONNECT_S:g} s" + (f": {refused.group(1)}" if refused else "")
+        raise ConfigError(f"--scheduler {address}: cannot reach the Dask scheduler ({why})") from None
+    except Exception as exc:  # what answered does not speak Dask's protocol
+        log.debug("dask: connecting to %s", address, exc_info=True)
+        raise ConfigError(
+            f"--scheduler {address}: what answers there is not a Dask scheduler "
+            f"(its reply is not Dask's protocol: {exc.__class__.__name__})"
+        ) from None
+
+
+def _first_line(exc: BaseException, limit: int = 160) -> str:
+    text = (str(exc).strip().splitlines() or [exc.__class__.__name__])[0]
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def run_dask(jobs: list[dict], scheduler: str | None = None, n_workers: int = 2, progress: bool = True) -> list[dict]:
     """Run the jobs on the Dask scheduler at ``scheduler`` (e.g. ``tcp://10.0.0.5:8786``).
 
     Without an address, a ``LocalCluster`` of ``n_workers`` single-threaded worker
     processes is started on the loopback interface only and closed afterwards.
+    A scheduler that does not answer within ``SCHEDULER_CONNECT_S``, or what answers is not one,
+    is one ``ConfigError`` line naming the address.
     """
     try:
         from distributed import Client, LocalCluster
@@ -134,7 +187,13 @@ def run_dask(jobs: list[dict], scheduler: str | None = None, n_workers: int = 2,
     else:
         address = scheduler
     try:
-        with Client(address) as client:
+        client = _connect(Client, address)
+    except BaseException:
+        if cluster is not None:
+            cluster.close()
+        raise
+    try:
+        with client:
             log.info("dask: %d jobs on %s", len(jobs), address)
             futures = client.map(run_job, jobs, pure=False)
             bar = _progress(len(jobs), progress)
@@ -148,7 +207,7 @@ def run_dask(jobs: list[dict], scheduler: str | None = None, n_workers: int = 2,
             finally:
                 bar.close()
     except OSError as exc:
-        raise ConfigError(f"--scheduler {address}: cannot reach the Dask scheduler ({exc})") from None
+        raise ConfigError(f"--scheduler {address}: lost the Dask scheduler ({_first_line(exc)})") from None
     finally:
         if cluster is not None:
             cluster.close()
