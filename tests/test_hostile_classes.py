@@ -11,7 +11,10 @@ Each test draws or lists the members of one class, so a new member goes through 
 - writers: a second writer of one log, a FIFO that nothing reads; result files' permissions;
 - ROS 2 sqlite3 bags: a read leaves the bag folder byte- and listing-identical, whatever its path holds;
 - numbers: implausible cameras (camera.json and the simulated one), config keys that would lift a safety
-  limit or switch a failsafe off, duplicate YAML keys, command-line sizes and positions.
+  limit or switch a failsafe off, duplicate YAML keys, command-line sizes and positions;
+- the third pass (issue 14): outputs through a dangling link, whole-file results on a full disk, signing
+  key files that hold no key, two runs into one --live-record, a stopped evaluation's finished jobs, a
+  --scheduler where no Dask scheduler answers.
 """
 
 from __future__ import annotations
