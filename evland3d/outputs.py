@@ -10,7 +10,9 @@
   new recording never lists an earlier one's images or lines.
 - ``write_atomic(path, data)`` writes a temporary file in the same folder, fsyncs
   it and renames it over ``path`` (``os.replace``): a reader sees the old file or
-  the whole new one, never a part.
+  the whole new one, never a part. Every whole-file result goes through it (JSON,
+  YAML, NPZ, CSV tables, Markdown, HTML, figures: ``save_figure``), so a fault
+  (a full disk) is reported naming the file.
 - ``LineFile(path)`` / ``JsonLines(path)`` append one line (CSV row, JSON object) at a
   time; a write that fails (a full disk) is cut back to the last whole line before the
   error is raised. A regular file is locked (``flock``) while it is open, so a second
@@ -18,6 +20,9 @@
   a FIFO nothing reads is refused instead of blocking the run.
 - Files are created with the permissions the umask gives (0644 usually), like any other
   file the user writes, not the 0600 of a temporary file.
+- An output path that is, or runs through, a dangling symbolic link is refused
+  (``refuse_dangling_link``, called by every writer and by ``make_folder``): writing through it
+  would create a file or folder wherever the link points, and ``mkdir`` only said "File exists".
 
 Every ``OSError`` becomes one ``OutputError`` line naming the file and the cause
 (``No space left on device``, ``Permission denied``).
@@ -93,6 +98,45 @@ def output_error(path: str | Path, exc: OSError, what: str = "cannot write") -> 
     return OutputError(f"{path}: {what} ({_why(exc)})")
 
 
+def dangling_link(path: str | Path) -> Path | None:
+    """The first component of ``path`` (itself included) that is a symbolic link to nothing, else None."""
+    p = Path(path)
+    for q in (*reversed(p.parents), p):
+        if q.is_symlink() and not q.exists():
+            return q
+    return None
+
+
+def refuse_dangling_link(path: str | Path) -> None:
+    """``OutputError`` (one line) when ``path`` is, or runs through, a dangling symbolic link.
+
+    Such a link is never followed: the output would appear wherever it points (or fail as "File exists").
+    A link to an existing file or folder is an ordinary output path.
+    """
+    q = dangling_link(path)
+    if q is None:
+        return
+    try:
+        target = os.readlink(q)
+    except OSError:
+        target = "?"
+    where = "is" if q == Path(path) else f"runs through {q}, which is"
+    raise OutputError(f"{path}: {where} a dangling symbolic link (to {target}); remove the link or give another path")
+
+
+def make_folder(path: str | Path, what: str = "cannot write the results") -> Path:
+    """Create the output folder ``path`` (and its parents); one ``OutputError`` line naming it otherwise."""
+    p = Path(path)
+    refuse_dangling_link(p)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        if p.exists() and not p.is_dir():
+            raise OutputError(f"{p}: {what}: not a folder") from None
+        raise output_error(p, exc, what) from None
+    return p
+
+
 def write_atomic(path: str | Path, data: bytes | str) -> None:
     """Replace ``path`` by ``data`` atomically (temp file in the same folder + fsync + rename)."""
     p = Path(path)
@@ -132,6 +176,17 @@ def write_npz_atomic(path: str | Path, **arrays) -> None:
     write_atomic(path, buf.getvalue())
 
 
+def save_figure(fig, path: str | Path, **savefig_kwargs) -> Path:
+    """A matplotlib figure rendered in memory, then written atomically: an error names ``path``.
+
+    (``fig.savefig(path)`` writes through Pillow, whose ``OSError`` on a full disk names no file.)
+    """
+    buf = io.BytesIO()
+    fig.savefig(buf, format=Path(path).suffix.lstrip(".") or "png", **savefig_kwargs)
+    write_atomic(path, buf.getvalue())
+    return Path(path)
+
+
 def _fsync_dir(folder: Path) -> None:
     try:
         fd = os.open(folder, os.O_RDONLY)
@@ -145,6 +200,58 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
+def _is_regular(fd: int) -> bool:
+    import stat
+
+    return stat.S_ISREG(os.fstat(fd).st_mode)
+
+
+def _open_locked(path: Path, flags: int, what: str) -> int:
+    """Open ``path`` for writing (created, not truncated) and, if it is a regular file, ``flock`` it.
+
+    The one lock of an output file: a second writer (another run given the same path) is refused with
+    ``OutputError`` instead of interleaving with the first; a FIFO nothing reads is refused at once
+    instead of blocking the run. The lock lasts until the descriptor is closed.
+    """
+    import fcntl
+
+    refuse_dangling_link(path)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_NONBLOCK | flags, 0o644)
+    except OSError as exc:
+        if exc.errno == errno.ENXIO:  # a FIFO nothing reads: writing would block the run
+            raise OutputError(f"{path}: {what} (a FIFO that no process reads)") from None
+        raise output_error(path, exc, what) from None
+    try:
+        os.set_blocking(fd, True)
+        if _is_regular(fd):
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        os.close(fd)
+        if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+            raise OutputError(f"{path}: another evland3d run is writing this file (give another path)") from None
+        raise output_error(path, exc, what) from None
+    return fd
+
+
+class FileLock:
+    """Holds the output lock of ``path`` (``_open_locked``) for a file another library writes by name.
+
+    The Foxglove SDK opens ``--live-record`` itself: taking this lock first refuses a second run's
+    recording into the same file. The file is created if missing, never truncated here. ``close``
+    releases it.
+    """
+
+    def __init__(self, path: str | Path, what: str = ""):
+        self.path = Path(path)
+        self._fd: int | None = _open_locked(self.path, 0, f"cannot write{what}")
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+
 class LineFile:
     """Append-only text file (CSV, JSON lines): each line written whole or not at all, fsynced on close.
 
@@ -156,32 +263,13 @@ class LineFile:
     """
 
     def __init__(self, path: str | Path, mode: str = "w", what: str = ""):
-        import fcntl
-        import stat
-
         self.path = Path(path)
         self._what = f"cannot write{what}"
         self._fd: int | None = None
+        fd = _open_locked(self.path, os.O_APPEND if mode == "a" else 0, self._what)
         try:
-            flags = os.O_WRONLY | os.O_CREAT | os.O_NONBLOCK | (os.O_APPEND if mode == "a" else 0)
-            fd = os.open(self.path, flags, 0o644)
-        except OSError as exc:
-            if exc.errno == errno.ENXIO:  # a FIFO nothing reads: writing would block the run
-                raise OutputError(f"{self.path}: {self._what} (a FIFO that no process reads)") from None
-            raise output_error(self.path, exc, self._what) from None
-        try:
-            os.set_blocking(fd, True)
-            if stat.S_ISREG(os.fstat(fd).st_mode):
-                try:
-                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                except OSError as exc:
-                    if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
-                        raise OutputError(
-                            f"{self.path}: another evland3d run is writing this file (give another path)"
-                        ) from None
-                    raise
-                if mode == "w":  # truncated only once it is ours
-                    os.ftruncate(fd, 0)
+            if mode == "w" and _is_regular(fd):  # truncated only once it is ours
+                os.ftruncate(fd, 0)
             self._can_seek = self._seekable(fd)  # a pipe or a terminal cannot be cut back: lines go as they are
             self._end = os.lseek(fd, 0, os.SEEK_END) if self._can_seek else 0
         except OSError as exc:
@@ -265,14 +353,11 @@ class RunFolder:
     ):
         import fcntl
 
-        self.path = Path(path)
+        self.path = make_folder(path)
         self._names = names
         try:
-            self.path.mkdir(parents=True, exist_ok=True)
             self._lock = open(self.path / LOCK_NAME, "a+b")
         except OSError as exc:
-            if self.path.exists() and not self.path.is_dir():
-                raise OutputError(f"{self.path}: cannot write the results: not a folder") from None
             raise output_error(self.path, exc, "cannot write the results") from None
         try:
             fcntl.flock(self._lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)

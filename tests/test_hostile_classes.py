@@ -14,12 +14,17 @@ Each test draws or lists the members of one class, so a new member goes through 
   limit or switch a failsafe off, duplicate YAML keys, command-line sizes and positions.
 - issue 14: cloud headers without x, y or z; pose files that repeat a timestamp with another pose or jump
   faster than io.max_pose_speed_mps; ROS 2 bag folders whose metadata.yaml or storage is no regular file;
-  bag errors (unusable CameraInfo, a corrupt compressedDepth PNG) in one line naming the bag.
+  bag errors (unusable CameraInfo, a corrupt compressedDepth PNG) in one line naming the bag; outputs
+  through a dangling link, whole-file results on a full disk, signing key files that hold no key, two runs
+  into one --live-record, a stopped evaluation's finished jobs, a --scheduler where no Dask scheduler
+  answers.
 """
 
 from __future__ import annotations
 
 import contextlib
+import csv
+import errno
 import hashlib
 import json
 import os
@@ -31,6 +36,7 @@ import stat
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -1139,8 +1145,12 @@ def test_a_stopped_evaluation_exits_130_at_once_and_leaves_no_worker(tmp_path, h
                 os.kill(pid, signal.SIGKILL)
         proc.wait()
     assert proc.returncode == 130, err
-    assert err.strip().splitlines() == ["evland3d: interrupted"], err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("evland3d: interrupted after "), err
     assert not survivors, f"pool workers {survivors} outlived the evaluation"
+    run = json.loads((tmp_path / "ev" / "run.json").read_text())
+    assert run["interrupted"] is True and run["jobs_total"] == 4
+    assert not (tmp_path / "ev" / "summary.md").exists()
 
 
 # ------------------------------------------------------------------- outputs over inputs, output faults
@@ -1554,3 +1564,312 @@ def test_an_interrupted_simulate_report_still_writes_the_report_of_what_was_flow
     assert f"report: {out / 'report.html'}" in captured.out
     html = (out / "report.html").read_text()
     assert "interrupted" in html and json.loads((out / "landing.json").read_text())["outcome"] == "interrupted"
+
+
+# ------------------------------------------------------------------------ third pass (issue 14)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["process", "{S}", "--out", "{L}", "--no-progress"],
+        ["process", "{S}", "--out", "{L}/sub", "--no-progress"],
+        ["process", "{S}", "--out", "{T}/o", "--no-progress", "--live-record", "{L}"],
+        ["inspect", "{S}", "--out", "{L}"],
+        ["simulate", "--out", "{L}"],
+        ["simulate", "--out", "{T}/o", "--record", "{L}"],
+        ["sitl", "--out", "{L}"],
+        ["onboard", "--source", "{S}", "--dry-run", "--log", "{L}"],
+        ["evaluate", "--out", "{L}", "--no-progress"],
+    ],
+    ids=[
+        "process-out",
+        "process-out-under-it",
+        "live-record",
+        "inspect-out",
+        "simulate-out",
+        "simulate-record",
+        "sitl-out",
+        "onboard-log",
+        "evaluate-out",
+    ],
+)
+def test_an_output_through_a_dangling_link_is_one_line_and_nothing_is_created_where_it_points(tmp_path, capsys, argv):
+    """`ln -s /nonexistent/x out; process ... --out out` said "File exists"; a link into an existing
+    folder would have had the run write there. Every writer refuses it (outputs.refuse_dangling_link)."""
+    (tmp_path / "elsewhere").mkdir()
+    link = tmp_path / "out"
+    link.symlink_to(tmp_path / "elsewhere" / "x")
+    args = [a.format(S=SAMPLE, L=link, T=tmp_path) for a in argv]
+    with _within(60):
+        rc = main(args)
+    line = _one_line(capsys.readouterr().err)
+    assert rc == 2
+    assert line.startswith(f"evland3d: error: {link}") and "dangling symbolic link" in line, line
+    assert str(tmp_path / "elsewhere" / "x") in line
+    assert list((tmp_path / "elsewhere").iterdir()) == []  # nothing written where the link points
+
+
+def _disk_full_at(monkeypatch, name: str) -> None:
+    """The disk fills while the (temporary) file of ``name`` is written: its fsync fails with ENOSPC."""
+    real_fsync = os.fsync
+
+    def fsync(fd):
+        if os.path.basename(os.readlink(f"/proc/self/fd/{fd}")).startswith(f".{name}."):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # as Pillow's: no file name
+        return real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+
+
+@pytest.mark.parametrize(
+    ("argv", "name"),
+    [
+        (["inspect", "{S}", "--out", "{O}"], "panels/rgb.png"),
+        (["inspect", "{S}", "--out", "{O}"], "panels/belief_over_time.png"),
+        (["process", "{S}", "--out", "{O}", "--report", "--no-progress"], "report.html"),
+    ],
+    ids=["inspect-panel", "inspect-evolution", "process-report"],
+)
+def test_a_whole_file_result_on_a_full_disk_is_one_line_naming_that_file(tmp_path, capsys, monkeypatch, argv, name):
+    """`inspect --out FULL` said "an output file: No space left on device" (a figure written by Pillow)."""
+    out = tmp_path / "o"
+    _disk_full_at(monkeypatch, Path(name).name)
+    rc = main([a.format(S=SAMPLE, O=out) for a in argv])
+    assert rc == 2
+    assert (
+        _one_line(capsys.readouterr().err) == f"evland3d: error: {out / name}: cannot write (No space left on device)"
+    )
+    assert not (out / name).exists()
+    assert json.loads((out / "decision.json").read_text())  # what was written before is kept, whole
+
+
+@pytest.mark.parametrize("name", ["results.csv", "summary.png"])
+def test_the_evaluation_tables_and_plots_on_a_full_disk_name_their_file(tmp_path, monkeypatch, name):
+    from evland3d.evaluation import report
+
+    rows = [{"case": "warehouse", "seed": 0, "method": "full", "unsafe_commit": 0}]
+    _disk_full_at(monkeypatch, name)
+    with pytest.raises(OutputError, match=f"^{tmp_path / name}: cannot write \\(No space left on device\\)$"):
+        if name.endswith(".csv"):
+            report.write_csv(tmp_path / name, rows)
+        else:
+            report.plot_summary([], tmp_path / name)
+
+
+KEY_HEX = "0123456789abcdef" * 4
+
+
+@pytest.mark.parametrize(
+    ("content", "holds"),
+    [
+        (b"not hex at all\n", "11 characters (whitespace ignored), and 'n' is not a hex digit"),
+        (b"z" * 64 + b"\n", "64 characters (whitespace ignored), and 'z' is not a hex digit"),
+        (KEY_HEX[:-1].encode() + b"g\n", "64 characters (whitespace ignored), and 'g' is not a hex digit"),
+        (b"abcd\n", "4 hex digits, not 64"),
+        ((KEY_HEX + "00").encode(), "66 hex digits, not 64"),
+        (b"", "nothing"),
+        (b" \n\t\n", "only whitespace"),
+        (bytes(range(200, 240)), "40 bytes, not text"),
+        (b"\x01" * 31, "31 bytes, not text"),
+    ],
+    ids=["text", "64-non-hex", "one-bad-digit", "short-hex", "long-hex", "empty", "whitespace", "binary", "31-raw"],
+)
+def test_a_signing_key_file_that_holds_no_key_says_what_it_must_hold_in_one_line(tmp_path, capsys, content, holds):
+    """A non-hex key said "expected 32 raw bytes or 64 hex characters, got 65 bytes" (the newline counted)."""
+    key = tmp_path / "key"
+    key.write_bytes(content)
+    rc = main(
+        ["onboard", "--source", str(SAMPLE), "--dry-run", "--signing-key", str(key)] + ["--log", str(tmp_path / "l")]
+    )
+    assert rc == 2
+    assert _one_line(capsys.readouterr().err) == (
+        f"evland3d: error: signing key file {key}: must hold the 32-byte key as 64 hex digits (0-9, a-f; "
+        f"e.g. from `openssl rand -hex 32`) or as exactly 32 raw bytes; it holds {holds}"
+    )
+
+
+@pytest.mark.parametrize(
+    "content",
+    [
+        KEY_HEX.encode(),
+        KEY_HEX.upper().encode() + b"\r\n",
+        " ".join(KEY_HEX[i : i + 2] for i in range(0, 64, 2)).encode(),
+    ],
+    ids=["hex", "upper-crlf", "spaced"],
+)
+def test_a_hex_signing_key_is_read_whatever_its_whitespace(tmp_path, content):
+    from evland3d.execution.mavlink_link.signing import load_signing_key
+
+    (tmp_path / "key").write_bytes(content)
+    assert load_signing_key(tmp_path / "key") == bytes.fromhex(KEY_HEX)
+
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+@pytest.mark.parametrize("second", ["process", "onboard"])
+def test_a_second_run_recording_into_a_live_record_in_use_is_refused_and_the_first_file_stays_whole(
+    tmp_path, capsys, second
+):
+    """Two runs with one --live-record both exited 0 and wrote one interleaved file; the lock of
+    outputs.LineFile (outputs.FileLock) is taken before the SDK opens the file."""
+    pytest.importorskip("foxglove")
+    from evland3d.live import LiveView
+
+    rec = tmp_path / "view.mcap"
+    first = LiveView(load_config(), None, str(rec))
+    try:
+        argv = {
+            "process": ["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress"],
+            "onboard": ["onboard", "--source", str(SAMPLE), "--dry-run", "--log", str(tmp_path / "l.jsonl")],
+        }[second]
+        assert main([*argv, "--live-record", str(rec)]) == 2
+        assert _one_line(capsys.readouterr().err) == (
+            f"evland3d: error: {rec}: another evland3d run is writing this file (give another path)"
+        )
+    finally:
+        first.close()
+    data = rec.read_bytes()
+    assert data.startswith(MCAP_MAGIC) and data.endswith(MCAP_MAGIC)  # the first run's file, whole
+    again = LiveView(load_config(), None, str(rec))  # released at close
+    again.close()
+
+
+def _fake_job(spec: dict) -> list[dict]:
+    """A job of the suite in a millisecond: one row naming it (module level: a pool worker imports it)."""
+    return [{"case": spec["case"], "seed": spec["seed"], "method": "full", "frames": 7}]
+
+
+class _StopAfter:
+    """A progress bar that turns into a stop signal once ``n`` jobs have finished."""
+
+    def __init__(self, n: int):
+        self.n = n
+
+    def update(self, k: int = 1) -> None:
+        self.n -= k
+        if self.n <= 0:
+            from evland3d.signals import Terminated
+
+            raise Terminated("SIGTERM")
+
+    def close(self) -> None:
+        pass
+
+
+@pytest.mark.parametrize("jobs", [1, 2], ids=["in-process", "pool"])
+def test_a_stopped_evaluation_writes_the_finished_runs_marked_interrupted_and_no_summary(
+    tmp_path, capsys, monkeypatch, jobs
+):
+    """SIGTERM / Ctrl-C during `evaluate` (exit 130) wrote nothing of the jobs that had finished."""
+    import evland3d.evaluation.engines as engines
+
+    out = tmp_path / "ev"
+    out.mkdir()
+    for name in ("results.csv", "summary.md", "summary.csv", "summary.png", "sensitivity.png"):  # an earlier run
+        (out / name).write_text("earlier\n")
+    monkeypatch.setattr(engines, "run_job", _fake_job)
+    monkeypatch.setattr(engines, "_progress", lambda total, enabled: _StopAfter(2))
+    argv = ["evaluate", "--cases", "warehouse", "--seeds", "4", "--sensitivity-seeds", "0"]
+    rc = main([*argv, "--jobs", str(jobs), "--out", str(out), "--no-progress"])
+    cap = capsys.readouterr()
+    assert rc == 130
+    assert _one_line(cap.err) == "evland3d: interrupted after 2 of 4 jobs"
+    assert f"2 of 4 jobs had finished, their results in {out}/results.csv" in cap.out
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    assert len(rows) == 2 and {r["case"] for r in rows} == {"warehouse"} and {r["frames"] for r in rows} == {"7"}
+    run = json.loads((out / "run.json").read_text())
+    assert run["interrupted"] is True and run["stopped_by"] == "SIGTERM"
+    assert (run["jobs_finished"], run["jobs_total"]) == (2, 4)
+    assert sorted(p.name for p in out.iterdir()) == ["results.csv", "run.json"]  # no summary claiming the suite
+
+
+def test_a_complete_evaluation_says_it_was_not_interrupted(tmp_path, monkeypatch):
+    import evland3d.evaluation.engines as engines
+    import evland3d.evaluation.report as report
+    from evland3d.evaluation import run_evaluation
+
+    monkeypatch.setattr(engines, "run_job", _fake_job)
+    monkeypatch.setattr(report, "write_report", lambda rows, out, header="": [])
+    run_evaluation(tmp_path / "ev", ["warehouse"], [0, 1], 10, "local", 1, None, 0, 0, [], False)
+    run = json.loads((tmp_path / "ev" / "run.json").read_text())
+    assert run["interrupted"] is False and (run["jobs_finished"], run["jobs_total"]) == (2, 2)
+
+
+@contextlib.contextmanager
+def _scheduler_address(kind: str):
+    """A loopback address where no Dask scheduler answers: ``kind`` says what is there instead."""
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    port = srv.getsockname()[1]
+    stop = threading.Event()
+    if kind == "refused":
+        srv.close()  # nothing listens: every connect is refused
+    else:
+        srv.listen(8)
+
+    def http_proxy():  # what answered 10.255.255.1:1 in the tester's network: an HTTP proxy
+        srv.settimeout(0.1)
+        while not stop.is_set():
+            try:
+                conn, _ = srv.accept()
+            except OSError:
+                continue
+            with conn:
+                conn.recv(4096)
+                conn.sendall(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n")
+
+    thread = threading.Thread(target=http_proxy, daemon=True) if kind == "http" else None
+    if thread is not None:
+        thread.start()
+    try:
+        yield f"127.0.0.1:{port}"
+    finally:
+        stop.set()
+        if thread is not None:
+            thread.join(2)
+        srv.close()
+
+
+@pytest.mark.parametrize(
+    ("kind", "problem"),
+    [
+        ("http", "what answers there is not a Dask scheduler (its reply is not Dask's protocol: MemoryError)"),
+        ("refused", "cannot reach the Dask scheduler (no answer within 1 s"),  # then ": Connection refused" or ")"
+        (
+            "silent",
+            "cannot reach the Dask scheduler (no answer within 1 s: connected, but nothing answered the handshake)",
+        ),
+    ],
+    ids=["http-proxy", "refused", "silent"],
+)
+def test_a_scheduler_that_is_no_dask_scheduler_is_one_line_naming_it_within_the_connect_timeout(
+    tmp_path, capsys, monkeypatch, kind, problem
+):
+    """`evaluate --engine dask --scheduler 10.255.255.1:1` ended in a 51-line MemoryError traceback:
+    an HTTP proxy answered, and distributed read "HTTP/1.1" as a frame length (3 EiB)."""
+    pytest.importorskip("distributed", reason="the dask extra (pip install 'evland3d[dask]') is not installed")
+    import evland3d.evaluation.engines as engines
+
+    monkeypatch.setattr(engines, "SCHEDULER_CONNECT_S", 1.0)
+    monkeypatch.setattr(engines, "run_job", _fake_job)
+    with _scheduler_address(kind) as address:
+        t0 = time.monotonic()
+        rc = main(
+            ["evaluate", "--cases", "warehouse", "--seeds", "1", "--sensitivity-seeds", "0"]
+            + ["--engine", "dask", "--scheduler", address, "--out", str(tmp_path / "ev"), "--no-progress"]
+        )
+        elapsed = time.monotonic() - t0
+    assert rc == 2
+    assert _one_line(capsys.readouterr().err).startswith(f"evland3d: error: --scheduler {address}: {problem}")
+    assert elapsed < 8, f"{elapsed:.1f} s for a connect timeout of 1 s"
+
+
+def test_the_dask_engine_without_the_dask_extra_is_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed: ImportError
+    rc = main(["evaluate", "--quick", "--engine", "dask", "--out", str(tmp_path / "ev"), "--no-progress"])
+    assert rc == 2
+    assert _one_line(capsys.readouterr().err) == (
+        "evland3d: error: --engine dask needs dask.distributed: pip install 'evland3d[dask]'"
+    )

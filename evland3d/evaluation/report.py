@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import csv
+import io
 import math
 import statistics
 from pathlib import Path
 
 from evland3d.evaluation.suite import BASELINE_DEFAULT_VALUE, BASELINE_SENSITIVITY, DEFAULT_VALUE, SENSITIVITY
+from evland3d.outputs import make_folder, output_error, save_figure, write_atomic
 
 MAIN_METHODS = [
     "full",
@@ -105,11 +107,12 @@ def fmt_number(v, digits=2):
 
 def write_csv(path: Path, rows: list[dict], fields: list[str] | None = None) -> None:
     fields = fields or list(dict.fromkeys(k for r in rows for k in r))
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in fields})
+    f = io.StringIO(newline="")
+    w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in fields})
+    write_atomic(path, f.getvalue())
 
 
 def markdown(summary: list[dict], header: str = "") -> str:
@@ -285,7 +288,7 @@ def plot_summary(summary: list[dict], path: Path) -> None:
     for ax in axes:
         ax.grid(axis="y", alpha=0.3)
     fig.tight_layout(rect=(0, 0.03 * (-(-len(methods) // 2)), 1, 1))
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -317,21 +320,42 @@ def plot_sensitivity(sens: list[dict], path: Path) -> None:
         top = max([s["unsafe_commits"] for s in ss] + [1])
         ax.set_ylim(0, top * 1.2)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
+
+
+#: what ``write_report`` writes besides results.csv: the summary of the whole suite
+SUMMARY_NAMES = ("summary.csv", "summary.md", "summary.png", "cost.csv", "sensitivity.csv", "sensitivity.png")
+
+
+def write_interrupted(rows: list[dict], out: Path) -> None:
+    """An interrupted suite: results.csv (atomic) of the runs that finished, none if none did; no summary.
+
+    An earlier run's summary files are removed first, so the folder never holds a summary beside
+    results it does not describe.
+    """
+    make_folder(out)
+    for name in (*SUMMARY_NAMES, *(() if rows else ("results.csv",))):
+        try:
+            (out / name).unlink(missing_ok=True)
+        except OSError as exc:
+            raise output_error(out / name, exc, "cannot remove the earlier run's file") from None
+    if rows:
+        write_csv(out / "results.csv", rows)
 
 
 def write_report(rows: list[dict], out: Path, header: str = "") -> list[dict]:
     """Write every output file into ``out``; returns the summary rows."""
-    out.mkdir(parents=True, exist_ok=True)
+    make_folder(out)
     write_csv(out / "results.csv", rows)
     summary = summarise(rows)
     write_csv(out / "summary.csv", summary, SUMMARY_FIELDS)
     costs = cost(rows)
     write_csv(out / "cost.csv", costs)
-    (out / "summary.md").write_text(
+    write_atomic(
+        out / "summary.md",
         markdown(summary, header) + "\nPer-frame cost of each method, same runs "
-        "(`step(frame)` only, rendering excluded):\n\n" + cost_markdown(costs)
+        "(`step(frame)` only, rendering excluded):\n\n" + cost_markdown(costs),
     )
     plot_summary(summary, out / "summary.png")
     sens = sensitivity(rows)
