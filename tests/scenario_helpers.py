@@ -19,6 +19,16 @@ def record(scene, out: Path, height_m=4.0, n=10, seed=0, fmt="tum", depth_hook=N
     return record_sequence(scene, cam, poses, out, seed=seed, fmt=fmt, depth_hook=depth_hook)
 
 
+def record_simulated_flight(root: Path, duration_s: float, camera_overrides=()) -> Path:
+    """``evland3d simulate open_clutter --seed 3`` for ``duration_s`` with ``--record``: the flight (commit at
+    0.2 s, then alignment and descent) as a TUM folder ``root / "rec"``, for replays through ``onboard``."""
+    argv = ["simulate", "open_clutter", "--seed", "3", "--out", str(root / "sim"), "--record", str(root / "rec")]
+    for s in (f"sim.duration_limit_s={duration_s}", *camera_overrides):
+        argv += ["--set", s]
+    assert main(argv) == 0
+    return root / "rec"
+
+
 def process(rec: Path, out: Path, *overrides: str) -> tuple[dict, list[dict]]:
     """Run ``evland3d process`` in-process; returns (decision.json, frames.jsonl lines)."""
     argv = ["process", str(rec), "--out", str(out), "--no-progress"]

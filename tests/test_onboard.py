@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+from scenario_helpers import record_simulated_flight
 from test_simulate import SMALL_CAMERA
 
 from evland3d.cli import main
@@ -23,23 +24,7 @@ SEARCH_SPEED = 0.5  # search.speed_mps: the spiral flown in SEARCH (search.patte
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory):
     """A recorded simulated flight (commit at 0.2 s, then alignment and descent)."""
-    root = tmp_path_factory.mktemp("flight")
-    argv = [
-        "simulate",
-        "open_clutter",
-        "--seed",
-        "3",
-        "--out",
-        str(root / "sim"),
-        "--record",
-        str(root / "rec"),
-        "--set",
-        "sim.duration_limit_s=6.0",
-    ]
-    for s in SMALL_CAMERA:
-        argv += ["--set", s]
-    assert main(argv) == 0
-    return root / "rec"
+    return record_simulated_flight(tmp_path_factory.mktemp("flight"), 6.0, SMALL_CAMERA)
 
 
 def _records(path):

@@ -23,8 +23,8 @@ import time
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
+from scenario_helpers import record_simulated_flight
 
-from evland3d.cli import main
 from evland3d.config import SimVehicleConfig, load_config
 from evland3d.errors import OutputError, SourceError
 from evland3d.execution.mavlink_link import MavlinkLink
@@ -56,23 +56,7 @@ both_autopilots = pytest.mark.parametrize("kind", AUTOPILOTS)
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory):
     """A recorded 10 s simulated flight, 212x120 (commit at 0.2 s, then ALIGN in the replay)."""
-    root = tmp_path_factory.mktemp("faults")
-    argv = [
-        "simulate",
-        "open_clutter",
-        "--seed",
-        "3",
-        "--out",
-        str(root / "sim"),
-        "--record",
-        str(root / "rec"),
-        "--set",
-        "sim.duration_limit_s=10.0",
-    ]
-    for s in TINY_CAMERA:
-        argv += ["--set", s]
-    assert main(argv) == 0
-    return root / "rec"
+    return record_simulated_flight(tmp_path_factory.mktemp("faults"), 10.0, TINY_CAMERA)
 
 
 class FaultyReader(Reader):
