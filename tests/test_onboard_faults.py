@@ -33,7 +33,7 @@ from evland3d.io.base import Reader
 from evland3d.io.registry import open_source
 from evland3d.onboard import run_onboard
 from evland3d.sim.autopilot import GUIDED, UdpAutopilotServer, make_sim_autopilot
-from evland3d.sim.px4 import COM_OF_LOSS_T_S
+from evland3d.sim.autopilot.px4 import COM_OF_LOSS_T_S
 from evland3d.sim.vehicle import Vehicle
 
 pytestmark = pytest.mark.slow  # each test flies the onboard loop against the simulated autopilot

@@ -17,7 +17,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from evland3d.config import SimVehicleConfig
 from evland3d.execution.mavlink_messages import px4_custom_mode, px4_mode_name
 from evland3d.sim.autopilot import make_sim_autopilot
-from evland3d.sim.px4 import COM_OF_LOSS_T_S, SimPX4
+from evland3d.sim.autopilot.px4 import COM_OF_LOSS_T_S, SimPX4
 from evland3d.sim.vehicle import Vehicle
 
 

@@ -349,8 +349,8 @@ def test_the_writer_refuses_unknown_options(tmp_path):
 
 def test_recorder_for_writes_a_flight_that_process_reads(tmp_path):
     """What simulate --record uses: the TUM recorder's interface, here writing an MCAP bag."""
-    from evland3d.io.rosbag_writer import recorder_for
     from evland3d.sim.depth_camera import look_down_pose
+    from evland3d.sim.recording import recorder_for
 
     rec = recorder_for(tmp_path / "rec", K_SMALL, fmt="mcap")
     depth = np.full((K_SMALL.height, K_SMALL.width), 3.0, np.float32)

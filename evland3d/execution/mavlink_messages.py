@@ -53,7 +53,7 @@ class Px4Mode(StrEnum):
 
 
 #: PX4 flight modes as (main_mode, sub_mode) (src/modules/commander/px4_custom_mode.h): the one PX4 table,
-#: used by the link and the simulated PX4 (evland3d.sim.px4)
+#: used by the link and the simulated PX4 (evland3d.sim.autopilot.px4)
 PX4_MODES = {
     Px4Mode.MANUAL: (1, 0),
     Px4Mode.ALTCTL: (2, 0),

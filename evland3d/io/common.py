@@ -291,3 +291,16 @@ def native_stderr_to_log():
                     if line.strip():
                         captured.append(line.strip())
                         _native_log.debug("%s", line)
+
+
+def quantise_depth(depth_m: np.ndarray, depth_scale: float) -> np.ndarray:
+    """(H, W) uint16 = round(depth_m * depth_scale); 0 for no return, non-finite or out of range."""
+    scaled = np.asarray(depth_m, dtype=np.float64) * depth_scale
+    ok = np.isfinite(scaled) & (scaled > 0) & (scaled < 65535.5)
+    q = np.zeros(scaled.shape, dtype=np.uint16)
+    q[ok] = np.round(scaled[ok]).astype(np.uint16)
+    if np.count_nonzero(np.isfinite(scaled) & (scaled >= 65535.5)):
+        log.warning(
+            "depth beyond %.1f m does not fit uint16 at depth_scale %g; stored as 0", 65535 / depth_scale, depth_scale
+        )
+    return q

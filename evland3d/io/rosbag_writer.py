@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from evland3d.io.common import quantise_depth
 from evland3d.types import CameraIntrinsics
 
 DEPTH_TOPIC = "/camera/depth/image_rect_raw"
@@ -211,8 +212,6 @@ class RosBagRecorder:
 
     def _write_depth(self, t_ns: int, depth_m: np.ndarray) -> None:
         """The (H, W) depth image in metres as ``depth_encoding`` says: 32FC1, 16UC1 (mm) or compressedDepth PNG."""
-        from evland3d.sim.recording import quantise_depth
-
         if self.depth_encoding == "32FC1":
             depth = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, np.nan).astype(np.float32)
             self._put(DEPTH_TOPIC, "sensor_msgs/msg/Image", t_ns, self._image(t_ns, CAMERA_FRAME, depth, "32FC1"))
@@ -330,15 +329,3 @@ def write_rosbag_from_reader(
     if rec is None:
         raise ValueError(f"{reader.path}: no readable frame to write")
     return Path(out)
-
-
-def recorder_for(out: str | Path, intrinsics: CameraIntrinsics, fmt: str = "tum"):
-    """A recorder of ``fmt`` with the ``add(timestamp, depth_m, color_rgb, T_world_cam, accel_cam)`` /
-    ``close()`` interface: "tum" -> ``sim.recording.TumRecorder`` (a TUM folder), "ros1" / "sqlite3" /
-    "mcap" -> ``RosBagRecorder`` (16UC1 depth, Odometry + tf_static; "mcap" opens in Foxglove and
-    ``ros2 bag play``). For ``simulate --record``."""
-    if fmt == "tum":
-        from evland3d.sim.recording import TumRecorder
-
-        return TumRecorder(out, intrinsics)
-    return RosBagRecorder(out, intrinsics, fmt=fmt)

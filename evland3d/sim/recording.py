@@ -34,6 +34,7 @@ from scipy.spatial.transform import Rotation
 from evland3d.errors import OutputError
 from evland3d.geometry.camera import backproject
 from evland3d.geometry.frames import GRAVITY_MPS2
+from evland3d.io.common import quantise_depth
 from evland3d.outputs import make_folder, output_error, write_atomic
 from evland3d.sim.depth_camera import DepthCamera, look_down_pose
 from evland3d.sim.scenes import Scene
@@ -241,19 +242,6 @@ def _write_ply_frame(
         raise OutputError(f"{path}: cannot write the cloud")
 
 
-def quantise_depth(depth_m: np.ndarray, depth_scale: float) -> np.ndarray:
-    """(H, W) uint16 = round(depth_m * depth_scale); 0 for no return, non-finite or out of range."""
-    scaled = np.asarray(depth_m, dtype=np.float64) * depth_scale
-    ok = np.isfinite(scaled) & (scaled > 0) & (scaled < 65535.5)
-    q = np.zeros(scaled.shape, dtype=np.uint16)
-    q[ok] = np.round(scaled[ok]).astype(np.uint16)
-    if np.count_nonzero(np.isfinite(scaled) & (scaled >= 65535.5)):
-        logger.warning(
-            "depth beyond %.1f m does not fit uint16 at depth_scale %g; stored as 0", 65535 / depth_scale, depth_scale
-        )
-    return q
-
-
 def tum_pose_line(timestamp: float, T_world_cam: np.ndarray) -> str:
     """One TUM trajectory line ``timestamp tx ty tz qx qy qz qw`` of a (4, 4) pose."""
     T = np.asarray(T_world_cam, dtype=np.float64)
@@ -318,3 +306,15 @@ def hover_poses(
     wobble = 0.05 * drift_m * (np.sin(2.0 * math.pi * s + phase) - math.sin(phase))
     offsets = drift_m * s[:, None] * along + wobble[:, None] * side
     return [look_down_pose(x + dx, y + dy, z, yaw_rad) for dx, dy in offsets]
+
+
+def recorder_for(out: str | Path, intrinsics: CameraIntrinsics, fmt: str = "tum"):
+    """A recorder of ``fmt`` with the ``add(timestamp, depth_m, color_rgb, T_world_cam, accel_cam)`` /
+    ``close()`` interface: "tum" -> :class:`TumRecorder` (a TUM folder), "ros1" / "sqlite3" / "mcap" ->
+    :class:`evland3d.io.rosbag_writer.RosBagRecorder` (16UC1 depth, Odometry + tf_static; "mcap" opens in
+    Foxglove and ``ros2 bag play``). For ``simulate --record``."""
+    if fmt == "tum":
+        return TumRecorder(out, intrinsics)
+    from evland3d.io.rosbag_writer import RosBagRecorder
+
+    return RosBagRecorder(out, intrinsics, fmt=fmt)

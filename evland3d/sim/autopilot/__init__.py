@@ -71,12 +71,13 @@ packs MAVLink 2 frames and parses both v1 and v2.
 Modules: :mod:`.params` (ArduCopter's mode numbers, defaults and message
 bits), :mod:`.copter` (:class:`SimAutopilot`: commands, modes, control),
 :mod:`.setpoints` (SET_POSITION_TARGET_LOCAL_NED and LANDING_TARGET),
-:mod:`.telemetry` (what it sends), :mod:`.udp` (:class:`UdpAutopilotServer`).
+:mod:`.telemetry` (what it sends), :mod:`.udp` (:class:`UdpAutopilotServer`), :mod:`.px4` (:class:`SimPX4`,
+the simulated PX4 on the same core); :func:`make_sim_autopilot` picks one by ``execution.autopilot``.
 """
 
 from __future__ import annotations
 
-from evland3d.sim.autopilot.copter import SIM_AUTOPILOTS, SimAutopilot, make_sim_autopilot
+from evland3d.sim.autopilot.copter import SimAutopilot
 from evland3d.sim.autopilot.params import (
     ALT_HOLD,
     BRAKE,
@@ -94,9 +95,29 @@ from evland3d.sim.autopilot.params import (
     YAW_SLEW_RPS,
     mav,
 )
+from evland3d.sim.autopilot.px4 import SimPX4
 from evland3d.sim.autopilot.udp import UdpAutopilotServer
+from evland3d.sim.vehicle import Vehicle
+
+SIM_AUTOPILOTS = ("ardupilot", "px4")
+
+
+def make_sim_autopilot(kind: str, vehicle: Vehicle, **kwargs) -> SimAutopilot:
+    """The simulated autopilot of ``kind`` (``execution.autopilot``): "ardupilot" -> :class:`SimAutopilot`
+    (ArduCopter), "px4" -> :class:`~evland3d.sim.autopilot.px4.SimPX4`; "auto" means ardupilot here (a simulator
+    has to be one of them). ``kwargs`` go to the constructor (``range_fn``, ``system_id``,
+    ``land_speed_mps``, ...; ArduCopter-only ``guid_timeout_s``, PX4-only ``initial_mode``,
+    ``com_of_loss_t_s``, ``offboard_loss_action``, ``pld_*``). Both serve the same
+    ``handle`` / ``step`` / ``outgoing`` interface, so :class:`UdpAutopilotServer` serves either."""
+    if kind in ("ardupilot", "auto"):
+        return SimAutopilot(vehicle, **kwargs)
+    if kind == "px4":
+        return SimPX4(vehicle, **kwargs)
+    raise ValueError(f"unknown simulated autopilot {kind!r} (one of {', '.join(SIM_AUTOPILOTS)})")
+
 
 __all__ = [
+    "SimPX4",
     "ALT_HOLD",
     "BRAKE",
     "COMPONENT_ID",

@@ -440,22 +440,3 @@ class SimAutopilot(SetpointHandling, CopterTelemetry):
                     self._armed_idle_since = now_s
                 elif now_s - self._armed_idle_since >= self.disarm_delay_s:
                     self._do_disarm("Auto disarmed")
-
-
-SIM_AUTOPILOTS = ("ardupilot", "px4")
-
-
-def make_sim_autopilot(kind: str, vehicle: Vehicle, **kwargs) -> SimAutopilot:
-    """The simulated autopilot of ``kind`` (``execution.autopilot``): "ardupilot" -> :class:`SimAutopilot`
-    (ArduCopter), "px4" -> :class:`evland3d.sim.px4.SimPX4`; "auto" means ardupilot here (a simulator
-    has to be one of them). ``kwargs`` go to the constructor (``range_fn``, ``system_id``,
-    ``land_speed_mps``, ...; ArduCopter-only ``guid_timeout_s``, PX4-only ``initial_mode``,
-    ``com_of_loss_t_s``, ``offboard_loss_action``, ``pld_*``). Both serve the same
-    ``handle`` / ``step`` / ``outgoing`` interface, so :class:`UdpAutopilotServer` serves either."""
-    if kind in ("ardupilot", "auto"):
-        return SimAutopilot(vehicle, **kwargs)
-    if kind == "px4":
-        from evland3d.sim.px4 import SimPX4
-
-        return SimPX4(vehicle, **kwargs)
-    raise ValueError(f"unknown simulated autopilot {kind!r} (one of {', '.join(SIM_AUTOPILOTS)})")

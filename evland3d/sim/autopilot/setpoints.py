@@ -1,7 +1,7 @@
 """How the simulated ArduCopter takes SET_POSITION_TARGET_LOCAL_NED (GUIDED) and LANDING_TARGET (LAND).
 
 Mixed into :class:`~evland3d.sim.autopilot.copter.SimAutopilot` (whose state it sets;
-:class:`~evland3d.sim.px4.SimPX4` overrides both handlers). Behaviour and sources:
+:class:`~evland3d.sim.autopilot.px4.SimPX4` overrides both handlers). Behaviour and sources:
 the package docstring.
 """
 

@@ -1,7 +1,7 @@
 """What the simulated ArduCopter sends: periodic telemetry (HEARTBEAT, EXTENDED_SYS_STATE, ATTITUDE,
 LOCAL_POSITION_NED, DISTANCE_SENSOR) and the queued ACKs and STATUSTEXTs.
 
-Mixed into :class:`~evland3d.sim.autopilot.copter.SimAutopilot`; :class:`~evland3d.sim.px4.SimPX4`
+Mixed into :class:`~evland3d.sim.autopilot.copter.SimAutopilot`; :class:`~evland3d.sim.autopilot.px4.SimPX4`
 overrides ``base_mode`` and ``_build``.
 """
 

@@ -59,14 +59,21 @@ from evland3d.geometry.frames import (
     world_from_ned,
     world_yaw_from_mavlink,
 )
-from evland3d.sim import autopilot as core
+from evland3d.sim.autopilot.copter import SimAutopilot
 from evland3d.sim.autopilot.params import (
     ACC_IGNORE,
     FORCE_SET,
+    GUIDED,
+    LAND,
+    LOITER,
     POS_IGNORE,
+    POS_P,
+    PRECLAND_SPEED_MPS,
+    SPEED_XY_MPS,
     VEL_IGNORE,
     YAW_IGNORE,
     YAW_RATE_IGNORE,
+    YAW_SLEW_RPS,
     clip_norm,
     finite,
 )
@@ -83,19 +90,19 @@ OFFBOARD_LOSS_ACTIONS = {"position": Px4Mode.POSCTL, "hold": Px4Mode.AUTO_LOITER
 
 #: internal behaviour (the shared core's ArduCopter-numbered control modes) of each simulated PX4 mode
 _BEHAVIOUR = {
-    Px4Mode.OFFBOARD: core.GUIDED,
-    Px4Mode.AUTO_LAND: core.LAND,
-    Px4Mode.AUTO_PRECLAND: core.LAND,
-    Px4Mode.AUTO_LOITER: core.LOITER,
-    Px4Mode.POSCTL: core.LOITER,
-    Px4Mode.ALTCTL: core.LOITER,
-    Px4Mode.MANUAL: core.LOITER,
-    Px4Mode.STABILIZED: core.LOITER,
+    Px4Mode.OFFBOARD: GUIDED,
+    Px4Mode.AUTO_LAND: LAND,
+    Px4Mode.AUTO_PRECLAND: LAND,
+    Px4Mode.AUTO_LOITER: LOITER,
+    Px4Mode.POSCTL: LOITER,
+    Px4Mode.ALTCTL: LOITER,
+    Px4Mode.MANUAL: LOITER,
+    Px4Mode.STABILIZED: LOITER,
 }
 _AUTO = (Px4Mode.AUTO_LAND, Px4Mode.AUTO_PRECLAND, Px4Mode.AUTO_LOITER)
 
 
-class SimPX4(core.SimAutopilot):
+class SimPX4(SimAutopilot):
     """Simulated PX4 around a :class:`Vehicle` (see the module docstring).
 
     initial_mode:          mode of a vehicle that starts in the air (armed): "AUTO.LOITER" (default,
@@ -263,7 +270,7 @@ class SimPX4(core.SimAutopilot):
         if not mask & YAW_IGNORE and math.isfinite(msg.yaw):
             self._yaw_mode = "angle"
             self._yaw_target = world_yaw_from_mavlink(float(msg.yaw))
-            self._yaw_slew = core.YAW_SLEW_RPS
+            self._yaw_slew = YAW_SLEW_RPS
         elif not mask & YAW_RATE_IGNORE and math.isfinite(msg.yaw_rate):
             self._yaw_mode = "rate"
             self._yaw_rate_target = -float(msg.yaw_rate)  # NED (clockwise) -> world (CCW)
@@ -298,18 +305,18 @@ class SimPX4(core.SimAutopilot):
         p = self.vehicle.position_world
         cmd = np.zeros(3)
         if self.px4_mode == Px4Mode.AUTO_LAND:
-            cmd[:2] = clip_norm(core.POS_P * (self._hold_pos[:2] - p[:2]), core.SPEED_XY_MPS)
+            cmd[:2] = clip_norm(POS_P * (self._hold_pos[:2] - p[:2]), SPEED_XY_MPS)
             cmd[2] = -self.land_speed_mps
             return cmd, 0.0
         fresh = self._precland_target_xy is not None and now_s - self._precland_last_s <= self.pld_btout_s
         height = self._range_m()
         if fresh:
             err = self._precland_target_xy - p[:2]
-            cmd[:2] = clip_norm(core.POS_P * err, core.PRECLAND_SPEED_MPS)
+            cmd[:2] = clip_norm(POS_P * err, PRECLAND_SPEED_MPS)
             if float(np.hypot(*err)) <= self.pld_hacc_rad_m:
                 self._precland_descending = True
             self._hold_pos = p
-            cmd[2] = -self.land_speed_mps if self._precland_descending else core.POS_P * (self._hold_pos[2] - p[2])
+            cmd[2] = -self.land_speed_mps if self._precland_descending else POS_P * (self._hold_pos[2] - p[2])
             return cmd, 0.0
         if height is not None and height < self.pld_fappr_alt_m:
             cmd[2] = -self.land_speed_mps  # final approach: land without horizontal positioning
