@@ -117,3 +117,12 @@ def read_bounded(path: str | os.PathLike, limit: int) -> bytes:
         raise InputProblem(f"cannot read ({_why(exc)})", _why(exc)) from None
     finally:
         os.close(fd)
+
+
+def printable(text: str) -> str:
+    """``text`` (a path or a name made from one) with bytes that are not UTF-8 shown as ``\\xff``.
+
+    A path read from the command line or a folder may hold such bytes (Python holds them as lone
+    surrogates, which cannot be encoded: a plot title, an HTML report or a UTF-8 file refuses them).
+    """
+    return os.fsencode(text).decode("utf-8", "backslashreplace")

@@ -361,9 +361,11 @@ def test_png_header_claiming_a_huge_image_is_refused_before_decoding(tmp_path, m
     png[16:24] = (30000).to_bytes(4, "big") * 2  # IHDR: 30000 x 30000 (1.8 GB of uint16)
     png[29:33] = zlib.crc32(bytes(png[12:29])).to_bytes(4, "big")  # a valid IHDR: only its size lies
     (root / "depth/0.png").write_bytes(bytes(png))
-    real_imread = cv2.imread
+    from evland3d.io import common
+
+    real_decode = common.decode_image
     calls = []
-    monkeypatch.setattr(cv2, "imread", lambda p, *a: calls.append(p) or real_imread(p, *a))
+    monkeypatch.setattr(common, "decode_image", lambda data, *a: calls.append(len(data)) or real_decode(data, *a))
     reader = open_source(str(root))
     with pytest.raises(FrameError, match="depth image header claims more than .* pixels, camera model says"):
         reader.read(0)

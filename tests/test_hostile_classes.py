@@ -1019,20 +1019,20 @@ BOMBS = {
 
 @pytest.mark.parametrize("kind", sorted(BOMBS))
 def test_a_depth_image_claiming_another_size_in_any_format_is_skipped_before_decoding(tmp_path, kind, monkeypatch):
-    import cv2
+    from evland3d.io import common
 
     rec = _tum_copy(tmp_path)
     first = sorted((rec / "depth").iterdir())[0]  # keeps its .png name: the decoder goes by content
     first.write_bytes(BOMBS[kind])
     decoded = []
-    real_imread = cv2.imread
-    monkeypatch.setattr(cv2, "imread", lambda path, *a: decoded.append(path) or real_imread(path, *a))
+    real_decode = common.decode_image
+    monkeypatch.setattr(common, "decode_image", lambda data, *a: decoded.append(bytes(data)) or real_decode(data, *a))
     with _within(10):
         reader = open_source(str(rec))
         with pytest.raises(FrameError) as exc:
             reader.read(0)
         assert str(first) in str(exc.value) and "\n" not in str(exc.value), exc.value
-        assert str(first) not in decoded  # refused from its header, never given to the decoder
+        assert BOMBS[kind] not in decoded  # refused from its header, never given to the decoder
         assert reader.read(1).depth_m.shape == (480, 640)
         reader.close()
 
@@ -1058,10 +1058,10 @@ def test_a_decoder_error_is_the_frames_error_naming_it(tmp_path, monkeypatch):
     rec = _tum_copy(tmp_path)
     first = sorted((rec / "depth").iterdir())[0]
 
-    def refuse(path, *a):
+    def refuse(data, *a):
         raise cv2.error("OpenCV(4.x) loadsave.cpp:77: error: (-215:Assertion failed) pixels <= CV_IO_MAX_IMAGE_PIXELS")
 
-    monkeypatch.setattr(cv2, "imread", refuse)
+    monkeypatch.setattr(cv2, "imdecode", refuse)
     reader = open_source(str(rec))
     with pytest.raises(FrameError, match="cannot decode the depth image") as exc:
         reader.read(0)
@@ -1873,3 +1873,71 @@ def test_the_dask_engine_without_the_dask_extra_is_one_line(tmp_path, capsys, mo
     assert _one_line(capsys.readouterr().err) == (
         "evland3d: error: --engine dask needs dask.distributed: pip install 'evland3d[dask]'"
     )
+
+
+# ------------------------------------------------------------------------ issue 14, the third pass (g3)
+
+
+def _cli(args: list, timeout: int = 120) -> subprocess.CompletedProcess:
+    """A real ``evland3d`` process: a crash of a native library (SIGSEGV) is its exit code, not pytest's."""
+    return subprocess.run(
+        [sys.executable, "-m", "evland3d", *args],
+        env=ENV,
+        capture_output=True,
+        timeout=timeout,
+        cwd=tempfile.gettempdir(),
+    )
+
+
+NOT_UTF8 = os.fsdecode(b"bad\xff\xfename")  # lone surrogates in Python's str: cv2.imread crashed on them
+
+
+@pytest.mark.parametrize("where", ["recording", "parent folder"])
+@pytest.mark.parametrize("command", ["process", "inspect", "onboard"])
+def test_a_recording_path_that_is_not_utf8_is_read_in_a_real_process(tmp_path, where, command):
+    rec = tmp_path / NOT_UTF8 if where == "recording" else tmp_path / NOT_UTF8 / "rec"
+    rec.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copytree(SAMPLE, rec)
+    out = tmp_path / "o"
+    args = {
+        "process": ["process", rec, "--out", out, "--no-progress", "--report"],
+        "inspect": ["inspect", rec, "--out", out],
+        "onboard": ["onboard", "--source", rec, "--dry-run", "--log", tmp_path / "x.jsonl"],
+    }[command]
+    p = _cli(args)
+    assert p.returncode == 0, (p.returncode, p.stderr.decode(errors="replace")[-2000:])  # -11: SIGSEGV
+    assert b"Traceback" not in p.stderr
+
+
+@pytest.mark.parametrize("kind", ["cloud", "cloud folder", "scene mesh"])
+def test_cloud_and_mesh_paths_that_are_not_utf8_are_read(tmp_path, kind):
+    import open3d as o3d
+
+    folder = tmp_path / NOT_UTF8
+    folder.mkdir()
+    if kind == "scene mesh":
+        from evland3d.sim.scenes.mesh_file import mesh_file_scene
+
+        mesh = o3d.geometry.TriangleMesh.create_box(4.0, 4.0, 0.1)
+        path = folder / f"{NOT_UTF8}.obj"
+        assert o3d.io.write_triangle_mesh(str(path), mesh)
+        assert mesh_file_scene(str(path)) is not None
+        return
+    g = np.stack(np.meshgrid(np.linspace(-1, 1, 60), np.linspace(-1, 1, 60)), -1).reshape(-1, 2)
+    pts = np.c_[g, np.full(len(g), -2.0)]
+    path = folder / f"{NOT_UTF8}.ply"
+    assert o3d.io.write_point_cloud(str(path), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
+    reader = open_source(str(folder if kind == "cloud folder" else path))
+    assert len(reader.read(0).points) == len(pts)
+    reader.close()
+
+
+def test_no_reader_gives_opencv_a_path():
+    """Every image goes through ``io.common.read_image`` (Python reads, ``cv2.imdecode`` decodes)."""
+    offenders = [
+        f"{p.relative_to(ROOT)}:{no}"
+        for p in (ROOT / "evland3d").rglob("*.py")
+        for no, line in enumerate(p.read_text().splitlines(), 1)
+        if "cv2.imread(" in line or "cv2.imwrite(" in line
+    ]
+    assert not offenders, offenders

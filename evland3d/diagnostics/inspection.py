@@ -9,6 +9,7 @@ from pathlib import Path
 from evland3d.config import Config
 from evland3d.diagnostics.collect import RunCollector, Snapshot
 from evland3d.errors import EvlandError
+from evland3d.inputs import printable
 from evland3d.types import Candidate, Decision
 
 log = logging.getLogger(__name__)
@@ -195,7 +196,7 @@ def run_inspect(source: str, cfg: Config, frame_k: int | None, out_dir: str | Pa
         v_xy_max=cfg.ibvs.v_xy_max_mps,
         v_z_max=cfg.ibvs.v_z_max_mps,
         t_commit=None,
-        title=f"{Path(source).name}: frame {snap.frame_index} (t = {snap.timestamp:.2f} s)",
+        title=f"{printable(Path(source).name)}: frame {snap.frame_index} (t = {snap.timestamp:.2f} s)",
     )
     paths.update(write_evolution(panel_dir, collector))
     lines.append(f"panels in {panel_dir}/ ({len(paths)} PNGs: {', '.join(sorted(paths))})")

@@ -19,6 +19,7 @@ import yaml
 from evland3d.config import Config, to_dict
 from evland3d.diagnostics.collect import RunCollector
 from evland3d.errors import OutputError
+from evland3d.inputs import printable
 from evland3d.outputs import write_atomic
 
 log = logging.getLogger(__name__)
@@ -128,6 +129,8 @@ def write_report(
     from evland3d.diagnostics.panels import write_panels
 
     out = Path(out_dir)
+    title, summary = printable(title), printable(summary)  # a path not in UTF-8 (inputs.printable)
+    candidate_text = [printable(line) for line in candidate_text]
     snap = collector.focus_snapshot()
     pdir = out / "panels"
     paths: dict[str, Path] = {}

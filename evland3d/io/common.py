@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from evland3d import inputs
-from evland3d.errors import SourceError
+from evland3d.errors import FrameError, SourceError
 from evland3d.geometry.camera import MAX_IMAGE_SIDE_PX, depth_scale_problem, intrinsics_problem
 from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS, pose_jumps, pose_problem
 from evland3d.geometry.frames import rotation_from_quaternion
@@ -33,6 +33,8 @@ IMU_WINDOW_S = 0.05
 #: largest metadata file read (depth.txt of a 24 h recording at 30 Hz is ~90 MB; camera.json a few hundred bytes)
 MAX_TEXT_BYTES = 256 << 20
 MAX_JSON_BYTES = 1 << 20
+#: largest image file read (a 16-bit 4096 x 4096 PNG stored uncompressed is 32 MiB)
+MAX_IMAGE_BYTES = 128 << 20
 
 
 def present(path: Path) -> bool:
@@ -291,3 +293,39 @@ def native_stderr_to_log():
                     if line.strip():
                         captured.append(line.strip())
                         _native_log.debug("%s", line)
+
+
+def decode_image(data: bytes, flags: int) -> np.ndarray | None:
+    """``cv2.imdecode`` of ``data`` (None if OpenCV cannot decode it); the decoder's stderr goes to the debug log.
+
+    OpenCV is never given a path: ``cv2.imread`` of a path holding bytes that are not UTF-8 (a
+    lone surrogate in Python's str) crashes the process (SIGSEGV, nothing printed), so every image
+    is read by Python (``read_image``) and decoded from memory. A ``cv2.error`` is raised as
+    ``ValueError`` with OpenCV's last line.
+    """
+    import cv2
+
+    try:
+        with native_stderr_to_log():
+            return cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    except cv2.error as exc:
+        msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
+        raise ValueError(msg) from None
+
+
+def read_image(path: Path, flags: int, what: str = "image") -> np.ndarray | None:
+    """The one way a reader reads an image file: bounded by ``MAX_IMAGE_BYTES``, decoded by ``decode_image``.
+
+    Returns None when OpenCV cannot decode the bytes; a file that cannot be read, is too large or
+    that the decoder refuses raises FrameError naming ``path`` (``what`` says which image).
+    """
+    try:
+        raw = inputs.read_bounded(path, MAX_IMAGE_BYTES)
+    except inputs.InputProblem as exc:
+        raise FrameError(f"{path}: {what} {exc}") from None
+    if len(raw) > MAX_IMAGE_BYTES:
+        raise FrameError(f"{path}: {what} is larger than {MAX_IMAGE_BYTES >> 20} MiB")
+    try:
+        return decode_image(raw, flags)
+    except ValueError as exc:
+        raise FrameError(f"{path}: cannot decode the {what} ({exc})") from None

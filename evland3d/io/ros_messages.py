@@ -14,7 +14,7 @@ import numpy as np
 
 from evland3d.geometry.camera import intrinsics_problem
 from evland3d.geometry.frames import rotation_from_quaternion
-from evland3d.io.common import native_stderr_to_log
+from evland3d.io.common import decode_image
 from evland3d.types import CameraIntrinsics
 
 IMAGE = "sensor_msgs/msg/Image"
@@ -188,8 +188,7 @@ def decode_compressed_depth(fmt: str, data: bytes, size: tuple[int, int]) -> np.
     w, h = int.from_bytes(png[16:20], "big"), int.from_bytes(png[20:24], "big")
     if (w, h) != tuple(size):
         raise ValueError(f"image is {w}x{h}, camera_info says {size[0]}x{size[1]}")
-    with native_stderr_to_log():  # libpng's own complaint says no more than the ValueError below
-        raw = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    raw = decode_image(png, cv2.IMREAD_UNCHANGED)  # libpng's complaint goes to the debug log
     if raw is None or raw.ndim != 2 or raw.dtype != np.uint16:
         raise ValueError("PNG is not one 16-bit channel")
     if "32fc1" in fmt.lower():

@@ -14,11 +14,11 @@ from evland3d.inputs import file_problem
 from evland3d.io.base import Reader
 from evland3d.io.common import (
     ASSOCIATION_WINDOW_S,
-    native_stderr_to_log,
     nearest_index,
     present,
     read_accelerometer,
     read_camera_json,
+    read_image,
     read_timestamped_files,
     read_tum_trajectory,
     sort_by_time,
@@ -117,8 +117,7 @@ class TumReader(Reader):
         if self.load_color and self.rgb_files is not None:
             j = nearest_index(self.rgb_stamps, t)
             if j is not None:
-                with native_stderr_to_log():
-                    bgr = cv2.imread(str(self.root / self.rgb_files[j]), cv2.IMREAD_COLOR)
+                bgr = read_image(self.root / self.rgb_files[j], cv2.IMREAD_COLOR, "colour image")
                 if bgr is not None:
                     frame.color = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         return frame
@@ -129,12 +128,7 @@ class TumReader(Reader):
         if why is not None:
             raise FrameError(f"{path}: depth image {why}")
         self._check_size(path)
-        try:
-            with native_stderr_to_log():
-                raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        except cv2.error as exc:  # a header that passed the size check but a decoder still refuses
-            msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
-            raise FrameError(f"{path}: cannot decode the depth image ({msg})") from None
+        raw = read_image(path, cv2.IMREAD_UNCHANGED, "depth image")
         if raw is None:
             raise FrameError(f"{path}: cannot decode the depth image")
         if raw.ndim != 2:
