@@ -11,13 +11,17 @@
 
 Both raise or return plain text; each caller wraps it in its own typed error (``SourceError``,
 ``ConfigError``, ``LinkError``) naming the file.
+
+- ``loads_json(text)``: every JSON input is parsed by it, refusing a key given twice (``DuplicateKey``).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import stat
 from pathlib import Path
+from typing import Any
 
 
 class InputProblem(Exception):
@@ -126,3 +130,30 @@ def printable(text: str) -> str:
     surrogates, which cannot be encoded: a plot title, an HTML report or a UTF-8 file refuses them).
     """
     return os.fsencode(text).decode("utf-8", "backslashreplace")
+
+
+class DuplicateKey(ValueError):
+    """A JSON object names one key twice (``key``): which value was meant cannot be known."""
+
+    def __init__(self, key: str):
+        super().__init__(f"key {key!r} is given twice")
+        self.key = key
+
+
+def _no_repeated_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    obj: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in obj:
+            raise DuplicateKey(key)
+        obj[key] = value
+    return obj
+
+
+def loads_json(text: str | bytes) -> Any:
+    """``json.loads`` for every JSON input: an object naming a key twice raises ``DuplicateKey``.
+
+    The standard parser keeps the last value silently (a second ``intrinsic_matrix`` moved the
+    landing site; a second ``depth_scale`` showed as "no valid depth"). Other errors are
+    ``json.JSONDecodeError`` (a ``ValueError``) or ``RecursionError`` as from ``json.loads``.
+    """
+    return json.loads(text, object_pairs_hook=_no_repeated_keys)

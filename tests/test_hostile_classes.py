@@ -1941,3 +1941,35 @@ def test_no_reader_gives_opencv_a_path():
         if "cv2.imread(" in line or "cv2.imwrite(" in line
     ]
     assert not offenders, offenders
+
+
+def _camera_json(rec: Path, text: str) -> Path:
+    (rec / "camera.json").write_text(text)
+    return rec / "camera.json"
+
+
+@pytest.mark.parametrize("key", ["intrinsic_matrix", "depth_scale", "width"])
+def test_a_json_key_given_twice_is_one_error_naming_the_file_and_the_key(tmp_path, key):
+    rec = _tum_copy(tmp_path)
+    cam = json.loads((rec / "camera.json").read_text())
+    again = {"intrinsic_matrix": [300, 0, 0, 0, 300, 0, 320, 240, 1], "depth_scale": 1000, "width": 640}[key]
+    body = json.dumps(cam)[:-1] + f', "{key}": {json.dumps(again)}}}'
+    path = _camera_json(rec, body)
+    with pytest.raises(SourceError) as exc:
+        open_source(str(rec))
+    assert str(exc.value) == f"{path}: key '{key}' is given twice (which one is the camera's?)"
+
+
+def test_every_json_input_goes_through_the_one_strict_parser():
+    from evland3d.inputs import DuplicateKey, loads_json
+
+    with pytest.raises(DuplicateKey):
+        loads_json('{"a": {"b": 1, "b": 2}}')  # at any depth
+    assert loads_json('{"a": 1, "b": [{"a": 2}]}') == {"a": 1, "b": [{"a": 2}]}
+    offenders = [
+        f"{p.relative_to(ROOT)}:{no}"
+        for p in (ROOT / "evland3d").rglob("*.py")
+        for no, line in enumerate(p.read_text().splitlines(), 1)
+        if ("json.load(" in line or "json.loads(" in line) and p.name not in ("inputs.py", "cli.py", "panels.py")
+    ]
+    assert not offenders, offenders  # cli.py and panels.py read only our own results

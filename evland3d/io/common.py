@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import os
 import sys
@@ -189,7 +188,9 @@ def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
     the zeros and the one belong raise SourceError naming the file.
     """
     try:
-        data = json.loads(read_text_bounded(path, MAX_JSON_BYTES))
+        data = inputs.loads_json(read_text_bounded(path, MAX_JSON_BYTES))
+    except inputs.DuplicateKey as exc:
+        raise SourceError(f"{path}: {exc} (which one is the camera's?)") from None
     except (ValueError, RecursionError) as exc:  # JSONDecodeError, an integer over 4300 digits, deep nesting
         raise SourceError(f"{path}: not valid JSON ({exc.__class__.__name__})") from None
     if not isinstance(data, dict):

@@ -35,6 +35,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from evland3d.errors import FrameError, SourceError
+from evland3d.inputs import loads_json
 from evland3d.io.base import Reader, Thinned
 from evland3d.types import CameraIntrinsics, Frame
 
@@ -109,7 +110,7 @@ def recv_message(sock: socket.socket, what: str) -> dict:
     (n,) = struct.unpack("<I", _recv_exact(sock, 4, what))
     if not 0 < n <= _MAX_HEADER:
         raise ValueError(f"{what}: header of {n} bytes")
-    obj = json.loads(_recv_exact(sock, n, what).decode())
+    obj = loads_json(_recv_exact(sock, n, what).decode())  # a key twice: ValueError, as any bad header
     if not isinstance(obj, dict):
         raise ValueError(f"{what}: header is not an object")
     return obj

@@ -14,6 +14,8 @@ import struct
 import threading
 import time
 
+from evland3d.inputs import loads_json
+
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 OP_MESSAGE_DATA = 0x01
 
@@ -61,7 +63,7 @@ class LiveClient:
                 except TimeoutError:
                     continue
                 if isinstance(msg, str):
-                    op = json.loads(msg)
+                    op = loads_json(msg)
                     if op.get("op") == "advertise":
                         subs = []
                         for c in op["channels"]:
