@@ -37,7 +37,7 @@ from evland3d.assessment.region_tracking import RegionEvents, RegionIdentities
 from evland3d.assessment.regions import find_candidates, footprint_cells
 from evland3d.assessment.selection import rank_candidates, select_site
 from evland3d.config import Config
-from evland3d.errors import FrameError
+from evland3d.errors import FrameError, SourceError
 from evland3d.geometry import gravity
 from evland3d.geometry.camera import backproject, project, transform_points
 from evland3d.geometry.checks import points_beyond, pose_problem
@@ -149,7 +149,13 @@ class SitePipeline:
         if self._static_pose is None:
             gr = self.cfg.gravity
             if frame.accel_cam is not None:
-                up = gravity.up_from_accel(frame.accel_cam, gr.accel_min_mps2)
+                try:
+                    up = gravity.up_from_accel(frame.accel_cam, gr.accel_min_mps2)
+                except FrameError as exc:
+                    raise FrameError(f"{frame.source}: frame {frame.index}: {exc}") from None
+                upside_down = gravity.up_problem(up, pts_cam) if pts_cam is not None else None
+                if upside_down is not None:  # the same on every frame: the recording's, not one frame's
+                    raise SourceError(f"{frame.source}: {upside_down}")
                 pose = (gravity.gravity_pose(up), "accelerometer")
             else:
                 n, d, share = gravity.dominant_plane(

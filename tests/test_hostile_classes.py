@@ -1973,3 +1973,66 @@ def test_every_json_input_goes_through_the_one_strict_parser():
         if ("json.load(" in line or "json.loads(" in line) and p.name not in ("inputs.py", "cli.py", "panels.py")
     ]
     assert not offenders, offenders  # cli.py and panels.py read only our own results
+
+
+def _accelerometer(rec: Path, scale: np.ndarray) -> Path:
+    """The recording's accelerometer.txt with each axis multiplied by ``scale``; its pose file removed."""
+    (rec / "groundtruth.txt").unlink()
+    path = rec / "accelerometer.txt"
+    out = []
+    for line in path.read_text().splitlines():
+        f = line.split()
+        if line.startswith("#") or len(f) != 4:
+            out.append(line)
+            continue
+        a = np.array([float(v) for v in f[1:]]) * scale
+        out.append(f"{f[0]} {a[0]:.6f} {a[1]:.6f} {a[2]:.6f}")
+    path.write_text("\n".join(out) + "\n")
+    return path
+
+
+@pytest.mark.parametrize(
+    ("scale", "g"), [((0, 0, 0), "= 0 g"), ((100, 100, 100), "= 100 g"), ((0.3, 0.3, 0.3), "= 0.3 g")]
+)
+def test_an_accelerometer_that_reads_no_gravity_is_one_error_naming_the_file_and_line(tmp_path, scale, g):
+    rec = _tum_copy(tmp_path)
+    path = _accelerometer(rec, np.array(scale, float))
+    with pytest.raises(SourceError) as exc:
+        open_source(str(rec))
+    msg = str(exc.value)
+    assert msg.startswith(f"{path}:4: specific force") and g in msg and "0.5-2 g" in msg and "\n" not in msg, msg
+
+
+def test_an_inverted_accelerometer_is_refused_as_gravity_pointing_up(tmp_path, capsys):
+    rec = _tum_copy(tmp_path)
+    _accelerometer(rec, np.array([1.0, 1.0, -1.0]))
+    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert "gravity points up: accelerometer sign or axes wrong?" in line and str(rec) in line, line
+
+
+def test_the_upright_accelerometer_still_gives_the_site_below_the_camera(tmp_path):
+    rec = _tum_copy(tmp_path)
+    _accelerometer(rec, np.array([1.0, 1.0, 1.0]))
+    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 0
+    site = json.loads((tmp_path / "o" / "decision.json").read_text())
+    assert site["site"]["center_world"][2] < -3.0, site  # the floor, 4 m below the camera
+
+
+@pytest.mark.parametrize("accel", [(0.0, 0.0, 0.0), (0.0, 0.0, -981.0), (0.0, np.nan, -9.8)])
+def test_every_sources_frame_accelerometer_goes_through_the_one_check(accel):
+    """A bag, a live camera or a SITL frame: the pipeline's pose step refuses it naming the frame's source."""
+    from evland3d.pipeline import SitePipeline
+    from evland3d.types import CameraIntrinsics, Frame
+
+    pipe = SitePipeline(load_config(None))
+    frame = Frame(
+        index=3,
+        timestamp=0.3,
+        source="some.bag",
+        depth_m=np.full((48, 64), 2.0, np.float32),
+        intrinsics=CameraIntrinsics(64, 48, 50.0, 50.0, 32.0, 24.0),
+        accel_cam=np.array(accel),
+    )
+    with pytest.raises(FrameError, match=r"^some\.bag: frame 3: accelerometer: specific force .* 0\.5-2 g"):
+        pipe.world_points(frame)

@@ -11,11 +11,21 @@ from __future__ import annotations
 import logging
 
 import numpy as np
-import open3d as o3d
 
 from evland3d.errors import FrameError
 
 log = logging.getLogger(__name__)
+
+#: standard gravity (m/s^2)
+G_MPS2 = 9.80665
+#: specific-force magnitude of a usable gravity sample, in g: a hovering, descending or landing multirotor
+#: reads about 1 g (a 0.5 g drop or a 2 g pull-up is already violent manoeuvring); outside it, the axes'
+#: units or scale are wrong (0: a dead sensor, 100 g: cm/s^2 or a wrong scale), or the vehicle is no
+#: landing one
+SPECIFIC_FORCE_RANGE_G = (0.5, 2.0)
+#: the share of a frame's points above the camera beyond which the gravity estimate is refused: a landing
+#: camera looks down at the ground
+MAX_SHARE_ABOVE = 0.5
 
 
 def rotation_aligning_up(up_cam: np.ndarray) -> np.ndarray:
@@ -37,13 +47,57 @@ def rotation_aligning_up(up_cam: np.ndarray) -> np.ndarray:
     return np.stack((ex, ey, up), axis=0)
 
 
-def up_from_accel(accel_cam: np.ndarray, min_norm_mps2: float) -> np.ndarray:
-    """Unit up vector in the camera frame from a specific-force sample (m/s^2)."""
+def specific_force_problem(accel: np.ndarray) -> str | None:
+    """Why a specific-force sample (m/s^2) is no gravity reading (``SPECIFIC_FORCE_RANGE_G``), or None.
+
+    The one definition every source's accelerometer goes through (the TUM file's lines, each frame's
+    mean from any reader).
+    """
+    a = np.asarray(accel, float)
+    n = float(np.linalg.norm(a))
+    lo, hi = SPECIFIC_FORCE_RANGE_G
+    if np.isfinite(n) and lo * G_MPS2 <= n <= hi * G_MPS2:
+        return None
+    return (
+        f"specific force ({', '.join(f'{v:.4g}' for v in a)}) m/s^2 has magnitude {n:.4g} m/s^2 = {n / G_MPS2:.3g} g; "
+        f"a hovering or landing camera reads {lo:g}-{hi:g} g (about 9.81 m/s^2): units, scale or a dead sensor?"
+    )
+
+
+def up_from_accel(accel_cam: np.ndarray, min_norm_mps2: float = 0.0) -> np.ndarray:
+    """Unit up vector in the camera frame from a specific-force sample (m/s^2).
+
+    FrameError if the sample's magnitude is implausible (``specific_force_problem``) or below
+    ``min_norm_mps2`` (``gravity.accel_min_mps2``).
+    """
     a = np.asarray(accel_cam, float)
     n = float(np.linalg.norm(a))
-    if not np.isfinite(n) or n < min_norm_mps2:
-        raise FrameError(f"accelerometer reading {a.tolist()} is not a usable gravity estimate")
+    problem = specific_force_problem(a)
+    if problem is None and n < min_norm_mps2:
+        problem = f"accelerometer magnitude {n:.4g} m/s^2 is below gravity.accel_min_mps2 = {min_norm_mps2:g}"
+    if problem is not None:
+        raise FrameError(f"accelerometer: {problem}")
     return a / n
+
+
+def up_problem(up_cam: np.ndarray, points_cam: np.ndarray) -> str | None:
+    """Why ``up_cam`` cannot be the camera's up, seeing ``points_cam`` (N, 3), or None.
+
+    A landing camera looks down: when more than ``MAX_SHARE_ABOVE`` of the points it sees lie above
+    it along ``up_cam``, the estimate is upside down (an accelerometer's sign or axes are wrong) and
+    every height, the ground's included, would come out mirrored.
+    """
+    pts = np.asarray(points_cam, float)
+    if len(pts) == 0:
+        return None
+    up = np.asarray(up_cam, float) / np.linalg.norm(up_cam)
+    share = float(np.mean(pts @ up > 0))
+    if share <= MAX_SHARE_ABOVE:
+        return None
+    return (
+        f"gravity points up: accelerometer sign or axes wrong? ({100 * share:.0f}% of the points seen would be "
+        "above the camera; a landing camera looks down; the accelerometer must read +9.81 m/s^2 along up at rest)"
+    )
 
 
 def dominant_plane(
@@ -56,6 +110,8 @@ def dominant_plane(
     camera (n . p + offset = 0 on the plane, offset > 0 means the camera is on
     the normal's side), and the share of down-sampled points on the plane.
     """
+    import open3d as o3d  # here: the readers use this module's accelerometer check without Open3D
+
     if len(points_cam) < 50:
         raise FrameError(f"only {len(points_cam)} points: too few to find the ground plane")
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points_cam, np.float64)))

@@ -17,6 +17,7 @@ from evland3d.errors import FrameError, SourceError
 from evland3d.geometry.camera import MAX_IMAGE_SIDE_PX, depth_scale_problem, intrinsics_problem
 from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS, pose_jumps, pose_problem
 from evland3d.geometry.frames import rotation_from_quaternion
+from evland3d.geometry.gravity import specific_force_problem
 from evland3d.types import CameraIntrinsics
 
 log = logging.getLogger(__name__)
@@ -169,15 +170,27 @@ def pose_matrix(t: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
 
 
 def read_accelerometer(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """``timestamp ax ay az`` lines: (timestamps (N,), specific force (N, 3) m/s^2, camera frame)."""
-    stamps, acc = [], []
+    """``timestamp ax ay az`` lines: (timestamps (N,), specific force (N, 3) m/s^2, camera frame).
+
+    A file whose median magnitude is no gravity reading (``gravity.specific_force_problem``: 0.5-2 g)
+    is a SourceError naming the first line out of range (single samples may spike with vibration).
+    """
+    stamps, acc, lines = [], [], []
     for no, fields in _data_lines(path):
         if len(fields) != 4:
             raise SourceError(f"{path}:{no}: expected 'timestamp ax ay az', got {len(fields)} fields")
         v = [_number(path, no, f) for f in fields]
         stamps.append(v[0])
         acc.append(v[1:])
-    return np.asarray(stamps, float), np.asarray(acc, float).reshape(-1, 3)
+        lines.append(no)
+    acc_a = np.asarray(acc, float).reshape(-1, 3)
+    if len(acc_a):
+        norms = np.linalg.norm(acc_a, axis=1)
+        if specific_force_problem(np.array([0.0, 0.0, np.median(norms)])) is not None:
+            k = next(i for i, a in enumerate(acc_a) if specific_force_problem(a) is not None)
+            median = f"median of the file {np.median(norms):.4g} m/s^2"
+            raise SourceError(f"{path}:{lines[k]}: {specific_force_problem(acc_a[k])} ({median})")
+    return np.asarray(stamps, float), acc_a
 
 
 def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
