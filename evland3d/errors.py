@@ -26,3 +26,9 @@ class FrameError(EvlandError):
 
 class OutputError(EvlandError):
     """The output folder or one of its files cannot be written."""
+
+
+def memory_error_text(exc: MemoryError) -> str:
+    """A MemoryError in one line: numpy's "Unable to allocate 1.07 GiB for an array with shape ..." cut short."""
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else "MemoryError"
+    return text.split(" for an array")[0]

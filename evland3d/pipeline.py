@@ -37,7 +37,7 @@ from evland3d.assessment.region_tracking import RegionEvents, RegionIdentities
 from evland3d.assessment.regions import find_candidates, footprint_cells
 from evland3d.assessment.selection import rank_candidates, select_site
 from evland3d.config import Config
-from evland3d.errors import FrameError, SourceError
+from evland3d.errors import FrameError, SourceError, memory_error_text
 from evland3d.geometry import gravity
 from evland3d.geometry.camera import backproject, project, transform_points
 from evland3d.geometry.checks import points_beyond, pose_problem
@@ -172,6 +172,15 @@ class SitePipeline:
 
     # -- steps 2-6 ----------------------------------------------------------------
     def step(self, frame: Frame) -> FrameResult:
+        """Steps 1-6 on one frame; a frame that runs out of memory is that frame's FrameError."""
+        try:
+            return self._step(frame)
+        except MemoryError as exc:
+            raise FrameError(
+                f"{frame.source}: frame {frame.index}: out of memory processing it ({memory_error_text(exc)})"
+            ) from None
+
+    def _step(self, frame: Frame) -> FrameResult:
         t0 = time.perf_counter()
         pts, T, source = self.world_points(frame)
         t_cloud = time.perf_counter()

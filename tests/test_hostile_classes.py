@@ -2036,3 +2036,55 @@ def test_every_sources_frame_accelerometer_goes_through_the_one_check(accel):
     )
     with pytest.raises(FrameError, match=r"^some\.bag: frame 3: accelerometer: specific force .* 0\.5-2 g"):
         pipe.world_points(frame)
+
+
+@pytest.mark.parametrize(("w", "h"), [(12000, 12000), (4097, 480), (640, 5000), (4096, 4097)])
+def test_an_image_larger_than_any_depth_cameras_is_refused_by_the_one_camera_check(tmp_path, w, h):
+    from evland3d.geometry.camera import intrinsics_problem
+    from evland3d.types import CameraIntrinsics
+
+    assert "not plausible for a depth camera" in intrinsics_problem(CameraIntrinsics(w, h, w / 2, w / 2, w / 2, h / 2))
+    rec = _tum_copy(tmp_path)
+    path = _camera_json(
+        rec,
+        json.dumps(
+            {
+                "width": w,
+                "height": h,
+                "intrinsic_matrix": [w / 2, 0, 0, 0, w / 2, 0, w / 2, h / 2, 1],
+                "depth_scale": 1000,
+            }
+        ),
+    )
+    with pytest.raises(SourceError, match=f"^{path}: image size {w}x{h} is not plausible for a depth camera"):
+        open_source(str(rec))
+    from evland3d.types import CameraIntrinsics as K
+
+    assert intrinsics_problem(K(4096, 4096, 2048.0, 2048.0, 2048.0, 2048.0)) is None  # the bound itself
+
+
+@pytest.mark.parametrize("where", ["reading", "processing"])
+def test_a_frame_that_runs_out_of_memory_is_that_frames_error(tmp_path, monkeypatch, capsys, where):
+    from evland3d.io.tum import TumReader
+    from evland3d.pipeline import SitePipeline
+
+    def boom(self, *a):
+        if getattr(a[0], "index", a[0]) == 1:
+            raise MemoryError(
+                "Unable to allocate 537. MiB for an array with shape (12000, 12000) and data type float32"
+            )
+        return real(self, *a)
+
+    real = TumReader.read if where == "reading" else SitePipeline._step
+    monkeypatch.setattr(
+        TumReader if where == "reading" else SitePipeline, "read" if where == "reading" else "_step", boom
+    )
+    rec = _tum_copy(tmp_path)
+    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    lines = [json.loads(x) for x in (tmp_path / "o" / "frames.jsonl").read_text().splitlines()]
+    bad = [x for x in lines if x.get("skipped")]
+    assert len(bad) == 1 and "frame 1: out of memory" in bad[0]["error"] and "Unable to allocate" in bad[0]["error"], (
+        bad
+    )

@@ -9,8 +9,11 @@ import numpy as np
 from evland3d.jit import kernel
 from evland3d.types import CameraIntrinsics
 
-#: widest image side of a camera model (pixels)
-MAX_IMAGE_SIDE_PX = 20000
+#: widest image side of a camera model (pixels), and its most pixels: depth cameras are at most 1280 x 720
+#: (RealSense D4xx, Azure Kinect's 1024 x 1024, a ToF's 640 x 480); a frame of 16 MP already costs
+#: ~64 MB as float32 and its cloud ~200 MB, a 12000 x 12000 "depth image" peaked at 5.7 GB
+MAX_IMAGE_SIDE_PX = 4096
+MAX_IMAGE_PIXELS = 4096 * 4096
 #: field of view of a depth camera along either image axis (degrees): outside it the model is no camera's
 FOV_RANGE_DEG = (1.0, 170.0)
 #: fx / fy of a camera model: pixels further from square than this are no camera's
@@ -19,17 +22,28 @@ MAX_PIXEL_ASPECT = 4.0
 DEPTH_SCALE_RANGE = (1.0, 1e5)
 
 
+def image_size_problem(width: int, height: int) -> str | None:
+    """What makes a ``width`` x ``height`` image no depth camera's (``MAX_IMAGE_SIDE_PX``, ``MAX_IMAGE_PIXELS``)."""
+    if 0 < width <= MAX_IMAGE_SIDE_PX and 0 < height <= MAX_IMAGE_SIDE_PX and width * height <= MAX_IMAGE_PIXELS:
+        return None
+    return (
+        f"image size {width}x{height} is not plausible for a depth camera (at most {MAX_IMAGE_SIDE_PX} px a side, "
+        f"{MAX_IMAGE_PIXELS / 1e6:.1f} MP)"
+    )
+
+
 def intrinsics_problem(intr: CameraIntrinsics) -> str | None:
     """What makes ``intr`` no plausible depth camera (one phrase), or None.
 
     The one check every reader (camera.json, ROS CameraInfo, a RealSense bag) and the simulated
-    camera's config use: an image of 1..20000 pixels a side, finite positive focal lengths giving a
-    field of view in ``FOV_RANGE_DEG`` on both axes with pixels no further from square than
-    ``MAX_PIXEL_ASPECT``, and the principal point within one image size of the image.
+    camera's config use: an image of 1..4096 pixels a side and at most 16.8 MP (``image_size_problem``),
+    finite positive focal lengths giving a field of view in ``FOV_RANGE_DEG`` on both axes with pixels
+    no further from square than ``MAX_PIXEL_ASPECT``, and the principal point within one image size of the image.
     """
     w, h, fx, fy, cx, cy = intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy
-    if not (0 < w <= MAX_IMAGE_SIDE_PX and 0 < h <= MAX_IMAGE_SIDE_PX):
-        return f"image size {w}x{h} is not plausible"
+    size = image_size_problem(w, h)
+    if size is not None:
+        return size
     if not all(np.isfinite(v) for v in (fx, fy, cx, cy)):
         return f"the camera model holds a non-finite number (fx={fx}, fy={fy}, cx={cx}, cy={cy})"
     if fx <= 0 or fy <= 0:

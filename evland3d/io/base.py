@@ -7,7 +7,7 @@ import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 
-from evland3d.errors import FrameError
+from evland3d.errors import FrameError, memory_error_text
 from evland3d.types import Frame
 
 
@@ -76,10 +76,17 @@ class Reader(abc.ABC):
                 continue
             last_t = t
             try:
-                yield self.read(i)
+                frame = self.read(i)
             except FrameError as exc:
                 exc.frame_index = i
                 yield exc
+                continue
+            except MemoryError as exc:  # numpy's _ArrayMemoryError: a 31-line traceback at the CLI
+                err = FrameError(f"{self.path}: frame {i}: out of memory reading it ({memory_error_text(exc)})")
+                err.frame_index = i
+                yield err
+                continue
+            yield frame
 
     def close(self) -> None:  # noqa: B027 (a no-op by default, not abstract: most readers hold nothing)
         """Release files or devices (no-op for most readers). Safe to call twice."""

@@ -14,7 +14,7 @@ import numpy as np
 
 from evland3d import inputs
 from evland3d.errors import FrameError, SourceError
-from evland3d.geometry.camera import MAX_IMAGE_SIDE_PX, depth_scale_problem, intrinsics_problem
+from evland3d.geometry.camera import depth_scale_problem, image_size_problem, intrinsics_problem
 from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS, pose_jumps, pose_problem
 from evland3d.geometry.frames import rotation_from_quaternion
 from evland3d.geometry.gravity import specific_force_problem
@@ -219,8 +219,9 @@ def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
         and all(isinstance(v, number) and not isinstance(v, bool) for v in K)
     ):
         raise SourceError(f"{path}: needs integer 'width', 'height' and a list of 9 numbers 'intrinsic_matrix'")
-    if w <= 0 or h <= 0 or w > MAX_IMAGE_SIDE_PX or h > MAX_IMAGE_SIDE_PX:
-        raise SourceError(f"{path}: image size {w}x{h} is not plausible")
+    size = image_size_problem(w, h)
+    if size is not None:
+        raise SourceError(f"{path}: {size}")
     try:
         K = [float(v) for v in K]
     except OverflowError:
