@@ -744,6 +744,9 @@ def test_a_recording_of_only_bad_frames_is_one_error_line(tmp_path, kind):
     p = _process(rec, tmp_path)
     assert p.returncode == 2
     line = _one_line(p.stderr)
+    if kind == "missing":  # every listed image missing: refused when the folder is opened
+        assert line.startswith(f"evland3d: error: {rec / 'depth.txt'}: the first {len(pngs)} depth images"), line
+        return
     assert line.startswith(f"evland3d: error: {pngs[0]}") and f"(and {len(pngs) - 1} more unusable frames)" in line
 
 
@@ -2088,3 +2091,31 @@ def test_a_frame_that_runs_out_of_memory_is_that_frames_error(tmp_path, monkeypa
     assert len(bad) == 1 and "frame 1: out of memory" in bad[0]["error"] and "Unable to allocate" in bad[0]["error"], (
         bad
     )
+
+
+def test_a_depth_txt_into_nothing_is_refused_at_once_in_one_line(tmp_path, capsys):
+    from evland3d.io.tum import MISSING_FIRST_FRAMES
+
+    rec = _tum_copy(tmp_path)
+    shutil.rmtree(rec / "depth")
+    (rec / "groundtruth.txt").unlink()
+    (rec / "depth.txt").write_text("".join(f"{1000 + 0.1 * i:.6f} depth/x{i}.png\n" for i in range(200_000)))
+    t0 = time.perf_counter()
+    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert time.perf_counter() - t0 < 5  # was a frame-by-frame skip of every line (47 s for 2,000,000)
+    assert f"depth.txt: the first {MISSING_FIRST_FRAMES} depth images it lists are all missing" in line, line
+
+
+def test_some_missing_first_images_are_skipped_as_before(tmp_path):
+    from evland3d.io.tum import MISSING_FIRST_FRAMES
+
+    rec = _tum_copy(tmp_path)
+    lines = [x for x in (rec / "depth.txt").read_text().splitlines() if x and not x.startswith("#")]
+    t0 = float(lines[0].split()[0])
+    body = [f"{t0 - 20 + 0.1 * i:.3f} depth/none_{i}.png" for i in range(MISSING_FIRST_FRAMES - 1)] + lines
+    (rec / "depth.txt").write_text("\n".join(body) + "\n")
+    reader = open_source(str(rec))  # one image there among the first N: a recording with gaps, read
+    with pytest.raises(FrameError, match="not found"):
+        reader.read(0)
+    reader.close()

@@ -30,6 +30,9 @@ log = logging.getLogger(__name__)
 #: TUM Freiburg 1 intrinsics and depth scale, used without camera.json
 TUM_FR1 = CameraIntrinsics(640, 480, 517.3, 516.5, 318.6, 255.3)
 TUM_DEPTH_SCALE = 5000.0
+#: when this many first listed depth images (or all, if fewer) are missing, the folder is refused at once:
+#: a depth.txt of 2,000,000 lines into nothing took 47 s to skip frame by frame before the one error line
+MISSING_FIRST_FRAMES = 100
 
 
 class TumReader(Reader):
@@ -48,6 +51,7 @@ class TumReader(Reader):
         if len(self.files) == 0:
             raise SourceError(f"{root / 'depth.txt'}: lists no depth frames")
         self.stamps, self.files = sort_by_time(self.stamps, self.files)
+        self._refuse_missing_images(root / "depth.txt")
 
         cam = root / "camera.json"
         if present(cam):
@@ -78,6 +82,15 @@ class TumReader(Reader):
         self.acc_stamps = self.acc = None
         if present(root / "accelerometer.txt"):
             self.acc_stamps, self.acc = sort_by_time(*read_accelerometer(root / "accelerometer.txt"))
+
+    def _refuse_missing_images(self, listing: Path) -> None:
+        """SourceError when the first ``MISSING_FIRST_FRAMES`` listed depth images are all not there."""
+        first = self.files[:MISSING_FIRST_FRAMES]
+        if all(file_problem(self.root / f) == "not found" for f in first):
+            raise SourceError(
+                f"{listing}: the first {len(first)} depth images it lists are all missing "
+                f"(e.g. {first[0]} not found in {self.root}): images not copied, or depth.txt of another folder?"
+            )
 
     def __len__(self) -> int:
         return len(self.files)
