@@ -2119,3 +2119,80 @@ def test_some_missing_first_images_are_skipped_as_before(tmp_path):
     with pytest.raises(FrameError, match="not found"):
         reader.read(0)
     reader.close()
+
+
+def _ply(path: Path, fmt: str, props: list[str], rows: np.ndarray, before: str = "") -> Path:
+    head = f"ply\nformat {fmt} 1.0\n{before}element vertex {len(rows)}\n"
+    head += "".join(f"property float {p}\n" for p in props) + "end_header\n"
+    with open(path, "wb") as f:
+        f.write(head.encode())
+        if fmt == "ascii":
+            np.savetxt(f, rows, fmt="%.6f")
+        else:
+            f.write(rows.astype(">f4" if fmt == "binary_big_endian" else "<f4").tobytes())
+    return path
+
+
+_XYZ = np.random.default_rng(3).uniform(-2, 2, (300, 3)).astype(np.float32)
+
+
+@pytest.mark.parametrize("fmt", ["ascii", "binary_little_endian", "binary_big_endian"])
+@pytest.mark.parametrize("order", ["x y z", "z y x", "x z y", "y z x", "i z x y", "y x z i"])
+def test_a_valid_ply_is_read_alike_whatever_its_property_order(tmp_path, fmt, order):
+    from evland3d.io.cloud import read_cloud_points
+
+    props = order.split()
+    cols = {"x": _XYZ[:, 0], "y": _XYZ[:, 1], "z": _XYZ[:, 2], "i": np.ones(len(_XYZ), np.float32)}
+    path = _ply(tmp_path / "c.ply", fmt, props, np.stack([cols[p] for p in props], axis=1))
+    assert np.allclose(read_cloud_points(path), _XYZ, atol=1e-5)  # z before x or y: RPly "Aborted by user"
+
+
+def test_a_ply_open3d_cannot_read_and_we_cannot_either_says_why_in_one_line(tmp_path):
+    from evland3d.io.cloud import read_cloud_points
+
+    rows = _XYZ[:, ::-1]
+    path = _ply(tmp_path / "c.ply", "ascii", ["z", "y", "x"], rows, before="element camera 0\nproperty float k\n")
+    with pytest.raises(FrameError) as exc:
+        read_cloud_points(path)
+    assert "z before x or y" in str(exc.value) and "Open3D cannot read it" in str(exc.value), exc.value
+
+
+@pytest.mark.parametrize("kind", ["ply z twice", "ply x twice", "pcd z twice"])
+def test_a_cloud_declaring_a_coordinate_twice_is_refused(tmp_path, kind):
+    from evland3d.io.cloud import read_cloud_points
+
+    twice = kind.split()[1]
+    if kind.startswith("ply"):
+        path = _ply(tmp_path / "c.ply", "ascii", ["x", "y", "z", twice], np.c_[_XYZ, _XYZ[:, 2] + 5])
+    else:
+        path = tmp_path / "c.pcd"
+        head = "VERSION 0.7\nFIELDS x y z z\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\n"
+        path.write_text(head + f"WIDTH {len(_XYZ)}\nHEIGHT 1\nPOINTS {len(_XYZ)}\nDATA ascii\n")
+        with open(path, "a") as f:
+            np.savetxt(f, np.c_[_XYZ, _XYZ[:, 2] + 5], fmt="%.6f")
+    with pytest.raises(FrameError, match=f"declares '{twice}' twice"):
+        read_cloud_points(path)
+
+
+def _pcd_ascii(path: Path, rows: np.ndarray, claim: int, end: str = "\n") -> Path:
+    head = "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+    body = "\n".join(" ".join(f"{v:.5f}" for v in r) for r in rows) + end
+    path.write_text(head + f"WIDTH {claim}\nHEIGHT 1\nPOINTS {claim}\nDATA ascii\n" + body)
+    return path
+
+
+@pytest.mark.parametrize("missing", [1, 50, 150])
+def test_an_ascii_pcd_claiming_more_points_than_its_rows_is_refused_naming_it(tmp_path, missing):
+    from evland3d.io.cloud import read_cloud_points
+
+    path = _pcd_ascii(tmp_path / "c.pcd", _XYZ[: len(_XYZ) - missing], len(_XYZ))
+    with pytest.raises(FrameError) as exc:  # Open3D filled the missing points with (0, 0, 0)
+        read_cloud_points(path)
+    assert str(exc.value).startswith(f"{path}: PCD header claims {len(_XYZ)} points") and "rows" in str(exc.value)
+
+
+@pytest.mark.parametrize("end", ["\n", ""])
+def test_an_ascii_pcd_whose_rows_match_is_read(tmp_path, end):
+    from evland3d.io.cloud import read_cloud_points
+
+    assert len(read_cloud_points(_pcd_ascii(tmp_path / "c.pcd", _XYZ, len(_XYZ), end))) == len(_XYZ)

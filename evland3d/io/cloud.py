@@ -148,7 +148,7 @@ def ply_element_counts(path: Path) -> dict[str, int]:
     naming the file, before Open3D (which trusts the header) sees it.
     """
     size, head = _head(path)
-    return _check_ply_header(path, head, size)
+    return _check_ply_header(path, head, size)[0]
 
 
 def _header_int(path: Path, text: str, what: str) -> int:
@@ -171,7 +171,22 @@ def _require_xyz(path: Path, names: list[str], what: str) -> None:
         )
 
 
-def _check_ply_header(path: Path, head: bytes, size: int) -> dict[str, int]:
+class _PlyLayout(typing.NamedTuple):
+    """What reading a PLY's vertices without Open3D takes: its format, where the data starts, the vertex rows."""
+
+    fmt: str
+    data_offset: int
+    vertices: int
+    properties: list[tuple[str, str]]  # (name, type) of the vertex element's scalar properties, in order
+    vertex_first: bool  # the vertex element comes first and holds no list: its rows can be read directly
+
+
+_PLY_NUMPY = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2"}
+_PLY_NUMPY.update({"ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4"})
+_PLY_NUMPY.update({"float": "f4", "float32": "f4", "double": "f8", "float64": "f8"})
+
+
+def _check_ply_header(path: Path, head: bytes, size: int) -> tuple[dict[str, int], _PlyLayout]:
     end = head.find(b"end_header")
     if not head.startswith(b"ply") or end < 0:
         raise FrameError(
@@ -183,6 +198,8 @@ def _check_ply_header(path: Path, head: bytes, size: int) -> dict[str, int]:
     body = size - (nl + 1)
     fmt, elements = None, []  # [name, count, min bytes per row, values per row]
     vertex_properties: list[str] = []  # the scalar properties of the vertex element
+    vertex_types: list[str] = []
+    vertex_lists = False  # a list property in the vertex element (no fixed row layout)
     for raw in head[:end].decode("ascii", "replace").splitlines()[1:]:
         w = raw.split()
         if not w or w[0] in ("comment", "obj_info"):
@@ -194,10 +211,16 @@ def _check_ply_header(path: Path, head: bytes, size: int) -> dict[str, int]:
         elif w[0] == "property" and elements:
             if len(w) == 5 and w[1] == "list" and w[2] in _PLY_TYPE_BYTES and w[3] in _PLY_TYPE_BYTES:
                 elements[-1][2] += _PLY_TYPE_BYTES[w[2]]  # an empty list: its count only
+                vertex_lists = vertex_lists or elements[-1][0] == "vertex"
             elif len(w) == 3 and w[1] in _PLY_TYPE_BYTES:
                 elements[-1][2] += _PLY_TYPE_BYTES[w[1]]
                 if elements[-1][0] == "vertex":
+                    if w[2] in vertex_properties:
+                        raise FrameError(
+                            f"{path}: PLY vertex element declares {w[2]!r} twice (which one is the point's?)"
+                        )
                     vertex_properties.append(w[2])
+                    vertex_types.append(w[1])
             else:
                 raise FrameError(f"{path}: bad PLY property line {raw.strip()!r}")
             elements[-1][3] += 1
@@ -217,7 +240,46 @@ def _check_ply_header(path: Path, head: bytes, size: int) -> dict[str, int]:
             f"{path}: PLY header claims {claims}, which need at least {need} bytes, "
             f"but the file holds {body} after the header (truncated or corrupt)"
         )
-    return {name: n for name, n, _, _ in elements}
+    counts = {name: n for name, n, _, _ in elements}
+    layout = _PlyLayout(
+        fmt,
+        nl + 1,
+        counts.get("vertex", 0),
+        list(zip(vertex_properties, vertex_types)),
+        bool(elements) and elements[0][0] == "vertex" and not vertex_lists,
+    )
+    return counts, layout
+
+
+def _open3d_cannot_read(layout: _PlyLayout) -> bool:
+    """Open3D's PLY reader counts a vertex done at its z: a z before x or y aborts it ("RPly: Aborted by user")."""
+    names = [n for n, _ in layout.properties]
+    return names.index("z") < max(names.index("x"), names.index("y"))
+
+
+def _read_ply_vertices(path: Path, layout: _PlyLayout) -> np.ndarray:
+    """(N, 3) float64 x, y, z of a PLY whose vertex element comes first and holds scalars only, by numpy."""
+    names = [n for n, _ in layout.properties]
+    cols = [names.index(c) for c in ("x", "y", "z")]
+    try:
+        if layout.fmt == "ascii":
+            with open(path, "rb") as f:
+                f.seek(layout.data_offset)
+                rows = np.loadtxt(f, dtype=np.float64, max_rows=layout.vertices, ndmin=2, comments=None)
+            if rows.shape != (layout.vertices, len(names)):
+                raise ValueError(f"{rows.shape[0]} rows of {rows.shape[1]} values")
+            return np.ascontiguousarray(rows[:, cols])
+        end = ">" if layout.fmt == "binary_big_endian" else "<"
+        dtype = np.dtype([(f"p{i}", end + _PLY_NUMPY[t]) for i, (_, t) in enumerate(layout.properties)])
+        rows = np.fromfile(path, dtype=dtype, count=layout.vertices, offset=layout.data_offset)
+        if len(rows) != layout.vertices:
+            raise ValueError(f"{len(rows)} rows")
+        return np.stack([rows[f"p{c}"].astype(np.float64) for c in cols], axis=1)
+    except (ValueError, OSError) as exc:
+        raise FrameError(
+            f"{path}: PLY vertex data does not match its header ({exc}, {layout.vertices} vertices of "
+            f"{len(names)} values declared)"
+        ) from None
 
 
 def _check_pcd_header(path: Path, head: bytes, size: int) -> int:
@@ -242,6 +304,9 @@ def _check_pcd_header(path: Path, head: bytes, size: int) -> int:
     if not names:
         raise FrameError(f"{path}: PCD header has no FIELDS")
     _require_xyz(path, names, "PCD header")
+    twice = next((n for k, n in enumerate(names) if n in names[:k]), None)
+    if twice is not None:
+        raise FrameError(f"{path}: PCD header FIELDS declares {twice!r} twice (which one is the point's?)")
     sizes = [_header_int(path, v, "SIZE") for v in fields.get("SIZE", [])]
     counts = [_header_int(path, v, "COUNT") for v in fields.get("COUNT", ["1"] * len(names))]
     types = fields.get("TYPE", [])
@@ -258,6 +323,13 @@ def _check_pcd_header(path: Path, head: bytes, size: int) -> int:
     values = sum(counts)
     if data == "ascii":
         need = max(points * 2 * values - 1, 0)
+        if need <= body:
+            rows = _count_rows(path, pos)
+            if rows < points:  # Open3D fills the missing points with (0, 0, 0): a false patch of ground
+                raise FrameError(
+                    f"{path}: PCD header claims {points} points (POINTS, WIDTH x HEIGHT) but the data holds "
+                    f"{rows} rows (truncated or corrupt)"
+                )
     elif data == "binary":
         need = points * row
     elif data == "binary_compressed":
@@ -284,6 +356,20 @@ def _check_pcd_header(path: Path, head: bytes, size: int) -> int:
     return points
 
 
+def _count_rows(path: Path, offset: int) -> int:
+    """Lines from ``offset`` to the end of ``path`` (a last line without its newline counted), read in chunks."""
+    rows, last = 0, b"\n"
+    try:
+        with open(path, "rb") as f:
+            f.seek(offset)
+            while chunk := f.read(1 << 20):
+                rows += chunk.count(b"\n")
+                last = chunk[-1:]
+    except OSError as exc:
+        raise FrameError(f"{path}: cannot read the file ({exc.strerror})") from None
+    return rows + (last != b"\n")
+
+
 def read_cloud_points(path: Path) -> np.ndarray:
     """(N, 3) float64 finite points of a PLY/PCD file; NaN points (organised clouds) are dropped.
 
@@ -292,8 +378,27 @@ def read_cloud_points(path: Path) -> np.ndarray:
     why = file_problem(path)
     if why is not None:
         raise FrameError(f"{path}: cloud file {why}")
-    if check_cloud_header(path) == 0:
+    layout = None
+    if path.suffix.lower() == ".ply":
+        size, head = _head(path)
+        counts, layout = _check_ply_header(path, head, size)
+        points = counts.get("vertex", 0)
+    else:
+        points = check_cloud_header(path)
+    if points == 0:
         raise FrameError(f"{path}: cloud is empty (the header declares 0 points)")
+    if layout is not None and _open3d_cannot_read(layout):  # valid, but Open3D aborts on it
+        if not layout.vertex_first:
+            order = " ".join(n for n, _ in layout.properties)
+            raise FrameError(
+                f"{path}: PLY vertex properties in the order {order} (z before x or y) with the vertex element "
+                "not first or holding a list: Open3D cannot read it (RPly aborts); write x, y, z in that order"
+            )
+        pts = _read_ply_vertices(path, layout)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        if len(pts) == 0:
+            raise FrameError(f"{path}: cloud holds no finite point")
+        return pts
     pcd = read_with_open3d(
         path, "cloud", lambda: o3d.io.read_point_cloud(str(path), remove_nan_points=True, remove_infinite_points=True)
     )
