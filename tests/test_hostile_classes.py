@@ -2196,3 +2196,60 @@ def test_an_ascii_pcd_whose_rows_match_is_read(tmp_path, end):
     from evland3d.io.cloud import read_cloud_points
 
     assert len(read_cloud_points(_pcd_ascii(tmp_path / "c.pcd", _XYZ, len(_XYZ), end))) == len(_XYZ)
+
+
+def test_camera_json_distortion_and_unknown_keys_are_one_warning(tmp_path, caplog):
+    rec = _tum_copy(tmp_path)
+    cam = json.loads((rec / "camera.json").read_text())
+    path = _camera_json(rec, json.dumps({**cam, "distortion_coeffs": [0.9, 0.5, 0, 0, 0], "depht_unit": "mm"}))
+    with caplog.at_level("WARNING"):
+        open_source(str(rec)).close()
+    said = [r.getMessage() for r in caplog.records if str(path) in r.getMessage()]
+    assert len(said) == 1, said
+    assert "'distortion_coeffs' = [0.9, 0.5, 0, 0, 0] is not undone" in said[0] and "'depht_unit' ignored" in said[0]
+
+
+def test_camera_json_zero_distortion_and_open3ds_own_keys_say_nothing(tmp_path, caplog):
+    rec = _tum_copy(tmp_path)
+    cam = json.loads((rec / "camera.json").read_text())
+    extra = {"distortion_coeffs": [0, 0, 0, 0, 0], "class_name": "PinholeCameraIntrinsic", "version_major": 1}
+    _camera_json(rec, json.dumps({**cam, **extra}))
+    with caplog.at_level("WARNING"):
+        open_source(str(rec)).close()
+    assert not [r for r in caplog.records if "camera.json" in r.getMessage()]
+
+
+def _camera_info(ros1: bool, binning=(0, 0), roi=(0, 0, 0, 0)):
+    from types import SimpleNamespace
+
+    k = [300.0, 0, 320, 0, 300.0, 240, 0, 0, 1]
+    x, y, w, h = roi
+    msg = SimpleNamespace(width=640, height=480, distortion_model="plumb_bob", binning_x=binning[0])
+    msg.binning_y = binning[1]
+    msg.roi = SimpleNamespace(x_offset=x, y_offset=y, width=w, height=h, do_rectify=False)
+    setattr(msg, "K" if ros1 else "k", k)
+    return msg
+
+
+@pytest.mark.parametrize("ros1", [True, False])
+@pytest.mark.parametrize(
+    ("binning", "roi", "says"),
+    [
+        ((2, 2), (0, 0, 0, 0), "binning_x=2, binning_y=2"),
+        ((1, 4), (0, 0, 0, 0), "binning_x=1, binning_y=4"),
+        ((0, 0), (100, 50, 320, 240), "x_offset=100, y_offset=50, 320x240"),
+        ((0, 0), (0, 0, 320, 240), "region of interest"),
+    ],
+)
+def test_a_camera_info_with_binning_or_a_roi_is_refused_not_ignored(ros1, binning, roi, says):
+    from evland3d.io.ros_messages import camera_intrinsics
+
+    with pytest.raises(ValueError, match=says):
+        camera_intrinsics(_camera_info(ros1, binning, roi))
+
+
+@pytest.mark.parametrize(("binning", "roi"), [((0, 0), (0, 0, 0, 0)), ((1, 1), (0, 0, 640, 480))])
+def test_a_camera_info_without_binning_or_roi_is_read(binning, roi):
+    from evland3d.io.ros_messages import camera_intrinsics
+
+    assert camera_intrinsics(_camera_info(False, binning, roi)).fx == 300.0

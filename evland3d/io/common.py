@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
 import sys
@@ -235,6 +236,7 @@ def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
             else "must be column-major [fx, 0, 0, 0, fy, 0, cx, cy, 1]"
         )
         raise SourceError(f"{path}: 'intrinsic_matrix' {layout}")
+    _warn_ignored_camera_keys(path, data)
     intr = CameraIntrinsics(w, h, K[0], K[4], K[6], K[7])  # column-major 3x3
     problem = intrinsics_problem(intr)
     if problem is not None:
@@ -253,6 +255,31 @@ def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
         if problem is not None:
             raise SourceError(f"{path}: {problem}")
     return intr, scale
+
+
+#: the keys of camera.json that are read, and those of Open3D's own file that say nothing of the camera
+CAMERA_JSON_KEYS = ("width", "height", "intrinsic_matrix", "depth_scale")
+_OPEN3D_JSON_KEYS = ("class_name", "version_major", "version_minor")
+
+
+def _warn_ignored_camera_keys(path: Path, data: dict) -> None:
+    """One warning for what camera.json holds but nothing reads: distortion (not undone) and unknown keys."""
+    ignored = [k for k in data if k not in CAMERA_JSON_KEYS and k not in _OPEN3D_JSON_KEYS]
+    distortion = [k for k in ignored if "dist" in k.lower() or k in ("D", "d", "coeffs", "k1", "k2", "p1", "p2")]
+    said = []
+    for k in distortion:
+        v = data[k]
+        values = v if isinstance(v, list) else [v]
+        if all(isinstance(x, (int, float)) and x == 0 for x in values):
+            continue  # zero distortion: nothing to undo
+        said.append(f"distortion {k!r} = {json.dumps(v)[:80]} is not undone (the depth image is taken as rectified)")
+    unknown = [k for k in ignored if k not in distortion]
+    if unknown:
+        said.append(
+            f"unknown key(s) {', '.join(repr(k) for k in unknown)} ignored (read: {', '.join(CAMERA_JSON_KEYS)})"
+        )
+    if said:
+        log.warning("%s: %s", path, "; ".join(said))
 
 
 def nearest_index(stamps: np.ndarray, t: float, window_s: float = ASSOCIATION_WINDOW_S) -> int | None:

@@ -135,7 +135,29 @@ def camera_intrinsics(msg) -> CameraIntrinsics:
     problem = intrinsics_problem(intr)
     if problem is not None:
         raise ValueError(f"no valid intrinsics: {problem}")
+    problem = binning_or_roi_problem(msg)
+    if problem is not None:
+        raise ValueError(problem)
     return intr
+
+
+def binning_or_roi_problem(msg) -> str | None:
+    """Why a CameraInfo's binning or region of interest makes its K unusable as it is, or None.
+
+    K is the full sensor's; a binned image (``binning_x``/``binning_y`` > 1) or a cropped one (a
+    ``roi`` other than the whole image) needs K scaled or shifted. Refused rather than applied:
+    no depth camera driver we read sets them, and a guess would move every point.
+    """
+    bx, by = int(getattr(msg, "binning_x", 0) or 0), int(getattr(msg, "binning_y", 0) or 0)
+    if bx > 1 or by > 1:
+        return f"binning_x={bx}, binning_y={by}: K is the unbinned sensor's (binned depth is not supported)"
+    roi = getattr(msg, "roi", None)
+    if roi is not None:
+        x, y, w, h = (int(getattr(roi, f, 0) or 0) for f in ("x_offset", "y_offset", "width", "height"))
+        whole = (w, h) in ((0, 0), (int(msg.width), int(msg.height)))
+        if x or y or not whole:
+            return f"a region of interest (x_offset={x}, y_offset={y}, {w}x{h}): a cropped image is not supported"
+    return None
 
 
 def distortion_of(msg) -> tuple[str, list[float]]:
