@@ -2253,3 +2253,52 @@ def test_a_camera_info_without_binning_or_roi_is_read(binning, roi):
     from evland3d.io.ros_messages import camera_intrinsics
 
     assert camera_intrinsics(_camera_info(False, binning, roi)).fx == 300.0
+
+
+@pytest.mark.parametrize("name", ["depth.txt", "camera.json", "groundtruth.txt", "accelerometer.txt", "rgb.txt"])
+def test_a_utf8_byte_order_mark_in_any_metadata_file_is_no_text(tmp_path, name):
+    rec = _tum_copy(tmp_path)
+    path = rec / name
+    plain = open_source(str(rec)).describe()
+    path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
+    assert open_source(str(rec)).describe() == plain
+
+
+def test_a_float_tiff_named_png_says_what_it_is(tmp_path):
+    from PIL import Image
+
+    rec = _tum_copy(tmp_path)
+    first = sorted((rec / "depth").iterdir())[0]
+    Image.fromarray(np.full((480, 640), 4.0, np.float32)).save(first, format="TIFF")
+    reader = open_source(str(rec))
+    with pytest.raises(FrameError) as exc:
+        reader.read(0)
+    reader.close()
+    assert str(exc.value).startswith(f"{first}: a 32-bit float TIFF named .png, not a 16-bit PNG"), exc.value
+
+
+@pytest.mark.parametrize(
+    ("faces", "says"),
+    [
+        ("f 1 2 3\nf 1 3 99999\n", ":6: face index 99999 is outside the file's 4 vertices"),
+        ("f 1 2 3\nf 0 3 4\n", ":6: face index 0 is outside"),
+        ("f -4 -3 -2\nf -9 -2 -1\n", ":6: face index -9 is outside"),
+        ("f 1/1 2/2 3/3\nf 1/1 3/3 5/5\n", ":6: face index 5 is outside"),
+    ],
+)
+def test_an_obj_face_naming_no_vertex_is_one_line_naming_the_line(tmp_path, faces, says):
+    from evland3d.sim.scenes.mesh_file import MeshFileError, mesh_file_scene
+
+    path = tmp_path / "m.obj"
+    path.write_text("v -10 -10 0\nv 10 -10 0\nv 10 10 0\nv -10 10 0\n" + faces)
+    with pytest.raises(MeshFileError) as exc:
+        mesh_file_scene(path)
+    assert str(exc.value).startswith(f"{path}{says}"), exc.value
+
+
+def test_an_obj_with_relative_indices_is_read(tmp_path):
+    from evland3d.sim.scenes.mesh_file import mesh_file_scene
+
+    path = tmp_path / "m.obj"
+    path.write_text("v -10 -10 0\nv 10 -10 0\nv 10 10 0\nv -10 10 0\nf -4 -3 -2\nf -4 -2 -1\n")
+    assert mesh_file_scene(path) is not None

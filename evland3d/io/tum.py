@@ -144,6 +144,11 @@ class TumReader(Reader):
         raw = read_image(path, cv2.IMREAD_UNCHANGED, "depth image")
         if raw is None:
             raise FrameError(f"{path}: cannot decode the depth image")
+        if raw.dtype.kind == "f" and path.suffix.lower() == ".png":  # decoded by content: a TIFF
+            raise FrameError(
+                f"{path}: a {8 * raw.dtype.itemsize}-bit float TIFF named .png, not a 16-bit PNG; name it .tiff "
+                "(a float depth image is read as value / depth_scale: depth_scale 1 for metres)"
+            )
         if raw.ndim != 2:
             raise FrameError(f"{path}: depth image must have one channel, got shape {raw.shape}")
         i = self.intrinsics

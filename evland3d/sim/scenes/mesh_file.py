@@ -76,6 +76,9 @@ def mesh_file_scene(path: str | Path) -> Scene:
     if len(tris) == 0:
         if len(verts):
             raise MeshFileError(f"{path}: {len(verts)} vertices but no triangles (a point cloud?), not a triangle mesh")
+        bad = _obj_index_problem(path) if suffix == ".obj" else None
+        if bad is not None:  # Open3D drops the whole mesh for one bad index, and says so only in a warning
+            raise MeshFileError(f"{path}:{bad}")
         raise MeshFileError(f"{path}: no triangles could be read (not a triangle mesh, or an empty one)")
     if not np.isfinite(verts).all():
         raise MeshFileError(f"{path}: mesh has non-finite vertex coordinates")
@@ -89,3 +92,31 @@ def mesh_file_scene(path: str | Path) -> Scene:
         raise MeshFileError(f"{path}: mesh has no extent in x/y (all vertices on one vertical line or plane)")
     regions = {"extent": (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))}
     return Scene(path.stem, finish_mesh(mesh), [], [], regions)
+
+
+def _obj_index_problem(path: Path) -> str | None:
+    """``"LINE: face index I is outside ..."`` for the first face of an OBJ naming no vertex of the file, or None.
+
+    Positive indices count from 1 over the file's vertices; negative ones back from the vertices before the face.
+    """
+    try:
+        lines = path.read_bytes().decode("utf-8", "replace").splitlines()
+    except OSError:
+        return None
+    total = sum(1 for line in lines if line.startswith("v ") or line.startswith("v\t"))
+    seen = 0
+    for no, line in enumerate(lines, 1):
+        w = line.split()
+        if not w:
+            continue
+        if w[0] == "v":
+            seen += 1
+        elif w[0] == "f":
+            for token in w[1:]:
+                try:
+                    i = int(token.split("/")[0])
+                except ValueError:
+                    return f"{no}: face vertex {token!r} is not an index"
+                if i == 0 or i > total or i < -seen:
+                    return f"{no}: face index {i} is outside the file's {total} vertices (OBJ counts from 1)"
+    return None
