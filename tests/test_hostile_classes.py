@@ -17,7 +17,11 @@ Each test draws or lists the members of one class, so a new member goes through 
   bag errors (unusable CameraInfo, a corrupt compressedDepth PNG) in one line naming the bag; outputs
   through a dangling link, whole-file results on a full disk, signing key files that hold no key, two runs
   into one --live-record, a stopped evaluation's finished jobs, a --scheduler where no Dask scheduler
-  answers.
+  answers; paths that are not UTF-8 (real processes: OpenCV segfaulted), JSON keys given twice,
+  accelerometers that read no gravity or point it up, images larger than any depth camera's and
+  MemoryError in a frame, a depth.txt into nothing, clouds Open3D misreads (z before x, fewer PCD rows,
+  a coordinate twice), camera metadata ignored silently (distortion, unknown keys, binning, ROI), and
+  messages that named the wrong cause (a BOM, an OBJ face index, a float TIFF named .png).
 """
 
 from __future__ import annotations
@@ -1046,13 +1050,13 @@ def test_a_float64_tiff_depth_image_of_the_camera_size_is_read(tmp_path):
 
     rec = _tum_copy(tmp_path)
     first = sorted((rec / "depth").iterdir())[0]
-    depth = np.full((480, 640), 1.5, np.float64)
+    depth = np.full((480, 640), 1500.0, np.float64)  # the recording's units: 1.5 m at depth_scale 1000
     assert cv2.imwrite(str(first.with_suffix(".tiff")), depth)
     first.with_suffix(".tiff").rename(first)
     reader = open_source(str(rec))
     got = reader.read(0).depth_m
     reader.close()
-    assert got.shape == (480, 640) and np.allclose(got * reader.depth_scale, 1.5)
+    assert got.shape == (480, 640) and np.allclose(got * reader.depth_scale, 1500.0)
 
 
 def test_a_decoder_error_is_the_frames_error_naming_it(tmp_path, monkeypatch):
@@ -2264,7 +2268,7 @@ def test_a_utf8_byte_order_mark_in_any_metadata_file_is_no_text(tmp_path, name):
     assert open_source(str(rec)).describe() == plain
 
 
-def test_a_float_tiff_named_png_says_what_it_is(tmp_path):
+def test_a_float_tiff_in_metres_read_with_an_integer_scale_says_what_it_is(tmp_path):
     from PIL import Image
 
     rec = _tum_copy(tmp_path)
@@ -2274,7 +2278,15 @@ def test_a_float_tiff_named_png_says_what_it_is(tmp_path):
     with pytest.raises(FrameError) as exc:
         reader.read(0)
     reader.close()
-    assert str(exc.value).startswith(f"{first}: a 32-bit float TIFF named .png, not a 16-bit PNG"), exc.value
+    assert str(exc.value).startswith(
+        f"{first}: a 32-bit float TIFF named .png (not a 16-bit PNG) whose values look like metres"
+    ), exc.value
+    assert "give depth_scale 1 in camera.json" in str(exc.value)
+    cam = json.loads((rec / "camera.json").read_text())
+    _camera_json(rec, json.dumps({**cam, "depth_scale": 1}))  # the way out it names: read, in metres
+    reader = open_source(str(rec))
+    assert np.allclose(reader.read(0).depth_m, 4.0)
+    reader.close()
 
 
 @pytest.mark.parametrize(

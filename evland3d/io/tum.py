@@ -33,6 +33,8 @@ TUM_DEPTH_SCALE = 5000.0
 #: when this many first listed depth images (or all, if fewer) are missing, the folder is refused at once:
 #: a depth.txt of 2,000,000 lines into nothing took 47 s to skip frame by frame before the one error line
 MISSING_FIRST_FRAMES = 100
+#: nearer than any depth camera measures (m): a float image read to this is in other units than depth_scale says
+FLOAT_METRES_MIN_M = 0.05
 
 
 class TumReader(Reader):
@@ -144,11 +146,6 @@ class TumReader(Reader):
         raw = read_image(path, cv2.IMREAD_UNCHANGED, "depth image")
         if raw is None:
             raise FrameError(f"{path}: cannot decode the depth image")
-        if raw.dtype.kind == "f" and path.suffix.lower() == ".png":  # decoded by content: a TIFF
-            raise FrameError(
-                f"{path}: a {8 * raw.dtype.itemsize}-bit float TIFF named .png, not a 16-bit PNG; name it .tiff "
-                "(a float depth image is read as value / depth_scale: depth_scale 1 for metres)"
-            )
         if raw.ndim != 2:
             raise FrameError(f"{path}: depth image must have one channel, got shape {raw.shape}")
         i = self.intrinsics
@@ -162,9 +159,29 @@ class TumReader(Reader):
                 raise FrameError(
                     f"{path}: {int(bad.sum())} depth values are NaN, inf or negative (use 0 for no return)"
                 )
+            self._refuse_float_metres(path, raw)
         elif raw.dtype != np.uint16:
             raise FrameError(f"{path}: unsupported depth pixel type {raw.dtype}")
         return raw.astype(np.float32) / np.float32(self.depth_scale)
+
+    def _refuse_float_metres(self, path: Path, raw: np.ndarray) -> None:
+        """FrameError for a float depth image in metres read with a scale for integer units.
+
+        A float TIFF (decoded by content, whatever its name) is read as value / depth_scale, like
+        the PNG. Values like metres (median 0.1-100) that this makes closer than any depth camera
+        measures (< ``FLOAT_METRES_MIN_M``) said only "no valid depth in range" further on.
+        """
+        positive = raw[raw > 0]
+        if positive.size == 0:
+            return
+        median = float(np.median(positive))
+        if 0.1 <= median <= 100 and median / self.depth_scale < FLOAT_METRES_MIN_M:
+            named = " named .png" if path.suffix.lower() == ".png" else ""
+            raise FrameError(
+                f"{path}: a {8 * raw.dtype.itemsize}-bit float TIFF{named} (not a 16-bit PNG) whose values look "
+                f"like metres (median {median:.3g}), read as value / depth_scale {self.depth_scale:g} = "
+                f"{median / self.depth_scale:.3g} m; give depth_scale 1 in camera.json for depth in metres"
+            )
 
     def _check_size(self, path: Path) -> None:
         """Refuse a depth image whose header size differs from the camera model, before decoding it.
