@@ -106,6 +106,7 @@ def test_a_failing_run_into_an_earlier_runs_folder_leaves_no_stale_decision(tmp_
     bad = tmp_path / "bad"
     bad.mkdir()
     (bad / "depth.txt").write_text("1.0 missing.png\n")
+    (bad / "missing.png").write_bytes(b"not an image")  # a frame that fails (one not there: refused at open)
     code, err = _run(["process", str(bad), "--out", str(out), "--no-progress"], capsys)
     assert code == 2 and "missing.png" in _one_line(err)
     assert not (out / "decision.json").exists() and not (out / "belief.npz").exists()
