@@ -1900,14 +1900,23 @@ NOT_UTF8 = os.fsdecode(b"bad\xff\xfename")  # lone surrogates in Python's str: c
 
 
 @pytest.mark.parametrize("where", ["recording", "parent folder"])
-@pytest.mark.parametrize("command", ["process", "inspect", "onboard"])
+@pytest.mark.parametrize(
+    "command",
+    [
+        "process",
+        "onboard",
+        pytest.param("process --report", marks=pytest.mark.slow),
+        pytest.param("inspect", marks=pytest.mark.slow),
+    ],
+)
 def test_a_recording_path_that_is_not_utf8_is_read_in_a_real_process(tmp_path, where, command):
     rec = tmp_path / NOT_UTF8 if where == "recording" else tmp_path / NOT_UTF8 / "rec"
     rec.parent.mkdir(parents=True, exist_ok=True)
     shutil.copytree(SAMPLE, rec)
     out = tmp_path / "o"
     args = {
-        "process": ["process", rec, "--out", out, "--no-progress", "--report"],
+        "process": ["process", rec, "--out", out, "--no-progress"],
+        "process --report": ["process", rec, "--out", out, "--no-progress", "--report"],  # the panels' titles
         "inspect": ["inspect", rec, "--out", out],
         "onboard": ["onboard", "--source", rec, "--dry-run", "--log", tmp_path / "x.jsonl"],
     }[command]
