@@ -17,7 +17,11 @@ Each test draws or lists the members of one class, so a new member goes through 
   bag errors (unusable CameraInfo, a corrupt compressedDepth PNG) in one line naming the bag; outputs
   through a dangling link, whole-file results on a full disk, signing key files that hold no key, two runs
   into one --live-record, a stopped evaluation's finished jobs, a --scheduler where no Dask scheduler
-  answers.
+  answers; paths that are not UTF-8 (real processes: OpenCV segfaulted), JSON keys given twice,
+  accelerometers that read no gravity or point it up, images larger than any depth camera's and
+  MemoryError in a frame, a depth.txt into nothing, clouds Open3D misreads (z before x, fewer PCD rows,
+  a coordinate twice), camera metadata ignored silently (distortion, unknown keys, binning, ROI), and
+  messages that named the wrong cause (a BOM, an OBJ face index, a float TIFF named .png).
 """
 
 from __future__ import annotations
@@ -744,6 +748,9 @@ def test_a_recording_of_only_bad_frames_is_one_error_line(tmp_path, kind):
     p = _process(rec, tmp_path)
     assert p.returncode == 2
     line = _one_line(p.stderr)
+    if kind == "missing":  # every listed image missing: refused when the folder is opened
+        assert line.startswith(f"evland3d: error: {rec / 'depth.txt'}: the first {len(pngs)} depth images"), line
+        return
     assert line.startswith(f"evland3d: error: {pngs[0]}") and f"(and {len(pngs) - 1} more unusable frames)" in line
 
 
@@ -1019,20 +1026,20 @@ BOMBS = {
 
 @pytest.mark.parametrize("kind", sorted(BOMBS))
 def test_a_depth_image_claiming_another_size_in_any_format_is_skipped_before_decoding(tmp_path, kind, monkeypatch):
-    import cv2
+    from evland3d.io import common
 
     rec = _tum_copy(tmp_path)
     first = sorted((rec / "depth").iterdir())[0]  # keeps its .png name: the decoder goes by content
     first.write_bytes(BOMBS[kind])
     decoded = []
-    real_imread = cv2.imread
-    monkeypatch.setattr(cv2, "imread", lambda path, *a: decoded.append(path) or real_imread(path, *a))
+    real_decode = common.decode_image
+    monkeypatch.setattr(common, "decode_image", lambda data, *a: decoded.append(bytes(data)) or real_decode(data, *a))
     with _within(10):
         reader = open_source(str(rec))
         with pytest.raises(FrameError) as exc:
             reader.read(0)
         assert str(first) in str(exc.value) and "\n" not in str(exc.value), exc.value
-        assert str(first) not in decoded  # refused from its header, never given to the decoder
+        assert BOMBS[kind] not in decoded  # refused from its header, never given to the decoder
         assert reader.read(1).depth_m.shape == (480, 640)
         reader.close()
 
@@ -1043,13 +1050,13 @@ def test_a_float64_tiff_depth_image_of_the_camera_size_is_read(tmp_path):
 
     rec = _tum_copy(tmp_path)
     first = sorted((rec / "depth").iterdir())[0]
-    depth = np.full((480, 640), 1.5, np.float64)
+    depth = np.full((480, 640), 1500.0, np.float64)  # the recording's units: 1.5 m at depth_scale 1000
     assert cv2.imwrite(str(first.with_suffix(".tiff")), depth)
     first.with_suffix(".tiff").rename(first)
     reader = open_source(str(rec))
     got = reader.read(0).depth_m
     reader.close()
-    assert got.shape == (480, 640) and np.allclose(got * reader.depth_scale, 1.5)
+    assert got.shape == (480, 640) and np.allclose(got * reader.depth_scale, 1500.0)
 
 
 def test_a_decoder_error_is_the_frames_error_naming_it(tmp_path, monkeypatch):
@@ -1058,10 +1065,10 @@ def test_a_decoder_error_is_the_frames_error_naming_it(tmp_path, monkeypatch):
     rec = _tum_copy(tmp_path)
     first = sorted((rec / "depth").iterdir())[0]
 
-    def refuse(path, *a):
+    def refuse(data, *a):
         raise cv2.error("OpenCV(4.x) loadsave.cpp:77: error: (-215:Assertion failed) pixels <= CV_IO_MAX_IMAGE_PIXELS")
 
-    monkeypatch.setattr(cv2, "imread", refuse)
+    monkeypatch.setattr(cv2, "imdecode", refuse)
     reader = open_source(str(rec))
     with pytest.raises(FrameError, match="cannot decode the depth image") as exc:
         reader.read(0)
@@ -1873,3 +1880,446 @@ def test_the_dask_engine_without_the_dask_extra_is_one_line(tmp_path, capsys, mo
     assert _one_line(capsys.readouterr().err) == (
         "evland3d: error: --engine dask needs dask.distributed: pip install 'evland3d[dask]'"
     )
+
+
+# ------------------------------------------------------------------------ issue 14, the third pass (g3)
+
+
+def _cli(args: list, timeout: int = 120) -> subprocess.CompletedProcess:
+    """A real ``evland3d`` process: a crash of a native library (SIGSEGV) is its exit code, not pytest's."""
+    return subprocess.run(
+        [sys.executable, "-m", "evland3d", *args],
+        env=ENV,
+        capture_output=True,
+        timeout=timeout,
+        cwd=tempfile.gettempdir(),
+    )
+
+
+NOT_UTF8 = os.fsdecode(b"bad\xff\xfename")  # lone surrogates in Python's str: cv2.imread crashed on them
+
+
+@pytest.mark.parametrize("where", ["recording", "parent folder"])
+@pytest.mark.parametrize(
+    "command",
+    [
+        "process",
+        "onboard",
+        pytest.param("process --report", marks=pytest.mark.slow),
+        pytest.param("inspect", marks=pytest.mark.slow),
+    ],
+)
+def test_a_recording_path_that_is_not_utf8_is_read_in_a_real_process(tmp_path, where, command):
+    rec = tmp_path / NOT_UTF8 if where == "recording" else tmp_path / NOT_UTF8 / "rec"
+    rec.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copytree(SAMPLE, rec)
+    out = tmp_path / "o"
+    args = {
+        "process": ["process", rec, "--out", out, "--no-progress"],
+        "process --report": ["process", rec, "--out", out, "--no-progress", "--report"],  # the panels' titles
+        "inspect": ["inspect", rec, "--out", out],
+        "onboard": ["onboard", "--source", rec, "--dry-run", "--log", tmp_path / "x.jsonl"],
+    }[command]
+    p = _cli(args)
+    assert p.returncode == 0, (p.returncode, p.stderr.decode(errors="replace")[-2000:])  # -11: SIGSEGV
+    assert b"Traceback" not in p.stderr
+
+
+@pytest.mark.parametrize("kind", ["cloud", "cloud folder", "scene mesh"])
+def test_cloud_and_mesh_paths_that_are_not_utf8_are_read(tmp_path, kind):
+    import open3d as o3d
+
+    folder = tmp_path / NOT_UTF8
+    folder.mkdir()
+    if kind == "scene mesh":
+        from evland3d.sim.scenes.mesh_file import mesh_file_scene
+
+        mesh = o3d.geometry.TriangleMesh.create_box(4.0, 4.0, 0.1)
+        path = folder / f"{NOT_UTF8}.obj"
+        assert o3d.io.write_triangle_mesh(str(path), mesh)
+        assert mesh_file_scene(str(path)) is not None
+        return
+    g = np.stack(np.meshgrid(np.linspace(-1, 1, 60), np.linspace(-1, 1, 60)), -1).reshape(-1, 2)
+    pts = np.c_[g, np.full(len(g), -2.0)]
+    path = folder / f"{NOT_UTF8}.ply"
+    assert o3d.io.write_point_cloud(str(path), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
+    reader = open_source(str(folder if kind == "cloud folder" else path))
+    assert len(reader.read(0).points) == len(pts)
+    reader.close()
+
+
+def test_no_reader_gives_opencv_a_path():
+    """Every image goes through ``io.common.read_image`` (Python reads, ``cv2.imdecode`` decodes)."""
+    offenders = [
+        f"{p.relative_to(ROOT)}:{no}"
+        for p in (ROOT / "evland3d").rglob("*.py")
+        for no, line in enumerate(p.read_text().splitlines(), 1)
+        if "cv2.imread(" in line or "cv2.imwrite(" in line
+    ]
+    assert not offenders, offenders
+
+
+def _camera_json(rec: Path, text: str) -> Path:
+    (rec / "camera.json").write_text(text)
+    return rec / "camera.json"
+
+
+@pytest.mark.parametrize("key", ["intrinsic_matrix", "depth_scale", "width"])
+def test_a_json_key_given_twice_is_one_error_naming_the_file_and_the_key(tmp_path, key):
+    rec = _tum_copy(tmp_path)
+    cam = json.loads((rec / "camera.json").read_text())
+    again = {"intrinsic_matrix": [300, 0, 0, 0, 300, 0, 320, 240, 1], "depth_scale": 1000, "width": 640}[key]
+    body = json.dumps(cam)[:-1] + f', "{key}": {json.dumps(again)}}}'
+    path = _camera_json(rec, body)
+    with pytest.raises(SourceError) as exc:
+        open_source(str(rec))
+    assert str(exc.value) == f"{path}: key '{key}' is given twice (which one is the camera's?)"
+
+
+def test_every_json_input_goes_through_the_one_strict_parser():
+    from evland3d.inputs import DuplicateKey, loads_json
+
+    with pytest.raises(DuplicateKey):
+        loads_json('{"a": {"b": 1, "b": 2}}')  # at any depth
+    assert loads_json('{"a": 1, "b": [{"a": 2}]}') == {"a": 1, "b": [{"a": 2}]}
+    offenders = [
+        f"{p.relative_to(ROOT)}:{no}"
+        for p in (ROOT / "evland3d").rglob("*.py")
+        for no, line in enumerate(p.read_text().splitlines(), 1)
+        if ("json.load(" in line or "json.loads(" in line) and p.name not in ("inputs.py", "cli.py", "panels.py")
+    ]
+    assert not offenders, offenders  # cli.py and panels.py read only our own results
+
+
+def _accelerometer(rec: Path, scale: np.ndarray) -> Path:
+    """The recording's accelerometer.txt with each axis multiplied by ``scale``; its pose file removed."""
+    (rec / "groundtruth.txt").unlink()
+    path = rec / "accelerometer.txt"
+    out = []
+    for line in path.read_text().splitlines():
+        f = line.split()
+        if line.startswith("#") or len(f) != 4:
+            out.append(line)
+            continue
+        a = np.array([float(v) for v in f[1:]]) * scale
+        out.append(f"{f[0]} {a[0]:.6f} {a[1]:.6f} {a[2]:.6f}")
+    path.write_text("\n".join(out) + "\n")
+    return path
+
+
+@pytest.mark.parametrize(
+    ("scale", "g"), [((0, 0, 0), "= 0 g"), ((100, 100, 100), "= 100 g"), ((0.3, 0.3, 0.3), "= 0.3 g")]
+)
+def test_an_accelerometer_that_reads_no_gravity_is_one_error_naming_the_file_and_line(tmp_path, scale, g):
+    rec = _tum_copy(tmp_path)
+    path = _accelerometer(rec, np.array(scale, float))
+    with pytest.raises(SourceError) as exc:
+        open_source(str(rec))
+    msg = str(exc.value)
+    assert msg.startswith(f"{path}:4: specific force") and g in msg and "0.5-2 g" in msg and "\n" not in msg, msg
+
+
+def test_an_inverted_accelerometer_is_refused_as_gravity_pointing_up(tmp_path, capsys):
+    rec = _tum_copy(tmp_path)
+    _accelerometer(rec, np.array([1.0, 1.0, -1.0]))
+    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert "gravity points up: accelerometer sign or axes wrong?" in line and str(rec) in line, line
+
+
+def test_the_upright_accelerometer_still_gives_the_site_below_the_camera(tmp_path):
+    rec = _tum_copy(tmp_path)
+    _accelerometer(rec, np.array([1.0, 1.0, 1.0]))
+    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 0
+    site = json.loads((tmp_path / "o" / "decision.json").read_text())
+    assert site["site"]["center_world"][2] < -3.0, site  # the floor, 4 m below the camera
+
+
+@pytest.mark.parametrize("accel", [(0.0, 0.0, 0.0), (0.0, 0.0, -981.0), (0.0, np.nan, -9.8)])
+def test_every_sources_frame_accelerometer_goes_through_the_one_check(accel):
+    """A bag, a live camera or a SITL frame: the pipeline's pose step refuses it naming the frame's source."""
+    from evland3d.pipeline import SitePipeline
+    from evland3d.types import CameraIntrinsics, Frame
+
+    pipe = SitePipeline(load_config(None))
+    frame = Frame(
+        index=3,
+        timestamp=0.3,
+        source="some.bag",
+        depth_m=np.full((48, 64), 2.0, np.float32),
+        intrinsics=CameraIntrinsics(64, 48, 50.0, 50.0, 32.0, 24.0),
+        accel_cam=np.array(accel),
+    )
+    with pytest.raises(FrameError, match=r"^some\.bag: frame 3: accelerometer: specific force .* 0\.5-2 g"):
+        pipe.world_points(frame)
+
+
+@pytest.mark.parametrize(("w", "h"), [(12000, 12000), (4097, 480), (640, 5000), (4096, 4097)])
+def test_an_image_larger_than_any_depth_cameras_is_refused_by_the_one_camera_check(tmp_path, w, h):
+    from evland3d.geometry.camera import intrinsics_problem
+    from evland3d.types import CameraIntrinsics
+
+    assert "not plausible for a depth camera" in intrinsics_problem(CameraIntrinsics(w, h, w / 2, w / 2, w / 2, h / 2))
+    rec = _tum_copy(tmp_path)
+    path = _camera_json(
+        rec,
+        json.dumps(
+            {
+                "width": w,
+                "height": h,
+                "intrinsic_matrix": [w / 2, 0, 0, 0, w / 2, 0, w / 2, h / 2, 1],
+                "depth_scale": 1000,
+            }
+        ),
+    )
+    with pytest.raises(SourceError, match=f"^{path}: image size {w}x{h} is not plausible for a depth camera"):
+        open_source(str(rec))
+    from evland3d.types import CameraIntrinsics as K
+
+    assert intrinsics_problem(K(4096, 4096, 2048.0, 2048.0, 2048.0, 2048.0)) is None  # the bound itself
+
+
+@pytest.mark.parametrize("where", ["reading", "processing"])
+def test_a_frame_that_runs_out_of_memory_is_that_frames_error(tmp_path, monkeypatch, capsys, where):
+    from evland3d.io.tum import TumReader
+    from evland3d.pipeline import SitePipeline
+
+    def boom(self, *a):
+        if getattr(a[0], "index", a[0]) == 1:
+            raise MemoryError(
+                "Unable to allocate 537. MiB for an array with shape (12000, 12000) and data type float32"
+            )
+        return real(self, *a)
+
+    real = TumReader.read if where == "reading" else SitePipeline._step
+    monkeypatch.setattr(
+        TumReader if where == "reading" else SitePipeline, "read" if where == "reading" else "_step", boom
+    )
+    rec = _tum_copy(tmp_path)
+    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    lines = [json.loads(x) for x in (tmp_path / "o" / "frames.jsonl").read_text().splitlines()]
+    bad = [x for x in lines if x.get("skipped")]
+    assert len(bad) == 1 and "frame 1: out of memory" in bad[0]["error"] and "Unable to allocate" in bad[0]["error"], (
+        bad
+    )
+
+
+def test_a_depth_txt_into_nothing_is_refused_at_once_in_one_line(tmp_path, capsys):
+    from evland3d.io.tum import MISSING_FIRST_FRAMES
+
+    rec = _tum_copy(tmp_path)
+    shutil.rmtree(rec / "depth")
+    (rec / "groundtruth.txt").unlink()
+    (rec / "depth.txt").write_text("".join(f"{1000 + 0.1 * i:.6f} depth/x{i}.png\n" for i in range(200_000)))
+    t0 = time.perf_counter()
+    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert time.perf_counter() - t0 < 5  # was a frame-by-frame skip of every line (47 s for 2,000,000)
+    assert f"depth.txt: the first {MISSING_FIRST_FRAMES} depth images it lists are all missing" in line, line
+
+
+def test_some_missing_first_images_are_skipped_as_before(tmp_path):
+    from evland3d.io.tum import MISSING_FIRST_FRAMES
+
+    rec = _tum_copy(tmp_path)
+    lines = [x for x in (rec / "depth.txt").read_text().splitlines() if x and not x.startswith("#")]
+    t0 = float(lines[0].split()[0])
+    body = [f"{t0 - 20 + 0.1 * i:.3f} depth/none_{i}.png" for i in range(MISSING_FIRST_FRAMES - 1)] + lines
+    (rec / "depth.txt").write_text("\n".join(body) + "\n")
+    reader = open_source(str(rec))  # one image there among the first N: a recording with gaps, read
+    with pytest.raises(FrameError, match="not found"):
+        reader.read(0)
+    reader.close()
+
+
+def _ply(path: Path, fmt: str, props: list[str], rows: np.ndarray, before: str = "") -> Path:
+    head = f"ply\nformat {fmt} 1.0\n{before}element vertex {len(rows)}\n"
+    head += "".join(f"property float {p}\n" for p in props) + "end_header\n"
+    with open(path, "wb") as f:
+        f.write(head.encode())
+        if fmt == "ascii":
+            np.savetxt(f, rows, fmt="%.6f")
+        else:
+            f.write(rows.astype(">f4" if fmt == "binary_big_endian" else "<f4").tobytes())
+    return path
+
+
+_XYZ = np.random.default_rng(3).uniform(-2, 2, (300, 3)).astype(np.float32)
+
+
+@pytest.mark.parametrize("fmt", ["ascii", "binary_little_endian", "binary_big_endian"])
+@pytest.mark.parametrize("order", ["x y z", "z y x", "x z y", "y z x", "i z x y", "y x z i"])
+def test_a_valid_ply_is_read_alike_whatever_its_property_order(tmp_path, fmt, order):
+    from evland3d.io.cloud import read_cloud_points
+
+    props = order.split()
+    cols = {"x": _XYZ[:, 0], "y": _XYZ[:, 1], "z": _XYZ[:, 2], "i": np.ones(len(_XYZ), np.float32)}
+    path = _ply(tmp_path / "c.ply", fmt, props, np.stack([cols[p] for p in props], axis=1))
+    assert np.allclose(read_cloud_points(path), _XYZ, atol=1e-5)  # z before x or y: RPly "Aborted by user"
+
+
+def test_a_ply_open3d_cannot_read_and_we_cannot_either_says_why_in_one_line(tmp_path):
+    from evland3d.io.cloud import read_cloud_points
+
+    rows = _XYZ[:, ::-1]
+    path = _ply(tmp_path / "c.ply", "ascii", ["z", "y", "x"], rows, before="element camera 0\nproperty float k\n")
+    with pytest.raises(FrameError) as exc:
+        read_cloud_points(path)
+    assert "z before x or y" in str(exc.value) and "Open3D cannot read it" in str(exc.value), exc.value
+
+
+@pytest.mark.parametrize("kind", ["ply z twice", "ply x twice", "pcd z twice"])
+def test_a_cloud_declaring_a_coordinate_twice_is_refused(tmp_path, kind):
+    from evland3d.io.cloud import read_cloud_points
+
+    twice = kind.split()[1]
+    if kind.startswith("ply"):
+        path = _ply(tmp_path / "c.ply", "ascii", ["x", "y", "z", twice], np.c_[_XYZ, _XYZ[:, 2] + 5])
+    else:
+        path = tmp_path / "c.pcd"
+        head = "VERSION 0.7\nFIELDS x y z z\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\n"
+        path.write_text(head + f"WIDTH {len(_XYZ)}\nHEIGHT 1\nPOINTS {len(_XYZ)}\nDATA ascii\n")
+        with open(path, "a") as f:
+            np.savetxt(f, np.c_[_XYZ, _XYZ[:, 2] + 5], fmt="%.6f")
+    with pytest.raises(FrameError, match=f"declares '{twice}' twice"):
+        read_cloud_points(path)
+
+
+def _pcd_ascii(path: Path, rows: np.ndarray, claim: int, end: str = "\n") -> Path:
+    head = "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+    body = "\n".join(" ".join(f"{v:.5f}" for v in r) for r in rows) + end
+    path.write_text(head + f"WIDTH {claim}\nHEIGHT 1\nPOINTS {claim}\nDATA ascii\n" + body)
+    return path
+
+
+@pytest.mark.parametrize("missing", [1, 50, 150])
+def test_an_ascii_pcd_claiming_more_points_than_its_rows_is_refused_naming_it(tmp_path, missing):
+    from evland3d.io.cloud import read_cloud_points
+
+    path = _pcd_ascii(tmp_path / "c.pcd", _XYZ[: len(_XYZ) - missing], len(_XYZ))
+    with pytest.raises(FrameError) as exc:  # Open3D filled the missing points with (0, 0, 0)
+        read_cloud_points(path)
+    assert str(exc.value).startswith(f"{path}: PCD header claims {len(_XYZ)} points") and "rows" in str(exc.value)
+
+
+@pytest.mark.parametrize("end", ["\n", ""])
+def test_an_ascii_pcd_whose_rows_match_is_read(tmp_path, end):
+    from evland3d.io.cloud import read_cloud_points
+
+    assert len(read_cloud_points(_pcd_ascii(tmp_path / "c.pcd", _XYZ, len(_XYZ), end))) == len(_XYZ)
+
+
+def test_camera_json_distortion_and_unknown_keys_are_one_warning(tmp_path, caplog):
+    rec = _tum_copy(tmp_path)
+    cam = json.loads((rec / "camera.json").read_text())
+    path = _camera_json(rec, json.dumps({**cam, "distortion_coeffs": [0.9, 0.5, 0, 0, 0], "depht_unit": "mm"}))
+    with caplog.at_level("WARNING"):
+        open_source(str(rec)).close()
+    said = [r.getMessage() for r in caplog.records if str(path) in r.getMessage()]
+    assert len(said) == 1, said
+    assert "'distortion_coeffs' = [0.9, 0.5, 0, 0, 0] is not undone" in said[0] and "'depht_unit' ignored" in said[0]
+
+
+def test_camera_json_zero_distortion_and_open3ds_own_keys_say_nothing(tmp_path, caplog):
+    rec = _tum_copy(tmp_path)
+    cam = json.loads((rec / "camera.json").read_text())
+    extra = {"distortion_coeffs": [0, 0, 0, 0, 0], "class_name": "PinholeCameraIntrinsic", "version_major": 1}
+    _camera_json(rec, json.dumps({**cam, **extra}))
+    with caplog.at_level("WARNING"):
+        open_source(str(rec)).close()
+    assert not [r for r in caplog.records if "camera.json" in r.getMessage()]
+
+
+def _camera_info(ros1: bool, binning=(0, 0), roi=(0, 0, 0, 0)):
+    from types import SimpleNamespace
+
+    k = [300.0, 0, 320, 0, 300.0, 240, 0, 0, 1]
+    x, y, w, h = roi
+    msg = SimpleNamespace(width=640, height=480, distortion_model="plumb_bob", binning_x=binning[0])
+    msg.binning_y = binning[1]
+    msg.roi = SimpleNamespace(x_offset=x, y_offset=y, width=w, height=h, do_rectify=False)
+    setattr(msg, "K" if ros1 else "k", k)
+    return msg
+
+
+@pytest.mark.parametrize("ros1", [True, False])
+@pytest.mark.parametrize(
+    ("binning", "roi", "says"),
+    [
+        ((2, 2), (0, 0, 0, 0), "binning_x=2, binning_y=2"),
+        ((1, 4), (0, 0, 0, 0), "binning_x=1, binning_y=4"),
+        ((0, 0), (100, 50, 320, 240), "x_offset=100, y_offset=50, 320x240"),
+        ((0, 0), (0, 0, 320, 240), "region of interest"),
+    ],
+)
+def test_a_camera_info_with_binning_or_a_roi_is_refused_not_ignored(ros1, binning, roi, says):
+    from evland3d.io.ros_messages import camera_intrinsics
+
+    with pytest.raises(ValueError, match=says):
+        camera_intrinsics(_camera_info(ros1, binning, roi))
+
+
+@pytest.mark.parametrize(("binning", "roi"), [((0, 0), (0, 0, 0, 0)), ((1, 1), (0, 0, 640, 480))])
+def test_a_camera_info_without_binning_or_roi_is_read(binning, roi):
+    from evland3d.io.ros_messages import camera_intrinsics
+
+    assert camera_intrinsics(_camera_info(False, binning, roi)).fx == 300.0
+
+
+@pytest.mark.parametrize("name", ["depth.txt", "camera.json", "groundtruth.txt", "accelerometer.txt", "rgb.txt"])
+def test_a_utf8_byte_order_mark_in_any_metadata_file_is_no_text(tmp_path, name):
+    rec = _tum_copy(tmp_path)
+    path = rec / name
+    plain = open_source(str(rec)).describe()
+    path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
+    assert open_source(str(rec)).describe() == plain
+
+
+def test_a_float_tiff_in_metres_read_with_an_integer_scale_says_what_it_is(tmp_path):
+    from PIL import Image
+
+    rec = _tum_copy(tmp_path)
+    first = sorted((rec / "depth").iterdir())[0]
+    Image.fromarray(np.full((480, 640), 4.0, np.float32)).save(first, format="TIFF")
+    reader = open_source(str(rec))
+    with pytest.raises(FrameError) as exc:
+        reader.read(0)
+    reader.close()
+    assert str(exc.value).startswith(
+        f"{first}: a 32-bit float TIFF named .png (not a 16-bit PNG) whose values look like metres"
+    ), exc.value
+    assert "give depth_scale 1 in camera.json" in str(exc.value)
+    cam = json.loads((rec / "camera.json").read_text())
+    _camera_json(rec, json.dumps({**cam, "depth_scale": 1}))  # the way out it names: read, in metres
+    reader = open_source(str(rec))
+    assert np.allclose(reader.read(0).depth_m, 4.0)
+    reader.close()
+
+
+@pytest.mark.parametrize(
+    ("faces", "says"),
+    [
+        ("f 1 2 3\nf 1 3 99999\n", ":6: face index 99999 is outside the file's 4 vertices"),
+        ("f 1 2 3\nf 0 3 4\n", ":6: face index 0 is outside"),
+        ("f -4 -3 -2\nf -9 -2 -1\n", ":6: face index -9 is outside"),
+        ("f 1/1 2/2 3/3\nf 1/1 3/3 5/5\n", ":6: face index 5 is outside"),
+    ],
+)
+def test_an_obj_face_naming_no_vertex_is_one_line_naming_the_line(tmp_path, faces, says):
+    from evland3d.sim.scenes.mesh_file import MeshFileError, mesh_file_scene
+
+    path = tmp_path / "m.obj"
+    path.write_text("v -10 -10 0\nv 10 -10 0\nv 10 10 0\nv -10 10 0\n" + faces)
+    with pytest.raises(MeshFileError) as exc:
+        mesh_file_scene(path)
+    assert str(exc.value).startswith(f"{path}{says}"), exc.value
+
+
+def test_an_obj_with_relative_indices_is_read(tmp_path):
+    from evland3d.sim.scenes.mesh_file import mesh_file_scene
+
+    path = tmp_path / "m.obj"
+    path.write_text("v -10 -10 0\nv 10 -10 0\nv 10 10 0\nv -10 10 0\nf -4 -3 -2\nf -4 -2 -1\n")
+    assert mesh_file_scene(path) is not None

@@ -14,10 +14,11 @@ from pathlib import Path
 import numpy as np
 
 from evland3d import inputs
-from evland3d.errors import SourceError
-from evland3d.geometry.camera import MAX_IMAGE_SIDE_PX, depth_scale_problem, intrinsics_problem
+from evland3d.errors import FrameError, SourceError
+from evland3d.geometry.camera import depth_scale_problem, image_size_problem, intrinsics_problem
 from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS, pose_jumps, pose_problem
 from evland3d.geometry.frames import rotation_from_quaternion
+from evland3d.geometry.gravity import specific_force_problem
 from evland3d.types import CameraIntrinsics
 
 log = logging.getLogger(__name__)
@@ -33,6 +34,8 @@ IMU_WINDOW_S = 0.05
 #: largest metadata file read (depth.txt of a 24 h recording at 30 Hz is ~90 MB; camera.json a few hundred bytes)
 MAX_TEXT_BYTES = 256 << 20
 MAX_JSON_BYTES = 1 << 20
+#: largest image file read (a 16-bit 4096 x 4096 PNG stored uncompressed is 32 MiB)
+MAX_IMAGE_BYTES = 128 << 20
 
 
 def present(path: Path) -> bool:
@@ -57,7 +60,7 @@ def read_text_bounded(path: Path, limit: int = MAX_TEXT_BYTES) -> str:
     if len(raw) > limit:
         raise SourceError(f"{path}: larger than {limit >> 20} MiB, not a metadata file")
     try:
-        return raw.decode()
+        return raw.decode("utf-8-sig")  # a UTF-8 byte-order mark (Windows editors write one) is no text
     except UnicodeDecodeError:
         raise SourceError(f"{path}: cannot read (UnicodeDecodeError)") from None
 
@@ -168,15 +171,27 @@ def pose_matrix(t: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
 
 
 def read_accelerometer(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """``timestamp ax ay az`` lines: (timestamps (N,), specific force (N, 3) m/s^2, camera frame)."""
-    stamps, acc = [], []
+    """``timestamp ax ay az`` lines: (timestamps (N,), specific force (N, 3) m/s^2, camera frame).
+
+    A file whose median magnitude is no gravity reading (``gravity.specific_force_problem``: 0.5-2 g)
+    is a SourceError naming the first line out of range (single samples may spike with vibration).
+    """
+    stamps, acc, lines = [], [], []
     for no, fields in _data_lines(path):
         if len(fields) != 4:
             raise SourceError(f"{path}:{no}: expected 'timestamp ax ay az', got {len(fields)} fields")
         v = [_number(path, no, f) for f in fields]
         stamps.append(v[0])
         acc.append(v[1:])
-    return np.asarray(stamps, float), np.asarray(acc, float).reshape(-1, 3)
+        lines.append(no)
+    acc_a = np.asarray(acc, float).reshape(-1, 3)
+    if len(acc_a):
+        norms = np.linalg.norm(acc_a, axis=1)
+        if specific_force_problem(np.array([0.0, 0.0, np.median(norms)])) is not None:
+            k = next(i for i, a in enumerate(acc_a) if specific_force_problem(a) is not None)
+            median = f"median of the file {np.median(norms):.4g} m/s^2"
+            raise SourceError(f"{path}:{lines[k]}: {specific_force_problem(acc_a[k])} ({median})")
+    return np.asarray(stamps, float), acc_a
 
 
 def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
@@ -187,7 +202,9 @@ def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
     the zeros and the one belong raise SourceError naming the file.
     """
     try:
-        data = json.loads(read_text_bounded(path, MAX_JSON_BYTES))
+        data = inputs.loads_json(read_text_bounded(path, MAX_JSON_BYTES))
+    except inputs.DuplicateKey as exc:
+        raise SourceError(f"{path}: {exc} (which one is the camera's?)") from None
     except (ValueError, RecursionError) as exc:  # JSONDecodeError, an integer over 4300 digits, deep nesting
         raise SourceError(f"{path}: not valid JSON ({exc.__class__.__name__})") from None
     if not isinstance(data, dict):
@@ -203,8 +220,9 @@ def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
         and all(isinstance(v, number) and not isinstance(v, bool) for v in K)
     ):
         raise SourceError(f"{path}: needs integer 'width', 'height' and a list of 9 numbers 'intrinsic_matrix'")
-    if w <= 0 or h <= 0 or w > MAX_IMAGE_SIDE_PX or h > MAX_IMAGE_SIDE_PX:
-        raise SourceError(f"{path}: image size {w}x{h} is not plausible")
+    size = image_size_problem(w, h)
+    if size is not None:
+        raise SourceError(f"{path}: {size}")
     try:
         K = [float(v) for v in K]
     except OverflowError:
@@ -218,6 +236,7 @@ def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
             else "must be column-major [fx, 0, 0, 0, fy, 0, cx, cy, 1]"
         )
         raise SourceError(f"{path}: 'intrinsic_matrix' {layout}")
+    _warn_ignored_camera_keys(path, data)
     intr = CameraIntrinsics(w, h, K[0], K[4], K[6], K[7])  # column-major 3x3
     problem = intrinsics_problem(intr)
     if problem is not None:
@@ -236,6 +255,31 @@ def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
         if problem is not None:
             raise SourceError(f"{path}: {problem}")
     return intr, scale
+
+
+#: the keys of camera.json that are read, and those of Open3D's own file that say nothing of the camera
+CAMERA_JSON_KEYS = ("width", "height", "intrinsic_matrix", "depth_scale")
+_OPEN3D_JSON_KEYS = ("class_name", "version_major", "version_minor")
+
+
+def _warn_ignored_camera_keys(path: Path, data: dict) -> None:
+    """One warning for what camera.json holds but nothing reads: distortion (not undone) and unknown keys."""
+    ignored = [k for k in data if k not in CAMERA_JSON_KEYS and k not in _OPEN3D_JSON_KEYS]
+    distortion = [k for k in ignored if "dist" in k.lower() or k in ("D", "d", "coeffs", "k1", "k2", "p1", "p2")]
+    said = []
+    for k in distortion:
+        v = data[k]
+        values = v if isinstance(v, list) else [v]
+        if all(isinstance(x, (int, float)) and x == 0 for x in values):
+            continue  # zero distortion: nothing to undo
+        said.append(f"distortion {k!r} = {json.dumps(v)[:80]} is not undone (the depth image is taken as rectified)")
+    unknown = [k for k in ignored if k not in distortion]
+    if unknown:
+        said.append(
+            f"unknown key(s) {', '.join(repr(k) for k in unknown)} ignored (read: {', '.join(CAMERA_JSON_KEYS)})"
+        )
+    if said:
+        log.warning("%s: %s", path, "; ".join(said))
 
 
 def nearest_index(stamps: np.ndarray, t: float, window_s: float = ASSOCIATION_WINDOW_S) -> int | None:
@@ -291,6 +335,42 @@ def native_stderr_to_log():
                     if line.strip():
                         captured.append(line.strip())
                         _native_log.debug("%s", line)
+
+
+def decode_image(data: bytes, flags: int) -> np.ndarray | None:
+    """``cv2.imdecode`` of ``data`` (None if OpenCV cannot decode it); the decoder's stderr goes to the debug log.
+
+    OpenCV is never given a path: ``cv2.imread`` of a path holding bytes that are not UTF-8 (a
+    lone surrogate in Python's str) crashes the process (SIGSEGV, nothing printed), so every image
+    is read by Python (``read_image``) and decoded from memory. A ``cv2.error`` is raised as
+    ``ValueError`` with OpenCV's last line.
+    """
+    import cv2
+
+    try:
+        with native_stderr_to_log():
+            return cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    except cv2.error as exc:
+        msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
+        raise ValueError(msg) from None
+
+
+def read_image(path: Path, flags: int, what: str = "image") -> np.ndarray | None:
+    """The one way a reader reads an image file: bounded by ``MAX_IMAGE_BYTES``, decoded by ``decode_image``.
+
+    Returns None when OpenCV cannot decode the bytes; a file that cannot be read, is too large or
+    that the decoder refuses raises FrameError naming ``path`` (``what`` says which image).
+    """
+    try:
+        raw = inputs.read_bounded(path, MAX_IMAGE_BYTES)
+    except inputs.InputProblem as exc:
+        raise FrameError(f"{path}: {what} {exc}") from None
+    if len(raw) > MAX_IMAGE_BYTES:
+        raise FrameError(f"{path}: {what} is larger than {MAX_IMAGE_BYTES >> 20} MiB")
+    try:
+        return decode_image(raw, flags)
+    except ValueError as exc:
+        raise FrameError(f"{path}: cannot decode the {what} ({exc})") from None
 
 
 def quantise_depth(depth_m: np.ndarray, depth_scale: float) -> np.ndarray:

@@ -14,7 +14,7 @@ import numpy as np
 
 from evland3d.geometry.camera import intrinsics_problem
 from evland3d.geometry.frames import rotation_from_quaternion
-from evland3d.io.common import native_stderr_to_log
+from evland3d.io.common import decode_image
 from evland3d.types import CameraIntrinsics
 
 IMAGE = "sensor_msgs/msg/Image"
@@ -135,7 +135,29 @@ def camera_intrinsics(msg) -> CameraIntrinsics:
     problem = intrinsics_problem(intr)
     if problem is not None:
         raise ValueError(f"no valid intrinsics: {problem}")
+    problem = binning_or_roi_problem(msg)
+    if problem is not None:
+        raise ValueError(problem)
     return intr
+
+
+def binning_or_roi_problem(msg) -> str | None:
+    """Why a CameraInfo's binning or region of interest makes its K unusable as it is, or None.
+
+    K is the full sensor's; a binned image (``binning_x``/``binning_y`` > 1) or a cropped one (a
+    ``roi`` other than the whole image) needs K scaled or shifted. Refused rather than applied:
+    no depth camera driver we read sets them, and a guess would move every point.
+    """
+    bx, by = int(getattr(msg, "binning_x", 0) or 0), int(getattr(msg, "binning_y", 0) or 0)
+    if bx > 1 or by > 1:
+        return f"binning_x={bx}, binning_y={by}: K is the unbinned sensor's (binned depth is not supported)"
+    roi = getattr(msg, "roi", None)
+    if roi is not None:
+        x, y, w, h = (int(getattr(roi, f, 0) or 0) for f in ("x_offset", "y_offset", "width", "height"))
+        whole = (w, h) in ((0, 0), (int(msg.width), int(msg.height)))
+        if x or y or not whole:
+            return f"a region of interest (x_offset={x}, y_offset={y}, {w}x{h}): a cropped image is not supported"
+    return None
 
 
 def distortion_of(msg) -> tuple[str, list[float]]:
@@ -188,8 +210,7 @@ def decode_compressed_depth(fmt: str, data: bytes, size: tuple[int, int]) -> np.
     w, h = int.from_bytes(png[16:20], "big"), int.from_bytes(png[20:24], "big")
     if (w, h) != tuple(size):
         raise ValueError(f"image is {w}x{h}, camera_info says {size[0]}x{size[1]}")
-    with native_stderr_to_log():  # libpng's own complaint says no more than the ValueError below
-        raw = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    raw = decode_image(png, cv2.IMREAD_UNCHANGED)  # libpng's complaint goes to the debug log
     if raw is None or raw.ndim != 2 or raw.dtype != np.uint16:
         raise ValueError("PNG is not one 16-bit channel")
     if "32fc1" in fmt.lower():

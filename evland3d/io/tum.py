@@ -14,11 +14,11 @@ from evland3d.inputs import file_problem
 from evland3d.io.base import Reader
 from evland3d.io.common import (
     ASSOCIATION_WINDOW_S,
-    native_stderr_to_log,
     nearest_index,
     present,
     read_accelerometer,
     read_camera_json,
+    read_image,
     read_timestamped_files,
     read_tum_trajectory,
     sort_by_time,
@@ -30,6 +30,11 @@ log = logging.getLogger(__name__)
 #: TUM Freiburg 1 intrinsics and depth scale, used without camera.json
 TUM_FR1 = CameraIntrinsics(640, 480, 517.3, 516.5, 318.6, 255.3)
 TUM_DEPTH_SCALE = 5000.0
+#: when this many first listed depth images (or all, if fewer) are missing, the folder is refused at once:
+#: a depth.txt of 2,000,000 lines into nothing took 47 s to skip frame by frame before the one error line
+MISSING_FIRST_FRAMES = 100
+#: nearer than any depth camera measures (m): a float image read to this is in other units than depth_scale says
+FLOAT_METRES_MIN_M = 0.05
 
 
 class TumReader(Reader):
@@ -48,6 +53,7 @@ class TumReader(Reader):
         if len(self.files) == 0:
             raise SourceError(f"{root / 'depth.txt'}: lists no depth frames")
         self.stamps, self.files = sort_by_time(self.stamps, self.files)
+        self._refuse_missing_images(root / "depth.txt")
 
         cam = root / "camera.json"
         if present(cam):
@@ -78,6 +84,15 @@ class TumReader(Reader):
         self.acc_stamps = self.acc = None
         if present(root / "accelerometer.txt"):
             self.acc_stamps, self.acc = sort_by_time(*read_accelerometer(root / "accelerometer.txt"))
+
+    def _refuse_missing_images(self, listing: Path) -> None:
+        """SourceError when the first ``MISSING_FIRST_FRAMES`` listed depth images are all not there."""
+        first = self.files[:MISSING_FIRST_FRAMES]
+        if all(file_problem(self.root / f) == "not found" for f in first):
+            raise SourceError(
+                f"{listing}: the first {len(first)} depth images it lists are all missing "
+                f"(e.g. {first[0]} not found in {self.root}): images not copied, or depth.txt of another folder?"
+            )
 
     def __len__(self) -> int:
         return len(self.files)
@@ -117,8 +132,7 @@ class TumReader(Reader):
         if self.load_color and self.rgb_files is not None:
             j = nearest_index(self.rgb_stamps, t)
             if j is not None:
-                with native_stderr_to_log():
-                    bgr = cv2.imread(str(self.root / self.rgb_files[j]), cv2.IMREAD_COLOR)
+                bgr = read_image(self.root / self.rgb_files[j], cv2.IMREAD_COLOR, "colour image")
                 if bgr is not None:
                     frame.color = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         return frame
@@ -129,12 +143,7 @@ class TumReader(Reader):
         if why is not None:
             raise FrameError(f"{path}: depth image {why}")
         self._check_size(path)
-        try:
-            with native_stderr_to_log():
-                raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        except cv2.error as exc:  # a header that passed the size check but a decoder still refuses
-            msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
-            raise FrameError(f"{path}: cannot decode the depth image ({msg})") from None
+        raw = read_image(path, cv2.IMREAD_UNCHANGED, "depth image")
         if raw is None:
             raise FrameError(f"{path}: cannot decode the depth image")
         if raw.ndim != 2:
@@ -150,9 +159,29 @@ class TumReader(Reader):
                 raise FrameError(
                     f"{path}: {int(bad.sum())} depth values are NaN, inf or negative (use 0 for no return)"
                 )
+            self._refuse_float_metres(path, raw)
         elif raw.dtype != np.uint16:
             raise FrameError(f"{path}: unsupported depth pixel type {raw.dtype}")
         return raw.astype(np.float32) / np.float32(self.depth_scale)
+
+    def _refuse_float_metres(self, path: Path, raw: np.ndarray) -> None:
+        """FrameError for a float depth image in metres read with a scale for integer units.
+
+        A float TIFF (decoded by content, whatever its name) is read as value / depth_scale, like
+        the PNG. Values like metres (median 0.1-100) that this makes closer than any depth camera
+        measures (< ``FLOAT_METRES_MIN_M``) said only "no valid depth in range" further on.
+        """
+        positive = raw[raw > 0]
+        if positive.size == 0:
+            return
+        median = float(np.median(positive))
+        if 0.1 <= median <= 100 and median / self.depth_scale < FLOAT_METRES_MIN_M:
+            named = " named .png" if path.suffix.lower() == ".png" else ""
+            raise FrameError(
+                f"{path}: a {8 * raw.dtype.itemsize}-bit float TIFF{named} (not a 16-bit PNG) whose values look "
+                f"like metres (median {median:.3g}), read as value / depth_scale {self.depth_scale:g} = "
+                f"{median / self.depth_scale:.3g} m; give depth_scale 1 in camera.json for depth in metres"
+            )
 
     def _check_size(self, path: Path) -> None:
         """Refuse a depth image whose header size differs from the camera model, before decoding it.
