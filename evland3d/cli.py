@@ -380,7 +380,9 @@ def _cmd_ros2(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     from evland3d.signals import sigterm_as_interrupt
 
-    with sigterm_as_interrupt():  # SIGTERM / SIGHUP stop every command like Ctrl-C: what was computed is kept
+    # SIGTERM / SIGHUP stop every command like Ctrl-C: what was computed is kept. Called as the
+    # process's entry point (no argv), a stop signal after the command, until the process exits, is 130 too.
+    with sigterm_as_interrupt(until_exit=argv is None):
         return _main(argv)
 
 

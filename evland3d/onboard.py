@@ -30,6 +30,7 @@ from evland3d.execution.companion import CompanionStep, JsonLinesLog, pose_from_
 from evland3d.execution.frame_wait import IDLE, frames_with_idle
 from evland3d.geometry.frames import DEFAULT_MOUNT
 from evland3d.io.base import Reader
+from evland3d.jit import warm_up
 from evland3d.signals import Terminated, sigterm_as_interrupt, stop_name  # noqa: F401 (Terminated: re-export)
 
 log = logging.getLogger(__name__)
@@ -65,6 +66,9 @@ def run_onboard(
     items = None
     with sigterm_as_interrupt():
         try:
+            # every compiled stage loaded before anything is commanded (a cold cache: seconds), a stop
+            # signal meanwhile raised when it is done: the interrupted path below, never a lost signal
+            warm_up()
             items = frames_with_idle(reader, max_frames, companion.min_period_s)
             for item in items:
                 if item is IDLE:  # a live source late or stalled: poll the link, hold on stale frames
@@ -79,12 +83,16 @@ def run_onboard(
             log.warning("interrupted (%s): holding and stopping", what)
             companion.failsafe(f"{what}: stopped by the operator", event="interrupted")
         except EvlandError as exc:  # e.g. the live stream went stale (no frame for timeout_s)
-            companion.failsafe(str(exc), event="source_failed")  # (a failed log write took it already)
-            record_log.close()
+            try:
+                companion.failsafe(str(exc), event="source_failed")  # (a failed log write took it already)
+            finally:
+                record_log.close()
             raise
         except Exception as exc:  # a bug in a stage: hold first, then let it surface
-            companion.failsafe(f"{type(exc).__name__}: {exc}", event="companion_failed")
-            record_log.close()
+            try:
+                companion.failsafe(f"{type(exc).__name__}: {exc}", event="companion_failed")
+            finally:
+                record_log.close()
             raise
         finally:
             if items is not None:

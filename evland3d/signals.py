@@ -7,12 +7,20 @@ so whatever handles Ctrl-C (hold the vehicle, write what was computed, exit 130)
 A library can turn the ``KeyboardInterrupt`` into another exception (a C extension being imported
 reports "ImportError: initialization failed"); :func:`interrupted_by` says which signal arrived in
 the block, so the CLI still ends such a run as interrupted (exit 130), not with a traceback.
+
+Only the first stop signal raises; later ones find the run stopping and are noted only. Work an
+exception must not cut in two (numba's compilation, the companion's final hold) runs in
+:func:`deferred`: a signal arriving there is raised when it ends. After the command's work the
+process entry point keeps a handler until it exits (``sigterm_as_interrupt(until_exit=True)``): a late signal
+exits 130 too, never the signal's own 143.
 """
 
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
+import sys
 import threading
 
 #: the signals that stop a run like Ctrl-C (SIGINT keeps Python's own KeyboardInterrupt)
@@ -45,34 +53,103 @@ def interrupted_by() -> str | None:
     return _received[0] if _received else None
 
 
+class _State:
+    """The handlers' state in the current :func:`sigterm_as_interrupt` block."""
+
+    raised = False  # a stop signal was raised in the block: the run is stopping, later ones are noted only
+    deferring = 0  # depth of :func:`deferred` sections
+    pending: str | None = None  # a stop signal that arrived in a deferred section, raised at its end
+
+
+def _stop_exception(name: str) -> KeyboardInterrupt:
+    return KeyboardInterrupt() if name == "SIGINT" else Terminated(name)
+
+
+def _on_signal(signum, frame):
+    """SIGTERM, SIGHUP, SIGINT: the first raises (at once, or at the end of a :func:`deferred` section);
+    later ones, while the run stops (the hold, the results, the summary), are noted and never cut it short."""
+    name = signal.Signals(signum).name
+    _received.append(name)
+    if _State.raised:
+        return
+    if _State.deferring:
+        if _State.pending is None:
+            _State.pending = name
+        return
+    _State.raised = True
+    raise _stop_exception(name)
+
+
 @contextlib.contextmanager
-def sigterm_as_interrupt():
-    """Within the block, SIGTERM and SIGHUP raise :class:`Terminated` and SIGINT ``KeyboardInterrupt``,
-    each noted for :func:`interrupted_by` (main thread only; elsewhere a no-op)."""
+def deferred():
+    """A section no stop signal interrupts: one arriving inside is recorded, the section finishes, then
+    it is raised (:class:`Terminated` or ``KeyboardInterrupt``) as if it had arrived just after.
+
+    For work an exception must not cut in two: numba's compilation (its ctypes callbacks would swallow
+    the ``KeyboardInterrupt``, the signal lost or the kernel left half-compiled), the companion's final
+    hold. Outside :func:`sigterm_as_interrupt` SIGINT is deferred too (SIGTERM keeps its own action).
+    Main thread only; elsewhere (where no handler runs) a no-op. Nested sections raise at the outermost end.
+    """
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-
-    def stop(signum, frame):
-        name = signal.Signals(signum).name
-        _received.append(name)
-        raise Terminated(name)
-
-    def interrupt(signum, frame):
-        _received.append("SIGINT")
-        raise KeyboardInterrupt
-
-    outer = list(_received)
-    _received.clear()
-    previous = {s: signal.signal(s, stop) for s in STOP_SIGNALS}
-    previous_int = signal.getsignal(signal.SIGINT)
-    if previous_int is signal.default_int_handler:  # only where Ctrl-C would raise KeyboardInterrupt anyway
-        signal.signal(signal.SIGINT, interrupt)
+    install = _State.deferring == 0 and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    if install:
+        signal.signal(signal.SIGINT, _on_signal)
+    _State.deferring += 1
     try:
         yield
     finally:
+        _State.deferring -= 1
+        if install:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+        if _State.deferring == 0 and _State.pending is not None:
+            name, _State.pending = _State.pending, None
+            _State.raised = True
+            raise _stop_exception(name)
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt(until_exit: bool = False):
+    """Within the block, SIGTERM and SIGHUP raise :class:`Terminated` and SIGINT ``KeyboardInterrupt``,
+    each noted for :func:`interrupted_by` (main thread only; elsewhere a no-op).
+
+    Only the first stop signal of the block raises: later ones arrive while the run is already stopping
+    (holding the vehicle, writing what was computed) and are noted only, so a second Ctrl-C or a
+    burst of SIGTERMs never cuts the hold or the results short.
+
+    ``until_exit`` (the process's entry point): after the block a stop signal exits 130 at once, until
+    the process ends, instead of the signal's default action (SIGTERM: 143, no message); ignored
+    signals (nohup, a background job's SIGINT) stay ignored."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    outer = list(_received)
+    outer_raised = _State.raised
+    _received.clear()
+    _State.raised = False
+    previous = {s: signal.signal(s, _on_signal) for s in STOP_SIGNALS}
+    previous_int = signal.getsignal(signal.SIGINT)
+    if previous_int is signal.default_int_handler:  # only where Ctrl-C would raise KeyboardInterrupt anyway
+        signal.signal(signal.SIGINT, _on_signal)
+    try:
+        yield
+    finally:
+        previous[signal.SIGINT] = previous_int
         for s, handler in previous.items():
-            signal.signal(s, handler)
-        if previous_int is signal.default_int_handler:
-            signal.signal(signal.SIGINT, previous_int)
+            if until_exit and handler is not signal.SIG_IGN:
+                handler = _exit_130  # one atomic swap: no moment with the default action
+            if s != signal.SIGINT or until_exit or previous_int is signal.default_int_handler:
+                signal.signal(s, handler)
+        _State.raised = outer_raised or _State.raised
         _received[:] = outer + _received
+
+
+def _exit_130(signum, frame):
+    """A stop signal after the command's work (results written, vehicle held): exit 130 at once."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except Exception:  # noqa: BLE001, S110 - a closed pipe, a re-entrant flush: exit all the same
+            pass
+    os._exit(130)

@@ -1873,3 +1873,163 @@ def test_the_dask_engine_without_the_dask_extra_is_one_line(tmp_path, capsys, mo
     assert _one_line(capsys.readouterr().err) == (
         "evland3d: error: --engine dask needs dask.distributed: pip install 'evland3d[dask]'"
     )
+
+
+# ------------------------------------------------ issue 14, third pass: signals in compilation and after the run
+
+
+def _swallowing_callback(received: list) -> str:
+    """What numba's ctypes callbacks do with an exception: print "Exception ignored" and go on. The signal
+    is sent from inside and handled there (at the next bytecode); returns what the "compilation" saw."""
+    from evland3d.signals import interrupted_by
+
+    try:
+        signal.pthread_kill(threading.main_thread().ident, signal.SIGTERM)
+        deadline = time.monotonic() + 5
+        while interrupted_by() is None and time.monotonic() < deadline:
+            pass
+        received.append(interrupted_by())
+        return "compiled"
+    except KeyboardInterrupt:  # the signal raised inside the callback: lost, the kernel half-built
+        return "corrupted"
+
+
+def test_a_stop_signal_during_compilation_is_raised_when_the_compilation_is_done(monkeypatch):
+    import numba
+
+    from evland3d import jit
+    from evland3d.signals import Terminated, sigterm_as_interrupt
+
+    received, outcome = [], []
+    monkeypatch.setattr(numba, "njit", lambda **kw: lambda func: lambda *a: outcome.append(func(*a)))
+
+    @jit.kernel
+    def compiling(x):
+        return _swallowing_callback(received)
+
+    with sigterm_as_interrupt(), pytest.raises(Terminated, match="SIGTERM"):
+        compiling(1)
+    assert outcome == ["compiled"] and received == ["SIGTERM"]  # finished, then the signal raised
+
+
+def test_deferred_sections_nest_and_raise_once_at_the_outermost_end():
+    from evland3d.signals import deferred, sigterm_as_interrupt
+
+    with sigterm_as_interrupt():
+        with pytest.raises(KeyboardInterrupt):
+            with deferred():
+                with deferred():
+                    os.kill(os.getpid(), signal.SIGINT)
+                    time.sleep(0.05)  # the handler runs (and only notes it)
+                reached = True  # the inner end raises nothing
+        assert reached
+    with deferred():  # outside the CLI's block too (SIGINT's default handler would raise in a callback)
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)
+        reached_outside = True
+    assert reached_outside
+
+
+def test_only_the_first_stop_signal_raises_later_ones_never_cut_the_clean_up_short():
+    from evland3d.signals import interrupted_by, sigterm_as_interrupt
+
+    cleaned = False
+    with sigterm_as_interrupt():
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)
+        except KeyboardInterrupt:
+            for _ in range(3):  # a burst while holding and writing the results
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(0.02)
+            cleaned = True
+        assert interrupted_by() == "SIGTERM"
+    assert cleaned
+
+
+def test_the_companion_warms_its_kernels_up_before_commanding(monkeypatch, tmp_path):
+    """A stop signal during the warm-up (compilation) ends the run as interrupted: record, summary."""
+    import evland3d.onboard as onboard
+    from evland3d.execution.mavlink_link import MavlinkLink
+    from evland3d.signals import sigterm_as_interrupt
+
+    received = []
+    monkeypatch.setattr(onboard, "warm_up", lambda: onboard_deferred(received))
+
+    def onboard_deferred(got):
+        from evland3d.signals import deferred
+
+        with deferred():
+            _swallowing_callback(got)
+
+    cfg = load_config(None)
+    log = tmp_path / "onboard.jsonl"
+    with sigterm_as_interrupt():
+        summary = onboard.run_onboard(cfg, open_source(str(SAMPLE)), MavlinkLink(None, dry_run=True), log)
+    records = [json.loads(line) for line in log.read_text().splitlines()]
+    assert summary["interrupted"] is True and summary["frames"] == 0
+    assert [r["event"] for r in records if "event" in r] == ["interrupted", "summary"], records
+    assert records[0]["error"].startswith("SIGTERM")
+
+
+@pytest.mark.slow
+def test_sigterm_inside_numbas_real_compile_callback_exits_130_with_the_interrupted_record(tmp_path):
+    """A cold cache (a fresh NUMBA_CACHE_DIR); SIGTERM sent from inside llvmlite's object-cache callback, the
+    ctypes callback that printed "Exception ignored" and left "no compiled object yet for <Library '_bin_points'>"."""
+    log = tmp_path / "onboard.jsonl"
+    code = f"""
+import os, signal, sys
+from llvmlite.binding import executionengine as ee
+original = ee.ExecutionEngine.set_object_cache
+def set_object_cache(self, notify=None, getbuffer=None):
+    def notify_and_signal(module, buf):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return notify(module, buf)
+    return original(self, notify_and_signal if notify else None, getbuffer)
+ee.ExecutionEngine.set_object_cache = set_object_cache
+from evland3d.cli import main
+sys.exit(main(["onboard", "--source", {str(SAMPLE)!r}, "--dry-run", "--log", {str(log)!r}]))
+"""
+    env = dict(ENV, NUMBA_CACHE_DIR=str(tmp_path / "nbc"))
+    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 130, p.stderr
+    assert "Exception ignored" not in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    records = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [r["event"] for r in records if "event" in r] == ["interrupted", "summary"], records
+    assert records[-1]["interrupted"] is True
+
+
+def test_a_stop_signal_after_the_command_until_the_process_exits_is_130_not_143():
+    code = """
+import os, signal, time
+from evland3d.signals import sigterm_as_interrupt
+with sigterm_as_interrupt(until_exit=True):
+    pass
+os.kill(os.getpid(), signal.SIGTERM)  # the command's work done, the interpreter not yet gone
+time.sleep(5)
+"""
+    p = subprocess.run([sys.executable, "-c", code], env=ENV, capture_output=True, text=True, timeout=30)
+    assert p.returncode == 130 and p.stderr == "", (p.returncode, p.stderr)
+
+
+@pytest.mark.slow
+def test_a_burst_of_sigterms_to_onboard_holds_once_and_exits_130(tmp_path):
+    """pair2.sh: three TERMs 20 and 50 ms apart (the second cut the hold short, the third found the
+    default action: exit 143)."""
+    log = tmp_path / "onboard.jsonl"
+    cmd = [sys.executable, "-m", "evland3d", "onboard", "--source", str(_long_recording(tmp_path))]
+    proc = subprocess.Popen(
+        [*cmd, "--dry-run", "--log", str(log)], env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline and not (log.exists() and log.read_text().count("\n") >= 5):
+        time.sleep(0.02)
+    for pause in (0.02, 0.05, 0):
+        proc.send_signal(signal.SIGTERM)
+        time.sleep(pause)
+    proc.wait(timeout=60)
+    err = proc.stderr.read()
+    assert proc.returncode == 130, err
+    records = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [r["event"] for r in records if r.get("event") == "interrupted"] == ["interrupted"]
+    assert records[-1]["event"] == "summary" and records[-1]["interrupted"] is True

@@ -65,6 +65,7 @@ from evland3d.io.base import Thinned
 from evland3d.io.freshness import FrameFreshness
 from evland3d.outputs import JsonLines, make_folder
 from evland3d.pipeline import SitePipeline
+from evland3d.signals import deferred
 from evland3d.types import Frame
 
 log = logging.getLogger(__name__)
@@ -432,9 +433,13 @@ class CompanionStep:
     def failsafe(self, why: str, event: str = "failsafe", log_it: bool = True) -> None:
         """The companion's last act: hold while commanding (hand the autopilot a stopped vehicle),
         nothing in TOUCHDOWN or before anything was commanded; then a record, where the log works.
-        Taken once; never raises."""
+        Taken once; raises nothing of its own (a stop signal that arrived during it, after it)."""
         if self.failed is not None:
             return
+        with deferred():  # a stop signal arriving meanwhile never cuts the hold short: raised after it
+            self._failsafe(why, event, log_it)
+
+    def _failsafe(self, why: str, event: str, log_it: bool) -> None:
         self.failed = why
         now = self.now()
         commanding = self.state not in (SEARCH, TOUCHDOWN) or (self.state == SEARCH and self._commanding)

@@ -6,7 +6,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from evland3d.jit import kernel
+from evland3d.jit import kernel, warm_up_by
 from evland3d.types import CameraIntrinsics
 
 #: widest image side of a camera model (pixels)
@@ -150,6 +150,16 @@ def backproject(
 
 _EYE3 = np.eye(3)
 _ZERO3 = np.zeros(3)
+
+
+@warm_up_by
+def _warm_up() -> None:
+    """Both kernels for a float32 and a float64 image, into the camera frame and into the world."""
+    intr = CameraIntrinsics(2, 2, 1.0, 1.0, 1.0, 1.0)
+    for dtype in (np.float32, np.float64):
+        depth = np.ones((2, 2), dtype)
+        backproject(depth, intr)
+        backproject(depth, intr, T_world_cam=np.eye(4))
 
 
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from evland3d.jit import kernel
+from evland3d.jit import kernel, warm_up_by
 
 
 @dataclass
@@ -85,3 +85,11 @@ def build_height_field(
     mean_z = np.full(count.shape, np.nan)
     mean_z[observed] = sum_z[observed] / count[observed]
     return HeightField(win, count, mean_z, observed)
+
+
+@warm_up_by
+def _warm_up() -> None:
+    """The kernel for float32 and float64 points, row-major and column-major (backproject's world cloud)."""
+    pts = np.zeros((2, 3))
+    for points in (pts.astype(np.float32), pts, np.asfortranarray(pts)):
+        build_height_field(points, np.zeros(2), 1.0, (2, 2), 1)
