@@ -6,6 +6,7 @@ The parser and its options: :mod:`evland3d.cli_parser` (``build_parser`` is impo
 from __future__ import annotations
 
 import errno
+import json
 import logging
 import os
 import sys
@@ -118,20 +119,30 @@ def _cmd_process(args) -> int:
     if collector is not None:
         from evland3d.diagnostics.inspection import candidate_lines, decision_lines
         from evland3d.diagnostics.report import write_report
+        from evland3d.process import write_decision
 
-        snap = collector.focus_snapshot()
-        text = decision_lines(decision) + (candidate_lines(snap, decision, cfg) if snap is not None else [])
-        report = write_report(
-            out,
-            f"evland3d process {args.source}",
-            text[0],
-            decision.to_json(),
-            collector,
-            cfg,
-            text,
-            wall_time_s=time.perf_counter() - t0,
-        )
+        def process_report() -> Path:
+            snap = collector.focus_snapshot()
+            text = decision_lines(decision) + (candidate_lines(snap, decision, cfg) if snap is not None else [])
+            return write_report(
+                out,
+                f"evland3d process {args.source}",
+                text[0],
+                decision.to_json(),
+                collector,
+                cfg,
+                text,
+                wall_time_s=time.perf_counter() - t0,
+            )
+
+        def mark_interrupted() -> None:
+            decision.extra["interrupted"] = True
+            write_decision(decision, out)
+
+        report = _report_despite_a_stop(process_report, mark_interrupted)
     if decision.extra.get("interrupted"):
+        if report is not None:
+            print(f"report: {report} (panels in {out / 'panels'}/)")
         print(f"interrupted: results so far in {out}/")
         sys.stderr.write(f"evland3d: interrupted after {decision.frames_processed} frames\n")
         return 130
@@ -294,13 +305,39 @@ def _cmd_simulate(args) -> int:
         + (f"; recording in {args.record}/" if args.record else "")
     )
     if collector is not None:
-        _simulate_report(args, cfg, out, r, collector)
+
+        def mark_interrupted() -> None:  # the flight ended by itself: its outcome stays, the run was stopped
+            from evland3d.outputs import write_json_atomic
+
+            landing = json.loads((out / "landing.json").read_text())
+            write_json_atomic(out / "landing.json", {**landing, "interrupted": True})
+            stopped.append(True)
+
+        stopped: list[bool] = []
+        _report_despite_a_stop(lambda: _simulate_report(args, cfg, out, r, collector), mark_interrupted)
+        if stopped:
+            sys.stderr.write("evland3d: interrupted while writing the report (written)\n")
+            return 130
     return 0
 
 
-def _simulate_report(args, cfg, out: Path, r, collector) -> None:
-    import json
+def _report_despite_a_stop(write, mark_interrupted):
+    """``--report``: ``write()`` the report of what was computed, also when a stop signal arrives meanwhile.
 
+    The signal cuts the report short: ``mark_interrupted()`` makes the result file (decision.json,
+    landing.json) say ``"interrupted": true``, and the report is written again, of what was computed and
+    saying so (later signals are only noted: signals.py), before the run ends with exit 130. Returns
+    what ``write`` returned. The one definition for ``process`` and ``simulate``; an interrupted flight's
+    report (``simulate``'s FlightInterrupted) is written the same way, once."""
+    try:
+        return write()
+    except KeyboardInterrupt:
+        log.info("interrupted while writing the report: writing it again, of what was computed")
+        mark_interrupted()
+        return write()
+
+
+def _simulate_report(args, cfg, out: Path, r, collector) -> Path:
     from evland3d.diagnostics.inspection import candidate_lines
     from evland3d.diagnostics.panels import read_velocity_log
     from evland3d.diagnostics.report import write_report
@@ -327,6 +364,7 @@ def _simulate_report(args, cfg, out: Path, r, collector) -> None:
         extra_timing=[["simulated time (s)", f"{r.duration_s:.2f}"], ["real-time factor", f"{r.real_time_factor:.2f}"]],
     )
     print(f"report: {path} (panels in {out / 'panels'}/)")
+    return path
 
 
 def _cmd_inspect(args) -> int:

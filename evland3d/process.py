@@ -211,7 +211,13 @@ def _write_results(loop: _FrameLoop, cfg: Config, out: Path, interrupted: bool) 
     decision.extra["interrupted"] = interrupted
     if loop.pipeline.grid.origin_xy is not None:
         _write_grid(loop.pipeline, loop.last_labels, out / "belief.npz")
-    write_json_atomic(out / "decision.json", decision.to_json())
+    write_decision(decision, out)
+
+
+def write_decision(decision: Decision, out: Path) -> None:
+    """``out``/decision.json, atomically (also rewritten when a stop signal cuts the ``--report`` short:
+    ``"interrupted": true``)."""
+    write_json_atomic(Path(out) / "decision.json", decision.to_json())
 
 
 def _commit(decision: Decision, result: FrameResult, center_pixel) -> None:

@@ -2033,3 +2033,59 @@ def test_a_burst_of_sigterms_to_onboard_holds_once_and_exits_130(tmp_path):
     records = [json.loads(line) for line in log.read_text().splitlines()]
     assert [r["event"] for r in records if r.get("event") == "interrupted"] == ["interrupted"]
     assert records[-1]["event"] == "summary" and records[-1]["interrupted"] is True
+
+
+def _report_cut_short_by_sigterm(monkeypatch) -> list:
+    """``write_report`` whose first call a SIGTERM cuts short after one panel; a second SIGTERM arrives while
+    it is written again (noted only). Returns the list of calls."""
+    import evland3d.diagnostics.report as report
+
+    real = report.write_report
+    calls: list = []
+
+    def cut_short(out, *a, **kw):
+        calls.append(1)
+        if len(calls) == 1:
+            (Path(out) / "panels").mkdir(exist_ok=True)
+            (Path(out) / "panels" / "depth.png").write_bytes(b"half")
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)
+        os.kill(os.getpid(), signal.SIGTERM)
+        return real(out, *a, **kw)
+
+    monkeypatch.setattr(report, "write_report", cut_short)
+    return calls
+
+
+def test_a_stop_signal_while_process_writes_its_report_keeps_the_report_and_says_interrupted(
+    tmp_path, monkeypatch, capsys
+):
+    """sig.sh TERM 2.0 s into `process --report`: the frames done, the panels half drawn (exit 130, decision.json
+    "interrupted": false, 3 PNGs, no report.html)."""
+    calls = _report_cut_short_by_sigterm(monkeypatch)
+    out = tmp_path / "o"
+    assert main(["process", str(SAMPLE), "--out", str(out), "--no-progress", "--report"]) == 130
+    assert len(calls) == 2 and (out / "report.html").is_file()
+    assert json.loads((out / "decision.json").read_text())["interrupted"] is True
+    assert "interrupted: true" in (out / "report.html").read_text()  # the result it shows says so
+    assert _one_line(capsys.readouterr().err).startswith("evland3d: interrupted")
+
+
+@pytest.mark.slow
+def test_a_stop_signal_while_simulate_writes_its_report_keeps_the_report_and_says_interrupted(
+    tmp_path, monkeypatch, capsys
+):
+    """The same definition after a flight that ended by itself: its outcome stays, landing.json says interrupted."""
+    from evland3d.evaluation.suite import SMALL_CAMERA
+
+    calls = _report_cut_short_by_sigterm(monkeypatch)
+    out = tmp_path / "o"
+    argv = ["simulate", "open_clutter", "--seed", "3", "--report", "--out", str(out)]
+    for s in SMALL_CAMERA:
+        argv += ["--set", s]
+    assert main(argv) == 130
+    landing = json.loads((out / "landing.json").read_text())
+    assert len(calls) == 2 and (out / "report.html").is_file()
+    assert landing["interrupted"] is True and landing["outcome"] != "interrupted"
+    assert "interrupted: true" in (out / "report.html").read_text()
+    assert _one_line(capsys.readouterr().err).startswith("evland3d: interrupted")
