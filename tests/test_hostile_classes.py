@@ -2089,3 +2089,134 @@ def test_a_stop_signal_while_simulate_writes_its_report_keeps_the_report_and_say
     assert landing["interrupted"] is True and landing["outcome"] != "interrupted"
     assert "interrupted: true" in (out / "report.html").read_text()
     assert _one_line(capsys.readouterr().err).startswith("evland3d: interrupted")
+
+
+# ---------------------------------------------------- issue 14, third pass: a frame that waited while we were frozen
+
+
+def _fake_sitl_camera(frames: list[tuple[int, float]], w: int = 16, h: int = 12):
+    """A listening socket that serves ``evland3d sitl``'s camera (free-running, x1): the hello, then all of
+    ``frames`` ((index, timestamp)) at once, so that every frame after the first waits in the socket."""
+    from evland3d.io.sitl import PROTOCOL, pack_frame, pack_message
+
+    server = socket.create_server(("127.0.0.1", 0))
+    hello = {"protocol": PROTOCOL, "intrinsics": [w, h, 10.0, 10.0, w / 2, h / 2], "lockstep": False}
+    hello.update(speedup=1.0, rate_hz=10.0, time_s=0.0, scene="fake")
+
+    def serve():
+        conn, _ = server.accept()
+        conn.sendall(pack_message(hello))
+        for index, t in frames:
+            conn.sendall(pack_frame(index, t, np.eye(4), np.full((h, w), 2.0 + 0.01 * index, np.float32), None))
+        conn.recv(64)  # until the reader closes
+        conn.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    return server
+
+
+def test_a_frame_that_waited_in_the_sitl_socket_is_as_old_as_it_is_and_the_clock_never_goes_back(monkeypatch):
+    """stopcont.sh: onboard SIGSTOPped 6 s flying a free-running sitl; the frame queued meanwhile set the loop's
+    clock back (13.14 -> 7.2 s) and, stamped as received 'now', looked fresh: a command computed from it was sent."""
+    from types import SimpleNamespace
+
+    import evland3d.io.sitl as sitl_io
+
+    wall = [0.0]
+    monkeypatch.setattr(sitl_io, "time", SimpleNamespace(monotonic=lambda: wall[0]))
+    server = _fake_sitl_camera([(0, 1.0), (1, 1.1), (2, 8.1)])
+    reader = sitl_io.SitlReader(f"sitl://127.0.0.1:{server.getsockname()[1]}")
+    try:
+        frames = reader.frames()
+        wall[0] = 1.0
+        first = next(frames)
+        assert (first.host_time_s, reader.clock()) == (1.0, 1.0)
+        wall[0] = 8.0  # frozen 7 s: an idle tick after SIGCONT
+        told = reader.clock()
+        assert told == 8.0
+        queued = next(frames)  # frame 1 waited in the socket since t=1.1
+        assert reader.clock() >= told, "the loop's clock went back"
+        assert queued.host_time_s == 1.1 and reader.clock() - queued.host_time_s > 6.0  # its true age
+        wall[0] = 8.1
+        fresh = next(frames)
+        assert reader.clock() == 8.1 and reader.clock() - fresh.host_time_s == 0.0
+    finally:
+        reader.close()
+        server.close()
+
+
+def test_the_companion_holds_on_a_frame_that_waited_while_it_was_frozen(monkeypatch, tmp_path):
+    """The frame's age reaches the supervisor's stale-frame rule: it is held on, never acted on."""
+    from types import SimpleNamespace
+
+    import evland3d.execution.companion as companion_mod
+    import evland3d.io.sitl as sitl_io
+    from evland3d.execution.mavlink_link import MavlinkLink
+
+    wall = [0.0]
+    monkeypatch.setattr(sitl_io, "time", SimpleNamespace(monotonic=lambda: wall[0]))
+    ages = []
+    real_step = companion_mod.LandingController.step
+
+    def step(self, now_s, frame_age_s, *a, **kw):
+        directive, info = real_step(self, now_s, frame_age_s, *a, **kw)
+        ages.append((frame_age_s, directive.reason, directive.velocity.tolist()))
+        return directive, info
+
+    monkeypatch.setattr(companion_mod.LandingController, "step", step)
+    server = _fake_sitl_camera([(0, 1.0), (1, 1.1)])
+    reader = sitl_io.SitlReader(f"sitl://127.0.0.1:{server.getsockname()[1]}")
+    cfg = load_config(None)
+    try:
+        companion = companion_mod.CompanionStep(
+            cfg, MavlinkLink(None, dry_run=True), companion_mod.JsonLinesLog(tmp_path / "l.jsonl"), clock=reader.clock
+        )
+        frames = reader.frames()
+        wall[0] = 1.0
+        companion.step(next(frames))
+        wall[0] = 8.0
+        companion.idle()
+        companion.step(next(frames))
+    finally:
+        reader.close()
+        server.close()
+    stale = cfg.supervisor.stale_frame_s
+    (age0, _, _), (age1, why, velocity) = ages
+    assert age0 <= stale and age1 > 6.0 > stale, ages
+    assert why == "stale frames" and velocity == [0.0, 0.0, 0.0], ages  # held, not flown on the old image
+
+
+def test_a_companion_frozen_between_the_frame_and_its_command_sends_a_hold_instead(monkeypatch, tmp_path):
+    """SIGSTOP after the controller looked at the frame: by the time the command would go out, the image it
+    comes from is older than stale_frame_s."""
+    import evland3d.execution.companion as companion_mod
+    from evland3d.execution.mavlink_link import MavlinkLink
+
+    t = [100.0]
+    real_step = companion_mod.LandingController.step
+
+    def step_then_frozen(self, *a, **kw):
+        out = real_step(self, *a, **kw)
+        if frozen:
+            t[0] += 6.0  # SIGSTOP, 6 s, SIGCONT
+        return out
+
+    monkeypatch.setattr(companion_mod.LandingController, "step", step_then_frozen)
+    link = MavlinkLink(None, dry_run=True)
+    holds = []
+    real_hold = link.hold
+    monkeypatch.setattr(link, "hold", lambda now=None: holds.append(now) or real_hold(now))
+    companion = companion_mod.CompanionStep(
+        load_config(None), link, companion_mod.JsonLinesLog(tmp_path / "l.jsonl"), clock=lambda: t[0]
+    )
+    frames = open_source(str(SAMPLE)).frames()
+    frozen = False
+    first = companion.step(next(frames))
+    assert "command_body_frd" in first and not holds  # the search flown on a fresh frame
+    sent_before = len(link.sent)
+    t[0] += 0.1
+    frozen = True
+    rec = companion.step(next(frames))
+    assert rec["stale_at_send_s"] >= 6.0 and "command_body_frd" not in rec and len(holds) == 1, rec
+    after = [c for c in list(link.sent)[sent_before:] if c.name == "SET_POSITION_TARGET_LOCAL_NED"]
+    assert after and all(c.fields[k] == 0 for c in after for k in ("vx", "vy", "vz")), after  # only the hold

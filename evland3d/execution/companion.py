@@ -328,7 +328,7 @@ class CompanionStep:
             image_error=info.image_error,
             centroid_px=info.centroid_px,
         )
-        self._follow(now, directive, info, search_v, rec)
+        self._follow(now, directive, info, search_v, rec, received)
         self._write(rec)
         self._touched_down(now)
         return rec
@@ -395,9 +395,19 @@ class CompanionStep:
             site.radius_m,
         )
 
-    def _follow(self, now: float, directive, info, search_v, rec: dict) -> None:
+    def _follow(self, now: float, directive, info, search_v, rec: dict, received: float) -> None:
         """Carry the controller's directive out on the link: release the site, ask for a mode, send the
-        velocity or the landing target; each noted in ``rec``."""
+        velocity or the landing target; each noted in ``rec``.
+
+        The stale-frame rule once more at the moment of sending: a companion frozen (SIGSTOP, a swap
+        storm) after the controller looked at the frame would send a command from an old image; when the
+        frame (``received``, on the loop's clock) is older than ``stale_frame_s`` by now, a hold goes instead."""
+        age = self.now() - received
+        limit = self.controller.supervisor.limits.stale_frame_s if self.controller is not None else math.inf
+        if not age <= limit and (directive.velocity is not None or directive.landing_target):
+            rec["stale_at_send_s"] = round(age, 3)
+            rec["sent"] = self._hold(now)
+            return
         if directive.release_site:
             rec["released_site"] = True
             self.pipeline.release_site()  # the next commit is cross-checked afresh

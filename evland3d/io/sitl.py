@@ -19,6 +19,12 @@ free-running), so every timer of the companion (stale frames, link
 timeout, abort climb) runs on simulated time, whatever the machine's speed:
 in lockstep a seed gives the same flight. Frames carry the camera pose (as a
 VIO or motion-capture source would).
+
+The clock never goes back, and a frame's ``host_time_s`` is its capture time on that clock (its
+timestamp), not the moment it was read: a frame that waited in the socket while the companion was
+frozen (SIGSTOP, a swap storm) comes with its true age (the loop's clock went back from 13.1 s to
+7.2 s, the 6 s old frame looked new and a command computed from it was sent), so the supervisor's
+stale-frame rule (``supervisor.stale_frame_s``) holds on it.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import logging
 import math
 import socket
 import struct
+import threading
 import time
 from collections.abc import Iterator
 
@@ -144,6 +151,8 @@ class SitlReader(Reader):
             self._sock.close()
             raise SourceError(f"{url}: not an evland3d sitl camera ({exc})") from None
         self._sim_t, self._wall_t = sim_t, time.monotonic()
+        self._latest = sim_t  # the highest time the clock has told: it never goes back
+        self._clock_lock = threading.Lock()
         self._closed = False
         self._pending_answer = False
 
@@ -151,10 +160,13 @@ class SitlReader(Reader):
 
     def clock(self) -> float:
         """Simulated seconds now: the newest frame's time (lockstep: time stands still while we work),
-        free-running: plus the wall time since it came times the speed-up."""
-        if self.lockstep:
-            return self._sim_t
-        return self._sim_t + (time.monotonic() - self._wall_t) * self.speedup
+        free-running: plus the wall time since it came times the speed-up. Monotonic: an old frame
+        (one that waited in the socket) does not set it back; it stands still until the newest frame's
+        time passes what it has told (a simulator slower than its speed-up)."""
+        with self._clock_lock:  # the loop's thread and the frames' (frame_wait) both read it
+            now = self._sim_t if self.lockstep else self._sim_t + (time.monotonic() - self._wall_t) * self.speedup
+            self._latest = max(self._latest, now)
+            return self._latest
 
     # -- Reader ------------------------------------------------------------
 
@@ -214,7 +226,8 @@ class SitlReader(Reader):
             raise SourceError(f"{self.path}: camera stream failed ({exc.strerror or exc})") from None
         except (ValueError, KeyError, TypeError) as exc:
             raise SourceError(f"{self.path}: malformed frame from the simulator ({exc})") from None
-        self._sim_t, self._wall_t = t, time.monotonic()
+        with self._clock_lock:
+            self._sim_t, self._wall_t = t, time.monotonic()
         self._pending_answer = True
         return Frame(
             index=int(head["index"]),
@@ -224,7 +237,7 @@ class SitlReader(Reader):
             intrinsics=K,
             T_world_cam=T,
             color=None if color is None else color.copy(),
-            host_time_s=self.clock(),
+            host_time_s=min(t, self.clock()),  # captured then, on the loop's clock: its age is clock() - t
         )
 
     def frames(
