@@ -215,6 +215,8 @@ def _cmd_sitl(args) -> int:
             raise EvlandError(f"--gcs-out expects HOST:PORT, got '{args.gcs_out}'") from None
         if not host:
             raise EvlandError(f"--gcs-out expects HOST:PORT, got '{args.gcs_out}'")
+        if gcs_out[1] == 0:  # as a MAVLink url's destination (mavlink_link.connection): port 0 goes nowhere
+            raise EvlandError(f"--gcs-out {args.gcs_out}: destination port 0 (give the ground station's port)")
     sitl = Sitl(
         _scene(args.scene, args.seed),
         cfg,

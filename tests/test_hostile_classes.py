@@ -2220,3 +2220,72 @@ def test_a_companion_frozen_between_the_frame_and_its_command_sends_a_hold_inste
     assert rec["stale_at_send_s"] >= 6.0 and "command_body_frd" not in rec and len(holds) == 1, rec
     after = [c for c in list(link.sent)[sent_before:] if c.name == "SET_POSITION_TARGET_LOCAL_NED"]
     assert after and all(c.fields[k] == 0 for c in after for k in ("vx", "vy", "vz")), after  # only the hold
+
+
+# ----------------------------------------------------------------- issue 14, third pass: MAVLink and sitl ports
+
+
+@pytest.mark.parametrize(
+    "url, says",
+    [
+        ("udpin:127.0.0.1:0", "listening port 0"),
+        ("tcpin:127.0.0.1:0", "listening port 0"),
+        ("udp:127.0.0.1:0", "listening port 0"),
+        ("udpout:127.0.0.1:0", "destination port 0"),
+        ("tcp:127.0.0.1:0", "destination port 0"),
+    ],
+)
+def test_a_mavlink_url_with_port_0_is_refused_in_one_line(url, says, tmp_path, capsys):
+    """udpin/tcpin port 0 ran the whole recording, 0 setpoints sent, exit 0, the port it got never printed."""
+    log = tmp_path / "l.jsonl"
+    assert main(["onboard", "--source", str(SAMPLE), "--mavlink", url, "--log", str(log)]) == 2
+    err = _one_line(capsys.readouterr().err)
+    assert err.startswith(f"evland3d: error: MAVLink url '{url}': {says}"), err
+    assert not log.exists()
+
+
+def test_a_listening_port_0_read_back_stays_open_to_the_library():
+    from evland3d.execution.mavlink_link import MavlinkLink
+
+    link = MavlinkLink("udpin:127.0.0.1:0", allow_any_port=True)
+    try:
+        assert link.local_port > 0
+    finally:
+        link.close()
+
+
+def _busy_ports():
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    udp.bind(("127.0.0.1", 0))
+    tcp = socket.create_server(("127.0.0.1", 0))
+    return udp, tcp
+
+
+@pytest.mark.parametrize("option", ["--companion-port", "--gcs-port", "--camera-port", "equal", "--gcs-out"])
+def test_a_sitl_port_that_cannot_serve_names_its_option_and_port(option, tmp_path, capsys):
+    """sitl's port clash said "MAVLink port on 127.0.0.1: cannot bind (Address already in use)" (which port, given
+    by which option?), also when --companion-port equals --gcs-port; --gcs-out 127.0.0.1:0 was accepted."""
+    udp, tcp = _busy_ports()
+    busy_udp, busy_tcp = udp.getsockname()[1], tcp.getsockname()[1]
+    free = ["--companion-port", "0", "--gcs-port", "0", "--camera-port", "0"]
+    argv = {
+        "--companion-port": [*free, "--companion-port", str(busy_udp)],
+        "--gcs-port": [*free, "--gcs-port", str(busy_udp)],
+        "--camera-port": [*free, "--camera-port", str(busy_tcp)],
+        "equal": [*free, "--companion-port", "24990", "--gcs-port", "24990"],
+        "--gcs-out": [*free, "--gcs-out", "127.0.0.1:0"],
+    }[option]
+    expected = {
+        "--companion-port": f"--companion-port {busy_udp}: cannot bind on 127.0.0.1 (Address already in use)",
+        "--gcs-port": f"--gcs-port {busy_udp}: cannot bind on 127.0.0.1 (Address already in use)",
+        "--camera-port": f"--camera-port {busy_tcp}: cannot listen on 127.0.0.1 (Address already in use)",
+        "equal": "--gcs-port 24990: the same port as --companion-port",
+        "--gcs-out": "--gcs-out 127.0.0.1:0: destination port 0",
+    }[option]
+    try:
+        assert main(["sitl", *argv, "--out", str(tmp_path / "o")]) == 2
+    finally:
+        udp.close()
+        tcp.close()
+    err = _one_line(capsys.readouterr().err)
+    assert err.startswith(f"evland3d: error: {expected}"), err

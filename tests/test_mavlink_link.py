@@ -316,7 +316,7 @@ def test_wire_is_mavlink2_onboard_heartbeat_at_rate(udp):
 
 
 def test_attitude_at_interpolates_by_time(udp):
-    link = MavlinkLink("udpin:127.0.0.1:0")  # listens on loopback
+    link = MavlinkLink("udpin:127.0.0.1:0", allow_any_port=True)  # listens on loopback, a port read back
     src = udp()
     dest = ("127.0.0.1", link.local_port)
     enc = encoder()

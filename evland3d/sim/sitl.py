@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import select
 import socket
 import time
@@ -162,6 +163,15 @@ class CommandedVehicle(Vehicle):
         return state
 
 
+class PortBindError(EvlandError):
+    """A MAVLink port of the simulated autopilot cannot be bound; ``port`` (None: the address was refused)
+    and ``why`` (the system's reason) let the caller name the option that gave the port."""
+
+    def __init__(self, message: str, port: int | None, why: str):
+        super().__init__(message)
+        self.port, self.why = port, why
+
+
 class SimulatedVehicle:
     """Scene + vehicle + simulated ArduCopter on a loopback MAVLink port + camera + judge (one thread).
 
@@ -216,8 +226,13 @@ class SimulatedVehicle:
                 self.autopilot, bind=address, port=mavlink_port, extra_ports=extra_ports, allow_non_loopback=True
             )
         except (OSError, ValueError) as exc:
-            raise EvlandError(
-                f"MAVLink port on {address}: cannot bind ({getattr(exc, 'strerror', None) or exc})"
+            port = getattr(exc, "port", None)
+            raise PortBindError(
+                f"MAVLink port {address}:{port}: cannot bind ({getattr(exc, 'strerror', None) or exc})"
+                if port is not None
+                else f"MAVLink port on {address}: cannot bind ({exc})",
+                port,
+                getattr(exc, "strerror", None) or str(exc),
             ) from None
         self.camera = DepthCamera(camera_intrinsics(cfg), noise_model(cfg), renderer=cfg.sim.camera.renderer)
         self.rng = np.random.default_rng(seed)
@@ -361,15 +376,25 @@ class Sitl:
         if not (math.isfinite(lockstep_timeout_s) and 0 < lockstep_timeout_s <= 3600):  # longer: a silent hang
             raise EvlandError(f"--lockstep-timeout must be in (0, 3600] s, got {lockstep_timeout_s}")
         self.cfg = cfg
-        self.world = SimulatedVehicle(
-            scene,
-            cfg,
-            start_world,
-            seed,
-            mavlink_port=companion_port,
-            extra_ports=(gcs_port if gcs_out is None else 0,),
-            address=address,
-        )
+        if gcs_out is None and gcs_port == companion_port != 0:  # one UDP port cannot serve both
+            raise EvlandError(
+                f"--gcs-port {gcs_port}: the same port as --companion-port (each MAVLink peer needs its own port)"
+            )
+        try:
+            self.world = SimulatedVehicle(
+                scene,
+                cfg,
+                start_world,
+                seed,
+                mavlink_port=companion_port,
+                extra_ports=(gcs_port if gcs_out is None else 0,),
+                address=address,
+            )
+        except PortBindError as exc:
+            option = {companion_port: "--companion-port", gcs_port: "--gcs-port"}.get(exc.port)  # type: ignore[arg-type]
+            if option is None or exc.port == 0:
+                raise
+            raise EvlandError(f"{option} {exc.port}: cannot bind on {address} ({exc.why})") from None
         if gcs_out is not None:
             self.world.server.send_to(1, gcs_out)  # towards a listening ground station
         self._gcs_out = gcs_out
@@ -377,7 +402,8 @@ class Sitl:
             self._listen = socket.create_server(("127.0.0.1", int(camera_port)), backlog=1)
         except OSError as exc:
             self.world.close()
-            raise EvlandError(f"camera port 127.0.0.1:{camera_port}: cannot listen ({exc.strerror or exc})") from None
+            why = os.strerror(exc.errno) if exc.errno else exc  # create_server's strerror adds the address again
+            raise EvlandError(f"--camera-port {camera_port}: cannot listen on 127.0.0.1 ({why})") from None
         self._listen.setblocking(False)
         self.camera_port = self._listen.getsockname()[1]
         self.lockstep, self.speedup = bool(lockstep), float(speedup)

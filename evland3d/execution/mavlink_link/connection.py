@@ -61,7 +61,23 @@ def _source_address_towards(host: str, port: int) -> str:
         probe.close()
 
 
-def open_connection(url: str, system_id: int, component_id: int, allow_any_bind: bool):
+def _refuse_port_zero(url: str, port: int, listening: str | None, allow_any_port: bool) -> None:
+    """Port 0 in a MAVLink url: to send to, it goes nowhere; to listen on, the system picks a port no
+    autopilot knows (a run "flew" the whole recording, 0 setpoints sent, exit 0). ``allow_any_port``:
+    a listening port the caller reads back (``MavlinkLink.local_port``, tests). ``listening``: the
+    url with the port left out (``udpin:127.0.0.1``), None for a destination."""
+    if port != 0:
+        return
+    if listening is None:  # a datagram to port 0 goes nowhere: the run would "fly" with nothing ever sent
+        raise LinkError(f"MAVLink url {url!r}: destination port 0 (give the autopilot's port)")
+    if not allow_any_port:
+        raise LinkError(
+            f"MAVLink url {url!r}: listening port 0 (the system would pick one no autopilot knows; "
+            f"give the port the autopilot sends to, e.g. {listening}:14551)"
+        )
+
+
+def open_connection(url: str, system_id: int, component_id: int, allow_any_bind: bool, allow_any_port: bool = False):
     """Validate ``url`` and open it with pymavlink; raises LinkError."""
     u = url.strip()
     low = u.lower()
@@ -79,14 +95,14 @@ def open_connection(url: str, system_id: int, component_id: int, allow_any_bind:
                 f"MAVLink url {url!r}: refusing to listen on all interfaces; give the loopback or "
                 f"an explicit address (e.g. {scheme}:127.0.0.1:{port}), or pass allow_any_bind=True"
             )
+        _refuse_port_zero(url, port, f"{scheme}:{host}", allow_any_port)
         device = f"{scheme.lower()}:{host}:{port}"
     elif low.startswith(_OUT_SCHEMES):
         scheme, _, rest = u.partition(":")
         host, port = _split_host_port(rest, url)
         if _is_wildcard(host):
             raise LinkError(f"MAVLink url {url!r}: no destination address")
-        if port == 0:  # a datagram to port 0 goes nowhere: the run would "fly" with nothing ever sent
-            raise LinkError(f"MAVLink url {url!r}: destination port 0 (give the autopilot's port)")
+        _refuse_port_zero(url, port, None, allow_any_port)
         device = f"{scheme.lower()}:{host}:{port}"
     else:
         # serial: DEVICE[,BAUD] (pymavlink itself takes the baud rate as an argument)

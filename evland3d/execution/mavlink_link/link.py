@@ -51,7 +51,8 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
 
     url:              pymavlink connection string: ``udpout:127.0.0.1:14550`` (send to an address,
                       e.g. SITL or mavlink-router), ``udpin:127.0.0.1:14551`` (listen; the
-                      wildcard ``0.0.0.0`` needs ``allow_any_bind=True``), ``tcp:127.0.0.1:5760``,
+                      wildcard ``0.0.0.0`` needs ``allow_any_bind=True``, port 0 (the system picks one,
+                      read back as ``local_port``) ``allow_any_port=True``), ``tcp:127.0.0.1:5760``,
                       ``tcpin:HOST:PORT``, or a serial device ``/dev/ttyTHS1,921600``. None only
                       with ``dry_run`` (offline).
     system_id, component_id: our MAVLink ids (the vehicle's system id and ONBOARD_COMPUTER, 191,
@@ -82,6 +83,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         v_z_max_mps: float = 0.30,
         yaw_rate_max_rps: float = 0.5,
         allow_any_bind: bool = False,
+        allow_any_port: bool = False,
         attitude_buffer_s: float = 2.0,
         sent_maxlen: int = 10000,
         autopilot: str = "ardupilot",
@@ -144,7 +146,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self._init_autopilot_state()
         self._conn = None
         self._datagrams = False
-        self._open(signing_key_file, allow_any_bind)
+        self._open(signing_key_file, allow_any_bind, allow_any_port)
 
     def _init_px4_stream(self) -> None:
         """The PX4 setpoint stream's state (see the module docstring): off, nothing sent yet."""
@@ -199,12 +201,12 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self._closed = False
         self._signing = False
 
-    def _open(self, signing_key_file: str | os.PathLike | None, allow_any_bind: bool) -> None:
+    def _open(self, signing_key_file: str | os.PathLike | None, allow_any_bind: bool, allow_any_port: bool) -> None:
         """Open the connection to ``self.url`` (none offline) and set up signing; raises LinkError."""
         url = self.url
         if url is not None:
             key = load_signing_key(signing_key_file) if signing_key_file is not None else None
-            self._conn = open_connection(url, self.system_id, self.component_id, allow_any_bind)
+            self._conn = open_connection(url, self.system_id, self.component_id, allow_any_bind, allow_any_port)
             self._datagrams = isinstance(self._conn, mavutil.mavudp)
             if key is not None:
                 enable_signing(self._conn, key)

@@ -69,7 +69,11 @@ class UdpAutopilotServer:
             for p in (port, *extra_ports):
                 sock = socket.socket(socket.AF_INET6 if ":" in bind else socket.AF_INET, socket.SOCK_DGRAM)
                 self._socks.append(sock)
-                sock.bind((bind, int(p)))
+                try:
+                    sock.bind((bind, int(p)))
+                except OSError as exc:
+                    exc.port = int(p)  # type: ignore[attr-defined]  # which of the ports, for the caller's message
+                    raise
                 sock.setblocking(False)
         except OSError:
             for sock in self._socks:
