@@ -17,7 +17,9 @@ Each test draws or lists the members of one class, so a new member goes through 
   bag errors (unusable CameraInfo, a corrupt compressedDepth PNG) in one line naming the bag; outputs
   through a dangling link, whole-file results on a full disk, signing key files that hold no key, two runs
   into one --live-record, a stopped evaluation's finished jobs, a --scheduler where no Dask scheduler
-  answers.
+  answers; a stop signal during numba's compilation, after the first one and after the run; a stop signal
+  while --report is written; a frame that waited while the companion was frozen; MAVLink and sitl ports
+  that cannot serve (port 0, in use, twice); an evaluation's cases or seeds given twice.
 """
 
 from __future__ import annotations
@@ -2289,3 +2291,24 @@ def test_a_sitl_port_that_cannot_serve_names_its_option_and_port(option, tmp_pat
         tcp.close()
     err = _one_line(capsys.readouterr().err)
     assert err.startswith(f"evland3d: error: {expected}"), err
+
+
+# ------------------------------------------------------------ issue 14, third pass: an evaluation's repeats
+
+
+@pytest.mark.parametrize("cases", ["warehouse,warehouse", "warehouse,transient,warehouse"])
+def test_an_evaluation_case_given_twice_is_refused_in_one_line(cases, tmp_path, capsys):
+    """`evaluate --cases warehouse,warehouse --seeds 1` ran seed 0 twice: every rate counted it twice."""
+    out = tmp_path / "ev"
+    assert main(["evaluate", "--cases", cases, "--seeds", "1", "--out", str(out), "--no-progress"]) == 2
+    err = _one_line(capsys.readouterr().err)
+    assert err.startswith("evland3d: error: evaluation case(s) warehouse given more than once"), err
+    assert not out.exists()
+
+
+def test_an_evaluation_seed_given_twice_is_refused():
+    from evland3d.evaluation.suite import make_jobs
+
+    with pytest.raises(ConfigError, match=r"evaluation seed\(s\) 1 given more than once"):
+        make_jobs(["warehouse"], [0, 1, 1])
+    assert len(make_jobs(["warehouse", "transient"], [0, 1])) == 4

@@ -168,6 +168,14 @@ def make_jobs(
     unknown = [c for c in cases if c not in CASES]
     if unknown:
         raise ConfigError(f"unknown evaluation case(s) {', '.join(unknown)}; known: {', '.join(CASES)}")
+    # a case or seed given twice would count its runs twice in every rate of the summary
+    for what, values in (("case", list(cases)), ("seed", [int(s) for s in seeds])):
+        repeated = sorted({v for v in values if values.count(v) > 1}, key=values.index)
+        if repeated:
+            raise ConfigError(
+                f"evaluation {what}(s) {', '.join(map(str, repeated))} given more than once "
+                f"(each {what} is run once; its runs would count twice in the summary)"
+            )
     methods = [
         {"name": n, "kind": k, "overrides": list(o), "param": None, "value": None, "sweep_of": None}
         for n, (k, o) in METHODS.items()
