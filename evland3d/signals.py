@@ -17,11 +17,13 @@ exits 130 too, never the signal's own 143.
 
 from __future__ import annotations
 
+import _thread
 import contextlib
 import os
 import signal
 import sys
 import threading
+import time
 
 #: the signals that stop a run like Ctrl-C (SIGINT keeps Python's own KeyboardInterrupt)
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
@@ -59,6 +61,7 @@ class _State:
     raised = False  # a stop signal was raised in the block: the run is stopping, later ones are noted only
     deferring = 0  # depth of :func:`deferred` sections
     pending: str | None = None  # a stop signal that arrived in a deferred section, raised at its end
+    last: KeyboardInterrupt | None = None  # the exception the handler raised last (see _unraisable)
 
 
 def _stop_exception(name: str) -> KeyboardInterrupt:
@@ -77,7 +80,34 @@ def _on_signal(signum, frame):
             _State.pending = name
         return
     _State.raised = True
-    raise _stop_exception(name)
+    _State.last = _stop_exception(name)
+    raise _State.last
+
+
+def _unraisable(unraisable) -> None:
+    """``sys.unraisablehook`` within :func:`sigterm_as_interrupt`: the handler's exception raised inside a
+    callback whose exceptions Python ignores (a weakref callback, ``__del__``, numba's ctypes callbacks)
+    printed "Exception ignored in: ..." and was lost (``inspect`` went on to exit 0). It is sent again
+    instead, from a thread (raised here, in the hook, it would be ignored too), to be raised where the
+    interrupted code runs once the callback is done; any other exception goes to the previous hook."""
+    exc = unraisable.exc_value
+    if exc is not None and exc is _State.last:
+        _State.last, _State.raised = None, False
+        signum = signal.SIGINT if type(exc) is KeyboardInterrupt else signal.Signals[str(exc)]
+        threading.Thread(target=_send_again, args=(signum,), name="evland3d-signal", daemon=True).start()
+        return
+    _previous_unraisablehook(unraisable)
+
+
+def _send_again(signum: int) -> None:
+    time.sleep(RESEND_AFTER_S)  # the callback and the hook are done by then: raised in the code they interrupted
+    _thread.interrupt_main(signum)
+
+
+#: how long after an ignored stop signal it is sent again (s)
+RESEND_AFTER_S = 0.02
+
+_previous_unraisablehook = sys.unraisablehook
 
 
 @contextlib.contextmanager
@@ -128,6 +158,11 @@ def sigterm_as_interrupt(until_exit: bool = False):
     outer_raised = _State.raised
     _received.clear()
     _State.raised = False
+    global _previous_unraisablehook
+    previous_hook = sys.unraisablehook
+    if previous_hook is not _unraisable:
+        _previous_unraisablehook = previous_hook
+        sys.unraisablehook = _unraisable
     previous = {s: signal.signal(s, _on_signal) for s in STOP_SIGNALS}
     previous_int = signal.getsignal(signal.SIGINT)
     if previous_int is signal.default_int_handler:  # only where Ctrl-C would raise KeyboardInterrupt anyway
@@ -143,6 +178,7 @@ def sigterm_as_interrupt(until_exit: bool = False):
                 signal.signal(s, handler)
         _State.raised = outer_raised or _State.raised
         _received[:] = outer + _received
+        sys.unraisablehook = previous_hook
 
 
 def _exit_130(signum, frame):

@@ -1914,6 +1914,31 @@ def test_a_stop_signal_during_compilation_is_raised_when_the_compilation_is_done
     assert outcome == ["compiled"] and received == ["SIGTERM"]  # finished, then the signal raised
 
 
+def test_a_stop_signal_python_ignores_in_a_callback_is_sent_again_and_raised(capfd):
+    """inspect, SIGINT 3.0 s in: raised inside a weakref callback ("Exception ignored in: WeakKeyDictionary...
+    KeyboardInterrupt", 8 lines), the signal was lost and the run ended with exit 0."""
+    import weakref
+
+    from evland3d.signals import Terminated, sigterm_as_interrupt
+
+    class Key:
+        pass
+
+    def callback(ref):  # Python prints and drops what a weakref callback raises
+        os.kill(os.getpid(), signal.SIGTERM)
+        for _ in range(1000):
+            pass
+
+    with sigterm_as_interrupt(), pytest.raises(Terminated, match="SIGTERM"):
+        key = Key()
+        ref = weakref.ref(key, callback)
+        del key  # the callback runs here
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline:
+            time.sleep(0.01)
+    assert ref() is None and "Exception ignored" not in capfd.readouterr().err
+
+
 def test_deferred_sections_nest_and_raise_once_at_the_outermost_end():
     from evland3d.signals import deferred, sigterm_as_interrupt
 
