@@ -21,7 +21,9 @@ Each test draws or lists the members of one class, so a new member goes through 
   accelerometers that read no gravity or point it up, images larger than any depth camera's and
   MemoryError in a frame, a depth.txt into nothing, clouds Open3D misreads (z before x, fewer PCD rows,
   a coordinate twice), camera metadata ignored silently (distortion, unknown keys, binning, ROI), and
-  messages that named the wrong cause (a BOM, an OBJ face index, a float TIFF named .png).
+  messages that named the wrong cause (a BOM, an OBJ face index, a float TIFF named .png); a stop signal during numba's compilation, after the first one and after the run; a stop signal
+  while --report is written; a frame that waited while the companion was frozen; MAVLink and sitl ports
+  that cannot serve (port 0, in use, twice); an evaluation's cases or seeds given twice.
 """
 
 from __future__ import annotations
@@ -2323,3 +2325,465 @@ def test_an_obj_with_relative_indices_is_read(tmp_path):
     path = tmp_path / "m.obj"
     path.write_text("v -10 -10 0\nv 10 -10 0\nv 10 10 0\nv -10 10 0\nf -4 -3 -2\nf -4 -2 -1\n")
     assert mesh_file_scene(path) is not None
+
+
+# ------------------------------------------------ issue 14, third pass: signals in compilation and after the run
+
+
+def _swallowing_callback(received: list) -> str:
+    """What numba's ctypes callbacks do with an exception: print "Exception ignored" and go on. The signal
+    is sent from inside and handled there (at the next bytecode); returns what the "compilation" saw."""
+    from evland3d.signals import interrupted_by
+
+    try:
+        signal.pthread_kill(threading.main_thread().ident, signal.SIGTERM)
+        deadline = time.monotonic() + 5
+        while interrupted_by() is None and time.monotonic() < deadline:
+            pass
+        received.append(interrupted_by())
+        return "compiled"
+    except KeyboardInterrupt:  # the signal raised inside the callback: lost, the kernel half-built
+        return "corrupted"
+
+
+def test_a_stop_signal_during_compilation_is_raised_when_the_compilation_is_done(monkeypatch):
+    import numba
+
+    from evland3d import jit
+    from evland3d.signals import Terminated, sigterm_as_interrupt
+
+    received, outcome = [], []
+    monkeypatch.setattr(numba, "njit", lambda **kw: lambda func: lambda *a: outcome.append(func(*a)))
+
+    @jit.kernel
+    def compiling(x):
+        return _swallowing_callback(received)
+
+    with sigterm_as_interrupt(), pytest.raises(Terminated, match="SIGTERM"):
+        compiling(1)
+    assert outcome == ["compiled"] and received == ["SIGTERM"]  # finished, then the signal raised
+
+
+def test_a_stop_signal_python_ignores_in_a_callback_is_sent_again_and_raised(capfd):
+    """inspect, SIGINT 3.0 s in: raised inside a weakref callback ("Exception ignored in: WeakKeyDictionary...
+    KeyboardInterrupt", 8 lines), the signal was lost and the run ended with exit 0."""
+    import weakref
+
+    from evland3d.signals import Terminated, sigterm_as_interrupt
+
+    class Key:
+        pass
+
+    def callback(ref):  # Python prints and drops what a weakref callback raises
+        os.kill(os.getpid(), signal.SIGTERM)
+        for _ in range(1000):
+            pass
+
+    with sigterm_as_interrupt(), pytest.raises(Terminated, match="SIGTERM"):
+        key = Key()
+        ref = weakref.ref(key, callback)
+        del key  # the callback runs here
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline:
+            time.sleep(0.01)
+    assert ref() is None and "Exception ignored" not in capfd.readouterr().err
+
+
+def test_deferred_sections_nest_and_raise_once_at_the_outermost_end():
+    from evland3d.signals import deferred, sigterm_as_interrupt
+
+    with sigterm_as_interrupt():
+        with pytest.raises(KeyboardInterrupt):
+            with deferred():
+                with deferred():
+                    os.kill(os.getpid(), signal.SIGINT)
+                    time.sleep(0.05)  # the handler runs (and only notes it)
+                reached = True  # the inner end raises nothing
+        assert reached
+    with deferred():  # outside the CLI's block too (SIGINT's default handler would raise in a callback)
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)
+        reached_outside = True
+    assert reached_outside
+
+
+def test_only_the_first_stop_signal_raises_later_ones_never_cut_the_clean_up_short():
+    from evland3d.signals import interrupted_by, sigterm_as_interrupt
+
+    cleaned = False
+    with sigterm_as_interrupt():
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)
+        except KeyboardInterrupt:
+            for _ in range(3):  # a burst while holding and writing the results
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(0.02)
+            cleaned = True
+        assert interrupted_by() == "SIGTERM"
+    assert cleaned
+
+
+def test_the_companion_warms_its_kernels_up_before_commanding(monkeypatch, tmp_path):
+    """A stop signal during the warm-up (compilation) ends the run as interrupted: record, summary."""
+    import evland3d.onboard as onboard
+    from evland3d.execution.mavlink_link import MavlinkLink
+    from evland3d.signals import sigterm_as_interrupt
+
+    received = []
+    monkeypatch.setattr(onboard, "warm_up", lambda: onboard_deferred(received))
+
+    def onboard_deferred(got):
+        from evland3d.signals import deferred
+
+        with deferred():
+            _swallowing_callback(got)
+
+    cfg = load_config(None)
+    log = tmp_path / "onboard.jsonl"
+    with sigterm_as_interrupt():
+        summary = onboard.run_onboard(cfg, open_source(str(SAMPLE)), MavlinkLink(None, dry_run=True), log)
+    records = [json.loads(line) for line in log.read_text().splitlines()]
+    assert summary["interrupted"] is True and summary["frames"] == 0
+    assert [r["event"] for r in records if "event" in r] == ["interrupted", "summary"], records
+    assert records[0]["error"].startswith("SIGTERM")
+
+
+@pytest.mark.slow
+def test_sigterm_inside_numbas_real_compile_callback_exits_130_with_the_interrupted_record(tmp_path):
+    """A cold cache (a fresh NUMBA_CACHE_DIR); SIGTERM sent from inside llvmlite's object-cache callback, the
+    ctypes callback that printed "Exception ignored" and left "no compiled object yet for <Library '_bin_points'>"."""
+    log = tmp_path / "onboard.jsonl"
+    code = f"""
+import os, signal, sys
+from llvmlite.binding import executionengine as ee
+original = ee.ExecutionEngine.set_object_cache
+def set_object_cache(self, notify=None, getbuffer=None):
+    def notify_and_signal(module, buf):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return notify(module, buf)
+    return original(self, notify_and_signal if notify else None, getbuffer)
+ee.ExecutionEngine.set_object_cache = set_object_cache
+from evland3d.cli import main
+sys.exit(main(["onboard", "--source", {str(SAMPLE)!r}, "--dry-run", "--log", {str(log)!r}]))
+"""
+    env = dict(ENV, NUMBA_CACHE_DIR=str(tmp_path / "nbc"))
+    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 130, p.stderr
+    assert "Exception ignored" not in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    records = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [r["event"] for r in records if "event" in r] == ["interrupted", "summary"], records
+    assert records[-1]["interrupted"] is True
+
+
+def test_a_stop_signal_after_the_command_until_the_process_exits_is_130_not_143():
+    code = """
+import os, signal, time
+from evland3d.signals import sigterm_as_interrupt
+with sigterm_as_interrupt(until_exit=True):
+    pass
+os.kill(os.getpid(), signal.SIGTERM)  # the command's work done, the interpreter not yet gone
+time.sleep(5)
+"""
+    p = subprocess.run([sys.executable, "-c", code], env=ENV, capture_output=True, text=True, timeout=30)
+    assert p.returncode == 130 and p.stderr == "", (p.returncode, p.stderr)
+
+
+@pytest.mark.slow
+def test_a_burst_of_sigterms_to_onboard_holds_once_and_exits_130(tmp_path):
+    """pair2.sh: three TERMs 20 and 50 ms apart (the second cut the hold short, the third found the
+    default action: exit 143)."""
+    log = tmp_path / "onboard.jsonl"
+    cmd = [sys.executable, "-m", "evland3d", "onboard", "--source", str(_long_recording(tmp_path))]
+    proc = subprocess.Popen(
+        [*cmd, "--dry-run", "--log", str(log)], env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline and not (log.exists() and log.read_text().count("\n") >= 5):
+        time.sleep(0.02)
+    for pause in (0.02, 0.05, 0):
+        proc.send_signal(signal.SIGTERM)
+        time.sleep(pause)
+    proc.wait(timeout=60)
+    err = proc.stderr.read()
+    assert proc.returncode == 130, err
+    records = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [r["event"] for r in records if r.get("event") == "interrupted"] == ["interrupted"]
+    assert records[-1]["event"] == "summary" and records[-1]["interrupted"] is True
+
+
+def _report_cut_short_by_sigterm(monkeypatch) -> list:
+    """``write_report`` whose first call a SIGTERM cuts short after one panel; a second SIGTERM arrives while
+    it is written again (noted only). Returns the list of calls."""
+    import evland3d.diagnostics.report as report
+
+    real = report.write_report
+    calls: list = []
+
+    def cut_short(out, *a, **kw):
+        calls.append(1)
+        if len(calls) == 1:
+            (Path(out) / "panels").mkdir(exist_ok=True)
+            (Path(out) / "panels" / "depth.png").write_bytes(b"half")
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)
+        os.kill(os.getpid(), signal.SIGTERM)
+        return real(out, *a, **kw)
+
+    monkeypatch.setattr(report, "write_report", cut_short)
+    return calls
+
+
+def test_a_stop_signal_while_process_writes_its_report_keeps_the_report_and_says_interrupted(
+    tmp_path, monkeypatch, capsys
+):
+    """sig.sh TERM 2.0 s into `process --report`: the frames done, the panels half drawn (exit 130, decision.json
+    "interrupted": false, 3 PNGs, no report.html)."""
+    calls = _report_cut_short_by_sigterm(monkeypatch)
+    out = tmp_path / "o"
+    assert main(["process", str(SAMPLE), "--out", str(out), "--no-progress", "--report"]) == 130
+    assert len(calls) == 2 and (out / "report.html").is_file()
+    assert json.loads((out / "decision.json").read_text())["interrupted"] is True
+    assert "interrupted: true" in (out / "report.html").read_text()  # the result it shows says so
+    assert _one_line(capsys.readouterr().err).startswith("evland3d: interrupted")
+
+
+@pytest.mark.slow
+def test_a_stop_signal_while_simulate_writes_its_report_keeps_the_report_and_says_interrupted(
+    tmp_path, monkeypatch, capsys
+):
+    """The same definition after a flight that ended by itself: its outcome stays, landing.json says interrupted."""
+    from evland3d.evaluation.suite import SMALL_CAMERA
+
+    calls = _report_cut_short_by_sigterm(monkeypatch)
+    out = tmp_path / "o"
+    argv = ["simulate", "open_clutter", "--seed", "3", "--report", "--out", str(out)]
+    for s in SMALL_CAMERA:
+        argv += ["--set", s]
+    assert main(argv) == 130
+    landing = json.loads((out / "landing.json").read_text())
+    assert len(calls) == 2 and (out / "report.html").is_file()
+    assert landing["interrupted"] is True and landing["outcome"] != "interrupted"
+    assert "interrupted: true" in (out / "report.html").read_text()
+    assert _one_line(capsys.readouterr().err).startswith("evland3d: interrupted")
+
+
+# ---------------------------------------------------- issue 14, third pass: a frame that waited while we were frozen
+
+
+def _fake_sitl_camera(frames: list[tuple[int, float]], w: int = 16, h: int = 12):
+    """A listening socket that serves ``evland3d sitl``'s camera (free-running, x1): the hello, then all of
+    ``frames`` ((index, timestamp)) at once, so that every frame after the first waits in the socket."""
+    from evland3d.io.sitl import PROTOCOL, pack_frame, pack_message
+
+    server = socket.create_server(("127.0.0.1", 0))
+    hello = {"protocol": PROTOCOL, "intrinsics": [w, h, 10.0, 10.0, w / 2, h / 2], "lockstep": False}
+    hello.update(speedup=1.0, rate_hz=10.0, time_s=0.0, scene="fake")
+
+    def serve():
+        conn, _ = server.accept()
+        conn.sendall(pack_message(hello))
+        for index, t in frames:
+            conn.sendall(pack_frame(index, t, np.eye(4), np.full((h, w), 2.0 + 0.01 * index, np.float32), None))
+        conn.recv(64)  # until the reader closes
+        conn.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    return server
+
+
+def test_a_frame_that_waited_in_the_sitl_socket_is_as_old_as_it_is_and_the_clock_never_goes_back(monkeypatch):
+    """stopcont.sh: onboard SIGSTOPped 6 s flying a free-running sitl; the frame queued meanwhile set the loop's
+    clock back (13.14 -> 7.2 s) and, stamped as received 'now', looked fresh: a command computed from it was sent."""
+    from types import SimpleNamespace
+
+    import evland3d.io.sitl as sitl_io
+
+    wall = [0.0]
+    monkeypatch.setattr(sitl_io, "time", SimpleNamespace(monotonic=lambda: wall[0]))
+    server = _fake_sitl_camera([(0, 1.0), (1, 1.1), (2, 8.1)])
+    reader = sitl_io.SitlReader(f"sitl://127.0.0.1:{server.getsockname()[1]}")
+    try:
+        frames = reader.frames()
+        wall[0] = 1.0
+        first = next(frames)
+        assert (first.host_time_s, reader.clock()) == (1.0, 1.0)
+        wall[0] = 8.0  # frozen 7 s: an idle tick after SIGCONT
+        told = reader.clock()
+        assert told == 8.0
+        queued = next(frames)  # frame 1 waited in the socket since t=1.1
+        assert reader.clock() >= told, "the loop's clock went back"
+        assert queued.host_time_s == 1.1 and reader.clock() - queued.host_time_s > 6.0  # its true age
+        wall[0] = 8.1
+        fresh = next(frames)
+        assert reader.clock() == 8.1 and reader.clock() - fresh.host_time_s == 0.0
+    finally:
+        reader.close()
+        server.close()
+
+
+def test_the_companion_holds_on_a_frame_that_waited_while_it_was_frozen(monkeypatch, tmp_path):
+    """The frame's age reaches the supervisor's stale-frame rule: it is held on, never acted on."""
+    from types import SimpleNamespace
+
+    import evland3d.execution.companion as companion_mod
+    import evland3d.io.sitl as sitl_io
+    from evland3d.execution.mavlink_link import MavlinkLink
+
+    wall = [0.0]
+    monkeypatch.setattr(sitl_io, "time", SimpleNamespace(monotonic=lambda: wall[0]))
+    ages = []
+    real_step = companion_mod.LandingController.step
+
+    def step(self, now_s, frame_age_s, *a, **kw):
+        directive, info = real_step(self, now_s, frame_age_s, *a, **kw)
+        ages.append((frame_age_s, directive.reason, directive.velocity.tolist()))
+        return directive, info
+
+    monkeypatch.setattr(companion_mod.LandingController, "step", step)
+    server = _fake_sitl_camera([(0, 1.0), (1, 1.1)])
+    reader = sitl_io.SitlReader(f"sitl://127.0.0.1:{server.getsockname()[1]}")
+    cfg = load_config(None)
+    try:
+        companion = companion_mod.CompanionStep(
+            cfg, MavlinkLink(None, dry_run=True), companion_mod.JsonLinesLog(tmp_path / "l.jsonl"), clock=reader.clock
+        )
+        frames = reader.frames()
+        wall[0] = 1.0
+        companion.step(next(frames))
+        wall[0] = 8.0
+        companion.idle()
+        companion.step(next(frames))
+    finally:
+        reader.close()
+        server.close()
+    stale = cfg.supervisor.stale_frame_s
+    (age0, _, _), (age1, why, velocity) = ages
+    assert age0 <= stale and age1 > 6.0 > stale, ages
+    assert why == "stale frames" and velocity == [0.0, 0.0, 0.0], ages  # held, not flown on the old image
+
+
+def test_a_companion_frozen_between_the_frame_and_its_command_sends_a_hold_instead(monkeypatch, tmp_path):
+    """SIGSTOP after the controller looked at the frame: by the time the command would go out, the image it
+    comes from is older than stale_frame_s."""
+    import evland3d.execution.companion as companion_mod
+    from evland3d.execution.mavlink_link import MavlinkLink
+
+    t = [100.0]
+    real_step = companion_mod.LandingController.step
+
+    def step_then_frozen(self, *a, **kw):
+        out = real_step(self, *a, **kw)
+        if frozen:
+            t[0] += 6.0  # SIGSTOP, 6 s, SIGCONT
+        return out
+
+    monkeypatch.setattr(companion_mod.LandingController, "step", step_then_frozen)
+    link = MavlinkLink(None, dry_run=True)
+    holds = []
+    real_hold = link.hold
+    monkeypatch.setattr(link, "hold", lambda now=None: holds.append(now) or real_hold(now))
+    companion = companion_mod.CompanionStep(
+        load_config(None), link, companion_mod.JsonLinesLog(tmp_path / "l.jsonl"), clock=lambda: t[0]
+    )
+    frames = open_source(str(SAMPLE)).frames()
+    frozen = False
+    first = companion.step(next(frames))
+    assert "command_body_frd" in first and not holds  # the search flown on a fresh frame
+    sent_before = len(link.sent)
+    t[0] += 0.1
+    frozen = True
+    rec = companion.step(next(frames))
+    assert rec["stale_at_send_s"] >= 6.0 and "command_body_frd" not in rec and len(holds) == 1, rec
+    after = [c for c in list(link.sent)[sent_before:] if c.name == "SET_POSITION_TARGET_LOCAL_NED"]
+    assert after and all(c.fields[k] == 0 for c in after for k in ("vx", "vy", "vz")), after  # only the hold
+
+
+# ----------------------------------------------------------------- issue 14, third pass: MAVLink and sitl ports
+
+
+@pytest.mark.parametrize(
+    "url, says",
+    [
+        ("udpin:127.0.0.1:0", "listening port 0"),
+        ("tcpin:127.0.0.1:0", "listening port 0"),
+        ("udp:127.0.0.1:0", "listening port 0"),
+        ("udpout:127.0.0.1:0", "destination port 0"),
+        ("tcp:127.0.0.1:0", "destination port 0"),
+    ],
+)
+def test_a_mavlink_url_with_port_0_is_refused_in_one_line(url, says, tmp_path, capsys):
+    """udpin/tcpin port 0 ran the whole recording, 0 setpoints sent, exit 0, the port it got never printed."""
+    log = tmp_path / "l.jsonl"
+    assert main(["onboard", "--source", str(SAMPLE), "--mavlink", url, "--log", str(log)]) == 2
+    err = _one_line(capsys.readouterr().err)
+    assert err.startswith(f"evland3d: error: MAVLink url '{url}': {says}"), err
+    assert not log.exists()
+
+
+def test_a_listening_port_0_read_back_stays_open_to_the_library():
+    from evland3d.execution.mavlink_link import MavlinkLink
+
+    link = MavlinkLink("udpin:127.0.0.1:0", allow_any_port=True)
+    try:
+        assert link.local_port > 0
+    finally:
+        link.close()
+
+
+def _busy_ports():
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    udp.bind(("127.0.0.1", 0))
+    tcp = socket.create_server(("127.0.0.1", 0))
+    return udp, tcp
+
+
+@pytest.mark.parametrize("option", ["--companion-port", "--gcs-port", "--camera-port", "equal", "--gcs-out"])
+def test_a_sitl_port_that_cannot_serve_names_its_option_and_port(option, tmp_path, capsys):
+    """sitl's port clash said "MAVLink port on 127.0.0.1: cannot bind (Address already in use)" (which port, given
+    by which option?), also when --companion-port equals --gcs-port; --gcs-out 127.0.0.1:0 was accepted."""
+    udp, tcp = _busy_ports()
+    busy_udp, busy_tcp = udp.getsockname()[1], tcp.getsockname()[1]
+    free = ["--companion-port", "0", "--gcs-port", "0", "--camera-port", "0"]
+    argv = {
+        "--companion-port": [*free, "--companion-port", str(busy_udp)],
+        "--gcs-port": [*free, "--gcs-port", str(busy_udp)],
+        "--camera-port": [*free, "--camera-port", str(busy_tcp)],
+        "equal": [*free, "--companion-port", "24990", "--gcs-port", "24990"],
+        "--gcs-out": [*free, "--gcs-out", "127.0.0.1:0"],
+    }[option]
+    expected = {
+        "--companion-port": f"--companion-port {busy_udp}: cannot bind on 127.0.0.1 (Address already in use)",
+        "--gcs-port": f"--gcs-port {busy_udp}: cannot bind on 127.0.0.1 (Address already in use)",
+        "--camera-port": f"--camera-port {busy_tcp}: cannot listen on 127.0.0.1 (Address already in use)",
+        "equal": "--gcs-port 24990: the same port as --companion-port",
+        "--gcs-out": "--gcs-out 127.0.0.1:0: destination port 0",
+    }[option]
+    try:
+        assert main(["sitl", *argv, "--out", str(tmp_path / "o")]) == 2
+    finally:
+        udp.close()
+        tcp.close()
+    err = _one_line(capsys.readouterr().err)
+    assert err.startswith(f"evland3d: error: {expected}"), err
+
+
+# ------------------------------------------------------------ issue 14, third pass: an evaluation's repeats
+
+
+@pytest.mark.parametrize("cases", ["warehouse,warehouse", "warehouse,transient,warehouse"])
+def test_an_evaluation_case_given_twice_is_refused_in_one_line(cases, tmp_path, capsys):
+    """`evaluate --cases warehouse,warehouse --seeds 1` ran seed 0 twice: every rate counted it twice."""
+    out = tmp_path / "ev"
+    assert main(["evaluate", "--cases", cases, "--seeds", "1", "--out", str(out), "--no-progress"]) == 2
+    err = _one_line(capsys.readouterr().err)
+    assert err.startswith("evland3d: error: evaluation case(s) warehouse given more than once"), err
+    assert not out.exists()
+
+
+def test_an_evaluation_seed_given_twice_is_refused():
+    from evland3d.evaluation.suite import make_jobs
+
+    with pytest.raises(ConfigError, match=r"evaluation seed\(s\) 1 given more than once"):
+        make_jobs(["warehouse"], [0, 1, 1])
+    assert len(make_jobs(["warehouse", "transient"], [0, 1])) == 4
