@@ -34,37 +34,37 @@ supervisor:
   land_handover_m: 0.6
   abort_climb_m: 1.0
   mode_switch_s: 2.0
-tracker:
-  max_features: 80
-  grid_cells:
+tracker:  # ranges: execution/params.py TrackerParams.problems (what OpenCV's ORB and LK accept, narrowed)
+  max_features: 80  # [lock_min_features, 10000]
+  grid_cells:  # rows, cols: each 1..32, rows * cols <= max_features
   - 4
   - 4
-  min_features: 6
-  lock_min_features: 20
-  min_spread: 0.5
-  redetect_fraction: 0.6
-  redetect_interval: 3
-  fast_thresholds:
+  min_features: 6  # [3, 10000]: a similarity needs 2 points, RANSAC a third
+  lock_min_features: 20  # [min_features, 10000]
+  min_spread: 0.5  # [0, 1], a fraction of the grid's cells
+  redetect_fraction: 0.6  # [0, 1]
+  redetect_interval: 3  # [1, 1000] frames
+  fast_thresholds:  # 1..100 each (8-bit intensity differences), each lower than the one before
   - 12
   - 6
   - 3
-  grow_fractions:
+  grow_fractions:  # (0, 2] each (of the region's equivalent radius), each larger; may be empty
   - 0.25
   - 0.5
   - 1.0
-  min_distance_px: 5.0
-  orb_levels: 3
-  orb_scale: 1.2
-  orb_edge_px: 15
-  detect_max_px: 320
-  orb_nfeatures: 300
-  inset_px: 2
-  klt_win_px: 15
-  klt_levels: 3
-  klt_margin_px: 64
-  fb_max_px: 1.0
-  ransac_px: 2.0
-  homography_min_spread: 0.03
+  min_distance_px: 5.0  # [0, 64]
+  orb_levels: 3  # [1, 16], with orb_scale ** (orb_levels - 1) <= 16
+  orb_scale: 1.2  # [1.01, 2]: OpenCV needs > 1, 2 is an octave pyramid
+  orb_edge_px: 15  # [2, 64]: OpenCV's patch size needs >= 2
+  detect_max_px: 320  # [64, 4096]
+  orb_nfeatures: 300  # [max_features, 100000]
+  inset_px: 2  # [0, 32]
+  klt_win_px: 15  # [3, 63]: OpenCV's LK window needs > 2
+  klt_levels: 3  # [0, 8], 0-based (0 = no pyramid)
+  klt_margin_px: 64  # [klt_win_px, 4096]
+  fb_max_px: 1.0  # [0.1, 10]
+  ransac_px: 2.0  # [0.1, 20]
+  homography_min_spread: 0.03  # [0, 0.5] of the image diagonal
 grid:
   resolution_m: 0.1
   size_m: 20.0

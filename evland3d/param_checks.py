@@ -66,3 +66,60 @@ def in_unit(obj, names, low_open: bool = False, high_open: bool = False) -> list
 def non_negative(obj, names) -> list[tuple[str, str]]:
     """Fields of ``obj`` among ``names`` that are not >= 0."""
     return [(n, "must be >= 0") for n in names if not getattr(obj, n) >= 0]
+
+
+def _shown(value) -> str:
+    """``value`` for a message: an integer as written, a float in the shortest form."""
+    return str(value) if isinstance(value, int) else f"{value:g}"
+
+
+def interval(low, high, low_open: bool = False, high_open: bool = False) -> str:
+    """``[low, high]`` with the open ends as ``(`` / ``)``."""
+    return f"{'(' if low_open else '['}{_shown(low)}, {_shown(high)}{')' if high_open else ']'}"
+
+
+def _inside(value, low, high, low_open: bool, high_open: bool) -> bool:
+    return (
+        math.isfinite(value)
+        and (value > low if low_open else value >= low)
+        and (value < high if high_open else value <= high)
+    )
+
+
+def in_range(
+    obj, name: str, low, high, why: str, unit: str = "", low_open: bool = False, high_open: bool = False
+) -> list[tuple[str, str]]:
+    """``[(name, "must be in [low, high] UNIT (why), got V")]`` when field ``name`` of ``obj`` is outside it."""
+    value = getattr(obj, name)
+    if _inside(value, low, high, low_open, high_open):
+        return []
+    return [(name, f"must be in {interval(low, high, low_open, high_open)}{unit} ({why}), got {_shown(value)}")]
+
+
+def each_in_range(
+    obj,
+    name: str,
+    low,
+    high,
+    why: str,
+    unit: str = "",
+    low_open: bool = False,
+    high_open: bool = False,
+    order: str | None = None,
+    min_items: int = 0,
+) -> list[tuple[str, str]]:
+    """Like :func:`in_range` for a list field: each value in range, at least ``min_items`` of them and, with
+    ``order`` ``"decreasing"`` / ``"increasing"``, each strictly lower / higher than the one before."""
+    values = tuple(getattr(obj, name))
+    ranged = f"in {interval(low, high, low_open, high_open)}{unit}"
+    shown = "[" + ", ".join(_shown(v) for v in values) + "]"
+    if len(values) < min_items:
+        return [(name, f"must list at least {min_items} value{'s' if min_items > 1 else ''} {ranged} ({why}), got []")]
+    if not all(_inside(v, low, high, low_open, high_open) for v in values):
+        return [(name, f"must list values {ranged} ({why}), got {shown}")]
+    steps = list(zip(values, values[1:]))
+    if order == "decreasing" and not all(b < a for a, b in steps):
+        return [(name, f"must list values each lower than the one before ({why}), got {shown}")]
+    if order == "increasing" and not all(b > a for a, b in steps):
+        return [(name, f"must list values each higher than the one before ({why}), got {shown}")]
+    return []

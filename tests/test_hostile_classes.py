@@ -1873,3 +1873,169 @@ def test_the_dask_engine_without_the_dask_extra_is_one_line(tmp_path, capsys, mo
     assert _one_line(capsys.readouterr().err) == (
         "evland3d: error: --engine dask needs dask.distributed: pip install 'evland3d[dask]'"
     )
+
+
+# ---------------------------------------------------------------------------
+# config ranges (issue 14, the third pass): every tracker key, limits that switch a safety off,
+# YAML 1.1 number forms, the simulator's physics, sitl --speedup, whose value an error names
+
+#: every tracker key with values outside its range; the hostile pass's tracebacks at the first lock
+#: (grid_cells [0, 0], orb_levels 0, ...) and silently accepted values (orb_nfeatures 0, fb_max_px -1, ...)
+BAD_TRACKER_VALUES = [
+    ("max_features", "19"),
+    ("max_features", "2000000000"),
+    ("grid_cells", "[0,0]"),
+    ("grid_cells", "[1000000,1000000]"),
+    ("grid_cells", "[16,16]"),  # 256 cells for 80 features
+    ("min_features", "2"),
+    ("lock_min_features", "5"),
+    ("min_spread", "5"),
+    ("min_spread", "-0.1"),
+    ("redetect_fraction", "1.5"),
+    ("redetect_interval", "0"),
+    ("fast_thresholds", "[100000]"),
+    ("fast_thresholds", "[0]"),
+    ("fast_thresholds", "[]"),
+    ("fast_thresholds", "[3,6,12]"),  # tried in turn: each lower
+    ("grow_fractions", "[-1]"),
+    ("grow_fractions", "[0]"),
+    ("grow_fractions", "[1,0.5]"),
+    ("grow_fractions", "[5]"),
+    ("min_distance_px", "-1"),
+    ("orb_levels", "0"),
+    ("orb_levels", "17"),
+    ("orb_levels", "6"),  # at orb_scale 1.2 fine; see the next
+    ("orb_scale", "0"),
+    ("orb_scale", "1"),
+    ("orb_scale", "1.000000001"),  # 1 as a float32: OpenCV's "scaleFactor > 1" fails
+    ("orb_scale", "3"),
+    ("orb_edge_px", "-5"),
+    ("orb_edge_px", "1"),
+    ("orb_edge_px", "100"),
+    ("detect_max_px", "0"),
+    ("detect_max_px", "10000"),
+    ("orb_nfeatures", "0"),
+    ("orb_nfeatures", "79"),
+    ("inset_px", "-100"),
+    ("klt_win_px", "0"),
+    ("klt_win_px", "2"),
+    ("klt_win_px", "1001"),
+    ("klt_levels", "-1"),
+    ("klt_levels", "1000000"),
+    ("klt_margin_px", "-64"),
+    ("klt_margin_px", "14"),  # smaller than the 15 px window
+    ("fb_max_px", "-1"),
+    ("fb_max_px", "0"),
+    ("fb_max_px", "100"),
+    ("ransac_px", "0"),
+    ("ransac_px", "1000"),
+    ("homography_min_spread", "-0.1"),
+    ("homography_min_spread", "1"),
+]
+
+
+@pytest.mark.parametrize("key, value", BAD_TRACKER_VALUES)
+def test_every_tracker_key_out_of_range_is_one_config_error_naming_it(key, value):
+    """A tracker value outside what OpenCV takes was a traceback at the first lock (a companion in flight);
+    one outside what makes sense never locked or tracked nonsense. Both are one line naming the key."""
+    extra = ["tracker.orb_scale=2"] if (key, value) == ("orb_levels", "6") else []  # 2 ** 5 = 32 > 16
+    with pytest.raises(ConfigError, match=rf"config key 'tracker\.{key}' (must|has|and)") as err:
+        load_config(None, [f"tracker.{key}={value}", *extra])
+    assert "\n" not in str(err.value) and len(str(err.value)) < 400
+
+
+def test_every_tracker_key_is_in_the_list_of_bad_values():
+    import dataclasses
+
+    from evland3d.execution.params import TrackerParams
+
+    assert {f.name for f in dataclasses.fields(TrackerParams)} == {k for k, _ in BAD_TRACKER_VALUES}
+
+
+#: each end of each tracker range, with what it needs of the others (orb_nfeatures >= max_features, ...)
+TRACKER_RANGE_ENDS = [
+    {"max_features": 20},
+    {"max_features": 10000, "orb_nfeatures": 10000},
+    {"grid_cells": (1, 1)},
+    {"grid_cells": (32, 32), "max_features": 1024, "orb_nfeatures": 1024},
+    {"min_features": 3},
+    {"lock_min_features": 80},
+    {"min_spread": 0.0},
+    {"min_spread": 1.0},
+    {"redetect_fraction": 1.0, "redetect_interval": 1},
+    {"redetect_interval": 1000},
+    {"fast_thresholds": (100, 1)},
+    {"grow_fractions": ()},
+    {"grow_fractions": (1e-9, 2.0), "fast_thresholds": (100,)},
+    {"min_distance_px": 0.0},
+    {"min_distance_px": 64.0},
+    {"orb_levels": 1},
+    {"orb_levels": 16, "orb_scale": 1.2, "orb_edge_px": 2},
+    {"orb_levels": 5, "orb_scale": 2.0, "orb_edge_px": 2, "detect_max_px": 64},
+    {"orb_scale": 1.01},
+    {"orb_edge_px": 64, "detect_max_px": 64},
+    {"detect_max_px": 4096},
+    {"orb_nfeatures": 100000},
+    {"inset_px": 32},
+    {"klt_win_px": 3, "klt_margin_px": 3},
+    {"klt_win_px": 63, "klt_margin_px": 63, "klt_levels": 8},
+    {"klt_levels": 0},
+    {"klt_margin_px": 4096},
+    {"fb_max_px": 0.1, "ransac_px": 0.1},
+    {"fb_max_px": 10.0, "ransac_px": 20.0},
+    {"homography_min_spread": 0.0},
+    {"homography_min_spread": 0.5},
+]
+
+
+@pytest.fixture(scope="module")
+def tracked_frames():
+    """Four grey images of a textured floor seen from 4 m while drifting and descending, and the masks of a
+    1.2 m square region in each (tests/test_tracker.py's scene at 424 x 240)."""
+    import cv2
+
+    from evland3d.execution.region_image import project_region
+    from evland3d.sim.depth_camera import DepthCamera, NoiseModel, look_down_pose
+    from evland3d.sim.scenes import flat_floor_with_boxes
+    from evland3d.types import CameraIntrinsics
+
+    small = CameraIntrinsics(424, 240, 212.0, 212.0, 212.0, 120.0)
+    scene = flat_floor_with_boxes(seed=1, keep_clear=(-2.5, -2.5, 7.5, 2.5))
+    cam = DepthCamera(small, NoiseModel.none())
+    side = (np.arange(12) + 0.5) * 0.1 - 0.6
+    cells = np.array([[0.4 + a, -0.3 + b, 0.0] for a in side for b in side])
+    frames = []
+    for k in range(4):
+        T = look_down_pose(0.03 * k, -0.02 * k, 4.0 - 0.08 * k)
+        f = cam.render(scene, T)
+        frames.append((cv2.cvtColor(f.color, cv2.COLOR_RGB2GRAY), project_region(cells, T, small)))
+    return frames
+
+
+@pytest.mark.parametrize("values", TRACKER_RANGE_ENDS, ids=lambda v: ",".join(f"{k}={x}" for k, x in v.items()))
+def test_every_tracker_value_the_ranges_admit_locks_and_tracks_without_an_error(tracked_frames, values):
+    """The other side of the ranges: each end runs in OpenCV, on the region and on a one-pixel region at each
+    image corner (a crop clipped by the image edge; ORB's smallest pyramid level must keep a pixel)."""
+    from evland3d.execution.params import TrackerParams
+    from evland3d.execution.tracker import RegionTracker
+
+    params = TrackerParams(**values)
+    assert load_config(None, [f"tracker.{k}={list(v) if isinstance(v, tuple) else v}" for k, v in values.items()])
+    gray, mask = tracked_frames[0]
+    tracker = RegionTracker(params)
+    tracker.lock_on(gray, mask)
+    for g, _ in tracked_frames[1:]:
+        tracker.update(g)
+    h, w = gray.shape
+    for v, u in ((0, 0), (0, w - 1), (h - 1, 0), (h - 1, w - 1)):
+        corner = np.zeros_like(mask)
+        corner[v, u] = True
+        RegionTracker(params).lock_on(gray, corner)
+
+
+def test_the_default_tracker_locks_on_the_test_region(tracked_frames):
+    from evland3d.execution.tracker import RegionTracker
+
+    tracker = RegionTracker()
+    assert tracker.lock_on(*tracked_frames[0]).ok
+    assert all(not tracker.update(g).lost for g, _ in tracked_frames[1:])

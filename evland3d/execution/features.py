@@ -73,6 +73,15 @@ class GridOrbDetector:
         # a border so that ORB's edge exclusion only bites at the real image edge
         b = int(math.ceil((p.orb_edge_px + 2) * f))
         cx0, cy0, cx1, cy1 = max(0, x0 - b), max(0, y0 - b), min(W, x1 + b), min(H, y1 + b)
+        # a small region at the image's corner gives a small crop: at least 2 px must reach ORB's smallest
+        # pyramid level (OpenCV's resize asserts on a level of 0 px)
+        need = int(math.ceil(2 * p.orb_scale ** (p.orb_levels - 1) * f))
+        if cx1 - cx0 < need:
+            cx0 = max(0, min(cx0, W - need))
+            cx1 = min(W, cx0 + need)
+        if cy1 - cy0 < need:
+            cy0 = max(0, min(cy0, H - need))
+            cy1 = min(H, cy0 + need)
         if f > 1.0:  # crop sides a multiple of f: INTER_AREA's exact-ratio path is several times faster
             fi = int(f)
             cx1 = cx0 + max(fi, (cx1 - cx0) // fi * fi)

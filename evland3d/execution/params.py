@@ -11,10 +11,47 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from evland3d.param_checks import fields_from, positive, raise_problems
+from evland3d.param_checks import each_in_range, fields_from, in_range, positive, raise_problems
 
 #: failsafe delays of the supervisor: above these a typo (1e6 s) would switch the failsafe off
 FAILSAFE_MAX_S = {"lost_hold_s": 5.0, "lost_abort_s": 60.0, "stale_frame_s": 5.0, "mode_switch_s": 30.0}
+
+#: the tracker's ranges (TrackerParams.problems); each reason is part of the error a value outside gets
+MAX_FEATURES = 10_000
+MAX_GRID_CELLS = 32
+MAX_FAST_THRESHOLD = 100
+MAX_GROW_FRACTION = 2.0
+MAX_ORB_NFEATURES = 100_000
+#: the smallest ORB pyramid level is at least 1/this of the detection image (orb_scale ** (orb_levels - 1))
+MAX_ORB_REDUCTION = 16.0
+MIN_FEATURES_WHY = "a similarity needs 2 tracked points and RANSAC a third to refuse an outlier"
+LOCK_WHY = "at least min_features"
+FAST_WHY = (
+    "FAST intensity differences of 8-bit pixels (OpenCV's default 20; above 100 only extreme contrast is a corner, "
+    "at 255 none); tried in turn, so each lower than the last"
+)
+GROW_WHY = (
+    "fractions of the region's equivalent radius, tried in turn, each larger; beyond 2 radii the features "
+    "are mostly not on the site"
+)
+ORB_LEVELS_WHY = "OpenCV's ORB needs at least 1 pyramid level"
+ORB_SCALE_WHY = "OpenCV's ORB needs a pyramid scale > 1 (a float32); 2 is the classical octave pyramid"
+ORB_DEPTH_WHY = (
+    "and orb_scale give a smallest pyramid level of 1/{:g} of the detection image: at most 1/16 "
+    "(orb_scale ** (orb_levels - 1) <= 16), or a small region's level has no pixel (an OpenCV error)"
+)
+ORB_EDGE_WHY = "ORB's border and patch size: OpenCV needs >= 2"
+DETECT_MAX_WHY = "the detection image's size: below 64 px ORB's border leaves no corners"
+ORB_NFEATURES_WHY = "keypoints ORB keeps before the grid picks max_features ({}): fewer leave the grid nothing to pick"
+KLT_WIN_WHY = "the Lucas-Kanade window side: OpenCV needs > 2; its cost grows with the area"
+KLT_LEVELS_WHY = "0-based Lucas-Kanade pyramid levels (OpenCV needs >= 0); 8 halvings leave a 3 px image"
+KLT_MARGIN_WHY = "the flow's crop around the points must hold the Lucas-Kanade window (klt_win_px)"
+FB_WHY = (
+    "the forward-backward error a track may have: the flow converges to 0.03 px, so below 0.1 px good tracks "
+    "are dropped; beyond 10 px a track that slid passes"
+)
+RANSAC_WHY = "an inlier distance in the image: below 0.1 px no real feature is an inlier"
+SPREAD_WHY = "a fraction of the image diagonal: points in the image spread at most half of it"
 
 
 @dataclass
@@ -138,12 +175,52 @@ class TrackerParams:
         return cls(**fields_from(cls, section))
 
     def problems(self) -> list[tuple[str, str]]:
-        """``[(field, what is wrong), ...]``; empty when every value is in range."""
-        found = []
-        if self.min_features < 1 or self.lock_min_features < self.min_features:
-            found.append(("lock_min_features", "need 1 <= min_features <= lock_min_features"))
-        if self.max_features < self.lock_min_features:
-            found.append(("max_features", "need max_features >= lock_min_features"))
-        if not self.fast_thresholds or min(self.fast_thresholds) < 1:
-            found.append(("fast_thresholds", "must be a non-empty list of values >= 1"))
+        """``[(field, what is wrong), ...]``; empty when every value is in range.
+
+        Each range is what OpenCV accepts (``cv2.ORB_create``, ``cv2.calcOpticalFlowPyrLK``: a value outside
+        is a traceback at the first lock) narrowed to what means something for a site in a depth camera's
+        image; configs/default.yaml lists them.
+        """
+        found = in_range(self, "min_features", 3, MAX_FEATURES, MIN_FEATURES_WHY)
+        found += in_range(self, "lock_min_features", self.min_features, MAX_FEATURES, LOCK_WHY)
+        found += in_range(
+            self,
+            "max_features",
+            self.lock_min_features,
+            MAX_FEATURES,
+            "at least lock_min_features; the KLT's cost grows",
+        )
+        found += each_in_range(
+            self, "grid_cells", 1, MAX_GRID_CELLS, "rows and columns of the detection grid; 0 divides by zero"
+        )
+        if not found and self.grid_cells[0] * self.grid_cells[1] > self.max_features:
+            found.append(
+                ("grid_cells", f"has more cells than max_features ({self.max_features}): they cannot all hold one")
+            )
+        found += in_range(self, "min_spread", 0, 1, "a fraction of the grid's cells")
+        found += in_range(self, "redetect_fraction", 0, 1, "a fraction of the features at lock")
+        found += in_range(self, "redetect_interval", 1, 1000, "frames between re-detections; 1 = every frame")
+        found += each_in_range(
+            self, "fast_thresholds", 1, MAX_FAST_THRESHOLD, FAST_WHY, order="decreasing", min_items=1
+        )
+        found += each_in_range(
+            self, "grow_fractions", 0, MAX_GROW_FRACTION, GROW_WHY, low_open=True, order="increasing"
+        )
+        found += in_range(self, "min_distance_px", 0, 64, "spacing of detected features", " px")
+        found += in_range(self, "orb_levels", 1, 16, ORB_LEVELS_WHY)
+        found += in_range(self, "orb_scale", 1.01, 2, ORB_SCALE_WHY)
+        if not found and self.orb_scale ** (self.orb_levels - 1) > MAX_ORB_REDUCTION:
+            found.append(("orb_levels", ORB_DEPTH_WHY.format(self.orb_scale ** (self.orb_levels - 1))))
+        found += in_range(self, "orb_edge_px", 2, 64, ORB_EDGE_WHY, " px")
+        found += in_range(self, "detect_max_px", 64, 4096, DETECT_MAX_WHY, " px")
+        found += in_range(
+            self, "orb_nfeatures", self.max_features, MAX_ORB_NFEATURES, ORB_NFEATURES_WHY.format(self.max_features)
+        )
+        found += in_range(self, "inset_px", 0, 32, "a distance inside the region's edge", " px")
+        found += in_range(self, "klt_win_px", 3, 63, KLT_WIN_WHY, " px")
+        found += in_range(self, "klt_levels", 0, 8, KLT_LEVELS_WHY)
+        found += in_range(self, "klt_margin_px", max(3, self.klt_win_px), 4096, KLT_MARGIN_WHY, " px")
+        found += in_range(self, "fb_max_px", 0.1, 10, FB_WHY, " px")
+        found += in_range(self, "ransac_px", 0.1, 20, RANSAC_WHY, " px")
+        found += in_range(self, "homography_min_spread", 0, 0.5, SPREAD_WHY)
         return found
