@@ -26,14 +26,14 @@ ibvs:
 execution:
   mode: ibvs
   autopilot: ardupilot
-supervisor:
-  lost_hold_s: 0.3
-  lost_abort_s: 3.0
-  stale_frame_s: 0.5
-  release_belief: 0.5
-  land_handover_m: 0.6
-  abort_climb_m: 1.0
-  mode_switch_s: 2.0
+supervisor:  # ranges: execution/params.py SupervisorLimits.problems and config.py
+  lost_hold_s: 0.3  # (0, 5] s
+  lost_abort_s: 3.0  # [lost_hold_s, 60] s
+  stale_frame_s: 0.5  # (0, 5] s
+  release_belief: 0.5  # [1 - belief.tau, belief.tau): lower keeps a site the evidence calls unsafe (0: never released)
+  land_handover_m: 0.6  # [1.5 x cloud.min_range_m and sim.camera.min_range_m, 1.5] m: LAND does not correct laterally
+  abort_climb_m: 1.0  # (0, 5] m, and sim.search.altitude_m + it <= sim.camera.max_range_m: the ground stays in view
+  mode_switch_s: 2.0  # (0, 30] s
 tracker:  # ranges: execution/params.py TrackerParams.problems (what OpenCV's ORB and LK accept, narrowed)
   max_features: 80  # [lock_min_features, 10000]
   grid_cells:  # rows, cols: each 1..32, rows * cols <= max_features

@@ -16,6 +16,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 
 import yaml
 
@@ -23,7 +24,7 @@ from evland3d.assessment.baseline_params import ElevationMapParams, Px4Descripti
 from evland3d.errors import ConfigError
 from evland3d.execution.params import SupervisorLimits, TrackerParams
 from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS
-from evland3d.param_checks import MIN_POSITIVE
+from evland3d.param_checks import MIN_POSITIVE, in_range
 
 #: largest config file read (the full default config is ~3 KB)
 MAX_CONFIG_BYTES = 1 << 20
@@ -461,6 +462,15 @@ def _need(ok: bool, key: str, what: str) -> None:
         raise ConfigError(f"config key '{key}' {what}")
 
 
+def _need_in(
+    value, key: str, low, high, why: str, unit: str = "", low_open: bool = False, high_open: bool = False
+) -> None:
+    """``_need`` of ``low <= value <= high`` (an open end where asked), naming the range, why and the value."""
+    found = in_range(SimpleNamespace(v=value), "v", low, high, why, unit, low_open, high_open)
+    if found:
+        _need(False, key, found[0][1])
+
+
 def _validate(cfg: Config) -> None:
     """Range checks that types alone cannot express, section by section; the first failing one is the error."""
     _check_parameter_sections(cfg)
@@ -474,12 +484,33 @@ def _validate(cfg: Config) -> None:
 
 def _check_parameter_sections(cfg: Config) -> None:
     """The sections that check themselves (``problems()``): supervisor, tracker, the baselines."""
+    if 0.5 < cfg.belief.tau < 1:  # first: the tightest range of release_belief (the dataclass knows no tau)
+        _need_in(
+            cfg.supervisor.release_belief,
+            "supervisor.release_belief",
+            1 - cfg.belief.tau,
+            cfg.belief.tau,
+            "from 1 - belief.tau to belief.tau: below 1 - tau the site is as surely unsafe as tau made it surely "
+            "safe, and a vehicle kept on it lands on what moved in; at tau a site is released as it commits",
+            high_open=True,
+        )
     for section in ("supervisor", "tracker"):
         for name, what in getattr(cfg, section).problems():
             _need(False, f"{section}.{name}", what)
     for section in ("px4_description", "px4_slp", "elevation_map"):
         for name, what in getattr(cfg.baselines, section).problems():
             _need(False, f"baselines.{section}.{name}", what)
+
+
+#: the handover to LAND comes at least this many times the camera's minimum range above the site: the
+#: height is the region's depth, and near the minimum range the site's depth and texture go before the
+#: height does (in the simulator the track was lost at 0.27 m with a 0.2 m range; the handover never came)
+HANDOVER_OVER_MIN_RANGE = 1.5
+HANDOVER_WHY = (
+    "the height above the site is the region's depth, and near the camera's minimum range the track is lost "
+    "before the handover to LAND comes (at 0.25 m over a 0.2 m range the simulated vehicle aborted low and "
+    "flew into a box)"
+)
 
 
 def _check_method(cfg: Config) -> None:
@@ -496,6 +527,13 @@ def _check_method(cfg: Config) -> None:
     _need(0.5 < b.tau < 1.0, "belief.tau", "must be in (0.5, 1)")
     _need(b.min_frames >= 1, "belief.min_frames", "must be >= 1")
     _need(cfg.feasibility.rho_min_m >= 0, "feasibility.rho_min_m", "must be >= 0")
+    _need(
+        cfg.supervisor.land_handover_m >= round(HANDOVER_OVER_MIN_RANGE * cfg.cloud.min_range_m, 9),
+        "supervisor.land_handover_m",
+        f"must be >= {HANDOVER_OVER_MIN_RANGE:g} x cloud.min_range_m "
+        f"({HANDOVER_OVER_MIN_RANGE * cfg.cloud.min_range_m:g} m): {HANDOVER_WHY}, "
+        f"got {cfg.supervisor.land_handover_m:g}",
+    )
     # the servo's limits bound every command sent to the vehicle: a typo (1e6 m/s) must not lift them
     _need(0.01 <= cfg.ibvs.gain <= 10, "ibvs.gain", "must be in [0.01, 10]")
     _need(0 < cfg.ibvs.v_xy_max_mps <= 5.0, "ibvs.v_xy_max_mps", "must be in (0, 5] m/s")
@@ -582,6 +620,24 @@ def _check_simulator(cfg: Config) -> None:
     _need(abs(sv.wind_mps) <= MAX_WIND_MPS, "sim.vehicle.wind_mps", f"must be within +-{MAX_WIND_MPS:g} m/s")
     _need(0 <= sv.gust_mps <= MAX_WIND_MPS, "sim.vehicle.gust_mps", f"must be in [0, {MAX_WIND_MPS:g}] m/s")
     _need(cfg.sim.search.altitude_m > 0, "sim.search.altitude_m", "must be > 0")
+    _need(
+        cfg.supervisor.land_handover_m >= round(HANDOVER_OVER_MIN_RANGE * sc.min_range_m, 9),
+        "supervisor.land_handover_m",
+        f"must be >= {HANDOVER_OVER_MIN_RANGE:g} x sim.camera.min_range_m "
+        f"({HANDOVER_OVER_MIN_RANGE * sc.min_range_m:g} m): {HANDOVER_WHY}, "
+        f"got {cfg.supervisor.land_handover_m:g}",
+    )
+    if cfg.sim.search.altitude_m < sc.max_range_m:
+        _need_in(
+            cfg.supervisor.abort_climb_m,
+            "supervisor.abort_climb_m",
+            0,
+            sc.max_range_m - cfg.sim.search.altitude_m,
+            "sim.camera.max_range_m - sim.search.altitude_m: after an abort climb from the search altitude the "
+            "simulated camera must still see the ground",
+            " m",
+            low_open=True,
+        )
     se = cfg.search
     _need(se.pattern in SEARCH_PATTERNS, "search.pattern", f"must be one of {', '.join(SEARCH_PATTERNS)}")
     _need(0 < se.speed_mps <= 5.0, "search.speed_mps", "must be in (0, 5] m/s")

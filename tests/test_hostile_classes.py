@@ -46,6 +46,7 @@ import pytest
 from evland3d.cli import main
 from evland3d.config import load_config
 from evland3d.errors import ConfigError, EvlandError, FrameError, OutputError, SourceError
+from evland3d.execution.supervisor import Observation
 from evland3d.io.registry import open_source
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -2039,3 +2040,59 @@ def test_the_default_tracker_locks_on_the_test_region(tracked_frames):
     tracker = RegionTracker()
     assert tracker.lock_on(*tracked_frames[0]).ok
     assert all(not tracker.update(g).lost for g, _ in tracked_frames[1:])
+
+
+@pytest.mark.parametrize(
+    "overrides, key",
+    [
+        (["supervisor.abort_climb_m=1e5"], "abort_climb_m"),  # climbed to 14 m and hovered in ABORT, ground lost
+        (["supervisor.abort_climb_m=5.5"], "abort_climb_m"),
+        (["supervisor.abort_climb_m=5", "sim.search.altitude_m=6"], "abort_climb_m"),  # 11 m: past the 10 m range
+        (["supervisor.release_belief=0"], "release_belief"),  # landed on the intruder and said "landed"
+        (["supervisor.release_belief=0.2"], "release_belief"),  # below 1 - tau
+        (["supervisor.release_belief=0.75"], "release_belief"),  # tau: released as it commits
+        (["belief.tau=0.9", "supervisor.release_belief=0.05"], "release_belief"),
+        (["supervisor.land_handover_m=1e5"], "land_handover_m"),  # handed over at commit, 0.214 m off
+        (["supervisor.land_handover_m=2"], "land_handover_m"),
+        (["supervisor.land_handover_m=0.25"], "land_handover_m"),  # near the camera's range: aborted low, crashed
+        (["cloud.min_range_m=0.5"], "land_handover_m"),
+    ],
+)
+def test_a_supervisor_limit_that_switches_a_safety_off_is_refused(overrides, key):
+    with pytest.raises(ConfigError, match=rf"config key 'supervisor\.{key}' must be") as err:
+        load_config(None, overrides)
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["supervisor.abort_climb_m=5"],
+        ["supervisor.release_belief=0.25"],
+        ["supervisor.release_belief=0.74"],
+        ["belief.tau=0.9", "supervisor.release_belief=0.1"],
+        ["supervisor.land_handover_m=1.5"],
+        ["supervisor.land_handover_m=0.3"],
+    ],
+)
+def test_the_supervisor_limits_the_ranges_admit_are_accepted(overrides):
+    load_config(None, overrides)
+
+
+def test_the_lowest_release_belief_still_aborts_when_something_moves_in():
+    """At the range's low end (1 - tau) a footprint the intruder took (belief ~0.001: p_min through the
+    Markov floor) releases the site: the supervisor climbs instead of landing on it."""
+    import numpy as np
+
+    from evland3d.execution.params import SupervisorLimits
+    from evland3d.execution.supervisor import LandingSupervisor
+
+    cfg = load_config(None, ["supervisor.release_belief=0.25"])
+    sup = LandingSupervisor(limits=SupervisorLimits.from_config(cfg.supervisor))
+    common = dict(frame_age_s=0.0, link_ok=True, in_guided=True, committed=True, locked=True, height_m=3.0)
+    v = np.array([0.0, 0.0, 0.3])
+    for t, belief, aligned in ((0.0, 0.9, False), (0.1, 0.9, True), (0.2, 0.9, True)):
+        sup.step(Observation(now_s=t, site_belief=belief, aligned=aligned, servo_velocity=v, **common))
+    assert sup.state == "DESCEND"
+    d = sup.step(Observation(now_s=0.3, site_belief=0.001, aligned=True, servo_velocity=v, **common))
+    assert sup.state == "ABORT" and d.release_site and d.velocity[2] < 0  # climbing (FRD: up is -z)

@@ -16,6 +16,18 @@ from evland3d.param_checks import each_in_range, fields_from, in_range, positive
 #: failsafe delays of the supervisor: above these a typo (1e6 s) would switch the failsafe off
 FAILSAFE_MAX_S = {"lost_hold_s": 5.0, "lost_abort_s": 60.0, "stale_frame_s": 5.0, "mode_switch_s": 30.0}
 
+#: the abort climb: enough to clear what moved onto the site and see the area afresh; more climbs out of the
+#: depth camera's working range (a D435 ranges the ground to ~10 m): 1e5 m climbed until the ground was lost
+MAX_ABORT_CLIMB_M = 5.0
+ABORT_CLIMB_WHY = "enough to clear what moved in; higher, the depth camera loses the ground and the search with it"
+#: the handover to LAND: LAND descends without the companion's lateral correction, and the alignment
+#: tolerance (image error 0.05, ~3 deg) leaves up to 5 % of the height as lateral error: 7.5 cm at 1.5 m
+MAX_LAND_HANDOVER_M = 1.5
+LAND_HANDOVER_WHY = (
+    "LAND finishes without the companion's lateral correction: at the 0.05 alignment tolerance 1.5 m leaves "
+    "7.5 cm of error; higher hands a site over barely aligned"
+)
+
 #: the tracker's ranges (TrackerParams.problems); each reason is part of the error a value outside gets
 MAX_FEATURES = 10_000
 MAX_GRID_CELLS = 32
@@ -87,11 +99,11 @@ class SupervisorLimits:
 
     def problems(self) -> list[tuple[str, str]]:
         """``[(field, what is wrong), ...]``; empty when every value is in range."""
-        found = positive(
-            self, ("lost_hold_s", "lost_abort_s", "stale_frame_s", "land_handover_m", "abort_climb_m", "mode_switch_s")
-        )
-        if not 0.0 <= self.release_belief <= 1.0:
-            found.append(("release_belief", "must be in [0, 1]"))
+        found = positive(self, ("lost_hold_s", "lost_abort_s", "stale_frame_s", "mode_switch_s"))
+        # a belief of 0 is never fallen below: the site is never released, the vehicle lands on what moved in
+        found += in_range(self, "release_belief", 0, 1, "a probability; 0 never releases the site", "", True, True)
+        found += in_range(self, "abort_climb_m", 0, MAX_ABORT_CLIMB_M, ABORT_CLIMB_WHY, " m", low_open=True)
+        found += in_range(self, "land_handover_m", 0, MAX_LAND_HANDOVER_M, LAND_HANDOVER_WHY, " m", low_open=True)
         found += [
             (name, f"must be <= {most:g} s (a failsafe delay: longer leaves the vehicle without a hold)")
             for name, most in FAILSAFE_MAX_S.items()
