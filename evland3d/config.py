@@ -68,6 +68,34 @@ _ConfigLoader.add_implicit_resolver(
 )
 
 
+class AmbiguousNumber(str):
+    """A scalar YAML 1.1 and YAML 1.2 read as different values: an integer with a leading zero (``010``:
+    octal 8 in 1.1, 10 in 1.2) or a base-60 number (``2:0``: 120 in 1.1, a string in 1.2). Kept as the text
+    it was; a number key refuses it naming both readings (``_check_value``), whatever the file's ``%YAML``
+    directive says (PyYAML reads every document as 1.1)."""
+
+    def problem(self) -> str:
+        """What the two YAML versions make of it, for an error message."""
+        yaml11 = yaml.safe_load(str(self))
+        if ":" in self:
+            return f"a base-60 number, which YAML 1.1 reads as {yaml11!r} and YAML 1.2 as a string: write {yaml11!r}"
+        yaml12 = int(self.replace("_", ""))
+        as11 = f"as octal ({yaml11!r})" if isinstance(yaml11, int) else "as a string"
+        return (
+            f"an integer with a leading zero, which YAML 1.1 reads {as11} and YAML 1.2 as decimal ({yaml12}): "
+            "write it without the leading zero"
+        )
+
+
+#: integers with a leading zero and base-60 numbers (YAML 1.1's octal and sexagesimal forms, and ``09``,
+#: which is neither); checked before PyYAML's own int and float resolvers
+_AMBIGUOUS_TAG = "tag:evland3d,2026:ambiguous-number"
+_AMBIGUOUS_NUMBER = re.compile(r"^[-+]?(?:0[0-9_]+|[0-9][0-9_]*(?::[0-5]?[0-9])+(?:\.[0-9_]*)?)$")
+for _first in "-+0123456789":
+    _ConfigLoader.yaml_implicit_resolvers.setdefault(_first, []).insert(0, (_AMBIGUOUS_TAG, _AMBIGUOUS_NUMBER))
+_ConfigLoader.add_constructor(_AMBIGUOUS_TAG, lambda loader, node: AmbiguousNumber(loader.construct_scalar(node)))
+
+
 #: deepest flow nesting ([ or {) parsed; the config's own nesting is 3 deep, and PyYAML takes
 #: seconds over a few thousand unclosed brackets
 MAX_FLOW_DEPTH = 32
@@ -393,6 +421,8 @@ def _check_value(key: str, value, typ):
         if value is None:
             return None
         typ = next(a for a in typing.get_args(typ) if a is not type(None))
+    if isinstance(value, AmbiguousNumber) and typ in (int, float):
+        raise ConfigError(f"config key '{key}' is {str(value)!r}, {value.problem()}")
     if typ is bool:
         if isinstance(value, bool):
             return value
@@ -422,7 +452,7 @@ def _check_value(key: str, value, typ):
         raise ConfigError(f"config key '{key}' must be a number, got {_short(value)}")
     if typ is str:
         if isinstance(value, str):
-            return value
+            return str(value)  # an AmbiguousNumber is its text
         raise ConfigError(f"config key '{key}' must be a string, got {_short(value)}")
     if typing.get_origin(typ) is tuple:  # tuple[int, int] (fixed length) or tuple[float, ...]
         args = typing.get_args(typ)

@@ -2096,3 +2096,61 @@ def test_the_lowest_release_belief_still_aborts_when_something_moves_in():
     assert sup.state == "DESCEND"
     d = sup.step(Observation(now_s=0.3, site_belief=0.001, aligned=True, servo_velocity=v, **common))
     assert sup.state == "ABORT" and d.release_site and d.velocity[2] < 0  # climbing (FRD: up is -z)
+
+
+#: YAML 1.1 forms YAML 1.2 reads otherwise (PyYAML reads every document as 1.1, %YAML 1.2 or not)
+AMBIGUOUS_NUMBERS = [
+    ("belief.min_frames", "010", "octal \\(8\\) and YAML 1.2 as decimal \\(10\\)"),
+    ("seed", "0777", "octal \\(511\\)"),
+    ("seed", "-010", "octal \\(-8\\)"),
+    ("seed", "0_7", "leading zero"),
+    ("belief.min_frames", "09", "as a string and YAML 1.2 as decimal \\(9\\)"),
+    ("tracker.grid_cells", "[04, 4]", "leading zero"),
+    ("grid.size_m", "2:0", "base-60 number, which YAML 1.1 reads as 120 and YAML 1.2 as a string: write 120"),
+    ("sim.duration_limit_s", "1:30", "reads as 90 "),
+    ("sim.duration_limit_s", "1:30.5", "reads as 90.5 "),
+    ("seed", "190:20:30", "reads as 685230 "),
+]
+
+
+@pytest.mark.parametrize("key, text, says", AMBIGUOUS_NUMBERS)
+@pytest.mark.parametrize("where", ["--set", "file", "file with %YAML 1.2"])
+def test_a_number_yaml_1_1_and_1_2_read_differently_is_refused_naming_the_key(tmp_path, key, text, says, where):
+    """`--set belief.min_frames=010` gave 8, `seed: 0777` 511 under a %YAML 1.2 directive, `grid.size_m=2:0`
+    120: YAML 1.1's octal and base-60 forms changed values silently. Refused, both readings named, like
+    the duplicate key whose meaning is unknown; `4e-2` (a string in 1.1, a number in 1.2) stays a number."""
+    if where == "--set":
+        with pytest.raises(ConfigError, match=rf"^config key '{key}(\[0\])?' is .*{says}") as err:
+            load_config(None, [f"{key}={text}"])
+    else:
+        nested = text
+        for part in reversed(key.split(".")):
+            nested = f"{{{part}: {nested}}}"
+        f = tmp_path / "c.yaml"
+        f.write_text(("%YAML 1.2\n---\n" if "1.2" in where else "") + nested + "\n")
+        with pytest.raises(ConfigError, match=rf"^{f}: config key '{key}(\[0\])?' is .*{says}") as err:
+            load_config(f)
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize(
+    "text, value",
+    [("10", 10), ("0", 0), ("-0", 0), ("+5", 5), ("1_000", 1000), ("0x1F", 31), ("4e-2", 0.04), ("010.5", 10.5)],
+)
+def test_numbers_both_yaml_versions_read_alike_are_read(text, value):
+    from evland3d.config import _yaml_value
+
+    assert _yaml_value(text) == value and type(_yaml_value(text)) is type(value)
+
+
+def test_an_ambiguous_number_is_its_text_where_a_string_is_wanted():
+    from evland3d.config import _check_value
+
+    assert _check_value("io.depth_topic", _yaml_of("2:0"), str) == "2:0"
+    assert type(_check_value("io.depth_topic", _yaml_of("010"), str)) is str
+
+
+def _yaml_of(text):
+    from evland3d.config import _yaml_value
+
+    return _yaml_value(text)
