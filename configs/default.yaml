@@ -116,38 +116,38 @@ io:
   imu_topic: null
   pose_topic: null
   max_pose_speed_mps: 20.0
-sim:
-  step_hz: 50.0
-  duration_limit_s: 180.0
-  intruder_after_commit_s: -1.0
-  intruder_size_m: 0.6
-  intruder_height_m: 0.5
+sim:  # ranges: config.py _check_simulator (physical ones)
+  step_hz: 50.0  # (0, 10000] Hz, >= rate_hz
+  duration_limit_s: 180.0  # (0, 86400] s
+  intruder_after_commit_s: -1.0  # -1 = none, or [0, duration_limit_s] s
+  intruder_size_m: 0.6  # (0, 10] m
+  intruder_height_m: 0.5  # (0, 10] m
   camera:
-    width: 848
-    height: 480
-    fx: 424.0
+    width: 848  # [1, 8192] px
+    height: 480  # [1, 8192] px
+    fx: 424.0  # >= 1 px; with fy, cx, cy a plausible camera (geometry/camera.intrinsics_problem)
     fy: 424.0
     cx: 424.0
     cy: 240.0
-    range_sigma_per_m2: 0.0015
-    dropout_prob: 0.01
-    edge_dropout_prob: 0.3
-    flying_pixel_prob: 0.3
-    min_range_m: 0.2
-    max_range_m: 10.0
-    attitude_jitter_deg: 0.3
+    range_sigma_per_m2: 0.0015  # [0, 0.02] 1/m: depth std = k z^2 (a D435 ~0.0015)
+    dropout_prob: 0.01  # [0, 1]
+    edge_dropout_prob: 0.3  # [0, 1]
+    flying_pixel_prob: 0.3  # [0, 1]
+    min_range_m: 0.2  # [0, 10] m
+    max_range_m: 10.0  # (min_range_m, 1000] m
+    attitude_jitter_deg: 0.3  # [0, 10] deg
     motion_blur: true
     exposure_s: 0.008  # at most one frame period (1 / rate_hz)
-    renderer: raster
+    renderer: raster  # raster | raycast
   vehicle:
-    footprint_diameter_m: 0.95
-    velocity_time_constant_s: 0.4
-    accel_max_mps2: 2.5
-    tilt_max_deg: 25.0
-    wind_mps: 0.0
+    footprint_diameter_m: 0.95  # [0.1, 5] m
+    velocity_time_constant_s: 0.4  # [0.01, 2] s
+    accel_max_mps2: 2.5  # (0, 20] m/s^2
+    tilt_max_deg: 25.0  # (0, 60) deg
+    wind_mps: 0.0  # within +-30 m/s
     gust_mps: 0.0  # gust standard deviation, in [0, 30] m/s
   search:
-    altitude_m: 4.0
+    altitude_m: 4.0  # (sim.camera.min_range_m, sim.camera.max_range_m): the camera sees the ground
 live:
   color_hz: 2.0
   depth_hz: 1.0
@@ -167,7 +167,7 @@ search:
   pattern: spiral
   speed_mps: 0.5
   spiral_step_m: 2.0
-  time_limit_s: 90.0
+  time_limit_s: 90.0  # (0, 86400] s
 baselines:
   px4_description:
     cell_m: 0.25

@@ -609,20 +609,40 @@ def _check_inputs(cfg: Config) -> None:
     _need(rs.timeout_s > 0, "realsense.timeout_s", "must be > 0")
 
 
+SIGMA_WHY = "depth noise std = k z^2: a D435's k is ~0.0015 (2.4 cm at 4 m); at 0.02 the 10 m range is +-2 m"
+JITTER_WHY = "the reported attitude's error: an autopilot's estimate is within a degree, 10 is a broken IMU"
+FOOTPRINT_WHY = "a multirotor's footprint: the largest carrying a depth camera are ~3 m across"
+TAU_WHY = "the vehicle's velocity response: multirotors follow in 0.1-1 s; beyond 2 s it ignores the servo"
+
 #: largest |sim.vehicle.wind_mps| and sim.vehicle.gust_mps (a standard deviation) the simulator accepts (m/s)
 MAX_WIND_MPS = 30.0
 
 
 def _check_simulator(cfg: Config) -> None:
     """The simulator and the search it flies."""
-    sc = cfg.sim.camera
-    _need(cfg.sim.step_hz > 0, "sim.step_hz", "must be > 0")
+    sim, sc, sv = cfg.sim, cfg.sim.camera, cfg.sim.vehicle
+    _need_in(sim.step_hz, "sim.step_hz", 0, 10_000, "the physics rate", " Hz", low_open=True)
+    _need(cfg.sim.step_hz >= cfg.rate_hz > 0 or cfg.rate_hz == 0, "sim.step_hz", "must be >= rate_hz")
+    _need_in(sim.duration_limit_s, "sim.duration_limit_s", 0, 86_400, "a flight of at most a day", " s", low_open=True)
     _need(
-        sc.width > 0 and sc.height > 0 and sc.fx > 0 and sc.fy > 0, "sim.camera.fx", "and fy, width, height must be > 0"
+        sim.intruder_after_commit_s == -1 or 0 <= sim.intruder_after_commit_s <= sim.duration_limit_s,
+        "sim.intruder_after_commit_s",
+        f"must be -1 (no intruder) or in [0, sim.duration_limit_s = {sim.duration_limit_s:g}] s, "
+        f"got {sim.intruder_after_commit_s:g}",
     )
-    _need(0 <= sc.min_range_m < sc.max_range_m, "sim.camera.min_range_m", "must be >= 0 and < max_range_m")
+    for name in ("intruder_size_m", "intruder_height_m"):
+        _need_in(getattr(sim, name), f"sim.{name}", 0, 10, "a box dropped onto the site", " m", low_open=True)
+    for name in ("width", "height"):
+        _need_in(getattr(sc, name), f"sim.camera.{name}", 1, 8192, "image pixels", " px")
+    for name in ("fx", "fy"):
+        _need_in(getattr(sc, name), f"sim.camera.{name}", 1, MAX_FLOAT, "a focal length in pixels", " px")
+    _need_in(sc.min_range_m, "sim.camera.min_range_m", 0, 10, "a depth camera's nearest range", " m")
+    _need_in(sc.max_range_m, "sim.camera.max_range_m", sc.min_range_m, 1000, "beyond min_range_m", " m", low_open=True)
+    # std = k z^2: the D435's is ~0.0015 /m (2.4 cm at 4 m); at 0.02 /m the 10 m range is +-2 m, no camera
+    _need_in(sc.range_sigma_per_m2, "sim.camera.range_sigma_per_m2", 0, 0.02, SIGMA_WHY, " 1/m")
     for name in ("dropout_prob", "edge_dropout_prob", "flying_pixel_prob"):
-        _need(0 <= getattr(sc, name) <= 1, f"sim.camera.{name}", "must be in [0, 1]")
+        _need_in(getattr(sc, name), f"sim.camera.{name}", 0, 1, "a probability")
+    _need_in(sc.attitude_jitter_deg, "sim.camera.attitude_jitter_deg", 0, 10, JITTER_WHY, " deg")
     # a camera exposes within one frame period (the simulated camera runs at rate_hz, or at step_hz
     # with rate_hz 0): a longer one is a typo (1e3 s), not a camera
     frame_period_s = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else 1.0 / cfg.sim.step_hz
@@ -632,24 +652,24 @@ def _check_simulator(cfg: Config) -> None:
         f"must be in [0, {frame_period_s:g}] s (at most one frame period, 1 / rate_hz)",
     )
     _need(sc.renderer in SIM_RENDERERS, "sim.camera.renderer", f"must be one of {', '.join(SIM_RENDERERS)}")
-    _need(
-        cfg.sim.intruder_size_m > 0 and cfg.sim.intruder_height_m > 0,
-        "sim.intruder_size_m",
-        "and intruder_height_m must be > 0",
-    )
-    sv = cfg.sim.vehicle
-    _need(sv.footprint_diameter_m > 0, "sim.vehicle.footprint_diameter_m", "must be > 0")
-    _need(
-        sv.velocity_time_constant_s > 0 and sv.accel_max_mps2 > 0,
-        "sim.vehicle.accel_max_mps2",
-        "and velocity_time_constant_s must be > 0",
-    )
-    _need(0 < sv.tilt_max_deg < 60, "sim.vehicle.tilt_max_deg", "must be in (0, 60)")
+    _need_in(sv.footprint_diameter_m, "sim.vehicle.footprint_diameter_m", 0.1, 5, FOOTPRINT_WHY, " m")
+    _need_in(sv.velocity_time_constant_s, "sim.vehicle.velocity_time_constant_s", 0.01, 2, TAU_WHY, " s")
+    _need_in(sv.accel_max_mps2, "sim.vehicle.accel_max_mps2", 0, 20, "at most 2 g", " m/s^2", low_open=True)
+    _need_in(sv.tilt_max_deg, "sim.vehicle.tilt_max_deg", 0, 60, "a multirotor's tilt limit", " deg", True, True)
     # 30 m/s is a storm (Beaufort 11); a multirotor of this size cannot hold position in half of it, so a
     # larger value is a typo (1e3), not a scenario to simulate
     _need(abs(sv.wind_mps) <= MAX_WIND_MPS, "sim.vehicle.wind_mps", f"must be within +-{MAX_WIND_MPS:g} m/s")
     _need(0 <= sv.gust_mps <= MAX_WIND_MPS, "sim.vehicle.gust_mps", f"must be in [0, {MAX_WIND_MPS:g}] m/s")
-    _need(cfg.sim.search.altitude_m > 0, "sim.search.altitude_m", "must be > 0")
+    _need_in(
+        sim.search.altitude_m,
+        "sim.search.altitude_m",
+        sc.min_range_m,
+        sc.max_range_m,
+        "within the simulated camera's range (sim.camera.min_range_m, max_range_m): the search must see the ground",
+        " m",
+        low_open=True,
+        high_open=True,
+    )
     _need(
         cfg.supervisor.land_handover_m >= round(HANDOVER_OVER_MIN_RANGE * sc.min_range_m, 9),
         "supervisor.land_handover_m",
@@ -672,8 +692,7 @@ def _check_simulator(cfg: Config) -> None:
     _need(se.pattern in SEARCH_PATTERNS, "search.pattern", f"must be one of {', '.join(SEARCH_PATTERNS)}")
     _need(0 < se.speed_mps <= 5.0, "search.speed_mps", "must be in (0, 5] m/s")
     _need(0 < se.spiral_step_m <= 50.0, "search.spiral_step_m", "must be in (0, 50] m")
-    _need(se.time_limit_s > 0, "search.time_limit_s", "must be > 0")
-    _need(cfg.sim.step_hz >= cfg.rate_hz > 0 or cfg.rate_hz == 0, "sim.step_hz", "must be >= rate_hz")
+    _need_in(se.time_limit_s, "search.time_limit_s", 0, 86_400, "a search of at most a day", " s", low_open=True)
 
 
 def _check_live_and_gravity(cfg: Config) -> None:
@@ -694,7 +713,7 @@ def _check_live_and_gravity(cfg: Config) -> None:
 def _check_sizes(cfg: Config) -> None:
     """Sizes that set memory or run time, bounded so a typo (1e6 m) is one error line, not a hang."""
     g, c, b = cfg.grid, cfg.cues, cfg.belief
-    rs, sc, se, gr = cfg.realsense, cfg.sim.camera, cfg.search, cfg.gravity
+    rs, sc, gr = cfg.realsense, cfg.sim.camera, cfg.gravity
     # sizes that set memory or run time: bounded so a typo (1e6 m) is one error line, not a hang
     _need(0 <= cfg.seed <= MAX_INT, "seed", f"must be in [0, {MAX_INT}]")
     _need(cfg.rate_hz <= 1000, "rate_hz", "must be <= 1000")
@@ -713,9 +732,6 @@ def _check_sizes(cfg: Config) -> None:
         "realsense.width",
         "and height must be <= 4096, fps <= 1000",
     )
-    _need(sc.width <= 8192 and sc.height <= 8192, "sim.camera.width", "and height must be <= 8192")
-    _need(sc.max_range_m <= 1000, "sim.camera.max_range_m", "must be <= 1000 m")
-    _need(sc.fx >= 1 and sc.fy >= 1, "sim.camera.fx", "and fy must be >= 1 pixel")
     from evland3d.geometry.camera import intrinsics_problem
     from evland3d.types import CameraIntrinsics
 
@@ -727,18 +743,6 @@ def _check_sizes(cfg: Config) -> None:
         1e-3 <= gr.voxel_m <= 10 and gr.ransac_distance_m <= 10,
         "gravity.voxel_m",
         "must be in [0.001, 10] m and ransac_distance_m <= 10 m",
-    )
-    _need(cfg.sim.step_hz <= 10_000, "sim.step_hz", "must be <= 10000")
-    _need(
-        0 < cfg.sim.duration_limit_s <= 86_400 and se.time_limit_s <= 86_400,
-        "sim.duration_limit_s",
-        "and search.time_limit_s must be in (0, 86400] s",
-    )
-    _need(cfg.sim.search.altitude_m <= 1000, "sim.search.altitude_m", "must be <= 1000 m")
-    _need(
-        cfg.sim.intruder_size_m <= 100 and cfg.sim.intruder_height_m <= 100,
-        "sim.intruder_size_m",
-        "and intruder_height_m must be <= 100 m",
     )
 
 

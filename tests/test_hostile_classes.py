@@ -2154,3 +2154,89 @@ def _yaml_of(text):
     from evland3d.config import _yaml_value
 
     return _yaml_value(text)
+
+
+#: every simulator key with a value outside its physical range (the hostile pass: range_sigma_per_m2 -1,
+#: attitude_jitter_deg -3 and 1e5, footprint_diameter_m 1e5, velocity_time_constant_s 1e5, all accepted)
+BAD_SIM_VALUES = [
+    ("sim.step_hz", "0"),
+    ("sim.step_hz", "20000"),
+    ("sim.duration_limit_s", "0"),
+    ("sim.duration_limit_s", "1e6"),
+    ("sim.intruder_after_commit_s", "-2"),
+    ("sim.intruder_after_commit_s", "1000"),  # after the flight's time limit
+    ("sim.intruder_size_m", "0"),
+    ("sim.intruder_size_m", "50"),
+    ("sim.intruder_height_m", "-1"),
+    ("sim.intruder_height_m", "50"),
+    ("sim.camera.width", "0"),
+    ("sim.camera.width", "10000"),
+    ("sim.camera.height", "-480"),
+    ("sim.camera.fx", "0"),
+    ("sim.camera.fy", "0.5"),
+    ("sim.camera.cx", "-5000"),
+    ("sim.camera.cy", "1e5"),
+    ("sim.camera.range_sigma_per_m2", "-1"),
+    ("sim.camera.range_sigma_per_m2", "0.5"),
+    ("sim.camera.dropout_prob", "1.5"),
+    ("sim.camera.edge_dropout_prob", "-0.1"),
+    ("sim.camera.flying_pixel_prob", "2"),
+    ("sim.camera.min_range_m", "-1"),
+    ("sim.camera.min_range_m", "20"),
+    ("sim.camera.max_range_m", "0.1"),
+    ("sim.camera.max_range_m", "5000"),
+    ("sim.camera.attitude_jitter_deg", "-3"),
+    ("sim.camera.attitude_jitter_deg", "1e5"),
+    ("sim.camera.motion_blur", "2"),
+    ("sim.camera.exposure_s", "1"),
+    ("sim.camera.renderer", "pathtrace"),
+    ("sim.vehicle.footprint_diameter_m", "1e5"),
+    ("sim.vehicle.footprint_diameter_m", "0.01"),
+    ("sim.vehicle.velocity_time_constant_s", "1e5"),
+    ("sim.vehicle.velocity_time_constant_s", "0"),
+    ("sim.vehicle.accel_max_mps2", "0"),
+    ("sim.vehicle.accel_max_mps2", "1000"),
+    ("sim.vehicle.tilt_max_deg", "0"),
+    ("sim.vehicle.tilt_max_deg", "80"),
+    ("sim.vehicle.wind_mps", "-100"),
+    ("sim.vehicle.gust_mps", "-1"),
+    ("sim.search.altitude_m", "0.1"),  # below the camera's 0.2 m minimum range
+    ("sim.search.altitude_m", "12"),  # beyond its 10 m range: the search sees no ground
+]
+
+
+@pytest.mark.parametrize("key, value", BAD_SIM_VALUES)
+def test_every_simulator_key_outside_its_physical_range_is_refused(key, value):
+    with pytest.raises(
+        ConfigError, match=rf"config key '{key.replace('.', '[.]')}'|config key 'sim[.]camera' is no"
+    ) as e:
+        load_config(None, [f"{key}={value}"])
+    assert "\n" not in str(e.value)
+
+
+def test_every_simulator_key_is_in_the_list_of_bad_values():
+    import dataclasses
+
+    from evland3d.config import SimConfig
+
+    def keys(section, prefix):
+        for f in dataclasses.fields(section):
+            value = getattr(section, f.name)
+            yield from keys(value, f"{prefix}{f.name}.") if dataclasses.is_dataclass(value) else [prefix + f.name]
+
+    assert set(keys(SimConfig(), "sim.")) == {k for k, _ in BAD_SIM_VALUES}
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["sim.camera.range_sigma_per_m2=0", "sim.camera.attitude_jitter_deg=0"],  # a perfect camera
+        ["sim.camera.range_sigma_per_m2=0.02", "sim.camera.attitude_jitter_deg=10"],
+        ["sim.vehicle.footprint_diameter_m=5", "sim.vehicle.velocity_time_constant_s=2"],
+        ["sim.vehicle.footprint_diameter_m=0.1", "sim.vehicle.velocity_time_constant_s=0.01"],
+        ["sim.intruder_after_commit_s=0", "sim.intruder_size_m=10", "sim.intruder_height_m=10"],
+        ["sim.search.altitude_m=9"],
+    ],
+)
+def test_the_simulator_values_the_ranges_admit_are_accepted(overrides):
+    load_config(None, overrides)
