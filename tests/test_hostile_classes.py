@@ -2240,3 +2240,31 @@ def test_every_simulator_key_is_in_the_list_of_bad_values():
 )
 def test_the_simulator_values_the_ranges_admit_are_accepted(overrides):
     load_config(None, overrides)
+
+
+@pytest.mark.parametrize(
+    "option, value",
+    [
+        ("speedup", 1e-310),  # accepted: the simulated time stood still
+        ("speedup", 0.001),
+        ("speedup", 0.0),
+        ("speedup", -1.0),
+        ("speedup", 1000.0),
+        ("speedup", float("nan")),
+        ("lockstep_timeout_s", 1e-310),  # every companion taken as hung at once
+        ("lockstep_timeout_s", 0.01),
+        ("lockstep_timeout_s", 1e308),
+    ],
+)
+def test_a_sitl_pace_outside_its_range_is_refused_before_anything_runs(option, value):
+    from evland3d.sim.sitl import Sitl
+
+    flag = "--speedup" if option == "speedup" else "--lockstep-timeout"
+    with pytest.raises(EvlandError, match=rf"^{flag} must be in \[[0-9.]+, [0-9.]+\]( s)? \(.*\), got "):
+        Sitl(None, load_config(), (0.0, 0.0, 4.0), 0, **{option: value})  # refused before the scene is used
+
+
+def test_sitl_speedup_below_its_range_is_one_line_at_the_cli(tmp_path, capsys):
+    assert main(["sitl", "--speedup", "1e-310", "--out", str(tmp_path / "o")]) == 2
+    assert _one_line(capsys.readouterr().err).startswith("evland3d: error: --speedup must be in [0.01, 100]")
+    assert not (tmp_path / "o").exists()

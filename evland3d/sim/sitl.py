@@ -316,6 +316,12 @@ class SimulatedVehicle:
                 self._record_folder.close()
 
 
+#: free-running pace, simulated seconds per wall second (``--speedup``)
+SPEEDUP_RANGE = (0.01, 100.0)
+#: wall seconds a lockstep companion may take to answer a frame before it is taken as hung (``--lockstep-timeout``)
+LOCKSTEP_TIMEOUT_RANGE_S = (0.1, 3600.0)
+
+
 class Sitl:
     """``evland3d sitl``: :class:`SimulatedVehicle` served as one process to any MAVLink client.
 
@@ -356,10 +362,19 @@ class Sitl:
         lockstep_timeout_s: float = 10.0,
         out_dir: str | Path | None = None,
     ):
-        if not (math.isfinite(speedup) and 0 < speedup <= 100):
-            raise EvlandError(f"--speedup must be in (0, 100], got {speedup}")
-        if not (math.isfinite(lockstep_timeout_s) and 0 < lockstep_timeout_s <= 3600):  # longer: a silent hang
-            raise EvlandError(f"--lockstep-timeout must be in (0, 3600] s, got {lockstep_timeout_s}")
+        low, high = SPEEDUP_RANGE
+        if not (math.isfinite(speedup) and low <= speedup <= high):
+            raise EvlandError(
+                f"--speedup must be in [{low:g}, {high:g}] (simulated seconds per wall second: below {low:g} the "
+                f"simulated time stands still, 1e-310 froze it; above {high:g} the companion cannot keep up), "
+                f"got {speedup:g}"
+            )
+        low, high = LOCKSTEP_TIMEOUT_RANGE_S
+        if not (math.isfinite(lockstep_timeout_s) and low <= lockstep_timeout_s <= high):
+            raise EvlandError(
+                f"--lockstep-timeout must be in [{low:g}, {high:g}] s (below, a companion answering a frame in "
+                f"time is taken as hung; longer, a hung one is a silent hang), got {lockstep_timeout_s:g}"
+            )
         self.cfg = cfg
         self.world = SimulatedVehicle(
             scene,
