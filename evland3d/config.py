@@ -470,8 +470,9 @@ def _check_value(key: str, value, typ):
     raise ConfigError(f"config key '{key}' has an unsupported type")  # pragma: no cover
 
 
-def _merge(obj, data: dict, prefix: str = "") -> None:
-    """Merge a nested dict into dataclass ``obj`` in place, validating keys and types."""
+def _merge(obj, data: dict, prefix: str = "", set_keys: list[str] | None = None) -> None:
+    """Merge a nested dict into dataclass ``obj`` in place, validating keys and types; the dotted keys set
+    are appended to ``set_keys`` when given."""
     if not isinstance(data, dict):
         raise ConfigError(f"config section '{prefix.rstrip('.') or '<root>'}' must be a mapping")
     hints = typing.get_type_hints(type(obj))
@@ -482,14 +483,24 @@ def _merge(obj, data: dict, prefix: str = "") -> None:
             raise ConfigError(f"unknown config key '{dotted}'")
         typ = hints[key]
         if dataclasses.is_dataclass(typ):
-            _merge(getattr(obj, key), value, dotted + ".")
+            _merge(getattr(obj, key), value, dotted + ".", set_keys)
         else:
             setattr(obj, key, _check_value(dotted, value, typ))
+            if set_keys is not None:
+                set_keys.append(dotted)
+
+
+class RangeError(ConfigError):
+    """A value out of range (``_validate``); ``key`` is the dotted key the message names first."""
+
+    def __init__(self, message: str, key: str):
+        super().__init__(message)
+        self.key = key
 
 
 def _need(ok: bool, key: str, what: str) -> None:
     if not ok:
-        raise ConfigError(f"config key '{key}' {what}")
+        raise RangeError(f"config key '{key}' {what}", key)
 
 
 def _need_in(
@@ -549,7 +560,8 @@ def _check_method(cfg: Config) -> None:
     for name in ("w_f", "w_s", "w_o"):
         _need(getattr(lk, name) >= 0, f"likelihood.{name}", "must be >= 0")
     _need(lk.w_f + lk.w_s + lk.w_o > 0, "likelihood.w_f", "and w_s, w_o must not all be 0")
-    _need(0 < lk.p_min < 0.5 < lk.p_max < 1, "likelihood.p_min", "and p_max need 0 < p_min < 0.5 < p_max < 1")
+    _need_in(lk.p_min, "likelihood.p_min", 0, 0.5, "a clearly violated cue's safe-probability", "", True, True)
+    _need_in(lk.p_max, "likelihood.p_max", 0.5, 1, "an ideal cue's safe-probability", "", True, True)
     for name in ("flatness_scale_m", "slope_scale_deg", "obstacle_scale_m", "sharpness"):
         _need(getattr(lk, name) > 0, f"likelihood.{name}", "must be > 0")
     _need(0.5 < b.alpha <= 1.0, "belief.alpha", "must be in (0.5, 1]")
@@ -604,7 +616,9 @@ def _check_inputs(cfg: Config) -> None:
         f"must be in (0, {MAX_POSE_SPEED_MPS:g}] m/s",
     )
     rs = cfg.realsense
-    _need(rs.width > 0 and rs.height > 0 and rs.fps > 0, "realsense.width", "height and fps must be > 0")
+    for name in ("width", "height"):
+        _need_in(getattr(rs, name), f"realsense.{name}", 1, 4096, "a stream profile's pixels", " px")
+    _need_in(rs.fps, "realsense.fps", 1, 1000, "a stream profile's frame rate", " Hz")
     _need(rs.decimation in (1, 2, 3, 4, 5, 6, 7, 8), "realsense.decimation", "must be 1..8")
     _need(rs.timeout_s > 0, "realsense.timeout_s", "must be > 0")
 
@@ -704,16 +718,18 @@ def _check_live_and_gravity(cfg: Config) -> None:
         _need(1 <= getattr(lv, name) <= 16, f"live.{name}", "must be in 1..16")
     _need(1 <= lv.jpeg_quality <= 100, "live.jpeg_quality", "must be in 1..100")
     _need(lv.cloud_max_points >= 1, "live.cloud_max_points", "must be >= 1")
-    _need(lv.queue_frames >= 1 and lv.backlog_messages >= 1, "live.queue_frames", "and backlog_messages must be >= 1")
+    _need(lv.queue_frames >= 1, "live.queue_frames", "must be >= 1")
+    _need(lv.backlog_messages >= 1, "live.backlog_messages", "must be >= 1")
     gr = cfg.gravity
-    _need(gr.voxel_m > 0 and gr.ransac_distance_m > 0, "gravity.voxel_m", "and ransac_distance_m must be > 0")
+    _need_in(gr.voxel_m, "gravity.voxel_m", 1e-3, 10, "the plane fit's voxel", " m")
+    _need_in(gr.ransac_distance_m, "gravity.ransac_distance_m", 0, 10, "the plane's inlier distance", " m", True)
     _need(10 <= gr.ransac_iterations <= 100_000, "gravity.ransac_iterations", "must be in [10, 100000]")
 
 
 def _check_sizes(cfg: Config) -> None:
     """Sizes that set memory or run time, bounded so a typo (1e6 m) is one error line, not a hang."""
     g, c, b = cfg.grid, cfg.cues, cfg.belief
-    rs, sc, gr = cfg.realsense, cfg.sim.camera, cfg.gravity
+    sc = cfg.sim.camera
     # sizes that set memory or run time: bounded so a typo (1e6 m) is one error line, not a hang
     _need(0 <= cfg.seed <= MAX_INT, "seed", f"must be in [0, {MAX_INT}]")
     _need(cfg.rate_hz <= 1000, "rate_hz", "must be <= 1000")
@@ -727,22 +743,12 @@ def _check_sizes(cfg: Config) -> None:
     _need(cfg.feasibility.rho_min_m <= g.size_m / 2, "feasibility.rho_min_m", "must be <= grid.size_m / 2")
     _need(b.min_frames <= 65535, "belief.min_frames", "must be <= 65535 (the support count saturates there)")
     _need(c.min_points_per_cell <= 1_000_000, "cues.min_points_per_cell", "must be <= 1000000")
-    _need(
-        rs.width <= 4096 and rs.height <= 4096 and rs.fps <= 1000,
-        "realsense.width",
-        "and height must be <= 4096, fps <= 1000",
-    )
     from evland3d.geometry.camera import intrinsics_problem
     from evland3d.types import CameraIntrinsics
 
     camera_problem = intrinsics_problem(CameraIntrinsics(sc.width, sc.height, sc.fx, sc.fy, sc.cx, sc.cy))
     _need(
         camera_problem is None, "sim.camera", f"is no plausible camera: {camera_problem} (set cx, cy, fx, fy with it)"
-    )
-    _need(
-        1e-3 <= gr.voxel_m <= 10 and gr.ransac_distance_m <= 10,
-        "gravity.voxel_m",
-        "must be in [0.001, 10] m and ransac_distance_m <= 10 m",
     )
 
 
@@ -785,47 +791,90 @@ def parse_override(text: str) -> tuple[list[str], object]:
     return key.split("."), value
 
 
-def load_config(path: str | Path | None = None, overrides: typing.Iterable[str] = ()) -> Config:
-    """Defaults, then the YAML file ``path`` (if given), then ``overrides`` in order."""
-    cfg = Config()
-    if path is not None:
-        from evland3d.inputs import InputProblem, file_problem, read_bounded
+def _read_config_file(path: str | Path) -> dict:
+    """The YAML mapping of the config file ``path``; ConfigError naming the file when it cannot be one."""
+    from evland3d.inputs import InputProblem, file_problem, read_bounded
 
-        p = Path(path)
-        why = file_problem(p)
-        if why == "not found" or (why or "").startswith("broken symbolic link"):
-            raise ConfigError(f"{p}: config file not found" + (" (broken symbolic link)" if p.is_symlink() else ""))
-        if why == "is a folder":
-            raise ConfigError(f"{p}: is a folder, not a config file")
-        try:  # bounded: /dev/zero or a huge file is refused, not read whole; a FIFO is refused, not waited on
-            raw = read_bounded(p, MAX_CONFIG_BYTES)
-        except InputProblem as exc:
-            what = f"cannot read the config file ({exc.cause})" if exc.cause else f"{exc}, not a config file"
-            raise ConfigError(f"{p}: {what}") from None
-        if len(raw) > MAX_CONFIG_BYTES:
-            raise ConfigError(f"{p}: larger than {MAX_CONFIG_BYTES >> 20} MiB, not a config file")
+    p = Path(path)
+    why = file_problem(p)
+    if why == "not found" or (why or "").startswith("broken symbolic link"):
+        raise ConfigError(f"{p}: config file not found" + (" (broken symbolic link)" if p.is_symlink() else ""))
+    if why == "is a folder":
+        raise ConfigError(f"{p}: is a folder, not a config file")
+    try:  # bounded: /dev/zero or a huge file is refused, not read whole; a FIFO is refused, not waited on
+        raw = read_bounded(p, MAX_CONFIG_BYTES)
+    except InputProblem as exc:
+        what = f"cannot read the config file ({exc.cause})" if exc.cause else f"{exc}, not a config file"
+        raise ConfigError(f"{p}: {what}") from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{p}: larger than {MAX_CONFIG_BYTES >> 20} MiB, not a config file")
+    try:
+        return _yaml_value(raw.decode()) or {}
+    except (yaml.YAMLError, UnicodeDecodeError, ValueError) as exc:  # ValueError: a 4300+ digit integer
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ConfigError(f"{p}: not valid YAML ({first[:120]})") from None
+    except RecursionError:
+        raise ConfigError(f"{p}: not valid YAML (nested too deeply)") from None
+
+
+def load_config(path: str | Path | None = None, overrides: typing.Iterable[str] = ()) -> Config:
+    """Defaults, then the YAML file ``path`` (if given), then ``overrides`` in order.
+
+    Every ConfigError names its source: one from the file starts with the file's path, one from an
+    override ends with ``(from --set KEY=VALUE)``.
+    """
+    cfg = Config()
+    data = None
+    set_by: dict[str, str] = {}  # dotted key -> who set it last: "file" or the --set text
+    if path is not None:
+        data = _read_config_file(path)
+        file_keys: list[str] = []
         try:
-            data = _yaml_value(raw.decode()) or {}
-        except (yaml.YAMLError, UnicodeDecodeError, ValueError) as exc:  # ValueError: a 4300+ digit integer
-            first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            raise ConfigError(f"{p}: not valid YAML ({first[:120]})") from None
-        except RecursionError:
-            raise ConfigError(f"{p}: not valid YAML (nested too deeply)") from None
-        try:
-            _merge(cfg, data)
+            _merge(cfg, data, set_keys=file_keys)
         except ConfigError as exc:
-            raise ConfigError(f"{p}: {exc}") from None
+            raise ConfigError(f"{path}: {exc}") from None
+        set_by.update(dict.fromkeys(file_keys, "file"))
     for text in overrides:
         keys, value = parse_override(text)
         nested: typing.Any = value
         for k in reversed(keys):
             nested = {k: nested}
+        set_keys: list[str] = []
         try:
-            _merge(cfg, nested)
+            _merge(cfg, nested, set_keys=set_keys)
         except ConfigError as exc:
-            raise ConfigError(f"{exc} (from --set {text if len(text) <= 80 else text[:77] + '...'})") from None
-    _validate(cfg)
+            raise ConfigError(f"{exc} (from {_set_text(text)})") from None
+        set_by.update(dict.fromkeys(set_keys, text))
+    try:
+        _validate(cfg)
+    except RangeError as exc:
+        raise _attributed(exc, path, data, set_by) from None
     return cfg
+
+
+def _set_text(text: str) -> str:
+    return f"--set {text if len(text) <= 80 else text[:77] + '...'}"
+
+
+def _attributed(exc: RangeError, path, data, set_by: dict[str, str]) -> ConfigError:
+    """``exc`` saying where its value came from: ``PATH: ...`` when the config file set the key (or, for a
+    key left at its default, when the file alone is out of range), ``... (from --set K=V)`` for an override."""
+    source = set_by.get(exc.key)
+    if source is None:  # "sim.camera" names a section: the last of its keys that was set
+        inside = [k for k in set_by if k.startswith(exc.key + ".")]
+        source = set_by[inside[-1]] if inside else None
+    if source is None and data is not None:  # a default out of range with another key: is it the file's?
+        alone = Config()
+        _merge(alone, data)
+        try:
+            _validate(alone)
+        except RangeError:
+            source = "file"
+    if source == "file":
+        return ConfigError(f"{path}: {exc}")
+    if source is not None:
+        return ConfigError(f"{exc} (from {_set_text(source)})")
+    return ConfigError(str(exc))
 
 
 def to_dict(cfg: Config) -> dict:

@@ -28,6 +28,7 @@ import errno
 import hashlib
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -2268,3 +2269,64 @@ def test_sitl_speedup_below_its_range_is_one_line_at_the_cli(tmp_path, capsys):
     assert main(["sitl", "--speedup", "1e-310", "--out", str(tmp_path / "o")]) == 2
     assert _one_line(capsys.readouterr().err).startswith("evland3d: error: --speedup must be in [0.01, 100]")
     assert not (tmp_path / "o").exists()
+
+
+def _flow_yaml(key: str, text: str) -> str:
+    """``a.b.c`` = ``text`` as one YAML line ``{a: {b: {c: text}}}``."""
+    for part in reversed(key.split(".")):
+        text = f"{{{part}: {text}}}"
+    return text + "\n"
+
+
+#: one member of each range check's kind outside the tracker and simulator lists
+BAD_OTHER_VALUES = [
+    ("search.time_limit_s", "1e6"),  # was "config key 'sim.duration_limit_s' and search.time_limit_s ..."
+    ("ibvs.v_xy_max_mps", "1e6"),
+    ("supervisor.release_belief", "0"),
+    ("likelihood.p_max", "0.3"),
+    ("likelihood.p_min", "0.7"),
+    ("realsense.fps", "0"),
+    ("realsense.height", "100000"),
+    ("live.backlog_messages", "0"),
+    ("gravity.ransac_distance_m", "0"),
+    ("gravity.voxel_m", "100"),
+    ("belief.min_frames", "010"),
+]
+ALL_BAD_VALUES = (
+    [(f"tracker.{k}", v) for k, v in BAD_TRACKER_VALUES if (k, v) != ("orb_levels", "6")]
+    + BAD_SIM_VALUES
+    + BAD_OTHER_VALUES
+)
+
+
+@pytest.mark.parametrize("key, value", ALL_BAD_VALUES)
+def test_a_bad_value_is_one_line_naming_its_key_and_where_it_came_from(tmp_path, key, value):
+    """Every ConfigError of a config file starts with the file's path (a range error did not: /tmp/h1/y9.yaml
+    said only "config key 'ibvs.v_xy_max_mps' must be in (0, 5] m/s"); one from --set ends with it; the key
+    named is the key set (search.time_limit_s=1e6 was reported as sim.duration_limit_s)."""
+    named = rf"config key '{key.replace('.', '[.]')}(\[0\])?'|config key 'sim[.]camera' is no plausible"
+    f = tmp_path / "bad.yaml"
+    f.write_text(_flow_yaml(key, value))
+    with pytest.raises(ConfigError) as from_file:
+        load_config(f)
+    assert re.match(rf"{re.escape(str(f))}: ({named})", str(from_file.value)), str(from_file.value)
+    with pytest.raises(ConfigError) as from_set:
+        load_config(None, [f"{key}={value}"])
+    assert re.match(named, str(from_set.value)) and str(from_set.value).endswith(f"(from --set {key}={value})")
+    assert "\n" not in str(from_file.value) + str(from_set.value)
+
+
+def test_a_default_the_file_puts_out_of_range_names_the_file(tmp_path):
+    f = tmp_path / "coarse.yaml"
+    f.write_text("grid: {resolution_m: 0.5}\n")  # the cues' 0.5 m windows now span one cell
+    with pytest.raises(ConfigError, match=rf"^{re.escape(str(f))}: config key 'cues.flatness_window_m'"):
+        load_config(f)
+    assert load_config(f, ["cues.flatness_window_m=1", "cues.slope_window_m=1"]).grid.resolution_m == 0.5
+
+
+def test_an_override_may_mend_a_files_value(tmp_path):
+    f = tmp_path / "fast.yaml"
+    f.write_text("ibvs: {v_xy_max_mps: 1e6}\n")
+    assert load_config(f, ["ibvs.v_xy_max_mps=0.2"]).ibvs.v_xy_max_mps == 0.2
+    with pytest.raises(ConfigError, match="ibvs.v_xy_max_mps.*from --set ibvs.v_xy_max_mps=9"):
+        load_config(f, ["ibvs.v_xy_max_mps=9"])
