@@ -17,7 +17,9 @@ Each test draws or lists the members of one class, so a new member goes through 
   bag errors (unusable CameraInfo, a corrupt compressedDepth PNG) in one line naming the bag; outputs
   through a dangling link, whole-file results on a full disk, signing key files that hold no key, two runs
   into one --live-record, a stopped evaluation's finished jobs, a --scheduler where no Dask scheduler
-  answers.
+  answers; config ranges: every tracker key (what OpenCV takes), supervisor limits that switch a safety
+  off, numbers YAML 1.1 and 1.2 read differently, every simulator key, the sitl pace, an error naming its
+  key and its source.
 """
 
 from __future__ import annotations
