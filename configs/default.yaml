@@ -26,45 +26,45 @@ ibvs:
 execution:
   mode: ibvs
   autopilot: ardupilot
-supervisor:
-  lost_hold_s: 0.3
-  lost_abort_s: 3.0
-  stale_frame_s: 0.5
-  release_belief: 0.5
-  land_handover_m: 0.6
-  abort_climb_m: 1.0
-  mode_switch_s: 2.0
-tracker:
-  max_features: 80
-  grid_cells:
+supervisor:  # ranges: execution/params.py SupervisorLimits.problems and config.py
+  lost_hold_s: 0.3  # (0, 5] s
+  lost_abort_s: 3.0  # [lost_hold_s, 60] s
+  stale_frame_s: 0.5  # (0, 5] s
+  release_belief: 0.5  # [1 - belief.tau, belief.tau): lower keeps a site the evidence calls unsafe (0: never released)
+  land_handover_m: 0.6  # [1.5 x cloud.min_range_m and sim.camera.min_range_m, 1.5] m: LAND does not correct laterally
+  abort_climb_m: 1.0  # (0, 5] m, and sim.search.altitude_m + it <= sim.camera.max_range_m: the ground stays in view
+  mode_switch_s: 2.0  # (0, 30] s
+tracker:  # ranges: execution/params.py TrackerParams.problems (what OpenCV's ORB and LK accept, narrowed)
+  max_features: 80  # [lock_min_features, 10000]
+  grid_cells:  # rows, cols: each 1..32, rows * cols <= max_features
   - 4
   - 4
-  min_features: 6
-  lock_min_features: 20
-  min_spread: 0.5
-  redetect_fraction: 0.6
-  redetect_interval: 3
-  fast_thresholds:
+  min_features: 6  # [3, 10000]: a similarity needs 2 points, RANSAC a third
+  lock_min_features: 20  # [min_features, 10000]
+  min_spread: 0.5  # [0, 1], a fraction of the grid's cells
+  redetect_fraction: 0.6  # [0, 1]
+  redetect_interval: 3  # [1, 1000] frames
+  fast_thresholds:  # 1..100 each (8-bit intensity differences), each lower than the one before
   - 12
   - 6
   - 3
-  grow_fractions:
+  grow_fractions:  # (0, 2] each (of the region's equivalent radius), each larger; may be empty
   - 0.25
   - 0.5
   - 1.0
-  min_distance_px: 5.0
-  orb_levels: 3
-  orb_scale: 1.2
-  orb_edge_px: 15
-  detect_max_px: 320
-  orb_nfeatures: 300
-  inset_px: 2
-  klt_win_px: 15
-  klt_levels: 3
-  klt_margin_px: 64
-  fb_max_px: 1.0
-  ransac_px: 2.0
-  homography_min_spread: 0.03
+  min_distance_px: 5.0  # [0, 64]
+  orb_levels: 3  # [1, 16], with orb_scale ** (orb_levels - 1) <= 16
+  orb_scale: 1.2  # [1.01, 2]: OpenCV needs > 1, 2 is an octave pyramid
+  orb_edge_px: 15  # [2, 64]: OpenCV's patch size needs >= 2
+  detect_max_px: 320  # [64, 4096]
+  orb_nfeatures: 300  # [max_features, 100000]
+  inset_px: 2  # [0, 32]
+  klt_win_px: 15  # [3, 63]: OpenCV's LK window needs > 2
+  klt_levels: 3  # [0, 8], 0-based (0 = no pyramid)
+  klt_margin_px: 64  # [klt_win_px, 4096]
+  fb_max_px: 1.0  # [0.1, 10]
+  ransac_px: 2.0  # [0.1, 20]
+  homography_min_spread: 0.03  # [0, 0.5] of the image diagonal
 grid:
   resolution_m: 0.1
   size_m: 20.0
@@ -116,38 +116,38 @@ io:
   imu_topic: null
   pose_topic: null
   max_pose_speed_mps: 20.0
-sim:
-  step_hz: 50.0
-  duration_limit_s: 180.0
-  intruder_after_commit_s: -1.0
-  intruder_size_m: 0.6
-  intruder_height_m: 0.5
+sim:  # ranges: config.py _check_simulator (physical ones)
+  step_hz: 50.0  # (0, 10000] Hz, >= rate_hz
+  duration_limit_s: 180.0  # (0, 86400] s
+  intruder_after_commit_s: -1.0  # -1 = none, or [0, duration_limit_s] s
+  intruder_size_m: 0.6  # (0, 10] m
+  intruder_height_m: 0.5  # (0, 10] m
   camera:
-    width: 848
-    height: 480
-    fx: 424.0
+    width: 848  # [1, 8192] px
+    height: 480  # [1, 8192] px
+    fx: 424.0  # >= 1 px; with fy, cx, cy a plausible camera (geometry/camera.intrinsics_problem)
     fy: 424.0
     cx: 424.0
     cy: 240.0
-    range_sigma_per_m2: 0.0015
-    dropout_prob: 0.01
-    edge_dropout_prob: 0.3
-    flying_pixel_prob: 0.3
-    min_range_m: 0.2
-    max_range_m: 10.0
-    attitude_jitter_deg: 0.3
+    range_sigma_per_m2: 0.0015  # [0, 0.02] 1/m: depth std = k z^2 (a D435 ~0.0015)
+    dropout_prob: 0.01  # [0, 1]
+    edge_dropout_prob: 0.3  # [0, 1]
+    flying_pixel_prob: 0.3  # [0, 1]
+    min_range_m: 0.2  # [0, 10] m
+    max_range_m: 10.0  # (min_range_m, 1000] m
+    attitude_jitter_deg: 0.3  # [0, 10] deg
     motion_blur: true
     exposure_s: 0.008  # at most one frame period (1 / rate_hz)
-    renderer: raster
+    renderer: raster  # raster | raycast
   vehicle:
-    footprint_diameter_m: 0.95
-    velocity_time_constant_s: 0.4
-    accel_max_mps2: 2.5
-    tilt_max_deg: 25.0
-    wind_mps: 0.0
+    footprint_diameter_m: 0.95  # [0.1, 5] m
+    velocity_time_constant_s: 0.4  # [0.01, 2] s
+    accel_max_mps2: 2.5  # (0, 20] m/s^2
+    tilt_max_deg: 25.0  # (0, 60) deg
+    wind_mps: 0.0  # within +-30 m/s
     gust_mps: 0.0  # gust standard deviation, in [0, 30] m/s
   search:
-    altitude_m: 4.0
+    altitude_m: 4.0  # (sim.camera.min_range_m, sim.camera.max_range_m): the camera sees the ground
 live:
   color_hz: 2.0
   depth_hz: 1.0
@@ -167,7 +167,7 @@ search:
   pattern: spiral
   speed_mps: 0.5
   spiral_step_m: 2.0
-  time_limit_s: 90.0
+  time_limit_s: 90.0  # (0, 86400] s
 baselines:
   px4_description:
     cell_m: 0.25

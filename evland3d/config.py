@@ -16,6 +16,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 
 import yaml
 
@@ -23,7 +24,7 @@ from evland3d.assessment.baseline_params import ElevationMapParams, Px4Descripti
 from evland3d.errors import ConfigError
 from evland3d.execution.params import SupervisorLimits, TrackerParams
 from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS
-from evland3d.param_checks import MIN_POSITIVE
+from evland3d.param_checks import MIN_POSITIVE, in_range
 
 #: largest config file read (the full default config is ~3 KB)
 MAX_CONFIG_BYTES = 1 << 20
@@ -65,6 +66,34 @@ class _ConfigLoader(yaml.SafeLoader):
 _ConfigLoader.add_implicit_resolver(
     "tag:yaml.org,2002:float", re.compile(r"^[-+]?[0-9][0-9_]*(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"), list("-+0123456789")
 )
+
+
+class AmbiguousNumber(str):
+    """A scalar YAML 1.1 and YAML 1.2 read as different values: an integer with a leading zero (``010``:
+    octal 8 in 1.1, 10 in 1.2) or a base-60 number (``2:0``: 120 in 1.1, a string in 1.2). Kept as the text
+    it was; a number key refuses it naming both readings (``_check_value``), whatever the file's ``%YAML``
+    directive says (PyYAML reads every document as 1.1)."""
+
+    def problem(self) -> str:
+        """What the two YAML versions make of it, for an error message."""
+        yaml11 = yaml.safe_load(str(self))
+        if ":" in self:
+            return f"a base-60 number, which YAML 1.1 reads as {yaml11!r} and YAML 1.2 as a string: write {yaml11!r}"
+        yaml12 = int(self.replace("_", ""))
+        as11 = f"as octal ({yaml11!r})" if isinstance(yaml11, int) else "as a string"
+        return (
+            f"an integer with a leading zero, which YAML 1.1 reads {as11} and YAML 1.2 as decimal ({yaml12}): "
+            "write it without the leading zero"
+        )
+
+
+#: integers with a leading zero and base-60 numbers (YAML 1.1's octal and sexagesimal forms, and ``09``,
+#: which is neither); checked before PyYAML's own int and float resolvers
+_AMBIGUOUS_TAG = "tag:evland3d,2026:ambiguous-number"
+_AMBIGUOUS_NUMBER = re.compile(r"^[-+]?(?:0[0-9_]+|[0-9][0-9_]*(?::[0-5]?[0-9])+(?:\.[0-9_]*)?)$")
+for _first in "-+0123456789":
+    _ConfigLoader.yaml_implicit_resolvers.setdefault(_first, []).insert(0, (_AMBIGUOUS_TAG, _AMBIGUOUS_NUMBER))
+_ConfigLoader.add_constructor(_AMBIGUOUS_TAG, lambda loader, node: AmbiguousNumber(loader.construct_scalar(node)))
 
 
 #: deepest flow nesting ([ or {) parsed; the config's own nesting is 3 deep, and PyYAML takes
@@ -392,6 +421,8 @@ def _check_value(key: str, value, typ):
         if value is None:
             return None
         typ = next(a for a in typing.get_args(typ) if a is not type(None))
+    if isinstance(value, AmbiguousNumber) and typ in (int, float):
+        raise ConfigError(f"config key '{key}' is {str(value)!r}, {value.problem()}")
     if typ is bool:
         if isinstance(value, bool):
             return value
@@ -421,7 +452,7 @@ def _check_value(key: str, value, typ):
         raise ConfigError(f"config key '{key}' must be a number, got {_short(value)}")
     if typ is str:
         if isinstance(value, str):
-            return value
+            return str(value)  # an AmbiguousNumber is its text
         raise ConfigError(f"config key '{key}' must be a string, got {_short(value)}")
     if typing.get_origin(typ) is tuple:  # tuple[int, int] (fixed length) or tuple[float, ...]
         args = typing.get_args(typ)
@@ -439,8 +470,9 @@ def _check_value(key: str, value, typ):
     raise ConfigError(f"config key '{key}' has an unsupported type")  # pragma: no cover
 
 
-def _merge(obj, data: dict, prefix: str = "") -> None:
-    """Merge a nested dict into dataclass ``obj`` in place, validating keys and types."""
+def _merge(obj, data: dict, prefix: str = "", set_keys: list[str] | None = None) -> None:
+    """Merge a nested dict into dataclass ``obj`` in place, validating keys and types; the dotted keys set
+    are appended to ``set_keys`` when given."""
     if not isinstance(data, dict):
         raise ConfigError(f"config section '{prefix.rstrip('.') or '<root>'}' must be a mapping")
     hints = typing.get_type_hints(type(obj))
@@ -451,14 +483,33 @@ def _merge(obj, data: dict, prefix: str = "") -> None:
             raise ConfigError(f"unknown config key '{dotted}'")
         typ = hints[key]
         if dataclasses.is_dataclass(typ):
-            _merge(getattr(obj, key), value, dotted + ".")
+            _merge(getattr(obj, key), value, dotted + ".", set_keys)
         else:
             setattr(obj, key, _check_value(dotted, value, typ))
+            if set_keys is not None:
+                set_keys.append(dotted)
+
+
+class RangeError(ConfigError):
+    """A value out of range (``_validate``); ``key`` is the dotted key the message names first."""
+
+    def __init__(self, message: str, key: str):
+        super().__init__(message)
+        self.key = key
 
 
 def _need(ok: bool, key: str, what: str) -> None:
     if not ok:
-        raise ConfigError(f"config key '{key}' {what}")
+        raise RangeError(f"config key '{key}' {what}", key)
+
+
+def _need_in(
+    value, key: str, low, high, why: str, unit: str = "", low_open: bool = False, high_open: bool = False
+) -> None:
+    """``_need`` of ``low <= value <= high`` (an open end where asked), naming the range, why and the value."""
+    found = in_range(SimpleNamespace(v=value), "v", low, high, why, unit, low_open, high_open)
+    if found:
+        _need(False, key, found[0][1])
 
 
 def _validate(cfg: Config) -> None:
@@ -474,6 +525,16 @@ def _validate(cfg: Config) -> None:
 
 def _check_parameter_sections(cfg: Config) -> None:
     """The sections that check themselves (``problems()``): supervisor, tracker, the baselines."""
+    if 0.5 < cfg.belief.tau < 1:  # first: the tightest range of release_belief (the dataclass knows no tau)
+        _need_in(
+            cfg.supervisor.release_belief,
+            "supervisor.release_belief",
+            1 - cfg.belief.tau,
+            cfg.belief.tau,
+            "from 1 - belief.tau to belief.tau: below 1 - tau the site is as surely unsafe as tau made it surely "
+            "safe, and a vehicle kept on it lands on what moved in; at tau a site is released as it commits",
+            high_open=True,
+        )
     for section in ("supervisor", "tracker"):
         for name, what in getattr(cfg, section).problems():
             _need(False, f"{section}.{name}", what)
@@ -482,13 +543,25 @@ def _check_parameter_sections(cfg: Config) -> None:
             _need(False, f"baselines.{section}.{name}", what)
 
 
+#: the handover to LAND comes at least this many times the camera's minimum range above the site: the
+#: height is the region's depth, and near the minimum range the site's depth and texture go before the
+#: height does (in the simulator the track was lost at 0.27 m with a 0.2 m range; the handover never came)
+HANDOVER_OVER_MIN_RANGE = 1.5
+HANDOVER_WHY = (
+    "the height above the site is the region's depth, and near the camera's minimum range the track is lost "
+    "before the handover to LAND comes (at 0.25 m over a 0.2 m range the simulated vehicle aborted low and "
+    "flew into a box)"
+)
+
+
 def _check_method(cfg: Config) -> None:
     """The method: likelihood, belief, footprint, servo and execution, grid, cloud and cues."""
     lk, b = cfg.likelihood, cfg.belief
     for name in ("w_f", "w_s", "w_o"):
         _need(getattr(lk, name) >= 0, f"likelihood.{name}", "must be >= 0")
     _need(lk.w_f + lk.w_s + lk.w_o > 0, "likelihood.w_f", "and w_s, w_o must not all be 0")
-    _need(0 < lk.p_min < 0.5 < lk.p_max < 1, "likelihood.p_min", "and p_max need 0 < p_min < 0.5 < p_max < 1")
+    _need_in(lk.p_min, "likelihood.p_min", 0, 0.5, "a clearly violated cue's safe-probability", "", True, True)
+    _need_in(lk.p_max, "likelihood.p_max", 0.5, 1, "an ideal cue's safe-probability", "", True, True)
     for name in ("flatness_scale_m", "slope_scale_deg", "obstacle_scale_m", "sharpness"):
         _need(getattr(lk, name) > 0, f"likelihood.{name}", "must be > 0")
     _need(0.5 < b.alpha <= 1.0, "belief.alpha", "must be in (0.5, 1]")
@@ -496,6 +569,13 @@ def _check_method(cfg: Config) -> None:
     _need(0.5 < b.tau < 1.0, "belief.tau", "must be in (0.5, 1)")
     _need(b.min_frames >= 1, "belief.min_frames", "must be >= 1")
     _need(cfg.feasibility.rho_min_m >= 0, "feasibility.rho_min_m", "must be >= 0")
+    _need(
+        cfg.supervisor.land_handover_m >= round(HANDOVER_OVER_MIN_RANGE * cfg.cloud.min_range_m, 9),
+        "supervisor.land_handover_m",
+        f"must be >= {HANDOVER_OVER_MIN_RANGE:g} x cloud.min_range_m "
+        f"({HANDOVER_OVER_MIN_RANGE * cfg.cloud.min_range_m:g} m): {HANDOVER_WHY}, "
+        f"got {cfg.supervisor.land_handover_m:g}",
+    )
     # the servo's limits bound every command sent to the vehicle: a typo (1e6 m/s) must not lift them
     _need(0.01 <= cfg.ibvs.gain <= 10, "ibvs.gain", "must be in [0.01, 10]")
     _need(0 < cfg.ibvs.v_xy_max_mps <= 5.0, "ibvs.v_xy_max_mps", "must be in (0, 5] m/s")
@@ -536,10 +616,17 @@ def _check_inputs(cfg: Config) -> None:
         f"must be in (0, {MAX_POSE_SPEED_MPS:g}] m/s",
     )
     rs = cfg.realsense
-    _need(rs.width > 0 and rs.height > 0 and rs.fps > 0, "realsense.width", "height and fps must be > 0")
+    for name in ("width", "height"):
+        _need_in(getattr(rs, name), f"realsense.{name}", 1, 4096, "a stream profile's pixels", " px")
+    _need_in(rs.fps, "realsense.fps", 1, 1000, "a stream profile's frame rate", " Hz")
     _need(rs.decimation in (1, 2, 3, 4, 5, 6, 7, 8), "realsense.decimation", "must be 1..8")
     _need(rs.timeout_s > 0, "realsense.timeout_s", "must be > 0")
 
+
+SIGMA_WHY = "depth noise std = k z^2: a D435's k is ~0.0015 (2.4 cm at 4 m); at 0.02 the 10 m range is +-2 m"
+JITTER_WHY = "the reported attitude's error: an autopilot's estimate is within a degree, 10 is a broken IMU"
+FOOTPRINT_WHY = "a multirotor's footprint: the largest carrying a depth camera are ~3 m across"
+TAU_WHY = "the vehicle's velocity response: multirotors follow in 0.1-1 s; beyond 2 s it ignores the servo"
 
 #: largest |sim.vehicle.wind_mps| and sim.vehicle.gust_mps (a standard deviation) the simulator accepts (m/s)
 MAX_WIND_MPS = 30.0
@@ -547,14 +634,29 @@ MAX_WIND_MPS = 30.0
 
 def _check_simulator(cfg: Config) -> None:
     """The simulator and the search it flies."""
-    sc = cfg.sim.camera
-    _need(cfg.sim.step_hz > 0, "sim.step_hz", "must be > 0")
+    sim, sc, sv = cfg.sim, cfg.sim.camera, cfg.sim.vehicle
+    _need_in(sim.step_hz, "sim.step_hz", 0, 10_000, "the physics rate", " Hz", low_open=True)
+    _need(cfg.sim.step_hz >= cfg.rate_hz > 0 or cfg.rate_hz == 0, "sim.step_hz", "must be >= rate_hz")
+    _need_in(sim.duration_limit_s, "sim.duration_limit_s", 0, 86_400, "a flight of at most a day", " s", low_open=True)
     _need(
-        sc.width > 0 and sc.height > 0 and sc.fx > 0 and sc.fy > 0, "sim.camera.fx", "and fy, width, height must be > 0"
+        sim.intruder_after_commit_s == -1 or 0 <= sim.intruder_after_commit_s <= sim.duration_limit_s,
+        "sim.intruder_after_commit_s",
+        f"must be -1 (no intruder) or in [0, sim.duration_limit_s = {sim.duration_limit_s:g}] s, "
+        f"got {sim.intruder_after_commit_s:g}",
     )
-    _need(0 <= sc.min_range_m < sc.max_range_m, "sim.camera.min_range_m", "must be >= 0 and < max_range_m")
+    for name in ("intruder_size_m", "intruder_height_m"):
+        _need_in(getattr(sim, name), f"sim.{name}", 0, 10, "a box dropped onto the site", " m", low_open=True)
+    for name in ("width", "height"):
+        _need_in(getattr(sc, name), f"sim.camera.{name}", 1, 8192, "image pixels", " px")
+    for name in ("fx", "fy"):
+        _need_in(getattr(sc, name), f"sim.camera.{name}", 1, MAX_FLOAT, "a focal length in pixels", " px")
+    _need_in(sc.min_range_m, "sim.camera.min_range_m", 0, 10, "a depth camera's nearest range", " m")
+    _need_in(sc.max_range_m, "sim.camera.max_range_m", sc.min_range_m, 1000, "beyond min_range_m", " m", low_open=True)
+    # std = k z^2: the D435's is ~0.0015 /m (2.4 cm at 4 m); at 0.02 /m the 10 m range is +-2 m, no camera
+    _need_in(sc.range_sigma_per_m2, "sim.camera.range_sigma_per_m2", 0, 0.02, SIGMA_WHY, " 1/m")
     for name in ("dropout_prob", "edge_dropout_prob", "flying_pixel_prob"):
-        _need(0 <= getattr(sc, name) <= 1, f"sim.camera.{name}", "must be in [0, 1]")
+        _need_in(getattr(sc, name), f"sim.camera.{name}", 0, 1, "a probability")
+    _need_in(sc.attitude_jitter_deg, "sim.camera.attitude_jitter_deg", 0, 10, JITTER_WHY, " deg")
     # a camera exposes within one frame period (the simulated camera runs at rate_hz, or at step_hz
     # with rate_hz 0): a longer one is a typo (1e3 s), not a camera
     frame_period_s = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else 1.0 / cfg.sim.step_hz
@@ -564,30 +666,47 @@ def _check_simulator(cfg: Config) -> None:
         f"must be in [0, {frame_period_s:g}] s (at most one frame period, 1 / rate_hz)",
     )
     _need(sc.renderer in SIM_RENDERERS, "sim.camera.renderer", f"must be one of {', '.join(SIM_RENDERERS)}")
-    _need(
-        cfg.sim.intruder_size_m > 0 and cfg.sim.intruder_height_m > 0,
-        "sim.intruder_size_m",
-        "and intruder_height_m must be > 0",
-    )
-    sv = cfg.sim.vehicle
-    _need(sv.footprint_diameter_m > 0, "sim.vehicle.footprint_diameter_m", "must be > 0")
-    _need(
-        sv.velocity_time_constant_s > 0 and sv.accel_max_mps2 > 0,
-        "sim.vehicle.accel_max_mps2",
-        "and velocity_time_constant_s must be > 0",
-    )
-    _need(0 < sv.tilt_max_deg < 60, "sim.vehicle.tilt_max_deg", "must be in (0, 60)")
+    _need_in(sv.footprint_diameter_m, "sim.vehicle.footprint_diameter_m", 0.1, 5, FOOTPRINT_WHY, " m")
+    _need_in(sv.velocity_time_constant_s, "sim.vehicle.velocity_time_constant_s", 0.01, 2, TAU_WHY, " s")
+    _need_in(sv.accel_max_mps2, "sim.vehicle.accel_max_mps2", 0, 20, "at most 2 g", " m/s^2", low_open=True)
+    _need_in(sv.tilt_max_deg, "sim.vehicle.tilt_max_deg", 0, 60, "a multirotor's tilt limit", " deg", True, True)
     # 30 m/s is a storm (Beaufort 11); a multirotor of this size cannot hold position in half of it, so a
     # larger value is a typo (1e3), not a scenario to simulate
     _need(abs(sv.wind_mps) <= MAX_WIND_MPS, "sim.vehicle.wind_mps", f"must be within +-{MAX_WIND_MPS:g} m/s")
     _need(0 <= sv.gust_mps <= MAX_WIND_MPS, "sim.vehicle.gust_mps", f"must be in [0, {MAX_WIND_MPS:g}] m/s")
-    _need(cfg.sim.search.altitude_m > 0, "sim.search.altitude_m", "must be > 0")
+    _need_in(
+        sim.search.altitude_m,
+        "sim.search.altitude_m",
+        sc.min_range_m,
+        sc.max_range_m,
+        "within the simulated camera's range (sim.camera.min_range_m, max_range_m): the search must see the ground",
+        " m",
+        low_open=True,
+        high_open=True,
+    )
+    _need(
+        cfg.supervisor.land_handover_m >= round(HANDOVER_OVER_MIN_RANGE * sc.min_range_m, 9),
+        "supervisor.land_handover_m",
+        f"must be >= {HANDOVER_OVER_MIN_RANGE:g} x sim.camera.min_range_m "
+        f"({HANDOVER_OVER_MIN_RANGE * sc.min_range_m:g} m): {HANDOVER_WHY}, "
+        f"got {cfg.supervisor.land_handover_m:g}",
+    )
+    if cfg.sim.search.altitude_m < sc.max_range_m:
+        _need_in(
+            cfg.supervisor.abort_climb_m,
+            "supervisor.abort_climb_m",
+            0,
+            sc.max_range_m - cfg.sim.search.altitude_m,
+            "sim.camera.max_range_m - sim.search.altitude_m: after an abort climb from the search altitude the "
+            "simulated camera must still see the ground",
+            " m",
+            low_open=True,
+        )
     se = cfg.search
     _need(se.pattern in SEARCH_PATTERNS, "search.pattern", f"must be one of {', '.join(SEARCH_PATTERNS)}")
     _need(0 < se.speed_mps <= 5.0, "search.speed_mps", "must be in (0, 5] m/s")
     _need(0 < se.spiral_step_m <= 50.0, "search.spiral_step_m", "must be in (0, 50] m")
-    _need(se.time_limit_s > 0, "search.time_limit_s", "must be > 0")
-    _need(cfg.sim.step_hz >= cfg.rate_hz > 0 or cfg.rate_hz == 0, "sim.step_hz", "must be >= rate_hz")
+    _need_in(se.time_limit_s, "search.time_limit_s", 0, 86_400, "a search of at most a day", " s", low_open=True)
 
 
 def _check_live_and_gravity(cfg: Config) -> None:
@@ -599,16 +718,18 @@ def _check_live_and_gravity(cfg: Config) -> None:
         _need(1 <= getattr(lv, name) <= 16, f"live.{name}", "must be in 1..16")
     _need(1 <= lv.jpeg_quality <= 100, "live.jpeg_quality", "must be in 1..100")
     _need(lv.cloud_max_points >= 1, "live.cloud_max_points", "must be >= 1")
-    _need(lv.queue_frames >= 1 and lv.backlog_messages >= 1, "live.queue_frames", "and backlog_messages must be >= 1")
+    _need(lv.queue_frames >= 1, "live.queue_frames", "must be >= 1")
+    _need(lv.backlog_messages >= 1, "live.backlog_messages", "must be >= 1")
     gr = cfg.gravity
-    _need(gr.voxel_m > 0 and gr.ransac_distance_m > 0, "gravity.voxel_m", "and ransac_distance_m must be > 0")
+    _need_in(gr.voxel_m, "gravity.voxel_m", 1e-3, 10, "the plane fit's voxel", " m")
+    _need_in(gr.ransac_distance_m, "gravity.ransac_distance_m", 0, 10, "the plane's inlier distance", " m", True)
     _need(10 <= gr.ransac_iterations <= 100_000, "gravity.ransac_iterations", "must be in [10, 100000]")
 
 
 def _check_sizes(cfg: Config) -> None:
     """Sizes that set memory or run time, bounded so a typo (1e6 m) is one error line, not a hang."""
     g, c, b = cfg.grid, cfg.cues, cfg.belief
-    rs, sc, se, gr = cfg.realsense, cfg.sim.camera, cfg.search, cfg.gravity
+    sc = cfg.sim.camera
     # sizes that set memory or run time: bounded so a typo (1e6 m) is one error line, not a hang
     _need(0 <= cfg.seed <= MAX_INT, "seed", f"must be in [0, {MAX_INT}]")
     _need(cfg.rate_hz <= 1000, "rate_hz", "must be <= 1000")
@@ -622,37 +743,12 @@ def _check_sizes(cfg: Config) -> None:
     _need(cfg.feasibility.rho_min_m <= g.size_m / 2, "feasibility.rho_min_m", "must be <= grid.size_m / 2")
     _need(b.min_frames <= 65535, "belief.min_frames", "must be <= 65535 (the support count saturates there)")
     _need(c.min_points_per_cell <= 1_000_000, "cues.min_points_per_cell", "must be <= 1000000")
-    _need(
-        rs.width <= 4096 and rs.height <= 4096 and rs.fps <= 1000,
-        "realsense.width",
-        "and height must be <= 4096, fps <= 1000",
-    )
-    _need(sc.width <= 8192 and sc.height <= 8192, "sim.camera.width", "and height must be <= 8192")
-    _need(sc.max_range_m <= 1000, "sim.camera.max_range_m", "must be <= 1000 m")
-    _need(sc.fx >= 1 and sc.fy >= 1, "sim.camera.fx", "and fy must be >= 1 pixel")
     from evland3d.geometry.camera import intrinsics_problem
     from evland3d.types import CameraIntrinsics
 
     camera_problem = intrinsics_problem(CameraIntrinsics(sc.width, sc.height, sc.fx, sc.fy, sc.cx, sc.cy))
     _need(
         camera_problem is None, "sim.camera", f"is no plausible camera: {camera_problem} (set cx, cy, fx, fy with it)"
-    )
-    _need(
-        1e-3 <= gr.voxel_m <= 10 and gr.ransac_distance_m <= 10,
-        "gravity.voxel_m",
-        "must be in [0.001, 10] m and ransac_distance_m <= 10 m",
-    )
-    _need(cfg.sim.step_hz <= 10_000, "sim.step_hz", "must be <= 10000")
-    _need(
-        0 < cfg.sim.duration_limit_s <= 86_400 and se.time_limit_s <= 86_400,
-        "sim.duration_limit_s",
-        "and search.time_limit_s must be in (0, 86400] s",
-    )
-    _need(cfg.sim.search.altitude_m <= 1000, "sim.search.altitude_m", "must be <= 1000 m")
-    _need(
-        cfg.sim.intruder_size_m <= 100 and cfg.sim.intruder_height_m <= 100,
-        "sim.intruder_size_m",
-        "and intruder_height_m must be <= 100 m",
     )
 
 
@@ -695,47 +791,90 @@ def parse_override(text: str) -> tuple[list[str], object]:
     return key.split("."), value
 
 
-def load_config(path: str | Path | None = None, overrides: typing.Iterable[str] = ()) -> Config:
-    """Defaults, then the YAML file ``path`` (if given), then ``overrides`` in order."""
-    cfg = Config()
-    if path is not None:
-        from evland3d.inputs import InputProblem, file_problem, read_bounded
+def _read_config_file(path: str | Path) -> dict:
+    """The YAML mapping of the config file ``path``; ConfigError naming the file when it cannot be one."""
+    from evland3d.inputs import InputProblem, file_problem, read_bounded
 
-        p = Path(path)
-        why = file_problem(p)
-        if why == "not found" or (why or "").startswith("broken symbolic link"):
-            raise ConfigError(f"{p}: config file not found" + (" (broken symbolic link)" if p.is_symlink() else ""))
-        if why == "is a folder":
-            raise ConfigError(f"{p}: is a folder, not a config file")
-        try:  # bounded: /dev/zero or a huge file is refused, not read whole; a FIFO is refused, not waited on
-            raw = read_bounded(p, MAX_CONFIG_BYTES)
-        except InputProblem as exc:
-            what = f"cannot read the config file ({exc.cause})" if exc.cause else f"{exc}, not a config file"
-            raise ConfigError(f"{p}: {what}") from None
-        if len(raw) > MAX_CONFIG_BYTES:
-            raise ConfigError(f"{p}: larger than {MAX_CONFIG_BYTES >> 20} MiB, not a config file")
+    p = Path(path)
+    why = file_problem(p)
+    if why == "not found" or (why or "").startswith("broken symbolic link"):
+        raise ConfigError(f"{p}: config file not found" + (" (broken symbolic link)" if p.is_symlink() else ""))
+    if why == "is a folder":
+        raise ConfigError(f"{p}: is a folder, not a config file")
+    try:  # bounded: /dev/zero or a huge file is refused, not read whole; a FIFO is refused, not waited on
+        raw = read_bounded(p, MAX_CONFIG_BYTES)
+    except InputProblem as exc:
+        what = f"cannot read the config file ({exc.cause})" if exc.cause else f"{exc}, not a config file"
+        raise ConfigError(f"{p}: {what}") from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{p}: larger than {MAX_CONFIG_BYTES >> 20} MiB, not a config file")
+    try:
+        return _yaml_value(raw.decode()) or {}
+    except (yaml.YAMLError, UnicodeDecodeError, ValueError) as exc:  # ValueError: a 4300+ digit integer
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ConfigError(f"{p}: not valid YAML ({first[:120]})") from None
+    except RecursionError:
+        raise ConfigError(f"{p}: not valid YAML (nested too deeply)") from None
+
+
+def load_config(path: str | Path | None = None, overrides: typing.Iterable[str] = ()) -> Config:
+    """Defaults, then the YAML file ``path`` (if given), then ``overrides`` in order.
+
+    Every ConfigError names its source: one from the file starts with the file's path, one from an
+    override ends with ``(from --set KEY=VALUE)``.
+    """
+    cfg = Config()
+    data = None
+    set_by: dict[str, str] = {}  # dotted key -> who set it last: "file" or the --set text
+    if path is not None:
+        data = _read_config_file(path)
+        file_keys: list[str] = []
         try:
-            data = _yaml_value(raw.decode()) or {}
-        except (yaml.YAMLError, UnicodeDecodeError, ValueError) as exc:  # ValueError: a 4300+ digit integer
-            first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            raise ConfigError(f"{p}: not valid YAML ({first[:120]})") from None
-        except RecursionError:
-            raise ConfigError(f"{p}: not valid YAML (nested too deeply)") from None
-        try:
-            _merge(cfg, data)
+            _merge(cfg, data, set_keys=file_keys)
         except ConfigError as exc:
-            raise ConfigError(f"{p}: {exc}") from None
+            raise ConfigError(f"{path}: {exc}") from None
+        set_by.update(dict.fromkeys(file_keys, "file"))
     for text in overrides:
         keys, value = parse_override(text)
         nested: typing.Any = value
         for k in reversed(keys):
             nested = {k: nested}
+        set_keys: list[str] = []
         try:
-            _merge(cfg, nested)
+            _merge(cfg, nested, set_keys=set_keys)
         except ConfigError as exc:
-            raise ConfigError(f"{exc} (from --set {text if len(text) <= 80 else text[:77] + '...'})") from None
-    _validate(cfg)
+            raise ConfigError(f"{exc} (from {_set_text(text)})") from None
+        set_by.update(dict.fromkeys(set_keys, text))
+    try:
+        _validate(cfg)
+    except RangeError as exc:
+        raise _attributed(exc, path, data, set_by) from None
     return cfg
+
+
+def _set_text(text: str) -> str:
+    return f"--set {text if len(text) <= 80 else text[:77] + '...'}"
+
+
+def _attributed(exc: RangeError, path, data, set_by: dict[str, str]) -> ConfigError:
+    """``exc`` saying where its value came from: ``PATH: ...`` when the config file set the key (or, for a
+    key left at its default, when the file alone is out of range), ``... (from --set K=V)`` for an override."""
+    source = set_by.get(exc.key)
+    if source is None:  # "sim.camera" names a section: the last of its keys that was set
+        inside = [k for k in set_by if k.startswith(exc.key + ".")]
+        source = set_by[inside[-1]] if inside else None
+    if source is None and data is not None:  # a default out of range with another key: is it the file's?
+        alone = Config()
+        _merge(alone, data)
+        try:
+            _validate(alone)
+        except RangeError:
+            source = "file"
+    if source == "file":
+        return ConfigError(f"{path}: {exc}")
+    if source is not None:
+        return ConfigError(f"{exc} (from {_set_text(source)})")
+    return ConfigError(str(exc))
 
 
 def to_dict(cfg: Config) -> dict:

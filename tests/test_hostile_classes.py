@@ -18,12 +18,15 @@ Each test draws or lists the members of one class, so a new member goes through 
   through a dangling link, whole-file results on a full disk, signing key files that hold no key, two runs
   into one --live-record, a stopped evaluation's finished jobs, a --scheduler where no Dask scheduler
   answers; paths that are not UTF-8 (real processes: OpenCV segfaulted), JSON keys given twice,
-  accelerometers that read no gravity or point it up, images larger than any depth camera's and
-  MemoryError in a frame, a depth.txt into nothing, clouds Open3D misreads (z before x, fewer PCD rows,
-  a coordinate twice), camera metadata ignored silently (distortion, unknown keys, binning, ROI), and
-  messages that named the wrong cause (a BOM, an OBJ face index, a float TIFF named .png); a stop signal during numba's compilation, after the first one and after the run; a stop signal
-  while --report is written; a frame that waited while the companion was frozen; MAVLink and sitl ports
-  that cannot serve (port 0, in use, twice); an evaluation's cases or seeds given twice.
+  accelerometers that read no gravity or point it up, images larger than any depth camera's and MemoryError
+  in a frame, a depth.txt into nothing, clouds Open3D misreads (z before x, fewer PCD rows, a coordinate
+  twice), camera metadata ignored silently (distortion, unknown keys, binning, ROI), and messages that named
+  the wrong cause (a BOM, an OBJ face index, a float TIFF named .png); a stop signal during numba's
+  compilation, after the first one and after the run; a stop signal while --report is written; a frame that
+  waited while the companion was frozen; MAVLink and sitl ports that cannot serve (port 0, in use, twice);
+  an evaluation's cases or seeds given twice; config ranges: every tracker key (what OpenCV takes),
+  supervisor limits that switch a safety off, numbers YAML 1.1 and 1.2 read differently, every simulator
+  key, the sitl pace, an error naming its key and its source.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import errno
 import hashlib
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -52,6 +56,7 @@ import pytest
 from evland3d.cli import main
 from evland3d.config import load_config
 from evland3d.errors import ConfigError, EvlandError, FrameError, OutputError, SourceError
+from evland3d.execution.supervisor import Observation
 from evland3d.io.registry import open_source
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -2787,3 +2792,458 @@ def test_an_evaluation_seed_given_twice_is_refused():
     with pytest.raises(ConfigError, match=r"evaluation seed\(s\) 1 given more than once"):
         make_jobs(["warehouse"], [0, 1, 1])
     assert len(make_jobs(["warehouse", "transient"], [0, 1])) == 4
+
+
+# ---------------------------------------------------------------------------
+# config ranges (issue 14, the third pass): every tracker key, limits that switch a safety off,
+# YAML 1.1 number forms, the simulator's physics, sitl --speedup, whose value an error names
+
+#: every tracker key with values outside its range; the hostile pass's tracebacks at the first lock
+#: (grid_cells [0, 0], orb_levels 0, ...) and silently accepted values (orb_nfeatures 0, fb_max_px -1, ...)
+BAD_TRACKER_VALUES = [
+    ("max_features", "19"),
+    ("max_features", "2000000000"),
+    ("grid_cells", "[0,0]"),
+    ("grid_cells", "[1000000,1000000]"),
+    ("grid_cells", "[16,16]"),  # 256 cells for 80 features
+    ("min_features", "2"),
+    ("lock_min_features", "5"),
+    ("min_spread", "5"),
+    ("min_spread", "-0.1"),
+    ("redetect_fraction", "1.5"),
+    ("redetect_interval", "0"),
+    ("fast_thresholds", "[100000]"),
+    ("fast_thresholds", "[0]"),
+    ("fast_thresholds", "[]"),
+    ("fast_thresholds", "[3,6,12]"),  # tried in turn: each lower
+    ("grow_fractions", "[-1]"),
+    ("grow_fractions", "[0]"),
+    ("grow_fractions", "[1,0.5]"),
+    ("grow_fractions", "[5]"),
+    ("min_distance_px", "-1"),
+    ("orb_levels", "0"),
+    ("orb_levels", "17"),
+    ("orb_levels", "6"),  # at orb_scale 1.2 fine; see the next
+    ("orb_scale", "0"),
+    ("orb_scale", "1"),
+    ("orb_scale", "1.000000001"),  # 1 as a float32: OpenCV's "scaleFactor > 1" fails
+    ("orb_scale", "3"),
+    ("orb_edge_px", "-5"),
+    ("orb_edge_px", "1"),
+    ("orb_edge_px", "100"),
+    ("detect_max_px", "0"),
+    ("detect_max_px", "10000"),
+    ("orb_nfeatures", "0"),
+    ("orb_nfeatures", "79"),
+    ("inset_px", "-100"),
+    ("klt_win_px", "0"),
+    ("klt_win_px", "2"),
+    ("klt_win_px", "1001"),
+    ("klt_levels", "-1"),
+    ("klt_levels", "1000000"),
+    ("klt_margin_px", "-64"),
+    ("klt_margin_px", "14"),  # smaller than the 15 px window
+    ("fb_max_px", "-1"),
+    ("fb_max_px", "0"),
+    ("fb_max_px", "100"),
+    ("ransac_px", "0"),
+    ("ransac_px", "1000"),
+    ("homography_min_spread", "-0.1"),
+    ("homography_min_spread", "1"),
+]
+
+
+@pytest.mark.parametrize("key, value", BAD_TRACKER_VALUES)
+def test_every_tracker_key_out_of_range_is_one_config_error_naming_it(key, value):
+    """A tracker value outside what OpenCV takes was a traceback at the first lock (a companion in flight);
+    one outside what makes sense never locked or tracked nonsense. Both are one line naming the key."""
+    extra = ["tracker.orb_scale=2"] if (key, value) == ("orb_levels", "6") else []  # 2 ** 5 = 32 > 16
+    with pytest.raises(ConfigError, match=rf"config key 'tracker\.{key}' (must|has|and)") as err:
+        load_config(None, [f"tracker.{key}={value}", *extra])
+    assert "\n" not in str(err.value) and len(str(err.value)) < 400
+
+
+def test_every_tracker_key_is_in_the_list_of_bad_values():
+    import dataclasses
+
+    from evland3d.execution.params import TrackerParams
+
+    assert {f.name for f in dataclasses.fields(TrackerParams)} == {k for k, _ in BAD_TRACKER_VALUES}
+
+
+#: each end of each tracker range, with what it needs of the others (orb_nfeatures >= max_features, ...)
+TRACKER_RANGE_ENDS = [
+    {"max_features": 20},
+    {"max_features": 10000, "orb_nfeatures": 10000},
+    {"grid_cells": (1, 1)},
+    {"grid_cells": (32, 32), "max_features": 1024, "orb_nfeatures": 1024},
+    {"min_features": 3},
+    {"lock_min_features": 80},
+    {"min_spread": 0.0},
+    {"min_spread": 1.0},
+    {"redetect_fraction": 1.0, "redetect_interval": 1},
+    {"redetect_interval": 1000},
+    {"fast_thresholds": (100, 1)},
+    {"grow_fractions": ()},
+    {"grow_fractions": (1e-9, 2.0), "fast_thresholds": (100,)},
+    {"min_distance_px": 0.0},
+    {"min_distance_px": 64.0},
+    {"orb_levels": 1},
+    {"orb_levels": 16, "orb_scale": 1.2, "orb_edge_px": 2},
+    {"orb_levels": 5, "orb_scale": 2.0, "orb_edge_px": 2, "detect_max_px": 64},
+    {"orb_scale": 1.01},
+    {"orb_edge_px": 64, "detect_max_px": 64},
+    {"detect_max_px": 4096},
+    {"orb_nfeatures": 100000},
+    {"inset_px": 32},
+    {"klt_win_px": 3, "klt_margin_px": 3},
+    {"klt_win_px": 63, "klt_margin_px": 63, "klt_levels": 8},
+    {"klt_levels": 0},
+    {"klt_margin_px": 4096},
+    {"fb_max_px": 0.1, "ransac_px": 0.1},
+    {"fb_max_px": 10.0, "ransac_px": 20.0},
+    {"homography_min_spread": 0.0},
+    {"homography_min_spread": 0.5},
+]
+
+
+@pytest.fixture(scope="module")
+def tracked_frames():
+    """Four grey images of a textured floor seen from 4 m while drifting and descending, and the masks of a
+    1.2 m square region in each (tests/test_tracker.py's scene at 424 x 240)."""
+    import cv2
+
+    from evland3d.execution.region_image import project_region
+    from evland3d.sim.depth_camera import DepthCamera, NoiseModel, look_down_pose
+    from evland3d.sim.scenes import flat_floor_with_boxes
+    from evland3d.types import CameraIntrinsics
+
+    small = CameraIntrinsics(424, 240, 212.0, 212.0, 212.0, 120.0)
+    scene = flat_floor_with_boxes(seed=1, keep_clear=(-2.5, -2.5, 7.5, 2.5))
+    cam = DepthCamera(small, NoiseModel.none())
+    side = (np.arange(12) + 0.5) * 0.1 - 0.6
+    cells = np.array([[0.4 + a, -0.3 + b, 0.0] for a in side for b in side])
+    frames = []
+    for k in range(4):
+        T = look_down_pose(0.03 * k, -0.02 * k, 4.0 - 0.08 * k)
+        f = cam.render(scene, T)
+        frames.append((cv2.cvtColor(f.color, cv2.COLOR_RGB2GRAY), project_region(cells, T, small)))
+    return frames
+
+
+@pytest.mark.parametrize("values", TRACKER_RANGE_ENDS, ids=lambda v: ",".join(f"{k}={x}" for k, x in v.items()))
+def test_every_tracker_value_the_ranges_admit_locks_and_tracks_without_an_error(tracked_frames, values):
+    """The other side of the ranges: each end runs in OpenCV, on the region and on a one-pixel region at each
+    image corner (a crop clipped by the image edge; ORB's smallest pyramid level must keep a pixel)."""
+    from evland3d.execution.params import TrackerParams
+    from evland3d.execution.tracker import RegionTracker
+
+    params = TrackerParams(**values)
+    assert load_config(None, [f"tracker.{k}={list(v) if isinstance(v, tuple) else v}" for k, v in values.items()])
+    gray, mask = tracked_frames[0]
+    tracker = RegionTracker(params)
+    tracker.lock_on(gray, mask)
+    for g, _ in tracked_frames[1:]:
+        tracker.update(g)
+    h, w = gray.shape
+    for v, u in ((0, 0), (0, w - 1), (h - 1, 0), (h - 1, w - 1)):
+        corner = np.zeros_like(mask)
+        corner[v, u] = True
+        RegionTracker(params).lock_on(gray, corner)
+
+
+def test_the_default_tracker_locks_on_the_test_region(tracked_frames):
+    from evland3d.execution.tracker import RegionTracker
+
+    tracker = RegionTracker()
+    assert tracker.lock_on(*tracked_frames[0]).ok
+    assert all(not tracker.update(g).lost for g, _ in tracked_frames[1:])
+
+
+@pytest.mark.parametrize(
+    "overrides, key",
+    [
+        (["supervisor.abort_climb_m=1e5"], "abort_climb_m"),  # climbed to 14 m and hovered in ABORT, ground lost
+        (["supervisor.abort_climb_m=5.5"], "abort_climb_m"),
+        (["supervisor.abort_climb_m=5", "sim.search.altitude_m=6"], "abort_climb_m"),  # 11 m: past the 10 m range
+        (["supervisor.release_belief=0"], "release_belief"),  # landed on the intruder and said "landed"
+        (["supervisor.release_belief=0.2"], "release_belief"),  # below 1 - tau
+        (["supervisor.release_belief=0.75"], "release_belief"),  # tau: released as it commits
+        (["belief.tau=0.9", "supervisor.release_belief=0.05"], "release_belief"),
+        (["supervisor.land_handover_m=1e5"], "land_handover_m"),  # handed over at commit, 0.214 m off
+        (["supervisor.land_handover_m=2"], "land_handover_m"),
+        (["supervisor.land_handover_m=0.25"], "land_handover_m"),  # near the camera's range: aborted low, crashed
+        (["cloud.min_range_m=0.5"], "land_handover_m"),
+    ],
+)
+def test_a_supervisor_limit_that_switches_a_safety_off_is_refused(overrides, key):
+    with pytest.raises(ConfigError, match=rf"config key 'supervisor\.{key}' must be") as err:
+        load_config(None, overrides)
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["supervisor.abort_climb_m=5"],
+        ["supervisor.release_belief=0.25"],
+        ["supervisor.release_belief=0.74"],
+        ["belief.tau=0.9", "supervisor.release_belief=0.1"],
+        ["supervisor.land_handover_m=1.5"],
+        ["supervisor.land_handover_m=0.3"],
+    ],
+)
+def test_the_supervisor_limits_the_ranges_admit_are_accepted(overrides):
+    load_config(None, overrides)
+
+
+def test_the_lowest_release_belief_still_aborts_when_something_moves_in():
+    """At the range's low end (1 - tau) a footprint the intruder took (belief ~0.001: p_min through the
+    Markov floor) releases the site: the supervisor climbs instead of landing on it."""
+    import numpy as np
+
+    from evland3d.execution.params import SupervisorLimits
+    from evland3d.execution.supervisor import LandingSupervisor
+
+    cfg = load_config(None, ["supervisor.release_belief=0.25"])
+    sup = LandingSupervisor(limits=SupervisorLimits.from_config(cfg.supervisor))
+    common = dict(frame_age_s=0.0, link_ok=True, in_guided=True, committed=True, locked=True, height_m=3.0)
+    v = np.array([0.0, 0.0, 0.3])
+    for t, belief, aligned in ((0.0, 0.9, False), (0.1, 0.9, True), (0.2, 0.9, True)):
+        sup.step(Observation(now_s=t, site_belief=belief, aligned=aligned, servo_velocity=v, **common))
+    assert sup.state == "DESCEND"
+    d = sup.step(Observation(now_s=0.3, site_belief=0.001, aligned=True, servo_velocity=v, **common))
+    assert sup.state == "ABORT" and d.release_site and d.velocity[2] < 0  # climbing (FRD: up is -z)
+
+
+#: YAML 1.1 forms YAML 1.2 reads otherwise (PyYAML reads every document as 1.1, %YAML 1.2 or not)
+AMBIGUOUS_NUMBERS = [
+    ("belief.min_frames", "010", "octal \\(8\\) and YAML 1.2 as decimal \\(10\\)"),
+    ("seed", "0777", "octal \\(511\\)"),
+    ("seed", "-010", "octal \\(-8\\)"),
+    ("seed", "0_7", "leading zero"),
+    ("belief.min_frames", "09", "as a string and YAML 1.2 as decimal \\(9\\)"),
+    ("tracker.grid_cells", "[04, 4]", "leading zero"),
+    ("grid.size_m", "2:0", "base-60 number, which YAML 1.1 reads as 120 and YAML 1.2 as a string: write 120"),
+    ("sim.duration_limit_s", "1:30", "reads as 90 "),
+    ("sim.duration_limit_s", "1:30.5", "reads as 90.5 "),
+    ("seed", "190:20:30", "reads as 685230 "),
+]
+
+
+@pytest.mark.parametrize("key, text, says", AMBIGUOUS_NUMBERS)
+@pytest.mark.parametrize("where", ["--set", "file", "file with %YAML 1.2"])
+def test_a_number_yaml_1_1_and_1_2_read_differently_is_refused_naming_the_key(tmp_path, key, text, says, where):
+    """`--set belief.min_frames=010` gave 8, `seed: 0777` 511 under a %YAML 1.2 directive, `grid.size_m=2:0`
+    120: YAML 1.1's octal and base-60 forms changed values silently. Refused, both readings named, like
+    the duplicate key whose meaning is unknown; `4e-2` (a string in 1.1, a number in 1.2) stays a number."""
+    if where == "--set":
+        with pytest.raises(ConfigError, match=rf"^config key '{key}(\[0\])?' is .*{says}") as err:
+            load_config(None, [f"{key}={text}"])
+    else:
+        nested = text
+        for part in reversed(key.split(".")):
+            nested = f"{{{part}: {nested}}}"
+        f = tmp_path / "c.yaml"
+        f.write_text(("%YAML 1.2\n---\n" if "1.2" in where else "") + nested + "\n")
+        with pytest.raises(ConfigError, match=rf"^{f}: config key '{key}(\[0\])?' is .*{says}") as err:
+            load_config(f)
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize(
+    "text, value",
+    [("10", 10), ("0", 0), ("-0", 0), ("+5", 5), ("1_000", 1000), ("0x1F", 31), ("4e-2", 0.04), ("010.5", 10.5)],
+)
+def test_numbers_both_yaml_versions_read_alike_are_read(text, value):
+    from evland3d.config import _yaml_value
+
+    assert _yaml_value(text) == value and type(_yaml_value(text)) is type(value)
+
+
+def test_an_ambiguous_number_is_its_text_where_a_string_is_wanted():
+    from evland3d.config import _check_value
+
+    assert _check_value("io.depth_topic", _yaml_of("2:0"), str) == "2:0"
+    assert type(_check_value("io.depth_topic", _yaml_of("010"), str)) is str
+
+
+def _yaml_of(text):
+    from evland3d.config import _yaml_value
+
+    return _yaml_value(text)
+
+
+#: every simulator key with a value outside its physical range (the hostile pass: range_sigma_per_m2 -1,
+#: attitude_jitter_deg -3 and 1e5, footprint_diameter_m 1e5, velocity_time_constant_s 1e5, all accepted)
+BAD_SIM_VALUES = [
+    ("sim.step_hz", "0"),
+    ("sim.step_hz", "20000"),
+    ("sim.duration_limit_s", "0"),
+    ("sim.duration_limit_s", "1e6"),
+    ("sim.intruder_after_commit_s", "-2"),
+    ("sim.intruder_after_commit_s", "1000"),  # after the flight's time limit
+    ("sim.intruder_size_m", "0"),
+    ("sim.intruder_size_m", "50"),
+    ("sim.intruder_height_m", "-1"),
+    ("sim.intruder_height_m", "50"),
+    ("sim.camera.width", "0"),
+    ("sim.camera.width", "10000"),
+    ("sim.camera.height", "-480"),
+    ("sim.camera.fx", "0"),
+    ("sim.camera.fy", "0.5"),
+    ("sim.camera.cx", "-5000"),
+    ("sim.camera.cy", "1e5"),
+    ("sim.camera.range_sigma_per_m2", "-1"),
+    ("sim.camera.range_sigma_per_m2", "0.5"),
+    ("sim.camera.dropout_prob", "1.5"),
+    ("sim.camera.edge_dropout_prob", "-0.1"),
+    ("sim.camera.flying_pixel_prob", "2"),
+    ("sim.camera.min_range_m", "-1"),
+    ("sim.camera.min_range_m", "20"),
+    ("sim.camera.max_range_m", "0.1"),
+    ("sim.camera.max_range_m", "5000"),
+    ("sim.camera.attitude_jitter_deg", "-3"),
+    ("sim.camera.attitude_jitter_deg", "1e5"),
+    ("sim.camera.motion_blur", "2"),
+    ("sim.camera.exposure_s", "1"),
+    ("sim.camera.renderer", "pathtrace"),
+    ("sim.vehicle.footprint_diameter_m", "1e5"),
+    ("sim.vehicle.footprint_diameter_m", "0.01"),
+    ("sim.vehicle.velocity_time_constant_s", "1e5"),
+    ("sim.vehicle.velocity_time_constant_s", "0"),
+    ("sim.vehicle.accel_max_mps2", "0"),
+    ("sim.vehicle.accel_max_mps2", "1000"),
+    ("sim.vehicle.tilt_max_deg", "0"),
+    ("sim.vehicle.tilt_max_deg", "80"),
+    ("sim.vehicle.wind_mps", "-100"),
+    ("sim.vehicle.gust_mps", "-1"),
+    ("sim.search.altitude_m", "0.1"),  # below the camera's 0.2 m minimum range
+    ("sim.search.altitude_m", "12"),  # beyond its 10 m range: the search sees no ground
+]
+
+
+@pytest.mark.parametrize("key, value", BAD_SIM_VALUES)
+def test_every_simulator_key_outside_its_physical_range_is_refused(key, value):
+    with pytest.raises(
+        ConfigError, match=rf"config key '{key.replace('.', '[.]')}'|config key 'sim[.]camera' is no"
+    ) as e:
+        load_config(None, [f"{key}={value}"])
+    assert "\n" not in str(e.value)
+
+
+def test_every_simulator_key_is_in_the_list_of_bad_values():
+    import dataclasses
+
+    from evland3d.config import SimConfig
+
+    def keys(section, prefix):
+        for f in dataclasses.fields(section):
+            value = getattr(section, f.name)
+            yield from keys(value, f"{prefix}{f.name}.") if dataclasses.is_dataclass(value) else [prefix + f.name]
+
+    assert set(keys(SimConfig(), "sim.")) == {k for k, _ in BAD_SIM_VALUES}
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["sim.camera.range_sigma_per_m2=0", "sim.camera.attitude_jitter_deg=0"],  # a perfect camera
+        ["sim.camera.range_sigma_per_m2=0.02", "sim.camera.attitude_jitter_deg=10"],
+        ["sim.vehicle.footprint_diameter_m=5", "sim.vehicle.velocity_time_constant_s=2"],
+        ["sim.vehicle.footprint_diameter_m=0.1", "sim.vehicle.velocity_time_constant_s=0.01"],
+        ["sim.intruder_after_commit_s=0", "sim.intruder_size_m=10", "sim.intruder_height_m=10"],
+        ["sim.search.altitude_m=9"],
+    ],
+)
+def test_the_simulator_values_the_ranges_admit_are_accepted(overrides):
+    load_config(None, overrides)
+
+
+@pytest.mark.parametrize(
+    "option, value",
+    [
+        ("speedup", 1e-310),  # accepted: the simulated time stood still
+        ("speedup", 0.001),
+        ("speedup", 0.0),
+        ("speedup", -1.0),
+        ("speedup", 1000.0),
+        ("speedup", float("nan")),
+        ("lockstep_timeout_s", 1e-310),  # every companion taken as hung at once
+        ("lockstep_timeout_s", 0.01),
+        ("lockstep_timeout_s", 1e308),
+    ],
+)
+def test_a_sitl_pace_outside_its_range_is_refused_before_anything_runs(option, value):
+    from evland3d.sim.sitl import Sitl
+
+    flag = "--speedup" if option == "speedup" else "--lockstep-timeout"
+    with pytest.raises(EvlandError, match=rf"^{flag} must be in \[[0-9.]+, [0-9.]+\]( s)? \(.*\), got "):
+        Sitl(None, load_config(), (0.0, 0.0, 4.0), 0, **{option: value})  # refused before the scene is used
+
+
+def test_sitl_speedup_below_its_range_is_one_line_at_the_cli(tmp_path, capsys):
+    assert main(["sitl", "--speedup", "1e-310", "--out", str(tmp_path / "o")]) == 2
+    assert _one_line(capsys.readouterr().err).startswith("evland3d: error: --speedup must be in [0.01, 100]")
+    assert not (tmp_path / "o").exists()
+
+
+def _flow_yaml(key: str, text: str) -> str:
+    """``a.b.c`` = ``text`` as one YAML line ``{a: {b: {c: text}}}``."""
+    for part in reversed(key.split(".")):
+        text = f"{{{part}: {text}}}"
+    return text + "\n"
+
+
+#: one member of each range check's kind outside the tracker and simulator lists
+BAD_OTHER_VALUES = [
+    ("search.time_limit_s", "1e6"),  # was "config key 'sim.duration_limit_s' and search.time_limit_s ..."
+    ("ibvs.v_xy_max_mps", "1e6"),
+    ("supervisor.release_belief", "0"),
+    ("likelihood.p_max", "0.3"),
+    ("likelihood.p_min", "0.7"),
+    ("realsense.fps", "0"),
+    ("realsense.height", "100000"),
+    ("live.backlog_messages", "0"),
+    ("gravity.ransac_distance_m", "0"),
+    ("gravity.voxel_m", "100"),
+    ("belief.min_frames", "010"),
+]
+ALL_BAD_VALUES = (
+    [(f"tracker.{k}", v) for k, v in BAD_TRACKER_VALUES if (k, v) != ("orb_levels", "6")]
+    + BAD_SIM_VALUES
+    + BAD_OTHER_VALUES
+)
+
+
+@pytest.mark.parametrize("key, value", ALL_BAD_VALUES)
+def test_a_bad_value_is_one_line_naming_its_key_and_where_it_came_from(tmp_path, key, value):
+    """Every ConfigError of a config file starts with the file's path (a range error did not: /tmp/h1/y9.yaml
+    said only "config key 'ibvs.v_xy_max_mps' must be in (0, 5] m/s"); one from --set ends with it; the key
+    named is the key set (search.time_limit_s=1e6 was reported as sim.duration_limit_s)."""
+    named = rf"config key '{key.replace('.', '[.]')}(\[0\])?'|config key 'sim[.]camera' is no plausible"
+    f = tmp_path / "bad.yaml"
+    f.write_text(_flow_yaml(key, value))
+    with pytest.raises(ConfigError) as from_file:
+        load_config(f)
+    assert re.match(rf"{re.escape(str(f))}: ({named})", str(from_file.value)), str(from_file.value)
+    with pytest.raises(ConfigError) as from_set:
+        load_config(None, [f"{key}={value}"])
+    assert re.match(named, str(from_set.value)) and str(from_set.value).endswith(f"(from --set {key}={value})")
+    assert "\n" not in str(from_file.value) + str(from_set.value)
+
+
+def test_a_default_the_file_puts_out_of_range_names_the_file(tmp_path):
+    f = tmp_path / "coarse.yaml"
+    f.write_text("grid: {resolution_m: 0.5}\n")  # the cues' 0.5 m windows now span one cell
+    with pytest.raises(ConfigError, match=rf"^{re.escape(str(f))}: config key 'cues.flatness_window_m'"):
+        load_config(f)
+    assert load_config(f, ["cues.flatness_window_m=1", "cues.slope_window_m=1"]).grid.resolution_m == 0.5
+
+
+def test_an_override_may_mend_a_files_value(tmp_path):
+    f = tmp_path / "fast.yaml"
+    f.write_text("ibvs: {v_xy_max_mps: 1e6}\n")
+    assert load_config(f, ["ibvs.v_xy_max_mps=0.2"]).ibvs.v_xy_max_mps == 0.2
+    with pytest.raises(ConfigError, match="ibvs.v_xy_max_mps.*from --set ibvs.v_xy_max_mps=9"):
+        load_config(f, ["ibvs.v_xy_max_mps=9"])
