@@ -442,8 +442,21 @@ def _main(argv: list[str] | None) -> int:
 #: 128 + SIGPIPE, what a shell reports for a pipeline stage whose reader left (RELIABILITY.md)
 EXIT_BROKEN_PIPE = 141
 #: an OSError with one of these is a fault of the output (full disk, quota, permissions, read-only
-#: file system, file too large), never a bug: cli.main reports it in one line, exit 2
-OUTPUT_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS, errno.EFBIG)
+#: file system, file too large) or a path the user gave that cannot be one (a component too long, too
+#: many symbolic links, a file where a folder is needed or a folder where a file is), never a bug:
+#: cli.main reports it in one line, exit 2
+OUTPUT_ERRNOS = (
+    errno.ENOSPC,
+    errno.EDQUOT,
+    errno.EACCES,
+    errno.EPERM,
+    errno.EROFS,
+    errno.EFBIG,
+    errno.ENAMETOOLONG,
+    errno.ELOOP,
+    errno.ENOTDIR,
+    errno.EISDIR,
+)
 
 
 def _unexpected() -> int:

@@ -102,8 +102,11 @@ def dangling_link(path: str | Path) -> Path | None:
     """The first component of ``path`` (itself included) that is a symbolic link to nothing, else None."""
     p = Path(path)
     for q in (*reversed(p.parents), p):
-        if q.is_symlink() and not q.exists():
-            return q
+        try:
+            if os.path.islink(q) and not os.path.exists(q):
+                return q
+        except (OSError, ValueError):  # a component too long (ENAMETOOLONG) or a NUL: the writer says so
+            return None
     return None
 
 
@@ -124,16 +127,50 @@ def refuse_dangling_link(path: str | Path) -> None:
     raise OutputError(f"{path}: {where} a dangling symbolic link (to {target}); remove the link or give another path")
 
 
+def _kind(path: str | Path) -> str | None:
+    """What ``path`` is when it is there and no folder ("a file", "a FIFO (named pipe)", ...), else None."""
+    import stat
+
+    try:
+        mode = os.stat(path).st_mode
+    except (OSError, ValueError):
+        return None
+    if stat.S_ISDIR(mode):
+        return None
+    if stat.S_ISREG(mode):
+        return "a file"
+    if stat.S_ISFIFO(mode):
+        return "a FIFO (named pipe)"
+    return "a socket" if stat.S_ISSOCK(mode) else "a device"
+
+
+def not_a_folder(path: str | Path) -> str | None:
+    """Why ``path`` cannot be a folder: "P: is a file, not a folder", "P: runs through Q, which is a file, ..."."""
+    p = Path(path)
+    for q in (*reversed(p.parents), p):
+        kind = _kind(q)
+        if kind is not None:
+            where = "is" if q == p else f"runs through {q}, which is"
+            return f"{p}: {where} {kind}, not a folder"
+    return None
+
+
 def make_folder(path: str | Path, what: str = "cannot write the results") -> Path:
-    """Create the output folder ``path`` (and its parents); one ``OutputError`` line naming it otherwise."""
+    """Create the output folder ``path`` (and its parents); one ``OutputError`` line naming it otherwise.
+
+    A path that is (or runs through) a file, a FIFO, a socket or a device: "P: is a file, not a folder"
+    (mkdir said "File exists"). Any other refusal: "P: WHAT (the system's reason)", e.g. "File name too long".
+    """
     p = Path(path)
     refuse_dangling_link(p)
+    why = not_a_folder(p)
+    if why is not None:
+        raise OutputError(why)
     try:
         p.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        if p.exists() and not p.is_dir():
-            raise OutputError(f"{p}: {what}: not a folder") from None
-        raise output_error(p, exc, what) from None
+        why = not_a_folder(p)
+        raise (OutputError(why) if why else output_error(p, exc, what)) from None
     return p
 
 

@@ -1873,3 +1873,70 @@ def test_the_dask_engine_without_the_dask_extra_is_one_line(tmp_path, capsys, mo
     assert _one_line(capsys.readouterr().err) == (
         "evland3d: error: --engine dask needs dask.distributed: pip install 'evland3d[dask]'"
     )
+
+
+# ------------------------------------------------- third pass (issue 14): output paths of every command
+
+#: every output path of every command, {P} the path under test ({S} the sample recording, {T} tmp_path)
+OUTPUT_ROLES = {
+    "process-out": ["process", "{S}", "--out", "{P}", "--no-progress"],
+    "process-live-record": ["process", "{S}", "--out", "{T}/o", "--no-progress", "--live-record", "{P}"],
+    "inspect-out": ["inspect", "{S}", "--out", "{P}"],
+    "simulate-out": ["simulate", "--out", "{P}"],
+    "simulate-record": ["simulate", "--out", "{T}/o", "--record", "{P}"],
+    "sitl-out": ["sitl", "--out", "{P}", "--companion-port", "0", "--gcs-port", "0", "--camera-port", "0"],
+    "onboard-log": ["onboard", "--source", "{S}", "--dry-run", "--log", "{P}"],
+    "evaluate-out": ["evaluate", "--out", "{P}", "--no-progress", "--quick"],
+}
+FOLDER_ROLES = ["process-out", "inspect-out", "simulate-out", "simulate-record", "sitl-out", "evaluate-out"]
+
+
+def _run_role(role: str, path, tmp_path) -> int:
+    return main([a.format(S=SAMPLE, P=path, T=tmp_path) for a in OUTPUT_ROLES[role]])
+
+
+@pytest.mark.parametrize("role", list(OUTPUT_ROLES))
+def test_an_output_path_with_a_component_too_long_is_one_line_naming_it(tmp_path, capsys, role):
+    """`process base --out $(printf 'd%.0s' $(seq 300))` was a 51-line traceback (ENAMETOOLONG from
+    pathlib's is_symlink in the dangling-link check): the user's path, one line, exit 2."""
+    path = tmp_path / ("d" * 300) / "x"
+    with _within(60):
+        rc = _run_role(role, path, tmp_path)
+    line = _one_line(capsys.readouterr().err)
+    assert rc == 2
+    assert line.startswith("evland3d: error: ") and "d" * 300 in line and "(File name too long)" in line, line
+
+
+@pytest.mark.parametrize("kind", ["file", "fifo", "under-a-file"])
+@pytest.mark.parametrize("role", FOLDER_ROLES)
+def test_an_output_folder_that_is_a_file_says_so_in_one_line(tmp_path, capsys, role, kind):
+    """`evaluate --out FILE` / `sitl --out FILE` said "(File exists)"; every command says what it is."""
+    f = tmp_path / "f"
+    if kind == "fifo":
+        os.mkfifo(f)
+    else:
+        f.write_text("mine\n")
+    path = f / "sub" if kind == "under-a-file" else f
+    with _within(60):
+        rc = _run_role(role, path, tmp_path)
+    line = _one_line(capsys.readouterr().err)
+    assert rc == 2
+    what = "a FIFO (named pipe)" if kind == "fifo" else "a file"
+    where = f"runs through {f}, which is" if kind == "under-a-file" else "is"
+    assert line == f"evland3d: error: {path}: {where} {what}, not a folder", line
+    if kind != "fifo":
+        assert f.read_text() == "mine\n"
+
+
+def test_the_cli_reports_a_path_error_of_any_writer_in_one_line(capsys, monkeypatch):
+    """The last resort (cli.main): an OSError of a path the user gave, from a writer that did not say it."""
+    import evland3d.cli as cli
+
+    for code in (errno.ENAMETOOLONG, errno.ELOOP, errno.ENOTDIR, errno.EISDIR):
+
+        def boom(args, code=code):
+            raise OSError(code, os.strerror(code), "some/path")
+
+        monkeypatch.setattr(cli, "_cmd_inspect", boom)
+        assert main(["inspect", "x"]) == 2
+        assert _one_line(capsys.readouterr().err) == f"evland3d: error: some/path: {os.strerror(code)}"
