@@ -5,7 +5,11 @@
   ``OutputError`` instead of interleaving with the first) and removes the result
   files an earlier run left there (``RESULT_NAMES``), so a folder never holds
   files of two runs: a run that fails leaves no earlier ``decision.json`` beside
-  its own ``frames.jsonl``. Other files in the folder are left alone. A recording's
+  its own ``frames.jsonl``. Only what a run of ours could have written is removed
+  (``clearable``: a result file that is a regular file, a result folder holding
+  only PNG images); anything else under a result name (a folder ``decision.json/``,
+  a file ``panels``, a ``panels/`` holding the user's files) is refused in one line
+  naming it, before anything is removed. Other files in the folder are left alone. A recording's
   folder (``simulate --record``) follows the same rule with ``RECORDING_NAMES``: a
   new recording never lists an earlier one's images or lines.
 - ``write_atomic(path, data)`` writes a temporary file in the same folder, fsyncs
@@ -68,6 +72,49 @@ RECORDING_NAMES = (
     "ground_truth.npz",
 )
 LOCK_NAME = ".evland3d.lock"
+#: the result names that are folders, and what a run writes into them: PNG images only (panels, a
+#: recording's depth/ and rgb/), plus the temporary file of one being written
+FOLDER_NAMES = ("panels", "depth", "rgb")
+
+
+def _ours_in_a_folder(name: str) -> bool:
+    return name.endswith(".png") or (name.startswith(".") and name.endswith(".tmp"))
+
+
+def clearable(path: Path, name: str) -> str | None:
+    """Why ``path`` (result name ``name``) is not something a run of ours wrote, else None (absent too).
+
+    A result file must be a regular file; a result folder (``FOLDER_NAMES``) a folder holding only
+    regular PNG files. Anything else there is the user's: "is a folder, not a result file ...",
+    "holds sub/, which no evland3d run writes there", and is never removed.
+    """
+    import stat
+
+    try:
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        return None
+    if name in FOLDER_NAMES:
+        if not stat.S_ISDIR(mode):
+            kind = "a symbolic link" if stat.S_ISLNK(mode) else "a file" if stat.S_ISREG(mode) else "not a folder"
+            return f"is {kind}, not the folder of images an evland3d run writes there"
+        for entry in os.scandir(path):
+            if not (entry.is_file(follow_symlinks=False) and _ours_in_a_folder(entry.name)):
+                shown = entry.name + ("/" if entry.is_dir(follow_symlinks=False) else "")
+                return f"holds {shown}, which no evland3d run writes there"
+        return None
+    if stat.S_ISREG(mode):
+        return None
+    kind = (
+        "a folder"
+        if stat.S_ISDIR(mode)
+        else "a symbolic link"
+        if stat.S_ISLNK(mode)
+        else "a FIFO (named pipe)"
+        if stat.S_ISFIFO(mode)
+        else "not a regular file"
+    )
+    return f"is {kind}, not a result file an evland3d run writes"
 
 
 def _umask() -> int:
@@ -390,8 +437,10 @@ class RunFolder:
     ):
         import fcntl
 
-        self.path = make_folder(path)
+        what = "cannot write the recording" if option == "--record" else "cannot write the results"
+        self.path = make_folder(path, what)
         self._names = names
+        self._option = option
         try:
             self._lock = open(self.path / LOCK_NAME, "a+b")
         except OSError as exc:
@@ -407,15 +456,33 @@ class RunFolder:
                 ) from None
             raise output_error(self.path, exc, "cannot lock the output folder") from None
         if clear:
-            self._clear()
+            try:
+                self._clear()
+            except BaseException:
+                self.close()
+                raise
 
     def _clear(self) -> None:
+        """Remove what an earlier run of ours wrote, and only that (``clearable``); refuse anything else.
+
+        Everything is checked before anything is removed: a refused folder is left as it was.
+        """
+        found = []
         for name in self._names:
             p = self.path / name
             try:
-                if p.is_dir() and not p.is_symlink():
+                why = clearable(p, name)
+            except OSError as exc:
+                raise output_error(p, exc, "cannot read the earlier run's file") from None
+            if why is not None:
+                raise OutputError(f"{p}: {why}; move it or give another {self._option}")
+            if os.path.lexists(p):
+                found.append(p)
+        for p in found:
+            try:
+                if p.is_dir():
                     shutil.rmtree(p)
-                elif p.exists() or p.is_symlink():
+                else:
                     p.unlink()
             except OSError as exc:
                 raise output_error(p, exc, "cannot remove the earlier run's file") from None

@@ -1940,3 +1940,103 @@ def test_the_cli_reports_a_path_error_of_any_writer_in_one_line(capsys, monkeypa
         monkeypatch.setattr(cli, "_cmd_inspect", boom)
         assert main(["inspect", "x"]) == 2
         assert _one_line(capsys.readouterr().err) == f"evland3d: error: some/path: {os.strerror(code)}"
+
+
+def _listing(folder: Path) -> tuple:
+    """Every path under ``folder`` (links not followed), with the bytes of each regular file; the lock aside."""
+    return tuple(
+        (p.relative_to(folder).as_posix(), p.read_bytes() if p.is_file() and not p.is_symlink() else None)
+        for p in sorted(folder.rglob("*"))
+        if p.name != ".evland3d.lock"
+    )
+
+
+def _users_thing(kind: str, p: Path) -> None:
+    """Something no evland3d run writes at ``p``: the user's data under a result name."""
+    if kind == "folder-tree":
+        (p / "sub").mkdir(parents=True)
+        (p / "sub" / "user.txt").write_text("keep\n")
+    elif kind == "file":
+        p.write_text("keep\n")
+    elif kind == "folder-with-a-note":
+        p.mkdir()
+        (p / "a.png").write_bytes(b"png")
+        (p / "notes.txt").write_text("keep\n")
+    elif kind == "symlink":
+        (p.parent / "elsewhere.txt").write_text("keep\n")
+        p.symlink_to(p.parent / "elsewhere.txt")
+    else:
+        os.mkfifo(p)
+
+
+def _users_things():
+    from evland3d.outputs import FOLDER_NAMES, RECORDING_NAMES, RESULT_NAMES
+
+    for names, option in ((RESULT_NAMES, "--out"), (RECORDING_NAMES, "--record")):
+        for name in names:
+            kinds = ["file", "folder-with-a-note"] if name in FOLDER_NAMES else ["folder-tree", "fifo"]
+            for kind in [*kinds, "symlink"]:
+                yield pytest.param(names, option, name, kind, id=f"{option}-{name}-{kind}")
+
+
+@pytest.mark.parametrize(("names", "option", "name", "kind"), list(_users_things()))
+def test_a_run_folder_removes_only_what_a_run_wrote_and_refuses_the_users_data(tmp_path, names, option, name, kind):
+    """`mkdir -p odj/decision.json/sub; process base --out odj` deleted that tree (exit 0); a file named
+    `panels` in an inspect --out folder was deleted too. What no run of ours writes is refused, naming it,
+    before anything is removed (an earlier run's other files stay too)."""
+    from evland3d.outputs import FOLDER_NAMES, RunFolder
+
+    out = tmp_path / "o"
+    out.mkdir()
+    for other in names:  # an earlier run's results beside the user's thing
+        if other in FOLDER_NAMES:
+            (out / other).mkdir()
+            (out / other / "x.png").write_bytes(b"png")
+        elif other != name:
+            (out / other).write_text("earlier run\n")
+    if (out / name).exists():
+        shutil.rmtree(out / name)
+    _users_thing(kind, out / name)
+    before = _listing(tmp_path)
+    with pytest.raises(OutputError) as exc:
+        RunFolder(out, names=names, option=option)
+    msg = str(exc.value)
+    assert msg.startswith(f"{out / name}: ") and msg.endswith(f"; move it or give another {option}"), msg
+    assert _listing(tmp_path) == before
+    RunFolder(out, clear=False).close()  # the lock was released
+
+
+def test_a_run_folder_removes_an_earlier_runs_results_and_nothing_else(tmp_path):
+    from evland3d.outputs import FOLDER_NAMES, RESULT_NAMES, RunFolder
+
+    out = tmp_path / "o"
+    out.mkdir()
+    for name in RESULT_NAMES:
+        if name in FOLDER_NAMES:
+            (out / name).mkdir()
+            (out / name / "sheet.png").write_bytes(b"png")
+            (out / name / ".sheet.png.abc.tmp").write_bytes(b"pn")
+        else:
+            (out / name).write_text("earlier\n")
+    (out / "notes.txt").write_text("mine\n")
+    (out / "mine").mkdir()
+    (out / "mine" / "decision.json").write_text("mine\n")
+    with RunFolder(out):
+        pass
+    assert sorted(p.name for p in out.iterdir()) == [".evland3d.lock", "mine", "notes.txt"]
+    assert (out / "mine" / "decision.json").read_text() == "mine\n"
+
+
+@pytest.mark.parametrize(
+    "argv", [["process", "{S}", "--out", "{O}", "--no-progress"], ["inspect", "{S}", "--out", "{O}"]]
+)
+def test_a_run_into_a_folder_holding_the_users_data_under_a_result_name_is_one_line(tmp_path, capsys, argv):
+    out = tmp_path / "odj"
+    (out / "decision.json" / "sub").mkdir(parents=True)
+    (out / "decision.json" / "sub" / "user.txt").write_text("keep\n")
+    (out / "panels").write_text("mine\n")
+    before = _listing(tmp_path)
+    assert main([a.format(S=SAMPLE, O=out) for a in argv]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line.startswith(f"evland3d: error: {out}/") and "move it or give another --out" in line, line
+    assert _listing(tmp_path) == before
