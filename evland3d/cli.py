@@ -84,7 +84,11 @@ def _cmd_evaluate(args) -> int:
                 f"correct no-site {fmt_number(s['correct_no_site_rate'])}  "
                 f"median decision {fmt_number(s['median_decision_time_s'], 1)} s"
             )
-    print(f"results in {args.out}/ (results.csv, summary.md, summary.csv, summary.png, sensitivity.png)")
+    from evland3d.outputs import EVALUATION_NAMES
+
+    # the folder was cleared of an earlier run's files when this run started: what is there, it wrote
+    written = [name for name in EVALUATION_NAMES if (Path(args.out) / name).is_file()]
+    print(f"results in {args.out}/ ({', '.join(written)})")
     return 0
 
 

@@ -11,7 +11,8 @@
   a file ``panels``, a ``panels/`` holding the user's files) is refused in one line
   naming it, before anything is removed. Other files in the folder are left alone. A recording's
   folder (``simulate --record``) follows the same rule with ``RECORDING_NAMES``: a
-  new recording never lists an earlier one's images or lines.
+  new recording never lists an earlier one's images or lines; ``evaluate --out`` with
+  ``EVALUATION_NAMES``, ``sitl --out`` with ``SITL_NAMES``.
 - ``write_atomic(path, data)`` writes a temporary file in the same folder, fsyncs
   it and renames it over ``path`` (``os.replace``): a reader sees the old file or
   the whole new one, never a part. Every whole-file result goes through it (JSON,
@@ -71,6 +72,19 @@ RECORDING_NAMES = (
     "camera.json",
     "ground_truth.npz",
 )
+#: what ``evaluate`` writes into its ``--out`` besides results.csv and run.json: the whole suite's summary
+EVALUATION_SUMMARY_NAMES = (
+    "summary.csv",
+    "summary.md",
+    "summary.png",
+    "cost.csv",
+    "sensitivity.csv",
+    "sensitivity.png",
+)
+#: what ``evaluate`` writes into its ``--out`` (evaluation/report.py)
+EVALUATION_NAMES = ("results.csv", "run.json", *EVALUATION_SUMMARY_NAMES)
+#: what ``sitl --out`` writes (sim/sitl.py)
+SITL_NAMES = ("sitl.json", "trajectory.csv")
 LOCK_NAME = ".evland3d.lock"
 #: the result names that are folders, and what a run writes into them: PNG images only (panels, a
 #: recording's depth/ and rgb/), plus the temporary file of one being written

@@ -1741,6 +1741,43 @@ def _fake_job(spec: dict) -> list[dict]:
     return [{"case": spec["case"], "seed": spec["seed"], "method": "full", "frames": 7}]
 
 
+def _fake_scored_job(spec: dict) -> list[dict]:
+    """A job of the suite in a millisecond with every field the summary reads (module level, as above)."""
+    return [
+        {
+            "case": spec["case"],
+            "scene": spec["case"],
+            "seed": spec["seed"],
+            "method": "full",
+            "param": "",
+            "value": "",
+            "sweep_of": "",
+            "source": "search frames",
+            "has_site": True,
+            "committed": True,
+            "decision_time_s": 0.2,
+            "decision_frame": 2,
+            "site_x_m": 0.0,
+            "site_y_m": 0.0,
+            "site_radius_m": 0.8,
+            "true_clearance_m": 1.1,
+            "unsafe": False,
+            "correct_no_site": None,
+            "frames": 3,
+            "landed": None,
+            "crashed": None,
+            "touchdown_error_m": None,
+            "outcome": None,
+            "crosscheck_runs": 1,
+            "crosscheck_refusals": 0,
+            "crosscheck_failed": None,
+            "crosscheck_ms": 1.0,
+            "step_ms_median": 2.0,
+            "job_wall_s": 0.01,
+        }
+    ]
+
+
 class _StopAfter:
     """A progress bar that turns into a stop signal once ``n`` jobs have finished."""
 
@@ -1782,7 +1819,8 @@ def test_a_stopped_evaluation_writes_the_finished_runs_marked_interrupted_and_no
     run = json.loads((out / "run.json").read_text())
     assert run["interrupted"] is True and run["stopped_by"] == "SIGTERM"
     assert (run["jobs_finished"], run["jobs_total"]) == (2, 4)
-    assert sorted(p.name for p in out.iterdir()) == ["results.csv", "run.json"]  # no summary claiming the suite
+    # no summary claiming the suite (the lock: evaluate's --out is a RunFolder like any other)
+    assert sorted(p.name for p in out.iterdir()) == [".evland3d.lock", "results.csv", "run.json"]
 
 
 def test_a_complete_evaluation_says_it_was_not_interrupted(tmp_path, monkeypatch):
@@ -2040,3 +2078,50 @@ def test_a_run_into_a_folder_holding_the_users_data_under_a_result_name_is_one_l
     line = _one_line(capsys.readouterr().err)
     assert line.startswith(f"evland3d: error: {out}/") and "move it or give another --out" in line, line
     assert _listing(tmp_path) == before
+
+
+@pytest.mark.parametrize("role", FOLDER_ROLES)
+def test_a_second_run_into_any_output_folder_in_use_is_refused_and_the_first_runs_files_untouched(
+    tmp_path, capsys, role
+):
+    """Two `evaluate --out X` at once both exited 0 (one run's results lost); `sitl --out X` while another
+    sitl wrote X likewise. Every output folder is a RunFolder: its lock refuses the second run."""
+    from evland3d.outputs import EVALUATION_NAMES, RECORDING_NAMES, RESULT_NAMES, SITL_NAMES, RunFolder
+
+    names = {"simulate-record": RECORDING_NAMES, "sitl-out": SITL_NAMES, "evaluate-out": EVALUATION_NAMES}
+    option = "--record" if role == "simulate-record" else "--out"
+    x = tmp_path / "X"
+    with RunFolder(x, names=names.get(role, RESULT_NAMES), option=option) as first:
+        (first / names.get(role, RESULT_NAMES)[0]).write_text("the first run's\n")
+        before = _listing(x)
+        with _within(60):
+            rc = _run_role(role, x, tmp_path)
+        assert _listing(x) == before
+    assert rc == 2
+    assert _one_line(capsys.readouterr().err) == (
+        f"evland3d: error: {x}: another evland3d run is writing into this folder (give another {option})"
+    )
+
+
+def test_evaluate_clears_an_earlier_runs_results_and_names_only_the_files_it_wrote(tmp_path, capsys, monkeypatch):
+    """`evaluate --sensitivity-seeds 1 --out D`, then `--sensitivity-seeds 0 --out D`: the first run's
+    sensitivity.csv/.png stayed, and the message listed sensitivity.png (also in a fresh folder)."""
+    import evland3d.evaluation.engines as engines
+    from evland3d.outputs import EVALUATION_NAMES
+
+    monkeypatch.setattr(engines, "run_job", _fake_scored_job)
+    out = tmp_path / "ev"
+    out.mkdir()
+    for name in EVALUATION_NAMES:
+        (out / name).write_text("an earlier run's\n")
+    (out / "notes.txt").write_text("mine\n")
+    argv = ["evaluate", "--cases", "warehouse", "--seeds", "1", "--sensitivity-seeds", "0", "--jobs", "1"]
+    for folder in (out, tmp_path / "fresh"):
+        assert main([*argv, "--out", str(folder), "--no-progress"]) == 0
+        written = sorted(p.name for p in folder.iterdir() if p.name in EVALUATION_NAMES)
+        assert "sensitivity.csv" not in written and "sensitivity.png" not in written
+        assert all("an earlier run's" not in (folder / n).read_text(errors="replace") for n in written)
+        line = capsys.readouterr().out.strip().splitlines()[-1]
+        assert line.startswith(f"results in {folder}/ (") and "sensitivity" not in line, line
+        assert sorted(line.split("(", 1)[1].rstrip(")").split(", ")) == written
+    assert (out / "notes.txt").read_text() == "mine\n"

@@ -9,12 +9,10 @@ from __future__ import annotations
 
 import json
 import platform
-import tempfile
 import time
 from pathlib import Path
 
-from evland3d.errors import OutputError
-from evland3d.outputs import make_folder, write_atomic
+from evland3d.outputs import EVALUATION_NAMES, RunFolder, write_atomic
 
 QUICK_CASES = ["warehouse", "transient"]
 
@@ -39,8 +37,6 @@ def run_evaluation(
     ``"interrupted": true`` and the jobs finished of the total; no summary (it would read as the whole
     suite's), and an earlier run's summary files are removed.
     """
-    from evland3d.evaluation.engines import EvaluationInterrupted, run_dask, run_local
-    from evland3d.evaluation.report import write_interrupted, write_report
     from evland3d.evaluation.suite import make_jobs
 
     out = Path(out)
@@ -52,13 +48,19 @@ def run_evaluation(
         land_seeds=land_seeds,
         overrides=list(overrides),
     )
-    make_folder(out)
+    # locked for the run (a second evaluate into it is refused) and cleared of an earlier run's results;
+    # its lock file shows the folder writable now, not after the whole suite has run
+    folder = RunFolder(out, names=EVALUATION_NAMES)
     try:
-        with tempfile.TemporaryFile(dir=out):  # writable: said now, not after the whole suite has run
-            pass
-    except OSError as exc:
-        raise OutputError(f"{out}: cannot write the results ({exc.strerror or exc.__class__.__name__})") from None
-    run = {
+        run = run_options(cases, seeds, n_frames, engine, jobs, sensitivity_seeds, land_seeds, overrides)
+        return _run(folder.path, specs, scheduler, progress, run)
+    finally:
+        folder.close()
+
+
+def run_options(cases, seeds, n_frames, engine, jobs, sensitivity_seeds, land_seeds, overrides) -> dict:
+    """run.json's record of the options and the machine."""
+    return {
         "cases": cases,
         "seeds": seeds,
         "n_frames": n_frames,
@@ -69,12 +71,19 @@ def run_evaluation(
         "overrides": list(overrides),
         "machine": platform.platform(),
     }
+
+
+def _run(out: Path, specs, scheduler: str | None, progress: bool, run: dict) -> list[dict]:
+    """The suite's jobs on ``run["engine"]``, then its files into ``out`` (the run's locked folder)."""
+    from evland3d.evaluation.engines import EvaluationInterrupted, run_dask, run_local
+    from evland3d.evaluation.report import write_interrupted, write_report
+
     t0 = time.perf_counter()
     try:
-        if engine == "dask":
-            rows = run_dask(specs, scheduler, jobs, progress)
+        if run["engine"] == "dask":
+            rows = run_dask(specs, scheduler, run["jobs"], progress)
         else:
-            rows = run_local(specs, jobs, progress)
+            rows = run_local(specs, run["jobs"], progress)
     except EvaluationInterrupted as exc:
         write_interrupted(exc.rows, out)
         done = {"interrupted": True, "stopped_by": exc.stop, "jobs_finished": exc.done, "jobs_total": exc.total}
@@ -82,8 +91,8 @@ def run_evaluation(
         raise
     wall = time.perf_counter() - t0
     header = (
-        f"Evaluation: {len(cases)} cases x {len(seeds)} seeds, {n_frames} search frames per run, "
-        f"engine {engine}, {wall:.0f} s wall.\n"
+        f"Evaluation: {len(run['cases'])} cases x {len(run['seeds'])} seeds, {run['n_frames']} search frames "
+        f"per run, engine {run['engine']}, {wall:.0f} s wall.\n"
     )
     summary = write_report(rows, out, header)
     done = {"interrupted": False, "jobs_finished": len(specs), "jobs_total": len(specs)}

@@ -9,7 +9,7 @@ import statistics
 from pathlib import Path
 
 from evland3d.evaluation.suite import BASELINE_DEFAULT_VALUE, BASELINE_SENSITIVITY, DEFAULT_VALUE, SENSITIVITY
-from evland3d.outputs import make_folder, output_error, save_figure, write_atomic
+from evland3d.outputs import EVALUATION_SUMMARY_NAMES, make_folder, save_figure, write_atomic
 
 MAIN_METHODS = [
     "full",
@@ -325,21 +325,15 @@ def plot_sensitivity(sens: list[dict], path: Path) -> None:
 
 
 #: what ``write_report`` writes besides results.csv: the summary of the whole suite
-SUMMARY_NAMES = ("summary.csv", "summary.md", "summary.png", "cost.csv", "sensitivity.csv", "sensitivity.png")
+SUMMARY_NAMES = EVALUATION_SUMMARY_NAMES
 
 
 def write_interrupted(rows: list[dict], out: Path) -> None:
     """An interrupted suite: results.csv (atomic) of the runs that finished, none if none did; no summary.
 
-    An earlier run's summary files are removed first, so the folder never holds a summary beside
-    results it does not describe.
+    ``out`` is the run's ``RunFolder``, cleared of an earlier run's files when the run started, so
+    the folder never holds a summary beside results it does not describe.
     """
-    make_folder(out)
-    for name in (*SUMMARY_NAMES, *(() if rows else ("results.csv",))):
-        try:
-            (out / name).unlink(missing_ok=True)
-        except OSError as exc:
-            raise output_error(out / name, exc, "cannot remove the earlier run's file") from None
     if rows:
         write_csv(out / "results.csv", rows)
 

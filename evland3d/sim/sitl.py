@@ -46,7 +46,7 @@ from evland3d.config import Config
 from evland3d.errors import EvlandError, OutputError
 from evland3d.geometry.frames import DEFAULT_MOUNT
 from evland3d.io.sitl import PROTOCOL, pack_frame, pack_message
-from evland3d.outputs import RECORDING_NAMES, RunFolder, make_folder, write_json_atomic
+from evland3d.outputs import RECORDING_NAMES, SITL_NAMES, RunFolder, write_json_atomic
 from evland3d.signals import interrupted_outcome, stop_name
 from evland3d.sim.autopilot import LAND as LAND_MODE
 from evland3d.sim.autopilot import MODE_NAMES
@@ -384,11 +384,15 @@ class Sitl:
         self.lockstep_timeout_s = float(lockstep_timeout_s)
         self.out_dir = None if out_dir is None else Path(out_dir)
         self._trajectory: TrajectoryCsv | None = None
+        self._out_folder: RunFolder | None = None
         if self.out_dir is not None:
             try:
-                make_folder(self.out_dir)
+                # locked for the run (a second sitl into it is refused), an earlier run's files removed
+                self._out_folder = RunFolder(self.out_dir, names=SITL_NAMES)
                 self._trajectory = TrajectoryCsv(self.out_dir / "trajectory.csv")
             except BaseException:
+                if self._out_folder is not None:
+                    self._out_folder.close()
                 self.world.close()
                 self._listen.close()
                 raise
@@ -585,6 +589,8 @@ class Sitl:
                         write_json_atomic(self.out_dir / "sitl.json", summary)  # whole or absent, never 0 bytes
                     except OutputError as exc:
                         log.error("sitl: %s", exc)
+                if self._out_folder is not None:
+                    self._out_folder.close()
         return summary
 
     def summary(self) -> dict:
