@@ -1364,26 +1364,30 @@ def test_the_trajectory_writer_on_a_full_disk_is_one_output_error_naming_it():
 
     from evland3d.sim.trajectory import TrajectoryCsv
 
-    t = TrajectoryCsv("/dev/full")
     with pytest.raises(OutputError, match="/dev/full.*No space left on device"):
-        for k in range(10_000):  # past the write buffer
+        t = TrajectoryCsv("/dev/full")  # each row written at once (outputs.LineFile): the header fails
+        for k in range(10_000):
             t.row(k * 0.01, np.zeros(3), np.zeros(3), np.zeros(3), "SEARCH", None)
         t.close()
 
 
 def test_evaluate_into_a_folder_it_cannot_write_says_so_before_running(tmp_path, monkeypatch):
-    import tempfile as tempfile_module
+    import builtins
 
     import evland3d.evaluation.engines as engines
     from evland3d.evaluation import run_evaluation
 
-    def refused(*a, **k):
-        raise PermissionError(13, "Permission denied", str(tmp_path / "o"))
+    real_open = builtins.open
+
+    def refused(path, *a, **k):  # the folder's lock file, the first file a run creates in it
+        if str(path).endswith(".evland3d.lock"):
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_open(path, *a, **k)
 
     def ran(*a, **k):
         raise AssertionError("the suite ran before the folder was found unwritable")
 
-    monkeypatch.setattr(tempfile_module, "TemporaryFile", refused)
+    monkeypatch.setattr(builtins, "open", refused)
     monkeypatch.setattr(engines, "run_local", ran)
     with pytest.raises(OutputError, match="Permission denied"):
         run_evaluation(tmp_path / "o", ["warehouse"], [0], 10, "local", 1, None, 0, 0, [], False)
@@ -2125,3 +2129,69 @@ def test_evaluate_clears_an_earlier_runs_results_and_names_only_the_files_it_wro
         assert line.startswith(f"results in {folder}/ (") and "sensitivity" not in line, line
         assert sorted(line.split("(", 1)[1].rstrip(")").split(", ")) == written
     assert (out / "notes.txt").read_text() == "mine\n"
+
+
+_FILL_TRAJECTORY = """
+import resource, signal, sys
+import numpy as np
+from evland3d.errors import OutputError
+from evland3d.sim.trajectory import TrajectoryCsv
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # the kernel refuses the write (EFBIG) instead of killing us
+resource.setrlimit(resource.RLIMIT_FSIZE, (8192 + 37, 8192 + 37))
+t = TrajectoryCsv(sys.argv[1])
+try:
+    for k in range(10_000):
+        t.row(k * 0.01, np.array([1.0, 2.0, -3.0]), np.zeros(3), np.ones(3), "DESCEND", 0.12345)
+except OutputError as exc:
+    print(exc)
+    sys.exit(2)
+"""
+
+
+def _whole_rows(path: Path) -> list[list[str]]:
+    from evland3d.sim.trajectory import TRAJECTORY_COLUMNS
+
+    text = path.read_text()
+    assert text.endswith("\n"), text[-80:]
+    rows = list(csv.reader(text.splitlines()))
+    assert rows[0] == list(TRAJECTORY_COLUMNS)
+    assert all(len(r) == len(TRAJECTORY_COLUMNS) for r in rows), [r for r in rows if len(r) != 12][:2]
+    return rows
+
+
+def test_a_trajectory_on_a_disk_that_fills_keeps_only_whole_rows_in_a_real_process(tmp_path):
+    """A streaming trajectory.csv on a full disk ended with a row of 5 of its 12 fields (a buffered
+    writer cut at 8192 bytes): it goes through outputs.LineFile, cut back to the last whole row."""
+    path = tmp_path / "trajectory.csv"
+    r = subprocess.run([sys.executable, "-c", _FILL_TRAJECTORY, str(path)], env=ENV, capture_output=True, text=True)
+    assert r.returncode == 2, r.stderr
+    assert r.stdout.strip() == f"{path}: cannot write (File too large)"
+    rows = _whole_rows(path)
+    assert len(rows) > 10 and path.stat().st_size <= 8192 + 37
+
+
+@pytest.mark.parametrize("fail_after", [1, 7, 40])
+def test_a_trajectory_row_the_disk_refuses_mid_way_is_cut_back_and_the_rows_before_kept(
+    tmp_path, monkeypatch, fail_after
+):
+    from evland3d.sim.trajectory import TrajectoryCsv
+
+    path = tmp_path / "trajectory.csv"
+    real_write = os.write
+    calls = {"n": 0}
+
+    def write(fd, data):
+        calls["n"] += 1
+        if calls["n"] > fail_after:  # a few bytes go, then the disk is full
+            real_write(fd, bytes(data[:5]))
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_write(fd, data)
+
+    t = TrajectoryCsv(path)
+    monkeypatch.setattr(os, "write", write)
+    with pytest.raises(OutputError, match=r"trajectory.csv: cannot write \(No space left on device\)"):
+        for k in range(100):
+            t.row(k * 0.01, np.array([1.0, 2.0, -3.0]), np.zeros(3), np.ones(3), "ALIGN", None)
+    monkeypatch.setattr(os, "write", real_write)
+    t.close()
+    assert len(_whole_rows(path)) == 1 + fail_after

@@ -14,11 +14,12 @@ vehicle, the autopilot's flight mode (GUIDED, LAND, ...) and no image error.
 from __future__ import annotations
 
 import csv
+import io
 from pathlib import Path
 
 import numpy as np
 
-from evland3d.outputs import output_error, refuse_dangling_link
+from evland3d.outputs import LineFile
 
 TRAJECTORY_COLUMNS = (
     "time_s",
@@ -37,23 +38,22 @@ TRAJECTORY_COLUMNS = (
 
 
 class TrajectoryCsv:
-    """Writes ``trajectory.csv`` at ``path``, one :meth:`row` per physics step; a context manager."""
+    """Writes ``trajectory.csv`` at ``path``, one :meth:`row` per physics step; a context manager.
+
+    Through ``outputs.LineFile``, the one line writer: each row is written whole or not at all (a full
+    disk cuts the file back to the last whole row before the ``OutputError`` naming it), and a second
+    writer of the same file is refused.
+    """
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        refuse_dangling_link(self.path)
-        try:
-            self._file = open(path, "w", newline="")
-        except OSError as exc:
-            raise output_error(path, exc) from None
-        self._writer = csv.writer(self._file)
+        self._file = LineFile(self.path)
         self._write(TRAJECTORY_COLUMNS)
 
-    def _write(self, fields: list) -> None:
-        try:
-            self._writer.writerow(fields)
-        except OSError as exc:  # a full disk: one OutputError naming the file
-            raise output_error(self.path, exc) from None
+    def _write(self, fields) -> None:
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="").writerow(fields)
+        self._file.write_line(buf.getvalue())
 
     def row(
         self,
@@ -77,10 +77,7 @@ class TrajectoryCsv:
         )
 
     def close(self) -> None:
-        try:
-            self._file.close()
-        except OSError as exc:  # the buffered last rows did not fit
-            raise output_error(self.path, exc) from None
+        self._file.close()
 
     def __enter__(self) -> TrajectoryCsv:
         return self
