@@ -131,7 +131,7 @@ def test_bad_frame_in_the_middle_is_skipped_counted_and_the_run_completes(tmp_pa
 def test_output_folder_that_is_a_file(tmp_path, capsys):
     root = _tum(tmp_path / "rec")
     (tmp_path / "taken").write_text("x")
-    _fails(["process", str(root), "--out", str(tmp_path / "taken")], capsys, "taken", "cannot write")
+    _fails(["process", str(root), "--out", str(tmp_path / "taken")], capsys, "taken", "is a file, not a folder")
 
 
 def test_max_frames_must_be_positive(tmp_path, capsys):
