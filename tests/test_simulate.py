@@ -199,7 +199,7 @@ def test_output_folder_that_is_a_file(tmp_path, capsys):
     (tmp_path / "taken").write_text("x")
     assert main(["simulate", "ramp", "--out", str(tmp_path / "taken")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "taken" in err[0] and "cannot write" in err[0]
+    assert len(err) == 1 and "taken" in err[0] and "is a file, not a folder" in err[0]
 
 
 @pytest.mark.slow
