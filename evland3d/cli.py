@@ -14,18 +14,108 @@ from pathlib import Path
 
 from evland3d.cli_parser import build_parser
 from evland3d.errors import EvlandError
-from evland3d.outputs import RESULT_NAMES
+from evland3d.outputs import EVALUATION_NAMES, RECORDING_NAMES, RESULT_NAMES, SITL_NAMES
 
 log = logging.getLogger("evland3d")
 
 
-def _refuse_outputs_over_inputs(args, files=(), folders=()) -> None:
-    """Refuse outputs that are inputs (``--config``, the source): ``outputs.refuse_outputs_over_inputs``."""
+#: what a path option is: read by the run, or written (a file, or a folder and the names written there)
+INPUT, OUTPUT_FILE = "input", "output file"
+
+
+def _folder(names: tuple[str, ...], whole: bool = False) -> tuple[tuple[str, ...], bool]:
+    """An output folder the run writes ``names`` into (``whole``: it fills the folder, a recording)."""
+    return names, whole
+
+
+#: every option of every command that names a path, and what it is. The one list: ``refuse_outputs_over_inputs``
+#: checks every pair of it before a run writes anything, and a test checks that every option of the
+#: parser is here or in ``OTHER_OPTIONS`` (a new path option cannot be missed).
+PATH_OPTIONS: dict[str, dict[str, object]] = {
+    "process": {"source": INPUT, "config": INPUT, "out": _folder(RESULT_NAMES), "live_record": OUTPUT_FILE},
+    "simulate": {
+        "scene": INPUT,  # a mesh file (a built-in scene's name is no path)
+        "config": INPUT,
+        "out": _folder(RESULT_NAMES),
+        "record": _folder(RECORDING_NAMES, whole=True),
+        "live_record": OUTPUT_FILE,
+    },
+    "inspect": {"source": INPUT, "config": INPUT, "out": _folder(RESULT_NAMES)},
+    "sitl": {"scene": INPUT, "config": INPUT, "out": _folder(SITL_NAMES)},
+    "onboard": {
+        "source": INPUT,
+        "config": INPUT,
+        "signing_key": INPUT,
+        "log": OUTPUT_FILE,
+        "live_record": OUTPUT_FILE,
+    },
+    "ros2": {"config": INPUT, "signing_key": INPUT, "log": OUTPUT_FILE},
+    "evaluate": {"out": _folder(EVALUATION_NAMES)},
+}
+#: the options that take a value that is no path (a URL, a number, a name, a port, KEY=VALUE)
+OTHER_OPTIONS: dict[str, tuple[str, ...]] = {
+    "process": ("overrides", "max_frames", "live"),
+    "simulate": ("start", "seed", "overrides", "live"),
+    "inspect": ("frame", "overrides"),
+    "sitl": (
+        "seed",
+        "start",
+        "speedup",
+        "lockstep_timeout",
+        "address",
+        "companion_port",
+        "gcs_port",
+        "gcs_out",
+        "camera_port",
+        "overrides",
+    ),
+    "onboard": ("mavlink", "max_frames", "overrides", "live"),
+    "ros2": ("mavlink", "pose_type", "max_frames", "overrides", "ros_args"),
+    "evaluate": (
+        "cases",
+        "seeds",
+        "frames",
+        "sensitivity_seeds",
+        "land_seeds",
+        "engine",
+        "scheduler",
+        "jobs",
+        "overrides",
+    ),
+}
+
+
+def run_paths(args, **resolved) -> tuple[list, list, list]:
+    """(inputs, output files, output folders) of the run ``args`` asks for, from ``PATH_OPTIONS``.
+
+    ``resolved``: a path the command computed (``out`` when ``--out`` was not given).
+    """
+    inputs: list = []
+    files: list = []
+    folders: list = []
+    for dest, role in PATH_OPTIONS[args.command].items():
+        path = resolved.get(dest, getattr(args, dest, None))
+        if not path:
+            continue
+        if dest == "scene" and not _is_mesh_file(path):
+            continue
+        option = "--" + dest.replace("_", "-")
+        if role == INPUT:
+            inputs.append(path)
+        elif role == OUTPUT_FILE:
+            files.append((option, path))
+        else:
+            names, whole = role  # type: ignore[misc]
+            folders.append((option, path, names, whole))
+    return inputs, files, folders
+
+
+def _refuse_outputs_over_inputs(args, **resolved) -> None:
+    """Refuse a run whose outputs would overwrite its inputs or each other: ``outputs.refuse_outputs_over_inputs``
+    over every path of ``run_paths``."""
     from evland3d.outputs import refuse_outputs_over_inputs
 
-    source = getattr(args, "source", None)
-    live = [("--live-record", args.live_record)] if getattr(args, "live_record", None) else []
-    refuse_outputs_over_inputs(args.config, source, [*files, *live], folders)
+    refuse_outputs_over_inputs(*run_paths(args, **resolved))
 
 
 def _live_view(args, cfg):
@@ -55,6 +145,7 @@ def _cmd_evaluate(args) -> int:
     frames = min(args.frames, 60) if args.quick else args.frames
     if args.scheduler is not None and args.engine != "dask":
         raise EvlandError("--scheduler needs --engine dask")
+    _refuse_outputs_over_inputs(args)
     from evland3d.evaluation.engines import EvaluationInterrupted
 
     try:
@@ -98,7 +189,7 @@ def _cmd_process(args) -> int:
     from evland3d.process import run_process
 
     out = Path(args.out) if args.out else Path("runs") / (Path(args.source).resolve().name or "run")
-    _refuse_outputs_over_inputs(args, folders=[("--out", out, RESULT_NAMES)])
+    _refuse_outputs_over_inputs(args, out=out)
     cfg = load_config(args.config, args.overrides)
     wants_color = args.report or args.live is not None or args.live_record is not None
     reader = open_source(args.source, rate_hz=cfg.rate_hz, rs_cfg=cfg.realsense, load_color=wants_color, io_cfg=cfg.io)
@@ -174,12 +265,19 @@ def _parse_start(text: str | None, default_z: float):
     return xyz
 
 
+def _is_mesh_file(name: str) -> bool:
+    """Whether a scene argument names a mesh file rather than a built-in scene."""
+    from evland3d.sim import scenes
+
+    return name not in scenes.SCENE_BUILDERS and bool(Path(name).suffix or Path(name).exists())
+
+
 def _scene(name: str, seed: int):
     from evland3d.sim import scenes
 
     if name in scenes.SCENE_BUILDERS:
         return scenes.build_scene(name, seed=seed)
-    if Path(name).suffix or Path(name).exists():
+    if _is_mesh_file(name):
         return scenes.mesh_file_scene(name)
     raise EvlandError(
         f"unknown scene '{name}' (built-in: {', '.join(sorted(scenes.SCENE_BUILDERS))}; or give a mesh file)"
@@ -196,7 +294,7 @@ def _cmd_sitl(args) -> int:
     from evland3d.config import load_config
     from evland3d.sim.sitl import Sitl
 
-    _refuse_outputs_over_inputs(args, folders=[("--out", args.out, ("sitl.json", "trajectory.csv"))])
+    _refuse_outputs_over_inputs(args)
     cfg = load_config(args.config, args.overrides)
     start = _parse_start(args.start, cfg.sim.search.altitude_m)
     gcs_out = None
@@ -242,7 +340,7 @@ def _cmd_simulate(args) -> int:
             print(f"{name:24s} {doc[0] if doc else ''}")
         return 0
     out = Path(args.out) if args.out else Path("runs") / f"sim_{Path(args.scene).stem}_{args.seed}"
-    _refuse_outputs_over_inputs(args, folders=[("--out", out, RESULT_NAMES), ("--record", args.record, None)])
+    _refuse_outputs_over_inputs(args, out=out)
     cfg = load_config(args.config, args.overrides)
     start = _parse_start(args.start, cfg.sim.search.altitude_m)
     scene = _scene(args.scene, args.seed)
@@ -340,7 +438,7 @@ def _cmd_inspect(args) -> int:
     if args.frame is not None and args.frame < 0:
         raise EvlandError(f"--frame expects a frame index >= 0, got {args.frame}")
     out = Path(args.out) if args.out else Path("runs") / f"inspect_{Path(args.source).resolve().name or 'run'}"
-    _refuse_outputs_over_inputs(args, folders=[("--out", out, RESULT_NAMES)])
+    _refuse_outputs_over_inputs(args, out=out)
     cfg = load_config(args.config, args.overrides)
     lines, _ = run_inspect(args.source, cfg, args.frame, out)
     print("\n".join(lines))
@@ -353,7 +451,7 @@ def _cmd_onboard(args) -> int:
     from evland3d.io.registry import open_source
     from evland3d.onboard import run_onboard
 
-    _refuse_outputs_over_inputs(args, files=[("--log", args.log)])
+    _refuse_outputs_over_inputs(args)
     cfg = load_config(args.config, args.overrides)
     if args.mavlink is None and not args.dry_run:
         raise EvlandError("--mavlink URL is required (or --dry-run to run without a flight controller)")
@@ -377,7 +475,7 @@ def _cmd_onboard(args) -> int:
 def _cmd_ros2(args) -> int:
     from evland3d.ros2.node import main as ros2_main
 
-    _refuse_outputs_over_inputs(args, files=[("--log", args.log)])
+    _refuse_outputs_over_inputs(args)
     return ros2_main(args)
 
 

@@ -560,55 +560,82 @@ def _linked_into(path: str | os.PathLike, folder: Path) -> bool:
     return False
 
 
-def refuse_outputs_over_inputs(
-    config: str | os.PathLike | None,
-    source: str | os.PathLike | None,
-    files: Sequence[tuple[str, str | os.PathLike | None]] = (),
-    folders: Sequence[tuple[str, str | os.PathLike | None, tuple[str, ...] | None]] = (),
-) -> None:
-    """Refuse (``OutputError``, one line) a run whose outputs would overwrite or append to one of its inputs.
+def _at_a_result_name(path, folder, names: Sequence[str]) -> str | None:
+    """The name of ``folder``'s results that ``path`` is, or lies inside (``folder/panels/x``), else None."""
+    for name in names:
+        target = Path(folder) / name
+        if _same_file(path, target) or _inside(path, target):
+            return name
+    return None
 
-    Inputs: the ``config`` file, the ``source`` file, or, for a source folder (a recording), every
-    file already in it. ``files``: (option, path) of output files (``--log``, ``--live-record``): refused
-    when the path is an input (same file, links resolved) or an existing file of the source folder
-    (inside it, or a hard link to one of its files).
-    ``folders``: (option, path, names) of output folders: refused when the folder is the source folder
-    (results would mix with the recording) or when ``folder/name`` is the config or source file, for
-    each name the run writes there; ``names`` None (``--record``: a whole recording is written) refuses
-    a folder that holds the config or source file. Two output folders that are one (``simulate
-    --record X --out X``) are refused too. A path not given (None) is skipped.
+
+def refuse_outputs_over_inputs(
+    inputs: Sequence[str | os.PathLike | None],
+    files: Sequence[tuple[str, str | os.PathLike | None]] = (),
+    folders: Sequence[tuple] = (),
+) -> None:
+    """Refuse (``OutputError``, one line) a run one of whose outputs would overwrite or append to one of
+    its inputs, or to another of its outputs: every pair is checked, before anything is written.
+
+    ``inputs``: every path the run reads (the config, the source file or recording folder, a scene
+    mesh, a signing key); one that is no file or folder is skipped (a built-in name, ``realsense``,
+    ``/dev/null``). A
+    folder among them is a recording: each file already in it is an input.
+    ``files``: (option, path) of output files (``--log``, ``--live-record``).
+    ``folders``: (option, path, names[, whole]) of output folders and the names the run writes there
+    (``RESULT_NAMES``, ``RECORDING_NAMES``, ...); ``whole`` (``--record``: a new recording fills the
+    folder) also refuses a folder that holds an input anywhere in it.
+
+    Refused: an output file that is an input (same file, links resolved, a hard link too) or an
+    existing file of a source folder; an output folder that is a source folder, or one of whose result
+    names is (or holds) an input; two outputs that are one file or folder, or an output at (or inside)
+    a result name of an output folder (``--live-record OUT/frames.jsonl``). A path not given (None or
+    "") is skipped.
     """
-    inputs = [Path(p) for p in (config, source) if p]
-    src_dir = Path(source) if source and os.path.isdir(source) else None
+    # a file or a folder (a device such as /dev/null is no content an output could overwrite)
+    ins = [Path(p) for p in inputs if p and (os.path.isfile(p) or os.path.isdir(p))]
+    src_dirs = [p for p in ins if os.path.isdir(p)]
+    outs_files = [(o, p) for o, p in files if p]
+    outs_folders = [(f[0], f[1], tuple(f[2] or ()), bool(f[3]) if len(f) > 3 else f[2] is None) for f in folders]
+    outs_folders = [f for f in outs_folders if f[1]]
 
     def refuse(option: str, path, why: str):
         raise OutputError(f"{option} {path}: {why}; give another path (an output never overwrites an input)")
 
-    for option, path in files:
-        if not path:
-            continue
-        for inp in inputs:
-            if os.path.exists(inp) and _same_file(path, inp):
+    # outputs against inputs
+    for option, path in outs_files:
+        for inp in ins:
+            if _same_file(path, inp):
                 refuse(option, path, f"is an input of this run ({inp})")
-        if src_dir is not None and os.path.lexists(path) and (_inside(path, src_dir) or _linked_into(path, src_dir)):
-            refuse(option, path, f"is a file of the source recording {src_dir}")
-    given = [(option, folder) for option, folder, _ in folders if folder]
-    for i, (option, folder) in enumerate(given):
-        for other, other_folder in given[:i]:
+        for src in src_dirs:
+            if os.path.lexists(path) and (_inside(path, src) or _linked_into(path, src)):
+                refuse(option, path, f"is a file of the source recording {src}")
+    for option, folder, names, whole in outs_folders:
+        for inp in ins:
+            if inp in src_dirs and _real(folder) == _real(inp):
+                refuse(option, folder, "is the source recording's folder")
+            if whole and (_same_file(inp, folder) or _inside(inp, folder)):
+                refuse(option, folder, f"holds an input of this run ({inp})")
+            name = _at_a_result_name(inp, folder, names)
+            if name is not None:
+                refuse(option, folder, f"would overwrite an input of this run ({inp}) with its {name}")
+    # outputs against each other
+    for i, (option, folder, _, _) in enumerate(outs_folders):
+        for other, other_folder, _, _ in outs_folders[:i]:
             if _real(folder) == _real(other_folder):  # two runs' files in one folder, one lock taken twice
                 raise OutputError(f"{option} {folder}: is also the {other} folder; give two different folders")
-    for option, folder, names in folders:
-        if not folder:
-            continue
-        if src_dir is not None and _real(folder) == _real(src_dir):
-            refuse(option, folder, "is the source recording's folder")
-        for inp in inputs:
-            if not os.path.exists(inp):
+    for i, (option, path) in enumerate(outs_files):
+        for other, other_path in outs_files[:i]:
+            if _same_file(path, other_path):
+                raise OutputError(f"{option} {path}: is also the {other} file; give two different files")
+    for option, path in [*outs_files, *((o, f) for o, f, _, _ in outs_folders)]:
+        for other, folder, names, _ in outs_folders:
+            if other == option and _real(path) == _real(folder):
                 continue
-            if names is None:
-                if _real(inp) == _real(folder) or _inside(inp, folder):
-                    refuse(option, folder, f"holds an input of this run ({inp})")
-                continue
-            for name in names:
-                if _same_file(Path(folder) / name, inp):
-                    refuse(option, folder, f"would overwrite an input of this run ({inp}) with its {name}")
+            name = _at_a_result_name(path, folder, names)
+            if name is not None:
+                raise OutputError(
+                    f"{option} {path}: is the {other} folder's {name}, another output of this run; give another path"
+                )
+            if _real(path) == _real(folder):
+                raise OutputError(f"{option} {path}: is the {other} folder; give another path")

@@ -1203,8 +1203,7 @@ def test_outputs_beside_the_inputs_are_allowed(tmp_path):
     conf = tmp_path / "C.yaml"
     conf.write_text("{}\n")
     refuse_outputs_over_inputs(
-        conf,
-        rec,
+        [conf, rec],
         [("--log", rec / "new.jsonl"), ("--live-record", tmp_path / "l.mcap")],
         [("--out", rec / "runs", RESULT_NAMES), ("--out", tmp_path, RESULT_NAMES), ("--record", tmp_path / "r", None)],
     )
@@ -2195,3 +2194,115 @@ def test_a_trajectory_row_the_disk_refuses_mid_way_is_cut_back_and_the_rows_befo
     monkeypatch.setattr(os, "write", real_write)
     t.close()
     assert len(_whole_rows(path)) == 1 + fail_after
+
+
+# ------------------------------------- third pass (issue 14): every pair of a run's paths, from the parser
+
+
+def _value_options(command: str) -> set[str]:
+    """Every option (and positional) of ``command`` that takes a value, read from the argparse parser."""
+    import argparse
+
+    from evland3d.cli_parser import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return {a.dest for a in sub.choices[command]._actions if a.nargs != 0 and not isinstance(a, argparse._HelpAction)}
+
+
+def test_every_option_of_every_command_is_listed_as_a_path_or_not():
+    """A new path option is caught: every value-taking option of the parser is in cli.PATH_OPTIONS (the
+    one list the outputs-over-inputs check reads) or in cli.OTHER_OPTIONS (no path)."""
+    import argparse
+
+    from evland3d.cli import OTHER_OPTIONS, PATH_OPTIONS
+    from evland3d.cli_parser import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(sub.choices) == set(PATH_OPTIONS) == set(OTHER_OPTIONS)
+    for command in sub.choices:
+        listed = set(PATH_OPTIONS[command]) | set(OTHER_OPTIONS[command])
+        assert _value_options(command) == listed, command
+        assert not set(PATH_OPTIONS[command]) & set(OTHER_OPTIONS[command])
+
+
+#: the fewest arguments each command runs with ({T}: tmp_path); path options are added by the test
+_BASE_ARGV = {
+    "process": ["process", "--no-progress"],
+    "simulate": ["simulate", "--set", "sim.duration_limit_s=1"],
+    "inspect": ["inspect"],
+    "sitl": ["sitl", "--companion-port", "0", "--gcs-port", "0", "--camera-port", "0"],
+    "onboard": ["onboard", "--dry-run", "--max-frames", "2"],
+    "ros2": ["ros2", "--dry-run", "--max-frames", "2"],
+    "evaluate": ["evaluate", "--quick", "--no-progress"],
+}
+_POSITIONAL = {("process", "source"), ("inspect", "source"), ("simulate", "scene"), ("sitl", "scene")}
+
+
+def _path_pairs():
+    """Every (output, input) and (output, output) pair of every command's PATH_OPTIONS."""
+    from evland3d.cli import INPUT, PATH_OPTIONS
+
+    for command, roles in PATH_OPTIONS.items():
+        outputs = [d for d, r in roles.items() if r != INPUT]
+        inputs = [d for d, r in roles.items() if r == INPUT]
+        for i, out in enumerate(outputs):
+            for other in [*inputs, *outputs[:i]]:
+                yield pytest.param(command, out, other, id=f"{command}-{out}-{other}")
+
+
+def _an_input(command: str, dest: str, path: Path) -> None:
+    """An input of role ``dest`` at ``path``: a recording folder, a mesh, a config, a key."""
+    if dest == "source":
+        shutil.copytree(SAMPLE, path)
+    elif dest == "scene":
+        path.write_text("v -10 -10 0\nv 10 -10 0\nv 10 10 0\nv -10 10 0\nf 1 2 3\nf 1 3 4\n")
+    elif dest == "config":
+        path.write_text("{}\n")
+    else:
+        path.write_text("ab" * 32 + "\n")
+
+
+@pytest.mark.parametrize(("command", "out", "other"), list(_path_pairs()))
+def test_no_output_of_a_run_is_one_of_its_inputs_or_another_of_its_outputs(tmp_path, capsys, command, out, other):
+    """`simulate m1.obj --live-record m1.obj` made the scene mesh an MCAP; `onboard --log key.bin
+    --signing-key key.bin` appended log lines to the key; `process --out o --live-record o/frames.jsonl`
+    lost the MCAP; `onboard --log x --live-record x` lost the log. Every pair of cli.PATH_OPTIONS, the
+    two made to meet: refused in one line before anything is written, every file as it was."""
+    from evland3d.cli import INPUT, OUTPUT_FILE, PATH_OPTIONS
+
+    roles = PATH_OPTIONS[command]
+    shared = tmp_path / "shared"
+    paths: dict[str, Path] = {}
+    if roles[other] == INPUT:
+        if roles[out] == OUTPUT_FILE or other == "source":
+            # the output file is the input (for a recording: one of its files); a folder is the recording
+            _an_input(command, other, shared)
+            paths[other] = shared
+            paths[out] = shared / "depth.txt" if other == "source" and roles[out] == OUTPUT_FILE else shared
+        else:  # a folder whose result (the first name) is the input
+            names, _ = roles[out]
+            shared.mkdir()
+            _an_input(command, other, shared / names[0])
+            paths[other], paths[out] = shared / names[0], shared
+    elif roles[out] == OUTPUT_FILE and roles[other] == OUTPUT_FILE:
+        paths[out] = paths[other] = shared
+    else:  # an output file or folder at the other folder's first result name, or two folders in one
+        folder, thing = (other, out) if roles[out] == OUTPUT_FILE else (out, other)
+        names, _ = roles[folder]
+        paths[folder] = shared
+        paths[thing] = shared if roles[thing] != OUTPUT_FILE and roles[folder] != OUTPUT_FILE else shared / names[0]
+    for dest, role in roles.items():  # the run's other paths, each its own
+        if dest not in paths and role == INPUT and dest in ("source",):
+            _an_input(command, dest, tmp_path / f"own_{dest}")
+            paths[dest] = tmp_path / f"own_{dest}"
+    argv = list(_BASE_ARGV[command])
+    for dest, path in paths.items():
+        argv += [str(path)] if (command, dest) in _POSITIONAL else ["--" + dest.replace("_", "-"), str(path)]
+    before = _listing(tmp_path)
+    with _within(60):
+        rc = main(argv)
+    line = _one_line(capsys.readouterr().err)
+    assert rc == 2, argv
+    assert line.startswith("evland3d: error: --"), (argv, line)
+    assert "give another path" in line or "give two different" in line, line
+    assert _listing(tmp_path) == before, argv
