@@ -17,7 +17,10 @@ Each test draws or lists the members of one class, so a new member goes through 
   bag errors (unusable CameraInfo, a corrupt compressedDepth PNG) in one line naming the bag; outputs
   through a dangling link, whole-file results on a full disk, signing key files that hold no key, two runs
   into one --live-record, a stopped evaluation's finished jobs, a --scheduler where no Dask scheduler
-  answers.
+  answers; output paths the system refuses (a component too long, a file where a folder is needed);
+  the user's data under a result name (never removed); output folders of every command locked and
+  cleared (evaluate, sitl); trajectory.csv on a full disk (whole rows); every pair of a run's paths
+  (cli.PATH_OPTIONS, read against the parser): no output is an input or another output.
 """
 
 from __future__ import annotations
