@@ -5,9 +5,14 @@
   ``OutputError`` instead of interleaving with the first) and removes the result
   files an earlier run left there (``RESULT_NAMES``), so a folder never holds
   files of two runs: a run that fails leaves no earlier ``decision.json`` beside
-  its own ``frames.jsonl``. Other files in the folder are left alone. A recording's
+  its own ``frames.jsonl``. Only what a run of ours could have written is removed
+  (``clearable``: a result file that is a regular file, a result folder holding
+  only PNG images); anything else under a result name (a folder ``decision.json/``,
+  a file ``panels``, a ``panels/`` holding the user's files) is refused in one line
+  naming it, before anything is removed. Other files in the folder are left alone. A recording's
   folder (``simulate --record``) follows the same rule with ``RECORDING_NAMES``: a
-  new recording never lists an earlier one's images or lines.
+  new recording never lists an earlier one's images or lines; ``evaluate --out`` with
+  ``EVALUATION_NAMES``, ``sitl --out`` with ``SITL_NAMES``.
 - ``write_atomic(path, data)`` writes a temporary file in the same folder, fsyncs
   it and renames it over ``path`` (``os.replace``): a reader sees the old file or
   the whole new one, never a part. Every whole-file result goes through it (JSON,
@@ -67,7 +72,63 @@ RECORDING_NAMES = (
     "camera.json",
     "ground_truth.npz",
 )
+#: what ``evaluate`` writes into its ``--out`` besides results.csv and run.json: the whole suite's summary
+EVALUATION_SUMMARY_NAMES = (
+    "summary.csv",
+    "summary.md",
+    "summary.png",
+    "cost.csv",
+    "sensitivity.csv",
+    "sensitivity.png",
+)
+#: what ``evaluate`` writes into its ``--out`` (evaluation/report.py)
+EVALUATION_NAMES = ("results.csv", "run.json", *EVALUATION_SUMMARY_NAMES)
+#: what ``sitl --out`` writes (sim/sitl.py)
+SITL_NAMES = ("sitl.json", "trajectory.csv")
 LOCK_NAME = ".evland3d.lock"
+#: the result names that are folders, and what a run writes into them: PNG images only (panels, a
+#: recording's depth/ and rgb/), plus the temporary file of one being written
+FOLDER_NAMES = ("panels", "depth", "rgb")
+
+
+def _ours_in_a_folder(name: str) -> bool:
+    return name.endswith(".png") or (name.startswith(".") and name.endswith(".tmp"))
+
+
+def clearable(path: Path, name: str) -> str | None:
+    """Why ``path`` (result name ``name``) is not something a run of ours wrote, else None (absent too).
+
+    A result file must be a regular file; a result folder (``FOLDER_NAMES``) a folder holding only
+    regular PNG files. Anything else there is the user's: "is a folder, not a result file ...",
+    "holds sub/, which no evland3d run writes there", and is never removed.
+    """
+    import stat
+
+    try:
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        return None
+    if name in FOLDER_NAMES:
+        if not stat.S_ISDIR(mode):
+            kind = "a symbolic link" if stat.S_ISLNK(mode) else "a file" if stat.S_ISREG(mode) else "not a folder"
+            return f"is {kind}, not the folder of images an evland3d run writes there"
+        for entry in os.scandir(path):
+            if not (entry.is_file(follow_symlinks=False) and _ours_in_a_folder(entry.name)):
+                shown = entry.name + ("/" if entry.is_dir(follow_symlinks=False) else "")
+                return f"holds {shown}, which no evland3d run writes there"
+        return None
+    if stat.S_ISREG(mode):
+        return None
+    kind = (
+        "a folder"
+        if stat.S_ISDIR(mode)
+        else "a symbolic link"
+        if stat.S_ISLNK(mode)
+        else "a FIFO (named pipe)"
+        if stat.S_ISFIFO(mode)
+        else "not a regular file"
+    )
+    return f"is {kind}, not a result file an evland3d run writes"
 
 
 def _umask() -> int:
@@ -102,8 +163,11 @@ def dangling_link(path: str | Path) -> Path | None:
     """The first component of ``path`` (itself included) that is a symbolic link to nothing, else None."""
     p = Path(path)
     for q in (*reversed(p.parents), p):
-        if q.is_symlink() and not q.exists():
-            return q
+        try:
+            if os.path.islink(q) and not os.path.exists(q):
+                return q
+        except (OSError, ValueError):  # a component too long (ENAMETOOLONG) or a NUL: the writer says so
+            return None
     return None
 
 
@@ -124,16 +188,50 @@ def refuse_dangling_link(path: str | Path) -> None:
     raise OutputError(f"{path}: {where} a dangling symbolic link (to {target}); remove the link or give another path")
 
 
+def _kind(path: str | Path) -> str | None:
+    """What ``path`` is when it is there and no folder ("a file", "a FIFO (named pipe)", ...), else None."""
+    import stat
+
+    try:
+        mode = os.stat(path).st_mode
+    except (OSError, ValueError):
+        return None
+    if stat.S_ISDIR(mode):
+        return None
+    if stat.S_ISREG(mode):
+        return "a file"
+    if stat.S_ISFIFO(mode):
+        return "a FIFO (named pipe)"
+    return "a socket" if stat.S_ISSOCK(mode) else "a device"
+
+
+def not_a_folder(path: str | Path) -> str | None:
+    """Why ``path`` cannot be a folder: "P: is a file, not a folder", "P: runs through Q, which is a file, ..."."""
+    p = Path(path)
+    for q in (*reversed(p.parents), p):
+        kind = _kind(q)
+        if kind is not None:
+            where = "is" if q == p else f"runs through {q}, which is"
+            return f"{p}: {where} {kind}, not a folder"
+    return None
+
+
 def make_folder(path: str | Path, what: str = "cannot write the results") -> Path:
-    """Create the output folder ``path`` (and its parents); one ``OutputError`` line naming it otherwise."""
+    """Create the output folder ``path`` (and its parents); one ``OutputError`` line naming it otherwise.
+
+    A path that is (or runs through) a file, a FIFO, a socket or a device: "P: is a file, not a folder"
+    (mkdir said "File exists"). Any other refusal: "P: WHAT (the system's reason)", e.g. "File name too long".
+    """
     p = Path(path)
     refuse_dangling_link(p)
+    why = not_a_folder(p)
+    if why is not None:
+        raise OutputError(why)
     try:
         p.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        if p.exists() and not p.is_dir():
-            raise OutputError(f"{p}: {what}: not a folder") from None
-        raise output_error(p, exc, what) from None
+        why = not_a_folder(p)
+        raise (OutputError(why) if why else output_error(p, exc, what)) from None
     return p
 
 
@@ -353,8 +451,10 @@ class RunFolder:
     ):
         import fcntl
 
-        self.path = make_folder(path)
+        what = "cannot write the recording" if option == "--record" else "cannot write the results"
+        self.path = make_folder(path, what)
         self._names = names
+        self._option = option
         try:
             self._lock = open(self.path / LOCK_NAME, "a+b")
         except OSError as exc:
@@ -370,15 +470,33 @@ class RunFolder:
                 ) from None
             raise output_error(self.path, exc, "cannot lock the output folder") from None
         if clear:
-            self._clear()
+            try:
+                self._clear()
+            except BaseException:
+                self.close()
+                raise
 
     def _clear(self) -> None:
+        """Remove what an earlier run of ours wrote, and only that (``clearable``); refuse anything else.
+
+        Everything is checked before anything is removed: a refused folder is left as it was.
+        """
+        found = []
         for name in self._names:
             p = self.path / name
             try:
-                if p.is_dir() and not p.is_symlink():
+                why = clearable(p, name)
+            except OSError as exc:
+                raise output_error(p, exc, "cannot read the earlier run's file") from None
+            if why is not None:
+                raise OutputError(f"{p}: {why}; move it or give another {self._option}")
+            if os.path.lexists(p):
+                found.append(p)
+        for p in found:
+            try:
+                if p.is_dir():
                     shutil.rmtree(p)
-                elif p.exists() or p.is_symlink():
+                else:
                     p.unlink()
             except OSError as exc:
                 raise output_error(p, exc, "cannot remove the earlier run's file") from None
@@ -442,55 +560,82 @@ def _linked_into(path: str | os.PathLike, folder: Path) -> bool:
     return False
 
 
-def refuse_outputs_over_inputs(
-    config: str | os.PathLike | None,
-    source: str | os.PathLike | None,
-    files: Sequence[tuple[str, str | os.PathLike | None]] = (),
-    folders: Sequence[tuple[str, str | os.PathLike | None, tuple[str, ...] | None]] = (),
-) -> None:
-    """Refuse (``OutputError``, one line) a run whose outputs would overwrite or append to one of its inputs.
+def _at_a_result_name(path, folder, names: Sequence[str]) -> str | None:
+    """The name of ``folder``'s results that ``path`` is, or lies inside (``folder/panels/x``), else None."""
+    for name in names:
+        target = Path(folder) / name
+        if _same_file(path, target) or _inside(path, target):
+            return name
+    return None
 
-    Inputs: the ``config`` file, the ``source`` file, or, for a source folder (a recording), every
-    file already in it. ``files``: (option, path) of output files (``--log``, ``--live-record``): refused
-    when the path is an input (same file, links resolved) or an existing file of the source folder
-    (inside it, or a hard link to one of its files).
-    ``folders``: (option, path, names) of output folders: refused when the folder is the source folder
-    (results would mix with the recording) or when ``folder/name`` is the config or source file, for
-    each name the run writes there; ``names`` None (``--record``: a whole recording is written) refuses
-    a folder that holds the config or source file. Two output folders that are one (``simulate
-    --record X --out X``) are refused too. A path not given (None) is skipped.
+
+def refuse_outputs_over_inputs(
+    inputs: Sequence[str | os.PathLike | None],
+    files: Sequence[tuple[str, str | os.PathLike | None]] = (),
+    folders: Sequence[tuple] = (),
+) -> None:
+    """Refuse (``OutputError``, one line) a run one of whose outputs would overwrite or append to one of
+    its inputs, or to another of its outputs: every pair is checked, before anything is written.
+
+    ``inputs``: every path the run reads (the config, the source file or recording folder, a scene
+    mesh, a signing key); one that is no file or folder is skipped (a built-in name, ``realsense``,
+    ``/dev/null``). A
+    folder among them is a recording: each file already in it is an input.
+    ``files``: (option, path) of output files (``--log``, ``--live-record``).
+    ``folders``: (option, path, names[, whole]) of output folders and the names the run writes there
+    (``RESULT_NAMES``, ``RECORDING_NAMES``, ...); ``whole`` (``--record``: a new recording fills the
+    folder) also refuses a folder that holds an input anywhere in it.
+
+    Refused: an output file that is an input (same file, links resolved, a hard link too) or an
+    existing file of a source folder; an output folder that is a source folder, or one of whose result
+    names is (or holds) an input; two outputs that are one file or folder, or an output at (or inside)
+    a result name of an output folder (``--live-record OUT/frames.jsonl``). A path not given (None or
+    "") is skipped.
     """
-    inputs = [Path(p) for p in (config, source) if p]
-    src_dir = Path(source) if source and os.path.isdir(source) else None
+    # a file or a folder (a device such as /dev/null is no content an output could overwrite)
+    ins = [Path(p) for p in inputs if p and (os.path.isfile(p) or os.path.isdir(p))]
+    src_dirs = [p for p in ins if os.path.isdir(p)]
+    outs_files = [(o, p) for o, p in files if p]
+    outs_folders = [(f[0], f[1], tuple(f[2] or ()), bool(f[3]) if len(f) > 3 else f[2] is None) for f in folders]
+    outs_folders = [f for f in outs_folders if f[1]]
 
     def refuse(option: str, path, why: str):
         raise OutputError(f"{option} {path}: {why}; give another path (an output never overwrites an input)")
 
-    for option, path in files:
-        if not path:
-            continue
-        for inp in inputs:
-            if os.path.exists(inp) and _same_file(path, inp):
+    # outputs against inputs
+    for option, path in outs_files:
+        for inp in ins:
+            if _same_file(path, inp):
                 refuse(option, path, f"is an input of this run ({inp})")
-        if src_dir is not None and os.path.lexists(path) and (_inside(path, src_dir) or _linked_into(path, src_dir)):
-            refuse(option, path, f"is a file of the source recording {src_dir}")
-    given = [(option, folder) for option, folder, _ in folders if folder]
-    for i, (option, folder) in enumerate(given):
-        for other, other_folder in given[:i]:
+        for src in src_dirs:
+            if os.path.lexists(path) and (_inside(path, src) or _linked_into(path, src)):
+                refuse(option, path, f"is a file of the source recording {src}")
+    for option, folder, names, whole in outs_folders:
+        for inp in ins:
+            if inp in src_dirs and _real(folder) == _real(inp):
+                refuse(option, folder, "is the source recording's folder")
+            if whole and (_same_file(inp, folder) or _inside(inp, folder)):
+                refuse(option, folder, f"holds an input of this run ({inp})")
+            name = _at_a_result_name(inp, folder, names)
+            if name is not None:
+                refuse(option, folder, f"would overwrite an input of this run ({inp}) with its {name}")
+    # outputs against each other
+    for i, (option, folder, _, _) in enumerate(outs_folders):
+        for other, other_folder, _, _ in outs_folders[:i]:
             if _real(folder) == _real(other_folder):  # two runs' files in one folder, one lock taken twice
                 raise OutputError(f"{option} {folder}: is also the {other} folder; give two different folders")
-    for option, folder, names in folders:
-        if not folder:
-            continue
-        if src_dir is not None and _real(folder) == _real(src_dir):
-            refuse(option, folder, "is the source recording's folder")
-        for inp in inputs:
-            if not os.path.exists(inp):
+    for i, (option, path) in enumerate(outs_files):
+        for other, other_path in outs_files[:i]:
+            if _same_file(path, other_path):
+                raise OutputError(f"{option} {path}: is also the {other} file; give two different files")
+    for option, path in [*outs_files, *((o, f) for o, f, _, _ in outs_folders)]:
+        for other, folder, names, _ in outs_folders:
+            if other == option and _real(path) == _real(folder):
                 continue
-            if names is None:
-                if _real(inp) == _real(folder) or _inside(inp, folder):
-                    refuse(option, folder, f"holds an input of this run ({inp})")
-                continue
-            for name in names:
-                if _same_file(Path(folder) / name, inp):
-                    refuse(option, folder, f"would overwrite an input of this run ({inp}) with its {name}")
+            name = _at_a_result_name(path, folder, names)
+            if name is not None:
+                raise OutputError(
+                    f"{option} {path}: is the {other} folder's {name}, another output of this run; give another path"
+                )
+            if _real(path) == _real(folder):
+                raise OutputError(f"{option} {path}: is the {other} folder; give another path")

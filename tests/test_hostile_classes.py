@@ -26,7 +26,11 @@ Each test draws or lists the members of one class, so a new member goes through 
   waited while the companion was frozen; MAVLink and sitl ports that cannot serve (port 0, in use, twice);
   an evaluation's cases or seeds given twice; config ranges: every tracker key (what OpenCV takes),
   supervisor limits that switch a safety off, numbers YAML 1.1 and 1.2 read differently, every simulator
-  key, the sitl pace, an error naming its key and its source.
+  key, the sitl pace, an error naming its key and its source; output paths the system refuses (a component
+  too long, a file where a folder is needed); the user's data under a result name (never removed); output
+  folders of every command locked and cleared (evaluate, sitl); trajectory.csv on a full disk (whole rows);
+  every pair of a run's paths (cli.PATH_OPTIONS, read against the parser): no output is an input or another
+  output.
 """
 
 from __future__ import annotations
@@ -1217,8 +1221,7 @@ def test_outputs_beside_the_inputs_are_allowed(tmp_path):
     conf = tmp_path / "C.yaml"
     conf.write_text("{}\n")
     refuse_outputs_over_inputs(
-        conf,
-        rec,
+        [conf, rec],
         [("--log", rec / "new.jsonl"), ("--live-record", tmp_path / "l.mcap")],
         [("--out", rec / "runs", RESULT_NAMES), ("--out", tmp_path, RESULT_NAMES), ("--record", tmp_path / "r", None)],
     )
@@ -1378,26 +1381,30 @@ def test_the_trajectory_writer_on_a_full_disk_is_one_output_error_naming_it():
 
     from evland3d.sim.trajectory import TrajectoryCsv
 
-    t = TrajectoryCsv("/dev/full")
     with pytest.raises(OutputError, match="/dev/full.*No space left on device"):
-        for k in range(10_000):  # past the write buffer
+        t = TrajectoryCsv("/dev/full")  # each row written at once (outputs.LineFile): the header fails
+        for k in range(10_000):
             t.row(k * 0.01, np.zeros(3), np.zeros(3), np.zeros(3), "SEARCH", None)
         t.close()
 
 
 def test_evaluate_into_a_folder_it_cannot_write_says_so_before_running(tmp_path, monkeypatch):
-    import tempfile as tempfile_module
+    import builtins
 
     import evland3d.evaluation.engines as engines
     from evland3d.evaluation import run_evaluation
 
-    def refused(*a, **k):
-        raise PermissionError(13, "Permission denied", str(tmp_path / "o"))
+    real_open = builtins.open
+
+    def refused(path, *a, **k):  # the folder's lock file, the first file a run creates in it
+        if str(path).endswith(".evland3d.lock"):
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_open(path, *a, **k)
 
     def ran(*a, **k):
         raise AssertionError("the suite ran before the folder was found unwritable")
 
-    monkeypatch.setattr(tempfile_module, "TemporaryFile", refused)
+    monkeypatch.setattr(builtins, "open", refused)
     monkeypatch.setattr(engines, "run_local", ran)
     with pytest.raises(OutputError, match="Permission denied"):
         run_evaluation(tmp_path / "o", ["warehouse"], [0], 10, "local", 1, None, 0, 0, [], False)
@@ -1755,6 +1762,43 @@ def _fake_job(spec: dict) -> list[dict]:
     return [{"case": spec["case"], "seed": spec["seed"], "method": "full", "frames": 7}]
 
 
+def _fake_scored_job(spec: dict) -> list[dict]:
+    """A job of the suite in a millisecond with every field the summary reads (module level, as above)."""
+    return [
+        {
+            "case": spec["case"],
+            "scene": spec["case"],
+            "seed": spec["seed"],
+            "method": "full",
+            "param": "",
+            "value": "",
+            "sweep_of": "",
+            "source": "search frames",
+            "has_site": True,
+            "committed": True,
+            "decision_time_s": 0.2,
+            "decision_frame": 2,
+            "site_x_m": 0.0,
+            "site_y_m": 0.0,
+            "site_radius_m": 0.8,
+            "true_clearance_m": 1.1,
+            "unsafe": False,
+            "correct_no_site": None,
+            "frames": 3,
+            "landed": None,
+            "crashed": None,
+            "touchdown_error_m": None,
+            "outcome": None,
+            "crosscheck_runs": 1,
+            "crosscheck_refusals": 0,
+            "crosscheck_failed": None,
+            "crosscheck_ms": 1.0,
+            "step_ms_median": 2.0,
+            "job_wall_s": 0.01,
+        }
+    ]
+
+
 class _StopAfter:
     """A progress bar that turns into a stop signal once ``n`` jobs have finished."""
 
@@ -1796,7 +1840,8 @@ def test_a_stopped_evaluation_writes_the_finished_runs_marked_interrupted_and_no
     run = json.loads((out / "run.json").read_text())
     assert run["interrupted"] is True and run["stopped_by"] == "SIGTERM"
     assert (run["jobs_finished"], run["jobs_total"]) == (2, 4)
-    assert sorted(p.name for p in out.iterdir()) == ["results.csv", "run.json"]  # no summary claiming the suite
+    # no summary claiming the suite (the lock: evaluate's --out is a RunFolder like any other)
+    assert sorted(p.name for p in out.iterdir()) == [".evland3d.lock", "results.csv", "run.json"]
 
 
 def test_a_complete_evaluation_says_it_was_not_interrupted(tmp_path, monkeypatch):
@@ -3247,3 +3292,395 @@ def test_an_override_may_mend_a_files_value(tmp_path):
     assert load_config(f, ["ibvs.v_xy_max_mps=0.2"]).ibvs.v_xy_max_mps == 0.2
     with pytest.raises(ConfigError, match="ibvs.v_xy_max_mps.*from --set ibvs.v_xy_max_mps=9"):
         load_config(f, ["ibvs.v_xy_max_mps=9"])
+
+
+# ------------------------------------------------- third pass (issue 14): output paths of every command
+
+#: every output path of every command, {P} the path under test ({S} the sample recording, {T} tmp_path)
+OUTPUT_ROLES = {
+    "process-out": ["process", "{S}", "--out", "{P}", "--no-progress"],
+    "process-live-record": ["process", "{S}", "--out", "{T}/o", "--no-progress", "--live-record", "{P}"],
+    "inspect-out": ["inspect", "{S}", "--out", "{P}"],
+    "simulate-out": ["simulate", "--out", "{P}"],
+    "simulate-record": ["simulate", "--out", "{T}/o", "--record", "{P}"],
+    "sitl-out": ["sitl", "--out", "{P}", "--companion-port", "0", "--gcs-port", "0", "--camera-port", "0"],
+    "onboard-log": ["onboard", "--source", "{S}", "--dry-run", "--log", "{P}"],
+    "evaluate-out": ["evaluate", "--out", "{P}", "--no-progress", "--quick"],
+}
+FOLDER_ROLES = ["process-out", "inspect-out", "simulate-out", "simulate-record", "sitl-out", "evaluate-out"]
+
+
+def _run_role(role: str, path, tmp_path) -> int:
+    return main([a.format(S=SAMPLE, P=path, T=tmp_path) for a in OUTPUT_ROLES[role]])
+
+
+@pytest.mark.parametrize("role", list(OUTPUT_ROLES))
+def test_an_output_path_with_a_component_too_long_is_one_line_naming_it(tmp_path, capsys, role):
+    """`process base --out $(printf 'd%.0s' $(seq 300))` was a 51-line traceback (ENAMETOOLONG from
+    pathlib's is_symlink in the dangling-link check): the user's path, one line, exit 2."""
+    path = tmp_path / ("d" * 300) / "x"
+    with _within(60):
+        rc = _run_role(role, path, tmp_path)
+    line = _one_line(capsys.readouterr().err)
+    assert rc == 2
+    assert line.startswith("evland3d: error: ") and "d" * 300 in line and "(File name too long)" in line, line
+
+
+@pytest.mark.parametrize("kind", ["file", "fifo", "under-a-file"])
+@pytest.mark.parametrize("role", FOLDER_ROLES)
+def test_an_output_folder_that_is_a_file_says_so_in_one_line(tmp_path, capsys, role, kind):
+    """`evaluate --out FILE` / `sitl --out FILE` said "(File exists)"; every command says what it is."""
+    f = tmp_path / "f"
+    if kind == "fifo":
+        os.mkfifo(f)
+    else:
+        f.write_text("mine\n")
+    path = f / "sub" if kind == "under-a-file" else f
+    with _within(60):
+        rc = _run_role(role, path, tmp_path)
+    line = _one_line(capsys.readouterr().err)
+    assert rc == 2
+    what = "a FIFO (named pipe)" if kind == "fifo" else "a file"
+    where = f"runs through {f}, which is" if kind == "under-a-file" else "is"
+    assert line == f"evland3d: error: {path}: {where} {what}, not a folder", line
+    if kind != "fifo":
+        assert f.read_text() == "mine\n"
+
+
+def test_the_cli_reports_a_path_error_of_any_writer_in_one_line(capsys, monkeypatch):
+    """The last resort (cli.main): an OSError of a path the user gave, from a writer that did not say it."""
+    import evland3d.cli as cli
+
+    for code in (errno.ENAMETOOLONG, errno.ELOOP, errno.ENOTDIR, errno.EISDIR):
+
+        def boom(args, code=code):
+            raise OSError(code, os.strerror(code), "some/path")
+
+        monkeypatch.setattr(cli, "_cmd_inspect", boom)
+        assert main(["inspect", "x"]) == 2
+        assert _one_line(capsys.readouterr().err) == f"evland3d: error: some/path: {os.strerror(code)}"
+
+
+def _listing(folder: Path) -> tuple:
+    """Every path under ``folder`` (links not followed), with the bytes of each regular file; the lock aside."""
+    return tuple(
+        (p.relative_to(folder).as_posix(), p.read_bytes() if p.is_file() and not p.is_symlink() else None)
+        for p in sorted(folder.rglob("*"))
+        if p.name != ".evland3d.lock"
+    )
+
+
+def _users_thing(kind: str, p: Path) -> None:
+    """Something no evland3d run writes at ``p``: the user's data under a result name."""
+    if kind == "folder-tree":
+        (p / "sub").mkdir(parents=True)
+        (p / "sub" / "user.txt").write_text("keep\n")
+    elif kind == "file":
+        p.write_text("keep\n")
+    elif kind == "folder-with-a-note":
+        p.mkdir()
+        (p / "a.png").write_bytes(b"png")
+        (p / "notes.txt").write_text("keep\n")
+    elif kind == "symlink":
+        (p.parent / "elsewhere.txt").write_text("keep\n")
+        p.symlink_to(p.parent / "elsewhere.txt")
+    else:
+        os.mkfifo(p)
+
+
+def _users_things():
+    from evland3d.outputs import FOLDER_NAMES, RECORDING_NAMES, RESULT_NAMES
+
+    for names, option in ((RESULT_NAMES, "--out"), (RECORDING_NAMES, "--record")):
+        for name in names:
+            kinds = ["file", "folder-with-a-note"] if name in FOLDER_NAMES else ["folder-tree", "fifo"]
+            for kind in [*kinds, "symlink"]:
+                yield pytest.param(names, option, name, kind, id=f"{option}-{name}-{kind}")
+
+
+@pytest.mark.parametrize(("names", "option", "name", "kind"), list(_users_things()))
+def test_a_run_folder_removes_only_what_a_run_wrote_and_refuses_the_users_data(tmp_path, names, option, name, kind):
+    """`mkdir -p odj/decision.json/sub; process base --out odj` deleted that tree (exit 0); a file named
+    `panels` in an inspect --out folder was deleted too. What no run of ours writes is refused, naming it,
+    before anything is removed (an earlier run's other files stay too)."""
+    from evland3d.outputs import FOLDER_NAMES, RunFolder
+
+    out = tmp_path / "o"
+    out.mkdir()
+    for other in names:  # an earlier run's results beside the user's thing
+        if other in FOLDER_NAMES:
+            (out / other).mkdir()
+            (out / other / "x.png").write_bytes(b"png")
+        elif other != name:
+            (out / other).write_text("earlier run\n")
+    if (out / name).exists():
+        shutil.rmtree(out / name)
+    _users_thing(kind, out / name)
+    before = _listing(tmp_path)
+    with pytest.raises(OutputError) as exc:
+        RunFolder(out, names=names, option=option)
+    msg = str(exc.value)
+    assert msg.startswith(f"{out / name}: ") and msg.endswith(f"; move it or give another {option}"), msg
+    assert _listing(tmp_path) == before
+    RunFolder(out, clear=False).close()  # the lock was released
+
+
+def test_a_run_folder_removes_an_earlier_runs_results_and_nothing_else(tmp_path):
+    from evland3d.outputs import FOLDER_NAMES, RESULT_NAMES, RunFolder
+
+    out = tmp_path / "o"
+    out.mkdir()
+    for name in RESULT_NAMES:
+        if name in FOLDER_NAMES:
+            (out / name).mkdir()
+            (out / name / "sheet.png").write_bytes(b"png")
+            (out / name / ".sheet.png.abc.tmp").write_bytes(b"pn")
+        else:
+            (out / name).write_text("earlier\n")
+    (out / "notes.txt").write_text("mine\n")
+    (out / "mine").mkdir()
+    (out / "mine" / "decision.json").write_text("mine\n")
+    with RunFolder(out):
+        pass
+    assert sorted(p.name for p in out.iterdir()) == [".evland3d.lock", "mine", "notes.txt"]
+    assert (out / "mine" / "decision.json").read_text() == "mine\n"
+
+
+@pytest.mark.parametrize(
+    "argv", [["process", "{S}", "--out", "{O}", "--no-progress"], ["inspect", "{S}", "--out", "{O}"]]
+)
+def test_a_run_into_a_folder_holding_the_users_data_under_a_result_name_is_one_line(tmp_path, capsys, argv):
+    out = tmp_path / "odj"
+    (out / "decision.json" / "sub").mkdir(parents=True)
+    (out / "decision.json" / "sub" / "user.txt").write_text("keep\n")
+    (out / "panels").write_text("mine\n")
+    before = _listing(tmp_path)
+    assert main([a.format(S=SAMPLE, O=out) for a in argv]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line.startswith(f"evland3d: error: {out}/") and "move it or give another --out" in line, line
+    assert _listing(tmp_path) == before
+
+
+@pytest.mark.parametrize("role", FOLDER_ROLES)
+def test_a_second_run_into_any_output_folder_in_use_is_refused_and_the_first_runs_files_untouched(
+    tmp_path, capsys, role
+):
+    """Two `evaluate --out X` at once both exited 0 (one run's results lost); `sitl --out X` while another
+    sitl wrote X likewise. Every output folder is a RunFolder: its lock refuses the second run."""
+    from evland3d.outputs import EVALUATION_NAMES, RECORDING_NAMES, RESULT_NAMES, SITL_NAMES, RunFolder
+
+    names = {"simulate-record": RECORDING_NAMES, "sitl-out": SITL_NAMES, "evaluate-out": EVALUATION_NAMES}
+    option = "--record" if role == "simulate-record" else "--out"
+    x = tmp_path / "X"
+    with RunFolder(x, names=names.get(role, RESULT_NAMES), option=option) as first:
+        (first / names.get(role, RESULT_NAMES)[0]).write_text("the first run's\n")
+        before = _listing(x)
+        with _within(60):
+            rc = _run_role(role, x, tmp_path)
+        assert _listing(x) == before
+    assert rc == 2
+    assert _one_line(capsys.readouterr().err) == (
+        f"evland3d: error: {x}: another evland3d run is writing into this folder (give another {option})"
+    )
+
+
+def test_evaluate_clears_an_earlier_runs_results_and_names_only_the_files_it_wrote(tmp_path, capsys, monkeypatch):
+    """`evaluate --sensitivity-seeds 1 --out D`, then `--sensitivity-seeds 0 --out D`: the first run's
+    sensitivity.csv/.png stayed, and the message listed sensitivity.png (also in a fresh folder)."""
+    import evland3d.evaluation.engines as engines
+    from evland3d.outputs import EVALUATION_NAMES
+
+    monkeypatch.setattr(engines, "run_job", _fake_scored_job)
+    out = tmp_path / "ev"
+    out.mkdir()
+    for name in EVALUATION_NAMES:
+        (out / name).write_text("an earlier run's\n")
+    (out / "notes.txt").write_text("mine\n")
+    argv = ["evaluate", "--cases", "warehouse", "--seeds", "1", "--sensitivity-seeds", "0", "--jobs", "1"]
+    for folder in (out, tmp_path / "fresh"):
+        assert main([*argv, "--out", str(folder), "--no-progress"]) == 0
+        written = sorted(p.name for p in folder.iterdir() if p.name in EVALUATION_NAMES)
+        assert "sensitivity.csv" not in written and "sensitivity.png" not in written
+        assert all("an earlier run's" not in (folder / n).read_text(errors="replace") for n in written)
+        line = capsys.readouterr().out.strip().splitlines()[-1]
+        assert line.startswith(f"results in {folder}/ (") and "sensitivity" not in line, line
+        assert sorted(line.split("(", 1)[1].rstrip(")").split(", ")) == written
+    assert (out / "notes.txt").read_text() == "mine\n"
+
+
+_FILL_TRAJECTORY = """
+import resource, signal, sys
+import numpy as np
+from evland3d.errors import OutputError
+from evland3d.sim.trajectory import TrajectoryCsv
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # the kernel refuses the write (EFBIG) instead of killing us
+resource.setrlimit(resource.RLIMIT_FSIZE, (8192 + 37, 8192 + 37))
+t = TrajectoryCsv(sys.argv[1])
+try:
+    for k in range(10_000):
+        t.row(k * 0.01, np.array([1.0, 2.0, -3.0]), np.zeros(3), np.ones(3), "DESCEND", 0.12345)
+except OutputError as exc:
+    print(exc)
+    sys.exit(2)
+"""
+
+
+def _whole_rows(path: Path) -> list[list[str]]:
+    from evland3d.sim.trajectory import TRAJECTORY_COLUMNS
+
+    text = path.read_text()
+    assert text.endswith("\n"), text[-80:]
+    rows = list(csv.reader(text.splitlines()))
+    assert rows[0] == list(TRAJECTORY_COLUMNS)
+    assert all(len(r) == len(TRAJECTORY_COLUMNS) for r in rows), [r for r in rows if len(r) != 12][:2]
+    return rows
+
+
+def test_a_trajectory_on_a_disk_that_fills_keeps_only_whole_rows_in_a_real_process(tmp_path):
+    """A streaming trajectory.csv on a full disk ended with a row of 5 of its 12 fields (a buffered
+    writer cut at 8192 bytes): it goes through outputs.LineFile, cut back to the last whole row."""
+    path = tmp_path / "trajectory.csv"
+    r = subprocess.run([sys.executable, "-c", _FILL_TRAJECTORY, str(path)], env=ENV, capture_output=True, text=True)
+    assert r.returncode == 2, r.stderr
+    assert r.stdout.strip() == f"{path}: cannot write (File too large)"
+    rows = _whole_rows(path)
+    assert len(rows) > 10 and path.stat().st_size <= 8192 + 37
+
+
+@pytest.mark.parametrize("fail_after", [1, 7, 40])
+def test_a_trajectory_row_the_disk_refuses_mid_way_is_cut_back_and_the_rows_before_kept(
+    tmp_path, monkeypatch, fail_after
+):
+    from evland3d.sim.trajectory import TrajectoryCsv
+
+    path = tmp_path / "trajectory.csv"
+    real_write = os.write
+    calls = {"n": 0}
+
+    def write(fd, data):
+        calls["n"] += 1
+        if calls["n"] > fail_after:  # a few bytes go, then the disk is full
+            real_write(fd, bytes(data[:5]))
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_write(fd, data)
+
+    t = TrajectoryCsv(path)
+    monkeypatch.setattr(os, "write", write)
+    with pytest.raises(OutputError, match=r"trajectory.csv: cannot write \(No space left on device\)"):
+        for k in range(100):
+            t.row(k * 0.01, np.array([1.0, 2.0, -3.0]), np.zeros(3), np.ones(3), "ALIGN", None)
+    monkeypatch.setattr(os, "write", real_write)
+    t.close()
+    assert len(_whole_rows(path)) == 1 + fail_after
+
+
+# ------------------------------------- third pass (issue 14): every pair of a run's paths, from the parser
+
+
+def _value_options(command: str) -> set[str]:
+    """Every option (and positional) of ``command`` that takes a value, read from the argparse parser."""
+    import argparse
+
+    from evland3d.cli_parser import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return {a.dest for a in sub.choices[command]._actions if a.nargs != 0 and not isinstance(a, argparse._HelpAction)}
+
+
+def test_every_option_of_every_command_is_listed_as_a_path_or_not():
+    """A new path option is caught: every value-taking option of the parser is in cli.PATH_OPTIONS (the
+    one list the outputs-over-inputs check reads) or in cli.OTHER_OPTIONS (no path)."""
+    import argparse
+
+    from evland3d.cli import OTHER_OPTIONS, PATH_OPTIONS
+    from evland3d.cli_parser import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(sub.choices) == set(PATH_OPTIONS) == set(OTHER_OPTIONS)
+    for command in sub.choices:
+        listed = set(PATH_OPTIONS[command]) | set(OTHER_OPTIONS[command])
+        assert _value_options(command) == listed, command
+        assert not set(PATH_OPTIONS[command]) & set(OTHER_OPTIONS[command])
+
+
+#: the fewest arguments each command runs with ({T}: tmp_path); path options are added by the test
+_BASE_ARGV = {
+    "process": ["process", "--no-progress"],
+    "simulate": ["simulate", "--set", "sim.duration_limit_s=1"],
+    "inspect": ["inspect"],
+    "sitl": ["sitl", "--companion-port", "0", "--gcs-port", "0", "--camera-port", "0"],
+    "onboard": ["onboard", "--dry-run", "--max-frames", "2"],
+    "ros2": ["ros2", "--dry-run", "--max-frames", "2"],
+    "evaluate": ["evaluate", "--quick", "--no-progress"],
+}
+_POSITIONAL = {("process", "source"), ("inspect", "source"), ("simulate", "scene"), ("sitl", "scene")}
+
+
+def _path_pairs():
+    """Every (output, input) and (output, output) pair of every command's PATH_OPTIONS."""
+    from evland3d.cli import INPUT, PATH_OPTIONS
+
+    for command, roles in PATH_OPTIONS.items():
+        outputs = [d for d, r in roles.items() if r != INPUT]
+        inputs = [d for d, r in roles.items() if r == INPUT]
+        for i, out in enumerate(outputs):
+            for other in [*inputs, *outputs[:i]]:
+                yield pytest.param(command, out, other, id=f"{command}-{out}-{other}")
+
+
+def _an_input(command: str, dest: str, path: Path) -> None:
+    """An input of role ``dest`` at ``path``: a recording folder, a mesh, a config, a key."""
+    if dest == "source":
+        shutil.copytree(SAMPLE, path)
+    elif dest == "scene":
+        path.write_text("v -10 -10 0\nv 10 -10 0\nv 10 10 0\nv -10 10 0\nf 1 2 3\nf 1 3 4\n")
+    elif dest == "config":
+        path.write_text("{}\n")
+    else:
+        path.write_text("ab" * 32 + "\n")
+
+
+@pytest.mark.parametrize(("command", "out", "other"), list(_path_pairs()))
+def test_no_output_of_a_run_is_one_of_its_inputs_or_another_of_its_outputs(tmp_path, capsys, command, out, other):
+    """`simulate m1.obj --live-record m1.obj` made the scene mesh an MCAP; `onboard --log key.bin
+    --signing-key key.bin` appended log lines to the key; `process --out o --live-record o/frames.jsonl`
+    lost the MCAP; `onboard --log x --live-record x` lost the log. Every pair of cli.PATH_OPTIONS, the
+    two made to meet: refused in one line before anything is written, every file as it was."""
+    from evland3d.cli import INPUT, OUTPUT_FILE, PATH_OPTIONS
+
+    roles = PATH_OPTIONS[command]
+    shared = tmp_path / "shared"
+    paths: dict[str, Path] = {}
+    if roles[other] == INPUT:
+        if roles[out] == OUTPUT_FILE or other == "source":
+            # the output file is the input (for a recording: one of its files); a folder is the recording
+            _an_input(command, other, shared)
+            paths[other] = shared
+            paths[out] = shared / "depth.txt" if other == "source" and roles[out] == OUTPUT_FILE else shared
+        else:  # a folder whose result (the first name) is the input
+            names, _ = roles[out]
+            shared.mkdir()
+            _an_input(command, other, shared / names[0])
+            paths[other], paths[out] = shared / names[0], shared
+    elif roles[out] == OUTPUT_FILE and roles[other] == OUTPUT_FILE:
+        paths[out] = paths[other] = shared
+    else:  # an output file or folder at the other folder's first result name, or two folders in one
+        folder, thing = (other, out) if roles[out] == OUTPUT_FILE else (out, other)
+        names, _ = roles[folder]
+        paths[folder] = shared
+        paths[thing] = shared if roles[thing] != OUTPUT_FILE and roles[folder] != OUTPUT_FILE else shared / names[0]
+    for dest, role in roles.items():  # the run's other paths, each its own
+        if dest not in paths and role == INPUT and dest in ("source",):
+            _an_input(command, dest, tmp_path / f"own_{dest}")
+            paths[dest] = tmp_path / f"own_{dest}"
+    argv = list(_BASE_ARGV[command])
+    for dest, path in paths.items():
+        argv += [str(path)] if (command, dest) in _POSITIONAL else ["--" + dest.replace("_", "-"), str(path)]
+    before = _listing(tmp_path)
+    with _within(60):
+        rc = main(argv)
+    line = _one_line(capsys.readouterr().err)
+    assert rc == 2, argv
+    assert line.startswith("evland3d: error: --"), (argv, line)
+    assert "give another path" in line or "give two different" in line, line
+    assert _listing(tmp_path) == before, argv
