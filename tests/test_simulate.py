@@ -219,3 +219,21 @@ def test_obstacle_dropping_onto_the_site_aborts_climbs_and_lands_elsewhere(tmp_p
     x, y, _ = landing["selected_site"]["center_world"]
     assert np.hypot(x - first_site[0], y - first_site[1]) > 0.6 + 0.55  # clear of the intruder
     assert landing["site_true_clearance_m"] >= 0.475
+
+
+@pytest.mark.slow
+def test_an_abort_low_in_the_descent_climbs_back_to_the_search_altitude_before_it_searches_sideways(tmp_path):
+    """The intruder drops 20 s after the commit, when the descent is below 2 m: the abort climbs
+    supervisor.abort_climb_m, then the search climbs straight up to its altitude before the spiral moves
+    the vehicle (a sideways pass that low can meet a box the camera never looked along)."""
+    landing, out = simulate(tmp_path, "low", "open_clutter", "sim.intruder_after_commit_s=20.0", seed=3)
+    with open(out / "trajectory.csv") as f:
+        rows = list(csv.DictReader(f))
+    search_z = float(rows[0]["z_m"])
+    first_abort = next(i for i, r in enumerate(rows) if r["state"] == "ABORT")
+    assert float(rows[first_abort]["z_m"]) < search_z - 2.0  # aborted low
+    low = [r for r in rows[first_abort:] if r["state"] == "SEARCH" and float(r["z_m"]) < search_z - 0.4]
+    assert len(low) > 20  # it searched from low: the case this test is about
+    assert all(float(r["cmd_fwd_mps"]) == 0.0 == float(r["cmd_right_mps"]) for r in low)
+    assert landing["outcome"] == "landed" and landing["aborts"] == 1
+    assert landing["site_true_clearance_m"] >= 0.475

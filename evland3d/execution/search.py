@@ -23,6 +23,10 @@ def square_spiral(center_xy: np.ndarray, step_m: float, n_legs: int = 40) -> np.
 class WaypointFollower:
     """Horizontal velocity towards the current waypoint, altitude held by a P-controller.
 
+    Below the search altitude by more than ``climb_first_m`` (after an abort low in a descent, which
+    climbs only ``supervisor.abort_climb_m``) it climbs straight up before it moves sideways, as
+    ArduCopter's RTL climbs to RTL_ALT before it turns for home: the spiral's altitude is where the
+    camera saw what lies along it, and a lower pass can meet an obstacle taller than the vehicle.
     Holds the waypoint list and its progress (the search's only state).
     """
 
@@ -34,6 +38,7 @@ class WaypointFollower:
         accept_m: float = 0.3,
         k_alt: float = 1.0,
         vz_max_mps: float = 0.5,
+        climb_first_m: float = 0.3,
     ):
         self.waypoints = np.asarray(waypoints_xy, float)
         self.altitude_m = float(altitude_m)
@@ -41,6 +46,7 @@ class WaypointFollower:
         self.accept_m = float(accept_m)
         self.k_alt = float(k_alt)
         self.vz_max_mps = float(vz_max_mps)
+        self.climb_first_m = float(climb_first_m)
         self.index = 0
 
     @property
@@ -51,6 +57,8 @@ class WaypointFollower:
         """(3,) world-frame velocity command, m/s."""
         p = np.asarray(position_world, float)
         vz = float(np.clip(self.k_alt * (self.altitude_m - p[2]), -self.vz_max_mps, self.vz_max_mps))
+        if self.altitude_m - p[2] > self.climb_first_m:
+            return np.array([0.0, 0.0, vz])  # low: straight up first
         while not self.done and np.linalg.norm(self.waypoints[self.index] - p[:2]) < self.accept_m:
             self.index += 1
         if self.done:
