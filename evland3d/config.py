@@ -817,11 +817,14 @@ def _read_config_file(path: str | Path) -> dict:
         raise ConfigError(f"{p}: not valid YAML (nested too deeply)") from None
 
 
-def load_config(path: str | Path | None = None, overrides: typing.Iterable[str] = ()) -> Config:
+def load_config(
+    path: str | Path | None = None, overrides: typing.Iterable[str] = (), override_label: str = "--set"
+) -> Config:
     """Defaults, then the YAML file ``path`` (if given), then ``overrides`` in order.
 
     Every ConfigError names its source: one from the file starts with the file's path, one from an
-    override ends with ``(from --set KEY=VALUE)``.
+    override ends with ``(from --set KEY=VALUE)`` (``override_label`` instead of ``--set`` where the
+    overrides come from elsewhere, e.g. ROS parameters).
     """
     cfg = Config()
     data = None
@@ -843,20 +846,20 @@ def load_config(path: str | Path | None = None, overrides: typing.Iterable[str] 
         try:
             _merge(cfg, nested, set_keys=set_keys)
         except ConfigError as exc:
-            raise ConfigError(f"{exc} (from {_set_text(text)})") from None
+            raise ConfigError(f"{exc} (from {_set_text(text, override_label)})") from None
         set_by.update(dict.fromkeys(set_keys, text))
     try:
         _validate(cfg)
     except RangeError as exc:
-        raise _attributed(exc, path, data, set_by) from None
+        raise _attributed(exc, path, data, set_by, override_label) from None
     return cfg
 
 
-def _set_text(text: str) -> str:
-    return f"--set {text if len(text) <= 80 else text[:77] + '...'}"
+def _set_text(text: str, label: str = "--set") -> str:
+    return f"{label} {text if len(text) <= 80 else text[:77] + '...'}"
 
 
-def _attributed(exc: RangeError, path, data, set_by: dict[str, str]) -> ConfigError:
+def _attributed(exc: RangeError, path, data, set_by: dict[str, str], label: str = "--set") -> ConfigError:
     """``exc`` saying where its value came from: ``PATH: ...`` when the config file set the key (or, for a
     key left at its default, when the file alone is out of range), ``... (from --set K=V)`` for an override."""
     source = set_by.get(exc.key)
@@ -873,7 +876,7 @@ def _attributed(exc: RangeError, path, data, set_by: dict[str, str]) -> ConfigEr
     if source == "file":
         return ConfigError(f"{path}: {exc}")
     if source is not None:
-        return ConfigError(f"{exc} (from {_set_text(source)})")
+        return ConfigError(f"{exc} (from {_set_text(source, label)})")
     return ConfigError(str(exc))
 
 

@@ -2744,7 +2744,7 @@ def test_a_companion_frozen_between_the_frame_and_its_command_sends_a_hold_inste
     t[0] += 0.1
     frozen = True
     rec = companion.step(next(frames))
-    assert rec["stale_at_send_s"] >= 6.0 and "command_body_frd" not in rec and len(holds) == 1, rec
+    assert rec["stale_at_send_s"] >= 6.0 and not np.any(rec["command_body_frd"]) and len(holds) == 1, rec
     after = [c for c in list(link.sent)[sent_before:] if c.name == "SET_POSITION_TARGET_LOCAL_NED"]
     assert after and all(c.fields[k] == 0 for c in after for k in ("vx", "vy", "vz")), after  # only the hold
 

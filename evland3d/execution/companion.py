@@ -404,8 +404,10 @@ class CompanionStep:
         frame (``received``, on the loop's clock) is older than ``stale_frame_s`` by now, a hold goes instead."""
         age = self.now() - received
         limit = self.controller.supervisor.limits.stale_frame_s if self.controller is not None else math.inf
-        if not age <= limit and (directive.velocity is not None or directive.landing_target):
+        moving = directive.velocity is not None and bool(np.any(np.asarray(directive.velocity) != 0.0))
+        if not age <= limit and (moving or directive.landing_target):  # a zero-velocity hold goes as it is
             rec["stale_at_send_s"] = round(age, 3)
+            rec["command_body_frd"] = np.zeros(3)
             rec["sent"] = self._hold(now)
             return
         if directive.release_site:

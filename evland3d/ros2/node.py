@@ -86,11 +86,12 @@ def config_with(base_file, base_overrides, params: dict) -> Config:
     """The config of ``base_file`` + ``base_overrides`` + ROS parameters ``params`` ({key: value};
     "" for a null key), through ``load_config`` (same checks, same messages)."""
     overrides = list(base_overrides)
+    load_config(base_file, overrides)  # the file and --set alone: their errors say so
     for key, value in params.items():
         if value == "" or value is None:
             value = None
         overrides.append(f"{key}={yaml.safe_dump(value, default_flow_style=True).strip().removesuffix('...').strip()}")
-    return load_config(base_file, overrides)
+    return load_config(base_file, overrides, override_label="ROS parameter")
 
 
 class EvlandNode:
