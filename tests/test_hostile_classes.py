@@ -554,13 +554,22 @@ def test_a_corrupt_compressed_depth_frame_is_skipped_naming_the_bag_and_libpng_s
 
 
 @pytest.mark.parametrize(
-    "case", ["truncated", "no_camera_info_topic", "unusable_camera_info", "depth_topic_absent", "metadata_folder"]
+    "fmt, case",
+    [
+        (fmt, case)
+        for fmt in ("ros1", "mcap", "sqlite3")
+        for case in (
+            "truncated",
+            "no_camera_info_topic",
+            "unusable_camera_info",
+            "depth_topic_absent",
+            "metadata_folder",
+        )
+        if not (fmt == "ros1" and case == "metadata_folder")  # a ROS 1 bag is one file: no metadata.yaml
+    ],
 )
-@pytest.mark.parametrize("fmt", ["ros1", "mcap", "sqlite3"])
 def test_every_error_of_a_bag_names_the_bag(tmp_path, fmt, case):
     """Whatever is wrong with a bag, its SourceError and each skipped frame's FrameError start with its path."""
-    if case == "metadata_folder" and fmt == "ros1":
-        pytest.skip("a ROS 1 bag has no metadata.yaml")
     bag = _small_bag(_bag_name(tmp_path, fmt), fmt, fx=0.0 if case == "unusable_camera_info" else 20.0)
     storage = bag if fmt == "ros1" else next(p for p in bag.iterdir() if p.suffix in (".mcap", ".db3"))
     overrides = []
