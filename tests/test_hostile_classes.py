@@ -38,6 +38,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import errno
+import functools
 import hashlib
 import json
 import os
@@ -208,18 +209,25 @@ def test_a_fifo_config_through_the_cli_is_one_line_within_seconds(tmp_path):
     assert "FIFO" in _one_line(p.stderr)
 
 
+@functools.cache
 def _unprivileged() -> list[str] | None:
-    """A command prefix that drops root (permissions mean nothing to root), [] if not root, None if impossible."""
+    """A command prefix that drops root (permissions mean nothing to root), [] if not root, None if impossible:
+    no setpriv, or a checkout the unprivileged user cannot import evland3d from (a 0700 folder above it)."""
     if os.geteuid() != 0:
         return []
     setpriv = shutil.which("setpriv")
     if setpriv is None:
         return None
-    return [setpriv, "--reuid=65534", "--regid=65534", "--clear-groups"]
+    prefix = [setpriv, "--reuid=65534", "--regid=65534", "--clear-groups"]
+    probe = subprocess.run([*prefix, sys.executable, "-c", "import evland3d"], capture_output=True, timeout=60)
+    return prefix if probe.returncode == 0 else None
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(_unprivileged() is None, reason="running as root without setpriv")
+@pytest.mark.skipif(
+    _unprivileged() is None,
+    reason="running as root and cannot drop it: no setpriv, or the checkout is not readable by another user",
+)
 @pytest.mark.parametrize(
     "target, mode, expect",
     [
