@@ -15,6 +15,7 @@ from pathlib import Path
 
 from evland3d.cli_parser import build_parser
 from evland3d.errors import EvlandError
+from evland3d.inputs import one_line
 from evland3d.outputs import EVALUATION_NAMES, RECORDING_NAMES, RESULT_NAMES, SITL_NAMES
 
 log = logging.getLogger("evland3d")
@@ -563,7 +564,7 @@ def _main(argv: list[str] | None) -> int:
             raise
         return code
     except EvlandError as exc:
-        sys.stderr.write(f"evland3d: error: {exc}\n")
+        sys.stderr.write(f"evland3d: error: {one_line(str(exc))}\n")
         return 2
     except KeyboardInterrupt:
         sys.stderr.write("evland3d: interrupted\n")
@@ -576,7 +577,7 @@ def _main(argv: list[str] | None) -> int:
             return _unexpected()
         # last resort for a writer that did not report its own fault: one line, what was written kept
         name = exc.filename or ("<stdout>" if _raised_by_a_print(exc) else "an output file")
-        sys.stderr.write(f"evland3d: error: {name}: {exc.strerror}\n")
+        sys.stderr.write(f"evland3d: error: {one_line(f'{name}: {exc.strerror}')}\n")
         _stdout_to_devnull()
         return 2
     except Exception:

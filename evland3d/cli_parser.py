@@ -11,7 +11,9 @@ class _Parser(argparse.ArgumentParser):
     """argparse that reports bad options as one ``evland3d: error: ...`` line, exit 2."""
 
     def error(self, message):  # noqa: D401
-        sys.stderr.write(f"evland3d: error: {message}\n")
+        from evland3d.inputs import one_line
+
+        sys.stderr.write(f"evland3d: error: {one_line(message)}\n")
         sys.exit(2)
 
 

@@ -132,6 +132,16 @@ def printable(text: str) -> str:
     return os.fsencode(text).decode("utf-8", "backslashreplace")
 
 
+def one_line(text: str) -> str:
+    """``text`` (an error message) on one line: control characters (a newline or a carriage return in a
+    path the user gave) shown escaped (``\\n``, ``\\r``, ``\\x1b``), so an error is always one line.
+
+    :func:`evland3d.cli.main` and the parser's error print every message through it: the one place."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() or c == " " else c.encode("unicode_escape").decode("ascii") for c in text)
+
+
 class DuplicateKey(ValueError):
     """A JSON object names one key twice (``key``): which value was meant cannot be known."""
 

@@ -3701,3 +3701,24 @@ def test_no_output_of_a_run_is_one_of_its_inputs_or_another_of_its_outputs(tmp_p
     assert line.startswith("evland3d: error: --"), (argv, line)
     assert "give another path" in line or "give two different" in line, line
     assert _listing(tmp_path) == before, argv
+
+
+# --- issue 14, third pass: an error line is one line, whatever the path holds -----------------------------
+
+
+@pytest.mark.parametrize("char", ["\n", "\r", "\x1b", "\t"])
+def test_an_error_naming_a_path_with_a_control_character_is_one_line(tmp_path, capsys, char):
+    rec = tmp_path / f"nl{char}name"
+    shutil.copytree(SAMPLE, rec)
+    (rec / "camera.json").write_text("garbage\n")
+    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.endswith("\n") and char not in err[:-1], repr(err)
+    escaped = char.encode("unicode_escape").decode()
+    assert f"nl{escaped}name/camera.json: not valid JSON" in err, err
+
+
+def test_the_parsers_error_is_one_line_too(capsys):
+    assert main(["process", str(SAMPLE), "--no-such\noption"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "\\n" in err, repr(err)
