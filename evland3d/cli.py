@@ -142,7 +142,7 @@ def _cmd_evaluate(args) -> int:
         for name, case in CASES.items():
             print(f"{name:14s} {case.what}")
         return 0
-    cases = args.cases.split(",") if args.cases else (QUICK_CASES if args.quick else list(CASES))
+    cases = args.cases if args.cases is not None else (QUICK_CASES if args.quick else list(CASES))
     seeds = list(range(2 if args.quick else args.seeds))
     frames = min(args.frames, 60) if args.quick else args.frames
     if args.scheduler is not None and args.engine != "dask":

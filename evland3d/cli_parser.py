@@ -38,6 +38,23 @@ def _count(text: str) -> int:
     return value
 
 
+def _comma_list():
+    """A comma-separated list of names (``--cases a,b``): an empty list or an empty item is refused.
+
+    The one parser of every comma-list option: ``--cases ''`` ran the whole suite and ``--cases a,``
+    named an empty case."""
+
+    def parse(text: str) -> list[str]:
+        items = [item.strip() for item in text.split(",")]
+        if not text.strip():
+            raise argparse.ArgumentTypeError("the list is empty (give one or more names, comma-separated)")
+        if "" in items:
+            raise argparse.ArgumentTypeError(f"an empty item in '{text}' (a comma too many?)")
+        return items
+
+    return parse
+
+
 def _at_most(limit: int):
     """``_positive_int`` with an upper bound: a size that sets memory or run time (a typo of 10^9 is one line)."""
 
@@ -314,7 +331,9 @@ def _add_evaluate_parser(sub, common) -> None:
         help="score the full method, its ablations and the PX4 baseline on a simulated scene suite",
     )
     ev.add_argument("--out", default="runs/evaluate", help="output folder (default: runs/evaluate)")
-    ev.add_argument("--cases", default=None, help="comma-separated cases (default: all; see --list-cases)")
+    ev.add_argument(
+        "--cases", type=_comma_list(), default=None, help="comma-separated cases (default: all; see --list-cases)"
+    )
     ev.add_argument("--seeds", type=_at_most(10_000), default=10, help="seeds 0..N-1 per case (default 10)")
     ev.add_argument(
         "--frames", type=_at_most(1_000_000), default=150, help="search frames per run (10 Hz; default 150)"

@@ -3722,3 +3722,19 @@ def test_the_parsers_error_is_one_line_too(capsys):
     assert main(["process", str(SAMPLE), "--no-such\noption"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "\\n" in err, repr(err)
+
+
+@pytest.mark.parametrize(
+    ("value", "says"),
+    [
+        ("", "argument --cases: the list is empty"),
+        (" ", "argument --cases: the list is empty"),
+        ("warehouse,", "argument --cases: an empty item in 'warehouse,'"),
+        (",", "argument --cases: an empty item in ','"),
+        ("warehouse,,flat", "argument --cases: an empty item"),
+    ],
+)
+def test_an_empty_comma_list_or_an_empty_item_is_one_line_and_nothing_runs(tmp_path, capsys, value, says):
+    assert main(["evaluate", "--cases", value, "--out", str(tmp_path / "oe")]) == 2
+    assert says in _one_line(capsys.readouterr().err)
+    assert not (tmp_path / "oe").exists()
