@@ -349,10 +349,14 @@ def _cmd_simulate(args) -> int:
     from evland3d.sim import scenes
 
     if args.list_scenes:
+        if args.scene is not None:
+            raise EvlandError(f"--list-scenes lists the scenes and takes no scene (got '{args.scene}')")
         for name in sorted(scenes.SCENE_BUILDERS):
             doc = (scenes.SCENE_BUILDERS[name].__doc__ or "").strip().splitlines()
             print(f"{name:24s} {doc[0] if doc else ''}")
         return 0
+    if args.scene is None:
+        args.scene = "warehouse"
     out = Path(args.out) if args.out else Path("runs") / f"sim_{Path(args.scene).stem}_{args.seed}"
     _refuse_outputs_over_inputs(args, out=out)
     cfg = load_config(args.config, args.overrides)

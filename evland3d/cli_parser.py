@@ -156,7 +156,7 @@ def _add_simulate_parser(sub, common) -> None:
     sm.add_argument(
         "scene",
         nargs="?",
-        default="warehouse",
+        default=None,  # warehouse, set by the command: --list-scenes refuses a scene given to it
         help="a built-in scene name (see --list-scenes) or a mesh file (PLY/OBJ/STL/GLB, +z up, "
         "metres); default: warehouse",
     )

@@ -851,8 +851,25 @@ def load_config(
     try:
         _validate(cfg)
     except RangeError as exc:
-        raise _attributed(exc, path, data, set_by, override_label) from None
+        raise _attributed(_with_value(exc, cfg), path, data, set_by, override_label) from None
     return cfg
+
+
+def _with_value(exc: RangeError, cfg: Config) -> RangeError:
+    """``exc`` ending with the value its key holds (``..., got -0.0``), if its message does not say it already.
+
+    The one place every range error gets its value: a check written as ``_need(cond, key, "must be in ...")``
+    names the range only (``belief.tau=-0.0`` said "must be in (0.5, 1)" and not what it got)."""
+    if ", got " in str(exc) or " got " in str(exc):
+        return exc
+    value: typing.Any = cfg
+    for part in exc.key.split("."):
+        if not hasattr(value, part):
+            return exc  # the key names no value (a rule between keys names its first one)
+        value = getattr(value, part)
+    if dataclasses.is_dataclass(value):
+        return exc
+    return RangeError(f"{exc}, got {value!r}", exc.key)
 
 
 def _set_text(text: str, label: str = "--set") -> str:

@@ -3738,3 +3738,30 @@ def test_an_empty_comma_list_or_an_empty_item_is_one_line_and_nothing_runs(tmp_p
     assert main(["evaluate", "--cases", value, "--out", str(tmp_path / "oe")]) == 2
     assert says in _one_line(capsys.readouterr().err)
     assert not (tmp_path / "oe").exists()
+
+
+@pytest.mark.parametrize(
+    ("override", "got"),
+    [
+        ("belief.tau=-0.0", "got -0.0"),
+        ("belief.tau=-1", "got -1"),
+        ("belief.b0=1", "got 1"),
+        ("ibvs.v_xy_max_mps=9", "got 9"),
+        ("grid.recenter_m=1e6", "got 1000000.0"),
+        ("search.speed_mps=7", "got 7"),
+        ("crosscheck.min_coverage=2", "got 2"),
+    ],
+)
+def test_every_range_error_shows_the_value_it_got(override, got):
+    with pytest.raises(ConfigError) as err:
+        load_config(None, [override])
+    message = str(err.value)
+    assert got in message and f"(from --set {override})" in message, message
+    assert "must be" in message, message
+
+
+def test_list_scenes_refuses_a_scene_given_with_it(capsys):
+    assert main(["simulate", "--list-scenes", "extra"]) == 2
+    assert "--list-scenes lists the scenes and takes no scene (got 'extra')" in _one_line(capsys.readouterr().err)
+    assert main(["simulate", "--list-scenes"]) == 0
+    assert "warehouse" in capsys.readouterr().out
