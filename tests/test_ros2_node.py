@@ -198,7 +198,7 @@ def test_parameters_are_the_config_keys_with_the_same_checks(ros):
         assert node.node.get_parameter("rate_hz").value == 10.0
         (res,) = node.node.set_parameters([Parameter("belief.tau", value=1.5)])
         assert not res.successful and res.reason == (
-            "config key 'belief.tau' must be in (0.5, 1) (from ROS parameter belief.tau=1.5)"
+            "config key 'belief.tau' must be in (0.5, 1), got 1.5 (from ROS parameter belief.tau=1.5)"
         )
         (res,) = node.node.set_parameters([Parameter("belief.tau", value=0.9)])
         assert res.successful
