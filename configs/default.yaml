@@ -117,7 +117,7 @@ io:
   pose_topic: null
   max_pose_speed_mps: 20.0
 sim:  # ranges: config.py _check_simulator (physical ones)
-  step_hz: 50.0  # (0, 10000] Hz, >= rate_hz
+  step_hz: 50.0  # (0, 10000] Hz, >= rate_hz when simulating (simulate, sitl, evaluate; process and the rest ignore it)
   duration_limit_s: 180.0  # (0, 86400] s
   intruder_after_commit_s: -1.0  # -1 = none, or [0, duration_limit_s] s
   intruder_size_m: 0.6  # (0, 10] m

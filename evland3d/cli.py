@@ -192,7 +192,7 @@ def _cmd_process(args) -> int:
 
     out = Path(args.out) if args.out else Path("runs") / (Path(args.source).resolve().name or "run")
     _refuse_outputs_over_inputs(args, out=out)
-    cfg = load_config(args.config, args.overrides)
+    cfg = load_config(args.config, args.overrides, simulating=False)
     wants_color = args.report or args.live is not None or args.live_record is not None
     reader = open_source(args.source, rate_hz=cfg.rate_hz, rs_cfg=cfg.realsense, load_color=wants_color, io_cfg=cfg.io)
     collector = None
@@ -484,7 +484,7 @@ def _cmd_inspect(args) -> int:
         raise EvlandError(f"--frame expects a frame index >= 0, got {args.frame}")
     out = Path(args.out) if args.out else Path("runs") / f"inspect_{Path(args.source).resolve().name or 'run'}"
     _refuse_outputs_over_inputs(args, out=out)
-    cfg = load_config(args.config, args.overrides)
+    cfg = load_config(args.config, args.overrides, simulating=False)
     lines, _ = run_inspect(args.source, cfg, args.frame, out)
     print("\n".join(lines))
     return 0
@@ -497,7 +497,7 @@ def _cmd_onboard(args) -> int:
     from evland3d.onboard import run_onboard
 
     _refuse_outputs_over_inputs(args)
-    cfg = load_config(args.config, args.overrides)
+    cfg = load_config(args.config, args.overrides, simulating=False)
     if args.mavlink is None and not args.dry_run:
         raise EvlandError("--mavlink URL is required (or --dry-run to run without a flight controller)")
     reader = open_source(args.source, rate_hz=cfg.rate_hz, load_color=True, rs_cfg=cfg.realsense, io_cfg=cfg.io)

@@ -493,9 +493,12 @@ def _merge(obj, data: dict, prefix: str = "", set_keys: list[str] | None = None)
 class RangeError(ConfigError):
     """A value out of range (``_validate``); ``key`` is the dotted key the message names first."""
 
-    def __init__(self, message: str, key: str):
+    def __init__(self, message: str, key: str, other: tuple[str, str] | None = None):
         super().__init__(message)
         self.key = key
+        #: a rule between two keys: (the other key, the message naming it first), said instead when the
+        #: user set that key and not ``key`` (``rate_hz=60`` is not an error of ``sim.step_hz``)
+        self.other = other
 
 
 def _need(ok: bool, key: str, what: str) -> None:
@@ -512,12 +515,16 @@ def _need_in(
         _need(False, key, found[0][1])
 
 
-def _validate(cfg: Config) -> None:
-    """Range checks that types alone cannot express, section by section; the first failing one is the error."""
+def _validate(cfg: Config, simulating: bool = True) -> None:
+    """Range checks that types alone cannot express, section by section; the first failing one is the error.
+
+    ``simulating``: the command flies the simulator (simulate, sitl, evaluate), so the rules between the
+    simulated camera and ``rate_hz`` apply; a command that reads a recording or a camera (process, inspect,
+    onboard, ros2) checks each simulator key on its own range only (``rate_hz=60`` is a recording's rate)."""
     _check_parameter_sections(cfg)
     _check_method(cfg)
     _check_inputs(cfg)
-    _check_simulator(cfg)
+    _check_simulator(cfg, simulating)
     _check_live_and_gravity(cfg)
     _check_sizes(cfg)
     _check_crosscheck(cfg)
@@ -632,11 +639,21 @@ TAU_WHY = "the vehicle's velocity response: multirotors follow in 0.1-1 s; beyon
 MAX_WIND_MPS = 30.0
 
 
-def _check_simulator(cfg: Config) -> None:
-    """The simulator and the search it flies."""
+def _check_simulator(cfg: Config, simulating: bool = True) -> None:
+    """The simulator and the search it flies (the rules with ``rate_hz`` only when ``simulating``)."""
     sim, sc, sv = cfg.sim, cfg.sim.camera, cfg.sim.vehicle
     _need_in(sim.step_hz, "sim.step_hz", 0, 10_000, "the physics rate", " Hz", low_open=True)
-    _need(cfg.sim.step_hz >= cfg.rate_hz > 0 or cfg.rate_hz == 0, "sim.step_hz", "must be >= rate_hz")
+    if simulating and not (cfg.sim.step_hz >= cfg.rate_hz or cfg.rate_hz == 0):
+        why = "the simulated camera takes at most one frame per physics step"
+        raise RangeError(
+            f"config key 'sim.step_hz' {sim.step_hz:g} must be >= rate_hz {cfg.rate_hz:g} ({why})",
+            "sim.step_hz",
+            other=(
+                "rate_hz",
+                f"config key 'rate_hz' {cfg.rate_hz:g} must be <= sim.step_hz {sim.step_hz:g} when simulating "
+                f"({why}; raise sim.step_hz too)",
+            ),
+        )
     _need_in(sim.duration_limit_s, "sim.duration_limit_s", 0, 86_400, "a flight of at most a day", " s", low_open=True)
     _need(
         sim.intruder_after_commit_s == -1 or 0 <= sim.intruder_after_commit_s <= sim.duration_limit_s,
@@ -659,7 +676,7 @@ def _check_simulator(cfg: Config) -> None:
     _need_in(sc.attitude_jitter_deg, "sim.camera.attitude_jitter_deg", 0, 10, JITTER_WHY, " deg")
     # a camera exposes within one frame period (the simulated camera runs at rate_hz, or at step_hz
     # with rate_hz 0): a longer one is a typo (1e3 s), not a camera
-    frame_period_s = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else 1.0 / cfg.sim.step_hz
+    frame_period_s = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 and simulating else 1.0 / cfg.sim.step_hz
     _need(
         0 <= sc.exposure_s <= frame_period_s,
         "sim.camera.exposure_s",
@@ -818,9 +835,15 @@ def _read_config_file(path: str | Path) -> dict:
 
 
 def load_config(
-    path: str | Path | None = None, overrides: typing.Iterable[str] = (), override_label: str = "--set"
+    path: str | Path | None = None,
+    overrides: typing.Iterable[str] = (),
+    override_label: str = "--set",
+    simulating: bool = True,
 ) -> Config:
     """Defaults, then the YAML file ``path`` (if given), then ``overrides`` in order.
+
+    ``simulating`` (default): the config will fly the simulator, so the rules between the simulated camera
+    and ``rate_hz`` apply too; ``False`` for a command that reads a recording or a camera (``_validate``).
 
     Every ConfigError names its source: one from the file starts with the file's path, one from an
     override ends with ``(from --set KEY=VALUE)`` (``override_label`` instead of ``--set`` where the
@@ -849,9 +872,9 @@ def load_config(
             raise ConfigError(f"{exc} (from {_set_text(text, override_label)})") from None
         set_by.update(dict.fromkeys(set_keys, text))
     try:
-        _validate(cfg)
+        _validate(cfg, simulating)
     except RangeError as exc:
-        raise _attributed(_with_value(exc, cfg), path, data, set_by, override_label) from None
+        raise _attributed(_with_value(exc, cfg), path, data, set_by, override_label, simulating) from None
     return cfg
 
 
@@ -860,7 +883,7 @@ def _with_value(exc: RangeError, cfg: Config) -> RangeError:
 
     The one place every range error gets its value: a check written as ``_need(cond, key, "must be in ...")``
     names the range only (``belief.tau=-0.0`` said "must be in (0.5, 1)" and not what it got)."""
-    if ", got " in str(exc) or " got " in str(exc):
+    if " got " in str(exc) or exc.other is not None:  # said already (a rule between keys names both values)
         return exc
     value: typing.Any = cfg
     for part in exc.key.split("."):
@@ -876,9 +899,14 @@ def _set_text(text: str, label: str = "--set") -> str:
     return f"{label} {text if len(text) <= 80 else text[:77] + '...'}"
 
 
-def _attributed(exc: RangeError, path, data, set_by: dict[str, str], label: str = "--set") -> ConfigError:
+def _attributed(
+    exc: RangeError, path, data, set_by: dict[str, str], label: str = "--set", simulating: bool = True
+) -> ConfigError:
     """``exc`` saying where its value came from: ``PATH: ...`` when the config file set the key (or, for a
-    key left at its default, when the file alone is out of range), ``... (from --set K=V)`` for an override."""
+    key left at its default, when the file alone is out of range), ``... (from --set K=V)`` for an override.
+    A rule between two keys names the one the user set (``RangeError.other``)."""
+    if exc.other is not None and exc.key not in set_by and exc.other[0] in set_by:
+        exc = RangeError(exc.other[1], exc.other[0])
     source = set_by.get(exc.key)
     if source is None:  # "sim.camera" names a section: the last of its keys that was set
         inside = [k for k in set_by if k.startswith(exc.key + ".")]
@@ -887,7 +915,7 @@ def _attributed(exc: RangeError, path, data, set_by: dict[str, str], label: str 
         alone = Config()
         _merge(alone, data)
         try:
-            _validate(alone)
+            _validate(alone, simulating)
         except RangeError:
             source = "file"
     if source == "file":

@@ -3765,3 +3765,30 @@ def test_list_scenes_refuses_a_scene_given_with_it(capsys):
     assert "--list-scenes lists the scenes and takes no scene (got 'extra')" in _one_line(capsys.readouterr().err)
     assert main(["simulate", "--list-scenes"]) == 0
     assert "warehouse" in capsys.readouterr().out
+
+
+def test_a_rate_above_the_physics_rate_names_the_key_the_user_set_and_both_values(tmp_path):
+    with pytest.raises(ConfigError) as err:
+        load_config(None, ["rate_hz=60"])
+    assert str(err.value) == (
+        "config key 'rate_hz' 60 must be <= sim.step_hz 50 when simulating (the simulated camera takes at most "
+        "one frame per physics step; raise sim.step_hz too) (from --set rate_hz=60)"
+    )
+    cfg_file = tmp_path / "c.yaml"
+    cfg_file.write_text("rate_hz: 60\n")
+    with pytest.raises(ConfigError, match=r"^.*c\.yaml: config key 'rate_hz' 60 must be <= sim\.step_hz 50"):
+        load_config(cfg_file)
+    with pytest.raises(ConfigError, match=r"'sim\.step_hz' 5 must be >= rate_hz 10 .*\(from --set sim\.step_hz=5\)$"):
+        load_config(None, ["sim.step_hz=5"])
+
+
+@pytest.mark.parametrize("override", ["rate_hz=60", "rate_hz=200", "sim.step_hz=5"])
+def test_a_command_that_simulates_nothing_is_not_refused_over_the_simulators_rate(override):
+    cfg = load_config(None, [override], simulating=False)  # process, inspect, onboard, ros2
+    assert cfg is not None
+    with pytest.raises(ConfigError):
+        load_config(None, [override])  # simulate, sitl, evaluate
+
+
+def test_process_runs_at_a_rate_above_the_simulators_physics_rate(tmp_path, capsys):
+    assert main(["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress", "--set", "rate_hz=60"]) == 0

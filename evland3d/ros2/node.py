@@ -86,12 +86,12 @@ def config_with(base_file, base_overrides, params: dict) -> Config:
     """The config of ``base_file`` + ``base_overrides`` + ROS parameters ``params`` ({key: value};
     "" for a null key), through ``load_config`` (same checks, same messages)."""
     overrides = list(base_overrides)
-    load_config(base_file, overrides)  # the file and --set alone: their errors say so
+    load_config(base_file, overrides, simulating=False)  # the file and --set alone: their errors say so
     for key, value in params.items():
         if value == "" or value is None:
             value = None
         overrides.append(f"{key}={yaml.safe_dump(value, default_flow_style=True).strip().removesuffix('...').strip()}")
-    return load_config(base_file, overrides, override_label="ROS parameter")
+    return load_config(base_file, overrides, override_label="ROS parameter", simulating=False)
 
 
 class EvlandNode:
@@ -133,7 +133,7 @@ class EvlandNode:
         """
         from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 
-        base = load_config(config_file, overrides)
+        base = load_config(config_file, overrides, simulating=False)
         self._base_file, self._base_overrides = config_file, list(overrides)
         defaults = flat_config(base)
         for k, v in DEFAULT_TOPICS.items():
