@@ -586,8 +586,9 @@ def refuse_outputs_over_inputs(
     (``RESULT_NAMES``, ``RECORDING_NAMES``, ...); ``whole`` (``--record``: a new recording fills the
     folder) also refuses a folder that holds an input anywhere in it.
 
-    Refused: an output file that is an input (same file, links resolved, a hard link too) or an
-    existing file of a source folder; an output folder that is a source folder, or one of whose result
+    Refused: an output file that is an input (same file, links resolved, a hard link too) or lies
+    inside a source folder (links resolved; a hard link of one of its files too); an output folder that
+    is a source folder or lies inside one (``--out REC/depth``: inputs are never modified), or one of whose result
     names is (or holds) an input; two outputs that are one file or folder, or an output at (or inside)
     a result name of an output folder (``--live-record OUT/frames.jsonl``). A path not given (None or
     "") is skipped.
@@ -608,12 +609,14 @@ def refuse_outputs_over_inputs(
             if _same_file(path, inp):
                 refuse(option, path, f"is an input of this run ({inp})")
         for src in src_dirs:
-            if os.path.lexists(path) and (_inside(path, src) or _linked_into(path, src)):
-                refuse(option, path, f"is a file of the source recording {src}")
+            if _inside(path, src) or (os.path.lexists(path) and _linked_into(path, src)):
+                refuse(option, path, f"lies inside the source recording {src}")
     for option, folder, names, whole in outs_folders:
         for inp in ins:
             if inp in src_dirs and _real(folder) == _real(inp):
                 refuse(option, folder, "is the source recording's folder")
+            if inp in src_dirs and _inside(folder, inp):  # results mixed into the recording's folders
+                refuse(option, folder, f"lies inside the source recording {inp}")
             if whole and (_same_file(inp, folder) or _inside(inp, folder)):
                 refuse(option, folder, f"holds an input of this run ({inp})")
             name = _at_a_result_name(inp, folder, names)

@@ -1210,6 +1210,15 @@ def _digest(folder: Path) -> dict:
         ["process", "{R}", "--out", "{R}"],
         ["process", "{R}", "--out", "{T}", "--config", "{T}/config.yaml"],
         ["inspect", "{R}", "--out", "{R}"],
+        # issue 14, third pass: an output inside the source recording mixes results into its folders
+        ["process", "{R}", "--out", "{R}/depth", "--no-progress"],
+        ["process", "{R}", "--out", "{R}/rgb", "--no-progress"],
+        ["process", "{R}", "--out", "{R}/sub", "--no-progress"],
+        ["process", "{R}", "--out", "{R}/depth/sub", "--no-progress"],
+        ["process", "{R}", "--out", "{DL}", "--no-progress"],  # a symbolic link to REC/depth
+        ["process", "{R}", "--out", "{T}/o", "--live-record", "{R}/new.mcap", "--no-progress"],
+        ["inspect", "{R}", "--out", "{R}/rgb"],
+        ["onboard", "--source", "{R}", "--dry-run", "--log", "{R}/new.jsonl"],
         ["simulate", "--record", "{T}", "--config", "{C}", "--out", "{T}/o"],
         ["sitl", "--out", "{T}", "--config", "{T}/trajectory.csv"],
         ["ros2", "--log", "{C}", "--config", "{C}"],
@@ -1223,7 +1232,8 @@ def test_an_output_that_is_an_input_of_the_run_is_one_line_and_the_input_is_unto
     (tmp_path / "trajectory.csv").write_text("belief: {tau: 0.9}\n")
     os.link(rec / "depth.txt", tmp_path / "link.txt")
     before = _digest(tmp_path)
-    names = {"R": rec, "C": conf, "T": tmp_path, "LINK": tmp_path / "link.txt"}
+    (tmp_path / "dl").symlink_to(rec / "depth")
+    names = {"R": rec, "C": conf, "T": tmp_path, "LINK": tmp_path / "link.txt", "DL": tmp_path / "dl"}
     with _within(30):
         assert main([a.format(**names) for a in argv]) == 2
     line = _one_line(capsys.readouterr().err)
@@ -1239,8 +1249,12 @@ def test_outputs_beside_the_inputs_are_allowed(tmp_path):
     conf.write_text("{}\n")
     refuse_outputs_over_inputs(
         [conf, rec],
-        [("--log", rec / "new.jsonl"), ("--live-record", tmp_path / "l.mcap")],
-        [("--out", rec / "runs", RESULT_NAMES), ("--out", tmp_path, RESULT_NAMES), ("--record", tmp_path / "r", None)],
+        [("--log", tmp_path / "new.jsonl"), ("--live-record", tmp_path / "l.mcap")],
+        [
+            ("--out", tmp_path / "runs", RESULT_NAMES),
+            ("--out", tmp_path, RESULT_NAMES),
+            ("--record", tmp_path / "r", None),
+        ],
     )
 
 
