@@ -13,6 +13,10 @@ Both raise or return plain text; each caller wraps it in its own typed error (``
 ``ConfigError``, ``LinkError``) naming the file.
 
 - ``loads_json(text)``: every JSON input is parsed by it, refusing a key given twice (``DuplicateKey``).
+- ``FolderLock(path, exclusive)``: an ``flock`` on a folder's own descriptor (no file is created in it:
+  an input is never modified). Every reader of a recording folder holds it shared while it reads
+  (``io/registry.open_source``); a run folder (``outputs.RunFolder``: ``simulate --record``) holds it
+  exclusive, so a recording is never rewritten under a running reader, nor read while it is written.
 """
 
 from __future__ import annotations
@@ -140,6 +144,42 @@ def one_line(text: str) -> str:
     if text.isprintable():
         return text
     return "".join(c if c.isprintable() or c == " " else c.encode("unicode_escape").decode("ascii") for c in text)
+
+
+class FolderInUse(Exception):
+    """``FolderLock`` could not be taken: another process holds a conflicting lock on the folder."""
+
+
+class FolderLock:
+    """An ``flock`` on ``path``'s own descriptor (a folder): shared (readers) or exclusive (a run writing it).
+
+    Raises ``FolderInUse`` when another process holds a conflicting one; where the file system cannot
+    lock (``ENOLCK``, ``EINVAL``, ...) nothing is held and nothing refused. Released by ``close`` or
+    when the object is collected (the descriptor closes). The one definition: ``open_source`` and
+    ``outputs.RunFolder`` use it."""
+
+    def __init__(self, path: str | os.PathLike, exclusive: bool = False):
+        import fcntl
+
+        self.fd: int | None = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+        try:
+            fcntl.flock(self.fd, (fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH) | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self.close()
+            raise FolderInUse(os.fspath(path)) from None
+        except OSError:  # no locking here (a network file system): read or write as before
+            self.close()
+
+    def close(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:
+            pass
 
 
 class DuplicateKey(ValueError):

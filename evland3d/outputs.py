@@ -12,7 +12,9 @@
   naming it, before anything is removed. Other files in the folder are left alone. A recording's
   folder (``simulate --record``) follows the same rule with ``RECORDING_NAMES``: a
   new recording never lists an earlier one's images or lines; ``evaluate --out`` with
-  ``EVALUATION_NAMES``, ``sitl --out`` with ``SITL_NAMES``.
+  ``EVALUATION_NAMES``, ``sitl --out`` with ``SITL_NAMES``. The folder itself is also locked exclusive
+  (``inputs.FolderLock``, before anything is created in it): a recording that a running command reads
+  (``open_source`` holds it shared) is refused, not rewritten under the reader.
 - ``write_atomic(path, data)`` writes a temporary file in the same folder, fsyncs
   it and renames it over ``path`` (``os.replace``): a reader sees the old file or
   the whole new one, never a part. Every whole-file result goes through it (JSON,
@@ -438,6 +440,33 @@ class JsonLines(LineFile):
         self.write_line(json.dumps(obj, default=self._default))
 
 
+def _lock_the_folder(path: Path, option: str):
+    """``inputs.FolderLock`` exclusive on a run folder: refused in one line while a reader holds it shared
+    (``open_source``) or another run holds it; taken before anything is created in the folder."""
+    import fcntl
+
+    from evland3d.inputs import FolderInUse, FolderLock
+
+    try:
+        return FolderLock(path, exclusive=True)
+    except FolderInUse:
+        pass
+    except OSError as exc:
+        raise output_error(path, exc, "cannot lock the output folder") from None
+    try:  # a writer holds its lock file too; a reader holds none
+        with open(path / LOCK_NAME, "rb") as lock:
+            fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+            raise OutputError(
+                f"{path}: another evland3d run is writing into this folder (give another {option})"
+            ) from None
+    kind = "recording" if option == "--record" else "folder"
+    raise OutputError(
+        f"{path}: a running evland3d command is reading this {kind} (give another {option}, or wait for it to end)"
+    )
+
+
 class RunFolder:
     """A run's output folder, locked for the run's lifetime and cleared of an earlier run's results.
 
@@ -455,15 +484,17 @@ class RunFolder:
         self.path = make_folder(path, what)
         self._names = names
         self._option = option
+        self._lock = None
+        self._folder_lock = _lock_the_folder(self.path, option)  # before anything is created in it
         try:
             self._lock = open(self.path / LOCK_NAME, "a+b")
         except OSError as exc:
+            self.close()
             raise output_error(self.path, exc, "cannot write the results") from None
         try:
             fcntl.flock(self._lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as exc:
-            self._lock.close()
-            self._lock = None
+            self.close()
             if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
                 raise OutputError(
                     f"{self.path}: another evland3d run is writing into this folder (give another {option})"
@@ -510,7 +541,10 @@ class RunFolder:
         return self.path / name
 
     def close(self) -> None:
-        if self._lock is not None:
+        if getattr(self, "_folder_lock", None) is not None:
+            self._folder_lock.close()  # type: ignore[union-attr]
+            self._folder_lock = None
+        if getattr(self, "_lock", None) is not None:
             self._lock.close()  # releases the flock
             self._lock = None
 

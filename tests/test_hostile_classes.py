@@ -3806,3 +3806,66 @@ def test_a_command_that_simulates_nothing_is_not_refused_over_the_simulators_rat
 
 def test_process_runs_at_a_rate_above_the_simulators_physics_rate(tmp_path, capsys):
     assert main(["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress", "--set", "rate_hz=60"]) == 0
+
+
+# --- issue 14, third pass: a recording is never rewritten under a running reader ----------------------------
+
+
+def test_a_recording_being_read_is_refused_to_a_recorder_and_left_whole(tmp_path, capsys):
+    rec = _tum_copy(tmp_path)
+    before = _digest(rec)
+    reader = open_source(str(rec))  # what process / inspect / onboard hold while they read
+    try:
+        argv = ["simulate", "warehouse", "--out", str(tmp_path / "s"), "--record", str(rec)]
+        assert main([*argv, "--set", "sim.duration_limit_s=1"]) == 2
+        line = _one_line(capsys.readouterr().err)
+        assert line == (
+            f"evland3d: error: {rec}: a running evland3d command is reading this recording "
+            "(give another --record, or wait for it to end)"
+        ), line
+        assert _digest(rec) == before
+    finally:
+        reader.close()
+        del reader
+    from evland3d.outputs import RECORDING_NAMES, RunFolder
+
+    with RunFolder(rec, clear=False, names=RECORDING_NAMES, option="--record"):  # the reader gone: free again
+        pass
+
+
+@pytest.mark.parametrize("kind", ["tum", "clouds", "ros2-bag"])
+def test_a_recording_being_written_is_refused_to_every_reader(tmp_path, kind):
+    from evland3d.outputs import RECORDING_NAMES, RunFolder
+
+    rec = _tum_copy(tmp_path)
+    if kind == "clouds":
+        rec = tmp_path / "clouds"
+        rec.mkdir()
+        (rec / "a.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nend_header\n")
+    elif kind == "ros2-bag":
+        rec = tmp_path / "bag"
+        rec.mkdir()
+        (rec / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+    with (
+        RunFolder(rec, clear=False, names=RECORDING_NAMES, option="--record"),
+        pytest.raises(SourceError, match=r"an evland3d run is writing this recording \(wait for it to end"),
+    ):
+        open_source(str(rec))
+
+
+def test_readers_share_a_recording(tmp_path):
+    rec = _tum_copy(tmp_path)
+    first, second = open_source(str(rec)), open_source(str(rec))  # two `process` runs of one recording
+    assert first is not second
+    first.close()
+    second.close()
+
+
+def test_every_reader_of_a_folder_takes_the_one_folder_lock():
+    """``open_source`` is the one entry point of the readers; the lock is ``inputs.FolderLock``, used by it and
+    by ``outputs.RunFolder`` only."""
+    users = []
+    for path in (ROOT / "evland3d").rglob("*.py"):
+        if "FolderLock(" in path.read_text() and path.name != "inputs.py":
+            users.append(path.relative_to(ROOT).as_posix())
+    assert sorted(users) == ["evland3d/io/registry.py", "evland3d/outputs.py"]

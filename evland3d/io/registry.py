@@ -47,6 +47,43 @@ def open_source(
         return RealSenseLiveReader(rs_cfg if rs_cfg is not None else RealSenseConfig())
     p = Path(source)
     why = file_problem(p)
+    if why == "is a folder":  # a recording folder: held shared while it is read (no recorder rewrites it)
+        lock = _read_lock(p)
+        try:
+            reader = _open_path(p, why, rate_hz, load_color, rs_cfg, via_librealsense, io_cfg)
+        except BaseException:
+            if lock is not None:
+                lock.close()
+            raise
+        reader._folder_lock = lock  # released with the reader
+        return reader
+    return _open_path(p, why, rate_hz, load_color, rs_cfg, via_librealsense, io_cfg)
+
+
+def _read_lock(p: Path):
+    """The shared lock every reader of a recording folder holds (``inputs.FolderLock``); one line if a run
+    is writing the folder (``simulate --record``)."""
+    from evland3d.inputs import FolderInUse, FolderLock
+
+    try:
+        return FolderLock(p)
+    except FolderInUse:
+        raise SourceError(
+            f"{p}: an evland3d run is writing this recording (wait for it to end, or read a copy)"
+        ) from None
+    except OSError:  # cannot be opened as a folder: the checks below name why
+        return None
+
+
+def _open_path(
+    p: Path,
+    why: str | None,
+    rate_hz: float,
+    load_color: bool,
+    rs_cfg: RealSenseConfig | None,
+    via_librealsense: bool,
+    io_cfg: IoConfig | None,
+) -> Reader:
     if why == "not found":
         raise SourceError(f"{p}: no such file or folder")
     if why is not None and not why.startswith("is a"):  # a broken link, a folder on the way not searchable
