@@ -293,8 +293,9 @@ def test_yaml_1_1_exponent_floats_are_numbers(tmp_path):
     "path, needle", [("/dev/null", None), ("/dev/zero", "1 MiB"), ("dir", "folder"), ("dangling", "not found")]
 )
 def test_config_paths_that_are_not_config_files(tmp_path, capsys, path, needle):
-    if path == "dir":
-        path = str(tmp_path)
+    if path == "dir":  # beside --out, not holding it (an output inside an input folder is refused first)
+        (tmp_path / "cfgdir").mkdir()
+        path = str(tmp_path / "cfgdir")
     elif path == "dangling":
         (tmp_path / "l.yaml").symlink_to(tmp_path / "gone")
         path = str(tmp_path / "l.yaml")
