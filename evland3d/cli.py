@@ -15,6 +15,7 @@ from pathlib import Path
 
 from evland3d.cli_parser import build_parser
 from evland3d.errors import EvlandError
+from evland3d.inputs import one_line
 from evland3d.outputs import EVALUATION_NAMES, RECORDING_NAMES, RESULT_NAMES, SITL_NAMES
 
 log = logging.getLogger("evland3d")
@@ -141,7 +142,7 @@ def _cmd_evaluate(args) -> int:
         for name, case in CASES.items():
             print(f"{name:14s} {case.what}")
         return 0
-    cases = args.cases.split(",") if args.cases else (QUICK_CASES if args.quick else list(CASES))
+    cases = args.cases if args.cases is not None else (QUICK_CASES if args.quick else list(CASES))
     seeds = list(range(2 if args.quick else args.seeds))
     frames = min(args.frames, 60) if args.quick else args.frames
     if args.scheduler is not None and args.engine != "dask":
@@ -191,7 +192,7 @@ def _cmd_process(args) -> int:
 
     out = Path(args.out) if args.out else Path("runs") / (Path(args.source).resolve().name or "run")
     _refuse_outputs_over_inputs(args, out=out)
-    cfg = load_config(args.config, args.overrides)
+    cfg = load_config(args.config, args.overrides, simulating=False)
     wants_color = args.report or args.live is not None or args.live_record is not None
     reader = open_source(args.source, rate_hz=cfg.rate_hz, rs_cfg=cfg.realsense, load_color=wants_color, io_cfg=cfg.io)
     collector = None
@@ -348,10 +349,14 @@ def _cmd_simulate(args) -> int:
     from evland3d.sim import scenes
 
     if args.list_scenes:
+        if args.scene is not None:
+            raise EvlandError(f"--list-scenes lists the scenes and takes no scene (got '{args.scene}')")
         for name in sorted(scenes.SCENE_BUILDERS):
             doc = (scenes.SCENE_BUILDERS[name].__doc__ or "").strip().splitlines()
             print(f"{name:24s} {doc[0] if doc else ''}")
         return 0
+    if args.scene is None:
+        args.scene = "warehouse"
     out = Path(args.out) if args.out else Path("runs") / f"sim_{Path(args.scene).stem}_{args.seed}"
     _refuse_outputs_over_inputs(args, out=out)
     cfg = load_config(args.config, args.overrides)
@@ -479,7 +484,7 @@ def _cmd_inspect(args) -> int:
         raise EvlandError(f"--frame expects a frame index >= 0, got {args.frame}")
     out = Path(args.out) if args.out else Path("runs") / f"inspect_{Path(args.source).resolve().name or 'run'}"
     _refuse_outputs_over_inputs(args, out=out)
-    cfg = load_config(args.config, args.overrides)
+    cfg = load_config(args.config, args.overrides, simulating=False)
     lines, _ = run_inspect(args.source, cfg, args.frame, out)
     print("\n".join(lines))
     return 0
@@ -492,7 +497,7 @@ def _cmd_onboard(args) -> int:
     from evland3d.onboard import run_onboard
 
     _refuse_outputs_over_inputs(args)
-    cfg = load_config(args.config, args.overrides)
+    cfg = load_config(args.config, args.overrides, simulating=False)
     if args.mavlink is None and not args.dry_run:
         raise EvlandError("--mavlink URL is required (or --dry-run to run without a flight controller)")
     reader = open_source(args.source, rate_hz=cfg.rate_hz, load_color=True, rs_cfg=cfg.realsense, io_cfg=cfg.io)
@@ -563,7 +568,7 @@ def _main(argv: list[str] | None) -> int:
             raise
         return code
     except EvlandError as exc:
-        sys.stderr.write(f"evland3d: error: {exc}\n")
+        sys.stderr.write(f"evland3d: error: {one_line(str(exc))}\n")
         return 2
     except KeyboardInterrupt:
         sys.stderr.write("evland3d: interrupted\n")
@@ -576,7 +581,7 @@ def _main(argv: list[str] | None) -> int:
             return _unexpected()
         # last resort for a writer that did not report its own fault: one line, what was written kept
         name = exc.filename or ("<stdout>" if _raised_by_a_print(exc) else "an output file")
-        sys.stderr.write(f"evland3d: error: {name}: {exc.strerror}\n")
+        sys.stderr.write(f"evland3d: error: {one_line(f'{name}: {exc.strerror}')}\n")
         _stdout_to_devnull()
         return 2
     except Exception:

@@ -11,7 +11,9 @@ class _Parser(argparse.ArgumentParser):
     """argparse that reports bad options as one ``evland3d: error: ...`` line, exit 2."""
 
     def error(self, message):  # noqa: D401
-        sys.stderr.write(f"evland3d: error: {message}\n")
+        from evland3d.inputs import one_line
+
+        sys.stderr.write(f"evland3d: error: {one_line(message)}\n")
         sys.exit(2)
 
 
@@ -34,6 +36,23 @@ def _count(text: str) -> int:
     if not 0 <= value <= 10_000:
         raise argparse.ArgumentTypeError(f"expected a whole number in [0, 10000], got '{text}'")
     return value
+
+
+def _comma_list():
+    """A comma-separated list of names (``--cases a,b``): an empty list or an empty item is refused.
+
+    The one parser of every comma-list option: ``--cases ''`` ran the whole suite and ``--cases a,``
+    named an empty case."""
+
+    def parse(text: str) -> list[str]:
+        items = [item.strip() for item in text.split(",")]
+        if not text.strip():
+            raise argparse.ArgumentTypeError("the list is empty (give one or more names, comma-separated)")
+        if "" in items:
+            raise argparse.ArgumentTypeError(f"an empty item in '{text}' (a comma too many?)")
+        return items
+
+    return parse
 
 
 def _at_most(limit: int):
@@ -137,7 +156,7 @@ def _add_simulate_parser(sub, common) -> None:
     sm.add_argument(
         "scene",
         nargs="?",
-        default="warehouse",
+        default=None,  # warehouse, set by the command: --list-scenes refuses a scene given to it
         help="a built-in scene name (see --list-scenes) or a mesh file (PLY/OBJ/STL/GLB, +z up, "
         "metres); default: warehouse",
     )
@@ -312,7 +331,9 @@ def _add_evaluate_parser(sub, common) -> None:
         help="score the full method, its ablations and the PX4 baseline on a simulated scene suite",
     )
     ev.add_argument("--out", default="runs/evaluate", help="output folder (default: runs/evaluate)")
-    ev.add_argument("--cases", default=None, help="comma-separated cases (default: all; see --list-cases)")
+    ev.add_argument(
+        "--cases", type=_comma_list(), default=None, help="comma-separated cases (default: all; see --list-cases)"
+    )
     ev.add_argument("--seeds", type=_at_most(10_000), default=10, help="seeds 0..N-1 per case (default 10)")
     ev.add_argument(
         "--frames", type=_at_most(1_000_000), default=150, help="search frames per run (10 Hz; default 150)"

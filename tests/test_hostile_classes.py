@@ -1210,6 +1210,15 @@ def _digest(folder: Path) -> dict:
         ["process", "{R}", "--out", "{R}"],
         ["process", "{R}", "--out", "{T}", "--config", "{T}/config.yaml"],
         ["inspect", "{R}", "--out", "{R}"],
+        # issue 14, third pass: an output inside the source recording mixes results into its folders
+        ["process", "{R}", "--out", "{R}/depth", "--no-progress"],
+        ["process", "{R}", "--out", "{R}/rgb", "--no-progress"],
+        ["process", "{R}", "--out", "{R}/sub", "--no-progress"],
+        ["process", "{R}", "--out", "{R}/depth/sub", "--no-progress"],
+        ["process", "{R}", "--out", "{DL}", "--no-progress"],  # a symbolic link to REC/depth
+        ["process", "{R}", "--out", "{T}/o", "--live-record", "{R}/new.mcap", "--no-progress"],
+        ["inspect", "{R}", "--out", "{R}/rgb"],
+        ["onboard", "--source", "{R}", "--dry-run", "--log", "{R}/new.jsonl"],
         ["simulate", "--record", "{T}", "--config", "{C}", "--out", "{T}/o"],
         ["sitl", "--out", "{T}", "--config", "{T}/trajectory.csv"],
         ["ros2", "--log", "{C}", "--config", "{C}"],
@@ -1223,7 +1232,8 @@ def test_an_output_that_is_an_input_of_the_run_is_one_line_and_the_input_is_unto
     (tmp_path / "trajectory.csv").write_text("belief: {tau: 0.9}\n")
     os.link(rec / "depth.txt", tmp_path / "link.txt")
     before = _digest(tmp_path)
-    names = {"R": rec, "C": conf, "T": tmp_path, "LINK": tmp_path / "link.txt"}
+    (tmp_path / "dl").symlink_to(rec / "depth")
+    names = {"R": rec, "C": conf, "T": tmp_path, "LINK": tmp_path / "link.txt", "DL": tmp_path / "dl"}
     with _within(30):
         assert main([a.format(**names) for a in argv]) == 2
     line = _one_line(capsys.readouterr().err)
@@ -1239,8 +1249,12 @@ def test_outputs_beside_the_inputs_are_allowed(tmp_path):
     conf.write_text("{}\n")
     refuse_outputs_over_inputs(
         [conf, rec],
-        [("--log", rec / "new.jsonl"), ("--live-record", tmp_path / "l.mcap")],
-        [("--out", rec / "runs", RESULT_NAMES), ("--out", tmp_path, RESULT_NAMES), ("--record", tmp_path / "r", None)],
+        [("--log", tmp_path / "new.jsonl"), ("--live-record", tmp_path / "l.mcap")],
+        [
+            ("--out", tmp_path / "runs", RESULT_NAMES),
+            ("--out", tmp_path, RESULT_NAMES),
+            ("--record", tmp_path / "r", None),
+        ],
     )
 
 
@@ -3701,3 +3715,157 @@ def test_no_output_of_a_run_is_one_of_its_inputs_or_another_of_its_outputs(tmp_p
     assert line.startswith("evland3d: error: --"), (argv, line)
     assert "give another path" in line or "give two different" in line, line
     assert _listing(tmp_path) == before, argv
+
+
+# --- issue 14, third pass: an error line is one line, whatever the path holds -----------------------------
+
+
+@pytest.mark.parametrize("char", ["\n", "\r", "\x1b", "\t"])
+def test_an_error_naming_a_path_with_a_control_character_is_one_line(tmp_path, capsys, char):
+    rec = tmp_path / f"nl{char}name"
+    shutil.copytree(SAMPLE, rec)
+    (rec / "camera.json").write_text("garbage\n")
+    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.endswith("\n") and char not in err[:-1], repr(err)
+    escaped = char.encode("unicode_escape").decode()
+    assert f"nl{escaped}name/camera.json: not valid JSON" in err, err
+
+
+def test_the_parsers_error_is_one_line_too(capsys):
+    assert main(["process", str(SAMPLE), "--no-such\noption"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "\\n" in err, repr(err)
+
+
+@pytest.mark.parametrize(
+    ("value", "says"),
+    [
+        ("", "argument --cases: the list is empty"),
+        (" ", "argument --cases: the list is empty"),
+        ("warehouse,", "argument --cases: an empty item in 'warehouse,'"),
+        (",", "argument --cases: an empty item in ','"),
+        ("warehouse,,flat", "argument --cases: an empty item"),
+    ],
+)
+def test_an_empty_comma_list_or_an_empty_item_is_one_line_and_nothing_runs(tmp_path, capsys, value, says):
+    assert main(["evaluate", "--cases", value, "--out", str(tmp_path / "oe")]) == 2
+    assert says in _one_line(capsys.readouterr().err)
+    assert not (tmp_path / "oe").exists()
+
+
+@pytest.mark.parametrize(
+    ("override", "got"),
+    [
+        ("belief.tau=-0.0", "got -0.0"),
+        ("belief.tau=-1", "got -1"),
+        ("belief.b0=1", "got 1"),
+        ("ibvs.v_xy_max_mps=9", "got 9"),
+        ("grid.recenter_m=1e6", "got 1000000.0"),
+        ("search.speed_mps=7", "got 7"),
+        ("crosscheck.min_coverage=2", "got 2"),
+    ],
+)
+def test_every_range_error_shows_the_value_it_got(override, got):
+    with pytest.raises(ConfigError) as err:
+        load_config(None, [override])
+    message = str(err.value)
+    assert got in message and f"(from --set {override})" in message, message
+    assert "must be" in message, message
+
+
+def test_list_scenes_refuses_a_scene_given_with_it(capsys):
+    assert main(["simulate", "--list-scenes", "extra"]) == 2
+    assert "--list-scenes lists the scenes and takes no scene (got 'extra')" in _one_line(capsys.readouterr().err)
+    assert main(["simulate", "--list-scenes"]) == 0
+    assert "warehouse" in capsys.readouterr().out
+
+
+def test_a_rate_above_the_physics_rate_names_the_key_the_user_set_and_both_values(tmp_path):
+    with pytest.raises(ConfigError) as err:
+        load_config(None, ["rate_hz=60"])
+    assert str(err.value) == (
+        "config key 'rate_hz' 60 must be <= sim.step_hz 50 when simulating (the simulated camera takes at most "
+        "one frame per physics step; raise sim.step_hz too) (from --set rate_hz=60)"
+    )
+    cfg_file = tmp_path / "c.yaml"
+    cfg_file.write_text("rate_hz: 60\n")
+    with pytest.raises(ConfigError, match=r"^.*c\.yaml: config key 'rate_hz' 60 must be <= sim\.step_hz 50"):
+        load_config(cfg_file)
+    with pytest.raises(ConfigError, match=r"'sim\.step_hz' 5 must be >= rate_hz 10 .*\(from --set sim\.step_hz=5\)$"):
+        load_config(None, ["sim.step_hz=5"])
+
+
+@pytest.mark.parametrize("override", ["rate_hz=60", "rate_hz=200", "sim.step_hz=5"])
+def test_a_command_that_simulates_nothing_is_not_refused_over_the_simulators_rate(override):
+    cfg = load_config(None, [override], simulating=False)  # process, inspect, onboard, ros2
+    assert cfg is not None
+    with pytest.raises(ConfigError):
+        load_config(None, [override])  # simulate, sitl, evaluate
+
+
+def test_process_runs_at_a_rate_above_the_simulators_physics_rate(tmp_path, capsys):
+    assert main(["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress", "--set", "rate_hz=60"]) == 0
+
+
+# --- issue 14, third pass: a recording is never rewritten under a running reader ----------------------------
+
+
+def test_a_recording_being_read_is_refused_to_a_recorder_and_left_whole(tmp_path, capsys):
+    rec = _tum_copy(tmp_path)
+    before = _digest(rec)
+    reader = open_source(str(rec))  # what process / inspect / onboard hold while they read
+    try:
+        argv = ["simulate", "warehouse", "--out", str(tmp_path / "s"), "--record", str(rec)]
+        assert main([*argv, "--set", "sim.duration_limit_s=1"]) == 2
+        line = _one_line(capsys.readouterr().err)
+        assert line == (
+            f"evland3d: error: {rec}: a running evland3d command is reading this recording "
+            "(give another --record, or wait for it to end)"
+        ), line
+        assert _digest(rec) == before
+    finally:
+        reader.close()
+        del reader
+    from evland3d.outputs import RECORDING_NAMES, RunFolder
+
+    with RunFolder(rec, clear=False, names=RECORDING_NAMES, option="--record"):  # the reader gone: free again
+        pass
+
+
+@pytest.mark.parametrize("kind", ["tum", "clouds", "ros2-bag"])
+def test_a_recording_being_written_is_refused_to_every_reader(tmp_path, kind):
+    from evland3d.outputs import RECORDING_NAMES, RunFolder
+
+    rec = _tum_copy(tmp_path)
+    if kind == "clouds":
+        rec = tmp_path / "clouds"
+        rec.mkdir()
+        (rec / "a.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nend_header\n")
+    elif kind == "ros2-bag":
+        rec = tmp_path / "bag"
+        rec.mkdir()
+        (rec / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+    with (
+        RunFolder(rec, clear=False, names=RECORDING_NAMES, option="--record"),
+        pytest.raises(SourceError, match=r"an evland3d run is writing this recording \(wait for it to end"),
+    ):
+        open_source(str(rec))
+
+
+def test_readers_share_a_recording(tmp_path):
+    rec = _tum_copy(tmp_path)
+    first, second = open_source(str(rec)), open_source(str(rec))  # two `process` runs of one recording
+    assert first is not second
+    first.close()
+    second.close()
+
+
+def test_every_reader_of_a_folder_takes_the_one_folder_lock():
+    """``open_source`` is the one entry point of the readers; the lock is ``inputs.FolderLock``, used by it and
+    by ``outputs.RunFolder`` only."""
+    users = []
+    for path in (ROOT / "evland3d").rglob("*.py"):
+        if "FolderLock(" in path.read_text() and path.name != "inputs.py":
+            users.append(path.relative_to(ROOT).as_posix())
+    assert sorted(users) == ["evland3d/io/registry.py", "evland3d/outputs.py"]
