@@ -149,11 +149,44 @@ def _no_repeated_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     return obj
 
 
-def loads_json(text: str | bytes) -> Any:
+class TooDeep(ValueError):
+    """A JSON text nests arrays / objects deeper than its reader allows."""
+
+
+def json_depth(text: str) -> int:
+    """The deepest nesting of ``[`` / ``{`` in JSON ``text`` (brackets inside strings not counted); linear."""
+    depth = deepest = 0
+    in_string = escaped = False
+    for ch in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in "]}":
+            depth = max(depth - 1, 0)
+    return deepest
+
+
+def loads_json(text: str | bytes, max_depth: int | None = None) -> Any:
     """``json.loads`` for every JSON input: an object naming a key twice raises ``DuplicateKey``.
 
     The standard parser keeps the last value silently (a second ``intrinsic_matrix`` moved the
-    landing site; a second ``depth_scale`` showed as "no valid depth"). Other errors are
-    ``json.JSONDecodeError`` (a ``ValueError``) or ``RecursionError`` as from ``json.loads``.
+    landing site; a second ``depth_scale`` showed as "no valid depth"). ``max_depth``: a text nesting
+    deeper raises ``TooDeep`` before it is parsed (60,000 ``[`` made ``json.loads`` raise
+    ``RecursionError``). Other errors are ``json.JSONDecodeError`` (a ``ValueError``) or
+    ``RecursionError`` as from ``json.loads``.
     """
+    if max_depth is not None:
+        as_text = text.decode("utf-8", "replace") if isinstance(text, bytes) else text
+        deepest = json_depth(as_text)
+        if deepest > max_depth:
+            raise TooDeep(f"nested {deepest} deep (at most {max_depth})")
     return json.loads(text, object_pairs_hook=_no_repeated_keys)

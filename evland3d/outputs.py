@@ -39,6 +39,7 @@ import errno
 import io
 import json
 import logging
+import math
 import os
 import shutil
 import tempfile
@@ -427,15 +428,40 @@ class LineFile:
         self.close()
 
 
+def finite_or_null(value):
+    """``value`` with every non-finite float (NaN, +-inf) in it, at any depth, made None (JSON ``null``)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_or_null(v) for v in value]
+    return value
+
+
 class JsonLines(LineFile):
-    """``LineFile`` of one JSON object per line; ``default`` as for ``json.dumps`` (values JSON cannot hold)."""
+    """``LineFile`` of one JSON object per line; ``default`` as for ``json.dumps`` (values JSON cannot hold).
+
+    Every line is valid JSON: a non-finite number is written ``null`` (``json.dumps`` wrote ``NaN``,
+    which no JSON reader takes: a clock made NaN by a bad ``sitl://`` speed-up made every line of the
+    onboard log unreadable).
+    """
 
     def __init__(self, path: str | Path, mode: str = "w", what: str = "", default=None):
         super().__init__(path, mode, what)
         self._default = default
 
+    def _default_finite(self, value):
+        if self._default is None:
+            raise TypeError(f"Object of type {type(value).__name__} is not JSON serializable")
+        return finite_or_null(self._default(value))
+
     def write(self, obj: dict) -> None:
-        self.write_line(json.dumps(obj, default=self._default))
+        try:
+            line = json.dumps(obj, default=self._default, allow_nan=False)
+        except ValueError:  # a NaN or an infinity somewhere in it
+            line = json.dumps(finite_or_null(obj), default=self._default_finite, allow_nan=False)
+        self.write_line(line)
 
 
 class RunFolder:

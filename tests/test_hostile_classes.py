@@ -3701,3 +3701,153 @@ def test_no_output_of_a_run_is_one_of_its_inputs_or_another_of_its_outputs(tmp_p
     assert line.startswith("evland3d: error: --"), (argv, line)
     assert "give another path" in line or "give two different" in line, line
     assert _listing(tmp_path) == before, argv
+
+
+# -- the sitl:// camera's messages, every field checked in one place (issue 14, third pass) ------
+
+
+def _fake_sitl_camera(hello: bytes, frames: list[bytes]) -> int:
+    """A loopback server that sends ``hello`` then ``frames`` (each answered) to one client; its port."""
+    import socket
+    import threading
+
+    server = socket.create_server(("127.0.0.1", 0))
+
+    def serve():
+        client, _ = server.accept()
+        with client:
+            try:
+                client.sendall(hello)
+                for f in frames:
+                    client.sendall(f)
+                    client.settimeout(5)
+                    client.recv(1)
+            except OSError:
+                pass
+        server.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    return server.getsockname()[1]
+
+
+def _hello(**changes) -> dict:
+    from evland3d.io.sitl import PROTOCOL
+
+    h = {"protocol": PROTOCOL, "intrinsics": [64, 48, 50.0, 50.0, 32.0, 24.0], "lockstep": True}
+    h.update({"speedup": 1.0, "rate_hz": 10.0, "time_s": 0.0, "scene": "x"})
+    h.update(changes)
+    return h
+
+
+def _frame_bytes(**changes) -> bytes:
+    import struct
+
+    T = np.eye(4)
+    T[2, 3] = 4.0
+    head = {"index": 0, "timestamp": 0.1, "T_world_cam": T.ravel().tolist(), "has_color": False}
+    head.update(changes)
+    data = json.dumps(head).encode()
+    return struct.pack("<I", len(data)) + data + np.full((48, 64), 4.0, "<f4").tobytes()
+
+
+def _raw(text: str) -> bytes:
+    import struct
+
+    data = text.encode()
+    return struct.pack("<I", len(data)) + data
+
+
+@pytest.mark.parametrize(
+    "change, why",
+    [
+        ({"index": "abc"}, "index is 'abc', not an integer"),
+        ({"index": 1e300}, "index is 1e+300, not an integer"),
+        ({"index": -1}, "index = -1 is outside"),
+        ({"timestamp": float("nan")}, "timestamp is nan, not a finite number"),
+        ({"timestamp": "x"}, "timestamp is 'x', not a number"),
+        ({"has_color": "no"}, "has_color is 'no', not true or false"),
+        ({"T_world_cam": [1.0] * 16}, "T_world_cam is not a rigid transform"),
+        ({"T_world_cam": [float("inf")] * 16}, "T_world_cam is inf"),
+        ({"T_world_cam": 3}, "T_world_cam is not a list of 16 numbers"),
+        ({"index": None}, "index is None"),
+    ],
+)
+def test_a_malformed_sitl_frame_header_is_a_source_error_naming_the_field(change, why):
+    """``"index": "abc"`` was read outside the reader's try: a 27-line ValueError traceback killed the companion."""
+    from evland3d.io.sitl import SitlReader, pack_message
+
+    port = _fake_sitl_camera(pack_message(_hello()), [_frame_bytes(**change)])
+    reader = SitlReader(f"sitl://127.0.0.1:{port}", frame_timeout_s=5)
+    try:
+        with pytest.raises(SourceError, match="malformed frame from the simulator: ") as err:
+            next(iter(reader.frames()))
+        assert why in str(err.value) and "\n" not in str(err.value)
+    finally:
+        reader.close()
+
+
+@pytest.mark.parametrize(
+    "hello, why",
+    [
+        (_raw("[" * 60000), "nested 60000 deep"),  # was a RecursionError traceback
+        (_raw('{"a": ' * 5 + "1" + "}" * 5), "nested 5 deep"),
+        (_hello(intrinsics=[64, 48, -50.0, 50.0, 32.0, 24.0]), "focal lengths must be > 0"),  # was flown
+        (_hello(intrinsics=[64, 48, float("nan"), 50.0, 32.0, 24.0]), "fx is nan"),
+        (_hello(intrinsics=[64, 48, 5000.0, 5000.0, 32.0, 24.0]), "field of view"),
+        (_hello(intrinsics=[True, True, 50.0, 50.0, 0.5, 0.5]), "width is True, not an integer"),
+        (_hello(intrinsics=[64.9, 48.9, 50.0, 50.0, 32.0, 24.0]), "width is 64.9"),
+        (_hello(intrinsics=[5000, 5000, 50.0, 50.0, 32.0, 24.0]), "image size 5000x5000"),
+        (_hello(intrinsics="abcdef"), "not [w, h, fx, fy, cx, cy]"),
+        (_hello(speedup=float("inf"), lockstep=False), "speedup is inf"),  # was a NaN clock, NaN in the log
+        (_hello(speedup=1e3), "speedup = 1000 is outside [0.01, 100]"),
+        (_hello(rate_hz=float("nan")), "rate_hz is nan"),
+        (_hello(rate_hz=0), "rate_hz = 0 is outside"),
+        (_hello(time_s=-1.0), "time_s = -1 is outside"),
+        (_hello(lockstep="yes"), "lockstep is 'yes'"),
+        (_hello(scene=7), "scene is 7"),
+    ],
+)
+def test_a_sitl_hello_is_checked_like_every_camera_model(hello, why):
+    from evland3d.io.sitl import SitlReader, pack_message
+
+    port = _fake_sitl_camera(hello if isinstance(hello, bytes) else pack_message(hello), [])
+    with pytest.raises(SourceError) as err:
+        SitlReader(f"sitl://127.0.0.1:{port}")
+    assert why in str(err.value) and "\n" not in str(err.value)
+
+
+def test_the_sitl_speedup_range_is_one_definition():
+    from evland3d.io import sitl as wire
+    from evland3d.sim import sitl as server
+
+    assert server.SPEEDUP_RANGE is wire.SPEEDUP_RANGE
+
+
+def test_a_malformed_sitl_frame_fails_the_companion_with_one_line_and_exit_2(tmp_path, capsys):
+    """The CLI: one line, exit 2, the failsafe's record in the log (was exit 1 after a traceback)."""
+    from evland3d.io.sitl import pack_message
+
+    port = _fake_sitl_camera(pack_message(_hello()), [_frame_bytes(index="abc")])
+    log_path = tmp_path / "x.jsonl"
+    rc = main(["onboard", "--source", f"sitl://127.0.0.1:{port}", "--dry-run", "--log", str(log_path)])
+    assert rc == 2
+    assert "malformed frame from the simulator: index is 'abc'" in _one_line(capsys.readouterr().err)
+    last = json.loads(log_path.read_text().splitlines()[-1])
+    assert last["event"] == "source_failed"
+
+
+def test_the_json_lines_writer_keeps_every_line_valid_json(tmp_path):
+    """A NaN clock (a ``sitl://`` speed-up of inf) wrote ``"t": NaN`` on every onboard log line: no JSON."""
+    from evland3d.outputs import JsonLines
+
+    path = tmp_path / "l.jsonl"
+    with JsonLines(path, default=lambda o: o.tolist()) as out:
+        out.write({"t": float("nan"), "v": [1.0, float("inf"), {"w": -float("inf")}], "ok": 2.5})
+        out.write({"a": np.array([np.nan, 1.0]), "b": (float("nan"),)})
+        out.write({"t": 1.0})
+    lines = [json.loads(line, parse_constant=lambda c: pytest.fail(f"{c} in the log")) for line in path.open()]
+    assert lines == [
+        {"t": None, "v": [1.0, None, {"w": None}], "ok": 2.5},
+        {"a": [None, 1.0], "b": [None]},
+        {"t": 1.0},
+    ]

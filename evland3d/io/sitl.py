@@ -38,10 +38,12 @@ import struct
 import threading
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 
 import numpy as np
 
 from evland3d.errors import FrameError, SourceError
+from evland3d.geometry.camera import intrinsics_problem
 from evland3d.inputs import loads_json
 from evland3d.io.base import Reader, Thinned
 from evland3d.types import CameraIntrinsics, Frame
@@ -55,7 +57,14 @@ CONNECT_TIMEOUT_S = 5.0
 #: simulator renders the next frame only after our answer, at any speed the machine allows
 FRAME_TIMEOUT_S = 20.0
 _MAX_HEADER = 1 << 16
-_MAX_PIXELS = 4096 * 4096
+#: deepest nesting of a header (the hello's and a frame's are 2 deep: an object holding a list)
+MAX_HEADER_DEPTH = 4
+#: free-running pace, simulated seconds per wall second (``sitl --speedup``; the hello's ``speedup``)
+SPEEDUP_RANGE = (0.01, 100.0)
+#: the camera's frame rate (the hello's ``rate_hz``): the physics rate's bound (``sim.step_hz``)
+RATE_RANGE_HZ = (1e-3, 10_000.0)
+#: simulated seconds a run can reach (the hello's ``time_s`` and a frame's ``timestamp``)
+MAX_SIM_TIME_S = 1e7
 
 
 def parse_sitl_url(url: str) -> tuple[str, int]:
@@ -117,10 +126,115 @@ def recv_message(sock: socket.socket, what: str) -> dict:
     (n,) = struct.unpack("<I", _recv_exact(sock, 4, what))
     if not 0 < n <= _MAX_HEADER:
         raise ValueError(f"{what}: header of {n} bytes")
-    obj = loads_json(_recv_exact(sock, n, what).decode())  # a key twice: ValueError, as any bad header
+    # a key twice, nesting beyond MAX_HEADER_DEPTH, bytes that are no UTF-8: ValueError, as any bad header
+    obj = loads_json(_recv_exact(sock, n, what).decode(), max_depth=MAX_HEADER_DEPTH)
     if not isinstance(obj, dict):
         raise ValueError(f"{what}: header is not an object")
     return obj
+
+
+# -- the one check of every field of every message ---------------------------------------------
+
+
+def _number(obj: dict, key: str, default: float | None = None) -> float:
+    """``obj[key]`` as a finite float (a JSON number, not a bool); ValueError naming the key otherwise."""
+    value = obj.get(key, default) if default is not None else obj[key]
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{key} is {value!r}, not a number")
+    try:
+        out = float(value)
+    except OverflowError:  # an integer of 5000 digits
+        raise ValueError(f"{key} is out of range") from None
+    if not math.isfinite(out):
+        raise ValueError(f"{key} is {out}, not a finite number")
+    return out
+
+
+def _in_range(value: float, key: str, low: float, high: float) -> float:
+    if not low <= value <= high:
+        raise ValueError(f"{key} = {value:g} is outside [{low:g}, {high:g}]")
+    return value
+
+
+def _integer(obj: dict, key: str, low: int, high: int) -> int:
+    value = obj[key]
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError(f"{key} is {value!r}, not an integer")
+    if not low <= value <= high:
+        raise ValueError(f"{key} = {value} is outside [{low}, {high}]")
+    return value
+
+
+def _flag(obj: dict, key: str, default: bool | None = None) -> bool:
+    value = obj.get(key, default) if default is not None else obj[key]
+    if not isinstance(value, bool):
+        raise ValueError(f"{key} is {value!r}, not true or false")
+    return value
+
+
+@dataclass(frozen=True)
+class Hello:
+    """The server's first message, checked (:func:`parse_hello`)."""
+
+    intrinsics: CameraIntrinsics
+    lockstep: bool
+    speedup: float
+    rate_hz: float
+    time_s: float
+    scene: str
+
+
+def parse_hello(hello: dict) -> Hello:
+    """The hello's every field checked (types, ranges, finite; the camera model by
+    ``geometry.camera.intrinsics_problem``, the one check of every camera model); ValueError naming the field."""
+    if hello.get("protocol") != PROTOCOL:
+        raise ValueError(f"protocol {hello.get('protocol')!r} (expected {PROTOCOL})")
+    intr = hello["intrinsics"]
+    if not isinstance(intr, list) or len(intr) != 6:
+        raise ValueError(f"intrinsics is {intr!r:.60}, not [w, h, fx, fy, cx, cy]")
+    box = dict(zip(("width", "height", "fx", "fy", "cx", "cy"), intr, strict=True))
+    w, h = (_integer(box, k, 1, 1 << 16) for k in ("width", "height"))
+    fx, fy, cx, cy = (_number(box, k) for k in ("fx", "fy", "cx", "cy"))
+    K = CameraIntrinsics(w, h, fx, fy, cx, cy)
+    problem = intrinsics_problem(K)
+    if problem is not None:
+        raise ValueError(f"camera model: {problem}")
+    speedup = _in_range(_number(hello, "speedup", 1.0), "speedup", *SPEEDUP_RANGE)
+    rate_hz = _in_range(_number(hello, "rate_hz", 10.0), "rate_hz", *RATE_RANGE_HZ)
+    time_s = _in_range(_number(hello, "time_s", 0.0), "time_s", 0.0, MAX_SIM_TIME_S)
+    scene = hello.get("scene", "sim")
+    if not isinstance(scene, str) or len(scene) > 256:
+        raise ValueError(f"scene is {scene!r:.60}, not a name")
+    return Hello(K, _flag(hello, "lockstep"), speedup, rate_hz, time_s, scene)
+
+
+@dataclass(frozen=True)
+class FrameHeader:
+    """A frame's header, checked (:func:`parse_frame_header`)."""
+
+    index: int
+    timestamp: float
+    T_world_cam: np.ndarray
+    has_color: bool
+
+
+def parse_frame_header(head: dict) -> FrameHeader:
+    """A frame header's every field checked (an index >= 0, a finite timestamp in range, 16 finite numbers
+    of a rigid pose, a boolean ``has_color``); ValueError naming the field."""
+    index = _integer(head, "index", 0, 1 << 53)
+    t = _in_range(_number(head, "timestamp"), "timestamp", 0.0, MAX_SIM_TIME_S)
+    values = head["T_world_cam"]
+    if not isinstance(values, list) or len(values) != 16:
+        raise ValueError("T_world_cam is not a list of 16 numbers")
+    T = np.array([_number({"T_world_cam": v}, "T_world_cam") for v in values], dtype=np.float64).reshape(4, 4)
+    R = T[:3, :3]
+    if not (np.allclose(R @ R.T, np.eye(3), atol=1e-3) and np.allclose(T[3], [0, 0, 0, 1])):
+        raise ValueError("T_world_cam is not a rigid transform")
+    return FrameHeader(index, t, T, _flag(head, "has_color", False))
+
+
+def _why(exc: Exception) -> str:
+    return f"{exc.args[0]} is missing" if isinstance(exc, KeyError) else str(exc)
 
 
 class SitlReader(Reader):
@@ -138,19 +252,17 @@ class SitlReader(Reader):
             ) from None
         self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         try:
-            hello = recv_message(self._sock, "hello")
-            w, h, fx, fy, cx, cy = hello["intrinsics"]
-            self.intrinsics = CameraIntrinsics(int(w), int(h), float(fx), float(fy), float(cx), float(cy))
-            self.lockstep = bool(hello["lockstep"])
-            self.speedup = float(hello.get("speedup", 1.0))
-            self.rate_hz = float(hello.get("rate_hz", 10.0))
-            self.scene = str(hello.get("scene", "sim"))
-            sim_t = float(hello.get("time_s", 0.0))
-            if hello.get("protocol") != PROTOCOL or not (0 < w * h <= _MAX_PIXELS) or not math.isfinite(sim_t):
-                raise ValueError(f"protocol {hello.get('protocol')!r}, {w}x{h}")
-        except (OSError, EOFError, ValueError, KeyError, TypeError) as exc:
+            message = recv_message(self._sock, "hello")
+        except (OSError, EOFError, ValueError) as exc:
             self._sock.close()
             raise SourceError(f"{url}: not an evland3d sitl camera ({exc})") from None
+        try:
+            hello = parse_hello(message)
+        except (ValueError, KeyError) as exc:
+            self._sock.close()
+            raise SourceError(f"{url}: malformed hello from the simulator: {_why(exc)}") from None
+        self.intrinsics, self.lockstep, self.speedup = hello.intrinsics, hello.lockstep, hello.speedup
+        self.rate_hz, self.scene, sim_t = hello.rate_hz, hello.scene, hello.time_s
         self._sim_t, self._wall_t = sim_t, time.monotonic()
         self._latest = sim_t  # the highest time the clock has told: it never goes back
         self._clock_lock = threading.Lock()
@@ -209,29 +321,28 @@ class SitlReader(Reader):
         K = self.intrinsics
         self._sock.settimeout(self.frame_timeout_s)
         try:
-            head = recv_message(self._sock, "frame")
+            head = parse_frame_header(recv_message(self._sock, "frame"))
             n = K.width * K.height
             depth = np.frombuffer(_recv_exact(self._sock, 4 * n, "depth"), dtype="<f4").reshape(K.height, K.width)
             color = None
-            if head.get("has_color"):
+            if head.has_color:
                 color = np.frombuffer(_recv_exact(self._sock, 3 * n, "colour"), dtype=np.uint8).reshape(
                     K.height, K.width, 3
                 )
-            T = np.array(head["T_world_cam"], dtype=np.float64).reshape(4, 4)
-            t = float(head["timestamp"])
+            T, t = head.T_world_cam, head.timestamp
         except EOFError:
             raise SourceError(f"{self.path}: the simulator closed the camera stream") from None
         except TimeoutError:
             raise SourceError(f"{self.path}: no frame for {self.frame_timeout_s:.0f} s (simulator stuck?)") from None
         except OSError as exc:
             raise SourceError(f"{self.path}: camera stream failed ({exc.strerror or exc})") from None
-        except (ValueError, KeyError, TypeError) as exc:
-            raise SourceError(f"{self.path}: malformed frame from the simulator ({exc})") from None
+        except (ValueError, KeyError) as exc:
+            raise SourceError(f"{self.path}: malformed frame from the simulator: {_why(exc)}") from None
         with self._clock_lock:
             self._sim_t, self._wall_t = t, time.monotonic()
         self._pending_answer = True
         return Frame(
-            index=int(head["index"]),
+            index=head.index,
             timestamp=t,
             source=self.path,
             depth_m=depth.astype(np.float32),

@@ -46,7 +46,7 @@ import numpy as np
 from evland3d.config import Config
 from evland3d.errors import EvlandError, OutputError
 from evland3d.geometry.frames import DEFAULT_MOUNT
-from evland3d.io.sitl import PROTOCOL, pack_frame, pack_message
+from evland3d.io.sitl import PROTOCOL, SPEEDUP_RANGE, pack_frame, pack_message
 from evland3d.outputs import RECORDING_NAMES, SITL_NAMES, RunFolder, write_json_atomic
 from evland3d.signals import interrupted_outcome, stop_name
 from evland3d.sim.autopilot import LAND as LAND_MODE
@@ -331,8 +331,7 @@ class SimulatedVehicle:
                 self._record_folder.close()
 
 
-#: free-running pace, simulated seconds per wall second (``--speedup``)
-SPEEDUP_RANGE = (0.01, 100.0)
+#: free-running pace (``--speedup``): ``io.sitl.SPEEDUP_RANGE``, the one definition the camera's client checks too
 #: wall seconds a lockstep companion may take to answer a frame before it is taken as hung (``--lockstep-timeout``)
 LOCKSTEP_TIMEOUT_RANGE_S = (0.1, 3600.0)
 
