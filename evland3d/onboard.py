@@ -28,6 +28,7 @@ from evland3d.config import Config
 from evland3d.errors import EvlandError
 from evland3d.execution.companion import CompanionStep, JsonLinesLog, pose_from_link  # noqa: F401 (re-export)
 from evland3d.execution.frame_wait import IDLE, frames_with_idle
+from evland3d.execution.mavlink_link.connection import LinkError
 from evland3d.geometry.frames import DEFAULT_MOUNT
 from evland3d.io.base import Reader
 from evland3d.jit import warm_up
@@ -84,7 +85,8 @@ def run_onboard(
             companion.failsafe(f"{what}: stopped by the operator", event="interrupted")
         except EvlandError as exc:  # e.g. the live stream went stale (no frame for timeout_s)
             try:
-                companion.failsafe(str(exc), event="source_failed")  # (a failed log write took it already)
+                # (a failed log write took it already)
+                companion.failsafe(str(exc), event="link_failed" if isinstance(exc, LinkError) else "source_failed")
             finally:
                 record_log.close()
             raise

@@ -3851,3 +3851,90 @@ def test_the_json_lines_writer_keeps_every_line_valid_json(tmp_path):
         {"a": [None, 1.0], "b": [None]},
         {"t": 1.0},
     ]
+
+
+# -- a tcp: MAVLink link the autopilot closes (issue 14, third pass) ------------------------------
+
+
+def _tcp_autopilot(heartbeats: int) -> int:
+    """A loopback TCP 'autopilot': accepts one client, sends ``heartbeats`` HEARTBEATs, closes; its port."""
+    import socket
+    import threading
+
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    server = socket.create_server(("127.0.0.1", 0))
+
+    def serve():
+        client, _ = server.accept()
+        mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+        for _ in range(heartbeats):
+            msg = mavlink2.MAVLink_heartbeat_message(
+                mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 4, 4, 3
+            )
+            client.sendall(msg.pack(mav))
+        client.close()
+        server.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    return server.getsockname()[1]
+
+
+def test_a_tcp_autopilot_that_closes_before_any_heartbeat_is_a_link_error_with_nothing_printed(capfd):
+    """eofsrv.py: pymavlink printed "EOF on TCP socket" on stdout at every poll, the run exited 0, 0 setpoints."""
+    import time
+
+    from evland3d.execution.mavlink_link import MavlinkLink
+    from evland3d.execution.mavlink_link.connection import LinkError
+
+    link = MavlinkLink(f"tcp:127.0.0.1:{_tcp_autopilot(0)}")
+    try:
+        with pytest.raises(LinkError, match=r"^MAVLink tcp:127\.0\.0\.1:\d+: the autopilot closed the connection$"):
+            for k in range(200):
+                link.poll(k * 0.01)
+                time.sleep(0.01)
+        assert not link.link_ok(2.0)
+    finally:
+        link.close()
+    out, err = capfd.readouterr()
+    assert "EOF" not in out + err
+
+
+def test_a_tcp_autopilot_that_closes_mid_flight_is_link_loss_reported_once(capfd, caplog):
+    import time
+
+    from evland3d.execution.mavlink_link import MavlinkLink
+
+    link = MavlinkLink(f"tcp:127.0.0.1:{_tcp_autopilot(1)}")
+    try:
+        t = 0.0
+        while link.last_heartbeat_s is None and t < 2.0:
+            link.poll(t)
+            time.sleep(0.01)
+            t += 0.01
+        assert link.last_heartbeat_s is not None
+        for _ in range(50):  # the close arrives; polling goes on without a word more
+            link.poll(t)
+            time.sleep(0.005)
+            t += 0.005
+        assert link.peer_closed and not link.link_ok(t)
+        assert not link.send_velocity_body(np.zeros(3), 0.0, t)
+        assert "the autopilot closed the connection" in link.refused[-1].reason
+    finally:
+        link.close()
+    out, err = capfd.readouterr()
+    assert "EOF" not in out + err and "reset" not in out + err
+    closed = [r for r in caplog.records if "the autopilot closed the connection at" in r.getMessage()]
+    assert len(closed) == 1
+
+
+def test_onboard_on_a_tcp_autopilot_that_closes_says_so_in_one_line_and_exits_2(tmp_path, capfd):
+    rec = tmp_path / "rec"
+    shutil.copytree(SAMPLE, rec)
+    log_path = tmp_path / "l.jsonl"
+    port = _tcp_autopilot(0)
+    rc = main(["onboard", "--source", str(rec), "--mavlink", f"tcp:127.0.0.1:{port}", "--log", str(log_path)])
+    out, err = capfd.readouterr()
+    assert rc == 2 and "EOF" not in out
+    assert _one_line(err) == f"evland3d: error: MAVLink tcp:127.0.0.1:{port}: the autopilot closed the connection"
+    assert json.loads(log_path.read_text().splitlines()[-1])["event"] == "link_failed"

@@ -77,6 +77,23 @@ def _refuse_port_zero(url: str, port: int, listening: str | None, allow_any_port
         )
 
 
+def _watch_peer_close(conn) -> None:
+    """A ``tcp:`` connection the autopilot closes sets ``conn.peer_closed`` (``MavlinkLink.peer_closed``).
+
+    pymavlink's ``mavtcp.recv`` calls ``handle_eof`` on a read of 0 bytes (``handle_disconnect`` on
+    ECONNRESET / EPIPE), which print "EOF on TCP socket" on stdout, at every poll, and reconnect only
+    when ``autoreconnect`` is set (it is not: a closed link is reported, never retried silently).
+    Replaced here: no library output, the closed connection recorded for the link to see.
+    """
+    conn.peer_closed = False
+
+    def closed() -> None:
+        conn.peer_closed = True
+
+    conn.handle_eof = closed
+    conn.handle_disconnect = closed
+
+
 def open_connection(url: str, system_id: int, component_id: int, allow_any_bind: bool, allow_any_port: bool = False):
     """Validate ``url`` and open it with pymavlink; raises LinkError."""
     u = url.strip()
@@ -145,6 +162,8 @@ def open_connection(url: str, system_id: int, component_id: int, allow_any_bind:
         except OSError as exc:
             conn.close()
             raise LinkError(f"MAVLink url {url!r}: cannot bind the local end ({exc.strerror or exc})") from None
+    if isinstance(conn, mavutil.mavtcp):
+        _watch_peer_close(conn)
     wire = getattr(conn, "WIRE_PROTOCOL_VERSION", None)
     mav_wire = getattr(sys.modules.get(type(conn.mav).__module__), "WIRE_PROTOCOL_VERSION", None)
     if wire != "2.0" or mav_wire != "2.0":

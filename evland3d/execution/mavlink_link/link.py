@@ -12,7 +12,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from evland3d.execution.link import ModeRole
-from evland3d.execution.mavlink_link.connection import open_connection
+from evland3d.execution.mavlink_link.connection import LinkError, open_connection
 from evland3d.execution.mavlink_link.options import check_link_arguments
 from evland3d.execution.mavlink_link.px4 import PX4_ROLE_OF, Px4Dialect
 from evland3d.execution.mavlink_link.receive import TelemetryReceiver
@@ -145,6 +145,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self._init_logs(sent_maxlen)
         self._init_autopilot_state()
         self._conn = None
+        self._peer_close_reported = False
         self._datagrams = False
         self._open(signing_key_file, allow_any_bind, allow_any_port)
 
@@ -286,9 +287,15 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         """Latest valid downward range (metres), None when out of range or never received."""
         return self.rangefinder.distance_m if self.rangefinder is not None else None
 
+    @property
+    def peer_closed(self) -> bool:
+        """The autopilot closed the (``tcp:``) connection: nothing sent can reach it any more."""
+        return bool(getattr(self._conn, "peer_closed", False))
+
     def link_ok(self, now_s: float | None = None) -> bool:
-        """True when an autopilot HEARTBEAT arrived within ``link_timeout_s`` of ``now_s``."""
-        if self._closed or self.last_heartbeat_s is None:
+        """True when an autopilot HEARTBEAT arrived within ``link_timeout_s`` of ``now_s`` (and the
+        autopilot has not closed the connection)."""
+        if self._closed or self.last_heartbeat_s is None or self.peer_closed:
             return False
         return self._clock(now_s) - self.last_heartbeat_s <= self.link_timeout_s
 
@@ -320,6 +327,9 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         if self._conn is not None:
             for msg in self._receive():
                 accepted += self._handle(msg, now_s)
+            if self.peer_closed:
+                self._on_peer_closed(now_s)
+                return accepted
             if self._next_heartbeat_s is None or now_s >= self._next_heartbeat_s:
                 self._send_heartbeat()
                 nxt = (self._next_heartbeat_s or now_s) + self.heartbeat_period_s
@@ -327,6 +337,17 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
             if self.dialect == "px4":
                 self._keep_stream_alive(now_s)
         return accepted
+
+    def _on_peer_closed(self, now_s: float) -> None:
+        """The autopilot closed the connection. Before any HEARTBEAT: it never came up, ``LinkError``
+        (one line at the CLI, exit 2). After: reported once; the link is not ok from now on, every command
+        refused (the supervisor holds, as on link loss)."""
+        why = f"MAVLink {self.url}: the autopilot closed the connection"
+        if self.last_heartbeat_s is None:
+            raise LinkError(why)
+        if not self._peer_close_reported:
+            self._peer_close_reported = True
+            logger.error("%s at t=%.2f s: the link is lost, no command can reach the autopilot", why, now_s)
 
     def _on_heartbeat(self, msg, now_s: float) -> None:
         if msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
@@ -439,6 +460,8 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
             return "link closed"
         if self._conn is None:
             return None  # offline dry run: there is no autopilot to check
+        if self.peer_closed:
+            return "link not ok: the autopilot closed the connection"
         if not self.link_ok(now):
             if self.last_heartbeat_s is None:
                 return "link not ok: no autopilot heartbeat yet"
