@@ -3938,3 +3938,68 @@ def test_onboard_on_a_tcp_autopilot_that_closes_says_so_in_one_line_and_exits_2(
     assert rc == 2 and "EOF" not in out
     assert _one_line(err) == f"evland3d: error: MAVLink tcp:127.0.0.1:{port}: the autopilot closed the connection"
     assert json.loads(log_path.read_text().splitlines()[-1])["event"] == "link_failed"
+
+
+# -- refused commands: one count, one warning per link-loss episode (issue 14, third pass) ---------
+
+
+def _heartbeat_to(port: int) -> None:
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    quad, ardupilot = mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA
+    msg = mavlink2.MAVLink_heartbeat_message(quad, ardupilot, 0, 4, 4, 3)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.sendto(msg.pack(mav), ("127.0.0.1", port))
+
+
+def test_refusals_on_link_loss_are_one_count_and_one_warning_per_episode(caplog):
+    """4 s of a SIGSTOPped sitl: 4 stderr lines "refused ...: link not ok", the summary "0 refused"."""
+    import logging
+    import time
+
+    from evland3d.execution.mavlink_link import MavlinkLink
+
+    link = MavlinkLink("udpin:127.0.0.1:0", allow_any_port=True, link_timeout_s=1.0)
+    caplog.set_level(logging.WARNING, logger="evland3d.execution.mavlink_link.link")
+    try:
+
+        def heartbeat_at(t: float) -> None:
+            _heartbeat_to(link.local_port)
+            for _ in range(200):
+                link.poll(t)
+                if link.last_heartbeat_s == t:
+                    return
+                time.sleep(0.005)
+            pytest.fail("no heartbeat")
+
+        heartbeat_at(0.0)
+        for episode in range(2):
+            base = 10.0 * episode
+            for k in range(40):  # 4 s without a heartbeat, a hold and a setpoint each 0.1 s
+                t = base + 1.5 + 0.1 * k
+                link.poll(t)
+                assert not link.hold(t) and not link.send_velocity_body(np.zeros(3), 0.0, t)
+            heartbeat_at(base + 6.0)
+        assert link.stats["refused"] == len(link.refused) == 160
+        lost = [r for r in caplog.records if "until the link is back" in r.getMessage()]
+        back = [r for r in caplog.records if "the link is back at" in r.getMessage()]
+        assert len(lost) == 2 and len(back) == 2 and "(80 commands refused while lost)" in back[0].getMessage()
+    finally:
+        link.close()
+
+
+def test_the_companion_reports_the_links_count_of_refusals(tmp_path):
+    from evland3d.execution import companion as companion_mod
+    from evland3d.execution.mavlink_link import MavlinkLink
+
+    link = MavlinkLink("udpin:127.0.0.1:0", allow_any_port=True)
+    try:
+        step = companion_mod.CompanionStep(load_config(None), link, companion_mod.JsonLinesLog(tmp_path / "l.jsonl"))
+        for k in range(5):
+            step._hold(0.1 * k)  # a hold the link refuses (no heartbeat) counted as every other refusal
+            step._send_velocity(np.zeros(3), 0.1 * k)
+        assert step.counts["refused"] == link.stats["refused"] == 10 and step.counts["sent"] == 0
+        assert step.summary()["refused"] == 10
+    finally:
+        link.close()

@@ -138,7 +138,8 @@ class CompanionStep:
         self.offline = getattr(link, "dry_run", False) and not link.connected
         self.pipeline = SitePipeline(cfg)
         self.controller: LandingController | None = None
-        self.counts = {"frames": 0, "skipped": 0, "sent": 0, "refused": 0}
+        self._counts = {"frames": 0, "skipped": 0, "sent": 0}
+        self._refused_before = self._link_refusals()
         self.state = SEARCH
         self.min_period_s = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else 0.0
         self.finished = False  # touchdown confirmed (landed and disarmed): the run may end
@@ -149,6 +150,15 @@ class CompanionStep:
         self._search: WaypointFollower | None = None
         self._search_done = False
         self._commanding = False  # a setpoint has been sent: a failsafe must hold
+
+    def _link_refusals(self) -> int:
+        return int(getattr(self.link, "stats", {}).get("refused", 0))
+
+    @property
+    def counts(self) -> dict:
+        """Frames, skipped frames, commands sent; ``refused``: the link's own count of the commands it
+        refused since the companion started (one count: the log's and the stderr warnings' refusals)."""
+        return {**self._counts, "refused": self._link_refusals() - self._refused_before}
 
     def now(self) -> float:
         """Loop time, seconds since construction."""
@@ -165,7 +175,7 @@ class CompanionStep:
 
     def _send_velocity(self, v: np.ndarray, now: float) -> bool:
         ok = self.link.send_velocity_body(v, 0.0, now)
-        self.counts["sent" if ok else "refused"] += 1
+        self._counts["sent"] += bool(ok)
         self._commanding = self._commanding or bool(ok)
         return bool(ok)
 
@@ -176,7 +186,7 @@ class CompanionStep:
 
     def _skip(self, now: float, error: str) -> None:
         """Skip and log an unusable frame; hold once no fresh frame came for stale_frame_s while commanding."""
-        self.counts["skipped"] += 1
+        self._counts["skipped"] += 1
         self._write({"t": now, "event": "frame_skipped", "error": error})
         self._hold_if_stale(now)
 
@@ -274,7 +284,7 @@ class CompanionStep:
             self._skip(now, str(exc))
             return None
         self._last_fresh = now
-        self.counts["frames"] += 1
+        self._counts["frames"] += 1
         if self.controller is None and frame.intrinsics is not None:
             self.controller = LandingController(
                 self.cfg, frame.intrinsics, self.T_body_cam, search_speed_mps=self.cfg.search.speed_mps
@@ -423,7 +433,7 @@ class CompanionStep:
             rec["sent"] = self._send_velocity(directive.velocity, now)
         if directive.landing_target:
             ok = self.link.send_landing_target(*info.landing_target, now)
-            self.counts["sent" if ok else "refused"] += 1
+            self._counts["sent"] += bool(ok)
             rec["landing_target"] = info.landing_target
             rec["sent"] = bool(ok)
 

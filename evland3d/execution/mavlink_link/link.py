@@ -178,7 +178,9 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
             "tx_errors": 0,
             "rx_errors": 0,
             "tx_keepalive": 0,
+            "refused": 0,  # every refusal (``refused`` keeps the last ``sent_maxlen``): the one count
         }
+        self._loss_refusals: int | None = None  # refusals of the current link-loss episode (None: link ok)
 
     def _init_autopilot_state(self) -> None:
         """What the link knows of the autopilot and its clock: nothing before the first message."""
@@ -353,6 +355,10 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         if msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
             return  # not a flight controller
         self.last_heartbeat_s = now_s
+        if self._loss_refusals is not None and not self.peer_closed:
+            n = self._loss_refusals
+            logger.warning("MAVLink: the link is back at t=%.2f s (%d commands refused while lost)", now_s, n)
+            self._loss_refusals = None
         self.custom_mode = int(msg.custom_mode)
         self.mav_type = int(msg.type)
         was_armed = self.armed
@@ -420,7 +426,18 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
             logger.warning(fmt, *args)
 
     def _refuse(self, now: float, name: str, reason: str) -> bool:
+        """Record a refused command (``refused``, ``stats["refused"]``: the count every summary reports).
+
+        Refusals because the link is lost (or closed) are warned of once per link-loss episode (4 s of a
+        SIGSTOPped simulator gave a stderr line a second); the episode ends at the next HEARTBEAT."""
         self.refused.append(Refusal(now, name, reason))
+        self.stats["refused"] += 1
+        if reason.startswith(("link not ok", "link closed")):
+            if self._loss_refusals is None:
+                self._loss_refusals = 0
+                logger.warning("MAVLink: refused %s: %s (every command refused until the link is back)", name, reason)
+            self._loss_refusals += 1
+            return False
         self._warn("refuse:" + reason.split(":")[0], "MAVLink: refused %s: %s", name, reason)
         return False
 
