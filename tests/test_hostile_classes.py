@@ -4003,3 +4003,32 @@ def test_the_companion_reports_the_links_count_of_refusals(tmp_path):
         assert step.summary()["refused"] == 10
     finally:
         link.close()
+
+
+@pytest.mark.parametrize("lockstep", [True, False])
+def test_a_second_sitl_camera_client_is_told_the_camera_is_busy(tmp_path, lockstep):
+    """A second `onboard` on a served sitl camera waited 5 s: "not an evland3d sitl camera (timed out)"."""
+    import threading
+    import time
+
+    from evland3d.io.sitl import SitlReader
+
+    sitl = _sitl(tmp_path)
+    sitl.lockstep = lockstep
+    runner = threading.Thread(target=sitl.run, daemon=True)
+    runner.start()
+    url = f"sitl://127.0.0.1:{sitl.camera_port}"
+    first = SitlReader(url, frame_timeout_s=10)
+    try:
+        frames = first.frames()
+        next(frames)  # served; lockstep: the simulator now waits for this frame's answer
+        t0 = time.monotonic()
+        with pytest.raises(SourceError) as err:
+            SitlReader(url)
+        assert str(err.value) == f"the sitl camera at 127.0.0.1:{sitl.camera_port} already serves a companion"
+        assert time.monotonic() - t0 < 2.0
+        next(frames)  # the first client is served on
+    finally:
+        sitl.stop()
+        first.close()
+        runner.join(10)

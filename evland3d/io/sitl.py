@@ -10,6 +10,8 @@ here, :class:`evland3d.sim.sitl.Sitl` there); all integers little-endian:
   (simulated seconds), "T_world_cam" (16 floats, row-major, camera -> world
   NWU), "has_color"}``, then the depth image (``H*W`` float32 metres, 0 =
   no return) and, when ``has_color``, the colour image (``H*W*3`` uint8 RGB).
+- server -> a client that connects while another is served: ``u32 n`` + ``{"protocol": 1, "busy": true}``,
+  then the connection is closed (one companion per simulated vehicle).
 - client -> server, after each frame is handled: one byte ``b"n"`` (the
   lockstep answer: the companion's MAVLink for that frame has been sent).
 
@@ -94,6 +96,11 @@ def parse_sitl_url(url: str) -> tuple[str, int]:
 def pack_message(obj: dict) -> bytes:
     data = json.dumps(obj).encode()
     return struct.pack("<I", len(data)) + data
+
+
+def busy_message() -> dict:
+    """What the server says to a camera client while it serves another (the module docstring)."""
+    return {"protocol": PROTOCOL, "busy": True}
 
 
 def pack_frame(
@@ -256,6 +263,9 @@ class SitlReader(Reader):
         except (OSError, EOFError, ValueError) as exc:
             self._sock.close()
             raise SourceError(f"{url}: not an evland3d sitl camera ({exc})") from None
+        if message.get("busy") is True:
+            self._sock.close()
+            raise SourceError(f"the sitl camera at {host}:{port} already serves a companion") from None
         try:
             hello = parse_hello(message)
         except (ValueError, KeyError) as exc:

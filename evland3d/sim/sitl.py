@@ -46,7 +46,7 @@ import numpy as np
 from evland3d.config import Config
 from evland3d.errors import EvlandError, OutputError
 from evland3d.geometry.frames import DEFAULT_MOUNT
-from evland3d.io.sitl import PROTOCOL, SPEEDUP_RANGE, pack_frame, pack_message
+from evland3d.io.sitl import PROTOCOL, SPEEDUP_RANGE, busy_message, pack_frame, pack_message
 from evland3d.outputs import RECORDING_NAMES, SITL_NAMES, RunFolder, write_json_atomic
 from evland3d.signals import interrupted_outcome, stop_name
 from evland3d.sim.autopilot import LAND as LAND_MODE
@@ -501,6 +501,25 @@ class Sitl:
         log.info("sitl: camera client %s:%d connected at t=%.2f s", addr[0], addr[1], self.world.now)
         self._client, self._answered = client, True
 
+    def _refuse_other_clients(self) -> None:
+        """Answer every camera client waiting while one is served with the ``busy`` hello (``io.sitl``), then
+        close it: it was left in the backlog, unanswered, and its reader gave up saying "not an evland3d
+        sitl camera (timed out)"."""
+        while select.select([self._listen], [], [], 0.0)[0]:
+            try:
+                other, addr = self._listen.accept()
+            except (BlockingIOError, OSError):
+                return
+            try:
+                other.setblocking(True)
+                other.settimeout(1.0)
+                other.sendall(pack_message(busy_message()))
+            except OSError:
+                pass
+            finally:
+                other.close()
+            log.warning("sitl: a second camera client %s:%d refused: one companion is served", addr[0], addr[1])
+
     def _drop_client(self, why: str) -> None:
         log.warning("sitl: camera client gone at t=%.2f s (%s)", self.world.now, why)
         try:
@@ -520,10 +539,16 @@ class Sitl:
             self._drop_client(f"send failed: {exc.strerror or exc}")
 
     def _read_answer(self, timeout_s: float) -> bool:
-        """True when the client answered the last frame within ``timeout_s``."""
-        r, _, _ = select.select([self._client], [], [], timeout_s)
-        if not r:
-            return False
+        """True when the client answered the last frame within ``timeout_s`` (a second client meanwhile: refused)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            r, _, _ = select.select([self._client, self._listen], [], [], max(0.0, deadline - time.monotonic()))
+            if self._listen in r:
+                self._refuse_other_clients()
+            if self._client in r:
+                break
+            if time.monotonic() >= deadline:
+                return False
         try:
             data = self._client.recv(64)
         except OSError as exc:
@@ -577,6 +602,8 @@ class Sitl:
             while not self._finished():
                 if self._client is None:
                     self._accept(0.02 if self.lockstep else 0.0)
+                else:
+                    self._refuse_other_clients()
                 if self.lockstep and self._client is None:
                     w.poll()  # paused until the companion's camera connects
                     continue
