@@ -3706,7 +3706,7 @@ def test_no_output_of_a_run_is_one_of_its_inputs_or_another_of_its_outputs(tmp_p
 # -- the sitl:// camera's messages, every field checked in one place (issue 14, third pass) ------
 
 
-def _fake_sitl_camera(hello: bytes, frames: list[bytes]) -> int:
+def _sitl_camera_sending(hello: bytes, frames: list[bytes]) -> int:
     """A loopback server that sends ``hello`` then ``frames`` (each answered) to one client; its port."""
     import socket
     import threading
@@ -3776,7 +3776,7 @@ def test_a_malformed_sitl_frame_header_is_a_source_error_naming_the_field(change
     """``"index": "abc"`` was read outside the reader's try: a 27-line ValueError traceback killed the companion."""
     from evland3d.io.sitl import SitlReader, pack_message
 
-    port = _fake_sitl_camera(pack_message(_hello()), [_frame_bytes(**change)])
+    port = _sitl_camera_sending(pack_message(_hello()), [_frame_bytes(**change)])
     reader = SitlReader(f"sitl://127.0.0.1:{port}", frame_timeout_s=5)
     try:
         with pytest.raises(SourceError, match="malformed frame from the simulator: ") as err:
@@ -3810,7 +3810,7 @@ def test_a_malformed_sitl_frame_header_is_a_source_error_naming_the_field(change
 def test_a_sitl_hello_is_checked_like_every_camera_model(hello, why):
     from evland3d.io.sitl import SitlReader, pack_message
 
-    port = _fake_sitl_camera(hello if isinstance(hello, bytes) else pack_message(hello), [])
+    port = _sitl_camera_sending(hello if isinstance(hello, bytes) else pack_message(hello), [])
     with pytest.raises(SourceError) as err:
         SitlReader(f"sitl://127.0.0.1:{port}")
     assert why in str(err.value) and "\n" not in str(err.value)
@@ -3827,7 +3827,7 @@ def test_a_malformed_sitl_frame_fails_the_companion_with_one_line_and_exit_2(tmp
     """The CLI: one line, exit 2, the failsafe's record in the log (was exit 1 after a traceback)."""
     from evland3d.io.sitl import pack_message
 
-    port = _fake_sitl_camera(pack_message(_hello()), [_frame_bytes(index="abc")])
+    port = _sitl_camera_sending(pack_message(_hello()), [_frame_bytes(index="abc")])
     log_path = tmp_path / "x.jsonl"
     rc = main(["onboard", "--source", f"sitl://127.0.0.1:{port}", "--dry-run", "--log", str(log_path)])
     assert rc == 2
