@@ -3869,3 +3869,334 @@ def test_every_reader_of_a_folder_takes_the_one_folder_lock():
         if "FolderLock(" in path.read_text() and path.name != "inputs.py":
             users.append(path.relative_to(ROOT).as_posix())
     assert sorted(users) == ["evland3d/io/registry.py", "evland3d/outputs.py"]
+
+
+# -- the sitl:// camera's messages, every field checked in one place (issue 14, third pass) ------
+
+
+def _sitl_camera_sending(hello: bytes, frames: list[bytes]) -> int:
+    """A loopback server that sends ``hello`` then ``frames`` (each answered) to one client; its port."""
+    import socket
+    import threading
+
+    server = socket.create_server(("127.0.0.1", 0))
+
+    def serve():
+        client, _ = server.accept()
+        with client:
+            try:
+                client.sendall(hello)
+                for f in frames:
+                    client.sendall(f)
+                    client.settimeout(5)
+                    client.recv(1)
+            except OSError:
+                pass
+        server.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    return server.getsockname()[1]
+
+
+def _hello(**changes) -> dict:
+    from evland3d.io.sitl import PROTOCOL
+
+    h = {"protocol": PROTOCOL, "intrinsics": [64, 48, 50.0, 50.0, 32.0, 24.0], "lockstep": True}
+    h.update({"speedup": 1.0, "rate_hz": 10.0, "time_s": 0.0, "scene": "x"})
+    h.update(changes)
+    return h
+
+
+def _frame_bytes(**changes) -> bytes:
+    import struct
+
+    T = np.eye(4)
+    T[2, 3] = 4.0
+    head = {"index": 0, "timestamp": 0.1, "T_world_cam": T.ravel().tolist(), "has_color": False}
+    head.update(changes)
+    data = json.dumps(head).encode()
+    return struct.pack("<I", len(data)) + data + np.full((48, 64), 4.0, "<f4").tobytes()
+
+
+def _raw(text: str) -> bytes:
+    import struct
+
+    data = text.encode()
+    return struct.pack("<I", len(data)) + data
+
+
+@pytest.mark.parametrize(
+    "change, why",
+    [
+        ({"index": "abc"}, "index is 'abc', not an integer"),
+        ({"index": 1e300}, "index is 1e+300, not an integer"),
+        ({"index": -1}, "index = -1 is outside"),
+        ({"timestamp": float("nan")}, "timestamp is nan, not a finite number"),
+        ({"timestamp": "x"}, "timestamp is 'x', not a number"),
+        ({"has_color": "no"}, "has_color is 'no', not true or false"),
+        ({"T_world_cam": [1.0] * 16}, "T_world_cam is not a rigid transform"),
+        ({"T_world_cam": [float("inf")] * 16}, "T_world_cam is inf"),
+        ({"T_world_cam": 3}, "T_world_cam is not a list of 16 numbers"),
+        ({"index": None}, "index is None"),
+    ],
+)
+def test_a_malformed_sitl_frame_header_is_a_source_error_naming_the_field(change, why):
+    """``"index": "abc"`` was read outside the reader's try: a 27-line ValueError traceback killed the companion."""
+    from evland3d.io.sitl import SitlReader, pack_message
+
+    port = _sitl_camera_sending(pack_message(_hello()), [_frame_bytes(**change)])
+    reader = SitlReader(f"sitl://127.0.0.1:{port}", frame_timeout_s=5)
+    try:
+        with pytest.raises(SourceError, match="malformed frame from the simulator: ") as err:
+            next(iter(reader.frames()))
+        assert why in str(err.value) and "\n" not in str(err.value)
+    finally:
+        reader.close()
+
+
+@pytest.mark.parametrize(
+    "hello, why",
+    [
+        (_raw("[" * 60000), "nested 60000 deep"),  # was a RecursionError traceback
+        (_raw('{"a": ' * 5 + "1" + "}" * 5), "nested 5 deep"),
+        (_hello(intrinsics=[64, 48, -50.0, 50.0, 32.0, 24.0]), "focal lengths must be > 0"),  # was flown
+        (_hello(intrinsics=[64, 48, float("nan"), 50.0, 32.0, 24.0]), "fx is nan"),
+        (_hello(intrinsics=[64, 48, 5000.0, 5000.0, 32.0, 24.0]), "field of view"),
+        (_hello(intrinsics=[True, True, 50.0, 50.0, 0.5, 0.5]), "width is True, not an integer"),
+        (_hello(intrinsics=[64.9, 48.9, 50.0, 50.0, 32.0, 24.0]), "width is 64.9"),
+        (_hello(intrinsics=[5000, 5000, 50.0, 50.0, 32.0, 24.0]), "image size 5000x5000"),
+        (_hello(intrinsics="abcdef"), "not [w, h, fx, fy, cx, cy]"),
+        (_hello(speedup=float("inf"), lockstep=False), "speedup is inf"),  # was a NaN clock, NaN in the log
+        (_hello(speedup=1e3), "speedup = 1000 is outside [0.01, 100]"),
+        (_hello(rate_hz=float("nan")), "rate_hz is nan"),
+        (_hello(rate_hz=0), "rate_hz = 0 is outside"),
+        (_hello(time_s=-1.0), "time_s = -1 is outside"),
+        (_hello(lockstep="yes"), "lockstep is 'yes'"),
+        (_hello(scene=7), "scene is 7"),
+    ],
+)
+def test_a_sitl_hello_is_checked_like_every_camera_model(hello, why):
+    from evland3d.io.sitl import SitlReader, pack_message
+
+    port = _sitl_camera_sending(hello if isinstance(hello, bytes) else pack_message(hello), [])
+    with pytest.raises(SourceError) as err:
+        SitlReader(f"sitl://127.0.0.1:{port}")
+    assert why in str(err.value) and "\n" not in str(err.value)
+
+
+def test_the_sitl_speedup_range_is_one_definition():
+    from evland3d.io import sitl as wire
+    from evland3d.sim import sitl as server
+
+    assert server.SPEEDUP_RANGE is wire.SPEEDUP_RANGE
+
+
+def test_a_malformed_sitl_frame_fails_the_companion_with_one_line_and_exit_2(tmp_path, capsys):
+    """The CLI: one line, exit 2, the failsafe's record in the log (was exit 1 after a traceback)."""
+    from evland3d.io.sitl import pack_message
+
+    port = _sitl_camera_sending(pack_message(_hello()), [_frame_bytes(index="abc")])
+    log_path = tmp_path / "x.jsonl"
+    rc = main(["onboard", "--source", f"sitl://127.0.0.1:{port}", "--dry-run", "--log", str(log_path)])
+    assert rc == 2
+    assert "malformed frame from the simulator: index is 'abc'" in _one_line(capsys.readouterr().err)
+    last = json.loads(log_path.read_text().splitlines()[-1])
+    assert last["event"] == "source_failed"
+
+
+def test_the_json_lines_writer_keeps_every_line_valid_json(tmp_path):
+    """A NaN clock (a ``sitl://`` speed-up of inf) wrote ``"t": NaN`` on every onboard log line: no JSON."""
+    from evland3d.outputs import JsonLines
+
+    path = tmp_path / "l.jsonl"
+    with JsonLines(path, default=lambda o: o.tolist()) as out:
+        out.write({"t": float("nan"), "v": [1.0, float("inf"), {"w": -float("inf")}], "ok": 2.5})
+        out.write({"a": np.array([np.nan, 1.0]), "b": (float("nan"),)})
+        out.write({"t": 1.0})
+    lines = [json.loads(line, parse_constant=lambda c: pytest.fail(f"{c} in the log")) for line in path.open()]
+    assert lines == [
+        {"t": None, "v": [1.0, None, {"w": None}], "ok": 2.5},
+        {"a": [None, 1.0], "b": [None]},
+        {"t": 1.0},
+    ]
+
+
+# -- a tcp: MAVLink link the autopilot closes (issue 14, third pass) ------------------------------
+
+
+def _tcp_autopilot(heartbeats: int) -> int:
+    """A loopback TCP 'autopilot': accepts one client, sends ``heartbeats`` HEARTBEATs, closes; its port."""
+    import socket
+    import threading
+
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    server = socket.create_server(("127.0.0.1", 0))
+
+    def serve():
+        client, _ = server.accept()
+        mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+        for _ in range(heartbeats):
+            msg = mavlink2.MAVLink_heartbeat_message(
+                mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 4, 4, 3
+            )
+            client.sendall(msg.pack(mav))
+        client.close()
+        server.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    return server.getsockname()[1]
+
+
+def test_a_tcp_autopilot_that_closes_before_any_heartbeat_is_a_link_error_with_nothing_printed(capfd):
+    """eofsrv.py: pymavlink printed "EOF on TCP socket" on stdout at every poll, the run exited 0, 0 setpoints."""
+    import time
+
+    from evland3d.execution.mavlink_link import MavlinkLink
+    from evland3d.execution.mavlink_link.connection import LinkError
+
+    link = MavlinkLink(f"tcp:127.0.0.1:{_tcp_autopilot(0)}")
+    try:
+        with pytest.raises(LinkError, match=r"^MAVLink tcp:127\.0\.0\.1:\d+: the autopilot closed the connection$"):
+            for k in range(200):
+                link.poll(k * 0.01)
+                time.sleep(0.01)
+        assert not link.link_ok(2.0)
+    finally:
+        link.close()
+    out, err = capfd.readouterr()
+    assert "EOF" not in out + err
+
+
+def test_a_tcp_autopilot_that_closes_mid_flight_is_link_loss_reported_once(capfd, caplog):
+    import time
+
+    from evland3d.execution.mavlink_link import MavlinkLink
+
+    link = MavlinkLink(f"tcp:127.0.0.1:{_tcp_autopilot(1)}")
+    try:
+        t = 0.0
+        while link.last_heartbeat_s is None and t < 2.0:
+            link.poll(t)
+            time.sleep(0.01)
+            t += 0.01
+        assert link.last_heartbeat_s is not None
+        for _ in range(50):  # the close arrives; polling goes on without a word more
+            link.poll(t)
+            time.sleep(0.005)
+            t += 0.005
+        assert link.peer_closed and not link.link_ok(t)
+        assert not link.send_velocity_body(np.zeros(3), 0.0, t)
+        assert "the autopilot closed the connection" in link.refused[-1].reason
+    finally:
+        link.close()
+    out, err = capfd.readouterr()
+    assert "EOF" not in out + err and "reset" not in out + err
+    closed = [r for r in caplog.records if "the autopilot closed the connection at" in r.getMessage()]
+    assert len(closed) == 1
+
+
+def test_onboard_on_a_tcp_autopilot_that_closes_says_so_in_one_line_and_exits_2(tmp_path, capfd):
+    rec = tmp_path / "rec"
+    shutil.copytree(SAMPLE, rec)
+    log_path = tmp_path / "l.jsonl"
+    port = _tcp_autopilot(0)
+    rc = main(["onboard", "--source", str(rec), "--mavlink", f"tcp:127.0.0.1:{port}", "--log", str(log_path)])
+    out, err = capfd.readouterr()
+    assert rc == 2 and "EOF" not in out
+    assert _one_line(err) == f"evland3d: error: MAVLink tcp:127.0.0.1:{port}: the autopilot closed the connection"
+    assert json.loads(log_path.read_text().splitlines()[-1])["event"] == "link_failed"
+
+
+# -- refused commands: one count, one warning per link-loss episode (issue 14, third pass) ---------
+
+
+def _heartbeat_to(port: int) -> None:
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    quad, ardupilot = mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA
+    msg = mavlink2.MAVLink_heartbeat_message(quad, ardupilot, 0, 4, 4, 3)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.sendto(msg.pack(mav), ("127.0.0.1", port))
+
+
+def test_refusals_on_link_loss_are_one_count_and_one_warning_per_episode(caplog):
+    """4 s of a SIGSTOPped sitl: 4 stderr lines "refused ...: link not ok", the summary "0 refused"."""
+    import logging
+    import time
+
+    from evland3d.execution.mavlink_link import MavlinkLink
+
+    link = MavlinkLink("udpin:127.0.0.1:0", allow_any_port=True, link_timeout_s=1.0)
+    caplog.set_level(logging.WARNING, logger="evland3d.execution.mavlink_link.link")
+    try:
+
+        def heartbeat_at(t: float) -> None:
+            _heartbeat_to(link.local_port)
+            for _ in range(200):
+                link.poll(t)
+                if link.last_heartbeat_s == t:
+                    return
+                time.sleep(0.005)
+            pytest.fail("no heartbeat")
+
+        heartbeat_at(0.0)
+        for episode in range(2):
+            base = 10.0 * episode
+            for k in range(40):  # 4 s without a heartbeat, a hold and a setpoint each 0.1 s
+                t = base + 1.5 + 0.1 * k
+                link.poll(t)
+                assert not link.hold(t) and not link.send_velocity_body(np.zeros(3), 0.0, t)
+            heartbeat_at(base + 6.0)
+        assert link.stats["refused"] == len(link.refused) == 160
+        lost = [r for r in caplog.records if "until the link is back" in r.getMessage()]
+        back = [r for r in caplog.records if "the link is back at" in r.getMessage()]
+        assert len(lost) == 2 and len(back) == 2 and "(80 commands refused while lost)" in back[0].getMessage()
+    finally:
+        link.close()
+
+
+def test_the_companion_reports_the_links_count_of_refusals(tmp_path):
+    from evland3d.execution import companion as companion_mod
+    from evland3d.execution.mavlink_link import MavlinkLink
+
+    link = MavlinkLink("udpin:127.0.0.1:0", allow_any_port=True)
+    try:
+        step = companion_mod.CompanionStep(load_config(None), link, companion_mod.JsonLinesLog(tmp_path / "l.jsonl"))
+        for k in range(5):
+            step._hold(0.1 * k)  # a hold the link refuses (no heartbeat) counted as every other refusal
+            step._send_velocity(np.zeros(3), 0.1 * k)
+        assert step.counts["refused"] == link.stats["refused"] == 10 and step.counts["sent"] == 0
+        assert step.summary()["refused"] == 10
+    finally:
+        link.close()
+
+
+@pytest.mark.parametrize("lockstep", [True, False])
+def test_a_second_sitl_camera_client_is_told_the_camera_is_busy(tmp_path, lockstep):
+    """A second `onboard` on a served sitl camera waited 5 s: "not an evland3d sitl camera (timed out)"."""
+    import threading
+    import time
+
+    from evland3d.io.sitl import SitlReader
+
+    sitl = _sitl(tmp_path)
+    sitl.lockstep = lockstep
+    runner = threading.Thread(target=sitl.run, daemon=True)
+    runner.start()
+    url = f"sitl://127.0.0.1:{sitl.camera_port}"
+    first = SitlReader(url, frame_timeout_s=10)
+    try:
+        frames = first.frames()
+        next(frames)  # served; lockstep: the simulator now waits for this frame's answer
+        t0 = time.monotonic()
+        with pytest.raises(SourceError) as err:
+            SitlReader(url)
+        assert str(err.value) == f"the sitl camera at 127.0.0.1:{sitl.camera_port} already serves a companion"
+        assert time.monotonic() - t0 < 2.0
+        next(frames)  # the first client is served on
+    finally:
+        sitl.stop()
+        first.close()
+        runner.join(10)
