@@ -3701,3 +3701,39 @@ def test_no_output_of_a_run_is_one_of_its_inputs_or_another_of_its_outputs(tmp_p
     assert line.startswith("evland3d: error: --"), (argv, line)
     assert "give another path" in line or "give two different" in line, line
     assert _listing(tmp_path) == before, argv
+
+
+def _long_groundtruth(path: Path, n: int, last: str | None = None) -> None:
+    t = 1000.0 + np.arange(n) * 1e-5
+    text = "".join(f"{x:.6f} 0 4 1 0 0 0 1\n" for x in t)
+    path.write_text("# timestamp tx ty tz qx qy qz qw\n" + text + (last + "\n" if last else ""))
+
+
+def test_a_long_groundtruth_is_read_in_a_second_and_a_bad_line_is_still_named(tmp_path):
+    """200,000 pose lines took 14 s line by line (2,000,000: killed at 60 s, 1.09 GB): now parsed at once."""
+    import time
+
+    from evland3d.io.common import read_tum_trajectory
+
+    gt = tmp_path / "groundtruth.txt"
+    _long_groundtruth(gt, 200_000)
+    t0 = time.perf_counter()
+    stamps, poses, glitch = read_tum_trajectory(gt)
+    assert time.perf_counter() - t0 < 5.0
+    assert len(stamps) == 200_000 and not glitch.any()
+    np.testing.assert_allclose(poses[7], [[1, 0, 0, 0], [0, 1, 0, 4], [0, 0, 1, 1], [0, 0, 0, 1]])
+    for last, tail in [
+        ("1.0 0 4 1 0 0 1", "expected 8 numbers 'timestamp tx ty tz qx qy qz qw', got 7"),
+        ("1.0 0 4 1 0 0 zero 1", "'zero' is not a number"),
+        ("1.0 0 4 1 0 0 0 nan", "'nan' is not a finite number"),
+        ("1.0 0 4 1 0 0 0 0", "quaternion has zero length"),
+        ("1.0 0 4 20000 0 0 0 1", "is beyond 10000 m"),
+        (
+            "1000.000010 0 5 1 0 0 0 1",
+            "timestamp 1000.000010 repeats line 3 with another pose (which one is the camera's?)",
+        ),
+    ]:
+        _long_groundtruth(gt, 2_000, last)
+        with pytest.raises(SourceError) as exc:
+            read_tum_trajectory(gt)
+        assert str(exc.value).startswith(f"{gt}:2002: ") and str(exc.value).endswith(tail), str(exc.value)

@@ -40,6 +40,34 @@ def pose_problem(T) -> str | None:
     return None
 
 
+def first_pose_problem(Ts) -> tuple[int, str] | None:
+    """(index, ``pose_problem``) of the first implausible pose of ``Ts`` (N, 4, 4), or None.
+
+    The same tests as ``pose_problem``, made for all poses at once (a trajectory of 2,000,000
+    poses in a second); ``pose_problem`` words the one found.
+    """
+    T = np.asarray(Ts, dtype=np.float64).reshape(-1, 4, 4)
+    if len(T) == 0:
+        return None
+    finite = np.all(np.isfinite(T), axis=(1, 2))
+    with np.errstate(invalid="ignore", over="ignore"):
+        R = T[:, :3, :3]
+        RtR = np.einsum("nji,njk->nik", R, R)
+        ok = (
+            finite
+            & (np.max(np.abs(T[:, :3, 3]), axis=1) < MAX_COORD_M)
+            & (np.max(np.abs(R), axis=(1, 2)) <= 1.0 + ORTHONORMAL_TOL)
+            & (np.max(np.abs(RtR - np.eye(3)), axis=(1, 2)) <= ORTHONORMAL_TOL)
+            & (np.abs(np.linalg.det(np.where(finite[:, None, None], R, 0.0)) - 1.0) <= ORTHONORMAL_TOL)
+            & np.all(np.isclose(T[:, 3], (0.0, 0.0, 0.0, 1.0)), axis=1)
+        )
+    for k in np.flatnonzero(~ok):
+        problem = pose_problem(T[k])
+        if problem is not None:
+            return int(k), problem
+    return None
+
+
 def points_beyond(points: np.ndarray) -> int:
     """How many of the (N, 3) points have a coordinate at or beyond ``MAX_COORD_M``."""
     return int(np.count_nonzero(np.max(np.abs(points), axis=1) >= MAX_COORD_M)) if len(points) else 0
@@ -65,19 +93,27 @@ def pose_jumps(stamps, positions, max_speed_mps: float) -> tuple[np.ndarray, int
     """
     t = np.asarray(stamps, dtype=np.float64)
     p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
-
-    def too_fast(a: int, b: int) -> bool:
-        return bool(np.linalg.norm(p[b] - p[a]) > max_speed_mps * (t[b] - t[a]) + POSE_JUMP_TOLERANCE_M)
-
     glitch = np.zeros(len(t), dtype=bool)
-    k = 1
-    while k < len(t):
-        if not too_fast(k - 1, k):
-            k += 1
-            continue
-        back = next((j for j in range(k + 1, len(t)) if too_fast(j - 1, j) and not too_fast(k - 1, j)), None)
+    if len(t) < 2:
+        return glitch, None
+    # the samples k whose step from k - 1 is too fast, found for all steps at once
+    steps = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    fast_into = np.flatnonzero(steps > max_speed_mps * np.diff(t) + POSE_JUMP_TOLERANCE_M) + 1
+    i = 0
+    while i < len(fast_into):
+        k = int(fast_into[i])
+        back = None
+        # a sample j (itself reached by a too-fast step) plausible again from k - 1: searched in growing chunks
+        lo, chunk = i + 1, 64
+        while lo < len(fast_into) and back is None:
+            cand = fast_into[lo : lo + chunk]
+            dist = np.linalg.norm(p[cand] - p[k - 1], axis=1)
+            home = dist <= max_speed_mps * (t[cand] - t[k - 1]) + POSE_JUMP_TOLERANCE_M
+            if home.any():
+                back = int(cand[int(np.argmax(home))])
+            lo, chunk = lo + chunk, chunk * 2
         if back is None:
             return glitch, k
         glitch[k:back] = True
-        k = back + 1
+        i = int(np.searchsorted(fast_into, back + 1))
     return glitch, None

@@ -89,15 +89,30 @@ def rotation_from_quaternion(x: float, y: float, z: float, w: float) -> np.ndarr
     passed as ``rotation_from_quaternion(q[1], q[2], q[3], q[0])``. The one definition of this
     conversion in evland3d. Raises ValueError for a non-finite or zero-length quaternion.
     """
-    q = np.array([x, y, z, w], dtype=np.float64)
+    q = np.array([[x, y, z, w]], dtype=np.float64)
     n = np.linalg.norm(q)
     if not np.isfinite(n) or n < 1e-9:
         raise ValueError("degenerate quaternion")
-    x, y, z, w = q / n
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    return rotations_from_quaternions(q)[0]
+
+
+def rotations_from_quaternions(q_xyzw: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) float64 rotations of the (N, 4) quaternions (x, y, z, w), each normalised here.
+
+    The vectorised form of ``rotation_from_quaternion`` (which calls it); the caller checks that no
+    quaternion is degenerate (non-finite or of zero length).
+    """
+    q = np.asarray(q_xyzw, dtype=np.float64).reshape(-1, 4)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    x, y, z, w = q.T
+    R = np.empty((len(q), 3, 3))
+    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    R[:, 0, 1] = 2 * (x * y - z * w)
+    R[:, 0, 2] = 2 * (x * z + y * w)
+    R[:, 1, 0] = 2 * (x * y + z * w)
+    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    R[:, 1, 2] = 2 * (y * z - x * w)
+    R[:, 2, 0] = 2 * (x * z - y * w)
+    R[:, 2, 1] = 2 * (y * z + x * w)
+    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return R

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import logging
 import os
 import sys
 import tempfile
 import threading
+import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -16,8 +19,8 @@ import numpy as np
 from evland3d import inputs
 from evland3d.errors import FrameError, SourceError
 from evland3d.geometry.camera import depth_scale_problem, image_size_problem, intrinsics_problem
-from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS, pose_jumps, pose_problem
-from evland3d.geometry.frames import rotation_from_quaternion
+from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS, first_pose_problem, pose_jumps
+from evland3d.geometry.frames import rotation_from_quaternion, rotations_from_quaternions
 from evland3d.geometry.gravity import specific_force_problem
 from evland3d.types import CameraIntrinsics
 
@@ -107,40 +110,31 @@ def read_tum_trajectory(
     (``geometry.checks.pose_jumps``): they are announced in one warning and not to be used; a
     jump that never comes back is a SourceError naming its line.
     """
-    stamps, poses, lines = [], [], []
-    first_line: dict[float, int] = {}
-    for no, fields in _data_lines(path):
-        if len(fields) != 8:
-            raise SourceError(f"{path}:{no}: expected 8 numbers 'timestamp tx ty tz qx qy qz qw', got {len(fields)}")
-        v = [_number(path, no, f) for f in fields]
-        q = np.array(v[4:8])
-        if np.max(np.abs(q)) > 1e6:  # a unit quaternion written out; its squared norm would overflow
-            raise SourceError(f"{path}:{no}: quaternion {q.tolist()} is not a unit quaternion")
-        nq = np.linalg.norm(q)
-        if nq < 1e-6:
-            raise SourceError(f"{path}:{no}: quaternion has zero length")
-        T = pose_matrix(np.array(v[1:4]), q)
-        problem = pose_problem(T)
-        if problem:
-            raise SourceError(f"{path}:{no}: {problem}")
-        same = first_line.setdefault(v[0], len(lines))
-        if same != len(lines) and not np.allclose(poses[same], T, rtol=0.0, atol=1e-6):
-            raise SourceError(
-                f"{path}:{no}: timestamp {fields[0]} repeats line {lines[same]} with another pose "
-                "(which one is the camera's?)"
-            )
-        stamps.append(v[0])
-        poses.append(T)
-        lines.append(no)
-    stamps_a, poses_a = np.asarray(stamps, float), np.asarray(poses, float).reshape(-1, 4, 4)
+    values, line_of = numeric_table(path, 8, "8 numbers 'timestamp tx ty tz qx qy qz qw'")
+    stamps_a, q = values[:, 0].copy(), values[:, 4:8]
+    big = np.max(np.abs(q), axis=1) > 1e6 if len(q) else np.zeros(0, bool)
+    if big.any():  # a unit quaternion written out; its squared norm would overflow
+        k = int(np.argmax(big))
+        raise SourceError(f"{path}:{line_of(k)}: quaternion {q[k].tolist()} is not a unit quaternion")
+    zero = np.linalg.norm(q, axis=1) < 1e-6
+    if zero.any():
+        raise SourceError(f"{path}:{line_of(int(np.argmax(zero)))}: quaternion has zero length")
+    poses_a = np.zeros((len(values), 4, 4))
+    poses_a[:, :3, :3] = rotations_from_quaternions(q)
+    poses_a[:, :3, 3] = values[:, 1:4]
+    poses_a[:, 3, 3] = 1.0
+    bad = first_pose_problem(poses_a)
+    if bad is not None:
+        raise SourceError(f"{path}:{line_of(bad[0])}: {bad[1]}")
     order = np.argsort(stamps_a, kind="stable")
+    _refuse_repeated_stamps(path, stamps_a, poses_a, order, line_of)
     jumps, stays = pose_jumps(stamps_a[order], poses_a[order, :3, 3], max_speed_mps)
 
     def step(k: int) -> str:
         a, b = order[k - 1], order[k]
         dist, dt = float(np.linalg.norm(poses_a[b, :3, 3] - poses_a[a, :3, 3])), stamps_a[b] - stamps_a[a]
         return (
-            f"line {lines[b]}: {dist:.2f} m in {dt:.3f} s from line {lines[a]}, more than "
+            f"line {line_of(b)}: {dist:.2f} m in {dt:.3f} s from line {line_of(a)}, more than "
             f"io.max_pose_speed_mps = {max_speed_mps:g} m/s"
         )
 
@@ -160,6 +154,77 @@ def read_tum_trajectory(
             step(k),
         )
     return stamps_a, poses_a, glitch
+
+
+def _refuse_repeated_stamps(path: Path, stamps, poses, order, line_of) -> None:
+    """SourceError for the first line (in file order) whose timestamp repeats an earlier line with another pose."""
+    st = stamps[order]
+    same = np.flatnonzero(st[1:] == st[:-1]) + 1  # sorted positions equal to the one before
+    if len(same) == 0:
+        return
+    group_start = np.arange(len(st))
+    starts = np.ones(len(st), bool)
+    starts[same] = False
+    group_start = np.maximum.accumulate(np.where(starts, group_start, 0))
+    first = order[group_start[same]]  # a stable sort: the first of a group is its first line in the file
+    later = order[same]
+    differ = np.max(np.abs(poses[later] - poses[first]), axis=(1, 2)) > 1e-6
+    if differ.any():
+        k = int(np.argmin(np.where(differ, later, len(stamps))))
+        raise SourceError(
+            f"{path}:{line_of(int(later[k]))}: timestamp {_field(path, line_of(int(later[k])), 0)} repeats line "
+            f"{line_of(int(first[k]))} with another pose (which one is the camera's?)"
+        )
+
+
+def numeric_table(path: Path, n_fields: int, usage: str) -> tuple[np.ndarray, Callable[[int], int]]:
+    """The data lines of a text file of ``n_fields`` finite numbers each: (values (N, n_fields), line_of).
+
+    Parsed at once (numpy's C reader: 2,000,000 lines in about a second); only when that fails
+    are the lines read one by one, to name the first bad one as ``path:line: ...`` (SourceError).
+    ``line_of(k)`` is the file's line number of row k, found only when a message needs one.
+    """
+    text = read_text_bounded(path)
+    rows = (
+        [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+        if "#" in text
+        else io.StringIO(text)
+    )
+    values = None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "input contained no data": an empty file is 0 rows
+            values = np.loadtxt(rows, dtype=np.float64, comments=None, ndmin=2)
+    except ValueError:
+        pass
+    del text, rows
+    if values is not None and len(values) == 0:
+        values = np.zeros((0, n_fields))
+    if values is None or values.shape[1] != n_fields or not np.all(np.isfinite(values)):
+        values = _numeric_lines(path, n_fields, usage)  # raises, naming the line; or reads what numpy could not
+    numbers: list[int] = []
+
+    def line_of(k: int) -> int:
+        if not numbers:
+            numbers.extend(no for no, _fields in _data_lines(path))
+        return numbers[k]
+
+    return values, line_of
+
+
+def _numeric_lines(path: Path, n_fields: int, usage: str) -> np.ndarray:
+    """``numeric_table``'s line-by-line path: the first malformed line is a SourceError naming it."""
+    rows = []
+    for no, fields in _data_lines(path):
+        if len(fields) != n_fields:
+            raise SourceError(f"{path}:{no}: expected {usage}, got {len(fields)}")
+        rows.append([_number(path, no, f) for f in fields])
+    return np.asarray(rows, dtype=np.float64).reshape(-1, n_fields)
+
+
+def _field(path: Path, no: int, k: int) -> str:
+    """Field ``k`` of line ``no`` of a text file, as written (for a message)."""
+    return read_text_bounded(path).splitlines()[no - 1].split()[k]
 
 
 def pose_matrix(t: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
