@@ -123,8 +123,8 @@ sim:  # ranges: config.py _check_simulator (physical ones)
   intruder_size_m: 0.6  # (0, 10] m
   intruder_height_m: 0.5  # (0, 10] m
   camera:
-    width: 848  # [1, 8192] px
-    height: 480  # [1, 8192] px
+    width: 848  # [1, 4096] px (geometry/camera.MAX_IMAGE_SIDE_PX); width x height at most 16.8 MP
+    height: 480  # [1, 4096] px
     fx: 424.0  # >= 1 px; with fy, cx, cy a plausible camera (geometry/camera.intrinsics_problem)
     fy: 424.0
     cx: 424.0

@@ -23,6 +23,7 @@ import yaml
 from evland3d.assessment.baseline_params import ElevationMapParams, Px4DescriptionParams, Px4SlpParams
 from evland3d.errors import ConfigError
 from evland3d.execution.params import SupervisorLimits, TrackerParams
+from evland3d.geometry.camera import MAX_IMAGE_SIDE_PX
 from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS
 from evland3d.param_checks import MIN_POSITIVE, in_range
 
@@ -647,7 +648,7 @@ def _check_simulator(cfg: Config) -> None:
     for name in ("intruder_size_m", "intruder_height_m"):
         _need_in(getattr(sim, name), f"sim.{name}", 0, 10, "a box dropped onto the site", " m", low_open=True)
     for name in ("width", "height"):
-        _need_in(getattr(sc, name), f"sim.camera.{name}", 1, 8192, "image pixels", " px")
+        _need_in(getattr(sc, name), f"sim.camera.{name}", 1, MAX_IMAGE_SIDE_PX, "image pixels", " px")
     for name in ("fx", "fy"):
         _need_in(getattr(sc, name), f"sim.camera.{name}", 1, MAX_FLOAT, "a focal length in pixels", " px")
     _need_in(sc.min_range_m, "sim.camera.min_range_m", 0, 10, "a depth camera's nearest range", " m")

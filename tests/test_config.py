@@ -98,3 +98,22 @@ def test_evaluate_refuses_a_bad_baseline_key_with_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1 and "baselines.px4_slp.can_land_thr" in err, err
     assert not (tmp_path / "ev" / "results.csv").exists()
+
+
+def test_the_documented_simulated_image_size_is_the_camera_checks_bound():
+    """default.yaml said [1, 8192] px while the camera check refused more than 4096: one bound, as documented."""
+    import re
+    from pathlib import Path
+
+    from evland3d.errors import ConfigError
+    from evland3d.geometry.camera import MAX_IMAGE_SIDE_PX
+
+    text = (Path(__file__).resolve().parents[1] / "configs" / "default.yaml").read_text()
+    for name in ("width", "height"):
+        documented = re.search(rf"^    {name}: \d+  # \[1, (\d+)\] px", text, re.M)
+        assert documented is not None and int(documented.group(1)) == MAX_IMAGE_SIDE_PX, name
+    side = MAX_IMAGE_SIDE_PX
+    fine = [f"sim.camera.fx={side / 2}", f"sim.camera.fy={side / 2}", f"sim.camera.cx={side / 2}"]
+    load_config(overrides=[f"sim.camera.width={side}", *fine])
+    with pytest.raises(ConfigError, match=rf"sim.camera.width.*\[1, {side}\]"):
+        load_config(overrides=[f"sim.camera.width={side + 1}", *fine])
