@@ -3737,3 +3737,123 @@ def test_a_long_groundtruth_is_read_in_a_second_and_a_bad_line_is_still_named(tm
         with pytest.raises(SourceError) as exc:
             read_tum_trajectory(gt)
         assert str(exc.value).startswith(f"{gt}:2002: ") and str(exc.value).endswith(tail), str(exc.value)
+
+
+# ------------------------------------------------------------------------- camera metadata (third pass)
+
+
+@pytest.mark.parametrize(("cx", "cy"), [(-320, 240), (-100, 240), (700, 240), (320, -1), (320, 481)])
+def test_a_principal_point_off_the_image_is_refused_by_the_one_camera_check(tmp_path, capsys, cx, cy):
+    """cx = -320 or -100 on a 640 px image was accepted: the site moved 4-6 m."""
+    from evland3d.cli import main
+    from evland3d.geometry.camera import intrinsics_problem
+    from evland3d.types import CameraIntrinsics
+
+    assert "outside the 640x480 image" in intrinsics_problem(CameraIntrinsics(640, 480, 390, 390, cx, cy))
+    rec = _tum_copy(tmp_path)
+    cam = {"width": 640, "height": 480, "intrinsic_matrix": [390, 0, 0, 0, 390, 0, cx, cy, 1], "depth_scale": 1000}
+    path = _camera_json(rec, json.dumps(cam))
+    assert main(["process", str(rec), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"evland3d: error: {path}: principal point"), err
+    with pytest.raises(ConfigError, match="sim.camera.*principal point"):
+        load_config(
+            overrides=["sim.camera.width=640", "sim.camera.height=480", f"sim.camera.cx={cx}", f"sim.camera.cy={cy}"]
+        )
+
+
+@pytest.mark.parametrize(("cx", "cy"), [(0, 0), (640, 480), (318.6, 255.3)])
+def test_a_principal_point_on_the_image_edge_is_accepted(cx, cy):
+    from evland3d.geometry.camera import intrinsics_problem
+    from evland3d.types import CameraIntrinsics
+
+    assert intrinsics_problem(CameraIntrinsics(640, 480, 390, 390, cx, cy)) is None
+
+
+@pytest.mark.parametrize("coeffs", ["[NaN, NaN, NaN, NaN, NaN]", "[0.1, Infinity, 0, 0, 0]", "NaN"])
+def test_a_camera_json_distortion_of_nan_or_inf_is_refused(tmp_path, coeffs):
+    rec = _tum_copy(tmp_path)
+    cam = (rec / "camera.json").read_text().rstrip().rstrip("}")
+    path = _camera_json(rec, cam + f', "distortion_coeffs": {coeffs}}}')
+    with pytest.raises(SourceError) as exc:
+        open_source(str(rec))
+    assert str(exc.value).startswith(f"{path}: distortion 'distortion_coeffs'") and "NaN or inf" in str(exc.value)
+
+
+def _camera_info_pr(P=None, R=None):
+    msg = _camera_info(False)
+    msg.p = P if P is not None else [300.0, 0, 320, 0, 0, 300.0, 240, 0, 0, 0, 1, 0]
+    msg.r = R if R is not None else [1.0, 0, 0, 0, 1, 0, 0, 0, 1]
+    return msg
+
+
+def test_a_camera_info_whose_p_or_r_is_not_k_is_named():
+    """P's focal lengths 2x K's, or R rotated 30 deg, were processed silently with K."""
+    from evland3d.io.ros_messages import projection_problem
+
+    c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
+    assert projection_problem(_camera_info_pr()) is None
+    assert projection_problem(_camera_info_pr(P=[0.0] * 12, R=[0.0] * 9)) is None  # unset: says nothing
+    said = projection_problem(_camera_info_pr(P=[600.0, 0, 320, 0, 0, 600.0, 240, 0, 0, 0, 1, 0]))
+    assert "P's fx, fy, cx, cy = [600.0, 600.0, 320.0, 240.0] are not K's [300.0, 300.0, 320.0, 240.0]" in said
+    said = projection_problem(_camera_info_pr(R=[c, -s, 0, s, c, 0, 0, 0, 1]))
+    assert said.startswith("R rotates 30 deg") and "camera is P" in said
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "ros1"])
+def test_a_bag_whose_camera_info_p_is_not_k_is_one_warning_naming_the_bag(tmp_path, caplog, monkeypatch, fmt):
+    import dataclasses
+
+    from evland3d.io.rosbag_writer import RosBagRecorder
+
+    plain = RosBagRecorder._camera_info
+    name = "P" if fmt == "ros1" else "p"
+
+    def doubled(self, t_ns):
+        msg = plain(self, t_ns)
+        P = np.array(getattr(msg, name), float)
+        P[[0, 5]] *= 2
+        return dataclasses.replace(msg, **{name: P})
+
+    monkeypatch.setattr(RosBagRecorder, "_camera_info", doubled)
+    bag = _small_bag(tmp_path / ("p.bag" if fmt == "ros1" else "p"), fmt)
+    with caplog.at_level("WARNING"):
+        open_source(str(bag)).close()
+    said = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert said == [
+        f"{bag}: depth CameraInfo on /camera/depth/camera_info: P's fx, fy, cx, cy = [40.0, 40.0, 8.0, 6.0] are "
+        "not K's [20.0, 20.0, 8.0, 6.0]: the depth image is read with K (a rectified stream's camera is P)"
+    ], said
+
+
+@pytest.mark.parametrize(("viewpoint", "warned"), [("10 0 0 0 1 0 0", True), ("0 0 0 1 0 0 0", False)])
+def test_a_pcd_viewpoint_is_announced_once_a_folder_not_applied(tmp_path, caplog, viewpoint, warned):
+    """A PCD VIEWPOINT (the sensor's pose; PCL does not move the points by it, Open3D ignores it) was
+    accepted without a word."""
+    from evland3d.io import cloud
+
+    folder = tmp_path / "clouds"
+    folder.mkdir()
+    for k in range(3):
+        path = _pcd_ascii(folder / f"{k}.pcd", _XYZ, len(_XYZ))
+        path.write_text(path.read_text().replace("POINTS", f"VIEWPOINT {viewpoint}\nPOINTS"))
+    with caplog.at_level("WARNING"):
+        pts = [cloud.read_cloud_points(folder / f"{k}.pcd") for k in range(3)]
+    np.testing.assert_allclose(pts[0], _XYZ, atol=1e-5)  # the points as they are
+    said = [r.getMessage() for r in caplog.records if "VIEWPOINT" in r.getMessage()]
+    assert len(said) == (1 if warned else 0), said
+    if warned:
+        assert said[0].startswith(f"{folder / '0.pcd'}: PCD VIEWPOINT {viewpoint} (the sensor's pose) is not applied")
+
+
+@pytest.mark.parametrize("viewpoint", ["nan 0 0 1 0 0 0", "0 0 0 1 0 0", "0 0 0 one 0 0 0", "0 0 inf 1 0 0 0"])
+def test_a_pcd_viewpoint_that_is_not_seven_finite_numbers_is_refused(tmp_path, viewpoint):
+    from evland3d.io.cloud import read_cloud_points
+
+    path = _pcd_ascii(tmp_path / "c.pcd", _XYZ, len(_XYZ))
+    path.write_text(path.read_text().replace("POINTS", f"VIEWPOINT {viewpoint}\nPOINTS"))
+    with pytest.raises(FrameError) as exc:
+        read_cloud_points(path)
+    assert (
+        str(exc.value) == f"{path}: PCD header VIEWPOINT {viewpoint!r} is not 7 finite numbers (tx ty tz qw qx qy qz)"
+    )

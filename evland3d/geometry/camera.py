@@ -38,7 +38,8 @@ def intrinsics_problem(intr: CameraIntrinsics) -> str | None:
     The one check every reader (camera.json, ROS CameraInfo, a RealSense bag) and the simulated
     camera's config use: an image of 1..4096 pixels a side and at most 16.8 MP (``image_size_problem``),
     finite positive focal lengths giving a field of view in ``FOV_RANGE_DEG`` on both axes with pixels
-    no further from square than ``MAX_PIXEL_ASPECT``, and the principal point within one image size of the image.
+    no further from square than ``MAX_PIXEL_ASPECT``, and the principal point on the image
+    (cx in [0, width], cy in [0, height]: one that is not moved the site 4-6 m).
     """
     w, h, fx, fy, cx, cy = intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy
     size = image_size_problem(w, h)
@@ -57,8 +58,11 @@ def intrinsics_problem(intr: CameraIntrinsics) -> str | None:
         )
     if not 1 / MAX_PIXEL_ASPECT <= fx / fy <= MAX_PIXEL_ASPECT:
         return f"fx / fy = {fx / fy:.3g} (fx={fx:.6g}, fy={fy:.6g}): pixels that far from square are no camera's"
-    if not (-w <= cx <= 2 * w and -h <= cy <= 2 * h):
-        return f"principal point ({cx}, {cy}) is far outside the {w}x{h} image"
+    if not (0 <= cx <= w and 0 <= cy <= h):
+        return (
+            f"principal point ({cx:.6g}, {cy:.6g}) is outside the {w}x{h} image (a camera's optical axis "
+            "meets its own sensor: cx in [0, width], cy in [0, height])"
+        )
     return None
 
 

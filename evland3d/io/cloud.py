@@ -314,6 +314,7 @@ def _check_pcd_header(path: Path, head: bytes, size: int) -> int:
         raise FrameError(f"{path}: PCD header FIELDS, SIZE, TYPE and COUNT differ in length")
     if any(s not in (1, 2, 4, 8) for s in sizes) or any(t.upper() not in ("F", "I", "U") for t in types):
         raise FrameError(f"{path}: PCD header SIZE must be 1, 2, 4 or 8 and TYPE F, I or U")
+    _check_pcd_viewpoint(path, fields.get("VIEWPOINT"))
     width = _header_int(path, (fields.get("WIDTH") or ["?"])[0], "WIDTH")
     height = _header_int(path, (fields.get("HEIGHT") or ["1"])[0], "HEIGHT")
     points = _header_int(path, (fields.get("POINTS") or [str(width * height)])[0], "POINTS")
@@ -354,6 +355,40 @@ def _check_pcd_header(path: Path, head: bytes, size: int) -> int:
             f"but the file holds {body} after the header (truncated or corrupt)"
         )
     return points
+
+
+#: a PCD VIEWPOINT (tx ty tz qw qx qy qz) that says nothing: the sensor at the cloud's origin, unrotated
+PCD_DEFAULT_VIEWPOINT = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+#: the folders whose clouds' VIEWPOINT has been announced (one warning a folder, not one a frame)
+_VIEWPOINT_SAID: set[Path] = set()
+
+
+def _check_pcd_viewpoint(path: Path, vals: list[str] | None) -> None:
+    """A PCD VIEWPOINT: FrameError unless 7 finite numbers; one warning a folder unless the default.
+
+    The viewpoint is the sensor's pose in the frame of the points (PCL's convention: the points are
+    not moved by it), and Open3D ignores it. The points are read as they are, in the world frame
+    (docs/design.md "Contract: inputs"); a sensor pose that says otherwise is announced, not applied.
+    """
+    if vals is None:
+        return
+    try:
+        v = tuple(float(x) for x in vals)
+    except ValueError:
+        v = ()
+    if len(v) != 7 or not all(np.isfinite(v)):
+        raise FrameError(
+            f"{path}: PCD header VIEWPOINT {' '.join(vals)!r} is not 7 finite numbers (tx ty tz qw qx qy qz)"
+        )
+    if np.allclose(v, PCD_DEFAULT_VIEWPOINT) or path.parent in _VIEWPOINT_SAID:
+        return
+    _VIEWPOINT_SAID.add(path.parent)
+    log.warning(
+        "%s: PCD VIEWPOINT %s (the sensor's pose) is not applied: the points are read as they are, in the "
+        "world frame (as Open3D does); transform the cloud, or give poses.txt, if they are in the sensor's frame",
+        path,
+        " ".join(vals),
+    )
 
 
 def _count_rows(path: Path, offset: int) -> int:

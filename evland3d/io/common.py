@@ -328,13 +328,18 @@ _OPEN3D_JSON_KEYS = ("class_name", "version_major", "version_minor")
 
 
 def _warn_ignored_camera_keys(path: Path, data: dict) -> None:
-    """One warning for what camera.json holds but nothing reads: distortion (not undone) and unknown keys."""
+    """One warning for what camera.json holds but nothing reads: distortion (not undone) and unknown keys.
+
+    A distortion holding NaN or inf is no camera's calibration: SourceError.
+    """
     ignored = [k for k in data if k not in CAMERA_JSON_KEYS and k not in _OPEN3D_JSON_KEYS]
     distortion = [k for k in ignored if "dist" in k.lower() or k in ("D", "d", "coeffs", "k1", "k2", "p1", "p2")]
     said = []
     for k in distortion:
         v = data[k]
         values = v if isinstance(v, list) else [v]
+        if any(isinstance(x, float) and not np.isfinite(x) for x in values):
+            raise SourceError(f"{path}: distortion {k!r} = {json.dumps(v)[:80]} holds NaN or inf: no camera's")
         if all(isinstance(x, (int, float)) and x == 0 for x in values):
             continue  # zero distortion: nothing to undo
         said.append(f"distortion {k!r} = {json.dumps(v)[:80]} is not undone (the depth image is taken as rectified)")

@@ -60,6 +60,7 @@ from evland3d.io.ros_messages import (
     camera_intrinsics,
     decode_depth_message,
     distortion_of,
+    projection_problem,
     stamp_seconds,
     to_rgb,
     transform_matrix,
@@ -154,11 +155,13 @@ class RosBagReader(Reader):
         total = len(bag.entries[self.topics.info])
         problems = ["undecodable"] * (total - len(entries))
         self._intrinsics, self._distortion, keep = [], [], []
+        first_usable = None
         for entry, msg in zip(entries, infos):
             try:
                 self._intrinsics.append(camera_intrinsics(msg))
                 self._distortion.append(distortion_of(msg))
                 keep.append(entry)
+                first_usable = msg if first_usable is None else first_usable
             except ValueError as exc:
                 problems.append(one_line(exc))
         # one line for all of them: a bag holds a CameraInfo per frame, each as bad as the last
@@ -187,6 +190,9 @@ class RosBagReader(Reader):
                 self.path,
                 len(set(self._intrinsics)),
             )
+        projection = projection_problem(first_usable)
+        if projection is not None:
+            log.warning("%s: depth CameraInfo on %s: %s", self.path, self.topics.info, projection)
         model, coeffs = self._distortion[0]
         if any(abs(c) > 1e-9 for c in coeffs):
             log.warning(

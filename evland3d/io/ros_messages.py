@@ -160,6 +160,31 @@ def binning_or_roi_problem(msg) -> str | None:
     return None
 
 
+def projection_problem(msg) -> str | None:
+    """What a CameraInfo's P and R say that K, which is read, does not (one phrase), or None.
+
+    A rectified stream's camera is P (and R the rotation that rectified it): a P whose focal lengths
+    or principal point differ from K's, or an R that is no identity, means the depth image is not
+    the one K describes. An unset P or R (all zeros, an uncalibrated driver) says nothing.
+    """
+    P = np.asarray(msg.P if hasattr(msg, "P") else getattr(msg, "p", []), dtype=np.float64).ravel()
+    K = np.asarray(msg.K if hasattr(msg, "K") else msg.k, dtype=np.float64).ravel()
+    R = np.asarray(msg.R if hasattr(msg, "R") else getattr(msg, "r", []), dtype=np.float64).ravel()
+    said = []
+    if P.size == 12 and np.any(P != 0):
+        p_intr, k_intr = P[[0, 5, 2, 6]], K[[0, 4, 2, 5]]
+        if not np.all(np.isfinite(P)) or not np.allclose(p_intr, k_intr, rtol=1e-3, atol=0.5):
+            said.append(
+                f"P's fx, fy, cx, cy = {np.round(p_intr, 3).tolist()} are not K's {np.round(k_intr, 3).tolist()}"
+            )
+    if R.size == 9 and np.any(R != 0) and not np.allclose(R, np.eye(3).ravel(), atol=1e-6):
+        angle = np.degrees(np.arccos(np.clip((R[0] + R[4] + R[8] - 1) / 2, -1.0, 1.0)))
+        said.append(f"R rotates {angle:.3g} deg (not the identity)")
+    if not said:
+        return None
+    return "; ".join(said) + ": the depth image is read with K (a rectified stream's camera is P)"
+
+
 def distortion_of(msg) -> tuple[str, list[float]]:
     coeffs = [float(v) for v in (msg.D if hasattr(msg, "D") else msg.d)]
     return str(msg.distortion_model), coeffs
