@@ -2394,6 +2394,32 @@ def test_an_obj_with_relative_indices_is_read(tmp_path):
     assert mesh_file_scene(path) is not None
 
 
+_SQUARE = "v -10 -10 0\nv 10 -10 0\nv 10 10 0\nv -10 10 0\n"
+
+
+@pytest.mark.parametrize(
+    "faces",
+    [
+        "f 1 2 3 4\n",  # a quad
+        "f 1/1/1 2/1/1 3/1/1 4/1/1\nvt 0 0\nvn 0 0 1\n",  # with texture and normal indices
+        "f -4 -3 -2 -1\n",  # relative indices
+        "v 0 -12 0\nf 1 5 2 3 4\n",  # a pentagon
+        "f 1 2 3\nf 1 3 4\n",  # triangles, as before
+    ],
+)
+def test_an_obj_with_quad_or_polygon_faces_is_read_as_their_triangles(tmp_path, faces):
+    """A valid OBJ of quads was refused: "no triangles could be read" (Open3D skips every face of more than 3
+    vertices): the polygons are split into fans."""
+    from evland3d.sim.scenes.mesh_file import mesh_file_scene
+
+    path = tmp_path / "m.obj"
+    path.write_text(_SQUARE + faces)
+    scene = mesh_file_scene(path)
+    assert scene.regions["extent"] == (-10.0, -12.0 if "v 0 -12" in faces else -10.0, 10.0, 10.0)
+    area = scene.mesh.get_surface_area()
+    assert area == pytest.approx(400.0 + (20.0 if "v 0 -12" in faces else 0.0))
+
+
 # ------------------------------------------------ issue 14, third pass: signals in compilation and after the run
 
 

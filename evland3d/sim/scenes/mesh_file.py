@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -66,7 +67,14 @@ def mesh_file_scene(path: str | Path) -> Scene:
                 raise MeshFileError(
                     f"{path}: a point cloud ({header['vertex']} vertices, no faces), not a triangle mesh"
                 )
-        mesh = read_with_open3d(path, "mesh", lambda: o3d.io.read_triangle_mesh(str(path)))
+        fanned = _obj_fan_triangulated(path) if suffix == ".obj" else None
+        if fanned is None:
+            mesh = read_with_open3d(path, "mesh", lambda: o3d.io.read_triangle_mesh(str(path)))
+        else:  # Open3D skips every face of more than 3 vertices ("non-triangle primitive")
+            with tempfile.TemporaryDirectory() as tmp:
+                copy = Path(tmp) / path.name
+                copy.write_text(fanned)
+                mesh = read_with_open3d(path, "mesh", lambda: o3d.io.read_triangle_mesh(str(copy)))
     except FrameError as exc:  # a header that disagrees with the data, or RPly's complaint
         raise MeshFileError(str(exc)) from None
     except RuntimeError as exc:  # Open3D raises it on some malformed files
@@ -92,6 +100,28 @@ def mesh_file_scene(path: str | Path) -> Scene:
         raise MeshFileError(f"{path}: mesh has no extent in x/y (all vertices on one vertical line or plane)")
     regions = {"extent": (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))}
     return Scene(path.stem, finish_mesh(mesh), [], [], regions)
+
+
+def _obj_fan_triangulated(path: Path) -> str | None:
+    """The text of an OBJ whose faces of more than 3 vertices (quads, polygons) are split into fans, or None.
+
+    Open3D's OBJ reader skips such faces, so a valid quad mesh read as "no triangles". A face
+    ``f a b c d`` becomes ``f a b c`` and ``f a c d`` (a convex polygon's triangles; the vertices, and so
+    every index, relative ones included, stay as they are). None when every face is a triangle.
+    """
+    try:
+        lines = path.read_bytes().decode("utf-8", "replace").splitlines()
+    except OSError:
+        return None
+    out, polygons = [], 0
+    for line in lines:
+        w = line.split()
+        if len(w) > 4 and w[0] == "f":
+            polygons += 1
+            out.extend(f"f {w[1]} {w[k]} {w[k + 1]}" for k in range(2, len(w) - 1))
+        else:
+            out.append(line)
+    return "\n".join(out) + "\n" if polygons else None
 
 
 def _obj_index_problem(path: Path) -> str | None:
