@@ -387,7 +387,7 @@ def test_a_timestamp_repeated_with_the_same_pose_is_no_contradiction(tmp_path):
 def test_a_pose_glitch_out_and_back_is_announced_once_and_its_frames_skipped(tmp_path, caplog, role, glitch):
     """Poses jumping 4 m in 0.1 s and back were used (a frame fused 4 m off): a motion-capture glitch is
     common, so the recording is kept; the glitch's samples are not used, said in one warning, and frames
-    without another pose within 20 ms are skipped (FrameError) like any frame without a pose."""
+    without another pose within 20 ms are skipped (FrameError; a TUM folder leaves them out at open)."""
     samples = _trajectory()
     for s in samples[4 : 4 + glitch]:
         s[1] += 4.0
@@ -398,6 +398,13 @@ def test_a_pose_glitch_out_and_back_is_announced_once_and_its_frames_skipped(tmp
     assert len(warned) == 1 and str(pose_file) in warned[0], warned
     assert f"{glitch} pose(s) off the trajectory" in warned[0] and "line 6: 4.10 m in 0.100 s from line 5" in warned[0]
     with reader:
+        if role == "groundtruth.txt":  # frames no pose is near are left out of the index at open, not read
+            assert len(reader) == 10 - glitch  # the sample lists 10 frames
+            kept = [i for i in range(10) if not 4 <= i < 4 + glitch]
+            for k, i in enumerate(kept):
+                T = reader.read(k).T_world_cam
+                assert T is not None and abs(T[0, 3] - 0.1 * i) < 1e-6
+            return
         for i in range(len(reader)):
             if 4 <= i < 4 + glitch:
                 with pytest.raises(FrameError):
@@ -2197,6 +2204,7 @@ def test_some_missing_first_images_are_skipped_as_before(tmp_path):
     t0 = float(lines[0].split()[0])
     body = [f"{t0 - 20 + 0.1 * i:.3f} depth/none_{i}.png" for i in range(MISSING_FIRST_FRAMES - 1)] + lines
     (rec / "depth.txt").write_text("\n".join(body) + "\n")
+    (rec / "groundtruth.txt").unlink()  # no pose is near the added times: they would be left out at open
     reader = open_source(str(rec))  # one image there among the first N: a recording with gaps, read
     with pytest.raises(FrameError, match="not found"):
         reader.read(0)
@@ -3883,3 +3891,38 @@ def test_a_pcd_viewpoint_that_is_not_seven_finite_numbers_is_refused(tmp_path, v
     assert (
         str(exc.value) == f"{path}: PCD header VIEWPOINT {viewpoint!r} is not 7 finite numbers (tx ty tz qw qx qy qz)"
     )
+
+
+def test_frames_that_no_pose_is_near_are_counted_at_open_and_not_read(tmp_path, caplog):
+    """3,000,000 index lines whose frames exist but have no pose: 15,173 frames skipped in 60 s (hours, 1.1 GB)."""
+    import time
+
+    rec = _tum_copy(tmp_path)
+    listing = rec / "depth.txt"
+    first = listing.read_text().split("\n")[3].split()[1]
+    listing.write_text(listing.read_text() + "".join(f"{k}.5 {first}\n" for k in range(2000, 202_000)))
+    t0 = time.perf_counter()
+    with caplog.at_level("WARNING"):
+        reader = open_source(str(rec))
+    assert time.perf_counter() - t0 < 10.0
+    with reader:
+        assert len(reader) == 10 and reader.read(0).T_world_cam is not None
+    said = [r.getMessage() for r in caplog.records if "groundtruth pose" in r.getMessage()]
+    assert len(said) == 1 and said[0].startswith(f"{listing}: 200000 of 200010 depth frames have no groundtruth pose")
+
+
+def test_a_recording_where_no_frame_can_get_a_pose_is_one_line(tmp_path, capsys):
+    from evland3d.cli import main
+
+    rec = _tum_copy(tmp_path)
+    gt = rec / "groundtruth.txt"
+    lines = gt.read_text().splitlines()
+    shifted = [
+        ln if ln.startswith("#") else f"{float(ln.split()[0]) + 50:.6f} {' '.join(ln.split()[1:])}" for ln in lines
+    ]
+    gt.write_text("\n".join(shifted) + "\n")
+    assert main(["process", str(rec), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(
+        f"evland3d: error: {rec / 'depth.txt'}: none of its 10 depth frames has a groundtruth pose within 20 ms"
+    ), err

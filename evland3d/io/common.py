@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import array
 import contextlib
 import io
 import json
@@ -69,10 +70,21 @@ def read_text_bounded(path: Path, limit: int = MAX_TEXT_BYTES) -> str:
 
 
 def _data_lines(path: Path):
-    """(line_number, fields) of the non-comment, non-empty lines of a text file."""
+    """(line_number, fields) of the non-comment, non-empty lines of a text file.
+
+    One line at a time (line ends \\n, \\r\\n or \\r), not a list of every line: an index of millions of
+    lines holds only what its reader keeps.
+    """
     text = read_text_bounded(path)
-    for no, line in enumerate(text.splitlines(), start=1):
-        line = line.strip()
+    if "\r" in text:
+        text = text.replace("\r\n", "\n").replace("\r", "\n")
+    pos, no, end = 0, 0, len(text)
+    while pos < end:
+        nl = text.find("\n", pos)
+        if nl < 0:
+            nl = end
+        line = text[pos:nl].strip()
+        pos, no = nl + 1, no + 1
         if line and not line.startswith("#"):
             yield no, line.split()
 
@@ -87,15 +99,21 @@ def _number(path: Path, no: int, text: str) -> float:
     return v
 
 
-def read_timestamped_files(path: Path) -> tuple[np.ndarray, list[str]]:
-    """A TUM ``depth.txt``/``rgb.txt``: (timestamps (N,) float64 s, relative paths)."""
-    stamps, files = [], []
+def read_timestamped_files(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """A TUM ``depth.txt``/``rgb.txt``: (timestamps (N,) float64 s, relative paths (N,) object array of str).
+
+    The paths are held as the strings themselves (an object array: 8 bytes a line besides each string,
+    not a fixed-width copy of the longest), so an index of millions of lines stays within a few hundred MB.
+    """
+    stamps, files = array.array("d"), []
     for no, fields in _data_lines(path):
         if len(fields) != 2:
             raise SourceError(f"{path}:{no}: expected 'timestamp path', got {len(fields)} fields")
         stamps.append(_number(path, no, fields[0]))
         files.append(fields[1])
-    return np.asarray(stamps, float), files
+    files_a = np.empty(len(files), dtype=object)
+    files_a[:] = files
+    return np.frombuffer(stamps, dtype=np.float64).copy(), files_a
 
 
 def read_tum_trajectory(
@@ -354,15 +372,23 @@ def _warn_ignored_camera_keys(path: Path, data: dict) -> None:
 
 def nearest_index(stamps: np.ndarray, t: float, window_s: float = ASSOCIATION_WINDOW_S) -> int | None:
     """Index of the timestamp nearest to ``t`` within ``window_s``, else None. ``stamps`` sorted."""
+    j = int(nearest_indices(stamps, np.array([t], dtype=np.float64), window_s)[0])
+    return None if j < 0 else j
+
+
+def nearest_indices(stamps: np.ndarray, ts: np.ndarray, window_s: float = ASSOCIATION_WINDOW_S) -> np.ndarray:
+    """``nearest_index`` of every time in ``ts`` at once: (len(ts),) int64, -1 where none is within ``window_s``.
+
+    ``stamps`` sorted; of two equally near, the earlier.
+    """
+    ts = np.asarray(ts, dtype=np.float64)
     if len(stamps) == 0:
-        return None
-    i = int(np.searchsorted(stamps, t))
-    best = None
-    for j in (i - 1, i):
-        if 0 <= j < len(stamps) and abs(stamps[j] - t) <= window_s:
-            if best is None or abs(stamps[j] - t) < abs(stamps[best] - t):
-                best = j
-    return best
+        return np.full(len(ts), -1, dtype=np.int64)
+    i = np.searchsorted(stamps, ts)
+    lo, hi = np.clip(i - 1, 0, len(stamps) - 1), np.clip(i, 0, len(stamps) - 1)
+    d_lo, d_hi = np.abs(stamps[lo] - ts), np.abs(stamps[hi] - ts)
+    best = np.where(d_hi < d_lo, hi, lo)
+    return np.where(np.minimum(d_lo, d_hi) <= window_s, best, -1).astype(np.int64)
 
 
 def sort_by_time(stamps: np.ndarray, *arrays):

@@ -15,6 +15,7 @@ from evland3d.io.base import Reader
 from evland3d.io.common import (
     ASSOCIATION_WINDOW_S,
     nearest_index,
+    nearest_indices,
     present,
     read_accelerometer,
     read_camera_json,
@@ -81,6 +82,8 @@ class TumReader(Reader):
             self.pose_stamps, self.poses = sort_by_time(stamps[~glitch], poses[~glitch])
             if len(self.poses) == 0:
                 raise SourceError(f"{root / 'groundtruth.txt'}: holds no poses")
+        if self.poses is not None:
+            self._drop_frames_without_pose(root)
         self.acc_stamps = self.acc = None
         if present(root / "accelerometer.txt"):
             self.acc_stamps, self.acc = sort_by_time(*read_accelerometer(root / "accelerometer.txt"))
@@ -93,6 +96,39 @@ class TumReader(Reader):
                 f"{listing}: the first {len(first)} depth images it lists are all missing "
                 f"(e.g. {first[0]} not found in {self.root}): images not copied, or depth.txt of another folder?"
             )
+
+    def _drop_frames_without_pose(self, root: Path) -> None:
+        """Frames that no groundtruth pose is near, found from the two lists at once (no image read).
+
+        None near any frame: SourceError. Some: one warning counting them, and they are left out of the
+        index (each would have been read, then skipped). A depth.txt of 3,000,000 lines none of which had a
+        pose took hours to skip frame by frame.
+        """
+        has = nearest_indices(self.pose_stamps, self.stamps) >= 0
+        if has.all():
+            return
+        window = f"{ASSOCIATION_WINDOW_S * 1000:.0f} ms"
+        spans = (
+            f"depth.txt {self.stamps[0]:.6f}-{self.stamps[-1]:.6f} s, "
+            f"groundtruth.txt {self.pose_stamps[0]:.6f}-{self.pose_stamps[-1]:.6f} s"
+        )
+        if not has.any():
+            raise SourceError(
+                f"{root / 'depth.txt'}: none of its {len(has)} depth frames has a groundtruth pose within {window} "
+                f"({spans}): timestamps of another clock, or groundtruth.txt of another recording?"
+            )
+        k = int(np.argmin(has))
+        log.warning(
+            "%s: %d of %d depth frames have no groundtruth pose within %s (first: %s at %.6f s; %s); not read",
+            root / "depth.txt",
+            int((~has).sum()),
+            len(has),
+            window,
+            self.files[k],
+            self.stamps[k],
+            spans,
+        )
+        self.stamps, self.files = self.stamps[has], self.files[has]
 
     def __len__(self) -> int:
         return len(self.files)
