@@ -387,7 +387,7 @@ def test_a_timestamp_repeated_with_the_same_pose_is_no_contradiction(tmp_path):
 def test_a_pose_glitch_out_and_back_is_announced_once_and_its_frames_skipped(tmp_path, caplog, role, glitch):
     """Poses jumping 4 m in 0.1 s and back were used (a frame fused 4 m off): a motion-capture glitch is
     common, so the recording is kept; the glitch's samples are not used, said in one warning, and frames
-    without another pose within 20 ms are skipped (FrameError) like any frame without a pose."""
+    without another pose within 20 ms are skipped (FrameError; a TUM folder leaves them out at open)."""
     samples = _trajectory()
     for s in samples[4 : 4 + glitch]:
         s[1] += 4.0
@@ -398,6 +398,13 @@ def test_a_pose_glitch_out_and_back_is_announced_once_and_its_frames_skipped(tmp
     assert len(warned) == 1 and str(pose_file) in warned[0], warned
     assert f"{glitch} pose(s) off the trajectory" in warned[0] and "line 6: 4.10 m in 0.100 s from line 5" in warned[0]
     with reader:
+        if role == "groundtruth.txt":  # frames no pose is near are left out of the index at open, not read
+            assert len(reader) == 10 - glitch  # the sample lists 10 frames
+            kept = [i for i in range(10) if not 4 <= i < 4 + glitch]
+            for k, i in enumerate(kept):
+                T = reader.read(k).T_world_cam
+                assert T is not None and abs(T[0, 3] - 0.1 * i) < 1e-6
+            return
         for i in range(len(reader)):
             if 4 <= i < 4 + glitch:
                 with pytest.raises(FrameError):
@@ -2211,6 +2218,7 @@ def test_some_missing_first_images_are_skipped_as_before(tmp_path):
     t0 = float(lines[0].split()[0])
     body = [f"{t0 - 20 + 0.1 * i:.3f} depth/none_{i}.png" for i in range(MISSING_FIRST_FRAMES - 1)] + lines
     (rec / "depth.txt").write_text("\n".join(body) + "\n")
+    (rec / "groundtruth.txt").unlink()  # no pose is near the added times: they would be left out at open
     reader = open_source(str(rec))  # one image there among the first N: a recording with gaps, read
     with pytest.raises(FrameError, match="not found"):
         reader.read(0)
@@ -2406,6 +2414,32 @@ def test_an_obj_with_relative_indices_is_read(tmp_path):
     path = tmp_path / "m.obj"
     path.write_text("v -10 -10 0\nv 10 -10 0\nv 10 10 0\nv -10 10 0\nf -4 -3 -2\nf -4 -2 -1\n")
     assert mesh_file_scene(path) is not None
+
+
+_SQUARE = "v -10 -10 0\nv 10 -10 0\nv 10 10 0\nv -10 10 0\n"
+
+
+@pytest.mark.parametrize(
+    "faces",
+    [
+        "f 1 2 3 4\n",  # a quad
+        "f 1/1/1 2/1/1 3/1/1 4/1/1\nvt 0 0\nvn 0 0 1\n",  # with texture and normal indices
+        "f -4 -3 -2 -1\n",  # relative indices
+        "v 0 -12 0\nf 1 5 2 3 4\n",  # a pentagon
+        "f 1 2 3\nf 1 3 4\n",  # triangles, as before
+    ],
+)
+def test_an_obj_with_quad_or_polygon_faces_is_read_as_their_triangles(tmp_path, faces):
+    """A valid OBJ of quads was refused: "no triangles could be read" (Open3D skips every face of more than 3
+    vertices): the polygons are split into fans."""
+    from evland3d.sim.scenes.mesh_file import mesh_file_scene
+
+    path = tmp_path / "m.obj"
+    path.write_text(_SQUARE + faces)
+    scene = mesh_file_scene(path)
+    assert scene.regions["extent"] == (-10.0, -12.0 if "v 0 -12" in faces else -10.0, 10.0, 10.0)
+    area = scene.mesh.get_surface_area()
+    assert area == pytest.approx(400.0 + (20.0 if "v 0 -12" in faces else 0.0))
 
 
 # ------------------------------------------------ issue 14, third pass: signals in compilation and after the run
@@ -4200,3 +4234,194 @@ def test_a_second_sitl_camera_client_is_told_the_camera_is_busy(tmp_path, lockst
         sitl.stop()
         first.close()
         runner.join(10)
+
+
+def _long_groundtruth(path: Path, n: int, last: str | None = None) -> None:
+    t = 1000.0 + np.arange(n) * 1e-5
+    text = "".join(f"{x:.6f} 0 4 1 0 0 0 1\n" for x in t)
+    path.write_text("# timestamp tx ty tz qx qy qz qw\n" + text + (last + "\n" if last else ""))
+
+
+def test_a_long_groundtruth_is_read_in_a_second_and_a_bad_line_is_still_named(tmp_path):
+    """200,000 pose lines took 14 s line by line (2,000,000: killed at 60 s, 1.09 GB): now parsed at once."""
+    import time
+
+    from evland3d.io.common import read_tum_trajectory
+
+    gt = tmp_path / "groundtruth.txt"
+    _long_groundtruth(gt, 200_000)
+    t0 = time.perf_counter()
+    stamps, poses, glitch = read_tum_trajectory(gt)
+    assert time.perf_counter() - t0 < 5.0
+    assert len(stamps) == 200_000 and not glitch.any()
+    np.testing.assert_allclose(poses[7], [[1, 0, 0, 0], [0, 1, 0, 4], [0, 0, 1, 1], [0, 0, 0, 1]])
+    for last, tail in [
+        ("1.0 0 4 1 0 0 1", "expected 8 numbers 'timestamp tx ty tz qx qy qz qw', got 7"),
+        ("1.0 0 4 1 0 0 zero 1", "'zero' is not a number"),
+        ("1.0 0 4 1 0 0 0 nan", "'nan' is not a finite number"),
+        ("1.0 0 4 1 0 0 0 0", "quaternion has zero length"),
+        ("1.0 0 4 20000 0 0 0 1", "is beyond 10000 m"),
+        (
+            "1000.000010 0 5 1 0 0 0 1",
+            "timestamp 1000.000010 repeats line 3 with another pose (which one is the camera's?)",
+        ),
+    ]:
+        _long_groundtruth(gt, 2_000, last)
+        with pytest.raises(SourceError) as exc:
+            read_tum_trajectory(gt)
+        assert str(exc.value).startswith(f"{gt}:2002: ") and str(exc.value).endswith(tail), str(exc.value)
+
+
+# ------------------------------------------------------------------------- camera metadata (third pass)
+
+
+@pytest.mark.parametrize(("cx", "cy"), [(-320, 240), (-100, 240), (700, 240), (320, -1), (320, 481)])
+def test_a_principal_point_off_the_image_is_refused_by_the_one_camera_check(tmp_path, capsys, cx, cy):
+    """cx = -320 or -100 on a 640 px image was accepted: the site moved 4-6 m."""
+    from evland3d.cli import main
+    from evland3d.geometry.camera import intrinsics_problem
+    from evland3d.types import CameraIntrinsics
+
+    assert "outside the 640x480 image" in intrinsics_problem(CameraIntrinsics(640, 480, 390, 390, cx, cy))
+    rec = _tum_copy(tmp_path)
+    cam = {"width": 640, "height": 480, "intrinsic_matrix": [390, 0, 0, 0, 390, 0, cx, cy, 1], "depth_scale": 1000}
+    path = _camera_json(rec, json.dumps(cam))
+    assert main(["process", str(rec), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"evland3d: error: {path}: principal point"), err
+    with pytest.raises(ConfigError, match="sim.camera.*principal point"):
+        load_config(
+            overrides=["sim.camera.width=640", "sim.camera.height=480", f"sim.camera.cx={cx}", f"sim.camera.cy={cy}"]
+        )
+
+
+@pytest.mark.parametrize(("cx", "cy"), [(0, 0), (640, 480), (318.6, 255.3)])
+def test_a_principal_point_on_the_image_edge_is_accepted(cx, cy):
+    from evland3d.geometry.camera import intrinsics_problem
+    from evland3d.types import CameraIntrinsics
+
+    assert intrinsics_problem(CameraIntrinsics(640, 480, 390, 390, cx, cy)) is None
+
+
+@pytest.mark.parametrize("coeffs", ["[NaN, NaN, NaN, NaN, NaN]", "[0.1, Infinity, 0, 0, 0]", "NaN"])
+def test_a_camera_json_distortion_of_nan_or_inf_is_refused(tmp_path, coeffs):
+    rec = _tum_copy(tmp_path)
+    cam = (rec / "camera.json").read_text().rstrip().rstrip("}")
+    path = _camera_json(rec, cam + f', "distortion_coeffs": {coeffs}}}')
+    with pytest.raises(SourceError) as exc:
+        open_source(str(rec))
+    assert str(exc.value).startswith(f"{path}: distortion 'distortion_coeffs'") and "NaN or inf" in str(exc.value)
+
+
+def _camera_info_pr(P=None, R=None):
+    msg = _camera_info(False)
+    msg.p = P if P is not None else [300.0, 0, 320, 0, 0, 300.0, 240, 0, 0, 0, 1, 0]
+    msg.r = R if R is not None else [1.0, 0, 0, 0, 1, 0, 0, 0, 1]
+    return msg
+
+
+def test_a_camera_info_whose_p_or_r_is_not_k_is_named():
+    """P's focal lengths 2x K's, or R rotated 30 deg, were processed silently with K."""
+    from evland3d.io.ros_messages import projection_problem
+
+    c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
+    assert projection_problem(_camera_info_pr()) is None
+    assert projection_problem(_camera_info_pr(P=[0.0] * 12, R=[0.0] * 9)) is None  # unset: says nothing
+    said = projection_problem(_camera_info_pr(P=[600.0, 0, 320, 0, 0, 600.0, 240, 0, 0, 0, 1, 0]))
+    assert "P's fx, fy, cx, cy = [600.0, 600.0, 320.0, 240.0] are not K's [300.0, 300.0, 320.0, 240.0]" in said
+    said = projection_problem(_camera_info_pr(R=[c, -s, 0, s, c, 0, 0, 0, 1]))
+    assert said.startswith("R rotates 30 deg") and "camera is P" in said
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "ros1"])
+def test_a_bag_whose_camera_info_p_is_not_k_is_one_warning_naming_the_bag(tmp_path, caplog, monkeypatch, fmt):
+    import dataclasses
+
+    from evland3d.io.rosbag_writer import RosBagRecorder
+
+    plain = RosBagRecorder._camera_info
+    name = "P" if fmt == "ros1" else "p"
+
+    def doubled(self, t_ns):
+        msg = plain(self, t_ns)
+        P = np.array(getattr(msg, name), float)
+        P[[0, 5]] *= 2
+        return dataclasses.replace(msg, **{name: P})
+
+    monkeypatch.setattr(RosBagRecorder, "_camera_info", doubled)
+    bag = _small_bag(tmp_path / ("p.bag" if fmt == "ros1" else "p"), fmt)
+    with caplog.at_level("WARNING"):
+        open_source(str(bag)).close()
+    said = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert said == [
+        f"{bag}: depth CameraInfo on /camera/depth/camera_info: P's fx, fy, cx, cy = [40.0, 40.0, 8.0, 6.0] are "
+        "not K's [20.0, 20.0, 8.0, 6.0]: the depth image is read with K (a rectified stream's camera is P)"
+    ], said
+
+
+@pytest.mark.parametrize(("viewpoint", "warned"), [("10 0 0 0 1 0 0", True), ("0 0 0 1 0 0 0", False)])
+def test_a_pcd_viewpoint_is_announced_once_a_folder_not_applied(tmp_path, caplog, viewpoint, warned):
+    """A PCD VIEWPOINT (the sensor's pose; PCL does not move the points by it, Open3D ignores it) was
+    accepted without a word."""
+    from evland3d.io import cloud
+
+    folder = tmp_path / "clouds"
+    folder.mkdir()
+    for k in range(3):
+        path = _pcd_ascii(folder / f"{k}.pcd", _XYZ, len(_XYZ))
+        path.write_text(path.read_text().replace("POINTS", f"VIEWPOINT {viewpoint}\nPOINTS"))
+    with caplog.at_level("WARNING"):
+        pts = [cloud.read_cloud_points(folder / f"{k}.pcd") for k in range(3)]
+    np.testing.assert_allclose(pts[0], _XYZ, atol=1e-5)  # the points as they are
+    said = [r.getMessage() for r in caplog.records if "VIEWPOINT" in r.getMessage()]
+    assert len(said) == (1 if warned else 0), said
+    if warned:
+        assert said[0].startswith(f"{folder / '0.pcd'}: PCD VIEWPOINT {viewpoint} (the sensor's pose) is not applied")
+
+
+@pytest.mark.parametrize("viewpoint", ["nan 0 0 1 0 0 0", "0 0 0 1 0 0", "0 0 0 one 0 0 0", "0 0 inf 1 0 0 0"])
+def test_a_pcd_viewpoint_that_is_not_seven_finite_numbers_is_refused(tmp_path, viewpoint):
+    from evland3d.io.cloud import read_cloud_points
+
+    path = _pcd_ascii(tmp_path / "c.pcd", _XYZ, len(_XYZ))
+    path.write_text(path.read_text().replace("POINTS", f"VIEWPOINT {viewpoint}\nPOINTS"))
+    with pytest.raises(FrameError) as exc:
+        read_cloud_points(path)
+    assert (
+        str(exc.value) == f"{path}: PCD header VIEWPOINT {viewpoint!r} is not 7 finite numbers (tx ty tz qw qx qy qz)"
+    )
+
+
+def test_frames_that_no_pose_is_near_are_counted_at_open_and_not_read(tmp_path, caplog):
+    """3,000,000 index lines whose frames exist but have no pose: 15,173 frames skipped in 60 s (hours, 1.1 GB)."""
+    import time
+
+    rec = _tum_copy(tmp_path)
+    listing = rec / "depth.txt"
+    first = listing.read_text().split("\n")[3].split()[1]
+    listing.write_text(listing.read_text() + "".join(f"{k}.5 {first}\n" for k in range(2000, 202_000)))
+    t0 = time.perf_counter()
+    with caplog.at_level("WARNING"):
+        reader = open_source(str(rec))
+    assert time.perf_counter() - t0 < 10.0
+    with reader:
+        assert len(reader) == 10 and reader.read(0).T_world_cam is not None
+    said = [r.getMessage() for r in caplog.records if "groundtruth pose" in r.getMessage()]
+    assert len(said) == 1 and said[0].startswith(f"{listing}: 200000 of 200010 depth frames have no groundtruth pose")
+
+
+def test_a_recording_where_no_frame_can_get_a_pose_is_one_line(tmp_path, capsys):
+    from evland3d.cli import main
+
+    rec = _tum_copy(tmp_path)
+    gt = rec / "groundtruth.txt"
+    lines = gt.read_text().splitlines()
+    shifted = [
+        ln if ln.startswith("#") else f"{float(ln.split()[0]) + 50:.6f} {' '.join(ln.split()[1:])}" for ln in lines
+    ]
+    gt.write_text("\n".join(shifted) + "\n")
+    assert main(["process", str(rec), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(
+        f"evland3d: error: {rec / 'depth.txt'}: none of its 10 depth frames has a groundtruth pose within 20 ms"
+    ), err

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import array
 import contextlib
+import io
 import json
 import logging
 import os
 import sys
 import tempfile
 import threading
+import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -16,8 +20,8 @@ import numpy as np
 from evland3d import inputs
 from evland3d.errors import FrameError, SourceError
 from evland3d.geometry.camera import depth_scale_problem, image_size_problem, intrinsics_problem
-from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS, pose_jumps, pose_problem
-from evland3d.geometry.frames import rotation_from_quaternion
+from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS, first_pose_problem, pose_jumps
+from evland3d.geometry.frames import rotation_from_quaternion, rotations_from_quaternions
 from evland3d.geometry.gravity import specific_force_problem
 from evland3d.types import CameraIntrinsics
 
@@ -66,10 +70,21 @@ def read_text_bounded(path: Path, limit: int = MAX_TEXT_BYTES) -> str:
 
 
 def _data_lines(path: Path):
-    """(line_number, fields) of the non-comment, non-empty lines of a text file."""
+    """(line_number, fields) of the non-comment, non-empty lines of a text file.
+
+    One line at a time (line ends \\n, \\r\\n or \\r), not a list of every line: an index of millions of
+    lines holds only what its reader keeps.
+    """
     text = read_text_bounded(path)
-    for no, line in enumerate(text.splitlines(), start=1):
-        line = line.strip()
+    if "\r" in text:
+        text = text.replace("\r\n", "\n").replace("\r", "\n")
+    pos, no, end = 0, 0, len(text)
+    while pos < end:
+        nl = text.find("\n", pos)
+        if nl < 0:
+            nl = end
+        line = text[pos:nl].strip()
+        pos, no = nl + 1, no + 1
         if line and not line.startswith("#"):
             yield no, line.split()
 
@@ -84,15 +99,21 @@ def _number(path: Path, no: int, text: str) -> float:
     return v
 
 
-def read_timestamped_files(path: Path) -> tuple[np.ndarray, list[str]]:
-    """A TUM ``depth.txt``/``rgb.txt``: (timestamps (N,) float64 s, relative paths)."""
-    stamps, files = [], []
+def read_timestamped_files(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """A TUM ``depth.txt``/``rgb.txt``: (timestamps (N,) float64 s, relative paths (N,) object array of str).
+
+    The paths are held as the strings themselves (an object array: 8 bytes a line besides each string,
+    not a fixed-width copy of the longest), so an index of millions of lines stays within a few hundred MB.
+    """
+    stamps, files = array.array("d"), []
     for no, fields in _data_lines(path):
         if len(fields) != 2:
             raise SourceError(f"{path}:{no}: expected 'timestamp path', got {len(fields)} fields")
         stamps.append(_number(path, no, fields[0]))
         files.append(fields[1])
-    return np.asarray(stamps, float), files
+    files_a = np.empty(len(files), dtype=object)
+    files_a[:] = files
+    return np.frombuffer(stamps, dtype=np.float64).copy(), files_a
 
 
 def read_tum_trajectory(
@@ -107,40 +128,31 @@ def read_tum_trajectory(
     (``geometry.checks.pose_jumps``): they are announced in one warning and not to be used; a
     jump that never comes back is a SourceError naming its line.
     """
-    stamps, poses, lines = [], [], []
-    first_line: dict[float, int] = {}
-    for no, fields in _data_lines(path):
-        if len(fields) != 8:
-            raise SourceError(f"{path}:{no}: expected 8 numbers 'timestamp tx ty tz qx qy qz qw', got {len(fields)}")
-        v = [_number(path, no, f) for f in fields]
-        q = np.array(v[4:8])
-        if np.max(np.abs(q)) > 1e6:  # a unit quaternion written out; its squared norm would overflow
-            raise SourceError(f"{path}:{no}: quaternion {q.tolist()} is not a unit quaternion")
-        nq = np.linalg.norm(q)
-        if nq < 1e-6:
-            raise SourceError(f"{path}:{no}: quaternion has zero length")
-        T = pose_matrix(np.array(v[1:4]), q)
-        problem = pose_problem(T)
-        if problem:
-            raise SourceError(f"{path}:{no}: {problem}")
-        same = first_line.setdefault(v[0], len(lines))
-        if same != len(lines) and not np.allclose(poses[same], T, rtol=0.0, atol=1e-6):
-            raise SourceError(
-                f"{path}:{no}: timestamp {fields[0]} repeats line {lines[same]} with another pose "
-                "(which one is the camera's?)"
-            )
-        stamps.append(v[0])
-        poses.append(T)
-        lines.append(no)
-    stamps_a, poses_a = np.asarray(stamps, float), np.asarray(poses, float).reshape(-1, 4, 4)
+    values, line_of = numeric_table(path, 8, "8 numbers 'timestamp tx ty tz qx qy qz qw'")
+    stamps_a, q = values[:, 0].copy(), values[:, 4:8]
+    big = np.max(np.abs(q), axis=1) > 1e6 if len(q) else np.zeros(0, bool)
+    if big.any():  # a unit quaternion written out; its squared norm would overflow
+        k = int(np.argmax(big))
+        raise SourceError(f"{path}:{line_of(k)}: quaternion {q[k].tolist()} is not a unit quaternion")
+    zero = np.linalg.norm(q, axis=1) < 1e-6
+    if zero.any():
+        raise SourceError(f"{path}:{line_of(int(np.argmax(zero)))}: quaternion has zero length")
+    poses_a = np.zeros((len(values), 4, 4))
+    poses_a[:, :3, :3] = rotations_from_quaternions(q)
+    poses_a[:, :3, 3] = values[:, 1:4]
+    poses_a[:, 3, 3] = 1.0
+    bad = first_pose_problem(poses_a)
+    if bad is not None:
+        raise SourceError(f"{path}:{line_of(bad[0])}: {bad[1]}")
     order = np.argsort(stamps_a, kind="stable")
+    _refuse_repeated_stamps(path, stamps_a, poses_a, order, line_of)
     jumps, stays = pose_jumps(stamps_a[order], poses_a[order, :3, 3], max_speed_mps)
 
     def step(k: int) -> str:
         a, b = order[k - 1], order[k]
         dist, dt = float(np.linalg.norm(poses_a[b, :3, 3] - poses_a[a, :3, 3])), stamps_a[b] - stamps_a[a]
         return (
-            f"line {lines[b]}: {dist:.2f} m in {dt:.3f} s from line {lines[a]}, more than "
+            f"line {line_of(b)}: {dist:.2f} m in {dt:.3f} s from line {line_of(a)}, more than "
             f"io.max_pose_speed_mps = {max_speed_mps:g} m/s"
         )
 
@@ -160,6 +172,77 @@ def read_tum_trajectory(
             step(k),
         )
     return stamps_a, poses_a, glitch
+
+
+def _refuse_repeated_stamps(path: Path, stamps, poses, order, line_of) -> None:
+    """SourceError for the first line (in file order) whose timestamp repeats an earlier line with another pose."""
+    st = stamps[order]
+    same = np.flatnonzero(st[1:] == st[:-1]) + 1  # sorted positions equal to the one before
+    if len(same) == 0:
+        return
+    group_start = np.arange(len(st))
+    starts = np.ones(len(st), bool)
+    starts[same] = False
+    group_start = np.maximum.accumulate(np.where(starts, group_start, 0))
+    first = order[group_start[same]]  # a stable sort: the first of a group is its first line in the file
+    later = order[same]
+    differ = np.max(np.abs(poses[later] - poses[first]), axis=(1, 2)) > 1e-6
+    if differ.any():
+        k = int(np.argmin(np.where(differ, later, len(stamps))))
+        raise SourceError(
+            f"{path}:{line_of(int(later[k]))}: timestamp {_field(path, line_of(int(later[k])), 0)} repeats line "
+            f"{line_of(int(first[k]))} with another pose (which one is the camera's?)"
+        )
+
+
+def numeric_table(path: Path, n_fields: int, usage: str) -> tuple[np.ndarray, Callable[[int], int]]:
+    """The data lines of a text file of ``n_fields`` finite numbers each: (values (N, n_fields), line_of).
+
+    Parsed at once (numpy's C reader: 2,000,000 lines in about a second); only when that fails
+    are the lines read one by one, to name the first bad one as ``path:line: ...`` (SourceError).
+    ``line_of(k)`` is the file's line number of row k, found only when a message needs one.
+    """
+    text = read_text_bounded(path)
+    rows = (
+        [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+        if "#" in text
+        else io.StringIO(text)
+    )
+    values = None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "input contained no data": an empty file is 0 rows
+            values = np.loadtxt(rows, dtype=np.float64, comments=None, ndmin=2)
+    except ValueError:
+        pass
+    del text, rows
+    if values is not None and len(values) == 0:
+        values = np.zeros((0, n_fields))
+    if values is None or values.shape[1] != n_fields or not np.all(np.isfinite(values)):
+        values = _numeric_lines(path, n_fields, usage)  # raises, naming the line; or reads what numpy could not
+    numbers: list[int] = []
+
+    def line_of(k: int) -> int:
+        if not numbers:
+            numbers.extend(no for no, _fields in _data_lines(path))
+        return numbers[k]
+
+    return values, line_of
+
+
+def _numeric_lines(path: Path, n_fields: int, usage: str) -> np.ndarray:
+    """``numeric_table``'s line-by-line path: the first malformed line is a SourceError naming it."""
+    rows = []
+    for no, fields in _data_lines(path):
+        if len(fields) != n_fields:
+            raise SourceError(f"{path}:{no}: expected {usage}, got {len(fields)}")
+        rows.append([_number(path, no, f) for f in fields])
+    return np.asarray(rows, dtype=np.float64).reshape(-1, n_fields)
+
+
+def _field(path: Path, no: int, k: int) -> str:
+    """Field ``k`` of line ``no`` of a text file, as written (for a message)."""
+    return read_text_bounded(path).splitlines()[no - 1].split()[k]
 
 
 def pose_matrix(t: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
@@ -263,13 +346,18 @@ _OPEN3D_JSON_KEYS = ("class_name", "version_major", "version_minor")
 
 
 def _warn_ignored_camera_keys(path: Path, data: dict) -> None:
-    """One warning for what camera.json holds but nothing reads: distortion (not undone) and unknown keys."""
+    """One warning for what camera.json holds but nothing reads: distortion (not undone) and unknown keys.
+
+    A distortion holding NaN or inf is no camera's calibration: SourceError.
+    """
     ignored = [k for k in data if k not in CAMERA_JSON_KEYS and k not in _OPEN3D_JSON_KEYS]
     distortion = [k for k in ignored if "dist" in k.lower() or k in ("D", "d", "coeffs", "k1", "k2", "p1", "p2")]
     said = []
     for k in distortion:
         v = data[k]
         values = v if isinstance(v, list) else [v]
+        if any(isinstance(x, float) and not np.isfinite(x) for x in values):
+            raise SourceError(f"{path}: distortion {k!r} = {json.dumps(v)[:80]} holds NaN or inf: no camera's")
         if all(isinstance(x, (int, float)) and x == 0 for x in values):
             continue  # zero distortion: nothing to undo
         said.append(f"distortion {k!r} = {json.dumps(v)[:80]} is not undone (the depth image is taken as rectified)")
@@ -284,15 +372,23 @@ def _warn_ignored_camera_keys(path: Path, data: dict) -> None:
 
 def nearest_index(stamps: np.ndarray, t: float, window_s: float = ASSOCIATION_WINDOW_S) -> int | None:
     """Index of the timestamp nearest to ``t`` within ``window_s``, else None. ``stamps`` sorted."""
+    j = int(nearest_indices(stamps, np.array([t], dtype=np.float64), window_s)[0])
+    return None if j < 0 else j
+
+
+def nearest_indices(stamps: np.ndarray, ts: np.ndarray, window_s: float = ASSOCIATION_WINDOW_S) -> np.ndarray:
+    """``nearest_index`` of every time in ``ts`` at once: (len(ts),) int64, -1 where none is within ``window_s``.
+
+    ``stamps`` sorted; of two equally near, the earlier.
+    """
+    ts = np.asarray(ts, dtype=np.float64)
     if len(stamps) == 0:
-        return None
-    i = int(np.searchsorted(stamps, t))
-    best = None
-    for j in (i - 1, i):
-        if 0 <= j < len(stamps) and abs(stamps[j] - t) <= window_s:
-            if best is None or abs(stamps[j] - t) < abs(stamps[best] - t):
-                best = j
-    return best
+        return np.full(len(ts), -1, dtype=np.int64)
+    i = np.searchsorted(stamps, ts)
+    lo, hi = np.clip(i - 1, 0, len(stamps) - 1), np.clip(i, 0, len(stamps) - 1)
+    d_lo, d_hi = np.abs(stamps[lo] - ts), np.abs(stamps[hi] - ts)
+    best = np.where(d_hi < d_lo, hi, lo)
+    return np.where(np.minimum(d_lo, d_hi) <= window_s, best, -1).astype(np.int64)
 
 
 def sort_by_time(stamps: np.ndarray, *arrays):
