@@ -2814,6 +2814,40 @@ def test_a_companion_frozen_between_the_frame_and_its_command_sends_a_hold_inste
     assert after and all(c.fields[k] == 0 for c in after for k in ("vx", "vy", "vz")), after  # only the hold
 
 
+def test_a_stale_directive_still_releases_the_site_and_asks_for_the_mode(monkeypatch, tmp_path):
+    """An abort (release the site, GUIDED, climb) whose frame went stale before sending: the climb becomes a
+    hold, but the site is released (the next commit is cross-checked afresh) and the mode is asked for."""
+    import dataclasses
+
+    import evland3d.execution.companion as companion_mod
+    from evland3d.execution.link import ModeRole
+    from evland3d.execution.mavlink_link import MavlinkLink
+
+    t = [100.0]
+    real_step = companion_mod.LandingController.step
+
+    def abort_then_frozen(self, *a, **kw):
+        directive, info = real_step(self, *a, **kw)
+        t[0] += 6.0  # frozen after the controller decided
+        abort = dataclasses.replace(
+            directive, velocity=np.array([0.0, 0.0, -0.3]), release_site=True, request_mode=ModeRole.GUIDED
+        )
+        return abort, info
+
+    monkeypatch.setattr(companion_mod.LandingController, "step", abort_then_frozen)
+    link = MavlinkLink(None, dry_run=True)
+    companion = companion_mod.CompanionStep(
+        load_config(None), link, companion_mod.JsonLinesLog(tmp_path / "l.jsonl"), clock=lambda: t[0]
+    )
+    released, asked = [], []
+    monkeypatch.setattr(companion.pipeline, "release_site", lambda: released.append(True))
+    real_request = link.request_mode
+    monkeypatch.setattr(link, "request_mode", lambda mode, now=None: asked.append(mode) or real_request(mode, now))
+    rec = companion.step(next(open_source(str(SAMPLE)).frames()))
+    assert rec["stale_at_send_s"] >= 6.0 and not np.any(rec["command_body_frd"]), rec
+    assert released == [True] and rec["released_site"] and asked == [ModeRole.GUIDED], rec
+
+
 # ----------------------------------------------------------------- issue 14, third pass: MAVLink and sitl ports
 
 

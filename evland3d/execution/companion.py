@@ -411,15 +411,10 @@ class CompanionStep:
 
         The stale-frame rule once more at the moment of sending: a companion frozen (SIGSTOP, a swap
         storm) after the controller looked at the frame would send a command from an old image; when the
-        frame (``received``, on the loop's clock) is older than ``stale_frame_s`` by now, a hold goes instead."""
-        age = self.now() - received
-        limit = self.controller.supervisor.limits.stale_frame_s if self.controller is not None else math.inf
-        moving = directive.velocity is not None and bool(np.any(np.asarray(directive.velocity) != 0.0))
-        if not age <= limit and (moving or directive.landing_target):  # a zero-velocity hold goes as it is
-            rec["stale_at_send_s"] = round(age, 3)
-            rec["command_body_frd"] = np.zeros(3)
-            rec["sent"] = self._hold(now)
-            return
+        frame (``received``, on the loop's clock) is older than ``stale_frame_s`` by now, a velocity that
+        moves the vehicle becomes a hold and a landing target is not sent (LAND keeps its last estimate,
+        as on a short track loss; the next step's stale-frame rule takes GUIDED back). A site release and
+        a mode request are carried out whatever the frame's age: they make the vehicle safer, never less."""
         if directive.release_site:
             rec["released_site"] = True
             self.pipeline.release_site()  # the next commit is cross-checked afresh
@@ -427,11 +422,19 @@ class CompanionStep:
             rec["request_mode"] = directive.request_mode
             self.link.request_mode(directive.request_mode, now)
             self._offline_mode = directive.request_mode
+        assert self.controller is not None  # a directive comes from the controller
+        stale = not self.now() - received <= self.controller.supervisor.limits.stale_frame_s
+        if stale:
+            rec["stale_at_send_s"] = round(self.now() - received, 3)
         # in SEARCH only the spiral is commanded (hover: the pilot or mission flies, nothing is sent)
         if directive.velocity is not None and (self.state != SEARCH or search_v is not None):
-            rec["command_body_frd"] = directive.velocity
-            rec["sent"] = self._send_velocity(directive.velocity, now)
-        if directive.landing_target:
+            if stale and np.any(np.asarray(directive.velocity) != 0.0):
+                rec["command_body_frd"] = np.zeros(3)
+                rec["sent"] = self._hold(now)
+            else:
+                rec["command_body_frd"] = directive.velocity
+                rec["sent"] = self._send_velocity(directive.velocity, now)
+        if directive.landing_target and not stale:
             ok = self.link.send_landing_target(*info.landing_target, now)
             self._counts["sent"] += bool(ok)
             rec["landing_target"] = info.landing_target
