@@ -4459,3 +4459,25 @@ def test_a_recording_where_no_frame_can_get_a_pose_is_one_line(tmp_path, capsys)
     assert len(err) == 1 and err[0].startswith(
         f"evland3d: error: {rec / 'depth.txt'}: none of its 10 depth frames has a groundtruth pose within 20 ms"
     ), err
+
+
+def test_a_simulated_vehicle_that_cannot_bind_leaves_the_earlier_recording_whole_and_unlocked(tmp_path):
+    """A routine start failure (the MAVLink port in use) must not first clear the earlier recording in
+    --record, nor keep its folder locked: the folder is taken last, once the ports are bound."""
+    from evland3d.outputs import RECORDING_NAMES, RunFolder
+    from evland3d.sim.scenes import build_scene
+    from evland3d.sim.sitl import PortBindError, SimulatedVehicle
+
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    (rec / "depth.txt").write_text("# an earlier recording\n")
+    busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    busy.bind(("127.0.0.1", 0))
+    try:
+        cfg = load_config(None)
+        with pytest.raises(PortBindError):
+            SimulatedVehicle(build_scene("ramp", seed=0), cfg, (0.0, 0.0, 4.0), 0, rec, busy.getsockname()[1])
+    finally:
+        busy.close()
+    assert (rec / "depth.txt").read_text() == "# an earlier recording\n"
+    RunFolder(rec, names=RECORDING_NAMES, option="--record").close()  # not left locked

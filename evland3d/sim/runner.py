@@ -141,9 +141,18 @@ def simulate_flight(
         folder.close()
         raise
     wall0 = time.perf_counter()
-    world = SimulatedVehicle(scene, cfg, start_world, seed, record_dir)
-    link = MavlinkLink(f"udpout:127.0.0.1:{world.server.port}", **link_options(cfg))
-    record_log = JsonLinesLog(out / "onboard.jsonl")
+    world = link = None
+    try:
+        world = SimulatedVehicle(scene, cfg, start_world, seed, record_dir)
+        link = MavlinkLink(f"udpout:127.0.0.1:{world.server.port}", **link_options(cfg))
+        record_log = JsonLinesLog(out / "onboard.jsonl")
+    except BaseException:  # nothing flown: release what was opened, the folder's lock last
+        if link is not None:
+            link.close()
+        if world is not None:
+            world.close()
+        folder.close()
+        raise
     companion = CompanionStep(cfg, link, record_log, world.mount, clock=lambda: world.now, collector=collector)
 
     # the companion's first HEARTBEAT tells the autopilot where to stream; its own comes back

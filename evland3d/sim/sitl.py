@@ -198,10 +198,6 @@ class SimulatedVehicle:
         self.mount = camera_mount()
         self.heights, self.clearance = scene_ground_truth(scene)
         check_start(self.heights, cfg, start_world)
-        # a recording folder as a run folder: locked, an earlier recording's files removed (never two mixed)
-        self._record_folder = (
-            RunFolder(record_dir, names=RECORDING_NAMES, option="--record") if record_dir is not None else None
-        )
         self.radius_m = cfg.sim.vehicle.footprint_diameter_m / 2.0
         start = np.asarray(start_world, float)
         self.vehicle = CommandedVehicle(
@@ -236,7 +232,19 @@ class SimulatedVehicle:
             ) from None
         self.camera = DepthCamera(camera_intrinsics(cfg), noise_model(cfg), renderer=cfg.sim.camera.renderer)
         self.rng = np.random.default_rng(seed)
-        self.recorder = TumRecorder(record_dir, self.camera.intrinsics) if record_dir is not None else None
+        # last, once the ports are bound: a recording folder as a run folder, locked, an earlier recording's
+        # files removed (never two mixed); a start that fails before this leaves the earlier recording whole
+        self._record_folder = None
+        self.recorder = None
+        if record_dir is not None:
+            try:
+                self._record_folder = RunFolder(record_dir, names=RECORDING_NAMES, option="--record")
+                self.recorder = TumRecorder(record_dir, self.camera.intrinsics)
+            except BaseException:
+                if self._record_folder is not None:
+                    self._record_folder.close()
+                self.server.close()
+                raise
         self.record_dir = record_dir
         self.dt = 1.0 / cfg.sim.step_hz
         frame_period = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else self.dt
