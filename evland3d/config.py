@@ -702,14 +702,16 @@ def _check_simulator(cfg: Config, simulating: bool = True) -> None:
         low_open=True,
         high_open=True,
     )
+    # the supervisor's limits against the simulated camera: only where that camera flies (on a real vehicle
+    # the same rules hold against cloud.min_range_m, above)
     _need(
-        cfg.supervisor.land_handover_m >= round(HANDOVER_OVER_MIN_RANGE * sc.min_range_m, 9),
+        not simulating or cfg.supervisor.land_handover_m >= round(HANDOVER_OVER_MIN_RANGE * sc.min_range_m, 9),
         "supervisor.land_handover_m",
         f"must be >= {HANDOVER_OVER_MIN_RANGE:g} x sim.camera.min_range_m "
         f"({HANDOVER_OVER_MIN_RANGE * sc.min_range_m:g} m): {HANDOVER_WHY}, "
         f"got {cfg.supervisor.land_handover_m:g}",
     )
-    if cfg.sim.search.altitude_m < sc.max_range_m:
+    if simulating and cfg.sim.search.altitude_m < sc.max_range_m:
         _need_in(
             cfg.supervisor.abort_climb_m,
             "supervisor.abort_climb_m",

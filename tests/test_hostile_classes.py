@@ -4481,3 +4481,12 @@ def test_a_simulated_vehicle_that_cannot_bind_leaves_the_earlier_recording_whole
         busy.close()
     assert (rec / "depth.txt").read_text() == "# an earlier recording\n"
     RunFolder(rec, names=RECORDING_NAMES, option="--record").close()  # not left locked
+
+
+def test_the_supervisors_limits_are_checked_against_the_simulated_camera_only_where_it_flies():
+    """process/inspect/onboard/ros2 fly no simulated camera: a sim.camera setting must not refuse them over a
+    supervisor limit (abort_climb_m, land_handover_m), while simulate, sitl and evaluate still are."""
+    odd_sim_camera = ["sim.camera.min_range_m=0.5", "sim.camera.max_range_m=6.0", "supervisor.abort_climb_m=2.5"]
+    load_config(None, odd_sim_camera, simulating=False)  # the real camera's rules only: fine
+    with pytest.raises(ConfigError, match="supervisor.abort_climb_m|supervisor.land_handover_m"):
+        load_config(None, odd_sim_camera)
