@@ -60,6 +60,7 @@ class _State:
 
     raised = False  # a stop signal was raised in the block: the run is stopping, later ones are noted only
     deferring = 0  # depth of :func:`deferred` sections
+    blocks = 0  # depth of :func:`sigterm_as_interrupt` blocks
     pending: str | None = None  # a stop signal that arrived in a deferred section, raised at its end
     last: KeyboardInterrupt | None = None  # the exception the handler raised last (see _unraisable)
 
@@ -135,7 +136,7 @@ def deferred():
             signal.signal(signal.SIGINT, signal.default_int_handler)
         if _State.deferring == 0 and _State.pending is not None:
             name, _State.pending = _State.pending, None
-            _State.raised = True
+            _State.raised = _State.blocks > 0  # outside every block nothing is stopping afterwards
             raise _stop_exception(name)
 
 
@@ -158,6 +159,7 @@ def sigterm_as_interrupt(until_exit: bool = False):
     outer_raised = _State.raised
     _received.clear()
     _State.raised = False
+    _State.blocks += 1
     global _previous_unraisablehook
     previous_hook = sys.unraisablehook
     if previous_hook is not _unraisable:
@@ -176,7 +178,9 @@ def sigterm_as_interrupt(until_exit: bool = False):
                 handler = _exit_130  # one atomic swap: no moment with the default action
             if s != signal.SIGINT or until_exit or previous_int is signal.default_int_handler:
                 signal.signal(s, handler)
-        _State.raised = outer_raised or _State.raised
+        _State.blocks -= 1
+        # a nested block's stop is the enclosing run's too; after the outermost block nothing is stopping
+        _State.raised = (outer_raised or _State.raised) if _State.blocks > 0 else False
         _received[:] = outer + _received
         sys.unraisablehook = previous_hook
 

@@ -2515,9 +2515,10 @@ def test_deferred_sections_nest_and_raise_once_at_the_outermost_end():
                     time.sleep(0.05)  # the handler runs (and only notes it)
                 reached = True  # the inner end raises nothing
         assert reached
-    with deferred():  # outside the CLI's block too (SIGINT's default handler would raise in a callback)
+    reached_outside = False
+    with pytest.raises(KeyboardInterrupt), deferred():  # outside the CLI's block too: deferred, then raised
         os.kill(os.getpid(), signal.SIGINT)
-        time.sleep(0.05)
+        time.sleep(0.05)  # SIGINT's default handler would have raised here, in a callback
         reached_outside = True
     assert reached_outside
 
@@ -4490,3 +4491,18 @@ def test_the_supervisors_limits_are_checked_against_the_simulated_camera_only_wh
     load_config(None, odd_sim_camera, simulating=False)  # the real camera's rules only: fine
     with pytest.raises(ConfigError, match="supervisor.abort_climb_m|supervisor.land_handover_m"):
         load_config(None, odd_sim_camera)
+
+
+def test_a_stop_in_one_block_does_not_swallow_the_next_runs_ctrl_c():
+    """Library use (a test, a notebook calling run_onboard twice): after one run stopped on Ctrl-C, the next
+    run's Ctrl-C, even inside a deferred kernel call, still raises."""
+    from evland3d.signals import deferred, sigterm_as_interrupt
+
+    for _ in range(2):
+        with pytest.raises(KeyboardInterrupt), sigterm_as_interrupt():
+            with deferred():
+                signal.raise_signal(signal.SIGINT)
+    with pytest.raises(KeyboardInterrupt), deferred():  # and outside any block
+        signal.raise_signal(signal.SIGINT)
+    with pytest.raises(KeyboardInterrupt), deferred():
+        signal.raise_signal(signal.SIGINT)
