@@ -2515,9 +2515,10 @@ def test_deferred_sections_nest_and_raise_once_at_the_outermost_end():
                     time.sleep(0.05)  # the handler runs (and only notes it)
                 reached = True  # the inner end raises nothing
         assert reached
-    with deferred():  # outside the CLI's block too (SIGINT's default handler would raise in a callback)
+    reached_outside = False
+    with pytest.raises(KeyboardInterrupt), deferred():  # outside the CLI's block too: deferred, then raised
         os.kill(os.getpid(), signal.SIGINT)
-        time.sleep(0.05)
+        time.sleep(0.05)  # SIGINT's default handler would have raised here, in a callback
         reached_outside = True
     assert reached_outside
 
@@ -2812,6 +2813,40 @@ def test_a_companion_frozen_between_the_frame_and_its_command_sends_a_hold_inste
     assert rec["stale_at_send_s"] >= 6.0 and not np.any(rec["command_body_frd"]) and len(holds) == 1, rec
     after = [c for c in list(link.sent)[sent_before:] if c.name == "SET_POSITION_TARGET_LOCAL_NED"]
     assert after and all(c.fields[k] == 0 for c in after for k in ("vx", "vy", "vz")), after  # only the hold
+
+
+def test_a_stale_directive_still_releases_the_site_and_asks_for_the_mode(monkeypatch, tmp_path):
+    """An abort (release the site, GUIDED, climb) whose frame went stale before sending: the climb becomes a
+    hold, but the site is released (the next commit is cross-checked afresh) and the mode is asked for."""
+    import dataclasses
+
+    import evland3d.execution.companion as companion_mod
+    from evland3d.execution.link import ModeRole
+    from evland3d.execution.mavlink_link import MavlinkLink
+
+    t = [100.0]
+    real_step = companion_mod.LandingController.step
+
+    def abort_then_frozen(self, *a, **kw):
+        directive, info = real_step(self, *a, **kw)
+        t[0] += 6.0  # frozen after the controller decided
+        abort = dataclasses.replace(
+            directive, velocity=np.array([0.0, 0.0, -0.3]), release_site=True, request_mode=ModeRole.GUIDED
+        )
+        return abort, info
+
+    monkeypatch.setattr(companion_mod.LandingController, "step", abort_then_frozen)
+    link = MavlinkLink(None, dry_run=True)
+    companion = companion_mod.CompanionStep(
+        load_config(None), link, companion_mod.JsonLinesLog(tmp_path / "l.jsonl"), clock=lambda: t[0]
+    )
+    released, asked = [], []
+    monkeypatch.setattr(companion.pipeline, "release_site", lambda: released.append(True))
+    real_request = link.request_mode
+    monkeypatch.setattr(link, "request_mode", lambda mode, now=None: asked.append(mode) or real_request(mode, now))
+    rec = companion.step(next(open_source(str(SAMPLE)).frames()))
+    assert rec["stale_at_send_s"] >= 6.0 and not np.any(rec["command_body_frd"]), rec
+    assert released == [True] and rec["released_site"] and asked == [ModeRole.GUIDED], rec
 
 
 # ----------------------------------------------------------------- issue 14, third pass: MAVLink and sitl ports
@@ -4425,3 +4460,49 @@ def test_a_recording_where_no_frame_can_get_a_pose_is_one_line(tmp_path, capsys)
     assert len(err) == 1 and err[0].startswith(
         f"evland3d: error: {rec / 'depth.txt'}: none of its 10 depth frames has a groundtruth pose within 20 ms"
     ), err
+
+
+def test_a_simulated_vehicle_that_cannot_bind_leaves_the_earlier_recording_whole_and_unlocked(tmp_path):
+    """A routine start failure (the MAVLink port in use) must not first clear the earlier recording in
+    --record, nor keep its folder locked: the folder is taken last, once the ports are bound."""
+    from evland3d.outputs import RECORDING_NAMES, RunFolder
+    from evland3d.sim.scenes import build_scene
+    from evland3d.sim.sitl import PortBindError, SimulatedVehicle
+
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    (rec / "depth.txt").write_text("# an earlier recording\n")
+    busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    busy.bind(("127.0.0.1", 0))
+    try:
+        cfg = load_config(None)
+        with pytest.raises(PortBindError):
+            SimulatedVehicle(build_scene("ramp", seed=0), cfg, (0.0, 0.0, 4.0), 0, rec, busy.getsockname()[1])
+    finally:
+        busy.close()
+    assert (rec / "depth.txt").read_text() == "# an earlier recording\n"
+    RunFolder(rec, names=RECORDING_NAMES, option="--record").close()  # not left locked
+
+
+def test_the_supervisors_limits_are_checked_against_the_simulated_camera_only_where_it_flies():
+    """process/inspect/onboard/ros2 fly no simulated camera: a sim.camera setting must not refuse them over a
+    supervisor limit (abort_climb_m, land_handover_m), while simulate, sitl and evaluate still are."""
+    odd_sim_camera = ["sim.camera.min_range_m=0.5", "sim.camera.max_range_m=6.0", "supervisor.abort_climb_m=2.5"]
+    load_config(None, odd_sim_camera, simulating=False)  # the real camera's rules only: fine
+    with pytest.raises(ConfigError, match="supervisor.abort_climb_m|supervisor.land_handover_m"):
+        load_config(None, odd_sim_camera)
+
+
+def test_a_stop_in_one_block_does_not_swallow_the_next_runs_ctrl_c():
+    """Library use (a test, a notebook calling run_onboard twice): after one run stopped on Ctrl-C, the next
+    run's Ctrl-C, even inside a deferred kernel call, still raises."""
+    from evland3d.signals import deferred, sigterm_as_interrupt
+
+    for _ in range(2):
+        with pytest.raises(KeyboardInterrupt), sigterm_as_interrupt():
+            with deferred():
+                signal.raise_signal(signal.SIGINT)
+    with pytest.raises(KeyboardInterrupt), deferred():  # and outside any block
+        signal.raise_signal(signal.SIGINT)
+    with pytest.raises(KeyboardInterrupt), deferred():
+        signal.raise_signal(signal.SIGINT)
