@@ -102,6 +102,8 @@ def run_paths(args, **resolved) -> tuple[list, list, list]:
         if dest == "scene" and not _is_mesh_file(path):
             continue
         option = "--" + dest.replace("_", "-")
+        if dest in resolved and not getattr(args, dest, None):
+            option = "the default " + option  # the user gave none: say so, the line is about our choice
         if role == INPUT:
             inputs.append(path)
         elif role == OUTPUT_FILE:

@@ -4506,3 +4506,16 @@ def test_a_stop_in_one_block_does_not_swallow_the_next_runs_ctrl_c():
         signal.raise_signal(signal.SIGINT)
     with pytest.raises(KeyboardInterrupt), deferred():
         signal.raise_signal(signal.SIGINT)
+
+
+@pytest.mark.parametrize("command", ["process", "inspect"])
+def test_a_default_output_inside_the_source_says_it_is_the_default(tmp_path, monkeypatch, capsys, command):
+    """`cd REC && evland3d process .`: the default runs/NAME would land inside the recording. It is refused (an
+    output never goes into an input), and the line says the default was refused, not an --out never given."""
+    rec = tmp_path / "rec"
+    shutil.copytree(SAMPLE, rec)
+    monkeypatch.chdir(rec)
+    assert main([command, ".", "--no-progress"] if command == "process" else [command, "."]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("evland3d: error: the default --out runs/") and "inside the source recording" in line
+    assert not (rec / "runs").exists()
