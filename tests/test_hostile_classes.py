@@ -4519,3 +4519,18 @@ def test_a_default_output_inside_the_source_says_it_is_the_default(tmp_path, mon
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert line.startswith("evland3d: error: the default --out runs/") and "inside the source recording" in line
     assert not (rec / "runs").exists()
+
+
+def test_a_readers_close_releases_its_folder_lock(tmp_path):
+    """open_source holds a recording folder shared while it is read; close() lets a recorder have it at once
+    (not only when the reader is garbage-collected)."""
+    from evland3d.inputs import FolderInUse, FolderLock
+
+    rec = tmp_path / "rec"
+    shutil.copytree(SAMPLE, rec)
+    reader = open_source(str(rec))
+    with pytest.raises(FolderInUse):
+        FolderLock(rec, exclusive=True)
+    reader.close()
+    FolderLock(rec, exclusive=True).close()  # free while the reader object still exists
+    reader.close()  # twice is fine

@@ -88,8 +88,15 @@ class Reader(abc.ABC):
                 continue
             yield frame
 
-    def close(self) -> None:  # noqa: B027 (a no-op by default, not abstract: most readers hold nothing)
-        """Release files or devices (no-op for most readers). Safe to call twice."""
+    #: the shared lock on a recording folder that ``io.registry.open_source`` holds while it is read
+    _folder_lock = None
+
+    def close(self) -> None:
+        """Release files or devices, and the folder's read lock. Safe to call twice; a reader that holds
+        more overrides it and calls ``super().close()``."""
+        lock, self._folder_lock = self._folder_lock, None
+        if lock is not None:
+            lock.close()
 
     def __enter__(self):
         return self

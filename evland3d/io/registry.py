@@ -55,7 +55,7 @@ def open_source(
             if lock is not None:
                 lock.close()
             raise
-        reader._folder_lock = lock  # released with the reader
+        reader._folder_lock = lock  # released by reader.close() (Reader.close)
         return reader
     return _open_path(p, why, rate_hz, load_color, rs_cfg, via_librealsense, io_cfg)
 

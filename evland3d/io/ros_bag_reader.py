@@ -409,6 +409,7 @@ class RosBagReader(Reader):
         bag, self._bag = getattr(self, "_bag", None), None
         if bag is not None:
             bag.close()
+        super().close()
 
 
 def _stamps_of(msgs, entries, keep) -> np.ndarray:
