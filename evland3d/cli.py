@@ -114,6 +114,11 @@ def run_paths(args, **resolved) -> tuple[list, list, list]:
     return inputs, files, folders
 
 
+def _count(n: int, noun: str) -> str:
+    """``1 frame``, ``3 frames``: a count for a summary line."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
 def _refuse_outputs_over_inputs(args, **resolved) -> None:
     """Refuse a run whose outputs would overwrite its inputs or each other: ``outputs.refuse_outputs_over_inputs``
     over every path of ``run_paths``."""
@@ -171,13 +176,19 @@ def _cmd_evaluate(args) -> int:
         print(f"interrupted: {exc.done} of {exc.total} jobs had finished, {kept}; no summary (run.json: interrupted)")
         sys.stderr.write(f"evland3d: interrupted after {exc.done} of {exc.total} jobs\n")
         return 130
+    label_width = max(len(label) for label in METHOD_LABEL.values())
     for s in summary:
         if s["case"] == "all":
             print(
-                f"{METHOD_LABEL[s['method']]:42s} runs {s['runs']:3d}  unsafe commits {s['unsafe_commits']:3d}  "
+                f"{METHOD_LABEL[s['method']]:{label_width}s} runs {s['runs']:3d}  "
+                f"unsafe commits {s['unsafe_commits']:3d}  "
                 f"commit rate (site) {fmt_number(s['commit_rate_where_site'])}  "
                 f"correct no-site {fmt_number(s['correct_no_site_rate'])}  "
-                f"median decision {fmt_number(s['median_decision_time_s'], 1)} s"
+                + (
+                    "no decision"
+                    if s["median_decision_time_s"] is None
+                    else f"median decision {fmt_number(s['median_decision_time_s'], 1)} s"
+                )
             )
     from evland3d.outputs import EVALUATION_NAMES
 
@@ -242,7 +253,7 @@ def _cmd_process(args) -> int:
         if report is not None:
             print(f"report: {report} (panels in {out / 'panels'}/)")
         print(f"interrupted: results so far in {out}/")
-        sys.stderr.write(f"evland3d: interrupted after {decision.frames_processed} frames\n")
+        sys.stderr.write(f"evland3d: interrupted after {_count(decision.frames_processed, 'frame')}\n")
         return 130
     if decision.status == "selected":
         c = decision.site.center_world
@@ -252,9 +263,9 @@ def _cmd_process(args) -> int:
             f"belief {decision.site.belief:.3f}"
         )
     else:
-        print(f"no site committed in {decision.frames_processed} frames")
+        print(f"no site committed in {_count(decision.frames_processed, 'frame')}")
     if decision.frames_skipped:
-        print(f"{decision.frames_skipped} bad frame(s) skipped (see frames.jsonl)")
+        print(f"{_count(decision.frames_skipped, 'bad frame')} skipped (see frames.jsonl)")
     print(f"results in {out}/ (decision.json, frames.jsonl, config.yaml, belief.npz)")
     if report is not None:
         print(f"report: {report} (panels in {out / 'panels'}/)")
@@ -309,6 +320,9 @@ def _cmd_sitl(args) -> int:
     from evland3d.sim.sitl import Sitl
 
     _refuse_outputs_over_inputs(args)
+    # a server's events (a client connecting or leaving, an obstacle dropped, touchdown) are its output
+    sitl_log = logging.getLogger("evland3d.sim.sitl")
+    sitl_log.setLevel(min(sitl_log.getEffectiveLevel(), logging.INFO))
     cfg = load_config(args.config, args.overrides)
     start = _parse_start(args.start, cfg.sim.search.altitude_m)
     gcs_out = None

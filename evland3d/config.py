@@ -484,7 +484,8 @@ def _merge(obj, data: dict, prefix: str = "", set_keys: list[str] | None = None)
             raise ConfigError(f"unknown config key '{dotted}'")
         typ = hints[key]
         if dataclasses.is_dataclass(typ):
-            _merge(getattr(obj, key), value, dotted + ".", set_keys)
+            # a section whose keys are all commented out (``belief:`` alone) is YAML null: nothing set
+            _merge(getattr(obj, key), {} if value is None else value, dotted + ".", set_keys)
         else:
             setattr(obj, key, _check_value(dotted, value, typ))
             if set_keys is not None:

@@ -117,3 +117,13 @@ def test_the_documented_simulated_image_size_is_the_camera_checks_bound():
     load_config(overrides=[f"sim.camera.width={side}", *fine])
     with pytest.raises(ConfigError, match=rf"sim.camera.width.*\[1, {side}\]"):
         load_config(overrides=[f"sim.camera.width={side + 1}", *fine])
+
+
+def test_a_section_whose_keys_are_all_commented_out_sets_nothing(tmp_path):
+    """``belief:`` with every key below it commented out is YAML null: the section's defaults stay."""
+    f = tmp_path / "c.yaml"
+    f.write_text("belief:\n  # tau: 0.9\ngrid:\n  resolution_m: 0.2\n")
+    cfg = load_config(f)
+    assert cfg.belief == load_config(None).belief and cfg.grid.resolution_m == 0.2
+    with pytest.raises(ConfigError, match="'belief' must be a mapping"):
+        load_config(overrides=["belief=3"])

@@ -2109,6 +2109,20 @@ def test_an_accelerometer_that_reads_no_gravity_is_one_error_naming_the_file_and
     assert msg.startswith(f"{path}:4: specific force") and g in msg and "0.5-2 g" in msg and "\n" not in msg, msg
 
 
+@pytest.mark.parametrize(("bad", "says"), [("0.5 1 2", "got 3"), ("0.5 1 x 2", "'x'"), ("0.5 1 nan 2", "nan")])
+def test_a_malformed_accelerometer_line_is_named_though_the_file_is_read_at_once(tmp_path, bad, says):
+    """accelerometer.txt goes through numeric_table (one numpy pass); a bad line still gets its number."""
+    rec = _tum_copy(tmp_path)
+    path = _accelerometer(rec, np.array([1.0, 1.0, 1.0]))
+    lines = path.read_text().splitlines()
+    lines[5] = bad
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(SourceError) as exc:
+        open_source(str(rec))
+    msg = str(exc.value)
+    assert msg.startswith(f"{path}:6: ") and says in msg and "\n" not in msg, msg
+
+
 def test_an_inverted_accelerometer_is_refused_as_gravity_pointing_up(tmp_path, capsys):
     rec = _tum_copy(tmp_path)
     _accelerometer(rec, np.array([1.0, 1.0, -1.0]))

@@ -50,7 +50,7 @@ def test_dry_run_logs_the_whole_decision_chain_and_sends_nothing(tmp_path, fligh
     recs = _records(log)
     assert any(r.get("event") == "site_committed" for r in recs)
     summary = recs[-1]
-    assert summary["event"] == "summary"
+    assert summary["event"] == "summary" and summary["dry_run"] is True  # "sent" meant logged only
     assert [t[2] for t in summary["transitions"]][:2] == ["LOCKED", "ALIGN"]
     assert len(_check_commands(recs)) > 10
     assert "dry run" in capsys.readouterr().out

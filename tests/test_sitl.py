@@ -113,6 +113,11 @@ def test_onboard_flies_a_landing_against_sitl_over_udp_to_touchdown(tmp_path):
     assert any(r.get("event") == "site_committed" for r in recs)
     assert any(r.get("event") == "landed_and_disarmed" for r in recs)
     assert recs[-1]["event"] == "summary" and recs[-1]["state"] == "TOUCHDOWN" and recs[-1]["refused"] == 0
+    assert "dry_run" not in recs[-1]
+    # the server's own events are its output, at INFO: a normal flight's end is no warning
+    served = sitl.stderr.read()
+    assert "INFO evland3d.sim.sitl: sitl: landed (touchdown)" in served, served
+    assert "WARNING" not in served, served
     verdict = json.loads((tmp_path / "sitl" / "sitl.json").read_text())
     assert verdict["outcome"] == "landed" and not verdict["armed"], verdict
     site = next(r["best"]["center_world"] for r in recs if r.get("event") == "site_committed")

@@ -495,4 +495,6 @@ class CompanionStep:
         }
         if self.failed is not None:
             s["ended_by"] = self.failed
+        if getattr(self.link, "dry_run", False):
+            s["dry_run"] = True  # "sent" meant logged: nothing reached a vehicle
         return s

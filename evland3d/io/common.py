@@ -259,22 +259,15 @@ def read_accelerometer(path: Path) -> tuple[np.ndarray, np.ndarray]:
     A file whose median magnitude is no gravity reading (``gravity.specific_force_problem``: 0.5-2 g)
     is a SourceError naming the first line out of range (single samples may spike with vibration).
     """
-    stamps, acc, lines = [], [], []
-    for no, fields in _data_lines(path):
-        if len(fields) != 4:
-            raise SourceError(f"{path}:{no}: expected 'timestamp ax ay az', got {len(fields)} fields")
-        v = [_number(path, no, f) for f in fields]
-        stamps.append(v[0])
-        acc.append(v[1:])
-        lines.append(no)
-    acc_a = np.asarray(acc, float).reshape(-1, 3)
+    values, line_of = numeric_table(path, 4, "4 numbers 'timestamp ax ay az'")
+    acc_a = values[:, 1:4]
     if len(acc_a):
         norms = np.linalg.norm(acc_a, axis=1)
         if specific_force_problem(np.array([0.0, 0.0, np.median(norms)])) is not None:
             k = next(i for i, a in enumerate(acc_a) if specific_force_problem(a) is not None)
             median = f"median of the file {np.median(norms):.4g} m/s^2"
-            raise SourceError(f"{path}:{lines[k]}: {specific_force_problem(acc_a[k])} ({median})")
-    return np.asarray(stamps, float), acc_a
+            raise SourceError(f"{path}:{line_of(k)}: {specific_force_problem(acc_a[k])} ({median})")
+    return values[:, 0].copy(), acc_a.copy()
 
 
 def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:

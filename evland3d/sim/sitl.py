@@ -529,7 +529,9 @@ class Sitl:
             log.warning("sitl: a second camera client %s:%d refused: one companion is served", addr[0], addr[1])
 
     def _drop_client(self, why: str) -> None:
-        log.warning("sitl: camera client gone at t=%.2f s (%s)", self.world.now, why)
+        # after the verdict a companion leaving is the flight's normal end
+        level = logging.INFO if self.verdict is not None else logging.WARNING
+        log.log(level, "sitl: camera client gone at t=%.2f s (%s)", self.world.now, why)
         try:
             self._client.close()
         except OSError:
@@ -582,7 +584,8 @@ class Sitl:
                 v = w.judge(landing=w.autopilot.mode == LAND_MODE)
                 if v is not None:
                     self.verdict, self._verdict_time = v, w.now
-                    log.warning("sitl: %s (%s) at t=%.2f s", v[0], v[1], w.now)
+                    level = logging.INFO if v[0] == "landed" else logging.WARNING
+                    log.log(level, "sitl: %s (%s) at t=%.2f s", v[0], v[1], w.now)
 
     def _trajectory_row(self) -> None:
         from evland3d.execution.controller import world_to_body_frd
