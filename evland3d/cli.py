@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from evland3d.cli_parser import build_parser
-from evland3d.errors import EvlandError
+from evland3d.errors import ConfigError, EvlandError
 from evland3d.inputs import one_line
 from evland3d.outputs import EVALUATION_NAMES, RECORDING_NAMES, RESULT_NAMES, SITL_NAMES
 
@@ -114,6 +114,29 @@ def run_paths(args, **resolved) -> tuple[list, list, list]:
     return inputs, files, folders
 
 
+class OneLineFormatter(logging.Formatter):
+    """Log records on one line each: control characters in the message (a newline in a folder's name, an
+    escape sequence in an autopilot's STATUSTEXT) escaped by ``inputs.one_line``; a traceback (-v) stays."""
+
+    def formatMessage(self, record: logging.LogRecord) -> str:
+        return one_line(super().formatMessage(record))
+
+
+def refuse_empty_paths(args) -> None:
+    """An empty string given for any path of ``PATH_OPTIONS`` is one ConfigError naming the option.
+
+    ``--out ""`` fell back to the default, ``evaluate --out ""`` wrote into the current folder,
+    ``simulate --record ""`` recorded nothing, ``--config ""`` said ".: is a folder".
+    """
+    for dest in PATH_OPTIONS.get(args.command or "", {}):
+        if dest == "source" or getattr(args, dest, None) != "":
+            continue  # an empty source: io.registry.open_source's own line, which lists what a source can be
+        if dest == "scene":
+            raise ConfigError("the scene is an empty path (give a built-in scene's name or a mesh file)")
+        option = "--" + dest.replace("_", "-")
+        raise ConfigError(f"argument {option} is an empty path (give a path, or leave the option out)")
+
+
 def _count(n: int, noun: str) -> str:
     """``1 frame``, ``3 frames``: a count for a summary line."""
     return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
@@ -152,6 +175,15 @@ def _cmd_evaluate(args) -> int:
     cases = args.cases if args.cases is not None else (QUICK_CASES if args.quick else list(CASES))
     seeds = list(range(2 if args.quick else args.seeds))
     frames = min(args.frames, 60) if args.quick else args.frames
+    given = f"--quick's {len(seeds)}" if args.quick else f"the {len(seeds)} of --seeds {args.seeds}"
+    subsets = {}
+    for option, value, default in (
+        ("--sensitivity-seeds", args.sensitivity_seeds, 3),
+        ("--land-seeds", args.land_seeds, 0),
+    ):
+        if value is not None and value > len(seeds):  # run.json would record seeds that never ran
+            raise ConfigError(f"{option} {value} is more than the seeds run ({given}); it counts the first N of them")
+        subsets[option] = min(default, len(seeds)) if value is None else value
     if args.scheduler is not None and args.engine != "dask":
         raise EvlandError("--scheduler needs --engine dask")
     _refuse_outputs_over_inputs(args)
@@ -166,8 +198,8 @@ def _cmd_evaluate(args) -> int:
             args.engine,
             args.jobs,
             args.scheduler,
-            args.sensitivity_seeds,
-            args.land_seeds,
+            subsets["--sensitivity-seeds"],
+            subsets["--land-seeds"],
             args.overrides,
             not args.no_progress,
         )
@@ -557,6 +589,9 @@ def _main(argv: list[str] | None) -> int:
         return int(exc.code or 0)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    for handler in logging.getLogger().handlers:  # every log line one line, like the error lines
+        if type(handler.formatter) is logging.Formatter:
+            handler.setFormatter(OneLineFormatter(handler.formatter._fmt))
     # numpy/Open3D RuntimeWarnings (overflow in a bad frame's arithmetic) say less than the frame's own
     # error line: shown with -v only
     logging.captureWarnings(True)
@@ -568,6 +603,7 @@ def _main(argv: list[str] | None) -> int:
         parser.print_help()
         return 2
     try:
+        refuse_empty_paths(args)
         code = {
             "process": _cmd_process,
             "simulate": _cmd_simulate,

@@ -341,7 +341,7 @@ def _add_evaluate_parser(sub, common) -> None:
     ev.add_argument(
         "--sensitivity-seeds",
         type=_count,
-        default=3,
+        default=None,
         metavar="N",
         help="run the alpha / tau / weight / obstacle-midpoint sweep on the first N seeds of each case "
         "(default 3; 0 = off)",
@@ -349,7 +349,7 @@ def _add_evaluate_parser(sub, common) -> None:
     ev.add_argument(
         "--land-seeds",
         type=_count,
-        default=0,
+        default=None,
         metavar="N",
         help="also fly closed-loop landings of the full method on the first N seeds (default 0)",
     )

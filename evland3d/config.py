@@ -65,7 +65,9 @@ class _ConfigLoader(yaml.SafeLoader):
 
 
 _ConfigLoader.add_implicit_resolver(
-    "tag:yaml.org,2002:float", re.compile(r"^[-+]?[0-9][0-9_]*(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"), list("-+0123456789")
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),  # YAML 1.2's 1e5, .8e0
+    list("-+.0123456789"),
 )
 
 
@@ -120,9 +122,20 @@ def _yaml_value(text: str):
         loader.dispose()
 
 
+def _yaml_problem(exc: Exception) -> str:
+    """The first line of a YAML parse error, for a config error message (at most 120 characters)."""
+    first = getattr(exc, "problem", None) or (str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+    if "tag:yaml.org,2002:merge" in str(exc):  # PyYAML's words for a << key the safe loader cannot build
+        first = "merge keys (<<) are not allowed in a config: write the keys out"
+    return first[:120]
+
+
 def _short(value) -> str:
     """``repr(value)`` cut to 60 characters for an error message."""
-    r = repr(value) if not isinstance(value, (list, dict)) else f"a {type(value).__name__}"
+    if isinstance(value, (list, tuple, dict)):
+        n, noun = len(value), "key" if isinstance(value, dict) else "value"
+        return f"a {'mapping' if isinstance(value, dict) else 'list'} of {n} {noun}{'' if n == 1 else 's'}"
+    r = repr(value)
     return r if len(r) <= 60 else r[:57] + "..."
 
 
@@ -805,8 +818,10 @@ def parse_override(text: str) -> tuple[list[str], object]:
         raise ConfigError(f"--set {key}: value longer than {MAX_CONFIG_BYTES >> 20} MiB")
     try:
         value = _yaml_value(raw) if raw.strip() else ""
-    except (yaml.YAMLError, ValueError):  # ValueError: an integer over Python's 4300-digit limit
-        value = raw
+    except (yaml.YAMLError, ValueError) as exc:  # ValueError: an integer over Python's 4300-digit limit
+        if raw.lstrip()[:1] in ("{", "["):  # meant as a mapping or list: say why it is none
+            raise ConfigError(f"--set {key}: not valid YAML ({_yaml_problem(exc)})") from None
+        value = raw  # a plain string (a path, a name)
     except RecursionError:
         raise ConfigError(f"--set {key}: value nested too deeply") from None
     return key.split("."), value
@@ -832,8 +847,7 @@ def _read_config_file(path: str | Path) -> dict:
     try:
         return _yaml_value(raw.decode()) or {}
     except (yaml.YAMLError, UnicodeDecodeError, ValueError) as exc:  # ValueError: a 4300+ digit integer
-        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise ConfigError(f"{p}: not valid YAML ({first[:120]})") from None
+        raise ConfigError(f"{p}: not valid YAML ({_yaml_problem(exc)})") from None
     except RecursionError:
         raise ConfigError(f"{p}: not valid YAML (nested too deeply)") from None
 

@@ -3800,6 +3800,93 @@ def test_no_output_of_a_run_is_one_of_its_inputs_or_another_of_its_outputs(tmp_p
     assert _listing(tmp_path) == before, argv
 
 
+def _every_path_option():
+    from evland3d.cli import PATH_OPTIONS
+
+    for command, roles in PATH_OPTIONS.items():
+        for dest in roles:
+            yield pytest.param(command, dest, id=f"{command}-{dest}")
+
+
+@pytest.mark.parametrize(("command", "dest"), list(_every_path_option()))
+def test_an_empty_path_for_any_path_option_is_one_line_naming_it_and_nothing_runs(tmp_path, capsys, command, dest):
+    """Issue 14, fourth pass: `process --out ""` used the default, `evaluate --out ""` wrote into the
+    current folder ("results in /"), `simulate --record ""` recorded nothing, `--config ""` said
+    ".: is a folder". Every path option of cli.PATH_OPTIONS given "": refused in one line, exit 2."""
+    argv = list(_BASE_ARGV[command])
+    if command in ("process", "inspect", "onboard") and dest != "source":
+        argv += [str(SAMPLE)] if command != "onboard" else ["--source", str(SAMPLE)]
+    argv += [""] if (command, dest) in _POSITIONAL else ["--" + dest.replace("_", "-"), ""]
+    before = _listing(tmp_path)
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        with _within(30):
+            rc = main(argv)
+    finally:
+        os.chdir(cwd)
+    line = _one_line(capsys.readouterr().err)
+    assert rc == 2, argv
+    assert "is an empty path" in line, (argv, line)
+    if dest in ("source", "scene"):
+        assert f"the {dest} is an empty path" in line, line
+    else:
+        assert f"--{dest.replace('_', '-')} is an empty path" in line, line
+    assert _listing(tmp_path) == before, argv
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["--seeds", "2", "--sensitivity-seeds", "5"], "--sensitivity-seeds 5 is more than the seeds run (the 2 of"),
+        (["--quick", "--land-seeds", "3"], "--land-seeds 3 is more than the seeds run (--quick's 2)"),
+    ],
+)
+def test_a_seed_subset_larger_than_the_seeds_run_is_refused(tmp_path, capsys, argv, says):
+    """Issue 14, fourth pass: `evaluate --sensitivity-seeds 5 --seeds 2` ran the sweep on 2 seeds and
+    run.json said 5. Refused in one line before anything runs; the default (3) is cut to the seeds run."""
+    assert main(["evaluate", *argv, "--out", str(tmp_path / "e")]) == 2
+    assert says in _one_line(capsys.readouterr().err)
+    assert not (tmp_path / "e").exists()
+
+
+def test_run_json_records_the_seed_subsets_that_ran(tmp_path, monkeypatch):
+    """The library cuts the subsets to the seeds it runs, so run.json never names seeds that did not run."""
+    import evland3d.evaluation as evaluation
+
+    seen = {}
+    monkeypatch.setattr(evaluation, "_run", lambda folder, specs, scheduler, progress, run: seen.update(run) or [])
+    evaluation.run_evaluation(tmp_path / "e", ["warehouse"], [0], 10, sensitivity_seeds=3, land_seeds=5)
+    assert seen["sensitivity_seeds"] == 1 and seen["land_seeds"] == 1, seen
+
+
+@pytest.mark.parametrize(
+    ("override", "says"),
+    [
+        ("belief={tau: 0.8, tau: 0.9}", "--set belief: not valid YAML (key 'tau' is given twice"),
+        ("belief={<<: {tau: 0.8}}", "--set belief: not valid YAML (merge keys (<<) are not allowed"),
+        ("belief.tau=[0.8", "--set belief.tau: not valid YAML (expected ',' or ']'"),
+        ("tracker.grid_cells=[2]", "must be a list of 2 values, got a list of 1 value"),
+        ("tracker.grid_cells=[1, 2, 3]", "must be a list of 2 values, got a list of 3 values"),
+    ],
+)
+def test_a_set_value_meant_as_a_mapping_or_list_says_what_is_wrong_with_it(override, says):
+    """Issue 14, fourth pass: a flow mapping with a key twice or a merge key was "config section 'belief'
+    must be a mapping" (the value fell back to a string); a list of the wrong length said "got a list"."""
+    from evland3d.config import ConfigError
+
+    with pytest.raises(ConfigError) as exc:
+        load_config(None, [override])
+    assert says in str(exc.value), str(exc.value)
+
+
+@pytest.mark.parametrize("text", [".8e0", "+.8e0", ".8E+0", "0.8e0", "8e-1", "80e-2", ".8", "0.8"])
+def test_every_yaml_1_2_float_form_is_a_number(text):
+    """Issue 14, fourth pass: `.8e0` (YAML 1.2's float) was "must be a number" while `.8` and `8e-1` were read."""
+    assert load_config(None, [f"belief.tau={text}"]).belief.tau == pytest.approx(0.8)
+    assert load_config(None, [f"ibvs.v_xy_max_mps={text}"]).ibvs.v_xy_max_mps == pytest.approx(0.8)
+
+
 # --- issue 14, third pass: an error line is one line, whatever the path holds -----------------------------
 
 
@@ -3813,6 +3900,29 @@ def test_an_error_naming_a_path_with_a_control_character_is_one_line(tmp_path, c
     assert err.count("\n") == 1 and err.endswith("\n") and char not in err[:-1], repr(err)
     escaped = char.encode("unicode_escape").decode()
     assert f"nl{escaped}name/camera.json: not valid JSON" in err, err
+
+
+def test_a_warning_naming_a_path_with_a_newline_is_one_line(tmp_path):
+    """Issue 14, fourth pass: control characters were escaped in error lines only; a WARNING naming a
+    folder with a newline split in two (and an autopilot's STATUSTEXT could forge a line). The CLI's log
+    formatter (cli.OneLineFormatter) escapes every record's message."""
+    rec = tmp_path / "nl\nname"
+    shutil.copytree(SAMPLE, rec)
+    camera = json.loads((rec / "camera.json").read_text())
+    camera["lens_note"] = "x"
+    (rec / "camera.json").write_text(json.dumps(camera))
+    run = subprocess.run(
+        [sys.executable, "-m", "evland3d", "process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]
+        + ["--max-frames", "1"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert run.returncode == 0, run.stderr
+    lines = run.stderr.splitlines()
+    assert any("nl\\nname/camera.json" in ln and ln.startswith("WARNING ") for ln in lines), run.stderr
+    assert all(ln.startswith(("WARNING ", "INFO ", "ERROR ", "evland3d: ")) for ln in lines), run.stderr
 
 
 def test_the_parsers_error_is_one_line_too(capsys):

@@ -40,6 +40,8 @@ def run_evaluation(
     from evland3d.evaluation.suite import make_jobs
 
     out = Path(out)
+    # the subsets run on the first N seeds: run.json records how many did (never more than were run)
+    sensitivity_seeds, land_seeds = min(sensitivity_seeds, len(seeds)), min(land_seeds, len(seeds))
     specs = make_jobs(
         cases,
         seeds,
