@@ -1,8 +1,27 @@
 """Typed exceptions. The CLI turns every one of these into one line and exit 2."""
 
+#: the longest message an error carries: a path of 50 MB named in a depth.txt made a 52 MB error line
+#: (and log record); a longer one keeps its head and tail around a note of what was cut
+MAX_MESSAGE_CHARS = 2000
+
+
+def bounded_message(text: str) -> str:
+    """``text`` cut to at most about ``MAX_MESSAGE_CHARS``: its start and end kept, the middle counted."""
+    if len(text) <= MAX_MESSAGE_CHARS:
+        return text
+    head, tail = MAX_MESSAGE_CHARS * 2 // 3, MAX_MESSAGE_CHARS // 4
+    return f"{text[:head]}... [{len(text) - head - tail} characters cut] ...{text[-tail:]}"
+
 
 class EvlandError(Exception):
-    """Base class for errors caused by the user's input or options (never a bug)."""
+    """Base class for errors caused by the user's input or options (never a bug).
+
+    Its message is bounded (``bounded_message``), whatever user data it quotes."""
+
+    def __init__(self, *args):
+        if args and isinstance(args[0], str):
+            args = (bounded_message(args[0]), *args[1:])
+        super().__init__(*args)
 
 
 class ConfigError(EvlandError):

@@ -41,6 +41,7 @@ import errno
 import functools
 import hashlib
 import json
+import logging
 import os
 import re
 import shutil
@@ -3923,6 +3924,28 @@ def test_a_warning_naming_a_path_with_a_newline_is_one_line(tmp_path):
     lines = run.stderr.splitlines()
     assert any("nl\\nname/camera.json" in ln and ln.startswith("WARNING ") for ln in lines), run.stderr
     assert all(ln.startswith(("WARNING ", "INFO ", "ERROR ", "evland3d: ")) for ln in lines), run.stderr
+
+
+def test_an_error_quoting_megabytes_of_user_data_is_bounded_in_the_line_and_the_log(tmp_path, caplog):
+    """Issue 14, fourth pass: a depth.txt line naming a 5 MB path made a 5 MB warning line and log record
+    (52 MB for a 50 MB path). Every EvlandError's message is bounded (errors.bounded_message), head and
+    tail kept."""
+    from evland3d.errors import MAX_MESSAGE_CHARS, FrameError
+
+    rec = tmp_path / "rec"
+    shutil.copytree(SAMPLE, rec)
+    lines = (rec / "depth.txt").read_text().splitlines()
+    k = [i for i, ln in enumerate(lines) if not ln.startswith("#")][1]
+    lines[k] = lines[k].split()[0] + " depth/" + "a" * 5_000_000 + ".png"
+    (rec / "depth.txt").write_text("\n".join(lines) + "\n")
+    with caplog.at_level(logging.WARNING):
+        assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 0
+    warned = [r.getMessage() for r in caplog.records if "skipping frame 1" in r.getMessage()]
+    assert len(warned) == 1 and len(warned[0]) < 2 * MAX_MESSAGE_CHARS and "characters cut" in warned[0]
+    log = (tmp_path / "o" / "frames.jsonl").read_text()
+    assert len(log) < 100_000 and "characters cut" in log
+    msg = str(FrameError("x" * 10_000 + "END"))
+    assert len(msg) <= MAX_MESSAGE_CHARS + 60 and msg.endswith("END") and msg.startswith("xxx")
 
 
 def test_the_parsers_error_is_one_line_too(capsys):
