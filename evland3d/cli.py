@@ -114,6 +114,29 @@ def run_paths(args, **resolved) -> tuple[list, list, list]:
     return inputs, files, folders
 
 
+class OncePerKind(logging.Filter):
+    """On a handler: of the records of logger ``name`` (and its children), passes the first of each kind
+    (its message with numbers and addresses taken out) and drops the rest (DEBUG records all pass): any
+    local client could flood the run's stderr with the Foxglove SDK's "Dropping client 127.0.0.1:PORT:
+    handshake failed" (210 lines from one hostile script)."""
+
+    def __init__(self, name: str = "") -> None:
+        super().__init__(name)  # only records of the logger ``name`` and its children are limited
+        self.seen: dict[str, int] = {}
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        import re
+
+        if not super().filter(record):
+            return True
+        kind = re.sub(r"[0-9a-fA-F:.\[\]]{2,}", "#", record.getMessage())
+        if kind not in self.seen:
+            if len(self.seen) < 1000:  # bounded, whatever a peer makes the SDK say
+                self.seen[kind] = 1
+            return True
+        return record.levelno < logging.INFO
+
+
 class OneLineFormatter(logging.Formatter):
     """Log records on one line each: control characters in the message (a newline in a folder's name, an
     escape sequence in an autopilot's STATUSTEXT) escaped by ``inputs.one_line``; a traceback (-v) stays."""
@@ -155,11 +178,12 @@ def _live_view(args, cfg):
     if args.live is None and args.live_record is None:
         return None
     from evland3d.live import LiveView, parse_listen
+    from evland3d.live.publisher import listen_url
 
     view = LiveView(cfg, parse_listen(args.live) if args.live is not None else None, args.live_record)
     if view.port is not None:
         host = parse_listen(args.live)[0]
-        print(f"live view: ws://{host}:{view.port} (Foxglove: Open connection > Foxglove WebSocket)", flush=True)
+        print(f"live view: {listen_url(host, view.port)} (Foxglove: Open connection > Foxglove WebSocket)", flush=True)
     return view
 
 
@@ -592,6 +616,8 @@ def _main(argv: list[str] | None) -> int:
     for handler in logging.getLogger().handlers:  # every log line one line, like the error lines
         if type(handler.formatter) is logging.Formatter:
             handler.setFormatter(OneLineFormatter(handler.formatter._fmt))
+        if not any(isinstance(f, OncePerKind) for f in handler.filters):
+            handler.addFilter(OncePerKind("foxglove"))  # a client's failed handshake: said once
     # numpy/Open3D RuntimeWarnings (overflow in a bad frame's arithmetic) say less than the frame's own
     # error line: shown with -v only
     logging.captureWarnings(True)
@@ -599,6 +625,7 @@ def _main(argv: list[str] | None) -> int:
     # the Foxglove SDK logs one WARNING per message it could not write (a full disk): the run's own
     # error line says it once; the SDK's are shown with -vv
     logging.getLogger("foxglove").setLevel(logging.DEBUG if args.verbose > 1 else logging.ERROR)
+
     if args.command is None:
         parser.print_help()
         return 2

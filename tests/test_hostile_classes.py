@@ -3948,6 +3948,43 @@ def test_an_error_quoting_megabytes_of_user_data_is_bounded_in_the_line_and_the_
     assert len(msg) <= MAX_MESSAGE_CHARS + 60 and msg.endswith("END") and msg.startswith("xxx")
 
 
+def test_a_flood_of_failed_live_view_handshakes_is_said_once():
+    """Issue 14, fourth pass: a local script's garbage connections to `--live` put 210 lines of the
+    Foxglove SDK's "Dropping client 127.0.0.1:PORT: handshake failed" on the run's stderr. The CLI's
+    handlers carry cli.OncePerKind("foxglove"): the first of each kind passes, evland3d's own records all."""
+    from evland3d.cli import OncePerKind
+
+    once = OncePerKind("foxglove")
+
+    def record(name, msg, level=logging.ERROR):
+        return logging.LogRecord(name, level, __file__, 1, msg, None, None)
+
+    sdk = [record("foxglove.websocket.server", f"Dropping client 127.0.0.1:{p}: handshake failed") for p in range(200)]
+    assert sum(once.filter(r) for r in sdk) == 1
+    assert once.filter(record("foxglove.websocket.server", "another kind of failure"))
+    assert all(once.filter(record("evland3d.live", f"frame {k} dropped", logging.WARNING)) for k in range(50))
+
+
+@pytest.mark.parametrize(
+    ("host", "url", "beyond"),
+    [
+        ("127.0.0.1", "ws://127.0.0.1:8765", False),
+        ("localhost", "ws://localhost:8765", False),
+        ("::1", "ws://[::1]:8765", False),
+        ("::", "ws://[::]:8765", True),
+        ("0.0.0.0", "ws://0.0.0.0:8765", True),
+        ("192.168.1.5", "ws://192.168.1.5:8765", True),
+    ],
+)
+def test_the_live_views_address_is_a_url_a_viewer_can_open_and_a_wide_one_is_announced(host, url, beyond):
+    """Issue 14, fourth pass: `--live ::1:18771` printed `ws://::1:18771` (no viewer opens it) and
+    `--live 0.0.0.0:8765` served the unauthenticated view on every interface without a word."""
+    from evland3d.live.publisher import listen_url, serves_beyond_this_machine
+
+    assert listen_url(host, 8765) == url
+    assert serves_beyond_this_machine(host) is beyond
+
+
 def test_the_parsers_error_is_one_line_too(capsys):
     assert main(["process", str(SAMPLE), "--no-such\noption"]) == 2
     err = capsys.readouterr().err

@@ -75,6 +75,23 @@ def parse_listen(text: str) -> tuple[str, int]:
     return host, value
 
 
+def listen_url(host: str, port: int) -> str:
+    """The ``ws://`` address a viewer opens: an IPv6 host in brackets (``ws://[::1]:8765``)."""
+    return f"ws://[{host}]:{port}" if ":" in host else f"ws://{host}:{port}"
+
+
+def serves_beyond_this_machine(host: str) -> bool:
+    """True unless ``host`` is a loopback address or ``localhost`` (a wildcard serves every interface)."""
+    import ipaddress
+
+    if host.lower() == "localhost":
+        return False
+    try:
+        return not ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return True  # a name: it may resolve anywhere
+
+
 def _import_foxglove():
     try:
         import foxglove
@@ -137,10 +154,16 @@ class LiveView:
                     self._record_lock.close()
                 raise ConfigError(f"--live {host}:{port}: cannot serve the live view ({exc})") from None
             log.info(
-                "live view on ws://%s:%d (open it in Foxglove: Open connection > Foxglove WebSocket)",
-                host,
-                self.server.port,
+                "live view on %s (open it in Foxglove: Open connection > Foxglove WebSocket)",
+                listen_url(host, self.server.port),
             )
+            if serves_beyond_this_machine(host):
+                log.warning(
+                    "the live view serves %s beyond this machine (%s): it has no authentication; "
+                    "anyone who can reach the port sees the run",
+                    listen_url(host, self.server.port),
+                    "every interface" if host in ("0.0.0.0", "::") else "not a loopback address",
+                )
         self._encode = ChannelEncoders(self.cfg, m, open_channels(fg, ch, self._ctx))
         self._queue: queue.Queue = queue.Queue(maxsize=self.cfg.queue_frames)
         self._last: dict[str, float] = {}
