@@ -57,7 +57,7 @@ PATH_OPTIONS: dict[str, dict[str, object]] = {
 #: the options that take a value that is no path (a URL, a number, a name, a port, KEY=VALUE)
 OTHER_OPTIONS: dict[str, tuple[str, ...]] = {
     "process": ("overrides", "max_frames", "live"),
-    "simulate": ("start", "seed", "overrides", "live"),
+    "simulate": ("start", "seed", "overrides", "live", "record_format"),
     "inspect": ("frame", "overrides"),
     "sitl": (
         "seed",
@@ -104,6 +104,8 @@ def run_paths(args, **resolved) -> tuple[list, list, list]:
         option = "--" + dest.replace("_", "-")
         if dest in resolved and not getattr(args, dest, None):
             option = "the default " + option  # the user gave none: say so, the line is about our choice
+        if dest == "record" and getattr(args, "record_format", "tum") != "tum":
+            role = OUTPUT_FILE  # a ROS bag (a .bag, or a ROS 2 bag's folder): one new output its writer owns whole
         if role == INPUT:
             inputs.append(path)
         elif role == OUTPUT_FILE:
@@ -374,6 +376,12 @@ def _cmd_simulate(args) -> int:
     if args.scene is None:
         args.scene = "warehouse"
     out = Path(args.out) if args.out else Path("runs") / f"sim_{Path(args.scene).stem}_{args.seed}"
+    if args.record is None and args.record_format != "tum":
+        raise EvlandError(f"--record-format {args.record_format}: what --record writes; give --record PATH too")
+    if args.record is not None:
+        from evland3d.outputs import refuse_record_path
+
+        refuse_record_path(args.record, args.record_format)  # a bag's path: new, "ros1" a .bag (recorder_for too)
     _refuse_outputs_over_inputs(args, out=out)
     cfg = load_config(args.config, args.overrides)
     start = _parse_start(args.start, cfg.sim.search.altitude_m)
@@ -398,6 +406,7 @@ def _cmd_simulate(args) -> int:
             args.seed,
             out,
             record_dir=args.record,
+            record_format=args.record_format,
             progress=args.verbose > 0,
             collector=combine(collector, live),
         )
@@ -427,7 +436,7 @@ def _cmd_simulate(args) -> int:
     )
     print(
         f"results in {out}/ (landing.json, trajectory.csv, config.yaml, onboard.jsonl)"
-        + (f"; recording in {args.record}/" if args.record else "")
+        + (_recording_line(args.record, args.record_format) if args.record else "")
     )
     if collector is not None:
 
@@ -444,6 +453,13 @@ def _cmd_simulate(args) -> int:
             sys.stderr.write("evland3d: interrupted while writing the report (written)\n")
             return 130
     return 0
+
+
+def _recording_line(record: str, fmt: str) -> str:
+    """The summary's words for ``--record``: "; recording in REC/" (a TUM folder), "; ROS 2 bag (mcap) in REC/"."""
+    if fmt == "tum":
+        return f"; recording in {record}/"
+    return f"; ROS 1 bag {record}" if fmt == "ros1" else f"; ROS 2 bag ({fmt}) in {record}/"
 
 
 def _report_despite_a_stop(write, mark_interrupted):

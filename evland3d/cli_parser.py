@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from evland3d.outputs import RECORD_FORMATS
+
 
 class _Parser(argparse.ArgumentParser):
     """argparse that reports bad options as one ``evland3d: error: ...`` line, exit 2."""
@@ -171,8 +173,17 @@ def _add_simulate_parser(sub, common) -> None:
     sm.add_argument(
         "--record",
         default=None,
-        metavar="DIR",
-        help="also write the camera stream as a TUM folder (+ ground_truth.npz) for `process`",
+        metavar="PATH",
+        help="also write the camera stream (depth, colour, pose, accelerometer) for `process`: a TUM folder "
+        "(+ ground_truth.npz), or a ROS bag (--record-format)",
+    )
+    sm.add_argument(
+        "--record-format",
+        choices=RECORD_FORMATS,
+        default="tum",
+        help="what --record writes: tum (a TUM RGB-D folder, the default), mcap or sqlite3 (a ROS 2 bag folder, "
+        "+ ground_truth.npz beside metadata.yaml; mcap opens in Foxglove and `ros2 bag play`), ros1 (a ROS 1 "
+        "PATH.bag, no ground truth). A bag is only written new: an existing --record path is refused",
     )
     _add_config_options(sm)
     sm.add_argument("--list-scenes", action="store_true", help="list the built-in scenes and exit")

@@ -75,6 +75,39 @@ RECORDING_NAMES = (
     "camera.json",
     "ground_truth.npz",
 )
+#: what ``simulate --record-format`` writes: a TUM folder (``RECORDING_NAMES``, a run folder), or a ROS bag
+#: (``io.rosbag_writer``): "mcap" / "sqlite3" a ROS 2 bag folder, "ros1" a ``.bag`` file
+RECORD_FORMATS = ("tum", "mcap", "sqlite3", "ros1")
+
+
+def refuse_record_path(path: str | Path, fmt: str) -> None:
+    """``OutputError`` (one line) when a recording of ``fmt`` cannot be written at ``path``, before anything runs.
+
+    "tum": nothing here (its folder is a ``RunFolder`` with ``RECORDING_NAMES``: an earlier recording there
+    is replaced). A ROS bag is only ever written new (rosbags' writers refuse an existing output): an
+    existing path (file, folder, link) is refused, so is a dangling link on the way and a parent that is
+    no folder; "ros1" also needs a ``.bag`` suffix (what ``process`` reads as a ROS 1 bag).
+    """
+    if fmt not in RECORD_FORMATS:
+        raise ValueError(f"fmt must be one of {RECORD_FORMATS}, got {fmt!r}")
+    if fmt == "tum":
+        return
+    p = Path(path)
+    if fmt == "ros1" and p.suffix.lower() != ".bag":
+        raise OutputError(
+            f"{p}: a ROS 1 bag (--record-format ros1) is a .bag file; give a --record path ending in .bag"
+        )
+    refuse_dangling_link(p)
+    if os.path.lexists(p):
+        raise OutputError(
+            f"{p}: exists already, and a ROS bag (--record-format {fmt}) is only ever written new (rosbags' "
+            "writers refuse an existing output); remove it or give another --record"
+        )
+    why = not_a_folder(p)  # "P: runs through Q, which is a file, not a folder"
+    if why is not None:
+        raise OutputError(why)
+
+
 #: what ``evaluate`` writes into its ``--out`` besides results.csv and run.json: the whole suite's summary
 EVALUATION_SUMMARY_NAMES = (
     "summary.csv",
@@ -493,6 +526,13 @@ def _lock_the_folder(path: Path, option: str):
     )
 
 
+def lock_written_folder(path: str | Path, option: str = "--record"):
+    """The exclusive ``inputs.FolderLock`` of a folder another library writes (a ROS 2 bag's, which rosbags
+    creates itself, so no ``RunFolder``): ``open_source`` refuses to read it until ``close()``. One line
+    (``OutputError``) if a run or a reader holds it."""
+    return _lock_the_folder(Path(path), option)
+
+
 class RunFolder:
     """A run's output folder, locked for the run's lifetime and cleared of an earlier run's results.
 
@@ -650,7 +690,8 @@ def refuse_outputs_over_inputs(
     inside a source folder (links resolved; a hard link of one of its files too); an output folder that
     is a source folder or lies inside one (``--out REC/depth``: inputs are never modified), or one of whose result
     names is (or holds) an input; two outputs that are one file or folder, or an output at (or inside)
-    a result name of an output folder (``--live-record OUT/frames.jsonl``). A path not given (None or
+    a result name of an output folder (``--live-record OUT/frames.jsonl``), or inside an output file
+    (``--record-format mcap --record B --out B/o``: a ROS bag's folder is its writer's). A path not given (None or
     "") is skipped.
     """
     # a file or a folder (a device such as /dev/null is no content an output could overwrite)
@@ -691,7 +732,13 @@ def refuse_outputs_over_inputs(
         for other, other_path in outs_files[:i]:
             if _same_file(path, other_path):
                 raise OutputError(f"{option} {path}: is also the {other} file; give two different files")
-    for option, path in [*outs_files, *((o, f) for o, f, _, _ in outs_folders)]:
+    outputs = [*outs_files, *((o, f) for o, f, _, _ in outs_folders)]
+    for option, path in outputs:
+        for other, other_path in outs_files:  # a file (or a ROS bag) is one output its writer owns whole
+            if _inside(path, other_path):
+                raise OutputError(
+                    f"{option} {path}: lies inside {other_path}, the {other} output of this run; give another path"
+                )
         for other, folder, names, _ in outs_folders:
             if other == option and _real(path) == _real(folder):
                 continue

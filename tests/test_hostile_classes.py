@@ -4548,3 +4548,206 @@ def test_a_readers_close_releases_its_folder_lock(tmp_path):
     reader.close()
     FolderLock(rec, exclusive=True).close()  # free while the reader object still exists
     reader.close()  # twice is fine
+
+
+# ------------------------------------ fourth pass (issue 14): a simulated flight recorded as a ROS bag
+
+_TINY_SIM = ["--set", "sim.duration_limit_s=0.5"] + [
+    a
+    for s in ("sim.camera.width=160", "sim.camera.height=120", "sim.camera.fx=80", "sim.camera.fy=80")
+    + ("sim.camera.cx=80", "sim.camera.cy=60")
+    for a in ("--set", s)
+]
+
+
+def _bag_path(tmp_path: Path, fmt: str, name: str = "rec") -> Path:
+    return tmp_path / (f"{name}.bag" if fmt == "ros1" else name)
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "sqlite3", "ros1"])
+@pytest.mark.parametrize("kind", ["folder", "file", "link", "dangling-link"])
+def test_a_bag_record_path_that_exists_is_refused_in_one_line_before_anything_flies(tmp_path, capsys, fmt, kind):
+    """rosbags' writers refuse an existing output ("exists already, not overwriting"), which came after the
+    flight had started; now refused first, the path and --out untouched."""
+    rec = _bag_path(tmp_path, fmt)
+    if kind == "folder":
+        rec.mkdir()
+        (rec / "mine.txt").write_text("mine\n")
+    elif kind == "file":
+        rec.write_text("mine\n")
+    elif kind == "link":
+        (tmp_path / "target").write_text("mine\n")
+        rec.symlink_to(tmp_path / "target")
+    else:
+        rec.symlink_to(tmp_path / "nowhere")
+    before = _listing(tmp_path)
+    argv = ["simulate", "warehouse", *_TINY_SIM, "--out", str(tmp_path / "o"), "--record", str(rec)]
+    assert main([*argv, "--record-format", fmt]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line.startswith(f"evland3d: error: {rec}: "), line
+    assert ("dangling symbolic link" if kind == "dangling-link" else "exists already") in line, line
+    assert _listing(tmp_path) == before  # nothing flown: no --out, the path as it was
+
+
+def test_the_bag_writer_itself_refuses_an_existing_path_with_an_output_error(tmp_path):
+    """The library's guard (a path taken between the CLI's check and the writer: another run)."""
+    from evland3d.io.rosbag_writer import RosBagRecorder
+    from evland3d.types import CameraIntrinsics
+
+    for fmt, path in (("mcap", tmp_path / "b"), ("ros1", tmp_path / "b.bag")):
+        path.mkdir()
+        with pytest.raises(OutputError, match=f"^{re.escape(str(path))}: exists already"):
+            RosBagRecorder(path, CameraIntrinsics(16, 12, 10.0, 10.0, 8.0, 6.0), fmt=fmt)
+        assert list(path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (
+            ["--record", "{T}/r.mcap", "--record-format", "ros1"],
+            "{T}/r.mcap: a ROS 1 bag (--record-format ros1) is a .bag",
+        ),
+        (["--record-format", "mcap"], "--record-format mcap: what --record writes; give --record PATH too"),
+        (["--record", "{T}/x", "--record-format", "mcap", "--out", "{T}/x"], "--record {T}/x: is the --out folder"),
+        (["--record", "{T}/b", "--record-format", "sqlite3", "--out", "{T}/b/o"], "--out {T}/b/o: lies inside {T}/b"),
+        (
+            ["--record", "{T}/b", "--record-format", "mcap", "--live-record", "{T}/b/l.mcap"],
+            "--live-record {T}/b/l.mcap: lies inside {T}/b, the --record output",
+        ),
+        (
+            ["--record", "{T}/o/panels", "--record-format", "mcap", "--out", "{T}/o"],
+            "--record {T}/o/panels: is the --out folder's panels",
+        ),
+        (
+            ["--record", "{T}/x.bag", "--record-format", "ros1", "--live-record", "{T}/x.bag"],
+            "--live-record {T}/x.bag: is also the --record file",
+        ),
+        (["--record", "{T}/f/b", "--record-format", "mcap"], "{T}/f/b: runs through {T}/f, which is a file"),
+    ],
+    ids=["ros1-suffix", "format-alone", "record-is-out", "out-in-bag", "live-in-bag", "bag-at-result", "two", "file"],
+)
+def test_a_bag_record_path_that_cannot_be_one_is_refused_in_one_line_before_anything_runs(
+    tmp_path, capsys, monkeypatch, argv, needle
+):
+    """Every --record rule (cli.PATH_OPTIONS through refuse_outputs_over_inputs) holds for a bag too: a bag is
+    one output its writer owns whole, and nothing else goes inside it (`--out BAG/o` made the writer fail
+    after the flight had started)."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "f").write_text("a file\n")
+    before = _listing(tmp_path)
+    default_out = ["--out", str(tmp_path / "o")] if "--out" not in argv else []
+    assert main(["simulate", "warehouse", *_TINY_SIM, *default_out, *[a.format(T=tmp_path) for a in argv]]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line.startswith("evland3d: error: ") and needle.format(T=tmp_path) in line, line
+    assert _listing(tmp_path) == before
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "sqlite3"])
+def test_a_bag_record_through_a_dangling_link_on_the_way_is_one_line(tmp_path, capsys, fmt):
+    (tmp_path / "elsewhere").mkdir()
+    (tmp_path / "out").symlink_to(tmp_path / "elsewhere" / "x")
+    argv = ["simulate", *_TINY_SIM, "--out", str(tmp_path / "o"), "--record", str(tmp_path / "out" / "b")]
+    assert main([*argv, "--record-format", fmt]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert f"runs through {tmp_path / 'out'}, which is a dangling symbolic link" in line, line
+    assert list((tmp_path / "elsewhere").iterdir()) == [] and not (tmp_path / "o").exists()
+
+
+def test_a_stop_signal_while_a_frame_is_written_is_raised_after_the_frame(tmp_path, monkeypatch):
+    """A SIGTERM between a frame's depth and its pose left a depth image without its pose in the bag; the
+    frame's messages are written whole (signals.deferred), then the stop is raised and close finalises."""
+    from rosbags.highlevel import AnyReader
+
+    from evland3d.io.rosbag_writer import RosBagRecorder
+    from evland3d.signals import Terminated, sigterm_as_interrupt
+    from evland3d.sim.depth_camera import look_down_pose
+    from evland3d.types import CameraIntrinsics
+
+    write_depth = RosBagRecorder._write_depth
+
+    def depth_then_signal(self, t_ns, depth_m):
+        write_depth(self, t_ns, depth_m)
+        if self._seq == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(RosBagRecorder, "_write_depth", depth_then_signal)
+    rec = RosBagRecorder(tmp_path / "b", CameraIntrinsics(16, 12, 10.0, 10.0, 8.0, 6.0), fmt="mcap")
+    depth = np.full((12, 16), 2.0, np.float32)
+    with sigterm_as_interrupt():
+        with pytest.raises(Terminated):
+            for i in range(5):
+                rec.add(1000.0 + 0.1 * i, depth, None, look_down_pose(0.0, 0.0, 2.0), np.array([0.0, 0.0, 9.8]))
+        assert i == 2
+        rec.close()
+    with AnyReader([tmp_path / "b"]) as bag:
+        counts = {c.topic: c.msgcount for c in bag.connections}
+    assert counts["/camera/depth/image_rect_raw"] == counts["/odom"] == counts["/camera/imu"] == 3, counts
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "sqlite3", "ros1"])
+def test_a_bag_write_the_disk_refuses_is_one_output_error_naming_its_file(tmp_path, fmt):
+    """In process, a file-size limit (RLIMIT_FSIZE -> EFBIG, a kernel refusal like ENOSPC) while frames are
+    written: one OutputError naming the bag's file; the bag takes nothing more, close says it again."""
+    import resource
+
+    from evland3d.io.rosbag_writer import RosBagRecorder
+    from evland3d.types import CameraIntrinsics
+
+    rec = RosBagRecorder(_bag_path(tmp_path, fmt), CameraIntrinsics(200, 200, 100.0, 100.0, 100.0, 100.0), fmt=fmt)
+    depth = np.full((200, 200), 2.0, np.float32)
+    previous = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    try:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, hard))
+        with pytest.raises(OutputError) as exc:
+            for i in range(100):  # 80 KB a frame: over the limit at a chunk (1 MiB) or at close
+                rec.add(1000.0 + 0.1 * i, depth)
+            rec.close()
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+        signal.signal(signal.SIGXFSZ, previous)
+    assert str(exc.value).startswith(f"{rec.file}: cannot write the recording ("), exc.value
+    with pytest.raises(OutputError, match=re.escape(str(exc.value))):
+        rec.add(2000.0, depth)
+    with pytest.raises(OutputError, match=re.escape(str(exc.value))):
+        rec.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fmt", ["mcap", "sqlite3", "ros1"])
+def test_a_bag_recording_on_a_full_disk_is_one_line_naming_its_file_in_a_real_process(tmp_path, fmt):
+    """A genuine kernel refusal (RLIMIT_FSIZE -> EFBIG) of the bag's file: rosbags' OSError named no file
+    (cli's last resort said "an output file"), sqlite's error (no OSError) a traceback."""
+    from evland3d.evaluation.suite import SMALL_CAMERA
+
+    limit = 100_000  # config.yaml and the logs fit, the bag of 424x240 frames does not
+    rec = _bag_path(tmp_path, fmt)
+    small = [a for s in SMALL_CAMERA for a in ("--set", s)]
+    argv = ["simulate", "warehouse", "--set", "sim.duration_limit_s=0.5", *small, "--out", str(tmp_path / "o")]
+    code = (
+        "import resource, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+        f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit})); from evland3d.cli import main; "
+        f"sys.exit(main({[*argv, '--record', str(rec), '--record-format', fmt]!r}))"
+    )
+    p = subprocess.run([sys.executable, "-c", code], env=ENV, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stderr
+    line = _one_line(p.stderr)
+    storage = rec if fmt == "ros1" else rec / f"rec.{'mcap' if fmt == 'mcap' else 'db3'}"
+    assert line.startswith(f"evland3d: error: {storage}: cannot write the recording ("), line
+    assert ("disk I/O error" if fmt == "sqlite3" else "File too large") in line, line  # sqlite's word for EFBIG
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "sqlite3"])
+def test_a_ros2_bag_being_recorded_is_refused_to_a_reader_until_it_is_closed(tmp_path, fmt):
+    """Its metadata.yaml comes at close: a reader took the half-written folder for a cloud folder."""
+    from evland3d.io.rosbag_writer import RosBagRecorder
+    from evland3d.types import CameraIntrinsics
+
+    rec = RosBagRecorder(tmp_path / "b", CameraIntrinsics(16, 12, 10.0, 10.0, 8.0, 6.0), fmt=fmt)
+    rec.add(1000.0, np.full((12, 16), 2.0, np.float32))
+    with pytest.raises(SourceError, match=r"an evland3d run is writing this recording \(wait for it to end"):
+        open_source(str(tmp_path / "b"))
+    rec.close()
+    with open_source(str(tmp_path / "b")) as reader:
+        assert len(reader) == 1

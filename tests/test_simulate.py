@@ -16,11 +16,11 @@ from evland3d.evaluation.suite import SMALL_CAMERA  # noqa: E402
 from evland3d.sim.ground_truth import ClearanceMap
 
 
-def simulate(tmp_path, name, scene, *extra, seed=0, record=None):
+def simulate(tmp_path, name, scene, *extra, seed=0, record=None, fmt="tum"):
     out = tmp_path / name
     argv = ["simulate", scene, "--seed", str(seed), "--out", str(out)]
     if record:
-        argv += ["--record", str(record)]
+        argv += ["--record", str(record), "--record-format", fmt]
     for s in SMALL_CAMERA + list(extra):
         argv += ["--set", s]
     assert main(argv) == 0
@@ -237,3 +237,79 @@ def test_an_abort_low_in_the_descent_climbs_back_to_the_search_altitude_before_i
     assert all(float(r["cmd_fwd_mps"]) == 0.0 == float(r["cmd_right_mps"]) for r in low)
     assert landing["outcome"] == "landed" and landing["aborts"] == 1
     assert landing["site_true_clearance_m"] >= 0.475
+
+
+# ---------------------------------------------------------------- --record-format: a flight as a ROS bag
+
+
+def _process(source, out):
+    """``process SOURCE`` at the flight's pixel stride; its decision.json and the number of frames the reader has."""
+    from evland3d.io.registry import open_source
+
+    assert main(["process", str(source), "--out", str(out), "--no-progress", "--set", "cloud.pixel_stride=1"]) == 0
+    with open_source(str(source)) as reader:
+        frames = len(reader)
+    return json.loads((out / "decision.json").read_text()), frames
+
+
+def test_one_flight_recorded_as_tum_and_as_mcap_processes_to_the_same_decision(tmp_path):
+    """The truth check of --record-format: the same seeded flight recorded both ways, then `process` of each
+    (the commit comes at t = 0.2 s: a 0.5 s flight, 5 frames)."""
+    runs = {}
+    for fmt in ("tum", "mcap"):
+        rec = tmp_path / f"rec_{fmt}"
+        landing, _ = simulate(
+            tmp_path, f"fly_{fmt}", "open_clutter", "sim.duration_limit_s=0.5", seed=3, record=rec, fmt=fmt
+        )
+        assert (rec / "ground_truth.npz").is_file()  # beside metadata.yaml in the bag's folder
+        runs[fmt] = (landing, *_process(rec, tmp_path / f"p_{fmt}"))
+    (l_tum, d_tum, n_tum), (l_mcap, d_mcap, n_mcap) = runs["tum"], runs["mcap"]
+    assert l_tum["frames"] == l_mcap["frames"] == n_tum == n_mcap == 5
+    assert d_tum["frames_processed"] == d_mcap["frames_processed"]
+    assert d_tum["status"] == d_mcap["status"] == "selected" and d_tum["frame_index"] == d_mcap["frame_index"]
+    a, b = np.array(d_tum["site"]["center_world"]), np.array(d_mcap["site"]["center_world"])
+    assert np.linalg.norm(a[:2] - b[:2]) <= 0.1 + 1e-9  # within a cell (grid.resolution_m)
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "sqlite3", "ros1"])
+@pytest.mark.parametrize("stop", ["SIGTERM", "failure"])
+def test_a_flight_stopped_or_failing_mid_way_leaves_a_bag_that_process_reads(tmp_path, capsys, monkeypatch, fmt, stop):
+    """The writer is closed (the bag's index and metadata written) whatever ends the flight: a stop signal
+    after frame 5, or an exception out of the loop; `process` reads the frames that were flown."""
+    from evland3d.sim.sitl import SimulatedVehicle
+
+    render = SimulatedVehicle.render
+
+    def render_then_stop(self, with_color):
+        frame = render(self, with_color)
+        if self.frames == 5:
+            if stop == "SIGTERM":
+                os.kill(os.getpid(), signal.SIGTERM)
+            else:
+                raise RuntimeError("the loop failed")
+        return frame
+
+    monkeypatch.setattr(SimulatedVehicle, "render", render_then_stop)
+    rec = tmp_path / ("rec.bag" if fmt == "ros1" else "rec")
+    argv = ["simulate", "warehouse", "--out", str(tmp_path / "o"), "--record", str(rec), "--record-format", fmt]
+    for s in [*SMALL_CAMERA, "sim.camera.width=160", "sim.camera.height=120", "sim.camera.cx=80", "sim.camera.cy=60"]:
+        argv += ["--set", s]
+    try:
+        if stop == "SIGTERM":
+            assert main(argv) == 130
+        else:
+            with pytest.raises(RuntimeError, match="the loop failed"):  # a bug keeps its traceback
+                main(argv)
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    capsys.readouterr()
+    assert main(["process", str(rec), "--out", str(tmp_path / "p"), "--no-progress"]) == 0
+    from evland3d.io.registry import open_source
+
+    with open_source(str(rec)) as reader:
+        assert len(reader) == 5
+        assert reader.read(4).T_world_cam is not None
+    if fmt == "ros1":  # a .bag is one file: no ground truth beside it
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["o", "p", "rec.bag"]
+    else:
+        assert (rec / "ground_truth.npz").is_file()

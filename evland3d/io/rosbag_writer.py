@@ -23,12 +23,16 @@ the poses and gravity wrong. Bag time = header stamp.
 
 from __future__ import annotations
 
+import sqlite3
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from evland3d.errors import OutputError
 from evland3d.io.common import quantise_depth
+from evland3d.outputs import lock_written_folder, output_error, refuse_dangling_link
+from evland3d.signals import deferred
 from evland3d.types import CameraIntrinsics
 
 DEPTH_TOPIC = "/camera/depth/image_rect_raw"
@@ -56,7 +60,8 @@ DEPTH_ENCODINGS = ("16UC1", "32FC1", "compressedDepth")
 class RosBagRecorder:
     """Streams frames into a ROS bag (module docstring).
 
-    out:    the ``.bag`` file (fmt "ros1") or the ROS 2 bag folder (fmt "sqlite3" / "mcap"); must not exist.
+    out:    the ``.bag`` file (fmt "ros1") or the ROS 2 bag folder (fmt "sqlite3" / "mcap"); must not exist
+            (``OutputError`` otherwise, as for a write the system refuses: one line naming the file).
     depth_encoding: "16UC1" (uint16 mm, as realsense-ros), "32FC1" (float32 m) or
             "compressedDepth" (16UC1 PNG with the 12-byte compressed_depth_image_transport header).
     pose:   how T_world_cam is stored: "odometry", "pose" (PoseStamped) or "tf".
@@ -80,27 +85,56 @@ class RosBagRecorder:
 
         self.out, self.fmt, self.pose, self.depth_encoding = Path(out), fmt, pose, depth_encoding
         self.intrinsics = intrinsics
+        #: the file the messages go to (what a write error names): the .bag, or the ROS 2 bag's storage file
+        self.file = self.out if fmt == "ros1" else self.out / f"{self.out.name}.{'mcap' if fmt == 'mcap' else 'db3'}"
+        self._error: OutputError | None = None  # the first write that failed: the bag is incomplete
+        self._writer = None
         if fmt == "ros1":
-            from rosbags.rosbag1 import Writer
+            from rosbags.rosbag1 import Writer, WriterError
             from rosbags.typesys import get_types_from_msg
 
             self._ts = get_typestore(Stores.ROS1_NOETIC)  # has no tf2_msgs: register TFMessage as in ROS 1
             self._ts.register(
                 get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage")
             )
-            self._writer = Writer(self.out)
             self._serialize = self._ts.serialize_ros1
         else:
-            from rosbags.rosbag2 import StoragePlugin, Writer
+            from rosbags.rosbag2 import StoragePlugin, Writer, WriterError  # type: ignore[assignment]
 
             self._ts = get_typestore(Stores.ROS2_HUMBLE)
-            plugin = StoragePlugin.MCAP if fmt == "mcap" else StoragePlugin.SQLITE3
-            self._writer = Writer(self.out, version=9, storage_plugin=plugin)
             self._serialize = self._ts.serialize_cdr
-        self._writer.open()
+        refuse_dangling_link(self.out)
+        try:
+            if fmt == "ros1":
+                writer = Writer(self.out)
+            else:
+                plugin = StoragePlugin.MCAP if fmt == "mcap" else StoragePlugin.SQLITE3
+                writer = Writer(self.out, version=9, storage_plugin=plugin)  # type: ignore[call-arg]
+            writer.open()
+        except WriterError:  # the only refusal of rosbags' constructors and open: the path exists
+            raise OutputError(
+                f"{self.out}: exists already, and a ROS bag is only ever written new (rosbags' writers refuse "
+                "an existing output); remove it or give another path"
+            ) from None
+        except (OSError, sqlite3.Error) as exc:
+            raise self._fault(exc, self.out) from None
+        self._writer = writer
+        self._folder_lock = None
+        if fmt != "ros1":  # a ROS 2 bag's folder held as RunFolder holds a recording's: readers refused until closed
+            try:
+                self._folder_lock = lock_written_folder(self.out, "path")
+            except OutputError:  # a reader looked in the instant since the folder was made: it found no bag
+                pass
         self._conns: dict[str, object] = {}
         self._seq = 0
         self._wrote_static = False
+
+    def _fault(self, exc: BaseException, path: Path | None = None) -> OutputError:
+        """The one line of a write the system refused (a full disk: ENOSPC, EFBIG; sqlite's "disk is full")."""
+        path = self.file if path is None else path
+        if isinstance(exc, OSError):
+            return output_error(path, exc, "cannot write the recording")
+        return OutputError(f"{path}: cannot write the recording ({exc})")
 
     # ------------------------------------------------------------------ messages
 
@@ -191,7 +225,23 @@ class RosBagRecorder:
         accel_cam: np.ndarray | None = None,
     ) -> None:
         """depth_m (H, W) float32 metres (0 = no return); color_rgb (H, W, 3) uint8;
-        T_world_cam (4, 4) camera-to-world (ENU, +z up); accel_cam (3,) specific force in the camera frame."""
+        T_world_cam (4, 4) camera-to-world (ENU, +z up); accel_cam (3,) specific force in the camera frame.
+
+        A frame's messages are written whole: a stop signal (Ctrl-C, SIGTERM) arriving meanwhile is raised
+        once they are (``signals.deferred``), so ``close`` can finalise a readable bag. A write the system
+        refuses is one ``OutputError`` naming the bag's file; the bag takes nothing more after it."""
+        if self._error is not None:
+            raise self._error
+        if self._writer is None:
+            raise OutputError(f"{self.out}: written after close")
+        with deferred():
+            try:
+                self._add(timestamp, depth_m, color_rgb, T_world_cam, accel_cam)
+            except (OSError, sqlite3.Error) as exc:
+                self._error = self._fault(exc)
+                raise self._error from None
+
+    def _add(self, timestamp, depth_m, color_rgb, T_world_cam, accel_cam) -> None:
         t_ns = int(round(timestamp * 1e9))
         if not self._wrote_static:
             self._write_static(t_ns)
@@ -285,7 +335,22 @@ class RosBagRecorder:
                 self._put("/odom", "nav_msgs/msg/Odometry", t_ns, msg)
 
     def close(self) -> Path:
-        self._writer.close()
+        """Finalise the bag (its index, metadata.yaml for a ROS 2 bag): after a stop or a failure mid-flight too,
+        so what was written reads. Not cut by a stop signal (raised once it is done). After a write that
+        failed, that first error is raised again once the bag is closed (it is incomplete). Idempotent."""
+        writer, self._writer = self._writer, None
+        if writer is not None:
+            with deferred():
+                try:
+                    writer.close()
+                except (OSError, sqlite3.Error) as exc:
+                    self._error = self._error or self._fault(exc)
+                finally:
+                    if self._folder_lock is not None:
+                        self._folder_lock.close()
+                        self._folder_lock = None
+        if self._error is not None:
+            raise self._error
         return self.out
 
     def __enter__(self):

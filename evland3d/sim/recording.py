@@ -35,7 +35,7 @@ from evland3d.errors import OutputError
 from evland3d.geometry.camera import backproject
 from evland3d.geometry.frames import GRAVITY_MPS2
 from evland3d.io.common import quantise_depth
-from evland3d.outputs import make_folder, output_error, write_atomic
+from evland3d.outputs import make_folder, output_error, refuse_record_path, write_atomic
 from evland3d.sim.depth_camera import DepthCamera, look_down_pose
 from evland3d.sim.scenes import Scene
 from evland3d.types import CameraIntrinsics
@@ -309,12 +309,21 @@ def hover_poses(
 
 
 def recorder_for(out: str | Path, intrinsics: CameraIntrinsics, fmt: str = "tum"):
-    """A recorder of ``fmt`` with the ``add(timestamp, depth_m, color_rgb, T_world_cam, accel_cam)`` /
-    ``close()`` interface: "tum" -> :class:`TumRecorder` (a TUM folder), "ros1" / "sqlite3" / "mcap" ->
-    :class:`evland3d.io.rosbag_writer.RosBagRecorder` (16UC1 depth, Odometry + tf_static; "mcap" opens in
-    Foxglove and ``ros2 bag play``). For ``simulate --record``."""
+    """A recorder of ``fmt`` (``outputs.RECORD_FORMATS``) with the ``add(timestamp, depth_m, color_rgb,
+    T_world_cam, accel_cam)`` / ``close()`` interface: "tum" -> :class:`TumRecorder` (a TUM folder), "ros1" /
+    "sqlite3" / "mcap" -> :class:`evland3d.io.rosbag_writer.RosBagRecorder` (16UC1 depth, Odometry + tf_static;
+    "mcap" opens in Foxglove and ``ros2 bag play``). A bag's path is checked first
+    (``outputs.refuse_record_path``: new, "ros1" a ``.bag``). The one definition ``simulate --record`` uses."""
+    refuse_record_path(out, fmt)
     if fmt == "tum":
         return TumRecorder(out, intrinsics)
     from evland3d.io.rosbag_writer import RosBagRecorder
 
     return RosBagRecorder(out, intrinsics, fmt=fmt)
+
+
+def ground_truth_path(out: str | Path, fmt: str) -> Path | None:
+    """Where a recording of ``fmt`` at ``out`` keeps its scene's ``ground_truth.npz``: in the TUM folder, in
+    the ROS 2 bag's folder beside metadata.yaml (readers and ``ros2 bag play`` read only the files
+    metadata.yaml lists); a ROS 1 ``.bag`` is one file and gets none (None)."""
+    return None if fmt == "ros1" else Path(out) / "ground_truth.npz"

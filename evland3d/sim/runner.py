@@ -116,10 +116,13 @@ def simulate_flight(
     record_dir: str | Path | None = None,
     progress: bool = False,
     collector=None,
+    record_format: str = "tum",
 ) -> FlightOutcome:
     """Fly one closed-loop landing in ``scene``; writes landing.json, trajectory.csv, config.yaml and
     the companion's log onboard.jsonl.
 
+    ``record_dir``: also record the camera stream there as ``record_format`` (``outputs.RECORD_FORMATS``:
+    a TUM folder, or a ROS bag, finalised also when the flight is stopped or fails).
     ``collector`` (a ``diagnostics.collect.RunCollector``, only for ``--report``) sees
     every frame's result and the landing controller's steps; it changes nothing.
 
@@ -143,7 +146,7 @@ def simulate_flight(
     wall0 = time.perf_counter()
     world = link = None
     try:
-        world = SimulatedVehicle(scene, cfg, start_world, seed, record_dir)
+        world = SimulatedVehicle(scene, cfg, start_world, seed, record_dir, record_format=record_format)
         link = MavlinkLink(f"udpout:127.0.0.1:{world.server.port}", **link_options(cfg))
         record_log = JsonLinesLog(out / "onboard.jsonl")
     except BaseException:  # nothing flown: release what was opened, the folder's lock last

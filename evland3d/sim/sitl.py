@@ -52,7 +52,7 @@ from evland3d.signals import interrupted_outcome, stop_name
 from evland3d.sim.autopilot import LAND as LAND_MODE
 from evland3d.sim.autopilot import MODE_NAMES
 from evland3d.sim.depth_camera import DepthCamera, NoiseModel, motion_blur
-from evland3d.sim.recording import GRAVITY_MPS2, TumRecorder
+from evland3d.sim.recording import GRAVITY_MPS2, ground_truth_path, recorder_for
 from evland3d.sim.scenes import with_obstacle
 from evland3d.sim.trajectory import TrajectoryCsv
 from evland3d.sim.vehicle import Vehicle
@@ -190,6 +190,7 @@ class SimulatedVehicle:
         mavlink_port: int = 0,
         extra_ports: tuple[int, ...] = (),
         address: str = "127.0.0.1",
+        record_format: str = "tum",
     ):
         from evland3d.sim.autopilot import UdpAutopilotServer, make_sim_autopilot
         from evland3d.sim.ground_truth import scene_ground_truth
@@ -232,14 +233,17 @@ class SimulatedVehicle:
             ) from None
         self.camera = DepthCamera(camera_intrinsics(cfg), noise_model(cfg), renderer=cfg.sim.camera.renderer)
         self.rng = np.random.default_rng(seed)
-        # last, once the ports are bound: a recording folder as a run folder, locked, an earlier recording's
-        # files removed (never two mixed); a start that fails before this leaves the earlier recording whole
+        # last, once the ports are bound: a TUM recording folder as a run folder, locked, an earlier recording's
+        # files removed (never two mixed); a start that fails before this leaves the earlier recording whole.
+        # A ROS bag (record_format "mcap", "sqlite3", "ros1") is a new path its writer creates (recorder_for)
         self._record_folder = None
         self.recorder = None
+        self.record_format = record_format
         if record_dir is not None:
             try:
-                self._record_folder = RunFolder(record_dir, names=RECORDING_NAMES, option="--record")
-                self.recorder = TumRecorder(record_dir, self.camera.intrinsics)
+                if record_format == "tum":
+                    self._record_folder = RunFolder(record_dir, names=RECORDING_NAMES, option="--record")
+                self.recorder = recorder_for(record_dir, self.camera.intrinsics, record_format)
             except BaseException:
                 if self._record_folder is not None:
                     self._record_folder.close()
@@ -331,9 +335,11 @@ class SimulatedVehicle:
         self.server.close()
         try:
             if self.recorder is not None:
-                self.recorder.close()
-                self.recorder = None
-                self.clearance.save_npz(Path(self.record_dir) / "ground_truth.npz")
+                recorder, self.recorder = self.recorder, None
+                recorder.close()  # a bag finalised after a stop or a failure too: what was flown reads
+                truth = ground_truth_path(self.record_dir, self.record_format)
+                if truth is not None:
+                    self.clearance.save_npz(truth)
         finally:
             if self._record_folder is not None:
                 self._record_folder.close()
