@@ -3985,6 +3985,36 @@ def test_the_live_views_address_is_a_url_a_viewer_can_open_and_a_wide_one_is_ann
     assert serves_beyond_this_machine(host) is beyond
 
 
+@pytest.mark.parametrize(
+    ("remove", "says"),
+    [
+        ("depth.txt", "holds rgb.txt, groundtruth.txt, accelerometer.txt, camera.json, depth but no depth.txt"),
+        ("metadata.yaml", "holds "),  # a ROS 2 bag whose metadata is missing
+        ("everything", "folder holds no .ply or .pcd files, no depth.txt (TUM) and no metadata.yaml"),
+    ],
+)
+def test_a_folder_that_is_no_recording_says_what_it_looks_like_and_lacks(tmp_path, capsys, remove, says):
+    """Issue 14, fourth pass: a TUM folder without depth.txt and a ROS 2 bag folder without metadata.yaml
+    were both "folder holds no .ply or .pcd files", a cause the user could not act on."""
+    if remove == "metadata.yaml":
+        rec = tmp_path / "bag"
+        shutil.copytree(ROOT / "tests" / "data" / "ros2_bag_containers" / "mcap_talker", rec)
+        (rec / "metadata.yaml").unlink()
+        says = "holds talker.mcap but no metadata.yaml, so it is no complete ROS 2 bag"
+    else:
+        rec = tmp_path / "rec"
+        shutil.copytree(SAMPLE, rec)
+        if remove == "everything":
+            for f in list(rec.iterdir()):
+                shutil.rmtree(f) if f.is_dir() else f.unlink()
+            (rec / "notes.txt").write_text("x\n")
+        else:
+            (rec / remove).unlink()
+    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert says in line and str(rec) in line, line
+
+
 def test_the_parsers_error_is_one_line_too(capsys):
     assert main(["process", str(SAMPLE), "--no-such\noption"]) == 2
     err = capsys.readouterr().err

@@ -118,6 +118,8 @@ def _open_path(
         return TumReader(p, load_color=load_color, max_pose_speed_mps=_io(io_cfg).max_pose_speed_mps)
     if p.suffix.lower() in (".bag", ".db3", ".mcap"):  # a folder or device so named is no recording (no "PLY folder")
         raise SourceError(f"{p}: is {'a folder' if p.is_dir() else 'not a regular file'}, not a {p.suffix} file")
+    if p.is_dir():
+        _refuse_a_folder_that_is_no_recording(p)
     if p.suffix.lower() in (".ply", ".pcd") or p.is_dir():
         from evland3d.io.cloud import CloudReader
 
@@ -126,6 +128,32 @@ def _open_path(
         f"{p}: unknown source type (expected a .bag, a ROS 2 bag folder with metadata.yaml, "
         "a .db3/.mcap file, a TUM folder with depth.txt, or .ply/.pcd files)"
     )
+
+
+def _refuse_a_folder_that_is_no_recording(p: Path) -> None:
+    """A folder with no cloud file, no depth.txt and no metadata.yaml: a SourceError saying what it
+    looks like and lacks (a TUM folder without its index, a ROS 2 bag without its metadata), not only
+    "no .ply or .pcd files"."""
+    from evland3d.io.cloud import CLOUD_SUFFIXES
+
+    try:
+        names = {f.name.lower(): f for f in p.iterdir()}
+    except OSError:
+        return  # the cloud reader names the listing error
+    if any(Path(n).suffix in CLOUD_SUFFIXES for n in names):
+        return
+    tum = [n for n in ("rgb.txt", "groundtruth.txt", "accelerometer.txt", "camera.json", "depth") if n in names]
+    storage = sorted(n for n in names if Path(n).suffix in (".db3", ".mcap"))
+    if storage:
+        raise SourceError(
+            f"{p}: holds {storage[0]} but no metadata.yaml, so it is no complete ROS 2 bag (rosbag2 writes "
+            "metadata.yaml when the recording ends; `ros2 bag reindex` rebuilds it), nor a .ply/.pcd folder"
+        )
+    if tum:
+        raise SourceError(
+            f"{p}: holds {', '.join(tum)} but no depth.txt, the index of a TUM RGB-D folder's depth images"
+        )
+    raise SourceError(f"{p}: folder holds no .ply or .pcd files, no depth.txt (TUM) and no metadata.yaml (ROS 2 bag)")
 
 
 def _io(io_cfg: IoConfig | None) -> IoConfig:
