@@ -1731,8 +1731,28 @@ KEY_HEX = "0123456789abcdef" * 4
         (b" \n\t\n", "only whitespace"),
         (bytes(range(200, 240)), "40 bytes, not text"),
         (b"\x01" * 31, "31 bytes, not text"),
+        (b" " * 32, "only whitespace"),  # 32 bytes: was taken as a raw key
+        (KEY_HEX[:32].encode(), "32 hex digits, not 64"),  # 32 bytes: was a raw key of their ASCII codes
+        (KEY_HEX[:32].encode() + b"\n", "32 hex digits, not 64"),
+        (b"\xef\xbb\xbfabcd\n", "4 hex digits, not 64"),  # a BOM: "9 bytes, not text"
+        (b"\xef\xbb\xbf", "nothing"),
     ],
-    ids=["text", "64-non-hex", "one-bad-digit", "short-hex", "long-hex", "empty", "whitespace", "binary", "31-raw"],
+    ids=[
+        "text",
+        "64-non-hex",
+        "one-bad-digit",
+        "short-hex",
+        "long-hex",
+        "empty",
+        "whitespace",
+        "binary",
+        "31-raw",
+        "32-spaces",
+        "32-hex-digits",
+        "32-hex-digits-newline",
+        "bom-short-hex",
+        "bom-only",
+    ],
 )
 def test_a_signing_key_file_that_holds_no_key_says_what_it_must_hold_in_one_line(tmp_path, capsys, content, holds):
     """A non-hex key said "expected 32 raw bytes or 64 hex characters, got 65 bytes" (the newline counted)."""
@@ -1754,14 +1774,27 @@ def test_a_signing_key_file_that_holds_no_key_says_what_it_must_hold_in_one_line
         KEY_HEX.encode(),
         KEY_HEX.upper().encode() + b"\r\n",
         " ".join(KEY_HEX[i : i + 2] for i in range(0, 64, 2)).encode(),
+        b"\xef\xbb\xbf" + KEY_HEX.encode() + b"\n",  # an editor's BOM: was "67 bytes, not text"
     ],
-    ids=["hex", "upper-crlf", "spaced"],
+    ids=["hex", "upper-crlf", "spaced", "bom"],
 )
 def test_a_hex_signing_key_is_read_whatever_its_whitespace(tmp_path, content):
     from evland3d.execution.mavlink_link.signing import load_signing_key
 
     (tmp_path / "key").write_bytes(content)
     assert load_signing_key(tmp_path / "key") == bytes.fromhex(KEY_HEX)
+
+
+@pytest.mark.parametrize(
+    "raw", [bytes(range(100, 132)), b"\xef\xbb\xbf" + bytes(range(200, 229))], ids=["binary", "starts-like-a-bom"]
+)
+def test_a_raw_signing_key_is_its_32_bytes_as_they_are(tmp_path, raw):
+    """The rule: a file of hex digits and whitespace only is hex, whatever its size; any other 32 bytes are a raw
+    key, also one whose first bytes are a BOM's (not stripped from a key that is not text)."""
+    from evland3d.execution.mavlink_link.signing import load_signing_key
+
+    (tmp_path / "key").write_bytes(raw)
+    assert len(raw) == 32 and load_signing_key(tmp_path / "key") == raw
 
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -4254,6 +4287,199 @@ def test_the_companion_reports_the_links_count_of_refusals(tmp_path):
         assert step.summary()["refused"] == 10
     finally:
         link.close()
+
+
+# -- what the autopilot says reaches our log: escaped, bounded (issue 14, fourth pass) -------------
+
+
+def _fc(kind: str) -> tuple[int, int]:
+    """(MAV_TYPE, MAV_AUTOPILOT) of a flight controller: "ardupilot" / "px4" quadrotor, "plane" (ArduPilot)."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    return {
+        "ardupilot": (mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA),
+        "px4": (mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4),
+        "plane": (mavlink2.MAV_TYPE_FIXED_WING, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA),
+    }[kind]
+
+
+def _fc_heartbeat(kind: str, mode: str):
+    """An armed HEARTBEAT of flight controller ``kind`` in ``mode`` (GUIDED / LOITER; PX4: OFFBOARD / POSCTL)."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from evland3d.execution.mavlink_messages import PX4_MODES
+
+    if kind == "px4":
+        main_mode, sub_mode = PX4_MODES[mode]
+        custom = (main_mode << 16) | (sub_mode << 24)
+    else:
+        custom = {"GUIDED": 4, "LOITER": 5, "ACRO": 1}[mode]
+    base = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+    return mavlink2.MAVLink_heartbeat_message(*_fc(kind), base, custom, mavlink2.MAV_STATE_ACTIVE, 3)
+
+
+class _Autopilot:
+    """Sends MAVLink 2 from 1/1 (or ``src``) to a ``udpin:127.0.0.1:0`` link and polls it until every
+    datagram was taken or counted (bounded), at the simulated time the caller gives."""
+
+    COUNTED = ("rx", "bad", "unknown", "foreign", "other_component", "identity_mismatch")
+
+    def __init__(self, link):
+        from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+        self.link = link
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.encoders = {}
+        self.mavlink2 = mavlink2
+
+    def send(self, t: float, *msgs, src=(1, 1)) -> None:
+        enc = self.encoders.setdefault(src, self.mavlink2.MAVLink(None, srcSystem=src[0], srcComponent=src[1]))
+        before = sum(self.link.stats[k] for k in self.COUNTED)
+        for msg in msgs:
+            self.sock.sendto(msg.pack(enc), ("127.0.0.1", self.link.local_port))
+        for _ in range(400):
+            self.link.poll(t)
+            if sum(self.link.stats[k] for k in self.COUNTED) >= before + len(msgs):
+                return
+            time.sleep(0.001)
+        pytest.fail("the link did not take the datagrams")
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+@pytest.mark.parametrize("dialect", ["ardupilot", "px4"])
+def test_every_logged_kind_of_peer_message_300_times_is_a_bounded_log_of_one_line_each(caplog, dialect):
+    """fakeap.py esc: STATUSTEXT "\\x1b[31mline1\\nevland3d: error: FAKE\\r" printed raw (a forged error line, a
+    terminal escape), 112 stderr lines for 20 frames; inj.py ackdeny: 600 lines in 8 s; futboot: 300 lines
+    "time_boot_ms went back". Every kind of message the link logs, 300 times in 6 s."""
+    import logging
+
+    from pymavlink.dialects.v20 import ardupilotmega as M
+
+    from evland3d.execution.mavlink_link import MavlinkLink
+
+    caplog.set_level(logging.DEBUG, logger="evland3d.execution.mavlink_link")
+    link = MavlinkLink("udpin:127.0.0.1:0", allow_any_port=True, autopilot=dialect)
+    ap = _Autopilot(link)
+    ours, other = ("OFFBOARD", "POSCTL") if dialect == "px4" else ("GUIDED", "LOITER")
+    forged_text = b"\x1b[31mline1\nevland3d: error: FAKE\r"
+    try:
+        ap.send(0.0, _fc_heartbeat(dialect, ours))
+        caplog.clear()
+        for k in range(300):
+            t = 0.02 * (k + 1)
+            ap.send(
+                t,
+                M.MAVLink_statustext_message(M.MAV_SEVERITY_ERROR, forged_text),
+                M.MAVLink_statustext_message(M.MAV_SEVERITY_WARNING, b"\xff\xfe\x00\n" * 12),
+                M.MAVLink_statustext_message(M.MAV_SEVERITY_INFO, b"\x07bell\x1b]0;title\x07"),
+                M.MAVLink_command_ack_message(M.MAV_CMD_DO_SET_MODE, M.MAV_RESULT_DENIED, 0, 0, 1, 191),
+                M.MAVLink_command_ack_message(M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_RESULT_FAILED, 0, 0, 1, 191),
+                M.MAVLink_command_ack_message(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAV_RESULT_ACCEPTED, 0, 0, 1, 191),
+                M.MAVLink_attitude_message(4_000_000_000 if k % 2 else 1000, 0.1, 0.1, 3.0, 0, 0, 0),  # boot back
+                _fc_heartbeat(dialect, other if k % 2 else ours),  # a mode change each message
+                _fc_heartbeat("plane" if dialect == "ardupilot" else "ardupilot", "GUIDED"),  # another vehicle
+            )
+            ap.send(t, M.MAVLink_statustext_message(M.MAV_SEVERITY_ERROR, forged_text), src=(1, 2))  # debug
+            link.send_velocity_body([1.0, 0.0, 0.0], 0.0, t)  # refused: over the limit
+        seen = len(caplog.records)
+    finally:
+        ap.close()
+        link.close()  # says what was not shown
+    lines = [r.getMessage() for r in caplog.records]
+    assert all(line.isprintable() for line in lines), [line for line in lines if not line.isprintable()]
+    # 13 kinds: the first of each, one more at t=5 s, one count at close (without the rate limit: 3600)
+    assert seen <= 26 and len(lines) <= 39, "\n".join(lines)
+    first = next(line for line in lines if line.startswith("autopilot: "))
+    assert first == "autopilot: \\x1b[31mline1\\nevland3d: error: FAKE\\r"
+    for needle in (
+        "autopilot ACK MAV_CMD_DO_SET_MODE: MAV_RESULT_DENIED",
+        "autopilot ACK MAV_CMD_COMPONENT_ARM_DISARM: MAV_RESULT_FAILED",
+        "time_boot_ms went back",
+        "autopilot mode",
+        "ignored a HEARTBEAT",
+        "MAVLink 1/2: ",
+        "refused SET_POSITION_TARGET_LOCAL_NED: over limit",
+    ):
+        assert any(needle in line for line in lines), needle
+    assert any("more like it not shown since t=0.0 s" in line for line in lines)
+    told = r"MAVLink: \d+ more 'ACK refusal MAV_CMD_COMPONENT_ARM_DISARM' lines not shown since t=5\.\d s"
+    assert any(re.fullmatch(told, line) for line in lines)
+    assert (M.MAV_SEVERITY_ERROR, forged_text.decode()) in [(sev, text) for _, sev, text in link.statustexts]
+
+
+@pytest.mark.parametrize("dialect", ["ardupilot", "px4", "auto"])
+def test_a_heartbeat_of_another_vehicle_type_or_autopilot_from_the_autopilots_ids_is_counted_and_ignored(
+    caplog, dialect
+):
+    """inj.py plane: one FIXED_WING heartbeat was read with Plane's modes as ACRO, and the companion handed back
+    (the vehicle was in GUIDED); on PX4 one ArduPilot heartbeat latched "refusing every command" for the run."""
+    import logging
+
+    from evland3d.execution.mavlink_link import MavlinkLink
+
+    caplog.set_level(logging.WARNING, logger="evland3d.execution.mavlink_link")
+    fc = "ardupilot" if dialect == "ardupilot" else "px4"
+    ours = "GUIDED" if fc == "ardupilot" else "OFFBOARD"
+    link = MavlinkLink("udpin:127.0.0.1:0", allow_any_port=True, autopilot=dialect)
+    ap = _Autopilot(link)
+    try:
+        ap.send(0.0, _fc_heartbeat(fc, ours))
+        assert link.in_guided and link.dialect == fc
+        other_autopilot = _fc_heartbeat("ardupilot", "LOITER") if fc == "px4" else _fc_heartbeat("px4", "POSCTL")
+        impostors = [_fc_heartbeat("plane", "ACRO"), _fc_heartbeat("plane", "GUIDED"), other_autopilot]
+        for k in range(10):
+            ap.send(0.1 + 0.1 * k, *impostors)
+        assert link.stats["identity_mismatch"] == 10 * len(impostors)
+        assert link.in_guided and link.autopilot_mode == ours and link.dialect == fc  # nothing changed
+        assert link.hold(1.1)  # still commanding
+        assert not any("refusing every command" in r.getMessage() for r in caplog.records)
+        (warned,) = [r.getMessage() for r in caplog.records if "ignored a HEARTBEAT" in r.getMessage()]
+        assert "sign the link" in warned and "the autopilot's heartbeats say type QUADROTOR" in warned
+        ap.send(1.2, _fc_heartbeat(fc, "LOITER" if fc == "ardupilot" else "POSCTL"))  # the real one still counts
+        assert not link.in_guided
+    finally:
+        ap.close()
+        link.close()
+
+
+def test_a_tcp_autopilot_that_refuses_the_connection_is_one_error_and_nothing_printed(capfd, caplog):
+    """`--mavlink tcp:127.0.0.1:1`: pymavlink's "[Errno 111] Connection refused sleeping" twice on stdout."""
+    import logging
+
+    from evland3d.execution.mavlink_link import LinkError, MavlinkLink
+
+    caplog.set_level(logging.DEBUG, logger="evland3d.execution.mavlink_link")
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with pytest.raises(LinkError, match="Connection refused"):
+        MavlinkLink(f"tcp:127.0.0.1:{port}")
+    out, err = capfd.readouterr()
+    assert out == "" and err == ""
+    assert any(r.getMessage().startswith("pymavlink: ") and "sleeping" in r.getMessage() for r in caplog.records)
+
+
+@pytest.mark.parametrize("url", ["udpout:::1:14550", "udpout:[::1]:14550", "udpin:[::1]:14550", "tcp:[::1]:5760"])
+def test_an_ipv6_mavlink_address_is_one_line_saying_the_link_is_ipv4(tmp_path, capsys, url):
+    """`sitl --address ::1` printed `--mavlink udpout:::1:27101`; onboard ended in pymavlink's "UDP ports must be
+    specified as host:port"."""
+    argv = ["onboard", "--source", str(SAMPLE), "--mavlink", url, "--log", str(tmp_path / "l.jsonl")]
+    assert main(argv) == 2
+    scheme, port = url.split(":")[0], url.rsplit(":", 1)[1]
+    assert _one_line(capsys.readouterr().err) == (
+        f"evland3d: error: MAVLink url {url!r}: an IPv6 address; pymavlink's UDP and TCP links are IPv4 only "
+        f"(give an IPv4 address or a host name, e.g. {scheme}:127.0.0.1:{port})"
+    )
+
+
+def test_listening_on_all_interfaces_is_refused_naming_what_a_user_can_give(tmp_path, capsys):
+    """The refusal said "or pass allow_any_bind=True", a library argument no command line can pass."""
+    argv = ["onboard", "--source", str(SAMPLE), "--mavlink", "tcpin:0.0.0.0:5760", "--log", str(tmp_path / "l")]
+    assert main(argv) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert "allow_any_bind" not in line and "e.g. tcpin:127.0.0.1:5760" in line
 
 
 @pytest.mark.parametrize("lockstep", [True, False])

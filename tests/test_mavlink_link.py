@@ -374,8 +374,8 @@ def test_bad_urls_refused_with_one_line(url, words):
         MavlinkLink(url)
     msg = str(exc.value)
     assert words in msg and "\n" not in msg and isinstance(exc.value, EvlandError)
-    if "all interfaces" in msg:
-        assert "allow_any_bind" in msg
+    if "all interfaces" in msg:  # what a command-line user can do, not a library argument
+        assert "allow_any_bind" not in msg and ":127.0.0.1:" in msg
 
 
 # ---------------------------------------------------------------------------

@@ -30,7 +30,15 @@ Safety (this is the last check before a setpoint reaches the vehicle):
 - Incoming traffic is filtered: garbage, truncated frames, unknown message ids,
   messages from other systems and from components other than the autopilot
   are counted in :attr:`MavlinkLink.stats` and skipped; nothing received can
-  raise out of :meth:`poll`.
+  raise out of :meth:`poll`. The first autopilot HEARTBEAT fixes its identity
+  (MAV_TYPE, MAV_AUTOPILOT): a later one from the autopilot's ids claiming
+  another is counted (``stats["identity_mismatch"]``) and ignored, never a mode
+  change or another dialect (signing, below, is what keeps forgers out).
+- What arrives is logged through one rate limit (``MavlinkLink._warn``: the
+  first of a kind, then one per 5 s with a count of those not shown), each line
+  escaped to one line (:func:`evland3d.inputs.one_line`): a STATUSTEXT cannot
+  forge a line of ours or send a terminal escape. pymavlink's own prints go to
+  the debug log.
 - Optional MAVLink 2 signing (``signing_key_file``): outgoing messages are
   signed; incoming unsigned or wrongly signed ones are rejected (only
   RADIO_STATUS may come unsigned). The signature is checked before the replay

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import ipaddress
+import logging
 import os
 import socket
 import sys
@@ -10,6 +13,7 @@ import sys
 from pymavlink import mavutil
 
 from evland3d.errors import EvlandError
+from evland3d.inputs import one_line
 
 _BIND_SCHEMES = ("udpin:", "udp:", "tcpin:")  # the link listens
 _OUT_SCHEMES = ("udpout:", "tcp:")  # the link connects to an address
@@ -17,8 +21,46 @@ _REFUSED_SCHEMES = ("udpbcast:", "mcast:", "ws:", "wss:", "wsserver:", "uds:", "
 _LOG_SUFFIXES = (".tlog", ".bin", ".log", ".px4log", ".mavlink", ".raw")
 
 
+logger = logging.getLogger(__name__)
+
+
 class LinkError(EvlandError):
     """The MAVLink link cannot be set up: bad url, refused bind address, bad signing key, port error."""
+
+
+class _DebugLog(io.TextIOBase):
+    """A text stream whose lines go to the debug log (escaped to one line each)."""
+
+    def __init__(self) -> None:
+        self._pending = ""
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, text: str) -> int:
+        self._pending += text
+        *lines, self._pending = self._pending.split("\n")
+        for line in lines:
+            if line.strip():
+                logger.debug("pymavlink: %s", one_line(line))
+        return len(text)
+
+    def flush(self) -> None:
+        if self._pending.strip():
+            self.write("\n")
+
+
+_LIBRARY_OUTPUT = _DebugLog()
+
+
+def library_output_to_debug() -> contextlib.redirect_stdout:
+    """Around every call into pymavlink (open, receive, send): what it prints on stdout goes to the debug log.
+
+    pymavlink reports with ``print``: "[Errno 111] Connection refused sleeping" at each retry of a
+    ``tcp:`` connect, "Device ... is dead" on a failed serial write, "EOF on TCP socket" (replaced
+    outright, :func:`_watch_peer_close`). Nothing a library says reaches stdout (a result) or stderr:
+    the link reports what matters itself, in its own words (a few microseconds a call)."""
+    return contextlib.redirect_stdout(_LIBRARY_OUTPUT)
 
 
 def _ensure_mavlink2() -> None:
@@ -39,6 +81,17 @@ def _split_host_port(rest: str, url: str) -> tuple[str, int]:
     if not 0 <= port_n <= 65535:
         raise LinkError(f"MAVLink url {url!r}: bad port {port!r}")
     return host, port_n
+
+
+def _refuse_ipv6(host: str, port: int, url: str) -> None:
+    """pymavlink's UDP and TCP links are IPv4 (``AF_INET``): an IPv6 address ended in its "UDP ports must be
+    specified as host:port"."""
+    if ":" in host or "[" in host:  # udpout:::1:14550, udpout:[::1]:14550
+        scheme = url.strip().partition(":")[0].lower()
+        raise LinkError(
+            f"MAVLink url {url!r}: an IPv6 address; pymavlink's UDP and TCP links are IPv4 only "
+            f"(give an IPv4 address or a host name, e.g. {scheme}:127.0.0.1:{port})"
+        )
 
 
 def _is_wildcard(host: str) -> bool:
@@ -109,9 +162,11 @@ def open_connection(url: str, system_id: int, component_id: int, allow_any_bind:
         host, port = _split_host_port(rest, url)
         if _is_wildcard(host) and not allow_any_bind:
             raise LinkError(
-                f"MAVLink url {url!r}: refusing to listen on all interfaces; give the loopback or "
-                f"an explicit address (e.g. {scheme}:127.0.0.1:{port}), or pass allow_any_bind=True"
+                f"MAVLink url {url!r}: refusing to listen on all interfaces; give the address of the "
+                f"interface the autopilot sends to (e.g. {scheme}:127.0.0.1:{port} on this computer, "
+                f"or this computer's address on the autopilot's network)"
             )
+        _refuse_ipv6(host, port, url)
         _refuse_port_zero(url, port, f"{scheme}:{host}", allow_any_port)
         device = f"{scheme.lower()}:{host}:{port}"
     elif low.startswith(_OUT_SCHEMES):
@@ -119,6 +174,7 @@ def open_connection(url: str, system_id: int, component_id: int, allow_any_bind:
         host, port = _split_host_port(rest, url)
         if _is_wildcard(host):
             raise LinkError(f"MAVLink url {url!r}: no destination address")
+        _refuse_ipv6(host, port, url)
         _refuse_port_zero(url, port, None, allow_any_port)
         device = f"{scheme.lower()}:{host}:{port}"
     else:
@@ -146,11 +202,12 @@ def open_connection(url: str, system_id: int, component_id: int, allow_any_bind:
             raise LinkError(f"MAVLink url {url!r}: serial links need pyserial (pip install pyserial)") from None
     _ensure_mavlink2()
     try:
-        if serial:
-            # straight to mavserial: mavlink_connection would take a path with ':' for a UDP address
-            conn = mavutil.mavserial(device, **kwargs)
-        else:
-            conn = mavutil.mavlink_connection(device, **kwargs)
+        with library_output_to_debug():
+            if serial:
+                # straight to mavserial: mavlink_connection would take a path with ':' for a UDP address
+                conn = mavutil.mavserial(device, **kwargs)
+            else:
+                conn = mavutil.mavlink_connection(device, **kwargs)
     except Exception as exc:  # noqa: BLE001 - serial/socket libraries raise many types
         raise LinkError(f"cannot open MAVLink connection {url!r}: {exc}") from None
     if not serial and low.startswith("udpout:") and isinstance(conn, mavutil.mavudp):

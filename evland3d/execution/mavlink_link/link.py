@@ -12,7 +12,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from evland3d.execution.link import ModeRole
-from evland3d.execution.mavlink_link.connection import LinkError, open_connection
+from evland3d.execution.mavlink_link.connection import LinkError, library_output_to_debug, open_connection
 from evland3d.execution.mavlink_link.options import check_link_arguments
 from evland3d.execution.mavlink_link.px4 import PX4_ROLE_OF, Px4Dialect
 from evland3d.execution.mavlink_link.receive import TelemetryReceiver
@@ -27,6 +27,7 @@ from evland3d.execution.mavlink_link.telemetry import (
     command_name,
 )
 from evland3d.execution.mavlink_messages import COPTER_MODES, CompanionEncoder, CopterMode, Px4Mode, px4_mode_name
+from evland3d.inputs import one_line
 
 logger = logging.getLogger(__name__)
 
@@ -40,8 +41,26 @@ STREAM_MESSAGES = {
     "DISTANCE_SENSOR": mavlink2.MAVLINK_MSG_ID_DISTANCE_SENSOR,
 }
 
-_WARN_EVERY_S = 1.0  # rate limit of repeated warnings (link clock)
+#: the link's per-message log lines (MavlinkLink._warn): after the first of a kind, at most one per this
+#: many seconds (link clock), with the count of those not shown
+_WARN_EVERY_S = 5.0
 _TOL = 1e-9  # a value saturated exactly at a limit passes despite rounding
+
+
+def _kind_of(reason: str) -> str:
+    """The kind of a refusal (its first two words: "over limit", "autopilot in", ...): a bounded
+    ``_warn`` key, whatever values (a mode number the autopilot sent) the reason holds."""
+    return " ".join(reason.split(":")[0].split()[:2])
+
+
+def _identity_name(identity: tuple[int, int]) -> str:
+    """``(MAV_TYPE, MAV_AUTOPILOT)`` as "type QUADROTOR, autopilot ARDUPILOTMEGA"."""
+    names = []
+    for enum, prefix, value in (("MAV_TYPE", "type", identity[0]), ("MAV_AUTOPILOT", "autopilot", identity[1])):
+        entry = mavlink2.enums[enum].get(value)
+        names.append(f"{prefix} {entry.name.removeprefix(enum + '_') if entry is not None else value}")
+    return ", ".join(names)
+
 
 _DIALECT_OF = {mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot", mavlink2.MAV_AUTOPILOT_PX4: "px4"}
 
@@ -174,6 +193,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
             "unknown": 0,
             "foreign": 0,
             "other_component": 0,
+            "identity_mismatch": 0,  # HEARTBEATs from the autopilot's ids with another type or autopilot
             "tx_heartbeats": 0,
             "tx_errors": 0,
             "rx_errors": 0,
@@ -200,7 +220,9 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self._next_heartbeat_s: float | None = None
         self._offsets: deque[tuple[float, float]] = deque()  # (rx time, now - boot), increasing offsets
         self._last_boot_s: float | None = None
-        self._last_warn: dict[str, float] = {}
+        #: MavlinkLink._warn's state per kind: [time of the last line shown, lines not shown since, level]
+        self._warned: dict[str, list] = {}
+        self._identity: tuple[int, int] | None = None  # (MAV_TYPE, MAV_AUTOPILOT) of the autopilot's HEARTBEATs
         self._closed = False
         self._signing = False
 
@@ -351,13 +373,33 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
             self._peer_close_reported = True
             logger.error("%s at t=%.2f s: the link is lost, no command can reach the autopilot", why, now_s)
 
-    def _on_heartbeat(self, msg, now_s: float) -> None:
+    def _on_heartbeat(self, msg, now_s: float) -> bool:
         if msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
-            return  # not a flight controller
+            return True  # not a flight controller
+        identity = (int(msg.type), int(msg.autopilot))
+        if self._identity is None:
+            self._identity = identity
+        elif identity != self._identity:
+            # a vehicle never changes its type or its autopilot in flight: a forged (or misrouted)
+            # HEARTBEAT from the autopilot's ids. One FIXED_WING heartbeat was read as Plane ACRO (the
+            # companion handed back); one ArduPilot heartbeat on a PX4 link refused every command for the
+            # rest of the run. Counted and ignored; a signed link (--signing-key) keeps such packets out.
+            self.stats["identity_mismatch"] += 1
+            self._warn(
+                "identity mismatch",
+                "MAVLink: ignored a HEARTBEAT from %d/%d claiming %s: the autopilot's heartbeats say %s "
+                "(counted in stats['identity_mismatch']; sign the link to keep forged packets out)",
+                self.target_system,
+                self.target_component,
+                _identity_name(identity),
+                _identity_name(self._identity),
+                every_s=None,
+            )
+            return False
         self.last_heartbeat_s = now_s
         if self._loss_refusals is not None and not self.peer_closed:
             n = self._loss_refusals
-            logger.warning("MAVLink: the link is back at t=%.2f s (%d commands refused while lost)", now_s, n)
+            self._warn("link back", "MAVLink: the link is back at t=%.2f s (%d commands refused while lost)", now_s, n)
             self._loss_refusals = None
         self.custom_mode = int(msg.custom_mode)
         self.mav_type = int(msg.type)
@@ -380,13 +422,14 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
             native = mapping.get(self.custom_mode, f"MODE{self.custom_mode}")
         name = PX4_ROLE_OF.get(native, native) if px4 else native
         if native != self._native_mode:
-            logger.info("autopilot mode %s -> %s", self._native_mode, native)
+            self._warn("mode change", "autopilot mode %s -> %s", self._native_mode, native, level=logging.INFO)
             if px4 and self._native_mode is not None:
                 self._on_px4_mode_change(native)
         self._native_mode = native
         self._mode = name
         if px4 and native == Px4Mode.OFFBOARD and not self._stream_on:
             self._start_stream(now_s)  # in OFFBOARD the companion has control: keep PX4's stream alive
+        return True
 
     def _check_dialect(self, autopilot: int) -> None:
         reported = _DIALECT_OF.get(autopilot)
@@ -418,36 +461,62 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
     def _boot_ms(self, now: float) -> int:
         return int(max(0.0, now - (self._t0 if self._t0 is not None else now)) * 1000.0)
 
-    def _warn(self, key: str, fmt: str, *args) -> None:
-        """logger.warning at most once per _WARN_EVERY_S per key (link clock)."""
-        last = self._last_warn.get(key)
-        if last is None or self._now - last >= _WARN_EVERY_S or self._now < last:
-            self._last_warn[key] = self._now
-            logger.warning(fmt, *args)
+    def _warn(self, key: str, fmt: str, *args, level: int = logging.WARNING, every_s: float | None = _WARN_EVERY_S):
+        """The one path of the link's per-message log lines (what arrives or is refused at a message rate).
+
+        The first line of a kind (``key``, a bounded name: never a value the autopilot sent) is logged at
+        once, then at most one per ``every_s`` of the link clock (None: only the first), telling how many
+        were not shown; :meth:`close` reports those still untold. The line is made one line by
+        :func:`evland3d.inputs.one_line`: a STATUSTEXT's newline, carriage return or terminal escape is
+        shown escaped, never forges a line of ours (300 ACK refusals in 8 s were 300 stderr lines)."""
+        state = self._warned.get(key)
+        now = self._now
+        if state is not None and (every_s is None or 0.0 <= now - state[0] < every_s):
+            state[1] += 1
+            return
+        text = one_line(fmt % args if args else fmt)
+        if state is not None and state[1]:
+            text += f" ({state[1]} more like it not shown since t={state[0]:.1f} s)"
+        self._warned[key] = [now, 0, level]
+        logger.log(level, "%s", text)
+
+    def _report_untold(self) -> None:
+        """At close: one line per kind of :meth:`_warn` line that was not shown since its last one."""
+        for key, (since, n, level) in self._warned.items():
+            if n:
+                logger.log(level, "MAVLink: %d more %r line%s not shown since t=%.1f s", n, key, "s"[: n != 1], since)
+        self._warned.clear()
 
     def _refuse(self, now: float, name: str, reason: str) -> bool:
         """Record a refused command (``refused``, ``stats["refused"]``: the count every summary reports).
 
         Refusals because the link is lost (or closed) are warned of once per link-loss episode (4 s of a
-        SIGSTOPped simulator gave a stderr line a second); the episode ends at the next HEARTBEAT."""
+        SIGSTOPped simulator gave a stderr line a second); the episode ends at the next HEARTBEAT. Like
+        every line of the link, through :meth:`_warn`."""
         self.refused.append(Refusal(now, name, reason))
         self.stats["refused"] += 1
         if reason.startswith(("link not ok", "link closed")):
             if self._loss_refusals is None:
                 self._loss_refusals = 0
-                logger.warning("MAVLink: refused %s: %s (every command refused until the link is back)", name, reason)
+                why = "MAVLink: refused %s: %s (every command refused until the link is back)"
+                self._warn("link lost", why, name, reason)
             self._loss_refusals += 1
             return False
-        self._warn("refuse:" + reason.split(":")[0], "MAVLink: refused %s: %s", name, reason)
+        self._warn("refused " + _kind_of(reason), "MAVLink: refused %s: %s", name, reason)
         return False
+
+    def _write(self, msg) -> None:
+        """Write one message (pymavlink's own prints, a dead serial port's, to the debug log)."""
+        with library_output_to_debug():
+            self._conn.mav.send(msg)
 
     def _send_heartbeat(self) -> None:
         try:
-            self._conn.mav.send(self.encoder.heartbeat())
+            self._write(self.encoder.heartbeat())
             self.stats["tx_heartbeats"] += 1
         except Exception as exc:  # noqa: BLE001
             self.stats["tx_errors"] += 1
-            self._warn("tx", "MAVLink send error on %s: %s", self.url, exc)
+            self._warn("send error", "MAVLink send error on %s: %s", self.url, exc)
 
     def _emit(self, msg, now: float) -> bool:
         """Write one command (or log it in dry run) and record it in ``sent``."""
@@ -463,10 +532,10 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
             self.sent.append(entry)
             return True
         try:
-            self._conn.mav.send(msg)
+            self._write(msg)
         except Exception as exc:  # noqa: BLE001
             self.stats["tx_errors"] += 1
-            self._warn("tx", "MAVLink send error on %s: %s", self.url, exc)
+            self._warn("send error", "MAVLink send error on %s: %s", self.url, exc)
             return False
         self.sent.append(entry)
         return True
@@ -631,6 +700,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         if self._closed:
             return
         self._closed = True
+        self._report_untold()
         if self._conn is not None:
             try:
                 self._conn.close()

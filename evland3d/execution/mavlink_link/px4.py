@@ -40,11 +40,16 @@ class Px4Dialect:
             self._stream_on = True
             self._stream_since_s = None  # set by the first setpoint written
             self._stream_count = 0
-            logger.info("PX4: setpoint stream started (zero velocity until the companion commands)")
+            self._warn(
+                "PX4 stream started",
+                "PX4: setpoint stream started (zero velocity until the companion commands)",
+                level=logging.INFO,
+            )
 
     def _stop_stream(self, why: str, expected: bool = False) -> None:
         if self._stream_on or self._offboard_pending:
-            (logger.info if expected else logger.warning)("PX4: setpoint stream stopped: %s", why)
+            level = logging.INFO if expected else logging.WARNING
+            self._warn("PX4 stream stopped", "PX4: setpoint stream stopped: %s", why, level=level)
         self._stream_on = False
         self._offboard_pending = False
         self._stream_since_s = None

@@ -10,6 +10,7 @@ from bisect import bisect_left
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from evland3d.execution.mavlink_link.connection import library_output_to_debug
 from evland3d.execution.mavlink_link.telemetry import Ack, Attitude, LocalPosition, RangeReading, command_name
 from evland3d.geometry.frames import wrap_pi
 
@@ -18,6 +19,21 @@ logger = logging.getLogger(__name__)
 _REBOOT_JUMP_S = 1.0  # time_boot_ms going back by more than this = the autopilot rebooted
 _CLOCK_WINDOW_S = 5.0  # window of the boot-time -> local-clock offset estimate
 _MAX_MESSAGES_PER_POLL = 2000
+#: the commands the link sends (their ACKs are logged each under its own rate limit; others share one)
+_OWN_COMMANDS = frozenset(
+    {
+        mavlink2.MAV_CMD_DO_SET_MODE,
+        mavlink2.MAVLINK_MSG_ID_SET_MODE,
+        mavlink2.MAV_CMD_COMPONENT_ARM_DISARM,
+        mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
+    }
+)
+
+
+def _statustext(msg) -> str:
+    """A STATUSTEXT's text as it came (``_warn`` shows its control characters escaped)."""
+    text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("ascii", "replace")
+    return text.rstrip("\x00")
 
 
 class TelemetryReceiver:
@@ -32,18 +48,20 @@ class TelemetryReceiver:
         while n < _MAX_MESSAGES_PER_POLL:
             try:
                 if self._datagrams:
-                    data = conn.recv()
+                    with library_output_to_debug():
+                        data = conn.recv()
                     if not data:
                         return
                     msgs = self._parse_datagram(data)
                 else:
-                    m = conn.recv_msg()
+                    with library_output_to_debug():
+                        m = conn.recv_msg()
                     if m is None:
                         return
                     msgs = [m]
             except Exception as exc:  # noqa: BLE001 - a dead port must not kill the control loop
                 self.stats["rx_errors"] += 1
-                self._warn("rx", "MAVLink receive error on %s: %s", self.url, exc)
+                self._warn("receive error", "MAVLink receive error on %s: %s", self.url, exc)
                 return
             for m in msgs:
                 n += 1
@@ -76,7 +94,7 @@ class TelemetryReceiver:
             self.stats["bad"] += 1
             if "signature" in str(getattr(msg, "reason", "")).lower():
                 self.stats["bad_signature"] += 1
-                self._warn("sig", "MAVLink: rejected a message with a missing or bad signature")
+                self._warn("bad signature", "MAVLink: rejected a message with a missing or bad signature")
             return 0
         if kind.startswith("UNKNOWN") or msg.get_msgId() < 0:
             self.stats["unknown"] += 1
@@ -88,15 +106,19 @@ class TelemetryReceiver:
         if src_component != self.target_component:
             self.stats["other_component"] += 1
             if kind == "STATUSTEXT":
-                logger.debug("MAVLink %d/%d: %s", src_system, src_component, getattr(msg, "text", ""))
+                text = _statustext(msg)
+                self._warn(
+                    "other statustext", "MAVLink %d/%d: %s", src_system, src_component, text, level=logging.DEBUG
+                )
             return 0
         try:
             handler = getattr(self, "_on_" + kind.lower(), None)
-            if handler is not None:
-                handler(msg, now_s)
-        except Exception:  # noqa: BLE001 - a malformed field must not kill the control loop
+            if handler is not None and handler(msg, now_s) is False:
+                return 0  # counted by the handler, not taken
+        except Exception as exc:  # noqa: BLE001 - a malformed field must not kill the control loop
             self.stats["bad"] += 1
-            logger.exception("MAVLink: error handling %s", kind)
+            logger.debug("MAVLink: error handling %s", kind, exc_info=True)
+            self._warn("handler error", "MAVLink: error handling %s: %s", kind, exc, level=logging.ERROR)
             return 0
         self.stats["rx"] += 1
         return 1
@@ -109,8 +131,10 @@ class TelemetryReceiver:
         """
         boot_s = float(time_boot_ms) * 1e-3
         if self._last_boot_s is not None and boot_s < self._last_boot_s - _REBOOT_JUMP_S:
-            logger.warning(
-                "autopilot time_boot_ms went back %.1f s: reboot? attitude history cleared", self._last_boot_s - boot_s
+            self._warn(
+                "boot time back",
+                "autopilot time_boot_ms went back %.1f s: reboot? attitude history cleared",
+                self._last_boot_s - boot_s,
             )
             self._offsets.clear()
             self._attitudes.clear()
@@ -157,12 +181,18 @@ class TelemetryReceiver:
             return  # an ACK for another client
         ack = Ack(now_s, int(msg.command), int(msg.result))
         self.acks[ack.command] = ack
-        level = logging.INFO if ack.accepted or ack.result == mavlink2.MAV_RESULT_IN_PROGRESS else logging.WARNING
-        logger.log(level, "autopilot ACK %s: %s", command_name(ack.command), ack.result_name)
+        ok = ack.accepted or ack.result == mavlink2.MAV_RESULT_IN_PROGRESS
+        of = command_name(ack.command) if ack.command in _OWN_COMMANDS else "another command"
+        self._warn(
+            ("ACK " if ok else "ACK refusal ") + of,
+            "autopilot ACK %s: %s",
+            command_name(ack.command),
+            ack.result_name,
+            level=logging.INFO if ok else logging.WARNING,
+        )
 
     def _on_statustext(self, msg, now_s: float) -> None:
-        text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("ascii", "replace")
-        text = text.rstrip("\x00")
+        text = _statustext(msg)
         sev = int(msg.severity)
         self.statustexts.append((now_s, sev, text))
         level = (
@@ -172,7 +202,7 @@ class TelemetryReceiver:
             if sev <= mavlink2.MAV_SEVERITY_WARNING
             else logging.INFO
         )
-        logger.log(level, "autopilot: %s", text)
+        self._warn("statustext " + logging.getLevelName(level), "autopilot: %s", text, level=level)
 
     def attitude_at(self, t_s: float, max_extrapolation_s: float = 0.1) -> Attitude | None:
         """ATTITUDE at time ``t_s`` (caller's clock, e.g. an image timestamp), interpolated linearly

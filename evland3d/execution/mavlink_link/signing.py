@@ -22,10 +22,25 @@ logger = logging.getLogger(__name__)
 UNSIGNED_ALLOWED = frozenset({mavlink2.MAVLINK_MSG_ID_RADIO_STATUS})
 
 
+_HEX_TEXT = frozenset(string.hexdigits.encode() + string.whitespace.encode())
+_BOM = b"\xef\xbb\xbf"
+
+
+def _as_text(data: bytes) -> bytes:
+    """``data`` without a leading UTF-8 byte order mark (an editor's; every text input of the project
+    reads ``utf-8-sig``)."""
+    return data[len(_BOM) :] if data.startswith(_BOM) else data
+
+
+def _is_hex_text(data: bytes) -> bool:
+    """Only hex digits and whitespace (after a BOM): the file is the key written in hex, whatever its size."""
+    return all(c in _HEX_TEXT for c in _as_text(data))
+
+
 def _hex_key(data: bytes) -> bytes | None:
-    """The key written as 64 hex digits (any whitespace ignored), else None."""
-    digits = b"".join(data.split())
-    if len(digits) != 64 or not all(c in string.hexdigits.encode() for c in digits):
+    """The key written as 64 hex digits (any whitespace, a leading BOM ignored), else None."""
+    digits = b"".join(_as_text(data).split())
+    if len(digits) != 64 or not _is_hex_text(data):
         return None
     return bytes.fromhex(digits.decode("ascii"))
 
@@ -34,10 +49,11 @@ def _what_it_holds(data: bytes) -> str:
     """What a key file that is not a key holds, for the error line."""
     if len(data) > 4096:
         return "more than 4096 bytes"
-    if not data.strip():
-        return "nothing" if not data else "only whitespace"
+    text_bytes = _as_text(data)
+    if not text_bytes.strip():
+        return "nothing" if not text_bytes else "only whitespace"
     try:
-        text = "".join(data.decode("ascii").split())
+        text = "".join(text_bytes.decode("ascii").split())
     except UnicodeDecodeError:
         return f"{len(data)} bytes, not text"
     if not text.isprintable():
@@ -49,8 +65,12 @@ def _what_it_holds(data: bytes) -> str:
 
 
 def load_signing_key(path: str | os.PathLike) -> bytes:
-    """Read a MAVLink 2 signing key: a file of exactly 32 raw bytes, or of 64 hex digits (whitespace ignored).
+    """Read a MAVLink 2 signing key: a file of 64 hex digits (whitespace and a leading UTF-8 BOM ignored),
+    or of exactly 32 raw bytes.
 
+    A file of hex digits and whitespace only is always read as hex, whatever its size: 32 hex digits
+    (without a newline, 32 bytes) are half a key, not a raw key of their ASCII codes, and 32 spaces are
+    no key at all (a raw key that is all hex digits or all whitespace would be ambiguous: refused).
     Raises LinkError (one line, naming the file) when it is unreadable, of another size or all zeros.
     """
     from evland3d.inputs import InputProblem, read_bounded
@@ -63,7 +83,7 @@ def load_signing_key(path: str | os.PathLike) -> bytes:
         raise LinkError(f"signing key file {p}: {f'cannot read it ({exc.cause})' if exc.cause else exc}") from None
     except OSError as exc:
         raise LinkError(f"signing key file {p}: cannot read it ({exc.strerror or exc})") from None
-    key = data if len(data) == 32 else _hex_key(data)
+    key = _hex_key(data) if _is_hex_text(data) else data if len(data) == 32 else None
     if key is None:
         raise LinkError(
             f"signing key file {p}: must hold the 32-byte key as 64 hex digits (0-9, a-f; e.g. from "
