@@ -117,7 +117,8 @@ class TelemetryReceiver:
                 return 0  # counted by the handler, not taken
         except Exception as exc:  # noqa: BLE001 - a malformed field must not kill the control loop
             self.stats["bad"] += 1
-            logger.debug("MAVLink: error handling %s", kind, exc_info=True)
+            if "handler error" not in self._warned:  # the first one's traceback, for a bug report (-vv)
+                logger.debug("MAVLink: error handling %s", kind, exc_info=True)
             self._warn("handler error", "MAVLink: error handling %s: %s", kind, exc, level=logging.ERROR)
             return 0
         self.stats["rx"] += 1
