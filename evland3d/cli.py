@@ -317,7 +317,7 @@ def _port(value: int, option: str) -> int:
 
 def _cmd_sitl(args) -> int:
     from evland3d.config import load_config
-    from evland3d.sim.sitl import Sitl
+    from evland3d.sim.sitl import Sitl, sitl_host
 
     _refuse_outputs_over_inputs(args)
     # a server's events (a client connecting or leaving, an obstacle dropped, touchdown) are its output
@@ -336,6 +336,10 @@ def _cmd_sitl(args) -> int:
             raise EvlandError(f"--gcs-out expects HOST:PORT, got '{args.gcs_out}'")
         if gcs_out[1] == 0:  # as a MAVLink url's destination (mavlink_link.connection): port 0 goes nowhere
             raise EvlandError(f"--gcs-out {args.gcs_out}: destination port 0 (give the ground station's port)")
+    # every address option checked before the scene is built (Sitl checks them again: the library's one rule)
+    sitl_host(f"--address {args.address}", args.address, bind=True)
+    if gcs_out is not None:
+        sitl_host(f"--gcs-out {args.gcs_out}", gcs_out[0], bind=False)
     sitl = Sitl(
         _scene(args.scene, args.seed),
         cfg,

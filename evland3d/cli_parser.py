@@ -234,7 +234,11 @@ def _add_sitl_parser(sub, common) -> None:
         help="lockstep: a companion silent this long (wall s) is taken as hung; the simulation "
         "then runs on at wall-clock rate (default 10)",
     )
-    st.add_argument("--address", default="127.0.0.1", help="interface address of the MAVLink ports (default loopback)")
+    st.add_argument(
+        "--address",
+        default="127.0.0.1",
+        help="IPv4 interface address or host name of the MAVLink ports (default loopback)",
+    )
     st.add_argument(
         "--companion-port",
         type=int,
@@ -253,7 +257,7 @@ def _add_sitl_parser(sub, common) -> None:
         "--gcs-out",
         default=None,
         metavar="HOST:PORT",
-        help="instead, stream the GCS link to a listening ground station (e.g. QGroundControl)",
+        help="instead, stream the GCS link to a listening ground station (e.g. QGroundControl; IPv4 or a host name)",
     )
     st.add_argument(
         "--camera-port",

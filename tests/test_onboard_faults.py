@@ -13,6 +13,7 @@ as received by the simulated autopilot, was finite and within the limits.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import signal
@@ -451,10 +452,12 @@ def _gcs_mode_change(kind):
 
 
 @both_autopilots
-def test_autopilot_switched_out_of_guided_stops_commanding_and_hands_back(tmp_path, flight, kind):
+def test_autopilot_switched_out_of_guided_stops_commanding_and_hands_back(tmp_path, flight, kind, caplog):
     """A GCS switches the autopilot out of the companion's mode at frame 30 (ArduPilot: LOITER; PX4:
     POSCTL): the loop aborts (hands back, releases the site), sends no further setpoint (PX4: the
-    stream stops) and never asks for its mode back."""
+    stream stops) and never asks for its mode back; it says once (WARNING) that it waits for its mode
+    (it said so only in each frame's record)."""
+    caplog.set_level(logging.WARNING, logger="evland3d.execution.companion")
     marks = {}
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     msg, new_mode = _gcs_mode_change(kind)
@@ -482,6 +485,13 @@ def test_autopilot_switched_out_of_guided_stops_commanding_and_hands_back(tmp_pa
     if kind == "px4":
         assert server.autopilot.px4_mode == "POSCTL"
     check_every_command_safe(recs, server)
+    waits = [r.getMessage() for r in caplog.records if "the companion waits" in r.getMessage()]
+    assert sum(r.get("reason") == "not in GUIDED: the pilot or autopilot has control" for r in st) > 1
+    wanted = "OFFBOARD" if kind == "px4" else "GUIDED"
+    assert waits == [
+        f"the autopilot is in {new_mode}, not {wanted}: the companion waits, commanding nothing, until the pilot "
+        f"gives it {wanted}"
+    ], waits
 
 
 # --------------------------------------------------------------------------- #

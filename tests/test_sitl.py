@@ -300,3 +300,155 @@ def test_sitl_writes_the_trajectory_of_simulate(tmp_path):
     for r in sent:  # the setpoint of the frame at t reaches the vehicle in the step after t
         step_after = round(r["t"] + 1.0 / load_config().sim.step_hz, 3)
         np.testing.assert_allclose(by_time[step_after], r["command_body_frd"], atol=2e-4)
+
+
+# ------------------------------------------------- issue 14, fourth pass: PX4 free-running, the companion leaving
+
+
+def _sitl_in_thread(autopilot="ardupilot", lockstep=True, out_dir=None, overrides=(), **kwargs):
+    cfg = load_config(overrides=[*SMALL_CAMERA, f"execution.autopilot={autopilot}", *overrides])
+    sitl = Sitl(
+        scenes.build_scene("flat_floor_with_boxes", seed=0),
+        cfg,
+        np.array([0.0, 0.0, 4.0]),
+        0,
+        companion_port=0,
+        gcs_port=0,
+        camera_port=0,
+        lockstep=lockstep,
+        out_dir=out_dir,
+        **kwargs,
+    )
+    result: dict = {}
+    runner = threading.Thread(target=lambda: result.update(sitl.run()), daemon=True)
+    runner.start()
+    return sitl, runner, result
+
+
+def _wait(cond, timeout_s, link=None):
+    deadline = time.monotonic() + timeout_s
+    while not cond() and time.monotonic() < deadline:
+        if link is not None:
+            link.poll(time.monotonic())
+        time.sleep(0.01)
+    return cond()
+
+
+def test_a_free_running_px4_sitl_waits_in_hold_and_hands_the_companion_offboard_once_its_stream_runs(caplog):
+    """Was: the free-running PX4 started in OFFBOARD with no stream, failed safe to POSCTL at t=1.02 s before any
+    companion could connect, and the companion then waited for ever. PX4 needs the offboard signal before the
+    switch (offboard docs, offboardCheck.cpp): the vehicle waits in Hold and the operator switches once the
+    companion's stream has run a second."""
+    caplog.set_level(logging.INFO, logger="evland3d.sim.sitl")
+    sitl, runner, _ = _sitl_in_thread("px4", lockstep=False, speedup=4.0)
+    ap = sitl.world.autopilot
+    link = MavlinkLink(f"udpout:127.0.0.1:{sitl.companion_port}", autopilot="px4")
+    try:
+        assert _wait(lambda: sitl.world.now > 2.5, 10.0, link)  # beyond COM_OF_LOSS_T: no failsafe, no stream
+        assert ap.px4_mode == "AUTO.LOITER" and not link.in_guided
+        assert link.autopilot_mode == "AUTO.LOITER"
+        t_stream = sitl.world.now
+        link.request_mode("GUIDED", time.monotonic())  # a companion's setpoint stream (zero velocity) starts
+        assert _wait(lambda: link.in_guided, 10.0, link), ap.px4_mode
+        assert sitl.world.now - t_stream > 1.0  # PX4's "more than a second" of signal first
+        assert _wait(lambda: link.send_velocity_body(np.array([0.2, 0.0, 0.0]), 0.0, time.monotonic()), 2.0, link)
+        assert _wait(lambda: sitl.world.vehicle.velocity_world[0] > 0.1, 10.0, link)  # the companion flies it
+    finally:
+        sitl.stop()
+        runner.join(timeout=10)
+        link.close()
+    modes = [r.getMessage() for r in caplog.records if "OFFBOARD" in r.getMessage()]
+    assert any("the operator switched to OFFBOARD" in m for m in modes) or ap.px4_mode == "OFFBOARD", modes
+    assert not any("POSCTL" in r.getMessage() for r in caplog.records)
+
+
+def test_a_free_running_px4_sitl_says_once_that_it_waits_for_the_companions_stream(caplog):
+    caplog.set_level(logging.INFO, logger="evland3d.sim.sitl")
+    sitl, runner, _ = _sitl_in_thread("px4", lockstep=False, speedup=20.0)
+    camera = socket.socket()  # a companion's camera that connects (and takes its first frame in its buffer) ...
+    camera.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    camera.connect(("127.0.0.1", sitl.camera_port))
+    link = MavlinkLink(f"udpout:127.0.0.1:{sitl.companion_port}", autopilot="px4")
+    try:  # ... and a link that never streams setpoints
+        assert _wait(lambda: sitl.world.now > 14.0, 20.0, link)
+    finally:
+        sitl.stop()
+        runner.join(timeout=10)
+        camera.close()
+        link.close()
+    waits = [r for r in caplog.records if "waits in Hold" in r.getMessage()]
+    assert len(waits) == 1 and waits[0].levelno == logging.WARNING
+    assert sitl.world.autopilot.px4_mode == "AUTO.LOITER"
+
+
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_lockstep_simulates_the_vehicles_reaction_after_the_companion_leaves(tmp_path, autopilot):
+    """Was: a lockstep sitl stood still once the camera client left, so trajectory.csv ended on the last setpoint
+    and the vehicle's reaction (ArduPilot GUID_TIMEOUT, PX4 Hold) was never simulated."""
+    sitl, runner, result = _sitl_in_thread(autopilot, out_dir=tmp_path / "o")
+    reader = SitlReader(f"sitl://127.0.0.1:{sitl.camera_port}")
+    link = MavlinkLink(f"udpout:127.0.0.1:{sitl.companion_port}", autopilot=autopilot, v_xy_max_mps=0.5)
+    try:
+        if autopilot == "px4":  # lockstep PX4 starts in OFFBOARD: the link's stream keeps it there
+            link.poll(reader.clock())
+        for k, _frame in enumerate(reader.frames()):
+            link.poll(reader.clock())
+            link.send_velocity_body(np.array([0.4, 0.0, 0.0]), 0.0, reader.clock())
+            if k == 20:
+                break
+        left_at = reader.clock()
+        if autopilot == "px4":
+            assert link.final_hold(reader.clock())  # the companion's last act: the setpoint, then Hold
+    finally:
+        reader.close()  # the camera client leaves
+        runner.join(timeout=20)
+        link.close()
+    assert not runner.is_alive()
+    assert result["outcome"] == "companion_left" and result["companion_left_s"] == pytest.approx(left_at, abs=0.2)
+    assert result["duration_s"] == pytest.approx(result["companion_left_s"] + 5.0, abs=0.15)
+    saved = json.loads((tmp_path / "o" / "sitl.json").read_text())
+    assert saved["outcome"] == "companion_left" and saved["companion_left_s"] == result["companion_left_s"]
+    with open(tmp_path / "o" / "trajectory.csv", newline="") as f:
+        rows = list(csv.reader(f))[1:]
+    t = np.array([float(r[0]) for r in rows])
+    speed = np.hypot([float(r[4]) for r in rows], [float(r[5]) for r in rows])
+    assert t[-1] == pytest.approx(result["duration_s"], abs=1e-3)
+    assert speed[t < result["companion_left_s"]].max() > 0.3  # it was flying the setpoints
+    assert speed[-1] < 0.02  # ... and the autopilot stopped it, on the record
+    if autopilot == "ardupilot":  # GUID_TIMEOUT (3 s) zeroed the command, still in GUIDED
+        assert rows[-1][10] == "GUIDED" and float(rows[-1][7]) == 0.0
+    else:
+        assert rows[-1][10] == "AUTO.LOITER"  # the Hold the companion asked for, not the offboard-loss POSCTL
+        assert "POSCTL" not in {r[10] for r in rows}
+
+
+@pytest.mark.parametrize(
+    "argv, says",
+    [
+        (["--address", "::1"], "--address ::1: IPv6 is not supported"),
+        (["--address", "0.0.0.0"], "--address 0.0.0.0: the wildcard address"),
+        (["--address", "nosuch.invalid"], "--address nosuch.invalid: cannot resolve the host name"),
+        (["--address", "192.0.2.7"], "--address 192.0.2.7: not an address of this machine"),
+        (["--gcs-out", "nosuch.invalid:14550"], "--gcs-out nosuch.invalid:14550: cannot resolve the host name"),
+        (["--gcs-out", "[::1]:14550"], "--gcs-out [::1]:14550: IPv6 is not supported"),
+        (["--gcs-out", "0.0.0.0:14550"], "--gcs-out 0.0.0.0:14550: the wildcard address is no destination"),
+    ],
+)
+def test_every_sitl_address_option_is_checked_in_one_line_naming_it(argv, says, tmp_path, capsys):
+    """`--address localhost` was called a wildcard by an internal class; `--address ::1` printed a
+    `--mavlink udpout:::1:PORT` nothing can use; an unresolvable or IPv6 `--gcs-out` went nowhere in silence."""
+    free = ["--companion-port", "0", "--gcs-port", "0", "--camera-port", "0"]
+    assert main(["sitl", *free, *argv, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"evland3d: error: {says}"), err
+    assert "UdpAutopilotServer" not in err[0]
+
+
+def test_a_host_name_of_the_loopback_is_the_loopback():
+    sitl, runner, _ = _sitl_in_thread(address="localhost", gcs_out=("localhost", 14999))
+    try:
+        assert sitl.world.server.bind == "127.0.0.1"
+        assert "--mavlink udpout:127.0.0.1:" in sitl.describe() and "GCS stream to 127.0.0.1:14999" in sitl.describe()
+    finally:
+        sitl.stop()
+        runner.join(timeout=10)

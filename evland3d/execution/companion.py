@@ -59,7 +59,7 @@ from evland3d.errors import FrameError, OutputError
 from evland3d.execution.controller import LandingController, world_to_body_frd
 from evland3d.execution.link import ModeRole
 from evland3d.execution.search import WaypointFollower, square_spiral
-from evland3d.execution.supervisor import ABORT, SEARCH, TOUCHDOWN
+from evland3d.execution.supervisor import ABORT, NOT_IN_GUIDED, SEARCH, TOUCHDOWN
 from evland3d.geometry.frames import DEFAULT_MOUNT, rotation_world_body, world_yaw_from_mavlink
 from evland3d.io.base import Thinned
 from evland3d.io.freshness import FrameFreshness
@@ -150,6 +150,7 @@ class CompanionStep:
         self._search: WaypointFollower | None = None
         self._search_done = False
         self._commanding = False  # a setpoint has been sent: a failsafe must hold
+        self._waiting_noted = False  # the wait for the companion's mode was reported (_note_waiting)
 
     def _link_refusals(self) -> int:
         return int(getattr(self.link, "stats", {}).get("refused", 0))
@@ -328,6 +329,7 @@ class CompanionStep:
             in_land=in_land,
         )
         self.state = directive.state
+        self._note_waiting(directive.reason == NOT_IN_GUIDED, in_guided)
         if self.collector is not None:
             self.collector.on_landing(now, self.state, controller, info, frame.color)
         rec.update(
@@ -342,6 +344,23 @@ class CompanionStep:
         self._write(rec)
         self._touched_down(now)
         return rec
+
+    def _note_waiting(self, waiting: bool, in_guided: bool) -> None:
+        """Once per episode (WARNING, on stderr): the companion waits, commanding nothing, because the autopilot
+        is in a mode it did not ask for; the records say it every frame, the operator needs it once (again
+        after the autopilot was in the companion's mode)."""
+        if in_guided:
+            self._waiting_noted = False
+        elif waiting and not self._waiting_noted:
+            self._waiting_noted = True
+            native = getattr(self.link, "autopilot_mode", None) or self.link.mode
+            wanted = "OFFBOARD" if getattr(self.link, "dialect", None) == "px4" else "GUIDED"
+            log.warning(
+                "the autopilot is in %s, not %s: the companion waits, commanding nothing, until the pilot gives it %s",
+                native,
+                wanted,
+                wanted,
+            )
 
     def _fresh_frame(self, now: float, item) -> Frame | None:
         """Poll the link, then the frame in ``item`` if it is one that carries new evidence, else None.

@@ -91,6 +91,10 @@ class Transition:
     reason: str
 
 
+#: the reason of a step that waits because the autopilot is in a mode the companion did not ask for
+NOT_IN_GUIDED = "not in GUIDED: the pilot or autopilot has control"
+
+
 @dataclass
 class LandingSupervisor:
     limits: SupervisorLimits = field(default_factory=SupervisorLimits)
@@ -153,7 +157,7 @@ class LandingSupervisor:
                 return Directive(ABORT, None, release_site=True, reason="handed back")
             if self.state == ABORT and self._climb_pending:  # aborted out of LAND: ask again
                 return Directive(ABORT, None, request_mode=ModeRole.GUIDED, reason="abort: waiting for GUIDED")
-            return Directive(self.state, None, reason="not in GUIDED: the pilot or autopilot has control")
+            return Directive(self.state, None, reason=NOT_IN_GUIDED)
         if not ob.frame_age_s <= lim.stale_frame_s:  # NaN (unknown age) is stale too
             if self.state == SEARCH:  # no site to hold over: stop the search velocity, stay searching
                 return Directive(SEARCH, np.zeros(3), reason="stale frames")

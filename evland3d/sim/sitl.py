@@ -33,6 +33,7 @@ attitude jitter the pose does not).
 
 from __future__ import annotations
 
+import ipaddress
 import logging
 import math
 import os
@@ -163,6 +164,53 @@ class CommandedVehicle(Vehicle):
         return state
 
 
+def sitl_host(option: str, host: str, *, bind: bool) -> str:
+    """The IPv4 address ``host`` names for the sitl address option ``option`` ("--address ::1", "--gcs-out H:P"),
+    else ``EvlandError`` naming the option (the one check of every address option of ``sitl``).
+
+    A host name is resolved (IPv4; a name with a loopback address, "localhost", is loopback: that address is
+    taken). Refused: IPv6 (pymavlink's UDP links are IPv4: no companion could reach the port, nor a GCS the
+    stream), a name that does not resolve, the wildcard 0.0.0.0 (every interface, or no destination), and with
+    ``bind`` an address that is none of this machine's.
+    """
+    text = str(host).strip()
+    if not text:
+        raise EvlandError(f"{option}: no host given")
+    v6 = "IPv6 is not supported (pymavlink's MAVLink UDP links are IPv4): give an IPv4 address or a host name"
+    if ":" in text or text.startswith("["):
+        raise EvlandError(f"{option}: {v6}")
+    try:
+        infos = socket.getaddrinfo(text, None, socket.AF_INET, socket.SOCK_DGRAM)
+    except (OSError, UnicodeError) as exc:
+        try:
+            any_family = socket.getaddrinfo(text, None, socket.AF_UNSPEC, socket.SOCK_DGRAM)
+        except (OSError, UnicodeError):
+            any_family = []
+        if any_family:  # a name with IPv6 addresses only
+            raise EvlandError(f"{option}: the name has IPv6 addresses only; {v6}") from None
+        why = getattr(exc, "strerror", None) or str(exc)
+        raise EvlandError(f"{option}: cannot resolve the host name ({why})") from None
+    addresses = [str(info[4][0]) for info in infos]
+    loopback = [a for a in addresses if ipaddress.ip_address(a).is_loopback]
+    address = (loopback or addresses)[0]
+    if ipaddress.ip_address(address).is_unspecified:
+        raise EvlandError(
+            f"{option}: the wildcard address (every interface): give one interface's address, e.g. 127.0.0.1"
+            if bind
+            else f"{option}: the wildcard address is no destination: give the ground station's address"
+        )
+    if bind:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            try:
+                probe.bind((address, 0))
+            except OSError as exc:
+                resolved = "" if text == address else f" (the name resolves to {address})"
+                raise EvlandError(
+                    f"{option}: not an address of this machine{resolved}: cannot bind ({exc.strerror or exc})"
+                ) from None
+    return address
+
+
 class PortBindError(EvlandError):
     """A MAVLink port of the simulated autopilot cannot be bound; ``port`` (None: the address was refused)
     and ``why`` (the system's reason) let the caller name the option that gave the port."""
@@ -190,6 +238,7 @@ class SimulatedVehicle:
         mavlink_port: int = 0,
         extra_ports: tuple[int, ...] = (),
         address: str = "127.0.0.1",
+        px4_initial_mode: str = "OFFBOARD",
     ):
         from evland3d.sim.autopilot import UdpAutopilotServer, make_sim_autopilot
         from evland3d.sim.ground_truth import scene_ground_truth
@@ -207,9 +256,11 @@ class SimulatedVehicle:
             seed=seed,
             ground_height_fn=lambda x, y: ground_height(self.heights, x, y),
         )
-        # in the air with the companion in control: ArduCopter in GUIDED, PX4 in OFFBOARD (whose
-        # setpoint stream the companion's link starts as soon as it sees the HEARTBEAT)
-        extra = {"initial_mode": "OFFBOARD"} if cfg.execution.autopilot == "px4" else {}
+        # in the air with the companion in control: ArduCopter in GUIDED; PX4 in ``px4_initial_mode``: OFFBOARD
+        # (lockstep: time stands until the companion's first message, which starts the COM_OF_LOSS_T timer, and
+        # its link starts the setpoint stream when the HEARTBEAT says OFFBOARD) or AUTO.LOITER (free-running
+        # sitl: Hold, until the operator switches to OFFBOARD once the companion's stream runs, Sitl)
+        extra = {"initial_mode": px4_initial_mode} if cfg.execution.autopilot == "px4" else {}
         self.autopilot = make_sim_autopilot(
             cfg.execution.autopilot,
             self.vehicle,
@@ -342,6 +393,15 @@ class SimulatedVehicle:
 #: free-running pace (``--speedup``): ``io.sitl.SPEEDUP_RANGE``, the one definition the camera's client checks too
 #: wall seconds a lockstep companion may take to answer a frame before it is taken as hung (``--lockstep-timeout``)
 LOCKSTEP_TIMEOUT_RANGE_S = (0.1, 3600.0)
+#: lockstep: simulated seconds the sitl runs on after the companion left before the verdict, beyond the
+#: autopilots' own reactions to a silent companion (ArduCopter GUID_TIMEOUT 3 s; PX4 COM_OF_LOSS_T 1 s, then
+#: COM_OBL_RC_ACT) and the vehicle's settling, so trajectory.csv shows what the vehicle did with its last commands
+AFTER_COMPANION_S = 5.0
+#: free-running PX4: how long the companion's setpoint stream runs before the operator switches to OFFBOARD
+#: (PX4's offboard docs: "enables offboard control only after receiving the signal for more than a second")
+OPERATOR_WARMUP_S = 1.0
+#: free-running PX4: simulated seconds with a camera client and no stream before the sitl says the vehicle waits
+OPERATOR_NOTE_S = 5.0
 
 
 class Sitl:
@@ -360,6 +420,13 @@ class Sitl:
     time runs at ``speedup`` times the wall clock; a frame is sent only when the client has
     answered the last one (a slow client gets fewer frames, never old ones).
 
+    PX4 (``execution.autopilot`` "px4"): lockstep starts in OFFBOARD (the COM_OF_LOSS_T timer from the
+    companion's first message); free-running starts in Hold and :meth:`_operator` switches to OFFBOARD once
+    the companion's setpoint stream has run ``OPERATOR_WARMUP_S`` (PX4 refuses OFFBOARD without it).
+    Addresses: :func:`sitl_host` checks ``address`` and ``gcs_out``'s host (IPv4, resolved).
+
+    A lockstep companion that leaves before the verdict: the simulation goes on ``AFTER_COMPANION_S``
+    free-running (as fast as it computes), then ends with outcome "companion_left".
     The run ends with the judge's verdict (a touchdown in LAND, a crash, ``sim.duration_limit_s``)
     once the companion has gone or 5 s of simulated time later (the disarm takes 1 s on the ground and
     shows in the next 1 Hz HEARTBEAT); :meth:`run` returns the
@@ -398,6 +465,9 @@ class Sitl:
                 f"time is taken as hung; longer, a hung one is a silent hang), got {lockstep_timeout_s:g}"
             )
         self.cfg = cfg
+        address = sitl_host(f"--address {address}", address, bind=True)
+        if gcs_out is not None:
+            gcs_out = (sitl_host(f"--gcs-out {gcs_out[0]}:{gcs_out[1]}", gcs_out[0], bind=False), int(gcs_out[1]))
         if gcs_out is None and gcs_port == companion_port != 0:  # one UDP port cannot serve both
             raise EvlandError(
                 f"--gcs-port {gcs_port}: the same port as --companion-port (each MAVLink peer needs its own port)"
@@ -411,6 +481,7 @@ class Sitl:
                 mavlink_port=companion_port,
                 extra_ports=(gcs_port if gcs_out is None else 0,),
                 address=address,
+                px4_initial_mode="OFFBOARD" if lockstep else "AUTO.LOITER",
             )
         except PortBindError as exc:
             option = {companion_port: "--companion-port", gcs_port: "--gcs-port"}.get(exc.port)  # type: ignore[arg-type]
@@ -451,6 +522,11 @@ class Sitl:
         self._stop = False
         self._stopped_by: str | None = None  # the stop signal that ended run() ("SIGTERM", "Ctrl-C")
         self.frames_sent = 0
+        # free-running PX4: the operator's switch to OFFBOARD is still to come (see _operator)
+        self._operator_pending = cfg.execution.autopilot == "px4" and not self.lockstep
+        self._operator_noted = False
+        self._client_since_s: float | None = None  # simulated time the camera client connected
+        self._companion_left_s: float | None = None  # lockstep: the companion left before the verdict
 
     @property
     def companion_port(self) -> int:
@@ -508,6 +584,7 @@ class Sitl:
             return
         log.info("sitl: camera client %s:%d connected at t=%.2f s", addr[0], addr[1], self.world.now)
         self._client, self._answered = client, True
+        self._client_since_s, self._companion_left_s = self.world.now, None
 
     def _refuse_other_clients(self) -> None:
         """Answer every camera client waiting while one is served with the ``busy`` hello (``io.sitl``), then
@@ -538,6 +615,13 @@ class Sitl:
             pass
         self._client = None
         self._answered = True
+        if self.lockstep and self.verdict is None:
+            self._companion_left_s = self.world.now
+            log.info(
+                "sitl: simulating %.0f s more without the companion (free-running, as fast as it computes): "
+                "the vehicle's own reaction to its last commands",
+                AFTER_COMPANION_S,
+            )
 
     def _send_frame(self) -> None:
         f = self.world.render(with_color=True)
@@ -586,23 +670,67 @@ class Sitl:
                     self.verdict, self._verdict_time = v, w.now
                     level = logging.INFO if v[0] == "landed" else logging.WARNING
                     log.log(level, "sitl: %s (%s) at t=%.2f s", v[0], v[1], w.now)
+        self._operator()
+
+    def _operator(self) -> None:
+        """Free-running PX4: the pilot's part of the procedure, as on a real vehicle.
+
+        The vehicle waits in the air in Hold (AUTO.LOITER). PX4 takes OFFBOARD only once the companion's
+        offboard signal (its setpoint stream) is there, "receiving the signal for more than a second"
+        (PX4's offboard docs; ``offboardCheck.cpp``); so the operator switches to OFFBOARD, through PX4's own
+        checks, once the stream has run ``OPERATOR_WARMUP_S``, and only from the Hold it started in (a
+        ground station's switch meanwhile is left alone). Without a stream it says so once, the camera
+        client being connected for ``OPERATOR_NOTE_S``."""
+        if not self._operator_pending:
+            return
+        from evland3d.execution.mavlink_messages import Px4Mode
+        from evland3d.sim.autopilot import mav
+
+        ap, now = self.world.autopilot, self.world.now
+        if ap.px4_mode != Px4Mode.AUTO_LOITER:
+            self._operator_pending = False  # someone else chose a mode
+            return
+        ran = ap.offboard_signal_for_s(now)
+        if ran > OPERATOR_WARMUP_S and ap.pilot_set_mode(Px4Mode.OFFBOARD) == mav.MAV_RESULT_ACCEPTED:
+            self._operator_pending = False
+            log.info(
+                "sitl: the companion's setpoint stream has run %.1f s: the operator switched to OFFBOARD at t=%.2f s",
+                ran,
+                now,
+            )
+        elif (
+            not self._operator_noted
+            and ran == 0.0
+            and self._client_since_s is not None
+            and now - self._client_since_s >= OPERATOR_NOTE_S
+        ):
+            self._operator_noted = True
+            log.warning(
+                "sitl: PX4 waits in Hold (AUTO.LOITER): no setpoint stream from the companion, and PX4 refuses "
+                "OFFBOARD without one; the operator switches to OFFBOARD once it has run %.0f s",
+                OPERATOR_WARMUP_S,
+            )
 
     def _trajectory_row(self) -> None:
         from evland3d.execution.controller import world_to_body_frd
 
         v = self.world.vehicle
-        mode = self.world.autopilot.mode
         command = world_to_body_frd(v.last_command_world, v.yaw_rad)
         s = v.state
-        self._trajectory.row(
-            self.world.now, s.position_world, s.velocity_world, command, MODE_NAMES.get(mode, str(mode)), None
-        )
+        self._trajectory.row(self.world.now, s.position_world, s.velocity_world, command, self._mode_name(), None)
+
+    def _mode_name(self) -> str:
+        """The autopilot's own name of its flight mode (ArduCopter "GUIDED", PX4 "OFFBOARD", "AUTO.LOITER")."""
+        ap = self.world.autopilot
+        px4 = getattr(ap, "px4_mode", None)
+        return str(px4) if px4 is not None else MODE_NAMES.get(ap.mode, str(ap.mode))
 
     def _finished(self) -> bool:
         if self._stop:
             return True
         if self.verdict is None:
-            return False
+            left = self._companion_left_s
+            return self._client is None and left is not None and self.world.now - left >= AFTER_COMPANION_S - 1e-9
         return self._client is None or self.world.now - self._verdict_time >= 5.0 or self.verdict[0] == "timeout"
 
     def run(self) -> dict:
@@ -616,7 +744,10 @@ class Sitl:
                 else:
                     self._refuse_other_clients()
                 if self.lockstep and self._client is None:
-                    w.poll()  # paused until the companion's camera connects
+                    if self._companion_left_s is not None:  # gone before the verdict: what the vehicle does now
+                        self._physics_frame()
+                    else:
+                        w.poll()  # paused until the companion's camera connects
                     continue
                 if self.lockstep:
                     if self._answered:
@@ -678,6 +809,13 @@ class Sitl:
             outcome, reason = interrupted_outcome(self._stopped_by, w.now)
         elif self.verdict is not None:
             outcome, reason = self.verdict
+        elif self._companion_left_s is not None and self._client is None:
+            outcome = "companion_left"
+            left = self._companion_left_s
+            reason = (
+                f"the companion left at t={left:.2f} s; simulated {w.now - left:.1f} s "
+                f"beyond it: the vehicle in {self._mode_name()}"
+            )
         else:
             outcome, reason = "stopped", "stopped before a verdict"
         return {
@@ -688,7 +826,8 @@ class Sitl:
             "frames": self.frames_sent,
             "position_world": [round(float(v), 4) for v in s.position_world],
             "armed": bool(w.autopilot.armed),
-            "mode": MODE_NAMES.get(w.autopilot.mode, str(w.autopilot.mode)),
+            "mode": self._mode_name(),
             "scene": w.scene.name,
             "seed": w.seed,
+            "companion_left_s": None if self._companion_left_s is None else round(self._companion_left_s, 3),
         }

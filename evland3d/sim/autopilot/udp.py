@@ -54,14 +54,15 @@ class UdpAutopilotServer:
     ):
         try:
             addr = ipaddress.ip_address(bind)
-            ok = addr.is_loopback or (allow_non_loopback and not addr.is_unspecified)
         except ValueError:
-            ok = False
-        if not ok:
             raise ValueError(
-                f"UdpAutopilotServer binds to a loopback address only, got {bind!r}"
+                f"bind must be an IP address (a host name is resolved by the caller), got {bind!r}"
+            ) from None
+        if not (addr.is_loopback or (allow_non_loopback and not addr.is_unspecified)):
+            raise ValueError(
+                f"bind must be a loopback address, got {bind!r}"
                 if not allow_non_loopback
-                else f"UdpAutopilotServer needs one interface address (not the wildcard), got {bind!r}"
+                else f"bind must be one interface's address, not the wildcard {bind!r}"
             )
         self.autopilot = autopilot
         self._socks: list[socket.socket] = []
