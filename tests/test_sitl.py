@@ -340,25 +340,26 @@ def test_a_free_running_px4_sitl_waits_in_hold_and_hands_the_companion_offboard_
     switch (offboard docs, offboardCheck.cpp): the vehicle waits in Hold and the operator switches once the
     companion's stream has run a second."""
     caplog.set_level(logging.INFO, logger="evland3d.sim.sitl")
-    sitl, runner, _ = _sitl_in_thread("px4", lockstep=False, speedup=4.0)
+    sitl, runner, _ = _sitl_in_thread("px4", lockstep=False, speedup=1.0)  # the link's stream at > 2 Hz simulated
     ap = sitl.world.autopilot
-    link = MavlinkLink(f"udpout:127.0.0.1:{sitl.companion_port}", autopilot="px4")
+    # a companion's link that streams and would ask for OFFBOARD itself only after 5 s: the switch is the pilot's
+    link = MavlinkLink(f"udpout:127.0.0.1:{sitl.companion_port}", autopilot="px4", offboard_warmup_s=5.0)
     try:
-        assert _wait(lambda: sitl.world.now > 2.5, 10.0, link)  # beyond COM_OF_LOSS_T: no failsafe, no stream
+        assert _wait(lambda: sitl.world.now > 1.5, 10.0, link)  # beyond COM_OF_LOSS_T: no failsafe, no stream
         assert ap.px4_mode == "AUTO.LOITER" and not link.in_guided
         assert link.autopilot_mode == "AUTO.LOITER"
         t_stream = sitl.world.now
         link.request_mode("GUIDED", time.monotonic())  # a companion's setpoint stream (zero velocity) starts
-        assert _wait(lambda: link.in_guided, 10.0, link), ap.px4_mode
-        assert sitl.world.now - t_stream > 1.0  # PX4's "more than a second" of signal first
+        assert _wait(lambda: link.in_guided, 4.0, link), ap.px4_mode
+        assert 1.0 < sitl.world.now - t_stream < 4.0  # PX4's "more than a second" of signal first
         assert _wait(lambda: link.send_velocity_body(np.array([0.2, 0.0, 0.0]), 0.0, time.monotonic()), 2.0, link)
         assert _wait(lambda: sitl.world.vehicle.velocity_world[0] > 0.1, 10.0, link)  # the companion flies it
     finally:
         sitl.stop()
         runner.join(timeout=10)
         link.close()
-    modes = [r.getMessage() for r in caplog.records if "OFFBOARD" in r.getMessage()]
-    assert any("the operator switched to OFFBOARD" in m for m in modes) or ap.px4_mode == "OFFBOARD", modes
+    switched = [r.getMessage() for r in caplog.records if "the operator switched to OFFBOARD" in r.getMessage()]
+    assert len(switched) == 1, [r.getMessage() for r in caplog.records]
     assert not any("POSCTL" in r.getMessage() for r in caplog.records)
 
 
