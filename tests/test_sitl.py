@@ -340,7 +340,7 @@ def test_a_free_running_px4_sitl_waits_in_hold_and_hands_the_companion_offboard_
     switch (offboard docs, offboardCheck.cpp): the vehicle waits in Hold and the operator switches once the
     companion's stream has run a second."""
     caplog.set_level(logging.INFO, logger="evland3d.sim.sitl")
-    sitl, runner, _ = _sitl_in_thread("px4", lockstep=False, speedup=1.0)  # the link's stream at > 2 Hz simulated
+    sitl, runner, _ = _sitl_in_thread("px4", lockstep=False, speedup=1.0)
     ap = sitl.world.autopilot
     # a companion's link that streams and would ask for OFFBOARD itself only after 5 s: the switch is the pilot's
     link = MavlinkLink(f"udpout:127.0.0.1:{sitl.companion_port}", autopilot="px4", offboard_warmup_s=5.0)

@@ -86,7 +86,6 @@ COM_OF_LOSS_T_S = 1.0  # commander_params.c default
 PLD_BTOUT_S = 5.0  # precland_params.c defaults
 PLD_HACC_RAD_M = 0.2
 PLD_FAPPR_ALT_M = 0.1
-OFFBOARD_SIGNAL_MIN_HZ = 2.0  # offboard docs: the signal "at a rate of > 2Hz"
 OFFBOARD_LOSS_ACTIONS = {"position": Px4Mode.POSCTL, "hold": Px4Mode.AUTO_LOITER, "land": Px4Mode.AUTO_LAND}
 
 #: internal behaviour (the shared core's ArduCopter-numbered control modes) of each simulated PX4 mode
@@ -141,7 +140,7 @@ class SimPX4(SimAutopilot):
         self.pld_hacc_rad_m = float(pld_hacc_rad_m)
         self.pld_fappr_alt_m = float(pld_fappr_alt_m)
         self.last_offboard_signal_s = -math.inf
-        self._offboard_signal_since_s = -math.inf  # start of the current unbroken signal (gaps under 0.5 s)
+        self._offboard_signal_since_s = -math.inf  # start of the current unbroken signal (no gap > COM_OF_LOSS_T)
         self._precland_descending = False
         self.px4_mode = Px4Mode.AUTO_LOITER if vehicle.landed else initial_mode
         self._start_in_offboard = not vehicle.landed and initial_mode == Px4Mode.OFFBOARD
@@ -165,10 +164,10 @@ class SimPX4(SimAutopilot):
         return now_s - self.last_offboard_signal_s <= self.com_of_loss_t_s
 
     def offboard_signal_for_s(self, now_s: float) -> float:
-        """How long the offboard signal has run unbroken (at > 2 Hz, the last one within COM_OF_LOSS_T) at
-        ``now_s``; 0 without one. What a pilot waits for before switching to OFFBOARD (PX4's offboard docs:
-        "enables offboard control only after receiving the signal for more than a second")."""
-        if not self._offboard_signal_ok(now_s) or now_s - self.last_offboard_signal_s > 1.0 / OFFBOARD_SIGNAL_MIN_HZ:
+        """How long the offboard signal has run unbroken (never older than COM_OF_LOSS_T, offboardCheck.cpp's
+        loss rule) at ``now_s``; 0 without one. What a pilot waits for before switching to OFFBOARD (PX4's
+        offboard docs: "enables offboard control only after receiving the signal for more than a second")."""
+        if not self._offboard_signal_ok(now_s):
             return 0.0
         return max(0.0, now_s - self._offboard_signal_since_s)
 
@@ -269,8 +268,8 @@ class SimPX4(SimAutopilot):
             if not acc:
                 self._text(R.MAV_SEVERITY_CRITICAL, "SET_POSITION_TARGET_LOCAL_NED invalid", once_key="invalid")
             return  # acceleration-only setpoints are not simulated
-        if now_s - self.last_offboard_signal_s > 1.0 / OFFBOARD_SIGNAL_MIN_HZ:
-            self._offboard_signal_since_s = now_s  # a new signal (PX4 wants it at > 2 Hz)
+        if not self._offboard_signal_ok(now_s):
+            self._offboard_signal_since_s = now_s  # a new signal: the last one was lost (offboardCheck.cpp)
         self.last_offboard_signal_s = now_s  # offboard_control_mode published in any mode
         if self.px4_mode != Px4Mode.OFFBOARD:
             return  # trajectory_setpoint only once in OFFBOARD
