@@ -1,15 +1,58 @@
-import os
-import sys
+"""The process's entry point: ``python -m evland3d`` and the ``evland3d`` console script (``main``).
 
-from evland3d.cli import main
-from evland3d.signals import interrupted_by
+The stop signals are held from the first line and handled next (``evland3d.signals`` needs the standard
+library only), before the command line, numpy, Open3D and the rest are imported: a SIGINT, SIGTERM or
+SIGHUP at any moment from here to the process's end is exit 130 with one line, never a traceback or the
+signal's own 143 / 129. Before this line only the interpreter's own start-up runs (RELIABILITY.md).
+"""
 
-code = main()
-if code == 130 and interrupted_by() is not None:
-    # the run's own clean-up is done (results written, vehicle held, files closed); what is left is the
-    # interpreter's finalisation, whose native destructors can fail for a library the signal interrupted
-    # mid-initialisation (Open3D, stopped 0.9 s into its import, ends the process with status 1)
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(code)
-sys.exit(code)
+# the interpreter's own signal module, loaded at its start (``signal`` itself takes ~1 ms to import)
+import _signal
+
+#: a stop signal in the moments before ``evland3d.signals`` is imported is held (noted), then sent again
+#: within its handlers; an ignored one (nohup) stays ignored
+_held: list[int] = []
+_before = {
+    s: _signal.signal(s, lambda signum, frame: _held.append(signum))
+    for s in (_signal.SIGINT, _signal.SIGTERM, _signal.SIGHUP)
+    if _signal.getsignal(s) is not _signal.SIG_IGN
+}
+
+import signal  # noqa: E402 - after the stop signals are held
+from typing import NoReturn  # noqa: E402
+
+from evland3d.signals import EXIT_INTERRUPTED, INTERRUPTED_LINE, interrupted_by, run_stoppable  # noqa: E402
+
+
+def _command() -> int:
+    if _held:  # arrived before the handlers: raised here, within them
+        signal.raise_signal(_held[0])
+    from evland3d.cli import run  # the heavy imports: within the handlers
+
+    return run(None)
+
+
+def main() -> NoReturn:
+    """Run the command line of ``sys.argv``; never returns (exits with the command's status)."""
+    import os
+    import sys
+
+    try:
+        for s, handler in _before.items():  # as they were: sigterm_as_interrupt installs its own over them
+            signal.signal(s, handler)
+        code = run_stoppable(_command, until_exit=True)
+    except KeyboardInterrupt:  # SIGINT in the few microseconds between the two
+        sys.stderr.write(INTERRUPTED_LINE + "\n")
+        code = EXIT_INTERRUPTED
+    if code == EXIT_INTERRUPTED and interrupted_by() is not None:
+        # the run's own clean-up is done (results written, vehicle held, files closed); what is left is the
+        # interpreter's finalisation, whose native destructors can fail for a library the signal interrupted
+        # mid-initialisation (Open3D, stopped 0.9 s into its import, ends the process with status 1)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
+if __name__ == "__main__":
+    main()

@@ -17,6 +17,7 @@ from evland3d.cli_parser import build_parser
 from evland3d.errors import EvlandError
 from evland3d.inputs import one_line
 from evland3d.outputs import EVALUATION_NAMES, RECORDING_NAMES, RESULT_NAMES, SITL_NAMES
+from evland3d.signals import EXIT_INTERRUPTED, INTERRUPTED_LINE
 
 log = logging.getLogger("evland3d")
 
@@ -541,33 +542,29 @@ def _cmd_ros2(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from evland3d.signals import sigterm_as_interrupt
+    """The command line ``argv`` (the process's arguments when None), stop signals handled.
 
-    # SIGTERM / SIGHUP stop every command like Ctrl-C: what was computed is kept. Called as the
-    # process's entry point (no argv), a stop signal after the command, until the process exits, is 130 too.
-    with sigterm_as_interrupt(until_exit=argv is None):
-        return _main(argv)
+    SIGTERM / SIGHUP stop every command like Ctrl-C: what was computed is kept, exit 130, one line, at
+    any moment (``signals.run_stoppable``). Called as the process's entry point (no argv), a stop signal
+    after the command, until the process exits, is 130 too. The process's entry point itself is
+    ``evland3d/__main__.py``, which handles the signals before this module (and numpy, Open3D) is imported."""
+    from evland3d.signals import run_stoppable
+
+    return run_stoppable(lambda: run(argv), until_exit=argv is None)
 
 
-def _main(argv: list[str] | None) -> int:
-    parser = build_parser()
+def run(argv: list[str] | None) -> int:
+    """The command line ``argv`` within the caller's stop-signal handling (``main``, ``__main__``)."""
     try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:  # --help, or a bad option already reported in one line
-        return int(exc.code or 0)
-    level = logging.WARNING - 10 * min(args.verbose, 2)
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
-    # numpy/Open3D RuntimeWarnings (overflow in a bad frame's arithmetic) say less than the frame's own
-    # error line: shown with -v only
-    logging.captureWarnings(True)
-    logging.getLogger("py.warnings").setLevel(logging.WARNING if args.verbose else logging.ERROR)
-    # the Foxglove SDK logs one WARNING per message it could not write (a full disk): the run's own
-    # error line says it once; the SDK's are shown with -vv
-    logging.getLogger("foxglove").setLevel(logging.DEBUG if args.verbose > 1 else logging.ERROR)
-    if args.command is None:
-        parser.print_help()
-        return 2
-    try:
+        parser = build_parser()
+        try:
+            args = parser.parse_args(argv)
+        except SystemExit as exc:  # --help, or a bad option already reported in one line
+            return int(exc.code or 0)
+        _setup_logging(args.verbose)
+        if args.command is None:
+            parser.print_help()
+            return 2
         code = {
             "process": _cmd_process,
             "simulate": _cmd_simulate,
@@ -587,8 +584,8 @@ def _main(argv: list[str] | None) -> int:
         sys.stderr.write(f"evland3d: error: {one_line(str(exc))}\n")
         return 2
     except KeyboardInterrupt:
-        sys.stderr.write("evland3d: interrupted\n")
-        return 130
+        sys.stderr.write(INTERRUPTED_LINE + "\n")
+        return EXIT_INTERRUPTED
     except BrokenPipeError:  # the reader of stdout left (`| head`): stop quietly, like a shell pipeline
         _stdout_to_devnull()
         return EXIT_BROKEN_PIPE
@@ -602,6 +599,18 @@ def _main(argv: list[str] | None) -> int:
         return 2
     except Exception:
         return _unexpected()
+
+
+def _setup_logging(verbose: int) -> None:
+    level = logging.WARNING - 10 * min(verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    # numpy/Open3D RuntimeWarnings (overflow in a bad frame's arithmetic) say less than the frame's own
+    # error line: shown with -v only
+    logging.captureWarnings(True)
+    logging.getLogger("py.warnings").setLevel(logging.WARNING if verbose else logging.ERROR)
+    # the Foxglove SDK logs one WARNING per message it could not write (a full disk): the run's own
+    # error line says it once; the SDK's are shown with -vv
+    logging.getLogger("foxglove").setLevel(logging.DEBUG if verbose > 1 else logging.ERROR)
 
 
 #: 128 + SIGPIPE, what a shell reports for a pipeline stage whose reader left (RELIABILITY.md)
@@ -631,8 +640,8 @@ def _unexpected() -> int:
     if interrupted_by() is None:
         raise  # noqa: PLE0704 (called from an except clause: re-raises the exception being handled)
     # a library turned the interrupt into another error (Open3D's import: "initialization failed")
-    sys.stderr.write("evland3d: interrupted\n")
-    return 130
+    sys.stderr.write(INTERRUPTED_LINE + "\n")
+    return EXIT_INTERRUPTED
 
 
 def _raised_by_a_print(exc: BaseException) -> bool:

@@ -13,6 +13,10 @@ exception must not cut in two (numba's compilation, the companion's final hold) 
 :func:`deferred`: a signal arriving there is raised when it ends. After the command's work the
 process entry point keeps a handler until it exits (``sigterm_as_interrupt(until_exit=True)``): a late signal
 exits 130 too, never the signal's own 143.
+
+:func:`run_stoppable` is the whole of that for a process: the entry point (``evland3d/__main__.py``) calls
+it first, before the command line and its libraries are imported, so a stop signal from then to the
+process's end is exit 130 with one line, never a traceback or the signal's default action.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 
 #: the signals that stop a run like Ctrl-C (SIGINT keeps Python's own KeyboardInterrupt)
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
@@ -185,6 +190,41 @@ def sigterm_as_interrupt(until_exit: bool = False):
         sys.unraisablehook = previous_hook
 
 
+#: what a stop signal leaves on stderr when the command said nothing more specific
+INTERRUPTED_LINE = "evland3d: interrupted"
+#: the exit status of a run a stop signal ended (128 + SIGINT, whichever signal it was)
+EXIT_INTERRUPTED = 130
+
+
+def run_stoppable(command: Callable[[], int], until_exit: bool = False) -> int:
+    """``command()`` within :func:`sigterm_as_interrupt`, a stop signal at any moment of it ending the run
+    as :data:`EXIT_INTERRUPTED` with one line on stderr, never a traceback.
+
+    Any moment: inside ``command`` (its imports, the parser's build, before the command's own handling),
+    while the handlers are installed or removed (``with`` itself, where no code of the command can catch
+    it) and when a library turned the ``KeyboardInterrupt`` into another exception (:func:`interrupted_by`).
+    The command's own line ("evland3d: interrupted after 12 frames") stays the only one: a signal after it
+    is noted only. Any other exception is a bug and keeps its traceback. ``until_exit``: as for
+    :func:`sigterm_as_interrupt` (the process's entry point)."""
+    try:
+        with sigterm_as_interrupt(until_exit=until_exit):
+            try:
+                return command()
+            except KeyboardInterrupt:
+                raise
+            except Exception:
+                if interrupted_by() is None:  # asked inside the block: this run's signals only
+                    raise
+    except KeyboardInterrupt:
+        pass
+    try:
+        sys.stderr.write(INTERRUPTED_LINE + "\n")
+        sys.stderr.flush()
+    except Exception:  # noqa: BLE001, S110 - a closed stderr: the exit status says it all the same
+        pass
+    return EXIT_INTERRUPTED
+
+
 def _exit_130(signum, frame):
     """A stop signal after the command's work (results written, vehicle held): exit 130 at once."""
     for stream in (sys.stdout, sys.stderr):
@@ -192,4 +232,4 @@ def _exit_130(signum, frame):
             stream.flush()
         except Exception:  # noqa: BLE001, S110 - a closed pipe, a re-entrant flush: exit all the same
             pass
-    os._exit(130)
+    os._exit(EXIT_INTERRUPTED)
