@@ -9,7 +9,9 @@ that every run writes as ``config.yaml``.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import functools
 import math
 import re
 import types
@@ -471,12 +473,18 @@ def _check_value(key: str, value, typ):
     raise ConfigError(f"config key '{key}' has an unsupported type")  # pragma: no cover
 
 
+@functools.cache
+def _hints(cls: type) -> dict[str, typing.Any]:
+    """The field types of a config section's class (``typing.get_type_hints`` compiles each one anew)."""
+    return typing.get_type_hints(cls)
+
+
 def _merge(obj, data: dict, prefix: str = "", set_keys: list[str] | None = None) -> None:
     """Merge a nested dict into dataclass ``obj`` in place, validating keys and types; the dotted keys set
     are appended to ``set_keys`` when given."""
     if not isinstance(data, dict):
         raise ConfigError(f"config section '{prefix.rstrip('.') or '<root>'}' must be a mapping")
-    hints = typing.get_type_hints(type(obj))
+    hints = _hints(type(obj))  # type: ignore[arg-type]
     names = {f.name for f in dataclasses.fields(obj)}
     for key, value in data.items():
         dotted = f"{prefix}{key}"
@@ -493,7 +501,12 @@ def _merge(obj, data: dict, prefix: str = "", set_keys: list[str] | None = None)
 
 
 class RangeError(ConfigError):
-    """A value out of range (``_validate``); ``key`` is the dotted key the message names first."""
+    """A value out of range (``_validate``); ``key`` is the dotted key the message names first.
+
+    A rule between two keys (a bound of ``key`` set by another key's value) is reported naming the key the
+    user set, with both values (``_attributed``): in the rule's own words when it gives ``other``, else
+    ``config key 'tracker.max_features' 1024 conflicts with 'tracker.orb_nfeatures' (300, its default):
+    ...``, the other key found by putting each key the user set back at its default (``_pair_culprit``)."""
 
     def __init__(self, message: str, key: str, other: tuple[str, str] | None = None):
         super().__init__(message)
@@ -878,8 +891,69 @@ def load_config(
     try:
         _validate(cfg, simulating)
     except RangeError as exc:
+        exc = _of_the_key_set(exc, cfg, path, set_by, simulating)
         raise _attributed(_with_value(exc, cfg), path, data, set_by, override_label, simulating) from None
     return cfg
+
+
+def _value_at(cfg: typing.Any, dotted: str) -> typing.Any:
+    for part in dotted.split("."):
+        cfg = getattr(cfg, part)
+    return cfg
+
+
+def _source_of(key: str, set_by: dict[str, str]) -> str | None:
+    """Who set ``key`` (a section: the last of its keys that was set), None for its default."""
+    if key in set_by:
+        return set_by[key]
+    inside = [k for k in set_by if k.startswith(key + ".")]
+    return set_by[inside[-1]] if inside else None
+
+
+def _pair_culprit(exc: RangeError, cfg: Config, set_by: dict[str, str], simulating: bool) -> str | None:
+    """The key set elsewhere than ``exc.key`` whose value breaks the rule ``exc`` reports, or None.
+
+    A key is tried by putting it back at its default: if the config then holds, or fails another rule, the
+    rule ``exc`` reports is one between the two. The keys set last are tried first. Only asked when the
+    user did not set ``exc.key`` on the command line (its default, or the file's value against a --set)."""
+    own = _source_of(exc.key, set_by)
+    default = Config()
+    for key in reversed(list(set_by)):
+        if set_by[key] == own or key == exc.key or key.startswith(exc.key + ".") or exc.key.startswith(key + "."):
+            continue
+        trial = copy.deepcopy(cfg)
+        parent, _, name = key.rpartition(".")
+        setattr(_value_at(trial, parent) if parent else trial, name, copy.deepcopy(_value_at(default, key)))
+        try:
+            _validate(trial, simulating)
+        except RangeError as again:
+            if again.key == exc.key and str(again) == str(exc):
+                continue  # the same error without it: not this key
+        return key
+    return None
+
+
+def _of_the_key_set(exc: RangeError, cfg: Config, path, set_by: dict[str, str], simulating: bool) -> RangeError:
+    """``exc`` naming the key the user set when its rule is one between two keys and the user set the other:
+    the rule's own words (``RangeError.other``), else both keys and both values before ``exc``'s message."""
+    own = _source_of(exc.key, set_by)
+    if own is not None and own != "file":
+        return exc  # the user set this key on the command line: the message names it already
+    if exc.other is not None and exc.other[0] in set_by and set_by[exc.other[0]] != own:
+        return RangeError(exc.other[1], exc.other[0], other=(exc.key, str(exc)))  # its words name both values
+    culprit = _pair_culprit(exc, cfg, set_by, simulating)
+    if culprit is None:
+        return exc
+    whose = "its default" if own is None else f"from {path}"
+    value = _value_at(cfg, exc.key)
+    held = f"{_plain(value)!r}, {whose}" if not dataclasses.is_dataclass(value) else whose
+    message = f"config key '{culprit}' {_plain(_value_at(cfg, culprit))!r} conflicts with '{exc.key}' ({held}): "
+    return RangeError(message + str(_with_value(exc, cfg)), culprit, other=(exc.key, str(exc)))
+
+
+def _plain(value: typing.Any) -> typing.Any:
+    """A config value as the user wrote it: a tuple as a list."""
+    return [_plain(v) for v in value] if isinstance(value, (list, tuple)) else value
 
 
 def _with_value(exc: RangeError, cfg: Config) -> RangeError:
@@ -908,9 +982,7 @@ def _attributed(
 ) -> ConfigError:
     """``exc`` saying where its value came from: ``PATH: ...`` when the config file set the key (or, for a
     key left at its default, when the file alone is out of range), ``... (from --set K=V)`` for an override.
-    A rule between two keys names the one the user set (``RangeError.other``)."""
-    if exc.other is not None and exc.key not in set_by and exc.other[0] in set_by:
-        exc = RangeError(exc.other[1], exc.other[0])
+    A rule between two keys names the one the user set (``_of_the_key_set``, before)."""
     source = set_by.get(exc.key)
     if source is None:  # "sim.camera" names a section: the last of its keys that was set
         inside = [k for k in set_by if k.startswith(exc.key + ".")]

@@ -3395,7 +3395,9 @@ def test_a_bad_value_is_one_line_naming_its_key_and_where_it_came_from(tmp_path,
 def test_a_default_the_file_puts_out_of_range_names_the_file(tmp_path):
     f = tmp_path / "coarse.yaml"
     f.write_text("grid: {resolution_m: 0.5}\n")  # the cues' 0.5 m windows now span one cell
-    with pytest.raises(ConfigError, match=rf"^{re.escape(str(f))}: config key 'cues.flatness_window_m'"):
+    # named after the key the file set, with the default it breaks (the fourth pass: a rule between two keys)
+    want = rf"^{re.escape(str(f))}: config key 'grid.resolution_m' 0.5 conflicts with 'cues.flatness_window_m' "
+    with pytest.raises(ConfigError, match=want):
         load_config(f)
     assert load_config(f, ["cues.flatness_window_m=1", "cues.slope_window_m=1"]).grid.resolution_m == 0.5
 

@@ -19,32 +19,36 @@ SAMPLE = ROOT / "sample_clouds" / "floor_boxes_tum"
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))
 
 #: ``python -m evland3d`` after one marker line: what runpy does (the package imported, ``__main__``'s code
-#: read, then run as ``__main__``), the marker written just before the code runs. The interpreter's own
-#: start-up (site, the .pth files, runpy) is over when it is read: each delay counts from evland3d's first line
+#: read, then run as ``__main__``). The stop signals are blocked from before the marker to the entry point's
+#: ``import signal`` (its third statement, once the signals are held): a signal sent while the interpreter or
+#: this harness still runs (a loaded machine can leave the child there for milliseconds) arrives at the
+#: entry point's start, so each delay counts from evland3d's first line, never from before it
 HARNESS = """
-import builtins, importlib.util, os, sys
+import builtins, importlib.util, os, signal, sys
+STOPS = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
 stop_at, signum = os.environ.get("STOP_AT"), int(os.environ.get("STOP_SIGNUM", "0"))
-if stop_at:  # the signal sent as the module STOP_AT is first imported: a moment of the start-up, exactly
-    real_import = builtins.__import__
-    def __import__(name, *args, **kwargs):
-        global stop_at
-        if name == stop_at:
-            stop_at = None
-            os.kill(os.getpid(), signum)
-        return real_import(name, *args, **kwargs)
-    builtins.__import__ = __import__
+real_import = builtins.__import__
+def __import__(name, *args, **kwargs):
+    global stop_at
+    if name == "signal" and STOPS & signal.pthread_sigmask(signal.SIG_BLOCK, []):
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, STOPS)
+    if stop_at and name == stop_at:  # the signal sent as the module STOP_AT is first imported, exactly
+        stop_at = None
+        os.kill(os.getpid(), signum)
+    return real_import(name, *args, **kwargs)
+builtins.__import__ = __import__
 spec = importlib.util.find_spec("evland3d.__main__")
 code = spec.loader.get_code(spec.name)
 sys.argv[0] = spec.origin
 run_globals = dict(__name__="__main__", __file__=spec.origin, __spec__=spec, __loader__=spec.loader,
                    __package__="evland3d", __builtins__=builtins)
+signal.pthread_sigmask(signal.SIG_BLOCK, STOPS)
 sys.stderr.write("READY\\n"); sys.stderr.flush()
 exec(code, run_globals)
 """
 #: seconds after the marker: the entry point and the handlers' install (0-10 ms), the imports of the
 #: command line, numpy, Open3D (to ~0.5 s), the parser's build, the config's load, the first frames.
-#: 0 is no delay the test can time: the signal would come before the marker's own line is done
-DELAYS_S = (0.002, 0.004, 0.007, 0.01, 0.02, 0.035, 0.05, 0.08, 0.12, 0.17, 0.25, 0.35, 0.5, 0.7, 1.0, 1.5)
+DELAYS_S = (0.0, 0.002, 0.004, 0.007, 0.01, 0.02, 0.035, 0.05, 0.08, 0.12, 0.17, 0.25, 0.35, 0.5, 0.7, 1.0, 1.5)
 STOPS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 #: modules whose first import is a moment of the start-up: the entry point's own (the signals held, not yet
 #: handled), the command line's, the libraries', the parser's, the config's, the reader's

@@ -29,12 +29,10 @@ def pose_problem(T) -> str | None:
     if np.max(np.abs(t)) >= MAX_COORD_M:
         return f"pose translation {np.round(t, 3).tolist()} is beyond {MAX_COORD_M:g} m"
     R = T[:3, :3]
-    if (
-        np.max(np.abs(R)) > 1.0 + ORTHONORMAL_TOL
-        or np.max(np.abs(R.T @ R - np.eye(3))) > ORTHONORMAL_TOL
-        or abs(np.linalg.det(R) - 1.0) > ORTHONORMAL_TOL
-    ):
+    if np.max(np.abs(R)) > 1.0 + ORTHONORMAL_TOL or np.max(np.abs(R.T @ R - np.eye(3))) > ORTHONORMAL_TOL:
         return "pose rotation is not orthonormal (not a rotation matrix)"
+    if abs(np.linalg.det(R) - 1.0) > ORTHONORMAL_TOL:  # orthonormal, so det is +-1: -1 mirrors the camera
+        return "pose rotation is a reflection (determinant -1), not a rotation"
     if not np.allclose(T[3], (0.0, 0.0, 0.0, 1.0)):
         return f"pose last row is {T[3].tolist()}, expected [0, 0, 0, 1]"
     return None
