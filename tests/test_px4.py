@@ -80,8 +80,10 @@ def test_no_offboard_request_before_the_stream_runs(rig):
     assert r.run_until(lambda: r.link.in_guided, 3.0)
     ((t_cmd, cmd),) = r.set_mode_cmds()
     assert (cmd.param2, cmd.param3) == (6, 0)  # OFFBOARD as main/sub mode (Commander.cpp)
-    stream = r.times("SET_POSITION_TARGET_LOCAL_NED", since=t_req)
+    # the zero-velocity stream is offered from the first HEARTBEAT of the armed vehicle (``_offer_stream``)
+    stream = r.times("SET_POSITION_TARGET_LOCAL_NED")
     before = [t for t in stream if t < t_cmd]
+    assert before[0] < t_req
     assert before and t_cmd - before[0] >= r.link.offboard_warmup_s - 1e-9
     assert len(before) / (t_cmd - before[0]) > 2.0  # PX4 wants > 2 Hz before the switch
     assert max_gap(before) < 0.5
@@ -90,6 +92,7 @@ def test_no_offboard_request_before_the_stream_runs(rig):
 
 def test_sim_px4_refuses_offboard_without_a_stream(rig):
     r = rig()
+    r.link_polled = False  # no companion: nothing feeds the offboard signal
     r.run(0.5)
     gcs_set_mode(r, "OFFBOARD")
     out = r.ap.outgoing(r.t)
@@ -191,6 +194,7 @@ def test_body_velocity_moves_the_px4_vehicle_along_its_heading(rig, yaw_rad):
 
 def test_sim_px4_drops_frames_it_does_not_take(rig):
     r = rig()
+    r.link_polled = False  # no offered stream: the only setpoint PX4 sees is the one below
     r.run(0.5)
     enc = M.MAVLink(None, srcSystem=1, srcComponent=191)
     msg = M.MAVLink_set_position_target_local_ned_message(
@@ -198,8 +202,9 @@ def test_sim_px4_drops_frames_it_does_not_take(rig):
     )
     (decoded,) = M.MAVLink(None).parse_buffer(msg.pack(enc))
     r.ap.handle(decoded, r.t)
-    r.run(0.1)
     assert r.ap.last_offboard_signal_s == -math.inf  # not an offboard signal
+    r.link_polled = True
+    r.run(0.1)
     assert any("coordinate frame 9" in s[2] for s in r.link.statustexts)
 
 

@@ -337,21 +337,20 @@ def _wait(cond, timeout_s, link=None):
 def test_a_free_running_px4_sitl_waits_in_hold_and_hands_the_companion_offboard_once_its_stream_runs(caplog):
     """Was: the free-running PX4 started in OFFBOARD with no stream, failed safe to POSCTL at t=1.02 s before any
     companion could connect, and the companion then waited for ever. PX4 needs the offboard signal before the
-    switch (offboard docs, offboardCheck.cpp): the vehicle waits in Hold and the operator switches once the
-    companion's stream has run a second."""
+    switch (offboard docs, offboardCheck.cpp): the vehicle waits in Hold; the companion's link offers its
+    zero-velocity stream to the armed vehicle on its own (``_offer_stream``: PX4 takes no setpoint outside
+    OFFBOARD), and the operator switches once it has run a second. The link never asks for OFFBOARD here."""
     caplog.set_level(logging.INFO, logger="evland3d.sim.sitl")
     sitl, runner, _ = _sitl_in_thread("px4", lockstep=False, speedup=1.0)
     ap = sitl.world.autopilot
-    # a companion's link that streams and would ask for OFFBOARD itself only after 5 s: the switch is the pilot's
-    link = MavlinkLink(f"udpout:127.0.0.1:{sitl.companion_port}", autopilot="px4", offboard_warmup_s=5.0)
+    link = MavlinkLink(f"udpout:127.0.0.1:{sitl.companion_port}", autopilot="px4")
     try:
-        assert _wait(lambda: sitl.world.now > 1.5, 10.0, link)  # beyond COM_OF_LOSS_T: no failsafe, no stream
-        assert ap.px4_mode == "AUTO.LOITER" and not link.in_guided
-        assert link.autopilot_mode == "AUTO.LOITER"
-        t_stream = sitl.world.now
-        link.request_mode("GUIDED", time.monotonic())  # a companion's setpoint stream (zero velocity) starts
-        assert _wait(lambda: link.in_guided, 4.0, link), ap.px4_mode
-        assert 1.0 < sitl.world.now - t_stream < 4.0  # PX4's "more than a second" of signal first
+        assert _wait(lambda: link.autopilot_mode is not None, 5.0, link)
+        t_first = sitl.world.now
+        assert link.autopilot_mode == "AUTO.LOITER" and not link.in_guided and link.setpoint_stream_active
+        assert _wait(lambda: link.in_guided, 5.0, link), ap.px4_mode
+        assert 1.0 <= sitl.world.now - t_first < 4.0  # PX4's "more than a second" of signal first
+        assert not [c for c in link.sent if c.name == "COMMAND_LONG"]  # the switch was the operator's
         assert _wait(lambda: link.send_velocity_body(np.array([0.2, 0.0, 0.0]), 0.0, time.monotonic()), 2.0, link)
         assert _wait(lambda: sitl.world.vehicle.velocity_world[0] > 0.1, 10.0, link)  # the companion flies it
     finally:
@@ -369,14 +368,15 @@ def test_a_free_running_px4_sitl_says_once_that_it_waits_for_the_companions_stre
     camera = socket.socket()  # a companion's camera that connects (and takes its first frame in its buffer) ...
     camera.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
     camera.connect(("127.0.0.1", sitl.camera_port))
-    link = MavlinkLink(f"udpout:127.0.0.1:{sitl.companion_port}", autopilot="px4")
-    try:  # ... and a link that never streams setpoints
-        assert _wait(lambda: sitl.world.now > 14.0, 20.0, link)
+    try:  # ... and no MAVLink companion at all: nothing streams setpoints
+        deadline = time.monotonic() + 20.0
+        while sitl.world.now <= 14.0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert sitl.world.now > 14.0
     finally:
         sitl.stop()
         runner.join(timeout=10)
         camera.close()
-        link.close()
     waits = [r for r in caplog.records if "waits in Hold" in r.getMessage()]
     assert len(waits) == 1 and waits[0].levelno == logging.WARNING
     assert sitl.world.autopilot.px4_mode == "AUTO.LOITER"

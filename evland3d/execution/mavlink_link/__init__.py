@@ -64,7 +64,9 @@ PX4 (docs/execution.md has the table of PX4 behaviour and its sources):
   ``setpoint_repeat_s`` and the vehicle is in OFFBOARD) or a zero velocity (hold).
   The OFFBOARD request itself goes out only once that stream has run for
   ``offboard_warmup_s``; until then ``request_mode`` queues it. The stream also
-  starts whenever the HEARTBEAT reports OFFBOARD. It pauses
+  starts whenever the HEARTBEAT reports OFFBOARD, and is offered (zero velocity)
+  to an armed vehicle until it has first been in OFFBOARD, so that the pilot can
+  switch to OFFBOARD at all (PX4 uses no setpoint outside OFFBOARD). It pauses
   while the link is down (then PX4's own offboard-loss failsafe, COM_OBL_RC_ACT,
   has the vehicle). The caller must ``poll`` at least every ``keepalive_s`` (the onboard
   loop does, a stalled camera included: ``execution.frame_wait``).

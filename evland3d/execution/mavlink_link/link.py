@@ -176,6 +176,8 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self._last_setpoint_s: float | None = None
         self._last_caller_setpoint: tuple[float, np.ndarray, float] | None = None  # (t, v_ned, yaw_rate)
         self._offboard_pending = False
+        #: the vehicle has been in OFFBOARD under this link (after that a mode change hands back)
+        self._had_offboard = False
 
     def _init_logs(self, sent_maxlen: int) -> None:
         """The records of what was sent, refused and received, and the traffic counters: empty."""
@@ -407,7 +409,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self.base_mode = int(msg.base_mode)
         self._check_dialect(int(msg.autopilot))
         if was_armed and not self.armed and self._stream_on:
-            self._stop_stream("the autopilot disarmed")
+            self._stop_stream("the autopilot disarmed", expected=True)  # after touchdown: the normal end
         px4 = msg.autopilot == mavlink2.MAV_AUTOPILOT_PX4
         if not self.base_mode & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             native = "UNKNOWN"
@@ -427,8 +429,12 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
                 self._on_px4_mode_change(native)
         self._native_mode = native
         self._mode = name
-        if px4 and native == Px4Mode.OFFBOARD and not self._stream_on:
-            self._start_stream(now_s)  # in OFFBOARD the companion has control: keep PX4's stream alive
+        if px4 and native == Px4Mode.OFFBOARD:
+            self._had_offboard = True
+            if not self._stream_on:
+                self._start_stream(now_s)  # in OFFBOARD the companion has control: keep PX4's stream alive
+        elif px4 and self.armed and not self._had_offboard and not self._stream_on and not self._closed:
+            self._offer_stream(now_s)
         return True
 
     def _check_dialect(self, autopilot: int) -> None:

@@ -46,6 +46,20 @@ class Px4Dialect:
                 level=logging.INFO,
             )
 
+    def _offer_stream(self, now: float) -> None:
+        """Before PX4 has ever been in OFFBOARD under this link, an armed vehicle gets the zero-velocity
+        stream: PX4 takes no setpoint outside OFFBOARD ("only publish setpoint once in OFFBOARD",
+        mavlink_receiver.cpp), but without the offboard signal it refuses the pilot's switch to OFFBOARD
+        (offboardCheck.cpp). So the pilot can hand the vehicle to the companion, as GUIDED on ArduPilot."""
+        self._start_stream(now)
+        self._warn(
+            "PX4 stream offered",
+            "PX4: the vehicle is in %s: zero-velocity setpoints offered, so the pilot can switch to OFFBOARD",
+            self._native_mode,
+            level=logging.INFO,
+            every_s=None,
+        )
+
     def _stop_stream(self, why: str, expected: bool = False) -> None:
         if self._stream_on or self._offboard_pending:
             level = logging.INFO if expected else logging.WARNING
@@ -100,6 +114,8 @@ class Px4Dialect:
         if native == Px4Mode.OFFBOARD:
             self._offboard_pending = False
             return
+        if not self._had_offboard and not self._offboard_pending:
+            return  # the offered stream (``_offer_stream``): no control yet, nothing to hand back
         if native != self._requested_native and (self._stream_on or self._offboard_pending):
             self._stop_stream(f"autopilot switched to {native} (not requested): control handed back")
 
