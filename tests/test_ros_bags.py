@@ -201,17 +201,17 @@ def _ros2_bag(path: Path, topics: dict, storage=StoragePlugin.SQLITE3) -> Path:
     return path
 
 
-def _header(t):
+def _header(t, frame="cam"):
     sec, nsec = divmod(int(round(t * 1e9)), 10**9)
     return TS2.types["std_msgs/msg/Header"](
-        stamp=TS2.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec), frame_id="cam"
+        stamp=TS2.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec), frame_id=frame
     )
 
 
-def _depth_image(t, px: np.ndarray, encoding="16UC1"):
+def _depth_image(t, px: np.ndarray, encoding="16UC1", frame="cam"):
     data = np.ascontiguousarray(px).view(np.uint8).reshape(-1)
     return TS2.types["sensor_msgs/msg/Image"](
-        header=_header(t),
+        header=_header(t, frame),
         height=px.shape[0],
         width=px.shape[1],
         encoding=encoding,
@@ -221,15 +221,15 @@ def _depth_image(t, px: np.ndarray, encoding="16UC1"):
     )
 
 
-def _info(t, w=8, h=6):
+def _info(t, w=8, h=6, frame="cam", fx=10.0):
     roi = TS2.types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
     return TS2.types["sensor_msgs/msg/CameraInfo"](
-        header=_header(t),
+        header=_header(t, frame),
         height=h,
         width=w,
         distortion_model="plumb_bob",
         d=np.zeros(5),
-        k=np.array([10.0, 0, 4, 0, 10.0, 3, 0, 0, 1]),
+        k=np.array([fx, 0, 4, 0, fx, 3, 0, 0, 1]),
         r=np.eye(3).ravel(),
         p=np.zeros(12),
         binning_x=0,
@@ -374,3 +374,171 @@ def test_cli_process_of_a_bag_without_depth_exits_2_with_one_line(containers, ca
         "16UC1 or 32FC1, or a compressedDepth png CompressedImage); its topics: /parameter_events, "
         "/rosout, /topic"
     ]
+
+
+# --------------------------------------------------------------------------- #
+# Frames that must be linked: another camera's CameraInfo, a pose source or an
+# IMU that no tf links to the depth camera; a metadata.yaml too large to parse
+# --------------------------------------------------------------------------- #
+
+DEPTH_T, INFO_T, COLOR_INFO_T = "/camera/depth/image_rect_raw", "/camera/depth/camera_info", "/camera/color/camera_info"
+ALIGNED_T = "/camera/aligned_depth_to_color/image_raw"
+D_FRAME, C_FRAME = "camera_depth_optical_frame", "camera_color_optical_frame"
+K_TINY = CameraIntrinsics(16, 12, 20.0, 20.0, 8.0, 6.0)
+
+
+def _camera_bag(path: Path, depth_topic: str, depth_frame: str, infos: dict[str, str]) -> Path:
+    """One depth image in ``depth_frame``; ``infos``: {CameraInfo topic: its frame_id}, fx 12 (the default 10)."""
+    topics = {depth_topic: (IMG, [(1.0, _depth_image(1.0, PX, frame=depth_frame))])}
+    topics.update({t: (INFO, [(1.0, _info(1.0, frame=f, fx=12.0))]) for t, f in infos.items()})
+    return _ros2_bag(path, topics)
+
+
+@pytest.mark.parametrize(
+    "depth_topic, infos",
+    [
+        (DEPTH_T, {COLOR_INFO_T: C_FRAME}),  # the only CameraInfo is the colour camera's (was used, the site moved)
+        (DEPTH_T, {INFO_T: C_FRAME}),  # the depth image's sibling topic holds the colour camera's model
+        (DEPTH_T, {INFO_T: C_FRAME, COLOR_INFO_T: C_FRAME}),
+        ("/cam/depth", {"/cam/info": "/" + C_FRAME}),  # a ROS 1 frame_id with its leading '/'
+    ],
+)
+def test_a_camera_info_of_another_frame_is_refused_naming_both_frames(tmp_path, depth_topic, infos):
+    path = _camera_bag(tmp_path / "b", depth_topic, D_FRAME, infos)
+    with pytest.raises(SourceError) as err:
+        open_source(str(path))
+    text = str(err.value)
+    assert text.startswith(f"{path}: the CameraInfo on /") and "\n" not in text, text
+    assert f"of frame '{C_FRAME}', the depth image on {depth_topic} of frame '{D_FRAME}'" in text
+    assert "io.info_topic" in text
+
+
+@pytest.mark.parametrize(
+    "depth_topic, depth_frame, infos, chosen",
+    [
+        (DEPTH_T, D_FRAME, {INFO_T: D_FRAME, COLOR_INFO_T: C_FRAME}, INFO_T),  # realsense-ros: the sibling
+        (ALIGNED_T, C_FRAME, {INFO_T: D_FRAME, COLOR_INFO_T: C_FRAME}, COLOR_INFO_T),  # aligned: its frame's
+        ("/cam/depth", "/" + D_FRAME, {"/cam/info": D_FRAME}, "/cam/info"),  # the leading '/' is the same frame
+        (DEPTH_T, "", {COLOR_INFO_T: C_FRAME}, COLOR_INFO_T),  # nothing to compare: the only one, as before
+        (DEPTH_T, D_FRAME, {COLOR_INFO_T: ""}, COLOR_INFO_T),
+    ],
+)
+def test_the_camera_info_of_the_depth_images_frame_is_taken(tmp_path, depth_topic, depth_frame, infos, chosen):
+    path = _camera_bag(tmp_path / "b", depth_topic, depth_frame, infos)
+    with open_source(str(path)) as r:
+        assert r.topics.info == chosen and r.read(0).intrinsics.fx == 12.0
+
+
+def test_a_camera_info_of_another_frame_named_by_io_info_topic_is_used_with_one_warning(tmp_path, caplog):
+    path = _camera_bag(tmp_path / "b", DEPTH_T, D_FRAME, {COLOR_INFO_T: C_FRAME})
+    with caplog.at_level("WARNING"), RosBagReader(str(path), info_topic=COLOR_INFO_T) as r:
+        assert r.read(0).intrinsics.fx == 12.0
+    warned = [rec.getMessage() for rec in caplog.records if rec.levelname == "WARNING"]
+    assert len(warned) == 1 and C_FRAME in warned[0] and D_FRAME in warned[0], warned
+
+
+def _no_static(self, t_ns):
+    self._wrote_static = True  # the recorder writes no /tf_static
+
+
+def _recorded(tmp_path: Path, fmt: str = "mcap", pose: str = "odometry") -> Path:
+    """Three frames written by the repo's recorder (realsense-ros names, IMU, poses as ``pose``)."""
+    from evland3d.sim.depth_camera import look_down_pose
+
+    path = tmp_path / ("rec.bag" if fmt == "ros1" else f"rec_{fmt}")
+    with RosBagRecorder(path, K_TINY, fmt=fmt, pose=pose) as rec:
+        for i in range(3):
+            depth = np.full((12, 16), 2.0, np.float32)
+            rec.add(1.0 + 0.1 * i, depth, None, look_down_pose(0.1 * i, 0.0, 2.0), np.array([0.0, 0.0, -9.81]))
+    return path
+
+
+@pytest.mark.parametrize(
+    "fmt, pose, source, named",
+    [
+        ("mcap", "tf", "/tf", False),
+        ("ros1", "tf", "/tf", False),
+        ("mcap", "tf", "/tf", True),  # io.pose_topic=/tf
+        ("sqlite3", "odometry", "/odom", False),
+    ],
+)
+def test_a_pose_source_that_no_tf_links_to_the_camera_is_one_refusal_naming_the_link(
+    tmp_path, monkeypatch, fmt, pose, source, named
+):
+    """/tf odom -> base_link without /tf_static to the camera: the poses were dropped without a word (**fixed**);
+    /odom in the same state was refused already: one rule, one message, for both."""
+    monkeypatch.setattr(RosBagRecorder, "_write_static", _no_static)
+    path = _recorded(tmp_path, fmt, pose)
+    with pytest.raises(SourceError) as err:
+        RosBagReader(str(path), pose_topic=source if named else None)
+    assert str(err.value) == (
+        f"{path}: {source} gives the pose of 'base_link' in 'odom', but no tf links 'base_link' to the depth "
+        f"camera frame '{D_FRAME}': its poses cannot be used (/tf_static not recorded?)"
+    )
+
+
+def _tf(t: float, parent: str, child: str, x: float):
+    T = TS2.types
+    tr = T["geometry_msgs/msg/Transform"](
+        translation=T["geometry_msgs/msg/Vector3"](x=x, y=0.0, z=0.0),
+        rotation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+    )
+    stamped = T["geometry_msgs/msg/TransformStamped"](header=_header(t, parent), child_frame_id=child, transform=tr)
+    return T["tf2_msgs/msg/TFMessage"](transforms=[stamped])
+
+
+def test_pose_sources_that_need_no_link_or_move_no_ancestor_of_the_camera_are_not_refused(tmp_path, monkeypatch):
+    # a PoseStamped is the camera frame's own pose: no tf needed
+    monkeypatch.setattr(RosBagRecorder, "_write_static", _no_static)
+    with open_source(str(_recorded(tmp_path, "mcap", "pose"))) as r:
+        assert r.describe()["has_poses"] and r.read(2).T_world_cam is not None
+    # /tf moves a wheel of the camera's own tree, off the camera's chain: no pose source, no poses, as before
+    tf_t = "tf2_msgs/msg/TFMessage"
+    path = _ros2_bag(
+        tmp_path / "wheel",
+        {
+            "/d/image_raw": (IMG, [(1.0, _depth_image(1.0, PX))]),
+            "/d/camera_info": (INFO, [(1.0, _info(1.0))]),
+            "/tf_static": (tf_t, [(1.0, _tf(1.0, "base_link", "cam", 0.1))]),
+            "/tf": (tf_t, [(1.0 + 0.1 * k, _tf(1.0 + 0.1 * k, "base_link", "wheel", 0.1 * k)) for k in range(3)]),
+        },
+    )
+    with open_source(str(path)) as r:
+        assert not r.describe()["has_poses"] and r.read(0).T_world_cam is None
+
+
+@pytest.mark.parametrize(
+    "static, imu_frame, warned", [(False, "imu", True), (True, "imu", False), (False, "cam", False)]
+)
+def test_an_imu_that_no_tf_links_to_the_camera_is_one_warning_naming_both_frames(
+    tmp_path, monkeypatch, caplog, static, imu_frame, warned
+):
+    """The IMU's axes taken as the camera's (a tilted IMU: gravity wrong) was said at INFO only (**fixed**)."""
+    from evland3d.io import rosbag_writer
+
+    if not static:
+        monkeypatch.setattr(RosBagRecorder, "_write_static", _no_static)
+    frame = rosbag_writer.IMU_FRAME if imu_frame == "imu" else rosbag_writer.CAMERA_FRAME
+    monkeypatch.setattr(rosbag_writer, "IMU_FRAME", frame)
+    path = _recorded(tmp_path, "mcap", "pose")
+    with caplog.at_level("WARNING"), open_source(str(path)) as r:
+        for i in range(len(r)):
+            assert r.read(i).accel_cam is not None
+    got = [rec.getMessage() for rec in caplog.records if rec.levelname == "WARNING"]
+    if warned:
+        assert len(got) == 1 and f"'{frame}' (/camera/imu)" in got[0] and f"'{D_FRAME}'" in got[0], got
+        assert "assumed to be the camera's" in got[0]
+    else:
+        assert got == []
+
+
+def test_a_metadata_yaml_over_the_metadata_bound_is_refused_in_one_line_before_it_is_parsed(tmp_path):
+    """A 20 MB comment took 31 s to parse, 200 MB over 40 s (**fixed**): the bound of camera.json and configs."""
+    from evland3d.io.common import MAX_METADATA_BYTES
+
+    path = _recorded(tmp_path)
+    with open(path / "metadata.yaml", "a") as f:
+        f.write("#" + "a" * MAX_METADATA_BYTES + "\n")
+    with pytest.raises(SourceError) as err:
+        open_source(str(path))
+    assert str(err.value) == f"{path / 'metadata.yaml'}: larger than 1 MiB, not a metadata file"

@@ -37,7 +37,9 @@ COLOR_MAX_DT_S = 0.05
 IMU_WINDOW_S = 0.05
 #: largest metadata file read (depth.txt of a 24 h recording at 30 Hz is ~90 MB; camera.json a few hundred bytes)
 MAX_TEXT_BYTES = 256 << 20
-MAX_JSON_BYTES = 1 << 20
+#: largest small metadata file read (camera.json, a ROS 2 bag's metadata.yaml: a few KiB; a config file has
+#: the same bound, ``config.MAX_CONFIG_BYTES``); parsing megabytes of JSON or YAML would take seconds to minutes
+MAX_METADATA_BYTES = 1 << 20
 #: largest image file read (a 16-bit 4096 x 4096 PNG stored uncompressed is 32 MiB)
 MAX_IMAGE_BYTES = 128 << 20
 
@@ -278,7 +280,7 @@ def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
     the zeros and the one belong raise SourceError naming the file.
     """
     try:
-        data = inputs.loads_json(read_text_bounded(path, MAX_JSON_BYTES))
+        data = inputs.loads_json(read_text_bounded(path, MAX_METADATA_BYTES))
     except inputs.DuplicateKey as exc:
         raise SourceError(f"{path}: {exc} (which one is the camera's?)") from None
     except (ValueError, RecursionError) as exc:  # JSONDecodeError, an integer over 4300 digits, deep nesting

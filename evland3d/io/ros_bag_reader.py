@@ -12,18 +12,23 @@ plugin) and a flight stack publish:
   depth for 32FC1). Lossy formats (JPEG) and RVL are refused.
 - ``sensor_msgs/CameraInfo``: K of the depth image (the distortion model and
   coefficients are reported; non-zero coefficients are not undone, as for the
-  librealsense reader: depth drivers publish rectified depth).
+  librealsense reader: depth drivers publish rectified depth). One of another
+  ``header.frame_id`` than the depth image's is another camera's model: refused
+  (one warning when ``io.info_topic`` names it).
 - ``sensor_msgs/Image`` colour (rgb8, bgr8, ...), when present and asked for.
 - ``sensor_msgs/Imu``: ``linear_acceleration`` (specific force, REP 145: +9.81
   along up when still), rotated into the depth image's frame by ``/tf_static``
-  when the bag links the two frames, else taken in the camera's axes.
+  when the bag links the two frames, else taken in the camera's axes (a WARNING
+  naming both frames when they differ).
 - poses: ``nav_msgs/Odometry`` (the pose of ``child_frame_id`` in
   ``header.frame_id``, composed with the ``/tf`` chain from ``child_frame_id``
   to the depth image's frame), ``geometry_msgs/PoseStamped`` (taken as the pose
   of the depth image's frame in ``header.frame_id``), or the ``/tf`` chain from
   the root of the tree to the depth image's frame (when that chain has a
-  moving link). The world frame is the ROS world frame (REP 103/105: ENU,
-  +z up), as evland3d's world.
+  moving link). A pose source no tf links to the camera frame (Odometry's
+  ``child_frame_id``, a moving /tf tree the camera is not in) is one
+  SourceError naming the missing link. The world frame is the ROS world frame
+  (REP 103/105: ENU, +z up), as evland3d's world.
 
 Topics are found from their types (``find_topics``); ``io.depth_topic``,
 ``io.info_topic``, ``io.imu_topic`` and ``io.pose_topic`` name them explicitly
@@ -60,6 +65,7 @@ from evland3d.io.ros_messages import (
     camera_intrinsics,
     decode_depth_message,
     distortion_of,
+    header_frame,
     projection_problem,
     stamp_seconds,
     to_rgb,
@@ -114,7 +120,7 @@ class RosBagReader(Reader):
         bag = self._bag
         self.topics = find_topics(bag, depth_topic, info_topic, imu_topic, pose_topic)
         self._setup_depth()
-        self._setup_camera_info()
+        self._setup_camera_info(given=bool(info_topic))
         tf = (
             TfTree(bag, self._depth_times.clock)
             if bag.topics.get("/tf_static") == TF or bag.topics.get("/tf") == TF
@@ -146,24 +152,41 @@ class RosBagReader(Reader):
         self._depth_kind = depth_kind(bag, self.topics.depth)
         self._depth_times = StreamTimes.of(self._depth_entries, bag.header_stamps(self.topics.depth))
         first = bag.first(self.topics.depth)
-        self.camera_frame = str(first.header.frame_id).lstrip("/") if first is not None else ""
+        self.camera_frame = header_frame(first)
 
-    def _setup_camera_info(self) -> None:
-        """The usable CameraInfo messages (intrinsics, distortion) and their association to the depth frames."""
+    def _setup_camera_info(self, given: bool) -> None:
+        """The usable CameraInfo messages (intrinsics, distortion) and their association to the depth frames.
+
+        A CameraInfo of another frame than the depth image's is another camera's model (the colour
+        camera's, typically): a SourceError naming both frames, or (``given``: ``io.info_topic`` names
+        the topic) one warning. An empty frame_id on either side cannot be compared and is accepted."""
         bag = self._bag
         entries, infos = bag.messages(self.topics.info, warn=False)
         total = len(bag.entries[self.topics.info])
         problems = ["undecodable"] * (total - len(entries))
         self._intrinsics, self._distortion, keep = [], [], []
-        first_usable = None
+        first_usable, frames = None, set()
         for entry, msg in zip(entries, infos):
             try:
                 self._intrinsics.append(camera_intrinsics(msg))
                 self._distortion.append(distortion_of(msg))
                 keep.append(entry)
+                frames.add(header_frame(msg))
                 first_usable = msg if first_usable is None else first_usable
             except ValueError as exc:
                 problems.append(one_line(exc))
+        other = sorted(f for f in frames if f and self.camera_frame and f != self.camera_frame)
+        if other:
+            what = (
+                f"{self.path}: the CameraInfo on {self.topics.info} is of frame {other[0]!r}, the depth image "
+                f"on {self.topics.depth} of frame {self.camera_frame!r}: another camera's model"
+            )
+            if not given:
+                raise SourceError(
+                    what + " (record the depth image's CameraInfo, or name this topic with "
+                    "--set io.info_topic=TOPIC to use it anyway)"
+                )
+            log.warning("%s; used, as io.info_topic names it", what)
         # one line for all of them: a bag holds a CameraInfo per frame, each as bad as the last
         why = next((p for p in problems if p != "undecodable"), "undecodable")
         if not keep:
@@ -217,17 +240,19 @@ class RosBagReader(Reader):
                 self._imu_sync = associate(
                     self._depth_times, StreamTimes.of(entries, _stamps_of(msgs, entries, entries)), "IMU", self.path
                 )
-                imu_frame = str(msgs[0].header.frame_id).lstrip("/")
+                imu_frame = header_frame(msgs[0])
                 T = (
                     tf.lookup(self.camera_frame, imu_frame, 0.0, np.inf)
                     if tf and imu_frame != self.camera_frame
                     else (np.eye(4) if imu_frame == self.camera_frame else None)
                 )
-                if T is None:
-                    log.info(
-                        "%s: no tf from the IMU frame %r to the camera frame %r; IMU axes taken as the camera's",
+                if T is None:  # another frame, nothing links it: an IMU mounted rotated gives a wrong gravity
+                    log.warning(
+                        "%s: no tf links the IMU frame %r (%s) to the depth camera frame %r; the IMU's axes are "
+                        "assumed to be the camera's (a wrong gravity if it is mounted rotated: record /tf_static)",
                         self.path,
                         imu_frame,
+                        self.topics.imu,
                         self.camera_frame,
                     )
                 else:
@@ -240,15 +265,34 @@ class RosBagReader(Reader):
             chain = tf.chain(self.camera_frame) if tf else [self.camera_frame]
             if tf is not None and tf.moving(chain):
                 self._pose_kind, self.world_frame = "tf", chain[-1]
-            elif pose_topic:
-                raise SourceError(
-                    f"{self.path}: /tf has no moving chain from a world frame to the camera frame "
-                    f"{self.camera_frame!r} (its chain: {' <- '.join(chain)})"
-                )
             else:
+                self._refuse_unlinked_tf(tf, chain)
+                if pose_topic:
+                    raise SourceError(
+                        f"{self.path}: /tf has no moving chain from a world frame to the camera frame "
+                        f"{self.camera_frame!r} (its chain: {' <- '.join(chain)})"
+                    )
                 log.info("%s: /tf does not move the camera frame %r; no poses", self.path, self.camera_frame)
         elif self.topics.pose:
             self._setup_pose_topic(self.topics.pose)
+
+    def _refuse_unlinked_tf(self, tf: TfTree | None, chain: list[str]) -> None:
+        """SourceError when /tf moves a frame in a tree the camera frame is not in (a pose source that
+        cannot reach the camera: /tf_static not recorded), as for an Odometry topic's child frame.
+        Moving links in the camera's own tree (wheels, joints) that are not on its chain give no pose."""
+        if tf is None:
+            return
+        apart = sorted(f for f in tf.dynamic if tf.chain(f)[-1] != chain[-1])
+        if apart:
+            body = max(apart, key=lambda f: len(tf.chain(f)))  # the deepest moving frame: base_link
+            raise self._unlinked("/tf", body, tf.chain(body)[-1])
+
+    def _unlinked(self, source: str, body: str, world: str) -> SourceError:
+        """The one refusal of a pose source whose frame no tf links to the camera frame (/tf, Odometry)."""
+        return SourceError(
+            f"{self.path}: {source} gives the pose of {body!r} in {world!r}, but no tf links {body!r} to the "
+            f"depth camera frame {self.camera_frame!r}: its poses cannot be used (/tf_static not recorded?)"
+        )
 
     def _setup_color(self) -> None:
         """The colour images' association to the depth frames (when ``load_color`` and the bag has them)."""
@@ -275,7 +319,7 @@ class RosBagReader(Reader):
                 pass
         if not keep:
             raise SourceError(f"{self.path}: no usable pose on {topic}")
-        self.world_frame = str(msgs[0].header.frame_id).lstrip("/")
+        self.world_frame = header_frame(msgs[0])
         self._poses = np.asarray(poses)
         self._pose_sync = associate(
             self._depth_times, StreamTimes.of(keep, _stamps_of(msgs, entries, keep)), "poses", self.path
@@ -287,10 +331,7 @@ class RosBagReader(Reader):
                 self._tf is None
                 or self._tf.lookup(body, self.camera_frame, self._depth_times.times_s[0], np.inf) is None
             ):
-                raise SourceError(
-                    f"{self.path}: {topic} gives the pose of {body!r}, but no /tf links it to the "
-                    f"depth camera frame {self.camera_frame!r}"
-                )
+                raise self._unlinked(topic, body, self.world_frame)
         self._pose_kind = bag.topics[topic].rsplit("/", 1)[-1]
 
     # ------------------------------------------------------------------ API

@@ -109,6 +109,12 @@ def transform_matrix(tr) -> np.ndarray:
     return T
 
 
+def header_frame(msg) -> str:
+    """The ``header.frame_id`` of a stamped message, without ROS 1's leading '/'; "" when it has none."""
+    header = getattr(msg, "header", None)
+    return str(getattr(header, "frame_id", "") or "").lstrip("/")
+
+
 def stamp_seconds(stamp) -> float:
     return (int(stamp.sec) * 1_000_000_000 + int(getattr(stamp, "nanosec", getattr(stamp, "nsec", 0)))) / 1e9
 

@@ -17,6 +17,7 @@ from evland3d.io.ros_messages import (
     POSE_STAMPED,
     TF,
     compressed_depth_problem,
+    header_frame,
 )
 from evland3d.io.rosbag import RosBag
 
@@ -124,7 +125,10 @@ def _depth_topic(bag: RosBag, depth_topic: str | None) -> str:
 
 
 def _info_topic(bag: RosBag, depth: str, info_topic: str | None) -> str:
-    """The CameraInfo topic: the one given, else the depth image's image_transport sibling, else the only one."""
+    """The CameraInfo topic: the one given, else the depth image's image_transport sibling
+    (``.../depth/camera_info`` beside ``.../depth/image_rect_raw``), else the only one, else the only one
+    in the depth image's frame. Whether its frame is the depth image's is the reader's check
+    (``RosBagReader._setup_camera_info``)."""
     path, types = bag.path, bag.topics
     base = depth[: -len("/compressedDepth")] if depth.endswith("/compressedDepth") else depth
     sibling = base.rsplit("/", 1)[0] + "/camera_info"
@@ -139,7 +143,9 @@ def _info_topic(bag: RosBag, depth: str, info_topic: str | None) -> str:
             "(the camera model is needed; set io.info_topic if it has another type name)"
         )
     else:
-        info = _pick_one("CameraInfo", "io.info_topic", infos, path, True)
+        frame = header_frame(bag.first(depth))
+        same = [t for t in infos if frame and header_frame(bag.first(t)) == frame] if len(infos) > 1 else []
+        info = same[0] if len(same) == 1 else _pick_one("CameraInfo", "io.info_topic", infos, path, True)
     return info
 
 

@@ -13,6 +13,7 @@ import numpy as np
 
 from evland3d.errors import SourceError
 from evland3d.inputs import file_problem
+from evland3d.io.common import MAX_METADATA_BYTES, read_text_bounded
 from evland3d.io.rosbag.bag import BagEntry, RosBag, import_rosbags, one_line
 
 log = logging.getLogger(__name__)
@@ -47,6 +48,9 @@ class Ros2Bag(RosBag):
                 raise SourceError(f"{self.path}: a folder without metadata.yaml is not a ROS 2 bag")
             for f in [p / "metadata.yaml"] + [f for f in files if f.suffix.lower() in (".db3", ".mcap")]:
                 self._check_file(f)  # rosbags would read a folder's error, or block on a FIFO for ever
+            # rosbags reads and parses metadata.yaml whole, with no bound (200 MB: minutes): bounded first,
+            # SourceError "BAG/metadata.yaml: larger than 1 MiB, not a metadata file"
+            read_text_bounded(p / "metadata.yaml", MAX_METADATA_BYTES)
         self._lock = threading.Lock()
         self._cursors: dict[int, tuple[int, object]] = {}
         self.storage = "mcap" if any(f.suffix.lower() == ".mcap" for f in files) else "sqlite3"
