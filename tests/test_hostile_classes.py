@@ -48,6 +48,7 @@ import signal
 import socket
 import sqlite3
 import stat
+import struct
 import subprocess
 import sys
 import tempfile
@@ -2314,6 +2315,219 @@ def test_an_ascii_pcd_whose_rows_match_is_read(tmp_path, end):
     from evland3d.io.cloud import read_cloud_points
 
     assert len(read_cloud_points(_pcd_ascii(tmp_path / "c.pcd", _XYZ, len(_XYZ), end))) == len(_XYZ)
+
+
+# ------------------------------------------------------ clouds whose header and body disagree (the fourth pass)
+
+_PROMISE_XYZ = np.random.default_rng(14).integers(1, 100, (300, 3)).astype(np.float64)  # exact in every type
+_PCD_TYPES = ["F2", "F4", "F8", "I1", "I2", "I4", "I8", "U1", "U2", "U4", "U8"]
+
+
+def _lzf_literal(data: bytes) -> bytes:
+    """LZF of ``data`` as literal runs only (what a decoder must accept; no PCD writer is needed)."""
+    return b"".join(bytes([len(data[i : i + 32]) - 1]) + data[i : i + 32] for i in range(0, len(data), 32))
+
+
+def _ascii_value(v: float, kind: str) -> str:
+    return f"{v:.6f}" if kind == "F" else str(int(v))  # as wide as a writer's: longer than the binary rows
+
+
+def _promise_pcd(data: str, xyz: str = "F4 F4 F4", count: int = 1, width: str = "", tail: bytes = b"") -> bytes:
+    """A PCD of _PROMISE_XYZ behind a double field, x y z of the TYPE/SIZE ``xyz``; WIDTH/POINTS as ``width``."""
+    kinds = {"F": "f", "I": "i", "U": "u"}
+    fields = [("t", "F8")] + list(zip("xyz", xyz.split()))
+    dtype = np.dtype([(n, f"<{kinds[ts[0]]}{ts[1]}", (count if n in "xyz" else 1,)) for n, ts in fields])
+    rec = np.zeros(len(_PROMISE_XYZ), dtype)
+    for k, n in enumerate("xyz"):
+        rec[n][:, 0] = _PROMISE_XYZ[:, k]
+    width = width or str(len(rec))
+    head = "VERSION 0.7\nFIELDS t x y z\nSIZE " + " ".join(ts[1] for _, ts in fields)
+    head += "\nTYPE " + " ".join(ts[0] for _, ts in fields) + "\nCOUNT 1" + f" {count}" * 3
+    head += f"\nWIDTH {width}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {width}\nDATA {data}\n"
+    if data == "ascii":
+        body = "".join(" ".join(_ascii_value(v, ts[0]) for n, ts in fields for v in r[n].ravel()) + "\n" for r in rec)
+        return head.encode() + body.encode() + tail
+    if data == "binary":
+        return head.encode() + rec.tobytes() + tail
+    soa = b"".join(np.ascontiguousarray(rec[n]).tobytes() for n, _ in fields)  # one field after the other
+    packed = _lzf_literal(soa)
+    return head.encode() + struct.pack("<II", len(packed), len(soa)) + packed + tail
+
+
+def _promise_ply(fmt: str, count: str = "", faces: list[list[int]] | None = None, tail: bytes = b"", comments=0):
+    """A PLY of _PROMISE_XYZ (float x y z), ``faces`` after the vertices; its vertex count written as ``count``."""
+    head = "ply\nformat " + fmt + " 1.0\n" + "comment c\n" * comments
+    head += f"element vertex {count or len(_PROMISE_XYZ)}\nproperty float x\nproperty float y\nproperty float z\n"
+    if faces is not None:
+        head += f"element face {len(faces)}\nproperty list uchar int vertex_indices\n"
+    head += "end_header\n"
+    if fmt == "ascii":
+        body = _ASCII_AS_BINARY.decode()
+        body += "".join(f"{len(f)} " + " ".join(map(str, f)) + "\n" for f in faces or [])
+        return head.encode() + body.encode() + tail
+    body = _PROMISE_XYZ.astype("<f4").tobytes()
+    for f in faces or []:
+        body += bytes([len(f)]) + np.asarray(f, "<i4").tobytes()
+    return head.encode() + body + tail
+
+
+def _pcl_padded(data: bytes, fill: bytes = b"\0") -> bytes:
+    """A binary PCD as PCL before 1.8 wrote it: zeros after the data, to a file of a page (4096) + the data."""
+    return data + fill * (4096 - data.index(b"\n", data.index(b"\nDATA ") + 1) - 1)
+
+
+_ASCII_AS_BINARY = b"".join(f"{x:.6f} {y:.6f} {z:.6f}\n".encode() for x, y, z in _PROMISE_XYZ)
+_TRIS = [[0, 1, 2], [1, 2, 3], [2, 3, 4]]
+_MIXED = [[0, 1, 2], [1, 2, 3, 4], [2, 3, 4]]  # a quad among triangles: no fixed row size
+
+
+# (name, suffix, file bytes, what reading it must give: the points, or an error naming this)
+_PROMISES = [
+    *[
+        (
+            f"pcd {data} {ts}{' z only' if z else ''}{' COUNT 2' if count > 1 else ''}",
+            ".pcd",
+            _promise_pcd(data, f"F4 F4 {ts}" if z else f"{ts} {ts} {ts}", count),
+            # binary_compressed with an 8-byte or half x / y / z: Open3D gives 0, and LZF is not decoded here
+            f"PCD field {'z' if z else 'x'} is TYPE {ts[0]} SIZE {ts[1]} in binary_compressed data"
+            if data == "binary_compressed" and (ts[1] == "8" or ts == "F2")
+            else None,
+        )
+        for data in ("ascii", "binary", "binary_compressed")
+        for ts in _PCD_TYPES
+        for z in (False, True)
+        for count in (1, 2)
+    ],
+    (
+        "pcd F1",
+        ".pcd",
+        _promise_pcd("binary", "U1 U1 U1").replace(b"TYPE F U U U", b"TYPE F F F F"),
+        "TYPE F SIZE 1: no such number",
+    ),
+    *[  # a count with an underscore: int() read 300, Open3D (atoi / stoi) 3
+        (f"{fmt} count 3_00", suffix, build, "'3_00' is not an integer of plain digits 0-9")
+        for fmt, suffix, build in [
+            ("ply ascii", ".ply", _promise_ply("ascii", "3_00")),
+            ("ply binary", ".ply", _promise_ply("binary_little_endian", "3_00")),
+            ("ply binary big endian", ".ply", _promise_ply("binary_big_endian", "3_00")),
+            ("pcd ascii", ".pcd", _promise_pcd("ascii", width="3_00")),
+            ("pcd binary", ".pcd", _promise_pcd("binary", width="3_00")),
+            ("pcd binary_compressed", ".pcd", _promise_pcd("binary_compressed", width="3_00")),
+        ]
+    ],
+    ("ply count +300", ".ply", _promise_ply("ascii", "+300"), "'+300' is not an integer of plain digits"),
+    # a body whose size is not the header's: ascii rows under a binary header, bytes after it, more rows
+    (
+        "ply binary header over ascii rows",
+        ".ply",
+        _promise_ply("binary_little_endian").split(b"end_header\n")[0] + b"end_header\n" + _ASCII_AS_BINARY,
+        f"which take 3600 bytes, but the file holds {len(_ASCII_AS_BINARY)} after the header",
+    ),
+    (
+        "pcd binary header over ascii rows",
+        ".pcd",
+        _promise_pcd("ascii").replace(b"DATA ascii", b"DATA binary"),
+        "which take 6000 bytes (binary), but the file holds 11",
+    ),
+    (
+        "ply binary 1000 bytes appended",
+        ".ply",
+        _promise_ply("binary_little_endian", tail=bytes(1000)),
+        "which take 3600 bytes, but the file holds 4600 after the header (not what the header says)",
+    ),
+    (
+        "ply binary big endian 1 byte appended",
+        ".ply",
+        _promise_ply("binary_big_endian", tail=b"\n"),
+        "which take 3600 bytes, but the file holds 3601",
+    ),
+    ("ply binary faces after the vertices", ".ply", _promise_ply("binary_little_endian", faces=_TRIS), None),
+    (
+        "ply binary faces, bytes appended",
+        ".ply",
+        _promise_ply("binary_little_endian", faces=_TRIS, tail=bytes(7)),
+        "which take 3639 bytes, but the file holds 3646",
+    ),
+    ("ply binary faces of 3 and 4", ".ply", _promise_ply("binary_little_endian", faces=_MIXED), None),
+    (
+        "ply binary faces of 3 and 4, bytes appended",
+        ".ply",
+        _promise_ply("binary_little_endian", faces=_MIXED, tail=bytes(4)),
+        "which take 3643 bytes, but the file holds 3647",
+    ),
+    (
+        "ply binary faces, the last cut",
+        ".ply",
+        _promise_ply("binary_little_endian", faces=_MIXED)[:-4],
+        "which take 3643 bytes, but the file holds 3639 after the header (truncated or corrupt)",
+    ),
+    (
+        "pcd binary 12 bytes appended",
+        ".pcd",
+        _promise_pcd("binary", tail=bytes(12)),
+        "which take 6000 bytes (binary), but the file holds 6012",
+    ),
+    (
+        "pcd binary_compressed bytes appended",
+        ".pcd",
+        _promise_pcd("binary_compressed", tail=bytes(3)),
+        "(binary_compressed), but the file holds",
+    ),
+    (
+        "ply ascii 50 rows more",
+        ".ply",
+        _promise_ply("ascii", str(len(_PROMISE_XYZ) - 50)),
+        "claims 250 vertices (250 rows) but the data holds 300 lines",
+    ),
+    (
+        "ply ascii faces, 1 row more",
+        ".ply",
+        _promise_ply("ascii", faces=_TRIS, tail=b"3 0 1 2\n"),
+        "(303 rows) but the data holds 304 lines",
+    ),
+    (
+        "pcd ascii 50 rows more",
+        ".pcd",
+        _promise_pcd("ascii", width=str(len(_PROMISE_XYZ) - 50)),
+        "claims 250 points (POINTS, WIDTH x HEIGHT) but the data holds 300 rows",
+    ),
+    ("pcd binary padded like old PCL", ".pcd", _pcl_padded(_promise_pcd("binary")), None),
+    ("pcd binary_compressed padded like old PCL", ".pcd", _pcl_padded(_promise_pcd("binary_compressed")), None),
+    ("pcd binary padded, not with zeros", ".pcd", _pcl_padded(_promise_pcd("binary"), b"1"), "the file holds 9"),
+    ("ply ascii blank lines at the end", ".ply", _promise_ply("ascii", tail=b"\n\n \r\n"), None),
+    ("pcd ascii blank lines at the end", ".pcd", _promise_pcd("ascii", tail=b"\n\n"), None),
+    # a header longer than the old 64 KiB bound (a valid file), and one longer than the bound
+    ("ply header of 100 KiB", ".ply", _promise_ply("binary_little_endian", comments=10_000), None),
+    ("ply header over 1 MiB", ".ply", _promise_ply("ascii", comments=110_000), "PLY header longer than 1024 KiB"),
+]
+
+
+@pytest.mark.parametrize(("name", "suffix", "data", "refused"), _PROMISES, ids=[p[0] for p in _PROMISES])
+def test_a_cloud_is_read_as_its_file_says_or_refused_naming_the_disagreement(tmp_path, name, suffix, data, refused):
+    """Open3D decoded a binary PCD's 8-byte x / y / z as 0 (obstacles flattened into the floor, a site chosen
+    over a box), read ``40_000`` as 40, and a binary header over ascii rows, or bytes appended, or rows past the
+    count, silently as garbage or cut. Each is read right (numpy for what Open3D misreads) or one FrameError."""
+    from evland3d.io.cloud import read_cloud_points
+
+    path = tmp_path / f"c{suffix}"
+    path.write_bytes(data)
+    if refused is not None:
+        with pytest.raises(FrameError) as exc:
+            read_cloud_points(path)
+        assert str(exc.value).startswith(f"{path}: ") and refused in str(exc.value), exc.value
+        return
+    got = read_cloud_points(path)
+    assert got.shape == _PROMISE_XYZ.shape and np.array_equal(got, _PROMISE_XYZ), (got.min(0), got.max(0))
+
+
+def test_a_scene_mesh_with_bytes_after_its_faces_is_refused_like_a_cloud(tmp_path):
+    """The one PLY header check (``ply_element_counts``) serves the scene meshes too."""
+    from evland3d.sim.scenes.mesh_file import MeshFileError, mesh_file_scene
+
+    path = tmp_path / "m.ply"
+    path.write_bytes(_promise_ply("binary_little_endian", faces=_MIXED, tail=bytes(4)))
+    with pytest.raises(MeshFileError, match="which take 3643 bytes, but the file holds 3647"):
+        mesh_file_scene(path)
 
 
 def test_camera_json_distortion_and_unknown_keys_are_one_warning(tmp_path, caplog):

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import logging
+import mmap
+import struct
 import typing
 from pathlib import Path
 
@@ -92,8 +94,8 @@ class CloudReader(Reader):
         return frame
 
 
-#: a header must end within this many bytes
-MAX_HEADER_BYTES = 1 << 16
+#: a header must end within this many bytes (Open3D's own readers have no bound; 64 KiB refused valid files)
+MAX_HEADER_BYTES = 1 << 20
 #: largest decompressed size accepted from a binary_compressed PCD (LZF expands at most ~100x anyway)
 MAX_PCD_DECOMPRESSED_BYTES = 1 << 31
 _PLY_TYPE_BYTES = {
@@ -122,13 +124,15 @@ def check_cloud_header(path: Path) -> int:
     Open3D trusts the header: a point count of 10^12 makes it allocate for it, and a
     binary_compressed PCD whose counts do not match its data crashes the interpreter
     (segfault, found by tests/test_fuzz_readers.py). So the counts, field sizes and
-    data layout are checked here, and the smallest body that the header implies must
-    fit in the file. Raises FrameError naming the file and the problem.
+    data layout are checked here: a binary body must be exactly the size the header
+    lays out, an ascii one must hold no fewer and no more rows than its counts, and
+    every count is plain digits (what Open3D's atoi reads). Raises FrameError naming
+    the file and the problem.
     """
     if path.suffix.lower() == ".ply":
         return ply_element_counts(path).get("vertex", 0)
     size, head = _head(path)
-    return _check_pcd_header(path, head, size)
+    return _check_pcd_header(path, head, size).points
 
 
 def _head(path: Path) -> tuple[int, bytes]:
@@ -152,13 +156,17 @@ def ply_element_counts(path: Path) -> dict[str, int]:
 
 
 def _header_int(path: Path, text: str, what: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise FrameError(f"{path}: header {what} {text!r} is not an integer") from None
-    if v < 0:
-        raise FrameError(f"{path}: header {what} {v} is negative")
-    return v
+    """A header count: plain ASCII digits only, the one header number parser.
+
+    Open3D reads counts with atoi / stoi, which stop at the first other character: Python's
+    ``int`` takes ``40_000`` (and ``+4``, or Arabic digits) where RPly reads 40, so anything
+    but digits 0-9 is refused rather than read one way here and another way there.
+    """
+    if text.isascii() and text.isdigit():
+        return int(text)
+    if text[:1] == "-" and text[1:].isascii() and text[1:].isdigit():
+        raise FrameError(f"{path}: header {what} {text} is negative")
+    raise FrameError(f"{path}: header {what} {text!r} is not an integer of plain digits 0-9")
 
 
 def _require_xyz(path: Path, names: list[str], what: str) -> None:
@@ -185,18 +193,28 @@ _PLY_NUMPY = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short":
 _PLY_NUMPY.update({"ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4"})
 _PLY_NUMPY.update({"float": "f4", "float32": "f4", "double": "f8", "float64": "f8"})
 
+#: struct codes of the PLY types a list count may have (integers only; a float count is refused)
+_PLY_STRUCT = {
+    t: {"i1": "b", "u1": "B", "i2": "h", "u2": "H", "i4": "i", "u4": "I"}.get(n) for t, n in _PLY_NUMPY.items()
+}
+
 
 def _check_ply_header(path: Path, head: bytes, size: int) -> tuple[dict[str, int], _PlyLayout]:
+    if not head.startswith(b"ply"):
+        raise FrameError(f"{path}: not a PLY file (no 'ply' magic)")
     end = head.find(b"end_header")
-    if not head.startswith(b"ply") or end < 0:
-        raise FrameError(
-            f"{path}: not a PLY file (no 'ply' magic or no end_header in the first {MAX_HEADER_BYTES} bytes)"
-        )
+    if end < 0:
+        if len(head) >= MAX_HEADER_BYTES:
+            raise FrameError(
+                f"{path}: PLY header longer than {MAX_HEADER_BYTES >> 10} KiB "
+                f"(no end_header in its first {MAX_HEADER_BYTES} bytes)"
+            )
+        raise FrameError(f"{path}: not a PLY file (its header has no end_header)")
     nl = head.find(b"\n", end)
     if nl < 0:
         raise FrameError(f"{path}: PLY header is not terminated")
     body = size - (nl + 1)
-    fmt, elements = None, []  # [name, count, min bytes per row, values per row]
+    fmt, elements = None, []  # [name, count, min bytes per row, values per row, properties]
     vertex_properties: list[str] = []  # the scalar properties of the vertex element
     vertex_types: list[str] = []
     vertex_lists = False  # a list property in the vertex element (no fixed row layout)
@@ -207,13 +225,15 @@ def _check_ply_header(path: Path, head: bytes, size: int) -> tuple[dict[str, int
         if w[0] == "format" and len(w) >= 2:
             fmt = w[1]
         elif w[0] == "element" and len(w) == 3:
-            elements.append([w[1], _header_int(path, w[2], f"element {w[1]} count"), 0, 0])
+            elements.append([w[1], _header_int(path, w[2], f"element {w[1]} count"), 0, 0, []])
         elif w[0] == "property" and elements:
-            if len(w) == 5 and w[1] == "list" and w[2] in _PLY_TYPE_BYTES and w[3] in _PLY_TYPE_BYTES:
+            if len(w) == 5 and w[1] == "list" and _PLY_STRUCT.get(w[2]) and w[3] in _PLY_TYPE_BYTES:
                 elements[-1][2] += _PLY_TYPE_BYTES[w[2]]  # an empty list: its count only
+                elements[-1][4].append((w[2], w[3]))
                 vertex_lists = vertex_lists or elements[-1][0] == "vertex"
             elif len(w) == 3 and w[1] in _PLY_TYPE_BYTES:
                 elements[-1][2] += _PLY_TYPE_BYTES[w[1]]
+                elements[-1][4].append((w[1],))
                 if elements[-1][0] == "vertex":
                     if w[2] in vertex_properties:
                         raise FrameError(
@@ -229,18 +249,32 @@ def _check_ply_header(path: Path, head: bytes, size: int) -> tuple[dict[str, int
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise FrameError(f"{path}: PLY format {fmt!r} is not ascii or binary")
     # smallest body the header implies: binary rows of fixed size, ascii values of >= 2 bytes ("0 ")
-    need = sum(n * (row if fmt != "ascii" else 2 * vals) for _, n, row, vals in elements)
+    need = sum(n * (row if fmt != "ascii" else 2 * vals) for _, n, row, vals, _ in elements)
     if fmt == "ascii" and need:
         need -= 1
-    if any(name == "vertex" for name, *_ in elements):
+    if any(e[0] == "vertex" for e in elements):
         _require_xyz(path, vertex_properties, "PLY vertex element")
+    claims = ", ".join(f"{n} {'vertices' if e == 'vertex' else e + ' elements'}" for e, n, *_ in elements)
     if need > body:
-        claims = ", ".join(f"{n} {'vertices' if e == 'vertex' else e + ' elements'}" for e, n, _, _ in elements)
         raise FrameError(
             f"{path}: PLY header claims {claims}, which need at least {need} bytes, "
             f"but the file holds {body} after the header (truncated or corrupt)"
         )
-    counts = {name: n for name, n, _, _ in elements}
+    if fmt == "ascii":  # one row a line, as every writer puts it: rows past the counts would be dropped unseen
+        rows, lines = sum(e[1] for e in elements), _count_rows(path, nl + 1)
+        if lines > rows:
+            raise FrameError(
+                f"{path}: PLY header claims {claims} ({rows} rows) but the data holds {lines} lines: "
+                "the header does not say what the file holds (its rows past the count would be dropped)"
+            )
+    else:  # a binary body is exactly its rows: anything else is another layout (ascii rows) or another file
+        exact = _ply_binary_bytes(path, nl + 1, elements, fmt == "binary_big_endian", size)
+        if exact != body:
+            raise FrameError(
+                f"{path}: PLY header claims {claims}, which take {exact} bytes, but the file holds {body} "
+                f"after the header ({'truncated or corrupt' if exact > body else 'not what the header says'})"
+            )
+    counts = {e[0]: e[1] for e in elements}
     layout = _PlyLayout(
         fmt,
         nl + 1,
@@ -249,6 +283,68 @@ def _check_ply_header(path: Path, head: bytes, size: int) -> tuple[dict[str, int
         bool(elements) and elements[0][0] == "vertex" and not vertex_lists,
     )
     return counts, layout
+
+
+def _ply_binary_bytes(path: Path, offset: int, elements: list, big_endian: bool, size: int) -> int:
+    """The size of a binary PLY body as its header lays it out (more than ``size - offset`` when it does not fit).
+
+    Rows of scalars have a fixed size; the rows of an element with a list property (faces)
+    are walked by their list counts: all rows alike (triangles) is checked in one numpy pass,
+    else row by row.
+    """
+    end = ">" if big_endian else "<"
+    pos = offset
+    for _, n, row, _, props in elements:
+        if n == 0:
+            continue
+        if all(len(p) == 1 for p in props):
+            pos += n * row
+            continue
+        if pos >= size:
+            return pos + n * row - offset
+        with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mm:
+            first, where = _ply_row_end(mm, pos, props, end)
+            width = first - pos
+            if first <= size and pos + n * width <= size:  # all rows like the first? one pass
+                dtype = np.dtype(
+                    {
+                        "names": [f"c{k}" for k in range(len(where))],
+                        "formats": [end + _PLY_NUMPY[t] for _, t, _ in where],
+                        "offsets": [o - pos for o, _, _ in where],
+                        "itemsize": width,
+                    }
+                )
+                rows = np.frombuffer(mm, dtype=dtype, count=n, offset=pos)
+                alike = all(bool((rows[f"c{k}"] == c).all()) for k, (_, _, c) in enumerate(where))
+                del rows  # the buffer is mm's: released before mm closes
+                if alike:
+                    pos += n * width
+                    continue
+            for _ in range(n):
+                if pos > size:
+                    break
+                pos, _ = _ply_row_end(mm, pos, props, end)
+        if pos > size:
+            break
+    return pos - offset
+
+
+def _ply_row_end(mm: mmap.mmap, pos: int, props: list, end: str) -> tuple[int, list[tuple[int, str, int]]]:
+    """Where the binary row at ``pos`` ends, and (offset, type, value) of its list counts; past ``mm`` if cut."""
+    where = []
+    for p in props:
+        if len(p) == 1:
+            pos += _PLY_TYPE_BYTES[p[0]]
+            continue
+        try:
+            k = struct.unpack_from(end + _PLY_STRUCT[p[0]], mm, pos)[0]
+        except struct.error:  # the count itself is past the end
+            return len(mm) + 1, where
+        if k < 0:
+            k = len(mm)  # a negative count: no such row fits
+        where.append((pos, p[0], k))
+        pos += _PLY_TYPE_BYTES[p[0]] + k * _PLY_TYPE_BYTES[p[1]]
+    return pos, where
 
 
 def _open3d_cannot_read(layout: _PlyLayout) -> bool:
@@ -282,14 +378,28 @@ def _read_ply_vertices(path: Path, layout: _PlyLayout) -> np.ndarray:
         ) from None
 
 
-def _check_pcd_header(path: Path, head: bytes, size: int) -> int:
+class _PcdLayout(typing.NamedTuple):
+    """What reading a PCD's points without Open3D takes: its DATA, where the data starts, its fields."""
+
+    data: str
+    data_offset: int
+    points: int
+    fields: list[tuple[str, str, int, int]]  # (name, TYPE, SIZE, COUNT), in order
+
+
+def _check_pcd_header(path: Path, head: bytes, size: int) -> _PcdLayout:
     fields: dict[str, list[str]] = {}
     pos = 0
     data = None
     while data is None:
         nl = head.find(b"\n", pos)
         if nl < 0:
-            raise FrameError(f"{path}: no DATA line in the first {MAX_HEADER_BYTES} bytes (not a PCD file?)")
+            if len(head) >= MAX_HEADER_BYTES:
+                raise FrameError(
+                    f"{path}: no DATA line in the first {MAX_HEADER_BYTES >> 10} KiB "
+                    "(a PCD header longer than that, or not a PCD file)"
+                )
+            raise FrameError(f"{path}: no DATA line (not a PCD file?)")
         line = head[pos:nl].decode("ascii", "replace").strip()
         pos = nl + 1
         if not line or line.startswith("#"):
@@ -309,11 +419,15 @@ def _check_pcd_header(path: Path, head: bytes, size: int) -> int:
         raise FrameError(f"{path}: PCD header FIELDS declares {twice!r} twice (which one is the point's?)")
     sizes = [_header_int(path, v, "SIZE") for v in fields.get("SIZE", [])]
     counts = [_header_int(path, v, "COUNT") for v in fields.get("COUNT", ["1"] * len(names))]
-    types = fields.get("TYPE", [])
+    types = [t.upper() for t in fields.get("TYPE", [])]
     if not (len(sizes) == len(types) == len(counts) == len(names)):
         raise FrameError(f"{path}: PCD header FIELDS, SIZE, TYPE and COUNT differ in length")
-    if any(s not in (1, 2, 4, 8) for s in sizes) or any(t.upper() not in ("F", "I", "U") for t in types):
+    if any(s not in (1, 2, 4, 8) for s in sizes) or any(t not in ("F", "I", "U") for t in types):
         raise FrameError(f"{path}: PCD header SIZE must be 1, 2, 4 or 8 and TYPE F, I or U")
+    layout = _PcdLayout(data, pos, 0, list(zip(names, types, sizes, counts)))
+    bad = next(((n, t, s) for n, t, s, _ in layout.fields if t == "F" and s == 1), None)
+    if bad is not None:
+        raise FrameError(f"{path}: PCD field {bad[0]!r} is TYPE F SIZE 1: no such number (F is 2, 4 or 8 bytes)")
     _check_pcd_viewpoint(path, fields.get("VIEWPOINT"))
     width = _header_int(path, (fields.get("WIDTH") or ["?"])[0], "WIDTH")
     height = _header_int(path, (fields.get("HEIGHT") or ["1"])[0], "HEIGHT")
@@ -322,6 +436,7 @@ def _check_pcd_header(path: Path, head: bytes, size: int) -> int:
         raise FrameError(f"{path}: PCD header POINTS {points} is not WIDTH x HEIGHT ({width} x {height})")
     row = sum(s * c for s, c in zip(sizes, counts))
     values = sum(counts)
+    exact = None  # the body's size when the header fixes it
     if data == "ascii":
         need = max(points * 2 * values - 1, 0)
         if need <= body:
@@ -331,13 +446,16 @@ def _check_pcd_header(path: Path, head: bytes, size: int) -> int:
                     f"{path}: PCD header claims {points} points (POINTS, WIDTH x HEIGHT) but the data holds "
                     f"{rows} rows (truncated or corrupt)"
                 )
+            if rows > points:  # Open3D reads the first POINTS rows: the others (obstacles?) dropped unseen
+                raise FrameError(
+                    f"{path}: PCD header claims {points} points (POINTS, WIDTH x HEIGHT) but the data holds "
+                    f"{rows} rows: the header does not say what the file holds"
+                )
     elif data == "binary":
-        need = points * row
+        need = exact = points * row
     elif data == "binary_compressed":
         if body < 8:
             raise FrameError(f"{path}: binary_compressed PCD without its size words")
-        import struct
-
         with open(path, "rb") as f:
             f.seek(pos)
             packed, unpacked = struct.unpack("<II", f.read(8))
@@ -346,7 +464,7 @@ def _check_pcd_header(path: Path, head: bytes, size: int) -> int:
                 f"{path}: PCD header claims {points} points ({points * row} bytes) but the "
                 f"compressed data unpacks to {unpacked} bytes"
             )
-        need = 8 + packed
+        need = exact = 8 + packed
     else:
         raise FrameError(f"{path}: PCD DATA {data!r} is not ascii, binary or binary_compressed")
     if need > body:
@@ -354,7 +472,64 @@ def _check_pcd_header(path: Path, head: bytes, size: int) -> int:
             f"{path}: PCD header claims {points} points, which need at least {need} bytes, "
             f"but the file holds {body} after the header (truncated or corrupt)"
         )
-    return points
+    if exact is not None and exact != body and not _pcl_page_padding(path, size, pos, exact):
+        # ascii rows under a binary header, or something appended
+        raise FrameError(
+            f"{path}: PCD header claims {points} points of {row} bytes, which take {exact} bytes "
+            f"({data}), but the file holds {body} after the header (not what the header says)"
+        )
+    return layout._replace(points=points)
+
+
+#: page sizes old PCL padded its binary PCD files with (file size = a page + the data)
+_PCL_PAGES = (4096, 16384, 65536)
+
+
+def _pcl_page_padding(path: Path, size: int, data_start: int, data_bytes: int) -> bool:
+    """Whether the bytes after a binary PCD's data are old PCL's padding: zeros, to a file of a page + the data.
+
+    PCL before 1.8 sized a binary / binary_compressed file as ``lseek(getpagesize() + data_size - 1)``
+    (the real clouds in tests/data/real/pcl_test_clouds: 3,901 zeros after their 195 header bytes).
+    """
+    page = size - data_bytes
+    if page not in _PCL_PAGES or data_start >= page:
+        return False
+    try:
+        with open(path, "rb") as f:
+            f.seek(data_start + data_bytes)
+            tail = f.read(size - data_start - data_bytes)
+    except OSError:
+        return False
+    return not tail.strip(b"\0")
+
+
+def _open3d_misreads_pcd(layout: _PcdLayout) -> list[tuple[str, str, int, int]]:
+    """The x, y, z fields Open3D decodes as 0 in binary data: 8-byte ones (F double, I / U 64-bit) and F half.
+
+    Measured on Open3D 0.20 for every TYPE / SIZE / COUNT of x, y, z (tests/test_hostile_classes.py):
+    ascii data is read right whatever the type (strtod / strtol), binary and binary_compressed
+    only for F4 and I / U of 1, 2 or 4 bytes (of a COUNT > 1, its first value).
+    """
+    if layout.data == "ascii":
+        return []
+    return [f for f in layout.fields if f[0] in ("x", "y", "z") and (f[2] == 8 or f[1:3] == ("F", 2))]
+
+
+def _read_pcd_binary(path: Path, layout: _PcdLayout) -> np.ndarray:
+    """(N, 3) float64 x, y, z of a ``DATA binary`` PCD (packed records, little endian), by numpy.
+
+    A field of COUNT > 1 gives its first value, as Open3D does.
+    """
+    kinds = {"F": "f", "I": "i", "U": "u"}
+    dtype = np.dtype([(f"f{k}", f"<{kinds[t]}{s}", (c,)) for k, (_, t, s, c) in enumerate(layout.fields)])
+    names = [n for n, *_ in layout.fields]
+    try:
+        rows = np.fromfile(path, dtype=dtype, count=layout.points, offset=layout.data_offset)
+    except (ValueError, OSError) as exc:
+        raise FrameError(f"{path}: PCD binary data cannot be read ({exc})") from None
+    if len(rows) != layout.points:
+        raise FrameError(f"{path}: PCD binary data holds {len(rows)} of its {layout.points} points")
+    return np.stack([rows[f"f{names.index(c)}"][:, 0].astype(np.float64) for c in ("x", "y", "z")], axis=1)
 
 
 #: a PCD VIEWPOINT (tx ty tz qw qx qy qz) that says nothing: the sensor at the cloud's origin, unrotated
@@ -392,44 +567,64 @@ def _check_pcd_viewpoint(path: Path, vals: list[str] | None) -> None:
 
 
 def _count_rows(path: Path, offset: int) -> int:
-    """Lines from ``offset`` to the end of ``path`` (a last line without its newline counted), read in chunks."""
-    rows, last = 0, b"\n"
+    """Lines from ``offset`` to the end of ``path``, read in chunks: a last line without its newline counted,
+    blank lines and whitespace at the end not."""
+    rows, tail, content = 0, 0, False  # tail: newlines after the last byte that is not whitespace
     try:
         with open(path, "rb") as f:
             f.seek(offset)
             while chunk := f.read(1 << 20):
-                rows += chunk.count(b"\n")
-                last = chunk[-1:]
+                n = chunk.count(b"\n")
+                rows += n
+                kept = chunk.rstrip()
+                if kept:
+                    content, tail = True, n - kept.count(b"\n")
+                else:
+                    tail += n
     except OSError as exc:
         raise FrameError(f"{path}: cannot read the file ({exc.strerror})") from None
-    return rows + (last != b"\n")
+    return rows - tail + content
 
 
 def read_cloud_points(path: Path) -> np.ndarray:
     """(N, 3) float64 finite points of a PLY/PCD file; NaN points (organised clouds) are dropped.
 
-    The header is validated first (:func:`check_cloud_header`): Open3D trusts it.
+    The header is validated first (:func:`check_cloud_header`): Open3D trusts it. A file Open3D
+    reads wrong (a PLY with z before x or y, a binary PCD with x, y or z as double) is read by
+    numpy, or refused when it cannot be.
     """
     why = file_problem(path)
     if why is not None:
         raise FrameError(f"{path}: cloud file {why}")
-    layout = None
+    size, head = _head(path)
+    pts = None
     if path.suffix.lower() == ".ply":
-        size, head = _head(path)
         counts, layout = _check_ply_header(path, head, size)
         points = counts.get("vertex", 0)
+        if points and _open3d_cannot_read(layout):  # valid, but Open3D aborts on it
+            if not layout.vertex_first:
+                order = " ".join(n for n, _ in layout.properties)
+                raise FrameError(
+                    f"{path}: PLY vertex properties in the order {order} (z before x or y) with the vertex element "
+                    "not first or holding a list: Open3D cannot read it (RPly aborts); write x, y, z in that order"
+                )
+            pts = _read_ply_vertices(path, layout)
     else:
-        points = check_cloud_header(path)
+        pcd_layout = _check_pcd_header(path, head, size)
+        points = pcd_layout.points
+        misread = _open3d_misreads_pcd(pcd_layout)
+        if points and misread:  # Open3D gives 0 for each: the obstacles flattened into the floor
+            if pcd_layout.data != "binary":
+                name, kind, nbytes, _ = misread[0]
+                raise FrameError(
+                    f"{path}: PCD field {name} is TYPE {kind} SIZE {nbytes} in {pcd_layout.data} data, which "
+                    "Open3D decodes as 0 (and LZF is not decoded here): write it as DATA binary or ascii, "
+                    "or x, y, z as float32 (TYPE F SIZE 4)"
+                )
+            pts = _read_pcd_binary(path, pcd_layout)
     if points == 0:
         raise FrameError(f"{path}: cloud is empty (the header declares 0 points)")
-    if layout is not None and _open3d_cannot_read(layout):  # valid, but Open3D aborts on it
-        if not layout.vertex_first:
-            order = " ".join(n for n, _ in layout.properties)
-            raise FrameError(
-                f"{path}: PLY vertex properties in the order {order} (z before x or y) with the vertex element "
-                "not first or holding a list: Open3D cannot read it (RPly aborts); write x, y, z in that order"
-            )
-        pts = _read_ply_vertices(path, layout)
+    if pts is not None:
         pts = pts[np.all(np.isfinite(pts), axis=1)]
         if len(pts) == 0:
             raise FrameError(f"{path}: cloud holds no finite point")
