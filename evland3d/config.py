@@ -582,11 +582,10 @@ def _check_parameter_sections(cfg: Config) -> None:
 #: height is the region's depth, and near the minimum range the site's depth and texture go before the
 #: height does (in the simulator the track was lost at 0.27 m with a 0.2 m range; the handover never came)
 HANDOVER_OVER_MIN_RANGE = 1.5
-HANDOVER_WHY = (
-    "the height above the site is the region's depth, and near the camera's minimum range the track is lost "
-    "before the handover to LAND comes (at 0.25 m over a 0.2 m range the simulated vehicle aborted low and "
-    "flew into a box)"
-)
+# why (in full): the height above the site is the region's depth, and near the camera's minimum range the track
+# is lost before the handover to LAND comes (at 0.25 m over a 0.2 m range the simulated vehicle aborted low and
+# flew into a box); the message says it short, so that a rule between two keys stays one readable line
+HANDOVER_WHY = "near the camera's minimum range the track is lost before the handover to LAND"
 
 
 def _check_method(cfg: Config) -> None:
