@@ -545,6 +545,10 @@ def main(argv: list[str] | None = None) -> int:
 
     # SIGTERM / SIGHUP stop every command like Ctrl-C: what was computed is kept. Called as the
     # process's entry point (no argv), a stop signal after the command, until the process exits, is 130 too.
+    if argv is None:  # the process's entry point: fd 1 or 2 closed or full (nohup, a service manager) is no fault
+        from evland3d.outputs import standard_streams
+
+        standard_streams()
     with sigterm_as_interrupt(until_exit=argv is None):
         return _main(argv)
 
@@ -578,7 +582,8 @@ def _main(argv: list[str] | None) -> int:
             "ros2": _cmd_ros2,
         }[args.command](args)
         try:
-            sys.stdout.flush()  # a closed pipe or a full disk at the last print is reported here, not at exit
+            if sys.stdout is not None:  # a closed pipe or a full disk at the last print is reported here, not at exit
+                sys.stdout.flush()
         except OSError as exc:
             exc.filename = exc.filename or "<stdout>"
             raise

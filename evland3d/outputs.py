@@ -31,6 +31,8 @@
   (``refuse_dangling_link``, called by every writer and by ``make_folder``): writing through it
   would create a file or folder wherever the link points, and ``mkdir`` only said "File exists".
 
+- ``standard_streams()`` (the command line's entry point): fd 0-2 closed or full is no fault of the run.
+
 Every ``OSError`` becomes one ``OutputError`` line naming the file and the cause
 (``No space left on device``, ``Permission denied``).
 """
@@ -44,6 +46,7 @@ import logging
 import math
 import os
 import shutil
+import sys
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -428,6 +431,75 @@ class LineFile:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class _StreamThatNeverFails:
+    """A standard stream (stderr) whose writes never fail the run: at the first that does (``2>/dev/full``,
+    a disk that filled, a pipe whose reader left) its descriptor is pointed at /dev/null and the rest is
+    dropped, what is pending too. Everything else is the wrapped stream's."""
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def _drop(self) -> None:
+        try:
+            _null_onto(self._stream.fileno())
+            self._stream.flush()  # what was pending goes to /dev/null: not written again at exit
+        except (OSError, ValueError, AttributeError):
+            pass
+
+    def write(self, text: str) -> int:
+        try:
+            return self._stream.write(text)
+        except OSError:
+            self._drop()
+            return len(text)
+
+    def flush(self) -> None:
+        try:
+            self._stream.flush()
+        except OSError:
+            self._drop()
+
+    def __getattr__(self, name: str):
+        return getattr(self._stream, name)
+
+
+def _null_onto(fd: int) -> None:
+    """Point descriptor ``fd`` at /dev/null (opened on it when it was closed)."""
+    null = os.open(os.devnull, os.O_RDWR)
+    if null != fd:
+        os.dup2(null, fd)
+        os.close(null)
+
+
+def standard_streams() -> None:
+    """Make the standard streams of the process safe to write, whatever it was started with.
+
+    Called once, first, by the command line's entry point. A descriptor 0, 1 or 2 that is closed
+    (``2>&-``, ``>&-``, a service manager) is opened on /dev/null: the next file the run opens would
+    otherwise get that number, and a decoder's complaint on fd 2 (libpng) or ``native_stderr_to_log``
+    would land in it. ``sys.stdout`` / ``sys.stderr`` that Python left ``None`` for a closed descriptor
+    write to /dev/null, and stderr never fails a write (``_StreamThatNeverFails``: a full one is a missing
+    one). A full stdout is still reported (``cli``: "<stdout>: No space left on device", exit 2): it carries
+    the results' summary. The run itself goes on as usual, its exit code unchanged.
+    """
+    for fd in (0, 1, 2):
+        try:
+            os.fstat(fd)
+        except OSError:
+            try:
+                _null_onto(fd)
+            except OSError:
+                pass
+    for name, fd in (("stdout", 1), ("stderr", 2)):
+        if getattr(sys, name) is None:
+            try:
+                setattr(sys, name, open(fd, "w", buffering=1, errors="backslashreplace", closefd=False))
+            except OSError:
+                continue
+    if sys.stderr is not None and not isinstance(sys.stderr, _StreamThatNeverFails):
+        sys.stderr = _StreamThatNeverFails(sys.stderr)
 
 
 def finite_or_null(value):

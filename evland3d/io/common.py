@@ -404,10 +404,17 @@ def native_stderr_to_log():
     ends, so a caller can tell a decoder that complained from one that did not.
     """
     with _native_lock:
+        stream = sys.stderr
+        if stream is None:  # fd 2 closed at start-up: the number may be a file opened since, never redirected
+            yield []
+            return
         try:
-            sys.stderr.flush()
+            stream.flush()
+        except (OSError, ValueError, AttributeError):  # a full or closed stderr: what was pending is lost anyway
+            pass
+        try:
             saved = os.dup(2)
-        except (OSError, ValueError):  # no fd 2 (embedded interpreter): nothing to route
+        except OSError:  # no fd 2 (embedded interpreter): nothing to route
             yield []
             return
         captured: list[str] = []
