@@ -9,7 +9,10 @@
   (``clearable``: a result file that is a regular file, a result folder holding
   only PNG images); anything else under a result name (a folder ``decision.json/``,
   a file ``panels``, a ``panels/`` holding the user's files) is refused in one line
-  naming it, before anything is removed. Other files in the folder are left alone. A recording's
+  naming it, before anything is removed. Other files in the folder are left alone. Only a run folder is
+  cleared: one holding ``.evland3d.lock`` (``is_run_folder``, the one definition of "evland3d made this
+  folder"); result-named files in a folder without it are the user's (``users_results``: a hand-written
+  ``config.yaml``, a TUM recording given to ``--record``), refused in one line, nothing written. A recording's
   folder (``simulate --record``) follows the same rule with ``RECORDING_NAMES``: a
   new recording never lists an earlier one's images or lines; ``evaluate --out`` with
   ``EVALUATION_NAMES``, ``sitl --out`` with ``SITL_NAMES``. The folder itself is also locked exclusive
@@ -31,6 +34,8 @@
   (``refuse_dangling_link``, called by every writer and by ``make_folder``): writing through it
   would create a file or folder wherever the link points, and ``mkdir`` only said "File exists".
 
+- An output at or inside a result name of another run folder (``--live-record cx/decision.json``,
+  ``--log cx/frames.jsonl``) is refused (``in_a_run_folder``, through ``refuse_outputs_over_inputs``).
 - ``standard_streams()`` (the command line's entry point): fd 0-2 closed or full is no fault of the run.
 
 Every ``OSError`` becomes one ``OutputError`` line naming the file and the cause
@@ -91,10 +96,55 @@ EVALUATION_SUMMARY_NAMES = (
 EVALUATION_NAMES = ("results.csv", "run.json", *EVALUATION_SUMMARY_NAMES)
 #: what ``sitl --out`` writes (sim/sitl.py)
 SITL_NAMES = ("sitl.json", "trajectory.csv")
+#: the lock file of a run folder, and its mark: a folder holding it was made (or first written) by an
+#: evland3d run (``RunFolder`` creates it; nothing else in evland3d does), so the result-named files in it
+#: are an earlier run's, to be cleared; result-named files in a folder without it are the user's
 LOCK_NAME = ".evland3d.lock"
 #: the result names that are folders, and what a run writes into them: PNG images only (panels, a
 #: recording's depth/ and rgb/), plus the temporary file of one being written
 FOLDER_NAMES = ("panels", "depth", "rgb")
+#: every name a run of any command writes into its folder, and the lock that marks the folder as a run's
+RUN_FOLDER_NAMES = tuple(dict.fromkeys((*RESULT_NAMES, *RECORDING_NAMES, *EVALUATION_NAMES, *SITL_NAMES, LOCK_NAME)))
+
+
+def is_run_folder(path: str | Path) -> bool:
+    """Whether ``path`` is a folder an evland3d run made: it holds ``LOCK_NAME`` (the one definition)."""
+    try:
+        return os.path.isdir(path) and os.path.lexists(Path(path) / LOCK_NAME)
+    except (OSError, ValueError):
+        return False
+
+
+def users_results(folder: str | Path, names: Sequence[str], option: str) -> str | None:
+    """Why ``folder`` cannot take a run's ``names``: it is no run folder (``is_run_folder``) and holds one of
+    them, the user's (a hand-written ``config.yaml``, a TUM recording given to ``--record``), never cleared
+    nor overwritten. One line naming the folder and the file; None when the folder is free or absent."""
+    if not os.path.isdir(folder) or is_run_folder(folder):
+        return None
+    for name in names:
+        p = Path(folder) / name
+        if os.path.lexists(p):
+            return (
+                f"{p}: not written by evland3d ({folder} holds no {LOCK_NAME}: no evland3d run made this "
+                f"folder); move it or give another {option}"
+            )
+    return None
+
+
+def in_a_run_folder(path: str | os.PathLike) -> tuple[Path, str] | None:
+    """(run folder, result name) when ``path`` is, or lies inside, one of the results (``RUN_FOLDER_NAMES``) of
+    an evland3d run folder (``is_run_folder``) that contains it; else None.
+
+    Links are followed both ways: a parent that is a link into a run folder, and a final link to one of its
+    files. ``cx/decision.json`` and ``cx/panels/a.png`` are a run's; ``cx/notes.txt`` and ``cx`` itself are not.
+    """
+    for p in dict.fromkeys((Path(os.path.abspath(path)), Path(_real(path)))):
+        for folder in p.parents:
+            if is_run_folder(folder):
+                name = p.relative_to(folder).parts[0]
+                if name in RUN_FOLDER_NAMES:
+                    return folder, name
+    return None
 
 
 def _ours_in_a_folder(name: str) -> bool:
@@ -585,6 +635,11 @@ class RunFolder:
         self._lock = None
         self._folder_lock = _lock_the_folder(self.path, option)  # before anything is created in it
         try:
+            self._refuse_the_users_files()  # before the lock file marks the folder as a run's
+        except BaseException:
+            self.close()
+            raise
+        try:
             self._lock = open(self.path / LOCK_NAME, "a+b")
         except OSError as exc:
             self.close()
@@ -604,6 +659,14 @@ class RunFolder:
             except BaseException:
                 self.close()
                 raise
+
+    def _refuse_the_users_files(self) -> None:
+        """``OutputError`` (one line naming the folder and a file) when the folder is no run folder
+        (``is_run_folder``: no ``LOCK_NAME``) and holds something under a result name: the user's, never
+        cleared nor overwritten (a hand-written ``config.yaml``, a TUM recording given to ``--record``)."""
+        why = users_results(self.path, self._names, self._option)
+        if why is not None:
+            raise OutputError(why)
 
     def _clear(self) -> None:
         """Remove what an earlier run of ours wrote, and only that (``clearable``); refuse anything else.
@@ -722,8 +785,10 @@ def refuse_outputs_over_inputs(
     inside a source folder (links resolved; a hard link of one of its files too); an output folder that
     is a source folder or lies inside one (``--out REC/depth``: inputs are never modified), or one of whose result
     names is (or holds) an input; two outputs that are one file or folder, or an output at (or inside)
-    a result name of an output folder (``--live-record OUT/frames.jsonl``). A path not given (None or
-    "") is skipped.
+    a result name of an output folder (``--live-record OUT/frames.jsonl``); an output at (or inside) a
+    result name of another evland3d run folder (``in_a_run_folder``: ``--live-record cx/decision.json``,
+    ``--log cx/frames.jsonl``, ``--out cx/panels``), which would replace or append to that run's results.
+    A path not given (None or "") is skipped.
     """
     # a file or a folder (a device such as /dev/null is no content an output could overwrite)
     ins = [Path(p) for p in inputs if p and (os.path.isfile(p) or os.path.isdir(p))]
@@ -774,3 +839,19 @@ def refuse_outputs_over_inputs(
                 )
             if _real(path) == _real(folder):
                 raise OutputError(f"{option} {path}: is the {other} folder; give another path")
+    # an output folder holding the user's files under its result names: refused before anything is written
+    for option, folder, names, _ in outs_folders:
+        why = users_results(folder, names, option.rsplit(" ", 1)[-1])
+        if why is not None:
+            raise OutputError(why)
+    # outputs against another run's results (``process --out cy --live-record cx/decision.json``)
+    for option, path in [*outs_files, *((o, f) for o, f, _, _ in outs_folders)]:
+        found = in_a_run_folder(path)
+        if found is not None:
+            folder, name = found
+            if not os.path.isabs(path) and not os.path.relpath(folder).startswith(".."):
+                folder = Path(os.path.relpath(folder))  # as the user gave it
+            raise OutputError(
+                f"{option} {path}: would write over {folder / name}, a result of the evland3d run folder {folder} "
+                "(an earlier run's); give another path"
+            )

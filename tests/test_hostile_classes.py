@@ -1863,6 +1863,7 @@ def test_a_stopped_evaluation_writes_the_finished_runs_marked_interrupted_and_no
 
     out = tmp_path / "ev"
     out.mkdir()
+    (out / ".evland3d.lock").touch()  # an earlier run's folder (outputs.is_run_folder)
     for name in ("results.csv", "summary.md", "summary.csv", "summary.png", "sensitivity.png"):  # an earlier run
         (out / name).write_text("earlier\n")
     monkeypatch.setattr(engines, "run_job", _fake_job)
@@ -3521,6 +3522,7 @@ def test_a_run_folder_removes_only_what_a_run_wrote_and_refuses_the_users_data(t
 
     out = tmp_path / "o"
     out.mkdir()
+    (out / ".evland3d.lock").touch()  # an earlier run's folder (outputs.is_run_folder)
     for other in names:  # an earlier run's results beside the user's thing
         if other in FOLDER_NAMES:
             (out / other).mkdir()
@@ -3544,6 +3546,7 @@ def test_a_run_folder_removes_an_earlier_runs_results_and_nothing_else(tmp_path)
 
     out = tmp_path / "o"
     out.mkdir()
+    (out / ".evland3d.lock").touch()  # an earlier run's folder (outputs.is_run_folder)
     for name in RESULT_NAMES:
         if name in FOLDER_NAMES:
             (out / name).mkdir()
@@ -3607,6 +3610,7 @@ def test_evaluate_clears_an_earlier_runs_results_and_names_only_the_files_it_wro
     monkeypatch.setattr(engines, "run_job", _fake_scored_job)
     out = tmp_path / "ev"
     out.mkdir()
+    (out / ".evland3d.lock").touch()  # an earlier run's folder (outputs.is_run_folder)
     for name in EVALUATION_NAMES:
         (out / name).write_text("an earlier run's\n")
     (out / "notes.txt").write_text("mine\n")
@@ -4485,6 +4489,7 @@ def test_a_simulated_vehicle_that_cannot_bind_leaves_the_earlier_recording_whole
 
     rec = tmp_path / "rec"
     rec.mkdir()
+    (rec / ".evland3d.lock").touch()  # an earlier run's folder (outputs.is_run_folder)
     (rec / "depth.txt").write_text("# an earlier recording\n")
     busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     busy.bind(("127.0.0.1", 0))

@@ -1,0 +1,212 @@
+"""Only what evland3d wrote is cleared or written over (RELIABILITY.md, fourth pass).
+
+- A run folder is a folder an evland3d run made: it holds ``.evland3d.lock`` (``outputs.is_run_folder``,
+  the one definition). Result-named files in a folder without it are the user's: refused in one line
+  naming the folder and the file, exit 2, nothing touched (``simulate --record`` into a TUM recording of
+  PNGs replaced its depth images and lists; a hand-written ``config.yaml`` in ``--out`` was overwritten).
+- An output at (or inside) a result name of another run folder is refused like an input
+  (``--live-record cx/decision.json`` made cx's decision an MCAP; ``--log cx/frames.jsonl`` appended to it).
+- A run folder reused by a later run is cleared of the earlier run's files, as before.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from evland3d.cli import PATH_OPTIONS, main
+from evland3d.cli_parser import build_parser
+from evland3d.errors import OutputError
+from evland3d.outputs import (
+    EVALUATION_NAMES,
+    FOLDER_NAMES,
+    LOCK_NAME,
+    RECORDING_NAMES,
+    RESULT_NAMES,
+    RUN_FOLDER_NAMES,
+    SITL_NAMES,
+    RunFolder,
+)
+
+ROOT = Path(__file__).resolve().parent.parent
+SAMPLE = ROOT / "sample_clouds" / "floor_boxes_tum"
+
+
+def _listing(folder: Path) -> tuple:
+    """Every path under ``folder`` (links not followed), with the bytes of each regular file."""
+    return tuple(
+        (p.relative_to(folder).as_posix(), p.read_bytes() if p.is_file() and not p.is_symlink() else None)
+        for p in sorted(folder.rglob("*"))
+    )
+
+
+def _one_line(err: str) -> str:
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+def _users_recording(path: Path) -> Path:
+    """A TUM recording evland3d did not make: the sample's files (PNG depth and colour), no lock."""
+    shutil.copytree(SAMPLE, path)
+    (path / LOCK_NAME).unlink()
+    for jpg in (path / "rgb").glob("*"):  # a TUM download: every image a PNG
+        jpg.rename(jpg.with_suffix(".png"))
+    return path
+
+
+def _folder_kinds():
+    for names, option in (
+        (RESULT_NAMES, "--out"),
+        (RECORDING_NAMES, "--record"),
+        (EVALUATION_NAMES, "--out"),
+        (SITL_NAMES, "--out"),
+    ):
+        for name in names:
+            yield pytest.param(names, option, name, id=f"{option}-{name}-of-{names[0]}")
+
+
+@pytest.mark.parametrize(("names", "option", "name"), list(_folder_kinds()))
+def test_a_folder_evland3d_did_not_make_is_never_cleared_of_a_result_named_file(tmp_path, names, option, name):
+    """Any result name, of any command's folder, as a regular file (or a folder of PNGs) the user made."""
+    out = tmp_path / "mine"
+    out.mkdir()
+    if name in FOLDER_NAMES:
+        (out / name).mkdir()
+        (out / name / "0001.png").write_bytes(b"the user's image")
+    else:
+        (out / name).write_text("the user's\n")
+    (out / "notes.txt").write_text("mine\n")
+    before = _listing(tmp_path)
+    with pytest.raises(OutputError) as exc:
+        RunFolder(out, names=names, option=option)
+    assert str(exc.value) == (
+        f"{out / name}: not written by evland3d ({out} holds no {LOCK_NAME}: no evland3d run made this folder); "
+        f"move it or give another {option}"
+    )
+    assert _listing(tmp_path) == before  # nothing removed, not even a lock file created
+
+
+def test_simulate_record_into_a_users_tum_recording_is_refused_and_it_stays_whole(tmp_path, capsys):
+    rec = _users_recording(tmp_path / "tum")
+    before = _listing(tmp_path)
+    argv = ["simulate", "ramp", "--out", str(tmp_path / "sim"), "--record", str(rec)]
+    assert main([*argv, "--set", "sim.duration_limit_s=1"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line.startswith(f"evland3d: error: {rec}/") and f"({rec} holds no {LOCK_NAME}" in line, line
+    assert _listing(tmp_path) == before  # refused before anything was written: no --out folder either
+
+
+@pytest.mark.parametrize("name", ["config.yaml", "decision.json"])
+def test_process_into_a_folder_holding_a_hand_written_result_file_is_refused(tmp_path, capsys, name):
+    proj = tmp_path / "proj"
+    proj.mkdir()
+    (proj / name).write_text("belief:\n  tau: 0.85\n# my tuned config\n")
+    before = _listing(tmp_path)
+    assert main(["process", str(SAMPLE), "--out", str(proj), "--no-progress"]) == 2
+    assert _one_line(capsys.readouterr().err) == (
+        f"evland3d: error: {proj / name}: not written by evland3d ({proj} holds no {LOCK_NAME}: no evland3d run "
+        "made this folder); move it or give another --out"
+    )
+    assert _listing(tmp_path) == before
+
+
+def test_a_run_folder_reused_by_a_later_run_is_cleared_as_before(tmp_path, capsys):
+    """The earlier behaviour that stays: the folder a run made is the next run's, its files replaced."""
+    out = tmp_path / "o"
+    (tmp_path / "notes").mkdir()
+    assert main(["process", str(SAMPLE), "--out", str(out), "--no-progress"]) == 0
+    (out / "report.html").write_text("an earlier --report run's\n")  # a result this run does not write
+    (out / "notes.txt").write_text("mine\n")
+    assert main(["process", str(SAMPLE), "--out", str(out), "--no-progress", "--max-frames", "1"]) == 0
+    assert not (out / "report.html").exists() and (out / "notes.txt").read_text() == "mine\n"
+    assert json.loads((out / "decision.json").read_text())["frames_processed"] == 1
+    capsys.readouterr()
+
+
+def _output_file_options():
+    """Every option of every command that names an output file (cli.PATH_OPTIONS: the one list)."""
+    for command, options in PATH_OPTIONS.items():
+        for dest, role in options.items():
+            if role == "output file":
+                yield pytest.param(command, "--" + dest.replace("_", "-"), id=f"{command}-{dest}")
+
+
+def _argv(command: str, option: str, path: Path, tmp_path: Path) -> list[str]:
+    base = {
+        "process": ["process", str(SAMPLE), "--out", str(tmp_path / "cy")],
+        "simulate": ["simulate", "ramp", "--out", str(tmp_path / "cy")],
+        "onboard": ["onboard", "--source", str(SAMPLE), "--dry-run"],
+        "ros2": ["ros2", "--dry-run"],
+    }[command]
+    return [*base, option, str(path)]
+
+
+def _earlier_run(tmp_path: Path) -> Path:
+    """A folder of an earlier run: made by RunFolder, holding a file (or folder of images) at every result name."""
+    cx = tmp_path / "cx"
+    with RunFolder(cx):
+        pass
+    for name in RUN_FOLDER_NAMES:
+        if name in FOLDER_NAMES:
+            (cx / name).mkdir()
+            (cx / name / "a.png").write_bytes(b"an earlier run's image")
+        elif name != LOCK_NAME:
+            (cx / name).write_text("an earlier run's\n")
+    return cx
+
+
+@pytest.mark.parametrize(("command", "option"), list(_output_file_options()))
+def test_no_output_file_is_written_over_another_run_folders_results(tmp_path, command, option):
+    """Every output-file option, at every result name of an earlier run's folder (and inside its image folders)."""
+    from evland3d.cli import _refuse_outputs_over_inputs
+
+    cx = _earlier_run(tmp_path)
+    before = _listing(cx)
+    parser = build_parser()
+    targets = [cx / name for name in RUN_FOLDER_NAMES] + [cx / "panels" / "b.png", cx / "depth" / "a.png"]
+    for target in targets:
+        args = parser.parse_args(_argv(command, option, target, tmp_path))
+        with pytest.raises(OutputError) as exc:
+            _refuse_outputs_over_inputs(args)
+        name = target.relative_to(cx).parts[0]
+        assert str(exc.value) == (
+            f"{option} {target}: would write over {cx / name}, a result of the evland3d run folder {cx} "
+            "(an earlier run's); give another path"
+        )
+    # the earlier run's other files are no result: an output there is the user's choice
+    _refuse_outputs_over_inputs(parser.parse_args(_argv(command, option, cx / "notes.mcap", tmp_path)))
+    assert _listing(cx) == before
+
+
+def test_an_output_folder_inside_another_runs_results_is_refused_and_reuse_is_not(tmp_path):
+    from evland3d.cli import _refuse_outputs_over_inputs
+
+    cx = _earlier_run(tmp_path)
+    parser = build_parser()
+    with pytest.raises(OutputError, match=r"^--out .*/cx/panels: would write over .*/cx/panels, a result of"):
+        _refuse_outputs_over_inputs(parser.parse_args(["process", str(SAMPLE), "--out", str(cx / "panels")]))
+    with pytest.raises(OutputError, match=r"^--record .*/cx/depth: would write over .*/cx/depth, a result of"):
+        _refuse_outputs_over_inputs(parser.parse_args(["simulate", "ramp", "--record", str(cx / "depth")]))
+    _refuse_outputs_over_inputs(parser.parse_args(["process", str(SAMPLE), "--out", str(cx)]))  # the folder itself
+
+
+def test_the_reported_live_record_and_log_over_a_process_folder_are_one_line_at_the_cli(tmp_path, capsys):
+    """The repros: `process base --out cy --live-record cx/decision.json`, `onboard --dry-run --log cx/frames.jsonl`."""
+    cx = tmp_path / "cx"
+    assert main(["process", str(SAMPLE), "--out", str(cx), "--no-progress"]) == 0
+    capsys.readouterr()
+    before = _listing(cx)
+    for argv in (
+        ["process", str(SAMPLE), "--out", str(tmp_path / "cy"), "--live-record", str(cx / "decision.json")],
+        ["process", str(SAMPLE), "--out", str(tmp_path / "cy"), "--live-record", str(cx / "belief.npz")],
+        ["onboard", "--source", str(SAMPLE), "--dry-run", "--log", str(cx / "frames.jsonl")],
+    ):
+        assert main(argv) == 2
+        line = _one_line(capsys.readouterr().err)
+        assert line.startswith(f"evland3d: error: {argv[-2]} {argv[-1]}: would write over {argv[-1]}, "), line
+    assert _listing(cx) == before
+    assert not (tmp_path / "cy").exists()
