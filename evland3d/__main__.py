@@ -27,6 +27,9 @@ from evland3d.signals import EXIT_INTERRUPTED, INTERRUPTED_LINE, interrupted_by,
 def _command() -> int:
     if _held:  # arrived before the handlers: raised here, within them
         signal.raise_signal(_held[0])
+    from evland3d.outputs import standard_streams
+
+    standard_streams()  # fd 1 or 2 closed or full (nohup, a service manager) is no fault
     from evland3d.cli import run  # the heavy imports: within the handlers
 
     return run(None)
@@ -48,8 +51,11 @@ def main() -> NoReturn:
         # the run's own clean-up is done (results written, vehicle held, files closed); what is left is the
         # interpreter's finalisation, whose native destructors can fail for a library the signal interrupted
         # mid-initialisation (Open3D, stopped 0.9 s into its import, ends the process with status 1)
-        sys.stdout.flush()
-        sys.stderr.flush()
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError, AttributeError):  # a full, closed or missing stream: nothing to keep
+                pass
         os._exit(code)
     sys.exit(code)
 

@@ -626,6 +626,10 @@ def main(argv: list[str] | None = None) -> int:
     ``evland3d/__main__.py``, which handles the signals before this module (and numpy, Open3D) is imported."""
     from evland3d.signals import run_stoppable
 
+    if argv is None:  # the process's entry point: fd 1 or 2 closed or full (nohup, a service manager) is no fault
+        from evland3d.outputs import standard_streams
+
+        standard_streams()
     return run_stoppable(lambda: run(argv), until_exit=argv is None)
 
 
@@ -652,7 +656,8 @@ def run(argv: list[str] | None) -> int:
             "ros2": _cmd_ros2,
         }[args.command](args)
         try:
-            sys.stdout.flush()  # a closed pipe or a full disk at the last print is reported here, not at exit
+            if sys.stdout is not None:  # a closed pipe or a full disk at the last print is reported here, not at exit
+                sys.stdout.flush()
         except OSError as exc:
             exc.filename = exc.filename or "<stdout>"
             raise
