@@ -21,7 +21,7 @@ _before = {
 import signal  # noqa: E402 - after the stop signals are held
 from typing import NoReturn  # noqa: E402
 
-from evland3d.signals import EXIT_INTERRUPTED, INTERRUPTED_LINE, interrupted_by, run_stoppable  # noqa: E402
+from evland3d.signals import EXIT_INTERRUPTED, INTERRUPTED_LINE, run_stoppable  # noqa: E402
 
 
 def _command() -> int:
@@ -37,7 +37,6 @@ def _command() -> int:
 
 def main() -> NoReturn:
     """Run the command line of ``sys.argv``; never returns (exits with the command's status)."""
-    import os
     import sys
 
     try:
@@ -47,18 +46,30 @@ def main() -> NoReturn:
     except KeyboardInterrupt:  # SIGINT in the few microseconds between the two
         sys.stderr.write(INTERRUPTED_LINE + "\n")
         code = EXIT_INTERRUPTED
-    if code == EXIT_INTERRUPTED and interrupted_by() is not None:
-        # the run's own clean-up is done (results written, vehicle held, files closed); what is left is the
-        # interpreter's finalisation, whose native destructors can fail for a library the signal interrupted
-        # mid-initialisation (Open3D, stopped 0.9 s into its import, ends the process with status 1)
-        for stream in (sys.stdout, sys.stderr):
-            try:
-                stream.flush()
-            except (OSError, ValueError, AttributeError):  # a full, closed or missing stream: nothing to keep
-                pass
-        os._exit(code)
-    sys.exit(code)
+    _end(code)
 
+
+def _end(code: int) -> NoReturn:
+    """Exit with ``code`` once the run's own clean-up is done (results written, vehicle held, files closed).
+
+    What is left is the interpreter's finalisation: about 0.6-1 s of Open3D's and numba's native
+    destructors, during which CPython has restored every signal's default action (``_PySignal_Fini``), so
+    a SIGTERM there ended the process with 143 and no line although ``sigterm_as_interrupt(until_exit=True)``
+    promises 130; and a library a signal interrupted mid-initialisation can fail in it (Open3D, stopped
+    0.9 s into its import, ended the process with status 1). So the exit handlers run here, with the
+    stop-signal handler still in place (a late signal: 130 at once), the streams are flushed, and the
+    process ends without the native destructors."""
+    import atexit
+    import os
+    import sys
+
+    atexit._run_exitfuncs()  # logging's flush, multiprocessing's and the libraries' own exit handlers
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError, AttributeError):  # a full, closed or missing stream: nothing to keep
+            pass
+    os._exit(code)
 
 if __name__ == "__main__":
     main()

@@ -200,3 +200,32 @@ def test_the_console_script_is_the_entry_point_that_handles_the_signals_first():
     code = code.replace("HEAVY", repr(("numpy", "open3d", "yaml", "cv2", "numba")))
     p = subprocess.run([sys.executable, "-c", code], env=ENV, capture_output=True, text=True, timeout=60)
     assert p.stdout.strip() == "[]", p.stdout + p.stderr
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT])
+def test_a_stop_signal_as_the_run_ends_is_never_the_signals_default_exit(tmp_path, signum):
+    """Issue 14, fourth pass: a SIGTERM 0.05-0.8 s after `process` printed its last line ended it with 143
+    (SIGHUP 129) and no line: the run had finished, but CPython had restored the default actions for its
+    finalisation (about 1 s of Open3D's and numba's native destructors). The entry point now runs the
+    exit handlers with the stop handler in place and ends without the destructors (``__main__._end``):
+    the signal either arrives while the handlers run (130) or after the process ended (0)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "evland3d", "process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    for line in proc.stdout:
+        if line.startswith("results in"):
+            break
+    try:
+        proc.send_signal(signum)
+    except ProcessLookupError:
+        pass
+    rc = proc.wait(timeout=60)
+    err = proc.stderr.read()
+    assert rc in (0, 130), (rc, err)
+    assert "Traceback" not in err
+    assert (tmp_path / "o" / "decision.json").is_file()
