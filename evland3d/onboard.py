@@ -10,10 +10,11 @@ in GUIDED only, and any doubt (stale frames, lost track, link loss, leaving
 GUIDED) holds or hands back. A live source is waited for at most 0.1 s at a
 time (``execution.frame_wait``): between its frames the companion ticks
 (``CompanionStep.idle``: the link polled, stale frames held), so a stalled
-camera never silences the link. However the run ends early (source failure, the
-log not writable, Ctrl-C or SIGTERM, a bug), the companion's last act is a
-hold while it was commanding (``CompanionStep.failsafe``), then a summary
-record where the log can still be written.
+camera never silences the link. However the run ends before a touchdown (the
+source running out, ``max_frames`` read, source failure, the log not
+writable, Ctrl-C or SIGTERM, a bug), the companion's last act is a hold while
+it was commanding (``CompanionStep.failsafe``), then a summary record where
+the log can still be written.
 """
 
 from __future__ import annotations
@@ -49,6 +50,10 @@ def run_onboard(
 ) -> dict:
     """Run until the source ends, touchdown, Ctrl-C, SIGTERM or SIGHUP. Returns a summary (also the log's last line).
 
+    Every end but a confirmed touchdown (and an offline dry run's) goes through ``CompanionStep.failsafe``:
+    a hold while the companion was commanding, and a record (``source_ended``, ``max_frames``,
+    ``interrupted``, ``source_failed``, ``link_failed``, ``companion_failed``) saying why.
+
     A dry run without a flight controller (``link.connected`` false) assumes a healthy
     link in GUIDED, so the whole decision chain runs and every command it would send is
     logged; with a flight controller, a dry run uses the real link state. The summary has
@@ -71,13 +76,16 @@ def run_onboard(
             # signal meanwhile raised when it is done: the interrupted path below, never a lost signal
             warm_up()
             items = frames_with_idle(reader, max_frames, companion.min_period_s)
+            n_items = 0
             for item in items:
                 if item is IDLE:  # a live source late or stalled: poll the link, hold on stale frames
                     companion.idle()
                 else:
+                    n_items += 1
                     companion.step(item)
                 if companion.finished:
                     break
+            _end_of_frames(companion, max_frames, n_items)
         except KeyboardInterrupt as exc:
             interrupted = True
             what = stop_name(exc)
@@ -108,3 +116,20 @@ def run_onboard(
         finally:
             record_log.close()
     return summary
+
+
+def _end_of_frames(companion: CompanionStep, max_frames: int | None, n_items: int) -> None:
+    """The frame loop ended by itself (``max_frames`` read, the source ran out): while the companion may
+    be commanding, the same failsafe as any other end (a hold that outlives it, then a record saying
+    why): without it ArduPilot flies the last setpoint on until GUID_TIMEOUT and PX4, whose stream just
+    stops, takes its offboard-loss failsafe. Nothing after a confirmed touchdown (the run's own end) or
+    in an offline dry run (no vehicle); ``failsafe`` itself sends nothing in TOUCHDOWN, before anything
+    was commanded, or in a mode the pilot chose."""
+    if companion.finished or companion.offline:
+        return
+    if max_frames is not None and n_items >= max_frames:
+        why, event = f"{max_frames} frames read (max_frames): stopped", "max_frames"
+    else:
+        why, event = "the source ended", "source_ended"
+    if companion.failsafe(why, event=event):
+        log.warning("%s while commanding: holding and stopping", why)

@@ -62,11 +62,15 @@ def flight(tmp_path_factory):
 class FaultyReader(Reader):
     """Wraps a reader: ``fault(k, frame) -> list of items`` replaces the k-th frame, ``hooks[k]()`` runs
     before it is delivered, ``pace_hz`` delivers frames on the wall clock as a live camera would (and
-    makes the reader ``live``: the loop waits for it with idle ticks, execution.frame_wait)."""
+    makes the reader ``live``: the loop waits for it with idle ticks, execution.frame_wait);
+    ``ends_after``: the source runs out after that many frames (a recording shorter than the flight)."""
 
-    def __init__(self, inner: Reader, fault=None, hooks=None, pace_hz: float | None = None):
+    def __init__(
+        self, inner: Reader, fault=None, hooks=None, pace_hz: float | None = None, ends_after: int | None = None
+    ):
         self.inner, self.path = inner, inner.path
         self.fault, self.hooks, self.pace_hz = fault, hooks or {}, pace_hz
+        self.ends_after = ends_after
 
     @property
     def live(self) -> bool:
@@ -81,6 +85,8 @@ class FaultyReader(Reader):
     def frames(self, max_frames=None, min_period_s=0.0):
         t0 = time.monotonic()
         for k, item in enumerate(self.inner.frames(max_frames, min_period_s)):
+            if self.ends_after is not None and k >= self.ends_after:
+                return
             if self.pace_hz:
                 delay = t0 + k / self.pace_hz - time.monotonic()
                 if delay > 0:
@@ -134,10 +140,12 @@ def fly(
     kind="ardupilot",
     raises=None,
     linger_s=0.0,
+    ends_after=None,
 ):
     """Replay ``flight`` through run_onboard against the simulated autopilot ``kind`` (ardupilot: airborne,
     armed, GUIDED; px4: airborne, armed, OFFBOARD); ``raises``: the exception run_onboard must end with;
-    ``linger_s``: the autopilot runs on that long after the companion stopped. Returns (records, server, link)."""
+    ``linger_s``: the autopilot runs on that long after the companion stopped; ``ends_after``: the source's
+    frames (FaultyReader). Returns (records, server, link)."""
     vehicle = Vehicle(SimVehicleConfig(), [0.0, 0.0, 4.0])
     ap_kw = {"initial_mode": "OFFBOARD"} if kind == "px4" else {}
     server = RecordingServer(make_sim_autopilot(kind, vehicle, **ap_kw))
@@ -152,7 +160,7 @@ def fly(
         assert link.link_ok(time.monotonic()) and link.in_guided
         rig = {"server": server, "link": link}
         hooks = hooks(rig) if callable(hooks) else hooks
-        reader = FaultyReader(open_source(str(flight), load_color=True), fault, hooks, pace_hz)
+        reader = FaultyReader(open_source(str(flight), load_color=True), fault, hooks, pace_hz, ends_after)
         # a replay cannot fly the search (its images are recorded): the pilot's pattern, and the link's
         # limits are the landing limits (execution.mavlink_link.link_options)
         cfg = load_config(overrides=["cloud.pixel_stride=1", "search.pattern=hover"])
@@ -188,13 +196,20 @@ def max_stream_gap(server, t_from=-math.inf, t_to=math.inf):
 
 
 def check_companion_kept_control(server, kind):
-    """The autopilot is still in the companion's mode: ArduPilot GUIDED; PX4 OFFBOARD, and its setpoint
-    stream never paused half of COM_OF_LOSS_T (so no offboard-loss failsafe was near)."""
+    """The autopilot stayed in the companion's mode to the end: every setpoint arrived in it (ArduPilot
+    GUIDED, PX4 OFFBOARD), PX4's setpoint stream never paused half of COM_OF_LOSS_T (so no offboard-loss
+    failsafe was near), and the one mode the companion asked for, if any, is its last act when the replay
+    ended while it commanded: PX4's Hold (the failsafe, ``link.final_hold``); ArduPilot stays in GUIDED."""
     ap = server.autopilot
-    assert ap.mode == GUIDED
+    assert server.setpoints and all(sp[1] == GUIDED for sp in server.setpoints)
+    asked = [(t, (main, sub)) for t, src, main, sub in server.mode_commands if src == 1]
     if kind == "px4":
-        assert ap.px4_mode == "OFFBOARD"
         assert max_stream_gap(server) < COM_OF_LOSS_T_S / 2
+        assert [m for _, m in asked] in ([], [(4, 3)])
+        assert all(t >= server.setpoints[-1][0] for t, _ in asked)  # after the last setpoint: the end
+        assert ap.px4_mode in (("OFFBOARD", "AUTO.LOITER") if asked else ("OFFBOARD",))
+    else:
+        assert ap.mode == GUIDED and not asked
 
 
 def steps(records):
@@ -475,6 +490,10 @@ def test_autopilot_switched_out_of_guided_stops_commanding_and_hands_back(tmp_pa
     assert all(not r.get("sent") for r in st[seen:])
     assert any(t[2] == "ABORT" and "left GUIDED" in t[3] for t in summary(recs)["transitions"])
     assert not any("request_mode" in r for r in recs)  # it does not grab control back
+    # the replay ends after the hand-back: the failsafe of that end leaves the pilot's mode alone
+    end = next(r for r in recs if r.get("event") == "source_ended")
+    assert end["hold_sent"] is False and end["state"] == "ABORT"
+    assert not [m for m in server.mode_commands if m[1] == 1]  # no mode asked for by the companion (sysid 1)
     # at the autopilot: setpoints outside the companion's mode only before the link heard the new mode
     assert all(sp[0] - marks["switch"] < 2.5 for sp in server.setpoints if sp[1] != GUIDED)  # HEARTBEAT 1 s + a step
     assert server.autopilot.mode != GUIDED
@@ -596,8 +615,12 @@ def test_a_camera_stalling_2_s_mid_descent_holds_with_the_link_alive_and_resumes
 
 
 def _stop_by(how, monkeypatch):
-    """(fault, hooks, exception run_onboard ends with, failsafe record event) that stop the companion
-    around frame 30 of the replay, while it commands the landing."""
+    """(fly's keywords, failsafe record event) that stop the companion around frame 30 of the replay,
+    while it commands the landing: by a failure, a signal, a bug, or the loop simply ending."""
+    if how == "max_frames":  # `onboard --max-frames 31` with a live --mavlink
+        return {"max_frames": 31}, "max_frames"
+    if how == "source_ends":  # a recording shorter than the flight, or a live stream that ends, at 20 Hz
+        return {"ends_after": 31, "pace_hz": 20.0}, "source_ended"
     if how == "source_fails":
 
         def fault(k, f):
@@ -605,9 +628,9 @@ def _stop_by(how, monkeypatch):
                 raise SourceError("realsense: no frame for 2.0 s (stale stream)")
             return [f]
 
-        return fault, None, SourceError, "source_failed"
+        return {"fault": fault, "raises": SourceError}, "source_failed"
     if how == "sigterm":
-        return None, {30: [lambda: os.kill(os.getpid(), signal.SIGTERM)]}, None, "interrupted"
+        return {"hooks": {30: [lambda: os.kill(os.getpid(), signal.SIGTERM)]}}, "interrupted"
     if how == "bug":
         from evland3d.execution.controller import LandingController
 
@@ -620,7 +643,7 @@ def _stop_by(how, monkeypatch):
             return real_step(self, *a, **k)
 
         monkeypatch.setattr(LandingController, "step", step)
-        return None, None, ZeroDivisionError, "companion_failed"
+        return {"raises": ZeroDivisionError}, "companion_failed"
     assert how == "log_fills"
     import evland3d.onboard as onboard
     from evland3d.execution.companion import JsonLinesLog
@@ -634,20 +657,22 @@ def _stop_by(how, monkeypatch):
             super().write(record)
 
     monkeypatch.setattr(onboard, "JsonLinesLog", FillingDisk)
-    return None, None, OutputError, None  # the failsafe record cannot be written either
+    return {"raises": OutputError}, None  # the failsafe record cannot be written either
 
 
 @both_autopilots
-@pytest.mark.parametrize("how", ["source_fails", "log_fills", "sigterm", "bug"])
+@pytest.mark.parametrize("how", ["max_frames", "source_ends", "source_fails", "log_fills", "sigterm", "bug"])
 def test_the_companion_stopping_mid_descent_leaves_a_hold_that_outlives_it(tmp_path, flight, monkeypatch, kind, how):
-    """The source fails (a stale live stream), the disk fills, SIGTERM arrives or a stage raises while
-    the companion commands the landing: its last act is a hold that outlives it (``link.final_hold``).
+    """The loop ends by itself (``max_frames`` read; the source runs out: was no hold, ArduPilot flew the
+    last setpoint until GUID_TIMEOUT and PX4 took its offboard-loss failsafe, **fixed**), the source fails
+    (a stale live stream), the disk fills, SIGTERM arrives or a stage raises while the companion commands
+    the landing: its last act is a hold that outlives it (``link.final_hold``).
     ArduPilot: a zero-velocity setpoint in GUIDED, which then holds. PX4: that setpoint, then Hold
     (MAV_CMD_DO_SET_MODE AUTO.LOITER, main 4 sub 3): 1.3 s later (> COM_OF_LOSS_T) the vehicle is in
     Hold, not in the offboard-loss failsafe (COM_OBL_RC_ACT) that the silence would otherwise trigger."""
-    fault, hooks, raises, event = _stop_by(how, monkeypatch)
+    how_kw, event = _stop_by(how, monkeypatch)
     linger_s = 1.3 if kind == "px4" else 0.6  # PX4: past COM_OF_LOSS_T (1 s)
-    recs, server, _ = fly(tmp_path, flight, fault=fault, hooks=hooks, kind=kind, raises=raises, linger_s=linger_s)
+    recs, server, _ = fly(tmp_path, flight, kind=kind, linger_s=linger_s, **how_kw)
     landing = [r for r in steps(recs) if r.get("state") not in (None, "SEARCH") and r.get("sent")]
     assert len(landing) >= 15  # it was commanding the landing
     if event is not None:
@@ -655,6 +680,9 @@ def test_the_companion_stopping_mid_descent_leaves_a_hold_that_outlives_it(tmp_p
         assert stop["hold_sent"] is True and stop["state"] not in ("SEARCH", "TOUCHDOWN")
     if how == "sigterm":
         assert "SIGTERM" in stop["error"] and summary(recs)["interrupted"] is True
+    if how in ("max_frames", "source_ends"):  # why it ended, in the record and in the summary
+        assert summary(recs)["ended_by"] == stop["error"] and "interrupted" not in summary(recs)
+        assert summary(recs)["frames"] == 31 and not any(r.get("frame_index", 0) > 30 for r in recs)
     t_last, _, *v_last = server.setpoints[-1]
     assert v_last == [0.0, 0.0, 0.0]  # the autopilot's last setpoint: the hold
     check_every_command_safe(recs, server)

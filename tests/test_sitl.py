@@ -114,6 +114,7 @@ def test_onboard_flies_a_landing_against_sitl_over_udp_to_touchdown(tmp_path):
     assert any(r.get("event") == "landed_and_disarmed" for r in recs)
     assert recs[-1]["event"] == "summary" and recs[-1]["state"] == "TOUCHDOWN" and recs[-1]["refused"] == 0
     assert "dry_run" not in recs[-1]
+    assert "ended_by" not in recs[-1] and not any("hold_sent" in r for r in recs)  # touchdown: no failsafe
     # the server's own events are its output, at INFO: a normal flight's end is no warning
     served = sitl.stderr.read()
     assert "INFO evland3d.sim.sitl: sitl: landed (touchdown)" in served, served

@@ -35,8 +35,9 @@ is polled (HEARTBEAT, PX4's setpoint stream) and the stale-frame rule of step 2
 holds, so a stalled camera gives a hold, not the last velocity flown blind nor
 PX4's offboard-loss failsafe.
 
-Failsafe (:meth:`CompanionStep.failsafe`): whatever ends the run early (the
-source failing, the log not writable, SIGINT/SIGTERM, a bug in a stage), the
+Failsafe (:meth:`CompanionStep.failsafe`): whatever ends the run before a
+touchdown (the source running out or ``max_frames`` read, the source failing,
+the log not writable, SIGINT/SIGTERM, a bug in a stage), the
 companion's last act is a hold that outlives it (``link.final_hold``: on
 ArduPilot a zero-velocity setpoint, GUIDED then holds position; on PX4 that
 setpoint and a switch to Hold, AUTO.LOITER) while it was commanding, and
@@ -455,21 +456,28 @@ class CompanionStep:
 
     # ------------------------------------------------------------------
 
-    def failsafe(self, why: str, event: str = "failsafe", log_it: bool = True) -> None:
+    @property
+    def commanding(self) -> bool:
+        """The companion may be commanding the vehicle: a landing under way (not SEARCH, not TOUCHDOWN), or
+        a search it has sent setpoints for. Whether the autopilot is still in the companion's mode is the
+        link's to say (``final_hold`` leaves a pilot's mode alone)."""
+        return self.state not in (SEARCH, TOUCHDOWN) or (self.state == SEARCH and self._commanding)
+
+    def failsafe(self, why: str, event: str = "failsafe", log_it: bool = True) -> bool:
         """The companion's last act: hold while commanding (hand the autopilot a stopped vehicle),
         nothing in TOUCHDOWN or before anything was commanded; then a record, where the log works.
-        Taken once; raises nothing of its own (a stop signal that arrived during it, after it)."""
+        Taken once (True: this call sent the hold); raises nothing of its own (a stop signal that
+        arrived during it, after it)."""
         if self.failed is not None:
-            return
+            return False
         with deferred():  # a stop signal arriving meanwhile never cuts the hold short: raised after it
-            self._failsafe(why, event, log_it)
+            return self._failsafe(why, event, log_it)
 
-    def _failsafe(self, why: str, event: str, log_it: bool) -> None:
+    def _failsafe(self, why: str, event: str, log_it: bool) -> bool:
         self.failed = why
         now = self.now()
-        commanding = self.state not in (SEARCH, TOUCHDOWN) or (self.state == SEARCH and self._commanding)
         sent = False
-        if commanding:
+        if self.commanding:
             try:
                 sent = bool(self.link.final_hold(now))  # a hold that outlives the companion (per autopilot)
             except Exception:  # noqa: BLE001 - the link failing too must not hide the first failure
@@ -481,6 +489,7 @@ class CompanionStep:
                 self.record_log.write({"t": now, "event": event, "error": why, "state": self.state, "hold_sent": sent})
             except Exception:  # noqa: BLE001
                 log.warning("failsafe: the onboard log cannot be written either")
+        return sent
 
     def summary(self) -> dict:
         """The run's final record (also written to the log)."""
