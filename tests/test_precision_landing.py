@@ -166,6 +166,22 @@ def test_pilot_taking_over_during_the_precision_descent_is_handed_back():
     assert d.state == ABORT and d.velocity is None and d.release_site and not d.landing_target
 
 
+def test_the_pilot_taking_over_while_an_abort_waits_for_guided_is_left_alone_and_the_climb_waits():
+    """The belief falls in LAND (GUIDED asked for, the climb owed), then the autopilot reports LOITER (the
+    pilot took over before GUIDED came): GUIDED is no longer asked for (was: asked again at every frame,
+    taking the vehicle back from the pilot, **fixed**); the climb is flown when the pilot gives GUIDED back."""
+    sup = to_precision_descent(LandingSupervisor(precision_landing=True, v_z_max_mps=0.3))
+    d = sup.step(obs(2.0, in_guided=False, in_land=True, site_belief=0.2))
+    assert d.state == ABORT and d.request_mode == "GUIDED"
+    for t in (2.1, 3.0, 5.0, 9.0):  # LOITER: the pilot's
+        d = sup.step(obs(t, in_guided=False, in_land=False, committed=False))
+        assert d.state == ABORT and d.request_mode is None and d.velocity is None
+    d = sup.step(obs(10.0, committed=False, height_m=None))  # GUIDED given back: the climb starts now
+    assert d.state == ABORT and d.velocity[2] == -0.3
+    assert sup.step(obs(13.2, committed=False, height_m=None)).state == ABORT  # 3.33 s from t=10
+    assert sup.step(obs(13.4, committed=False, height_m=None)).state == SEARCH
+
+
 def test_unknown_execution_mode_is_refused(capsys):
     assert main(["simulate", "--set", "execution.mode=autoland"]) == 2
     err = capsys.readouterr().err

@@ -111,6 +111,53 @@ def test_leaving_guided_hands_back_and_never_commands():
         assert sup.step(ob(t, in_guided=False)).velocity is None
 
 
+def test_guided_given_back_after_a_hand_back_flies_the_abort_climb_then_searches_afresh():
+    """The pilot takes LOITER during DESCEND and gives GUIDED back 4 s later: ABORT flew nothing in LOITER,
+    so the climb it promised is flown from when GUIDED is back (abort_climb_m at v_z_max, 3.33 s), and only
+    then "abort climb done" and SEARCH, asking for a fresh cross-check (``recheck_commit``), so that a commit
+    afterwards is checked on what the camera sees after the climb. (Was: "abort climb done" at GUIDED's first step,
+    no climb flown, and the same site re-committed 0.2 s later from the check taken before, **fixed**.)"""
+    sup = nominal_to_descend(LandingSupervisor(v_z_max_mps=0.3))
+    d = sup.step(ob(1.0, aligned=True, in_guided=False))  # LOITER
+    assert d.state == ABORT and d.velocity is None and d.release_site
+    for t in np.arange(1.1, 5.0, 0.1):  # the pilot flies: nothing commanded, GUIDED never asked for
+        d = sup.step(ob(t, committed=False, in_guided=False, height_m=None))
+        assert d.state == ABORT and d.velocity is None and d.request_mode is None
+    for t in np.arange(5.0, 8.3, 0.1):  # GUIDED again at t=5: the climb, 1 m at 0.3 m/s, until t=8.33
+        d = sup.step(ob(t, committed=False, height_m=None))
+        assert d.state == ABORT and list(d.velocity) == [0.0, 0.0, -0.3] and not d.recheck_commit
+    d = sup.step(ob(8.4, committed=False, height_m=None, search_velocity=np.zeros(3)))
+    assert d.state == SEARCH and d.recheck_commit and not d.release_site  # (no site left to release)
+    last = sup.transitions[-1]
+    assert (last.from_state, last.to_state, last.time_s) == (ABORT, SEARCH, 8.4) and "climb done" in last.reason
+    assert sup.step(ob(8.5, locked=False)).state == LOCKED  # a commit from now on
+
+
+def test_the_companion_carries_a_fresh_cross_check_out_on_the_pipeline():
+    """``recheck_commit`` (the end of an abort climb) reaches ``SitePipeline.release_site``, as
+    ``release_site`` does; only a released site is logged as one (``released_site``: what counts aborts)."""
+    from types import SimpleNamespace
+
+    from evland3d.config import load_config
+    from evland3d.execution.companion import CompanionStep
+    from evland3d.execution.mavlink_link import MavlinkLink
+    from evland3d.execution.params import SupervisorLimits
+    from evland3d.execution.supervisor import Directive
+
+    companion = CompanionStep(load_config(), MavlinkLink(None, dry_run=True), SimpleNamespace(write=lambda r: None))
+    companion.controller = SimpleNamespace(supervisor=SimpleNamespace(limits=SupervisorLimits()))
+    calls = []
+    companion.pipeline = SimpleNamespace(release_site=lambda: calls.append(1))
+    for d, released in (
+        (Directive(SEARCH, None, recheck_commit=True), False),
+        (Directive(ABORT, None, release_site=True), True),
+    ):
+        rec: dict = {}
+        companion._follow(1.0, d, None, None, rec, received=companion.now())
+        assert rec.get("released_site", False) is released
+    assert len(calls) == 2
+
+
 def test_search_never_passes_on_a_non_finite_search_command():
     sup = LandingSupervisor()
     d = sup.step(ob(0.0, committed=False, search_velocity=np.array([np.inf, 0, 0])))

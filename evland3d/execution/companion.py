@@ -418,6 +418,7 @@ class CompanionStep:
         a mode request are carried out whatever the frame's age: they make the vehicle safer, never less."""
         if directive.release_site:
             rec["released_site"] = True
+        if directive.release_site or directive.recheck_commit:
             self.pipeline.release_site()  # the next commit is cross-checked afresh
         if directive.request_mode is not None:
             rec["request_mode"] = directive.request_mode

@@ -45,7 +45,7 @@ class SupervisorState(StrEnum):
     DESCEND = "DESCEND"  # aligned: descend by IBVS (or LAND with LANDING_TARGET)
     TOUCHDOWN = "TOUCHDOWN"  # LAND mode has the vehicle
     HOLD = "HOLD"  # doubt (lost track, stale frames, link): hold, re-acquire
-    ABORT = "ABORT"  # site released: climb, then search again; or handed back
+    ABORT = "ABORT"  # site released: climb, then search again; handed back: the climb once GUIDED is back
 
 
 SEARCH, LOCKED, ALIGN, DESCEND, TOUCHDOWN, HOLD, ABORT = SupervisorState
@@ -79,6 +79,7 @@ class Directive:
     request_mode: ModeRole | None = None
     reacquire: bool = False
     release_site: bool = False  # forget the committed site: the selector must commit afresh
+    recheck_commit: bool = False  # no site to forget, but the next commit is cross-checked afresh
     landing_target: bool = False  # send this frame's LANDING_TARGET (precision-landing descent)
     reason: str = ""
 
@@ -100,7 +101,9 @@ class LandingSupervisor:
     transitions: list[Transition] = field(default_factory=list)
     _lost_since: float | None = None
     _abort_until_s: float | None = None
-    _climb_pending: bool = False  # abort from LAND: start the climb once GUIDED is back
+    #: the abort climb is owed and starts once GUIDED is back: an abort out of LAND (GUIDED asked for),
+    #: or a hand-back (the pilot's mode is left alone; the climb is flown if the pilot gives GUIDED back)
+    _climb_pending: bool = False
     _guided_requested_s: float | None = None
     #: the directive of the latest step (for observers: the live view shows the command)
     last_directive: Directive | None = None
@@ -127,12 +130,16 @@ class LandingSupervisor:
             return Directive(TOUCHDOWN, None, reason="LAND mode has the vehicle")
         landing_on_target = self.precision_landing and self.state == DESCEND
         d = self._when_nothing_may_be_commanded(ob, landing_on_target)
+        climbed = False
         if d is None and self.state == ABORT:
             d = self._abort_climb(ob)
+            climbed = d is None
         if d is None and self.state == SEARCH:
             d = self._search(ob)
         if d is None:
             d = self._committed(ob, landing_on_target)
+        if climbed:  # a commit after the abort is cross-checked on what the camera sees after the climb
+            d.recheck_commit = True
         return d
 
     def _when_nothing_may_be_commanded(self, ob: Observation, landing_on_target: bool) -> Directive | None:
@@ -148,10 +155,12 @@ class LandingSupervisor:
             if ob.in_land and asked is not None and now - asked < lim.mode_switch_s:
                 return Directive(self.state, None, request_mode=ModeRole.GUIDED, reason="waiting for GUIDED")
             if self.state not in (SEARCH, ABORT):
+                # nothing is commanded in the pilot's (or the autopilot's) mode; the abort climb is owed:
+                # flown, counted from then, if GUIDED is given back (the site released meanwhile)
                 self._go(now, ABORT, "autopilot left GUIDED: handing back")
-                self._abort_until_s = None
+                self._abort_until_s, self._climb_pending = None, True
                 return Directive(ABORT, None, release_site=True, reason="handed back")
-            if self.state == ABORT and self._climb_pending:  # aborted out of LAND: ask again
+            if self.state == ABORT and self._climb_pending and ob.in_land:  # aborted out of our LAND: ask again
                 return Directive(ABORT, None, request_mode=ModeRole.GUIDED, reason="abort: waiting for GUIDED")
             return Directive(self.state, None, reason="not in GUIDED: the pilot or autopilot has control")
         if not ob.frame_age_s <= lim.stale_frame_s:  # NaN (unknown age) is stale too
@@ -164,12 +173,14 @@ class LandingSupervisor:
         return None
 
     def _abort_climb(self, ob: Observation) -> Directive | None:
-        """ABORT: climb ``abort_climb_m`` at v_z_max (by time: after the release there is no site to range),
-        then SEARCH again (None: go on with the search this step)."""
+        """ABORT (in GUIDED): climb ``abort_climb_m`` at v_z_max (by time: after the release there is no site
+        to range), then SEARCH again (None: go on with the search this step). A climb owed since an abort
+        out of LAND or a hand-back starts now, when GUIDED is back."""
         now = ob.now_s
         if self._climb_pending:
             self._climb_pending = False
             self._abort_until_s = now + self.limits.abort_climb_m / self.v_z_max_mps
+            log.info("t=%.2f s: GUIDED back in ABORT: climbing %.1f m", now, self.limits.abort_climb_m)
         if self._abort_until_s is not None and now < self._abort_until_s:
             return Directive(ABORT, np.array([0.0, 0.0, -self.v_z_max_mps]), reason="climbing after abort")
         self._abort_until_s = None
@@ -257,5 +268,5 @@ class LandingSupervisor:
         if not ob.in_guided:  # precision descent in LAND: take GUIDED back, then climb
             self._abort_until_s, self._climb_pending = None, True
             return Directive(ABORT, None, request_mode=ModeRole.GUIDED, release_site=True, reason=reason)
-        self._abort_until_s = ob.now_s + self.limits.abort_climb_m / self.v_z_max_mps
+        self._abort_until_s, self._climb_pending = ob.now_s + self.limits.abort_climb_m / self.v_z_max_mps, False
         return Directive(ABORT, np.array([0.0, 0.0, -self.v_z_max_mps]), release_site=True, reason=reason)
