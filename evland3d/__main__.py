@@ -71,5 +71,6 @@ def _end(code: int) -> NoReturn:
             pass
     os._exit(code)
 
+
 if __name__ == "__main__":
     main()
