@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from evland3d.config import Config
-from evland3d.errors import EvlandError
+from evland3d.errors import EvlandError, SourceError
 from evland3d.execution.companion import CompanionStep, JsonLinesLog, pose_from_link  # noqa: F401 (re-export)
 from evland3d.execution.frame_wait import IDLE, frames_with_idle
 from evland3d.execution.mavlink_link.connection import LinkError
@@ -115,6 +115,10 @@ def run_onboard(
             record_log.write(summary)
         finally:
             record_log.close()
+    if not interrupted and summary["frames"] == 0 and companion.first_skip_error is not None:
+        # every frame unusable: one error line, as `process` says it (the log holds every skip)
+        more = summary["skipped"] - 1
+        raise SourceError(companion.first_skip_error + (f" (and {more} more unusable frames)" if more else ""))
     return summary
 
 

@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -187,3 +188,29 @@ def test_sigterm_holds_and_writes_the_final_summary_like_ctrl_c(tmp_path, flight
     stop = next(r for r in recs if r.get("event") == "interrupted")
     assert "SIGTERM" in stop["error"] and stop["state"] not in ("SEARCH", "TOUCHDOWN") and stop["hold_sent"] is True
     assert recs[-1]["event"] == "summary" and recs[-1]["interrupted"] is True
+
+
+def test_a_recording_whose_every_frame_is_unusable_is_one_error_line_as_in_process(tmp_path, capsys):
+    """Issue 14, fourth pass: `onboard --dry-run` on a recording whose every depth PNG is 8-bit printed
+    "0 frames, final state SEARCH" and exited 0 with nothing on stderr, where `process` says it in one
+    line and exits 2. Now the same line (the first frame's problem, the count of the others), exit 2;
+    the log keeps every skip and the summary."""
+    import shutil
+
+    import cv2
+
+    from evland3d.cli import main
+
+    sample = Path(__file__).resolve().parents[1] / "sample_clouds" / "floor_boxes_tum"
+    rec = tmp_path / "rec"
+    shutil.copytree(sample, rec)
+    for png in (rec / "depth").glob("*.png"):
+        cv2.imwrite(str(png), np.zeros((480, 640), np.uint8))
+    log = tmp_path / "onboard.jsonl"
+    assert main(["onboard", "--source", str(rec), "--dry-run", "--log", str(log)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unsupported depth pixel type uint8" in err[0] and "more unusable frames" in err[0], err
+    recs = _records(log)
+    assert recs[-1]["event"] == "summary" and recs[-1]["frames"] == 0 and recs[-1]["skipped"] > 1
+    assert main(["process", str(rec), "--out", str(tmp_path / "p"), "--no-progress"]) == 2
+    assert capsys.readouterr().err.strip() == err[0]

@@ -140,6 +140,8 @@ class CompanionStep:
         self.pipeline = SitePipeline(cfg)
         self.controller: LandingController | None = None
         self._counts = {"frames": 0, "skipped": 0, "sent": 0}
+        #: why the first unusable frame was skipped (a recording whose every frame is unusable says it)
+        self.first_skip_error: str | None = None
         self._refused_before = self._link_refusals()
         self.state = SEARCH
         self.min_period_s = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else 0.0
@@ -189,6 +191,8 @@ class CompanionStep:
     def _skip(self, now: float, error: str) -> None:
         """Skip and log an unusable frame; hold once no fresh frame came for stale_frame_s while commanding."""
         self._counts["skipped"] += 1
+        if self.first_skip_error is None:
+            self.first_skip_error = error
         self._write({"t": now, "event": "frame_skipped", "error": error})
         self._hold_if_stale(now)
 
