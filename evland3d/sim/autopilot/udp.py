@@ -56,7 +56,8 @@ class UdpAutopilotServer:
             addr = ipaddress.ip_address(bind)
         except ValueError:
             raise ValueError(
-                f"bind must be an IP address (a host name is resolved by the caller), got {bind!r}"
+                f"bind must be an IP address, by default a loopback one (a host name is resolved by the caller), "
+                f"got {bind!r}"
             ) from None
         if not (addr.is_loopback or (allow_non_loopback and not addr.is_unspecified)):
             raise ValueError(
