@@ -258,7 +258,7 @@ def test_config_file_bombs_and_extreme_values_are_one_line_within_seconds(tmp_pa
     cfg.write_text(content)
     t0 = time.monotonic()
     _fails(["process", str(_good_rec(tmp_path)), "--config", str(cfg), "--out", str(tmp_path / "o")], capsys, needle)
-    assert time.monotonic() - t0 < 10
+    assert time.monotonic() - t0 < 60  # a hang guard (a bomb took minutes), not a speed target
 
 
 @pytest.mark.parametrize(

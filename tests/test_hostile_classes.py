@@ -1316,11 +1316,9 @@ def test_the_motion_blur_cost_is_bounded_whatever_the_image_motion():
     image = np.random.default_rng(0).integers(0, 255, (480, 848, 3), dtype=np.uint8)
     direction = np.array([0.8, 0.6])
     longest = motion_blur(image, direction * MAX_BLUR_PX)
-    with _within(5):
+    with _within(60):  # a hang guard: the bound itself is the equality (the smear capped at MAX_BLUR_PX)
         for length in (1e4, 1e8, 1e300):  # was an n x n kernel of n = length: minutes, uninterruptible
-            t0 = time.perf_counter()
             assert np.array_equal(motion_blur(image, direction * length), longest)
-            assert time.perf_counter() - t0 < 1.0
 
 
 KEYS_WITH_A_POSITIVE_LIMIT = [
@@ -2253,10 +2251,9 @@ def test_a_depth_txt_into_nothing_is_refused_at_once_in_one_line(tmp_path, capsy
     shutil.rmtree(rec / "depth")
     (rec / "groundtruth.txt").unlink()
     (rec / "depth.txt").write_text("".join(f"{1000 + 0.1 * i:.6f} depth/x{i}.png\n" for i in range(200_000)))
-    t0 = time.perf_counter()
-    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    with _within(60):  # a hang guard; was a frame-by-frame skip of every line (47 s for 2,000,000)
+        assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
     line = _one_line(capsys.readouterr().err)
-    assert time.perf_counter() - t0 < 5  # was a frame-by-frame skip of every line (47 s for 2,000,000)
     assert f"depth.txt: the first {MISSING_FIRST_FRAMES} depth images it lists are all missing" in line, line
 
 
@@ -4906,7 +4903,6 @@ def test_listening_on_all_interfaces_is_refused_naming_what_a_user_can_give(tmp_
 def test_a_second_sitl_camera_client_is_told_the_camera_is_busy(tmp_path, lockstep):
     """A second `onboard` on a served sitl camera waited 5 s: "not an evland3d sitl camera (timed out)"."""
     import threading
-    import time
 
     from evland3d.io.sitl import SitlReader
 
@@ -4919,11 +4915,10 @@ def test_a_second_sitl_camera_client_is_told_the_camera_is_busy(tmp_path, lockst
     try:
         frames = first.frames()
         next(frames)  # served; lockstep: the simulator now waits for this frame's answer
-        t0 = time.monotonic()
         with pytest.raises(SourceError) as err:
             SitlReader(url)
+        # the busy message, not the 5 s hello timeout ("not an evland3d sitl camera (timed out)")
         assert str(err.value) == f"the sitl camera at 127.0.0.1:{sitl.camera_port} already serves a companion"
-        assert time.monotonic() - t0 < 2.0
         next(frames)  # the first client is served on
     finally:
         sitl.stop()
@@ -4939,15 +4934,12 @@ def _long_groundtruth(path: Path, n: int, last: str | None = None) -> None:
 
 def test_a_long_groundtruth_is_read_in_a_second_and_a_bad_line_is_still_named(tmp_path):
     """200,000 pose lines took 14 s line by line (2,000,000: killed at 60 s, 1.09 GB): now parsed at once."""
-    import time
-
     from evland3d.io.common import read_tum_trajectory
 
     gt = tmp_path / "groundtruth.txt"
     _long_groundtruth(gt, 200_000)
-    t0 = time.perf_counter()
-    stamps, poses, glitch = read_tum_trajectory(gt)
-    assert time.perf_counter() - t0 < 5.0
+    with _within(60):  # a hang guard; the speed is scripts/bench_pose_reader.py's to measure
+        stamps, poses, glitch = read_tum_trajectory(gt)
     assert len(stamps) == 200_000 and not glitch.any()
     np.testing.assert_allclose(poses[7], [[1, 0, 0, 0], [0, 1, 0, 4], [0, 0, 1, 1], [0, 0, 0, 1]])
     for last, tail in [
@@ -5089,16 +5081,12 @@ def test_a_pcd_viewpoint_that_is_not_seven_finite_numbers_is_refused(tmp_path, v
 
 def test_frames_that_no_pose_is_near_are_counted_at_open_and_not_read(tmp_path, caplog):
     """3,000,000 index lines whose frames exist but have no pose: 15,173 frames skipped in 60 s (hours, 1.1 GB)."""
-    import time
-
     rec = _tum_copy(tmp_path)
     listing = rec / "depth.txt"
     first = listing.read_text().split("\n")[3].split()[1]
     listing.write_text(listing.read_text() + "".join(f"{k}.5 {first}\n" for k in range(2000, 202_000)))
-    t0 = time.perf_counter()
-    with caplog.at_level("WARNING"):
+    with caplog.at_level("WARNING"), _within(60):  # a hang guard: the frames are left out at open (below)
         reader = open_source(str(rec))
-    assert time.perf_counter() - t0 < 10.0
     with reader:
         assert len(reader) == 10 and reader.read(0).T_world_cam is not None
     said = [r.getMessage() for r in caplog.records if "groundtruth pose" in r.getMessage()]

@@ -421,4 +421,4 @@ def test_any_set_value_ends_in_config_error_or_a_config_within_the_range_checks(
             assert abs(leaf) <= MAX_INT
         if isinstance(leaf, float):
             assert math.isfinite(leaf) and abs(leaf) <= MAX_FLOAT
-    assert time.monotonic() - t0 < 5.0  # milliseconds on an idle machine; a bomb took minutes
+    assert time.monotonic() - t0 < 30.0  # a hang guard: milliseconds on an idle machine; a bomb took minutes

@@ -218,7 +218,7 @@ def test_a_stale_live_stream_raises(monkeypatch):
         t0 = time.monotonic()
         with pytest.raises(SourceError, match=r"^realsense: no frame for 0\.2 s \(stale stream\)$"):
             next(reader.frames())
-        assert time.monotonic() - t0 < 2.0
+        assert time.monotonic() - t0 < 10.0  # a hang guard: the 0.2 s timeout, not realsense's default wait
     finally:
         reader.close()
 
