@@ -275,10 +275,15 @@ def _cmd_process(args) -> int:
 
     live = _live_view(args, cfg)
     t0 = time.perf_counter()
+    from evland3d.process import ResultsIncomplete, mark_failed
+
     try:
         decision = run_process(
             reader, cfg, out, args.max_frames, progress=not args.no_progress, collector=combine(collector, live)
         )
+    except ResultsIncomplete as exc:  # a full disk: the decision is still said, then the error line (exit 2)
+        _print_decision(exc.decision)
+        raise
     finally:
         if live is not None:
             live.close()
@@ -286,6 +291,7 @@ def _cmd_process(args) -> int:
     if collector is not None:
         from evland3d.diagnostics.inspection import candidate_lines, decision_lines
         from evland3d.diagnostics.report import write_report
+        from evland3d.errors import OutputError
         from evland3d.process import write_decision
 
         def process_report() -> Path:
@@ -306,13 +312,27 @@ def _cmd_process(args) -> int:
             decision.extra["interrupted"] = True
             write_decision(decision, out)
 
-        report = _report_despite_a_stop(process_report, mark_interrupted)
+        try:
+            report = _report_despite_a_stop(process_report, mark_interrupted)
+        except OutputError as exc:  # report.html or a panel on a full disk: decision.json says so
+            _print_decision(decision)
+            raise mark_failed(decision, out, exc) from None
     if decision.extra.get("interrupted"):
         if report is not None:
             print(f"report: {report} (panels in {out / 'panels'}/)")
         print(f"interrupted: results so far in {out}/")
         sys.stderr.write(f"evland3d: interrupted after {_count(decision.frames_processed, 'frame')}\n")
         return 130
+    _print_decision(decision)
+    print(f"results in {out}/ (decision.json, frames.jsonl, config.yaml, belief.npz)")
+    if report is not None:
+        print(f"report: {report} (panels in {out / 'panels'}/)")
+    return 0
+
+
+def _print_decision(decision) -> None:
+    """``process``'s summary of its decision on stdout; also when a result file could not be written
+    (``process.ResultsIncomplete``): a committed site is never lost to a full disk."""
     if decision.status == "selected":
         c = decision.site.center_world
         print(
@@ -324,10 +344,6 @@ def _cmd_process(args) -> int:
         print(f"no site committed in {_count(decision.frames_processed, 'frame')}")
     if decision.frames_skipped:
         print(f"{_count(decision.frames_skipped, 'bad frame')} skipped (see frames.jsonl)")
-    print(f"results in {out}/ (decision.json, frames.jsonl, config.yaml, belief.npz)")
-    if report is not None:
-        print(f"report: {report} (panels in {out / 'panels'}/)")
-    return 0
 
 
 def _parse_start(text: str | None, default_z: float):

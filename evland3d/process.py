@@ -106,6 +106,7 @@ def run_process(
     bar = _progress(n_total, progress)
 
     interrupted = False
+    failed: OutputError | None = None
     try:
         with lines:
             for i, frame in enumerate(reader.frames(max_frames, min_period)):
@@ -115,6 +116,11 @@ def run_process(
     except KeyboardInterrupt:
         interrupted = True
         log.info("interrupted after %d frames: writing what was computed", loop.decision.frames_processed)
+    except OutputError as exc:  # frames.jsonl on a full disk: the run stops there, what was computed is kept
+        if loop.decision.frames_processed == 0:
+            folder.close()
+            raise
+        failed = exc
     except BaseException:
         folder.close()
         raise
@@ -130,8 +136,35 @@ def run_process(
             more = loop.decision.frames_skipped - 1
             raise SourceError(loop.first_error + (f" (and {more} more unusable frames)" if more else ""))
         loop.skips.frame_used()  # interrupted before a frame was used: the skips so far are announced
-        _write_results(loop, cfg, out, interrupted)
+        try:
+            _write_results(loop, cfg, out, interrupted, failed)
+        except KeyboardInterrupt:  # a stop signal while they were written: written again, saying so
+            log.info("interrupted while writing the results: writing them again, marked interrupted")
+            _write_results(loop, cfg, out, True, failed)  # later signals are only noted (signals.py)
     return loop.decision
+
+
+class ResultsIncomplete(OutputError):
+    """A result file could not be written (a full disk) once frames were processed: the run stopped
+    there. ``decision`` is what was decided, also in decision.json with ``"failed"`` naming the file
+    (``mark_failed``) when that small file could still be written; the message says which."""
+
+    def __init__(self, message: str, decision: Decision):
+        super().__init__(message)
+        self.decision = decision
+
+
+def mark_failed(decision: Decision, out: Path, exc: OutputError) -> ResultsIncomplete:
+    """The run's result file ``exc`` names could not be written: decision.json rewritten with
+    ``"failed": "<exc's line>"`` (nothing claims a complete run), and the error to raise, saying
+    whether the decision was kept. The one definition for ``process`` (belief.npz, frames.jsonl,
+    ``--report``) and ``inspect`` (its panels)."""
+    decision.extra["failed"] = str(exc)
+    try:
+        write_decision(decision, out)
+    except OutputError as again:
+        return ResultsIncomplete(f"{exc}; decision.json not written either ({again})", decision)
+    return ResultsIncomplete(f'{exc}; the decision is kept in {Path(out) / "decision.json"}, marked "failed"', decision)
 
 
 class _FrameLoop:
@@ -202,15 +235,25 @@ class _FrameLoop:
         )
 
 
-def _write_results(loop: _FrameLoop, cfg: Config, out: Path, interrupted: bool) -> None:
-    """belief.npz, then decision.json (the file that says the run is complete) last."""
+def _write_results(
+    loop: _FrameLoop, cfg: Config, out: Path, interrupted: bool, failed: OutputError | None = None
+) -> None:
+    """belief.npz, then decision.json (the file that says how the run ended) last, and always: a file
+    that could not be written (``failed``: frames.jsonl during the run; belief.npz here) is named in
+    it (``mark_failed``) and raised as ``ResultsIncomplete``. A full disk never loses the decision to
+    a larger file written before it (its temporary file is removed: the small decision.json fits)."""
     decision = loop.decision
     decision.extra["frames_thinned"] = loop.thinned
     if cfg.crosscheck.enable:
         decision.extra.setdefault("crosscheck_refusals", 0)
     decision.extra["interrupted"] = interrupted
     if loop.pipeline.grid.origin_xy is not None:
-        _write_grid(loop.pipeline, loop.last_labels, out / "belief.npz")
+        try:
+            _write_grid(loop.pipeline, loop.last_labels, out / "belief.npz")
+        except OutputError as exc:
+            failed = failed or exc
+    if failed is not None:
+        raise mark_failed(decision, out, failed)
     write_decision(decision, out)
 
 

@@ -1688,20 +1688,28 @@ def _disk_full_at(monkeypatch, name: str) -> None:
         (["inspect", "{S}", "--out", "{O}"], "panels/rgb.png"),
         (["inspect", "{S}", "--out", "{O}"], "panels/belief_over_time.png"),
         (["process", "{S}", "--out", "{O}", "--report", "--no-progress"], "report.html"),
+        (["process", "{S}", "--out", "{O}", "--no-progress"], "belief.npz"),
     ],
-    ids=["inspect-panel", "inspect-evolution", "process-report"],
+    ids=["inspect-panel", "inspect-evolution", "process-report", "process-belief"],
 )
 def test_a_whole_file_result_on_a_full_disk_is_one_line_naming_that_file(tmp_path, capsys, monkeypatch, argv, name):
-    """`inspect --out FULL` said "an output file: No space left on device" (a figure written by Pillow)."""
+    """`inspect --out FULL` said "an output file: No space left on device" (a figure written by Pillow).
+    A full disk at belief.npz (written before decision.json) lost the committed decision: no decision.json
+    and no "site selected" line; now decision.json is written all the same, marked "failed" (the small
+    file fits once the large one's temporary file is gone), and the summary is printed."""
     out = tmp_path / "o"
     _disk_full_at(monkeypatch, Path(name).name)
     rc = main([a.format(S=SAMPLE, O=out) for a in argv])
     assert rc == 2
-    assert (
-        _one_line(capsys.readouterr().err) == f"evland3d: error: {out / name}: cannot write (No space left on device)"
-    )
+    cap = capsys.readouterr()
+    refused = f"{out / name}: cannot write (No space left on device)"
+    kept = f'the decision is kept in {out / "decision.json"}, marked "failed"'
+    assert _one_line(cap.err) == f"evland3d: error: {refused}; {kept}"
     assert not (out / name).exists()
-    assert json.loads((out / "decision.json").read_text())  # what was written before is kept, whole
+    decision = json.loads((out / "decision.json").read_text())  # what was written before is kept, whole
+    assert decision["failed"] == refused and decision["status"] == "selected"  # and says the run stopped
+    if argv[0] == "process":  # the committed site is said too
+        assert cap.out.startswith(f"site selected at frame {decision['frame_index']} ")
 
 
 @pytest.mark.parametrize("name", ["results.csv", "summary.png"])
@@ -1877,7 +1885,7 @@ def test_a_stopped_evaluation_writes_the_finished_runs_marked_interrupted_and_no
     rows = list(csv.DictReader(open(out / "results.csv")))
     assert len(rows) == 2 and {r["case"] for r in rows} == {"warehouse"} and {r["frames"] for r in rows} == {"7"}
     run = json.loads((out / "run.json").read_text())
-    assert run["interrupted"] is True and run["stopped_by"] == "SIGTERM"
+    assert run["interrupted"] is True and run["stopped_by"] == "SIGTERM" and run["complete"] is False
     assert (run["jobs_finished"], run["jobs_total"]) == (2, 4)
     # no summary claiming the suite (the lock: evaluate's --out is a RunFolder like any other)
     assert sorted(p.name for p in out.iterdir()) == [".evland3d.lock", "results.csv", "run.json"]
@@ -1893,6 +1901,7 @@ def test_a_complete_evaluation_says_it_was_not_interrupted(tmp_path, monkeypatch
     run_evaluation(tmp_path / "ev", ["warehouse"], [0, 1], 10, "local", 1, None, 0, 0, [], False)
     run = json.loads((tmp_path / "ev" / "run.json").read_text())
     assert run["interrupted"] is False and (run["jobs_finished"], run["jobs_total"]) == (2, 2)
+    assert run["complete"] is True  # written first with "complete": false (a run stopped part-way says so)
 
 
 @contextlib.contextmanager
@@ -4921,3 +4930,179 @@ def test_a_ros2_bag_being_recorded_is_refused_to_a_reader_until_it_is_closed(tmp
     rec.close()
     with open_source(str(tmp_path / "b")) as reader:
         assert len(reader) == 1
+
+
+# ------------------------------------------- a run stopped part-way says so (fourth pass, outputs/CLI tester)
+
+
+def _then_stop(monkeypatch, module, name: str) -> None:
+    """``module.name`` does its work, then a SIGTERM arrives (raised at once, in the code that called it)."""
+    real = getattr(module, name)
+
+    def work_then_stop(*a, **kw):
+        result = real(*a, **kw)
+        os.kill(os.getpid(), signal.SIGTERM)
+        return result
+
+    monkeypatch.setattr(module, name, work_then_stop)
+
+
+@pytest.mark.parametrize(
+    ("command", "where"),
+    [("inspect", "panels"), ("inspect", "evolution"), ("process", "belief.npz")],
+    ids=["inspect-panels", "inspect-evolution", "process-results"],
+)
+def test_a_stop_signal_after_the_frames_leaves_results_that_say_interrupted(
+    tmp_path, capsys, monkeypatch, command, where
+):
+    """SIGTERM while `inspect` drew its panels: exit 130, but decision.json said "interrupted": false and
+    panels/ held 11 of 17 panels; a stop while `process` wrote belief.npz lost decision.json."""
+    import evland3d.diagnostics.evolution as evolution
+    import evland3d.diagnostics.panels as panels
+    import evland3d.process as process
+
+    module, name = {"panels": (panels, "write_panels"), "evolution": (evolution, "write_evolution")}.get(
+        where, (process, "_write_grid")
+    )
+    _then_stop(monkeypatch, module, name)
+    out = tmp_path / "o"
+    try:
+        rc = main([command, str(SAMPLE), "--out", str(out), *(["--no-progress"] if command == "process" else [])])
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    assert rc == 130
+    decision = json.loads((out / "decision.json").read_text())
+    assert decision["interrupted"] is True and decision["status"] == "selected"  # the commit kept
+    if command == "inspect":
+        drawn = sorted(p.name for p in (out / "panels").iterdir())
+        assert drawn and ("belief_over_time.png" in drawn) == (where == "evolution")  # what was drawn is kept
+        assert capsys.readouterr().out == ""  # no report as if complete
+    else:
+        assert (out / "belief.npz").exists()
+
+
+def _intrinsics():
+    from evland3d.types import CameraIntrinsics
+
+    return CameraIntrinsics(64, 48, 50.0, 50.0, 32.0, 24.0)
+
+
+def _frame(rec, t: float) -> None:
+    rec.add(t, np.full((48, 64), 2.0, np.float32), np.zeros((48, 64, 3), np.uint8), np.eye(4), np.zeros(3))
+
+
+def _stamps(rec_dir: Path) -> dict[str, list[str]]:
+    return {
+        name: [ln.split()[0] for ln in (rec_dir / name).read_text().splitlines() if not ln.startswith("#")]
+        for name in ("depth.txt", "rgb.txt", "groundtruth.txt", "accelerometer.txt")
+    }
+
+
+@pytest.mark.parametrize("fault", ["stop", "refused"])
+def test_a_recording_stopped_between_a_frames_images_closes_every_list_on_one_frame(tmp_path, monkeypatch, fault):
+    """SIGTERM to `simulate --record R` (timeout 40): depth.txt ended a frame later than groundtruth.txt and
+    rgb.txt, and every later reader warned. A frame's images and lines are one unit (TumRecorder.add)."""
+    import evland3d.sim.recording as recording
+    from evland3d.signals import sigterm_as_interrupt
+
+    real = recording._imwrite
+
+    def imwrite(path, image):  # between the frame's depth image and its colour image
+        if path.parent.name == "rgb" and path.name.startswith("1000.2"):
+            if fault == "refused":
+                raise OutputError(f"{path}: cannot write (No space left on device)")
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real(path, image)
+
+    monkeypatch.setattr(recording, "_imwrite", imwrite)
+    rec = recording.TumRecorder(tmp_path / "rec", _intrinsics())
+    expected = {"stop": KeyboardInterrupt, "refused": OutputError}[fault]
+    with _within(20), sigterm_as_interrupt(), pytest.raises(expected):
+        for t in (1000.0, 1000.1, 1000.2, 1000.3):
+            _frame(rec, t)
+    with contextlib.suppress(OutputError):  # the refused image's error again, once the lists are written
+        rec.close()
+    stamps = _stamps(tmp_path / "rec")
+    last = "1000.200000" if fault == "stop" else "1000.100000"  # a stop: raised after the frame, written whole
+    assert all(s == stamps["depth.txt"] for s in stamps.values()) and stamps["depth.txt"][-1] == last, stamps
+    for folder in ("depth", "rgb"):  # no image a list does not name
+        assert sorted(p.name for p in (tmp_path / "rec" / folder).iterdir()) == [
+            f"{s}.png" for s in stamps["depth.txt"]
+        ]
+
+
+@pytest.mark.slow
+def test_a_live_recording_the_disk_refuses_names_the_cause_and_leaves_no_cut_file_at_its_path(tmp_path):
+    """`--live-record` on a full disk said "FoxgloveError: MCAP error: attempted another write after a write
+    method failed" after the whole run, and left a cut MCAP at the path. A genuine kernel refusal
+    (RLIMIT_FSIZE -> EFBIG) in a real process; a full tmpfs gives "No space left on device" the same way."""
+    pytest.importorskip("foxglove")
+    limit = 40_000  # the onboard log fits, the MCAP of the run does not
+    rec = tmp_path / "view.mcap"
+    argv = ["onboard", "--source", str(SAMPLE), "--dry-run", "--log", str(tmp_path / "l.jsonl")]
+    code = (
+        "import resource, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+        f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit})); from evland3d.cli import main; "
+        f"sys.exit(main({[*argv, '--live-record', str(rec)]!r}))"
+    )
+    p = subprocess.run([sys.executable, "-c", code], env=ENV, capture_output=True, text=True, timeout=180)
+    assert p.returncode == 2, p.stderr
+    partial = tmp_path / "view.mcap.partial"
+    assert _one_line(p.stderr) == (
+        f"evland3d: error: {rec}: cannot write the live recording (File too large); what was written is kept, "
+        f"cut short (no MCAP footer), as {partial}"
+    )
+    assert not rec.exists() and partial.read_bytes().startswith(MCAP_MAGIC)
+
+
+def test_a_live_recording_on_a_full_file_system_says_no_space(tmp_path, monkeypatch):
+    """The cause as the kernel gave it to the SDK, found from the file system (the SDK keeps only its words)."""
+    from evland3d.live.publisher import recording_failed
+
+    cut = tmp_path / "view.mcap"
+    cut.write_bytes(MCAP_MAGIC + b"\x00" * 100)  # no footer
+    whole = tmp_path / "whole.mcap"
+    whole.write_bytes(MCAP_MAGIC + b"\x00" * 100 + MCAP_MAGIC)
+    real = os.statvfs
+    monkeypatch.setattr(os, "statvfs", lambda p: os.statvfs_result((4096, 4096, 100, 0, 0, 10, 0, 0, 0, 255)))
+    sdk = RuntimeError("MCAP error: attempted another write after a write method failed")
+    assert str(recording_failed(cut, sdk)).startswith(f"{cut}: cannot write the live recording (No space left on")
+    assert not cut.exists() and (tmp_path / "view.mcap.partial").exists()
+    assert str(recording_failed(whole, sdk)) == f"{whole}: cannot write the live recording (No space left on device)"
+    assert whole.exists()  # a finished file stays where it is
+    monkeypatch.setattr(os, "statvfs", real)  # room on the disk: the SDK's own words
+    assert "RuntimeError: MCAP error: attempted another" in str(recording_failed(whole, sdk))
+
+
+@pytest.mark.parametrize("full", [["summary.png"], ["summary.png", "run.json"]], ids=["summary", "and-run-json"])
+def test_an_evaluation_stopped_by_a_full_disk_leaves_a_run_json_that_says_so(tmp_path, capsys, monkeypatch, full):
+    """`evaluate` stopped by "summary.png: cannot write (No space left on device)" left results.csv,
+    summary.csv, summary.md and cost.csv with no run.json: nothing recorded the run or that it was cut."""
+    import evland3d.evaluation.engines as engines
+
+    monkeypatch.setattr(engines, "run_job", _fake_scored_job)
+    _disk_full_at(monkeypatch, "summary.png")
+    if "run.json" in full:  # the first run.json fits, the disk is full by the time the summary is written
+        fsync, written = os.fsync, []
+
+        def fsync_once(fd):
+            if os.path.basename(os.readlink(f"/proc/self/fd/{fd}")).startswith(".run.json."):
+                written.append(fd)
+                if len(written) > 1:
+                    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            return fsync(fd)
+
+        monkeypatch.setattr(os, "fsync", fsync_once)
+    out = tmp_path / "ev"
+    argv = ["evaluate", "--cases", "warehouse", "--seeds", "1", "--sensitivity-seeds", "0", "--jobs", "1"]
+    assert main([*argv, "--out", str(out), "--no-progress"]) == 2
+    assert _one_line(capsys.readouterr().err) == (
+        f"evland3d: error: {out / 'summary.png'}: cannot write (No space left on device)"
+    )
+    run = json.loads((out / "run.json").read_text())
+    assert run["complete"] is False and run["cases"] == ["warehouse"]  # the run's options, and not complete
+    if full == ["summary.png"]:
+        assert run["failed"] == f"{out / 'summary.png'}: cannot write (No space left on device)"
+        assert run["jobs_finished"] == run["jobs_total"] == 1
+    else:  # run.json could not be rewritten either: its first version, written before anything ran
+        assert "failed" not in run and run["jobs_finished"] == 0

@@ -178,7 +178,9 @@ def test_process_on_a_full_disk_is_one_line_and_no_cut_line(tmp_path, capsys, mo
     line = _one_line(err)
     assert "frames.jsonl" in line and os.strerror(code) in line
     _lines(out / "frames.jsonl")
-    assert not (out / "decision.json").exists()
+    # the run stopped part-way: its decision is kept, and says so (process.mark_failed)
+    failed = json.loads((out / "decision.json").read_text())["failed"]
+    assert failed.startswith(f"{out / 'frames.jsonl'}: cannot write") and os.strerror(code) in failed
 
 
 def test_an_output_path_that_is_not_a_writable_folder_is_one_line(tmp_path, capsys):

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from evland3d.config import Config
 from evland3d.diagnostics.collect import RunCollector, Snapshot
-from evland3d.errors import EvlandError
+from evland3d.errors import EvlandError, OutputError
 from evland3d.inputs import printable
 from evland3d.types import Candidate, Decision
 
@@ -145,12 +145,12 @@ def run_inspect(source: str, cfg: Config, frame_k: int | None, out_dir: str | Pa
 
     K None: the commit frame, else the last frame. The run's decision.json,
     frames.jsonl, config.yaml and belief.npz (over frames 0..K) go to ``out_dir``
-    too, the panels to ``out_dir/panels``.
+    too, the panels to ``out_dir/panels``. Stopped by a signal (KeyboardInterrupt raised on) while
+    the frames run or the panels are drawn, decision.json says ``"interrupted": true`` and what was
+    written is kept; a panel the disk refuses is named in decision.json (``"failed"``).
     """
-    from evland3d.diagnostics.evolution import write_evolution
-    from evland3d.diagnostics.panels import write_panels
     from evland3d.io.registry import open_source
-    from evland3d.process import run_process
+    from evland3d.process import mark_failed, run_process, write_decision
 
     if source == "realsense":
         raise EvlandError("inspect needs a recording (a live camera has no frame K)")
@@ -167,6 +167,21 @@ def run_inspect(source: str, cfg: Config, frame_k: int | None, out_dir: str | Pa
     )
     if decision.extra.get("interrupted"):  # the results so far are in out_dir; no report as if complete
         raise KeyboardInterrupt
+    try:
+        return _report(info, collector, decision, cfg, frame_k, out, source)
+    except KeyboardInterrupt:  # the panels drawn so far are kept; decision.json no longer reads as complete
+        decision.extra["interrupted"] = True
+        write_decision(decision, out)  # a second stop signal is only noted (signals.py): not cut
+        raise
+    except OutputError as exc:  # a panel on a full disk: decision.json names it ("failed")
+        raise mark_failed(decision, out, exc) from None
+
+
+def _report(info: dict, collector: RunCollector, decision: Decision, cfg: Config, frame_k, out: Path, source: str):
+    """inspect's text lines and panels of frame K (or the commit frame), once the frames have run."""
+    from evland3d.diagnostics.evolution import write_evolution
+    from evland3d.diagnostics.panels import write_panels
+
     lines = describe_source(info)
     if frame_k is None:
         snap = collector.focus_snapshot()

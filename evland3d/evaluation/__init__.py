@@ -7,11 +7,13 @@ plots (:mod:`.report`). ``evland3d evaluate`` is its command line.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import platform
 import time
 from pathlib import Path
 
+from evland3d.errors import OutputError
 from evland3d.outputs import EVALUATION_NAMES, RunFolder, write_atomic
 
 QUICK_CASES = ["warehouse", "transient"]
@@ -35,7 +37,9 @@ def run_evaluation(
     Stopped (Ctrl-C, SIGTERM, SIGHUP: ``engines.EvaluationInterrupted``), it writes what was computed
     before the exception goes on: results.csv of the jobs that had finished and run.json with
     ``"interrupted": true`` and the jobs finished of the total; no summary (it would read as the whole
-    suite's), and an earlier run's summary files are removed.
+    suite's), and an earlier run's summary files are removed. run.json is written first, with
+    ``"complete": false``, and made ``"complete": true`` once every file is: a run stopped part-way
+    (a full disk: ``"failed": "<file>: cannot write (No space left on device)"``, a kill) says so.
     """
     from evland3d.evaluation.suite import make_jobs
 
@@ -81,6 +85,9 @@ def _run(out: Path, specs, scheduler: str | None, progress: bool, run: dict) -> 
     from evland3d.evaluation.report import write_interrupted, write_report
 
     t0 = time.perf_counter()
+    # written first, while the disk has room: a run stopped part-way (a full disk, a kill) leaves a
+    # run.json that records its options and says it is not complete
+    _write_run_json(out, {**run, "complete": False, "interrupted": False, "jobs_finished": 0, "jobs_total": len(specs)})
     try:
         if run["engine"] == "dask":
             rows = run_dask(specs, scheduler, run["jobs"], progress)
@@ -89,16 +96,21 @@ def _run(out: Path, specs, scheduler: str | None, progress: bool, run: dict) -> 
     except EvaluationInterrupted as exc:
         write_interrupted(exc.rows, out)
         done = {"interrupted": True, "stopped_by": exc.stop, "jobs_finished": exc.done, "jobs_total": exc.total}
-        _write_run_json(out, {**run, **done, "wall_s": round(time.perf_counter() - t0, 1)})
+        _write_run_json(out, {**run, "complete": False, **done, "wall_s": round(time.perf_counter() - t0, 1)})
         raise
     wall = time.perf_counter() - t0
     header = (
         f"Evaluation: {len(run['cases'])} cases x {len(run['seeds'])} seeds, {run['n_frames']} search frames "
         f"per run, engine {run['engine']}, {wall:.0f} s wall.\n"
     )
-    summary = write_report(rows, out, header)
-    done = {"interrupted": False, "jobs_finished": len(specs), "jobs_total": len(specs)}
-    _write_run_json(out, {**run, **done, "wall_s": round(wall, 1)})
+    done = {"interrupted": False, "jobs_finished": len(specs), "jobs_total": len(specs), "wall_s": round(wall, 1)}
+    try:
+        summary = write_report(rows, out, header)
+    except OutputError as exc:  # a full disk: run.json names the file, or its first version stays
+        with contextlib.suppress(OutputError):
+            _write_run_json(out, {**run, "complete": False, "failed": str(exc), **done})
+        raise
+    _write_run_json(out, {**run, "complete": True, **done})
     return summary
 
 

@@ -100,6 +100,63 @@ def _import_foxglove():
     return foxglove
 
 
+#: the SDK's chunk size (``MCAPWriteOptions.chunk_size``): a file system with less free space than one
+#: chunk when the SDK reports a failed write was full when it wrote
+MCAP_CHUNK_BYTES = 1 << 20
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+#: what a cut live recording is renamed to (``recording_failed``): never taken for a whole one
+PARTIAL_SUFFIX = ".partial"
+
+
+def write_failure_cause(path: Path, exc: BaseException) -> str:
+    """Why the SDK could not write the MCAP at ``path``, as the kernel said it to the SDK.
+
+    The SDK keeps only its own words ("MCAP error: I/O error from writing ...", or at close "attempted
+    another write after a write method failed"), never the first failure's cause: it is found again
+    from the file and its file system. At the size limit of the process (``RLIMIT_FSIZE``): "File too
+    large"; less free space than one chunk: "No space left on device"; else the SDK's words."""
+    import errno
+    import os
+    import resource
+
+    try:
+        size = path.stat().st_size
+        limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+        if limit != resource.RLIM_INFINITY and size + MCAP_CHUNK_BYTES > limit:
+            return os.strerror(errno.EFBIG)
+        fs = os.statvfs(path.parent)
+        free = (fs.f_bfree if os.geteuid() == 0 else fs.f_bavail) * fs.f_frsize
+        if path.is_file() and free < MCAP_CHUNK_BYTES:
+            return os.strerror(errno.ENOSPC)
+    except OSError:
+        pass
+    return f"{type(exc).__name__}: {exc}"
+
+
+def recording_failed(path: Path, exc: BaseException) -> OutputError:
+    """The one line of a live recording the SDK could not finish (``write_failure_cause``). A regular
+    file left without its MCAP footer (the SDK's writes stopped at the first failure) is renamed
+    ``NAME.partial``: what was written is kept (MCAP readers read a file without its summary, e.g.
+    ``mcap recover``), and nothing at the path given claims a whole recording."""
+    import os
+
+    line = f"{path}: cannot write the live recording ({write_failure_cause(path, exc)})"
+    try:
+        if not path.is_file() or path.stat().st_size == 0:  # a device (/dev/full), or nothing written
+            return OutputError(line)
+        with open(path, "rb") as f:
+            f.seek(max(0, path.stat().st_size - len(MCAP_MAGIC)))
+            if f.read() == MCAP_MAGIC:  # finished after all: nothing cut
+                return OutputError(line)
+        partial = path.with_name(path.name + PARTIAL_SUFFIX)
+        if os.path.lexists(partial):
+            return OutputError(f"{line}; {path} is cut short (no MCAP footer)")
+        os.rename(path, partial)
+    except OSError:
+        return OutputError(f"{line}; {path} is cut short (no MCAP footer)")
+    return OutputError(f"{line}; what was written is kept, cut short (no MCAP footer), as {partial}")
+
+
 class LiveView:
     """Publishes a run's state to a Foxglove WebSocket (``listen``) and/or an MCAP file (``record``).
 
@@ -368,7 +425,7 @@ class LiveView:
             try:
                 self._writer.close()
             except Exception as exc:  # the SDK's error for a write the disk refused (a full disk)
-                failed = OutputError(f"{self._record}: cannot write the live recording ({exc})")
+                failed = recording_failed(Path(self._record), exc)
         if self._record_lock is not None:
             self._record_lock.close()
         if self.server is not None:

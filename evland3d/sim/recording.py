@@ -36,6 +36,7 @@ from evland3d.geometry.camera import backproject
 from evland3d.geometry.frames import GRAVITY_MPS2
 from evland3d.io.common import quantise_depth
 from evland3d.outputs import make_folder, output_error, refuse_record_path, write_atomic
+from evland3d.signals import deferred
 from evland3d.sim.depth_camera import DepthCamera, look_down_pose
 from evland3d.sim.scenes import Scene
 from evland3d.types import CameraIntrinsics
@@ -54,7 +55,9 @@ class TumRecorder:
     """Streams frames into a TUM RGB-D folder (layout in the module docstring).
 
     ``add`` writes each frame's images at once; ``close`` writes the text files
-    and camera.json, so an interrupted recording keeps its images.
+    and camera.json, so an interrupted recording keeps its images. A frame is one unit: its images
+    and its line in every list (depth.txt, rgb.txt, groundtruth.txt, accelerometer.txt), so the
+    lists always end on the same frame, the last one written whole.
     """
 
     def __init__(self, out_dir: str | Path, intrinsics: CameraIntrinsics, depth_scale: float = 1000.0):
@@ -75,28 +78,44 @@ class TumRecorder:
         accel_cam: np.ndarray | None = None,
     ) -> None:
         """depth_m (H, W) metres; color_rgb (H, W, 3) uint8; T_world_cam the reported pose;
-        accel_cam (3,) specific force in the camera frame, m/s^2."""
+        accel_cam (3,) specific force in the camera frame, m/s^2.
+
+        The frame is written whole or not at all: a stop signal (Ctrl-C, SIGTERM) arriving meanwhile is
+        raised once its images and lines are (``signals.deferred``, as ``RosBagRecorder.add``); an image
+        the disk refuses is one ``OutputError`` naming it, and the frame's other image is removed
+        (no list names either)."""
         name = f"{timestamp:.6f}.png"
-        try:
-            _imwrite(self.out / "depth" / name, quantise_depth(depth_m, self.depth_scale))
+        images = [(self.out / "depth" / name, quantise_depth(depth_m, self.depth_scale))]
+        if color_rgb is not None:
+            images.append((self.out / "rgb" / name, cv2.cvtColor(color_rgb, cv2.COLOR_RGB2BGR)))
+        with deferred():
+            written: list[Path] = []
+            try:
+                for path, image in images:
+                    _imwrite(path, image)
+                    written.append(path)
+            except OutputError as exc:
+                for path in written:  # the frame's depth image without its colour image: no frame
+                    with contextlib.suppress(OSError):
+                        path.unlink()
+                self._error = self._error or exc
+                raise
             self._depth.append(f"{timestamp:.6f} depth/{name}")
             if color_rgb is not None:
-                _imwrite(self.out / "rgb" / name, cv2.cvtColor(color_rgb, cv2.COLOR_RGB2BGR))
                 self._rgb.append(f"{timestamp:.6f} rgb/{name}")
-        except OutputError as exc:
-            self._error = self._error or exc
-            raise
-        if T_world_cam is not None:
-            self._poses.append(tum_pose_line(timestamp, T_world_cam))
-        if accel_cam is not None:
-            a = np.asarray(accel_cam, float)
-            self._accel.append(f"{timestamp:.6f} {a[0]:.6f} {a[1]:.6f} {a[2]:.6f}")
+            if T_world_cam is not None:
+                self._poses.append(tum_pose_line(timestamp, T_world_cam))
+            if accel_cam is not None:
+                a = np.asarray(accel_cam, float)
+                self._accel.append(f"{timestamp:.6f} {a[0]:.6f} {a[1]:.6f} {a[2]:.6f}")
 
     def close(self) -> Path:
-        """Write the lists of the frames written whole; after an image that could not be written, raise
-        that first error (the recording is incomplete), whatever happened to the lists."""
+        """Write the lists of the frames written whole (not cut by a stop signal: it is raised once they
+        are written); after an image that could not be written, raise that first error (the recording
+        is incomplete), whatever happened to the lists."""
         try:
-            self._close()
+            with deferred():
+                self._close()
         except OutputError:
             if self._error is None:
                 raise
