@@ -211,7 +211,12 @@ def test_file_size_limit_in_a_real_process_is_one_line(tmp_path):
     err = p.stderr.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("evland3d: error: ") and "File too large" in err[0], err
     _lines(out / "frames.jsonl")
-    assert not (out / "decision.json").exists()
+    decision = json.loads((out / "decision.json").read_text())  # the decision kept, saying the run stopped
+    assert (
+        decision["failed"].startswith(f"{out / 'frames.jsonl'}: cannot write")
+        and "File too large" in decision["failed"]
+    )
+    assert p.stdout.startswith("site selected at frame ") == (decision["status"] == "selected")
 
 
 class _SignalAfter:
