@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import mmap
+import re
 import struct
 import typing
 from pathlib import Path
@@ -15,7 +16,13 @@ from evland3d.errors import FrameError, SourceError
 from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS
 from evland3d.inputs import file_problem
 from evland3d.io.base import Reader
-from evland3d.io.common import native_stderr_to_log, present, read_camera_json, read_tum_trajectory
+from evland3d.io.common import (
+    MAX_PLAUSIBLE_METRES,
+    native_stderr_to_log,
+    present,
+    read_camera_json,
+    read_tum_trajectory,
+)
 from evland3d.types import Frame
 
 log = logging.getLogger(__name__)
@@ -56,6 +63,9 @@ class CloudReader(Reader):
                     f"is not later than pose {back[0]})"
                 )
             self.poses, self.stamps, self.pose_glitch = poses, stamps, glitch
+        if len(self.files) > 1:
+            _warn_names_out_of_number_order(folder, self.files, self.poses is not None)
+        self._said_extent = False
         self.intrinsics = None
         if self.poses is not None and present(folder / "camera.json"):
             self.intrinsics, _ = read_camera_json(folder / "camera.json")
@@ -81,6 +91,8 @@ class CloudReader(Reader):
         if self.pose_glitch[index]:
             raise FrameError(f"{f}: its pose in poses.txt is off the trajectory and back (a glitch), not used")
         points = read_cloud_points(f)
+        if not self._said_extent and len(points):
+            self._said_extent = _warn_extent_beyond_metres(f, points)
         frame = Frame(
             index=index,
             timestamp=float(self.stamps[index]),
@@ -92,6 +104,65 @@ class CloudReader(Reader):
         if self.poses is not None:
             frame.T_world_cam = self.poses[index]
         return frame
+
+
+def _number_order_key(name: str) -> tuple:
+    """A file name's sort key by the numbers in it (decimals too: 1000.15 before 1000.2), its text between."""
+    parts = re.split(r"(\d+(?:\.\d+)?)", name)
+    return tuple(float(v) if k % 2 else v for k, v in enumerate(parts))
+
+
+def _warn_names_out_of_number_order(folder: Path, files: list[Path], with_poses: bool) -> None:
+    """One warning when the clouds' string order (documented: frames are taken sorted by name) is not the
+    order of the numbers in their names, naming the first file out of place.
+
+    Not sorted by the numbers: names of decimal times written with unequal fraction lengths
+    (1000.15, 1000.2) sort right as strings, and a natural sort (15 after 2) would reorder them. f1 ...
+    f12 with a poses.txt in time order gave f10.ply the pose of line 2 without a word.
+    """
+    by_number = sorted(files, key=lambda f: (_number_order_key(f.name), f.name))
+    k = next((k for k in range(len(files)) if files[k] != by_number[k]), None)
+    if k is None:
+        return
+    pose = f", and takes pose {k + 1} of poses.txt" if with_poses else ""
+    width = max(len(m) for f in files for m in re.findall(r"\d+", f.name))
+    padded = re.sub(r"\d+", lambda m: m.group().zfill(width), by_number[k].name, count=1)
+    hint = f"zero-pad the numbers ({padded} ...)" if padded != by_number[k].name else "rename them"
+    log.warning(
+        "%s: the clouds are taken in string order of their names, which is not the order of the numbers in "
+        "them: %s is cloud %d, before %s%s; if %s was taken first, %s",
+        folder,
+        files[k].name,
+        k + 1,
+        by_number[k].name,
+        pose,
+        by_number[k].name,
+        hint,
+    )
+
+
+def _warn_extent_beyond_metres(path: Path, points: np.ndarray) -> bool:
+    """One warning (True once said) when a cloud spans more than ``MAX_PLAUSIBLE_METRES``: in millimetres?
+
+    Read in metres, a cloud in mm said only "frame 0 sees nothing inside the grid window".
+    """
+    lo, hi = np.nanmin(points, axis=0), np.nanmax(points, axis=0)
+    span = float(np.max(hi - lo))
+    if not span > MAX_PLAUSIBLE_METRES:
+        return False
+    log.warning(
+        "%s: the cloud spans %.0f m (x %.6g..%.6g, y %.6g..%.6g, z %.6g..%.6g): clouds are read in metres; "
+        "in millimetres?",
+        path,
+        span,
+        lo[0],
+        hi[0],
+        lo[1],
+        hi[1],
+        lo[2],
+        hi[2],
+    )
+    return True
 
 
 #: a header must end within this many bytes (Open3D's own readers have no bound; 64 KiB refused valid files)

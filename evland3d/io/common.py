@@ -42,6 +42,15 @@ MAX_TEXT_BYTES = 256 << 20
 MAX_METADATA_BYTES = 1 << 20
 #: largest image file read (a 16-bit 4096 x 4096 PNG stored uncompressed is 32 MiB)
 MAX_IMAGE_BYTES = 128 << 20
+#: the latest timestamp read as seconds (Unix time in the year 2286): TUM lists give seconds, and a larger stamp
+#: is in nanoseconds (ROS), microseconds or milliseconds, which the 20 ms association would read 1e9 times apart
+MAX_TIMESTAMP_S = 1e10
+#: a pose file's quaternions are normalised; one whose norm is outside this range is said once (not unit at all)
+QUATERNION_NORM_RANGE = (0.9, 1.1)
+#: a pose further than this from the origin (m), or a cloud wider, is said once: millimetres read as metres?
+MAX_PLAUSIBLE_METRES = 1000.0
+#: fx / fy outside this range is said once: a depth camera's pixels are square to within a few per cent
+PIXEL_ASPECT_RANGE = (0.8, 1.25)
 
 
 def present(path: Path) -> bool:
@@ -101,6 +110,32 @@ def _number(path: Path, no: int, text: str) -> float:
     return v
 
 
+def timestamp_unit_problem(text: str, value: float) -> str | None:
+    """Why a timestamp read from a TUM list (depth.txt, rgb.txt, groundtruth.txt, accelerometer.txt, poses.txt)
+    is no time in seconds, or None: the one rule of every timed list.
+
+    A stamp beyond ``MAX_TIMESTAMP_S`` is in nanoseconds (ROS), microseconds or milliseconds. Read as seconds,
+    two files 1 ms apart in ns were "timestamps of another clock", and one whose stamps matched exactly ran
+    at "t=1000200000000.00 s". Not converted: the unit is a guess (1e12 is 1000 s in ns or 2001 in ms), and
+    the TUM tools (associate.py, evaluate_ate.py) read seconds.
+    """
+    if abs(value) <= MAX_TIMESTAMP_S:
+        return None
+    return (
+        f"timestamp {text} is no time in seconds (later than the year 2286 as Unix time): nanoseconds, as ROS "
+        f"stamps are? TUM lists give seconds ({value / 1e9:.9f} if it is ns)"
+    )
+
+
+def _refuse_timestamps_not_in_seconds(path: Path, stamps: np.ndarray, line_of: Callable[[int], int]) -> None:
+    """SourceError naming the first line of a timed list whose timestamp is no time in seconds."""
+    far = np.abs(stamps) > MAX_TIMESTAMP_S
+    if far.any():
+        k = int(np.argmax(far))
+        no = line_of(k)
+        raise SourceError(f"{path}:{no}: {timestamp_unit_problem(_field(path, no, 0), float(stamps[k]))}")
+
+
 def read_timestamped_files(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """A TUM ``depth.txt``/``rgb.txt``: (timestamps (N,) float64 s, relative paths (N,) object array of str).
 
@@ -111,7 +146,11 @@ def read_timestamped_files(path: Path) -> tuple[np.ndarray, np.ndarray]:
     for no, fields in _data_lines(path):
         if len(fields) != 2:
             raise SourceError(f"{path}:{no}: expected 'timestamp path', got {len(fields)} fields")
-        stamps.append(_number(path, no, fields[0]))
+        stamp = _number(path, no, fields[0])
+        unit = timestamp_unit_problem(fields[0], stamp)
+        if unit is not None:
+            raise SourceError(f"{path}:{no}: {unit}")
+        stamps.append(stamp)
         files.append(fields[1])
     files_a = np.empty(len(files), dtype=object)
     files_a[:] = files
@@ -132,13 +171,16 @@ def read_tum_trajectory(
     """
     values, line_of = numeric_table(path, 8, "8 numbers 'timestamp tx ty tz qx qy qz qw'")
     stamps_a, q = values[:, 0].copy(), values[:, 4:8]
+    _refuse_timestamps_not_in_seconds(path, stamps_a, line_of)
     big = np.max(np.abs(q), axis=1) > 1e6 if len(q) else np.zeros(0, bool)
     if big.any():  # a unit quaternion written out; its squared norm would overflow
         k = int(np.argmax(big))
         raise SourceError(f"{path}:{line_of(k)}: quaternion {q[k].tolist()} is not a unit quaternion")
-    zero = np.linalg.norm(q, axis=1) < 1e-6
+    norms = np.linalg.norm(q, axis=1)
+    zero = norms < 1e-6
     if zero.any():
         raise SourceError(f"{path}:{line_of(int(np.argmax(zero)))}: quaternion has zero length")
+    _warn_implausible_poses(path, norms, values[:, 1:4], line_of)
     poses_a = np.zeros((len(values), 4, 4))
     poses_a[:, :3, :3] = rotations_from_quaternions(q)
     poses_a[:, :3, 3] = values[:, 1:4]
@@ -174,6 +216,39 @@ def read_tum_trajectory(
             step(k),
         )
     return stamps_a, poses_a, glitch
+
+
+def _warn_implausible_poses(path: Path, norms: np.ndarray, positions: np.ndarray, line_of) -> None:
+    """One warning each, naming the first line, for quaternions far from unit length (normalised: still usable,
+    but written in other units or another order?) and for positions further from the origin than
+    ``MAX_PLAUSIBLE_METRES`` (millimetres read as metres: every pose 1000x too far)."""
+    lo, hi = QUATERNION_NORM_RANGE
+    off = (norms < lo) | (norms > hi)
+    if off.any():
+        k = int(np.argmax(off))
+        log.warning(
+            "%s:%d: quaternion of norm %.4g, not 1 (%d of %d lines outside %g-%g); normalised",
+            path,
+            line_of(k),
+            norms[k],
+            int(off.sum()),
+            len(norms),
+            lo,
+            hi,
+        )
+    far = np.max(np.abs(positions), axis=1) > MAX_PLAUSIBLE_METRES if len(positions) else np.zeros(0, bool)
+    if far.any():
+        k = int(np.argmax(far))
+        log.warning(
+            "%s:%d: position (%.6g, %.6g, %.6g) is more than %g m from the origin (%d of %d lines): poses are "
+            "read in metres; in millimetres?",
+            path,
+            line_of(k),
+            *positions[k],
+            MAX_PLAUSIBLE_METRES,
+            int(far.sum()),
+            len(positions),
+        )
 
 
 def _refuse_repeated_stamps(path: Path, stamps, poses, order, line_of) -> None:
@@ -262,6 +337,7 @@ def read_accelerometer(path: Path) -> tuple[np.ndarray, np.ndarray]:
     is a SourceError naming the first line out of range (single samples may spike with vibration).
     """
     values, line_of = numeric_table(path, 4, "4 numbers 'timestamp ax ay az'")
+    _refuse_timestamps_not_in_seconds(path, values[:, 0], line_of)
     acc_a = values[:, 1:4]
     if len(acc_a):
         norms = np.linalg.norm(acc_a, axis=1)
@@ -319,6 +395,7 @@ def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
     problem = intrinsics_problem(intr)
     if problem is not None:
         raise SourceError(f"{path}: {problem}")
+    _warn_pixel_aspect(path, intr)
     scale = data.get("depth_scale")
     if scale is not None:
         if not isinstance(scale, number) or isinstance(scale, bool):
@@ -333,6 +410,22 @@ def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
         if problem is not None:
             raise SourceError(f"{path}: {problem}")
     return intr, scale
+
+
+def _warn_pixel_aspect(path: Path, intr: CameraIntrinsics) -> None:
+    """One warning when fx / fy is outside ``PIXEL_ASPECT_RANGE``: read as given, but fy = 2 fx (a typing or
+    copy error) moved the site 1 m without a word."""
+    lo, hi = PIXEL_ASPECT_RANGE
+    ratio = intr.fx / intr.fy
+    if not lo <= ratio <= hi:
+        log.warning(
+            "%s: fx %g and fy %g differ by a factor %.3g (a depth camera's pixels are square to within a few %%): "
+            "a typing error, or fx and fy of different resolutions? Read as given",
+            path,
+            intr.fx,
+            intr.fy,
+            max(ratio, 1 / ratio),
+        )
 
 
 #: the keys of camera.json that are read, and those of Open3D's own file that say nothing of the camera

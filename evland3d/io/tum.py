@@ -36,6 +36,12 @@ TUM_DEPTH_SCALE = 5000.0
 MISSING_FIRST_FRAMES = 100
 #: nearer than any depth camera measures (m): a float image read to this is in other units than depth_scale says
 FLOAT_METRES_MIN_M = 0.05
+#: the timed side files of a TUM folder: (what a depth frame has of one, what the file holds)
+SIDE_FILES = {
+    "groundtruth.txt": ("a groundtruth pose", "poses"),
+    "accelerometer.txt": ("an accelerometer sample", "accelerometer samples"),
+    "rgb.txt": ("a colour image", "colour images"),
+}
 
 
 class TumReader(Reader):
@@ -71,22 +77,35 @@ class TumReader(Reader):
             )
             self.intrinsics, self.depth_scale = TUM_FR1, TUM_DEPTH_SCALE
 
+        # every timed side file that is there is read, and checked against depth.txt, by one rule whatever
+        # the command (process needs no colour; inspect refused a garbage rgb.txt that process ignored)
         self.rgb_stamps = self.rgb_files = None
         self.has_rgb = present(root / "rgb.txt")
-        if self.has_rgb and load_color:
-            self.rgb_stamps, self.rgb_files = sort_by_time(*read_timestamped_files(root / "rgb.txt"))
+        if self.has_rgb:
+            self.rgb_stamps, rgb_files = sort_by_time(*read_timestamped_files(root / "rgb.txt"))
+            self.rgb_files = rgb_files if load_color else None  # the paths only when read
         self.pose_stamps = self.poses = None
         if present(root / "groundtruth.txt"):
             stamps, poses, glitch = read_tum_trajectory(root / "groundtruth.txt", max_pose_speed_mps)
             # a glitch's samples are dropped: a frame then takes another pose within 20 ms, or is skipped
             self.pose_stamps, self.poses = sort_by_time(stamps[~glitch], poses[~glitch])
-            if len(self.poses) == 0:
-                raise SourceError(f"{root / 'groundtruth.txt'}: holds no poses")
-        if self.poses is not None:
-            self._drop_frames_without_pose(root)
         self.acc_stamps = self.acc = None
         if present(root / "accelerometer.txt"):
             self.acc_stamps, self.acc = sort_by_time(*read_accelerometer(root / "accelerometer.txt"))
+        if self.pose_stamps is not None:
+            has = self._frames_near("groundtruth.txt", self.pose_stamps, SIDE_FILES["groundtruth.txt"], "not read")
+            self.stamps, self.files = self.stamps[has], self.files[has]
+        if self.acc_stamps is not None:
+            self._frames_near(
+                "accelerometer.txt",
+                self.acc_stamps,
+                SIDE_FILES["accelerometer.txt"],
+                "their gravity is found from the ground plane",
+            )
+        if self.rgb_stamps is not None:
+            self._frames_near(
+                "rgb.txt", self.rgb_stamps, SIDE_FILES["rgb.txt"], "shown without colour" if load_color else None
+            )
 
     def _refuse_missing_images(self, listing: Path) -> None:
         """SourceError when the first ``MISSING_FIRST_FRAMES`` listed depth images are all not there."""
@@ -97,38 +116,45 @@ class TumReader(Reader):
                 f"(e.g. {first[0]} not found in {self.root}): images not copied, or depth.txt of another folder?"
             )
 
-    def _drop_frames_without_pose(self, root: Path) -> None:
-        """Frames that no groundtruth pose is near, found from the two lists at once (no image read).
+    def _frames_near(self, name: str, stamps: np.ndarray, what: tuple[str, str], then: str | None) -> np.ndarray:
+        """Which depth frames have a sample of the side file ``name`` within ``ASSOCIATION_WINDOW_S``.
 
-        None near any frame: SourceError. Some: one warning counting them, and they are left out of the
-        index (each would have been read, then skipped). A depth.txt of 3,000,000 lines none of which had a
-        pose took hours to skip frame by frame.
+        One rule for every timed side file (``SIDE_FILES``), found from the two lists at once (no image
+        read): no sample at all, or none near any frame, is a SourceError naming both time spans (a
+        file of another clock or recording); some frames without one are one warning counting them,
+        ``then`` saying what becomes of them (no warning when None: nothing reads them). An
+        accelerometer.txt 5 s off was ignored without a word while groundtruth.txt was refused; a
+        depth.txt of 3,000,000 lines none of which had a pose took hours to skip frame by frame.
         """
-        has = nearest_indices(self.pose_stamps, self.stamps) >= 0
+        side = self.root / name
+        one, plural = what
+        if len(stamps) == 0:
+            raise SourceError(f"{side}: holds no {plural}")
+        has = nearest_indices(stamps, self.stamps) >= 0
         if has.all():
-            return
+            return has
         window = f"{ASSOCIATION_WINDOW_S * 1000:.0f} ms"
-        spans = (
-            f"depth.txt {self.stamps[0]:.6f}-{self.stamps[-1]:.6f} s, "
-            f"groundtruth.txt {self.pose_stamps[0]:.6f}-{self.pose_stamps[-1]:.6f} s"
-        )
+        spans = f"depth.txt {self.stamps[0]:.6f}-{self.stamps[-1]:.6f} s, {name} {stamps[0]:.6f}-{stamps[-1]:.6f} s"
         if not has.any():
             raise SourceError(
-                f"{root / 'depth.txt'}: none of its {len(has)} depth frames has a groundtruth pose within {window} "
-                f"({spans}): timestamps of another clock, or groundtruth.txt of another recording?"
+                f"{self.root / 'depth.txt'}: none of its {len(has)} depth frames has {one} within {window} "
+                f"({spans}): timestamps of another clock, or {name} of another recording?"
             )
-        k = int(np.argmin(has))
-        log.warning(
-            "%s: %d of %d depth frames have no groundtruth pose within %s (first: %s at %.6f s; %s); not read",
-            root / "depth.txt",
-            int((~has).sum()),
-            len(has),
-            window,
-            self.files[k],
-            self.stamps[k],
-            spans,
-        )
-        self.stamps, self.files = self.stamps[has], self.files[has]
+        if then is not None:
+            k = int(np.argmin(has))
+            log.warning(
+                "%s: %d of %d depth frames have no %s within %s (first: %s at %.6f s; %s); %s",
+                self.root / "depth.txt",
+                int((~has).sum()),
+                len(has),
+                one.split(" ", 1)[1],
+                window,
+                self.files[k],
+                self.stamps[k],
+                spans,
+                then,
+            )
+        return has
 
     def __len__(self) -> int:
         return len(self.files)
