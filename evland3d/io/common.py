@@ -5,6 +5,7 @@ from __future__ import annotations
 import array
 import contextlib
 import io
+import itertools
 import json
 import logging
 import os
@@ -146,15 +147,13 @@ def read_timestamped_files(path: Path) -> tuple[np.ndarray, np.ndarray]:
     for no, fields in _data_lines(path):
         if len(fields) != 2:
             raise SourceError(f"{path}:{no}: expected 'timestamp path', got {len(fields)} fields")
-        stamp = _number(path, no, fields[0])
-        unit = timestamp_unit_problem(fields[0], stamp)
-        if unit is not None:
-            raise SourceError(f"{path}:{no}: {unit}")
-        stamps.append(stamp)
+        stamps.append(_number(path, no, fields[0]))
         files.append(fields[1])
+    stamps_a = np.frombuffer(stamps, dtype=np.float64).copy()
+    _refuse_timestamps_not_in_seconds(path, stamps_a, lambda k: next(itertools.islice(_data_lines(path), k, None))[0])
     files_a = np.empty(len(files), dtype=object)
     files_a[:] = files
-    return np.frombuffer(stamps, dtype=np.float64).copy(), files_a
+    return stamps_a, files_a
 
 
 def read_tum_trajectory(
