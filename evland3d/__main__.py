@@ -27,6 +27,14 @@ from evland3d.signals import EXIT_INTERRUPTED, INTERRUPTED_LINE, run_stoppable  
 def _command() -> int:
     if _held:  # arrived before the handlers: raised here, within them
         signal.raise_signal(_held[0])
+    import os
+    import sys
+
+    try:
+        os.getcwd()
+    except FileNotFoundError:  # Open3D's loader then died with only "Intel oneMKL FATAL ERROR: Cannot load ..."
+        sys.stderr.write("evland3d: error: the current folder no longer exists (it was removed): cd to another one\n")
+        return 2
     from evland3d.outputs import standard_streams
 
     standard_streams()  # fd 1 or 2 closed or full (nohup, a service manager) is no fault

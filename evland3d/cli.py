@@ -200,9 +200,10 @@ def _cmd_evaluate(args) -> int:
             print(f"{name:14s} {case.what}")
         return 0
     cases = args.cases if args.cases is not None else (QUICK_CASES if args.quick else list(CASES))
-    seeds = list(range(2 if args.quick else args.seeds))
-    frames = min(args.frames, 60) if args.quick else args.frames
-    given = f"--quick's {len(seeds)}" if args.quick else f"the {len(seeds)} of --seeds {args.seeds}"
+    # --quick sets the defaults; an option given with it wins (`--quick --seeds 1` ran 2 seeds silently)
+    seeds = list(range(args.seeds if args.seeds is not None else (2 if args.quick else 10)))
+    frames = args.frames if args.frames is not None else (60 if args.quick else 150)
+    given = f"the {len(seeds)} of --seeds {args.seeds}" if args.seeds is not None else f"the default {len(seeds)}"
     subsets = {}
     for option, value, default in (
         ("--sensitivity-seeds", args.sensitivity_seeds, 3),

@@ -349,9 +349,14 @@ def _add_evaluate_parser(sub, common) -> None:
     ev.add_argument(
         "--cases", type=_comma_list(), default=None, help="comma-separated cases (default: all; see --list-cases)"
     )
-    ev.add_argument("--seeds", type=_at_most(10_000), default=10, help="seeds 0..N-1 per case (default 10)")
     ev.add_argument(
-        "--frames", type=_at_most(1_000_000), default=150, help="search frames per run (10 Hz; default 150)"
+        "--seeds", type=_at_most(10_000), default=None, help="seeds 0..N-1 per case (default 10; --quick: 2)"
+    )
+    ev.add_argument(
+        "--frames",
+        type=_at_most(1_000_000),
+        default=None,
+        help="search frames per run (10 Hz; default 150; --quick: 60)",
     )
     ev.add_argument(
         "--sensitivity-seeds",
@@ -368,7 +373,11 @@ def _add_evaluate_parser(sub, common) -> None:
         metavar="N",
         help="also fly closed-loop landings of the full method on the first N seeds (default 0)",
     )
-    ev.add_argument("--quick", action="store_true", help="2 cases (warehouse, transient) x 2 seeds, 60 frames")
+    ev.add_argument(
+        "--quick",
+        action="store_true",
+        help="2 cases (warehouse, transient) x 2 seeds, 60 frames; --cases, --seeds, --frames given win",
+    )
     ev.add_argument(
         "--engine", choices=["local", "dask"], default="local", help="local process pool (default) or a Dask cluster"
     )

@@ -581,6 +581,16 @@ def standard_streams() -> None:
                 setattr(sys, name, open(fd, "w", buffering=1, errors="backslashreplace", closefd=False))
             except OSError:
                 continue
+    # a path the stream's encoding cannot write (`é_out` under PYTHONIOENCODING=ascii or the C locale) is
+    # written escaped (`\xe9_out`), as the error lines already are: it was a UnicodeEncodeError traceback at
+    # the last print, after the results were written
+    for stream in (sys.stdout, sys.stderr):
+        reconfigure = getattr(stream, "reconfigure", None)
+        if reconfigure is not None and getattr(stream, "errors", None) == "strict":
+            try:
+                reconfigure(errors="backslashreplace")
+            except (OSError, ValueError):
+                pass
     if sys.stderr is not None and not isinstance(sys.stderr, _StreamThatNeverFails):
         sys.stderr = _StreamThatNeverFails(sys.stderr)
 

@@ -4099,7 +4099,7 @@ def test_an_empty_path_for_any_path_option_is_one_line_naming_it_and_nothing_run
     ("argv", "says"),
     [
         (["--seeds", "2", "--sensitivity-seeds", "5"], "--sensitivity-seeds 5 is more than the seeds run (the 2 of"),
-        (["--quick", "--land-seeds", "3"], "--land-seeds 3 is more than the seeds run (--quick's 2)"),
+        (["--quick", "--land-seeds", "3"], "--land-seeds 3 is more than the seeds run (the default 2)"),
     ],
 )
 def test_a_seed_subset_larger_than_the_seeds_run_is_refused(tmp_path, capsys, argv, says):
@@ -4108,6 +4108,33 @@ def test_a_seed_subset_larger_than_the_seeds_run_is_refused(tmp_path, capsys, ar
     assert main(["evaluate", *argv, "--out", str(tmp_path / "e")]) == 2
     assert says in _one_line(capsys.readouterr().err)
     assert not (tmp_path / "e").exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "seeds", "frames"),
+    [
+        (["--quick"], [0, 1], 60),
+        (["--quick", "--seeds", "1"], [0], 60),  # ran 2 seeds, run.json [0, 1], no word
+        (["--quick", "--frames", "500"], [0, 1], 500),  # ran 60
+        (["--quick", "--frames", "3"], [0, 1], 3),
+        ([], list(range(10)), 150),
+        (["--seeds", "3", "--frames", "20"], [0, 1, 2], 20),
+    ],
+)
+def test_an_option_given_with_quick_wins_over_its_defaults(tmp_path, monkeypatch, argv, seeds, frames):
+    """Fourth pass (verification): `evaluate --quick --seeds 1` ran 2 seeds and `--quick --frames 500` 60
+    frames without a word, while `--quick --cases` and `--quick --frames 3` were honoured."""
+    import evland3d.evaluation as evaluation
+
+    seen = {}
+
+    def run_evaluation(out, cases, seeds_, frames_, *rest):
+        seen.update(seeds=seeds_, frames=frames_)
+        return []
+
+    monkeypatch.setattr(evaluation, "run_evaluation", run_evaluation)
+    assert main(["evaluate", *argv, "--out", str(tmp_path / "e"), "--no-progress"]) == 0
+    assert seen == {"seeds": seeds, "frames": frames}
 
 
 def test_run_json_records_the_seed_subsets_that_ran(tmp_path, monkeypatch):

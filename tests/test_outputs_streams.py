@@ -98,3 +98,46 @@ def test_a_closed_stderr_is_never_the_number_of_a_result_file(tmp_path):
     )
     fd, target, has_stderr = r.stdout.decode().split()
     assert int(fd) > 2 and target == os.devnull and has_stderr == "True"
+
+
+def test_a_path_the_streams_encoding_cannot_write_is_printed_escaped(tmp_path):
+    """Fourth pass: `PYTHONIOENCODING=ascii evland3d process base --out é_out` wrote its results, then died
+    in a 23-line UnicodeEncodeError traceback at the "results in" line (exit 1). The streams write what
+    their encoding cannot as escapes (``outputs.standard_streams``), as the error lines already did."""
+    run = subprocess.run(
+        [sys.executable, "-m", "evland3d", "process", str(SAMPLE), "--out", "é_out", "--no-progress"]
+        + ["--max-frames", "3"],
+        capture_output=True,
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONIOENCODING": "ascii"},
+        timeout=300,
+    )
+    assert run.returncode == 0, run.stderr.decode(errors="replace")
+    assert b"results in \\xe9_out/" in run.stdout and b"Traceback" not in run.stderr
+    assert (tmp_path / "é_out" / "decision.json").is_file()
+
+
+def test_a_run_from_a_folder_that_was_removed_is_one_line(tmp_path):
+    """Fourth pass: from a removed working folder every command that loads Open3D printed only "Intel oneMKL
+    FATAL ERROR: Cannot load .../libOpen3D.so.0.20." and exited 2, with nothing of ours."""
+    gone = tmp_path / "gone"
+    gone.mkdir()
+    script = (
+        "import os, subprocess, sys\n"
+        f"os.chdir({str(gone)!r}); os.rmdir({str(gone)!r})\n"
+        "r = subprocess.run([sys.executable, '-m', 'evland3d', 'process', sys.argv[1], '--out', sys.argv[2]],"
+        " capture_output=True, text=True)\n"
+        "print(r.returncode); print(r.stderr, end='')\n"
+    )
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    run = subprocess.run(
+        [sys.executable, "-c", script, str(SAMPLE), str(tmp_path / "o")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
+    code, *err = run.stdout.splitlines()
+    said = "evland3d: error: the current folder no longer exists (it was removed): cd to another one"
+    assert code == "2" and err == [said], run.stdout
+    assert not (tmp_path / "o").exists()

@@ -273,3 +273,16 @@ def test_clouds_whose_name_order_is_not_their_numbers_order_are_one_warning(tmp_
         f"{folder}: the clouds are taken in string order of their names, which is not the order of the numbers in "
         f"them: {name} is cloud {k}, before {before}{pose}; if {before} was taken first, {hint}"
     ], msgs
+
+
+def test_a_folder_named_like_a_cloud_is_left_out_with_one_warning(tmp_path, caplog):
+    """Fourth pass (verification): a sub-folder named 13.ply in a cloud folder with poses.txt was counted as a
+    cloud ("12 poses for 13 cloud files")."""
+    folder = _clouds(tmp_path / "c", ["01.ply", "02.ply"], poses=True)
+    (folder / "13.ply").mkdir()
+    with caplog.at_level("WARNING"):
+        reader = open_source(str(folder))
+    with reader:
+        assert len(reader) == 2
+    said = [r.getMessage() for r in caplog.records if "is a folder, not a cloud" in r.getMessage()]
+    assert said == [f"{folder}: 13.ply is a folder, not a cloud: left out"]

@@ -39,9 +39,13 @@ class CloudReader(Reader):
         self.path = str(p)
         if p.is_dir():
             try:
-                self.files = sorted(f for f in p.iterdir() if f.suffix.lower() in CLOUD_SUFFIXES)
+                named = sorted(f for f in p.iterdir() if f.suffix.lower() in CLOUD_SUFFIXES)
             except OSError as exc:  # a folder that can be searched but not listed
                 raise SourceError(f"{p}: cannot be listed ({exc.strerror or type(exc).__name__})") from None
+            folders = [f for f in named if f.is_dir()]  # a folder named 13.ply is no cloud (nor a pose's owner)
+            if folders:
+                log.warning("%s: %s is a folder, not a cloud: left out", p, ", ".join(f.name for f in folders[:3]))
+            self.files = [f for f in named if not f.is_dir()]
             folder = p
             if not self.files:
                 raise SourceError(f"{p}: folder holds no .ply or .pcd files")
