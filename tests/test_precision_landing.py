@@ -254,3 +254,18 @@ def test_onboard_dry_run_in_precision_mode_sends_landing_targets_not_setpoints_i
     for ax, ay, d in targets:
         assert abs(ax) < 0.5 and abs(ay) < 0.5 and d > 0.5  # near the image centre, metres away
     assert not any("command_body_frd" in r for r in in_land)  # LAND has the vehicle: no setpoints
+
+
+def test_frames_lost_below_the_handover_height_let_land_finish_and_above_it_take_guided_back():
+    """Verification pass: on PX4, frames about 1 s apart near the ground missed the handover sample; after
+    touchdown they were "no valid depth" then frozen, and the stale-frame hold took the vehicle from
+    AUTO.PRECLAND to OFFBOARD on the ground, armed. Below the handover height by now (the last height seen,
+    LAND's descent at most v_z_max) LAND finishes alone; above it the stale frames still take GUIDED back."""
+    for stale_at, state, mode in ((4.4, TOUCHDOWN, None), (1.0, HOLD, "GUIDED")):
+        sup = to_precision_descent(LandingSupervisor(precision_landing=True, v_z_max_mps=0.3))
+        d = sup.step(obs(0.5, in_guided=False, in_land=True, height_m=1.5))  # 1.5 m at t=0.5: LAND descends
+        assert d.state == DESCEND
+        d = sup.step(obs(stale_at, in_guided=False, in_land=True, frame_age_s=2.0, height_m=None))
+        assert d.state == state and d.request_mode == mode and (d.velocity is None) == (mode is None), d
+        d = sup.step(obs(stale_at + 0.1, in_guided=False, in_land=True, frame_age_s=2.1, height_m=None))
+        assert d.request_mode in (None, "GUIDED") and (state != TOUCHDOWN or d.request_mode is None)

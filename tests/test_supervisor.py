@@ -133,6 +133,27 @@ def test_guided_given_back_after_a_hand_back_flies_the_abort_climb_then_searches
     assert sup.step(ob(8.5, locked=False)).state == LOCKED  # a commit from now on
 
 
+@pytest.mark.parametrize(("precision", "at"), [(False, "ALIGN"), (True, "ALIGN"), (False, "DESCEND")])
+def test_a_land_the_pilot_chose_is_handed_back_and_never_taken_back(precision, at):
+    """Verification pass: the pilot switched to LAND during ALIGN; the companion handed back, then asked for
+    GUIDED (the climb it owed after the hand-back read as an abort out of its own LAND), took the vehicle out
+    of the pilot's LAND, climbed and landed elsewhere (both autopilots, both landing modes). A LAND the
+    companion did not ask for is the pilot's: handed back, GUIDED never asked for while it lasts. (In a
+    precision descent the companion asked for LAND itself: that LAND is its own.)"""
+    sup = LandingSupervisor(v_z_max_mps=0.3, precision_landing=precision)
+    if at == "DESCEND":
+        nominal_to_descend(sup)
+    else:
+        assert sup.step(ob(0.0, committed=False)).state == SEARCH
+        sup.step(ob(0.1, locked=False))
+        assert sup.step(ob(0.2, aligned=False)).state == ALIGN
+    d = sup.step(ob(1.0, aligned=at == "DESCEND", in_guided=False, in_land=True))  # the pilot's LAND
+    assert d.state == ABORT and d.velocity is None and d.request_mode is None and d.release_site
+    for t in np.arange(1.1, 6.0, 0.1):  # LAND flies the vehicle down: nothing commanded, nothing asked for
+        d = sup.step(ob(t, committed=False, in_guided=False, in_land=True, height_m=None))
+        assert d.state == ABORT and d.velocity is None and d.request_mode is None, (t, d)
+
+
 def test_the_companion_carries_a_fresh_cross_check_out_on_the_pipeline():
     """``recheck_commit`` (the end of an abort climb) reaches ``SitePipeline.release_site``, as
     ``release_site`` does; only a released site is logged as one (``released_site``: what counts aborts)."""

@@ -108,6 +108,11 @@ class LandingSupervisor:
     #: the abort climb is owed and starts once GUIDED is back: an abort out of LAND (GUIDED asked for),
     #: or a hand-back (the pilot's mode is left alone; the climb is flown if the pilot gives GUIDED back)
     _climb_pending: bool = False
+    #: GUIDED is to be asked back: only after an abort out of the companion's own LAND (a LAND the pilot
+    #: chose is the pilot's: handed back and left alone, never taken back)
+    _guided_owed: bool = False
+    #: (time s, height m) of the last height above the site seen in a precision descent
+    _height_seen: tuple[float, float] | None = None
     _guided_requested_s: float | None = None
     #: the directive of the latest step (for observers: the live view shows the command)
     last_directive: Directive | None = None
@@ -162,12 +167,16 @@ class LandingSupervisor:
                 # nothing is commanded in the pilot's (or the autopilot's) mode; the abort climb is owed:
                 # flown, counted from then, if GUIDED is given back (the site released meanwhile)
                 self._go(now, ABORT, "autopilot left GUIDED: handing back")
-                self._abort_until_s, self._climb_pending = None, True
+                self._abort_until_s, self._climb_pending, self._guided_owed = None, True, False
                 return Directive(ABORT, None, release_site=True, reason="handed back")
-            if self.state == ABORT and self._climb_pending and ob.in_land:  # aborted out of our LAND: ask again
+            if self.state == ABORT and self._guided_owed and ob.in_land:  # aborted out of our LAND: ask again
                 return Directive(ABORT, None, request_mode=ModeRole.GUIDED, reason="abort: waiting for GUIDED")
             return Directive(self.state, None, reason=NOT_IN_GUIDED)
+        if landing_on_target and ob.height_m is not None and np.isfinite(ob.height_m):
+            self._height_seen = (now, float(ob.height_m))
         if not ob.frame_age_s <= lim.stale_frame_s:  # NaN (unknown age) is stale too
+            if landing_on_target and ob.in_land and self._below_handover_by_now(now):
+                return self._land_finishes_alone(now, "frames stale")
             if self.state == SEARCH:  # no site to hold over: stop the search velocity, stay searching
                 return Directive(SEARCH, np.zeros(3), reason="stale frames")
             self._go(now, HOLD, f"depth frames stale ({ob.frame_age_s:.2f} s)")
@@ -182,7 +191,7 @@ class LandingSupervisor:
         out of LAND or a hand-back starts now, when GUIDED is back."""
         now = ob.now_s
         if self._climb_pending:
-            self._climb_pending = False
+            self._climb_pending = self._guided_owed = False
             self._abort_until_s = now + self.limits.abort_climb_m / self.v_z_max_mps
             log.info("t=%.2f s: GUIDED back in ABORT: climbing %.1f m", now, self.limits.abort_climb_m)
         if self._abort_until_s is not None and now < self._abort_until_s:
@@ -231,6 +240,8 @@ class LandingSupervisor:
         if landing_on_target:
             if lost_for < lim.lost_hold_s:  # LAND keeps its last estimate; send no new target
                 return Directive(DESCEND, None, reacquire=True, reason="no track: no landing target")
+            if ob.in_land and self._below_handover_by_now(now):
+                return self._land_finishes_alone(now, "track lost")
             self._go(now, HOLD, "track lost during the precision descent: back to GUIDED, holding")
             return Directive(HOLD, np.zeros(3), request_mode=ModeRole.GUIDED, reacquire=True, reason="no track")
         if lost_for >= lim.lost_hold_s or self.state != LOCKED:
@@ -266,11 +277,25 @@ class LandingSupervisor:
             v = np.array([v[0], v[1], 0.0])  # hold altitude until aligned
         return Directive(self.state, v)
 
+    def _below_handover_by_now(self, now: float) -> bool:
+        """In a precision descent: the vehicle is below ``land_handover_m`` by now, from the last height seen
+        and LAND's descent at (at most) v_z_max. Frames a second apart near the ground can miss the handover
+        sample; after touchdown the frames are "no valid depth" or frozen, and a stale-frame hold took PX4
+        from AUTO.PRECLAND to OFFBOARD on the ground, armed."""
+        if self._height_seen is None:
+            return False
+        t, h = self._height_seen
+        return h - self.v_z_max_mps * max(0.0, now - t) < self.limits.land_handover_m
+
+    def _land_finishes_alone(self, now: float, why: str) -> Directive:
+        self._go(now, TOUCHDOWN, f"{why} below the handover height (by the last height seen): LAND finishes alone")
+        return Directive(TOUCHDOWN, None)
+
     def _abort(self, ob: Observation, reason: str) -> Directive:
         self._go(ob.now_s, ABORT, reason)
         self._lost_since = None
-        if not ob.in_guided:  # precision descent in LAND: take GUIDED back, then climb
-            self._abort_until_s, self._climb_pending = None, True
+        if not ob.in_guided:  # precision descent in our LAND: take GUIDED back, then climb
+            self._abort_until_s, self._climb_pending, self._guided_owed = None, True, True
             return Directive(ABORT, None, request_mode=ModeRole.GUIDED, release_site=True, reason=reason)
         self._abort_until_s, self._climb_pending = ob.now_s + self.limits.abort_climb_m / self.v_z_max_mps, False
         return Directive(ABORT, np.array([0.0, 0.0, -self.v_z_max_mps]), release_site=True, reason=reason)
