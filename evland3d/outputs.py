@@ -15,7 +15,8 @@
   ``config.yaml``, a TUM recording given to ``--record``), refused in one line, nothing written. A recording's
   folder (``simulate --record``) follows the same rule with ``RECORDING_NAMES``: a
   new recording never lists an earlier one's images or lines; ``evaluate --out`` with
-  ``EVALUATION_NAMES``, ``sitl --out`` with ``SITL_NAMES``. The folder itself is also locked exclusive
+  ``EVALUATION_NAMES``, ``sitl --out`` with ``SITL_NAMES``. A folder holding another kind's files (another
+  kind's names, a ROS 2 bag) is refused, never mixed (``another_kind``). The folder itself is also locked exclusive
   (``inputs.FolderLock``, before anything is created in it): a recording that a running command reads
   (``open_source`` holds it shared) is refused, not rewritten under the reader.
 - ``write_atomic(path, data)`` writes a temporary file in the same folder, fsyncs
@@ -161,6 +162,53 @@ def users_results(folder: str | Path, names: Sequence[str], option: str) -> str 
                 f"{p}: not written by evland3d ({folder} holds no {LOCK_NAME}: no evland3d run made this "
                 f"folder); move it or give another {option}"
             )
+    return None
+
+
+#: the kinds of run folder, by the names each writes, and what a folder holding them holds (for the error line)
+RUN_KINDS: tuple[tuple[tuple[str, ...], str], ...] = (
+    (RESULT_NAMES, "the results of an earlier evland3d run"),
+    (RECORDING_NAMES, "a recording"),
+    (EVALUATION_NAMES, "the results of an earlier evland3d evaluate"),
+    (SITL_NAMES, "the results of an earlier evland3d sitl run"),
+)
+#: a recording of another format than the TUM folder ``simulate --record`` writes: a ROS 2 bag's folder
+#: (``metadata.yaml``, its storage files), a ROS bag or MCAP file
+BAG_SUFFIXES = (".db3", ".mcap", ".bag")
+
+
+def another_kind(folder: str | Path, names: Sequence[str], option: str) -> str | None:
+    """Why ``folder`` cannot take a run that writes ``names``: it holds files of another kind of run or
+    recording, which a run of this kind would neither clear nor replace (they would stay beside its own):
+    another kind's result names (``RUN_KINDS``; ``decision.json`` in a ``--record`` folder, ``depth.txt`` in
+    an ``--out`` folder), or a recording of another format (a ROS 2 bag's ``metadata.yaml``, ``*.db3``;
+    ``*.mcap`` / ``*.bag`` in a folder no evland3d run made: one a run made may hold its ``--live-record``).
+    A folder no evland3d run made holding one of ``names`` is the user's (``users_results``).
+    One line naming the folder, what it holds and the option; None when the folder is free or absent."""
+    opt = option.rsplit(" ", 1)[-1]
+    try:
+        if not os.path.isdir(folder):
+            return None
+        entries = sorted(os.listdir(folder))
+    except (OSError, ValueError):
+        return None
+    own = set(names)
+    recording = own & set(RECORDING_NAMES) == own
+    bag = [n for n in entries if n == "metadata.yaml" or n.endswith(".db3")]
+    if not is_run_folder(folder):
+        bag += [n for n in entries if n.endswith((".mcap", ".bag")) and n not in bag]
+    if bag:
+        what = "a ROS 2 bag" if "metadata.yaml" in bag or any(n.endswith(".db3") for n in bag) else "a ROS bag"
+        return f"{option} {folder}: holds {what} ({', '.join(bag[:3])}); give another {opt}"
+    users = users_results(folder, names, opt)  # the user's files under our names: said as such
+    if users is not None:
+        return users
+    for kind, what in RUN_KINDS:
+        found = [n for n in kind if n not in own and n in entries]
+        if found:
+            shown = ", ".join(found[:3]) + (", ..." if len(found) > 3 else "")
+            never = "" if recording or kind is not RECORDING_NAMES else "; results never go into a recording"
+            return f"{option} {folder}: holds {what} ({shown}){never}; give another {opt}"
     return None
 
 
@@ -704,7 +752,7 @@ class RunFolder:
         """``OutputError`` (one line naming the folder and a file) when the folder is no run folder
         (``is_run_folder``: no ``LOCK_NAME``) and holds something under a result name: the user's, never
         cleared nor overwritten (a hand-written ``config.yaml``, a TUM recording given to ``--record``)."""
-        why = users_results(self.path, self._names, self._option)
+        why = another_kind(self.path, self._names, self._option)
         if why is not None:
             raise OutputError(why)
 
@@ -888,7 +936,7 @@ def refuse_outputs_over_inputs(
                 raise OutputError(f"{option} {path}: is the {other} folder; give another path")
     # an output folder holding the user's files under its result names: refused before anything is written
     for option, folder, names, _ in outs_folders:
-        why = users_results(folder, names, option.rsplit(" ", 1)[-1])
+        why = another_kind(folder, names, option)
         if why is not None:
             raise OutputError(why)
     # outputs against another run's results (``process --out cy --live-record cx/decision.json``)

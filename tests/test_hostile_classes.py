@@ -3794,7 +3794,7 @@ def test_a_run_folder_removes_only_what_a_run_wrote_and_refuses_the_users_data(t
     msg = str(exc.value)
     assert msg.startswith(f"{out / name}: ") and msg.endswith(f"; move it or give another {option}"), msg
     assert _listing(tmp_path) == before
-    RunFolder(out, clear=False).close()  # the lock was released
+    RunFolder(out, clear=False, names=names, option=option).close()  # the lock was released
 
 
 def test_a_run_folder_removes_an_earlier_runs_results_and_nothing_else(tmp_path):
@@ -4377,7 +4377,9 @@ def test_a_recording_being_read_is_refused_to_a_recorder_and_left_whole(tmp_path
 
 @pytest.mark.parametrize("kind", ["tum", "clouds", "ros2-bag"])
 def test_a_recording_being_written_is_refused_to_every_reader(tmp_path, kind):
-    from evland3d.outputs import RECORDING_NAMES, RunFolder
+    from contextlib import closing
+
+    from evland3d.outputs import RECORDING_NAMES, RunFolder, lock_written_folder
 
     rec = _tum_copy(tmp_path)
     if kind == "clouds":
@@ -4388,8 +4390,13 @@ def test_a_recording_being_written_is_refused_to_every_reader(tmp_path, kind):
         rec = tmp_path / "bag"
         rec.mkdir()
         (rec / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+    writer = (  # a ROS 2 bag's folder is rosbags' (simulate --record-format mcap): only locked, no RunFolder
+        closing(lock_written_folder(rec))
+        if kind == "ros2-bag"
+        else RunFolder(rec, clear=False, names=RECORDING_NAMES, option="--record")
+    )
     with (
-        RunFolder(rec, clear=False, names=RECORDING_NAMES, option="--record"),
+        writer,
         pytest.raises(SourceError, match=r"an evland3d run is writing this recording \(wait for it to end"),
     ):
         open_source(str(rec))

@@ -191,6 +191,8 @@ def test_an_output_folder_inside_another_runs_results_is_refused_and_reuse_is_no
         _refuse_outputs_over_inputs(parser.parse_args(["process", str(SAMPLE), "--out", str(cx / "panels")]))
     with pytest.raises(OutputError, match=r"^--record .*/cx/depth: would write over .*/cx/depth, a result of"):
         _refuse_outputs_over_inputs(parser.parse_args(["simulate", "ramp", "--record", str(cx / "depth")]))
+    for name in set(RUN_FOLDER_NAMES) - set(RESULT_NAMES) - {LOCK_NAME}:  # another kind's files: refused (below)
+        shutil.rmtree(cx / name) if (cx / name).is_dir() else (cx / name).unlink()
     _refuse_outputs_over_inputs(parser.parse_args(["process", str(SAMPLE), "--out", str(cx)]))  # the folder itself
 
 
