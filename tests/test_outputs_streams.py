@@ -129,7 +129,10 @@ def test_a_run_from_a_folder_that_was_removed_is_one_line(tmp_path):
         " capture_output=True, text=True)\n"
         "print(r.returncode); print(r.stderr, end='')\n"
     )
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    # no empty PYTHONPATH entry: in a removed folder CPython's own start-up dies on it ("failed to make path
+    # absolute"), before any code of ours runs
+    paths = [str(ROOT), *(p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p)]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(paths)}
     run = subprocess.run(
         [sys.executable, "-c", script, str(SAMPLE), str(tmp_path / "o")],
         capture_output=True,
