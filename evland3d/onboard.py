@@ -10,7 +10,8 @@ in GUIDED only, and any doubt (stale frames, lost track, link loss, leaving
 GUIDED) holds or hands back. A live source is waited for at most 0.1 s at a
 time (``execution.frame_wait``): between its frames the companion ticks
 (``CompanionStep.idle``: the link polled, stale frames held), so a stalled
-camera never silences the link. However the run ends before a touchdown (the
+camera never silences the link; nor does a slow frame (on wall time the
+pipeline runs on a worker thread while the link is ticked). However the run ends before a touchdown (the
 source running out, ``max_frames`` read, source failure, the log not
 writable, Ctrl-C or SIGTERM, a bug), the companion's last act is a hold while
 it was commanding (``CompanionStep.failsafe``), then a summary record where
@@ -67,7 +68,16 @@ def run_onboard(
     if clock is None:
         clock = getattr(reader, "clock", None) or time.monotonic
     record_log = JsonLinesLog(log_path)
-    companion = CompanionStep(cfg, link, record_log, T_body_cam, clock=clock, collector=collector)
+    # on wall time the vehicle flies on while a frame is fused: the link is kept polled meanwhile
+    companion = CompanionStep(
+        cfg,
+        link,
+        record_log,
+        T_body_cam,
+        clock=clock,
+        collector=collector,
+        poll_while_computing=clock is time.monotonic,
+    )
     interrupted = False
     items = None
     with sigterm_as_interrupt():
@@ -107,6 +117,7 @@ def run_onboard(
         finally:
             if items is not None:
                 items.close()  # no more reads are asked for (a live source's reader thread ends)
+            companion.close()
             reader.close()
         summary = companion.summary()
         if interrupted:

@@ -6,8 +6,8 @@ import time
 
 import pytest
 
-from evland3d.errors import SourceError
-from evland3d.execution.frame_wait import IDLE, frames_with_idle
+from evland3d.errors import FrameError, SourceError
+from evland3d.execution.frame_wait import IDLE, SlowCallGuard, frames_with_idle
 from evland3d.io.base import Reader
 
 
@@ -76,3 +76,80 @@ def test_a_recording_is_read_directly_without_idle_ticks():
     src = Stream([(0.0, "a"), (0.3, "b")], live=False)
     assert list(frames_with_idle(src, None, 0.0, idle_s=0.05)) == ["a", "b"]
     assert src.threads == {threading.current_thread().name}
+
+
+# --------------------------------------------------------------------------- #
+# SlowCallGuard: a slow call with ticks in the caller's thread
+# --------------------------------------------------------------------------- #
+
+
+def test_a_slow_call_ticks_the_caller_until_it_returns():
+    """The call returns only once the caller was ticked three times: the ticks run while it computes,
+    in the caller's thread."""
+    guard = SlowCallGuard(idle_s=0.01)
+    ticked, tick_threads = threading.Event(), set()
+    n = {"ticks": 0}
+
+    def tick():
+        n["ticks"] += 1
+        tick_threads.add(threading.get_ident())
+        if n["ticks"] == 3:
+            ticked.set()
+
+    def work(x):
+        assert ticked.wait(30)  # hang guard
+        return x * 2, threading.get_ident()
+
+    value, worker = guard.call(tick, work, 21)
+    assert value == 42 and n["ticks"] >= 3 and guard.ticks == n["ticks"]
+    assert tick_threads == {threading.get_ident()} and worker != threading.get_ident()
+    assert guard.call(tick, lambda: "again") == "again"  # the worker is reused
+    guard.close()
+
+
+def test_a_slow_calls_exception_is_raised_in_the_caller_with_its_type():
+    guard = SlowCallGuard(idle_s=0.01)
+
+    def fails():
+        raise FrameError("frame 3: no valid depth")
+
+    with pytest.raises(FrameError, match="frame 3"):
+        guard.call(lambda: None, fails)
+    assert guard.call(lambda: None, lambda: 1) == 1  # and the next call works
+    guard.close()
+
+
+def test_an_abandoned_slow_call_never_answers_a_later_one():
+    """Ctrl-C (KeyboardInterrupt) while the caller waits: raised at once; the abandoned call finishes on
+    its own worker, and the next call gets a new worker: its answer is its own, never the old one's."""
+    guard = SlowCallGuard(idle_s=0.01)
+    release = threading.Event()
+
+    def interrupt():
+        raise KeyboardInterrupt
+
+    def old():
+        assert release.wait(30)
+        return "old"
+
+    with pytest.raises(KeyboardInterrupt):
+        guard.call(interrupt, old)
+    n = {"ticks": 0}
+
+    def tick():  # the old call finishes while the new one runs
+        n["ticks"] += 1
+        release.set()
+
+    def new():
+        assert release.wait(30)
+        time.sleep(0.05)  # the old one has answered by now
+        return "new"
+
+    assert guard.call(tick, new) == "new"
+    guard.close()
+
+
+def test_the_slow_call_guard_needs_a_positive_tick():
+    for bad in (0, -1, float("nan")):
+        with pytest.raises(ValueError, match="idle_s"):
+            SlowCallGuard(idle_s=bad)

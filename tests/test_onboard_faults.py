@@ -706,6 +706,53 @@ def test_the_companion_stopping_mid_descent_leaves_a_hold_that_outlives_it(tmp_p
         assert ap.mode == GUIDED
 
 
+@both_autopilots
+def test_a_frame_taking_2_s_to_fuse_mid_descent_holds_with_the_link_alive(tmp_path, flight, kind, monkeypatch):
+    """The camera is on time but one frame takes 2 s in the pipeline (a large cloud, a loaded companion
+    computer). On wall time the pipeline runs on a worker thread (``SlowCallGuard``) while the loop ticks
+    the link every 0.1 s: PX4's setpoint stream never pauses long enough for its offboard-loss failsafe
+    (COM_OF_LOSS_T 1 s), ArduPilot does not fly the last velocity on (GUID_TIMEOUT 3 s): after
+    stale_frame_s on the last fused frame's command the companion holds, as for a stalled camera; the slow
+    frame is then used and the landing goes on."""
+    from evland3d.pipeline import SitePipeline
+
+    marks, speeds, calls = {}, [], {"n": 0}
+    fuse = SitePipeline.step
+    vehicle_of = {}
+
+    def slow_step(self, frame):
+        calls["n"] += 1
+        if calls["n"] == 25:
+            marks["slow"] = t0 = time.monotonic()
+            while time.monotonic() - t0 < 2.0:
+                speeds.append((time.monotonic() - t0, float(np.linalg.norm(vehicle_of["v"].velocity_world))))
+                time.sleep(0.05)
+            marks["done"] = time.monotonic()
+        return fuse(self, frame)
+
+    def hooks(rig):
+        vehicle_of["v"] = rig["server"].autopilot.vehicle
+        return None
+
+    monkeypatch.setattr(SitePipeline, "step", slow_step)
+    recs, server, _ = fly(tmp_path, flight, hooks=hooks, pace_hz=10.0, max_frames=45, kind=kind)
+    st = steps(recs)
+    before = [r for r in st if r["frame_index"] < 24]
+    assert before[-1]["state"] in ("ALIGN", "DESCEND") and before[-1]["sent"]  # commanding the landing
+    t_last = before[-1]["t"]
+    holds = [r for r in recs if r.get("event") == "hold"]
+    assert len(holds) >= 10 and all(r["sent"] and "no fresh frame" in r["reason"] for r in holds)
+    assert 0.5 <= holds[0]["t"] - t_last <= 0.5 + 0.4  # stale_frame_s, + a tick on a loaded machine
+    assert max_stream_gap(server, marks["slow"], marks["done"]) < COM_OF_LOSS_T_S / 2
+    held = [sp for sp in server.setpoints if marks["slow"] + 0.5 + 0.3 < sp[0] < marks["done"]]
+    assert held and all((vx, vy, vz) == (0, 0, 0) for _, _, vx, vy, vz in held)
+    assert all(v < 0.03 for t, v in speeds if t > 1.5)  # the vehicle holds
+    after = [r for r in st if r["frame_index"] > 25]
+    assert any(r["state"] in ("ALIGN", "DESCEND") and r.get("sent") and any(r["command_body_frd"]) for r in after)
+    check_every_command_safe(recs, server)
+    check_companion_kept_control(server, kind)
+
+
 def test_a_camera_stalling_during_the_spiral_search_holds_it(tmp_path, flight):
     """The companion flies the spiral search (nothing feasible: no commit) and the camera stalls: the idle
     ticks hold (zero velocity) once no fresh frame came for stale_frame_s, as during the landing

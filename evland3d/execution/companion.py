@@ -33,7 +33,12 @@ Idle ticks (:meth:`CompanionStep.idle`): while a live source sends nothing the
 loop calls ``idle`` every ``execution.frame_wait.IDLE_TICK_S`` (0.1 s): the link
 is polled (HEARTBEAT, PX4's setpoint stream) and the stale-frame rule of step 2
 holds, so a stalled camera gives a hold, not the last velocity flown blind nor
-PX4's offboard-loss failsafe.
+PX4's offboard-loss failsafe. The same ticks run while a slow frame is in the
+pipeline when the loop runs on wall time (``poll_while_computing``: the pipeline
+on a worker thread, ``execution.frame_wait.SlowCallGuard``), so a frame that
+takes longer than PX4's COM_OF_LOSS_T (1 s) to fuse neither silences the
+setpoint stream nor lets ArduPilot fly the last velocity on past
+``stale_frame_s``.
 
 Failsafe (:meth:`CompanionStep.failsafe`): whatever ends the run before a
 touchdown (the source running out or ``max_frames`` read, the source failing,
@@ -58,6 +63,7 @@ import numpy as np
 from evland3d.config import Config
 from evland3d.errors import FrameError, OutputError
 from evland3d.execution.controller import LandingController, world_to_body_frd
+from evland3d.execution.frame_wait import SlowCallGuard
 from evland3d.execution.link import ModeRole
 from evland3d.execution.search import WaypointFollower, square_spiral
 from evland3d.execution.supervisor import ABORT, NOT_IN_GUIDED, SEARCH, TOUCHDOWN
@@ -117,6 +123,9 @@ class CompanionStep:
     clock:       seconds, monotonic; the loop time ``t`` of the records is ``clock()`` minus its value
                  at construction (frames' ``host_time_s`` are on this clock).
     collector:   diagnostics hooks (``on_frame``, ``on_landing``); they change nothing.
+    poll_while_computing: the loop runs on wall time (a vehicle, not a lockstep simulator): the
+                 pipeline runs on a worker thread while the link is polled and the stale-frame rule
+                 applied every ``IDLE_TICK_S`` (ignored offline: no vehicle to keep informed).
 
     A dry run without a flight controller (``link.dry_run`` and not ``link.connected``) assumes a
     healthy link in GUIDED, so the whole decision chain runs and every command it would send is
@@ -131,6 +140,7 @@ class CompanionStep:
         T_body_cam: np.ndarray = DEFAULT_MOUNT,
         clock: Callable[[], float] = time.monotonic,
         collector=None,
+        poll_while_computing: bool = False,
     ):
         self.cfg, self.link, self.record_log = cfg, link, record_log
         self.T_body_cam = np.asarray(T_body_cam, float)
@@ -138,6 +148,7 @@ class CompanionStep:
         self.collector = collector
         self.offline = getattr(link, "dry_run", False) and not link.connected
         self.pipeline = SitePipeline(cfg)
+        self._slow_call = SlowCallGuard() if poll_while_computing and not self.offline else None
         self.controller: LandingController | None = None
         self._counts = {"frames": 0, "skipped": 0, "sent": 0}
         #: why the first unusable frame was skipped (a recording whose every frame is unusable says it)
@@ -285,7 +296,7 @@ class CompanionStep:
             frame.T_world_cam = pose_from_link(self.link, now, self.T_body_cam)
         pose_known = frame.T_world_cam is not None
         try:
-            result = self.pipeline.step(frame)
+            result = self._fuse(frame)
         except FrameError as exc:
             self._skip(now, str(exc))
             return None
@@ -366,6 +377,24 @@ class CompanionStep:
                 wanted,
                 wanted,
             )
+
+    def _fuse(self, frame: Frame):
+        """``pipeline.step(frame)``; with ``poll_while_computing`` on a worker thread, ticking meanwhile."""
+        if self._slow_call is None:
+            return self.pipeline.step(frame)
+        return self._slow_call.call(self._tick_while_fusing, self.pipeline.step, frame)
+
+    def _tick_while_fusing(self) -> None:
+        """A tick while a frame is in the pipeline: poll the link (our HEARTBEAT, PX4's stream) and apply
+        the stale-frame rule (the vehicle is still flying on the last fused frame's command)."""
+        now = self.now()
+        self.link.poll(now)
+        self._hold_if_stale(now)
+
+    def close(self) -> None:
+        """The worker thread of ``poll_while_computing`` ends (after a step it may still be computing)."""
+        if self._slow_call is not None:
+            self._slow_call.close()
 
     def _fresh_frame(self, now: float, item) -> Frame | None:
         """Poll the link, then the frame in ``item`` if it is one that carries new evidence, else None.

@@ -15,6 +15,15 @@ gets :data:`IDLE` and calls :meth:`~evland3d.execution.companion.CompanionStep.i
 (poll the link, apply the stale-frame hold), then waits again. Recordings and
 lockstep simulators (``live`` False) never stall on the loop and are iterated
 directly, so their runs are unchanged.
+
+The same holds for a slow step: on a companion computer one frame through the
+pipeline can take longer than PX4's COM_OF_LOSS_T (a large cloud, a loaded
+Jetson). :class:`SlowCallGuard` runs such a call on a worker thread and ticks
+the caller every ``idle_s`` while it runs (the companion: poll the link, apply
+the stale-frame hold), so the link is never silent for longer than a tick,
+however long the computation. It is used when the loop runs on wall time
+(``CompanionStep(poll_while_computing=True)``); on a lockstep simulator's clock
+time stands still while the companion computes and the call runs inline.
 """
 
 from __future__ import annotations
@@ -115,3 +124,65 @@ def frames_with_idle(
             yield item
     finally:
         feed.close()
+
+
+class SlowCallGuard:
+    """Run ``fn(*args)`` on one long-lived worker thread and call ``on_tick()`` every ``idle_s`` seconds
+    until it returns (see the module docstring). The result, or the exception (BaseException
+    included), comes back in the caller's thread; anything raised in the caller while it waits (Ctrl-C,
+    SIGTERM as KeyboardInterrupt, an error in ``on_tick``) is raised at once, and the call is abandoned:
+    its worker (a daemon thread) finishes it alone and ends, and the next call gets a new worker, so an
+    abandoned result is never taken for a later call's. One call at a time; not re-entrant. ``on_tick``
+    runs in the caller's thread: the call must not touch what ``on_tick`` touches (the companion: the
+    pipeline on the worker, the link on the caller).
+    """
+
+    def __init__(self, idle_s: float = IDLE_TICK_S, name: str = "evland3d-step"):
+        if not (idle_s > 0):
+            raise ValueError(f"idle_s must be > 0, got {idle_s!r}")
+        self.idle_s = float(idle_s)
+        self._name = name
+        self._worker: tuple[queue.Queue, queue.Queue] | None = None  # (requests, results) of the live worker
+        self.ticks = 0  # ticks given so far (diagnostics, tests)
+
+    @staticmethod
+    def _run(requests: queue.Queue, results: queue.Queue) -> None:
+        while True:
+            job = requests.get()
+            if job is None:
+                return
+            fn, args = job
+            try:
+                results.put((_ITEM, fn(*args)))
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller's thread, raised there
+                results.put((_ERROR, exc))
+
+    def call(self, on_tick, fn, *args):
+        """``fn(*args)``, with ``on_tick()`` every ``idle_s`` while it runs."""
+        if self._worker is None:
+            self._worker = (queue.Queue(), queue.Queue())
+            threading.Thread(target=self._run, args=self._worker, name=self._name, daemon=True).start()
+        requests, results = self._worker
+        requests.put((fn, args))
+        done = False
+        try:
+            while True:
+                try:
+                    kind, value = results.get(timeout=self.idle_s)
+                except queue.Empty:
+                    self.ticks += 1
+                    on_tick()
+                    continue
+                done = True
+                if kind == _ERROR:
+                    raise value
+                return value
+        finally:
+            if not done:  # abandoned: this worker ends after its call, the next call gets a new one
+                self.close()
+
+    def close(self) -> None:
+        """The worker ends after a call in progress."""
+        if self._worker is not None:
+            self._worker[0].put(None)
+            self._worker = None
