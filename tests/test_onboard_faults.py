@@ -641,6 +641,24 @@ def _stop_by(how, monkeypatch):
         return {"fault": fault, "raises": SourceError}, "source_failed"
     if how == "sigterm":
         return {"hooks": {30: [lambda: os.kill(os.getpid(), signal.SIGTERM)]}}, "interrupted"
+    if how in ("sigterm_while_fusing", "bug_while_fusing"):  # on the pipeline's worker thread (SlowCallGuard)
+        from evland3d.pipeline import SitePipeline
+
+        real_fuse, fused = SitePipeline.step, {"n": 0}
+
+        def fuse(self, frame):
+            fused["n"] += 1
+            if fused["n"] == 30:
+                if how == "bug_while_fusing":
+                    raise ZeroDivisionError("a bug in a stage")
+                os.kill(os.getpid(), signal.SIGTERM)  # raised in the loop's thread, while this frame fuses
+                time.sleep(1.0)
+            return real_fuse(self, frame)
+
+        monkeypatch.setattr(SitePipeline, "step", fuse)
+        if how == "bug_while_fusing":
+            return {"raises": ZeroDivisionError}, "companion_failed"
+        return {}, "interrupted"
     if how == "bug":
         from evland3d.execution.controller import LandingController
 
@@ -671,7 +689,19 @@ def _stop_by(how, monkeypatch):
 
 
 @both_autopilots
-@pytest.mark.parametrize("how", ["max_frames", "source_ends", "source_fails", "log_fills", "sigterm", "bug"])
+@pytest.mark.parametrize(
+    "how",
+    [
+        "max_frames",
+        "source_ends",
+        "source_fails",
+        "log_fills",
+        "sigterm",
+        "sigterm_while_fusing",
+        "bug",
+        "bug_while_fusing",
+    ],
+)
 def test_the_companion_stopping_mid_descent_leaves_a_hold_that_outlives_it(tmp_path, flight, monkeypatch, kind, how):
     """The loop ends by itself (``max_frames`` read; the source runs out: was no hold, ArduPilot flew the
     last setpoint until GUID_TIMEOUT and PX4 took its offboard-loss failsafe, **fixed**), the source fails
@@ -688,7 +718,7 @@ def test_the_companion_stopping_mid_descent_leaves_a_hold_that_outlives_it(tmp_p
     if event is not None:
         stop = next(r for r in recs if r.get("event") == event)
         assert stop["hold_sent"] is True and stop["state"] not in ("SEARCH", "TOUCHDOWN")
-    if how == "sigterm":
+    if how.startswith("sigterm"):
         assert "SIGTERM" in stop["error"] and summary(recs)["interrupted"] is True
     if how in ("max_frames", "source_ends"):  # why it ended, in the record and in the summary
         assert summary(recs)["ended_by"] == stop["error"] and "interrupted" not in summary(recs)
