@@ -475,3 +475,32 @@ def test_signed_link_ignores_the_unsigned_sim(rig, tmp_path):
     assert not r.link.link_ok(r.t) and r.link.mode is None  # all its telemetry is unsigned
     assert r.link.stats["bad_signature"] >= 10 and r.link.stats["rx"] == 0
     assert not r.link.send_velocity_body([0.1, 0.0, 0.0])
+
+
+@pytest.mark.parametrize("kind", ["ardupilot", "px4"])
+def test_a_disarmed_autopilot_gets_no_setpoint_and_no_final_hold(rig, kind):
+    """The link's contract for a disarmed vehicle in the companion's own mode (force-disarmed in the air
+    by a GCS, as the kill switch; ArduPilot stays in GUIDED, PX4 in OFFBOARD): a velocity setpoint and a
+    hold are refused ("autopilot disarmed"), the final hold writes nothing (no setpoint, no Hold mode
+    asked for), PX4's keep-alive stream stops; the same link commands as before while armed."""
+    r = rig(kind=kind)
+    r.run(0.5)
+    if kind == "px4":
+        assert r.link.request_mode("GUIDED", r.t)
+    assert r.run_until(lambda: r.link.in_guided and r.link.link_ok(r.t), 3.0)
+    assert r.link.hold(r.t)  # armed: a hold goes out
+    gcs = M.MAVLink(None, srcSystem=255, srcComponent=190)
+    kill = M.MAVLink_command_long_message(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0)
+    (decoded,) = M.MAVLink(None).parse_buffer(kill.pack(gcs))
+    r.ap.handle(decoded, r.t)
+    assert not r.ap.armed
+    assert r.run_until(lambda: not r.link.armed, 1.5)
+    assert r.link.in_guided  # the mode did not change: only the armed flag says it
+    n_got = len(r.got)
+    assert not r.link.send_velocity_body(np.array([0.1, 0.0, 0.0]), 0.0, r.t)
+    assert "autopilot disarmed" in r.link.refused[-1].reason
+    assert not r.link.hold(r.t) and not r.link.final_hold(r.t)
+    r.run(1.0)
+    assert not r.link.setpoint_stream_active
+    later = [m.get_type() for _, m in r.got[n_got:]]
+    assert "SET_POSITION_TARGET_LOCAL_NED" not in later and "COMMAND_LONG" not in later and "SET_MODE" not in later

@@ -513,6 +513,51 @@ def test_autopilot_switched_out_of_guided_stops_commanding_and_hands_back(tmp_pa
     ], waits
 
 
+@both_autopilots
+def test_the_vehicle_disarmed_in_the_air_ends_the_landing_and_nothing_more_is_sent(tmp_path, flight, kind, caplog):
+    """A GCS force-disarms the vehicle in the air at frame 30, during ALIGN (the pilot's kill switch; a
+    crash or motor-failure detector, a touchdown short of the handover disarm it the same way: ArduPilot
+    MAV_CMD_COMPONENT_ARM_DISARM with param2 21196; PX4 the same magic, ``Commander.cpp``). Was: the
+    companion flew on in ALIGN, 42-48 setpoints reached the disarmed vehicle, and at the replay's end
+    the final hold was "sent" (PX4: Hold asked of a disarmed vehicle); nothing in the log said it.
+    Now: nothing reaches the autopilot once the link heard the disarm (a stream kept for a disarmed
+    PX4 in OFFBOARD would fly it off the ground if it were armed again), one ``disarmed`` record, one
+    WARNING, the run ends there (no ``source_ended`` failsafe, no mode asked for). (The link's own refusal:
+    tests/test_mavlink_link.py::test_a_disarmed_autopilot_gets_no_setpoint_and_no_final_hold.)"""
+    from evland3d.sim.autopilot import FORCE_DISARM_MAGIC
+
+    caplog.set_level(logging.WARNING, logger="evland3d.execution.companion")
+    marks = {}
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    kill = M.MAVLink_command_long_message(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, FORCE_DISARM_MAGIC, 0, 0, 0, 0, 0)
+
+    def hooks(rig):
+        def disarm():
+            marks["disarm"] = time.monotonic()
+            gcs.sendto(_pack(_encoder((255, 190)), kill), ("127.0.0.1", rig["server"].port))
+
+        return {30: [disarm]}
+
+    try:
+        recs, server, link = fly(tmp_path, flight, hooks=hooks, pace_hz=20.0, kind=kind, linger_s=0.5)
+    finally:
+        gcs.close()
+    assert not server.autopilot.armed
+    ends = [r for r in recs if r.get("event") in ("disarmed", "source_ended", "max_frames")]
+    assert [r["event"] for r in ends] == ["disarmed"]
+    assert ends[0]["state"] == "ALIGN" and ends[0]["hold_sent"] is False
+    assert "disarmed in ALIGN" in summary(recs)["ended_by"]
+    # at most what left before the link's next HEARTBEAT (1 Hz) told it; nothing after it
+    heard = ends[0]["t"]
+    assert all(sp[0] - marks["disarm"] < 1.5 for sp in server.setpoints)
+    assert not [m for m in server.mode_commands if m[1] == 1]  # no Hold, no GUIDED asked of a disarmed vehicle
+    assert max(r["frame_index"] for r in steps(recs)) < 60  # the run ended, the replay did not go on
+    assert all(r["t"] <= heard for r in recs if "t" in r)
+    warnings = [r.getMessage() for r in caplog.records if "disarmed" in r.getMessage()]
+    assert len(warnings) == 1 and "nothing more is sent" in warnings[0]
+    check_every_command_safe(recs, server)
+
+
 # --------------------------------------------------------------------------- #
 # the scene
 # --------------------------------------------------------------------------- #

@@ -193,3 +193,56 @@ def test_regression_a_stale_frame_in_search_holds_the_search_and_the_site_is_sti
     d = sup.step(ob(0.0, frame_age_s=1.03, committed=False, search_velocity=np.array([0.5, 0, 0])))
     assert d.state == SEARCH and np.all(d.velocity == 0) and sup.transitions == []
     assert sup.step(ob(0.1, locked=False)).state == LOCKED  # the next fresh frame commits
+
+
+def _to(state, precision=False):
+    """A supervisor in ``state`` (with the observation that keeps it there), for the disarm members."""
+    sup = LandingSupervisor(precision_landing=precision)
+    if state == SEARCH:
+        sup.step(ob(0.0, committed=False, search_velocity=np.array([0.5, 0, 0])))
+        return sup, {"committed": False, "search_velocity": np.array([0.5, 0, 0])}
+    if state in (DESCEND, HOLD) and not precision:
+        nominal_to_descend(sup)
+    if state == ALIGN or precision:
+        sup.step(ob(0.0, committed=False))
+        sup.step(ob(0.1, locked=False))
+        sup.step(ob(0.2))
+    if state == HOLD:
+        sup.step(ob(1.0, aligned=True, frame_age_s=2.0))
+    if state == ABORT:  # the pilot took LOITER in DESCEND: handed back, the climb owed
+        nominal_to_descend(sup)
+        sup.step(ob(1.0, in_guided=False))
+        return sup, {"committed": False}
+    if precision:  # aligned: LAND asked for, then reported
+        assert sup.step(ob(0.3, aligned=True)).request_mode == "LAND"
+        assert sup.step(ob(0.4, aligned=True, in_guided=False, in_land=True)).landing_target
+        return sup, {"aligned": True, "in_guided": False, "in_land": True}
+    return sup, {"aligned": state != ALIGN}
+
+
+@pytest.mark.parametrize(
+    "state, precision",
+    [(SEARCH, False), (ALIGN, False), (DESCEND, False), (HOLD, False), (ABORT, False), (DESCEND, True)],
+    ids=["search", "align", "descend", "hold", "abort-owed-climb", "precision-land"],
+)
+def test_a_disarmed_vehicle_is_never_commanded_and_a_disarm_ends_the_landing(state, precision):
+    """The class "the autopilot reports itself disarmed" (the kill switch or a crash detector in the air,
+    a touchdown short of the handover, a vehicle not yet armed), in every state the companion can be in:
+    no velocity, no mode request, no landing target while disarmed; the site released and no abort
+    climb owed, so the vehicle armed again on the ground is not flown off it (a climb owed after a
+    hand-back, the spiral's altitude); armed again, the supervisor searches afresh, commanding
+    nothing until a new commit."""
+    sup, keep = _to(state, precision)
+    assert sup.state == state
+    d = sup.step(ob(2.0, armed=False, **keep))
+    assert d.velocity is None and d.request_mode is None and not d.landing_target
+    assert d.state == SEARCH and d.reason.startswith("disarmed")
+    assert d.release_site == (state != SEARCH)
+    if state != SEARCH:
+        assert "disarmed in " + state in sup.transitions[-1].reason
+    for t in np.arange(2.1, 4.0, 0.1):  # disarmed on the ground: nothing, whatever the frames say
+        d = sup.step(ob(t, armed=False, aligned=True, frame_age_s=5.0 if t > 3 else 0.05))
+        assert d.velocity is None and d.request_mode is None and not d.landing_target and d.state == SEARCH
+    # armed again (in GUIDED) by the crew: no climb owed, no site: nothing but a fresh search
+    d = sup.step(ob(4.0, committed=False))
+    assert d.state == SEARCH and not np.any(d.velocity)

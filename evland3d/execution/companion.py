@@ -165,6 +165,7 @@ class CompanionStep:
         self._search_done = False
         self._commanding = False  # a setpoint has been sent: a failsafe must hold
         self._waiting_noted = False  # the wait for the companion's mode was reported (_note_waiting)
+        self._armed_seen = False  # the autopilot has reported itself armed (a later disarm ends the landing)
 
     def _link_refusals(self) -> int:
         return int(getattr(self.link, "stats", {}).get("refused", 0))
@@ -307,7 +308,7 @@ class CompanionStep:
                 self.cfg, frame.intrinsics, self.T_body_cam, search_speed_mps=self.cfg.search.speed_mps
             )
         controller = self.controller
-        link_ok, in_guided, in_land = self._link_state(now)
+        link_ok, in_guided, in_land, armed = self._link_state(now)
         rec = self._frame_record(now, frame, result, link_ok)
         committed_now = (
             controller is not None
@@ -343,6 +344,7 @@ class CompanionStep:
             belief,
             search_v,
             in_land=in_land,
+            armed=armed,
         )
         self.state = directive.state
         self._note_waiting(directive.reason == NOT_IN_GUIDED, in_guided)
@@ -421,11 +423,15 @@ class CompanionStep:
         host_time = getattr(frame, "host_time_s", None)
         return host_time - self._t0 if host_time is not None and math.isfinite(host_time) else self.now()
 
-    def _link_state(self, now: float) -> tuple[bool, bool, bool]:
-        """(link ok, in GUIDED, in LAND) for the controller; offline, the modes the companion asked for."""
+    def _link_state(self, now: float) -> tuple[bool, bool, bool, bool]:
+        """(link ok, in GUIDED, in LAND, armed) for the controller; offline, the modes the companion asked
+        for, armed."""
         link_ok = True if self.offline else self.link.link_ok(now)
         in_land = self._offline_mode == ModeRole.LAND if self.offline else self.link.mode == ModeRole.LAND
-        return link_ok, self.link_in_guided(), in_land
+        return link_ok, self.link_in_guided(), in_land, self._link_armed()
+
+    def _link_armed(self) -> bool:
+        return True if self.offline else bool(getattr(self.link, "armed", True))
 
     def _frame_record(self, now: float, frame: Frame, result, link_ok: bool) -> dict:
         """The log record of a frame the pipeline took (the controller's fields are added later)."""
@@ -495,17 +501,35 @@ class CompanionStep:
             rec["sent"] = bool(ok)
 
     def _touched_down(self, now: float) -> bool:
-        """In TOUCHDOWN, the autopilot reports itself disarmed (LAND finished): the run is done."""
-        if (
-            not self.finished
-            and self.state == TOUCHDOWN
-            and not self.offline
-            and not self.link.armed
-            and self.link.link_ok(now)
-        ):
+        """The run is done: in TOUCHDOWN the autopilot reports itself disarmed (LAND finished), or it
+        disarmed while the companion commanded (``_disarmed_while_commanding``)."""
+        if self.finished or self.offline or not self.link.link_ok(now):
+            return self.finished
+        armed = self._link_armed()
+        if self.state == TOUCHDOWN and not armed:
             self._write({"t": now, "event": "landed_and_disarmed"})
             self.finished = True
+        elif armed:
+            self._armed_seen = True
+        elif self._armed_seen and self.commanding:
+            self._disarmed_while_commanding(now)
         return self.finished
+
+    def _disarmed_while_commanding(self, now: float) -> None:
+        """The autopilot disarmed while the companion commanded, before any LAND it handed over to: the
+        pilot's kill switch, a crash or motor-failure detector, a touchdown short of the handover height
+        (the land detector disarms: ArduCopter after DISARM_DELAY, PX4 after COM_DISARM_LAND). The vehicle
+        is not flying: the landing is over. Nothing more is sent, no final hold either (a setpoint stream,
+        a Hold or a climb kept up for a disarmed vehicle would fly it off the ground if it were armed
+        again: PX4 in OFFBOARD follows the setpoints); one WARNING, a ``disarmed`` record, the summary's
+        ``ended_by``; the run ends (exit as after the source's end)."""
+        why = (
+            f"the autopilot disarmed in {self.state} while the companion commanded (not after a LAND it "
+            "handed over to): the vehicle is not flying, the landing is over; nothing more is sent"
+        )
+        self.failed, self.finished = why, True
+        log.warning("t=%.2f s: %s", now, why)
+        self._write({"t": now, "event": "disarmed", "state": self.state, "error": why, "hold_sent": False})
 
     # ------------------------------------------------------------------
 

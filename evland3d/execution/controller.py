@@ -116,19 +116,25 @@ class LandingController:
         site_belief: float | None,
         search_velocity_body: np.ndarray | None = None,
         in_land: bool = False,
+        armed: bool = True,
     ) -> tuple[Directive, StepInfo]:
         """One control step at a camera frame.
 
         ``depth_m`` (H, W) metres and ``color_rgb`` (H, W, 3) uint8 of this frame,
         ``T_world_cam`` (4, 4) its pose, ``frame_age_s`` how old it is; ``link_ok``,
-        ``in_guided`` and ``in_land`` the link's view of the autopilot; ``site_belief`` the
+        ``in_guided``, ``in_land`` and ``armed`` the link's view of the autopilot; ``site_belief`` the
         committed site's current footprint belief. The directive's velocity is body FRD
         m/s; with ``directive.landing_target`` the caller sends ``info.landing_target``.
         """
         info = StepInfo()
         if self.supervisor.state == TOUCHDOWN:  # LAND mode has the vehicle: nothing to track
             ob = Observation(
-                now_s=now_s, frame_age_s=frame_age_s, link_ok=link_ok, in_guided=in_guided, in_land=in_land
+                now_s=now_s,
+                frame_age_s=frame_age_s,
+                link_ok=link_ok,
+                in_guided=in_guided,
+                in_land=in_land,
+                armed=armed,
             )
             return self.supervisor.step(ob), info
         committed = self.site is not None
@@ -146,6 +152,7 @@ class LandingController:
             link_ok=link_ok,
             in_guided=in_guided,
             in_land=in_land,
+            armed=armed,
             committed=committed,
             locked=locked,
             track_lost=committed and lost,

@@ -18,9 +18,9 @@ HEARTBEAT. Clock: every ``now_s`` is seconds on the caller's clock, the
 same clock as frame timestamps given to ``attitude_at``.
 
 Safety contract of every implementation: a command that is non-finite, over
-the configured limits, sent while the link is down or while the autopilot is
-not in the companion's mode is refused (returns False, logged), never clipped
-or sent.
+the configured limits, sent while the link is down, while the autopilot is
+not in the companion's mode or while it reports itself disarmed is refused
+(returns False, logged), never clipped or sent.
 """
 
 from __future__ import annotations

@@ -60,6 +60,7 @@ class Observation:
     link_ok: bool
     in_guided: bool
     in_land: bool = False  # the autopilot reports LAND (precision-landing descent)
+    armed: bool = True  # the autopilot reports itself armed (HEARTBEAT's MAV_MODE_FLAG_SAFETY_ARMED)
     committed: bool = False  # a site has been committed (the selector's word)
     locked: bool = False  # the tracker has features on the site
     track_lost: bool = False
@@ -94,6 +95,8 @@ class Transition:
 
 #: the reason of a step that waits because the autopilot is in a mode the companion did not ask for
 NOT_IN_GUIDED = "not in GUIDED: the pilot or autopilot has control"
+#: the reason of a step while the autopilot reports itself disarmed: nothing is commanded
+DISARMED = "disarmed: the vehicle is not flying, nothing is commanded"
 
 
 @dataclass
@@ -159,6 +162,8 @@ class LandingSupervisor:
                 return Directive(SEARCH, None, reason="no link")
             self._go(now, HOLD, "MAVLink link lost")
             return Directive(HOLD, None, reason="link lost: the autopilot's GUID_TIMEOUT stops the vehicle")
+        if not ob.armed:
+            return self._disarmed(now)
         if not ob.in_guided and not (landing_on_target and ob.in_land):
             asked = self._guided_requested_s
             if ob.in_land and asked is not None and now - asked < lim.mode_switch_s:
@@ -184,6 +189,20 @@ class LandingSupervisor:
                 HOLD, np.zeros(3), request_mode=ModeRole.GUIDED if landing_on_target else None, reason="stale frames"
             )
         return None
+
+    def _disarmed(self, now: float) -> Directive:
+        """The autopilot reports itself disarmed: nothing is commanded, in any state. A disarm in the air
+        (the pilot's kill switch, a crash or motor failure detector) or a touchdown short of the handover
+        ends the landing: the site is released and no abort climb is owed (a climb, or the spiral's
+        altitude, commanded to a vehicle armed again on the ground would be a take-off the companion
+        chose: PX4 in OFFBOARD follows an upward velocity setpoint off the ground). Disarmed,
+        ArduCopter's GUIDED runs no controller (``ModeGuided::velaccel_control_run``:
+        ``is_disarmed_or_landed()`` -> ``make_safe_ground_handling``)."""
+        if self.state == SEARCH:
+            return Directive(SEARCH, None, reason=DISARMED)
+        self._go(now, SEARCH, f"the autopilot disarmed in {self.state}: the landing is over, nothing is commanded")
+        self._abort_until_s, self._climb_pending, self._guided_owed, self._lost_since = None, False, False, None
+        return Directive(SEARCH, None, release_site=True, reason=DISARMED)
 
     def _abort_climb(self, ob: Observation) -> Directive | None:
         """ABORT (in GUIDED): climb ``abort_climb_m`` at v_z_max (by time: after the release there is no site

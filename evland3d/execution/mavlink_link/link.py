@@ -431,8 +431,10 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self._mode = name
         if px4 and native == Px4Mode.OFFBOARD:
             self._had_offboard = True
-            if not self._stream_on:
-                self._start_stream(now_s)  # in OFFBOARD the companion has control: keep PX4's stream alive
+            if not self._stream_on and self.armed:
+                # in OFFBOARD the companion has control: keep PX4's stream alive (not for a disarmed vehicle,
+                # which is not flying: a stream kept for it would be obeyed if it were armed again)
+                self._start_stream(now_s)
         elif px4 and self.armed and not self._had_offboard and not self._stream_on and not self._closed:
             self._offer_stream(now_s)
         return True
@@ -560,6 +562,8 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
             return f"link not ok: last autopilot heartbeat {now - self.last_heartbeat_s:.2f} s ago"
         if self._dialect_problem is not None:
             return self._dialect_problem
+        if need_mode and not self.armed:
+            return f"autopilot disarmed (in {self._native_mode}): the vehicle is not flying"
         if need_mode and not self.in_guided:
             wanted = Px4Mode.OFFBOARD if self.dialect == "px4" else CopterMode.GUIDED
             return f"autopilot in {self._native_mode}, not {wanted}"
@@ -654,11 +658,15 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         multicopter's Hold needs a global position (``mode_requirements.cpp``): without one PX4 refuses
         it and COM_OBL_RC_ACT decides (set it to Land on a vehicle flown without GPS or pilot).
 
-        Nothing (False) unless the companion has the vehicle: in GUIDED / OFFBOARD, or in the LAND it
-        asked for; a mode the pilot or the autopilot chose is left alone.
+        Nothing (False) unless the companion has the vehicle: armed, in GUIDED / OFFBOARD or in the LAND
+        it asked for; a mode the pilot or the autopilot chose is left alone, and so is a disarmed vehicle
+        (not flying: a Hold or a setpoint kept for it would fly it off the ground if it were armed again).
         """
         now = self._clock(now_s)
         own_land = self.mode == ModeRole.LAND and self._native_mode == self._requested_native
+        if self._conn is not None and not self.armed:
+            logger.info("final hold: the autopilot is disarmed (in %s): left alone", self._native_mode)
+            return False
         ours = self._conn is None or self.in_guided or own_land
         if not ours:
             logger.info("final hold: the autopilot is in %s, not the companion's mode: left alone", self._native_mode)
