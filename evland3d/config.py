@@ -337,8 +337,9 @@ class SearchConfig:
     """Who flies the search (before a commit and after an abort): the companion or the pilot/mission.
 
     ``spiral``: in GUIDED the companion flies an outward square spiral centred on, and at the
-    altitude of, the pose of the first frame of the search, at ``speed_mps``, for at most
-    ``time_limit_s`` from the start of the run, then holds. ``hover``: the companion sends nothing
+    altitude of, the pose of the first frame of the search at which the companion may command (the
+    link up, the vehicle armed and in GUIDED), at ``speed_mps``, for at most ``time_limit_s`` from
+    then, then holds. ``hover``: the companion sends nothing
     while it searches; the pilot or the autopilot's mission moves the vehicle.
     """
 

@@ -858,3 +858,94 @@ def test_a_camera_stalling_during_the_spiral_search_holds_it(tmp_path, flight):
     assert holds and all(r["state"] == "SEARCH" and r["sent"] for r in holds)
     assert [round(r["t"] - t_last, 2) for r in holds] == [0.55, 0.65, 0.75, 0.85, 0.95]  # from stale_frame_s on
     assert all(link.sent[-1].fields[k] == 0.0 for k in ("vx", "vy", "vz"))
+
+
+class _PilotLink:
+    """A flight-controller link whose state the test sets (``armed``, ``mode``): what the companion asks
+    of a Link (execution/link.py), every setpoint it would send kept in ``sent`` (t, v body FRD)."""
+
+    dry_run = False
+    connected = True
+    local_position = None
+
+    def __init__(self):
+        self.armed, self.mode, self.now, self.sent, self.stats = False, "GUIDED", 0.0, [], {}
+
+    in_guided = property(lambda self: self.mode == "GUIDED")
+
+    def poll(self, now_s):
+        self.now = now_s
+        return 0
+
+    def link_ok(self, now_s=None):
+        return True
+
+    def request_mode(self, name, now_s=None):
+        return False
+
+    def send_velocity_body(self, v, yaw_rate=0.0, now_s=None):
+        if not (self.armed and self.in_guided):
+            return False
+        self.sent.append((self.now, np.array(v, float)))
+        return True
+
+    def hold(self, now_s=None):
+        return self.send_velocity_body(np.zeros(3), 0.0, now_s)
+
+    def final_hold(self, now_s=None):
+        return self.hold(now_s)
+
+    def send_landing_target(self, *a, **k):
+        return False
+
+    def attitude_at(self, t_s, max_extrapolation_s=0.1):
+        return None
+
+    def close(self):
+        pass
+
+
+@pytest.mark.parametrize("before", ["disarmed-on-the-ground", "loiter-low", "link-not-up"])
+def test_the_spiral_search_starts_where_and_when_the_companion_may_command(tmp_path, flight, before):
+    """The class "the companion runs before it may command" (started on the ground disarmed in GUIDED,
+    the usual pre-flight order; armed while the pilot flies low in LOITER; no autopilot HEARTBEAT yet),
+    for 1.2 s of frames 3.6 m below the flight's altitude, then the pilot hands over GUIDED at 4 m. Was:
+    the spiral was centred on, held at the altitude of, and timed from the run's first frame: at the
+    handover every setpoint commanded a descent towards the ground (0.5 m/s; a setpoint in an
+    ArduCopter GUIDED take-off ends the take-off, ``ModeGuided::set_velaccel``), and with
+    ``search.time_limit_s`` 1 s the search was over before it was flown. Now it starts at the first frame
+    at which the companion may command: centred and held there, its time limit counted from then."""
+    from evland3d.execution.companion import CompanionStep, JsonLinesLog
+
+    t = {"now": 0.0}
+    cfg = load_config(
+        overrides=["cloud.pixel_stride=1", "search.pattern=spiral", "feasibility.rho_min_m=5", "search.time_limit_s=1"]
+    )
+    link = _PilotLink()
+    link.armed = before != "disarmed-on-the-ground"
+    link.mode = "LOITER" if before == "loiter-low" else "GUIDED"
+    if before == "link-not-up":
+        link.link_ok = lambda now_s=None: t["now"] >= 1.2
+    log = JsonLinesLog(tmp_path / "onboard.jsonl")
+    companion = CompanionStep(cfg, link, log, clock=lambda: t["now"])
+    reader = open_source(str(flight), load_color=True)
+    try:
+        for k, item in enumerate(reader.frames(30)):
+            t["now"] = 0.1 * k
+            if t["now"] < 1.2 - 1e-9:  # before the handover: the camera low (on or near the ground)
+                item.T_world_cam = item.T_world_cam.copy()
+                item.T_world_cam[2, 3] -= 3.6
+            else:
+                link.armed, link.mode = True, "GUIDED"
+            companion.step(item)
+    finally:
+        reader.close()
+        log.close()
+    recs = _records(tmp_path / "onboard.jsonl")
+    started = [r for r in recs if r.get("event") == "search_started"]
+    assert len(started) == 1 and started[0]["t"] == pytest.approx(1.2)
+    assert started[0]["center_world"][2] > 3.5  # where GUIDED was handed over, not near the ground
+    assert link.sent and all(v[2] < 0.05 for _, v in link.sent)  # no descent towards the ground
+    assert any(np.hypot(v[0], v[1]) > 0.1 for _, v in link.sent)  # the spiral is flown
+    limit = [r for r in recs if r.get("event") == "search_time_limit"]
+    assert len(limit) == 1 and limit[0]["t"] == pytest.approx(2.2)  # 1 s after the search started

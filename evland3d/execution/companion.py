@@ -21,8 +21,9 @@ Per frame (``step``):
    ``LandingController`` (``site_committed``).
 5. The search velocity (``search.pattern: spiral``): an outward square spiral
    centred on, and at the altitude of, the body position of the first frame
-   with a pose, flown for at most ``search.time_limit_s`` from the start,
-   then a hold (``search_time_limit``). ``hover``: none, the pilot or mission
+   with a pose at which the companion may command (link up, armed, GUIDED),
+   flown for at most ``search.time_limit_s`` from then, then a hold
+   (``search_time_limit``). ``hover``: none, the pilot or mission
    flies the search.
 6. ``LandingController.step`` -> directive -> link calls (mode requests,
    velocity setpoints, LANDING_TARGET); the link refuses anything over its
@@ -163,6 +164,7 @@ class CompanionStep:
         self._last_fresh = 0.0  # loop time of the last accepted frame
         self._search: WaypointFollower | None = None
         self._search_done = False
+        self._search_t0 = 0.0  # loop time the spiral search started (its time limit counts from it)
         self._commanding = False  # a setpoint has been sent: a failsafe must hold
         self._waiting_noted = False  # the wait for the companion's mode was reported (_note_waiting)
         self._armed_seen = False  # the autopilot has reported itself armed (a later disarm ends the landing)
@@ -242,9 +244,20 @@ class CompanionStep:
         self._hold_if_stale(now)
 
     def _search_velocity(self, now: float, T_world_cam: np.ndarray | None, pose_known: bool) -> np.ndarray | None:
-        """(3,) body FRD m/s of the spiral search this frame, or None (hover pattern, no pose, done)."""
+        """(3,) body FRD m/s of the spiral search this frame, or None (hover pattern, no pose, done, or
+        the companion may not command yet).
+
+        The spiral starts (its centre, its altitude, its time limit) at the first frame with a pose at
+        which the companion may command: the link up, the vehicle armed and in GUIDED. Anchored at the
+        run's first frame instead, a companion started before the flight (on the ground, disarmed; or
+        while the pilot climbed in LOITER) flew its search at the altitude it was started at: a spiral
+        whose altitude is the ground commands a descent to it (in ArduCopter a setpoint during a GUIDED
+        take-off ends the take-off: ``ModeGuided::set_velaccel``), and a time limit counted from the
+        run's start could be spent before the pilot gave GUIDED."""
         se = self.cfg.search
         if se.pattern != "spiral" or self._search_done or not pose_known or T_world_cam is None:
+            return None
+        if self._search is None and not self._may_command(now):
             return None
         T_world_body = T_world_cam @ np.linalg.inv(self.T_body_cam)
         p = T_world_body[:3, 3]
@@ -253,6 +266,7 @@ class CompanionStep:
             return None
         if self._search is None:
             self._search = WaypointFollower(square_spiral(p[:2], se.spiral_step_m), float(p[2]), se.speed_mps)
+            self._search_t0 = now
             self._write(
                 {
                     "t": now,
@@ -262,7 +276,7 @@ class CompanionStep:
                     "speed_mps": se.speed_mps,
                 }
             )
-        if now >= se.time_limit_s:
+        if now - self._search_t0 >= se.time_limit_s:
             self._search_done = True
             sent = self._hold(now) if self.link_in_guided() else False
             self._write(
@@ -275,6 +289,13 @@ class CompanionStep:
             )
             return None
         return world_to_body_frd(self._search.command(p), math.atan2(fwd[1], fwd[0]))
+
+    def _may_command(self, now: float) -> bool:
+        """The companion may command the vehicle now: the link up, the autopilot armed and in GUIDED
+        (offline: the modes it asked for)."""
+        if self.offline:
+            return self.link_in_guided()
+        return bool(self.link.link_ok(now)) and self._link_armed() and self.link_in_guided()
 
     def link_in_guided(self) -> bool:
         return self._offline_mode == ModeRole.GUIDED if self.offline else bool(self.link.in_guided)
