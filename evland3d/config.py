@@ -288,7 +288,8 @@ class IoConfig:
     imu_topic: str | None = None  # sensor_msgs/Imu (gravity)
     pose_topic: str | None = None  # nav_msgs/Odometry, geometry_msgs/PoseStamped, or /tf
     # a pose file's samples may not imply a faster motion (m/s); a jump out and back is a glitch whose
-    # samples are not used, a jump that stays is refused (geometry.checks.pose_jumps); at most MAX_POSE_SPEED_MPS
+    # samples are not used, a jump that stays is refused (geometry.checks.pose_jumps); the same for poses
+    # that come with the frames (SitePipeline._check_pose_step); at most MAX_POSE_SPEED_MPS
     max_pose_speed_mps: float = DEFAULT_MAX_POSE_SPEED_MPS
 
 

@@ -40,7 +40,7 @@ from evland3d.config import Config
 from evland3d.errors import FrameError, SourceError, memory_error_text
 from evland3d.geometry import gravity
 from evland3d.geometry.camera import backproject, project, transform_points
-from evland3d.geometry.checks import points_beyond, pose_problem
+from evland3d.geometry.checks import POSE_RESET_S, points_beyond, pose_problem, pose_step_limit_m
 from evland3d.mapping.belief_grid import BeliefGrid
 from evland3d.mapping.height_field import HeightField, build_height_field
 from evland3d.mapping.recent_points import RecentPoints
@@ -85,6 +85,11 @@ class SitePipeline:
         g, b = cfg.grid, cfg.belief
         self.grid = BeliefGrid(g.resolution_m, g.size_m, g.recenter_m, b.alpha, b.b0)
         self._static_pose: tuple[np.ndarray, str] | None = None
+        #: (timestamp, position (3,), index) of the last fused frame whose pose came with it
+        self._last_pose: tuple[float, np.ndarray, int] | None = None
+        #: the pose jump frames are refused for: (time and index of its first frame, its size m, the time and
+        #: position of its latest frame); None while the poses follow on
+        self._jump: tuple[float, int, float, float, np.ndarray] | None = None
         #: persistent candidate-region ids, associated frame to frame on the grid
         self.regions = RegionIdentities()
         c = cfg.cues
@@ -145,7 +150,9 @@ class SitePipeline:
             problem = pose_problem(frame.T_world_cam)
             if problem:
                 raise FrameError(f"{frame.source}: frame {frame.index}: {problem}")
-            return np.asarray(frame.T_world_cam, float), "pose"
+            T = np.asarray(frame.T_world_cam, float)
+            self._check_pose_step(frame, T[:3, 3])
+            return T, "pose"
         if self._static_pose is None:
             gr = self.cfg.gravity
             if frame.accel_cam is not None:
@@ -169,6 +176,50 @@ class SitePipeline:
             self._static_pose = pose
             log.info("no pose in the recording: camera taken as static, gravity from %s", self._static_pose[1])
         return self._static_pose
+
+    def _check_pose_step(self, frame: Frame, p: np.ndarray) -> None:
+        """A pose that came with the frame (a live camera's, the link's, a ROS bag's tf) and moved from the
+        last fused frame's faster than ``io.max_pose_speed_mps`` (``geometry.checks.pose_step_limit_m``,
+        the bound of the pose files' check) is a glitch or a reset of the pose source: fused, it would put
+        the frame's evidence metres off and move the committed site. Its frame is skipped (FrameError)
+        until a frame jumps back to a pose plausible from the last fused one (out and back: a glitch);
+        a jump that stays ``POSE_RESET_S`` is a reset: SourceError (the map before it cannot be placed
+        in the new frame; the companion holds and stops). Duplicated and reordered timestamps are the
+        freshness rule's (``io/freshness.py``)."""
+        last = self._last_pose
+        t = float(frame.timestamp)
+        if last is None or not np.isfinite(t):
+            return
+        t0, p0, k0 = last
+        speed = self.cfg.io.max_pose_speed_mps
+        off = float(np.linalg.norm(p - p0))
+        jump = self._jump
+        if jump is None:
+            if not t > t0 or off <= pose_step_limit_m(t - t0, speed):
+                return
+            self._jump = (t, frame.index, off, t, p.copy())
+            raise FrameError(
+                f"{frame.source}: frame {frame.index}: its pose is {off:.2f} m from frame {k0}'s "
+                f"{t - t0:.2f} s before, faster than io.max_pose_speed_mps = {speed:g} m/s: a glitch or a "
+                "reset of the pose source; skipped until the poses come back"
+            )
+        t_first, k_first, size, t_prev, p_prev = jump
+        fast_back = t > t_prev and float(np.linalg.norm(p - p_prev)) > pose_step_limit_m(t - t_prev, speed)
+        if fast_back and (not t > t0 or off <= pose_step_limit_m(t - t0, speed)):
+            self._jump = None  # back where the trajectory was: the frames between were a glitch
+            return
+        if t - t_first >= POSE_RESET_S:
+            raise SourceError(
+                f"{frame.source}: the pose jumped {size:.2f} m at frame {k_first} and stayed off for "
+                f"{t - t_first:.1f} s (up to frame {frame.index}): a reset of the pose source (an EKF origin or "
+                "lane change, a motion-capture re-zero), not a glitch; what was mapped before it cannot be "
+                "placed in the new frame"
+            )
+        self._jump = (t_first, k_first, size, t, p.copy())
+        raise FrameError(
+            f"{frame.source}: frame {frame.index}: its pose is still {off:.2f} m off frame {k0}'s "
+            f"(the jump at frame {k_first}); skipped"
+        )
 
     # -- steps 2-6 ----------------------------------------------------------------
     def step(self, frame: Frame) -> FrameResult:
@@ -196,6 +247,8 @@ class SitePipeline:
         t_end = time.perf_counter()
         check, ran, commit = self._check_commit(best, labels, commit, frame.index)
         t_check = time.perf_counter()
+        if source == "pose" and np.isfinite(frame.timestamp):
+            self._last_pose = (float(frame.timestamp), T[:3, 3].copy(), frame.index)
         latency = _latency_ms(t0, t_cloud, t_hf, t_cues, t_belief, t_end, t_check, crosscheck_ran=ran)
         return FrameResult(
             frame.index,

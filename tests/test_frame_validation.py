@@ -157,3 +157,76 @@ def test_the_good_frames_after_a_rejected_one_give_the_same_results():
         b = dirty.step(_good(i))
         assert a.commit == b.commit and len(a.candidates) == len(b.candidates)
     _same(_state(clean)[:2] + (None,), _state(dirty)[:2] + (None,))
+
+
+def _at(i, dx=0.0, t=None):
+    """Good frame ``i`` (t = 0.1 i s: 10 Hz) with its pose moved ``dx`` m along x."""
+    f = _good(i)
+    f.timestamp = 0.1 * i if t is None else t
+    f.T_world_cam = f.T_world_cam.copy()
+    f.T_world_cam[0, 3] += dx
+    return f
+
+
+def _run(p, frames):
+    """Each frame through ``p``: "ok" or the FrameError's message."""
+    out = []
+    for f in frames:
+        try:
+            p.step(f)
+            out.append("ok")
+        except FrameError as exc:
+            out.append(str(exc))
+    return out
+
+
+@pytest.mark.parametrize("n_off", [1, 3, 9])
+def test_a_live_pose_glitch_out_and_back_is_skipped_and_changes_nothing(n_off):
+    """A pose that comes with the frames (a live camera's, the link's LOCAL_POSITION_NED, a ROS bag's tf)
+    4 m off for 1, 3 or 9 frames at 10 Hz (a glitch: 40 m/s, twice io.max_pose_speed_mps), then back (was
+    fused 4 m off, moving the evidence and the committed site, **fixed**): those frames are skipped
+    naming the jump, nothing changes, the frames after are fused as without them."""
+    frames = (
+        [_at(i) for i in range(3)] + [_at(3 + k, 4.0) for k in range(n_off)] + [_at(3 + n_off + k) for k in range(3)]
+    )
+    p, clean = SitePipeline(Config()), SitePipeline(Config())
+    said = _run(p, frames[:3])
+    before = _state(p)
+    said += _run(p, frames[3 : 3 + n_off])
+    _same(before, _state(p))
+    said += _run(p, frames[3 + n_off :])
+    assert said[:3] == ["ok"] * 3 and said[3 + n_off :] == ["ok"] * 3
+    assert "4.00 m from frame 2's" in said[3] and "faster than io.max_pose_speed_mps = 20 m/s" in said[3]
+    assert all("still 4.00 m off frame 2's" in s for s in said[4 : 3 + n_off])
+    _run(clean, frames[:3] + frames[3 + n_off :])
+    _same(_state(clean), _state(p))
+
+
+def test_a_live_pose_jump_that_stays_is_a_reset_and_a_source_error():
+    """The pose jumps 4 m and stays (an EKF origin or lane change, a motion-capture re-zero): the frames
+    are skipped, and once it has stayed POSE_RESET_S (1 s) a SourceError names the jump: the map made
+    before it cannot be placed in the new frame (the companion's failsafe holds and stops)."""
+    from evland3d.errors import SourceError
+
+    p = SitePipeline(Config())
+    assert _run(p, [_at(i) for i in range(3)]) == ["ok"] * 3
+    said = _run(p, [_at(i, 4.0) for i in range(3, 12)])  # 0.8 s off: still skipped, never fused
+    assert all("4.00 m" in s for s in said)
+    with pytest.raises(SourceError, match=r"pose jumped 4\.00 m at frame 3 and stayed off for 1\.0 s"):
+        p.step(_at(13, 4.0))
+
+
+@pytest.mark.parametrize(
+    "what, frames",
+    [
+        ("15 m/s flight", [_at(i, 1.5 * i) for i in range(6)]),
+        ("2 m in 0.1 s (20 m/s + 0.1 m)", [_at(0), _at(1, 2.09)]),
+        ("4 m after 0.3 s without frames", [_at(0), _at(3, 4.0)]),
+        ("a repeated timestamp (the freshness rule's)", [_at(0), _at(1, 4.0, t=0.0)]),
+        ("no pose before", [_good(0, pose=False), _at(1, 4.0)]),
+    ],
+)
+def test_plausible_live_pose_steps_are_fused(what, frames):
+    """Controls: fast but plausible motion, a step within the bound, a gap of frames, what another rule
+    owns: every frame fused."""
+    assert _run(SitePipeline(Config()), frames) == ["ok"] * len(frames), what

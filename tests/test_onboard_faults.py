@@ -558,6 +558,49 @@ def test_the_vehicle_disarmed_in_the_air_ends_the_landing_and_nothing_more_is_se
     check_every_command_safe(recs, server)
 
 
+def _pose_moved(frames_off, dx=4.0):
+    """A fault moving the pose that came with frames ``frames_off`` ``dx`` m along x (a pose glitch, or a
+    reset of the pose source when it lasts to the end)."""
+
+    def fault(k, item):
+        if k in frames_off:
+            item.T_world_cam = item.T_world_cam.copy()
+            item.T_world_cam[0, 3] += dx
+        return [item]
+
+    return fault
+
+
+@both_autopilots
+def test_a_pose_that_jumps_mid_flight_is_skipped_and_a_jump_that_stays_holds_and_stops(tmp_path, flight, kind):
+    """The pose that comes with the frames jumps 4 m (40 m/s at 10 Hz) during ALIGN. Out and back after 3
+    frames (a glitch): they are skipped ("faster than io.max_pose_speed_mps"), the landing goes on. For
+    good from frame 30 (an EKF origin or lane change, a motion-capture re-zero; was: fused 4 m off, the
+    site's evidence moved, the companion flew on): skipped, and after 1 s the source fails: the failsafe
+    holds (PX4: then Hold), ``source_failed`` names the jump, SourceError (one line, exit 2)."""
+    recs, server, _ = fly(tmp_path / "glitch", flight, fault=_pose_moved({30, 31, 32}), pace_hz=20.0, kind=kind)
+    skipped = [r for r in recs if r.get("event") == "frame_skipped"]
+    assert len(skipped) == 3 and all("io.max_pose_speed_mps" in r["error"] or "is still" in r["error"] for r in skipped)
+    assert summary(recs)["frames"] == N_FRAMES - 3 and summary(recs)["ended_by"] == "the source ended"
+    check_every_command_safe(recs, server)
+
+    (tmp_path / "reset").mkdir()
+    recs, server, _ = fly(
+        tmp_path / "reset",
+        flight,
+        fault=_pose_moved(set(range(30, N_FRAMES))),
+        pace_hz=20.0,
+        kind=kind,
+        raises=SourceError,
+    )
+    end = [r for r in recs if r.get("event") == "source_failed"]
+    assert len(end) == 1 and end[0]["hold_sent"] is True
+    assert "pose jumped" in end[0]["error"] and "stayed off for 1.0 s" in end[0]["error"]
+    assert max(r["frame_index"] for r in steps(recs)) < 30  # nothing fused after the jump
+    check_every_command_safe(recs, server)
+    check_companion_kept_control(server, kind)
+
+
 # --------------------------------------------------------------------------- #
 # the scene
 # --------------------------------------------------------------------------- #
@@ -909,7 +952,7 @@ class _PilotLink:
 def test_the_spiral_search_starts_where_and_when_the_companion_may_command(tmp_path, flight, before):
     """The class "the companion runs before it may command" (started on the ground disarmed in GUIDED,
     the usual pre-flight order; armed while the pilot flies low in LOITER; no autopilot HEARTBEAT yet),
-    for 1.2 s of frames 3.6 m below the flight's altitude, then the pilot hands over GUIDED at 4 m. Was:
+    for 1.2 s of frames climbing from 3.6 m below the flight's altitude, then the pilot hands over GUIDED at 4 m. Was:
     the spiral was centred on, held at the altitude of, and timed from the run's first frame: at the
     handover every setpoint commanded a descent towards the ground (0.5 m/s; a setpoint in an
     ArduCopter GUIDED take-off ends the take-off, ``ModeGuided::set_velaccel``), and with
@@ -932,9 +975,9 @@ def test_the_spiral_search_starts_where_and_when_the_companion_may_command(tmp_p
     try:
         for k, item in enumerate(reader.frames(30)):
             t["now"] = 0.1 * k
-            if t["now"] < 1.2 - 1e-9:  # before the handover: the camera low (on or near the ground)
-                item.T_world_cam = item.T_world_cam.copy()
-                item.T_world_cam[2, 3] -= 3.6
+            if t["now"] < 1.2 - 1e-9:  # before the handover: the camera climbs from 3.6 m lower at 3 m/s
+                item.T_world_cam = item.T_world_cam.copy()  # (a take-off: the pose check fuses it)
+                item.T_world_cam[2, 3] -= 3.6 * (1.2 - t["now"]) / 1.2
             else:
                 link.armed, link.mode = True, "GUIDED"
             companion.step(item)

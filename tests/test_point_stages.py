@@ -139,7 +139,8 @@ def test_pipeline_decisions_unchanged(rendered, stride):
     new, old = SitePipeline(cfg), ref.ReferencePipeline(cfg)
     ever_reached = set()  # world cells (row, col from the world origin): the belief keeps a moved point's share
     for k, (d, T) in enumerate(rendered * 2):
-        frame = Frame(index=k, timestamp=0.1 * k, source="test", depth_m=d, intrinsics=K, T_world_cam=T)
+        # 1 s apart: the viewpoints are up to 4.4 m apart, a plausible step (io.max_pose_speed_mps)
+        frame = Frame(index=k, timestamp=1.0 * k, source="test", depth_m=d, intrinsics=K, T_world_cam=T)
         new_pts, old_pts = new.world_points(frame)[0], old.world_points(frame)[0]
         origin_xy = new.grid.origin_for(new_pts[:, :2].mean(axis=0))
         a, b = new.step(frame), old.step(frame)

@@ -78,6 +78,18 @@ DEFAULT_MAX_POSE_SPEED_MPS = 20.0
 POSE_JUMP_TOLERANCE_M = 0.1
 
 
+def pose_step_limit_m(dt_s, max_speed_mps: float):
+    """The longest plausible step of a pose source in ``dt_s`` seconds (scalar or array): the one bound
+    of :func:`pose_jumps` (pose files) and of the pipeline's check of poses that come with the frames
+    (``SitePipeline._check_pose_step``: a live camera, the link, a ROS bag's tf)."""
+    return max_speed_mps * dt_s + POSE_JUMP_TOLERANCE_M
+
+
+#: a live pose that stays off its trajectory this long (s) has been reset (an EKF origin or lane change, a
+#: motion-capture re-zero), not glitched: ten frames at 10 Hz; a marker swap or an occlusion lasts less
+POSE_RESET_S = 1.0
+
+
 def pose_jumps(stamps, positions, max_speed_mps: float) -> tuple[np.ndarray, int | None]:
     """Glitches of a pose trajectory: samples a step faster than ``max_speed_mps`` leads off to and back from.
 
@@ -96,7 +108,7 @@ def pose_jumps(stamps, positions, max_speed_mps: float) -> tuple[np.ndarray, int
         return glitch, None
     # the samples k whose step from k - 1 is too fast, found for all steps at once
     steps = np.linalg.norm(np.diff(p, axis=0), axis=1)
-    fast_into = np.flatnonzero(steps > max_speed_mps * np.diff(t) + POSE_JUMP_TOLERANCE_M) + 1
+    fast_into = np.flatnonzero(steps > pose_step_limit_m(np.diff(t), max_speed_mps)) + 1
     i = 0
     while i < len(fast_into):
         k = int(fast_into[i])
@@ -106,7 +118,7 @@ def pose_jumps(stamps, positions, max_speed_mps: float) -> tuple[np.ndarray, int
         while lo < len(fast_into) and back is None:
             cand = fast_into[lo : lo + chunk]
             dist = np.linalg.norm(p[cand] - p[k - 1], axis=1)
-            home = dist <= max_speed_mps * (t[cand] - t[k - 1]) + POSE_JUMP_TOLERANCE_M
+            home = dist <= pose_step_limit_m(t[cand] - t[k - 1], max_speed_mps)
             if home.any():
                 back = int(cand[int(np.argmax(home))])
             lo, chunk = lo + chunk, chunk * 2
