@@ -15,7 +15,7 @@ from pathlib import Path
 
 from evland3d.cli_parser import build_parser
 from evland3d.errors import ConfigError, EvlandError
-from evland3d.inputs import one_line
+from evland3d.inputs import counted, one_line
 from evland3d.outputs import EVALUATION_NAMES, RECORDING_NAMES, RESULT_NAMES, SITL_NAMES
 from evland3d.signals import EXIT_INTERRUPTED, INTERRUPTED_LINE
 
@@ -163,11 +163,6 @@ def refuse_empty_paths(args) -> None:
         raise ConfigError(f"argument {option} is an empty path (give a path, or leave the option out)")
 
 
-def _count(n: int, noun: str) -> str:
-    """``1 frame``, ``3 frames``: a count for a summary line."""
-    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
-
-
 def _refuse_outputs_over_inputs(args, **resolved) -> None:
     """Refuse a run whose outputs would overwrite its inputs or each other: ``outputs.refuse_outputs_over_inputs``
     over every path of ``run_paths``."""
@@ -233,8 +228,11 @@ def _cmd_evaluate(args) -> int:
         )
     except EvaluationInterrupted as exc:  # what had finished is in results.csv; run.json says interrupted
         kept = f"their results in {args.out}/results.csv" if exc.done else "no results"
-        print(f"interrupted: {exc.done} of {exc.total} jobs had finished, {kept}; no summary (run.json: interrupted)")
-        sys.stderr.write(f"evland3d: interrupted after {exc.done} of {exc.total} jobs\n")
+        print(
+            f"interrupted: {exc.done} of {counted(exc.total, 'job')} had finished, {kept}; no summary "
+            "(run.json: interrupted)"
+        )
+        sys.stderr.write(f"evland3d: interrupted after {exc.done} of {counted(exc.total, 'job')}\n")
         return 130
     label_width = max(len(label) for label in METHOD_LABEL.values())
     for s in summary:
@@ -323,7 +321,7 @@ def _cmd_process(args) -> int:
         if report is not None:
             print(f"report: {report} (panels in {out / 'panels'}/)")
         print(f"interrupted: results so far in {out}/")
-        sys.stderr.write(f"evland3d: interrupted after {_count(decision.frames_processed, 'frame')}\n")
+        sys.stderr.write(f"evland3d: interrupted after {counted(decision.frames_processed, 'frame')}\n")
         return 130
     _print_decision(decision)
     print(f"results in {out}/ (decision.json, frames.jsonl, config.yaml, belief.npz)")
@@ -343,9 +341,9 @@ def _print_decision(decision) -> None:
             f"belief {decision.site.belief:.3f}"
         )
     else:
-        print(f"no site committed in {_count(decision.frames_processed, 'frame')}")
+        print(f"no site committed in {counted(decision.frames_processed, 'frame')}")
     if decision.frames_skipped:
-        print(f"{_count(decision.frames_skipped, 'bad frame')} skipped (see frames.jsonl)")
+        print(f"{counted(decision.frames_skipped, 'bad frame')} skipped (see frames.jsonl)")
 
 
 def _parse_start(text: str | None, default_z: float):
@@ -422,10 +420,10 @@ def _cmd_sitl(args) -> int:
         start,
         args.seed,
         address=args.address,
-        companion_port=_port(args.companion_port, "--companion-port"),
-        gcs_port=_port(args.gcs_port, "--gcs-port"),
+        companion_port=args.companion_port,
+        gcs_port=args.gcs_port,
         gcs_out=gcs_out,
-        camera_port=_port(args.camera_port, "--camera-port"),
+        camera_port=args.camera_port,
         lockstep=args.lockstep,
         speedup=args.speedup,
         lockstep_timeout_s=args.lockstep_timeout,
@@ -435,7 +433,7 @@ def _cmd_sitl(args) -> int:
     summary = sitl.run()
     print(
         f"sitl: {summary['outcome']}: {summary['reason']} ({summary['duration_s']:.1f} s simulated, "
-        f"{summary['frames']} frames served)"
+        f"{counted(summary['frames'], 'frame')} served)"
     )
     return 0
 
@@ -510,7 +508,7 @@ def _cmd_simulate(args) -> int:
     print(line)
     print(
         f"{r.duration_s:.1f} s simulated in {r.wall_time_s:.1f} s wall time: real-time factor "
-        f"{r.real_time_factor:.2f} ({r.frames} frames)"
+        f"{r.real_time_factor:.2f} ({counted(r.frames, 'frame')})"
     )
     print(
         f"results in {out}/ (landing.json, trajectory.csv, config.yaml, onboard.jsonl)"
@@ -590,8 +588,6 @@ def _cmd_inspect(args) -> int:
     from evland3d.config import load_config
     from evland3d.diagnostics.inspection import run_inspect
 
-    if args.frame is not None and args.frame < 0:
-        raise EvlandError(f"--frame expects a frame index >= 0, got {args.frame}")
     out = Path(args.out) if args.out else Path("runs") / f"inspect_{Path(args.source).resolve().name or 'run'}"
     _refuse_outputs_over_inputs(args, out=out)
     cfg = load_config(args.config, args.overrides, simulating=False)
@@ -621,7 +617,8 @@ def _cmd_onboard(args) -> int:
         if live is not None:
             live.close()
     print(
-        f"onboard: {summary['frames']} frames, final state {summary['state']}, {summary['sent']} setpoints sent, "
+        f"onboard: {counted(summary['frames'], 'frame')}, final state {summary['state']}, "
+        f"{counted(summary['sent'], 'setpoint')} sent, "
         f"{summary['refused']} refused{' (dry run)' if args.dry_run else ''}; log: {args.log}"
     )
     return 130 if summary.get("interrupted") else 0

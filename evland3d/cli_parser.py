@@ -19,25 +19,34 @@ class _Parser(argparse.ArgumentParser):
         sys.exit(2)
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got '{text}'")
-    return value
+def _whole_number(low: int, high: int | None = None):
+    """The one parser of every whole-number option: a whole number in [low, high], else one line saying
+    the range and what was given (cut to 40 characters: a pasted megabyte stays one short line).
+
+    ``high`` defaults to the config's integer bound, ``config.MAX_INT`` (2^31 - 1: what numpy, Open3D and
+    the seeds take; 2^31 frames are two years of a 30 Hz camera). ``--max-frames 10^30`` was accepted."""
+
+    def parse(text: str) -> int:
+        if high is None:
+            from evland3d.config import MAX_INT as top  # not imported to build the parser: numpy, yaml
+        else:
+            top = high
+        try:
+            value = int(text)
+        except ValueError:  # also int()'s 4300-digit limit
+            value = None
+        if value is None or not low <= value <= top:
+            shown = text if len(text) <= 40 else f"{text[:37]}... ({len(text)} characters)"
+            raise argparse.ArgumentTypeError(f"expected a whole number in [{low}, {top}], got '{shown}'")
+        return value
+
+    return parse
 
 
-def _count(text: str) -> int:
-    """A count where 0 means off: a whole number in [0, 10000]."""
-    try:
-        value = int(text)
-    except ValueError:
-        value = -1
-    if not 0 <= value <= 10_000:
-        raise argparse.ArgumentTypeError(f"expected a whole number in [0, 10000], got '{text}'")
-    return value
+_positive_int = _whole_number(1)
+
+#: a count where 0 means off
+_count = _whole_number(0, 10_000)
 
 
 def _comma_list():
@@ -58,15 +67,8 @@ def _comma_list():
 
 
 def _at_most(limit: int):
-    """``_positive_int`` with an upper bound: a size that sets memory or run time (a typo of 10^9 is one line)."""
-
-    def parse(text: str) -> int:
-        value = _positive_int(text)
-        if value > limit:
-            raise argparse.ArgumentTypeError(f"expected a whole number in [1, {limit}], got '{text}'")
-        return value
-
-    return parse
+    """``_positive_int`` with a lower upper bound: a size that sets memory or run time (a typo of 10^9 is one line)."""
+    return _whole_number(1, limit)
 
 
 def _add_config_options(parser) -> None:
@@ -97,17 +99,8 @@ def _add_live_options(parser) -> None:
     )
 
 
-def _seed(text: str) -> int:
-    """A seed as numpy, Open3D and the config take it: a whole number in [0, 2^31 - 1]."""
-    from evland3d.config import MAX_INT
-
-    try:
-        value = int(text)
-    except ValueError:
-        value = -1
-    if not 0 <= value <= MAX_INT:
-        raise argparse.ArgumentTypeError(f"expected a whole number in [0, {MAX_INT}], got '{text}'")
-    return value
+#: a seed as numpy, Open3D and the config take it (``config.MAX_INT``)
+_seed = _whole_number(0)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -203,7 +196,7 @@ def _add_inspect_parser(sub, common) -> None:
     ins.add_argument("source", help="a TUM RGB-D folder, a .ply/.pcd file or folder, or a RealSense .bag")
     ins.add_argument(
         "--frame",
-        type=int,
+        type=_whole_number(0),
         default=None,
         metavar="K",
         help="frame index (0-based) to inspect; the search runs over frames 0..K "
@@ -252,14 +245,14 @@ def _add_sitl_parser(sub, common) -> None:
     )
     st.add_argument(
         "--companion-port",
-        type=int,
+        type=_whole_number(0, 65535),
         default=14551,
         metavar="PORT",
         help="MAVLink UDP port of the companion (default 14551; 0 = any free port)",
     )
     st.add_argument(
         "--gcs-port",
-        type=int,
+        type=_whole_number(0, 65535),
         default=14550,
         metavar="PORT",
         help="MAVLink UDP port for a ground station that connects (default 14550; 0 = any free port)",
@@ -272,7 +265,7 @@ def _add_sitl_parser(sub, common) -> None:
     )
     st.add_argument(
         "--camera-port",
-        type=int,
+        type=_whole_number(0, 65535),
         default=5599,
         metavar="PORT",
         help="camera socket on 127.0.0.1 (default 5599; 0 = any free port)",

@@ -32,6 +32,7 @@ from evland3d.execution.companion import CompanionStep, JsonLinesLog, pose_from_
 from evland3d.execution.frame_wait import IDLE, frames_with_idle
 from evland3d.execution.mavlink_link.connection import LinkError
 from evland3d.geometry.frames import DEFAULT_MOUNT
+from evland3d.inputs import counted
 from evland3d.io.base import Reader
 from evland3d.jit import warm_up
 from evland3d.signals import Terminated, sigterm_as_interrupt, stop_name  # noqa: F401 (Terminated: re-export)
@@ -129,7 +130,9 @@ def run_onboard(
     if not interrupted and summary["frames"] == 0 and companion.first_skip_error is not None:
         # every frame unusable: one error line, as `process` says it (the log holds every skip)
         more = summary["skipped"] - 1
-        raise SourceError(companion.first_skip_error + (f" (and {more} more unusable frames)" if more else ""))
+        raise SourceError(
+            companion.first_skip_error + (f" (and {counted(more, 'more unusable frame')})" if more else "")
+        )
     return summary
 
 
@@ -143,7 +146,7 @@ def _end_of_frames(companion: CompanionStep, max_frames: int | None, n_items: in
     if companion.finished or companion.offline:
         return
     if max_frames is not None and n_items >= max_frames:
-        why, event = f"{max_frames} frames read (max_frames): stopped", "max_frames"
+        why, event = f"{counted(max_frames, 'frame')} read (max_frames): stopped", "max_frames"
     else:
         why, event = "the source ended", "source_ended"
     if companion.failsafe(why, event=event):

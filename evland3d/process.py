@@ -13,6 +13,7 @@ import numpy as np
 
 from evland3d.config import Config, dump_config
 from evland3d.errors import FrameError, OutputError, SourceError
+from evland3d.inputs import counted
 from evland3d.io.base import Reader, Thinned
 from evland3d.io.freshness import FrameFreshness
 from evland3d.outputs import JsonLines, RunFolder, write_json_atomic, write_npz_atomic
@@ -115,7 +116,7 @@ def run_process(
                 loop.take(i, frame)
     except KeyboardInterrupt:
         interrupted = True
-        log.info("interrupted after %d frames: writing what was computed", loop.decision.frames_processed)
+        log.info("interrupted after %s: writing what was computed", counted(loop.decision.frames_processed, "frame"))
     except OutputError as exc:  # frames.jsonl on a full disk: the run stops there, what was computed is kept
         if loop.decision.frames_processed == 0:
             folder.close()
@@ -134,7 +135,7 @@ def run_process(
             if loop.first_error is None:
                 raise SourceError(f"{reader.path}: no frames to process")
             more = loop.decision.frames_skipped - 1
-            raise SourceError(loop.first_error + (f" (and {more} more unusable frames)" if more else ""))
+            raise SourceError(loop.first_error + (f" (and {counted(more, 'more unusable frame')})" if more else ""))
         loop.skips.frame_used()  # interrupted before a frame was used: the skips so far are announced
         try:
             _write_results(loop, cfg, out, interrupted, failed)

@@ -9,7 +9,7 @@ from pathlib import Path
 from evland3d.config import Config
 from evland3d.diagnostics.collect import RunCollector, Snapshot
 from evland3d.errors import EvlandError, OutputError
-from evland3d.inputs import printable
+from evland3d.inputs import counted, printable
 from evland3d.types import Candidate, Decision
 
 log = logging.getLogger(__name__)
@@ -90,7 +90,8 @@ def candidate_lines(snap: Snapshot, decision: Decision, cfg: Config, top: int = 
     ]
     if not snap.candidates:
         lines.append(
-            f"  none: no connected cells with belief > 0.5 and evidence for safe in >= {cfg.belief.min_frames} frames"
+            "  none: no connected cells with belief > 0.5 and evidence for safe in >= "
+            + counted(cfg.belief.min_frames, "frame")
         )
     for rank, c in enumerate(snap.candidates[:top], start=1):
         j = c.to_json()
@@ -159,7 +160,7 @@ def run_inspect(source: str, cfg: Config, frame_k: int | None, out_dir: str | Pa
     n = reader.n_frames
     if frame_k is not None and n is not None and frame_k >= n:
         reader.close()
-        raise EvlandError(f"--frame {frame_k}: {source} has {n} frames (0..{n - 1})")
+        raise EvlandError(f"--frame {frame_k}: {source} has {counted(n, 'frame')} (0..{n - 1})")
     collector = RunCollector.from_config(cfg)
     out = Path(out_dir)
     decision = run_process(

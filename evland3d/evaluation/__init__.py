@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 from evland3d.errors import OutputError
+from evland3d.inputs import counted
 from evland3d.outputs import EVALUATION_NAMES, RunFolder, write_atomic
 
 QUICK_CASES = ["warehouse", "transient"]
@@ -100,7 +101,8 @@ def _run(out: Path, specs, scheduler: str | None, progress: bool, run: dict) -> 
         raise
     wall = time.perf_counter() - t0
     header = (
-        f"Evaluation: {len(run['cases'])} cases x {len(run['seeds'])} seeds, {run['n_frames']} search frames "
+        f"Evaluation: {counted(len(run['cases']), 'case')} x {counted(len(run['seeds']), 'seed')}, "
+        f"{counted(run['n_frames'], 'search frame')} "
         f"per run, engine {run['engine']}, {wall:.0f} s wall.\n"
     )
     done = {"interrupted": False, "jobs_finished": len(specs), "jobs_total": len(specs), "wall_s": round(wall, 1)}

@@ -9,6 +9,7 @@ import statistics
 from pathlib import Path
 
 from evland3d.evaluation.suite import BASELINE_DEFAULT_VALUE, BASELINE_SENSITIVITY, DEFAULT_VALUE, SENSITIVITY
+from evland3d.inputs import counted
 from evland3d.outputs import EVALUATION_SUMMARY_NAMES, make_folder, save_figure, write_atomic
 
 MAIN_METHODS = [
@@ -284,7 +285,7 @@ def plot_summary(summary: list[dict], path: Path) -> None:
     axes[1].set_ylim(0, 1.05)
     axes[2].set_ylabel("median time to\ndecision (s)")
     axes[2].set_xticks(x)
-    axes[2].set_xticklabels([f"{c}\n({runs.get(c, 0)} seeds)" for c in cases], fontsize=9)
+    axes[2].set_xticklabels([f"{c}\n({counted(runs.get(c, 0), 'seed')})" for c in cases], fontsize=9)
     for ax in axes:
         ax.grid(axis="y", alpha=0.3)
     fig.tight_layout(rect=(0, 0.03 * (-(-len(methods) // 2)), 1, 1))
@@ -311,7 +312,7 @@ def plot_sensitivity(sens: list[dict], path: Path) -> None:
         ax.set_xticks(range(len(ss)))
         ax.set_xticklabels(labels, fontsize=8)
         ax.set_ylabel("unsafe commits", color="tab:red")
-        ax.set_title(f"{METHOD_LABEL.get(m, m)}:\n{p}\n(* = default, {ss[0]['runs']} runs each)", fontsize=9)
+        ax.set_title(f"{METHOD_LABEL.get(m, m)}:\n{p}\n(* = default, {counted(ss[0]['runs'], 'run')} each)", fontsize=9)
         ax2 = ax.twinx()
         t = [float("nan") if s["median_decision_time_s"] is None else s["median_decision_time_s"] for s in ss]
         ax2.plot(range(len(ss)), t, "o-", color="tab:blue")

@@ -42,6 +42,7 @@ import yaml
 
 from evland3d.config import Config, load_config, to_dict
 from evland3d.errors import ConfigError, EvlandError
+from evland3d.inputs import counted
 from evland3d.ros2.frames import FrameAssembler, TopicReader
 
 log = logging.getLogger(__name__)
@@ -390,7 +391,8 @@ def main(args) -> int:
     finally:
         rclpy.try_shutdown()
     print(
-        f"ros2: {summary['frames']} frames, final state {summary['state']}, {summary['sent']} setpoints sent, "
+        f"ros2: {counted(summary['frames'], 'frame')}, final state {summary['state']}, "
+        f"{counted(summary['sent'], 'setpoint')} sent, "
         f"{summary['refused']} refused{' (dry run)' if args.dry_run else ''}; log: {args.log}"
     )
     return 0

@@ -13,6 +13,7 @@ from typing import NamedTuple
 import numpy as np
 
 from evland3d.errors import SourceError
+from evland3d.inputs import counted
 from evland3d.io.rosbag.bag import BagEntry, RosBag, import_rosbags, one_line
 
 log = logging.getLogger(__name__)
@@ -329,7 +330,7 @@ class Ros1Bag(RosBag):
                 failures += 1
                 log.debug("%s: %s message %d unreadable: %s", self.path, topic, i, one_line(exc))
         if failures:
-            log.warning("%s: %d messages on %s unreadable while indexing", self.path, failures, topic)
+            log.warning("%s: %s on %s unreadable while indexing", self.path, counted(failures, "message"), topic)
         return stamps
 
     def clear_cache(self) -> None:
