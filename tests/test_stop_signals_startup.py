@@ -90,8 +90,11 @@ def _check(runs) -> None:
     bad = []
     for (delay_s, signum), (code, err) in runs:
         lines = err.strip().splitlines()
-        assert code is not None or delay_s == max(DELAYS_S), (delay_s, err)  # ended first: nothing stopped
-        if code is None:
+        last = delay_s == max(DELAYS_S)  # about 0.3 s before the run's end (1.7 s here, unloaded)
+        assert code is not None or last, (delay_s, err)  # ended first: nothing stopped
+        if code is None or (last and code == 0 and not lines):
+            # the run ended as the signal was sent: sent to a process in its last moment (os._exit), it
+            # is exit 0, as test_a_stop_signal_as_the_run_ends_is_never_the_signals_default_exit pins
             continue
         if code != 130 or "Traceback" in err or len(lines) > 2 or not lines or "interrupted" not in lines[-1]:
             bad.append((signal.Signals(signum).name, delay_s, code, lines[-3:]))
