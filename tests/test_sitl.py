@@ -7,6 +7,7 @@ import csv
 import json
 import logging
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -454,3 +455,38 @@ def test_a_host_name_of_the_loopback_is_the_loopback():
     finally:
         sitl.stop()
         runner.join(timeout=10)
+
+
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_a_vehicle_disarmed_in_the_air_is_judged_a_fall_not_a_timeout(autopilot):
+    """A GCS force-disarm in the air (the kill switch; MAV_CMD_COMPONENT_ARM_DISARM, param2 21196): the
+    simulated vehicle falls. Was: a fall onto flat ground is no landing (no descent under way), so the
+    judge waited for sim.duration_limit_s and said "timeout" (onto a slope: "footprint hit terrain", not
+    why). Now: "crashed", naming the height it fell from and when."""
+    from pymavlink.dialects.v20 import common as M
+
+    from evland3d.sim.autopilot import FORCE_DISARM_MAGIC
+    from evland3d.sim.sitl import SimulatedVehicle
+
+    cfg = load_config(overrides=[f"execution.autopilot={autopilot}"], simulating=True)
+    world = SimulatedVehicle(scenes.build_scene("flat_floor_with_boxes", seed=0), cfg, (0.0, 0.0, 4.0), 0)
+    try:
+        kill = M.MAVLink_command_long_message(
+            1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, FORCE_DISARM_MAGIC, 0, 0, 0, 0, 0
+        )
+        verdicts = []
+        for k in range(int(10 * cfg.sim.step_hz)):  # 10 s simulated
+            if k == 5:
+                world.autopilot.handle(kill, world.now)
+            world.step()
+            verdict = world.judge(landing=False)
+            if verdict is not None:
+                verdicts.append((world.now, verdict))
+                break
+        assert not world.autopilot.armed
+        assert verdicts, "no verdict in 10 s of a fall from 4 m"
+        t, (outcome, reason) = verdicts[0]
+        assert outcome == "crashed" and t < 2.0
+        assert re.fullmatch(r"disarmed 4\.\d m above the ground at t=0\.\d s: fell", reason), reason
+    finally:
+        world.close()

@@ -284,6 +284,8 @@ class SimulatedVehicle:
             ) from None
         self.camera = DepthCamera(camera_intrinsics(cfg), noise_model(cfg), renderer=cfg.sim.camera.renderer)
         self.rng = np.random.default_rng(seed)
+        #: (time s, height above the ground m) of a disarm in the air (the vehicle falls), for the judge
+        self.disarmed_in_air: tuple[float, float] | None = None
         # last, once the ports are bound: a TUM recording folder as a run folder, locked, an earlier recording's
         # files removed (never two mixed); a start that fails before this leaves the earlier recording whole.
         # A ROS bag (record_format "mcap", "sqlite3", "ros1") is a new path its writer creates (recorder_for)
@@ -368,7 +370,15 @@ class SimulatedVehicle:
         (a vehicle on the ground otherwise has not landed anywhere on purpose)."""
         s = self.vehicle.state
         terrain = self.heights.max_within(s.position_world[0], s.position_world[1], self.radius_m)
-        if not s.landed and s.position_world[2] < terrain - STEP_TOLERANCE_M:
+        hit_terrain = not s.landed and s.position_world[2] < terrain - STEP_TOLERANCE_M
+        if self.disarmed_in_air is None and not s.landed and not self.autopilot.armed:
+            # the motors stopped in the air (a GCS kill switch, a crash or motor-failure detector): it falls
+            ground = ground_height(self.heights, *s.position_world[:2])
+            self.disarmed_in_air = (self.now, float(s.position_world[2] - ground))
+        if self.disarmed_in_air is not None and (s.landed or hit_terrain):
+            t, h = self.disarmed_in_air
+            return "crashed", f"disarmed {h:.1f} m above the ground at t={t:.1f} s: fell"
+        if hit_terrain:
             return "crashed", f"footprint hit terrain {terrain:.2f} m high at t={self.now:.1f} s"
         if s.landed and landing:
             ground = ground_height(self.heights, *s.position_world[:2])
