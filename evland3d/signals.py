@@ -68,6 +68,7 @@ class _State:
     blocks = 0  # depth of :func:`sigterm_as_interrupt` blocks
     pending: str | None = None  # a stop signal that arrived in a deferred section, raised at its end
     last: KeyboardInterrupt | None = None  # the exception the handler raised last (see _unraisable)
+    resend: int | None = None  # a stop signal Python ignored in a callback, to be sent again (_unraisable)
 
 
 def _stop_exception(name: str) -> KeyboardInterrupt:
@@ -85,7 +86,7 @@ def _on_signal(signum, frame):
         if _State.pending is None:
             _State.pending = name
         return
-    _State.raised = True
+    _State.raised, _State.resend = True, None
     _State.last = _stop_exception(name)
     raise _State.last
 
@@ -95,11 +96,14 @@ def _unraisable(unraisable) -> None:
     callback whose exceptions Python ignores (a weakref callback, ``__del__``, numba's ctypes callbacks)
     printed "Exception ignored in: ..." and was lost (``inspect`` went on to exit 0). It is sent again
     instead, from a thread (raised here, in the hook, it would be ignored too), to be raised where the
-    interrupted code runs once the callback is done; any other exception goes to the previous hook."""
+    interrupted code runs once the callback is done; a block that ends before it is sent raises it at
+    its end (:func:`sigterm_as_interrupt`: the run's last ``__del__``, then the process gone first, lost
+    the signal and exited 0). Any other exception goes to the previous hook."""
     exc = unraisable.exc_value
     if exc is not None and exc is _State.last:
         _State.last, _State.raised = None, False
         signum = signal.SIGINT if type(exc) is KeyboardInterrupt else signal.Signals[str(exc)]
+        _State.resend = signum
         threading.Thread(target=_send_again, args=(signum,), name="evland3d-signal", daemon=True).start()
         return
     _previous_unraisablehook(unraisable)
@@ -107,7 +111,8 @@ def _unraisable(unraisable) -> None:
 
 def _send_again(signum: int) -> None:
     time.sleep(RESEND_AFTER_S)  # the callback and the hook are done by then: raised in the code they interrupted
-    _thread.interrupt_main(signum)
+    if _State.resend == signum:  # not raised yet, not raised by the block's end
+        _thread.interrupt_main(signum)
 
 
 #: how long after an ignored stop signal it is sent again (s)
@@ -174,9 +179,14 @@ def sigterm_as_interrupt(until_exit: bool = False):
     previous_int = signal.getsignal(signal.SIGINT)
     if previous_int is signal.default_int_handler:  # only where Ctrl-C would raise KeyboardInterrupt anyway
         signal.signal(signal.SIGINT, _on_signal)
+    body_raised = False
     try:
         yield
+    except BaseException:
+        body_raised = True
+        raise
     finally:
+        resend, _State.resend = _State.resend, None  # a signal ignored in a callback, not sent again yet
         previous[signal.SIGINT] = previous_int
         for s, handler in previous.items():
             if until_exit and handler is not signal.SIG_IGN:
@@ -188,6 +198,9 @@ def sigterm_as_interrupt(until_exit: bool = False):
         _State.raised = (outer_raised or _State.raised) if _State.blocks > 0 else False
         _received[:] = outer + _received
         sys.unraisablehook = previous_hook
+        if resend is not None and not body_raised:  # the block's work ended first: the signal stops it here
+            _State.raised = _State.blocks > 0  # the enclosing block is stopping now: later signals noted only
+            raise _stop_exception(signal.Signals(resend).name)
 
 
 #: what a stop signal leaves on stderr when the command said nothing more specific

@@ -2773,6 +2773,45 @@ def test_a_stop_signal_python_ignores_in_a_callback_is_sent_again_and_raised(cap
     assert ref() is None and "Exception ignored" not in capfd.readouterr().err
 
 
+SIGNAL_IN_THE_LAST_CALLBACK = """
+import os, signal, sys, time, weakref
+from evland3d.signals import Terminated, sigterm_as_interrupt
+class Key:
+    pass
+def callback(ref):  # Python prints and drops what a weakref callback raises
+    os.kill(os.getpid(), signal.SIGTERM)
+    for _ in range(1000):
+        pass
+try:
+    with sigterm_as_interrupt():
+        key = Key()
+        ref = weakref.ref(key, callback)
+        del key  # the callback runs here: the block's last moment
+    print("ended", flush=True)
+except Terminated as exc:
+    print("raised", exc, flush=True)
+time.sleep(0.2)  # the signal sent again (RESEND_AFTER_S) would arrive here
+print("alive", flush=True)
+"""
+
+
+def test_a_stop_signal_ignored_in_a_blocks_last_callback_is_raised_at_the_blocks_end():
+    """process, SIGHUP in the last ``__del__`` of the run (the folder lock's, zipfile's in belief.npz):
+    Python ignored it, the resend 20 ms later came after the process had ended, exit 0 with nothing said
+    (found by sending the signal at every ``__del__`` of a run). The block that ends first raises it at
+    its end; the resend then sends nothing (here, outside any block, it would end the process: SIGTERM's
+    default action)."""
+    proc = subprocess.run(
+        [sys.executable, "-c", SIGNAL_IN_THE_LAST_CALLBACK],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parent.parent)),
+    )
+    assert (proc.returncode, proc.stdout.split("\n")[:2]) == (0, ["raised SIGTERM", "alive"]), proc
+    assert "Exception ignored" not in proc.stderr
+
+
 def test_deferred_sections_nest_and_raise_once_at_the_outermost_end():
     from evland3d.signals import deferred, sigterm_as_interrupt
 

@@ -97,7 +97,7 @@ def _check(runs) -> None:
             # is exit 0, as test_a_stop_signal_as_the_run_ends_is_never_the_signals_default_exit pins
             continue
         if code != 130 or "Traceback" in err or len(lines) > 2 or not lines or "interrupted" not in lines[-1]:
-            bad.append((signal.Signals(signum).name, delay_s, code, lines[-3:]))
+            bad.append((signal.Signals(signum).name, delay_s, code, err[-4000:]))  # all of it: to see where
     assert not bad, bad
 
 
