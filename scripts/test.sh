@@ -17,4 +17,6 @@ fi
 .venv/bin/ruff check evland3d tests scripts
 .venv/bin/ruff format --check evland3d tests scripts
 .venv/bin/mypy
-exec .venv/bin/python -m pytest "$@"
+# One pytest worker per core (pytest-xdist): the suite took 10 min on 2 cores in one process, 5.3 min in two.
+# EVLAND3D_TEST_WORKERS=0 runs it in this process (a debugger, -x on the first failure in order).
+exec .venv/bin/python -m pytest -n "${EVLAND3D_TEST_WORKERS:-auto}" "$@"
