@@ -10,6 +10,7 @@ autopilot in ``evland3d simulate``).
 
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass
 
@@ -127,16 +128,18 @@ class LandingController:
         m/s; with ``directive.landing_target`` the caller sends ``info.landing_target``.
         """
         info = StepInfo()
+        # what the link says this step, in every observation
+        observe = functools.partial(
+            Observation,
+            now_s=now_s,
+            frame_age_s=frame_age_s,
+            link_ok=link_ok,
+            in_guided=in_guided,
+            in_land=in_land,
+            armed=armed,
+        )
         if self.supervisor.state == TOUCHDOWN:  # LAND mode has the vehicle: nothing to track
-            ob = Observation(
-                now_s=now_s,
-                frame_age_s=frame_age_s,
-                link_ok=link_ok,
-                in_guided=in_guided,
-                in_land=in_land,
-                armed=armed,
-            )
-            return self.supervisor.step(ob), info
+            return self.supervisor.step(observe()), info
         committed = self.site is not None
         locked = lost = aligned = False
         servo_v = height = None
@@ -146,13 +149,7 @@ class LandingController:
             locked = self.tracker.locked and not lost and centroid is not None
             if locked:
                 servo_v, aligned, height = self._servo(centroid, gray, depth_m, info)
-        ob = Observation(
-            now_s=now_s,
-            frame_age_s=frame_age_s,
-            link_ok=link_ok,
-            in_guided=in_guided,
-            in_land=in_land,
-            armed=armed,
+        ob = observe(
             committed=committed,
             locked=locked,
             track_lost=committed and lost,
