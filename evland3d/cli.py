@@ -598,7 +598,7 @@ def _cmd_inspect(args) -> int:
 
 def _cmd_onboard(args) -> int:
     from evland3d.config import load_config
-    from evland3d.execution.mavlink_link import MavlinkLink, link_options
+    from evland3d.execution.mavlink_link import MavlinkLink
     from evland3d.io.registry import open_source
     from evland3d.onboard import run_onboard
 
@@ -607,7 +607,7 @@ def _cmd_onboard(args) -> int:
     if args.mavlink is None and not args.dry_run:
         raise EvlandError("--mavlink URL is required (or --dry-run to run without a flight controller)")
     reader = open_source(args.source, rate_hz=cfg.rate_hz, load_color=True, rs_cfg=cfg.realsense, io_cfg=cfg.io)
-    link = MavlinkLink(args.mavlink, dry_run=args.dry_run, signing_key_file=args.signing_key, **link_options(cfg))
+    link = MavlinkLink.for_config(cfg, args.mavlink, dry_run=args.dry_run, signing_key_file=args.signing_key)
     live = None
     try:
         live = _live_view(args, cfg)

@@ -302,3 +302,28 @@ def test_a_process_with_pyrealsense2_and_rclpy_exits_cleanly_with_the_conftest_l
     run = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
     assert "exiting" in run.stdout, run.stderr
     assert run.returncode == 0, f"exit status {run.returncode} after a normal exit: {run.stderr[-2000:]}"
+
+
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_the_node_flies_with_the_link_its_config_says(monkeypatch, tmp_path, capsys, autopilot):
+    """``evland3d ros2 --set execution.autopilot=px4`` built its MAVLink link by hand, without the dialect
+    (ArduPilot's modes and messages to a PX4), precision landing or the spiral's speed (its 0.5 m/s
+    setpoints refused at the landing's 0.25 m/s). The node's link is now the config's, built as
+    ``onboard``'s and ``simulate``'s are (``MavlinkLink.for_config``)."""
+    from evland3d.cli import main as cli_main
+    from evland3d.ros2 import node as ros2_node
+
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(os.getpid() % 100 + 100))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")  # what --localhost sets, restored after
+    seen = {}
+
+    def run(self, link, log_path, max_frames=None):  # the node's loop, replaced: what it was given
+        seen.update(dialect=link.dialect, v_xy=link.v_xy_max_mps, precision=link.precision_landing)
+        return {"frames": 0, "state": "SEARCH", "sent": 0, "refused": 0}
+
+    monkeypatch.setattr(ros2_node.EvlandNode, "run", run)
+    argv = ["ros2", "--dry-run", "--localhost", "--log", str(tmp_path / "onboard.jsonl")]
+    for key in (f"execution.autopilot={autopilot}", "execution.mode=landing_target", "search.speed_mps=0.75"):
+        argv += ["--set", key]
+    assert cli_main(argv) == 0, capsys.readouterr().err
+    assert seen == {"dialect": autopilot, "v_xy": 0.75, "precision": True}

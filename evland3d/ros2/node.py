@@ -375,13 +375,7 @@ def main(args) -> int:
     try:
         node = EvlandNode(args.config, args.overrides, pose_type=args.pose_type, ros_args=args.ros_args)
         cfg = node.cfg
-        link = MavlinkLink(
-            args.mavlink,
-            dry_run=args.dry_run,
-            signing_key_file=args.signing_key,
-            v_xy_max_mps=cfg.ibvs.v_xy_max_mps,
-            v_z_max_mps=cfg.ibvs.v_z_max_mps,
-        )
+        link = MavlinkLink.for_config(cfg, args.mavlink, dry_run=args.dry_run, signing_key_file=args.signing_key)
         node.start()
         try:
             summary = node.run(link, args.log, args.max_frames)

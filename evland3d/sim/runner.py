@@ -132,7 +132,7 @@ def simulate_flight(
     :class:`FlightInterrupted` is raised.
     """
     from evland3d.execution.companion import CompanionStep, JsonLinesLog
-    from evland3d.execution.mavlink_link import MavlinkLink, link_options
+    from evland3d.execution.mavlink_link import MavlinkLink
     from evland3d.sim.ground_truth import scene_ground_truth
 
     check_start(scene_ground_truth(scene)[0], cfg, start_world)  # a refused start leaves the folder as it was
@@ -147,7 +147,7 @@ def simulate_flight(
     world = link = None
     try:
         world = SimulatedVehicle(scene, cfg, start_world, seed, record_dir, record_format=record_format)
-        link = MavlinkLink(f"udpout:127.0.0.1:{world.server.port}", **link_options(cfg))
+        link = MavlinkLink.for_config(cfg, f"udpout:127.0.0.1:{world.server.port}")
         record_log = JsonLinesLog(out / "onboard.jsonl")
     except BaseException:  # nothing flown: release what was opened, the folder's lock last
         if link is not None:

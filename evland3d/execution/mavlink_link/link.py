@@ -168,6 +168,18 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self._datagrams = False
         self._open(signing_key_file, allow_any_bind, allow_any_port)
 
+    @classmethod
+    def for_config(
+        cls, cfg, url: str | None, *, dry_run: bool = False, signing_key_file: str | os.PathLike | None = None
+    ) -> MavlinkLink:
+        """The companion's link as a :class:`~evland3d.config.Config` says: its dialect, precision landing and
+        setpoint limits (:func:`~evland3d.execution.mavlink_link.options.link_options`). The one way
+        ``onboard``, ``simulate`` and the ROS 2 node build it (the node built its own, without the dialect:
+        ``execution.autopilot: px4`` under ROS 2 spoke ArduPilot's)."""
+        from evland3d.execution.mavlink_link.options import link_options
+
+        return cls(url, dry_run=dry_run, signing_key_file=signing_key_file, **link_options(cfg))
+
     def _init_px4_stream(self) -> None:
         """The PX4 setpoint stream's state (see the module docstring): off, nothing sent yet."""
         self._stream_on = False
