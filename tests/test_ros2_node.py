@@ -7,7 +7,6 @@ to the evland3d node, which runs the shipped onboard loop (dry run, no autopilot
 
 from __future__ import annotations
 
-import inspect
 import json
 import os
 import threading
@@ -173,16 +172,14 @@ def test_replayed_recording_commits_the_same_site_as_process(ros, tmp_path):
     assert commit["frame_index"] == decision["frame_index"]
     for key in ("center_world", "radius_m", "belief"):
         assert commit["best"][key] == decision["site"][key]
-    from evland3d.onboard import run_onboard
-
-    if "collector" in inspect.signature(run_onboard).parameters:  # the loop publishes through its hooks
-        (site,) = got["site"]
-        c = decision["site"]["center_world"]
-        assert (site.pose.position.x, site.pose.position.y) == pytest.approx(c[:2], abs=1e-4)
-        assert site.header.frame_id == "odom"
-        grid = got["belief"][-1]
-        assert grid.info.width == grid.info.height == round(node.cfg.grid.size_m / node.cfg.grid.resolution_m)
-        assert -1 in grid.data and max(grid.data) <= 100
+    # the loop publishes through its collector hooks
+    (site,) = got["site"]
+    c = decision["site"]["center_world"]
+    assert (site.pose.position.x, site.pose.position.y) == pytest.approx(c[:2], abs=1e-4)
+    assert site.header.frame_id == "odom"
+    grid = got["belief"][-1]
+    assert grid.info.width == grid.info.height == round(node.cfg.grid.size_m / node.cfg.grid.resolution_m)
+    assert -1 in grid.data and max(grid.data) <= 100
 
 
 def test_parameters_are_the_config_keys_with_the_same_checks(ros):

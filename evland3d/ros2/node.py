@@ -33,7 +33,6 @@ refused with the same message). They are read at start.
 
 from __future__ import annotations
 
-import inspect
 import logging
 import threading
 
@@ -232,14 +231,9 @@ class EvlandNode:
         """``run_onboard`` on the subscribed frames (blocks until the stream ends or stops)."""
         from evland3d.onboard import run_onboard
 
-        kwargs = {}
-        if "collector" in inspect.signature(run_onboard).parameters:
-            kwargs["collector"] = self.publisher
-        else:
-            log.warning(
-                "ros2: this onboard loop has no collector hook; site, candidates, belief and state are in the log only"
-            )
-        return run_onboard(self.cfg, self.reader, link, log_path, max_frames, T_body_cam=self.T_body_cam, **kwargs)
+        return run_onboard(
+            self.cfg, self.reader, link, log_path, max_frames, T_body_cam=self.T_body_cam, collector=self.publisher
+        )
 
     def close(self) -> None:
         self.reader.end()
