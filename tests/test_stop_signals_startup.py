@@ -22,7 +22,10 @@ ENV = dict(os.environ, PYTHONPATH=str(ROOT))
 #: read, then run as ``__main__``). The stop signals are blocked from before the marker to the entry point's
 #: ``import signal`` (its third statement, once the signals are held): a signal sent while the interpreter or
 #: this harness still runs (a loaded machine can leave the child there for milliseconds) arrives at the
-#: entry point's start, so each delay counts from evland3d's first line, never from before it
+#: entry point's start, so each delay counts from evland3d's first line, never from before it. The import hook
+#: is removed once it has done its part: left in place it was Python code run by every import, C extensions'
+#: too (numpy's import_array, which prints what it catches and fails "numpy.core.multiarray failed to import"),
+#: so a signal raised in it printed a traceback no run without the harness can (found under load: 2 of 175)
 HARNESS = """
 import builtins, importlib.util, os, signal, sys
 STOPS = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
@@ -32,8 +35,11 @@ def __import__(name, *args, **kwargs):
     global stop_at
     if name == "signal" and STOPS & signal.pthread_sigmask(signal.SIG_BLOCK, []):
         signal.pthread_sigmask(signal.SIG_UNBLOCK, STOPS)
+        if not stop_at:
+            builtins.__import__ = real_import
     if stop_at and name == stop_at:  # the signal sent as the module STOP_AT is first imported, exactly
         stop_at = None
+        builtins.__import__ = real_import
         os.kill(os.getpid(), signum)
     return real_import(name, *args, **kwargs)
 builtins.__import__ = __import__
