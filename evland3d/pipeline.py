@@ -110,6 +110,7 @@ class SitePipeline:
         if frame.depth_m is not None:
             if frame.intrinsics is None:
                 raise FrameError(f"{frame.source}: depth frame without intrinsics")
+            _check_color(frame)
             if frame.T_world_cam is not None or self._static_pose is not None:
                 # the pose is known before the points: pixels straight to world points, one pass
                 T, source = self.camera_pose(frame, None)
@@ -479,3 +480,21 @@ def _latency_ms(
         latency["crosscheck"] = ms(t_end, t_check)
     latency["total"] = ms(t0, t_check)
     return latency
+
+
+def _check_color(frame: Frame) -> None:
+    """A colour image that comes with a depth frame is (H, W, 3), the depth's size: the companion tracks the
+    committed site in it at the depth's pixels (``execution.region_image``). Another size (a colour stream
+    not registered to the depth) crashed ``onboard`` at the first lock-on after the commit ("depth (480,
+    640) and mask (48, 64) differ in shape", exit 1); the frame is refused before it touches any state."""
+    color = frame.color
+    if color is None or frame.depth_m is None:
+        return
+    h, w = np.shape(frame.depth_m)[:2]
+    shape = np.shape(color)
+    if len(shape) != 3 or shape[2] != 3 or shape[:2] != (h, w):
+        size = "x".join(str(n) for n in (shape[1::-1] + shape[2:]))  # width x height (x channels)
+        raise FrameError(
+            f"{frame.source}: frame {frame.index}: its colour image is {size}, the depth {w}x{h}: the colour "
+            f"must be {w}x{h}x3, registered to the depth (aligned to its pixels), to track the site in it"
+        )

@@ -6,6 +6,8 @@ lie on a line, or that sees nothing inside the grid). After any of them the grid
 bit-identical, no static pose is cached, and the next good frame gives the result it gives without it.
 """
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -230,3 +232,61 @@ def test_plausible_live_pose_steps_are_fused(what, frames):
     """Controls: fast but plausible motion, a step within the bound, a gap of frames, what another rule
     owns: every frame fused."""
     assert _run(SitePipeline(Config()), frames) == ["ok"] * len(frames), what
+
+
+SAMPLE = Path(__file__).resolve().parent.parent / "sample_clouds" / "floor_boxes_tum"
+
+
+def _sample_frames(n):
+    from evland3d.io.registry import open_source
+
+    reader = open_source(str(SAMPLE), load_color=True)
+    try:
+        return list(reader.frames(n))
+    finally:
+        reader.close()
+
+
+@pytest.mark.parametrize(
+    "color, says",
+    [
+        (lambda c: c[::10, ::10], "its colour image is 64x48x3, the depth 640x480"),  # another resolution
+        (lambda c: c[:, :, 0], "its colour image is 640x480, the depth 640x480"),  # one channel
+        (lambda c: np.dstack([c, c[:, :, :1]]), "its colour image is 640x480x4"),  # RGBA
+    ],
+    ids=["64x48", "gray", "rgba"],
+)
+def test_a_colour_image_not_registered_to_the_depth_is_refused_before_any_state(color, says):
+    """Colour of another size than the depth (a colour stream not aligned to it) crashed `onboard` at the
+    first lock-on after the commit ("depth (480, 640) and mask (48, 64) differ in shape", exit 1, hostile
+    pass h7 4). The frame is now refused naming both sizes, before it touches the grid; the colour of the
+    depth's size is fused."""
+    frames = _sample_frames(3)
+    p = SitePipeline(Config())
+    p.step(frames[0])
+    before = _state(p)
+    bad = frames[1]
+    bad.color = color(bad.color)
+    with pytest.raises(FrameError, match="frame 1: " + says) as err:
+        p.step(bad)
+    assert "registered to the depth" in str(err.value)
+    _same(before, _state(p))
+    p.step(frames[2])  # the colour of the depth's size: fused
+
+
+def test_onboard_on_colour_of_another_size_is_one_line_exit_2_and_commands_nothing(tmp_path, capsys):
+    import shutil
+
+    import cv2
+
+    from evland3d.cli import main
+
+    rec = tmp_path / "rec"
+    shutil.copytree(SAMPLE, rec)
+    for f in (rec / "rgb").iterdir():
+        cv2.imwrite(str(f), cv2.resize(cv2.imread(str(f)), (64, 48)))
+    log = tmp_path / "onboard.jsonl"
+    assert main(["onboard", "--source", str(rec), "--dry-run", "--log", str(log)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "its colour image is 64x48x3, the depth 640x480" in err[0], err
+    assert '"sent": true' not in log.read_text()
