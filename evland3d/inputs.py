@@ -146,13 +146,13 @@ def one_line(text: str) -> str:
     return "".join(c if c.isprintable() or c == " " else c.encode("unicode_escape").decode("ascii") for c in text)
 
 
-def counted(n: int, noun: str) -> str:
+def counted(n: int, noun: str, plural: str | None = None) -> str:
     """``1 frame``, ``3 frames``, ``0 setpoints``: a count and its noun for a line a user reads.
 
     The one definition of every summary and message that counts (``onboard: 1 frames`` was printed);
     a noun of several words takes its plural on the first (``1 bad frame``, ``2 bad frames`` is the
     caller's: give the noun whose last word is counted)."""
-    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+    return f"{n} {noun}" if n == 1 else f"{n} {plural or noun + 's'}"
 
 
 class FolderInUse(Exception):

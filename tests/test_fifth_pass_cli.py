@@ -148,9 +148,10 @@ def test_two_unusable_frames_say_1_more_unusable_frame(command, tmp_path, capsys
 
 def test_every_count_a_user_reads_goes_through_counted():
     """The class's members in the source: an f-string that puts a number before a plural noun of a count
-    (frames, setpoints, jobs, cases, seeds, runs) is a summary that says "1 frames"; they use
+    (frames, setpoints, jobs, cases, seeds, runs; poses, files, vertices, points, lines, messages: "10 poses for
+    1 cloud files", hostile pass h7 17) is a message that says "1 frames"; they use
     ``inputs.counted``, the one definition."""
-    nouns = r"(frames|setpoints|jobs|cases|seeds|runs(?! past))"
+    nouns = r"(frames|setpoints|jobs|cases|seeds|runs(?! past)|poses|files|vertices|points|lines|messages)"
     found = []
     for path in sorted((ROOT / "evland3d").rglob("*.py")):
         for n, line in enumerate(path.read_text().splitlines(), 1):
@@ -163,3 +164,4 @@ def test_counted():
     from evland3d.inputs import counted
 
     assert [counted(n, "frame") for n in (0, 1, 2)] == ["0 frames", "1 frame", "2 frames"]
+    assert [counted(n, "vertex", "vertices") for n in (1, 3)] == ["1 vertex", "3 vertices"]

@@ -115,7 +115,7 @@ def crosscheck_text(x: dict) -> str:
         f"tilt {_num(x['tilt_deg'])} deg, inlier ratio {_num(x['inlier_ratio'])}, "
         f"inlier RMS {_num(x['rms_m'])} m, highest point {_num(x['max_height_m'])} m above the plane, "
         f"normal spread {_num(x['normal_spread_deg'])} deg, coverage {_num(x['coverage'])}, "
-        f"{x['n_points']} points"
+        f"{counted(x['n_points'], 'point')}"
     )
 
 

@@ -13,6 +13,7 @@ import logging
 import numpy as np
 
 from evland3d.errors import FrameError
+from evland3d.inputs import counted
 
 log = logging.getLogger(__name__)
 
@@ -113,7 +114,7 @@ def dominant_plane(
     import open3d as o3d  # here: the readers use this module's accelerometer check without Open3D
 
     if len(points_cam) < 50:
-        raise FrameError(f"only {len(points_cam)} points: too few to find the ground plane")
+        raise FrameError(f"only {counted(len(points_cam), 'point')}: too few to find the ground plane")
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points_cam, np.float64)))
     pcd = pcd.voxel_down_sample(voxel_m)
     if len(pcd.points) < 10:

@@ -14,7 +14,7 @@ import open3d as o3d
 
 from evland3d.errors import FrameError, SourceError
 from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS
-from evland3d.inputs import file_problem
+from evland3d.inputs import counted, file_problem
 from evland3d.io.base import Reader
 from evland3d.io.common import (
     MAX_PLAUSIBLE_METRES,
@@ -59,7 +59,10 @@ class CloudReader(Reader):
         if present(folder / "poses.txt"):
             stamps, poses, glitch = read_tum_trajectory(folder / "poses.txt", max_pose_speed_mps)
             if len(poses) != len(self.files):
-                raise SourceError(f"{folder / 'poses.txt'}: {len(poses)} poses for {len(self.files)} cloud files")
+                raise SourceError(
+                    f"{folder / 'poses.txt'}: {counted(len(poses), 'pose')} for "
+                    f"{counted(len(self.files), 'cloud file')}"
+                )
             back = [k for k in range(1, len(stamps)) if stamps[k] <= stamps[k - 1]]
             if back:
                 raise SourceError(
@@ -339,7 +342,7 @@ def _check_ply_header(path: Path, head: bytes, size: int) -> tuple[dict[str, int
         rows, lines = sum(e[1] for e in elements), _count_rows(path, nl + 1)
         if lines > rows:
             raise FrameError(
-                f"{path}: PLY header claims {claims} ({rows} rows) but the data holds {lines} lines: "
+                f"{path}: PLY header claims {claims} ({rows} rows) but the data holds {counted(lines, 'line')}: "
                 "the header does not say what the file holds (its rows past the count would be dropped)"
             )
     else:  # a binary body is exactly its rows: anything else is another layout (ascii rows) or another file
@@ -448,7 +451,8 @@ def _read_ply_vertices(path: Path, layout: _PlyLayout) -> np.ndarray:
         return np.stack([rows[f"p{c}"].astype(np.float64) for c in cols], axis=1)
     except (ValueError, OSError) as exc:
         raise FrameError(
-            f"{path}: PLY vertex data does not match its header ({exc}, {layout.vertices} vertices of "
+            f"{path}: PLY vertex data does not match its header ({exc}, "
+            f"{counted(layout.vertices, 'vertex', 'vertices')} of "
             f"{len(names)} values declared)"
         ) from None
 
@@ -518,12 +522,12 @@ def _check_pcd_header(path: Path, head: bytes, size: int) -> _PcdLayout:
             rows = _count_rows(path, pos)
             if rows < points:  # Open3D fills the missing points with (0, 0, 0): a false patch of ground
                 raise FrameError(
-                    f"{path}: PCD header claims {points} points (POINTS, WIDTH x HEIGHT) but the data holds "
+                    f"{path}: PCD header claims {counted(points, 'point')} (POINTS, WIDTH x HEIGHT) but the data holds "
                     f"{rows} rows (truncated or corrupt)"
                 )
             if rows > points:  # Open3D reads the first POINTS rows: the others (obstacles?) dropped unseen
                 raise FrameError(
-                    f"{path}: PCD header claims {points} points (POINTS, WIDTH x HEIGHT) but the data holds "
+                    f"{path}: PCD header claims {counted(points, 'point')} (POINTS, WIDTH x HEIGHT) but the data holds "
                     f"{rows} rows: the header does not say what the file holds"
                 )
     elif data == "binary":
@@ -536,7 +540,7 @@ def _check_pcd_header(path: Path, head: bytes, size: int) -> _PcdLayout:
             packed, unpacked = struct.unpack("<II", f.read(8))
         if unpacked != points * row or unpacked > MAX_PCD_DECOMPRESSED_BYTES:
             raise FrameError(
-                f"{path}: PCD header claims {points} points ({points * row} bytes) but the "
+                f"{path}: PCD header claims {counted(points, 'point')} ({points * row} bytes) but the "
                 f"compressed data unpacks to {unpacked} bytes"
             )
         need = exact = 8 + packed
@@ -544,13 +548,13 @@ def _check_pcd_header(path: Path, head: bytes, size: int) -> _PcdLayout:
         raise FrameError(f"{path}: PCD DATA {data!r} is not ascii, binary or binary_compressed")
     if need > body:
         raise FrameError(
-            f"{path}: PCD header claims {points} points, which need at least {need} bytes, "
+            f"{path}: PCD header claims {counted(points, 'point')}, which need at least {need} bytes, "
             f"but the file holds {body} after the header (truncated or corrupt)"
         )
     if exact is not None and exact != body and not _pcl_page_padding(path, size, pos, exact):
         # ascii rows under a binary header, or something appended
         raise FrameError(
-            f"{path}: PCD header claims {points} points of {row} bytes, which take {exact} bytes "
+            f"{path}: PCD header claims {counted(points, 'point')} of {row} bytes, which take {exact} bytes "
             f"({data}), but the file holds {body} after the header (not what the header says)"
         )
     return layout._replace(points=points)
@@ -603,7 +607,7 @@ def _read_pcd_binary(path: Path, layout: _PcdLayout) -> np.ndarray:
     except (ValueError, OSError) as exc:
         raise FrameError(f"{path}: PCD binary data cannot be read ({exc})") from None
     if len(rows) != layout.points:
-        raise FrameError(f"{path}: PCD binary data holds {len(rows)} of its {layout.points} points")
+        raise FrameError(f"{path}: PCD binary data holds {len(rows)} of its {counted(layout.points, 'point')}")
     return np.stack([rows[f"f{names.index(c)}"][:, 0].astype(np.float64) for c in ("x", "y", "z")], axis=1)
 
 

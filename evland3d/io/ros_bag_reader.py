@@ -56,6 +56,7 @@ import logging
 import numpy as np
 
 from evland3d.errors import FrameError, SourceError
+from evland3d.inputs import counted
 from evland3d.io.base import Reader
 from evland3d.io.common import ASSOCIATION_WINDOW_S, COLOR_MAX_DT_S, IMU_WINDOW_S
 from evland3d.io.ros_messages import (
@@ -192,7 +193,7 @@ class RosBagReader(Reader):
         if not keep:
             raise SourceError(
                 f"{self.path}: no usable CameraInfo on {self.topics.info}: "
-                + (f"{why} ({len(problems)} of {total} messages)" if total else "the topic has no messages")
+                + (f"{why} ({len(problems)} of {counted(total, 'message')})" if total else "the topic has no messages")
             )
         if problems:
             log.warning(

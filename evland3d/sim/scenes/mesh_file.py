@@ -10,6 +10,7 @@ import open3d as o3d
 
 from evland3d.errors import FrameError, SourceError
 from evland3d.geometry.checks import MAX_COORD_M
+from evland3d.inputs import counted
 from evland3d.io.cloud import ply_element_counts, read_with_open3d
 from evland3d.sim.scenes.mesh import finish_mesh
 from evland3d.sim.scenes.scene import Scene
@@ -65,7 +66,8 @@ def mesh_file_scene(path: str | Path) -> Scene:
                 raise MeshFileError(f"{path}: empty mesh (0 vertices)")
             if header.get("face", 0) == 0:
                 raise MeshFileError(
-                    f"{path}: a point cloud ({header['vertex']} vertices, no faces), not a triangle mesh"
+                    f"{path}: a point cloud ({counted(header['vertex'], 'vertex', 'vertices')}, no faces), "
+                    "not a triangle mesh"
                 )
         fanned = _obj_fan_triangulated(path) if suffix == ".obj" else None
         if fanned is None:
@@ -83,7 +85,10 @@ def mesh_file_scene(path: str | Path) -> Scene:
     tris = np.asarray(mesh.triangles)
     if len(tris) == 0:
         if len(verts):
-            raise MeshFileError(f"{path}: {len(verts)} vertices but no triangles (a point cloud?), not a triangle mesh")
+            raise MeshFileError(
+                f"{path}: {counted(len(verts), 'vertex', 'vertices')} but no triangles (a point cloud?), "
+                "not a triangle mesh"
+            )
         bad = _obj_index_problem(path) if suffix == ".obj" else None
         if bad is not None:  # Open3D drops the whole mesh for one bad index, and says so only in a warning
             raise MeshFileError(f"{path}:{bad}")
@@ -93,7 +98,9 @@ def mesh_file_scene(path: str | Path) -> Scene:
     if np.abs(verts).max() >= MAX_COORD_M:
         raise MeshFileError(f"{path}: mesh has vertex coordinates at {MAX_COORD_M:g} m or more (metres expected)")
     if tris.min() < 0 or tris.max() >= len(verts):
-        raise MeshFileError(f"{path}: mesh has triangle indices outside its {len(verts)} vertices")
+        raise MeshFileError(
+            f"{path}: mesh has triangle indices outside its {counted(len(verts), 'vertex', 'vertices')}"
+        )
     lo = mesh.get_min_bound()
     hi = mesh.get_max_bound()
     if not (hi[0] > lo[0] and hi[1] > lo[1]):
@@ -148,5 +155,6 @@ def _obj_index_problem(path: Path) -> str | None:
                 except ValueError:
                     return f"{no}: face vertex {token!r} is not an index"
                 if i == 0 or i > total or i < -seen:
-                    return f"{no}: face index {i} is outside the file's {total} vertices (OBJ counts from 1)"
+                    n_verts = counted(total, "vertex", "vertices")
+                    return f"{no}: face index {i} is outside the file's {n_verts} (OBJ counts from 1)"
     return None
