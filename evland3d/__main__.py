@@ -48,8 +48,12 @@ def main() -> NoReturn:
     import sys
 
     try:
-        for s, handler in _before.items():  # as they were: sigterm_as_interrupt installs its own over them
-            signal.signal(s, handler)
+        # SIGINT as it was: sigterm_as_interrupt takes it only where it is Python's own (a KeyboardInterrupt
+        # until then, caught below). SIGTERM and SIGHUP keep the holding handler until sigterm_as_interrupt
+        # installs its own over it: put back to their default action here, one arriving before that ended
+        # the process with 143 and no line (seen at 4 ms under load)
+        if _signal.SIGINT in _before:
+            signal.signal(signal.SIGINT, _before[_signal.SIGINT])
         code = run_stoppable(_command, until_exit=True)
     except KeyboardInterrupt:  # SIGINT in the few microseconds between the two
         sys.stderr.write(INTERRUPTED_LINE + "\n")

@@ -238,3 +238,32 @@ def test_a_stop_signal_as_the_run_ends_is_never_the_signals_default_exit(tmp_pat
     assert rc in (0, 130), (rc, err)
     assert "Traceback" not in err
     assert (tmp_path / "o" / "decision.json").is_file()
+
+
+SIGNAL_BEFORE_THE_BLOCK = """
+import os, signal, sys
+import evland3d.__main__ as entry
+real = entry.run_stoppable
+def run_stoppable(command, until_exit=False):  # the signal arrives after main() began, before the block's handlers
+    os.kill(os.getpid(), int(os.environ["STOP_SIGNUM"]))
+    return real(command, until_exit=until_exit)
+entry.run_stoppable = run_stoppable
+sys.argv = ["evland3d", "--help"]
+entry.main()
+"""
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT], ids=lambda s: s.name)
+def test_a_stop_signal_between_the_entry_points_handlers_and_the_runs_is_130_and_one_line(signum):
+    """``main`` put SIGTERM and SIGHUP back to their default action before ``run_stoppable`` installed its
+    handlers: a SIGTERM in between ended the process with -15 and no line (the start-up test, 4 ms after
+    the marker, under two pytest workers). They keep the holding handler now; the held signal is raised
+    within the block."""
+    proc = subprocess.run(
+        [sys.executable, "-c", SIGNAL_BEFORE_THE_BLOCK],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=dict(ENV, STOP_SIGNUM=str(int(signum))),
+    )
+    assert (proc.returncode, proc.stderr.strip().splitlines()) == (130, ["evland3d: interrupted"]), proc
