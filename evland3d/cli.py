@@ -600,7 +600,7 @@ def _cmd_onboard(args) -> int:
     from evland3d.config import load_config
     from evland3d.execution.mavlink_link import MavlinkLink
     from evland3d.io.registry import open_source
-    from evland3d.onboard import run_onboard
+    from evland3d.onboard import run_onboard, summary_line
 
     _refuse_outputs_over_inputs(args)
     cfg = load_config(args.config, args.overrides, simulating=False)
@@ -616,11 +616,7 @@ def _cmd_onboard(args) -> int:
         link.close()
         if live is not None:
             live.close()
-    print(
-        f"onboard: {counted(summary['frames'], 'frame')}, final state {summary['state']}, "
-        f"{counted(summary['sent'], 'setpoint')} sent, "
-        f"{summary['refused']} refused{' (dry run)' if args.dry_run else ''}; log: {args.log}"
-    )
+    print(summary_line("onboard", summary, args.dry_run, args.log))
     return 130 if summary.get("interrupted") else 0
 
 

@@ -9,6 +9,8 @@ one of several. Observers only read what they are given.
 
 from __future__ import annotations
 
+import logging
+
 
 class Observers:
     """Calls every observer's hook in turn, in the order given."""
@@ -35,3 +37,49 @@ def combine(*observers):
     if not present:
         return None
     return present[0] if len(present) == 1 else Observers(present)
+
+
+#: skipped frames announced one WARNING each, at most this many; the rest only in the run's record
+MAX_SKIP_WARNINGS = 10
+
+
+class SkipWarnings:
+    """The WARNING lines of skipped frames: held until a frame is used, and bounded (``process`` and the
+    companion step, ``onboard``: one definition).
+
+    A recording whose every frame is unusable ends in one error line (``SourceError``), not in one warning
+    per frame before it; once a frame has been used, the held and the later skips are announced, at most
+    ``MAX_SKIP_WARNINGS`` of them, then one line saying the rest are in ``record`` only (frames.jsonl, the
+    onboard log). ``log``: the logger of the command's loop.
+    """
+
+    def __init__(self, log: logging.Logger, record: str) -> None:
+        self.log, self.record = log, record
+        self.held: list[tuple[int | None, str]] = []
+        self.used = False
+        self.shown = 0
+
+    def skipped(self, i: int | None, why: str) -> None:
+        """Frame ``i`` (None: its index is in ``why``, or unknown) was skipped for ``why``."""
+        if self.used:
+            self._show(i, why)
+        elif len(self.held) < MAX_SKIP_WARNINGS + 1:
+            self.held.append((i, why))
+
+    def frame_used(self) -> None:
+        """A frame was used: the held skips are announced now."""
+        if not self.used:
+            self.used = True
+            for i, why in self.held:
+                self._show(i, why)
+            self.held = []
+
+    def _show(self, i: int | None, why: str) -> None:
+        self.shown += 1
+        if self.shown <= MAX_SKIP_WARNINGS:
+            if i is None:
+                self.log.warning("skipping a frame: %s", why)
+            else:
+                self.log.warning("skipping frame %d: %s", i, why)
+        elif self.shown == MAX_SKIP_WARNINGS + 1:
+            self.log.warning("more frames skipped: each is recorded in %s", self.record)

@@ -151,3 +151,14 @@ def _end_of_frames(companion: CompanionStep, max_frames: int | None, n_items: in
         why, event = "the source ended", "source_ended"
     if companion.failsafe(why, event=event):
         log.warning("%s while commanding: holding and stopping", why)
+
+
+def summary_line(command: str, summary: dict, dry_run: bool, log_path) -> str:
+    """The one line ``onboard`` and ``ros2`` end with: frames used and skipped, the final state, the
+    setpoints sent and refused, the log."""
+    skipped = f", {counted(summary['skipped'], 'bad frame')} skipped" if summary.get("skipped") else ""
+    return (
+        f"{command}: {counted(summary['frames'], 'frame')}{skipped}, final state {summary['state']}, "
+        f"{counted(summary['sent'], 'setpoint')} sent, {summary['refused']} refused{' (dry run)' if dry_run else ''}; "
+        f"log: {log_path}"
+    )

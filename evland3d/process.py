@@ -16,6 +16,7 @@ from evland3d.errors import FrameError, OutputError, SourceError
 from evland3d.inputs import counted
 from evland3d.io.base import Reader, Thinned
 from evland3d.io.freshness import FrameFreshness
+from evland3d.observers import MAX_SKIP_WARNINGS, SkipWarnings  # noqa: F401 (MAX_SKIP_WARNINGS: re-export)
 from evland3d.outputs import JsonLines, RunFolder, write_json_atomic, write_npz_atomic
 from evland3d.pipeline import FrameResult, SitePipeline
 from evland3d.types import Decision
@@ -25,43 +26,6 @@ log = logging.getLogger(__name__)
 #: candidates written per line of frames.jsonl (ranked; the rest are counted)
 MAX_CANDIDATES_LOGGED = 10
 #: skipped frames announced on the log (WARNING); every skip is in frames.jsonl
-MAX_SKIP_WARNINGS = 10
-
-
-class SkipWarnings:
-    """The WARNING lines of skipped frames: held until a frame is used, and bounded.
-
-    A recording whose every frame is unusable ends in one error line (``SourceError``),
-    not in one warning per frame before it; once a frame has been used, the held and
-    the later skips are announced, at most ``MAX_SKIP_WARNINGS`` of them, then one line
-    saying the rest are in frames.jsonl only.
-    """
-
-    def __init__(self) -> None:
-        self.held: list[tuple[int, str]] = []
-        self.used = False
-        self.shown = 0
-
-    def skipped(self, i: int, why: str) -> None:
-        if self.used:
-            self._show(i, why)
-        elif len(self.held) < MAX_SKIP_WARNINGS + 1:
-            self.held.append((i, why))
-
-    def frame_used(self) -> None:
-        """A frame was used: the held skips are announced now."""
-        if not self.used:
-            self.used = True
-            for i, why in self.held:
-                self._show(i, why)
-            self.held = []
-
-    def _show(self, i: int, why: str) -> None:
-        self.shown += 1
-        if self.shown <= MAX_SKIP_WARNINGS:
-            log.warning("skipping frame %d: %s", i, why)
-        elif self.shown == MAX_SKIP_WARNINGS + 1:
-            log.warning("more frames skipped: each is recorded in frames.jsonl")
 
 
 def _progress(total: int, enabled: bool):
@@ -181,7 +145,7 @@ class _FrameLoop:
         self.first_error: str | None = None
         self.thinned = 0
         self.last_labels: np.ndarray | None = None
-        self.skips = SkipWarnings()
+        self.skips = SkipWarnings(log, "frames.jsonl")
 
     def take(self, i: int, frame) -> None:
         """Frame ``i`` of the reader: a Frame, a FrameError (skipped) or a Thinned marker."""

@@ -165,3 +165,19 @@ def test_counted():
 
     assert [counted(n, "frame") for n in (0, 1, 2)] == ["0 frames", "1 frame", "2 frames"]
     assert [counted(n, "vertex", "vertices") for n in (1, 3)] == ["1 vertex", "3 vertices"]
+
+
+def test_onboard_announces_its_skipped_frames_as_process_does(tmp_path, capsys, caplog):
+    """`onboard` skipped bad frames without a word (stderr empty, "onboard: 9 frames, ..."; hostile pass h7
+    16) while `process` announced them: the companion step announces them with the same SkipWarnings
+    (held until a frame is used, at most MAX_SKIP_WARNINGS), and the summary line counts them."""
+    import logging
+
+    rec = _recording(tmp_path, 4, unusable=1)
+    caplog.set_level(logging.WARNING)
+    argv = ["onboard", "--source", str(rec), "--dry-run", "--log", str(tmp_path / "l.jsonl")]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "onboard: 3 frames, 1 bad frame skipped, final state" in out, out
+    said = [r.getMessage() for r in caplog.records if r.getMessage().startswith("skipping")]
+    assert len(said) == 1 and said[0].startswith("skipping a frame: ") and "1000.000000.png" in said[0], said

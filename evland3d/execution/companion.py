@@ -71,6 +71,7 @@ from evland3d.execution.supervisor import ABORT, NOT_IN_GUIDED, SEARCH, TOUCHDOW
 from evland3d.geometry.frames import DEFAULT_MOUNT, rotation_world_body, world_yaw_from_mavlink
 from evland3d.io.base import Thinned
 from evland3d.io.freshness import FrameFreshness
+from evland3d.observers import SkipWarnings
 from evland3d.outputs import JsonLines, make_folder
 from evland3d.pipeline import SitePipeline
 from evland3d.signals import deferred
@@ -154,6 +155,8 @@ class CompanionStep:
         self._counts = {"frames": 0, "skipped": 0, "sent": 0}
         #: why the first unusable frame was skipped (a recording whose every frame is unusable says it)
         self.first_skip_error: str | None = None
+        #: the skips announced on stderr, as process announces them (held until a frame is used, bounded)
+        self.skips = SkipWarnings(log, "the onboard log")
         self._refused_before = self._link_refusals()
         self.state = SEARCH
         self.min_period_s = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else 0.0
@@ -207,6 +210,7 @@ class CompanionStep:
         self._counts["skipped"] += 1
         if self.first_skip_error is None:
             self.first_skip_error = error
+        self.skips.skipped(None, error)
         self._write({"t": now, "event": "frame_skipped", "error": error})
         self._hold_if_stale(now)
 
@@ -324,6 +328,7 @@ class CompanionStep:
             return None
         self._last_fresh = now
         self._counts["frames"] += 1
+        self.skips.frame_used()
         if self.controller is None and frame.intrinsics is not None:
             self.controller = LandingController(
                 self.cfg, frame.intrinsics, self.T_body_cam, search_speed_mps=self.cfg.search.speed_mps

@@ -41,7 +41,6 @@ import yaml
 
 from evland3d.config import Config, load_config, to_dict
 from evland3d.errors import ConfigError, EvlandError
-from evland3d.inputs import counted
 from evland3d.ros2.frames import FrameAssembler, TopicReader
 
 log = logging.getLogger(__name__)
@@ -360,6 +359,7 @@ def main(args) -> int:
     import os
 
     from evland3d.execution.mavlink_link import MavlinkLink
+    from evland3d.onboard import summary_line
 
     rclpy = _rclpy()
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST" if args.localhost else "SUBNET")
@@ -378,9 +378,5 @@ def main(args) -> int:
             node.close()
     finally:
         rclpy.try_shutdown()
-    print(
-        f"ros2: {counted(summary['frames'], 'frame')}, final state {summary['state']}, "
-        f"{counted(summary['sent'], 'setpoint')} sent, "
-        f"{summary['refused']} refused{' (dry run)' if args.dry_run else ''}; log: {args.log}"
-    )
+    print(summary_line("ros2", summary, args.dry_run, args.log))
     return 0
