@@ -16,7 +16,7 @@ from evland3d.errors import FrameError, OutputError, SourceError
 from evland3d.inputs import counted
 from evland3d.io.base import Reader, Thinned
 from evland3d.io.freshness import FrameFreshness
-from evland3d.observers import MAX_SKIP_WARNINGS, SkipWarnings  # noqa: F401 (MAX_SKIP_WARNINGS: re-export)
+from evland3d.observers import SkipWarnings
 from evland3d.outputs import JsonLines, RunFolder, write_json_atomic, write_npz_atomic
 from evland3d.pipeline import FrameResult, SitePipeline
 from evland3d.types import Decision

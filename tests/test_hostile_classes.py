@@ -793,7 +793,7 @@ def test_a_recording_of_only_bad_frames_is_one_error_line(tmp_path, kind):
 
 @pytest.mark.slow
 def test_skip_warnings_are_bounded_and_held_until_a_frame_is_used(tmp_path):
-    from evland3d.process import MAX_SKIP_WARNINGS
+    from evland3d.observers import MAX_SKIP_WARNINGS
 
     rec = _tum_copy(tmp_path)
     lines = [line for line in (rec / "depth.txt").read_text().splitlines() if line and not line.startswith("#")]
