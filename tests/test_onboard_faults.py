@@ -466,6 +466,26 @@ def _gcs_mode_change(kind):
     return M.MAVLink_set_mode_message(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, M.COPTER_MODE_LOITER), "LOITER"
 
 
+def _fly_with_a_gcs_message(tmp_path, flight, kind, msg, at_frame=30, **fly_kwargs):
+    """``fly`` (20 Hz) with ``msg`` sent to the autopilot from a ground station (system 255) at frame
+    ``at_frame``: (records, server, link, the monotonic time it was sent)."""
+    sent = {}
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+    def hooks(rig):
+        def send():
+            sent["t"] = time.monotonic()
+            gcs.sendto(_pack(_encoder((255, 190)), msg), ("127.0.0.1", rig["server"].port))
+
+        return {at_frame: [send]}
+
+    try:
+        recs, server, link = fly(tmp_path, flight, hooks=hooks, pace_hz=20.0, kind=kind, **fly_kwargs)
+    finally:
+        gcs.close()
+    return recs, server, link, sent["t"]
+
+
 @both_autopilots
 def test_autopilot_switched_out_of_guided_stops_commanding_and_hands_back(tmp_path, flight, kind, caplog):
     """A GCS switches the autopilot out of the companion's mode at frame 30 (ArduPilot: LOITER; PX4:
@@ -473,21 +493,8 @@ def test_autopilot_switched_out_of_guided_stops_commanding_and_hands_back(tmp_pa
     stream stops) and never asks for its mode back; it says once (WARNING) that it waits for its mode
     (it said so only in each frame's record)."""
     caplog.set_level(logging.WARNING, logger="evland3d.execution.companion")
-    marks = {}
-    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     msg, new_mode = _gcs_mode_change(kind)
-
-    def hooks(rig):
-        def switch():
-            marks["switch"] = time.monotonic()
-            gcs.sendto(_pack(_encoder((255, 190)), msg), ("127.0.0.1", rig["server"].port))
-
-        return {30: [switch]}
-
-    try:
-        recs, server, link = fly(tmp_path, flight, hooks=hooks, pace_hz=20.0, kind=kind)
-    finally:
-        gcs.close()
+    recs, server, link, t_switch = _fly_with_a_gcs_message(tmp_path, flight, kind, msg)
     st = steps(recs)
     seen = next(i for i, r in enumerate(st) if r["mode"] == new_mode)
     assert all(not r.get("sent") for r in st[seen:])
@@ -498,7 +505,7 @@ def test_autopilot_switched_out_of_guided_stops_commanding_and_hands_back(tmp_pa
     assert end["hold_sent"] is False and end["state"] == "ABORT"
     assert not [m for m in server.mode_commands if m[1] == 1]  # no mode asked for by the companion (sysid 1)
     # at the autopilot: setpoints outside the companion's mode only before the link heard the new mode
-    assert all(sp[0] - marks["switch"] < 2.5 for sp in server.setpoints if sp[1] != GUIDED)  # HEARTBEAT 1 s + a step
+    assert all(sp[0] - t_switch < 2.5 for sp in server.setpoints if sp[1] != GUIDED)  # HEARTBEAT 1 s + a step
     assert server.autopilot.mode != GUIDED
     assert not link.setpoint_stream_active
     if kind == "px4":
@@ -527,21 +534,8 @@ def test_the_vehicle_disarmed_in_the_air_ends_the_landing_and_nothing_more_is_se
     from evland3d.sim.autopilot import FORCE_DISARM_MAGIC
 
     caplog.set_level(logging.WARNING, logger="evland3d.execution.companion")
-    marks = {}
-    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     kill = M.MAVLink_command_long_message(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, FORCE_DISARM_MAGIC, 0, 0, 0, 0, 0)
-
-    def hooks(rig):
-        def disarm():
-            marks["disarm"] = time.monotonic()
-            gcs.sendto(_pack(_encoder((255, 190)), kill), ("127.0.0.1", rig["server"].port))
-
-        return {30: [disarm]}
-
-    try:
-        recs, server, link = fly(tmp_path, flight, hooks=hooks, pace_hz=20.0, kind=kind, linger_s=0.5)
-    finally:
-        gcs.close()
+    recs, server, link, t_disarm = _fly_with_a_gcs_message(tmp_path, flight, kind, kill, linger_s=0.5)
     assert not server.autopilot.armed
     ends = [r for r in recs if r.get("event") in ("disarmed", "source_ended", "max_frames")]
     assert [r["event"] for r in ends] == ["disarmed"]
@@ -549,7 +543,7 @@ def test_the_vehicle_disarmed_in_the_air_ends_the_landing_and_nothing_more_is_se
     assert "disarmed in ALIGN" in summary(recs)["ended_by"]
     # at most what left before the link's next HEARTBEAT (1 Hz) told it; nothing after it
     heard = ends[0]["t"]
-    assert all(sp[0] - marks["disarm"] < 1.5 for sp in server.setpoints)
+    assert all(sp[0] - t_disarm < 1.5 for sp in server.setpoints)
     assert not [m for m in server.mode_commands if m[1] == 1]  # no Hold, no GUIDED asked of a disarmed vehicle
     assert max(r["frame_index"] for r in steps(recs)) < 60  # the run ended, the replay did not go on
     assert all(r["t"] <= heard for r in recs if "t" in r)
