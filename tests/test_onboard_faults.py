@@ -466,6 +466,17 @@ def _gcs_mode_change(kind):
     return M.MAVLink_set_mode_message(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, M.COPTER_MODE_LOITER), "LOITER"
 
 
+def _check_held_once_stale(recs, last_fresh_frame: int) -> None:
+    """The landing was commanded up to frame ``last_fresh_frame``; then no fresh frame came (a stalled
+    camera, a slow frame), and the loop held: ten or more sent ``hold`` records, the first
+    ``stale_frame_s`` (0.5 s) after the last fresh frame, + a tick on a loaded machine."""
+    before = [r for r in steps(recs) if r["frame_index"] <= last_fresh_frame]
+    assert before[-1]["state"] in ("ALIGN", "DESCEND") and before[-1]["sent"]  # commanding the landing
+    holds = [r for r in recs if r.get("event") == "hold"]
+    assert len(holds) >= 10 and all(r["sent"] and "no fresh frame" in r["reason"] for r in holds)
+    assert 0.5 <= holds[0]["t"] - before[-1]["t"] <= 0.5 + 0.4
+
+
 def _fly_with_a_gcs_message(tmp_path, flight, kind, msg, at_frame=30, **fly_kwargs):
     """``fly`` (20 Hz) with ``msg`` sent to the autopilot from a ground station (system 255) at frame
     ``at_frame``: (records, server, link, the monotonic time it was sent)."""
@@ -682,20 +693,14 @@ def test_a_camera_stalling_2_s_mid_descent_holds_with_the_link_alive_and_resumes
         return {25: [stall]}
 
     recs, server, _ = fly(tmp_path, flight, hooks=hooks, pace_hz=10.0, max_frames=45, kind=kind)
-    st = steps(recs)
-    before = [r for r in st if r["frame_index"] < 25]
-    assert before[-1]["state"] in ("ALIGN", "DESCEND") and before[-1]["sent"]  # commanding the landing
-    t_last = before[-1]["t"]
-    holds = [r for r in recs if r.get("event") == "hold"]
-    assert len(holds) >= 10 and all(r["sent"] and "no fresh frame" in r["reason"] for r in holds)
-    assert 0.5 <= holds[0]["t"] - t_last <= 0.5 + 0.4  # stale_frame_s, + an idle tick on a loaded machine
+    _check_held_once_stale(recs, last_fresh_frame=24)
     # at the autopilot: a stream without a pause (PX4 stays in OFFBOARD), zero velocity once stale
     assert max_stream_gap(server, marks["stall"], marks["resume"]) < COM_OF_LOSS_T_S / 2
     stale_from = marks["stall"] + 0.5 + 0.3
     held = [sp for sp in server.setpoints if stale_from < sp[0] < marks["resume"]]
     assert held and all((vx, vy, vz) == (0, 0, 0) for _, _, vx, vy, vz in held)
     assert all(v < 0.03 for t, v in speeds if t > 1.5)  # the vehicle holds
-    after = [r for r in st if r["frame_index"] > 25]
+    after = [r for r in steps(recs) if r["frame_index"] > 25]
     assert any(r["state"] in ("ALIGN", "DESCEND") and r.get("sent") and any(r["command_body_frd"]) for r in after)
     check_every_command_safe(recs, server)
     check_companion_kept_control(server, kind)
@@ -848,18 +853,12 @@ def test_a_frame_taking_2_s_to_fuse_mid_descent_holds_with_the_link_alive(tmp_pa
 
     monkeypatch.setattr(SitePipeline, "step", slow_step)
     recs, server, _ = fly(tmp_path, flight, hooks=hooks, pace_hz=10.0, max_frames=45, kind=kind)
-    st = steps(recs)
-    before = [r for r in st if r["frame_index"] < 24]
-    assert before[-1]["state"] in ("ALIGN", "DESCEND") and before[-1]["sent"]  # commanding the landing
-    t_last = before[-1]["t"]
-    holds = [r for r in recs if r.get("event") == "hold"]
-    assert len(holds) >= 10 and all(r["sent"] and "no fresh frame" in r["reason"] for r in holds)
-    assert 0.5 <= holds[0]["t"] - t_last <= 0.5 + 0.4  # stale_frame_s, + a tick on a loaded machine
+    _check_held_once_stale(recs, last_fresh_frame=23)
     assert max_stream_gap(server, marks["slow"], marks["done"]) < COM_OF_LOSS_T_S / 2
     held = [sp for sp in server.setpoints if marks["slow"] + 0.5 + 0.3 < sp[0] < marks["done"]]
     assert held and all((vx, vy, vz) == (0, 0, 0) for _, _, vx, vy, vz in held)
     assert all(v < 0.03 for t, v in speeds if t > 1.5)  # the vehicle holds
-    after = [r for r in st if r["frame_index"] > 25]
+    after = [r for r in steps(recs) if r["frame_index"] > 25]
     assert any(r["state"] in ("ALIGN", "DESCEND") and r.get("sent") and any(r["command_body_frd"]) for r in after)
     check_every_command_safe(recs, server)
     check_companion_kept_control(server, kind)
