@@ -263,7 +263,7 @@ def _cmd_process(args) -> int:
 
     out = Path(args.out) if args.out else Path("runs") / (Path(args.source).resolve().name or "run")
     _refuse_outputs_over_inputs(args, out=out)
-    cfg = load_config(args.config, args.overrides, simulating=False)
+    cfg = load_config(args.config, args.overrides, simulating=False, landing=False)  # it chooses, lands nothing
     wants_color = args.report or args.live is not None or args.live_record is not None
     reader = open_source(args.source, rate_hz=cfg.rate_hz, rs_cfg=cfg.realsense, load_color=wants_color, io_cfg=cfg.io)
     collector = None
@@ -344,6 +344,8 @@ def _print_decision(decision) -> None:
         print(f"no site committed in {counted(decision.frames_processed, 'frame')}")
     if decision.frames_skipped:
         print(f"{counted(decision.frames_skipped, 'bad frame')} skipped (see frames.jsonl)")
+    if decision.extra.get("frames_thinned"):
+        print(f"{counted(decision.extra['frames_thinned'], 'frame')} thinned to rate_hz (see frames.jsonl)")
 
 
 def _parse_start(text: str | None, default_z: float):
@@ -590,7 +592,7 @@ def _cmd_inspect(args) -> int:
 
     out = Path(args.out) if args.out else Path("runs") / f"inspect_{Path(args.source).resolve().name or 'run'}"
     _refuse_outputs_over_inputs(args, out=out)
-    cfg = load_config(args.config, args.overrides, simulating=False)
+    cfg = load_config(args.config, args.overrides, simulating=False, landing=False)  # it chooses, lands nothing
     lines, _ = run_inspect(args.source, cfg, args.frame, out)
     print("\n".join(lines))
     return 0

@@ -131,7 +131,13 @@ def _add_process_parser(sub, common) -> None:
     )
     pr.add_argument("--out", default=None, help="output folder (default: runs/<source name>)")
     _add_config_options(pr)
-    pr.add_argument("--max-frames", type=_positive_int, default=None, metavar="N", help="process at most N frames")
+    pr.add_argument(
+        "--max-frames",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="read at most N frames of the source (frames thinned to rate_hz count among them)",
+    )
     pr.add_argument("--no-progress", action="store_true", help="no progress bar")
     pr.add_argument(
         "--report",

@@ -545,16 +545,30 @@ def _need_in(
         _need(False, key, found[0][1])
 
 
-def _validate(cfg: Config, simulating: bool = True) -> None:
-    """Range checks that types alone cannot express, section by section; the first failing one is the error.
+class Uses(typing.NamedTuple):
+    """What the command that loads a config uses, so that a rule between two keys applies only where both
+    keys are used (``_validate``)."""
 
-    ``simulating``: the command flies the simulator (simulate, sitl, evaluate), so the rules between the
-    simulated camera and ``rate_hz`` apply; a command that reads a recording or a camera (process, inspect,
-    onboard, ros2) checks each simulator key on its own range only (``rate_hz=60`` is a recording's rate)."""
+    #: it flies the simulator (simulate, sitl, evaluate): the rules between the simulated camera and
+    #: ``rate_hz`` apply; a command that reads a recording or a camera (process, inspect, onboard, ros2)
+    #: checks each simulator key on its own range only (``rate_hz=60`` is a recording's rate)
+    simulating: bool = True
+    #: it lands a vehicle (onboard, ros2 and the simulator's commands): the rules between the landing's keys
+    #: (``supervisor.*``) and the camera's apply; ``process`` and ``inspect`` only choose a site
+    landing: bool = True
+
+
+#: a command that flies the simulator and lands: every rule applies
+EVERY_RULE = Uses()
+
+
+def _validate(cfg: Config, uses: Uses = EVERY_RULE) -> None:
+    """Range checks that types alone cannot express, section by section; the first failing one is the error.
+    A rule between two keys applies only to a command that uses both (``Uses``)."""
     _check_parameter_sections(cfg)
-    _check_method(cfg)
+    _check_method(cfg, uses.landing)
     _check_inputs(cfg)
-    _check_simulator(cfg, simulating)
+    _check_simulator(cfg, uses.simulating)
     _check_live_and_gravity(cfg)
     _check_sizes(cfg)
     _check_crosscheck(cfg)
@@ -590,8 +604,9 @@ HANDOVER_OVER_MIN_RANGE = 1.5
 HANDOVER_WHY = "near the camera's minimum range the track is lost before the handover to LAND"
 
 
-def _check_method(cfg: Config) -> None:
-    """The method: likelihood, belief, footprint, servo and execution, grid, cloud and cues."""
+def _check_method(cfg: Config, landing: bool = True) -> None:
+    """The method: likelihood, belief, footprint, servo and execution, grid, cloud and cues (the handover's
+    rule with the camera's range only for a command that lands, ``landing``)."""
     lk, b = cfg.likelihood, cfg.belief
     for name in ("w_f", "w_s", "w_o"):
         _need(getattr(lk, name) >= 0, f"likelihood.{name}", "must be >= 0")
@@ -606,7 +621,7 @@ def _check_method(cfg: Config) -> None:
     _need(b.min_frames >= 1, "belief.min_frames", "must be >= 1")
     _need(cfg.feasibility.rho_min_m >= 0, "feasibility.rho_min_m", "must be >= 0")
     _need(
-        cfg.supervisor.land_handover_m >= round(HANDOVER_OVER_MIN_RANGE * cfg.cloud.min_range_m, 9),
+        not landing or cfg.supervisor.land_handover_m >= round(HANDOVER_OVER_MIN_RANGE * cfg.cloud.min_range_m, 9),
         "supervisor.land_handover_m",
         f"must be >= {HANDOVER_OVER_MIN_RANGE:g} x cloud.min_range_m "
         f"({HANDOVER_OVER_MIN_RANGE * cfg.cloud.min_range_m:g} m): {HANDOVER_WHY}, "
@@ -871,11 +886,14 @@ def load_config(
     overrides: typing.Iterable[str] = (),
     override_label: str = "--set",
     simulating: bool = True,
+    landing: bool = True,
 ) -> Config:
     """Defaults, then the YAML file ``path`` (if given), then ``overrides`` in order.
 
     ``simulating`` (default): the config will fly the simulator, so the rules between the simulated camera
-    and ``rate_hz`` apply too; ``False`` for a command that reads a recording or a camera (``_validate``).
+    and ``rate_hz`` apply too; ``False`` for a command that reads a recording or a camera. ``landing``
+    (default): the command lands a vehicle, so the rules between the landing's keys and the camera's apply;
+    ``False`` for ``process`` and ``inspect`` (``Uses``).
 
     Every ConfigError names its source: one from the file starts with the file's path, one from an
     override ends with ``(from --set KEY=VALUE)`` (``override_label`` instead of ``--set`` where the
@@ -903,11 +921,12 @@ def load_config(
         except ConfigError as exc:
             raise ConfigError(f"{exc} (from {_set_text(text, override_label)})") from None
         set_by.update(dict.fromkeys(set_keys, text))
+    uses = Uses(simulating, landing)
     try:
-        _validate(cfg, simulating)
+        _validate(cfg, uses)
     except RangeError as exc:
-        exc = _of_the_key_set(exc, cfg, path, set_by, simulating)
-        raise _attributed(_with_value(exc, cfg), path, data, set_by, override_label, simulating) from None
+        exc = _of_the_key_set(exc, cfg, path, set_by, uses)
+        raise _attributed(_with_value(exc, cfg), path, data, set_by, override_label, uses) from None
     return cfg
 
 
@@ -925,7 +944,7 @@ def _source_of(key: str, set_by: dict[str, str]) -> str | None:
     return set_by[inside[-1]] if inside else None
 
 
-def _pair_culprit(exc: RangeError, cfg: Config, set_by: dict[str, str], simulating: bool) -> str | None:
+def _pair_culprit(exc: RangeError, cfg: Config, set_by: dict[str, str], uses: Uses) -> str | None:
     """The key set elsewhere than ``exc.key`` whose value breaks the rule ``exc`` reports, or None.
 
     A key is tried by putting it back at its default: if the config then holds, or fails another rule, the
@@ -940,7 +959,7 @@ def _pair_culprit(exc: RangeError, cfg: Config, set_by: dict[str, str], simulati
         parent, _, name = key.rpartition(".")
         setattr(_value_at(trial, parent) if parent else trial, name, copy.deepcopy(_value_at(default, key)))
         try:
-            _validate(trial, simulating)
+            _validate(trial, uses)
         except RangeError as again:
             if again.key == exc.key and str(again) == str(exc):
                 continue  # the same error without it: not this key
@@ -948,7 +967,7 @@ def _pair_culprit(exc: RangeError, cfg: Config, set_by: dict[str, str], simulati
     return None
 
 
-def _of_the_key_set(exc: RangeError, cfg: Config, path, set_by: dict[str, str], simulating: bool) -> RangeError:
+def _of_the_key_set(exc: RangeError, cfg: Config, path, set_by: dict[str, str], uses: Uses) -> RangeError:
     """``exc`` naming the key the user set when its rule is one between two keys and the user set the other:
     the rule's own words (``RangeError.other``), else both keys and both values before ``exc``'s message."""
     own = _source_of(exc.key, set_by)
@@ -956,7 +975,7 @@ def _of_the_key_set(exc: RangeError, cfg: Config, path, set_by: dict[str, str], 
         return exc  # the user set this key on the command line: the message names it already
     if exc.other is not None and exc.other[0] in set_by and set_by[exc.other[0]] != own:
         return RangeError(exc.other[1], exc.other[0], other=(exc.key, str(exc)))  # its words name both values
-    culprit = _pair_culprit(exc, cfg, set_by, simulating)
+    culprit = _pair_culprit(exc, cfg, set_by, uses)
     if culprit is None:
         return exc
     whose = "its default" if own is None else f"from {path}"
@@ -993,7 +1012,7 @@ def _set_text(text: str, label: str = "--set") -> str:
 
 
 def _attributed(
-    exc: RangeError, path, data, set_by: dict[str, str], label: str = "--set", simulating: bool = True
+    exc: RangeError, path, data, set_by: dict[str, str], label: str = "--set", uses: Uses = EVERY_RULE
 ) -> ConfigError:
     """``exc`` saying where its value came from: ``PATH: ...`` when the config file set the key (or, for a
     key left at its default, when the file alone is out of range), ``... (from --set K=V)`` for an override.
@@ -1006,7 +1025,7 @@ def _attributed(
         alone = Config()
         _merge(alone, data)
         try:
-            _validate(alone, simulating)
+            _validate(alone, uses)
         except RangeError:
             source = "file"
     if source == "file":

@@ -66,6 +66,11 @@ def run_onboard(
     has one (``reader.clock``: a simulator's time, so a lockstep run is the same at any speed),
     else ``time.monotonic``.
     """
+    if not reader.camera_images:  # it would search and commit, then never command: refused before the log
+        raise SourceError(
+            f"{reader.path}: point clouds have no camera image: onboard tracks the site in depth images with a "
+            "camera model (a TUM recording, a bag, a RealSense, sitl://); clouds are for process and inspect"
+        )
     if clock is None:
         clock = getattr(reader, "clock", None) or time.monotonic
     record_log = JsonLinesLog(log_path)

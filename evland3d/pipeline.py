@@ -119,6 +119,7 @@ class SitePipeline:
                 )
                 if len(pts) == 0:
                     raise FrameError(f"{frame.source}: frame {frame.index} has no valid depth in range")
+                self._check_pose_looks_down(frame, T, pts, source)
                 return pts, T, source
             pts_cam = backproject(frame.depth_m, frame.intrinsics, c.pixel_stride, c.min_range_m, c.max_range_m)
             in_world = False
@@ -140,7 +141,21 @@ class SitePipeline:
         if in_world:
             return np.asarray(pts_cam, np.float64), np.eye(4), "world_cloud"
         T, source = self.camera_pose(frame, pts_cam)
-        return transform_points(T, pts_cam), T, source
+        pts = transform_points(T, pts_cam)
+        self._check_pose_looks_down(frame, T, pts, source)
+        return pts, T, source
+
+    @staticmethod
+    def _check_pose_looks_down(frame: Frame, T_world_cam: np.ndarray, pts_world: np.ndarray, source: str) -> None:
+        """A pose that came with the frame (a pose file, a bag's tf, the link's attitude) with most of the
+        frame's points (N, 3 world metres) above the camera turns the camera to look up: the accelerometer's
+        check (``gravity.up_problem``) for a pose, per frame (FrameError: that frame skipped). Fused, the
+        ground would be mapped metres above the camera and a site chosen in the air."""
+        if source != "pose":
+            return  # a static pose from the accelerometer (checked where it is found) or the ground plane
+        problem = gravity.up_problem(np.array([0.0, 0.0, 1.0]), pts_world - T_world_cam[:3, 3], "pose")
+        if problem is not None:
+            raise FrameError(f"{frame.source}: frame {frame.index}: {problem}")
 
     def camera_pose(self, frame: Frame, pts_cam: np.ndarray | None) -> tuple[np.ndarray, str]:
         """Pose from the recording, else a static pose from the IMU or dominant plane.
@@ -175,7 +190,14 @@ class SitePipeline:
             if problem:  # a degenerate frame (points on a line): not cached, the next frame tries again
                 raise FrameError(f"{frame.source}: frame {frame.index}: no static pose from {pose[1]} ({problem})")
             self._static_pose = pose
-            log.info("no pose in the recording: camera taken as static, gravity from %s", self._static_pose[1])
+            # a default that changes the answer (a moving camera is mapped wrongly): said once, as a warning
+            log.warning(
+                "%s: no camera pose with the frames: every frame is placed as if the camera had not moved since "
+                "frame %d (gravity from %s); a moving camera needs its poses (groundtruth.txt, poses.txt, a tf)",
+                frame.source,
+                frame.index,
+                "the accelerometer" if pose[1] == "accelerometer" else "the ground plane",
+            )
         return self._static_pose
 
     def _check_pose_step(self, frame: Frame, p: np.ndarray) -> None:

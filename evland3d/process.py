@@ -63,7 +63,7 @@ def run_process(
     except OutputError:
         folder.close()
         raise
-    loop = _FrameLoop(SitePipeline(cfg), lines, collector)
+    loop = _FrameLoop(SitePipeline(cfg), lines, collector, str(reader.path))
     n_total = reader.n_frames
     if n_total is not None and max_frames is not None:
         n_total = min(n_total, max_frames)
@@ -136,8 +136,9 @@ class _FrameLoop:
     """One run's frames through the pipeline: each frame's line in frames.jsonl, the decision
     (committed at the first commit) and the run's tallies."""
 
-    def __init__(self, pipeline: SitePipeline, lines: JsonLines, collector) -> None:
+    def __init__(self, pipeline: SitePipeline, lines: JsonLines, collector, source: str = "") -> None:
         self.pipeline = pipeline
+        self.source = source
         self.lines = lines
         self.collector = collector
         self.freshness = FrameFreshness()  # a repeated or reordered frame is no new evidence
@@ -154,6 +155,16 @@ class _FrameLoop:
             if isinstance(frame, FrameError):
                 raise frame
             if isinstance(frame, Thinned):
+                if not self.thinned:  # a default that changes the answer: said once
+                    rate_hz = self.pipeline.cfg.rate_hz
+                    log.warning(
+                        "%s: frames come faster than rate_hz = %g Hz: thinned to that rate (frame %d, t=%.3f s, "
+                        "is the first not used); --set rate_hz=0 uses every frame",
+                        self.source,
+                        rate_hz,
+                        i,
+                        frame.timestamp,
+                    )
                 self.thinned += 1
                 lines.write(
                     {

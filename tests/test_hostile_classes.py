@@ -3004,11 +3004,14 @@ def _fake_sitl_camera(frames: list[tuple[int, float]], w: int = 16, h: int = 12)
     hello = {"protocol": PROTOCOL, "intrinsics": [w, h, 10.0, 10.0, w / 2, h / 2], "lockstep": False}
     hello.update(speedup=1.0, rate_hz=10.0, time_s=0.0, scene="fake")
 
+    looking_down = np.diag([1.0, -1.0, -1.0, 1.0])  # a landing camera's pose: its optical axis along world down
+    looking_down[2, 3] = 2.0
+
     def serve():
         conn, _ = server.accept()
         conn.sendall(pack_message(hello))
         for index, t in frames:
-            conn.sendall(pack_frame(index, t, np.eye(4), np.full((h, w), 2.0 + 0.01 * index, np.float32), None))
+            conn.sendall(pack_frame(index, t, looking_down, np.full((h, w), 2.0 + 0.01 * index, np.float32), None))
         conn.recv(64)  # until the reader closes
         conn.close()
 

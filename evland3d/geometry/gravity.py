@@ -81,23 +81,34 @@ def up_from_accel(accel_cam: np.ndarray, min_norm_mps2: float = 0.0) -> np.ndarr
     return a / n
 
 
-def up_problem(up_cam: np.ndarray, points_cam: np.ndarray) -> str | None:
-    """Why ``up_cam`` cannot be the camera's up, seeing ``points_cam`` (N, 3), or None.
+#: what ``up_problem`` says is wrong, by where the up direction came from
+UP_SOURCE_HINTS = {
+    "accelerometer": "accelerometer sign or axes wrong?",
+    "pose": "the pose turns the camera to look up: poses in another convention (world-to-camera instead of "
+    "camera-to-world, or a body frame, not the camera's optical frame)?",
+}
 
+
+def up_problem(up: np.ndarray, points_rel: np.ndarray, source: str = "accelerometer") -> str | None:
+    """Why ``up`` cannot be the camera's up, seeing ``points_rel`` (N, 3), or None.
+
+    ``up`` and ``points_rel`` (metres, relative to the camera's centre) are in one frame: the camera's for an
+    accelerometer's up, the world's (up = +z, points minus the camera's position) for a pose's.
     A landing camera looks down: when more than ``MAX_SHARE_ABOVE`` of the points it sees lie above
-    it along ``up_cam``, the estimate is upside down (an accelerometer's sign or axes are wrong) and
-    every height, the ground's included, would come out mirrored.
+    it along ``up``, the estimate is upside down (``source``, a key of ``UP_SOURCE_HINTS``, is wrong)
+    and every height, the ground's included, would come out mirrored.
     """
-    pts = np.asarray(points_cam, float)
+    pts = np.asarray(points_rel, float)
     if len(pts) == 0:
         return None
-    up = np.asarray(up_cam, float) / np.linalg.norm(up_cam)
-    share = float(np.mean(pts @ up > 0))
+    u = np.asarray(up, float) / np.linalg.norm(up)
+    share = float(np.mean(pts @ u > 0))
     if share <= MAX_SHARE_ABOVE:
         return None
     return (
-        f"gravity points up: accelerometer sign or axes wrong? ({100 * share:.0f}% of the points seen would be "
-        "above the camera; a landing camera looks down; the accelerometer must read +9.81 m/s^2 along up at rest)"
+        f"gravity points up: {UP_SOURCE_HINTS[source]} ({100 * share:.0f}% of the points seen would be "
+        "above the camera; a landing camera looks down"
+        + ("; the accelerometer must read +9.81 m/s^2 along up at rest)" if source == "accelerometer" else ")")
     )
 
 

@@ -29,6 +29,9 @@ class Reader(abc.ABC):
     """
 
     path: str
+    #: frames are depth images with a camera model, as the execution phase needs (the tracker follows the
+    #: site in the image and the servo descends on it); False for point clouds (``io.cloud``)
+    camera_images: bool = True
 
     @abc.abstractmethod
     def __len__(self) -> int:

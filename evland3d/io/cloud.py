@@ -34,6 +34,8 @@ T = typing.TypeVar("T")
 class CloudReader(Reader):
     """Point clouds in the world frame, or in the camera frame when ``poses.txt`` gives T_world_cam."""
 
+    camera_images = False  # no image to track the site in: process and inspect only
+
     def __init__(self, path: str | Path, rate_hz: float = 10.0, max_pose_speed_mps: float = DEFAULT_MAX_POSE_SPEED_MPS):
         p = Path(path)
         self.path = str(p)

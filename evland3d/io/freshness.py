@@ -47,6 +47,12 @@ class FrameFreshness:
             )
         data = frame.depth_m if frame.depth_m is not None else frame.points
         if data is not None and self._last_data is not None and same_bits(np.asarray(data), self._last_data):
+            if frame.depth_m is not None and not np.any(np.asarray(data) > 0):  # NaN > 0 is False too
+                # every image of a camera that sees nothing is the same: no sign of a frozen stream
+                return (
+                    f"frame {frame.index}: no valid depth (nothing within the camera's range: too high above "
+                    "the ground, or the lens covered?)"
+                )
             what = "depth image" if frame.depth_m is not None else "point cloud"
             return f"frame {frame.index}: {what} identical to the last fresh frame's (frozen stream)"
         self.last_time_s = float(t)

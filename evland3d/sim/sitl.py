@@ -125,8 +125,9 @@ def start_clearance_m(cfg: Config) -> float:
 
 
 def check_start(heights, cfg: Config, start_world) -> None:
-    """Refuse (``EvlandError`` naming ``--start``) a start outside the scene's ground, or less
-    than :func:`start_clearance_m` above the highest surface under the vehicle's footprint.
+    """Refuse (``EvlandError`` naming ``--start``) a start outside the scene's ground, less
+    than :func:`start_clearance_m` above the highest surface under the vehicle's footprint, or higher
+    above it than the simulated camera's ``max_range_m`` (a camera that sees no ground).
 
     ``heights``: the scene's :class:`~evland3d.sim.ground_truth.HeightMap`; ``start_world`` (3,)
     world x, y, z of the skids, metres. Over a pit (no surface under the whole footprint, as in
@@ -144,6 +145,13 @@ def check_start(heights, cfg: Config, start_world) -> None:
         raise EvlandError(
             f"{where}: must be at least {margin:.2f} m above the scene's surface at ({x:.2f}, {y:.2f}): "
             f"height {terrain:.2f} m under the vehicle's {2 * radius_m:.2f} m footprint"
+        )
+    range_m = cfg.sim.camera.max_range_m
+    if math.isfinite(terrain) and z - terrain > range_m:  # as sim.search.altitude_m beyond it is refused
+        raise EvlandError(
+            f"{where}: {z - terrain:.2f} m above the scene's surface at ({x:.2f}, {y:.2f}), beyond the simulated "
+            f"camera's range (sim.camera.max_range_m = {range_m:g} m): it would see no ground, and the search "
+            "would find nothing"
         )
 
 
