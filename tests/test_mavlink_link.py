@@ -288,6 +288,41 @@ def test_dry_run_offline_and_bounded_log():
     assert not link.send_velocity_body([0.1, 0.0, 0.0])
 
 
+@pytest.mark.parametrize("kind", ["ardupilot", "px4"])
+def test_the_search_speed_bounds_search_setpoints_only(rig, kind):
+    """The spiral's 0.75 m/s was the bound of every setpoint (max of the landing's 0.25 and the search's):
+    a landing state's command at the search's speed reached the vehicle. Now a setpoint is bounded by the
+    speed of what sends it (``searching``), on the wire of either autopilot."""
+    from evland3d.config import load_config
+    from evland3d.execution.mavlink_link.options import link_options
+
+    kw = link_options(load_config(None, ["search.pattern=spiral", "search.speed_mps=0.75"]))
+    assert (kw["v_xy_max_mps"], kw["search_v_xy_max_mps"]) == (0.25, 0.75)
+    r = rig(kind=kind, v_xy_max_mps=kw["v_xy_max_mps"], search_v_xy_max_mps=kw["search_v_xy_max_mps"])
+    r.run(0.5)
+    assert r.link.request_mode("GUIDED", r.t)  # PX4: OFFBOARD once the stream runs
+    assert r.run_until(lambda: r.link.link_ok(r.t) and r.link.in_guided, 3.0), r.link.mode
+    assert r.link.send_velocity_body([0.5, 0.0, 0.0], 0.0, r.t) is False  # a landing command at 0.5 m/s
+    assert r.link.send_velocity_body([0.8, 0.0, 0.0], 0.0, r.t, searching=True) is False
+    assert [x.reason for x in r.link.refused][-2:] == [
+        "over limit: |v_xy| 0.500 > 0.25 m/s (the landing's)",
+        "over limit: |v_xy| 0.800 > 0.75 m/s (the search's)",
+    ]
+    n = r.n_setpoints()
+    assert r.link.send_velocity_body([0.6, 0.4, 0.0], 0.0, r.t, searching=True)
+    r.run(0.1)
+    assert r.n_setpoints() > n  # on the wire
+
+
+def test_a_link_without_a_search_bound_takes_the_landings_for_both():
+    link = MavlinkLink(None, dry_run=True, v_xy_max_mps=0.5)
+    assert link.search_v_xy_max_mps == 0.5
+    assert link.send_velocity_body([0.5, 0.0, 0.0], now_s=0.0, searching=True)
+    assert not link.send_velocity_body([0.6, 0.0, 0.0], now_s=0.1, searching=True)
+    with pytest.raises(ValueError, match="search_v_xy_max_mps"):
+        MavlinkLink(None, dry_run=True, search_v_xy_max_mps=math.inf)
+
+
 # ---------------------------------------------------------------------------
 # wire format, attitude buffer, url checks
 

@@ -919,7 +919,7 @@ class _PilotLink:
     def request_mode(self, name, now_s=None):
         return False
 
-    def send_velocity_body(self, v, yaw_rate=0.0, now_s=None):
+    def send_velocity_body(self, v, yaw_rate=0.0, now_s=None, searching=False):
         if not (self.armed and self.in_guided):
             return False
         self.sent.append((self.now, np.array(v, float)))

@@ -315,7 +315,8 @@ def test_the_node_flies_with_the_link_its_config_says(monkeypatch, tmp_path, cap
     seen = {}
 
     def run(self, link, log_path, max_frames=None):  # the node's loop, replaced: what it was given
-        seen.update(dialect=link.dialect, v_xy=link.v_xy_max_mps, precision=link.precision_landing)
+        seen.update(dialect=link.dialect, precision=link.precision_landing)
+        seen.update(v_xy=link.v_xy_max_mps, search_v_xy=link.search_v_xy_max_mps)
         return {"frames": 0, "state": "SEARCH", "sent": 0, "refused": 0}
 
     monkeypatch.setattr(ros2_node.EvlandNode, "run", run)
@@ -323,4 +324,4 @@ def test_the_node_flies_with_the_link_its_config_says(monkeypatch, tmp_path, cap
     for key in (f"execution.autopilot={autopilot}", "execution.mode=landing_target", "search.speed_mps=0.75"):
         argv += ["--set", key]
     assert cli_main(argv) == 0, capsys.readouterr().err
-    assert seen == {"dialect": autopilot, "v_xy": 0.75, "precision": True}
+    assert seen == {"dialect": autopilot, "v_xy": 0.25, "search_v_xy": 0.75, "precision": True}

@@ -195,7 +195,8 @@ class CompanionStep:
             raise
 
     def _send_velocity(self, v: np.ndarray, now: float) -> bool:
-        ok = self.link.send_velocity_body(v, 0.0, now)
+        # the link bounds a search setpoint by the search's speed, every other by the landing's
+        ok = self.link.send_velocity_body(v, 0.0, now, searching=self.state == SEARCH)
         self._counts["sent"] += bool(ok)
         self._commanding = self._commanding or bool(ok)
         return bool(ok)

@@ -71,8 +71,11 @@ class Link(Protocol):
     def request_mode(self, name: str, now_s: float | None = None) -> bool:
         """Ask for the mode role ``name`` ("GUIDED", "LAND", ...)."""
 
-    def send_velocity_body(self, v_body_frd: np.ndarray, yaw_rate: float = 0.0, now_s: float | None = None) -> bool:
-        """(3,) body FRD m/s velocity setpoint (heading frame) and yaw rate rad/s; False when refused."""
+    def send_velocity_body(
+        self, v_body_frd: np.ndarray, yaw_rate: float = 0.0, now_s: float | None = None, searching: bool = False
+    ) -> bool:
+        """(3,) body FRD m/s velocity setpoint (heading frame) and yaw rate rad/s; False when refused.
+        ``searching``: a search setpoint (the spiral's), bounded by the search's speed, not the landing's."""
 
     def hold(self, now_s: float | None = None) -> bool:
         """Zero-velocity setpoint; False when refused."""

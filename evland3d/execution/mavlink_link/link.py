@@ -82,6 +82,8 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
     link_timeout_s:   ``link_ok`` needs an autopilot HEARTBEAT at most this old.
     dry_run:          log commands instead of sending them (see the module docstring).
     v_xy_max_mps, v_z_max_mps, yaw_rate_max_rps: setpoints beyond these are refused, not clipped.
+    search_v_xy_max_mps: the horizontal bound of a search setpoint (``send_velocity_body(searching=True)``,
+                      the spiral's), None: ``v_xy_max_mps``; every other setpoint keeps the landing's bound.
     attitude_buffer_s: how much ATTITUDE history ``attitude_at`` can look back on.
     sent_maxlen:      bound of the ``sent`` and ``refused`` logs.
     """
@@ -101,6 +103,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         v_xy_max_mps: float = 0.25,
         v_z_max_mps: float = 0.30,
         yaw_rate_max_rps: float = 0.5,
+        search_v_xy_max_mps: float | None = None,
         allow_any_bind: bool = False,
         allow_any_port: bool = False,
         attitude_buffer_s: float = 2.0,
@@ -118,6 +121,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
                 v_xy_max_mps=v_xy_max_mps,
                 v_z_max_mps=v_z_max_mps,
                 yaw_rate_max_rps=yaw_rate_max_rps,
+                search_v_xy_max_mps=v_xy_max_mps if search_v_xy_max_mps is None else search_v_xy_max_mps,
                 attitude_buffer_s=attitude_buffer_s,
             ),
             ids=dict(
@@ -145,6 +149,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self.link_timeout_s = float(link_timeout_s)
         self.dry_run = bool(dry_run)
         self.v_xy_max_mps = float(v_xy_max_mps)
+        self.search_v_xy_max_mps = float(v_xy_max_mps if search_v_xy_max_mps is None else search_v_xy_max_mps)
         self.v_z_max_mps = float(v_z_max_mps)
         self.yaw_rate_max_rps = float(yaw_rate_max_rps)
         self.attitude_buffer_s = float(attitude_buffer_s)
@@ -622,12 +627,16 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
             ok = self._emit(self.encoder.message_interval(msg_id, 1e6 / rate_hz), now) and ok
         return ok
 
-    def send_velocity_body(self, v_body_frd, yaw_rate: float = 0.0, now_s: float | None = None) -> bool:
+    def send_velocity_body(
+        self, v_body_frd, yaw_rate: float = 0.0, now_s: float | None = None, searching: bool = False
+    ) -> bool:
         """Velocity setpoint ``v_body_frd`` (3,) m/s (forward, right, down; heading frame) and yaw rate
         (rad/s, clockwise seen from above; 0 holds the heading), MAV_FRAME_BODY_OFFSET_NED.
 
-        Refused (False, logged, nothing sent) when a value is non-finite or beyond the limits, when
-        the autopilot is not in GUIDED or when the link is not ok. True when written (dry run: logged).
+        Refused (False, logged, nothing sent) when a value is non-finite or beyond the limits (the
+        horizontal one ``search_v_xy_max_mps`` for a search setpoint, ``searching``, else
+        ``v_xy_max_mps``: a landing never flies at the search's speed), when the autopilot is not in
+        GUIDED or when the link is not ok. True when written (dry run: logged).
         """
         now = self._clock(now_s)
         name = "SET_POSITION_TARGET_LOCAL_NED"
@@ -641,8 +650,9 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         if not (np.all(np.isfinite(v)) and math.isfinite(r)):
             return self._refuse(now, name, f"non-finite setpoint v={v.tolist()} yaw_rate={r}")
         v_xy = math.hypot(v[0], v[1])
-        if v_xy > self.v_xy_max_mps * (1 + 1e-6) + _TOL:
-            return self._refuse(now, name, f"over limit: |v_xy| {v_xy:.3f} > {self.v_xy_max_mps} m/s")
+        v_xy_max, which = (self.search_v_xy_max_mps, "search") if searching else (self.v_xy_max_mps, "landing")
+        if v_xy > v_xy_max * (1 + 1e-6) + _TOL:
+            return self._refuse(now, name, f"over limit: |v_xy| {v_xy:.3f} > {v_xy_max} m/s (the {which}'s)")
         if abs(v[2]) > self.v_z_max_mps * (1 + 1e-6) + _TOL:
             return self._refuse(now, name, f"over limit: |v_z| {abs(v[2]):.3f} > {self.v_z_max_mps} m/s")
         if abs(r) > self.yaw_rate_max_rps * (1 + 1e-6) + _TOL:

@@ -34,14 +34,14 @@ def link_options(cfg) -> dict:
 
     The landing commands are saturated at ``ibvs.v_xy_max_mps`` / ``ibvs.v_z_max_mps``; the spiral
     search (``search.pattern: spiral``) at ``search.speed_mps`` horizontally and ``ibvs.v_z_max_mps``
-    vertically. The link refuses (never clips) anything above.
+    vertically. The link refuses (never clips) anything above: a search setpoint above the larger of the
+    two horizontal speeds, any other above the landing's.
     """
     v_xy = cfg.ibvs.v_xy_max_mps
-    if cfg.search.pattern == "spiral":
-        v_xy = max(v_xy, cfg.search.speed_mps)
     return dict(
         autopilot=cfg.execution.autopilot,
         precision_landing=cfg.execution.mode == "landing_target",
         v_xy_max_mps=v_xy,
+        search_v_xy_max_mps=max(v_xy, cfg.search.speed_mps) if cfg.search.pattern == "spiral" else v_xy,
         v_z_max_mps=cfg.ibvs.v_z_max_mps,
     )
