@@ -715,7 +715,9 @@ def test_sighup_stops_a_real_process_run_like_ctrl_c(tmp_path):
     )
     err = _stop_when(proc, out / "frames.jsonl", lambda text: text.count("\n") >= 5, signal.SIGHUP)
     assert proc.returncode == 130, err
-    assert _one_line(err).startswith("evland3d: interrupted after ")
+    static, *rest = err.strip().splitlines()  # the recording has no poses: that default is said first
+    assert "no camera pose with the frames" in static, err
+    assert _one_line("\n".join(rest)).startswith("evland3d: interrupted after ")
     d = json.loads((out / "decision.json").read_text())
     assert d["interrupted"] is True and d["frames_processed"] >= 5
 
