@@ -2395,20 +2395,33 @@ def _promise_pcd(data: str, xyz: str = "F4 F4 F4", count: int = 1, width: str = 
     return head.encode() + struct.pack("<II", len(packed), len(soa)) + packed + tail
 
 
-def _promise_ply(fmt: str, count: str = "", faces: list[list[int]] | None = None, tail: bytes = b"", comments=0):
-    """A PLY of _PROMISE_XYZ (float x y z), ``faces`` after the vertices; its vertex count written as ``count``."""
-    head = "ply\nformat " + fmt + " 1.0\n" + "comment c\n" * comments
+def _promise_ply(
+    fmt: str,
+    count: str = "",
+    faces: list[list[int]] | None = None,
+    tail: bytes = b"",
+    comments=0,
+    comment: str = "c",
+    end: str = "end_header\n",
+    crlf: bool = False,
+):
+    """A PLY of _PROMISE_XYZ (float x y z), ``faces`` after the vertices; its vertex count written as ``count``,
+    ``comments`` lines ``comment COMMENT`` (one when ``comment`` is given), its last line ``end``, its lines
+    ended in CRLF when ``crlf``."""
+    comments = comments or (comment != "c")
+    head = "ply\nformat " + fmt + " 1.0\n" + f"comment {comment}\n" * comments
     head += f"element vertex {count or len(_PROMISE_XYZ)}\nproperty float x\nproperty float y\nproperty float z\n"
     if faces is not None:
         head += f"element face {len(faces)}\nproperty list uchar int vertex_indices\n"
-    head += "end_header\n"
+    head = (head.replace("\n", "\r\n") + "end_header\r\n") if crlf else head + end
     if fmt == "ascii":
         body = _ASCII_AS_BINARY.decode()
         body += "".join(f"{len(f)} " + " ".join(map(str, f)) + "\n" for f in faces or [])
         return head.encode() + body.encode() + tail
-    body = _PROMISE_XYZ.astype("<f4").tobytes()
+    order = ">" if fmt == "binary_big_endian" else "<"
+    body = _PROMISE_XYZ.astype(order + "f4").tobytes()
     for f in faces or []:
-        body += bytes([len(f)]) + np.asarray(f, "<i4").tobytes()
+        body += bytes([len(f)]) + np.asarray(f, order + "i4").tobytes()
     return head.encode() + body + tail
 
 
@@ -2537,6 +2550,28 @@ _PROMISES = [
     ("pcd binary padded, not with zeros", ".pcd", _pcl_padded(_promise_pcd("binary"), b"1"), "the file holds 9"),
     ("ply ascii blank lines at the end", ".ply", _promise_ply("ascii", tail=b"\n\n \r\n"), None),
     ("pcd ascii blank lines at the end", ".pcd", _promise_pcd("ascii", tail=b"\n\n"), None),
+    # the header ends at the line that is end_header, not at the word in a comment (hostile pass h7 12)
+    *[
+        (f"ply {fmt} comment naming end_header", ".ply", _promise_ply(fmt, comment="written before end_header"), None)
+        for fmt in ("ascii", "binary_little_endian", "binary_big_endian")
+    ],
+    ("ply binary CRLF header", ".ply", _promise_ply("binary_little_endian", crlf=True), None),
+    ("ply ascii end_header and blanks", ".ply", _promise_ply("ascii", end="end_header \t\n"), None),
+    *[  # Open3D reads the data from the byte after end_header and one delimiter: one byte off, garbage
+        (
+            f"ply binary {name}",
+            ".ply",
+            _promise_ply("binary_little_endian", end=end),
+            f"line {end!r} does not end as its 'ply' line does (LF): Open3D would read the binary data from byte",
+        )
+        for name, end in (("end_header and a blank", "end_header \n"), ("end_header CRLF in LF", "end_header\r\n"))
+    ],
+    (
+        "ply end_header only in a comment",
+        ".ply",
+        _promise_ply("ascii").replace(b"\nend_header\n", b"\n"),
+        "no end_header line",
+    ),
     # a header longer than the old 64 KiB bound (a valid file), and one longer than the bound
     ("ply header of 100 KiB", ".ply", _promise_ply("binary_little_endian", comments=10_000), None),
     ("ply header over 1 MiB", ".ply", _promise_ply("ascii", comments=110_000), "PLY header longer than 1024 KiB"),
@@ -2559,6 +2594,15 @@ def test_a_cloud_is_read_as_its_file_says_or_refused_naming_the_disagreement(tmp
         return
     got = read_cloud_points(path)
     assert got.shape == _PROMISE_XYZ.shape and np.array_equal(got, _PROMISE_XYZ), (got.min(0), got.max(0))
+
+
+def test_a_scene_mesh_whose_comment_names_end_header_is_read(tmp_path):
+    """The header's end is found by the one PLY header check, the scene meshes' too (hostile pass h7 12)."""
+    from evland3d.sim.scenes.mesh_file import mesh_file_scene
+
+    path = tmp_path / "m.ply"
+    path.write_bytes(_promise_ply("binary_little_endian", faces=_TRIS, comment="end_header: written by hand"))
+    mesh_file_scene(path)  # refused before: "PLY header claims , which take 0 bytes, but the file holds 3643"
 
 
 def test_a_scene_mesh_with_bytes_after_its_faces_is_refused_like_a_cloud(tmp_path):

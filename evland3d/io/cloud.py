@@ -277,20 +277,47 @@ _PLY_STRUCT = {
 }
 
 
-def _check_ply_header(path: Path, head: bytes, size: int) -> tuple[dict[str, int], _PlyLayout]:
-    if not head.startswith(b"ply"):
-        raise FrameError(f"{path}: not a PLY file (no 'ply' magic)")
-    end = head.find(b"end_header")
-    if end < 0:
+#: the line that ends a PLY header: ``end_header`` as its one word (blanks around it read alike by RPly, which
+#: reads the header word by word), then a newline; a comment that names end_header is no such line
+_PLY_END_LINE = re.compile(rb"\n[ \t]*end_header([ \t\r]*)(\n|$)")
+
+
+class _PlyEnd(typing.NamedTuple):
+    """Where a PLY header ends: the ``end_header`` line's start and newline, and where RPly reads the data from."""
+
+    line: int
+    newline: int
+    rply_data: int
+
+
+def _ply_header_end(path: Path, head: bytes) -> _PlyEnd:
+    """Where the header of the PLY file whose first bytes are ``head`` ends, as RPly reads it.
+
+    The header ends at the first line that is ``end_header`` (\\r\\n too), not at the first
+    ``end_header`` in the text: a comment before it may hold the word ("comment written before
+    end_header" was refused, its counts read from half a header). RPly reads the data from the byte
+    after the word and one delimiter, and one \\n more when the ``ply`` line ends in \\r\\n.
+    """
+    m = _PLY_END_LINE.search(head)
+    if m is None:
         if len(head) >= MAX_HEADER_BYTES:
             raise FrameError(
                 f"{path}: PLY header longer than {MAX_HEADER_BYTES >> 10} KiB "
-                f"(no end_header in its first {MAX_HEADER_BYTES} bytes)"
+                f"(no end_header line in its first {MAX_HEADER_BYTES} bytes)"
             )
-        raise FrameError(f"{path}: not a PLY file (its header has no end_header)")
-    nl = head.find(b"\n", end)
-    if nl < 0:
-        raise FrameError(f"{path}: PLY header is not terminated")
+        raise FrameError(f"{path}: not a PLY file (its header has no end_header line)")
+    if not m.group(2):
+        raise FrameError(f"{path}: PLY header is not terminated (no newline after end_header)")
+    rply = m.start(1) + 1
+    if head[3:5] == b"\r\n" and head[rply : rply + 1] == b"\n":
+        rply += 1
+    return _PlyEnd(m.start() + 1, m.end() - 1, rply)
+
+
+def _check_ply_header(path: Path, head: bytes, size: int) -> tuple[dict[str, int], _PlyLayout]:
+    if not head.startswith(b"ply"):
+        raise FrameError(f"{path}: not a PLY file (no 'ply' magic)")
+    end, nl, rply_data = _ply_header_end(path, head)
     body = size - (nl + 1)
     fmt, elements = None, []  # [name, count, min bytes per row, values per row, properties]
     vertex_properties: list[str] = []  # the scalar properties of the vertex element
@@ -326,6 +353,14 @@ def _check_ply_header(path: Path, head: bytes, size: int) -> tuple[dict[str, int
             raise FrameError(f"{path}: bad PLY header line {raw.strip()!r}")
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise FrameError(f"{path}: PLY format {fmt!r} is not ascii or binary")
+    if fmt != "ascii" and rply_data != nl + 1:  # blanks after end_header, or \r\n after a \n header
+        ply_end = "CRLF" if head[3:5] == b"\r\n" else "LF"
+        raise FrameError(
+            f"{path}: PLY header line {head[end : nl + 1].decode('ascii', 'replace')!r} does not end as its "
+            f"'ply' line does ({ply_end}): Open3D would read the binary data "
+            f"from byte {rply_data}, not {nl + 1} where the header ends (garbage points); write end_header alone "
+            "on its line, ended as the ply line is"
+        )
     # smallest body the header implies: binary rows of fixed size, ascii values of >= 2 bytes ("0 ")
     need = sum(n * (row if fmt != "ascii" else 2 * vals) for _, n, row, vals, _ in elements)
     if fmt == "ascii" and need:
@@ -333,6 +368,7 @@ def _check_ply_header(path: Path, head: bytes, size: int) -> tuple[dict[str, int
     if any(e[0] == "vertex" for e in elements):
         _require_xyz(path, vertex_properties, "PLY vertex element")
     claims = ", ".join(f"{n} {'vertices' if e == 'vertex' else e + ' elements'}" for e, n, *_ in elements)
+    claims = claims or "no elements"
     if need > body:
         raise FrameError(
             f"{path}: PLY header claims {claims}, which need at least {need} bytes, "
