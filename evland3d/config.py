@@ -843,7 +843,7 @@ def parse_override(text: str) -> tuple[list[str], object]:
 
 def _read_config_file(path: str | Path) -> dict:
     """The YAML mapping of the config file ``path``; ConfigError naming the file when it cannot be one."""
-    from evland3d.inputs import InputProblem, file_problem, read_bounded
+    from evland3d.inputs import InputProblem, decode_text, file_problem, read_bounded
 
     p = Path(path)
     why = file_problem(p)
@@ -859,8 +859,12 @@ def _read_config_file(path: str | Path) -> dict:
     if len(raw) > MAX_CONFIG_BYTES:
         raise ConfigError(f"{p}: larger than {MAX_CONFIG_BYTES >> 20} MiB, not a config file")
     try:
-        return _yaml_value(raw.decode()) or {}
-    except (yaml.YAMLError, UnicodeDecodeError, ValueError) as exc:  # ValueError: a 4300+ digit integer
+        text = decode_text(raw)
+    except InputProblem as exc:
+        raise ConfigError(f"{p}: {exc}") from None
+    try:
+        return _yaml_value(text) or {}
+    except (yaml.YAMLError, ValueError) as exc:  # ValueError: a 4300+ digit integer
         raise ConfigError(f"{p}: not valid YAML ({_yaml_problem(exc)})") from None
     except RecursionError:
         raise ConfigError(f"{p}: not valid YAML (nested too deeply)") from None

@@ -12,6 +12,7 @@
 Both raise or return plain text; each caller wraps it in its own typed error (``SourceError``,
 ``ConfigError``, ``LinkError``) naming the file.
 
+- ``decode_text(raw)``: every text input is decoded by it (UTF-8, or one line saying what it is instead).
 - ``loads_json(text)``: every JSON input is parsed by it, refusing a key given twice (``DuplicateKey``).
 - ``FolderLock(path, exclusive)``: an ``flock`` on a folder's own descriptor (no file is created in it:
   an input is never modified). Every reader of a recording folder holds it shared while it reads
@@ -125,6 +126,29 @@ def read_bounded(path: str | os.PathLike, limit: int) -> bytes:
         raise InputProblem(f"cannot read ({_why(exc)})", _why(exc)) from None
     finally:
         os.close(fd)
+
+
+#: byte-order marks of UTF-16 text (Windows editors' "Unicode"); UTF-32's begin with the same two bytes
+_UTF16_BOMS = (b"\xff\xfe", b"\xfe\xff")
+
+
+def decode_text(raw: bytes) -> str:
+    """The text of the bytes of a text input file: UTF-8 (a leading UTF-8 byte-order mark dropped), or
+    ``InputProblem`` saying what it is: "UTF-16 text; save it as UTF-8", or "not UTF-8 text (byte 0xe9 at
+    line 1); save it as UTF-8" (the first byte that is not UTF-8, and its line).
+
+    The one decoding of every text file a reader or the config reads (``io.common.read_text_bounded``,
+    ``config``): a Latin-1 or UTF-16 ``depth.txt`` said "cannot read (UnicodeDecodeError)", which reads
+    like an I/O failure, and the config reader gave Python's codec words.
+    """
+    if raw.startswith(_UTF16_BOMS):
+        raise InputProblem("UTF-16 text; save it as UTF-8")
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        before = raw[: exc.start]
+        line = before.count(b"\n") + before.count(b"\r") - before.count(b"\r\n") + 1  # \n, \r\n or \r
+        raise InputProblem(f"not UTF-8 text (byte 0x{raw[exc.start]:02x} at line {line}); save it as UTF-8") from None
 
 
 def printable(text: str) -> str:

@@ -76,9 +76,9 @@ def read_text_bounded(path: Path, limit: int = MAX_TEXT_BYTES) -> str:
     if len(raw) > limit:
         raise SourceError(f"{path}: larger than {limit >> 20} MiB, not a metadata file")
     try:
-        return raw.decode("utf-8-sig")  # a UTF-8 byte-order mark (Windows editors write one) is no text
-    except UnicodeDecodeError:
-        raise SourceError(f"{path}: cannot read (UnicodeDecodeError)") from None
+        return inputs.decode_text(raw)  # a UTF-8 byte-order mark (Windows editors write one) is no text
+    except inputs.InputProblem as exc:
+        raise SourceError(f"{path}: {exc}") from None
 
 
 def _data_lines(path: Path):
