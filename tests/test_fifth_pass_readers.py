@@ -3,10 +3,14 @@ fifth pass (issue 14)", hostile pass h7 2, 3, 17, 18).
 
 - every text file a reader or the config reads is decoded one way (``inputs.decode_text``): a file that is
   not UTF-8 says so, with its first bad byte and line, or that it is UTF-16;
+- a colour image listed but missing or undecodable is announced (``io.common.UnusableColour``) and its depth
+  frame fused without colour, in every command: the commit does not depend on whether colour is read;
 """
 
 from __future__ import annotations
 
+import json
+import logging
 import shutil
 from pathlib import Path
 
@@ -15,6 +19,7 @@ import pytest
 from evland3d.cli import main
 from evland3d.errors import SourceError
 from evland3d.io.registry import open_source
+from evland3d.types import Frame
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLE = ROOT / "sample_clouds" / "floor_boxes_tum"
@@ -70,3 +75,130 @@ def test_a_cloud_folders_poses_and_a_config_not_utf8_say_so_at_the_command_line(
     assert main(["process", str(_rec(tmp_path)), "--out", str(tmp_path / "o2"), "--config", str(config)]) == 2
     err = capsys.readouterr().err
     assert f"{config}: {words}; save it as UTF-8" in err and "codec" not in err, err
+
+
+# ---------------------------------------------------------------- a colour image listed but unusable
+
+#: the colour images made unusable: frames 1 and 2 (the sample commits at frame 2, so at lock-on)
+_UNUSABLE = ("rgb/1000.100000.jpg", "rgb/1000.200000.jpg")
+_HOW = {
+    "missing": (lambda path: path.unlink(), "colour image not found"),
+    "garbage jpg": (lambda path: path.write_bytes(b"not a jpeg" * 10), "colour image cannot be decoded"),
+}
+
+
+def _unusable_colour(tmp_path: Path, how: str) -> Path:
+    rec = _rec(tmp_path)
+    for name in _UNUSABLE:
+        _HOW[how][0](rec / name)
+    return rec
+
+
+def _decision(rec: Path, out: Path, read_color: bool) -> dict:
+    """decision.json of ``process`` on ``rec``: with colour read and a report's collector (``--report``,
+    ``inspect``), or as plain ``process`` reads it (no colour)."""
+    from evland3d.config import load_config
+    from evland3d.diagnostics.collect import RunCollector
+    from evland3d.process import run_process
+
+    cfg = load_config(None, [], simulating=False)
+    with open_source(str(rec), rate_hz=cfg.rate_hz, load_color=read_color, io_cfg=cfg.io) as reader:
+        collector = RunCollector.from_config(cfg) if read_color else None
+        run_process(reader, cfg, out, progress=False, collector=collector)
+    return json.loads((out / "decision.json").read_text())
+
+
+@pytest.mark.parametrize("how", list(_HOW))
+def test_an_unusable_colour_image_is_announced_and_its_frame_fused_without_it(tmp_path, caplog, how):
+    """A colour image listed in rgb.txt but missing skipped its whole depth frame when colour was read
+    (`process --report`, `inspect`, `onboard`: the commit moved from frame 2 to frame 4) and not in plain
+    `process`; an undecodable one was "no colour" without a word (hostile pass h7 2, 3)."""
+    rec = _unusable_colour(tmp_path, how)
+    plain = _decision(rec, tmp_path / "plain", read_color=False)
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        report = _decision(rec, tmp_path / "report", read_color=True)
+    assert report == plain and plain["frame_index"] == 2 and plain["frames_skipped"] == 0, (report, plain)
+    said = [r.getMessage() for r in caplog.records if "colour" in r.getMessage()]
+    words = _HOW[how][1]
+    assert said == [f"{rec / name}: {words}: frame {k} is fused without colour" for k, name in enumerate(_UNUSABLE, 1)]
+
+
+def test_a_frame_with_an_unusable_colour_image_has_its_depth_and_no_colour(tmp_path, caplog):
+    rec = _unusable_colour(tmp_path, "garbage jpg")
+    with caplog.at_level(logging.WARNING), open_source(str(rec), load_color=True) as reader:
+        frames = [reader.read(k) for k in range(3)]
+        again = reader.read(1)  # read twice (inspect's frame): said once
+    assert [f.color is None for f in frames] == [False, True, True] and again.color is None
+    assert all(f.depth_m is not None and f.T_world_cam is not None for f in frames)
+    assert len([r for r in caplog.records if "colour image cannot be decoded" in r.getMessage()]) == 2
+
+
+def test_a_recording_whose_colour_images_were_not_copied_is_one_warning(tmp_path, caplog):
+    rec = _rec(tmp_path)
+    shutil.rmtree(rec / "rgb")
+    with caplog.at_level(logging.WARNING), open_source(str(rec), load_color=True) as reader:
+        frames = [reader.read(k) for k in range(len(reader))]
+    said = [r.getMessage() for r in caplog.records if "colour" in r.getMessage()]
+    assert all(isinstance(f, Frame) and f.color is None for f in frames)
+    assert len(said) == 1 and said[0].startswith(f"{rec / 'rgb.txt'}: the first 10 colour images it lists are all "), (
+        said
+    )
+    assert "every frame is fused without it" in said[0]
+
+
+def test_unusable_colour_is_announced_at_most_max_skip_warnings_times(caplog):
+    from evland3d.io.common import UnusableColour
+    from evland3d.observers import MAX_SKIP_WARNINGS
+
+    said = UnusableColour("rec", logging.getLogger("t"))
+    with caplog.at_level(logging.WARNING):
+        for k in range(3 * MAX_SKIP_WARNINGS):
+            said.unusable(k, f"rec/rgb/{k}.jpg: colour image not found")
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == MAX_SKIP_WARNINGS + 1 and said.count == 3 * MAX_SKIP_WARNINGS
+    assert lines[-1] == "rec: more colour images cannot be used: their frames are fused without colour (not announced)"
+
+
+def test_onboard_without_colour_at_the_lock_on_holds_as_for_a_source_without_colour(tmp_path, caplog):
+    """The commit frame's colour image is missing: the tracker has nothing to lock on to at the commit. The
+    frame is not skipped; the companion holds (LOCKED, no track) as for a source with no colour at all, and
+    locks on at the next frame with colour."""
+    rec = _unusable_colour(tmp_path, "missing")
+    log = tmp_path / "l.jsonl"
+    with caplog.at_level(logging.WARNING):
+        assert main(["onboard", "--source", str(rec), "--dry-run", "--log", str(log)]) == 0
+    records = [json.loads(line) for line in log.read_text().splitlines()]
+    assert not [r for r in records if r.get("event") == "frame_skipped"]
+    frames = [r for r in records if "frame_index" in r and "state" in r]
+    states = [(r["frame_index"], r["state"], r["reason"]) for r in frames]
+    assert states[2] == (2, "LOCKED", "no track") and states[3][1] == "ALIGN", states
+    assert [r.getMessage() for r in caplog.records if "colour" in r.getMessage()] == [
+        f"{rec / name}: colour image not found: frame {k} is fused without colour"
+        for k, name in enumerate(_UNUSABLE, 1)
+    ]
+
+
+@pytest.mark.slow
+def test_process_process_report_and_inspect_commit_alike_with_two_colour_images_missing(tmp_path, caplog):
+    """The commands themselves (the fast tests above drive the same readers and loop): one commit."""
+    rec = _unusable_colour(tmp_path, "missing")
+    runs = {
+        "process": ["process", str(rec), "--out", str(tmp_path / "p"), "--no-progress"],
+        "process --report": ["process", str(rec), "--out", str(tmp_path / "r"), "--no-progress", "--report"],
+        "inspect": ["inspect", str(rec), "--out", str(tmp_path / "i")],
+    }
+    decisions, said = {}, {}
+    for name, argv in runs.items():
+        caplog.clear()
+        with caplog.at_level(logging.WARNING):
+            assert main(argv) == 0, name
+        said[name] = [r.getMessage() for r in caplog.records if "colour" in r.getMessage()]
+        decisions[name] = json.loads((Path(argv[argv.index("--out") + 1]) / "decision.json").read_text())
+    assert decisions["process --report"] == decisions["process"] == decisions["inspect"], decisions
+    assert decisions["process"]["frame_index"] == 2 and decisions["process"]["frames_skipped"] == 0
+    missing = [
+        f"{rec / name}: colour image not found: frame {k} is fused without colour"
+        for k, name in enumerate(_UNUSABLE, 1)
+    ]
+    assert said == {"process": [], "process --report": missing, "inspect": missing}, said

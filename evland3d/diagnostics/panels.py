@@ -182,7 +182,7 @@ def draw_rgb(fig, ax, snap: Snapshot, landing: LandingView | None = None) -> Non
     if img is None and landing is not None:
         img, title = landing.color, f"RGB at t={landing.time_s:.1f} s (first tracked frame; none at the commit)"
     if img is None:
-        return _note(ax, "no colour image for this frame in the source", title)
+        return _note(ax, "no usable colour image for this frame in the source", title)
     im = ax.imshow(img)
     ax.set_title(title, fontsize=9)
     _image_axes(ax, img.shape[1], img.shape[0])

@@ -563,6 +563,40 @@ def read_image(path: Path, flags: int, what: str = "image") -> np.ndarray | None
         raise FrameError(f"{path}: cannot decode the {what} ({exc})") from None
 
 
+class UnusableColour:
+    """The one announcer of a colour image that comes with a depth frame but cannot be used: the file
+    ``rgb.txt`` lists missing or undecodable, a bag's colour message that does not decode.
+
+    Colour is for the panels and the tracker, never the map: the depth frame is fused without it, in every
+    command, so ``process``, ``process --report`` and ``inspect`` commit the same site (a missing colour
+    image skipped the whole frame in the commands that read colour). Each is one WARNING naming it, at
+    most ``observers.MAX_SKIP_WARNINGS`` a source (an image read twice said once), then one line that the
+    rest are not announced. A colour image of another size than the depth is no such image: the frame is
+    refused (``pipeline``'s colour check). ``log``: the reader's logger.
+    """
+
+    def __init__(self, source: str, log: logging.Logger) -> None:
+        self.source, self.log = source, log
+        self.count = 0
+        self._said: set[str] = set()
+
+    def unusable(self, index: int, why: str) -> None:
+        """The colour image of frame ``index`` cannot be used, for ``why`` (a message naming the image)."""
+        from evland3d.observers import MAX_SKIP_WARNINGS
+
+        if why in self._said:
+            return
+        self.count += 1
+        if self.count <= MAX_SKIP_WARNINGS:
+            self._said.add(why)
+            self.log.warning("%s: frame %d is fused without colour", why, index)
+        elif self.count == MAX_SKIP_WARNINGS + 1:
+            self.log.warning(
+                "%s: more colour images cannot be used: their frames are fused without colour (not announced)",
+                self.source,
+            )
+
+
 def quantise_depth(depth_m: np.ndarray, depth_scale: float) -> np.ndarray:
     """(H, W) uint16 = round(depth_m * depth_scale); 0 for no return, non-finite or out of range."""
     scaled = np.asarray(depth_m, dtype=np.float64) * depth_scale

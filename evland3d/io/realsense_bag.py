@@ -40,7 +40,7 @@ from evland3d.errors import FrameError, SourceError
 from evland3d.geometry.camera import intrinsics_problem
 from evland3d.geometry.frames import rotation_from_quaternion
 from evland3d.io.base import Reader
-from evland3d.io.common import COLOR_MAX_DT_S, IMU_WINDOW_S
+from evland3d.io.common import COLOR_MAX_DT_S, IMU_WINDOW_S, UnusableColour
 from evland3d.io.ros_messages import image_pixels, to_rgb
 from evland3d.io.rosbag import BagEntry, Ros1Bag, StreamTimes, Sync, associate, one_line
 from evland3d.types import CameraIntrinsics, Frame
@@ -108,6 +108,7 @@ class RealSenseBagReader(Reader):
     def __init__(self, path: str, load_color: bool = True, bag: Ros1Bag | None = None) -> None:
         self.path = str(path)
         self.load_color = load_color
+        self._unusable_color = UnusableColour(str(path), log)
         self._bag: Ros1Bag | None = bag if bag is not None else Ros1Bag(self.path)
         self._topics = self._bag.entries
 
@@ -390,7 +391,8 @@ class RealSenseBagReader(Reader):
         try:
             return to_rgb(self._message(entry))
         except Exception as exc:  # colour is optional: the depth frame stays usable
-            log.warning("%s: frame %d: colour image unusable: %s", self.path, index, one_line(exc))
+            why = f"{self.path}: colour message {j} of {self._color.topic} cannot be decoded ({one_line(exc)})"
+            self._unusable_color.unusable(index, why)
             return None
 
     def _accel_at(self, index: int) -> np.ndarray | None:

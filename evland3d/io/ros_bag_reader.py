@@ -58,7 +58,7 @@ import numpy as np
 from evland3d.errors import FrameError, SourceError
 from evland3d.inputs import counted
 from evland3d.io.base import Reader
-from evland3d.io.common import ASSOCIATION_WINDOW_S, COLOR_MAX_DT_S, IMU_WINDOW_S
+from evland3d.io.common import ASSOCIATION_WINDOW_S, COLOR_MAX_DT_S, IMU_WINDOW_S, UnusableColour
 from evland3d.io.ros_messages import (
     COMPRESSED,
     ODOMETRY,
@@ -110,6 +110,7 @@ class RosBagReader(Reader):
     ) -> None:
         self.path = str(path)
         self.load_color = load_color
+        self._unusable_color = UnusableColour(str(path), log)
         self._bag: RosBag | None = bag if bag is not None else open_bag(self.path)
         try:
             self._setup(depth_topic, info_topic, imu_topic, pose_topic)
@@ -409,7 +410,8 @@ class RosBagReader(Reader):
         try:
             return to_rgb(self._bag.message(self._color_entries[j]))
         except Exception as exc:  # colour is optional: the depth frame stays usable
-            log.warning("%s: frame %d: colour image unusable: %s", self.path, index, one_line(exc))
+            why = f"{self.path}: colour message {j} of {self.topics.color} cannot be decoded ({one_line(exc)})"
+            self._unusable_color.unusable(index, why)
             return None
 
     def describe(self) -> dict:

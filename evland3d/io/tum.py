@@ -14,6 +14,7 @@ from evland3d.inputs import file_problem
 from evland3d.io.base import Reader
 from evland3d.io.common import (
     ASSOCIATION_WINDOW_S,
+    UnusableColour,
     nearest_index,
     nearest_indices,
     present,
@@ -80,10 +81,21 @@ class TumReader(Reader):
         # every timed side file that is there is read, and checked against depth.txt, by one rule whatever
         # the command (process needs no colour; inspect refused a garbage rgb.txt that process ignored)
         self.rgb_stamps = self.rgb_files = None
+        self._unusable_color = UnusableColour(str(root), log)
         self.has_rgb = present(root / "rgb.txt")
         if self.has_rgb:
             self.rgb_stamps, rgb_files = sort_by_time(*read_timestamped_files(root / "rgb.txt"))
             self.rgb_files = rgb_files if load_color else None  # the paths only when read
+            if load_color and _first_all_missing(root, rgb_files):  # rgb/ not copied: one line, not one a frame
+                log.warning(
+                    "%s: the first %d colour images it lists are all missing (e.g. %s not found in %s): images "
+                    "not copied? Colour is not read: every frame is fused without it",
+                    root / "rgb.txt",
+                    min(len(rgb_files), MISSING_FIRST_FRAMES),
+                    rgb_files[0],
+                    root,
+                )
+                self.rgb_files = None
         self.pose_stamps = self.poses = None
         if present(root / "groundtruth.txt"):
             stamps, poses, glitch = read_tum_trajectory(root / "groundtruth.txt", max_pose_speed_mps)
@@ -110,7 +122,7 @@ class TumReader(Reader):
     def _refuse_missing_images(self, listing: Path) -> None:
         """SourceError when the first ``MISSING_FIRST_FRAMES`` listed depth images are all not there."""
         first = self.files[:MISSING_FIRST_FRAMES]
-        if all(file_problem(self.root / f) == "not found" for f in first):
+        if _first_all_missing(self.root, first):
             raise SourceError(
                 f"{listing}: the first {len(first)} depth images it lists are all missing "
                 f"(e.g. {first[0]} not found in {self.root}): images not copied, or depth.txt of another folder?"
@@ -194,10 +206,20 @@ class TumReader(Reader):
         if self.load_color and self.rgb_files is not None:
             j = nearest_index(self.rgb_stamps, t)
             if j is not None:
-                bgr = read_image(self.root / self.rgb_files[j], cv2.IMREAD_COLOR, "colour image")
-                if bgr is not None:
-                    frame.color = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                frame.color = self._read_color(index, self.root / self.rgb_files[j])
         return frame
+
+    def _read_color(self, index: int, path: Path) -> np.ndarray | None:
+        """(H, W, 3) uint8 RGB of the colour image ``path`` listed for frame ``index``; None, announced
+        (``UnusableColour``), when it is missing or cannot be read or decoded: the frame is fused without it."""
+        try:
+            bgr = read_image(path, cv2.IMREAD_COLOR, "colour image")
+            if bgr is None:
+                raise FrameError(f"{path}: colour image cannot be decoded")
+        except FrameError as exc:
+            self._unusable_color.unusable(index, str(exc))
+            return None
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
     def _read_depth(self, path: Path) -> np.ndarray:
         """(H, W) float32 metres from a 16-bit PNG (or float TIFF); 0 = no return."""
@@ -280,6 +302,11 @@ class TumReader(Reader):
             raise FrameError(f"{path}: cannot read the depth image ({exc.strerror or exc})") from None
         if (w, h) != (i.width, i.height):
             raise FrameError(f"{path}: depth image is {w}x{h}, camera model says {i.width}x{i.height}")
+
+
+def _first_all_missing(root: Path, files: np.ndarray) -> bool:
+    """Whether the first ``MISSING_FIRST_FRAMES`` images a list names (all, if fewer) are all not in ``root``."""
+    return len(files) > 0 and all(file_problem(root / f) == "not found" for f in files[:MISSING_FIRST_FRAMES])
 
 
 def _tiff_size(path: Path) -> tuple[int, int] | None:
