@@ -5,6 +5,7 @@ fifth pass (issue 14)", hostile pass h7 2, 3, 17, 18).
   not UTF-8 says so, with its first bad byte and line, or that it is UTF-16;
 - a colour image listed but missing or undecodable is announced (``io.common.UnusableColour``) and its depth
   frame fused without colour, in every command: the commit does not depend on whether colour is read;
+- one cloud of a folder whose poses.txt gives each cloud its line is read with its own line.
 """
 
 from __future__ import annotations
@@ -202,3 +203,46 @@ def test_process_process_report_and_inspect_commit_alike_with_two_colour_images_
         for k, name in enumerate(_UNUSABLE, 1)
     ]
     assert said == {"process": [], "process --report": missing, "inspect": missing}, said
+
+
+# ------------------------------------------------------------------ one cloud of a folder with poses.txt
+
+_PLY = "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+
+
+def _posed_clouds(folder: Path, n: int, poses: int | None = None) -> Path:
+    """``n`` camera-frame clouds 00.ply ... and a poses.txt of ``poses`` lines (``n`` if None), each its own."""
+    folder.mkdir()
+    for k in range(n):
+        (folder / f"{k:02d}.ply").write_text(
+            _PLY + "".join(f"{x} {y} {2 + 0.1 * k}\n" for x, y in ((0, 0), (1, 0), (0, 1)))
+        )
+    lines = [
+        f"{1000 + 0.1 * k:.6f} {0.5 * k} {-0.2 * k} 4 0 0 {0.1 * k:.3f} 1" for k in range(n if poses is None else poses)
+    ]
+    (folder / "poses.txt").write_text("\n".join(lines) + "\n")
+    return folder
+
+
+def test_one_cloud_of_a_posed_folder_takes_its_own_line_of_poses_txt(tmp_path):
+    """`process cam_clouds/003.ply` of a folder with poses.txt: "cam_clouds/poses.txt: 10 poses for 1 cloud files",
+    and no way to read it said (hostile pass h7 17). Its line is the one the folder gives it."""
+    import numpy as np
+
+    folder = _posed_clouds(tmp_path / "c", 5)
+    with open_source(str(folder)) as whole, open_source(str(folder / "03.ply")) as one:
+        assert len(one) == 1
+        alone, in_folder = one.read(0), whole.read(3)
+    assert alone.timestamp == in_folder.timestamp == pytest.approx(1000.3)
+    assert np.array_equal(alone.T_world_cam, in_folder.T_world_cam) and np.array_equal(alone.points, in_folder.points)
+    assert alone.points_frame == "camera"
+
+
+def test_one_cloud_of_a_folder_whose_poses_txt_does_not_fit_says_why(tmp_path, capsys):
+    folder = _posed_clouds(tmp_path / "c", 4, poses=5)
+    assert main(["process", str(folder / "02.ply"), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.endswith(
+        f"{folder / 'poses.txt'}: 5 poses for 4 cloud files (one line a cloud, in the order of their names, so "
+        "02.ply's is not known: give each cloud its line)"
+    ), err

@@ -38,15 +38,7 @@ class CloudReader(Reader):
         p = Path(path)
         self.path = str(p)
         if p.is_dir():
-            try:
-                named = sorted(f for f in p.iterdir() if f.suffix.lower() in CLOUD_SUFFIXES)
-            except OSError as exc:  # a folder that can be searched but not listed
-                raise SourceError(f"{p}: cannot be listed ({exc.strerror or type(exc).__name__})") from None
-            folders = [f for f in named if f.is_dir()]  # a folder named 13.ply is no cloud (nor a pose's owner)
-            if folders:
-                log.warning("%s: %s is a folder, not a cloud: left out", p, ", ".join(f.name for f in folders[:3]))
-            self.files = [f for f in named if not f.is_dir()]
-            folder = p
+            self.files, folder = _clouds_in(p, say_folders=True), p
             if not self.files:
                 raise SourceError(f"{p}: folder holds no .ply or .pcd files")
         elif p.is_file():
@@ -56,22 +48,36 @@ class CloudReader(Reader):
         self.poses = None
         self.pose_glitch = np.zeros(len(self.files), dtype=bool)
         self.stamps = np.arange(len(self.files), dtype=float) / (rate_hz if rate_hz > 0 else 10.0)
+        # the clouds poses.txt gives a line each, in order: the folder's, also when one file of it is the source
+        posed = self.files
         if present(folder / "poses.txt"):
             stamps, poses, glitch = read_tum_trajectory(folder / "poses.txt", max_pose_speed_mps)
-            if len(poses) != len(self.files):
+            k = None  # the source's line when it is one cloud of the folder
+            if not p.is_dir():
+                posed = _clouds_in(folder, say_folders=False)
+                k = next((i for i, f in enumerate(posed) if f.name == p.name), None)
+            if len(poses) != len(posed) or (k is None and not p.is_dir()):
+                alone = (
+                    ""
+                    if p.is_dir()
+                    else f" (one line a cloud, in the order of their names, so {p.name}'s is not known: "
+                    "give each cloud its line)"
+                )
                 raise SourceError(
                     f"{folder / 'poses.txt'}: {counted(len(poses), 'pose')} for "
-                    f"{counted(len(self.files), 'cloud file')}"
+                    f"{counted(len(posed), 'cloud file')}{alone}"
                 )
-            back = [k for k in range(1, len(stamps)) if stamps[k] <= stamps[k - 1]]
+            back = [i for i in range(1, len(stamps)) if stamps[i] <= stamps[i - 1]]
             if back:
                 raise SourceError(
                     f"{folder / 'poses.txt'}: timestamps must increase (pose {back[0] + 1} "
                     f"is not later than pose {back[0]})"
                 )
+            if k is not None:  # one cloud of a posed folder: its own line (one a cloud, in the folder's order)
+                stamps, poses, glitch = stamps[k : k + 1], poses[k : k + 1], glitch[k : k + 1]
             self.poses, self.stamps, self.pose_glitch = poses, stamps, glitch
-        if len(self.files) > 1:
-            _warn_names_out_of_number_order(folder, self.files, self.poses is not None)
+        if len(posed) > 1:
+            _warn_names_out_of_number_order(folder, posed, self.poses is not None)
         self._said_extent = False
         self.intrinsics = None
         if self.poses is not None and present(folder / "camera.json"):
@@ -111,6 +117,20 @@ class CloudReader(Reader):
         if self.poses is not None:
             frame.T_world_cam = self.poses[index]
         return frame
+
+
+def _clouds_in(folder: Path, say_folders: bool) -> list[Path]:
+    """The clouds of ``folder`` (its .ply / .pcd files, any case), sorted by name: the frames of a cloud folder,
+    and the clouds its ``poses.txt`` gives a line each. A folder named like a cloud is left out (one warning
+    when ``say_folders``)."""
+    try:
+        named = sorted(f for f in folder.iterdir() if f.suffix.lower() in CLOUD_SUFFIXES)
+    except OSError as exc:  # a folder that can be searched but not listed
+        raise SourceError(f"{folder}: cannot be listed ({exc.strerror or type(exc).__name__})") from None
+    folders = [f for f in named if f.is_dir()]  # a folder named 13.ply is no cloud (nor a pose's owner)
+    if folders and say_folders:
+        log.warning("%s: %s is a folder, not a cloud: left out", folder, ", ".join(f.name for f in folders[:3]))
+    return [f for f in named if not f.is_dir()]
 
 
 def _number_order_key(name: str) -> tuple:
