@@ -87,11 +87,12 @@ class TumReader(Reader):
             self.rgb_stamps, rgb_files = sort_by_time(*read_timestamped_files(root / "rgb.txt"))
             self.rgb_files = rgb_files if load_color else None  # the paths only when read
             if load_color and _first_all_missing(root, rgb_files):  # rgb/ not copied: one line, not one a frame
+                n = min(len(rgb_files), MISSING_FIRST_FRAMES)
                 log.warning(
-                    "%s: the first %d colour images it lists are all missing (e.g. %s not found in %s): images "
-                    "not copied? Colour is not read: every frame is fused without it",
+                    "%s: %s missing (e.g. %s not found in %s): images not copied? Colour is not read: every frame "
+                    "is fused without it",
                     root / "rgb.txt",
-                    min(len(rgb_files), MISSING_FIRST_FRAMES),
+                    "the one colour image it lists is" if n == 1 else f"the first {n} colour images it lists are all",
                     rgb_files[0],
                     root,
                 )
