@@ -40,15 +40,7 @@ class CloudReader(Reader):
         p = Path(path)
         self.path = str(p)
         if p.is_dir():
-            try:
-                named = sorted(f for f in p.iterdir() if f.suffix.lower() in CLOUD_SUFFIXES)
-            except OSError as exc:  # a folder that can be searched but not listed
-                raise SourceError(f"{p}: cannot be listed ({exc.strerror or type(exc).__name__})") from None
-            folders = [f for f in named if f.is_dir()]  # a folder named 13.ply is no cloud (nor a pose's owner)
-            if folders:
-                log.warning("%s: %s is a folder, not a cloud: left out", p, ", ".join(f.name for f in folders[:3]))
-            self.files = [f for f in named if not f.is_dir()]
-            folder = p
+            self.files, folder = _clouds_in(p, say_folders=True), p
             if not self.files:
                 raise SourceError(f"{p}: folder holds no .ply or .pcd files")
         elif p.is_file():
@@ -58,22 +50,36 @@ class CloudReader(Reader):
         self.poses = None
         self.pose_glitch = np.zeros(len(self.files), dtype=bool)
         self.stamps = np.arange(len(self.files), dtype=float) / (rate_hz if rate_hz > 0 else 10.0)
+        # the clouds poses.txt gives a line each, in order: the folder's, also when one file of it is the source
+        posed = self.files
         if present(folder / "poses.txt"):
             stamps, poses, glitch = read_tum_trajectory(folder / "poses.txt", max_pose_speed_mps)
-            if len(poses) != len(self.files):
+            k = None  # the source's line when it is one cloud of the folder
+            if not p.is_dir():
+                posed = _clouds_in(folder, say_folders=False)
+                k = next((i for i, f in enumerate(posed) if f.name == p.name), None)
+            if len(poses) != len(posed) or (k is None and not p.is_dir()):
+                alone = (
+                    ""
+                    if p.is_dir()
+                    else f" (one line a cloud, in the order of their names, so {p.name}'s is not known: "
+                    "give each cloud its line)"
+                )
                 raise SourceError(
                     f"{folder / 'poses.txt'}: {counted(len(poses), 'pose')} for "
-                    f"{counted(len(self.files), 'cloud file')}"
+                    f"{counted(len(posed), 'cloud file')}{alone}"
                 )
-            back = [k for k in range(1, len(stamps)) if stamps[k] <= stamps[k - 1]]
+            back = [i for i in range(1, len(stamps)) if stamps[i] <= stamps[i - 1]]
             if back:
                 raise SourceError(
                     f"{folder / 'poses.txt'}: timestamps must increase (pose {back[0] + 1} "
                     f"is not later than pose {back[0]})"
                 )
+            if k is not None:  # one cloud of a posed folder: its own line (one a cloud, in the folder's order)
+                stamps, poses, glitch = stamps[k : k + 1], poses[k : k + 1], glitch[k : k + 1]
             self.poses, self.stamps, self.pose_glitch = poses, stamps, glitch
-        if len(self.files) > 1:
-            _warn_names_out_of_number_order(folder, self.files, self.poses is not None)
+        if len(posed) > 1:
+            _warn_names_out_of_number_order(folder, posed, self.poses is not None)
         self._said_extent = False
         self.intrinsics = None
         if self.poses is not None and present(folder / "camera.json"):
@@ -113,6 +119,20 @@ class CloudReader(Reader):
         if self.poses is not None:
             frame.T_world_cam = self.poses[index]
         return frame
+
+
+def _clouds_in(folder: Path, say_folders: bool) -> list[Path]:
+    """The clouds of ``folder`` (its .ply / .pcd files, any case), sorted by name: the frames of a cloud folder,
+    and the clouds its ``poses.txt`` gives a line each. A folder named like a cloud is left out (one warning
+    when ``say_folders``)."""
+    try:
+        named = sorted(f for f in folder.iterdir() if f.suffix.lower() in CLOUD_SUFFIXES)
+    except OSError as exc:  # a folder that can be searched but not listed
+        raise SourceError(f"{folder}: cannot be listed ({exc.strerror or type(exc).__name__})") from None
+    folders = [f for f in named if f.is_dir()]  # a folder named 13.ply is no cloud (nor a pose's owner)
+    if folders and say_folders:
+        log.warning("%s: %s is a folder, not a cloud: left out", folder, ", ".join(f.name for f in folders[:3]))
+    return [f for f in named if not f.is_dir()]
 
 
 def _number_order_key(name: str) -> tuple:
@@ -279,20 +299,47 @@ _PLY_STRUCT = {
 }
 
 
-def _check_ply_header(path: Path, head: bytes, size: int) -> tuple[dict[str, int], _PlyLayout]:
-    if not head.startswith(b"ply"):
-        raise FrameError(f"{path}: not a PLY file (no 'ply' magic)")
-    end = head.find(b"end_header")
-    if end < 0:
+#: the line that ends a PLY header: ``end_header`` as its one word (blanks around it read alike by RPly, which
+#: reads the header word by word), then a newline; a comment that names end_header is no such line
+_PLY_END_LINE = re.compile(rb"\n[ \t]*end_header([ \t\r]*)(\n|$)")
+
+
+class _PlyEnd(typing.NamedTuple):
+    """Where a PLY header ends: the ``end_header`` line's start and newline, and where RPly reads the data from."""
+
+    line: int
+    newline: int
+    rply_data: int
+
+
+def _ply_header_end(path: Path, head: bytes) -> _PlyEnd:
+    """Where the header of the PLY file whose first bytes are ``head`` ends, as RPly reads it.
+
+    The header ends at the first line that is ``end_header`` (\\r\\n too), not at the first
+    ``end_header`` in the text: a comment before it may hold the word ("comment written before
+    end_header" was refused, its counts read from half a header). RPly reads the data from the byte
+    after the word and one delimiter, and one \\n more when the ``ply`` line ends in \\r\\n.
+    """
+    m = _PLY_END_LINE.search(head)
+    if m is None:
         if len(head) >= MAX_HEADER_BYTES:
             raise FrameError(
                 f"{path}: PLY header longer than {MAX_HEADER_BYTES >> 10} KiB "
-                f"(no end_header in its first {MAX_HEADER_BYTES} bytes)"
+                f"(no end_header line in its first {MAX_HEADER_BYTES} bytes)"
             )
-        raise FrameError(f"{path}: not a PLY file (its header has no end_header)")
-    nl = head.find(b"\n", end)
-    if nl < 0:
-        raise FrameError(f"{path}: PLY header is not terminated")
+        raise FrameError(f"{path}: not a PLY file (its header has no end_header line)")
+    if not m.group(2):
+        raise FrameError(f"{path}: PLY header is not terminated (no newline after end_header)")
+    rply = m.start(1) + 1
+    if head[3:5] == b"\r\n" and head[rply : rply + 1] == b"\n":
+        rply += 1
+    return _PlyEnd(m.start() + 1, m.end() - 1, rply)
+
+
+def _check_ply_header(path: Path, head: bytes, size: int) -> tuple[dict[str, int], _PlyLayout]:
+    if not head.startswith(b"ply"):
+        raise FrameError(f"{path}: not a PLY file (no 'ply' magic)")
+    end, nl, rply_data = _ply_header_end(path, head)
     body = size - (nl + 1)
     fmt, elements = None, []  # [name, count, min bytes per row, values per row, properties]
     vertex_properties: list[str] = []  # the scalar properties of the vertex element
@@ -328,6 +375,14 @@ def _check_ply_header(path: Path, head: bytes, size: int) -> tuple[dict[str, int
             raise FrameError(f"{path}: bad PLY header line {raw.strip()!r}")
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise FrameError(f"{path}: PLY format {fmt!r} is not ascii or binary")
+    if fmt != "ascii" and rply_data != nl + 1:  # blanks after end_header, or \r\n after a \n header
+        ply_end = "CRLF" if head[3:5] == b"\r\n" else "LF"
+        raise FrameError(
+            f"{path}: PLY header line {head[end : nl + 1].decode('ascii', 'replace')!r} does not end as its "
+            f"'ply' line does ({ply_end}): Open3D would read the binary data "
+            f"from byte {rply_data}, not {nl + 1} where the header ends (garbage points); write end_header alone "
+            "on its line, ended as the ply line is"
+        )
     # smallest body the header implies: binary rows of fixed size, ascii values of >= 2 bytes ("0 ")
     need = sum(n * (row if fmt != "ascii" else 2 * vals) for _, n, row, vals, _ in elements)
     if fmt == "ascii" and need:
@@ -335,6 +390,7 @@ def _check_ply_header(path: Path, head: bytes, size: int) -> tuple[dict[str, int
     if any(e[0] == "vertex" for e in elements):
         _require_xyz(path, vertex_properties, "PLY vertex element")
     claims = ", ".join(f"{n} {'vertices' if e == 'vertex' else e + ' elements'}" for e, n, *_ in elements)
+    claims = claims or "no elements"
     if need > body:
         raise FrameError(
             f"{path}: PLY header claims {claims}, which need at least {need} bytes, "
