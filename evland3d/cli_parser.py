@@ -8,9 +8,45 @@ import sys
 
 from evland3d.outputs import RECORD_FORMATS
 
+#: the namespace attribute where ``_Once`` keeps the options given in this parse (removed after it)
+_GIVEN = "_evland3d_options_given"
+
+
+class _Once(argparse._StoreAction):
+    """The default action of every option that takes one value: given twice, one line, exit 2.
+
+    argparse keeps the last of two values without a word: ``--config A --config B`` ran with B alone,
+    ``onboard --source A --source B`` flew B. Options meant to be given more than once say so with their
+    own action (``--set``: append, ``-v``: count); a flag (``--dry-run``) given twice means the same as once.
+    ``twice_hint`` is said after the error (``--config``: use --set to override single keys)."""
+
+    def __init__(self, *args, twice_hint: str | None = None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.twice_hint = twice_hint
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        given = namespace.__dict__.setdefault(_GIVEN, set())
+        if self.option_strings and self.dest in given:
+            name = max(self.option_strings, key=len)  # the long name, whatever abbreviation was typed
+            hint = f" ({self.twice_hint})" if self.twice_hint else ""
+            parser.error(f"{name} given twice; give it once{hint}")
+        given.add(self.dest)
+        setattr(namespace, self.dest, values)
+
 
 class _Parser(argparse.ArgumentParser):
-    """argparse that reports bad options as one ``evland3d: error: ...`` line, exit 2."""
+    """argparse that reports bad options as one ``evland3d: error: ...`` line, exit 2, and refuses an
+    option that takes one value given twice (``_Once``, the default action of every such option)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.register("action", None, _Once)  # shared with the argument groups (--lockstep | --speedup)
+        self.register("action", "store", _Once)
+
+    def parse_known_args(self, args=None, namespace=None):
+        namespace, extras = super().parse_known_args(args, namespace)
+        namespace.__dict__.pop(_GIVEN, None)  # a subcommand's own parse hands its namespace up whole
+        return namespace, extras
 
     def error(self, message):  # noqa: D401
         from evland3d.inputs import one_line
@@ -73,7 +109,12 @@ def _at_most(limit: int):
 
 def _add_config_options(parser) -> None:
     """--config FILE and --set KEY=VALUE, the same on every subcommand that runs the pipeline."""
-    parser.add_argument("--config", default=None, help="YAML config file (default: built-in paper values)")
+    parser.add_argument(
+        "--config",
+        default=None,
+        twice_hint="use --set to override single keys",
+        help="YAML config file (default: built-in paper values)",
+    )
     parser.add_argument(
         "--set",
         dest="overrides",

@@ -96,6 +96,66 @@ def test_a_whole_number_takes_the_plain_forms_int_takes():
     assert [parse(t) for t in ("7", " 7", "+7", "07", "1_0")] == [7, 7, 7, 7, 10]
 
 
+# ---- an option given twice (h7 13: argparse kept the last without a word) ----
+
+#: the actions meant to be given more than once, or that mean the same given twice (a flag)
+_REPEATABLE = (
+    argparse._AppendAction,
+    argparse._CountAction,
+    argparse._StoreConstAction,  # store_true / store_false: a flag twice is the flag
+    argparse._HelpAction,
+)
+
+
+def _single_valued_options():
+    """(command, option, a value it takes) for every option of every subcommand that takes one value."""
+    top = build_parser()
+    sub = next(a for a in top._actions if isinstance(a, argparse._SubParsersAction))
+    for command, parser in sub.choices.items():
+        for action in parser._actions:
+            if not action.option_strings or isinstance(action, _REPEATABLE):
+                continue
+            if action.nargs == argparse.REMAINDER:  # ros2 --ros-args: the rest of the line, given once by its nature
+                continue
+            value = str(action.choices[0]) if action.choices else "1"
+            yield command, max(action.option_strings, key=len), value
+
+
+SINGLE_VALUED = list(_single_valued_options())
+
+
+def test_the_walk_finds_the_options_of_the_finding():
+    found = {(c, o) for c, o, _ in SINGLE_VALUED}
+    for pair in [("process", "--config"), ("process", "--out"), ("process", "--max-frames"), ("onboard", "--source")]:
+        assert pair in found
+    assert ("inspect", "--frame") in found and ("sitl", "--speedup") in found  # a mutually exclusive group's too
+    assert not any(o in ("--set", "--verbose", "--dry-run") for _, o, _ in SINGLE_VALUED)
+
+
+@pytest.mark.parametrize("command, option, value", SINGLE_VALUED, ids=lambda v: str(v))
+def test_every_single_valued_option_given_twice_is_one_line_exit_2(command, option, value, capsys):
+    """``--config A --config B`` ran with B alone, ``onboard --source A --source B`` flew B: every option
+    that takes one value is ``cli_parser._Once``, and a second one is refused before anything runs."""
+    assert main([command, option, value, f"{option}={value}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith(f"evland3d: error: {option} given twice; give it once"), err
+
+
+def test_config_given_twice_says_how_to_layer_and_an_abbreviation_is_named_in_full(capsys):
+    assert main(["process", "REC", "--conf", "a.yaml", "--config", "b.yaml"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "evland3d: error: --config given twice; give it once (use --set to override single keys)"
+
+
+def test_repeatable_options_stay_repeatable_and_leave_nothing_in_the_namespace():
+    args = build_parser().parse_args(
+        ["process", "REC", "--set", "belief.tau=0.8", "--set", "belief.alpha=0.2", "-v", "-v", "--report", "--report"]
+    )
+    assert args.overrides == ["belief.tau=0.8", "belief.alpha=0.2"] and args.verbose == 2 and args.report
+    assert not any(name.startswith("_") for name in vars(args))
+
+
 # ---- counts said with their noun ("onboard: 1 frames") ----
 
 

@@ -3202,14 +3202,17 @@ def test_a_sitl_port_that_cannot_serve_names_its_option_and_port(option, tmp_pat
     by which option?), also when --companion-port equals --gcs-port; --gcs-out 127.0.0.1:0 was accepted."""
     udp, tcp = _busy_ports()
     busy_udp, busy_tcp = udp.getsockname()[1], tcp.getsockname()[1]
-    free = ["--companion-port", "0", "--gcs-port", "0", "--camera-port", "0"]
-    argv = {
-        "--companion-port": [*free, "--companion-port", str(busy_udp)],
-        "--gcs-port": [*free, "--gcs-port", str(busy_udp)],
-        "--camera-port": [*free, "--camera-port", str(busy_tcp)],
-        "equal": [*free, "--companion-port", "24990", "--gcs-port", "24990"],
-        "--gcs-out": [*free, "--gcs-out", "127.0.0.1:0"],
-    }[option]
+    ports = {"--companion-port": "0", "--gcs-port": "0", "--camera-port": "0"}  # each given once
+    ports.update(
+        {
+            "--companion-port": {"--companion-port": str(busy_udp)},
+            "--gcs-port": {"--gcs-port": str(busy_udp)},
+            "--camera-port": {"--camera-port": str(busy_tcp)},
+            "equal": {"--companion-port": "24990", "--gcs-port": "24990"},
+            "--gcs-out": {"--gcs-out": "127.0.0.1:0"},
+        }[option]
+    )
+    argv = [text for pair in ports.items() for text in pair]
     expected = {
         "--companion-port": f"--companion-port {busy_udp}: cannot bind on 127.0.0.1 (Address already in use)",
         "--gcs-port": f"--gcs-port {busy_udp}: cannot bind on 127.0.0.1 (Address already in use)",
