@@ -28,7 +28,9 @@
   time; a write that fails (a full disk) is cut back to the last whole line before the
   error is raised. A regular file is locked (``flock``) while it is open, so a second
   writer (two ``onboard`` runs given one ``--log``) is refused instead of interleaving;
-  a FIFO nothing reads is refused instead of blocking the run.
+  a FIFO nothing reads is refused instead of blocking the run. A file opened to be written anew
+  (``mode="w"``, the onboard log) is emptied once locked, and only if it is empty or one of its kind
+  (``Overwritable``: told by its first line); a user's file there is refused in one line.
 - Files are created with the permissions the umask gives (0644 usually), like any other
   file the user writes, not the 0600 of a temporary file.
 - An output path that is, or runs through, a dangling symbolic link is refused
@@ -487,6 +489,43 @@ class FileLock:
             self._fd = None
 
 
+class Overwritable:
+    """What a line file of one kind is, for ``LineFile(mode="w", ours=...)``: ``kind`` names it ("an evland3d
+    onboard log"), ``is_one(first_line)`` tells one by its first line (bytes, without the newline), ``option``
+    is the option that names the file ("--log"). An empty file is always taken: nothing in it is lost."""
+
+    #: how much of a file is read for its first line
+    FIRST_LINE_BYTES = 1 << 20
+
+    def __init__(self, kind: str, is_one, option: str):
+        self.kind = kind
+        self.is_one = is_one
+        self.option = option
+
+
+def _not_ours(path: Path, fd: int, ours: Overwritable) -> str | None:
+    """Why the regular file ``path`` (open as ``fd``, locked) is not to be emptied: it is not empty and its
+    first line is not one of ``ours``; None when it may be."""
+    try:
+        if os.fstat(fd).st_size == 0:
+            return None
+        with open(path, "rb") as f:  # the descriptor is write-only: read the file it locks, by its name
+            if (os.fstat(f.fileno()).st_dev, os.fstat(f.fileno()).st_ino) != (
+                os.fstat(fd).st_dev,
+                os.fstat(fd).st_ino,
+            ):
+                return f"was replaced while it was opened; give another {ours.option}"
+            first = f.readline(Overwritable.FIRST_LINE_BYTES)
+    except OSError as exc:
+        return f"cannot read it to see what it holds ({_why(exc)}); give another {ours.option}"
+    if ours.is_one(first.rstrip(b"\r\n")):
+        return None
+    return (
+        f"not {ours.kind} (its first line is no record of one), and {ours.option} writes the file anew; "
+        f"move it or give another {ours.option}"
+    )
+
+
 class LineFile:
     """Append-only text file (CSV, JSON lines): each line written whole or not at all, fsynced on close.
 
@@ -495,15 +534,24 @@ class LineFile:
     locked for the writer's lifetime (a second ``LineFile`` on it raises ``OutputError``);
     a FIFO with no reader raises ``OutputError`` at once instead of waiting for one.
     ``what``: how the error names the file ("cannot write" + what).
+
+    ``mode="w"`` empties a regular file once it is locked. ``ours`` (with "w"): what a file of this kind
+    is, ``(first_line) -> why not``, None when it is one (``Overwritable``): a regular file that is not
+    empty and not one (a user's notes given as ``--log``) is refused in one line, left as it was, as
+    ``clearable`` leaves what no run of ours wrote.
     """
 
-    def __init__(self, path: str | Path, mode: str = "w", what: str = ""):
+    def __init__(self, path: str | Path, mode: str = "w", what: str = "", ours: Overwritable | None = None):
         self.path = Path(path)
         self._what = f"cannot write{what}"
         self._fd: int | None = None
         fd = _open_locked(self.path, os.O_APPEND if mode == "a" else 0, self._what)
         try:
             if mode == "w" and _is_regular(fd):  # truncated only once it is ours
+                if ours is not None:
+                    why = _not_ours(self.path, fd, ours)
+                    if why is not None:
+                        raise OutputError(f"{self.path}: {why}")
                 os.ftruncate(fd, 0)
             self._can_seek = self._seekable(fd)  # a pipe or a terminal cannot be cut back: lines go as they are
             self._end = os.lseek(fd, 0, os.SEEK_END) if self._can_seek else 0
@@ -662,8 +710,10 @@ class JsonLines(LineFile):
     onboard log unreadable).
     """
 
-    def __init__(self, path: str | Path, mode: str = "w", what: str = "", default=None):
-        super().__init__(path, mode, what)
+    def __init__(
+        self, path: str | Path, mode: str = "w", what: str = "", default=None, ours: Overwritable | None = None
+    ):
+        super().__init__(path, mode, what, ours)
         self._default = default
 
     def _default_finite(self, value):

@@ -820,10 +820,10 @@ def test_a_second_writer_of_one_log_is_refused_and_the_first_goes_on(tmp_path):
     for make in (JsonLinesLog, lambda p: JsonLines(p, mode="a"), lambda p: LineFile(p)):
         path = tmp_path / f"{id(make)}.jsonl"
         first = JsonLinesLog(path)
-        first.write({"n": 1})
+        first.write({"t": 0.0, "n": 1})  # a log's records start with their time
         with pytest.raises(OutputError, match="another evland3d run is writing this file"):
             make(path)
-        first.write({"n": 2})
+        first.write({"t": 0.1, "n": 2})
         first.close()
         assert [json.loads(line)["n"] for line in path.read_text().splitlines()] == [1, 2]
         make(path).close()  # free once the first is closed

@@ -212,3 +212,63 @@ def test_the_reported_live_record_and_log_over_a_process_folder_are_one_line_at_
         assert line.startswith(f"evland3d: error: {argv[-2]} {argv[-1]}: would write over {argv[-1]}, "), line
     assert _listing(cx) == before
     assert not (tmp_path / "cy").exists()
+
+
+# ---- a log holds one run (hostile pass h7 9) ----
+
+
+def _onboard(log: Path, frames: int = 2) -> list:
+    return ["onboard", "--source", str(SAMPLE), "--dry-run", "--log", str(log), "--max-frames", str(frames)]
+
+
+def test_a_second_onboard_run_into_one_log_replaces_the_first(tmp_path, capsys):
+    """`onboard --log l.jsonl` twice: 24 lines, two summaries, frame indices restarting (the log was opened
+    to append). A log holds one run, as frames.jsonl does: emptied once it is locked."""
+    log = tmp_path / "l.jsonl"
+    assert main(_onboard(log, 3)) == 0
+    assert main(_onboard(log, 2)) == 0
+    records = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [r.get("event") for r in records].count("summary") == 1
+    assert records[-1]["event"] == "summary" and records[-1]["frames"] == 2
+    assert [r["frame_index"] for r in records if "frame_index" in r] == [0, 1]
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize(
+    "text",
+    ["my notes\n", "my notes", '{"name": "a JSON file of mine"}\n', "[1, 2]\n", "\n", b"\x89PNG\r\n\x1a\n\0\0"],
+    ids=["notes", "no-newline", "json-object", "json-list", "blank-line", "binary"],
+)
+def test_onboard_never_writes_over_a_file_that_is_no_onboard_log(tmp_path, capsys, text):
+    """`onboard --log notes.txt` appended JSON to the user's notes; now refused in one line, the file as it was."""
+    log = tmp_path / "notes.txt"
+    log.write_bytes(text if isinstance(text, bytes) else text.encode())
+    before = log.read_bytes()
+    assert main(_onboard(log)) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line == (
+        f"evland3d: error: {log}: not an evland3d onboard log (its first line is no record of one), and --log "
+        "writes the file anew; move it or give another --log"
+    )
+    assert log.read_bytes() == before
+
+
+@pytest.mark.parametrize(
+    "first",
+    [
+        '{"t": 0.4, "event": "search_started", "pattern": "spiral"}',
+        '{"t": 0.5, "frame_index": 0, "frame_time": 1000.0}',
+        '{"t": null, "frame_index": 0}',  # a clock that was not finite
+        '{"event": "summary", "state": "SEARCH", "frames": 0}',
+        "",  # an empty file
+    ],
+    ids=["event", "frame", "t-null", "summary-only", "empty"],
+)
+def test_an_earlier_onboard_log_is_taken_and_emptied(tmp_path, first):
+    from evland3d.execution.companion import JsonLinesLog
+
+    log = tmp_path / "onboard.jsonl"
+    log.write_text(first + "\n" + '{"t": 9.0, "event": "summary"}\n' if first else "")
+    with JsonLinesLog(log) as new:
+        new.write({"t": 0.0, "frame_index": 0})
+    assert log.read_text() == '{"t": 0.0, "frame_index": 0}\n'

@@ -72,7 +72,7 @@ from evland3d.geometry.frames import DEFAULT_MOUNT, rotation_world_body, world_y
 from evland3d.io.base import Thinned
 from evland3d.io.freshness import FrameFreshness
 from evland3d.observers import SkipWarnings
-from evland3d.outputs import JsonLines, make_folder
+from evland3d.outputs import JsonLines, Overwritable, make_folder
 from evland3d.pipeline import SitePipeline
 from evland3d.signals import deferred
 from evland3d.types import Frame
@@ -80,13 +80,38 @@ from evland3d.types import Frame
 log = logging.getLogger(__name__)
 
 
+def is_onboard_log_record(line: bytes) -> bool:
+    """Whether ``line`` is a record of an onboard log (``JsonLinesLog``): a JSON object whose first key is
+    ``t`` (every record ``CompanionStep`` writes; a number, or null where a clock was not finite), or the
+    summary record (a log whose run ended before any other record)."""
+    import json
+
+    try:
+        rec = json.loads(line)
+    except ValueError:  # also a UnicodeDecodeError: a binary file
+        return False
+    if not isinstance(rec, dict) or not rec:
+        return False
+    first = next(iter(rec))
+    t = rec.get("t")
+    stamped = first == "t" and (t is None or (isinstance(t, (int, float)) and not isinstance(t, bool)))
+    return stamped or (first == "event" and rec.get("event") == "summary")
+
+
+#: what an onboard log is, for ``outputs.LineFile``: a file given as ``--log`` that is none is never emptied
+ONBOARD_LOG = Overwritable("an evland3d onboard log", is_onboard_log_record, "--log")
+
+
 class JsonLinesLog(JsonLines):
-    """Append-only JSON-lines log, each line written whole (crash-safe), locked against a second writer
-    (``outputs.LineFile``). A failed write raises OutputError; closing never does (already reported)."""
+    """The onboard log of one run: JSON lines, each written whole (crash-safe), locked against a second
+    writer (``outputs.LineFile``). An earlier log at ``path`` is emptied once locked (a log holds one run,
+    as ``frames.jsonl`` does: two runs appended into one mixed two flights' records); a file that is no
+    onboard log (``ONBOARD_LOG``: the user's notes given as ``--log``) is refused in one line, untouched.
+    A failed write raises OutputError; closing never does (already reported)."""
 
     def __init__(self, path: str | Path):
         make_folder(Path(path).parent, "cannot write the onboard log")
-        super().__init__(path, mode="a", what=" the onboard log", default=_jsonable)
+        super().__init__(path, mode="w", what=" the onboard log", default=_jsonable, ours=ONBOARD_LOG)
 
     def close(self) -> None:
         try:
