@@ -870,6 +870,31 @@ class RunFolder:
             pass
 
 
+def standard_stream_file(path: str | os.PathLike) -> str | None:
+    """The stream ("stdout" or "stderr") when ``path`` is the regular file the process's fd 1 or fd 2 writes to
+    (``--log /dev/stdout > so.txt``, ``--log so.txt > so.txt``: the same st_dev and st_ino), else None.
+
+    Only a regular file: its writers each keep an offset, so the log's lines and the printed ones
+    overwrite each other (the first record was lost, two lines cut). A pipe or a terminal has no offset:
+    ``--log /dev/stdout | jq`` gets every line whole."""
+    import stat
+
+    try:
+        st = os.stat(path)
+    except (OSError, ValueError):
+        return None
+    if not stat.S_ISREG(st.st_mode):
+        return None
+    for fd, name in ((1, "stdout"), (2, "stderr")):
+        try:
+            stream = os.fstat(fd)
+        except OSError:  # closed
+            continue
+        if (stream.st_dev, stream.st_ino) == (st.st_dev, st.st_ino):
+            return name
+    return None
+
+
 def _real(path: str | os.PathLike) -> str:
     return os.path.realpath(os.fspath(path))
 
@@ -934,7 +959,8 @@ def refuse_outputs_over_inputs(
     is a source folder or lies inside one (``--out REC/depth``: inputs are never modified), or one of whose result
     names is (or holds) an input; two outputs that are one file or folder, or an output at (or inside)
     a result name of an output folder (``--live-record OUT/frames.jsonl``), or inside an output file
-    (``--record-format mcap --record B --out B/o``: a ROS bag's folder is its writer's); an output at (or
+    (``--record-format mcap --record B --out B/o``: a ROS bag's folder is its writer's), or an output file
+    that is the regular file the run's stdout or stderr goes to (``standard_stream_file``); an output at (or
     inside) a result name of another evland3d run folder (``in_a_run_folder``: ``--live-record cx/decision.json``,
     ``--log cx/frames.jsonl``, ``--out cx/panels``), which would replace or append to that run's results.
     A path not given (None or "") is skipped.
@@ -977,6 +1003,13 @@ def refuse_outputs_over_inputs(
         for other, other_path in outs_files[:i]:
             if _same_file(path, other_path):
                 raise OutputError(f"{option} {path}: is also the {other} file; give two different files")
+        stream = standard_stream_file(path)  # the run's own stdout or stderr is an output too
+        if stream is not None:
+            raise OutputError(
+                f"{option} {path}: is the file this run's {stream} goes to, and two writers of one file (each at its "
+                "own offset) write over each other's lines; give another path"
+                + (" (or pipe stdout: | cat > FILE)" if stream == "stdout" else "")
+            )
     outputs = [*outs_files, *((o, f) for o, f, _, _ in outs_folders)]
     for option, path in outputs:
         for other, other_path in outs_files:  # a file (or a ROS bag) is one output its writer owns whole

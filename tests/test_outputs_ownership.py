@@ -11,8 +11,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -272,3 +276,69 @@ def test_an_earlier_onboard_log_is_taken_and_emptied(tmp_path, first):
     with JsonLinesLog(log) as new:
         new.write({"t": 0.0, "frame_index": 0})
     assert log.read_text() == '{"t": 0.0, "frame_index": 0}\n'
+
+
+# ---- an output that is the run's own stdout or stderr (hostile pass h7 10) ----
+
+
+@contextlib.contextmanager
+def _fd_onto(fd: int, target: Path | int):
+    """fd ``fd`` of this process pointed at the file ``target`` (or the descriptor ``target``) meanwhile."""
+    saved = os.dup(fd)
+    new = os.open(target, os.O_WRONLY | os.O_CREAT) if isinstance(target, Path) else target
+    try:
+        os.dup2(new, fd)
+        yield
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
+        if isinstance(target, Path):
+            os.close(new)
+
+
+@pytest.mark.parametrize("fd, stream", [(1, "stdout"), (2, "stderr")])
+@pytest.mark.parametrize(("command", "option"), list(_output_file_options()))
+def test_no_output_file_is_the_regular_file_the_runs_stdout_or_stderr_goes_to(tmp_path, command, option, fd, stream):
+    """Every output-file option, as /dev/stdout (/dev/stderr) of a run whose stream goes to a file, and as
+    that file by its name: refused before anything is written; a pipe (`--log /dev/stdout | jq`) is not."""
+    from evland3d.cli import _refuse_outputs_over_inputs
+
+    so = tmp_path / "so.txt"
+    parser = build_parser()
+    with _fd_onto(fd, so):
+        for path in (f"/dev/{stream}", str(so)):
+            args = parser.parse_args(_argv(command, option, Path(path), tmp_path))
+            with pytest.raises(OutputError) as exc:
+                _refuse_outputs_over_inputs(args)
+            assert str(exc.value).startswith(
+                f"{option} {path}: is the file this run's {stream} goes to, and two writers of one file"
+            ), exc.value
+    read, write = os.pipe()
+    try:
+        with _fd_onto(fd, write):
+            _refuse_outputs_over_inputs(parser.parse_args(_argv(command, option, Path(f"/dev/{stream}"), tmp_path)))
+    finally:
+        os.close(read)
+        os.close(write)
+    assert so.read_bytes() == b""
+
+
+def test_onboard_log_to_dev_stdout_redirected_to_a_file_is_one_line_in_a_real_process(tmp_path):
+    """The repro: `onboard --log /dev/stdout > so.txt` left the summary line over the log's first record."""
+    so = tmp_path / "so.txt"
+    with open(so, "wb") as out:
+        run = subprocess.run(
+            [sys.executable, "-m", "evland3d", *_onboard(Path("/dev/stdout"))],
+            stdout=out,
+            stderr=subprocess.PIPE,
+            cwd=tmp_path,
+            env={**os.environ, "PYTHONPATH": str(ROOT)},
+            timeout=120,
+        )
+    assert run.returncode == 2
+    line = _one_line(run.stderr.decode())
+    assert line == (
+        "evland3d: error: --log /dev/stdout: is the file this run's stdout goes to, and two writers of one file "
+        "(each at its own offset) write over each other's lines; give another path (or pipe stdout: | cat > FILE)"
+    )
+    assert so.read_bytes() == b""
