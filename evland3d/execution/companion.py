@@ -84,11 +84,11 @@ def is_onboard_log_record(line: bytes) -> bool:
     """Whether ``line`` is a record of an onboard log (``JsonLinesLog``): a JSON object whose first key is
     ``t`` (every record ``CompanionStep`` writes; a number, or null where a clock was not finite), or the
     summary record (a log whose run ended before any other record)."""
-    import json
+    from evland3d.inputs import loads_json
 
     try:
-        rec = json.loads(line)
-    except ValueError:  # also a UnicodeDecodeError: a binary file
+        rec = loads_json(line, max_depth=100)
+    except (ValueError, RecursionError):  # also a UnicodeDecodeError (a binary file), a key given twice, too deep
         return False
     if not isinstance(rec, dict) or not rec:
         return False
