@@ -177,6 +177,17 @@ RUN_KINDS: tuple[tuple[tuple[str, ...], str], ...] = (
 #: a recording of another format than the TUM folder ``simulate --record`` writes: a ROS 2 bag's folder
 #: (``metadata.yaml``, its storage files), a ROS bag or MCAP file
 BAG_SUFFIXES = (".db3", ".mcap", ".bag")
+#: a recording of point clouds (``io.cloud``: a folder of them, one frame each, in any letter case)
+CLOUD_SUFFIXES = (".ply", ".pcd")
+#: the files of a cloud folder besides its clouds: camera-frame clouds' poses, the camera model
+CLOUD_SIDE_NAMES = ("poses.txt", "camera.json")
+
+
+def cloud_files(entries: Sequence[str]) -> list[str]:
+    """The names among a folder's ``entries`` that make it a recording of point clouds (what ``process``
+    reads: ``io.registry``), with its ``CLOUD_SIDE_NAMES`` when it has any cloud; [] when it has none."""
+    clouds = [n for n in entries if Path(n).suffix.lower() in CLOUD_SUFFIXES]
+    return clouds + [n for n in CLOUD_SIDE_NAMES if n in entries] if clouds else []
 
 
 def another_kind(folder: str | Path, names: Sequence[str], option: str) -> str | None:
@@ -184,7 +195,9 @@ def another_kind(folder: str | Path, names: Sequence[str], option: str) -> str |
     recording, which a run of this kind would neither clear nor replace (they would stay beside its own):
     another kind's result names (``RUN_KINDS``; ``decision.json`` in a ``--record`` folder, ``depth.txt`` in
     an ``--out`` folder), or a recording of another format (a ROS 2 bag's ``metadata.yaml``, ``*.db3``;
-    ``*.mcap`` / ``*.bag`` in a folder no evland3d run made: one a run made may hold its ``--live-record``).
+    ``*.mcap`` / ``*.bag`` in a folder no evland3d run made: one a run made may hold its ``--live-record``;
+    point clouds, ``*.ply`` / ``*.pcd``: ``cloud_files``, a folder ``process`` reads as a recording, also
+    the folder of a ``process FOLDER/000.ply`` source).
     A folder no evland3d run made holding one of ``names`` is the user's (``users_results``).
     One line naming the folder, what it holds and the option; None when the folder is free or absent."""
     opt = option.rsplit(" ", 1)[-1]
@@ -202,6 +215,11 @@ def another_kind(folder: str | Path, names: Sequence[str], option: str) -> str |
     if bag:
         what = "a ROS 2 bag" if "metadata.yaml" in bag or any(n.endswith(".db3") for n in bag) else "a ROS bag"
         return f"{option} {folder}: holds {what} ({', '.join(bag[:3])}); give another {opt}"
+    clouds = cloud_files(entries)  # what process would read from it: a recording, whoever made it
+    if clouds:
+        shown = ", ".join(clouds[:3]) + (", ..." if len(clouds) > 3 else "")
+        never = "" if recording else "; results never go into a recording"
+        return f"{option} {folder}: holds a recording of point clouds ({shown}){never}; give another {opt}"
     users = users_results(folder, names, opt)  # the user's files under our names: said as such
     if users is not None:
         return users

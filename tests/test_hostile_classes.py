@@ -4459,9 +4459,10 @@ def test_a_recording_being_written_is_refused_to_every_reader(tmp_path, kind):
         rec = tmp_path / "bag"
         rec.mkdir()
         (rec / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
-    writer = (  # a ROS 2 bag's folder is rosbags' (simulate --record-format mcap): only locked, no RunFolder
+    writer = (  # a ROS 2 bag's folder is rosbags' (simulate --record-format mcap), a cloud folder
+        # (sim.recording.record_sequence, fmt "ply") no --record's: only locked, no RunFolder
         closing(lock_written_folder(rec))
-        if kind == "ros2-bag"
+        if kind in ("ros2-bag", "clouds")
         else RunFolder(rec, clear=False, names=RECORDING_NAMES, option="--record")
     )
     with (

@@ -32,7 +32,21 @@ WRITERS = {
     "evaluation": (EVALUATION_NAMES, "--out"),
     "sitl": (SITL_NAMES, "--out"),
 }
-KINDS = [*WRITERS, "ros2 bag"]
+KINDS = [*WRITERS, "ros2 bag", "world clouds", "camera clouds"]
+
+#: a PLY of three points, as a user's cloud folder holds (hostile pass h7 7)
+_PLY = "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+_PLY += "0 0 0\n1 0 0\n0 1 0\n"
+
+
+def _clouds(path: Path, posed: bool) -> Path:
+    """A folder of point clouds no evland3d run made: world-frame, or camera-frame with poses.txt."""
+    path.mkdir()
+    for name in ("000.ply", "001.ply", "002.PCD" if posed else "002.ply"):
+        (path / name).write_text(_PLY)
+    if posed:
+        (path / "poses.txt").write_text("".join(f"{1000 + i / 10:.6f} 0 0 4 1 0 0 0\n" for i in range(3)))
+    return path
 
 
 def _folder_of(kind: str, path: Path) -> Path:
@@ -41,6 +55,8 @@ def _folder_of(kind: str, path: Path) -> Path:
         (path / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
         (path / "b_0.mcap").write_bytes(b"\x89MCAP0\r\n")
         return path
+    if kind.endswith("clouds"):
+        return _clouds(path, posed=kind == "camera clouds")
     names, option = WRITERS[kind]
     with RunFolder(path, names=names, option=option):
         pass
@@ -83,6 +99,9 @@ def test_a_folder_of_another_kind_is_refused_and_the_same_kind_is_cleared(tmp_pa
             assert "not written by evland3d" not in line
         elif kind == "recording":
             assert "holds a recording (" in line, line
+        elif kind.endswith("clouds"):
+            assert "holds a recording of point clouds (000.ply, 001.ply, " in line, line
+            assert ("results never go into a recording" in line) == (writer != "recording"), line
     assert _listing(folder) == before  # nothing touched
 
 
@@ -99,3 +118,27 @@ def test_a_live_record_inside_the_run_folder_does_not_block_its_reuse(tmp_path):
     folder = _folder_of("results", tmp_path / "o")
     (folder / "live.mcap").write_bytes(b"\x89MCAP0\r\n")
     refuse_outputs_over_inputs([], folders=[("--out", str(folder), RESULT_NAMES, False)])
+
+
+def test_the_reported_outputs_into_a_cloud_folder_are_one_line_at_the_cli(tmp_path, capsys, monkeypatch):
+    """The repros (hostile pass h7 7): `process base --out wc3` wrote its results among the clouds,
+    `simulate --record wc4` made the cloud folder a TUM recording (read as such from then on), and
+    `process wc2/000.ply --out wc2` put the results in the folder of the source file."""
+    from evland3d.cli import main
+
+    sample = Path(__file__).resolve().parent.parent / "sample_clouds" / "floor_boxes_tum"
+    monkeypatch.chdir(tmp_path)
+    for argv, folder, option in (
+        (["process", str(sample), "--out", "wc3", "--no-progress"], "wc3", "--out"),
+        (["simulate", "--record", "wc4", "--out", "s", "--set", "sim.duration_limit_s=0.5"], "wc4", "--record"),
+        (["process", "wc2/000.ply", "--out", "wc2", "--no-progress"], "wc2", "--out"),
+        (["inspect", "cc/001.ply", "--out", "cc"], "cc", "--out"),
+    ):
+        _clouds(tmp_path / folder, posed=folder == "cc")
+        before = _listing(tmp_path / folder)
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"evland3d: error: {option} {folder}: holds a recording of point clouds (000.ply, "), err
+        assert "\n" not in err and err.endswith(f"give another {option}"), err
+        assert _listing(tmp_path / folder) == before
+    assert not (tmp_path / "s").exists()

@@ -23,11 +23,11 @@ from evland3d.io.common import (
     read_camera_json,
     read_tum_trajectory,
 )
+from evland3d.outputs import CLOUD_SUFFIXES
 from evland3d.types import Frame
 
 log = logging.getLogger(__name__)
 
-CLOUD_SUFFIXES = (".ply", ".pcd")
 T = typing.TypeVar("T")
 
 

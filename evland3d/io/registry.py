@@ -134,7 +134,7 @@ def _refuse_a_folder_that_is_no_recording(p: Path) -> None:
     """A folder with no cloud file, no depth.txt and no metadata.yaml: a SourceError saying what it
     looks like and lacks (a TUM folder without its index, a ROS 2 bag without its metadata), not only
     "no .ply or .pcd files"."""
-    from evland3d.io.cloud import CLOUD_SUFFIXES
+    from evland3d.outputs import CLOUD_SUFFIXES
 
     try:
         names = {f.name.lower(): f for f in p.iterdir()}
