@@ -38,7 +38,8 @@
   would create a file or folder wherever the link points, and ``mkdir`` only said "File exists".
 
 - An output at or inside a result name of another run folder (``--live-record cx/decision.json``,
-  ``--log cx/frames.jsonl``) is refused (``in_a_run_folder``, through ``refuse_outputs_over_inputs``).
+  ``--log cx/frames.jsonl``) is refused (``in_a_run_folder``, through ``refuse_outputs_over_inputs``), and
+  so is one at a file of a recording evland3d did not make (``in_a_recording``: ``--log other/depth.txt``).
 - ``standard_streams()`` (the command line's entry point): fd 0-2 closed or full is no fault of the run.
 
 Every ``OSError`` becomes one ``OutputError`` line naming the file and the cause
@@ -245,6 +246,41 @@ def in_a_run_folder(path: str | os.PathLike) -> tuple[Path, str] | None:
                 name = p.relative_to(folder).parts[0]
                 if name in RUN_FOLDER_NAMES:
                     return folder, name
+    return None
+
+
+def a_recordings_file(folder: Path, name: str) -> str | None:
+    """What recording ``folder`` is ("a TUM recording", "a ROS 2 bag", "a recording of point clouds") when
+    ``name`` in it is one of that recording's files (anything already in a bag's folder), or a file a reader
+    of it would read (``accelerometer.txt`` beside ``depth.txt``, another ``.ply`` in a cloud folder), else None.
+
+    Whoever made the folder: a TUM, SUN or NYU download holds no ``LOCK_NAME``. A file of another name in the
+    folder (``rec/notes.txt``) is none."""
+    try:
+        if name in RECORDING_NAMES and os.path.lexists(folder / "depth.txt"):
+            return "a TUM recording"
+        if os.path.lexists(folder / "metadata.yaml") and os.path.lexists(folder / name):  # its storage files
+            return "a ROS 2 bag"
+        if (Path(name).suffix.lower() in CLOUD_SUFFIXES or name in CLOUD_SIDE_NAMES) and cloud_files(
+            os.listdir(folder)
+        ):
+            return "a recording of point clouds"
+    except (OSError, ValueError):
+        pass
+    return None
+
+
+def in_a_recording(path: str | os.PathLike) -> tuple[Path, str, str] | None:
+    """(recording folder, name, what it is) when ``path`` is, or lies inside, a file of a recording
+    (``a_recordings_file``) that contains it; else None. Links are followed as by ``in_a_run_folder``:
+    ``other/groundtruth.txt``, ``other/depth/x.png``, ``bag/metadata.yaml``, ``clouds/003.ply`` are a
+    recording's; ``other/notes.txt`` and ``other`` itself are not."""
+    for p in dict.fromkeys((Path(os.path.abspath(path)), Path(_real(path)))):
+        for folder in p.parents:
+            name = p.relative_to(folder).parts[0]
+            what = a_recordings_file(folder, name)
+            if what is not None:
+                return folder, name, what
     return None
 
 
@@ -980,7 +1016,9 @@ def refuse_outputs_over_inputs(
     (``--record-format mcap --record B --out B/o``: a ROS bag's folder is its writer's), or an output file
     that is the regular file the run's stdout or stderr goes to (``standard_stream_file``); an output at (or
     inside) a result name of another evland3d run folder (``in_a_run_folder``: ``--live-record cx/decision.json``,
-    ``--log cx/frames.jsonl``, ``--out cx/panels``), which would replace or append to that run's results.
+    ``--log cx/frames.jsonl``, ``--out cx/panels``), which would replace or append to that run's results; an
+    output at (or inside) a file of a recording that is not the source (``in_a_recording``: a TUM folder's
+    ``groundtruth.txt``, a bag's folder, a cloud folder's clouds), whoever made it.
     A path not given (None or "") is skipped.
     """
     # a file or a folder (a device such as /dev/null is no content an output could overwrite)
@@ -1061,3 +1099,16 @@ def refuse_outputs_over_inputs(
                 f"{option} {path}: would write over {folder / name}, a result of the evland3d run folder {folder} "
                 "(an earlier run's); give another path"
             )
+    # outputs into a recording no run of ours made (``--live-record other/groundtruth.txt``, ``--log other/depth.txt``)
+    for option, path in [*outs_files, *((o, f) for o, f, _, _ in outs_folders)]:
+        found_in = in_a_recording(path)
+        if found_in is not None:
+            folder, name, what = found_in
+            if not os.path.isabs(path) and not os.path.relpath(folder).startswith(".."):
+                folder = Path(os.path.relpath(folder))  # as the user gave it
+            shown = name + ("/" if os.path.isdir(folder / name) else "")
+            if os.path.lexists(folder / name):
+                why = f"would write over a file of the recording {folder} ({shown}, of {what})"
+            else:
+                why = f"would add a file to the recording {folder} ({shown}, which a reader of {what} reads with it)"
+            raise OutputError(f"{option} {path}: {why}; give another path")

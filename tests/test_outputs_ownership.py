@@ -342,3 +342,73 @@ def test_onboard_log_to_dev_stdout_redirected_to_a_file_is_one_line_in_a_real_pr
         "(each at its own offset) write over each other's lines; give another path (or pipe stdout: | cat > FILE)"
     )
     assert so.read_bytes() == b""
+
+
+# ---- an output file into a recording no run of ours made (hostile pass h7 8) ----
+
+
+def _a_recording_of(kind: str, path: Path) -> tuple[Path, list[str], list[str]]:
+    """(folder, its files an output must not be, names there an output may take) for a recording of ``kind``
+    that evland3d did not make."""
+    if kind == "tum":
+        rec = _users_recording(path)
+        return rec, ["groundtruth.txt", "depth.txt", "accelerometer.txt", "rgb/x.png", "depth/x.png"], ["notes.txt"]
+    path.mkdir()
+    if kind == "ros2 bag":
+        (path / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+        (path / "b_0.mcap").write_bytes(b"\x89MCAP0\r\n")
+        return path, ["metadata.yaml", "b_0.mcap"], ["notes.txt"]
+    ply = "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+    for name in ("000.ply", "001.pcd"):
+        (path / name).write_text(ply + "0 0 0\n")
+    (path / "poses.txt").write_text("1000.0 0 0 4 1 0 0 0\n1000.1 0 0 4 1 0 0 0\n")
+    return path, ["000.ply", "001.pcd", "002.PLY", "poses.txt", "camera.json"], ["notes.txt"]
+
+
+@pytest.mark.parametrize("kind", ["tum", "ros2 bag", "clouds"])
+@pytest.mark.parametrize(("command", "option"), list(_output_file_options()))
+def test_no_output_file_is_written_into_a_recording_evland3d_did_not_make(tmp_path, command, option, kind):
+    """`--live-record other/groundtruth.txt` made a downloaded recording's poses an MCAP, `--log other/depth.txt`
+    appended JSON to its index: a recording without .evland3d.lock had no protection. Every output-file option,
+    at each file of a recording of each kind (and a file a reader of it would read): refused, nothing touched."""
+    from evland3d.cli import _refuse_outputs_over_inputs
+
+    rec, files, free = _a_recording_of(kind, tmp_path / "other")
+    before = _listing(rec)
+    parser = build_parser()
+    for name in files:
+        target = rec / name
+        args = parser.parse_args(_argv(command, option, target, tmp_path))
+        with pytest.raises(OutputError) as exc:
+            _refuse_outputs_over_inputs(args)
+        first = name.split("/")[0]
+        shown = first + ("/" if (rec / first).is_dir() else "")
+        if os.path.lexists(rec / first):
+            assert str(exc.value).startswith(
+                f"{option} {target}: would write over a file of the recording {rec} ({shown}, of a"
+            ), exc.value
+        else:
+            assert str(exc.value).startswith(f"{option} {target}: would add a file to the recording {rec} ("), exc.value
+        assert str(exc.value).endswith("; give another path")
+    for name in free:  # another file in the folder is the user's choice, as in a run folder
+        _refuse_outputs_over_inputs(parser.parse_args(_argv(command, option, rec / name, tmp_path)))
+    assert _listing(rec) == before
+
+
+def test_the_reported_outputs_into_a_users_recording_are_one_line_at_the_cli(tmp_path, capsys, monkeypatch):
+    """The repros: `process base --out ol14 --live-record other2/groundtruth.txt`, `onboard --log other2/depth.txt`."""
+    monkeypatch.chdir(tmp_path)
+    other = _users_recording(tmp_path / "other2")
+    before = _listing(other)
+    for argv in (
+        ["process", str(SAMPLE), "--out", "ol14", "--no-progress", "--live-record", "other2/groundtruth.txt"],
+        ["onboard", "--source", str(SAMPLE), "--dry-run", "--log", "other2/depth.txt"],
+    ):
+        assert main(argv) == 2
+        name = argv[-1].split("/")[1]
+        assert _one_line(capsys.readouterr().err) == (
+            f"evland3d: error: {argv[-2]} {argv[-1]}: would write over a file of the recording other2 ({name}, "
+            "of a TUM recording); give another path"
+        )
+    assert _listing(other) == before
+    assert not (tmp_path / "ol14").exists()
