@@ -530,12 +530,19 @@ class FileLock:
 
     The Foxglove SDK opens ``--live-record`` itself: taking this lock first refuses a second run's
     recording into the same file. The file is created if missing, never truncated here. ``close``
-    releases it.
+    releases it. ``ours`` (``Overwritable``): the library will write the file anew, so a regular file that is
+    not empty and not of that kind (the user's notes given as ``--live-record``) is refused in one line,
+    untouched, as ``LineFile`` refuses it.
     """
 
-    def __init__(self, path: str | Path, what: str = ""):
+    def __init__(self, path: str | Path, what: str = "", ours: Overwritable | None = None):
         self.path = Path(path)
         self._fd: int | None = _open_locked(self.path, 0, f"cannot write{what}")
+        if ours is not None and _is_regular(self._fd):
+            why = _not_ours(self.path, self._fd, ours)
+            if why is not None:
+                self.close()
+                raise OutputError(f"{self.path}: {why}")
 
     def close(self) -> None:
         if self._fd is not None:
@@ -546,15 +553,17 @@ class FileLock:
 class Overwritable:
     """What a line file of one kind is, for ``LineFile(mode="w", ours=...)``: ``kind`` names it ("an evland3d
     onboard log"), ``is_one(first_line)`` tells one by its first line (bytes, without the newline), ``option``
-    is the option that names the file ("--log"). An empty file is always taken: nothing in it is lost."""
+    is the option that names the file ("--log"), ``told`` how one is told ("its first line is no record of
+    one", for the error line). An empty file is always taken: nothing in it is lost."""
 
     #: how much of a file is read for its first line
     FIRST_LINE_BYTES = 1 << 20
 
-    def __init__(self, kind: str, is_one, option: str):
+    def __init__(self, kind: str, is_one, option: str, told: str = "its first line is no record of one"):
         self.kind = kind
         self.is_one = is_one
         self.option = option
+        self.told = told
 
 
 def _not_ours(path: Path, fd: int, ours: Overwritable) -> str | None:
@@ -575,8 +584,7 @@ def _not_ours(path: Path, fd: int, ours: Overwritable) -> str | None:
     if ours.is_one(first.rstrip(b"\r\n")):
         return None
     return (
-        f"not {ours.kind} (its first line is no record of one), and {ours.option} writes the file anew; "
-        f"move it or give another {ours.option}"
+        f"not {ours.kind} ({ours.told}), and {ours.option} writes the file anew; move it or give another {ours.option}"
     )
 
 

@@ -412,3 +412,23 @@ def test_the_reported_outputs_into_a_users_recording_are_one_line_at_the_cli(tmp
         )
     assert _listing(other) == before
     assert not (tmp_path / "ol14").exists()
+
+
+def test_a_live_recording_never_writes_over_a_file_that_is_no_mcap(tmp_path, capsys):
+    """`--live-record notes.txt` replaced the user's notes with an MCAP without a word (the SDK opens with
+    allow_overwrite): the live recording is told by its first bytes, as the onboard log by its first line."""
+    pytest.importorskip("foxglove")
+    notes = tmp_path / "notes.txt"
+    notes.write_text("my notes\n")
+    argv = ["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress", "--max-frames", "1"]
+    assert main([*argv, "--live-record", str(notes)]) == 2
+    assert _one_line(capsys.readouterr().err) == (
+        f"evland3d: error: {notes}: not an MCAP file (it does not start as one does), and --live-record writes "
+        "the file anew; move it or give another --live-record"
+    )
+    assert notes.read_text() == "my notes\n" and not (tmp_path / "o").exists()
+    view = tmp_path / "view.mcap"
+    for _ in range(2):  # an earlier live recording is written anew
+        assert main([*argv, "--live-record", str(view)]) == 0
+        assert view.read_bytes().startswith(b"\x89MCAP0\r\n")
+    capsys.readouterr()

@@ -45,7 +45,7 @@ import numpy as np
 
 from evland3d.errors import ConfigError, OutputError
 from evland3d.live.messages import ChannelEncoders, open_channels
-from evland3d.outputs import FileLock, make_folder, refuse_dangling_link
+from evland3d.outputs import FileLock, Overwritable, make_folder, refuse_dangling_link
 
 log = logging.getLogger(__name__)
 
@@ -106,6 +106,11 @@ MCAP_CHUNK_BYTES = 1 << 20
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 #: what a cut live recording is renamed to (``recording_failed``): never taken for a whole one
 PARTIAL_SUFFIX = ".partial"
+#: what a live recording is, for ``outputs.FileLock``: a file given as ``--live-record`` that is no MCAP (the
+#: user's notes) is never written over; an earlier recording (an MCAP, also one cut short) is
+LIVE_RECORDING = Overwritable(
+    "an MCAP file", lambda first: first.startswith(MCAP_MAGIC[:6]), "--live-record", "it does not start as one does"
+)
 
 
 def write_failure_cause(path: Path, exc: BaseException) -> str:
@@ -188,7 +193,7 @@ class LiveView:
             refuse_dangling_link(record)
             make_folder(Path(record).parent, "cannot write the live recording")
             # locked before the SDK opens (and truncates) it: a second run's recording is refused
-            self._record_lock = FileLock(record, " the live recording")
+            self._record_lock = FileLock(record, " the live recording", ours=LIVE_RECORDING)
             try:
                 self._writer = fg.open_mcap(str(record), allow_overwrite=True, context=self._ctx)
             except OSError as exc:
