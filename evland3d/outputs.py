@@ -28,7 +28,9 @@
   time; a write that fails (a full disk) is cut back to the last whole line before the
   error is raised. A regular file is locked (``flock``) while it is open, so a second
   writer (two ``onboard`` runs given one ``--log``) is refused instead of interleaving;
-  a FIFO nothing reads is refused instead of blocking the run.
+  a FIFO nothing reads is refused instead of blocking the run. A file opened to be written anew
+  (``mode="w"``, the onboard log) is emptied once locked, and only if it is empty or one of its kind
+  (``Overwritable``: told by its first line); a user's file there is refused in one line.
 - Files are created with the permissions the umask gives (0644 usually), like any other
   file the user writes, not the 0600 of a temporary file.
 - An output path that is, or runs through, a dangling symbolic link is refused
@@ -36,7 +38,8 @@
   would create a file or folder wherever the link points, and ``mkdir`` only said "File exists".
 
 - An output at or inside a result name of another run folder (``--live-record cx/decision.json``,
-  ``--log cx/frames.jsonl``) is refused (``in_a_run_folder``, through ``refuse_outputs_over_inputs``).
+  ``--log cx/frames.jsonl``) is refused (``in_a_run_folder``, through ``refuse_outputs_over_inputs``), and
+  so is one at a file of a recording evland3d did not make (``in_a_recording``: ``--log other/depth.txt``).
 - ``standard_streams()`` (the command line's entry point): fd 0-2 closed or full is no fault of the run.
 
 Every ``OSError`` becomes one ``OutputError`` line naming the file and the cause
@@ -175,6 +178,17 @@ RUN_KINDS: tuple[tuple[tuple[str, ...], str], ...] = (
 #: a recording of another format than the TUM folder ``simulate --record`` writes: a ROS 2 bag's folder
 #: (``metadata.yaml``, its storage files), a ROS bag or MCAP file
 BAG_SUFFIXES = (".db3", ".mcap", ".bag")
+#: a recording of point clouds (``io.cloud``: a folder of them, one frame each, in any letter case)
+CLOUD_SUFFIXES = (".ply", ".pcd")
+#: the files of a cloud folder besides its clouds: camera-frame clouds' poses, the camera model
+CLOUD_SIDE_NAMES = ("poses.txt", "camera.json")
+
+
+def cloud_files(entries: Sequence[str]) -> list[str]:
+    """The names among a folder's ``entries`` that make it a recording of point clouds (what ``process``
+    reads: ``io.registry``), with its ``CLOUD_SIDE_NAMES`` when it has any cloud; [] when it has none."""
+    clouds = [n for n in entries if Path(n).suffix.lower() in CLOUD_SUFFIXES]
+    return clouds + [n for n in CLOUD_SIDE_NAMES if n in entries] if clouds else []
 
 
 def another_kind(folder: str | Path, names: Sequence[str], option: str) -> str | None:
@@ -182,7 +196,9 @@ def another_kind(folder: str | Path, names: Sequence[str], option: str) -> str |
     recording, which a run of this kind would neither clear nor replace (they would stay beside its own):
     another kind's result names (``RUN_KINDS``; ``decision.json`` in a ``--record`` folder, ``depth.txt`` in
     an ``--out`` folder), or a recording of another format (a ROS 2 bag's ``metadata.yaml``, ``*.db3``;
-    ``*.mcap`` / ``*.bag`` in a folder no evland3d run made: one a run made may hold its ``--live-record``).
+    ``*.mcap`` / ``*.bag`` in a folder no evland3d run made: one a run made may hold its ``--live-record``;
+    point clouds, ``*.ply`` / ``*.pcd``: ``cloud_files``, a folder ``process`` reads as a recording, also
+    the folder of a ``process FOLDER/000.ply`` source).
     A folder no evland3d run made holding one of ``names`` is the user's (``users_results``).
     One line naming the folder, what it holds and the option; None when the folder is free or absent."""
     opt = option.rsplit(" ", 1)[-1]
@@ -200,6 +216,11 @@ def another_kind(folder: str | Path, names: Sequence[str], option: str) -> str |
     if bag:
         what = "a ROS 2 bag" if "metadata.yaml" in bag or any(n.endswith(".db3") for n in bag) else "a ROS bag"
         return f"{option} {folder}: holds {what} ({', '.join(bag[:3])}); give another {opt}"
+    clouds = cloud_files(entries)  # what process would read from it: a recording, whoever made it
+    if clouds:
+        shown = ", ".join(clouds[:3]) + (", ..." if len(clouds) > 3 else "")
+        never = "" if recording else "; results never go into a recording"
+        return f"{option} {folder}: holds a recording of point clouds ({shown}){never}; give another {opt}"
     users = users_results(folder, names, opt)  # the user's files under our names: said as such
     if users is not None:
         return users
@@ -225,6 +246,41 @@ def in_a_run_folder(path: str | os.PathLike) -> tuple[Path, str] | None:
                 name = p.relative_to(folder).parts[0]
                 if name in RUN_FOLDER_NAMES:
                     return folder, name
+    return None
+
+
+def a_recordings_file(folder: Path, name: str) -> str | None:
+    """What recording ``folder`` is ("a TUM recording", "a ROS 2 bag", "a recording of point clouds") when
+    ``name`` in it is one of that recording's files (anything already in a bag's folder), or a file a reader
+    of it would read (``accelerometer.txt`` beside ``depth.txt``, another ``.ply`` in a cloud folder), else None.
+
+    Whoever made the folder: a TUM, SUN or NYU download holds no ``LOCK_NAME``. A file of another name in the
+    folder (``rec/notes.txt``) is none."""
+    try:
+        if name in RECORDING_NAMES and os.path.lexists(folder / "depth.txt"):
+            return "a TUM recording"
+        if os.path.lexists(folder / "metadata.yaml") and os.path.lexists(folder / name):  # its storage files
+            return "a ROS 2 bag"
+        if (Path(name).suffix.lower() in CLOUD_SUFFIXES or name in CLOUD_SIDE_NAMES) and cloud_files(
+            os.listdir(folder)
+        ):
+            return "a recording of point clouds"
+    except (OSError, ValueError):
+        pass
+    return None
+
+
+def in_a_recording(path: str | os.PathLike) -> tuple[Path, str, str] | None:
+    """(recording folder, name, what it is) when ``path`` is, or lies inside, a file of a recording
+    (``a_recordings_file``) that contains it; else None. Links are followed as by ``in_a_run_folder``:
+    ``other/groundtruth.txt``, ``other/depth/x.png``, ``bag/metadata.yaml``, ``clouds/003.ply`` are a
+    recording's; ``other/notes.txt`` and ``other`` itself are not."""
+    for p in dict.fromkeys((Path(os.path.abspath(path)), Path(_real(path)))):
+        for folder in p.parents:
+            name = p.relative_to(folder).parts[0]
+            what = a_recordings_file(folder, name)
+            if what is not None:
+                return folder, name, what
     return None
 
 
@@ -474,17 +530,62 @@ class FileLock:
 
     The Foxglove SDK opens ``--live-record`` itself: taking this lock first refuses a second run's
     recording into the same file. The file is created if missing, never truncated here. ``close``
-    releases it.
+    releases it. ``ours`` (``Overwritable``): the library will write the file anew, so a regular file that is
+    not empty and not of that kind (the user's notes given as ``--live-record``) is refused in one line,
+    untouched, as ``LineFile`` refuses it.
     """
 
-    def __init__(self, path: str | Path, what: str = ""):
+    def __init__(self, path: str | Path, what: str = "", ours: Overwritable | None = None):
         self.path = Path(path)
         self._fd: int | None = _open_locked(self.path, 0, f"cannot write{what}")
+        if ours is not None and _is_regular(self._fd):
+            why = _not_ours(self.path, self._fd, ours)
+            if why is not None:
+                self.close()
+                raise OutputError(f"{self.path}: {why}")
 
     def close(self) -> None:
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None
+
+
+class Overwritable:
+    """What a line file of one kind is, for ``LineFile(mode="w", ours=...)``: ``kind`` names it ("an evland3d
+    onboard log"), ``is_one(first_line)`` tells one by its first line (bytes, without the newline), ``option``
+    is the option that names the file ("--log"), ``told`` how one is told ("its first line is no record of
+    one", for the error line). An empty file is always taken: nothing in it is lost."""
+
+    #: how much of a file is read for its first line
+    FIRST_LINE_BYTES = 1 << 20
+
+    def __init__(self, kind: str, is_one, option: str, told: str = "its first line is no record of one"):
+        self.kind = kind
+        self.is_one = is_one
+        self.option = option
+        self.told = told
+
+
+def _not_ours(path: Path, fd: int, ours: Overwritable) -> str | None:
+    """Why the regular file ``path`` (open as ``fd``, locked) is not to be emptied: it is not empty and its
+    first line is not one of ``ours``; None when it may be."""
+    try:
+        if os.fstat(fd).st_size == 0:
+            return None
+        with open(path, "rb") as f:  # the descriptor is write-only: read the file it locks, by its name
+            if (os.fstat(f.fileno()).st_dev, os.fstat(f.fileno()).st_ino) != (
+                os.fstat(fd).st_dev,
+                os.fstat(fd).st_ino,
+            ):
+                return f"was replaced while it was opened; give another {ours.option}"
+            first = f.readline(Overwritable.FIRST_LINE_BYTES)
+    except OSError as exc:
+        return f"cannot read it to see what it holds ({_why(exc)}); give another {ours.option}"
+    if ours.is_one(first.rstrip(b"\r\n")):
+        return None
+    return (
+        f"not {ours.kind} ({ours.told}), and {ours.option} writes the file anew; move it or give another {ours.option}"
+    )
 
 
 class LineFile:
@@ -495,15 +596,24 @@ class LineFile:
     locked for the writer's lifetime (a second ``LineFile`` on it raises ``OutputError``);
     a FIFO with no reader raises ``OutputError`` at once instead of waiting for one.
     ``what``: how the error names the file ("cannot write" + what).
+
+    ``mode="w"`` empties a regular file once it is locked. ``ours`` (with "w"): what a file of this kind
+    is, ``(first_line) -> why not``, None when it is one (``Overwritable``): a regular file that is not
+    empty and not one (a user's notes given as ``--log``) is refused in one line, left as it was, as
+    ``clearable`` leaves what no run of ours wrote.
     """
 
-    def __init__(self, path: str | Path, mode: str = "w", what: str = ""):
+    def __init__(self, path: str | Path, mode: str = "w", what: str = "", ours: Overwritable | None = None):
         self.path = Path(path)
         self._what = f"cannot write{what}"
         self._fd: int | None = None
         fd = _open_locked(self.path, os.O_APPEND if mode == "a" else 0, self._what)
         try:
             if mode == "w" and _is_regular(fd):  # truncated only once it is ours
+                if ours is not None:
+                    why = _not_ours(self.path, fd, ours)
+                    if why is not None:
+                        raise OutputError(f"{self.path}: {why}")
                 os.ftruncate(fd, 0)
             self._can_seek = self._seekable(fd)  # a pipe or a terminal cannot be cut back: lines go as they are
             self._end = os.lseek(fd, 0, os.SEEK_END) if self._can_seek else 0
@@ -662,8 +772,10 @@ class JsonLines(LineFile):
     onboard log unreadable).
     """
 
-    def __init__(self, path: str | Path, mode: str = "w", what: str = "", default=None):
-        super().__init__(path, mode, what)
+    def __init__(
+        self, path: str | Path, mode: str = "w", what: str = "", default=None, ours: Overwritable | None = None
+    ):
+        super().__init__(path, mode, what, ours)
         self._default = default
 
     def _default_finite(self, value):
@@ -820,6 +932,31 @@ class RunFolder:
             pass
 
 
+def standard_stream_file(path: str | os.PathLike) -> str | None:
+    """The stream ("stdout" or "stderr") when ``path`` is the regular file the process's fd 1 or fd 2 writes to
+    (``--log /dev/stdout > so.txt``, ``--log so.txt > so.txt``: the same st_dev and st_ino), else None.
+
+    Only a regular file: its writers each keep an offset, so the log's lines and the printed ones
+    overwrite each other (the first record was lost, two lines cut). A pipe or a terminal has no offset:
+    ``--log /dev/stdout | jq`` gets every line whole."""
+    import stat
+
+    try:
+        st = os.stat(path)
+    except (OSError, ValueError):
+        return None
+    if not stat.S_ISREG(st.st_mode):
+        return None
+    for fd, name in ((1, "stdout"), (2, "stderr")):
+        try:
+            stream = os.fstat(fd)
+        except OSError:  # closed
+            continue
+        if (stream.st_dev, stream.st_ino) == (st.st_dev, st.st_ino):
+            return name
+    return None
+
+
 def _real(path: str | os.PathLike) -> str:
     return os.path.realpath(os.fspath(path))
 
@@ -884,9 +1021,12 @@ def refuse_outputs_over_inputs(
     is a source folder or lies inside one (``--out REC/depth``: inputs are never modified), or one of whose result
     names is (or holds) an input; two outputs that are one file or folder, or an output at (or inside)
     a result name of an output folder (``--live-record OUT/frames.jsonl``), or inside an output file
-    (``--record-format mcap --record B --out B/o``: a ROS bag's folder is its writer's); an output at (or
+    (``--record-format mcap --record B --out B/o``: a ROS bag's folder is its writer's), or an output file
+    that is the regular file the run's stdout or stderr goes to (``standard_stream_file``); an output at (or
     inside) a result name of another evland3d run folder (``in_a_run_folder``: ``--live-record cx/decision.json``,
-    ``--log cx/frames.jsonl``, ``--out cx/panels``), which would replace or append to that run's results.
+    ``--log cx/frames.jsonl``, ``--out cx/panels``), which would replace or append to that run's results; an
+    output at (or inside) a file of a recording that is not the source (``in_a_recording``: a TUM folder's
+    ``groundtruth.txt``, a bag's folder, a cloud folder's clouds), whoever made it.
     A path not given (None or "") is skipped.
     """
     # a file or a folder (a device such as /dev/null is no content an output could overwrite)
@@ -927,6 +1067,13 @@ def refuse_outputs_over_inputs(
         for other, other_path in outs_files[:i]:
             if _same_file(path, other_path):
                 raise OutputError(f"{option} {path}: is also the {other} file; give two different files")
+        stream = standard_stream_file(path)  # the run's own stdout or stderr is an output too
+        if stream is not None:
+            raise OutputError(
+                f"{option} {path}: is the file this run's {stream} goes to, and two writers of one file (each at its "
+                "own offset) write over each other's lines; give another path"
+                + (" (or pipe stdout: | cat > FILE)" if stream == "stdout" else "")
+            )
     outputs = [*outs_files, *((o, f) for o, f, _, _ in outs_folders)]
     for option, path in outputs:
         for other, other_path in outs_files:  # a file (or a ROS bag) is one output its writer owns whole
@@ -960,3 +1107,16 @@ def refuse_outputs_over_inputs(
                 f"{option} {path}: would write over {folder / name}, a result of the evland3d run folder {folder} "
                 "(an earlier run's); give another path"
             )
+    # outputs into a recording no run of ours made (``--live-record other/groundtruth.txt``, ``--log other/depth.txt``)
+    for option, path in [*outs_files, *((o, f) for o, f, _, _ in outs_folders)]:
+        found_in = in_a_recording(path)
+        if found_in is not None:
+            folder, name, what = found_in
+            if not os.path.isabs(path) and not os.path.relpath(folder).startswith(".."):
+                folder = Path(os.path.relpath(folder))  # as the user gave it
+            shown = name + ("/" if os.path.isdir(folder / name) else "")
+            if os.path.lexists(folder / name):
+                why = f"would write over a file of the recording {folder} ({shown}, of {what})"
+            else:
+                why = f"would add a file to the recording {folder} ({shown}, which a reader of {what} reads with it)"
+            raise OutputError(f"{option} {path}: {why}; give another path")

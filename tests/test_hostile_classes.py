@@ -822,10 +822,10 @@ def test_a_second_writer_of_one_log_is_refused_and_the_first_goes_on(tmp_path):
     for make in (JsonLinesLog, lambda p: JsonLines(p, mode="a"), lambda p: LineFile(p)):
         path = tmp_path / f"{id(make)}.jsonl"
         first = JsonLinesLog(path)
-        first.write({"n": 1})
+        first.write({"t": 0.0, "n": 1})  # a log's records start with their time
         with pytest.raises(OutputError, match="another evland3d run is writing this file"):
             make(path)
-        first.write({"n": 2})
+        first.write({"t": 0.1, "n": 2})
         first.close()
         assert [json.loads(line)["n"] for line in path.read_text().splitlines()] == [1, 2]
         make(path).close()  # free once the first is closed
@@ -3251,14 +3251,17 @@ def test_a_sitl_port_that_cannot_serve_names_its_option_and_port(option, tmp_pat
     by which option?), also when --companion-port equals --gcs-port; --gcs-out 127.0.0.1:0 was accepted."""
     udp, tcp = _busy_ports()
     busy_udp, busy_tcp = udp.getsockname()[1], tcp.getsockname()[1]
-    free = ["--companion-port", "0", "--gcs-port", "0", "--camera-port", "0"]
-    argv = {
-        "--companion-port": [*free, "--companion-port", str(busy_udp)],
-        "--gcs-port": [*free, "--gcs-port", str(busy_udp)],
-        "--camera-port": [*free, "--camera-port", str(busy_tcp)],
-        "equal": [*free, "--companion-port", "24990", "--gcs-port", "24990"],
-        "--gcs-out": [*free, "--gcs-out", "127.0.0.1:0"],
-    }[option]
+    ports = {"--companion-port": "0", "--gcs-port": "0", "--camera-port": "0"}  # each given once
+    ports.update(
+        {
+            "--companion-port": {"--companion-port": str(busy_udp)},
+            "--gcs-port": {"--gcs-port": str(busy_udp)},
+            "--camera-port": {"--camera-port": str(busy_tcp)},
+            "equal": {"--companion-port": "24990", "--gcs-port": "24990"},
+            "--gcs-out": {"--gcs-out": "127.0.0.1:0"},
+        }[option]
+    )
+    argv = [text for pair in ports.items() for text in pair]
     expected = {
         "--companion-port": f"--companion-port {busy_udp}: cannot bind on 127.0.0.1 (Address already in use)",
         "--gcs-port": f"--gcs-port {busy_udp}: cannot bind on 127.0.0.1 (Address already in use)",
@@ -4505,9 +4508,10 @@ def test_a_recording_being_written_is_refused_to_every_reader(tmp_path, kind):
         rec = tmp_path / "bag"
         rec.mkdir()
         (rec / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
-    writer = (  # a ROS 2 bag's folder is rosbags' (simulate --record-format mcap): only locked, no RunFolder
+    writer = (  # a ROS 2 bag's folder is rosbags' (simulate --record-format mcap), a cloud folder
+        # (sim.recording.record_sequence, fmt "ply") no --record's: only locked, no RunFolder
         closing(lock_written_folder(rec))
-        if kind == "ros2-bag"
+        if kind in ("ros2-bag", "clouds")
         else RunFolder(rec, clear=False, names=RECORDING_NAMES, option="--record")
     )
     with (
