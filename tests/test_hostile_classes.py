@@ -2268,6 +2268,19 @@ def test_a_depth_txt_into_nothing_is_refused_at_once_in_one_line(tmp_path, capsy
     assert f"depth.txt: the first {MISSING_FIRST_FRAMES} depth images it lists are all missing" in line, line
 
 
+@pytest.mark.parametrize(
+    "n_listed, says",
+    [(1, "the one depth image it lists is missing"), (3, "the 3 depth images it lists are all missing")],
+)
+def test_a_short_depth_txt_into_nothing_counts_its_images_right(tmp_path, capsys, n_listed, says):
+    rec = _tum_copy(tmp_path)
+    shutil.rmtree(rec / "depth")
+    (rec / "depth.txt").write_text("".join(f"{1000 + 0.1 * i:.6f} depth/x{i}.png\n" for i in range(n_listed)))
+    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert f"depth.txt: {says} (e.g. depth/x0.png not found in" in line, line
+
+
 def test_some_missing_first_images_are_skipped_as_before(tmp_path):
     from evland3d.io.tum import MISSING_FIRST_FRAMES
 

@@ -111,8 +111,13 @@ class TumReader(Reader):
         """SourceError when the first ``MISSING_FIRST_FRAMES`` listed depth images are all not there."""
         first = self.files[:MISSING_FIRST_FRAMES]
         if all(file_problem(self.root / f) == "not found" for f in first):
+            n = len(first)
+            if n == 1:
+                what = "the one depth image it lists is"
+            else:
+                what = f"the {'first ' if n < len(self.files) else ''}{n} depth images it lists are all"
             raise SourceError(
-                f"{listing}: the first {len(first)} depth images it lists are all missing "
+                f"{listing}: {what} missing "
                 f"(e.g. {first[0]} not found in {self.root}): images not copied, or depth.txt of another folder?"
             )
 
