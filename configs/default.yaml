@@ -21,7 +21,7 @@ feasibility:
   enforce: true
 ibvs:
   gain: 0.8
-  v_xy_max_mps: 0.25
+  v_xy_max_mps: 0.25  # (0, 1] m/s: faster, the tracked point slides off the site during the alignment
   v_z_max_mps: 0.3
 execution:
   mode: ibvs
@@ -168,6 +168,7 @@ search:
   speed_mps: 0.5
   spiral_step_m: 2.0
   time_limit_s: 90.0  # (0, 86400] s
+  min_altitude_m: 3.0  # [0, 100] m: handed GUIDED lower, the spiral climbs straight up to it first
 baselines:
   px4_description:
     cell_m: 0.25

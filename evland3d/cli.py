@@ -400,6 +400,11 @@ def _cmd_sitl(args) -> int:
     sitl_log = logging.getLogger("evland3d.sim.sitl")
     sitl_log.setLevel(min(sitl_log.getEffectiveLevel(), logging.INFO))
     cfg = load_config(args.config, args.overrides)
+    if cfg.sim.intruder_after_commit_s >= 0:  # a key with no effect here: refused, not ignored
+        raise EvlandError(
+            f"config key 'sim.intruder_after_commit_s' {cfg.sim.intruder_after_commit_s:g}: sitl cannot drop an "
+            "obstacle after the commit (the companion that commits is another process); use simulate for it"
+        )
     start = _parse_start(args.start, cfg.sim.search.altitude_m)
     gcs_out = None
     if args.gcs_out is not None:
@@ -612,6 +617,13 @@ def _cmd_onboard(args) -> int:
     link = MavlinkLink.for_config(cfg, args.mavlink, dry_run=args.dry_run, signing_key_file=args.signing_key)
     live = None
     try:
+        if reader.n_frames is not None and not args.dry_run and not args.bench_replay:
+            reader.close()  # a recording: another flight's frames would command this vehicle
+            raise EvlandError(
+                f"{args.source}: a recording is not this vehicle's camera: its frames would command the vehicle "
+                "on --mavlink from another flight's images; replay it with --dry-run (commands logged, none "
+                "sent), or --bench-replay for a bench test with the propellers off"
+            )
         live = _live_view(args, cfg)
         summary = run_onboard(cfg, reader, link, args.log, args.max_frames, collector=live)
     finally:

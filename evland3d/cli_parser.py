@@ -299,6 +299,12 @@ def _add_onboard_parser(sub, common) -> None:
         help="flight controller, e.g. udpout:127.0.0.1:14550, tcp:127.0.0.1:5760, /dev/ttyTHS1,921600",
     )
     ob.add_argument("--dry-run", action="store_true", help="compute and log commands, send none")
+    ob.add_argument(
+        "--bench-replay",
+        action="store_true",
+        help="let a recording command the vehicle over --mavlink (a bench test, propellers off); without it a "
+        "recording needs --dry-run",
+    )
     ob.add_argument("--log", default="runs/onboard/onboard.jsonl", help="crash-safe JSON-lines log")
     ob.add_argument("--signing-key", default=None, metavar="FILE", help="MAVLink 2 signing key (64 hex or 32 bytes)")
     ob.add_argument("--max-frames", type=_positive_int, default=None, metavar="N")

@@ -340,7 +340,7 @@ class SearchConfig:
     ``spiral``: in GUIDED the companion flies an outward square spiral centred on, and at the
     altitude of, the pose of the first frame of the search at which the companion may command (the
     link up, the vehicle armed and in GUIDED), at ``speed_mps``, for at most ``time_limit_s`` from
-    then, then holds. ``hover``: the companion sends nothing
+    then, then holds; never lower than ``min_altitude_m`` (it climbs first). ``hover``: the companion sends nothing
     while it searches; the pilot or the autopilot's mission moves the vehicle.
     """
 
@@ -348,6 +348,11 @@ class SearchConfig:
     speed_mps: float = 0.5  # horizontal speed of the spiral (the link's limit covers it)
     spiral_step_m: float = 2.0  # leg growth of the outward square spiral
     time_limit_s: float = 90.0
+    #: the spiral is flown at least this high (world z of the pose: for an autopilot's local position, above
+    #: its origin, usually the take-off point); handed GUIDED lower, it climbs straight up first, as
+    #: ArduCopter's RTL climbs to RTL_ALT: a camera that looks down cannot see what stands taller than the
+    #: vehicle ahead of it (from 1.2 m the spiral flew into a 2.44 m box)
+    min_altitude_m: float = 3.0
 
 
 @dataclass
@@ -629,7 +634,17 @@ def _check_method(cfg: Config, landing: bool = True) -> None:
     )
     # the servo's limits bound every command sent to the vehicle: a typo (1e6 m/s) must not lift them
     _need(0.01 <= cfg.ibvs.gain <= 10, "ibvs.gain", "must be in [0.01, 10]")
-    _need(0 < cfg.ibvs.v_xy_max_mps <= 5.0, "ibvs.v_xy_max_mps", "must be in (0, 5] m/s")
+    # the tracker must follow the site from frame to frame: at 1.5 m/s the first alignment slid the tracked
+    # point 0.65 m off a warehouse site and the vehicle landed beside it on a 0.51 m box (1 m/s: 0.075 m)
+    _need_in(
+        cfg.ibvs.v_xy_max_mps,
+        "ibvs.v_xy_max_mps",
+        0,
+        1.0,
+        "faster, the tracked point slides off the committed site during the alignment",
+        " m/s",
+        low_open=True,
+    )
     _need(0 < cfg.ibvs.v_z_max_mps <= 5.0, "ibvs.v_z_max_mps", "must be in (0, 5] m/s")
     _need(cfg.execution.mode in EXECUTION_MODES, "execution.mode", f"must be one of {', '.join(EXECUTION_MODES)}")
     _need(cfg.execution.autopilot in AUTOPILOTS, "execution.autopilot", f"must be one of {', '.join(AUTOPILOTS)}")
@@ -770,6 +785,7 @@ def _check_simulator(cfg: Config, simulating: bool = True) -> None:
     _need(0 < se.speed_mps <= 5.0, "search.speed_mps", "must be in (0, 5] m/s")
     _need(0 < se.spiral_step_m <= 50.0, "search.spiral_step_m", "must be in (0, 50] m")
     _need_in(se.time_limit_s, "search.time_limit_s", 0, 86_400, "a search of at most a day", " s", low_open=True)
+    _need_in(se.min_altitude_m, "search.min_altitude_m", 0, 100, "the lowest spiral, above the pose's origin", " m")
 
 
 def _check_live_and_gravity(cfg: Config) -> None:

@@ -85,6 +85,9 @@ class SitePipeline:
         g, b = cfg.grid, cfg.belief
         self.grid = BeliefGrid(g.resolution_m, g.size_m, g.recenter_m, b.alpha, b.b0)
         self._static_pose: tuple[np.ndarray, str] | None = None
+        #: how the fused frames were placed: "pose" (each its own), "static" (the first frame's static pose),
+        #: None before the first frame is fused; a frame placed the other way is skipped (``camera_pose``)
+        self._placed_by: str | None = None
         #: (timestamp, position (3,), index) of the last fused frame whose pose came with it
         self._last_pose: tuple[float, np.ndarray, int] | None = None
         #: the pose jump frames are refused for: (time and index of its first frame, its size m, the time and
@@ -160,8 +163,21 @@ class SitePipeline:
     def camera_pose(self, frame: Frame, pts_cam: np.ndarray | None) -> tuple[np.ndarray, str]:
         """Pose from the recording, else a static pose from the IMU or dominant plane.
 
-        ``pts_cam`` (N, 3) camera-frame points are needed only to find the first static pose.
+        ``pts_cam`` (N, 3) camera-frame points are needed only to find the first static pose. The frames of a
+        run are placed one way, the first fused frame's: a frame without a pose after posed ones (a pose that
+        went missing: the autopilot's telemetry late) is not placed at a made-up static pose, and a posed frame
+        after static ones is not mixed onto their map (FrameError: that frame skipped).
         """
+        if frame.T_world_cam is not None and self._placed_by == "static":
+            raise FrameError(
+                f"{frame.source}: frame {frame.index} has a pose, but the frames fused before it had none (placed "
+                "at the static pose of the first): a pose cannot be mixed onto their map; skipped"
+            )
+        if frame.T_world_cam is None and self._placed_by == "pose":
+            raise FrameError(
+                f"{frame.source}: frame {frame.index} has no pose, and the frames fused before it had one: skipped, "
+                "not placed at a made-up static pose"
+            )
         if frame.T_world_cam is not None:
             problem = pose_problem(frame.T_world_cam)
             if problem:
@@ -272,6 +288,8 @@ class SitePipeline:
         t_check = time.perf_counter()
         if source == "pose" and np.isfinite(frame.timestamp):
             self._last_pose = (float(frame.timestamp), T[:3, 3].copy(), frame.index)
+        if source != "world_cloud":
+            self._placed_by = "pose" if source == "pose" else "static"
         latency = _latency_ms(t0, t_cloud, t_hf, t_cues, t_belief, t_end, t_check, crosscheck_ran=ran)
         return FrameResult(
             frame.index,

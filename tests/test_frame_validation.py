@@ -225,7 +225,6 @@ def test_a_live_pose_jump_that_stays_is_a_reset_and_a_source_error():
         ("2 m in 0.1 s (20 m/s + 0.1 m)", [_at(0), _at(1, 2.09)]),
         ("4 m after 0.3 s without frames", [_at(0), _at(3, 4.0)]),
         ("a repeated timestamp (the freshness rule's)", [_at(0), _at(1, 4.0, t=0.0)]),
-        ("no pose before", [_good(0, pose=False), _at(1, 4.0)]),
     ],
 )
 def test_plausible_live_pose_steps_are_fused(what, frames):

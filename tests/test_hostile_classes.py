@@ -4734,7 +4734,8 @@ def test_onboard_on_a_tcp_autopilot_that_closes_says_so_in_one_line_and_exits_2(
     shutil.copytree(SAMPLE, rec)
     log_path = tmp_path / "l.jsonl"
     port = _tcp_autopilot(0)
-    rc = main(["onboard", "--source", str(rec), "--mavlink", f"tcp:127.0.0.1:{port}", "--log", str(log_path)])
+    argv = ["onboard", "--source", str(rec), "--mavlink", f"tcp:127.0.0.1:{port}", "--log", str(log_path)]
+    rc = main([*argv, "--bench-replay"])  # a recording commanding a (simulated) vehicle: a bench test
     out, err = capfd.readouterr()
     assert rc == 2 and "EOF" not in out
     assert _one_line(err) == f"evland3d: error: MAVLink tcp:127.0.0.1:{port}: the autopilot closed the connection"

@@ -81,6 +81,7 @@ def test_mavlink_path_against_the_simulated_autopilot(tmp_path, flight):
                     str(log),
                     "--set",
                     "cloud.pixel_stride=1",
+                    "--bench-replay",  # a recording commanding a (simulated) vehicle
                 ]
             )
             == 0

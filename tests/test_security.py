@@ -156,6 +156,7 @@ def test_onboard_talks_only_to_the_url_it_was_given(tmp_path, monkeypatch):
                     f"udpout:127.0.0.1:{server.port}",
                     "--log",
                     str(tmp_path / "l.jsonl"),
+                    "--bench-replay",  # a recording commanding a (simulated) vehicle
                 ]
             )
             == 0

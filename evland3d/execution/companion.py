@@ -270,17 +270,28 @@ class CompanionStep:
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(fwd))):
             return None
         if self._search is None:
-            self._search = WaypointFollower(square_spiral(p[:2], se.spiral_step_m), float(p[2]), se.speed_mps)
+            altitude_m = max(float(p[2]), se.min_altitude_m)  # lower: straight up first (WaypointFollower)
+            self._search = WaypointFollower(
+                square_spiral(p[:2], se.spiral_step_m), altitude_m, se.speed_mps, vz_max_mps=self.cfg.ibvs.v_z_max_mps
+            )
             self._search_t0 = now
             self._write(
                 {
                     "t": now,
                     "event": "search_started",
                     "center_world": p.copy(),
+                    "altitude_m": altitude_m,
                     "pattern": se.pattern,
                     "speed_mps": se.speed_mps,
                 }
             )
+            if altitude_m - p[2] > self._search.climb_first_m:
+                log.warning(
+                    "search: handed GUIDED %.1f m up, below search.min_altitude_m = %g m: climbing straight up to "
+                    "it before the spiral",
+                    p[2],
+                    se.min_altitude_m,
+                )
         if now - self._search_t0 >= se.time_limit_s:
             self._search_done = True
             sent = self._hold(now) if self.link_in_guided() else False
@@ -321,6 +332,15 @@ class CompanionStep:
         received = self._received_at(frame)
         if frame.T_world_cam is None and frame.depth_m is not None:
             frame.T_world_cam = pose_from_link(self.link, now, self.T_body_cam)
+            if frame.T_world_cam is None and not self.offline:
+                # a vehicle's camera moves: without the autopilot's pose the frame cannot be placed (a static
+                # pose would put it metres off, and every later posed frame off its map)
+                self._skip(
+                    now,
+                    f"{frame.source}: frame {frame.index}: no pose from the autopilot for it (an ATTITUDE within "
+                    "0.1 s of the frame and a LOCAL_POSITION_NED are needed): skipped",
+                )
+                return None
         pose_known = frame.T_world_cam is not None
         try:
             result = self._fuse(frame)

@@ -51,7 +51,7 @@ class FrameFreshness:
                 # every image of a camera that sees nothing is the same: no sign of a frozen stream
                 return (
                     f"frame {frame.index}: no valid depth (nothing within the camera's range: too high above "
-                    "the ground, or the lens covered?)"
+                    "the ground or too close to it, or the lens covered?)"
                 )
             what = "depth image" if frame.depth_m is not None else "point cloud"
             return f"frame {frame.index}: {what} identical to the last fresh frame's (frozen stream)"

@@ -294,6 +294,8 @@ class SimulatedVehicle:
         self.rng = np.random.default_rng(seed)
         #: (time s, height above the ground m) of a disarm in the air (the vehicle falls), for the judge
         self.disarmed_in_air: tuple[float, float] | None = None
+        #: (time, x, y) of the first moment the vehicle was outside the scene's ground, None while over it
+        self.left_scene: tuple[float, float, float] | None = None
         # last, once the ports are bound: a TUM recording folder as a run folder, locked, an earlier recording's
         # files removed (never two mixed); a start that fails before this leaves the earlier recording whole.
         # A ROS bag (record_format "mcap", "sqlite3", "ros1") is a new path its writer creates (recorder_for)
@@ -393,8 +395,15 @@ class SimulatedVehicle:
             if terrain - ground > STEP_TOLERANCE_M:
                 return "crashed", f"touched down with the footprint over a {terrain - ground:.2f} m step"
             return "landed", "touchdown"
+        x0, y0, x1, y1 = self.heights.extent
+        if self.left_scene is None and not (x0 <= s.position_world[0] < x1 and y0 <= s.position_world[1] < y1):
+            self.left_scene = (self.now, float(s.position_world[0]), float(s.position_world[1]))
         if self.now >= self.cfg.sim.duration_limit_s:
-            return "timeout", f"flight not finished after {self.now:.0f} s"
+            why = f"flight not finished after {self.now:.0f} s"
+            if self.left_scene is not None:  # what the camera saw from then on was no ground: say so
+                t, x, y = self.left_scene
+                why += f"; the vehicle left the scene's ground at ({x:.1f}, {y:.1f}) m, t={t:.1f} s"
+            return "timeout", why
         return None
 
     def site_clearance(self, center_world) -> float:
