@@ -4893,8 +4893,10 @@ def test_every_logged_kind_of_peer_message_300_times_is_a_bounded_log_of_one_lin
         link.close()  # says what was not shown
     lines = [r.getMessage() for r in caplog.records]
     assert all(line.isprintable() for line in lines), [line for line in lines if not line.isprintable()]
-    # 13 kinds: the first of each, one more at t=5 s, one count at close (without the rate limit: 3600)
-    assert seen <= 26 and len(lines) <= 39, "\n".join(lines)
+    # 13 kinds (PX4: 14, its zero stream offered again after each hand-back): the first of each, one more
+    # at t=5 s, one count at close (without the rate limit: 3600)
+    kinds = 14 if dialect == "px4" else 13
+    assert seen <= 2 * kinds and len(lines) <= 3 * kinds, "\n".join(lines)
     first = next(line for line in lines if line.startswith("autopilot: "))
     assert first == "autopilot: \\x1b[31mline1\\nevland3d: error: FAKE\\r"
     for needle in (

@@ -355,7 +355,7 @@ def test_link_lost_for_5_s_stops_commanding(tmp_path, flight, kind):
     nothing, not even PX4's keep-alive stream (the supervisor holds). ArduPilot: GUID_TIMEOUT stops the
     vehicle, and when heartbeats return in GUIDED commanding resumes. PX4: its own offboard-loss failsafe
     (COM_OBL_RC_ACT: Position mode) takes the vehicle; back online the companion sees POSCTL and does
-    not command."""
+    not command (its link offers the zero stream, so the pilot can give OFFBOARD back: the next test)."""
     marks = {}
 
     def hooks(rig):
@@ -386,7 +386,9 @@ def test_link_lost_for_5_s_stops_commanding(tmp_path, flight, kind):
         assert any(sp[0] > marks["restore"] for sp in server.setpoints)
     else:
         assert server.autopilot.px4_mode == "POSCTL"  # PX4's failsafe, not the companion, has the vehicle
-        assert not [sp for sp in server.setpoints if t_quiet < sp[0]]
+        # back online: handed back, only the zero stream is offered (so the pilot can give OFFBOARD back)
+        offered = [sp for sp in server.setpoints if t_quiet < sp[0]]
+        assert offered and all(sp[1] != GUIDED and sp[2:] == (0.0, 0.0, 0.0) for sp in offered)
         assert all(not r.get("sent") for r in after) and any(r["mode"] == "POSCTL" for r in after)
 
 
@@ -501,8 +503,9 @@ def _fly_with_a_gcs_message(tmp_path, flight, kind, msg, at_frame=30, **fly_kwar
 def test_autopilot_switched_out_of_guided_stops_commanding_and_hands_back(tmp_path, flight, kind, caplog):
     """A GCS switches the autopilot out of the companion's mode at frame 30 (ArduPilot: LOITER; PX4:
     POSCTL): the loop aborts (hands back, releases the site), sends no further setpoint (PX4: the
-    stream stops) and never asks for its mode back; it says once (WARNING) that it waits for its mode
-    (it said so only in each frame's record)."""
+    stream stops; only the zero-velocity stream is offered again, so that the pilot can give OFFBOARD
+    back, and that ends with the companion) and never asks for its mode back; it says once (WARNING) that
+    it waits for its mode (it said so only in each frame's record)."""
     caplog.set_level(logging.WARNING, logger="evland3d.execution.companion")
     msg, new_mode = _gcs_mode_change(kind)
     recs, server, link, t_switch = _fly_with_a_gcs_message(tmp_path, flight, kind, msg)
@@ -515,8 +518,10 @@ def test_autopilot_switched_out_of_guided_stops_commanding_and_hands_back(tmp_pa
     end = next(r for r in recs if r.get("event") == "source_ended")
     assert end["hold_sent"] is False and end["state"] == "ABORT"
     assert not [m for m in server.mode_commands if m[1] == 1]  # no mode asked for by the companion (sysid 1)
-    # at the autopilot: setpoints outside the companion's mode only before the link heard the new mode
-    assert all(sp[0] - t_switch < 2.5 for sp in server.setpoints if sp[1] != GUIDED)  # HEARTBEAT 1 s + a step
+    # at the autopilot: the companion's setpoints outside its mode only before the link heard the new mode
+    # (HEARTBEAT 1 s + a step); after it, on PX4, only the zero stream offered for OFFBOARD given back
+    late = [sp for sp in server.setpoints if sp[1] != GUIDED and sp[0] - t_switch >= 2.5]
+    assert all(sp[2:] == (0.0, 0.0, 0.0) for sp in late) and (len(late) >= 2 if kind == "px4" else not late)
     assert server.autopilot.mode != GUIDED
     assert not link.setpoint_stream_active
     if kind == "px4":
@@ -529,6 +534,49 @@ def test_autopilot_switched_out_of_guided_stops_commanding_and_hands_back(tmp_pa
         f"the autopilot is in {new_mode}, not {wanted}: the companion waits, commanding nothing, until the pilot "
         f"gives it {wanted}"
     ], waits
+
+
+def _gcs_give_back(kind):
+    """What the pilot sends to give the vehicle back to the companion: ArduPilot SET_MODE GUIDED; PX4
+    MAV_CMD_DO_SET_MODE OFFBOARD (main mode 6)."""
+    if kind == "px4":
+        return M.MAVLink_command_long_message(
+            1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0, 0, 0, 0, 0
+        )
+    return M.MAVLink_set_mode_message(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, M.COPTER_MODE_GUIDED)
+
+
+@both_autopilots
+def test_the_pilot_giving_the_vehicle_back_after_a_hand_back_gets_the_owed_abort_climb(tmp_path, flight, kind):
+    """The pilot takes the vehicle at frame 30 (ArduPilot LOITER, PX4 POSCTL) and gives it back at frame 60
+    (GUIDED / OFFBOARD): the companion flies the abort climb it owed, in its mode. Was (PX4): after the
+    hand-back the link offered no setpoint stream, so PX4 refused the pilot's OFFBOARD ("Switching to
+    Offboard is currently not available", offboardCheck.cpp) and the companion sat in ABORT for good."""
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    take, _ = _gcs_mode_change(kind)
+
+    def hooks(rig):
+        def send(msg):
+            return lambda: gcs.sendto(_pack(_encoder((255, 190)), msg), ("127.0.0.1", rig["server"].port))
+
+        return {30: [send(take)], 60: [send(_gcs_give_back(kind))]}
+
+    try:
+        recs, server, _ = fly(tmp_path, flight, hooks=hooks, pace_hz=20.0, kind=kind)
+    finally:
+        gcs.close()
+    st = steps(recs)
+    handed = next(i for i, r in enumerate(st) if r["state"] == "ABORT")
+    back = [r for r in st[handed:] if r["mode"] == "GUIDED"]
+    assert back, [r["mode"] for r in st[handed:]]
+    climb = [r for r in back if r["state"] == "ABORT" and r.get("sent")]
+    assert climb and all(r["command_body_frd"][2] < 0 for r in climb)  # up (FRD: down positive)
+    # the pilot gave it back: the companion asked for no mode (PX4: but for the Hold of the replay's end)
+    asked = [(main, sub) for t, src, main, sub in server.mode_commands if src == 1]
+    assert asked in (([], [(4, 3)]) if kind == "px4" else ([],))
+    mode = server.autopilot.px4_mode if kind == "px4" else server.autopilot.mode
+    assert mode in (("OFFBOARD", "AUTO.LOITER") if kind == "px4" else (GUIDED,))
+    check_every_command_safe(recs, server)
 
 
 @both_autopilots

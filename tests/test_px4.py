@@ -2,8 +2,9 @@
 
 Pins the PX4 rules of docs/execution.md: no OFFBOARD request before the setpoint stream runs, the
 stream never pauses longer than COM_OF_LOSS_T while the companion is in control (HOLD included), a
-pilot switch out of OFFBOARD hands back, `auto` picks the dialect from the HEARTBEAT, and the
-simulated PX4 refuses OFFBOARD without a stream and fails safe when it stops.
+pilot switch out of OFFBOARD hands back (and the zero stream is offered again, so OFFBOARD can be given
+back; never after the companion's final hold), `auto` picks the dialect from the HEARTBEAT, and the simulated PX4
+refuses OFFBOARD without a stream and fails safe when it stops.
 """
 
 import functools
@@ -16,7 +17,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 
 from evland3d.config import SimVehicleConfig
 from evland3d.execution.mavlink_messages import px4_custom_mode, px4_mode_name
-from evland3d.sim.autopilot import make_sim_autopilot
+from evland3d.sim.autopilot import UdpAutopilotServer, make_sim_autopilot
 from evland3d.sim.autopilot.px4 import COM_OF_LOSS_T_S, SimPX4
 from evland3d.sim.vehicle import Vehicle
 
@@ -137,19 +138,111 @@ def test_sim_px4_fails_safe_when_the_stream_stops(rig):
     assert np.linalg.norm(r.ap.vehicle.velocity_world) < 0.05
 
 
-def test_pilot_switch_out_of_offboard_hands_back(rig):
+def _offered_after(r, t_s):
+    """The SET_POSITION_TARGET_LOCAL_NED messages the autopilot handled after ``t_s``: (times, messages)."""
+    got = [(t, m) for t, m in r.got if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and t > t_s]
+    return [t for t, _ in got], [m for _, m in got]
+
+
+def _check_offered_zero_stream(r, t_s):
+    """From ``t_s`` on: a zero-velocity stream (a hold, never the caller's last setpoint) at PX4's rate."""
+    times, msgs = _offered_after(r, t_s)
+    assert times and max_gap(times) <= r.link.keepalive_s + DT_S + 1e-9 < COM_OF_LOSS_T_S
+    assert all((m.vx, m.vy, m.vz, m.yaw_rate) == (0.0, 0.0, 0.0, 0.0) for m in msgs)
+
+
+def test_pilot_switch_out_of_offboard_hands_back_and_the_pilot_can_give_offboard_back(rig):
+    """The pilot takes POSCTL while the companion flies: the link hands back (the caller's setpoints are
+    refused, its last one forgotten) and offers the zero-velocity stream again, so the pilot's switch back
+    to OFFBOARD is accepted and starts with a hold. Was: after a hand-back the stream stayed off, PX4
+    refused OFFBOARD ("Switching to Offboard is currently not available": offboardCheck.cpp wants a
+    setpoint within COM_OF_LOSS_T) and the companion could never be given the vehicle again, while it
+    asked the pilot for OFFBOARD. The offered setpoints move nothing in POSCTL (PX4 publishes a setpoint
+    only in OFFBOARD, mavlink_receiver.cpp)."""
     r = rig()
     enter_offboard(r)
-    r.run(0.5, lambda rr: rr.link.send_velocity_body([0.1, 0, 0], 0.0, rr.t))
+
+    def commanding(rr):  # until the link hears the pilot's mode: refused from then on
+        rr.link.send_velocity_body([0.1, 0, 0], 0.0, rr.t)
+
+    r.run(0.5, commanding)
     gcs_set_mode(r, "POSCTL")
-    assert r.run_until(lambda: not r.link.in_guided, 2.0)
+    assert r.run_until(lambda: not r.link.in_guided, 2.0, commanding)
     t_seen = r.t
-    assert not r.link.setpoint_stream_active
     assert not r.link.send_velocity_body([0.1, 0, 0], 0.0, r.t)
     assert "not OFFBOARD" in r.link.refused[-1].reason
-    r.run(2.0)
-    assert r.times("SET_POSITION_TARGET_LOCAL_NED", since=t_seen + DT_S) == []
-    assert r.ap.px4_mode == "POSCTL"
+    r.run(0.1)  # the caller's last setpoint is 0.1 s old: the keep-alive would still repeat it in OFFBOARD
+    assert r.link.setpoint_stream_active and r.ap.px4_mode == "POSCTL"
+    n_acks = len(r.link.acks)
+    gcs_set_mode(r, "OFFBOARD")
+    assert r.ap.px4_mode == "OFFBOARD", r.ap.px4_mode  # the offboard signal is there: accepted
+    assert r.run_until(lambda: r.link.in_guided, 1.5)
+    r.run(1.0)  # OFFBOARD given back, nothing commanded yet: the stream is a hold
+    _check_offered_zero_stream(r, t_seen + DT_S)
+    assert np.linalg.norm(r.ap.vehicle.velocity_world[:2]) < 0.03
+    assert len(r.link.acks) == n_acks  # the link asked for nothing: OFFBOARD was the pilot's
+    assert r.link.send_velocity_body([0.1, 0, 0], 0.0, r.t)  # the companion commands again
+
+
+def test_after_a_link_blip_and_px4s_failsafe_the_pilot_can_give_offboard_back(rig):
+    """The link is cut for 2 s in OFFBOARD: the stream stops reaching PX4, its offboard-loss failsafe takes
+    POSCTL (COM_OBL_RC_ACT); the link back, the link hands back and offers the zero stream again, so the
+    pilot's OFFBOARD is accepted. Was: one blip ended the companion's part in the flight (OFFBOARD refused
+    for good). A real PX4 returns to OFFBOARD by itself once the signal is back, its user intended mode
+    being still OFFBOARD (failsafe.cpp: the mode fallback clears when its condition does); the simulated
+    one waits for the pilot."""
+    r = rig()
+    enter_offboard(r)
+    port = r.port
+    r.server.close()
+    r.server = None
+    assert r.run_until(lambda: r.ap.px4_mode == "POSCTL", 2.0)  # PX4's failsafe after COM_OF_LOSS_T
+    r.run(0.5)
+    r.server = UdpAutopilotServer(r.ap, port=port)
+    assert r.run_until(lambda: r.link.link_ok(r.t) and r.link.autopilot_mode == "POSCTL", 2.0)
+    t_back = r.t
+    r.run(0.5)
+    _check_offered_zero_stream(r, t_back)
+    gcs_set_mode(r, "OFFBOARD")
+    assert r.ap.px4_mode == "OFFBOARD"
+    assert r.run_until(lambda: r.link.in_guided, 1.5)
+
+
+def test_after_the_final_hold_nothing_restarts_the_stream_not_even_offboard_given_back(rig):
+    """``final_hold`` (the companion stops for good: the zero setpoint, Hold, the stream stopped), then a GCS
+    switches back to OFFBOARD at once (PX4 still has the offboard signal: accepted; the same HEARTBEAT as a
+    Hold PX4 refused): the link streams nothing more, so PX4's offboard-loss failsafe (COM_OBL_RC_ACT) has
+    the vehicle after COM_OF_LOSS_T. Was: a HEARTBEAT in OFFBOARD restarted the stream, and a companion
+    that had stopped kept PX4 in OFFBOARD on zero setpoints for as long as its link was polled."""
+    r = rig()
+    enter_offboard(r)
+    assert r.link.final_hold(r.t)
+    t_end = r.t
+    assert r.run_until(lambda: r.ap.px4_mode == "AUTO.LOITER", 0.5)
+    gcs_set_mode(r, "OFFBOARD")
+    assert r.ap.px4_mode == "OFFBOARD"  # the signal is younger than COM_OF_LOSS_T
+    assert r.run_until(lambda: r.ap.px4_mode != "OFFBOARD", 2.5)
+    r.run(1.5)
+    assert r.ap.px4_mode == "POSCTL"  # PX4's failsafe, not a companion that has stopped
+    assert not r.link.setpoint_stream_active
+    assert r.times("SET_POSITION_TARGET_LOCAL_NED", since=t_end + 2 * DT_S + 1e-9) == []  # the hold: a tick late
+
+
+def test_no_stream_is_offered_to_a_disarmed_vehicle_after_a_hand_back(rig):
+    """The offer again after a hand-back keeps the rule of the first one: only to an armed vehicle."""
+    r = rig()
+    enter_offboard(r)
+    gcs_set_mode(r, "POSCTL")
+    assert r.run_until(lambda: not r.link.in_guided, 2.0)
+    gcs = M.MAVLink(None, srcSystem=255, srcComponent=190)
+    kill = M.MAVLink_command_long_message(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0)
+    (decoded,) = M.MAVLink(None).parse_buffer(kill.pack(gcs))
+    r.ap.handle(decoded, r.t)
+    assert r.run_until(lambda: not r.link.armed, 1.5)
+    t_heard = r.t
+    r.run(1.5)
+    assert not r.link.setpoint_stream_active
+    assert _offered_after(r, t_heard + DT_S) == ([], [])
 
 
 @pytest.mark.parametrize("kind", ["ardupilot", "px4"])

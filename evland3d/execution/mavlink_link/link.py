@@ -193,8 +193,11 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self._last_setpoint_s: float | None = None
         self._last_caller_setpoint: tuple[float, np.ndarray, float] | None = None  # (t, v_ned, yaw_rate)
         self._offboard_pending = False
-        #: the vehicle has been in OFFBOARD under this link (after that a mode change hands back)
+        #: the vehicle has been in OFFBOARD under this link since its first HEARTBEAT or the last hand-back
+        #: (a mode change then hands back; until then the zero stream is only offered, ``_offer_stream``)
         self._had_offboard = False
+        self._handed_back = False  # control was handed back at least once (the offer's log line says "again")
+        self._stopped_for_good = False  # ``final_hold`` ran: the companion commands nothing more
 
     def _init_logs(self, sent_maxlen: int) -> None:
         """The records of what was sent, refused and received, and the traffic counters: empty."""
@@ -314,8 +317,8 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
 
     @property
     def setpoint_stream_active(self) -> bool:
-        """PX4: the link keeps the setpoint stream alive (see the module docstring)."""
-        return self._stream_on
+        """PX4: the link keeps the setpoint stream alive (see the module docstring); never once closed."""
+        return self._stream_on and not self._closed
 
     @property
     def armed(self) -> bool:
@@ -448,12 +451,14 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self._mode = name
         if px4 and native == Px4Mode.OFFBOARD:
             self._had_offboard = True
-            if not self._stream_on and self.armed:
+            if not self._stream_on and self.armed and not self._stopped_for_good:
                 # in OFFBOARD the companion has control: keep PX4's stream alive (not for a disarmed vehicle,
-                # which is not flying: a stream kept for it would be obeyed if it were armed again)
+                # which is not flying: a stream kept for it would be obeyed if it were armed again; nor after
+                # ``final_hold``: the stream cannot outlive the companion, a Hold PX4 refused is COM_OBL_RC_ACT's)
                 self._start_stream(now_s)
         elif px4 and self.armed and not self._had_offboard and not self._stream_on and not self._closed:
-            self._offer_stream(now_s)
+            if not self._stopped_for_good:
+                self._offer_stream(now_s)
         return True
 
     def _check_dialect(self, autopilot: int) -> None:
@@ -683,15 +688,20 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         Nothing (False) unless the companion has the vehicle: armed, in GUIDED / OFFBOARD or in the LAND
         it asked for; a mode the pilot or the autopilot chose is left alone, and so is a disarmed vehicle
         (not flying: a Hold or a setpoint kept for it would fly it off the ground if it were armed again).
+        On PX4 the zero stream offered to a vehicle the companion does not have (``_offer_stream``) stops
+        too, and is offered no more: the pilot cannot hand OFFBOARD to a companion that has stopped.
         """
         now = self._clock(now_s)
         own_land = self.mode == ModeRole.LAND and self._native_mode == self._requested_native
+        self._stopped_for_good = True  # PX4: no zero stream is offered any more (``_offer_stream``)
         if self._conn is not None and not self.armed:
             logger.info("final hold: the autopilot is disarmed (in %s): left alone", self._native_mode)
             return False
         ours = self._conn is None or self.in_guided or own_land
         if not ours:
             logger.info("final hold: the autopilot is in %s, not the companion's mode: left alone", self._native_mode)
+            if self._stream_on:  # the offered stream: the pilot must not hand OFFBOARD to a companion that stopped
+                self._stop_stream("the companion stopped: no setpoints offered any more", expected=True)
             return False
         if self.dialect == "px4":
             sent = self.hold(now)

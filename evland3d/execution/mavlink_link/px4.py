@@ -47,11 +47,31 @@ class Px4Dialect:
             )
 
     def _offer_stream(self, now: float) -> None:
-        """Before PX4 has ever been in OFFBOARD under this link, an armed vehicle gets the zero-velocity
-        stream: PX4 takes no setpoint outside OFFBOARD ("only publish setpoint once in OFFBOARD",
-        mavlink_receiver.cpp), but without the offboard signal it refuses the pilot's switch to OFFBOARD
-        (offboardCheck.cpp). So the pilot can hand the vehicle to the companion, as GUIDED on ArduPilot."""
+        """An armed vehicle the companion has no control of (not in OFFBOARD under this link since its first
+        HEARTBEAT or since the last hand-back) gets the zero-velocity stream. PX4 uses no setpoint outside
+        OFFBOARD (``src/modules/mavlink/mavlink_receiver.cpp``, ``handle_message_set_position_target_local_ned``:
+        "only publish setpoint once in OFFBOARD"; outside it a setpoint only publishes the offboard signal),
+        but without that signal, younger than COM_OF_LOSS_T, it refuses a switch to OFFBOARD
+        (``src/modules/commander/HealthAndArmingChecks/checks/offboardCheck.cpp``). So the pilot can hand the
+        vehicle to the companion, as GUIDED on ArduPilot, and after taking it back hand it over again.
+
+        After PX4's own offboard-loss failsafe (the link was down: ``src/modules/commander/failsafe/failsafe.cpp``,
+        ``checkModeFallback``, COM_OBL_RC_ACT) the user's intended mode is still OFFBOARD and the fallback
+        clears when its condition does (``framework.h``: ``ClearCondition::WhenConditionClears``, the default):
+        a real PX4 goes back to OFFBOARD by itself once the offered stream is its signal again, and the
+        companion has the vehicle back, as ArduPilot's GUIDED after GUID_TIMEOUT (the simulated PX4 waits for
+        the pilot). Zero velocity only: the caller's last setpoint was forgotten when the stream stopped
+        (``_stop_stream``), so OFFBOARD given back starts with a hold. Never after ``final_hold``."""
         self._start_stream(now)
+        if self._handed_back:
+            self._warn(
+                "PX4 stream offered again",
+                "PX4: control handed back (the vehicle is in %s): zero-velocity setpoints offered again, so the "
+                "pilot can give OFFBOARD back",
+                self._native_mode,
+                level=logging.INFO,
+            )
+            return
         self._warn(
             "PX4 stream offered",
             "PX4: the vehicle is in %s: zero-velocity setpoints offered, so the pilot can switch to OFFBOARD",
@@ -62,8 +82,8 @@ class Px4Dialect:
 
     def _stop_stream(self, why: str, expected: bool = False) -> None:
         if self._stream_on or self._offboard_pending:
-            level = logging.INFO if expected else logging.WARNING
-            self._warn("PX4 stream stopped", "PX4: setpoint stream stopped: %s", why, level=level)
+            level, key = (logging.INFO, "PX4 stream ended") if expected else (logging.WARNING, "PX4 stream stopped")
+            self._warn(key, "PX4: setpoint stream stopped: %s", why, level=level)
         self._stream_on = False
         self._offboard_pending = False
         self._stream_since_s = None
@@ -110,7 +130,10 @@ class Px4Dialect:
             self._stream_count += 1
 
     def _on_px4_mode_change(self, native: str) -> None:
-        """The pilot or a failsafe took PX4 out of OFFBOARD to a mode the link did not ask for: hand back."""
+        """The pilot or a failsafe took PX4 out of OFFBOARD to a mode the link did not ask for: hand back (the
+        stream stops, the caller's last setpoint is forgotten); the vehicle, no longer the companion's, is
+        offered the zero stream again at its next HEARTBEAT (``_offer_stream``) so that OFFBOARD can be given
+        back. Was: never offered again, so PX4 refused OFFBOARD for the rest of the flight."""
         if native == Px4Mode.OFFBOARD:
             self._offboard_pending = False
             return
@@ -118,6 +141,9 @@ class Px4Dialect:
             return  # the offered stream (``_offer_stream``): no control yet, nothing to hand back
         if native != self._requested_native and (self._stream_on or self._offboard_pending):
             self._stop_stream(f"autopilot switched to {native} (not requested): control handed back")
+            # no control now: the next HEARTBEAT of the armed vehicle offers the zero stream again
+            self._had_offboard = False
+            self._handed_back = True
 
     def px4_mode_for(self, name: str) -> str:
         """The PX4 mode that serves ``name``: a role ("GUIDED" -> OFFBOARD, "LAND" -> AUTO.LAND, or
