@@ -142,23 +142,33 @@ def fly(
     raises=None,
     linger_s=0.0,
     ends_after=None,
+    link_autopilot=None,
 ):
     """Replay ``flight`` through run_onboard against the simulated autopilot ``kind`` (ardupilot: airborne,
     armed, GUIDED; px4: airborne, armed, OFFBOARD); ``raises``: the exception run_onboard must end with;
     ``linger_s``: the autopilot runs on that long after the companion stopped; ``ends_after``: the source's
-    frames (FaultyReader). Returns (records, server, link)."""
+    frames (FaultyReader); ``link_autopilot``: the link's dialect (``execution.autopilot``), default
+    ``kind`` (another: the flight starts once the link is up, the companion's mode never reported).
+    Returns (records, server, link)."""
     vehicle = Vehicle(SimVehicleConfig(), [0.0, 0.0, 4.0])
     ap_kw = {"initial_mode": "OFFBOARD"} if kind == "px4" else {}
     server = RecordingServer(make_sim_autopilot(kind, vehicle, **ap_kw))
     server.start(step_hz=50)
-    link = MavlinkLink(f"udpout:127.0.0.1:{server.port}", v_xy_max_mps=LIMITS[0], v_z_max_mps=LIMITS[1], autopilot=kind)
+    dialect = link_autopilot or kind
+    link = MavlinkLink(
+        f"udpout:127.0.0.1:{server.port}", v_xy_max_mps=LIMITS[0], v_z_max_mps=LIMITS[1], autopilot=dialect
+    )
     log = tmp_path / "onboard.jsonl"
+
+    def ready():
+        return link.link_ok(time.monotonic()) and (link.in_guided or dialect != kind)
+
     try:
         deadline = time.monotonic() + 5
-        while not (link.link_ok(time.monotonic()) and link.in_guided) and time.monotonic() < deadline:
+        while not ready() and time.monotonic() < deadline:
             link.poll(time.monotonic())
             time.sleep(0.02)
-        assert link.link_ok(time.monotonic()) and link.in_guided
+        assert ready()
         rig = {"server": server, "link": link}
         hooks = hooks(rig) if callable(hooks) else hooks
         reader = FaultyReader(open_source(str(flight), load_color=True), fault, hooks, pace_hz, ends_after)
@@ -577,6 +587,31 @@ def test_the_pilot_giving_the_vehicle_back_after_a_hand_back_gets_the_owed_abort
     mode = server.autopilot.px4_mode if kind == "px4" else server.autopilot.mode
     assert mode in (("OFFBOARD", "AUTO.LOITER") if kind == "px4" else (GUIDED,))
     check_every_command_safe(recs, server)
+
+
+@pytest.mark.parametrize(("kind", "configured"), [("px4", "ardupilot"), ("ardupilot", "px4")])
+def test_an_autopilot_of_the_other_dialect_is_never_commanded(tmp_path, flight, kind, configured, caplog):
+    """``--autopilot ardupilot`` and the HEARTBEATs say PX4 (in OFFBOARD), or the reverse (ArduPilot in
+    GUIDED): the companion commands nothing for the whole replay. It stays in SEARCH (no landing it could
+    not fly is begun), no setpoint, mode request or LANDING_TARGET reaches the autopilot, nothing is even
+    tried (0 refused); one ERROR line says why, and the companion's "waits until the pilot gives it GUIDED"
+    is not said (no mode the pilot gives helps). Was: the link reported the autopilot in the companion's
+    mode (PX4's OFFBOARD by its role, ArduPilot's GUIDED by its name), so the companion committed and flew
+    on to ALIGN and ABORT, every setpoint refused (a WARNING every 5 s), and a PX4 on an ArduPilot link
+    was "offered" a stream that never went out."""
+    caplog.set_level(logging.WARNING)
+    recs, server, link = fly(tmp_path, flight, kind=kind, link_autopilot=configured)
+    st = steps(recs)
+    assert len(st) == N_FRAMES and all(r["state"] == "SEARCH" and "sent" not in r for r in st)
+    assert all(r["mode"].endswith(" (wrong dialect)") for r in st), {r["mode"] for r in st}
+    s = summary(recs)
+    assert s["sent"] == 0 and s["refused"] == 0 and s["transitions"] == []
+    assert server.setpoints == [] and [m for m in server.mode_commands if m[1] == 1] == []
+    assert not [m for m in link.sent if m.name == "LANDING_TARGET"] and not link.setpoint_stream_active
+    why = [rec.getMessage() for rec in caplog.records if rec.levelno >= logging.WARNING]
+    assert len([m for m in why if "refusing every command" in m]) == 1, why
+    assert any(f"configured for {configured}" in m for m in why)
+    assert not [m for m in why if "the companion waits" in m or "refused" in m], why
 
 
 @both_autopilots

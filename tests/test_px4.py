@@ -3,11 +3,13 @@
 Pins the PX4 rules of docs/execution.md: no OFFBOARD request before the setpoint stream runs, the
 stream never pauses longer than COM_OF_LOSS_T while the companion is in control (HOLD included), a
 pilot switch out of OFFBOARD hands back (and the zero stream is offered again, so OFFBOARD can be given
-back; never after the companion's final hold), `auto` picks the dialect from the HEARTBEAT, and the simulated PX4
-refuses OFFBOARD without a stream and fails safe when it stops.
+back; never after the companion's final hold), `auto` picks the dialect from the HEARTBEAT, an autopilot of
+the other dialect is never commanded, and the simulated PX4 refuses OFFBOARD without a stream and fails
+safe when it stops.
 """
 
 import functools
+import logging
 import math
 
 import numpy as np
@@ -261,13 +263,62 @@ def test_auto_picks_the_dialect_from_the_heartbeat(rig, kind):
     assert cmd.param2 == (6 if kind == "px4" else 4)
 
 
-def test_dialect_contradicting_the_heartbeat_refuses_everything(rig):
-    r = rig(kind="px4", autopilot="ardupilot")
-    r.run(0.5)
+@pytest.mark.parametrize(("kind", "configured"), [("px4", "ardupilot"), ("ardupilot", "px4")])
+def test_dialect_contradicting_the_heartbeat_refuses_everything(rig, kind, configured, caplog):
+    """An autopilot of the other dialect than configured, in what is its companion mode (PX4 OFFBOARD,
+    ArduPilot GUIDED): the link refuses every command, reports no mode role (``in_guided`` false, so the
+    companion commands nothing, as in a mode the pilot chose: tests/test_onboard_faults.py), streams and
+    offers nothing, and says why once (ERROR). Was: ``in_guided`` was true (PX4's OFFBOARD read by its
+    role on an ArduPilot link, ArduPilot's GUIDED on a PX4 link), so the companion committed and flew on
+    to ALIGN, every setpoint refused; and PX4 HEARTBEATs on an ArduPilot link ran the PX4 stream rules
+    ("setpoints offered", a hand-back) for a stream that never went out."""
+    caplog.set_level(logging.INFO, logger="evland3d.execution.mavlink_link")
+    r = rig(kind=kind, autopilot=configured, ap_kw={"initial_mode": "OFFBOARD"} if kind == "px4" else None)
+    r.run(0.3)
+
+    def said():  # the link's own lines about it (not the refusals of the commands tried below)
+        lines = [(rec.levelno, rec.getMessage()) for rec in caplog.records]
+        return [(level, text) for level, text in lines if "refusing every command" in text]
+
+    assert [level for level, _ in said()] == [logging.ERROR] and f"configured for {configured}" in said()[0][1]
+    own = "OFFBOARD" if kind == "px4" else "GUIDED"
+    assert r.link.link_ok(r.t) and r.link.armed and r.link.autopilot_mode == own
+    assert not r.link.in_guided and r.link.mode == f"{own} (wrong dialect)"
+    assert f"configured for {configured}" in r.link.dialect_problem
+    assert not r.link.setpoint_stream_active
     assert not r.link.request_mode("GUIDED", r.t)
     assert not r.link.send_velocity_body([0.0, 0.0, 0.0], 0.0, r.t)
-    assert "configured for ardupilot" in r.link.refused[-1].reason
-    assert r.set_mode_cmds() == [] and r.times("SET_POSITION_TARGET_LOCAL_NED") == []
+    assert "configured for" in r.link.refused[-1].reason
+    assert not r.link.send_landing_target(0.0, 0.0, 1.0, r.t)
+    assert r.link.final_hold(r.t) is False  # not the companion's mode: left alone
+    r.run(1.5)
+    assert not r.link.setpoint_stream_active
+    assert [m for _, m in r.got if m.get_type() in ("SET_POSITION_TARGET_LOCAL_NED", "LANDING_TARGET")] == []
+    assert r.set_mode_cmds() == []
+    assert len(said()) == 1  # once, for every HEARTBEAT since
+    assert not [rec.getMessage() for rec in caplog.records if "PX4:" in rec.getMessage()]
+
+
+def test_auto_refuses_an_autopilot_that_is_neither_ardupilot_nor_px4(rig, caplog):
+    """``auto`` and a HEARTBEAT of another autopilot (here: MAV_AUTOPILOT_GENERIC in ArduCopter's GUIDED
+    numbering): no dialect, no role, every command refused, said once. Was: said nothing, and its mode
+    read with ArduCopter's names made ``in_guided`` true."""
+    caplog.set_level(logging.ERROR, logger="evland3d.execution.mavlink_link")
+    r = rig(kind="ardupilot", autopilot="auto")
+    build = r.ap._build
+
+    def generic(name, now_s):
+        msg = build(name, now_s)
+        if name == "HEARTBEAT":
+            msg.autopilot = M.MAV_AUTOPILOT_GENERIC
+        return msg
+
+    r.ap._build = generic
+    r.run(0.5)
+    assert r.link.dialect is None and "neither ArduPilot nor PX4" in r.link.dialect_problem
+    assert r.link.armed and not r.link.in_guided and r.link.mode == "GUIDED (wrong dialect)"
+    assert not r.link.send_velocity_body([0.0, 0.0, 0.0], 0.0, r.t)
+    assert len([rec for rec in caplog.records if "neither ArduPilot nor PX4" in rec.getMessage()]) == 1
 
 
 @pytest.mark.parametrize("yaw_rad", [0.0, math.pi / 2])

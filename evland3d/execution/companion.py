@@ -393,11 +393,15 @@ class CompanionStep:
     def _note_waiting(self, waiting: bool, in_guided: bool) -> None:
         """Once per episode (WARNING, on stderr): the companion waits, commanding nothing, because the autopilot
         is in a mode it did not ask for; the records say it every frame, the operator needs it once (again
-        after the autopilot was in the companion's mode)."""
+        after the autopilot was in the companion's mode). An autopilot of the other dialect than configured
+        (``link.dialect_problem``) is never in the companion's mode, and no mode the pilot gives helps: the
+        link says once why it commands nothing, this says nothing more."""
         if in_guided:
             self._waiting_noted = False
         elif waiting and not self._waiting_noted:
             self._waiting_noted = True
+            if getattr(self.link, "dialect_problem", None) is not None:
+                return  # no mode the pilot gives helps: the link said why it commands nothing (ERROR, once)
             native = getattr(self.link, "autopilot_mode", None) or self.link.mode
             wanted = "OFFBOARD" if getattr(self.link, "dialect", None) == "px4" else "GUIDED"
             log.warning(

@@ -48,7 +48,9 @@ Safety (this is the last check before a setpoint reaches the vehicle):
 Dialects (``autopilot``): ``"ardupilot"`` (default), ``"px4"`` or ``"auto"`` (from the
 ``autopilot`` field of the first flight-controller HEARTBEAT: MAV_AUTOPILOT_PX4 or
 MAV_AUTOPILOT_ARDUPILOTMEGA; until then every command is refused). A configured dialect
-that the HEARTBEAT contradicts refuses every command. The mode roles of
+that the HEARTBEAT contradicts refuses every command and reports no mode role
+(:attr:`MavlinkLink.dialect_problem` says why; ``in_guided`` is false, so the companion
+commands nothing, as in a mode the pilot chose). The mode roles of
 :mod:`evland3d.execution.link` map to GUIDED / LAND on ArduPilot and to OFFBOARD /
 AUTO.LAND (AUTO.PRECLAND with ``precision_landing``) on PX4; :attr:`MavlinkLink.mode`
 reports the role name ("GUIDED", "LAND") for those and the autopilot's own name

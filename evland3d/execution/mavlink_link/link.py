@@ -307,7 +307,8 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
     def mode(self) -> str | None:
         """Flight mode from the autopilot's last HEARTBEAT, None before one: the role name ("GUIDED",
         "LAND") when the mode serves a role of the companion (ArduPilot GUIDED/LAND, PX4 OFFBOARD,
-        AUTO.LAND/AUTO.PRECLAND), else the autopilot's own name (ArduCopter or PX4 names)."""
+        AUTO.LAND/AUTO.PRECLAND), else the autopilot's own name (ArduCopter or PX4 names); under a
+        ``dialect_problem`` never a role: the autopilot's name and " (wrong dialect)"."""
         return self._mode
 
     @property
@@ -326,7 +327,16 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
 
     @property
     def in_guided(self) -> bool:
-        return self._mode == ModeRole.GUIDED
+        """The autopilot is in the companion's mode (ArduPilot GUIDED, PX4 OFFBOARD) and speaks the link's
+        dialect: never under a ``dialect_problem`` (its setpoints would be refused, or read otherwise)."""
+        return self._mode == ModeRole.GUIDED and self._dialect_problem is None
+
+    @property
+    def dialect_problem(self) -> str | None:
+        """Why the autopilot cannot be commanded at all, whatever its mode: its HEARTBEAT says another
+        autopilot than the one configured (``execution.autopilot``), or neither ArduPilot nor PX4 under
+        ``auto``; None when it speaks the link's dialect (or before its first HEARTBEAT)."""
+        return self._dialect_problem
 
     @property
     def distance_m(self) -> float | None:
@@ -430,10 +440,13 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self._check_dialect(int(msg.autopilot))
         if was_armed and not self.armed and self._stream_on:
             self._stop_stream("the autopilot disarmed", expected=True)  # after touchdown: the normal end
-        px4 = msg.autopilot == mavlink2.MAV_AUTOPILOT_PX4
+        px4_names = msg.autopilot == mavlink2.MAV_AUTOPILOT_PX4
+        # PX4's stream and hand-back rules only for a PX4 the link speaks to: under a dialect problem (PX4
+        # HEARTBEATs on an ArduPilot link) nothing is streamed, offered or handed back (nothing is commanded)
+        px4 = px4_names and self._dialect_problem is None
         if not self.base_mode & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             native = "UNKNOWN"
-        elif px4:
+        elif px4_names:
             native = px4_mode_name(self.custom_mode)
         else:
             mapping = None
@@ -443,6 +456,9 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
                 mapping = {v: k for k, v in COPTER_MODES.items()}
             native = mapping.get(self.custom_mode, f"MODE{self.custom_mode}")
         name = PX4_ROLE_OF.get(native, native) if px4 else native
+        if self._dialect_problem is not None:
+            # never a role (ArduPilot's own GUIDED / LAND are role names): the companion has no mode to fly in
+            name = f"{native} (wrong dialect)"
         if native != self._native_mode:
             self._warn("mode change", "autopilot mode %s -> %s", self._native_mode, native, level=logging.INFO)
             if px4 and self._native_mode is not None:
@@ -468,6 +484,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
             if self.autopilot == "auto":
                 if reported is None:
                     self._dialect_problem = f"autopilot type {autopilot} is neither ArduPilot nor PX4"
+                    logger.error("MAVLink: %s: refusing every command", self._dialect_problem)
                 else:
                     self._dialect_problem = None
                     if reported != self.dialect:
