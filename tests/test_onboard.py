@@ -43,11 +43,14 @@ def _check_commands(records):
     return [v for state, v in cmds if state != "SEARCH"]
 
 
-def test_dry_run_logs_the_whole_decision_chain_and_sends_nothing(tmp_path, flight, capsys):
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_dry_run_logs_the_whole_decision_chain_and_sends_nothing(tmp_path, flight, capsys, autopilot):
+    """Without a flight controller every command the companion would send is logged, on either dialect.
+    Was (PX4): every horizontal setpoint refused ("no ATTITUDE yet": offline none ever comes), so the log of
+    a PX4 dry run showed no landing; now logged in MAV_FRAME_BODY_NED, the heading frame."""
     log = tmp_path / "onboard.jsonl"
-    assert (
-        main(["onboard", "--source", str(flight), "--dry-run", "--log", str(log), "--set", "cloud.pixel_stride=1"]) == 0
-    )
+    args = ["--set", "cloud.pixel_stride=1", "--set", f"execution.autopilot={autopilot}"]
+    assert main(["onboard", "--source", str(flight), "--dry-run", "--log", str(log), *args]) == 0
     recs = _records(log)
     assert any(r.get("event") == "site_committed" for r in recs)
     summary = recs[-1]
@@ -56,6 +59,8 @@ def test_dry_run_logs_the_whole_decision_chain_and_sends_nothing(tmp_path, fligh
     assert "ended_by" not in summary and not any("hold_sent" in r for r in recs)
     assert [t[2] for t in summary["transitions"]][:2] == ["LOCKED", "ALIGN"]
     assert len(_check_commands(recs)) > 10
+    commanded = [r for r in recs if "command_body_frd" in r]
+    assert commanded and all(r["sent"] for r in commanded) and summary["refused"] == 0
     assert "dry run" in capsys.readouterr().out
 
 

@@ -4,8 +4,8 @@ Pins the PX4 rules of docs/execution.md: no OFFBOARD request before the setpoint
 stream never pauses longer than COM_OF_LOSS_T while the companion is in control (HOLD included), a
 pilot switch out of OFFBOARD hands back (and the zero stream is offered again, so OFFBOARD can be given
 back; never after the companion's final hold), `auto` picks the dialect from the HEARTBEAT, an autopilot of
-the other dialect is never commanded, and the simulated PX4 refuses OFFBOARD without a stream and fails
-safe when it stops.
+the other dialect is never commanded, an offline dry run logs its setpoints, and the simulated PX4 refuses
+OFFBOARD without a stream and fails safe when it stops.
 """
 
 import functools
@@ -18,6 +18,7 @@ from lockstep_rig import DT_S
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from evland3d.config import SimVehicleConfig
+from evland3d.execution.mavlink_link import MavlinkLink
 from evland3d.execution.mavlink_messages import px4_custom_mode, px4_mode_name
 from evland3d.sim.autopilot import UdpAutopilotServer, make_sim_autopilot
 from evland3d.sim.autopilot.px4 import COM_OF_LOSS_T_S, SimPX4
@@ -319,6 +320,27 @@ def test_auto_refuses_an_autopilot_that_is_neither_ardupilot_nor_px4(rig, caplog
     assert r.link.armed and not r.link.in_guided and r.link.mode == "GUIDED (wrong dialect)"
     assert not r.link.send_velocity_body([0.0, 0.0, 0.0], 0.0, r.t)
     assert len([rec for rec in caplog.records if "neither ArduPilot nor PX4" in rec.getMessage()]) == 1
+
+
+def test_an_offline_px4_dry_run_logs_the_setpoints_it_would_send():
+    """``onboard --dry-run`` without a flight controller, ``execution.autopilot: px4``: every setpoint is
+    logged (would send), as the ArduPilot dry run logs its own: in MAV_FRAME_BODY_NED, the heading frame it
+    was given in (no ATTITUDE will come to rotate it to LOCAL_NED). Was: every horizontal one refused
+    ("no ATTITUDE yet"), so the dry run's log showed no landing at all."""
+    link = MavlinkLink(None, dry_run=True, autopilot="px4")
+    try:
+        assert link.request_mode("GUIDED", 0.0)
+        assert link.send_velocity_body([0.2, -0.1, 0.3], 0.1, 0.1)
+        assert link.hold(0.2)
+        assert not link.send_velocity_body([0.3, 0.0, 0.0], 0.0, 0.3)  # the limits hold offline too
+        sps = [c.fields for c in link.sent if c.name == "SET_POSITION_TARGET_LOCAL_NED"]
+        assert [f["coordinate_frame"] for f in sps] == [M.MAV_FRAME_BODY_NED] * 2
+        assert np.array([(f["vx"], f["vy"], f["vz"], f["yaw_rate"]) for f in sps]) == pytest.approx(
+            np.array([(0.2, -0.1, 0.3, 0.1), (0.0, 0.0, 0.0, 0.0)])
+        )
+        assert link.stats["refused"] == 1 and "over limit" in link.refused[-1].reason
+    finally:
+        link.close()
 
 
 @pytest.mark.parametrize("yaw_rad", [0.0, math.pi / 2])

@@ -186,6 +186,12 @@ class CompanionEncoder:
         """
         return self._velocity(time_boot_ms, mavlink2.MAV_FRAME_LOCAL_NED, v_ned_mps, yaw_rate_rps)
 
+    def velocity_body_ned(self, time_boot_ms: int, v_body_frd_mps, yaw_rate_rps: float = 0.0):
+        """Velocity setpoint in MAV_FRAME_BODY_NED: forward, right, down (the heading frame, as PX4's receiver
+        on main rotates it). Only the log of an offline PX4 dry run uses it (no ATTITUDE to rotate by): a
+        vehicle gets ``velocity_local_ned``."""
+        return self._velocity(time_boot_ms, mavlink2.MAV_FRAME_BODY_NED, v_body_frd_mps, yaw_rate_rps)
+
     def velocity_body(self, time_boot_ms: int, v_body_frd_mps: np.ndarray, yaw_rate_rps: float = 0.0):
         """Velocity setpoint in MAV_FRAME_BODY_OFFSET_NED: forward, right, down (heading frame)."""
         return self._velocity(time_boot_ms, mavlink2.MAV_FRAME_BODY_OFFSET_NED, v_body_frd_mps, yaw_rate_rps)

@@ -198,8 +198,24 @@ class Px4Dialect:
 
     def _send_velocity_px4(self, v: np.ndarray, r: float, now: float) -> bool:
         """A checked body-heading-frame setpoint ``v`` (3,) m/s, yaw rate ``r``, as MAV_FRAME_LOCAL_NED: rotated
-        by the last ATTITUDE yaw (a non-zero horizontal one is refused before any ATTITUDE)."""
+        by the last ATTITUDE yaw (a non-zero horizontal one is refused before any ATTITUDE).
+
+        An offline dry run (no flight controller: no ATTITUDE will ever come) logs it in MAV_FRAME_BODY_NED,
+        the heading frame it was given in, as the ArduPilot dry run logs its BODY_OFFSET_NED setpoints: it
+        refused every horizontal one ("no ATTITUDE yet"), so its log showed none of the landing."""
         name = "SET_POSITION_TARGET_LOCAL_NED"
+        if self.attitude is None and self._conn is None:
+            self._warn(
+                "PX4 offline setpoints",
+                "PX4 dry run without a flight controller: setpoints logged in MAV_FRAME_BODY_NED (the heading "
+                "frame); a vehicle gets them in MAV_FRAME_LOCAL_NED, rotated by its ATTITUDE yaw",
+                level=logging.INFO,
+                every_s=None,
+            )
+            if not self._emit(self.encoder.velocity_body_ned(self._boot_ms(now), v, r), now):
+                return False
+            self._note_setpoint(now)
+            return True
         if self.attitude is None:
             if math.hypot(v[0], v[1]) > 0.0:
                 return self._refuse(now, name, "no ATTITUDE yet: cannot rotate the body velocity to NED")
