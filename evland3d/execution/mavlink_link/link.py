@@ -193,8 +193,11 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self._last_setpoint_s: float | None = None
         self._last_caller_setpoint: tuple[float, np.ndarray, float] | None = None  # (t, v_ned, yaw_rate)
         self._offboard_pending = False
-        #: the vehicle has been in OFFBOARD under this link (after that a mode change hands back)
+        #: the vehicle has been in OFFBOARD under this link since its first HEARTBEAT or the last hand-back
+        #: (a mode change then hands back; until then the zero stream is only offered, ``_offer_stream``)
         self._had_offboard = False
+        self._handed_back = False  # control was handed back at least once (the offer's log line says "again")
+        self._stopped_for_good = False  # ``final_hold`` ran: the companion commands nothing more
 
     def _init_logs(self, sent_maxlen: int) -> None:
         """The records of what was sent, refused and received, and the traffic counters: empty."""
@@ -304,7 +307,8 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
     def mode(self) -> str | None:
         """Flight mode from the autopilot's last HEARTBEAT, None before one: the role name ("GUIDED",
         "LAND") when the mode serves a role of the companion (ArduPilot GUIDED/LAND, PX4 OFFBOARD,
-        AUTO.LAND/AUTO.PRECLAND), else the autopilot's own name (ArduCopter or PX4 names)."""
+        AUTO.LAND/AUTO.PRECLAND), else the autopilot's own name (ArduCopter or PX4 names); under a
+        ``dialect_problem`` never a role: the autopilot's name and " (wrong dialect)"."""
         return self._mode
 
     @property
@@ -314,8 +318,8 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
 
     @property
     def setpoint_stream_active(self) -> bool:
-        """PX4: the link keeps the setpoint stream alive (see the module docstring)."""
-        return self._stream_on
+        """PX4: the link keeps the setpoint stream alive (see the module docstring); never once closed."""
+        return self._stream_on and not self._closed
 
     @property
     def armed(self) -> bool:
@@ -323,7 +327,16 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
 
     @property
     def in_guided(self) -> bool:
-        return self._mode == ModeRole.GUIDED
+        """The autopilot is in the companion's mode (ArduPilot GUIDED, PX4 OFFBOARD) and speaks the link's
+        dialect: never under a ``dialect_problem`` (its setpoints would be refused, or read otherwise)."""
+        return self._mode == ModeRole.GUIDED and self._dialect_problem is None
+
+    @property
+    def dialect_problem(self) -> str | None:
+        """Why the autopilot cannot be commanded at all, whatever its mode: its HEARTBEAT says another
+        autopilot than the one configured (``execution.autopilot``), or neither ArduPilot nor PX4 under
+        ``auto``; None when it speaks the link's dialect (or before its first HEARTBEAT)."""
+        return self._dialect_problem
 
     @property
     def distance_m(self) -> float | None:
@@ -427,10 +440,13 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self._check_dialect(int(msg.autopilot))
         if was_armed and not self.armed and self._stream_on:
             self._stop_stream("the autopilot disarmed", expected=True)  # after touchdown: the normal end
-        px4 = msg.autopilot == mavlink2.MAV_AUTOPILOT_PX4
+        px4_names = msg.autopilot == mavlink2.MAV_AUTOPILOT_PX4
+        # PX4's stream and hand-back rules only for a PX4 the link speaks to: under a dialect problem (PX4
+        # HEARTBEATs on an ArduPilot link) nothing is streamed, offered or handed back (nothing is commanded)
+        px4 = px4_names and self._dialect_problem is None
         if not self.base_mode & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             native = "UNKNOWN"
-        elif px4:
+        elif px4_names:
             native = px4_mode_name(self.custom_mode)
         else:
             mapping = None
@@ -440,6 +456,9 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
                 mapping = {v: k for k, v in COPTER_MODES.items()}
             native = mapping.get(self.custom_mode, f"MODE{self.custom_mode}")
         name = PX4_ROLE_OF.get(native, native) if px4 else native
+        if self._dialect_problem is not None:
+            # never a role (ArduPilot's own GUIDED / LAND are role names): the companion has no mode to fly in
+            name = f"{native} (wrong dialect)"
         if native != self._native_mode:
             self._warn("mode change", "autopilot mode %s -> %s", self._native_mode, native, level=logging.INFO)
             if px4 and self._native_mode is not None:
@@ -448,12 +467,14 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self._mode = name
         if px4 and native == Px4Mode.OFFBOARD:
             self._had_offboard = True
-            if not self._stream_on and self.armed:
+            if not self._stream_on and self.armed and not self._stopped_for_good:
                 # in OFFBOARD the companion has control: keep PX4's stream alive (not for a disarmed vehicle,
-                # which is not flying: a stream kept for it would be obeyed if it were armed again)
+                # which is not flying: a stream kept for it would be obeyed if it were armed again; nor after
+                # ``final_hold``: the stream cannot outlive the companion, a Hold PX4 refused is COM_OBL_RC_ACT's)
                 self._start_stream(now_s)
         elif px4 and self.armed and not self._had_offboard and not self._stream_on and not self._closed:
-            self._offer_stream(now_s)
+            if not self._stopped_for_good:
+                self._offer_stream(now_s)
         return True
 
     def _check_dialect(self, autopilot: int) -> None:
@@ -463,6 +484,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
             if self.autopilot == "auto":
                 if reported is None:
                     self._dialect_problem = f"autopilot type {autopilot} is neither ArduPilot nor PX4"
+                    logger.error("MAVLink: %s: refusing every command", self._dialect_problem)
                 else:
                     self._dialect_problem = None
                     if reported != self.dialect:
@@ -683,15 +705,20 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         Nothing (False) unless the companion has the vehicle: armed, in GUIDED / OFFBOARD or in the LAND
         it asked for; a mode the pilot or the autopilot chose is left alone, and so is a disarmed vehicle
         (not flying: a Hold or a setpoint kept for it would fly it off the ground if it were armed again).
+        On PX4 the zero stream offered to a vehicle the companion does not have (``_offer_stream``) stops
+        too, and is offered no more: the pilot cannot hand OFFBOARD to a companion that has stopped.
         """
         now = self._clock(now_s)
         own_land = self.mode == ModeRole.LAND and self._native_mode == self._requested_native
+        self._stopped_for_good = True  # PX4: no zero stream is offered any more (``_offer_stream``)
         if self._conn is not None and not self.armed:
             logger.info("final hold: the autopilot is disarmed (in %s): left alone", self._native_mode)
             return False
         ours = self._conn is None or self.in_guided or own_land
         if not ours:
             logger.info("final hold: the autopilot is in %s, not the companion's mode: left alone", self._native_mode)
+            if self._stream_on:  # the offered stream: the pilot must not hand OFFBOARD to a companion that stopped
+                self._stop_stream("the companion stopped: no setpoints offered any more", expected=True)
             return False
         if self.dialect == "px4":
             sent = self.hold(now)
