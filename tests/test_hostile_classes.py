@@ -788,7 +788,9 @@ def test_a_recording_of_only_bad_frames_is_one_error_line(tmp_path, kind):
     assert p.returncode == 2
     line = _one_line(p.stderr)
     if kind == "missing":  # every listed image missing: refused when the folder is opened
-        assert line.startswith(f"evland3d: error: {rec / 'depth.txt'}: the first {len(pngs)} depth images"), line
+        assert line.startswith(
+            f"evland3d: error: {rec / 'depth.txt'}: the {len(pngs)} depth images it lists are all missing"
+        ), line
         return
     assert line.startswith(f"evland3d: error: {pngs[0]}") and f"(and {len(pngs) - 1} more unusable frames)" in line
 
