@@ -131,7 +131,9 @@ def test_supervisor_precision_descent_streams_targets_and_lets_land_finish():
 def test_supervisor_waits_in_guided_until_land_is_reported():
     sup = LandingSupervisor(precision_landing=True)
     sup.step(obs(0.0, committed=False)), sup.step(obs(0.1, locked=False)), sup.step(obs(0.2))
-    d = sup.step(obs(0.3))  # still reported as GUIDED
+    d = sup.step(obs(0.3))  # still reported as GUIDED: hold; asked again once LAND_ASK_EVERY_S has passed
+    assert d.state == DESCEND and d.request_mode is None and np.all(d.velocity == 0) and d.reason == "waiting for LAND"
+    d = sup.step(obs(1.2))
     assert d.state == DESCEND and d.request_mode == "LAND" and np.all(d.velocity == 0)
 
 

@@ -2,6 +2,7 @@
 
 import csv
 import json
+import logging
 import os
 import signal
 
@@ -16,9 +17,11 @@ from evland3d.evaluation.suite import SMALL_CAMERA  # noqa: E402
 from evland3d.sim.ground_truth import ClearanceMap
 
 
-def simulate(tmp_path, name, scene, *extra, seed=0, record=None, fmt="tum"):
+def simulate(tmp_path, name, scene, *extra, seed=0, record=None, fmt="tum", start=None):
     out = tmp_path / name
     argv = ["simulate", scene, "--seed", str(seed), "--out", str(out)]
+    if start is not None:
+        argv.append(f"--start={start}")
     if record:
         argv += ["--record", str(record), "--record-format", fmt]
     for s in SMALL_CAMERA + list(extra):
@@ -313,3 +316,95 @@ def test_a_flight_stopped_or_failing_mid_way_leaves_a_bag_that_process_reads(tmp
         assert sorted(p.name for p in tmp_path.iterdir()) == ["o", "p", "rec.bag"]
     else:
         assert (rec / "ground_truth.npz").is_file()
+
+
+#: the warehouse's site is under this start (x, y, z m): aligned within 3 s, the handover height 3 s later
+OVER_THE_SITE = "-0.55,2.15,1.1"
+TINY = [
+    "sim.camera.width=212",
+    "sim.camera.height=120",
+    "sim.camera.fx=106.0",
+    "sim.camera.fy=106.0",
+    "sim.camera.cx=106.0",
+    "sim.camera.cy=60.0",
+]
+
+
+def _land_request(kind, msg) -> bool:
+    """``msg`` asks for the LAND role: ArduCopter LAND (custom mode 9), PX4 AUTO.LAND / AUTO.PRECLAND."""
+    from pymavlink.dialects.v20 import ardupilotmega as M
+
+    if msg.get_type() == "COMMAND_LONG" and msg.command == M.MAV_CMD_DO_SET_MODE:
+        return msg.param2 == 9 if kind == "ardupilot" else (msg.param2 == 4 and msg.param3 in (6, 9))
+    return msg.get_type() == "SET_MODE" and kind == "ardupilot" and msg.custom_mode == 9
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fault", ["denied", "lost"])
+@pytest.mark.parametrize("kind", ["ardupilot", "px4"])
+def test_a_land_handover_the_autopilot_refuses_or_never_gets_holds_asks_again_and_says_so(
+    tmp_path, monkeypatch, caplog, kind, fault
+):
+    """The LAND handover refused (COMMAND_ACK DENIED, the mode left as it was: ArduPilot's
+    ``GCS_MAVLINK::_set_mode_common``, PX4's ``Commander.cpp``) or its request lost (no answer at all): the
+    companion is never in TOUCHDOWN ("LAND has the vehicle") while the autopilot reports GUIDED / OFFBOARD.
+    It holds at the handover height (zero velocity, sent and taken in GUIDED / OFFBOARD), asks for LAND
+    again every second, says once that LAND was not taken, and stays commanding, so any end of the run
+    takes the failsafe hold. Both simulated autopilots, lockstep."""
+    from pymavlink.dialects.v20 import ardupilotmega as M
+
+    import evland3d.execution.companion as companion_mod
+    import evland3d.sim.autopilot as autopilot_mod
+    from evland3d.execution.supervisor import LAND_NOT_TAKEN, WAITING_FOR_LAND
+
+    real_make, land_asked = autopilot_mod.make_sim_autopilot, []
+
+    def make(k, vehicle, **kw):
+        ap = real_make(k, vehicle, **kw)
+        handle = ap.handle
+
+        def refusing(msg, now_s):
+            if not _land_request(kind, msg):
+                return handle(msg, now_s)
+            land_asked.append((now_s, msg.get_type()))
+            if fault == "denied":
+                ap._ack(msg, getattr(msg, "command", M.MAVLINK_MSG_ID_SET_MODE), M.MAV_RESULT_DENIED)
+
+        ap.handle = refusing
+        return ap
+
+    steps = []
+    real_init = companion_mod.CompanionStep.__init__
+
+    def init(self, *a, **kw):
+        real_init(self, *a, **kw)
+        steps.append(self)
+
+    monkeypatch.setattr(autopilot_mod, "make_sim_autopilot", make)
+    monkeypatch.setattr(companion_mod.CompanionStep, "__init__", init)
+    caplog.set_level(logging.WARNING)
+    landing, out = simulate(
+        tmp_path,
+        "land",
+        "warehouse",
+        f"execution.autopilot={kind}",
+        "sim.duration_limit_s=10",
+        *TINY,
+        start=OVER_THE_SITE,
+    )
+    assert landing["outcome"] == "timeout", landing["reason"]  # neither landed nor crashed: held
+    recs = [json.loads(line) for line in (out / "onboard.jsonl").read_text().splitlines()]
+    frames = [r for r in recs if "state" in r and "frame_index" in r]
+    assert "TOUCHDOWN" not in {r["state"] for r in frames}
+    waiting = [r for r in frames if r["reason"] in (WAITING_FOR_LAND, LAND_NOT_TAKEN)]
+    assert len(waiting) >= 20 and waiting[-1] is frames[-1]
+    for r in waiting:  # held in the companion's mode, every hold taken by the link
+        assert r["state"] == "DESCEND" and r["mode"] == "GUIDED" and r["command_body_frd"] == [0, 0, 0] and r["sent"]
+    asked = sorted({round(t, 2) for t, _ in land_asked})
+    assert len(asked) >= 3 and min(np.diff(asked)) >= 1.0 - 0.03  # asked again, once a second
+    with open(out / "trajectory.csv") as f:
+        z = [float(r["z_m"]) for r in csv.DictReader(f) if float(r["time_s"]) >= waiting[0]["t"] + 1.5]
+    assert max(z) - min(z) < 0.03  # holding, not descending on the last setpoint
+    said = [r.getMessage() for r in caplog.records if "has not taken LAND" in r.getMessage()]
+    assert len(said) == 1 and "holding and asking again; the pilot may land" in said[0]
+    assert steps[-1].state == "DESCEND" and steps[-1].commanding  # a run's end here takes the failsafe hold

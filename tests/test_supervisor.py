@@ -8,9 +8,11 @@ from evland3d.execution.supervisor import (
     ALIGN,
     DESCEND,
     HOLD,
+    LAND_NOT_TAKEN,
     LOCKED,
     SEARCH,
     TOUCHDOWN,
+    WAITING_FOR_LAND,
     LandingSupervisor,
     Observation,
 )
@@ -47,10 +49,54 @@ def nominal_to_descend(sup):
 
 def test_nominal_sequence_and_land_handover():
     sup = nominal_to_descend(LandingSupervisor())
-    d = sup.step(ob(5.0, aligned=True, height_m=0.5))
-    assert d.state == TOUCHDOWN and d.request_mode == "LAND" and d.velocity is None
+    d = sup.step(ob(5.0, aligned=True, height_m=0.5))  # LAND asked for: held until the autopilot reports it
+    assert d.state == DESCEND and d.request_mode == "LAND" and np.all(d.velocity == 0)
+    d = sup.step(ob(5.1, in_guided=False, in_land=True, height_m=0.5))
+    assert d.state == TOUCHDOWN and d.request_mode is None and d.velocity is None
     assert [t.to_state for t in sup.transitions] == [LOCKED, ALIGN, DESCEND, TOUCHDOWN]
     assert all(t.reason for t in sup.transitions)
+
+
+@pytest.mark.parametrize("precision", [False, True], ids=["ibvs", "landing_target"])
+def test_a_land_the_autopilot_does_not_take_is_held_asked_again_and_said_until_it_is_reported(precision):
+    """The class "a mode request the autopilot refuses or never gets", on the LAND handover, one mechanism
+    for both descents: until the HEARTBEAT reports LAND the vehicle holds in GUIDED (zero velocity; never
+    TOUCHDOWN, which would stop commanding a vehicle still in GUIDED), LAND is asked again every
+    LAND_ASK_EVERY_S (not at the frame rate), the reason says "LAND not taken" from mode_switch_s on, and
+    TOUCHDOWN comes only when LAND is reported."""
+    sup = LandingSupervisor(precision_landing=precision)
+    nominal_to_descend(sup) if not precision else [sup.step(ob(t, **k)) for t, k in _PRECISION_START]
+    t0 = 0.3 if precision else 5.0
+    if not precision:
+        assert sup.step(ob(t0, aligned=True, height_m=0.5)).request_mode == "LAND"
+    asks, reasons = [], []
+    for t in (round(t0 + k / 10, 6) for k in range(1, 41)):  # LAND refused: the autopilot stays in GUIDED
+        d = sup.step(ob(t, aligned=True, height_m=0.5 if not precision else 3.0))
+        assert d.state == DESCEND and np.all(d.velocity == 0) and not d.landing_target
+        asks += [round(t - t0, 1)] if d.request_mode == "LAND" else []
+        reasons.append((round(t - t0, 1), d.reason))
+    assert asks == [1.0, 2.0, 3.0, 4.0]
+    assert {r for dt, r in reasons if dt < 2.0} == {WAITING_FOR_LAND}
+    assert {r for dt, r in reasons if dt >= 2.0} == {LAND_NOT_TAKEN}
+    d = sup.step(ob(t0 + 4.1, aligned=True, in_guided=False, in_land=True, height_m=0.5))
+    assert d.state == TOUCHDOWN and d.velocity is None and d.request_mode is None
+
+
+_PRECISION_START = [(0.0, {"committed": False}), (0.1, {"locked": False}), (0.2, {}), (0.3, {"aligned": True})]
+
+
+def test_a_precision_land_left_for_guided_is_a_new_wait_with_its_own_clock():
+    """LAND reported (the precision descent streams targets), then the autopilot back in GUIDED (a GCS): the
+    wait for LAND starts again, "waiting for LAND" first, not "LAND not taken" at once from the first ask's
+    clock (the wait said once per episode: companion ``WaitNotes``)."""
+    sup = LandingSupervisor(precision_landing=True)
+    [sup.step(ob(t, **k)) for t, k in _PRECISION_START]
+    d = sup.step(ob(0.4, aligned=True, in_guided=False, in_land=True, height_m=3.0))
+    assert d.state == DESCEND and d.landing_target and sup.land_requested is None
+    d = sup.step(ob(5.0, aligned=True, height_m=2.5))  # GUIDED again, 4.7 s after LAND was asked for
+    assert d.state == DESCEND and np.all(d.velocity == 0) and d.request_mode == "LAND"
+    assert d.reason == WAITING_FOR_LAND and sup.land_requested == (5.0, 2.5)
+    assert sup.step(ob(7.0, aligned=True, height_m=2.5)).reason == LAND_NOT_TAKEN
 
 
 def test_lost_track_holds_then_recovers_then_aborts_when_lost_too_long():

@@ -67,7 +67,7 @@ from evland3d.execution.controller import LandingController, world_to_body_frd
 from evland3d.execution.frame_wait import SlowCallGuard
 from evland3d.execution.link import ModeRole
 from evland3d.execution.search import WaypointFollower, square_spiral
-from evland3d.execution.supervisor import ABORT, NOT_IN_GUIDED, SEARCH, TOUCHDOWN
+from evland3d.execution.supervisor import ABORT, LAND_NOT_TAKEN, NOT_IN_GUIDED, SEARCH, TOUCHDOWN
 from evland3d.geometry.frames import DEFAULT_MOUNT, rotation_world_body, world_yaw_from_mavlink
 from evland3d.io.base import Thinned
 from evland3d.io.freshness import FrameFreshness
@@ -78,6 +78,35 @@ from evland3d.signals import deferred
 from evland3d.types import Frame
 
 log = logging.getLogger(__name__)
+
+#: no autopilot HEARTBEAT this long after the start (s) is said once: ArduPilot and PX4 send one a second
+NO_HEARTBEAT_WARN_S = 5.0
+#: what stops a vehicle the companion was landing when the link is lost (nothing reaches it any more)
+LINK_LOSS_STOP = " (ArduPilot's GUID_TIMEOUT stops the vehicle; PX4 takes its offboard-loss failsafe)"
+
+
+class WaitNotes:
+    """The companion's waits said once per episode on stderr (WARNING): the records say it every frame,
+    the operator needs it once, and again after the wait was over (one definition for every wait: the
+    autopilot in a mode the companion did not ask for, disarmed, the link lost, no HEARTBEAT yet, LAND
+    not taken). ``episodes[kind]``: how many episodes of ``kind`` were announced."""
+
+    def __init__(self, logger: logging.Logger) -> None:
+        self.log = logger
+        self.since: dict[str, float] = {}  # kind -> loop time its announced episode began
+        self.episodes: dict[str, int] = {}
+
+    def note(self, kind: str, now: float, waiting: bool, over: bool, say: Callable[[], str], back=None) -> None:
+        """``waiting``: the wait of ``kind`` holds this step (said once: ``say()``); ``over``: it has ended
+        (the next wait is a new episode; ``back(seconds it lasted)``, if given, is said then)."""
+        if over:
+            began = self.since.pop(kind, None)
+            if began is not None and back is not None:
+                self.log.warning("%s", back(now - began))
+        elif waiting and kind not in self.since:
+            self.since[kind] = now
+            self.episodes[kind] = self.episodes.get(kind, 0) + 1
+            self.log.warning("%s", say())
 
 
 class JsonLinesLog(JsonLines):
@@ -169,7 +198,7 @@ class CompanionStep:
         self._search_done = False
         self._search_t0 = 0.0  # loop time the spiral search started (its time limit counts from it)
         self._commanding = False  # a setpoint has been sent: a failsafe must hold
-        self._waiting_noted = False  # the wait for the companion's mode was reported (_note_waiting)
+        self.waits = WaitNotes(log)  # the waits said once per episode (_note_waits)
         self._armed_seen = False  # the autopilot has reported itself armed (a later disarm ends the landing)
 
     def _link_refusals(self) -> int:
@@ -246,7 +275,22 @@ class CompanionStep:
         self.link.poll(now)
         if self._touched_down(now):
             return
+        self._land_taken(now)
+        self._note_no_heartbeat(now)
         self._hold_if_stale(now)
+
+    def _land_taken(self, now: float) -> None:
+        """Between frames (an idle tick, a skipped frame, the failsafe): the HEARTBEAT reports the LAND the
+        supervisor waits for at the handover (``LandingSupervisor.land_reported``): TOUCHDOWN now, so a
+        stale-frame hold or the failsafe's final hold does not take the vehicle out of that LAND (ArduPilot's
+        final hold asks GUIDED back from the companion's own LAND)."""
+        c = self.controller
+        if c is None or self.state == TOUCHDOWN:
+            return
+        link_ok, _, in_land, _ = self._link_state(now)
+        if link_ok and in_land and c.supervisor.land_reported(now):
+            self.state = TOUCHDOWN
+            self._write({"t": now, "event": "land_taken", "state": TOUCHDOWN, "reason": "the autopilot reports LAND"})
 
     def _search_velocity(self, now: float, T_world_cam: np.ndarray | None, pose_known: bool) -> np.ndarray | None:
         """(3,) body FRD m/s of the spiral search this frame, or None (hover pattern, no pose, done, or
@@ -373,8 +417,8 @@ class CompanionStep:
             in_land=in_land,
             armed=armed,
         )
-        self.state = directive.state
-        self._note_waiting(directive.reason == NOT_IN_GUIDED, in_guided)
+        state_before, self.state = self.state, directive.state
+        self._note_waits(now, directive.reason, state_before, link_ok, in_guided, armed)
         if self.collector is not None:
             self.collector.on_landing(now, self.state, controller, info, frame.color)
         rec.update(
@@ -390,22 +434,73 @@ class CompanionStep:
         self._touched_down(now)
         return rec
 
-    def _note_waiting(self, waiting: bool, in_guided: bool) -> None:
-        """Once per episode (WARNING, on stderr): the companion waits, commanding nothing, because the autopilot
-        is in a mode it did not ask for; the records say it every frame, the operator needs it once (again
-        after the autopilot was in the companion's mode)."""
-        if in_guided:
-            self._waiting_noted = False
-        elif waiting and not self._waiting_noted:
-            self._waiting_noted = True
-            native = getattr(self.link, "autopilot_mode", None) or self.link.mode
-            wanted = "OFFBOARD" if getattr(self.link, "dialect", None) == "px4" else "GUIDED"
-            log.warning(
-                "the autopilot is in %s, not %s: the companion waits, commanding nothing, until the pilot gives it %s",
-                native,
-                wanted,
-                wanted,
-            )
+    def _note_waits(
+        self, now: float, reason: str, state_before: str, link_ok: bool, in_guided: bool, armed: bool
+    ) -> None:
+        """The waits of this frame said once per episode (``WaitNotes``): the autopilot in a mode the
+        companion did not ask for, disarmed, the link lost (and back), LAND not taken."""
+        w, link = self.waits, self.link
+        self._note_no_heartbeat(now)
+        w.note("mode", now, reason == NOT_IN_GUIDED, in_guided, self._mode_wait_text)
+        if self.offline:
+            return
+        w.note(
+            "disarmed",
+            now,
+            link_ok and not armed,
+            armed,
+            lambda: "the autopilot is disarmed: the companion waits, commanding nothing, until it is armed",
+        )
+        had_link = getattr(link, "last_heartbeat_s", None) is not None
+        w.note(
+            "link",
+            now,
+            had_link and not link_ok,
+            link_ok,
+            lambda: (
+                f"MAVLink link lost at t={now:.1f} s in {state_before}: nothing is sent until the autopilot's "
+                f"HEARTBEAT is back{'' if state_before == SEARCH else LINK_LOSS_STOP}"
+            ),
+            back=lambda lasted: f"MAVLink link back at t={now:.1f} s (lost for {lasted:.1f} s)",
+        )
+        c = self.controller
+        asked = None if c is None else c.supervisor.land_requested
+        w.note("land", now, reason == LAND_NOT_TAKEN, asked is None, lambda: self._land_wait_text(now, asked))
+
+    def _mode_wait_text(self) -> str:
+        native = getattr(self.link, "autopilot_mode", None) or self.link.mode
+        wanted = "OFFBOARD" if getattr(self.link, "dialect", None) == "px4" else "GUIDED"
+        return (
+            f"the autopilot is in {native}, not {wanted}: the companion waits, commanding nothing, "
+            f"until the pilot gives it {wanted}"
+        )
+
+    @staticmethod
+    def _land_wait_text(now: float, asked: tuple[float, float | None] | None) -> str:
+        t, h = asked if asked is not None else (now, None)
+        where = "" if h is None else f" at {h:.2f} m"
+        return (
+            f"the autopilot has not taken LAND{where} ({now - t:.1f} s after it was asked for): holding and "
+            "asking again; the pilot may land"
+        )
+
+    def _note_no_heartbeat(self, now: float) -> None:
+        """No autopilot HEARTBEAT ``NO_HEARTBEAT_WARN_S`` after the start: said once (the records say "no link")."""
+        link = self.link
+        if self.offline or not hasattr(link, "last_heartbeat_s"):
+            return
+        none_yet = link.last_heartbeat_s is None
+        self.waits.note(
+            "heartbeat",
+            now,
+            none_yet and now >= NO_HEARTBEAT_WARN_S,
+            not none_yet,
+            lambda: (
+                f"no HEARTBEAT from the autopilot on {getattr(link, 'url', 'the link')} after "
+                f"{now:.0f} s: wrong port, system id or a dead link? (nothing is commanded until one comes)"
+            ),
+            back=lambda lasted: f"first HEARTBEAT from the autopilot at t={now:.1f} s",
+        )
 
     def _fuse(self, frame: Frame):
         """``pipeline.step(frame)``; with ``poll_while_computing`` on a worker thread, ticking meanwhile."""
@@ -435,6 +530,7 @@ class CompanionStep:
         self.link.poll(now)
         if self._touched_down(now) or isinstance(item, Thinned):
             return None
+        self._land_taken(now)
         if isinstance(item, FrameError):
             self._skip(now, str(item))
             return None
@@ -581,6 +677,10 @@ class CompanionStep:
         self.failed = why
         now = self.now()
         sent = False
+        try:
+            self._land_taken(now)  # LAND has the vehicle: nothing to hold
+        except OutputError:  # the log failing too (its own error is reported) must not skip the hold
+            pass
         if self.commanding:
             try:
                 sent = bool(self.link.final_hold(now))  # a hold that outlives the companion (per autopilot)
@@ -606,6 +706,8 @@ class CompanionStep:
             if c is None
             else [[round(t.time_s, 3), t.from_state, t.to_state, t.reason] for t in c.supervisor.transitions],
         }
+        if self.waits.episodes.get("link"):
+            s["link_losses"] = self.waits.episodes["link"]
         if self.failed is not None:
             s["ended_by"] = self.failed
         if getattr(self.link, "dry_run", False):

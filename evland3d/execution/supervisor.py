@@ -2,7 +2,8 @@
 
 SEARCH -> LOCKED -> ALIGN -> DESCEND -> TOUCHDOWN, with HOLD and ABORT.
 Two ways to descend (``execution.mode``): ``ibvs`` streams body velocities
-in GUIDED down to ``land_handover_m`` and then hands over to LAND;
+in GUIDED down to ``land_handover_m`` and then hands over to LAND (holding
+in GUIDED, asking again, until the HEARTBEAT reports LAND);
 ``landing_target`` aligns in GUIDED, then switches to LAND at once and
 streams LANDING_TARGET line-of-sight angles to ArduPilot's own precision
 landing (PLND_TYPE=1) while LAND descends. In that mode a track lost for
@@ -97,6 +98,13 @@ class Transition:
 NOT_IN_GUIDED = "not in GUIDED: the pilot or autopilot has control"
 #: the reason of a step while the autopilot reports itself disarmed: nothing is commanded
 DISARMED = "disarmed: the vehicle is not flying, nothing is commanded"
+#: the reason of a step that holds because LAND was asked for and the autopilot does not report it yet
+WAITING_FOR_LAND = "waiting for LAND"
+#: the same, once ``mode_switch_s`` has passed since LAND was first asked for (refused, or the request lost)
+LAND_NOT_TAKEN = "LAND not taken: holding, asking again"
+#: while LAND is waited for, it is asked for again at most this often (s): a lost request is repeated,
+#: a refusal is not hammered at the frame rate
+LAND_ASK_EVERY_S = 1.0
 
 
 @dataclass
@@ -117,6 +125,10 @@ class LandingSupervisor:
     #: (time s, height m) of the last height above the site seen in a precision descent
     _height_seen: tuple[float, float] | None = None
     _guided_requested_s: float | None = None
+    #: the handover to LAND: (time s, height m) it was first asked for in this descent, None before; until
+    #: the autopilot reports LAND the vehicle holds in GUIDED and LAND is asked again (``_wait_for_land``)
+    land_requested: tuple[float, float | None] | None = None
+    _land_asked_s: float | None = None
     #: the directive of the latest step (for observers: the live view shows the command)
     last_directive: Directive | None = None
 
@@ -127,6 +139,8 @@ class LandingSupervisor:
                 del self.transitions[:-TRANSITIONS_MAX]
             log.info("t=%.2f s: %s -> %s (%s)", now, self.state, state, reason)
             self.state = state
+            if state not in (DESCEND, HOLD):  # a hold (link, stale frames) keeps the handover asked for
+                self.land_requested = self._land_asked_s = None
 
     def step(self, ob: Observation) -> Directive:
         d = self._step(ob)
@@ -139,6 +153,8 @@ class LandingSupervisor:
 
     def _step(self, ob: Observation) -> Directive:
         if self.state == TOUCHDOWN:
+            return Directive(TOUCHDOWN, None, reason="LAND mode has the vehicle")
+        if ob.link_ok and ob.in_land and self.land_reported(ob.now_s):
             return Directive(TOUCHDOWN, None, reason="LAND mode has the vehicle")
         landing_on_target = self.precision_landing and self.state == DESCEND
         d = self._when_nothing_may_be_commanded(ob, landing_on_target)
@@ -153,6 +169,15 @@ class LandingSupervisor:
         if climbed:  # a commit after the abort is cross-checked on what the camera sees after the climb
             d.recheck_commit = True
         return d
+
+    def land_reported(self, now: float) -> bool:
+        """The autopilot reports (link up, HEARTBEAT) the LAND asked for at the handover of a velocity
+        descent: TOUCHDOWN, LAND has the vehicle (True; also between frames: ``CompanionStep``). Not in a
+        precision descent, whose LAND streams targets until the handover height (``_servo``)."""
+        if self.land_requested is None or self.precision_landing or self.state == TOUCHDOWN:
+            return False
+        self._go(now, TOUCHDOWN, "the autopilot reports LAND: LAND mode has the vehicle")
+        return True
 
     def _when_nothing_may_be_commanded(self, ob: Observation, landing_on_target: bool) -> Directive | None:
         """Link lost, the autopilot out of GUIDED (or LAND in a precision descent), stale frames; else None."""
@@ -275,6 +300,7 @@ class LandingSupervisor:
         if self.state == ALIGN and ob.aligned:
             self._go(now, DESCEND, "aligned over the site")
             if self.precision_landing:
+                self.land_requested, self._land_asked_s = (now, ob.height_m), now
                 return Directive(
                     DESCEND,
                     None,
@@ -287,14 +313,45 @@ class LandingSupervisor:
                 self._go(now, TOUCHDOWN, f"{ob.height_m:.2f} m above the site: LAND finishes alone")
                 return Directive(TOUCHDOWN, None)
             if not ob.in_land:  # LAND requested, not yet reported: hold and ask again
-                return Directive(DESCEND, np.zeros(3), request_mode=ModeRole.LAND, reason="waiting for LAND")
+                return self._wait_for_land(ob)
+            self.land_requested = None  # taken: a later wait (LAND left for GUIDED) is a new one
             return Directive(DESCEND, None, landing_target=True)
-        if self.state == DESCEND and ob.height_m is not None and ob.height_m < lim.land_handover_m:
-            self._go(now, TOUCHDOWN, f"{ob.height_m:.2f} m above the site: LAND mode takes over")
-            return Directive(TOUCHDOWN, None, request_mode=ModeRole.LAND)
+        handover = ob.height_m is not None and ob.height_m < lim.land_handover_m
+        if self.state == DESCEND and (handover or self.land_requested is not None):
+            if self.land_requested is None:
+                log.info("t=%.2f s: %.2f m above the site: LAND asked for", now, ob.height_m)
+            return self._wait_for_land(ob)  # TOUCHDOWN once the autopilot reports LAND (``_step``)
         if self.state == ALIGN:
             v = np.array([v[0], v[1], 0.0])  # hold altitude until aligned
         return Directive(self.state, v)
+
+    def _wait_for_land(self, ob: Observation) -> Directive:
+        """DESCEND with LAND asked for and not reported (yet): hold (zero velocity, in GUIDED) and ask again,
+        at most every ``LAND_ASK_EVERY_S``; after ``mode_switch_s`` the reason says LAND was not taken (the
+        autopilot refused it, or the request was lost). The hold changes nothing once LAND is in: ArduCopter
+        takes SET_POSITION_TARGET_LOCAL_NED in its guided modes only (``ArduCopter/GCS_MAVLink_Copter.cpp``,
+        ``handle_message_set_position_target_local_ned`` returns unless ``in_guided_mode()``), PX4 publishes
+        a setpoint in OFFBOARD only (``src/modules/mavlink/mavlink_receiver.cpp``: ``trajectory_setpoint``
+        only when ``nav_state`` is NAVIGATION_STATE_OFFBOARD). The mode is the HEARTBEAT's word, not the
+        COMMAND_ACK's: a refusal leaves the mode as it was (ArduCopter's ``Copter::set_mode``,
+        ``ArduCopter/mode.cpp``, returns false before changing ``flightmode``, and
+        ``GCS_MAVLINK::_set_mode_common``, ``libraries/GCS_MAVLink/GCS_Common.cpp``, answers
+        MAV_RESULT_FAILED; PX4's ``src/modules/commander/Commander.cpp`` answers MAV_CMD_DO_SET_MODE with
+        TEMPORARILY_REJECTED when ``_user_mode_intention.change`` refuses), and a lost request gets no
+        answer at all."""
+        now = ob.now_s
+        if self.land_requested is None:
+            self.land_requested = (now, ob.height_m)
+        ask = self._land_asked_s is None or not 0.0 <= now - self._land_asked_s < LAND_ASK_EVERY_S - 1e-9
+        if ask:
+            self._land_asked_s = now
+        late = now - self.land_requested[0] >= self.limits.mode_switch_s - 1e-9
+        return Directive(
+            DESCEND,
+            np.zeros(3),
+            request_mode=ModeRole.LAND if ask else None,
+            reason=LAND_NOT_TAKEN if late else WAITING_FOR_LAND,
+        )
 
     def _below_handover_by_now(self, now: float) -> bool:
         """In a precision descent: the vehicle is below ``land_handover_m`` by now, from the last height seen

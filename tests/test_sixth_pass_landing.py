@@ -1,0 +1,271 @@
+"""Sixth hostile pass (issue 14), the vehicle side: the LAND handover, the run that ends on a failing source
+or link, the frames after the handover, the waits said once.
+
+Fast tests of the companion step (``CompanionStep``) on the sample TUM recording against a link whose state
+the test sets (``_Link``); the closed-loop flights against both simulated autopilots are in
+tests/test_simulate.py (a LAND refused or lost) and tests/test_hostile_classes.py (the CLI on a failing
+source and a closing autopilot).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from evland3d.config import load_config
+from evland3d.execution.companion import NO_HEARTBEAT_WARN_S, CompanionStep, JsonLinesLog, WaitNotes
+from evland3d.execution.supervisor import DESCEND, TOUCHDOWN, LandingSupervisor, Observation
+from evland3d.io.registry import open_source
+
+ROOT = Path(__file__).resolve().parent.parent
+SAMPLE = ROOT / "sample_clouds" / "floor_boxes_tum"
+COMPANION_LOG = "evland3d.execution.companion"
+
+
+class _Link:
+    """A flight-controller link whose state the test sets (``mode``, ``armed``, ``up``, ``last_heartbeat_s``);
+    what the companion asks of it is kept: ``sent`` (t, v), ``modes`` (t, role), ``final_holds`` (t)."""
+
+    dry_run = False
+    connected = True
+    local_position = None
+    url = "udpout:127.0.0.1:14550"
+    dialect = "ardupilot"
+
+    def __init__(self):
+        self.mode, self.armed, self.up, self.now = "GUIDED", True, True, 0.0
+        self.last_heartbeat_s: float | None = 0.0
+        self.sent, self.modes, self.final_holds, self.stats = [], [], [], {}
+
+    in_guided = property(lambda self: self.mode == "GUIDED")
+
+    def poll(self, now_s):
+        self.now = now_s
+        if self.up:
+            self.last_heartbeat_s = now_s
+        return 0
+
+    def link_ok(self, now_s=None):
+        return self.up and self.last_heartbeat_s is not None
+
+    def request_mode(self, name, now_s=None):
+        self.modes.append((now_s, str(name)))
+        return True
+
+    def send_velocity_body(self, v, yaw_rate=0.0, now_s=None, searching=False):
+        if not (self.link_ok() and self.armed and self.in_guided):
+            return False
+        self.sent.append((self.now, np.array(v, float)))
+        return True
+
+    def hold(self, now_s=None):
+        return self.send_velocity_body(np.zeros(3), 0.0, now_s)
+
+    def final_hold(self, now_s=None):
+        self.final_holds.append(now_s)
+        return self.hold(now_s)
+
+    def send_landing_target(self, *a, **k):
+        return False
+
+    def attitude_at(self, t_s, max_extrapolation_s=0.1):
+        return None
+
+    def close(self):
+        pass
+
+
+def _frames():
+    reader = open_source(str(SAMPLE), load_color=True)
+    try:
+        return list(reader.frames())
+    finally:
+        reader.close()
+
+
+def _companion(tmp_path, link, t):
+    cfg = load_config(overrides=["search.pattern=hover"])
+    return CompanionStep(cfg, link, JsonLinesLog(tmp_path / "onboard.jsonl"), clock=lambda: t["now"])
+
+
+def _records(tmp_path):
+    return [json.loads(line) for line in (tmp_path / "onboard.jsonl").read_text().splitlines()]
+
+
+def _waiting_for_land(companion, t0: float) -> LandingSupervisor:
+    """The companion's supervisor driven (its own steps) down to the handover: DESCEND, LAND asked for at
+    0.4 m, the autopilot still in GUIDED."""
+    sup = companion.controller.supervisor
+    v = np.zeros(3)
+    base = dict(frame_age_s=0.0, link_ok=True, in_guided=True, servo_velocity=v, height_m=2.0)
+    sup.step(Observation(now_s=t0, committed=True, **base))
+    sup.step(Observation(now_s=t0 + 0.1, committed=True, locked=True, **base))
+    sup.step(Observation(now_s=t0 + 0.2, committed=True, locked=True, aligned=True, **base))
+    base["height_m"] = 0.4
+    d = sup.step(Observation(now_s=t0 + 0.3, committed=True, locked=True, aligned=True, **base))
+    assert d.state == DESCEND and d.request_mode == "LAND" and np.all(d.velocity == 0)
+    companion.state = sup.state
+    return sup
+
+
+@pytest.mark.parametrize("between", ["idle-tick", "failsafe"])
+def test_a_land_the_heartbeat_reports_between_frames_is_touchdown_and_no_hold_takes_it_back(tmp_path, between):
+    """F1: the supervisor holds in DESCEND until the HEARTBEAT reports the LAND it asked for. When the report
+    comes between frames (an idle tick of a stalled camera, or the run ending on it: the source's end, a
+    failing source), the companion is in TOUCHDOWN at once: neither the stale-frame hold nor the failsafe's
+    final hold is sent, and ArduPilot's final hold would ask GUIDED back from the companion's own LAND."""
+    t, link = {"now": 0.0}, _Link()
+    companion = _companion(tmp_path, link, t)
+    try:
+        companion.step(_frames()[0])
+        sup = _waiting_for_land(companion, 0.1)
+        link.mode = "LAND"  # the autopilot took it; the next HEARTBEAT says so
+        t["now"] = 2.0  # past stale_frame_s: an idle tick would hold
+        if between == "idle-tick":
+            companion.idle()
+            assert companion.state == TOUCHDOWN and sup.state == TOUCHDOWN
+        assert companion.failsafe("the source ended", event="source_ended") is False
+    finally:
+        companion.record_log.close()
+    assert companion.state == TOUCHDOWN and not companion.commanding
+    assert link.final_holds == [] and link.sent == [] and ("GUIDED" not in [m for _, m in link.modes])
+    recs = _records(tmp_path)
+    assert [r["event"] for r in recs if r.get("event") in ("land_taken", "hold", "source_ended")] == [
+        "land_taken",
+        "source_ended",
+    ]
+    assert sup.transitions[-1].to_state == TOUCHDOWN and "reports LAND" in sup.transitions[-1].reason
+
+
+def test_a_land_not_reported_keeps_the_failsafe_hold(tmp_path):
+    """F1, the other side: while LAND is asked for and the autopilot still reports GUIDED, the companion is
+    commanding (DESCEND): a run that ends there takes the failsafe's final hold."""
+    t, link = {"now": 0.0}, _Link()
+    companion = _companion(tmp_path, link, t)
+    try:
+        companion.step(_frames()[0])
+        _waiting_for_land(companion, 0.1)
+        t["now"] = 2.0
+        assert companion.commanding
+        assert companion.failsafe("the source ended", event="source_ended") is True
+    finally:
+        companion.record_log.close()
+    assert link.final_holds == [2.0] and companion.state == DESCEND
+
+
+# --------------------------------------------------------------------------- #
+# F4/F5: the waits said once per episode
+# --------------------------------------------------------------------------- #
+
+
+def test_a_wait_is_said_once_per_episode_and_its_end_when_asked():
+    said = []
+
+    class _Log:
+        def warning(self, fmt, msg):
+            said.append(msg)
+
+    w = WaitNotes(_Log())  # type: ignore[arg-type]
+    for now, waiting in [(0, True), (1, True), (2, False), (3, True), (4, True)]:
+        w.note("link", now, waiting, not waiting, lambda: "lost", back=lambda lasted: f"back after {lasted:.0f} s")
+    assert said == ["lost", "back after 2 s", "lost"] and w.episodes == {"link": 2}
+
+
+def _fly_frames(companion, link, t, frames, plan):
+    """``plan(k, link)`` sets the link's state before frame k, at t = 0.5 k s (the frames are stepped once each)."""
+    for k, frame in enumerate(frames):
+        t["now"] = 0.5 * k
+        plan(k, link)
+        companion.step(frame)
+
+
+def _warnings(caplog, text):
+    return [r.getMessage() for r in caplog.records if text in r.getMessage()]
+
+
+def test_the_link_lost_and_back_is_said_once_per_episode_and_counted(tmp_path, caplog):
+    """F4/F5: the link lost twice (frames 2-3 in SEARCH, 6-7 in ALIGN: the sample commits meanwhile): "link
+    lost" once per episode with the state it was lost in, "link back" with how long it lasted, the summary's
+    ``link_losses``; the records say it every frame."""
+    caplog.set_level(logging.WARNING, logger=COMPANION_LOG)
+    t, link = {"now": 0.0}, _Link()
+    companion = _companion(tmp_path, link, t)
+
+    def plan(k, link):
+        link.up = k not in (2, 3, 6, 7)
+
+    try:
+        _fly_frames(companion, link, t, _frames(), plan)
+        s = companion.summary()
+    finally:
+        companion.record_log.close()
+    lost, back = _warnings(caplog, "MAVLink link lost"), _warnings(caplog, "MAVLink link back")
+    assert lost == [
+        "MAVLink link lost at t=1.0 s in SEARCH: nothing is sent until the autopilot's HEARTBEAT is back",
+        "MAVLink link lost at t=3.0 s in ALIGN: nothing is sent until the autopilot's HEARTBEAT is back (ArduPilot's "
+        "GUID_TIMEOUT stops the vehicle; PX4 takes its offboard-loss failsafe)",
+    ]
+    assert back == [
+        "MAVLink link back at t=2.0 s (lost for 1.0 s)",
+        "MAVLink link back at t=4.0 s (lost for 1.0 s)",
+    ]
+    assert s["link_losses"] == 2
+    assert sum(1 for r in _records(tmp_path) if r.get("link_ok") is False) == 4
+
+
+def test_a_disarmed_autopilot_is_said_once_until_it_is_armed(tmp_path, caplog):
+    """F4/F5: a companion started before the flight (on the ground, disarmed, frames 0-3): one WARNING that
+    it waits, not one a frame (the records say it every frame); then armed, it commands."""
+    from evland3d.execution.supervisor import DISARMED
+
+    caplog.set_level(logging.WARNING, logger=COMPANION_LOG)
+    t, link = {"now": 0.0}, _Link()
+    companion = _companion(tmp_path, link, t)
+
+    def plan(k, link):
+        link.armed = k > 3
+
+    try:
+        _fly_frames(companion, link, t, _frames(), plan)
+    finally:
+        companion.record_log.close()
+    assert _warnings(caplog, "disarmed") == [
+        "the autopilot is disarmed: the companion waits, commanding nothing, until it is armed"
+    ]
+    assert [r["frame_index"] for r in _records(tmp_path) if r.get("reason") == DISARMED] == [0, 1, 2, 3]
+    assert link.sent  # armed, it commands
+
+
+def test_no_heartbeat_within_5_s_of_the_start_is_said_once(tmp_path, caplog):
+    """F4/F5: no autopilot HEARTBEAT at all (a wrong port or system id): said once, NO_HEARTBEAT_WARN_S after
+    the start, with the link's address, whether the frames come or the camera stalls (idle ticks); its
+    first HEARTBEAT is said when it comes."""
+    caplog.set_level(logging.WARNING, logger=COMPANION_LOG)
+    t, link = {"now": 0.0}, _Link()
+    link.up, link.last_heartbeat_s = False, None
+    companion = _companion(tmp_path, link, t)
+    frames = _frames()
+    try:
+        for k, frame in enumerate(frames[:4]):  # 0 .. 4.5 s: nothing said yet
+            t["now"] = 1.5 * k
+            companion.step(frame)
+            companion.idle()
+        assert not _warnings(caplog, "HEARTBEAT")
+        for k in range(20):  # the camera stalls too: idle ticks to 7.5 s
+            t["now"] = 5.2 + 0.1 * k
+            companion.idle()
+        assert t["now"] >= NO_HEARTBEAT_WARN_S
+        link.up = True
+        t["now"] = 8.0
+        companion.step(frames[4])
+    finally:
+        companion.record_log.close()
+    assert _warnings(caplog, "HEARTBEAT") == [
+        "no HEARTBEAT from the autopilot on udpout:127.0.0.1:14550 after 5 s: wrong port, system id or a dead "
+        "link? (nothing is commanded until one comes)",
+        "first HEARTBEAT from the autopilot at t=8.0 s",
+    ]
