@@ -162,8 +162,9 @@ def summary_line(command: str, summary: dict, dry_run: bool, log_path) -> str:
     """The one line ``onboard`` and ``ros2`` end with: frames used and skipped, the final state, the
     setpoints sent and refused, the log."""
     skipped = f", {counted(summary['skipped'], 'bad frame')} skipped" if summary.get("skipped") else ""
+    landed = " (landed)" if summary.get("landed") else ""
     return (
-        f"{command}: {counted(summary['frames'], 'frame')}{skipped}, final state {summary['state']}, "
+        f"{command}: {counted(summary['frames'], 'frame')}{skipped}, final state {summary['state']}{landed}, "
         f"{counted(summary['sent'], 'setpoint')} sent, {summary['refused']} refused{' (dry run)' if dry_run else ''}; "
         f"log: {log_path}"
     )

@@ -17,9 +17,11 @@ import numpy as np
 import pytest
 
 from evland3d.config import load_config
+from evland3d.errors import FrameError
 from evland3d.execution.companion import NO_HEARTBEAT_WARN_S, CompanionStep, JsonLinesLog, WaitNotes
 from evland3d.execution.supervisor import DESCEND, TOUCHDOWN, LandingSupervisor, Observation
 from evland3d.io.registry import open_source
+from evland3d.onboard import summary_line
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLE = ROOT / "sample_clouds" / "floor_boxes_tum"
@@ -268,4 +270,66 @@ def test_no_heartbeat_within_5_s_of_the_start_is_said_once(tmp_path, caplog):
         "no HEARTBEAT from the autopilot on udpout:127.0.0.1:14550 after 5 s: wrong port, system id or a dead "
         "link? (nothing is commanded until one comes)",
         "first HEARTBEAT from the autopilot at t=8.0 s",
+    ]
+
+
+# --------------------------------------------------------------------------- #
+# F7: the frames after the handover
+# --------------------------------------------------------------------------- #
+
+
+def test_frames_after_the_handover_are_recorded_not_announced_not_counted(tmp_path, caplog):
+    """F7: after the handover (TOUCHDOWN: LAND has the vehicle) the camera nears the ground: below its minimum
+    range ("no valid depth"), then the same image again. Those frames are the landing working: each is in the
+    log with ``after_handover``, none is announced on stderr nor counted as skipped; the summary says
+    ``skipped_after_handover``, and once LAND has disarmed the vehicle, ``landed`` (its line: "(landed)")."""
+    caplog.set_level(logging.WARNING, logger=COMPANION_LOG)
+    t, link = {"now": 0.0}, _Link()
+    companion = _companion(tmp_path, link, t)
+    frames = _frames()
+    try:
+        companion.step(frames[0])
+        _waiting_for_land(companion, 0.1)
+        link.mode = "LAND"
+        t["now"] = 0.5
+        companion.step(frames[1])  # the HEARTBEAT reports LAND: TOUCHDOWN
+        assert companion.state == TOUCHDOWN
+        for k in range(4):
+            t["now"] = 0.6 + 0.1 * k
+            companion.step(FrameError(f"frame {k + 2}: no valid depth (the camera is below its minimum range)"))
+        t["now"] = 1.0
+        companion.step(frames[1])  # the same image again
+        link.armed = False  # LAND finished: the land detector disarmed it
+        t["now"] = 1.2
+        companion.idle()
+        s = companion.summary()
+    finally:
+        companion.record_log.close()
+    assert companion.finished and s["landed"] is True and "ended_by" not in s
+    assert s["skipped"] == 0 and s["skipped_after_handover"] == 5 and s["state"] == TOUCHDOWN
+    line = summary_line("onboard", s, False, "onboard.jsonl")
+    assert line.startswith("onboard: 2 frames, final state TOUCHDOWN (landed), ") and "skipped" not in line
+    skips = [r for r in _records(tmp_path) if r.get("event") == "frame_skipped"]
+    assert len(skips) == 5 and all(r["after_handover"] is True for r in skips)
+    assert not [r for r in caplog.records if "skipping" in r.getMessage()]
+    assert companion.first_skip_error is None
+
+
+def test_frames_before_the_handover_are_still_announced_and_counted(tmp_path, caplog):
+    """F7, the other side: a bad frame while the companion commands (here in DESCEND, LAND asked for and not
+    yet reported) is a fault: announced and counted as before."""
+    caplog.set_level(logging.WARNING, logger=COMPANION_LOG)
+    t, link = {"now": 0.0}, _Link()
+    companion = _companion(tmp_path, link, t)
+    try:
+        companion.step(_frames()[0])
+        _waiting_for_land(companion, 0.1)
+        t["now"] = 0.5
+        companion.step(FrameError("frame 1: no valid depth"))
+        s = companion.summary()
+    finally:
+        companion.record_log.close()
+    assert s["skipped"] == 1 and "skipped_after_handover" not in s
+    assert [r.getMessage() for r in caplog.records if "skipping" in r.getMessage()] == [
+        "skipping a frame: frame 1: no valid depth"
     ]

@@ -182,6 +182,9 @@ class CompanionStep:
         self._slow_call = SlowCallGuard() if poll_while_computing and not self.offline else None
         self.controller: LandingController | None = None
         self._counts = {"frames": 0, "skipped": 0, "sent": 0}
+        #: frames unusable after the handover to LAND (the camera below its range on the ground): recorded,
+        #: neither announced nor counted as skipped (the landing working, not a fault)
+        self._after_handover = 0
         #: why the first unusable frame was skipped (a recording whose every frame is unusable says it)
         self.first_skip_error: str | None = None
         #: the skips announced on stderr, as process announces them (held until a frame is used, bounded)
@@ -236,7 +239,13 @@ class CompanionStep:
         return bool(ok)
 
     def _skip(self, now: float, error: str) -> None:
-        """Skip and log an unusable frame; hold once no fresh frame came for stale_frame_s while commanding."""
+        """Skip and log an unusable frame; hold once no fresh frame came for stale_frame_s while commanding.
+        After the handover (TOUCHDOWN: LAND has the vehicle, the camera nears the ground and drops below its
+        minimum range, then repeats the same image) a skip is only recorded (``after_handover``)."""
+        if self.state == TOUCHDOWN:
+            self._after_handover += 1
+            self._write({"t": now, "event": "frame_skipped", "error": error, "after_handover": True})
+            return
         self._counts["skipped"] += 1
         if self.first_skip_error is None:
             self.first_skip_error = error
@@ -706,6 +715,10 @@ class CompanionStep:
             if c is None
             else [[round(t.time_s, 3), t.from_state, t.to_state, t.reason] for t in c.supervisor.transitions],
         }
+        if self.finished and self.failed is None and self.state == TOUCHDOWN:
+            s["landed"] = True  # LAND finished: the autopilot disarmed on the ground (``landed_and_disarmed``)
+        if self._after_handover:
+            s["skipped_after_handover"] = self._after_handover
         if self.waits.episodes.get("link"):
             s["link_losses"] = self.waits.episodes["link"]
         if self.failed is not None:
