@@ -614,6 +614,10 @@ def _cmd_onboard(args) -> int:
     try:
         live = _live_view(args, cfg)
         summary = run_onboard(cfg, reader, link, args.log, args.max_frames, collector=live)
+    except EvlandError as exc:  # the source or link failed: the run's summary line, then the error line
+        if exc.onboard_summary is not None:
+            print(summary_line("onboard", exc.onboard_summary, args.dry_run, args.log), flush=True)
+        raise
     finally:
         link.close()
         if live is not None:

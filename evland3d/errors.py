@@ -16,7 +16,10 @@ def bounded_message(text: str) -> str:
 class EvlandError(Exception):
     """Base class for errors caused by the user's input or options (never a bug).
 
-    Its message is bounded (``bounded_message``), whatever user data it quotes."""
+    Its message is bounded (``bounded_message``), whatever user data it quotes. ``onboard_summary``: the
+    summary of the onboard run it ended (``onboard.run_onboard``), for the line printed before it."""
+
+    onboard_summary: dict | None = None
 
     def __init__(self, *args):
         if args and isinstance(args[0], str):

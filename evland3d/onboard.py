@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from evland3d.config import Config
-from evland3d.errors import EvlandError, SourceError
+from evland3d.errors import EvlandError, OutputError, SourceError
 from evland3d.execution.companion import CompanionStep, JsonLinesLog, pose_from_link  # noqa: F401 (re-export)
 from evland3d.execution.frame_wait import IDLE, frames_with_idle
 from evland3d.execution.mavlink_link.connection import LinkError
@@ -60,7 +60,9 @@ def run_onboard(
     link in GUIDED, so the whole decision chain runs and every command it would send is
     logged; with a flight controller, a dry run uses the real link state. The summary has
     ``interrupted: true`` after Ctrl-C / SIGTERM. A failing source or log (EvlandError) and
-    any other exception are re-raised after the failsafe.
+    any other exception are re-raised after the failsafe; a failing source or link (not the log) first
+    writes the summary record too, and the exception carries it as ``onboard_summary`` (the CLI prints
+    the summary line before the error line).
 
     ``clock`` (seconds, monotonic): the loop's time base; default the source's own clock when it
     has one (``reader.clock``: a simulator's time, so a lockstep run is the same at any speed),
@@ -111,6 +113,7 @@ def run_onboard(
             try:
                 # (a failed log write took it already)
                 companion.failsafe(str(exc), event="link_failed" if isinstance(exc, LinkError) else "source_failed")
+                exc.onboard_summary = _final_summary(companion, record_log, write=not isinstance(exc, OutputError))
             finally:
                 record_log.close()
             raise
@@ -138,6 +141,18 @@ def run_onboard(
         raise SourceError(
             companion.first_skip_error + (f" (and {counted(more, 'more unusable frame')})" if more else "")
         )
+    return summary
+
+
+def _final_summary(companion: CompanionStep, record_log: JsonLinesLog, write: bool) -> dict:
+    """The summary of a run a failing source, link or log ended; written to the log unless the log is what
+    failed (``write`` false: nothing more is tried). The caller prints its line before the error's."""
+    summary = companion.summary()
+    if write:
+        try:
+            record_log.write(summary)
+        except OutputError:
+            log.warning("the onboard log cannot be written: its summary record is missing")
     return summary
 
 

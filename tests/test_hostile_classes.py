@@ -4612,16 +4612,21 @@ def test_the_sitl_speedup_range_is_one_definition():
 
 
 def test_a_malformed_sitl_frame_fails_the_companion_with_one_line_and_exit_2(tmp_path, capsys):
-    """The CLI: one line, exit 2, the failsafe's record in the log (was exit 1 after a traceback)."""
+    """The CLI: one line, exit 2, the failsafe's record in the log (was exit 1 after a traceback); then the
+    run's summary record, and its summary line on stdout (was neither: the sixth pass, F13)."""
     from evland3d.io.sitl import pack_message
 
     port = _sitl_camera_sending(pack_message(_hello()), [_frame_bytes(index="abc")])
     log_path = tmp_path / "x.jsonl"
     rc = main(["onboard", "--source", f"sitl://127.0.0.1:{port}", "--dry-run", "--log", str(log_path)])
     assert rc == 2
-    assert "malformed frame from the simulator: index is 'abc'" in _one_line(capsys.readouterr().err)
-    last = json.loads(log_path.read_text().splitlines()[-1])
-    assert last["event"] == "source_failed"
+    out, err = capsys.readouterr()
+    assert "malformed frame from the simulator: index is 'abc'" in _one_line(err)
+    summary_line = f"onboard: 0 frames, final state SEARCH, 0 setpoints sent, 0 refused (dry run); log: {log_path}"
+    assert _one_line(out) == summary_line
+    last = [json.loads(line) for line in log_path.read_text().splitlines()[-2:]]
+    assert [r["event"] for r in last] == ["source_failed", "summary"]
+    assert "index is 'abc'" in last[1]["ended_by"]
 
 
 def test_the_json_lines_writer_keeps_every_line_valid_json(tmp_path):
@@ -4725,7 +4730,10 @@ def test_onboard_on_a_tcp_autopilot_that_closes_says_so_in_one_line_and_exits_2(
     out, err = capfd.readouterr()
     assert rc == 2 and "EOF" not in out
     assert _one_line(err) == f"evland3d: error: MAVLink tcp:127.0.0.1:{port}: the autopilot closed the connection"
-    assert json.loads(log_path.read_text().splitlines()[-1])["event"] == "link_failed"
+    # the run's summary line before the error line, its record after the failsafe's (the sixth pass, F13)
+    assert _one_line(out).startswith("onboard: ") and _one_line(out).endswith(f"log: {log_path}")
+    last = [json.loads(line) for line in log_path.read_text().splitlines()[-2:]]
+    assert [r["event"] for r in last] == ["link_failed", "summary"]
 
 
 # -- refused commands: one count, one warning per link-loss episode (issue 14, third pass) ---------

@@ -325,3 +325,27 @@ def test_the_node_flies_with_the_link_its_config_says(monkeypatch, tmp_path, cap
         argv += ["--set", key]
     assert cli_main(argv) == 0, capsys.readouterr().err
     assert seen == {"dialect": autopilot, "v_xy": 0.25, "search_v_xy": 0.75, "precision": True}
+
+
+def test_a_stream_that_fails_ends_the_node_with_its_summary_line_then_the_error_line(monkeypatch, tmp_path, capsys):
+    """The sixth pass, F13: a run the stream or the link ends (``run_onboard`` raises, its summary in the
+    exception's ``onboard_summary``) printed only the error line; now ``ros2`` prints the summary line first,
+    as ``onboard`` does, and exits 2."""
+    from evland3d.cli import main as cli_main
+    from evland3d.errors import SourceError
+    from evland3d.ros2 import node as ros2_node
+
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(os.getpid() % 100 + 100))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+    def run(self, link, log_path, max_frames=None):  # the node's loop, replaced: the stream fails after 3 frames
+        exc = SourceError("the camera topic stopped: no frame for 2.0 s")
+        exc.onboard_summary = {"frames": 3, "state": "ALIGN", "sent": 2, "refused": 0, "ended_by": str(exc)}
+        raise exc
+
+    monkeypatch.setattr(ros2_node.EvlandNode, "run", run)
+    log_path = tmp_path / "onboard.jsonl"
+    assert cli_main(["ros2", "--dry-run", "--localhost", "--log", str(log_path)]) == 2
+    out, err = capsys.readouterr()
+    assert out.strip() == f"ros2: 3 frames, final state ALIGN, 2 setpoints sent, 0 refused (dry run); log: {log_path}"
+    assert err.strip().splitlines()[-1] == "evland3d: error: the camera topic stopped: no frame for 2.0 s"

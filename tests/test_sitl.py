@@ -185,9 +185,12 @@ def test_a_sitl_that_dies_mid_flight_leaves_a_hold_a_record_and_one_error_line(t
     # the killed sitl's socket closes (FIN) or resets (RST), as the kernel has it: one line either way
     assert onboard.returncode == 2 and len(lines) == 1, err
     assert "closed the camera stream" in lines[0] or "camera stream failed" in lines[0], err
-    last = _records(log)[-1]
+    *_, last, summary = _records(log)
     assert last["event"] == "source_failed" and last["state"] not in ("SEARCH", "TOUCHDOWN")
     assert last["hold_sent"] is True  # the hold went out before the companion stopped
+    # then the run's summary: its record and its line before the error line (the sixth pass, F13)
+    assert summary["event"] == "summary" and summary["ended_by"] == last["error"]
+    assert out.strip().startswith("onboard: ") and out.strip().endswith(f"log: {log}")
 
 
 @pytest.mark.slow
@@ -276,7 +279,10 @@ def test_lockstep_runs_are_the_same_whatever_the_timing(tmp_path):
     b, end_b = _lockstep_flight(tmp_path, "b")
     assert any(r.get("event") == "site_committed" for r in a)
     assert len([r for r in a if r.get("sent")]) > 10
-    last_a, last_b = a.pop(), b.pop()  # the source_failed record names the (OS-picked) port
+    sum_a, sum_b = a.pop(), b.pop()  # the summary, then the source_failed record: they name the (OS-picked) port
+    assert sum_a["event"] == sum_b["event"] == "summary"
+    assert {**sum_a, "ended_by": None} == {**sum_b, "ended_by": None}
+    last_a, last_b = a.pop(), b.pop()
     assert last_a["event"] == last_b["event"] == "source_failed" and last_a["state"] == last_b["state"]
     assert a == b and end_a == end_b
 

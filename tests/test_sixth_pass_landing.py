@@ -9,19 +9,24 @@ source and a closing autopilot).
 
 from __future__ import annotations
 
+import io
 import json
 import logging
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from evland3d.cli import main
 from evland3d.config import load_config
-from evland3d.errors import FrameError
+from evland3d.errors import FrameError, OutputError, SourceError
 from evland3d.execution.companion import NO_HEARTBEAT_WARN_S, CompanionStep, JsonLinesLog, WaitNotes
+from evland3d.execution.mavlink_link.connection import LinkError
 from evland3d.execution.supervisor import DESCEND, TOUCHDOWN, LandingSupervisor, Observation
+from evland3d.io.base import Reader
 from evland3d.io.registry import open_source
-from evland3d.onboard import summary_line
+from evland3d.onboard import run_onboard, summary_line
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLE = ROOT / "sample_clouds" / "floor_boxes_tum"
@@ -333,3 +338,107 @@ def test_frames_before_the_handover_are_still_announced_and_counted(tmp_path, ca
     assert [r.getMessage() for r in caplog.records if "skipping" in r.getMessage()] == [
         "skipping a frame: frame 1: no valid depth"
     ]
+
+
+# --------------------------------------------------------------------------- #
+# F13: a run that ends on a failing source, link or log still has its summary
+# --------------------------------------------------------------------------- #
+
+
+class _FailingReader(Reader):
+    """The sample recording whose source fails (``exc``) after ``n`` frames (a camera unplugged, a bag cut)."""
+
+    def __init__(self, exc: Exception, n: int):
+        self.inner = open_source(str(SAMPLE), load_color=True)
+        self.path, self.exc, self.n = self.inner.path, exc, n
+
+    def __len__(self):
+        return len(self.inner)
+
+    def read(self, index):
+        return self.inner.read(index)
+
+    def frames(self, max_frames=None, min_period_s=0.0):
+        for k, item in enumerate(self.inner.frames(max_frames, min_period_s)):
+            if k == self.n:
+                raise self.exc
+            yield item
+
+    def close(self):
+        self.inner.close()
+
+
+class _ClosingLink(_Link):
+    """The autopilot closes the connection at the 5th poll (``MavlinkLink.poll`` raises LinkError)."""
+
+    polls = 0
+
+    def poll(self, now_s):
+        self.polls += 1
+        if self.polls == 5:
+            raise LinkError("MAVLink tcp:127.0.0.1:5760: the autopilot closed the connection")
+        return super().poll(now_s)
+
+
+@pytest.mark.parametrize("fails", ["source", "link"])
+def test_a_run_a_failing_source_or_link_ends_writes_its_summary_record(tmp_path, fails):
+    """F13: the failsafe's record, then the summary record (frames, skips, transitions, ``ended_by``); the
+    exception carries the summary (``onboard_summary``) for the CLI's line. Was: the log ended on the
+    failsafe's record, no summary anywhere."""
+    t = {"now": 0.0}
+    if fails == "source":
+        exc, event = SourceError("the camera stopped: no frame for 2.0 s"), "source_failed"
+        reader, link = _FailingReader(exc, 4), _Link()
+    else:
+        exc, event = LinkError("the autopilot closed the connection"), "link_failed"
+        reader, link = open_source(str(SAMPLE), load_color=True), _ClosingLink()
+    with pytest.raises(type(exc)) as err:
+        run_onboard(load_config(), reader, link, tmp_path / "onboard.jsonl", clock=lambda: t["now"])
+    recs = _records(tmp_path)
+    assert [r.get("event") for r in recs[-2:]] == [event, "summary"]
+    s = recs[-1]
+    assert s["frames"] == 4 and s["ended_by"] == str(err.value) and err.value.onboard_summary == s
+    assert "the camera stopped" in s["ended_by"] if fails == "source" else "closed the connection" in s["ended_by"]
+
+
+def test_a_run_the_log_ends_has_no_summary_record_but_the_exception_carries_it(tmp_path, monkeypatch):
+    """F13, the log itself failing (a full disk): nothing more is written to it; the summary still reaches
+    the CLI's line through the exception."""
+    writes = {"n": 0}
+    real_write = JsonLinesLog.write
+
+    def write(self, record):
+        writes["n"] += 1
+        if writes["n"] > 3:
+            raise OutputError("cannot write the onboard log: No space left on device")
+        real_write(self, record)
+
+    monkeypatch.setattr(JsonLinesLog, "write", write)
+    t = {"now": 0.0}
+    reader = open_source(str(SAMPLE), load_color=True)
+    with pytest.raises(OutputError) as err:
+        run_onboard(load_config(), reader, _Link(), tmp_path / "onboard.jsonl", clock=lambda: t["now"])
+    assert writes["n"] == 4  # the failing write, nothing tried after it
+    assert err.value.onboard_summary is not None and err.value.onboard_summary["event"] == "summary"
+    assert all(r.get("event") != "summary" for r in _records(tmp_path))
+
+
+def test_the_cli_prints_the_summary_line_then_the_one_error_line(tmp_path, monkeypatch):
+    """F13, the CLI: ``onboard`` on a source failing mid-run prints its summary line (frames, the final state,
+    setpoints, the log), then the one error line, and exits 2 (stdout and stderr into one stream: the order
+    a terminal shows)."""
+    import evland3d.io.registry as registry
+
+    real_open = registry.open_source
+    monkeypatch.setattr(registry, "open_source", lambda *a, **k: _FailingReader(SourceError("the camera stopped"), 3))
+    both = io.StringIO()
+    monkeypatch.setattr(sys, "stdout", both)
+    monkeypatch.setattr(sys, "stderr", both)
+    log_path = tmp_path / "onboard.jsonl"
+    rc = main(["onboard", "--source", str(SAMPLE), "--dry-run", "--log", str(log_path)])
+    monkeypatch.setattr(registry, "open_source", real_open)
+    lines = [line for line in both.getvalue().splitlines() if line.strip()]
+    assert rc == 2
+    assert lines[-2].startswith("onboard: 3 frames, final state ") and lines[-2].endswith(f"log: {log_path}")
+    assert lines[-1] == "evland3d: error: the camera stopped"
+    assert json.loads(log_path.read_text().splitlines()[-1])["event"] == "summary"

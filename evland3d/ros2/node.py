@@ -373,6 +373,10 @@ def main(args) -> int:
         node.start()
         try:
             summary = node.run(link, args.log, args.max_frames)
+        except EvlandError as exc:  # the stream or the link failed: the run's summary line, then the error line
+            if exc.onboard_summary is not None:
+                print(summary_line("ros2", exc.onboard_summary, args.dry_run, args.log), flush=True)
+            raise
         finally:
             link.close()
             node.close()
