@@ -11,6 +11,16 @@ from evland3d.cli import main
 from evland3d.sim.depth_camera import D435_640, DepthCamera, NoiseModel
 from evland3d.sim.recording import hover_poses, record_sequence
 
+#: a 212 x 120 px simulated camera (fx 106 px, the D435 at a quarter of 848 x 480): fast closed-loop flights
+CAMERA_212X120 = [
+    "sim.camera.width=212",
+    "sim.camera.height=120",
+    "sim.camera.fx=106.0",
+    "sim.camera.fy=106.0",
+    "sim.camera.cx=106.0",
+    "sim.camera.cy=60.0",
+]
+
 
 def record(scene, out: Path, height_m=4.0, n=10, seed=0, fmt="tum", depth_hook=None, x=0.0, y=0.0):
     """A hovering downward camera (slow drift, attitude jitter not in the pose) over ``scene``."""

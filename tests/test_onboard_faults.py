@@ -23,8 +23,9 @@ import time
 
 import numpy as np
 import pytest
+from fake_links import StateLink
 from pymavlink.dialects.v20 import ardupilotmega as M
-from scenario_helpers import record_simulated_flight
+from scenario_helpers import CAMERA_212X120, record_simulated_flight
 
 from evland3d.config import SimVehicleConfig, load_config
 from evland3d.errors import OutputError, SourceError
@@ -40,15 +41,7 @@ from evland3d.sim.vehicle import Vehicle
 pytestmark = pytest.mark.slow  # each test flies the onboard loop against the simulated autopilot
 
 LIMITS = (0.25, 0.30)
-TINY_CAMERA = [
-    "sim.camera.width=212",
-    "sim.camera.height=120",
-    "sim.camera.fx=106.0",
-    "sim.camera.fy=106.0",
-    "sim.camera.cx=106.0",
-    "sim.camera.cy=60.0",
-    "cloud.pixel_stride=1",
-]
+TINY_CAMERA = [*CAMERA_212X120, "cloud.pixel_stride=1"]
 N_FRAMES = 101  # 10 s at 10 Hz
 AUTOPILOTS = ("ardupilot", "px4")
 both_autopilots = pytest.mark.parametrize("kind", AUTOPILOTS)
@@ -979,49 +972,16 @@ def test_a_camera_stalling_during_the_spiral_search_holds_it(tmp_path, flight):
     assert all(link.sent[-1].fields[k] == 0.0 for k in ("vx", "vy", "vz"))
 
 
-class _PilotLink:
-    """A flight-controller link whose state the test sets (``armed``, ``mode``): what the companion asks
-    of a Link (execution/link.py), every setpoint it would send kept in ``sent`` (t, v body FRD)."""
-
-    dry_run = False
-    connected = True
-    local_position = None
+class _PilotLink(StateLink):
+    """A link whose state the test sets (``armed``, ``mode``): the pilot's modes only (a mode the companion
+    asks for is refused); every setpoint it would send kept in ``sent`` (t, v body FRD)."""
 
     def __init__(self):
-        self.armed, self.mode, self.now, self.sent, self.stats = False, "GUIDED", 0.0, [], {}
-
-    in_guided = property(lambda self: self.mode == "GUIDED")
-
-    def poll(self, now_s):
-        self.now = now_s
-        return 0
-
-    def link_ok(self, now_s=None):
-        return True
+        super().__init__()
+        self.armed = False
 
     def request_mode(self, name, now_s=None):
         return False
-
-    def send_velocity_body(self, v, yaw_rate=0.0, now_s=None, searching=False):
-        if not (self.armed and self.in_guided):
-            return False
-        self.sent.append((self.now, np.array(v, float)))
-        return True
-
-    def hold(self, now_s=None):
-        return self.send_velocity_body(np.zeros(3), 0.0, now_s)
-
-    def final_hold(self, now_s=None):
-        return self.hold(now_s)
-
-    def send_landing_target(self, *a, **k):
-        return False
-
-    def attitude_at(self, t_s, max_extrapolation_s=0.1):
-        return None
-
-    def close(self):
-        pass
 
 
 @pytest.mark.parametrize("before", ["disarmed-on-the-ground", "loiter-low", "link-not-up"])

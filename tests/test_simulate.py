@@ -8,6 +8,7 @@ import signal
 
 import numpy as np
 import pytest
+from scenario_helpers import CAMERA_212X120
 
 from evland3d.cli import main
 
@@ -320,14 +321,7 @@ def test_a_flight_stopped_or_failing_mid_way_leaves_a_bag_that_process_reads(tmp
 
 #: the warehouse's site is under this start (x, y, z m): aligned within 3 s, the handover height 3 s later
 OVER_THE_SITE = "-0.55,2.15,1.1"
-TINY = [
-    "sim.camera.width=212",
-    "sim.camera.height=120",
-    "sim.camera.fx=106.0",
-    "sim.camera.fy=106.0",
-    "sim.camera.cx=106.0",
-    "sim.camera.cy=60.0",
-]
+TINY = CAMERA_212X120
 
 
 def _land_request(kind, msg) -> bool:

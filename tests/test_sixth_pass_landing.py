@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fake_links import StateLink
 
 from evland3d.cli import main
 from evland3d.config import load_config
@@ -31,59 +32,6 @@ from evland3d.onboard import run_onboard, summary_line
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLE = ROOT / "sample_clouds" / "floor_boxes_tum"
 COMPANION_LOG = "evland3d.execution.companion"
-
-
-class _Link:
-    """A flight-controller link whose state the test sets (``mode``, ``armed``, ``up``, ``last_heartbeat_s``);
-    what the companion asks of it is kept: ``sent`` (t, v), ``modes`` (t, role), ``final_holds`` (t)."""
-
-    dry_run = False
-    connected = True
-    local_position = None
-    url = "udpout:127.0.0.1:14550"
-    dialect = "ardupilot"
-
-    def __init__(self):
-        self.mode, self.armed, self.up, self.now = "GUIDED", True, True, 0.0
-        self.last_heartbeat_s: float | None = 0.0
-        self.sent, self.modes, self.final_holds, self.stats = [], [], [], {}
-
-    in_guided = property(lambda self: self.mode == "GUIDED")
-
-    def poll(self, now_s):
-        self.now = now_s
-        if self.up:
-            self.last_heartbeat_s = now_s
-        return 0
-
-    def link_ok(self, now_s=None):
-        return self.up and self.last_heartbeat_s is not None
-
-    def request_mode(self, name, now_s=None):
-        self.modes.append((now_s, str(name)))
-        return True
-
-    def send_velocity_body(self, v, yaw_rate=0.0, now_s=None, searching=False):
-        if not (self.link_ok() and self.armed and self.in_guided):
-            return False
-        self.sent.append((self.now, np.array(v, float)))
-        return True
-
-    def hold(self, now_s=None):
-        return self.send_velocity_body(np.zeros(3), 0.0, now_s)
-
-    def final_hold(self, now_s=None):
-        self.final_holds.append(now_s)
-        return self.hold(now_s)
-
-    def send_landing_target(self, *a, **k):
-        return False
-
-    def attitude_at(self, t_s, max_extrapolation_s=0.1):
-        return None
-
-    def close(self):
-        pass
 
 
 def _frames():
@@ -125,7 +73,7 @@ def test_a_land_the_heartbeat_reports_between_frames_is_touchdown_and_no_hold_ta
     comes between frames (an idle tick of a stalled camera, or the run ending on it: the source's end, a
     failing source), the companion is in TOUCHDOWN at once: neither the stale-frame hold nor the failsafe's
     final hold is sent, and ArduPilot's final hold would ask GUIDED back from the companion's own LAND."""
-    t, link = {"now": 0.0}, _Link()
+    t, link = {"now": 0.0}, StateLink()
     companion = _companion(tmp_path, link, t)
     try:
         companion.step(_frames()[0])
@@ -151,7 +99,7 @@ def test_a_land_the_heartbeat_reports_between_frames_is_touchdown_and_no_hold_ta
 def test_a_land_not_reported_keeps_the_failsafe_hold(tmp_path):
     """F1, the other side: while LAND is asked for and the autopilot still reports GUIDED, the companion is
     commanding (DESCEND): a run that ends there takes the failsafe's final hold."""
-    t, link = {"now": 0.0}, _Link()
+    t, link = {"now": 0.0}, StateLink()
     companion = _companion(tmp_path, link, t)
     try:
         companion.step(_frames()[0])
@@ -199,7 +147,7 @@ def test_the_link_lost_and_back_is_said_once_per_episode_and_counted(tmp_path, c
     lost" once per episode with the state it was lost in, "link back" with how long it lasted, the summary's
     ``link_losses``; the records say it every frame."""
     caplog.set_level(logging.WARNING, logger=COMPANION_LOG)
-    t, link = {"now": 0.0}, _Link()
+    t, link = {"now": 0.0}, StateLink()
     companion = _companion(tmp_path, link, t)
 
     def plan(k, link):
@@ -230,7 +178,7 @@ def test_a_disarmed_autopilot_is_said_once_until_it_is_armed(tmp_path, caplog):
     from evland3d.execution.supervisor import DISARMED
 
     caplog.set_level(logging.WARNING, logger=COMPANION_LOG)
-    t, link = {"now": 0.0}, _Link()
+    t, link = {"now": 0.0}, StateLink()
     companion = _companion(tmp_path, link, t)
 
     def plan(k, link):
@@ -252,7 +200,7 @@ def test_no_heartbeat_within_5_s_of_the_start_is_said_once(tmp_path, caplog):
     the start, with the link's address, whether the frames come or the camera stalls (idle ticks); its
     first HEARTBEAT is said when it comes."""
     caplog.set_level(logging.WARNING, logger=COMPANION_LOG)
-    t, link = {"now": 0.0}, _Link()
+    t, link = {"now": 0.0}, StateLink()
     link.up, link.last_heartbeat_s = False, None
     companion = _companion(tmp_path, link, t)
     frames = _frames()
@@ -289,7 +237,7 @@ def test_frames_after_the_handover_are_recorded_not_announced_not_counted(tmp_pa
     log with ``after_handover``, none is announced on stderr nor counted as skipped; the summary says
     ``skipped_after_handover``, and once LAND has disarmed the vehicle, ``landed`` (its line: "(landed)")."""
     caplog.set_level(logging.WARNING, logger=COMPANION_LOG)
-    t, link = {"now": 0.0}, _Link()
+    t, link = {"now": 0.0}, StateLink()
     companion = _companion(tmp_path, link, t)
     frames = _frames()
     try:
@@ -324,7 +272,7 @@ def test_frames_before_the_handover_are_still_announced_and_counted(tmp_path, ca
     """F7, the other side: a bad frame while the companion commands (here in DESCEND, LAND asked for and not
     yet reported) is a fault: announced and counted as before."""
     caplog.set_level(logging.WARNING, logger=COMPANION_LOG)
-    t, link = {"now": 0.0}, _Link()
+    t, link = {"now": 0.0}, StateLink()
     companion = _companion(tmp_path, link, t)
     try:
         companion.step(_frames()[0])
@@ -368,7 +316,7 @@ class _FailingReader(Reader):
         self.inner.close()
 
 
-class _ClosingLink(_Link):
+class _ClosingLink(StateLink):
     """The autopilot closes the connection at the 5th poll (``MavlinkLink.poll`` raises LinkError)."""
 
     polls = 0
@@ -388,7 +336,7 @@ def test_a_run_a_failing_source_or_link_ends_writes_its_summary_record(tmp_path,
     t = {"now": 0.0}
     if fails == "source":
         exc, event = SourceError("the camera stopped: no frame for 2.0 s"), "source_failed"
-        reader, link = _FailingReader(exc, 4), _Link()
+        reader, link = _FailingReader(exc, 4), StateLink()
     else:
         exc, event = LinkError("the autopilot closed the connection"), "link_failed"
         reader, link = open_source(str(SAMPLE), load_color=True), _ClosingLink()
@@ -417,7 +365,7 @@ def test_a_run_the_log_ends_has_no_summary_record_but_the_exception_carries_it(t
     t = {"now": 0.0}
     reader = open_source(str(SAMPLE), load_color=True)
     with pytest.raises(OutputError) as err:
-        run_onboard(load_config(), reader, _Link(), tmp_path / "onboard.jsonl", clock=lambda: t["now"])
+        run_onboard(load_config(), reader, StateLink(), tmp_path / "onboard.jsonl", clock=lambda: t["now"])
     assert writes["n"] == 4  # the failing write, nothing tried after it
     assert err.value.onboard_summary is not None and err.value.onboard_summary["event"] == "summary"
     assert all(r.get("event") != "summary" for r in _records(tmp_path))
