@@ -35,7 +35,7 @@ from evland3d.geometry.frames import DEFAULT_MOUNT
 from evland3d.inputs import counted
 from evland3d.io.base import Reader
 from evland3d.jit import warm_up
-from evland3d.signals import Terminated, sigterm_as_interrupt, stop_name  # noqa: F401 (Terminated: re-export)
+from evland3d.signals import Terminated, sigterm_as_interrupt, stop_name, stop_reason  # noqa: F401 (Terminated: re-export)
 
 log = logging.getLogger(__name__)
 
@@ -108,7 +108,7 @@ def run_onboard(
             interrupted = True
             what = stop_name(exc)
             log.warning("interrupted (%s): holding and stopping", what)
-            companion.failsafe(f"{what}: stopped by the operator", event="interrupted")
+            companion.failsafe(stop_reason(exc), event="interrupted")
         except EvlandError as exc:  # e.g. the live stream went stale (no frame for timeout_s)
             try:
                 # (a failed log write took it already)

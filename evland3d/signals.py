@@ -48,6 +48,20 @@ def stop_name(exc: KeyboardInterrupt) -> str:
     return str(exc) if isinstance(exc, Terminated) else "Ctrl-C"
 
 
+#: why a run stopped, by its stop signal, for the records' ``ended_by`` (a closed terminal is no operator's stop)
+_STOP_REASONS = {
+    "Ctrl-C": "stopped by the operator",
+    "SIGTERM": "stopped by the system (systemd, a container stop, kill)",
+    "SIGHUP": "the terminal closed (a dropped SSH session, a closed window)",
+}
+
+
+def stop_reason(exc: KeyboardInterrupt) -> str:
+    """The interrupt for a record: "Ctrl-C: stopped by the operator", "SIGHUP: the terminal closed (...)"."""
+    name = stop_name(exc)
+    return f"{name}: {_STOP_REASONS.get(name, 'stopped')}"
+
+
 def interrupted_outcome(stopped_by: str, t_s: float) -> tuple[str, str]:
     """``(outcome, reason)`` of a simulated run a stop signal ended at simulated time ``t_s``:
     ``("interrupted", "SIGTERM at t=3.2 s")``. Its result file (``simulate``'s landing.json,

@@ -12,6 +12,7 @@ import errno
 import fcntl
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -112,6 +113,31 @@ def test_a_failing_run_into_an_earlier_runs_folder_leaves_no_stale_decision(tmp_
     assert not (out / "decision.json").exists() and not (out / "belief.npz").exists()
     assert [f["skipped"] for f in _lines(out / "frames.jsonl")] == [True]
     assert (out / "notes.txt").read_text() == "mine"
+
+
+@pytest.mark.parametrize("refused", ["a missing source", "an implausible camera.json", "a bad --set"])
+def test_a_run_refused_before_it_begins_leaves_the_earlier_runs_results_whole(tmp_path, capsys, refused):
+    """The other half of one rule (README "A run owns its output folder"): a run refused before it begins
+    (its options, its config, a source that cannot be opened) exits 2 without touching the folder, so
+    the earlier run's results stay whole; a run that fails once begun clears them (the test above)."""
+    out = tmp_path / "o"
+    assert main(["process", str(SAMPLE), "--out", str(out), "--no-progress"]) == 0
+    before = {f.name: f.read_bytes() for f in out.iterdir() if f.is_file()}
+    argv = ["process", str(SAMPLE), "--out", str(out), "--no-progress"]
+    if refused == "a missing source":
+        argv[1] = str(tmp_path / "nosuch")
+    elif refused == "an implausible camera.json":
+        bad = tmp_path / "bad"
+        shutil.copytree(SAMPLE, bad)
+        cam = json.loads((bad / "camera.json").read_text())
+        (bad / "camera.json").write_text(json.dumps({**cam, "depth_scale": -1}))
+        argv[1] = str(bad)
+    else:
+        argv += ["--set", "grid.resolution_m=-1"]
+    code, err = _run(argv, capsys)
+    assert code == 2 and _one_line(err).startswith("evland3d: error: ")
+    assert {f.name: f.read_bytes() for f in out.iterdir() if f.is_file()} == before
+    assert json.loads((out / "decision.json").read_text())["status"] == "selected"
 
 
 def test_a_second_process_into_a_folder_in_use_is_refused_and_the_first_untouched(tmp_path, capsys):

@@ -390,3 +390,24 @@ def test_the_cli_prints_the_summary_line_then_the_one_error_line(tmp_path, monke
     assert lines[-2].startswith("onboard: 3 frames, final state ") and lines[-2].endswith(f"log: {log_path}")
     assert lines[-1] == "evland3d: error: the camera stopped"
     assert json.loads(log_path.read_text().splitlines()[-1])["event"] == "summary"
+
+
+@pytest.mark.parametrize(
+    "signal_name, says",
+    [
+        ("SIGINT", "Ctrl-C: stopped by the operator"),
+        ("SIGTERM", "SIGTERM: stopped by the system"),
+        ("SIGHUP", "SIGHUP: the terminal closed"),
+    ],
+)
+def test_a_stopped_run_says_what_stopped_it(tmp_path, signal_name, says):
+    """h9 (wording): a SIGHUP's records said "stopped by the operator"; a closed terminal or a dropped SSH
+    session is no operator's stop. One wording per stop signal (``signals.stop_reason``), onboard and simulate."""
+    from evland3d.signals import Terminated
+
+    exc = KeyboardInterrupt() if signal_name == "SIGINT" else Terminated(signal_name)
+    t = {"now": 0.0}
+    summary = run_onboard(
+        load_config(), _FailingReader(exc, 3), StateLink(), tmp_path / "onboard.jsonl", clock=lambda: t["now"]
+    )
+    assert summary["interrupted"] is True and summary["ended_by"].startswith(says), summary["ended_by"]

@@ -31,7 +31,7 @@ import numpy as np
 from evland3d.config import Config, dump_config
 from evland3d.errors import OutputError
 from evland3d.outputs import RunFolder, write_json_atomic
-from evland3d.signals import interrupted_outcome, stop_name
+from evland3d.signals import interrupted_outcome, stop_name, stop_reason
 from evland3d.sim.sitl import (  # noqa: F401 (camera_intrinsics, noise_model: callers)
     SimulatedVehicle,
     camera_intrinsics,
@@ -170,7 +170,7 @@ def simulate_flight(
     except KeyboardInterrupt as exc:  # the operator's stop: hold, keep what was flown
         stopped_by = stop_name(exc)
         log.info("interrupted (%s) at t=%.1f s: holding, writing what was flown", stopped_by, world.now)
-        companion.failsafe(f"{stopped_by}: stopped by the operator", event="interrupted")
+        companion.failsafe(stop_reason(exc), event="interrupted")
         flight.outcome, flight.reason = interrupted_outcome(stopped_by, world.now)
     except BaseException as exc:
         companion.failsafe(f"{type(exc).__name__}: {exc}", event="companion_failed")
