@@ -201,7 +201,9 @@ def test_all_filters_in_order():
 
 
 def test_thinning_and_max_frames():
-    items = _play(REPACKED_BAG, min_period_s=0.3)  # stamps 0, 0.25, 0.5 s
+    # stamps 0, 0.25, 0.5 s; slots of 0.4 s open a quarter period early (io.base.RateThinning): 0.25 s is
+    # before the second slot opens (0.3 s), 0.5 s takes it
+    items = _play(REPACKED_BAG, min_period_s=0.4)
     assert [type(x).__name__ for x in items] == ["Frame", "Thinned", "Frame"]
     assert items[1] == Thinned(1, pytest.approx(0.250001, abs=1e-9))
     assert [x.index for x in items] == [0, 1, 2]

@@ -13,10 +13,50 @@ from evland3d.types import Frame
 
 @dataclass(frozen=True)
 class Thinned:
-    """A frame passed over unread: it came sooner than the processing period after the last one."""
+    """A frame passed over unread: ``RateThinning`` found its slot of the ``rate_hz`` schedule taken."""
 
     index: int
     timestamp: float
+
+
+class RateThinning:
+    """The one rule of thinning a source to ``rate_hz`` (every reader's ``frames``).
+
+    Time is cut into slots of one period (1 / rate_hz) from the first frame kept; a frame is kept
+    when it is the first to reach a slot not yet taken, and a slot opens a quarter period early
+    (``JITTER``), so a source at or below ``rate_hz`` loses nothing to timestamp jitter, and a
+    faster one is kept at about ``rate_hz`` (12 Hz gives 10 Hz, 30 Hz every third frame): never
+    more than one frame per slot, never half the rate as a period measured from the last frame
+    kept gave (a 12 Hz source fused at 6 Hz). A slot skipped by a gap in the source stays empty (no
+    burst of frames catching up).
+
+    Only frames whose time advances are thinned: a timestamp that is not finite or not later
+    than the last kept frame's is passed on, for the freshness rule (``io.freshness``) to call it
+    duplicate or out of order, as it does at ``rate_hz`` = 0; a repeated timestamp is no sign
+    of a fast source.
+    """
+
+    #: how early (fraction of a period) a slot opens: a 10 Hz camera's frames may come 25 ms early
+    JITTER = 0.25
+
+    def __init__(self, min_period_s: float) -> None:
+        self.period_s = float(min_period_s)
+        self._anchor = math.nan  # time of the first frame kept: slot k starts at anchor + k * period
+        self._next_slot = 0
+        self._last_kept = -math.inf
+
+    def thinned(self, t: float) -> bool:
+        """True for a frame at ``t`` to pass over; False for one to read (then counted as kept)."""
+        if not (self.period_s > 0 and isinstance(t, (int, float)) and math.isfinite(t) and t > self._last_kept):
+            return False  # every frame at rate 0; a repeated or backward time: the freshness rule's
+        if math.isnan(self._anchor):
+            self._anchor = float(t)
+        slot = math.floor((t - self._anchor) / self.period_s + self.JITTER)
+        if slot < self._next_slot:
+            return True
+        self._next_slot = slot + 1
+        self._last_kept = float(t)
+        return False
 
 
 class Reader(abc.ABC):
@@ -67,17 +107,15 @@ class Reader(abc.ABC):
         """Frames in time order, each index once.
 
         An unusable frame comes as its FrameError (with ``frame_index`` set), a
-        frame less than ``min_period_s`` after the last one read comes as
-        ``Thinned`` and is never decoded.
+        frame ``RateThinning(min_period_s)`` thins comes as ``Thinned`` and is never decoded.
         """
         n = len(self) if max_frames is None else min(len(self), max_frames)
-        last_t = -math.inf
+        thinning = RateThinning(min_period_s)
         for i in range(n):
             t = self.timestamp(i)
-            if t - last_t < min_period_s - 1e-3:
+            if thinning.thinned(t):
                 yield Thinned(i, t)
                 continue
-            last_t = t
             try:
                 frame = self.read(i)
             except FrameError as exc:

@@ -39,7 +39,7 @@ selection, where a pixel without a return must stay unknown:
   mode: a hole next to an obstacle is filled with the obstacle's (nearer)
   depth rather than the ground's.
 
-Thinned frames (sooner than the processing period after the last one used)
+Thinned frames (``io.base.RateThinning``: their slot of the rate_hz schedule taken)
 are never filtered, so the temporal filter sees the frames actually used.
 
 Modules: :mod:`evland3d.io.realsense_device` (pyrealsense2, stream profiles,
@@ -62,7 +62,7 @@ import numpy as np
 
 from evland3d.config import RealSenseConfig
 from evland3d.errors import FrameError, SourceError
-from evland3d.io.base import Reader, Thinned
+from evland3d.io.base import RateThinning, Reader, Thinned
 from evland3d.io.realsense_device import (
     COLOR_FORMATS,
     import_rs,
@@ -477,7 +477,7 @@ class RealSenseLiveReader(Reader):
     ) -> Iterator[Frame | FrameError | Thinned]:
         """Depth frames as they arrive, indexed 0, 1, ... in arrival order.
 
-        A frame less than ``min_period_s`` after the last one used comes as
+        A frame ``RateThinning(min_period_s)`` thins comes as
         ``Thinned`` (never filtered or decoded); a frame that cannot be used
         as its FrameError. Ends after ``max_frames`` (counting every index)
         or at the end of a bag. Live: raises SourceError when no frame comes
@@ -487,7 +487,7 @@ class RealSenseLiveReader(Reader):
         continues the stream.
         """
         self._start()
-        last_t = -math.inf
+        thinning = RateThinning(min_period_s)
         n = 0
         while max_frames is None or n < max_frames:
             entry = self._next_entry(first=self._next_index == 0)
@@ -496,11 +496,10 @@ class RealSenseLiveReader(Reader):
             index = self._next_index
             self._next_index += 1
             n += 1
-            if entry.t_s - last_t < min_period_s - 1e-3:
+            if thinning.thinned(entry.t_s):
                 entry.frame = None
                 yield Thinned(index, entry.t_s)
                 continue
-            last_t = entry.t_s
             try:
                 yield self._make_frame(index, entry)
             except FrameError as exc:

@@ -47,7 +47,7 @@ import numpy as np
 from evland3d.errors import FrameError, SourceError
 from evland3d.geometry.camera import intrinsics_problem
 from evland3d.inputs import loads_json
-from evland3d.io.base import Reader, Thinned
+from evland3d.io.base import RateThinning, Reader, Thinned
 from evland3d.types import CameraIntrinsics, Frame
 
 log = logging.getLogger(__name__)
@@ -369,15 +369,14 @@ class SitlReader(Reader):
         (so the answer follows the companion's work on it). Ends after ``max_frames``; raises
         SourceError when the simulator goes away or sends nothing for ``frame_timeout_s``."""
         k = 0
-        last_t = -math.inf
+        thinning = RateThinning(min_period_s)
         while max_frames is None or k < max_frames:
             self._answer()
             frame = self._receive()
             k += 1
-            if frame.timestamp - last_t < min_period_s - 1e-3:
+            if thinning.thinned(frame.timestamp):
                 yield Thinned(frame.index, frame.timestamp)
                 continue
-            last_t = frame.timestamp
             yield frame
         self._answer()
 

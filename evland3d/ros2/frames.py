@@ -29,7 +29,7 @@ import time
 import numpy as np
 
 from evland3d.errors import FrameError, SourceError
-from evland3d.io.base import Reader, Thinned
+from evland3d.io.base import RateThinning, Reader, Thinned
 from evland3d.io.common import IMU_WINDOW_S
 from evland3d.io.ros_bag_reader import POSE_WINDOW_S
 from evland3d.io.ros_messages import camera_intrinsics, decode_depth_message, transform_matrix
@@ -99,7 +99,7 @@ class TopicReader(Reader):
         self._q.put_nowait(None)
 
     def frames(self, max_frames: int | None = None, min_period_s: float = 0.0):
-        last_t, n = -math.inf, 0
+        thinning, n = RateThinning(min_period_s), 0
         while max_frames is None or n < max_frames:
             try:
                 item = self._q.get(timeout=self.timeout_s)
@@ -115,10 +115,9 @@ class TopicReader(Reader):
             if isinstance(item, FrameError):
                 yield item
                 continue
-            if item.timestamp - last_t < min_period_s - 1e-3:
+            if thinning.thinned(item.timestamp):
                 yield Thinned(item.index, item.timestamp)
                 continue
-            last_t = item.timestamp
             yield item
 
 
