@@ -81,6 +81,9 @@ def _whole_number(low: int, high: int | None = None):
 
 _positive_int = _whole_number(1)
 
+#: ``--max-frames`` of every command that reads a source (process, onboard, ros2): one text
+MAX_FRAMES_HELP = "read at most N frames of the source (frames thinned to rate_hz count among them)"
+
 #: a count where 0 means off
 _count = _whole_number(0, 10_000)
 
@@ -177,7 +180,7 @@ def _add_process_parser(sub, common) -> None:
         type=_positive_int,
         default=None,
         metavar="N",
-        help="read at most N frames of the source (frames thinned to rate_hz count among them)",
+        help=MAX_FRAMES_HELP,
     )
     pr.add_argument("--no-progress", action="store_true", help="no progress bar")
     pr.add_argument(
@@ -348,7 +351,7 @@ def _add_onboard_parser(sub, common) -> None:
     )
     ob.add_argument("--log", default="runs/onboard/onboard.jsonl", help="crash-safe JSON-lines log")
     ob.add_argument("--signing-key", default=None, metavar="FILE", help="MAVLink 2 signing key (64 hex or 32 bytes)")
-    ob.add_argument("--max-frames", type=_positive_int, default=None, metavar="N")
+    ob.add_argument("--max-frames", type=_positive_int, default=None, metavar="N", help=MAX_FRAMES_HELP)
     _add_config_options(ob)
     _add_live_options(ob)
 
@@ -373,7 +376,7 @@ def _add_ros2_parser(sub, common) -> None:
     r2.add_argument("--localhost", action="store_true", help="ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST")
     r2.add_argument("--log", default="runs/ros2/onboard.jsonl", help="crash-safe JSON-lines log")
     r2.add_argument("--signing-key", default=None, metavar="FILE", help="MAVLink 2 signing key (64 hex or 32 bytes)")
-    r2.add_argument("--max-frames", type=_positive_int, default=None, metavar="N")
+    r2.add_argument("--max-frames", type=_positive_int, default=None, metavar="N", help=MAX_FRAMES_HELP)
     _add_config_options(r2)
     r2.add_argument(
         "--ros-args",

@@ -83,3 +83,28 @@ class SkipWarnings:
                 self.log.warning("skipping frame %d: %s", i, why)
         elif self.shown == MAX_SKIP_WARNINGS + 1:
             self.log.warning("more frames skipped: each is recorded in %s", self.record)
+
+
+class ThinNotes:
+    """Frames thinned to ``rate_hz`` (``io.base.RateThinning``): said once, with a WARNING at the first (a
+    default that changes the answer), and counted (the summary's "N frames thinned to rate_hz").
+    ``process`` and the companion step (``onboard``, ``ros2``, ``simulate``): one definition.
+    ``log``: the logger of the command's loop; ``source``: the source as the message names it."""
+
+    def __init__(self, log: logging.Logger, source: str, rate_hz: float) -> None:
+        self.log, self.source, self.rate_hz = log, source, rate_hz
+        self.count = 0
+
+    def thinned(self, i: int, t: float) -> bool:
+        """Frame ``i`` at ``t`` s was thinned; True for the first (announced now)."""
+        self.count += 1
+        if self.count == 1:
+            self.log.warning(
+                "%s: frames come faster than rate_hz = %g Hz: thinned to that rate (frame %d, t=%.3f s, "
+                "is the first not used); --set rate_hz=0 uses every frame",
+                self.source,
+                self.rate_hz,
+                i,
+                t,
+            )
+        return self.count == 1

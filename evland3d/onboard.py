@@ -85,6 +85,7 @@ def run_onboard(
         clock=clock,
         collector=collector,
         poll_while_computing=clock is time.monotonic,
+        source=str(reader.path),
     )
     interrupted = False
     items = None
@@ -174,9 +175,11 @@ def _end_of_frames(companion: CompanionStep, max_frames: int | None, n_items: in
 
 
 def summary_line(command: str, summary: dict, dry_run: bool, log_path) -> str:
-    """The one line ``onboard`` and ``ros2`` end with: frames used and skipped, the final state, the
-    setpoints sent and refused, the log."""
+    """The one line ``onboard`` and ``ros2`` end with: frames used, skipped and thinned to rate_hz, the final
+    state, the setpoints sent and refused, the log."""
     skipped = f", {counted(summary['skipped'], 'bad frame')} skipped" if summary.get("skipped") else ""
+    if summary.get("thinned"):
+        skipped += f", {counted(summary['thinned'], 'frame')} thinned to rate_hz"
     landed = " (landed)" if summary.get("landed") else ""
     return (
         f"{command}: {counted(summary['frames'], 'frame')}{skipped}, final state {summary['state']}{landed}, "

@@ -16,7 +16,7 @@ from evland3d.errors import FrameError, OutputError, SourceError
 from evland3d.inputs import counted
 from evland3d.io.base import Reader, Thinned
 from evland3d.io.freshness import FrameFreshness
-from evland3d.observers import SkipWarnings
+from evland3d.observers import SkipWarnings, ThinNotes
 from evland3d.outputs import JsonLines, RunFolder, write_json_atomic, write_npz_atomic
 from evland3d.pipeline import FrameResult, SitePipeline
 from evland3d.types import Decision
@@ -144,7 +144,7 @@ class _FrameLoop:
         self.freshness = FrameFreshness()  # a repeated or reordered frame is no new evidence
         self.decision = Decision(status="no_site")
         self.first_error: str | None = None
-        self.thinned = 0
+        self.thin_notes = ThinNotes(log, source, pipeline.cfg.rate_hz)
         self.last_labels: np.ndarray | None = None
         self.skips = SkipWarnings(log, "frames.jsonl")
 
@@ -155,17 +155,7 @@ class _FrameLoop:
             if isinstance(frame, FrameError):
                 raise frame
             if isinstance(frame, Thinned):
-                if not self.thinned:  # a default that changes the answer: said once
-                    rate_hz = self.pipeline.cfg.rate_hz
-                    log.warning(
-                        "%s: frames come faster than rate_hz = %g Hz: thinned to that rate (frame %d, t=%.3f s, "
-                        "is the first not used); --set rate_hz=0 uses every frame",
-                        self.source,
-                        rate_hz,
-                        i,
-                        frame.timestamp,
-                    )
-                self.thinned += 1
+                self.thin_notes.thinned(i, frame.timestamp)  # a default that changes the answer: said once
                 lines.write(
                     {
                         "frame_index": i,
@@ -219,7 +209,7 @@ def _write_results(
     it (``mark_failed``) and raised as ``ResultsIncomplete``. A full disk never loses the decision to
     a larger file written before it (its temporary file is removed: the small decision.json fits)."""
     decision = loop.decision
-    decision.extra["frames_thinned"] = loop.thinned
+    decision.extra["frames_thinned"] = loop.thin_notes.count
     if cfg.crosscheck.enable:
         decision.extra.setdefault("crosscheck_refusals", 0)
     decision.extra["interrupted"] = interrupted

@@ -9,6 +9,7 @@
 """
 
 import json
+import logging
 import shutil
 from pathlib import Path
 
@@ -137,3 +138,31 @@ def test_one_timestamp_for_every_frame_is_duplicate_at_any_rate_never_thinned(tm
     assert all("duplicate or out of order" in f["error"] for f in _frames(tmp_path / "o")[1:])
     io = capsys.readouterr()
     assert "faster than rate_hz" not in io.err + io.out and "thinned" not in io.out
+
+
+# -- finding 2: onboard announces and counts what it thins ----------------------------------------------
+
+
+def test_onboard_announces_its_thinned_frames_once_and_counts_them(tmp_path, capsys, caplog):
+    hz30 = _retimed(tmp_path, "hz30", lambda t: 1000 + (t - 1000) / 3)
+    log_path = tmp_path / "onb.jsonl"
+    with caplog.at_level(logging.WARNING):
+        assert main(["onboard", "--source", str(hz30), "--dry-run", "--log", str(log_path)]) == 0
+    warned = [r.getMessage() for r in caplog.records if "faster than rate_hz" in r.getMessage()]
+    assert len(warned) == 1 and str(hz30) in warned[0] and "frame 1," in warned[0]
+    out = capsys.readouterr().out
+    assert "onboard: 4 frames, 6 frames thinned to rate_hz," in out
+    records = [json.loads(l) for l in log_path.read_text().splitlines()]
+    thinned = [r for r in records if r.get("event") == "frames_thinned"]
+    assert len(thinned) == 1 and thinned[0]["frame_index"] == 1 and thinned[0]["rate_hz"] == 10.0
+    summary = records[-1]
+    assert summary["event"] == "summary" and summary["frames"] == 4 and summary["thinned"] == 6
+
+
+def test_max_frames_says_thinned_frames_count_among_them_for_every_command(capsys):
+    for cmd in ("process", "onboard", "ros2"):
+        main([cmd, "--help"])
+        help_text = " ".join(capsys.readouterr().out.split())
+        assert "--max-frames N read at most N frames of the source (frames thinned to rate_hz count among them)" in (
+            help_text
+        ), cmd

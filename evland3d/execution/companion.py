@@ -9,7 +9,7 @@ code.
 
 Per frame (``step``):
 
-1. ``link.poll``; a thinned frame stops there.
+1. ``link.poll``; a thinned frame stops there (the first announced and recorded, all counted).
 2. Freshness: an unreadable frame, a timestamp not later than the last
    accepted one (duplicate, out of order) or a depth image bit-for-bit equal
    to the last one (frozen stream) is skipped and logged (``frame_skipped``);
@@ -71,7 +71,7 @@ from evland3d.execution.supervisor import ABORT, LAND_NOT_TAKEN, NOT_IN_GUIDED, 
 from evland3d.geometry.frames import DEFAULT_MOUNT, rotation_world_body, world_yaw_from_mavlink
 from evland3d.io.base import Thinned
 from evland3d.io.freshness import FrameFreshness
-from evland3d.observers import SkipWarnings
+from evland3d.observers import SkipWarnings, ThinNotes
 from evland3d.outputs import JsonLines, Overwritable, make_folder
 from evland3d.pipeline import SitePipeline
 from evland3d.signals import deferred
@@ -182,6 +182,7 @@ class CompanionStep:
     poll_while_computing: the loop runs on wall time (a vehicle, not a lockstep simulator): the
                  pipeline runs on a worker thread while the link is polled and the stale-frame rule
                  applied every ``IDLE_TICK_S`` (ignored offline: no vehicle to keep informed).
+    source:      the source as messages name it (the warning of frames thinned to ``rate_hz``).
 
     A dry run without a flight controller (``link.dry_run`` and not ``link.connected``) assumes a
     healthy link in GUIDED, so the whole decision chain runs and every command it would send is
@@ -197,6 +198,7 @@ class CompanionStep:
         clock: Callable[[], float] = time.monotonic,
         collector=None,
         poll_while_computing: bool = False,
+        source: str = "",
     ):
         self.cfg, self.link, self.record_log = cfg, link, record_log
         self.T_body_cam = np.asarray(T_body_cam, float)
@@ -217,6 +219,8 @@ class CompanionStep:
         self._refused_before = self._link_refusals()
         self.state = SEARCH
         self.min_period_s = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else 0.0
+        #: frames thinned to rate_hz: announced once and counted, as process does (one definition)
+        self.thin_notes = ThinNotes(log, source or "the source", cfg.rate_hz)
         self.finished = False  # touchdown confirmed (landed and disarmed): the run may end
         self.failed: str | None = None  # why the run ended early (failsafe taken)
         self._offline_mode = ModeRole.GUIDED  # a dry run without a flight controller: the modes it asked for
@@ -580,12 +584,25 @@ class CompanionStep:
     def _fresh_frame(self, now: float, item) -> Frame | None:
         """Poll the link, then the frame in ``item`` if it is one that carries new evidence, else None.
 
-        None after touchdown (the frames below the camera's range give no step), for a thinned item,
+        None after touchdown (the frames below the camera's range give no step), for a thinned item
+        (the first announced and recorded, ``frames_thinned``; all counted, the summary's ``thinned``),
         and for an unusable, duplicated, reordered or frozen frame (skipped and logged): fusing an old
         frame again would count the same observation twice (and servo on an old image).
         """
         self.link.poll(now)
-        if self._touched_down(now) or isinstance(item, Thinned):
+        if self._touched_down(now):
+            return None
+        if isinstance(item, Thinned):
+            if self.thin_notes.thinned(item.index, item.timestamp):  # the first: said once, recorded once
+                self._write(
+                    {
+                        "t": now,
+                        "event": "frames_thinned",
+                        "frame_index": item.index,
+                        "frame_time": item.timestamp,
+                        "rate_hz": self.cfg.rate_hz,
+                    }
+                )
             return None
         self._land_taken(now)
         if isinstance(item, FrameError):
@@ -767,6 +784,8 @@ class CompanionStep:
             s["landed"] = True  # LAND finished: the autopilot disarmed on the ground (``landed_and_disarmed``)
         if self._after_handover:
             s["skipped_after_handover"] = self._after_handover
+        if self.thin_notes.count:
+            s["thinned"] = self.thin_notes.count  # frames thinned to rate_hz (the first has its record)
         if self.waits.episodes.get("link"):
             s["link_losses"] = self.waits.episodes["link"]
         if self.failed is not None:
