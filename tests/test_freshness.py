@@ -30,8 +30,10 @@ def test_duplicate_reordered_non_finite_and_frozen_frames_are_not_fresh():
     pts = np.random.default_rng(0).normal(size=(50, 3))
     assert fr.check(_f(6, 3.0, points=pts)) is None
     assert "point cloud identical" in fr.check(_f(7, 4.0, points=pts.copy()))
-    a[:] = 9.0  # a source reusing its buffer: the kept copy is not the caller's array
-    assert fr.check(_f(8, 5.0, b)) is None
+    c = np.full((4, 5), 3.0, np.float32)  # (b again would repeat frame 5: not fresh, test_sixth_pass_frames)
+    assert fr.check(_f(8, 5.0, c)) is None
+    c[:] = 9.0  # a source reusing its buffer: the kept copy is not the caller's array
+    assert fr.check(_f(9, 6.0, c)) is None
 
 
 def _one_image_recording(tmp_path, n=10):

@@ -18,6 +18,7 @@ import pytest
 
 from evland3d.cli import main
 from evland3d.io.base import RateThinning, Thinned
+from evland3d.io.freshness import HISTORY, FrameFreshness
 from evland3d.types import Frame
 
 SAMPLE = Path(__file__).resolve().parent.parent / "sample_clouds" / "floor_boxes_tum"
@@ -166,3 +167,61 @@ def test_max_frames_says_thinned_frames_count_among_them_for_every_command(capsy
         assert "--max-frames N read at most N frames of the source (frames thinned to rate_hz count among them)" in (
             help_text
         ), cmd
+
+
+# -- finding 14: a repeat of an older fresh image --------------------------------------------------------
+
+
+def _f(i, t, depth=None, points=None):
+    return Frame(index=i, timestamp=t, source="s", depth_m=depth, points=points)
+
+
+def test_an_alternating_double_buffer_is_two_fresh_frames_not_ten():
+    fr = FrameFreshness()
+    a, b = np.full((4, 5), 1.0, np.float32), np.full((4, 5), 2.0, np.float32)
+    assert fr.check(_f(0, 0.0, a.copy())) is None
+    assert fr.check(_f(1, 0.1, b.copy())) is None
+    for k in range(2, 10):
+        why = fr.check(_f(k, 0.1 * k, (a if k % 2 == 0 else b).copy()))
+        assert why is not None and "identical to" in why
+    why = fr.check(_f(2, 0.2, a.copy()))
+    assert "frame 0's" in why and "repeated image" in why  # names the earlier frame
+    why = fr.check(_f(3, 0.3, b.copy()))
+    assert "frame 1" in why and "frozen stream" in why  # the last fresh one: the frozen-stream words
+    pts = np.random.default_rng(0).normal(size=(50, 3))
+    assert fr.check(_f(10, 1.0, points=pts)) is None
+    assert fr.check(_f(11, 1.1, points=pts + 1)) is None
+    assert "point cloud identical to frame 10's" in fr.check(_f(12, 1.2, points=pts.copy()))
+
+
+def test_the_history_is_bounded_and_an_all_invalid_repeat_is_no_valid_depth():
+    fr = FrameFreshness()
+    first = np.full((3, 3), 0.5, np.float32)
+    assert fr.check(_f(0, 0.0, first.copy())) is None
+    for k in range(1, HISTORY + 1):  # HISTORY distinct images push the first out
+        assert fr.check(_f(k, 0.1 * k, np.full((3, 3), 1.0 + k, np.float32))) is None
+    assert fr.check(_f(HISTORY + 1, 100.0, first.copy())) is None
+    empty = np.zeros((3, 3), np.float32)
+    nothing = np.full((3, 3), np.nan, np.float32)
+    fr = FrameFreshness()
+    assert fr.check(_f(0, 0.0, empty.copy())) is None
+    assert fr.check(_f(1, 0.1, np.ones((3, 3), np.float32))) is None
+    why = fr.check(_f(2, 0.2, empty.copy()))
+    assert "no valid depth" in why and "identical" not in why
+    assert fr.check(_f(3, 0.3, nothing.copy())) is None
+    assert fr.check(_f(4, 0.4, np.full((3, 3), 2.0, np.float32))) is None
+    assert "no valid depth" in fr.check(_f(5, 0.5, nothing.copy()))
+
+
+def test_process_skips_a_replayed_older_image_naming_the_frame_it_repeats(tmp_path, caplog):
+    rec = tmp_path / "replay2"
+    shutil.copytree(SAMPLE, rec)
+    names = [l.split()[1] for l in (rec / "depth.txt").read_text().splitlines() if l and not l.startswith("#")]
+    for k in range(2, 10):  # images A, B, A, B, ... under a moving groundtruth
+        shutil.copy(rec / names[k % 2], rec / names[k])
+    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 0
+    d = json.loads((tmp_path / "o" / "decision.json").read_text())
+    assert d["status"] == "no_site" and d["frames_processed"] == 2  # was selected at frame 2 on A, B, A
+    frames = _frames(tmp_path / "o")
+    assert "identical to frame 0's" in frames[2]["error"] and "frame 1" in frames[3]["error"]
+    assert any("identical to frame 0's" in r.getMessage() for r in caplog.records if r.levelno == logging.WARNING)
