@@ -163,6 +163,19 @@ def refuse_empty_paths(args) -> None:
         raise ConfigError(f"argument {option} is an empty path (give a path, or leave the option out)")
 
 
+def _source_name(source: str) -> str:
+    """The name of the default output folder of ``source`` (the resolved path's last part). A source that is
+    a symbolic link loop cannot be resolved (``RuntimeError: Symlink loop``): SourceError, said as every
+    reader says it (``inputs.file_problem``)."""
+    from evland3d.errors import SourceError
+    from evland3d.inputs import file_problem
+
+    try:
+        return Path(source).resolve().name
+    except (RuntimeError, OSError):
+        raise SourceError(f"{source}: {file_problem(source) or 'cannot be resolved'}") from None
+
+
 def _refuse_outputs_over_inputs(args, **resolved) -> None:
     """Refuse a run whose outputs would overwrite its inputs or each other: ``outputs.refuse_outputs_over_inputs``
     over every path of ``run_paths``."""
@@ -261,7 +274,7 @@ def _cmd_process(args) -> int:
     from evland3d.io.registry import open_source
     from evland3d.process import run_process
 
-    out = Path(args.out) if args.out else Path("runs") / (Path(args.source).resolve().name or "run")
+    out = Path(args.out) if args.out else Path("runs") / (_source_name(args.source) or "run")
     _refuse_outputs_over_inputs(args, out=out)
     cfg = load_config(args.config, args.overrides, simulating=False, landing=False)  # it chooses, lands nothing
     wants_color = args.report or args.live is not None or args.live_record is not None
@@ -370,7 +383,7 @@ def _is_mesh_file(name: str) -> bool:
     """Whether a scene argument names a mesh file rather than a built-in scene."""
     from evland3d.sim import scenes
 
-    return name not in scenes.SCENE_BUILDERS and bool(Path(name).suffix or Path(name).exists())
+    return name not in scenes.SCENE_BUILDERS and bool(Path(name).suffix or os.path.lexists(name))
 
 
 def _scene(name: str, seed: int):
@@ -595,7 +608,7 @@ def _cmd_inspect(args) -> int:
     from evland3d.config import load_config
     from evland3d.diagnostics.inspection import run_inspect
 
-    out = Path(args.out) if args.out else Path("runs") / f"inspect_{Path(args.source).resolve().name or 'run'}"
+    out = Path(args.out) if args.out else Path("runs") / f"inspect_{_source_name(args.source) or 'run'}"
     _refuse_outputs_over_inputs(args, out=out)
     cfg = load_config(args.config, args.overrides, simulating=False, landing=False)  # it chooses, lands nothing
     lines, _ = run_inspect(args.source, cfg, args.frame, out)

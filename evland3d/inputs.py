@@ -2,8 +2,9 @@
 
 - ``file_problem(path)`` says why ``path`` is not a regular file that can be read: "not found",
   "broken symbolic link", "is a folder", "is a FIFO (named pipe)", "cannot be accessed
-  (Permission denied)" (a folder on the way that cannot be searched), "is not a valid path" (a NUL
-  character in it); None for a regular file.
+  (Permission denied)" (a folder on the way that cannot be searched), "is a symbolic link loop" (a link
+  that leads back to itself: ELOOP; "runs through a symbolic link loop (DIR)" for one on the way), "is not
+  a valid path" (a NUL character in it); None for a regular file.
   ``pathlib``'s ``is_file``/``exists`` raise ``PermissionError`` in the last case instead.
 - ``read_bounded(path, limit)`` reads at most ``limit + 1`` bytes. A FIFO or a socket is refused
   before it is opened (opening a FIFO blocks until something writes to it: a hang); a character
@@ -22,6 +23,7 @@ Both raise or return plain text; each caller wraps it in its own typed error (``
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import stat
@@ -42,6 +44,31 @@ class InputProblem(Exception):
 
 
 NUL_IN_PATH = "is not a valid path (it holds a NUL character)"
+#: a symbolic link that leads back to itself (``ln -s loop loop``): the system's ELOOP, "Too many levels of
+#: symbolic links", said as what it is (neither "not found" nor "dangling": the link's target is no file)
+SYMLINK_LOOP = "is a symbolic link loop (it leads back to itself)"
+
+
+def symlink_loop(path: str | os.PathLike) -> str | None:
+    """``SYMLINK_LOOP`` when ``path`` itself is a link that leads back to itself, "runs through a symbolic link
+    loop (DIR)" when a folder on the way is, else None (also when the path is fine or fails otherwise)."""
+    p = Path(path)
+    try:
+        os.stat(p)
+        return None
+    except OSError as exc:
+        if exc.errno != errno.ELOOP:
+            return None
+    except ValueError:
+        return None
+    for q in reversed(p.parents):
+        try:
+            os.stat(q)
+        except OSError as exc:
+            if exc.errno == errno.ELOOP and q != Path("."):
+                return f"runs through a symbolic link loop ({q})"
+            return None
+    return SYMLINK_LOOP
 
 
 def _why(exc: OSError) -> str:
@@ -74,6 +101,8 @@ def file_problem(path: str | os.PathLike) -> str | None:
             pass
         return "not found"
     except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            return symlink_loop(p) or f"cannot be accessed ({_why(exc)})"
         return f"cannot be accessed ({_why(exc)})"
     except ValueError:  # the system cannot even be asked: a NUL byte in the path
         return NUL_IN_PATH

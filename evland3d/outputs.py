@@ -61,6 +61,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from evland3d.errors import OutputError
+from evland3d.inputs import SYMLINK_LOOP, symlink_loop
 
 log = logging.getLogger(__name__)
 
@@ -353,7 +354,7 @@ def output_error(path: str | Path, exc: OSError, what: str = "cannot write") -> 
 
 
 def dangling_link(path: str | Path) -> Path | None:
-    """The first component of ``path`` (itself included) that is a symbolic link to nothing, else None."""
+    """The first component of ``path`` (itself included) that is a link to nothing (or a link loop), else None."""
     p = Path(path)
     for q in (*reversed(p.parents), p):
         try:
@@ -378,7 +379,9 @@ def refuse_dangling_link(path: str | Path) -> None:
     except OSError:
         target = "?"
     where = "is" if q == Path(path) else f"runs through {q}, which is"
-    raise OutputError(f"{path}: {where} a dangling symbolic link (to {target}); remove the link or give another path")
+    # a link that leads back to itself is no link to a missing file: named as the inputs name it (inputs.SYMLINK_LOOP)
+    what = "a symbolic link loop" if symlink_loop(q) == SYMLINK_LOOP else "a dangling symbolic link"
+    raise OutputError(f"{path}: {where} {what} (to {target}); remove the link or give another path")
 
 
 def _kind(path: str | Path) -> str | None:

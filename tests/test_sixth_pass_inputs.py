@@ -1,0 +1,80 @@
+"""The readers' findings of the sixth hostile pass (hostile pass h9 6).
+
+- a path that is a symbolic-link loop is said to be one (``inputs.SYMLINK_LOOP``), in one line, exit 2, as a
+  source (also when the default output folder is named after it), an output and a scene (h9 6);
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+from evland3d.cli import main
+
+ROOT = Path(__file__).resolve().parent.parent
+SAMPLE = ROOT / "sample_clouds" / "floor_boxes_tum"
+
+
+def _rec(tmp_path: Path) -> Path:
+    rec = tmp_path / "rec"
+    shutil.copytree(SAMPLE, rec)
+    (rec / ".evland3d.lock").unlink(missing_ok=True)
+    return rec
+
+
+def _one_error(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("evland3d: error: "), err
+    return err[0]
+
+
+# ------------------------------------------------------------------------------ a symbolic-link loop (h9 6)
+
+
+@pytest.fixture
+def loop(tmp_path, monkeypatch) -> str:
+    """``of/loop``, a link to itself, with the current folder tmp_path (the default --out is relative)."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "of").mkdir()
+    os.symlink("loop", tmp_path / "of" / "loop")
+    return "of/loop"
+
+
+@pytest.mark.parametrize("argv", [["process", "{loop}", "--no-progress"], ["inspect", "{loop}"]])
+def test_a_source_that_is_a_symlink_loop_is_one_line_also_with_the_default_out(loop, capsys, argv):
+    """The default --out was named after Path(source).resolve(): RuntimeError: Symlink loop, a traceback."""
+    assert main([a.format(loop=loop) for a in argv]) == 2
+    assert _one_error(capsys) == f"evland3d: error: {loop}: is a symbolic link loop (it leads back to itself)"
+
+
+def test_a_source_through_a_symlink_loop_names_the_loop(loop, capsys):
+    assert main(["process", f"{loop}/x", "--out", "o", "--no-progress"]) == 2
+    assert _one_error(capsys) == f"evland3d: error: {loop}/x: runs through a symbolic link loop ({loop})"
+
+
+def test_an_output_that_is_a_symlink_loop_is_no_dangling_link(loop, capsys):
+    """It was "is a dangling symbolic link (to loop)": it points to itself, not to a missing file."""
+    assert main(["process", str(SAMPLE), "--out", loop, "--no-progress"]) == 2
+    err = _one_error(capsys)
+    assert f"{loop}: is a symbolic link loop (to loop)" in err and "dangling" not in err
+
+
+@pytest.mark.parametrize("scene", ["{loop}", "{loop}/x.obj"])
+def test_a_scene_that_is_a_symlink_loop_is_no_unknown_scene(loop, capsys, scene):
+    """It was "unknown scene 'of/loop' (built-in: ...)": a path that is there."""
+    scene = scene.format(loop=loop)
+    assert main(["simulate", scene, "--out", "o"]) == 2
+    err = _one_error(capsys)
+    assert f"{scene}: " in err and "symbolic link loop" in err and "unknown scene" not in err
+
+
+def test_file_problem_says_what_a_loop_is(tmp_path):
+    from evland3d.inputs import SYMLINK_LOOP, file_problem
+
+    os.symlink("a", tmp_path / "b")
+    os.symlink("b", tmp_path / "a")  # a -> b -> a
+    assert file_problem(tmp_path / "a") == SYMLINK_LOOP
+    assert file_problem(tmp_path / "a" / "f") == f"runs through a symbolic link loop ({tmp_path / 'a'})"
