@@ -5143,8 +5143,9 @@ def test_a_principal_point_off_the_image_is_refused_by_the_one_camera_check(tmp_
         )
 
 
-@pytest.mark.parametrize(("cx", "cy"), [(0, 0), (640, 480), (318.6, 255.3)])
-def test_a_principal_point_on_the_image_edge_is_accepted(cx, cy):
+@pytest.mark.parametrize(("cx", "cy"), [(160, 120), (480, 360), (318.6, 255.3)])
+def test_a_principal_point_in_the_middle_half_of_the_image_is_accepted(cx, cy):
+    """On the edge (0, 0) or (640, 480) it is refused since the sixth pass (h9 9: tests/test_sixth_pass_inputs.py)."""
     from evland3d.geometry.camera import intrinsics_problem
     from evland3d.types import CameraIntrinsics
 

@@ -1,11 +1,14 @@
-"""The readers' findings of the sixth hostile pass (hostile pass h9 6).
+"""The readers' findings of the sixth hostile pass (hostile pass h9 6, 9).
 
 - a path that is a symbolic-link loop is said to be one (``inputs.SYMLINK_LOOP``), in one line, exit 2, as a
   source (also when the default output folder is named after it), an output and a scene (h9 6);
+- a principal point far from the image centre (a corner, an edge: written as an offset from the centre?) is
+  refused by the one camera check, ``geometry.camera.intrinsics_problem`` (h9 9);
 """
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from pathlib import Path
@@ -78,3 +81,40 @@ def test_file_problem_says_what_a_loop_is(tmp_path):
     os.symlink("b", tmp_path / "a")  # a -> b -> a
     assert file_problem(tmp_path / "a") == SYMLINK_LOOP
     assert file_problem(tmp_path / "a" / "f") == f"runs through a symbolic link loop ({tmp_path / 'a'})"
+
+
+# ------------------------------------------------------------------------------ the principal point (h9 9)
+
+
+@pytest.mark.parametrize(
+    ("cx", "cy", "hint"),
+    [(0, 0, True), (0, 240, False), (639.9, 240, False), (320, 480, False), (640, 480, False), (100, 240, False)],
+)
+def test_a_principal_point_far_from_the_centre_is_refused_naming_camera_json(tmp_path, capsys, cx, cy, hint):
+    """cx = cy = 0 moved the site from (-1.95, 1.25) to (3.75, -3.75) m, cx = 639.9 to (-5.15, 1.25) m, silently."""
+    rec = _rec(tmp_path)
+    cam = json.loads((rec / "camera.json").read_text())
+    cam["intrinsic_matrix"][6:8] = [cx, cy]
+    (rec / "camera.json").write_text(json.dumps(cam))
+    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    err = _one_error(capsys)
+    assert err.startswith(f"evland3d: error: {rec / 'camera.json'}: principal point ("), err
+    assert "far from the centre of the 640x480 image" in err or "outside the 640x480 image" in err
+    assert ("offset from the centre?" in err) == hint
+    assert not (tmp_path / "o" / "decision.json").exists()
+
+
+@pytest.mark.parametrize(("cx", "cy"), [(320, 240), (331.388, 244.2), (160, 120), (480, 360), (318.6, 255.3)])
+def test_a_principal_point_in_the_middle_half_is_read(cx, cy):
+    from evland3d.geometry.camera import intrinsics_problem
+    from evland3d.types import CameraIntrinsics
+
+    assert intrinsics_problem(CameraIntrinsics(640, 480, 390, 390, cx, cy)) is None
+
+
+def test_the_simulated_camera_is_held_to_the_same_principal_point_rule():
+    from evland3d.config import load_config
+    from evland3d.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="sim.camera.*principal point .* far from the centre"):
+        load_config(overrides=["sim.camera.width=640", "sim.camera.height=480", "sim.camera.cx=0", "sim.camera.cy=0"])

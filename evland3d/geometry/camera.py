@@ -18,6 +18,12 @@ MAX_IMAGE_PIXELS = 4096 * 4096
 FOV_RANGE_DEG = (1.0, 170.0)
 #: fx / fy of a camera model: pixels further from square than this are no camera's
 MAX_PIXEL_ASPECT = 4.0
+#: the principal point may be at most this fraction of the width (cx) / height (cy) from the image centre: the
+#: middle half of the image. A depth camera's optical axis meets its sensor within a few per cent of the centre
+#: (a RealSense D435's cx 331.4 on 640 px: 1.8 %); one at a corner or an edge is a principal point written as an
+#: offset from the centre, or of another image size: read as given it moved the site 4-7 m. Refused, not warned:
+#: the wrong answer is metres, and no real camera is near the bound
+PRINCIPAL_POINT_MAX_OFFSET = 0.25
 #: depth_scale (depth-image units per metre): 1 (metres) to 1e5 (10 micrometre units)
 DEPTH_SCALE_RANGE = (1.0, 1e5)
 
@@ -39,7 +45,9 @@ def intrinsics_problem(intr: CameraIntrinsics) -> str | None:
     camera's config use: an image of 1..4096 pixels a side and at most 16.8 MP (``image_size_problem``),
     finite positive focal lengths giving a field of view in ``FOV_RANGE_DEG`` on both axes with pixels
     no further from square than ``MAX_PIXEL_ASPECT``, and the principal point on the image
-    (cx in [0, width], cy in [0, height]: one that is not moved the site 4-6 m).
+    (cx in [0, width], cy in [0, height]: one that is not moved the site 4-6 m) and in its middle half
+    (``PRINCIPAL_POINT_MAX_OFFSET``: cx = cy = 0, a principal point written as an offset from the centre,
+    moved the site 7 m).
     """
     w, h, fx, fy, cx, cy = intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy
     size = image_size_problem(w, h)
@@ -62,6 +70,14 @@ def intrinsics_problem(intr: CameraIntrinsics) -> str | None:
         return (
             f"principal point ({cx:.6g}, {cy:.6g}) is outside the {w}x{h} image (a camera's optical axis "
             "meets its own sensor: cx in [0, width], cy in [0, height])"
+        )
+    off = PRINCIPAL_POINT_MAX_OFFSET
+    if abs(cx - w / 2) > off * w or abs(cy - h / 2) > off * h:
+        return (
+            f"principal point ({cx:.6g}, {cy:.6g}) is far from the centre of the {w}x{h} image (a depth "
+            f"camera's is within a few per cent of it; refused beyond {off:.0%} of the width/height off: "
+            f"cx in [{w / 2 - off * w:g}, {w / 2 + off * w:g}], cy in [{h / 2 - off * h:g}, {h / 2 + off * h:g}])"
+            + ("; given as an offset from the centre?" if abs(cx) < off * w and abs(cy) < off * h else "")
         )
     return None
 
