@@ -1,9 +1,10 @@
-"""The readers' findings of the sixth hostile pass (hostile pass h9 6, 9).
+"""The readers' findings of the sixth hostile pass (hostile pass h9 6, 9, 10).
 
 - a path that is a symbolic-link loop is said to be one (``inputs.SYMLINK_LOOP``), in one line, exit 2, as a
   source (also when the default output folder is named after it), an output and a scene (h9 6);
 - a principal point far from the image centre (a corner, an edge: written as an offset from the centre?) is
   refused by the one camera check, ``geometry.camera.intrinsics_problem`` (h9 9);
+- a pose file is parsed in bounded memory (h9 10).
 """
 
 from __future__ import annotations
@@ -118,3 +119,48 @@ def test_the_simulated_camera_is_held_to_the_same_principal_point_rule():
 
     with pytest.raises(ConfigError, match="sim.camera.*principal point .* far from the centre"):
         load_config(overrides=["sim.camera.width=640", "sim.camera.height=480", "sim.camera.cx=0", "sim.camera.cy=0"])
+
+
+# ------------------------------------------------------------------------------ a pose file's size (h9 10)
+
+
+def test_a_pose_file_of_more_than_max_poses_lines_is_refused_before_it_is_parsed(tmp_path):
+    """9.5 M poses (247 MB, under the 256 MiB metadata bound) took 54 s and 4.2 GB: an OOM kill on a companion.
+    Now a file of more than MAX_POSES lines is one SourceError, found by counting its lines, not parsing them."""
+    import time
+    import tracemalloc
+
+    from evland3d.errors import SourceError
+    from evland3d.io.common import MAX_POSES, read_tum_trajectory
+
+    gt = tmp_path / "groundtruth.txt"
+    line = "1000.000001 0 0 4 1 0 0 0\n"
+    gt.write_text("# timestamp tx ty tz qx qy qz qw\n" + line * (MAX_POSES + 1))
+    size = gt.stat().st_size
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    try:
+        with pytest.raises(SourceError) as exc:
+            read_tum_trajectory(gt)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert str(exc.value).startswith(f"{gt}: about 1,000,001 lines, more than 1,000,000 poses: no recording")
+    assert peak < 3 * size, (peak, size)  # the text (bytes, then str), never the parsed table
+    assert time.perf_counter() - t0 < 20
+
+
+def test_a_pose_file_at_the_bound_is_read_and_one_larger_than_its_bytes_is_refused(tmp_path, monkeypatch):
+    from evland3d.errors import SourceError
+    from evland3d.io import common
+
+    gt = tmp_path / "groundtruth.txt"
+    gt.write_text("# comment\n\n" + "".join(f"{1000 + 0.01 * k:.6f} 0 0 4 1 0 0 0\n" for k in range(1000)))
+    monkeypatch.setattr(common, "MAX_POSES", 1000)
+    assert len(common.read_tum_trajectory(gt)[0]) == 1000  # comments and blank lines are not counted
+    monkeypatch.setattr(common, "MAX_POSES", 999)
+    with pytest.raises(SourceError, match="more than 999 poses"):
+        common.read_tum_trajectory(gt)
+    monkeypatch.setattr(common, "MAX_POSE_FILE_BYTES", 10 << 10)
+    with pytest.raises(SourceError, match=r"larger than 0 MiB, more than a file of 999 poses"):
+        common.read_tum_trajectory(gt)

@@ -38,6 +38,14 @@ COLOR_MAX_DT_S = 0.05
 IMU_WINDOW_S = 0.05
 #: largest metadata file read (depth.txt of a 24 h recording at 30 Hz is ~90 MB; camera.json a few hundred bytes)
 MAX_TEXT_BYTES = 256 << 20
+#: most poses a pose file (groundtruth.txt, poses.txt) may hold: 2.8 h at 100 Hz (a motion-capture or TUM
+#: groundtruth rate), 17 min at 1 kHz; a landing's recording holds minutes. Each pose costs ~0.3 KB while
+#: it is read (the 4x4 matrix, the sorted copies of the glitch check): 9.5 M poses (a 247 MB file under
+#: MAX_TEXT_BYTES) took 4.2 GB and 54 s, an OOM kill on a 4 GB companion computer
+MAX_POSES = 1_000_000
+#: largest pose file read: MAX_POSES lines of ~128 bytes (a TUM groundtruth line is ~70), so that a larger file
+#: is refused before it is decoded and parsed (the text alone is held twice while it is decoded)
+MAX_POSE_FILE_BYTES = 128 << 20
 #: largest small metadata file read (camera.json, a ROS 2 bag's metadata.yaml: a few KiB; a config file has
 #: the same bound, ``config.MAX_CONFIG_BYTES``); parsing megabytes of JSON or YAML would take seconds to minutes
 MAX_METADATA_BYTES = 1 << 20
@@ -67,14 +75,14 @@ def present(path: Path) -> bool:
         raise SourceError(f"{path}: {exc}") from None
 
 
-def read_text_bounded(path: Path, limit: int = MAX_TEXT_BYTES) -> str:
-    """The text of a metadata file, at most ``limit`` bytes (SourceError beyond, or if unreadable)."""
+def read_text_bounded(path: Path, limit: int = MAX_TEXT_BYTES, what: str = "not a metadata file") -> str:
+    """The text of a metadata file, at most ``limit`` bytes (SourceError beyond, saying ``what``, or if unreadable)."""
     try:
         raw = inputs.read_bounded(path, limit)
     except inputs.InputProblem as exc:
         raise SourceError(f"{path}: {exc}") from None
     if len(raw) > limit:
-        raise SourceError(f"{path}: larger than {limit >> 20} MiB, not a metadata file")
+        raise SourceError(f"{path}: larger than {limit >> 20} MiB, {what}")
     try:
         return inputs.decode_text(raw)  # a UTF-8 byte-order mark (Windows editors write one) is no text
     except inputs.InputProblem as exc:
@@ -166,9 +174,12 @@ def read_tum_trajectory(
     SourceError naming the file and line. ``glitch`` marks the samples that a jump faster than
     ``max_speed_mps`` (``io.max_pose_speed_mps``) leads off to and back from
     (``geometry.checks.pose_jumps``): they are announced in one warning and not to be used; a
-    jump that never comes back is a SourceError naming its line.
+    jump that never comes back is a SourceError naming its line. A file of more than ``MAX_POSES``
+    lines is refused before it is parsed.
     """
-    values, line_of = numeric_table(path, 8, "8 numbers 'timestamp tx ty tz qx qy qz qw'")
+    values, line_of = numeric_table(
+        path, 8, "8 numbers 'timestamp tx ty tz qx qy qz qw'", MAX_POSE_FILE_BYTES, MAX_POSES, "poses"
+    )
     stamps_a, q = values[:, 0].copy(), values[:, 4:8]
     _refuse_timestamps_not_in_seconds(path, stamps_a, line_of)
     big = np.max(np.abs(q), axis=1) > 1e6 if len(q) else np.zeros(0, bool)
@@ -271,14 +282,27 @@ def _refuse_repeated_stamps(path: Path, stamps, poses, order, line_of) -> None:
         )
 
 
-def numeric_table(path: Path, n_fields: int, usage: str) -> tuple[np.ndarray, Callable[[int], int]]:
+def numeric_table(
+    path: Path, n_fields: int, usage: str, limit: int = MAX_TEXT_BYTES, max_rows: int | None = None, what: str = ""
+) -> tuple[np.ndarray, Callable[[int], int]]:
     """The data lines of a text file of ``n_fields`` finite numbers each: (values (N, n_fields), line_of).
 
     Parsed at once (numpy's C reader: 2,000,000 lines in about a second); only when that fails
     are the lines read one by one, to name the first bad one as ``path:line: ...`` (SourceError).
     ``line_of(k)`` is the file's line number of row k, found only when a message needs one.
+    A file larger than ``limit`` bytes, or of more than ``max_rows`` data lines (counted before
+    they are parsed), is a SourceError saying ``what`` its rows are (a pose file: ``MAX_POSES``).
     """
-    text = read_text_bounded(path)
+    too_big = f"more than a file of {max_rows:,} {what} (at most that many are read)" if max_rows else ""
+    text = read_text_bounded(path, limit, too_big or "not a metadata file")
+    if max_rows is not None:
+        # at least this many data lines: every line less one per comment ('#') and per blank line
+        rows_at_least = text.count("\n") + (not text.endswith("\n")) - text.count("#") - text.count("\n\n")
+        if rows_at_least > max_rows:
+            raise SourceError(
+                f"{path}: about {rows_at_least:,} lines, more than {max_rows:,} {what}: no recording of a "
+                f"landing holds as many (read, they would take ~{rows_at_least * 300 >> 20:,} MiB of memory)"
+            )
     rows = (
         [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
         if "#" in text
