@@ -116,6 +116,7 @@ io:
   imu_topic: null
   pose_topic: null
   max_pose_speed_mps: 20.0
+  max_pose_rate_dps: 180.0
 sim:  # ranges: config.py _check_simulator (physical ones)
   step_hz: 50.0  # (0, 10000] Hz, >= rate_hz when simulating (simulate, sitl, evaluate; process and the rest ignore it)
   duration_limit_s: 180.0  # (0, 86400] s

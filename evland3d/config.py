@@ -26,7 +26,7 @@ from evland3d.assessment.baseline_params import ElevationMapParams, Px4Descripti
 from evland3d.errors import ConfigError
 from evland3d.execution.params import SupervisorLimits, TrackerParams
 from evland3d.geometry.camera import MAX_IMAGE_SIDE_PX
-from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS
+from evland3d.geometry.checks import DEFAULT_MAX_POSE_RATE_DPS, DEFAULT_MAX_POSE_SPEED_MPS
 from evland3d.param_checks import MIN_POSITIVE, in_range
 
 #: largest config file read (the full default config is ~3 KB)
@@ -281,7 +281,8 @@ class RealSenseConfig:
 @dataclass
 class IoConfig:
     """The readers. ROS bags (standard messages): the topics to read; null = found from the message types.
-    Pose files (TUM groundtruth.txt, a cloud folder's poses.txt): the speed bound of their poses."""
+    Pose files (TUM groundtruth.txt, a cloud folder's poses.txt) and poses that come with the frames: the speed
+    and turn-rate bounds of their poses."""
 
     depth_topic: str | None = None  # sensor_msgs/Image 16UC1 / 32FC1, or a compressedDepth CompressedImage
     info_topic: str | None = None  # sensor_msgs/CameraInfo of the depth image
@@ -291,6 +292,10 @@ class IoConfig:
     # samples are not used, a jump that stays is refused (geometry.checks.pose_jumps); the same for poses
     # that come with the frames (SitePipeline._check_pose_step); at most MAX_POSE_SPEED_MPS
     max_pose_speed_mps: float = DEFAULT_MAX_POSE_SPEED_MPS
+    # nor a faster turn (deg/s, the rotation between two samples over their time apart; 2 deg of noise
+    # allowed): a 90 deg yaw or a 25 deg tilt for one sample and back is a glitch, as a position's jump is
+    # (the same one check); at most MAX_POSE_RATE_DPS
+    max_pose_rate_dps: float = DEFAULT_MAX_POSE_RATE_DPS
 
 
 @dataclass
@@ -665,6 +670,8 @@ def _check_method(cfg: Config, landing: bool = True) -> None:
 
 #: largest io.max_pose_speed_mps: beyond the fastest multirotors, so a larger value would switch the check off
 MAX_POSE_SPEED_MPS = 150.0
+#: largest io.max_pose_rate_dps: a MEMS gyro's full scale (2000 deg/s); a larger value would switch the check off
+MAX_POSE_RATE_DPS = 2000.0
 
 
 def _check_inputs(cfg: Config) -> None:
@@ -680,6 +687,11 @@ def _check_inputs(cfg: Config) -> None:
         0 < cfg.io.max_pose_speed_mps <= MAX_POSE_SPEED_MPS,
         "io.max_pose_speed_mps",
         f"must be in (0, {MAX_POSE_SPEED_MPS:g}] m/s",
+    )
+    _need(
+        0 < cfg.io.max_pose_rate_dps <= MAX_POSE_RATE_DPS,
+        "io.max_pose_rate_dps",
+        f"must be in (0, {MAX_POSE_RATE_DPS:g}] deg/s",
     )
     rs = cfg.realsense
     for name in ("width", "height"):

@@ -40,7 +40,14 @@ from evland3d.config import Config
 from evland3d.errors import FrameError, SourceError, memory_error_text
 from evland3d.geometry import gravity
 from evland3d.geometry.camera import backproject, project, transform_points
-from evland3d.geometry.checks import POSE_RESET_S, points_beyond, pose_problem, pose_step_limit_m
+from evland3d.geometry.checks import (
+    POSE_RESET_S,
+    points_beyond,
+    pose_problem,
+    pose_step_limit_m,
+    pose_turn_limit_deg,
+    rotation_angles_deg,
+)
 from evland3d.mapping.belief_grid import BeliefGrid
 from evland3d.mapping.height_field import HeightField, build_height_field
 from evland3d.mapping.recent_points import RecentPoints
@@ -88,11 +95,11 @@ class SitePipeline:
         #: how the fused frames were placed: "pose" (each its own), "static" (the first frame's static pose),
         #: None before the first frame is fused; a frame placed the other way is skipped (``camera_pose``)
         self._placed_by: str | None = None
-        #: (timestamp, position (3,), index) of the last fused frame whose pose came with it
+        #: (timestamp, pose (4, 4), index) of the last fused frame whose pose came with it
         self._last_pose: tuple[float, np.ndarray, int] | None = None
-        #: the pose jump frames are refused for: (time and index of its first frame, its size m, the time and
-        #: position of its latest frame); None while the poses follow on
-        self._jump: tuple[float, int, float, float, np.ndarray] | None = None
+        #: the pose jump frames are refused for: (time and index of its first frame, its size said, the time and
+        #: pose (4, 4) of its latest frame); None while the poses follow on
+        self._jump: tuple[float, int, str, float, np.ndarray] | None = None
         #: persistent candidate-region ids, associated frame to frame on the grid
         self.regions = RegionIdentities()
         c = cfg.cues
@@ -183,7 +190,7 @@ class SitePipeline:
             if problem:
                 raise FrameError(f"{frame.source}: frame {frame.index}: {problem}")
             T = np.asarray(frame.T_world_cam, float)
-            self._check_pose_step(frame, T[:3, 3])
+            self._check_pose_step(frame, T)
             return T, "pose"
         if self._static_pose is None:
             gr = self.cfg.gravity
@@ -216,47 +223,70 @@ class SitePipeline:
             )
         return self._static_pose
 
-    def _check_pose_step(self, frame: Frame, p: np.ndarray) -> None:
+    def _check_pose_step(self, frame: Frame, T: np.ndarray) -> None:
         """A pose that came with the frame (a live camera's, the link's, a ROS bag's tf) and moved from the
-        last fused frame's faster than ``io.max_pose_speed_mps`` (``geometry.checks.pose_step_limit_m``,
-        the bound of the pose files' check) is a glitch or a reset of the pose source: fused, it would put
-        the frame's evidence metres off and move the committed site. Its frame is skipped (FrameError)
-        until a frame jumps back to a pose plausible from the last fused one (out and back: a glitch);
-        a jump that stays ``POSE_RESET_S`` is a reset: SourceError (the map before it cannot be placed
-        in the new frame; the companion holds and stops). Duplicated and reordered timestamps are the
-        freshness rule's (``io/freshness.py``)."""
+        last fused frame's faster than ``io.max_pose_speed_mps`` (``geometry.checks.pose_step_limit_m``),
+        or turned faster than ``io.max_pose_rate_dps`` (``geometry.checks.pose_turn_limit_deg``): the
+        bounds of the pose files' check (``pose_jumps``), is a glitch or a reset of the pose source: fused,
+        it would put the frame's evidence metres off and move the committed site. Its frame is skipped
+        (FrameError) until a frame jumps back to a pose plausible from the last fused one (out and back: a
+        glitch); a jump that stays ``POSE_RESET_S`` is a reset: SourceError (the map before it cannot be
+        placed in the new frame; the companion holds and stops). Duplicated and reordered timestamps are
+        the freshness rule's (``io/freshness.py``)."""
         last = self._last_pose
         t = float(frame.timestamp)
         if last is None or not np.isfinite(t):
             return
-        t0, p0, k0 = last
-        speed = self.cfg.io.max_pose_speed_mps
-        off = float(np.linalg.norm(p - p0))
+        t0, T0, k0 = last
+        speed, rate = self.cfg.io.max_pose_speed_mps, self.cfg.io.max_pose_rate_dps
+
+        def moved(Ta: np.ndarray) -> tuple[str, str]:
+            """The step from pose Ta to T said: (its distance "4.00 m", its turn "90.0 deg")."""
+            off = float(np.linalg.norm(T[:3, 3] - Ta[:3, 3]))
+            return f"{off:.2f} m", f"{float(rotation_angles_deg(Ta[:3, :3], T[:3, :3])):.1f} deg"
+
+        def implausible(Ta: np.ndarray, dt: float) -> str | None:
+            """How the step from pose Ta to T in dt seconds is too fast (said), or None."""
+            off = float(np.linalg.norm(T[:3, 3] - Ta[:3, 3]))
+            if off > pose_step_limit_m(dt, speed):
+                return moved(Ta)[0]
+            turn = float(rotation_angles_deg(Ta[:3, :3], T[:3, :3]))
+            if turn > pose_turn_limit_deg(dt, rate):
+                return moved(Ta)[1]
+            return None
+
         jump = self._jump
         if jump is None:
-            if not t > t0 or off <= pose_step_limit_m(t - t0, speed):
+            size = implausible(T0, t - t0) if t > t0 else None
+            if size is None:
                 return
-            self._jump = (t, frame.index, off, t, p.copy())
+            self._jump = (t, frame.index, size, t, T.copy())
+            bound = (
+                f"io.max_pose_rate_dps = {rate:g} deg/s"
+                if size.endswith("deg")
+                else f"io.max_pose_speed_mps = {speed:g} m/s"
+            )
             raise FrameError(
-                f"{frame.source}: frame {frame.index}: its pose is {off:.2f} m from frame {k0}'s "
-                f"{t - t0:.2f} s before, faster than io.max_pose_speed_mps = {speed:g} m/s: a glitch or a "
+                f"{frame.source}: frame {frame.index}: its pose is {size} from frame {k0}'s "
+                f"{t - t0:.2f} s before, faster than {bound}: a glitch or a "
                 "reset of the pose source; skipped until the poses come back"
             )
-        t_first, k_first, size, t_prev, p_prev = jump
-        fast_back = t > t_prev and float(np.linalg.norm(p - p_prev)) > pose_step_limit_m(t - t_prev, speed)
-        if fast_back and (not t > t0 or off <= pose_step_limit_m(t - t0, speed)):
+        t_first, k_first, size, t_prev, T_prev = jump
+        fast_back = t > t_prev and implausible(T_prev, t - t_prev) is not None
+        if fast_back and t > t0 and implausible(T0, t - t0) is None:
             self._jump = None  # back where the trajectory was: the frames between were a glitch
             return
         if t - t_first >= POSE_RESET_S:
             raise SourceError(
-                f"{frame.source}: the pose jumped {size:.2f} m at frame {k_first} and stayed off for "
+                f"{frame.source}: the pose jumped {size} at frame {k_first} and stayed off for "
                 f"{t - t_first:.1f} s (up to frame {frame.index}): a reset of the pose source (an EKF origin or "
                 "lane change, a motion-capture re-zero), not a glitch; what was mapped before it cannot be "
                 "placed in the new frame"
             )
-        self._jump = (t_first, k_first, size, t, p.copy())
+        self._jump = (t_first, k_first, size, t, T.copy())
+        still = moved(T0)[size.endswith("deg")]  # said as the jump was: metres or degrees
         raise FrameError(
-            f"{frame.source}: frame {frame.index}: its pose is still {off:.2f} m off frame {k0}'s "
+            f"{frame.source}: frame {frame.index}: its pose is still {still} off frame {k0}'s "
             f"(the jump at frame {k_first}); skipped"
         )
 
@@ -287,7 +317,7 @@ class SitePipeline:
         check, ran, commit = self._check_commit(best, labels, commit, frame.index)
         t_check = time.perf_counter()
         if source == "pose" and np.isfinite(frame.timestamp):
-            self._last_pose = (float(frame.timestamp), T[:3, 3].copy(), frame.index)
+            self._last_pose = (float(frame.timestamp), T.copy(), frame.index)
         if source != "world_cloud":
             self._placed_by = "pose" if source == "pose" else "static"
         latency = _latency_ms(t0, t_cloud, t_hf, t_cues, t_belief, t_end, t_check, crosscheck_ran=ran)

@@ -85,16 +85,49 @@ def pose_step_limit_m(dt_s, max_speed_mps: float):
     return max_speed_mps * dt_s + POSE_JUMP_TOLERANCE_M
 
 
+#: default bound on the rotation rate a pose source may imply between two samples (``io.max_pose_rate_dps``):
+#: the most rotation rate ArduCopter's angle controller requests in the modes a landing flies (stabilize,
+#: loiter, RTL, auto: ArduPilot ArduCopter/config.h ANGLE_RATE_MAX 18000 cdeg/s; its auto yaw slews at
+#: AUTO_YAW_SLEW_RATE 60 deg/s). A 90 deg yaw or a 25 deg tilt for one 0.1 s sample and back (900, 250 deg/s)
+#: is a glitch of the pose source
+DEFAULT_MAX_POSE_RATE_DPS = 180.0
+#: a step may exceed rate x time by this much (the pose source's orientation noise over a very short interval)
+POSE_ROTATION_TOLERANCE_DEG = 2.0
+
+
+def pose_turn_limit_deg(dt_s, max_rate_dps: float):
+    """The largest plausible rotation (degrees) of a pose source in ``dt_s`` seconds (scalar or array): the
+    rotation bound of :func:`pose_jumps` and of ``SitePipeline._check_pose_step``, as ``pose_step_limit_m``
+    is the position's."""
+    return max_rate_dps * dt_s + POSE_ROTATION_TOLERANCE_DEG
+
+
+def rotation_angles_deg(Ra, Rb) -> np.ndarray:
+    """The angle (degrees) of the rotation from each (..., 3, 3) ``Ra`` to ``Rb`` (broadcast): the
+    geodesic distance, ``arccos((trace(Ra^T Rb) - 1) / 2)``; 0 to 180."""
+    tr = np.einsum("...ij,...ij->...", np.asarray(Ra, dtype=np.float64), np.asarray(Rb, dtype=np.float64))
+    return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
+
+
 #: a live pose that stays off its trajectory this long (s) has been reset (an EKF origin or lane change, a
 #: motion-capture re-zero), not glitched: ten frames at 10 Hz; a marker swap or an occlusion lasts less
 POSE_RESET_S = 1.0
 
 
-def pose_jumps(stamps, positions, max_speed_mps: float) -> tuple[np.ndarray, int | None]:
-    """Glitches of a pose trajectory: samples a step faster than ``max_speed_mps`` leads off to and back from.
+def pose_jumps(
+    stamps,
+    positions,
+    max_speed_mps: float,
+    rotations=None,
+    max_rate_dps: float = DEFAULT_MAX_POSE_RATE_DPS,
+) -> tuple[np.ndarray, int | None]:
+    """Glitches of a pose trajectory: samples a step faster than ``max_speed_mps`` (or, with ``rotations``,
+    turning faster than ``max_rate_dps``) leads off to and back from.
 
-    ``stamps`` (N,) ascending seconds, ``positions`` (N, 3) metres. A step from sample a to b is
-    implausible when it moves more than ``max_speed_mps * (t_b - t_a) + POSE_JUMP_TOLERANCE_M``.
+    ``stamps`` (N,) ascending seconds, ``positions`` (N, 3) metres, ``rotations`` (N, 3, 3) or None. A step
+    from sample a to b is implausible when it moves more than ``max_speed_mps * (t_b - t_a) +
+    POSE_JUMP_TOLERANCE_M`` or turns more than ``pose_turn_limit_deg(t_b - t_a, max_rate_dps)`` (one check
+    of the pose: a rotation out and back, a marker swap that flips the body, is a glitch as a position's is).
     After an implausible step into sample k, the samples up to the first one that an implausible
     step leaves again *to* a position plausible from k - 1 are a glitch (a motion-capture marker
     swap, an occlusion): out and back. Returns (mask (N,) of the glitch samples, None), or
@@ -106,9 +139,13 @@ def pose_jumps(stamps, positions, max_speed_mps: float) -> tuple[np.ndarray, int
     glitch = np.zeros(len(t), dtype=bool)
     if len(t) < 2:
         return glitch, None
+    R = None if rotations is None else np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
     # the samples k whose step from k - 1 is too fast, found for all steps at once
     steps = np.linalg.norm(np.diff(p, axis=0), axis=1)
-    fast_into = np.flatnonzero(steps > pose_step_limit_m(np.diff(t), max_speed_mps)) + 1
+    too_fast = steps > pose_step_limit_m(np.diff(t), max_speed_mps)
+    if R is not None:
+        too_fast |= rotation_angles_deg(R[:-1], R[1:]) > pose_turn_limit_deg(np.diff(t), max_rate_dps)
+    fast_into = np.flatnonzero(too_fast) + 1
     i = 0
     while i < len(fast_into):
         k = int(fast_into[i])
@@ -119,6 +156,8 @@ def pose_jumps(stamps, positions, max_speed_mps: float) -> tuple[np.ndarray, int
             cand = fast_into[lo : lo + chunk]
             dist = np.linalg.norm(p[cand] - p[k - 1], axis=1)
             home = dist <= pose_step_limit_m(t[cand] - t[k - 1], max_speed_mps)
+            if R is not None:
+                home &= rotation_angles_deg(R[cand], R[k - 1]) <= pose_turn_limit_deg(t[cand] - t[k - 1], max_rate_dps)
             if home.any():
                 back = int(cand[int(np.argmax(home))])
             lo, chunk = lo + chunk, chunk * 2

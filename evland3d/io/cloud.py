@@ -13,7 +13,7 @@ import numpy as np
 import open3d as o3d
 
 from evland3d.errors import FrameError, SourceError
-from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS
+from evland3d.geometry.checks import DEFAULT_MAX_POSE_RATE_DPS, DEFAULT_MAX_POSE_SPEED_MPS
 from evland3d.inputs import counted, file_problem
 from evland3d.io.base import Reader
 from evland3d.io.common import (
@@ -36,7 +36,13 @@ class CloudReader(Reader):
 
     camera_images = False  # no image to track the site in: process and inspect only
 
-    def __init__(self, path: str | Path, rate_hz: float = 10.0, max_pose_speed_mps: float = DEFAULT_MAX_POSE_SPEED_MPS):
+    def __init__(
+        self,
+        path: str | Path,
+        rate_hz: float = 10.0,
+        max_pose_speed_mps: float = DEFAULT_MAX_POSE_SPEED_MPS,
+        max_pose_rate_dps: float = DEFAULT_MAX_POSE_RATE_DPS,
+    ):
         p = Path(path)
         self.path = str(p)
         if p.is_dir():
@@ -53,7 +59,7 @@ class CloudReader(Reader):
         # the clouds poses.txt gives a line each, in order: the folder's, also when one file of it is the source
         posed = self.files
         if present(folder / "poses.txt"):
-            stamps, poses, glitch = read_tum_trajectory(folder / "poses.txt", max_pose_speed_mps)
+            stamps, poses, glitch = read_tum_trajectory(folder / "poses.txt", max_pose_speed_mps, max_pose_rate_dps)
             k = None  # the source's line when it is one cloud of the folder
             if not p.is_dir():
                 posed = _clouds_in(folder, say_folders=False)

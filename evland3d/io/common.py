@@ -21,7 +21,14 @@ import numpy as np
 from evland3d import inputs
 from evland3d.errors import FrameError, SourceError
 from evland3d.geometry.camera import depth_scale_problem, image_size_problem, intrinsics_problem
-from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS, first_pose_problem, pose_jumps
+from evland3d.geometry.checks import (
+    DEFAULT_MAX_POSE_RATE_DPS,
+    DEFAULT_MAX_POSE_SPEED_MPS,
+    first_pose_problem,
+    pose_jumps,
+    pose_step_limit_m,
+    rotation_angles_deg,
+)
 from evland3d.geometry.frames import rotation_from_quaternion, rotations_from_quaternions
 from evland3d.geometry.gravity import specific_force_problem
 from evland3d.types import CameraIntrinsics
@@ -165,17 +172,17 @@ def read_timestamped_files(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def read_tum_trajectory(
-    path: Path, max_speed_mps: float = DEFAULT_MAX_POSE_SPEED_MPS
+    path: Path, max_speed_mps: float = DEFAULT_MAX_POSE_SPEED_MPS, max_rate_dps: float = DEFAULT_MAX_POSE_RATE_DPS
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """TUM trajectory lines ``timestamp tx ty tz qx qy qz qw`` (``groundtruth.txt``, ``poses.txt``).
 
     Returns (timestamps (N,), T (N, 4, 4) float64, glitch (N,) bool), in file order. Quaternions
     are normalised; a malformed line, or a timestamp repeated with another pose, raises
     SourceError naming the file and line. ``glitch`` marks the samples that a jump faster than
-    ``max_speed_mps`` (``io.max_pose_speed_mps``) leads off to and back from
-    (``geometry.checks.pose_jumps``): they are announced in one warning and not to be used; a
-    jump that never comes back is a SourceError naming its line. A file of more than ``MAX_POSES``
-    lines is refused before it is parsed.
+    ``max_speed_mps`` (``io.max_pose_speed_mps``), or a turn faster than ``max_rate_dps``
+    (``io.max_pose_rate_dps``), leads off to and back from (``geometry.checks.pose_jumps``): they are
+    announced in one warning and not to be used; a jump that never comes back is a SourceError naming
+    its line. A file of more than ``MAX_POSES`` lines is refused before it is parsed.
     """
     values, line_of = numeric_table(
         path, 8, "8 numbers 'timestamp tx ty tz qx qy qz qw'", MAX_POSE_FILE_BYTES, MAX_POSES, "poses"
@@ -200,20 +207,28 @@ def read_tum_trajectory(
         raise SourceError(f"{path}:{line_of(bad[0])}: {bad[1]}")
     order = np.argsort(stamps_a, kind="stable")
     _refuse_repeated_stamps(path, stamps_a, poses_a, order, line_of)
-    jumps, stays = pose_jumps(stamps_a[order], poses_a[order, :3, 3], max_speed_mps)
+    jumps, stays = pose_jumps(
+        stamps_a[order], poses_a[order, :3, 3], max_speed_mps, poses_a[order, :3, :3], max_rate_dps
+    )
+
+    def too_fast(a: int, b: int) -> tuple[str, str, str]:
+        """(the bound's key, the step from line a to b, the bound) said, for an implausible step."""
+        dist, dt = float(np.linalg.norm(poses_a[b, :3, 3] - poses_a[a, :3, 3])), stamps_a[b] - stamps_a[a]
+        if dist > pose_step_limit_m(dt, max_speed_mps):
+            return "io.max_pose_speed_mps", f"{dist:.2f} m in {dt:.3f} s", f"{max_speed_mps:g} m/s"
+        turn = float(rotation_angles_deg(poses_a[a, :3, :3], poses_a[b, :3, :3]))
+        return "io.max_pose_rate_dps", f"a {turn:.1f} deg turn in {dt:.3f} s", f"{max_rate_dps:g} deg/s"
 
     def step(k: int) -> str:
         a, b = order[k - 1], order[k]
-        dist, dt = float(np.linalg.norm(poses_a[b, :3, 3] - poses_a[a, :3, 3])), stamps_a[b] - stamps_a[a]
-        return (
-            f"line {line_of(b)}: {dist:.2f} m in {dt:.3f} s from line {line_of(a)}, more than "
-            f"io.max_pose_speed_mps = {max_speed_mps:g} m/s"
-        )
+        key, moved, bound = too_fast(a, b)
+        return f"line {line_of(b)}: {moved} from line {line_of(a)}, more than {key} = {bound}"
 
     if stays is not None:
+        key = too_fast(order[stays - 1], order[stays])[0]
         raise SourceError(
             f"{path}: the pose jumps and does not come back ({step(stays)}): not one trajectory; "
-            "raise io.max_pose_speed_mps if the camera really moved so fast"
+            f"raise {key} if the camera really moved so fast"
         )
     glitch = np.zeros(len(stamps_a), dtype=bool)
     glitch[order] = jumps

@@ -115,7 +115,12 @@ def _open_path(
     if p.is_dir() and os.path.lexists(p / "depth.txt"):  # also one that is no file: the TUM reader names it
         from evland3d.io.tum import TumReader
 
-        return TumReader(p, load_color=load_color, max_pose_speed_mps=_io(io_cfg).max_pose_speed_mps)
+        return TumReader(
+            p,
+            load_color=load_color,
+            max_pose_speed_mps=_io(io_cfg).max_pose_speed_mps,
+            max_pose_rate_dps=_io(io_cfg).max_pose_rate_dps,
+        )
     if p.suffix.lower() in (".bag", ".db3", ".mcap"):  # a folder or device so named is no recording (no "PLY folder")
         raise SourceError(f"{p}: is {'a folder' if p.is_dir() else 'not a regular file'}, not a {p.suffix} file")
     if p.is_dir():
@@ -123,7 +128,12 @@ def _open_path(
     if p.suffix.lower() in (".ply", ".pcd") or p.is_dir():
         from evland3d.io.cloud import CloudReader
 
-        return CloudReader(p, rate_hz=rate_hz, max_pose_speed_mps=_io(io_cfg).max_pose_speed_mps)
+        return CloudReader(
+            p,
+            rate_hz=rate_hz,
+            max_pose_speed_mps=_io(io_cfg).max_pose_speed_mps,
+            max_pose_rate_dps=_io(io_cfg).max_pose_rate_dps,
+        )
     raise SourceError(
         f"{p}: unknown source type (expected a .bag, a ROS 2 bag folder with metadata.yaml, "
         "a .db3/.mcap file, a TUM folder with depth.txt, or .ply/.pcd files)"

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from evland3d.errors import FrameError, SourceError
-from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS
+from evland3d.geometry.checks import DEFAULT_MAX_POSE_RATE_DPS, DEFAULT_MAX_POSE_SPEED_MPS
 from evland3d.inputs import file_problem
 from evland3d.io.base import Reader
 from evland3d.io.common import (
@@ -49,7 +49,11 @@ class TumReader(Reader):
     """Depth frames (and optional RGB, poses, accelerometer) of a TUM RGB-D folder."""
 
     def __init__(
-        self, path: str | Path, load_color: bool = False, max_pose_speed_mps: float = DEFAULT_MAX_POSE_SPEED_MPS
+        self,
+        path: str | Path,
+        load_color: bool = False,
+        max_pose_speed_mps: float = DEFAULT_MAX_POSE_SPEED_MPS,
+        max_pose_rate_dps: float = DEFAULT_MAX_POSE_RATE_DPS,
     ):
         root = Path(path)
         self.path = str(root)
@@ -99,7 +103,7 @@ class TumReader(Reader):
                 self.rgb_files = None
         self.pose_stamps = self.poses = None
         if present(root / "groundtruth.txt"):
-            stamps, poses, glitch = read_tum_trajectory(root / "groundtruth.txt", max_pose_speed_mps)
+            stamps, poses, glitch = read_tum_trajectory(root / "groundtruth.txt", max_pose_speed_mps, max_pose_rate_dps)
             # a glitch's samples are dropped: a frame then takes another pose within 20 ms, or is skipped
             self.pose_stamps, self.poses = sort_by_time(stamps[~glitch], poses[~glitch])
         self.acc_stamps = self.acc = None
