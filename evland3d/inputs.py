@@ -2,7 +2,7 @@
 
 - ``file_problem(path)`` says why ``path`` is not a regular file that can be read: "not found",
   "broken symbolic link", "is a folder", "is a FIFO (named pipe)", "cannot be accessed
-  (Permission denied)" (a folder on the way that cannot be searched), "is a symbolic link loop" (a link
+  (Permission denied)" (a folder on the way that cannot be searched), "symbolic link loop" (a link
   that leads back to itself: ELOOP; "runs through a symbolic link loop (DIR)" for one on the way), "is not
   a valid path" (a NUL character in it); None for a regular file.
   ``pathlib``'s ``is_file``/``exists`` raise ``PermissionError`` in the last case instead.
@@ -46,7 +46,7 @@ class InputProblem(Exception):
 NUL_IN_PATH = "is not a valid path (it holds a NUL character)"
 #: a symbolic link that leads back to itself (``ln -s loop loop``): the system's ELOOP, "Too many levels of
 #: symbolic links", said as what it is (neither "not found" nor "dangling": the link's target is no file)
-SYMLINK_LOOP = "is a symbolic link loop (it leads back to itself)"
+SYMLINK_LOOP = "symbolic link loop (it leads back to itself)"
 
 
 def symlink_loop(path: str | os.PathLike) -> str | None:
@@ -135,7 +135,7 @@ def read_bounded(path: str | os.PathLike, limit: int) -> bytes:
         raise InputProblem(NUL_IN_PATH) from None
     except OSError as exc:
         why = file_problem(path)
-        if why is not None and (why.startswith("is a") or why.startswith("broken")):
+        if why is not None and (why.startswith(("is a", "broken")) or why == SYMLINK_LOOP):
             raise InputProblem(why) from None  # e.g. a socket, which cannot be opened at all (ENXIO)
         raise InputProblem(why or f"cannot read ({_why(exc)})", _why(exc)) from None
     try:

@@ -1,7 +1,8 @@
 """The readers' findings of the sixth hostile pass (hostile pass h9 4, 6, 9, 10).
 
-- a path that is a symbolic-link loop is said to be one (``inputs.SYMLINK_LOOP``), in one line, exit 2, as a
-  source (also when the default output folder is named after it), an output and a scene (h9 6);
+- a path that is a symbolic-link loop is said to be one (``inputs.SYMLINK_LOOP``, as a broken link is), in one
+  line, exit 2, as a source (also when the default output folder is named after it), an output, a scene, a
+  config or key file (h9 6);
 - a principal point far from the image centre (a corner, an edge: written as an offset from the centre?) is
   refused by the one camera check, ``geometry.camera.intrinsics_problem`` (h9 9);
 - the pose-glitch check of pose files and of poses that come with the frames bounds the rotation too
@@ -54,7 +55,7 @@ def loop(tmp_path, monkeypatch) -> str:
 def test_a_source_that_is_a_symlink_loop_is_one_line_also_with_the_default_out(loop, capsys, argv):
     """The default --out was named after Path(source).resolve(): RuntimeError: Symlink loop, a traceback."""
     assert main([a.format(loop=loop) for a in argv]) == 2
-    assert _one_error(capsys) == f"evland3d: error: {loop}: is a symbolic link loop (it leads back to itself)"
+    assert _one_error(capsys) == f"evland3d: error: {loop}: symbolic link loop (it leads back to itself)"
 
 
 def test_a_source_through_a_symlink_loop_names_the_loop(loop, capsys):
@@ -76,6 +77,19 @@ def test_a_scene_that_is_a_symlink_loop_is_no_unknown_scene(loop, capsys, scene)
     assert main(["simulate", scene, "--out", "o"]) == 2
     err = _one_error(capsys)
     assert f"{scene}: " in err and "symbolic link loop" in err and "unknown scene" not in err
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["process", str(SAMPLE), "--out", "o", "--no-progress", "--config", "{loop}"],
+        ["onboard", "--source", "{loop}", "--dry-run", "--log", "l.jsonl"],
+    ],
+)
+def test_an_input_file_that_is_a_symlink_loop_is_said_to_be_one(loop, capsys, argv):
+    assert main([a.format(loop=loop) for a in argv]) == 2
+    err = _one_error(capsys)
+    assert f"{loop}: symbolic link loop (it leads back to itself)" in err, err
 
 
 def test_file_problem_says_what_a_loop_is(tmp_path):

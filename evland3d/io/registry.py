@@ -7,7 +7,7 @@ from pathlib import Path
 
 from evland3d.config import IoConfig, RealSenseConfig
 from evland3d.errors import SourceError
-from evland3d.inputs import SYMLINK_LOOP, file_problem
+from evland3d.inputs import file_problem
 from evland3d.io.base import Reader
 
 
@@ -86,8 +86,8 @@ def _open_path(
 ) -> Reader:
     if why == "not found":
         raise SourceError(f"{p}: no such file or folder")
-    if why is not None and (not why.startswith("is a") or why == SYMLINK_LOOP):  # a broken link, a link loop,
-        raise SourceError(f"{p}: {why}")  # a folder on the way not searchable
+    if why is not None and not why.startswith("is a"):  # a broken link, a link loop, a folder on the way not
+        raise SourceError(f"{p}: {why}")  # searchable
     if why is not None and why != "is a folder":  # a FIFO, a socket, a device: no recording, whatever its name
         raise SourceError(f"{p}: {why}, not a recording")
     if why == "is a folder":  # one that cannot be searched: its files cannot even be looked at

@@ -10,7 +10,7 @@ import open3d as o3d
 
 from evland3d.errors import FrameError, SourceError
 from evland3d.geometry.checks import MAX_COORD_M
-from evland3d.inputs import SYMLINK_LOOP, counted, file_problem
+from evland3d.inputs import counted, file_problem
 from evland3d.io.cloud import ply_element_counts, read_with_open3d
 from evland3d.sim.scenes.mesh import finish_mesh
 from evland3d.sim.scenes.scene import Scene
@@ -45,8 +45,8 @@ def mesh_file_scene(path: str | Path) -> Scene:
     why = file_problem(path)
     if why == "not found":
         raise MeshFileError(f"{path}: no such mesh file")
-    if why is not None and (not why.startswith("is a") or why == SYMLINK_LOOP):  # a broken link, a link loop,
-        raise MeshFileError(f"{path}: {why}")  # a folder on the way that cannot be searched
+    if why is not None and not why.startswith("is a"):  # a broken link, a link loop, a folder on the way that
+        raise MeshFileError(f"{path}: {why}")  # cannot be searched
     if not path.is_file():
         raise MeshFileError(f"{path}: not a file (expected a triangle-mesh file)")
     suffix = path.suffix.lower()
