@@ -21,7 +21,14 @@ import numpy as np
 from evland3d import inputs
 from evland3d.errors import FrameError, SourceError
 from evland3d.geometry.camera import depth_scale_problem, image_size_problem, intrinsics_problem
-from evland3d.geometry.checks import DEFAULT_MAX_POSE_SPEED_MPS, first_pose_problem, pose_jumps
+from evland3d.geometry.checks import (
+    DEFAULT_MAX_POSE_RATE_DPS,
+    DEFAULT_MAX_POSE_SPEED_MPS,
+    first_pose_problem,
+    pose_jumps,
+    pose_step_limit_m,
+    rotation_angles_deg,
+)
 from evland3d.geometry.frames import rotation_from_quaternion, rotations_from_quaternions
 from evland3d.geometry.gravity import specific_force_problem
 from evland3d.types import CameraIntrinsics
@@ -38,6 +45,14 @@ COLOR_MAX_DT_S = 0.05
 IMU_WINDOW_S = 0.05
 #: largest metadata file read (depth.txt of a 24 h recording at 30 Hz is ~90 MB; camera.json a few hundred bytes)
 MAX_TEXT_BYTES = 256 << 20
+#: most poses a pose file (groundtruth.txt, poses.txt) may hold: 2.8 h at 100 Hz (a motion-capture or TUM
+#: groundtruth rate), 17 min at 1 kHz; a landing's recording holds minutes. Each pose costs ~0.3 KB while
+#: it is read (the 4x4 matrix, the sorted copies of the glitch check): 9.5 M poses (a 247 MB file under
+#: MAX_TEXT_BYTES) took 4.2 GB and 54 s, an OOM kill on a 4 GB companion computer
+MAX_POSES = 1_000_000
+#: largest pose file read: MAX_POSES lines of ~128 bytes (a TUM groundtruth line is ~70), so that a larger file
+#: is refused before it is decoded and parsed (the text alone is held twice while it is decoded)
+MAX_POSE_FILE_BYTES = 128 << 20
 #: largest small metadata file read (camera.json, a ROS 2 bag's metadata.yaml: a few KiB; a config file has
 #: the same bound, ``config.MAX_CONFIG_BYTES``); parsing megabytes of JSON or YAML would take seconds to minutes
 MAX_METADATA_BYTES = 1 << 20
@@ -67,14 +82,14 @@ def present(path: Path) -> bool:
         raise SourceError(f"{path}: {exc}") from None
 
 
-def read_text_bounded(path: Path, limit: int = MAX_TEXT_BYTES) -> str:
-    """The text of a metadata file, at most ``limit`` bytes (SourceError beyond, or if unreadable)."""
+def read_text_bounded(path: Path, limit: int = MAX_TEXT_BYTES, what: str = "not a metadata file") -> str:
+    """The text of a metadata file, at most ``limit`` bytes (SourceError beyond, saying ``what``, or if unreadable)."""
     try:
         raw = inputs.read_bounded(path, limit)
     except inputs.InputProblem as exc:
         raise SourceError(f"{path}: {exc}") from None
     if len(raw) > limit:
-        raise SourceError(f"{path}: larger than {limit >> 20} MiB, not a metadata file")
+        raise SourceError(f"{path}: larger than {limit >> 20} MiB, {what}")
     try:
         return inputs.decode_text(raw)  # a UTF-8 byte-order mark (Windows editors write one) is no text
     except inputs.InputProblem as exc:
@@ -157,18 +172,21 @@ def read_timestamped_files(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def read_tum_trajectory(
-    path: Path, max_speed_mps: float = DEFAULT_MAX_POSE_SPEED_MPS
+    path: Path, max_speed_mps: float = DEFAULT_MAX_POSE_SPEED_MPS, max_rate_dps: float = DEFAULT_MAX_POSE_RATE_DPS
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """TUM trajectory lines ``timestamp tx ty tz qx qy qz qw`` (``groundtruth.txt``, ``poses.txt``).
 
     Returns (timestamps (N,), T (N, 4, 4) float64, glitch (N,) bool), in file order. Quaternions
     are normalised; a malformed line, or a timestamp repeated with another pose, raises
     SourceError naming the file and line. ``glitch`` marks the samples that a jump faster than
-    ``max_speed_mps`` (``io.max_pose_speed_mps``) leads off to and back from
-    (``geometry.checks.pose_jumps``): they are announced in one warning and not to be used; a
-    jump that never comes back is a SourceError naming its line.
+    ``max_speed_mps`` (``io.max_pose_speed_mps``), or a turn faster than ``max_rate_dps``
+    (``io.max_pose_rate_dps``), leads off to and back from (``geometry.checks.pose_jumps``): they are
+    announced in one warning and not to be used; a jump that never comes back is a SourceError naming
+    its line. A file of more than ``MAX_POSES`` lines is refused before it is parsed.
     """
-    values, line_of = numeric_table(path, 8, "8 numbers 'timestamp tx ty tz qx qy qz qw'")
+    values, line_of = numeric_table(
+        path, 8, "8 numbers 'timestamp tx ty tz qx qy qz qw'", MAX_POSE_FILE_BYTES, MAX_POSES, "poses"
+    )
     stamps_a, q = values[:, 0].copy(), values[:, 4:8]
     _refuse_timestamps_not_in_seconds(path, stamps_a, line_of)
     big = np.max(np.abs(q), axis=1) > 1e6 if len(q) else np.zeros(0, bool)
@@ -189,20 +207,28 @@ def read_tum_trajectory(
         raise SourceError(f"{path}:{line_of(bad[0])}: {bad[1]}")
     order = np.argsort(stamps_a, kind="stable")
     _refuse_repeated_stamps(path, stamps_a, poses_a, order, line_of)
-    jumps, stays = pose_jumps(stamps_a[order], poses_a[order, :3, 3], max_speed_mps)
+    jumps, stays = pose_jumps(
+        stamps_a[order], poses_a[order, :3, 3], max_speed_mps, poses_a[order, :3, :3], max_rate_dps
+    )
+
+    def too_fast(a: int, b: int) -> tuple[str, str, str]:
+        """(the bound's key, the step from line a to b, the bound) said, for an implausible step."""
+        dist, dt = float(np.linalg.norm(poses_a[b, :3, 3] - poses_a[a, :3, 3])), stamps_a[b] - stamps_a[a]
+        if dist > pose_step_limit_m(dt, max_speed_mps):
+            return "io.max_pose_speed_mps", f"{dist:.2f} m in {dt:.3f} s", f"{max_speed_mps:g} m/s"
+        turn = float(rotation_angles_deg(poses_a[a, :3, :3], poses_a[b, :3, :3]))
+        return "io.max_pose_rate_dps", f"a {turn:.1f} deg turn in {dt:.3f} s", f"{max_rate_dps:g} deg/s"
 
     def step(k: int) -> str:
         a, b = order[k - 1], order[k]
-        dist, dt = float(np.linalg.norm(poses_a[b, :3, 3] - poses_a[a, :3, 3])), stamps_a[b] - stamps_a[a]
-        return (
-            f"line {line_of(b)}: {dist:.2f} m in {dt:.3f} s from line {line_of(a)}, more than "
-            f"io.max_pose_speed_mps = {max_speed_mps:g} m/s"
-        )
+        key, moved, bound = too_fast(a, b)
+        return f"line {line_of(b)}: {moved} from line {line_of(a)}, more than {key} = {bound}"
 
     if stays is not None:
+        key = too_fast(order[stays - 1], order[stays])[0]
         raise SourceError(
             f"{path}: the pose jumps and does not come back ({step(stays)}): not one trajectory; "
-            "raise io.max_pose_speed_mps if the camera really moved so fast"
+            f"raise {key} if the camera really moved so fast"
         )
     glitch = np.zeros(len(stamps_a), dtype=bool)
     glitch[order] = jumps
@@ -271,14 +297,27 @@ def _refuse_repeated_stamps(path: Path, stamps, poses, order, line_of) -> None:
         )
 
 
-def numeric_table(path: Path, n_fields: int, usage: str) -> tuple[np.ndarray, Callable[[int], int]]:
+def numeric_table(
+    path: Path, n_fields: int, usage: str, limit: int = MAX_TEXT_BYTES, max_rows: int | None = None, what: str = ""
+) -> tuple[np.ndarray, Callable[[int], int]]:
     """The data lines of a text file of ``n_fields`` finite numbers each: (values (N, n_fields), line_of).
 
     Parsed at once (numpy's C reader: 2,000,000 lines in about a second); only when that fails
     are the lines read one by one, to name the first bad one as ``path:line: ...`` (SourceError).
     ``line_of(k)`` is the file's line number of row k, found only when a message needs one.
+    A file larger than ``limit`` bytes, or of more than ``max_rows`` data lines (counted before
+    they are parsed), is a SourceError saying ``what`` its rows are (a pose file: ``MAX_POSES``).
     """
-    text = read_text_bounded(path)
+    too_big = f"more than a file of {max_rows:,} {what} (at most that many are read)" if max_rows else ""
+    text = read_text_bounded(path, limit, too_big or "not a metadata file")
+    if max_rows is not None:
+        # at least this many data lines: every line less one per comment ('#') and per blank line
+        rows_at_least = text.count("\n") + (not text.endswith("\n")) - text.count("#") - text.count("\n\n")
+        if rows_at_least > max_rows:
+            raise SourceError(
+                f"{path}: about {rows_at_least:,} lines, more than {max_rows:,} {what}: no recording of a "
+                f"landing holds as many (read, they would take ~{rows_at_least * 300 >> 20:,} MiB of memory)"
+            )
     rows = (
         [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
         if "#" in text
