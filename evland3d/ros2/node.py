@@ -33,6 +33,7 @@ refused with the same message). They are read at start.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 
@@ -64,6 +65,148 @@ def _rclpy():
     import rclpy
 
     return rclpy
+
+
+#: the highest ROS_DOMAIN_ID whose DDS ports exist: Fast DDS (rmw_fastrtps_cpp, the [ros2] extra's RMW) puts a
+#: domain's ports at portBase 7400 + domainIDGain 250 * domain (+ offsets), past 65535 from 233 on, and then calls
+#: ``exit(EXIT_FAILURE)`` ("Calculated port number is too high. Probably the domainId is over 232",
+#: ``PortParameters::getMulticastPort``, Fast-DDS include/fastdds/rtps/common/PortParameters.h): the process
+#: ends at the node's creation, exit 1, before Python can say anything
+MAX_ROS_DOMAIN_ID = 232
+
+
+def check_ros_environment(environ=None) -> None:
+    """Refuse, in one EvlandError naming the variable, a ROS environment rcl or the RMW would die on.
+
+    Checked before rclpy is imported (``main``), because two of them end the process from C:
+    ``ROS_DOMAIN_ID`` above ``MAX_ROS_DOMAIN_ID`` (Fast DDS, exit 1) and an ``RMW_IMPLEMENTATION`` (or
+    ``RCL_ASSERT_RMW_ID_MATCHES``) that is not the RMW rclpy loads: rcl checks it in a constructor of its
+    shared library and calls ``exit(102)`` while the library loads (rcl/src/rcl/
+    rmw_implementation_identifier_check.c, ``INITIALIZER(initialize)``), so it is probed in a child
+    interpreter. A ``ROS_DOMAIN_ID`` rcl cannot read ("is not an integral number", rcl/src/rcl/domain_id.c,
+    which reads it with ``strtoul(.., 0)``: ``010`` is 8, ``-1`` the default) is refused here too, in words."""
+    import os
+    import re
+
+    env = os.environ if environ is None else environ
+    domain = env.get("ROS_DOMAIN_ID", "").strip()
+    if domain and not (re.fullmatch(r"0|[1-9][0-9]{0,5}", domain) and int(domain) <= MAX_ROS_DOMAIN_ID):
+        raise EvlandError(
+            f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']!r}: must be a whole number from 0 to {MAX_ROS_DOMAIN_ID}, in "
+            "decimal (DDS has no ports for a higher domain; unset it for domain 0)"
+        )
+    wanted = {k: env[k] for k in ("RMW_IMPLEMENTATION", "RCL_ASSERT_RMW_ID_MATCHES") if env.get(k)}
+    if wanted:
+        _probe_rmw(wanted, env)
+
+
+def _probe_rmw(wanted: dict, env) -> None:
+    """rcl loaded in a child interpreter with ``env``: its exit (rcl's RMW check, ``check_ros_environment``) is
+    one EvlandError naming the variables ``wanted`` ({name: value}) and rcl's reason."""
+    import re
+    import subprocess
+    import sys
+
+    try:
+        child = subprocess.run(
+            [sys.executable, "-c", "try:\n import rclpy.impl.implementation_singleton\nexcept ImportError:\n pass"],
+            env=dict(env),
+            capture_output=True,
+            text=True,
+            errors="replace",
+            timeout=60,
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return  # no verdict: the real import decides
+    if child.returncode == 0:
+        return
+    lines = [line for line in child.stderr.splitlines() if line.strip()]
+    said = next((line for line in reversed(lines) if "[rcl]" in line), lines[-1] if lines else "")
+    said = _rcl_text(re.sub(r"^\[\w+\] \[[\d.]+\] \[rcl\]: ", "", said))
+    said = re.sub(r",? exiting with -?\d+\.?$", "", said)
+    names = ", ".join(f"{k}={v!r}" for k, v in wanted.items())
+    raise EvlandError(
+        f"{names}: ROS 2 cannot use it ({said or f'rcl exited with {child.returncode}'}); "
+        "unset it, or install that RMW implementation"
+    )
+
+
+def _rcl_text(text: str) -> str:
+    """rcl's error text without its source locations (", at /project/src/rcl/arguments.c:384")."""
+    import re
+
+    return re.sub(r",? at \S+\.(?:c|cc|cpp|h|hpp):\d+", "", str(text)).strip()
+
+
+def check_params_files(ros_args) -> None:
+    """A ``--params-file PATH`` among the ROS arguments that is no readable file: one EvlandError, as a
+    missing ``--config`` is (rcl's "Couldn't parse params file ... Error opening YAML file" says less)."""
+    from evland3d.inputs import file_problem
+
+    args = list(ros_args or ())
+    for i, arg in enumerate(args[:-1]):
+        if arg == "--":  # the end of the ROS arguments
+            break
+        if arg == "--params-file":
+            why = file_problem(args[i + 1])
+            if why is not None:
+                raise EvlandError(f"--ros-args --params-file {args[i + 1]}: {why}")
+
+
+def ros_refusal(exc: BaseException, ros_args=()) -> EvlandError | None:
+    """rclpy's own exception ``exc`` (rcl or the RMW refusing the ROS arguments or environment, raised by
+    ``rclpy.init`` or a Node's creation) as one EvlandError; None for any other exception (a bug)."""
+    from rclpy.exceptions import NameValidationException
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _r
+
+    if isinstance(exc, _r.UnknownROSArgsError):
+        import ast
+
+        try:  # its text is the list of the arguments rcl did not know: "['--bogus']"
+            unknown = " ".join(str(a) for a in ast.literal_eval(str(exc)))
+        except (ValueError, SyntaxError, TypeError, RecursionError, MemoryError):
+            unknown = _rcl_text(str(exc))
+        return EvlandError(f"--ros-args: not a ROS argument: {unknown}")
+    if not isinstance(exc, (_r.RCLError, _r.RMWError, _r.RCUtilsError, NameValidationException)):
+        return None
+    text = _rcl_text(str(exc)).removeprefix("failed to initialize rcl: ")
+    if isinstance(exc, _r.RCLInvalidROSArgsError) or "Couldn't parse" in text:
+        return EvlandError(f"--ros-args: {text}")
+    return EvlandError(f"ROS 2 refused to start: {text}")
+
+
+@contextlib.contextmanager
+def rcl_lines_held():
+    """What rcl writes to fd 2 inside the block ("[ERROR] [rcl]: Failed to parse global arguments") held: written
+    out after a block that ran through, dropped when it raised (the refusal is the run's one error line)."""
+    import os
+    import sys
+    import tempfile
+
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError, AttributeError):  # no fd 2 (closed, or a stream without one): nothing to hold
+        yield
+        return
+    held = tempfile.TemporaryFile()
+    ran = False
+    try:
+        os.dup2(held.fileno(), 2)
+        yield
+        ran = True
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        if ran:
+            held.seek(0)
+            data = held.read()
+            if data:
+                try:
+                    os.write(2, data)
+                except OSError:
+                    pass
+        held.close()
 
 
 def flat_config(cfg: Config) -> dict:
@@ -112,7 +255,14 @@ class EvlandNode:
         self._rclpy = _rclpy()
         from rclpy.node import Node
 
-        self.node = Node(node_name, cli_args=["--ros-args", *ros_args] if ros_args else None)
+        try:
+            with rcl_lines_held():
+                self.node = Node(node_name, cli_args=["--ros-args", *ros_args] if ros_args else None)
+        except Exception as exc:
+            refusal = ros_refusal(exc, ros_args or ())
+            if refusal is None:
+                raise
+            raise refusal from None
         self._declare_parameters(config_file, overrides)
         io = self.cfg.io
         self.T_body_cam = DEFAULT_MOUNT if T_body_cam is None else np.asarray(T_body_cam, float)
@@ -361,11 +511,20 @@ def main(args) -> int:
     from evland3d.execution.mavlink_link import MavlinkLink
     from evland3d.onboard import summary_line
 
+    check_ros_environment()  # before rclpy is imported: rcl's RMW check runs (and may exit) as it loads
     rclpy = _rclpy()
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST" if args.localhost else "SUBNET")
     if args.mavlink is None and not args.dry_run:
         raise EvlandError("--mavlink URL is required (or --dry-run to run without a flight controller)")
-    rclpy.init()
+    check_params_files(args.ros_args)
+    try:  # the ROS arguments given, not the process's (sys.argv, rclpy's default: another caller's in-process)
+        with rcl_lines_held():
+            rclpy.init(args=["evland3d", "--ros-args", *args.ros_args] if args.ros_args else ["evland3d"])
+    except Exception as exc:
+        refusal = ros_refusal(exc, args.ros_args)
+        if refusal is None:
+            raise
+        raise refusal from None
     try:
         node = EvlandNode(args.config, args.overrides, pose_type=args.pose_type, ros_args=args.ros_args)
         cfg = node.cfg
