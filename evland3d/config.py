@@ -831,6 +831,12 @@ def _check_sizes(cfg: Config) -> None:
     )
 
 
+#: the smallest ``crosscheck.ransac_distance_m``: the cross-check's cells are means of a few points whose depth
+#: noise at the 4 m search height is ~2 cm (sim.camera.range_sigma_per_m2 0.0015 x 4^2), ~5 mm for a cell (the
+#: default 0.02 m is 4x that); on the sample recording 2 mm refuses every commit, 5 mm commits as the default does
+CROSSCHECK_MIN_INLIER_DISTANCE_M = 0.005
+
+
 def _check_crosscheck(cfg: Config) -> None:
     """The commit cross-check."""
     g = cfg.grid
@@ -840,7 +846,13 @@ def _check_crosscheck(cfg: Config) -> None:
     _need(0.005 <= x.cell_m <= g.resolution_m, "crosscheck.cell_m", "must be in [0.005 m, grid.resolution_m]")
     _need(x.min_points_per_cell >= 1, "crosscheck.min_points_per_cell", "must be >= 1")
     _need(0 < x.min_coverage <= 1, "crosscheck.min_coverage", "must be in (0, 1]")
-    _need(x.ransac_distance_m > 0, "crosscheck.ransac_distance_m", "must be > 0")
+    _need(
+        x.ransac_distance_m >= CROSSCHECK_MIN_INLIER_DISTANCE_M,
+        "crosscheck.ransac_distance_m",
+        f"must be >= {CROSSCHECK_MIN_INLIER_DISTANCE_M:g} m (the plane's inlier distance: below the cell means' "
+        f"depth noise at the search height no surface has its cells within it, and every commit would be "
+        f"refused), got {x.ransac_distance_m:g}",
+    )
     _need(x.ransac_iterations >= 10, "crosscheck.ransac_iterations", "must be >= 10")
     _need(x.normal_radius_m >= 2 * x.cell_m, "crosscheck.normal_radius_m", "must span at least 2 cells (2 * cell_m)")
     _need(0 < x.tilt_max_deg < 90, "crosscheck.tilt_max_deg", "must be in (0, 90)")
@@ -849,6 +861,18 @@ def _check_crosscheck(cfg: Config) -> None:
     _need(x.step_max_m > 0, "crosscheck.step_max_m", "must be > 0")
     _need(0 < x.normal_spread_max_deg < 90, "crosscheck.normal_spread_max_deg", "must be in (0, 90)")
     _need(1 <= x.veto_frames <= 65535, "crosscheck.veto_frames", "must be in [1, 65535]")
+    rho = cfg.feasibility.rho_min_m
+    if x.enable and rho < 3 * x.cell_m:  # from 3 cells on the disk holds 28 or more: no count needed
+        from evland3d.assessment.crosscheck import MIN_CELLS, footprint_cell_count  # loads Open3D: only here
+
+        held = footprint_cell_count(rho, x)
+        _need(
+            held >= MIN_CELLS,
+            "feasibility.rho_min_m",
+            f"must hold at least {MIN_CELLS} of the cross-check's {x.cell_m:g} m cells "
+            f"(crosscheck.cell_m), the fewest it fits a plane to; it holds {held}, so every commit would be "
+            f"refused: make it {2.1 * x.cell_m:.3g} m or more, or crosscheck.cell_m smaller",
+        )
 
 
 def parse_override(text: str) -> tuple[list[str], object]:

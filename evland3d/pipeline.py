@@ -41,6 +41,7 @@ from evland3d.errors import FrameError, SourceError, memory_error_text
 from evland3d.geometry import gravity
 from evland3d.geometry.camera import backproject, project, transform_points
 from evland3d.geometry.checks import POSE_RESET_S, points_beyond, pose_problem, pose_step_limit_m
+from evland3d.inputs import counted
 from evland3d.mapping.belief_grid import BeliefGrid
 from evland3d.mapping.height_field import HeightField, build_height_field
 from evland3d.mapping.recent_points import RecentPoints
@@ -105,6 +106,9 @@ class SitePipeline:
         self.recent = RecentPoints(x.frames_kept) if x.enable else None
         #: the check that passed the first commit of the current unbroken run of commits
         self._passed: CrossCheck | None = None
+        #: commits the cross-check refused, the last one's reason, commits it let through, and whether the
+        #: run's end said so (``warn_refusals``)
+        self.refusals, self.last_refusal, self.commits, self._refusals_said = 0, "", 0, False
 
     # -- step 1: points in the gravity-aligned world frame ---------------------
     def world_points(self, frame: Frame) -> tuple[np.ndarray, np.ndarray, str]:
@@ -396,10 +400,27 @@ class SitePipeline:
         """Step 6, the commit cross-check: (the check, whether it ran now, the commit it leaves)."""
         if commit and self.recent is not None:
             check, ran = self._gate(best, labels, frame_index)
+            self.commits += bool(check.ok)
             return check, ran, check.ok
         if not commit:
             self._passed = None  # the run of commits is broken: the next commit is checked again
+        self.commits += bool(commit)
         return None, False, commit
+
+    def warn_refusals(self) -> None:
+        """At the run's end (``process``, and ``CompanionStep.summary`` for ``onboard``, ``ros2`` and
+        ``simulate``): a run that committed no site although the cross-check refused commits says so, once, in
+        one WARNING with their count and the last reason. Without it the run ended "no site committed" with
+        nothing said (the refusals only in decision.json or the log: a footprint or a threshold the site can
+        never pass looked like a search that found nothing). A run that committed after refusals is the
+        cross-check doing its work: nothing is said."""
+        if self.refusals and not self.commits and not self._refusals_said:
+            self._refusals_said = True
+            log.warning(
+                "no site committed: the cross-check refused %s (the last: %s); crosscheck.* sets its thresholds",
+                counted(self.refusals, "commit"),
+                self.last_refusal,
+            )
 
     # -- the commit cross-check ----------------------------------------------------
     def cross_check_site(self, site: Candidate, frame_index: int | None = None) -> CrossCheck:
@@ -447,6 +468,7 @@ class SitePipeline:
             )
         else:
             self._passed = None
+            self.refusals, self.last_refusal = self.refusals + 1, check.reason
             g, x = self.grid, self.cfg.crosscheck
             cy, cx = self._cell(site.center_world)  # a candidate's centre is a grid cell
             yy, xx = footprint_cells(cy, cx, self.cfg.feasibility.rho_min_m + x.margin_m, g.resolution_m, g.shape)

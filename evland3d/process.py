@@ -219,6 +219,7 @@ def _write_results(
     it (``mark_failed``) and raised as ``ResultsIncomplete``. A full disk never loses the decision to
     a larger file written before it (its temporary file is removed: the small decision.json fits)."""
     decision = loop.decision
+    loop.pipeline.warn_refusals()  # no site after refusals: said once on stderr (decision.json lists them)
     decision.extra["frames_thinned"] = loop.thinned
     if cfg.crosscheck.enable:
         decision.extra.setdefault("crosscheck_refusals", 0)

@@ -273,3 +273,40 @@ def test_disabled_gives_the_same_decisions_and_a_pass_holds_for_the_run_of_commi
     g.veto(*footprint_cells(int(cy), int(cx), 0.3, g.resolution_m, g.shape), 10)
     moved = on.step(frames[-2])
     assert moved.commit and "crosscheck" in moved.latency_ms and moved.crosscheck.frame_index == frames[-2].index
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.04, 0.05, 0.06, 0.065, 0.08, 0.084, 0.1, 0.12])
+def test_a_footprint_the_config_accepts_can_be_checked_and_one_it_refuses_cannot(rho):
+    """h9 finding 7: ``feasibility.rho_min_m`` 0 or 0.05 was accepted and every commit then refused ("25 observed
+    0.04 m cells: too few to check the site"), the run ending "no site committed" with nothing said. The config
+    now refuses a footprint holding fewer than ``MIN_CELLS`` of the check's cells (``footprint_cell_count``, the
+    check's own lattice): what it accepts, a flat floor passes at any site; what it refuses, no floor can."""
+    from evland3d.assessment.crosscheck import MIN_CELLS, footprint_cell_count
+
+    override = f"feasibility.rho_min_m={rho}"
+    held = footprint_cell_count(rho, CrossCheckConfig())
+    if held < MIN_CELLS:
+        with pytest.raises(ConfigError, match=rf"'feasibility\.rho_min_m' must hold at least {MIN_CELLS} .* holds"):
+            load_config(None, [override])
+        load_config(None, [override, "crosscheck.enable=false"])  # no cross-check: any footprint >= 0
+    else:
+        load_config(None, [override])
+    pts = surface(lambda x, y: 0 * x, n_frames=3, sigma_m=0.002, spacing_m=0.01, extent_m=0.4)
+    for shift in ((0.0, 0.0), (0.013, -0.027), (100.02, -37.5)):
+        moved = pts + np.array([*shift, 0.0])
+        c = cross_check(moved, np.array([*shift, 0.0]), rho, CrossCheckConfig(), seed=0)
+        assert c.ok == (held >= MIN_CELLS), (shift, c.reason)
+        if held < MIN_CELLS:
+            assert c.reason.endswith("too few to check the site")
+
+
+@pytest.mark.parametrize("value, ok", [("1e-6", False), ("0.004", False), ("0.005", True), ("0.02", True)])
+def test_an_inlier_distance_below_the_cells_noise_is_refused(value, ok):
+    """``crosscheck.ransac_distance_m=1e-6`` refused every commit silently; below 5 mm (the cell means' noise at
+    the search height: 2 mm already refuses every commit on the sample recording) it is refused, naming why."""
+    override = f"crosscheck.ransac_distance_m={value}"
+    if ok:
+        load_config(None, [override])
+    else:
+        with pytest.raises(ConfigError, match=r"'crosscheck\.ransac_distance_m' must be >= 0\.005 m .*noise"):
+            load_config(None, [override])

@@ -7,6 +7,7 @@ traceback (exit 1), Fast DDS's own coloured line (exit 1) or rcl's ``exit(102)``
 
 from __future__ import annotations
 
+import logging
 import os
 import subprocess
 import sys
@@ -113,3 +114,39 @@ def test_a_ros_2_start_that_worked_still_shows_what_rcl_said(monkeypatch, tmp_pa
     assert main(["ros2", "--dry-run", "--log", str(tmp_path / "r2.jsonl")]) == 0
     err = capfd.readouterr().err
     assert "Invalid value 'bogus' specified for 'ROS_AUTOMATIC_DISCOVERY_RANGE'" in err, err
+
+
+SAMPLE = ROOT / "sample_clouds" / "floor_boxes_tum"
+REFUSED = (
+    "no site committed: the cross-check refused 8 commits (the last: 0 observed 0.04 m cells: too few to check "
+    "the site); crosscheck.* sets its thresholds"
+)
+
+
+def _warnings(caplog) -> list[str]:
+    return [f"{r.name}: {r.getMessage()}" for r in caplog.records if r.levelno >= logging.WARNING]
+
+
+def test_process_that_the_cross_check_left_without_a_site_says_so_once(tmp_path, capsys, caplog):
+    """h9 finding 7: with a cross-check no site can pass (here ``crosscheck.min_points_per_cell`` above what a
+    cell of this camera holds: a bound of the data, not of the config) the run ended "no site committed in 10
+    frames" with nothing on stderr, the 8 refusals only in decision.json. Now one WARNING at the run's end
+    (``SitePipeline.warn_refusals``) with their count and the last reason."""
+    caplog.set_level(logging.WARNING)
+    argv = ["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress"]
+    assert main([*argv, "--set", "crosscheck.min_points_per_cell=100000"]) == 0
+    assert capsys.readouterr().out.startswith("no site committed in 10 frames")
+    assert _warnings(caplog) == ["evland3d.pipeline: " + REFUSED]
+    caplog.clear()
+    assert main(argv) == 0  # a run that commits says nothing of the cross-check
+    assert capsys.readouterr().out.startswith("site selected at frame 2")
+    assert _warnings(caplog) == []
+
+
+def test_onboard_that_the_cross_check_left_without_a_site_says_so_once(tmp_path, capsys, caplog):
+    """The same end in ``onboard`` (and ``ros2``, ``simulate``: ``CompanionStep.summary`` is where they all end)."""
+    caplog.set_level(logging.WARNING)
+    argv = ["onboard", "--source", str(SAMPLE), "--dry-run", "--log", str(tmp_path / "onb.jsonl")]
+    assert main([*argv, "--set", "crosscheck.min_points_per_cell=100000"]) == 0
+    assert capsys.readouterr().out.startswith("onboard: 10 frames, final state SEARCH")
+    assert _warnings(caplog) == ["evland3d.pipeline: " + REFUSED]

@@ -119,6 +119,16 @@ def surface_cells(
     return np.column_stack((xy[keep], z_flat[keep])), all_xy
 
 
+def footprint_cell_count(footprint_radius_m: float, p: CrossCheckConfig) -> int:
+    """How many ``p.cell_m`` cells :func:`cross_check` counts in the footprint disk, observed or not: the most it
+    can observe there. Below ``MIN_CELLS`` every site is refused ("too few to check the site"), so the config
+    refuses such a footprint (``config._check_crosscheck``). A cell centre on the rim (a footprint of exactly two
+    cells) may fall either side of it at another site's rounding: it is not counted."""
+    rho = max(float(footprint_radius_m), p.cell_m)
+    _, all_xy = surface_cells(np.empty((0, 3)), (0.0, 0.0), rho + p.margin_m, p.cell_m, p.min_points_per_cell)
+    return int((np.hypot(all_xy[:, 0], all_xy[:, 1]) <= rho * (1 - 1e-9)).sum())
+
+
 def cross_check(
     points_world: np.ndarray, center_world: np.ndarray, footprint_radius_m: float, p: CrossCheckConfig, seed: int = 0
 ) -> CrossCheck:

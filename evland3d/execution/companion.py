@@ -754,6 +754,7 @@ class CompanionStep:
 
     def summary(self) -> dict:
         """The run's final record (also written to the log)."""
+        self.pipeline.warn_refusals()  # no site after refusals: said once on stderr (the log lists them)
         c = self.controller
         s = {
             "event": "summary",
