@@ -59,6 +59,31 @@ def test_recorded_flight_replays_through_process_to_the_same_commit(tmp_path):
 
 
 @pytest.mark.slow
+def test_a_recorded_landing_ends_at_the_last_frame_that_saw_the_ground_and_replays_without_a_bad_frame(
+    tmp_path, capsys, caplog
+):
+    """h9 finding 3: every recorded landing ended with the frame taken in the last 0.2 m of the descent (the
+    camera 0.17 m over the site, below its 0.2 m minimum range: no depth at all), so ``process`` of a clean
+    flight warned "skipping frame N: ... no valid depth in range" and "1 bad frame skipped". The recording now
+    ends at the last frame that saw the ground (``SimulatedVehicle._landing_below_min_range``); the flight
+    goes on to touchdown, and a replay of it warns of nothing."""
+    import logging
+
+    caplog.set_level(logging.WARNING)
+    rec = tmp_path / "rec"
+    landing, _ = simulate(tmp_path, "fly", "warehouse", record=rec)
+    assert landing["outcome"] == "landed", landing["reason"]
+    assert [r.getMessage() for r in caplog.records] == []  # the flight warned of nothing either
+    lines = [ln for ln in (rec / "depth.txt").read_text().splitlines() if not ln.startswith("#")]
+    assert 0 < landing["frames"] - len(lines) <= 3  # only the landing's last frames, below the minimum range
+    assert main(["process", str(rec), "--out", str(tmp_path / "replay"), "--no-progress"]) == 0
+    assert "bad frame" not in capsys.readouterr().out
+    d = json.loads((tmp_path / "replay" / "decision.json").read_text())
+    assert d["status"] == "selected" and d["frames_skipped"] == 0
+    assert [r.getMessage() for r in caplog.records] == []
+
+
+@pytest.mark.slow
 def test_same_seed_same_flight(tmp_path):
     limit = "sim.duration_limit_s=6.0"  # search, commit and part of the descent
     a, out_a = simulate(tmp_path, "a", "flat_floor_with_boxes", limit, seed=2)

@@ -46,6 +46,7 @@ import numpy as np
 
 from evland3d.config import Config
 from evland3d.errors import EvlandError, OutputError
+from evland3d.geometry.camera import backproject
 from evland3d.geometry.frames import DEFAULT_MOUNT
 from evland3d.io.sitl import PROTOCOL, SPEEDUP_RANGE, busy_message, pack_frame, pack_message
 from evland3d.outputs import RECORDING_NAMES, SITL_NAMES, RunFolder, write_json_atomic
@@ -301,6 +302,7 @@ class SimulatedVehicle:
         # A ROS bag (record_format "mcap", "sqlite3", "ros1") is a new path its writer creates (recorder_for)
         self._record_folder = None
         self.recorder = None
+        self._ended_recorder = None  # the recorder once the landing took the camera below its range (render)
         self.record_format = record_format
         if record_dir is not None:
             try:
@@ -337,6 +339,14 @@ class SimulatedVehicle:
                 image_motion_px(v, T_cam, self.mount, r.depth_m, self.camera.intrinsics)
                 * self.cfg.sim.camera.exposure_s,
             )
+        if self.recorder is not None and self._landing_below_min_range(T_cam, r.depth_m):
+            # the camera came nearer the ground than its minimum range: nothing in range from here to
+            # touchdown (frame 296 of every warehouse landing: 0.17 m over the site, 0.2 m range), a frame that a
+            # replay skips as "no valid depth in range" and counts as a bad frame. The recording ends at the
+            # last frame that saw the ground; the flight and its log go on to touchdown.
+            log.info("t=%.1f s: the camera is below its minimum range over the ground: recording ended", self.now)
+            recorder, self.recorder = self.recorder, None
+            self._ended_recorder = recorder  # closed (and its ground truth written) by close()
         if self.recorder is not None:
             s = v.state
             accel_world = (s.velocity_world - self._prev_v) / self.frame_period_s + [0.0, 0.0, GRAVITY_MPS2]
@@ -353,6 +363,17 @@ class SimulatedVehicle:
         )
         self.frames += 1
         return frame
+
+    def _landing_below_min_range(self, T_cam: np.ndarray, depth_m: np.ndarray) -> bool:
+        """Whether the camera is nearer the ground beneath it than ``cloud.min_range_m`` and its frame holds no
+        depth the pipeline would use (``backproject`` over the same range: "no valid depth in range"). Only the
+        end of a landing does both; a frame that is empty higher up (the lens covered, the scene left) is
+        recorded as it was seen."""
+        c = self.cfg.cloud
+        x, y, z = T_cam[:3, 3]
+        if z - ground_height(self.heights, x, y) >= c.min_range_m:
+            return False
+        return len(backproject(depth_m, self.camera.intrinsics, c.pixel_stride, c.min_range_m, c.max_range_m)) == 0
 
     def poll(self) -> int:
         """Read the MAVLink that arrived, answer, send the telemetry due now."""
@@ -412,8 +433,9 @@ class SimulatedVehicle:
     def close(self) -> None:
         self.server.close()
         try:
-            if self.recorder is not None:
-                recorder, self.recorder = self.recorder, None
+            recorder = self.recorder if self.recorder is not None else self._ended_recorder
+            self.recorder = self._ended_recorder = None
+            if recorder is not None:
                 recorder.close()  # a bag finalised after a stop or a failure too: what was flown reads
                 truth = ground_truth_path(self.record_dir, self.record_format)
                 if truth is not None:
