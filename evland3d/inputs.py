@@ -204,8 +204,8 @@ def counted(n: int, noun: str, plural: str | None = None) -> str:
 
     The one definition of every summary and message that counts (``onboard: 1 frames`` was printed);
     a noun of several words takes its plural on the first (``1 bad frame``, ``2 bad frames`` is the
-    caller's: give the noun whose last word is counted)."""
-    return f"{n} {noun}" if n == 1 else f"{n} {plural or noun + 's'}"
+    caller's: give the noun whose last word is counted). Thousands are grouped (``1,000,001 lines``)."""
+    return f"{n:,} {noun}" if n == 1 else f"{n:,} {plural or noun + 's'}"
 
 
 class FolderInUse(Exception):

@@ -58,15 +58,19 @@ def test_groundtruth_poses_that_turn_the_camera_up_are_refused_not_mapped_above_
 
 
 def test_one_pose_turned_up_skips_its_frame_and_the_rest_are_fused(tmp_path, capsys, caplog):
-    """The check is per frame: one flipped pose is that frame's FrameError, the others commit as before."""
+    """One flipped pose among good ones: that frame is left out, the others commit as before. In a pose file
+    the flip out and back is a glitch of the pose-step check (a 180 deg turn in 0.1 s, faster than
+    io.max_pose_rate_dps: hostile pass h9 4), so it is not read. Every pose turned up is the per-frame check's
+    (``SitePipeline._check_pose_looks_down``: the test above, and the cloud folder's below)."""
     caplog.set_level(logging.WARNING)
     rec = _copy_sample(tmp_path)
     _rewrite(rec / "groundtruth.txt", lambda f, k: [*f[:4], "0", "0", "0", "1"] if k == 1 else f)
     assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 0
     out = capsys.readouterr()
     assert "site selected" in out.out
-    assert "1 bad frame skipped" in out.out
-    assert [r for r in caplog.records if UP_HINT in r.getMessage() and "frame 1" in r.getMessage()]
+    said = [r.getMessage() for r in caplog.records]
+    assert any("off the trajectory and back" in m and "180.0 deg turn" in m for m in said), said
+    assert any("1 of 10 depth frames have no groundtruth pose" in m for m in said), said
 
 
 def _camera_cloud(path: Path) -> None:

@@ -315,8 +315,9 @@ def numeric_table(
         rows_at_least = text.count("\n") + (not text.endswith("\n")) - text.count("#") - text.count("\n\n")
         if rows_at_least > max_rows:
             raise SourceError(
-                f"{path}: about {rows_at_least:,} lines, more than {max_rows:,} {what}: no recording of a "
-                f"landing holds as many (read, they would take ~{rows_at_least * 300 >> 20:,} MiB of memory)"
+                f"{path}: about {inputs.counted(rows_at_least, 'line')}, more than {max_rows:,} {what}: no "
+                f"recording of a landing holds as many (read, they would take ~{rows_at_least * 300 >> 20:,} MiB "
+                "of memory)"
             )
     rows = (
         [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
