@@ -339,7 +339,7 @@ def test_header_claiming_10_to_the_12_points_is_refused_before_open3d_sees_it(tm
 
     monkeypatch.setattr(o3d.io, "read_point_cloud", never)
     reader = open_source(str(path))
-    with pytest.raises(FrameError, match=f"{HUGE}|unpacks"):
+    with pytest.raises(FrameError, match=f"{HUGE:,}|unpacks"):
         reader.read(0)
 
 

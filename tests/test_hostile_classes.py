@@ -1463,7 +1463,7 @@ _MESH_HEAD = (
 @pytest.mark.parametrize(
     "body, needle",
     [
-        (_MESH_HEAD.format(faces=2_000_000_000), "2000000000 face elements"),  # was flown on its one face
+        (_MESH_HEAD.format(faces=2_000_000_000), "2,000,000,000 face elements"),  # was flown on its one face
         (_MESH_HEAD.format(faces=2) + "q r s t u v w\n", "RPly: Error reading"),  # the size fits, the data not
         (_MESH_HEAD.format(faces=-1), "negative"),
     ],
@@ -2492,51 +2492,51 @@ _PROMISES = [
         "ply binary header over ascii rows",
         ".ply",
         _promise_ply("binary_little_endian").split(b"end_header\n")[0] + b"end_header\n" + _ASCII_AS_BINARY,
-        f"which take 3600 bytes, but the file holds {len(_ASCII_AS_BINARY)} after the header",
+        f"which take 3,600 bytes, but the file holds {len(_ASCII_AS_BINARY):,} after the header",
     ),
     (
         "pcd binary header over ascii rows",
         ".pcd",
         _promise_pcd("ascii").replace(b"DATA ascii", b"DATA binary"),
-        "which take 6000 bytes (binary), but the file holds 11",
+        "which take 6,000 bytes (binary), but the file holds 11",
     ),
     (
         "ply binary 1000 bytes appended",
         ".ply",
         _promise_ply("binary_little_endian", tail=bytes(1000)),
-        "which take 3600 bytes, but the file holds 4600 after the header (not what the header says)",
+        "which take 3,600 bytes, but the file holds 4,600 after the header (not what the header says)",
     ),
     (
         "ply binary big endian 1 byte appended",
         ".ply",
         _promise_ply("binary_big_endian", tail=b"\n"),
-        "which take 3600 bytes, but the file holds 3601",
+        "which take 3,600 bytes, but the file holds 3,601",
     ),
     ("ply binary faces after the vertices", ".ply", _promise_ply("binary_little_endian", faces=_TRIS), None),
     (
         "ply binary faces, bytes appended",
         ".ply",
         _promise_ply("binary_little_endian", faces=_TRIS, tail=bytes(7)),
-        "which take 3639 bytes, but the file holds 3646",
+        "which take 3,639 bytes, but the file holds 3,646",
     ),
     ("ply binary faces of 3 and 4", ".ply", _promise_ply("binary_little_endian", faces=_MIXED), None),
     (
         "ply binary faces of 3 and 4, bytes appended",
         ".ply",
         _promise_ply("binary_little_endian", faces=_MIXED, tail=bytes(4)),
-        "which take 3643 bytes, but the file holds 3647",
+        "which take 3,643 bytes, but the file holds 3,647",
     ),
     (
         "ply binary faces, the last cut",
         ".ply",
         _promise_ply("binary_little_endian", faces=_MIXED)[:-4],
-        "which take 3643 bytes, but the file holds 3639 after the header (truncated or corrupt)",
+        "which take 3,643 bytes, but the file holds 3,639 after the header (truncated or corrupt)",
     ),
     (
         "pcd binary 12 bytes appended",
         ".pcd",
         _promise_pcd("binary", tail=bytes(12)),
-        "which take 6000 bytes (binary), but the file holds 6012",
+        "which take 6,000 bytes (binary), but the file holds 6,012",
     ),
     (
         "pcd binary_compressed bytes appended",
@@ -2628,7 +2628,7 @@ def test_a_scene_mesh_with_bytes_after_its_faces_is_refused_like_a_cloud(tmp_pat
 
     path = tmp_path / "m.ply"
     path.write_bytes(_promise_ply("binary_little_endian", faces=_MIXED, tail=bytes(4)))
-    with pytest.raises(MeshFileError, match="which take 3643 bytes, but the file holds 3647"):
+    with pytest.raises(MeshFileError, match="which take 3,643 bytes, but the file holds 3,647"):
         mesh_file_scene(path)
 
 

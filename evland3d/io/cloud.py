@@ -395,25 +395,25 @@ def _check_ply_header(path: Path, head: bytes, size: int) -> tuple[dict[str, int
         need -= 1
     if any(e[0] == "vertex" for e in elements):
         _require_xyz(path, vertex_properties, "PLY vertex element")
-    claims = ", ".join(f"{n} {'vertices' if e == 'vertex' else e + ' elements'}" for e, n, *_ in elements)
+    claims = ", ".join(f"{n:,} {'vertices' if e == 'vertex' else e + ' elements'}" for e, n, *_ in elements)
     claims = claims or "no elements"
     if need > body:
         raise FrameError(
-            f"{path}: PLY header claims {claims}, which need at least {need} bytes, "
-            f"but the file holds {body} after the header (truncated or corrupt)"
+            f"{path}: PLY header claims {claims}, which need at least {need:,} bytes, "
+            f"but the file holds {body:,} after the header (truncated or corrupt)"
         )
     if fmt == "ascii":  # one row a line, as every writer puts it: rows past the counts would be dropped unseen
         rows, lines = sum(e[1] for e in elements), _count_rows(path, nl + 1)
         if lines > rows:
             raise FrameError(
-                f"{path}: PLY header claims {claims} ({rows} rows) but the data holds {counted(lines, 'line')}: "
+                f"{path}: PLY header claims {claims} ({rows:,} rows) but the data holds {counted(lines, 'line')}: "
                 "the header does not say what the file holds (its rows past the count would be dropped)"
             )
     else:  # a binary body is exactly its rows: anything else is another layout (ascii rows) or another file
         exact = _ply_binary_bytes(path, nl + 1, elements, fmt == "binary_big_endian", size)
         if exact != body:
             raise FrameError(
-                f"{path}: PLY header claims {claims}, which take {exact} bytes, but the file holds {body} "
+                f"{path}: PLY header claims {claims}, which take {exact:,} bytes, but the file holds {body:,} "
                 f"after the header ({'truncated or corrupt' if exact > body else 'not what the header says'})"
             )
     counts = {e[0]: e[1] for e in elements}
@@ -604,22 +604,22 @@ def _check_pcd_header(path: Path, head: bytes, size: int) -> _PcdLayout:
             packed, unpacked = struct.unpack("<II", f.read(8))
         if unpacked != points * row or unpacked > MAX_PCD_DECOMPRESSED_BYTES:
             raise FrameError(
-                f"{path}: PCD header claims {counted(points, 'point')} ({points * row} bytes) but the "
-                f"compressed data unpacks to {unpacked} bytes"
+                f"{path}: PCD header claims {counted(points, 'point')} ({points * row:,} bytes) but the "
+                f"compressed data unpacks to {unpacked:,} bytes"
             )
         need = exact = 8 + packed
     else:
         raise FrameError(f"{path}: PCD DATA {data!r} is not ascii, binary or binary_compressed")
     if need > body:
         raise FrameError(
-            f"{path}: PCD header claims {counted(points, 'point')}, which need at least {need} bytes, "
-            f"but the file holds {body} after the header (truncated or corrupt)"
+            f"{path}: PCD header claims {counted(points, 'point')}, which need at least {need:,} bytes, "
+            f"but the file holds {body:,} after the header (truncated or corrupt)"
         )
     if exact is not None and exact != body and not _pcl_page_padding(path, size, pos, exact):
         # ascii rows under a binary header, or something appended
         raise FrameError(
-            f"{path}: PCD header claims {counted(points, 'point')} of {row} bytes, which take {exact} bytes "
-            f"({data}), but the file holds {body} after the header (not what the header says)"
+            f"{path}: PCD header claims {counted(points, 'point')} of {row} bytes, which take {exact:,} bytes "
+            f"({data}), but the file holds {body:,} after the header (not what the header says)"
         )
     return layout._replace(points=points)
 
@@ -671,7 +671,7 @@ def _read_pcd_binary(path: Path, layout: _PcdLayout) -> np.ndarray:
     except (ValueError, OSError) as exc:
         raise FrameError(f"{path}: PCD binary data cannot be read ({exc})") from None
     if len(rows) != layout.points:
-        raise FrameError(f"{path}: PCD binary data holds {len(rows)} of its {counted(layout.points, 'point')}")
+        raise FrameError(f"{path}: PCD binary data holds {len(rows):,} of its {counted(layout.points, 'point')}")
     return np.stack([rows[f"f{names.index(c)}"][:, 0].astype(np.float64) for c in ("x", "y", "z")], axis=1)
 
 
