@@ -3,12 +3,24 @@
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 from evland3d.config import IoConfig, RealSenseConfig
 from evland3d.errors import SourceError
 from evland3d.inputs import file_problem
 from evland3d.io.base import Reader
+
+_URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
+# the files inside a recording folder a user may give in place of the folder, and what each is
+_RECORDING_INDEXES = {
+    "depth.txt": "index of a TUM RGB-D folder's depth images",
+    "rgb.txt": "index of a TUM RGB-D folder's colour images",
+    "groundtruth.txt": "pose file of a TUM RGB-D folder",
+    "accelerometer.txt": "accelerometer file of a TUM RGB-D folder",
+    "camera.json": "camera file of a recording folder",
+    "metadata.yaml": "metadata of a ROS 2 bag",
+}
 
 
 def open_source(
@@ -47,6 +59,11 @@ def open_source(
         return RealSenseLiveReader(rs_cfg if rs_cfg is not None else RealSenseConfig())
     p = Path(source)
     why = file_problem(p)
+    if why == "not found" and _URL.match(source):  # Path("http://x") is "http:/x": say what was given
+        raise SourceError(
+            f"{source}: is a URL; evland3d reads recordings from local files and folders "
+            "(sitl://HOST:PORT for the simulator's camera)"
+        )
     if why == "is a folder":  # a recording folder: held shared while it is read (no recorder rewrites it)
         lock = _read_lock(p)
         try:
@@ -134,6 +151,8 @@ def _open_path(
             max_pose_speed_mps=_io(io_cfg).max_pose_speed_mps,
             max_pose_rate_dps=_io(io_cfg).max_pose_rate_dps,
         )
+    if p.name.lower() in _RECORDING_INDEXES and p.parent.is_dir():  # a recording's index, not the recording
+        raise SourceError(f"{p}: is the {_RECORDING_INDEXES[p.name.lower()]}; give its folder {p.parent} as the source")
     raise SourceError(
         f"{p}: unknown source type (expected a .bag, a ROS 2 bag folder with metadata.yaml, "
         "a .db3/.mcap file, a TUM folder with depth.txt, or .ply/.pcd files)"
