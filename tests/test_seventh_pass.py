@@ -2,17 +2,21 @@
 
 - a file inside a recording folder given in place of the folder (``depth.txt``, ``rgb.txt``, ``camera.json``,
   a ROS 2 bag's ``metadata.yaml``) is said to be that file, and the folder to give is named;
-- a URL is said to be one, as the user wrote it (``Path`` would have made ``http://x`` into ``http:/x``).
+- a URL is said to be one, as the user wrote it (``Path`` would have made ``http://x`` into ``http:/x``);
+- a ``camera.json`` value of the wrong kind is named with what it holds; a whole width written ``640.0`` is
+  read, as Open3D reads it.
 """
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
 import pytest
 
 from evland3d.cli import main
+from evland3d.io.registry import open_source
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLE = ROOT / "sample_clouds" / "floor_boxes_tum"
@@ -67,3 +71,41 @@ def test_a_local_folder_whose_name_looks_like_a_url_is_read_as_the_folder(tmp_pa
     (tmp_path / "http:" / "rec" / ".evland3d.lock").unlink(missing_ok=True)
     assert main(["process", "http://rec", "--out", str(tmp_path / "out"), "--max-frames", "2", "--no-progress"]) == 0
     assert (tmp_path / "out" / "frames.jsonl").exists()
+
+
+def _camera(tmp_path: Path, **changes) -> Path:
+    rec = tmp_path / "rec"
+    shutil.copytree(SAMPLE, rec)
+    (rec / ".evland3d.lock").unlink(missing_ok=True)
+    cam = json.loads((rec / "camera.json").read_text())
+    cam.update(changes)
+    (rec / "camera.json").write_text(json.dumps(cam))
+    return rec
+
+
+def test_a_whole_width_written_as_a_decimal_is_read_as_open3d_reads_it(tmp_path):
+    """``"width": 640.0``: Open3D's reader takes it (jsoncpp ``asInt``); the same intrinsics as 640."""
+    rec = _camera(tmp_path, width=640.0, height=480.0)
+    reader = open_source(str(rec))
+    try:
+        assert (reader.intrinsics.width, reader.intrinsics.height) == (640, 480)
+        assert isinstance(reader.intrinsics.width, int)
+    finally:
+        reader.close()
+
+
+@pytest.mark.parametrize(
+    "key, value, said",
+    [
+        ("width", 640.5, "'width' is 640.5, not an integer"),
+        ("height", "480", "'height' is a string (\"480\")"),
+        ("width", True, "'width' is a JSON boolean (true)"),
+        ("height", None, "'height' is missing (or null)"),
+        ("intrinsic_matrix", "390 0 0 0 390 0 320 240 1", "'intrinsic_matrix' is a string"),
+    ],
+)
+def test_a_camera_json_value_of_the_wrong_kind_is_named_with_what_it_holds(tmp_path, capsys, key, value, said):
+    rec = _camera(tmp_path, **{key: value})
+    assert main(["process", str(rec), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
+    line = _one_error(capsys)
+    assert f"{rec / 'camera.json'}: needs integer 'width', 'height'" in line and said in line

@@ -387,6 +387,23 @@ def read_accelerometer(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return values[:, 0].copy(), acc_a.copy()
 
 
+def _held(value: object) -> str:
+    """What a JSON value a key needed as an integer or a list is, for the line that refuses it."""
+    if value is None:
+        return "is missing (or null)"
+    if isinstance(value, float):
+        return f"is {value:g}, not an integer"
+    kind = {bool: "a JSON boolean", str: "a string", dict: "a JSON object", list: "a JSON list"}
+    return f"is {kind.get(type(value), type(value).__name__)} ({json.dumps(value)[:40]})"
+
+
+def _whole(value: object) -> object:
+    """A finite float with no fraction part as the int it is (``640.0``); anything else as it was."""
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    return value
+
+
 def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
     """Open3D PinholeCameraIntrinsic JSON (+ optional ``depth_scale``).
 
@@ -403,16 +420,19 @@ def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
     if not isinstance(data, dict):
         raise SourceError(f"{path}: must hold a JSON object with 'width', 'height', 'intrinsic_matrix'")
     w, h, K = data.get("width"), data.get("height"), data.get("intrinsic_matrix")
+    w, h = _whole(w), _whole(h)  # 640.0 is 640, as Open3D reads it (jsoncpp asInt)
     number = (int, float)
-    if not (
-        isinstance(w, int)
-        and isinstance(h, int)
-        and not isinstance(w, bool)
-        and not isinstance(h, bool)
-        and isinstance(K, list)
-        and all(isinstance(v, number) and not isinstance(v, bool) for v in K)
-    ):
-        raise SourceError(f"{path}: needs integer 'width', 'height' and a list of 9 numbers 'intrinsic_matrix'")
+    for key, value in (("width", w), ("height", h)):
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise SourceError(
+                f"{path}: needs integer 'width', 'height' and a list of 9 numbers 'intrinsic_matrix'; "
+                f"'{key}' {_held(value)}"
+            )
+    if not (isinstance(K, list) and all(isinstance(v, number) and not isinstance(v, bool) for v in K)):
+        raise SourceError(
+            f"{path}: needs integer 'width', 'height' and a list of 9 numbers 'intrinsic_matrix'; "
+            f"'intrinsic_matrix' {_held(K) if not isinstance(K, list) else 'holds something that is no number'}"
+        )
     size = image_size_problem(w, h)
     if size is not None:
         raise SourceError(f"{path}: {size}")
