@@ -366,10 +366,10 @@ def _parse_start(text: str | None, default_z: float):
 
     if text is None:
         return np.array([0.0, 0.0, default_z])
-    try:
-        xyz = np.array([float(v) for v in text.split(",")])
-    except ValueError:
-        xyz = np.array([])
+    from evland3d.cli_parser import plain_number
+
+    values = [plain_number(v) for v in text.split(",")]
+    xyz = np.array([] if None in values else values, dtype=float)
     from evland3d.geometry.checks import MAX_COORD_M
 
     if xyz.shape != (3,) or not np.all(np.isfinite(xyz)):

@@ -4,6 +4,7 @@ and their options (docs/design.md "Contract: command line"). :mod:`evland3d.cli`
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 
 from evland3d.outputs import RECORD_FORMATS
@@ -55,6 +56,32 @@ class _Parser(argparse.ArgumentParser):
         sys.exit(2)
 
 
+#: a number as a user types one: ASCII digits (grouped by "_" as Python and a config file's YAML read them:
+#: "1_000" is 1000), an optional sign, point and exponent. Python's float() and int() also take other
+#: scripts' digits ("١" is 1, "１" full-width), which a --set value or a config file does not
+_DIGITS = r"[0-9](?:_?[0-9])*"
+_PLAIN_INT = re.compile(rf"\s*[+-]?{_DIGITS}\s*")
+_PLAIN_NUMBER = re.compile(rf"\s*[+-]?(?:{_DIGITS}(?:\.(?:{_DIGITS})?)?|\.{_DIGITS})(?:[eE][+-]?{_DIGITS})?\s*")
+_NOT_FINITE = re.compile(r"\s*[+-]?(?:inf|infinity|nan)\s*", re.IGNORECASE)
+
+
+def plain_number(text: str) -> float | None:
+    """``text`` as a float when it is written as a plain decimal number (``4e-2``, ``-1.5``, ``.5``) or
+    as inf / nan (which the caller's range check then names), else None."""
+    if _PLAIN_NUMBER.fullmatch(text) or _NOT_FINITE.fullmatch(text):
+        return float(text)
+    return None
+
+
+def _decimal(text: str) -> float:
+    """The parser of every option that takes a real number (its range is the command's check)."""
+    value = plain_number(text)
+    if value is None:
+        shown = text if len(text) <= 40 else f"{text[:37]}... ({len(text)} characters)"
+        raise argparse.ArgumentTypeError(f"expected a number, got '{shown}'")
+    return value
+
+
 def _whole_number(low: int, high: int | None = None):
     """The one parser of every whole-number option: a whole number in [low, high], else one line saying
     the range and what was given (cut to 40 characters: a pasted megabyte stays one short line).
@@ -68,8 +95,8 @@ def _whole_number(low: int, high: int | None = None):
         else:
             top = high
         try:
-            value = int(text)
-        except ValueError:  # also int()'s 4300-digit limit
+            value = int(text) if _PLAIN_INT.fullmatch(text) else None
+        except ValueError:  # int()'s 4300-digit limit
             value = None
         if value is None or not low <= value <= top:
             shown = text if len(text) <= 40 else f"{text[:37]}... ({len(text)} characters)"
@@ -275,14 +302,14 @@ def _add_sitl_parser(sub, common) -> None:
     )
     pace.add_argument(
         "--speedup",
-        type=float,
+        type=_decimal,
         default=1.0,
         metavar="X",
         help="free-running: simulated time at X times the wall clock (default 1)",
     )
     st.add_argument(
         "--lockstep-timeout",
-        type=float,
+        type=_decimal,
         default=10.0,
         metavar="S",
         help="lockstep: a companion silent this long (wall s) is taken as hung; the simulation "

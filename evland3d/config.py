@@ -976,6 +976,11 @@ def load_config(
             _merge(cfg, nested, set_keys=set_keys)
         except ConfigError as exc:
             raise ConfigError(f"{exc} (from {_set_text(text, override_label)})") from None
+        if not set_keys:  # grid=null, grid={}: a section given nothing, which a file may do but a --set means
+            raise ConfigError(  # to change something (it kept an earlier grid.resolution_m=0.2 silently)
+                f"{_set_text(text, override_label)} sets nothing: '{'.'.join(keys)}' is a section; "
+                f"set its keys ({'.'.join(keys)}.KEY=VALUE)"
+            )
         set_by.update(dict.fromkeys(set_keys, text))
     uses = Uses(simulating, landing)
     try:

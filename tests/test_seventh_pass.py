@@ -109,3 +109,55 @@ def test_a_camera_json_value_of_the_wrong_kind_is_named_with_what_it_holds(tmp_p
     assert main(["process", str(rec), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
     line = _one_error(capsys)
     assert f"{rec / 'camera.json'}: needs integer 'width', 'height'" in line and said in line
+
+
+@pytest.mark.parametrize("given", ["grid=null", "grid={}", "sim.camera=null"])
+def test_a_set_that_gives_a_section_nothing_is_refused_not_a_silent_no_op(tmp_path, capsys, given):
+    """``--set grid=null`` changed nothing and kept an earlier ``--set grid.resolution_m=0.2``, silently."""
+    argv = ["process", str(SAMPLE), "--out", str(tmp_path / "out"), "--no-progress"]
+    assert main(argv + ["--set", "grid.resolution_m=0.2", "--set", given]) == 2
+    section = given.split("=")[0]
+    assert _one_error(capsys).endswith(
+        f"--set {given} sets nothing: '{section}' is a section; set its keys ({section}.KEY=VALUE)"
+    )
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_set_that_gives_a_section_a_mapping_sets_its_keys():
+    from evland3d.config import load_config
+
+    assert load_config(None, ["grid={resolution_m: 0.2}"], simulating=False).grid.resolution_m == 0.2
+
+
+@pytest.mark.parametrize("text", ["١", "１", "1٠", "0x10", "1e", "1__0", "_1", ""])
+def test_a_number_option_takes_plain_ascii_numbers_only(text):
+    """``int("١")`` is 1 and ``float("１")`` 1.0: digits of another script, which ``--set`` (YAML) does not
+    read as a number. Digits grouped by ``_`` are read as Python and YAML read them (``1_0`` is 10)."""
+    from evland3d.cli_parser import plain_number
+
+    assert plain_number(text) is None
+
+
+@pytest.mark.parametrize(
+    "text, value", [("4e-2", 0.04), ("-1.5", -1.5), (".5", 0.5), ("+3", 3.0), (" 2 ", 2.0), ("1_000.5", 1000.5)]
+)
+def test_plain_numbers_are_read(text, value):
+    from evland3d.cli_parser import plain_number
+
+    assert plain_number(text) == value
+
+
+@pytest.mark.parametrize(
+    "argv, said",
+    [
+        (["process", str(SAMPLE), "--max-frames", "١"], "argument --max-frames: expected a whole number in [1, "),
+        (["process", str(SAMPLE), "--max-frames", "１"], "argument --max-frames: expected a whole number in [1, "),
+        (["sitl", "--speedup", "١"], "argument --speedup: expected a number, got '١'"),
+        (["simulate", "--start", "0,0,١"], "--start expects X,Y,Z in metres, got '0,0,١'"),
+    ],
+)
+def test_a_number_in_another_script_is_one_line_exit_2(tmp_path, capsys, argv, said):
+    code = main(argv + ([] if argv[0] == "sitl" else ["--out", str(tmp_path / "out")]))
+    assert code == 2
+    assert said in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
