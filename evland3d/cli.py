@@ -331,6 +331,7 @@ def _cmd_process(args) -> int:
             _print_decision(decision)
             raise mark_failed(decision, out, exc) from None
     if decision.extra.get("interrupted"):
+        _print_decision(decision)  # a site committed before the stop is said, as decision.json says it
         if report is not None:
             print(f"report: {report} (panels in {out / 'panels'}/)")
         print(f"interrupted: results so far in {out}/")

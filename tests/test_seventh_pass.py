@@ -161,3 +161,23 @@ def test_a_number_in_another_script_is_one_line_exit_2(tmp_path, capsys, argv, s
     assert code == 2
     assert said in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_an_interrupted_process_says_the_site_it_committed_before_the_stop(tmp_path, capsys, monkeypatch):
+    """It said only "interrupted after 7 frames", though decision.json held the site committed at frame 2."""
+    from evland3d.io.tum import TumReader
+
+    real_read = TumReader.read
+
+    def read(self, i):
+        if i == 7:
+            raise KeyboardInterrupt
+        return real_read(self, i)
+
+    monkeypatch.setattr(TumReader, "read", read)
+    assert main(["process", str(SAMPLE), "--out", str(tmp_path / "out"), "--no-progress"]) == 130
+    out = capsys.readouterr().out
+    saved = json.loads((tmp_path / "out" / "decision.json").read_text())
+    assert saved["status"] == "selected" and saved["interrupted"] is True
+    assert f"site selected at frame {saved['frame_index']} " in out
+    assert f"interrupted: results so far in {tmp_path / 'out'}/" in out
