@@ -116,6 +116,9 @@ class SitePipeline:
         #: commits the cross-check refused, the last one's reason, commits it let through, and whether the
         #: run's end said so (``warn_refusals``)
         self.refusals, self.last_refusal, self.commits, self._refusals_said = 0, "", 0, False
+        #: frames that reached the height field, and the most points any of their cells held (a
+        #: ``cues.min_points_per_cell`` no cell ever reaches leaves every frame unobserved: ``warn_refusals``)
+        self._height_fields, self._most_points_in_a_cell = 0, 0
 
     # -- step 1: points in the gravity-aligned world frame ---------------------
     def world_points(self, frame: Frame) -> tuple[np.ndarray, np.ndarray, str]:
@@ -358,6 +361,8 @@ class SitePipeline:
         grid.follow(view_xy)
         if self.recent is not None:
             self.recent.add(pts)
+        self._height_fields += 1
+        self._most_points_in_a_cell = max(self._most_points_in_a_cell, int(hf.count.max(initial=0)))
         return hf
 
     def _update_belief(self, hf: HeightField, cues: CueMaps) -> None:
@@ -443,7 +448,20 @@ class SitePipeline:
         one WARNING with their count and the last reason. Without it the run ended "no site committed" with
         nothing said (the refusals only in decision.json or the log: a footprint or a threshold the site can
         never pass looked like a search that found nothing). A run that committed after refusals is the
-        cross-check doing its work: nothing is said."""
+        cross-check doing its work: nothing is said.
+
+        So is a run in which no grid cell of any frame held ``cues.min_points_per_cell`` points: every cell
+        stayed unobserved, and the run ended "no site committed" as if the ground had been seen and refused."""
+        need = self.cfg.cues.min_points_per_cell
+        if self._height_fields and self._most_points_in_a_cell < need and not self.commits and not self._refusals_said:
+            self._refusals_said = True
+            log.warning(
+                "no site committed: no grid cell held cues.min_points_per_cell (%s) points in any of %s (the most "
+                "any held: %s), so none was observed; lower it or make grid.resolution_m larger",
+                f"{need:,}",
+                counted(self._height_fields, "frame"),
+                f"{self._most_points_in_a_cell:,}",
+            )
         if self.refusals and not self.commits and not self._refusals_said:
             self._refusals_said = True
             log.warning(

@@ -181,3 +181,18 @@ def test_an_interrupted_process_says_the_site_it_committed_before_the_stop(tmp_p
     assert saved["status"] == "selected" and saved["interrupted"] is True
     assert f"site selected at frame {saved['frame_index']} " in out
     assert f"interrupted: results so far in {tmp_path / 'out'}/" in out
+
+
+def test_a_cell_minimum_no_cell_reaches_is_said_once_at_the_end(tmp_path, caplog):
+    """``cues.min_points_per_cell=100000``: every cell unobserved, and "no site committed" with nothing said."""
+    argv = ["process", str(SAMPLE), "--out", str(tmp_path / "out"), "--no-progress", "--max-frames", "3"]
+    with caplog.at_level("WARNING", logger="evland3d"):
+        assert main(argv + ["--set", "cues.min_points_per_cell=100000"]) == 0
+    said = [r.getMessage() for r in caplog.records if "cues.min_points_per_cell" in r.getMessage()]
+    assert (
+        len(said) == 1 and "no grid cell held cues.min_points_per_cell (100,000) points in any of 3 frames" in said[0]
+    )
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="evland3d"):
+        assert main(argv[:3] + [str(tmp_path / "default")] + argv[4:]) == 0
+    assert not [r for r in caplog.records if "cues.min_points_per_cell" in r.getMessage()]
