@@ -52,7 +52,7 @@ def run_onboard(
 ) -> dict:
     """Run until the source ends, touchdown, Ctrl-C, SIGTERM or SIGHUP. Returns a summary (also the log's last line).
 
-    Every end but a confirmed touchdown (and an offline dry run's) goes through ``CompanionStep.failsafe``:
+    Every end but a confirmed touchdown (an offline dry run's too) goes through ``CompanionStep.failsafe``:
     a hold while the companion was commanding, and a record (``source_ended``, ``max_frames``,
     ``interrupted``, ``source_failed``, ``link_failed``, ``companion_failed``) saying why.
 
@@ -161,10 +161,11 @@ def _end_of_frames(companion: CompanionStep, max_frames: int | None, n_items: in
     """The frame loop ended by itself (``max_frames`` read, the source ran out): while the companion may
     be commanding, the same failsafe as any other end (a hold that outlives it, then a record saying
     why): without it ArduPilot flies the last setpoint on until GUID_TIMEOUT and PX4, whose stream just
-    stops, takes its offboard-loss failsafe. Nothing after a confirmed touchdown (the run's own end) or
-    in an offline dry run (no vehicle); ``failsafe`` itself sends nothing in TOUCHDOWN, before anything
-    was commanded, or in a mode the pilot chose."""
-    if companion.finished or companion.offline:
+    stops, takes its offboard-loss failsafe. Nothing after a confirmed touchdown (the run's own end);
+    ``failsafe`` itself sends nothing in TOUCHDOWN, before anything was commanded, or in a mode the pilot
+    chose. An offline dry run takes the same end (its link logs the hold it would send, ``hold_sent``
+    true): a rehearsal that ends otherwise than the flight says nothing about the flight's end."""
+    if companion.finished:
         return
     if max_frames is not None and n_items >= max_frames:
         why, event = f"{counted(max_frames, 'frame')} read (max_frames): stopped", "max_frames"

@@ -55,8 +55,10 @@ def test_dry_run_logs_the_whole_decision_chain_and_sends_nothing(tmp_path, fligh
     assert any(r.get("event") == "site_committed" for r in recs)
     summary = recs[-1]
     assert summary["event"] == "summary" and summary["dry_run"] is True  # "sent" meant logged only
-    # the recording's end without a flight controller commands nothing: no failsafe, no hold
-    assert "ended_by" not in summary and not any("hold_sent" in r for r in recs)
+    # the recording's end while commanding: the real run's failsafe, its hold logged as sent (a rehearsal)
+    end = recs[-2]
+    assert end["event"] == "source_ended" and end["hold_sent"] is True and end["state"] not in ("SEARCH", "TOUCHDOWN")
+    assert summary["ended_by"] == "the source ended"
     assert [t[2] for t in summary["transitions"]][:2] == ["LOCKED", "ALIGN"]
     assert len(_check_commands(recs)) > 10
     commanded = [r for r in recs if "command_body_frd" in r]

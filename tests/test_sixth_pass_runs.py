@@ -149,4 +149,8 @@ def test_onboard_that_the_cross_check_left_without_a_site_says_so_once(tmp_path,
     argv = ["onboard", "--source", str(SAMPLE), "--dry-run", "--log", str(tmp_path / "onb.jsonl")]
     assert main([*argv, "--set", "crosscheck.min_points_per_cell=100000"]) == 0
     assert capsys.readouterr().out.startswith("onboard: 10 frames, final state SEARCH")
-    assert _warnings(caplog) == ["evland3d.pipeline: " + REFUSED]
+    # the spiral search was commanded: the recording's end holds, as in a real run (seventh pass, finding 3)
+    assert _warnings(caplog) == [
+        "evland3d.onboard: the source ended while commanding: holding and stopping",
+        "evland3d.pipeline: " + REFUSED,
+    ]
