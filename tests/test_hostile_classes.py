@@ -5666,7 +5666,11 @@ def test_a_live_recording_the_disk_refuses_names_the_cause_and_leaves_no_cut_fil
     p = subprocess.run([sys.executable, "-c", code], env=ENV, capture_output=True, text=True, timeout=180)
     assert p.returncode == 2, p.stderr
     partial = tmp_path / "view.mcap.partial"
-    assert _one_line(p.stderr) == (
+    # the recording's end in ALIGN: the dry run holds as the real run would (seventh pass, finding 3), its
+    # WARNING line first; then the one error line
+    hold = "WARNING evland3d.onboard: the source ended while commanding: holding and stopping\n"
+    assert p.stderr.startswith(hold), p.stderr
+    assert _one_line(p.stderr[len(hold) :]) == (
         f"evland3d: error: {rec}: cannot write the live recording (File too large); what was written is kept, "
         f"cut short (no MCAP footer), as {partial}"
     )
