@@ -5,8 +5,11 @@ fresh frame's, and its depth image (or cloud) is not bit-identical to the last f
 frame's (a frozen stream repeats the same image under advancing timestamps; a recording
 whose lines all point to one file does the same) nor to any of the ``HISTORY`` fresh frames
 before it (a stuck double buffer alternating A, B, A, B, a frame replayed two frames later:
-a real camera's noise never repeats an image bit for bit). Fusing such a frame again would
-count one observation twice (and two images would pass ``belief.min_frames`` = 3).
+a real camera's noise never repeats an image bit for bit), nor all but bit-identical to one of the
+``NEAR_HISTORY`` last fresh frames' (more than ``NEAR_SAME_FRACTION`` of its valid depth pixels: a
+frozen stream under a frame counter or an overlay written into the image; consecutive real frames
+share at most 26 % of theirs, ``tests/data/real``). Fusing such a frame again would count one
+observation twice (and one real image would pass ``belief.min_frames`` = 3).
 An image with no valid depth at all repeats without any fault (every image of a camera that
 sees nothing is the same): "no valid depth", not a frozen stream.
 """
@@ -19,6 +22,7 @@ from collections import deque
 
 import numpy as np
 
+from evland3d.inputs import counted
 from evland3d.types import Frame
 
 
@@ -30,6 +34,31 @@ def same_bits(a: np.ndarray, b: np.ndarray) -> bool:
         and a.shape == b.shape
         and np.array_equal(np.ascontiguousarray(a).view(np.uint8), np.ascontiguousarray(b).view(np.uint8))
     )
+
+
+#: the share of the valid depth pixels (depth > 0 in either image) that, bit-identical to the last fresh
+#: image's, makes a depth image a repeat of it (a frozen stream with a frame counter or an overlay in it):
+#: 1 pixel in 1,000. Consecutive real frames share at most 26 % (the PCL grabber sequence; the D435 bag
+#: 18 %, the sample recording 1.2 %). Smaller images than 1,000 valid pixels: only a bit-exact repeat.
+NEAR_SAME_FRACTION = 0.999
+
+
+def nearly_same_bits(a: np.ndarray, b: np.ndarray, fraction: float = NEAR_SAME_FRACTION) -> tuple[int, int] | None:
+    """Two (H, W) depth images (m, 0 or NaN where invalid) whose valid pixels (depth > 0 in either) are
+    bit-identical but for fewer than ``1 - fraction`` of them: (pixels that differ, valid pixels), else
+    None (also for different dtypes or shapes, or no valid pixel). ~0.3 ms at 640x480 float32: one
+    comparison of the bits decides most frames (a real frame differs in most of its pixels)."""
+    if a.dtype != b.dtype or a.shape != b.shape or a.ndim != 2 or a.dtype.itemsize not in (1, 2, 4, 8):
+        return None
+    bits = f"u{a.dtype.itemsize}"
+    differ = np.ascontiguousarray(a).view(bits) != np.ascontiguousarray(b).view(bits)
+    allowed = (1.0 - fraction) * a.size  # at most this many of all pixels; of the valid ones, fewer still
+    if np.count_nonzero(differ) >= allowed:
+        return None
+    valid = (a > 0) | (b > 0)  # NaN > 0 is False
+    n_valid = int(np.count_nonzero(valid))
+    n_differ = int(np.count_nonzero(differ & valid))
+    return (n_differ, n_valid) if n_valid and n_differ < (1.0 - fraction) * n_valid else None
 
 
 #: fresh frames whose images a new one must not repeat (3.2 s at 10 Hz; the cross-check keeps 5, a commit
@@ -44,9 +73,14 @@ def digest(a: np.ndarray) -> tuple:
     return (c.dtype.str, c.shape, zlib.crc32(c.reshape(-1).view(np.uint8)))
 
 
+#: the last fresh depth images kept whole, for ``nearly_same_bits`` (a stuck double or triple buffer under a
+#: frame counter alternates 2 or 3 images): ~0.1 ms a fresh frame each, 1.2 MB each at 640x480
+NEAR_HISTORY = 3
+
+
 class FrameFreshness:
-    """Remembers the last fresh frame (its data) and the ``HISTORY`` before it (their digests);
-    ``check(frame)`` says why a frame is not fresh.
+    """Remembers the last ``NEAR_HISTORY`` fresh frames (their data) and the ``HISTORY`` before the
+    last (their digests); ``check(frame)`` says why a frame is not fresh.
 
     ``check`` returns None for a fresh frame and then takes it as the new last one (its
     data copied), or a reason string (naming the frame, and the earlier frame it repeats) for
@@ -55,9 +89,35 @@ class FrameFreshness:
 
     def __init__(self, history: int = HISTORY) -> None:
         self.last_time_s = -math.inf
-        self._last_data: np.ndarray | None = None
-        self._last_index: int | None = None
+        #: (data, frame index) of the last fresh frames, newest last (data None: a frame without any)
+        self._recent: deque[tuple[np.ndarray | None, int]] = deque(maxlen=NEAR_HISTORY)
         self._seen: deque[tuple[tuple, int]] = deque(maxlen=history)  # (digest, frame index), oldest first
+
+    def _repeats(self, data: np.ndarray, key: tuple, is_depth: bool) -> str | None:
+        """What ``data`` (its ``digest``: ``key``) repeats (the message's "identical to ..."), or None: new."""
+        last, last_index = self._recent[-1] if self._recent else (None, None)
+        if last is not None and same_bits(data, last):
+            return f"the last fresh frame's, frame {last_index} (frozen stream)"
+        earlier = next((i for k, i in reversed(self._seen) if k == key), None)
+        if earlier is not None:
+            return (
+                f"frame {earlier}'s, an earlier fresh frame (a repeated image: a stuck buffer or a "
+                "replayed frame; a camera's noise never repeats one)"
+            )
+        if not is_depth:
+            return None
+        for k, (old, index) in enumerate(reversed(self._recent)):
+            near = None if old is None else nearly_same_bits(data, old)
+            if near is None:
+                continue
+            but = f"but for {counted(near[0], 'pixel')} of its {counted(near[1], 'valid pixel')}"
+            if k == 0:
+                return f"the last fresh frame's, frame {index}, {but} (frozen stream: a frame counter or an overlay?)"
+            return (
+                f"frame {index}'s, an earlier fresh frame, {but} (a repeated image under a frame counter or an "
+                "overlay: a stuck buffer or a replayed frame)"
+            )
+        return None
 
     def check(self, frame: Frame) -> str | None:
         t = frame.timestamp
@@ -70,16 +130,8 @@ class FrameFreshness:
         if data is not None:
             data = np.asarray(data)
             what = "depth image" if frame.depth_m is not None else "point cloud"
-            key, repeats = digest(data), None
-            if self._last_data is not None and same_bits(data, self._last_data):
-                repeats = f"the last fresh frame's, frame {self._last_index} (frozen stream)"
-            else:
-                earlier = next((i for k, i in reversed(self._seen) if k == key), None)
-                if earlier is not None:
-                    repeats = (
-                        f"frame {earlier}'s, an earlier fresh frame (a repeated image: a stuck buffer or a "
-                        "replayed frame; a camera's noise never repeats one)"
-                    )
+            key = digest(data)
+            repeats = self._repeats(data, key, frame.depth_m is not None)
             if repeats is not None:
                 if frame.depth_m is not None and not np.any(data > 0):  # NaN > 0 is False too
                     # every image of a camera that sees nothing is the same: no sign of a frozen stream
@@ -90,6 +142,5 @@ class FrameFreshness:
                 return f"frame {frame.index}: {what} identical to {repeats}"
             self._seen.append((key, frame.index))
         self.last_time_s = float(t)
-        self._last_data = None if data is None else np.array(data, copy=True)
-        self._last_index = frame.index
+        self._recent.append((None if data is None else np.array(data, copy=True), frame.index))
         return None
