@@ -48,7 +48,7 @@ def run_process(
     """Process ``reader`` frame by frame; returns the decision (also written to ``out_dir``).
 
     A frame that cannot be read or used, or that is not fresh (``FrameFreshness``: a
-    duplicate, out-of-order or bit-identical repeat), is counted, recorded in frames.jsonl and
+    duplicate, out-of-order, bit-identical or all but bit-identical repeat), is counted, recorded in frames.jsonl and
     skipped (announced by ``SkipWarnings``); the run goes on. If no frame at all could be used,
     the first frame error is raised as one SourceError line (the recording is unusable). Frames that come faster than
     ``rate_hz`` are thinned to that rate. ``collector`` (a
