@@ -632,7 +632,8 @@ class UnusableColour:
     image skipped the whole frame in the commands that read colour). Each is one WARNING naming it, at
     most ``observers.MAX_SKIP_WARNINGS`` a source (an image read twice said once), then one line that the
     rest are not announced. A colour image of another size than the depth is no such image: the frame is
-    refused (``pipeline``'s colour check). ``log``: the reader's logger.
+    refused (``pipeline``'s colour check; the TUM reader's from the image's header, before decoding it). ``log``:
+    the reader's logger.
     """
 
     def __init__(self, source: str, log: logging.Logger) -> None:

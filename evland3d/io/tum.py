@@ -221,7 +221,30 @@ class TumReader(Reader):
 
     def _read_color(self, index: int, path: Path) -> np.ndarray | None:
         """(H, W, 3) uint8 RGB of the colour image ``path`` listed for frame ``index``; None, announced
-        (``UnusableColour``), when it is missing or cannot be read or decoded: the frame is fused without it."""
+        (``UnusableColour``), when it is missing or cannot be read or decoded: the frame is fused without it.
+
+        Its header's size is read first (``_header_size``, as the depth image's): one of another size
+        than the depth is a FrameError (the frame is refused, as ``pipeline``'s colour check refuses it)
+        before it is decoded. A PNG of 1.1 MB whose header said 20000x20000 took 10 s and 1.2 GB a frame
+        to decode before that check refused it.
+        """
+        i = self.intrinsics
+        try:
+            why = file_problem(path)
+            if why is not None:
+                raise FrameError(f"{path}: colour image {why}")
+            size = _header_size(path, "colour image")
+            if size is None:
+                raise FrameError(f"{path}: colour image cannot be decoded")
+        except FrameError as exc:
+            self._unusable_color.unusable(index, str(exc))
+            return None
+        if size not in ((i.width, i.height), (i.height, i.width)):  # a JPEG's EXIF may turn it: pipeline checks
+            raise FrameError(
+                f"{path}: frame {index}: its colour image {_size_text(size, 3)}, the depth {i.width}x{i.height}: "
+                f"the colour must be {i.width}x{i.height}x3, registered to the depth (aligned to its pixels), to "
+                "track the site in it"
+            )
         try:
             bgr = read_image(path, cv2.IMREAD_COLOR, "colour image")
             if bgr is None:
@@ -278,40 +301,52 @@ class TumReader(Reader):
             )
 
     def _check_size(self, path: Path) -> None:
-        """Refuse a depth image whose header size differs from the camera model, before decoding it.
-
-        OpenCV picks the decoder from the file's content, not its name, and allocates what the
-        header says (up to 2^30 pixels: a 40000x40000 PGM, a 16000x16000 deflate TIFF of 1 MB)
-        before it finds the data missing. Pillow's ``Image.open`` reads only the header of every
-        format OpenCV decodes (PNG, PGM/PNM, TIFF, JPEG, BMP...); a file whose size it cannot read
-        is refused too, so no header escapes the check.
-        """
-        import warnings
-
-        from PIL import Image, UnidentifiedImageError
-
+        """Refuse a depth image whose header size differs from the camera model, before decoding it
+        (``_header_size``); a file whose size cannot be read is refused too, so no header escapes the check."""
         i = self.intrinsics
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-                with Image.open(path) as im:
-                    w, h = im.size
-        except Image.DecompressionBombError:
-            raise FrameError(
-                f"{path}: depth image header claims more than {2 * Image.MAX_IMAGE_PIXELS} pixels, "
-                f"camera model says {i.width}x{i.height}"
-            ) from None
-        except (UnidentifiedImageError, SyntaxError, ValueError):
-            size = _tiff_size(path)  # Pillow has no mode for a 64-bit float TIFF, which OpenCV reads
-            if size is None:
-                raise FrameError(
-                    f"{path}: not a depth image whose size can be read (16-bit PNG or float TIFF)"
-                ) from None
-            w, h = size
-        except OSError as exc:
-            raise FrameError(f"{path}: cannot read the depth image ({exc.strerror or exc})") from None
-        if (w, h) != (i.width, i.height):
-            raise FrameError(f"{path}: depth image is {w}x{h}, camera model says {i.width}x{i.height}")
+        size = _header_size(path, "depth image")
+        if size is None:
+            raise FrameError(f"{path}: not a depth image whose size can be read (16-bit PNG or float TIFF)")
+        if size != (i.width, i.height):
+            raise FrameError(f"{path}: depth image {_size_text(size)}, camera model says {i.width}x{i.height}")
+
+
+def _header_size(path: Path, what: str) -> tuple[int, int] | str | None:
+    """(width, height) that the header of the image file ``path`` says, read without decoding the image.
+
+    The one header check of every image a TUM folder lists (depth and colour). OpenCV picks the
+    decoder from the file's content, not its name, and allocates what the header says (up to 2^30
+    pixels: a 40000x40000 PGM, a 16000x16000 deflate TIFF of 1 MB) before it finds the data missing.
+    Pillow's ``Image.open`` reads only the header of every format OpenCV decodes (PNG, PGM/PNM, TIFF,
+    JPEG, BMP...); a 64-bit float TIFF, which Pillow cannot open, is read by ``_tiff_size``. A header
+    claiming more pixels than Pillow's decompression-bomb bound is that bound as text ("header claims
+    more than N pixels"); None when no size can be read (no image); FrameError naming ``what`` when the
+    file cannot be read.
+    """
+    import warnings
+
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(path) as im:
+                w, h = im.size
+    except Image.DecompressionBombError:
+        return f"header claims more than {2 * Image.MAX_IMAGE_PIXELS:,} pixels"
+    except (UnidentifiedImageError, SyntaxError, ValueError):
+        return _tiff_size(path)  # Pillow has no mode for a 64-bit float TIFF, which OpenCV reads
+    except OSError as exc:
+        raise FrameError(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
+    return w, h
+
+
+def _size_text(size: tuple[int, int] | str, channels: int | None = None) -> str:
+    """``is 640x480`` (``is 640x480x3`` with the ``channels`` it is decoded to) of a ``_header_size``, or what
+    it says of a header past the bomb bound."""
+    if not isinstance(size, tuple):
+        return size
+    return f"is {size[0]}x{size[1]}" + (f"x{channels}" if channels else "")
 
 
 def _first_all_missing(root: Path, files: np.ndarray) -> bool:
