@@ -2,6 +2,8 @@
 
 - a colour image's header size is read before it is decoded (``io.tum._header_size``, the depth image's
   check): one of another size than the depth refuses its frame without decoding it;
+- depth.txt, rgb.txt and accelerometer.txt have a pose file's kind of bound (lines counted, bytes) before
+  they are parsed (``io.common._refuse_too_many_lines``);
 """
 
 from __future__ import annotations
@@ -13,8 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from evland3d.errors import FrameError
-from evland3d.io import tum
+from evland3d.errors import FrameError, SourceError
+from evland3d.io import common, tum
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLE = ROOT / "sample_clouds" / "floor_boxes_tum"
@@ -100,3 +102,100 @@ def test_the_command_refuses_each_frame_of_an_oversized_colour_image_at_once(tmp
     assert err[-1].startswith(
         f"evland3d: error: {rec / 'rgb' / '1000.000000.jpg'}: frame 0: its colour image header"
     ), err
+
+
+# ------------------------------------------------------------------- the bound of every timed list
+
+
+def _no_parsing(monkeypatch) -> None:
+    """Make parsing a timed list fail the test: a refusal must come from counting its lines."""
+
+    def parsed(*args, **kwargs):
+        raise AssertionError("the file was parsed")
+
+    monkeypatch.setattr(common, "_data_lines", parsed)
+    monkeypatch.setattr(common.np, "loadtxt", parsed)
+
+
+def _read(path: Path) -> None:
+    """Read the timed list ``path`` as TumReader reads it."""
+    if path.name == "accelerometer.txt":
+        common.read_accelerometer(path)
+    else:
+        common.read_timestamped_files(path)
+
+
+@pytest.mark.parametrize(
+    ("name", "bound", "line", "what"),
+    [
+        ("rgb.txt", "MAX_LISTED_IMAGES", "2000.{k:06d} rgb/x.jpg\n", "images"),
+        ("depth.txt", "MAX_LISTED_IMAGES", "2000.{k:06d} depth/x.png\n", "images"),
+        ("accelerometer.txt", "MAX_ACCEL_SAMPLES", "2000.{k:06d} 0 -9.81 0\n", "accelerometer samples"),
+    ],
+)
+def test_a_timed_list_of_too_many_lines_is_refused_before_it_is_parsed(tmp_path, monkeypatch, name, bound, line, what):
+    """3,000,000 lines appended to rgb.txt (89 MB) took 15.8 s and 1.67 GB, to accelerometer.txt (116 MB) 5.3 s
+    and 743 MB, without a word: now a pose file's kind of bound, one line naming the file."""
+    rec = _rec(tmp_path)
+    path = rec / name
+    monkeypatch.setattr(common, bound, 1000)
+    listed = len([ln for ln in path.read_text().splitlines() if ln and not ln.startswith("#")])
+    path.write_text(path.read_text() + "".join(line.format(k=k) for k in range(1001 - listed)))
+    _no_parsing(monkeypatch)
+    with pytest.raises(SourceError) as exc:
+        _read(path)
+    assert str(exc.value).startswith(f"{path}: about 1,0"), exc.value
+    assert f"lines, more than 1,000 {what}: no recording of a landing holds as many" in str(exc.value)
+
+
+@pytest.mark.parametrize("name", ["rgb.txt", "accelerometer.txt"])
+def test_a_timed_list_at_its_bound_is_read(tmp_path, monkeypatch, name):
+    rec = _rec(tmp_path)
+    path = rec / name
+    monkeypatch.setattr(common, "MAX_LISTED_IMAGES" if name == "rgb.txt" else "MAX_ACCEL_SAMPLES", 1000)
+    listed = len([ln for ln in path.read_text().splitlines() if ln and not ln.startswith("#")])
+    line = "2000.{k:06d} rgb/x.jpg\n" if name == "rgb.txt" else "2000.{k:06d} 0 -9.81 0\n"
+    path.write_text(path.read_text() + "".join(line.format(k=k) for k in range(1000 - listed)))
+    assert len(tum.TumReader(rec)) == 10
+
+
+@pytest.mark.parametrize(
+    ("name", "bound", "what"),
+    [
+        ("rgb.txt", "MAX_IMAGE_LIST_BYTES", "1,000,000 images"),
+        ("accelerometer.txt", "MAX_ACCEL_FILE_BYTES", "2,000,000 accelerometer samples"),
+    ],
+)
+def test_a_timed_list_larger_than_its_bytes_is_refused(tmp_path, monkeypatch, name, bound, what):
+    rec = _rec(tmp_path)
+    path = rec / name
+    monkeypatch.setattr(common, bound, 1 << 20)
+    path.write_text("#" + "x" * (1 << 20) + "\n" + path.read_text())
+    _no_parsing(monkeypatch)
+    with pytest.raises(SourceError) as exc:
+        _read(path)
+    assert str(exc.value) == f"{path}: larger than 1 MiB, more than a file of {what} (at most that many are read)"
+
+
+def test_an_honest_hour_of_accelerometer_samples_at_400_hz_is_within_the_bound():
+    """An IMU's accelerometer runs at up to a few hundred Hz: an hour at 400 Hz, of lines as long as a
+    Unix time with 9 decimals and three numbers of 9 digits make them, passes both bounds."""
+    line = "1305031102.160407000 -0.123456789 9.812345678 0.123456789\n"
+    assert 3600 * 400 <= common.MAX_ACCEL_SAMPLES and 3600 * 400 * len(line) <= common.MAX_ACCEL_FILE_BYTES
+    assert 3600 * 90 * 2 <= common.MAX_LISTED_IMAGES  # two hours of a depth camera's fastest rate
+
+
+def test_the_command_refuses_an_rgb_txt_of_too_many_lines_in_one_line(tmp_path, monkeypatch, capsys):
+    from evland3d.cli import main
+
+    rec = _rec(tmp_path)
+    monkeypatch.setattr(common, "MAX_LISTED_IMAGES", 100)
+    with open(rec / "rgb.txt", "a") as f:
+        f.write("".join(f"2000.{k:06d} rgb/x.jpg\n" for k in range(200)))
+    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--report", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        f"evland3d: error: {rec / 'rgb.txt'}: about 210 lines, more than 100 images: no recording of a landing "
+        "holds as many (read, they would take ~0 MiB of memory)"
+    ], err
+    assert not (tmp_path / "o" / "decision.json").exists()

@@ -43,7 +43,7 @@ COLOR_MAX_DT_S = 0.05
 #: (one sample is noisy; on a multirotor, vibration): +- this in recordings, the last this up to the
 #: frame's time from a live camera
 IMU_WINDOW_S = 0.05
-#: largest metadata file read (depth.txt of a 24 h recording at 30 Hz is ~90 MB; camera.json a few hundred bytes)
+#: largest metadata file read (a timed list has its own smaller bound, below; camera.json a few hundred bytes)
 MAX_TEXT_BYTES = 256 << 20
 #: most poses a pose file (groundtruth.txt, poses.txt) may hold: 2.8 h at 100 Hz (a motion-capture or TUM
 #: groundtruth rate), 17 min at 1 kHz; a landing's recording holds minutes. Each pose costs ~0.3 KB while
@@ -53,6 +53,20 @@ MAX_POSES = 1_000_000
 #: largest pose file read: MAX_POSES lines of ~128 bytes (a TUM groundtruth line is ~70), so that a larger file
 #: is refused before it is decoded and parsed (the text alone is held twice while it is decoded)
 MAX_POSE_FILE_BYTES = 128 << 20
+#: most images an image list (depth.txt, rgb.txt) may name: 9.2 h at 30 Hz, 3 h at 90 Hz (a depth camera's
+#: fastest); a landing's recording holds minutes. 3,000,000 lines appended to rgb.txt (89 MB) took
+#: ``process --report`` 15.8 s and 1.67 GB without a word
+MAX_LISTED_IMAGES = 1_000_000
+#: largest image list read: MAX_LISTED_IMAGES lines of ~128 bytes (a TUM line "1305031102.160407
+#: depth/1305031102.160407.png" is 46), refused before it is parsed
+MAX_IMAGE_LIST_BYTES = 128 << 20
+#: most samples accelerometer.txt may hold: 1.4 h at 400 Hz (an IMU's accelerometer runs at up to a few hundred
+#: Hz: an honest hour at 400 Hz is 1,440,000 lines and passes), 2.8 h at 200 Hz. 3,000,000 lines (116 MB)
+#: took 5.3 s and 743 MB without a word
+MAX_ACCEL_SAMPLES = 2_000_000
+#: largest accelerometer.txt read: MAX_ACCEL_SAMPLES lines of ~64 bytes (a line "1305031102.160407 -0.123456
+#: 9.812345 0.123456" is 46; an hour at 400 Hz fits with 90 bytes a line), refused before it is parsed
+MAX_ACCEL_FILE_BYTES = 128 << 20
 #: largest small metadata file read (camera.json, a ROS 2 bag's metadata.yaml: a few KiB; a config file has
 #: the same bound, ``config.MAX_CONFIG_BYTES``); parsing megabytes of JSON or YAML would take seconds to minutes
 MAX_METADATA_BYTES = 1 << 20
@@ -96,13 +110,14 @@ def read_text_bounded(path: Path, limit: int = MAX_TEXT_BYTES, what: str = "not 
         raise SourceError(f"{path}: {exc}") from None
 
 
-def _data_lines(path: Path):
-    """(line_number, fields) of the non-comment, non-empty lines of a text file.
+def _data_lines(path: Path, text: str | None = None):
+    """(line_number, fields) of the non-comment, non-empty lines of a text file (its ``text`` when read already).
 
     One line at a time (line ends \\n, \\r\\n or \\r), not a list of every line: an index of millions of
     lines holds only what its reader keeps.
     """
-    text = read_text_bounded(path)
+    if text is None:
+        text = read_text_bounded(path)
     if "\r" in text:
         text = text.replace("\r\n", "\n").replace("\r", "\n")
     pos, no, end = 0, 0, len(text)
@@ -156,10 +171,13 @@ def read_timestamped_files(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """A TUM ``depth.txt``/``rgb.txt``: (timestamps (N,) float64 s, relative paths (N,) object array of str).
 
     The paths are held as the strings themselves (an object array: 8 bytes a line besides each string,
-    not a fixed-width copy of the longest), so an index of millions of lines stays within a few hundred MB.
+    not a fixed-width copy of the longest). A file of more than ``MAX_LISTED_IMAGES`` lines, or
+    ``MAX_IMAGE_LIST_BYTES``, is refused before it is parsed (``_refuse_too_many_lines``, a pose file's bound).
     """
+    text = read_text_bounded(path, MAX_IMAGE_LIST_BYTES, _too_large(MAX_LISTED_IMAGES, "images"))
+    _refuse_too_many_lines(path, text, MAX_LISTED_IMAGES, "images")
     stamps, files = array.array("d"), []
-    for no, fields in _data_lines(path):
+    for no, fields in _data_lines(path, text):
         if len(fields) != 2:
             raise SourceError(f"{path}:{no}: expected 'timestamp path', got {len(fields)} fields")
         stamps.append(_number(path, no, fields[0]))
@@ -308,17 +326,9 @@ def numeric_table(
     A file larger than ``limit`` bytes, or of more than ``max_rows`` data lines (counted before
     they are parsed), is a SourceError saying ``what`` its rows are (a pose file: ``MAX_POSES``).
     """
-    too_big = f"more than a file of {max_rows:,} {what} (at most that many are read)" if max_rows else ""
-    text = read_text_bounded(path, limit, too_big or "not a metadata file")
+    text = read_text_bounded(path, limit, _too_large(max_rows, what) if max_rows else "not a metadata file")
     if max_rows is not None:
-        # at least this many data lines: every line less one per comment ('#') and per blank line
-        rows_at_least = text.count("\n") + (not text.endswith("\n")) - text.count("#") - text.count("\n\n")
-        if rows_at_least > max_rows:
-            raise SourceError(
-                f"{path}: about {inputs.counted(rows_at_least, 'line')}, more than {max_rows:,} {what}: no "
-                f"recording of a landing holds as many (read, they would take ~{rows_at_least * 300 >> 20:,} MiB "
-                "of memory)"
-            )
+        _refuse_too_many_lines(path, text, max_rows, what)
     rows = (
         [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
         if "#" in text
@@ -344,6 +354,26 @@ def numeric_table(
         return numbers[k]
 
     return values, line_of
+
+
+def _too_large(max_rows: int, what: str) -> str:
+    """What a timed list larger than its byte bound is, after "larger than N MiB, "."""
+    return f"more than a file of {max_rows:,} {what} (at most that many are read)"
+
+
+def _refuse_too_many_lines(path: Path, text: str, max_rows: int, what: str) -> None:
+    """SourceError when the text of a timed list holds more than ``max_rows`` data lines, counted before they are
+    parsed: the one bound of every timed list (a pose file's ``MAX_POSES``, ``MAX_LISTED_IMAGES``,
+    ``MAX_ACCEL_SAMPLES``), ``what`` its rows are. The memory said is ~0.3 KB a line (a pose's, the most of them).
+    """
+    # at least this many data lines: every line less one per comment ('#') and per blank line
+    rows_at_least = text.count("\n") + (not text.endswith("\n")) - text.count("#") - text.count("\n\n")
+    if rows_at_least > max_rows:
+        raise SourceError(
+            f"{path}: about {inputs.counted(rows_at_least, 'line')}, more than {max_rows:,} {what}: no "
+            f"recording of a landing holds as many (read, they would take ~{rows_at_least * 300 >> 20:,} MiB "
+            "of memory)"
+        )
 
 
 def _numeric_lines(path: Path, n_fields: int, usage: str) -> np.ndarray:
@@ -372,10 +402,14 @@ def pose_matrix(t: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
 def read_accelerometer(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """``timestamp ax ay az`` lines: (timestamps (N,), specific force (N, 3) m/s^2, camera frame).
 
+    A file of more than ``MAX_ACCEL_SAMPLES`` lines, or ``MAX_ACCEL_FILE_BYTES``, is refused before it is parsed.
+
     A file whose median magnitude is no gravity reading (``gravity.specific_force_problem``: 0.5-2 g)
     is a SourceError naming the first line out of range (single samples may spike with vibration).
     """
-    values, line_of = numeric_table(path, 4, "4 numbers 'timestamp ax ay az'")
+    values, line_of = numeric_table(
+        path, 4, "4 numbers 'timestamp ax ay az'", MAX_ACCEL_FILE_BYTES, MAX_ACCEL_SAMPLES, "accelerometer samples"
+    )
     _refuse_timestamps_not_in_seconds(path, values[:, 0], line_of)
     acc_a = values[:, 1:4]
     if len(acc_a):
