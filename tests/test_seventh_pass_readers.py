@@ -4,6 +4,7 @@
   check): one of another size than the depth refuses its frame without decoding it;
 - depth.txt, rgb.txt and accelerometer.txt have a pose file's kind of bound (lines counted, bytes) before
   they are parsed (``io.common._refuse_too_many_lines``);
+- a cloud file's header may claim at most ``io.cloud.MAX_CLOUD_POINTS`` points, checked before Open3D sees it;
 """
 
 from __future__ import annotations
@@ -199,3 +200,84 @@ def test_the_command_refuses_an_rgb_txt_of_too_many_lines_in_one_line(tmp_path, 
         "holds as many (read, they would take ~0 MiB of memory)"
     ], err
     assert not (tmp_path / "o" / "decision.json").exists()
+
+
+# ---------------------------------------------------------------------- a cloud's point count
+
+
+def _sparse_cloud(path: Path, points: int, data: str = "binary") -> Path:
+    """A PLY or PCD (by ``path``'s suffix) whose header claims ``points`` float xyz points, truncated up to the
+    size its header lays out: a sparse file, which costs no disk."""
+    if path.suffix == ".ply":
+        fmt = "ascii" if data == "ascii" else "binary_little_endian"
+        head = f"ply\nformat {fmt} 1.0\nelement vertex {points}\nproperty float x\nproperty float y\nproperty float z\n"
+        head += "end_header\n"
+    else:
+        head = "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+        head += f"WIDTH {points}\nHEIGHT 1\nPOINTS {points}\nDATA {data}\n"
+    with open(path, "wb") as f:
+        f.write(head.encode())
+        f.truncate(len(head) + points * (12 if data == "binary" else 6))  # ascii: "0 0 0\n" a point at least
+    return path
+
+
+def _not_read(monkeypatch) -> None:
+    """Make reading a cloud's points (Open3D, numpy, counting its rows) fail the test."""
+    from evland3d.io import cloud
+
+    def read(*args, **kwargs):
+        raise AssertionError("the cloud was read")
+
+    monkeypatch.setattr(cloud.o3d.io, "read_point_cloud", read)
+    monkeypatch.setattr(cloud, "_read_ply_vertices", read)
+    monkeypatch.setattr(cloud, "_read_pcd_binary", read)
+    monkeypatch.setattr(cloud, "_count_rows", read)
+
+
+@pytest.mark.parametrize(("name", "data"), [("c.ply", "binary"), ("c.pcd", "binary"), ("c.pcd", "ascii")])
+def test_a_cloud_whose_header_claims_too_many_points_is_refused_before_it_is_read(tmp_path, monkeypatch, name, data):
+    """A sparse 4 KB PLY whose header said 170,000,000 vertices (its size as the header lays out) cost 31 s and
+    4.15 GB before Open3D's std::bad_alloc."""
+    from evland3d.io.cloud import MAX_CLOUD_POINTS, check_cloud_header, read_cloud_points
+
+    path = _sparse_cloud(tmp_path / name, 170_000_000, data)
+    _not_read(monkeypatch)
+    kind = "PLY" if name.endswith(".ply") else "PCD"
+    said = (
+        f"{path}: {kind} header claims 170,000,000 points, more than {MAX_CLOUD_POINTS:,}: no depth camera's frame "
+        "(~1,000,000) or LiDAR scan (a few million) holds as many (read, they would take ~7 GiB of memory)"
+    )
+    for check in (read_cloud_points, check_cloud_header):
+        with pytest.raises(FrameError) as exc:
+            check(path)
+        assert str(exc.value) == said
+
+
+@pytest.mark.parametrize("name", ["c.ply", "c.pcd"])
+def test_a_cloud_of_as_many_points_as_the_bound_is_read(tmp_path, monkeypatch, name):
+    from evland3d.io import cloud
+
+    monkeypatch.setattr(cloud, "MAX_CLOUD_POINTS", 3)
+    path = _sparse_cloud(tmp_path / name, 3)
+    assert cloud.read_cloud_points(path).shape == (3, 3)
+    with pytest.raises(FrameError, match="header claims 4 points, more than 3: "):
+        cloud.read_cloud_points(_sparse_cloud(tmp_path / name, 4))
+
+
+def test_a_scene_mesh_is_not_bounded_as_a_cloud(tmp_path, monkeypatch):
+    """The one PLY header check (``ply_element_counts``) is a scene mesh's too: its vertices are no cloud's."""
+    from evland3d.io import cloud
+
+    monkeypatch.setattr(cloud, "MAX_CLOUD_POINTS", 3)
+    assert cloud.ply_element_counts(_sparse_cloud(tmp_path / "m.ply", 4)) == {"vertex": 4}
+
+
+def test_the_command_refuses_a_cloud_of_too_many_points_in_one_line(tmp_path, capsys):
+    from evland3d.cli import main
+
+    path = _sparse_cloud(tmp_path / "sparse.ply", 170_000_000)
+    assert main(["process", str(path), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith(f"evland3d: error: {path}: PLY header claims 170,000,000 points, more than 50,000,000"), (
+        err
+    )

@@ -204,6 +204,11 @@ def _warn_extent_beyond_metres(path: Path, points: np.ndarray) -> bool:
 MAX_HEADER_BYTES = 1 << 20
 #: largest decompressed size accepted from a binary_compressed PCD (LZF expands at most ~100x anyway)
 MAX_PCD_DECOMPRESSED_BYTES = 1 << 31
+#: most points a cloud file's header may claim: a depth camera's frame holds ~0.3-1 M, a LiDAR scan a few M, so
+#: 50 M is an aggregated map of tens of scans (~2.4 GB read, at ~48 bytes a point: Open3D's and numpy's float64
+#: copies). A sparse 4 KB PLY whose header said 170,000,000 vertices (truncated up to the size its header
+#: lays out) cost 31 s and 4.15 GB before Open3D's std::bad_alloc
+MAX_CLOUD_POINTS = 50_000_000
 _PLY_TYPE_BYTES = {
     "char": 1,
     "int8": 1,
@@ -235,9 +240,9 @@ def check_cloud_header(path: Path) -> int:
     every count is plain digits (what Open3D's atoi reads). Raises FrameError naming
     the file and the problem.
     """
-    if path.suffix.lower() == ".ply":
-        return ply_element_counts(path).get("vertex", 0)
     size, head = _head(path)
+    if path.suffix.lower() == ".ply":
+        return _check_ply_header(path, head, size, MAX_CLOUD_POINTS)[0].get("vertex", 0)
     return _check_pcd_header(path, head, size).points
 
 
@@ -342,7 +347,11 @@ def _ply_header_end(path: Path, head: bytes) -> _PlyEnd:
     return _PlyEnd(m.start() + 1, m.end() - 1, rply)
 
 
-def _check_ply_header(path: Path, head: bytes, size: int) -> tuple[dict[str, int], _PlyLayout]:
+def _check_ply_header(
+    path: Path, head: bytes, size: int, max_points: int | None = None
+) -> tuple[dict[str, int], _PlyLayout]:
+    """The element counts and vertex layout of a PLY header that agrees with the file's size (FrameError if not);
+    a cloud's (``max_points``: ``MAX_CLOUD_POINTS``) of no more vertices, checked before its rows are counted."""
     if not head.startswith(b"ply"):
         raise FrameError(f"{path}: not a PLY file (no 'ply' magic)")
     end, nl, rply_data = _ply_header_end(path, head)
@@ -402,6 +411,8 @@ def _check_ply_header(path: Path, head: bytes, size: int) -> tuple[dict[str, int
             f"{path}: PLY header claims {claims}, which need at least {need:,} bytes, "
             f"but the file holds {body:,} after the header (truncated or corrupt)"
         )
+    if max_points is not None:
+        _refuse_too_many_points(path, sum(n for e, n, *_ in elements if e == "vertex"), "PLY header", max_points)
     if fmt == "ascii":  # one row a line, as every writer puts it: rows past the counts would be dropped unseen
         rows, lines = sum(e[1] for e in elements), _count_rows(path, nl + 1)
         if lines > rows:
@@ -583,6 +594,7 @@ def _check_pcd_header(path: Path, head: bytes, size: int) -> _PcdLayout:
     if data == "ascii":
         need = max(points * 2 * values - 1, 0)
         if need <= body:
+            _refuse_too_many_points(path, points, "PCD header")
             rows = _count_rows(path, pos)
             if rows < points:  # Open3D fills the missing points with (0, 0, 0): a false patch of ground
                 raise FrameError(
@@ -621,7 +633,19 @@ def _check_pcd_header(path: Path, head: bytes, size: int) -> _PcdLayout:
             f"{path}: PCD header claims {counted(points, 'point')} of {row} bytes, which take {exact:,} bytes "
             f"({data}), but the file holds {body:,} after the header (not what the header says)"
         )
+    _refuse_too_many_points(path, points, "PCD header")
     return layout._replace(points=points)
+
+
+def _refuse_too_many_points(path: Path, points: int, what: str, max_points: int | None = None) -> None:
+    """FrameError when a cloud's header (``what``) claims more than ``max_points`` (``MAX_CLOUD_POINTS``) points."""
+    bound = MAX_CLOUD_POINTS if max_points is None else max_points
+    if points > bound:
+        raise FrameError(
+            f"{path}: {what} claims {counted(points, 'point')}, more than {bound:,}: no depth camera's frame "
+            f"(~1,000,000) or LiDAR scan (a few million) holds as many (read, they would take ~{points * 48 >> 30:,} "
+            "GiB of memory)"
+        )
 
 
 #: page sizes old PCL padded its binary PCD files with (file size = a page + the data)
@@ -742,7 +766,7 @@ def read_cloud_points(path: Path) -> np.ndarray:
     size, head = _head(path)
     pts = None
     if path.suffix.lower() == ".ply":
-        counts, layout = _check_ply_header(path, head, size)
+        counts, layout = _check_ply_header(path, head, size, MAX_CLOUD_POINTS)
         points = counts.get("vertex", 0)
         if points and _open3d_cannot_read(layout):  # valid, but Open3D aborts on it
             if not layout.vertex_first:
