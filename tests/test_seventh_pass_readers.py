@@ -5,10 +5,13 @@
 - depth.txt, rgb.txt and accelerometer.txt have a pose file's kind of bound (lines counted, bytes) before
   they are parsed (``io.common._refuse_too_many_lines``);
 - a cloud file's header may claim at most ``io.cloud.MAX_CLOUD_POINTS`` points, checked before Open3D sees it;
+- camera.json's keys that nothing reads are one bounded warning: a few named, the others counted.
 """
 
 from __future__ import annotations
 
+import json
+import logging
 import shutil
 import struct
 import zlib
@@ -281,3 +284,42 @@ def test_the_command_refuses_a_cloud_of_too_many_points_in_one_line(tmp_path, ca
     assert err[-1].startswith(f"evland3d: error: {path}: PLY header claims 170,000,000 points, more than 50,000,000"), (
         err
     )
+
+
+# ------------------------------------------------------------------ camera.json's keys nothing reads
+
+
+def _camera_warning(rec: Path, extra: dict, caplog) -> str:
+    """The one warning that opening ``rec`` with ``extra`` keys in its camera.json logs about camera.json."""
+    cam = rec / "camera.json"
+    cam.write_text(json.dumps({**json.loads(cam.read_text()), **extra}))
+    with caplog.at_level(logging.WARNING):
+        tum.TumReader(rec)
+    said = [r.getMessage() for r in caplog.records if str(cam) in r.getMessage()]
+    assert len(said) == 1, said
+    return said[0]
+
+
+def test_camera_json_of_many_unknown_keys_is_one_bounded_warning(tmp_path, caplog):
+    """60,000 unknown keys (780 KB) made one WARNING line of 600,119 bytes listing every key."""
+    rec = _rec(tmp_path)
+    said = _camera_warning(rec, {f"k{i:05d}": 1 for i in range(60_000)}, caplog)
+    assert said == (
+        f"{rec / 'camera.json'}: 60,000 unknown keys, e.g. 'k00000', 'k00001', 'k00002', ignored "
+        "(read: width, height, intrinsic_matrix, depth_scale)"
+    )
+
+
+def test_camera_json_of_a_few_unknown_keys_names_them_all(tmp_path, caplog):
+    said = _camera_warning(_rec(tmp_path), {"a": 1, "b": 2, "c": 3}, caplog)
+    assert said.endswith(": unknown key(s) 'a', 'b', 'c' ignored (read: width, height, intrinsic_matrix, depth_scale)")
+
+
+def test_camera_json_of_many_distortion_keys_and_a_huge_key_is_bounded(tmp_path, caplog):
+    from evland3d.errors import MAX_MESSAGE_CHARS
+
+    extra = {f"dist{i}": [0.1] for i in range(1000)}
+    said = _camera_warning(_rec(tmp_path), extra, caplog)
+    assert "'dist2' = [0.1] is not undone" in said and "; 997 more distortion keys not undone" in said, said
+    said = _camera_warning(_rec(tmp_path / "2"), {"x" * 500_000: 1}, caplog)
+    assert len(said) < MAX_MESSAGE_CHARS + 100 and "characters cut" in said

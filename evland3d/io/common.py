@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from evland3d import inputs
-from evland3d.errors import FrameError, SourceError
+from evland3d.errors import FrameError, SourceError, bounded_message
 from evland3d.geometry.camera import depth_scale_problem, image_size_problem, intrinsics_problem
 from evland3d.geometry.checks import (
     DEFAULT_MAX_POSE_RATE_DPS,
@@ -524,12 +524,15 @@ def _warn_pixel_aspect(path: Path, intr: CameraIntrinsics) -> None:
 #: the keys of camera.json that are read, and those of Open3D's own file that say nothing of the camera
 CAMERA_JSON_KEYS = ("width", "height", "intrinsic_matrix", "depth_scale")
 _OPEN3D_JSON_KEYS = ("class_name", "version_major", "version_minor")
+#: of more unknown camera.json keys than this, this many are named and the others counted (one bounded line)
+KEYS_NAMED = 3
 
 
 def _warn_ignored_camera_keys(path: Path, data: dict) -> None:
     """One warning for what camera.json holds but nothing reads: distortion (not undone) and unknown keys.
 
-    A distortion holding NaN or inf is no camera's calibration: SourceError.
+    Of more than ``KEYS_NAMED`` of either, that many are named and the others counted; the line is bounded
+    (``errors.bounded_message``). A distortion holding NaN or inf is no camera's calibration: SourceError.
     """
     ignored = [k for k in data if k not in CAMERA_JSON_KEYS and k not in _OPEN3D_JSON_KEYS]
     distortion = [k for k in ignored if "dist" in k.lower() or k in ("D", "d", "coeffs", "k1", "k2", "p1", "p2")]
@@ -542,13 +545,18 @@ def _warn_ignored_camera_keys(path: Path, data: dict) -> None:
         if all(isinstance(x, (int, float)) and x == 0 for x in values):
             continue  # zero distortion: nothing to undo
         said.append(f"distortion {k!r} = {json.dumps(v)[:80]} is not undone (the depth image is taken as rectified)")
+    if len(said) > KEYS_NAMED:  # as many distortion keys: the first named, the others counted
+        said[KEYS_NAMED:] = [f"{inputs.counted(len(said) - KEYS_NAMED, 'more distortion key')} not undone"]
     unknown = [k for k in ignored if k not in distortion]
     if unknown:
-        said.append(
-            f"unknown key(s) {', '.join(repr(k) for k in unknown)} ignored (read: {', '.join(CAMERA_JSON_KEYS)})"
-        )
+        named = ", ".join(repr(k) for k in unknown[:KEYS_NAMED])
+        if len(unknown) > KEYS_NAMED:  # 60,000 unknown keys made one warning line of 600,119 bytes
+            named = f"{inputs.counted(len(unknown), 'unknown key')}, e.g. {named},"
+        else:
+            named = f"unknown key(s) {named}"
+        said.append(f"{named} ignored (read: {', '.join(CAMERA_JSON_KEYS)})")
     if said:
-        log.warning("%s: %s", path, "; ".join(said))
+        log.warning("%s: %s", path, bounded_message("; ".join(said)))  # a key of a megabyte, quoted
 
 
 def nearest_index(stamps: np.ndarray, t: float, window_s: float = ASSOCIATION_WINDOW_S) -> int | None:
