@@ -620,7 +620,7 @@ def _cmd_onboard(args) -> int:
     from evland3d.config import load_config
     from evland3d.execution.mavlink_link import MavlinkLink
     from evland3d.io.registry import open_source
-    from evland3d.onboard import run_onboard, summary_line
+    from evland3d.onboard import exit_status, run_onboard, summary_line
 
     _refuse_outputs_over_inputs(args)
     cfg = load_config(args.config, args.overrides, simulating=False)
@@ -648,7 +648,7 @@ def _cmd_onboard(args) -> int:
         if live is not None:
             live.close()
     print(summary_line("onboard", summary, args.dry_run, args.log))
-    return 130 if summary.get("interrupted") else 0
+    return exit_status(summary)
 
 
 def _cmd_ros2(args) -> int:

@@ -35,7 +35,13 @@ from evland3d.geometry.frames import DEFAULT_MOUNT
 from evland3d.inputs import counted
 from evland3d.io.base import Reader
 from evland3d.jit import warm_up
-from evland3d.signals import Terminated, sigterm_as_interrupt, stop_name, stop_reason  # noqa: F401 (Terminated: re-export)
+from evland3d.signals import (  # noqa: F401 (Terminated: re-export)
+    EXIT_INTERRUPTED,
+    Terminated,
+    sigterm_as_interrupt,
+    stop_name,
+    stop_reason,
+)
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +82,12 @@ def run_onboard(
     if clock is None:
         clock = getattr(reader, "clock", None) or time.monotonic
     record_log = JsonLinesLog(log_path)
+    try:  # a log that takes no line (/dev/full, a full disk): said at the start, not at the first frame's record
+        record_log.check_writable()  # (a live source may send none for minutes: nothing was said meanwhile)
+    except OutputError:
+        record_log.close()
+        reader.close()
+        raise
     # on wall time the vehicle flies on while a frame is fused: the link is kept polled meanwhile
     companion = CompanionStep(
         cfg,
@@ -172,6 +184,12 @@ def _end_of_frames(companion: CompanionStep, max_frames: int | None, n_items: in
         why, event = "the source ended", "source_ended"
     if companion.failsafe(why, event=event):
         log.warning("%s while commanding: holding and stopping", why)
+
+
+def exit_status(summary: dict) -> int:
+    """The exit status of an onboard run (``onboard``, ``ros2``) that ended with ``summary``: 130
+    (``EXIT_INTERRUPTED``) when a stop signal ended it (``interrupted``), else 0."""
+    return EXIT_INTERRUPTED if summary.get("interrupted") else 0
 
 
 def summary_line(command: str, summary: dict, dry_run: bool, log_path) -> str:

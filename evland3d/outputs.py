@@ -658,6 +658,23 @@ class LineFile:
         if self._can_seek:
             self._end = os.lseek(self._fd, 0, os.SEEK_CUR)
 
+    def check_writable(self) -> None:
+        """The ``OutputError`` the next line would raise (``write_line``), before any is written, nothing
+        left in the file: an empty write (a device that refuses every write, /dev/full, says ENOSPC to it)
+        and, in a regular file, one byte written at its end then cut back (a full disk, a quota)."""
+        if self._fd is None:
+            raise OutputError(f"{self.path}: written after close")
+        try:
+            os.write(self._fd, b"")
+            if self._can_seek and _is_regular(self._fd):
+                try:
+                    os.write(self._fd, b"\n")
+                finally:
+                    os.ftruncate(self._fd, self._end)
+                    os.lseek(self._fd, self._end, os.SEEK_SET)
+        except OSError as exc:
+            raise output_error(self.path, exc, self._what) from None
+
     def close(self) -> None:
         if self._fd is None:
             return
