@@ -98,6 +98,10 @@ class TopicReader(Reader):
         """Let ``frames()`` finish after the frames already queued."""
         self._q.put_nowait(None)
 
+    def fail(self, error: SourceError) -> None:
+        """Let ``frames()`` raise ``error`` after the frames already queued (the node takes no more messages)."""
+        self._q.put_nowait(error)
+
     def frames(self, max_frames: int | None = None, min_period_s: float = 0.0):
         thinning, n = RateThinning(min_period_s), 0
         while max_frames is None or n < max_frames:
@@ -110,6 +114,8 @@ class TopicReader(Reader):
                 raise SourceError(f"ros2: no depth frame for {self.timeout_s:g} s (stale stream)") from None
             if item is None:
                 return
+            if isinstance(item, SourceError):
+                raise item
             n += 1
             self.delivered += 1
             if isinstance(item, FrameError):

@@ -41,7 +41,7 @@ import numpy as np
 import yaml
 
 from evland3d.config import Config, load_config, to_dict
-from evland3d.errors import ConfigError, EvlandError
+from evland3d.errors import ConfigError, EvlandError, SourceError
 from evland3d.ros2.frames import FrameAssembler, TopicReader
 
 log = logging.getLogger(__name__)
@@ -274,6 +274,7 @@ class EvlandNode:
         self._advertise(world_frame)
         self._executor = None
         self._thread = None
+        self._closing = False
 
     def _declare_parameters(self, config_file, overrides) -> None:
         """Every config key as a ROS parameter (defaults from the config); ``self.cfg`` from their values.
@@ -368,13 +369,32 @@ class EvlandNode:
         )
 
     def start(self) -> None:
-        """Spin the subscriptions on a background thread."""
+        """Spin the subscriptions on a background thread (``_spin``)."""
         from rclpy.executors import SingleThreadedExecutor
 
         self._executor = SingleThreadedExecutor()
         self._executor.add_node(self.node)
-        self._thread = threading.Thread(target=self._executor.spin, name="evland3d-ros2", daemon=True)
+        self._closing = False
+        self._thread = threading.Thread(target=self._spin, args=(self._executor,), name="evland3d-ros2", daemon=True)
         self._thread.start()
+
+    def _spin(self, executor) -> None:
+        """The executor's spin, on its thread. Its end before ``close`` (the ROS context shut down from
+        outside: ExternalShutdownException; a callback that raised) is the stream's failure: the loop holds,
+        writes its summary and the process exits 2 (``TopicReader.fail``), never a live process whose node
+        takes no more messages, nor a traceback from the thread."""
+        from rclpy.executors import ExternalShutdownException
+
+        why = "the ROS 2 context was shut down"
+        try:
+            executor.spin()
+        except ExternalShutdownException:
+            pass
+        except Exception as exc:  # noqa: BLE001 - every end of the spin ends the stream; the reason is said
+            log.debug("the ROS 2 executor stopped", exc_info=True)
+            why = f"{type(exc).__name__}{': ' + _rcl_text(str(exc)) if str(exc) else ''}"
+        if not self._closing:
+            self.reader.fail(SourceError(f"ros2: the node stopped taking messages: its executor ended ({why})"))
 
     def run(self, link, log_path, max_frames: int | None = None) -> dict:
         """``run_onboard`` on the subscribed frames (blocks until the stream ends or stops)."""
@@ -385,6 +405,7 @@ class EvlandNode:
         )
 
     def close(self) -> None:
+        self._closing = True  # the executor's end is no failure from here on
         self.reader.end()
         if self._executor is not None:
             self._executor.shutdown()
@@ -505,11 +526,12 @@ def layer_grid_message(grid, values, header):
 
 
 def main(args) -> int:
-    """``evland3d ros2``: start the node and run until the stream ends or Ctrl-C."""
+    """``evland3d ros2``: start the node and run until the stream ends, Ctrl-C, SIGTERM or SIGHUP; the exit
+    status is ``onboard``'s (``onboard.exit_status``: 130 after a stop signal)."""
     import os
 
     from evland3d.execution.mavlink_link import MavlinkLink
-    from evland3d.onboard import summary_line
+    from evland3d.onboard import exit_status, summary_line
 
     check_ros_environment()  # before rclpy is imported: rcl's RMW check runs (and may exit) as it loads
     rclpy = _rclpy()
@@ -517,9 +539,17 @@ def main(args) -> int:
     if args.mavlink is None and not args.dry_run:
         raise EvlandError("--mavlink URL is required (or --dry-run to run without a flight controller)")
     check_params_files(args.ros_args)
+    from rclpy.signals import SignalHandlerOptions
+
     try:  # the ROS arguments given, not the process's (sys.argv, rclpy's default: another caller's in-process)
         with rcl_lines_held():
-            rclpy.init(args=["evland3d", "--ros-args", *args.ros_args] if args.ros_args else ["evland3d"])
+            # no rclpy signal handlers: evland3d's own (evland3d.signals) stop the run as ``onboard`` is
+            # stopped (hold, summary, exit 130). rclpy's shut the ROS context down under the running executor
+            # on SIGINT (a traceback from its thread), even a SIGINT the process was started ignoring
+            rclpy.init(
+                args=["evland3d", "--ros-args", *args.ros_args] if args.ros_args else ["evland3d"],
+                signal_handler_options=SignalHandlerOptions.NO,
+            )
     except Exception as exc:
         refusal = ros_refusal(exc, args.ros_args)
         if refusal is None:
@@ -542,4 +572,4 @@ def main(args) -> int:
     finally:
         rclpy.try_shutdown()
     print(summary_line("ros2", summary, args.dry_run, args.log))
-    return 0
+    return exit_status(summary)
