@@ -70,6 +70,9 @@ def run_onboard(
     writes the summary record too, and the exception carries it as ``onboard_summary`` (the CLI prints
     the summary line before the error line).
 
+    A log that takes no line (/dev/full, a full disk: ``LineFile.check_writable``) is refused at the start, an
+    OutputError before any frame is waited for (a live source may send none for minutes).
+
     ``clock`` (seconds, monotonic): the loop's time base; default the source's own clock when it
     has one (``reader.clock``: a simulator's time, so a lockstep run is the same at any speed),
     else ``time.monotonic``.
