@@ -31,7 +31,9 @@ def test_short_soak_memory_is_flat(monkeypatch):
     monkeypatch.setattr(supervisor, "TRANSITIONS_MAX", 5)
     res = soak.run_soak(400, 96, 72, report_every=50, sent_maxlen=50, altitude_m=2.5)
     s = res["summary"]
-    assert s["frames"] == 400 and s["skipped"] == 0 and res["log_lines"] == 401
+    # one record a frame, the summary, and the failsafe's record when the frames ran out while commanding (a dry
+    # run takes the real run's failsafe: seventh pass)
+    assert s["frames"] == 400 and s["skipped"] == 0 and res["log_lines"] == 401 + ("ended_by" in s)
     assert s["sent"] > 100  # it really servoed, not just searched
     rss = dict(res["rss_mib"])
     assert rss[399] - rss[100] < 3.0, res["rss_mib"]
