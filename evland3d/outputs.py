@@ -197,7 +197,9 @@ def another_kind(folder: str | Path, names: Sequence[str], option: str) -> str |
     recording, which a run of this kind would neither clear nor replace (they would stay beside its own):
     another kind's result names (``RUN_KINDS``; ``decision.json`` in a ``--record`` folder, ``depth.txt`` in
     an ``--out`` folder), or a recording of another format (a ROS 2 bag's ``metadata.yaml``, ``*.db3``;
-    ``*.mcap`` / ``*.bag`` in a folder no evland3d run made: one a run made may hold its ``--live-record``;
+    ``*.mcap`` / ``*.bag`` in a folder no evland3d run made: one a run made may hold its ``--live-record``,
+    and so may the folder this run is making, whose ``--live-record`` the live view created first
+    (``this_runs_file``: ``process --out cy --live-record cy/view.mcap`` was refused for its own MCAP);
     point clouds, ``*.ply`` / ``*.pcd``: ``cloud_files``, a folder ``process`` reads as a recording, also
     the folder of a ``process FOLDER/000.ply`` source).
     A folder no evland3d run made holding one of ``names`` is the user's (``users_results``).
@@ -214,6 +216,7 @@ def another_kind(folder: str | Path, names: Sequence[str], option: str) -> str |
     bag = [n for n in entries if n == "metadata.yaml" or n.endswith(".db3")]
     if not is_run_folder(folder):
         bag += [n for n in entries if n.endswith((".mcap", ".bag")) and n not in bag]
+    bag = [n for n in bag if not this_runs_file(Path(folder) / n)]  # its own --live-record, made just before
     if bag:
         what = "a ROS 2 bag" if "metadata.yaml" in bag or any(n.endswith(".db3") for n in bag) else "a ROS bag"
         return f"{option} {folder}: holds {what} ({', '.join(bag[:3])}); give another {opt}"
@@ -500,6 +503,31 @@ def _is_regular(fd: int) -> bool:
     return stat.S_ISREG(os.fstat(fd).st_mode)
 
 
+#: (st_dev, st_ino) of every output file this process holds open and locked (``_open_locked``, until
+#: ``_close_locked``): this run's own, e.g. the ``--live-record`` the live view created in ``--out`` before
+#: the run folder was made (``this_runs_file``)
+_HELD: set[tuple[int, int]] = set()
+
+
+def this_runs_file(path: str | Path) -> bool:
+    """Whether ``path`` (not followed, when a link) is an output file this process holds open (``_HELD``)."""
+    try:
+        st = os.lstat(path)
+    except (OSError, ValueError):
+        return False
+    return (st.st_dev, st.st_ino) in _HELD
+
+
+def _close_locked(fd: int) -> None:
+    """Close a descriptor of ``_open_locked`` (which releases its lock), and forget it as this run's."""
+    try:
+        st = os.fstat(fd)
+        _HELD.discard((st.st_dev, st.st_ino))
+    except OSError:
+        pass
+    os.close(fd)
+
+
 def _open_locked(path: Path, flags: int, what: str) -> int:
     """Open ``path`` for writing (created, not truncated) and, if it is a regular file, ``flock`` it.
 
@@ -520,8 +548,10 @@ def _open_locked(path: Path, flags: int, what: str) -> int:
         os.set_blocking(fd, True)
         if _is_regular(fd):
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            st = os.fstat(fd)
+            _HELD.add((st.st_dev, st.st_ino))
     except OSError as exc:
-        os.close(fd)
+        _close_locked(fd)
         if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
             raise OutputError(f"{path}: another evland3d run is writing this file (give another path)") from None
         raise output_error(path, exc, what) from None
@@ -549,7 +579,7 @@ class FileLock:
 
     def close(self) -> None:
         if self._fd is not None:
-            os.close(self._fd)
+            _close_locked(self._fd)
             self._fd = None
 
 
@@ -621,10 +651,10 @@ class LineFile:
             self._can_seek = self._seekable(fd)  # a pipe or a terminal cannot be cut back: lines go as they are
             self._end = os.lseek(fd, 0, os.SEEK_END) if self._can_seek else 0
         except OSError as exc:
-            os.close(fd)
+            _close_locked(fd)
             raise output_error(self.path, exc, self._what) from None
         except BaseException:
-            os.close(fd)
+            _close_locked(fd)
             raise
         self._fd = fd
 
@@ -666,9 +696,9 @@ class LineFile:
             os.fsync(fd)
         except OSError as exc:
             if exc.errno not in (errno.EINVAL, errno.EROFS):  # a pipe or /dev/null cannot be synced
-                os.close(fd)
+                _close_locked(fd)
                 raise output_error(self.path, exc, self._what) from None
-        os.close(fd)
+        _close_locked(fd)
 
     def __enter__(self):
         return self
