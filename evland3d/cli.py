@@ -107,6 +107,8 @@ def run_paths(args, **resolved) -> tuple[list, list, list]:
             option = "the default " + option  # the user gave none: say so, the line is about our choice
         if dest == "record" and getattr(args, "record_format", "tum") != "tum":
             role = OUTPUT_FILE  # a ROS bag (a .bag, or a ROS 2 bag's folder): one new output its writer owns whole
+            if args.record_format != "ros1":
+                path = os.path.normpath(path)  # a ROS 2 bag is a folder: `--record bag/` names it well
         if role == INPUT:
             inputs.append(path)
         elif role == OUTPUT_FILE:

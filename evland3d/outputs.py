@@ -1032,6 +1032,22 @@ def _at_a_result_name(path, folder, names: Sequence[str]) -> str | None:
     return None
 
 
+def a_folders_name(path: str | os.PathLike) -> str | None:
+    """Why ``path``, as the user wrote it, names a folder and so cannot be an output file: "is a folder's name
+    (it ends in /)" (``newdir/``, ``out/.``, ``..``); None otherwise. ``Path`` drops a trailing slash: the
+    live view made a file ``newdir`` and then failed ("Is a directory"), ``--log newdir2/`` wrote the log
+    into a file ``newdir2``. The one rule of every output file (``refuse_outputs_over_inputs``)."""
+    text = os.fspath(path)
+    if isinstance(text, bytes):
+        text = os.fsdecode(text)
+    if text.endswith(("/", os.sep)):
+        return "is a folder's name (it ends in /)"
+    last = os.path.basename(text)
+    if last in (".", ".."):
+        return f"is a folder's name (it ends in {last})"
+    return None
+
+
 def refuse_outputs_over_inputs(
     inputs: Sequence[str | os.PathLike | None],
     files: Sequence[tuple[str, str | os.PathLike | None]] = (),
@@ -1044,7 +1060,8 @@ def refuse_outputs_over_inputs(
     mesh, a signing key); one that is no file or folder is skipped (a built-in name, ``realsense``,
     ``/dev/null``). A
     folder among them is a recording: each file already in it is an input.
-    ``files``: (option, path) of output files (``--log``, ``--live-record``).
+    ``files``: (option, path) of output files (``--log``, ``--live-record``), as the user wrote them: one
+    that names a folder (``a_folders_name``: ``newdir/``) is refused first.
     ``folders``: (option, path, names[, whole]) of output folders and the names the run writes there
     (``RESULT_NAMES``, ``RECORDING_NAMES``, ...); ``whole`` (``--record``: a new recording fills the
     folder) also refuses a folder that holds an input anywhere in it.
@@ -1071,6 +1088,11 @@ def refuse_outputs_over_inputs(
 
     def refuse(option: str, path, why: str):
         raise OutputError(f"{option} {path}: {why}; give another path (an output never overwrites an input)")
+
+    for option, path in outs_files:  # before anything: a file's writer made a file of the folder's name
+        why = a_folders_name(path)
+        if why is not None:
+            raise OutputError(f"{option} {path}: {why}; give a file's path")
 
     # outputs against inputs
     for option, path in outs_files:
