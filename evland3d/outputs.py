@@ -9,7 +9,8 @@
   (``clearable``: a result file that is a regular file, a result folder holding
   only PNG images); anything else under a result name (a folder ``decision.json/``,
   a file ``panels``, a ``panels/`` holding the user's files) is refused in one line
-  naming it, before anything is removed. Other files in the folder are left alone. Only a run folder is
+  naming it, before anything is removed; the removal is all or nothing (``RunFolder._remove_all``: an
+  immutable file leaves the earlier run whole). Other files in the folder are left alone. Only a run folder is
   cleared: one holding ``.evland3d.lock`` (``is_run_folder``, the one definition of "evland3d made this
   folder"); result-named files in a folder without it are the user's (``users_results``: a hand-written
   ``config.yaml``, a TUM recording given to ``--record``), refused in one line, nothing written. A recording's
@@ -61,7 +62,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from evland3d.errors import OutputError
-from evland3d.inputs import SYMLINK_LOOP, symlink_loop
+from evland3d.inputs import SYMLINK_LOOP, counted, symlink_loop
 
 log = logging.getLogger(__name__)
 
@@ -138,6 +139,9 @@ SITL_NAMES = ("sitl.json", "trajectory.csv")
 #: evland3d run (``RunFolder`` creates it; nothing else in evland3d does), so the result-named files in it
 #: are an earlier run's, to be cleared; result-named files in a folder without it are the user's
 LOCK_NAME = ".evland3d.lock"
+#: the folder (in the run folder) an earlier run's files are moved into while they are cleared
+#: (``RunFolder._remove_all``); one left by a run killed then is removed by the next run
+CLEARING_PREFIX = ".evland3d-clearing."
 #: the result names that are folders, and what a run writes into them: PNG images only (panels, a
 #: recording's depth/ and rgb/), plus the temporary file of one being written
 FOLDER_NAMES = ("panels", "depth", "rgb")
@@ -914,7 +918,9 @@ class RunFolder:
     def _clear(self) -> None:
         """Remove what an earlier run of ours wrote, and only that (``clearable``); refuse anything else.
 
-        Everything is checked before anything is removed: a refused folder is left as it was.
+        Everything is checked before anything is removed: a refused folder is left as it was. The removal
+        is all or nothing too (``_remove_all``): a file that cannot be removed (an immutable one, a result
+        folder that is not writable) leaves the earlier run whole, not without its ``decision.json``.
         """
         found = []
         for name in self._names:
@@ -927,19 +933,68 @@ class RunFolder:
                 raise OutputError(f"{p}: {why}; move it or give another {self._option}")
             if os.path.lexists(p):
                 found.append(p)
-        for p in found:
-            try:
-                if p.is_dir():
-                    shutil.rmtree(p)
-                else:
-                    p.unlink()
-            except OSError as exc:
-                raise output_error(p, exc, "cannot remove the earlier run's file") from None
+        if found:
+            self._remove_all(found)
         for stale in self.path.glob(".*.tmp"):  # temporary files of a run that was killed
             try:
-                stale.unlink()
+                if stale.name.startswith(CLEARING_PREFIX) and stale.is_dir() and not stale.is_symlink():
+                    shutil.rmtree(stale)  # an earlier run's files, being cleared when that run was killed
+                else:
+                    stale.unlink()
             except OSError:
                 pass
+
+    def _remove_all(self, found: list[Path]) -> None:
+        """Remove ``found`` (files and result folders of PNG images) all, or none of them.
+
+        Each is first moved aside into a new folder in this one (a rename needs what a removal needs: the
+        folder's write permission, no immutable or append-only flag), a result folder's images one by one
+        and then the folder; only once all are moved is that folder deleted. A move that fails puts back
+        every one moved before it, and the error line says nothing was removed.
+        """
+        try:
+            aside = Path(tempfile.mkdtemp(prefix=CLEARING_PREFIX, suffix=".tmp", dir=self.path))
+        except OSError as exc:
+            raise output_error(self.path, exc, "cannot remove the earlier run's files") from None
+        moved: list[tuple[Path, Path]] = []  # (where it was, where it is), in the order moved
+
+        def move(src: Path, dst: Path) -> None:
+            try:
+                os.rename(src, dst)
+            except OSError as exc:
+                raise output_error(src, exc, "cannot remove the earlier run's file") from None
+            moved.append((src, dst))
+
+        try:
+            for p in found:
+                if p.is_dir() and not p.is_symlink():
+                    entries = aside / f"{p.name}.entries"
+                    entries.mkdir()
+                    for entry in sorted(os.listdir(p)):
+                        move(p / entry, entries / entry)
+                move(p, aside / p.name)
+        except BaseException as exc:
+            lost = []
+            for src, dst in reversed(moved):
+                try:
+                    os.rename(dst, src)
+                except OSError:
+                    lost.append(src)
+            if lost:
+                log.error("%s: could not put back %s; it is in %s", self.path, counted(len(lost), "file"), aside)
+            else:
+                shutil.rmtree(aside, ignore_errors=True)  # empty folders only
+            if isinstance(exc, OutputError):
+                if lost:
+                    raise OutputError(
+                        f"{exc}; {counted(len(lost), 'file')} of the earlier run could not be put back: in {aside}"
+                    ) from None
+                raise OutputError(f"{exc}; nothing of the earlier run was removed") from None
+            raise
+        try:
+            shutil.rmtree(aside)
+        except OSError as exc:  # each was removable where it was: not expected; the next run removes it
+            log.warning("%s: could not delete the earlier run's files moved there (%s)", aside, _why(exc))
 
     def __truediv__(self, name: str) -> Path:
         return self.path / name

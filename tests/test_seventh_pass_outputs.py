@@ -4,17 +4,30 @@
   was refused as "holds a ROS bag", the MCAP left behind and every later run refused);
 - an output file given with a trailing slash (``--live-record newdir/``, ``--log newdir2/``) names a folder:
   refused in one line before anything is created (a file ``newdir`` was left, the log written to ``newdir2``);
+- clearing an earlier run's results is all or nothing: a file that cannot be removed (``chattr +i``) leaves
+  the earlier run whole (its ``decision.json`` was gone already);
 """
 
 from __future__ import annotations
 
+import errno
 import os
+import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
 
 from evland3d.cli import main
-from evland3d.outputs import LOCK_NAME, FileLock, a_folders_name, another_kind, this_runs_file
+from evland3d.outputs import (
+    CLEARING_PREFIX,
+    LOCK_NAME,
+    FileLock,
+    RunFolder,
+    a_folders_name,
+    another_kind,
+    this_runs_file,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLE = ROOT / "sample_clouds" / "floor_boxes_tum"
@@ -87,3 +100,78 @@ def test_a_ros2_bag_is_a_folder_and_may_be_given_with_a_slash(tmp_path):
     inputs, files, folders = run_paths(args)
     assert files == [("--record", str(tmp_path / "bag"))]
     refuse_outputs_over_inputs(inputs, files, folders)  # no refusal
+
+
+def _earlier_run(tmp_path) -> tuple[Path, dict[str, bytes]]:
+    """A run folder holding an earlier run's results (panels with two images), and what each file holds."""
+    out = tmp_path / "imm"
+    (out / "panels").mkdir(parents=True)
+    (out / LOCK_NAME).touch()
+    files = {
+        "decision.json": b"{}\n",
+        "frames.jsonl": b"{}\n",
+        "config.yaml": b"a: 1\n",
+        "panels/a.png": b"png a",
+        "panels/b.png": b"png b",
+    }
+    for name, data in files.items():
+        (out / name).write_bytes(data)
+    return out, files
+
+
+def _held(out: Path) -> dict[str, bytes]:
+    return {
+        str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file() and p.name != LOCK_NAME
+    }
+
+
+@pytest.mark.parametrize("refused", ["frames.jsonl", "b.png", "panels"])
+def test_a_file_that_cannot_be_removed_leaves_the_earlier_run_whole(tmp_path, monkeypatch, refused):
+    out, files = _earlier_run(tmp_path)
+    rename = os.rename
+
+    def no_rename(src, dst):  # what chattr +i does to a removal (and to a rename)
+        if Path(src).name == refused:
+            raise PermissionError(errno.EPERM, "Operation not permitted")
+        rename(src, dst)
+
+    monkeypatch.setattr(os, "rename", no_rename)
+    with pytest.raises(Exception) as caught:
+        RunFolder(out)
+    where = out / ("panels/b.png" if refused == "b.png" else refused)
+    assert str(caught.value) == (
+        f"{where}: cannot remove the earlier run's file (Operation not permitted); "
+        "nothing of the earlier run was removed"
+    )
+    assert _held(out) == files
+    assert sorted(os.listdir(out)) == [LOCK_NAME, "config.yaml", "decision.json", "frames.jsonl", "panels"]
+
+
+def test_the_earlier_run_is_cleared_whole_when_every_file_can_be_removed(tmp_path):
+    out, _ = _earlier_run(tmp_path)
+    stale = out / f"{CLEARING_PREFIX}killed.tmp"  # left by a run killed while it cleared
+    (stale / "panels.entries").mkdir(parents=True)
+    (stale / "panels.entries" / "c.png").write_bytes(b"png c")
+    (out / "notes.txt").write_text("the user's\n")
+    with RunFolder(out):
+        assert sorted(os.listdir(out)) == [LOCK_NAME, "notes.txt"]
+
+
+def test_an_immutable_result_file_leaves_the_earlier_run_whole(tmp_path, capsys):
+    cy = tmp_path / "imm"
+    argv = ["process", str(SAMPLE), "--out", str(cy), "--no-progress", "--max-frames", "2"]
+    assert main(argv) == 0
+    before = _held(cy)
+    chattr = shutil.which("chattr")
+    if chattr is None or subprocess.run([chattr, "+i", str(cy / "frames.jsonl")], capture_output=True).returncode:
+        pytest.skip("chattr +i needs root and a file system that has the flag")
+    try:
+        capsys.readouterr()
+        assert main(argv) == 2
+        assert _one_error(capsys) == (
+            f"evland3d: error: {cy}/frames.jsonl: cannot remove the earlier run's file (Operation not permitted); "
+            "nothing of the earlier run was removed"
+        )
+        assert _held(cy) == before
+    finally:
+        subprocess.run([chattr, "-i", str(cy / "frames.jsonl")], check=True)
