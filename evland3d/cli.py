@@ -715,6 +715,12 @@ def run(argv: list[str] | None) -> int:
         _stdout_to_devnull()
         return EXIT_BROKEN_PIPE
     except OSError as exc:
+        from evland3d.errors import process_fault
+
+        fault = process_fault(exc)  # out of file descriptors or memory anywhere (an import too): the run's fault
+        if fault is not None:
+            sys.stderr.write(f"evland3d: error: {one_line(str(fault))}\n")
+            return 2
         if exc.errno not in OUTPUT_ERRNOS:
             return _unexpected()
         # last resort for a writer that did not report its own fault: one line, what was written kept

@@ -1,5 +1,8 @@
 """Typed exceptions. The CLI turns every one of these into one line and exit 2."""
 
+import errno
+import resource  # here, not where it is used: importing it needs a file descriptor (process_fault)
+
 #: the longest message an error carries: a path of 50 MB named in a depth.txt made a 52 MB error line
 #: (and log record); a longer one keeps its head and tail around a note of what was cut
 MAX_MESSAGE_CHARS = 2000
@@ -48,6 +51,45 @@ class FrameError(EvlandError):
 
 class OutputError(EvlandError):
     """The output folder or one of its files cannot be written."""
+
+
+class ProcessFault(EvlandError):
+    """The process ran out of something every read needs (file descriptors, the system's open files,
+    memory): a fault of the run, never of the file it was reading (``process_fault``)."""
+
+
+#: the errors of a read that are the process's, never the file's: said as what ran out, and how to give more
+PROCESS_ERRNOS = {
+    errno.EMFILE: "this process ran out of file descriptors",
+    errno.ENFILE: "the system ran out of open files",
+    errno.ENOMEM: "the system ran out of memory",
+}
+
+
+def process_fault(exc: BaseException, where: str = "") -> ProcessFault | None:
+    """The ``ProcessFault`` when ``exc`` is, or was raised while handling (its ``__cause__`` / ``__context__``:
+    a reader's ``raise FrameError(...) from None`` keeps the ``OSError`` there), an ``OSError`` of
+    ``PROCESS_ERRNOS``; else None. ``where``: the file or frame being read, for the line ("": none, the
+    command line's last resort for one raised anywhere else, an import too).
+
+    A frame's read that ran out of file descriptors (``ulimit -n 12``) was "cannot read the depth image (Too
+    many open files) (and 9 more unusable frames)": the recording blamed for the process's limit."""
+    seen: set[int] = set()
+    cur: BaseException | None = exc
+    while cur is not None and id(cur) not in seen:
+        seen.add(id(cur))
+        if isinstance(cur, OSError) and cur.errno in PROCESS_ERRNOS:
+            what = f"{PROCESS_ERRNOS[cur.errno]} ({cur.strerror or errno.errorcode[cur.errno]}"
+            if cur.errno == errno.EMFILE:
+                soft = resource.getrlimit(resource.RLIMIT_NOFILE)[0]
+                what += f"; ulimit -n is {soft}): raise it (ulimit -n 4096)"
+            else:
+                what += ")"
+            if not where:
+                return ProcessFault(f"{what}; the run stops")
+            return ProcessFault(f"{where}: cannot be read: {what}; no fault of the recording, the run stops")
+        cur = cur.__cause__ or cur.__context__
+    return None
 
 
 def memory_error_text(exc: MemoryError) -> str:

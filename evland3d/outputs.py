@@ -841,9 +841,12 @@ def _lock_the_folder(path: Path, option: str):
         pass
     except OSError as exc:
         raise output_error(path, exc, "cannot lock the output folder") from None
-    try:  # a writer holds its lock file too; a reader holds none
-        with open(path / LOCK_NAME, "rb") as lock:
-            fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    try:  # a writer holds its lock file too; a reader holds none (non-blocking: a FIFO there is never waited on)
+        lock = os.open(path / LOCK_NAME, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        finally:
+            os.close(lock)
     except OSError as exc:
         if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
             raise OutputError(
@@ -887,10 +890,10 @@ class RunFolder:
             self.close()
             raise
         try:
-            self._lock = open(self.path / LOCK_NAME, "a+b")
-        except OSError as exc:
+            self._lock = self._open_lock_file()
+        except BaseException:
             self.close()
-            raise output_error(self.path, exc, "cannot write the results") from None
+            raise
         try:
             fcntl.flock(self._lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as exc:
@@ -906,6 +909,35 @@ class RunFolder:
             except BaseException:
                 self.close()
                 raise
+
+    def _open_lock_file(self):
+        """The folder's ``LOCK_NAME``, created if missing, opened to be locked. One that is there and no regular
+        file (a FIFO, a folder, a dangling link) is refused in one line saying what it is (``inputs.file_problem``'s
+        words): opening a FIFO said "cannot write the results (UnsupportedOperation)"."""
+        import stat
+
+        from evland3d.inputs import file_problem
+
+        lock = self.path / LOCK_NAME
+        why = file_problem(lock)
+        if why is not None and why != "not found":
+            raise OutputError(
+                f"{lock}: {why}, not the lock file an evland3d run writes; remove it or give another {self._option}"
+            )
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_NONBLOCK | os.O_CLOEXEC, file_mode())
+        except OSError as exc:
+            raise output_error(self.path, exc, "cannot write the results") from None
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):  # replaced between the look and the open
+            os.close(fd)
+            from evland3d.inputs import kind_problem
+
+            raise OutputError(
+                f"{lock}: {kind_problem(mode)}, not the lock file an evland3d run writes; remove it or give another "
+                f"{self._option}"
+            )
+        return open(fd, "r+b", buffering=0)
 
     def _refuse_the_users_files(self) -> None:
         """``OutputError`` (one line naming the folder and a file) when the folder is no run folder

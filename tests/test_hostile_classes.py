@@ -1431,22 +1431,20 @@ def test_the_trajectory_writer_on_a_full_disk_is_one_output_error_naming_it():
 
 
 def test_evaluate_into_a_folder_it_cannot_write_says_so_before_running(tmp_path, monkeypatch):
-    import builtins
-
     import evland3d.evaluation.engines as engines
     from evland3d.evaluation import run_evaluation
 
-    real_open = builtins.open
+    real_open = os.open
 
-    def refused(path, *a, **k):  # the folder's lock file, the first file a run creates in it
-        if str(path).endswith(".evland3d.lock"):
+    def refused(path, *a, **k):  # the folder's lock file, the first file a run creates in it (os.open: a FIFO
+        if str(path).endswith(".evland3d.lock"):  # there is never waited on)
             raise PermissionError(13, "Permission denied", str(path))
         return real_open(path, *a, **k)
 
     def ran(*a, **k):
         raise AssertionError("the suite ran before the folder was found unwritable")
 
-    monkeypatch.setattr(builtins, "open", refused)
+    monkeypatch.setattr(os, "open", refused)
     monkeypatch.setattr(engines, "run_local", ran)
     with pytest.raises(OutputError, match="Permission denied"):
         run_evaluation(tmp_path / "o", ["warehouse"], [0], 10, "local", 1, None, 0, 0, [], False)

@@ -6,6 +6,9 @@
   refused in one line before anything is created (a file ``newdir`` was left, the log written to ``newdir2``);
 - clearing an earlier run's results is all or nothing: a file that cannot be removed (``chattr +i``) leaves
   the earlier run whole (its ``decision.json`` was gone already);
+- a lock file that is no regular file (a FIFO) is said to be one, not "(UnsupportedOperation)"; a frame's read
+  that ran out of file descriptors (``ulimit -n``) or memory stops the run in one line saying so, not
+  blamed on the frames (and an ``EMFILE`` anywhere else, an import, is one line too, not a traceback).
 """
 
 from __future__ import annotations
@@ -175,3 +178,67 @@ def test_an_immutable_result_file_leaves_the_earlier_run_whole(tmp_path, capsys)
         assert _held(cy) == before
     finally:
         subprocess.run([chattr, "-i", str(cy / "frames.jsonl")], check=True)
+
+
+@pytest.mark.parametrize("kind", ["fifo", "folder"])
+def test_a_lock_file_that_is_no_regular_file_is_said_to_be_what_it_is(tmp_path, capsys, kind):
+    out = tmp_path / "lk"
+    out.mkdir()
+    lock = out / LOCK_NAME
+    os.mkfifo(lock) if kind == "fifo" else lock.mkdir()
+    assert main(["process", str(SAMPLE), "--out", str(out), "--no-progress", "--max-frames", "2"]) == 2
+    what = "is a FIFO (named pipe)" if kind == "fifo" else "is a folder"
+    assert _one_error(capsys) == (
+        f"evland3d: error: {lock}: {what}, not the lock file an evland3d run writes; remove it or give another --out"
+    )
+    assert sorted(os.listdir(out)) == [LOCK_NAME]
+
+
+@pytest.mark.parametrize(
+    "code, what",
+    [
+        (errno.EMFILE, "this process ran out of file descriptors (Too many open files; ulimit -n is "),
+        (errno.ENFILE, "the system ran out of open files (Too many open files in system)"),
+        (errno.ENOMEM, "the system ran out of memory (Cannot allocate memory)"),
+    ],
+)
+def test_a_frame_read_out_of_descriptors_or_memory_stops_the_run_not_blamed_on_the_frames(
+    tmp_path, capsys, monkeypatch, code, what
+):
+    from PIL import Image
+
+    def no_descriptor(*args, **kwargs):  # what Pillow raised under ulimit -n 12
+        raise OSError(code, os.strerror(code), str(args[0]))
+
+    monkeypatch.setattr(Image, "open", no_descriptor)
+    argv = ["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress", "--max-frames", "3"]
+    assert main(argv) == 2
+    line = _one_error(capsys)
+    assert line.startswith(f"evland3d: error: {SAMPLE}: frame 0: cannot be read: {what}"), line
+    assert line.endswith("; no fault of the recording, the run stops") and "unusable" not in line
+    assert not (tmp_path / "o" / "decision.json").exists()
+
+
+def test_out_of_descriptors_anywhere_else_is_one_line_not_a_traceback(tmp_path, capsys, monkeypatch):
+    import evland3d.cli as cli
+
+    def no_descriptor(*args, **kwargs):  # an import at ulimit -n 11: "OSError: [Errno 24] ... '/work'"
+        raise OSError(errno.EMFILE, os.strerror(errno.EMFILE), str(tmp_path))
+
+    monkeypatch.setattr(cli, "_refuse_outputs_over_inputs", no_descriptor)
+    assert main(["process", str(SAMPLE), "--out", str(tmp_path / "o")]) == 2
+    line = _one_error(capsys)
+    assert line.startswith("evland3d: error: this process ran out of file descriptors (Too many open files; ulimit")
+    assert line.endswith("raise it (ulimit -n 4096); the run stops")
+
+
+def test_a_frames_own_read_error_is_still_that_frames():
+    from evland3d.errors import FrameError, process_fault
+
+    try:
+        try:
+            raise OSError(errno.EIO, "Input/output error")
+        except OSError:
+            raise FrameError("x.png: cannot read the depth image (Input/output error)") from None
+    except FrameError as exc:
+        assert process_fault(exc, "rec: frame 0") is None

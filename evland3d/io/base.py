@@ -7,7 +7,7 @@ import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 
-from evland3d.errors import FrameError, memory_error_text
+from evland3d.errors import FrameError, memory_error_text, process_fault
 from evland3d.types import Frame
 
 
@@ -107,7 +107,9 @@ class Reader(abc.ABC):
         """Frames in time order, each index once.
 
         An unusable frame comes as its FrameError (with ``frame_index`` set), a
-        frame ``RateThinning(min_period_s)`` thins comes as ``Thinned`` and is never decoded.
+        frame ``RateThinning(min_period_s)`` thins comes as ``Thinned`` and is never decoded. A read that
+        failed for the process's want of file descriptors or memory (``errors.PROCESS_ERRNOS``) is no frame's
+        fault: ``errors.ProcessFault`` is raised, the run stops.
         """
         n = len(self) if max_frames is None else min(len(self), max_frames)
         thinning = RateThinning(min_period_s)
@@ -118,7 +120,13 @@ class Reader(abc.ABC):
                 continue
             try:
                 frame = self.read(i)
-            except FrameError as exc:
+            except (FrameError, OSError) as exc:
+                # out of file descriptors or memory: the run's fault, not this frame's (errors.process_fault)
+                fault = process_fault(exc, f"{self.path}: frame {i}")
+                if fault is not None:
+                    raise fault from None
+                if not isinstance(exc, FrameError):
+                    raise
                 exc.frame_index = i
                 yield exc
                 continue
