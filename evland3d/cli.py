@@ -16,7 +16,7 @@ from pathlib import Path
 from evland3d.cli_parser import build_parser
 from evland3d.errors import ConfigError, EvlandError
 from evland3d.inputs import counted, one_line
-from evland3d.outputs import EVALUATION_NAMES, RECORDING_NAMES, RESULT_NAMES, SITL_NAMES
+from evland3d.outputs import EVALUATION_NAMES, RECORDING_NAMES, RESULT_NAMES, SITL_NAMES, say
 from evland3d.signals import EXIT_INTERRUPTED, INTERRUPTED_LINE
 
 log = logging.getLogger("evland3d")
@@ -196,7 +196,7 @@ def _live_view(args, cfg):
     view = LiveView(cfg, parse_listen(args.live) if args.live is not None else None, args.live_record)
     if view.port is not None:
         host = parse_listen(args.live)[0]
-        print(f"live view: {listen_url(host, view.port)} (Foxglove: Open connection > Foxglove WebSocket)", flush=True)
+        say(f"live view: {listen_url(host, view.port)} (Foxglove: Open connection > Foxglove WebSocket)", flush=True)
     return view
 
 
@@ -207,7 +207,7 @@ def _cmd_evaluate(args) -> int:
 
     if args.list_cases:
         for name, case in CASES.items():
-            print(f"{name:14s} {case.what}")
+            say(f"{name:14s} {case.what}")
         return 0
     cases = args.cases if args.cases is not None else (QUICK_CASES if args.quick else list(CASES))
     # --quick sets the defaults; an option given with it wins (`--quick --seeds 1` ran 2 seeds silently)
@@ -243,7 +243,7 @@ def _cmd_evaluate(args) -> int:
         )
     except EvaluationInterrupted as exc:  # what had finished is in results.csv; run.json says interrupted
         kept = f"their results in {args.out}/results.csv" if exc.done else "no results"
-        print(
+        say(
             f"interrupted: {exc.done} of {counted(exc.total, 'job')} had finished, {kept}; no summary "
             "(run.json: interrupted)"
         )
@@ -252,7 +252,7 @@ def _cmd_evaluate(args) -> int:
     label_width = max(len(label) for label in METHOD_LABEL.values())
     for s in summary:
         if s["case"] == "all":
-            print(
+            say(
                 f"{METHOD_LABEL[s['method']]:{label_width}s} runs {s['runs']:3d}  "
                 f"unsafe commits {s['unsafe_commits']:3d}  "
                 f"commit rate (site) {fmt_number(s['commit_rate_where_site'])}  "
@@ -267,7 +267,7 @@ def _cmd_evaluate(args) -> int:
 
     # the folder was cleared of an earlier run's files when this run started: what is there, it wrote
     written = [name for name in EVALUATION_NAMES if (Path(args.out) / name).is_file()]
-    print(f"results in {args.out}/ ({', '.join(written)})")
+    say(f"results in {args.out}/ ({', '.join(written)})")
     return 0
 
 
@@ -334,14 +334,14 @@ def _cmd_process(args) -> int:
             raise mark_failed(decision, out, exc) from None
     if decision.extra.get("interrupted"):
         if report is not None:
-            print(f"report: {report} (panels in {out / 'panels'}/)")
-        print(f"interrupted: results so far in {out}/")
+            say(f"report: {report} (panels in {out / 'panels'}/)")
+        say(f"interrupted: results so far in {out}/")
         sys.stderr.write(f"evland3d: interrupted after {counted(decision.frames_processed, 'frame')}\n")
         return 130
     _print_decision(decision)
-    print(f"results in {out}/ (decision.json, frames.jsonl, config.yaml, belief.npz)")
+    say(f"results in {out}/ (decision.json, frames.jsonl, config.yaml, belief.npz)")
     if report is not None:
-        print(f"report: {report} (panels in {out / 'panels'}/)")
+        say(f"report: {report} (panels in {out / 'panels'}/)")
     return 0
 
 
@@ -350,17 +350,17 @@ def _print_decision(decision) -> None:
     (``process.ResultsIncomplete``): a committed site is never lost to a full disk."""
     if decision.status == "selected":
         c = decision.site.center_world
-        print(
+        say(
             f"site selected at frame {decision.frame_index} (t={decision.timestamp:.2f} s): "
             f"centre ({c[0]:.2f}, {c[1]:.2f}, {c[2]:.2f}) m, radius {decision.site.radius_m:.2f} m, "
             f"belief {decision.site.belief:.3f}"
         )
     else:
-        print(f"no site committed in {counted(decision.frames_processed, 'frame')}")
+        say(f"no site committed in {counted(decision.frames_processed, 'frame')}")
     if decision.frames_skipped:
-        print(f"{counted(decision.frames_skipped, 'bad frame')} skipped (see frames.jsonl)")
+        say(f"{counted(decision.frames_skipped, 'bad frame')} skipped (see frames.jsonl)")
     if decision.extra.get("frames_thinned"):
-        print(f"{counted(decision.extra['frames_thinned'], 'frame')} thinned to rate_hz (see frames.jsonl)")
+        say(f"{counted(decision.extra['frames_thinned'], 'frame')} thinned to rate_hz (see frames.jsonl)")
 
 
 def _parse_start(text: str | None, default_z: float):
@@ -451,9 +451,9 @@ def _cmd_sitl(args) -> int:
         lockstep_timeout_s=args.lockstep_timeout,
         out_dir=args.out,
     )
-    print(sitl.describe(), flush=True)
+    say(sitl.describe(), flush=True)
     summary = sitl.run()
-    print(
+    say(
         f"sitl: {summary['outcome']}: {summary['reason']} ({summary['duration_s']:.1f} s simulated, "
         f"{counted(summary['frames'], 'frame')} served)"
     )
@@ -469,7 +469,7 @@ def _cmd_simulate(args) -> int:
             raise EvlandError(f"--list-scenes lists the scenes and takes no scene (got '{args.scene}')")
         for name in sorted(scenes.SCENE_BUILDERS):
             doc = (scenes.SCENE_BUILDERS[name].__doc__ or "").strip().splitlines()
-            print(f"{name:24s} {doc[0] if doc else ''}")
+            say(f"{name:24s} {doc[0] if doc else ''}")
         return 0
     if args.scene is None:
         args.scene = "warehouse"
@@ -509,7 +509,7 @@ def _cmd_simulate(args) -> int:
             collector=combine(collector, live),
         )
     except FlightInterrupted as exc:  # held; landing.json says what was known
-        print(f"interrupted: results so far in {out}/ (landing.json, trajectory.csv, onboard.jsonl)")
+        say(f"interrupted: results so far in {out}/ (landing.json, trajectory.csv, onboard.jsonl)")
         if collector is not None:  # --report: the report of what was flown, as process writes its results
             _simulate_report(args, cfg, out, exc.result, collector)
         sys.stderr.write(f"evland3d: interrupted after {exc.result.duration_s:.1f} s simulated\n")
@@ -527,12 +527,12 @@ def _cmd_simulate(args) -> int:
     if r.touchdown_world is not None and r.selected_site is not None:
         err = float(np.hypot(*(r.touchdown_world[:2] - r.selected_site.center_world[:2])))
         line += f"; touchdown error {err:.3f} m"
-    print(line)
-    print(
+    say(line)
+    say(
         f"{r.duration_s:.1f} s simulated in {r.wall_time_s:.1f} s wall time: real-time factor "
         f"{r.real_time_factor:.2f} ({counted(r.frames, 'frame')})"
     )
-    print(
+    say(
         f"results in {out}/ (landing.json, trajectory.csv, config.yaml, onboard.jsonl)"
         + (_recording_line(args.record, args.record_format) if args.record else "")
     )
@@ -602,7 +602,7 @@ def _simulate_report(args, cfg, out: Path, r, collector) -> Path:
         wall_time_s=r.wall_time_s,
         extra_timing=[["simulated time (s)", f"{r.duration_s:.2f}"], ["real-time factor", f"{r.real_time_factor:.2f}"]],
     )
-    print(f"report: {path} (panels in {out / 'panels'}/)")
+    say(f"report: {path} (panels in {out / 'panels'}/)")
     return path
 
 
@@ -614,7 +614,7 @@ def _cmd_inspect(args) -> int:
     _refuse_outputs_over_inputs(args, out=out)
     cfg = load_config(args.config, args.overrides, simulating=False, landing=False)  # it chooses, lands nothing
     lines, _ = run_inspect(args.source, cfg, args.frame, out)
-    print("\n".join(lines))
+    say(*lines)
     return 0
 
 
@@ -643,13 +643,13 @@ def _cmd_onboard(args) -> int:
         summary = run_onboard(cfg, reader, link, args.log, args.max_frames, collector=live)
     except EvlandError as exc:  # the source or link failed: the run's summary line, then the error line
         if exc.onboard_summary is not None:
-            print(summary_line("onboard", exc.onboard_summary, args.dry_run, args.log), flush=True)
+            say(summary_line("onboard", exc.onboard_summary, args.dry_run, args.log), flush=True)
         raise
     finally:
         link.close()
         if live is not None:
             live.close()
-    print(summary_line("onboard", summary, args.dry_run, args.log))
+    say(summary_line("onboard", summary, args.dry_run, args.log))
     return 130 if summary.get("interrupted") else 0
 
 
@@ -781,11 +781,12 @@ def _unexpected() -> int:
 
 
 def _raised_by_a_print(exc: BaseException) -> bool:
-    """Whether ``exc`` came straight from this module's own code: it writes no file, only prints to stdout."""
+    """Whether ``exc`` came straight from this module's own code or from ``outputs.say`` (its result lines):
+    they write no file, only print to stdout."""
     tb = exc.__traceback__
     while tb is not None and tb.tb_next is not None:
         tb = tb.tb_next
-    return tb is not None and tb.tb_frame.f_code.co_filename == __file__
+    return tb is not None and (tb.tb_frame.f_code.co_filename == __file__ or tb.tb_frame.f_code is say.__code__)
 
 
 def _stdout_to_devnull() -> None:

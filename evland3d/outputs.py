@@ -41,6 +41,7 @@
 - An output at or inside a result name of another run folder (``--live-record cx/decision.json``,
   ``--log cx/frames.jsonl``) is refused (``in_a_run_folder``, through ``refuse_outputs_over_inputs``), and
   so is one at a file of a recording evland3d did not make (``in_a_recording``: ``--log other/depth.txt``).
+- ``say(*lines)``: every result line a command prints on stdout, each on one line (``inputs.one_line``).
 - ``standard_streams()`` (the command line's entry point): fd 0-2 closed or full is no fault of the run.
 
 Every ``OSError`` becomes one ``OutputError`` line naming the file and the cause
@@ -62,7 +63,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from evland3d.errors import OutputError
-from evland3d.inputs import SYMLINK_LOOP, counted, symlink_loop
+from evland3d.inputs import SYMLINK_LOOP, counted, one_line, symlink_loop
 
 log = logging.getLogger(__name__)
 
@@ -788,6 +789,15 @@ def standard_streams() -> None:
                 pass
     if sys.stderr is not None and not isinstance(sys.stderr, _StreamThatNeverFails):
         sys.stderr = _StreamThatNeverFails(sys.stderr)
+
+
+def say(*lines: str, flush: bool = False) -> None:
+    """Print each of ``lines`` to stdout on one line: control characters in a path it names (a newline or an
+    ESC in a folder's name) shown escaped (``inputs.one_line``), as the error lines on stderr show them. The
+    one way a command's result lines are printed (``cli``, ``ros2``): ``--out $'a\nb'`` printed "results in a"
+    and "b/ (...)" on two lines, an ESC went to the terminal raw."""
+    for line in lines:
+        print(one_line(line), flush=flush)
 
 
 def finite_or_null(value):

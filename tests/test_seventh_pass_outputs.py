@@ -8,7 +8,8 @@
   the earlier run whole (its ``decision.json`` was gone already);
 - a lock file that is no regular file (a FIFO) is said to be one, not "(UnsupportedOperation)"; a frame's read
   that ran out of file descriptors (``ulimit -n``) or memory stops the run in one line saying so, not
-  blamed on the frames (and an ``EMFILE`` anywhere else, an import, is one line too, not a traceback).
+  blamed on the frames (and an ``EMFILE`` anywhere else, an import, is one line too, not a traceback);
+- the result lines on stdout show a path's control characters escaped, as the error lines do (``outputs.say``).
 """
 
 from __future__ import annotations
@@ -242,3 +243,20 @@ def test_a_frames_own_read_error_is_still_that_frames():
             raise FrameError("x.png: cannot read the depth image (Input/output error)") from None
     except FrameError as exc:
         assert process_fault(exc, "rec: frame 0") is None
+
+
+@pytest.mark.parametrize("name", ["a\nb", "e\x1b[31mx", "c\rd"])
+def test_result_lines_on_stdout_show_a_paths_control_characters_escaped(tmp_path, capsys, name):
+    out = tmp_path / name
+    assert main(["process", str(SAMPLE), "--out", str(out), "--no-progress", "--max-frames", "2"]) == 0
+    printed = capsys.readouterr().out
+    shown = str(out).encode("unicode_escape").decode("ascii")
+    assert printed.splitlines()[-1] == f"results in {shown}/ (decision.json, frames.jsonl, config.yaml, belief.npz)"
+    assert "\x1b" not in printed and "\r" not in printed and len(printed.splitlines()) == 2
+
+
+def test_the_onboard_summary_shows_its_log_path_escaped(tmp_path, capsys):
+    log = tmp_path / "l\nog"
+    assert main(["onboard", "--source", str(SAMPLE), "--dry-run", "--max-frames", "2", "--log", str(log)]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[-1].endswith(f"; log: {tmp_path}/l\\nog") and len(printed) == 1

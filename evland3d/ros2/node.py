@@ -510,6 +510,7 @@ def main(args) -> int:
 
     from evland3d.execution.mavlink_link import MavlinkLink
     from evland3d.onboard import summary_line
+    from evland3d.outputs import say
 
     check_ros_environment()  # before rclpy is imported: rcl's RMW check runs (and may exit) as it loads
     rclpy = _rclpy()
@@ -534,12 +535,12 @@ def main(args) -> int:
             summary = node.run(link, args.log, args.max_frames)
         except EvlandError as exc:  # the stream or the link failed: the run's summary line, then the error line
             if exc.onboard_summary is not None:
-                print(summary_line("ros2", exc.onboard_summary, args.dry_run, args.log), flush=True)
+                say(summary_line("ros2", exc.onboard_summary, args.dry_run, args.log), flush=True)
             raise
         finally:
             link.close()
             node.close()
     finally:
         rclpy.try_shutdown()
-    print(summary_line("ros2", summary, args.dry_run, args.log))
+    say(summary_line("ros2", summary, args.dry_run, args.log))
     return 0
