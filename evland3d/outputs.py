@@ -9,7 +9,8 @@
   (``clearable``: a result file that is a regular file, a result folder holding
   only PNG images); anything else under a result name (a folder ``decision.json/``,
   a file ``panels``, a ``panels/`` holding the user's files) is refused in one line
-  naming it, before anything is removed. Other files in the folder are left alone. Only a run folder is
+  naming it, before anything is removed; the removal is all or nothing (``RunFolder._remove_all``: an
+  immutable file leaves the earlier run whole). Other files in the folder are left alone. Only a run folder is
   cleared: one holding ``.evland3d.lock`` (``is_run_folder``, the one definition of "evland3d made this
   folder"); result-named files in a folder without it are the user's (``users_results``: a hand-written
   ``config.yaml``, a TUM recording given to ``--record``), refused in one line, nothing written. A recording's
@@ -40,6 +41,7 @@
 - An output at or inside a result name of another run folder (``--live-record cx/decision.json``,
   ``--log cx/frames.jsonl``) is refused (``in_a_run_folder``, through ``refuse_outputs_over_inputs``), and
   so is one at a file of a recording evland3d did not make (``in_a_recording``: ``--log other/depth.txt``).
+- ``say(*lines)``: every result line a command prints on stdout, each on one line (``inputs.one_line``).
 - ``standard_streams()`` (the command line's entry point): fd 0-2 closed or full is no fault of the run.
 
 Every ``OSError`` becomes one ``OutputError`` line naming the file and the cause
@@ -61,7 +63,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from evland3d.errors import OutputError
-from evland3d.inputs import SYMLINK_LOOP, symlink_loop
+from evland3d.inputs import SYMLINK_LOOP, counted, one_line, symlink_loop
 
 log = logging.getLogger(__name__)
 
@@ -138,6 +140,9 @@ SITL_NAMES = ("sitl.json", "trajectory.csv")
 #: evland3d run (``RunFolder`` creates it; nothing else in evland3d does), so the result-named files in it
 #: are an earlier run's, to be cleared; result-named files in a folder without it are the user's
 LOCK_NAME = ".evland3d.lock"
+#: the folder (in the run folder) an earlier run's files are moved into while they are cleared
+#: (``RunFolder._remove_all``); one left by a run killed then is removed by the next run
+CLEARING_PREFIX = ".evland3d-clearing."
 #: the result names that are folders, and what a run writes into them: PNG images only (panels, a
 #: recording's depth/ and rgb/), plus the temporary file of one being written
 FOLDER_NAMES = ("panels", "depth", "rgb")
@@ -197,7 +202,9 @@ def another_kind(folder: str | Path, names: Sequence[str], option: str) -> str |
     recording, which a run of this kind would neither clear nor replace (they would stay beside its own):
     another kind's result names (``RUN_KINDS``; ``decision.json`` in a ``--record`` folder, ``depth.txt`` in
     an ``--out`` folder), or a recording of another format (a ROS 2 bag's ``metadata.yaml``, ``*.db3``;
-    ``*.mcap`` / ``*.bag`` in a folder no evland3d run made: one a run made may hold its ``--live-record``;
+    ``*.mcap`` / ``*.bag`` in a folder no evland3d run made: one a run made may hold its ``--live-record``,
+    and so may the folder this run is making, whose ``--live-record`` the live view created first
+    (``this_runs_file``: ``process --out cy --live-record cy/view.mcap`` was refused for its own MCAP);
     point clouds, ``*.ply`` / ``*.pcd``: ``cloud_files``, a folder ``process`` reads as a recording, also
     the folder of a ``process FOLDER/000.ply`` source).
     A folder no evland3d run made holding one of ``names`` is the user's (``users_results``).
@@ -214,6 +221,7 @@ def another_kind(folder: str | Path, names: Sequence[str], option: str) -> str |
     bag = [n for n in entries if n == "metadata.yaml" or n.endswith(".db3")]
     if not is_run_folder(folder):
         bag += [n for n in entries if n.endswith((".mcap", ".bag")) and n not in bag]
+    bag = [n for n in bag if not this_runs_file(Path(folder) / n)]  # its own --live-record, made just before
     if bag:
         what = "a ROS 2 bag" if "metadata.yaml" in bag or any(n.endswith(".db3") for n in bag) else "a ROS bag"
         return f"{option} {folder}: holds {what} ({', '.join(bag[:3])}); give another {opt}"
@@ -500,6 +508,31 @@ def _is_regular(fd: int) -> bool:
     return stat.S_ISREG(os.fstat(fd).st_mode)
 
 
+#: (st_dev, st_ino) of every output file this process holds open and locked (``_open_locked``, until
+#: ``_close_locked``): this run's own, e.g. the ``--live-record`` the live view created in ``--out`` before
+#: the run folder was made (``this_runs_file``)
+_HELD: set[tuple[int, int]] = set()
+
+
+def this_runs_file(path: str | Path) -> bool:
+    """Whether ``path`` (not followed, when a link) is an output file this process holds open (``_HELD``)."""
+    try:
+        st = os.lstat(path)
+    except (OSError, ValueError):
+        return False
+    return (st.st_dev, st.st_ino) in _HELD
+
+
+def _close_locked(fd: int) -> None:
+    """Close a descriptor of ``_open_locked`` (which releases its lock), and forget it as this run's."""
+    try:
+        st = os.fstat(fd)
+        _HELD.discard((st.st_dev, st.st_ino))
+    except OSError:
+        pass
+    os.close(fd)
+
+
 def _open_locked(path: Path, flags: int, what: str) -> int:
     """Open ``path`` for writing (created, not truncated) and, if it is a regular file, ``flock`` it.
 
@@ -520,8 +553,10 @@ def _open_locked(path: Path, flags: int, what: str) -> int:
         os.set_blocking(fd, True)
         if _is_regular(fd):
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            st = os.fstat(fd)
+            _HELD.add((st.st_dev, st.st_ino))
     except OSError as exc:
-        os.close(fd)
+        _close_locked(fd)
         if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
             raise OutputError(f"{path}: another evland3d run is writing this file (give another path)") from None
         raise output_error(path, exc, what) from None
@@ -549,7 +584,7 @@ class FileLock:
 
     def close(self) -> None:
         if self._fd is not None:
-            os.close(self._fd)
+            _close_locked(self._fd)
             self._fd = None
 
 
@@ -621,10 +656,10 @@ class LineFile:
             self._can_seek = self._seekable(fd)  # a pipe or a terminal cannot be cut back: lines go as they are
             self._end = os.lseek(fd, 0, os.SEEK_END) if self._can_seek else 0
         except OSError as exc:
-            os.close(fd)
+            _close_locked(fd)
             raise output_error(self.path, exc, self._what) from None
         except BaseException:
-            os.close(fd)
+            _close_locked(fd)
             raise
         self._fd = fd
 
@@ -683,9 +718,9 @@ class LineFile:
             os.fsync(fd)
         except OSError as exc:
             if exc.errno not in (errno.EINVAL, errno.EROFS):  # a pipe or /dev/null cannot be synced
-                os.close(fd)
+                _close_locked(fd)
                 raise output_error(self.path, exc, self._what) from None
-        os.close(fd)
+        _close_locked(fd)
 
     def __enter__(self):
         return self
@@ -773,6 +808,15 @@ def standard_streams() -> None:
         sys.stderr = _StreamThatNeverFails(sys.stderr)
 
 
+def say(*lines: str, flush: bool = False) -> None:
+    """Print each of ``lines`` to stdout on one line: control characters in a path it names (a newline or an
+    ESC in a folder's name) shown escaped (``inputs.one_line``), as the error lines on stderr show them. The
+    one way a command's result lines are printed (``cli``, ``ros2``): ``--out $'a\nb'`` printed "results in a"
+    and "b/ (...)" on two lines, an ESC went to the terminal raw."""
+    for line in lines:
+        print(one_line(line), flush=flush)
+
+
 def finite_or_null(value):
     """``value`` with every non-finite float (NaN, +-inf) in it, at any depth, made None (JSON ``null``)."""
     if isinstance(value, float):
@@ -824,9 +868,12 @@ def _lock_the_folder(path: Path, option: str):
         pass
     except OSError as exc:
         raise output_error(path, exc, "cannot lock the output folder") from None
-    try:  # a writer holds its lock file too; a reader holds none
-        with open(path / LOCK_NAME, "rb") as lock:
-            fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    try:  # a writer holds its lock file too; a reader holds none (non-blocking: a FIFO there is never waited on)
+        lock = os.open(path / LOCK_NAME, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        finally:
+            os.close(lock)
     except OSError as exc:
         if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
             raise OutputError(
@@ -870,10 +917,10 @@ class RunFolder:
             self.close()
             raise
         try:
-            self._lock = open(self.path / LOCK_NAME, "a+b")
-        except OSError as exc:
+            self._lock = self._open_lock_file()
+        except BaseException:
             self.close()
-            raise output_error(self.path, exc, "cannot write the results") from None
+            raise
         try:
             fcntl.flock(self._lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as exc:
@@ -890,6 +937,35 @@ class RunFolder:
                 self.close()
                 raise
 
+    def _open_lock_file(self):
+        """The folder's ``LOCK_NAME``, created if missing, opened to be locked. One that is there and no regular
+        file (a FIFO, a folder, a dangling link) is refused in one line saying what it is (``inputs.file_problem``'s
+        words): opening a FIFO said "cannot write the results (UnsupportedOperation)"."""
+        import stat
+
+        from evland3d.inputs import file_problem
+
+        lock = self.path / LOCK_NAME
+        why = file_problem(lock)
+        if why is not None and why != "not found":
+            raise OutputError(
+                f"{lock}: {why}, not the lock file an evland3d run writes; remove it or give another {self._option}"
+            )
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_NONBLOCK | os.O_CLOEXEC, file_mode())
+        except OSError as exc:
+            raise output_error(self.path, exc, "cannot write the results") from None
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):  # replaced between the look and the open
+            os.close(fd)
+            from evland3d.inputs import kind_problem
+
+            raise OutputError(
+                f"{lock}: {kind_problem(mode)}, not the lock file an evland3d run writes; remove it or give another "
+                f"{self._option}"
+            )
+        return open(fd, "r+b", buffering=0)
+
     def _refuse_the_users_files(self) -> None:
         """``OutputError`` (one line naming the folder and a file) when the folder is no run folder
         (``is_run_folder``: no ``LOCK_NAME``) and holds something under a result name: the user's, never
@@ -901,7 +977,9 @@ class RunFolder:
     def _clear(self) -> None:
         """Remove what an earlier run of ours wrote, and only that (``clearable``); refuse anything else.
 
-        Everything is checked before anything is removed: a refused folder is left as it was.
+        Everything is checked before anything is removed: a refused folder is left as it was. The removal
+        is all or nothing too (``_remove_all``): a file that cannot be removed (an immutable one, a result
+        folder that is not writable) leaves the earlier run whole, not without its ``decision.json``.
         """
         found = []
         for name in self._names:
@@ -914,19 +992,68 @@ class RunFolder:
                 raise OutputError(f"{p}: {why}; move it or give another {self._option}")
             if os.path.lexists(p):
                 found.append(p)
-        for p in found:
-            try:
-                if p.is_dir():
-                    shutil.rmtree(p)
-                else:
-                    p.unlink()
-            except OSError as exc:
-                raise output_error(p, exc, "cannot remove the earlier run's file") from None
+        if found:
+            self._remove_all(found)
         for stale in self.path.glob(".*.tmp"):  # temporary files of a run that was killed
             try:
-                stale.unlink()
+                if stale.name.startswith(CLEARING_PREFIX) and stale.is_dir() and not stale.is_symlink():
+                    shutil.rmtree(stale)  # an earlier run's files, being cleared when that run was killed
+                else:
+                    stale.unlink()
             except OSError:
                 pass
+
+    def _remove_all(self, found: list[Path]) -> None:
+        """Remove ``found`` (files and result folders of PNG images) all, or none of them.
+
+        Each is first moved aside into a new folder in this one (a rename needs what a removal needs: the
+        folder's write permission, no immutable or append-only flag), a result folder's images one by one
+        and then the folder; only once all are moved is that folder deleted. A move that fails puts back
+        every one moved before it, and the error line says nothing was removed.
+        """
+        try:
+            aside = Path(tempfile.mkdtemp(prefix=CLEARING_PREFIX, suffix=".tmp", dir=self.path))
+        except OSError as exc:
+            raise output_error(self.path, exc, "cannot remove the earlier run's files") from None
+        moved: list[tuple[Path, Path]] = []  # (where it was, where it is), in the order moved
+
+        def move(src: Path, dst: Path) -> None:
+            try:
+                os.rename(src, dst)
+            except OSError as exc:
+                raise output_error(src, exc, "cannot remove the earlier run's file") from None
+            moved.append((src, dst))
+
+        try:
+            for p in found:
+                if p.is_dir() and not p.is_symlink():
+                    entries = aside / f"{p.name}.entries"
+                    entries.mkdir()
+                    for entry in sorted(os.listdir(p)):
+                        move(p / entry, entries / entry)
+                move(p, aside / p.name)
+        except BaseException as exc:
+            lost = []
+            for src, dst in reversed(moved):
+                try:
+                    os.rename(dst, src)
+                except OSError:
+                    lost.append(src)
+            if lost:
+                log.error("%s: could not put back %s; it is in %s", self.path, counted(len(lost), "file"), aside)
+            else:
+                shutil.rmtree(aside, ignore_errors=True)  # empty folders only
+            if isinstance(exc, OutputError):
+                if lost:
+                    raise OutputError(
+                        f"{exc}; {counted(len(lost), 'file')} of the earlier run could not be put back: in {aside}"
+                    ) from None
+                raise OutputError(f"{exc}; nothing of the earlier run was removed") from None
+            raise
+        try:
+            shutil.rmtree(aside)
+        except OSError as exc:  # each was removable where it was: not expected; the next run removes it
+            log.warning("%s: could not delete the earlier run's files moved there (%s)", aside, _why(exc))
 
     def __truediv__(self, name: str) -> Path:
         return self.path / name
@@ -1019,6 +1146,22 @@ def _at_a_result_name(path, folder, names: Sequence[str]) -> str | None:
     return None
 
 
+def a_folders_name(path: str | os.PathLike) -> str | None:
+    """Why ``path``, as the user wrote it, names a folder and so cannot be an output file: "is a folder's name
+    (it ends in /)" (``newdir/``, ``out/.``, ``..``); None otherwise. ``Path`` drops a trailing slash: the
+    live view made a file ``newdir`` and then failed ("Is a directory"), ``--log newdir2/`` wrote the log
+    into a file ``newdir2``. The one rule of every output file (``refuse_outputs_over_inputs``)."""
+    text = os.fspath(path)
+    if isinstance(text, bytes):
+        text = os.fsdecode(text)
+    if text.endswith(("/", os.sep)):
+        return "is a folder's name (it ends in /)"
+    last = os.path.basename(text)
+    if last in (".", ".."):
+        return f"is a folder's name (it ends in {last})"
+    return None
+
+
 def refuse_outputs_over_inputs(
     inputs: Sequence[str | os.PathLike | None],
     files: Sequence[tuple[str, str | os.PathLike | None]] = (),
@@ -1031,7 +1174,8 @@ def refuse_outputs_over_inputs(
     mesh, a signing key); one that is no file or folder is skipped (a built-in name, ``realsense``,
     ``/dev/null``). A
     folder among them is a recording: each file already in it is an input.
-    ``files``: (option, path) of output files (``--log``, ``--live-record``).
+    ``files``: (option, path) of output files (``--log``, ``--live-record``), as the user wrote them: one
+    that names a folder (``a_folders_name``: ``newdir/``) is refused first.
     ``folders``: (option, path, names[, whole]) of output folders and the names the run writes there
     (``RESULT_NAMES``, ``RECORDING_NAMES``, ...); ``whole`` (``--record``: a new recording fills the
     folder) also refuses a folder that holds an input anywhere in it.
@@ -1058,6 +1202,11 @@ def refuse_outputs_over_inputs(
 
     def refuse(option: str, path, why: str):
         raise OutputError(f"{option} {path}: {why}; give another path (an output never overwrites an input)")
+
+    for option, path in outs_files:  # before anything: a file's writer made a file of the folder's name
+        why = a_folders_name(path)
+        if why is not None:
+            raise OutputError(f"{option} {path}: {why}; give a file's path")
 
     # outputs against inputs
     for option, path in outs_files:
