@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +21,26 @@ CAMERA_212X120 = [
     "sim.camera.cx=106.0",
     "sim.camera.cy=60.0",
 ]
+
+
+ROOT = Path(__file__).resolve().parent.parent
+#: the TUM RGB-D recording the README runs on (10 frames over a floor with boxes)
+SAMPLE_TUM = ROOT / "sample_clouds" / "floor_boxes_tum"
+
+
+def sample_copy(tmp_path: Path) -> Path:
+    """A copy of ``SAMPLE_TUM`` at ``tmp_path / "rec"`` to alter, without the lock a reader leaves."""
+    rec = tmp_path / "rec"
+    shutil.copytree(SAMPLE_TUM, rec)
+    (rec / ".evland3d.lock").unlink(missing_ok=True)
+    return rec
+
+
+def one_error_line(capsys) -> str:
+    """The one ``evland3d: error:`` line a refused command wrote on stderr (asserted to be the only line)."""
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("evland3d: error: "), err
+    return err[0]
 
 
 def record(scene, out: Path, height_m=4.0, n=10, seed=0, fmt="tum", depth_hook=None, x=0.0, y=0.0):

@@ -16,6 +16,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+from scenario_helpers import sample_copy as _rec
 
 from evland3d.cli import main
 from evland3d.errors import SourceError
@@ -24,13 +25,6 @@ from evland3d.types import Frame
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLE = ROOT / "sample_clouds" / "floor_boxes_tum"
-
-
-def _rec(tmp_path: Path) -> Path:
-    rec = tmp_path / "rec"
-    shutil.copytree(SAMPLE, rec)
-    (rec / ".evland3d.lock").unlink(missing_ok=True)
-    return rec
 
 
 # ------------------------------------------------------------------------------ text that is not UTF-8

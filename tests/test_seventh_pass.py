@@ -14,18 +14,13 @@ import shutil
 from pathlib import Path
 
 import pytest
+from scenario_helpers import one_error_line as _one_error
 
 from evland3d.cli import main
 from evland3d.io.registry import open_source
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLE = ROOT / "sample_clouds" / "floor_boxes_tum"
-
-
-def _one_error(capsys) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("evland3d: error: "), err
-    return err[0]
 
 
 @pytest.mark.parametrize(

@@ -21,6 +21,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from scenario_helpers import one_error_line as _one_error
 
 from evland3d.cli import main
 from evland3d.outputs import (
@@ -35,12 +36,6 @@ from evland3d.outputs import (
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLE = ROOT / "sample_clouds" / "floor_boxes_tum"
-
-
-def _one_error(capsys) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("evland3d: error: "), err
-    return err[0]
 
 
 def test_a_live_recording_inside_out_is_this_runs_and_later_runs_take_the_folder(tmp_path, capsys):

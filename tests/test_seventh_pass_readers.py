@@ -12,25 +12,18 @@ from __future__ import annotations
 
 import json
 import logging
-import shutil
 import struct
 import zlib
 from pathlib import Path
 
 import pytest
+from scenario_helpers import sample_copy as _rec
 
 from evland3d.errors import FrameError, SourceError
 from evland3d.io import common, tum
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLE = ROOT / "sample_clouds" / "floor_boxes_tum"
-
-
-def _rec(tmp_path: Path) -> Path:
-    rec = tmp_path / "rec"
-    shutil.copytree(SAMPLE, rec)
-    (rec / ".evland3d.lock").unlink(missing_ok=True)
-    return rec
 
 
 def _png_header(width: int, height: int) -> bytes:

@@ -15,28 +15,16 @@ from __future__ import annotations
 import json
 import logging
 import os
-import shutil
 from pathlib import Path
 
 import pytest
+from scenario_helpers import one_error_line as _one_error
+from scenario_helpers import sample_copy as _rec
 
 from evland3d.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLE = ROOT / "sample_clouds" / "floor_boxes_tum"
-
-
-def _rec(tmp_path: Path) -> Path:
-    rec = tmp_path / "rec"
-    shutil.copytree(SAMPLE, rec)
-    (rec / ".evland3d.lock").unlink(missing_ok=True)
-    return rec
-
-
-def _one_error(capsys) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("evland3d: error: "), err
-    return err[0]
 
 
 # ------------------------------------------------------------------------------ a symbolic-link loop (h9 6)
