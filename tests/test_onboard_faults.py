@@ -136,12 +136,15 @@ def fly(
     linger_s=0.0,
     ends_after=None,
     link_autopilot=None,
+    link_timeout_s=1.5,
 ):
     """Replay ``flight`` through run_onboard against the simulated autopilot ``kind`` (ardupilot: airborne,
     armed, GUIDED; px4: airborne, armed, OFFBOARD); ``raises``: the exception run_onboard must end with;
     ``linger_s``: the autopilot runs on that long after the companion stopped; ``ends_after``: the source's
     frames (FaultyReader); ``link_autopilot``: the link's dialect (``execution.autopilot``), default
-    ``kind`` (another: the flight starts once the link is up, the companion's mode never reported).
+    ``kind`` (another: the flight starts once the link is up, the companion's mode never reported);
+    ``link_timeout_s``: the link's (MavlinkLink's default 1.5 s); a test of something else than the link gives
+    it room, so a HEARTBEAT the loaded test machine sends late (1.9 s was seen) is no link loss in it.
     Returns (records, server, link)."""
     vehicle = Vehicle(SimVehicleConfig(), [0.0, 0.0, 4.0])
     ap_kw = {"initial_mode": "OFFBOARD"} if kind == "px4" else {}
@@ -149,7 +152,11 @@ def fly(
     server.start(step_hz=50)
     dialect = link_autopilot or kind
     link = MavlinkLink(
-        f"udpout:127.0.0.1:{server.port}", v_xy_max_mps=LIMITS[0], v_z_max_mps=LIMITS[1], autopilot=dialect
+        f"udpout:127.0.0.1:{server.port}",
+        v_xy_max_mps=LIMITS[0],
+        v_z_max_mps=LIMITS[1],
+        autopilot=dialect,
+        link_timeout_s=link_timeout_s,
     )
     log = tmp_path / "onboard.jsonl"
 
@@ -565,7 +572,8 @@ def test_the_pilot_giving_the_vehicle_back_after_a_hand_back_gets_the_owed_abort
         return {30: [send(take)], 60: [send(_gcs_give_back(kind))]}
 
     try:
-        recs, server, _ = fly(tmp_path, flight, hooks=hooks, pace_hz=20.0, kind=kind)
+        # not a test of the link: a HEARTBEAT late under load ("link lost ... for 0.4 s" in ABORT) held the climb
+        recs, server, _ = fly(tmp_path, flight, hooks=hooks, pace_hz=20.0, kind=kind, link_timeout_s=5.0)
     finally:
         gcs.close()
     st = steps(recs)
