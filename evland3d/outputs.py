@@ -56,6 +56,7 @@ import json
 import logging
 import math
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -996,12 +997,27 @@ class RunFolder:
             self._remove_all(found)
         for stale in self.path.glob(".*.tmp"):  # temporary files of a run that was killed
             try:
-                if stale.name.startswith(CLEARING_PREFIX) and stale.is_dir() and not stale.is_symlink():
+                if not self._a_killed_runs_temporary(stale):
+                    continue  # the user's (".notes.tmp", a run folder so named): never removed
+                if stale.name.startswith(CLEARING_PREFIX):
                     shutil.rmtree(stale)  # an earlier run's files, being cleared when that run was killed
                 else:
                     stale.unlink()
             except OSError:
                 pass
+
+    def _a_killed_runs_temporary(self, p: Path) -> bool:
+        """``p`` is what only an evland3d run leaves in this folder when killed: ``write_atomic``'s temporary
+        file of one of this folder's names (``.decision.json.ab12cd34.tmp``: ``tempfile.mkstemp``'s 8
+        characters), a regular file, or ``_remove_all``'s clearing folder (``mkdtemp``'s name) that is no run
+        folder itself. Any other hidden ``.tmp`` is the user's: ``.notes.tmp``, a ``--live-record .view.tmp``."""
+        if p.is_symlink():
+            return False
+        rand = r"\.[a-z0-9_]{8}\.tmp"
+        if re.fullmatch(re.escape(CLEARING_PREFIX[:-1]) + rand, p.name):
+            return p.is_dir() and not os.path.lexists(p / LOCK_NAME)
+        names = "|".join(re.escape(n) for n in self._names)
+        return bool(re.fullmatch(rf"\.(?:{names}){rand}", p.name)) and p.is_file()
 
     def _remove_all(self, found: list[Path]) -> None:
         """Remove ``found`` (files and result folders of PNG images) all, or none of them.

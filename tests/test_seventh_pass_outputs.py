@@ -148,7 +148,7 @@ def test_a_file_that_cannot_be_removed_leaves_the_earlier_run_whole(tmp_path, mo
 
 def test_the_earlier_run_is_cleared_whole_when_every_file_can_be_removed(tmp_path):
     out, _ = _earlier_run(tmp_path)
-    stale = out / f"{CLEARING_PREFIX}killed.tmp"  # left by a run killed while it cleared
+    stale = out / f"{CLEARING_PREFIX}kil_ed12.tmp"  # left by a run killed while it cleared (mkdtemp: 8 characters)
     (stale / "panels.entries").mkdir(parents=True)
     (stale / "panels.entries" / "c.png").write_bytes(b"png c")
     (out / "notes.txt").write_text("the user's\n")

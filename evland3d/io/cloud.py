@@ -209,6 +209,10 @@ MAX_PCD_DECOMPRESSED_BYTES = 1 << 31
 #: copies). A sparse 4 KB PLY whose header said 170,000,000 vertices (truncated up to the size its header
 #: lays out) cost 31 s and 4.15 GB before Open3D's std::bad_alloc
 MAX_CLOUD_POINTS = 50_000_000
+#: most bytes a cloud file's data may take (after its header): 50,000,000 points of x, y, z, colour and normal
+#: (28 bytes) fit in 1.4 GB; a sparse 20 KB PLY of 3,000,000 points of 1,000 floats each (12 GB laid out) passed
+#: the point bound and was read for 76 s until stopped
+MAX_CLOUD_BYTES = 1 << 31
 _PLY_TYPE_BYTES = {
     "char": 1,
     "int8": 1,
@@ -412,7 +416,9 @@ def _check_ply_header(
             f"but the file holds {body:,} after the header (truncated or corrupt)"
         )
     if max_points is not None:
-        _refuse_too_many_points(path, sum(n for e, n, *_ in elements if e == "vertex"), "PLY header", max_points)
+        _refuse_too_many_points(
+            path, sum(n for e, n, *_ in elements if e == "vertex"), "PLY header", max_points, body_bytes=body
+        )
     if fmt == "ascii":  # one row a line, as every writer puts it: rows past the counts would be dropped unseen
         rows, lines = sum(e[1] for e in elements), _count_rows(path, nl + 1)
         if lines > rows:
@@ -594,7 +600,7 @@ def _check_pcd_header(path: Path, head: bytes, size: int) -> _PcdLayout:
     if data == "ascii":
         need = max(points * 2 * values - 1, 0)
         if need <= body:
-            _refuse_too_many_points(path, points, "PCD header")
+            _refuse_too_many_points(path, points, "PCD header", body_bytes=body)
             rows = _count_rows(path, pos)
             if rows < points:  # Open3D fills the missing points with (0, 0, 0): a false patch of ground
                 raise FrameError(
@@ -633,12 +639,20 @@ def _check_pcd_header(path: Path, head: bytes, size: int) -> _PcdLayout:
             f"{path}: PCD header claims {counted(points, 'point')} of {row} bytes, which take {exact:,} bytes "
             f"({data}), but the file holds {body:,} after the header (not what the header says)"
         )
-    _refuse_too_many_points(path, points, "PCD header")
+    _refuse_too_many_points(path, points, "PCD header", body_bytes=body)
     return layout._replace(points=points)
 
 
-def _refuse_too_many_points(path: Path, points: int, what: str, max_points: int | None = None) -> None:
-    """FrameError when a cloud's header (``what``) claims more than ``max_points`` (``MAX_CLOUD_POINTS``) points."""
+def _refuse_too_many_points(
+    path: Path, points: int, what: str, max_points: int | None = None, body_bytes: int = 0
+) -> None:
+    """FrameError when a cloud's header (``what``) claims more than ``max_points`` (``MAX_CLOUD_POINTS``) points,
+    or its data (``body_bytes``, the file after the header) takes more than ``MAX_CLOUD_BYTES``."""
+    if body_bytes > MAX_CLOUD_BYTES:
+        raise FrameError(
+            f"{path}: {what} lays out {body_bytes:,} bytes of data, more than {MAX_CLOUD_BYTES:,} (2 GiB): no depth "
+            "camera's frame or LiDAR scan takes as many (a point of many properties, or a sparse file?)"
+        )
     bound = MAX_CLOUD_POINTS if max_points is None else max_points
     if points > bound:
         raise FrameError(

@@ -9,6 +9,7 @@ import itertools
 import json
 import logging
 import os
+import re
 import sys
 import tempfile
 import threading
@@ -361,13 +362,21 @@ def _too_large(max_rows: int, what: str) -> str:
     return f"more than a file of {max_rows:,} {what} (at most that many are read)"
 
 
+#: a line _data_lines skips: blank, or its first non-blank character '#' (re.M: ^ and $ at every "\n")
+_NOT_DATA_LINE = re.compile(r"^[^\S\n]*(?:#|$)", re.M)
+
+
 def _refuse_too_many_lines(path: Path, text: str, max_rows: int, what: str) -> None:
     """SourceError when the text of a timed list holds more than ``max_rows`` data lines, counted before they are
     parsed: the one bound of every timed list (a pose file's ``MAX_POSES``, ``MAX_LISTED_IMAGES``,
     ``MAX_ACCEL_SAMPLES``), ``what`` its rows are. The memory said is ~0.3 KB a line (a pose's, the most of them).
     """
-    # at least this many data lines: every line less one per comment ('#') and per blank line
-    rows_at_least = text.count("\n") + (not text.endswith("\n")) - text.count("#") - text.count("\n\n")
+    # the data lines as _data_lines reads them (line ends \n, \r\n or \r), less comment and blank lines:
+    # counting only "\n" and one line less per '#' let a CR-only file or one long line of '#'s through
+    if "\r" in text:
+        text = text.replace("\r\n", "\n").replace("\r", "\n")
+    lines = text.count("\n") + (not text.endswith("\n"))
+    rows_at_least = lines - sum(1 for _ in _NOT_DATA_LINE.finditer(text)) + text.endswith("\n")
     if rows_at_least > max_rows:
         raise SourceError(
             f"{path}: about {inputs.counted(rows_at_least, 'line')}, more than {max_rows:,} {what}: no "

@@ -1,0 +1,97 @@
+"""Findings of the eighth hostile pass (h11) over the seventh pass's code.
+
+- a run clears only what a killed evland3d run leaves in its folder (``write_atomic``'s temporary files of the
+  folder's names, ``_remove_all``'s clearing folder that is no run folder); the user's hidden ``.tmp`` files, a
+  ``--live-record .view.tmp`` and a run folder named like a clearing folder stay (they were removed silently);
+- the line bound of the timed lists counts lines as their reader does (a CR-only file, one long line of '#'s
+  passed it).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from scenario_helpers import SAMPLE_TUM
+
+from evland3d.cli import main
+from evland3d.errors import SourceError
+from evland3d.io import common
+
+
+def _process(out: Path, *extra: str) -> int:
+    return main(["process", str(SAMPLE_TUM), "--out", str(out), "--no-progress", "--max-frames", "2", *extra])
+
+
+def test_a_rerun_removes_a_killed_runs_temporaries_and_nothing_of_the_users(tmp_path):
+    out = tmp_path / "o"
+    assert _process(out) == 0
+    (out / ".notes.tmp").write_text("mine\n")
+    (out / ".evland3d-clearing.user.tmp").mkdir()
+    (out / ".evland3d-clearing.user.tmp" / "x").write_text("precious\n")
+    (out / ".decision.json.ab12cd34.tmp").write_text("{")  # a killed run's write_atomic
+    killed = out / ".evland3d-clearing.ab12cd34.tmp"  # a killed run's clearing folder
+    killed.mkdir()
+    (killed / "frames.jsonl").write_text("{}\n")
+    assert _process(out) == 0
+    assert (out / ".notes.tmp").read_text() == "mine\n"
+    assert (out / ".evland3d-clearing.user.tmp" / "x").read_text() == "precious\n"
+    assert not (out / ".decision.json.ab12cd34.tmp").exists() and not killed.exists()
+
+
+def test_a_run_folder_named_like_a_clearing_folder_is_never_cleared_away(tmp_path):
+    out = tmp_path / "o"
+    inner = out / ".evland3d-clearing.res12345.tmp"
+    assert _process(out) == 0 and _process(inner) == 0
+    assert _process(out) == 0
+    assert (inner / "decision.json").is_file()
+
+
+def test_a_live_recording_named_like_a_temporary_file_is_kept(tmp_path):
+    out = tmp_path / "cz"
+    assert _process(out, "--live-record", str(out / ".view.tmp")) == 0
+    assert (out / ".view.tmp").stat().st_size > 0
+    assert _process(out) == 0
+    assert (out / ".view.tmp").stat().st_size > 0
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "%d.0 rgb/1.jpg\r" * 12,  # CR-only line ends, as _data_lines reads them
+        "#" * 100 + "\n" + "%d.0 rgb/1.jpg\n" * 12,  # one long comment line took one line off per '#'
+        "%d.0 rgb/1.jpg\r\n" * 12,
+    ],
+)
+def test_a_timed_list_is_bounded_however_its_lines_end(text):
+    with pytest.raises(SourceError, match="about 12 lines, more than 10 images"):
+        common._refuse_too_many_lines(Path("rgb.txt"), text.replace("%d", "1"), 10, "images")
+
+
+@pytest.mark.parametrize("text", ["a\n# c\n\n  \t\nb\n" * 5, "a\rb\r" * 5, "a\n" * 10])
+def test_comments_and_blank_lines_are_not_counted_against_the_bound(text):
+    common._refuse_too_many_lines(Path("rgb.txt"), text, 10, "images")
+
+
+def test_a_cloud_whose_data_takes_more_than_the_byte_bound_is_refused_from_its_header(tmp_path, monkeypatch):
+    """3,000,000 points of x, y, z and 997 floats more (12 GB laid out in a 20 KB sparse file): the point bound
+    let it through and it was read for 76 s. Open3D must not see it."""
+    import open3d as o3d
+
+    from evland3d.errors import FrameError
+    from evland3d.io.cloud import read_cloud_points
+
+    extra = "".join(f"property float p{k}\n" for k in range(997))
+    head = "ply\nformat binary_little_endian 1.0\nelement vertex 3000000\nproperty float x\nproperty float y\n"
+    head += f"property float z\n{extra}end_header\n"
+    path = tmp_path / "wide.ply"
+    with open(path, "wb") as f:
+        f.write(head.encode())
+        f.truncate(len(head) + 3_000_000 * 1000 * 4)
+
+    def never(*a, **k):
+        raise AssertionError("Open3D was handed a cloud past the byte bound")
+
+    monkeypatch.setattr(o3d.io, "read_point_cloud", never)
+    with pytest.raises(FrameError, match=r"lays out 12,000,000,000 bytes of data, more than 2,147,483,648"):
+        read_cloud_points(path)
