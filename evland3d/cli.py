@@ -15,7 +15,7 @@ from pathlib import Path
 
 from evland3d.cli_parser import build_parser
 from evland3d.errors import ConfigError, EvlandError
-from evland3d.inputs import counted, one_line
+from evland3d.inputs import counted, one_line, port_number
 from evland3d.outputs import EVALUATION_NAMES, RECORDING_NAMES, RESULT_NAMES, SITL_NAMES, say
 from evland3d.signals import EXIT_INTERRUPTED, INTERRUPTED_LINE
 
@@ -426,7 +426,7 @@ def _cmd_sitl(args) -> int:
     if args.gcs_out is not None:
         host, _, port = args.gcs_out.rpartition(":")
         try:
-            gcs_out = (host, _port(int(port), "--gcs-out"))
+            gcs_out = (host, _port(port_number(port), "--gcs-out"))
         except ValueError:
             raise EvlandError(f"--gcs-out expects HOST:PORT, got '{args.gcs_out}'") from None
         if not host:

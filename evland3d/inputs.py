@@ -199,6 +199,16 @@ def one_line(text: str) -> str:
     return "".join(c if c.isprintable() or c == " " else c.encode("unicode_escape").decode("ascii") for c in text)
 
 
+def port_number(text: str) -> int:
+    """The port of a ``HOST:PORT`` (``--live``, ``--mavlink``, ``sitl://``, ``--gcs-out``) written in ASCII digits,
+    the one rule of every port; ValueError otherwise (the caller says its own line and range). ``int()`` also
+    took other scripts' digits: ``--live '٨٠٨٠'`` served on port 8080, ``sitl://127.0.0.1:٥٧٦٠`` dialled 5760."""
+    digits = text.strip()
+    if not (digits.isascii() and digits.isdigit() and len(digits) <= 5):
+        raise ValueError(f"not a port number: {text!r}")
+    return int(digits)
+
+
 def counted(n: int, noun: str, plural: str | None = None) -> str:
     """``1 frame``, ``3 frames``, ``0 setpoints``: a count and its noun for a line a user reads.
 

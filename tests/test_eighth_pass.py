@@ -95,3 +95,35 @@ def test_a_cloud_whose_data_takes_more_than_the_byte_bound_is_refused_from_its_h
     monkeypatch.setattr(o3d.io, "read_point_cloud", never)
     with pytest.raises(FrameError, match=r"lays out 12,000,000,000 bytes of data, more than 2,147,483,648"):
         read_cloud_points(path)
+
+
+@pytest.mark.parametrize("port", ["٨٠٨٠", "５７６０", "1_0", "+80", "123456", ""])
+def test_a_port_is_ascii_digits_in_every_host_port(port):
+    """``int()`` read '٨٠٨٠' as 8080: ``--live`` served there, ``sitl://`` and ``--mavlink`` dialled it."""
+    from evland3d.errors import ConfigError
+    from evland3d.execution.mavlink_link.connection import LinkError, _split_host_port
+    from evland3d.inputs import port_number
+    from evland3d.io.sitl import SitlReader
+    from evland3d.live.publisher import parse_listen
+
+    with pytest.raises(ValueError):
+        port_number(port)
+    with pytest.raises(ConfigError):
+        parse_listen(f"127.0.0.1:{port}")
+    with pytest.raises(LinkError):
+        _split_host_port(f"127.0.0.1:{port}", f"udpout:127.0.0.1:{port}")
+    with pytest.raises(SourceError):
+        SitlReader(f"sitl://127.0.0.1:{port}")
+
+
+def test_plain_ports_are_read():
+    from evland3d.inputs import port_number
+    from evland3d.live.publisher import parse_listen
+
+    assert [port_number(p) for p in ("0", "5760", "65535", " 80 ")] == [0, 5760, 65535, 80]
+    assert parse_listen("8080") == ("127.0.0.1", 8080) and parse_listen("[::1]:9") == ("::1", 9)
+
+
+def test_sitl_gcs_out_in_another_scripts_digits_is_one_line_exit_2(capsys):
+    assert main(["sitl", "--gcs-out", "127.0.0.1:١٤٥٥٠"]) == 2
+    assert "--gcs-out expects HOST:PORT" in capsys.readouterr().err

@@ -46,7 +46,7 @@ import numpy as np
 
 from evland3d.errors import FrameError, SourceError
 from evland3d.geometry.camera import intrinsics_problem
-from evland3d.inputs import loads_json
+from evland3d.inputs import loads_json, port_number
 from evland3d.io.base import RateThinning, Reader, Thinned
 from evland3d.types import CameraIntrinsics, Frame
 
@@ -77,7 +77,7 @@ def parse_sitl_url(url: str) -> tuple[str, int]:
     if rest is None or not sep or not host:
         raise SourceError(f"{url}: expected sitl://HOST:PORT (e.g. sitl://127.0.0.1:5599)")
     try:
-        port_n = int(port)
+        port_n = port_number(port)
     except ValueError:
         port_n = -1
     if not 1 <= port_n <= 65535:

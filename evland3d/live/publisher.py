@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from evland3d.errors import ConfigError, OutputError
+from evland3d.inputs import port_number
 from evland3d.live.messages import ChannelEncoders, open_channels
 from evland3d.outputs import FileLock, Overwritable, make_folder, refuse_dangling_link
 
@@ -67,7 +68,7 @@ def parse_listen(text: str) -> tuple[str, int]:
     host, _, port = text.rpartition(":")
     host = host.strip("[]") if host else "127.0.0.1"
     try:
-        value = int(port)
+        value = port_number(port)
     except ValueError:
         value = -1
     if not 0 <= value <= 65535 or not host:

@@ -13,7 +13,7 @@ import sys
 from pymavlink import mavutil
 
 from evland3d.errors import EvlandError
-from evland3d.inputs import one_line
+from evland3d.inputs import one_line, port_number
 
 _BIND_SCHEMES = ("udpin:", "udp:", "tcpin:")  # the link listens
 _OUT_SCHEMES = ("udpout:", "tcp:")  # the link connects to an address
@@ -75,7 +75,7 @@ def _split_host_port(rest: str, url: str) -> tuple[str, int]:
     if not sep:
         raise LinkError(f"MAVLink url {url!r}: expected HOST:PORT after the scheme")
     try:
-        port_n = int(port)
+        port_n = port_number(port)
     except ValueError:
         port_n = -1
     if not 0 <= port_n <= 65535:
