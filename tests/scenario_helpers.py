@@ -43,6 +43,20 @@ def one_error_line(capsys) -> str:
     return err[0]
 
 
+def step_each(pipeline, frames) -> list[str]:
+    """Each frame through ``pipeline.step``: "ok", or the message of the FrameError that refused it."""
+    from evland3d.errors import FrameError
+
+    out = []
+    for f in frames:
+        try:
+            pipeline.step(f)
+            out.append("ok")
+        except FrameError as exc:
+            out.append(str(exc))
+    return out
+
+
 def record(scene, out: Path, height_m=4.0, n=10, seed=0, fmt="tum", depth_hook=None, x=0.0, y=0.0):
     """A hovering downward camera (slow drift, attitude jitter not in the pose) over ``scene``."""
     cam = DepthCamera(D435_640, NoiseModel())

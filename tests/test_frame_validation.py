@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scenario_helpers import step_each as _run
 
 from evland3d.config import Config
 from evland3d.errors import FrameError
@@ -168,18 +169,6 @@ def _at(i, dx=0.0, t=None):
     f.T_world_cam = f.T_world_cam.copy()
     f.T_world_cam[0, 3] += dx
     return f
-
-
-def _run(p, frames):
-    """Each frame through ``p``: "ok" or the FrameError's message."""
-    out = []
-    for f in frames:
-        try:
-            p.step(f)
-            out.append("ok")
-        except FrameError as exc:
-            out.append(str(exc))
-    return out
 
 
 @pytest.mark.parametrize("n_off", [1, 3, 9])

@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 from scenario_helpers import one_error_line as _one_error
 from scenario_helpers import sample_copy as _rec
+from scenario_helpers import step_each as _run
 
 from evland3d.cli import main
 
@@ -232,19 +233,6 @@ def _turned_frame(i: int, deg: float = 0.0, axis: str = "z"):
         points=np.column_stack((x.ravel(), y.ravel(), z.ravel())),
         T_world_cam=T,
     )
-
-
-def _run(p, frames):
-    from evland3d.errors import FrameError
-
-    out = []
-    for f in frames:
-        try:
-            p.step(f)
-            out.append("ok")
-        except FrameError as exc:
-            out.append(str(exc))
-    return out
 
 
 @pytest.mark.parametrize(("axis", "deg"), [("z", 90.0), ("x", 25.0)])
