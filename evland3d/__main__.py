@@ -18,6 +18,9 @@ _before = {
     if _signal.getsignal(s) is not _signal.SIG_IGN
 }
 
+# logging while the stop signals are only held: a KeyboardInterrupt inside its lastResort handler's construction
+# (listed for shutdown, no lock yet) made logging's atexit callback print a traceback after "interrupted"
+import logging  # noqa: E402, F401
 import signal  # noqa: E402 - after the stop signals are held
 from typing import NoReturn  # noqa: E402
 

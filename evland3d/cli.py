@@ -734,8 +734,13 @@ def run(argv: list[str] | None) -> int:
 
 
 def _setup_logging(verbose: int) -> None:
+    from evland3d.signals import deferred
+
     level = logging.WARNING - 10 * min(verbose, 2)
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    # a stop signal inside a handler's construction (after logging listed it, before its lock) left a handler
+    # without a lock, and logging.shutdown's atexit callback printed a traceback after "interrupted"
+    with deferred():
+        logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     for handler in logging.getLogger().handlers:  # every log line one line, like the error lines
         if type(handler.formatter) is logging.Formatter:
             handler.setFormatter(OneLineFormatter(handler.formatter._fmt))

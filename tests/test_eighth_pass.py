@@ -127,3 +127,28 @@ def test_plain_ports_are_read():
 def test_sitl_gcs_out_in_another_scripts_digits_is_one_line_exit_2(capsys):
     assert main(["sitl", "--gcs-out", "127.0.0.1:١٤٥٥٠"]) == 2
     assert "--gcs-out expects HOST:PORT" in capsys.readouterr().err
+
+
+def test_a_stop_signal_inside_the_log_handlers_construction_leaves_it_whole(monkeypatch, capsys):
+    """SIGHUP at 0.05 s of a start-up (a fresh clone's CI): it arrived inside the log handler's construction, after
+    logging listed the handler for its shutdown and before its lock, and logging's atexit callback printed
+    "AttributeError: 'StreamHandler' object has no attribute 'lock'" after "evland3d: interrupted"."""
+    import logging
+    import os
+    import signal
+
+    real = logging.Handler.createLock
+    sent: list[int] = []
+
+    def signalled_first(self):
+        if not sent:
+            sent.append(1)
+            os.kill(os.getpid(), signal.SIGHUP)  # the handler runs at the next bytecode: here, without the fix
+        real(self)
+
+    monkeypatch.setattr(logging.Handler, "createLock", signalled_first)
+    monkeypatch.setattr(logging.root, "handlers", [])  # so basicConfig makes its handler (pytest's are there)
+    assert main(["process", str(SAMPLE_TUM)]) == 130
+    assert sent and capsys.readouterr().err == "evland3d: interrupted\n"
+    listed = [ref() for ref in logging._handlerList]
+    assert all(hasattr(h, "lock") for h in listed if h is not None)
