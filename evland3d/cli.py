@@ -369,7 +369,7 @@ def _parse_start(text: str | None, default_z: float):
 
     if text is None:
         return np.array([0.0, 0.0, default_z])
-    from evland3d.cli_parser import plain_number
+    from evland3d.inputs import plain_number
 
     values = [plain_number(v) for v in text.split(",")]
     xyz = np.array([] if None in values else values, dtype=float)

@@ -4,9 +4,9 @@ and their options (docs/design.md "Contract: command line"). :mod:`evland3d.cli`
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 
+from evland3d.inputs import plain_int, plain_number
 from evland3d.outputs import RECORD_FORMATS
 
 #: the namespace attribute where ``_Once`` keeps the options given in this parse (removed after it)
@@ -56,23 +56,6 @@ class _Parser(argparse.ArgumentParser):
         sys.exit(2)
 
 
-#: a number as a user types one: ASCII digits (grouped by "_" as Python and a config file's YAML read them:
-#: "1_000" is 1000), an optional sign, point and exponent. Python's float() and int() also take other
-#: scripts' digits ("١" is 1, "１" full-width), which a --set value or a config file does not
-_DIGITS = r"[0-9](?:_?[0-9])*"
-_PLAIN_INT = re.compile(rf"\s*[+-]?{_DIGITS}\s*")
-_PLAIN_NUMBER = re.compile(rf"\s*[+-]?(?:{_DIGITS}(?:\.(?:{_DIGITS})?)?|\.{_DIGITS})(?:[eE][+-]?{_DIGITS})?\s*")
-_NOT_FINITE = re.compile(r"\s*[+-]?(?:inf|infinity|nan)\s*", re.IGNORECASE)
-
-
-def plain_number(text: str) -> float | None:
-    """``text`` as a float when it is written as a plain decimal number (``4e-2``, ``-1.5``, ``.5``) or
-    as inf / nan (which the caller's range check then names), else None."""
-    if _PLAIN_NUMBER.fullmatch(text) or _NOT_FINITE.fullmatch(text):
-        return float(text)
-    return None
-
-
 def _decimal(text: str) -> float:
     """The parser of every option that takes a real number (its range is the command's check)."""
     value = plain_number(text)
@@ -95,7 +78,7 @@ def _whole_number(low: int, high: int | None = None):
         else:
             top = high
         try:
-            value = int(text) if _PLAIN_INT.fullmatch(text) else None
+            value = plain_int(text)
         except ValueError:  # int()'s 4300-digit limit
             value = None
         if value is None or not low <= value <= top:

@@ -26,6 +26,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import re
 import stat
 from pathlib import Path
 from typing import Any
@@ -199,10 +200,33 @@ def one_line(text: str) -> str:
     return "".join(c if c.isprintable() or c == " " else c.encode("unicode_escape").decode("ascii") for c in text)
 
 
+#: a number as a user types one: ASCII digits (grouped by "_" as Python and a config file's YAML read them:
+#: "1_000" is 1000), an optional sign, point and exponent. Python's float() and int() also take other
+#: scripts' digits ("١" is 1, "１" full-width), which a --set value or a config file does not
+_DIGITS = r"[0-9](?:_?[0-9])*"
+_PLAIN_INT = re.compile(rf"\s*[+-]?{_DIGITS}\s*")
+_PLAIN_NUMBER = re.compile(rf"\s*[+-]?(?:{_DIGITS}(?:\.(?:{_DIGITS})?)?|\.{_DIGITS})(?:[eE][+-]?{_DIGITS})?\s*")
+_NOT_FINITE = re.compile(r"\s*[+-]?(?:inf|infinity|nan)\s*", re.IGNORECASE)
+
+
+def plain_number(text: str) -> float | None:
+    """``text`` as a float when it is written as a plain decimal number (``4e-2``, ``-1.5``, ``.5``) or
+    as inf / nan (which the caller's range check then names), else None."""
+    if _PLAIN_NUMBER.fullmatch(text) or _NOT_FINITE.fullmatch(text):
+        return float(text)
+    return None
+
+
+def plain_int(text: str) -> int | None:
+    """``text`` as an int when written in ASCII digits (an optional sign, "_" grouping), else None."""
+    return int(text) if _PLAIN_INT.fullmatch(text) else None
+
+
 def port_number(text: str) -> int:
-    """The port of a ``HOST:PORT`` (``--live``, ``--mavlink``, ``sitl://``, ``--gcs-out``) written in ASCII digits,
-    the one rule of every port; ValueError otherwise (the caller says its own line and range). ``int()`` also
-    took other scripts' digits: ``--live '٨٠٨٠'`` served on port 8080, ``sitl://127.0.0.1:٥٧٦٠`` dialled 5760."""
+    """The port of a ``HOST:PORT`` (``--live``, ``--mavlink``, ``sitl://``, ``--gcs-out``) written in ASCII digits
+    (stricter than ``plain_int``: no sign, no "_"), the one rule of every port; ValueError otherwise (the caller
+    says its own line and range). ``int()`` also took other scripts' digits: ``--live '٨٠٨٠'`` served on
+    port 8080, ``sitl://127.0.0.1:٥٧٦٠`` dialled 5760."""
     digits = text.strip()
     if not (digits.isascii() and digits.isdigit() and len(digits) <= 5):
         raise ValueError(f"not a port number: {text!r}")
