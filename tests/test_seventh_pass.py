@@ -14,13 +14,11 @@ import shutil
 from pathlib import Path
 
 import pytest
+from scenario_helpers import SAMPLE_TUM as SAMPLE
 from scenario_helpers import one_error_line as _one_error
 
 from evland3d.cli import main
 from evland3d.io.registry import open_source
-
-ROOT = Path(__file__).resolve().parent.parent
-SAMPLE = ROOT / "sample_clouds" / "floor_boxes_tum"
 
 
 @pytest.mark.parametrize(

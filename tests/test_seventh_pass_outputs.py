@@ -21,6 +21,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from scenario_helpers import SAMPLE_TUM as SAMPLE
 from scenario_helpers import one_error_line as _one_error
 
 from evland3d.cli import main
@@ -33,9 +34,6 @@ from evland3d.outputs import (
     another_kind,
     this_runs_file,
 )
-
-ROOT = Path(__file__).resolve().parent.parent
-SAMPLE = ROOT / "sample_clouds" / "floor_boxes_tum"
 
 
 def test_a_live_recording_inside_out_is_this_runs_and_later_runs_take_the_folder(tmp_path, capsys):

@@ -22,9 +22,6 @@ from scenario_helpers import sample_copy as _rec
 from evland3d.errors import FrameError, SourceError
 from evland3d.io import common, tum
 
-ROOT = Path(__file__).resolve().parent.parent
-SAMPLE = ROOT / "sample_clouds" / "floor_boxes_tum"
-
 
 def _png_header(width: int, height: int) -> bytes:
     """A PNG of an RGB ``width`` x ``height`` header and one small IDAT: what a decoder allocates for, no image."""
