@@ -1,20 +1,23 @@
 """The process's entry point: ``python -m evland3d`` and the ``evland3d`` console script (``main``).
 
 The stop signals are held from the first line and handled next (``evland3d.signals`` needs the standard
-library only), before the command line, numpy, Open3D and the rest are imported: a SIGINT, SIGTERM or
-SIGHUP at any moment from here to the process's end is exit 130 with one line, never a traceback or the
-signal's own 143 / 129. Before this line only the interpreter's own start-up runs (RELIABILITY.md).
+library only), before the command line, numpy, Open3D and the rest are imported: a SIGINT, SIGTERM,
+SIGHUP (or another of ``evland3d.signals.STOP_SIGNALS``) at any moment from here to the process's end
+is exit 130 with one line, never a traceback or the signal's own 143 / 129. Before this line only the
+interpreter's own start-up runs (RELIABILITY.md).
 """
 
 # the interpreter's own signal module, loaded at its start (``signal`` itself takes ~1 ms to import)
 import _signal
 
+#: the signals held from here: SIGINT and ``evland3d.signals.STOP_SIGNALS`` (a test pins the two lists as one)
+HELD_SIGNALS = (_signal.SIGINT, _signal.SIGTERM, _signal.SIGHUP, _signal.SIGQUIT, _signal.SIGUSR1, _signal.SIGUSR2)
 #: a stop signal in the moments before ``evland3d.signals`` is imported is held (noted), then sent again
 #: within its handlers; an ignored one (nohup) stays ignored
 _held: list[int] = []
 _before = {
     s: _signal.signal(s, lambda signum, frame: _held.append(signum))
-    for s in (_signal.SIGINT, _signal.SIGTERM, _signal.SIGHUP)
+    for s in HELD_SIGNALS
     if _signal.getsignal(s) is not _signal.SIG_IGN
 }
 
@@ -52,7 +55,7 @@ def main() -> NoReturn:
 
     try:
         # SIGINT as it was: sigterm_as_interrupt takes it only where it is Python's own (a KeyboardInterrupt
-        # until then, caught below). SIGTERM and SIGHUP keep the holding handler until sigterm_as_interrupt
+        # until then, caught below). The other stop signals keep the holding handler until sigterm_as_interrupt
         # installs its own over it: put back to their default action here, one arriving before that ended
         # the process with 143 and no line (seen at 4 ms under load)
         if _signal.SIGINT in _before:

@@ -1,8 +1,11 @@
-"""SIGTERM and SIGHUP handled like Ctrl-C: the one definition every command and the companion loop use.
+"""SIGTERM, SIGHUP and the other stop signals handled like Ctrl-C: the one definition every command and the
+companion loop use.
 
 systemd, a container stop or ``kill`` send SIGTERM; a closed terminal or a dropped SSH session sends
-SIGHUP. Within :func:`sigterm_as_interrupt` either raises :class:`Terminated`, a ``KeyboardInterrupt``,
-so whatever handles Ctrl-C (hold the vehicle, write what was computed, exit 130) handles it too.
+SIGHUP; Ctrl-\\ sends SIGQUIT; SIGUSR1 / SIGUSR2 mean nothing here, and their default action (like
+SIGQUIT's) ended the process at once, the vehicle on its last setpoint. Within :func:`sigterm_as_interrupt`
+each (:data:`STOP_SIGNALS`) raises :class:`Terminated`, a ``KeyboardInterrupt``, so whatever handles Ctrl-C
+(hold the vehicle, write what was computed, exit 130) handles it too.
 
 A library can turn the ``KeyboardInterrupt`` into another exception (a C extension being imported
 reports "ImportError: initialization failed"); :func:`interrupted_by` says which signal arrived in
@@ -30,21 +33,23 @@ import threading
 import time
 from collections.abc import Callable
 
-#: the signals that stop a run like Ctrl-C (SIGINT keeps Python's own KeyboardInterrupt)
-STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+#: the signals that stop a run like Ctrl-C (SIGINT keeps Python's own KeyboardInterrupt): every signal a
+#: person or a supervisor sends whose default action ends the process (``__main__`` holds the same ones)
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT, signal.SIGUSR1, signal.SIGUSR2)
 
 _received: list[str] = []
 
 
 class Terminated(KeyboardInterrupt):
-    """SIGTERM or SIGHUP (systemd, a container stop, a closed terminal): handled exactly like Ctrl-C.
+    """A stop signal other than SIGINT (systemd, a container stop, a closed terminal, Ctrl-\\, ``kill -USR1``):
+    handled exactly like Ctrl-C.
 
-    ``str(exc)`` is the signal's name ("SIGTERM", "SIGHUP").
+    ``str(exc)`` is the signal's name ("SIGTERM", "SIGHUP", "SIGQUIT", "SIGUSR1", "SIGUSR2").
     """
 
 
 def stop_name(exc: KeyboardInterrupt) -> str:
-    """What an interrupt stands for, for a log line: "SIGTERM" or "SIGHUP" (:class:`Terminated`), else "Ctrl-C"."""
+    """What an interrupt stands for, for a log line: the signal's name (:class:`Terminated`), else "Ctrl-C"."""
     return str(exc) if isinstance(exc, Terminated) else "Ctrl-C"
 
 
@@ -53,6 +58,9 @@ _STOP_REASONS = {
     "Ctrl-C": "stopped by the operator",
     "SIGTERM": "stopped by the system (systemd, a container stop, kill)",
     "SIGHUP": "the terminal closed (a dropped SSH session, a closed window)",
+    "SIGQUIT": "quit from the keyboard (Ctrl-\\) or kill -QUIT",
+    "SIGUSR1": "a user signal (kill -USR1), which means nothing to evland3d",
+    "SIGUSR2": "a user signal (kill -USR2), which means nothing to evland3d",
 }
 
 
@@ -90,7 +98,7 @@ def _stop_exception(name: str) -> KeyboardInterrupt:
 
 
 def _on_signal(signum, frame):
-    """SIGTERM, SIGHUP, SIGINT: the first raises (at once, or at the end of a :func:`deferred` section);
+    """SIGINT and the :data:`STOP_SIGNALS`: the first raises (at once, or at the end of a :func:`deferred` section);
     later ones, while the run stops (the hold, the results, the summary), are noted and never cut it short."""
     name = signal.Signals(signum).name
     _received.append(name)
@@ -166,7 +174,7 @@ def deferred():
 
 @contextlib.contextmanager
 def sigterm_as_interrupt(until_exit: bool = False):
-    """Within the block, SIGTERM and SIGHUP raise :class:`Terminated` and SIGINT ``KeyboardInterrupt``,
+    """Within the block, the :data:`STOP_SIGNALS` raise :class:`Terminated` and SIGINT ``KeyboardInterrupt``,
     each noted for :func:`interrupted_by` (main thread only; elsewhere a no-op).
 
     Only the first stop signal of the block raises: later ones arrive while the run is already stopping

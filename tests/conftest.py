@@ -1,6 +1,6 @@
 """Shared pytest setup: a deterministic, database-less hypothesis profile for the property and fuzz tests,
 the load order of the two Fast DDS copies the optional extras bring (``load_ros_dds_before_pyrealsense2``);
-every test leaves the process's SIGINT and SIGTERM handlers as it found them."""
+every test leaves the process's SIGINT and stop-signal handlers as it found them."""
 
 import importlib.util
 import signal
@@ -8,6 +8,8 @@ import sys
 import warnings
 
 import pytest
+
+from evland3d.signals import STOP_SIGNALS
 
 
 def load_ros_dds_before_pyrealsense2() -> None:
@@ -55,12 +57,13 @@ else:
     settings.load_profile("evland3d")
 
 
-_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+_STOP_SIGNALS = (signal.SIGINT, *STOP_SIGNALS)
 
 
 @pytest.fixture(autouse=True)
 def _stop_signal_handlers_restored(request):
-    """Re-install the SIGINT and SIGTERM handlers each test found, and warn when a test had changed them.
+    """Re-install the SIGINT and stop-signal (SIGTERM, SIGHUP, ...) handlers each test found, and warn when a
+    test had changed them.
 
     The signal tests of ``process``, ``inspect`` and ``onboard`` rely on Python's own handlers; a handler
     left behind by an earlier test or by a native library it loaded (installed with ``sigaction``, which

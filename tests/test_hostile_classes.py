@@ -614,7 +614,11 @@ def test_every_error_of_a_bag_names_the_bag(tmp_path, fmt, case):
 # -------------------------------------------------------------------------------------------- signals
 
 
-@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT])
+@pytest.mark.parametrize(
+    "signum",
+    [signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT, signal.SIGUSR1, signal.SIGUSR2, signal.SIGINT],
+    ids=lambda s: s.name,
+)
 def test_every_stop_signal_raises_keyboard_interrupt_and_is_named(signum):
     from evland3d.signals import STOP_SIGNALS, interrupted_by, sigterm_as_interrupt
 

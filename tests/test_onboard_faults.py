@@ -810,8 +810,9 @@ def _stop_by(how, monkeypatch):
             return [f]
 
         return {"fault": fault, "raises": SourceError}, "source_failed"
-    if how == "sigterm":
-        return {"hooks": {30: [lambda: os.kill(os.getpid(), signal.SIGTERM)]}}, "interrupted"
+    if how in ("sigterm", "sigquit", "sigusr1"):  # a stop signal: SIGQUIT's and SIGUSR1's default ended it unheld
+        signum = signal.Signals[how.upper()]
+        return {"hooks": {30: [lambda: os.kill(os.getpid(), signum)]}}, "interrupted"
     if how in ("sigterm_while_fusing", "bug_while_fusing"):  # on the pipeline's worker thread (SlowCallGuard)
         from evland3d.pipeline import SitePipeline
 
@@ -868,6 +869,8 @@ def _stop_by(how, monkeypatch):
         "source_fails",
         "log_fills",
         "sigterm",
+        "sigquit",
+        "sigusr1",
         "sigterm_while_fusing",
         "bug",
         "bug_while_fusing",
@@ -876,7 +879,8 @@ def _stop_by(how, monkeypatch):
 def test_the_companion_stopping_mid_descent_leaves_a_hold_that_outlives_it(tmp_path, flight, monkeypatch, kind, how):
     """The loop ends by itself (``max_frames`` read; the source runs out: was no hold, ArduPilot flew the
     last setpoint until GUID_TIMEOUT and PX4 took its offboard-loss failsafe, **fixed**), the source fails
-    (a stale live stream), the disk fills, SIGTERM arrives or a stage raises while the companion commands
+    (a stale live stream), the disk fills, SIGTERM (SIGQUIT, SIGUSR1: their default action ended the process
+    with no hold, **fixed**) arrives or a stage raises while the companion commands
     the landing: its last act is a hold that outlives it (``link.final_hold``).
     ArduPilot: a zero-velocity setpoint in GUIDED, which then holds. PX4: that setpoint, then Hold
     (MAV_CMD_DO_SET_MODE AUTO.LOITER, main 4 sub 3): 1.3 s later (> COM_OF_LOSS_T) the vehicle is in
@@ -889,8 +893,8 @@ def test_the_companion_stopping_mid_descent_leaves_a_hold_that_outlives_it(tmp_p
     if event is not None:
         stop = next(r for r in recs if r.get("event") == event)
         assert stop["hold_sent"] is True and stop["state"] not in ("SEARCH", "TOUCHDOWN")
-    if how.startswith("sigterm"):
-        assert "SIGTERM" in stop["error"] and summary(recs)["interrupted"] is True
+    if how.startswith("sig"):  # the signal named in the record
+        assert how.split("_")[0].upper() in stop["error"] and summary(recs)["interrupted"] is True
     if how in ("max_frames", "source_ends"):  # why it ended, in the record and in the summary
         assert summary(recs)["ended_by"] == stop["error"] and "interrupted" not in summary(recs)
         assert summary(recs)["frames"] == 31 and not any(r.get("frame_index", 0) > 30 for r in recs)

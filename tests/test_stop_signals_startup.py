@@ -253,7 +253,9 @@ entry.main()
 """
 
 
-@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT], ids=lambda s: s.name)
+@pytest.mark.parametrize(
+    "signum", [signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT, signal.SIGUSR1, signal.SIGINT], ids=lambda s: s.name
+)
 def test_a_stop_signal_between_the_entry_points_handlers_and_the_runs_is_130_and_one_line(signum):
     """``main`` put SIGTERM and SIGHUP back to their default action before ``run_stoppable`` installed its
     handlers: a SIGTERM in between ended the process with -15 and no line (the start-up test, 4 ms after
