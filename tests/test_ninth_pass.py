@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 
@@ -29,3 +30,63 @@ def test_a_stop_signal_is_named_in_the_records(signum):
 
     reason = stop_reason(Terminated(signal.Signals(signum).name))
     assert reason.startswith(signal.Signals(signum).name + ": ") and "stopped" not in reason.split(": ", 1)[1]
+
+
+# --- h11 (3), (4): a frozen stream under an overlay, a stuck buffer more than 3 deep ------------------------
+
+
+def _overlaid(tmp_path, deep: int = 1):
+    """The sample recording with every depth image one of its first ``deep`` images under a burnt-in
+    timestamp at font scale 2 (OpenCV's putText, 1,500 mm where the text is): a frozen stream (``deep`` 1)
+    or a stuck buffer ``deep`` frames deep under an overlay."""
+    import cv2
+    import imageio.v3 as iio
+    from scenario_helpers import sample_copy
+
+    rec = sample_copy(tmp_path)
+    lines = [ln.split() for ln in (rec / "depth.txt").read_text().splitlines() if ln and not ln.startswith("#")]
+    first = [iio.imread(rec / name) for _, name in lines[:deep]]
+    changed = []
+    for k, (t, name) in enumerate(lines):
+        img, text = first[k % deep].copy(), np.zeros(first[0].shape[:2], np.uint8)
+        cv2.putText(text, f"t={float(t):.3f} #{k}", (10, 60), cv2.FONT_HERSHEY_SIMPLEX, 2.0, 255, 3)  # 8-bit only
+        img[text > 0] = 1500
+        changed.append(np.count_nonzero(img != first[k % deep]) / img.size)
+        iio.imwrite(rec / name, img)
+    return rec, changed
+
+
+def test_a_frozen_stream_under_a_burnt_in_timestamp_is_not_fresh(tmp_path):
+    """h11 (3): a timestamp written into a frozen stream's image changed more than 0.1 % of its pixels (the
+    old rule's bound) and every frame fused as new evidence. Most 16 x 16 blocks stay bit-identical: stale."""
+    from evland3d.cli import main
+
+    rec, changed = _overlaid(tmp_path)
+    assert min(changed) > 0.01  # > 1 % of the pixels rewritten, ten times the old rule's bound
+    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 0
+    d = json.loads((tmp_path / "o" / "decision.json").read_text())
+    assert d["status"] == "no_site" and d["frames_processed"] == 1 and d["frames_skipped"] == 9
+    frames = [json.loads(ln) for ln in (tmp_path / "o" / "frames.jsonl").read_text().splitlines()]
+    assert all("identical to the last fresh frame's, frame 0, in all but" in f["error"] for f in frames[1:])
+
+
+def test_a_stuck_buffer_five_deep_under_an_overlay_is_a_repeated_image(tmp_path):
+    """h11 (4): a stuck buffer of 4 or more images under a counter was fresh (the near-repeat test looked back
+    3 frames). Every one of the last ``HISTORY`` (32) fresh images is compared now."""
+    from evland3d.config import load_config
+    from evland3d.io.freshness import HISTORY, FrameFreshness
+    from evland3d.io.registry import open_source
+
+    assert HISTORY >= 5
+    rec, _ = _overlaid(tmp_path, deep=5)
+    reader = open_source(str(rec), io_cfg=load_config(None).io)
+    try:
+        frames = list(reader.frames(None))
+    finally:
+        reader.close()
+    fr = FrameFreshness()
+    verdicts = [fr.check(f) for f in frames]
+    assert verdicts[:5] == [None] * 5  # the five images of the buffer, each new once
+    for k, why in enumerate(verdicts[5:], start=5):  # frame k: frame k - 5's image (frame 4 the last fresh one)
+        repeated = "the last fresh frame's, frame 4," if k == 9 else f"frame {k - 5}'s, an earlier fresh frame,"
+        assert why is not None and f"identical to {repeated} in all but" in why, why

@@ -5,8 +5,8 @@
   ``link.final_hold``): the dry link logs the hold, the log has ``source_ended`` / ``max_frames`` with
   ``hold_sent: true``. Was: nothing, the last record a moving setpoint (a rehearsal that ended otherwise
   than the flight would).
-- 8: a frozen stream with a frame counter or an overlay (all but a few pixels of the last fresh image, bit
-  for bit) is not fresh (``io.freshness.nearly_same_bits``), for every command. Was: fused as new evidence
+- 8: a frozen stream with a frame counter or an overlay (the last fresh image's in most of its blocks, bit
+  for bit) is not fresh (``io.freshness.nearly_same_blocks``), for every command. Was: fused as new evidence
   (one real image committed a site at frame 2).
 """
 
@@ -21,7 +21,7 @@ import pytest
 from evland3d.cli import main
 from evland3d.config import load_config
 from evland3d.execution.mavlink_link import MavlinkLink
-from evland3d.io.freshness import NEAR_SAME_FRACTION, FrameFreshness, nearly_same_bits
+from evland3d.io.freshness import BLOCK_PX, NEAR_SAME_BLOCK_FRACTION, FrameFreshness, block_digests, nearly_same_blocks
 from evland3d.io.registry import open_source
 from evland3d.onboard import run_onboard
 from evland3d.types import Frame
@@ -85,23 +85,25 @@ def _f(i: int, t: float, depth: np.ndarray) -> Frame:
 
 def test_an_image_all_but_one_pixel_the_last_fresh_one_is_a_frozen_stream():
     rng = np.random.default_rng(0)
-    a = rng.uniform(1.0, 3.0, (48, 64)).astype(np.float32)  # 3,072 valid pixels
+    a = rng.uniform(1.0, 3.0, (48, 64)).astype(np.float32)  # 12 blocks of 16 x 16 pixels
     fr = FrameFreshness()
     assert fr.check(_f(0, 1.0, a)) is None
     b = a.copy()
     b[0, 0] = 0.0002  # a frame counter in the corner
     why = fr.check(_f(1, 2.0, b))
     assert why == (
-        "frame 1: depth image identical to the last fresh frame's, frame 0, but for 1 pixel of its "
-        "3,072 valid pixels (frozen stream: a frame counter or an overlay?)"
+        "frame 1: depth image identical to the last fresh frame's, frame 0, in all but 1 of its "
+        "12 valid blocks of 16x16 pixels (frozen stream: a frame counter or an overlay?)"
     )
-    b[0, :3] = 0.0003  # 3 of 3,072 (0.098 %): still a repeat
-    assert "frozen stream" in fr.check(_f(2, 3.0, b))
-    b[0, :4] = 0.0004  # 4 (0.13 %): new evidence
-    assert fr.check(_f(3, 4.0, b)) is None
+    b[:16, :] = 0.0003  # 4 of 12 blocks: still a repeat
+    assert "in all but 4 of its 12" in fr.check(_f(2, 3.0, b))
+    b[16:32, :32] = 0.0004  # 6 of 12 (half the image rewritten): still a repeat
+    assert "in all but 6 of its 12" in fr.check(_f(3, 4.0, b))
+    b[16:32, 32:48] = 0.0005  # 7 of 12: new evidence
+    assert fr.check(_f(4, 5.0, b)) is None
     c = b.copy()
-    c[5, 5] = np.nan  # a dropout against the last fresh frame (now frame 3): 1 of its valid pixels
-    assert "frame 3, but for 1 pixel" in fr.check(_f(4, 5.0, c))
+    c[40, 5] = np.nan  # a dropout against the last fresh frame (now frame 4): 1 of its blocks
+    assert "frame 4, in all but 1 of its 12" in fr.check(_f(5, 6.0, c))
 
 
 def test_a_stuck_double_buffer_under_a_frame_counter_is_a_repeated_image():
@@ -115,8 +117,9 @@ def test_a_stuck_double_buffer_under_a_frame_counter_is_a_repeated_image():
     c = a.copy()
     c[0, 0] = 0.0003  # A again, counter 3
     assert fr.check(_f(2, 3.0, c)) == (
-        "frame 2: depth image identical to frame 0's, an earlier fresh frame, but for 1 pixel of its 3,072 valid "
-        "pixels (a repeated image under a frame counter or an overlay: a stuck buffer or a replayed frame)"
+        "frame 2: depth image identical to frame 0's, an earlier fresh frame, in all but 1 of its 12 valid "
+        "blocks of 16x16 pixels (a repeated image under a frame counter or an overlay: a stuck buffer or a "
+        "replayed frame)"
     )
 
 
@@ -125,9 +128,12 @@ def test_a_small_image_is_stale_only_when_repeated_bit_for_bit():
     fr = FrameFreshness()
     assert fr.check(_f(0, 1.0, a)) is None
     b = a.copy()
-    b[0, 0] = 2.0  # 1 of 20 valid pixels: 5 %, a real change
+    b[0, 0] = 2.0  # 1 of 20 valid pixels: too small an image for blocks, a real change
     assert fr.check(_f(1, 2.0, b)) is None
-    assert nearly_same_bits(a, a.astype(np.float64)) is None  # other dtype: not compared
+    assert "identical to the last fresh frame's" in fr.check(_f(2, 3.0, b.copy()))
+    big = np.ones((48, 64), np.float32)
+    assert block_digests(big) is not None and block_digests(big[None]) is None  # not an (H, W) image
+    assert nearly_same_blocks(block_digests(big), block_digests(big[:, :32])) is None  # other shape: not compared
 
 
 def _near_frozen(tmp_path: Path) -> Path:
@@ -148,7 +154,7 @@ def test_process_skips_a_near_frozen_recording(tmp_path, capsys):
     d = json.loads((tmp_path / "o1" / "decision.json").read_text())
     assert d["status"] == "no_site" and d["frames_processed"] == 1 and d["frames_skipped"] == 9
     frames = [json.loads(ln) for ln in (tmp_path / "o1" / "frames.jsonl").read_text().splitlines()]
-    assert all("frozen stream" in f["error"] and "but for 1 pixel" in f["error"] for f in frames[1:])
+    assert all("frozen stream" in f["error"] and "in all but 1 of its" in f["error"] for f in frames[1:])
 
 
 def test_onboard_skips_a_near_frozen_recording(tmp_path, capsys):
@@ -180,7 +186,8 @@ def test_real_recordings_read_every_frame_as_fresh(source):
     assert len(frames) >= 2 and all(isinstance(f, Frame) for f in frames)
     fr = FrameFreshness()
     assert [fr.check(f) for f in frames] == [None] * len(frames)
-    # far from the bound: consecutive real frames share at most 26 % of their valid pixels bit for bit
+    # far from the bound: consecutive real frames share at most 1 of about 1,100 blocks bit for bit (0.09 %)
     for a, b in zip(frames, frames[1:]):
-        same = np.count_nonzero(a.depth_m.view(np.uint32) == b.depth_m.view(np.uint32)) / a.depth_m.size
-        assert same < 0.5 < NEAR_SAME_FRACTION
+        same = nearly_same_blocks(block_digests(b.depth_m), block_digests(a.depth_m), fraction=0.0)
+        assert same is not None and (same[1] - same[0]) <= 1 and same[1] > 1000, same
+        assert (same[1] - same[0]) / same[1] < 0.001 < NEAR_SAME_BLOCK_FRACTION and BLOCK_PX == 16

@@ -13,8 +13,8 @@ Per frame (``step``):
 2. Freshness: an unreadable frame, a timestamp not later than the last
    accepted one (duplicate, out of order) or a depth image bit-for-bit equal
    to the last one (frozen stream) or to a recent one (a repeated image:
-   ``io.freshness.HISTORY``), or all but bit-for-bit equal to one of the last three (a frame counter
-   or an overlay on a frozen stream: ``io.freshness.NEAR_SAME_FRACTION``) is skipped and logged
+   ``io.freshness.HISTORY``), or bit-for-bit equal to one of them in most of its blocks (a frame
+   counter or an overlay on a frozen stream: ``io.freshness.NEAR_SAME_BLOCK_FRACTION``) is skipped and logged
    (``frame_skipped``);
    while commanding (the landing or the spiral search), no fresh frame for
    ``SupervisorLimits.stale_frame_s`` holds (``hold``).
