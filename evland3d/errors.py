@@ -1,6 +1,8 @@
 """Typed exceptions. The CLI turns every one of these into one line and exit 2."""
 
 import errno
+import os
+import re
 import resource  # here, not where it is used: importing it needs a file descriptor (process_fault)
 
 #: the longest message an error carries: a path of 50 MB named in a depth.txt made a 52 MB error line
@@ -78,9 +80,10 @@ def process_fault(exc: BaseException, where: str = "") -> ProcessFault | None:
     cur: BaseException | None = exc
     while cur is not None and id(cur) not in seen:
         seen.add(id(cur))
-        if isinstance(cur, OSError) and cur.errno in PROCESS_ERRNOS:
-            what = f"{PROCESS_ERRNOS[cur.errno]} ({cur.strerror or errno.errorcode[cur.errno]}"
-            if cur.errno == errno.EMFILE:
+        number = os_error_number(cur)
+        if number in PROCESS_ERRNOS:
+            what = f"{PROCESS_ERRNOS[number]} ({os.strerror(number)}"
+            if number == errno.EMFILE:
                 soft = resource.getrlimit(resource.RLIMIT_NOFILE)[0]
                 what += f"; ulimit -n is {soft}): raise it (ulimit -n 4096)"
             else:
@@ -90,6 +93,20 @@ def process_fault(exc: BaseException, where: str = "") -> ProcessFault | None:
             return ProcessFault(f"{where}: cannot be read: {what}; no fault of the recording, the run stops")
         cur = cur.__cause__ or cur.__context__
     return None
+
+
+_RUST_OS_ERROR = re.compile(r"\(os error (\d+)\)")
+
+
+def os_error_number(exc: BaseException) -> int | None:
+    """The errno of an ``OSError``: its ``errno``, or, from a Rust library (the Foxglove SDK's "Too many open
+    files (os error 24)", no errno set), the number its message ends with; else None."""
+    if not isinstance(exc, OSError):
+        return None
+    if exc.errno is not None:
+        return exc.errno
+    found = _RUST_OS_ERROR.search(str(exc))
+    return int(found[1]) if found else None
 
 
 def memory_error_text(exc: MemoryError) -> str:

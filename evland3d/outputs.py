@@ -63,7 +63,7 @@ import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
-from evland3d.errors import OutputError
+from evland3d.errors import OutputError, process_fault
 from evland3d.inputs import SYMLINK_LOOP, counted, one_line, symlink_loop
 
 log = logging.getLogger(__name__)
@@ -358,7 +358,11 @@ def _why(exc: OSError) -> str:
 
 
 def output_error(path: str | Path, exc: OSError, what: str = "cannot write") -> OutputError:
-    """The one-line error for an OSError while writing ``path``."""
+    """The one-line error for an OSError while writing ``path``; one the process ran out of file descriptors
+    or memory for is said as that (``errors.process_fault``), never as the file's fault."""
+    fault = process_fault(exc)
+    if fault is not None:
+        return OutputError(str(fault))
     return OutputError(f"{path}: {what} ({_why(exc)})")
 
 
@@ -578,7 +582,11 @@ class FileLock:
         self.path = Path(path)
         self._fd: int | None = _open_locked(self.path, 0, f"cannot write{what}")
         if ours is not None and _is_regular(self._fd):
-            why = _not_ours(self.path, self._fd, ours)
+            try:
+                why = _not_ours(self.path, self._fd, ours)
+            except OutputError:
+                self.close()
+                raise
             if why is not None:
                 self.close()
                 raise OutputError(f"{self.path}: {why}")
@@ -607,7 +615,8 @@ class Overwritable:
 
 def _not_ours(path: Path, fd: int, ours: Overwritable) -> str | None:
     """Why the regular file ``path`` (open as ``fd``, locked) is not to be emptied: it is not empty and its
-    first line is not one of ``ours``; None when it may be."""
+    first line is not one of ``ours``; None when it may be. Raises ``OutputError`` when the process ran out of
+    file descriptors or memory to read it (``errors.process_fault``)."""
     try:
         if os.fstat(fd).st_size == 0:
             return None
@@ -619,6 +628,9 @@ def _not_ours(path: Path, fd: int, ours: Overwritable) -> str | None:
                 return f"was replaced while it was opened; give another {ours.option}"
             first = f.readline(Overwritable.FIRST_LINE_BYTES)
     except OSError as exc:
+        fault = process_fault(exc)
+        if fault is not None:  # out of file descriptors: the run's fault, not the file's
+            raise OutputError(str(fault)) from None
         return f"cannot read it to see what it holds ({_why(exc)}); give another {ours.option}"
     if ours.is_one(first.rstrip(b"\r\n")):
         return None

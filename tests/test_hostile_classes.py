@@ -1821,10 +1821,17 @@ def test_a_second_run_recording_into_a_live_record_in_use_is_refused_and_the_fir
     """Two runs with one --live-record both exited 0 and wrote one interleaved file; the lock of
     outputs.LineFile (outputs.FileLock) is taken before the SDK opens the file."""
     pytest.importorskip("foxglove")
+    from evland3d.io.registry import open_source
     from evland3d.live import LiveView
+    from evland3d.pipeline import SitePipeline
 
     rec = tmp_path / "view.mcap"
     first = LiveView(load_config(), None, str(rec))
+    reader = open_source(str(SAMPLE))
+    frame = next(iter(reader.frames(None)))
+    reader.close()
+    pipe = SitePipeline(load_config())
+    first.on_frame(pipe, frame, pipe.step(frame), False)  # a recording of a frame (one of none is removed)
     try:
         argv = {
             "process": ["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress"],

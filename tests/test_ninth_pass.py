@@ -90,3 +90,63 @@ def test_a_stuck_buffer_five_deep_under_an_overlay_is_a_repeated_image(tmp_path)
     for k, why in enumerate(verdicts[5:], start=5):  # frame k: frame k - 5's image (frame 4 the last fresh one)
         repeated = "the last fresh frame's, frame 4," if k == 9 else f"frame {k - 5}'s, an earlier fresh frame,"
         assert why is not None and f"identical to {repeated} in all but" in why, why
+
+
+# --- h11 (9): out of file descriptors at the start; an empty live recording --------------------------------
+
+
+def test_an_os_error_from_a_rust_library_is_told_by_its_number():
+    """The Foxglove SDK raises OSError("Too many open files (os error 24)") without an errno."""
+    from evland3d.errors import os_error_number, process_fault
+    from evland3d.outputs import output_error
+
+    rust = OSError("Too many open files (os error 24)")
+    assert os_error_number(rust) == 24 and os_error_number(ValueError("(os error 24)")) is None
+    assert str(process_fault(rust)).startswith("this process ran out of file descriptors (Too many open files; ")
+    line = str(output_error("/x/view.mcap", rust, "cannot write the live recording"))
+    assert line.startswith("this process ran out of file descriptors") and "/x/view.mcap" not in line
+    assert (
+        str(output_error("/x/log", OSError(28, "No space left on device")))
+        == "/x/log: cannot write (No space left on device)"
+    )
+
+
+def _limit_fds(n: int):
+    import resource
+
+    return lambda: resource.setrlimit(resource.RLIMIT_NOFILE, (n, n))
+
+
+@pytest.mark.parametrize("fds", [5, 6, 7, 8])
+def test_out_of_file_descriptors_at_the_start_is_the_process_fault_and_leaves_no_recording(tmp_path, fds):
+    """h11 (9): at ``ulimit -n`` 6-7 the fault was blamed on the log or the live recording ("cannot write the live
+    recording (Too many open files (os error 24))") and a 0- or 199-byte MCAP was left after exit 2. Whichever
+    file the limit is met at, the line is the process's, and a live recording no frame reached is removed."""
+    from scenario_helpers import SAMPLE_TUM
+
+    pytest.importorskip("foxglove")
+    log, view = tmp_path / "ob.jsonl", tmp_path / "view.mcap"
+    argv = ["onboard", "--source", str(SAMPLE_TUM), "--dry-run", "--log", str(log), "--live-record", str(view)]
+    proc = subprocess.run(
+        [sys.executable, "-m", "evland3d", *argv],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+        preexec_fn=_limit_fds(fds),
+    )
+    err = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(err) == 1, proc.stderr
+    assert "ran out of file descriptors" in err[0] and f"ulimit -n is {fds}" in err[0], err[0]
+    assert "cannot write" not in err[0]
+    assert not view.exists()
+
+
+def test_a_live_recording_no_frame_reached_is_removed_at_close(tmp_path):
+    pytest.importorskip("foxglove")
+    from evland3d.config import load_config
+    from evland3d.live import LiveView
+
+    view = tmp_path / "view.mcap"
+    LiveView(load_config(None), None, view).close()
+    assert not view.exists()

@@ -18,9 +18,8 @@ import yaml
 
 from evland3d.config import Config, to_dict
 from evland3d.diagnostics.collect import RunCollector
-from evland3d.errors import OutputError
 from evland3d.inputs import printable
-from evland3d.outputs import write_atomic
+from evland3d.outputs import output_error, write_atomic
 
 log = logging.getLogger(__name__)
 
@@ -154,7 +153,7 @@ def write_report(
             )
             paths.update(write_evolution(pdir, collector))
     except OSError as exc:
-        raise OutputError(f"{pdir}: cannot write the panels ({exc.strerror or exc.__class__.__name__})") from None
+        raise output_error(pdir, exc, "cannot write the panels") from None
     text = render_report(title, summary, outcome, collector, cfg, paths, candidate_text, wall_time_s, extra_timing)
     path = out / "report.html"
     write_atomic(path, text)

@@ -36,6 +36,7 @@ the thread itself; :mod:`evland3d.live.messages` builds and logs the messages.
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -46,7 +47,7 @@ import numpy as np
 from evland3d.errors import ConfigError, OutputError
 from evland3d.inputs import port_number
 from evland3d.live.messages import ChannelEncoders, open_channels
-from evland3d.outputs import FileLock, Overwritable, make_folder, refuse_dangling_link
+from evland3d.outputs import FileLock, Overwritable, make_folder, output_error, refuse_dangling_link
 
 log = logging.getLogger(__name__)
 
@@ -163,11 +164,20 @@ def recording_failed(path: Path, exc: BaseException) -> OutputError:
     return OutputError(f"{line}; what was written is kept, cut short (no MCAP footer), as {partial}")
 
 
+def _remove_quietly(path: Path) -> None:
+    """Remove ``path``, a recording this run made and holds nothing; one that cannot be is left (logged)."""
+    try:
+        path.unlink()
+    except OSError as exc:
+        log.info("live view: could not remove the empty live recording %s (%s)", path, exc.strerror or exc)
+
+
 class LiveView:
     """Publishes a run's state to a Foxglove WebSocket (``listen``) and/or an MCAP file (``record``).
 
     ``listen``: (host, port) or None; port 0 picks a free one (see ``port``).
-    ``record``: path of the MCAP file to write (overwritten), or None.
+    ``record``: path of the MCAP file to write (overwritten), or None; one no frame reached (a run refused or
+    stopped before its first frame) is removed at ``close``.
     Call ``close()`` at the end of the run (it flushes the queue and finishes the MCAP).
     """
 
@@ -193,13 +203,16 @@ class LiveView:
                 raise OutputError(f"{record}: cannot write the live recording ({why}, not a file)")
             refuse_dangling_link(record)
             make_folder(Path(record).parent, "cannot write the live recording")
+            created = not os.path.lexists(record)
             # locked before the SDK opens (and truncates) it: a second run's recording is refused
             self._record_lock = FileLock(record, " the live recording", ours=LIVE_RECORDING)
             try:
                 self._writer = fg.open_mcap(str(record), allow_overwrite=True, context=self._ctx)
             except OSError as exc:
                 self._record_lock.close()
-                raise OutputError(f"{record}: cannot write the live recording ({exc.strerror or exc})") from None
+                if created:  # the lock's empty file: nothing of this run's is left
+                    _remove_quietly(Path(record))
+                raise output_error(record, exc, "cannot write the live recording") from None
         if listen is not None:
             host, port = listen
             try:
@@ -434,6 +447,10 @@ class LiveView:
                 failed = recording_failed(Path(self._record), exc)
         if self._record_lock is not None:
             self._record_lock.close()
+        if self._record is not None and self._t_frame is None and failed is None and Path(self._record).is_file():
+            # a run refused or stopped before its first frame: no recording of it is left (was: an empty MCAP)
+            _remove_quietly(Path(self._record))
+            log.info("live view: no frame reached the live recording; %s removed", self._record)
         if self.server is not None:
             # the SDK's stop waits for every viewer to close; one that stopped reading (a vanished
             # radio link) holds it until its TCP connection times out: do not wait for that here
