@@ -16,7 +16,7 @@ from pathlib import Path
 from evland3d.cli_parser import build_parser
 from evland3d.errors import ConfigError, EvlandError
 from evland3d.inputs import counted, one_line, port_number
-from evland3d.outputs import EVALUATION_NAMES, RECORDING_NAMES, RESULT_NAMES, SITL_NAMES, say
+from evland3d.outputs import EVALUATION_NAMES, RECORDING_NAMES, RESULT_NAMES, SITL_NAMES, as_folder, say
 from evland3d.signals import EXIT_INTERRUPTED, INTERRUPTED_LINE
 
 log = logging.getLogger("evland3d")
@@ -267,7 +267,7 @@ def _cmd_evaluate(args) -> int:
 
     # the folder was cleared of an earlier run's files when this run started: what is there, it wrote
     written = [name for name in EVALUATION_NAMES if (Path(args.out) / name).is_file()]
-    say(f"results in {args.out}/ ({', '.join(written)})")
+    say(f"results in {as_folder(args.out)} ({', '.join(written)})")
     return 0
 
 
@@ -557,8 +557,8 @@ def _cmd_simulate(args) -> int:
 def _recording_line(record: str, fmt: str) -> str:
     """The summary's words for ``--record``: "; recording in REC/" (a TUM folder), "; ROS 2 bag (mcap) in REC/"."""
     if fmt == "tum":
-        return f"; recording in {record}/"
-    return f"; ROS 1 bag {record}" if fmt == "ros1" else f"; ROS 2 bag ({fmt}) in {record}/"
+        return f"; recording in {as_folder(record)}"
+    return f"; ROS 1 bag {record}" if fmt == "ros1" else f"; ROS 2 bag ({fmt}) in {as_folder(record)}"
 
 
 def _report_despite_a_stop(write, mark_interrupted):

@@ -830,6 +830,12 @@ def say(*lines: str, flush: bool = False) -> None:
         print(one_line(line), flush=flush)
 
 
+def as_folder(path: str | Path) -> str:
+    """``path`` as a result line names a folder: with one trailing "/" (``--record rec/`` printed "rec//")."""
+    text = str(path)
+    return text if text.endswith("/") else text + "/"
+
+
 def finite_or_null(value):
     """``value`` with every non-finite float (NaN, +-inf) in it, at any depth, made None (JSON ``null``)."""
     if isinstance(value, float):

@@ -150,3 +150,64 @@ def test_a_live_recording_no_frame_reached_is_removed_at_close(tmp_path):
     view = tmp_path / "view.mcap"
     LiveView(load_config(None), None, view).close()
     assert not view.exists()
+
+
+# --- h11 (10), (11): messages; rgb.txt listing depth images ------------------------------------------------
+
+
+@pytest.mark.parametrize("part", ["depth", "rgb", "depth/first"])
+def test_a_part_of_a_tum_recording_as_the_source_names_the_recording(tmp_path, capsys, part):
+    """h11 (10): `process REC/depth` said "folder holds no .ply or .pcd files", a depth PNG "unknown source type"."""
+    from scenario_helpers import one_error_line, sample_copy
+
+    from evland3d.cli import main
+
+    rec = sample_copy(tmp_path)
+    source = rec / part if part != "depth/first" else sorted((rec / "depth").iterdir())[0]
+    assert main(["process", str(source), "--out", str(tmp_path / "o")]) == 2
+    assert (
+        one_error_line(capsys)
+        == f"evland3d: error: {source}: is a part of the TUM recording {rec}; give {rec} as the source"
+    )
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_non_integer_size_in_camera_json_is_shown_with_all_its_digits(tmp_path, capsys):
+    """h11 (10): ``"width": 640.0000000001`` was refused as "'width' is 640, not an integer"."""
+    from scenario_helpers import one_error_line, sample_copy
+
+    from evland3d.cli import main
+
+    rec = sample_copy(tmp_path)
+    cam = json.loads((rec / "camera.json").read_text())
+    cam["width"] = 640.0000000001
+    (rec / "camera.json").write_text(json.dumps(cam))
+    assert main(["process", str(rec), "--out", str(tmp_path / "o")]) == 2
+    assert "'width' is 640.0000000001, not an integer" in one_error_line(capsys)
+
+
+def test_a_folder_named_with_a_trailing_slash_is_printed_with_one(tmp_path, capsys):
+    """h11 (10): `simulate --record x.mcap/` printed "recording in x.mcap//"."""
+    from evland3d.outputs import as_folder
+
+    assert as_folder("x.mcap/") == "x.mcap/" and as_folder("rec") == "rec/" and as_folder(tmp_path) == f"{tmp_path}/"
+
+
+def test_rgb_txt_listing_the_depth_images_gives_no_colour_said_so(tmp_path, caplog):
+    """h11 (11): an rgb.txt that lists the depth PNGs was read as colour (a grey picture of the depth, for the
+    tracker). The header's mode says a 16-bit one-channel image: the frame is fused without colour, announced."""
+    from scenario_helpers import sample_copy
+
+    from evland3d.config import load_config
+    from evland3d.io.registry import open_source
+
+    rec = sample_copy(tmp_path)
+    (rec / "rgb.txt").write_text((rec / "depth.txt").read_text())
+    reader = open_source(str(rec), load_color=True, io_cfg=load_config(None).io)
+    try:
+        frames = list(reader.frames(None))
+    finally:
+        reader.close()
+    assert len(frames) == 10 and all(f.color is None and f.depth_m is not None for f in frames)
+    said = [r.getMessage() for r in caplog.records if "no colour (rgb.txt lists depth images?)" in r.getMessage()]
+    assert said and "colour image is a 16-bit one-channel image" in said[0]

@@ -435,7 +435,7 @@ def _held(value: object) -> str:
     if value is None:
         return "is missing (or null)"
     if isinstance(value, float):
-        return f"is {value:g}, not an integer"
+        return f"is {value!r}, not an integer"  # all its digits: 640.0000000001 was shown as 640
     kind = {bool: "a JSON boolean", str: "a string", dict: "a JSON object", list: "a JSON list"}
     return f"is {kind.get(type(value), type(value).__name__)} ({json.dumps(value)[:40]})"
 

@@ -153,10 +153,24 @@ def _open_path(
         )
     if p.name.lower() in _RECORDING_INDEXES and p.parent.is_dir():  # a recording's index, not the recording
         raise SourceError(f"{p}: is the {_RECORDING_INDEXES[p.name.lower()]}; give its folder {p.parent} as the source")
+    _refuse_a_part_of_a_recording(p)
     raise SourceError(
         f"{p}: unknown source type (expected a .bag, a ROS 2 bag folder with metadata.yaml, "
         "a .db3/.mcap file, a TUM folder with depth.txt, or .ply/.pcd files)"
     )
+
+
+def _refuse_a_part_of_a_recording(p: Path) -> None:
+    """``p`` inside a TUM folder or a ROS 2 bag (its ``depth/`` folder, one of its PNGs): a SourceError naming
+    the recording to give. Was: "folder holds no .ply or .pcd files" / "unknown source type"."""
+    for up in (p.parent, p.parent.parent):
+        if up == p:
+            return
+        kind = "TUM recording" if os.path.isfile(up / "depth.txt") else None
+        if kind is None and os.path.isfile(up / "metadata.yaml"):
+            kind = "ROS 2 bag"
+        if kind is not None:
+            raise SourceError(f"{p}: is a part of the {kind} {up}; give {up} as the source")
 
 
 def _refuse_a_folder_that_is_no_recording(p: Path) -> None:
@@ -171,6 +185,7 @@ def _refuse_a_folder_that_is_no_recording(p: Path) -> None:
         return  # the cloud reader names the listing error
     if any(Path(n).suffix in CLOUD_SUFFIXES for n in names):
         return
+    _refuse_a_part_of_a_recording(p)
     tum = [n for n in ("rgb.txt", "groundtruth.txt", "accelerometer.txt", "camera.json", "depth") if n in names]
     storage = sorted(n for n in names if Path(n).suffix in (".db3", ".mcap"))
     if storage:

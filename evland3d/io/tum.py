@@ -233,9 +233,14 @@ class TumReader(Reader):
             why = file_problem(path)
             if why is not None:
                 raise FrameError(f"{path}: colour image {why}")
-            size = _header_size(path, "colour image")
+            size, mode = _header_size_and_mode(path, "colour image")
             if size is None:
                 raise FrameError(f"{path}: colour image cannot be decoded")
+            if mode in DEPTH_LIKE_MODES:  # decoded as colour it would be a grey picture of the depth
+                raise FrameError(
+                    f"{path}: colour image is a {DEPTH_LIKE_MODES[mode]} one-channel image, no colour (rgb.txt "
+                    "lists depth images?)"
+                )
         except FrameError as exc:
             self._unusable_color.unusable(index, str(exc))
             return None
@@ -311,6 +316,10 @@ class TumReader(Reader):
             raise FrameError(f"{path}: depth image {_size_text(size)}, camera model says {i.width}x{i.height}")
 
 
+#: Pillow's modes of a one-channel image of more than 8 bits: a depth image, never a colour one
+DEPTH_LIKE_MODES = {"I;16": "16-bit", "I;16B": "16-bit", "I;16L": "16-bit", "I": "32-bit integer", "F": "32-bit float"}
+
+
 def _header_size(path: Path, what: str) -> tuple[int, int] | str | None:
     """(width, height) that the header of the image file ``path`` says, read without decoding the image.
 
@@ -323,6 +332,12 @@ def _header_size(path: Path, what: str) -> tuple[int, int] | str | None:
     more than N pixels"); None when no size can be read (no image); FrameError naming ``what`` when the
     file cannot be read.
     """
+    return _header_size_and_mode(path, what)[0]
+
+
+def _header_size_and_mode(path: Path, what: str) -> tuple[tuple[int, int] | str | None, str | None]:
+    """``_header_size`` and Pillow's mode of the image ("RGB", "L", "I;16": ``DEPTH_LIKE_MODES``; None when
+    Pillow cannot open it), from one read of the header."""
     import warnings
 
     from PIL import Image, UnidentifiedImageError
@@ -332,13 +347,14 @@ def _header_size(path: Path, what: str) -> tuple[int, int] | str | None:
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             with Image.open(path) as im:
                 w, h = im.size
+                mode = im.mode
     except Image.DecompressionBombError:
-        return f"header claims more than {2 * Image.MAX_IMAGE_PIXELS:,} pixels"
+        return f"header claims more than {2 * Image.MAX_IMAGE_PIXELS:,} pixels", None
     except (UnidentifiedImageError, SyntaxError, ValueError):
-        return _tiff_size(path)  # Pillow has no mode for a 64-bit float TIFF, which OpenCV reads
+        return _tiff_size(path), None  # Pillow has no mode for a 64-bit float TIFF, which OpenCV reads
     except OSError as exc:
         raise FrameError(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
-    return w, h
+    return (w, h), mode
 
 
 def _size_text(size: tuple[int, int] | str, channels: int | None = None) -> str:
