@@ -211,3 +211,55 @@ def test_rgb_txt_listing_the_depth_images_gives_no_colour_said_so(tmp_path, capl
     assert len(frames) == 10 and all(f.color is None and f.depth_m is not None for f in frames)
     said = [r.getMessage() for r in caplog.records if "no colour (rgb.txt lists depth images?)" in r.getMessage()]
     assert said and "colour image is a 16-bit one-channel image" in said[0]
+
+
+# --- h13 F1: a frozen colour stream under a live depth stream ----------------------------------------------
+
+
+def _frozen_colour(tmp_path, from_line: int, double_buffer: bool = False):
+    """The sample recording whose rgb.txt names line ``from_line``'s image from there on (a frozen colour
+    stream), or lines ``from_line`` and ``from_line + 1`` in turn (a stuck double buffer); depth stays live."""
+    from scenario_helpers import sample_copy
+
+    rec = sample_copy(tmp_path)
+    lines = (rec / "rgb.txt").read_text().splitlines()
+    data = [k for k, ln in enumerate(lines) if ln.strip() and not ln.startswith("#")]
+    keep = [lines[data[from_line]].split()[1], lines[data[from_line + 1]].split()[1]]
+    for n, k in enumerate(data[from_line:]):
+        t = lines[k].split()[0]
+        lines[k] = f"{t} {keep[n % 2] if double_buffer else keep[0]}"
+    (rec / "rgb.txt").write_text("\n".join(lines) + "\n")
+    return rec
+
+
+def test_colour_age_grows_while_the_colour_images_repeat():
+    from evland3d.io.freshness import FrameFreshness
+    from evland3d.types import Frame
+
+    rng = np.random.default_rng(3)
+    depth = [rng.uniform(1, 3, (48, 64)).astype(np.float32) for _ in range(6)]
+    colour = [rng.integers(0, 255, (48, 64, 3), dtype=np.uint8) for _ in range(2)]
+    fr = FrameFreshness()
+    ages = []
+    for k, c in enumerate([colour[0], colour[1], colour[0], colour[1], colour[1].copy()]):  # a stuck A, B buffer
+        f = Frame(index=k, timestamp=0.1 * k, source="s", depth_m=depth[k], color=c)
+        assert fr.check(f) is None  # the depth is new: the frame is fresh for the map
+        ages.append(round(fr.colour_age_s(f.timestamp), 6))
+    assert ages == [0.0, 0.0, 0.1, 0.2, 0.3]
+
+
+@pytest.mark.parametrize("double_buffer", [False, True], ids=["frozen", "double_buffer"])
+def test_onboard_holds_when_the_colour_stream_freezes_under_a_live_depth_stream(tmp_path, double_buffer):
+    """h13 F1: the tracker followed a frozen colour image's pixels: ALIGN for 24 s, the same setpoint sent 245
+    times (a real flight: ~6 m of drift); frozen in the descent, it descended blind to the handover. Now the
+    colour images' age is the frame's once a site is committed: stale for stale_frame_s (0.5 s) holds."""
+    from evland3d.cli import main
+
+    rec = _frozen_colour(tmp_path, 2 if double_buffer else 3, double_buffer)  # new colour last at frame 3
+    log = tmp_path / "ob.jsonl"
+    assert main(["onboard", "--source", str(rec), "--dry-run", "--log", str(log)]) == 0
+    summary = json.loads(log.read_text().splitlines()[-1])
+    assert summary["transitions"][-1][1:] == ["ALIGN", "HOLD", "colour images stale (0.60 s)"], summary
+    steps = [json.loads(ln) for ln in log.read_text().splitlines() if '"frame_index"' in ln]
+    held = [r for r in steps if r.get("state") == "HOLD"]
+    assert held and all(r["command_body_frd"] == [0.0, 0.0, 0.0] for r in held)

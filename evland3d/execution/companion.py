@@ -477,6 +477,7 @@ class CompanionStep:
             search_v,
             in_land=in_land,
             armed=armed,
+            colour_age_s=self._freshness.colour_age_s(frame.timestamp) if frame.color is not None else 0.0,
         )
         state_before, self.state = self.state, directive.state
         self._note_waits(now, directive.reason, state_before, link_ok, in_guided, armed)

@@ -118,6 +118,7 @@ class LandingController:
         search_velocity_body: np.ndarray | None = None,
         in_land: bool = False,
         armed: bool = True,
+        colour_age_s: float = 0.0,
     ) -> tuple[Directive, StepInfo]:
         """One control step at a camera frame.
 
@@ -126,13 +127,20 @@ class LandingController:
         ``in_guided``, ``in_land`` and ``armed`` the link's view of the autopilot; ``site_belief`` the
         committed site's current footprint belief. The directive's velocity is body FRD
         m/s; with ``directive.landing_target`` the caller sends ``info.landing_target``.
+        ``colour_age_s``: data time since the last fresh colour image (``io.freshness``): once a site is
+        committed the servo runs on the colour image, so its age is the frame's when older (a frozen colour
+        stream under a live depth stream holds as stale frames do).
         """
         info = StepInfo()
+        stale_what = "depth frames"
+        if self.site is not None and color_rgb is not None and not colour_age_s <= frame_age_s:
+            frame_age_s, stale_what = colour_age_s, "colour images"
         # what the link says this step, in every observation
         observe = functools.partial(
             Observation,
             now_s=now_s,
             frame_age_s=frame_age_s,
+            stale_what=stale_what,
             link_ok=link_ok,
             in_guided=in_guided,
             in_land=in_land,

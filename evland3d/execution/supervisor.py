@@ -70,6 +70,7 @@ class Observation:
     site_belief: float | None = None  # current belief of the committed site's footprint
     height_m: float | None = None  # above the site
     search_velocity: np.ndarray | None = None  # (3,) body FRD, from the search pattern
+    stale_what: str = "depth frames"  # what ``frame_age_s`` is the age of: "colour images" when they are older
 
 
 @dataclass
@@ -209,7 +210,7 @@ class LandingSupervisor:
                 return self._land_finishes_alone(now, "frames stale")
             if self.state == SEARCH:  # no site to hold over: stop the search velocity, stay searching
                 return Directive(SEARCH, np.zeros(3), reason="stale frames")
-            self._go(now, HOLD, f"depth frames stale ({ob.frame_age_s:.2f} s)")
+            self._go(now, HOLD, f"{ob.stale_what} stale ({ob.frame_age_s:.2f} s)")
             return Directive(
                 HOLD, np.zeros(3), request_mode=ModeRole.GUIDED if landing_on_target else None, reason="stale frames"
             )

@@ -13,6 +13,12 @@ every block: consecutive real frames share at most 0.09 % of theirs, ``tests/dat
 a frame again would count one observation twice (and one real image would pass ``belief.min_frames`` = 3).
 An image with no valid depth at all repeats without any fault (every image of a camera that
 sees nothing is the same): "no valid depth", not a frozen stream.
+
+A frame's colour image is the tracker's, not the map's: one bit-identical to one of the last ``HISTORY``
+fresh colour images (a frozen colour stream under a live depth stream, a stuck colour buffer) leaves the
+frame fresh for the map but its colour not: ``colour_age_s`` is the data time since the last fresh colour
+image, which the landing controller takes as the age of what it servoes on (``supervisor.stale_frame_s``
+holds). Was: a frozen colour stream was tracked "on" for 24 s, the same setpoint sent 245 times.
 """
 
 from __future__ import annotations
@@ -99,6 +105,8 @@ class FrameFreshness:
         self.last_time_s = -math.inf
         #: (digest, block digests or None, frame index) of the last fresh frames with data, oldest first
         self._seen: deque[tuple[tuple, tuple[np.ndarray, np.ndarray] | None, int]] = deque(maxlen=history)
+        self._colours: deque[tuple] = deque(maxlen=history)  # digests of the last fresh colour images
+        self._last_fresh_colour_s: float | None = None
 
     def _repeats(self, key: tuple, blocks: tuple[np.ndarray, np.ndarray] | None) -> str | None:
         """What data of digest ``key`` (its :func:`block_digests`: ``blocks``) repeats (the message's
@@ -151,4 +159,19 @@ class FrameFreshness:
                 return f"frame {frame.index}: {what} identical to {repeats}"
             self._seen.append((key, blocks, frame.index))
         self.last_time_s = float(t)
+        self._note_colour(frame)
         return None
+
+    def _note_colour(self, frame: Frame) -> None:
+        """A fresh frame's colour image: new (its time kept) unless bit-identical to a recent fresh one."""
+        if frame.color is None:
+            return
+        key = digest(np.asarray(frame.color))
+        if key not in self._colours:
+            self._colours.append(key)
+            self._last_fresh_colour_s = float(frame.timestamp)
+
+    def colour_age_s(self, t_s: float) -> float:
+        """Data time (s) from the last fresh colour image to ``t_s`` (a fresh frame's timestamp): 0 for a frame
+        whose colour image is new, growing while the colour stream repeats itself; inf before any."""
+        return math.inf if self._last_fresh_colour_s is None else max(0.0, t_s - self._last_fresh_colour_s)
