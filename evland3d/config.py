@@ -800,6 +800,13 @@ def _check_simulator(cfg: Config, simulating: bool = True) -> None:
     _need_in(se.min_altitude_m, "search.min_altitude_m", 0, 100, "the lowest spiral, above the pose's origin", " m")
 
 
+#: the live view's size bounds (``_check_live_and_gravity``): points a cloud message, frames queued for the
+#: publisher, messages a viewer's backlog holds
+MAX_LIVE_CLOUD_POINTS = 1_000_000
+MAX_LIVE_QUEUE_FRAMES = 64
+MAX_LIVE_BACKLOG_MESSAGES = 1024
+
+
 def _check_live_and_gravity(cfg: Config) -> None:
     """The live view and the gravity estimate."""
     lv = cfg.live
@@ -808,9 +815,19 @@ def _check_live_and_gravity(cfg: Config) -> None:
     for name in ("image_decimation", "depth_decimation", "grid_decimation"):
         _need(1 <= getattr(lv, name) <= 16, f"live.{name}", "must be in 1..16")
     _need(1 <= lv.jpeg_quality <= 100, "live.jpeg_quality", "must be in 1..100")
-    _need(lv.cloud_max_points >= 1, "live.cloud_max_points", "must be >= 1")
-    _need(lv.queue_frames >= 1, "live.queue_frames", "must be >= 1")
-    _need(lv.backlog_messages >= 1, "live.backlog_messages", "must be >= 1")
+    # sizes that set the live view's memory: bounded like every per-frame cost (a stalled viewer holds its whole
+    # backlog; 2e9 grew a run's memory without limit, h13 F4)
+    _need(
+        1 <= lv.cloud_max_points <= MAX_LIVE_CLOUD_POINTS,
+        "live.cloud_max_points",
+        f"must be in 1..{MAX_LIVE_CLOUD_POINTS:,} (a 640x480 frame has 307,200 points; 16 MB a message)",
+    )
+    _need(1 <= lv.queue_frames <= MAX_LIVE_QUEUE_FRAMES, "live.queue_frames", f"must be in 1..{MAX_LIVE_QUEUE_FRAMES}")
+    _need(
+        1 <= lv.backlog_messages <= MAX_LIVE_BACKLOG_MESSAGES,
+        "live.backlog_messages",
+        f"must be in 1..{MAX_LIVE_BACKLOG_MESSAGES:,} (per viewer; a depth image is up to ~600 kB a message)",
+    )
     gr = cfg.gravity
     _need_in(gr.voxel_m, "gravity.voxel_m", 1e-3, 10, "the plane fit's voxel", " m")
     _need_in(gr.ransac_distance_m, "gravity.ransac_distance_m", 0, 10, "the plane's inlier distance", " m", True)

@@ -78,6 +78,16 @@ def run_process(
                 if bar is not None:
                     bar.update(1)
                 loop.take(i, frame)
+                if loop.repeats_in_a_row >= FROZEN_RUN_FRAMES:
+                    log.warning(
+                        "%s: %s in a row (from frame %d) repeat earlier images: the recording is frozen; the rest "
+                        "of it is not read",
+                        reader.path,
+                        counted(loop.repeats_in_a_row, "frame"),
+                        i + 1 - loop.repeats_in_a_row,
+                    )
+                    loop.decision.extra["frozen_from_frame"] = i + 1 - loop.repeats_in_a_row
+                    break
     except KeyboardInterrupt:
         interrupted = True
         log.info("interrupted after %s: writing what was computed", counted(loop.decision.frames_processed, "frame"))
@@ -132,6 +142,12 @@ def mark_failed(decision: Decision, out: Path, exc: OutputError) -> ResultsIncom
     return ResultsIncomplete(f'{exc}; the decision is kept in {Path(out) / "decision.json"}, marked "failed"', decision)
 
 
+#: frames in a row that repeat an earlier fresh frame's image after which the rest of a recording is not read:
+#: a recording whose every depth.txt line names one image took 101 s for 20,000 lines (each decoded to be
+#: found a repeat; up to 1,000,000 lines are read), for nothing (h13 F3). 100 s at 10 Hz, ~5 s to read.
+FROZEN_RUN_FRAMES = 1000
+
+
 class _FrameLoop:
     """One run's frames through the pipeline: each frame's line in frames.jsonl, the decision
     (committed at the first commit) and the run's tallies."""
@@ -147,6 +163,7 @@ class _FrameLoop:
         self.thin_notes = ThinNotes(log, source, pipeline.cfg.rate_hz)
         self.last_labels: np.ndarray | None = None
         self.skips = SkipWarnings(log, "frames.jsonl")
+        self.repeats_in_a_row = 0  # frames that repeated an earlier fresh one's image, since the last fresh one
 
     def take(self, i: int, frame) -> None:
         """Frame ``i`` of the reader: a Frame, a FrameError (skipped) or a Thinned marker."""
@@ -167,6 +184,7 @@ class _FrameLoop:
                 )
                 return
             stale = self.freshness.check(frame)
+            self.repeats_in_a_row = self.repeats_in_a_row + 1 if self.freshness.repeated else 0
             if stale:
                 raise FrameError(f"{frame.source}: {stale}")
             result = self.pipeline.step(frame)

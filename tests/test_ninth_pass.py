@@ -263,3 +263,124 @@ def test_onboard_holds_when_the_colour_stream_freezes_under_a_live_depth_stream(
     steps = [json.loads(ln) for ln in log.read_text().splitlines() if '"frame_index"' in ln]
     held = [r for r in steps if r.get("state") == "HOLD"]
     assert held and all(r["command_body_frd"] == [0.0, 0.0, 0.0] for r in held)
+
+
+# --- h13 F4: the live view's sizes ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("key", "too_big"),
+    [("live.backlog_messages", 2_000_000_000), ("live.queue_frames", 2_000_000_000), ("live.cloud_max_points", 2e9)],
+)
+def test_the_live_views_sizes_are_bounded(key, too_big):
+    """h13 F4: only >= 1 was checked; a stalled viewer with backlog_messages=2e9 grew the run's memory
+    (503 -> 652 MB in 12 s, cloud_max_points=2e9: 769 MB): on a long flight, an OOM kill and no hold."""
+    from evland3d.config import load_config
+    from evland3d.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=rf"^config key '{key}' must be in 1\.\."):
+        load_config(None, [f"{key}={too_big:.0f}"])
+    load_config(None, [f"{key}=64"])  # within the bound
+
+
+# --- h13 F3: a recording frozen to its end ---------------------------------------------------------------------
+
+
+def test_a_recording_frozen_to_its_end_is_not_read_past_the_bound(tmp_path, monkeypatch, caplog):
+    """h13 F3: 20,000 depth.txt lines naming one image took 101 s (each decoded to be found a repeat).
+    After ``FROZEN_RUN_FRAMES`` repeats in a row the rest is not read, said once, the results written."""
+    from scenario_helpers import sample_copy
+
+    import evland3d.process as process
+    from evland3d.cli import main
+
+    monkeypatch.setattr(process, "FROZEN_RUN_FRAMES", 20)
+    rec = sample_copy(tmp_path)
+    first = next(ln for ln in (rec / "depth.txt").read_text().splitlines() if ln and not ln.startswith("#"))
+    t0, name = first.split()
+    (rec / "depth.txt").write_text("".join(f"{float(t0) + 0.1 * i:.6f} {name}\n" for i in range(500)))
+    for other in ("groundtruth.txt", "rgb.txt", "accelerometer.txt"):  # a static camera: its poses end at frame 9
+        (rec / other).unlink(missing_ok=True)
+    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 0
+    d = json.loads((tmp_path / "o" / "decision.json").read_text())
+    assert (d["frames_processed"], d["frames_skipped"], d["frozen_from_frame"]) == (1, 20, 1)
+    said = [r.getMessage() for r in caplog.records if "the recording is frozen" in r.getMessage()]
+    assert said == [
+        f"{rec}: 20 frames in a row (from frame 1) repeat earlier images: the recording is frozen; the rest of it "
+        "is not read"
+    ]
+    assert len((tmp_path / "o" / "frames.jsonl").read_text().splitlines()) == 21
+
+
+def test_a_short_bench_replay_no_autopilot_answered_says_so(tmp_path, caplog):
+    """h13 F5: `onboard --bench-replay --mavlink udpout:...` with nothing listening and a recording shorter than the
+    5 s HEARTBEAT wait printed "0 setpoints sent" and exited 0 with nothing on stderr."""
+    import socket
+
+    from scenario_helpers import SAMPLE_TUM
+
+    from evland3d.cli import main
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:  # a free UDP port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    log = tmp_path / "ob.jsonl"
+    argv = ["onboard", "--source", str(SAMPLE_TUM), "--bench-replay", "--mavlink", f"udpout:127.0.0.1:{port}"]
+    assert main([*argv, "--log", str(log)]) == 0
+    summary = json.loads(log.read_text().splitlines()[-1])
+    assert summary["no_heartbeat"] is True and summary["sent"] == 0
+    said = [r.getMessage() for r in caplog.records if "no HEARTBEAT from the autopilot" in r.getMessage()]
+    assert len(said) == 1 and "in the whole run" in said[0] and "nothing was commanded" in said[0]
+
+
+def test_utm_sized_positions_are_one_line_with_the_hint(tmp_path, capsys, caplog):
+    """h13 F6: x + 500000, y + 5000000 printed a warning "in millimetres?" and then the refusal: two lines that
+    disagree. Now the refusal alone, with both readings of it."""
+    from scenario_helpers import one_error_line, sample_copy
+
+    from evland3d.cli import main
+
+    rec = sample_copy(tmp_path)
+    lines = []
+    for ln in (rec / "groundtruth.txt").read_text().splitlines():
+        if ln.strip() and not ln.startswith("#"):
+            v = ln.split()
+            v[1], v[2] = f"{float(v[1]) + 500000:.4f}", f"{float(v[2]) + 5000000:.4f}"
+            ln = " ".join(v)
+        lines.append(ln)
+    (rec / "groundtruth.txt").write_text("\n".join(lines) + "\n")
+    assert main(["process", str(rec), "--out", str(tmp_path / "o")]) == 2
+    line = one_error_line(capsys)  # the only line on stderr
+    assert "is beyond 10000 m (in millimetres, or a map frame's far origin such as UTM?" in line
+    assert not [r for r in caplog.records if r.levelname == "WARNING"]  # no "in millimetres?" warning before it
+
+
+# --- h13 F2: a frozen pose under a moving camera -------------------------------------------------------------
+
+
+def test_a_pose_frozen_while_the_depth_says_the_camera_descends_is_not_fresh():
+    """h13 F2 (its vertical part): a pose repeated bit for bit from frame 40 on while the camera descended placed
+    every image at the old pose (the mapped ground rose 1.66 m, nothing said). A new image under the frozen pose
+    whose median depth moved more than 0.1 m (or 5 %) is not fresh; a tripod's constant pose stays fresh."""
+    from evland3d.io.freshness import FrameFreshness
+    from evland3d.types import Frame
+
+    rng = np.random.default_rng(5)
+    T = np.eye(4)
+    T[2, 3] = 4.0
+    fr = FrameFreshness()
+
+    def frame(k, range_m, pose=T):
+        depth = (range_m + 0.01 * rng.standard_normal((48, 64))).astype(np.float32)
+        return Frame(index=k, timestamp=0.1 * k, source="s", depth_m=depth, T_world_cam=pose.copy())
+
+    assert [fr.check(frame(k, 4.0)) for k in range(5)] == [None] * 5  # a tripod: one pose, the same ranges
+    assert fr.check(frame(5, 3.85)) is None  # 0.15 m: within 5 % of 4 m
+    why = fr.check(frame(6, 3.7))
+    assert why == (
+        "frame 6: its pose is frame 0's bit for bit while its depth says the camera moved (median depth 4.00 -> "
+        "3.70 m): a frozen pose source (stuck odometry or motion capture)?"
+    )
+    moved = T.copy()
+    moved[2, 3] = 3.7
+    assert fr.check(frame(7, 3.7, moved)) is None  # the pose moves again: a new run of it

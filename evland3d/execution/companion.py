@@ -797,4 +797,13 @@ class CompanionStep:
             s["ended_by"] = self.failed
         if getattr(self.link, "dry_run", False):
             s["dry_run"] = True  # "sent" meant logged: nothing reached a vehicle
+        if not self.offline and getattr(self.link, "last_heartbeat_s", 0.0) is None:
+            s["no_heartbeat"] = True  # no autopilot answered: nothing was commanded
+            if self.now() < NO_HEARTBEAT_WARN_S:  # a run shorter than the wait's own warning ended unsaid
+                log.warning(
+                    "no HEARTBEAT from the autopilot on %s in the whole run (%.1f s): nothing was commanded "
+                    "(wrong port, system id or a dead link?)",
+                    getattr(self.link, "url", "the link"),
+                    self.now(),
+                )
         return s

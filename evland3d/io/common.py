@@ -216,14 +216,15 @@ def read_tum_trajectory(
     zero = norms < 1e-6
     if zero.any():
         raise SourceError(f"{path}:{line_of(int(np.argmax(zero)))}: quaternion has zero length")
-    _warn_implausible_poses(path, norms, values[:, 1:4], line_of)
     poses_a = np.zeros((len(values), 4, 4))
     poses_a[:, :3, :3] = rotations_from_quaternions(q)
     poses_a[:, :3, 3] = values[:, 1:4]
     poses_a[:, 3, 3] = 1.0
     bad = first_pose_problem(poses_a)
-    if bad is not None:
-        raise SourceError(f"{path}:{line_of(bad[0])}: {bad[1]}")
+    if bad is not None:  # refused before any warning: UTM-sized positions were warned "in millimetres?", then refused
+        far = " (in millimetres, or a map frame's far origin such as UTM? give poses from a local origin)"
+        raise SourceError(f"{path}:{line_of(bad[0])}: {bad[1]}{far if 'beyond' in bad[1] else ''}")
+    _warn_implausible_poses(path, norms, values[:, 1:4], line_of)
     order = np.argsort(stamps_a, kind="stable")
     _refuse_repeated_stamps(path, stamps_a, poses_a, order, line_of)
     jumps, stays = pose_jumps(

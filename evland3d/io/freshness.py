@@ -14,6 +14,12 @@ a frame again would count one observation twice (and one real image would pass `
 An image with no valid depth at all repeats without any fault (every image of a camera that
 sees nothing is the same): "no valid depth", not a frozen stream.
 
+A frame whose pose (``T_world_cam`` from the recording) is bit-identical to the one it had since frame j while
+its depth image says the camera moved (the median valid depth more than ``FROZEN_POSE_DEPTH_M`` or
+``FROZEN_POSE_DEPTH_FRACTION`` from frame j's) is not fresh either: a frozen pose source (stuck odometry,
+a motion-capture stream that stopped) would place every new image at one old pose and smear the map (the
+ground "rose" 1.66 m, h13 F2). A tripod's constant pose file keeps its depth: its frames stay fresh.
+
 A frame's colour image is the tracker's, not the map's: one bit-identical to one of the last ``HISTORY``
 fresh colour images (a frozen colour stream under a live depth stream, a stuck colour buffer) leaves the
 frame fresh for the map but its colour not: ``colour_age_s`` is the data time since the last fresh colour
@@ -92,6 +98,19 @@ def nearly_same_blocks(
     return n_valid - n_same, n_valid
 
 
+#: the change of the median valid depth (m, or share of it, whichever is larger) that, under a pose repeated
+#: bit for bit, says the camera moved while its pose did not: a frozen pose source
+FROZEN_POSE_DEPTH_M = 0.1
+FROZEN_POSE_DEPTH_FRACTION = 0.05
+
+
+def median_depth_m(depth: np.ndarray) -> float | None:
+    """The median of the valid (> 0, finite) depths of an (H, W) image (m), None when none is valid."""
+    d = np.asarray(depth)
+    valid = d[np.isfinite(d) & (d > 0)]
+    return float(np.median(valid)) if valid.size else None
+
+
 class FrameFreshness:
     """Remembers the last ``HISTORY`` fresh frames (a digest of each one's data and, for a depth image, of each
     of its blocks); ``check(frame)`` says why a frame is not fresh.
@@ -106,6 +125,10 @@ class FrameFreshness:
         #: (digest, block digests or None, frame index) of the last fresh frames with data, oldest first
         self._seen: deque[tuple[tuple, tuple[np.ndarray, np.ndarray] | None, int]] = deque(maxlen=history)
         self._colours: deque[tuple] = deque(maxlen=history)  # digests of the last fresh colour images
+        #: the last frame checked repeated an earlier fresh one's image (bit for bit, or in most blocks)
+        self.repeated = False
+        #: (pose, frame index, median depth m) of the first fresh frame of the current run of one pose
+        self._pose_since: tuple[np.ndarray, int, float | None] | None = None
         self._last_fresh_colour_s: float | None = None
 
     def _repeats(self, key: tuple, blocks: tuple[np.ndarray, np.ndarray] | None) -> str | None:
@@ -136,6 +159,7 @@ class FrameFreshness:
         return None
 
     def check(self, frame: Frame) -> str | None:
+        self.repeated = False
         t = frame.timestamp
         if not (isinstance(t, (int, float)) and math.isfinite(t) and t > self.last_time_s):
             return (
@@ -156,11 +180,39 @@ class FrameFreshness:
                         f"frame {frame.index}: no valid depth (nothing within the camera's range: too high above "
                         "the ground or too close to it, or the lens covered?)"
                     )
+                self.repeated = True
                 return f"frame {frame.index}: {what} identical to {repeats}"
+            frozen_pose = self._frozen_pose(frame)
+            if frozen_pose is not None:
+                return frozen_pose
             self._seen.append((key, blocks, frame.index))
         self.last_time_s = float(t)
         self._note_colour(frame)
         return None
+
+    def _frozen_pose(self, frame: Frame) -> str | None:
+        """Why a new depth image under a pose frozen since an earlier frame is not fresh (the camera moved,
+        its pose did not), else None; a new pose starts a new run of it."""
+        T = frame.T_world_cam
+        if T is None or frame.depth_m is None:
+            self._pose_since = None
+            return None
+        T = np.asarray(T)
+        since = self._pose_since
+        if since is None or not np.array_equal(T, since[0]):
+            self._pose_since = (T.copy(), frame.index, median_depth_m(frame.depth_m))
+            return None
+        then, now = since[2], median_depth_m(frame.depth_m)
+        if (
+            then is None
+            or now is None
+            or abs(now - then) <= max(FROZEN_POSE_DEPTH_M, FROZEN_POSE_DEPTH_FRACTION * then)
+        ):
+            return None
+        return (
+            f"frame {frame.index}: its pose is frame {since[1]}'s bit for bit while its depth says the camera moved "
+            f"(median depth {then:.2f} -> {now:.2f} m): a frozen pose source (stuck odometry or motion capture)?"
+        )
 
     def _note_colour(self, frame: Frame) -> None:
         """A fresh frame's colour image: new (its time kept) unless bit-identical to a recent fresh one."""
