@@ -151,18 +151,22 @@ class OneLineFormatter(logging.Formatter):
 
 
 def refuse_empty_paths(args) -> None:
-    """An empty string given for any path of ``PATH_OPTIONS`` is one ConfigError naming the option.
+    """An empty string or "-" given for any path of ``PATH_OPTIONS`` is one ConfigError naming the option.
 
     ``--out ""`` fell back to the default, ``evaluate --out ""`` wrote into the current folder,
     ``simulate --record ""`` recorded nothing, ``--config ""`` said ".: is a folder".
     """
     for dest in PATH_OPTIONS.get(args.command or "", {}):
+        option = "the source" if dest == "source" else "argument --" + dest.replace("_", "-")
+        if getattr(args, dest, None) == "-":  # `--log -` wrote a file named "-" (many tools read it as stdout)
+            raise ConfigError(
+                f"{option} is '-': evland3d reads and writes files, not stdin or stdout (give ./- for a file named -)"
+            )
         if dest == "source" or getattr(args, dest, None) != "":
             continue  # an empty source: io.registry.open_source's own line, which lists what a source can be
         if dest == "scene":
             raise ConfigError("the scene is an empty path (give a built-in scene's name or a mesh file)")
-        option = "--" + dest.replace("_", "-")
-        raise ConfigError(f"argument {option} is an empty path (give a path, or leave the option out)")
+        raise ConfigError(f"{option} is an empty path (give a path, or leave the option out)")
 
 
 def _source_name(source: str) -> str:

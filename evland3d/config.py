@@ -912,6 +912,8 @@ def parse_override(text: str) -> tuple[list[str], object]:
     key = key.strip()
     if not key:
         raise ConfigError(f"--set expects KEY=VALUE, got '{text}'")
+    if "" in key.split("."):  # `.a`, `a..b`, `grid.`: was "unknown config key ''"
+        raise ConfigError(f"--set {key}: the key has an empty part (keys are dotted names: grid.resolution_m)")
     if len(raw) > MAX_CONFIG_BYTES:
         raise ConfigError(f"--set {key}: value longer than {MAX_CONFIG_BYTES >> 20} MiB")
     try:

@@ -5119,7 +5119,8 @@ def test_a_long_groundtruth_is_read_in_a_second_and_a_bad_line_is_still_named(tm
         ("1.0 0 4 1 0 0 0 0", "quaternion has zero length"),
         (
             "1.0 0 4 20000 0 0 0 1",
-            "is beyond 10000 m (in millimetres, or a map frame's far origin such as UTM? give poses from a local origin)",
+            "is beyond 10000 m (in millimetres, or a map frame's far origin such as UTM? give poses from a local "
+            "origin)",
         ),
         (
             "1000.000010 0 5 1 0 0 0 1",

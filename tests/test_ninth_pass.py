@@ -5,6 +5,7 @@ Each test names the case it pins; RELIABILITY.md ("ninth pass") has the class be
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -384,3 +385,35 @@ def test_a_pose_frozen_while_the_depth_says_the_camera_descends_is_not_fresh():
     moved = T.copy()
     moved[2, 3] = 3.7
     assert fr.check(frame(7, 3.7, moved)) is None  # the pose moves again: a new run of it
+
+
+# --- h13 smaller points --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("option", ["--log", "--config", "source"])
+def test_a_dash_for_a_path_is_refused_not_taken_as_a_file_named_dash(tmp_path, capsys, monkeypatch, option):
+    """h13: `onboard --log -` wrote a file named "-" (many tools read "-" as stdout)."""
+    from scenario_helpers import SAMPLE_TUM, one_error_line
+
+    from evland3d.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    source = "-" if option == "source" else str(SAMPLE_TUM)
+    argv = ["onboard", "--source", source, "--dry-run"] + ([option, "-"] if option != "source" else [])
+    assert main(argv) == 2
+    named = "the source" if option == "source" else f"argument {option}"
+    assert one_error_line(capsys) == (
+        f"evland3d: error: {named} is '-': evland3d reads and writes files, not stdin or stdout (give ./- for a "
+        "file named -)"
+    )
+    assert not (tmp_path / "-").exists()
+
+
+@pytest.mark.parametrize("key", [".a", "grid.", "grid..resolution_m"])
+def test_a_set_key_with_an_empty_part_says_so(key):
+    """h13: `--set .a=1` said "unknown config key ''"."""
+    from evland3d.config import load_config
+    from evland3d.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=rf"^--set {re.escape(key)}: the key has an empty part"):
+        load_config(None, [f"{key}=1"])
