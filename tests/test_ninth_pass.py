@@ -417,3 +417,31 @@ def test_a_set_key_with_an_empty_part_says_so(key):
 
     with pytest.raises(ConfigError, match=rf"^--set {re.escape(key)}: the key has an empty part"):
         load_config(None, [f"{key}=1"])
+
+
+def test_a_depth_png_with_a_text_chunk_bomb_is_named_as_one(tmp_path):
+    """h13: a 16-bit PNG carrying a zTXt chunk that inflates past Pillow's bound was refused as "not a depth
+    image whose size can be read"; it is refused as what it is."""
+    import struct
+    import zlib
+
+    from scenario_helpers import sample_copy
+
+    from evland3d.errors import FrameError
+    from evland3d.io.registry import open_source
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    rec = sample_copy(tmp_path)
+    first = sorted((rec / "depth").iterdir())[0]
+    data = first.read_bytes()
+    bomb = chunk(b"zTXt", b"Comment\x00\x00" + zlib.compress(b"A" * (8 << 20), 9))  # 8 MB of text in ~8 kB
+    first.write_bytes(data[:33] + bomb + data[33:])  # after the IHDR chunk
+    reader = open_source(str(rec))
+    try:
+        item = next(iter(reader.frames(None)))
+    finally:
+        reader.close()
+    assert isinstance(item, FrameError)
+    assert "header holds a compressed text chunk larger than Pillow's bound (a decompression bomb?)" in str(item)

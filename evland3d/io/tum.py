@@ -350,7 +350,11 @@ def _header_size_and_mode(path: Path, what: str) -> tuple[tuple[int, int] | str 
                 mode = im.mode
     except Image.DecompressionBombError:
         return f"header claims more than {2 * Image.MAX_IMAGE_PIXELS:,} pixels", None
-    except (UnidentifiedImageError, SyntaxError, ValueError):
+    except ValueError as exc:
+        if "MAX_TEXT" in str(exc):  # a zTXt / iTXt / iCCP chunk that inflates past Pillow's bound: a bomb
+            return "header holds a compressed text chunk larger than Pillow's bound (a decompression bomb?)", None
+        return _tiff_size(path), None
+    except (UnidentifiedImageError, SyntaxError):
         return _tiff_size(path), None  # Pillow has no mode for a 64-bit float TIFF, which OpenCV reads
     except OSError as exc:
         raise FrameError(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
