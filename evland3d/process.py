@@ -19,6 +19,7 @@ from evland3d.io.freshness import FrameFreshness
 from evland3d.observers import SkipWarnings, ThinNotes
 from evland3d.outputs import JsonLines, RunFolder, write_json_atomic, write_npz_atomic
 from evland3d.pipeline import FrameResult, SitePipeline
+from evland3d.signals import raise_if_swallowed
 from evland3d.types import Decision
 
 log = logging.getLogger(__name__)
@@ -167,6 +168,7 @@ class _FrameLoop:
 
     def take(self, i: int, frame) -> None:
         """Frame ``i`` of the reader: a Frame, a FrameError (skipped) or a Thinned marker."""
+        raise_if_swallowed()  # a stop signal a library caught (an optional import): the run stops here all the same
         decision, lines = self.decision, self.lines
         try:
             if isinstance(frame, FrameError):

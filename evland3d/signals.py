@@ -91,6 +91,7 @@ class _State:
     pending: str | None = None  # a stop signal that arrived in a deferred section, raised at its end
     last: KeyboardInterrupt | None = None  # the exception the handler raised last (see _unraisable)
     resend: int | None = None  # a stop signal Python ignored in a callback, to be sent again (_unraisable)
+    outer: list[list[str]] = []  # the enclosing blocks' stop signals, innermost last (raise_if_swallowed)
 
 
 def _stop_exception(name: str) -> KeyboardInterrupt:
@@ -189,6 +190,7 @@ def sigterm_as_interrupt(until_exit: bool = False):
         return
     outer = list(_received)
     outer_raised = _State.raised
+    _State.outer.append(outer)
     _received.clear()
     _State.raised = False
     _State.blocks += 1
@@ -216,6 +218,7 @@ def sigterm_as_interrupt(until_exit: bool = False):
             if s != signal.SIGINT or until_exit or previous_int is signal.default_int_handler:
                 signal.signal(s, handler)
         _State.blocks -= 1
+        _State.outer.pop()
         # a nested block's stop is the enclosing run's too; after the outermost block nothing is stopping
         _State.raised = (outer_raised or _State.raised) if _State.blocks > 0 else False
         _received[:] = outer + _received
@@ -223,6 +226,19 @@ def sigterm_as_interrupt(until_exit: bool = False):
         if resend is not None and not body_raised:  # the block's work ended first: the signal stops it here
             _State.raised = _State.blocks > 0  # the enclosing block is stopping now: later signals noted only
             raise _stop_exception(signal.Signals(resend).name)
+
+
+def raise_if_swallowed() -> None:
+    """Raise again the first stop signal of the current block when the run's work goes on after it: a library
+    caught its ``KeyboardInterrupt`` (an optional import whose C extension reported "initialization failed",
+    taken as the module being absent) and the run went on as if nothing came. Called where a run's work goes
+    on, at each frame (``process``'s frame loop, the companion step), never while a run stops (its hold, its
+    results: they run after the frame loop). Main thread only; a no-op outside a block, in a deferred section
+    (its signal is raised at its end) and when no stop signal came."""
+    came = _received or next((names for names in reversed(_State.outer) if names), None)
+    if came and _State.blocks > 0 and not _State.deferring and threading.current_thread() is threading.main_thread():
+        _State.raised = True
+        raise _stop_exception(came[0])
 
 
 #: what a stop signal leaves on stderr when the command said nothing more specific

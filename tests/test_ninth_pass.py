@@ -445,3 +445,49 @@ def test_a_depth_png_with_a_text_chunk_bomb_is_named_as_one(tmp_path):
         reader.close()
     assert isinstance(item, FrameError)
     assert "header holds a compressed text chunk larger than Pillow's bound (a decompression bomb?)" in str(item)
+
+
+# --- a stop signal a library swallowed -----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("command", ["process", "onboard"])
+def test_a_stop_signal_a_library_swallowed_still_stops_the_run_at_the_next_frame(
+    tmp_path, monkeypatch, capsys, command
+):
+    """A start-up test once saw a SIGHUP 0.17 s into `process` end the run with exit 0 and nothing said, as if a
+    library caught the KeyboardInterrupt (an optional import whose extension failed "initialization" under the
+    signal, taken as the module being absent). The frame loops raise a stop signal of the run that nothing acted
+    on: exit 130, one line, onboard's failsafe."""
+    import os
+    import time
+
+    from scenario_helpers import SAMPLE_TUM
+
+    import evland3d.io.registry as registry
+    from evland3d.cli import main
+    from evland3d.signals import run_stoppable
+
+    real_open = registry.open_source
+
+    def open_and_swallow(*a, **kw):
+        try:  # a library's `try: import optional except ImportError: optional = None` under a signal
+            try:
+                os.kill(os.getpid(), signal.SIGHUP)
+                time.sleep(5)
+            except KeyboardInterrupt:
+                raise ImportError("initialization failed") from None
+        except ImportError:
+            pass
+        return real_open(*a, **kw)
+
+    monkeypatch.setattr(registry, "open_source", open_and_swallow)
+    argv = {
+        "process": ["process", str(SAMPLE_TUM), "--out", str(tmp_path / "o"), "--no-progress"],
+        "onboard": ["onboard", "--source", str(SAMPLE_TUM), "--dry-run", "--log", str(tmp_path / "ob.jsonl")],
+    }[command]
+    assert run_stoppable(lambda: main(argv)) == 130
+    if command == "process":
+        assert capsys.readouterr().err.strip().splitlines() == ["evland3d: interrupted after 0 frames"]
+    if command == "onboard":
+        recs = [json.loads(ln) for ln in (tmp_path / "ob.jsonl").read_text().splitlines()]
+        assert recs[-1]["event"] == "summary" and recs[-1]["interrupted"] is True and recs[-1]["frames"] == 0

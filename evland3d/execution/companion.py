@@ -77,7 +77,7 @@ from evland3d.io.freshness import FrameFreshness
 from evland3d.observers import SkipWarnings, ThinNotes
 from evland3d.outputs import JsonLines, Overwritable, make_folder
 from evland3d.pipeline import SitePipeline
-from evland3d.signals import deferred
+from evland3d.signals import deferred, raise_if_swallowed
 from evland3d.types import Frame
 
 log = logging.getLogger(__name__)
@@ -410,6 +410,7 @@ class CompanionStep:
         The steps: keep the link current and take only a fresh frame; the frame's age and pose; the
         pipeline; the record; the commit when the site is due; the controller; its directive to the link.
         """
+        raise_if_swallowed()  # a stop signal a library caught (an optional import): the run stops here all the same
         now = self.now()
         frame = self._fresh_frame(now, item)
         if frame is None:
