@@ -19,7 +19,7 @@ from evland3d.io.freshness import FrameFreshness
 from evland3d.observers import SkipWarnings, ThinNotes
 from evland3d.outputs import JsonLines, RunFolder, write_json_atomic, write_npz_atomic
 from evland3d.pipeline import FrameResult, SitePipeline
-from evland3d.signals import raise_if_swallowed
+from evland3d.signals import deferred, raise_if_swallowed
 from evland3d.types import Decision
 
 log = logging.getLogger(__name__)
@@ -193,18 +193,25 @@ class _FrameLoop:
         except FrameError as exc:
             self._skip(i, exc)
             return
-        self.last_labels = result.labels
-        decision.frames_processed += 1
-        self.skips.frame_used()
-        if self.collector is not None:
-            self.collector.on_frame(self.pipeline, frame, result, result.commit and decision.status != "selected")
-        if result.commit and decision.status != "selected":
-            _commit(decision, result, self.pipeline.site_pixel(result.best, frame, result.T_world_cam))
-        elif result.crosscheck is not None and not result.crosscheck.ok and decision.status != "selected":
-            _refused(decision, result)
-        lines.write(_frame_line(result, decision))
+        # the frame's tallies, its commit and its line: whole or not at all (a SIGTERM between the count and the
+        # line left decision.json counting a frame frames.jsonl did not have)
+        with deferred():
+            self.last_labels = result.labels
+            decision.frames_processed += 1
+            self.skips.frame_used()
+            if self.collector is not None:
+                self.collector.on_frame(self.pipeline, frame, result, result.commit and decision.status != "selected")
+            if result.commit and decision.status != "selected":
+                _commit(decision, result, self.pipeline.site_pixel(result.best, frame, result.T_world_cam))
+            elif result.crosscheck is not None and not result.crosscheck.ok and decision.status != "selected":
+                _refused(decision, result)
+            lines.write(_frame_line(result, decision))
 
     def _skip(self, i: int, exc: FrameError) -> None:
+        with deferred():  # the count and the line, whole (see take)
+            self._skip_now(i, exc)
+
+    def _skip_now(self, i: int, exc: FrameError) -> None:
         self.decision.frames_skipped += 1
         self.first_error = self.first_error or str(exc)
         self.skips.skipped(i, str(exc))

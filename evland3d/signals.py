@@ -190,7 +190,8 @@ def sigterm_as_interrupt(until_exit: bool = False):
         return
     outer = list(_received)
     outer_raised = _State.raised
-    _State.outer.append(outer)
+    # an enclosing block's signals are the run's; before the outermost block they are no run's (an earlier one's)
+    _State.outer.append(outer if _State.blocks > 0 else [])
     _received.clear()
     _State.raised = False
     _State.blocks += 1
