@@ -200,7 +200,9 @@ def sigterm_as_interrupt(until_exit: bool = False):
     if previous_hook is not _unraisable:
         _previous_unraisablehook = previous_hook
         sys.unraisablehook = _unraisable
-    previous = {s: signal.signal(s, _on_signal) for s in STOP_SIGNALS}
+    # an ignored one stays ignored: `nohup evland3d onboard ...` over SSH must outlive the dropped connection
+    # (a SIGHUP ended the landing with exit 130 after the hold, h14)
+    previous = {s: signal.signal(s, _on_signal) for s in STOP_SIGNALS if signal.getsignal(s) is not signal.SIG_IGN}
     previous_int = signal.getsignal(signal.SIGINT)
     if previous_int is signal.default_int_handler:  # only where Ctrl-C would raise KeyboardInterrupt anyway
         signal.signal(signal.SIGINT, _on_signal)

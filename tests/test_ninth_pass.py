@@ -5,6 +5,7 @@ Each test names the case it pins; RELIABILITY.md ("ninth pass") has the class be
 from __future__ import annotations
 
 import json
+import os
 import re
 import signal
 import subprocess
@@ -379,8 +380,8 @@ def test_a_pose_frozen_while_the_depth_says_the_camera_descends_is_not_fresh():
     assert fr.check(frame(5, 3.85)) is None  # 0.15 m: within 5 % of 4 m
     why = fr.check(frame(6, 3.7))
     assert why == (
-        "frame 6: its pose is frame 0's bit for bit while its depth says the camera moved (median depth 4.00 -> "
-        "3.70 m): a frozen pose source (stuck odometry or motion capture)?"
+        "frame 6: its position is frame 0's bit for bit while its depth says the camera moved (median depth 4.00 "
+        "-> 3.70 m): a frozen pose source (stuck odometry or motion capture)?"
     )
     moved = T.copy()
     moved[2, 3] = 3.7
@@ -491,3 +492,76 @@ def test_a_stop_signal_a_library_swallowed_still_stops_the_run_at_the_next_frame
     if command == "onboard":
         recs = [json.loads(ln) for ln in (tmp_path / "ob.jsonl").read_text().splitlines()]
         assert recs[-1]["event"] == "summary" and recs[-1]["interrupted"] is True and recs[-1]["frames"] == 0
+
+
+def test_the_frozen_pose_check_compares_the_position_takes_a_first_valid_image_and_spares_a_tripod():
+    """h14 F2-F4b: a frozen x, y, z under a live attitude was never a frozen pose; a run of one pose that began on
+    an image without valid depth was never compared; an object walking in under a tripod (a constant pose) made
+    its frames "a frozen pose source", hiding the obstacle."""
+    from evland3d.io.freshness import FrameFreshness
+    from evland3d.types import Frame
+
+    rng = np.random.default_rng(6)
+
+    def frame(k, depth, yaw_rad=0.0):
+        T = np.eye(4)
+        T[:2, :2] = [[np.cos(yaw_rad), -np.sin(yaw_rad)], [np.sin(yaw_rad), np.cos(yaw_rad)]]
+        T[:3, 3] = (1.0, 2.0, 4.0)
+        noisy = (depth + 0.01 * rng.standard_normal(depth.shape)).astype(np.float32)
+        return Frame(index=k, timestamp=0.1 * k, source="s", depth_m=np.where(depth > 0, noisy, 0), T_world_cam=T)
+
+    ground = np.full((48, 64), 4.0)
+    fr = FrameFreshness()
+    assert fr.check(frame(0, np.zeros((48, 64)))) is None  # nothing in range yet
+    assert fr.check(frame(1, ground, 0.01)) is None  # the first valid image: the reference
+    assert "frozen pose source" in fr.check(frame(2, ground * 0.9, 0.02))  # the attitude moves, x, y, z frozen
+    tripod = FrameFreshness()
+    assert tripod.check(frame(0, ground)) is None
+    walked_in = ground.copy()
+    walked_in[:, :40] = 2.5  # a 1.5 m object over 62 % of the view: the median moves, most pixels do not
+    assert tripod.check(frame(1, walked_in)) is None
+
+
+def test_a_constant_region_repeats_in_every_real_frame_and_makes_none_a_repeat():
+    """h14 F4: 60 % of each image at a clamped 6 m (a driver's far value instead of 0) made every real frame after
+    the first a near-repeat. A block of one value throughout cannot tell a repeat: it is not counted."""
+    from evland3d.io.freshness import FrameFreshness
+    from evland3d.types import Frame
+
+    rng = np.random.default_rng(7)
+    fr = FrameFreshness()
+    for k in range(5):
+        depth = rng.uniform(1.0, 3.0, (480, 640)).astype(np.float32)
+        depth[:, : int(0.6 * 640)] = 6.0
+        assert fr.check(Frame(index=k, timestamp=0.1 * k, source="s", depth_m=depth)) is None
+
+
+def test_a_counter_drawn_on_a_frozen_colour_stream_does_not_refresh_the_colour():
+    """h14 F1: a frame counter drawn on a frozen colour image made each one differ by a few pixels: fresh colour,
+    the same setpoint sent 250 times. The block rule holds for colour images too."""
+    from evland3d.io.freshness import FrameFreshness
+    from evland3d.types import Frame
+
+    rng = np.random.default_rng(8)
+    colour = rng.integers(1, 255, (480, 640, 3), dtype=np.uint8)
+    fr = FrameFreshness()
+    for k in range(6):
+        img = colour.copy()
+        img[5:25, 5:60] = 10 * k  # the counter
+        depth = rng.uniform(1.0, 3.0, (480, 640)).astype(np.float32)
+        assert fr.check(Frame(index=k, timestamp=0.1 * k, source="s", depth_m=depth, color=img)) is None
+    assert fr.colour_age_s(0.5) == pytest.approx(0.5)
+
+
+def test_a_sighup_nohup_ignores_stays_ignored():
+    """h14 F5: under `nohup` (SIGHUP ignored) the run installed its handler all the same: a dropped SSH session
+    ended `onboard` with exit 130 after the hold."""
+    from evland3d.signals import sigterm_as_interrupt
+
+    before = signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    try:
+        with sigterm_as_interrupt():
+            assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
+            os.kill(os.getpid(), signal.SIGHUP)  # ignored: nothing raised
+    finally:
+        signal.signal(signal.SIGHUP, before)

@@ -95,11 +95,11 @@ def test_an_image_all_but_one_pixel_the_last_fresh_one_is_a_frozen_stream():
         "frame 1: depth image identical to the last fresh frame's, frame 0, in all but 1 of its "
         "12 valid blocks of 16x16 pixels (frozen stream: a frame counter or an overlay?)"
     )
-    b[:16, :] = 0.0003  # 4 of 12 blocks: still a repeat
+    b[:16, :] = rng.uniform(0.5, 0.6, (16, 64))  # an overlay over 4 of 12 blocks: still a repeat
     assert "in all but 4 of its 12" in fr.check(_f(2, 3.0, b))
-    b[16:32, :32] = 0.0004  # 6 of 12 (half the image rewritten): still a repeat
+    b[16:32, :32] = rng.uniform(0.5, 0.6, (16, 32))  # 6 of 12 (half the image rewritten): still a repeat
     assert "in all but 6 of its 12" in fr.check(_f(3, 4.0, b))
-    b[16:32, 32:48] = 0.0005  # 7 of 12: new evidence
+    b[16:32, 32:48] = rng.uniform(0.5, 0.6, (16, 16))  # 7 of 12: new evidence
     assert fr.check(_f(4, 5.0, b)) is None
     c = b.copy()
     c[40, 5] = np.nan  # a dropout against the last fresh frame (now frame 4): 1 of its blocks
@@ -132,7 +132,7 @@ def test_a_small_image_is_stale_only_when_repeated_bit_for_bit():
     assert fr.check(_f(1, 2.0, b)) is None
     assert "identical to the last fresh frame's" in fr.check(_f(2, 3.0, b.copy()))
     big = np.ones((48, 64), np.float32)
-    assert block_digests(big) is not None and block_digests(big[None]) is None  # not an (H, W) image
+    assert block_digests(big) is not None and block_digests(big.astype(np.complex128)) is None  # 16-byte pixels
     assert nearly_same_blocks(block_digests(big), block_digests(big[:, :32])) is None  # other shape: not compared
 
 

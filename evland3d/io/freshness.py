@@ -14,15 +14,16 @@ a frame again would count one observation twice (and one real image would pass `
 An image with no valid depth at all repeats without any fault (every image of a camera that
 sees nothing is the same): "no valid depth", not a frozen stream.
 
-A frame whose pose (``T_world_cam`` from the recording) is bit-identical to the one it had since frame j while
-its depth image says the camera moved (the median valid depth more than ``FROZEN_POSE_DEPTH_M`` or
+A frame whose position (``T_world_cam`` from the recording) is bit-identical to the one it had since frame j
+while its depth image says the camera moved (the median valid depth more than ``FROZEN_POSE_DEPTH_M`` or
 ``FROZEN_POSE_DEPTH_FRACTION`` from frame j's) is not fresh either: a frozen pose source (stuck odometry,
 a motion-capture stream that stopped) would place every new image at one old pose and smear the map (the
 ground "rose" 1.66 m, h13 F2). A tripod's constant pose file keeps its depth: its frames stay fresh.
 
-A frame's colour image is the tracker's, not the map's: one bit-identical to one of the last ``HISTORY``
-fresh colour images (a frozen colour stream under a live depth stream, a stuck colour buffer) leaves the
-frame fresh for the map but its colour not: ``colour_age_s`` is the data time since the last fresh colour
+A frame's colour image is the tracker's, not the map's: one that repeats one of the last ``HISTORY``
+fresh colour images, bit for bit or in most of its blocks as above (a frozen colour stream under a live
+depth stream, a stuck colour buffer, a counter drawn on one), leaves the frame fresh for the map but its
+colour not: ``colour_age_s`` is the data time since the last fresh colour
 image, which the landing controller takes as the age of what it servoes on (``supervisor.stale_frame_s``
 holds). Was: a frozen colour stream was tracked "on" for 24 s, the same setpoint sent 245 times.
 """
@@ -63,30 +64,39 @@ NEAR_SAME_BLOCK_FRACTION = 0.5
 MIN_NEAR_BLOCKS = 12
 
 _BLOCK_WEIGHTS = (np.random.default_rng(20261225).integers(0, 2**63, (BLOCK_PX, BLOCK_PX), dtype=np.uint64) << 1) | 1
+_BLOCK_WEIGHT_SUM = _BLOCK_WEIGHTS.sum(dtype=np.uint64)
 
 
-def block_digests(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """An (H, W) depth image (m, 0 or NaN where invalid) cut into ``BLOCK_PX`` blocks (the last partial row and
-    column of blocks left out): ``(digests, valid)``, both (H // BLOCK_PX, W // BLOCK_PX): each block's bits
-    hashed (a weighted sum modulo 2**64: two different blocks share one with odds of about 1 in 2e19) and
-    whether it holds a valid pixel. None for another shape or a dtype of another size. ~1 ms at 640x480."""
-    if depth.ndim != 2 or depth.dtype.itemsize not in (1, 2, 4, 8):
+def block_digests(image: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """An (H, W) depth image (m, 0 or NaN where invalid), or an (H, W, 3) colour image (its rows of bytes), cut
+    into ``BLOCK_PX`` blocks (the last partial row and column of blocks left out): ``(digests, telling)``, both
+    (H // BLOCK_PX, W' // BLOCK_PX): each block's bits hashed (a weighted sum modulo 2**64: two different
+    blocks share one with odds of about 1 in 2e19) and whether it can tell a repeat from a new image: it holds a
+    valid pixel (> 0) and is not one value throughout (a clamped far range, a saturated or blank region repeats
+    in any real stream: 60 % of an image at a clamped 6 m made every real frame a repeat, h14). None for another
+    shape or a dtype of another size. ~1 ms at 640x480."""
+    if image.ndim == 3:
+        image = np.ascontiguousarray(image).reshape(image.shape[0], -1)
+    if image.ndim != 2 or image.dtype.itemsize not in (1, 2, 4, 8):
         return None
-    rows, cols = depth.shape[0] // BLOCK_PX, depth.shape[1] // BLOCK_PX
-    crop = depth[: rows * BLOCK_PX, : cols * BLOCK_PX]
-    bits = np.ascontiguousarray(crop).view(f"u{depth.dtype.itemsize}").astype(np.uint64)
+    rows, cols = image.shape[0] // BLOCK_PX, image.shape[1] // BLOCK_PX
+    crop = image[: rows * BLOCK_PX, : cols * BLOCK_PX]
+    bits = np.ascontiguousarray(crop).view(f"u{image.dtype.itemsize}").astype(np.uint64)
+    first = bits[::BLOCK_PX, ::BLOCK_PX].copy()  # each block's first pixel (before the weights)
     bits = bits.reshape(rows, BLOCK_PX, cols, BLOCK_PX)
     bits *= _BLOCK_WEIGHTS[None, :, None, :]  # modulo 2**64
     digests = bits.sum(axis=(1, 3), dtype=np.uint64)
+    constant = digests == first * _BLOCK_WEIGHT_SUM  # one value throughout (modulo 2**64, as the digest)
     valid = (crop > 0).reshape(rows, BLOCK_PX, cols, BLOCK_PX).any(axis=(1, 3))  # NaN > 0 is False
-    return digests, valid
+    return digests, valid & ~constant
 
 
 def nearly_same_blocks(
     new: tuple[np.ndarray, np.ndarray], old: tuple[np.ndarray, np.ndarray], fraction: float = NEAR_SAME_BLOCK_FRACTION
 ) -> tuple[int, int] | None:
-    """Two images' :func:`block_digests`: (blocks that differ, valid blocks) when at least ``fraction`` of the
-    valid blocks (valid in either) are bit-identical and there are ``MIN_NEAR_BLOCKS`` of them, else None."""
+    """Two images' :func:`block_digests`: (blocks that differ, telling blocks) when at least ``fraction`` of the
+    blocks that can tell (in either image) are bit-identical and there are ``MIN_NEAR_BLOCKS`` of them, else
+    None."""
     (h_new, v_new), (h_old, v_old) = new, old
     if h_new.shape != h_old.shape:
         return None
@@ -102,6 +112,10 @@ def nearly_same_blocks(
 #: bit for bit, says the camera moved while its pose did not: a frozen pose source
 FROZEN_POSE_DEPTH_M = 0.1
 FROZEN_POSE_DEPTH_FRACTION = 0.05
+#: the share of the pixels (valid in both images) that must move with the median for the camera to have moved
+FROZEN_POSE_COHERENT = 0.8
+#: the stride of the depth sample kept for that comparison (pixels)
+COHERENT_STRIDE_PX = 4
 
 
 def median_depth_m(depth: np.ndarray) -> float | None:
@@ -124,11 +138,13 @@ class FrameFreshness:
         self.last_time_s = -math.inf
         #: (digest, block digests or None, frame index) of the last fresh frames with data, oldest first
         self._seen: deque[tuple[tuple, tuple[np.ndarray, np.ndarray] | None, int]] = deque(maxlen=history)
-        self._colours: deque[tuple] = deque(maxlen=history)  # digests of the last fresh colour images
+        #: (digest, block digests) of the last fresh colour images, oldest first
+        self._colours: deque[tuple[tuple, tuple[np.ndarray, np.ndarray] | None]] = deque(maxlen=history)
         #: the last frame checked repeated an earlier fresh one's image (bit for bit, or in most blocks)
         self.repeated = False
-        #: (pose, frame index, median depth m) of the first fresh frame of the current run of one pose
-        self._pose_since: tuple[np.ndarray, int, float | None] | None = None
+        #: (position (3,) m, frame index, median depth m, depth sample (H/4, W/4) m) of the first fresh frame of the
+        #: current run of one position
+        self._pose_since: tuple[np.ndarray, int, float | None, np.ndarray] | None = None
         self._last_fresh_colour_s: float | None = None
 
     def _repeats(self, key: tuple, blocks: tuple[np.ndarray, np.ndarray] | None) -> str | None:
@@ -191,37 +207,54 @@ class FrameFreshness:
         return None
 
     def _frozen_pose(self, frame: Frame) -> str | None:
-        """Why a new depth image under a pose frozen since an earlier frame is not fresh (the camera moved,
-        its pose did not), else None; a new pose starts a new run of it."""
+        """Why a new depth image under a position frozen since an earlier frame is not fresh (the camera moved,
+        its position did not), else None; a new position starts a new run of it.
+
+        The position alone is compared (a stuck LOCAL_POSITION_NED under a live ATTITUDE froze x, y, z while the
+        quaternion moved on, h14), and a move is a coherent one: the median valid depth moved more than
+        ``FROZEN_POSE_DEPTH_M`` (or ``FROZEN_POSE_DEPTH_FRACTION``) and at least ``FROZEN_POSE_COHERENT`` of the
+        pixels valid in both moved with it. An object walking in under a tripod moves only its own pixels: the
+        tripod's frames stay fresh (its obstacle is evidence). A run that starts on an image without valid depth
+        takes its first valid one as the reference."""
         T = frame.T_world_cam
         if T is None or frame.depth_m is None:
             self._pose_since = None
             return None
-        T = np.asarray(T)
+        position = np.array(np.asarray(T)[:3, 3], dtype=np.float64)
+        sample = np.asarray(frame.depth_m)[::COHERENT_STRIDE_PX, ::COHERENT_STRIDE_PX]
         since = self._pose_since
-        if since is None or not np.array_equal(T, since[0]):
-            self._pose_since = (T.copy(), frame.index, median_depth_m(frame.depth_m))
+        if since is None or not np.array_equal(position, since[0]) or since[2] is None:
+            self._pose_since = (position, frame.index, median_depth_m(frame.depth_m), np.array(sample, copy=True))
             return None
         then, now = since[2], median_depth_m(frame.depth_m)
-        if (
-            then is None
-            or now is None
-            or abs(now - then) <= max(FROZEN_POSE_DEPTH_M, FROZEN_POSE_DEPTH_FRACTION * then)
-        ):
+        if now is None or abs(now - then) <= max(FROZEN_POSE_DEPTH_M, FROZEN_POSE_DEPTH_FRACTION * then):
             return None
+        old = since[3]
+        both = np.isfinite(old) & (old > 0) & np.isfinite(sample) & (sample > 0)
+        if not both.any():
+            return None
+        step = (sample[both] - old[both]) * np.sign(now - then)  # > 0: moved as the median did
+        if np.count_nonzero(step > FROZEN_POSE_DEPTH_FRACTION / 2 * old[both]) < FROZEN_POSE_COHERENT * both.sum():
+            return None  # part of the scene changed, not the camera's place
         return (
-            f"frame {frame.index}: its pose is frame {since[1]}'s bit for bit while its depth says the camera moved "
-            f"(median depth {then:.2f} -> {now:.2f} m): a frozen pose source (stuck odometry or motion capture)?"
+            f"frame {frame.index}: its position is frame {since[1]}'s bit for bit while its depth says the camera "
+            f"moved (median depth {then:.2f} -> {now:.2f} m): a frozen pose source (stuck odometry or motion capture)?"
         )
 
     def _note_colour(self, frame: Frame) -> None:
-        """A fresh frame's colour image: new (its time kept) unless bit-identical to a recent fresh one."""
+        """A fresh frame's colour image: new (its time kept) unless it repeats a recent fresh one, bit for bit or
+        in most of its blocks (a frame counter drawn on a frozen colour stream, h14), as a depth image would."""
         if frame.color is None:
             return
-        key = digest(np.asarray(frame.color))
-        if key not in self._colours:
-            self._colours.append(key)
-            self._last_fresh_colour_s = float(frame.timestamp)
+        colour = np.asarray(frame.color)
+        key, blocks = digest(colour), block_digests(colour)
+        for old_key, old_blocks in self._colours:
+            if old_key == key or (
+                blocks is not None and old_blocks is not None and nearly_same_blocks(blocks, old_blocks)
+            ):
+                return
+        self._colours.append((key, blocks))
+        self._last_fresh_colour_s = float(frame.timestamp)
 
     def colour_age_s(self, t_s: float) -> float:
         """Data time (s) from the last fresh colour image to ``t_s`` (a fresh frame's timestamp): 0 for a frame
