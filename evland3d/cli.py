@@ -16,7 +16,7 @@ from pathlib import Path
 from evland3d.cli_parser import build_parser
 from evland3d.errors import ConfigError, EvlandError
 from evland3d.inputs import counted, one_line, port_number
-from evland3d.outputs import EVALUATION_NAMES, RECORDING_NAMES, RESULT_NAMES, SITL_NAMES, say
+from evland3d.outputs import EVALUATION_NAMES, RECORDING_NAMES, RESULT_NAMES, SITL_NAMES, as_folder, say
 from evland3d.signals import EXIT_INTERRUPTED, INTERRUPTED_LINE
 
 log = logging.getLogger("evland3d")
@@ -151,18 +151,22 @@ class OneLineFormatter(logging.Formatter):
 
 
 def refuse_empty_paths(args) -> None:
-    """An empty string given for any path of ``PATH_OPTIONS`` is one ConfigError naming the option.
+    """An empty string or "-" given for any path of ``PATH_OPTIONS`` is one ConfigError naming the option.
 
     ``--out ""`` fell back to the default, ``evaluate --out ""`` wrote into the current folder,
     ``simulate --record ""`` recorded nothing, ``--config ""`` said ".: is a folder".
     """
     for dest in PATH_OPTIONS.get(args.command or "", {}):
+        option = "the source" if dest == "source" else "argument --" + dest.replace("_", "-")
+        if getattr(args, dest, None) == "-":  # `--log -` wrote a file named "-" (many tools read it as stdout)
+            raise ConfigError(
+                f"{option} is '-': evland3d reads and writes files, not stdin or stdout (give ./- for a file named -)"
+            )
         if dest == "source" or getattr(args, dest, None) != "":
             continue  # an empty source: io.registry.open_source's own line, which lists what a source can be
         if dest == "scene":
             raise ConfigError("the scene is an empty path (give a built-in scene's name or a mesh file)")
-        option = "--" + dest.replace("_", "-")
-        raise ConfigError(f"argument {option} is an empty path (give a path, or leave the option out)")
+        raise ConfigError(f"{option} is an empty path (give a path, or leave the option out)")
 
 
 def _source_name(source: str) -> str:
@@ -267,7 +271,7 @@ def _cmd_evaluate(args) -> int:
 
     # the folder was cleared of an earlier run's files when this run started: what is there, it wrote
     written = [name for name in EVALUATION_NAMES if (Path(args.out) / name).is_file()]
-    say(f"results in {args.out}/ ({', '.join(written)})")
+    say(f"results in {as_folder(args.out)} ({', '.join(written)})")
     return 0
 
 
@@ -557,8 +561,8 @@ def _cmd_simulate(args) -> int:
 def _recording_line(record: str, fmt: str) -> str:
     """The summary's words for ``--record``: "; recording in REC/" (a TUM folder), "; ROS 2 bag (mcap) in REC/"."""
     if fmt == "tum":
-        return f"; recording in {record}/"
-    return f"; ROS 1 bag {record}" if fmt == "ros1" else f"; ROS 2 bag ({fmt}) in {record}/"
+        return f"; recording in {as_folder(record)}"
+    return f"; ROS 1 bag {record}" if fmt == "ros1" else f"; ROS 2 bag ({fmt}) in {as_folder(record)}"
 
 
 def _report_despite_a_stop(write, mark_interrupted):

@@ -19,6 +19,7 @@ from evland3d.io.freshness import FrameFreshness
 from evland3d.observers import SkipWarnings, ThinNotes
 from evland3d.outputs import JsonLines, RunFolder, write_json_atomic, write_npz_atomic
 from evland3d.pipeline import FrameResult, SitePipeline
+from evland3d.signals import deferred, raise_if_swallowed
 from evland3d.types import Decision
 
 log = logging.getLogger(__name__)
@@ -78,6 +79,16 @@ def run_process(
                 if bar is not None:
                     bar.update(1)
                 loop.take(i, frame)
+                if loop.repeats_in_a_row >= FROZEN_RUN_FRAMES:
+                    log.warning(
+                        "%s: %s in a row (from frame %d) repeat earlier images: the recording is frozen; the rest "
+                        "of it is not read",
+                        reader.path,
+                        counted(loop.repeats_in_a_row, "frame"),
+                        i + 1 - loop.repeats_in_a_row,
+                    )
+                    loop.decision.extra["frozen_from_frame"] = i + 1 - loop.repeats_in_a_row
+                    break
     except KeyboardInterrupt:
         interrupted = True
         log.info("interrupted after %s: writing what was computed", counted(loop.decision.frames_processed, "frame"))
@@ -132,6 +143,12 @@ def mark_failed(decision: Decision, out: Path, exc: OutputError) -> ResultsIncom
     return ResultsIncomplete(f'{exc}; the decision is kept in {Path(out) / "decision.json"}, marked "failed"', decision)
 
 
+#: frames in a row that repeat an earlier fresh frame's image after which the rest of a recording is not read:
+#: a recording whose every depth.txt line names one image took 101 s for 20,000 lines (each decoded to be
+#: found a repeat; up to 1,000,000 lines are read), for nothing (h13 F3). 100 s at 10 Hz, ~5 s to read.
+FROZEN_RUN_FRAMES = 1000
+
+
 class _FrameLoop:
     """One run's frames through the pipeline: each frame's line in frames.jsonl, the decision
     (committed at the first commit) and the run's tallies."""
@@ -147,9 +164,11 @@ class _FrameLoop:
         self.thin_notes = ThinNotes(log, source, pipeline.cfg.rate_hz)
         self.last_labels: np.ndarray | None = None
         self.skips = SkipWarnings(log, "frames.jsonl")
+        self.repeats_in_a_row = 0  # frames that repeated an earlier fresh one's image, since the last fresh one
 
     def take(self, i: int, frame) -> None:
         """Frame ``i`` of the reader: a Frame, a FrameError (skipped) or a Thinned marker."""
+        raise_if_swallowed()  # a stop signal a library caught (an optional import): the run stops here all the same
         decision, lines = self.decision, self.lines
         try:
             if isinstance(frame, FrameError):
@@ -167,24 +186,32 @@ class _FrameLoop:
                 )
                 return
             stale = self.freshness.check(frame)
+            self.repeats_in_a_row = self.repeats_in_a_row + 1 if self.freshness.repeated else 0
             if stale:
                 raise FrameError(f"{frame.source}: {stale}")
             result = self.pipeline.step(frame)
         except FrameError as exc:
             self._skip(i, exc)
             return
-        self.last_labels = result.labels
-        decision.frames_processed += 1
-        self.skips.frame_used()
-        if self.collector is not None:
-            self.collector.on_frame(self.pipeline, frame, result, result.commit and decision.status != "selected")
-        if result.commit and decision.status != "selected":
-            _commit(decision, result, self.pipeline.site_pixel(result.best, frame, result.T_world_cam))
-        elif result.crosscheck is not None and not result.crosscheck.ok and decision.status != "selected":
-            _refused(decision, result)
-        lines.write(_frame_line(result, decision))
+        # the frame's tallies, its commit and its line: whole or not at all (a SIGTERM between the count and the
+        # line left decision.json counting a frame frames.jsonl did not have)
+        with deferred():
+            self.last_labels = result.labels
+            decision.frames_processed += 1
+            self.skips.frame_used()
+            if self.collector is not None:
+                self.collector.on_frame(self.pipeline, frame, result, result.commit and decision.status != "selected")
+            if result.commit and decision.status != "selected":
+                _commit(decision, result, self.pipeline.site_pixel(result.best, frame, result.T_world_cam))
+            elif result.crosscheck is not None and not result.crosscheck.ok and decision.status != "selected":
+                _refused(decision, result)
+            lines.write(_frame_line(result, decision))
 
     def _skip(self, i: int, exc: FrameError) -> None:
+        with deferred():  # the count and the line, whole (see take)
+            self._skip_now(i, exc)
+
+    def _skip_now(self, i: int, exc: FrameError) -> None:
         self.decision.frames_skipped += 1
         self.first_error = self.first_error or str(exc)
         self.skips.skipped(i, str(exc))

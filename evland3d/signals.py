@@ -1,8 +1,11 @@
-"""SIGTERM and SIGHUP handled like Ctrl-C: the one definition every command and the companion loop use.
+"""SIGTERM, SIGHUP and the other stop signals handled like Ctrl-C: the one definition every command and the
+companion loop use.
 
 systemd, a container stop or ``kill`` send SIGTERM; a closed terminal or a dropped SSH session sends
-SIGHUP. Within :func:`sigterm_as_interrupt` either raises :class:`Terminated`, a ``KeyboardInterrupt``,
-so whatever handles Ctrl-C (hold the vehicle, write what was computed, exit 130) handles it too.
+SIGHUP; Ctrl-\\ sends SIGQUIT; SIGUSR1 / SIGUSR2 mean nothing here, and their default action (like
+SIGQUIT's) ended the process at once, the vehicle on its last setpoint. Within :func:`sigterm_as_interrupt`
+each (:data:`STOP_SIGNALS`) raises :class:`Terminated`, a ``KeyboardInterrupt``, so whatever handles Ctrl-C
+(hold the vehicle, write what was computed, exit 130) handles it too.
 
 A library can turn the ``KeyboardInterrupt`` into another exception (a C extension being imported
 reports "ImportError: initialization failed"); :func:`interrupted_by` says which signal arrived in
@@ -30,21 +33,23 @@ import threading
 import time
 from collections.abc import Callable
 
-#: the signals that stop a run like Ctrl-C (SIGINT keeps Python's own KeyboardInterrupt)
-STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+#: the signals that stop a run like Ctrl-C (SIGINT keeps Python's own KeyboardInterrupt): every signal a
+#: person or a supervisor sends whose default action ends the process (``__main__`` holds the same ones)
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT, signal.SIGUSR1, signal.SIGUSR2)
 
 _received: list[str] = []
 
 
 class Terminated(KeyboardInterrupt):
-    """SIGTERM or SIGHUP (systemd, a container stop, a closed terminal): handled exactly like Ctrl-C.
+    """A stop signal other than SIGINT (systemd, a container stop, a closed terminal, Ctrl-\\, ``kill -USR1``):
+    handled exactly like Ctrl-C.
 
-    ``str(exc)`` is the signal's name ("SIGTERM", "SIGHUP").
+    ``str(exc)`` is the signal's name ("SIGTERM", "SIGHUP", "SIGQUIT", "SIGUSR1", "SIGUSR2").
     """
 
 
 def stop_name(exc: KeyboardInterrupt) -> str:
-    """What an interrupt stands for, for a log line: "SIGTERM" or "SIGHUP" (:class:`Terminated`), else "Ctrl-C"."""
+    """What an interrupt stands for, for a log line: the signal's name (:class:`Terminated`), else "Ctrl-C"."""
     return str(exc) if isinstance(exc, Terminated) else "Ctrl-C"
 
 
@@ -53,6 +58,9 @@ _STOP_REASONS = {
     "Ctrl-C": "stopped by the operator",
     "SIGTERM": "stopped by the system (systemd, a container stop, kill)",
     "SIGHUP": "the terminal closed (a dropped SSH session, a closed window)",
+    "SIGQUIT": "quit from the keyboard (Ctrl-\\) or kill -QUIT",
+    "SIGUSR1": "a user signal (kill -USR1), which means nothing to evland3d",
+    "SIGUSR2": "a user signal (kill -USR2), which means nothing to evland3d",
 }
 
 
@@ -83,6 +91,7 @@ class _State:
     pending: str | None = None  # a stop signal that arrived in a deferred section, raised at its end
     last: KeyboardInterrupt | None = None  # the exception the handler raised last (see _unraisable)
     resend: int | None = None  # a stop signal Python ignored in a callback, to be sent again (_unraisable)
+    outer: list[list[str]] = []  # the enclosing blocks' stop signals, innermost last (raise_if_swallowed)
 
 
 def _stop_exception(name: str) -> KeyboardInterrupt:
@@ -90,7 +99,7 @@ def _stop_exception(name: str) -> KeyboardInterrupt:
 
 
 def _on_signal(signum, frame):
-    """SIGTERM, SIGHUP, SIGINT: the first raises (at once, or at the end of a :func:`deferred` section);
+    """SIGINT and the :data:`STOP_SIGNALS`: the first raises (at once, or at the end of a :func:`deferred` section);
     later ones, while the run stops (the hold, the results, the summary), are noted and never cut it short."""
     name = signal.Signals(signum).name
     _received.append(name)
@@ -166,7 +175,7 @@ def deferred():
 
 @contextlib.contextmanager
 def sigterm_as_interrupt(until_exit: bool = False):
-    """Within the block, SIGTERM and SIGHUP raise :class:`Terminated` and SIGINT ``KeyboardInterrupt``,
+    """Within the block, the :data:`STOP_SIGNALS` raise :class:`Terminated` and SIGINT ``KeyboardInterrupt``,
     each noted for :func:`interrupted_by` (main thread only; elsewhere a no-op).
 
     Only the first stop signal of the block raises: later ones arrive while the run is already stopping
@@ -181,6 +190,8 @@ def sigterm_as_interrupt(until_exit: bool = False):
         return
     outer = list(_received)
     outer_raised = _State.raised
+    # an enclosing block's signals are the run's; before the outermost block they are no run's (an earlier one's)
+    _State.outer.append(outer if _State.blocks > 0 else [])
     _received.clear()
     _State.raised = False
     _State.blocks += 1
@@ -189,7 +200,9 @@ def sigterm_as_interrupt(until_exit: bool = False):
     if previous_hook is not _unraisable:
         _previous_unraisablehook = previous_hook
         sys.unraisablehook = _unraisable
-    previous = {s: signal.signal(s, _on_signal) for s in STOP_SIGNALS}
+    # an ignored one stays ignored: `nohup evland3d onboard ...` over SSH must outlive the dropped connection
+    # (a SIGHUP ended the landing with exit 130 after the hold, h14)
+    previous = {s: signal.signal(s, _on_signal) for s in STOP_SIGNALS if signal.getsignal(s) is not signal.SIG_IGN}
     previous_int = signal.getsignal(signal.SIGINT)
     if previous_int is signal.default_int_handler:  # only where Ctrl-C would raise KeyboardInterrupt anyway
         signal.signal(signal.SIGINT, _on_signal)
@@ -208,6 +221,7 @@ def sigterm_as_interrupt(until_exit: bool = False):
             if s != signal.SIGINT or until_exit or previous_int is signal.default_int_handler:
                 signal.signal(s, handler)
         _State.blocks -= 1
+        _State.outer.pop()
         # a nested block's stop is the enclosing run's too; after the outermost block nothing is stopping
         _State.raised = (outer_raised or _State.raised) if _State.blocks > 0 else False
         _received[:] = outer + _received
@@ -215,6 +229,19 @@ def sigterm_as_interrupt(until_exit: bool = False):
         if resend is not None and not body_raised:  # the block's work ended first: the signal stops it here
             _State.raised = _State.blocks > 0  # the enclosing block is stopping now: later signals noted only
             raise _stop_exception(signal.Signals(resend).name)
+
+
+def raise_if_swallowed() -> None:
+    """Raise again the first stop signal of the current block when the run's work goes on after it: a library
+    caught its ``KeyboardInterrupt`` (an optional import whose C extension reported "initialization failed",
+    taken as the module being absent) and the run went on as if nothing came. Called where a run's work goes
+    on, at each frame (``process``'s frame loop, the companion step), never while a run stops (its hold, its
+    results: they run after the frame loop). Main thread only; a no-op outside a block, in a deferred section
+    (its signal is raised at its end) and when no stop signal came."""
+    came = _received or next((names for names in reversed(_State.outer) if names), None)
+    if came and _State.blocks > 0 and not _State.deferring and threading.current_thread() is threading.main_thread():
+        _State.raised = True
+        raise _stop_exception(came[0])
 
 
 #: what a stop signal leaves on stderr when the command said nothing more specific

@@ -614,7 +614,11 @@ def test_every_error_of_a_bag_names_the_bag(tmp_path, fmt, case):
 # -------------------------------------------------------------------------------------------- signals
 
 
-@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT])
+@pytest.mark.parametrize(
+    "signum",
+    [signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT, signal.SIGUSR1, signal.SIGUSR2, signal.SIGINT],
+    ids=lambda s: s.name,
+)
 def test_every_stop_signal_raises_keyboard_interrupt_and_is_named(signum):
     from evland3d.signals import STOP_SIGNALS, interrupted_by, sigterm_as_interrupt
 
@@ -1817,10 +1821,17 @@ def test_a_second_run_recording_into_a_live_record_in_use_is_refused_and_the_fir
     """Two runs with one --live-record both exited 0 and wrote one interleaved file; the lock of
     outputs.LineFile (outputs.FileLock) is taken before the SDK opens the file."""
     pytest.importorskip("foxglove")
+    from evland3d.io.registry import open_source
     from evland3d.live import LiveView
+    from evland3d.pipeline import SitePipeline
 
     rec = tmp_path / "view.mcap"
     first = LiveView(load_config(), None, str(rec))
+    reader = open_source(str(SAMPLE))
+    frame = next(iter(reader.frames(None)))
+    reader.close()
+    pipe = SitePipeline(load_config())
+    first.on_frame(pipe, frame, pipe.step(frame), False)  # a recording of a frame (one of none is removed)
     try:
         argv = {
             "process": ["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress"],
@@ -5106,7 +5117,11 @@ def test_a_long_groundtruth_is_read_in_a_second_and_a_bad_line_is_still_named(tm
         ("1.0 0 4 1 0 0 zero 1", "'zero' is not a number"),
         ("1.0 0 4 1 0 0 0 nan", "'nan' is not a finite number"),
         ("1.0 0 4 1 0 0 0 0", "quaternion has zero length"),
-        ("1.0 0 4 20000 0 0 0 1", "is beyond 10000 m"),
+        (
+            "1.0 0 4 20000 0 0 0 1",
+            "is beyond 10000 m (in millimetres, or a map frame's far origin such as UTM? give poses from a local "
+            "origin)",
+        ),
         (
             "1000.000010 0 5 1 0 0 0 1",
             "timestamp 1000.000010 repeats line 3 with another pose (which one is the camera's?)",

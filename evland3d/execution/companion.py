@@ -13,8 +13,8 @@ Per frame (``step``):
 2. Freshness: an unreadable frame, a timestamp not later than the last
    accepted one (duplicate, out of order) or a depth image bit-for-bit equal
    to the last one (frozen stream) or to a recent one (a repeated image:
-   ``io.freshness.HISTORY``), or all but bit-for-bit equal to one of the last three (a frame counter
-   or an overlay on a frozen stream: ``io.freshness.NEAR_SAME_FRACTION``) is skipped and logged
+   ``io.freshness.HISTORY``), or bit-for-bit equal to one of them in most of its blocks (a frame
+   counter or an overlay on a frozen stream: ``io.freshness.NEAR_SAME_BLOCK_FRACTION``) is skipped and logged
    (``frame_skipped``);
    while commanding (the landing or the spiral search), no fresh frame for
    ``SupervisorLimits.stale_frame_s`` holds (``hold``).
@@ -77,7 +77,7 @@ from evland3d.io.freshness import FrameFreshness
 from evland3d.observers import SkipWarnings, ThinNotes
 from evland3d.outputs import JsonLines, Overwritable, make_folder
 from evland3d.pipeline import SitePipeline
-from evland3d.signals import deferred
+from evland3d.signals import deferred, raise_if_swallowed
 from evland3d.types import Frame
 
 log = logging.getLogger(__name__)
@@ -410,6 +410,7 @@ class CompanionStep:
         The steps: keep the link current and take only a fresh frame; the frame's age and pose; the
         pipeline; the record; the commit when the site is due; the controller; its directive to the link.
         """
+        raise_if_swallowed()  # a stop signal a library caught (an optional import): the run stops here all the same
         now = self.now()
         frame = self._fresh_frame(now, item)
         if frame is None:
@@ -477,6 +478,7 @@ class CompanionStep:
             search_v,
             in_land=in_land,
             armed=armed,
+            colour_age_s=self._freshness.colour_age_s(frame.timestamp) if frame.color is not None else 0.0,
         )
         state_before, self.state = self.state, directive.state
         self._note_waits(now, directive.reason, state_before, link_ok, in_guided, armed)
@@ -796,4 +798,13 @@ class CompanionStep:
             s["ended_by"] = self.failed
         if getattr(self.link, "dry_run", False):
             s["dry_run"] = True  # "sent" meant logged: nothing reached a vehicle
+        if not self.offline and getattr(self.link, "last_heartbeat_s", 0.0) is None:
+            s["no_heartbeat"] = True  # no autopilot answered: nothing was commanded
+            if self.now() < NO_HEARTBEAT_WARN_S:  # a run shorter than the wait's own warning ended unsaid
+                log.warning(
+                    "no HEARTBEAT from the autopilot on %s in the whole run (%.1f s): nothing was commanded "
+                    "(wrong port, system id or a dead link?)",
+                    getattr(self.link, "url", "the link"),
+                    self.now(),
+                )
         return s
