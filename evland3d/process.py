@@ -81,8 +81,8 @@ def run_process(
                 loop.take(i, frame)
                 if loop.repeats_in_a_row >= FROZEN_RUN_FRAMES:
                     log.warning(
-                        "%s: %s in a row (from frame %d) repeat earlier images: the recording is frozen; the rest "
-                        "of it is not read",
+                        "%s: %s in a row (from frame %d) repeat earlier ones (their images or timestamps): the "
+                        "recording is frozen; the rest of it is not read",
                         reader.path,
                         counted(loop.repeats_in_a_row, "frame"),
                         i + 1 - loop.repeats_in_a_row,
@@ -143,7 +143,8 @@ def mark_failed(decision: Decision, out: Path, exc: OutputError) -> ResultsIncom
     return ResultsIncomplete(f'{exc}; the decision is kept in {Path(out) / "decision.json"}, marked "failed"', decision)
 
 
-#: frames in a row that repeat an earlier fresh frame's image after which the rest of a recording is not read:
+#: frames in a row that repeat an earlier fresh frame (its image or its timestamp) after which the rest of a
+#: recording is not read:
 #: a recording whose every depth.txt line names one image took 101 s for 20,000 lines (each decoded to be
 #: found a repeat; up to 1,000,000 lines are read), for nothing (h13 F3). 100 s at 10 Hz, ~5 s to read.
 FROZEN_RUN_FRAMES = 1000

@@ -308,8 +308,8 @@ def test_a_recording_frozen_to_its_end_is_not_read_past_the_bound(tmp_path, monk
     assert (d["frames_processed"], d["frames_skipped"], d["frozen_from_frame"]) == (1, 20, 1)
     said = [r.getMessage() for r in caplog.records if "the recording is frozen" in r.getMessage()]
     assert said == [
-        f"{rec}: 20 frames in a row (from frame 1) repeat earlier images: the recording is frozen; the rest of it "
-        "is not read"
+        f"{rec}: 20 frames in a row (from frame 1) repeat earlier ones (their images or timestamps): the recording "
+        "is frozen; the rest of it is not read"
     ]
     assert len((tmp_path / "o" / "frames.jsonl").read_text().splitlines()) == 21
 
@@ -565,3 +565,22 @@ def test_a_sighup_nohup_ignores_stays_ignored():
             os.kill(os.getpid(), signal.SIGHUP)  # ignored: nothing raised
     finally:
         signal.signal(signal.SIGHUP, before)
+
+
+def test_one_line_copied_to_the_end_of_a_recording_is_not_read_past_the_bound(tmp_path, monkeypatch):
+    """h14: frames stale by a repeated timestamp did not count towards the bound: one line copied 3,000 times was
+    read to its end (16.7 s)."""
+    from scenario_helpers import sample_copy
+
+    import evland3d.process as process
+    from evland3d.cli import main
+
+    monkeypatch.setattr(process, "FROZEN_RUN_FRAMES", 20)
+    rec = sample_copy(tmp_path)
+    first = next(ln for ln in (rec / "depth.txt").read_text().splitlines() if ln and not ln.startswith("#"))
+    (rec / "depth.txt").write_text((first + "\n") * 500)
+    for other in ("groundtruth.txt", "rgb.txt", "accelerometer.txt"):
+        (rec / other).unlink(missing_ok=True)
+    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 0
+    d = json.loads((tmp_path / "o" / "decision.json").read_text())
+    assert (d["frames_processed"], d["frames_skipped"], d["frozen_from_frame"]) == (1, 20, 1)

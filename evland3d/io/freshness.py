@@ -140,7 +140,8 @@ class FrameFreshness:
         self._seen: deque[tuple[tuple, tuple[np.ndarray, np.ndarray] | None, int]] = deque(maxlen=history)
         #: (digest, block digests) of the last fresh colour images, oldest first
         self._colours: deque[tuple[tuple, tuple[np.ndarray, np.ndarray] | None]] = deque(maxlen=history)
-        #: the last frame checked repeated an earlier fresh one's image (bit for bit, or in most blocks)
+        #: the last frame checked repeated an earlier fresh one: its image (bit for bit, or in most blocks) or
+        #: its timestamp (a duplicate or an earlier one)
         self.repeated = False
         #: (position (3,) m, frame index, median depth m, depth sample (H/4, W/4) m) of the first fresh frame of the
         #: current run of one position
@@ -178,6 +179,9 @@ class FrameFreshness:
         self.repeated = False
         t = frame.timestamp
         if not (isinstance(t, (int, float)) and math.isfinite(t) and t > self.last_time_s):
+            # a duplicate or earlier timestamp repeats the stream's past as a repeated image does (one line
+            # copied 3,000 times was read to its end, h14)
+            self.repeated = isinstance(t, (int, float)) and math.isfinite(t)
             return (
                 f"frame {frame.index}: timestamp {t} is not later than the last fresh frame's "
                 f"{self.last_time_s} (duplicate or out of order)"
