@@ -584,3 +584,31 @@ def test_one_line_copied_to_the_end_of_a_recording_is_not_read_past_the_bound(tm
     assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 0
     d = json.loads((tmp_path / "o" / "decision.json").read_text())
     assert (d["frames_processed"], d["frames_skipped"], d["frozen_from_frame"]) == (1, 20, 1)
+
+
+def test_a_run_stopped_before_any_heartbeat_says_only_that_it_was_stopped(tmp_path, caplog, monkeypatch):
+    """h14 F6: `simulate` stopped at t=0 also warned "no HEARTBEAT ... wrong port?" about its own simulated
+    autopilot: a run a stop signal ended has its own line."""
+    import socket
+
+    from scenario_helpers import SAMPLE_TUM
+
+    from evland3d.cli import main
+    from evland3d.execution.companion import CompanionStep
+
+    real_step = CompanionStep.step
+
+    def step_then_stop(self, item):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return real_step(self, item)
+
+    monkeypatch.setattr(CompanionStep, "step", step_then_stop)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    log = tmp_path / "ob.jsonl"
+    argv = ["onboard", "--source", str(SAMPLE_TUM), "--bench-replay", "--mavlink", f"udpout:127.0.0.1:{port}"]
+    assert main([*argv, "--log", str(log)]) == 130
+    summary = json.loads(log.read_text().splitlines()[-1])
+    assert summary["interrupted"] is True and summary["no_heartbeat"] is True
+    assert not [r for r in caplog.records if "no HEARTBEAT" in r.getMessage()]

@@ -226,6 +226,7 @@ class CompanionStep:
         self.thin_notes = ThinNotes(log, source or "the source", cfg.rate_hz)
         self.finished = False  # touchdown confirmed (landed and disarmed): the run may end
         self.failed: str | None = None  # why the run ended early (failsafe taken)
+        self._failed_event: str | None = None  # the failsafe record's event ("interrupted", "source_ended", ...)
         self._offline_mode = ModeRole.GUIDED  # a dry run without a flight controller: the modes it asked for
         self._freshness = FrameFreshness()  # the one rule of a fresh frame (io/freshness.py)
         self._last_fresh = 0.0  # loop time of the last accepted frame
@@ -753,7 +754,7 @@ class CompanionStep:
             return self._failsafe(why, event, log_it)
 
     def _failsafe(self, why: str, event: str, log_it: bool) -> bool:
-        self.failed = why
+        self.failed, self._failed_event = why, event
         now = self.now()
         sent = False
         try:
@@ -800,7 +801,9 @@ class CompanionStep:
             s["dry_run"] = True  # "sent" meant logged: nothing reached a vehicle
         if not self.offline and getattr(self.link, "last_heartbeat_s", 0.0) is None:
             s["no_heartbeat"] = True  # no autopilot answered: nothing was commanded
-            if self.now() < NO_HEARTBEAT_WARN_S:  # a run shorter than the wait's own warning ended unsaid
+            # a run shorter than the wait's own warning ended unsaid; one a stop signal ended has its own line
+            # ("interrupted": a simulate stopped at t=0 blamed its own simulated autopilot's link, h14)
+            if self.now() < NO_HEARTBEAT_WARN_S and self._failed_event != "interrupted":
                 log.warning(
                     "no HEARTBEAT from the autopilot on %s in the whole run (%.1f s): nothing was commanded "
                     "(wrong port, system id or a dead link?)",
