@@ -114,7 +114,7 @@ FROZEN_POSE_DEPTH_M = 0.1
 FROZEN_POSE_DEPTH_FRACTION = 0.05
 #: the share of the pixels (valid in both images) that must move with the median for the camera to have moved
 FROZEN_POSE_COHERENT = 0.8
-#: the stride of the depth sample kept for that comparison (pixels)
+#: the stride of the depth sample kept for that comparison and its medians (pixels)
 COHERENT_STRIDE_PX = 4
 
 
@@ -143,9 +143,9 @@ class FrameFreshness:
         #: the last frame checked repeated an earlier fresh one: its image (bit for bit, or in most blocks) or
         #: its timestamp (a duplicate or an earlier one)
         self.repeated = False
-        #: (position (3,) m, frame index, median depth m, depth sample (H/4, W/4) m) of the first fresh frame of the
-        #: current run of one position
-        self._pose_since: tuple[np.ndarray, int, float | None, np.ndarray] | None = None
+        #: (position (3,) m, frame index, depth sample (H/4, W/4) m) of the first fresh frame of the current run of
+        #: one position
+        self._pose_since: tuple[np.ndarray, int, np.ndarray] | None = None
         self._last_fresh_colour_s: float | None = None
 
     def _repeats(self, key: tuple, blocks: tuple[np.ndarray, np.ndarray] | None) -> str | None:
@@ -215,7 +215,8 @@ class FrameFreshness:
         its position did not), else None; a new position starts a new run of it.
 
         The position alone is compared (a stuck LOCAL_POSITION_NED under a live ATTITUDE froze x, y, z while the
-        quaternion moved on, h14), and a move is a coherent one: the median valid depth moved more than
+        quaternion moved on, h14), and a move is a coherent one: the median valid depth (of a sample of one pixel
+        in ``COHERENT_STRIDE_PX`` squared) moved more than
         ``FROZEN_POSE_DEPTH_M`` (or ``FROZEN_POSE_DEPTH_FRACTION``) and at least ``FROZEN_POSE_COHERENT`` of the
         pixels valid in both moved with it. An object walking in under a tripod moves only its own pixels: the
         tripod's frames stay fresh (its obstacle is evidence). A run that starts on an image without valid depth
@@ -227,13 +228,16 @@ class FrameFreshness:
         position = np.array(np.asarray(T)[:3, 3], dtype=np.float64)
         sample = np.asarray(frame.depth_m)[::COHERENT_STRIDE_PX, ::COHERENT_STRIDE_PX]
         since = self._pose_since
-        if since is None or not np.array_equal(position, since[0]) or since[2] is None:
-            self._pose_since = (position, frame.index, median_depth_m(frame.depth_m), np.array(sample, copy=True))
+        # the medians are taken only when the position repeats, of the samples (the whole image's took 3.3 ms a
+        # frame, in every frame of a flight)
+        then = None if since is None or not np.array_equal(position, since[0]) else median_depth_m(since[2])
+        if then is None:  # a new position, or a run of one that began without valid depth: the reference
+            self._pose_since = (position, frame.index, np.array(sample, copy=True))
             return None
-        then, now = since[2], median_depth_m(frame.depth_m)
+        now = median_depth_m(sample)
         if now is None or abs(now - then) <= max(FROZEN_POSE_DEPTH_M, FROZEN_POSE_DEPTH_FRACTION * then):
             return None
-        old = since[3]
+        old = since[2]
         both = np.isfinite(old) & (old > 0) & np.isfinite(sample) & (sample > 0)
         if not both.any():
             return None
