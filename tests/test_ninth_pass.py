@@ -314,9 +314,8 @@ def test_a_recording_frozen_to_its_end_is_not_read_past_the_bound(tmp_path, monk
     assert len((tmp_path / "o" / "frames.jsonl").read_text().splitlines()) == 21
 
 
-def test_a_short_bench_replay_no_autopilot_answered_says_so(tmp_path, caplog):
-    """h13 F5: `onboard --bench-replay --mavlink udpout:...` with nothing listening and a recording shorter than the
-    5 s HEARTBEAT wait printed "0 setpoints sent" and exited 0 with nothing on stderr."""
+def _bench_replay_to_no_autopilot(tmp_path) -> tuple[int, dict]:
+    """`onboard --bench-replay` of the sample to a UDP port nothing listens on: (exit status, summary record)."""
     import socket
 
     from scenario_helpers import SAMPLE_TUM
@@ -328,8 +327,15 @@ def test_a_short_bench_replay_no_autopilot_answered_says_so(tmp_path, caplog):
         port = s.getsockname()[1]
     log = tmp_path / "ob.jsonl"
     argv = ["onboard", "--source", str(SAMPLE_TUM), "--bench-replay", "--mavlink", f"udpout:127.0.0.1:{port}"]
-    assert main([*argv, "--log", str(log)]) == 0
-    summary = json.loads(log.read_text().splitlines()[-1])
+    rc = main([*argv, "--log", str(log)])
+    return rc, json.loads(log.read_text().splitlines()[-1])
+
+
+def test_a_short_bench_replay_no_autopilot_answered_says_so(tmp_path, caplog):
+    """h13 F5: `onboard --bench-replay --mavlink udpout:...` with nothing listening and a recording shorter than the
+    5 s HEARTBEAT wait printed "0 setpoints sent" and exited 0 with nothing on stderr."""
+    rc, summary = _bench_replay_to_no_autopilot(tmp_path)
+    assert rc == 0
     assert summary["no_heartbeat"] is True and summary["sent"] == 0
     said = [r.getMessage() for r in caplog.records if "no HEARTBEAT from the autopilot" in r.getMessage()]
     assert len(said) == 1 and "in the whole run" in said[0] and "nothing was commanded" in said[0]
@@ -589,11 +595,6 @@ def test_one_line_copied_to_the_end_of_a_recording_is_not_read_past_the_bound(tm
 def test_a_run_stopped_before_any_heartbeat_says_only_that_it_was_stopped(tmp_path, caplog, monkeypatch):
     """h14 F6: `simulate` stopped at t=0 also warned "no HEARTBEAT ... wrong port?" about its own simulated
     autopilot: a run a stop signal ended has its own line."""
-    import socket
-
-    from scenario_helpers import SAMPLE_TUM
-
-    from evland3d.cli import main
     from evland3d.execution.companion import CompanionStep
 
     real_step = CompanionStep.step
@@ -603,12 +604,7 @@ def test_a_run_stopped_before_any_heartbeat_says_only_that_it_was_stopped(tmp_pa
         return real_step(self, item)
 
     monkeypatch.setattr(CompanionStep, "step", step_then_stop)
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    log = tmp_path / "ob.jsonl"
-    argv = ["onboard", "--source", str(SAMPLE_TUM), "--bench-replay", "--mavlink", f"udpout:127.0.0.1:{port}"]
-    assert main([*argv, "--log", str(log)]) == 130
-    summary = json.loads(log.read_text().splitlines()[-1])
+    rc, summary = _bench_replay_to_no_autopilot(tmp_path)
+    assert rc == 130
     assert summary["interrupted"] is True and summary["no_heartbeat"] is True
     assert not [r for r in caplog.records if "no HEARTBEAT" in r.getMessage()]
