@@ -538,11 +538,12 @@ def _close_locked(fd: int) -> None:
     os.close(fd)
 
 
-def _open_locked(path: Path, flags: int, what: str) -> int:
+def _open_locked(path: Path, flags: int, what: str, busy: Path | None = None) -> int:
     """Open ``path`` for writing (created, not truncated) and, if it is a regular file, ``flock`` it.
 
     The one lock of an output file: a second writer (another run given the same path) is refused with
-    ``OutputError`` instead of interleaving with the first; a FIFO nothing reads is refused at once
+    ``OutputError`` instead of interleaving with the first, naming ``busy`` (the path the user gave, when
+    ``path`` is a file written for it) or ``path``; a FIFO nothing reads is refused at once
     instead of blocking the run. The lock lasts until the descriptor is closed.
     """
     import fcntl
@@ -563,7 +564,9 @@ def _open_locked(path: Path, flags: int, what: str) -> int:
     except OSError as exc:
         _close_locked(fd)
         if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
-            raise OutputError(f"{path}: another evland3d run is writing this file (give another path)") from None
+            raise OutputError(
+                f"{busy or path}: another evland3d run is writing this file (give another path)"
+            ) from None
         raise output_error(path, exc, what) from None
     return fd
 
@@ -575,12 +578,15 @@ class FileLock:
     recording into the same file. The file is created if missing, never truncated here. ``close``
     releases it. ``ours`` (``Overwritable``): the library will write the file anew, so a regular file that is
     not empty and not of that kind (the user's notes given as ``--live-record``) is refused in one line,
-    untouched, as ``LineFile`` refuses it.
+    untouched, as ``LineFile`` refuses it. ``for_path``: the path the user gave, when ``path`` is a file written
+    for it (``RECORD.partial``): a second run is refused naming it.
     """
 
-    def __init__(self, path: str | Path, what: str = "", ours: Overwritable | None = None):
+    def __init__(
+        self, path: str | Path, what: str = "", ours: Overwritable | None = None, for_path: Path | None = None
+    ):
         self.path = Path(path)
-        self._fd: int | None = _open_locked(self.path, 0, f"cannot write{what}")
+        self._fd: int | None = _open_locked(self.path, 0, f"cannot write{what}", for_path)
         if ours is not None and _is_regular(self._fd):
             try:
                 why = _not_ours(self.path, self._fd, ours)
@@ -595,6 +601,24 @@ class FileLock:
         if self._fd is not None:
             _close_locked(self._fd)
             self._fd = None
+
+
+def refuse_unless_ours(path: str | Path, ours: Overwritable) -> None:
+    """``OutputError`` (one line) when ``path`` is a regular file that is not empty and not of ``ours``'s kind,
+    as ``FileLock(ours=...)`` refuses it, for a file that is only replaced at the end (renamed over): nothing is
+    created, opened for writing or locked here. A missing path or one that is no regular file passes."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except FileNotFoundError:
+        return
+    except OSError as exc:
+        raise output_error(path, exc, f"cannot read it to see what it holds; give another {ours.option}") from None
+    try:
+        why = _not_ours(Path(path), fd, ours) if _is_regular(fd) else None
+    finally:
+        os.close(fd)
+    if why is not None:
+        raise OutputError(f"{path}: {why}")
 
 
 class Overwritable:

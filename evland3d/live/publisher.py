@@ -47,7 +47,14 @@ import numpy as np
 from evland3d.errors import ConfigError, OutputError
 from evland3d.inputs import port_number
 from evland3d.live.messages import ChannelEncoders, open_channels
-from evland3d.outputs import FileLock, Overwritable, make_folder, output_error, refuse_dangling_link
+from evland3d.outputs import (
+    FileLock,
+    Overwritable,
+    make_folder,
+    output_error,
+    refuse_dangling_link,
+    refuse_unless_ours,
+)
 
 log = logging.getLogger(__name__)
 
@@ -140,27 +147,38 @@ def write_failure_cause(path: Path, exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
-def recording_failed(path: Path, exc: BaseException) -> OutputError:
-    """The one line of a live recording the SDK could not finish (``write_failure_cause``). A regular
-    file left without its MCAP footer (the SDK's writes stopped at the first failure) is renamed
-    ``NAME.partial``: what was written is kept (MCAP readers read a file without its summary, e.g.
-    ``mcap recover``), and nothing at the path given claims a whole recording."""
+def recording_failed(path: Path, exc: BaseException, written: Path | None = None) -> OutputError:
+    """The one line of a live recording the SDK could not finish (``write_failure_cause``).
+
+    ``path`` is the recording the user named; ``written`` the ``.partial`` file the SDK wrote for it
+    (``LiveView``), or None when it wrote ``path`` itself (a device, or a caller of its own). A regular file
+    left without its MCAP footer (the SDK's writes stopped at the first failure) is kept as ``NAME.partial``:
+    what was written is kept (MCAP readers read a file without its summary, e.g. ``mcap recover``), and nothing
+    at the path given claims a whole recording. A ``written`` file with nothing in it is removed."""
     import os
 
-    line = f"{path}: cannot write the live recording ({write_failure_cause(path, exc)})"
+    file = path if written is None else written
+    line = f"{path}: cannot write the live recording ({write_failure_cause(file, exc)})"
     try:
-        if not path.is_file() or path.stat().st_size == 0:  # a device (/dev/full), or nothing written
+        if not file.is_file():  # a device (/dev/full)
             return OutputError(line)
-        with open(path, "rb") as f:
-            f.seek(max(0, path.stat().st_size - len(MCAP_MAGIC)))
-            if f.read() == MCAP_MAGIC:  # finished after all: nothing cut
-                return OutputError(line)
-        partial = path.with_name(path.name + PARTIAL_SUFFIX)
-        if os.path.lexists(partial):
-            return OutputError(f"{line}; {path} is cut short (no MCAP footer)")
-        os.rename(path, partial)
+        if file.stat().st_size == 0:  # nothing written
+            if written is not None:
+                _remove_quietly(written)
+            return OutputError(line)
+        with open(file, "rb") as f:
+            f.seek(max(0, file.stat().st_size - len(MCAP_MAGIC)))
+            whole = f.read() == MCAP_MAGIC
+        if whole:  # finished after all: nothing cut
+            return OutputError(line if written is None else f"{line}; what was written is kept as {written}")
+        partial = written
+        if partial is None:
+            partial = path.with_name(path.name + PARTIAL_SUFFIX)
+            if os.path.lexists(partial):
+                return OutputError(f"{line}; {path} is cut short (no MCAP footer)")
+            os.rename(path, partial)
     except OSError:
-        return OutputError(f"{line}; {path} is cut short (no MCAP footer)")
+        return OutputError(f"{line}; {file} is cut short (no MCAP footer)")
     return OutputError(f"{line}; what was written is kept, cut short (no MCAP footer), as {partial}")
 
 
@@ -176,8 +194,9 @@ class LiveView:
     """Publishes a run's state to a Foxglove WebSocket (``listen``) and/or an MCAP file (``record``).
 
     ``listen``: (host, port) or None; port 0 picks a free one (see ``port``).
-    ``record``: path of the MCAP file to write (overwritten), or None; one no frame reached (a run refused or
-    stopped before its first frame) is removed at ``close``.
+    ``record``: path of the MCAP file to write, or None. It is written as ``RECORD.partial`` and renamed
+    ``RECORD`` at ``close``, replacing an earlier recording there only then; a run no frame reached (refused or
+    stopped before its first frame) leaves nothing, and the earlier recording stays.
     Call ``close()`` at the end of the run (it flushes the queue and finishes the MCAP).
     """
 
@@ -193,26 +212,15 @@ class LiveView:
         self._ctx = fg.Context()
         self.server = None
         self._writer = None
-        self._record = record
+        self._record = None if record is None else Path(record)
+        #: the file the SDK writes: ``RECORD.partial`` until the run ends well, then renamed ``RECORD``, so an
+        #: earlier recording at ``RECORD`` stays whole until a new one replaces it (and stays when the run records
+        #: no frame); a device (``/dev/null``) is written directly
+        self._written: Path | None = None
+        self._target: Path | None = None
         self._record_lock: FileLock | None = None
-        if record is not None:
-            from evland3d.inputs import file_problem
-
-            why = file_problem(record)
-            if why is not None and why.startswith("is a"):  # a FIFO would block the run until read
-                raise OutputError(f"{record}: cannot write the live recording ({why}, not a file)")
-            refuse_dangling_link(record)
-            make_folder(Path(record).parent, "cannot write the live recording")
-            created = not os.path.lexists(record)
-            # locked before the SDK opens (and truncates) it: a second run's recording is refused
-            self._record_lock = FileLock(record, " the live recording", ours=LIVE_RECORDING)
-            try:
-                self._writer = fg.open_mcap(str(record), allow_overwrite=True, context=self._ctx)
-            except OSError as exc:
-                self._record_lock.close()
-                if created:  # the lock's empty file: nothing of this run's is left
-                    _remove_quietly(Path(record))
-                raise output_error(record, exc, "cannot write the live recording") from None
+        if self._record is not None:
+            self._written = self._open_recording(fg, self._record)
         if listen is not None:
             host, port = listen
             try:
@@ -226,6 +234,8 @@ class LiveView:
             except Exception as exc:  # the SDK raises its own error type for a busy/bad address
                 if self._writer is not None:
                     self._writer.close()
+                    if self._written != self._record:  # nothing of this run's is left; an earlier one stays
+                        _remove_quietly(self._written)
                 if self._record_lock is not None:
                     self._record_lock.close()
                 raise ConfigError(f"--live {host}:{port}: cannot serve the live view ({exc})") from None
@@ -257,6 +267,40 @@ class LiveView:
         self._closed = False
         self._thread = threading.Thread(target=self._work, name="evland3d-live", daemon=True)
         self._thread.start()
+
+    def _open_recording(self, fg, record: Path) -> Path:
+        """Lock and open the file the SDK writes for ``record`` (see ``_written``); returns its path."""
+        from evland3d.inputs import file_problem
+
+        why = file_problem(record)
+        if why is not None and why.startswith("is a"):  # a FIFO would block the run until read
+            raise OutputError(f"{record}: cannot write the live recording ({why}, not a file)")
+        refuse_dangling_link(record)
+        make_folder(record.parent, "cannot write the live recording")
+        written = self._target = record
+        if not os.path.lexists(record) or record.is_file():
+            refuse_unless_ours(record, LIVE_RECORDING)  # the user's notes at RECORD: never replaced
+            if record.is_symlink():  # a link to a recording: the file it names is written anew, the link stays
+                self._target = Path(os.path.realpath(record))
+            written = self._target.with_name(self._target.name + PARTIAL_SUFFIX)
+        created = not os.path.lexists(written)
+        # locked before the SDK opens (and truncates) it: a second run's recording is refused
+        self._record_lock = FileLock(written, " the live recording", ours=LIVE_RECORDING, for_path=record)
+        if written != record and not created and written.stat().st_size > 0:
+            self._record_lock.close()
+            raise OutputError(
+                f"{written}: holds what an earlier run wrote of --live-record {record} (cut short: that run did not "
+                "end; `mcap recover` reads it), and this run writes there until it ends; move it or give another "
+                "--live-record"
+            )
+        try:
+            self._writer = fg.open_mcap(str(written), allow_overwrite=True, context=self._ctx)
+        except OSError as exc:
+            self._record_lock.close()
+            if created:  # the lock's empty file: nothing of this run's is left
+                _remove_quietly(written)
+            raise output_error(record, exc, "cannot write the live recording") from None
+        return written
 
     @property
     def port(self) -> int | None:
@@ -444,13 +488,21 @@ class LiveView:
             try:
                 self._writer.close()
             except Exception as exc:  # the SDK's error for a write the disk refused (a full disk)
-                failed = recording_failed(Path(self._record), exc)
+                failed = recording_failed(self._record, exc, self._written)
+        if self._record is not None and failed is None and self._written.is_file():
+            if self._t_frame is None:
+                # a run refused or stopped before its first frame: no recording of it is left (was: an empty
+                # MCAP), and an earlier one at the path stays
+                _remove_quietly(self._written)
+                log.info("live view: no frame reached the live recording %s; nothing written", self._record)
+            elif self._written != self._target:
+                try:
+                    os.replace(self._written, self._target)
+                except OSError as exc:
+                    why = output_error(self._record, exc, "cannot write the live recording")
+                    failed = OutputError(f"{why}; what was recorded is kept, whole, as {self._written}")
         if self._record_lock is not None:
             self._record_lock.close()
-        if self._record is not None and self._t_frame is None and failed is None and Path(self._record).is_file():
-            # a run refused or stopped before its first frame: no recording of it is left (was: an empty MCAP)
-            _remove_quietly(Path(self._record))
-            log.info("live view: no frame reached the live recording; %s removed", self._record)
         if self.server is not None:
             # the SDK's stop waits for every viewer to close; one that stopped reading (a vanished
             # radio link) holds it until its TCP connection times out: do not wait for that here

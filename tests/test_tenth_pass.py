@@ -1,0 +1,97 @@
+"""Issue 14, tenth pass: the ninth pass's leftovers and what a further hostile pass found.
+
+Each test names the case it pins; RELIABILITY.md ("tenth pass") has the class beside it."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from evland3d.cli import main
+
+SAMPLE = Path(__file__).resolve().parent.parent / "sample_clouds" / "floor_boxes_tum"
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _one_line(err: str) -> str:
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+# --- h14: a live recording is written beside the earlier one and replaces it only at a good end --------------
+
+
+def _live_view(record):
+    pytest.importorskip("foxglove")
+    from evland3d.config import load_config
+    from evland3d.live import LiveView
+
+    return LiveView(load_config(None), None, record)
+
+
+def test_an_earlier_live_recording_stays_whole_while_a_run_writes_and_when_it_records_no_frame(tmp_path):
+    """h14: `--live-record view.mcap` truncated an earlier recording when the run started, and a run that
+    then recorded no frame (refused, stopped at once) removed it: the earlier flight's record was lost with
+    nothing in its place. The run writes `view.mcap.partial`; the earlier file is untouched until then."""
+    view = tmp_path / "view.mcap"
+    earlier = MCAP_MAGIC + b"an earlier flight" + MCAP_MAGIC
+    view.write_bytes(earlier)
+    live = _live_view(view)
+    assert view.read_bytes() == earlier  # during the run
+    assert (tmp_path / "view.mcap.partial").is_file()  # what the SDK writes (buffered: maybe empty yet)
+    live.close()
+    assert view.read_bytes() == earlier and sorted(os.listdir(tmp_path)) == ["view.mcap"]
+
+
+def test_a_run_that_records_frames_replaces_the_earlier_recording_and_leaves_no_partial(tmp_path, capsys):
+    view = tmp_path / "view.mcap"
+    view.write_bytes(MCAP_MAGIC + b"an earlier flight" + MCAP_MAGIC)
+    argv = ["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress", "--max-frames", "1"]
+    assert main([*argv, "--live-record", str(view)]) == 0, capsys.readouterr().err
+    data = view.read_bytes()
+    assert data.startswith(MCAP_MAGIC) and data.endswith(MCAP_MAGIC) and b"an earlier flight" not in data
+    assert sorted(os.listdir(tmp_path)) == ["o", "view.mcap"]
+
+
+def test_a_recording_an_earlier_run_left_cut_short_is_never_written_over(tmp_path, capsys):
+    """A run killed mid-flight leaves `view.mcap.partial` (what it recorded, no footer): the next run with
+    the same --live-record is refused in one line instead of truncating the only record of that flight."""
+    view = tmp_path / "view.mcap"
+    cut = tmp_path / "view.mcap.partial"
+    cut.write_bytes(MCAP_MAGIC + b"a flight that was killed")
+    argv = ["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress", "--max-frames", "1"]
+    pytest.importorskip("foxglove")
+    assert main([*argv, "--live-record", str(view)]) == 2
+    assert _one_line(capsys.readouterr().err) == (
+        f"evland3d: error: {cut}: holds what an earlier run wrote of --live-record {view} (cut short: that run "
+        "did not end; `mcap recover` reads it), and this run writes there until it ends; move it or give "
+        "another --live-record"
+    )
+    assert cut.read_bytes() == MCAP_MAGIC + b"a flight that was killed" and not view.exists()
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_live_recording_through_a_link_writes_the_file_it_names_and_keeps_the_link(tmp_path, capsys):
+    target = tmp_path / "flights" / "today.mcap"
+    target.parent.mkdir()
+    target.write_bytes(MCAP_MAGIC + b"an earlier flight" + MCAP_MAGIC)
+    link = tmp_path / "latest.mcap"
+    link.symlink_to(target)
+    argv = ["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress", "--max-frames", "1"]
+    assert main([*argv, "--live-record", str(link)]) == 0, capsys.readouterr().err
+    assert link.is_symlink() and Path(os.readlink(link)) == target
+    assert b"an earlier flight" not in target.read_bytes() and target.read_bytes().endswith(MCAP_MAGIC)
+    assert sorted(os.listdir(target.parent)) == ["today.mcap"]
+
+
+def test_the_users_notes_at_the_live_record_path_are_refused_before_anything_is_created(tmp_path, capsys):
+    notes = tmp_path / "notes.txt"
+    notes.write_text("my notes\n")
+    pytest.importorskip("foxglove")
+    argv = ["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress", "--max-frames", "1"]
+    assert main([*argv, "--live-record", str(notes)]) == 2
+    assert "not an MCAP file" in _one_line(capsys.readouterr().err)
+    assert sorted(os.listdir(tmp_path)) == ["notes.txt"] and notes.read_text() == "my notes\n"
