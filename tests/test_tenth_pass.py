@@ -95,3 +95,35 @@ def test_the_users_notes_at_the_live_record_path_are_refused_before_anything_is_
     assert main([*argv, "--live-record", str(notes)]) == 2
     assert "not an MCAP file" in _one_line(capsys.readouterr().err)
     assert sorted(os.listdir(tmp_path)) == ["notes.txt"] and notes.read_text() == "my notes\n"
+
+
+# --- h14: the 1,000-repeat stop is said where a person looks: inspect's lines and the report ---------------
+
+
+def test_inspect_of_a_frame_past_the_frozen_stop_says_the_recording_was_frozen(tmp_path, monkeypatch, capsys):
+    """h14: `inspect --frame K` past the frozen stop said "frame K was skipped or thinned", and the report
+    showed only a raw `frozen_from_frame` key."""
+    from scenario_helpers import sample_copy
+
+    import evland3d.process as process
+
+    monkeypatch.setattr(process, "FROZEN_RUN_FRAMES", 20)
+    rec = sample_copy(tmp_path)
+    first = next(ln for ln in (rec / "depth.txt").read_text().splitlines() if ln and not ln.startswith("#"))
+    t0, name = first.split()
+    (rec / "depth.txt").write_text("".join(f"{float(t0) + 0.1 * i:.6f} {name}\n" for i in range(200)))
+    for other in ("groundtruth.txt", "rgb.txt", "accelerometer.txt"):  # a static camera
+        (rec / other).unlink(missing_ok=True)
+    assert main(["inspect", str(rec), "--frame", "150", "--out", str(tmp_path / "i")]) == 0
+    out = capsys.readouterr().out.splitlines()
+    frozen = (
+        "the recording is frozen from frame 1 (20 frames in a row repeat earlier ones): frames from 21 on were not read"
+    )
+    assert frozen in out
+    assert (
+        "frame 150 is in the frozen end of the recording (frozen from frame 1): showing frame 0, the last one "
+        "processed before it" in out
+    )
+    assert main(["process", str(rec), "--out", str(tmp_path / "p"), "--no-progress", "--report"]) == 0
+    capsys.readouterr()
+    assert frozen in (tmp_path / "p" / "report.html").read_text()

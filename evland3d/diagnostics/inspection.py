@@ -119,9 +119,23 @@ def crosscheck_text(x: dict) -> str:
     )
 
 
+def frozen_line(decision: Decision) -> str | None:
+    """The line saying where a run stopped reading a frozen recording (``process.FROZEN_RUN_FRAMES``), else None."""
+    from evland3d.process import FROZEN_RUN_FRAMES
+
+    first = decision.extra.get("frozen_from_frame")
+    if first is None:
+        return None
+    return (
+        f"the recording is frozen from frame {first} ({FROZEN_RUN_FRAMES} frames in a row repeat earlier ones): "
+        f"frames from {first + FROZEN_RUN_FRAMES} on were not read"
+    )
+
+
 def decision_lines(decision: Decision) -> list[str]:
     d = decision.to_json()
-    lines = []
+    frozen = frozen_line(decision)
+    lines = [] if frozen is None else [frozen]
     n_refused = d.get("crosscheck_refusals", 0)
     if n_refused:
         lines.append(f"commit cross-check refused {n_refused} commit(s) before the decision:")
@@ -193,7 +207,13 @@ def _report(info: dict, collector: RunCollector, decision: Decision, cfg: Config
         )
     else:
         snap = collector.last_snapshot
-        if snap.frame_index != frame_k:
+        first = decision.extra.get("frozen_from_frame")
+        if snap.frame_index != frame_k and first is not None and frame_k >= first:
+            lines.append(
+                f"frame {frame_k} is in the frozen end of the recording (frozen from frame {first}): showing "
+                f"frame {snap.frame_index}, the last one processed before it"
+            )
+        elif snap.frame_index != frame_k:
             lines.append(
                 f"frame {frame_k} was skipped or thinned: showing frame {snap.frame_index}, "
                 "the last one processed before it"
