@@ -140,6 +140,7 @@ sim:  # ranges: config.py _check_simulator (physical ones)
     motion_blur: true
     exposure_s: 0.008  # at most one frame period (1 / rate_hz)
     renderer: raster  # raster | raycast
+    color_every_frames: 1  # [1, 30]: a fresh colour image every N depth frames (RealSense 15 Hz beside 30 Hz: 2)
   vehicle:
     footprint_diameter_m: 0.95  # [0.1, 5] m
     velocity_time_constant_s: 0.4  # [0.01, 2] s

@@ -316,6 +316,9 @@ class SimCameraConfig:
     motion_blur: bool = True
     exposure_s: float = 0.008  # image exposure for the motion blur
     renderer: str = "raster"  # nearest surface per pixel: raster (z-buffer) or raycast (Open3D); SIM_RENDERERS
+    # the colour stream's rate as a fraction of the depth stream's: a fresh colour image every N depth frames,
+    # the last one again in between (a RealSense's colour at 15 Hz beside depth at 30 Hz is 2, at 6 Hz is 5)
+    color_every_frames: int = 1
 
 
 @dataclass
@@ -702,6 +705,10 @@ def _check_inputs(cfg: Config) -> None:
 
 
 SIGMA_WHY = "depth noise std = k z^2: a D435's k is ~0.0015 (2.4 cm at 4 m); at 0.02 the 10 m range is +-2 m"
+#: the slowest colour stream simulated, in depth frames per colour image: a RealSense's slowest colour (6 Hz)
+#: beside its fastest depth (90 Hz) is 15; 30 leaves room, and beyond it the servo runs on a still picture
+MAX_COLOR_EVERY_FRAMES = 30
+COLOR_EVERY_WHY = "depth frames per fresh colour image: 1 when both run at one rate, 2 for colour at half of it"
 JITTER_WHY = "the reported attitude's error: an autopilot's estimate is within a degree, 10 is a broken IMU"
 FOOTPRINT_WHY = "a multirotor's footprint: the largest carrying a depth camera are ~3 m across"
 TAU_WHY = "the vehicle's velocity response: multirotors follow in 0.1-1 s; beyond 2 s it ignores the servo"
@@ -753,6 +760,7 @@ def _check_simulator(cfg: Config, simulating: bool = True) -> None:
         "sim.camera.exposure_s",
         f"must be in [0, {frame_period_s:g}] s (at most one frame period, 1 / rate_hz)",
     )
+    _need_in(sc.color_every_frames, "sim.camera.color_every_frames", 1, MAX_COLOR_EVERY_FRAMES, COLOR_EVERY_WHY)
     _need(sc.renderer in SIM_RENDERERS, "sim.camera.renderer", f"must be one of {', '.join(SIM_RENDERERS)}")
     _need_in(sv.footprint_diameter_m, "sim.vehicle.footprint_diameter_m", 0.1, 5, FOOTPRINT_WHY, " m")
     _need_in(sv.velocity_time_constant_s, "sim.vehicle.velocity_time_constant_s", 0.01, 2, TAU_WHY, " s")

@@ -127,3 +127,82 @@ def test_inspect_of_a_frame_past_the_frozen_stop_says_the_recording_was_frozen(t
     assert main(["process", str(rec), "--out", str(tmp_path / "p"), "--no-progress", "--report"]) == 0
     capsys.readouterr()
     assert frozen in (tmp_path / "p" / "report.html").read_text()
+
+
+# --- a colour stream slower than the depth stream: the lock waits for a colour image of its own frame ------
+
+
+def test_the_simulated_colour_stream_repeats_its_last_image_between_fresh_ones_at_every_frame():
+    """`sim.camera.color_every_frames` N: a fresh colour image every N depth frames, the last one again in
+    between, handed over at every frame (searching too), as a camera's colour stream is."""
+    import numpy as np
+
+    from evland3d.config import load_config
+    from evland3d.sim import scenes
+    from evland3d.sim.sitl import SimulatedVehicle
+
+    small = ["sim.camera.width=160", "sim.camera.height=120", "sim.camera.fx=80", "sim.camera.fy=80"]
+    small += ["sim.camera.cx=80", "sim.camera.cy=60", "sim.camera.color_every_frames=3"]
+    cfg = load_config(overrides=small, simulating=True)
+    world = SimulatedVehicle(scenes.build_scene("flat_floor_with_boxes", seed=0), cfg, (0.0, 0.0, 4.0), 0)
+    try:
+        colours = []
+        for _ in range(7):
+            colours.append(world.render(with_color=False).color)
+            world.vehicle.state.position_world[0] += 0.3  # the camera moves: each fresh image differs
+    finally:
+        world.close()
+    assert all(c is not None for c in colours)
+    same = [bool(np.array_equal(colours[k], colours[k - 1])) for k in range(1, 7)]
+    assert same == [True, True, False, True, True, False]
+
+
+def test_the_lock_waits_for_a_colour_image_of_its_frame():
+    """The lock projects the site with this frame's pose into the colour image: one the colour stream repeats
+    from an earlier frame was seen from elsewhere (features seeded off the site: 0.21 m at touchdown). A
+    camera 4 m over a textured floor, the site under it: no lock on a colour image 0.3 s old, a lock on one
+    of this frame."""
+    import numpy as np
+
+    from evland3d.config import load_config
+    from evland3d.execution.controller import LandingController
+    from evland3d.sim.sitl import camera_mount
+    from evland3d.types import CameraIntrinsics, Candidate
+
+    K = CameraIntrinsics(320, 240, 160.0, 160.0, 160.0, 120.0)
+    controller = LandingController(load_config(None), K, camera_mount())
+    g = np.linspace(-0.8, 0.8, 17)
+    cells = np.array([(x, y, 0.0) for x in g for y in g if x * x + y * y <= 0.64])
+    controller.commit(Candidate(1, np.zeros(3), 0.8, 0.95, 2.0, True, 0.0, 0.0, 0.0), cells)
+    T_world_cam = np.eye(4)
+    T_world_cam[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking straight down
+    T_world_cam[2, 3] = 4.0
+    rgb = np.random.default_rng(0).integers(0, 256, (240, 320, 3), dtype=np.uint8)
+    depth = np.full((240, 320), 4.0, np.float32)
+
+    def step(colour_age_s: float):
+        return controller.step(0.0, 0.0, rgb, depth, T_world_cam, True, True, 0.95, colour_age_s=colour_age_s)[1]
+
+    info = step(0.3)
+    assert info.lock_reason == "the colour image is 0.30 s old: waiting for one of this frame"
+    assert not controller.tracker.locked
+    info = step(0.0)
+    assert controller.tracker.locked, info.lock_reason
+
+
+@pytest.mark.slow
+def test_a_colour_stream_at_a_fifth_of_the_depth_rate_still_lands_on_the_site(tmp_path):
+    """Closed loop (a replay cannot answer the commands): the warehouse with a colour image every 5 depth frames
+    (a RealSense's colour at 6 Hz beside depth at 30 Hz) touched down 0.21 m off the site, the features seeded on
+    a colour image 3 frames old; it lands within 0.1 m now (0.033 m measured)."""
+    import json
+
+    assert (
+        main(
+            ["simulate", "warehouse", "--seed", "1", "--out", str(tmp_path / "s")]
+            + ["--set", "sim.camera.color_every_frames=5"]
+        )
+        == 0
+    )
+    landing = json.loads((tmp_path / "s" / "landing.json").read_text())
+    assert landing["outcome"] == "landed" and landing["touchdown_error_m"] <= 0.10, landing

@@ -153,7 +153,7 @@ class LandingController:
         servo_v = height = None
         if committed and color_rgb is not None:
             gray = cv2.cvtColor(color_rgb, cv2.COLOR_RGB2GRAY)
-            centroid, lost = self._track(gray, depth_m, T_world_cam, info)
+            centroid, lost = self._track(gray, depth_m, T_world_cam, info, colour_age_s)
             locked = self.tracker.locked and not lost and centroid is not None
             if locked:
                 servo_v, aligned, height = self._servo(centroid, gray, depth_m, info)
@@ -171,9 +171,18 @@ class LandingController:
         self._follow(d, info, committed=committed, tracked=committed and color_rgb is not None)
         return d, info
 
-    def _track(self, gray, depth_m, T_world_cam, info: StepInfo):
-        """Lock on to the committed region, or track it once locked: (centroid (u, v) px or None, lost)."""
+    def _track(self, gray, depth_m, T_world_cam, info: StepInfo, colour_age_s: float = 0.0):
+        """Lock on to the committed region, or track it once locked: (centroid (u, v) px or None, lost).
+
+        The lock projects the region with this frame's pose into the colour image, so it waits for a colour
+        image of this frame (``colour_age_s`` 0): one the colour stream repeats from an earlier frame (a colour
+        stream slower than the depth stream) was seen from where the camera was then, and the features seeded
+        in the projected mask would sit off the site by the motion since (0.21 m at touchdown in the simulated
+        warehouse with a colour image every 5 depth frames, ``sim.camera.color_every_frames``)."""
         if not self.tracker.locked:
+            if colour_age_s > 0:
+                info.lock_reason = f"the colour image is {colour_age_s:.2f} s old: waiting for one of this frame"
+                return None, False
             lock = self._lock(gray, depth_m, T_world_cam)
             info.lock_reason = lock.reason
             return (lock.center_px if lock.ok else None), False

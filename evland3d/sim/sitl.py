@@ -320,6 +320,7 @@ class SimulatedVehicle:
         self.steps_per_frame = max(1, int(round(frame_period / self.dt)))
         self.now = 0.0
         self.frames = 0
+        self._last_color: np.ndarray | None = None  # the colour stream's last image (sim.camera.color_every_frames)
         self._prev_v = self.vehicle.state.velocity_world.copy()
         self.server.poll(self.now)
 
@@ -328,17 +329,24 @@ class SimulatedVehicle:
         return self.dt * self.steps_per_frame
 
     def render(self, with_color: bool) -> Frame:
-        """The camera frame at ``now`` (depth always; colour when asked or recording), with its pose."""
+        """The camera frame at ``now`` (depth always; colour when asked, recording, or from a colour stream slower
+        than the depth one: ``sim.camera.color_every_frames``), with its pose."""
         v = self.vehicle
         T_cam = v.T_world_cam(self.mount)
-        want_color = with_color or self.recorder is not None
-        r = self.camera.render(self.scene, T_cam, self.rng, with_color=want_color)
+        every = self.cfg.sim.camera.color_every_frames
+        fresh_color = self.frames % every == 0  # the colour stream delivers a new image at this frame
+        want_color = with_color or self.recorder is not None or every > 1
+        r = self.camera.render(self.scene, T_cam, self.rng, with_color=want_color and fresh_color)
         if r.color is not None and self.cfg.sim.camera.motion_blur:
             r.color = motion_blur(
                 r.color,
                 image_motion_px(v, T_cam, self.mount, r.depth_m, self.camera.intrinsics)
                 * self.cfg.sim.camera.exposure_s,
             )
+        if fresh_color:
+            self._last_color = r.color
+        elif want_color:  # between two colour images a camera's driver hands over the last one again
+            r.color = self._last_color
         if self.recorder is not None and self._landing_below_min_range(T_cam, r.depth_m):
             # the camera came nearer the ground than its minimum range: nothing in range from here to
             # touchdown (frame 296 of every warehouse landing: 0.17 m over the site, 0.2 m range), a frame that a
@@ -359,7 +367,9 @@ class SimulatedVehicle:
             depth_m=r.depth_m,
             intrinsics=self.camera.intrinsics,
             T_world_cam=T_cam,
-            color=r.color if with_color else None,
+            # a colour stream slower than the depth one is handed over at every frame, as a camera's is: what
+            # repeats is then told from what is new by the companion (io.freshness), as in flight
+            color=r.color if with_color or every > 1 else None,
         )
         self.frames += 1
         return frame
