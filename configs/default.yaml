@@ -26,6 +26,7 @@ ibvs:
 execution:
   mode: ibvs
   autopilot: ardupilot
+  telemetry_hz: 20.0  # [10, 400] Hz: ATTITUDE, LOCAL_POSITION_NED, DISTANCE_SENSOR asked for at this rate
 supervisor:  # ranges: execution/params.py SupervisorLimits.problems and config.py
   lost_hold_s: 0.3  # (0, 5] s
   lost_abort_s: 3.0  # [lost_hold_s, 60] s

@@ -192,6 +192,9 @@ class ExecutionConfig:
     mode: str = "ibvs"  # ibvs: velocity setpoints in GUIDED, LAND at the last 0.6 m;
     #                      landing_target: align in GUIDED, then LAND with LANDING_TARGET (ArduPilot PLND_TYPE=1)
     autopilot: str = "ardupilot"  # the flight controller's dialect: ardupilot | px4 | auto (from its HEARTBEAT)
+    # the rate ATTITUDE, LOCAL_POSITION_NED and DISTANCE_SENSOR are asked for (SET_MESSAGE_INTERVAL) once the
+    # autopilot answers: ArduCopter sends neither pose message unless asked (SRn_* default 0 Hz)
+    telemetry_hz: float = 20.0
 
 
 @dataclass
@@ -656,6 +659,7 @@ def _check_method(cfg: Config, landing: bool = True) -> None:
     _need(0 < cfg.ibvs.v_z_max_mps <= 5.0, "ibvs.v_z_max_mps", "must be in (0, 5] m/s")
     _need(cfg.execution.mode in EXECUTION_MODES, "execution.mode", f"must be one of {', '.join(EXECUTION_MODES)}")
     _need(cfg.execution.autopilot in AUTOPILOTS, "execution.autopilot", f"must be one of {', '.join(AUTOPILOTS)}")
+    _need_in(cfg.execution.telemetry_hz, "execution.telemetry_hz", MIN_TELEMETRY_HZ, 400, TELEMETRY_WHY, " Hz")
     _need(cfg.rate_hz >= 0, "rate_hz", "must be >= 0")
     g = cfg.grid
     _need(0.01 <= g.resolution_m <= 1.0, "grid.resolution_m", "must be in [0.01, 1] m")
@@ -705,6 +709,10 @@ def _check_inputs(cfg: Config) -> None:
 
 
 SIGMA_WHY = "depth noise std = k z^2: a D435's k is ~0.0015 (2.4 cm at 4 m); at 0.02 the 10 m range is +-2 m"
+#: a frame is placed with the ATTITUDE sample at most 0.1 s before it (``attitude_at``): a slower stream leaves
+#: frames unplaced
+MIN_TELEMETRY_HZ = 10.0
+TELEMETRY_WHY = "a frame takes the attitude of at most 0.1 s before it, so at least 10 Hz; 400 Hz is ArduCopter's loop"
 #: the slowest colour stream simulated, in depth frames per colour image: a RealSense's slowest colour (6 Hz)
 #: beside its fastest depth (90 Hz) is 15; 30 leaves room, and beyond it the servo runs on a still picture
 MAX_COLOR_EVERY_FRAMES = 30

@@ -15,7 +15,7 @@ from lockstep_rig import DT_S
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from evland3d.errors import EvlandError
-from evland3d.execution.mavlink_link import LinkError, MavlinkLink, load_signing_key
+from evland3d.execution.mavlink_link import STREAM_MESSAGES, LinkError, MavlinkLink, load_signing_key
 from evland3d.sim.autopilot import UdpAutopilotServer
 
 KEY = bytes(range(1, 33))
@@ -105,7 +105,7 @@ def test_mode_change_to_guided_acknowledged_and_arm(rig):
     assert r.run_until(lambda: r.link.mode == "GUIDED", 1.5)
     assert r.link.ack("DO_SET_MODE").accepted
     assert r.link.ack(M.MAVLINK_MSG_ID_SET_MODE).accepted  # SET_MODE (older firmware) sent too
-    assert r.handled.count("COMMAND_LONG") == 1 and r.handled.count("SET_MODE") == 1
+    assert len(r.set_mode_cmds()) == 1 and r.handled.count("SET_MODE") == 1
     assert r.link.arm()
     assert r.run_until(lambda: r.link.armed, 1.5)
     assert r.link.ack(M.MAV_CMD_COMPONENT_ARM_DISARM).accepted and r.ap.armed
@@ -266,7 +266,12 @@ def test_dry_run_sends_nothing_but_logs(rig, caplog):
         assert r.link.send_landing_target(0.1, 0.0, 2.0, r.t)
         assert not r.link.send_velocity_body([0.5, 0.0, 0.0])  # limits still checked
     assert "dry-run: would send SET_POSITION_TARGET_LOCAL_NED" in caplog.text
-    assert set(r.handled) == {"HEARTBEAT"}  # only our heartbeat went out
+    # only our heartbeat went out, and the telemetry request, which moves nothing (poses for the dry run's frames)
+    assert set(r.handled) == {"HEARTBEAT", "COMMAND_LONG"}
+    asked = [m for _, m in r.got if m.get_type() == "COMMAND_LONG"]
+    assert {(m.command, int(m.param1)) for m in asked} == {
+        (M.MAV_CMD_SET_MESSAGE_INTERVAL, i) for i in STREAM_MESSAGES.values()
+    }
     assert r.link.mode == "GUIDED" and r.ap.mode == 4
     np.testing.assert_allclose(r.ap.vehicle.position_world, p0, atol=1e-9)
     names = [c.name for c in r.link.sent]
@@ -508,7 +513,10 @@ def test_signed_link_ignores_the_unsigned_sim(rig, tmp_path):
     r = rig(signing_key_file=keyfile)
     r.run(2.0)
     assert not r.link.link_ok(r.t) and r.link.mode is None  # all its telemetry is unsigned
-    assert r.link.stats["bad_signature"] >= 10 and r.link.stats["rx"] == 0
+    # its HEARTBEAT and EXTENDED_SYS_STATE at 1 Hz (it streams nothing else unasked, and no request is made to
+    # an autopilot whose HEARTBEAT the link refused)
+    assert r.link.stats["bad_signature"] >= 3 and r.link.stats["rx"] == 0
+    assert r.link.stats["tx_telemetry_requests"] == 0
     assert not r.link.send_velocity_body([0.1, 0.0, 0.0])
 
 

@@ -3,7 +3,8 @@
 MAVSDK connects with ``udpout://`` to a UdpAutopilotServer (it sends first, the server replies to the
 last sender, as ArduPilot SITL's udpin ports) and must see the heartbeat, the autopilot type, the
 flight mode names (PX4's from the packed custom_mode, ArduCopter's from its numbers), armed state,
-local position and attitude. Skipped when the ``mavsdk`` package is missing, except under CI.
+local position and attitude (from ArduCopter once asked for them by rate, as its SRn_* streams default
+off). Skipped when the ``mavsdk`` package is missing, except under CI.
 """
 
 import math
@@ -149,6 +150,12 @@ def test_mavsdk_reads_the_simulated_ardupilot(station):
     assert r.system.is_connected()
     assert r.system.autopilot_type() == mavsdk.Autopilot.ARDUPILOT
     assert r.mode_becomes(FlightMode.OFFBOARD)  # ArduCopter GUIDED, as MAVSDK names it
+    # ArduCopter streams no position or attitude until asked (SRn_* default 0 Hz): a MAVSDK user asks by rate
+    assert not r.run_until(lambda: math.isfinite(r.telemetry.position_velocity_ned().position.down_m), 1.0)
+    answers = []
+    r.telemetry.set_rate_position_velocity_ned_async(10.0, lambda result, _: answers.append(result))
+    r.telemetry.set_rate_attitude_euler_async(10.0, lambda result, _: answers.append(result))
+    assert r.run_until(lambda: len(answers) == 2, 5.0), answers
     check_state(r)
     r.set_mode_copter(M.COPTER_MODE_LOITER)
     assert r.mode_becomes(FlightMode.HOLD)

@@ -24,12 +24,14 @@ ACC_ONLY = 0b0000_1100_0011_1111
 class Harness:
     """Step-driven GCS: packs messages as a real client (sysid 255) would and steps the sim clock."""
 
-    def __init__(self, start=(0.0, 0.0, 0.0), yaw_rad=0.0, **kw):
+    def __init__(self, start=(0.0, 0.0, 0.0), yaw_rad=0.0, streams=True, **kw):
         self.ap = SimAutopilot(Vehicle(SimVehicleConfig(), list(start), yaw_rad=yaw_rad), **kw)
         self.enc = M.MAVLink(None, srcSystem=255, srcComponent=190)
         self.dec = M.MAVLink(None)
         self.t = 0.0
         self.received = []
+        if streams:  # as a ground station does: ArduCopter streams no telemetry unasked
+            self.send(M.MAVLink_request_data_stream_message(1, 1, M.MAV_DATA_STREAM_ALL, 10, 1))
 
     def send(self, msg):
         wire = msg.pack(self.enc)
@@ -384,6 +386,7 @@ def test_udp_loopback_with_pymavlink_client(mavutil2):
         client.mav.set_mode_send(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)
         ack = client.recv_match(type="COMMAND_ACK", blocking=True, timeout=3)
         assert ack is not None and ack.command == M.MAVLINK_MSG_ID_SET_MODE and ack.result == M.MAV_RESULT_ACCEPTED
+        client.mav.request_data_stream_send(1, 1, M.MAV_DATA_STREAM_ALL, 10, 1)  # as ground stations ask
         seen = {}
         deadline = time.monotonic() + 3.0
         while (
@@ -411,3 +414,31 @@ def test_udp_loopback_with_pymavlink_client(mavutil2):
         if client is not None:
             client.close()
         server.close()
+
+
+def test_telemetry_streams_only_once_asked_as_arducopter_does():
+    """ArduCopter's SRn_POSITION / SRn_EXTRA1 / SRn_EXTRA3 default to 0 Hz (GCS_MAVLink_Parameters.cpp): no
+    ATTITUDE, LOCAL_POSITION_NED or DISTANCE_SENSOR until a client asks, by REQUEST_DATA_STREAM (a ground
+    station) or SET_MESSAGE_INTERVAL (the companion); start_stop 0 stops a stream, interval 0 restores the
+    default (off), and the HEARTBEAT comes regardless."""
+    h = Harness(start=(0.0, 0.0, 3.0), streams=False)
+
+    def kinds(seconds):
+        h.received.clear()
+        h.run(seconds)
+        return {m.get_type() for m in h.received}
+
+    telemetry = {"ATTITUDE", "LOCAL_POSITION_NED", "DISTANCE_SENSOR"}
+    assert not kinds(2.0) & telemetry and "HEARTBEAT" in kinds(1.1)
+    h.send(M.MAVLink_request_data_stream_message(1, 1, M.MAV_DATA_STREAM_EXTRA1, 10, 1))
+    assert kinds(1.0) & telemetry == {"ATTITUDE"}
+    h.send(M.MAVLink_request_data_stream_message(1, 1, M.MAV_DATA_STREAM_ALL, 10, 1))
+    h.received.clear()
+    h.run(1.0)
+    assert sum(m.get_type() == "LOCAL_POSITION_NED" for m in h.received) == pytest.approx(10, abs=1)
+    h.send(M.MAVLink_request_data_stream_message(1, 1, M.MAV_DATA_STREAM_POSITION, 0, 0))
+    assert kinds(1.0) & telemetry == {"ATTITUDE", "DISTANCE_SENSOR"}
+    h.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 50_000)
+    assert "LOCAL_POSITION_NED" in kinds(1.0)
+    h.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE, 0)  # the default rate: off
+    assert "ATTITUDE" not in kinds(1.0)

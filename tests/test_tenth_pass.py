@@ -206,3 +206,51 @@ def test_a_colour_stream_at_a_fifth_of_the_depth_rate_still_lands_on_the_site(tm
     )
     landing = json.loads((tmp_path / "s" / "landing.json").read_text())
     assert landing["outcome"] == "landed" and landing["touchdown_error_m"] <= 0.10, landing
+
+
+# --- the companion asks for the telemetry it places frames with (ArduCopter streams none unasked) ----------
+
+
+def test_the_link_asks_for_attitude_and_position_and_asks_again_when_they_stop(rig, caplog):
+    """ArduCopter's SRn_EXTRA1 / SRn_POSITION default to 0 Hz: the link never asked, so a camera without poses
+    of its own (a RealSense) had every frame skipped as "no pose from the autopilot" on a real ArduCopter,
+    while the simulated one streamed at 10 Hz unasked. The link asks at its first HEARTBEAT and again when
+    ATTITUDE or LOCAL_POSITION_NED stays silent (an autopilot that rebooted forgets the request)."""
+    import logging
+
+    from pymavlink.dialects.v20 import ardupilotmega as M
+
+    r = rig()
+    assert r.run_until(lambda: r.link.attitude is not None and r.link.local_position is not None, 2.0)
+    assert r.link.stats["tx_telemetry_requests"] == 1
+    n = len(r.times("COMMAND_LONG"))
+    r.run(1.0)
+    assert sum(t > r.t - 0.1 for t in r.link.telemetry_rx_s.values()) == 2  # both flowing
+    assert len(r.times("COMMAND_LONG")) == n  # and not asked for again
+    # the autopilot forgets (as after a reboot; here a ground station stops both streams): the link asks again
+    # once they have been silent for 1 s
+    gcs = M.MAVLink(None, srcSystem=255, srcComponent=190)
+    for msg_id in (M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
+        stop = M.MAVLink_command_long_message(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, -1, 0, 0, 0, 0, 0)
+        (decoded,) = M.MAVLink(None).parse_buffer(stop.pack(gcs))
+        r.ap.handle(decoded, r.t)
+    t_stop = r.t
+    assert r.run_until(lambda: r.link.stats["tx_telemetry_requests"] == 2, 3.0)
+    assert 1.0 <= r.t - t_stop <= 1.5
+    assert r.run_until(lambda: r.t - r.link.telemetry_rx_s["ATTITUDE"] < 0.1, 1.0)
+    # an autopilot that will not stream: asked once a second, said once after 5 s
+    for msg_id in (M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
+        stop = M.MAVLink_command_long_message(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, -1, 0, 0, 0, 0, 0)
+        (decoded,) = M.MAVLink(None).parse_buffer(stop.pack(gcs))
+        r.ap.handle(decoded, r.t)
+    r.ap._set_interval = lambda *_: M.MAV_RESULT_DENIED  # from now on a firmware that refuses the request
+    asked = r.link.stats["tx_telemetry_requests"]
+    with caplog.at_level(logging.WARNING):
+        r.run(7.0)
+    said = [rec.getMessage() for rec in caplog.records if "although asked" in rec.getMessage()]
+    assert said == [
+        "the autopilot sends no ATTITUDE and LOCAL_POSITION_NED although asked for 20 Hz (SET_MESSAGE_INTERVAL) "
+        "for 5 s: frames without a pose of their own cannot be placed (ArduPilot: set SRn_EXTRA1 and SRn_POSITION "
+        "of this port; PX4: MAV_n_MODE onboard)"
+    ]
+    assert 5 <= r.link.stats["tx_telemetry_requests"] - asked <= 8  # once a second

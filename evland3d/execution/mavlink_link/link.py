@@ -44,6 +44,11 @@ STREAM_MESSAGES = {
 #: the link's per-message log lines (MavlinkLink._warn): after the first of a kind, at most one per this
 #: many seconds (link clock), with the count of those not shown
 _WARN_EVERY_S = 5.0
+#: a telemetry stream the companion places frames with (ATTITUDE, LOCAL_POSITION_NED) silent this long (s, link
+#: clock) is asked for again, at most this often (``MavlinkLink._keep_telemetry``)
+TELEMETRY_SILENT_S = 1.0
+#: still silent this long after the first request: said once (WARNING), with the parameters to set
+TELEMETRY_WARN_S = 5.0
 _TOL = 1e-9  # a value saturated exactly at a limit passes despite rounding
 
 
@@ -85,6 +90,8 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
     search_v_xy_max_mps: the horizontal bound of a search setpoint (``send_velocity_body(searching=True)``,
                       the spiral's), None: ``v_xy_max_mps``; every other setpoint keeps the landing's bound.
     attitude_buffer_s: how much ATTITUDE history ``attitude_at`` can look back on.
+    telemetry_hz:     the rate ATTITUDE, LOCAL_POSITION_NED and DISTANCE_SENSOR are asked for (SET_MESSAGE_INTERVAL)
+                      once the autopilot's first HEARTBEAT came (``_keep_telemetry``).
     sent_maxlen:      bound of the ``sent`` and ``refused`` logs.
     """
 
@@ -113,6 +120,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         keepalive_s: float = 0.15,
         setpoint_repeat_s: float = 0.5,
         offboard_warmup_s: float = 1.2,
+        telemetry_hz: float = 20.0,
     ):
         check_link_arguments(
             positive=dict(
@@ -123,6 +131,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
                 yaw_rate_max_rps=yaw_rate_max_rps,
                 search_v_xy_max_mps=v_xy_max_mps if search_v_xy_max_mps is None else search_v_xy_max_mps,
                 attitude_buffer_s=attitude_buffer_s,
+                telemetry_hz=telemetry_hz,
             ),
             ids=dict(
                 system_id=system_id,
@@ -153,6 +162,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self.v_z_max_mps = float(v_z_max_mps)
         self.yaw_rate_max_rps = float(yaw_rate_max_rps)
         self.attitude_buffer_s = float(attitude_buffer_s)
+        self.telemetry_hz = float(telemetry_hz)
         self.autopilot = autopilot
         self.precision_landing = bool(precision_landing)
         self.keepalive_s = float(keepalive_s)
@@ -220,6 +230,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
             "tx_errors": 0,
             "rx_errors": 0,
             "tx_keepalive": 0,
+            "tx_telemetry_requests": 0,  # SET_MESSAGE_INTERVAL rounds for the telemetry (``_keep_telemetry``)
             "refused": 0,  # every refusal (``refused`` keeps the last ``sent_maxlen``): the one count
         }
         self._loss_refusals: int | None = None  # refusals of the current link-loss episode (None: link ok)
@@ -237,6 +248,12 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self.local_position: LocalPosition | None = None
         self.rangefinder: RangeReading | None = None
         self._attitudes: deque[Attitude] = deque(maxlen=5000)
+        #: when each telemetry message last arrived (link clock, s), by name
+        self.telemetry_rx_s: dict[str, float] = {}
+        #: when the telemetry was last asked for (``_keep_telemetry``), None before; since when it is silent
+        self._telemetry_asked_s: float | None = None
+        self._telemetry_silent_since_s: float | None = None
+        self._telemetry_warned = False
         self._now = 0.0
         self._t0: float | None = None
         self._next_heartbeat_s: float | None = None
@@ -390,9 +407,62 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
                 self._send_heartbeat()
                 nxt = (self._next_heartbeat_s or now_s) + self.heartbeat_period_s
                 self._next_heartbeat_s = nxt if nxt > now_s else now_s + self.heartbeat_period_s
+            self._keep_telemetry(now_s)
             if self.dialect == "px4":
                 self._keep_stream_alive(now_s)
         return accepted
+
+    def _keep_telemetry(self, now_s: float) -> None:
+        """Ask for ATTITUDE, LOCAL_POSITION_NED and DISTANCE_SENSOR at ``telemetry_hz`` (SET_MESSAGE_INTERVAL,
+        ``request_streams``) once the autopilot's first HEARTBEAT came, and again, at most once per
+        ``TELEMETRY_SILENT_S``, while ATTITUDE or LOCAL_POSITION_NED has been silent that long (an autopilot that
+        rebooted forgets the request). ArduCopter streams neither unless asked: its SRn_EXTRA1 and SRn_POSITION
+        default to 0 Hz (``libraries/GCS_MAVLink/GCS_MAVLink_Parameters.cpp``), and a frame without a pose of its
+        own (a RealSense camera) is placed with them. Written in a dry run too, as the HEARTBEAT is: it moves
+        nothing, and the dry run's frames need the poses as the flight's do."""
+        if self.last_heartbeat_s is None:
+            return
+        silent = [
+            name
+            for name in ("ATTITUDE", "LOCAL_POSITION_NED")
+            if self.telemetry_rx_s.get(name) is None or now_s - self.telemetry_rx_s[name] > TELEMETRY_SILENT_S
+        ]
+        if not silent:
+            self._telemetry_silent_since_s, self._telemetry_warned = None, False
+        elif self._telemetry_silent_since_s is None:
+            self._telemetry_silent_since_s = now_s
+        last = self._telemetry_asked_s
+        if last is None or (silent and now_s - last >= TELEMETRY_SILENT_S):
+            self._ask_for_telemetry(now_s, silent, first=last is None)
+        since = self._telemetry_silent_since_s
+        if silent and since is not None and not self._telemetry_warned and now_s - since >= TELEMETRY_WARN_S:
+            self._telemetry_warned = True
+            logger.warning(
+                "the autopilot sends no %s although asked for %g Hz (SET_MESSAGE_INTERVAL) for %.0f s: frames "
+                "without a pose of their own cannot be placed (ArduPilot: set SRn_EXTRA1 and SRn_POSITION of "
+                "this port; PX4: MAV_n_MODE onboard)",
+                " and ".join(silent),
+                self.telemetry_hz,
+                now_s - since,
+            )
+
+    def _ask_for_telemetry(self, now_s: float, silent: list[str], first: bool) -> None:
+        """One round of SET_MESSAGE_INTERVAL for ``STREAM_MESSAGES`` at ``telemetry_hz`` (see ``_keep_telemetry``)."""
+        self._telemetry_asked_s = now_s
+        for msg_id in STREAM_MESSAGES.values():
+            try:
+                self._write(self.encoder.message_interval(msg_id, 1e6 / self.telemetry_hz))
+            except Exception as exc:  # noqa: BLE001
+                self.stats["tx_errors"] += 1
+                self._warn("send error", "MAVLink send error on %s: %s", self.url, exc)
+                return
+        self.stats["tx_telemetry_requests"] += 1
+        (logger.info if first else logger.debug)(
+            "asked the autopilot for %s at %g Hz (SET_MESSAGE_INTERVAL)%s",
+            ", ".join(STREAM_MESSAGES),
+            self.telemetry_hz,
+            "" if first or not silent else f" again: {' and '.join(silent)} silent",
+        )
 
     def _on_peer_closed(self, now_s: float) -> None:
         """The autopilot closed the connection. Before any HEARTBEAT: it never came up, ``LinkError``

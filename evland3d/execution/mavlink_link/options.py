@@ -30,7 +30,8 @@ def check_link_arguments(*, positive: dict, ids: dict, px4_periods: dict, url, d
 def link_options(cfg) -> dict:
     """MavlinkLink keyword arguments from a :class:`~evland3d.config.Config`: the dialect
     (``execution.autopilot``), precision landing (``execution.mode == "landing_target"``, PX4: LAND
-    role = AUTO.PRECLAND) and the setpoint limits: every setpoint the companion may send, no more.
+    role = AUTO.PRECLAND), the telemetry rate it asks for (``execution.telemetry_hz``) and the setpoint
+    limits: every setpoint the companion may send, no more.
 
     The landing commands are saturated at ``ibvs.v_xy_max_mps`` / ``ibvs.v_z_max_mps``; the spiral
     search (``search.pattern: spiral``) at ``search.speed_mps`` horizontally and ``ibvs.v_z_max_mps``
@@ -44,4 +45,5 @@ def link_options(cfg) -> dict:
         v_xy_max_mps=v_xy,
         search_v_xy_max_mps=max(v_xy, cfg.search.speed_mps) if cfg.search.pattern == "spiral" else v_xy,
         v_z_max_mps=cfg.ibvs.v_z_max_mps,
+        telemetry_hz=cfg.execution.telemetry_hz,
     )

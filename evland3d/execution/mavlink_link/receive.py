@@ -154,6 +154,7 @@ class TelemetryReceiver:
         if not all(math.isfinite(v) for v in (a.roll_rad, a.pitch_rad, a.yaw_rad)):
             return
         self.attitude = a
+        self.telemetry_rx_s["ATTITUDE"] = now_s
         if self._attitudes and t <= self._attitudes[-1].time_s:
             return  # out of order (UDP): keep the buffer sorted
         self._attitudes.append(a)
@@ -165,6 +166,7 @@ class TelemetryReceiver:
         self.local_position = LocalPosition(
             t, np.array([msg.x, msg.y, msg.z], dtype=np.float64), np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
         )
+        self.telemetry_rx_s["LOCAL_POSITION_NED"] = now_s
 
     def _on_distance_sensor(self, msg, now_s: float) -> None:
         if msg.orientation != mavlink2.MAV_SENSOR_ROTATION_PITCH_270:

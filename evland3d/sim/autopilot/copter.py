@@ -12,11 +12,12 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from evland3d.geometry.frames import mavlink_yaw_from_world, world_yaw_from_mavlink, wrap_pi
 from evland3d.sim.autopilot.params import (
+    ARDUCOPTER_INTERVALS_S,
     ARMABLE_MODES,
     BRAKE,
     BRAKE_STOPPED_MPS,
     COMPONENT_ID,
-    DEFAULT_INTERVALS_S,
+    DATA_STREAMS,
     FALL_MPS,
     FORCE_ARM_MAGIC,
     FORCE_DISARM_MAGIC,
@@ -64,8 +65,12 @@ class SimAutopilot(SetpointHandling, CopterTelemetry):
     Times ``now_s`` are seconds on any monotonic clock (simulated time in
     the step-driven tests); ``time_boot_ms`` counts from the first call.
     A vehicle that starts in the air starts armed in GUIDED, holding (a
-    simulation convenience: a real vehicle boots on the ground).
+    simulation convenience: a real vehicle boots on the ground). ATTITUDE, LOCAL_POSITION_NED and
+    DISTANCE_SENSOR are sent only once a client asks for them, as ArduCopter's (``ARDUCOPTER_INTERVALS_S``).
     """
+
+    #: the messages' intervals (s) before any client asks (SET_MESSAGE_INTERVAL 0 returns to them)
+    DEFAULT_INTERVALS_S = ARDUCOPTER_INTERVALS_S
 
     def __init__(
         self,
@@ -100,7 +105,7 @@ class SimAutopilot(SetpointHandling, CopterTelemetry):
         self._t0: float | None = None
         self._now = 0.0
         self._queue: list = []
-        self._intervals = dict(DEFAULT_INTERVALS_S)
+        self._intervals = dict(self.DEFAULT_INTERVALS_S)
         self._next_due: dict[str, float] = {}
         self._one_shot: set[str] = set()
         self._statustext_once: set[str] = set()
@@ -188,6 +193,20 @@ class SimAutopilot(SetpointHandling, CopterTelemetry):
             self._set_position_target(msg, now_s)
         elif kind == "LANDING_TARGET":
             self._landing_target(msg, now_s)
+        elif kind == "REQUEST_DATA_STREAM":
+            self._request_data_stream(msg)
+
+    def _request_data_stream(self, msg) -> None:
+        """REQUEST_DATA_STREAM (what ground stations send): start (at ``req_message_rate`` Hz) or stop a stream's
+        messages (``DATA_STREAMS``); as ArduPilot's ``handle_request_data_stream``, no ACK, any other
+        ``start_stop`` ignored, a rate of 0 stops."""
+        names = DATA_STREAMS.get(int(msg.req_stream_id))
+        if names is None or msg.start_stop not in (0, 1):
+            return
+        rate_hz = float(msg.req_message_rate) if msg.start_stop == 1 else 0.0
+        for name in names:
+            self._intervals[name] = 1.0 / rate_hz if rate_hz > 0 else math.inf
+            self._next_due[name] = self._now
 
     def _ack(self, msg, command: int, result: int) -> None:
         self._queue.append(
@@ -324,7 +343,7 @@ class SimAutopilot(SetpointHandling, CopterTelemetry):
         if interval_us < 0:
             self._intervals[name] = math.inf
         elif interval_us == 0:
-            self._intervals[name] = DEFAULT_INTERVALS_S[name]
+            self._intervals[name] = self.DEFAULT_INTERVALS_S[name]
         else:
             self._intervals[name] = interval_us * 1e-6
         self._next_due[name] = self._now  # (re)start the stream now

@@ -49,6 +49,9 @@ TAKEOFF_DONE_M = 0.1  # takeoff complete within this of the target altitude
 BRAKE_STOPPED_MPS = 0.1
 FALL_MPS = 20.0  # a vehicle disarmed in the air "falls" (accel-limited descent)
 
+#: what the simulated PX4 streams unasked (s between messages): PX4's "onboard" MAVLink mode, the one of a
+#: companion's port, streams ATTITUDE at 100 Hz, LOCAL_POSITION_NED at 30 Hz and DISTANCE_SENSOR at 10 Hz
+#: (``src/modules/mavlink/mavlink_main.cpp``, ``streams_mode_onboard``); simulated at 10 Hz each
 DEFAULT_INTERVALS_S = {
     "HEARTBEAT": 1.0,
     "EXTENDED_SYS_STATE": 1.0,
@@ -56,6 +59,19 @@ DEFAULT_INTERVALS_S = {
     "LOCAL_POSITION_NED": 0.1,
     "DISTANCE_SENSOR": 0.1,
 }
+#: what the simulated ArduCopter streams unasked: none of the three until a client asks (SET_MESSAGE_INTERVAL,
+#: or REQUEST_DATA_STREAM as ground stations do): ArduCopter's SRn_POSITION, SRn_EXTRA1 and SRn_EXTRA3 default
+#: to 0 Hz (``libraries/GCS_MAVLink/GCS_MAVLink_Parameters.cpp``, ``APM_BUILD_COPTER_OR_HELI``)
+ARDUCOPTER_INTERVALS_S = {**DEFAULT_INTERVALS_S, "ATTITUDE": math.inf, "LOCAL_POSITION_NED": math.inf}
+ARDUCOPTER_INTERVALS_S["DISTANCE_SENSOR"] = math.inf
+#: REQUEST_DATA_STREAM's stream ids (MAV_DATA_STREAM) -> the simulated messages in them, as ArduPilot groups them
+#: (``GCS_MAVLink_Parameters.cpp``: POSITION holds LOCAL_POSITION_NED, EXTRA1 ATTITUDE, EXTRA3 DISTANCE_SENSOR)
+DATA_STREAMS = {
+    mavlink2.MAV_DATA_STREAM_POSITION: ("LOCAL_POSITION_NED",),
+    mavlink2.MAV_DATA_STREAM_EXTRA1: ("ATTITUDE",),
+    mavlink2.MAV_DATA_STREAM_EXTRA3: ("DISTANCE_SENSOR",),
+}
+DATA_STREAMS[mavlink2.MAV_DATA_STREAM_ALL] = tuple(n for names in DATA_STREAMS.values() for n in names)
 MSG_IDS = {
     mavlink2.MAVLINK_MSG_ID_HEARTBEAT: "HEARTBEAT",
     mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: "EXTENDED_SYS_STATE",

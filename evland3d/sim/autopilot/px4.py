@@ -62,6 +62,7 @@ from evland3d.geometry.frames import (
 from evland3d.sim.autopilot.copter import SimAutopilot
 from evland3d.sim.autopilot.params import (
     ACC_IGNORE,
+    DEFAULT_INTERVALS_S,
     FORCE_SET,
     GUIDED,
     LAND,
@@ -113,6 +114,9 @@ class SimPX4(SimAutopilot):
     pld_btout_s, pld_hacc_rad_m, pld_fappr_alt_m: PLD_BTOUT, PLD_HACC_RAD, PLD_FAPPR_ALT.
     Other arguments as :class:`~evland3d.sim.autopilot.SimAutopilot` (``land_speed_mps`` = MPC_LAND_SPEED).
     """
+
+    #: PX4's onboard mode streams ATTITUDE, LOCAL_POSITION_NED and DISTANCE_SENSOR unasked (``params``)
+    DEFAULT_INTERVALS_S = DEFAULT_INTERVALS_S
 
     def __init__(
         self,
