@@ -254,3 +254,50 @@ def test_the_link_asks_for_attitude_and_position_and_asks_again_when_they_stop(r
         "of this port; PX4: MAV_n_MODE onboard)"
     ]
     assert 5 <= r.link.stats["tx_telemetry_requests"] - asked <= 8  # once a second
+
+
+# --- h15 P1: a pose stuck in a two-deep buffer, or frozen under a flicker of its last digit ---------------------
+
+
+@pytest.mark.parametrize("stuck", ["alternating", "jitter"])
+def test_a_pose_stuck_between_two_values_or_under_a_flicker_is_a_frozen_pose(stuck):
+    """h15 P1: poses alternating A, B, A, B (a two-deep buffer) or one pose whose x flickered by 1 nm were each a
+    "new position" to the bit-for-bit check against the last one; the camera descended and the mapped site rose
+    1.4 m in the descent. A position within 1 mm of one of the last 8 is a repeat of it."""
+    import numpy as np
+
+    from evland3d.io.freshness import FrameFreshness
+    from evland3d.types import Frame
+
+    rng = np.random.default_rng(8)
+    fr = FrameFreshness()
+
+    def frame(k: int, range_m: float):
+        T = np.eye(4)
+        if stuck == "alternating":
+            T[:3, 3] = (0.0, 0.0, 4.0) if k % 2 == 0 else (0.0, 0.03, 3.99)
+        else:
+            T[:3, 3] = (1e-9 * (-1) ** k, 0.0, 4.0)
+        depth = (range_m + 0.01 * rng.standard_normal((48, 64))).astype(np.float32)
+        return Frame(index=k, timestamp=0.1 * k, source="s", depth_m=depth, T_world_cam=T)
+
+    assert [fr.check(frame(k, 4.0 - 0.01 * k)) for k in range(4)] == [None] * 4  # the descent begins
+    why = fr.check(frame(21, 3.5))  # 0.5 m lower, under the same two (or one flickering) positions
+    assert why is not None and "a frozen pose source" in why, why
+    assert (" bit for bit " in why) == (stuck == "alternating")
+
+
+def test_a_camera_that_moves_a_centimetre_a_frame_is_never_a_frozen_pose():
+    """The tolerance does not catch a slow real motion: 1 cm a frame down (0.3 m/s at 30 Hz) over 60 frames."""
+    import numpy as np
+
+    from evland3d.io.freshness import FrameFreshness
+    from evland3d.types import Frame
+
+    rng = np.random.default_rng(9)
+    fr = FrameFreshness()
+    for k in range(60):
+        T = np.eye(4)
+        T[:3, 3] = (0.0, 0.0, 4.0 - 0.01 * k)
+        depth = (4.0 - 0.01 * k + 0.01 * rng.standard_normal((48, 64))).astype(np.float32)
+        assert fr.check(Frame(index=k, timestamp=0.1 * k, source="s", depth_m=depth, T_world_cam=T)) is None

@@ -14,11 +14,12 @@ a frame again would count one observation twice (and one real image would pass `
 An image with no valid depth at all repeats without any fault (every image of a camera that
 sees nothing is the same): "no valid depth", not a frozen stream.
 
-A frame whose position (``T_world_cam`` from the recording) is bit-identical to the one it had since frame j
-while its depth image says the camera moved (the median valid depth more than ``FROZEN_POSE_DEPTH_M`` or
-``FROZEN_POSE_DEPTH_FRACTION`` from frame j's) is not fresh either: a frozen pose source (stuck odometry,
-a motion-capture stream that stopped) would place every new image at one old pose and smear the map (the
-ground "rose" 1.66 m, h13 F2). A tripod's constant pose file keeps its depth: its frames stay fresh.
+A frame whose position (``T_world_cam`` from the recording) is one of the last ``POSE_HISTORY`` positions
+(within ``POSE_REPEAT_TOL_M``), first seen at frame j, while its depth image says the camera moved (the median
+valid depth more than ``FROZEN_POSE_DEPTH_M`` or ``FROZEN_POSE_DEPTH_FRACTION`` from frame j's) is not fresh
+either: a frozen pose source (stuck odometry, a motion-capture stream that stopped) would place every new
+image at one old pose and smear the map (the ground "rose" 1.66 m, h13 F2). A tripod's constant pose file
+keeps its depth: its frames stay fresh.
 
 A frame's colour image is the tracker's, not the map's: one that repeats one of the last ``HISTORY``
 fresh colour images, bit for bit or in most of its blocks as above (a frozen colour stream under a live
@@ -116,6 +117,12 @@ FROZEN_POSE_DEPTH_FRACTION = 0.05
 FROZEN_POSE_COHERENT = 0.8
 #: the stride of the depth sample kept for that comparison and its medians (pixels)
 COHERENT_STRIDE_PX = 4
+#: a position within this of an earlier one is a repeat of it (m): a frozen pose source whose last digit
+#: flickers (1 nm jitter on x) is still frozen; a moving camera moves centimetres a frame
+POSE_REPEAT_TOL_M = 1e-3
+#: how many positions a frame's is compared with (the first frame of each, with its depth sample): a pose
+#: source stuck in a buffer alternating A, B, A, B repeats one of them every other frame
+POSE_HISTORY = 8
 
 
 def median_depth_m(depth: np.ndarray) -> float | None:
@@ -143,9 +150,9 @@ class FrameFreshness:
         #: the last frame checked repeated an earlier fresh one: its image (bit for bit, or in most blocks) or
         #: its timestamp (a duplicate or an earlier one)
         self.repeated = False
-        #: (position (3,) m, frame index, depth sample (H/4, W/4) m) of the first fresh frame of the current run of
-        #: one position
-        self._pose_since: tuple[np.ndarray, int, np.ndarray] | None = None
+        #: (position (3,) m, frame index, depth sample (H/4, W/4) m) of the first fresh frame at each of the last
+        #: ``POSE_HISTORY`` positions, oldest first
+        self._poses: deque[list] = deque(maxlen=POSE_HISTORY)
         self._last_fresh_colour_s: float | None = None
 
     def _repeats(self, key: tuple, blocks: tuple[np.ndarray, np.ndarray] | None) -> str | None:
@@ -211,41 +218,51 @@ class FrameFreshness:
         return None
 
     def _frozen_pose(self, frame: Frame) -> str | None:
-        """Why a new depth image under a position frozen since an earlier frame is not fresh (the camera moved,
-        its position did not), else None; a new position starts a new run of it.
+        """Why a new depth image under a position already seen is not fresh (the camera moved, its position did
+        not), else None.
 
-        The position alone is compared (a stuck LOCAL_POSITION_NED under a live ATTITUDE froze x, y, z while the
-        quaternion moved on, h14), and a move is a coherent one: the median valid depth (of a sample of one pixel
-        in ``COHERENT_STRIDE_PX`` squared) moved more than
-        ``FROZEN_POSE_DEPTH_M`` (or ``FROZEN_POSE_DEPTH_FRACTION``) and at least ``FROZEN_POSE_COHERENT`` of the
-        pixels valid in both moved with it. An object walking in under a tripod moves only its own pixels: the
-        tripod's frames stay fresh (its obstacle is evidence). A run that starts on an image without valid depth
-        takes its first valid one as the reference."""
+        A position repeats an earlier one when it lies within ``POSE_REPEAT_TOL_M`` of one of the last
+        ``POSE_HISTORY`` positions (h15: a pose stuck in a two-deep buffer, A, B, A, B, and a frozen pose whose
+        x flickered by 1 nm were each "a new position" under a bit-for-bit comparison with the last one alone,
+        and the mapped ground rose 1.4 m in the descent). The position alone is compared (a stuck
+        LOCAL_POSITION_NED under a live ATTITUDE froze x, y, z while the quaternion moved on, h14), and a move is
+        a coherent one: the median valid depth (of a sample of one pixel in ``COHERENT_STRIDE_PX`` squared)
+        moved more than ``FROZEN_POSE_DEPTH_M`` (or ``FROZEN_POSE_DEPTH_FRACTION``) from the first frame at that
+        position, and at least ``FROZEN_POSE_COHERENT`` of the pixels valid in both moved with it. An object
+        walking in under a tripod moves only its own pixels: the tripod's frames stay fresh (its obstacle is
+        evidence). A position first seen on an image without valid depth takes its next valid one as the
+        reference."""
         T = frame.T_world_cam
         if T is None or frame.depth_m is None:
-            self._pose_since = None
+            self._poses.clear()
             return None
         position = np.array(np.asarray(T)[:3, 3], dtype=np.float64)
         sample = np.asarray(frame.depth_m)[::COHERENT_STRIDE_PX, ::COHERENT_STRIDE_PX]
-        since = self._pose_since
+        seen = next(
+            (ref for ref in reversed(self._poses) if np.max(np.abs(position - ref[0])) <= POSE_REPEAT_TOL_M), None
+        )
         # the medians are taken only when the position repeats, of the samples (the whole image's took 3.3 ms a
         # frame, in every frame of a flight)
-        then = None if since is None or not np.array_equal(position, since[0]) else median_depth_m(since[2])
-        if then is None:  # a new position, or a run of one that began without valid depth: the reference
-            self._pose_since = (position, frame.index, np.array(sample, copy=True))
+        then = None if seen is None else median_depth_m(seen[2])
+        if seen is None:
+            self._poses.append([position, frame.index, np.array(sample, copy=True)])
+            return None
+        if then is None:  # first seen without valid depth: this image is the reference
+            seen[2] = np.array(sample, copy=True)
             return None
         now = median_depth_m(sample)
         if now is None or abs(now - then) <= max(FROZEN_POSE_DEPTH_M, FROZEN_POSE_DEPTH_FRACTION * then):
             return None
-        old = since[2]
+        old = seen[2]
         both = np.isfinite(old) & (old > 0) & np.isfinite(sample) & (sample > 0)
         if not both.any():
             return None
         step = (sample[both] - old[both]) * np.sign(now - then)  # > 0: moved as the median did
         if np.count_nonzero(step > FROZEN_POSE_DEPTH_FRACTION / 2 * old[both]) < FROZEN_POSE_COHERENT * both.sum():
             return None  # part of the scene changed, not the camera's place
+        same = "bit for bit" if np.array_equal(position, seen[0]) else f"within {POSE_REPEAT_TOL_M * 1e3:g} mm"
         return (
-            f"frame {frame.index}: its position is frame {since[1]}'s bit for bit while its depth says the camera "
+            f"frame {frame.index}: its position is frame {seen[1]}'s {same} while its depth says the camera "
             f"moved (median depth {then:.2f} -> {now:.2f} m): a frozen pose source (stuck odometry or motion capture)?"
         )
 
