@@ -79,11 +79,23 @@ class AmbiguousNumber(str):
     it was; a number key refuses it naming both readings (``_check_value``), whatever the file's ``%YAML``
     directive says (PyYAML reads every document as 1.1)."""
 
+    def base60_value(self) -> int | float:
+        """The number a base-60 text means (``1:30`` 90, ``-0:30.5`` -30.5), as YAML 1.1 would read it."""
+        text = self.replace("_", "")
+        sign = -1 if text.startswith("-") else 1
+        value: int | float = 0
+        for part in text.lstrip("+-").split(":"):
+            value = value * 60 + (float(part) if "." in part else int(part))
+        return sign * value
+
     def problem(self) -> str:
         """What the two YAML versions make of it, for an error message."""
         yaml11 = yaml.safe_load(str(self))
         if ":" in self:
-            return f"a base-60 number, which YAML 1.1 reads as {yaml11!r} and YAML 1.2 as a string: write {yaml11!r}"
+            meant = self.base60_value()
+            if isinstance(yaml11, str):  # a first part of 0 (``0:30``): no number to YAML 1.1's int either
+                return f"a base-60 number, which YAML 1.1 and 1.2 both read as a string: write {meant!r}"
+            return f"a base-60 number, which YAML 1.1 reads as {yaml11!r} and YAML 1.2 as a string: write {meant!r}"
         yaml12 = int(self.replace("_", ""))
         as11 = f"as octal ({yaml11!r})" if isinstance(yaml11, int) else "as a string"
         return (

@@ -301,3 +301,48 @@ def test_a_camera_that_moves_a_centimetre_a_frame_is_never_a_frozen_pose():
         T[:3, 3] = (0.0, 0.0, 4.0 - 0.01 * k)
         depth = (4.0 - 0.01 * k + 0.01 * rng.standard_normal((48, 64))).astype(np.float32)
         assert fr.check(Frame(index=k, timestamp=0.1 * k, source="s", depth_m=depth, T_world_cam=T)) is None
+
+
+# --- h15 P4: the advice for a base-60 value is a value that is taken --------------------------------------------
+
+
+@pytest.mark.parametrize(("text", "meant"), [("0:30", "30"), ("1:00", "60"), ("-0:30.5", "-30.5")])
+def test_the_advice_for_a_base60_value_is_the_number_it_means(tmp_path, capsys, text, meant):
+    """h15 P4: `0:30` (a string to YAML 1.1 and 1.2 alike) was advised as "write '0:30'", which then failed as
+    "must be a number"; the advice is the number it means, and that number is taken."""
+    argv = ["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress", "--max-frames", "1"]
+    assert main([*argv, "--set", f"supervisor.lost_abort_s={text}"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line.endswith(f": write {meant} (from --set supervisor.lost_abort_s={text})"), line
+    if float(meant) > 0:
+        assert main([*argv, "--set", f"supervisor.lost_abort_s={meant}"]) == 0, capsys.readouterr().err
+
+
+# --- h15 P3: a timestamp far before 1970, or one of 309 digits, gets a short true line ------------------------
+
+
+@pytest.mark.parametrize(
+    ("stamp", "said"),
+    [
+        (
+            "-1000000000000.0",
+            "timestamp -1000000000000.0 is no time in seconds (earlier than the year 1654 as Unix time)",
+        ),
+        (
+            "17" + "0" * 307 + ".0",
+            "timestamp 1.7e+308 is no time in seconds, nor in nanoseconds (later than the year 2286 as Unix time)",
+        ),
+    ],
+)
+def test_a_timestamp_no_unit_explains_is_said_in_a_short_true_line(tmp_path, capsys, stamp, said):
+    """h15 P3: -1e12 was "later than the year 2286 ... nanoseconds?"; 1.7e308 printed its 309 digits twice."""
+    from scenario_helpers import sample_copy
+
+    rec = sample_copy(tmp_path)
+    lines = (rec / "depth.txt").read_text().splitlines()
+    k = next(i for i, ln in enumerate(lines) if ln and not ln.startswith("#"))
+    lines[k] = f"{stamp} {lines[k].split()[1]}"
+    (rec / "depth.txt").write_text("\n".join(lines) + "\n")
+    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line == f"evland3d: error: {rec}/depth.txt:{k + 1}: {said}" and len(line) < 250, line

@@ -153,8 +153,13 @@ def timestamp_unit_problem(text: str, value: float) -> str | None:
     """
     if abs(value) <= MAX_TIMESTAMP_S:
         return None
+    shown = text if len(text) <= 24 else f"{value:.6g}"  # 1.7e308 written out is 309 digits
+    if value < 0:  # before 1970 by as much as 2286 is after it
+        return f"timestamp {shown} is no time in seconds (earlier than the year 1654 as Unix time)"
+    if value / 1e9 > MAX_TIMESTAMP_S:
+        return f"timestamp {shown} is no time in seconds, nor in nanoseconds (later than the year 2286 as Unix time)"
     return (
-        f"timestamp {text} is no time in seconds (later than the year 2286 as Unix time): nanoseconds, as ROS "
+        f"timestamp {shown} is no time in seconds (later than the year 2286 as Unix time): nanoseconds, as ROS "
         f"stamps are? TUM lists give seconds ({value / 1e9:.9f} if it is ns)"
     )
 
