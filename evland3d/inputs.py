@@ -252,12 +252,13 @@ class FolderLock:
     Raises ``FolderInUse`` when another process holds a conflicting one; where the file system cannot
     lock (``ENOLCK``, ``EINVAL``, ...) nothing is held and nothing refused. Released by ``close`` or
     when the object is collected (the descriptor closes). The one definition: ``open_source`` and
-    ``outputs.RunFolder`` use it."""
+    ``outputs.RunFolder`` use it; ``folder=False`` locks a recording that is one file (a ROS 1 ``.bag``
+    another library writes) the same way."""
 
-    def __init__(self, path: str | os.PathLike, exclusive: bool = False):
+    def __init__(self, path: str | os.PathLike, exclusive: bool = False, folder: bool = True):
         import fcntl
 
-        self.fd: int | None = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+        self.fd: int | None = os.open(path, os.O_RDONLY | (getattr(os, "O_DIRECTORY", 0) if folder else 0))
         try:
             fcntl.flock(self.fd, (fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH) | fcntl.LOCK_NB)
         except BlockingIOError:

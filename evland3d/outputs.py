@@ -898,17 +898,19 @@ class JsonLines(LineFile):
         self.write_line(line)
 
 
-def _lock_the_folder(path: Path, option: str):
-    """``inputs.FolderLock`` exclusive on a run folder: refused in one line while a reader holds it shared
-    (``open_source``) or another run holds it; taken before anything is created in the folder."""
+def _lock_the_folder(path: Path, option: str, folder: bool = True):
+    """``inputs.FolderLock`` exclusive on a run folder (or a recording file, ``folder=False``): refused in one
+    line while a reader holds it shared (``open_source``) or another run holds it; taken before anything is
+    created in the folder."""
     import fcntl
 
     from evland3d.inputs import FolderInUse, FolderLock
 
     try:
-        return FolderLock(path, exclusive=True)
+        return FolderLock(path, exclusive=True, folder=folder)
     except FolderInUse:
-        pass
+        if not folder:
+            raise OutputError(f"{path}: a running evland3d command is reading it (give another {option})") from None
     except OSError as exc:
         raise output_error(path, exc, "cannot lock the output folder") from None
     try:  # a writer holds its lock file too; a reader holds none (non-blocking: a FIFO there is never waited on)
@@ -928,11 +930,12 @@ def _lock_the_folder(path: Path, option: str):
     )
 
 
-def lock_written_folder(path: str | Path, option: str = "--record"):
+def lock_written_folder(path: str | Path, option: str = "--record", folder: bool = True):
     """The exclusive ``inputs.FolderLock`` of a folder another library writes (a ROS 2 bag's, which rosbags
-    creates itself, so no ``RunFolder``): ``open_source`` refuses to read it until ``close()``. One line
-    (``OutputError``) if a run or a reader holds it."""
-    return _lock_the_folder(Path(path), option)
+    creates itself, so no ``RunFolder``), or of such a file (``folder=False``: a ROS 1 ``.bag``):
+    ``open_source`` refuses to read it until ``close()``. One line (``OutputError``) if a run or a reader
+    holds it."""
+    return _lock_the_folder(Path(path), option, folder)
 
 
 class RunFolder:

@@ -346,3 +346,33 @@ def test_a_timestamp_no_unit_explains_is_said_in_a_short_true_line(tmp_path, cap
     assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
     line = _one_line(capsys.readouterr().err)
     assert line == f"evland3d: error: {rec}/depth.txt:{k + 1}: {said}" and len(line) < 250, line
+
+
+# --- h15 P5: a bag file being written is said to be being written, not damaged -------------------------------
+
+
+@pytest.mark.parametrize("fmt", ["ros1", "mcap", "sqlite3"])
+def test_a_bag_file_being_recorded_is_refused_to_a_reader_as_being_written(tmp_path, fmt):
+    """h15 P5: `process rec/rec.mcap` while simulate wrote it was "unreadable or damaged ROS 2 bag (File end magic
+    is invalid.)", `process rec.bag` "bag has no index (recording interrupted?)": the folder form alone said a run
+    was writing it. The bag file itself (ROS 1) or its folder (ROS 2) is held while it is written."""
+    import numpy as np
+
+    from evland3d.errors import SourceError
+    from evland3d.io.registry import open_source
+    from evland3d.io.rosbag_writer import RosBagRecorder
+    from evland3d.types import CameraIntrinsics
+
+    out = tmp_path / ("b.bag" if fmt == "ros1" else "b")
+    rec = RosBagRecorder(out, CameraIntrinsics(16, 12, 10.0, 10.0, 8.0, 6.0), fmt=fmt)
+    rec.add(1000.0, np.full((12, 16), 2.0, np.float32))
+    storage = out if fmt == "ros1" else out / f"b.{'mcap' if fmt == 'mcap' else 'db3'}"
+    with pytest.raises(SourceError) as caught:
+        open_source(str(storage))
+    assert (
+        str(caught.value)
+        == f"{storage}: an evland3d run is writing this recording (wait for it to end, or read a copy)"
+    )
+    rec.close()
+    with open_source(str(out)) as reader:
+        assert len(reader) == 1

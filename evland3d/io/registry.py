@@ -74,19 +74,24 @@ def open_source(
             raise
         reader._folder_lock = lock  # released by reader.close() (Reader.close)
         return reader
+    if why is None:  # a file: one a run is writing (a ROS 1 .bag), or one in a folder a run is writing (a ROS 2
+        # bag's .mcap / .db3 while simulate --record writes it) was "damaged" or "interrupted" (h15 P5)
+        for lock in (_read_lock(p, folder=False), _read_lock(p.parent, shown=p)):
+            if lock is not None:
+                lock.close()
     return _open_path(p, why, rate_hz, load_color, rs_cfg, via_librealsense, io_cfg)
 
 
-def _read_lock(p: Path):
-    """The shared lock every reader of a recording folder holds (``inputs.FolderLock``); one line if a run
-    is writing the folder (``simulate --record``)."""
+def _read_lock(p: Path, folder: bool = True, shown: Path | None = None):
+    """The shared lock every reader of a recording folder holds (``inputs.FolderLock``); one line, naming
+    ``shown`` (default ``p``), if a run is writing it (``simulate --record``)."""
     from evland3d.inputs import FolderInUse, FolderLock
 
     try:
-        return FolderLock(p)
+        return FolderLock(p, folder=folder)
     except FolderInUse:
         raise SourceError(
-            f"{p}: an evland3d run is writing this recording (wait for it to end, or read a copy)"
+            f"{shown or p}: an evland3d run is writing this recording (wait for it to end, or read a copy)"
         ) from None
     except OSError:  # cannot be opened as a folder: the checks below name why
         return None

@@ -120,11 +120,12 @@ class RosBagRecorder:
             raise self._fault(exc, self.out) from None
         self._writer = writer
         self._folder_lock = None
-        if fmt != "ros1":  # a ROS 2 bag's folder held as RunFolder holds a recording's: readers refused until closed
-            try:
-                self._folder_lock = lock_written_folder(self.out, "path")
-            except OutputError:  # a reader looked in the instant since the folder was made: it found no bag
-                pass
+        # a ROS 2 bag's folder held as RunFolder holds a recording's, a ROS 1 bag file the same way: readers are
+        # refused until it is closed (a ROS 1 bag being written was "no index (recording interrupted?)", h15 P5)
+        try:
+            self._folder_lock = lock_written_folder(self.out, "path", folder=fmt != "ros1")
+        except OutputError:  # a reader looked in the instant since the folder was made: it found no bag
+            pass
         self._conns: dict[str, object] = {}
         self._seq = 0
         self._wrote_static = False
