@@ -165,7 +165,7 @@ live:
   cloud_max_points: 4000
   grid_decimation: 2
   queue_frames: 8
-  backlog_messages: 256
+  backlog_messages: 256  # 1..1024 a viewer, and times the largest message (config.live_message_bytes) <= 256 MB
 search:
   pattern: spiral
   speed_mps: 0.5

@@ -833,6 +833,23 @@ def _check_simulator(cfg: Config, simulating: bool = True) -> None:
 MAX_LIVE_CLOUD_POINTS = 1_000_000
 MAX_LIVE_QUEUE_FRAMES = 64
 MAX_LIVE_BACKLOG_MESSAGES = 1024
+#: what one viewer's backlog may hold at most (bytes): ``live.backlog_messages`` times the largest message
+#: (``live_message_bytes``). Each bound above held alone, their product did not: a stalled viewer took 1.6 GB,
+#: three took 2.9 GB of a companion computer's 4-8 (h15 P2)
+MAX_LIVE_BACKLOG_BYTES = 256 * 2**20
+#: the largest image the live view is sized for (px): a RealSense D4xx's largest depth and colour profiles
+LIVE_SIZING_IMAGE_PX = 1280 * 720
+
+
+def live_message_bytes(lv: LiveConfig) -> int:
+    """The largest live message ``lv`` allows, at most (bytes): the cloud (12 bytes a point), the depth image
+    (16-bit, ``depth_decimation``) or the colour image (a JPEG, at most its 3 bytes a pixel raw, ``image_decimation``)
+    of a ``LIVE_SIZING_IMAGE_PX`` camera."""
+    return max(
+        12 * lv.cloud_max_points,
+        2 * LIVE_SIZING_IMAGE_PX // lv.depth_decimation**2,
+        3 * LIVE_SIZING_IMAGE_PX // lv.image_decimation**2,
+    )
 
 
 def _check_live_and_gravity(cfg: Config) -> None:
@@ -855,6 +872,14 @@ def _check_live_and_gravity(cfg: Config) -> None:
         1 <= lv.backlog_messages <= MAX_LIVE_BACKLOG_MESSAGES,
         "live.backlog_messages",
         f"must be in 1..{MAX_LIVE_BACKLOG_MESSAGES:,} (per viewer; a depth image is up to ~600 kB a message)",
+    )
+    largest = live_message_bytes(lv)
+    _need(
+        lv.backlog_messages * largest <= MAX_LIVE_BACKLOG_BYTES,
+        "live.backlog_messages",
+        f"times the largest live message (up to {largest / 2**20:.1f} MB: live.cloud_max_points, depth_decimation, "
+        f"image_decimation) must be at most {MAX_LIVE_BACKLOG_BYTES // 2**20} MB a viewer, got {lv.backlog_messages}: "
+        f"at most {MAX_LIVE_BACKLOG_BYTES // largest} here",
     )
     gr = cfg.gravity
     _need_in(gr.voxel_m, "gravity.voxel_m", 1e-3, 10, "the plane fit's voxel", " m")

@@ -376,3 +376,20 @@ def test_a_bag_file_being_recorded_is_refused_to_a_reader_as_being_written(tmp_p
     rec.close()
     with open_source(str(out)) as reader:
         assert len(reader) == 1
+
+
+# --- h15 P2: a viewer's backlog bounded in bytes, not only in messages ------------------------------------------
+
+
+def test_a_viewers_backlog_is_bounded_in_bytes_by_the_largest_message():
+    """h15 P2: each live size bound held alone, their product did not (1,024 messages of a 1e6-point cloud: a
+    stalled viewer took 1.6 GB, three 2.9 GB). The backlog times the largest message is at most 256 MB."""
+    from evland3d.config import MAX_LIVE_BACKLOG_BYTES, load_config, live_message_bytes
+    from evland3d.errors import ConfigError
+
+    cfg = load_config(None)
+    assert cfg.live.backlog_messages * live_message_bytes(cfg.live) <= MAX_LIVE_BACKLOG_BYTES  # the defaults
+    big = ["live.cloud_max_points=1000000", "live.backlog_messages=1024"]
+    with pytest.raises(ConfigError, match=r"must be at most 256 MB a viewer, got 1024: at most 22 here"):
+        load_config(None, big)
+    load_config(None, ["live.cloud_max_points=1000000", "live.backlog_messages=22"])
