@@ -1334,8 +1334,8 @@ def refuse_outputs_over_inputs(
             if not os.path.isabs(path) and not os.path.relpath(folder).startswith(".."):
                 folder = Path(os.path.relpath(folder))  # as the user gave it
             raise OutputError(
-                f"{option} {path}: would write over {folder / name}, a file an earlier evland3d run wrote in {folder} "
-                "(its results or its recording); give another path"
+                f"{option} {path}: would write over {folder / name}, a file of another evland3d run, "
+                f"written or being written (its results or its recording, in {folder}); give another path"
             )
     # outputs into a recording no run of ours made (``--live-record other/groundtruth.txt``, ``--log other/depth.txt``)
     for option, path in [*outs_files, *((o, f) for o, f, _, _ in outs_folders)]:

@@ -3637,6 +3637,8 @@ BAD_SIM_VALUES = [
     ("sim.camera.motion_blur", "2"),
     ("sim.camera.exposure_s", "1"),
     ("sim.camera.renderer", "pathtrace"),
+    ("sim.camera.color_every_frames", "0"),
+    ("sim.camera.color_every_frames", "31"),
     ("sim.vehicle.footprint_diameter_m", "1e5"),
     ("sim.vehicle.footprint_diameter_m", "0.01"),
     ("sim.vehicle.velocity_time_constant_s", "1e5"),
@@ -4974,9 +4976,10 @@ def test_every_logged_kind_of_peer_message_300_times_is_a_bounded_log_of_one_lin
         link.close()  # says what was not shown
     lines = [r.getMessage() for r in caplog.records]
     assert all(line.isprintable() for line in lines), [line for line in lines if not line.isprintable()]
-    # 13 kinds (PX4: 14, its zero stream offered again after each hand-back): the first of each, one more
-    # at t=5 s, one count at close (without the rate limit: 3600)
-    kinds = 14 if dialect == "px4" else 13
+    # 15 kinds (PX4: 16, its zero stream offered again after each hand-back; both: the link's telemetry request
+    # and, no LOCAL_POSITION_NED coming, its warning): the first of each, one more at t=5 s, one count at close
+    # (without the rate limit: 3600)
+    kinds = 16 if dialect == "px4" else 15
     assert seen <= 2 * kinds and len(lines) <= 3 * kinds, "\n".join(lines)
     first = next(line for line in lines if line.startswith("autopilot: "))
     assert first == "autopilot: \\x1b[31mline1\\nevland3d: error: FAKE\\r"

@@ -178,8 +178,8 @@ def test_no_output_file_is_written_over_another_run_folders_results(tmp_path, co
             _refuse_outputs_over_inputs(args)
         name = target.relative_to(cx).parts[0]
         assert str(exc.value) == (
-            f"{option} {target}: would write over {cx / name}, a file an earlier evland3d run wrote in {cx} "
-            "(its results or its recording); give another path"
+            f"{option} {target}: would write over {cx / name}, a file of another evland3d run, written or being "
+            f"written (its results or its recording, in {cx}); give another path"
         )
     # the earlier run's other files are no result: an output there is the user's choice
     _refuse_outputs_over_inputs(parser.parse_args(_argv(command, option, cx / "notes.mcap", tmp_path)))
@@ -193,12 +193,12 @@ def test_an_output_folder_inside_another_runs_results_is_refused_and_reuse_is_no
     parser = build_parser()
     with pytest.raises(
         OutputError,
-        match=r"^--out .*/cx/panels: would write over .*/cx/panels, a file an earlier evland3d run wrote in",
+        match=r"^--out .*/cx/panels: would write over .*/cx/panels, a file of another evland3d run, written",
     ):
         _refuse_outputs_over_inputs(parser.parse_args(["process", str(SAMPLE), "--out", str(cx / "panels")]))
     with pytest.raises(
         OutputError,
-        match=r"^--record .*/cx/depth: would write over .*/cx/depth, a file an earlier evland3d run wrote in",
+        match=r"^--record .*/cx/depth: would write over .*/cx/depth, a file of another evland3d run, written",
     ):
         _refuse_outputs_over_inputs(parser.parse_args(["simulate", "ramp", "--record", str(cx / "depth")]))
     for name in set(RUN_FOLDER_NAMES) - set(RESULT_NAMES) - {LOCK_NAME}:  # another kind's files: refused (below)

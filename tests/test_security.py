@@ -258,6 +258,8 @@ def test_onboard_on_a_signed_link_sends_nothing_to_an_unsigned_autopilot(tmp_pat
             s = run_onboard(load_config(), open_source(str(_tum_folder(tmp_path / "rec"))), link, tmp_path / "l.jsonl")
         finally:
             link.close()
-    assert link.stats["bad_signature"] >= 5 and link.stats["rx"] == 0 and not link.in_guided
+    # its HEARTBEAT and EXTENDED_SYS_STATE (it streams nothing else unasked; nothing is asked of an autopilot
+    # whose HEARTBEAT the link refused)
+    assert link.stats["bad_signature"] >= 3 and link.stats["rx"] == 0 and not link.in_guided
     assert s["sent"] == 0 and "SET_POSITION_TARGET_LOCAL_NED" not in received
     assert "HEARTBEAT" in received  # it did reach the autopilot

@@ -384,7 +384,7 @@ def test_a_bag_file_being_recorded_is_refused_to_a_reader_as_being_written(tmp_p
 def test_a_viewers_backlog_is_bounded_in_bytes_by_the_largest_message():
     """h15 P2: each live size bound held alone, their product did not (1,024 messages of a 1e6-point cloud: a
     stalled viewer took 1.6 GB, three 2.9 GB). The backlog times the largest message is at most 256 MB."""
-    from evland3d.config import MAX_LIVE_BACKLOG_BYTES, load_config, live_message_bytes
+    from evland3d.config import MAX_LIVE_BACKLOG_BYTES, live_message_bytes, load_config
     from evland3d.errors import ConfigError
 
     cfg = load_config(None)

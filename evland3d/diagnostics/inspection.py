@@ -127,8 +127,8 @@ def frozen_line(decision: Decision) -> str | None:
     if first is None:
         return None
     return (
-        f"the recording is frozen from frame {first} ({FROZEN_RUN_FRAMES} frames in a row repeat earlier ones): "
-        f"frames from {first + FROZEN_RUN_FRAMES} on were not read"
+        f"the recording is frozen from frame {first} ({counted(FROZEN_RUN_FRAMES, 'frame')} in a row repeat earlier "
+        f"ones): frames from {first + FROZEN_RUN_FRAMES} on were not read"
     )
 
 

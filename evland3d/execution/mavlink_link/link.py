@@ -457,12 +457,20 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
                 self._warn("send error", "MAVLink send error on %s: %s", self.url, exc)
                 return
         self.stats["tx_telemetry_requests"] += 1
-        (logger.info if first else logger.debug)(
-            "asked the autopilot for %s at %g Hz (SET_MESSAGE_INTERVAL)%s",
-            ", ".join(STREAM_MESSAGES),
-            self.telemetry_hz,
-            "" if first or not silent else f" again: {' and '.join(silent)} silent",
-        )
+        if first:
+            logger.info(
+                "asked the autopilot for %s at %g Hz (SET_MESSAGE_INTERVAL)",
+                ", ".join(STREAM_MESSAGES),
+                self.telemetry_hz,
+            )
+        else:  # once a second while silent: a bounded log (``_warn``)
+            self._warn(
+                "telemetry request",
+                "asked the autopilot for %s again: %s silent",
+                ", ".join(STREAM_MESSAGES),
+                " and ".join(silent),
+                level=logging.DEBUG,
+            )
 
     def _on_peer_closed(self, now_s: float) -> None:
         """The autopilot closed the connection. Before any HEARTBEAT: it never came up, ``LinkError``
