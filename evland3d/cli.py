@@ -113,6 +113,8 @@ def run_paths(args, **resolved) -> tuple[list, list, list]:
             inputs.append(path)
         elif role == OUTPUT_FILE:
             files.append((option, path))
+            if dest == "live_record":  # written as PATH.partial until the run ends: an output of this run too
+                files.append((f"{option} (its .partial)", path + ".partial"))
         else:
             names, whole = role  # type: ignore[misc]
             folders.append((option, path, names, whole))

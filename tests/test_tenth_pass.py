@@ -56,22 +56,89 @@ def test_a_run_that_records_frames_replaces_the_earlier_recording_and_leaves_no_
     assert sorted(os.listdir(tmp_path)) == ["o", "view.mcap"]
 
 
-def test_a_recording_an_earlier_run_left_cut_short_is_never_written_over(tmp_path, capsys):
-    """A run killed mid-flight leaves `view.mcap.partial` (what it recorded, no footer): the next run with
-    the same --live-record is refused in one line instead of truncating the only record of that flight."""
+def test_a_recording_an_earlier_run_left_cut_short_is_kept_aside_and_the_run_goes_on(tmp_path, caplog):
+    """A run killed mid-flight leaves `view.mcap.partial` (what it recorded, no footer). h16 P1: refusing the next
+    run (as this pass first did) kept a companion restarted after a crash from flying until someone moved the
+    file; it is kept as `view.mcap.partial.1` instead, said once, and the run records."""
+    import logging
+
     view = tmp_path / "view.mcap"
     cut = tmp_path / "view.mcap.partial"
     cut.write_bytes(MCAP_MAGIC + b"a flight that was killed")
     argv = ["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress", "--max-frames", "1"]
     pytest.importorskip("foxglove")
-    assert main([*argv, "--live-record", str(view)]) == 2
+    with caplog.at_level(logging.WARNING):
+        assert main([*argv, "--live-record", str(view)]) == 0
+    kept = tmp_path / "view.mcap.partial.1"
+    assert kept.read_bytes() == MCAP_MAGIC + b"a flight that was killed"
+    assert view.read_bytes().endswith(MCAP_MAGIC) and not cut.exists()
+    said = [r.getMessage() for r in caplog.records if "cut short, is kept as" in r.getMessage()]
+    assert said == [f"{cut}: an earlier run's live recording, cut short, is kept as {kept}"]
+
+
+@pytest.mark.parametrize("other", ["--log", "--out", "--config"])
+def test_the_partial_of_a_live_recording_is_an_output_of_the_run(tmp_path, capsys, other):
+    """h16 P3: `--log A.mcap.partial --live-record A.mcap` was "another evland3d run is writing this file";
+    `--config ecf.partial --live-record ecf` wrote into the config file and renamed it away (the input lost)."""
+    pytest.importorskip("foxglove")
+    partial = tmp_path / "v.mcap.partial"
+    if other == "--config":
+        partial.write_text("")
+    command = "onboard" if other == "--log" else "process"
+    argv = [command, "--source" if command == "onboard" else "", str(SAMPLE), "--max-frames", "1"]
+    argv = [a for a in argv if a] + (["--dry-run"] if command == "onboard" else ["--no-progress"])
+    if other != "--out":
+        argv += ["--out", str(tmp_path / "o")] if command == "process" else []
+    argv += [other, str(partial), "--live-record", str(tmp_path / "v.mcap")]
+    assert main(argv) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line.startswith(f"evland3d: error: --live-record (its .partial) {partial}: "), line
+    assert not (tmp_path / "v.mcap").exists() and (other != "--config" or partial.read_text() == "")
+
+
+def test_a_partial_that_is_a_link_is_refused(tmp_path, capsys):
+    """h16 P4: a `FILE.partial` link to /dev/null took the recording there, one to the user's file wrote into it."""
+    pytest.importorskip("foxglove")
+    users = tmp_path / "users.txt"
+    users.write_text("")
+    (tmp_path / "v.mcap.partial").symlink_to(users)
+    argv = ["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress", "--max-frames", "1"]
+    assert main([*argv, "--live-record", str(tmp_path / "v.mcap")]) == 2
+    assert "and it is a symbolic link; move it or give another --live-record" in _one_line(capsys.readouterr().err)
+    assert users.read_text() == ""
+
+
+def test_a_live_record_name_too_long_for_its_partial_is_written_directly(tmp_path, capsys):
+    """h16 P2: a 254-character name was refused ("File name too long") for its partial's 262 characters."""
+    pytest.importorskip("foxglove")
+    view = tmp_path / ("a" * 250 + ".mcap")
+    argv = ["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress", "--max-frames", "1"]
+    assert main([*argv, "--live-record", str(view)]) == 0, capsys.readouterr().err
+    assert view.read_bytes().endswith(MCAP_MAGIC)
+
+
+def test_a_ros2_bags_mcap_is_never_written_over_by_a_live_recording(tmp_path, capsys):
+    """h16 P5: `--live-record flight.mcap` over a ROS 2 bag's MCAP (which `process` reads) replaced it: any file
+    starting with the MCAP magic was taken for a live recording. The Header's profile tells them apart."""
+    import numpy as np
+
+    from evland3d.io.rosbag_writer import RosBagRecorder
+    from evland3d.types import CameraIntrinsics
+
+    pytest.importorskip("foxglove")
+    rec = RosBagRecorder(tmp_path / "b", CameraIntrinsics(16, 12, 10.0, 10.0, 8.0, 6.0), fmt="mcap")
+    rec.add(1000.0, np.full((12, 16), 2.0, np.float32))
+    rec.close()
+    flight = tmp_path / "flight.mcap"
+    flight.write_bytes((tmp_path / "b" / "b.mcap").read_bytes())
+    before = flight.read_bytes()
+    argv = ["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress", "--max-frames", "1"]
+    assert main([*argv, "--live-record", str(flight)]) == 2
     assert _one_line(capsys.readouterr().err) == (
-        f"evland3d: error: {cut}: holds what an earlier run wrote of --live-record {view} (cut short: that run "
-        "did not end; `mcap recover` reads it), and this run writes there until it ends; move it or give "
-        "another --live-record"
+        f"evland3d: error: {flight}: an MCAP recording of profile 'ros2' (a ROS 2 bag: no live recording), and "
+        "--live-record writes the file anew; move it or give another --live-record"
     )
-    assert cut.read_bytes() == MCAP_MAGIC + b"a flight that was killed" and not view.exists()
-    assert not (tmp_path / "o").exists()
+    assert flight.read_bytes() == before
 
 
 def test_a_live_recording_through_a_link_writes_the_file_it_names_and_keeps_the_link(tmp_path, capsys):

@@ -35,6 +35,7 @@ the thread itself; :mod:`evland3d.live.messages` builds and logs the messages.
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import queue
@@ -182,6 +183,44 @@ def recording_failed(path: Path, exc: BaseException, written: Path | None = None
     return OutputError(f"{line}; what was written is kept, cut short (no MCAP footer), as {partial}")
 
 
+def mcap_profile(path: Path) -> str | None:
+    """The profile of the MCAP file at ``path`` (its Header record: "" for the Foxglove SDK's live recordings,
+    "ros2" for a ROS 2 bag's), None when it is none (missing, no MCAP, unreadable)."""
+    import struct
+
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(MCAP_MAGIC) + 13 + 256)
+    except OSError:
+        return None
+    if not head.startswith(MCAP_MAGIC) or len(head) < len(MCAP_MAGIC) + 13 or head[len(MCAP_MAGIC)] != 0x01:
+        return None
+    start = len(MCAP_MAGIC) + 9  # opcode 1 (Header), uint64 record length, then the profile: uint32 length, bytes
+    (n,) = struct.unpack_from("<I", head, start)
+    profile = head[start + 4 : start + 4 + n]
+    return profile.decode("utf-8", "replace") if len(profile) == n else None
+
+
+def partial_path(record: Path) -> Path | None:
+    """Where a live recording at ``record`` is written until its run ends (``RECORD.partial``), None when that name
+    is longer than the file system takes (the recording is then written at ``record`` itself)."""
+    partial = record.with_name(record.name + PARTIAL_SUFFIX)
+    try:
+        name_max = os.pathconf(record.parent if record.parent.exists() else ".", "PC_NAME_MAX")
+    except (OSError, ValueError):
+        name_max = 255
+    return partial if len(os.fsencode(partial.name)) <= name_max else None
+
+
+def _free_name(partial: Path) -> Path | None:
+    """The first of ``NAME.partial.1``, ``.2``, ... that names nothing (None after 999)."""
+    for n in range(1, 1000):
+        kept = partial.with_name(f"{partial.name}.{n}")
+        if not os.path.lexists(kept) and partial_path(kept) is not None:
+            return kept
+    return None
+
+
 def _remove_quietly(path: Path) -> None:
     """Remove ``path``, a recording this run made and holds nothing; one that cannot be is left (logged)."""
     try:
@@ -280,19 +319,40 @@ class LiveView:
         written = self._target = record
         if not os.path.lexists(record) or record.is_file():
             refuse_unless_ours(record, LIVE_RECORDING)  # the user's notes at RECORD: never replaced
+            if mcap_profile(record) not in (None, ""):  # a ROS 2 bag's MCAP (profile "ros2"), which process reads
+                raise OutputError(
+                    f"{record}: an MCAP recording of profile {mcap_profile(record)!r} (a ROS 2 bag: no live "
+                    "recording), and --live-record writes the file anew; move it or give another --live-record"
+                )
             if record.is_symlink():  # a link to a recording: the file it names is written anew, the link stays
                 self._target = Path(os.path.realpath(record))
-            written = self._target.with_name(self._target.name + PARTIAL_SUFFIX)
+            partial = partial_path(self._target)
+            if partial is not None:  # else a name too long for its partial's (h16): written directly, as before
+                written = partial
+        if written != record and (written.is_symlink() or (os.path.lexists(written) and not written.is_file())):
+            raise OutputError(  # a link (to /dev/null, to the user's file) would take the recording elsewhere
+                f"{written}: is where --live-record {record} is written until the run ends, and it is "
+                f"{'a symbolic link' if written.is_symlink() else 'no regular file'}; move it or give another "
+                "--live-record"
+            )
         created = not os.path.lexists(written)
         # locked before the SDK opens (and truncates) it: a second run's recording is refused
         self._record_lock = FileLock(written, " the live recording", ours=LIVE_RECORDING, for_path=record)
         if written != record and not created and written.stat().st_size > 0:
+            # an earlier run's recording cut short (killed, or its disk full): kept under a new name, never
+            # refused (a companion restarted after a crash would not fly again until someone moved it, h16)
+            kept = _free_name(written)
+            try:
+                if kept is None:
+                    raise OSError(errno.EEXIST, "no free name beside it")
+                os.rename(written, kept)
+            except OSError as exc:
+                self._record_lock.close()
+                raise output_error(written, exc, "cannot keep an earlier run's cut recording aside") from None
             self._record_lock.close()
-            raise OutputError(
-                f"{written}: holds what an earlier run wrote of --live-record {record} (cut short: that run did not "
-                "end; `mcap recover` reads it), and this run writes there until it ends; move it or give another "
-                "--live-record"
-            )
+            log.warning("%s: an earlier run's live recording, cut short, is kept as %s", written, kept)
+            created = True
+            self._record_lock = FileLock(written, " the live recording", ours=LIVE_RECORDING, for_path=record)
         try:
             self._writer = fg.open_mcap(str(written), allow_overwrite=True, context=self._ctx)
         except OSError as exc:
