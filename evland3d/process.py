@@ -85,9 +85,10 @@ def run_process(
                         "recording is frozen; the rest of it is not read",
                         reader.path,
                         counted(loop.repeats_in_a_row, "frame"),
-                        i + 1 - loop.repeats_in_a_row,
+                        loop.repeats_since,
                     )
-                    loop.decision.extra["frozen_from_frame"] = i + 1 - loop.repeats_in_a_row
+                    loop.decision.extra["frozen_from_frame"] = loop.repeats_since
+                    loop.decision.extra["frozen_read_to_frame"] = i
                     break
     except KeyboardInterrupt:
         interrupted = True
@@ -166,6 +167,7 @@ class _FrameLoop:
         self.last_labels: np.ndarray | None = None
         self.skips = SkipWarnings(log, "frames.jsonl")
         self.repeats_in_a_row = 0  # frames that repeated an earlier fresh one's image, since the last fresh one
+        self.repeats_since = 0  # the reader's index of the first of them
 
     def take(self, i: int, frame) -> None:
         """Frame ``i`` of the reader: a Frame, a FrameError (skipped) or a Thinned marker."""
@@ -187,7 +189,12 @@ class _FrameLoop:
                 )
                 return
             stale = self.freshness.check(frame)
-            self.repeats_in_a_row = self.repeats_in_a_row + 1 if self.freshness.repeated else 0
+            if not self.freshness.repeated:
+                self.repeats_in_a_row = 0
+            elif self.repeats_in_a_row == 0:  # the first of a run: where it began (frames thinned between count not)
+                self.repeats_in_a_row, self.repeats_since = 1, i
+            else:
+                self.repeats_in_a_row += 1
             if stale:
                 raise FrameError(f"{frame.source}: {stale}")
             result = self.pipeline.step(frame)

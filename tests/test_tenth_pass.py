@@ -184,7 +184,7 @@ def test_inspect_of_a_frame_past_the_frozen_stop_says_the_recording_was_frozen(t
     assert main(["inspect", str(rec), "--frame", "150", "--out", str(tmp_path / "i")]) == 0
     out = capsys.readouterr().out.splitlines()
     frozen = (
-        "the recording is frozen from frame 1 (20 frames in a row repeat earlier ones): frames from 21 on were not read"
+        "the recording is frozen from frame 1 (20 frames in a row repeat earlier ones): reading stopped after frame 20"
     )
     assert frozen in out
     assert (
@@ -460,3 +460,28 @@ def test_a_viewers_backlog_is_bounded_in_bytes_by_the_largest_message():
     with pytest.raises(ConfigError, match=r"must be at most 256 MB a viewer, got 1024: at most 22 here"):
         load_config(None, big)
     load_config(None, ["live.cloud_max_points=1000000", "live.backlog_messages=22"])
+
+
+def test_the_frozen_stop_counts_from_the_first_repeat_with_frames_thinned_between(tmp_path, monkeypatch, capsys):
+    """h16 P6: 5 real frames, then 3,399 lines at 30 Hz of one image (thinned to rate_hz 10) said "frozen from
+    frame 2005": the thinned frames were counted into where the run began. h16 P7: "frames from 1005 on were
+    not read" of a recording with none past 1004; now where reading stopped."""
+    import json
+
+    from scenario_helpers import sample_copy
+
+    import evland3d.process as process
+
+    monkeypatch.setattr(process, "FROZEN_RUN_FRAMES", 20)
+    rec = sample_copy(tmp_path)
+    lines = [ln for ln in (rec / "depth.txt").read_text().splitlines() if ln and not ln.startswith("#")]
+    t4, name4 = lines[4].split()
+    frozen = [f"{float(t4) + (k + 1) / 30:.6f} {name4}" for k in range(300)]
+    (rec / "depth.txt").write_text("\n".join(lines[:5] + frozen) + "\n")
+    for other in ("groundtruth.txt", "rgb.txt", "accelerometer.txt"):  # a static camera
+        (rec / other).unlink(missing_ok=True)
+    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress", "--report"]) == 0
+    d = json.loads((tmp_path / "o" / "decision.json").read_text())
+    assert 5 <= d["frozen_from_frame"] <= 7 and d["frozen_read_to_frame"] <= 5 + 3 * 21, d
+    said = f"reading stopped after frame {d['frozen_read_to_frame']}"
+    assert said in (tmp_path / "o" / "report.html").read_text()

@@ -126,9 +126,10 @@ def frozen_line(decision: Decision) -> str | None:
     first = decision.extra.get("frozen_from_frame")
     if first is None:
         return None
+    last = decision.extra.get("frozen_read_to_frame")
     return (
         f"the recording is frozen from frame {first} ({counted(FROZEN_RUN_FRAMES, 'frame')} in a row repeat earlier "
-        f"ones): frames from {first + FROZEN_RUN_FRAMES} on were not read"
+        "ones): " + ("the rest was not read" if last is None else f"reading stopped after frame {last}")
     )
 
 
