@@ -295,7 +295,6 @@ def test_the_link_asks_for_attitude_and_position_and_asks_again_when_they_stop(r
     assert sum(t > r.t - 0.1 for t in r.link.telemetry_rx_s.values()) == 2  # both flowing
     assert len(r.times("COMMAND_LONG")) == n  # and not asked for again
     # the autopilot forgets (as after a reboot; here a ground station stops both streams): the link asks again
-    # once they have been silent for 1 s
     gcs = M.MAVLink(None, srcSystem=255, srcComponent=190)
     for msg_id in (M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
         stop = M.MAVLink_command_long_message(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, -1, 0, 0, 0, 0, 0)
@@ -303,7 +302,7 @@ def test_the_link_asks_for_attitude_and_position_and_asks_again_when_they_stop(r
         r.ap.handle(decoded, r.t)
     t_stop = r.t
     assert r.run_until(lambda: r.link.stats["tx_telemetry_requests"] == 2, 3.0)
-    assert 1.0 <= r.t - t_stop <= 1.5
+    assert 0.5 <= r.t - t_stop <= 1.5  # once their measured rate fell below half the rate asked for
     assert r.run_until(lambda: r.t - r.link.telemetry_rx_s["ATTITUDE"] < 0.1, 1.0)
     # an autopilot that will not stream: asked once a second, said once after 5 s
     for msg_id in (M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
@@ -485,3 +484,20 @@ def test_the_frozen_stop_counts_from_the_first_repeat_with_frames_thinned_betwee
     assert 5 <= d["frozen_from_frame"] <= 7 and d["frozen_read_to_frame"] <= 5 + 3 * 21, d
     said = f"reading stopped after frame {d['frozen_read_to_frame']}"
     assert said in (tmp_path / "o" / "report.html").read_text()
+
+
+def test_the_link_asks_again_when_a_ground_station_slows_the_telemetry(rig, caplog):
+    """h16 P9: a ground station on the autopilot's port asked for everything at 4 Hz; frames went unplaced (no
+    ATTITUDE within 0.1 s of them) and a 4 Hz stream is never silent 1 s, so the link never asked again. A
+    stream at less than half the rate asked for is asked for again, once a second."""
+    from pymavlink.dialects.v20 import ardupilotmega as M
+
+    r = rig()
+    assert r.run_until(lambda: r.link.telemetry_rate_hz("ATTITUDE", r.t) > 15, 3.0)
+    gcs = M.MAVLink(None, srcSystem=255, srcComponent=190)
+    slow = M.MAVLink_request_data_stream_message(1, 1, M.MAV_DATA_STREAM_ALL, 4, 1)
+    (decoded,) = M.MAVLink(None).parse_buffer(slow.pack(gcs))
+    asked = r.link.stats["tx_telemetry_requests"]
+    r.ap.handle(decoded, r.t)
+    assert r.run_until(lambda: r.link.stats["tx_telemetry_requests"] > asked, 4.0)
+    assert r.run_until(lambda: r.link.telemetry_rate_hz("ATTITUDE", r.t) > 15, 3.0)

@@ -47,7 +47,7 @@ _WARN_EVERY_S = 5.0
 #: a telemetry stream the companion places frames with (ATTITUDE, LOCAL_POSITION_NED) silent this long (s, link
 #: clock) is asked for again, at most this often (``MavlinkLink._keep_telemetry``)
 TELEMETRY_SILENT_S = 1.0
-#: still silent this long after the first request: said once (WARNING), with the parameters to set
+#: still silent (or slower than half the rate asked for) this long: said once (WARNING), with the parameters to set
 TELEMETRY_WARN_S = 5.0
 _TOL = 1e-9  # a value saturated exactly at a limit passes despite rounding
 
@@ -248,8 +248,9 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self.local_position: LocalPosition | None = None
         self.rangefinder: RangeReading | None = None
         self._attitudes: deque[Attitude] = deque(maxlen=5000)
-        #: when each telemetry message last arrived (link clock, s), by name
+        #: when each telemetry message last arrived (link clock, s), by name, and its last arrivals
         self.telemetry_rx_s: dict[str, float] = {}
+        self._telemetry_arrivals: dict[str, deque[float]] = {}
         #: when the telemetry was last asked for (``_keep_telemetry``), None before; since when it is silent
         self._telemetry_asked_s: float | None = None
         self._telemetry_silent_since_s: float | None = None
@@ -422,29 +423,38 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         nothing, and the dry run's frames need the poses as the flight's do."""
         if self.last_heartbeat_s is None:
             return
-        silent = [
-            name
-            for name in ("ATTITUDE", "LOCAL_POSITION_NED")
-            if self.telemetry_rx_s.get(name) is None or now_s - self.telemetry_rx_s[name] > TELEMETRY_SILENT_S
-        ]
-        if not silent:
+        rates = {name: self.telemetry_rate_hz(name, now_s) for name in ("ATTITUDE", "LOCAL_POSITION_NED")}
+        # short: silent, or at less than half the rate asked for (a ground station sharing the port asked for 4 Hz,
+        # h16: frames went unplaced, no ATTITUDE within 0.1 s of them, and a 4 Hz stream is never silent 1 s)
+        short = [name for name, hz in rates.items() if hz < self.telemetry_hz / 2]
+        if not short:
             self._telemetry_silent_since_s, self._telemetry_warned = None, False
         elif self._telemetry_silent_since_s is None:
             self._telemetry_silent_since_s = now_s
         last = self._telemetry_asked_s
-        if last is None or (silent and now_s - last >= TELEMETRY_SILENT_S):
-            self._ask_for_telemetry(now_s, silent, first=last is None)
+        if last is None or (short and now_s - last >= TELEMETRY_SILENT_S):
+            self._ask_for_telemetry(now_s, short, first=last is None)
         since = self._telemetry_silent_since_s
-        if silent and since is not None and not self._telemetry_warned and now_s - since >= TELEMETRY_WARN_S:
+        if short and since is not None and not self._telemetry_warned and now_s - since >= TELEMETRY_WARN_S:
             self._telemetry_warned = True
+            got = " and ".join(f"{n} at {rates[n]:.1f} Hz" if rates[n] > 0 else f"no {n}" for n in short)
             logger.warning(
-                "the autopilot sends no %s although asked for %g Hz (SET_MESSAGE_INTERVAL) for %.0f s: frames "
+                "the autopilot sends %s although asked for %g Hz (SET_MESSAGE_INTERVAL) for %.0f s: frames "
                 "without a pose of their own cannot be placed (ArduPilot: set SRn_EXTRA1 and SRn_POSITION of "
                 "this port; PX4: MAV_n_MODE onboard)",
-                " and ".join(silent),
+                got.replace(" and no ", " and "),
                 self.telemetry_hz,
                 now_s - since,
             )
+
+    def telemetry_rate_hz(self, name: str, now_s: float) -> float:
+        """The rate ``name`` (ATTITUDE, LOCAL_POSITION_NED) arrives at (Hz, from its last ``TELEMETRY_RATE_SAMPLES``
+        arrivals): 0 when it has been silent for ``TELEMETRY_SILENT_S`` or came fewer than twice."""
+        times = self._telemetry_arrivals.get(name)
+        if not times or len(times) < 2 or now_s - times[-1] > TELEMETRY_SILENT_S:
+            return 0.0
+        span = max(times[-1] - times[0], now_s - times[-1])
+        return (len(times) - 1) / span if span > 0 else math.inf
 
     def _ask_for_telemetry(self, now_s: float, silent: list[str], first: bool) -> None:
         """One round of SET_MESSAGE_INTERVAL for ``STREAM_MESSAGES`` at ``telemetry_hz`` (see ``_keep_telemetry``)."""

@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import math
 from bisect import bisect_left
+from collections import deque
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -15,6 +16,8 @@ from evland3d.execution.mavlink_link.telemetry import Ack, Attitude, LocalPositi
 from evland3d.geometry.frames import wrap_pi
 
 logger = logging.getLogger(__name__)
+#: arrivals a telemetry stream's rate is measured over (``MavlinkLink.telemetry_rate_hz``)
+TELEMETRY_RATE_SAMPLES = 8
 
 _REBOOT_JUMP_S = 1.0  # time_boot_ms going back by more than this = the autopilot rebooted
 _CLOCK_WINDOW_S = 5.0  # window of the boot-time -> local-clock offset estimate
@@ -148,13 +151,18 @@ class TelemetryReceiver:
             self._offsets.popleft()
         return boot_s + self._offsets[0][1]
 
+    def _note_telemetry(self, name: str, now_s: float) -> None:
+        """A telemetry message ``name`` arrived at ``now_s`` (link clock): its last arrivals, for its rate."""
+        self.telemetry_rx_s[name] = now_s
+        self._telemetry_arrivals.setdefault(name, deque(maxlen=TELEMETRY_RATE_SAMPLES)).append(now_s)
+
     def _on_attitude(self, msg, now_s: float) -> None:
         t = self._local_time(msg.time_boot_ms, now_s)
         a = Attitude(t, float(msg.roll), float(msg.pitch), float(msg.yaw))
         if not all(math.isfinite(v) for v in (a.roll_rad, a.pitch_rad, a.yaw_rad)):
             return
         self.attitude = a
-        self.telemetry_rx_s["ATTITUDE"] = now_s
+        self._note_telemetry("ATTITUDE", now_s)
         if self._attitudes and t <= self._attitudes[-1].time_s:
             return  # out of order (UDP): keep the buffer sorted
         self._attitudes.append(a)
@@ -166,7 +174,7 @@ class TelemetryReceiver:
         self.local_position = LocalPosition(
             t, np.array([msg.x, msg.y, msg.z], dtype=np.float64), np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
         )
-        self.telemetry_rx_s["LOCAL_POSITION_NED"] = now_s
+        self._note_telemetry("LOCAL_POSITION_NED", now_s)
 
     def _on_distance_sensor(self, msg, now_s: float) -> None:
         if msg.orientation != mavlink2.MAV_SENSOR_ROTATION_PITCH_270:
