@@ -501,3 +501,35 @@ def test_the_link_asks_again_when_a_ground_station_slows_the_telemetry(rig, capl
     r.ap.handle(decoded, r.t)
     assert r.run_until(lambda: r.link.stats["tx_telemetry_requests"] > asked, 4.0)
     assert r.run_until(lambda: r.link.telemetry_rate_hz("ATTITUDE", r.t) > 15, 3.0)
+
+
+def test_a_whole_bag_in_a_folder_a_run_writes_is_read_and_a_link_into_a_bag_being_written_is_refused(tmp_path):
+    """h16 P10: a complete rec.bag in a run folder another run was writing into was "being written"; h16 P11: a
+    link to the .mcap of a ROS 2 bag being written was read and called damaged."""
+    import numpy as np
+
+    from evland3d.errors import SourceError
+    from evland3d.inputs import FolderLock
+    from evland3d.io.registry import open_source
+    from evland3d.io.rosbag_writer import RosBagRecorder
+    from evland3d.types import CameraIntrinsics
+
+    K = CameraIntrinsics(16, 12, 10.0, 10.0, 8.0, 6.0)
+    (tmp_path / "d2").mkdir()
+    whole = RosBagRecorder(tmp_path / "d2" / "rec.bag", K, fmt="ros1")
+    whole.add(1000.0, np.full((12, 16), 2.0, np.float32))
+    whole.close()
+    (tmp_path / "d2" / ".evland3d.lock").write_text("")  # a run folder (simulate --out d2 --record d2/rec.bag)
+    held = FolderLock(tmp_path / "d2", exclusive=True)  # and another run writing into it now
+    try:
+        with open_source(str(tmp_path / "d2" / "rec.bag")) as reader:
+            assert len(reader) == 1
+    finally:
+        held.close()
+    writing = RosBagRecorder(tmp_path / "b", K, fmt="mcap")
+    writing.add(1000.0, np.full((12, 16), 2.0, np.float32))
+    link = tmp_path / "lk.mcap"
+    link.symlink_to(tmp_path / "b" / "b.mcap")
+    with pytest.raises(SourceError, match="an evland3d run is writing this recording"):
+        open_source(str(link))
+    writing.close()

@@ -76,10 +76,23 @@ def open_source(
         return reader
     if why is None:  # a file: one a run is writing (a ROS 1 .bag), or one in a folder a run is writing (a ROS 2
         # bag's .mcap / .db3 while simulate --record writes it) was "damaged" or "interrupted" (h15 P5)
-        for lock in (_read_lock(p, folder=False), _read_lock(p.parent, shown=p)):
+        locks = [_read_lock(p, folder=False)]
+        if _in_a_ros2_bag_folder(p):
+            locks.append(_read_lock(Path(os.path.realpath(p)).parent, shown=p))  # through a link too (h16 P11)
+        for lock in locks:
             if lock is not None:
                 lock.close()
     return _open_path(p, why, rate_hz, load_color, rs_cfg, via_librealsense, io_cfg)
+
+
+def _in_a_ros2_bag_folder(p: Path) -> bool:
+    """Whether the file ``p`` (a link followed) is a ROS 2 bag's storage file in a folder no evland3d run made: the
+    folder a recorder holds while it writes the bag (a run folder's lock says nothing of a complete bag in it,
+    h16 P10)."""
+    from evland3d.outputs import LOCK_NAME
+
+    real = Path(os.path.realpath(p))
+    return real.suffix.lower() in (".mcap", ".db3") and not (real.parent / LOCK_NAME).exists()
 
 
 def _read_lock(p: Path, folder: bool = True, shown: Path | None = None):
