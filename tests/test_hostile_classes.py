@@ -5117,7 +5117,7 @@ def test_a_long_groundtruth_is_read_in_a_second_and_a_bad_line_is_still_named(tm
     np.testing.assert_allclose(poses[7], [[1, 0, 0, 0], [0, 1, 0, 4], [0, 0, 1, 1], [0, 0, 0, 1]])
     for last, tail in [
         ("1.0 0 4 1 0 0 1", "expected 8 numbers 'timestamp tx ty tz qx qy qz qw', got 7"),
-        ("1.0 0 4 1 0 0 zero 1", "'zero' is not a number"),
+        ("1.0 0 4 1 0 0 zero 1", "'zero' is not a number (ASCII digits, as 1000.25 or 1e3)"),
         ("1.0 0 4 1 0 0 0 nan", "'nan' is not a finite number"),
         ("1.0 0 4 1 0 0 0 0", "quaternion has zero length"),
         (

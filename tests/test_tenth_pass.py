@@ -533,3 +533,25 @@ def test_a_whole_bag_in_a_folder_a_run_writes_is_read_and_a_link_into_a_bag_bein
     with pytest.raises(SourceError, match="an evland3d run is writing this recording"):
         open_source(str(link))
     writing.close()
+
+
+@pytest.mark.parametrize(
+    ("stamp", "said"),
+    [
+        ("१०००.०", "'१०००.०' is not a number (ASCII digits, as 1000.25 or 1e3)"),
+        ("1_000.0", "'1_000.0' is not a number (ASCII digits, as 1000.25 or 1e3)"),
+        ("9" * 309, f"'{'9' * 27}... (309 characters)' is not a finite number"),
+    ],
+)
+def test_a_timed_list_takes_ascii_numbers_and_says_a_bad_one_briefly(tmp_path, capsys, stamp, said):
+    """h16 P14: depth.txt stamps in Devanagari digits (or with "_") were read as 1000.0; h16 P13: a 309-digit
+    stamp (no float) was echoed whole in a 369-character line."""
+    from scenario_helpers import sample_copy
+
+    rec = sample_copy(tmp_path)
+    lines = (rec / "depth.txt").read_text().splitlines()
+    k = next(i for i, ln in enumerate(lines) if ln and not ln.startswith("#"))
+    lines[k] = f"{stamp} {lines[k].split()[1]}"
+    (rec / "depth.txt").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    assert _one_line(capsys.readouterr().err) == f"evland3d: error: {rec}/depth.txt:{k + 1}: {said}"

@@ -132,13 +132,24 @@ def _data_lines(path: Path, text: str | None = None):
             yield no, line.split()
 
 
+#: a number as the TUM lists write it: ASCII digits, no "_" (``float`` also took other scripts' digits, ``१०००.०``
+#: was 1000.0, and ``1_000``, h16 P14), an optional exponent; nan and inf are numbers, refused as not finite
+_PLAIN_NUMBER = re.compile(r"[-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][-+]?[0-9]+)?|[-+]?(?:nan|inf|infinity)", re.I)
+
+
+def _shown(text: str, at_most: int = 40) -> str:
+    """``text`` for a message: at most ``at_most`` characters (309 digits were echoed whole, h16 P13)."""
+    return text if len(text) <= at_most else f"{text[: at_most - 13]}... ({len(text)} characters)"
+
+
 def _number(path: Path, no: int, text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise SourceError(f"{path}:{no}: '{text}' is not a number") from None
+    if not text.isascii() or _PLAIN_NUMBER.fullmatch(text) is None:
+        raise SourceError(
+            f"{path}:{no}: '{_shown(inputs.printable(text))}' is not a number (ASCII digits, as 1000.25 or 1e3)"
+        )
+    v = float(text)
     if not np.isfinite(v):
-        raise SourceError(f"{path}:{no}: '{text}' is not a finite number")
+        raise SourceError(f"{path}:{no}: '{_shown(text)}' is not a finite number")
     return v
 
 
