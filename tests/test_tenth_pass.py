@@ -555,3 +555,24 @@ def test_a_timed_list_takes_ascii_numbers_and_says_a_bad_one_briefly(tmp_path, c
     (rec / "depth.txt").write_text("\n".join(lines) + "\n", encoding="utf-8")
     assert main(["process", str(rec), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
     assert _one_line(capsys.readouterr().err) == f"evland3d: error: {rec}/depth.txt:{k + 1}: {said}"
+
+
+def test_an_age_at_the_stale_limit_is_not_stale_past_it_is():
+    """h16 P8: a colour image every 6 frames at 10 Hz is 0.5 s old at the worst, the limit itself; the difference
+    of two stamps made it 0.5000000001 s and the vehicle held at every cycle, "stale (0.50 s)"."""
+    import numpy as np
+
+    from evland3d.execution.params import SupervisorLimits
+    from evland3d.execution.supervisor import ALIGN, HOLD, LandingSupervisor, Observation
+
+    limit = SupervisorLimits().stale_frame_s
+
+    def state_at(age_s: float) -> str:
+        sup = LandingSupervisor()
+        common = dict(link_ok=True, in_guided=True, committed=True, locked=True, servo_velocity=np.zeros(3))
+        sup.step(Observation(now_s=0.0, frame_age_s=0.05, site_belief=0.95, **common))
+        return sup.step(Observation(now_s=0.1, frame_age_s=age_s, site_belief=0.95, **common)).state
+
+    assert state_at(limit + 1e-10) == ALIGN  # at the limit but for the rounding of two stamps
+    assert state_at(limit + 0.01) == HOLD
+    assert state_at(float("nan")) == HOLD

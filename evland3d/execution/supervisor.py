@@ -103,6 +103,8 @@ DISARMED = "disarmed: the vehicle is not flying, nothing is commanded"
 WAITING_FOR_LAND = "waiting for LAND"
 #: the same, once ``mode_switch_s`` has passed since LAND was first asked for (refused, or the request lost)
 LAND_NOT_TAKEN = "LAND not taken: holding, asking again"
+#: how far an age may exceed its limit by the rounding of the timestamps it is a difference of (s)
+AGE_ROUNDING_S = 1e-6
 #: while LAND is waited for, it is asked for again at most this often (s): a lost request is repeated,
 #: a refusal is not hammered at the frame rate
 LAND_ASK_EVERY_S = 1.0
@@ -205,7 +207,9 @@ class LandingSupervisor:
             return Directive(self.state, None, reason=NOT_IN_GUIDED)
         if landing_on_target and ob.height_m is not None and np.isfinite(ob.height_m):
             self._height_seen = (now, float(ob.height_m))
-        if not ob.frame_age_s <= lim.stale_frame_s:  # NaN (unknown age) is stale too
+        # stale past the limit, not at it (an age of data time, a difference of two stamps, is 0.5000000001 s for a
+        # colour image every 5 frames at 10 Hz against 0.5 s, h16 P8); NaN (unknown age) is stale too
+        if not ob.frame_age_s <= lim.stale_frame_s + AGE_ROUNDING_S:
             if landing_on_target and ob.in_land and self._below_handover_by_now(now):
                 return self._land_finishes_alone(now, "frames stale")
             if self.state == SEARCH:  # no site to hold over: stop the search velocity, stay searching
