@@ -841,10 +841,20 @@ MAX_LIVE_BACKLOG_BYTES = 256 * 2**20
 LIVE_SIZING_IMAGE_PX = 1280 * 720
 
 
+def live_image_stride(shape: tuple[int, ...], configured: int) -> int:
+    """The pixel stride an image of ``shape`` (H, W, ...) is sent at: ``configured`` (``live.depth_decimation`` or
+    ``image_decimation``), raised for an image larger than ``LIVE_SIZING_IMAGE_PX`` so that its message is no
+    larger than that of a ``LIVE_SIZING_IMAGE_PX`` one (the backlog bound holds: 4096x4096 depth images were 33.5
+    MB a message, +1.08 GB for one stalled viewer, h16 P12)."""
+    h, w = int(shape[0]), int(shape[1])
+    return max(configured, math.ceil(configured * math.sqrt(h * w / LIVE_SIZING_IMAGE_PX)))
+
+
 def live_message_bytes(lv: LiveConfig) -> int:
     """The largest live message ``lv`` allows, at most (bytes): the cloud (12 bytes a point), the depth image
     (16-bit, ``depth_decimation``) or the colour image (a JPEG, at most its 3 bytes a pixel raw, ``image_decimation``)
-    of a ``LIVE_SIZING_IMAGE_PX`` camera."""
+    of a ``LIVE_SIZING_IMAGE_PX`` camera; a larger camera's images are sent decimated to that size
+    (``live_image_stride``)."""
     return max(
         12 * lv.cloud_max_points,
         2 * LIVE_SIZING_IMAGE_PX // lv.depth_decimation**2,

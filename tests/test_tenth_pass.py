@@ -576,3 +576,15 @@ def test_an_age_at_the_stale_limit_is_not_stale_past_it_is():
     assert state_at(limit + 1e-10) == ALIGN  # at the limit but for the rounding of two stamps
     assert state_at(limit + 0.01) == HOLD
     assert state_at(float("nan")) == HOLD
+
+
+def test_images_larger_than_the_sized_camera_are_sent_decimated_to_its_size():
+    """h16 P12: the backlog bound assumed a 1280x720 camera; 4096x4096 depth images were 33.5 MB a message, +1.08 GB
+    for one stalled viewer. An image larger than that is sent at a stride that keeps its message to that size."""
+    from evland3d.config import LIVE_SIZING_IMAGE_PX, live_image_stride
+
+    assert live_image_stride((480, 848), 4) == 4 and live_image_stride((720, 1280), 1) == 1
+    for shape, configured in [((4096, 4096), 1), ((4096, 4096), 4), ((2160, 3840, 3), 2)]:
+        k = live_image_stride(shape, configured)
+        sent = -(-shape[0] // k) * -(-shape[1] // k)
+        assert sent <= LIVE_SIZING_IMAGE_PX / configured**2 * 1.01, (shape, configured, k)

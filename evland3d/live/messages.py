@@ -116,6 +116,8 @@ class ChannelEncoders:
         self._m = m
         self._ch = channels
         self._rng = np.random.default_rng(0)
+        #: the stride the last colour image was sent at (``config.live_image_stride``): the annotations' scale
+        self.colour_stride = cfg.image_decimation
 
     def _ts(self, t: float):
         return self._m.Timestamp.from_epoch_secs(max(float(t), 0.0))
@@ -338,7 +340,7 @@ class ChannelEncoders:
     def _annotations(self, ts, ns: int, feats, centroid, target) -> None:
         """/camera/annotations on the decimated colour image: features, target s* (cross), centroid s (circle)."""
         m = self._m
-        k = float(self.cfg.image_decimation)
+        k = float(self.colour_stride)
         pts = [
             m.PointsAnnotation(
                 timestamp=ts,

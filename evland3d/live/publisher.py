@@ -45,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from evland3d.config import live_image_stride
 from evland3d.errors import ConfigError, OutputError
 from evland3d.inputs import port_number
 from evland3d.live.messages import ChannelEncoders, open_channels
@@ -367,6 +368,12 @@ class LiveView:
         return None if self.server is None else int(self.server.port)
 
     # -- the loop's side: cheap copies, never a wait ---------------------------------
+    def _colour_sample(self, color: np.ndarray) -> np.ndarray:
+        """The colour image as sent: every ``live_image_stride``-th pixel (the annotations are drawn at it)."""
+        k = live_image_stride(color.shape, self.cfg.image_decimation)
+        self._encode.colour_stride = k
+        return np.ascontiguousarray(color[::k, ::k])
+
     def _due(self, stream: str, t: float, hz: float | None = None) -> bool:
         """Whether ``stream`` is due at data time ``t`` (its rate: ``live.<stream>_hz`` unless given)."""
         hz = getattr(self.cfg, f"{stream}_hz") if hz is None else hz
@@ -398,10 +405,10 @@ class LiveView:
             self._site = result.best
         c = self.cfg
         if frame.color is not None and self._due("color", t):
-            img = np.ascontiguousarray(frame.color[:: c.image_decimation, :: c.image_decimation])
-            self._submit("color", (self._encode.color, t, img))
+            self._submit("color", (self._encode.color, t, self._colour_sample(frame.color)))
         if frame.depth_m is not None and self._due("depth", t):
-            d = np.ascontiguousarray(frame.depth_m[:: c.depth_decimation, :: c.depth_decimation])
+            k = live_image_stride(frame.depth_m.shape, c.depth_decimation)
+            d = np.ascontiguousarray(frame.depth_m[::k, ::k])
             self._submit("depth", (self._encode.depth, t, d))
         if self._due("cloud", t):
             self._submit("cloud", (self._encode.cloud, t, frame, T))
@@ -472,11 +479,9 @@ class LiveView:
                 (self._encode.transitions, t, [(x.time_s, x.from_state, x.to_state, x.reason) for x in new]),
             )
         self._T_body_cam = np.array(controller.T_body_cam, float)
-        c = self.cfg
         if color is not None and not self._frames_have_color and self._due("color", t):
             # a loop whose frames carry no colour (the simulator's) hands it here
-            img = np.ascontiguousarray(color[:: c.image_decimation, :: c.image_decimation])
-            self._submit("color", (self._encode.color, t, img))
+            self._submit("color", (self._encode.color, t, self._colour_sample(color)))
         if not self._due("landing", t):
             return
         tr = controller.tracker
