@@ -26,6 +26,7 @@ ibvs:
 execution:
   mode: ibvs
   autopilot: ardupilot
+  telemetry_hz: 20.0  # [10, 400] Hz: ATTITUDE, LOCAL_POSITION_NED, DISTANCE_SENSOR asked for at this rate
 supervisor:  # ranges: execution/params.py SupervisorLimits.problems and config.py
   lost_hold_s: 0.3  # (0, 5] s
   lost_abort_s: 3.0  # [lost_hold_s, 60] s
@@ -140,6 +141,7 @@ sim:  # ranges: config.py _check_simulator (physical ones)
     motion_blur: true
     exposure_s: 0.008  # at most one frame period (1 / rate_hz)
     renderer: raster  # raster | raycast
+    color_every_frames: 1  # [1, 30]: a fresh colour image every N depth frames (RealSense 15 Hz beside 30 Hz: 2)
   vehicle:
     footprint_diameter_m: 0.95  # [0.1, 5] m
     velocity_time_constant_s: 0.4  # [0.01, 2] s
@@ -163,7 +165,7 @@ live:
   cloud_max_points: 4000
   grid_decimation: 2
   queue_frames: 8
-  backlog_messages: 256
+  backlog_messages: 256  # 1..1024 a viewer, and times the largest message (config.live_message_bytes) <= 256 MB
 search:
   pattern: spiral
   speed_mps: 0.5

@@ -79,11 +79,23 @@ class AmbiguousNumber(str):
     it was; a number key refuses it naming both readings (``_check_value``), whatever the file's ``%YAML``
     directive says (PyYAML reads every document as 1.1)."""
 
+    def base60_value(self) -> int | float:
+        """The number a base-60 text means (``1:30`` 90, ``-0:30.5`` -30.5), as YAML 1.1 would read it."""
+        text = self.replace("_", "")
+        sign = -1 if text.startswith("-") else 1
+        value: int | float = 0
+        for part in text.lstrip("+-").split(":"):
+            value = value * 60 + (float(part) if "." in part else int(part))
+        return sign * value
+
     def problem(self) -> str:
         """What the two YAML versions make of it, for an error message."""
         yaml11 = yaml.safe_load(str(self))
         if ":" in self:
-            return f"a base-60 number, which YAML 1.1 reads as {yaml11!r} and YAML 1.2 as a string: write {yaml11!r}"
+            meant = self.base60_value()
+            if isinstance(yaml11, str):  # a first part of 0 (``0:30``): no number to YAML 1.1's int either
+                return f"a base-60 number, which YAML 1.1 and 1.2 both read as a string: write {meant!r}"
+            return f"a base-60 number, which YAML 1.1 reads as {yaml11!r} and YAML 1.2 as a string: write {meant!r}"
         yaml12 = int(self.replace("_", ""))
         as11 = f"as octal ({yaml11!r})" if isinstance(yaml11, int) else "as a string"
         return (
@@ -192,6 +204,9 @@ class ExecutionConfig:
     mode: str = "ibvs"  # ibvs: velocity setpoints in GUIDED, LAND at the last 0.6 m;
     #                      landing_target: align in GUIDED, then LAND with LANDING_TARGET (ArduPilot PLND_TYPE=1)
     autopilot: str = "ardupilot"  # the flight controller's dialect: ardupilot | px4 | auto (from its HEARTBEAT)
+    # the rate ATTITUDE, LOCAL_POSITION_NED and DISTANCE_SENSOR are asked for (SET_MESSAGE_INTERVAL) once the
+    # autopilot answers: ArduCopter sends neither pose message unless asked (SRn_* default 0 Hz)
+    telemetry_hz: float = 20.0
 
 
 @dataclass
@@ -316,6 +331,9 @@ class SimCameraConfig:
     motion_blur: bool = True
     exposure_s: float = 0.008  # image exposure for the motion blur
     renderer: str = "raster"  # nearest surface per pixel: raster (z-buffer) or raycast (Open3D); SIM_RENDERERS
+    # the colour stream's rate as a fraction of the depth stream's: a fresh colour image every N depth frames,
+    # the last one again in between (a RealSense's colour at 15 Hz beside depth at 30 Hz is 2, at 6 Hz is 5)
+    color_every_frames: int = 1
 
 
 @dataclass
@@ -653,6 +671,7 @@ def _check_method(cfg: Config, landing: bool = True) -> None:
     _need(0 < cfg.ibvs.v_z_max_mps <= 5.0, "ibvs.v_z_max_mps", "must be in (0, 5] m/s")
     _need(cfg.execution.mode in EXECUTION_MODES, "execution.mode", f"must be one of {', '.join(EXECUTION_MODES)}")
     _need(cfg.execution.autopilot in AUTOPILOTS, "execution.autopilot", f"must be one of {', '.join(AUTOPILOTS)}")
+    _need_in(cfg.execution.telemetry_hz, "execution.telemetry_hz", MIN_TELEMETRY_HZ, 400, TELEMETRY_WHY, " Hz")
     _need(cfg.rate_hz >= 0, "rate_hz", "must be >= 0")
     g = cfg.grid
     _need(0.01 <= g.resolution_m <= 1.0, "grid.resolution_m", "must be in [0.01, 1] m")
@@ -702,6 +721,14 @@ def _check_inputs(cfg: Config) -> None:
 
 
 SIGMA_WHY = "depth noise std = k z^2: a D435's k is ~0.0015 (2.4 cm at 4 m); at 0.02 the 10 m range is +-2 m"
+#: a frame is placed with the ATTITUDE sample at most 0.1 s before it (``attitude_at``): a slower stream leaves
+#: frames unplaced
+MIN_TELEMETRY_HZ = 10.0
+TELEMETRY_WHY = "a frame takes the attitude of at most 0.1 s before it, so at least 10 Hz; 400 Hz is ArduCopter's loop"
+#: the slowest colour stream simulated, in depth frames per colour image: a RealSense's slowest colour (6 Hz)
+#: beside its fastest depth (90 Hz) is 15; 30 leaves room, and beyond it the servo runs on a still picture
+MAX_COLOR_EVERY_FRAMES = 30
+COLOR_EVERY_WHY = "depth frames per fresh colour image: 1 when both run at one rate, 2 for colour at half of it"
 JITTER_WHY = "the reported attitude's error: an autopilot's estimate is within a degree, 10 is a broken IMU"
 FOOTPRINT_WHY = "a multirotor's footprint: the largest carrying a depth camera are ~3 m across"
 TAU_WHY = "the vehicle's velocity response: multirotors follow in 0.1-1 s; beyond 2 s it ignores the servo"
@@ -753,6 +780,7 @@ def _check_simulator(cfg: Config, simulating: bool = True) -> None:
         "sim.camera.exposure_s",
         f"must be in [0, {frame_period_s:g}] s (at most one frame period, 1 / rate_hz)",
     )
+    _need_in(sc.color_every_frames, "sim.camera.color_every_frames", 1, MAX_COLOR_EVERY_FRAMES, COLOR_EVERY_WHY)
     _need(sc.renderer in SIM_RENDERERS, "sim.camera.renderer", f"must be one of {', '.join(SIM_RENDERERS)}")
     _need_in(sv.footprint_diameter_m, "sim.vehicle.footprint_diameter_m", 0.1, 5, FOOTPRINT_WHY, " m")
     _need_in(sv.velocity_time_constant_s, "sim.vehicle.velocity_time_constant_s", 0.01, 2, TAU_WHY, " s")
@@ -805,6 +833,33 @@ def _check_simulator(cfg: Config, simulating: bool = True) -> None:
 MAX_LIVE_CLOUD_POINTS = 1_000_000
 MAX_LIVE_QUEUE_FRAMES = 64
 MAX_LIVE_BACKLOG_MESSAGES = 1024
+#: what one viewer's backlog may hold at most (bytes): ``live.backlog_messages`` times the largest message
+#: (``live_message_bytes``). Each bound above held alone, their product did not: a stalled viewer took 1.6 GB,
+#: three took 2.9 GB of a companion computer's 4-8 (h15 P2)
+MAX_LIVE_BACKLOG_BYTES = 256 * 2**20
+#: the largest image the live view is sized for (px): a RealSense D4xx's largest depth and colour profiles
+LIVE_SIZING_IMAGE_PX = 1280 * 720
+
+
+def live_image_stride(shape: tuple[int, ...], configured: int) -> int:
+    """The pixel stride an image of ``shape`` (H, W, ...) is sent at: ``configured`` (``live.depth_decimation`` or
+    ``image_decimation``), raised for an image larger than ``LIVE_SIZING_IMAGE_PX`` so that its message is no
+    larger than that of a ``LIVE_SIZING_IMAGE_PX`` one (the backlog bound holds: 4096x4096 depth images were 33.5
+    MB a message, +1.08 GB for one stalled viewer, h16 P12)."""
+    h, w = int(shape[0]), int(shape[1])
+    return max(configured, math.ceil(configured * math.sqrt(h * w / LIVE_SIZING_IMAGE_PX)))
+
+
+def live_message_bytes(lv: LiveConfig) -> int:
+    """The largest live message ``lv`` allows, at most (bytes): the cloud (12 bytes a point), the depth image
+    (16-bit, ``depth_decimation``) or the colour image (a JPEG, at most its 3 bytes a pixel raw, ``image_decimation``)
+    of a ``LIVE_SIZING_IMAGE_PX`` camera; a larger camera's images are sent decimated to that size
+    (``live_image_stride``)."""
+    return max(
+        12 * lv.cloud_max_points,
+        2 * LIVE_SIZING_IMAGE_PX // lv.depth_decimation**2,
+        3 * LIVE_SIZING_IMAGE_PX // lv.image_decimation**2,
+    )
 
 
 def _check_live_and_gravity(cfg: Config) -> None:
@@ -827,6 +882,14 @@ def _check_live_and_gravity(cfg: Config) -> None:
         1 <= lv.backlog_messages <= MAX_LIVE_BACKLOG_MESSAGES,
         "live.backlog_messages",
         f"must be in 1..{MAX_LIVE_BACKLOG_MESSAGES:,} (per viewer; a depth image is up to ~600 kB a message)",
+    )
+    largest = live_message_bytes(lv)
+    _need(
+        lv.backlog_messages * largest <= MAX_LIVE_BACKLOG_BYTES,
+        "live.backlog_messages",
+        f"times the largest live message (up to {largest / 2**20:.1f} MB: live.cloud_max_points, depth_decimation, "
+        f"image_decimation) must be at most {MAX_LIVE_BACKLOG_BYTES // 2**20} MB a viewer, got {lv.backlog_messages}: "
+        f"at most {MAX_LIVE_BACKLOG_BYTES // largest} here",
     )
     gr = cfg.gravity
     _need_in(gr.voxel_m, "gravity.voxel_m", 1e-3, 10, "the plane fit's voxel", " m")

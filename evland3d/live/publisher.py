@@ -35,6 +35,7 @@ the thread itself; :mod:`evland3d.live.messages` builds and logs the messages.
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import queue
@@ -44,10 +45,18 @@ from pathlib import Path
 
 import numpy as np
 
+from evland3d.config import live_image_stride
 from evland3d.errors import ConfigError, OutputError
 from evland3d.inputs import port_number
 from evland3d.live.messages import ChannelEncoders, open_channels
-from evland3d.outputs import FileLock, Overwritable, make_folder, output_error, refuse_dangling_link
+from evland3d.outputs import (
+    FileLock,
+    Overwritable,
+    make_folder,
+    output_error,
+    refuse_dangling_link,
+    refuse_unless_ours,
+)
 
 log = logging.getLogger(__name__)
 
@@ -140,28 +149,77 @@ def write_failure_cause(path: Path, exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
-def recording_failed(path: Path, exc: BaseException) -> OutputError:
-    """The one line of a live recording the SDK could not finish (``write_failure_cause``). A regular
-    file left without its MCAP footer (the SDK's writes stopped at the first failure) is renamed
-    ``NAME.partial``: what was written is kept (MCAP readers read a file without its summary, e.g.
-    ``mcap recover``), and nothing at the path given claims a whole recording."""
+def recording_failed(path: Path, exc: BaseException, written: Path | None = None) -> OutputError:
+    """The one line of a live recording the SDK could not finish (``write_failure_cause``).
+
+    ``path`` is the recording the user named; ``written`` the ``.partial`` file the SDK wrote for it
+    (``LiveView``), or None when it wrote ``path`` itself (a device, or a caller of its own). A regular file
+    left without its MCAP footer (the SDK's writes stopped at the first failure) is kept as ``NAME.partial``:
+    what was written is kept (MCAP readers read a file without its summary, e.g. ``mcap recover``), and nothing
+    at the path given claims a whole recording. A ``written`` file with nothing in it is removed."""
     import os
 
-    line = f"{path}: cannot write the live recording ({write_failure_cause(path, exc)})"
+    file = path if written is None else written
+    line = f"{path}: cannot write the live recording ({write_failure_cause(file, exc)})"
     try:
-        if not path.is_file() or path.stat().st_size == 0:  # a device (/dev/full), or nothing written
+        if not file.is_file():  # a device (/dev/full)
             return OutputError(line)
-        with open(path, "rb") as f:
-            f.seek(max(0, path.stat().st_size - len(MCAP_MAGIC)))
-            if f.read() == MCAP_MAGIC:  # finished after all: nothing cut
-                return OutputError(line)
-        partial = path.with_name(path.name + PARTIAL_SUFFIX)
-        if os.path.lexists(partial):
-            return OutputError(f"{line}; {path} is cut short (no MCAP footer)")
-        os.rename(path, partial)
+        if file.stat().st_size == 0:  # nothing written
+            if written is not None:
+                _remove_quietly(written)
+            return OutputError(line)
+        with open(file, "rb") as f:
+            f.seek(max(0, file.stat().st_size - len(MCAP_MAGIC)))
+            whole = f.read() == MCAP_MAGIC
+        if whole:  # finished after all: nothing cut
+            return OutputError(line if written is None else f"{line}; what was written is kept as {written}")
+        partial = written
+        if partial is None:
+            partial = path.with_name(path.name + PARTIAL_SUFFIX)
+            if os.path.lexists(partial):
+                return OutputError(f"{line}; {path} is cut short (no MCAP footer)")
+            os.rename(path, partial)
     except OSError:
-        return OutputError(f"{line}; {path} is cut short (no MCAP footer)")
+        return OutputError(f"{line}; {file} is cut short (no MCAP footer)")
     return OutputError(f"{line}; what was written is kept, cut short (no MCAP footer), as {partial}")
+
+
+def mcap_profile(path: Path) -> str | None:
+    """The profile of the MCAP file at ``path`` (its Header record: "" for the Foxglove SDK's live recordings,
+    "ros2" for a ROS 2 bag's), None when it is none (missing, no MCAP, unreadable)."""
+    import struct
+
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(MCAP_MAGIC) + 13 + 256)
+    except OSError:
+        return None
+    if not head.startswith(MCAP_MAGIC) or len(head) < len(MCAP_MAGIC) + 13 or head[len(MCAP_MAGIC)] != 0x01:
+        return None
+    start = len(MCAP_MAGIC) + 9  # opcode 1 (Header), uint64 record length, then the profile: uint32 length, bytes
+    (n,) = struct.unpack_from("<I", head, start)
+    profile = head[start + 4 : start + 4 + n]
+    return profile.decode("utf-8", "replace") if len(profile) == n else None
+
+
+def partial_path(record: Path) -> Path | None:
+    """Where a live recording at ``record`` is written until its run ends (``RECORD.partial``), None when that name
+    is longer than the file system takes (the recording is then written at ``record`` itself)."""
+    partial = record.with_name(record.name + PARTIAL_SUFFIX)
+    try:
+        name_max = os.pathconf(record.parent if record.parent.exists() else ".", "PC_NAME_MAX")
+    except (OSError, ValueError):
+        name_max = 255
+    return partial if len(os.fsencode(partial.name)) <= name_max else None
+
+
+def _free_name(partial: Path) -> Path | None:
+    """The first of ``NAME.partial.1``, ``.2``, ... that names nothing (None after 999)."""
+    for n in range(1, 1000):
+        kept = partial.with_name(f"{partial.name}.{n}")
+        if not os.path.lexists(kept) and partial_path(kept) is not None:
+            return kept
+    return None
 
 
 def _remove_quietly(path: Path) -> None:
@@ -176,8 +234,9 @@ class LiveView:
     """Publishes a run's state to a Foxglove WebSocket (``listen``) and/or an MCAP file (``record``).
 
     ``listen``: (host, port) or None; port 0 picks a free one (see ``port``).
-    ``record``: path of the MCAP file to write (overwritten), or None; one no frame reached (a run refused or
-    stopped before its first frame) is removed at ``close``.
+    ``record``: path of the MCAP file to write, or None. It is written as ``RECORD.partial`` and renamed
+    ``RECORD`` at ``close``, replacing an earlier recording there only then; a run no frame reached (refused or
+    stopped before its first frame) leaves nothing, and the earlier recording stays.
     Call ``close()`` at the end of the run (it flushes the queue and finishes the MCAP).
     """
 
@@ -193,26 +252,15 @@ class LiveView:
         self._ctx = fg.Context()
         self.server = None
         self._writer = None
-        self._record = record
+        self._record = None if record is None else Path(record)
+        #: the file the SDK writes: ``RECORD.partial`` until the run ends well, then renamed ``RECORD``, so an
+        #: earlier recording at ``RECORD`` stays whole until a new one replaces it (and stays when the run records
+        #: no frame); a device (``/dev/null``) is written directly
+        self._written: Path | None = None
+        self._target: Path | None = None
         self._record_lock: FileLock | None = None
-        if record is not None:
-            from evland3d.inputs import file_problem
-
-            why = file_problem(record)
-            if why is not None and why.startswith("is a"):  # a FIFO would block the run until read
-                raise OutputError(f"{record}: cannot write the live recording ({why}, not a file)")
-            refuse_dangling_link(record)
-            make_folder(Path(record).parent, "cannot write the live recording")
-            created = not os.path.lexists(record)
-            # locked before the SDK opens (and truncates) it: a second run's recording is refused
-            self._record_lock = FileLock(record, " the live recording", ours=LIVE_RECORDING)
-            try:
-                self._writer = fg.open_mcap(str(record), allow_overwrite=True, context=self._ctx)
-            except OSError as exc:
-                self._record_lock.close()
-                if created:  # the lock's empty file: nothing of this run's is left
-                    _remove_quietly(Path(record))
-                raise output_error(record, exc, "cannot write the live recording") from None
+        if self._record is not None:
+            self._written = self._open_recording(fg, self._record)
         if listen is not None:
             host, port = listen
             try:
@@ -226,6 +274,8 @@ class LiveView:
             except Exception as exc:  # the SDK raises its own error type for a busy/bad address
                 if self._writer is not None:
                     self._writer.close()
+                    if self._written != self._record:  # nothing of this run's is left; an earlier one stays
+                        _remove_quietly(self._written)
                 if self._record_lock is not None:
                     self._record_lock.close()
                 raise ConfigError(f"--live {host}:{port}: cannot serve the live view ({exc})") from None
@@ -258,11 +308,72 @@ class LiveView:
         self._thread = threading.Thread(target=self._work, name="evland3d-live", daemon=True)
         self._thread.start()
 
+    def _open_recording(self, fg, record: Path) -> Path:
+        """Lock and open the file the SDK writes for ``record`` (see ``_written``); returns its path."""
+        from evland3d.inputs import file_problem
+
+        why = file_problem(record)
+        if why is not None and why.startswith("is a"):  # a FIFO would block the run until read
+            raise OutputError(f"{record}: cannot write the live recording ({why}, not a file)")
+        refuse_dangling_link(record)
+        make_folder(record.parent, "cannot write the live recording")
+        written = self._target = record
+        if not os.path.lexists(record) or record.is_file():
+            refuse_unless_ours(record, LIVE_RECORDING)  # the user's notes at RECORD: never replaced
+            if mcap_profile(record) not in (None, ""):  # a ROS 2 bag's MCAP (profile "ros2"), which process reads
+                raise OutputError(
+                    f"{record}: an MCAP recording of profile {mcap_profile(record)!r} (a ROS 2 bag: no live "
+                    "recording), and --live-record writes the file anew; move it or give another --live-record"
+                )
+            if record.is_symlink():  # a link to a recording: the file it names is written anew, the link stays
+                self._target = Path(os.path.realpath(record))
+            partial = partial_path(self._target)
+            if partial is not None:  # else a name too long for its partial's (h16): written directly, as before
+                written = partial
+        if written != record and (written.is_symlink() or (os.path.lexists(written) and not written.is_file())):
+            raise OutputError(  # a link (to /dev/null, to the user's file) would take the recording elsewhere
+                f"{written}: is where --live-record {record} is written until the run ends, and it is "
+                f"{'a symbolic link' if written.is_symlink() else 'no regular file'}; move it or give another "
+                "--live-record"
+            )
+        created = not os.path.lexists(written)
+        # locked before the SDK opens (and truncates) it: a second run's recording is refused
+        self._record_lock = FileLock(written, " the live recording", ours=LIVE_RECORDING, for_path=record)
+        if written != record and not created and written.stat().st_size > 0:
+            # an earlier run's recording cut short (killed, or its disk full): kept under a new name, never
+            # refused (a companion restarted after a crash would not fly again until someone moved it, h16)
+            kept = _free_name(written)
+            try:
+                if kept is None:
+                    raise OSError(errno.EEXIST, "no free name beside it")
+                os.rename(written, kept)
+            except OSError as exc:
+                self._record_lock.close()
+                raise output_error(written, exc, "cannot keep an earlier run's cut recording aside") from None
+            self._record_lock.close()
+            log.warning("%s: an earlier run's live recording, cut short, is kept as %s", written, kept)
+            created = True
+            self._record_lock = FileLock(written, " the live recording", ours=LIVE_RECORDING, for_path=record)
+        try:
+            self._writer = fg.open_mcap(str(written), allow_overwrite=True, context=self._ctx)
+        except OSError as exc:
+            self._record_lock.close()
+            if created:  # the lock's empty file: nothing of this run's is left
+                _remove_quietly(written)
+            raise output_error(record, exc, "cannot write the live recording") from None
+        return written
+
     @property
     def port(self) -> int | None:
         return None if self.server is None else int(self.server.port)
 
     # -- the loop's side: cheap copies, never a wait ---------------------------------
+    def _colour_sample(self, color: np.ndarray) -> np.ndarray:
+        """The colour image as sent: every ``live_image_stride``-th pixel (the annotations are drawn at it)."""
+        k = live_image_stride(color.shape, self.cfg.image_decimation)
+        self._encode.colour_stride = k
+        return np.ascontiguousarray(color[::k, ::k])
+
     def _due(self, stream: str, t: float, hz: float | None = None) -> bool:
         """Whether ``stream`` is due at data time ``t`` (its rate: ``live.<stream>_hz`` unless given)."""
         hz = getattr(self.cfg, f"{stream}_hz") if hz is None else hz
@@ -294,10 +405,10 @@ class LiveView:
             self._site = result.best
         c = self.cfg
         if frame.color is not None and self._due("color", t):
-            img = np.ascontiguousarray(frame.color[:: c.image_decimation, :: c.image_decimation])
-            self._submit("color", (self._encode.color, t, img))
+            self._submit("color", (self._encode.color, t, self._colour_sample(frame.color)))
         if frame.depth_m is not None and self._due("depth", t):
-            d = np.ascontiguousarray(frame.depth_m[:: c.depth_decimation, :: c.depth_decimation])
+            k = live_image_stride(frame.depth_m.shape, c.depth_decimation)
+            d = np.ascontiguousarray(frame.depth_m[::k, ::k])
             self._submit("depth", (self._encode.depth, t, d))
         if self._due("cloud", t):
             self._submit("cloud", (self._encode.cloud, t, frame, T))
@@ -368,11 +479,9 @@ class LiveView:
                 (self._encode.transitions, t, [(x.time_s, x.from_state, x.to_state, x.reason) for x in new]),
             )
         self._T_body_cam = np.array(controller.T_body_cam, float)
-        c = self.cfg
         if color is not None and not self._frames_have_color and self._due("color", t):
             # a loop whose frames carry no colour (the simulator's) hands it here
-            img = np.ascontiguousarray(color[:: c.image_decimation, :: c.image_decimation])
-            self._submit("color", (self._encode.color, t, img))
+            self._submit("color", (self._encode.color, t, self._colour_sample(color)))
         if not self._due("landing", t):
             return
         tr = controller.tracker
@@ -444,13 +553,21 @@ class LiveView:
             try:
                 self._writer.close()
             except Exception as exc:  # the SDK's error for a write the disk refused (a full disk)
-                failed = recording_failed(Path(self._record), exc)
+                failed = recording_failed(self._record, exc, self._written)
+        if self._record is not None and failed is None and self._written.is_file():
+            if self._t_frame is None:
+                # a run refused or stopped before its first frame: no recording of it is left (was: an empty
+                # MCAP), and an earlier one at the path stays
+                _remove_quietly(self._written)
+                log.info("live view: no frame reached the live recording %s; nothing written", self._record)
+            elif self._written != self._target:
+                try:
+                    os.replace(self._written, self._target)
+                except OSError as exc:
+                    why = output_error(self._record, exc, "cannot write the live recording")
+                    failed = OutputError(f"{why}; what was recorded is kept, whole, as {self._written}")
         if self._record_lock is not None:
             self._record_lock.close()
-        if self._record is not None and self._t_frame is None and failed is None and Path(self._record).is_file():
-            # a run refused or stopped before its first frame: no recording of it is left (was: an empty MCAP)
-            _remove_quietly(Path(self._record))
-            log.info("live view: no frame reached the live recording; %s removed", self._record)
         if self.server is not None:
             # the SDK's stop waits for every viewer to close; one that stopped reading (a vanished
             # radio link) holds it until its TCP connection times out: do not wait for that here
