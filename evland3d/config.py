@@ -90,9 +90,15 @@ class AmbiguousNumber(str):
 
     def problem(self) -> str:
         """What the two YAML versions make of it, for an error message."""
-        yaml11 = yaml.safe_load(str(self))
+        try:
+            yaml11 = yaml.safe_load(str(self))
+            meant = self.base60_value() if ":" in self else None
+            if isinstance(meant, float) and not math.isfinite(meant) or len(repr(meant)) > 40:
+                raise OverflowError
+        except (OverflowError, ValueError):  # 200 parts of ":59", 5,000 digits (h17): no number a key takes
+            kind = "a base-60 number" if ":" in self else "an integer with a leading zero"
+            return f"{kind} too large to be any setting's value"
         if ":" in self:
-            meant = self.base60_value()
             if isinstance(yaml11, str):  # a first part of 0 (``0:30``): no number to YAML 1.1's int either
                 return f"a base-60 number, which YAML 1.1 and 1.2 both read as a string: write {meant!r}"
             return f"a base-60 number, which YAML 1.1 reads as {yaml11!r} and YAML 1.2 as a string: write {meant!r}"
@@ -468,7 +474,8 @@ def _check_value(key: str, value, typ):
             return None
         typ = next(a for a in typing.get_args(typ) if a is not type(None))
     if isinstance(value, AmbiguousNumber) and typ in (int, float):
-        raise ConfigError(f"config key '{key}' is {str(value)!r}, {value.problem()}")
+        shown = str(value) if len(value) <= 40 else f"{value[:27]}... ({len(value)} characters)"
+        raise ConfigError(f"config key '{key}' is {shown!r}, {value.problem()}")
     if typ is bool:
         if isinstance(value, bool):
             return value

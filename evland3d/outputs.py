@@ -603,6 +603,27 @@ class FileLock:
             self._fd = None
 
 
+def refuse_if_written(path: str | Path, for_path: str | Path | None = None) -> None:
+    """``OutputError`` (one line, naming ``for_path`` or ``path``) when another process holds the output lock of the
+    regular file ``path`` (``_open_locked``): a run is writing it. Nothing is created or locked here."""
+    import fcntl
+
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError:
+        return
+    try:
+        if _is_regular(fd):
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except OSError as exc:
+        if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+            raise OutputError(
+                f"{for_path or path}: another evland3d run is writing this file (give another path)"
+            ) from None
+    finally:
+        os.close(fd)
+
+
 def refuse_unless_ours(path: str | Path, ours: Overwritable) -> None:
     """``OutputError`` (one line) when ``path`` is a regular file that is not empty and not of ``ours``'s kind,
     as ``FileLock(ours=...)`` refuses it, for a file that is only replaced at the end (renamed over): nothing is

@@ -69,8 +69,12 @@ def non_negative(obj, names) -> list[tuple[str, str]]:
 
 
 def _shown(value) -> str:
-    """``value`` for a message: an integer as written, a float in the shortest form."""
-    return str(value) if isinstance(value, int) else f"{value:g}"
+    """``value`` for a message: an integer as written, a float in the shortest form that is still that value
+    (``:g`` alone showed 9.999999 as "10", inside the range it was refused for, h17)."""
+    if isinstance(value, int):
+        return str(value)
+    short = f"{value:g}"
+    return short if float(short) == value else repr(float(value))
 
 
 def interval(low, high, low_open: bool = False, high_open: bool = False) -> str:

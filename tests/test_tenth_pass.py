@@ -588,3 +588,89 @@ def test_images_larger_than_the_sized_camera_are_sent_decimated_to_its_size():
         k = live_image_stride(shape, configured)
         sent = -(-shape[0] // k) * -(-shape[1] // k)
         assert sent <= LIVE_SIZING_IMAGE_PX / configured**2 * 1.01, (shape, configured, k)
+
+
+# --- h17: a third pass on this session's code ------------------------------------------------------------------
+
+
+def test_a_live_record_that_is_another_runs_partial_is_refused(tmp_path, capsys):
+    """h17 P1: `--live-record A.mcap.partial` while a run wrote A.mcap.partial: the second run's recording was
+    renamed over the first's file at its end, and the first run's recording was lost, nothing said."""
+    from evland3d.outputs import FileLock
+
+    pytest.importorskip("foxglove")
+    partial = tmp_path / "A.mcap.partial"
+    first = FileLock(partial, " the live recording")  # the first run writing its partial
+    try:
+        argv = ["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress", "--max-frames", "1"]
+        assert main([*argv, "--live-record", str(partial)]) == 2
+        assert _one_line(capsys.readouterr().err) == (
+            f"evland3d: error: {partial}: another evland3d run is writing this file (give another path)"
+        )
+    finally:
+        first.close()
+
+
+def test_an_earlier_partial_is_kept_whenever_its_kept_name_fits(tmp_path):
+    """h17 P2: a 241-character name whose partial fits but whose partial's partial did not was "no free name"
+    (exit 2: the restart refused again)."""
+    pytest.importorskip("foxglove")
+    view = tmp_path / ("a" * 236 + ".mcap")
+    cut = view.with_name(view.name + ".partial")
+    cut.write_bytes(MCAP_MAGIC + b"cut")
+    argv = ["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress", "--max-frames", "1"]
+    assert main([*argv, "--live-record", str(view)]) == 0
+    assert view.with_name(cut.name + ".1").read_bytes() == MCAP_MAGIC + b"cut" and view.exists()
+
+
+@pytest.mark.parametrize("value", ["1" + ":59" * 200 + ".5", "9" * 5000 + ":00"])
+def test_a_base60_value_too_large_is_one_short_line(tmp_path, capsys, value):
+    """h17 P3: 200 parts of ":59" or 5,000 digits before ":00" ended in a traceback (OverflowError, the 4,300-digit
+    int limit); the value is shown shortened."""
+    argv = ["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress", "--max-frames", "1"]
+    assert main([*argv, "--set", f"execution.telemetry_hz={value}"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert "a base-60 number too large to be any setting's value" in line and len(line) < 400, line
+
+
+@pytest.mark.parametrize(("value", "shown"), [("9.999999", "got 9.999999"), ("400.0000001", "got 400.0000001")])
+def test_a_refused_value_is_shown_as_it_was(tmp_path, capsys, value, shown):
+    """h17 P5: 9.999999 was refused as "must be in [10, 400] Hz ..., got 10"."""
+    argv = ["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress", "--max-frames", "1"]
+    assert main([*argv, "--set", f"execution.telemetry_hz={value}"]) == 2
+    assert _one_line(capsys.readouterr().err).endswith(f"{shown} (from --set execution.telemetry_hz={value})")
+
+
+def test_a_telemetry_stream_too_slow_to_place_frames_is_asked_for_again_whatever_the_rate_asked(rig):
+    """h17 P4: with execution.telemetry_hz 10, a 6 Hz stream was above half of it: never asked again, 40 % of the
+    frames unplaced. Short is below half the rate asked for, or below 9 Hz (a frame needs an ATTITUDE within
+    0.1 s)."""
+    from pymavlink.dialects.v20 import ardupilotmega as M
+
+    r = rig(telemetry_hz=10.0)
+    assert r.run_until(lambda: r.link.telemetry_rate_hz("ATTITUDE", r.t) > 8, 3.0)
+    gcs = M.MAVLink(None, srcSystem=255, srcComponent=190)
+    slow = M.MAVLink_request_data_stream_message(1, 1, M.MAV_DATA_STREAM_ALL, 6, 1)
+    (decoded,) = M.MAVLink(None).parse_buffer(slow.pack(gcs))
+    asked = r.link.stats["tx_telemetry_requests"]
+    r.ap.handle(decoded, r.t)
+    assert r.run_until(lambda: r.link.stats["tx_telemetry_requests"] > asked, 4.0)
+
+
+def test_a_hard_link_to_a_ros2_bags_storage_file_being_written_is_refused(tmp_path):
+    """h17 P6: a hard link to rec/rec.mcap while it was written was "damaged": the lock was on the folder only."""
+    import numpy as np
+
+    from evland3d.errors import SourceError
+    from evland3d.io.registry import open_source
+    from evland3d.io.rosbag_writer import RosBagRecorder
+    from evland3d.types import CameraIntrinsics
+
+    rec = RosBagRecorder(tmp_path / "b", CameraIntrinsics(16, 12, 10.0, 10.0, 8.0, 6.0), fmt="mcap")
+    rec.add(1000.0, np.full((12, 16), 2.0, np.float32))
+    os.link(tmp_path / "b" / "b.mcap", tmp_path / "hard.mcap")
+    try:
+        with pytest.raises(SourceError, match="an evland3d run is writing this recording"):
+            open_source(str(tmp_path / "hard.mcap"))
+    finally:
+        rec.close()

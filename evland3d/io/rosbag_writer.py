@@ -126,6 +126,12 @@ class RosBagRecorder:
             self._folder_lock = lock_written_folder(self.out, "path", folder=fmt != "ros1")
         except OutputError:  # a reader looked in the instant since the folder was made: it found no bag
             pass
+        self._file_lock = None
+        if fmt != "ros1":  # its storage file too: a hard link to it has no folder of the bag's (h17)
+            try:
+                self._file_lock = lock_written_folder(self.file, "path", folder=False)
+            except (OutputError, OSError):
+                pass
         self._conns: dict[str, object] = {}
         self._seq = 0
         self._wrote_static = False
@@ -350,6 +356,9 @@ class RosBagRecorder:
                     if self._folder_lock is not None:
                         self._folder_lock.close()
                         self._folder_lock = None
+                    if self._file_lock is not None:
+                        self._file_lock.close()
+                        self._file_lock = None
         if self._error is not None:
             raise self._error
         return self.out

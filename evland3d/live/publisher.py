@@ -55,6 +55,7 @@ from evland3d.outputs import (
     make_folder,
     output_error,
     refuse_dangling_link,
+    refuse_if_written,
     refuse_unless_ours,
 )
 
@@ -131,7 +132,6 @@ def write_failure_cause(path: Path, exc: BaseException) -> str:
     another write after a write method failed"), never the first failure's cause: it is found again
     from the file and its file system. At the size limit of the process (``RLIMIT_FSIZE``): "File too
     large"; less free space than one chunk: "No space left on device"; else the SDK's words."""
-    import errno
     import os
     import resource
 
@@ -214,10 +214,16 @@ def partial_path(record: Path) -> Path | None:
 
 
 def _free_name(partial: Path) -> Path | None:
-    """The first of ``NAME.partial.1``, ``.2``, ... that names nothing (None after 999)."""
+    """The first of ``NAME.partial.1``, ``.2``, ... that names nothing and fits the file system (None after 999)."""
+    try:
+        name_max = os.pathconf(partial.parent, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        name_max = 255
     for n in range(1, 1000):
         kept = partial.with_name(f"{partial.name}.{n}")
-        if not os.path.lexists(kept) and partial_path(kept) is not None:
+        if len(os.fsencode(kept.name)) > name_max:
+            return None
+        if not os.path.lexists(kept):
             return kept
     return None
 
@@ -327,6 +333,7 @@ class LiveView:
                 )
             if record.is_symlink():  # a link to a recording: the file it names is written anew, the link stays
                 self._target = Path(os.path.realpath(record))
+            refuse_if_written(self._target, record)  # a file another run writes (its own FILE.partial, h17)
             partial = partial_path(self._target)
             if partial is not None:  # else a name too long for its partial's (h16): written directly, as before
                 written = partial
@@ -343,16 +350,21 @@ class LiveView:
             # an earlier run's recording cut short (killed, or its disk full): kept under a new name, never
             # refused (a companion restarted after a crash would not fly again until someone moved it, h16)
             kept = _free_name(written)
-            try:
-                if kept is None:
-                    raise OSError(errno.EEXIST, "no free name beside it")
-                os.rename(written, kept)
-            except OSError as exc:
-                self._record_lock.close()
-                raise output_error(written, exc, "cannot keep an earlier run's cut recording aside") from None
             self._record_lock.close()
-            log.warning("%s: an earlier run's live recording, cut short, is kept as %s", written, kept)
-            created = True
+            if kept is None:  # 999 kept already (a crash loop): this run records at FILE itself, as before
+                log.warning(
+                    "%s: an earlier run's cut live recording stays; no free name beside it: %s is written directly",
+                    written,
+                    record,
+                )
+                written, created = record, not os.path.lexists(record)
+            else:
+                try:
+                    os.rename(written, kept)
+                except OSError as exc:
+                    raise output_error(written, exc, "cannot keep an earlier run's cut recording aside") from None
+                log.warning("%s: an earlier run's live recording, cut short, is kept as %s", written, kept)
+                created = True
             self._record_lock = FileLock(written, " the live recording", ours=LIVE_RECORDING, for_path=record)
         try:
             self._writer = fg.open_mcap(str(written), allow_overwrite=True, context=self._ctx)

@@ -11,6 +11,7 @@ import numpy as np
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from evland3d.config import MIN_TELEMETRY_HZ
 from evland3d.execution.link import ModeRole
 from evland3d.execution.mavlink_link.connection import LinkError, library_output_to_debug, open_connection
 from evland3d.execution.mavlink_link.options import check_link_arguments
@@ -426,7 +427,10 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         rates = {name: self.telemetry_rate_hz(name, now_s) for name in ("ATTITUDE", "LOCAL_POSITION_NED")}
         # short: silent, or at less than half the rate asked for (a ground station sharing the port asked for 4 Hz,
         # h16: frames went unplaced, no ATTITUDE within 0.1 s of them, and a 4 Hz stream is never silent 1 s)
-        short = [name for name, hz in rates.items() if hz < self.telemetry_hz / 2]
+        # and below the rate a frame needs to be placed (an ATTITUDE within 0.1 s of it), less 10 % for jitter: with
+        # telemetry_hz 10, a 6 Hz stream was above half of it and left 40 % of the frames unplaced, unnoticed (h17)
+        floor_hz = max(self.telemetry_hz / 2, 0.9 * MIN_TELEMETRY_HZ)
+        short = [name for name, hz in rates.items() if hz < floor_hz]
         if not short:
             self._telemetry_silent_since_s, self._telemetry_warned = None, False
         elif self._telemetry_silent_since_s is None:
