@@ -92,8 +92,8 @@ class AmbiguousNumber(str):
         """What the two YAML versions make of it, for an error message."""
         try:
             yaml11 = yaml.safe_load(str(self))
-            meant = self.base60_value() if ":" in self else None
-            if isinstance(meant, float) and not math.isfinite(meant) or len(repr(meant)) > 40:
+            meant = self.base60_value() if ":" in self else int(self.replace("_", ""))
+            if isinstance(meant, float) and not math.isfinite(meant) or len(repr(meant)) > 40 or len(repr(yaml11)) > 40:
                 raise OverflowError
         except (OverflowError, ValueError):  # 200 parts of ":59", 5,000 digits (h17): no number a key takes
             kind = "a base-60 number" if ":" in self else "an integer with a leading zero"
@@ -102,7 +102,7 @@ class AmbiguousNumber(str):
             if isinstance(yaml11, str):  # a first part of 0 (``0:30``): no number to YAML 1.1's int either
                 return f"a base-60 number, which YAML 1.1 and 1.2 both read as a string: write {meant!r}"
             return f"a base-60 number, which YAML 1.1 reads as {yaml11!r} and YAML 1.2 as a string: write {meant!r}"
-        yaml12 = int(self.replace("_", ""))
+        yaml12 = meant
         as11 = f"as octal ({yaml11!r})" if isinstance(yaml11, int) else "as a string"
         return (
             f"an integer with a leading zero, which YAML 1.1 reads {as11} and YAML 1.2 as decimal ({yaml12}): "
@@ -615,7 +615,7 @@ def _check_parameter_sections(cfg: Config) -> None:
         _need_in(
             cfg.supervisor.release_belief,
             "supervisor.release_belief",
-            1 - cfg.belief.tau,
+            round(1 - cfg.belief.tau, 9),  # 1 - 0.7 is 0.30000000000000004: 0.3 was refused (h18)
             cfg.belief.tau,
             "from 1 - belief.tau to belief.tau: below 1 - tau the site is as surely unsafe as tau made it surely "
             "safe, and a vehicle kept on it lands on what moved in; at tau a site is released as it commits",

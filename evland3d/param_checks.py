@@ -79,7 +79,11 @@ def _shown(value) -> str:
 
 def interval(low, high, low_open: bool = False, high_open: bool = False) -> str:
     """``[low, high]`` with the open ends as ``(`` / ``)``."""
-    return f"{'(' if low_open else '['}{_shown(low)}, {_shown(high)}{')' if high_open else ']'}"
+
+    def bound(v) -> str:  # a computed bound in its short form (1 - 0.7 is 0.3 to a reader)
+        return str(v) if isinstance(v, int) else f"{v:g}"
+
+    return f"{'(' if low_open else '['}{bound(low)}, {bound(high)}{')' if high_open else ']'}"
 
 
 def _inside(value, low, high, low_open: bool, high_open: bool) -> bool:

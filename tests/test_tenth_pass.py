@@ -674,3 +674,34 @@ def test_a_hard_link_to_a_ros2_bags_storage_file_being_written_is_refused(tmp_pa
             open_source(str(tmp_path / "hard.mcap"))
     finally:
         rec.close()
+
+
+def test_with_no_free_name_for_an_earlier_partial_nothing_is_replaced(tmp_path, capsys):
+    """h18: after 999 kept partials the run wrote FILE directly: through a link it left the target a link to itself
+    (the recording lost, exit 0), and a run that recorded nothing deleted an earlier recording at FILE. It is
+    refused in one line now, everything kept."""
+    pytest.importorskip("foxglove")
+    real = tmp_path / "real.mcap"
+    real.write_bytes(MCAP_MAGIC + b"an earlier flight" + MCAP_MAGIC)
+    (tmp_path / "link.mcap").symlink_to(real)
+    cut = tmp_path / "real.mcap.partial"
+    cut.write_bytes(MCAP_MAGIC + b"cut")
+    for n in range(1, 1000):
+        (tmp_path / f"real.mcap.partial.{n}").write_bytes(b"")
+    argv = ["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress", "--max-frames", "1"]
+    assert main([*argv, "--live-record", str(tmp_path / "link.mcap")]) == 2
+    assert "no free name beside it to keep it" in _one_line(capsys.readouterr().err)
+    assert (
+        real.read_bytes() == MCAP_MAGIC + b"an earlier flight" + MCAP_MAGIC and cut.read_bytes() == MCAP_MAGIC + b"cut"
+    )
+    assert (tmp_path / "link.mcap").is_symlink()
+
+
+def test_a_computed_bound_is_shown_short_and_takes_its_own_value(tmp_path, capsys):
+    """h18: `release_belief` 0.3 with `belief.tau` 0.7 was refused (1 - 0.7 is 0.30000000000000004), and the bound
+    then showed as 0.30000000000000004 once values were shown exactly."""
+    argv = ["process", str(SAMPLE), "--out", str(tmp_path / "o"), "--no-progress", "--max-frames", "1"]
+    assert main([*argv, "--set", "belief.tau=0.7", "--set", "supervisor.release_belief=0.3"]) == 0
+    capsys.readouterr()
+    assert main([*argv, "--set", "belief.tau=0.7", "--set", "supervisor.release_belief=0.1"]) == 2
+    assert "must be in [0.3, 0.7)" in _one_line(capsys.readouterr().err)

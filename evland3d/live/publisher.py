@@ -350,22 +350,23 @@ class LiveView:
             # an earlier run's recording cut short (killed, or its disk full): kept under a new name, never
             # refused (a companion restarted after a crash would not fly again until someone moved it, h16)
             kept = _free_name(written)
-            self._record_lock.close()
-            if kept is None:  # 999 kept already (a crash loop): this run records at FILE itself, as before
-                log.warning(
-                    "%s: an earlier run's cut live recording stays; no free name beside it: %s is written directly",
-                    written,
-                    record,
+            if kept is None:  # 999 kept already (a crash loop), or a name that cannot grow: nothing is replaced
+                self._record_lock.close()
+                raise OutputError(
+                    f"{written}: holds an earlier run's cut live recording, and no free name beside it to keep it "
+                    "(FILE.partial.1 to .999 taken, or too long); move them or give another --live-record"
                 )
-                written, created = record, not os.path.lexists(record)
-            else:
-                try:
-                    os.rename(written, kept)
-                except OSError as exc:
-                    raise output_error(written, exc, "cannot keep an earlier run's cut recording aside") from None
-                log.warning("%s: an earlier run's live recording, cut short, is kept as %s", written, kept)
-                created = True
-            self._record_lock = FileLock(written, " the live recording", ours=LIVE_RECORDING, for_path=record)
+            try:  # the lock held across the rename: a second run started at once is refused, not kept over it
+                os.rename(written, kept)
+            except OSError as exc:
+                self._record_lock.close()
+                raise output_error(written, exc, "cannot keep an earlier run's cut recording aside") from None
+            log.warning("%s: an earlier run's live recording, cut short, is kept as %s", written, kept)
+            earlier, created = self._record_lock, True
+            try:
+                self._record_lock = FileLock(written, " the live recording", ours=LIVE_RECORDING, for_path=record)
+            finally:
+                earlier.close()
         try:
             self._writer = fg.open_mcap(str(written), allow_overwrite=True, context=self._ctx)
         except OSError as exc:
