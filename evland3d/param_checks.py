@@ -69,13 +69,21 @@ def non_negative(obj, names) -> list[tuple[str, str]]:
 
 
 def _shown(value) -> str:
-    """``value`` for a message: an integer as written, a float in the shortest form."""
-    return str(value) if isinstance(value, int) else f"{value:g}"
+    """``value`` for a message: an integer as written, a float in the shortest form that is still that value
+    (``:g`` alone showed 9.999999 as "10", inside the range it was refused for, h17)."""
+    if isinstance(value, int):
+        return str(value)
+    short = f"{value:g}"
+    return short if float(short) == value else repr(float(value))
 
 
 def interval(low, high, low_open: bool = False, high_open: bool = False) -> str:
     """``[low, high]`` with the open ends as ``(`` / ``)``."""
-    return f"{'(' if low_open else '['}{_shown(low)}, {_shown(high)}{')' if high_open else ']'}"
+
+    def bound(v) -> str:  # a computed bound in its short form (1 - 0.7 is 0.3 to a reader)
+        return str(v) if isinstance(v, int) else f"{v:g}"
+
+    return f"{'(' if low_open else '['}{bound(low)}, {bound(high)}{')' if high_open else ']'}"
 
 
 def _inside(value, low, high, low_open: bool, high_open: bool) -> bool:
