@@ -326,9 +326,10 @@ class LiveView:
         written = self._target = record
         if not os.path.lexists(record) or record.is_file():
             refuse_unless_ours(record, LIVE_RECORDING)  # the user's notes at RECORD: never replaced
-            if mcap_profile(record) not in (None, ""):  # a ROS 2 bag's MCAP (profile "ros2"), which process reads
+            profile = mcap_profile(record)
+            if profile not in (None, ""):  # a ROS 2 bag's MCAP (profile "ros2"), which process reads
                 raise OutputError(
-                    f"{record}: an MCAP recording of profile {mcap_profile(record)!r} (a ROS 2 bag: no live "
+                    f"{record}: an MCAP recording of profile {profile!r} (a ROS 2 bag: no live "
                     "recording), and --live-record writes the file anew; move it or give another --live-record"
                 )
             if record.is_symlink():  # a link to a recording: the file it names is written anew, the link stays
@@ -347,8 +348,9 @@ class LiveView:
         # locked before the SDK opens (and truncates) it: a second run's recording is refused
         self._record_lock = FileLock(written, " the live recording", ours=LIVE_RECORDING, for_path=record)
         if written != record and not created and written.stat().st_size > 0:
-            # an earlier run's recording cut short (killed, or its disk full): kept under a new name, never
-            # refused (a companion restarted after a crash would not fly again until someone moved it, h16)
+            # an earlier run's recording cut short (killed, or its disk full): kept under a new name rather than
+            # refused (a companion restarted after a crash would not fly again until someone moved it, h16); refused
+            # only when no name is free
             kept = _free_name(written)
             if kept is None:  # 999 kept already (a crash loop), or a name that cannot grow: nothing is replaced
                 self._record_lock.close()
