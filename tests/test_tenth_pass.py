@@ -278,6 +278,14 @@ def test_a_colour_stream_at_a_fifth_of_the_depth_rate_still_lands_on_the_site(tm
 # --- the companion asks for the telemetry it places frames with (ArduCopter streams none unasked) ----------
 
 
+def _from_a_ground_station(r, msg) -> None:
+    """``msg`` handled by the rig's simulated autopilot as a ground station (system 255) on its port sends it."""
+    from pymavlink.dialects.v20 import ardupilotmega as M
+
+    (decoded,) = M.MAVLink(None).parse_buffer(msg.pack(M.MAVLink(None, srcSystem=255, srcComponent=190)))
+    r.ap.handle(decoded, r.t)
+
+
 def test_the_link_asks_for_attitude_and_position_and_asks_again_when_they_stop(rig, caplog):
     """ArduCopter's SRn_EXTRA1 / SRn_POSITION default to 0 Hz: the link never asked, so a camera without poses
     of its own (a RealSense) had every frame skipped as "no pose from the autopilot" on a real ArduCopter,
@@ -295,11 +303,9 @@ def test_the_link_asks_for_attitude_and_position_and_asks_again_when_they_stop(r
     assert sum(t > r.t - 0.1 for t in r.link.telemetry_rx_s.values()) == 2  # both flowing
     assert len(r.times("COMMAND_LONG")) == n  # and not asked for again
     # the autopilot forgets (as after a reboot; here a ground station stops both streams): the link asks again
-    gcs = M.MAVLink(None, srcSystem=255, srcComponent=190)
     for msg_id in (M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
         stop = M.MAVLink_command_long_message(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, -1, 0, 0, 0, 0, 0)
-        (decoded,) = M.MAVLink(None).parse_buffer(stop.pack(gcs))
-        r.ap.handle(decoded, r.t)
+        _from_a_ground_station(r, stop)
     t_stop = r.t
     assert r.run_until(lambda: r.link.stats["tx_telemetry_requests"] == 2, 3.0)
     assert 0.5 <= r.t - t_stop <= 1.5  # once their measured rate fell below half the rate asked for
@@ -307,8 +313,7 @@ def test_the_link_asks_for_attitude_and_position_and_asks_again_when_they_stop(r
     # an autopilot that will not stream: asked once a second, said once after 5 s
     for msg_id in (M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
         stop = M.MAVLink_command_long_message(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, -1, 0, 0, 0, 0, 0)
-        (decoded,) = M.MAVLink(None).parse_buffer(stop.pack(gcs))
-        r.ap.handle(decoded, r.t)
+        _from_a_ground_station(r, stop)
     r.ap._set_interval = lambda *_: M.MAV_RESULT_DENIED  # from now on a firmware that refuses the request
     asked = r.link.stats["tx_telemetry_requests"]
     with caplog.at_level(logging.WARNING):
@@ -494,11 +499,8 @@ def test_the_link_asks_again_when_a_ground_station_slows_the_telemetry(rig, capl
 
     r = rig()
     assert r.run_until(lambda: r.link.telemetry_rate_hz("ATTITUDE", r.t) > 15, 3.0)
-    gcs = M.MAVLink(None, srcSystem=255, srcComponent=190)
-    slow = M.MAVLink_request_data_stream_message(1, 1, M.MAV_DATA_STREAM_ALL, 4, 1)
-    (decoded,) = M.MAVLink(None).parse_buffer(slow.pack(gcs))
     asked = r.link.stats["tx_telemetry_requests"]
-    r.ap.handle(decoded, r.t)
+    _from_a_ground_station(r, M.MAVLink_request_data_stream_message(1, 1, M.MAV_DATA_STREAM_ALL, 4, 1))
     assert r.run_until(lambda: r.link.stats["tx_telemetry_requests"] > asked, 4.0)
     assert r.run_until(lambda: r.link.telemetry_rate_hz("ATTITUDE", r.t) > 15, 3.0)
 
@@ -649,11 +651,8 @@ def test_a_telemetry_stream_too_slow_to_place_frames_is_asked_for_again_whatever
 
     r = rig(telemetry_hz=10.0)
     assert r.run_until(lambda: r.link.telemetry_rate_hz("ATTITUDE", r.t) > 8, 3.0)
-    gcs = M.MAVLink(None, srcSystem=255, srcComponent=190)
-    slow = M.MAVLink_request_data_stream_message(1, 1, M.MAV_DATA_STREAM_ALL, 6, 1)
-    (decoded,) = M.MAVLink(None).parse_buffer(slow.pack(gcs))
     asked = r.link.stats["tx_telemetry_requests"]
-    r.ap.handle(decoded, r.t)
+    _from_a_ground_station(r, M.MAVLink_request_data_stream_message(1, 1, M.MAV_DATA_STREAM_ALL, 6, 1))
     assert r.run_until(lambda: r.link.stats["tx_telemetry_requests"] > asked, 4.0)
 
 
