@@ -206,22 +206,23 @@ def partial_path(record: Path) -> Path | None:
     """Where a live recording at ``record`` is written until its run ends (``RECORD.partial``), None when that name
     is longer than the file system takes (the recording is then written at ``record`` itself)."""
     partial = record.with_name(record.name + PARTIAL_SUFFIX)
+    return partial if _fits(partial) else None
+
+
+def _fits(path: Path) -> bool:
+    """Whether the name of ``path`` is no longer than its folder's file system takes (``PC_NAME_MAX``)."""
     try:
-        name_max = os.pathconf(record.parent if record.parent.exists() else ".", "PC_NAME_MAX")
+        name_max = os.pathconf(path.parent if path.parent.exists() else ".", "PC_NAME_MAX")
     except (OSError, ValueError):
         name_max = 255
-    return partial if len(os.fsencode(partial.name)) <= name_max else None
+    return len(os.fsencode(path.name)) <= name_max
 
 
 def _free_name(partial: Path) -> Path | None:
     """The first of ``NAME.partial.1``, ``.2``, ... that names nothing and fits the file system (None after 999)."""
-    try:
-        name_max = os.pathconf(partial.parent, "PC_NAME_MAX")
-    except (OSError, ValueError):
-        name_max = 255
     for n in range(1, 1000):
         kept = partial.with_name(f"{partial.name}.{n}")
-        if len(os.fsencode(kept.name)) > name_max:
+        if not _fits(kept):
             return None
         if not os.path.lexists(kept):
             return kept

@@ -249,8 +249,7 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         self.local_position: LocalPosition | None = None
         self.rangefinder: RangeReading | None = None
         self._attitudes: deque[Attitude] = deque(maxlen=5000)
-        #: when each telemetry message last arrived (link clock, s), by name, and its last arrivals
-        self.telemetry_rx_s: dict[str, float] = {}
+        #: each telemetry message's last arrivals (link clock, s), by name (``telemetry_rx_s``, ``telemetry_rate_hz``)
         self._telemetry_arrivals: dict[str, deque[float]] = {}
         #: when the telemetry was last asked for (``_keep_telemetry``), None before; since when it is silent
         self._telemetry_asked_s: float | None = None
@@ -451,6 +450,11 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
                 now_s - since,
             )
 
+    @property
+    def telemetry_rx_s(self) -> dict[str, float]:
+        """When each telemetry message (ATTITUDE, LOCAL_POSITION_NED) last arrived (link clock, s), by name."""
+        return {name: times[-1] for name, times in self._telemetry_arrivals.items() if times}
+
     def telemetry_rate_hz(self, name: str, now_s: float) -> float:
         """The rate ``name`` (ATTITUDE, LOCAL_POSITION_NED) arrives at (Hz, from its last ``TELEMETRY_RATE_SAMPLES``
         arrivals): 0 when it has been silent for ``TELEMETRY_SILENT_S`` or came fewer than twice."""
@@ -463,9 +467,9 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
     def _ask_for_telemetry(self, now_s: float, silent: list[str], first: bool) -> None:
         """One round of SET_MESSAGE_INTERVAL for ``STREAM_MESSAGES`` at ``telemetry_hz`` (see ``_keep_telemetry``)."""
         self._telemetry_asked_s = now_s
-        for msg_id in STREAM_MESSAGES.values():
+        for msg in self._interval_requests(self.telemetry_hz):
             try:
-                self._write(self.encoder.message_interval(msg_id, 1e6 / self.telemetry_hz))
+                self._write(msg)
             except Exception as exc:  # noqa: BLE001
                 self.stats["tx_errors"] += 1
                 self._warn("send error", "MAVLink send error on %s: %s", self.url, exc)
@@ -737,9 +741,14 @@ class MavlinkLink(TelemetryReceiver, Px4Dialect):
         now = self._clock(now_s)
         self.acks.pop(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, None)
         ok = True
-        for msg_id in STREAM_MESSAGES.values():
-            ok = self._emit(self.encoder.message_interval(msg_id, 1e6 / rate_hz), now) and ok
+        for msg in self._interval_requests(rate_hz):
+            ok = self._emit(msg, now) and ok
         return ok
+
+    def _interval_requests(self, rate_hz: float) -> list:
+        """SET_MESSAGE_INTERVAL (COMMAND_LONG) for each of ``STREAM_MESSAGES`` at ``rate_hz``: what ``request_streams``
+        emits as a command and ``_ask_for_telemetry`` writes as link housekeeping."""
+        return [self.encoder.message_interval(msg_id, 1e6 / rate_hz) for msg_id in STREAM_MESSAGES.values()]
 
     def send_velocity_body(
         self, v_body_frd, yaw_rate: float = 0.0, now_s: float | None = None, searching: bool = False

@@ -153,7 +153,6 @@ class TelemetryReceiver:
 
     def _note_telemetry(self, name: str, now_s: float) -> None:
         """A telemetry message ``name`` arrived at ``now_s`` (link clock): its last arrivals, for its rate."""
-        self.telemetry_rx_s[name] = now_s
         self._telemetry_arrivals.setdefault(name, deque(maxlen=TELEMETRY_RATE_SAMPLES)).append(now_s)
 
     def _on_attitude(self, msg, now_s: float) -> None:
