@@ -1335,7 +1335,7 @@ def refuse_outputs_over_inputs(
         for other, folder, names, _ in outs_folders:
             if other == option and _real(path) == _real(folder):
                 continue
-            name = _at_a_result_name(path, folder, names)
+            name = _at_a_result_name(path, folder, (*names, LOCK_NAME))  # its lock is the run's too (h18 P6)
             if name is not None:
                 raise OutputError(
                     f"{option} {path}: is the {other} folder's {name}, another output of this run; give another path"

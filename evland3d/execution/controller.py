@@ -161,6 +161,7 @@ class LandingController:
             committed=committed,
             locked=locked,
             track_lost=committed and lost,
+            no_lock_why=self._no_lock_why(info, color_rgb) if committed and not locked and not lost else "",
             aligned=aligned,
             servo_velocity=servo_v,
             site_belief=site_belief if committed else None,
@@ -189,6 +190,13 @@ class LandingController:
         tr = self.tracker.update(gray)
         info.n_tracked = tr.n_tracked
         return tr.centroid, tr.lost
+
+    @staticmethod
+    def _no_lock_why(info: StepInfo, color_rgb) -> str:
+        """Why a committed site has no lock (for the supervisor's log line): its first clause."""
+        if color_rgb is None:
+            return "no colour image"
+        return info.lock_reason.split(";")[0] or "the lock-on found no features"
 
     def _servo(self, centroid, gray, depth_m, info: StepInfo):
         """IBVS on the tracked ``centroid``: (body FRD velocity m/s or None, aligned, region depth m or None)."""

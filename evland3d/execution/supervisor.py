@@ -64,7 +64,8 @@ class Observation:
     armed: bool = True  # the autopilot reports itself armed (HEARTBEAT's MAV_MODE_FLAG_SAFETY_ARMED)
     committed: bool = False  # a site has been committed (the selector's word)
     locked: bool = False  # the tracker has features on the site
-    track_lost: bool = False
+    track_lost: bool = False  # the tracker had features on the site and lost them
+    no_lock_why: str = ""  # committed, never locked since: why (a lock-on that failed or waits), for the log
     aligned: bool = False  # image error within the alignment tolerance
     servo_velocity: np.ndarray | None = None  # (3,) body FRD, saturated, from the visual servo
     site_belief: float | None = None  # current belief of the committed site's footprint
@@ -284,8 +285,10 @@ class LandingSupervisor:
         if self._lost_since is None:
             self._lost_since = now
         lost_for = now - self._lost_since
+        # a track lost, or none yet: the lock-on failed or waits (for a colour image of its own frame)
+        what = "track lost" if ob.track_lost or not ob.no_lock_why else f"no lock on the site ({ob.no_lock_why})"
         if lost_for >= lim.lost_abort_s:
-            return self._abort(ob, f"track lost for {lost_for:.1f} s")
+            return self._abort(ob, f"{what} for {lost_for:.1f} s")
         if landing_on_target:
             if lost_for < lim.lost_hold_s:  # LAND keeps its last estimate; send no new target
                 return Directive(DESCEND, None, reacquire=True, reason="no track: no landing target")
@@ -294,7 +297,7 @@ class LandingSupervisor:
             self._go(now, HOLD, "track lost during the precision descent: back to GUIDED, holding")
             return Directive(HOLD, np.zeros(3), request_mode=ModeRole.GUIDED, reacquire=True, reason="no track")
         if lost_for >= lim.lost_hold_s or self.state != LOCKED:
-            self._go(now, HOLD, "track lost: holding, re-acquiring from the belief grid")
+            self._go(now, HOLD, f"{what}: holding, re-acquiring from the belief grid")
         return Directive(self.state, np.zeros(3), reacquire=True, reason="no track")
 
     def _servo(self, ob: Observation, v: np.ndarray) -> Directive:
