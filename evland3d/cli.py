@@ -637,7 +637,7 @@ def _cmd_onboard(args) -> int:
         raise EvlandError("--mavlink URL is required (or --dry-run to run without a flight controller)")
     reader = open_source(args.source, rate_hz=cfg.rate_hz, load_color=True, rs_cfg=cfg.realsense, io_cfg=cfg.io)
     link = MavlinkLink.for_config(cfg, args.mavlink, dry_run=args.dry_run, signing_key_file=args.signing_key)
-    live = None
+    live = summary = None
     try:
         if reader.n_frames is not None and not args.dry_run and not args.bench_replay:
             reader.close()  # a recording: another flight's frames would command this vehicle
@@ -655,7 +655,12 @@ def _cmd_onboard(args) -> int:
     finally:
         link.close()
         if live is not None:
-            live.close()
+            try:
+                live.close()
+            except EvlandError:  # the live recording failed at its end (a full disk): the run's line first
+                if summary is not None:
+                    say(summary_line("onboard", summary, args.dry_run, args.log), flush=True)
+                raise
     say(summary_line("onboard", summary, args.dry_run, args.log))
     return exit_status(summary)
 

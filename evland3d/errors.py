@@ -55,6 +55,11 @@ class OutputError(EvlandError):
     """The output folder or one of its files cannot be written."""
 
 
+class OutputGone(OutputError):
+    """An output file or run folder was removed, moved or replaced while the run wrote it (``outputs``): what
+    was written there is not where the run said it would be."""
+
+
 class ProcessFault(EvlandError):
     """The process ran out of something every read needs (file descriptors, the system's open files,
     memory): a fault of the run, never of the file it was reading (``process_fault``)."""

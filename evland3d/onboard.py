@@ -131,13 +131,13 @@ def run_onboard(
                 companion.failsafe(str(exc), event="link_failed" if isinstance(exc, LinkError) else "source_failed")
                 exc.onboard_summary = _final_summary(companion, record_log, write=not isinstance(exc, OutputError))
             finally:
-                record_log.close()
+                _close_log(record_log)
             raise
         except Exception as exc:  # a bug in a stage: hold first, then let it surface
             try:
                 companion.failsafe(f"{type(exc).__name__}: {exc}", event="companion_failed")
             finally:
-                record_log.close()
+                _close_log(record_log)
             raise
         finally:
             if items is not None:
@@ -148,9 +148,15 @@ def run_onboard(
         if interrupted:
             summary["interrupted"] = True
         try:
-            record_log.write(summary)
-        finally:
-            record_log.close()
+            try:
+                record_log.write(summary)
+            finally:
+                record_log.close()
+            if record_log.gone is not None:  # removed or moved meanwhile: "log: PATH" would not be true
+                raise record_log.gone
+        except OutputError as exc:  # the log on a full disk, or gone: the summary line still printed, then this
+            exc.onboard_summary = summary
+            raise
     if not interrupted and summary["frames"] == 0 and companion.first_skip_error is not None:
         # every frame unusable: one error line, as `process` says it (the log holds every skip)
         more = summary["skipped"] - 1
@@ -158,6 +164,14 @@ def run_onboard(
             companion.first_skip_error + (f" (and {counted(more, 'more unusable frame')})" if more else "")
         )
     return summary
+
+
+def _close_log(record_log: JsonLinesLog) -> None:
+    """Close the log on a failed run's way out: a log that went meanwhile (``gone``) is said (WARNING) beside the
+    run's own error line, which stays the last."""
+    record_log.close()
+    if record_log.gone is not None:
+        log.warning("%s", record_log.gone)
 
 
 def _final_summary(companion: CompanionStep, record_log: JsonLinesLog, write: bool) -> dict:

@@ -58,12 +58,13 @@ import math
 import os
 import re
 import shutil
+import stat
 import sys
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
-from evland3d.errors import OutputError, process_fault
+from evland3d.errors import OutputError, OutputGone, process_fault
 from evland3d.inputs import SYMLINK_LOOP, counted, one_line, symlink_loop
 
 log = logging.getLogger(__name__)
@@ -444,10 +445,49 @@ def make_folder(path: str | Path, what: str = "cannot write the results") -> Pat
     return p
 
 
+#: the run folders this process holds locked (``RunFolder``): absolute path -> (st_dev, st_ino) of the lock file
+#: it holds there, so a result written into one is written only while the folder at that path is still this
+#: run's (``refuse_unless_still_ours``)
+_LOCKED_FOLDERS: dict[str, tuple[int, int]] = {}
+
+
+def _where_now(fd: int) -> str | None:
+    """Where the file open at ``fd`` is now (Linux ``/proc/self/fd``), None when removed or unknown."""
+    try:
+        now = os.readlink(f"/proc/self/fd/{fd}")
+    except OSError:
+        return None
+    return None if now.endswith(" (deleted)") else now
+
+
+def refuse_unless_still_ours(path: str | Path) -> None:
+    """``OutputError`` when ``path`` lies in a run folder this process locked (``RunFolder``) that is no longer
+    there: removed, moved away or replaced while the run wrote into it (its ``LOCK_NAME`` is gone or another
+    run's). A result written by its path would then go into another run's folder beside that run's files
+    (h20 F1: two runs' results in one folder, both exit 0) or into a folder nobody locks."""
+    here = Path(os.path.abspath(path))
+    for folder in here.parents:
+        held = _LOCKED_FOLDERS.get(str(folder))
+        if held is None:
+            continue
+        try:
+            st = os.stat(folder / LOCK_NAME)
+            if (st.st_dev, st.st_ino) == held:
+                return
+        except OSError:
+            pass
+        raise OutputGone(
+            f"{folder}: removed, moved or replaced while this run wrote into it (it no longer holds this run's "
+            f"{LOCK_NAME}); {here.relative_to(folder)} not written there, so as not to mix two runs' files"
+        )
+
+
 def write_atomic(path: str | Path, data: bytes | str) -> None:
-    """Replace ``path`` by ``data`` atomically (temp file in the same folder + fsync + rename)."""
+    """Replace ``path`` by ``data`` atomically (temp file in the same folder + fsync + rename); in a run folder,
+    only while it is still this run's (``refuse_unless_still_ours``)."""
     p = Path(path)
     payload = data.encode() if isinstance(data, str) else data
+    refuse_unless_still_ours(p)
     tmp = None
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
@@ -472,6 +512,18 @@ def write_atomic(path: str | Path, data: bytes | str) -> None:
 def write_json_atomic(path: str | Path, obj) -> None:
     """``obj`` as indented JSON, atomically."""
     write_atomic(path, json.dumps(obj, indent=2) + "\n")
+
+
+def keep_marked_failed(failed: OutputError, path: str | Path, record: dict, what: str) -> str:
+    """A run's result file could not be written (``failed``: a full disk, its folder removed): ``record``, what
+    was computed (the decision, the flight so far), written to ``path`` with ``"failed": "<failed's line>"`` so
+    nothing claims a complete run. Returns the line to raise, saying whether ``what`` was kept. The one rule of
+    every command (``process``'s decision.json, ``simulate``'s landing.json, ``sitl``'s sitl.json)."""
+    try:
+        write_json_atomic(path, {**record, "failed": str(failed)})
+    except OutputError as again:
+        return f"{failed}; {Path(path).name} not written either ({again})"
+    return f'{failed}; {what} is kept in {path}, marked "failed"'
 
 
 def write_npz_atomic(path: str | Path, **arrays) -> None:
@@ -769,6 +821,8 @@ class LineFile:
             raise output_error(self.path, exc, self._what) from None
 
     def close(self) -> None:
+        """fsync and close; ``OutputError`` when that fails, or when the file is no longer at its path (removed,
+        moved or replaced while the run wrote it: its lines went into a file nobody will find, h20 F1)."""
         if self._fd is None:
             return
         fd, self._fd = self._fd, None
@@ -778,7 +832,29 @@ class LineFile:
             if exc.errno not in (errno.EINVAL, errno.EROFS):  # a pipe or /dev/null cannot be synced
                 _close_locked(fd)
                 raise output_error(self.path, exc, self._what) from None
+        gone = self._not_at_its_path(fd)
         _close_locked(fd)
+        if gone is not None:
+            raise OutputGone(f"{self.path}: {gone} while this run wrote it; its lines are not there")
+
+    def _not_at_its_path(self, fd: int) -> str | None:
+        """How a regular file open at ``fd`` is no longer at ``self.path`` ("removed", "moved to X", "replaced"),
+        None while it is (a device or a pipe: None)."""
+        try:
+            held = os.fstat(fd)
+            if not stat.S_ISREG(held.st_mode):
+                return None
+            st = os.stat(self.path)
+            if (st.st_dev, st.st_ino) == (held.st_dev, held.st_ino):
+                return None
+        except FileNotFoundError:
+            pass
+        except OSError:
+            return None  # cannot tell (a folder on the way unreadable): not said
+        now = _where_now(fd)
+        if now is not None and now != os.path.abspath(self.path):
+            return f"moved to {now}"
+        return "removed" if not os.path.lexists(self.path) else "replaced by another file"
 
     def __enter__(self):
         return self
@@ -997,6 +1073,9 @@ class RunFolder:
                     f"{self.path}: another evland3d run is writing into this folder (give another {option})"
                 ) from None
             raise output_error(self.path, exc, "cannot lock the output folder") from None
+        st = os.fstat(self._lock.fileno())
+        self._held = (st.st_dev, st.st_ino)
+        _LOCKED_FOLDERS[os.path.abspath(self.path)] = self._held
         if clear:
             try:
                 self._clear()
@@ -1145,6 +1224,9 @@ class RunFolder:
             self._folder_lock.close()  # type: ignore[union-attr]
             self._folder_lock = None
         if getattr(self, "_lock", None) is not None:
+            held = getattr(self, "_held", None)
+            if held is not None and _LOCKED_FOLDERS.get(os.path.abspath(self.path)) == held:
+                del _LOCKED_FOLDERS[os.path.abspath(self.path)]
             self._lock.close()  # releases the flock
             self._lock = None
 

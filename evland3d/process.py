@@ -17,7 +17,7 @@ from evland3d.inputs import counted
 from evland3d.io.base import Reader, Thinned
 from evland3d.io.freshness import FrameFreshness
 from evland3d.observers import SkipWarnings, ThinNotes
-from evland3d.outputs import JsonLines, RunFolder, write_json_atomic, write_npz_atomic
+from evland3d.outputs import JsonLines, RunFolder, keep_marked_failed, write_json_atomic, write_npz_atomic
 from evland3d.pipeline import FrameResult, SitePipeline
 from evland3d.signals import deferred, raise_if_swallowed
 from evland3d.types import Decision
@@ -137,11 +137,8 @@ def mark_failed(decision: Decision, out: Path, exc: OutputError) -> ResultsIncom
     whether the decision was kept. The one definition for ``process`` (belief.npz, frames.jsonl,
     ``--report``) and ``inspect`` (its panels)."""
     decision.extra["failed"] = str(exc)
-    try:
-        write_decision(decision, out)
-    except OutputError as again:
-        return ResultsIncomplete(f"{exc}; decision.json not written either ({again})", decision)
-    return ResultsIncomplete(f'{exc}; the decision is kept in {Path(out) / "decision.json"}, marked "failed"', decision)
+    line = keep_marked_failed(exc, Path(out) / "decision.json", decision.to_json(), "the decision")
+    return ResultsIncomplete(line, decision)
 
 
 #: frames in a row that repeat an earlier fresh frame (its image or its timestamp) after which the rest of a

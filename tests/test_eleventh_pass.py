@@ -3,6 +3,7 @@ pinned by the behaviour a user sees (the exit code, the one stderr line, the fil
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -88,3 +89,217 @@ def test_an_output_file_over_the_run_folders_lock_is_refused(tmp_path, capsys, f
     ), err
     assert len(err.splitlines()) == 1
     assert not folder.exists()
+
+
+def _process_with(tmp_path, at_frame: int, fault):
+    """``process`` of the sample into tmp_path/o, ``fault(out)`` done when frame ``at_frame`` has been fused
+    (as a person or another program would do it beside the run); returns (the exception raised or None, out)."""
+    from evland3d.config import load_config
+    from evland3d.io.registry import open_source
+    from evland3d.process import run_process
+
+    out = tmp_path / "o"
+
+    class Beside:
+        def on_frame(self, pipeline, frame, result, committed) -> None:
+            if result.frame_index == at_frame:
+                fault(out)
+
+        def on_skip(self, i, why) -> None:
+            pass
+
+    cfg = load_config(None)
+    try:
+        run_process(
+            open_source(str(SAMPLE), rate_hz=cfg.rate_hz, io_cfg=cfg.io), cfg, out, progress=False, collector=Beside()
+        )
+    except Exception as exc:  # noqa: BLE001 - the test looks at it
+        return exc, out
+    return None, out
+
+
+def test_a_run_folder_replaced_by_another_runs_mid_run_keeps_the_other_runs_results(tmp_path):
+    """h20 F1: `--out pr` removed while run A was stopped, run B wrote its results there, A resumed: A wrote its
+    decision.json and belief.npz beside B's frames.jsonl, both exit 0 and "results in pr/". A result is now
+    written into a run folder only while it still holds this run's lock file: A stops with one line, B's files
+    stay whole."""
+    import shutil
+    import subprocess
+    import sys
+
+    from evland3d.errors import OutputError
+
+    def another_run(out: Path) -> None:  # another process: its own run folder at the same path
+        shutil.rmtree(out)
+        script = (
+            "import sys; from pathlib import Path; from evland3d.outputs import RunFolder, write_json_atomic\n"
+            "with RunFolder(sys.argv[1]) as b:\n"
+            "    write_json_atomic(b.path / 'decision.json', {'status': \"B's\"})\n"
+            "    (b.path / 'frames.jsonl').write_text('{\"frame_index\": 0}\\n')\n"
+        )
+        env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
+        subprocess.run([sys.executable, "-c", script, str(out)], check=True, env=env)
+
+    exc, out = _process_with(tmp_path, 2, another_run)
+    assert isinstance(exc, OutputError), exc
+    assert str(exc).startswith(f"{out}/frames.jsonl: replaced by another file while this run wrote it"), exc
+    assert f"decision.json not written either ({out}: removed, moved or replaced while this run wrote" in str(exc)
+    assert (out / "decision.json").read_text() == '{\n  "status": "B\'s"\n}\n'
+    assert (out / "frames.jsonl").read_text() == '{"frame_index": 0}\n'
+    assert not (out / "belief.npz").exists()
+
+
+def test_a_result_file_removed_mid_run_is_said_and_the_decision_kept_marked_failed(tmp_path):
+    """h20 F1: `rm pr/frames.jsonl` during a run: exit 0, "results in pr/ (... frames.jsonl ...)", no such file."""
+    import json
+
+    from evland3d.errors import OutputError
+
+    exc, out = _process_with(tmp_path, 2, lambda out: (out / "frames.jsonl").unlink())
+    assert isinstance(exc, OutputError), exc
+    line = f"{out}/frames.jsonl: removed while this run wrote it; its lines are not there"
+    assert str(exc) == f'{line}; the decision is kept in {out}/decision.json, marked "failed"'
+    assert json.loads((out / "decision.json").read_text())["failed"] == line
+
+
+def test_a_line_file_whose_folder_was_moved_says_where_it_went(tmp_path):
+    from evland3d.errors import OutputError
+    from evland3d.outputs import LineFile
+
+    (tmp_path / "a").mkdir()
+    f = LineFile(tmp_path / "a" / "x.jsonl")
+    f.write_line("{}")
+    (tmp_path / "a").rename(tmp_path / "b")
+    with pytest.raises(OutputError) as info:
+        f.close()
+    assert str(info.value) == (
+        f"{tmp_path}/a/x.jsonl: moved to {tmp_path}/b/x.jsonl while this run wrote it; its lines are not there"
+    )
+
+
+def test_a_line_file_still_at_its_path_closes_quietly(tmp_path):
+    from evland3d.outputs import LineFile
+
+    with LineFile(tmp_path / "x.jsonl") as f:
+        f.write_line("{}")
+    assert (tmp_path / "x.jsonl").read_text() == "{}\n"
+    with LineFile("/dev/null") as f:  # a device has no path to lose
+        f.write_line("{}")
+
+
+def test_simulate_whose_log_fills_the_disk_keeps_the_flight_marked_failed(tmp_path, capsys, monkeypatch):
+    """h20 F2: `simulate` whose onboard.jsonl met a full disk mid-flight wrote no landing.json (process keeps its
+    decision marked "failed"): one rule now, what was flown is kept, marked "failed", and the error says so."""
+    import errno
+    import json
+    import os
+
+    real_write, writes = os.write, []
+
+    def write(fd, data):
+        try:
+            name = os.path.basename(os.readlink(f"/proc/self/fd/{fd}"))
+        except OSError:
+            name = ""
+        if name == "onboard.jsonl":
+            writes.append(1)
+            if len(writes) > 30:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_write(fd, data)
+
+    monkeypatch.setattr(os, "write", write)
+    out = tmp_path / "s"
+    from scenario_helpers import CAMERA_212X120
+
+    argv = ["simulate", "open_clutter", "--seed", "3", "--out", str(out)]
+    argv += [a for kv in CAMERA_212X120 for a in ("--set", kv)]
+    assert main([*argv, "--set", "sim.duration_limit_s=10"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    refused = f"{out}/onboard.jsonl: cannot write the onboard log (No space left on device)"
+    assert err[-1] == f'evland3d: error: {refused}; the flight is kept in {out}/landing.json, marked "failed"'
+    landing = json.loads((out / "landing.json").read_text())
+    assert landing["failed"] == refused and landing["outcome"] == "failed"
+    assert landing["duration_s"] > 0
+
+
+def test_a_second_client_on_a_served_autopilot_port_is_said_once(caplog):
+    """h20 F3: a second companion on `sitl`'s companion port took the replies (the last sender's, as ArduPilot
+    SITL) and its setpoints reached the vehicle, nothing said. Now one WARNING an address."""
+    import logging
+    import socket
+
+    from pymavlink.dialects.v20 import ardupilotmega as M
+
+    from evland3d.sim.autopilot.udp import UdpAutopilotServer
+
+    class Autopilot:  # what the server needs of one: its ids, and messages in and out
+        system_id, component_id = 1, 1
+
+        def handle(self, msg, now_s) -> None:
+            pass
+
+        def outgoing(self, now_s) -> list:
+            return []
+
+    server = UdpAutopilotServer(Autopilot(), port=0)
+    clients = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
+    try:
+        for c in clients:
+            c.bind(("127.0.0.1", 0))
+        hb = M.MAVLink(None, srcSystem=1, srcComponent=191).heartbeat_encode(18, 8, 0, 0, 0).pack(M.MAVLink(None))
+        with caplog.at_level(logging.WARNING, logger="evland3d.sim.autopilot"):
+            for c in (clients[0], clients[0], clients[1], clients[1], clients[0]):
+                c.sendto(hb, ("127.0.0.1", server.port))
+                server.poll(0.0)
+        said = [r.getMessage() for r in caplog.records if "on port" in r.getMessage()]
+        a, b = (f"127.0.0.1:{c.getsockname()[1]}" for c in clients)
+        assert said[0] == (
+            f"autopilot: MAVLink from {b} on port {server.port}, which served {a} until now: replies go to {b} from "
+            "now on (two clients on one port both command the vehicle: give each its own port)"
+        )
+        assert len(said) == 2  # b once, then a coming back once
+    finally:
+        for c in clients:
+            c.close()
+        server.close()
+
+
+def test_an_onboard_log_removed_during_the_run_is_said_after_the_runs_line(tmp_path, capsys, monkeypatch):
+    """h20 F1: `rm fl.jsonl` during `onboard --log fl.jsonl`: exit 0 and "log: fl.jsonl", no such file. Now the
+    run's summary line, then one error line, exit 2."""
+    import evland3d.onboard as onboard_mod
+
+    log_path = tmp_path / "fl.jsonl"
+    real_end = onboard_mod._end_of_frames
+
+    def end_and_remove(*a, **k):
+        log_path.unlink()  # beside the run, before its summary record
+        return real_end(*a, **k)
+
+    monkeypatch.setattr(onboard_mod, "_end_of_frames", end_and_remove)
+    assert main(["onboard", "--source", str(SAMPLE), "--dry-run", "--log", str(log_path)]) == 2
+    cap = capsys.readouterr()
+    assert cap.out.startswith("onboard: "), cap.out
+    assert cap.err.strip().splitlines()[-1] == (
+        f"evland3d: error: {log_path}: removed while this run wrote it; its lines are not there"
+    )
+
+
+def test_a_live_recording_failing_at_the_end_still_prints_the_onboard_runs_line(tmp_path, capsys, monkeypatch):
+    """h20 F2: `onboard --live-record` whose recording failed at close (a full disk): stdout empty, exit 2."""
+    from evland3d.errors import OutputError
+    from evland3d.live import LiveView
+
+    view = tmp_path / "v.mcap"
+
+    def close(self):
+        raise OutputError(f"{view}: cannot write the live recording (No space left on device)")
+
+    monkeypatch.setattr(LiveView, "close", close)
+    argv = ["onboard", "--source", str(SAMPLE), "--dry-run", "--log", str(tmp_path / "l.jsonl")]
+    assert main([*argv, "--live-record", str(view)]) == 2
+    cap = capsys.readouterr()
+    assert cap.out.startswith("onboard: "), cap.out
+    assert (
+        cap.err.strip().splitlines()[-1].endswith("v.mcap: cannot write the live recording (No space left on device)")
+    )

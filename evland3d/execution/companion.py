@@ -65,7 +65,7 @@ from pathlib import Path
 import numpy as np
 
 from evland3d.config import Config
-from evland3d.errors import FrameError, OutputError
+from evland3d.errors import FrameError, OutputError, OutputGone
 from evland3d.execution.controller import LandingController, world_to_body_frd
 from evland3d.execution.frame_wait import SlowCallGuard
 from evland3d.execution.link import ModeRole
@@ -139,15 +139,19 @@ class JsonLinesLog(JsonLines):
     writer (``outputs.LineFile``). An earlier log at ``path`` is emptied once locked (a log holds one run,
     as ``frames.jsonl`` does: two runs appended into one mixed two flights' records); a file that is no
     onboard log (``ONBOARD_LOG``: the user's notes given as ``--log``) is refused in one line, untouched.
-    A failed write raises OutputError; closing never does (already reported)."""
+    A failed write raises OutputError; closing never does (already reported). A log removed, moved or replaced
+    while the run wrote it (``OutputGone``: nothing reported it) is kept in ``gone`` for the run's end to say."""
 
     def __init__(self, path: str | Path):
         make_folder(Path(path).parent, "cannot write the onboard log")
         super().__init__(path, mode="w", what=" the onboard log", default=_jsonable, ours=ONBOARD_LOG)
+        self.gone: OutputGone | None = None
 
     def close(self) -> None:
         try:
             super().close()
+        except OutputGone as exc:  # nothing reported it: the run must not end saying "log: PATH"
+            self.gone = exc
         except OutputError:  # the last bytes could not be synced either: the write already reported it
             pass
 

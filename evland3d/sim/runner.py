@@ -30,7 +30,7 @@ import numpy as np
 
 from evland3d.config import Config, dump_config
 from evland3d.errors import OutputError
-from evland3d.outputs import RunFolder, write_json_atomic
+from evland3d.outputs import RunFolder, keep_marked_failed, write_json_atomic
 from evland3d.signals import interrupted_outcome, stop_name, stop_reason
 from evland3d.sim.sitl import (  # noqa: F401 (camera_intrinsics, noise_model: callers)
     SimulatedVehicle,
@@ -165,6 +165,7 @@ def simulate_flight(
     flight = _Flight(cfg, world, companion, progress)
     trajectory = TrajectoryCsv(out / "trajectory.csv")
     stopped_by = None
+    failed: OutputError | None = None
     try:
         flight.fly(trajectory)
     except KeyboardInterrupt as exc:  # the operator's stop: hold, keep what was flown
@@ -172,29 +173,52 @@ def simulate_flight(
         log.info("interrupted (%s) at t=%.1f s: holding, writing what was flown", stopped_by, world.now)
         companion.failsafe(stop_reason(exc), event="interrupted")
         flight.outcome, flight.reason = interrupted_outcome(stopped_by, world.now)
+    except OutputError as exc:  # a result file cannot be written (a full disk): hold, keep what was flown
+        companion.failsafe(str(exc), event="companion_failed")
+        failed = exc
     except BaseException as exc:
         companion.failsafe(f"{type(exc).__name__}: {exc}", event="companion_failed")
         raise
     finally:
-        trajectory.close()
-        try:
-            if companion.failed is None or stopped_by is not None:
-                summary = companion.summary()
-                if stopped_by is not None:
-                    summary["interrupted"] = True
-                record_log.write(summary)
-        finally:
-            record_log.close()
-            link.close()
-            world.close()
+        closing = _close_flight(companion, trajectory, record_log, link, world, stopped_by)
+    failed = failed or closing
+    if failed is not None and flight.outcome is None:  # cut short in flight (a verdict reached stays)
+        flight.outcome, flight.reason = "failed", str(failed)
 
     result = flight.result(time.perf_counter() - wall0)
     extra = {**flight.landing_extra(scene, seed, start_world), "interrupted": stopped_by is not None}
     with folder:
+        if failed is not None:  # as process keeps its decision: nothing claims a complete flight
+            raise OutputError(keep_marked_failed(failed, out / "landing.json", result.to_json(extra), "the flight"))
         write_json_atomic(out / "landing.json", result.to_json(extra))
     if stopped_by is not None:
         raise FlightInterrupted(stopped_by, result)
     return result
+
+
+def _close_flight(companion, trajectory, record_log, link, world, stopped_by: str | None) -> OutputError | None:
+    """Close what a flight opened, each whatever the others do (a full disk failing trajectory.csv's close used
+    to skip the log's summary and the link's and the world's closes); the summary goes to the log when the
+    companion did not fail (or was stopped). Returns the first result file that could not be written."""
+    first: OutputError | None = None
+
+    def each(close) -> None:
+        nonlocal first
+        try:
+            close()
+        except OutputError as exc:
+            first = first or exc
+
+    def summary() -> None:
+        if companion.failed is None or stopped_by is not None:
+            record = companion.summary()
+            if stopped_by is not None:
+                record["interrupted"] = True
+            record_log.write(record)
+
+    for close in (trajectory.close, summary, record_log.close, link.close, world.close):
+        each(close)
+    return first or record_log.gone  # the log removed or moved meanwhile (its close says nothing)
 
 
 class _Flight:

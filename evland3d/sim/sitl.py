@@ -49,7 +49,7 @@ from evland3d.errors import EvlandError, OutputError
 from evland3d.geometry.camera import backproject
 from evland3d.geometry.frames import DEFAULT_MOUNT
 from evland3d.io.sitl import PROTOCOL, SPEEDUP_RANGE, busy_message, pack_frame, pack_message
-from evland3d.outputs import RECORDING_NAMES, SITL_NAMES, RunFolder, write_json_atomic
+from evland3d.outputs import RECORDING_NAMES, SITL_NAMES, RunFolder, keep_marked_failed, write_json_atomic
 from evland3d.signals import interrupted_outcome, stop_name
 from evland3d.sim.autopilot import LAND as LAND_MODE
 from evland3d.sim.autopilot import MODE_NAMES
@@ -802,6 +802,7 @@ class Sitl:
         """Serve until the verdict (see the class docstring) or :meth:`stop`; returns the summary."""
         w = self.world
         wall0 = time.monotonic()
+        failed: OutputError | None = None
         try:
             while not self._finished():
                 if self._client is None:
@@ -848,21 +849,30 @@ class Sitl:
         except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, SIGHUP: sitl.json says so, as simulate's landing.json
             self._stopped_by = stop_name(exc)
             raise
+        except OutputError as exc:  # trajectory.csv on a full disk: the serving stops; sitl.json says why
+            failed = exc
+            raise
         finally:
-            summary = self.summary()
             if self._client is not None:
                 self._client.close()
             self._listen.close()
             w.close()
             try:
                 if self._trajectory is not None:
-                    self._trajectory.close()  # a full disk: OutputError, after the verdict is written below
-            finally:
+                    self._trajectory.close()  # a full disk, the file removed: said in sitl.json below
+            except OutputError as exc:
+                failed = failed or exc
+            summary = self.summary()
+            try:
+                if self.out_dir is not None and failed is not None:  # as process keeps its decision
+                    line = keep_marked_failed(failed, self.out_dir / "sitl.json", summary, "what was simulated")
+                    raise OutputError(line) from None
                 if self.out_dir is not None:
                     try:
                         write_json_atomic(self.out_dir / "sitl.json", summary)  # whole or absent, never 0 bytes
                     except OutputError as exc:
                         log.error("sitl: %s", exc)
+            finally:
                 if self._out_folder is not None:
                     self._out_folder.close()
         return summary

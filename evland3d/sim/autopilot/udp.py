@@ -14,6 +14,17 @@ from evland3d.sim.autopilot.copter import SimAutopilot
 
 logger = logging.getLogger(__name__)
 
+#: a port's new peers said at most this many times (any local script could send from many ports)
+MAX_PEERS_SAID = 8
+
+
+def _shown_address(addr: tuple | None) -> str:
+    """``(host, port, ...)`` as ``host:port`` (``[host]:port`` for IPv6)."""
+    if addr is None:
+        return "nobody"
+    host, port = addr[0], addr[1]
+    return f"[{host}]:{port}" if ":" in str(host) else f"{host}:{port}"
+
 
 class _Sink:
     """File-like object for pymavlink's MAVLink encoder: collects the packed bytes."""
@@ -86,6 +97,7 @@ class UdpAutopilotServer:
         self.ports: list[int] = [sk.getsockname()[1] for sk in self._socks]
         self.port: int = self.ports[0]
         self._peers: list[tuple | None] = [None] * len(self._socks)
+        self._peers_seen: list[set] = [set() for _ in self._socks]  # the addresses said (``_another_peer``)
         self._sink = _Sink()
         self._encoder = mavlink2.MAVLink(self._sink, srcSystem=autopilot.system_id, srcComponent=autopilot.component_id)
         self.packets_received = 0
@@ -107,6 +119,22 @@ class UdpAutopilotServer:
     def send_to(self, index: int, addr: tuple) -> None:
         """Send port ``index``'s telemetry to ``addr`` from now on (until a packet comes from elsewhere)."""
         self._peers[index] = addr
+
+    def _another_peer(self, index: int, addr: tuple) -> None:
+        """A MAVLink packet from ``addr`` on a port whose replies went to another address: replies go to the new
+        one (the last sender, as ArduPilot SITL's UDP port does), said once an address (h20 F3: a second companion
+        on the port commanded the vehicle, the first saw only a link loss, nothing was said)."""
+        if addr in self._peers_seen[index] or len(self._peers_seen[index]) >= MAX_PEERS_SAID:
+            return
+        self._peers_seen[index].add(addr)
+        logger.warning(
+            "autopilot: MAVLink from %s on port %d, which served %s until now: replies go to %s from now on "
+            "(two clients on one port both command the vehicle: give each its own port)",
+            _shown_address(addr),
+            self.ports[index],
+            _shown_address(self._peers[index]),
+            _shown_address(addr),
+        )
 
     # -- I/O ---------------------------------------------------------------
 
@@ -135,6 +163,8 @@ class UdpAutopilotServer:
                         self.bad_packets += 1
                         continue
                     self.packets_received += 1
+                    if self._peers[i] not in (None, addr):
+                        self._another_peer(i, addr)
                     self._peers[i] = addr
                     try:
                         self.autopilot.handle(msg, now_s)
