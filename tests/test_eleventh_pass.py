@@ -303,3 +303,40 @@ def test_a_live_recording_failing_at_the_end_still_prints_the_onboard_runs_line(
     assert (
         cap.err.strip().splitlines()[-1].endswith("v.mcap: cannot write the live recording (No space left on device)")
     )
+
+
+def test_the_autopilots_position_frozen_under_a_moving_camera_is_a_frozen_pose(rig, tmp_path):
+    """Tenth pass, not covered: a frame without its own pose takes the autopilot's (ATTITUDE, LOCAL_POSITION_NED)
+    after the freshness check, so a LOCAL_POSITION_NED frozen while the camera descends was never compared
+    with the depth (a recording's frozen pose is: the mapped ground rose 1.66 m). The same rule now: the hovering
+    simulated ArduCopter's position is unchanged while the depth says the camera came 0.5 m nearer the ground:
+    skipped as a frozen pose, naming the autopilot's position; a frame at the first depth is fused."""
+    import json
+
+    from evland3d.config import load_config
+    from evland3d.execution.companion import CompanionStep, JsonLinesLog
+    from evland3d.io.registry import open_source
+
+    r = rig()
+    log_path = tmp_path / "l.jsonl"
+    companion = CompanionStep(load_config(None), r.link, JsonLinesLog(log_path), clock=lambda: r.t)
+    r.run(1.0)  # telemetry flowing: ATTITUDE and LOCAL_POSITION_NED of a vehicle at rest
+    reader = open_source(str(SAMPLE))
+    try:
+        frames = [reader.read(i) for i in range(3)]
+    finally:
+        reader.close()
+    for k, f in enumerate(frames):
+        f.T_world_cam = None  # a camera without its own poses (a RealSense)
+        f.timestamp = r.t + 0.1 * k
+    frames[1].depth_m = frames[0].depth_m * 0.875  # 4 m -> 3.5 m: the camera descended, its position did not
+    assert companion.step(frames[0]) is not None
+    r.run(0.1)
+    assert companion.step(frames[1]) is None
+    companion.record_log.close()
+    records = [json.loads(line) for line in log_path.read_text().splitlines()]
+    skipped = [x["error"] for x in records if x.get("event") == "frame_skipped"]
+    assert len(skipped) == 1 and "its position is frame 0's" in skipped[0], skipped
+    assert skipped[0].endswith(
+        "a frozen pose source (the autopilot's LOCAL_POSITION_NED stuck: its estimator, or the link's stream)?"
+    )

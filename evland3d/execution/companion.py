@@ -164,6 +164,10 @@ def _jsonable(v):
     return str(v)
 
 
+#: what a frozen pose from the link is, in the skip's line (``io.freshness.FrameFreshness.frozen_pose``)
+LINK_POSE_SOURCE = "the autopilot's LOCAL_POSITION_NED stuck: its estimator, or the link's stream"
+
+
 def pose_from_link(link, t_s: float, T_body_cam: np.ndarray) -> np.ndarray | None:
     """T_world_cam from the autopilot's ATTITUDE (matched by time) and LOCAL_POSITION_NED, else None."""
     att = link.attitude_at(t_s)
@@ -431,6 +435,11 @@ class CompanionStep:
                     f"{frame.source}: frame {frame.index}: no pose from the autopilot for it (an ATTITUDE within "
                     "0.1 s of the frame and a LOCAL_POSITION_NED are needed): skipped",
                 )
+                return None
+            # the autopilot's position frozen under a moving camera, as a recording's (the one rule, io/freshness)
+            frozen = None if frame.T_world_cam is None else self._freshness.frozen_pose(frame, LINK_POSE_SOURCE)
+            if frozen is not None:
+                self._skip(now, frozen)
                 return None
         pose_known = frame.T_world_cam is not None
         try:

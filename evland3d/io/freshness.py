@@ -209,7 +209,7 @@ class FrameFreshness:
                     )
                 self.repeated = True
                 return f"frame {frame.index}: {what} identical to {repeats}"
-            frozen_pose = self._frozen_pose(frame)
+            frozen_pose = self.frozen_pose(frame)
             if frozen_pose is not None:
                 return frozen_pose
             self._seen.append((key, blocks, frame.index))
@@ -217,9 +217,11 @@ class FrameFreshness:
         self._note_colour(frame)
         return None
 
-    def _frozen_pose(self, frame: Frame) -> str | None:
+    def frozen_pose(self, frame: Frame, source: str = "stuck odometry or motion capture") -> str | None:
         """Why a new depth image under a position already seen is not fresh (the camera moved, its position did
-        not), else None.
+        not), else None. ``check`` asks it of a frame with its own pose; the companion asks it again of a frame
+        it gave the autopilot's pose after ``check`` (``source``: what the message names; the link's
+        LOCAL_POSITION_NED frozen under a live ATTITUDE, h14, tenth pass "not covered").
 
         A position repeats an earlier one when it lies within ``POSE_REPEAT_TOL_M`` of one of the last
         ``POSE_HISTORY`` positions (h15: a pose stuck in a two-deep buffer, A, B, A, B, and a frozen pose whose
@@ -233,8 +235,10 @@ class FrameFreshness:
         evidence). A position first seen on an image without valid depth takes its next valid one as the
         reference."""
         T = frame.T_world_cam
-        if T is None or frame.depth_m is None:
+        if frame.depth_m is None:
             self._poses.clear()
+            return None
+        if T is None:  # its pose, if any, comes later (the companion's, from the link): asked again then
             return None
         position = np.array(np.asarray(T)[:3, 3], dtype=np.float64)
         sample = np.asarray(frame.depth_m)[::COHERENT_STRIDE_PX, ::COHERENT_STRIDE_PX]
@@ -263,7 +267,7 @@ class FrameFreshness:
         same = "bit for bit" if np.array_equal(position, seen[0]) else f"within {POSE_REPEAT_TOL_M * 1e3:g} mm"
         return (
             f"frame {frame.index}: its position is frame {seen[1]}'s {same} while its depth says the camera "
-            f"moved (median depth {then:.2f} -> {now:.2f} m): a frozen pose source (stuck odometry or motion capture)?"
+            f"moved (median depth {then:.2f} -> {now:.2f} m): a frozen pose source ({source})?"
         )
 
     def _note_colour(self, frame: Frame) -> None:
