@@ -65,7 +65,7 @@ from pathlib import Path
 import numpy as np
 
 from evland3d.config import Config
-from evland3d.errors import FrameError, OutputError
+from evland3d.errors import FrameError, OutputError, OutputGone
 from evland3d.execution.controller import LandingController, world_to_body_frd
 from evland3d.execution.frame_wait import SlowCallGuard
 from evland3d.execution.link import ModeRole
@@ -139,15 +139,19 @@ class JsonLinesLog(JsonLines):
     writer (``outputs.LineFile``). An earlier log at ``path`` is emptied once locked (a log holds one run,
     as ``frames.jsonl`` does: two runs appended into one mixed two flights' records); a file that is no
     onboard log (``ONBOARD_LOG``: the user's notes given as ``--log``) is refused in one line, untouched.
-    A failed write raises OutputError; closing never does (already reported)."""
+    A failed write raises OutputError; closing never does (already reported). A log removed, moved or replaced
+    while the run wrote it (``OutputGone``: nothing reported it) is kept in ``gone`` for the run's end to say."""
 
     def __init__(self, path: str | Path):
         make_folder(Path(path).parent, "cannot write the onboard log")
         super().__init__(path, mode="w", what=" the onboard log", default=_jsonable, ours=ONBOARD_LOG)
+        self.gone: OutputGone | None = None
 
     def close(self) -> None:
         try:
             super().close()
+        except OutputGone as exc:  # nothing reported it: the run must not end saying "log: PATH"
+            self.gone = exc
         except OutputError:  # the last bytes could not be synced either: the write already reported it
             pass
 
@@ -158,6 +162,10 @@ def _jsonable(v):
     if isinstance(v, (np.floating, np.integer)):
         return v.item()
     return str(v)
+
+
+#: what a frozen pose from the link is, in the skip's line (``io.freshness.FrameFreshness.frozen_pose``)
+LINK_POSE_SOURCE = "the autopilot's LOCAL_POSITION_NED stuck: its estimator, or the link's stream"
 
 
 def pose_from_link(link, t_s: float, T_body_cam: np.ndarray) -> np.ndarray | None:
@@ -427,6 +435,11 @@ class CompanionStep:
                     f"{frame.source}: frame {frame.index}: no pose from the autopilot for it (an ATTITUDE within "
                     "0.1 s of the frame and a LOCAL_POSITION_NED are needed): skipped",
                 )
+                return None
+            # the autopilot's position frozen under a moving camera, as a recording's (the one rule, io/freshness)
+            frozen = None if frame.T_world_cam is None else self._freshness.frozen_pose(frame, LINK_POSE_SOURCE)
+            if frozen is not None:
+                self._skip(now, frozen)
                 return None
         pose_known = frame.T_world_cam is not None
         try:

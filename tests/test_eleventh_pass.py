@@ -1,0 +1,342 @@
+"""The eleventh hostile pass (RELIABILITY.md "the eleventh pass"): its findings and the tenth pass's leftovers, each
+pinned by the behaviour a user sees (the exit code, the one stderr line, the files left, the log line)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from evland3d.cli import main
+
+SAMPLE = Path(__file__).resolve().parent.parent / "sample_clouds" / "floor_boxes_tum"
+
+
+def _committed_controller():
+    """A controller with a site committed under a camera 4 m over a textured floor, and one step function
+    (now_s, colour_age_s) -> StepInfo at that pose."""
+    from evland3d.config import load_config
+    from evland3d.execution.controller import LandingController
+    from evland3d.sim.sitl import camera_mount
+    from evland3d.types import CameraIntrinsics, Candidate
+
+    K = CameraIntrinsics(320, 240, 160.0, 160.0, 160.0, 120.0)
+    controller = LandingController(load_config(None), K, camera_mount())
+    g = np.linspace(-0.8, 0.8, 17)
+    cells = np.array([(x, y, 0.0) for x in g for y in g if x * x + y * y <= 0.64])
+    controller.commit(Candidate(1, np.zeros(3), 0.8, 0.95, 2.0, True, 0.0, 0.0, 0.0), cells)
+    T_world_cam = np.eye(4)
+    T_world_cam[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking straight down
+    T_world_cam[2, 3] = 4.0
+    rgb = np.random.default_rng(0).integers(0, 256, (240, 320, 3), dtype=np.uint8)
+    depth = np.full((240, 320), 4.0, np.float32)
+
+    def step(now_s: float, colour_age_s: float, colour=rgb):
+        return controller.step(now_s, 0.0, colour, depth, T_world_cam, True, True, 0.95, colour_age_s=colour_age_s)[1]
+
+    return controller, step
+
+
+def test_a_lock_waiting_for_a_colour_image_of_its_frame_is_not_logged_as_a_lost_track():
+    """Tenth pass, left open: a committed site whose lock waits for a colour image of its own frame (a colour
+    stream slower than the depth one) held with "track lost: holding" although nothing was ever tracked. The
+    hold now says why there is no lock; a track that was had and lost still says "track lost"."""
+    controller, step = _committed_controller()
+    for i in range(5):  # a colour image 0.1 s older at every 0.1 s: the lock waits past lost_hold_s (0.3 s)
+        step(0.1 * i, 0.1 * (i + 1))
+    reasons = [t.reason for t in controller.supervisor.transitions if t.to_state == "HOLD"]
+    assert reasons, [t.reason for t in controller.supervisor.transitions]
+    assert reasons[0].startswith("no lock on the site (the colour image is 0.40 s old: waiting for one of this frame)")
+    assert not any("track lost" in r for r in reasons)
+
+
+def test_a_committed_site_without_colour_images_holds_saying_so():
+    controller, step = _committed_controller()
+    for i in range(5):
+        step(0.1 * i, 0.0, colour=None)
+    reasons = [t.reason for t in controller.supervisor.transitions if t.to_state == "HOLD"]
+    assert reasons and reasons[0].startswith("no lock on the site (no colour image)"), reasons
+
+
+def test_a_track_that_was_had_and_lost_still_holds_as_a_lost_track():
+    controller, step = _committed_controller()
+    step(0.0, 0.0)
+    assert controller.tracker.locked
+    blank = np.zeros((240, 320, 3), np.uint8)  # every feature gone
+    for i in range(1, 8):
+        step(0.1 * i, 0.0, colour=blank)
+    reasons = [t.reason for t in controller.supervisor.transitions if t.to_state == "HOLD"]
+    assert reasons and reasons[0].startswith("track lost"), [t.reason for t in controller.supervisor.transitions]
+
+
+@pytest.mark.parametrize("folder_option", ["--out", "--record"])
+def test_an_output_file_over_the_run_folders_lock_is_refused(tmp_path, capsys, folder_option):
+    """h18 P6: `--live-record OUT/.evland3d.lock` into a new --out was accepted and replaced the folder's lock
+    file (the run's guard against a second run into OUT). The lock is one of the folder's own files: refused
+    like its result names, before anything is written."""
+    folder = tmp_path / "o"
+    if folder_option == "--out":
+        argv = ["process", str(SAMPLE), "--out", str(folder), "--no-progress", "--max-frames", "1"]
+    else:
+        argv = ["simulate", "flat", "--out", str(tmp_path / "s"), "--record", str(folder)]
+    assert main([*argv, "--live-record", str(folder / ".evland3d.lock")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.endswith(
+        f"error: --live-record {folder}/.evland3d.lock: is the {folder_option} folder's .evland3d.lock, another "
+        "output of this run; give another path"
+    ), err
+    assert len(err.splitlines()) == 1
+    assert not folder.exists()
+
+
+def _process_with(tmp_path, at_frame: int, fault):
+    """``process`` of the sample into tmp_path/o, ``fault(out)`` done when frame ``at_frame`` has been fused
+    (as a person or another program would do it beside the run); returns (the exception raised or None, out)."""
+    from evland3d.config import load_config
+    from evland3d.io.registry import open_source
+    from evland3d.process import run_process
+
+    out = tmp_path / "o"
+
+    class Beside:
+        def on_frame(self, pipeline, frame, result, committed) -> None:
+            if result.frame_index == at_frame:
+                fault(out)
+
+        def on_skip(self, i, why) -> None:
+            pass
+
+    cfg = load_config(None)
+    try:
+        run_process(
+            open_source(str(SAMPLE), rate_hz=cfg.rate_hz, io_cfg=cfg.io), cfg, out, progress=False, collector=Beside()
+        )
+    except Exception as exc:  # noqa: BLE001 - the test looks at it
+        return exc, out
+    return None, out
+
+
+def test_a_run_folder_replaced_by_another_runs_mid_run_keeps_the_other_runs_results(tmp_path):
+    """h20 F1: `--out pr` removed while run A was stopped, run B wrote its results there, A resumed: A wrote its
+    decision.json and belief.npz beside B's frames.jsonl, both exit 0 and "results in pr/". A result is now
+    written into a run folder only while it still holds this run's lock file: A stops with one line, B's files
+    stay whole."""
+    import shutil
+    import subprocess
+    import sys
+
+    from evland3d.errors import OutputError
+
+    def another_run(out: Path) -> None:  # another process: its own run folder at the same path
+        shutil.rmtree(out)
+        script = (
+            "import sys; from pathlib import Path; from evland3d.outputs import RunFolder, write_json_atomic\n"
+            "with RunFolder(sys.argv[1]) as b:\n"
+            "    write_json_atomic(b.path / 'decision.json', {'status': \"B's\"})\n"
+            "    (b.path / 'frames.jsonl').write_text('{\"frame_index\": 0}\\n')\n"
+        )
+        env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
+        subprocess.run([sys.executable, "-c", script, str(out)], check=True, env=env)
+
+    exc, out = _process_with(tmp_path, 2, another_run)
+    assert isinstance(exc, OutputError), exc
+    assert str(exc).startswith(f"{out}/frames.jsonl: replaced by another file while this run wrote it"), exc
+    assert f"decision.json not written either ({out}: removed, moved or replaced while this run wrote" in str(exc)
+    assert (out / "decision.json").read_text() == '{\n  "status": "B\'s"\n}\n'
+    assert (out / "frames.jsonl").read_text() == '{"frame_index": 0}\n'
+    assert not (out / "belief.npz").exists()
+
+
+def test_a_result_file_removed_mid_run_is_said_and_the_decision_kept_marked_failed(tmp_path):
+    """h20 F1: `rm pr/frames.jsonl` during a run: exit 0, "results in pr/ (... frames.jsonl ...)", no such file."""
+    import json
+
+    from evland3d.errors import OutputError
+
+    exc, out = _process_with(tmp_path, 2, lambda out: (out / "frames.jsonl").unlink())
+    assert isinstance(exc, OutputError), exc
+    line = f"{out}/frames.jsonl: removed while this run wrote it; its lines are not there"
+    assert str(exc) == f'{line}; the decision is kept in {out}/decision.json, marked "failed"'
+    assert json.loads((out / "decision.json").read_text())["failed"] == line
+
+
+def test_a_line_file_whose_folder_was_moved_says_where_it_went(tmp_path):
+    from evland3d.errors import OutputError
+    from evland3d.outputs import LineFile
+
+    (tmp_path / "a").mkdir()
+    f = LineFile(tmp_path / "a" / "x.jsonl")
+    f.write_line("{}")
+    (tmp_path / "a").rename(tmp_path / "b")
+    with pytest.raises(OutputError) as info:
+        f.close()
+    assert str(info.value) == (
+        f"{tmp_path}/a/x.jsonl: moved to {tmp_path}/b/x.jsonl while this run wrote it; its lines are not there"
+    )
+
+
+def test_a_line_file_still_at_its_path_closes_quietly(tmp_path):
+    from evland3d.outputs import LineFile
+
+    with LineFile(tmp_path / "x.jsonl") as f:
+        f.write_line("{}")
+    assert (tmp_path / "x.jsonl").read_text() == "{}\n"
+    with LineFile("/dev/null") as f:  # a device has no path to lose
+        f.write_line("{}")
+
+
+def test_simulate_whose_log_fills_the_disk_keeps_the_flight_marked_failed(tmp_path, capsys, monkeypatch):
+    """h20 F2: `simulate` whose onboard.jsonl met a full disk mid-flight wrote no landing.json (process keeps its
+    decision marked "failed"): one rule now, what was flown is kept, marked "failed", and the error says so."""
+    import errno
+    import json
+    import os
+
+    real_write, writes = os.write, []
+
+    def write(fd, data):
+        try:
+            name = os.path.basename(os.readlink(f"/proc/self/fd/{fd}"))
+        except OSError:
+            name = ""
+        if name == "onboard.jsonl":
+            writes.append(1)
+            if len(writes) > 30:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_write(fd, data)
+
+    monkeypatch.setattr(os, "write", write)
+    out = tmp_path / "s"
+    from scenario_helpers import CAMERA_212X120
+
+    argv = ["simulate", "open_clutter", "--seed", "3", "--out", str(out)]
+    argv += [a for kv in CAMERA_212X120 for a in ("--set", kv)]
+    assert main([*argv, "--set", "sim.duration_limit_s=10"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    refused = f"{out}/onboard.jsonl: cannot write the onboard log (No space left on device)"
+    assert err[-1] == f'evland3d: error: {refused}; the flight is kept in {out}/landing.json, marked "failed"'
+    landing = json.loads((out / "landing.json").read_text())
+    assert landing["failed"] == refused and landing["outcome"] == "failed"
+    assert landing["duration_s"] > 0
+
+
+def test_a_second_client_on_a_served_autopilot_port_is_said_once(caplog):
+    """h20 F3: a second companion on `sitl`'s companion port took the replies (the last sender's, as ArduPilot
+    SITL) and its setpoints reached the vehicle, nothing said. Now one WARNING an address."""
+    import logging
+    import socket
+
+    from pymavlink.dialects.v20 import ardupilotmega as M
+
+    from evland3d.sim.autopilot.udp import UdpAutopilotServer
+
+    class Autopilot:  # what the server needs of one: its ids, and messages in and out
+        system_id, component_id = 1, 1
+
+        def handle(self, msg, now_s) -> None:
+            pass
+
+        def outgoing(self, now_s) -> list:
+            return []
+
+    server = UdpAutopilotServer(Autopilot(), port=0)
+    clients = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
+    try:
+        for c in clients:
+            c.bind(("127.0.0.1", 0))
+        hb = M.MAVLink(None, srcSystem=1, srcComponent=191).heartbeat_encode(18, 8, 0, 0, 0).pack(M.MAVLink(None))
+        with caplog.at_level(logging.WARNING, logger="evland3d.sim.autopilot"):
+            for c in (clients[0], clients[0], clients[1], clients[1], clients[0]):
+                c.sendto(hb, ("127.0.0.1", server.port))
+                server.poll(0.0)
+        said = [r.getMessage() for r in caplog.records if "on port" in r.getMessage()]
+        a, b = (f"127.0.0.1:{c.getsockname()[1]}" for c in clients)
+        assert said[0] == (
+            f"autopilot: MAVLink from {b} on port {server.port}, which served {a} until now: replies go to {b} from "
+            "now on (two clients on one port both command the vehicle: give each its own port)"
+        )
+        assert len(said) == 2  # b once, then a coming back once
+    finally:
+        for c in clients:
+            c.close()
+        server.close()
+
+
+def test_an_onboard_log_removed_during_the_run_is_said_after_the_runs_line(tmp_path, capsys, monkeypatch):
+    """h20 F1: `rm fl.jsonl` during `onboard --log fl.jsonl`: exit 0 and "log: fl.jsonl", no such file. Now the
+    run's summary line, then one error line, exit 2."""
+    import evland3d.onboard as onboard_mod
+
+    log_path = tmp_path / "fl.jsonl"
+    real_end = onboard_mod._end_of_frames
+
+    def end_and_remove(*a, **k):
+        log_path.unlink()  # beside the run, before its summary record
+        return real_end(*a, **k)
+
+    monkeypatch.setattr(onboard_mod, "_end_of_frames", end_and_remove)
+    assert main(["onboard", "--source", str(SAMPLE), "--dry-run", "--log", str(log_path)]) == 2
+    cap = capsys.readouterr()
+    assert cap.out.startswith("onboard: "), cap.out
+    assert cap.err.strip().splitlines()[-1] == (
+        f"evland3d: error: {log_path}: removed while this run wrote it; its lines are not there"
+    )
+
+
+def test_a_live_recording_failing_at_the_end_still_prints_the_onboard_runs_line(tmp_path, capsys, monkeypatch):
+    """h20 F2: `onboard --live-record` whose recording failed at close (a full disk): stdout empty, exit 2."""
+    from evland3d.errors import OutputError
+    from evland3d.live import LiveView
+
+    view = tmp_path / "v.mcap"
+
+    def close(self):
+        raise OutputError(f"{view}: cannot write the live recording (No space left on device)")
+
+    monkeypatch.setattr(LiveView, "close", close)
+    argv = ["onboard", "--source", str(SAMPLE), "--dry-run", "--log", str(tmp_path / "l.jsonl")]
+    assert main([*argv, "--live-record", str(view)]) == 2
+    cap = capsys.readouterr()
+    assert cap.out.startswith("onboard: "), cap.out
+    assert (
+        cap.err.strip().splitlines()[-1].endswith("v.mcap: cannot write the live recording (No space left on device)")
+    )
+
+
+def test_the_autopilots_position_frozen_under_a_moving_camera_is_a_frozen_pose(rig, tmp_path):
+    """Tenth pass, not covered: a frame without its own pose takes the autopilot's (ATTITUDE, LOCAL_POSITION_NED)
+    after the freshness check, so a LOCAL_POSITION_NED frozen while the camera descends was never compared
+    with the depth (a recording's frozen pose is: the mapped ground rose 1.66 m). The same rule now: the hovering
+    simulated ArduCopter's position is unchanged while the depth says the camera came 0.5 m nearer the ground:
+    skipped as a frozen pose, naming the autopilot's position; a frame at the first depth is fused."""
+    import json
+
+    from evland3d.config import load_config
+    from evland3d.execution.companion import CompanionStep, JsonLinesLog
+    from evland3d.io.registry import open_source
+
+    r = rig()
+    log_path = tmp_path / "l.jsonl"
+    companion = CompanionStep(load_config(None), r.link, JsonLinesLog(log_path), clock=lambda: r.t)
+    r.run(1.0)  # telemetry flowing: ATTITUDE and LOCAL_POSITION_NED of a vehicle at rest
+    reader = open_source(str(SAMPLE))
+    try:
+        frames = [reader.read(i) for i in range(3)]
+    finally:
+        reader.close()
+    for k, f in enumerate(frames):
+        f.T_world_cam = None  # a camera without its own poses (a RealSense)
+        f.timestamp = r.t + 0.1 * k
+    frames[1].depth_m = frames[0].depth_m * 0.875  # 4 m -> 3.5 m: the camera descended, its position did not
+    assert companion.step(frames[0]) is not None
+    r.run(0.1)
+    assert companion.step(frames[1]) is None
+    companion.record_log.close()
+    records = [json.loads(line) for line in log_path.read_text().splitlines()]
+    skipped = [x["error"] for x in records if x.get("event") == "frame_skipped"]
+    assert len(skipped) == 1 and "its position is frame 0's" in skipped[0], skipped
+    assert skipped[0].endswith(
+        "a frozen pose source (the autopilot's LOCAL_POSITION_NED stuck: its estimator, or the link's stream)?"
+    )
