@@ -189,7 +189,31 @@ def _refuse_outputs_over_inputs(args, **resolved) -> None:
     over every path of ``run_paths``."""
     from evland3d.outputs import refuse_outputs_over_inputs
 
+    _refuse_inputs_of_the_wrong_kind(args)
     refuse_outputs_over_inputs(*run_paths(args, **resolved))
+
+
+def _refuse_inputs_of_the_wrong_kind(args) -> None:
+    """An input folder that no reader of its option takes is refused by that reader's own line, before the
+    outputs are checked against the inputs (which take every input folder for a recording): ``--config DIR
+    --log DIR/l.jsonl`` said "lies inside the source recording DIR", ``process / --out o1`` "lies inside the
+    source recording /"."""
+    from evland3d.config import refuse_no_config_file
+
+    paths = PATH_OPTIONS.get(args.command or "", {})
+    source = getattr(args, "source", None) if "source" in paths else None
+    if source and os.path.isdir(source):
+        from evland3d.io.registry import refuse_a_folder_that_is_no_source
+
+        refuse_a_folder_that_is_no_source(source)
+    config = getattr(args, "config", None) if "config" in paths else None
+    if config and os.path.isdir(config):
+        refuse_no_config_file(config)
+    key = getattr(args, "signing_key", None) if "signing_key" in paths else None
+    if key and os.path.isdir(key):
+        from evland3d.execution.mavlink_link import load_signing_key
+
+        load_signing_key(key)  # a folder: its line, before anything is read
 
 
 def _live_view(args, cfg):

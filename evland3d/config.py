@@ -90,6 +90,14 @@ class AmbiguousNumber(str):
 
     def problem(self) -> str:
         """What the two YAML versions make of it, for an error message."""
+        digits = self.replace("_", "").lstrip("+-")
+        if digits[:2] in ("0o", "0b"):  # one version's own prefix: the other reads a string
+            base, form = (8, "YAML 1.2's octal") if digits[1] == "o" else (2, "YAML 1.1's binary")
+            value = (-1 if self.startswith("-") else 1) * int(digits[2:] or "0", base)
+            if len(str(value)) > 40:
+                return f"{form} form, too large to be any setting's value"
+            as11, as12 = (f"reads as {value!r}", "as a string") if base == 2 else ("reads as a string", f"as {value!r}")
+            return f"{form} form, which YAML 1.1 {as11} and YAML 1.2 {as12}: write {value!r}"
         try:
             yaml11 = yaml.safe_load(str(self))
             meant = self.base60_value() if ":" in self else int(self.replace("_", ""))
@@ -111,9 +119,10 @@ class AmbiguousNumber(str):
 
 
 #: integers with a leading zero and base-60 numbers (YAML 1.1's octal and sexagesimal forms, and ``09``,
-#: which is neither); checked before PyYAML's own int and float resolvers
+#: which is neither), YAML 1.1's binary ``0b1010`` and YAML 1.2's octal ``0o12``; checked before PyYAML's own
+#: int and float resolvers
 _AMBIGUOUS_TAG = "tag:evland3d,2026:ambiguous-number"
-_AMBIGUOUS_NUMBER = re.compile(r"^[-+]?(?:0[0-9_]+|[0-9][0-9_]*(?::[0-5]?[0-9])+(?:\.[0-9_]*)?)$")
+_AMBIGUOUS_NUMBER = re.compile(r"^(?:[-+]?(?:0[0-9_]+|[0-9][0-9_]*(?::[0-5]?[0-9])+(?:\.[0-9_]*)?|0b[01_]+)|0o[0-7]+)$")
 for _first in "-+0123456789":
     _ConfigLoader.yaml_implicit_resolvers.setdefault(_first, []).insert(0, (_AMBIGUOUS_TAG, _AMBIGUOUS_NUMBER))
 _ConfigLoader.add_constructor(_AMBIGUOUS_TAG, lambda loader, node: AmbiguousNumber(loader.construct_scalar(node)))
@@ -148,6 +157,28 @@ def _yaml_problem(exc: Exception) -> str:
     if "tag:yaml.org,2002:merge" in str(exc):  # PyYAML's words for a << key the safe loader cannot build
         first = "merge keys (<<) are not allowed in a config: write the keys out"
     return first[:120]
+
+
+class YamlProblem(ValueError):
+    """A text that is no one YAML document, said as the phrase after its file's name: "not valid YAML (...)",
+    "not valid YAML (nested too deeply)", "holds more than one YAML document (a second one at line 2)"."""
+
+
+def parse_yaml_text(text: str):
+    """``text`` parsed as one YAML document by the config's loader (no aliases, no key given twice, an
+    integer with a leading zero or a base-60 number kept as ``AmbiguousNumber``, flow nesting bounded by
+    ``MAX_FLOW_DEPTH``): the config file's and a ROS 2 bag's metadata.yaml's one parse. None for an empty
+    text; ``YamlProblem`` when it is no one YAML document."""
+    try:
+        return _yaml_value(text)
+    except RecursionError:
+        raise YamlProblem("not valid YAML (nested too deeply)") from None
+    except (yaml.YAMLError, ValueError) as exc:  # ValueError: a 4300+ digit integer
+        context = getattr(exc, "context", None) or ""
+        mark = getattr(exc, "problem_mark", None)
+        if context.startswith("expected a single document") and mark is not None:  # was "(but found another ...)"
+            raise YamlProblem(f"holds more than one YAML document (a second one at line {mark.line + 1})") from None
+        raise YamlProblem(f"not valid YAML ({_yaml_problem(exc)})") from None
 
 
 def _short(value) -> str:
@@ -997,9 +1028,11 @@ def parse_override(text: str) -> tuple[list[str], object]:
     return key.split("."), value
 
 
-def _read_config_file(path: str | Path) -> dict:
-    """The YAML mapping of the config file ``path``; ConfigError naming the file when it cannot be one."""
-    from evland3d.inputs import InputProblem, decode_text, file_problem, read_bounded
+def refuse_no_config_file(path: str | Path) -> None:
+    """ConfigError naming ``path`` when it is no file a config could be read from (not found, a broken
+    link, a folder). The config loader's first check; also run before a run's outputs are checked
+    (``cli``), so ``--config DIR --log DIR/l.jsonl`` says DIR is a folder, not that the log lies in it."""
+    from evland3d.inputs import file_problem
 
     p = Path(path)
     why = file_problem(p)
@@ -1007,6 +1040,14 @@ def _read_config_file(path: str | Path) -> dict:
         raise ConfigError(f"{p}: config file not found" + (" (broken symbolic link)" if p.is_symlink() else ""))
     if why == "is a folder":
         raise ConfigError(f"{p}: is a folder, not a config file")
+
+
+def _read_config_file(path: str | Path) -> dict:
+    """The YAML mapping of the config file ``path``; ConfigError naming the file when it cannot be one."""
+    from evland3d.inputs import InputProblem, decode_text, read_bounded
+
+    p = Path(path)
+    refuse_no_config_file(p)
     try:  # bounded: /dev/zero or a huge file is refused, not read whole; a FIFO is refused, not waited on
         raw = read_bounded(p, MAX_CONFIG_BYTES)
     except InputProblem as exc:
@@ -1019,11 +1060,9 @@ def _read_config_file(path: str | Path) -> dict:
     except InputProblem as exc:
         raise ConfigError(f"{p}: {exc}") from None
     try:
-        return _yaml_value(text) or {}
-    except (yaml.YAMLError, ValueError) as exc:  # ValueError: a 4300+ digit integer
-        raise ConfigError(f"{p}: not valid YAML ({_yaml_problem(exc)})") from None
-    except RecursionError:
-        raise ConfigError(f"{p}: not valid YAML (nested too deeply)") from None
+        return parse_yaml_text(text) or {}
+    except YamlProblem as exc:
+        raise ConfigError(f"{p}: {exc}") from None
 
 
 def load_config(

@@ -156,10 +156,9 @@ def _open_path(
             max_pose_speed_mps=_io(io_cfg).max_pose_speed_mps,
             max_pose_rate_dps=_io(io_cfg).max_pose_rate_dps,
         )
-    if p.suffix.lower() in (".bag", ".db3", ".mcap"):  # a folder or device so named is no recording (no "PLY folder")
-        raise SourceError(f"{p}: is {'a folder' if p.is_dir() else 'not a regular file'}, not a {p.suffix} file")
-    if p.is_dir():
-        _refuse_a_folder_that_is_no_recording(p)
+    refuse_a_folder_that_is_no_source(p)
+    if p.suffix.lower() in (".bag", ".db3", ".mcap"):  # a device so named is no recording
+        raise SourceError(f"{p}: is not a regular file, not a {p.suffix} file")
     if p.suffix.lower() in (".ply", ".pcd") or p.is_dir():
         from evland3d.io.cloud import CloudReader
 
@@ -176,6 +175,21 @@ def _open_path(
         f"{p}: unknown source type (expected a .bag, a ROS 2 bag folder with metadata.yaml, "
         "a .db3/.mcap file, a TUM folder with depth.txt, or .ply/.pcd files)"
     )
+
+
+def refuse_a_folder_that_is_no_source(path: str | os.PathLike) -> None:
+    """The SourceError ``open_source`` gives for the folder ``path`` that no reader reads (no ROS 2 bag, no TUM
+    folder, no cloud folder: ``/``, a folder named ``x.bag``, a TUM folder without depth.txt); nothing for a
+    folder a reader takes, or for no folder. Also run before a run's outputs are checked (``cli``): ``process /
+    --out o1`` says / is no recording, not that o1 "lies inside the source recording /"."""
+    from evland3d.io.rosbag import is_ros2_bag
+
+    p = Path(path)
+    if not p.is_dir() or os.path.lexists(p / "depth.txt") or is_ros2_bag(p):
+        return
+    if p.suffix.lower() in (".bag", ".db3", ".mcap"):  # a folder so named is no recording (no "PLY folder")
+        raise SourceError(f"{p}: is a folder, not a {p.suffix} file")
+    _refuse_a_folder_that_is_no_recording(p)
 
 
 def _refuse_a_part_of_a_recording(p: Path) -> None:

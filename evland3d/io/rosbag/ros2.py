@@ -26,6 +26,53 @@ _CDR_STAMP_BE = struct.Struct(">iI")
 _URI_SPECIAL = re.compile(r"[?#%]")
 
 
+def _holds(value) -> str:
+    """What a YAML value is, in a user's words (not Python's type names)."""
+    if isinstance(value, bool):
+        return f"{str(value).lower()}"
+    if isinstance(value, (int, float)):
+        return f"the number {value!r:.40}"
+    if isinstance(value, str):
+        return f"the text {value!r:.40}"
+    return "a list" if isinstance(value, list) else "a mapping" if isinstance(value, dict) else "nothing (null)"
+
+
+def _check_metadata(path: Path, text: str) -> None:
+    """SourceError naming the bag's ``metadata.yaml`` (``path``, of text ``text``) when it is no YAML mapping a
+    ROS 2 bag's metadata could be: empty, no one YAML document (the config's parse, ``config.parse_yaml_text``:
+    nested too deeply, two documents), not a mapping, no ``rosbag2_bagfile_information`` mapping, a
+    ``relative_file_paths`` that is no list of names, or one that names a storage file twice (every message
+    was read twice). Was rosbags' "Invalid bag metadata: 'NoneType' object is not subscriptable"."""
+    from evland3d.config import YamlProblem, parse_yaml_text
+
+    try:
+        meta = parse_yaml_text(text)
+    except YamlProblem as exc:
+        raise SourceError(f"{path}: {exc}") from None
+    if meta is None:
+        raise SourceError(f"{path}: is empty (a ROS 2 bag's metadata is a rosbag2_bagfile_information mapping)")
+    if not isinstance(meta, dict):
+        raise SourceError(f"{path}: is not a mapping (it holds {_holds(meta)}), not a ROS 2 bag's metadata")
+    info = meta.get("rosbag2_bagfile_information")
+    if not isinstance(info, dict):
+        got = "has none" if "rosbag2_bagfile_information" not in meta else f"holds {_holds(info)}"
+        raise SourceError(f"{path}: rosbag2_bagfile_information is no mapping ({got}), not a ROS 2 bag's metadata")
+    names = info.get("relative_file_paths")
+    if names is None:
+        return  # rosbags names a missing key
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise SourceError(f"{path}: relative_file_paths is no list of file names (it holds {_holds(names)})")
+    seen: set[str] = set()
+    for name in names:
+        base = Path(name).name  # rosbags opens each entry's name in the bag's folder
+        if base in seen:
+            raise SourceError(
+                f"{path}: relative_file_paths lists the storage file {base} twice (its messages would be read "
+                "twice); list each file once"
+            )
+        seen.add(base)
+
+
 class Ros2Bag(RosBag):
     """A ROS 2 bag folder or a single ``.db3`` / ``.mcap`` file (package docstring).
 
@@ -50,7 +97,7 @@ class Ros2Bag(RosBag):
                 self._check_file(f)  # rosbags would read a folder's error, or block on a FIFO for ever
             # rosbags reads and parses metadata.yaml whole, with no bound (200 MB: minutes): bounded first,
             # SourceError "BAG/metadata.yaml: larger than 1 MiB, not a metadata file"
-            read_text_bounded(p / "metadata.yaml", MAX_METADATA_BYTES)
+            _check_metadata(p / "metadata.yaml", read_text_bounded(p / "metadata.yaml", MAX_METADATA_BYTES))
         self._lock = threading.Lock()
         self._cursors: dict[int, tuple[int, object]] = {}
         self.storage = "mcap" if any(f.suffix.lower() == ".mcap" for f in files) else "sqlite3"
