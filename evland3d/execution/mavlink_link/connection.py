@@ -84,14 +84,33 @@ def _split_host_port(rest: str, url: str) -> tuple[str, int]:
 
 
 def _refuse_ipv6(host: str, port: int, url: str) -> None:
-    """pymavlink's UDP and TCP links are IPv4 (``AF_INET``): an IPv6 address ended in its "UDP ports must be
-    specified as host:port"."""
-    if ":" in host or "[" in host:  # udpout:::1:14550, udpout:[::1]:14550
-        scheme = url.strip().partition(":")[0].lower()
+    """A host with a colon: pymavlink's UDP and TCP links are IPv4 (``AF_INET``), and an IPv6 address ended in
+    its "UDP ports must be specified as host:port". A host that is no IPv6 address is a HOST:PORT with an extra
+    field (``udpout:127.0.0.1:14550:5``), said so with the form to give (was: "an IPv6 address")."""
+    if ":" not in host and "[" not in host:
+        return
+    scheme = url.strip().partition(":")[0].lower()
+    first, _, extra = host.partition(":")
+    try:
+        ipv6 = "[" in host or ipaddress.ip_address(host).version == 6
+    except ValueError:
+        ipv6 = False
+    if ipv6:  # udpout:::1:14550, udpout:[::1]:14550
         raise LinkError(
             f"MAVLink url {url!r}: an IPv6 address; pymavlink's UDP and TCP links are IPv4 only "
             f"(give an IPv4 address or a host name, e.g. {scheme}:127.0.0.1:{port})"
         )
+    fields = [*extra.split(":"), str(port)]
+    try:
+        kind = "an IPv4 address" if ipaddress.ip_address(first).version == 4 else "a host"
+    except ValueError:
+        kind = "a host"
+    extras = "an extra field" if len(fields) == 2 else f"{len(fields) - 1} extra fields"
+    given_port = fields[0] if fields[0].isdigit() else "PORT"
+    raise LinkError(
+        f"MAVLink url {url!r}: {kind} and a port with {extras} ({':'.join(fields[1:])}); give "
+        f"{scheme}:HOST:PORT, e.g. {scheme}:{first or '127.0.0.1'}:{given_port}"
+    )
 
 
 def _is_wildcard(host: str) -> bool:
