@@ -322,6 +322,21 @@ def json_depth(text: str) -> int:
     return deepest
 
 
+def json_problem(exc: BaseException) -> str:
+    """What is wrong with a JSON text whose ``loads_json`` raised ``exc``, for a one-line error: json's own
+    words with the line and column (``Expecting ',' delimiter at line 3 column 5``), "nested too deeply", or
+    the integer too long to read (was only "JSONDecodeError")."""
+    import sys
+
+    if isinstance(exc, json.JSONDecodeError):
+        return f"{exc.msg} at line {exc.lineno} column {exc.colno}"
+    if isinstance(exc, (RecursionError, TooDeep)):
+        return "nested too deeply"
+    if "integer string conversion" in str(exc):
+        return f"an integer of more than {sys.get_int_max_str_digits()} digits"
+    return one_line(str(exc))[:120] or type(exc).__name__
+
+
 def loads_json(text: str | bytes, max_depth: int | None = None) -> Any:
     """``json.loads`` for every JSON input: an object naming a key twice raises ``DuplicateKey``.
 

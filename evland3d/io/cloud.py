@@ -14,7 +14,7 @@ import open3d as o3d
 
 from evland3d.errors import FrameError, SourceError
 from evland3d.geometry.checks import DEFAULT_MAX_POSE_RATE_DPS, DEFAULT_MAX_POSE_SPEED_MPS
-from evland3d.inputs import counted, file_problem
+from evland3d.inputs import counted, file_problem, one_line
 from evland3d.io.base import Reader
 from evland3d.io.common import (
     MAX_PLAUSIBLE_METRES,
@@ -364,7 +364,11 @@ def _check_ply_header(
     vertex_properties: list[str] = []  # the scalar properties of the vertex element
     vertex_types: list[str] = []
     vertex_lists = False  # a list property in the vertex element (no fixed row layout)
-    for raw in head[:end].decode("ascii", "replace").splitlines()[1:]:
+    for no, raw in enumerate(head[:end].decode("ascii", "replace").splitlines()[1:], start=2):
+        if "\0" in raw:  # RPly reads a header line as a C string: the rest of it would be read as the next tokens
+            shown = one_line(raw.strip())
+            shown = shown if len(shown) <= 60 else shown[:57] + "..."
+            raise FrameError(f"{path}: PLY header line {no} holds a NUL byte, which Open3D cannot read: '{shown}'")
         w = raw.split()
         if not w or w[0] in ("comment", "obj_info"):
             continue
@@ -835,5 +839,6 @@ def read_with_open3d(path: Path, what: str, read: typing.Callable[[], T]) -> T:
         o3d.utility.set_verbosity_level(prev)
     complaint = next((line for line in native if "rply" in line.lower() or "error" in line.lower()), None)
     if complaint is not None:  # a failed parse can leave uninitialised data behind: never use it
-        raise FrameError(f"{path}: {what} cannot be decoded ({complaint[:120]})")
+        shown = complaint if len(complaint) <= 120 else complaint[:117] + "..."
+        raise FrameError(f"{path}: {what} cannot be decoded ({shown})")
     return result

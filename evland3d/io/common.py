@@ -471,12 +471,15 @@ def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
     A row-major matrix ([fx, 0, cx, 0, fy, cy, 0, 0, 1]), strings or other numbers where
     the zeros and the one belong raise SourceError naming the file.
     """
+    text = read_text_bounded(path, MAX_METADATA_BYTES)
+    if not text.strip():
+        raise SourceError(f"{path}: is empty (it should hold Open3D's camera JSON: width, height, intrinsic_matrix)")
     try:
-        data = inputs.loads_json(read_text_bounded(path, MAX_METADATA_BYTES))
+        data = inputs.loads_json(text)
     except inputs.DuplicateKey as exc:
         raise SourceError(f"{path}: {exc} (which one is the camera's?)") from None
     except (ValueError, RecursionError) as exc:  # JSONDecodeError, an integer over 4300 digits, deep nesting
-        raise SourceError(f"{path}: not valid JSON ({exc.__class__.__name__})") from None
+        raise SourceError(f"{path}: not valid JSON ({inputs.json_problem(exc)})") from None
     if not isinstance(data, dict):
         raise SourceError(f"{path}: must hold a JSON object with 'width', 'height', 'intrinsic_matrix'")
     w, h, K = data.get("width"), data.get("height"), data.get("intrinsic_matrix")
@@ -648,10 +651,11 @@ def native_stderr_to_log():
                 os.dup2(saved, 2)
                 os.close(saved)
                 sink.seek(0)
-                text = sink.read(1 << 16).decode(errors="replace")
+                # a decoder may echo a file's bytes (RPly: "Unexpected token 'W\xffq=...'"): escaped, never raw
+                text = sink.read(1 << 16).decode(errors="backslashreplace")
                 for line in text.splitlines():
                     if line.strip():
-                        captured.append(line.strip())
+                        captured.append(inputs.one_line(line.strip()))
                         _native_log.debug("%s", line)
 
 

@@ -255,6 +255,12 @@ class Ros1Bag(RosBag):
             raise SourceError(f"{self.path}: truncated ROS bag ({size} bytes)")
         if not head.startswith(b"#ROSBAG V"):
             raise SourceError(f"{self.path}: not a ROS bag (no '#ROSBAG V2.0' header)")
+        if not head.startswith(magic):  # rosbags: "Bag version 102 is not supported." for V1.2
+            written = one_line(head.split(b"\n", 1)[0][len(b"#ROSBAG ") :].decode("utf-8", "backslashreplace"))[:20]
+            raise SourceError(
+                f"{self.path}: unsupported ROS bag version {written!r} (its header); evland3d reads version 2.0 "
+                "(#ROSBAG V2.0, what ROS 1's rosbag writes)"
+            )
         index_pos = _bag_index_pos(head[len(magic) :]) if head.startswith(magic) else None
         if index_pos is not None and index_pos > size:
             raise SourceError(
