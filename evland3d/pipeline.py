@@ -135,7 +135,7 @@ class SitePipeline:
                     frame.depth_m, frame.intrinsics, c.pixel_stride, c.min_range_m, c.max_range_m, T_world_cam=T
                 )
                 if len(pts) == 0:
-                    raise FrameError(f"{frame.source}: frame {frame.index} has no valid depth in range")
+                    raise FrameError(_no_depth_in_range(frame, c.min_range_m, c.max_range_m))
                 self._check_pose_looks_down(frame, T, pts, source)
                 return pts, T, source
             pts_cam = backproject(frame.depth_m, frame.intrinsics, c.pixel_stride, c.min_range_m, c.max_range_m)
@@ -154,7 +154,7 @@ class SitePipeline:
         else:
             raise FrameError(f"{frame.source}: frame {frame.index} holds neither depth nor points")
         if len(pts_cam) == 0:
-            raise FrameError(f"{frame.source}: frame {frame.index} has no valid depth in range")
+            raise FrameError(_no_depth_in_range(frame, c.min_range_m, c.max_range_m))
         if in_world:
             return np.asarray(pts_cam, np.float64), np.eye(4), "world_cloud"
         T, source = self.camera_pose(frame, pts_cam)
@@ -590,6 +590,29 @@ def _latency_ms(
         latency["crosscheck"] = ms(t_end, t_check)
     latency["total"] = ms(t0, t_check)
     return latency
+
+
+#: a depth image whose median depth is this many times cloud.max_range_m or more is in other units than its
+#: depth_scale says (millimetres read as metres: a floor 1.5 m away read 1500 m)
+FAR_BEYOND_RANGE = 100.0
+
+
+def _no_depth_in_range(frame: Frame, min_range_m: float, max_range_m: float) -> str:
+    """The error of a frame none of whose depths lies in [min_range_m, max_range_m] m; for a depth image whose
+    depths all lie far beyond the range (median over ``FAR_BEYOND_RANGE`` x max_range_m), with the likely
+    cause: its depth_scale (``depth_scale: 1`` on millimetre PNGs said only "no valid depth in range")."""
+    line = f"{frame.source}: frame {frame.index} has no valid depth in range"
+    if frame.depth_m is None:
+        return line
+    depth = np.asarray(frame.depth_m)
+    measured = depth[np.isfinite(depth) & (depth > 0)]
+    median = float(np.median(measured)) if measured.size else 0.0
+    if median > FAR_BEYOND_RANGE * max_range_m:
+        return (
+            f"{line} ({min_range_m:g}..{max_range_m:g} m): its median depth reads {median:.4g} m (depth_scale: "
+            "in millimetres? a 16-bit PNG in millimetres needs depth_scale 1000)"
+        )
+    return line
 
 
 def _check_color(frame: Frame) -> None:

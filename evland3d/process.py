@@ -178,6 +178,8 @@ class _FrameLoop:
                 raise frame
             if isinstance(frame, Thinned):
                 self.thin_notes.thinned(i, frame.timestamp)  # a default that changes the answer: said once
+                if self.collector is not None:
+                    self.collector.on_thinned(i)
                 lines.write(
                     {
                         "frame_index": i,

@@ -119,6 +119,8 @@ class RunCollector:
     last_snapshot: Snapshot | None = None
     landing_view: LandingView | None = None
     skipped: list[tuple[int, str]] = field(default_factory=list)
+    #: the index of the last frame thinned to rate_hz (None: none was)
+    last_thinned: int | None = None
     _evolution_stride: int = 1
     _n_frames: int = 0
     _want_landing_view: bool = False
@@ -130,6 +132,10 @@ class RunCollector:
     # -- hooks -------------------------------------------------------------------
     def on_skip(self, frame_index: int, error: str) -> None:
         self.skipped.append((frame_index, error))
+
+    def on_thinned(self, frame_index: int) -> None:
+        """Frame ``frame_index`` was thinned to rate_hz (not used)."""
+        self.last_thinned = frame_index
 
     def on_frame(self, pipeline, frame, result, committed_now: bool = False) -> None:
         """After ``pipeline.step(frame)`` returned ``result``; ``committed_now``: the run commits here."""

@@ -215,10 +215,13 @@ def _report(info: dict, collector: RunCollector, decision: Decision, cfg: Config
                 f"frame {snap.frame_index}, the last one processed before it"
             )
         elif snap.frame_index != frame_k:
-            lines.append(
-                f"frame {frame_k} was skipped or thinned: showing frame {snap.frame_index}, "
-                "the last one processed before it"
-            )
+            if collector.last_thinned == frame_k:
+                why = f"was thinned by rate_hz = {cfg.rate_hz:g} Hz (--set rate_hz=0 uses every frame)"
+            elif collector.skipped and collector.skipped[-1][0] == frame_k:
+                why = f"was skipped ({collector.skipped[-1][1]})"
+            else:
+                why = "was skipped or thinned"
+            lines.append(f"frame {frame_k} {why}: showing frame {snap.frame_index}, the last one processed before it")
     lines += decision_lines(decision)
     lines += candidate_lines(snap, decision, cfg)
     sel_id = snap.best.region_id if snap.best is not None and snap.commit else None
