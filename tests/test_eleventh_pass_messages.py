@@ -251,8 +251,12 @@ def test_what_a_decoder_prints_is_kept_escaped_and_on_one_line():
 # --- 16: inspect says why frame K is not shown; depth in other units --------------------------------------
 
 
-def test_inspect_says_a_frame_was_thinned_by_rate_hz(tmp_path, capsys):
-    """h19 16: was "frame 1 was skipped or thinned"."""
+def test_inspect_says_a_frame_was_thinned_by_rate_hz(tmp_path, capsys, monkeypatch):
+    """h19 16: was "frame 1 was skipped or thinned". (The panels, drawn after the line, are not drawn here.)"""
+    from evland3d.diagnostics import evolution, panels
+
+    monkeypatch.setattr(panels, "write_panels", lambda *a, **k: {})
+    monkeypatch.setattr(evolution, "write_evolution", lambda *a, **k: {})
     argv = ["inspect", str(SAMPLE_TUM), "--frame", "1", "--set", "rate_hz=5", "--set", "cloud.pixel_stride=8"]
     assert main([*argv, "--out", str(tmp_path / "o")]) == 0
     out = capsys.readouterr().out
@@ -276,3 +280,17 @@ def test_millimetre_depth_read_with_depth_scale_1_says_so(tmp_path, capsys):
         "range (0.2..10 m): its median depth reads 3999 m (depth_scale: in millimetres? a 16-bit PNG in "
         "millimetres needs depth_scale 1000)"
     )
+
+
+def test_inspect_says_a_frame_was_skipped_and_why(tmp_path, capsys, monkeypatch):
+    from evland3d.diagnostics import evolution, panels
+
+    monkeypatch.setattr(panels, "write_panels", lambda *a, **k: {})
+    monkeypatch.setattr(evolution, "write_evolution", lambda *a, **k: {})
+    rec = sample_copy(tmp_path)
+    (rec / "depth" / "1000.100000.png").write_bytes(b"not a png")
+    argv = ["inspect", str(rec), "--frame", "1", "--set", "cloud.pixel_stride=8", "--out", str(tmp_path / "o")]
+    assert main(argv) == 0
+    (line,) = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("frame 1 ")]
+    assert line.startswith(f"frame 1 was skipped ({rec / 'depth' / '1000.100000.png'}: ")
+    assert line.endswith("): showing frame 0, the last one processed before it")
