@@ -157,3 +157,19 @@ def tilt_deg(up_a: np.ndarray, up_b: np.ndarray) -> float:
     """Angle between two up vectors, degrees."""
     c = float(np.clip(np.dot(up_a, up_b) / (np.linalg.norm(up_a) * np.linalg.norm(up_b)), -1, 1))
     return float(np.degrees(np.arccos(c)))
+
+
+#: the median angle (deg) between the up a pose file gives the camera and the accelerometer's up beyond which the
+#: two disagree (one warning): the sample recording agrees to 0.3 deg, a hovering multirotor's vibration and
+#: gentle manoeuvres tilt the specific force a degree or two; a pose file's world frame 6 deg off gravity moved the
+#: site 0.5 m and put it 0.24 m above the floor without a word (h19)
+POSE_ACCEL_TILT_DEG = 3.0
+
+
+def pose_tilts_deg(R_world_cam: np.ndarray, accel_cam: np.ndarray) -> np.ndarray:
+    """(N,) angles (deg) between the up each pose gives the camera (world +z in the camera frame: the third row
+    of R_world_cam (N, 3, 3)) and the up of the specific force (N, 3) m/s^2 in the camera frame at that time."""
+    up_pose = np.asarray(R_world_cam, float)[:, 2, :]
+    a = np.asarray(accel_cam, float)
+    c = np.einsum("ij,ij->i", up_pose, a) / (np.linalg.norm(up_pose, axis=1) * np.linalg.norm(a, axis=1))
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
