@@ -206,6 +206,98 @@ def read_timestamped_files(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return stamps_a, files_a
 
 
+#: the side files a recording folder may hold, by their names in any case (the names of TUM, of the tools that write
+#: trajectories, of IMU logs) and what each gives: a reader names those of them it does not read
+#: (``warn_unread_side_files``)
+SIDE_FILE_ROLES = {
+    "groundtruth.txt": "poses",
+    "poses.txt": "poses",
+    "trajectory.txt": "poses",
+    "traj.txt": "poses",
+    "odometry.txt": "poses",
+    "accelerometer.txt": "accelerometer",
+    "imu.txt": "accelerometer",
+    "camera.json": "camera",
+}
+_ROLE_NOUNS = {"poses": "poses are", "accelerometer": "accelerometer samples are", "camera": "camera model is"}
+
+
+def warn_unread_side_files(
+    folder: Path, layout: str, read: dict[str, str | None], then: dict[str, str] | None = None
+) -> None:
+    """One warning naming the files of ``folder`` that are side files (``SIDE_FILE_ROLES``, any case) but that the
+    reader of ``layout`` ("a TUM folder") does not read.
+
+    ``read``: the name of each role's file this reader reads (exactly so), None when it reads none; ``then``: what
+    a role's file not read means (the clouds are read as world-frame), or, for a role this reader reads no file
+    of, why. Was: a cloud folder's groundtruth.txt (TUM's name), poses.TXT or trajectory.txt, and a TUM folder's
+    poses.txt, were ignored without a word, the frames read unposed (h19).
+    """
+    try:
+        names = sorted(e.name for e in os.scandir(folder) if e.name.lower() in SIDE_FILE_ROLES and not e.is_dir())
+    except OSError:  # a folder that cannot be listed: its reader says so
+        return
+    unread: dict[str, list[str]] = {}
+    for name in names:
+        role = SIDE_FILE_ROLES[name.lower()]
+        if name != read.get(role):
+            unread.setdefault(role, []).append(inputs.printable(name))
+    said = []
+    for role in _ROLE_NOUNS:  # poses first: what moves the site most
+        if role not in unread:
+            continue
+        files = unread[role]
+        which = f"{', '.join(files)} {'is' if len(files) == 1 else 'are'} not read"
+        effect = (then or {}).get(role)
+        source = read.get(role)
+        if source is None:
+            said.append(f"{which} ({effect or f'{layout} reads no {role} file'})")
+            continue
+        line = f"{layout}'s {_ROLE_NOUNS[role]} read from {source}; {which}"
+        said.append(f"{line}: {effect}" if effect else line)
+    if said:
+        log.warning("%s: %s", folder, "; ".join(said))
+
+
+def warn_repeated_listings(path: Path, files: np.ndarray, consequence: str) -> None:
+    """One warning when the image list ``path`` (``read_timestamped_files``'s paths, in file order) names one image
+    more than once: the first repeated line, the line that first named it and how many images are listed again.
+
+    A recording that loops (its lines copied under later timestamps) lists each image again under a new time;
+    the freshness rule (``io.freshness``) tells a repeat only from the last ``HISTORY`` fresh frames, so a loop
+    longer than that was fused twice as new evidence without a word (h19: 40 images listed twice, 80 frames
+    fused). The paths are compared as written. ``consequence``: what becomes of each listing.
+    """
+    if len(set(files)) == len(files):
+        return
+    first: dict[str, int] = {}
+    again: dict[str, None] = {}
+    repeat = None
+    for k, f in enumerate(files):
+        j = first.setdefault(f, k)
+        if j != k:
+            again[f] = None
+            if repeat is None:
+                repeat = (k, j)
+    assert repeat is not None
+    lines = {}
+    for i, (no, _) in enumerate(_data_lines(path)):  # only when a repeat is found: the line numbers said
+        if i in repeat:
+            lines[i] = no
+        if i >= repeat[0]:
+            break
+    k, j = repeat
+    log.warning(
+        "%s: line %d names %s again (first at line %d): %s listed more than once; %s",
+        path,
+        lines[k],
+        _shown(inputs.printable(str(files[k])), 100),
+        lines[j],
+        f"{inputs.counted(len(again), 'image')} {'is' if len(again) == 1 else 'are'}",
+        consequence,
+    )
+
+
 def read_tum_trajectory(
     path: Path, max_speed_mps: float = DEFAULT_MAX_POSE_SPEED_MPS, max_rate_dps: float = DEFAULT_MAX_POSE_RATE_DPS
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
