@@ -223,7 +223,8 @@ class SitePipeline:
             # a default that changes the answer (a moving camera is mapped wrongly): said once, as a warning
             log.warning(
                 "%s: no camera pose with the frames: every frame is placed as if the camera had not moved since "
-                "frame %d (gravity from %s); a moving camera needs its poses (groundtruth.txt, poses.txt, a tf)",
+                "frame %d (gravity from %s); a moving camera needs its poses (a TUM folder's groundtruth.txt, a cloud "
+                "folder's poses.txt, a bag's tf or odometry)",
                 frame.source,
                 frame.index,
                 "the accelerometer" if pose[1] == "accelerometer" else "the ground plane",
