@@ -22,6 +22,7 @@ from evland3d.io.common import (
     present,
     read_camera_json,
     read_tum_trajectory,
+    warn_unread_side_files,
 )
 from evland3d.outputs import CLOUD_SUFFIXES
 from evland3d.types import Frame
@@ -86,6 +87,18 @@ class CloudReader(Reader):
             self.poses, self.stamps, self.pose_glitch = poses, stamps, glitch
         if len(posed) > 1:
             _warn_names_out_of_number_order(folder, posed, self.poses is not None)
+        posed_by_file = self.poses is not None
+        warn_unread_side_files(
+            folder,
+            "a cloud folder",
+            {"poses": "poses.txt", "accelerometer": None, "camera": "camera.json" if posed_by_file else None},
+            {
+                "accelerometer": "a cloud folder reads no accelerometer: its clouds are in the world frame, or "
+                "placed by poses.txt",
+                "camera": "a cloud folder reads camera.json only with poses.txt",
+            }
+            | ({} if posed_by_file else {"poses": "its clouds are read in the world frame, +z up"}),
+        )
         self._said_extent = False
         self.intrinsics = None
         if self.poses is not None and present(folder / "camera.json"):
