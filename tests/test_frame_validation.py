@@ -277,4 +277,4 @@ def test_onboard_on_colour_of_another_size_is_one_line_exit_2_and_commands_nothi
     assert main(["onboard", "--source", str(rec), "--dry-run", "--log", str(log)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "its colour image is 64x48x3, the depth 640x480" in err[0], err
-    assert '"sent": true' not in log.read_text()
+    assert not log.exists()  # refused at open (h19), before the log is started: nothing commanded

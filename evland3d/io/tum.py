@@ -9,8 +9,9 @@ import cv2
 import numpy as np
 
 from evland3d.errors import FrameError, SourceError
+from evland3d.geometry import gravity
 from evland3d.geometry.checks import DEFAULT_MAX_POSE_RATE_DPS, DEFAULT_MAX_POSE_SPEED_MPS
-from evland3d.inputs import file_problem
+from evland3d.inputs import counted, file_problem
 from evland3d.io.base import Reader
 from evland3d.io.common import (
     ASSOCIATION_WINDOW_S,
@@ -24,7 +25,10 @@ from evland3d.io.common import (
     read_timestamped_files,
     read_tum_trajectory,
     sort_by_time,
+    warn_repeated_listings,
+    warn_unread_side_files,
 )
+from evland3d.io.freshness import HISTORY
 from evland3d.types import CameraIntrinsics, Frame
 
 log = logging.getLogger(__name__)
@@ -37,6 +41,8 @@ TUM_DEPTH_SCALE = 5000.0
 MISSING_FIRST_FRAMES = 100
 #: nearer than any depth camera measures (m): a float image read to this is in other units than depth_scale says
 FLOAT_METRES_MIN_M = 0.05
+#: the first frames (with a pose and an accelerometer sample) whose two ups are compared at open
+POSE_ACCEL_CHECK_FRAMES = 100
 #: the timed side files of a TUM folder: (what a depth frame has of one, what the file holds)
 SIDE_FILES = {
     "groundtruth.txt": ("a groundtruth pose", "poses"),
@@ -64,6 +70,12 @@ class TumReader(Reader):
         self.stamps, self.files = read_timestamped_files(root / "depth.txt")
         if len(self.files) == 0:
             raise SourceError(f"{root / 'depth.txt'}: lists no depth frames")
+        warn_repeated_listings(
+            root / "depth.txt",
+            self.files,
+            f"each listing is read as a new frame (skipped as a repeated image within {HISTORY} fresh frames of the "
+            "last, fused again as new evidence after that)",
+        )
         self.stamps, self.files = sort_by_time(self.stamps, self.files)
         self._refuse_missing_images(root / "depth.txt")
 
@@ -85,6 +97,7 @@ class TumReader(Reader):
         # every timed side file that is there is read, and checked against depth.txt, by one rule whatever
         # the command (process needs no colour; inspect refused a garbage rgb.txt that process ignored)
         self.rgb_stamps = self.rgb_files = None
+        rgb_files = None
         self._unusable_color = UnusableColour(str(root), log)
         self.has_rgb = present(root / "rgb.txt")
         if self.has_rgb:
@@ -101,8 +114,15 @@ class TumReader(Reader):
                     root,
                 )
                 self.rgb_files = None
+        has_poses = present(root / "groundtruth.txt")
+        warn_unread_side_files(
+            root,
+            "a TUM folder",
+            {"poses": "groundtruth.txt", "accelerometer": "accelerometer.txt", "camera": "camera.json"},
+            {} if has_poses else {"poses": "its frames have no poses"},
+        )
         self.pose_stamps = self.poses = None
-        if present(root / "groundtruth.txt"):
+        if has_poses:
             stamps, poses, glitch = read_tum_trajectory(root / "groundtruth.txt", max_pose_speed_mps, max_pose_rate_dps)
             # a glitch's samples are dropped: a frame then takes another pose within 20 ms, or is skipped
             self.pose_stamps, self.poses = sort_by_time(stamps[~glitch], poses[~glitch])
@@ -123,6 +143,82 @@ class TumReader(Reader):
             self._frames_near(
                 "rgb.txt", self.rgb_stamps, SIDE_FILES["rgb.txt"], "shown without colour" if load_color else None
             )
+        if self.poses is not None and self.acc is not None:
+            self._warn_poses_tilted_from_gravity()
+        if rgb_files is not None:
+            self._refuse_colour_of_another_size(rgb_files)
+
+    def _warn_poses_tilted_from_gravity(self) -> None:
+        """One warning when the poses of groundtruth.txt tilt the camera from the accelerometer's gravity.
+
+        With both files gravity comes from the poses (docs/design.md: the pose is preferred), so a pose file
+        whose world frame is not gravity-aligned tilts the whole map. The up each pose gives the camera (world
+        +z in the camera frame) is compared with the accelerometer's up, the mean of its samples within
+        ``ASSOCIATION_WINDOW_S`` as ``read`` takes it, over the first ``POSE_ACCEL_CHECK_FRAMES`` frames that
+        have both (samples of an implausible magnitude left out); a median beyond
+        ``gravity.POSE_ACCEL_TILT_DEG`` is said. Was: poses 6 deg off committed a site 0.5 m away and 0.24 m
+        above the floor, 12 deg no site, without a word (h19).
+        """
+        assert self.pose_stamps is not None and self.poses is not None
+        assert self.acc_stamps is not None and self.acc is not None
+        w = ASSOCIATION_WINDOW_S
+        poses = nearest_indices(self.pose_stamps, self.stamps)  # each frame's pose (read's); vectorised
+        lo = np.searchsorted(self.acc_stamps, self.stamps - w, "left")
+        hi = np.searchsorted(self.acc_stamps, self.stamps + w, "right")
+        rotations, accels = [], []
+        for k in np.flatnonzero((poses >= 0) & (hi > lo)):
+            near = self.acc[lo[k] : hi[k]][np.abs(self.acc_stamps[lo[k] : hi[k]] - self.stamps[k]) <= w]
+            a = near.mean(axis=0) if len(near) else None  # the frame's accel_cam, as read takes it
+            if a is None or gravity.specific_force_problem(a) is not None:
+                continue
+            rotations.append(self.poses[poses[k]][:3, :3])
+            accels.append(a)
+            if len(accels) == POSE_ACCEL_CHECK_FRAMES:
+                break
+        if not accels:
+            return
+        tilts = gravity.pose_tilts_deg(np.array(rotations), np.array(accels))
+        median = float(np.median(tilts))
+        if median > gravity.POSE_ACCEL_TILT_DEG:
+            log.warning(
+                "%s: its poses tilt the camera %.1f deg from the accelerometer's gravity in %s (median of the "
+                "first %s, %.1f-%.1f deg; more than %g deg): the poses are used; is their world frame "
+                "gravity-aligned (+z up)?",
+                self.root / "groundtruth.txt",
+                median,
+                self.root / "accelerometer.txt",
+                counted(len(tilts), "frame"),
+                float(tilts.min()),
+                float(tilts.max()),
+                gravity.POSE_ACCEL_TILT_DEG,
+            )
+
+    def _refuse_colour_of_another_size(self, rgb_files: np.ndarray) -> None:
+        """SourceError, at open and whatever the command, when the colour images of the first and the last depth
+        frame (those that have one whose header can be read) are both of another size than the depth
+        (``_colour_size_problem``): the colour stream is, not one file. The line is the one ``_read_color``
+        says of the first's frame.
+
+        Each frame's colour is checked only where colour is read: 320x240 colour images passed ``process``
+        (exit 0, nothing said) while ``process --report``, ``inspect`` and ``onboard`` refused them (h19). Read
+        from the two headers alone. One odd image among colour of the depth's size stays its frame's
+        (``_read_color``); a missing or undecodable one is ``UnusableColour``'s.
+        """
+        assert self.rgb_stamps is not None
+        ends = []
+        for k in (0, len(self.stamps) - 1):
+            j = nearest_index(self.rgb_stamps, float(self.stamps[k]))
+            if j is None or file_problem(self.root / rgb_files[j]) is not None:
+                return
+            try:
+                size, _ = _header_size_and_mode(self.root / rgb_files[j], "colour image")
+            except FrameError:
+                return
+            problem = None if size is None else _colour_size_problem(size, self.intrinsics)
+            if problem is None:
+                return
+            ends.append(f"{self.root / rgb_files[j]}: frame {k}: {problem}")
+        raise SourceError(ends[0])
 
     def _refuse_missing_images(self, listing: Path) -> None:
         """SourceError when the first ``MISSING_FIRST_FRAMES`` listed depth images are all not there."""
@@ -244,12 +340,9 @@ class TumReader(Reader):
         except FrameError as exc:
             self._unusable_color.unusable(index, str(exc))
             return None
-        if size not in ((i.width, i.height), (i.height, i.width)):  # a JPEG's EXIF may turn it: pipeline checks
-            raise FrameError(
-                f"{path}: frame {index}: its colour image {_size_text(size, 3)}, the depth {i.width}x{i.height}: "
-                f"the colour must be {i.width}x{i.height}x3, registered to the depth (aligned to its pixels), to "
-                "track the site in it"
-            )
+        problem = _colour_size_problem(size, i)
+        if problem is not None:
+            raise FrameError(f"{path}: frame {index}: {problem}")
         try:
             bgr = read_image(path, cv2.IMREAD_COLOR, "colour image")
             if bgr is None:
@@ -359,6 +452,18 @@ def _header_size_and_mode(path: Path, what: str) -> tuple[tuple[int, int] | str 
     except OSError as exc:
         raise FrameError(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
     return (w, h), mode
+
+
+def _colour_size_problem(size: tuple[int, int] | str, i: CameraIntrinsics) -> str | None:
+    """Why a colour image of header ``size`` (``_header_size``) cannot be the colour of depth frames of ``i``'s
+    size, or None: the colour is the depth's size, registered to it (either orientation passes here: a JPEG's
+    EXIF may turn it; the pipeline checks the decoded image)."""
+    if size in ((i.width, i.height), (i.height, i.width)):
+        return None
+    return (
+        f"its colour image {_size_text(size, 3)}, the depth {i.width}x{i.height}: the colour must be "
+        f"{i.width}x{i.height}x3, registered to the depth (aligned to its pixels), to track the site in it"
+    )
 
 
 def _size_text(size: tuple[int, int] | str, channels: int | None = None) -> str:
