@@ -674,14 +674,17 @@ def test_ctrl_c_at_any_moment_of_the_start_up_is_one_line_and_130(tmp_path):
 
 
 def _long_recording(tmp_path: Path, n: int = 4000) -> Path:
-    """The sample's 13 frames repeated with advancing timestamps, no poses (a static camera)."""
+    """The sample's 13 frames repeated with advancing timestamps, no poses (a static camera); each line names a
+    file of its own (a link to the sample's image), so that no image is listed twice (h19: one warning)."""
     rec = tmp_path / "long"
-    rec.mkdir()
-    for name in ("camera.json", "depth"):
-        os.symlink(SAMPLE / name, rec / name)
+    (rec / "depth").mkdir(parents=True)
+    os.symlink(SAMPLE / "camera.json", rec / "camera.json")
     lines = [line for line in (SAMPLE / "depth.txt").read_text().splitlines() if line and not line.startswith("#")]
     t0 = float(lines[0].split()[0])
-    body = [f"{t0 + 0.1 * i:.3f} {lines[i % len(lines)].split()[1]}" for i in range(n)]
+    body = []
+    for i in range(n):
+        os.symlink(SAMPLE / lines[i % len(lines)].split()[1], rec / "depth" / f"{i:05d}.png")
+        body.append(f"{t0 + 0.1 * i:.3f} depth/{i:05d}.png")
     (rec / "depth.txt").write_text("\n".join(body) + "\n")
     return rec
 
