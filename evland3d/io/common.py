@@ -240,7 +240,7 @@ def warn_unread_side_files(
     unread: dict[str, list[str]] = {}
     for name in names:
         role = SIDE_FILE_ROLES[name.lower()]
-        if name != read.get(role):
+        if name != read.get(role) and not _same_file(folder, name, read.get(role)):
             unread.setdefault(role, []).append(inputs.printable(name))
     said = []
     for role in _ROLE_NOUNS:  # poses first: what moves the site most
@@ -257,6 +257,15 @@ def warn_unread_side_files(
         said.append(f"{line}: {effect}" if effect else line)
     if said:
         log.warning("%s: %s", folder, "; ".join(said))
+
+
+def _same_file(folder: Path, name: str, other: str | None) -> bool:
+    """Whether ``name`` in ``folder`` is the file ``other`` is (a case-insensitive file system: poses.TXT is the
+    poses.txt that is read)."""
+    try:
+        return other is not None and name.lower() == other.lower() and os.path.samefile(folder / name, folder / other)
+    except OSError:
+        return False
 
 
 def warn_repeated_listings(path: Path, files: np.ndarray, consequence: str) -> None:
