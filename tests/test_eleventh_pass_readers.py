@@ -41,15 +41,20 @@ def test_the_sample_opens_without_a_warning(tmp_path, caplog):
 # --- h19 (1): poses that contradict the accelerometer -------------------------------------------------------
 
 
-@pytest.mark.parametrize("tilt_deg", [6.0, 12.0])
-def test_poses_tilted_from_the_accelerometers_gravity_are_one_warning(tmp_path, caplog, tilt_deg):
-    """With both files gravity comes from the poses; poses tilted 6 deg from the accelerometer committed a site
-    0.5 m off and 0.24 m above the floor (12 deg: no site) without a word. The poses are still used."""
-    rec = sample_copy(tmp_path)
+def _tilted(rec: Path, tilt_deg: float) -> Path:
+    """``rec`` with every pose of its groundtruth.txt turned to look down ``tilt_deg`` off the vertical."""
     half = np.radians(90.0 - tilt_deg / 2)  # 180 deg about an axis tilt/2 off x: looking down, tilted
     q = f"{np.sin(half):.7f} 0 {-np.cos(half):.7f} 0"
     lines = [" ".join(line.split()[:4]) + " " + q for line in _data_lines(rec / "groundtruth.txt")]
     (rec / "groundtruth.txt").write_text("\n".join(lines) + "\n")
+    return rec
+
+
+@pytest.mark.parametrize("tilt_deg", [6.0, 12.0])
+def test_poses_tilted_from_the_accelerometers_gravity_are_one_warning(tmp_path, caplog, tilt_deg):
+    """With both files gravity comes from the poses; poses tilted 6 deg from the accelerometer committed a site
+    0.5 m off and 0.24 m above the floor (12 deg: no site) without a word. The poses are still used."""
+    rec = _tilted(sample_copy(tmp_path), tilt_deg)
     said = _opened(rec, caplog)
     assert said == [
         f"{rec / 'groundtruth.txt'}: its poses tilt the camera {tilt_deg - 0.1:.1f} deg from the accelerometer's "
@@ -168,3 +173,23 @@ def test_colour_images_of_another_size_are_refused_by_every_command(tmp_path, ca
         f"evland3d: error: {first}: frame 0: its colour image is 320x240x3, the depth 640x480: the colour must be "
         "640x480x3, registered to the depth (aligned to its pixels), to track the site in it"
     )
+
+
+def test_a_bags_poses_tilted_from_its_imus_gravity_are_one_warning(tmp_path, caplog):
+    """The same check for a ROS bag with a pose source and an IMU: its poses tilt the camera 6 deg (the bag of
+    the sample's 4 first frames, untilted, is silent)."""
+    from evland3d.io.rosbag_writer import write_rosbag_from_reader
+
+    bags = []
+    for tilt_deg in (6.0, 0.0):
+        rec = sample_copy(tmp_path / f"{tilt_deg:g}")
+        lines = (rec / "depth.txt").read_text().splitlines()
+        (rec / "depth.txt").write_text("\n".join(lines[:7]) + "\n")  # 3 comment lines, 4 frames
+        with open_source(str(_tilted(rec, tilt_deg) if tilt_deg else rec)) as reader:
+            bags.append(write_rosbag_from_reader(reader, tmp_path / f"bag{tilt_deg:g}", fmt="mcap", pose="pose"))
+    said = _opened(bags[0], caplog)
+    assert len(said) == 1 and said[0].startswith(f"{bags[0]} /"), said
+    assert " its poses tilt the camera 5.9 deg from the accelerometer's gravity in /" in said[0], said
+    assert "(median of the first 4 frames" in said[0], said
+    assert said[0].endswith("the poses are used; is their world frame gravity-aligned (+z up)?"), said
+    assert _opened(bags[1], caplog) == []

@@ -31,7 +31,7 @@ from evland3d.geometry.checks import (
     rotation_angles_deg,
 )
 from evland3d.geometry.frames import rotation_from_quaternion, rotations_from_quaternions
-from evland3d.geometry.gravity import specific_force_problem
+from evland3d.geometry.gravity import POSE_ACCEL_TILT_DEG, pose_tilts_deg, specific_force_problem
 from evland3d.types import CameraIntrinsics
 
 log = logging.getLogger(__name__)
@@ -204,6 +204,47 @@ def read_timestamped_files(path: Path) -> tuple[np.ndarray, np.ndarray]:
     files_a = np.empty(len(files), dtype=object)
     files_a[:] = files
     return stamps_a, files_a
+
+
+#: the first frames (with a pose and an accelerometer sample) whose two ups a reader compares at open
+POSE_ACCEL_CHECK_FRAMES = 100
+
+
+def warn_poses_tilted_from_gravity(poses: str, accelerometer: str, pairs) -> None:
+    """One warning when the poses tilt the camera from the accelerometer's gravity.
+
+    Where a recording has both, gravity comes from the poses (docs/design.md: the pose is preferred), so
+    poses whose world frame is not gravity-aligned tilt the whole map. ``pairs`` yields, frame by frame in
+    time order, (R_world_cam (3, 3) or None, the frame's accel_cam (3,) m/s^2 or None) as the reader's ``read``
+    gives them; the first ``POSE_ACCEL_CHECK_FRAMES`` frames with both (a sample of an implausible magnitude
+    left out) are compared (``gravity.pose_tilts_deg``), and a median beyond ``gravity.POSE_ACCEL_TILT_DEG``
+    is said, naming ``poses`` and ``accelerometer`` (the files or topics). Was: poses 6 deg off committed a
+    site 0.5 m away and 0.24 m above the floor, 12 deg no site, without a word (h19).
+    """
+    rotations, accels = [], []
+    for R, a in pairs:
+        if R is None or a is None or specific_force_problem(a) is not None:
+            continue
+        rotations.append(R)
+        accels.append(a)
+        if len(accels) == POSE_ACCEL_CHECK_FRAMES:
+            break
+    if not accels:
+        return
+    tilts = pose_tilts_deg(np.array(rotations), np.array(accels))
+    median = float(np.median(tilts))
+    if median > POSE_ACCEL_TILT_DEG:
+        log.warning(
+            "%s: its poses tilt the camera %.1f deg from the accelerometer's gravity in %s (median of the first "
+            "%s, %.1f-%.1f deg; more than %g deg): the poses are used; is their world frame gravity-aligned (+z up)?",
+            poses,
+            median,
+            accelerometer,
+            inputs.counted(len(tilts), "frame"),
+            float(tilts.min()),
+            float(tilts.max()),
+            POSE_ACCEL_TILT_DEG,
+        )
 
 
 #: the side files a recording folder may hold, by their names in any case (the names of TUM, of the tools that write

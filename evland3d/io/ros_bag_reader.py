@@ -58,7 +58,14 @@ import numpy as np
 from evland3d.errors import FrameError, SourceError
 from evland3d.inputs import counted
 from evland3d.io.base import Reader
-from evland3d.io.common import ASSOCIATION_WINDOW_S, COLOR_MAX_DT_S, IMU_WINDOW_S, UnusableColour
+from evland3d.io.common import (
+    ASSOCIATION_WINDOW_S,
+    COLOR_MAX_DT_S,
+    IMU_WINDOW_S,
+    POSE_ACCEL_CHECK_FRAMES,
+    UnusableColour,
+    warn_poses_tilted_from_gravity,
+)
 from evland3d.io.ros_messages import (
     COMPRESSED,
     ODOMETRY,
@@ -132,6 +139,8 @@ class RosBagReader(Reader):
         self._setup_imu(tf)
         self._setup_poses(tf, pose_topic)
         self._setup_color()
+        if self._pose_kind is not None and self._imu_sync is not None:
+            self._warn_poses_tilted_from_gravity()
         log.info(
             "%s: %d depth frames on %s (%s), CameraInfo %s, IMU %s, poses %s, colour %s",
             self.path,
@@ -226,6 +235,21 @@ class RosBagReader(Reader):
                 model,
                 coeffs,
             )
+
+    def _warn_poses_tilted_from_gravity(self) -> None:
+        """``warn_poses_tilted_from_gravity`` of the pose source against the IMU, each frame's pose and
+        ``accel_cam`` as ``read`` gives them (no image decoded), over the first frames (at most ten times
+        ``POSE_ACCEL_CHECK_FRAMES`` looked at)."""
+
+        def pairs():
+            for k in range(min(len(self), 10 * POSE_ACCEL_CHECK_FRAMES)):
+                try:
+                    T = self._pose_at(k)
+                except FrameError:  # no pose near that frame: read says so
+                    continue
+                yield (None if T is None else T[:3, :3]), self._accel_at(k)
+
+        warn_poses_tilted_from_gravity(f"{self.path} {self.topics.pose}", str(self.topics.imu), pairs())
 
     def _setup_imu(self, tf: TfTree | None) -> None:
         """The IMU's specific force, its association to the depth frames and its rotation into the camera frame."""

@@ -9,9 +9,8 @@ import cv2
 import numpy as np
 
 from evland3d.errors import FrameError, SourceError
-from evland3d.geometry import gravity
 from evland3d.geometry.checks import DEFAULT_MAX_POSE_RATE_DPS, DEFAULT_MAX_POSE_SPEED_MPS
-from evland3d.inputs import counted, file_problem
+from evland3d.inputs import file_problem
 from evland3d.io.base import Reader
 from evland3d.io.common import (
     ASSOCIATION_WINDOW_S,
@@ -25,6 +24,7 @@ from evland3d.io.common import (
     read_timestamped_files,
     read_tum_trajectory,
     sort_by_time,
+    warn_poses_tilted_from_gravity,
     warn_repeated_listings,
     warn_unread_side_files,
 )
@@ -41,8 +41,6 @@ TUM_DEPTH_SCALE = 5000.0
 MISSING_FIRST_FRAMES = 100
 #: nearer than any depth camera measures (m): a float image read to this is in other units than depth_scale says
 FLOAT_METRES_MIN_M = 0.05
-#: the first frames (with a pose and an accelerometer sample) whose two ups are compared at open
-POSE_ACCEL_CHECK_FRAMES = 100
 #: the timed side files of a TUM folder: (what a depth frame has of one, what the file holds)
 SIDE_FILES = {
     "groundtruth.txt": ("a groundtruth pose", "poses"),
@@ -149,49 +147,24 @@ class TumReader(Reader):
             self._refuse_colour_of_another_size(rgb_files)
 
     def _warn_poses_tilted_from_gravity(self) -> None:
-        """One warning when the poses of groundtruth.txt tilt the camera from the accelerometer's gravity.
-
-        With both files gravity comes from the poses (docs/design.md: the pose is preferred), so a pose file
-        whose world frame is not gravity-aligned tilts the whole map. The up each pose gives the camera (world
-        +z in the camera frame) is compared with the accelerometer's up, the mean of its samples within
-        ``ASSOCIATION_WINDOW_S`` as ``read`` takes it, over the first ``POSE_ACCEL_CHECK_FRAMES`` frames that
-        have both (samples of an implausible magnitude left out); a median beyond
-        ``gravity.POSE_ACCEL_TILT_DEG`` is said. Was: poses 6 deg off committed a site 0.5 m away and 0.24 m
-        above the floor, 12 deg no site, without a word (h19).
-        """
+        """``warn_poses_tilted_from_gravity`` of groundtruth.txt against accelerometer.txt: each frame's pose and
+        the mean of the accelerometer's samples within ``ASSOCIATION_WINDOW_S``, as ``read`` takes them (from
+        the lists alone, no image read)."""
         assert self.pose_stamps is not None and self.poses is not None
         assert self.acc_stamps is not None and self.acc is not None
-        w = ASSOCIATION_WINDOW_S
-        poses = nearest_indices(self.pose_stamps, self.stamps)  # each frame's pose (read's); vectorised
-        lo = np.searchsorted(self.acc_stamps, self.stamps - w, "left")
-        hi = np.searchsorted(self.acc_stamps, self.stamps + w, "right")
-        rotations, accels = [], []
-        for k in np.flatnonzero((poses >= 0) & (hi > lo)):
-            near = self.acc[lo[k] : hi[k]][np.abs(self.acc_stamps[lo[k] : hi[k]] - self.stamps[k]) <= w]
-            a = near.mean(axis=0) if len(near) else None  # the frame's accel_cam, as read takes it
-            if a is None or gravity.specific_force_problem(a) is not None:
-                continue
-            rotations.append(self.poses[poses[k]][:3, :3])
-            accels.append(a)
-            if len(accels) == POSE_ACCEL_CHECK_FRAMES:
-                break
-        if not accels:
-            return
-        tilts = gravity.pose_tilts_deg(np.array(rotations), np.array(accels))
-        median = float(np.median(tilts))
-        if median > gravity.POSE_ACCEL_TILT_DEG:
-            log.warning(
-                "%s: its poses tilt the camera %.1f deg from the accelerometer's gravity in %s (median of the "
-                "first %s, %.1f-%.1f deg; more than %g deg): the poses are used; is their world frame "
-                "gravity-aligned (+z up)?",
-                self.root / "groundtruth.txt",
-                median,
-                self.root / "accelerometer.txt",
-                counted(len(tilts), "frame"),
-                float(tilts.min()),
-                float(tilts.max()),
-                gravity.POSE_ACCEL_TILT_DEG,
-            )
+        acc_stamps, acc, poses, w = self.acc_stamps, self.acc, self.poses, ASSOCIATION_WINDOW_S
+        pose_of = nearest_indices(self.pose_stamps, self.stamps)  # each frame's pose (read's); vectorised
+        lo = np.searchsorted(acc_stamps, self.stamps - w, "left")
+        hi = np.searchsorted(acc_stamps, self.stamps + w, "right")
+
+        def pairs():
+            for k in np.flatnonzero((pose_of >= 0) & (hi > lo)):
+                near = acc[lo[k] : hi[k]][np.abs(acc_stamps[lo[k] : hi[k]] - self.stamps[k]) <= w]
+                yield poses[pose_of[k]][:3, :3], (near.mean(axis=0) if len(near) else None)
+
+        warn_poses_tilted_from_gravity(
+            str(self.root / "groundtruth.txt"), str(self.root / "accelerometer.txt"), pairs()
+        )
 
     def _refuse_colour_of_another_size(self, rgb_files: np.ndarray) -> None:
         """SourceError, at open and whatever the command, when the colour images of the first and the last depth
