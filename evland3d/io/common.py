@@ -31,7 +31,7 @@ from evland3d.geometry.checks import (
     rotation_angles_deg,
 )
 from evland3d.geometry.frames import rotation_from_quaternion, rotations_from_quaternions
-from evland3d.geometry.gravity import specific_force_problem
+from evland3d.geometry.gravity import POSE_ACCEL_TILT_DEG, pose_tilts_deg, specific_force_problem
 from evland3d.types import CameraIntrinsics
 
 log = logging.getLogger(__name__)
@@ -204,6 +204,148 @@ def read_timestamped_files(path: Path) -> tuple[np.ndarray, np.ndarray]:
     files_a = np.empty(len(files), dtype=object)
     files_a[:] = files
     return stamps_a, files_a
+
+
+#: the first frames (with a pose and an accelerometer sample) whose two ups a reader compares at open
+POSE_ACCEL_CHECK_FRAMES = 100
+
+
+def warn_poses_tilted_from_gravity(poses: str, accelerometer: str, pairs) -> None:
+    """One warning when the poses tilt the camera from the accelerometer's gravity.
+
+    Where a recording has both, gravity comes from the poses (docs/design.md: the pose is preferred), so
+    poses whose world frame is not gravity-aligned tilt the whole map. ``pairs`` yields, frame by frame in
+    time order, (R_world_cam (3, 3) or None, the frame's accel_cam (3,) m/s^2 or None) as the reader's ``read``
+    gives them; the first ``POSE_ACCEL_CHECK_FRAMES`` frames with both (a sample of an implausible magnitude
+    left out) are compared (``gravity.pose_tilts_deg``), and a median beyond ``gravity.POSE_ACCEL_TILT_DEG``
+    is said, naming ``poses`` and ``accelerometer`` (the files or topics). Was: poses 6 deg off committed a
+    site 0.5 m away and 0.24 m above the floor, 12 deg no site, without a word (h19).
+    """
+    rotations, accels = [], []
+    for R, a in pairs:
+        if R is None or a is None or specific_force_problem(a) is not None:
+            continue
+        rotations.append(R)
+        accels.append(a)
+        if len(accels) == POSE_ACCEL_CHECK_FRAMES:
+            break
+    if not accels:
+        return
+    tilts = pose_tilts_deg(np.array(rotations), np.array(accels))
+    median = float(np.median(tilts))
+    if median > POSE_ACCEL_TILT_DEG:
+        log.warning(
+            "%s: its poses tilt the camera %.1f deg from the accelerometer's gravity in %s (median of the first "
+            "%s, %.1f-%.1f deg; more than %g deg): the poses are used; is their world frame gravity-aligned (+z up)?",
+            poses,
+            median,
+            accelerometer,
+            inputs.counted(len(tilts), "frame"),
+            float(tilts.min()),
+            float(tilts.max()),
+            POSE_ACCEL_TILT_DEG,
+        )
+
+
+#: the side files a recording folder may hold, by their names in any case (the names of TUM, of the tools that write
+#: trajectories, of IMU logs) and what each gives: a reader names those of them it does not read
+#: (``warn_unread_side_files``)
+SIDE_FILE_ROLES = {
+    "groundtruth.txt": "poses",
+    "poses.txt": "poses",
+    "trajectory.txt": "poses",
+    "traj.txt": "poses",
+    "odometry.txt": "poses",
+    "accelerometer.txt": "accelerometer",
+    "imu.txt": "accelerometer",
+    "camera.json": "camera",
+}
+_ROLE_NOUNS = {"poses": "poses are", "accelerometer": "accelerometer samples are", "camera": "camera model is"}
+
+
+def warn_unread_side_files(
+    folder: Path, layout: str, read: dict[str, str | None], then: dict[str, str] | None = None
+) -> None:
+    """One warning naming the files of ``folder`` that are side files (``SIDE_FILE_ROLES``, any case) but that the
+    reader of ``layout`` ("a TUM folder") does not read.
+
+    ``read``: the name of each role's file this reader reads (exactly so), None when it reads none; ``then``: what
+    a role's file not read means (the clouds are read as world-frame), or, for a role this reader reads no file
+    of, why. Was: a cloud folder's groundtruth.txt (TUM's name), poses.TXT or trajectory.txt, and a TUM folder's
+    poses.txt, were ignored without a word, the frames read unposed (h19).
+    """
+    try:
+        names = sorted(e.name for e in os.scandir(folder) if e.name.lower() in SIDE_FILE_ROLES and not e.is_dir())
+    except OSError:  # a folder that cannot be listed: its reader says so
+        return
+    unread: dict[str, list[str]] = {}
+    for name in names:
+        role = SIDE_FILE_ROLES[name.lower()]
+        if name != read.get(role) and not _same_file(folder, name, read.get(role)):
+            unread.setdefault(role, []).append(inputs.printable(name))
+    said = []
+    for role in _ROLE_NOUNS:  # poses first: what moves the site most
+        if role not in unread:
+            continue
+        files = unread[role]
+        which = f"{', '.join(files)} {'is' if len(files) == 1 else 'are'} not read"
+        effect = (then or {}).get(role)
+        source = read.get(role)
+        if source is None:
+            said.append(f"{which} ({effect or f'{layout} reads no {role} file'})")
+            continue
+        line = f"{layout}'s {_ROLE_NOUNS[role]} read from {source}; {which}"
+        said.append(f"{line}: {effect}" if effect else line)
+    if said:
+        log.warning("%s: %s", folder, "; ".join(said))
+
+
+def _same_file(folder: Path, name: str, other: str | None) -> bool:
+    """Whether ``name`` in ``folder`` is the file ``other`` is (a case-insensitive file system: poses.TXT is the
+    poses.txt that is read)."""
+    try:
+        return other is not None and name.lower() == other.lower() and os.path.samefile(folder / name, folder / other)
+    except OSError:
+        return False
+
+
+def warn_repeated_listings(path: Path, files: np.ndarray, consequence: str) -> None:
+    """One warning when the image list ``path`` (``read_timestamped_files``'s paths, in file order) names one image
+    more than once: the first repeated line, the line that first named it and how many images are listed again.
+
+    A recording that loops (its lines copied under later timestamps) lists each image again under a new time;
+    the freshness rule (``io.freshness``) tells a repeat only from the last ``HISTORY`` fresh frames, so a loop
+    longer than that was fused twice as new evidence without a word (h19: 40 images listed twice, 80 frames
+    fused). The paths are compared as written. ``consequence``: what becomes of each listing.
+    """
+    if len(set(files)) == len(files):
+        return
+    first: dict[str, int] = {}
+    again: dict[str, None] = {}
+    repeat = None
+    for k, f in enumerate(files):
+        j = first.setdefault(f, k)
+        if j != k:
+            again[f] = None
+            if repeat is None:
+                repeat = (k, j)
+    assert repeat is not None
+    lines = {}
+    for i, (no, _) in enumerate(_data_lines(path)):  # only when a repeat is found: the line numbers said
+        if i in repeat:
+            lines[i] = no
+        if i >= repeat[0]:
+            break
+    k, j = repeat
+    log.warning(
+        "%s: line %d names %s again (first at line %d): %s listed more than once; %s",
+        path,
+        lines[k],
+        _shown(inputs.printable(str(files[k])), 100),
+        lines[j],
+        f"{inputs.counted(len(again), 'image')} {'is' if len(again) == 1 else 'are'}",
+        consequence,
+    )
 
 
 def read_tum_trajectory(
