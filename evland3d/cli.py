@@ -515,7 +515,6 @@ def _cmd_simulate(args) -> int:
     cfg = load_config(args.config, args.overrides)
     start = _parse_start(args.start, cfg.sim.search.altitude_m)
     scene = _scene(args.scene, args.seed)
-    import numpy as np
 
     from evland3d.sim.runner import FlightInterrupted, simulate_flight
 
@@ -539,6 +538,10 @@ def _cmd_simulate(args) -> int:
             progress=args.verbose > 0,
             collector=combine(collector, live),
         )
+    except EvlandError as exc:  # landing.json not written whole: what was flown is said first
+        if exc.flight_result is not None:
+            say(_flight_line(exc.flight_result), flush=True)
+        raise
     except FlightInterrupted as exc:  # held; landing.json says what was known
         say(f"interrupted: results so far in {out}/ (landing.json, trajectory.csv, onboard.jsonl)")
         if collector is not None:  # --report: the report of what was flown, as process writes its results
@@ -548,17 +551,7 @@ def _cmd_simulate(args) -> int:
     finally:
         if live is not None:
             live.close()
-    line = f"{r.outcome}: {r.reason}"
-    if r.selected_site is not None:
-        c = r.selected_site.center_world
-        line += (
-            f"; site ({c[0]:.2f}, {c[1]:.2f}, {c[2]:.2f}) m, radius {r.selected_site.radius_m:.2f} m, "
-            f"committed at t={r.decision_time_s:.1f} s"
-        )
-    if r.touchdown_world is not None and r.selected_site is not None:
-        err = float(np.hypot(*(r.touchdown_world[:2] - r.selected_site.center_world[:2])))
-        line += f"; touchdown error {err:.3f} m"
-    say(line)
+    say(_flight_line(r))
     say(
         f"{r.duration_s:.1f} s simulated in {r.wall_time_s:.1f} s wall time: real-time factor "
         f"{r.real_time_factor:.2f} ({counted(r.frames, 'frame')})"
@@ -647,6 +640,23 @@ def _cmd_inspect(args) -> int:
     lines, _ = run_inspect(args.source, cfg, args.frame, out)
     say(*lines)
     return 0
+
+
+def _flight_line(r) -> str:
+    """The line a simulated flight (a ``FlightOutcome``) ends with: its outcome, the site, the touchdown error."""
+    import numpy as np
+
+    line = f"{r.outcome}: {r.reason}"
+    if r.selected_site is not None:
+        c = r.selected_site.center_world
+        line += (
+            f"; site ({c[0]:.2f}, {c[1]:.2f}, {c[2]:.2f}) m, radius {r.selected_site.radius_m:.2f} m, "
+            f"committed at t={r.decision_time_s:.1f} s"
+        )
+    if r.touchdown_world is not None and r.selected_site is not None:
+        err = float(np.hypot(*(r.touchdown_world[:2] - r.selected_site.center_world[:2])))
+        line += f"; touchdown error {err:.3f} m"
+    return line
 
 
 def _cmd_onboard(args) -> int:

@@ -22,9 +22,12 @@ class EvlandError(Exception):
     """Base class for errors caused by the user's input or options (never a bug).
 
     Its message is bounded (``bounded_message``), whatever user data it quotes. ``onboard_summary``: the
-    summary of the onboard run it ended (``onboard.run_onboard``), for the line printed before it."""
+    summary of the onboard run it ended (``onboard.run_onboard``), for the line printed before it;
+    ``flight_result``: the ``FlightOutcome`` of the simulated flight whose landing.json it kept from being written
+    whole (``sim.runner.simulate_flight``), for the same."""
 
     onboard_summary: dict | None = None
+    flight_result: object | None = None
 
     def __init__(self, *args):
         if args and isinstance(args[0], str):

@@ -153,6 +153,7 @@ def run_onboard(
             finally:
                 record_log.close()
             if record_log.gone is not None:  # removed or moved meanwhile: "log: PATH" would not be true
+                summary["log_gone"] = True
                 raise record_log.gone
         except OutputError as exc:  # the log on a full disk, or gone: the summary line still printed, then this
             exc.onboard_summary = summary
@@ -220,5 +221,5 @@ def summary_line(command: str, summary: dict, dry_run: bool, log_path) -> str:
     return (
         f"{command}: {counted(summary['frames'], 'frame')}{skipped}, final state {summary['state']}{landed}, "
         f"{counted(summary['sent'], 'setpoint')} sent, {summary['refused']} refused{' (dry run)' if dry_run else ''}; "
-        f"log: {log_path}"
+        + ("log: not where it was written (below)" if summary.get("log_gone") else f"log: {log_path}")
     )

@@ -442,13 +442,35 @@ def make_folder(path: str | Path, what: str = "cannot write the results") -> Pat
     except OSError as exc:
         why = not_a_folder(p)
         raise (OutputError(why) if why else output_error(p, exc, what)) from None
+    _note_made(p)
     return p
 
 
-#: the run folders this process holds locked (``RunFolder``): absolute path -> (st_dev, st_ino) of the lock file
-#: it holds there, so a result written into one is written only while the folder at that path is still this
-#: run's (``refuse_unless_still_ours``)
+#: the run folders this process holds locked (``RunFolder``): real path -> (st_dev, st_ino) of the lock file it
+#: holds there, so a result written into one is written only while the folder at that path is still this run's
+#: (``refuse_unless_still_ours``)
 _LOCKED_FOLDERS: dict[str, tuple[int, int]] = {}
+#: the folders this process made inside those (``make_folder``: panels/, a recording's depth/ and rgb/): real path
+#: -> (st_dev, st_ino), checked likewise (h23: panels/ replaced mid-run, 20 PNGs said over 3)
+_MADE_FOLDERS: dict[str, tuple[int, int]] = {}
+
+
+def _real_or_none(path: str | os.PathLike) -> str | None:
+    """The real path of ``path`` (links and ``..`` resolved by the file system, as the folder itself is), None
+    when it cannot be had (the working folder removed, and ``path`` relative to it)."""
+    try:
+        return os.path.realpath(path)
+    except OSError:
+        return None
+
+
+def file_identity(path: str | os.PathLike) -> tuple[int, int] | None:
+    """(st_dev, st_ino) of what ``path`` names (links followed), None when nothing can be had."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
 
 
 def _where_now(fd: int) -> str | None:
@@ -461,25 +483,42 @@ def _where_now(fd: int) -> str | None:
 
 
 def refuse_unless_still_ours(path: str | Path) -> None:
-    """``OutputError`` when ``path`` lies in a run folder this process locked (``RunFolder``) that is no longer
-    there: removed, moved away or replaced while the run wrote into it (its ``LOCK_NAME`` is gone or another
-    run's). A result written by its path would then go into another run's folder beside that run's files
-    (h20 F1: two runs' results in one folder, both exit 0) or into a folder nobody locks."""
-    here = Path(os.path.abspath(path))
+    """``OutputGone`` when ``path`` lies in a run folder this process locked (``RunFolder``), or in a folder it
+    made there (``make_folder``), that is no longer there: removed, moved away or replaced while the run wrote into
+    it (the run folder's ``LOCK_NAME`` gone or another run's; a subfolder of another identity). A result written by
+    its path would then go into another run's folder beside that run's files (h20 F1: two runs' results in one
+    folder, both exit 0) or into a folder nobody locks. Paths are compared as the file system resolves them
+    (``--out LINK/..``); a working folder removed under a relative path is left to the write to say."""
+    real = _real_or_none(path)
+    if real is None:
+        return
+    here = Path(real)
     for folder in here.parents:
+        made = _MADE_FOLDERS.get(str(folder))
+        if made is not None and file_identity(folder) != made:
+            raise OutputGone(
+                f"{folder}: removed, moved or replaced while this run wrote into it; {here.relative_to(folder)} not "
+                "written there"
+            )
         held = _LOCKED_FOLDERS.get(str(folder))
         if held is None:
             continue
-        try:
-            st = os.stat(folder / LOCK_NAME)
-            if (st.st_dev, st.st_ino) == held:
-                return
-        except OSError:
-            pass
+        if file_identity(folder / LOCK_NAME) == held:
+            return
         raise OutputGone(
             f"{folder}: removed, moved or replaced while this run wrote into it (it no longer holds this run's "
             f"{LOCK_NAME}); {here.relative_to(folder)} not written there, so as not to mix two runs' files"
         )
+
+
+def _note_made(folder: Path) -> None:
+    """Keep ``folder``'s identity when it lies in a run folder this process locked (``_MADE_FOLDERS``)."""
+    real = _real_or_none(folder)
+    if real is None or real in _LOCKED_FOLDERS or not any(str(p) in _LOCKED_FOLDERS for p in Path(real).parents):
+        return
+    ident = file_identity(real)
+    if ident is not None:
+        _MADE_FOLDERS[real] = ident
 
 
 def write_atomic(path: str | Path, data: bytes | str) -> None:
@@ -639,6 +678,7 @@ class FileLock:
     ):
         self.path = Path(path)
         self._fd: int | None = _open_locked(self.path, 0, f"cannot write{what}", for_path)
+        self._real = _real_or_none(self.path)
         if ours is not None and _is_regular(self._fd):
             try:
                 why = _not_ours(self.path, self._fd, ours)
@@ -648,6 +688,11 @@ class FileLock:
             if why is not None:
                 self.close()
                 raise OutputError(f"{self.path}: {why}")
+
+    def gone(self) -> str | None:
+        """How the file is no longer at ``path`` (``not_at_its_path``: the SDK writes it by its descriptor), None
+        while it is."""
+        return None if self._fd is None else not_at_its_path(self._real, self._fd)
 
     def close(self) -> None:
         if self._fd is not None:
@@ -736,6 +781,28 @@ def _not_ours(path: Path, fd: int, ours: Overwritable) -> str | None:
     )
 
 
+def not_at_its_path(real: str | None, fd: int) -> str | None:
+    """How the regular file open at ``fd``, opened at the real path ``real``, is no longer there ("removed",
+    "moved to X", "replaced by another file"), None while it is (a device or a pipe, or ``real`` unknown: None)."""
+    if real is None:
+        return None
+    try:
+        held = os.fstat(fd)
+        if not stat.S_ISREG(held.st_mode):
+            return None
+        st = os.stat(real)
+        if (st.st_dev, st.st_ino) == (held.st_dev, held.st_ino):
+            return None
+    except FileNotFoundError:
+        pass
+    except OSError:
+        return None  # cannot tell (a folder on the way unreadable): not said
+    now = _where_now(fd)
+    if now is not None and now != real:
+        return f"moved to {now}"
+    return "removed" if not os.path.lexists(real) else "replaced by another file"
+
+
 class LineFile:
     """Append-only text file (CSV, JSON lines): each line written whole or not at all, fsynced on close.
 
@@ -772,6 +839,7 @@ class LineFile:
             _close_locked(fd)
             raise
         self._fd = fd
+        self._real = _real_or_none(self.path)  # where it is: checked at close (the working folder may go)
 
     @staticmethod
     def _seekable(fd: int) -> bool:
@@ -832,29 +900,10 @@ class LineFile:
             if exc.errno not in (errno.EINVAL, errno.EROFS):  # a pipe or /dev/null cannot be synced
                 _close_locked(fd)
                 raise output_error(self.path, exc, self._what) from None
-        gone = self._not_at_its_path(fd)
+        gone = not_at_its_path(self._real, fd)
         _close_locked(fd)
         if gone is not None:
             raise OutputGone(f"{self.path}: {gone} while this run wrote it; its lines are not there")
-
-    def _not_at_its_path(self, fd: int) -> str | None:
-        """How a regular file open at ``fd`` is no longer at ``self.path`` ("removed", "moved to X", "replaced"),
-        None while it is (a device or a pipe: None)."""
-        try:
-            held = os.fstat(fd)
-            if not stat.S_ISREG(held.st_mode):
-                return None
-            st = os.stat(self.path)
-            if (st.st_dev, st.st_ino) == (held.st_dev, held.st_ino):
-                return None
-        except FileNotFoundError:
-            pass
-        except OSError:
-            return None  # cannot tell (a folder on the way unreadable): not said
-        now = _where_now(fd)
-        if now is not None and now != os.path.abspath(self.path):
-            return f"moved to {now}"
-        return "removed" if not os.path.lexists(self.path) else "replaced by another file"
 
     def __enter__(self):
         return self
@@ -1075,7 +1124,9 @@ class RunFolder:
             raise output_error(self.path, exc, "cannot lock the output folder") from None
         st = os.fstat(self._lock.fileno())
         self._held = (st.st_dev, st.st_ino)
-        _LOCKED_FOLDERS[os.path.abspath(self.path)] = self._held
+        self._real = _real_or_none(self.path)  # the key of this folder's entry, kept: the cwd may go
+        if self._real is not None:
+            _LOCKED_FOLDERS[self._real] = self._held
         if clear:
             try:
                 self._clear()
@@ -1224,9 +1275,11 @@ class RunFolder:
             self._folder_lock.close()  # type: ignore[union-attr]
             self._folder_lock = None
         if getattr(self, "_lock", None) is not None:
-            held = getattr(self, "_held", None)
-            if held is not None and _LOCKED_FOLDERS.get(os.path.abspath(self.path)) == held:
-                del _LOCKED_FOLDERS[os.path.abspath(self.path)]
+            real = getattr(self, "_real", None)
+            if real is not None and _LOCKED_FOLDERS.get(real) == getattr(self, "_held", None):
+                del _LOCKED_FOLDERS[real]
+                for made in [m for m in _MADE_FOLDERS if Path(real) in Path(m).parents]:
+                    del _MADE_FOLDERS[made]
             self._lock.close()  # releases the flock
             self._lock = None
 

@@ -98,6 +98,8 @@ def run_process(
             folder.close()
             raise
         failed = exc
+        # a stop signal whose unwinding closed a frames.jsonl gone meanwhile (h23 F8): the run was stopped too
+        interrupted = isinstance(exc.__context__, KeyboardInterrupt)
     except BaseException:
         folder.close()
         raise

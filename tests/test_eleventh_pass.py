@@ -91,14 +91,14 @@ def test_an_output_file_over_the_run_folders_lock_is_refused(tmp_path, capsys, f
     assert not folder.exists()
 
 
-def _process_with(tmp_path, at_frame: int, fault):
+def _process_with(tmp_path, at_frame: int, fault, out: Path | None = None):
     """``process`` of the sample into tmp_path/o, ``fault(out)`` done when frame ``at_frame`` has been fused
     (as a person or another program would do it beside the run); returns (the exception raised or None, out)."""
     from evland3d.config import load_config
     from evland3d.io.registry import open_source
     from evland3d.process import run_process
 
-    out = tmp_path / "o"
+    out = tmp_path / "o" if out is None else out
 
     class Beside:
         def on_frame(self, pipeline, frame, result, committed) -> None:
@@ -255,9 +255,16 @@ def test_a_second_client_on_a_served_autopilot_port_is_said_once(caplog):
         a, b = (f"127.0.0.1:{c.getsockname()[1]}" for c in clients)
         assert said[0] == (
             f"autopilot: MAVLink from {b} on port {server.port}, which served {a} until now: replies go to {b} from "
-            "now on (two clients on one port both command the vehicle: give each its own port)"
+            "now on (two clients on one port both command the vehicle: give each its own port; or one restarted at "
+            "once)"
         )
         assert len(said) == 2  # b once, then a coming back once
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="evland3d.sim.autopilot"):
+            clients[1].sendto(hb, ("127.0.0.1", server.port))  # b again after 3 s of silence: a restart
+            server.poll(3.0)
+        assert [r.levelname for r in caplog.records if "on port" in r.getMessage()] == ["INFO"], caplog.records
+        assert "silent for 3.0 s): replies go to it" in caplog.records[-1].getMessage()
     finally:
         for c in clients:
             c.close()
@@ -280,6 +287,7 @@ def test_an_onboard_log_removed_during_the_run_is_said_after_the_runs_line(tmp_p
     assert main(["onboard", "--source", str(SAMPLE), "--dry-run", "--log", str(log_path)]) == 2
     cap = capsys.readouterr()
     assert cap.out.startswith("onboard: "), cap.out
+    assert cap.out.strip().endswith("log: not where it was written (below)"), cap.out  # h23 F6: not "log: PATH"
     assert cap.err.strip().splitlines()[-1] == (
         f"evland3d: error: {log_path}: removed while this run wrote it; its lines are not there"
     )
@@ -340,3 +348,151 @@ def test_the_autopilots_position_frozen_under_a_moving_camera_is_a_frozen_pose(r
     assert skipped[0].endswith(
         "a frozen pose source (the autopilot's LOCAL_POSITION_NED stuck: its estimator, or the link's stream)?"
     )
+
+
+# -- h23: the pass on this pass's own rules ------------------------------------------------------------------
+
+
+def test_a_working_folder_removed_under_a_relative_out_is_one_line_not_a_traceback(tmp_path, monkeypatch):
+    """h23 F1: the check that the run folder is still this run's resolved a relative --out through the working
+    folder, and a removed working folder gave FileNotFoundError (exit 1); it is the write's own line again."""
+    from evland3d.errors import OutputError
+
+    cwd = tmp_path / "cwdx"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)
+    exc, _ = _process_with(tmp_path, 2, lambda out: cwd.rmdir(), out=Path("../o2"))
+    assert isinstance(exc, OutputError), repr(exc)
+
+
+def test_an_out_through_a_link_and_dot_dot_is_the_folder_the_file_system_resolves(tmp_path, monkeypatch, capsys):
+    """h23 F2: `--out lnk/..` (lnk -> realp/sub) was refused on a normal run as "removed, moved or replaced": the
+    folder was keyed by its path's text, the file system resolves it to realp."""
+    (tmp_path / "realp" / "sub").mkdir(parents=True)
+    (tmp_path / "lnk").symlink_to(tmp_path / "realp" / "sub")
+    monkeypatch.chdir(tmp_path)
+    argv = ["process", str(SAMPLE), "--out", "lnk/..", "--no-progress", "--max-frames", "2"]
+    assert main(argv) == 0, capsys.readouterr().err
+    assert (tmp_path / "realp" / "decision.json").is_file()
+
+
+def test_a_subfolder_made_in_a_run_folder_and_replaced_is_never_written_into(tmp_path):
+    """h23 F3, F4: panels/ (or a recording's depth/) replaced beside the run: "20 PNGs" said over 3, 204 of 305
+    depth images in the moved folder. A folder the run made in its run folder is checked as the run folder is."""
+    from evland3d.errors import OutputGone
+    from evland3d.outputs import RunFolder, make_folder, write_atomic
+
+    with RunFolder(tmp_path / "o") as run:
+        panels = make_folder(run.path / "panels")
+        write_atomic(panels / "a.png", b"1")
+        panels.rename(run.path / "panels_old")
+        panels.mkdir()
+        with pytest.raises(OutputGone) as info:
+            write_atomic(panels / "b.png", b"2")
+    assert str(info.value) == (
+        f"{os.path.realpath(panels)}: removed, moved or replaced while this run wrote into it; b.png not written there"
+    )
+    assert list(panels.iterdir()) == []
+
+
+def test_the_sheet_of_panels_gone_meanwhile_is_one_line(tmp_path):
+    """h23 F3: a panel removed before the sheet read it back: FileNotFoundError from imread, exit 1."""
+    from evland3d.diagnostics.panels import write_sheet
+    from evland3d.errors import OutputGone
+
+    with pytest.raises(OutputGone, match=r"a.png: removed while this run wrote the panels .*; sheet.png not written"):
+        write_sheet(tmp_path / "sheet.png", [tmp_path / "a.png"], "t")
+
+
+def test_a_tum_recording_whose_depth_folder_is_replaced_writes_no_image_there(tmp_path):
+    from evland3d.errors import OutputGone
+    from evland3d.outputs import RECORDING_NAMES, RunFolder
+    from evland3d.sim.recording import TumRecorder
+    from evland3d.types import CameraIntrinsics
+
+    depth = np.full((12, 16), 2.0, np.float32)
+    with RunFolder(tmp_path / "rec", names=RECORDING_NAMES, option="--record") as run:
+        rec = TumRecorder(run.path, CameraIntrinsics(16, 12, 10.0, 10.0, 8.0, 6.0))
+        rec.add(1.0, depth)
+        (run.path / "depth").rename(tmp_path / "moved")
+        (run.path / "depth").mkdir()
+        with pytest.raises(OutputGone):
+            rec.add(1.1, depth)
+    assert list((tmp_path / "rec" / "depth").iterdir()) == []
+
+
+def test_a_ros_2_bag_moved_while_recorded_is_said_at_close(tmp_path):
+    """h23 F5: the bag folder moved and replaced by an empty one mid-flight: "ROS 2 bag (mcap) in REC/", exit 0,
+    the .mcap elsewhere."""
+    from evland3d.errors import OutputGone
+    from evland3d.io.rosbag_writer import RosBagRecorder
+    from evland3d.types import CameraIntrinsics
+
+    rec = RosBagRecorder(tmp_path / "bag", CameraIntrinsics(16, 12, 10.0, 10.0, 8.0, 6.0), fmt="mcap")
+    (tmp_path / "bag").rename(tmp_path / "moved")
+    (tmp_path / "bag").mkdir()
+    with pytest.raises(OutputGone, match=r"bag: removed, moved or replaced while this run recorded into it"):
+        rec.close()
+
+
+def test_a_live_recording_moved_while_written_is_said_at_close(tmp_path):
+    """h23 F7: the `.partial` moved mid-run: exit 0, nothing said, no recording at the path."""
+    from evland3d.config import load_config
+    from evland3d.errors import OutputGone
+    from evland3d.live import LiveView
+
+    view = LiveView(load_config(None), record=tmp_path / "v.mcap")
+    (tmp_path / "v.mcap.partial").rename(tmp_path / "moved.mcap")
+    with pytest.raises(OutputGone, match=r"v.mcap.partial: moved to .*moved.mcap while this run recorded into it"):
+        view.close()
+
+
+def test_a_stop_whose_unwinding_meets_a_removed_frames_file_is_recorded_as_interrupted(tmp_path):
+    """h23 F8: SIGTERM while frames.jsonl was removed: decision.json "interrupted": false."""
+    import json
+
+    def remove_and_stop(out: Path) -> None:
+        (out / "frames.jsonl").unlink()
+        raise KeyboardInterrupt
+
+    exc, out = _process_with(tmp_path, 2, remove_and_stop)
+    decision = json.loads((out / "decision.json").read_text())
+    assert decision["interrupted"] is True and "frames.jsonl: removed" in decision["failed"], decision
+
+
+def test_simulate_whose_landing_json_cannot_be_written_still_says_the_flight(tmp_path, capsys, monkeypatch):
+    """h23 F9: a full disk at landing.json: only the error line; the flight had landed, nothing said so."""
+    import evland3d.sim.runner as runner
+    from evland3d.errors import OutputError
+
+    real = runner.write_json_atomic
+
+    def full_at_landing(path, obj):
+        if Path(path).name == "landing.json":
+            raise OutputError(f"{path}: cannot write (No space left on device)")
+        return real(path, obj)
+
+    monkeypatch.setattr(runner, "write_json_atomic", full_at_landing)
+    from scenario_helpers import CAMERA_212X120
+
+    out = tmp_path / "s"
+    argv = ["simulate", "open_clutter", "--seed", "3", "--out", str(out), "--set", "sim.duration_limit_s=3"]
+    assert main(argv + [a for kv in CAMERA_212X120 for a in ("--set", kv)]) == 2
+    cap = capsys.readouterr()
+    assert cap.out.startswith("timeout: "), cap.out
+    assert cap.err.strip().splitlines()[-1].endswith("landing.json: cannot write (No space left on device)")
+
+
+def test_a_track_lost_then_relocks_failing_aborts_as_a_lost_track():
+    """h23 F11: ALIGN, the track lost, re-locks failing: the abort said "no lock on the site (...) for 3.0 s",
+    counted from the loss."""
+    from evland3d.execution.supervisor import LandingSupervisor, Observation
+
+    sup = LandingSupervisor()
+    base = dict(frame_age_s=0.0, link_ok=True, in_guided=True, committed=True, site_belief=0.95)
+    sup.step(Observation(now_s=0.0, **base, locked=True, servo_velocity=np.zeros(3)))
+    sup.step(Observation(now_s=0.1, **base, track_lost=True))
+    for k in range(2, 40):
+        sup.step(Observation(now_s=0.1 * k, **base, no_lock_why="the lock-on found no features"))
+    aborts = [t.reason for t in sup.transitions if t.to_state == "ABORT"]
+    assert aborts and aborts[0].startswith("track lost, re-lock (the lock-on found no features) for 3.0 s"), aborts

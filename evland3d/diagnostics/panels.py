@@ -24,8 +24,9 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
 from evland3d.diagnostics.collect import LandingView, Snapshot  # noqa: E402
+from evland3d.errors import OutputGone  # noqa: E402
 from evland3d.execution.supervisor import SupervisorState  # noqa: E402
-from evland3d.outputs import make_folder, save_figure  # noqa: E402
+from evland3d.outputs import make_folder, refuse_unless_still_ours, save_figure  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -476,8 +477,17 @@ def write_panels(
 
 
 def write_sheet(path: Path, panel_paths: list[Path], title: str, cols: int = SHEET_COLS) -> Path:
-    """Tile the panel PNGs (all PANEL_SIZE_PX) into one composite sheet with a title strip."""
-    imgs = [plt.imread(str(p))[..., :3] for p in panel_paths]
+    """Tile the panel PNGs (all PANEL_SIZE_PX) into one composite sheet with a title strip. Read back from where
+    they were written: a panel gone meanwhile (the folder replaced beside the run) is ``OutputGone``, one line."""
+    refuse_unless_still_ours(path)
+    imgs = []
+    for p in panel_paths:
+        try:
+            imgs.append(plt.imread(str(p))[..., :3])
+        except OSError as exc:
+            raise OutputGone(
+                f"{p}: removed while this run wrote the panels ({exc.strerror or exc}); {path.name} not written"
+            ) from None
     h, w = imgs[0].shape[:2]
     rows = -(-len(imgs) // cols)
     head = 50

@@ -119,6 +119,7 @@ class LandingSupervisor:
     state: SupervisorState = SEARCH
     transitions: list[Transition] = field(default_factory=list)
     _lost_since: float | None = None
+    _lost_a_track: bool = False  # what began at ``_lost_since``: a track lost (else no lock since the commit)
     _abort_until_s: float | None = None
     #: the abort climb is owed and starts once GUIDED is back: an abort out of LAND (GUIDED asked for),
     #: or a hand-back (the pilot's mode is left alone; the climb is flown if the pilot gives GUIDED back)
@@ -284,9 +285,14 @@ class LandingSupervisor:
         lim, now = self.limits, ob.now_s
         if self._lost_since is None:
             self._lost_since = now
+            self._lost_a_track = ob.track_lost or not ob.no_lock_why  # else none yet since the commit
         lost_for = now - self._lost_since
-        # a track lost, or none yet: the lock-on failed or waits (for a colour image of its own frame)
-        what = "track lost" if ob.track_lost or not ob.no_lock_why else f"no lock on the site ({ob.no_lock_why})"
+        # a track lost (and the re-lock failing since), or none yet: the lock-on failed or waits (for a colour
+        # image of its own frame); counted from the first of these steps, so named by it (h23 F11)
+        why = f" ({ob.no_lock_why})" if ob.no_lock_why else ""
+        what = (
+            ("track lost" + (f", re-lock{why}" if why else "")) if self._lost_a_track else f"no lock on the site{why}"
+        )
         if lost_for >= lim.lost_abort_s:
             return self._abort(ob, f"{what} for {lost_for:.1f} s")
         if landing_on_target:

@@ -29,9 +29,9 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from evland3d.errors import OutputError
+from evland3d.errors import OutputError, OutputGone
 from evland3d.io.common import quantise_depth
-from evland3d.outputs import lock_written_folder, output_error, refuse_dangling_link
+from evland3d.outputs import file_identity, lock_written_folder, output_error, refuse_dangling_link
 from evland3d.signals import deferred
 from evland3d.types import CameraIntrinsics
 
@@ -119,6 +119,8 @@ class RosBagRecorder:
         except (OSError, sqlite3.Error) as exc:
             raise self._fault(exc, self.out) from None
         self._writer = writer
+        #: (st_dev, st_ino) of the bag's folder (a ROS 2 bag) and its storage file, as opened: compared at close
+        self._identities = [(p, file_identity(p)) for p in dict.fromkeys((self.out, self.file))]
         self._folder_lock = None
         # a ROS 2 bag's folder held as RunFolder holds a recording's, a ROS 1 bag file the same way: readers are
         # refused until it is closed (a ROS 1 bag being written was "no index (recording interrupted?)", h15 P5)
@@ -348,6 +350,12 @@ class RosBagRecorder:
         writer, self._writer = self._writer, None
         if writer is not None:
             with deferred():
+                gone = next((p for p, ident in self._identities if file_identity(p) != ident), None)
+                if gone is not None:  # moved or replaced beside the run (h23): what close writes by path misses
+                    self._error = self._error or OutputGone(
+                        f"{gone}: removed, moved or replaced while this run recorded into it; the bag is not whole "
+                        f"at {self.out}"
+                    )
                 try:
                     writer.close()
                 except (OSError, sqlite3.Error) as exc:

@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from evland3d.config import live_image_stride
-from evland3d.errors import ConfigError, OutputError
+from evland3d.errors import ConfigError, OutputError, OutputGone
 from evland3d.inputs import port_number
 from evland3d.live.messages import ChannelEncoders, open_channels
 from evland3d.outputs import (
@@ -570,6 +570,9 @@ class LiveView:
                 self._writer.close()
             except Exception as exc:  # the SDK's error for a write the disk refused (a full disk)
                 failed = recording_failed(self._record, exc, self._written)
+        gone = self._record_lock.gone() if self._record_lock is not None else None
+        if self._record is not None and failed is None and gone is not None:  # moved beside the run (h23 F7)
+            failed = OutputGone(f"{self._written}: {gone} while this run recorded into it; {self._record} not written")
         if self._record is not None and failed is None and self._written.is_file():
             if self._t_frame is None:
                 # a run refused or stopped before its first frame: no recording of it is left (was: an empty

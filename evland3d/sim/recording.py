@@ -35,7 +35,7 @@ from evland3d.errors import OutputError
 from evland3d.geometry.camera import backproject
 from evland3d.geometry.frames import GRAVITY_MPS2
 from evland3d.io.common import quantise_depth
-from evland3d.outputs import make_folder, output_error, refuse_record_path, write_atomic
+from evland3d.outputs import make_folder, output_error, refuse_record_path, refuse_unless_still_ours, write_atomic
 from evland3d.signals import deferred
 from evland3d.sim.depth_camera import DepthCamera, look_down_pose
 from evland3d.sim.scenes import Scene
@@ -286,6 +286,7 @@ def _imwrite(path: Path, image: np.ndarray) -> None:
     ``cv2.imwrite`` let libpng print its own "libpng error: Write Error" on a full disk before
     our line, and said only False; a write of the encoded bytes gives the one line with the cause.
     """
+    refuse_unless_still_ours(path)  # depth/ or the recording's folder replaced beside the run (h23)
     try:
         ok, png = cv2.imencode(".png", image)
     except cv2.error:

@@ -188,9 +188,13 @@ def simulate_flight(
     result = flight.result(time.perf_counter() - wall0)
     extra = {**flight.landing_extra(scene, seed, start_world), "interrupted": stopped_by is not None}
     with folder:
-        if failed is not None:  # as process keeps its decision: nothing claims a complete flight
-            raise OutputError(keep_marked_failed(failed, out / "landing.json", result.to_json(extra), "the flight"))
-        write_json_atomic(out / "landing.json", result.to_json(extra))
+        try:
+            if failed is not None:  # as process keeps its decision: nothing claims a complete flight
+                raise OutputError(keep_marked_failed(failed, out / "landing.json", result.to_json(extra), "the flight"))
+            write_json_atomic(out / "landing.json", result.to_json(extra))
+        except OutputError as exc:  # the flight's line is still said, before this one (h23 F9)
+            exc.flight_result = result
+            raise
     if stopped_by is not None:
         raise FlightInterrupted(stopped_by, result)
     return result

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ipaddress
 import logging
+import math
 import socket
 import threading
 import time
@@ -16,6 +17,9 @@ logger = logging.getLogger(__name__)
 
 #: a port's new peers said at most this many times (any local script could send from many ports)
 MAX_PEERS_SAID = 8
+#: a port's peer heard within this (s) still speaks (HEARTBEATs at 1 Hz, one lost): a new address then is a
+#: second client (or one restarted at once), not a restart after a silence
+PEER_ALIVE_S = 2.5
 
 
 def _shown_address(addr: tuple | None) -> str:
@@ -98,6 +102,7 @@ class UdpAutopilotServer:
         self.port: int = self.ports[0]
         self._peers: list[tuple | None] = [None] * len(self._socks)
         self._peers_seen: list[set] = [set() for _ in self._socks]  # the addresses said (``_another_peer``)
+        self._heard_s: list[float] = [-math.inf] * len(self._socks)  # when each port's peer last spoke (poll's s)
         self._sink = _Sink()
         self._encoder = mavlink2.MAVLink(self._sink, srcSystem=autopilot.system_id, srcComponent=autopilot.component_id)
         self.packets_received = 0
@@ -120,16 +125,28 @@ class UdpAutopilotServer:
         """Send port ``index``'s telemetry to ``addr`` from now on (until a packet comes from elsewhere)."""
         self._peers[index] = addr
 
-    def _another_peer(self, index: int, addr: tuple) -> None:
+    def _another_peer(self, index: int, addr: tuple, now_s: float) -> None:
         """A MAVLink packet from ``addr`` on a port whose replies went to another address: replies go to the new
-        one (the last sender, as ArduPilot SITL's UDP port does), said once an address (h20 F3: a second companion
-        on the port commanded the vehicle, the first saw only a link loss, nothing was said)."""
+        one (the last sender, as ArduPilot SITL's UDP port does). While the other one still speaks (heard within
+        ``PEER_ALIVE_S``) two clients share the port: one WARNING an address (h20 F3: a second companion on the
+        port commanded the vehicle, the first saw only a link loss, nothing was said); after a silence, a client
+        restarted on a new port: INFO (h23)."""
+        silent_s = now_s - self._heard_s[index]
+        if silent_s > PEER_ALIVE_S:
+            logger.info(
+                "autopilot: MAVLink from %s on port %d (%s silent for %.1f s): replies go to it",
+                _shown_address(addr),
+                self.ports[index],
+                _shown_address(self._peers[index]),
+                silent_s,
+            )
+            return
         if addr in self._peers_seen[index] or len(self._peers_seen[index]) >= MAX_PEERS_SAID:
             return
         self._peers_seen[index].add(addr)
         logger.warning(
             "autopilot: MAVLink from %s on port %d, which served %s until now: replies go to %s from now on "
-            "(two clients on one port both command the vehicle: give each its own port)",
+            "(two clients on one port both command the vehicle: give each its own port; or one restarted at once)",
             _shown_address(addr),
             self.ports[index],
             _shown_address(self._peers[index]),
@@ -164,8 +181,9 @@ class UdpAutopilotServer:
                         continue
                     self.packets_received += 1
                     if self._peers[i] not in (None, addr):
-                        self._another_peer(i, addr)
+                        self._another_peer(i, addr, now_s)
                     self._peers[i] = addr
+                    self._heard_s[i] = now_s
                     try:
                         self.autopilot.handle(msg, now_s)
                         handled += 1
