@@ -611,7 +611,8 @@ def _no_depth_in_range(frame: Frame, min_range_m: float, max_range_m: float) -> 
     if median > FAR_BEYOND_RANGE * max_range_m:
         return (
             f"{line} ({min_range_m:g}..{max_range_m:g} m): its median depth reads {median:.4g} m (depth_scale: "
-            "in millimetres? a 16-bit PNG in millimetres needs depth_scale 1000)"
+            "a 16-bit PNG in millimetres needs depth_scale 1000, one in TUM's fifths of a millimetre 5000; the "
+            "recording's maker says which)"
         )
     return line
 

@@ -496,3 +496,108 @@ def test_a_track_lost_then_relocks_failing_aborts_as_a_lost_track():
         sup.step(Observation(now_s=0.1 * k, **base, no_lock_why="the lock-on found no features"))
     aborts = [t.reason for t in sup.transitions if t.to_state == "ABORT"]
     assert aborts and aborts[0].startswith("track lost, re-lock (the lock-on found no features) for 3.0 s"), aborts
+
+
+# -- h24: the pass on the readers' and messages' mends ---------------------------------------------------------
+
+
+def test_a_folder_named_realsense_does_not_keep_the_camera_from_opening(tmp_path, monkeypatch, capsys):
+    """h24 F3: `onboard --source realsense` with a folder `realsense` in the working folder said the folder "holds
+    no .ply or .pcd files" (the check of input folders ran before the named sources); the camera is opened."""
+    (tmp_path / "realsense").mkdir()
+    monkeypatch.chdir(tmp_path)
+    assert main(["process", "realsense", "--out", "o", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "folder holds no" not in err and "realsense" in err, err
+
+
+def test_the_colour_size_check_at_open_looks_past_a_first_frame_without_colour(tmp_path, capsys):
+    """h24 F1: with the first rgb.txt line gone (or the first image missing), the check at open gave up and the
+    verdict depended on the command again (process: a site; --report, inspect: 9 frames skipped)."""
+    import cv2
+    from scenario_helpers import sample_copy
+
+    rec = sample_copy(tmp_path)
+    for f in sorted((rec / "rgb").iterdir()):
+        cv2.imwrite(str(f), cv2.resize(cv2.imread(str(f)), (320, 240)))
+    lines = (rec / "rgb.txt").read_text().splitlines()
+    first = next(i for i, ln in enumerate(lines) if ln and not ln.startswith("#"))
+    (rec / "rgb.txt").write_text("\n".join(lines[:first] + lines[first + 1 :]) + "\n")
+    for argv in (["process", str(rec), "--no-progress"], ["inspect", str(rec)]):
+        assert main([*argv, "--out", str(tmp_path / argv[0])]) == 2
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        assert err.endswith(
+            "its colour image is 320x240x3, the depth 640x480: the colour must be 640x480x3, "
+            "registered to the depth (aligned to its pixels), to track the site in it"
+        ), err
+
+
+def test_poses_tilted_only_after_the_first_frames_are_said(tmp_path, caplog):
+    """h24 F4: only the first 100 frames were compared: a tilt from frame 150 of 902 opened silently. The frames
+    compared are spread over the recording: the sample tilted from its fourth frame on is said."""
+    import logging
+
+    from scenario_helpers import sample_copy
+
+    from evland3d.io.registry import open_source
+
+    rec = sample_copy(tmp_path)
+    gt = (rec / "groundtruth.txt").read_text().splitlines()
+    data = [i for i, ln in enumerate(gt) if ln and not ln.startswith("#")]
+    for i in data[3:]:  # 6 deg about x from the fourth pose on
+        t, x, y, z = gt[i].split()[:4]
+        gt[i] = f"{t} {x} {y} {z} 0.9986295 0 -0.0523360 0"
+    (rec / "groundtruth.txt").write_text("\n".join(gt) + "\n")
+    with caplog.at_level(logging.WARNING):
+        open_source(str(rec)).close()
+    said = [r.getMessage() for r in caplog.records if "its poses tilt the camera" in r.getMessage()]
+    assert len(said) == 1, [r.getMessage() for r in caplog.records]
+
+
+def test_a_negated_accelerometer_is_said_as_its_sign(tmp_path, caplog):
+    """h24 F6: a negated accelerometer.txt beside the poses: "tilt the camera 179.8 deg ... is their world frame
+    gravity-aligned?"; the sign is the likely cause."""
+    import logging
+
+    from scenario_helpers import sample_copy
+
+    from evland3d.io.registry import open_source
+
+    rec = sample_copy(tmp_path)
+    acc = (rec / "accelerometer.txt").read_text().splitlines()
+    out = []
+    for ln in acc:
+        if ln and not ln.startswith("#"):
+            t, *a = ln.split()
+            ln = " ".join([t, *(f"{-float(v):.6f}" for v in a)])
+        out.append(ln)
+    (rec / "accelerometer.txt").write_text("\n".join(out) + "\n")
+    with caplog.at_level(logging.WARNING):
+        open_source(str(rec)).close()
+    said = [r.getMessage() for r in caplog.records if "its poses tilt the camera" in r.getMessage()]
+    assert len(said) == 1 and said[0].endswith("the poses are used; the accelerometer's sign or axes wrong?"), said
+
+
+@pytest.mark.parametrize(("value", "said"), [("null", "nothing (null)"), ("[5]", "the number 5")])
+def test_ros2_metadata_file_names_of_another_kind_are_said_in_words(tmp_path, capsys, value, said):
+    """h24 F8: `relative_file_paths:` null was rosbags' "'NoneType' object is not iterable"; `[5]` "no list of
+    file names (it holds a list)"."""
+    import re
+    import shutil
+
+    from scenario_helpers import sample_copy
+
+    from evland3d.io.registry import open_source
+    from evland3d.io.rosbag_writer import write_rosbag_from_reader
+
+    rec = sample_copy(tmp_path / "s")
+    with open_source(str(rec)) as reader:
+        bag = write_rosbag_from_reader(reader, tmp_path / "bag", fmt="mcap", max_frames=2)
+    meta = bag / "metadata.yaml"
+    text = meta.read_text()
+    text = re.sub(r"relative_file_paths:\n(\s+- .*\n)+", f"relative_file_paths: {value}\n", text)
+    meta.write_text(text)
+    assert main(["process", str(bag), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert said in err and "object is not" not in err and "(it holds a list)" not in err, err
+    shutil.rmtree(bag)

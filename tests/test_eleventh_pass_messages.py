@@ -277,8 +277,8 @@ def test_millimetre_depth_read_with_depth_scale_1_says_so(tmp_path, capsys):
     line = _refused(capsys, *argv)
     assert line.startswith(f"evland3d: error: {rec / 'depth' / '1000.000000.png'}: frame 0 has no valid depth in ")
     assert line.endswith(
-        "range (0.2..10 m): its median depth reads 3999 m (depth_scale: in millimetres? a 16-bit PNG in "
-        "millimetres needs depth_scale 1000)"
+        "range (0.2..10 m): its median depth reads 3999 m (depth_scale: a 16-bit PNG in millimetres needs "
+        "depth_scale 1000, one in TUM's fifths of a millimetre 5000; the recording's maker says which)"
     )
 
 

@@ -58,8 +58,9 @@ def test_poses_tilted_from_the_accelerometers_gravity_are_one_warning(tmp_path, 
     said = _opened(rec, caplog)
     assert said == [
         f"{rec / 'groundtruth.txt'}: its poses tilt the camera {tilt_deg - 0.1:.1f} deg from the accelerometer's "
-        f"gravity in {rec / 'accelerometer.txt'} (median of the first 10 frames, {tilt_deg - 0.3:.1f}-"
-        f"{tilt_deg:.1f} deg; more than 3 deg): the poses are used; is their world frame gravity-aligned (+z up)?"
+        f"gravity in {rec / 'accelerometer.txt'} (median of 10 frames, {tilt_deg - 0.3:.1f}-"
+        f"{tilt_deg:.1f} deg; more than 3 deg): the poses are used; is their world frame gravity-aligned (+z up), "
+        "or did the camera lean into a steady acceleration (wind)?"
     ], said
     reader = open_source(str(rec))
     assert reader.read(0).T_world_cam is not None  # still used
@@ -190,6 +191,9 @@ def test_a_bags_poses_tilted_from_its_imus_gravity_are_one_warning(tmp_path, cap
     said = _opened(bags[0], caplog)
     assert len(said) == 1 and said[0].startswith(f"{bags[0]} /"), said
     assert " its poses tilt the camera 5.9 deg from the accelerometer's gravity in /" in said[0], said
-    assert "(median of the first 4 frames" in said[0], said
-    assert said[0].endswith("the poses are used; is their world frame gravity-aligned (+z up)?"), said
+    assert "(median of 4 frames" in said[0], said
+    assert said[0].endswith(
+        "the poses are used; is their world frame gravity-aligned (+z up), or did the camera lean into a steady "
+        "acceleration (wind)?"
+    ), said
     assert _opened(bags[1], caplog) == []

@@ -216,10 +216,10 @@ def warn_poses_tilted_from_gravity(poses: str, accelerometer: str, pairs) -> Non
     Where a recording has both, gravity comes from the poses (docs/design.md: the pose is preferred), so
     poses whose world frame is not gravity-aligned tilt the whole map. ``pairs`` yields, frame by frame in
     time order, (R_world_cam (3, 3) or None, the frame's accel_cam (3,) m/s^2 or None) as the reader's ``read``
-    gives them; the first ``POSE_ACCEL_CHECK_FRAMES`` frames with both (a sample of an implausible magnitude
-    left out) are compared (``gravity.pose_tilts_deg``), and a median beyond ``gravity.POSE_ACCEL_TILT_DEG``
-    is said, naming ``poses`` and ``accelerometer`` (the files or topics). Was: poses 6 deg off committed a
-    site 0.5 m away and 0.24 m above the floor, 12 deg no site, without a word (h19).
+    gives them (the TUM reader's spread over the recording); the first ``POSE_ACCEL_CHECK_FRAMES`` with both (a
+    sample of an implausible magnitude left out) are compared (``gravity.pose_tilts_deg``), and a median beyond
+    ``gravity.POSE_ACCEL_TILT_DEG`` is said, naming ``poses`` and ``accelerometer`` (the files or topics). Was:
+    poses 6 deg off committed a site 0.5 m away and 0.24 m above the floor, 12 deg no site, without a word (h19).
     """
     rotations, accels = [], []
     for R, a in pairs:
@@ -234,9 +234,18 @@ def warn_poses_tilted_from_gravity(poses: str, accelerometer: str, pairs) -> Non
     tilts = pose_tilts_deg(np.array(rotations), np.array(accels))
     median = float(np.median(tilts))
     if median > POSE_ACCEL_TILT_DEG:
+        # what can tilt the two apart, the likelier first: beyond 90 deg a sign (h24: a negated accelerometer was
+        # "is the world frame gravity-aligned?"); a few degrees, a world frame off vertical or a camera leaning into
+        # a steady acceleration (a multirotor holding in wind leans 3-7 deg and its accelerometer with it, h24)
+        ask = (
+            "the accelerometer's sign or axes wrong?"
+            if median > 90.0
+            else "is their world frame gravity-aligned (+z up), or did the camera lean into a steady acceleration "
+            "(wind)?"
+        )
         log.warning(
-            "%s: its poses tilt the camera %.1f deg from the accelerometer's gravity in %s (median of the first "
-            "%s, %.1f-%.1f deg; more than %g deg): the poses are used; is their world frame gravity-aligned (+z up)?",
+            "%s: its poses tilt the camera %.1f deg from the accelerometer's gravity in %s (median of %s, "
+            "%.1f-%.1f deg; more than %g deg): the poses are used; %s",
             poses,
             median,
             accelerometer,
@@ -244,6 +253,7 @@ def warn_poses_tilted_from_gravity(poses: str, accelerometer: str, pairs) -> Non
             float(tilts.min()),
             float(tilts.max()),
             POSE_ACCEL_TILT_DEG,
+            ask,
         )
 
 
@@ -260,6 +270,8 @@ SIDE_FILE_ROLES = {
     "imu.txt": "accelerometer",
     "camera.json": "camera",
 }
+#: a role's unread side files named in its warning (the rest counted)
+SIDE_FILES_SHOWN = 5
 _ROLE_NOUNS = {"poses": "poses are", "accelerometer": "accelerometer samples are", "camera": "camera model is"}
 
 
@@ -288,7 +300,10 @@ def warn_unread_side_files(
         if role not in unread:
             continue
         files = unread[role]
-        which = f"{', '.join(files)} {'is' if len(files) == 1 else 'are'} not read"
+        shown = ", ".join(files[:SIDE_FILES_SHOWN]) + (
+            f" and {len(files) - SIDE_FILES_SHOWN} more" if len(files) > SIDE_FILES_SHOWN else ""
+        )  # bounded: 512 case variants of one name made one 8.8 KB line (h24)
+        which = f"{shown} {'is' if len(files) == 1 else 'are'} not read"
         effect = (then or {}).get(role)
         source = read.get(role)
         if source is None:

@@ -49,7 +49,7 @@ def open_source(
     """
     if not source.strip():
         raise SourceError("the source is an empty path (give a recording, realsense or sitl://HOST:PORT)")
-    if source.lower().startswith("sitl:"):
+    if source.lower().startswith("sitl:"):  # the two named sources (``is_a_named_source``)
         from evland3d.io.sitl import SitlReader
 
         return SitlReader(source)
@@ -177,6 +177,13 @@ def _open_path(
     )
 
 
+def is_a_named_source(source: str) -> bool:
+    """Whether ``source`` names a live source, not a path: ``realsense`` (the camera), ``sitl://HOST:PORT``; a
+    folder of that name in the working folder is not read (h24: a ``~/realsense`` folder kept the camera from
+    opening)."""
+    return source == "realsense" or source.lower().startswith("sitl:")
+
+
 def refuse_a_folder_that_is_no_source(path: str | os.PathLike) -> None:
     """The SourceError ``open_source`` gives for the folder ``path`` that no reader reads (no ROS 2 bag, no TUM
     folder, no cloud folder: ``/``, a folder named ``x.bag``, a TUM folder without depth.txt); nothing for a
@@ -184,6 +191,8 @@ def refuse_a_folder_that_is_no_source(path: str | os.PathLike) -> None:
     --out o1`` says / is no recording, not that o1 "lies inside the source recording /"."""
     from evland3d.io.rosbag import is_ros2_bag
 
+    if is_a_named_source(os.fspath(path)):
+        return
     p = Path(path)
     if not p.is_dir() or os.path.lexists(p / "depth.txt") or is_ros2_bag(p):
         return

@@ -14,6 +14,7 @@ from evland3d.inputs import file_problem
 from evland3d.io.base import Reader
 from evland3d.io.common import (
     ASSOCIATION_WINDOW_S,
+    POSE_ACCEL_CHECK_FRAMES,
     UnusableColour,
     nearest_index,
     nearest_indices,
@@ -157,8 +158,12 @@ class TumReader(Reader):
         lo = np.searchsorted(acc_stamps, self.stamps - w, "left")
         hi = np.searchsorted(acc_stamps, self.stamps + w, "right")
 
+        both = np.flatnonzero((pose_of >= 0) & (hi > lo))
+        # spread over the whole recording, not its first frames (h24: a tilt from frame 150 of 902 was silent)
+        spread = both[np.unique(np.linspace(0, len(both) - 1, min(len(both), POSE_ACCEL_CHECK_FRAMES)).astype(int))]
+
         def pairs():
-            for k in np.flatnonzero((pose_of >= 0) & (hi > lo)):
+            for k in spread:
                 near = acc[lo[k] : hi[k]][np.abs(acc_stamps[lo[k] : hi[k]] - self.stamps[k]) <= w]
                 yield poses[pose_of[k]][:3, :3], (near.mean(axis=0) if len(near) else None)
 
@@ -179,15 +184,24 @@ class TumReader(Reader):
         """
         assert self.rgb_stamps is not None
         ends = []
-        for k in (0, len(self.stamps) - 1):
-            j = nearest_index(self.rgb_stamps, float(self.stamps[k]))
-            if j is None or file_problem(self.root / rgb_files[j]) is not None:
+        n = len(self.stamps)
+        for inward in (range(min(n, COLOUR_SIZE_LOOK)), range(n - 1, max(-1, n - 1 - COLOUR_SIZE_LOOK), -1)):
+            found = None  # the first frame from this end with a colour image whose header reads (h24: a first
+            for k in inward:  # line missing, or its image, skipped the whole check)
+                j = nearest_index(self.rgb_stamps, float(self.stamps[k]))
+                if j is None or file_problem(self.root / rgb_files[j]) is not None:
+                    continue
+                try:
+                    size, _ = _header_size_and_mode(self.root / rgb_files[j], "colour image")
+                except FrameError:
+                    continue
+                if size is not None:
+                    found = (k, j, size)
+                    break
+            if found is None:
                 return
-            try:
-                size, _ = _header_size_and_mode(self.root / rgb_files[j], "colour image")
-            except FrameError:
-                return
-            problem = None if size is None else _colour_size_problem(size, self.intrinsics)
+            k, j, size = found
+            problem = _colour_size_problem(size, self.intrinsics)
             if problem is None:
                 return
             ends.append(f"{self.root / rgb_files[j]}: frame {k}: {problem}")
@@ -425,6 +439,10 @@ def _header_size_and_mode(path: Path, what: str) -> tuple[tuple[int, int] | str 
     except OSError as exc:
         raise FrameError(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
     return (w, h), mode
+
+
+#: how many frames from each end the colour-size check at open looks through for one whose colour header reads
+COLOUR_SIZE_LOOK = 20
 
 
 def _colour_size_problem(size: tuple[int, int] | str, i: CameraIntrinsics) -> str | None:

@@ -57,11 +57,14 @@ def _check_metadata(path: Path, text: str) -> None:
     if not isinstance(info, dict):
         got = "has none" if "rosbag2_bagfile_information" not in meta else f"holds {_holds(info)}"
         raise SourceError(f"{path}: rosbag2_bagfile_information is no mapping ({got}), not a ROS 2 bag's metadata")
-    names = info.get("relative_file_paths")
-    if names is None:
+    if "relative_file_paths" not in info:
         return  # rosbags names a missing key
-    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+    names = info["relative_file_paths"]
+    if not isinstance(names, list):
         raise SourceError(f"{path}: relative_file_paths is no list of file names (it holds {_holds(names)})")
+    odd = next((n for n in names if not isinstance(n, str)), None)
+    if odd is not None or any(n is None for n in names):  # h24: [5] was "no list (it holds a list)"
+        raise SourceError(f"{path}: relative_file_paths lists {_holds(odd)}, not a file name")
     seen: set[str] = set()
     for name in names:
         base = Path(name).name  # rosbags opens each entry's name in the bag's folder
