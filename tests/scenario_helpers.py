@@ -106,3 +106,28 @@ def flat_patch_hook(rect, z, frames, intr=D435_640):
         return out
 
     return hook
+
+
+def committed_controller():
+    """A landing controller with a site (a 0.8 m disk) committed under a camera 4 m over a textured floor, looking
+    straight down, and ``step(now_s, colour_age_s, colour=...) -> StepInfo`` at that pose."""
+    from evland3d.config import load_config
+    from evland3d.execution.controller import LandingController
+    from evland3d.sim.sitl import camera_mount
+    from evland3d.types import CameraIntrinsics, Candidate
+
+    K = CameraIntrinsics(320, 240, 160.0, 160.0, 160.0, 120.0)
+    controller = LandingController(load_config(None), K, camera_mount())
+    g = np.linspace(-0.8, 0.8, 17)
+    cells = np.array([(x, y, 0.0) for x in g for y in g if x * x + y * y <= 0.64])
+    controller.commit(Candidate(1, np.zeros(3), 0.8, 0.95, 2.0, True, 0.0, 0.0, 0.0), cells)
+    T_world_cam = np.eye(4)
+    T_world_cam[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking straight down
+    T_world_cam[2, 3] = 4.0
+    rgb = np.random.default_rng(0).integers(0, 256, (240, 320, 3), dtype=np.uint8)
+    depth = np.full((240, 320), 4.0, np.float32)
+
+    def step(now_s: float, colour_age_s: float, colour=rgb):
+        return controller.step(now_s, 0.0, colour, depth, T_world_cam, True, True, 0.95, colour_age_s=colour_age_s)[1]
+
+    return controller, step

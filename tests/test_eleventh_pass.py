@@ -8,42 +8,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scenario_helpers import committed_controller
 
 from evland3d.cli import main
 
 SAMPLE = Path(__file__).resolve().parent.parent / "sample_clouds" / "floor_boxes_tum"
 
 
-def _committed_controller():
-    """A controller with a site committed under a camera 4 m over a textured floor, and one step function
-    (now_s, colour_age_s) -> StepInfo at that pose."""
-    from evland3d.config import load_config
-    from evland3d.execution.controller import LandingController
-    from evland3d.sim.sitl import camera_mount
-    from evland3d.types import CameraIntrinsics, Candidate
-
-    K = CameraIntrinsics(320, 240, 160.0, 160.0, 160.0, 120.0)
-    controller = LandingController(load_config(None), K, camera_mount())
-    g = np.linspace(-0.8, 0.8, 17)
-    cells = np.array([(x, y, 0.0) for x in g for y in g if x * x + y * y <= 0.64])
-    controller.commit(Candidate(1, np.zeros(3), 0.8, 0.95, 2.0, True, 0.0, 0.0, 0.0), cells)
-    T_world_cam = np.eye(4)
-    T_world_cam[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking straight down
-    T_world_cam[2, 3] = 4.0
-    rgb = np.random.default_rng(0).integers(0, 256, (240, 320, 3), dtype=np.uint8)
-    depth = np.full((240, 320), 4.0, np.float32)
-
-    def step(now_s: float, colour_age_s: float, colour=rgb):
-        return controller.step(now_s, 0.0, colour, depth, T_world_cam, True, True, 0.95, colour_age_s=colour_age_s)[1]
-
-    return controller, step
-
-
 def test_a_lock_waiting_for_a_colour_image_of_its_frame_is_not_logged_as_a_lost_track():
     """Tenth pass, left open: a committed site whose lock waits for a colour image of its own frame (a colour
     stream slower than the depth one) held with "track lost: holding" although nothing was ever tracked. The
     hold now says why there is no lock; a track that was had and lost still says "track lost"."""
-    controller, step = _committed_controller()
+    controller, step = committed_controller()
     for i in range(5):  # a colour image 0.1 s older at every 0.1 s: the lock waits past lost_hold_s (0.3 s)
         step(0.1 * i, 0.1 * (i + 1))
     reasons = [t.reason for t in controller.supervisor.transitions if t.to_state == "HOLD"]
@@ -53,7 +29,7 @@ def test_a_lock_waiting_for_a_colour_image_of_its_frame_is_not_logged_as_a_lost_
 
 
 def test_a_committed_site_without_colour_images_holds_saying_so():
-    controller, step = _committed_controller()
+    controller, step = committed_controller()
     for i in range(5):
         step(0.1 * i, 0.0, colour=None)
     reasons = [t.reason for t in controller.supervisor.transitions if t.to_state == "HOLD"]
@@ -61,7 +37,7 @@ def test_a_committed_site_without_colour_images_holds_saying_so():
 
 
 def test_a_track_that_was_had_and_lost_still_holds_as_a_lost_track():
-    controller, step = _committed_controller()
+    controller, step = committed_controller()
     step(0.0, 0.0)
     assert controller.tracker.locked
     blank = np.zeros((240, 320, 3), np.uint8)  # every feature gone

@@ -229,26 +229,12 @@ def test_the_lock_waits_for_a_colour_image_of_its_frame():
     from an earlier frame was seen from elsewhere (features seeded off the site: 0.21 m at touchdown). A
     camera 4 m over a textured floor, the site under it: no lock on a colour image 0.3 s old, a lock on one
     of this frame."""
-    import numpy as np
+    from scenario_helpers import committed_controller
 
-    from evland3d.config import load_config
-    from evland3d.execution.controller import LandingController
-    from evland3d.sim.sitl import camera_mount
-    from evland3d.types import CameraIntrinsics, Candidate
-
-    K = CameraIntrinsics(320, 240, 160.0, 160.0, 160.0, 120.0)
-    controller = LandingController(load_config(None), K, camera_mount())
-    g = np.linspace(-0.8, 0.8, 17)
-    cells = np.array([(x, y, 0.0) for x in g for y in g if x * x + y * y <= 0.64])
-    controller.commit(Candidate(1, np.zeros(3), 0.8, 0.95, 2.0, True, 0.0, 0.0, 0.0), cells)
-    T_world_cam = np.eye(4)
-    T_world_cam[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking straight down
-    T_world_cam[2, 3] = 4.0
-    rgb = np.random.default_rng(0).integers(0, 256, (240, 320, 3), dtype=np.uint8)
-    depth = np.full((240, 320), 4.0, np.float32)
+    controller, at = committed_controller()
 
     def step(colour_age_s: float):
-        return controller.step(0.0, 0.0, rgb, depth, T_world_cam, True, True, 0.95, colour_age_s=colour_age_s)[1]
+        return at(0.0, colour_age_s)
 
     info = step(0.3)
     assert info.lock_reason == "the colour image is 0.30 s old: waiting for one of this frame"
