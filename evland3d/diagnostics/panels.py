@@ -26,7 +26,7 @@ from matplotlib.patches import Circle  # noqa: E402
 from evland3d.diagnostics.collect import LandingView, Snapshot  # noqa: E402
 from evland3d.errors import OutputGone  # noqa: E402
 from evland3d.execution.supervisor import SupervisorState  # noqa: E402
-from evland3d.outputs import make_folder, refuse_unless_still_ours, save_figure  # noqa: E402
+from evland3d.outputs import make_folder, save_figure  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -478,8 +478,8 @@ def write_panels(
 
 def write_sheet(path: Path, panel_paths: list[Path], title: str, cols: int = SHEET_COLS) -> Path:
     """Tile the panel PNGs (all PANEL_SIZE_PX) into one composite sheet with a title strip. Read back from where
-    they were written: a panel gone meanwhile (the folder replaced beside the run) is ``OutputGone``, one line."""
-    refuse_unless_still_ours(path)
+    they were written: a panel gone meanwhile (the folder replaced beside the run) is ``OutputGone``, one line; a
+    folder replaced by one holding panels of the same names is refused where the sheet is written (``save_figure``)."""
     imgs = []
     for p in panel_paths:
         try:
